@@ -1,0 +1,1 @@
+"""Estimators: the MLNN Luenberger observer, its single-layer baseline, fallback and health."""
