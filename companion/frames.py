@@ -152,3 +152,30 @@ def ned_to_paper(v_ned: Sequence[float]) -> Vec3:
 def paper_to_ned(v_paper: Sequence[float]) -> Vec3:
     """A vector given in the paper's z-up frame (ENU) → NED."""
     return (v_paper[1], v_paper[0], -v_paper[2])
+
+
+def quat_from_rotation_matrix(r: Sequence[Sequence[float]]) -> Quat:
+    """Body→world rotation matrix (rows) → unit quaternion (w, x, y, z), w ≥ 0.
+
+    Shepperd's method (as PX4's ``Quatf(Dcmf)``): pick the largest of w, x, y, z to divide
+    by, so it stays accurate near 180° rotations.
+    """
+    r00, r01, r02 = r[0][0], r[0][1], r[0][2]
+    r10, r11, r12 = r[1][0], r[1][1], r[1][2]
+    r20, r21, r22 = r[2][0], r[2][1], r[2][2]
+    tr = r00 + r11 + r22
+    if tr > 0.0:
+        s = math.sqrt(tr + 1.0) * 2.0
+        q = (0.25 * s, (r21 - r12) / s, (r02 - r20) / s, (r10 - r01) / s)
+    elif r00 > r11 and r00 > r22:
+        s = math.sqrt(1.0 + r00 - r11 - r22) * 2.0
+        q = ((r21 - r12) / s, 0.25 * s, (r01 + r10) / s, (r02 + r20) / s)
+    elif r11 > r22:
+        s = math.sqrt(1.0 + r11 - r00 - r22) * 2.0
+        q = ((r02 - r20) / s, (r01 + r10) / s, 0.25 * s, (r12 + r21) / s)
+    else:
+        s = math.sqrt(1.0 + r22 - r00 - r11) * 2.0
+        q = ((r10 - r01) / s, (r02 + r20) / s, (r12 + r21) / s, 0.25 * s)
+    if q[0] < 0.0:
+        q = (-q[0], -q[1], -q[2], -q[3])
+    return quat_normalize(q)

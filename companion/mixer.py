@@ -104,27 +104,34 @@ class Mixer:
         not fit in [0, 1], they are scaled down; the collective is shifted to keep them; yaw
         is then reduced until every motor fits.
         """
+        # Unrolled for the 250 Hz loop (same arithmetic as the loop form, bit for bit).
         t = min(1.0, max(0.0, thrust_norm))
-        r, p, y = (min(1.0, max(-1.0, v)) for v in torque_norm)
-        rp = [0.5 * (_ROLL[i] * r + _PITCH[i] * p) for i in range(4)]
-        span = max(rp) - min(rp)
+        r = min(1.0, max(-1.0, torque_norm[0]))
+        p = min(1.0, max(-1.0, torque_norm[1]))
+        y = min(1.0, max(-1.0, torque_norm[2]))
+        rp0, rp1, rp2, rp3 = 0.5 * (p - r), 0.5 * (r - p), 0.5 * (r + p), 0.5 * (-r - p)
+        hi = max(rp0, rp1, rp2, rp3)
+        lo = min(rp0, rp1, rp2, rp3)
+        span = hi - lo
         if span > 1.0:
-            rp = [v / span for v in rp]
-        lo, hi = min(rp), max(rp)
+            rp0, rp1, rp2, rp3 = rp0 / span, rp1 / span, rp2 / span, rp3 / span
+            hi = max(rp0, rp1, rp2, rp3)
+            lo = min(rp0, rp1, rp2, rp3)
         # Shift the collective so that roll/pitch fit (thrust gives way, as PX4's airmode off).
         t = min(max(t, -lo), 1.0 - hi)
-        ys = [0.5 * _YAW[i] * y for i in range(4)]
+        yp, yn = 0.5 * y, -0.5 * y          # yaw share of motors 1, 2 (yp) and 3, 4 (yn)
         scale = 1.0
-        for i in range(4):
-            base = t + rp[i]
-            if ys[i] > 0 and base + ys[i] > 1.0:
-                scale = min(scale, (1.0 - base) / ys[i])
-            elif ys[i] < 0 and base + ys[i] < 0.0:
-                scale = min(scale, -base / ys[i])
+        for base, ys in ((t + rp0, yp), (t + rp1, yp), (t + rp2, yn), (t + rp3, yn)):
+            if ys > 0 and base + ys > 1.0:
+                scale = min(scale, (1.0 - base) / ys)
+            elif ys < 0 and base + ys < 0.0:
+                scale = min(scale, -base / ys)
         scale = max(0.0, scale)
-        return tuple(min(1.0, max(0.0, t + rp[i] + scale * ys[i])) for i in range(4))  # type: ignore[return-value]
+        return (min(1.0, max(0.0, t + rp0 + scale * yp)), min(1.0, max(0.0, t + rp1 + scale * yp)),
+                min(1.0, max(0.0, t + rp2 + scale * yn)), min(1.0, max(0.0, t + rp3 + scale * yn)))
 
     def controls_from_commands(self, u: Sequence[float]) -> tuple[float, tuple[float, float, float]]:
         """Inverse of :meth:`motor_commands` where nothing saturated."""
-        thrust = sum(u) / 4.0
-        return thrust, tuple(0.5 * sum(s[i] * u[i] for i in range(4)) for s in (_ROLL, _PITCH, _YAW))  # type: ignore[return-value]
+        u0, u1, u2, u3 = u
+        return (u0 + u1 + u2 + u3) / 4.0, (0.5 * (-u0 + u1 + u2 - u3), 0.5 * (u0 - u1 + u2 - u3),
+                                           0.5 * (u0 + u1 - u2 - u3))

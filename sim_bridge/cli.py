@@ -10,6 +10,7 @@ import sys
 from companion.config import EXIT_CONFIG_ERROR, ConfigError
 
 SUBCOMMAND_MODULES: list[str] = [
+    "sim_bridge.evaluate",
 ]
 
 

@@ -1,1 +1,31 @@
-"""Estimators: the MLNN Luenberger observer, its single-layer baseline, fallback and health."""
+"""Estimators: the MLNN Luenberger observer, its single-layer baseline, fallback and health.
+
+Public API (import from ``companion.estimation``)::
+
+    obs = load_observer("mlnn", params)            # or "slnn", "models/x.npz", "random:mlnn"
+    obs = load_observer("mlnn", params, config)    # config: an ``observer:`` section (OBSERVER_SCHEMA)
+    obs = build_observer(config, params)           # the same, model named in config["model"]
+    obs.reset(euler_rad, rates_rad_s=(0, 0, 0))
+    est = obs.update(dt_s, euler_meas_rad, gyro_rad_s_or_None, torque_nm)
+    #   -> RateEstimate(euler_rad, rates_frd_rad_s, healthy, reason); tuples of floats
+    obs.healthy, obs.reason, obs.trips, obs.rejected
+    obs.recover()                                  # explicit, after a trip
+    obs.signals()                                  # dict[str, float] for the log (Ĝ, weight norms, ‖e_y‖)
+
+``torque_nm`` is the body torque (FRD, N m) the controller applied over the last step
+(after its saturation). The estimate's rates are body rates p, q, r (FRD, rad/s).
+"""
+
+from .config import OBSERVER_PRESETS, OBSERVER_SCHEMA, observer_config
+from .model_io import (FORMAT_VERSION, ModelFileError, build_observer, load_model, load_observer,
+                       random_network, save_model)
+from .network import Mlp
+from .observer import INPUT_NAMES, NNObserver, RateEstimate
+
+RateObserver = NNObserver
+
+__all__ = [
+    "OBSERVER_PRESETS", "OBSERVER_SCHEMA", "observer_config", "FORMAT_VERSION", "ModelFileError",
+    "build_observer", "load_model", "load_observer", "random_network", "save_model", "Mlp",
+    "INPUT_NAMES", "NNObserver", "RateEstimate", "RateObserver",
+]

@@ -1,0 +1,65 @@
+# companion fly: the companion computer's flight configuration (schema: companion/app/settings.py).
+# Every key is optional (defaults shown); `companion fly --help` lists the command-line overrides.
+
+link:
+  # MAVSDK-style connection string. PX4 SITL / the bridge send to UDP 14540 (the offboard port);
+  # on a Pixhawk 6X use TELEM2: serial:///dev/ttyAMA0:921600 (see configs/links/).
+  url: "udpin://0.0.0.0:14540"
+  source_system: 1            # a companion shares the vehicle's system id ...
+  source_component: 191       # ... as MAV_COMP_ID_ONBOARD_COMPUTER
+  target_system: 0            # 0 = the first PX4 autopilot heard
+  heartbeat_timeout_s: 10.0
+  command_timeout_s: 1.0
+  command_retries: 3
+  heartbeat_rate_hz: 1.0
+  signing_key_file: null      # 32 raw bytes or 64 hex digits; then everything we send is signed
+  tlog: true                  # <log dir>/flight.tlog (QGroundControl, mavlogdump)
+
+streams:                      # SET_MESSAGE_INTERVAL, Hz (0 = leave PX4's default)
+  ATTITUDE: 250
+  HIGHRES_IMU: 250
+  LOCAL_POSITION_NED: 250
+  EXTENDED_SYS_STATE: 10
+  HEARTBEAT: 10               # a pilot's mode change is seen within 0.1 s instead of 1 s
+  SYS_STATUS: 2
+  BATTERY_STATUS: 1
+
+loop:
+  trigger: attitude           # a cycle per new ATTITUDE (lockstep-friendly), or `timer`
+  rate_hz: 250                # timer rate; with `attitude`, the watchdog period is 1.5 / rate
+  stream_check_s: 1.0         # vehicle seconds over which stream rates are checked before take-off
+  stream_rate_tolerance: 0.5  # accept >= 50 % of the asked rate
+  prestream_s: 1.5            # setpoints streamed before asking for OFFBOARD (PX4 needs a stream)
+  status_period_s: 1.0
+
+controller:
+  name: ndi_ftsmc             # sim_bridge.controllers: ndi_ftsmc, cascaded_pid, ...
+  output: attitude            # attitude | rates | actuators (actuators: PX4 < 1.14 or the bridge only)
+  gains: null                 # configs/gains name or path; null = the controller's default
+  vehicle: f450
+
+flight:
+  arming: auto                # auto: ask OFFBOARD and arm; pilot: wait for the pilot to do both
+  scenario: nominal           # fly this scenario's trajectory (the paper's ascending circle)
+  trajectory: null            # or a trajectory YAML (kind: circle | hover | step)
+  duration_s: null            # seconds on the trajectory before landing (null: the trajectory's)
+  pilot_wait_s: 120
+  land_speed_m_s: 0.7
+  landed_hold_s: 0.5
+  land_timeout_s: 30
+  end_wait_s: 5               # after a takeover / safe action, keep watching this long
+
+safety:
+  input_max_age_s: 0.1        # attitude, IMU or position older than this → safe action
+  max_tilt_deg: 45
+  geofence:                   # local NED box (PX4's local frame; z down, ground at 0)
+    min_ned_m: [-30, -30, -20]
+    max_ned_m: [30, 30, 1]
+  observer_unhealthy_max_s: 0.5
+  action: hold                # hold = PX4 AUTO_LOITER, land = PX4 AUTO_LAND
+  start_tolerance_m: 1.0      # refuse to take off if the trajectory starts farther away
+
+log:
+  dir: "logs/companion/{time}"
+  truth: null                 # the bridge's truth log, for the honest metric
+  plots: true
