@@ -176,6 +176,7 @@ def quat_from_rotation_matrix(r: Sequence[Sequence[float]]) -> Quat:
     else:
         s = math.sqrt(1.0 + r22 - r00 - r11) * 2.0
         q = ((r10 - r01) / s, (r02 + r20) / s, (r12 + r21) / s, 0.25 * s)
+    n = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
     if q[0] < 0.0:
-        q = (-q[0], -q[1], -q[2], -q[3])
-    return quat_normalize(q)
+        n = -n
+    return (q[0] / n, q[1] / n, q[2] / n, q[3] / n)

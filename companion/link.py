@@ -204,8 +204,9 @@ class _Udp(asyncio.DatagramProtocol):
         self.link = link
 
     def datagram_received(self, data: bytes, addr) -> None:
-        self.link._peer = addr
-        self.link._feed(data, datagram=True)
+        # Answer whoever last sent a valid message (PX4); garbage, bad CRCs, bad signatures
+        # and frames for other systems do not redirect the link.
+        self.link._feed(data, datagram=True, addr=addr)
 
     def error_received(self, exc: Exception) -> None:
         # ICMP port unreachable when nobody listens yet: PX4 just keeps sending.
@@ -372,8 +373,11 @@ class MavlinkLink:
         mav.buf_index = 0
         mav.expected_length = mavlink2.HEADER_LEN_V1 + 2
 
-    def _feed(self, data: bytes, mav: mavlink2.MAVLink | None = None, datagram: bool = False) -> None:
+    def _feed(self, data: bytes, mav: mavlink2.MAVLink | None = None, datagram: bool = False,
+              addr=None) -> int:
+        """Parse ``data``; deliver the good messages; return how many were delivered."""
         st = self.stats
+        delivered = 0
         st.rx_bytes += len(data)
         mav = mav or self.mav
         try:
@@ -381,14 +385,14 @@ class MavlinkLink:
         except Exception:  # robust parsing should not raise; never let it into the loop
             st.rx_parse_errors += 1
             self._reset_parser(mav)
-            return
+            return 0
         if datagram and mav.buf_len():
             # A MAVLink frame never spans UDP datagrams: a partial one at the end is a
             # truncated frame; drop it rather than let it swallow the next datagram.
             st.rx_parse_errors += 1
             self._reset_parser(mav)
         if not msgs:
-            return
+            return 0
         for m in msgs:
             mid = m._header.msgId
             if mid < 0:   # BAD_DATA (-1) or UNKNOWN (-2)
@@ -409,6 +413,9 @@ class MavlinkLink:
                     st.rx_dropped_other_target += 1
                     continue
             st.rx_packets += 1
+            delivered += 1
+            if addr is not None and delivered == 1:
+                self._peer = addr     # before the handler runs, so its replies go back there
             if self._tlog is not None:
                 self._log_frame(m.get_msgbuf())
             if self.on_message is not None:
@@ -425,6 +432,7 @@ class MavlinkLink:
             w = self._waiter
             if w is not None and not w.done():
                 w.set_result(None)
+        return delivered
 
     async def recv(self, timeout_s: float | None = None) -> mavlink2.MAVLink_message | None:
         """The next received message, or None if none arrives within ``timeout_s``."""

@@ -11,6 +11,7 @@ from companion.config import EXIT_CONFIG_ERROR, ConfigError
 
 SUBCOMMAND_MODULES: list[str] = [
     "sim_bridge.evaluate",
+    "sim_bridge.bridge.cli",
 ]
 
 

@@ -110,9 +110,9 @@ def format_table(scenario_name: str, description: str, results: dict[str, dict])
         rr = results[n]["metrics"]["rate_rmse"]
         obs = rr.get("observer")
         gyro = rr.get("gyro")
-        o = ", ".join(f"{obs[k]:.4f}" for k in RATE_AXES) if obs else "no estimate"
+        o = "estimate " + ", ".join(f"{obs[k]:.4f}" for k in RATE_AXES) if obs else "no rate estimate"
         g = ", ".join(f"{gyro[k]:.4f}" for k in RATE_AXES) if gyro else "—"
-        lines.append(f"  {n}: estimate {o}; raw gyro {g}")
+        lines.append(f"  {n}: {o}; raw gyro {g}")
     for n in names:
         r = results[n]
         notes = [f"est. = error of the {r['metrics']['estimate_source']}"]
@@ -126,6 +126,35 @@ def format_table(scenario_name: str, description: str, results: dict[str, dict])
         if run.get("diverged"):
             notes.append(f"DIVERGED {run['diverged'].splitlines()[0]}")
         lines.append(f"  {n} ({r['output_mode']}): " + "; ".join(notes))
+    return "\n".join(lines)
+
+
+def format_summary(report: dict) -> str:
+    """The paper's layout: per controller, rows axes, columns scenarios (Table 3 = nominal,
+    Table 4 = Cases A–C), each with the true and estimated MSE and the paper's number."""
+    scen = list(report["scenarios"])
+    col_w = 10
+    lines = []
+    ctrls: list[str] = []
+    for s in scen:
+        for c in report["scenarios"][s]["controllers"]:
+            if c not in ctrls:
+                ctrls.append(c)
+    for c in ctrls:
+        lines.append(f"-- {c}: eq. 43 MSE, true / est. / paper per scenario")
+        lines.append("      " + "".join(f"{s[:3 * col_w - 1]:<{3 * col_w}}" for s in scen).rstrip())
+        lines.append("axis  " + "".join(f"{'true':>{col_w}}{'est.':>{col_w}}{'paper':>{col_w}}" for _ in scen))
+        for a in AXES:
+            row = f"{_GREEK[a]:<6}"
+            for s in scen:
+                r = report["scenarios"][s]["controllers"].get(c)
+                if r is None:
+                    row += f"{'':>{3 * col_w}}"
+                    continue
+                paper = (r.get("paper") or {}).get(a)
+                row += (f"{_fmt(r['metrics']['true'][a]):>{col_w}}{_fmt(r['metrics']['estimated'][a]):>{col_w}}"
+                        f"{_fmt(paper):>{col_w}}")
+            lines.append(row)
     return "\n".join(lines)
 
 
@@ -241,6 +270,9 @@ def run(args) -> int:
                                        "duration_s": s.duration_s, "controllers": results}
         print()
         print(format_table(s.name, s.description, results))
+    if len(scenarios) > 1:
+        print("\n== summary (Table 3: nominal; Table 4: Cases A–C)")
+        print(format_summary(report))
     (out_dir / "metrics.json").write_text(json.dumps(_no_nan(report), indent=2, allow_nan=False) + "\n")
     print(f"\nwrote {out_dir / 'metrics.json'}" + ("" if args.no_plots else f" and figures in {out_dir}/<scenario>/")
           + f" ({time.perf_counter() - t_start:.1f} s)")

@@ -52,7 +52,7 @@ def _i(name, default, lo, hi, doc, honoured=True):
 
 def px4_definitions(vehicle: VehicleParams) -> list[ParamDef]:
     """The PX4 parameters the bridge knows (PX4 defaults unless the airframe sets them)."""
-    hover = round(vehicle.hover_thrust_normalised, 4)
+    hover = vehicle.hover_thrust_normalised
     defs = [
         # Commander / failsafes (honoured)
         _f("COM_OF_LOSS_T", 1.0, 0.0, 60.0, "offboard setpoint loss timeout [s]"),

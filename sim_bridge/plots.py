@@ -51,14 +51,14 @@ def plot_tracking(log: FlightLog, path: str | Path) -> Path:
     fig, axes = plt.subplots(3, 2, figsize=(12, 8), sharex=True)
     for i in range(3):
         ax = axes[i, 0]
-        ax.plot(t, ref[:, i], "k--", lw=1.2, label="reference")
+        ax.plot(t, bpos[:, i], "C1", lw=0.5, alpha=0.6, label=source.split(" ")[0])
         ax.plot(t, pos[:, i], "C0", lw=1.2, label="true")
-        ax.plot(t, bpos[:, i], "C1", lw=0.6, alpha=0.8, label=source.split(" ")[0])
+        ax.plot(t, ref[:, i], "k--", lw=1.2, label="reference")
         ax.set_ylabel(_POS_LABELS[i])
         ax = axes[i, 1]
-        ax.plot(t, cmd[:, i], "k--", lw=1.0, label="commanded")
+        ax.plot(t, beul[:, i], "C1", lw=0.5, alpha=0.6, label=source.split(" ")[0])
         ax.plot(t, eul[:, i], "C0", lw=1.0, label="true")
-        ax.plot(t, beul[:, i], "C1", lw=0.5, alpha=0.7, label=source.split(" ")[0])
+        ax.plot(t, cmd[:, i], "k--", lw=1.0, label="commanded")
         ax.set_ylabel(_ANG_LABELS[i])
     for ax in axes.flat:
         ax.grid(True, alpha=0.3)

@@ -81,6 +81,7 @@ class Px4InnerLoops:
     def reset(self) -> None:
         self.rate.reset()
         self.position.reset()
+        self._t_last: float | None = None
         self._last_good: Setpoint | None = None
         self.rejected = 0
         # last loop outputs, for logging and for the bridge's ATTITUDE_TARGET stream
@@ -120,7 +121,13 @@ class Px4InnerLoops:
             rates_sp = sp.rates_frd_rad_s
         self.rates_sp = rates_sp
         thrust = min(max(sp.thrust_norm, 0.0), 1.0)
-        torque = self.rate.update(state_like.gyro_frd_rad_s, rates_sp, self.dt_s, landed)
+        # dt from the sample times, as PX4 (and CascadedPid) do; the nominal period if odd
+        t = state_like.t_s
+        dt = self.dt_s if self._t_last is None else t - self._t_last
+        self._t_last = t
+        if not (0.2 * self.dt_s <= dt <= 5.0 * self.dt_s):
+            dt = self.dt_s
+        torque = self.rate.update(state_like.gyro_frd_rad_s, rates_sp, dt, landed)
         u, pos, neg = mix_with_saturation(self.mixer, thrust, torque)
         self.rate.set_saturation(pos, neg)
         self.torque_norm = torque

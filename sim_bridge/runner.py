@@ -25,13 +25,12 @@ PX4 attitude loop. If the plant itself diverges (flip past 89° pitch) the log e
 
 :class:`FlightLog` holds numpy arrays (``log["pos"]`` or ``log.pos``), saves to / loads from
 ``.npz`` (the companion's flight logs use the same format, so sim_bridge.metrics makes the
-same tables from a real flight).
+same tables from a real flight). ``mse_table(log)`` (= sim_bridge.metrics.mse_table) scores it.
 """
 
 from __future__ import annotations
 
 import json
-import math
 import traceback
 from pathlib import Path
 from typing import Callable
@@ -185,8 +184,15 @@ class _Recorder:
                 if k not in seen:
                     seen.add(k)
                     keys.append(k)
-        signals = {k: np.array([s.get(k, NAN) for s in self.signals], dtype=float) for k in keys}
+        signals = {k: np.array([_as_float(s.get(k, NAN)) for s in self.signals], dtype=float) for k in keys}
         return FlightLog(data, signals, meta)
+
+
+def _as_float(v) -> float:
+    try:
+        return float(v)
+    except (TypeError, ValueError):
+        return NAN
 
 
 def _setpoint_fields(sp: Setpoint | None) -> tuple:
@@ -200,14 +206,8 @@ def _setpoint_fields(sp: Setpoint | None) -> tuple:
     return (SP_NONE, *_NAN4, NAN, NAN, *_NAN3, *_NAN3)
 
 
-def _finite_signals(signals: dict) -> dict[str, float]:
-    out = {}
-    for k, v in signals.items():
-        try:
-            out[str(k)] = float(v)
-        except (TypeError, ValueError):
-            continue
-    return out
+#: public name (the bridge writes its lockstep truth log with the same columns)
+setpoint_fields = _setpoint_fields
 
 
 def run_closed_loop(scenario, controller, vehicle: VehicleParams | None = None, *,
@@ -237,7 +237,7 @@ def run_closed_loop(scenario, controller, vehicle: VehicleParams | None = None, 
         meas = measurement_transform(meas)
     controller.reset(meas)
     rec = _Recorder()
-    wrench_of = sim.plant.mixer.wrench_from_rotor_speeds
+    plant = sim.plant
     last_good: Setpoint | None = None
     bad_run = 0
     nonfinite = 0
@@ -287,7 +287,7 @@ def run_closed_loop(scenario, controller, vehicle: VehicleParams | None = None, 
 
         # advance first so the motor commands of t_k are known; the row is t_k's
         wind_k = sim.wind_ned_m_s
-        wrench_k = wrench_of(state.rotor_speeds_rad_s)
+        wrench_k = plant.wrench   # (T, τ) from the rotor speeds at t_k
         try:
             _, meas_next = sim.advance(sp)
         except PlantDivergedError as exc:
@@ -304,7 +304,7 @@ def run_closed_loop(scenario, controller, vehicle: VehicleParams | None = None, 
             *inner.rates_sp, *inner.torque_norm,
             *u, *wrench_k, *wind_k,
             1.0 if fallback else 0.0,
-        ), _finite_signals(out.signals) if out.signals else {})
+        ), dict(out.signals) if out.signals else {})   # a copy: a controller may reuse its dict
         if diverged is not None:
             break
         meas = meas_next
@@ -337,3 +337,11 @@ def run_closed_loop(scenario, controller, vehicle: VehicleParams | None = None, 
         "source": "sim_bridge.runner",
     }
     return rec.finish(meta)
+
+
+def mse_table(log: FlightLog, t0_s: float = 0.0, t1_s: float | None = None) -> dict:
+    """The paper's eq. 43 per axis, "true" and "estimated", plus the rate RMSE: see
+    :func:`sim_bridge.metrics.mse_table` (here too, as the shared interface names it)."""
+    from .metrics import mse_table as _mse_table
+
+    return _mse_table(log, t0_s, t1_s)

@@ -172,3 +172,17 @@ def test_output_modes_fly_identically(f450):
     for m in ("attitude", "rates"):
         assert np.array_equal(logs[m].pos, logs["actuators"].pos)
         assert np.array_equal(logs[m].motor_cmd, logs["actuators"].motor_cmd)
+
+
+def test_quat_from_rotation_matrix_round_trip_including_half_turns():
+    from companion.frames import quat_from_rotation_matrix, rotation_matrix
+
+    rng = np.random.default_rng(3)
+    angles = [tuple(v) for v in rng.uniform([-3.1, -1.5, -3.1], [3.1, 1.5, 3.1], (500, 3))]
+    angles += [(math.pi, 0.0, 0.0), (0.0, 0.0, math.pi), (math.pi, 0.0, math.pi / 2), (0.0, math.pi / 2 - 1e-9, 0.0)]
+    for e in angles:
+        q = euler_to_quat(*e)
+        q2 = quat_from_rotation_matrix(rotation_matrix(*e))
+        s = 1.0 if q[0] * q2[0] + q[1] * q2[1] + q[2] * q2[2] + q[3] * q2[3] >= 0 else -1.0
+        assert np.allclose(q2, [s * c for c in q], atol=1e-9)
+        assert q2[0] >= 0.0

@@ -191,3 +191,120 @@ class MiniPx4:
 
 def quat_yaw(q) -> float:
     return quat_to_euler(q)[2]
+
+
+# ---------------------------------------------------------------------------------------------
+# Processes: the real bridge and the real companion, on 127.0.0.1 free ports, stopped by PID.
+import json as _json
+import os as _os
+import signal as _signal
+import socket as _socket
+import subprocess as _subprocess
+import sys as _sys
+from pathlib import Path as _Path
+
+ROOT = _Path(__file__).resolve().parent.parent
+
+
+def free_udp_port() -> int:
+    with _socket.socket(_socket.AF_INET, _socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def start_bridge(links: list[str], truth: _Path | None, scenario: str = "nominal",
+                 gcs_links: tuple[str, ...] = (), extra: tuple[str, ...] = ()) -> tuple[_subprocess.Popen, dict]:
+    """sim-bridge run --lockstep; returns the process and its 'ready' JSON line."""
+    cmd = [_sys.executable, "-m", "sim_bridge.cli", "run", "--scenario", scenario, "--lockstep",
+           "--status-interval", "3600", *extra]
+    for u in links:
+        cmd += ["--link", u]
+    for u in gcs_links:
+        cmd += ["--gcs-link", u]
+    if truth is not None:
+        cmd += ["--log", str(truth)]
+    proc = _subprocess.Popen(cmd, cwd=ROOT, stdout=_subprocess.PIPE, stderr=_subprocess.PIPE, text=True)
+    line = proc.stdout.readline()
+    if not line:
+        proc.wait(10)
+        raise RuntimeError(f"bridge did not start: {proc.stderr.read()}")
+    return proc, _json.loads(line)
+
+
+def stop(proc: _subprocess.Popen, timeout_s: float = 20.0) -> tuple[int | None, str, str]:
+    """SIGINT by PID (SIGKILL if it hangs); exit code, stdout, stderr."""
+    if proc.poll() is None:
+        _os.kill(proc.pid, _signal.SIGINT)
+    try:
+        out, err = proc.communicate(timeout=timeout_s)
+    except _subprocess.TimeoutExpired:
+        _os.kill(proc.pid, _signal.SIGKILL)
+        out, err = proc.communicate(timeout=5)
+    return proc.returncode, out or "", err or ""
+
+
+def bridge_summary(stdout: str) -> dict:
+    for line in reversed(stdout.strip().splitlines()):
+        try:
+            d = _json.loads(line)
+        except ValueError:
+            continue
+        if d.get("event") == "summary":
+            return d
+    raise AssertionError(f"no bridge summary in {stdout[-500:]!r}")
+
+
+def companion_cmd(link: str, log_dir: _Path, *extra: str) -> list[str]:
+    return [_sys.executable, "-m", "companion.cli", "fly", "--link", link, "--log", str(log_dir),
+            "--no-plots", "--quiet", *extra]
+
+
+def start_companion(link: str, log_dir: _Path, *extra: str) -> _subprocess.Popen:
+    return _subprocess.Popen(companion_cmd(link, log_dir, *extra), cwd=ROOT, stdout=_subprocess.PIPE,
+                             stderr=_subprocess.PIPE, text=True)
+
+
+def wait_for_line(stream, needle: str) -> list[str]:
+    """Read lines until one contains ``needle`` (blocking on the pipe: an event, not a sleep)."""
+    seen = []
+    for line in stream:
+        seen.append(line)
+        if needle in line:
+            return seen
+    raise AssertionError(f"{needle!r} never printed; got:\n{''.join(seen)[-3000:]}")
+
+
+def read_tlog(path: _Path, own_sysid_comp=(1, 191)):
+    """[(direction, message)] in file order; 'tx' = sent by the companion (its sys/comp id)."""
+    from pymavlink import mavutil
+
+    m = mavutil.mavlink_connection(str(path), dialect="common")
+    out = []
+    while True:
+        msg = m.recv_match()
+        if msg is None:
+            break
+        if msg.get_type() == "BAD_DATA":
+            continue
+        d = "tx" if (msg.get_srcSystem(), msg.get_srcComponent()) == own_sysid_comp else "rx"
+        out.append((d, msg))
+    return out
+
+
+def events(log_dir: _Path) -> list[dict]:
+    return [_json.loads(x) for x in (log_dir / "events.jsonl").read_text().splitlines() if x.strip()]
+
+
+def write_config(path: _Path, text: str) -> _Path:
+    """A companion config: the shipped one with a few keys changed (YAML text merged on top)."""
+    import yaml
+
+    base = yaml.safe_load((ROOT / "configs" / "companion.yaml").read_text())
+    over = yaml.safe_load(text) or {}
+    for k, v in over.items():
+        if isinstance(v, dict):
+            base.setdefault(k, {}).update(v)
+        else:
+            base[k] = v
+    path.write_text(yaml.safe_dump(base))
+    return path

@@ -67,8 +67,9 @@ def stop_process(proc: subprocess.Popen, timeout_s: float = 10.0) -> int | None:
 
 def bridge_command(scenario: str, link: str, truth: Path, duration: float | None, lockstep: bool) -> list[str]:
     cmd = [sys.executable, "-m", "sim_bridge.cli", "run", "--scenario", scenario, "--link", link,
-           "--no-default-links", "--log", str(truth)]
-    cmd.append("--lockstep" if lockstep else "--realtime")
+           "--log", str(truth), "--status-interval", "3600"]
+    if lockstep:
+        cmd.append("--lockstep")
     if duration is not None:
         # the bridge keeps running through take-off, the trajectory and the landing
         cmd += ["--duration", f"{duration + 60.0:g}"]
@@ -76,8 +77,10 @@ def bridge_command(scenario: str, link: str, truth: Path, duration: float | None
 
 
 def companion_command(args, link: str, log_dir: Path, truth: Path) -> list[str]:
+    # no --truth here: the bridge writes its truth log when it stops, after the flight; the
+    # demo scores the flight with it then (companion plot does the same for any log)
     cmd = [sys.executable, "-m", "companion.cli", "fly", "--link", link, "--scenario", args.scenario,
-           "--output", args.output, "--log", str(log_dir / "companion"), "--truth", str(truth)]
+           "--output", args.output, "--log", str(log_dir / "companion"), "--no-plots"]
     for opt, val in (("--config", args.config), ("--controller", args.controller), ("--gains", args.gains),
                      ("--duration", args.duration)):
         if val is not None:
@@ -115,7 +118,10 @@ def handler(args) -> int:
             bridge_link = f"serial://{os.ttyname(master)}:921600"
         print(f"demo: {sc.name} ({sc.description}), output {args.output}, "
               f"{'lockstep' if not args.realtime else 'real time'}, link {comp_link}", flush=True)
-        comp = subprocess.Popen(companion_command(args, comp_link, log_dir, truth), env=env)
+        # the companion's live status and events (stderr) go to the terminal; its own
+        # truth-less table (stdout) to a file, the demo prints the scored one at the end
+        comp = subprocess.Popen(companion_command(args, comp_link, log_dir, truth), env=env,
+                                stdout=open(log_dir / "companion.out", "w"))
         procs.append(comp)
         bridge = subprocess.Popen(bridge_command(args.scenario, bridge_link, truth, duration, not args.realtime),
                                   env=env, stdout=open(log_dir / "bridge.out", "w"), stderr=subprocess.STDOUT,

@@ -122,6 +122,8 @@ class Flight:
         self._last_cycle_att_t = -1.0
         self._grace_handle = None
         self._acks: dict[int, asyncio.Future] = {}
+        self._ack_results: dict[int, int] = {}
+        self._seq_cmd: tuple | None = None     # (cmd, params, attempt, wall time sent)
         self._ts_pending: dict[int, int] = {}
         self._tasks: list[asyncio.Task] = []
         self._phase_t0_vehicle = 0.0
@@ -131,7 +133,6 @@ class Flight:
         self._land_from: TrajectoryPoint | None = None
         self._land_t0 = 0.0
         self._landed_since: float | None = None
-        self._disarm_sent = False
         self._last_cycle_local: float | None = None
         self._last_ref: TrajectoryPoint | None = None
         self._last_meas: Measurement | None = None
@@ -179,6 +180,8 @@ class Flight:
             self._check_takeover()
         elif typ == "COMMAND_ACK":
             cmd, result = self.telem.acks[-1]
+            if result != MAV_RESULT_IN_PROGRESS:
+                self._ack_results[cmd] = result
             fut = self._acks.get(cmd)
             if fut is not None and not fut.done() and result != MAV_RESULT_IN_PROGRESS:
                 fut.set_result(result)
@@ -549,7 +552,7 @@ class Flight:
                                      "will not take control of an armed vehicle by itself")
                         return
                     self.set_phase("OFFBOARD_REQ")
-                    self._spawn(self._offboard_and_arm())
+                    self._seq_send(MAV_CMD_DO_SET_MODE, 1.0, float(MAIN_OFFBOARD), 0.0)
                 else:
                     self.set_phase("WAIT_PILOT")
                     self.event("info", "waiting for the pilot to arm and switch to OFFBOARD")
@@ -559,16 +562,57 @@ class Flight:
             elif elapsed > self.cfg["flight"]["pilot_wait_s"]:
                 self._refuse(f"the pilot did not arm and switch to OFFBOARD within "
                              f"{self.cfg['flight']['pilot_wait_s']:g} s")
+        elif phase == "OFFBOARD_REQ":
+            # Decisions are taken here, in the cycle, on what the messages say (not on when a
+            # task wakes up), so a lockstep flight is the same every time.
+            if t.offboard:
+                self.set_phase("ARMING")
+                self._seq_send(MAV_CMD_COMPONENT_ARM_DISARM, 1.0)
+            else:
+                self._seq_check("OFFBOARD")
         elif phase == "ARMING":
             if t.armed and t.offboard:
                 self._start_flight(meas)
+            else:
+                self._seq_check("arming")
         elif phase == "LANDED":
             if not t.armed:
                 self._finish_landed()
-            elif (meas.t_s - self._phase_t0_vehicle >= self.cfg["flight"]["landed_hold_s"]
-                  and not self._disarm_sent):
-                self._disarm_sent = True
-                self._spawn(self._disarm())
+            elif meas.t_s - self._phase_t0_vehicle >= self.cfg["flight"]["landed_hold_s"]:
+                if self._seq_cmd is None:
+                    self._seq_send(MAV_CMD_COMPONENT_ARM_DISARM, 0.0)
+                else:
+                    self._seq_check("disarm", fatal=False)
+
+    def _seq_send(self, cmd: int, *params: float, attempt: int = 0) -> None:
+        """Send a command of the flight sequence now (from the cycle); the cycle watches the ack."""
+        self._ack_results.pop(cmd, None)
+        p = list(params) + [0.0] * (7 - len(params))
+        self.link.send(self.link.mav.command_long_encode(self.telem.target_system, self.telem.target_component,
+                                                         cmd, attempt, *p))
+        self._seq_cmd = (cmd, tuple(params), attempt, time.perf_counter())
+
+    def _seq_check(self, what: str, fatal: bool = True) -> None:
+        if self._seq_cmd is None:
+            return
+        cmd, params, attempt, t_sent = self._seq_cmd
+        res = self._ack_results.get(cmd)
+        lc = self.cfg["link"]
+        if res is not None and res != MAV_RESULT_ACCEPTED:
+            why = f"{what} refused: {MAV_RESULT_NAMES.get(res, res)} {self._last_statustext()}"
+            if fatal:
+                self._refuse(why)
+            else:
+                self.event("warning", why + "; PX4 will auto-disarm")
+                self._seq_cmd = (cmd, params, lc["command_retries"] + 1, math.inf)
+            return
+        if res is None and time.perf_counter() - t_sent > lc["command_timeout_s"]:
+            if attempt < lc["command_retries"]:
+                self._seq_send(cmd, *params, attempt=attempt + 1)
+            elif fatal:
+                self._refuse(f"{what}: no answer after {attempt + 1} attempts")
+            else:
+                self._seq_cmd = (cmd, params, attempt, math.inf)
 
     def _refuse(self, why: str) -> None:
         self.end_reason = why
@@ -585,41 +629,15 @@ class Flight:
                                 f"{d:.2f} m from the vehicle at {tuple(round(v, 2) for v in meas.pos_ned_m)} m "
                                 f"(limit safety.start_tolerance_m = {tol:g} m)")
 
-    async def _offboard_and_arm(self) -> None:
-        res = await self.set_mode(MAIN_OFFBOARD)
-        if self.phase != "OFFBOARD_REQ":
-            return
-        if res != MAV_RESULT_ACCEPTED:
-            self._refuse(f"OFFBOARD refused: {MAV_RESULT_NAMES.get(res, 'no answer')} "
-                         f"{self._last_statustext()}")
-            return
-        # wait for the heartbeat to show OFFBOARD
-        for _ in range(200):
-            if self.telem.offboard or self.phase != "OFFBOARD_REQ":
-                break
-            await asyncio.sleep(0.005)
-        if self.phase != "OFFBOARD_REQ":
-            return
-        self.set_phase("ARMING")
-        res = await self.command(MAV_CMD_COMPONENT_ARM_DISARM, 1.0)
-        if self.phase != "ARMING":
-            return
-        if res != MAV_RESULT_ACCEPTED:
-            self._refuse(f"arming refused: {MAV_RESULT_NAMES.get(res, 'no answer')} {self._last_statustext()}")
-
     def _last_statustext(self) -> str:
         return f"({self.telem.statustexts[-1]})" if self.telem.statustexts else ""
-
-    async def _disarm(self) -> None:
-        res = await self.command(MAV_CMD_COMPONENT_ARM_DISARM, 0.0)
-        if res != MAV_RESULT_ACCEPTED and self.telem.armed:
-            self.event("warning", f"disarm: {MAV_RESULT_NAMES.get(res, 'no answer')}; PX4 will auto-disarm")
 
     def _start_flight(self, meas: Measurement) -> None:
         self.controller.reset(meas)
         self.safety.reset()
         self._t0 = meas.t_s
         self._z_ground = meas.pos_ned_m[2]
+        self._seq_cmd = None
         self.set_phase("FLY")
         self.event("flight", f"flying {getattr(self.trajectory, 'name', type(self.trajectory).__name__)} "
                              f"for {self.duration_s:g} s with {self.controller.name} ({self.output})")
@@ -677,13 +695,16 @@ class Flight:
     def _check_landed(self, meas: Measurement) -> None:
         t = self.telem
         fl = self.cfg["flight"]
-        near = meas.pos_ned_m[2] > self._z_ground - 0.15 and abs(meas.vel_ned_m_s[2]) < 0.25
-        if t.landed_state == MAV_LANDED_STATE_ON_GROUND or near:
+        low = meas.pos_ned_m[2] > self._z_ground - 0.15
+        near = low and abs(meas.vel_ned_m_s[2]) < 0.25
+        px4_landed = t.landed_state == MAV_LANDED_STATE_ON_GROUND and low
+        if px4_landed or near:
             if self._landed_since is None:
                 self._landed_since = meas.t_s
-            if t.landed_state == MAV_LANDED_STATE_ON_GROUND or meas.t_s - self._landed_since >= fl["landed_hold_s"]:
+            if px4_landed or meas.t_s - self._landed_since >= fl["landed_hold_s"]:
                 self.event("landed", f"touchdown at NED z {meas.pos_ned_m[2]:.2f} m "
                                      f"(landed_state {t.landed_state})")
+                self._seq_cmd = None
                 self.set_phase("LANDED")
                 return
         else:

@@ -40,7 +40,7 @@ def _fmt(v: Any) -> Any:
 
 
 class SignalLog:
-    def __init__(self, path: str | Path, flush_rows: int = 500):
+    def __init__(self, path: str | Path, flush_rows: int = 25):
         self.path = Path(path)
         self._f = open(self.path, "w", newline="")
         self._w = csv.writer(self._f)
@@ -52,27 +52,40 @@ class SignalLog:
         self.dropped_signal_names: set[str] = set()
 
     def append(self, base: dict[str, Any], signals: dict[str, float]) -> None:
-        if self._columns is None:
-            self._sig_names = sorted(signals)
-            self._columns = BASE_COLUMNS + ["sig_" + k for k in self._sig_names]
-            self._w.writerow(self._columns)
-        row = [_fmt(base.get(c, "")) for c in BASE_COLUMNS]
-        row += [_fmt(signals.get(k, math.nan)) for k in self._sig_names]
-        if len(signals) > len(self._sig_names):
-            self.dropped_signal_names.update(k for k in signals if k not in self._sig_names)
-        self._rows.append(row)
+        # The header waits for the first row that carries the controller's signals (rows
+        # on the ground before take-off have none), so every signal gets its column.
+        if self._columns is None and signals:
+            self._start(signals)
+        self._rows.append((base, signals))
         if len(self._rows) >= self._flush_rows:
             self.flush()
 
-    def flush(self) -> None:
+    def _start(self, signals: dict[str, float]) -> None:
+        self._sig_names = sorted(signals)
+        self._columns = BASE_COLUMNS + ["sig_" + k for k in self._sig_names]
+        self._w.writerow(self._columns)
+
+    def flush(self, force: bool = False) -> None:
+        if self._columns is None:
+            if not force:
+                return
+            self._start({})
         if self._rows:
-            self._w.writerows(self._rows)
-            self.rows_written += len(self._rows)
+            names = self._sig_names
+            out = []
+            for base, signals in self._rows:
+                row = [_fmt(base.get(c, "")) for c in BASE_COLUMNS]
+                row += [_fmt(signals.get(k, math.nan)) for k in names]
+                if len(signals) > len(names):
+                    self.dropped_signal_names.update(k for k in signals if k not in names)
+                out.append(row)
+            self._w.writerows(out)
+            self.rows_written += len(out)
             self._rows.clear()
         self._f.flush()
 
     def close(self) -> None:
-        self.flush()
+        self.flush(force=True)
         self._f.close()
 
 

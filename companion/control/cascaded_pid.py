@@ -48,7 +48,7 @@ measured (PX4 low-passes it) — so the baseline sees the same sensor noise as t
 controllers; the attitude error vector is PX4's 2·sin(α/2)·axis form, not
 :func:`companion.frames.attitude_error_vector`'s α·axis (identical for small errors).
 
-Hot path: plain floats and tuples; one controller cycle costs ~30 µs on this machine.
+Hot path: plain floats and tuples; one cycle (actuators mode) costs ≈ 19 µs of CPU here.
 """
 
 from __future__ import annotations
@@ -58,7 +58,7 @@ from dataclasses import dataclass, fields
 from typing import Mapping
 
 from ..config import ConfigError, Field, Schema, load_yaml
-from ..frames import euler_to_quat, quat_from_rotation_matrix, quat_to_euler, rotation_matrix
+from ..frames import euler_to_quat, quat_from_rotation_matrix, quat_to_euler
 from ..messages import (
     ActuatorTarget,
     AttitudeTarget,

@@ -39,6 +39,9 @@ def _loop_schema(unit_e: str, unit_s: str, integral_unit: str) -> Schema:
             "terminal_eps": Field("float", default=0.01, min=0.0, min_exclusive=True, max=10.0,
                                   doc=f"{unit_e}: below |e| < eps sig(e)^alpha is replaced by a C1 quadratic "
                                       "(bounded derivative, no singularity at e = 0)"),
+            "integral_band": Field("vec", default=(1.0e3, 1.0e3, 1.0e3), length=3, min=0.0, min_exclusive=True,
+                                   max=1.0e3,
+                                   doc=f"{unit_e}: the integral runs only while |e| is below this (anti-windup)"),
             "integral_limit": Field("vec", default=(1.0, 1.0, 1.0), length=3, min=0.0, max=1.0e3,
                                     doc=f"{integral_unit}: anti-windup clamp of |int(e)|"),
         }
@@ -135,6 +138,7 @@ class LoopGains:
     beta_f: float
     boundary_layer: tuple[float, float, float]
     terminal_eps: float
+    integral_band: tuple[float, float, float]
     integral_limit: tuple[float, float, float]
 
 

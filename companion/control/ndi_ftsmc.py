@@ -70,7 +70,7 @@ def _wrap_pi(a: float) -> float:
 class _Axis:
     """Precomputed constants of one axis of a sliding-mode loop."""
 
-    __slots__ = ("kp", "ki", "K", "eta", "lam", "alpha", "beta", "inv_phi", "k_in", "eps", "c1", "c2", "ilim", "vmax")
+    __slots__ = ("kp", "ki", "K", "eta", "lam", "alpha", "beta", "inv_phi", "k_in", "eps", "c1", "c2", "ilim", "iband", "vmax")
 
     def __init__(self, g: LoopGains, i: int, vmax: float):
         self.vmax = vmax
@@ -92,6 +92,7 @@ class _Axis:
         self.c1 = (2.0 - a) * eps ** (a - 1.0)
         self.c2 = (a - 1.0) * eps ** (a - 2.0)
         self.ilim = g.integral_limit[i]
+        self.iband = g.integral_band[i]
 
 
 def _smc(ax: _Axis, e: float, de: float, ie: float) -> tuple[float, float, float]:
@@ -135,6 +136,16 @@ def _smc(ax: _Axis, e: float, de: float, ie: float) -> tuple[float, float, float
     else:
         reach = ax.k_in * x
     return s, vpart, dpart + reach
+
+
+def _integrate(ax: _Axis, s: float, e: float) -> bool:
+    """Conditional integration (anti-windup): only while |e| is within the integral band
+    (not during a large transient such as a step or a take-off from the ground) and the
+    proportional part of the command is below its speed (rate) limit."""
+    if e > ax.iband or e < -ax.iband:
+        return False
+    v = ax.kp * e
+    return -ax.vmax < v < ax.vmax
 
 
 def _clip(v: float, lo: float, hi: float) -> float:
@@ -350,11 +361,14 @@ class NdiFtsmc:
             thrust = self._t_min
             thr_lim = 1.0
 
-        # Anti-windup: integrate only when the axis is not held by a saturation.
+        # Anti-windup: integrate only on (near) the manifold, |s| ≤ Φ, with the speed command
+        # unclipped, and when no output saturation holds the axis; the sum is clamped as well.
         if not tilt_lim:
-            ip[0] = _clip(ip[0] + ex * dt, -pax[0].ilim, pax[0].ilim)
-            ip[1] = _clip(ip[1] + ey * dt, -pax[1].ilim, pax[1].ilim)
-        if not thr_lim:
+            if _integrate(pax[0], sx, ex):
+                ip[0] = _clip(ip[0] + ex * dt, -pax[0].ilim, pax[0].ilim)
+            if _integrate(pax[1], sy, ey):
+                ip[1] = _clip(ip[1] + ey * dt, -pax[1].ilim, pax[1].ilim)
+        if not thr_lim and _integrate(pax[2], sz, ez):
             ip[2] = _clip(ip[2] + ez * dt, -pax[2].ilim, pax[2].ilim)
 
         # --- inner loop: attitude (relative degree 2) ---------------------------------
@@ -434,10 +448,12 @@ class NdiFtsmc:
                 and math.isfinite(phi_d) and math.isfinite(theta_d)):
             return self._safe_output(meas, "non-finite command")
         if not tq_lim:
-            li = aax[0].ilim, aax[1].ilim, aax[2].ilim
-            ia[0] = _clip(ia[0] + e1 * dt, -li[0], li[0])
-            ia[1] = _clip(ia[1] + e2 * dt, -li[1], li[1])
-            ia[2] = _clip(ia[2] + e3 * dt, -li[2], li[2])
+            if _integrate(aax[0], s1, e1):
+                ia[0] = _clip(ia[0] + e1 * dt, -aax[0].ilim, aax[0].ilim)
+            if _integrate(aax[1], s2, e2):
+                ia[1] = _clip(ia[1] + e2 * dt, -aax[1].ilim, aax[1].ilim)
+            if _integrate(aax[2], s3, e3):
+                ia[2] = _clip(ia[2] + e3 * dt, -aax[2].ilim, aax[2].ilim)
         self._tau = (tx, ty, tz)
         self._thrust = thrust
         if self._gyro_comp:

@@ -6,7 +6,7 @@ Public API (import from ``companion.estimation``)::
     obs = load_observer("mlnn", params, config)    # config: an ``observer:`` section (OBSERVER_SCHEMA)
     obs = build_observer(config, params)           # the same, model named in config["model"]
     obs.reset(euler_rad, rates_rad_s=(0, 0, 0))
-    est = obs.update(dt_s, euler_meas_rad, gyro_rad_s_or_None, torque_nm)
+    est = obs.update(dt_s, euler_meas_rad, gyro_rad_s_or_None, torque_nm, landed=False)
     #   -> RateEstimate(euler_rad, rates_frd_rad_s, healthy, reason); tuples of floats
     obs.healthy, obs.reason, obs.trips, obs.rejected
     obs.recover()                                  # explicit, after a trip
@@ -14,6 +14,10 @@ Public API (import from ``companion.estimation``)::
 
 ``torque_nm`` is the body torque (FRD, N m) the controller applied over the last step
 (after its saturation). The estimate's rates are body rates p, q, r (FRD, rad/s).
+``landed=True`` while the vehicle sits on the ground: the observer's free-body model does
+not hold there (the ground takes the torque), so it is held at the measurement instead of
+drifting into a health trip at take-off. A trip is never undone by the observer itself:
+the caller decides when to ``recover()``.
 """
 
 from .config import OBSERVER_PRESETS, OBSERVER_SCHEMA, observer_config

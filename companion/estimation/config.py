@@ -8,10 +8,10 @@ Example (all keys optional; the defaults are the paper preset, γ = 238, β = 20
       gamma: 238.0              # L_M = [γ I; β I]: angle-error poles of s² + γ s + β
       beta: 205.0
       upsilon: 0.008            # e-modification Υ
-      learning_rate_hidden: 0.05  # ϑ of the sigmoid layers (normalised units)
-      learning_rate_output: 2.0   # ϑ of the linear output layer
-      bias_learning_rate_hidden: 0.05   # μ, likewise
-      bias_learning_rate_output: 2.0
+      learning_rate_hidden: 50.0  # ϑ of the sigmoid layers (normalised units)
+      learning_rate_output: 1000.0 # ϑ of the linear output layer
+      bias_learning_rate_hidden: 50.0   # μ, likewise
+      bias_learning_rate_output: 1000.0
       learning_rates: []        # optional: ϑ per layer, first hidden … output (overrides)
       bias_learning_rates: []   # optional: μ per layer
       adapt: true               # online weight update on/off
@@ -67,12 +67,12 @@ OBSERVER_SCHEMA = Schema(
         "beta": Field("float", default=205.0, min=0.0, min_exclusive=True, max=1e6,
                       doc="β of L_M = [γ I; β I]"),
         "upsilon": Field("float", default=0.008, min=0.0, max=1e3, doc="e-modification constant Υ"),
-        "learning_rate_hidden": Field("float", default=0.05, min=0.0, max=1e9,
+        "learning_rate_hidden": Field("float", default=50.0, min=0.0, max=1e9,
                                       doc="ϑ of every sigmoid layer's weights (normalised units)"),
-        "learning_rate_output": Field("float", default=2.0, min=0.0, max=1e9,
+        "learning_rate_output": Field("float", default=1000.0, min=0.0, max=1e9,
                                       doc="ϑ of the linear output layer's weights"),
-        "bias_learning_rate_hidden": Field("float", default=0.05, min=0.0, max=1e9, doc="μ, sigmoid layers"),
-        "bias_learning_rate_output": Field("float", default=2.0, min=0.0, max=1e9, doc="μ, output layer"),
+        "bias_learning_rate_hidden": Field("float", default=50.0, min=0.0, max=1e9, doc="μ, sigmoid layers"),
+        "bias_learning_rate_output": Field("float", default=1000.0, min=0.0, max=1e9, doc="μ, output layer"),
         "learning_rates": Field("list", default=[],
                                 doc="optional ϑ per layer (first hidden … output); overrides the two above"),
         "bias_learning_rates": Field("list", default=[], doc="optional μ per layer; overrides the two above"),

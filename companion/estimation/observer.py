@@ -171,10 +171,16 @@ class NNObserver:
         self.trips, self.rejected, self._tau_f, self._gyro_lp, self._fb_prev_ang = trips, rejected, tau_f, gyro_lp, prev
 
     def update(self, dt_s: float, euler_meas_rad: Sequence[float], gyro_rad_s: Sequence[float] | None,
-               torque_nm: Sequence[float]) -> RateEstimate:
+               torque_nm: Sequence[float], landed: bool = False) -> RateEstimate:
         """One observer step of ``dt_s`` with the angles measured now, the gyro (for the
         health monitor and the fallback; may be None) and the torque applied over the last
-        step. Never raises on bad numbers: a non-finite sample is rejected and counted."""
+        step. Never raises on bad numbers: a non-finite sample is rejected and counted.
+
+        ``landed``: the vehicle is on the ground (the caller's land detector, e.g. PX4's
+        landed state). The observer's free-body model does not hold there — the ground
+        takes the torque — so it is held at the measurement (angles measured, rates from
+        the fallback filter), Ĝ is not integrated, the weights do not adapt and the health
+        checks that compare with the model are off; it starts from there at lift-off."""
         y0, y1, y2 = euler_meas_rad
         if not (dt_s > 0.0 and math.isfinite(dt_s) and math.isfinite(y0) and math.isfinite(y1) and math.isfinite(y2)):
             self.rejected += 1
@@ -201,6 +207,16 @@ class NNObserver:
 
         self._update_fallback(dt_s, y0, y1, y2, gyro_rad_s)
         if not self.healthy:
+            return self._estimate()
+        if landed:
+            fr = self._fb_rates
+            a, w, yp = self._ang, self._w, self._y_prev
+            a[0], a[1], a[2] = y0, y1, wrap_pi(y2)
+            w[0], w[1], w[2] = fr[0], fr[1], fr[2]
+            yp[0], yp[1], yp[2] = y0, y1, y2
+            self._g = (0.0, 0.0, 0.0)
+            self._e_norm = 0.0
+            self._dev_count = 0
             return self._estimate()
 
         a, w, yp = self._ang, self._w, self._y_prev

@@ -23,6 +23,7 @@ position:
   beta_f: 0.7                   # not in Table 2 (chosen): 0 < beta < 1
   boundary_layer: [1.0, 1.0, 1.0]   # Phi [m/s], chosen: (K_f + eta_f Phi^beta)/Phi = 2.75, 2.75, 4.01 1/s inside the layer
   terminal_eps: 0.01            # [m] C1 core of sig(e)^alpha (bounded derivative)
+  integral_band: [0.5, 0.5, 0.5]    # [m] chosen: integrate only while |e| < band (anti-windup)
   integral_limit: [2.0, 2.0, 2.0]   # [m s] anti-windup clamp
 attitude:
   k_p: [5.0, 5.0, 2.5]          # Table 2 k_p: phi, theta, psi
@@ -34,6 +35,7 @@ attitude:
   beta_f: 0.7                   # chosen
   boundary_layer: [5.0, 5.0, 4.0]   # Phi [rad/s], chosen: (K_f + eta_f Phi^beta)/Phi ~ 43, 42, 28 1/s inside the layer
   terminal_eps: 0.01            # [rad]
+  integral_band: [0.3, 0.3, 0.3]    # [rad] chosen
   integral_limit: [0.5, 0.5, 0.5]   # [rad s]
 limits:
   tilt_max_deg: 35.0

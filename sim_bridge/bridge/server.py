@@ -1,0 +1,260 @@
+"""The asyncio shell around EmulatedPx4: links, pacing, truth log, shutdown.
+
+Pacing (``BridgeServer.clock``):
+
+* ``realtime`` (default): one control period per 1/control_rate_hz of wall time, on absolute
+  deadlines (no drift); ``speed`` > 1 runs faster than real time. Lateness of each tick is
+  measured and reported (jitter), a tick more than 0.25 s late resynchronises (counted).
+* ``lockstep``: simulated time advances only when the client says so:
+  - every accepted setpoint (SET_ATTITUDE_TARGET, SET_ACTUATOR_CONTROL_TARGET,
+    SET_POSITION_TARGET_LOCAL_NED) received on an offboard link advances one control
+    period (then the telemetry due in it is sent);
+  - a HEARTBEAT from an offboard link advances one period only if no setpoint arrived since
+    the previous HEARTBEAT. A companion streaming setpoints (with its usual 1 Hz heartbeat)
+    is therefore clocked by its setpoints alone — bit-for-bit the in-process runner — while
+    a client that stops sending setpoints but keeps sending heartbeats keeps time going, so
+    the COM_OF_LOSS_T failsafe fires in simulated time as it would on a vehicle;
+  - nothing else advances time; while it stands still the bridge repeats its HEARTBEAT
+    once per wall-clock second so that a client connecting late finds it.
+"""
+
+from __future__ import annotations
+
+import array
+import asyncio
+import json
+import math
+import signal
+import sys
+import time
+
+import numpy as np
+
+from companion.link import MavlinkLink
+
+from ..runner import COLUMNS, FlightLog, _setpoint_fields
+from .modes import MODES
+from .autopilot import EmulatedPx4
+
+NAN = float("nan")
+_N3 = (NAN, NAN, NAN)
+_WIDTH = sum(COLUMNS.values())
+_SIGNALS = ("mode_main", "mode_sub", "armed", "landed", "battery_fraction", "offboard_fresh", "terminated")
+
+
+class TruthRecorder:
+    """The vehicle's truth per control period, in the runner's FlightLog columns (.npz).
+
+    Reference and estimate columns are NaN (the bridge does not know what the companion
+    wants); the setpoint columns hold what the vehicle flew (the client's in OFFBOARD, the
+    position controller's in PX4 modes); signals hold mode, armed, landed, battery.
+    """
+
+    def __init__(self):
+        self.rows = array.array("d")
+        self.sig = array.array("d")
+
+    def record(self, ap: EmulatedPx4, state, meas, sp, wind_k) -> None:
+        sim = ap.sim
+        inner = sim.inner
+        wrench = sim.plant.mixer.wrench_from_rotor_speeds(state.rotor_speeds_rad_s)
+        self.rows.extend((
+            state.t_s, *state.pos_ned_m, *state.vel_ned_m_s, *state.euler_rad, *state.rates_frd_rad_s,
+            *state.rotor_speeds_rad_s, 1.0 if state.on_ground else 0.0,
+            *meas.pos_ned_m, *meas.vel_ned_m_s, *meas.euler_rad, *meas.gyro_frd_rad_s,
+            *_N3, *_N3, *_N3, NAN,
+            *_N3, *_N3, *_N3, *_N3, NAN,
+            *_setpoint_fields(sp),
+            *inner.rates_sp, *inner.torque_norm,
+            *sim.cycle_motor_commands, *wrench, *wind_k,
+            0.0,
+        ))
+        main, sub = MODES[ap.mode]
+        self.sig.extend((main, sub, float(ap.armed), float(ap.landed), ap.battery.fraction,
+                         float(ap._offboard_fresh()), float(ap.terminated)))
+
+    def flight_log(self, meta: dict) -> FlightLog:
+        n = len(self.rows) // _WIDTH
+        arr = np.frombuffer(self.rows, dtype=float).reshape(n, _WIDTH) if n else np.zeros((0, _WIDTH))
+        data = {}
+        j = 0
+        for name, w in COLUMNS.items():
+            col = arr[:, j:j + w]
+            data[name] = col[:, 0].copy() if w == 1 else col.copy()
+            j += w
+        data["on_ground"] = data["on_ground"].astype(bool)
+        data["fallback"] = data["fallback"].astype(bool)
+        data["sp_kind"] = data["sp_kind"].astype(np.int8)
+        s = np.frombuffer(self.sig, dtype=float).reshape(n, len(_SIGNALS)) if n else np.zeros((0, len(_SIGNALS)))
+        signals = {k: s[:, i].copy() for i, k in enumerate(_SIGNALS)}
+        return FlightLog(data, signals, meta)
+
+
+class BridgeServer:
+    def __init__(self, ap: EmulatedPx4, *, clock: str = "realtime", speed: float = 1.0,
+                 duration_s: float | None = None, status_interval_s: float = 10.0, out=sys.stdout):
+        if clock not in ("realtime", "lockstep"):
+            raise ValueError(clock)
+        if not (math.isfinite(speed) and speed > 0):
+            raise ValueError(f"speed must be > 0, got {speed}")
+        self.ap = ap
+        self.clock = clock
+        self.speed = speed
+        self.duration_us = None if duration_s is None else int(round(duration_s * 1e6))
+        self.status_interval_s = status_interval_s
+        self.out = out
+        self.links: list[MavlinkLink] = []
+        self.clock_links: set[int] = set()
+        self.stop_event: asyncio.Event | None = None
+        self._sp_since_hb = False
+        self._last_tick_wall = 0.0
+        self.lateness_s: list[float] = []
+        self.resyncs = 0
+        self.wall_start = 0.0
+        self.wall_end = 0.0
+        self.tick_errors = 0
+        ap.emit = self._emit
+
+    # Links ------------------------------------------------------------------------------
+    async def add_link(self, url: str, profile: str, **kw) -> MavlinkLink:
+        link = await MavlinkLink.open(url, source_system=self.ap.sysid, source_component=self.ap.compid, **kw)
+        idx = self.ap.add_link(profile)
+        assert idx == len(self.links)
+        self.links.append(link)
+        if profile == "onboard":
+            self.clock_links.add(idx)
+        link.on_message = lambda m, i=idx: self._on_message(i, m)
+        return link
+
+    def _emit(self, link, msg) -> None:
+        if link is None:
+            for lk in self.links:
+                lk.send(msg)
+        else:
+            self.links[link].send(msg)
+
+    def _on_message(self, i: int, msg) -> None:
+        r = self.ap.handle(i, msg)
+        if self.clock != "lockstep" or i not in self.clock_links or r is None:
+            return
+        if r == "setpoint":
+            self._sp_since_hb = True
+            self._tick()
+        elif r == "heartbeat":
+            if self._sp_since_hb:
+                self._sp_since_hb = False
+            else:
+                self._tick()
+
+    def _tick(self) -> None:
+        if self.stop_event.is_set():
+            return
+        try:
+            self.ap.tick()
+        except Exception as exc:   # the plant diverged, or a bug: stop cleanly, say why
+            self.tick_errors += 1
+            self._print({"event": "error", "t_s": self.ap.t_us * 1e-6, "error": f"{type(exc).__name__}: {exc}"})
+            self.stop_event.set()
+            return
+        self._last_tick_wall = time.monotonic()
+        if self.duration_us is not None and self.ap.t_us >= self.duration_us:
+            self.stop_event.set()
+
+    # Running --------------------------------------------------------------------------
+    def _print(self, obj) -> None:
+        print(json.dumps(obj), file=self.out, flush=True)
+
+    def ready_info(self) -> dict:
+        return {
+            "event": "ready", "sysid": self.ap.sysid, "clock": self.clock, "speed": self.speed,
+            "control_rate_hz": self.ap.sim.control_rate_hz, "physics_rate_hz": self.ap.sim.physics_rate_hz,
+            "links": [{"url": lk.endpoint.url, "profile": self.ap.links[i].profile,
+                       "local": list(lk.local_address) if lk.local_address else None,
+                       "pty": lk.pty_name} for i, lk in enumerate(self.links)],
+        }
+
+    async def run(self) -> dict:
+        loop = asyncio.get_running_loop()
+        self.stop_event = asyncio.Event()
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            try:
+                loop.add_signal_handler(sig, self.stop_event.set)
+            except (NotImplementedError, RuntimeError):
+                pass
+        self.ap.boot_unix_us = int(time.time() * 1e6)
+        self.wall_start = time.monotonic()
+        self._last_tick_wall = self.wall_start
+        self._print(self.ready_info())
+        self.ap.send_telemetry()          # t = 0: every stream once
+        tasks = [asyncio.create_task(self._status_loop())]
+        if self.clock == "realtime":
+            tasks.append(asyncio.create_task(self._realtime_loop()))
+        else:
+            tasks.append(asyncio.create_task(self._keepalive_loop()))
+        try:
+            await self.stop_event.wait()
+        finally:
+            for t in tasks:
+                t.cancel()
+            await asyncio.gather(*tasks, return_exceptions=True)
+            self.wall_end = time.monotonic()
+        return self.summary()
+
+    async def _realtime_loop(self) -> None:
+        loop = asyncio.get_running_loop()
+        period = self.ap.period_us * 1e-6 / self.speed
+        t0 = loop.time()
+        k = 0
+        late = self.lateness_s
+        while not self.stop_event.is_set():
+            k += 1
+            target = t0 + k * period
+            delay = target - loop.time()
+            if delay > 0:
+                await asyncio.sleep(delay)
+            else:
+                await asyncio.sleep(0)     # let received messages in even when behind
+            now = loop.time()
+            lat = now - target
+            if lat > 0.25:
+                self.resyncs += 1
+                t0, k = now, 0
+            if len(late) < 2_000_000:
+                late.append(lat)
+            self._tick()
+
+    async def _keepalive_loop(self) -> None:
+        while True:
+            await asyncio.sleep(1.0)
+            if time.monotonic() - self._last_tick_wall >= 1.0:
+                self._emit(None, self.ap.heartbeat())
+
+    async def _status_loop(self) -> None:
+        while True:
+            await asyncio.sleep(self.status_interval_s)
+            s = self.summary()
+            s["event"] = "status"
+            self._print(s)
+
+    def summary(self) -> dict:
+        wall = (self.wall_end or time.monotonic()) - self.wall_start
+        sim_s = self.ap.t_us * 1e-6
+        ap = self.ap
+        out = {
+            "event": "summary", "clock": self.clock, "sim_time_s": sim_s, "wall_time_s": wall,
+            "achieved_speed": sim_s / wall if wall > 0 else None,
+            "control_periods": ap.cycles, "physics_steps": ap.cycles * ap.sim.steps_per_cycle,
+            "control_periods_per_s": ap.cycles / wall if wall > 0 else None,
+            "mode": ap.mode, "armed": ap.armed, "counters": ap.counters.as_dict(),
+            "links": [lk.stats.as_dict() for lk in self.links], "tick_errors": self.tick_errors,
+        }
+        if self.lateness_s:
+            lat = np.array(self.lateness_s) * 1e3
+            out["tick_lateness_ms"] = {"p50": float(np.percentile(lat, 50)), "p99": float(np.percentile(lat, 99)),
+                                       "max": float(lat.max())}
+            out["resyncs"] = self.resyncs
+        return out
+
+    async def close(self) -> None:
+        for lk in self.links:
+            await lk.close()

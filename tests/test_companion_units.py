@@ -1,0 +1,176 @@
+"""The companion's pure parts: telemetry decoding, setpoint encoding, safety, config, CSV log."""
+
+from __future__ import annotations
+
+import math
+import subprocess
+import sys
+
+import pytest
+from pymavlink.dialects.v20 import common as mavlink2
+
+from companion.app.safety import SafetyMonitor
+from companion.app.settings import load_settings
+from companion.app.setpoints import MASK_ATTITUDE, MASK_RATES, encode_setpoint, setpoint_is_finite
+from companion.app.signals import SignalLog, read_signal_csv
+from companion.app.telemetry import Firmware, Telemetry, firmware_from_autopilot_version, px4_mode_name
+from companion.config import ConfigError
+from companion.messages import ActuatorTarget, AttitudeTarget, ControlOutput, Measurement, RatesTarget, StateEstimate
+
+ROOT = __import__("pathlib").Path(__file__).resolve().parent.parent
+
+
+def _mav(src=1):
+    return mavlink2.MAVLink(None, srcSystem=src, srcComponent=1)
+
+
+def _decoded(msg, src=1):
+    """Pack and parse, as the link does: the message the companion really sees."""
+    mav = _mav(src)
+    buf = msg.pack(mav)
+    return mavlink2.MAVLink(None).parse_char(buf)
+
+
+def test_px4_modes_decode_as_px4_encodes_them():
+    assert px4_mode_name(6 << 16) == "OFFBOARD"
+    assert px4_mode_name((4 << 16) | (3 << 24)) == "AUTO_LOITER"
+    assert px4_mode_name(3 << 16) == "POSCTL"
+
+
+def test_telemetry_freshest_sample_and_odd_messages_are_counted_not_raised():
+    mav = _mav()
+    t = Telemetry()
+    hb = _decoded(mav.heartbeat_encode(2, 12, 1 | 128, 6 << 16, 4))
+    assert t.handle(hb, 0.0) == "HEARTBEAT" and t.armed and t.offboard and t.target_system == 1
+    assert t.handle(_decoded(mav.attitude_encode(100, 0.1, 0.2, 0.3, 0, 0, 0)), 0.01) == "ATTITUDE"
+    # a reordered (older) sample does not replace the fresh one
+    assert t.handle(_decoded(mav.attitude_encode(96, 9.0, 9.0, 9.0, 0, 0, 0)), 0.02) is None
+    assert t.attitude.value[0] == pytest.approx(0.1) and t.rejected["stale_ATTITUDE"] == 1
+    # non-finite values are refused
+    assert t.handle(_decoded(mav.attitude_encode(104, float("nan"), 0, 0, 0, 0, 0)), 0.03) is None
+    assert t.rejected["nonfinite_ATTITUDE"] == 1
+    # another system's data is ignored
+    other = _decoded(_mav(7).attitude_encode(200, 1, 1, 1, 0, 0, 0), src=7)
+    assert t.handle(other, 0.04) is None and t.rejected["other_system"] == 1
+    # a GCS heartbeat is not the autopilot
+    gcs = _decoded(mav.heartbeat_encode(6, 8, 0, 0, 4), src=255)
+    assert t.handle(gcs, 0.05) is None
+    # garbage objects are counted
+    assert t.handle(object(), 0.06) is None and t.rejected["not_a_message"] == 1
+
+
+def test_mode_change_is_recorded():
+    mav = _mav()
+    t = Telemetry()
+    t.handle(_decoded(mav.heartbeat_encode(2, 12, 129, 6 << 16, 4)), 0.0)
+    t.handle(_decoded(mav.heartbeat_encode(2, 12, 129, 3 << 16, 4)), 1.0)
+    assert t.mode_changes == [(1.0, 6 << 16, 3 << 16)] and not t.offboard
+
+
+def _version(flight_sw, custom=b"\0" * 8, caps=64):
+    mav = _mav()
+    return _decoded(mav.autopilot_version_encode(caps, flight_sw, 0, 0, 0, list(custom), [0] * 8, [0] * 8,
+                                                 0, 0, 0))
+
+
+def test_actuator_mode_is_refused_on_stock_px4_and_accepted_on_the_bridge():
+    from sim_bridge.bridge.autopilot import BRIDGE_CUSTOM_VERSION
+
+    from companion.app.flight import BRIDGE_MARKERS
+
+    v115 = (1 << 24) | (15 << 16) | (2 << 8) | 255
+    stock = firmware_from_autopilot_version(_version(v115, caps=64 | 256), BRIDGE_MARKERS)
+    ok, why = stock.accepts_actuator_setpoints()
+    assert stock.text == "PX4 1.15.2" and not ok and "1.14" in why
+    bridge = firmware_from_autopilot_version(_version(v115, BRIDGE_CUSTOM_VERSION), BRIDGE_MARKERS)
+    assert bridge.is_hil_bridge and bridge.accepts_actuator_setpoints()[0]
+    v113 = (1 << 24) | (13 << 16) | (3 << 8) | 255
+    old = firmware_from_autopilot_version(_version(v113, caps=256), BRIDGE_MARKERS)
+    assert old.accepts_actuator_setpoints()[0]
+    old_nocap = firmware_from_autopilot_version(_version(v113, caps=64), BRIDGE_MARKERS)
+    assert not old_nocap.accepts_actuator_setpoints()[0]
+
+
+def test_setpoints_encode_with_px4_type_mask_semantics():
+    mav = _mav()
+    m = _decoded(encode_setpoint(mav, AttitudeTarget((1.0, 0.0, 0.0, 0.0), 0.5), 1234, 1, 1))
+    assert m.get_type() == "SET_ATTITUDE_TARGET" and m.type_mask == MASK_ATTITUDE
+    assert not m.type_mask & 128 and m.thrust == pytest.approx(0.5) and m.time_boot_ms == 1234
+    m = _decoded(encode_setpoint(mav, AttitudeTarget((1.0, 0.0, 0.0, 0.0), 0.5, 0.2), 0, 1, 1))
+    assert not m.type_mask & 4 and m.body_yaw_rate == pytest.approx(0.2)
+    m = _decoded(encode_setpoint(mav, RatesTarget((0.1, -0.2, 0.3), 1.7), 0, 1, 1))
+    assert m.type_mask == MASK_RATES and not m.type_mask & 7
+    assert (m.body_roll_rate, m.body_pitch_rate) == pytest.approx((0.1, -0.2)) and m.thrust == 1.0  # clipped
+    m = _decoded(encode_setpoint(mav, ActuatorTarget((0.1, -2.0, 0.0), 0.4), 10, 1, 1))
+    assert m.get_type() == "SET_ACTUATOR_CONTROL_TARGET" and m.group_mlx == 0
+    assert list(m.controls[:4]) == pytest.approx([0.1, -1.0, 0.0, 0.4])
+    assert not setpoint_is_finite(RatesTarget((math.nan, 0.0, 0.0), 0.5))
+
+
+def _meas(pos=(0.0, 0.0, -2.0), euler=(0.0, 0.0, 0.0)):
+    return Measurement(0.0, euler, (0.0, 0.0, 0.0), pos, (0.0, 0.0, 0.0))
+
+
+def test_safety_checks_trip_on_each_limit():
+    cfg = load_settings()["safety"]
+    s = SafetyMonitor(cfg)
+    assert s.check_inputs(0.05, "attitude") is None
+    assert "stale input: imu" in s.check_inputs(0.2, "imu")
+    assert s.check_measurement(_meas()) is None
+    assert "tilt" in s.check_measurement(_meas(euler=(math.radians(40), math.radians(30), 0.0)))
+    assert "geofence" in s.check_measurement(_meas(pos=(31.0, 0.0, -2.0)))
+    assert "non-finite" in s.check_measurement(_meas(pos=(math.nan, 0.0, -2.0)))
+    good = ControlOutput(AttitudeTarget((1.0, 0.0, 0.0, 0.0), 0.5))
+    assert s.check_output(good, 0.0) is None
+    assert "non-finite command" in s.check_output(ControlOutput(AttitudeTarget((math.nan, 0, 0, 0), 0.5)), 0.0)
+    sick = ControlOutput(good.setpoint, StateEstimate(0.0, (0, 0, 0), (0, 0, 0), (0, 0, 0), (0, 0, 0), healthy=False))
+    assert s.check_output(sick, 1.0) is None            # within observer_unhealthy_max_s
+    assert "observer unhealthy" in s.check_output(sick, 1.0 + cfg["observer_unhealthy_max_s"])
+    assert s.check_output(good, 2.0) is None            # recovered: the timer restarts
+
+
+def test_config_errors_name_file_key_and_range(tmp_path):
+    p = tmp_path / "c.yaml"
+    p.write_text("loop:\n  rate_hz: 5000\n")
+    with pytest.raises(ConfigError) as e:
+        load_settings(p)
+    assert "loop.rate_hz" in str(e.value) and "1000" in str(e.value) and str(p) in str(e.value)
+    p.write_text("safety:\n  geofence:\n    min_ned_m: [0, 0, 0]\n    max_ned_m: [0, 1, 1]\n")
+    with pytest.raises(ConfigError, match="min_ned_m"):
+        load_settings(p)
+    p.write_text("controller:\n  output: motors\n")
+    with pytest.raises(ConfigError, match="controller.output"):
+        load_settings(p)
+    p.write_text("flight:\n  arm: yes\n")
+    with pytest.raises(ConfigError, match="unknown key"):
+        load_settings(p)
+
+
+@pytest.mark.parametrize("argv", [
+    ["fly", "--config", "/nonexistent/companion.yaml"],
+    ["fly", "--controller", "no_such_controller", "--link", "udpin://127.0.0.1:0"],
+    ["fly", "--gains", "no_such_gains_file", "--link", "udpin://127.0.0.1:0"],
+    ["fly", "--link", "udpin://127.0.0.1:0", "--scenario", "no_such_scenario"],
+    ["fly", "--link", "no_such_link_file"],
+    ["fly", "--link", "udpin://127.0.0.1:0", "--rate", "0"],
+    ["plot", "/nonexistent/logdir"],
+])
+def test_cli_config_errors_exit_2_before_anything_runs(argv, tmp_path):
+    r = subprocess.run([sys.executable, "-m", "companion.cli", *argv, "--log" if argv[0] == "fly" else "--no-plots",
+                        *([str(tmp_path / "log")] if argv[0] == "fly" else [])],
+                       capture_output=True, text=True, cwd=ROOT, timeout=60)
+    assert r.returncode == 2, r.stderr
+    assert "configuration error" in r.stderr
+    assert not (tmp_path / "log").exists()     # nothing ran, no log directory
+
+
+def test_signal_log_round_trips_through_csv(tmp_path):
+    log = SignalLog(tmp_path / "s.csv", flush_rows=2)
+    log.append({"t_s": 0.0, "phase": "PRESTREAM"}, {})
+    log.append({"t_s": 0.004, "phase": "FLY", "meas_x": 1.5}, {"s_x": 0.25, "healthy": 1.0})
+    log.append({"t_s": 0.008, "phase": "FLY", "meas_x": math.nan}, {"s_x": -0.5})
+    log.close()
+    cols = read_signal_csv(tmp_path / "s.csv")
+    assert list(cols["phase"]) == ["PRESTREAM", "FLY", "FLY"]
+    assert cols["meas_x"][1] == 1.5 and math.isnan(cols["meas_x"][2])
+    assert list(cols["sig_s_x"][1:]) == [0.25, -0.5] and math.isnan(cols["sig_healthy"][2])

@@ -1,0 +1,70 @@
+"""`sim-bridge evaluate` end to end through main(): tables, metrics.json, figures, exit codes."""
+
+import json
+import math
+
+import pytest
+
+from sim_bridge.cli import main
+from sim_bridge.metrics import AXES
+from sim_bridge.paper_reference import PAPER
+
+
+def test_evaluate_all_scenarios_writes_metrics_and_figures(tmp_path, capsys):
+    out = tmp_path / "eval"
+    rc = main(["evaluate", "--scenario", "all", "--controller", "cascaded_pid", "--duration", "1.0",
+               "--out", str(out)])
+    assert rc == 0
+    text = capsys.readouterr().out
+    for name in ("nominal", "case_a", "case_b", "case_c"):
+        assert f"== {name}:" in text
+    assert "4.90e-03" in text            # the paper's Case C PID number, next to ours
+    assert "== summary (Table 3: nominal; Table 4: Cases A–C)" in text
+    report = json.loads((out / "metrics.json").read_text())
+    assert set(report["scenarios"]) == {"nominal", "case_a", "case_b", "case_c"}
+    for name, s in report["scenarios"].items():
+        r = s["controllers"]["cascaded_pid"]
+        for metric in ("true", "estimated"):
+            assert set(r["metrics"][metric]) == set(AXES)
+            assert all(math.isfinite(v) and v >= 0 for v in r["metrics"][metric].values())
+        assert r["metrics"]["estimate_source"] == "measurement"
+        assert r["run"]["cycles"] == 250 and r["run"]["diverged"] is None
+        for kind in ("tracking", "inputs", "path3d"):
+            png = out / name / f"cascaded_pid_{kind}.png"
+            assert png.stat().st_size > 10_000 and png.read_bytes()[:4] == b"\x89PNG"
+    c = report["scenarios"]["case_c"]["controllers"]["cascaded_pid"]
+    assert c["paper"] == PAPER["case_c"]["adaptive_pid"]
+    assert c["ratio_estimated_to_paper"]["x"] == pytest.approx(c["metrics"]["estimated"]["x"] / 4.9e-3)
+
+
+def test_same_command_same_metrics_bit_for_bit(tmp_path):
+    args = ["evaluate", "--scenario", "case_c,nominal", "--controller", "cascaded_pid", "--duration", "0.6",
+            "--no-plots", "--skip", "0.2"]
+    assert main(args + ["--out", str(tmp_path / "a")]) == 0
+    assert main(args + ["--out", str(tmp_path / "b"), "--jobs", "2"]) == 0
+    assert (tmp_path / "a" / "metrics.json").read_bytes() == (tmp_path / "b" / "metrics.json").read_bytes()
+
+
+@pytest.mark.parametrize("argv, needle", [
+    (["--scenario", "no_such_scenario"], "file not found"),
+    (["--scenario", "nominal", "--controller", "no_such_controller"], "unknown controller"),
+    (["--scenario", "nominal", "--duration", "-1"], "--duration"),
+    (["--scenario", "nominal", "--duration", "nan"], "--duration"),
+    (["--scenario", "nominal", "--vehicle", "no_such_vehicle.yaml"], "file not found"),
+    (["--scenario", "nominal", "--gains", "no_such_gains.yaml"], "file not found"),
+    (["--scenario", "nominal", "--skip", "500"], "--skip"),
+])
+def test_bad_input_exit_2_nothing_run(tmp_path, capsys, argv, needle):
+    out = tmp_path / "never"
+    assert main(["evaluate", *argv, "--out", str(out)]) == 2
+    err = capsys.readouterr().err
+    assert needle in err and err.count("\n") == 1
+    assert not out.exists()
+
+
+def test_bad_scenario_file_names_key(tmp_path, capsys):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text("seed: 1\nduration_s: 5\nparameter_variation: 0.9\ntrajectory: {kind: hover}\n")
+    assert main(["evaluate", "--scenario", str(bad), "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert "parameter_variation" in err and "out of range" in err

@@ -1,0 +1,252 @@
+"""NDI-FTSMC: hover, step settling, torque-disturbance rejection, finite-time reaching of the
+boundary layer, no NaN on the paper's scenarios, the three output modes, saturations,
+non-finite input and gains-file errors. Short flights (budget < 90 s for the file)."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import yaml
+
+from companion.config import ConfigError
+from companion.control.base import FlightController
+from companion.control.gains import load_gains
+from companion.control.ndi_ftsmc import NdiFtsmc, make_ndi_ftsmc
+from companion.messages import (ActuatorTarget, AttitudeTarget, Measurement, OutputMode, RatesTarget,
+                                TrajectoryPoint)
+from companion.mixer import Mixer
+from companion.vehicle import load_vehicle
+from sim_bridge.controllers import CONTROLLERS, make_controller
+from sim_bridge.dynamics import Quadrotor
+from sim_bridge.runner import run_closed_loop
+from sim_bridge.scenario import load_scenario
+
+# Documented in docs/control.md ("Step response"): 1 m north step, default gains, gyro rates.
+STEP_SETTLING_BOUND_S = 4.0       # within ±5 cm of the target after this long
+STEP_OVERSHOOT_BOUND_M = 0.10
+
+
+@pytest.fixture(scope="module")
+def params():
+    return load_vehicle("f450")
+
+
+def _meas(t=0.0, pos=(0.0, 0.0, -2.0), vel=(0.0, 0.0, 0.0), euler=(0.0, 0.0, 0.0), gyro=(0.0, 0.0, 0.0)):
+    return Measurement(t, euler, gyro, pos, vel)
+
+
+# --- structure ------------------------------------------------------------------------------
+def test_is_a_flight_controller_and_registered(params):
+    c = NdiFtsmc(params, "default")
+    assert isinstance(c, FlightController)
+    assert "ndi_ftsmc" in CONTROLLERS and "ndi_ftsmc_slnn" in CONTROLLERS
+
+
+def test_hover_equilibrium_needs_weight_and_no_torque(params):
+    c = NdiFtsmc(params, "default", OutputMode.ACTUATORS)
+    c.reset(_meas())
+    out = c.update(_meas(0.004), TrajectoryPoint(0.004, (0.0, 0.0, -2.0)))
+    sp = out.setpoint
+    assert isinstance(sp, ActuatorTarget)
+    assert sp.thrust_norm == pytest.approx(params.hover_thrust_normalised, rel=1e-9)
+    assert max(abs(v) for v in sp.torque_norm) < 1e-12
+    assert out.signals["phi_d"] == 0.0 and out.signals["theta_d"] == 0.0
+
+
+def test_desired_attitude_signs_in_ned(params):
+    """North error → nose down (θ_d < 0); east error → right wing down (φ_d > 0);
+    vehicle below the reference (ref up) → more thrust."""
+    c = NdiFtsmc(params, "default")
+    c.reset(_meas())
+    s = c.update(_meas(0.004), TrajectoryPoint(0.004, (0.5, 0.0, -2.0))).signals
+    assert s["theta_d"] < -0.01 and abs(s["phi_d"]) < 1e-9
+    c.reset(_meas())
+    s = c.update(_meas(0.004), TrajectoryPoint(0.004, (0.0, 0.5, -2.0))).signals
+    assert s["phi_d"] > 0.01 and abs(s["theta_d"]) < 1e-9
+    c.reset(_meas())
+    s = c.update(_meas(0.004), TrajectoryPoint(0.004, (0.0, 0.0, -2.5))).signals
+    assert s["thrust_n"] > params.weight_n * 1.01
+    # with yaw 90° a north error is a roll: φ_d = asin(u_x sψ − u_y cψ) with u_x < 0 → φ_d < 0
+    c.reset(_meas(euler=(0.0, 0.0, math.pi / 2)))
+    ref = TrajectoryPoint(0.004, (0.5, 0.0, -2.0), yaw_rad=math.pi / 2)
+    s = c.update(_meas(0.004, euler=(0.0, 0.0, math.pi / 2)), ref).signals
+    assert s["phi_d"] < -0.01 and abs(s["theta_d"]) < 1e-6
+
+
+def test_saturations_tilt_thrust_torque(params):
+    g = load_gains("default")
+    c = NdiFtsmc(params, g, OutputMode.ACTUATORS)
+    c.reset(_meas())
+    # 100 m off in every axis, an absurd acceleration asked, tumbling: every limit is hit,
+    # nothing goes beyond it
+    out = c.update(_meas(0.004, euler=(0.5, -0.4, 0.3), gyro=(5.0, -5.0, 3.0)),
+                   TrajectoryPoint(0.004, (100.0, -100.0, -100.0), acc_ned_m_s2=(30.0, -30.0, -30.0)))
+    s = out.signals
+    tilt = math.acos(math.cos(s["phi_d"]) * math.cos(s["theta_d"]))
+    assert tilt <= math.radians(g.limits["tilt_max_deg"]) + 1e-9
+    assert s["tilt_limited"] == 1.0
+    assert g.limits["thrust_min_norm"] - 1e-12 <= out.setpoint.thrust_norm <= g.limits["thrust_max_norm"] + 1e-12
+    assert all(abs(v) <= 1.0 + 1e-12 for v in out.setpoint.torque_norm)
+    # and the other way: climbing fast far above the reference → the minimum thrust, no less
+    c.reset(_meas())
+    out = c.update(_meas(0.004, vel=(0.0, 0.0, -20.0)), TrajectoryPoint(0.004, (0.0, 0.0, 100.0)))
+    assert out.setpoint.thrust_norm == pytest.approx(g.limits["thrust_min_norm"])
+    assert out.signals["thrust_limited"] == 1.0
+
+
+def test_non_finite_input_gives_safe_setpoint_and_flag(params):
+    for mode, kind in ((OutputMode.ACTUATORS, ActuatorTarget), (OutputMode.RATES, RatesTarget),
+                       (OutputMode.ATTITUDE, AttitudeTarget)):
+        c = NdiFtsmc(params, "default", mode)
+        c.reset(_meas())
+        for bad in (_meas(0.004, pos=(math.nan, 0.0, -2.0)), _meas(0.004, euler=(0.0, math.inf, 0.0)),
+                    _meas(0.004, gyro=(math.nan, 0.0, 0.0))):
+            out = c.update(bad, TrajectoryPoint(0.004, (0.0, 0.0, -2.0)))
+            assert isinstance(out.setpoint, kind)
+            assert out.setpoint.thrust_norm == pytest.approx(params.hover_thrust_normalised)
+            assert out.signals["nonfinite_input"] == 1.0 and out.signals["healthy"] == 0.0
+        out = c.update(_meas(0.008), TrajectoryPoint(math.nan, (math.nan, 0.0, -2.0)))
+        assert out.signals["healthy"] == 0.0
+        # recovers on the next good sample
+        out = c.update(_meas(0.012), TrajectoryPoint(0.012, (0.0, 0.0, -2.0)))
+        assert out.signals["healthy"] == 1.0 and out.signals["nonfinite_input"] == 0.0
+
+
+# --- flights --------------------------------------------------------------------------------
+def _fly(name, duration, controller, params):
+    sc = load_scenario(name).with_duration(duration)
+    return run_closed_loop(sc, controller, params)
+
+
+def test_holds_hover(params):
+    log = _fly("hover", 12.0, NdiFtsmc(params, "default"), params)
+    late = log.t >= 8.0
+    err = log.ref_pos[late] - log.pos[late]
+    assert np.abs(err).max() < 0.02
+    assert np.degrees(np.abs(log.euler[late]).max()) < 0.5
+    assert not log.meta.get("diverged")
+
+
+def test_step_settles_within_documented_time(params):
+    log = _fly("step", 17.0, NdiFtsmc(params, "default"), params)
+    t, north = log.t, log.pos[:, 0]
+    after = t >= 10.0
+    outside = np.where(after & (np.abs(north - 1.0) > 0.05))[0]
+    settling = t[outside[-1]] - 10.0 if len(outside) else 0.0
+    assert settling < STEP_SETTLING_BOUND_S
+    assert north[after].max() - 1.0 < STEP_OVERSHOOT_BOUND_M
+    assert np.abs(log.pos[t >= 15.0, 0] - 1.0).max() < 0.05
+
+
+def test_sliding_variables_reach_the_boundary_layer_in_finite_time_and_stay(params):
+    g = load_gains("default")
+    log = _fly("step", 16.0, NdiFtsmc(params, g), params)
+    t = log.t
+    after = t >= 10.0
+    s = log.signals["s_x"]
+    phi = g.position.boundary_layer[0]
+    assert np.abs(s[after][0]) > phi            # the step throws s out of the layer …
+    inside = np.abs(s) <= phi
+    first = np.argmax(after & inside)           # … it comes back in finite time …
+    assert t[first] - 10.0 < 3.0
+    assert inside[first:].all()                 # … and stays
+    # the attitude surfaces: the step of θ_d throws s_theta out too; back in and staying
+    s_th = np.abs(log.signals["s_theta"])
+    assert s_th[after][0] > g.attitude.boundary_layer[1]
+    for name, k in (("s_phi", 0), ("s_theta", 1), ("s_psi", 2)):
+        assert (np.abs(log.signals[name][t >= 12.0]) <= g.attitude.boundary_layer[k]).all(), name
+
+
+def test_rejects_constant_torque_disturbance(params):
+    """Plant driven directly (the runner has no external-torque hook): hover at 2 m, then a
+    constant 0.15 N m roll + 0.15 N m pitch + 0.05 N m yaw disturbance from t = 3 s."""
+    mixer = Mixer(params)
+    plant = Quadrotor(params, dt_s=0.001, pos_ned_m=(0.0, 0.0, 0.0))
+    c = NdiFtsmc(params, "default", OutputMode.ACTUATORS)
+    ref = TrajectoryPoint(0.0, (0.0, 0.0, -2.0))
+    st = plant.state
+    c.reset(Measurement(st.t_s, st.euler_rad, st.rates_frd_rad_s, st.pos_ned_m, st.vel_ned_m_s))
+    worst_late = 0.0
+    worst_att_late = 0.0
+    for k in range(int(12.0 * 250)):
+        st = plant.state
+        out = c.update(Measurement(st.t_s, st.euler_rad, st.rates_frd_rad_s, st.pos_ned_m, st.vel_ned_m_s), ref)
+        sp = out.setpoint
+        u = mixer.motor_commands(sp.thrust_norm, sp.torque_norm)
+        dist = (0.15, 0.15, 0.05) if st.t_s >= 3.0 else (0.0, 0.0, 0.0)
+        for _ in range(4):
+            plant.step(u, ext_torque_frd_nm=dist)
+        if st.t_s >= 9.0:
+            e = max(abs(ref.pos_ned_m[i] - st.pos_ned_m[i]) for i in range(3))
+            worst_late = max(worst_late, e)
+            worst_att_late = max(worst_att_late, max(abs(v) for v in st.euler_rad))
+    assert worst_late < 0.05
+    assert math.degrees(worst_att_late) < 1.0
+
+
+def test_three_output_modes_fly_the_circle(params):
+    """attitude and rates modes through the emulated PX4 inner loops, actuators mixed."""
+    for mode in (OutputMode.ATTITUDE, OutputMode.RATES, OutputMode.ACTUATORS):
+        log = _fly("nominal", 20.0, NdiFtsmc(params, "default", mode), params)
+        late = log.t >= 8.0
+        err = np.linalg.norm(log.ref_pos[late] - log.pos[late], axis=1)
+        assert not log.meta.get("diverged"), mode
+        assert math.sqrt(float(np.mean(err ** 2))) < 0.15, mode
+        assert log.meta.get("fallback_cycles", 0) == 0
+
+
+@pytest.mark.parametrize("name", ["nominal", "case_a", "case_b", "case_c"])
+def test_no_nan_on_the_paper_scenarios_with_the_observer(params, name):
+    ctrl = make_controller("ndi_ftsmc", params, None, OutputMode.ACTUATORS)
+    log = _fly(name, 12.0, ctrl, params)
+    assert not log.meta.get("diverged")
+    assert log.meta.get("nonfinite_outputs", 0) == 0 and log.meta.get("controller_errors", 0) == 0
+    for key in ("pos", "euler", "est_rates", "sp_torque", "sp_thrust", "motor_cmd"):
+        assert np.isfinite(log[key]).all(), key
+    for key in ("s_x", "s_y", "s_z", "s_phi", "s_theta", "s_psi", "tau_x", "thrust_n", "phi_d", "theta_d", "psi_d"):
+        assert np.isfinite(log.signals[key]).all(), key
+
+
+# --- gains files ----------------------------------------------------------------------------
+def test_shipped_gains_load(params):
+    for name in ("paper", "default"):
+        g = load_gains(name)
+        assert g.position.k_p[0] > 0 and g.attitude.K_f[0] > 0
+        assert g.observer is not None
+
+
+def test_gains_errors_name_file_key_and_range(tmp_path: Path):
+    good = yaml.safe_load((Path(__file__).resolve().parent.parent / "configs/gains/default.yaml").read_text())
+
+    def write(d):
+        p = tmp_path / "g.yaml"
+        p.write_text(yaml.safe_dump(d))
+        return p
+
+    with pytest.raises(ConfigError, match="file not found"):
+        load_gains(tmp_path / "missing.yaml")
+    bad = dict(good, position=dict(good["position"], k_p=[1.0, -1.0, 1.0]))
+    with pytest.raises(ConfigError) as ei:
+        load_gains(write(bad))
+    assert "position.k_p[1]" in str(ei.value) and "g.yaml" in str(ei.value) and "allowed" in str(ei.value)
+    bad = dict(good, attitude=dict(good["attitude"], alpha_f=1.5))
+    with pytest.raises(ConfigError, match=r"attitude\.alpha_f"):
+        load_gains(write(bad))
+    bad = dict(good, position=dict(good["position"], k_q=[1, 1, 1]))
+    with pytest.raises(ConfigError, match=r"position\.k_q.*unknown key"):
+        load_gains(write(bad))
+    bad = dict(good)
+    del bad["attitude"]
+    with pytest.raises(ConfigError, match=r"attitude.*required"):
+        load_gains(write(bad))
+    bad = dict(good, limits=dict(good.get("limits") or {}, thrust_min_norm=0.9, thrust_max_norm=0.5))
+    with pytest.raises(ConfigError, match=r"limits\.thrust_min_norm"):
+        load_gains(write(bad))
+    bad = dict(good, observer=dict(good.get("observer") or {}, gamma=-1.0))
+    with pytest.raises(ConfigError, match=r"observer\.gamma"):
+        load_gains(write(bad))
+    with pytest.raises(ConfigError):
+        NdiFtsmc(load_vehicle("f450"), write(dict(good, position=dict(good["position"], boundary_layer=[0, 1, 1]))))

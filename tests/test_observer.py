@@ -1,0 +1,196 @@
+"""The MLNN / single-layer observer: structure, discretisation, adaptation, e-modification,
+convergence on a known system. (Health monitor, model files, training: the other
+test_observer_*.py files.)"""
+
+import math
+
+import numpy as np
+import pytest
+
+from companion.estimation import OBSERVER_PRESETS, Mlp, load_observer
+from companion.estimation.observer import discretise, error_matrices, output_sensitivity
+from companion.estimation.synthetic import simulate
+from companion.frames import wrap_pi
+from companion.vehicle import load_vehicle
+
+P = load_vehicle("f450")
+DT = 0.004
+
+
+@pytest.fixture(scope="module")
+def flight():
+    # 6 s of the rotational rigid body, noise-free angles, noisy gyro (Case-like variance 0.02)
+    return simulate(P, 6.0, seed=11, gyro_noise_rad_s=math.sqrt(0.02))
+
+
+def run(obs, f, rates0=(0.0, 0.0, 0.0), angle_noise=0.0, seed=0):
+    rng = np.random.default_rng(seed)
+    obs.reset(tuple(f.euler_meas[0]), rates0)
+    est = np.zeros_like(f.rates_true)
+    est[0] = rates0
+    for k in range(1, len(f.t_s)):
+        y = f.euler_meas[k] + (rng.normal(0.0, angle_noise, 3) if angle_noise else 0.0)
+        e = obs.update(DT, tuple(y), tuple(f.gyro_meas[k]), tuple(f.torque_cmd[k - 1]))
+        est[k] = e.rates_frd_rad_s
+    return est
+
+
+def rmse(a, b):
+    return np.sqrt(np.mean((a - b) ** 2, axis=0))
+
+
+@pytest.mark.parametrize("preset", ["paper", "fast"])
+def test_output_sensitivity_is_minus_identity_over_beta(preset):
+    g, b = OBSERVER_PRESETS[preset]["gamma"], OBSERVER_PRESETS[preset]["beta"]
+    h, bm, c = error_matrices(g, b)
+    num = c @ np.linalg.solve(h, bm)
+    assert np.allclose(num, output_sensitivity(g, b) * np.eye(3), rtol=1e-12, atol=1e-15)
+    # and the error poles are those of s² + γ s + β
+    poles = np.sort(np.linalg.eigvals(h).real)
+    expect = np.sort(np.roots([1.0, g, b]).real)
+    assert np.allclose(np.unique(poles.round(6)), np.unique(expect.round(6)))
+
+
+@pytest.mark.parametrize("gamma, beta, dt", [(238.0, 205.0, 0.004), (80.0, 1600.0, 0.004), (2000.0, 205.0, 0.004)])
+def test_exact_discretisation_matches_fine_integration_and_is_stable(gamma, beta, dt):
+    phi, psi, q = discretise(gamma, beta, dt)
+    assert max(abs(np.linalg.eigvals(phi))) < 1.0          # stable at any gain
+    h = np.array([[-gamma, 1.0], [-beta, 0.0]])
+    z0 = np.array([0.3, -1.2])
+    u0, du = np.array([2.0, -5.0]), np.array([0.7, 3.0])
+    z, n = z0.copy(), 40000
+    for i in range(n):                                     # RK2 with the ramp input
+        s = i * dt / n
+        f1 = h @ z + u0 + du * s / dt
+        zm = z + 0.5 * dt / n * f1
+        z = z + dt / n * (h @ zm + u0 + du * (s + 0.5 * dt / n) / dt)
+    assert np.allclose(phi @ z0 + psi @ u0 + q @ du, z, rtol=1e-6, atol=1e-9)
+    # the explicit Euler map the exact step replaces: marginal for the paper gain, unstable past it
+    euler = np.eye(2) + dt * h
+    if gamma * dt > 2.0:
+        assert max(abs(np.linalg.eigvals(euler))) > 1.0
+
+
+def test_backprop_update_is_the_gradient_step():
+    net = Mlp(4, (5, 6), 3, rng=np.random.default_rng(3), in_scale=[2.0] * 4, out_scale=[3.0, 1.0, 0.5])
+    x = np.array([0.3, -0.2, 0.5, 1.0])
+    delta = np.array([0.4, -1.0, 0.25])
+    rate = 1e-3
+    w0 = [w.copy() for w in net.Wa]
+
+    def j(wa_list):
+        trial = net.copy()
+        for t, w in zip(trial.Wa, wa_list):
+            t[:] = w
+        return float(delta @ trial.forward(x))
+
+    grads = []
+    for li, w in enumerate(w0):
+        g = np.zeros_like(w)
+        for idx in np.ndindex(w.shape):
+            wp = [v.copy() for v in w0]
+            wm = [v.copy() for v in w0]
+            wp[li][idx] += 1e-6
+            wm[li][idx] -= 1e-6
+            g[idx] = (j(wp) - j(wm)) / 2e-6
+        grads.append(g)
+    net.forward(x)
+    net.adapt(delta, [np.full(n + 1, rate) for n in net.sizes[:-1]], 1.0)
+    for w_new, w_old, g in zip(net.Wa, w0, grads):
+        assert np.allclose(w_new - w_old, rate * g, rtol=1e-5, atol=1e-10)
+
+
+def test_mlnn_and_slnn_share_one_code_path():
+    a = load_observer("mlnn", P)
+    b = load_observer("slnn", P)
+    assert type(a) is type(b) and type(a.net) is type(b.net)
+    assert a.net.hidden == (10, 12, 12, 20) and b.net.hidden == (20,)
+    assert a.variant == "mlnn" and b.variant == "slnn"
+
+
+@pytest.mark.parametrize("model", ["mlnn", "slnn"])
+def test_observer_tracks_a_known_system(flight, model):
+    late = slice(int(1.0 / DT), None)
+    gyro = rmse(flight.gyro_meas[late], flight.rates_true[late])
+    fast = load_observer(model, P, OBSERVER_PRESETS["fast"])
+    err = rmse(run(fast, flight)[late], flight.rates_true[late])
+    assert fast.healthy, fast.reason
+    assert np.all(err < 0.05) and np.all(err < 0.3 * gyro), (err, gyro)
+    # the network is what makes it work: with Ĝ = 0 the same gains lag far behind
+    untrained = rmse(run(load_observer(f"random:{model}", P, OBSERVER_PRESETS["fast"]), flight)[late],
+                     flight.rates_true[late])
+    assert np.all(err < 0.3 * untrained), (err, untrained)
+    # the paper's gains: healthy and better than the raw gyro, but looser (docs/observer.md)
+    paper = load_observer(model, P)
+    err_p = rmse(run(paper, flight)[late], flight.rates_true[late])
+    assert paper.healthy and np.all(err_p < 0.9 * gyro), (err_p, gyro)
+
+
+@pytest.mark.parametrize("preset, settle_s", [("fast", 0.5), ("paper", 5.0)])
+def test_observer_converges_from_a_wrong_start(flight, preset, settle_s):
+    # 1 rad/s off on every axis. The paper's γ = 238, β = 205 leave a slow error pole at
+    # −0.86 rad/s (s² + γ s + β), so it needs seconds; the fast preset's double pole at −40 does not.
+    long = simulate(P, settle_s + 1.0, seed=12) if settle_s > 5.0 else flight
+    obs = load_observer("mlnn", P, OBSERVER_PRESETS[preset])
+    est = run(obs, long, rates0=(1.0, -1.0, 0.8))
+    late = slice(int(settle_s / DT), None)
+    err = rmse(est[late], long.rates_true[late])
+    assert np.all(err < 0.1), err
+    assert np.all(np.abs(est[1] - long.rates_true[1]) > 0.5)       # it did start off
+
+
+def test_fast_preset_tracks_tighter(flight):
+    late = slice(int(2.0 / DT), None)
+    paper = rmse(run(load_observer("mlnn", P), flight)[late], flight.rates_true[late])
+    fast = rmse(run(load_observer("mlnn", P, OBSERVER_PRESETS["fast"]), flight)[late], flight.rates_true[late])
+    assert np.all(fast < paper)
+
+
+def test_weights_stay_bounded_under_noise(flight):
+    obs = load_observer("mlnn", P)
+    n0 = np.array(obs.weight_norms)
+    run(obs, flight, angle_noise=0.003, seed=5)
+    n1 = np.array(obs.weight_norms)
+    assert obs.healthy and np.isfinite(n1).all()
+    assert np.all(n1 < 1.5 * n0 + 1.0), (n0, n1)
+
+
+def _spin_up(upsilon: float, seconds: float = 4.0) -> list[float]:
+    """A persistent error the network is not allowed to remove: the body spins up in yaw at
+    20 rad/s² while Ĝ is clipped at 2 rad/s², so e_y stays ≈ 0.085 rad for good. The gradient
+    law integrates that error into the weights; the e-modification −Υ‖e‖Ŵ bounds them."""
+    cfg = {"upsilon": upsilon, "g_max_rad_s2": 2.0,
+           "health": {"weight_norm_max": 1e9, "gyro_deviation_rad_s": 1e3}}
+    obs = load_observer("random:mlnn", P, cfg)
+    obs.reset((0.0, 0.0, 0.0))
+    norms = []
+    n = int(seconds / DT)
+    for k in range(1, n + 1):
+        t = k * DT
+        obs.update(DT, (0.0, 0.0, wrap_pi(0.5 * 20.0 * t * t)), None, (0.0, 0.0, 0.0))
+        if k % (n // 4) == 0:
+            norms.append(max(obs.weight_norms))
+    assert obs.healthy
+    return norms
+
+
+def test_e_modification_bounds_the_weights():
+    without = _spin_up(0.0)
+    with_emod = _spin_up(20.0)
+    assert without[-1] > 150.0, without                  # grows past any reasonable bound ...
+    assert without[-1] > 1.4 * without[-2]                 # ... and is still growing
+    assert with_emod[-1] < 60.0, with_emod                 # bounded ...
+    assert with_emod[-1] < 1.1 * with_emod[-2]             # ... and levelled off
+
+
+def test_yaw_wraps_without_a_glitch():
+    obs = load_observer("mlnn", P, OBSERVER_PRESETS["fast"])
+    r = 2.0
+    psi0 = math.pi - 0.5
+    obs.reset((0.0, 0.0, psi0), (0.0, 0.0, r))
+    worst = 0.0
+    for k in range(1, 250):
+        e = obs.update(DT, (0.0, 0.0, wrap_pi(psi0 + r * k * DT)), None, (0.0, 0.0, 0.0))
+        worst = max(worst, abs(e.rates_frd_rad_s[2] - r), abs(wrap_pi(e.euler_rad[2] - (psi0 + r * k * DT))))
+    assert worst < 0.2
+    assert -math.pi <= e.euler_rad[2] < math.pi
