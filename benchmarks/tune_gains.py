@@ -45,17 +45,31 @@ PARAMS = [
 ]
 
 
-def flight_cost(gains_dict: dict, scenarios, observer_name: str | None, mode: str) -> tuple[float, list[float]]:
+def flight_cost(gains_dict: dict, scenarios, observer_name: str | None, mode: str,
+                robust: bool = False) -> tuple[float, list[float]]:
+    """Sum of the flights' position MSE. ``robust`` adds, per scenario, a flight on the
+    observer's fallback estimator (the health monitor tripped from the start), so that the
+    gains keep a margin for the estimate the vehicle flies on after a trip."""
     g = gains_from_dict(copy.deepcopy(gains_dict), "<tuning>")
     total = 0.0
     per = []
-    for sc in scenarios:
+    flights = [(sc, False) for sc in scenarios]
+    if robust:
+        flights += [(sc, True) for sc in scenarios]
+    for sc, fallback in flights:
         params = sc.nominal_vehicle()
         obs = None
-        if observer_name:
+        if observer_name or fallback:
             from companion.estimation import load_observer
-            obs = load_observer(observer_name, params, g.observer)
+            obs = load_observer(observer_name or "mlnn", params, g.observer)
         ctrl = NdiFtsmc(params, g, mode, obs)
+        if fallback:
+            reset = ctrl.reset
+
+            def reset_tripped(meas, _reset=reset, _obs=obs):
+                _reset(meas)
+                _obs._trip("tuning: fly on the fallback estimator")
+            ctrl.reset = reset_tripped
         log = run_closed_loop(sc, ctrl, params)
         pos = np.asarray(log["pos"])
         ref = np.asarray(log["ref_pos"])
@@ -78,12 +92,13 @@ def main(argv=None) -> int:
     ap.add_argument("--factors", type=float, nargs="+", default=[0.7, 1.4])
     ap.add_argument("--observer", default=None, help="observer model for the flights (default: gyro)")
     ap.add_argument("--mode", default="actuators")
+    ap.add_argument("--robust", action="store_true", help="also fly each scenario on the observer's fallback estimator")
     ap.add_argument("--out", default="/tmp/tuned_gains.yaml")
     a = ap.parse_args(argv)
     gd = load_yaml(a.start)
     scen = [load_scenario(s).with_duration(a.duration) for s in a.scenarios]
     t0 = time.time()
-    best, per = flight_cost(gd, scen, a.observer, a.mode)
+    best, per = flight_cost(gd, scen, a.observer, a.mode, a.robust)
     print(f"start cost {best:.5f} {['%.5f' % v for v in per]}", flush=True)
     for rnd in range(a.rounds):
         for sec, key, idx in PARAMS:
@@ -94,7 +109,7 @@ def main(argv=None) -> int:
                     v[i] = v[i] * f
                 cand[sec][key] = v
                 try:
-                    c, per = flight_cost(cand, scen, a.observer, a.mode)
+                    c, per = flight_cost(cand, scen, a.observer, a.mode, a.robust)
                 except Exception as exc:  # out-of-range candidate (ConfigError) and the like
                     print(f"  {sec}.{key}{list(idx)} x{f}: rejected ({exc})")
                     continue

@@ -39,6 +39,7 @@ telemetry-log format (8-byte big-endian µs UNIX timestamp + raw frame), readabl
 ``signing_key`` (32 bytes) turns on MAVLink 2 signing: everything sent is signed; received
 frames must carry a good signature with a fresh timestamp, except HEARTBEAT and RADIO_STATUS,
 which are accepted unsigned, as PX4 does. Rejections are counted (``rx_signature_rejected``).
+``link.set_signing_key(key)`` changes the key at run time (SETUP_SIGNING).
 """
 
 from __future__ import annotations
@@ -255,6 +256,8 @@ class MavlinkLink:
         self.mav = self._new_parser()          # the sending side (sequence, signing state)
         self.mav.file = _Writer(self)
         self.pty_name: str | None = None
+        #: False once a serial device has gone away (reads stopped; sends are dropped)
+        self.connected = True
         self.local_address: tuple[str, int] | None = None
         self._loop = asyncio.get_running_loop()
         self._queue: collections.deque = collections.deque(maxlen=queue_size)
@@ -298,14 +301,36 @@ class MavlinkLink:
     def _new_parser(self) -> mavlink2.MAVLink:
         mav = mavlink2.MAVLink(None, srcSystem=self.source_system, srcComponent=self.source_component)
         mav.robust_parsing = True
-        if self.signing_key is not None:
-            s = mav.signing
-            s.secret_key = self.signing_key
-            s.sign_outgoing = True
-            s.link_id = 0
-            s.timestamp = self._signing_now()
-            s.allow_unsigned_callback = lambda _mav, msgid: msgid in UNSIGNED_ALLOWED
+        self._configure_signing(mav, None)
         return mav
+
+    def _configure_signing(self, mav: mavlink2.MAVLink, initial_timestamp: int | None) -> None:
+        s = mav.signing
+        if self.signing_key is None:
+            s.secret_key = None
+            s.sign_outgoing = False
+            s.allow_unsigned_callback = None
+            return
+        s.secret_key = self.signing_key
+        s.sign_outgoing = True
+        s.link_id = 0
+        s.timestamp = max(self._signing_now(), int(initial_timestamp or 0))
+        s.allow_unsigned_callback = lambda _mav, msgid: msgid in UNSIGNED_ALLOWED
+
+    def set_signing_key(self, key: bytes | None, initial_timestamp: int | None = None) -> None:
+        """Change (or with None / 32 zero bytes, turn off) MAVLink 2 signing on this link, as
+        a SETUP_SIGNING does. ``initial_timestamp``: 10 µs units since 2015-01-01."""
+        if key is not None:
+            key = bytes(key)
+            if len(key) != 32:
+                raise ValueError(f"signing key must be 32 bytes, got {len(key)}")
+            if not any(key):
+                key = None
+        self.signing_key = key
+        self._configure_signing(self.mav, initial_timestamp)
+        for st in self._streams:
+            if st.mav is not None:
+                self._configure_signing(st.mav, initial_timestamp)
 
     @staticmethod
     def _signing_now() -> int:
@@ -358,14 +383,23 @@ class MavlinkLink:
         except BlockingIOError:
             return
         except OSError as exc:
-            # EIO on a pty master when the slave side closes: not fatal, wait for a reopen.
             self._io_errors += 1
             if exc.errno == errno.EIO and self.endpoint.kind == "pty":
-                return
-            self._loop.remove_reader(self._fd)
+                return      # our own slave fd keeps the pty open; transient
+            self._lost_fd(f"read error: {exc.strerror}")
             return
         if data:
             self._feed(data)
+        else:
+            self._lost_fd("end of file (device closed)")
+
+    def _lost_fd(self, why: str) -> None:
+        # The device went away (USB unplugged, the other end of a pty closed): stop polling
+        # it — a readable-at-EOF fd would spin the loop — and say so once.
+        if self._fd is not None and not self._closed:
+            self._loop.remove_reader(self._fd)
+            self.connected = False
+            _log.warning("MAVLink link %s: %s", self.endpoint.url, why)
 
     @staticmethod
     def _reset_parser(mav: mavlink2.MAVLink) -> None:

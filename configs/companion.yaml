@@ -27,6 +27,9 @@ streams:                      # SET_MESSAGE_INTERVAL, Hz (0 = leave PX4's defaul
 loop:
   trigger: attitude           # a cycle per new ATTITUDE (lockstep-friendly), or `timer`
   rate_hz: 250                # timer rate; with `attitude`, the watchdog period is 1.5 / rate
+  sync_inputs: auto           # wait for the IMU/position of the attitude's instant (auto: on for
+                              # the HIL bridge, whose streams share one clock; off for PX4)
+  sync_grace_s: 0.02          # ... but not longer than this (a late datagram on a busy machine)
   stream_check_s: 1.0         # vehicle seconds over which stream rates are checked before take-off
   stream_rate_tolerance: 0.5  # accept >= 50 % of the asked rate
   prestream_s: 1.5            # setpoints streamed before asking for OFFBOARD (PX4 needs a stream)

@@ -135,6 +135,10 @@ def test_identity_and_autopilot_version():
             ts = await c.link.recv_match("TIMESYNC", 5, condition=lambda m: m.ts1 == 123456789)
             assert ts.tc1 == 0 or ts.tc1 > 0
             assert await c.command(31999) == M.MAV_RESULT_UNSUPPORTED
+            # a ground station's mission download gets an empty plan, not a timeout
+            c.link.send(c.link.mav.mission_request_list_encode(SYS, COMP, 0))
+            mc = await c.link.recv_match("MISSION_COUNT", 5)
+            assert mc.count == 0 and mc.target_system == 255
     run(main())
 
 
@@ -534,4 +538,87 @@ def test_signing_rejects_unsigned_commands():
             await c.ticks(3)
         assert br.summary["links"][0]["rx_signature_rejected"] >= 1
         assert br.summary["armed"] is False
+    run(main())
+
+
+def test_gcs_link_normal_profile_and_no_clock():
+    from companion.link import MavlinkLink
+    from sim_bridge.bridge.harness import free_udp_port
+
+    async def main():
+        port = free_udp_port()
+        gcs = await MavlinkLink.open(f"udpin://127.0.0.1:{port}", source_system=254, source_component=190)
+        try:
+            async with BridgeProcess(["--lockstep", "--gcs-link", f"udpout://127.0.0.1:{port}"]) as br:
+                c = Client(br)
+                assert br.ready["links"][1]["profile"] == "normal"
+                hb = await gcs.recv_match("HEARTBEAT", 10)
+                assert hb.custom_mode == LOITER
+                await c.sync()
+                t0 = c.t_ms
+                # a ground station's heartbeats do not move the lockstep clock
+                for _ in range(20):
+                    gcs.send(gcs.mav.heartbeat_encode(M.MAV_TYPE_GCS, M.MAV_AUTOPILOT_INVALID, 0, 0, 4))
+                gcs.send(gcs.mav.ping_encode(1, 77, 0, 0))
+                assert await gcs.recv_match("PING", 10, condition=lambda m: m.seq == 77) is not None
+                await c.ticks(1)
+                assert c.t_ms <= t0 + 10
+
+                async def gcs_barrier(seq):
+                    # everything the bridge sent on the GCS link before its PING reply
+                    gcs.send(gcs.mav.ping_encode(seq, seq, 0, 0))
+                    out = []
+                    while True:
+                        m = await gcs.recv(10)
+                        assert m is not None
+                        if m.get_type() == "PING" and m.seq == seq:
+                            return out
+                        out.append(m)
+                await gcs_barrier(78)
+                await c.ticks(500)                                    # 2 s
+                got = await gcs_barrier(79)
+                assert 29 <= count(got, "ATTITUDE") <= 31                # Normal profile: 15 Hz
+                assert count(got, "HIGHRES_IMU") == 0 and 7 <= count(got, "VFR_HUD") <= 9   # 4 Hz
+                # a GCS command is answered on the GCS link
+                gcs.send(gcs.mav.command_long_encode(SYS, COMP, M.MAV_CMD_REQUEST_MESSAGE, 0,
+                                                     M.MAVLINK_MSG_ID_AUTOPILOT_VERSION, 0, 0, 0, 0, 0, 0))
+                ack = await gcs.recv_match("COMMAND_ACK", 10)
+                assert ack.result == M.MAV_RESULT_ACCEPTED and ack.target_system == 254
+        finally:
+            await gcs.close()
+    run(main())
+
+
+def test_setup_signing_provisions_key_persists_and_is_refused_when_armed(tmp_path):
+    keyfile = tmp_path / "signing.key"
+    key = bytes(range(100, 132))
+
+    async def main():
+        async with BridgeProcess(["--lockstep", "--signing-key-file", str(keyfile)]) as br:
+            c = Client(br)
+            await c.sync()
+            # the first key arrives unsigned (links not signed yet), as PX4 provisions it
+            c.link.send(c.link.mav.setup_signing_encode(SYS, COMP, list(key), 0))
+            c.link.set_signing_key(key)
+            assert await c.command(M.MAV_CMD_REQUEST_MESSAGE, M.MAVLINK_MSG_ID_AUTOPILOT_VERSION) == \
+                M.MAV_RESULT_ACCEPTED
+            av = await c.link.recv_match("AUTOPILOT_VERSION", 5)
+            assert av._signed and "MAVLink signing key set" in c.texts
+            # armed: a new key is refused
+            assert await c.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1) == M.MAV_RESULT_ACCEPTED
+            c.link.send(c.link.mav.setup_signing_encode(SYS, COMP, [7] * 32, 0))
+            await c.sync()
+            assert "SETUP_SIGNING rejected: vehicle armed" in c.texts
+            assert await c.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 0) == M.MAV_RESULT_ACCEPTED
+        assert keyfile.read_text().strip() == key.hex()
+        # after a restart the key is still there: unsigned commands are dropped
+        async with BridgeProcess(["--lockstep", "--signing-key-file", str(keyfile)], signing_key=key) as br:
+            c = Client(br)
+            assert await c.command(M.MAV_CMD_REQUEST_MESSAGE, M.MAVLINK_MSG_ID_AUTOPILOT_VERSION) == \
+                M.MAV_RESULT_ACCEPTED
+            c.link.set_signing_key(None)
+            c.link.send(c.link.mav.command_long_encode(SYS, COMP, 400, 0, 1, 21196, 0, 0, 0, 0, 0))
+            c.link.set_signing_key(key)
+            await c.sync()
+        assert br.summary["links"][0]["rx_signature_rejected"] == 1 and br.summary["armed"] is False
     run(main())

@@ -42,6 +42,7 @@ class MiniPx4:
         self.setpoints_after_mode_change = 0
         self.muted = False
         self.latency_s: list[float] = []
+        self.attitude_sent = 0
         self._sent_att: dict[int, float] = {}
         self.link: MavlinkLink | None = None
         self._tasks: list[asyncio.Task] = []
@@ -102,6 +103,7 @@ class MiniPx4:
                 continue
             self._next_due[mid] = max(due + iv * 1e-6, t)
             if mid == 30:
+                self.attitude_sent += 1
                 self._sent_att[tb] = time.perf_counter()
                 if len(self._sent_att) > 1000:
                     self._sent_att.pop(next(iter(self._sent_att)))

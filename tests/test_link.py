@@ -279,3 +279,40 @@ def test_handler_errors_do_not_kill_link():
         await client.close()
         await server.close()
     run(main())
+
+
+def test_serial_device_going_away_is_reported_not_spun_on():
+    async def main():
+        master, slave = os.openpty()
+        link = await MavlinkLink.open(f"serial://{os.ttyname(slave)}:921600", source_system=255, source_component=190)
+        os.close(slave)
+        os.close(master)            # the other end disappears (USB unplugged)
+        for _ in range(500):
+            if not link.connected:
+                break
+            await asyncio.sleep(0.001)
+        assert not link.connected
+        link.send(heartbeat(link))  # dropped and counted, never raised
+        assert link.stats.tx_dropped == 1
+        await link.close()
+    run(main())
+
+
+def test_tcpout_reconnects_after_the_server_restarts():
+    async def main():
+        server = await MavlinkLink.open("tcpin://127.0.0.1:0", source_system=1, source_component=1)
+        port = server.local_address[1]
+        client = await MavlinkLink.open(f"tcpout://127.0.0.1:{port}", source_system=255, source_component=190)
+        client.send(heartbeat(client))
+        assert await server.recv_match("HEARTBEAT", 5) is not None
+        await server.close()
+        server = await MavlinkLink.open(f"tcpin://127.0.0.1:{port}", source_system=1, source_component=1)
+        for _ in range(100):        # the client retries every 0.5 s
+            client.send(heartbeat(client))
+            m = await server.recv(0.1)
+            if m is not None:
+                break
+        assert m is not None and m.get_type() == "HEARTBEAT"
+        await client.close()
+        await server.close()
+    run(main())

@@ -10,6 +10,7 @@ both processes the same way.
 
 from __future__ import annotations
 
+import json
 import os
 import signal
 import socket
@@ -101,34 +102,40 @@ def handler(args) -> int:
     duration = args.duration if args.duration is not None else sc.duration_s
     procs: list[subprocess.Popen] = []
     env = dict(os.environ, PYTHONUNBUFFERED="1")
-    pty_fds: list[int] = []
+    bridge_out = open(log_dir / "bridge.out", "w")
+    code = 1
     try:
         if args.transport == "udp":
             port = free_udp_port()
             comp_link = f"udpin://127.0.0.1:{port}"
             bridge_link = f"udpout://127.0.0.1:{port}"
         else:
-            import tty
-
-            master, slave = os.openpty()
-            tty.setraw(master)
-            tty.setraw(slave)
-            pty_fds += [master, slave]
-            comp_link = f"serial://{os.ttyname(slave)}:921600"
-            bridge_link = f"serial://{os.ttyname(master)}:921600"
+            bridge_link = "pty://"     # the bridge opens a pty pair and serves one end
         print(f"demo: {sc.name} ({sc.description}), output {args.output}, "
-              f"{'lockstep' if not args.realtime else 'real time'}, link {comp_link}", flush=True)
+              f"{'lockstep' if not args.realtime else 'real time'}, {args.transport}", flush=True)
+        bcmd = bridge_command(args.scenario, bridge_link, truth, duration, not args.realtime)
+        if args.transport == "serial":
+            bridge = subprocess.Popen(bcmd, env=env, stdout=subprocess.PIPE, stderr=bridge_out, text=True)
+            procs.append(bridge)
+            ready = json.loads(bridge.stdout.readline() or "{}")
+            pty = (ready.get("links") or [{}])[0].get("pty")
+            if not pty:
+                print("demo: the bridge did not report its pty", file=sys.stderr)
+                return 1
+            comp_link = f"serial://{pty}:921600"
+        print(f"demo: companion link {comp_link}", flush=True)
         # the companion's live status and events (stderr) go to the terminal; its own
         # truth-less table (stdout) to a file, the demo prints the scored one at the end
         comp = subprocess.Popen(companion_command(args, comp_link, log_dir, truth), env=env,
                                 stdout=open(log_dir / "companion.out", "w"))
         procs.append(comp)
-        bridge = subprocess.Popen(bridge_command(args.scenario, bridge_link, truth, duration, not args.realtime),
-                                  env=env, stdout=open(log_dir / "bridge.out", "w"), stderr=subprocess.STDOUT,
-                                  pass_fds=tuple(pty_fds))
-        procs.append(bridge)
+        if args.transport == "udp":
+            bridge = subprocess.Popen(bcmd, env=env, stdout=bridge_out, stderr=subprocess.STDOUT)
+            procs.append(bridge)
         code = comp.wait()
         bcode = stop_process(bridge)
+        if bridge.stdout is not None:
+            bridge_out.write(bridge.stdout.read())
         print(f"demo: companion exit {code}, bridge exit {bcode} (bridge output {log_dir / 'bridge.out'})")
     except KeyboardInterrupt:
         print("demo: interrupted; stopping both processes", file=sys.stderr)
@@ -139,11 +146,7 @@ def handler(args) -> int:
         for p in procs:
             if p.poll() is None:
                 stop_process(p)
-        for fd in pty_fds:
-            try:
-                os.close(fd)
-            except OSError:
-                pass
+        bridge_out.close()
     comp_dir = log_dir / "companion"
     if (comp_dir / "signals.csv").exists() and truth.exists():
         from .evaluation import evaluate_log_dir, print_table

@@ -168,6 +168,9 @@ def make_plots(log, out_dir: Path) -> list[str]:
 
 def print_table(metrics: dict, out: IO[str]) -> None:
     table = metrics.get("mse") or {}
+    if not table:
+        print("MSE: no cycles on the trajectory to score", file=out)
+        return
     axes = ("x", "y", "z", "phi", "theta", "psi")
     head = (f"MSE (eq. 43) over the trajectory, {metrics.get('controller')} / {metrics.get('output_mode')}, "
             f"{table.get('samples', 0)} cycles")

@@ -73,6 +73,7 @@ class LoopStats:
     commanded: int = 0
     misses: int = 0                 # cycles that started later than one period after the previous
     timeouts: int = 0               # watchdog wake-ups without new attitude
+    grace_cycles: int = 0           # cycles run without the IMU/position of their instant
     cycle_us: list = field(default_factory=list)
     latency_us: list = field(default_factory=list)
     intervals_s: list = field(default_factory=list)
@@ -83,7 +84,7 @@ class LoopStats:
         iv = np.asarray(self.intervals_s)
         return {
             "cycles": self.cycles, "commanded_cycles": self.commanded, "deadline_misses": self.misses,
-            "watchdog_timeouts": self.timeouts,
+            "watchdog_timeouts": self.timeouts, "grace_cycles": self.grace_cycles,
             "cycle_us_median": pct(self.cycle_us, 50), "cycle_us_p99": pct(self.cycle_us, 99),
             "latency_us_median": pct(self.latency_us, 50), "latency_us_p99": pct(self.latency_us, 99),
             "loop_rate_hz": float(1.0 / iv.mean()) if len(iv) else math.nan,
@@ -141,13 +142,10 @@ class Flight:
         self._healthy = True
         rate = cfg["loop"]["rate_hz"]
         self.period_s = 1.0 / rate
-        att_rate = cfg["streams"]["ATTITUDE"] or rate
-        # Streams at least as fast as ATTITUDE must be as fresh as it before a cycle runs;
-        # slower ones are used as they are.
-        self._sync_imu = cfg["streams"]["HIGHRES_IMU"] >= att_rate
-        self._sync_pos = cfg["streams"]["LOCAL_POSITION_NED"] >= att_rate
+        self._sync_imu = self._sync_pos = False    # decided once the firmware is known
         self._idle = idle_setpoint(self.output)
         self._stop_requested = False
+        self._prestream_sent = 0
         self._main_task: asyncio.Task | None = None
 
     # ------------------------------------------------------------------ events
@@ -162,7 +160,8 @@ class Flight:
             return
         self.event("phase", f"{self.phase} -> {phase}", new_phase=phase)
         self.phase = phase
-        self._phase_t0_vehicle = self.telem.attitude.t_vehicle_s
+        # vehicle time the phase began: now, or (no data yet) the first cycle's
+        self._phase_t0_vehicle = self.telem.attitude.t_vehicle_s if self.telem.attitude.count else None
         self._phase_t0_local = time.perf_counter()
 
     # ------------------------------------------------------------------ receive path
@@ -208,7 +207,16 @@ class Flight:
     def _arm_grace(self) -> None:
         # the rest of this instant's data is probably in the next datagram; don't wait long
         if self._grace_handle is None and self._loop is not None:
-            self._grace_handle = self._loop.call_later(0.25 * self.period_s, self._wakeup, "grace")
+            self._grace_handle = self._loop.call_later(self.cfg["loop"]["sync_grace_s"], self._grace_hop, 4)
+
+    def _grace_hop(self, hops: int) -> None:
+        # Timers run after the I/O of their loop iteration, and a datagram transport reads one
+        # datagram per iteration: give datagrams already waiting in the socket a few
+        # iterations to come in before the cycle runs without them.
+        if hops > 0 and self._loop is not None:
+            self._grace_handle = self._loop.call_soon(self._grace_hop, hops - 1)
+            return
+        self._wakeup("grace")
 
     def _wakeup(self, reason: str) -> None:
         w = self._wake
@@ -302,7 +310,7 @@ class Flight:
     def _on_timesync(self, msg, now_perf: float) -> None:
         now_ns = time.monotonic_ns()
         tc1, ts1 = int(msg.tc1), int(msg.ts1)
-        if tc1 == 0:
+        if tc1 == 0 and ts1 not in self._ts_pending:
             # the autopilot syncs to us (PX4 does): answer with our clock
             self.link.send(self.link.mav.timesync_encode(now_ns, ts1))
             return
@@ -318,13 +326,15 @@ class Flight:
                 self.timesync_offset_ns += 0.2 * (offset - self.timesync_offset_ns)
 
     async def _timesync_task(self) -> None:
+        n = 0
         while True:
             ts = time.monotonic_ns()
             self._ts_pending[ts] = 1
             if len(self._ts_pending) > 20:
                 self._ts_pending.pop(next(iter(self._ts_pending)))
             self.link.send(self.link.mav.timesync_encode(0, ts))
-            await asyncio.sleep(1.0)
+            n += 1
+            await asyncio.sleep(0.1 if n < 10 else 1.0)   # a quick first estimate, then 1 Hz
 
     # ------------------------------------------------------------------ the run
     async def run(self) -> int:
@@ -380,11 +390,20 @@ class Flight:
 
     async def _connect(self) -> None:
         self.set_phase("CONNECT")
-        deadline = time.perf_counter() + self.cfg["link"]["heartbeat_timeout_s"]
+        t_start = time.perf_counter()
+        deadline = t_start + self.cfg["link"]["heartbeat_timeout_s"]
+        next_ask = t_start + 1.0
         while self.telem.heartbeat_count == 0:
-            if time.perf_counter() > deadline:
+            now = time.perf_counter()
+            if now > deadline:
                 raise FlightRefused(f"no PX4 autopilot heartbeat on {self.cfg['link']['url']} within "
                                     f"{self.cfg['link']['heartbeat_timeout_s']:g} s")
+            if now > next_ask:
+                # A heartbeat is 1 Hz of vehicle time; a lockstep simulator's clock may stand
+                # still. Ask for one (broadcast), which PX4 answers like any requested message.
+                next_ask = now + 1.0
+                self.link.send(self.link.mav.command_long_encode(0, 0, MAV_CMD_REQUEST_MESSAGE, 0,
+                                                                 float(MSG_IDS["HEARTBEAT"]), 0, 0, 0, 0, 0, 0))
             await asyncio.sleep(0.02)
         t = self.telem
         self.event("autopilot", f"PX4 autopilot: system {t.target_system}, component {t.target_component}, "
@@ -403,6 +422,13 @@ class Flight:
                                 f"(REQUEST_MESSAGE result {MAV_RESULT_NAMES.get(res, res)})")
         self.firmware = firmware_from_autopilot_version(self.telem.autopilot_version, BRIDGE_MARKERS)
         self.event("firmware", self.firmware.text, capabilities=self.firmware.capabilities)
+        sync = self.cfg["loop"]["sync_inputs"]
+        if sync == "on" or (sync == "auto" and self.firmware.is_hil_bridge):
+            # Streams at least as fast as ATTITUDE must be of the attitude's instant before a
+            # cycle runs; slower ones are used as they are.
+            att_rate = self.cfg["streams"]["ATTITUDE"] or self.cfg["loop"]["rate_hz"]
+            self._sync_imu = self.cfg["streams"]["HIGHRES_IMU"] >= att_rate
+            self._sync_pos = self.cfg["streams"]["LOCAL_POSITION_NED"] >= att_rate
         if self.output == "actuators":
             ok, why = self.firmware.accepts_actuator_setpoints()
             if not ok:
@@ -475,7 +501,7 @@ class Flight:
         wait = self.cfg["flight"]["end_wait_s"]
         if not t.armed:
             return True
-        if t.attitude.t_vehicle_s - self._phase_t0_vehicle >= wait:
+        if self._phase_t0_vehicle is not None and t.attitude.t_vehicle_s - self._phase_t0_vehicle >= wait:
             return True
         return time.perf_counter() - self._phase_t0_local >= wait
 
@@ -487,6 +513,8 @@ class Flight:
         new_data = t.attitude.t_vehicle_s > self._last_cycle_att_t
         if reason in ("timeout", "grace") and not new_data:
             st.timeouts += 1
+        elif reason == "grace":
+            st.grace_cycles += 1
         if phase not in COMMANDING:
             return
         if not t.have_all():
@@ -522,6 +550,8 @@ class Flight:
             self._ground_cycle(meas, now, age, tb_ms)
 
     def _send(self, sp, time_boot_ms: int) -> None:
+        if self.phase == "PRESTREAM":
+            self._prestream_sent += 1
         self.link.send(encode_setpoint(self.link.mav, sp, time_boot_ms, self.telem.target_system,
                                        self.telem.target_component))
 
@@ -531,10 +561,14 @@ class Flight:
         phase = self.phase
         self._send(self._idle, tb_ms)
         self._log_row(meas, None, None, self._idle, now, age, sent=True)
+        if self._phase_t0_vehicle is None:
+            self._phase_t0_vehicle = meas.t_s
         elapsed = meas.t_s - self._phase_t0_vehicle
         if phase == "PRESTREAM":
+            # counted in setpoints sent (not in time since the first sample we happened to
+            # catch), so a lockstep start is the same whichever process started first
             need = max(self.cfg["loop"]["prestream_s"], self.cfg["loop"]["stream_check_s"])
-            if elapsed >= need:
+            if self._prestream_sent >= math.ceil(need * self.cfg["loop"]["rate_hz"]):
                 try:
                     self._verify_streams()
                     self._check_start(meas)
@@ -558,6 +592,11 @@ class Flight:
                     self.event("info", "waiting for the pilot to arm and switch to OFFBOARD")
         elif phase == "WAIT_PILOT":
             if t.armed and t.offboard:
+                try:
+                    self._check_start(meas)     # the pilot may hand over anywhere
+                except FlightRefused as exc:
+                    self._safe_action(f"handed over away from the trajectory's start: {exc}")
+                    return
                 self._start_flight(meas)
             elif elapsed > self.cfg["flight"]["pilot_wait_s"]:
                 self._refuse(f"the pilot did not arm and switch to OFFBOARD within "
@@ -578,7 +617,7 @@ class Flight:
         elif phase == "LANDED":
             if not t.armed:
                 self._finish_landed()
-            elif meas.t_s - self._phase_t0_vehicle >= self.cfg["flight"]["landed_hold_s"]:
+            elif elapsed >= self.cfg["flight"]["landed_hold_s"]:
                 if self._seq_cmd is None:
                     self._seq_send(MAV_CMD_COMPONENT_ARM_DISARM, 0.0)
                 else:

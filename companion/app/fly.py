@@ -174,7 +174,7 @@ def fly(cfg, params, controller, trajectory, duration, log_dir: Path, quiet: boo
     print(f"companion: {summary['end_reason'] or summary['final_phase']} (exit {code}); loop "
           f"{summary['loop']['commanded_cycles']} cycles, cycle p99 {summary['loop']['cycle_us_p99']:.0f} us, "
           f"misses {summary['loop']['deadline_misses']}", file=sys.stderr)
-    if flight.stats.commanded > 0:
+    if (log_dir / "signals.csv").exists():
         from .evaluation import evaluate_log_dir, print_table
 
         try:

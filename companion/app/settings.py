@@ -53,6 +53,12 @@ LOOP_SCHEMA = Schema(
         "trigger": Field("str", default="attitude", choices=("attitude", "timer"),
                          doc="run a cycle on each new ATTITUDE, or on a fixed-rate timer"),
         "rate_hz": Field("float", default=250.0, min=1.0, max=1000.0),
+        "sync_inputs": Field("str", default="auto", choices=("auto", "on", "off"),
+                             doc="with trigger attitude, wait until IMU and position of the attitude's "
+                                 "instant are in; auto = on for the HIL bridge (one clock per instant), "
+                                 "off for PX4, whose streams are not sampled together"),
+        "sync_grace_s": Field("float", default=0.02, min=0.0, max=0.1,
+                              doc="how long a cycle waits for the rest of its instant's data"),
         "stream_check_s": Field("float", default=1.0, min=0.1, max=30.0,
                                 doc="vehicle-time window over which stream rates are verified"),
         "stream_rate_tolerance": Field("float", default=0.5, min=0.0, max=1.0,
@@ -146,7 +152,9 @@ def load_settings(path: str | Path | None = None, overrides: dict[str, Any] | No
     """Load companion.yaml (or the defaults), apply dotted-key overrides, validate."""
     if path is None:
         path = DEFAULT_CONFIG
-    path = resolve_config_path(path, "") if not Path(path).exists() else Path(path)
+    path = Path(path)
+    if not path.exists() and path.parent == Path(".") and not path.suffix:
+        path = repo_root() / "configs" / f"{path.name}.yaml"     # a bare name: configs/<name>.yaml
     data = load_yaml(path)
     data = copy.deepcopy(data)
     for dotted, value in (overrides or {}).items():

@@ -36,7 +36,7 @@ class StatusView:
             self._status(format_status(s))
 
     def _event(self, kind: str, message: str) -> None:
-        if self.quiet and kind not in ("takeover", "safety", "refused", "warning"):
+        if self.quiet and kind not in ("flight", "landed", "takeover", "safety", "refused", "warning", "stop"):
             return
         self._clear()
         print(f"companion: {kind}: {message}", file=self.stream, flush=True)

@@ -146,6 +146,7 @@ class LoopGains:
 class Gains:
     name: str
     position: LoopGains
+    position_px4_modes: LoopGains
     attitude: LoopGains
     limits: dict
     model: dict
@@ -153,8 +154,19 @@ class Gains:
     source: str = "<dict>"
 
 
+#: Optional section: position-loop gains for the attitude and rates output modes, where PX4's
+#: (slower) attitude and rate loops sit inside the outer loop; absent = the ``position`` gains.
+PX4_MODES_KEY = "position_px4_modes"
+
+
 def gains_from_dict(data: dict, source: str | Path | None = None) -> Gains:
     """Validate a gains mapping (as read from YAML) and return typed gains."""
+    px4_modes = None
+    if isinstance(data, dict) and PX4_MODES_KEY in data:
+        data = dict(data)
+        raw = data.pop(PX4_MODES_KEY)
+        if raw is not None:
+            px4_modes = LoopGains(**POSITION_SCHEMA.validate(raw, source, PX4_MODES_KEY + "."))
     schema = gains_schema()
     if isinstance(data, dict) and data.get("observer") is not None and not isinstance(
         schema.fields["observer"].kind, Schema
@@ -167,9 +179,11 @@ def gains_from_dict(data: dict, source: str | Path | None = None) -> Gains:
         d["observer"] = dict(obs)
     else:
         d = schema.validate(data, source)
+    position = LoopGains(**d["position"])
     return Gains(
         name=d["name"],
-        position=LoopGains(**d["position"]),
+        position=position,
+        position_px4_modes=px4_modes if px4_modes is not None else position,
         attitude=LoopGains(**d["attitude"]),
         limits=d["limits"],
         model=d["model"],

@@ -175,7 +175,11 @@ class NdiFtsmc:
 
         lim = gains.limits
         vmax = (lim["speed_max_xy_m_s"], lim["speed_max_xy_m_s"], lim["speed_max_z_m_s"])
-        self._pos_ax = tuple(_Axis(gains.position, i, vmax[i]) for i in range(3))
+        # In attitude/rates mode PX4's own (slower) loops are inside the outer loop: its gains
+        # come from the position_px4_modes section (docs/control.md §5).
+        pos_gains = gains.position if self.output_mode is OutputMode.ACTUATORS else gains.position_px4_modes
+        self.position_gains = pos_gains
+        self._pos_ax = tuple(_Axis(pos_gains, i, vmax[i]) for i in range(3))
         self._att_ax = tuple(_Axis(gains.attitude, i, math.radians(lim["rate_max_deg_s"][i])) for i in range(3))
         self._tilt_max = math.radians(lim["tilt_max_deg"])
         self._tan_tilt = math.tan(self._tilt_max)
@@ -221,6 +225,7 @@ class NdiFtsmc:
         self._omega_r = 0.0
         self._yaw_safe = yaw
         self._n_nonfinite = 0
+        self.last_fault = ""
 
     def reset(self, meas: Measurement) -> None:
         yaw = meas.euler_rad[2] if _finite3(meas.euler_rad) else 0.0
@@ -235,6 +240,7 @@ class NdiFtsmc:
     def _safe_output(self, meas: Measurement, reason: str) -> ControlOutput:
         """Level attitude, hover thrust, no torque: what a flying vehicle does with bad input."""
         self._n_nonfinite += 1
+        self.last_fault = reason
         hover = self._hover_norm
         psi = self._yaw_safe
         if self.output_mode is OutputMode.ATTITUDE:
@@ -243,6 +249,7 @@ class NdiFtsmc:
             sp = RatesTarget((0.0, 0.0, 0.0), hover)
         else:
             sp = ActuatorTarget((0.0, 0.0, 0.0), hover)
+            self._tau = (0.0, 0.0, 0.0)   # what the observer will be told was applied
         sig = {k: 0.0 for k in SIGNAL_NAMES}
         sig.update(phi_d=0.0, theta_d=0.0, psi_d=psi, thrust_norm=hover,
                    thrust_n=self.params.normalised_to_thrust(hover),
@@ -479,7 +486,9 @@ class NdiFtsmc:
         else:
             sp = AttitudeTarget(euler_to_quat(phi_d, theta_d, psi_d), thrust_norm, dpsi_d)
 
-        healthy = 1.0 if obs_healthy else 0.0
+        # healthy: this cycle's command is the controller's own (not the safe setpoint); the
+        # observer's state (MLNN or its fallback estimator) is reported separately.
+        healthy = 1.0
         signals = {
             "s_x": sx, "s_y": sy, "s_z": sz, "s_phi": s1, "s_theta": s2, "s_psi": s3,
             "a_x": ax_, "a_y": ay_, "a_z": az_, "nu_phi": nu1, "nu_theta": nu2, "nu_psi": nu3,

@@ -13,7 +13,8 @@ Public API (import from ``companion.estimation``)::
     obs.signals()                                  # dict[str, float] for the log (Ĝ, weight norms, ‖e_y‖)
 
 ``torque_nm`` is the body torque (FRD, N m) the controller applied over the last step
-(after its saturation). The estimate's rates are body rates p, q, r (FRD, rad/s).
+as the mixer realises it: ``realised_torque(Mixer(params), thrust_n, torque_cmd_nm)``
+(PX4's desaturation gives way on yaw first; the training data use the same). The estimate's rates are body rates p, q, r (FRD, rad/s).
 ``landed=True`` while the vehicle sits on the ground: the observer's free-body model does
 not hold there (the ground takes the torque), so it is held at the measurement instead of
 drifting into a health trip at take-off. A trip is never undone by the observer itself:
@@ -24,12 +25,12 @@ from .config import OBSERVER_PRESETS, OBSERVER_SCHEMA, observer_config
 from .model_io import (FORMAT_VERSION, ModelFileError, build_observer, load_model, load_observer,
                        random_network, save_model)
 from .network import Mlp
-from .observer import INPUT_NAMES, NNObserver, RateEstimate
+from .observer import INPUT_NAMES, NNObserver, RateEstimate, realised_torque
 
 RateObserver = NNObserver
 
 __all__ = [
     "OBSERVER_PRESETS", "OBSERVER_SCHEMA", "observer_config", "FORMAT_VERSION", "ModelFileError",
     "build_observer", "load_model", "load_observer", "random_network", "save_model", "Mlp",
-    "INPUT_NAMES", "NNObserver", "RateEstimate", "RateObserver",
+    "INPUT_NAMES", "NNObserver", "RateEstimate", "RateObserver", "realised_torque",
 ]

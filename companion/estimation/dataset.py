@@ -4,8 +4,8 @@ the run time forms it, true angular acceleration).
 Two sources:
 
 * ``runner``: closed-loop flights of a scenario (default the paper's reference circle) in
-  the in-process runner (sim_bridge.runner) with the "cascaded_pid" baseline, its torque
-  setpoints optionally excited by seeded band-limited noise so that the data covers more
+  the in-process runner (sim_bridge.runner) with the "cascaded_pid" baseline and/or the
+  NDI-FTSMC flying on the gyro, their torque setpoints optionally excited by seeded band-limited noise so that the data covers more
   than the torques one controller happens to ask for. Target: the mean angular
   acceleration over each control step from the true body rates (model-free: it contains
   everything the plant does).
@@ -69,11 +69,32 @@ def commanded_torque(motor_cmd: np.ndarray, vehicle: VehicleParams) -> np.ndarra
     return np.array([mixer.wrench_from_thrusts(row)[1:] for row in thrusts])
 
 
+#: Controllers the trainer can fly: the registry's names, plus "ndi_ftsmc_gyro" (the
+#: NDI-FTSMC on the gyro, no observer: the torques the observer will see at run time
+#: without needing an observer to make them).
+EXTRA_CONTROLLERS = ("ndi_ftsmc_gyro",)
+
+
+def training_controller(name: str, vehicle: VehicleParams):
+    from ..messages import OutputMode
+
+    if name == "ndi_ftsmc_gyro":
+        from ..control.ndi_ftsmc import make_ndi_ftsmc
+        return make_ndi_ftsmc(vehicle, None, OutputMode.ACTUATORS, "none")
+    from sim_bridge.controllers import make_controller
+    return make_controller(name, vehicle, None, OutputMode.ACTUATORS)
+
+
+def controller_names() -> list[str]:
+    from sim_bridge.controllers import CONTROLLERS
+    return [n for n in CONTROLLERS] + [n for n in EXTRA_CONTROLLERS if n not in CONTROLLERS]
+
+
 def runner_flight_dataset(scenario_name: str, vehicle: VehicleParams | None, *, duration_s: float | None,
                           seed: int, excitation: float, torque_lag_s: float | None = None,
-                          rate_noise_rad_s: float = 0.0, settle_s: float = 0.5) -> tuple[Dataset, dict]:
-    """Fly one scenario with the excited cascaded PID and turn the log into rows."""
-    from sim_bridge.controllers import make_controller
+                          rate_noise_rad_s: float = 0.0, settle_s: float = 0.5,
+                          controller: str = "cascaded_pid") -> tuple[Dataset, dict]:
+    """Fly one scenario with an excited controller (actuator mode) and turn the log into rows."""
     from sim_bridge.runner import run_closed_loop
     from sim_bridge.scenario import load_scenario
 
@@ -82,7 +103,7 @@ def runner_flight_dataset(scenario_name: str, vehicle: VehicleParams | None, *, 
         sc = sc.with_duration(duration_s)
     sc = dataclasses.replace(sc, seed=int(sc.seed) + int(seed))
     nominal = vehicle if vehicle is not None else sc.nominal_vehicle()
-    ctrl = ExcitedController(make_controller("cascaded_pid", nominal), excitation, seed=10007 * (seed + 1),
+    ctrl = ExcitedController(training_controller(controller, nominal), excitation, seed=10007 * (seed + 1),
                              rate_hz=sc.control_rate_hz)
     log = run_closed_loop(sc, ctrl, nominal)
     dt = 1.0 / sc.control_rate_hz
@@ -98,17 +119,21 @@ def runner_flight_dataset(scenario_name: str, vehicle: VehicleParams | None, *, 
     ok = airborne.copy()
     for i in np.flatnonzero(np.diff(airborne.astype(int)) == 1):
         ok[i + 1:i + 1 + settle] = False
-    ds = make_dataset(log.meas_euler, rates, tau, log.rates, dt, lag, f"runner:{sc.name}:seed+{seed}", valid=ok)
-    info = {"scenario": sc.name, "seed": int(sc.seed), "duration_s": float(sc.duration_s),
+    if log.meta.get("diverged"):
+        ok[-int(round(1.0 / dt)):] = False          # not the last second before a flip
+    ds = make_dataset(log.meas_euler, rates, tau, log.rates, dt, lag,
+                      f"runner:{sc.name}:{controller}:seed+{seed}", valid=ok)
+    info = {"scenario": sc.name, "controller": controller, "seed": int(sc.seed), "duration_s": float(sc.duration_s),
             "excitation": excitation, "rows": len(ds), "diverged": log.meta.get("diverged")}
     return ds, info
 
 
 def synthetic_dataset(vehicle: VehicleParams, *, duration_s: float, seed: int,
-                      torque_lag_s: float | None = None, gyro_noise_rad_s: float = 0.0) -> tuple[Dataset, dict]:
+                      torque_lag_s: float | None = None, gyro_noise_rad_s: float = 0.0,
+                      excitation: float = 0.15) -> tuple[Dataset, dict]:
     from .synthetic import simulate
 
-    f = simulate(vehicle, duration_s, seed)
+    f = simulate(vehicle, duration_s, seed, excitation=excitation)
     lag = vehicle.motor_time_constant_s if torque_lag_s is None else torque_lag_s
     rates = f.rates_true
     if gyro_noise_rad_s > 0:

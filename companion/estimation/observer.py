@@ -377,3 +377,15 @@ class NNObserver:
                     self._trip(f"rate estimate {dev:.3g} rad/s from the gyro for {self._dev_count} samples")
             else:
                 self._dev_count = 0
+
+
+def realised_torque(mixer, thrust_n: float, torque_nm: Sequence[float]) -> Vec3:
+    """The body torque the X mixer actually asks the rotors for when a controller commands
+    (thrust_n, torque_nm): PX4's desaturation (companion.mixer.Mixer.motor_commands) gives
+    way on yaw first, then on thrust, so under saturation this differs from the command.
+    It is what the observer's ``torque_nm`` should be (the training data use it too)."""
+    thrust_norm, torque_norm = mixer.normalise(thrust_n, torque_nm)
+    u = mixer.motor_commands(thrust_norm, torque_norm)
+    _, tq = mixer.controls_from_commands(u)
+    tm = mixer.torque_max_nm
+    return (tq[0] * tm[0], tq[1] * tm[1], tq[2] * tm[2])

@@ -1,7 +1,8 @@
 """``companion train-observer``: pre-train the observer network offline (torch) and save it.
 
     companion train-observer --scenario nominal --scenario case_c --duration 60 \\
-        --variant mlnn --epochs 40 --out models/mlnn_f450.npz
+        --controller cascaded_pid --controller ndi_ftsmc_gyro --variant mlnn --epochs 40 \\
+        --out models/mlnn_f450.npz
 """
 
 from __future__ import annotations
@@ -21,12 +22,17 @@ def register(subparsers) -> None:
                               description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--scenario", action="append", default=None, metavar="NAME",
                    help="scenario to fly for data (repeatable; default nominal, case_a, case_b, case_c)")
+    p.add_argument("--controller", action="append", default=None, metavar="NAME",
+                   help="controller that flies the data flights (repeatable; default cascaded_pid and "
+                        "ndi_ftsmc_gyro, the NDI-FTSMC on the gyro); any name of sim_bridge.controllers")
     p.add_argument("--duration", type=float, default=None, metavar="S",
                    help="override each flight's duration [s] (default: the scenario's)")
     p.add_argument("--seeds", type=int, default=2, metavar="K",
                    help="flights per scenario, seeds offset 0..K-1 (default 2)")
     p.add_argument("--excitation", type=float, default=0.04, metavar="F",
                    help="band-limited random normalised torque added to the baseline's setpoints (default 0.04)")
+    p.add_argument("--synthetic-excitation", type=float, default=0.5, metavar="F",
+                   help="random torque of the synthetic data, fraction of the maximum (default 0.5)")
     p.add_argument("--synthetic", type=float, default=60.0, metavar="S",
                    help="seconds of rotational rigid-body data (rich excitation) to mix in; 0 = none (default 60)")
     p.add_argument("--no-runner", action="store_true",
@@ -51,6 +57,9 @@ def _check(args) -> None:
         raise ConfigError("command line", "--seeds", f"{args.seeds} is out of range; allowed [1, 100]")
     if not (0.0 <= args.excitation <= 0.5):
         raise ConfigError("command line", "--excitation", f"{args.excitation} is out of range; allowed [0, 0.5]")
+    if not (0.0 <= args.synthetic_excitation <= 2.0):
+        raise ConfigError("command line", "--synthetic-excitation",
+                          f"{args.synthetic_excitation} is out of range; allowed [0, 2]")
     if not (0.0 <= args.synthetic <= 3600):
         raise ConfigError("command line", "--synthetic", f"{args.synthetic} is out of range; allowed [0, 3600]")
     if args.no_runner and args.synthetic <= 0:
@@ -73,21 +82,30 @@ def run(args) -> int:
 
     vehicle = load_vehicle(args.vehicle)
     scenarios = [] if args.no_runner else (args.scenario or ["nominal", "case_a", "case_b", "case_c"])
+    controllers = [] if args.no_runner else (args.controller or ["cascaded_pid", "ndi_ftsmc_gyro"])
     if not args.no_runner:
         from sim_bridge.scenario import load_scenario
+
+        from .dataset import controller_names
         for name in scenarios:
             load_scenario(name)          # bad names are ConfigErrors before anything runs
+        known = controller_names()
+        for name in controllers:
+            if name not in known:
+                raise ConfigError("command line", "--controller", f"{name!r} unknown; one of {', '.join(known)}")
     parts, flights = [], []
-    jobs = [(s, k) for s in scenarios for k in range(args.seeds)]
+    jobs = [(s, c, k) for s in scenarios for c in controllers for k in range(args.seeds)]
     show = stderr_progress("train-observer: ")
-    for i, (name, k) in enumerate(jobs):
-        show(f"flight {i + 1}/{len(jobs)}: {name} seed+{k}")
-        ds, info = runner_flight_dataset(name, vehicle, duration_s=args.duration, seed=k, excitation=args.excitation)
+    for i, (name, ctrl, k) in enumerate(jobs):
+        show(f"flight {i + 1}/{len(jobs)}: {name} {ctrl} seed+{k}")
+        ds, info = runner_flight_dataset(name, vehicle, duration_s=args.duration, seed=k, excitation=args.excitation,
+                                         controller=ctrl)
         parts.append(ds)
         flights.append(info)
     if args.synthetic > 0:
         show(f"synthetic rigid-body data, {args.synthetic:g} s")
-        ds, info = synthetic_dataset(vehicle, duration_s=args.synthetic, seed=1000 + args.seed)
+        ds, info = synthetic_dataset(vehicle, duration_s=args.synthetic, seed=1000 + args.seed,
+                                     excitation=args.synthetic_excitation)
         parts.append(ds)
         flights.append(info)
     data = Dataset.concat(parts)
@@ -103,6 +121,7 @@ def run(args) -> int:
         "command": "companion " + " ".join(sys.argv[1:]) if sys.argv[0].endswith("companion") else None,
         "vehicle": vehicle.name,
         "scenarios": scenarios,
+        "controllers": controllers,
         "flights": flights,
         "training": report,
     }

@@ -1,35 +1,44 @@
+# NDI-FTSMC gains: the project's own tuning (docs/control.md §4).
+# Produced by benchmarks/tune_gains.py (coordinate descent, factors 0.7 / 1.4, horizontal
+# axes shared) started from configs/gains/paper.yaml, cost = true-state position MSE
+# (x + y + z) of the full 100 s nominal + case_c flights:
+#   .venv/bin/python benchmarks/tune_gains.py --start configs/gains/paper.yaml --rounds 2
+# Same structure and units as paper.yaml: position per NED axis [north, east, down],
+# attitude per [roll, pitch, yaw]; virtual-control units (m/s^2, rad/s^2).
 name: default
 description: "project tuning of the corrected NDI-FTSMC (benchmarks/tune_gains.py)"
 position:
-  k_p: [3.0, 3.0, 3.0]
-  k_i: [1.5, 1.5, 1.5]
-  K_f: [3.0, 3.0, 4.0]
-  eta_f: [0.5, 0.5, 0.5]
+  k_p: [7, 7, 3.5]
+  k_i: [3.25, 3.5, 7]
+  K_f: [4.9, 4.9, 5.6]
+  eta_f: [0.25, 0.25, 0.01]
   lambda_f: [0.08, 0.08, 0.05]
   alpha_f: 0.6
   beta_f: 0.7
-  boundary_layer: [0.8, 0.8, 0.8]
+  boundary_layer: [0.7, 0.7, 0.7]   # Phi [m/s]
   terminal_eps: 0.01
-  integral_limit: [2.0, 2.0, 2.0]
+  integral_band: [0.5, 0.5, 0.5]    # [m]
+  integral_limit: [2, 2, 2]   # [m s]
 attitude:
-  k_p: [8.0, 8.0, 4.0]
-  k_i: [2.0, 2.0, 1.0]
-  K_f: [40.0, 40.0, 15.0]
-  eta_f: [10.0, 10.0, 4.0]
+  k_p: [7, 7, 1.225]
+  k_i: [3.675, 3.675, 2.5]
+  K_f: [142.2, 137, 41]
+  eta_f: [23.7, 22.8, 27.3]
   lambda_f: [0.05, 0.05, 0.05]
   alpha_f: 0.6
   beta_f: 0.7
-  boundary_layer: [1.2, 1.2, 1.0]
+  boundary_layer: [5, 5, 4]   # Phi [rad/s]
   terminal_eps: 0.01
-  integral_limit: [0.5, 0.5, 0.5]
+  integral_band: [0.3, 0.3, 0.3]    # [rad]
+  integral_limit: [0.5, 0.5, 0.5]   # [rad s]
 limits:
   tilt_max_deg: 35.0
   thrust_min_norm: 0.08
   thrust_max_norm: 0.95
-  speed_max_xy_m_s: 5.0
+  speed_max_xy_m_s: 8.0
   speed_max_z_m_s: 3.0
   accel_max_m_s2: 15.0
-  rate_max_deg_s: [220.0, 220.0, 200.0]
+  rate_max_deg_s: [220, 220, 200]
   torque_max_fraction: 1.0
   angular_accel_max_rad_s2: 200.0
 model:
@@ -37,6 +46,10 @@ model:
   gyroscopic: true
   rotational_damping: true
   attitude_ff_time_constant_s: 0.03
+  attitude_ff_second_derivative: false
   observer_torque: ndi
-observer:
+observer:                       # companion/estimation/config.py OBSERVER_SCHEMA (Table 2 values)
   model: mlnn_f450
+  gamma: 238.0
+  beta: 205.0
+  upsilon: 0.008

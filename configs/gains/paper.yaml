@@ -41,6 +41,8 @@ limits:
   tilt_max_deg: 35.0
   thrust_min_norm: 0.08         # as MPC_THR_MIN
   thrust_max_norm: 0.95         # as MPC_THR_MAX
+  speed_max_xy_m_s: 8.0         # chosen, bound on the velocity command (as MPC_XY_VEL_MAX)
+  speed_max_z_m_s: 3.0          # chosen (as MPC_Z_VEL_MAX_UP)
   accel_max_m_s2: 15.0
   rate_max_deg_s: [220.0, 220.0, 200.0]   # as MC_ROLLRATE_MAX, MC_PITCHRATE_MAX, MC_YAWRATE_MAX
   torque_max_fraction: 1.0

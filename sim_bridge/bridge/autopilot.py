@@ -16,13 +16,12 @@ gives the same flight whatever the wall clock does.
 from __future__ import annotations
 
 import math
-import struct
 from dataclasses import dataclass, field
 from typing import Callable
 
 from pymavlink.dialects.v20 import common as mavlink2
 
-from companion.frames import euler_to_quat, quat_to_euler, rotation_matrix
+from companion.frames import euler_to_quat, rotation_matrix
 from companion.messages import ActuatorTarget, AttitudeTarget, Measurement, RatesTarget, Setpoint, TrajectoryPoint
 
 from ..params import (
@@ -146,6 +145,7 @@ class Counters:
     commands: int = 0
     commands_unsupported: int = 0
     commands_other_component: int = 0
+    commands_bad_params: int = 0
     params_set: int = 0
     params_refused: int = 0
     heartbeats_rx: int = 0
@@ -171,10 +171,6 @@ def _approach(ref: float, target: float, vmax: float, dt: float) -> tuple[float,
     return (ref + step, v) if d > 0 else (ref - step, -v)
 
 
-def _f32(x: float) -> float:
-    return struct.unpack("<f", struct.pack("<f", x))[0]
-
-
 def _finite(*xs) -> bool:
     try:
         return all(math.isfinite(x) for x in xs)
@@ -193,6 +189,8 @@ class EmulatedPx4:
         self.sysid = sysid
         self.compid = compid
         self.emit: Callable[[int | None, object], None] = lambda link, msg: None
+        #: called with (key | None, initial_timestamp) on an accepted SETUP_SIGNING
+        self.on_signing_key: Callable[[bytes | None, int], None] = lambda key, ts: None
         self.links: list[StreamTable] = []
         self.period_us = int(round(1e6 * sim.control_dt_s))
         self.cycles = 0
@@ -404,7 +402,12 @@ class EmulatedPx4:
             self.counters.commands_unsupported += 1
             self._ack(link, msg, cmd, M.MAV_RESULT_UNSUPPORTED)
             return None
-        result = fn(self, link, msg, p)
+        try:
+            result = fn(self, link, msg, p)
+        except (ValueError, TypeError, OverflowError):
+            # a NaN or out-of-range parameter where a number is needed: refuse, keep going
+            self.counters.commands_bad_params += 1
+            result = M.MAV_RESULT_DENIED
         if result is not None:
             self._ack(link, msg, cmd, result)
         return None
@@ -432,7 +435,7 @@ class EmulatedPx4:
         return None
 
     def _cmd_arm(self, link, msg, p):
-        force = int(round(p[1])) == FORCE_MAGIC
+        force = _finite(p[1]) and int(round(p[1])) == FORCE_MAGIC
         if p[0] >= 0.5:
             if self.armed:
                 return M.MAV_RESULT_ACCEPTED
@@ -564,6 +567,22 @@ class EmulatedPx4:
             caps, ver, ver, 0, 0, list(BRIDGE_CUSTOM_VERSION), [0] * 8, [0] * 8, 0, 0, 0x5349_4D42_5249_4447,
             [0] * 18)
 
+    # Signing ---------------------------------------------------------------------------------
+    def _on_setup_signing(self, link, msg):
+        """PX4's rule: refused while armed; the link layer already dropped it unless it is the
+        first key (links unsigned) or signed with the current key. All-zero key = off."""
+        if not self._targets_us(msg):
+            return None
+        if self.armed:
+            self.statustext("SETUP_SIGNING rejected: vehicle armed", M.MAV_SEVERITY_WARNING)
+            return None
+        key = bytes(msg.secret_key)
+        if len(key) != 32:
+            return None
+        self.on_signing_key(key if any(key) else None, int(msg.initial_timestamp))
+        self.statustext("MAVLink signing " + ("key set" if any(key) else "disabled"), M.MAV_SEVERITY_INFO)
+        return None
+
     # TIMESYNC / PING -------------------------------------------------------------------------
     def _on_timesync(self, link, msg):
         if msg.tc1 == 0:   # a request: answer with our clock, in ns (PX4)
@@ -574,6 +593,13 @@ class EmulatedPx4:
         if msg.target_system == 0 and msg.target_component == 0:
             self.emit(link, M.MAVLink_ping_message(msg.time_usec, msg.seq, msg.get_srcSystem(),
                                                    msg.get_srcComponent()))
+        return None
+
+    def _on_mission_request_list(self, link, msg):
+        # No missions in the bridge: an empty plan, so a ground station does not time out.
+        if self._targets_us(msg):
+            self.emit(link, M.MAVLink_mission_count_message(msg.get_srcSystem(), msg.get_srcComponent(), 0,
+                                                           getattr(msg, "mission_type", 0)))
         return None
 
     # Parameters --------------------------------------------------------------------------------
@@ -800,10 +826,12 @@ class EmulatedPx4:
         sp = self._flight_setpoint()
         self.flown_setpoint = sp
         wind_k = sim.wind_ned_m_s
+        rec = self.recorder
+        wrench_k = rec.wrench_now(sim) if rec is not None else None
         state_next, _ = sim.advance(sp)
         self.cycles += 1
-        if self.recorder is not None:
-            self.recorder.record(self, state, meas, sp, wind_k)
+        if rec is not None:
+            rec.record(self, state, meas, sp, wind_k, wrench_k)
         self._commander(state_next)
         self.send_telemetry()
 
@@ -1098,6 +1126,8 @@ class EmulatedPx4:
         "PARAM_REQUEST_LIST": _on_param_request_list,
         "PARAM_REQUEST_READ": _on_param_request_read,
         "PARAM_SET": _on_param_set,
+        "MISSION_REQUEST_LIST": _on_mission_request_list,
+        "SETUP_SIGNING": _on_setup_signing,
     }
     _commands = {
         M.MAV_CMD_COMPONENT_ARM_DISARM: _cmd_arm,

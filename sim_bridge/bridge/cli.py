@@ -2,14 +2,13 @@
 
 from __future__ import annotations
 
-import argparse
 import asyncio
 import json
 import math
 import sys
 from pathlib import Path
 
-from companion.config import EXIT_CONFIG_ERROR, ConfigError
+from companion.config import EXIT_CONFIG_ERROR
 from companion.vehicle import load_vehicle
 
 from ..params import ParamStore, px4_definitions
@@ -24,6 +23,13 @@ DEFAULT_GCS_LINKS = ("udpout://127.0.0.1:14550?bind=18570",)
 
 
 def register(subparsers) -> None:
+    from .hil import register_hil
+
+    register_run(subparsers)
+    register_hil(subparsers)
+
+
+def register_run(subparsers) -> None:
     p = subparsers.add_parser(
         "run", help="run the simulated vehicle as an emulated PX4 over MAVLink (HIL bridge)",
         description="The simulated F450 behind an emulated PX4 Pixhawk over MAVLink 2. Without --link/--gcs-link "
@@ -52,6 +58,9 @@ def register(subparsers) -> None:
                    help="load a QGroundControl .params file at start (after --params), repeatable")
     p.add_argument("--signing-key", default=None, metavar="HEX",
                    help="MAVLink 2 signing key, 64 hex digits (32 bytes), on every link")
+    p.add_argument("--signing-key-file", default=None, metavar="FILE",
+                   help="where the signing key lives (PX4: the SD card): read at start if present, "
+                        "rewritten when a SETUP_SIGNING changes it")
     p.add_argument("--start-in-offboard", action="store_true",
                    help="start armed in OFFBOARD at the scenario's start, as if the companion had already "
                         "taken over (for lockstep comparisons with the in-process runner; not PX4 behaviour)")
@@ -74,13 +83,18 @@ def run_command(args) -> int:
     if not 0.0 <= args.battery_pct <= 100.0:
         return _fail(f"--battery-pct must be in 0..100, got {args.battery_pct}")
     key = None
-    if args.signing_key is not None:
+    key_text = args.signing_key
+    if key_text is None and args.signing_key_file and Path(args.signing_key_file).exists():
+        key_text = Path(args.signing_key_file).read_text().strip() or None
+    if key_text is not None:
         try:
-            key = bytes.fromhex(args.signing_key)
+            key = bytes.fromhex(key_text)
         except ValueError:
             key = b""
         if len(key) != 32:
-            return _fail("--signing-key must be 64 hex digits (32 bytes)")
+            return _fail("the signing key must be 64 hex digits (32 bytes)")
+        if not any(key):
+            key = None
     scenario = load_scenario(args.scenario)          # ConfigError → exit 2 in sim_bridge.cli
     vehicle = load_vehicle(args.vehicle or scenario.vehicle)
     params = ParamStore(px4_definitions(vehicle), path=args.params)
@@ -109,6 +123,7 @@ async def _main(args, scenario, vehicle, params, links, key) -> int:
                      recorder=recorder)
     server = BridgeServer(ap, clock="lockstep" if args.lockstep else "realtime", speed=args.speed,
                           duration_s=args.duration, status_interval_s=args.status_interval)
+    server.signing_key_file = args.signing_key_file
     try:
         for i, (url, profile) in enumerate(links):
             tlog = None

@@ -35,8 +35,10 @@ def free_udp_port() -> int:
 
 class BridgeProcess:
     def __init__(self, args: list[str], *, client: bool = True, client_system: int = 255,
-                 client_component: int = 190, signing_key: bytes | None = None, ready_timeout_s: float = 20.0):
+                 client_component: int = 190, signing_key: bytes | None = None, ready_timeout_s: float = 20.0,
+                 subcommand: str = "run"):
         self.args = list(args)
+        self.subcommand = subcommand
         self.want_client = client
         self.client_system = client_system
         self.client_component = client_component
@@ -61,7 +63,7 @@ class BridgeProcess:
         env = dict(os.environ)
         env["PYTHONPATH"] = str(REPO) + os.pathsep + env.get("PYTHONPATH", "")
         self.proc = await asyncio.create_subprocess_exec(
-            sys.executable, "-m", "sim_bridge.cli", "run", *args, cwd=str(REPO), env=env,
+            sys.executable, "-m", "sim_bridge.cli", self.subcommand, *args, cwd=str(REPO), env=env,
             stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE)
         try:
             line = await asyncio.wait_for(self.proc.stdout.readline(), self.ready_timeout_s)

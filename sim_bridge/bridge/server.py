@@ -24,6 +24,7 @@ import array
 import asyncio
 import json
 import math
+import os
 import signal
 import sys
 import time
@@ -54,10 +55,16 @@ class TruthRecorder:
         self.rows = array.array("d")
         self.sig = array.array("d")
 
-    def record(self, ap: EmulatedPx4, state, meas, sp, wind_k) -> None:
+    @staticmethod
+    def wrench_now(sim):
+        """(T, τ) the rotors produce now (before the period is flown), as the runner logs it."""
+        plant = sim.plant
+        w = getattr(plant, "wrench", None)
+        return tuple(w) if w is not None else plant.mixer.wrench_from_rotor_speeds(plant.state.rotor_speeds_rad_s)
+
+    def record(self, ap: EmulatedPx4, state, meas, sp, wind_k, wrench) -> None:
         sim = ap.sim
         inner = sim.inner
-        wrench = sim.plant.mixer.wrench_from_rotor_speeds(state.rotor_speeds_rad_s)
         self.rows.extend((
             state.t_s, *state.pos_ned_m, *state.vel_ned_m_s, *state.euler_rad, *state.rates_frd_rad_s,
             *state.rotor_speeds_rad_s, 1.0 if state.on_ground else 0.0,
@@ -114,6 +121,8 @@ class BridgeServer:
         self.wall_end = 0.0
         self.tick_errors = 0
         ap.emit = self._emit
+        ap.on_signing_key = self._set_signing_key
+        self.signing_key_file: str | None = None
 
     # Links ------------------------------------------------------------------------------
     async def add_link(self, url: str, profile: str, **kw) -> MavlinkLink:
@@ -125,6 +134,17 @@ class BridgeServer:
             self.clock_links.add(idx)
         link.on_message = lambda m, i=idx: self._on_message(i, m)
         return link
+
+    def _set_signing_key(self, key: bytes | None, initial_timestamp: int) -> None:
+        # after the ACK-less SETUP_SIGNING: every link, and the key file (PX4: the SD card)
+        for lk in self.links:
+            lk.set_signing_key(key, initial_timestamp)
+        if self.signing_key_file:
+            from pathlib import Path
+            path = Path(self.signing_key_file)
+            tmp = path.with_name(path.name + ".tmp")
+            tmp.write_text((key.hex() if key else "") + "\n")
+            os.replace(tmp, path)
 
     def _emit(self, link, msg) -> None:
         if link is None:

@@ -1,0 +1,223 @@
+"""The companion's figures: cost per cycle, loop latency on loopback, sustained rate, memory.
+
+    .venv/bin/python benchmarks/companion_cycle.py [--controller ndi_ftsmc] [--output attitude]
+                                                   [--seconds 60] [--cycles 5000]
+
+1. Cost per cycle, in-process, no sockets: the MAVLink frames of one control instant
+   (ATTITUDE, HIGHRES_IMU, LOCAL_POSITION_NED, as the bridge packs them, from a simulated
+   flight) → pymavlink decode → Telemetry → Measurement → controller (observer inside) →
+   safety checks → setpoint encoded and packed. Median and p99 over --cycles cycles.
+2. Loop latency and sustained rate on loopback: a real-time PX4-like MAVLink peer (the
+   simulated vehicle at 250 Hz of wall time, tests/test_companion_support.MiniPx4) sends
+   ATTITUDE/IMU/position; `companion fly` runs as its own process over UDP 127.0.0.1. The peer
+   stamps each ATTITUDE when it sends it and the setpoint that answers it (same
+   time_boot_ms) when it arrives: latency median/p99; a miss is an ATTITUDE not answered
+   before the next control period. Over --seconds of flight.
+3. The companion process's resident memory (VmHWM, peak RSS) and whether torch got imported.
+
+Targets (issue 5): cycle p99 <= 500 us, latency p99 <= 2 ms, 250 Hz for 60 s with < 0.1 %
+misses, RSS <= 200 MB.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import os
+import socket
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+sys.path.insert(0, str(ROOT / "tests"))
+
+
+def cycle_cost(controller_name: str, output: str, cycles: int) -> dict:
+    from pymavlink.dialects.v20 import common as mavlink2
+
+    from companion.app.safety import SafetyMonitor
+    from companion.app.settings import load_settings
+    from companion.app.setpoints import encode_setpoint
+    from companion.app.telemetry import Telemetry
+    from companion.vehicle import load_vehicle
+    from sim_bridge.controllers import make_controller
+    from sim_bridge.runner import run_closed_loop
+    from sim_bridge.scenario import load_scenario
+
+    vehicle = load_vehicle("f450")
+    sc = load_scenario("case_c").with_duration(max(4.0, cycles / 250.0))
+    log = run_closed_loop(sc, make_controller(controller_name, vehicle, None, output))
+    traj = sc.make_trajectory()
+    # the frames as the autopilot packs them
+    tx = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
+    frames = []
+    for k in range(len(log)):
+        t = float(log["t"][k])
+        tb = int(round(t * 1000))
+        e, g, p, v = log["meas_euler"][k], log["meas_gyro"][k], log["meas_pos"][k], log["meas_vel"][k]
+        buf = tx.attitude_encode(tb, *e, *g).pack(tx)
+        buf += tx.highres_imu_encode(int(round(t * 1e6)), 0.0, 0.0, -9.81, *g, 0.2, 0.0, 0.4, 1013.0, 0.0, 0.0,
+                                     20.0, 0x1FFF).pack(tx)
+        buf += tx.local_position_ned_encode(tb, *p, *v).pack(tx)
+        frames.append((t, bytes(buf)))
+    frames = frames[:cycles]
+    rx = mavlink2.MAVLink(None)
+    rx.robust_parsing = True
+    out = mavlink2.MAVLink(None, srcSystem=1, srcComponent=191)
+    telem = Telemetry(1)
+    safety = SafetyMonitor(load_settings()["safety"])
+    ctrl = make_controller(controller_name, vehicle, None, output)
+    hb = tx.heartbeat_encode(2, 12, 129, 6 << 16, 4).pack(tx)
+    for m in rx.parse_buffer(hb):
+        telem.handle(m, 0.0)
+    costs = []
+    cpu = []
+    first = True
+    perf = time.perf_counter
+    cpu_now = time.thread_time
+    for t, buf in frames:
+        t0 = perf()
+        c0 = cpu_now()
+        for m in rx.parse_buffer(buf):
+            telem.handle(m, t0)
+        meas = telem.measurement()
+        if first:
+            ctrl.reset(meas)
+            first = False
+        ref = traj.sample(meas.t_s)
+        safety.check_inputs(0.0, "attitude")
+        safety.check_measurement(meas)
+        res = ctrl.update(meas, ref)
+        safety.check_output(res, meas.t_s)
+        encode_setpoint(out, res.setpoint, int(round(meas.t_s * 1000)), 1, 1).pack(out)
+        costs.append(perf() - t0)
+        cpu.append(cpu_now() - c0)
+    c = np.array(costs[50:]) * 1e6
+    # CPU time of the thread excludes the time the OS had us descheduled (a loaded machine)
+    u = np.array(cpu[50:]) * 1e6
+    return {"cycles": int(c.size), "median_us": float(np.median(c)), "p99_us": float(np.percentile(c, 99)),
+            "max_us": float(c.max()), "cpu_median_us": float(np.median(u)), "cpu_p99_us": float(np.percentile(u, 99))}
+
+
+def _free_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def _rss_kb(pid: int) -> tuple[int, int]:
+    try:
+        txt = Path(f"/proc/{pid}/status").read_text()
+    except OSError:
+        return 0, 0
+    vals = {line.split(":")[0]: int(line.split()[1]) for line in txt.splitlines() if line.startswith(("VmRSS", "VmHWM"))}
+    return vals.get("VmRSS", 0), vals.get("VmHWM", 0)
+
+
+def _maps_mention(pid: int, word: str) -> bool:
+    try:
+        return word in Path(f"/proc/{pid}/maps").read_text()
+    except OSError:
+        return False
+
+
+async def realtime_loop(controller_name: str, output: str, seconds: float) -> dict:
+    from sim_bridge.scenario import load_scenario
+    from test_companion_support import MiniPx4
+
+    port = _free_port()
+    tmp = Path(tempfile.mkdtemp(prefix="companion_bench_"))
+    sc = load_scenario("hover")
+    peer = MiniPx4(f"udpout://127.0.0.1:{port}", sc, lockstep=False)
+    # The peer is Python too and shares the machine: if the OS starves it for > 100 ms the
+    # companion (rightly) hands over to PX4 hold. For a 60 s rate figure the age limit is
+    # relaxed to 2 s, so such stalls show up as misses instead of ending the flight.
+    import yaml
+
+    cfg = yaml.safe_load((ROOT / "configs" / "companion.yaml").read_text())
+    cfg["safety"]["input_max_age_s"] = 2.0
+    cfg_path = tmp / "bench_companion.yaml"
+    cfg_path.write_text(yaml.safe_dump(cfg))
+    cmd = [sys.executable, "-m", "companion.cli", "fly", "--config", str(cfg_path), "--link", f"udpin://127.0.0.1:{port}",
+           "--scenario", "hover", "--duration", str(seconds), "--controller", controller_name,
+           "--output", output, "--log", str(tmp), "--no-plots", "--quiet"]
+    proc = await asyncio.create_subprocess_exec(*cmd, cwd=ROOT, stdout=asyncio.subprocess.DEVNULL,
+                                                stderr=asyncio.subprocess.PIPE)
+    await peer.start()
+    rss = []
+    torch_mapped = False
+    mark = None
+    while proc.returncode is None:
+        try:
+            await asyncio.wait_for(proc.wait(), 1.0)
+        except asyncio.TimeoutError:
+            pass
+        r = _rss_kb(proc.pid)
+        if r[0]:
+            rss.append(r)
+            torch_mapped = torch_mapped or _maps_mention(proc.pid, "libtorch")
+        if mark is None and peer.armed and peer.mode_is_offboard:
+            mark = (peer.attitude_sent, len(peer.latency_s), time.perf_counter())
+        if mark is not None and not peer.mode_is_offboard and len(mark) == 3:
+            mark = mark + (peer.attitude_sent, len(peer.latency_s), time.perf_counter())
+    err = (await proc.stderr.read()).decode()
+    await peer.close()
+    if mark is None or len(mark) < 6:
+        mark = (mark or (0, 0, 0.0)) + (peer.attitude_sent, len(peer.latency_s), time.perf_counter())
+    att = mark[3] - mark[0]
+    lat = np.array(peer.latency_s[mark[1]:mark[4]]) * 1e3
+    period_ms = 1e3 * sc.control_dt_s
+    answered = int(np.sum(lat <= period_ms))
+    misses = att - answered
+    wall = mark[5] - mark[2]
+    summary = json.loads((tmp / "summary.json").read_text()) if (tmp / "summary.json").exists() else {}
+    loop = summary.get("loop", {})
+    lines = [
+        f"loop on loopback (peer sends ATTITUDE -> peer receives the setpoint), {att} control periods in "
+        f"{wall:.1f} s of OFFBOARD flight ({att / wall if wall > 0 else 0:.1f} Hz): latency median "
+        f"{np.median(lat):.2f} ms, p99 {np.percentile(lat, 99):.2f} ms, max {lat.max():.2f} ms (target p99 <= 2 ms)",
+        f"misses (no setpoint within {period_ms:.0f} ms): {misses} = {100.0 * misses / max(att, 1):.3f} % "
+        f"(target < 0.1 %)",
+        f"companion side: cycle p99 {loop.get('cycle_us_p99', float('nan')):.0f} us, arrival -> send p99 "
+        f"{loop.get('latency_us_p99', float('nan')):.0f} us, loop {loop.get('loop_rate_hz', float('nan')):.1f} Hz, "
+        f"watchdog timeouts {loop.get('watchdog_timeouts')}, exit {summary.get('exit_code')} "
+        f"({summary.get('end_reason')})",
+        f"companion RSS: peak {max(h for _, h in rss) / 1024:.0f} MB, last {rss[-1][0] / 1024:.0f} MB "
+        f"(target <= 200 MB); libtorch mapped: {torch_mapped}" if rss else "companion RSS: not measured",
+        f"companion log: {tmp}",
+    ]
+    if summary.get("exit_code") not in (0, None):
+        lines.append("companion stderr: " + err[-800:])
+    return {"lines": lines}
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--controller", default="ndi_ftsmc")
+    ap.add_argument("--output", default="attitude", choices=("attitude", "rates", "actuators"))
+    ap.add_argument("--cycles", type=int, default=5000)
+    ap.add_argument("--seconds", type=float, default=60.0)
+    ap.add_argument("--skip-realtime", action="store_true")
+    args = ap.parse_args()
+    c = cycle_cost(args.controller, args.output, args.cycles)
+    print(f"cycle cost ({args.controller}, {args.output}; decode -> estimate -> control -> encode), "
+          f"{c['cycles']} cycles: median {c['median_us']:.0f} us, p99 {c['p99_us']:.0f} us, max {c['max_us']:.0f} us "
+          f"(target p99 <= 500 us); thread CPU time: median {c['cpu_median_us']:.0f} us, p99 {c['cpu_p99_us']:.0f} us")
+    print(f"machine load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs (wall-clock figures include "
+          "time the OS gave to other processes)")
+    if not args.skip_realtime:
+        r = asyncio.run(realtime_loop(args.controller, args.output, args.seconds))
+        for line in r["lines"]:
+            print(line)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,270 @@
+"""`companion fly` end to end: the real companion process flying the real bridge over MAVLink.
+
+Lockstep (deterministic and fast), short flights, 127.0.0.1 free ports, processes stopped by
+PID. Also: the same flight over a pty pair at 921600 baud, a pilot's mode change, the bridge
+going silent, and the firmware/output-mode refusal.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import math
+import os
+import signal
+
+import numpy as np
+import pytest
+
+from test_companion_support import (ROOT, bridge_summary, companion_cmd, events, free_udp_port, read_tlog,
+                                    start_bridge, start_companion, stop, wait_for_line, write_config)
+
+#: the controller the process flies in these tests (the product default is ndi_ftsmc)
+CONTROLLER = os.environ.get("COMPANION_TEST_CONTROLLER", "ndi_ftsmc")
+DURATION_S = 3.0
+TIMEOUT_S = 120
+
+
+def _fly(tmp_path, output: str, *extra: str, bridge_links=None, companion_link=None):
+    port = free_udp_port()
+    truth = tmp_path / "truth.npz"
+    log_dir = tmp_path / "companion"
+    comp = start_companion(companion_link or f"udpin://127.0.0.1:{port}", log_dir, "--scenario", "nominal",
+                           "--duration", str(DURATION_S), "--output", output, "--controller", CONTROLLER, *extra)
+    bridge, ready = start_bridge(bridge_links or [f"udpout://127.0.0.1:{port}"], truth)
+    try:
+        out, err = comp.communicate(timeout=TIMEOUT_S)
+    finally:
+        if comp.poll() is None:
+            comp.kill()
+        brc, bout, berr = stop(bridge)
+    return comp.returncode, out, err, bridge_summary(bout), log_dir, truth
+
+
+def _check_completed_flight(rc, err, bsum, log_dir, truth, output):
+    assert rc == 0, err[-3000:]
+    summary = json.loads((log_dir / "summary.json").read_text())
+    assert summary["final_phase"] == "DONE" and summary["end_reason"] == "landed and disarmed"
+    assert summary["firmware"].startswith("PX4 1.15") and "sim-bridge" in summary["firmware"]
+    phases = [e["new_phase"] for e in events(log_dir) if e["kind"] == "phase"]
+    assert phases == ["IDENTIFY", "STREAMS", "PRESTREAM", "OFFBOARD_REQ", "ARMING", "FLY", "LAND", "LANDED", "DONE"]
+    # it asked for the streams it needs and they came at ~the asked rate (vehicle time)
+    for name in ("ATTITUDE", "HIGHRES_IMU", "LOCAL_POSITION_NED"):
+        assert summary["stream_rates_hz"][name] == pytest.approx(250.0, rel=0.05)
+    loop = summary["loop"]
+    assert loop["commanded_cycles"] >= DURATION_S * 250
+    # the bridge flew what we sent, rejected nothing
+    c = bsum["counters"]
+    assert c["setpoints_rejected"] == 0 and c["setpoints_flown"] >= DURATION_S * 250
+    assert bsum["mode"] != "OFFBOARD" or not bsum["armed"]
+    assert not bsum["armed"]
+    # the MAVLink traffic: setpoints of the chosen kind with PX4's type_mask
+    kinds = {}
+    for d, m in read_tlog(log_dir / "flight.tlog"):
+        if d == "tx" and m.get_type() in ("SET_ATTITUDE_TARGET", "SET_ACTUATOR_CONTROL_TARGET"):
+            key = (m.get_type(), getattr(m, "type_mask", None))
+            kinds[key] = kinds.get(key, 0) + 1
+    main = max(kinds, key=kinds.get)
+    expected = {"attitude": ("SET_ATTITUDE_TARGET", 7), "rates": ("SET_ATTITUDE_TARGET", 128),
+                "actuators": ("SET_ACTUATOR_CONTROL_TARGET", None)}[output]
+    assert main[0] == expected[0] and (expected[1] is None or main[1] in (expected[1], 3)), kinds
+    # the vehicle really took off and came back down (the bridge's truth)
+    from sim_bridge.runner import FlightLog
+
+    tr = FlightLog.load(truth)
+    assert -tr["pos"][:, 2].min() > 0.2
+    assert tr["on_ground"][-1]
+
+
+@pytest.mark.parametrize("output", ["attitude", "rates", "actuators"])
+def test_flight_over_udp_through_the_bridge(tmp_path, output):
+    rc, out, err, bsum, log_dir, truth = _fly(tmp_path, output)
+    _check_completed_flight(rc, err, bsum, log_dir, truth, output)
+    # the log turns into the paper's table with the honest metric (truth from the bridge)
+    import subprocess
+    import sys
+
+    r = subprocess.run([sys.executable, "-m", "companion.cli", "plot", str(log_dir), "--truth", str(truth),
+                        "--no-plots"], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    m = json.loads((log_dir / "metrics.json").read_text())
+    for metric in ("true", "estimated"):
+        assert all(math.isfinite(m["mse"][metric][a]) for a in ("x", "y", "z", "phi", "theta", "psi"))
+    assert "interpolated" in m["truth"]
+    # ... and it is the in-process runner's flight, within 2x (same scenario, seed, controller)
+    from companion.vehicle import load_vehicle
+    from sim_bridge.controllers import make_controller
+    from sim_bridge.metrics import mse_table
+    from sim_bridge.runner import run_closed_loop
+    from sim_bridge.scenario import load_scenario
+
+    ctrl = make_controller(CONTROLLER, load_vehicle("f450"), None, output)
+    ref = mse_table(run_closed_loop(load_scenario("nominal").with_duration(DURATION_S), ctrl))
+    for a in ("x", "y", "z"):
+        mine, theirs = m["mse"]["true"][a], ref["true"][a]
+        assert mine <= 2.0 * theirs + 1e-4, (a, mine, theirs)
+
+
+def test_flight_over_serial_pty_at_921600(tmp_path):
+    """The bridge serves one end of a pty pair (pty://), the companion opens the other end as a
+    serial port at 921600 baud (pyserial sets the termios speed)."""
+    truth = tmp_path / "truth.npz"
+    log_dir = tmp_path / "companion"
+    bridge, ready = start_bridge(["pty://"], truth)
+    pty = ready["links"][0]["pty"]
+    assert pty and pty.startswith("/dev/pts/")
+    try:
+        comp = start_companion(f"serial://{pty}:921600", log_dir, "--scenario", "nominal", "--duration",
+                               str(DURATION_S), "--output", "attitude", "--controller", CONTROLLER,
+                               "--config", str(write_config(tmp_path / "c.yaml",
+                                                            "streams: {LOCAL_POSITION_NED: 250}")))
+        out, err = comp.communicate(timeout=TIMEOUT_S)
+    finally:
+        brc, bout, berr = stop(bridge)
+    _check_completed_flight(comp.returncode, err, bridge_summary(bout), log_dir, truth, "attitude")
+    assert json.loads((log_dir / "summary.json").read_text())["link"] == f"serial://{pty}:921600"
+
+
+async def _pilot_takes_over(gcs_port: int) -> None:
+    """A second MAVLink client (a ground station, sysid 255) switches the vehicle to POSCTL
+    one vehicle-second after the companion armed it in OFFBOARD."""
+    from companion.link import MavlinkLink
+
+    link = await MavlinkLink.open(f"udpin://127.0.0.1:{gcs_port}", source_system=255, source_component=190)
+    try:
+        t_armed = None
+        while True:
+            m = await link.recv(timeout_s=60)
+            assert m is not None, "the bridge went silent"
+            if m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 1:
+                if m.base_mode & 128 and (m.custom_mode >> 16) & 0xFF == 6 and t_armed is None:
+                    t_armed = -1.0
+            elif m.get_type() == "ATTITUDE" and t_armed is not None:
+                if t_armed < 0:
+                    t_armed = m.time_boot_ms
+                elif m.time_boot_ms - t_armed > 1000:
+                    break
+        link.send(link.mav.command_long_encode(1, 1, 176, 0, 1, 3, 0, 0, 0, 0, 0))   # DO_SET_MODE POSCTL
+        ack = await link.recv_match("COMMAND_ACK", timeout_s=10, condition=lambda a: a.command == 176)
+        assert ack is not None and ack.result == 0
+    finally:
+        await link.close()
+
+
+def test_stops_commanding_within_one_cycle_of_a_pilot_mode_change(tmp_path):
+    port, gcs = free_udp_port(), free_udp_port()
+    log_dir = tmp_path / "companion"
+    cfg = write_config(tmp_path / "c.yaml", "flight: {end_wait_s: 0.5}")
+    comp = start_companion(f"udpin://127.0.0.1:{port}", log_dir, "--scenario", "nominal", "--duration", "30",
+                           "--controller", CONTROLLER, "--config", str(cfg))
+    bridge, _ = start_bridge([f"udpout://127.0.0.1:{port}"], None, gcs_links=(f"udpout://127.0.0.1:{gcs}",))
+    try:
+        asyncio.run(_pilot_takes_over(gcs))
+        out, err = comp.communicate(timeout=TIMEOUT_S)
+    finally:
+        if comp.poll() is None:
+            comp.kill()
+        brc, bout, berr = stop(bridge)
+    assert comp.returncode == 3, err[-3000:]
+    ev = [e for e in events(log_dir) if e["kind"] == "takeover"]
+    assert len(ev) == 1 and "POSCTL" in ev[0]["message"]
+    # In the companion's own traffic record: once it has received the heartbeat that shows
+    # POSCTL, it sends no setpoint and no mode command (it does not grab control back).
+    seen_posctl = False
+    after = []
+    for d, m in read_tlog(log_dir / "flight.tlog"):
+        if d == "rx" and m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 1 and \
+                (m.custom_mode >> 16) & 0xFF == 3:
+            seen_posctl = True
+        elif seen_posctl and d == "tx" and m.get_type() in ("SET_ATTITUDE_TARGET", "SET_ACTUATOR_CONTROL_TARGET",
+                                                            "COMMAND_LONG"):
+            after.append(m.get_type())
+    assert seen_posctl and after == []
+    assert bridge_summary(bout)["mode"] == "POSCTL"
+
+
+def test_holds_within_the_input_age_limit_when_the_bridge_goes_silent(tmp_path):
+    port = free_udp_port()
+    log_dir = tmp_path / "companion"
+    cfg = write_config(tmp_path / "c.yaml", "flight: {end_wait_s: 0.5}\nsafety: {input_max_age_s: 0.1}")
+    comp = start_companion(f"udpin://127.0.0.1:{port}", log_dir, "--scenario", "nominal", "--duration", "30",
+                           "--controller", CONTROLLER, "--config", str(cfg))
+    bridge, _ = start_bridge([f"udpout://127.0.0.1:{port}"], None)
+    try:
+        wait_for_line(comp.stderr, "companion: flight: flying")
+        os.kill(bridge.pid, signal.SIGSTOP)            # the autopilot goes silent mid-flight
+        try:
+            lines = wait_for_line(comp.stderr, "companion: safety:")
+        finally:
+            os.kill(bridge.pid, signal.SIGCONT)
+        out, err = comp.communicate(timeout=TIMEOUT_S)
+    finally:
+        if comp.poll() is None:
+            comp.kill()
+        brc, bout, berr = stop(bridge)
+    assert comp.returncode == 3, err[-3000:]
+    trip = [e for e in events(log_dir) if e["kind"] == "safety"][0]
+    assert trip["message"].startswith("stale input") and "HOLD" in trip["message"]
+    age_ms = float(trip["message"].split(" is ")[1].split(" ms")[0])
+    assert age_ms > 100.0                              # it waited for the limit, not less
+    # never commanded on inputs older than the limit
+    from companion.app.signals import read_signal_csv
+
+    sig = read_signal_csv(log_dir / "signals.csv")
+    sent = sig["sent"] > 0.5
+    assert np.nanmax(sig["input_age_ms"][sent]) < 100.0
+    # after the hold request: no setpoint; and PX4 (the bridge) is holding
+    tl = read_tlog(log_dir / "flight.tlog")
+    i_hold = next(i for i, (d, m) in enumerate(tl) if d == "tx" and m.get_type() == "COMMAND_LONG"
+                  and m.command == 176 and int(m.param2) == 4 and int(m.param3) == 3)
+    assert not any(d == "tx" and m.get_type() == "SET_ATTITUDE_TARGET" for d, m in tl[i_hold:])
+    assert bridge_summary(bout)["mode"] == "AUTO_LOITER"
+
+
+def test_actuator_output_is_refused_on_stock_px4(tmp_path):
+    """A real PX4-like peer that identifies as stock PX4 1.15: --output actuators is refused
+    with a clear message before anything is armed (exit 4)."""
+    from sim_bridge.scenario import load_scenario
+    from test_companion_support import MiniPx4
+
+    port = free_udp_port()
+
+    async def main():
+        peer = await MiniPx4(f"udpout://127.0.0.1:{port}", load_scenario("nominal"), bridge_marker=None).start()
+        proc = await asyncio.create_subprocess_exec(*companion_cmd(f"udpin://127.0.0.1:{port}", tmp_path / "c",
+                                                                   "--output", "actuators", "--controller",
+                                                                   CONTROLLER), cwd=ROOT,
+                                                    stderr=asyncio.subprocess.PIPE)
+        _, err = await asyncio.wait_for(proc.communicate(), TIMEOUT_S)
+        await peer.close()
+        return proc.returncode, err.decode(), peer
+
+    rc, err, peer = asyncio.run(main())
+    assert rc == 4, err
+    assert "actuators' refused" in err and "PX4 1.15.2" in err and "v1.14" in err
+    assert not peer.armed and peer.setpoints_rx == 0
+
+
+def test_sigint_in_the_air_hands_the_vehicle_to_px4_hold(tmp_path):
+    """Ctrl-C / systemd stop while flying: the companion asks PX4 to hold, stops commanding,
+    writes its logs and exits 3; it does not just vanish with the vehicle in OFFBOARD."""
+    port = free_udp_port()
+    log_dir = tmp_path / "companion"
+    cfg = write_config(tmp_path / "c.yaml", "flight: {end_wait_s: 0.5}")
+    comp = start_companion(f"udpin://127.0.0.1:{port}", log_dir, "--scenario", "nominal", "--duration", "30",
+                           "--controller", CONTROLLER, "--config", str(cfg))
+    bridge, _ = start_bridge([f"udpout://127.0.0.1:{port}"], None)
+    try:
+        wait_for_line(comp.stderr, "companion: flight: flying")
+        os.kill(comp.pid, signal.SIGINT)
+        out, err = comp.communicate(timeout=TIMEOUT_S)
+    finally:
+        if comp.poll() is None:
+            comp.kill()
+        brc, bout, berr = stop(bridge)
+    assert comp.returncode == 3, err[-3000:]
+    ev = events(log_dir)
+    assert any(e["kind"] == "safety" and "stopped by SIGINT" in e["message"] for e in ev)
+    assert any(e["kind"] == "safety" and "ACCEPTED" in e["message"] for e in ev)
+    assert bridge_summary(bout)["mode"] == "AUTO_LOITER"
+    assert (log_dir / "summary.json").exists() and (log_dir / "metrics.json").exists()
