@@ -128,7 +128,11 @@ def _maps_mention(pid: int, word: str) -> bool:
         return False
 
 
-async def realtime_loop(controller_name: str, output: str, seconds: float) -> dict:
+def _fifo(priority: int) -> None:
+    os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+
+
+async def realtime_loop(controller_name: str, output: str, seconds: float, rt: bool = False) -> dict:
     from sim_bridge.scenario import load_scenario
     from test_companion_support import MiniPx4
 
@@ -148,8 +152,13 @@ async def realtime_loop(controller_name: str, output: str, seconds: float) -> di
     cmd = [sys.executable, "-m", "companion.cli", "fly", "--config", str(cfg_path), "--link", f"udpin://127.0.0.1:{port}",
            "--scenario", "hover", "--duration", str(seconds), "--controller", controller_name,
            "--output", output, "--log", str(tmp), "--no-plots", "--quiet"]
+    if rt:
+        # as deployed (systemd/companion.service: SCHED_FIFO 20); the peer, standing in for
+        # the autopilot's own processor, gets FIFO 10
+        _fifo(10)
     proc = await asyncio.create_subprocess_exec(*cmd, cwd=ROOT, stdout=asyncio.subprocess.DEVNULL,
-                                                stderr=asyncio.subprocess.PIPE)
+                                                stderr=asyncio.subprocess.PIPE,
+                                                preexec_fn=(lambda: _fifo(20)) if rt else None)
     await peer.start()
     rss = []
     torch_mapped = False
@@ -160,8 +169,8 @@ async def realtime_loop(controller_name: str, output: str, seconds: float) -> di
         except asyncio.TimeoutError:
             pass
         r = _rss_kb(proc.pid)
-        if r[0]:
-            rss.append(r)
+        if r[0] and (mark is None or len(mark) == 3):
+            rss.append(r)          # while connecting and flying (not the end-of-flight scoring)
             torch_mapped = torch_mapped or _maps_mention(proc.pid, "libtorch")
         if mark is None and peer.armed and peer.mode_is_offboard:
             mark = (peer.attitude_sent, len(peer.latency_s), time.perf_counter())
@@ -189,7 +198,7 @@ async def realtime_loop(controller_name: str, output: str, seconds: float) -> di
         f"{loop.get('latency_us_p99', float('nan')):.0f} us, loop {loop.get('loop_rate_hz', float('nan')):.1f} Hz, "
         f"watchdog timeouts {loop.get('watchdog_timeouts')}, exit {summary.get('exit_code')} "
         f"({summary.get('end_reason')})",
-        f"companion RSS: peak {max(h for _, h in rss) / 1024:.0f} MB, last {rss[-1][0] / 1024:.0f} MB "
+        f"companion RSS in flight: {max(r for r, _ in rss) / 1024:.0f} MB (VmHWM {max(h for _, h in rss) / 1024:.0f} MB) "
         f"(target <= 200 MB); libtorch mapped: {torch_mapped}" if rss else "companion RSS: not measured",
         f"companion log: {tmp}",
     ]
@@ -205,6 +214,8 @@ def main() -> int:
     ap.add_argument("--cycles", type=int, default=5000)
     ap.add_argument("--seconds", type=float, default=60.0)
     ap.add_argument("--skip-realtime", action="store_true")
+    ap.add_argument("--rt", action="store_true",
+                    help="run the companion SCHED_FIFO 20 as systemd/companion.service does (needs the right)")
     args = ap.parse_args()
     c = cycle_cost(args.controller, args.output, args.cycles)
     print(f"cycle cost ({args.controller}, {args.output}; decode -> estimate -> control -> encode), "
@@ -213,7 +224,8 @@ def main() -> int:
     print(f"machine load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs (wall-clock figures include "
           "time the OS gave to other processes)")
     if not args.skip_realtime:
-        r = asyncio.run(realtime_loop(args.controller, args.output, args.seconds))
+        r = asyncio.run(realtime_loop(args.controller, args.output, args.seconds, args.rt))
+        print(f"scheduling: {'SCHED_FIFO (companion 20, peer 10), as deployed' if args.rt else 'default (SCHED_OTHER)'}")
         for line in r["lines"]:
             print(line)
     return 0
