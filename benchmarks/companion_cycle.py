@@ -147,6 +147,8 @@ async def realtime_loop(controller_name: str, output: str, seconds: float, rt: b
 
     cfg = yaml.safe_load((ROOT / "configs" / "companion.yaml").read_text())
     cfg["safety"]["input_max_age_s"] = 2.0
+    if os.environ.get("BENCH_NO_TLOG"):
+        cfg["link"]["tlog"] = False
     cfg_path = tmp / "bench_companion.yaml"
     cfg_path.write_text(yaml.safe_dump(cfg))
     cmd = [sys.executable, "-m", "companion.cli", "fly", "--config", str(cfg_path), "--link", f"udpin://127.0.0.1:{port}",
@@ -182,6 +184,7 @@ async def realtime_loop(controller_name: str, output: str, seconds: float, rt: b
         mark = (mark or (0, 0, 0.0)) + (peer.attitude_sent, len(peer.latency_s), time.perf_counter())
     att = mark[3] - mark[0]
     lat = np.array(peer.latency_s[mark[1]:mark[4]]) * 1e3
+    np.save(tmp / "latency_ms.npy", lat)
     period_ms = 1e3 * sc.control_dt_s
     answered = int(np.sum(lat <= period_ms))
     misses = att - answered

@@ -112,11 +112,24 @@ class SimulatedVehicle:
         landed = self.use_land_detector and self.plant.on_ground
         return self.inner.motor_commands(setpoint, meas, landed)
 
+    def physics_step(self, motor_commands, st: VehicleState | None = None) -> VehicleState:
+        """One physics step with ``motor_commands`` (u_i in [0, 1]): the wind where the
+        vehicle is (with its airspeed of the step before), then the plant. ``st`` is the
+        plant's current state if the caller has it at hand. The HIL side (PX4 sends motor
+        commands) steps through here too."""
+        plant = self.plant
+        if st is None:
+            st = plant.state
+        w = self.wind_ned_m_s
+        v = st.vel_ned_m_s
+        ax, ay, az = v[0] - w[0], v[1] - w[1], v[2] - w[2]
+        self.wind_ned_m_s = self.wind.sample(plant.t_s, st.pos_ned_m, math.sqrt(ax * ax + ay * ay + az * az))
+        return plant.step(motor_commands, self.wind_ned_m_s)
+
     def advance(self, setpoint: Setpoint | None, n_cycles: int = 1) -> tuple[VehicleState, Measurement]:
         """Hold ``setpoint`` for ``n_cycles`` control periods; return the state and the
         measurement at the end. ``None`` = disarmed (motors stopped)."""
         plant = self.plant
-        wind = self.wind
         spi = self.steps_per_inner
         meas = self.measurement
         st = plant.state
@@ -128,11 +141,7 @@ class SimulatedVehicle:
                     self.motor_commands = self._commands(setpoint, meas)
                     if i == 0:
                         self.cycle_motor_commands = self.motor_commands
-                w = self.wind_ned_m_s
-                v = st.vel_ned_m_s
-                ax, ay, az = v[0] - w[0], v[1] - w[1], v[2] - w[2]
-                self.wind_ned_m_s = wind.sample(plant.t_s, st.pos_ned_m, math.sqrt(ax * ax + ay * ay + az * az))
-                st = plant.step(self.motor_commands, self.wind_ned_m_s)
+                st = self.physics_step(self.motor_commands, st)
             meas = self._measure()
             self.cycles += 1
         self.measurement = meas

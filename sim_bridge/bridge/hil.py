@@ -82,14 +82,9 @@ class HilSimulator:
     def step(self) -> None:
         """One HIL step with the motor commands held (the plant, wind and clock advance)."""
         sim = self.sim
-        plant, wind = sim.plant, sim.wind
-        st = plant.state
+        st = sim.plant.state
         for _ in range(self.steps_per):
-            w = sim.wind_ned_m_s
-            v = st.vel_ned_m_s
-            ax, ay, az = v[0] - w[0], v[1] - w[1], v[2] - w[2]
-            sim.wind_ned_m_s = wind.sample(plant.t_s, st.pos_ned_m, math.sqrt(ax * ax + ay * ay + az * az))
-            st = plant.step(self.motors, sim.wind_ned_m_s)
+            st = sim.physics_step(self.motors, st)
         sim.motor_commands = sim.cycle_motor_commands = self.motors
         self.t_us += self.step_us
         self.steps += 1
