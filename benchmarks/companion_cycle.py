@@ -164,39 +164,52 @@ async def realtime_loop(controller_name: str, output: str, seconds: float, rt: b
     await peer.start()
     rss = []
     torch_mapped = False
-    mark = None
+    phase = "before"          # before -> flying -> after (RSS is sampled before and in flight)
     while proc.returncode is None:
         try:
             await asyncio.wait_for(proc.wait(), 1.0)
         except asyncio.TimeoutError:
             pass
+        if phase == "before" and peer.armed and peer.mode_is_offboard:
+            phase = "flying"
+        elif phase == "flying" and not peer.armed:
+            phase = "after"
         r = _rss_kb(proc.pid)
-        if r[0] and (mark is None or len(mark) == 3):
-            rss.append(r)          # while connecting and flying (not the end-of-flight scoring)
+        if r[0] and phase != "after":
+            rss.append(r)
             torch_mapped = torch_mapped or _maps_mention(proc.pid, "libtorch")
-        if mark is None and peer.armed and peer.mode_is_offboard:
-            mark = (peer.attitude_sent, len(peer.latency_s), time.perf_counter())
-        if mark is not None and not peer.mode_is_offboard and len(mark) == 3:
-            mark = mark + (peer.attitude_sent, len(peer.latency_s), time.perf_counter())
     err = (await proc.stderr.read()).decode()
     await peer.close()
-    if mark is None or len(mark) < 6:
-        mark = (mark or (0, 0, 0.0)) + (peer.attitude_sent, len(peer.latency_s), time.perf_counter())
-    att = mark[3] - mark[0]
-    lat = np.array(peer.latency_s[mark[1]:mark[4]]) * 1e3
+    in_flight = {x[0] for x in peer.attitude_times if x[2]}
+    lat = np.array([v for k, v in peer.answered.items() if k in in_flight]) * 1e3
     np.save(tmp / "latency_ms.npy", lat)
+    (tmp / "peer_attitudes.json").write_text(json.dumps({"sent": peer.attitude_times, "answered": peer.answered}))
     period_ms = 1e3 * sc.control_dt_s
-    answered = int(np.sum(lat <= period_ms))
-    misses = att - answered
-    wall = mark[5] - mark[2]
+    # Each ATTITUDE the peer sent in flight: answered within one period, or not. If the peer
+    # itself was late and sent the next instant less than a quarter period after it (a
+    # Python peer starved by the OS catching up), nobody could have answered it in time:
+    # counted apart as peer bursts, not as companion misses.
+    times = [x for x in peer.attitude_times if x[2]]      # sent while armed in OFFBOARD
+    att = len(times) - 1
+    misses = bursts = 0
+    for (tb, ts, _), (_, ts_next, _) in zip(times, times[1:]):
+        lat_s = peer.answered.get(tb)
+        if lat_s is not None and lat_s * 1e3 <= period_ms:
+            continue
+        if ts_next - ts < 0.25 * sc.control_dt_s:
+            bursts += 1
+        else:
+            misses += 1
+    fl = [x[1] for x in peer.attitude_times if x[2]]
+    wall = fl[-1] - fl[0] if fl else 0.0
     summary = json.loads((tmp / "summary.json").read_text()) if (tmp / "summary.json").exists() else {}
     loop = summary.get("loop", {})
     lines = [
         f"loop on loopback (peer sends ATTITUDE -> peer receives the setpoint), {att} control periods in "
         f"{wall:.1f} s of OFFBOARD flight ({att / wall if wall > 0 else 0:.1f} Hz): latency median "
         f"{np.median(lat):.2f} ms, p99 {np.percentile(lat, 99):.2f} ms, max {lat.max():.2f} ms (target p99 <= 2 ms)",
-        f"misses (no setpoint within {period_ms:.0f} ms): {misses} = {100.0 * misses / max(att, 1):.3f} % "
-        f"(target < 0.1 %)",
+        f"misses (ATTITUDE not answered within {period_ms:.0f} ms): {misses} = {100.0 * misses / max(att, 1):.3f} % "
+        f"(target < 0.1 %); besides, {bursts} instants the peer sent late, back to back with the next",
         f"companion side: cycle p99 {loop.get('cycle_us_p99', float('nan')):.0f} us, arrival -> send p99 "
         f"{loop.get('latency_us_p99', float('nan')):.0f} us, loop {loop.get('loop_rate_hz', float('nan')):.1f} Hz, "
         f"watchdog timeouts {loop.get('watchdog_timeouts')}, exit {summary.get('exit_code')} "

@@ -31,7 +31,8 @@ def stats(samples_ns: list[int]) -> tuple[float, float]:
 
 
 def bench_observer(model: str, params, flight, steps: int) -> tuple[float, float]:
-    obs = load_observer(model, params)
+    # the full healthy path every step: a trip would switch to the (much cheaper) fallback
+    obs = load_observer(model, params, {"health": {"gyro_deviation_rad_s": 1e3, "weight_norm_max": 1e9}})
     obs.reset(tuple(flight.euler_meas[0]))
     n = len(flight.t_s)
     em = [tuple(r) for r in flight.euler_meas]
@@ -42,8 +43,10 @@ def bench_observer(model: str, params, flight, steps: int) -> tuple[float, float
     for i in range(steps):
         k = 1 + i % (n - 1)
         t0 = clock()
-        obs.update(0.004, em[k], gm[k], tc[k - 1])
+        obs.update(0.004, em[k], gm[k], tc[k - 1], thrust_n=13.7)
         out.append(clock() - t0)
+    if not obs.healthy:
+        raise SystemExit(f"observer tripped during the benchmark: {obs.reason}")
     return stats(out[steps // 10:])
 
 

@@ -38,7 +38,7 @@ loop:
 controller:
   name: ndi_ftsmc             # sim_bridge.controllers: ndi_ftsmc, cascaded_pid, ...
   output: attitude            # attitude | rates | actuators (actuators: PX4 < 1.14 or the bridge only)
-  gains: null                 # configs/gains name or path; null = the controller's default
+  gains: default              # configs/gains name or path (default = the project's tuning; paper = Table 2)
   vehicle: f450
 
 flight:

@@ -22,6 +22,9 @@ from test_companion_support import (ROOT, bridge_summary, companion_cmd, events,
 #: the controller the process flies in these tests (the product default is ndi_ftsmc)
 CONTROLLER = os.environ.get("COMPANION_TEST_CONTROLLER", "ndi_ftsmc")
 DURATION_S = 3.0
+# In lockstep a bridge process starved by a busy machine is not a vehicle flying on: the
+# flights allow 1 s of silence (the input-age test itself uses the real 0.1 s limit).
+LOCKSTEP_AGE = ("--input-max-age", "1.0")
 TIMEOUT_S = 120
 
 
@@ -30,7 +33,8 @@ def _fly(tmp_path, output: str, *extra: str, bridge_links=None, companion_link=N
     truth = tmp_path / "truth.npz"
     log_dir = tmp_path / "companion"
     comp = start_companion(companion_link or f"udpin://127.0.0.1:{port}", log_dir, "--scenario", "nominal",
-                           "--duration", str(DURATION_S), "--output", output, "--controller", CONTROLLER, *extra)
+                           "--duration", str(DURATION_S), "--output", output, "--controller", CONTROLLER,
+                           *LOCKSTEP_AGE, *extra)
     bridge, ready = start_bridge(bridge_links or [f"udpout://127.0.0.1:{port}"], truth)
     try:
         out, err = comp.communicate(timeout=TIMEOUT_S)
@@ -92,13 +96,15 @@ def test_flight_over_udp_through_the_bridge(tmp_path, output):
         assert all(math.isfinite(m["mse"][metric][a]) for a in ("x", "y", "z", "phi", "theta", "psi"))
     assert "interpolated" in m["truth"]
     # ... and it is the in-process runner's flight, within 2x (same scenario, seed, controller)
+    from companion.app.fly import make_controller
+    from companion.app.settings import load_settings
     from companion.vehicle import load_vehicle
-    from sim_bridge.controllers import make_controller
     from sim_bridge.metrics import mse_table
     from sim_bridge.runner import run_closed_loop
     from sim_bridge.scenario import load_scenario
 
-    ctrl = make_controller(CONTROLLER, load_vehicle("f450"), None, output)
+    gains = load_settings()["controller"]["gains"]          # what the companion flew
+    ctrl = make_controller(CONTROLLER, load_vehicle("f450"), gains, output)
     ref = mse_table(run_closed_loop(load_scenario("nominal").with_duration(DURATION_S), ctrl))
     for a in ("x", "y", "z"):
         mine, theirs = m["mse"]["true"][a], ref["true"][a]
@@ -116,7 +122,7 @@ def test_flight_over_serial_pty_at_921600(tmp_path):
     try:
         comp = start_companion(f"serial://{pty}:921600", log_dir, "--scenario", "nominal", "--duration",
                                str(DURATION_S), "--output", "attitude", "--controller", CONTROLLER,
-                               "--config", str(write_config(tmp_path / "c.yaml",
+                               *LOCKSTEP_AGE, "--config", str(write_config(tmp_path / "c.yaml",
                                                             "streams: {LOCAL_POSITION_NED: 250}")))
         out, err = comp.communicate(timeout=TIMEOUT_S)
     finally:
@@ -156,7 +162,7 @@ def test_stops_commanding_within_one_cycle_of_a_pilot_mode_change(tmp_path):
     log_dir = tmp_path / "companion"
     cfg = write_config(tmp_path / "c.yaml", "flight: {end_wait_s: 0.5}")
     comp = start_companion(f"udpin://127.0.0.1:{port}", log_dir, "--scenario", "nominal", "--duration", "30",
-                           "--controller", CONTROLLER, "--config", str(cfg))
+                           "--controller", CONTROLLER, "--config", str(cfg), *LOCKSTEP_AGE)
     bridge, _ = start_bridge([f"udpout://127.0.0.1:{port}"], None, gcs_links=(f"udpout://127.0.0.1:{gcs}",))
     try:
         asyncio.run(_pilot_takes_over(gcs))
@@ -252,7 +258,7 @@ def test_sigint_in_the_air_hands_the_vehicle_to_px4_hold(tmp_path):
     log_dir = tmp_path / "companion"
     cfg = write_config(tmp_path / "c.yaml", "flight: {end_wait_s: 0.5}")
     comp = start_companion(f"udpin://127.0.0.1:{port}", log_dir, "--scenario", "nominal", "--duration", "30",
-                           "--controller", CONTROLLER, "--config", str(cfg))
+                           "--controller", CONTROLLER, "--config", str(cfg), *LOCKSTEP_AGE)
     bridge, _ = start_bridge([f"udpout://127.0.0.1:{port}"], None)
     try:
         wait_for_line(comp.stderr, "companion: flight: flying")
@@ -268,3 +274,54 @@ def test_sigint_in_the_air_hands_the_vehicle_to_px4_hold(tmp_path):
     assert any(e["kind"] == "safety" and "ACCEPTED" in e["message"] for e in ev)
     assert bridge_summary(bout)["mode"] == "AUTO_LOITER"
     assert (log_dir / "summary.json").exists() and (log_dir / "metrics.json").exists()
+
+
+def test_odd_and_malformed_messages_are_counted_and_ignored_in_flight(tmp_path):
+    """While flying, the link carries garbage bytes, a bad-CRC frame, a NaN ATTITUDE, an
+    ATTITUDE from another system and one from the past: the flight completes and every one
+    of them is counted."""
+    from pymavlink.dialects.v20 import common as mavlink2
+
+    from sim_bridge.scenario import load_scenario
+    from test_companion_support import MiniPx4
+
+    port = free_udp_port()
+    log_dir = tmp_path / "c"
+
+    async def main():
+        peer = await MiniPx4(f"udpout://127.0.0.1:{port}", load_scenario("nominal")).start()
+        proc = await asyncio.create_subprocess_exec(
+            *companion_cmd(f"udpin://127.0.0.1:{port}", log_dir, "--scenario", "nominal", "--duration", "2",
+                           "--controller", CONTROLLER, *LOCKSTEP_AGE), cwd=ROOT, stderr=asyncio.subprocess.PIPE)
+        injected = False
+        other = mavlink2.MAVLink(None, srcSystem=42, srcComponent=1)
+        orig_step = peer._step
+
+        def step_and_inject():
+            nonlocal injected
+            orig_step()
+            if peer.armed and peer.mode_is_offboard and peer.sim.t_s > 2.5 and not injected:
+                injected = True
+                link = peer.link
+                tb = int(round(peer.sim.t_s * 1000))
+                link._udp.sendto(b"\xfd\x09garbage-not-mavlink\x00\xff" * 3, link.peer)
+                bad = bytearray(link.mav.attitude_encode(tb, 0, 0, 0, 0, 0, 0).pack(link.mav))
+                bad[-1] ^= 0xFF                                   # bad CRC
+                link._udp.sendto(bytes(bad), link.peer)
+                link.send(link.mav.attitude_encode(tb, float("nan"), 0.0, 0.0, 0.0, 0.0, 0.0))
+                link._udp.sendto(other.attitude_encode(tb, 1.0, 1.0, 1.0, 0, 0, 0).pack(other), link.peer)
+                link.send(link.mav.attitude_encode(max(0, tb - 500), 0.5, 0.5, 0.5, 0.0, 0.0, 0.0))
+
+        peer._step = step_and_inject
+        _, err = await asyncio.wait_for(proc.communicate(), TIMEOUT_S)
+        await peer.close()
+        return proc.returncode, err.decode(), injected
+
+    rc, err, injected = asyncio.run(main())
+    assert injected
+    assert rc == 0, err[-3000:]
+    s = json.loads((log_dir / "summary.json").read_text())
+    assert s["rejected_messages"].get("nonfinite_ATTITUDE", 0) >= 1
+    assert s["rejected_messages"].get("other_system", 0) >= 1
+    assert s["rejected_messages"].get("stale_ATTITUDE", 0) >= 1
+    assert s["link_stats"]["rx_bad_crc"] >= 1 and s["link_stats"]["rx_parse_errors"] >= 1

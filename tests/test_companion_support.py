@@ -43,6 +43,8 @@ class MiniPx4:
         self.muted = False
         self.latency_s: list[float] = []
         self.attitude_sent = 0
+        self.attitude_times: list[tuple[int, float, bool]] = []   # (time_boot_ms, wall time, in OFFBOARD armed)
+        self.answered: dict[int, float] = {}                 # time_boot_ms -> latency s
         self._sent_att: dict[int, float] = {}
         self.link: MavlinkLink | None = None
         self._tasks: list[asyncio.Task] = []
@@ -104,7 +106,9 @@ class MiniPx4:
             self._next_due[mid] = max(due + iv * 1e-6, t)
             if mid == 30:
                 self.attitude_sent += 1
-                self._sent_att[tb] = time.perf_counter()
+                now = time.perf_counter()
+                self._sent_att[tb] = now
+                self.attitude_times.append((tb, now, self.armed and self.custom_mode == OFFBOARD))
                 if len(self._sent_att) > 1000:
                     self._sent_att.pop(next(iter(self._sent_att)))
                 e = m.euler_rad
@@ -154,6 +158,7 @@ class MiniPx4:
         t0 = self._sent_att.pop(int(tb_ms), None)
         if t0 is not None:
             self.latency_s.append(time.perf_counter() - t0)
+            self.answered[int(tb_ms)] = self.latency_s[-1]
 
     def _command(self, msg) -> None:
         cmd = msg.command

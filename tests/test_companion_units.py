@@ -174,3 +174,24 @@ def test_signal_log_round_trips_through_csv(tmp_path):
     assert list(cols["phase"]) == ["PRESTREAM", "FLY", "FLY"]
     assert cols["meas_x"][1] == 1.5 and math.isnan(cols["meas_x"][2])
     assert list(cols["sig_s_x"][1:]) == [0.25, -0.5] and math.isnan(cols["sig_healthy"][2])
+
+
+def test_landing_reference_is_continuous_and_ends_at_rest_below_the_ground(tmp_path):
+    from companion.app.flight import Flight
+    from companion.messages import TrajectoryPoint
+
+    f = Flight(load_settings(), controller=None, trajectory=None, duration_s=1.0, log_dir=tmp_path)
+    f._z_ground = 0.0
+    f._land_from = TrajectoryPoint(0.0, (6.0, 1.0, -5.0), (0.3, 1.2, -0.1), yaw_rad=0.2)
+    r0 = f._land_reference(0.0, 100.0)
+    assert r0.pos_ned_m == pytest.approx(f._land_from.pos_ned_m)
+    assert r0.vel_ned_m_s == pytest.approx(f._land_from.vel_ned_m_s)
+    prev = r0
+    for k in range(1, 3000):          # 12 s: braking, then 5.3 m down at 0.7 m/s
+        r = f._land_reference(k * 0.004, 100.0)
+        step = max(abs(a - b) for a, b in zip(r.pos_ned_m, prev.pos_ned_m))
+        assert step < 0.004 * 1.3 and r.yaw_rad == 0.2          # no jumps: at most ~v*dt per cycle
+        prev = r
+    assert prev.vel_ned_m_s == (0.0, 0.0, 0.0) and prev.pos_ned_m[2] == pytest.approx(0.3)
+    f.signals.close()
+    f.events.close()

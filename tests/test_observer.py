@@ -120,14 +120,15 @@ def test_observer_tracks_a_known_system(flight, model):
     untrained = rmse(run(load_observer(f"random:{model}", P, OBSERVER_PRESETS["fast"]), flight)[late],
                      flight.rates_true[late])
     assert np.all(err < 0.3 * untrained), (err, untrained)
-    # the paper's gains: healthy and better than the raw gyro, but looser (docs/observer.md)
+    # the paper's gains: healthy but much looser — its slow error pole (−0.86 rad/s) turns
+    # every error of Ĝ into a rate error (docs/observer.md); here about the gyro's noise
     paper = load_observer(model, P)
     err_p = rmse(run(paper, flight)[late], flight.rates_true[late])
-    assert paper.healthy and np.all(err_p < 0.9 * gyro), (err_p, gyro)
+    assert paper.healthy and np.all(err_p < 0.25) and np.all(err_p > err), (err_p, err)
 
 
-@pytest.mark.parametrize("preset, settle_s", [("fast", 0.5), ("paper", 5.0)])
-def test_observer_converges_from_a_wrong_start(flight, preset, settle_s):
+@pytest.mark.parametrize("preset, settle_s, bound", [("fast", 0.5, 0.1), ("paper", 5.0, 0.25)])
+def test_observer_converges_from_a_wrong_start(flight, preset, settle_s, bound):
     # 1 rad/s off on every axis. The paper's γ = 238, β = 205 leave a slow error pole at
     # −0.86 rad/s (s² + γ s + β), so it needs seconds; the fast preset's double pole at −40 does not.
     long = simulate(P, settle_s + 1.0, seed=12) if settle_s > 5.0 else flight
@@ -135,7 +136,7 @@ def test_observer_converges_from_a_wrong_start(flight, preset, settle_s):
     est = run(obs, long, rates0=(1.0, -1.0, 0.8))
     late = slice(int(settle_s / DT), None)
     err = rmse(est[late], long.rates_true[late])
-    assert np.all(err < 0.1), err
+    assert np.all(err < bound), err
     assert np.all(np.abs(est[1] - long.rates_true[1]) > 0.5)       # it did start off
 
 

@@ -76,9 +76,11 @@ def test_estimate_far_from_the_gyro_trips_only_when_sustained():
 
 
 def test_weight_norm_bound_trips():
-    obs = load_observer("mlnn", P, {"health": {"weight_norm_max": 20.0}})
+    bound = 1.5 * max(load_observer("mlnn", P).weight_norms)
+    obs = load_observer("mlnn", P, {"health": {"weight_norm_max": bound}})
     obs.reset((0.0, 0.0, 0.0))
-    assert max(obs.weight_norms) < 20.0
+    roll_motion(obs, 5)
+    assert obs.healthy
     obs.net.Wa[1] *= 10.0
     roll_motion(obs, 1)
     assert not obs.healthy and "weight norm" in obs.reason

@@ -46,7 +46,7 @@ def _rewrite(tmp_path, change):
     (lambda a: a.update(variant=np.array("slnn")), "sizes", "do not match variant"),
     (lambda a: a.update(variant=np.array("deep")), "variant", "not one of"),
     (lambda a: a.update(out_scale=np.array([1.0, 0.0, 1.0])), "out_scale", "positive"),
-    (lambda a: a.update(input_names=np.array(["a"] * 11)), "input_names", "differ"),
+    (lambda a: a.update(input_names=np.array(["a"] * 13)), "input_names", "differ"),
     (lambda a: a.update(W9=np.zeros((3, 3))), "W9", "beyond"),
 ])
 def test_bad_model_files_name_file_and_key(tmp_path, change, key, words):
@@ -72,7 +72,7 @@ def test_save_load_round_trip(tmp_path):
     assert variant2 == variant and lag2 == lag and meta2 == {"note": "copy"}
     for a, b in zip(net.Wa, net2.Wa):
         assert np.array_equal(a, b)
-    x = np.linspace(-1, 1, 11)
+    x = np.linspace(-1, 1, 13)
     assert np.array_equal(net.forward(x).copy(), net2.forward(x).copy())
 
 

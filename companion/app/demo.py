@@ -88,6 +88,11 @@ def companion_command(args, link: str, log_dir: Path, truth: Path) -> list[str]:
             cmd += [opt, str(val)]
     if args.quiet:
         cmd.append("--quiet")
+    if not args.realtime:
+        # In lockstep the simulated vehicle waits for us: a bridge process the OS did not
+        # schedule for 100 ms is not a vehicle flying on without us, so the wall-clock input
+        # age limit is relaxed to 1 s (real flights keep 0.1 s).
+        cmd += ["--input-max-age", "1.0"]
     return cmd
 
 

@@ -690,17 +690,35 @@ class Flight:
             self.set_phase("LAND")
         if self.phase == "FLY":
             return self.trajectory.sample(t_traj)
-        # LAND: straight down from the last reference at land_speed, to just below the ground
-        # (so the vehicle settles with the thrust reduced), then landed detection takes over.
+        return self._land_reference(meas.t_s - self._land_t0, t_traj)
+
+    def _land_reference(self, tau: float, t_traj: float) -> TrajectoryPoint:
+        """LAND: from the trajectory's last point, brake to rest (constant deceleration, at
+        most 1 m/s², over at least 1 s) and go down at land_speed (ramped in over 1 s) to just
+        below the ground, so the vehicle settles with the thrust reduced and the landed
+        detection takes over. No steps in the reference: a step at 5 m would be a jolt."""
         lf = self._land_from
-        v = self.cfg["flight"]["land_speed_m_s"]
+        v_land = self.cfg["flight"]["land_speed_m_s"]
+        (px, py, pz), (vx, vy, vz0) = lf.pos_ned_m, lf.vel_ned_m_s
+        T = max(1.0, math.hypot(vx, vy) / 1.0)
+        if tau < T:
+            k_pos, k_vel, acc = tau - tau * tau / (2 * T), 1.0 - tau / T, -1.0 / T
+        else:
+            k_pos, k_vel, acc = T / 2, 0.0, 0.0
+        Tr = 1.0
+        if tau < Tr:
+            z = pz + vz0 * (tau - tau * tau / (2 * Tr)) + v_land * tau * tau / (2 * Tr)
+            vz = vz0 * (1 - tau / Tr) + v_land * tau / Tr
+            az = (v_land - vz0) / Tr
+        else:
+            z = pz + vz0 * Tr / 2 + v_land * (Tr / 2 + tau - Tr)
+            vz, az = v_land, 0.0
         z_end = self._z_ground + 0.3
-        z = lf.pos_ned_m[2] + v * (meas.t_s - self._land_t0)
-        vz = v
         if z >= z_end:
-            z, vz = z_end, 0.0
-        return TrajectoryPoint(t_s=t_traj, pos_ned_m=(lf.pos_ned_m[0], lf.pos_ned_m[1], z),
-                               vel_ned_m_s=(0.0, 0.0, vz), yaw_rad=lf.yaw_rad)
+            z, vz, az = z_end, 0.0, 0.0
+        return TrajectoryPoint(t_s=t_traj, pos_ned_m=(px + vx * k_pos, py + vy * k_pos, z),
+                               vel_ned_m_s=(vx * k_vel, vy * k_vel, vz),
+                               acc_ned_m_s2=(vx * acc, vy * acc, az), yaw_rad=lf.yaw_rad)
 
     def _fly_cycle(self, meas: Measurement, now: float, age: float, tb_ms: int) -> None:
         ref = self._reference(meas)
@@ -752,7 +770,8 @@ class Flight:
             self._safe_action(f"not landed after {fl['land_timeout_s']:g} s", force="land")
 
     def _safe_action(self, reason: str, force: str | None = None) -> None:
-        action = force or self.cfg["safety"]["action"]
+        # while landing, "hold" would park the vehicle in the air: PX4 finishes the landing
+        action = force or ("land" if self.phase == "LAND" else self.cfg["safety"]["action"])
         self.safety.count(reason)
         self.set_phase("HELD")
         self.end_reason = f"safety: {reason}"

@@ -35,6 +35,9 @@ def add_flight_arguments(p) -> None:
     p.add_argument("--arming", choices=("auto", "pilot"), default=None)
     p.add_argument("--trigger", choices=("attitude", "timer"), default=None, help="loop driven by ATTITUDE or a timer")
     p.add_argument("--rate", type=float, default=None, help="loop rate, Hz (timer trigger; watchdog otherwise)")
+    p.add_argument("--input-max-age", type=float, default=None, metavar="S",
+                   help="safety.input_max_age_s (default 0.1 s); raise it only with a lockstep simulator, "
+                        "where a stalled simulator process is not a vehicle flying on")
     p.add_argument("--log", default=None, help="log directory")
     p.add_argument("--truth", default=None, help="the bridge's truth log (sim-bridge run --log) for the honest metric")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots at the end")
@@ -53,6 +56,7 @@ def settings_from_args(args) -> dict[str, Any]:
         "controller.output": args.output, "controller.name": args.controller, "controller.gains": args.gains,
         "flight.duration_s": args.duration, "flight.arming": args.arming, "loop.trigger": args.trigger,
         "loop.rate_hz": args.rate, "log.dir": args.log, "log.truth": args.truth,
+        "safety.input_max_age_s": args.input_max_age,
     }
     if args.scenario is not None:
         overrides["flight.scenario"] = args.scenario

@@ -37,6 +37,7 @@ from ..messages import (
     StateEstimate,
     TrajectoryPoint,
 )
+from ..estimation.observer import realised_wrench  # (T, τ) as the mixer's desaturation realises them
 from ..mixer import ROTOR_SPIN, Mixer
 from ..vehicle import VehicleParams
 from .gains import Gains, LoopGains, load_gains
@@ -52,7 +53,7 @@ SIGNAL_NAMES = (
     "phi_d", "theta_d", "psi_d", "p_cmd", "q_cmd", "r_cmd",
     "tau_x", "tau_y", "tau_z", "thrust_n", "thrust_norm",
     "tilt_limited", "thrust_limited", "torque_limited",
-    "observer_healthy", "nonfinite_input", "healthy",
+    "landed", "observer_healthy", "nonfinite_input", "healthy",
 )
 
 
@@ -172,6 +173,8 @@ class NdiFtsmc:
         self.observer = observer
         self.name = name
         self.mixer = Mixer(params)
+        #: set by set_landed(): an external land detector's verdict, None = built-in heuristic
+        self.landed_override: bool | None = None
 
         lim = gains.limits
         vmax = (lim["speed_max_xy_m_s"], lim["speed_max_xy_m_s"], lim["speed_max_z_m_s"])
@@ -226,11 +229,40 @@ class NdiFtsmc:
         self._yaw_safe = yaw
         self._n_nonfinite = 0
         self.last_fault = ""
+        self._z_reset: float | None = None
+        self._airborne = False
+        self._landed = False
+
+    def set_landed(self, landed: bool | None) -> None:
+        """An external land detector (PX4's EXTENDED_SYS_STATE landed_state in the companion):
+        True/False overrides the built-in heuristic, None returns to it."""
+        self.landed_override = landed
+
+    def _land_detect(self, pos, vel) -> bool:
+        """On the ground (for the observer and the integrators)? The built-in heuristic, for
+        runs that start on the ground: landed until the vehicle has moved (|v| > 0.1 m/s on
+        any axis) or climbed 0.5 m above where the controller was reset, never again after
+        that; a controller reset in the air at rest calls itself landed until it moves, which
+        only holds the observer at the measurement and the integrators at zero meanwhile."""
+        ov = self.landed_override
+        if ov is not None:
+            return bool(ov)
+        if self._airborne:
+            return False
+        zr = self._z_reset
+        if zr is None:
+            self._z_reset = zr = pos[2]
+        if (abs(vel[0]) > 0.1 or abs(vel[1]) > 0.1 or abs(vel[2]) > 0.1 or zr - pos[2] > 0.5):
+            self._airborne = True
+            return False
+        return True
 
     def reset(self, meas: Measurement) -> None:
         yaw = meas.euler_rad[2] if _finite3(meas.euler_rad) else 0.0
         self._reset_state(meas.t_s, yaw)
         self._t_prev = meas.t_s
+        if _finite3(meas.pos_ned_m):
+            self._z_reset = meas.pos_ned_m[2]
         if self.observer is not None:
             eul = meas.euler_rad if _finite3(meas.euler_rad) else (0.0, 0.0, 0.0)
             gyro = meas.gyro_frd_rad_s if _finite3(meas.gyro_frd_rad_s) else (0.0, 0.0, 0.0)
@@ -250,6 +282,7 @@ class NdiFtsmc:
         else:
             sp = ActuatorTarget((0.0, 0.0, 0.0), hover)
             self._tau = (0.0, 0.0, 0.0)   # what the observer will be told was applied
+            self._thrust = self.params.normalised_to_thrust(hover)
         sig = {k: 0.0 for k in SIGNAL_NAMES}
         sig.update(phi_d=0.0, theta_d=0.0, psi_d=psi, thrust_norm=hover,
                    thrust_n=self.params.normalised_to_thrust(hover),
@@ -286,10 +319,13 @@ class NdiFtsmc:
         self._t_prev = t
 
         # --- attitude and rate estimate -------------------------------------------------
+        landed = self._land_detect(pos, vel)
+        self._landed = landed
         obs = self.observer
         obs_healthy = 1.0
         if obs is not None:
-            est = obs.update(dt, eul_m, gyro if gyro_ok else None, self._tau)
+            # the wrench applied over the last step, as the mixer realised it (desaturation)
+            est = obs.update(dt, eul_m, gyro if gyro_ok else None, self._tau, landed, self._thrust)
             eh = getattr(est, "euler_rad", None) or getattr(est, "euler_hat", None)
             wh = getattr(est, "rates_frd_rad_s", None) or getattr(est, "rates_hat", None)
             obs_healthy = 1.0 if getattr(obs, "healthy", True) else 0.0
@@ -370,7 +406,9 @@ class NdiFtsmc:
 
         # Anti-windup: integrate only on (near) the manifold, |s| ≤ Φ, with the speed command
         # unclipped, and when no output saturation holds the axis; the sum is clamped as well.
-        if not tilt_lim:
+        if landed:
+            ip[0] = ip[1] = ip[2] = 0.0   # as PX4: no integration on the ground
+        elif not tilt_lim:
             if _integrate(pax[0], sx, ex):
                 ip[0] = _clip(ip[0] + ex * dt, -pax[0].ilim, pax[0].ilim)
             if _integrate(pax[1], sy, ey):
@@ -454,15 +492,21 @@ class NdiFtsmc:
         if not (math.isfinite(tx) and math.isfinite(ty) and math.isfinite(tz) and math.isfinite(thrust)
                 and math.isfinite(phi_d) and math.isfinite(theta_d)):
             return self._safe_output(meas, "non-finite command")
-        if not tq_lim:
+        if landed:
+            ia[0] = ia[1] = ia[2] = 0.0
+        elif not tq_lim:
             if _integrate(aax[0], s1, e1):
                 ia[0] = _clip(ia[0] + e1 * dt, -aax[0].ilim, aax[0].ilim)
             if _integrate(aax[1], s2, e2):
                 ia[1] = _clip(ia[1] + e2 * dt, -aax[1].ilim, aax[1].ilim)
             if _integrate(aax[2], s3, e3):
                 ia[2] = _clip(ia[2] + e3 * dt, -aax[2].ilim, aax[2].ilim)
-        self._tau = (tx, ty, tz)
-        self._thrust = thrust
+        if obs is not None:
+            # what the X mixer will really ask of the rotors (it gives way on yaw, then thrust)
+            self._thrust, self._tau = realised_wrench(self.mixer, thrust, (tx, ty, tz))
+        else:
+            self._tau = (tx, ty, tz)
+            self._thrust = thrust
         if self._gyro_comp:
             mi = self._mix_inv
             b = self._b
@@ -496,6 +540,7 @@ class NdiFtsmc:
             "p_cmd": p_cmd, "q_cmd": q_cmd, "r_cmd": r_cmd,
             "tau_x": tx, "tau_y": ty, "tau_z": tz, "thrust_n": thrust, "thrust_norm": thrust_norm,
             "tilt_limited": tilt_lim, "thrust_limited": thr_lim, "torque_limited": tq_lim,
+            "landed": 1.0 if landed else 0.0,
             "observer_healthy": obs_healthy, "nonfinite_input": 0.0 if gyro_ok else 1.0, "healthy": healthy,
         }
         if obs is not None:

@@ -62,11 +62,13 @@ class ExcitedController:
         return dataclasses.replace(out, setpoint=sp)
 
 
-def commanded_torque(motor_cmd: np.ndarray, vehicle: VehicleParams) -> np.ndarray:
-    """Motor commands u_i (thrust-linear ESC) → body torque the rotors were asked for."""
+def commanded_wrench(motor_cmd: np.ndarray, vehicle: VehicleParams) -> tuple[np.ndarray, np.ndarray]:
+    """Motor commands u_i (thrust-linear ESC) → (collective thrust (n,), body torque (n, 3))
+    the rotors were asked for."""
     mixer = Mixer(vehicle)
     thrusts = motor_cmd * vehicle.rotor_thrust_max_n
-    return np.array([mixer.wrench_from_thrusts(row)[1:] for row in thrusts])
+    w = np.array([mixer.wrench_from_thrusts(row) for row in thrusts]).reshape(-1, 4)
+    return w[:, 0], w[:, 1:]
 
 
 #: Controllers the trainer can fly: the registry's names, plus "ndi_ftsmc_gyro" (the
@@ -107,7 +109,7 @@ def runner_flight_dataset(scenario_name: str, vehicle: VehicleParams | None, *, 
                              rate_hz=sc.control_rate_hz)
     log = run_closed_loop(sc, ctrl, nominal)
     dt = 1.0 / sc.control_rate_hz
-    tau = commanded_torque(log.motor_cmd, nominal)
+    thrust, tau = commanded_wrench(log.motor_cmd, nominal)
     lag = nominal.motor_time_constant_s if torque_lag_s is None else torque_lag_s
     rates = log.rates
     if rate_noise_rad_s > 0:
@@ -121,7 +123,7 @@ def runner_flight_dataset(scenario_name: str, vehicle: VehicleParams | None, *, 
         ok[i + 1:i + 1 + settle] = False
     if log.meta.get("diverged"):
         ok[-int(round(1.0 / dt)):] = False          # not the last second before a flip
-    ds = make_dataset(log.meas_euler, rates, tau, log.rates, dt, lag,
+    ds = make_dataset(log.meas_euler, rates, tau, thrust, log.rates, dt, lag,
                       f"runner:{sc.name}:{controller}:seed+{seed}", valid=ok)
     info = {"scenario": sc.name, "controller": controller, "seed": int(sc.seed), "duration_s": float(sc.duration_s),
             "excitation": excitation, "rows": len(ds), "diverged": log.meta.get("diverged")}
@@ -138,6 +140,8 @@ def synthetic_dataset(vehicle: VehicleParams, *, duration_s: float, seed: int,
     rates = f.rates_true
     if gyro_noise_rad_s > 0:
         rates = rates + np.random.default_rng(seed + 99).normal(0.0, gyro_noise_rad_s, rates.shape)
-    ds = make_dataset(f.euler_meas, rates, f.torque_cmd, f.rates_true, float(f.t_s[1] - f.t_s[0]), lag,
+    # the rotational body has no thrust: it stands at hover (its rotor reaction is linearised there)
+    thrust = np.full(len(f.t_s), vehicle.weight_n)
+    ds = make_dataset(f.euler_meas, rates, f.torque_cmd, thrust, f.rates_true, float(f.t_s[1] - f.t_s[0]), lag,
                       f"synthetic:seed{seed}")
     return ds, {"scenario": "synthetic", "seed": seed, "duration_s": duration_s, "rows": len(ds)}

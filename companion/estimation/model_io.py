@@ -1,6 +1,6 @@
 """Saving and strictly loading observer networks (.npz, no pickle), and building observers.
 
-File format (``FORMAT_VERSION`` 1), all numpy arrays:
+File format (``FORMAT_VERSION`` 2; version 1 had no thrust inputs), all numpy arrays:
 
 =================  =====================================================================
 key                content
@@ -36,7 +36,7 @@ from .config import observer_config
 from .network import Mlp
 from .observer import INPUT_NAMES, NNObserver
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2   # 2: 13 inputs (thrust added)
 VARIANTS = {"mlnn": (10, 12, 12, 20), "slnn": (20,)}
 
 
@@ -159,9 +159,10 @@ def random_network(variant: str, params: VehicleParams, seed: int = 0) -> Mlp:
         raise ValueError(f"variant {variant!r} is not one of {', '.join(VARIANTS)}")
     from ..mixer import Mixer
     tmax = Mixer(params).torque_max_nm
-    in_scale = [0.5, 0.5, 3.0, 3.0, 3.0, *tmax, *tmax]
+    in_scale = [0.5, 0.5, 3.0, 3.0, 3.0, *tmax, *tmax, params.weight_n, params.weight_n]
+    in_mean = [0.0] * 11 + [params.weight_n, 0.0]
     out_scale = [t / i for t, i in zip(tmax, params.inertia_kg_m2)]
-    net = Mlp(len(INPUT_NAMES), VARIANTS[variant], 3, in_scale=in_scale, out_scale=out_scale,
+    net = Mlp(len(INPUT_NAMES), VARIANTS[variant], 3, in_mean=in_mean, in_scale=in_scale, out_scale=out_scale,
               rng=np.random.default_rng(seed))
     net.Wa[-1][:] = 0.0     # Ĝ = 0 to start with: an untrained net must not invent accelerations
     return net
@@ -177,10 +178,10 @@ def build_observer(config: dict[str, Any] | None, params: VehicleParams, source:
             raise ConfigError(source, "observer.model", f"{model!r}: after random: give one of {', '.join(VARIANTS)}")
         net = random_network(variant, params)
         return NNObserver(net, cfg, variant=variant, torque_lag_s=params.motor_time_constant_s,
-                          source=str(source or model), model_info={"model": model})
+                          hover_thrust_n=params.weight_n, source=str(source or model), model_info={"model": model})
     path = resolve_model_path(model)
     net, variant, lag, meta = load_model(path)
-    return NNObserver(net, cfg, variant=variant, torque_lag_s=lag, source=str(path),
+    return NNObserver(net, cfg, variant=variant, torque_lag_s=lag, hover_thrust_n=params.weight_n, source=str(path),
                       model_info={"model": str(path), **{k: meta[k] for k in ("created_utc", "scenarios") if k in meta}})
 
 

@@ -40,9 +40,12 @@ Vec3 = tuple[float, float, float]
 #: Ĝ is the mean angular acceleration over the coming step [t_k, t_k+1], from the state at
 #: t_k: measured roll/pitch at t_k, estimated rates at t_k, the torque acting at mid-step
 #: (the command through the actuator lag) and the part of the command the rotors have not
-#: followed yet (command − acting torque: the rotors' acceleration reaction, chiefly in yaw).
+#: followed yet (command − acting torque: the rotors' acceleration reaction, chiefly in
+#: yaw), and the same two for the collective thrust (the rotor speeds, on which the
+#: reaction and the gyroscopic torque depend).
 INPUT_NAMES = ("phi_rad", "theta_rad", "p_hat_rad_s", "q_hat_rad_s", "r_hat_rad_s",
-               "tau_x_nm", "tau_y_nm", "tau_z_nm", "dtau_x_nm", "dtau_y_nm", "dtau_z_nm")
+               "tau_x_nm", "tau_y_nm", "tau_z_nm", "dtau_x_nm", "dtau_y_nm", "dtau_z_nm",
+               "thrust_n", "dthrust_n")
 OUTPUT_NAMES = ("g_p_rad_s2", "g_q_rad_s2", "g_r_rad_s2")
 
 
@@ -103,7 +106,8 @@ class NNObserver:
     """MLNN / single-layer NN Luenberger rate observer (the brief's ``RateObserver``)."""
 
     def __init__(self, net: Mlp, config: dict[str, Any] | None = None, *, variant: str = "mlnn",
-                 torque_lag_s: float = 0.0, source: str = "<observer>", model_info: dict | None = None):
+                 torque_lag_s: float = 0.0, hover_thrust_n: float = 0.0, source: str = "<observer>",
+                 model_info: dict | None = None):
         cfg = observer_config(config, source)
         if net.n_in != len(INPUT_NAMES) or net.n_out != 3:
             raise ValueError(f"network has {net.n_in} inputs / {net.n_out} outputs; the observer needs "
@@ -118,6 +122,7 @@ class NNObserver:
         self.adapt_enabled = bool(cfg["adapt"])
         self.g_max = float(cfg["g_max_rad_s2"])
         self.torque_lag_s = float(torque_lag_s)
+        self.hover_thrust_n = float(hover_thrust_n)
         h = cfg["health"]
         self.weight_norm_max = float(h["weight_norm_max"])
         self.gyro_dev_max = float(h["gyro_deviation_rad_s"])
@@ -151,6 +156,7 @@ class NNObserver:
         self._w = [float(v) for v in rates_rad_s]
         self._y_prev = list(self._ang)
         self._tau_f = [0.0, 0.0, 0.0]
+        self._thr_f = self.hover_thrust_n
         self._g = (0.0, 0.0, 0.0)
         self._e_norm = 0.0
         self._fb_prev_ang: list[float] | None = None
@@ -166,12 +172,12 @@ class NNObserver:
         observer state from the fallback estimate; healthy again. Never called internally."""
         ang = list(self._fb_prev_ang) if self._fb_prev_ang is not None else list(self._ang)
         rates = list(self._fb_rates)
-        trips, rejected, tau_f, gyro_lp, prev = self.trips, self.rejected, self._tau_f, self._gyro_lp, self._fb_prev_ang
+        keep = (self.trips, self.rejected, self._tau_f, self._thr_f, self._gyro_lp, self._fb_prev_ang)
         self.reset(ang, rates)
-        self.trips, self.rejected, self._tau_f, self._gyro_lp, self._fb_prev_ang = trips, rejected, tau_f, gyro_lp, prev
+        self.trips, self.rejected, self._tau_f, self._thr_f, self._gyro_lp, self._fb_prev_ang = keep
 
     def update(self, dt_s: float, euler_meas_rad: Sequence[float], gyro_rad_s: Sequence[float] | None,
-               torque_nm: Sequence[float], landed: bool = False) -> RateEstimate:
+               torque_nm: Sequence[float], landed: bool = False, thrust_n: float | None = None) -> RateEstimate:
         """One observer step of ``dt_s`` with the angles measured now, the gyro (for the
         health monitor and the fallback; may be None) and the torque applied over the last
         step. Never raises on bad numbers: a non-finite sample is rejected and counted.
@@ -180,7 +186,10 @@ class NNObserver:
         landed state). The observer's free-body model does not hold there — the ground
         takes the torque — so it is held at the measurement (angles measured, rates from
         the fallback filter), Ĝ is not integrated, the weights do not adapt and the health
-        checks that compare with the model are off; it starts from there at lift-off."""
+        checks that compare with the model are off; it starts from there at lift-off.
+
+        ``thrust_n``: the collective thrust commanded with ``torque_nm`` (as the mixer
+        realises it, see :func:`realised_wrench`); None → the vehicle's weight."""
         y0, y1, y2 = euler_meas_rad
         if not (dt_s > 0.0 and math.isfinite(dt_s) and math.isfinite(y0) and math.isfinite(y1) and math.isfinite(y2)):
             self.rejected += 1
@@ -189,6 +198,7 @@ class NNObserver:
         if not (math.isfinite(t0) and math.isfinite(t1) and math.isfinite(t2)):
             self.rejected += 1
             t0 = t1 = t2 = 0.0
+        tn = self.hover_thrust_n if thrust_n is None or not math.isfinite(thrust_n) else float(thrust_n)
         if gyro_rad_s is not None and not all(math.isfinite(v) for v in gyro_rad_s):
             gyro_rad_s = None
 
@@ -201,9 +211,12 @@ class NNObserver:
             kh = 1.0 - math.exp(-0.5 * dt_s / lag)
             m0 = tf[0] + kh * (t0 - tf[0]); m1 = tf[1] + kh * (t1 - tf[1]); m2 = tf[2] + kh * (t2 - tf[2])
             tf[0] += kf * (t0 - tf[0]); tf[1] += kf * (t1 - tf[1]); tf[2] += kf * (t2 - tf[2])
+            mt = self._thr_f + kh * (tn - self._thr_f)
+            self._thr_f += kf * (tn - self._thr_f)
         else:
-            m0, m1, m2 = t0, t1, t2
+            m0, m1, m2, mt = t0, t1, t2, tn
             tf[0], tf[1], tf[2] = t0, t1, t2
+            self._thr_f = tn
 
         self._update_fallback(dt_s, y0, y1, y2, gyro_rad_s)
         if not self.healthy:
@@ -226,6 +239,7 @@ class NNObserver:
         x[0] = yp[0]; x[1] = yp[1]; x[2] = w[0]; x[3] = w[1]; x[4] = w[2]
         x[5] = m0; x[6] = m1; x[7] = m2
         x[8] = t0 - m0; x[9] = t1 - m1; x[10] = t2 - m2
+        x[11] = mt; x[12] = tn - mt
         g = self.net.forward(x)
         gm = self.g_max
         g0 = min(gm, max(-gm, float(g[0])))
@@ -379,13 +393,14 @@ class NNObserver:
                 self._dev_count = 0
 
 
-def realised_torque(mixer, thrust_n: float, torque_nm: Sequence[float]) -> Vec3:
-    """The body torque the X mixer actually asks the rotors for when a controller commands
-    (thrust_n, torque_nm): PX4's desaturation (companion.mixer.Mixer.motor_commands) gives
-    way on yaw first, then on thrust, so under saturation this differs from the command.
-    It is what the observer's ``torque_nm`` should be (the training data use it too)."""
+def realised_wrench(mixer, thrust_n: float, torque_nm: Sequence[float]) -> tuple[float, Vec3]:
+    """The collective thrust and body torque the X mixer actually asks the rotors for when a
+    controller commands (thrust_n, torque_nm): PX4's desaturation
+    (companion.mixer.Mixer.motor_commands) gives way on yaw first, then on thrust, so under
+    saturation this differs from the command. It is what the observer's ``torque_nm`` and
+    ``thrust_n`` should be (the training data are made the same way, from motor commands)."""
     thrust_norm, torque_norm = mixer.normalise(thrust_n, torque_nm)
     u = mixer.motor_commands(thrust_norm, torque_norm)
-    _, tq = mixer.controls_from_commands(u)
+    t_r, tq = mixer.controls_from_commands(u)
     tm = mixer.torque_max_nm
-    return (tq[0] * tm[0], tq[1] * tm[1], tq[2] * tm[2])
+    return t_r * mixer.thrust_max_n, (tq[0] * tm[0], tq[1] * tm[1], tq[2] * tm[2])

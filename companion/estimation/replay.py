@@ -2,11 +2,15 @@
 
 The observer does not act on the vehicle, so running it over a recorded flight (the
 measured angles, the gyro, the commanded torques) is exactly what it would have seen
-on board. The flight is the excited cascaded-PID run of the training data's kind, with a
-different seed than the shipped models were trained on (seed offset 50)::
+on board. The flight is an excited run of the training data's kind (cascaded PID, or the
+NDI-FTSMC on the gyro), with another seed than the shipped models were trained on
+(seed offset 50)::
 
     .venv/bin/python -m companion.estimation.replay --scenario case_c --duration 60 \\
         --model mlnn_f450 --model slnn_f450
+
+With ``--in-loop recommended|controller`` it flies the NDI-FTSMC with the observer in its
+loop instead (see :func:`in_loop`).
 """
 
 from __future__ import annotations
@@ -18,12 +22,12 @@ import sys
 import numpy as np
 
 from ..vehicle import VehicleParams, load_vehicle
-from .dataset import ExcitedController, commanded_torque
+from .dataset import ExcitedController, commanded_wrench, training_controller
 from .model_io import load_observer
 
 
-def fly(scenario_name: str, vehicle: VehicleParams, duration_s: float | None, seed_offset: int, excitation: float):
-    from sim_bridge.controllers import make_controller
+def fly(scenario_name: str, vehicle: VehicleParams, duration_s: float | None, seed_offset: int, excitation: float,
+        controller: str = "cascaded_pid"):
     from sim_bridge.runner import run_closed_loop
     from sim_bridge.scenario import load_scenario
 
@@ -31,20 +35,20 @@ def fly(scenario_name: str, vehicle: VehicleParams, duration_s: float | None, se
     if duration_s is not None:
         sc = sc.with_duration(duration_s)
     sc = dataclasses.replace(sc, seed=int(sc.seed) + seed_offset)
-    ctrl = ExcitedController(make_controller("cascaded_pid", vehicle), excitation, seed=7919 * (seed_offset + 3),
+    ctrl = ExcitedController(training_controller(controller, vehicle), excitation, seed=7919 * (seed_offset + 3),
                              rate_hz=sc.control_rate_hz)
     return run_closed_loop(sc, ctrl, vehicle), 1.0 / sc.control_rate_hz
 
 
-def replay(observer, euler_meas: np.ndarray, gyro: np.ndarray | None, torque_cmd: np.ndarray, dt_s: float,
-           start: int = 0) -> np.ndarray:
+def replay(observer, euler_meas: np.ndarray, gyro: np.ndarray | None, torque_cmd: np.ndarray,
+           thrust_cmd: np.ndarray, dt_s: float, start: int = 0) -> np.ndarray:
     """Rate estimates (n, 3) for rows ``start:``; torque_cmd[k] acts over [t_k, t_k+1]."""
     n = len(euler_meas)
     out = np.full((n, 3), np.nan)
     observer.reset(tuple(euler_meas[start]), tuple(gyro[start]) if gyro is not None else (0.0, 0.0, 0.0))
     for k in range(start + 1, n):
         e = observer.update(dt_s, tuple(euler_meas[k]), tuple(gyro[k]) if gyro is not None else None,
-                            tuple(torque_cmd[k - 1]))
+                            tuple(torque_cmd[k - 1]), thrust_n=float(thrust_cmd[k - 1]))
         out[k] = e.rates_frd_rad_s
     return out
 
@@ -54,8 +58,8 @@ def score(log, vehicle: VehicleParams, dt_s: float, model: str, config: dict | N
     airborne = np.flatnonzero(~log.on_ground.astype(bool))
     start = int(airborne[0]) if airborne.size else 0
     obs = load_observer(model, vehicle, config)
-    tau = commanded_torque(log.motor_cmd, vehicle)
-    est = replay(obs, log.meas_euler, log.meas_gyro, tau, dt_s, start)
+    thrust, tau = commanded_wrench(log.motor_cmd, vehicle)
+    est = replay(obs, log.meas_euler, log.meas_gyro, tau, thrust, dt_s, start)
     k0 = start + int(round(skip_s / dt_s))
     err = est[k0:] - log.rates[k0:]
     rmse = np.sqrt(np.mean(err ** 2, axis=0))
@@ -65,18 +69,78 @@ def score(log, vehicle: VehicleParams, dt_s: float, model: str, config: dict | N
             "weight_norm_max": max(obs.weight_norms)}
 
 
+def in_loop(scenario_name: str, vehicle: VehicleParams, duration_s: float | None, model: str,
+            config: dict | None = None, wiring: str = "recommended") -> dict:
+    """Fly the NDI-FTSMC (companion.control.ndi_ftsmc, actuator mode) with this observer in
+    its loop and score the rate estimate until the first trip.
+
+    ``wiring``: "controller" — as the controller calls the observer itself; "recommended" —
+    the observer is given the wrench the mixer realises from the last setpoint
+    (realised_wrench) and ``landed`` from a stand-in land detector (altitude within 3 cm of
+    the ground and |v_down| < 0.05 m/s, as PX4's landed state would say)."""
+    from sim_bridge.runner import run_closed_loop
+    from sim_bridge.scenario import load_scenario
+
+    from ..control.ndi_ftsmc import make_ndi_ftsmc
+    from ..messages import ActuatorTarget
+    from ..mixer import Mixer
+    from .observer import realised_wrench
+
+    sc = load_scenario(scenario_name)
+    if duration_s is not None:
+        sc = sc.with_duration(duration_s)
+    ctrl = make_ndi_ftsmc(vehicle, None, "actuators", "mlnn")
+    obs = load_observer(model, vehicle, config)
+    ctrl.observer = obs
+    if wiring == "recommended":
+        mixer = Mixer(vehicle)
+        state = {"landed": True, "wrench": (vehicle.weight_n, (0.0, 0.0, 0.0))}
+        inner_update, obs_update = ctrl.update, obs.update
+
+        def update(meas, ref):
+            state["landed"] = meas.pos_ned_m[2] > -0.03 and abs(meas.vel_ned_m_s[2]) < 0.05
+            out = inner_update(meas, ref)
+            sp = out.setpoint
+            if isinstance(sp, ActuatorTarget):
+                t_n, tq = mixer.denormalise(sp.thrust_norm, sp.torque_norm)
+                state["wrench"] = realised_wrench(mixer, t_n, tq)
+            return out
+
+        def observe(dt, eul, gyro, _torque, **_controller_kwargs):
+            thrust, torque = state["wrench"]
+            return obs_update(dt, eul, gyro, torque, landed=state["landed"], thrust_n=thrust)
+
+        ctrl.update = update
+        obs.update = observe
+    log = run_closed_loop(sc, ctrl, vehicle)
+    air = np.flatnonzero(~log.on_ground.astype(bool))
+    k0 = (int(air[0]) if air.size else 0) + int(round(1.0 * sc.control_rate_hz))
+    h = log.signals.get("obs_healthy", np.ones(len(log)))
+    bad = np.flatnonzero(h < 0.5)
+    k1 = int(bad[0]) if bad.size else len(log)
+    err = log.est_rates[k0:k1] - log.rates[k0:k1]
+    rmse = np.sqrt(np.mean(err ** 2, axis=0)) if k1 > k0 else np.full(3, np.nan)
+    pos = np.sqrt(np.mean((log.pos[k0:] - log.ref_pos[k0:]) ** 2, axis=0))
+    return {"model": model, "rmse_rad_s": rmse.tolist(), "trip_t_s": float(log.t[k1]) if bad.size else None,
+            "reason": obs.reason, "pos_rmse_m": pos.tolist(), "diverged": log.meta.get("diverged")}
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m companion.estimation.replay", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--scenario", action="append", default=None)
     ap.add_argument("--duration", type=float, default=60.0)
     ap.add_argument("--model", action="append", default=None)
+    ap.add_argument("--controller", default="cascaded_pid",
+                    help="who flies the replayed flight: cascaded_pid (default) or ndi_ftsmc_gyro")
     ap.add_argument("--seed-offset", type=int, default=50)
     ap.add_argument("--excitation", type=float, default=0.04)
     ap.add_argument("--gamma", type=float, default=None)
     ap.add_argument("--beta", type=float, default=None)
     ap.add_argument("--no-adapt", action="store_true")
     ap.add_argument("--vehicle", default="f450")
+    ap.add_argument("--in-loop", choices=("recommended", "controller"), default=None,
+                    help="fly the NDI-FTSMC with the observer in its loop instead of replaying")
     args = ap.parse_args(argv)
     vehicle = load_vehicle(args.vehicle)
     cfg: dict = {}
@@ -87,7 +151,16 @@ def main(argv: list[str] | None = None) -> int:
     if args.no_adapt:
         cfg["adapt"] = False
     for name in args.scenario or ["nominal", "case_c"]:
-        log, dt = fly(name, vehicle, args.duration, args.seed_offset, args.excitation)
+        if args.in_loop:
+            for model in args.model or ["mlnn_f450", "slnn_f450"]:
+                r = in_loop(name, vehicle, args.duration, model, cfg, args.in_loop)
+                rm = ", ".join(f"{v:.4f}" for v in r["rmse_rad_s"])
+                trip = "none" if r["trip_t_s"] is None else f"t = {r['trip_t_s']:.2f} s ({r['reason']})"
+                pe = ", ".join(f"{v:.3f}" for v in r["pos_rmse_m"])
+                print(f"{name:10s} {model:14s} in loop ({args.in_loop}): rate RMSE p,q,r [{rm}] rad/s "
+                      f"until trip; trip {trip}; position RMSE N,E,D [{pe}] m")
+            continue
+        log, dt = fly(name, vehicle, args.duration, args.seed_offset, args.excitation, args.controller)
         for model in args.model or ["mlnn_f450", "slnn_f450"]:
             r = score(log, vehicle, dt, model, cfg)
             rm = ", ".join(f"{v:.4f}" for v in r["rmse_rad_s"])

@@ -38,12 +38,13 @@ class Dataset:
 def torque_inputs(torque_cmd: np.ndarray, dt_s: float, lag_s: float) -> tuple[np.ndarray, np.ndarray]:
     """The observer's torque preprocessing for each step k (command ``torque_cmd[k]`` held
     over [t_k, t_k+1]): (acting torque at mid-step, command − that), the same recursion as
-    NNObserver.update."""
+    NNObserver.update, starting from the first command (the observer starts from the
+    hover thrust and zero torque; the first ``skip`` rows of make_dataset cover that)."""
     n = len(torque_cmd)
     mid = np.zeros_like(torque_cmd)
     kf = 1.0 - math.exp(-dt_s / lag_s) if lag_s > 0 else 1.0
     kh = 1.0 - math.exp(-0.5 * dt_s / lag_s) if lag_s > 0 else 1.0
-    f = np.zeros(3)
+    f = np.array(torque_cmd[0], dtype=float) if n else np.zeros(3)
     for i in range(n):
         c = torque_cmd[i]
         mid[i] = f + kh * (c - f)
@@ -51,15 +52,18 @@ def torque_inputs(torque_cmd: np.ndarray, dt_s: float, lag_s: float) -> tuple[np
     return mid, torque_cmd - mid
 
 
-def make_dataset(euler_meas: np.ndarray, rates: np.ndarray, torque_cmd: np.ndarray, rates_true: np.ndarray,
-                 dt_s: float, lag_s: float, source: str, valid: np.ndarray | None = None,
+def make_dataset(euler_meas: np.ndarray, rates: np.ndarray, torque_cmd: np.ndarray, thrust_cmd: np.ndarray,
+                 rates_true: np.ndarray, dt_s: float, lag_s: float, source: str, valid: np.ndarray | None = None,
                  skip: int = 5) -> Dataset:
     """Rows as the run-time network sees them (INPUT_NAMES order) for each step k, with the
     target the mean angular acceleration over the step, (ω_{k+1} − ω_k)/dt from the true
     rates. ``rates`` is what the network is fed (true rates, possibly with noise);
+    ``thrust_cmd`` (n,) the collective thrust commanded with ``torque_cmd``;
     ``valid[k]`` false drops step k; ``skip`` drops the first steps (filter warm-up)."""
     mid, dtau = torque_inputs(torque_cmd, dt_s, lag_s)
-    x = np.column_stack([euler_meas[:, 0], euler_meas[:, 1], rates, mid, dtau])[:-1]
+    thr = np.repeat(np.asarray(thrust_cmd, dtype=float).reshape(-1, 1), 3, axis=1)
+    tmid, dthr = torque_inputs(thr, dt_s, lag_s)
+    x = np.column_stack([euler_meas[:, 0], euler_meas[:, 1], rates, mid, dtau, tmid[:, 0], dthr[:, 0]])[:-1]
     assert x.shape[1] == len(INPUT_NAMES)
     y = (rates_true[1:] - rates_true[:-1]) / dt_s
     ok = np.isfinite(x).all(axis=1) & np.isfinite(y).all(axis=1)
