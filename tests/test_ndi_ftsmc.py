@@ -115,6 +115,44 @@ def test_non_finite_input_gives_safe_setpoint_and_flag(params):
         assert out.signals["healthy"] == 1.0 and out.signals["nonfinite_input"] == 0.0
 
 
+def test_land_detector_and_external_override(params):
+    c = NdiFtsmc(params, "default")
+    c.reset(_meas(pos=(0.0, 0.0, 0.0)))
+    ref = TrajectoryPoint(0.0, (0.0, 0.0, -2.0))
+    assert c.update(_meas(0.004, pos=(0.0, 0.0, 0.0)), ref).signals["landed"] == 1.0
+    # moving: airborne, and it stays so (latched) even when it stops again
+    assert c.update(_meas(0.008, pos=(0.0, 0.0, -0.01), vel=(0.0, 0.0, -0.3)), ref).signals["landed"] == 0.0
+    assert c.update(_meas(0.012, pos=(0.0, 0.0, -0.02)), ref).signals["landed"] == 0.0
+    c.set_landed(True)
+    assert c.update(_meas(0.016, pos=(0.0, 0.0, -0.02)), ref).signals["landed"] == 1.0
+    c.set_landed(None)
+    assert c.update(_meas(0.020, pos=(0.0, 0.0, -0.02)), ref).signals["landed"] == 0.0
+
+
+def test_position_filter_cuts_position_noise(params):
+    """z measured with the paper's noise (variance 0.02 m²), velocity exact: the
+    complementary filter (model.position_filter_gain_1_s) cuts the thrust jitter."""
+    g = load_gains("default")
+    assert g.model["position_filter_gain_1_s"] > 0.0
+    raw = yaml.safe_load((Path(__file__).resolve().parent.parent / "configs/gains/default.yaml").read_text())
+    raw["model"]["position_filter_gain_1_s"] = 0.0
+    from companion.control.gains import gains_from_dict
+    g_off = gains_from_dict(raw)
+    stds = []
+    for gains in (g, g_off):
+        rng = np.random.default_rng(3)
+        c = NdiFtsmc(params, gains)
+        c.reset(_meas(pos=(0.0, 0.0, -2.0)))
+        c.set_landed(False)
+        thr = []
+        for k in range(1, 1000):
+            z = -2.0 + math.sqrt(0.02) * rng.standard_normal()
+            thr.append(c.update(_meas(k * 0.004, pos=(0.0, 0.0, z)), TrajectoryPoint(k * 0.004, (0.0, 0.0, -2.0)))
+                       .signals["thrust_n"])
+        stds.append(float(np.std(thr[250:])))
+    assert stds[0] < 0.3 * stds[1]
+
+
 # --- flights --------------------------------------------------------------------------------
 def _fly(name, duration, controller, params):
     sc = load_scenario(name).with_duration(duration)

@@ -557,10 +557,18 @@ class Flight:
 
     # ---------------------------------------------------------- on the ground
     def _ground_cycle(self, meas: Measurement, now: float, age: float, tb_ms: int) -> None:
+        self._ground_step(meas)
+        if self.phase in FLYING:
+            # take-off: the controller's first cycle is on the measurement it was reset with
+            # (trajectory time 0), as in the in-process runner
+            self._fly_cycle(meas, now, age, tb_ms)
+        elif self.phase in COMMANDING:
+            self._send(self._idle, tb_ms)
+            self._log_row(meas, None, None, self._idle, now, age, sent=True)
+
+    def _ground_step(self, meas: Measurement) -> None:
         t = self.telem
         phase = self.phase
-        self._send(self._idle, tb_ms)
-        self._log_row(meas, None, None, self._idle, now, age, sent=True)
         if self._phase_t0_vehicle is None:
             self._phase_t0_vehicle = meas.t_s
         elapsed = meas.t_s - self._phase_t0_vehicle

@@ -89,6 +89,9 @@ MODEL_SCHEMA = Schema(
                                                  "(feed-forward d/dt Theta_d); 0 disables the feed-forward"),
         "attitude_ff_second_derivative": Field("bool", default=False,
                                                doc="also feed forward d2/dt2 Theta_d (the same filter once more)"),
+        "position_filter_gain_1_s": Field("float", default=0.0, min=0.0, max=1.0e3,
+                                          doc="complementary filter of the measured position with the measured "
+                                              "velocity, gain L [1/s] (bandwidth of the position noise); 0 = off"),
         "observer_torque": Field("str", default="ndi", choices=("ndi",),
                                  doc="torque fed to the observer in attitude/rates mode: the NDI's own command"),
     }

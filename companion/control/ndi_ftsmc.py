@@ -200,6 +200,7 @@ class NdiFtsmc:
         self._damp_comp = model["rotational_damping"]
         self._ff_tau = model["attitude_ff_time_constant_s"]
         self._ff2 = model["attitude_ff_second_derivative"]
+        self._pos_filter_gain = model["position_filter_gain_1_s"]
         self._m = params.mass_kg
         self._g = params.gravity_m_s2
         self._I = params.inertia_kg_m2
@@ -230,6 +231,7 @@ class NdiFtsmc:
         self._n_nonfinite = 0
         self.last_fault = ""
         self._z_reset: float | None = None
+        self._pos_f: list[float] | None = None
         self._airborne = False
         self._landed = False
 
@@ -339,6 +341,23 @@ class NdiFtsmc:
             phi, th, psi = eul_m
             p, q, r = gyro
         self._yaw_safe = psi
+
+        # --- position pre-filter: follow the measured velocity, pulled to the measured
+        # position with gain L (noise on the position, e.g. the paper's z noise, is cut to a
+        # bandwidth of L rad/s while the velocity keeps the loop's damping).
+        pf = self._pos_f
+        lp = self._pos_filter_gain
+        if lp > 0.0:
+            if pf is None:
+                pf = self._pos_f = [pos[0], pos[1], pos[2]]
+            else:
+                k = lp * dt
+                if k > 1.0:
+                    k = 1.0
+                pf[0] += vel[0] * dt + k * (pos[0] - pf[0] - vel[0] * dt)
+                pf[1] += vel[1] * dt + k * (pos[1] - pf[1] - vel[1] * dt)
+                pf[2] += vel[2] * dt + k * (pos[2] - pf[2] - vel[2] * dt)
+            pos = (pf[0], pf[1], pf[2])
 
         # --- outer loop: virtual accelerations ----------------------------------------
         rp, rv, ra = ref.pos_ned_m, ref.vel_ned_m_s, ref.acc_ned_m_s2

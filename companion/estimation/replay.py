@@ -9,8 +9,8 @@ NDI-FTSMC on the gyro), with another seed than the shipped models were trained o
     .venv/bin/python -m companion.estimation.replay --scenario case_c --duration 60 \\
         --model mlnn_f450 --model slnn_f450
 
-With ``--in-loop recommended|controller`` it flies the NDI-FTSMC with the observer in its
-loop instead (see :func:`in_loop`).
+With ``--in-loop`` it flies the NDI-FTSMC with the observer in its loop instead
+(see :func:`in_loop`).
 """
 
 from __future__ import annotations
@@ -70,21 +70,14 @@ def score(log, vehicle: VehicleParams, dt_s: float, model: str, config: dict | N
 
 
 def in_loop(scenario_name: str, vehicle: VehicleParams, duration_s: float | None, model: str,
-            config: dict | None = None, wiring: str = "recommended") -> dict:
-    """Fly the NDI-FTSMC (companion.control.ndi_ftsmc, actuator mode) with this observer in
-    its loop and score the rate estimate until the first trip.
-
-    ``wiring``: "controller" — as the controller calls the observer itself; "recommended" —
-    the observer is given the wrench the mixer realises from the last setpoint
-    (realised_wrench) and ``landed`` from a stand-in land detector (altitude within 3 cm of
-    the ground and |v_down| < 0.05 m/s, as PX4's landed state would say)."""
+            config: dict | None = None) -> dict:
+    """Fly the NDI-FTSMC (companion.control.ndi_ftsmc, actuator mode, its default gains) with
+    this observer in its loop, wired as the controller wires it, and score the rate
+    estimate until the first trip."""
     from sim_bridge.runner import run_closed_loop
     from sim_bridge.scenario import load_scenario
 
     from ..control.ndi_ftsmc import make_ndi_ftsmc
-    from ..messages import ActuatorTarget
-    from ..mixer import Mixer
-    from .observer import realised_wrench
 
     sc = load_scenario(scenario_name)
     if duration_s is not None:
@@ -92,26 +85,6 @@ def in_loop(scenario_name: str, vehicle: VehicleParams, duration_s: float | None
     ctrl = make_ndi_ftsmc(vehicle, None, "actuators", "mlnn")
     obs = load_observer(model, vehicle, config)
     ctrl.observer = obs
-    if wiring == "recommended":
-        mixer = Mixer(vehicle)
-        state = {"landed": True, "wrench": (vehicle.weight_n, (0.0, 0.0, 0.0))}
-        inner_update, obs_update = ctrl.update, obs.update
-
-        def update(meas, ref):
-            state["landed"] = meas.pos_ned_m[2] > -0.03 and abs(meas.vel_ned_m_s[2]) < 0.05
-            out = inner_update(meas, ref)
-            sp = out.setpoint
-            if isinstance(sp, ActuatorTarget):
-                t_n, tq = mixer.denormalise(sp.thrust_norm, sp.torque_norm)
-                state["wrench"] = realised_wrench(mixer, t_n, tq)
-            return out
-
-        def observe(dt, eul, gyro, _torque, **_controller_kwargs):
-            thrust, torque = state["wrench"]
-            return obs_update(dt, eul, gyro, torque, landed=state["landed"], thrust_n=thrust)
-
-        ctrl.update = update
-        obs.update = observe
     log = run_closed_loop(sc, ctrl, vehicle)
     air = np.flatnonzero(~log.on_ground.astype(bool))
     k0 = (int(air[0]) if air.size else 0) + int(round(1.0 * sc.control_rate_hz))
@@ -139,7 +112,7 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--beta", type=float, default=None)
     ap.add_argument("--no-adapt", action="store_true")
     ap.add_argument("--vehicle", default="f450")
-    ap.add_argument("--in-loop", choices=("recommended", "controller"), default=None,
+    ap.add_argument("--in-loop", action="store_true",
                     help="fly the NDI-FTSMC with the observer in its loop instead of replaying")
     args = ap.parse_args(argv)
     vehicle = load_vehicle(args.vehicle)
@@ -153,11 +126,11 @@ def main(argv: list[str] | None = None) -> int:
     for name in args.scenario or ["nominal", "case_c"]:
         if args.in_loop:
             for model in args.model or ["mlnn_f450", "slnn_f450"]:
-                r = in_loop(name, vehicle, args.duration, model, cfg, args.in_loop)
+                r = in_loop(name, vehicle, args.duration, model, cfg)
                 rm = ", ".join(f"{v:.4f}" for v in r["rmse_rad_s"])
                 trip = "none" if r["trip_t_s"] is None else f"t = {r['trip_t_s']:.2f} s ({r['reason']})"
                 pe = ", ".join(f"{v:.3f}" for v in r["pos_rmse_m"])
-                print(f"{name:10s} {model:14s} in loop ({args.in_loop}): rate RMSE p,q,r [{rm}] rad/s "
+                print(f"{name:10s} {model:14s} in loop: rate RMSE p,q,r [{rm}] rad/s "
                       f"until trip; trip {trip}; position RMSE N,E,D [{pe}] m")
             continue
         log, dt = fly(name, vehicle, args.duration, args.seed_offset, args.excitation, args.controller)

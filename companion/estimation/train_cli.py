@@ -10,7 +10,6 @@ from __future__ import annotations
 import argparse
 import datetime as _dt
 import sys
-from pathlib import Path
 
 from ..config import ConfigError
 from ..vehicle import load_vehicle

@@ -52,6 +52,8 @@ model:
   gyroscopic: true
   rotational_damping: true
   attitude_ff_time_constant_s: 0.03
+  attitude_ff_second_derivative: false
+  position_filter_gain_1_s: 0.0   # the paper filters nothing; default.yaml uses 2 1/s against the z noise
   observer_torque: ndi
 observer:                       # companion/estimation/config.py OBSERVER_SCHEMA, Table 2
   model: mlnn_f450
