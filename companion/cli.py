@@ -1,5 +1,6 @@
 """`companion` command line. Each subcommand lives in its own module, which provides
-``register(subparsers)``; add a module to SUBCOMMAND_MODULES to add a subcommand."""
+``register(subparsers)``; add a module to SUBCOMMAND_MODULES to add a subcommand.
+:func:`run_cli` is shared with `sim-bridge` (sim_bridge/cli.py)."""
 
 from __future__ import annotations
 
@@ -17,22 +18,23 @@ SUBCOMMAND_MODULES: list[str] = [
 ]
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="companion", description="MLNN-observer NDI-FTSMC companion flight stack for PX4")
+def run_cli(prog: str, description: str, modules: list[str], argv: list[str] | None) -> int:
+    """Parse ``argv`` with the subcommands of ``modules`` and run one; a ConfigError
+    becomes one line on stderr and exit code 2."""
+    parser = argparse.ArgumentParser(prog=prog, description=description)
     sub = parser.add_subparsers(dest="command", required=True)
-    for name in SUBCOMMAND_MODULES:
+    for name in modules:
         importlib.import_module(name).register(sub)
-    return parser
-
-
-def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
     args = parser.parse_args(argv)
     try:
         return int(args.func(args) or 0)
     except ConfigError as exc:
-        print(f"companion: configuration error: {exc}", file=sys.stderr)
+        print(f"{prog}: configuration error: {exc}", file=sys.stderr)
         return EXIT_CONFIG_ERROR
+
+
+def main(argv: list[str] | None = None) -> int:
+    return run_cli("companion", "MLNN-observer NDI-FTSMC companion flight stack for PX4", SUBCOMMAND_MODULES, argv)
 
 
 if __name__ == "__main__":

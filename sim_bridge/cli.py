@@ -3,11 +3,9 @@
 
 from __future__ import annotations
 
-import argparse
-import importlib
 import sys
 
-from companion.config import EXIT_CONFIG_ERROR, ConfigError
+from companion.cli import run_cli
 
 SUBCOMMAND_MODULES: list[str] = [
     "sim_bridge.evaluate",
@@ -15,22 +13,9 @@ SUBCOMMAND_MODULES: list[str] = [
 ]
 
 
-def build_parser() -> argparse.ArgumentParser:
-    parser = argparse.ArgumentParser(prog="sim-bridge", description="Simulated F450 and HIL bridge that emulates a PX4 Pixhawk over MAVLink")
-    sub = parser.add_subparsers(dest="command", required=True)
-    for name in SUBCOMMAND_MODULES:
-        importlib.import_module(name).register(sub)
-    return parser
-
-
 def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
-    args = parser.parse_args(argv)
-    try:
-        return int(args.func(args) or 0)
-    except ConfigError as exc:
-        print(f"sim-bridge: configuration error: {exc}", file=sys.stderr)
-        return EXIT_CONFIG_ERROR
+    return run_cli("sim-bridge", "Simulated F450 and HIL bridge that emulates a PX4 Pixhawk over MAVLink",
+                   SUBCOMMAND_MODULES, argv)
 
 
 if __name__ == "__main__":

@@ -163,20 +163,9 @@ class _Recorder:
         self.signals.append(signals)
 
     def finish(self, meta: dict) -> FlightLog:
-        widths = list(COLUMNS.values())
+        total = sum(COLUMNS.values())
         n = len(self.rows)
-        total = sum(widths)
-        arr = np.array(self.rows, dtype=float).reshape(n, total) if n else np.zeros((0, total))
-        data: dict[str, np.ndarray] = {}
-        j = 0
-        for name, w in COLUMNS.items():
-            col = arr[:, j:j + w]
-            data[name] = col[:, 0].copy() if w == 1 else col.copy()
-            j += w
-        data["on_ground"] = data["on_ground"].astype(bool)
-        data["fallback"] = data["fallback"].astype(bool)
-        data["est_healthy"] = data["est_healthy"]  # NaN where no estimate: stays float
-        data["sp_kind"] = data["sp_kind"].astype(np.int8)
+        data = columns_from_rows(np.array(self.rows, dtype=float).reshape(n, total) if n else np.zeros((0, total)))
         keys: list[str] = []
         seen = set()
         for s in self.signals:
@@ -186,6 +175,20 @@ class _Recorder:
                     keys.append(k)
         signals = {k: np.array([_as_float(s.get(k, NAN)) for s in self.signals], dtype=float) for k in keys}
         return FlightLog(data, signals, meta)
+
+
+def columns_from_rows(arr: np.ndarray) -> dict[str, np.ndarray]:
+    """An (n, sum(COLUMNS widths)) array of logged rows → FlightLog's named columns."""
+    data: dict[str, np.ndarray] = {}
+    j = 0
+    for name, w in COLUMNS.items():
+        col = arr[:, j:j + w]
+        data[name] = col[:, 0].copy() if w == 1 else col.copy()
+        j += w
+    data["on_ground"] = data["on_ground"].astype(bool)
+    data["fallback"] = data["fallback"].astype(bool)
+    data["sp_kind"] = data["sp_kind"].astype(np.int8)
+    return data  # est_healthy stays float: NaN where there was no estimate
 
 
 def _as_float(v) -> float:

@@ -58,7 +58,7 @@ from dataclasses import dataclass, fields
 from typing import Mapping
 
 from ..config import ConfigError, Field, Schema, load_yaml
-from ..frames import euler_to_quat, quat_from_rotation_matrix, quat_to_euler
+from ..frames import euler_to_quat, quat_conjugate, quat_from_rotation_matrix, quat_multiply, quat_to_euler
 from ..messages import (
     ActuatorTarget,
     AttitudeTarget,
@@ -183,21 +183,6 @@ def _gains_from_dict(values: dict, source, strict: bool = False) -> Px4Gains:
 
 # ---------------------------------------------------------------------------------------
 # Small vector/quaternion helpers on tuples (hot path)
-
-def _qmul(a: Quat, b: Quat) -> Quat:
-    aw, ax, ay, az = a
-    bw, bx, by, bz = b
-    return (
-        aw * bw - ax * bx - ay * by - az * bz,
-        aw * bx + ax * bw + ay * bz - az * by,
-        aw * by - ax * bz + ay * bw + az * bx,
-        aw * bz + ax * by - ay * bx + az * bw,
-    )
-
-
-def _qinv(q: Quat) -> Quat:
-    return (q[0], -q[1], -q[2], -q[3])
-
 
 def _qnorm(q: Quat) -> Quat:
     n = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
@@ -438,15 +423,15 @@ class AttitudeController:
         if abs(qd_red[1]) > 1.0 - 1e-5 or abs(qd_red[2]) > 1.0 - 1e-5:
             qd_red = qd
         else:
-            qd_red = _qmul(qd_red, q)
-        qd_dyaw = _qmul(_qinv(qd_red), qd)
+            qd_red = quat_multiply(qd_red, q)
+        qd_dyaw = quat_multiply(quat_conjugate(qd_red), qd)
         if qd_dyaw[0] < 0.0:
             qd_dyaw = (-qd_dyaw[0], -qd_dyaw[1], -qd_dyaw[2], -qd_dyaw[3])
         c0 = min(max(qd_dyaw[0], -1.0), 1.0)
         c3 = min(max(qd_dyaw[3], -1.0), 1.0)
         w = self.yaw_w
-        qd = _qmul(qd_red, (math.cos(w * math.acos(c0)), 0.0, 0.0, math.sin(w * math.asin(c3))))
-        qe = _qmul(_qinv(q), qd)
+        qd = quat_multiply(qd_red, (math.cos(w * math.acos(c0)), 0.0, 0.0, math.sin(w * math.asin(c3))))
+        qe = quat_multiply(quat_conjugate(q), qd)
         s = 2.0 if qe[0] >= 0.0 else -2.0
         k = self._k
         rx, ry, rz = s * qe[1] * k[0], s * qe[2] * k[1], s * qe[3] * k[2]

@@ -33,7 +33,7 @@ import numpy as np
 
 from companion.link import MavlinkLink
 
-from ..runner import COLUMNS, FlightLog, _setpoint_fields
+from ..runner import COLUMNS, FlightLog, columns_from_rows, setpoint_fields
 from .modes import MODES
 from .autopilot import EmulatedPx4
 
@@ -71,7 +71,7 @@ class TruthRecorder:
             *meas.pos_ned_m, *meas.vel_ned_m_s, *meas.euler_rad, *meas.gyro_frd_rad_s,
             *_N3, *_N3, *_N3, NAN,
             *_N3, *_N3, *_N3, *_N3, NAN,
-            *_setpoint_fields(sp),
+            *setpoint_fields(sp),
             *inner.rates_sp, *inner.torque_norm,
             *sim.cycle_motor_commands, *wrench, *wind_k,
             0.0,
@@ -83,15 +83,7 @@ class TruthRecorder:
     def flight_log(self, meta: dict) -> FlightLog:
         n = len(self.rows) // _WIDTH
         arr = np.frombuffer(self.rows, dtype=float).reshape(n, _WIDTH) if n else np.zeros((0, _WIDTH))
-        data = {}
-        j = 0
-        for name, w in COLUMNS.items():
-            col = arr[:, j:j + w]
-            data[name] = col[:, 0].copy() if w == 1 else col.copy()
-            j += w
-        data["on_ground"] = data["on_ground"].astype(bool)
-        data["fallback"] = data["fallback"].astype(bool)
-        data["sp_kind"] = data["sp_kind"].astype(np.int8)
+        data = columns_from_rows(arr)
         s = np.frombuffer(self.sig, dtype=float).reshape(n, len(_SIGNALS)) if n else np.zeros((0, len(_SIGNALS)))
         signals = {k: s[:, i].copy() for i, k in enumerate(_SIGNALS)}
         return FlightLog(data, signals, meta)
