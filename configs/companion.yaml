@@ -37,7 +37,8 @@ loop:
 
 controller:
   name: ndi_ftsmc             # sim_bridge.controllers: ndi_ftsmc, cascaded_pid, ...
-  output: attitude            # attitude | rates | actuators (actuators: PX4 < 1.14 or the bridge only)
+  output: rates               # rates | attitude | actuators (actuators: PX4 < 1.14 or the bridge only);
+                              # rates: the companion runs position + attitude loops on the observer's rates
   gains: default              # configs/gains name or path (default = the project's tuning; paper = Table 2)
   vehicle: f450
 

@@ -19,8 +19,11 @@ import pytest
 from test_companion_support import (ROOT, bridge_summary, companion_cmd, events, free_udp_port, read_tlog,
                                     start_bridge, start_companion, stop, wait_for_line, write_config)
 
-#: the controller the process flies in these tests (the product default is ndi_ftsmc)
+#: the controller the flights fly (the product default, ndi_ftsmc: MLNN observer + NDI-FTSMC)
 CONTROLLER = os.environ.get("COMPANION_TEST_CONTROLLER", "ndi_ftsmc")
+#: the tests of the process's own behaviour (takeover, silence, signals, bad data, refusal) fly
+#: the PX4-like cascade: they test the shell, which is the same whatever FlightController it runs
+BEHAVIOUR_CONTROLLER = "cascaded_pid"
 DURATION_S = 3.0
 # In lockstep a bridge process starved by a busy machine is not a vehicle flying on: the
 # flights allow 1 s of silence (the input-age test itself uses the real 0.1 s limit).
@@ -121,13 +124,13 @@ def test_flight_over_serial_pty_at_921600(tmp_path):
     assert pty and pty.startswith("/dev/pts/")
     try:
         comp = start_companion(f"serial://{pty}:921600", log_dir, "--scenario", "nominal", "--duration",
-                               str(DURATION_S), "--output", "attitude", "--controller", CONTROLLER,
+                               str(DURATION_S), "--controller", CONTROLLER,
                                *LOCKSTEP_AGE, "--config", str(write_config(tmp_path / "c.yaml",
                                                             "streams: {LOCAL_POSITION_NED: 250}")))
         out, err = comp.communicate(timeout=TIMEOUT_S)
     finally:
         brc, bout, berr = stop(bridge)
-    _check_completed_flight(comp.returncode, err, bridge_summary(bout), log_dir, truth, "attitude")
+    _check_completed_flight(comp.returncode, err, bridge_summary(bout), log_dir, truth, "rates")  # the default
     assert json.loads((log_dir / "summary.json").read_text())["link"] == f"serial://{pty}:921600"
 
 
@@ -162,10 +165,10 @@ def test_stops_commanding_within_one_cycle_of_a_pilot_mode_change(tmp_path):
     log_dir = tmp_path / "companion"
     cfg = write_config(tmp_path / "c.yaml", "flight: {end_wait_s: 0.5}")
     comp = start_companion(f"udpin://127.0.0.1:{port}", log_dir, "--scenario", "nominal", "--duration", "30",
-                           "--controller", CONTROLLER, "--config", str(cfg), *LOCKSTEP_AGE)
+                           "--controller", BEHAVIOUR_CONTROLLER, "--config", str(cfg), *LOCKSTEP_AGE)
     bridge, _ = start_bridge([f"udpout://127.0.0.1:{port}"], None, gcs_links=(f"udpout://127.0.0.1:{gcs}",))
     try:
-        asyncio.run(_pilot_takes_over(gcs))
+        asyncio.run(asyncio.wait_for(_pilot_takes_over(gcs), TIMEOUT_S))
         out, err = comp.communicate(timeout=TIMEOUT_S)
     finally:
         if comp.poll() is None:
@@ -194,7 +197,7 @@ def test_holds_within_the_input_age_limit_when_the_bridge_goes_silent(tmp_path):
     log_dir = tmp_path / "companion"
     cfg = write_config(tmp_path / "c.yaml", "flight: {end_wait_s: 0.5}\nsafety: {input_max_age_s: 0.1}")
     comp = start_companion(f"udpin://127.0.0.1:{port}", log_dir, "--scenario", "nominal", "--duration", "30",
-                           "--controller", CONTROLLER, "--config", str(cfg))
+                           "--controller", BEHAVIOUR_CONTROLLER, "--config", str(cfg))
     bridge, _ = start_bridge([f"udpout://127.0.0.1:{port}"], None)
     try:
         wait_for_line(comp.stderr, "companion: flight: flying")
@@ -239,7 +242,7 @@ def test_actuator_output_is_refused_on_stock_px4(tmp_path):
         peer = await MiniPx4(f"udpout://127.0.0.1:{port}", load_scenario("nominal"), bridge_marker=None).start()
         proc = await asyncio.create_subprocess_exec(*companion_cmd(f"udpin://127.0.0.1:{port}", tmp_path / "c",
                                                                    "--output", "actuators", "--controller",
-                                                                   CONTROLLER), cwd=ROOT,
+                                                                   BEHAVIOUR_CONTROLLER), cwd=ROOT,
                                                     stderr=asyncio.subprocess.PIPE)
         _, err = await asyncio.wait_for(proc.communicate(), TIMEOUT_S)
         await peer.close()
@@ -258,7 +261,7 @@ def test_sigint_in_the_air_hands_the_vehicle_to_px4_hold(tmp_path):
     log_dir = tmp_path / "companion"
     cfg = write_config(tmp_path / "c.yaml", "flight: {end_wait_s: 0.5}")
     comp = start_companion(f"udpin://127.0.0.1:{port}", log_dir, "--scenario", "nominal", "--duration", "30",
-                           "--controller", CONTROLLER, "--config", str(cfg), *LOCKSTEP_AGE)
+                           "--controller", BEHAVIOUR_CONTROLLER, "--config", str(cfg), *LOCKSTEP_AGE)
     bridge, _ = start_bridge([f"udpout://127.0.0.1:{port}"], None)
     try:
         wait_for_line(comp.stderr, "companion: flight: flying")
@@ -292,7 +295,7 @@ def test_odd_and_malformed_messages_are_counted_and_ignored_in_flight(tmp_path):
         peer = await MiniPx4(f"udpout://127.0.0.1:{port}", load_scenario("nominal")).start()
         proc = await asyncio.create_subprocess_exec(
             *companion_cmd(f"udpin://127.0.0.1:{port}", log_dir, "--scenario", "nominal", "--duration", "2",
-                           "--controller", CONTROLLER, *LOCKSTEP_AGE), cwd=ROOT, stderr=asyncio.subprocess.PIPE)
+                           "--controller", BEHAVIOUR_CONTROLLER, *LOCKSTEP_AGE), cwd=ROOT, stderr=asyncio.subprocess.PIPE)
         injected = False
         other = mavlink2.MAVLink(None, srcSystem=42, srcComponent=1)
         orig_step = peer._step

@@ -191,6 +191,9 @@ def test_landing_reference_is_continuous_and_ends_at_rest_below_the_ground(tmp_p
         r = f._land_reference(k * 0.004, 100.0)
         step = max(abs(a - b) for a, b in zip(r.pos_ned_m, prev.pos_ned_m))
         assert step < 0.004 * 1.3 and r.yaw_rad == 0.2          # no jumps: at most ~v*dt per cycle
+        jolt = max(abs(a - b) for a, b in zip(r.acc_ned_m_s2, prev.acc_ned_m_s2))
+        assert jolt < 0.01                                        # nor steps in the acceleration
+        assert math.hypot(*r.acc_ned_m_s2[:2]) <= 1.0 + 1e-9     # braking within 1 m/s^2
         prev = r
     assert prev.vel_ned_m_s == (0.0, 0.0, 0.0) and prev.pos_ned_m[2] == pytest.approx(0.3)
     f.signals.close()

@@ -31,7 +31,8 @@ def register(subparsers) -> None:
 
 
 def add_arguments(p) -> None:
-    p.add_argument("--output", choices=OUTPUT_MODES, default="attitude")
+    # rates: the companion runs the outer and the attitude loop on the MLNN observer's rates
+    p.add_argument("--output", choices=OUTPUT_MODES, default="rates")
     p.add_argument("--controller", default=None, help="default: the config's (ndi_ftsmc)")
     p.add_argument("--gains", default=None)
     p.add_argument("--scenario", default="nominal")

@@ -17,6 +17,7 @@ Phases::
 from __future__ import annotations
 
 import asyncio
+import gc
 import math
 import os
 import time
@@ -468,6 +469,10 @@ class Flight:
     # ------------------------------------------------------------------ the loop
     async def _control_loop(self) -> None:
         self.set_phase("PRESTREAM")
+        # Everything built so far (modules, controller, observer weights) is long-lived: move it
+        # out of the collector's sight so a collection in the 250 Hz loop has little to walk.
+        gc.collect()
+        gc.freeze()
         loop = self._loop
         timer = self.cfg["loop"]["trigger"] == "timer"
         next_tick = time.perf_counter()
@@ -701,32 +706,37 @@ class Flight:
         return self._land_reference(meas.t_s - self._land_t0, t_traj)
 
     def _land_reference(self, tau: float, t_traj: float) -> TrajectoryPoint:
-        """LAND: from the trajectory's last point, brake to rest (constant deceleration, at
-        most 1 m/s², over at least 1 s) and go down at land_speed (ramped in over 1 s) to just
-        below the ground, so the vehicle settles with the thrust reduced and the landed
-        detection takes over. No steps in the reference: a step at 5 m would be a jolt."""
+        """LAND: from the trajectory's last point, brake to rest and go down at land_speed to
+        just below the ground (so the vehicle settles with the thrust reduced and the landed
+        detection takes over). Both are smoothstep blends (3u² − 2u³ of the velocity), so the
+        reference's velocity and acceleration have no steps — a step at 5 m would be a jolt the
+        controller answers with a tilt: braking peaks at 1 m/s² over at least 1.5 s, the
+        descent speed comes in over 2 s."""
         lf = self._land_from
         v_land = self.cfg["flight"]["land_speed_m_s"]
         (px, py, pz), (vx, vy, vz0) = lf.pos_ned_m, lf.vel_ned_m_s
-        T = max(1.0, math.hypot(vx, vy) / 1.0)
-        if tau < T:
-            k_pos, k_vel, acc = tau - tau * tau / (2 * T), 1.0 - tau / T, -1.0 / T
-        else:
-            k_pos, k_vel, acc = T / 2, 0.0, 0.0
-        Tr = 1.0
+        T = max(1.5, 1.5 * math.hypot(vx, vy) / 1.0)
+        u = min(1.0, tau / T)
+        k_pos = T * (u - u ** 3 + 0.5 * u ** 4)            # ∫ (1 − s) dτ
+        k_vel = 1.0 - (3 * u * u - 2 * u ** 3)
+        k_acc = -6 * u * (1 - u) / T
+        Tr = 2.0
+        w = min(1.0, tau / Tr)
+        dv = v_land - vz0
         if tau < Tr:
-            z = pz + vz0 * (tau - tau * tau / (2 * Tr)) + v_land * tau * tau / (2 * Tr)
-            vz = vz0 * (1 - tau / Tr) + v_land * tau / Tr
-            az = (v_land - vz0) / Tr
+            z = pz + vz0 * tau + dv * Tr * (w ** 3 - 0.5 * w ** 4)
+            vz = vz0 + dv * (3 * w * w - 2 * w ** 3)
+            az = dv * 6 * w * (1 - w) / Tr
         else:
-            z = pz + vz0 * Tr / 2 + v_land * (Tr / 2 + tau - Tr)
+            z = pz + vz0 * Tr + dv * Tr * 0.5 + v_land * (tau - Tr)
             vz, az = v_land, 0.0
         z_end = self._z_ground + 0.3
         if z >= z_end:
             z, vz, az = z_end, 0.0, 0.0
         return TrajectoryPoint(t_s=t_traj, pos_ned_m=(px + vx * k_pos, py + vy * k_pos, z),
                                vel_ned_m_s=(vx * k_vel, vy * k_vel, vz),
-                               acc_ned_m_s2=(vx * acc, vy * acc, az), yaw_rad=lf.yaw_rad)
+                               acc_ned_m_s2=(vx * k_acc, vy * k_acc, az), yaw_rate_rad_s=0.0,
+                               yaw_rad=lf.yaw_rad)
 
     def _fly_cycle(self, meas: Measurement, now: float, age: float, tb_ms: int) -> None:
         ref = self._reference(meas)
@@ -739,7 +749,8 @@ class Flight:
         except Exception as exc:   # noqa: BLE001 - the numerical core must not take the process down
             self._safe_action(f"controller raised {type(exc).__name__}: {exc}")
             return
-        bad = self.safety.check_output(out, meas.t_s)
+        touchdown = self.phase == "LAND" and meas.pos_ned_m[2] > self._z_ground - 0.5
+        bad = self.safety.check_output(out, meas.t_s, check_observer=not touchdown)
         if bad:
             self._safe_action(bad)
             return

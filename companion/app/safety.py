@@ -50,10 +50,12 @@ class SafetyMonitor:
                 return (f"geofence: {axis} = {v:.2f} m outside [{self.box_min[i]:g}, {self.box_max[i]:g}] m")
         return None
 
-    def check_output(self, out: ControlOutput, t_s: float) -> str | None:
+    def check_output(self, out: ControlOutput, t_s: float, check_observer: bool = True) -> str | None:
+        """``check_observer`` False at touchdown: ground contact is outside the free-flight
+        model the observer runs on, so its health flag there says nothing about the flight."""
         if not setpoint_is_finite(out.setpoint):
             return "non-finite command"
-        healthy = observer_healthy(out)
+        healthy = observer_healthy(out) or not check_observer
         if healthy:
             self._unhealthy_since = None
         else:

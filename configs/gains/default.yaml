@@ -2,20 +2,20 @@
 # Produced by benchmarks/tune_gains.py (coordinate descent, factors 0.7 / 1.4, horizontal
 # axes shared) started from configs/gains/paper.yaml, cost = true-state position MSE
 # (x + y + z) of the full 100 s nominal + case_c flights:
-#   .venv/bin/python benchmarks/tune_gains.py --start configs/gains/paper.yaml --rounds 2 --observer mlnn --robust  (then attitude.K_f back to Table 2's values after the observer changed)
+#   .venv/bin/python benchmarks/tune_gains.py --start configs/gains/paper.yaml --rounds 2 --observer mlnn --robust; then (observer retrained) attitude.K_f back to Table 2, model.position_filter_gain_1_s: 2 and one more round: --start <that> --rounds 1 --observer mlnn --robust
 # Same structure and units as paper.yaml: position per NED axis [north, east, down],
 # attitude per [roll, pitch, yaw]; virtual-control units (m/s^2, rad/s^2).
 name: default
 description: "project tuning of the corrected NDI-FTSMC (benchmarks/tune_gains.py)"
 position:
-  k_p: [7, 7, 4.9]
-  k_i: [3.25, 3.5, 9.8]
-  K_f: [4.9, 4.9, 7.84]
+  k_p: [4.9, 4.9, 6.86]
+  k_i: [4.55, 4.9, 13.72]
+  K_f: [4.9, 4.9, 10.98]
   eta_f: [0.25, 0.25, 0.01]
   lambda_f: [0.08, 0.08, 0.05]
   alpha_f: 0.6
   beta_f: 0.7
-  boundary_layer: [0.7, 0.7, 1]   # Phi [m/s]
+  boundary_layer: [0.98, 0.98, 0.7]   # Phi [m/s]
   terminal_eps: 0.01
   integral_band: [0.5, 0.5, 0.5]    # [m]
   integral_limit: [2, 2, 2]   # [m s]
@@ -24,20 +24,20 @@ position:
 # (hand-picked, docs/control.md §5; without this section those modes use the gains above and
 # the actuator-tuned outer loop oscillates at ~1 Hz around PX4's attitude loop).
 position_px4_modes:
-  k_p: [2.5, 2.5, 4.9]
-  k_i: [1.0, 1.0, 9.8]
-  K_f: [3.0, 3.0, 7.84]
+  k_p: [2.5, 2.5, 6.86]
+  k_i: [1.0, 1.0, 13.72]
+  K_f: [3.0, 3.0, 10.98]
   eta_f: [0.25, 0.25, 0.01]
   lambda_f: [0.08, 0.08, 0.05]
   alpha_f: 0.6
   beta_f: 0.7
-  boundary_layer: [1.0, 1.0, 1]
+  boundary_layer: [1.0, 1.0, 0.7]
   terminal_eps: 0.01
   integral_band: [0.5, 0.5, 0.5]
   integral_limit: [2, 2, 2]
 attitude:
-  k_p: [5, 5, 3.5]
-  k_i: [5.25, 5.25, 2.5]
+  k_p: [7, 7, 2.45]
+  k_i: [7.35, 7.35, 2.5]
   K_f: [142.2, 137, 41]
   eta_f: [23.7, 22.8, 27.3]
   lambda_f: [0.05, 0.05, 0.05]
@@ -63,6 +63,7 @@ model:
   rotational_damping: true
   attitude_ff_time_constant_s: 0.03
   attitude_ff_second_derivative: false
+  position_filter_gain_1_s: 2.0   # complementary filter position/velocity [1/s]
   observer_torque: ndi
 observer:                       # companion/estimation/config.py OBSERVER_SCHEMA (Table 2 values)
   model: mlnn_f450
