@@ -198,3 +198,21 @@ def test_landing_reference_is_continuous_and_ends_at_rest_below_the_ground(tmp_p
     assert prev.vel_ned_m_s == (0.0, 0.0, 0.0) and prev.pos_ned_m[2] == pytest.approx(0.3)
     f.signals.close()
     f.events.close()
+
+
+def test_trajectory_file_or_scenario_and_duration_override(tmp_path):
+    from companion.app.fly import build_parts
+
+    p = tmp_path / "t.yaml"
+    p.write_text("kind: hover\nposition_ned_m: [1.0, 2.0, -3.0]\ntakeoff_time_s: 2.0\nduration_s: 12.0\n")
+    cfg = load_settings(None, {"flight.trajectory": str(p), "controller.name": "cascaded_pid"})
+    _, ctrl, traj, duration = build_parts(cfg)
+    assert duration == 12.0 and traj.sample(20.0).pos_ned_m == pytest.approx((1.0, 2.0, -3.0))
+    assert traj.sample(0.0).pos_ned_m[2] == pytest.approx(0.0)            # it starts on the ground
+    cfg = load_settings(None, {"flight.scenario": "nominal", "flight.duration_s": 7.5,
+                               "controller.name": "cascaded_pid"})
+    _, _, traj, duration = build_parts(cfg)
+    assert duration == 7.5 and traj.sample(0.0).pos_ned_m == pytest.approx((6.0, 0.0, 0.0))
+    p.write_text("kind: spiral\n")
+    with pytest.raises(ConfigError, match="kind"):
+        build_parts(load_settings(None, {"flight.trajectory": str(p), "controller.name": "cascaded_pid"}))

@@ -774,10 +774,14 @@ class Flight:
         low = meas.pos_ned_m[2] > self._z_ground - 0.15
         near = low and abs(meas.vel_ned_m_s[2]) < 0.25
         px4_landed = t.landed_state == MAV_LANDED_STATE_ON_GROUND and low
-        if px4_landed or near:
+        # On the ground the controller only winds up against it (its reference is below the
+        # ground); with actuator setpoints the mixer's desaturation can even lift the vehicle
+        # off again. So contact (within 5 cm of the take-off height) ends the descent at once.
+        contact = meas.pos_ned_m[2] > self._z_ground - 0.05
+        if px4_landed or near or contact:
             if self._landed_since is None:
                 self._landed_since = meas.t_s
-            if px4_landed or meas.t_s - self._landed_since >= fl["landed_hold_s"]:
+            if px4_landed or contact or meas.t_s - self._landed_since >= fl["landed_hold_s"]:
                 self.event("landed", f"touchdown at NED z {meas.pos_ned_m[2]:.2f} m "
                                      f"(landed_state {t.landed_state})")
                 self._seq_cmd = None

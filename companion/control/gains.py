@@ -92,8 +92,9 @@ MODEL_SCHEMA = Schema(
         "position_filter_gain_1_s": Field("float", default=0.0, min=0.0, max=1.0e3,
                                           doc="complementary filter of the measured position with the measured "
                                               "velocity, gain L [1/s] (bandwidth of the position noise); 0 = off"),
-        "observer_torque": Field("str", default="ndi", choices=("ndi",),
-                                 doc="torque fed to the observer in attitude/rates mode: the NDI's own command"),
+        "observer_torque": Field("str", default="px4_model", choices=("px4_model", "ndi"),
+                                 doc="torque fed to the observer in attitude/rates mode: a model of PX4's "
+                                     "attitude P + rate PID (PX4 default gains), or the NDI's own command"),
     }
 )
 

@@ -4,18 +4,21 @@ Structure (derivation and the fixes of the paper's defects: ``docs/control.md``)
 
 * Outer loop, per NED axis: e = p_ref − p, ė = v_ref − v, surface
   s = ė + k_p e + k_i ∫e + λ φ(e), φ(e) = sig(e)^α with a C¹ quadratic core |e| < ε;
-  the NDI inversion of the double integrator plus the reaching law
-  ṡ = −K sat(s/Φ) − η sig(s)^β gives the virtual acceleration
-  a = a_ref + k_p ė + k_i e + λ φ'(e) ė + K sat(s/Φ) + η sig(s)^β.
+  the NDI inversion of the double integrator plus the reaching law ṡ = −ρ(s)
+  (ρ = K sign(s) + η sig(s)^β outside the boundary layer |s| ≤ Φ, linear inside) gives
+  the virtual acceleration a = a_ref + k_p ė + k_i e + λ φ'(e) ė + ρ(s).
   Gravity (and the modelled drag) are cancelled: W = m (g e_z − a) − D̂ is the force the
   rotors must produce; its direction is the commanded attitude (φ_d, θ_d, ψ_ref), its
   projection on the current body axis the collective thrust T = W_z / (cφ cθ).
 * Inner loop, relative degree 2 (angles → torques), the same surface on the Euler angles
   with the rate estimate of the observer: s = Θ̇_cmd − Θ̇, Θ̇_cmd = Θ̇_d + k_p e + k_i ∫e + λ φ(e),
-  Θ̈_cmd = Θ̈_d + k_p ė + k_i e + λ φ'(e) ė + K sat(s/Φ) + η sig(s)^β,
+  Θ̈_cmd = Θ̈_d + k_p ė + k_i e + λ φ'(e) ė + ρ(s),
   ω̇_cmd = R_W⁻¹ (Θ̈_cmd − Ṙ_W ω̂),  τ = I ω̇_cmd + ω̂ × I ω̂ − τ̂_g + C ω̂.
   In ``rates`` mode the body-rate command ω_cmd = R_W⁻¹ Θ̇_cmd (the rate that puts the
   attitude on s = 0) goes to PX4's rate loop.
+* Around them: a complementary position filter (noisy position, clean velocity), a land
+  detector for the observer and the integrators, anti-windup, the saturations of
+  docs/control.md §2.3, and the safe setpoint on non-finite input.
 
 Hot path: plain floats, no numpy (see benchmarks/controller_step.py).
 """
@@ -40,6 +43,7 @@ from ..messages import (
 from ..estimation.observer import realised_wrench  # (T, τ) as the mixer's desaturation realises them
 from ..mixer import ROTOR_SPIN, Mixer
 from ..vehicle import VehicleParams
+from .cascaded_pid import mix_with_saturation
 from .gains import Gains, LoopGains, load_gains
 
 _TWO_PI = 2.0 * math.pi
@@ -213,12 +217,21 @@ class NdiFtsmc:
         self._rot_thrust_max = params.rotor_thrust_max_n
         self._hover_norm = params.hover_thrust_normalised
         self._tau_max_full = self.mixer.torque_max_nm
+        # Torque fed to the observer when PX4 makes it (attitude/rates modes): a model of
+        # PX4's attitude P + rate PID with PX4's default gains (companion.control.cascaded_pid,
+        # the same code the baseline and the emulated PX4 run), or the NDI's own torque.
+        self._px4_att = self._px4_rate = None
+        if self.output_mode is not OutputMode.ACTUATORS and model["observer_torque"] == "px4_model":
+            from .cascaded_pid import AttitudeController, Px4Gains, RateController  # noqa: PLC0415
+
+            px4_gains = Px4Gains()
+            self._px4_att = AttitudeController(px4_gains)
+            self._px4_rate = RateController(px4_gains, 1.0 / _DT_NOMINAL_S)
         self._reset_state(0.0, 0.0)
 
     # ------------------------------------------------------------------------------------
     def _reset_state(self, t_s: float, yaw: float) -> None:
         self._t_prev: float | None = None
-        self._t0 = t_s
         self._ipos = [0.0, 0.0, 0.0]
         self._iatt = [0.0, 0.0, 0.0]
         self._ang_d_prev: tuple[float, float] | None = None
@@ -230,6 +243,8 @@ class NdiFtsmc:
         self._yaw_safe = yaw
         self._n_nonfinite = 0
         self.last_fault = ""
+        if self._px4_rate is not None:
+            self._px4_rate.reset()
         self._z_reset: float | None = None
         self._pos_f: list[float] | None = None
         self._airborne = False
@@ -292,6 +307,23 @@ class NdiFtsmc:
                    observer_healthy=float(bool(getattr(self.observer, "healthy", True))),
                    nonfinite_count=float(self._n_nonfinite))
         return ControlOutput(sp, None, sig)
+
+    def _model_px4_torque(self, sp: Any, meas: Measurement, gyro, dt: float, landed: bool,
+                          thrust_norm: float) -> None:
+        """The torque PX4 will make from our attitude/rates setpoint (model of its loops,
+        PX4 default gains), as the mixer realises it: what the observer is told was applied."""
+        if isinstance(sp, AttitudeTarget):
+            qm = meas.quat if meas.quat is not None else euler_to_quat(*meas.euler_rad)
+            rates_sp = self._px4_att.update(qm, sp.q, sp.yaw_rate_ff_rad_s)
+        else:
+            rates_sp = sp.rates_frd_rad_s
+        tn = self._px4_rate.update(gyro, rates_sp, dt, landed)
+        u, pos_sat, neg_sat = mix_with_saturation(self.mixer, min(1.0, max(0.0, thrust_norm)), tn)
+        self._px4_rate.set_saturation(pos_sat, neg_sat)
+        t_r, tq = self.mixer.controls_from_commands(u)
+        tm = self._tau_max_full
+        self._thrust = t_r * self.params.thrust_max_n
+        self._tau = (tq[0] * tm[0], tq[1] * tm[1], tq[2] * tm[2])
 
     # ------------------------------------------------------------------------------------
     def update(self, meas: Measurement, ref: TrajectoryPoint) -> ControlOutput:
@@ -520,12 +552,12 @@ class NdiFtsmc:
                 ia[1] = _clip(ia[1] + e2 * dt, -aax[1].ilim, aax[1].ilim)
             if _integrate(aax[2], s3, e3):
                 ia[2] = _clip(ia[2] + e3 * dt, -aax[2].ilim, aax[2].ilim)
-        if obs is not None:
-            # what the X mixer will really ask of the rotors (it gives way on yaw, then thrust)
-            self._thrust, self._tau = realised_wrench(self.mixer, thrust, (tx, ty, tz))
-        else:
+        if obs is None:
             self._tau = (tx, ty, tz)
             self._thrust = thrust
+        elif self._px4_rate is None:
+            # what the X mixer will really ask of the rotors (it gives way on yaw, then thrust)
+            self._thrust, self._tau = realised_wrench(self.mixer, thrust, (tx, ty, tz))
         if self._gyro_comp:
             mi = self._mix_inv
             b = self._b
@@ -548,6 +580,8 @@ class NdiFtsmc:
             sp = RatesTarget((p_cmd, q_cmd, r_cmd), thrust_norm)
         else:
             sp = AttitudeTarget(euler_to_quat(phi_d, theta_d, psi_d), thrust_norm, dpsi_d)
+        if obs is not None and self._px4_rate is not None:
+            self._model_px4_torque(sp, meas, gyro if gyro_ok else (p, q, r), dt, landed, thrust_norm)
 
         # healthy: this cycle's command is the controller's own (not the safe setpoint); the
         # observer's state (MLNN or its fallback estimator) is reported separately.

@@ -64,7 +64,7 @@ model:
   attitude_ff_time_constant_s: 0.03
   attitude_ff_second_derivative: false
   position_filter_gain_1_s: 2.0   # complementary filter position/velocity [1/s]
-  observer_torque: ndi
+  observer_torque: px4_model   # attitude/rates modes: model of PX4's loops (docs/control.md §5)
 observer:                       # companion/estimation/config.py OBSERVER_SCHEMA (Table 2 values)
   model: mlnn_f450
   gamma: 238.0
