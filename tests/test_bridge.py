@@ -622,3 +622,31 @@ def test_setup_signing_provisions_key_persists_and_is_refused_when_armed(tmp_pat
             await c.sync()
         assert br.summary["links"][0]["rx_signature_rejected"] == 1 and br.summary["armed"] is False
     run(main())
+
+
+def test_lockstep_heartbeat_reaches_a_client_whose_heartbeats_crawl_the_clock():
+    # A client that only heartbeats advances lockstep time one period (4 ms) per heartbeat,
+    # so simulated-time HEARTBEATs (1 Hz of vehicle time) would be minutes of wall time
+    # apart; the bridge must stay discoverable. The client here beats every 0.3 s of wall
+    # time (its own pace, as a connecting companion's), so the clock never stands still.
+    async def main():
+        async with BridgeProcess(["--lockstep"]) as br:
+            c = Client(br)
+            await c.sync()
+            hb = c.link.mav.heartbeat_encode(M.MAV_TYPE_ONBOARD_CONTROLLER, M.MAV_AUTOPILOT_INVALID, 0, 0, 4)
+
+            async def beat():
+                while True:
+                    c.link.send(hb)
+                    await asyncio.sleep(0.3)
+
+            beating = asyncio.create_task(beat())
+            try:
+                for _ in range(2):
+                    m = await c.link.recv_match("HEARTBEAT", 2.0, condition=lambda m: m.get_srcSystem() == SYS)
+                    assert m is not None, "no bridge HEARTBEAT within 2 s of wall time"
+            finally:
+                beating.cancel()
+            await c.sync()
+            assert c.t_ms < 1000   # keep-alives, not the 1 Hz beats of simulated time
+    run(main())

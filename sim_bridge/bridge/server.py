@@ -14,8 +14,9 @@ Pacing (``BridgeServer.clock``):
     is therefore clocked by its setpoints alone — bit-for-bit the in-process runner — while
     a client that stops sending setpoints but keeps sending heartbeats keeps time going, so
     the COM_OF_LOSS_T failsafe fires in simulated time as it would on a vehicle;
-  - nothing else advances time; while it stands still the bridge repeats its HEARTBEAT
-    once per wall-clock second so that a client connecting late finds it.
+  - nothing else advances time; whenever simulated time gives no HEARTBEAT for a wall-clock
+    second (it stands still, or crawls), the bridge sends one, so that a client connecting
+    late finds it.
 """
 
 from __future__ import annotations
@@ -107,6 +108,7 @@ class BridgeServer:
         self.stop_event: asyncio.Event | None = None
         self._sp_since_hb = False
         self._last_tick_wall = 0.0
+        self._last_heartbeat_wall = 0.0
         self.lateness_s: list[float] = []
         self.resyncs = 0
         self.wall_start = 0.0
@@ -139,6 +141,8 @@ class BridgeServer:
             os.replace(tmp, path)
 
     def _emit(self, link, msg) -> None:
+        if msg.get_msgId() == 0:  # HEARTBEAT
+            self._last_heartbeat_wall = time.monotonic()
         if link is None:
             for lk in self.links:
                 lk.send(msg)
@@ -238,7 +242,10 @@ class BridgeServer:
     async def _keepalive_loop(self) -> None:
         while True:
             await asyncio.sleep(1.0)
-            if time.monotonic() - self._last_tick_wall >= 1.0:
+            # Simulated time may crawl (a client ticking only with its 1 Hz heartbeats
+            # advances 4 ms a wall second): a HEARTBEAT at least once per wall second
+            # keeps the vehicle discoverable whatever the clock does.
+            if time.monotonic() - self._last_heartbeat_wall >= 1.0:
                 self._emit(None, self.ap.heartbeat())
 
     async def _status_loop(self) -> None:
