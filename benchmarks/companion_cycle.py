@@ -7,12 +7,12 @@
    (ATTITUDE, HIGHRES_IMU, LOCAL_POSITION_NED, as the bridge packs them, from a simulated
    flight) → pymavlink decode → Telemetry → Measurement → controller (observer inside) →
    safety checks → setpoint encoded and packed. Median and p99 over --cycles cycles.
-2. Loop latency and sustained rate on loopback: a real-time PX4-like MAVLink peer (the
-   simulated vehicle at 250 Hz of wall time, tests/test_companion_support.MiniPx4) sends
-   ATTITUDE/IMU/position; `companion fly` runs as its own process over UDP 127.0.0.1. The peer
-   stamps each ATTITUDE when it sends it and the setpoint that answers it (same
-   time_boot_ms) when it arrives: latency median/p99; a miss is an ATTITUDE not answered
-   before the next control period. Over --seconds of flight.
+2. Loop latency and sustained rate on loopback: `sim-bridge run` (real time, 1 kHz physics,
+   the streams at the 250 Hz the companion asks with SET_MESSAGE_INTERVAL) and `companion fly`
+   as two processes over UDP 127.0.0.1. The bridge stamps each ATTITUDE it sends armed in
+   OFFBOARD and the setpoint that answers it (same time_boot_ms) when it arrives: latency
+   median/p99/max; a miss is an ATTITUDE not answered within one control period. The figures
+   are the bridge's own (its JSON summary, "setpoint_latency"). Over --seconds of flight.
 3. The companion process's resident memory (VmHWM, peak RSS) and whether torch got imported.
 
 Targets (issue 5): cycle p99 <= 500 us, latency p99 <= 2 ms, 250 Hz for 60 s with < 0.1 %
@@ -22,9 +22,9 @@ misses, RSS <= 200 MB.
 from __future__ import annotations
 
 import argparse
-import asyncio
 import json
 import os
+import signal
 import socket
 import subprocess
 import sys
@@ -36,7 +36,6 @@ import numpy as np
 
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
-sys.path.insert(0, str(ROOT / "tests"))
 
 
 def cycle_cost(controller_name: str, output: str, cycles: int) -> dict:
@@ -132,94 +131,91 @@ def _fifo(priority: int) -> None:
     os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
 
 
-async def realtime_loop(controller_name: str, output: str, seconds: float, rt: bool = False) -> dict:
-    from sim_bridge.scenario import load_scenario
-    from test_companion_support import MiniPx4
+def realtime_loop(controller_name: str, output: str, seconds: float, rt: bool = False) -> dict:
+    import yaml
 
     port = _free_port()
     tmp = Path(tempfile.mkdtemp(prefix="companion_bench_"))
-    sc = load_scenario("hover")
-    peer = MiniPx4(f"udpout://127.0.0.1:{port}", sc, lockstep=False)
-    # The peer is Python too and shares the machine: if the OS starves it for > 100 ms the
-    # companion (rightly) hands over to PX4 hold. For a 60 s rate figure the age limit is
-    # relaxed to 2 s, so such stalls show up as misses instead of ending the flight.
-    import yaml
-
+    # If the OS starves a process for > 100 ms the companion (rightly) hands over to PX4 hold.
+    # For a 60 s rate figure the age limit is relaxed to 2 s, so such stalls show up as
+    # latency and misses instead of ending the flight.
     cfg = yaml.safe_load((ROOT / "configs" / "companion.yaml").read_text())
     cfg["safety"]["input_max_age_s"] = 2.0
     if os.environ.get("BENCH_NO_TLOG"):
         cfg["link"]["tlog"] = False
     cfg_path = tmp / "bench_companion.yaml"
     cfg_path.write_text(yaml.safe_dump(cfg))
-    cmd = [sys.executable, "-m", "companion.cli", "fly", "--config", str(cfg_path), "--link", f"udpin://127.0.0.1:{port}",
-           "--scenario", "hover", "--duration", str(seconds), "--controller", controller_name,
-           "--output", output, "--log", str(tmp), "--no-plots", "--quiet"]
-    if rt:
-        # as deployed (systemd/companion.service: SCHED_FIFO 20); the peer, standing in for
-        # the autopilot's own processor, gets FIFO 10
-        _fifo(10)
-    proc = await asyncio.create_subprocess_exec(*cmd, cwd=ROOT, stdout=asyncio.subprocess.DEVNULL,
-                                                stderr=asyncio.subprocess.PIPE,
-                                                preexec_fn=(lambda: _fifo(20)) if rt else None)
-    await peer.start()
+    bridge_cmd = [sys.executable, "-m", "sim_bridge.cli", "run", "--scenario", "hover",
+                  "--link", f"udpout://127.0.0.1:{port}", "--status-interval", "3600"]
+    comp_cmd = [sys.executable, "-m", "companion.cli", "fly", "--config", str(cfg_path),
+                "--link", f"udpin://127.0.0.1:{port}", "--scenario", "hover", "--duration", str(seconds),
+                "--controller", controller_name, "--output", output, "--log", str(tmp), "--no-plots", "--quiet"]
+    # as deployed (systemd/companion.service: SCHED_FIFO 20); the bridge, standing in for the
+    # autopilot's own processor, gets FIFO 10
+    comp = subprocess.Popen(comp_cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
+                            preexec_fn=(lambda: _fifo(20)) if rt else None)
+    bridge = subprocess.Popen(bridge_cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
+                              preexec_fn=(lambda: _fifo(10)) if rt else None)
     rss = []
     torch_mapped = False
-    phase = "before"          # before -> flying -> after (RSS is sampled before and in flight)
-    while proc.returncode is None:
+    err = ""
+    try:
+        while comp.poll() is None:
+            try:
+                comp.wait(1.0)
+            except subprocess.TimeoutExpired:
+                pass
+            r = _rss_kb(comp.pid)
+            if r[0]:
+                rss.append(r)
+                torch_mapped = torch_mapped or _maps_mention(comp.pid, "libtorch")
+        err = comp.stderr.read()
+    finally:
+        if comp.poll() is None:
+            comp.kill()
+        if bridge.poll() is None:
+            bridge.send_signal(signal.SIGINT)     # by PID: the bridge prints its summary and exits
         try:
-            await asyncio.wait_for(proc.wait(), 1.0)
-        except asyncio.TimeoutError:
-            pass
-        if phase == "before" and peer.armed and peer.mode_is_offboard:
-            phase = "flying"
-        elif phase == "flying" and not peer.armed:
-            phase = "after"
-        r = _rss_kb(proc.pid)
-        if r[0] and phase != "after":
-            rss.append(r)
-            torch_mapped = torch_mapped or _maps_mention(proc.pid, "libtorch")
-    err = (await proc.stderr.read()).decode()
-    await peer.close()
-    in_flight = {x[0] for x in peer.attitude_times if x[2]}
-    lat = np.array([v for k, v in peer.answered.items() if k in in_flight]) * 1e3
-    np.save(tmp / "latency_ms.npy", lat)
-    (tmp / "peer_attitudes.json").write_text(json.dumps({"sent": peer.attitude_times, "answered": peer.answered}))
-    period_ms = 1e3 * sc.control_dt_s
-    # Each ATTITUDE the peer sent in flight: answered within one period, or not. If the peer
-    # itself was late and sent the next instant less than a quarter period after it (a
-    # Python peer starved by the OS catching up), nobody could have answered it in time:
-    # counted apart as peer bursts, not as companion misses.
-    times = [x for x in peer.attitude_times if x[2]]      # sent while armed in OFFBOARD
-    att = len(times) - 1
-    misses = bursts = 0
-    for (tb, ts, _), (_, ts_next, _) in zip(times, times[1:]):
-        lat_s = peer.answered.get(tb)
-        if lat_s is not None and lat_s * 1e3 <= period_ms:
+            bout, berr = bridge.communicate(timeout=20)
+        except subprocess.TimeoutExpired:
+            bridge.kill()
+            bout, berr = bridge.communicate()
+    bsum = {}
+    for line in bout.splitlines():
+        try:
+            d = json.loads(line)
+        except ValueError:
             continue
-        if ts_next - ts < 0.25 * sc.control_dt_s:
-            bursts += 1
-        else:
-            misses += 1
-    fl = [x[1] for x in peer.attitude_times if x[2]]
-    wall = fl[-1] - fl[0] if fl else 0.0
+        if d.get("event") == "summary":
+            bsum = d
+    (tmp / "bridge_summary.json").write_text(json.dumps(bsum, indent=1))
     summary = json.loads((tmp / "summary.json").read_text()) if (tmp / "summary.json").exists() else {}
     loop = summary.get("loop", {})
+    lat = bsum.get("setpoint_latency") or {}
+    tick = bsum.get("tick_lateness_ms") or {}
+    att = lat.get("attitudes", 0)
+    f = (lambda v: float("nan") if v is None else v)
     lines = [
-        f"loop on loopback (peer sends ATTITUDE -> peer receives the setpoint), {att} control periods in "
-        f"{wall:.1f} s of OFFBOARD flight ({att / wall if wall > 0 else 0:.1f} Hz): latency median "
-        f"{np.median(lat):.2f} ms, p99 {np.percentile(lat, 99):.2f} ms, max {lat.max():.2f} ms (target p99 <= 2 ms)",
-        f"misses (ATTITUDE not answered within {period_ms:.0f} ms): {misses} = {100.0 * misses / max(att, 1):.3f} % "
-        f"(target < 0.1 %); besides, {bursts} instants the peer sent late, back to back with the next",
-        f"companion side: cycle p99 {loop.get('cycle_us_p99', float('nan')):.0f} us, arrival -> send p99 "
-        f"{loop.get('latency_us_p99', float('nan')):.0f} us, loop {loop.get('loop_rate_hz', float('nan')):.1f} Hz, "
+        f"loop on loopback (bridge sends ATTITUDE -> bridge receives the setpoint; sim-bridge run, real time, "
+        f"1 kHz physics, 250 Hz streams), {att} ATTITUDEs sent armed in OFFBOARD over {f(bsum.get('wall_time_s')):.1f} s "
+        f"of bridge wall time: latency median {f(lat.get('median_ms')):.2f} ms, p99 {f(lat.get('p99_ms')):.2f} ms, "
+        f"max {f(lat.get('max_ms')):.2f} ms (target p99 <= 2 ms)",
+        f"misses (ATTITUDE not answered within {f(lat.get('period_ms')):.0f} ms): {lat.get('misses')} = "
+        f"{f(lat.get('miss_percent')):.3f} % (target < 0.1 %); answered {lat.get('answered')}",
+        f"bridge: {f(bsum.get('control_periods_per_s')):.1f} control periods per wall second, tick lateness p99 "
+        f"{f(tick.get('p99')):.2f} ms, max {f(tick.get('max')):.2f} ms, resyncs {bsum.get('resyncs')}",
+        f"companion side: cycle p99 {f(loop.get('cycle_us_p99')):.0f} us, arrival -> send p99 "
+        f"{f(loop.get('latency_us_p99')):.0f} us, loop {f(loop.get('loop_rate_hz')):.1f} Hz, "
         f"watchdog timeouts {loop.get('watchdog_timeouts')}, exit {summary.get('exit_code')} "
         f"({summary.get('end_reason')})",
-        f"companion RSS in flight: {max(r for r, _ in rss) / 1024:.0f} MB (VmHWM {max(h for _, h in rss) / 1024:.0f} MB) "
+        f"companion RSS: {max(r for r, _ in rss) / 1024:.0f} MB (VmHWM {max(h for _, h in rss) / 1024:.0f} MB) "
         f"(target <= 200 MB); libtorch mapped: {torch_mapped}" if rss else "companion RSS: not measured",
-        f"companion log: {tmp}",
+        f"logs: {tmp} (bridge_summary.json, summary.json)",
     ]
     if summary.get("exit_code") not in (0, None):
         lines.append("companion stderr: " + err[-800:])
+    if not bsum:
+        lines.append("bridge stderr: " + berr[-800:])
     return {"lines": lines}
 
 
@@ -240,8 +236,8 @@ def main() -> int:
     print(f"machine load average {os.getloadavg()[0]:.2f} on {os.cpu_count()} CPUs (wall-clock figures include "
           "time the OS gave to other processes)")
     if not args.skip_realtime:
-        r = asyncio.run(realtime_loop(args.controller, args.output, args.seconds, args.rt))
-        print(f"scheduling: {'SCHED_FIFO (companion 20, peer 10), as deployed' if args.rt else 'default (SCHED_OTHER)'}")
+        r = realtime_loop(args.controller, args.output, args.seconds, args.rt)
+        print(f"scheduling: {'SCHED_FIFO (companion 20, bridge 10), as deployed' if args.rt else 'default (SCHED_OTHER)'}")
         for line in r["lines"]:
             print(line)
     return 0

@@ -171,7 +171,11 @@ def resolve_config_path(path: str | Path, folder: str, suffix: str = ".yaml") ->
     p = Path(path)
     if p.exists():
         return p
-    candidate = repo_root() / "configs" / folder / (p.name if p.suffix else p.name + suffix)
+    shelf = repo_root() / "configs" / folder
+    candidate = shelf / (p.name if p.suffix else p.name + suffix)
     if candidate.exists():
         return candidate
+    if p.parent == Path(".") and not p.suffix:
+        known = ", ".join(sorted(q.stem for q in shelf.glob("*" + suffix))) or "none"
+        raise ConfigError(p, None, f"no such file, and no {folder} of that name in {shelf} (known: {known})")
     return p

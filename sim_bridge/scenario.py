@@ -196,8 +196,8 @@ def load_scenario(name_or_path: str | Path) -> Scenario:
         resolve = resolve_config_path(scenario.vehicle, "vehicle")
         load_vehicle(resolve)
     except ConfigError as exc:
-        if exc.message == "file not found":
-            raise ConfigError(path, "vehicle", f"{scenario.vehicle!r}: no such file or name in configs/vehicle/") from None
+        if exc.key is None and (exc.message == "file not found" or exc.message.startswith("no such file")):
+            raise ConfigError(path, "vehicle", f"{scenario.vehicle!r}: {exc.message}") from None
         raise
     return scenario
 

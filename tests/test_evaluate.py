@@ -46,7 +46,7 @@ def test_same_command_same_metrics_bit_for_bit(tmp_path):
 
 
 @pytest.mark.parametrize("argv, needle", [
-    (["--scenario", "no_such_scenario"], "file not found"),
+    (["--scenario", "no_such_scenario"], "no scenarios of that name"),
     (["--scenario", "nominal", "--controller", "no_such_controller"], "unknown controller"),
     (["--scenario", "nominal", "--duration", "-1"], "--duration"),
     (["--scenario", "nominal", "--duration", "nan"], "--duration"),

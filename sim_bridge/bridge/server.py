@@ -90,6 +90,68 @@ class TruthRecorder:
         return FlightLog(data, signals, meta)
 
 
+class SetpointLatency:
+    """Bridge sends ATTITUDE → bridge receives the setpoint that answers it (issue 5's latency).
+
+    The companion stamps its setpoint with the vehicle time of the ATTITUDE it answers
+    (SET_ATTITUDE_TARGET.time_boot_ms, SET_ACTUATOR_CONTROL_TARGET.time_usec / 1000), so the
+    pair is matched by that time. Counted only for attitudes sent while armed in OFFBOARD (the
+    instants a companion is expected to answer). O(1) per message and no growing Python
+    objects: a fixed histogram of 10 µs bins (1 s range; beyond it lands in the last bin, the
+    exact maximum is kept) and a bounded dict of pending stamps.
+    """
+
+    BIN_S = 10e-6
+    BINS = 100_000
+
+    def __init__(self, period_s: float):
+        self.period_s = period_s
+        self.hist = array.array("I", bytes(4 * self.BINS))
+        self.pending: dict[int, float] = {}   # time_boot_ms -> wall time sent (counted attitudes only)
+        self.attitudes = 0                    # ATTITUDEs sent armed in OFFBOARD
+        self.answered = 0
+        self.within_period = 0
+        self.max_s = 0.0
+
+    def sent(self, time_boot_ms: int, wall_s: float, counted: bool) -> None:
+        if not counted or time_boot_ms in self.pending:   # the same instant to a second link
+            return
+        self.attitudes += 1
+        self.pending[time_boot_ms] = wall_s
+        if len(self.pending) > 1000:
+            self.pending.pop(next(iter(self.pending)))
+
+    def received(self, time_boot_ms: int, wall_s: float) -> None:
+        t = self.pending.pop(time_boot_ms, None)
+        if t is None:
+            return          # not an answer to a counted ATTITUDE, or a second answer
+        d = wall_s - t
+        self.answered += 1
+        if d <= self.period_s:
+            self.within_period += 1
+        if d > self.max_s:
+            self.max_s = d
+        k = int(d / self.BIN_S)
+        self.hist[k if k < self.BINS else self.BINS - 1] += 1
+
+    def _quantile(self, q: float) -> float:
+        cum = np.cumsum(np.frombuffer(self.hist, dtype=np.uint32), dtype=np.int64)
+        k = int(np.searchsorted(cum, q * self.answered))
+        return min(k + 0.5, self.BINS) * self.BIN_S
+
+    def summary(self) -> dict:
+        misses = self.attitudes - self.within_period
+        return {
+            "attitudes": self.attitudes, "answered": self.answered,
+            "median_ms": self._quantile(0.5) * 1e3 if self.answered else None,
+            "p99_ms": self._quantile(0.99) * 1e3 if self.answered else None,
+            "max_ms": self.max_s * 1e3 if self.answered else None,
+            "period_ms": self.period_s * 1e3,
+            # not answered within one control period (late, or never): a missed deadline
+            "misses": misses, "miss_percent": 100.0 * misses / self.attitudes if self.attitudes else None,
+        }
+
+
 class BridgeServer:
     def __init__(self, ap: EmulatedPx4, *, clock: str = "realtime", speed: float = 1.0,
                  duration_s: float | None = None, status_interval_s: float = 10.0, out=sys.stdout):
@@ -115,6 +177,7 @@ class BridgeServer:
         self.wall_end = 0.0
         self.tick_errors = 0
         ap.emit = self._emit
+        self.latency = SetpointLatency(ap.period_us * 1e-6 / speed)
         ap.on_signing_key = self._set_signing_key
         self.signing_key_file: str | None = None
 
@@ -141,8 +204,12 @@ class BridgeServer:
             os.replace(tmp, path)
 
     def _emit(self, link, msg) -> None:
-        if msg.get_msgId() == 0:  # HEARTBEAT
+        mid = msg.get_msgId()
+        if mid == 0:  # HEARTBEAT
             self._last_heartbeat_wall = time.monotonic()
+        elif mid == 30:  # ATTITUDE: the start of a control instant for the companion
+            ap = self.ap
+            self.latency.sent(msg.time_boot_ms, time.perf_counter(), ap.armed and ap.mode == "OFFBOARD")
         if link is None:
             for lk in self.links:
                 lk.send(msg)
@@ -150,7 +217,14 @@ class BridgeServer:
             self.links[link].send(msg)
 
     def _on_message(self, i: int, msg) -> None:
+        now = time.perf_counter()
         r = self.ap.handle(i, msg)
+        if r == "setpoint":
+            mid = msg.get_msgId()
+            if mid == 82:     # SET_ATTITUDE_TARGET
+                self.latency.received(msg.time_boot_ms, now)
+            elif mid == 139:  # SET_ACTUATOR_CONTROL_TARGET
+                self.latency.received(msg.time_usec // 1000, now)
         if self.clock != "lockstep" or i not in self.clock_links or r is None:
             return
         if r == "setpoint":
@@ -266,6 +340,9 @@ class BridgeServer:
             "control_periods_per_s": ap.cycles / wall if wall > 0 else None,
             "mode": ap.mode, "armed": ap.armed, "counters": ap.counters.as_dict(),
             "links": [lk.stats.as_dict() for lk in self.links], "tick_errors": self.tick_errors,
+            # wall clock; in lockstep the companion's answer is what clocks the vehicle, so
+            # there the figures are the companion's response time, not a real-time deadline
+            "setpoint_latency": self.latency.summary(),
         }
         if self.lateness_s:
             lat = np.array(self.lateness_s) * 1e3
