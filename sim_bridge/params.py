@@ -104,6 +104,8 @@ def px4_definitions(vehicle: VehicleParams) -> list[ParamDef]:
         _i("SER_TEL1_BAUD", 57600, 0, 3000000, "TELEM1 baud rate", honoured=False),
         _i("SER_TEL2_BAUD", 921600, 0, 3000000, "TELEM2 baud rate", honoured=False),
         _i("COM_RC_IN_MODE", 4, 0, 4, "RC input mode (4 = none: a HIL session has no RC)", honoured=False),
+        _f("THR_MDL_FAC", 1.0, 0.0, 1.0, "thrust model factor (stored; the simulated ESC is thrust-linear, "
+           "i.e. this factor identified exactly)", honoured=False),
         _i("NAV_DLL_ACT", 0, 0, 6, "GCS link loss action", honoured=False),
         _i("NAV_RCL_ACT", 2, 0, 6, "RC loss action", honoured=False),
         _i("UXRCE_DDS_CFG", 0, 0, 1000, "uXRCE-DDS port", honoured=False),
