@@ -142,6 +142,7 @@ class NNObserver:
         self._rates_dt = -1.0
         self._disc_dt = -1.0
         self._disc = (0.0,) * 12
+        self._disc_cache: dict[int, tuple[float, ...]] = {}
         self._x = np.empty(len(INPUT_NAMES))
         self.trips = 0
         self.rejected = 0
@@ -325,8 +326,18 @@ class NNObserver:
         return RateEstimate((ang[0], ang[1], ang[2]), (f[0], f[1], f[2]), False, self.reason)
 
     def _discretise(self, dt_s: float) -> None:
-        phi, psi, q = discretise(self.gamma, self.beta, dt_s)
-        self._disc = tuple(float(v) for v in (*phi.ravel(), *psi.ravel(), *q.ravel()))
+        # Sample intervals come from timestamps (ms or µs on MAVLink, float sums in-process),
+        # so the same nominal 4 ms arrives as many floats a few ulp apart: discretise for dt
+        # rounded to the microsecond and keep the few distinct ones (a recomputation costs
+        # as much as an observer step).
+        key = max(1, round(dt_s * 1e6))
+        disc = self._disc_cache.get(key)
+        if disc is None:
+            phi, psi, q = discretise(self.gamma, self.beta, key * 1e-6)
+            disc = tuple(float(v) for v in (*phi.ravel(), *psi.ravel(), *q.ravel()))
+            if len(self._disc_cache) < 256:
+                self._disc_cache[key] = disc
+        self._disc = disc
         self._disc_dt = dt_s
 
     def _set_rates(self, dt_s: float) -> None:
