@@ -9,6 +9,7 @@ anything runs.
 from __future__ import annotations
 
 import math
+import os
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Mapping, Sequence
@@ -162,8 +163,17 @@ def load_config(path: str | Path, schema: Schema) -> dict[str, Any]:
 
 
 def repo_root() -> Path:
-    """The checkout this package runs from (configs/ lives there)."""
-    return Path(__file__).resolve().parent.parent
+    """Where configs/ and models/ live: $COMPANION_ROOT if set; else the checkout this
+    package runs from (an editable install, or running from the source tree); else the
+    current directory (a plain `pip install .` puts the package in site-packages, without
+    configs/: run from the checkout, as the systemd unit's WorkingDirectory does)."""
+    env = os.environ.get("COMPANION_ROOT")
+    if env:
+        return Path(env)
+    here = Path(__file__).resolve().parent.parent
+    if (here / "configs").is_dir():
+        return here
+    return Path.cwd()
 
 
 def resolve_config_path(path: str | Path, folder: str, suffix: str = ".yaml") -> Path:

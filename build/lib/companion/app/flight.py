@@ -1,0 +1,886 @@
+"""The asyncio shell of ``companion fly``: handshake, streams, time sync, the flight state machine.
+
+Everything numerical is delegated to pure objects (the FlightController with its observer,
+:class:`~.telemetry.Telemetry`, :class:`~.safety.SafetyMonitor`, the trajectory); this module
+only moves messages and keeps time. Messages are delivered synchronously from the link's
+receive callback (``link.on_message``), so a pilot's mode change is acted on before the next
+cycle can run, and the freshest data is in place when a cycle starts.
+
+Phases::
+
+    CONNECT → IDENTIFY → STREAMS → PRESTREAM ─(auto)→ OFFBOARD_REQ → ARMING ─┐
+                                        └─(pilot)→ WAIT_PILOT ───────────────┴→ FLY → LAND → LANDED → DONE
+    any commanding phase ─(pilot/autopilot takes over)→ TAKEN_OVER    (never commands again)
+    any commanding phase ─(safety trip)→ HELD  (asked PX4 to hold or land; never commands again)
+"""
+
+from __future__ import annotations
+
+import asyncio
+import gc
+import math
+import os
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import numpy as np
+
+from ..link import MavlinkLink
+from ..messages import Measurement, OutputMode, TrajectoryPoint
+from .safety import SafetyMonitor, observer_healthy
+from .setpoints import encode_setpoint, idle_setpoint, setpoint_fields
+from .signals import EventLog, SignalLog
+from .telemetry import (MAIN_AUTO, MAIN_OFFBOARD, MAV_LANDED_STATE_ON_GROUND, SUB_LAND, SUB_LOITER,
+                        Firmware, Telemetry, firmware_from_autopilot_version, px4_mode_name)
+
+# MAVLink ids used here (common.xml)
+MAV_CMD_COMPONENT_ARM_DISARM = 400
+MAV_CMD_DO_SET_MODE = 176
+MAV_CMD_REQUEST_MESSAGE = 512
+MAV_CMD_SET_MESSAGE_INTERVAL = 511
+MAV_RESULT_ACCEPTED = 0
+MAV_RESULT_IN_PROGRESS = 5
+MAV_RESULT_NAMES = {0: "ACCEPTED", 1: "TEMPORARILY_REJECTED", 2: "DENIED", 3: "UNSUPPORTED", 4: "FAILED",
+                    5: "IN_PROGRESS", 6: "CANCELLED"}
+MSG_IDS = {"HEARTBEAT": 0, "SYS_STATUS": 1, "ATTITUDE": 30, "LOCAL_POSITION_NED": 32, "HIGHRES_IMU": 105,
+           "BATTERY_STATUS": 147, "AUTOPILOT_VERSION": 148, "EXTENDED_SYS_STATE": 245}
+REQUIRED_STREAMS = ("ATTITUDE", "HIGHRES_IMU", "LOCAL_POSITION_NED")
+MAV_TYPE_ONBOARD_CONTROLLER = 18
+MAV_AUTOPILOT_INVALID = 8
+MAV_STATE_ACTIVE = 4
+
+# Exit codes of `companion fly`
+EXIT_OK = 0
+EXIT_INTERNAL = 1
+EXIT_ENDED_BY_TAKEOVER_OR_SAFETY = 3
+EXIT_REFUSED = 4   # no autopilot, a refusal (mode, arming, output mode), streams missing
+
+# What the AUTOPILOT_VERSION of the HIL bridge carries so we can tell it from stock PX4.
+BRIDGE_MARKERS = (b"simbrdg", b"sim-bri", b"simbrid")
+
+COMMANDING = {"PRESTREAM", "OFFBOARD_REQ", "ARMING", "WAIT_PILOT", "FLY", "LAND", "LANDED"}
+FLYING = {"FLY", "LAND"}
+
+
+class FlightRefused(Exception):
+    """The vehicle cannot or will not fly this: exit 4 with the message."""
+
+
+@dataclass
+class LoopStats:
+    cycles: int = 0
+    commanded: int = 0
+    misses: int = 0                 # cycles that started later than one period after the previous
+    timeouts: int = 0               # watchdog wake-ups without new attitude
+    grace_cycles: int = 0           # cycles run without the IMU/position of their instant
+    cycle_us: list = field(default_factory=list)
+    latency_us: list = field(default_factory=list)
+    intervals_s: list = field(default_factory=list)
+
+    def summary(self) -> dict[str, Any]:
+        def pct(a, q):
+            return float(np.percentile(a, q)) if len(a) else math.nan
+        iv = np.asarray(self.intervals_s)
+        return {
+            "cycles": self.cycles, "commanded_cycles": self.commanded, "deadline_misses": self.misses,
+            "watchdog_timeouts": self.timeouts, "grace_cycles": self.grace_cycles,
+            "cycle_us_median": pct(self.cycle_us, 50), "cycle_us_p99": pct(self.cycle_us, 99),
+            "latency_us_median": pct(self.latency_us, 50), "latency_us_p99": pct(self.latency_us, 99),
+            "loop_rate_hz": float(1.0 / iv.mean()) if len(iv) else math.nan,
+        }
+
+
+class Flight:
+    def __init__(self, cfg: dict, controller, trajectory, duration_s: float, log_dir: Path,
+                 status: Callable[[dict], None] | None = None, vehicle_params=None):
+        self.cfg = cfg
+        self.controller = controller
+        self.trajectory = trajectory
+        self.duration_s = duration_s
+        self.log_dir = Path(log_dir)
+        self.status_cb = status
+        self.vehicle_params = vehicle_params
+        self.output = cfg["controller"]["output"]
+        self.telem = Telemetry(cfg["link"]["target_system"])
+        self.safety = SafetyMonitor(cfg["safety"])
+        self.stats = LoopStats()
+        self.phase = "CONNECT"
+        self.exit_code = EXIT_OK
+        self.end_reason = ""
+        self.firmware: Firmware | None = None
+        self.timesync_offset_ns: float | None = None
+        self.timesync_rtt_ms: float | None = None
+        self.stream_rates: dict[str, float] = {}
+        self.link: MavlinkLink | None = None
+        self.events = EventLog(self.log_dir / "events.jsonl")
+        self.signals = SignalLog(self.log_dir / "signals.csv")
+        self._loop: asyncio.AbstractEventLoop | None = None
+        self._wake: asyncio.Future | None = None
+        self._wake_reason = ""
+        self._pending_att_t = -1.0
+        self._pending_att_local = 0.0
+        self._last_cycle_att_t = -1.0
+        self._grace_handle = None
+        self._acks: dict[int, asyncio.Future] = {}
+        self._ack_results: dict[int, int] = {}
+        self._seq_cmd: tuple | None = None     # (cmd, params, attempt, wall time sent)
+        self._ts_pending: dict[int, int] = {}
+        self._tasks: list[asyncio.Task] = []
+        self._phase_t0_vehicle = 0.0
+        self._phase_t0_local = 0.0
+        self._t0 = 0.0                      # vehicle time the trajectory started
+        self._z_ground = 0.0
+        self._land_from: TrajectoryPoint | None = None
+        self._land_t0 = 0.0
+        self._landed_since: float | None = None
+        self._last_cycle_local: float | None = None
+        self._last_ref: TrajectoryPoint | None = None
+        self._last_meas: Measurement | None = None
+        self._last_out = None
+        self._track_err_m = math.nan
+        self._healthy = True
+        rate = cfg["loop"]["rate_hz"]
+        self.period_s = 1.0 / rate
+        self._sync_imu = self._sync_pos = False    # decided once the firmware is known
+        self._idle = idle_setpoint(self.output)
+        self._stop_requested = False
+        self._prestream_sent = 0
+        self._main_task: asyncio.Task | None = None
+
+    # ------------------------------------------------------------------ events
+    def event(self, kind: str, message: str, **extra) -> None:
+        t = self.telem.attitude.t_vehicle_s if self.telem.attitude.count else None
+        self.events.add(kind, message, t, phase=self.phase, **extra)
+        if self.status_cb is not None:
+            self.status_cb({"event": kind, "message": message})
+
+    def set_phase(self, phase: str) -> None:
+        if phase == self.phase:
+            return
+        self.event("phase", f"{self.phase} -> {phase}", new_phase=phase)
+        self.phase = phase
+        # vehicle time the phase began: now, or (no data yet) the first cycle's
+        self._phase_t0_vehicle = self.telem.attitude.t_vehicle_s if self.telem.attitude.count else None
+        self._phase_t0_local = time.perf_counter()
+
+    # ------------------------------------------------------------------ receive path
+    def _on_message(self, msg) -> None:
+        now = time.perf_counter()
+        typ = self.telem.handle(msg, now)
+        if typ is None:
+            return
+        if typ == "ATTITUDE" or typ == "HIGHRES_IMU" or typ == "LOCAL_POSITION_NED":
+            if typ == "ATTITUDE":
+                self._pending_att_t = self.telem.attitude.t_vehicle_s
+                self._pending_att_local = now
+            self._maybe_trigger()
+        elif typ == "HEARTBEAT":
+            self._check_takeover()
+        elif typ == "COMMAND_ACK":
+            cmd, result = self.telem.acks[-1]
+            if result != MAV_RESULT_IN_PROGRESS:
+                self._ack_results[cmd] = result
+            fut = self._acks.get(cmd)
+            if fut is not None and not fut.done() and result != MAV_RESULT_IN_PROGRESS:
+                fut.set_result(result)
+        elif typ == "TIMESYNC":
+            self._on_timesync(msg, now)
+        elif typ == "STATUSTEXT":
+            self.event("statustext", self.telem.statustexts[-1])
+
+    def _maybe_trigger(self) -> None:
+        if self.cfg["loop"]["trigger"] != "attitude":
+            return
+        t = self._pending_att_t
+        if t <= self._last_cycle_att_t:
+            return
+        tol = 0.0011   # time_boot_ms has 1 ms resolution
+        if self._sync_imu and self.telem.imu.t_vehicle_s < t - tol:
+            self._arm_grace()
+            return
+        if self._sync_pos and self.telem.position.t_vehicle_s < t - tol:
+            self._arm_grace()
+            return
+        self._wakeup("attitude")
+
+    def _arm_grace(self) -> None:
+        # the rest of this instant's data is probably in the next datagram; don't wait long
+        if self._grace_handle is None and self._loop is not None:
+            self._grace_handle = self._loop.call_later(self.cfg["loop"]["sync_grace_s"], self._grace_hop, 4)
+
+    def _grace_hop(self, hops: int) -> None:
+        # Timers run after the I/O of their loop iteration, and a datagram transport reads one
+        # datagram per iteration: give datagrams already waiting in the socket a few
+        # iterations to come in before the cycle runs without them.
+        if hops > 0 and self._loop is not None:
+            self._grace_handle = self._loop.call_soon(self._grace_hop, hops - 1)
+            return
+        self._wakeup("grace")
+
+    def _wakeup(self, reason: str) -> None:
+        w = self._wake
+        if w is not None and not w.done():
+            self._wake_reason = reason
+            w.set_result(None)
+
+    def _check_takeover(self) -> None:
+        t = self.telem
+        ph = self.phase
+        if ph == "LAND" and not t.armed and t.landed_state == MAV_LANDED_STATE_ON_GROUND:
+            self._finish_landed()     # PX4 auto-disarmed on touchdown before we saw it
+        elif ph in FLYING:
+            if not t.offboard:
+                self._taken_over(f"mode changed to {t.mode_name} (pilot or autopilot took over)")
+            elif not t.armed:
+                self._taken_over("vehicle disarmed by the pilot or the autopilot")
+        elif ph == "LANDED":
+            if not t.armed:
+                self._finish_landed()
+            elif not t.offboard:
+                self._taken_over(f"mode changed to {t.mode_name} after touchdown")
+        elif ph == "ARMING" and not t.offboard:
+            self._taken_over(f"mode changed to {t.mode_name} before arming")
+
+    def request_stop(self, why: str = "signal") -> None:
+        """SIGINT/SIGTERM: in the air, hand the vehicle to PX4's safe action; else just end."""
+        first = not self._stop_requested
+        self._stop_requested = True
+        self.event("stop", f"{why} received")
+        if first and self.phase in FLYING | {"LANDED", "ARMING"} and self.telem.armed:
+            self._safe_action(f"stopped by {why}")
+            return
+        self.end_reason = self.end_reason or f"stopped by {why}"
+        if self.exit_code == EXIT_OK:
+            self.exit_code = EXIT_ENDED_BY_TAKEOVER_OR_SAFETY
+        if self.phase in COMMANDING or self.phase in ("TAKEN_OVER", "HELD"):
+            self.set_phase("DONE")
+            self._wakeup("stop")
+        elif self._main_task is not None:
+            self._main_task.cancel()
+
+    def _taken_over(self, why: str) -> None:
+        # Synchronous, inside the receive callback: no setpoint can leave after this.
+        self.set_phase("TAKEN_OVER")
+        self.end_reason = why
+        self.exit_code = EXIT_ENDED_BY_TAKEOVER_OR_SAFETY
+        self.event("takeover", why + "; companion stopped commanding and will not take control back")
+
+    def _finish_landed(self) -> None:
+        self.set_phase("DONE")
+        self.end_reason = "landed and disarmed"
+        self._wakeup("done")
+
+    # ------------------------------------------------------------------ commands
+    async def command(self, cmd: int, *params: float, name: str = "") -> int | None:
+        """COMMAND_LONG with retries; the MAV_RESULT, or None if never acknowledged."""
+        p = list(params) + [0.0] * (7 - len(params))
+        lc = self.cfg["link"]
+        result = None
+        for attempt in range(lc["command_retries"] + 1):
+            fut = self._loop.create_future()
+            self._acks[cmd] = fut
+            self.link.send(self.link.mav.command_long_encode(self.telem.target_system, self.telem.target_component,
+                                                             cmd, attempt, *p))
+            try:
+                result = await asyncio.wait_for(fut, lc["command_timeout_s"])
+                break
+            except asyncio.TimeoutError:
+                continue
+            finally:
+                self._acks.pop(cmd, None)
+        return result
+
+    async def set_mode(self, main: int, sub: int = 0) -> int | None:
+        return await self.command(MAV_CMD_DO_SET_MODE, 1.0, float(main), float(sub))
+
+    def _spawn(self, coro) -> asyncio.Task:
+        task = self._loop.create_task(coro)
+        self._tasks.append(task)
+        return task
+
+    async def _heartbeat_task(self) -> None:
+        period = 1.0 / self.cfg["link"]["heartbeat_rate_hz"]
+        while True:
+            self.link.send(self.link.mav.heartbeat_encode(MAV_TYPE_ONBOARD_CONTROLLER, MAV_AUTOPILOT_INVALID,
+                                                          0, 0, MAV_STATE_ACTIVE))
+            await asyncio.sleep(period)
+
+    # ------------------------------------------------------------------ time sync
+    def _on_timesync(self, msg, now_perf: float) -> None:
+        now_ns = time.monotonic_ns()
+        tc1, ts1 = int(msg.tc1), int(msg.ts1)
+        if tc1 == 0 and ts1 not in self._ts_pending:
+            # the autopilot syncs to us (PX4 does): answer with our clock
+            self.link.send(self.link.mav.timesync_encode(now_ns, ts1))
+            return
+        if ts1 in self._ts_pending:
+            self._ts_pending.pop(ts1)
+            rtt = now_ns - ts1
+            offset = tc1 - (ts1 + now_ns) / 2.0
+            self.timesync_rtt_ms = rtt * 1e-6
+            # low-pass the estimate; the fastest round trips are the most trustworthy
+            if self.timesync_offset_ns is None:
+                self.timesync_offset_ns = offset
+            else:
+                self.timesync_offset_ns += 0.2 * (offset - self.timesync_offset_ns)
+
+    async def _timesync_task(self) -> None:
+        n = 0
+        while True:
+            ts = time.monotonic_ns()
+            self._ts_pending[ts] = 1
+            if len(self._ts_pending) > 20:
+                self._ts_pending.pop(next(iter(self._ts_pending)))
+            self.link.send(self.link.mav.timesync_encode(0, ts))
+            n += 1
+            await asyncio.sleep(0.1 if n < 10 else 1.0)   # a quick first estimate, then 1 Hz
+
+    # ------------------------------------------------------------------ the run
+    async def run(self) -> int:
+        self._loop = asyncio.get_running_loop()
+        lc = self.cfg["link"]
+        key = None
+        if lc["signing_key_file"]:
+            key = _read_key(lc["signing_key_file"])
+        tlog = str(self.log_dir / "flight.tlog") if lc["tlog"] else None
+        try:
+            self.link = await MavlinkLink.open(lc["url"], source_system=lc["source_system"],
+                                               source_component=lc["source_component"], tlog_path=tlog,
+                                               signing_key=key)
+        except (OSError, ValueError) as exc:
+            self.event("refused", str(exc))
+            self.end_reason = str(exc)
+            self.exit_code = EXIT_REFUSED
+            return self.exit_code
+        self.link.on_message = self._on_message
+        self._main_task = asyncio.current_task()
+        self.event("link", f"opened {lc['url']}")
+        try:
+            self._spawn(self._heartbeat_task())
+            await self._connect()
+            self._spawn(self._timesync_task())
+            self._spawn(self._status_task())
+            await self._identify()
+            await self._request_streams()
+            await self._control_loop()
+        except FlightRefused as exc:
+            self.end_reason = str(exc)
+            self.exit_code = EXIT_REFUSED
+            self.event("refused", str(exc))
+        except asyncio.CancelledError:
+            if not self._stop_requested:
+                raise
+        finally:
+            for t in self._tasks:
+                t.cancel()
+            for t in self._tasks:
+                try:
+                    await t
+                except (asyncio.CancelledError, Exception):
+                    pass
+            if self._grace_handle is not None:
+                self._grace_handle.cancel()
+            self.signals.close()
+            self.event("end", self.end_reason or self.phase, exit_code=self.exit_code,
+                       link_stats=self.link.stats.as_dict(), rejected=dict(self.telem.rejected))
+            await self.link.close()
+            self.events.close()
+        return self.exit_code
+
+    async def _connect(self) -> None:
+        self.set_phase("CONNECT")
+        t_start = time.perf_counter()
+        deadline = t_start + self.cfg["link"]["heartbeat_timeout_s"]
+        next_ask = t_start + 1.0
+        while self.telem.heartbeat_count == 0:
+            now = time.perf_counter()
+            if now > deadline:
+                raise FlightRefused(f"no PX4 autopilot heartbeat on {self.cfg['link']['url']} within "
+                                    f"{self.cfg['link']['heartbeat_timeout_s']:g} s")
+            if now > next_ask:
+                # A heartbeat is 1 Hz of vehicle time; a lockstep simulator's clock may stand
+                # still. Ask for one (broadcast), which PX4 answers like any requested message.
+                next_ask = now + 1.0
+                self.link.send(self.link.mav.command_long_encode(0, 0, MAV_CMD_REQUEST_MESSAGE, 0,
+                                                                 float(MSG_IDS["HEARTBEAT"]), 0, 0, 0, 0, 0, 0))
+            await asyncio.sleep(0.02)
+        t = self.telem
+        self.event("autopilot", f"PX4 autopilot: system {t.target_system}, component {t.target_component}, "
+                                f"type {t.vehicle_type}, mode {t.mode_name}, {'armed' if t.armed else 'disarmed'}")
+
+    async def _identify(self) -> None:
+        self.set_phase("IDENTIFY")
+        res = await self.command(MAV_CMD_REQUEST_MESSAGE, float(MSG_IDS["AUTOPILOT_VERSION"]))
+        # the message itself may come just before or after the ACK
+        for _ in range(50):
+            if self.telem.autopilot_version is not None:
+                break
+            await asyncio.sleep(0.01)
+        if self.telem.autopilot_version is None:
+            raise FlightRefused(f"the autopilot did not send AUTOPILOT_VERSION "
+                                f"(REQUEST_MESSAGE result {MAV_RESULT_NAMES.get(res, res)})")
+        self.firmware = firmware_from_autopilot_version(self.telem.autopilot_version, BRIDGE_MARKERS)
+        self.event("firmware", self.firmware.text, capabilities=self.firmware.capabilities)
+        sync = self.cfg["loop"]["sync_inputs"]
+        if sync == "on" or (sync == "auto" and self.firmware.is_hil_bridge):
+            # Streams at least as fast as ATTITUDE must be of the attitude's instant before a
+            # cycle runs; slower ones are used as they are.
+            att_rate = self.cfg["streams"]["ATTITUDE"] or self.cfg["loop"]["rate_hz"]
+            self._sync_imu = self.cfg["streams"]["HIGHRES_IMU"] >= att_rate
+            self._sync_pos = self.cfg["streams"]["LOCAL_POSITION_NED"] >= att_rate
+        if self.output == "actuators":
+            ok, why = self.firmware.accepts_actuator_setpoints()
+            if not ok:
+                raise FlightRefused(f"output mode 'actuators' refused: {why}")
+            self.event("output", why)
+        if not self.firmware.capabilities & 64 and self.output in ("attitude", "rates"):
+            self.event("warning", "autopilot does not advertise SET_ATTITUDE_TARGET; trying anyway")
+
+    async def _request_streams(self) -> None:
+        self.set_phase("STREAMS")
+        for name, hz in self.cfg["streams"].items():
+            if hz <= 0:
+                continue
+            res = await self.command(MAV_CMD_SET_MESSAGE_INTERVAL, float(MSG_IDS[name]), 1e6 / hz)
+            if res != MAV_RESULT_ACCEPTED:
+                msg = f"SET_MESSAGE_INTERVAL {name} {hz:g} Hz: {MAV_RESULT_NAMES.get(res, 'no answer')}"
+                if name in REQUIRED_STREAMS:
+                    raise FlightRefused(msg)
+                self.event("warning", msg)
+
+    def _verify_streams(self) -> None:
+        window = self.cfg["loop"]["stream_check_s"]
+        tol = self.cfg["loop"]["stream_rate_tolerance"]
+        problems = []
+        for name, s in (("ATTITUDE", self.telem.attitude), ("HIGHRES_IMU", self.telem.imu),
+                        ("LOCAL_POSITION_NED", self.telem.position)):
+            rate = self.telem.rate_hz(s, window)
+            self.stream_rates[name] = rate
+            asked = self.cfg["streams"][name]
+            if asked > 0 and rate < (1.0 - tol) * asked:
+                problems.append(f"{name} arrives at {rate:.0f} Hz, asked {asked:g} Hz")
+        self.event("streams", ", ".join(f"{k} {v:.0f} Hz" for k, v in self.stream_rates.items()),
+                   rates=self.stream_rates)
+        if problems:
+            raise FlightRefused("streams too slow (vehicle time): " + "; ".join(problems))
+
+    # ------------------------------------------------------------------ the loop
+    async def _control_loop(self) -> None:
+        self.set_phase("PRESTREAM")
+        # Everything built so far (modules, controller, observer weights) is long-lived: move it
+        # out of the collector's sight so a collection in the 250 Hz loop has little to walk.
+        gc.collect()
+        gc.freeze()
+        loop = self._loop
+        timer = self.cfg["loop"]["trigger"] == "timer"
+        next_tick = time.perf_counter()
+        self._end_deadline_local = math.inf
+        while self.phase not in ("DONE",):
+            self._wake = loop.create_future()
+            if timer:
+                next_tick += self.period_s
+                delay = next_tick - time.perf_counter()
+                if delay < -self.period_s:
+                    self.stats.misses += 1
+                    next_tick = time.perf_counter()
+                    delay = 0.0
+                h = loop.call_later(max(0.0, delay), self._wakeup, "timer")
+            else:
+                # watchdog: wake even without new attitude, to check input ages
+                h = loop.call_later(1.5 * self.period_s, self._wakeup, "timeout")
+            await self._wake
+            h.cancel()
+            if self._grace_handle is not None:
+                self._grace_handle.cancel()
+                self._grace_handle = None
+            self._cycle(self._wake_reason)
+            if self.phase in ("TAKEN_OVER", "HELD") and self._monitor_done():
+                break
+
+    def _monitor_done(self) -> bool:
+        # After handing control back we only watch: until disarmed, or end_wait_s passed
+        # (vehicle time, or the same in wall time if the vehicle's clock stopped).
+        t = self.telem
+        wait = self.cfg["flight"]["end_wait_s"]
+        if not t.armed:
+            return True
+        if self._phase_t0_vehicle is not None and t.attitude.t_vehicle_s - self._phase_t0_vehicle >= wait:
+            return True
+        return time.perf_counter() - self._phase_t0_local >= wait
+
+    def _cycle(self, reason: str) -> None:
+        now = time.perf_counter()
+        t = self.telem
+        st = self.stats
+        phase = self.phase
+        new_data = t.attitude.t_vehicle_s > self._last_cycle_att_t
+        if reason in ("timeout", "grace") and not new_data:
+            st.timeouts += 1
+        elif reason == "grace":
+            st.grace_cycles += 1
+        if phase not in COMMANDING:
+            return
+        if not t.have_all():
+            if phase == "PRESTREAM":
+                self._send(self._idle, 0)   # also starts a lockstep bridge
+            return
+        age, which = t.max_input_age_s(now)
+        if phase in FLYING:
+            bad = self.safety.check_inputs(age, which)
+            if bad:
+                self._safe_action(bad)
+                return
+        if not new_data and self.cfg["loop"]["trigger"] == "attitude":
+            if phase in FLYING:
+                return      # nothing new to act on; a repeated command would add a lockstep step
+            self._send(self._idle, int(t.attitude.t_vehicle_s * 1000))
+            return
+        # one cycle on fresh data
+        if self._last_cycle_local is not None:
+            iv = now - self._last_cycle_local
+            st.intervals_s.append(iv)
+            if iv > 1.5 * self.period_s and phase in FLYING and self.cfg["loop"]["trigger"] == "timer":
+                st.misses += 1
+        self._last_cycle_local = now
+        self._last_cycle_att_t = t.attitude.t_vehicle_s
+        st.cycles += 1
+        meas = t.measurement()
+        self._last_meas = meas
+        tb_ms = int(round(meas.t_s * 1000))
+        if phase in FLYING:
+            self._fly_cycle(meas, now, age, tb_ms)
+        else:
+            self._ground_cycle(meas, now, age, tb_ms)
+
+    def _send(self, sp, time_boot_ms: int) -> None:
+        if self.phase == "PRESTREAM":
+            self._prestream_sent += 1
+        self.link.send(encode_setpoint(self.link.mav, sp, time_boot_ms, self.telem.target_system,
+                                       self.telem.target_component))
+
+    # ---------------------------------------------------------- on the ground
+    def _ground_cycle(self, meas: Measurement, now: float, age: float, tb_ms: int) -> None:
+        self._ground_step(meas)
+        if self.phase in FLYING:
+            # take-off: the controller's first cycle is on the measurement it was reset with
+            # (trajectory time 0), as in the in-process runner
+            self._fly_cycle(meas, now, age, tb_ms)
+        elif self.phase in COMMANDING:
+            self._send(self._idle, tb_ms)
+            self._log_row(meas, None, None, self._idle, now, age, sent=True)
+
+    def _ground_step(self, meas: Measurement) -> None:
+        t = self.telem
+        phase = self.phase
+        if self._phase_t0_vehicle is None:
+            self._phase_t0_vehicle = meas.t_s
+        elapsed = meas.t_s - self._phase_t0_vehicle
+        if phase == "PRESTREAM":
+            # counted in setpoints sent (not in time since the first sample we happened to
+            # catch), so a lockstep start is the same whichever process started first
+            need = max(self.cfg["loop"]["prestream_s"], self.cfg["loop"]["stream_check_s"])
+            if self._prestream_sent >= math.ceil(need * self.cfg["loop"]["rate_hz"]):
+                try:
+                    self._verify_streams()
+                    self._check_start(meas)
+                except FlightRefused as exc:
+                    self.end_reason = str(exc)
+                    self.exit_code = EXIT_REFUSED
+                    self.event("refused", str(exc))
+                    self.set_phase("DONE")
+                    return
+                if t.armed and t.offboard:
+                    self._start_flight(meas)
+                elif self.cfg["flight"]["arming"] == "auto":
+                    if t.armed:
+                        self._refuse("the vehicle is already armed and not in OFFBOARD; the companion "
+                                     "will not take control of an armed vehicle by itself")
+                        return
+                    self.set_phase("OFFBOARD_REQ")
+                    self._seq_send(MAV_CMD_DO_SET_MODE, 1.0, float(MAIN_OFFBOARD), 0.0)
+                else:
+                    self.set_phase("WAIT_PILOT")
+                    self.event("info", "waiting for the pilot to arm and switch to OFFBOARD")
+        elif phase == "WAIT_PILOT":
+            if t.armed and t.offboard:
+                try:
+                    self._check_start(meas)     # the pilot may hand over anywhere
+                except FlightRefused as exc:
+                    self._safe_action(f"handed over away from the trajectory's start: {exc}")
+                    return
+                self._start_flight(meas)
+            elif elapsed > self.cfg["flight"]["pilot_wait_s"]:
+                self._refuse(f"the pilot did not arm and switch to OFFBOARD within "
+                             f"{self.cfg['flight']['pilot_wait_s']:g} s")
+        elif phase == "OFFBOARD_REQ":
+            # Decisions are taken here, in the cycle, on what the messages say (not on when a
+            # task wakes up), so a lockstep flight is the same every time.
+            if t.offboard:
+                self.set_phase("ARMING")
+                self._seq_send(MAV_CMD_COMPONENT_ARM_DISARM, 1.0)
+            else:
+                self._seq_check("OFFBOARD")
+        elif phase == "ARMING":
+            if t.armed and t.offboard:
+                self._start_flight(meas)
+            else:
+                self._seq_check("arming")
+        elif phase == "LANDED":
+            if not t.armed:
+                self._finish_landed()
+            elif elapsed >= self.cfg["flight"]["landed_hold_s"]:
+                if self._seq_cmd is None:
+                    self._seq_send(MAV_CMD_COMPONENT_ARM_DISARM, 0.0)
+                else:
+                    self._seq_check("disarm", fatal=False)
+
+    def _seq_send(self, cmd: int, *params: float, attempt: int = 0) -> None:
+        """Send a command of the flight sequence now (from the cycle); the cycle watches the ack."""
+        self._ack_results.pop(cmd, None)
+        p = list(params) + [0.0] * (7 - len(params))
+        self.link.send(self.link.mav.command_long_encode(self.telem.target_system, self.telem.target_component,
+                                                         cmd, attempt, *p))
+        self._seq_cmd = (cmd, tuple(params), attempt, time.perf_counter())
+
+    def _seq_check(self, what: str, fatal: bool = True) -> None:
+        if self._seq_cmd is None:
+            return
+        cmd, params, attempt, t_sent = self._seq_cmd
+        res = self._ack_results.get(cmd)
+        lc = self.cfg["link"]
+        if res is not None and res != MAV_RESULT_ACCEPTED:
+            why = f"{what} refused: {MAV_RESULT_NAMES.get(res, res)} {self._last_statustext()}"
+            if fatal:
+                self._refuse(why)
+            else:
+                self.event("warning", why + "; PX4 will auto-disarm")
+                self._seq_cmd = (cmd, params, lc["command_retries"] + 1, math.inf)
+            return
+        if res is None and time.perf_counter() - t_sent > lc["command_timeout_s"]:
+            if attempt < lc["command_retries"]:
+                self._seq_send(cmd, *params, attempt=attempt + 1)
+            elif fatal:
+                self._refuse(f"{what}: no answer after {attempt + 1} attempts")
+            else:
+                self._seq_cmd = (cmd, params, attempt, math.inf)
+
+    def _refuse(self, why: str) -> None:
+        self.end_reason = why
+        self.exit_code = EXIT_REFUSED
+        self.event("refused", why)
+        self.set_phase("DONE")
+
+    def _check_start(self, meas: Measurement) -> None:
+        p0 = self.trajectory.sample(0.0).pos_ned_m
+        d = math.dist(p0, meas.pos_ned_m)
+        tol = self.cfg["safety"]["start_tolerance_m"]
+        if d > tol:
+            raise FlightRefused(f"the trajectory starts at NED {tuple(round(v, 2) for v in p0)} m, "
+                                f"{d:.2f} m from the vehicle at {tuple(round(v, 2) for v in meas.pos_ned_m)} m "
+                                f"(limit safety.start_tolerance_m = {tol:g} m)")
+
+    def _last_statustext(self) -> str:
+        return f"({self.telem.statustexts[-1]})" if self.telem.statustexts else ""
+
+    def _start_flight(self, meas: Measurement) -> None:
+        self.controller.reset(meas)
+        self.safety.reset()
+        self._t0 = meas.t_s
+        self._z_ground = meas.pos_ned_m[2]
+        self._seq_cmd = None
+        self.set_phase("FLY")
+        self.event("flight", f"flying {getattr(self.trajectory, 'name', type(self.trajectory).__name__)} "
+                             f"for {self.duration_s:g} s with {self.controller.name} ({self.output})")
+
+    # ---------------------------------------------------------- in the air
+    def _reference(self, meas: Measurement) -> TrajectoryPoint:
+        t_traj = meas.t_s - self._t0
+        if self.phase == "FLY" and t_traj >= self.duration_s:
+            self._land_from = self.trajectory.sample(self.duration_s)
+            self._land_t0 = meas.t_s
+            self.set_phase("LAND")
+        if self.phase == "FLY":
+            return self.trajectory.sample(t_traj)
+        return self._land_reference(meas.t_s - self._land_t0, t_traj)
+
+    def _land_reference(self, tau: float, t_traj: float) -> TrajectoryPoint:
+        """LAND: from the trajectory's last point, brake to rest and go down at land_speed to
+        just below the ground (so the vehicle settles with the thrust reduced and the landed
+        detection takes over). Both are smoothstep blends (3u² − 2u³ of the velocity), so the
+        reference's velocity and acceleration have no steps — a step at 5 m would be a jolt the
+        controller answers with a tilt: braking peaks at 1 m/s² over at least 1.5 s, the
+        descent speed comes in over 2 s."""
+        lf = self._land_from
+        v_land = self.cfg["flight"]["land_speed_m_s"]
+        (px, py, pz), (vx, vy, vz0) = lf.pos_ned_m, lf.vel_ned_m_s
+        T = max(1.5, 1.5 * math.hypot(vx, vy) / 1.0)
+        u = min(1.0, tau / T)
+        k_pos = T * (u - u ** 3 + 0.5 * u ** 4)            # ∫ (1 − s) dτ
+        k_vel = 1.0 - (3 * u * u - 2 * u ** 3)
+        k_acc = -6 * u * (1 - u) / T
+        Tr = 2.0
+        w = min(1.0, tau / Tr)
+        dv = v_land - vz0
+        if tau < Tr:
+            z = pz + vz0 * tau + dv * Tr * (w ** 3 - 0.5 * w ** 4)
+            vz = vz0 + dv * (3 * w * w - 2 * w ** 3)
+            az = dv * 6 * w * (1 - w) / Tr
+        else:
+            z = pz + vz0 * Tr + dv * Tr * 0.5 + v_land * (tau - Tr)
+            vz, az = v_land, 0.0
+        z_end = self._z_ground + 0.3
+        if z >= z_end:
+            z, vz, az = z_end, 0.0, 0.0
+        return TrajectoryPoint(t_s=t_traj, pos_ned_m=(px + vx * k_pos, py + vy * k_pos, z),
+                               vel_ned_m_s=(vx * k_vel, vy * k_vel, vz),
+                               acc_ned_m_s2=(vx * k_acc, vy * k_acc, az), yaw_rate_rad_s=0.0,
+                               yaw_rad=lf.yaw_rad)
+
+    def _fly_cycle(self, meas: Measurement, now: float, age: float, tb_ms: int) -> None:
+        ref = self._reference(meas)
+        bad = self.safety.check_measurement(meas)
+        if bad:
+            self._safe_action(bad)
+            return
+        try:
+            out = self.controller.update(meas, ref)
+        except Exception as exc:   # noqa: BLE001 - the numerical core must not take the process down
+            self._safe_action(f"controller raised {type(exc).__name__}: {exc}")
+            return
+        touchdown = self.phase == "LAND" and meas.pos_ned_m[2] > self._z_ground - 0.5
+        bad = self.safety.check_output(out, meas.t_s, check_observer=not touchdown)
+        if bad:
+            self._safe_action(bad)
+            return
+        self._send(out.setpoint, tb_ms)
+        sent = time.perf_counter()
+        st = self.stats
+        st.commanded += 1
+        st.cycle_us.append((sent - now) * 1e6)
+        st.latency_us.append((sent - self._pending_att_local) * 1e6)
+        self._last_ref, self._last_out = ref, out
+        self._track_err_m = math.dist(ref.pos_ned_m, meas.pos_ned_m)
+        self._healthy = observer_healthy(out)
+        self._log_row(meas, ref, out, out.setpoint, now, age, sent=True, cycle_us=(sent - now) * 1e6,
+                      latency_us=(sent - self._pending_att_local) * 1e6)
+        if self.phase == "LAND":
+            self._check_landed(meas)
+
+    def _check_landed(self, meas: Measurement) -> None:
+        t = self.telem
+        fl = self.cfg["flight"]
+        low = meas.pos_ned_m[2] > self._z_ground - 0.15
+        near = low and abs(meas.vel_ned_m_s[2]) < 0.25
+        px4_landed = t.landed_state == MAV_LANDED_STATE_ON_GROUND and low
+        # On the ground the controller only winds up against it (its reference is below the
+        # ground); with actuator setpoints the mixer's desaturation can even lift the vehicle
+        # off again. So contact (within 5 cm of the take-off height) ends the descent at once.
+        contact = meas.pos_ned_m[2] > self._z_ground - 0.05
+        if px4_landed or near or contact:
+            if self._landed_since is None:
+                self._landed_since = meas.t_s
+            if px4_landed or contact or meas.t_s - self._landed_since >= fl["landed_hold_s"]:
+                self.event("landed", f"touchdown at NED z {meas.pos_ned_m[2]:.2f} m "
+                                     f"(landed_state {t.landed_state})")
+                self._seq_cmd = None
+                self.set_phase("LANDED")
+                return
+        else:
+            self._landed_since = None
+        if meas.t_s - self._land_t0 > fl["land_timeout_s"]:
+            self._safe_action(f"not landed after {fl['land_timeout_s']:g} s", force="land")
+
+    def _safe_action(self, reason: str, force: str | None = None) -> None:
+        # while landing, "hold" would park the vehicle in the air: PX4 finishes the landing
+        action = force or ("land" if self.phase == "LAND" else self.cfg["safety"]["action"])
+        self.safety.count(reason)
+        self.set_phase("HELD")
+        self.end_reason = f"safety: {reason}"
+        self.exit_code = EXIT_ENDED_BY_TAKEOVER_OR_SAFETY
+        main, sub, name = (MAIN_AUTO, SUB_LOITER, "HOLD (AUTO_LOITER)") if action == "hold" else \
+            (MAIN_AUTO, SUB_LAND, "LAND (AUTO_LAND)")
+        self.event("safety", f"{reason}; asking PX4 for {name}; companion stopped commanding",
+                   action=action)
+        self._spawn(self._safe_mode(main, sub, name))
+
+    async def _safe_mode(self, main: int, sub: int, name: str) -> None:
+        res = await self.set_mode(main, sub)
+        self.event("safety", f"{name} request: {MAV_RESULT_NAMES.get(res, 'no answer')}")
+
+    # ---------------------------------------------------------- logging and status
+    def _log_row(self, meas, ref, out, sp, now, age, sent, cycle_us=math.nan, latency_us=math.nan) -> None:
+        nan = math.nan
+        row: dict[str, Any] = {
+            "t_s": meas.t_s, "t_traj_s": meas.t_s - self._t0 if self.phase in FLYING else nan,
+            "t_local_s": now, "phase": self.phase,
+            "meas_x": meas.pos_ned_m[0], "meas_y": meas.pos_ned_m[1], "meas_z": meas.pos_ned_m[2],
+            "meas_vx": meas.vel_ned_m_s[0], "meas_vy": meas.vel_ned_m_s[1], "meas_vz": meas.vel_ned_m_s[2],
+            "meas_phi": meas.euler_rad[0], "meas_theta": meas.euler_rad[1], "meas_psi": meas.euler_rad[2],
+            "meas_p": meas.gyro_frd_rad_s[0], "meas_q": meas.gyro_frd_rad_s[1], "meas_r": meas.gyro_frd_rad_s[2],
+            "input_age_ms": age * 1e3, "cycle_us": cycle_us, "latency_us": latency_us, "sent": int(sent),
+        }
+        if ref is not None:
+            row.update(ref_x=ref.pos_ned_m[0], ref_y=ref.pos_ned_m[1], ref_z=ref.pos_ned_m[2],
+                       ref_vx=ref.vel_ned_m_s[0], ref_vy=ref.vel_ned_m_s[1], ref_vz=ref.vel_ned_m_s[2],
+                       ref_yaw=ref.yaw_rad)
+        est = out.estimate if out is not None else None
+        if est is not None:
+            row.update(est_x=est.pos_ned_m[0], est_y=est.pos_ned_m[1], est_z=est.pos_ned_m[2],
+                       est_vx=est.vel_ned_m_s[0], est_vy=est.vel_ned_m_s[1], est_vz=est.vel_ned_m_s[2],
+                       est_phi=est.euler_rad[0], est_theta=est.euler_rad[1], est_psi=est.euler_rad[2],
+                       est_p=est.rates_frd_rad_s[0], est_q=est.rates_frd_rad_s[1], est_r=est.rates_frd_rad_s[2],
+                       est_healthy=int(est.healthy))
+        row.update(setpoint_fields(sp))
+        self.signals.append(row, out.signals if out is not None else {})
+
+    def status(self) -> dict[str, Any]:
+        t = self.telem
+        iv = self.stats.intervals_s[-250:]
+        return {
+            "link": self.cfg["link"]["url"], "phase": self.phase, "mode": t.mode_name, "armed": t.armed,
+            "t_vehicle_s": t.attitude.t_vehicle_s,
+            "t_traj_s": (t.attitude.t_vehicle_s - self._t0) if self.phase in FLYING else None,
+            "loop_hz": (len(iv) / sum(iv)) if iv and sum(iv) > 0 else 0.0,
+            "misses": self.stats.misses, "track_err_m": self._track_err_m, "observer_healthy": self._healthy,
+            "rx": self.link.stats.rx_packets if self.link else 0,
+            "timesync_ms": (self.timesync_offset_ns * 1e-6) if self.timesync_offset_ns is not None else None,
+        }
+
+    async def _status_task(self) -> None:
+        period = self.cfg["loop"]["status_period_s"]
+        while True:
+            await asyncio.sleep(period)
+            self.signals.flush()
+            if self.status_cb is not None:
+                self.status_cb(self.status())
+
+    def summary(self) -> dict[str, Any]:
+        return {
+            "exit_code": self.exit_code, "end_reason": self.end_reason, "final_phase": self.phase,
+            "firmware": self.firmware.text if self.firmware else None,
+            "output": self.output, "controller": getattr(self.controller, "name", "?"),
+            "link": self.cfg["link"]["url"], "stream_rates_hz": self.stream_rates,
+            "timesync_offset_ms": (self.timesync_offset_ns * 1e-6) if self.timesync_offset_ns is not None else None,
+            "timesync_rtt_ms": self.timesync_rtt_ms,
+            "loop": self.stats.summary(), "safety_trips": self.safety.trips,
+            "rejected_messages": dict(self.telem.rejected),
+            "link_stats": self.link.stats.as_dict() if self.link else {},
+            "mode_changes": [(px4_mode_name(a), px4_mode_name(b)) for _, a, b in self.telem.mode_changes],
+        }
+
+
+def _read_key(path: str) -> bytes:
+    data = Path(path).read_bytes()
+    if len(data) == 32:
+        return data
+    text = data.decode("ascii", "replace").strip()
+    try:
+        key = bytes.fromhex(text)
+    except ValueError:
+        key = b""
+    if len(key) != 32:
+        from ..config import ConfigError
+        raise ConfigError(path, "link.signing_key_file", "must hold 32 raw bytes or 64 hex digits")
+    return key

@@ -1,0 +1,191 @@
+"""``companion fly``: fly the configured trajectory on a PX4 vehicle (or the HIL bridge) over MAVLink.
+
+Exit codes: 0 flight completed (landed, disarmed); 2 configuration error (nothing ran);
+3 the flight ended early because the pilot/autopilot took over or a safety check tripped
+(the vehicle was handed to PX4's hold or land); 4 the vehicle refused or cannot fly this
+(no autopilot, mode/arming denied, output mode unsupported, streams missing); 1 internal error.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import signal
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from ..config import ConfigError, repo_root, resolve_config_path
+from ..messages import OutputMode
+from .settings import OUTPUT_MODES, load_link_file, load_settings
+
+
+def add_flight_arguments(p) -> None:
+    p.add_argument("--config", default=None, help="companion config (default configs/companion.yaml)")
+    p.add_argument("--link", default=None, help="MAVLink connection string, e.g. udpin://0.0.0.0:14540, "
+                                                 "serial:///dev/ttyAMA0:921600, or a configs/links/ file")
+    p.add_argument("--output", choices=OUTPUT_MODES, default=None, help="setpoint kind sent to PX4")
+    p.add_argument("--controller", default=None, help="controller name (sim_bridge.controllers), default ndi_ftsmc")
+    p.add_argument("--gains", default=None, help="gains file (configs/gains name or path)")
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--trajectory", default=None, help="trajectory YAML (a file with kind: circle|hover|step)")
+    g.add_argument("--scenario", default=None, help="fly this scenario's trajectory (configs/scenarios name or path)")
+    p.add_argument("--duration", type=float, default=None, help="seconds on the trajectory before landing")
+    p.add_argument("--arming", choices=("auto", "pilot"), default=None)
+    p.add_argument("--trigger", choices=("attitude", "timer"), default=None, help="loop driven by ATTITUDE or a timer")
+    p.add_argument("--rate", type=float, default=None, help="loop rate, Hz (timer trigger; watchdog otherwise)")
+    p.add_argument("--input-max-age", type=float, default=None, metavar="S",
+                   help="safety.input_max_age_s (default 0.1 s); raise it only with a lockstep simulator, "
+                        "where a stalled simulator process is not a vehicle flying on")
+    p.add_argument("--log", default=None, help="log directory")
+    p.add_argument("--truth", default=None, help="the bridge's truth log (sim-bridge run --log) for the honest metric")
+    p.add_argument("--no-plots", action="store_true", help="skip the PNG plots at the end")
+    p.add_argument("--quiet", action="store_true", help="no live status line (events are still printed)")
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser("fly", help="fly a trajectory on PX4 / the bridge over MAVLink",
+                              description=__doc__)
+    add_flight_arguments(p)
+    p.set_defaults(func=handler)
+
+
+def settings_from_args(args) -> dict[str, Any]:
+    overrides: dict[str, Any] = {
+        "controller.output": args.output, "controller.name": args.controller, "controller.gains": args.gains,
+        "flight.duration_s": args.duration, "flight.arming": args.arming, "loop.trigger": args.trigger,
+        "loop.rate_hz": args.rate, "log.dir": args.log, "log.truth": args.truth,
+        "safety.input_max_age_s": args.input_max_age,
+    }
+    if args.scenario is not None:
+        overrides["flight.scenario"] = args.scenario
+        overrides["flight.trajectory"] = None
+    if args.trajectory is not None:
+        overrides["flight.trajectory"] = args.trajectory
+    if args.no_plots:
+        overrides["log.plots"] = False
+    link = args.link
+    link_file = None
+    if link is not None and "://" not in link:
+        link_file = load_link_file(link)
+        link = None
+    if link_file:
+        for k, v in (link_file.get("link") or {}).items():
+            overrides[f"link.{k}"] = v
+        for k, v in (link_file.get("streams") or {}).items():
+            overrides[f"streams.{k}"] = v
+    overrides["link.url"] = link
+    cfg = load_settings(args.config, overrides)
+    if args.trajectory is None and args.scenario is not None:
+        cfg["flight"]["trajectory"] = None
+    return cfg
+
+
+def build_parts(cfg: dict):
+    """Vehicle, controller and trajectory from the config; ConfigError on anything bad."""
+    from ..trajectories import trajectory_from_config, validate_trajectory_config
+    from ..config import load_yaml
+    from ..vehicle import load_vehicle
+
+    src = "companion config"
+    cc = cfg["controller"]
+    params = load_vehicle(cc["vehicle"])
+    fl = cfg["flight"]
+    if fl["trajectory"]:
+        path = resolve_config_path(fl["trajectory"], "trajectories")
+        data = load_yaml(path)
+        data = data.get("trajectory", data)
+        traj_cfg = validate_trajectory_config(data, path)
+        trajectory = trajectory_from_config(traj_cfg, path)
+        traj_name = f"trajectory {path}"
+        duration = traj_cfg["duration_s"]
+    else:
+        from sim_bridge.scenario import load_scenario
+
+        sc = load_scenario(fl["scenario"])
+        trajectory = sc.make_trajectory()
+        traj_name = f"scenario {sc.name}"
+        duration = sc.duration_s
+    if fl["duration_s"] is not None:
+        duration = fl["duration_s"]
+    try:
+        setattr(trajectory, "name", traj_name)
+    except AttributeError:
+        pass
+    controller = make_controller(cc["name"], params, cc["gains"], cc["output"], src)
+    return params, controller, trajectory, float(duration)
+
+
+def make_controller(name: str, params, gains: str | None, output: str, src: str = "companion config"):
+    from sim_bridge.controllers import CONTROLLERS
+
+    if name not in CONTROLLERS:
+        raise ConfigError(src, "controller.name", f"{name!r} is not a controller; known: {', '.join(sorted(CONTROLLERS))}")
+    gains_path = None
+    if gains:
+        gains_path = resolve_config_path(gains, "gains")
+        if not Path(gains_path).exists():
+            raise ConfigError(src, "controller.gains", f"{gains!r}: no such file or name in configs/gains/")
+        gains_path = str(gains_path)
+    ctrl = CONTROLLERS[name](params, gains_path, OutputMode(output))
+    if ctrl.output_mode is not OutputMode(output):
+        raise ConfigError(src, "controller.output", f"controller {name} flies {ctrl.output_mode.value}, not {output}")
+    return ctrl
+
+
+def make_log_dir(pattern: str) -> Path:
+    stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
+    p = Path(pattern.replace("{time}", stamp))
+    if not p.is_absolute():
+        p = Path.cwd() / p
+    p.mkdir(parents=True, exist_ok=True)
+    return p
+
+
+async def _run(flight) -> int:
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        try:
+            loop.add_signal_handler(sig, flight.request_stop, sig.name)
+        except (NotImplementedError, RuntimeError):
+            pass
+    return await flight.run()
+
+
+def handler(args) -> int:
+    cfg = settings_from_args(args)
+    params, controller, trajectory, duration = build_parts(cfg)
+    log_dir = make_log_dir(cfg["log"]["dir"])
+    return fly(cfg, params, controller, trajectory, duration, log_dir, quiet=args.quiet)
+
+
+def fly(cfg, params, controller, trajectory, duration, log_dir: Path, quiet: bool = False,
+        out=sys.stdout) -> int:
+    from .flight import Flight
+    from .status import StatusView
+
+    (log_dir / "config.json").write_text(json.dumps(cfg, indent=2, default=str))
+    view = StatusView(quiet=quiet)
+    flight = Flight(cfg, controller, trajectory, duration, log_dir, status=view, vehicle_params=params)
+    print(f"companion: logging to {log_dir}", file=sys.stderr)
+    try:
+        code = asyncio.run(_run(flight))
+    finally:
+        view.close()
+    summary = flight.summary()
+    (log_dir / "summary.json").write_text(json.dumps(summary, indent=2, default=str))
+    print(f"companion: {summary['end_reason'] or summary['final_phase']} (exit {code}); loop "
+          f"{summary['loop']['commanded_cycles']} cycles, cycle p99 {summary['loop']['cycle_us_p99']:.0f} us, "
+          f"misses {summary['loop']['deadline_misses']}", file=sys.stderr)
+    if (log_dir / "signals.csv").exists():
+        from .evaluation import evaluate_log_dir, print_table
+
+        try:
+            metrics = evaluate_log_dir(log_dir, truth=cfg["log"]["truth"], plots=cfg["log"]["plots"])
+            print_table(metrics, out)
+            print(f"companion: metrics {log_dir / 'metrics.json'}"
+                  + (f", plots in {log_dir}" if cfg["log"]["plots"] else ""), file=out)
+        except Exception as exc:   # noqa: BLE001 - the flight is over; a plotting problem must not hide it
+            print(f"companion: could not evaluate the log: {type(exc).__name__}: {exc}", file=sys.stderr)
+    return code

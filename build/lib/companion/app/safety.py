@@ -1,0 +1,80 @@
+"""In-flight safety checks: pure and synchronous, one call per control cycle.
+
+A trip returns the reason; the flight shell then sends the safe action (PX4 hold or land)
+and stops commanding. The checks, in order: stale inputs (age since the freshest sample of
+attitude, IMU or position arrived, in local monotonic time, so it also works in lockstep,
+where vehicle time stops with the link), non-finite measurement, non-finite command, tilt
+beyond the limit, the vehicle outside the geofence box, the observer on its fallback for
+longer than allowed.
+"""
+
+from __future__ import annotations
+
+import math
+
+from ..messages import ControlOutput, Measurement
+from .setpoints import setpoint_is_finite
+
+
+class SafetyMonitor:
+    def __init__(self, safety_cfg: dict):
+        self.max_age_s = safety_cfg["input_max_age_s"]
+        self.max_tilt_rad = math.radians(safety_cfg["max_tilt_deg"])
+        self.box_min = safety_cfg["geofence"]["min_ned_m"]
+        self.box_max = safety_cfg["geofence"]["max_ned_m"]
+        self.unhealthy_max_s = safety_cfg["observer_unhealthy_max_s"]
+        self._unhealthy_since: float | None = None
+        self.trips: dict[str, int] = {}
+
+    def reset(self) -> None:
+        self._unhealthy_since = None
+
+    def check_inputs(self, input_age_s: float, which: str) -> str | None:
+        if input_age_s > self.max_age_s:
+            return f"stale input: {which} is {input_age_s * 1e3:.0f} ms old (limit {self.max_age_s * 1e3:.0f} ms)"
+        return None
+
+    def check_measurement(self, meas: Measurement) -> str | None:
+        vals = (*meas.euler_rad, *meas.gyro_frd_rad_s, *meas.pos_ned_m, *meas.vel_ned_m_s)
+        if not all(math.isfinite(v) for v in vals):
+            return "non-finite measurement"
+        phi, theta = meas.euler_rad[0], meas.euler_rad[1]
+        # tilt = angle between body z and world z: cos(tilt) = cos(phi) cos(theta)
+        c = max(-1.0, min(1.0, math.cos(phi) * math.cos(theta)))
+        tilt = math.acos(c)
+        if tilt > self.max_tilt_rad:
+            return f"tilt {math.degrees(tilt):.1f} deg beyond the limit {math.degrees(self.max_tilt_rad):.0f} deg"
+        for i, axis in enumerate("NED"):
+            v = meas.pos_ned_m[i]
+            if v < self.box_min[i] or v > self.box_max[i]:
+                return (f"geofence: {axis} = {v:.2f} m outside [{self.box_min[i]:g}, {self.box_max[i]:g}] m")
+        return None
+
+    def check_output(self, out: ControlOutput, t_s: float, check_observer: bool = True) -> str | None:
+        """``check_observer`` False at touchdown: ground contact is outside the free-flight
+        model the observer runs on, so its health flag there says nothing about the flight."""
+        if not setpoint_is_finite(out.setpoint):
+            return "non-finite command"
+        healthy = observer_healthy(out) or not check_observer
+        if healthy:
+            self._unhealthy_since = None
+        else:
+            if self._unhealthy_since is None:
+                self._unhealthy_since = t_s
+            if t_s - self._unhealthy_since >= self.unhealthy_max_s:
+                return (f"observer unhealthy for {t_s - self._unhealthy_since:.2f} s "
+                        f"(limit {self.unhealthy_max_s:g} s)")
+        return None
+
+    def count(self, reason: str) -> None:
+        key = reason.split(":")[0].split(" ")[0]
+        self.trips[key] = self.trips.get(key, 0) + 1
+
+
+def observer_healthy(out: ControlOutput) -> bool:
+    if out.estimate is not None and not out.estimate.healthy:
+        return False
+    h = out.signals.get("healthy") if out.signals else None
+    if h is not None and not (h >= 0.5):   # NaN counts as unhealthy
+        return False
+    return True

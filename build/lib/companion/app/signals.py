@@ -1,0 +1,127 @@
+"""The companion's own signal log: one CSV row per control cycle, plus an events file.
+
+Why CSV: every tool reads it (pandas.read_csv, numpy, a spreadsheet, PlotJuggler) and it needs
+no dependency; the MAVLink side is already in the standard ``.tlog`` (QGroundControl,
+mavlogdump, pymavlink), and the PX4 ULog format is only written by PX4 itself on the vehicle's
+SD card, so a companion ULog would add pyulog for no reader that CSV lacks.
+
+Columns are fixed when the first row is written (base columns + the controller's signal
+names, prefixed ``sig_``); a later row missing a signal gets an empty field (NaN in pandas).
+Rows are buffered and written in batches, after the setpoint went out, so logging never sits
+between a measurement and its command.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import time
+from pathlib import Path
+from typing import Any
+
+BASE_COLUMNS = [
+    "t_s", "t_traj_s", "t_local_s", "phase",
+    "ref_x", "ref_y", "ref_z", "ref_vx", "ref_vy", "ref_vz", "ref_yaw",
+    "meas_x", "meas_y", "meas_z", "meas_vx", "meas_vy", "meas_vz",
+    "meas_phi", "meas_theta", "meas_psi", "meas_p", "meas_q", "meas_r",
+    "est_x", "est_y", "est_z", "est_vx", "est_vy", "est_vz",
+    "est_phi", "est_theta", "est_psi", "est_p", "est_q", "est_r", "est_healthy",
+    "sp_qw", "sp_qx", "sp_qy", "sp_qz", "sp_p", "sp_q", "sp_r",
+    "sp_tau_x", "sp_tau_y", "sp_tau_z", "sp_thrust",
+    "input_age_ms", "cycle_us", "latency_us", "sent",
+]
+
+
+def _fmt(v: Any) -> Any:
+    if isinstance(v, float):
+        return "" if math.isnan(v) else repr(v)
+    return v
+
+
+class SignalLog:
+    def __init__(self, path: str | Path, flush_rows: int = 25):
+        self.path = Path(path)
+        self._f = open(self.path, "w", newline="")
+        self._w = csv.writer(self._f)
+        self._columns: list[str] | None = None
+        self._sig_names: list[str] = []
+        self._rows: list[list] = []
+        self._flush_rows = flush_rows
+        self.rows_written = 0
+        self.dropped_signal_names: set[str] = set()
+
+    def append(self, base: dict[str, Any], signals: dict[str, float]) -> None:
+        # The header waits for the first row that carries the controller's signals (rows
+        # on the ground before take-off have none), so every signal gets its column.
+        if self._columns is None and signals:
+            self._start(signals)
+        self._rows.append((base, signals))
+        if len(self._rows) >= self._flush_rows:
+            self.flush()
+
+    def _start(self, signals: dict[str, float]) -> None:
+        self._sig_names = sorted(signals)
+        self._columns = BASE_COLUMNS + ["sig_" + k for k in self._sig_names]
+        self._w.writerow(self._columns)
+
+    def flush(self, force: bool = False) -> None:
+        if self._columns is None:
+            if not force:
+                return
+            self._start({})
+        if self._rows:
+            names = self._sig_names
+            out = []
+            for base, signals in self._rows:
+                row = [_fmt(base.get(c, "")) for c in BASE_COLUMNS]
+                row += [_fmt(signals.get(k, math.nan)) for k in names]
+                if len(signals) > len(names):
+                    self.dropped_signal_names.update(k for k in signals if k not in names)
+                out.append(row)
+            self._w.writerows(out)
+            self.rows_written += len(out)
+            self._rows.clear()
+        self._f.flush()
+
+    def close(self) -> None:
+        self.flush(force=True)
+        self._f.close()
+
+
+class EventLog:
+    """Flight events (phase changes, takeovers, safety trips, refusals) as JSON lines."""
+
+    def __init__(self, path: str | Path):
+        self.path = Path(path)
+        self._f = open(self.path, "w")
+        self.events: list[dict] = []
+
+    def add(self, kind: str, message: str, t_vehicle_s: float | None = None, **extra: Any) -> dict:
+        ev = {"t_utc": time.time(), "t_vehicle_s": t_vehicle_s, "kind": kind, "message": message, **extra}
+        self.events.append(ev)
+        self._f.write(json.dumps(ev, default=str) + "\n")
+        self._f.flush()
+        return ev
+
+    def close(self) -> None:
+        self._f.close()
+
+
+def read_signal_csv(path: str | Path) -> dict[str, "np.ndarray"]:
+    """The signal CSV as numpy columns (floats; the phase column as strings)."""
+    import numpy as np
+
+    with open(path, newline="") as f:
+        r = csv.reader(f)
+        header = next(r)
+        rows = list(r)
+    cols: dict[str, Any] = {}
+    for i, name in enumerate(header):
+        vals = [row[i] if i < len(row) else "" for row in rows]
+        if name == "phase":
+            cols[name] = np.array(vals, dtype=object)
+        else:
+            cols[name] = np.array([float(v) if v not in ("", "True", "False") else
+                                   (1.0 if v == "True" else 0.0 if v == "False" else math.nan) for v in vals])
+    return cols

@@ -1,0 +1,1 @@
+"""Controllers: pure, synchronous, no MAVLink or asyncio (see base.FlightController)."""

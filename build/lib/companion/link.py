@@ -1,0 +1,650 @@
+"""The MAVLink link used by both the companion and the bridge: asyncio I/O, pymavlink codec.
+
+Usage::
+
+    from companion.link import MavlinkLink, parse_connection
+
+    link = await MavlinkLink.open("udpin://0.0.0.0:14540", source_system=1, source_component=191,
+                                  tlog_path="flight.tlog", signing_key=None)
+    msg = await link.recv(timeout_s=1.0)            # next message, or None after the timeout
+    hb = await link.recv_match("HEARTBEAT", timeout_s=3.0)   # skips (discards) others
+    link.send(link.mav.heartbeat_encode(18, 8, 0, 0, 4))     # non-blocking, never raises
+    link.mav.command_long_send(1, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0)  # also fine
+    link.on_message = handler        # optional: deliver synchronously instead of queueing
+    print(link.stats.as_dict())
+    await link.close()
+
+Connection strings (MAVSDK's, see ``parse_connection``):
+
+* ``udpin://HOST:PORT``   listen; replies go to whoever sent last (as PX4 does);
+  ``udp://:14540`` (legacy) means the same.
+* ``udpout://HOST:PORT``  send to HOST:PORT; like PX4's UDP links it also answers whoever
+  last sent to its local port. ``?bind=PORT`` or ``?bind=HOST:PORT`` fixes the local port.
+* ``tcpin://HOST:PORT``   listen for TCP clients (sends to all connected, receives from all);
+  ``tcpout://HOST:PORT``  connect (``tcp://`` legacy = tcpout); reconnects if dropped.
+* ``serial:///dev/ttyX:BAUD`` a serial device (pyserial sets it up; I/O is non-blocking on
+  its fd, registered with ``loop.add_reader``); BAUD defaults to 921600 (TELEM2).
+* ``pty://``              open a pseudo-terminal pair and serve its master side; the slave
+  name (``link.pty_name``) is what the other process opens as ``serial:///dev/pts/N:921600``.
+
+Received frames are parsed with pymavlink's robust parser: garbage, bad CRCs, bad lengths,
+unknown message ids, bad or missing signatures and messages addressed to another system are
+counted in ``link.stats`` and never delivered, never raised. Sending never blocks: if a
+stream socket or serial port cannot take more, the frame is dropped and counted.
+
+``tlog_path`` writes every frame sent and received (good frames only) in the standard
+telemetry-log format (8-byte big-endian µs UNIX timestamp + raw frame), readable by
+``mavutil.mavlink_connection(path)``, mavlogdump and QGroundControl.
+
+``signing_key`` (32 bytes) turns on MAVLink 2 signing: everything sent is signed; received
+frames must carry a good signature with a fresh timestamp, except HEARTBEAT and RADIO_STATUS,
+which are accepted unsigned, as PX4 does. Rejections are counted (``rx_signature_rejected``).
+``link.set_signing_key(key)`` changes the key at run time (SETUP_SIGNING).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import collections
+import dataclasses
+import errno
+import logging
+import os
+import struct
+import time
+from dataclasses import dataclass
+from typing import Callable, Iterable
+from urllib.parse import parse_qs
+
+from pymavlink.dialects.v20 import common as mavlink2
+
+MAVLINK_MSG_ID_HEARTBEAT = mavlink2.MAVLINK_MSG_ID_HEARTBEAT
+MAVLINK_MSG_ID_RADIO_STATUS = mavlink2.MAVLINK_MSG_ID_RADIO_STATUS
+#: what a link with a signing key accepts without a signature (PX4's policy)
+UNSIGNED_ALLOWED = frozenset({MAVLINK_MSG_ID_HEARTBEAT, MAVLINK_MSG_ID_RADIO_STATUS})
+DEFAULT_SERIAL_BAUD = 921600
+_KINDS = ("udpin", "udpout", "tcpin", "tcpout", "serial", "pty")
+_ALLOWED_HELP = ("udpin://HOST:PORT, udpout://HOST:PORT[?bind=[HOST:]PORT], tcpin://HOST:PORT, "
+                 "tcpout://HOST:PORT, serial:///dev/ttyX[:BAUD], pty://, legacy udp://[HOST]:PORT (= udpin), "
+                 "tcp://HOST:PORT (= tcpout)")
+# Stream transports: drop frames instead of letting the write buffer grow without bound.
+_MAX_STREAM_BUFFER = 256 * 1024
+_log = logging.getLogger(__name__)
+_SIGNING_EPOCH_S = 1420070400  # 2015-01-01, MAVLink signing timestamps count 10 µs from it
+
+
+@dataclass(frozen=True)
+class Endpoint:
+    """A parsed connection string."""
+
+    kind: str                      # one of udpin, udpout, tcpin, tcpout, serial, pty
+    url: str
+    host: str | None = None
+    port: int | None = None
+    device: str | None = None      # serial device path
+    baud: int | None = None
+    bind_host: str | None = None   # udpout: local address to bind (None: any, ephemeral port)
+    bind_port: int | None = None
+
+
+def _bad(url: str, why: str) -> ValueError:
+    return ValueError(f"bad MAVLink connection string {url!r}: {why}; allowed: {_ALLOWED_HELP}")
+
+
+def _parse_port(url: str, text: str, allow_zero: bool) -> int:
+    try:
+        port = int(text)
+    except ValueError:
+        raise _bad(url, f"port {text!r} is not an integer") from None
+    lo = 0 if allow_zero else 1
+    if not lo <= port <= 65535:
+        raise _bad(url, f"port {port} out of range {lo}..65535")
+    return port
+
+
+def _split_host_port(url: str, rest: str, default_host: str | None, allow_zero: bool) -> tuple[str, int]:
+    if ":" not in rest:
+        raise _bad(url, "expected HOST:PORT")
+    host, _, port_s = rest.rpartition(":")
+    host = host.strip("[]")
+    if not host:
+        if default_host is None:
+            raise _bad(url, "a host is required")
+        host = default_host
+    return host, _parse_port(url, port_s, allow_zero)
+
+
+def parse_connection(url: str) -> Endpoint:
+    """Parse a MAVSDK-style connection string; raise ValueError naming it and what is allowed.
+
+    Port 0 is allowed for the listening kinds (udpin, tcpin): the OS picks a free port,
+    available afterwards as ``link.local_address``.
+    """
+    if not isinstance(url, str) or "://" not in url:
+        raise _bad(str(url), "expected SCHEME://...")
+    scheme, _, rest = url.partition("://")
+    scheme = scheme.lower()
+    query = {}
+    if "?" in rest:
+        rest, _, q = rest.partition("?")
+        query = {k: v[-1] for k, v in parse_qs(q, keep_blank_values=True).items()}
+    if scheme == "udp":      # MAVSDK's legacy form: udp://[HOST]:PORT listens
+        scheme = "udpin"
+    elif scheme == "tcp":    # MAVSDK's legacy form: tcp://HOST:PORT connects
+        scheme = "tcpout"
+    if scheme not in _KINDS:
+        raise _bad(url, f"unknown scheme {scheme!r}")
+    unknown = set(query) - ({"bind"} if scheme == "udpout" else set())
+    if unknown:
+        raise _bad(url, f"unknown option(s) {sorted(unknown)}")
+    if scheme == "pty":
+        if rest:
+            raise _bad(url, "pty:// takes no path")
+        return Endpoint("pty", url)
+    if scheme == "serial":
+        if not rest.startswith("/"):
+            raise _bad(url, "expected an absolute device path, serial:///dev/ttyX:BAUD")
+        device, baud = rest, DEFAULT_SERIAL_BAUD
+        if ":" in rest:
+            device, _, baud_s = rest.rpartition(":")
+            try:
+                baud = int(baud_s)
+            except ValueError:
+                raise _bad(url, f"baud {baud_s!r} is not an integer") from None
+            if not 50 <= baud <= 20_000_000:
+                raise _bad(url, f"baud {baud} out of range 50..20000000")
+        if device in ("", "/"):
+            raise _bad(url, "empty device path")
+        return Endpoint("serial", url, device=device, baud=baud)
+    listening = scheme in ("udpin", "tcpin")
+    host, port = _split_host_port(url, rest, "0.0.0.0" if listening else None, allow_zero=listening)
+    bind_host = bind_port = None
+    if "bind" in query:
+        b = query["bind"]
+        if ":" in b:
+            bind_host, bind_port = _split_host_port(url, b, "0.0.0.0", allow_zero=True)
+        else:
+            bind_host, bind_port = "0.0.0.0", _parse_port(url, b, allow_zero=True)
+    return Endpoint(scheme, url, host=host, port=port, bind_host=bind_host, bind_port=bind_port)
+
+
+@dataclass
+class LinkStats:
+    rx_packets: int = 0            # good messages delivered (or dropped by overflow)
+    rx_bytes: int = 0
+    tx_packets: int = 0
+    tx_bytes: int = 0
+    rx_bad_crc: int = 0
+    rx_parse_errors: int = 0       # garbage bytes runs, bad lengths, bad flags …
+    rx_unknown_msgid: int = 0      # valid framing, message id not in the dialect (not acted on)
+    rx_signature_rejected: int = 0  # unsigned, badly signed or replayed, with a key configured
+    rx_dropped_other_target: int = 0  # addressed to another system id
+    rx_queue_overflow: int = 0     # the consumer did not keep up; oldest dropped
+    tx_dropped: int = 0            # could not be written (buffer full, disconnected, error)
+    tx_no_peer: int = 0            # udpin before anyone has sent to us
+    handler_errors: int = 0        # on_message raised (logged, link goes on)
+
+    def as_dict(self) -> dict[str, int]:
+        return dataclasses.asdict(self)
+
+
+class _Writer:
+    """pymavlink's MAVLink object writes packed frames to ``file.write``; route them to us."""
+
+    __slots__ = ("link",)
+
+    def __init__(self, link: "MavlinkLink"):
+        self.link = link
+
+    def write(self, buf: bytes) -> None:
+        self.link._write_frame(buf)
+
+
+class _Udp(asyncio.DatagramProtocol):
+    def __init__(self, link: "MavlinkLink"):
+        self.link = link
+
+    def datagram_received(self, data: bytes, addr) -> None:
+        # Answer whoever last sent a valid message (PX4); garbage, bad CRCs, bad signatures
+        # and frames for other systems do not redirect the link.
+        self.link._feed(data, datagram=True, addr=addr)
+
+    def error_received(self, exc: Exception) -> None:
+        # ICMP port unreachable when nobody listens yet: PX4 just keeps sending.
+        self.link._io_errors += 1
+
+
+class _Stream(asyncio.Protocol):
+    def __init__(self, link: "MavlinkLink"):
+        self.link = link
+        self.transport: asyncio.Transport | None = None
+        self.mav = None
+
+    def connection_made(self, transport) -> None:
+        self.transport = transport
+        # One parser per stream so two TCP clients' bytes never interleave in one buffer.
+        self.mav = self.link._new_parser()
+        self.link._streams.append(self)
+
+    def data_received(self, data: bytes) -> None:
+        self.link._feed(data, self.mav)
+
+    def connection_lost(self, exc) -> None:
+        if self in self.link._streams:
+            self.link._streams.remove(self)
+        self.link._on_stream_lost()
+
+
+class MavlinkLink:
+    """One MAVLink 2 endpoint on the running asyncio loop. Build it with :meth:`open`."""
+
+    def __init__(self, endpoint: Endpoint, source_system: int, source_component: int,
+                 tlog_path: str | None, signing_key: bytes | None, queue_size: int,
+                 filter_target: bool):
+        if not 1 <= source_system <= 255 or not 0 <= source_component <= 255:
+            raise ValueError(f"source_system must be 1..255 and source_component 0..255, got "
+                             f"{source_system}, {source_component}")
+        if signing_key is not None and len(signing_key) != 32:
+            raise ValueError(f"signing_key must be 32 bytes, got {len(signing_key)}")
+        self.endpoint = endpoint
+        self.source_system = source_system
+        self.source_component = source_component
+        self.stats = LinkStats()
+        self.on_message: Callable[[mavlink2.MAVLink_message], None] | None = None
+        self.filter_target = filter_target
+        self.signing_key = signing_key
+        self.mav = self._new_parser()          # the sending side (sequence, signing state)
+        self.mav.file = _Writer(self)
+        self.pty_name: str | None = None
+        #: False once a serial device has gone away (reads stopped; sends are dropped)
+        self.connected = True
+        self.local_address: tuple[str, int] | None = None
+        self._loop = asyncio.get_running_loop()
+        self._queue: collections.deque = collections.deque(maxlen=queue_size)
+        self._waiter: asyncio.Future | None = None
+        self._peer = None
+        self._udp: asyncio.DatagramTransport | None = None
+        self._streams: list[_Stream] = []
+        self._server: asyncio.base_events.Server | None = None
+        self._fd: int | None = None
+        self._keep_fds: list[int] = []
+        self._serial = None
+        self._wbuf = bytearray()
+        self._writer_on = False
+        self._io_errors = 0
+        self._closed = False
+        self._reconnect_task: asyncio.Task | None = None
+        self._tlog = open(tlog_path, "wb") if tlog_path else None
+
+    # Construction ---------------------------------------------------------------------
+    @classmethod
+    async def open(cls, url: str, *, source_system: int, source_component: int,
+                   tlog_path: str | None = None, signing_key: bytes | None = None,
+                   queue_size: int = 10000, filter_target: bool = True) -> "MavlinkLink":
+        """Open the link described by ``url`` (see :func:`parse_connection`).
+
+        Raises ValueError for a bad string, OSError (with the URL in the message) if the
+        socket or device cannot be opened, or a tcpout peer refuses the first connection.
+        """
+        ep = parse_connection(url)
+        link = cls(ep, source_system, source_component, tlog_path, signing_key, queue_size, filter_target)
+        try:
+            await link._start()
+        except OSError as exc:
+            await link.close()
+            raise OSError(exc.errno, f"cannot open MAVLink link {url!r}: {exc.strerror or exc}") from exc
+        except Exception:
+            await link.close()
+            raise
+        return link
+
+    def _new_parser(self) -> mavlink2.MAVLink:
+        mav = mavlink2.MAVLink(None, srcSystem=self.source_system, srcComponent=self.source_component)
+        mav.robust_parsing = True
+        self._configure_signing(mav, None)
+        return mav
+
+    def _configure_signing(self, mav: mavlink2.MAVLink, initial_timestamp: int | None) -> None:
+        s = mav.signing
+        if self.signing_key is None:
+            s.secret_key = None
+            s.sign_outgoing = False
+            s.allow_unsigned_callback = None
+            return
+        s.secret_key = self.signing_key
+        s.sign_outgoing = True
+        s.link_id = 0
+        s.timestamp = max(self._signing_now(), int(initial_timestamp or 0))
+        s.allow_unsigned_callback = lambda _mav, msgid: msgid in UNSIGNED_ALLOWED
+
+    def set_signing_key(self, key: bytes | None, initial_timestamp: int | None = None) -> None:
+        """Change (or with None / 32 zero bytes, turn off) MAVLink 2 signing on this link, as
+        a SETUP_SIGNING does. ``initial_timestamp``: 10 µs units since 2015-01-01."""
+        if key is not None:
+            key = bytes(key)
+            if len(key) != 32:
+                raise ValueError(f"signing key must be 32 bytes, got {len(key)}")
+            if not any(key):
+                key = None
+        self.signing_key = key
+        self._configure_signing(self.mav, initial_timestamp)
+        for st in self._streams:
+            if st.mav is not None:
+                self._configure_signing(st.mav, initial_timestamp)
+
+    @staticmethod
+    def _signing_now() -> int:
+        return int((max(time.time(), _SIGNING_EPOCH_S) - _SIGNING_EPOCH_S) * 100_000)
+
+    async def _start(self) -> None:
+        ep, loop = self.endpoint, self._loop
+        if ep.kind == "udpin":
+            self._udp, _ = await loop.create_datagram_endpoint(lambda: _Udp(self), local_addr=(ep.host, ep.port))
+            self.local_address = self._udp.get_extra_info("sockname")[:2]
+        elif ep.kind == "udpout":
+            local = (ep.bind_host, ep.bind_port) if ep.bind_port is not None else ("0.0.0.0", 0)
+            self._udp, _ = await loop.create_datagram_endpoint(lambda: _Udp(self), local_addr=local)
+            self.local_address = self._udp.get_extra_info("sockname")[:2]
+            self._peer = (ep.host, ep.port)
+        elif ep.kind == "tcpin":
+            self._server = await loop.create_server(lambda: _Stream(self), ep.host, ep.port)
+            self.local_address = self._server.sockets[0].getsockname()[:2]
+        elif ep.kind == "tcpout":
+            await loop.create_connection(lambda: _Stream(self), ep.host, ep.port)
+        elif ep.kind == "serial":
+            import serial  # pyserial: only to open and configure the port (termios, baud)
+
+            self._serial = serial.Serial(ep.device, ep.baud, timeout=0, write_timeout=0, exclusive=True)
+            self._attach_fd(self._serial.fileno())
+        elif ep.kind == "pty":
+            import tty
+
+            master, slave = os.openpty()
+            tty.setraw(slave)       # no echo, no line discipline: a raw 8-bit byte pipe
+            self.pty_name = os.ttyname(slave)
+            # Keep our slave fd open: with no slave open, reads on the master fail with EIO
+            # until the other process opens the device.
+            self._keep_fds = [slave]
+            self._attach_fd(master, owned=True)
+        else:  # pragma: no cover - parse_connection guarantees the kinds
+            raise AssertionError(ep.kind)
+
+    def _attach_fd(self, fd: int, owned: bool = False) -> None:
+        os.set_blocking(fd, False)
+        self._fd = fd
+        if owned:
+            self._keep_fds.append(fd)
+        self._loop.add_reader(fd, self._on_fd_readable)
+
+    # Receiving ------------------------------------------------------------------------
+    def _on_fd_readable(self) -> None:
+        try:
+            data = os.read(self._fd, 65536)
+        except BlockingIOError:
+            return
+        except OSError as exc:
+            self._io_errors += 1
+            if exc.errno == errno.EIO and self.endpoint.kind == "pty":
+                return      # our own slave fd keeps the pty open; transient
+            self._lost_fd(f"read error: {exc.strerror}")
+            return
+        if data:
+            self._feed(data)
+        else:
+            self._lost_fd("end of file (device closed)")
+
+    def _lost_fd(self, why: str) -> None:
+        # The device went away (USB unplugged, the other end of a pty closed): stop polling
+        # it — a readable-at-EOF fd would spin the loop — and say so once.
+        if self._fd is not None and not self._closed:
+            self._loop.remove_reader(self._fd)
+            self.connected = False
+            _log.warning("MAVLink link %s: %s", self.endpoint.url, why)
+
+    @staticmethod
+    def _reset_parser(mav: mavlink2.MAVLink) -> None:
+        mav.buf = bytearray()
+        mav.buf_index = 0
+        mav.expected_length = mavlink2.HEADER_LEN_V1 + 2
+
+    def _feed(self, data: bytes, mav: mavlink2.MAVLink | None = None, datagram: bool = False,
+              addr=None) -> int:
+        """Parse ``data``; deliver the good messages; return how many were delivered."""
+        st = self.stats
+        delivered = 0
+        st.rx_bytes += len(data)
+        mav = mav or self.mav
+        try:
+            msgs = mav.parse_buffer(data)
+        except Exception:  # robust parsing should not raise; never let it into the loop
+            st.rx_parse_errors += 1
+            self._reset_parser(mav)
+            return 0
+        if datagram and mav.buf_len():
+            # A MAVLink frame never spans UDP datagrams: a partial one at the end is a
+            # truncated frame; drop it rather than let it swallow the next datagram.
+            st.rx_parse_errors += 1
+            self._reset_parser(mav)
+        if not msgs:
+            return 0
+        for m in msgs:
+            mid = m._header.msgId
+            if mid < 0:   # BAD_DATA (-1) or UNKNOWN (-2)
+                if mid == mavlink2.MAVLINK_MSG_ID_UNKNOWN:
+                    st.rx_unknown_msgid += 1
+                    continue
+                reason = getattr(m, "reason", "")
+                if "CRC" in reason:
+                    st.rx_bad_crc += 1
+                elif "signature" in reason:
+                    st.rx_signature_rejected += 1
+                else:
+                    st.rx_parse_errors += 1
+                continue
+            if self.filter_target:
+                tgt = getattr(m, "target_system", 0)
+                if tgt and tgt != self.source_system:
+                    st.rx_dropped_other_target += 1
+                    continue
+            st.rx_packets += 1
+            delivered += 1
+            if addr is not None and delivered == 1:
+                self._peer = addr     # before the handler runs, so its replies go back there
+            if self._tlog is not None:
+                self._log_frame(m.get_msgbuf())
+            if self.on_message is not None:
+                try:
+                    self.on_message(m)
+                except Exception:
+                    # A handler bug must not kill the link or the loop: log it and go on.
+                    st.handler_errors += 1
+                    _log.exception("MAVLink message handler failed on %s", m.get_type())
+                continue
+            if len(self._queue) == self._queue.maxlen:
+                st.rx_queue_overflow += 1
+            self._queue.append(m)
+            w = self._waiter
+            if w is not None and not w.done():
+                w.set_result(None)
+        return delivered
+
+    async def recv(self, timeout_s: float | None = None) -> mavlink2.MAVLink_message | None:
+        """The next received message, or None if none arrives within ``timeout_s``."""
+        if self._queue:
+            return self._queue.popleft()
+        if timeout_s is not None and timeout_s <= 0:
+            return None
+        self._waiter = self._loop.create_future()
+        try:
+            if timeout_s is None:
+                await self._waiter
+            else:
+                await asyncio.wait_for(asyncio.shield(self._waiter), timeout_s)
+        except asyncio.TimeoutError:
+            return None
+        finally:
+            self._waiter = None
+        return self._queue.popleft() if self._queue else None
+
+    def recv_nowait(self) -> mavlink2.MAVLink_message | None:
+        return self._queue.popleft() if self._queue else None
+
+    async def recv_match(self, types: str | Iterable[str] | None = None, timeout_s: float = 5.0,
+                         condition: Callable[[mavlink2.MAVLink_message], bool] | None = None
+                         ) -> mavlink2.MAVLink_message | None:
+        """The first message of one of ``types`` (names) that satisfies ``condition``,
+        discarding the others; None after ``timeout_s``."""
+        if isinstance(types, str):
+            types = {types}
+        elif types is not None:
+            types = set(types)
+        deadline = self._loop.time() + timeout_s
+        while True:
+            left = deadline - self._loop.time()
+            if left <= 0:
+                return None
+            m = await self.recv(left)
+            if m is None:
+                return None
+            if (types is None or m.get_type() in types) and (condition is None or condition(m)):
+                return m
+
+    @property
+    def peer(self):
+        """Where UDP replies go now (the last sender, or the udpout target)."""
+        return self._peer
+
+    # Sending --------------------------------------------------------------------------
+    def send(self, msg: mavlink2.MAVLink_message) -> None:
+        """Pack (sequence number, signature) and write without blocking. Never raises on
+        I/O trouble: the frame is dropped and counted."""
+        if self._closed:
+            self.stats.tx_dropped += 1
+            return
+        if self.signing_key is not None:
+            s = self.mav.signing
+            now = self._signing_now()
+            if now > s.timestamp:
+                s.timestamp = now
+        self.mav.send(msg)
+
+    def _write_frame(self, buf: bytes) -> None:
+        st = self.stats
+        try:
+            if self._udp is not None:
+                if self._peer is None:
+                    st.tx_no_peer += 1
+                    return
+                self._udp.sendto(buf, self._peer)
+            elif self._fd is not None:
+                if self._wbuf:
+                    if len(self._wbuf) + len(buf) > _MAX_STREAM_BUFFER:
+                        st.tx_dropped += 1
+                        return
+                    self._wbuf += buf
+                else:
+                    try:
+                        n = os.write(self._fd, buf)
+                    except BlockingIOError:
+                        n = 0
+                    if n < len(buf):
+                        self._wbuf += buf[n:]
+                        self._enable_writer()
+            else:
+                if not self._streams:
+                    st.tx_dropped += 1
+                    return
+                for s in self._streams:
+                    t = s.transport
+                    if t is None or t.is_closing() or t.get_write_buffer_size() > _MAX_STREAM_BUFFER:
+                        st.tx_dropped += 1
+                        continue
+                    t.write(buf)
+        except OSError:
+            self._io_errors += 1
+            st.tx_dropped += 1
+            return
+        st.tx_packets += 1
+        st.tx_bytes += len(buf)
+        if self._tlog is not None:
+            self._log_frame(buf)
+
+    def _enable_writer(self) -> None:
+        if not self._writer_on:
+            self._writer_on = True
+            self._loop.add_writer(self._fd, self._on_fd_writable)
+
+    def _on_fd_writable(self) -> None:
+        try:
+            n = os.write(self._fd, self._wbuf)
+            del self._wbuf[:n]
+        except BlockingIOError:
+            return
+        except OSError:
+            self._io_errors += 1
+            self.stats.tx_dropped += 1
+            self._wbuf.clear()
+        if not self._wbuf:
+            self._loop.remove_writer(self._fd)
+            self._writer_on = False
+
+    def _log_frame(self, buf) -> None:
+        self._tlog.write(struct.pack(">Q", int(time.time() * 1e6)))
+        self._tlog.write(buf)
+
+    # TCP client reconnection ----------------------------------------------------------
+    def _on_stream_lost(self) -> None:
+        if self.endpoint.kind == "tcpout" and not self._closed and self._reconnect_task is None:
+            self._reconnect_task = self._loop.create_task(self._reconnect())
+
+    async def _reconnect(self) -> None:
+        ep = self.endpoint
+        try:
+            while not self._closed and not self._streams:
+                try:
+                    await self._loop.create_connection(lambda: _Stream(self), ep.host, ep.port)
+                except OSError:
+                    self._io_errors += 1
+                    await asyncio.sleep(0.5)
+        finally:
+            self._reconnect_task = None
+
+    # Closing --------------------------------------------------------------------------
+    async def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        if self._reconnect_task is not None:
+            self._reconnect_task.cancel()
+        if self._udp is not None:
+            self._udp.close()
+        for s in list(self._streams):
+            if s.transport is not None:
+                s.transport.close()
+        if self._server is not None:
+            self._server.close()
+            await self._server.wait_closed()
+        if self._fd is not None:
+            try:
+                self._loop.remove_reader(self._fd)
+                if self._writer_on:
+                    self._loop.remove_writer(self._fd)
+            except Exception:
+                pass
+        if self._serial is not None:
+            self._serial.close()
+        for fd in self._keep_fds:
+            try:
+                os.close(fd)
+            except OSError:
+                pass
+        self._keep_fds = []
+        if self._tlog is not None:
+            self._tlog.close()
+            self._tlog = None
+        w = self._waiter
+        if w is not None and not w.done():
+            w.set_result(None)
+
+    def __repr__(self) -> str:
+        return f"MavlinkLink({self.endpoint.url!r}, sys={self.source_system}, comp={self.source_component})"

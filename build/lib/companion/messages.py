@@ -1,0 +1,119 @@
+"""Typed messages between the pure cores (as PX4's uORB topics): SI units, NED/FRD frames.
+
+Plant → sensors → :class:`Measurement` → observer → :class:`StateEstimate` → controller →
+one of the setpoints (:class:`AttitudeTarget`, :class:`RatesTarget`,
+:class:`ActuatorTarget`) → PX4 (real or emulated) → motors.
+
+Vectors are plain tuples of floats so the messages are cheap to build in a 1 kHz loop.
+"""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass, field
+from typing import Union
+
+Vec3 = tuple[float, float, float]
+Quat = tuple[float, float, float, float]
+
+
+@dataclass(frozen=True)
+class VehicleState:
+    """The true state of the simulated vehicle (never seen by the companion)."""
+
+    t_s: float
+    pos_ned_m: Vec3
+    vel_ned_m_s: Vec3
+    euler_rad: Vec3          # (φ, θ, ψ), ZYX
+    rates_frd_rad_s: Vec3    # (p, q, r)
+    rotor_speeds_rad_s: tuple[float, float, float, float]
+    on_ground: bool = False
+
+
+@dataclass(frozen=True)
+class Measurement:
+    """What the companion gets from the autopilot: attitude, gyro, position/velocity.
+
+    ``accel_frd_m_s2`` is the specific force (accelerometer), may be absent.
+    """
+
+    t_s: float
+    euler_rad: Vec3
+    gyro_frd_rad_s: Vec3
+    pos_ned_m: Vec3
+    vel_ned_m_s: Vec3
+    accel_frd_m_s2: Vec3 | None = None
+    quat: Quat | None = None
+
+
+@dataclass(frozen=True)
+class StateEstimate:
+    """The controller's belief: the observer's attitude and body-rate estimate plus position."""
+
+    t_s: float
+    pos_ned_m: Vec3
+    vel_ned_m_s: Vec3
+    euler_rad: Vec3
+    rates_frd_rad_s: Vec3
+    healthy: bool = True
+
+
+@dataclass(frozen=True)
+class TrajectoryPoint:
+    """Reference at one instant, NED."""
+
+    t_s: float
+    pos_ned_m: Vec3
+    vel_ned_m_s: Vec3 = (0.0, 0.0, 0.0)
+    acc_ned_m_s2: Vec3 = (0.0, 0.0, 0.0)
+    jerk_ned_m_s3: Vec3 = (0.0, 0.0, 0.0)
+    yaw_rad: float = 0.0
+    yaw_rate_rad_s: float = 0.0
+
+
+class OutputMode(str, enum.Enum):
+    """What the companion sends to PX4."""
+
+    ATTITUDE = "attitude"    # quaternion + collective thrust (SET_ATTITUDE_TARGET)
+    RATES = "rates"          # body rates + collective thrust (SET_ATTITUDE_TARGET)
+    ACTUATORS = "actuators"  # normalised torques + thrust (SET_ACTUATOR_CONTROL_TARGET group 0)
+
+
+@dataclass(frozen=True)
+class AttitudeTarget:
+    """Attitude setpoint: unit quaternion (w, x, y, z) body→NED, thrust normalised 0..1."""
+
+    q: Quat
+    thrust_norm: float
+    yaw_rate_ff_rad_s: float = 0.0
+
+
+@dataclass(frozen=True)
+class RatesTarget:
+    """Body-rate setpoint (FRD, rad/s), thrust normalised 0..1."""
+
+    rates_frd_rad_s: Vec3
+    thrust_norm: float
+
+
+@dataclass(frozen=True)
+class ActuatorTarget:
+    """Normalised torques (roll, pitch, yaw ∈ −1..1) and collective thrust 0..1, as
+    SET_ACTUATOR_CONTROL_TARGET group 0; see companion.mixer for the scaling."""
+
+    torque_norm: Vec3
+    thrust_norm: float
+
+
+Setpoint = Union[AttitudeTarget, RatesTarget, ActuatorTarget]
+
+
+@dataclass
+class ControlOutput:
+    """What a controller returns each cycle: the setpoint to send, the estimate it used
+    (for the paper's estimated-state metric) and named signals to log (sliding
+    variables, virtual controls, health flags …; floats only)."""
+
+    setpoint: Setpoint
+    estimate: StateEstimate | None = None
+    signals: dict[str, float] = field(default_factory=dict)

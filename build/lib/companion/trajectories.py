@@ -1,0 +1,227 @@
+"""Reference trajectories with analytic position, velocity, acceleration and jerk (NED).
+
+Kinds (the ``kind`` key of a trajectory config):
+
+* ``circle`` — the paper's ascending circle (spec §4), written in the paper's z-up frame
+  (x east, y north, z up) and converted with :func:`companion.frames.paper_to_ned`:
+  x = cx + R sin ωt, y = cy + R cos ωt, z = cz + h·min(t, t_climb)/t_climb, ψ = yaw.
+  It starts at paper (cx, cy + R, cz), i.e. N = cy + R, E = cx: with the defaults the
+  vehicle starts at N 6, E 0 on the ground. The climb is the paper's linear ramp, so the
+  vertical velocity jumps at t = 0 and t = t_climb; its derivative there is an impulse
+  that the analytic acceleration leaves out (it is 0 on both sides).
+* ``hover`` — hold ``position_ned_m``; with ``takeoff_time_s`` > 0 a minimum-jerk climb
+  from the ground (down = 0) below that point first.
+* ``step`` — hold ``position_ned_m`` (after the optional take-off), then at ``step_time_s``
+  move ``size`` along ``axis`` (north/east/down in m, yaw in rad). With ``smoothing_s`` = 0
+  the step is ideal: position jumps, and velocity/acceleration/jerk are 0 everywhere
+  (their impulses at the step are left out). With ``smoothing_s`` > 0 the move is a
+  minimum-jerk transition of that length, with continuous analytic derivatives.
+
+Before t = 0 every trajectory returns its t = 0 point with zero derivatives.
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, Protocol
+
+from .config import ConfigError, Field, Schema
+from .frames import Vec3, paper_to_ned
+from .messages import TrajectoryPoint
+
+KINDS = ("circle", "hover", "step")
+STEP_AXES = ("north", "east", "down", "yaw")
+
+
+class Trajectory(Protocol):
+    duration_s: float
+
+    def sample(self, t_s: float) -> TrajectoryPoint: ...
+
+
+_COMMON = {
+    "kind": Field("str", required=True, choices=KINDS),
+    "duration_s": Field("float", min=0.0, min_exclusive=True, max=86400.0, doc="length of the reference"),
+    "yaw_rad": Field("float", default=0.0, min=-math.pi, max=math.pi),
+}
+
+CIRCLE_SCHEMA = Schema({
+    **_COMMON,
+    "radius_m": Field("float", default=6.0, min=0.0, min_exclusive=True, max=1000.0),
+    "period_s": Field("float", default=30.0, min=0.0, min_exclusive=True, max=3600.0),
+    "climb_height_m": Field("float", default=5.0, min=0.0, max=1000.0, doc="climb (up) over climb_time_s"),
+    "climb_time_s": Field("float", default=60.0, min=0.0, min_exclusive=True, max=86400.0),
+    "center_paper_m": Field("vec", default=(0.0, 0.0, 0.0), length=3, min=-1.0e4, max=1.0e4,
+                            doc="centre at t = 0 in the paper's frame (x east, y north, z up)"),
+})
+
+HOVER_SCHEMA = Schema({
+    **_COMMON,
+    "position_ned_m": Field("vec", default=(0.0, 0.0, -2.0), length=3, min=-1.0e4, max=1.0e4),
+    "takeoff_time_s": Field("float", default=0.0, min=0.0, max=600.0,
+                            doc="minimum-jerk climb from the ground to position_ned_m; 0 = none"),
+})
+
+STEP_SCHEMA = Schema({
+    **_COMMON,
+    "position_ned_m": Field("vec", default=(0.0, 0.0, -2.0), length=3, min=-1.0e4, max=1.0e4),
+    "takeoff_time_s": Field("float", default=0.0, min=0.0, max=600.0),
+    "axis": Field("str", default="north", choices=STEP_AXES),
+    "size": Field("float", default=1.0, min=-1000.0, max=1000.0, doc="m, or rad for yaw"),
+    "step_time_s": Field("float", default=5.0, min=0.0, max=86400.0),
+    "smoothing_s": Field("float", default=0.0, min=0.0, max=600.0, doc="0 = ideal step"),
+})
+
+_SCHEMAS = {"circle": CIRCLE_SCHEMA, "hover": HOVER_SCHEMA, "step": STEP_SCHEMA}
+_DEFAULT_DURATION_S = {"circle": 100.0, "hover": 30.0, "step": 20.0}
+
+
+def validate_trajectory_config(cfg: Any, source=None, prefix: str = "") -> dict[str, Any]:
+    """Check a trajectory config (kind first, then that kind's keys); fill defaults."""
+    if not isinstance(cfg, dict):
+        raise ConfigError(source, prefix.rstrip(".") or None, f"must be a mapping, got {type(cfg).__name__}")
+    kind = cfg.get("kind")
+    if kind is None:
+        raise ConfigError(source, f"{prefix}kind", "is required; one of " + ", ".join(KINDS))
+    if kind not in _SCHEMAS:
+        raise ConfigError(source, f"{prefix}kind", f"{kind!r} is not allowed; one of " + ", ".join(map(repr, KINDS)))
+    out = _SCHEMAS[kind].validate(cfg, source, prefix)
+    if out["duration_s"] is None:
+        out["duration_s"] = _DEFAULT_DURATION_S[kind]
+    if kind == "step":
+        if out["step_time_s"] < out["takeoff_time_s"]:
+            raise ConfigError(source, f"{prefix}step_time_s",
+                              f"{out['step_time_s']} must not be before the end of the take-off "
+                              f"(takeoff_time_s = {out['takeoff_time_s']})")
+    return out
+
+
+def trajectory_from_config(cfg: dict, source=None) -> Trajectory:
+    """Build a trajectory from a (possibly unvalidated) config mapping."""
+    c = validate_trajectory_config(cfg, source)
+    kind = c["kind"]
+    if kind == "circle":
+        return Circle(radius_m=c["radius_m"], period_s=c["period_s"], climb_height_m=c["climb_height_m"],
+                      climb_time_s=c["climb_time_s"], duration_s=c["duration_s"],
+                      center_paper_m=c["center_paper_m"], yaw_rad=c["yaw_rad"])
+    if kind == "hover":
+        return Hover(position_ned_m=c["position_ned_m"], yaw_rad=c["yaw_rad"],
+                     takeoff_time_s=c["takeoff_time_s"], duration_s=c["duration_s"])
+    return Step(position_ned_m=c["position_ned_m"], yaw_rad=c["yaw_rad"], takeoff_time_s=c["takeoff_time_s"],
+                axis=c["axis"], size=c["size"], step_time_s=c["step_time_s"], smoothing_s=c["smoothing_s"],
+                duration_s=c["duration_s"])
+
+
+def min_jerk(tau: float) -> tuple[float, float, float, float]:
+    """Minimum-jerk blend s(τ) = 10τ³ − 15τ⁴ + 6τ⁵ on [0, 1] and its first three derivatives."""
+    if tau <= 0.0:
+        return 0.0, 0.0, 0.0, 0.0
+    if tau >= 1.0:
+        return 1.0, 0.0, 0.0, 0.0
+    t2 = tau * tau
+    t3 = t2 * tau
+    return (10 * t3 - 15 * t3 * tau + 6 * t3 * t2,
+            30 * t2 - 60 * t3 + 30 * t2 * t2,
+            60 * tau - 180 * t2 + 120 * t3,
+            60 - 360 * tau + 360 * t2)
+
+
+class Circle:
+    kind = "circle"
+
+    def __init__(self, radius_m: float = 6.0, period_s: float = 30.0, climb_height_m: float = 5.0,
+                 climb_time_s: float = 60.0, duration_s: float = 100.0,
+                 center_paper_m: Vec3 = (0.0, 0.0, 0.0), yaw_rad: float = 0.0):
+        self.radius_m = float(radius_m)
+        self.omega_rad_s = 2.0 * math.pi / float(period_s)
+        self.climb_height_m = float(climb_height_m)
+        self.climb_time_s = float(climb_time_s)
+        self.duration_s = float(duration_s)
+        self.center_paper_m = tuple(float(v) for v in center_paper_m)
+        self.yaw_rad = float(yaw_rad)
+
+    def sample(self, t_s: float) -> TrajectoryPoint:
+        t = max(0.0, t_s)
+        r, w = self.radius_m, self.omega_rad_s
+        s, c = math.sin(w * t), math.cos(w * t)
+        cx, cy, cz = self.center_paper_m
+        if t < self.climb_time_s:
+            z, vz = cz + self.climb_height_m * t / self.climb_time_s, self.climb_height_m / self.climb_time_s
+        else:
+            z, vz = cz + self.climb_height_m, 0.0
+        moving = t_s >= 0.0
+        k = 1.0 if moving else 0.0
+        pos = (cx + r * s, cy + r * c, z)
+        vel = (k * r * w * c, -k * r * w * s, k * vz)
+        acc = (-k * r * w * w * s, -k * r * w * w * c, 0.0)
+        jerk = (-k * r * w ** 3 * c, k * r * w ** 3 * s, 0.0)
+        return TrajectoryPoint(t_s=t_s, pos_ned_m=paper_to_ned(pos), vel_ned_m_s=paper_to_ned(vel),
+                               acc_ned_m_s2=paper_to_ned(acc), jerk_ned_m_s3=paper_to_ned(jerk),
+                               yaw_rad=self.yaw_rad, yaw_rate_rad_s=0.0)
+
+
+class Hover:
+    kind = "hover"
+
+    def __init__(self, position_ned_m: Vec3 = (0.0, 0.0, -2.0), yaw_rad: float = 0.0,
+                 takeoff_time_s: float = 0.0, duration_s: float = 30.0):
+        self.position_ned_m = tuple(float(v) for v in position_ned_m)
+        self.yaw_rad = float(yaw_rad)
+        self.takeoff_time_s = float(takeoff_time_s)
+        self.duration_s = float(duration_s)
+
+    def _base(self, t_s: float) -> tuple[list[float], list[float], list[float], list[float]]:
+        n, e, d = self.position_ned_m
+        pos, vel, acc, jerk = [n, e, d], [0.0] * 3, [0.0] * 3, [0.0] * 3
+        if self.takeoff_time_s > 0.0:
+            tt = self.takeoff_time_s
+            s, s1, s2, s3 = min_jerk(t_s / tt)
+            # From the ground (down = 0) straight below the point up to it.
+            pos[2] = d * s
+            vel[2], acc[2], jerk[2] = d * s1 / tt, d * s2 / tt ** 2, d * s3 / tt ** 3
+        return pos, vel, acc, jerk
+
+    def sample(self, t_s: float) -> TrajectoryPoint:
+        pos, vel, acc, jerk = self._base(t_s)
+        return TrajectoryPoint(t_s=t_s, pos_ned_m=tuple(pos), vel_ned_m_s=tuple(vel), acc_ned_m_s2=tuple(acc),
+                               jerk_ned_m_s3=tuple(jerk), yaw_rad=self.yaw_rad)
+
+
+class Step(Hover):
+    kind = "step"
+
+    def __init__(self, position_ned_m: Vec3 = (0.0, 0.0, -2.0), yaw_rad: float = 0.0,
+                 takeoff_time_s: float = 0.0, axis: str = "north", size: float = 1.0,
+                 step_time_s: float = 5.0, smoothing_s: float = 0.0, duration_s: float = 20.0):
+        super().__init__(position_ned_m, yaw_rad, takeoff_time_s, duration_s)
+        if axis not in STEP_AXES:
+            raise ValueError(f"axis {axis!r} unknown; one of {', '.join(STEP_AXES)}")
+        self.axis = axis
+        self.size = float(size)
+        self.step_time_s = float(step_time_s)
+        self.smoothing_s = float(smoothing_s)
+
+    def _blend(self, t_s: float) -> tuple[float, float, float, float]:
+        dt = t_s - self.step_time_s
+        if self.smoothing_s <= 0.0:
+            return (1.0 if dt >= 0.0 else 0.0), 0.0, 0.0, 0.0
+        ts = self.smoothing_s
+        s, s1, s2, s3 = min_jerk(dt / ts)
+        return s, s1 / ts, s2 / ts ** 2, s3 / ts ** 3
+
+    def sample(self, t_s: float) -> TrajectoryPoint:
+        pos, vel, acc, jerk = self._base(t_s)
+        s, s1, s2, s3 = self._blend(t_s)
+        a = self.size
+        yaw, yaw_rate = self.yaw_rad, 0.0
+        if self.axis == "yaw":
+            yaw, yaw_rate = yaw + a * s, a * s1
+            yaw = (yaw + math.pi) % (2.0 * math.pi) - math.pi
+        else:
+            i = STEP_AXES.index(self.axis)
+            pos[i] += a * s
+            vel[i] += a * s1
+            acc[i] += a * s2
+            jerk[i] += a * s3
+        return TrajectoryPoint(t_s=t_s, pos_ned_m=tuple(pos), vel_ned_m_s=tuple(vel), acc_ned_m_s2=tuple(acc),
+                               jerk_ned_m_s3=tuple(jerk), yaw_rad=yaw, yaw_rate_rad_s=yaw_rate)

@@ -1,0 +1,276 @@
+"""``sim-bridge hil``: the bridge as PX4's physics — the simulator side of PX4 SITL / HITL.
+
+A real PX4 connects here (PX4 SITL's simulator_mavlink connects to TCP 4560; a Pixhawk in
+HITL, SYS_HITL = 1, airframe 1001, talks over USB serial at 921600) and flies the simulated
+F450 with its own estimator and controllers:
+
+* simulator → PX4: HIL_SENSOR every step (accel m/s² and gyro rad/s FRD, mag gauss,
+  abs_pressure hPa, pressure_alt m, temperature °C; fields_updated ACCEL|GYRO|MAG|BARO),
+  HIL_GPS at 10 Hz (lat/lon 1e7 deg, alt mm, eph/epv cm, velocities cm/s, cog cdeg or
+  65535), HIL_STATE_QUATERNION at 50 Hz (ground truth), HEARTBEAT at 1 Hz;
+* PX4 → simulator: HIL_ACTUATOR_CONTROLS, controls[0..3] = motor commands 0..1 in PX4's
+  Quad-X order, applied only while ``mode`` has MAV_MODE_FLAG_SAFETY_ARMED (128).
+
+``--lockstep`` (PX4 SITL): every HIL_ACTUATOR_CONTROLS advances one step of ``--step-us``
+(PX4 SITL assumes 4000 µs) and the sensors of the new instant go out; HIL_SENSOR.time_usec is
+PX4's clock. Without it (HITL on a Pixhawk) the simulator runs in real time at 1/step and
+uses the latest motor commands. The physics runs at the scenario's rate within each step.
+
+Status: the exchange is tested against a PX4-like test client (tests/test_bridge_hil.py: the
+emulated PX4 loops fly the vehicle through HIL messages only); it has NOT been run against a
+PX4 binary in this project.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import math
+import signal
+import sys
+import time
+
+from pymavlink.dialects.v20 import common as M
+
+from companion.frames import euler_to_quat, rotation_matrix
+from companion.link import MavlinkLink
+from companion.vehicle import load_vehicle
+
+from ..scenario import load_scenario
+from ..runner import COLUMNS, SP_NONE
+from ..simulation import SimulatedVehicle
+from .autopilot import EARTH_RADIUS_M, HOME_ALT_AMSL_M, HOME_LAT_DEG, HOME_LON_DEG, MAG_NED_GAUSS
+from .server import TruthRecorder
+
+FIELDS_ACCEL, FIELDS_GYRO, FIELDS_MAG, FIELDS_BARO = 0b111, 0b111000, 0b111000000, 0b1101000000000
+GPS_PERIOD_US = 100_000
+STATE_PERIOD_US = 20_000
+HIL_SYSID, HIL_COMPID = 1, 51     # PX4 SITL's simulators use the vehicle's system id
+
+
+class HilSimulator:
+    """Synchronous core: motor commands in, sensor messages out (no I/O)."""
+
+    def __init__(self, sim: SimulatedVehicle, step_us: int = 4000):
+        self.sim = sim
+        self.step_us = int(step_us)
+        self.steps_per = max(1, int(round(self.step_us * 1e-6 / sim.physics_dt_s)))
+        if abs(self.steps_per * sim.physics_dt_s - self.step_us * 1e-6) > 1e-9:
+            raise ValueError(f"--step-us {step_us} is not a whole number of physics steps "
+                             f"({sim.physics_dt_s * 1e6:g} us)")
+        self.t_us = 0
+        self.motors = (0.0, 0.0, 0.0, 0.0)
+        self.armed = False
+        self.steps = 0
+        self._next_gps = 0
+        self._next_state = 0
+        self.actuator_msgs = 0
+        self.bad_actuator_msgs = 0
+
+    def on_actuators(self, msg) -> bool:
+        """Take a HIL_ACTUATOR_CONTROLS; True if it asks for a lockstep step."""
+        self.actuator_msgs += 1
+        c = msg.controls
+        u = tuple(float(x) for x in c[:4])
+        if not all(math.isfinite(x) for x in u):
+            self.bad_actuator_msgs += 1
+            return bool(msg.flags & 1)
+        self.armed = bool(msg.mode & M.MAV_MODE_FLAG_SAFETY_ARMED)
+        self.motors = tuple(min(1.0, max(0.0, x)) for x in u) if self.armed else (0.0, 0.0, 0.0, 0.0)
+        return bool(msg.flags & 1)
+
+    def step(self) -> None:
+        """One HIL step with the motor commands held (the plant, wind and clock advance)."""
+        sim = self.sim
+        st = sim.plant.state
+        for _ in range(self.steps_per):
+            st = sim.physics_step(self.motors, st)
+        sim.motor_commands = sim.cycle_motor_commands = self.motors
+        self.t_us += self.step_us
+        self.steps += 1
+
+    def _global(self, n, e, d):
+        lat = HOME_LAT_DEG + math.degrees(n / EARTH_RADIUS_M)
+        lon = HOME_LON_DEG + math.degrees(e / (EARTH_RADIUS_M * math.cos(math.radians(HOME_LAT_DEG))))
+        return int(round(lat * 1e7)), int(round(lon * 1e7)), int(round((HOME_ALT_AMSL_M - d) * 1000))
+
+    def messages(self) -> list:
+        """The sensor messages of the current instant."""
+        plant = self.sim.plant
+        st = plant.state
+        meas = self.sim.sensors.measure(st, plant.specific_force_frd_m_s2)   # the scenario's noise
+        a = meas.accel_frd_m_s2 or plant.specific_force_frd_m_s2
+        g = meas.gyro_frd_rad_s
+        R = rotation_matrix(*st.euler_rad)
+        m = MAG_NED_GAUSS
+        mag = tuple(R[0][i] * m[0] + R[1][i] * m[1] + R[2][i] * m[2] for i in range(3))
+        alt = HOME_ALT_AMSL_M - st.pos_ned_m[2]
+        press = 1013.25 * (1.0 - 2.25577e-5 * alt) ** 5.25588
+        out = []
+        sensor = M.MAVLink_hil_sensor_message(self.t_us, a[0], a[1], a[2], g[0], g[1], g[2], mag[0], mag[1], mag[2],
+                                              press, 0.0, alt, 25.0,
+                                              FIELDS_ACCEL | FIELDS_GYRO | FIELDS_MAG | FIELDS_BARO, 0)
+        n, e, d = st.pos_ned_m
+        vn, ve, vd = st.vel_ned_m_s
+        if self.t_us >= self._next_gps:
+            self._next_gps = self.t_us + GPS_PERIOD_US
+            lat, lon, alt_mm = self._global(n, e, d)
+            gs = math.hypot(vn, ve)
+            cog = int(round(math.degrees(math.atan2(ve, vn)) % 360.0 * 100)) % 36000 if gs > 0.2 else 65535
+            out.append(M.MAVLink_hil_gps_message(self.t_us, 3, lat, lon, alt_mm, 30, 40, int(round(gs * 100)),
+                                                 int(round(vn * 100)), int(round(ve * 100)), int(round(vd * 100)),
+                                                 cog, 12, 0, 0))
+        if self.t_us >= self._next_state:
+            self._next_state = self.t_us + STATE_PERIOD_US
+            lat, lon, alt_mm = self._global(n, e, d)
+            q = euler_to_quat(*st.euler_rad)
+            sf = plant.specific_force_frd_m_s2
+            r = st.rates_frd_rad_s
+            out.append(M.MAVLink_hil_state_quaternion_message(
+                self.t_us, list(q), r[0], r[1], r[2], lat, lon, alt_mm,
+                int(round(vn * 100)), int(round(ve * 100)), int(round(vd * 100)), 0, 0,
+                *(int(max(-32767, min(32767, round(x / 9.80665 * 1000)))) for x in sf)))
+        out.append(sensor)      # last: PX4 runs its loop on HIL_SENSOR, GPS/state already in
+        return out
+
+
+def register_hil(subparsers) -> None:
+    p = subparsers.add_parser(
+        "hil", help="be PX4's simulator (HIL_SENSOR / HIL_GPS out, HIL_ACTUATOR_CONTROLS in)",
+        description="The simulated F450 as the physics of a real PX4: PX4 SITL connects to TCP 4560 "
+                    "(--lockstep), a Pixhawk in HITL over USB serial (real time). See docs/bridge.md.")
+    p.add_argument("--link", default="tcpin://0.0.0.0:4560", metavar="URL",
+                   help="where PX4 connects (default tcpin://0.0.0.0:4560; HITL: serial:///dev/ttyACM0:921600)")
+    p.add_argument("--scenario", default="hover")
+    p.add_argument("--vehicle", default=None)
+    p.add_argument("--lockstep", action="store_true", help="one step per HIL_ACTUATOR_CONTROLS (PX4 SITL)")
+    p.add_argument("--step-us", type=int, default=4000, help="simulation step per exchange [us] (PX4 SITL: 4000)")
+    p.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S simulated seconds")
+    p.add_argument("--log", default=None, metavar="PATH", help="truth log (FlightLog .npz)")
+    p.add_argument("--tlog", default=None, metavar="PATH")
+    p.set_defaults(func=hil_command)
+
+
+def hil_command(args) -> int:
+    from companion.link import parse_connection
+    try:
+        parse_connection(args.link)
+    except ValueError as exc:
+        print(f"sim-bridge hil: {exc}", file=sys.stderr)
+        return 2
+    if not 100 <= args.step_us <= 50000:
+        print(f"sim-bridge hil: --step-us must be in 100..50000, got {args.step_us}", file=sys.stderr)
+        return 2
+    scenario = load_scenario(args.scenario)
+    vehicle = load_vehicle(args.vehicle or scenario.vehicle)
+    return asyncio.run(_hil_main(args, scenario, vehicle))
+
+
+async def _hil_main(args, scenario, vehicle) -> int:
+    sim = SimulatedVehicle(scenario, vehicle)
+    try:
+        hil = HilSimulator(sim, args.step_us)
+    except ValueError as exc:
+        print(f"sim-bridge hil: {exc}", file=sys.stderr)
+        return 2
+    try:
+        link = await MavlinkLink.open(args.link, source_system=HIL_SYSID, source_component=HIL_COMPID,
+                                      tlog_path=args.tlog, filter_target=False)
+    except OSError as exc:
+        print(f"sim-bridge hil: {exc}", file=sys.stderr)
+        return 1
+    loop = asyncio.get_running_loop()
+    stop = asyncio.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        try:
+            loop.add_signal_handler(sig, stop.set)
+        except (NotImplementedError, RuntimeError):
+            pass
+    rows = TruthRecorder() if args.log else None
+    dur_us = None if args.duration is None else int(round(args.duration * 1e6))
+
+    def send_all():
+        for m in hil.messages():
+            link.send(m)
+
+    def advance():
+        state = sim.plant.state
+        wind_k = sim.wind_ned_m_s
+        wrench_k = TruthRecorder.wrench_now(sim) if rows is not None else None
+        hil.step()
+        if rows is not None:
+            _record(rows, sim, state, wind_k, wrench_k)
+        if dur_us is not None and hil.t_us >= dur_us:
+            stop.set()
+
+    def on_message(m):
+        if m.get_type() == "HIL_ACTUATOR_CONTROLS":
+            lock = hil.on_actuators(m)
+            if args.lockstep and lock and not stop.is_set():
+                advance()
+                send_all()
+
+    link.on_message = on_message
+    print(json.dumps({"event": "ready", "mode": "hil", "lockstep": args.lockstep, "step_us": hil.step_us,
+                      "link": args.link, "local": list(link.local_address) if link.local_address else None,
+                      "pty": link.pty_name}), flush=True)
+    wall0 = time.monotonic()
+
+    async def heartbeat():
+        while True:
+            link.send(M.MAVLink_heartbeat_message(M.MAV_TYPE_GENERIC, M.MAV_AUTOPILOT_INVALID, 0, 0, 0, 3))
+            await asyncio.sleep(1.0)
+
+    async def realtime():
+        period = hil.step_us * 1e-6
+        t0 = loop.time()
+        k = 0
+        while not stop.is_set():
+            k += 1
+            delay = t0 + k * period - loop.time()
+            await asyncio.sleep(delay if delay > 0 else 0)
+            advance()
+            send_all()
+
+    async def lockstep_start():
+        # PX4 waits for the first HIL_SENSOR; send t = 0 until the first actuator message
+        while hil.actuator_msgs == 0 and not stop.is_set():
+            send_all()
+            await asyncio.sleep(0.5)
+
+    tasks = [asyncio.create_task(heartbeat()),
+             asyncio.create_task(lockstep_start() if args.lockstep else realtime())]
+    try:
+        await stop.wait()
+    finally:
+        for t in tasks:
+            t.cancel()
+        await asyncio.gather(*tasks, return_exceptions=True)
+        await link.close()
+    wall = time.monotonic() - wall0
+    summary = {"event": "summary", "mode": "hil", "sim_time_s": hil.t_us * 1e-6, "wall_time_s": wall,
+               "steps": hil.steps, "actuator_msgs": hil.actuator_msgs, "bad_actuator_msgs": hil.bad_actuator_msgs,
+               "armed": hil.armed, "link": link.stats.as_dict()}
+    if rows is not None:
+        meta = {"source": "sim-bridge hil", "scenario": scenario.name, "seed": scenario.seed,
+                "vehicle": vehicle.name, "step_us": hil.step_us, "physics_rate_hz": sim.physics_rate_hz}
+        summary["log"] = str(rows.flight_log(meta).save(args.log))
+    print(json.dumps(summary), flush=True)
+    return 0
+
+
+def _record(rows: TruthRecorder, sim, state, wind_k, wrench_k) -> None:
+    """A truth row in the FlightLog columns; measurement, reference, estimate and setpoint
+    columns NaN (PX4 has them), sp_kind = none."""
+    nan = float("nan")
+    known = {
+        "t": (state.t_s,), "pos": state.pos_ned_m, "vel": state.vel_ned_m_s, "euler": state.euler_rad,
+        "rates": state.rates_frd_rad_s, "rotor_speeds": state.rotor_speeds_rad_s,
+        "on_ground": (1.0 if state.on_ground else 0.0,), "sp_kind": (float(SP_NONE),),
+        "motor_cmd": sim.cycle_motor_commands, "wrench": wrench_k, "wind": wind_k, "fallback": (0.0,),
+    }
+    row = []
+    for name, width in COLUMNS.items():
+        row.extend(known.get(name, (nan,) * width))
+    rows.rows.extend(row)
+    rows.sig.extend((nan,) * 7)

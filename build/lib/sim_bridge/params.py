@@ -1,0 +1,283 @@
+"""The emulated Pixhawk's parameter store: PX4 names, types, defaults and the MAVLink encoding.
+
+Parameters are REAL32 or INT32 as in PX4. On the wire (PARAM_VALUE, PARAM_SET) PX4 puts an
+INT32 value's four bytes into the float field unchanged ("bytewise" encoding, what MAVSDK and
+QGC expect from PX4), so :func:`encode_wire` / :func:`decode_wire` do exactly that.
+
+Persistence: ``ParamStore(path=...)`` loads the file if it exists and rewrites it (atomically)
+after every change, in QGroundControl's ``.params`` format, so a restart keeps the values and
+QGC can load the same file. :meth:`ParamStore.load_qgc` loads any QGC ``.params`` file.
+
+Deliberate difference from PX4: out-of-range or non-finite values are refused (PX4 stores
+whatever arrives and leaves range checks to the ground station); refusing keeps a typo such
+as COM_OF_LOSS_T=1e9 from disabling a failsafe in a HIL session.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import struct
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Callable, Iterable
+
+from companion.config import ConfigError
+from companion.vehicle import VehicleParams
+
+MAV_PARAM_TYPE_INT32 = 6
+MAV_PARAM_TYPE_REAL32 = 9
+_TYPE_NAMES = {MAV_PARAM_TYPE_INT32: "INT32", MAV_PARAM_TYPE_REAL32: "REAL32"}
+
+
+@dataclass(frozen=True)
+class ParamDef:
+    name: str
+    type: int                 # MAV_PARAM_TYPE_INT32 or MAV_PARAM_TYPE_REAL32
+    default: float
+    min: float
+    max: float
+    doc: str
+    honoured: bool = True     # False: stored (so PX4 parameter files load) but not acted on
+    read_only: bool = False   # the simulated vehicle's physical parameters
+
+
+def _f(name, default, lo, hi, doc, honoured=True, read_only=False):
+    return ParamDef(name, MAV_PARAM_TYPE_REAL32, float(default), lo, hi, doc, honoured, read_only)
+
+
+def _i(name, default, lo, hi, doc, honoured=True):
+    return ParamDef(name, MAV_PARAM_TYPE_INT32, int(default), lo, hi, doc, honoured)
+
+
+def px4_definitions(vehicle: VehicleParams) -> list[ParamDef]:
+    """The PX4 parameters the bridge knows (PX4 defaults unless the airframe sets them)."""
+    hover = vehicle.hover_thrust_normalised
+    defs = [
+        # Commander / failsafes (honoured)
+        _f("COM_OF_LOSS_T", 1.0, 0.0, 60.0, "offboard setpoint loss timeout [s]"),
+        _i("COM_OBL_RC_ACT", 0, 0, 7, "offboard loss action: 0 Position, 1 Altitude, 2 Stabilized, "
+           "3 Return, 4 Land, 5 Hold, 6 Terminate, 7 Disarm"),
+        _f("COM_DISARM_LAND", 2.0, -1.0, 20.0, "auto-disarm this long after landing [s], <= 0 off"),
+        _f("COM_DISARM_PRFLT", 10.0, -1.0, 20.0, "auto-disarm if no takeoff this long after arming [s], <= 0 off"),
+        _i("COM_ARM_WO_GPS", 1, 0, 2, "allow arming without GPS (the simulated GPS is always valid)", honoured=False),
+        _i("COM_LOW_BAT_ACT", 0, 0, 3, "low battery action: 0 warning, 2 land, 3 RTL at critical"),
+        _i("MAV_FWDEXTSP", 1, 0, 1, "accept external setpoints (SET_ATTITUDE_TARGET etc.) over MAVLink"),
+        _i("MAV_SYS_ID", 1, 1, 250, "system id (applies at restart)"),
+        _i("SYS_HITL", 0, -1, 2, "0 off, 1 HITL, 2 SIH (stored; the bridge is always its own simulator)",
+           honoured=False),
+        _i("SYS_AUTOSTART", 4001, 0, 9999999, "airframe id (stored)", honoured=False),
+        # Position control / PX4 modes (honoured by the bridge's PX4-like position controller)
+        _f("MPC_THR_HOVER", hover, 0.1, 0.8, "hover thrust, normalised (the airframe's tuned value)"),
+        _f("MIS_TAKEOFF_ALT", 2.5, 0.0, 80.0, "takeoff altitude above home [m]"),
+        _f("MPC_TKO_SPEED", 1.5, 0.5, 5.0, "takeoff climb speed [m/s]"),
+        _f("MPC_LAND_SPEED", 0.7, 0.2, 3.0, "landing descent speed [m/s]"),
+        _f("MPC_XY_CRUISE", 5.0, 1.0, 20.0, "horizontal speed in RTL [m/s]"),
+        _f("MPC_Z_VEL_MAX_UP", 3.0, 0.5, 8.0, "maximum climb speed [m/s]"),
+        _f("MPC_Z_VEL_MAX_DN", 1.5, 0.5, 4.0, "maximum descent speed [m/s]"),
+        _f("RTL_RETURN_ALT", 60.0, 0.0, 150.0, "RTL return altitude above home [m]"),
+        _f("RTL_DESCEND_ALT", 30.0, 2.0, 100.0, "RTL loiter altitude before landing [m]"),
+        _f("RTL_LAND_DELAY", 0.0, -1.0, 300.0, "RTL hover time before landing [s], -1 stay"),
+        _f("LNDMC_Z_VEL_MAX", 0.5, 0.1, 2.0, "land detector: maximum vertical speed [m/s]"),
+        _f("LNDMC_XY_VEL_MAX", 1.5, 0.1, 5.0, "land detector: maximum horizontal speed [m/s]"),
+        # Battery (honoured by the simulated battery)
+        _i("BAT1_N_CELLS", 4, 1, 14, "cells in series"),
+        _f("BAT1_CAPACITY", 5000.0, -1.0, 100000.0, "capacity [mAh]"),
+        _f("BAT1_V_CHARGED", 4.05, 3.5, 4.4, "cell voltage when full [V]"),
+        _f("BAT1_V_EMPTY", 3.5, 2.5, 4.0, "cell voltage when empty [V]"),
+        _f("BAT1_R_INTERNAL", 0.005, 0.0, 0.2, "internal resistance per cell [Ohm]"),
+        _f("BAT_LOW_THR", 0.15, 0.12, 0.5, "low battery threshold (remaining fraction)"),
+        _f("BAT_CRIT_THR", 0.07, 0.05, 0.25, "critical battery threshold"),
+        _f("BAT_EMERGEN_THR", 0.05, 0.03, 0.1, "emergency battery threshold"),
+        _f("SIM_BAT_DRAIN", 0.0, 0.0, 1e5, "0: physical drain from motor power; > 0: drain full in this many s"),
+        _f("SIM_BAT_MIN_PCT", 50.0, 0.0, 100.0, "the simulated battery never drops below this [%]"),
+        _i("CBRK_SUPPLY_CHK", 0, 0, 894281, "power supply check circuit breaker", honoured=False),
+        # MAVLink / serial ports of a Pixhawk 6X (stored so firmware parameter files load)
+        _i("MAV_0_CONFIG", 101, 0, 1000, "MAVLink instance 0 port (101 TELEM1)", honoured=False),
+        _i("MAV_0_MODE", 0, 0, 13, "MAVLink instance 0 mode (0 Normal)", honoured=False),
+        _f("MAV_0_RATE", 1200, 0, 1e7, "instance 0 max data rate [B/s]", honoured=False),
+        _i("MAV_1_CONFIG", 0, 0, 1000, "MAVLink instance 1 port (102 TELEM2)", honoured=False),
+        _i("MAV_1_MODE", 2, 0, 13, "MAVLink instance 1 mode (2 Onboard)", honoured=False),
+        _f("MAV_1_RATE", 0, 0, 1e7, "instance 1 max data rate [B/s], 0 = half the baud rate", honoured=False),
+        _i("MAV_1_FORWARD", 1, 0, 1, "forward messages on instance 1", honoured=False),
+        _i("MAV_2_CONFIG", 0, 0, 1000, "MAVLink instance 2 port", honoured=False),
+        _i("SER_TEL1_BAUD", 57600, 0, 3000000, "TELEM1 baud rate", honoured=False),
+        _i("SER_TEL2_BAUD", 921600, 0, 3000000, "TELEM2 baud rate", honoured=False),
+        _i("COM_RC_IN_MODE", 4, 0, 4, "RC input mode (4 = none: a HIL session has no RC)", honoured=False),
+        _f("THR_MDL_FAC", 1.0, 0.0, 1.0, "thrust model factor (stored; the simulated ESC is thrust-linear, "
+           "i.e. this factor identified exactly)", honoured=False),
+        _i("NAV_DLL_ACT", 0, 0, 6, "GCS link loss action", honoured=False),
+        _i("NAV_RCL_ACT", 2, 0, 6, "RC loss action", honoured=False),
+        _i("UXRCE_DDS_CFG", 0, 0, 1000, "uXRCE-DDS port", honoured=False),
+        _i("SDLOG_MODE", 0, -1, 4, "logging mode", honoured=False),
+        _i("SENS_EN_GPSSIM", 0, 0, 1, "simulated GPS", honoured=False),
+        _i("SENS_EN_BAROSIM", 0, 0, 1, "simulated baro", honoured=False),
+        _i("SENS_EN_MAGSIM", 0, 0, 1, "simulated mag", honoured=False),
+    ]
+    # The simulated vehicle (PX4 SIH's names), read-only: they describe the plant.
+    defs += [
+        _f("SIH_MASS", vehicle.mass_kg, 0.0, 100.0, "vehicle mass [kg]", read_only=True),
+        _f("SIH_IXX", vehicle.inertia_kg_m2[0], 0.0, 10.0, "roll inertia [kg m^2]", read_only=True),
+        _f("SIH_IYY", vehicle.inertia_kg_m2[1], 0.0, 10.0, "pitch inertia [kg m^2]", read_only=True),
+        _f("SIH_IZZ", vehicle.inertia_kg_m2[2], 0.0, 10.0, "yaw inertia [kg m^2]", read_only=True),
+        _f("SIH_T_MAX", vehicle.rotor_thrust_max_n, 0.0, 1000.0, "max thrust per rotor [N]", read_only=True),
+        _f("SIH_Q_MAX", vehicle.rotor_thrust_max_n * vehicle.torque_to_thrust_m, 0.0, 100.0,
+           "max reaction torque per rotor [N m]", read_only=True),
+        _f("SIH_L_ROLL", vehicle.arm_offset_m, 0.0, 5.0, "roll/pitch moment arm [m]", read_only=True),
+    ]
+    return defs
+
+
+def encode_wire(value: float | int, ptype: int) -> float:
+    """Value → the float32 PARAM_VALUE/PARAM_SET field, PX4's way (INT32 bytes in the float)."""
+    if ptype == MAV_PARAM_TYPE_INT32:
+        return struct.unpack("<f", struct.pack("<i", int(value)))[0]
+    return float(value)
+
+
+def decode_wire(field: float, ptype: int) -> float | int:
+    if ptype == MAV_PARAM_TYPE_INT32:
+        return struct.unpack("<i", struct.pack("<f", field))[0]
+    return struct.unpack("<f", struct.pack("<f", field))[0]
+
+
+class ParamError(ValueError):
+    """A refused parameter change (unknown name, wrong type, out of range, read-only)."""
+
+
+class ParamStore:
+    """Ordered PX4 parameters with their values; index order is the definition order."""
+
+    def __init__(self, defs: Iterable[ParamDef], path: str | Path | None = None):
+        self.defs: list[ParamDef] = list(defs)
+        self._by_name = {d.name: i for i, d in enumerate(self.defs)}
+        if len(self._by_name) != len(self.defs):
+            raise ValueError("duplicate parameter names")
+        for d in self.defs:
+            if len(d.name) > 16:
+                raise ValueError(f"parameter name {d.name!r} longer than 16 characters")
+        self.values: list[float | int] = [d.default for d in self.defs]
+        self.path = Path(path) if path else None
+        self.on_change: list[Callable[[str, float | int], None]] = []
+        if self.path is not None and self.path.exists():
+            self.load_qgc(self.path, persist=False)
+
+    # Lookup ---------------------------------------------------------------------------
+    def __len__(self) -> int:
+        return len(self.defs)
+
+    def __contains__(self, name: str) -> bool:
+        return name in self._by_name
+
+    def index(self, name: str) -> int | None:
+        return self._by_name.get(name)
+
+    def __getitem__(self, name: str) -> float | int:
+        return self.values[self._by_name[name]]
+
+    def get(self, name: str, default=None):
+        i = self._by_name.get(name)
+        return default if i is None else self.values[i]
+
+    def entry(self, index: int) -> tuple[ParamDef, float | int]:
+        return self.defs[index], self.values[index]
+
+    # Changing -------------------------------------------------------------------------
+    def check(self, name: str, value, ptype: int | None = None) -> float | int:
+        """The value as it would be stored, or ParamError saying why it is refused."""
+        i = self._by_name.get(name)
+        if i is None:
+            raise ParamError(f"unknown parameter {name!r}")
+        d = self.defs[i]
+        if ptype is not None and ptype != d.type:
+            raise ParamError(f"{name} is {_TYPE_NAMES[d.type]}, got type {_TYPE_NAMES.get(ptype, ptype)}")
+        if d.read_only:
+            raise ParamError(f"{name} is read-only (a property of the simulated vehicle)")
+        if d.type == MAV_PARAM_TYPE_INT32:
+            if isinstance(value, float):
+                if not math.isfinite(value) or value != int(value):
+                    raise ParamError(f"{name} is INT32, got {value!r}")
+            v = int(value)
+        else:
+            v = decode_wire(float(value), MAV_PARAM_TYPE_REAL32)  # float32 as stored by PX4
+            if not math.isfinite(v):
+                raise ParamError(f"{name} must be finite, got {value!r}")
+        if not d.min <= v <= d.max:
+            raise ParamError(f"{name}={v} out of range {d.min:g}..{d.max:g}")
+        return v
+
+    def set(self, name: str, value, ptype: int | None = None, persist: bool = True) -> float | int:
+        v = self.check(name, value, ptype)
+        i = self._by_name[name]
+        changed = self.values[i] != v
+        self.values[i] = v
+        if changed:
+            for cb in self.on_change:
+                cb(name, v)
+            if persist:
+                self.save()
+        return v
+
+    # Files ----------------------------------------------------------------------------
+    def save(self, path: str | Path | None = None, sysid: int = 1, compid: int = 1) -> None:
+        path = Path(path) if path else self.path
+        if path is None:
+            return
+        lines = ["# Onboard parameters for Vehicle %d (sim-bridge emulated PX4)" % sysid, "#",
+                 "# Vehicle-Id Component-Id Name Value Type"]
+        for d, v in zip(self.defs, self.values):
+            if d.read_only:
+                continue
+            text = str(int(v)) if d.type == MAV_PARAM_TYPE_INT32 else repr(float(v))
+            lines.append(f"{sysid}\t{compid}\t{d.name}\t{text}\t{d.type}")
+        tmp = path.with_name(path.name + ".tmp")
+        tmp.write_text("\n".join(lines) + "\n")
+        os.replace(tmp, path)
+
+    def load_qgc(self, path: str | Path, persist: bool = True) -> list[str]:
+        """Load a QGroundControl .params file. Returns the names it has that this vehicle
+        does not know (skipped, as QGC skips them); malformed lines, wrong types or refused
+        values raise ConfigError naming the file and line."""
+        path = Path(path)
+        try:
+            text = path.read_text()
+        except OSError as exc:
+            raise ConfigError(path, "file", f"cannot read: {exc.strerror}") from None
+        unknown: list[str] = []
+        staged: list[tuple[str, float | int]] = []
+        for n, raw in enumerate(text.splitlines(), 1):
+            line = raw.strip()
+            if not line or line.startswith("#"):
+                continue
+            cols = line.split("\t") if "\t" in line else line.split()
+            key = f"line {n}"
+            if len(cols) != 5:
+                raise ConfigError(path, key, f"expected 5 tab-separated columns "
+                                  f"(Vehicle-Id Component-Id Name Value Type), got {len(cols)}: {raw!r}")
+            _, _, name, value_s, type_s = (c.strip() for c in cols)
+            try:
+                ptype = int(type_s)
+            except ValueError:
+                raise ConfigError(path, key, f"type {type_s!r} is not an integer") from None
+            if ptype not in _TYPE_NAMES:
+                raise ConfigError(path, key, f"{name}: type {ptype} not used by PX4 (6 INT32 or 9 REAL32)")
+            try:
+                value = int(value_s) if ptype == MAV_PARAM_TYPE_INT32 else float(value_s)
+            except ValueError:
+                raise ConfigError(path, key, f"{name}: value {value_s!r} is not a valid "
+                                  f"{_TYPE_NAMES[ptype]}") from None
+            if name not in self._by_name:
+                unknown.append(name)
+                continue
+            d = self.defs[self._by_name[name]]
+            if d.read_only:
+                continue   # our own saved files never hold them; others may: the plant decides
+            try:
+                staged.append((name, self.check(name, value, ptype)))
+            except ParamError as exc:
+                raise ConfigError(path, key, str(exc)) from None
+        for name, value in staged:
+            self.set(name, value, persist=False)
+        if persist:
+            self.save()
+        return unknown

@@ -1,0 +1,350 @@
+"""In-process closed-loop runner: scenario + any FlightController → FlightLog.
+
+    log = run_closed_loop(load_scenario("case_c"), controller)
+
+Fixed step and deterministic: the controller runs at the scenario's control_rate_hz, the
+physics at physics_rate_hz (an integer multiple, checked), through
+:class:`sim_bridge.simulation.SimulatedVehicle` — the same object the MAVLink bridge steps in
+lockstep. At every control instant t_k = k / control_rate_hz:
+
+    measurement(t_k) → controller.update(meas, ref(t_k)) → setpoint, held over [t_k, t_k+1)
+    (attitude / rates setpoints through the emulated PX4 inner loops, actuator setpoints
+    mixed directly) → state(t_k+1), measurement(t_k+1)
+
+One log row per control cycle k records, at t_k: the true state, the measurement, the
+reference, the controller's estimate (NaN if it has none), the setpoint applied over the
+cycle, the motor commands at t_k, the wrench the rotors actually produce (T, τ) and the
+controller's signals.
+
+A controller that returns non-finite numbers (or raises) does not stop the run: the cycle
+is counted (``meta["nonfinite_outputs"]``, ``meta["controller_errors"]``), flagged in the
+``fallback`` column, and the last good setpoint is held for up to ``hold_s``; after that
+(or with no good setpoint yet) the vehicle is levelled at hover thrust through the emulated
+PX4 attitude loop. If the plant itself diverges (flip past 89° pitch) the log ends there and
+``meta["diverged"]`` says when and why.
+
+:class:`FlightLog` holds numpy arrays (``log["pos"]`` or ``log.pos``), saves to / loads from
+``.npz`` (the companion's flight logs use the same format, so sim_bridge.metrics makes the
+same tables from a real flight). ``mse_table(log)`` (= sim_bridge.metrics.mse_table) scores it.
+"""
+
+from __future__ import annotations
+
+import json
+import traceback
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+
+from companion.frames import euler_to_quat
+from companion.messages import (
+    ActuatorTarget,
+    AttitudeTarget,
+    ControlOutput,
+    Measurement,
+    RatesTarget,
+    Setpoint,
+)
+from companion.vehicle import VehicleParams
+
+from .dynamics import PlantDivergedError
+from .px4_control import setpoint_is_valid
+from .simulation import SimulatedVehicle
+
+NAN = float("nan")
+_NAN3 = (NAN, NAN, NAN)
+_NAN4 = (NAN, NAN, NAN, NAN)
+
+#: setpoint kind codes in FlightLog["sp_kind"]
+SP_NONE, SP_ATTITUDE, SP_RATES, SP_ACTUATORS = -1, 0, 1, 2
+
+LOG_FORMAT_VERSION = 1
+
+#: column name → number of components (1 = a plain vector of length N)
+COLUMNS: dict[str, int] = {
+    "t": 1,
+    # true state
+    "pos": 3, "vel": 3, "euler": 3, "rates": 3, "rotor_speeds": 4, "on_ground": 1,
+    # measurement
+    "meas_pos": 3, "meas_vel": 3, "meas_euler": 3, "meas_gyro": 3,
+    # reference
+    "ref_pos": 3, "ref_vel": 3, "ref_acc": 3, "ref_yaw": 1,
+    # controller's estimate
+    "est_pos": 3, "est_vel": 3, "est_euler": 3, "est_rates": 3, "est_healthy": 1,
+    # setpoint applied over the cycle
+    "sp_kind": 1, "sp_q": 4, "sp_thrust": 1, "sp_yaw_rate_ff": 1, "sp_rates": 3, "sp_torque": 3,
+    # what the emulated PX4 did with it (rates setpoint and normalised torque of its loops)
+    "px4_rates_sp": 3, "px4_torque": 3,
+    # actuators
+    "motor_cmd": 4, "wrench": 4, "wind": 3,
+    "fallback": 1,
+}
+
+
+class FlightLog:
+    """One flight: a dict of numpy arrays (one row per control cycle) plus ``meta``.
+
+    Columns (see COLUMNS): ``t``; true ``pos vel euler rates rotor_speeds on_ground``;
+    ``meas_*``; ``ref_pos ref_vel ref_acc ref_yaw``; ``est_*`` (NaN without an estimator);
+    ``sp_kind`` (0 attitude, 1 rates, 2 actuators), ``sp_q sp_thrust sp_yaw_rate_ff sp_rates
+    sp_torque`` (NaN where the kind has no such field); ``px4_rates_sp px4_torque``;
+    ``motor_cmd`` (u_i at t_k), ``wrench`` (T [N], τ [N m] produced by the rotors at t_k),
+    ``wind`` (NED m/s); ``fallback``; and ``signals`` (name → array, NaN where absent).
+    All in NED/FRD, SI.
+    """
+
+    def __init__(self, data: dict[str, np.ndarray], signals: dict[str, np.ndarray] | None = None,
+                 meta: dict | None = None):
+        self.data = data
+        self.signals = signals or {}
+        self.meta = meta or {}
+
+    def __getitem__(self, key: str) -> np.ndarray:
+        return self.data[key]
+
+    def __getattr__(self, key: str) -> np.ndarray:
+        data = self.__dict__.get("data")
+        if data is not None and key in data:
+            return data[key]
+        raise AttributeError(key)
+
+    def __len__(self) -> int:
+        return int(self.data["t"].shape[0])
+
+    def __contains__(self, key: str) -> bool:
+        return key in self.data
+
+    @property
+    def has_estimate(self) -> bool:
+        e = self.data.get("est_rates")
+        return e is not None and bool(np.isfinite(e).any())
+
+    # ---------------------------------------------------------------------------
+    def save(self, path: str | Path) -> Path:
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        arrays = {f"col/{k}": v for k, v in self.data.items()}
+        arrays.update({f"sig/{k}": v for k, v in self.signals.items()})
+        arrays["meta_json"] = np.array(json.dumps({"format_version": LOG_FORMAT_VERSION, **self.meta}))
+        with open(path, "wb") as f:
+            np.savez_compressed(f, **arrays)
+        return path
+
+    @classmethod
+    def load(cls, path: str | Path) -> "FlightLog":
+        with np.load(Path(path), allow_pickle=False) as z:
+            data = {k[4:]: z[k] for k in z.files if k.startswith("col/")}
+            signals = {k[4:]: z[k] for k in z.files if k.startswith("sig/")}
+            meta = json.loads(str(z["meta_json"])) if "meta_json" in z.files else {}
+        if "t" not in data:
+            raise ValueError(f"{path}: not a flight log (no 't' column)")
+        return cls(data, signals, meta)
+
+    def window(self, t0_s: float = 0.0, t1_s: float | None = None) -> "FlightLog":
+        """The rows with t0 ≤ t < t1 (a view for metrics and plots)."""
+        t = self.data["t"]
+        m = t >= t0_s
+        if t1_s is not None:
+            m &= t < t1_s
+        return FlightLog({k: v[m] for k, v in self.data.items()}, {k: v[m] for k, v in self.signals.items()},
+                         dict(self.meta))
+
+
+class _Recorder:
+    """Row-wise recording into Python lists (cheap in the loop), numpy at the end."""
+
+    def __init__(self):
+        self.rows: list[tuple] = []
+        self.signals: list[dict[str, float]] = []
+
+    def add(self, row: tuple, signals: dict[str, float]) -> None:
+        self.rows.append(row)
+        self.signals.append(signals)
+
+    def finish(self, meta: dict) -> FlightLog:
+        total = sum(COLUMNS.values())
+        n = len(self.rows)
+        data = columns_from_rows(np.array(self.rows, dtype=float).reshape(n, total) if n else np.zeros((0, total)))
+        keys: list[str] = []
+        seen = set()
+        for s in self.signals:
+            for k in s:
+                if k not in seen:
+                    seen.add(k)
+                    keys.append(k)
+        signals = {k: np.array([_as_float(s.get(k, NAN)) for s in self.signals], dtype=float) for k in keys}
+        return FlightLog(data, signals, meta)
+
+
+def columns_from_rows(arr: np.ndarray) -> dict[str, np.ndarray]:
+    """An (n, sum(COLUMNS widths)) array of logged rows → FlightLog's named columns."""
+    data: dict[str, np.ndarray] = {}
+    j = 0
+    for name, w in COLUMNS.items():
+        col = arr[:, j:j + w]
+        data[name] = col[:, 0].copy() if w == 1 else col.copy()
+        j += w
+    data["on_ground"] = data["on_ground"].astype(bool)
+    data["fallback"] = data["fallback"].astype(bool)
+    data["sp_kind"] = data["sp_kind"].astype(np.int8)
+    return data  # est_healthy stays float: NaN where there was no estimate
+
+
+def _as_float(v) -> float:
+    try:
+        return float(v)
+    except (TypeError, ValueError):
+        return NAN
+
+
+def _setpoint_fields(sp: Setpoint | None) -> tuple:
+    """(kind, q4, thrust, yaw_rate_ff, rates3, torque3) with NaN where not applicable."""
+    if isinstance(sp, AttitudeTarget):
+        return (SP_ATTITUDE, *sp.q, sp.thrust_norm, sp.yaw_rate_ff_rad_s, *_NAN3, *_NAN3)
+    if isinstance(sp, RatesTarget):
+        return (SP_RATES, *_NAN4, sp.thrust_norm, NAN, *sp.rates_frd_rad_s, *_NAN3)
+    if isinstance(sp, ActuatorTarget):
+        return (SP_ACTUATORS, *_NAN4, sp.thrust_norm, NAN, *_NAN3, *sp.torque_norm)
+    return (SP_NONE, *_NAN4, NAN, NAN, *_NAN3, *_NAN3)
+
+
+#: public name (the bridge writes its lockstep truth log with the same columns)
+setpoint_fields = _setpoint_fields
+
+
+def run_closed_loop(scenario, controller, vehicle: VehicleParams | None = None, *,
+                    inner_rate_hz: float | None = None, hold_s: float = 0.1,
+                    use_land_detector: bool = True,
+                    measurement_transform: Callable[[Measurement], Measurement] | None = None,
+                    setpoint_transform: Callable[[Setpoint], Setpoint] | None = None,
+                    progress: Callable[[float], None] | None = None) -> FlightLog:
+    """Fly ``controller`` through ``scenario`` (its duration, seed, disturbances).
+
+    ``vehicle``: the nominal vehicle (the controller's model and PX4's airframe); default the
+    scenario's. The plant gets ``scenario.plant_params(vehicle)`` (perturbed in Cases A–C).
+    ``inner_rate_hz``: rate of the emulated PX4 inner loops (default the control rate).
+    ``measurement_transform`` / ``setpoint_transform``: model a link between controller and
+    vehicle (e.g. MAVLink's float32 rounding) to compare with a lockstep bridge run.
+    ``progress``: called with the fraction done every simulated second.
+    """
+    traj = scenario.make_trajectory()
+    sim = SimulatedVehicle(scenario, vehicle, inner_rate_hz=inner_rate_hz, use_land_detector=use_land_detector)
+    dt = sim.control_dt_s
+    n_cycles = int(round(float(scenario.duration_s) * sim.control_rate_hz))
+    hold_cycles = max(0, int(round(hold_s * sim.control_rate_hz)))
+    per_second = max(1, int(round(sim.control_rate_hz)))
+
+    meas = sim.measurement
+    if measurement_transform is not None:
+        meas = measurement_transform(meas)
+    controller.reset(meas)
+    rec = _Recorder()
+    plant = sim.plant
+    last_good: Setpoint | None = None
+    bad_run = 0
+    nonfinite = 0
+    errors = 0
+    first_error: str | None = None
+    diverged: str | None = None
+    fallback_cycles = 0
+    inner = sim.inner
+
+    for k in range(n_cycles):
+        t_k = k * dt
+        ref = traj.sample(t_k)
+        state = sim.state
+        try:
+            out: ControlOutput = controller.update(meas, ref)
+            sp = out.setpoint
+            ok = setpoint_is_valid(sp)
+            if not ok:
+                nonfinite += 1
+        except Exception:  # a flying process never dies: count, keep the first traceback
+            errors += 1
+            if first_error is None:
+                first_error = f"t = {t_k:.3f} s: " + traceback.format_exc(limit=6)
+            out = ControlOutput(setpoint=None, estimate=None, signals={})  # type: ignore[arg-type]
+            sp = None
+            ok = False
+        if ok:
+            last_good = sp
+            bad_run = 0
+            fallback = False
+        else:
+            bad_run += 1
+            fallback = True
+            fallback_cycles += 1
+            if last_good is not None and bad_run <= hold_cycles:
+                sp = last_good
+            else:
+                sp = AttitudeTarget(q=euler_to_quat(0.0, 0.0, ref.yaw_rad), thrust_norm=inner.hover_thrust)
+        if setpoint_transform is not None:
+            sp = setpoint_transform(sp)
+
+        est = out.estimate
+        if est is not None:
+            est_row = (*est.pos_ned_m, *est.vel_ned_m_s, *est.euler_rad, *est.rates_frd_rad_s, 1.0 if est.healthy else 0.0)
+        else:
+            est_row = (*_NAN3, *_NAN3, *_NAN3, *_NAN3, NAN)
+
+        # advance first so the motor commands of t_k are known; the row is t_k's
+        wind_k = sim.wind_ned_m_s
+        wrench_k = plant.wrench   # (T, τ) from the rotor speeds at t_k
+        try:
+            _, meas_next = sim.advance(sp)
+        except PlantDivergedError as exc:
+            diverged = f"t = {t_k:.3f} s: {exc}"
+            meas_next = None
+        u = sim.cycle_motor_commands   # from t_k, the cycle's first inner-loop instant
+        rec.add((
+            t_k, *state.pos_ned_m, *state.vel_ned_m_s, *state.euler_rad, *state.rates_frd_rad_s,
+            *state.rotor_speeds_rad_s, 1.0 if state.on_ground else 0.0,
+            *meas.pos_ned_m, *meas.vel_ned_m_s, *meas.euler_rad, *meas.gyro_frd_rad_s,
+            *ref.pos_ned_m, *ref.vel_ned_m_s, *ref.acc_ned_m_s2, ref.yaw_rad,
+            *est_row,
+            *_setpoint_fields(sp),
+            *inner.rates_sp, *inner.torque_norm,
+            *u, *wrench_k, *wind_k,
+            1.0 if fallback else 0.0,
+        ), dict(out.signals) if out.signals else {})   # a copy: a controller may reuse its dict
+        if diverged is not None:
+            break
+        meas = meas_next
+        if measurement_transform is not None:
+            meas = measurement_transform(meas)
+        if progress is not None and (k + 1) % per_second == 0:
+            progress((k + 1) / n_cycles)
+
+    meta = {
+        "scenario": getattr(scenario, "name", "?"),
+        "scenario_source": str(getattr(scenario, "source", "")),
+        "seed": getattr(scenario, "seed", None),
+        "controller": getattr(controller, "name", type(controller).__name__),
+        "output_mode": str(getattr(getattr(controller, "output_mode", None), "value", "")),
+        "vehicle": sim.nominal_params.name,
+        "parameter_variation": float(getattr(scenario, "parameter_variation", 0.0)),
+        "duration_s": float(scenario.duration_s),
+        "control_rate_hz": sim.control_rate_hz,
+        "physics_rate_hz": sim.physics_rate_hz,
+        "inner_rate_hz": sim.inner_rate_hz,
+        "integrator": getattr(scenario, "integrator", ""),
+        "cycles": len(rec.rows),
+        "nonfinite_outputs": nonfinite,
+        "controller_errors": errors,
+        "first_controller_error": first_error,
+        "fallback_cycles": fallback_cycles,
+        "px4_rejected_setpoints": inner.rejected,
+        "plant_bad_commands": getattr(sim.plant, "bad_commands", 0),
+        "diverged": diverged,
+        "source": "sim_bridge.runner",
+    }
+    return rec.finish(meta)
+
+
+def mse_table(log: FlightLog, t0_s: float = 0.0, t1_s: float | None = None) -> dict:
+    """The paper's eq. 43 per axis, "true" and "estimated", plus the rate RMSE: see
+    :func:`sim_bridge.metrics.mse_table` (here too, as the shared interface names it)."""
+    from .metrics import mse_table as _mse_table
+
+    return _mse_table(log, t0_s, t1_s)
