@@ -13,7 +13,10 @@
    OFFBOARD and the setpoint that answers it (same time_boot_ms) when it arrives: latency
    median/p99/max; a miss is an ATTITUDE not answered within one control period. The figures
    are the bridge's own (its JSON summary, "setpoint_latency"). Over --seconds of flight.
-3. The companion process's resident memory (VmHWM, peak RSS) and whether torch got imported.
+   A third, idle process (sleeps 1 ms at a time) reports the machine-wide stalls of the same
+   run, so a late answer can be told from a machine that stopped everyone.
+3. The companion process's resident memory in flight (VmRSS until touchdown) and the whole
+   process's VmHWM (with the end-of-flight metrics), and whether torch got imported.
 
 Targets (issue 5): cycle p99 <= 500 us, latency p99 <= 2 ms, 250 Hz for 60 s with < 0.1 %
 misses, RSS <= 200 MB.
@@ -131,6 +134,27 @@ def _fifo(priority: int) -> None:
     os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
 
 
+# A third process that only sleeps 1 ms at a time and notes when it overslept by > 10 ms: a
+# stall it sees at the same instant as the bridge and the companion is machine-wide (the OS or
+# the hypervisor gave the CPUs to someone else), not something either process did.
+_STALL_MONITOR = r"""
+import gc, json, sys, time
+gc.disable()
+ev = []
+last = time.perf_counter()
+try:
+    while True:
+        time.sleep(0.001)
+        now = time.perf_counter()
+        if now - last > 0.010:
+            ev.append(round((now - last) * 1e3, 1))
+        last = now
+except KeyboardInterrupt:
+    pass
+print(json.dumps(ev), flush=True)
+"""
+
+
 def realtime_loop(controller_name: str, output: str, seconds: float, rt: bool = False) -> dict:
     import yaml
 
@@ -152,11 +176,13 @@ def realtime_loop(controller_name: str, output: str, seconds: float, rt: bool = 
                 "--controller", controller_name, "--output", output, "--log", str(tmp), "--no-plots", "--quiet"]
     # as deployed (systemd/companion.service: SCHED_FIFO 20); the bridge, standing in for the
     # autopilot's own processor, gets FIFO 10
+    mon = subprocess.Popen([sys.executable, "-c", _STALL_MONITOR], stdout=subprocess.PIPE, text=True)
     comp = subprocess.Popen(comp_cmd, cwd=ROOT, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True,
                             preexec_fn=(lambda: _fifo(20)) if rt else None)
     bridge = subprocess.Popen(bridge_cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True,
                               preexec_fn=(lambda: _fifo(10)) if rt else None)
-    rss = []
+    rss = []                  # (VmRSS, VmHWM, before touchdown) kB
+    landed = False
     torch_mapped = False
     err = ""
     try:
@@ -167,7 +193,12 @@ def realtime_loop(controller_name: str, output: str, seconds: float, rt: bool = 
                 pass
             r = _rss_kb(comp.pid)
             if r[0]:
-                rss.append(r)
+                if not landed:
+                    try:
+                        landed = '"new_phase": "LANDED"' in (tmp / "events.jsonl").read_text()
+                    except OSError:
+                        pass
+                rss.append(r + (not landed,))
                 torch_mapped = torch_mapped or _maps_mention(comp.pid, "libtorch")
         err = comp.stderr.read()
     finally:
@@ -180,6 +211,13 @@ def realtime_loop(controller_name: str, output: str, seconds: float, rt: bool = 
         except subprocess.TimeoutExpired:
             bridge.kill()
             bout, berr = bridge.communicate()
+        if mon.poll() is None:
+            mon.send_signal(signal.SIGINT)    # by PID: it prints what it saw and exits
+    try:
+        stalls = json.loads(mon.communicate(timeout=10)[0] or "[]")
+    except (subprocess.TimeoutExpired, ValueError):
+        mon.kill()
+        stalls = []
     bsum = {}
     for line in bout.splitlines():
         try:
@@ -194,6 +232,7 @@ def realtime_loop(controller_name: str, output: str, seconds: float, rt: bool = 
     lat = bsum.get("setpoint_latency") or {}
     tick = bsum.get("tick_lateness_ms") or {}
     att = lat.get("attitudes", 0)
+    ot = lat.get("on_time") or {}
     f = (lambda v: float("nan") if v is None else v)
     lines = [
         f"loop on loopback (bridge sends ATTITUDE -> bridge receives the setpoint; sim-bridge run, real time, "
@@ -201,14 +240,20 @@ def realtime_loop(controller_name: str, output: str, seconds: float, rt: bool = 
         f"of bridge wall time: latency median {f(lat.get('median_ms')):.2f} ms, p99 {f(lat.get('p99_ms')):.2f} ms, "
         f"max {f(lat.get('max_ms')):.2f} ms (target p99 <= 2 ms)",
         f"misses (ATTITUDE not answered within {f(lat.get('period_ms')):.0f} ms): {lat.get('misses')} = "
-        f"{f(lat.get('miss_percent')):.3f} % (target < 0.1 %); answered {lat.get('answered')}",
+        f"{f(lat.get('miss_percent')):.3f} % (target < 0.1 %); answered {lat.get('answered')}; over the "
+        f"{ot.get('attitudes')} the bridge sent on time (not catching up after a stall of its own): "
+        f"{ot.get('misses')} = {f(ot.get('miss_percent')):.3f} %",
         f"bridge: {f(bsum.get('control_periods_per_s')):.1f} control periods per wall second, tick lateness p99 "
         f"{f(tick.get('p99')):.2f} ms, max {f(tick.get('max')):.2f} ms, resyncs {bsum.get('resyncs')}",
         f"companion side: cycle p99 {f(loop.get('cycle_us_p99')):.0f} us, arrival -> send p99 "
         f"{f(loop.get('latency_us_p99')):.0f} us, loop {f(loop.get('loop_rate_hz')):.1f} Hz, "
         f"watchdog timeouts {loop.get('watchdog_timeouts')}, exit {summary.get('exit_code')} "
         f"({summary.get('end_reason')})",
-        f"companion RSS: {max(r for r, _ in rss) / 1024:.0f} MB (VmHWM {max(h for _, h in rss) / 1024:.0f} MB) "
+        f"machine stalls seen by an idle third process over the run: {len(stalls)} over 10 ms, "
+        f"{sum(1 for x in stalls if x > 50)} over 50 ms, max {max(stalls, default=0.0):.0f} ms, "
+        f"{sum(stalls):.0f} ms in all",
+        f"companion RSS in flight: {max([r for r, _, fl in rss if fl] or [0]) / 1024:.0f} MB; whole process "
+        f"incl. the end-of-flight metrics: VmHWM {max(h for _, h, _ in rss) / 1024:.0f} MB "
         f"(target <= 200 MB); libtorch mapped: {torch_mapped}" if rss else "companion RSS: not measured",
         f"logs: {tmp} (bridge_summary.json, summary.json)",
     ]

@@ -650,3 +650,33 @@ def test_lockstep_heartbeat_reaches_a_client_whose_heartbeats_crawl_the_clock():
             await c.sync()
             assert c.t_ms < 1000   # keep-alives, not the 1 Hz beats of simulated time
     run(main())
+
+
+def test_setpoint_latency_matches_attitudes_by_time_and_counts_misses():
+    from sim_bridge.bridge.server import SetpointLatency
+
+    lat = SetpointLatency(period_s=0.004)
+    assert lat.summary()["median_ms"] is None and lat.summary()["miss_percent"] is None
+    lat.sent(100, 10.0, counted=False)         # on the ground: not counted, its answer ignored
+    lat.received(100, 10.001)
+    for k, d in enumerate((0.001, 0.001, 0.002, 0.003, 0.009)):
+        lat.sent(104 + 4 * k, 20.0 + k, counted=True)
+        lat.sent(104 + 4 * k, 20.5 + k, counted=True)   # the same instant to a second link: once
+        lat.received(104 + 4 * k, 20.0 + k + d)
+        lat.received(104 + 4 * k, 20.0 + k + 2 * d)     # a second answer: ignored
+    lat.sent(200, 30.0, counted=True)           # never answered: a miss
+    lat.sent(204, 31.0, counted=True, on_time=False)    # sent late by the bridge, answered late
+    lat.received(204, 31.005)
+    s = lat.summary()
+    assert (s["attitudes"], s["answered"], s["misses"]) == (7, 6, 3)
+    assert s["on_time"] == {"attitudes": 6, "misses": 2, "miss_percent": pytest.approx(100 * 2 / 6)}
+    lat = SetpointLatency(period_s=0.004)
+    for k, d in enumerate((0.001, 0.001, 0.002, 0.003, 0.009)):
+        lat.sent(104 + 4 * k, 20.0 + k, counted=True)
+        lat.received(104 + 4 * k, 20.0 + k + d)
+    lat.sent(200, 30.0, counted=True)
+    s = lat.summary()
+    assert (s["attitudes"], s["answered"], s["misses"]) == (6, 5, 2)
+    assert s["miss_percent"] == pytest.approx(100 * 2 / 6)
+    assert s["median_ms"] == pytest.approx(2.0, abs=0.011)
+    assert s["max_ms"] == pytest.approx(9.0) and s["p99_ms"] == pytest.approx(9.0, abs=0.011)

@@ -65,6 +65,13 @@ def _check_completed_flight(rc, err, bsum, log_dir, truth, output):
     assert c["setpoints_rejected"] == 0 and c["setpoints_flown"] >= DURATION_S * 250
     assert bsum["mode"] != "OFFBOARD" or not bsum["armed"]
     assert not bsum["armed"]
+    # the bridge measured ATTITUDE -> answering setpoint (matched by the time_boot_ms the
+    # companion echoes) for the attitudes it sent armed in OFFBOARD; values are wall clock,
+    # not asserted
+    lat = bsum["setpoint_latency"]
+    assert lat["attitudes"] >= DURATION_S * 250 and lat["answered"] >= lat["attitudes"] - 2
+    for k in ("median_ms", "p99_ms", "max_ms", "misses", "miss_percent", "period_ms"):
+        assert lat[k] is not None and math.isfinite(lat[k]), (k, lat)
     # the MAVLink traffic: setpoints of the chosen kind with PX4's type_mask
     kinds = {}
     for d, m in read_tlog(log_dir / "flight.tlog"):

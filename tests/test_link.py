@@ -316,3 +316,17 @@ def test_tcpout_reconnects_after_the_server_restarts():
         await client.close()
         await server.close()
     run(main())
+
+
+def test_background_file_writes_everything_in_order_off_the_caller(tmp_path):
+    from companion.link import BackgroundFile
+
+    f = BackgroundFile(tmp_path / "x.bin", chunk_bytes=1000)
+    chunks = [bytes([k % 256]) * (k % 37 + 1) for k in range(2000)]
+    for c in chunks:
+        f.write(c)
+    f.flush()
+    f.close()
+    f.close()                     # twice is harmless
+    assert (tmp_path / "x.bin").read_bytes() == b"".join(chunks)
+    assert f.errors == 0 and f.bytes_written == sum(map(len, chunks))

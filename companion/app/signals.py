@@ -7,13 +7,15 @@ SD card, so a companion ULog would add pyulog for no reader that CSV lacks.
 
 Columns are fixed when the first row is written (base columns + the controller's signal
 names, prefixed ``sig_``); a later row missing a signal gets an empty field (NaN in pandas).
-Rows are buffered and written in batches, after the setpoint went out, so logging never sits
-between a measurement and its command.
+Rows are formatted a few per cycle, after the setpoint went out, and written by a background
+thread, so logging never sits between a measurement and its command nor blocks the loop.
 """
 
 from __future__ import annotations
 
+import collections
 import csv
+import io
 import json
 import math
 import time
@@ -40,14 +42,29 @@ def _fmt(v: Any) -> Any:
 
 
 class SignalLog:
-    def __init__(self, path: str | Path, flush_rows: int = 25):
+    """The per-cycle rows, formatted a few at a time and written by a background thread.
+
+    Measured in ``companion fly`` (250 Hz): formatting a batch of 25 rows at once took
+    1.4-8 ms of CPU in the loop, enough to make the next ATTITUDE wait past its deadline. So
+    each ``append`` formats at most ``rows_per_append`` pending rows (about 60 µs each, after
+    the setpoint went out), and the text goes to the file through
+    :class:`companion.link.BackgroundFile` every ``flush_rows`` rows, so no write system call
+    happens in the loop either. Rows wait (unformatted) until the header is known.
+    """
+
+    def __init__(self, path: str | Path, flush_rows: int = 25, rows_per_append: int = 3):
+        from ..link import BackgroundFile
+
         self.path = Path(path)
-        self._f = open(self.path, "w", newline="")
-        self._w = csv.writer(self._f)
+        self._file = BackgroundFile(self.path)
+        self._text = io.StringIO()
+        self._w = csv.writer(self._text)
         self._columns: list[str] | None = None
         self._sig_names: list[str] = []
-        self._rows: list[list] = []
+        self._rows: collections.deque = collections.deque()
         self._flush_rows = flush_rows
+        self._per_append = rows_per_append
+        self._formatted = 0          # rows in self._text not yet handed to the file
         self.rows_written = 0
         self.dropped_signal_names: set[str] = set()
 
@@ -57,36 +74,54 @@ class SignalLog:
         if self._columns is None and signals:
             self._start(signals)
         self._rows.append((base, signals))
-        if len(self._rows) >= self._flush_rows:
-            self.flush()
+        if self._columns is not None:
+            self._format(self._per_append)
+            if self._formatted >= self._flush_rows:
+                self._hand_over()
 
     def _start(self, signals: dict[str, float]) -> None:
         self._sig_names = sorted(signals)
         self._columns = BASE_COLUMNS + ["sig_" + k for k in self._sig_names]
         self._w.writerow(self._columns)
 
+    def _format(self, limit: int | None) -> None:
+        names = self._sig_names
+        rows = self._rows
+        w = self._w
+        n = 0
+        while rows and (limit is None or n < limit):
+            base, signals = rows.popleft()
+            row = [_fmt(base.get(c, "")) for c in BASE_COLUMNS]
+            row += [_fmt(signals.get(k, math.nan)) for k in names]
+            if len(signals) > len(names):
+                self.dropped_signal_names.update(k for k in signals if k not in names)
+            w.writerow(row)
+            n += 1
+        self._formatted += n
+
+    def _hand_over(self) -> None:
+        text = self._text.getvalue()
+        if text:
+            self._file.write(text.encode("utf-8"))
+            self._text.seek(0)
+            self._text.truncate()
+        self.rows_written += self._formatted
+        self._formatted = 0
+        self._file.flush()
+
     def flush(self, force: bool = False) -> None:
+        """Hand the formatted rows to the writer (a bounded amount of formatting; ``force``:
+        everything, with a header of the base columns if no row ever carried signals)."""
         if self._columns is None:
             if not force:
                 return
             self._start({})
-        if self._rows:
-            names = self._sig_names
-            out = []
-            for base, signals in self._rows:
-                row = [_fmt(base.get(c, "")) for c in BASE_COLUMNS]
-                row += [_fmt(signals.get(k, math.nan)) for k in names]
-                if len(signals) > len(names):
-                    self.dropped_signal_names.update(k for k in signals if k not in names)
-                out.append(row)
-            self._w.writerows(out)
-            self.rows_written += len(out)
-            self._rows.clear()
-        self._f.flush()
+        self._format(None if force else 2 * self._per_append)
+        self._hand_over()
 
     def close(self) -> None:
         self.flush(force=True)
-        self._f.close()
+        self._file.close()
 
 
 class EventLog:

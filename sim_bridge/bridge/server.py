@@ -107,28 +107,37 @@ class SetpointLatency:
     def __init__(self, period_s: float):
         self.period_s = period_s
         self.hist = array.array("I", bytes(4 * self.BINS))
-        self.pending: dict[int, float] = {}   # time_boot_ms -> wall time sent (counted attitudes only)
+        # time_boot_ms -> (wall time sent, sent on time); counted attitudes only
+        self.pending: dict[int, tuple[float, bool]] = {}
         self.attitudes = 0                    # ATTITUDEs sent armed in OFFBOARD
         self.answered = 0
         self.within_period = 0
+        self.attitudes_on_time = 0            # ... of which the bridge sent on time
+        self.within_period_on_time = 0
         self.max_s = 0.0
 
-    def sent(self, time_boot_ms: int, wall_s: float, counted: bool) -> None:
+    def sent(self, time_boot_ms: int, wall_s: float, counted: bool, on_time: bool = True) -> None:
+        """``on_time``: the bridge's tick was less than one period late (not catching up after
+        the bridge itself was stalled, when it sends instants back to back faster than real
+        time and nobody could answer each within a period)."""
         if not counted or time_boot_ms in self.pending:   # the same instant to a second link
             return
         self.attitudes += 1
-        self.pending[time_boot_ms] = wall_s
+        self.attitudes_on_time += on_time
+        self.pending[time_boot_ms] = (wall_s, on_time)
         if len(self.pending) > 1000:
             self.pending.pop(next(iter(self.pending)))
 
     def received(self, time_boot_ms: int, wall_s: float) -> None:
-        t = self.pending.pop(time_boot_ms, None)
-        if t is None:
+        p = self.pending.pop(time_boot_ms, None)
+        if p is None:
             return          # not an answer to a counted ATTITUDE, or a second answer
+        t, on_time = p
         d = wall_s - t
         self.answered += 1
         if d <= self.period_s:
             self.within_period += 1
+            self.within_period_on_time += on_time
         if d > self.max_s:
             self.max_s = d
         k = int(d / self.BIN_S)
@@ -149,6 +158,12 @@ class SetpointLatency:
             "period_ms": self.period_s * 1e3,
             # not answered within one control period (late, or never): a missed deadline
             "misses": misses, "miss_percent": 100.0 * misses / self.attitudes if self.attitudes else None,
+            # the same over the ATTITUDEs the bridge sent on time (real time: excludes the
+            # instants it sent back to back while catching up after a stall of its own)
+            "on_time": {"attitudes": self.attitudes_on_time,
+                        "misses": self.attitudes_on_time - self.within_period_on_time,
+                        "miss_percent": (100.0 * (self.attitudes_on_time - self.within_period_on_time)
+                                         / self.attitudes_on_time) if self.attitudes_on_time else None},
         }
 
 
@@ -178,6 +193,7 @@ class BridgeServer:
         self.tick_errors = 0
         ap.emit = self._emit
         self.latency = SetpointLatency(ap.period_us * 1e-6 / speed)
+        self._tick_on_time = True
         ap.on_signing_key = self._set_signing_key
         self.signing_key_file: str | None = None
 
@@ -209,7 +225,8 @@ class BridgeServer:
             self._last_heartbeat_wall = time.monotonic()
         elif mid == 30:  # ATTITUDE: the start of a control instant for the companion
             ap = self.ap
-            self.latency.sent(msg.time_boot_ms, time.perf_counter(), ap.armed and ap.mode == "OFFBOARD")
+            self.latency.sent(msg.time_boot_ms, time.perf_counter(), ap.armed and ap.mode == "OFFBOARD",
+                              self._tick_on_time)
         if link is None:
             for lk in self.links:
                 lk.send(msg)
@@ -311,6 +328,7 @@ class BridgeServer:
                 t0, k = now, 0
             if len(late) < 2_000_000:
                 late.append(lat)
+            self._tick_on_time = lat <= period
             self._tick()
 
     async def _keepalive_loop(self) -> None:
