@@ -101,6 +101,7 @@ def test_train_cli_tiny_dataset_writes_a_loadable_file(tmp_path, capsys):
     ["--epochs", "0"],
     ["--scenario", "no_such_scenario"],
     ["--excitation", "2"],
+    ["--settle", "-1"],
 ])
 def test_train_cli_bad_arguments_exit_2(tmp_path, args, capsys):
     rc = companion_main(["train-observer", *args, "--out", str(tmp_path / "x.npz")])

@@ -30,6 +30,8 @@ def register(subparsers) -> None:
                    help="flights per scenario, seeds offset 0..K-1 (default 2)")
     p.add_argument("--excitation", type=float, default=0.04, metavar="F",
                    help="band-limited random normalised torque added to the baseline's setpoints (default 0.04)")
+    p.add_argument("--settle", type=float, default=0.5, metavar="S",
+                   help="seconds after each lift-off left out of the flight data (default 0.5)")
     p.add_argument("--synthetic-excitation", type=float, default=0.5, metavar="F",
                    help="random torque of the synthetic data, fraction of the maximum (default 0.5)")
     p.add_argument("--synthetic", type=float, default=60.0, metavar="S",
@@ -56,6 +58,8 @@ def _check(args) -> None:
         raise ConfigError("command line", "--seeds", f"{args.seeds} is out of range; allowed [1, 100]")
     if not (0.0 <= args.excitation <= 0.5):
         raise ConfigError("command line", "--excitation", f"{args.excitation} is out of range; allowed [0, 0.5]")
+    if not (0.0 <= args.settle <= 10.0):
+        raise ConfigError("command line", "--settle", f"{args.settle} is out of range; allowed [0, 10]")
     if not (0.0 <= args.synthetic_excitation <= 2.0):
         raise ConfigError("command line", "--synthetic-excitation",
                           f"{args.synthetic_excitation} is out of range; allowed [0, 2]")
@@ -98,7 +102,7 @@ def run(args) -> int:
     for i, (name, ctrl, k) in enumerate(jobs):
         show(f"flight {i + 1}/{len(jobs)}: {name} {ctrl} seed+{k}")
         ds, info = runner_flight_dataset(name, vehicle, duration_s=args.duration, seed=k, excitation=args.excitation,
-                                         controller=ctrl)
+                                         controller=ctrl, settle_s=args.settle)
         parts.append(ds)
         flights.append(info)
     if args.synthetic > 0:
