@@ -1,1 +1,0 @@
-"""Controllers: pure, synchronous, no MAVLink or asyncio (see base.FlightController)."""
