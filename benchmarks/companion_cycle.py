@@ -49,7 +49,7 @@ def cycle_cost(controller_name: str, output: str, cycles: int) -> dict:
     from companion.app.setpoints import encode_setpoint
     from companion.app.telemetry import Telemetry
     from companion.vehicle import load_vehicle
-    from sim_bridge.controllers import make_controller
+    from companion.control.registry import make_controller
     from sim_bridge.runner import run_closed_loop
     from sim_bridge.scenario import load_scenario
 

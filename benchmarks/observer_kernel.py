@@ -45,7 +45,7 @@ def main() -> int:
     ap.add_argument("--scenario", default="case_c")
     ap.add_argument("--hidden-lr", type=float, default=None, help="ϑ = μ of the sigmoid layers (default: the gains file's)")
     args = ap.parse_args()
-    from sim_bridge.controllers import make_controller
+    from companion.control.registry import make_controller
     from sim_bridge.runner import run_closed_loop
     from sim_bridge.scenario import load_scenario
 

@@ -6,7 +6,7 @@
 
 ``--scenario all`` is the paper's four (nominal, case_a, case_b, case_c); names or paths may
 also be given, comma-separated or repeated. Without ``--controller`` every registered
-controller (sim_bridge.controllers) flies the same seeded flights. For each scenario it
+controller (companion.control.registry) flies the same seeded flights. For each scenario it
 prints the eq. 43 MSE table (rows x, y, z, φ, θ, ψ; per controller the honest ``true`` metric,
 the paper's ``est.`` metric, the paper's published number and est./paper), the rate RMSE, and
 writes ``DIR/metrics.json`` and PNG figures in ``DIR/<scenario>/``. The same command gives the
@@ -30,7 +30,7 @@ from companion.config import EXIT_CONFIG_ERROR, ConfigError
 from companion.messages import OutputMode
 from companion.vehicle import load_vehicle
 
-from . import controllers as registry
+from companion.control import registry
 from .metrics import AXES, RATE_AXES, mse_table
 from .paper_reference import paper_numbers
 from .runner import run_closed_loop

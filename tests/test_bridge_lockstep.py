@@ -22,7 +22,7 @@ from pymavlink.dialects.v20 import common as M
 from companion.messages import ActuatorTarget, AttitudeTarget, Measurement, OutputMode, RatesTarget
 from companion.vehicle import load_vehicle
 from sim_bridge.bridge.harness import BridgeProcess
-from sim_bridge.controllers import make_controller
+from companion.control.registry import make_controller
 from sim_bridge.runner import FlightLog, run_closed_loop
 from sim_bridge.scenario import load_scenario
 

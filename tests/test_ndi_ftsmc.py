@@ -19,7 +19,7 @@ from companion.messages import (ActuatorTarget, AttitudeTarget, Measurement, Out
                                 TrajectoryPoint)
 from companion.mixer import Mixer
 from companion.vehicle import load_vehicle
-from sim_bridge.controllers import CONTROLLERS, make_controller
+from companion.control.registry import CONTROLLERS, make_controller
 from sim_bridge.dynamics import Quadrotor
 from sim_bridge.runner import run_closed_loop
 from sim_bridge.scenario import load_scenario

@@ -26,7 +26,7 @@ def add_flight_arguments(p) -> None:
     p.add_argument("--link", default=None, help="MAVLink connection string, e.g. udpin://0.0.0.0:14540, "
                                                  "serial:///dev/ttyAMA0:921600, or a configs/links/ file")
     p.add_argument("--output", choices=OUTPUT_MODES, default=None, help="setpoint kind sent to PX4")
-    p.add_argument("--controller", default=None, help="controller name (sim_bridge.controllers), default ndi_ftsmc")
+    p.add_argument("--controller", default=None, help="controller name (companion.control.registry), default ndi_ftsmc")
     p.add_argument("--gains", default=None, help="gains file (configs/gains name or path)")
     g = p.add_mutually_exclusive_group()
     g.add_argument("--trajectory", default=None, help="trajectory YAML (a file with kind: circle|hover|step)")
@@ -118,7 +118,7 @@ def build_parts(cfg: dict):
 
 
 def make_controller(name: str, params, gains: str | None, output: str, src: str = "companion config"):
-    from sim_bridge.controllers import CONTROLLERS
+    from companion.control.registry import CONTROLLERS
 
     if name not in CONTROLLERS:
         raise ConfigError(src, "controller.name", f"{name!r} is not a controller; known: {', '.join(sorted(CONTROLLERS))}")

@@ -120,7 +120,7 @@ FLIGHT_SCHEMA = Schema(
 
 CONTROLLER_SCHEMA = Schema(
     {
-        "name": Field("str", default="ndi_ftsmc", doc="a name in sim_bridge.controllers.CONTROLLERS"),
+        "name": Field("str", default="ndi_ftsmc", doc="a name in companion.control.registry.CONTROLLERS"),
         "output": Field("str", default="rates", choices=OUTPUT_MODES),
         "gains": Field("str", default=None, doc="gains file (name in configs/gains or path); default: the controller's"),
         "vehicle": Field("str", default="f450", doc="vehicle model the controller uses (configs/vehicle)"),

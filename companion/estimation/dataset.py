@@ -83,12 +83,12 @@ def training_controller(name: str, vehicle: VehicleParams):
     if name == "ndi_ftsmc_gyro":
         from ..control.ndi_ftsmc import make_ndi_ftsmc
         return make_ndi_ftsmc(vehicle, None, OutputMode.ACTUATORS, "none")
-    from sim_bridge.controllers import make_controller
+    from companion.control.registry import make_controller
     return make_controller(name, vehicle, None, OutputMode.ACTUATORS)
 
 
 def controller_names() -> list[str]:
-    from sim_bridge.controllers import CONTROLLERS
+    from companion.control.registry import CONTROLLERS
     return [n for n in CONTROLLERS] + [n for n in EXTRA_CONTROLLERS if n not in CONTROLLERS]
 
 

@@ -23,7 +23,7 @@ def register(subparsers) -> None:
                    help="scenario to fly for data (repeatable; default nominal, case_a, case_b, case_c)")
     p.add_argument("--controller", action="append", default=None, metavar="NAME",
                    help="controller that flies the data flights (repeatable; default cascaded_pid and "
-                        "ndi_ftsmc_gyro, the NDI-FTSMC on the gyro); any name of sim_bridge.controllers")
+                        "ndi_ftsmc_gyro, the NDI-FTSMC on the gyro); any name of companion.control.registry")
     p.add_argument("--duration", type=float, default=None, metavar="S",
                    help="override each flight's duration [s] (default: the scenario's)")
     p.add_argument("--seeds", type=int, default=2, metavar="K",

@@ -1,8 +1,9 @@
 """Controller registry: name → factory(vehicle_params, gains_path, output_mode) → FlightController.
 
-``sim-bridge evaluate`` flies every registered controller (or the one named) on the same
-seeded flights. To add a controller, add one line to CONTROLLERS. Factories import lazily,
-so a controller whose dependencies are missing does not break the others.
+``companion fly --controller NAME`` builds its controller here, and ``sim-bridge evaluate``
+flies every registered controller (or the one named) on the same seeded flights. To add a
+controller, add one line to CONTROLLERS. Factories import lazily, so a controller whose
+dependencies are missing does not break the others.
 """
 
 from __future__ import annotations
@@ -10,9 +11,9 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Callable
 
-from companion.control.base import FlightController
-from companion.messages import OutputMode
-from companion.vehicle import VehicleParams
+from ..messages import OutputMode
+from ..vehicle import VehicleParams
+from .base import FlightController
 
 ControllerFactory = Callable[[VehicleParams, "str | Path | None", OutputMode], FlightController]
 
@@ -20,15 +21,23 @@ ControllerFactory = Callable[[VehicleParams, "str | Path | None", OutputMode], F
 def _cascaded_pid(vehicle: VehicleParams, gains_path: str | Path | None, output_mode: OutputMode) -> FlightController:
     # PX4's defaults. ``gains_path`` configures the NDI-FTSMC controllers (configs/gains/), not
     # this baseline; PX4 parameter files for it load with Px4Gains.load().
-    from companion.control.cascaded_pid import CascadedPid
+    from .cascaded_pid import CascadedPid
 
     return CascadedPid(vehicle, output_mode)
 
 
+def _ndi_ftsmc(variant: str) -> ControllerFactory:
+    def factory(vehicle: VehicleParams, gains_path: str | Path | None, output_mode: OutputMode) -> FlightController:
+        from .ndi_ftsmc import make_ndi_ftsmc
+
+        return make_ndi_ftsmc(vehicle, gains_path, output_mode, variant)
+    return factory
+
+
 CONTROLLERS: dict[str, ControllerFactory] = {
     "cascaded_pid": _cascaded_pid,
-    "ndi_ftsmc": lambda v, g, m: __import__("companion.control.ndi_ftsmc", fromlist=["_"]).make_ndi_ftsmc(v, g, m, "mlnn"),
-    "ndi_ftsmc_slnn": lambda v, g, m: __import__("companion.control.ndi_ftsmc", fromlist=["_"]).make_ndi_ftsmc(v, g, m, "slnn"),
+    "ndi_ftsmc": _ndi_ftsmc("mlnn"),          # the paper's method: MLNN observer + NDI-FTSMC
+    "ndi_ftsmc_slnn": _ndi_ftsmc("slnn"),     # the same controller on the single-layer observer
 }
 
 
