@@ -9,7 +9,8 @@ angle-error dynamics per axis become s³ + γ s² + β s + K/β (stable only for
 Flies the Case C circle with the NDI-FTSMC + MLNN (as `sim-bridge evaluate` does), replays
 it through each shipped model and prints K/β averaged over the flight (every 20th step)::
 
-    .venv/bin/python benchmarks/observer_kernel.py [--scenario case_c] [--hidden-lr 50]
+    .venv/bin/python benchmarks/observer_kernel.py [--scenario case_c] [--hidden-lr 50] \
+        [--normalise --lr-scale 10]
 """
 
 from __future__ import annotations
@@ -27,13 +28,15 @@ from companion.estimation.model_io import load_observer  # noqa: E402
 from companion.vehicle import load_vehicle  # noqa: E402
 
 
-def kernels(net, lrs) -> list[np.ndarray]:
-    """Per-layer 3×3 kernels for the input last given to net.forward()."""
+def kernels(net, lrs, normalise: bool = False) -> list[np.ndarray]:
+    """Per-layer 3×3 kernels for the input last given to net.forward() (``normalise``: the
+    ``layer_input`` law, each layer's step divided by 1 + ‖a_{l−1}‖²)."""
     b = np.diag(net.out_scale)
     out = []
     for layer in range(net.n_layers - 1, -1, -1):
         a = net._a[layer]
-        out.append(lrs[layer] * float(a @ a) * (b @ b.T))
+        a2 = float(a @ a)
+        out.append(lrs[layer] * (a2 / (1.0 + a2) if normalise else a2) * (b @ b.T))
         if layer > 0:
             h = net._a[layer][:-1]
             b = (b @ net.Wa[layer][:, :-1]) * (h * (1.0 - h))[None, :]
@@ -44,6 +47,8 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--scenario", default="case_c")
     ap.add_argument("--hidden-lr", type=float, default=None, help="ϑ = μ of the sigmoid layers (default: the gains file's)")
+    ap.add_argument("--normalise", action="store_true", help="observer.adaptation_normalisation: layer_input")
+    ap.add_argument("--lr-scale", type=float, default=1.0, help="multiply every ϑ, μ by this (after --hidden-lr)")
     args = ap.parse_args()
     from companion.control.registry import make_controller
     from sim_bridge.runner import run_closed_loop
@@ -55,8 +60,10 @@ def main() -> int:
     dt = 1.0 / sc.control_rate_hz
     thrust, tau = commanded_wrench(log.motor_cmd, v)
     start = int(np.flatnonzero(~log.on_ground.astype(bool))[0]) + 50
-    cfg = {} if args.hidden_lr is None else {"learning_rate_hidden": args.hidden_lr,
-                                             "bias_learning_rate_hidden": args.hidden_lr}
+    hid = 50.0 if args.hidden_lr is None else args.hidden_lr
+    cfg = {"learning_rate_hidden": hid * args.lr_scale, "bias_learning_rate_hidden": hid * args.lr_scale,
+           "learning_rate_output": 1000.0 * args.lr_scale, "bias_learning_rate_output": 1000.0 * args.lr_scale,
+           "adaptation_normalisation": "layer_input" if args.normalise else "none"}
     for model in ("mlnn_f450", "slnn_f450"):
         obs = load_observer(model, v, cfg)
         obs.reset(tuple(log.meas_euler[start]), tuple(log.meas_gyro[start]))
@@ -65,7 +72,7 @@ def main() -> int:
             obs.update(dt, tuple(log.meas_euler[k]), tuple(log.meas_gyro[k]), tuple(tau[k - 1]),
                        thrust_n=float(thrust[k - 1]))
             if k % 20 == 0:
-                ks = kernels(obs.net, obs._lr_w)
+                ks = kernels(obs.net, obs._lr_w, obs.adapt_normalise)
                 acc = ks if acc is None else [a + x for a, x in zip(acc, ks)]
                 h = obs.net._a[-1][:-1]
                 h2 += float(h @ h)

@@ -195,3 +195,63 @@ def test_yaw_wraps_without_a_glitch():
         worst = max(worst, abs(e.rates_frd_rad_s[2] - r), abs(wrap_pi(e.euler_rad[2] - (psi0 + r * k * DT))))
     assert worst < 0.2
     assert -math.pi <= e.euler_rad[2] < math.pi
+
+
+def _plain_step(net, x, delta, rates):
+    """The unnormalised law written out: W_i += δ_i ⊗ (rate_i ⊙ [h_{i−1}; 1])."""
+    ref = net.copy()
+    ref.forward(x)
+    a = [v.copy() for v in ref._a]
+    d = delta * ref.out_scale
+    deltas = [None] * ref.n_layers
+    for i in range(ref.n_layers - 1, -1, -1):
+        deltas[i] = d
+        if i > 0:
+            h = a[i][:-1]
+            d = (ref.Wa[i][:, :-1].T @ d) * h * (1.0 - h)
+    return [w + np.outer(dl, r * ai) for w, dl, r, ai in zip(ref.Wa, deltas, rates, a)], deltas, a
+
+
+def test_adaptation_normalisation_off_is_the_plain_law_and_on_is_bounded():
+    net = Mlp(4, (5, 6), 3, rng=np.random.default_rng(5), in_scale=[2.0] * 4, out_scale=[3.0, 1.0, 0.5])
+    net.Wa[0][:, :-1] *= 1e-4          # so that the huge input below does not saturate the sigmoids
+    delta = np.array([0.4, -1.0, 0.25])
+    rates = [np.full(n + 1, 0.2) for n in net.sizes[:-1]]
+    for x in (np.array([3e3, -2e3, 5e3, 1e4]) * 1e-4, np.array([3e3, -2e3, 5e3, 1e4])):   # ordinary, huge
+        expected, deltas, a = _plain_step(net, x, delta, rates)
+        off = net.copy()
+        off.forward(x)
+        off.adapt(delta, rates, 1.0)                           # default: disabled
+        off2 = net.copy()
+        off2.forward(x)
+        off2.adapt(delta, rates, 1.0, normalise=False)
+        for w, w2, e in zip(off.Wa, off2.Wa, expected):
+            assert np.array_equal(w, w2) and np.allclose(w, e, rtol=1e-12, atol=1e-15)
+        on = net.copy()
+        on.forward(x)
+        on.adapt(delta, rates, 1.0, normalise=True)
+        for i, (w_new, w_old) in enumerate(zip(on.Wa, net.Wa)):
+            step = np.linalg.norm(w_new - w_old)
+            # ‖δ ⊗ ϑa/(1 + ‖a‖²)‖ = ϑ‖δ‖‖a‖/(1 + ‖a‖²) ≤ ϑ‖δ‖/2 whatever the input
+            assert step <= 0.2 * np.linalg.norm(deltas[i]) / 2.0 + 1e-15
+            plain = np.linalg.norm(expected[i] - w_old)
+            assert np.isclose(step, plain / (1.0 + a[i] @ a[i]), rtol=1e-10)
+    # with the huge input the plain first-layer step is not bounded that way (the test can fail)
+    assert np.linalg.norm(expected[0] - net.Wa[0]) > 100 * 0.2 * np.linalg.norm(deltas[0])
+
+
+def test_adaptation_normalisation_option():
+    from companion.config import ConfigError
+    from companion.estimation.config import observer_config
+
+    assert observer_config({})["adaptation_normalisation"] == "none"
+    with pytest.raises(ConfigError) as exc:
+        observer_config({"adaptation_normalisation": "l2"}, "gains.yaml")
+    assert exc.value.key == "observer.adaptation_normalisation" and "layer_input" in str(exc.value)
+    f = simulate(P, 1.0, seed=3, gyro_noise_rad_s=0.05)
+    base = run(load_observer("mlnn", P, OBSERVER_PRESETS["fast"]), f)
+    same = run(load_observer("mlnn", P, {**OBSERVER_PRESETS["fast"], "adaptation_normalisation": "none"}), f)
+    norm = load_observer("mlnn", P, {**OBSERVER_PRESETS["fast"], "adaptation_normalisation": "layer_input"})
+    other = run(norm, f)
+    assert np.array_equal(base, same)
+    assert norm.healthy and not np.array_equal(base, other)

@@ -15,6 +15,7 @@ Example (all keys optional; the defaults are the paper preset, γ = 238, β = 20
       learning_rates: []        # optional: ϑ per layer, first hidden … output (overrides)
       bias_learning_rates: []   # optional: μ per layer
       adapt: true               # online weight update on/off
+      adaptation_normalisation: none  # or layer_input: step / (1 + ‖layer input‖²)
       g_max_rad_s2: 400.0       # clip of Ĝ (a physical bound on angular acceleration)
       health: {...}             # see HEALTH_SCHEMA
       fallback: {...}           # see FALLBACK_SCHEMA
@@ -58,6 +59,9 @@ def _check(d: dict[str, Any], src: Any, prefix: str) -> None:
         d[key] = [float(x) for x in v]
 
 
+#: ``observer.adaptation_normalisation`` values (docs/observer.md, "MLNN vs single layer").
+ADAPTATION_NORMALISATIONS = ("none", "layer_input")
+
 OBSERVER_SCHEMA = Schema(
     {
         "model": Field("str", default="mlnn_f450",
@@ -77,6 +81,9 @@ OBSERVER_SCHEMA = Schema(
                                 doc="optional ϑ per layer (first hidden … output); overrides the two above"),
         "bias_learning_rates": Field("list", default=[], doc="optional μ per layer; overrides the two above"),
         "adapt": Field("bool", default=True, doc="online weight adaptation"),
+        "adaptation_normalisation": Field("str", default="none", choices=ADAPTATION_NORMALISATIONS,
+                                          doc="none: the plain law; layer_input: each layer's step "
+                                              "divided by 1 + ‖[h; 1]‖² of its input (normalised gradient)"),
         "g_max_rad_s2": Field("float", default=400.0, min=0.0, min_exclusive=True, max=1e6,
                               doc="|Ĝ| clip per axis"),
         "health": Field(HEALTH_SCHEMA),

@@ -120,7 +120,8 @@ class Mlp:
         g += self.out_mean
         return g
 
-    def adapt(self, delta_out: np.ndarray, rates: Sequence[np.ndarray], decay: float) -> None:
+    def adapt(self, delta_out: np.ndarray, rates: Sequence[np.ndarray], decay: float,
+              normalise: bool = False) -> None:
         """One step of the modified back-propagation with e-modification, for the input last
         given to :meth:`forward`.
 
@@ -129,6 +130,11 @@ class Mlp:
         ``rates[i]``: per-layer step vector (length fan_in + 1): ``dt·ϑᵢ`` for the weights and
         ``dt·μᵢ`` for the bias (last element). ``decay``: the e-modification factor
         ``exp(−dt·Υ·‖e_y‖)`` applied to every layer before the gradient step.
+
+        ``normalise``: the normalised-gradient law of adaptive control, per layer: layer i's
+        step is divided by 1 + ‖aᵢ‖², aᵢ = [h; 1] its (augmented) input. The plain step changes
+        the layer's output by ϑ‖aᵢ‖²·δ, so how much gain a layer gets depends on how active
+        its inputs are; normalised it is ϑ·‖aᵢ‖²/(1 + ‖aᵢ‖²) < ϑ, bounded for any input.
 
         Back-propagation uses the weights before this step's change (plain gradient step).
         """
@@ -149,6 +155,9 @@ class Mlp:
                 wa *= decay
             hs = self._hs[i]
             np.multiply(self._a[i], rates[i], out=hs)
+            if normalise:
+                ai = self._a[i]
+                hs *= 1.0 / (1.0 + float(np.dot(ai, ai)))
             tmp = self._tmp[i]
             np.outer(d, hs, out=tmp)
             wa += tmp

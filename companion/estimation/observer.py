@@ -120,6 +120,7 @@ class NNObserver:
         self.beta = float(cfg["beta"])
         self.upsilon = float(cfg["upsilon"])
         self.adapt_enabled = bool(cfg["adapt"])
+        self.adapt_normalise = cfg["adaptation_normalisation"] == "layer_input"
         self.g_max = float(cfg["g_max_rad_s2"])
         self.torque_lag_s = float(torque_lag_s)
         self.hover_thrust_n = float(hover_thrust_n)
@@ -284,7 +285,8 @@ class NNObserver:
             delta = np.array((e0 * inv_b, e1 * inv_b, e2 * inv_b))
             if dt_s != self._rates_dt:
                 self._set_rates(dt_s)
-            self.net.adapt(delta, self._rate_vecs, math.exp(-dt_s * self.upsilon * e_norm))
+            self.net.adapt(delta, self._rate_vecs, math.exp(-dt_s * self.upsilon * e_norm),
+                           self.adapt_normalise)
 
         self._check_health(gyro_rad_s)
         return self._estimate()
