@@ -222,7 +222,7 @@ def test_holds_within_the_input_age_limit_when_the_bridge_goes_silent(tmp_path):
     trip = [e for e in events(log_dir) if e["kind"] == "safety"][0]
     assert trip["message"].startswith("stale input") and "HOLD" in trip["message"]
     age_ms = float(trip["message"].split(" is ")[1].split(" ms")[0])
-    assert age_ms > 100.0                              # it waited for the limit, not less
+    assert age_ms >= 100.0                             # it waited for the limit (printed to 0.1 ms)
     # never commanded on inputs older than the limit
     from companion.app.signals import read_signal_csv
 

@@ -31,7 +31,7 @@ class SafetyMonitor:
 
     def check_inputs(self, input_age_s: float, which: str) -> str | None:
         if input_age_s > self.max_age_s:
-            return f"stale input: {which} is {input_age_s * 1e3:.0f} ms old (limit {self.max_age_s * 1e3:.0f} ms)"
+            return f"stale input: {which} is {input_age_s * 1e3:.1f} ms old (limit {self.max_age_s * 1e3:.0f} ms)"
         return None
 
     def check_measurement(self, meas: Measurement) -> str | None:
