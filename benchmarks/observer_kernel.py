@@ -10,7 +10,8 @@ Flies the Case C circle with the NDI-FTSMC + MLNN (as `sim-bridge evaluate` does
 it through each shipped model and prints K/β averaged over the flight (every 20th step)::
 
     .venv/bin/python benchmarks/observer_kernel.py [--scenario case_c] [--hidden-lr 50] \
-        [--normalise --lr-scale 10]
+        [--normalise --lr-scale 10] \
+        [--gamma 80 --beta 1600 --output-lr 1000]
 """
 
 from __future__ import annotations
@@ -48,6 +49,9 @@ def main() -> int:
     ap.add_argument("--scenario", default="case_c")
     ap.add_argument("--hidden-lr", type=float, default=None, help="ϑ = μ of the sigmoid layers (default: the gains file's)")
     ap.add_argument("--normalise", action="store_true", help="observer.adaptation_normalisation: layer_input")
+    ap.add_argument("--gamma", type=float, default=None, help="observer γ (default: the gains file's)")
+    ap.add_argument("--beta", type=float, default=None, help="observer β (default: the gains file's)")
+    ap.add_argument("--output-lr", type=float, default=1000.0, help="ϑ = μ of the output layer")
     ap.add_argument("--lr-scale", type=float, default=1.0, help="multiply every ϑ, μ by this (after --hidden-lr)")
     args = ap.parse_args()
     from companion.control.registry import make_controller
@@ -62,8 +66,10 @@ def main() -> int:
     start = int(np.flatnonzero(~log.on_ground.astype(bool))[0]) + 50
     hid = 50.0 if args.hidden_lr is None else args.hidden_lr
     cfg = {"learning_rate_hidden": hid * args.lr_scale, "bias_learning_rate_hidden": hid * args.lr_scale,
-           "learning_rate_output": 1000.0 * args.lr_scale, "bias_learning_rate_output": 1000.0 * args.lr_scale,
+           "learning_rate_output": args.output_lr * args.lr_scale,
+           "bias_learning_rate_output": args.output_lr * args.lr_scale,
            "adaptation_normalisation": "layer_input" if args.normalise else "none"}
+    cfg.update({k: v for k, v in (("gamma", args.gamma), ("beta", args.beta)) if v is not None})
     for model in ("mlnn_f450", "slnn_f450"):
         obs = load_observer(model, v, cfg)
         obs.reset(tuple(log.meas_euler[start]), tuple(log.meas_gyro[start]))
