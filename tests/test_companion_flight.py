@@ -227,8 +227,9 @@ def test_holds_within_the_input_age_limit_when_the_bridge_goes_silent(tmp_path):
     from companion.app.signals import read_signal_csv
 
     sig = read_signal_csv(log_dir / "signals.csv")
-    sent = sig["sent"] > 0.5
-    assert np.nanmax(sig["input_age_ms"][sent]) < 100.0
+    # (flying rows: on the ground the idle stream PX4 needs goes on whatever the input age)
+    sent = (sig["sent"] > 0.5) & np.isfinite(sig["t_traj_s"])
+    assert sent.any() and np.nanmax(sig["input_age_ms"][sent]) < 100.0
     # after the hold request: no setpoint; and PX4 (the bridge) is holding
     tl = read_tlog(log_dir / "flight.tlog")
     i_hold = next(i for i, (d, m) in enumerate(tl) if d == "tx" and m.get_type() == "COMMAND_LONG"
