@@ -46,6 +46,15 @@ class Measurement:
     quat: Quat | None = None
 
 
+def elapsed_s(t_s: float, t0_s: float) -> float:
+    """t_s − t0_s rounded to the microsecond. Vehicle timestamps are whole µs
+    (HIGHRES_IMU.time_usec) or ms, so this is the exact interval; the plain float
+    difference depends in its last bits on how long after boot the two instants lie, and
+    that would make the same flight differ, bit for bit, with its start time."""
+    d = t_s - t0_s
+    return round(d * 1e6) * 1e-6 if d == d and abs(d) < 1e9 else d
+
+
 @dataclass(frozen=True)
 class StateEstimate:
     """The controller's belief: the observer's attitude and body-rate estimate plus position."""

@@ -36,7 +36,7 @@ from companion.control.cascaded_pid import (
     mix_with_saturation,
 )
 from companion.frames import euler_to_quat
-from companion.messages import ActuatorTarget, AttitudeTarget, Measurement, RatesTarget, Setpoint
+from companion.messages import ActuatorTarget, AttitudeTarget, Measurement, RatesTarget, Setpoint, elapsed_s
 from companion.mixer import Mixer
 from companion.vehicle import VehicleParams
 
@@ -123,7 +123,7 @@ class Px4InnerLoops:
         thrust = min(max(sp.thrust_norm, 0.0), 1.0)
         # dt from the sample times, as PX4 (and CascadedPid) do; the nominal period if odd
         t = state_like.t_s
-        dt = self.dt_s if self._t_last is None else t - self._t_last
+        dt = self.dt_s if self._t_last is None else elapsed_s(t, self._t_last)
         self._t_last = t
         if not (0.2 * self.dt_s <= dt <= 5.0 * self.dt_s):
             dt = self.dt_s

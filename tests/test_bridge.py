@@ -142,6 +142,42 @@ def test_identity_and_autopilot_version():
     run(main())
 
 
+def test_lockstep_steps_once_per_answered_instant():
+    """A setpoint stamped with an instant before the latest one (a late or repeated answer)
+    is taken as the command but adds no step; stamped with the latest instant, or 0, it steps."""
+    async def main():
+        async with BridgeProcess(["--lockstep"]) as br:
+            c = Client(br)
+            await c.sync()
+            assert await c.set_interval(M.MAVLINK_MSG_ID_ATTITUDE, 4000) == M.MAV_RESULT_ACCEPTED
+            await c.ticks(10)                 # every instant's ATTITUDE: t_ms is the latest
+            t0 = c.t_ms
+            assert t0 > 0
+
+            def sp(stamp_ms):
+                q = euler_to_quat(0.0, 0.0, 0.0)
+                c.link.send(c.link.mav.set_attitude_target_encode(stamp_ms, SYS, COMP, 7, q, 0, 0, 0, HOVER))
+
+            def latest_attitude(got):
+                return max(m.time_boot_ms for m in got if m.get_type() == "ATTITUDE")
+
+            sp(t0 - 4)                        # late: no step
+            sp(t0 - 8)
+            got = await c.sync()
+            assert not [m for m in got if m.get_type() == "ATTITUDE"]
+            sp(c.t_ms)                        # answers the latest instant: one step
+            got = await c.sync()
+            t1 = latest_attitude(got)
+            assert t1 == t0 + 4
+            sp(t0)                            # the same answer again: no step
+            got = await c.sync()
+            assert not [m for m in got if m.get_type() == "ATTITUDE"]
+            sp(0)                             # unstamped: steps
+            got = await c.sync()
+            assert latest_attitude(got) == t1 + 4
+    run(main())
+
+
 def test_default_rates_and_message_intervals():
     async def main():
         async with BridgeProcess(["--lockstep"]) as br:

@@ -121,6 +121,27 @@ def test_flight_over_udp_through_the_bridge(tmp_path, output):
         assert mine <= 2.0 * theirs + 1e-4, (a, mine, theirs)
 
 
+def test_the_same_lockstep_flight_twice_is_the_same_to_the_bit(tmp_path):
+    """Lockstep over MAVLink is deterministic whatever the machine's load: one bridge step per
+    instant the companion answers (a late or repeated answer adds none), the cycle waits for
+    the IMU and position of the attitude's instant. From arming on, two flights are equal."""
+    from sim_bridge.runner import FlightLog
+
+    flown = []
+    for k in range(2):
+        d = tmp_path / str(k)
+        d.mkdir()
+        rc, out, err, bsum, log_dir, truth = _fly(d, "actuators")
+        assert rc == 0, err[-3000:]
+        tr = FlightLog.load(truth)
+        i0 = int(np.argmax(tr.signals["armed"] > 0))
+        flown.append({c: tr[c][i0:] for c in ("pos", "vel", "euler", "rates", "motor_cmd")})
+    n = min(len(flown[0]["pos"]), len(flown[1]["pos"]))
+    assert n > DURATION_S * 250
+    for c in flown[0]:
+        assert np.array_equal(flown[0][c][:n], flown[1][c][:n]), c
+
+
 def test_flight_over_serial_pty_at_921600(tmp_path):
     """The bridge serves one end of a pty pair (pty://), the companion opens the other end as a
     serial port at 921600 baud (pyserial sets the termios speed)."""

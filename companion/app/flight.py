@@ -28,7 +28,7 @@ from typing import Any, Callable
 import numpy as np
 
 from ..link import MavlinkLink
-from ..messages import Measurement, OutputMode, TrajectoryPoint
+from ..messages import Measurement, OutputMode, TrajectoryPoint, elapsed_s
 from .safety import SafetyMonitor, observer_healthy
 from .setpoints import encode_setpoint, idle_setpoint, setpoint_fields
 from .signals import EventLog, SignalLog
@@ -196,14 +196,19 @@ class Flight:
         t = self._pending_att_t
         if t <= self._last_cycle_att_t:
             return
-        tol = 0.0011   # time_boot_ms has 1 ms resolution
-        if self._sync_imu and self.telem.imu.t_vehicle_s < t - tol:
-            self._arm_grace()
-            return
-        if self._sync_pos and self.telem.position.t_vehicle_s < t - tol:
+        if self._instant_incomplete():
             self._arm_grace()
             return
         self._wakeup("attitude")
+
+    def _instant_incomplete(self) -> bool:
+        """A new ATTITUDE has come but the synced streams (IMU, position) of its instant not yet."""
+        t = self._pending_att_t
+        if t <= self._last_cycle_att_t:
+            return False
+        tol = 0.0011   # time_boot_ms has 1 ms resolution
+        return bool((self._sync_imu and self.telem.imu.t_vehicle_s < t - tol)
+                    or (self._sync_pos and self.telem.position.t_vehicle_s < t - tol))
 
     def _arm_grace(self) -> None:
         # the rest of this instant's data is probably in the next datagram; don't wait long
@@ -492,6 +497,11 @@ class Flight:
                 h = loop.call_later(1.5 * self.period_s, self._wakeup, "timeout")
             await self._wake
             h.cancel()
+            if self._wake_reason == "timeout" and self._grace_handle is not None and self._instant_incomplete():
+                # The rest of this instant (IMU, position) is on its way and the grace timer
+                # is running: the watchdog must not run the cycle on the previous instant's
+                # data (it would command on a position one step old).
+                continue
             if self._grace_handle is not None:
                 self._grace_handle.cancel()
                 self._grace_handle = None
@@ -524,7 +534,9 @@ class Flight:
             return
         if not t.have_all():
             if phase == "PRESTREAM":
-                self._send(self._idle, 0)   # also starts a lockstep bridge
+                # also starts a lockstep bridge; stamped with the latest instant seen, so
+                # that a lockstep bridge steps once for it however many kicks go out
+                self._send(self._idle, int(t.attitude.t_vehicle_s * 1000) if t.attitude.count else 0)
             return
         age, which = t.max_input_age_s(now)
         if phase in FLYING:
@@ -555,8 +567,6 @@ class Flight:
             self._ground_cycle(meas, now, age, tb_ms)
 
     def _send(self, sp, time_boot_ms: int) -> None:
-        if self.phase == "PRESTREAM":
-            self._prestream_sent += 1
         self.link.send(encode_setpoint(self.link.mav, sp, time_boot_ms, self.telem.target_system,
                                        self.telem.target_component))
 
@@ -568,6 +578,10 @@ class Flight:
             # (trajectory time 0), as in the in-process runner
             self._fly_cycle(meas, now, age, tb_ms)
         elif self.phase in COMMANDING:
+            if self.phase == "PRESTREAM":
+                # answers to new instants only (not the watchdog's repeats), so that the
+                # pre-stream is the same length in vehicle time however the machine is loaded
+                self._prestream_sent += 1
             self._send(self._idle, tb_ms)
             self._log_row(meas, None, None, self._idle, now, age, sent=True)
 
@@ -696,14 +710,14 @@ class Flight:
 
     # ---------------------------------------------------------- in the air
     def _reference(self, meas: Measurement) -> TrajectoryPoint:
-        t_traj = meas.t_s - self._t0
+        t_traj = elapsed_s(meas.t_s, self._t0)
         if self.phase == "FLY" and t_traj >= self.duration_s:
             self._land_from = self.trajectory.sample(self.duration_s)
             self._land_t0 = meas.t_s
             self.set_phase("LAND")
         if self.phase == "FLY":
             return self.trajectory.sample(t_traj)
-        return self._land_reference(meas.t_s - self._land_t0, t_traj)
+        return self._land_reference(elapsed_s(meas.t_s, self._land_t0), t_traj)
 
     def _land_reference(self, tau: float, t_traj: float) -> TrajectoryPoint:
         """LAND: from the trajectory's last point, brake to rest and go down at land_speed to
@@ -813,7 +827,7 @@ class Flight:
     def _log_row(self, meas, ref, out, sp, now, age, sent, cycle_us=math.nan, latency_us=math.nan) -> None:
         nan = math.nan
         row: dict[str, Any] = {
-            "t_s": meas.t_s, "t_traj_s": meas.t_s - self._t0 if self.phase in FLYING else nan,
+            "t_s": meas.t_s, "t_traj_s": elapsed_s(meas.t_s, self._t0) if self.phase in FLYING else nan,
             "t_local_s": now, "phase": self.phase,
             "meas_x": meas.pos_ned_m[0], "meas_y": meas.pos_ned_m[1], "meas_z": meas.pos_ned_m[2],
             "meas_vx": meas.vel_ned_m_s[0], "meas_vy": meas.vel_ned_m_s[1], "meas_vz": meas.vel_ned_m_s[2],

@@ -63,6 +63,7 @@ from ..messages import (
     ActuatorTarget,
     AttitudeTarget,
     ControlOutput,
+    elapsed_s,
     Measurement,
     OutputMode,
     RatesTarget,
@@ -304,7 +305,7 @@ class PositionController:
         self.thr_sp: Vec3 = (0.0, 0.0, -self.hover_thrust)
 
     def _dt(self, t_s: float) -> float:
-        dt = self.default_dt_s if self._t_last is None else t_s - self._t_last
+        dt = self.default_dt_s if self._t_last is None else elapsed_s(t_s, self._t_last)
         self._t_last = t_s
         # PX4 clamps the loop dt the same way: a stalled or repeated sample must not blow up the
         # integrator or the derivative
@@ -616,7 +617,7 @@ class CascadedPid:
             return ControlOutput(setpoint=RatesTarget(rates_sp, att_sp.thrust_norm), estimate=None, signals=signals)
 
         t = meas.t_s
-        dt = self.default_dt_s if self._t_last is None else t - self._t_last
+        dt = self.default_dt_s if self._t_last is None else elapsed_s(t, self._t_last)
         if not (0.0005 <= dt <= 0.1):
             dt = self.default_dt_s
         self._t_last = t

@@ -34,6 +34,7 @@ from ..messages import (
     ActuatorTarget,
     AttitudeTarget,
     ControlOutput,
+    elapsed_s,
     Measurement,
     OutputMode,
     RatesTarget,
@@ -345,7 +346,7 @@ class NdiFtsmc:
             return self._safe_output(meas, "non-finite input")
         gyro_ok = _finite3(gyro)
         tp = self._t_prev
-        dt = _DT_NOMINAL_S if tp is None else t - tp
+        dt = _DT_NOMINAL_S if tp is None else elapsed_s(t, tp)
         if not (dt >= _DT_MIN_S):
             dt = _DT_MIN_S if tp is not None and dt >= 0.0 else _DT_NOMINAL_S
         elif dt > _DT_MAX_S:

@@ -8,7 +8,13 @@ Pacing (``BridgeServer.clock``):
 * ``lockstep``: simulated time advances only when the client says so:
   - every accepted setpoint (SET_ATTITUDE_TARGET, SET_ACTUATOR_CONTROL_TARGET,
     SET_POSITION_TARGET_LOCAL_NED) received on an offboard link advances one control
-    period (then the telemetry due in it is sent);
+    period (then the telemetry due in it is sent), unless it is stamped (time_boot_ms,
+    or time_usec in ms, not 0) with an instant before the latest one the bridge has sent.
+    The companion stamps each setpoint with the time of the ATTITUDE it answers, so a late
+    or repeated answer (a watchdog's keep-alive, two answers in flight) is taken as the
+    command but adds no step: exactly one step per answered instant, which makes a
+    lockstep flight over MAVLink the same every time, whatever the machine's load. A
+    client that stamps 0 ("no time") steps on every setpoint;
   - a HEARTBEAT from an offboard link advances one period only if no setpoint arrived since
     the previous HEARTBEAT. A companion streaming setpoints (with its usual 1 Hz heartbeat)
     is therefore clocked by its setpoints alone — bit-for-bit the in-process runner — while
@@ -184,6 +190,7 @@ class BridgeServer:
         self.clock_links: set[int] = set()
         self.stop_event: asyncio.Event | None = None
         self._sp_since_hb = False
+        self.stale_not_stepped = 0
         self._last_tick_wall = 0.0
         self._last_heartbeat_wall = 0.0
         self.lateness_s: list[float] = []
@@ -236,17 +243,22 @@ class BridgeServer:
     def _on_message(self, i: int, msg) -> None:
         now = time.perf_counter()
         r = self.ap.handle(i, msg)
+        stamp_ms = None
         if r == "setpoint":
             mid = msg.get_msgId()
-            if mid == 82:     # SET_ATTITUDE_TARGET
-                self.latency.received(msg.time_boot_ms, now)
-            elif mid == 139:  # SET_ACTUATOR_CONTROL_TARGET
-                self.latency.received(msg.time_usec // 1000, now)
+            stamp_ms = msg.time_usec // 1000 if mid == 139 else getattr(msg, "time_boot_ms", None)
+            if mid in (82, 139):   # SET_ATTITUDE_TARGET, SET_ACTUATOR_CONTROL_TARGET
+                self.latency.received(stamp_ms, now)
         if self.clock != "lockstep" or i not in self.clock_links or r is None:
             return
         if r == "setpoint":
             self._sp_since_hb = True
-            self._tick()
+            # one step per control instant answered (module docstring): a setpoint stamped
+            # with an instant before the latest one is taken as the command, no step
+            if not stamp_ms or stamp_ms >= self.ap.time_boot_ms:
+                self._tick()
+            else:
+                self.stale_not_stepped += 1
         elif r == "heartbeat":
             if self._sp_since_hb:
                 self._sp_since_hb = False
@@ -358,6 +370,7 @@ class BridgeServer:
             "control_periods_per_s": ap.cycles / wall if wall > 0 else None,
             "mode": ap.mode, "armed": ap.armed, "counters": ap.counters.as_dict(),
             "links": [lk.stats.as_dict() for lk in self.links], "tick_errors": self.tick_errors,
+            "lockstep_stale_not_stepped": self.stale_not_stepped,
             # wall clock; in lockstep the companion's answer is what clocks the vehicle, so
             # there the figures are the companion's response time, not a real-time deadline
             "setpoint_latency": self.latency.summary(),
