@@ -14,7 +14,7 @@ import yaml
 from companion.config import ConfigError
 from companion.control.base import FlightController
 from companion.control.gains import load_gains
-from companion.control.ndi_ftsmc import NdiFtsmc, make_ndi_ftsmc
+from companion.control.ndi_ftsmc import LIFTOFF_CLEARANCE_M, NdiFtsmc, make_ndi_ftsmc
 from companion.messages import (ActuatorTarget, AttitudeTarget, Measurement, OutputMode, RatesTarget,
                                 TrajectoryPoint)
 from companion.mixer import Mixer
@@ -58,8 +58,9 @@ def test_hover_equilibrium_needs_weight_and_no_torque(params):
 
 def test_desired_attitude_signs_in_ned(params):
     """North error → nose down (θ_d < 0); east error → right wing down (φ_d > 0);
-    vehicle below the reference (ref up) → more thrust."""
+    vehicle below the reference (ref up) → more thrust. (In the air: a land detector says so.)"""
     c = NdiFtsmc(params, "default")
+    c.set_landed(False)
     c.reset(_meas())
     s = c.update(_meas(0.004), TrajectoryPoint(0.004, (0.5, 0.0, -2.0))).signals
     assert s["theta_d"] < -0.01 and abs(s["phi_d"]) < 1e-9
@@ -79,6 +80,7 @@ def test_desired_attitude_signs_in_ned(params):
 def test_saturations_tilt_thrust_torque(params):
     g = load_gains("default")
     c = NdiFtsmc(params, g, OutputMode.ACTUATORS)
+    c.set_landed(False)
     c.reset(_meas())
     # 100 m off in every axis, an absurd acceleration asked, tumbling: every limit is hit,
     # nothing goes beyond it
@@ -95,6 +97,34 @@ def test_saturations_tilt_thrust_torque(params):
     out = c.update(_meas(0.004, vel=(0.0, 0.0, -20.0)), TrajectoryPoint(0.004, (0.0, 0.0, 100.0)))
     assert out.setpoint.thrust_norm == pytest.approx(g.limits["thrust_min_norm"])
     assert out.signals["thrust_limited"] == 1.0
+
+
+def test_on_the_ground_only_vertical_thrust_then_the_takeoff_tilt_limit(params):
+    """Landed: level attitude whatever the position error (the ground holds the attitude, a
+    tilt command would only saturate the torques); after lift-off the tilt limit starts at
+    tilt_max_takeoff_deg and rises to tilt_max_deg at 0.2 rad/s, as PX4 does."""
+    g = load_gains("default")
+    c = NdiFtsmc(params, g, OutputMode.ACTUATORS)
+    c.reset(_meas(pos=(0.0, 0.0, 0.0)))
+    far = TrajectoryPoint(0.004, (0.0, 6.0, -0.1), vel_ned_m_s=(1.0, 0.0, -0.1))
+    out = c.update(_meas(0.004, pos=(0.0, 0.0, 0.0)), far)
+    assert out.signals["landed"] == 1.0
+    assert out.signals["phi_d"] == 0.0 and out.signals["theta_d"] == 0.0
+    assert out.signals["thrust_n"] > 0.0
+    assert max(abs(v) for v in out.setpoint.torque_norm) < 1e-9   # level and at rest: no torque
+
+    def tilt_after(t_s):
+        c.set_landed(False)
+        s = c.update(_meas(t_s, pos=(0.0, 0.0, -0.2)), far).signals
+        return math.acos(math.cos(s["phi_d"]) * math.cos(s["theta_d"]))
+
+    t0 = tilt_after(0.008)
+    assert t0 == pytest.approx(math.radians(g.limits["tilt_max_takeoff_deg"]) + 0.2 * 0.004, abs=1e-6)
+    t = 0.008
+    while t < 4.0:
+        t += 0.004
+        last = tilt_after(t)
+    assert last == pytest.approx(math.radians(g.limits["tilt_max_deg"]), abs=1e-9)
 
 
 def test_non_finite_input_gives_safe_setpoint_and_flag(params):
@@ -120,13 +150,31 @@ def test_land_detector_and_external_override(params):
     c.reset(_meas(pos=(0.0, 0.0, 0.0)))
     ref = TrajectoryPoint(0.0, (0.0, 0.0, -2.0))
     assert c.update(_meas(0.004, pos=(0.0, 0.0, 0.0)), ref).signals["landed"] == 1.0
-    # moving: airborne, and it stays so (latched) even when it stops again
-    assert c.update(_meas(0.008, pos=(0.0, 0.0, -0.01), vel=(0.0, 0.0, -0.3)), ref).signals["landed"] == 0.0
-    assert c.update(_meas(0.012, pos=(0.0, 0.0, -0.02)), ref).signals["landed"] == 0.0
+    # a noisy height alone (the paper's z noise) is not a lift-off
+    assert c.update(_meas(0.008, pos=(0.0, 0.0, -0.3)), ref).signals["landed"] == 1.0
+    # climbing at 0.3 m/s: landed until the integrated climb passes LIFTOFF_CLEARANCE_M (a leg
+    # may still touch before), then airborne, and it stays so (latched) when it stops again
+    t, z, flags = 0.008, 0.0, []
+    while t < 0.4:
+        t += 0.004
+        z -= 0.3 * 0.004
+        flags.append(c.update(_meas(t, pos=(0.0, 0.0, z), vel=(0.0, 0.0, -0.3)), ref).signals["landed"])
+    k = flags.index(0.0)
+    assert all(f == 1.0 for f in flags[:k]) and all(f == 0.0 for f in flags[k:])
+    assert 0.3 * 0.004 * (k + 1) == pytest.approx(LIFTOFF_CLEARANCE_M, abs=0.3 * 0.004)
+    assert c.update(_meas(0.404, pos=(0.0, 0.0, z)), ref).signals["landed"] == 0.0
     c.set_landed(True)
-    assert c.update(_meas(0.016, pos=(0.0, 0.0, -0.02)), ref).signals["landed"] == 1.0
+    assert c.update(_meas(0.408, pos=(0.0, 0.0, z)), ref).signals["landed"] == 1.0
+    # the external detector says "in air": the ground's rules hold until the climb clears
+    c.set_landed(False)
+    assert c.update(_meas(0.412, pos=(0.0, 0.0, z), vel=(0.0, 0.0, -0.3)), ref).signals["landed"] == 1.0
+    t = 0.412
+    while t < 0.412 + 0.004 * (k + 2):
+        t += 0.004
+        out = c.update(_meas(t, pos=(0.0, 0.0, z), vel=(0.0, 0.0, -0.3)), ref)
+    assert out.signals["landed"] == 0.0
     c.set_landed(None)
-    assert c.update(_meas(0.020, pos=(0.0, 0.0, -0.02)), ref).signals["landed"] == 0.0
+    assert c.update(_meas(t + 0.004, pos=(0.0, 0.0, z)), ref).signals["landed"] == 0.0
 
 
 def test_position_filter_cuts_position_noise(params):

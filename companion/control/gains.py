@@ -54,6 +54,9 @@ ATTITUDE_SCHEMA = _loop_schema("rad", "rad/s", "rad s")
 LIMITS_SCHEMA = Schema(
     {
         "tilt_max_deg": Field("float", default=35.0, min=1.0, max=80.0, doc="tilt limit of the commanded attitude"),
+        "tilt_max_takeoff_deg": Field("float", default=12.0, min=0.0, max=80.0,
+                                      doc="tilt limit at lift-off, raised to tilt_max_deg at 0.2 rad/s "
+                                          "(as PX4's MPC_TILTMAX_LND and its slew); level while landed"),
         "thrust_min_norm": Field("float", default=0.08, min=0.0, max=1.0, doc="as PX4's MPC_THR_MIN"),
         "thrust_max_norm": Field("float", default=0.95, min=0.0, max=1.0, min_exclusive=True, doc="as PX4's MPC_THR_MAX"),
         "speed_max_xy_m_s": Field("float", default=8.0, min=0.1, max=50.0,

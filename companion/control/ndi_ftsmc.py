@@ -51,6 +51,15 @@ _TWO_PI = 2.0 * math.pi
 _DT_NOMINAL_S = 1.0 / 250.0
 _DT_MIN_S = 1.0e-4
 _DT_MAX_S = 0.05
+#: rate [rad/s] at which the tilt limit rises from the take-off value after lift-off (PX4's
+#: MulticopterPositionControl: _tilt_limit_slew_rate.setSlewRate(.2f))
+TAKEOFF_TILT_SLEW_RAD_S = 0.2
+#: gain [1/s] of the approach to the body-rate limit: at the limit the angular acceleration
+#: command is bounded by RATE_LIMIT_GAIN_1_S·(rate_max − ω), a 50 ms first-order approach
+RATE_LIMIT_GAIN_1_S = 20.0
+#: climb [m] (integrated vertical speed) after the last landed instant before "in air" is
+#: taken as airborne: the legs are clear of the ground
+LIFTOFF_CLEARANCE_M = 0.05
 
 SIGNAL_NAMES = (
     "s_x", "s_y", "s_z", "s_phi", "s_theta", "s_psi",
@@ -191,6 +200,7 @@ class NdiFtsmc:
         self._att_ax = tuple(_Axis(gains.attitude, i, math.radians(lim["rate_max_deg_s"][i])) for i in range(3))
         self._tilt_max = math.radians(lim["tilt_max_deg"])
         self._tan_tilt = math.tan(self._tilt_max)
+        self._tilt_takeoff = min(self._tilt_max, math.radians(lim["tilt_max_takeoff_deg"]))
         self._cos_tilt_floor = math.cos(min(math.radians(80.0), self._tilt_max + math.radians(15.0)))
         self._t_min = params.normalised_to_thrust(lim["thrust_min_norm"])
         self._t_max = params.normalised_to_thrust(lim["thrust_max_norm"])
@@ -250,27 +260,49 @@ class NdiFtsmc:
         self._pos_f: list[float] | None = None
         self._airborne = False
         self._landed = False
+        self._tilt_now = self._tilt_takeoff
+        self._climb_m = 0.0
+        self._climb_since_landed: float | None = None
 
     def set_landed(self, landed: bool | None) -> None:
         """An external land detector (PX4's EXTENDED_SYS_STATE landed_state in the companion):
         True/False overrides the built-in heuristic, None returns to it."""
         self.landed_override = landed
 
-    def _land_detect(self, pos, vel) -> bool:
-        """On the ground (for the observer and the integrators)? The built-in heuristic, for
-        runs that start on the ground: landed until the vehicle has moved (|v| > 0.1 m/s on
-        any axis) or climbed 0.5 m above where the controller was reset, never again after
-        that; a controller reset in the air at rest calls itself landed until it moves, which
-        only holds the observer at the measurement and the integrators at zero meanwhile."""
+    def _land_detect(self, pos, vel, dt: float) -> bool:
+        """On the ground (for the observer, the integrators and the take-off rules)? The
+        built-in heuristic, for runs that start on the ground: landed until the vehicle moves
+        sideways or down (|v_xy| or v_down > 0.1 m/s), or has climbed LIFTOFF_CLEARANCE_M
+        (legs clear of the ground), or is 0.5 m above where the controller was reset; never
+        again after that. The climb is the integral of the measured vertical speed, not the
+        measured height: a noisy height (the paper's z noise has σ = 0.14 m) would call the
+        vehicle airborne at once. A controller reset in the air at rest calls itself landed
+        until it moves, which only holds the observer at the measurement and the integrators
+        at zero meanwhile."""
         ov = self.landed_override
         if ov is not None:
-            return bool(ov)
+            # An external detector's "in air" comes a few mm above the ground, while a leg may
+            # still touch it and take the torque: keep the ground's rules (level, observer
+            # held) until the vehicle has climbed LIFTOFF_CLEARANCE_M since it was last landed.
+            if ov:
+                self._climb_since_landed = 0.0
+                return True
+            c = self._climb_since_landed
+            if c is not None:
+                c -= vel[2] * dt
+                if c < LIFTOFF_CLEARANCE_M:
+                    self._climb_since_landed = c
+                    return True
+                self._climb_since_landed = None
+            return False
         if self._airborne:
             return False
         zr = self._z_reset
         if zr is None:
             self._z_reset = zr = pos[2]
-        if (abs(vel[0]) > 0.1 or abs(vel[1]) > 0.1 or abs(vel[2]) > 0.1 or zr - pos[2] > 0.5):
+        self._climb_m -= vel[2] * dt
+        if (abs(vel[0]) > 0.1 or abs(vel[1]) > 0.1 or vel[2] > 0.1 or self._climb_m > LIFTOFF_CLEARANCE_M
+                or zr - pos[2] > 0.5):
             self._airborne = True
             return False
         return True
@@ -354,7 +386,7 @@ class NdiFtsmc:
         self._t_prev = t
 
         # --- attitude and rate estimate -------------------------------------------------
-        landed = self._land_detect(pos, vel)
+        landed = self._land_detect(pos, vel, dt)
         self._landed = landed
         obs = self.observer
         obs_healthy = 1.0
@@ -415,6 +447,12 @@ class NdiFtsmc:
             wx += c1[0] * vx + c2[0] * abs(vx) * vx
             wy += c1[1] * vy + c2[1] * abs(vy) * vy
             wz += c1[2] * vz + c2[2] * abs(vz) * vz
+        if landed:
+            # On the ground only vertical thrust, as PX4's position controller does before
+            # take-off and on ground contact: the ground holds the attitude, so a tilt command
+            # there only saturates the torques (one side's rotors at 0, the other's at 100 %)
+            # and throws the vehicle into a roll at lift-off.
+            wx = wy = 0.0
         # Saturation: vertical first (never ask for less than the minimum thrust), then tilt, then magnitude.
         tilt_lim = 0.0
         thr_lim = 0.0
@@ -424,8 +462,19 @@ class NdiFtsmc:
         if wz > self._t_max:
             wz = self._t_max
             thr_lim = 1.0
+        # PX4's take-off tilt handling: the limit starts at MPC_TILTMAX_LND at lift-off and
+        # slews up to the air limit at 0.2 rad/s (MulticopterPositionControl), so the position
+        # error gathered on the ground is made up without a violent bank just after lift-off.
+        if landed:
+            self._tilt_now = self._tilt_takeoff
+            tan_tilt = math.tan(self._tilt_now)
+        elif self._tilt_now < self._tilt_max:
+            self._tilt_now = min(self._tilt_max, self._tilt_now + TAKEOFF_TILT_SLEW_RAD_S * dt)
+            tan_tilt = math.tan(self._tilt_now)
+        else:
+            tan_tilt = self._tan_tilt
         wh = math.sqrt(wx * wx + wy * wy)
-        wh_max = wz * self._tan_tilt
+        wh_max = wz * tan_tilt
         tmax = self._t_max
         h_room = math.sqrt(max(0.0, tmax * tmax - wz * wz))
         if h_room < wh_max:
@@ -519,6 +568,14 @@ class NdiFtsmc:
         wd1 = h1 - sth * h3
         wd2 = cphi * h2 + sphi * cth * h3
         wd3 = -sphi * h2 + cphi * cth * h3
+        # The body-rate limit (limits.rate_max_deg_s, PX4's MC_*RATE_MAX) holds in every mode:
+        # the angular acceleration asked for may not drive a rate past it faster than a first-
+        # order approach to the limit. Without this a large attitude error (a take-off with a
+        # position error to make up) is flown bang-bang at several hundred deg/s.
+        kr = RATE_LIMIT_GAIN_1_S
+        wd1 = _clip(wd1, kr * (-rm[0] - p), kr * (rm[0] - p))
+        wd2 = _clip(wd2, kr * (-rm[1] - q), kr * (rm[1] - q))
+        wd3 = _clip(wd3, kr * (-rm[2] - r), kr * (rm[2] - r))
         # τ = I ω̇_cmd + ω̂ × I ω̂ − τ̂_g + C ω̂
         ix, iy, iz = self._I
         tx = ix * wd1 + q * r * (iz - iy)

@@ -49,6 +49,7 @@ attitude:
   integral_limit: [0.5, 0.5, 0.5]   # [rad s]
 limits:
   tilt_max_deg: 35.0
+  tilt_max_takeoff_deg: 12.0    # PX4's MPC_TILTMAX_LND; raised to tilt_max_deg at 0.2 rad/s after lift-off
   thrust_min_norm: 0.08
   thrust_max_norm: 0.95
   speed_max_xy_m_s: 8.0
@@ -65,8 +66,16 @@ model:
   attitude_ff_second_derivative: false
   position_filter_gain_1_s: 2.0   # complementary filter position/velocity [1/s]
   observer_torque: px4_model   # attitude/rates modes: model of PX4's loops (docs/control.md §5)
-observer:                       # companion/estimation/config.py OBSERVER_SCHEMA (Table 2 values)
+observer:                       # companion/estimation/config.py OBSERVER_SCHEMA
   model: mlnn_f450
-  gamma: 238.0
-  beta: 205.0
-  upsilon: 0.008
+  # The project's observer gain (docs/observer.md): a double error pole at -40 rad/s instead
+  # of Table 2's 238/205 (poles -237 and -0.86 rad/s, whose slow pole makes the estimate lean
+  # on the network). It leaves room for a faster online law: with these rates the adaptive
+  # loop's gain K/beta is <= 11 % of its stability bound gamma*beta (benchmarks/observer_kernel.py).
+  gamma: 80.0
+  beta: 1600.0
+  upsilon: 0.008                # Table 2
+  learning_rate_hidden: 1000.0  # theta of the sigmoid layers (normalised units)
+  bias_learning_rate_hidden: 1000.0
+  learning_rate_output: 1000.0
+  bias_learning_rate_output: 1000.0
