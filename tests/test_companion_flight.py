@@ -16,8 +16,8 @@ import signal
 import numpy as np
 import pytest
 
-from test_companion_support import (ROOT, bridge_summary, companion_cmd, events, free_udp_port, read_tlog,
-                                    start_bridge, start_companion, stop, wait_for_line, write_config)
+from test_companion_support import (ROOT, Processes, bridge_summary, companion_cmd, events, free_udp_port, read_tlog,
+                                    start_bridge, start_companion, wait_for_line, write_config)
 
 #: the controller the flights fly (the product default, ndi_ftsmc: MLNN observer + NDI-FTSMC)
 CONTROLLER = os.environ.get("COMPANION_TEST_CONTROLLER", "ndi_ftsmc")
@@ -39,13 +39,9 @@ def _fly(tmp_path, output: str, *extra: str, bridge_links=None, companion_link=N
                            "--duration", str(DURATION_S), "--output", output, "--controller", CONTROLLER,
                            *LOCKSTEP_AGE, *extra)
     bridge, ready = start_bridge(bridge_links or [f"udpout://127.0.0.1:{port}"], truth)
-    try:
+    with Processes(comp, bridge) as pr:
         out, err = comp.communicate(timeout=TIMEOUT_S)
-    finally:
-        if comp.poll() is None:
-            comp.kill()
-        brc, bout, berr = stop(bridge)
-    return comp.returncode, out, err, bridge_summary(bout), log_dir, truth
+    return comp.returncode, out, err, bridge_summary(pr.bridge_out), log_dir, truth
 
 
 def _check_completed_flight(rc, err, bsum, log_dir, truth, output):
@@ -150,15 +146,14 @@ def test_flight_over_serial_pty_at_921600(tmp_path):
     bridge, ready = start_bridge(["pty://"], truth)
     pty = ready["links"][0]["pty"]
     assert pty and pty.startswith("/dev/pts/")
-    try:
+    with Processes(None, bridge) as pr:
         comp = start_companion(f"serial://{pty}:921600", log_dir, "--scenario", "nominal", "--duration",
                                str(DURATION_S), "--controller", CONTROLLER,
                                *LOCKSTEP_AGE, "--config", str(write_config(tmp_path / "c.yaml",
                                                             "streams: {LOCAL_POSITION_NED: 250}")))
+        pr.companion = comp
         out, err = comp.communicate(timeout=TIMEOUT_S)
-    finally:
-        brc, bout, berr = stop(bridge)
-    _check_completed_flight(comp.returncode, err, bridge_summary(bout), log_dir, truth, "rates")  # the default
+    _check_completed_flight(comp.returncode, err, bridge_summary(pr.bridge_out), log_dir, truth, "rates")  # the default
     assert json.loads((log_dir / "summary.json").read_text())["link"] == f"serial://{pty}:921600"
 
 
@@ -195,13 +190,9 @@ def test_stops_commanding_within_one_cycle_of_a_pilot_mode_change(tmp_path):
     comp = start_companion(f"udpin://127.0.0.1:{port}", log_dir, "--scenario", "nominal", "--duration", "30",
                            "--controller", BEHAVIOUR_CONTROLLER, "--config", str(cfg), *LOCKSTEP_AGE)
     bridge, _ = start_bridge([f"udpout://127.0.0.1:{port}"], None, gcs_links=(f"udpout://127.0.0.1:{gcs}",))
-    try:
+    with Processes(comp, bridge) as pr:
         asyncio.run(asyncio.wait_for(_pilot_takes_over(gcs), TIMEOUT_S))
         out, err = comp.communicate(timeout=TIMEOUT_S)
-    finally:
-        if comp.poll() is None:
-            comp.kill()
-        brc, bout, berr = stop(bridge)
     assert comp.returncode == 3, err[-3000:]
     ev = [e for e in events(log_dir) if e["kind"] == "takeover"]
     assert len(ev) == 1 and "POSCTL" in ev[0]["message"]
@@ -217,7 +208,7 @@ def test_stops_commanding_within_one_cycle_of_a_pilot_mode_change(tmp_path):
                                                             "COMMAND_LONG"):
             after.append(m.get_type())
     assert seen_posctl and after == []
-    assert bridge_summary(bout)["mode"] == "POSCTL"
+    assert bridge_summary(pr.bridge_out)["mode"] == "POSCTL"
 
 
 def test_holds_within_the_input_age_limit_when_the_bridge_goes_silent(tmp_path):
@@ -227,7 +218,7 @@ def test_holds_within_the_input_age_limit_when_the_bridge_goes_silent(tmp_path):
     comp = start_companion(f"udpin://127.0.0.1:{port}", log_dir, "--scenario", "nominal", "--duration", "30",
                            "--controller", BEHAVIOUR_CONTROLLER, "--config", str(cfg))
     bridge, _ = start_bridge([f"udpout://127.0.0.1:{port}"], None)
-    try:
+    with Processes(comp, bridge) as pr:
         wait_for_line(comp.stderr, "companion: flight: flying")
         os.kill(bridge.pid, signal.SIGSTOP)            # the autopilot goes silent mid-flight
         try:
@@ -235,10 +226,6 @@ def test_holds_within_the_input_age_limit_when_the_bridge_goes_silent(tmp_path):
         finally:
             os.kill(bridge.pid, signal.SIGCONT)
         out, err = comp.communicate(timeout=TIMEOUT_S)
-    finally:
-        if comp.poll() is None:
-            comp.kill()
-        brc, bout, berr = stop(bridge)
     assert comp.returncode == 3, err[-3000:]
     trip = [e for e in events(log_dir) if e["kind"] == "safety"][0]
     assert trip["message"].startswith("stale input") and "HOLD" in trip["message"]
@@ -256,7 +243,7 @@ def test_holds_within_the_input_age_limit_when_the_bridge_goes_silent(tmp_path):
     i_hold = next(i for i, (d, m) in enumerate(tl) if d == "tx" and m.get_type() == "COMMAND_LONG"
                   and m.command == 176 and int(m.param2) == 4 and int(m.param3) == 3)
     assert not any(d == "tx" and m.get_type() == "SET_ATTITUDE_TARGET" for d, m in tl[i_hold:])
-    assert bridge_summary(bout)["mode"] == "AUTO_LOITER"
+    assert bridge_summary(pr.bridge_out)["mode"] == "AUTO_LOITER"
 
 
 def test_actuator_output_is_refused_on_stock_px4(tmp_path):
@@ -292,19 +279,15 @@ def test_sigint_in_the_air_hands_the_vehicle_to_px4_hold(tmp_path):
     comp = start_companion(f"udpin://127.0.0.1:{port}", log_dir, "--scenario", "nominal", "--duration", "30",
                            "--controller", BEHAVIOUR_CONTROLLER, "--config", str(cfg), *LOCKSTEP_AGE)
     bridge, _ = start_bridge([f"udpout://127.0.0.1:{port}"], None)
-    try:
+    with Processes(comp, bridge) as pr:
         wait_for_line(comp.stderr, "companion: flight: flying")
         os.kill(comp.pid, signal.SIGINT)
         out, err = comp.communicate(timeout=TIMEOUT_S)
-    finally:
-        if comp.poll() is None:
-            comp.kill()
-        brc, bout, berr = stop(bridge)
     assert comp.returncode == 3, err[-3000:]
     ev = events(log_dir)
     assert any(e["kind"] == "safety" and "stopped by SIGINT" in e["message"] for e in ev)
     assert any(e["kind"] == "safety" and "ACCEPTED" in e["message"] for e in ev)
-    assert bridge_summary(bout)["mode"] == "AUTO_LOITER"
+    assert bridge_summary(pr.bridge_out)["mode"] == "AUTO_LOITER"
     assert (log_dir / "summary.json").exists() and (log_dir / "metrics.json").exists()
 
 

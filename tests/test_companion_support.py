@@ -250,6 +250,28 @@ def stop(proc: _subprocess.Popen, timeout_s: float = 20.0) -> tuple[int | None, 
     return proc.returncode, out or "", err or ""
 
 
+class Processes:
+    """``with Processes(companion, bridge) as pr:`` — on the way out, whatever happened, the
+    companion is killed if it is still running and the bridge is stopped by its PID; the
+    bridge's exit code and output are then ``pr.bridge_rc``, ``pr.bridge_out``, ``pr.bridge_err``."""
+
+    def __init__(self, companion: _subprocess.Popen | None, bridge: _subprocess.Popen):
+        self.companion = companion
+        self.bridge = bridge
+        self.bridge_rc: int | None = None
+        self.bridge_out = self.bridge_err = ""
+
+    def __enter__(self) -> "Processes":
+        return self
+
+    def __exit__(self, *exc) -> bool:
+        if self.companion is not None and self.companion.poll() is None:
+            self.companion.kill()
+            self.companion.communicate(timeout=10)
+        self.bridge_rc, self.bridge_out, self.bridge_err = stop(self.bridge)
+        return False
+
+
 def bridge_summary(stdout: str) -> dict:
     for line in reversed(stdout.strip().splitlines()):
         try:

@@ -68,3 +68,21 @@ def test_bad_scenario_file_names_key(tmp_path, capsys):
     assert main(["evaluate", "--scenario", str(bad), "--out", str(tmp_path / "o")]) == 2
     err = capsys.readouterr().err
     assert "parameter_variation" in err and "out of range" in err
+
+
+def test_case_c_proposed_beats_the_pid_and_the_mlnn_beats_the_single_layer(tmp_path):
+    """Issue 3's claims, on the shipped table's flight (Case C, 100 s, seed of the scenario
+    file): the proposed scheme's true-state MSE is below the cascaded PID's on every position
+    axis, and the MLNN's rate RMSE is below the single-layer observer's. On yaw the two are
+    close (within 2 % here, tied on other seeds: docs/observer.md), so r may not be worse
+    by more than 5 %; p, q and the whole rate vector must be strictly better."""
+    out = tmp_path / "eval"
+    assert main(["evaluate", "--scenario", "case_c", "--no-plots", "--jobs", "2", "--out", str(out)]) == 0
+    c = json.loads((out / "metrics.json").read_text())["scenarios"]["case_c"]["controllers"]
+    ours, pid = c["ndi_ftsmc"]["metrics"], c["cascaded_pid"]["metrics"]
+    for a in ("x", "y", "z"):
+        assert ours["true"][a] < pid["true"][a], a
+    mlnn, slnn = ours["rate_rmse"]["observer"], c["ndi_ftsmc_slnn"]["metrics"]["rate_rmse"]["observer"]
+    assert ours["observer_healthy_fraction"] == 1.0
+    assert mlnn["p"] < slnn["p"] and mlnn["q"] < slnn["q"] and mlnn["r"] < 1.05 * slnn["r"]
+    assert math.hypot(*mlnn.values()) < math.hypot(*slnn.values())

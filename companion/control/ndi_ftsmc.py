@@ -265,8 +265,10 @@ class NdiFtsmc:
         self._climb_since_landed: float | None = None
 
     def set_landed(self, landed: bool | None) -> None:
-        """An external land detector (PX4's EXTENDED_SYS_STATE landed_state in the companion):
-        True/False overrides the built-in heuristic, None returns to it."""
+        """An external land detector's verdict (e.g. PX4's EXTENDED_SYS_STATE landed_state):
+        True/False overrides the built-in heuristic, None returns to it. `companion fly` does
+        not call it (it flies on the heuristic, as the in-process runner does); the ground's
+        rules still hold after "in air" until the climb clears LIFTOFF_CLEARANCE_M."""
         self.landed_override = landed
 
     def _land_detect(self, pos, vel, dt: float) -> bool:
