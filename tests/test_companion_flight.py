@@ -31,14 +31,14 @@ LOCKSTEP_AGE = ("--input-max-age", "1.0")
 TIMEOUT_S = 120
 
 
-def _fly(tmp_path, output: str, *extra: str, bridge_links=None, companion_link=None):
+def _fly(tmp_path, output: str, *extra: str, bridge_links=None, companion_link=None, scenario="nominal"):
     port = free_udp_port()
     truth = tmp_path / "truth.npz"
     log_dir = tmp_path / "companion"
-    comp = start_companion(companion_link or f"udpin://127.0.0.1:{port}", log_dir, "--scenario", "nominal",
+    comp = start_companion(companion_link or f"udpin://127.0.0.1:{port}", log_dir, "--scenario", scenario,
                            "--duration", str(DURATION_S), "--output", output, "--controller", CONTROLLER,
                            *LOCKSTEP_AGE, *extra)
-    bridge, ready = start_bridge(bridge_links or [f"udpout://127.0.0.1:{port}"], truth)
+    bridge, ready = start_bridge(bridge_links or [f"udpout://127.0.0.1:{port}"], truth, scenario=scenario)
     with Processes(comp, bridge) as pr:
         out, err = comp.communicate(timeout=TIMEOUT_S)
     return comp.returncode, out, err, bridge_summary(pr.bridge_out), log_dir, truth
@@ -136,6 +136,25 @@ def test_the_same_lockstep_flight_twice_is_the_same_to_the_bit(tmp_path):
     assert n > DURATION_S * 250
     for c in flown[0]:
         assert np.array_equal(flown[0][c][:n], flown[1][c][:n]), c
+
+
+def test_touchdown_is_judged_on_the_filtered_height_not_a_noisy_sample(tmp_path):
+    """Case C (the paper's z noise, σ 0.14 m): the companion declares the touchdown when the
+    vehicle is really down, not on a noise sample above the ground — its LANDED phase sends
+    zero thrust, which dropped the vehicle from 27 cm when one raw sample decided."""
+    from sim_bridge.runner import FlightLog
+
+    rc, out, err, bsum, log_dir, truth = _fly(tmp_path, "rates", scenario="case_c")
+    assert rc == 0, err[-3000:]
+    landed = [e for e in events(log_dir) if e["kind"] == "landed"]
+    assert len(landed) == 1
+    t_landed = landed[0]["t_vehicle_s"]
+    tr = FlightLog.load(truth)
+    i = int(np.argmin(np.abs(tr["t"] - t_landed)))
+    assert -tr["pos"][i, 2] < 0.05, (t_landed, tr["pos"][i, 2])          # down, within 5 cm
+    down = np.flatnonzero(tr["on_ground"][:i + 3].astype(bool) & (tr["t"][:i + 3] > t_landed - 1.0))
+    assert down.size, "the truth is not on the ground when the companion says touchdown"
+    assert tr["vel"][down[0] - 1, 2] < 1.0                                # no free fall
 
 
 def test_flight_over_serial_pty_at_921600(tmp_path):

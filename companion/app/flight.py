@@ -28,6 +28,7 @@ from typing import Any, Callable
 import numpy as np
 
 from ..link import MavlinkLink
+from ..estimation.position_filter import PositionFilter
 from ..messages import Measurement, OutputMode, TrajectoryPoint, elapsed_s
 from .safety import SafetyMonitor, observer_healthy
 from .setpoints import encode_setpoint, idle_setpoint, setpoint_fields
@@ -63,6 +64,11 @@ BRIDGE_MARKERS = (b"simbrdg", b"sim-bri", b"simbrid")
 COMMANDING = {"PRESTREAM", "OFFBOARD_REQ", "ARMING", "WAIT_PILOT", "FLY", "LAND", "LANDED"}
 FLYING = {"FLY", "LAND"}
 
+
+
+#: gain [1/s] of the complementary filter on the height used for the ground height and the
+#: touchdown (companion.estimation.position_filter; the NDI-FTSMC's own default)
+HEIGHT_FILTER_GAIN_1_S = 2.0
 
 class FlightRefused(Exception):
     """The vehicle cannot or will not fly this: exit 4 with the message."""
@@ -132,6 +138,11 @@ class Flight:
         self._phase_t0_local = 0.0
         self._t0 = 0.0                      # vehicle time the trajectory started
         self._z_ground = 0.0
+        # Touchdown and the ground height are judged on a filtered height, never on one raw
+        # sample: with the paper's z noise (σ 0.14 m) a single sample "within 5 cm of the
+        # ground" came 27 cm up, and the idle setpoints of LANDED dropped the vehicle.
+        self._height_filter = PositionFilter(HEIGHT_FILTER_GAIN_1_S)
+        self._z_filtered = 0.0
         self._land_from: TrajectoryPoint | None = None
         self._land_t0 = 0.0
         self._landed_since: float | None = None
@@ -559,7 +570,13 @@ class Flight:
         self._last_cycle_att_t = t.attitude.t_vehicle_s
         st.cycles += 1
         meas = t.measurement()
+        prev = self._last_meas
         self._last_meas = meas
+        dt = elapsed_s(meas.t_s, prev.t_s) if prev is not None else 0.0
+        if not 0.0 <= dt <= 0.1:
+            self._height_filter.reset()
+            dt = 0.0
+        self._z_filtered = self._height_filter.update(meas.pos_ned_m, meas.vel_ned_m_s, dt)[2]
         tb_ms = int(round(meas.t_s * 1000))
         if phase in FLYING:
             self._fly_cycle(meas, now, age, tb_ms)
@@ -670,6 +687,7 @@ class Flight:
                 self._refuse(why)
             else:
                 self.event("warning", why + "; PX4 will auto-disarm")
+                self._ack_results.pop(cmd, None)       # said once, not every cycle
                 self._seq_cmd = (cmd, params, lc["command_retries"] + 1, math.inf)
             return
         if res is None and time.perf_counter() - t_sent > lc["command_timeout_s"]:
@@ -702,7 +720,7 @@ class Flight:
         self.controller.reset(meas)
         self.safety.reset()
         self._t0 = meas.t_s
-        self._z_ground = meas.pos_ned_m[2]
+        self._z_ground = self._z_filtered     # averaged over the pre-stream on the ground
         self._seq_cmd = None
         self.set_phase("FLY")
         self.event("flight", f"flying {getattr(self.trajectory, 'name', type(self.trajectory).__name__)} "
@@ -763,7 +781,7 @@ class Flight:
         except Exception as exc:   # noqa: BLE001 - the numerical core must not take the process down
             self._safe_action(f"controller raised {type(exc).__name__}: {exc}")
             return
-        touchdown = self.phase == "LAND" and meas.pos_ned_m[2] > self._z_ground - 0.5
+        touchdown = self.phase == "LAND" and self._z_filtered > self._z_ground - 0.5
         bad = self.safety.check_output(out, meas.t_s, check_observer=not touchdown)
         if bad:
             self._safe_action(bad)
@@ -785,19 +803,20 @@ class Flight:
     def _check_landed(self, meas: Measurement) -> None:
         t = self.telem
         fl = self.cfg["flight"]
-        low = meas.pos_ned_m[2] > self._z_ground - 0.15
+        z = self._z_filtered
+        low = z > self._z_ground - 0.15
         near = low and abs(meas.vel_ned_m_s[2]) < 0.25
         px4_landed = t.landed_state == MAV_LANDED_STATE_ON_GROUND and low
         # On the ground the controller only winds up against it (its reference is below the
         # ground); with actuator setpoints the mixer's desaturation can even lift the vehicle
         # off again. So contact (within 5 cm of the take-off height) ends the descent at once.
-        contact = meas.pos_ned_m[2] > self._z_ground - 0.05
+        contact = z > self._z_ground - 0.05 and abs(meas.vel_ned_m_s[2]) < 0.25
         if px4_landed or near or contact:
             if self._landed_since is None:
                 self._landed_since = meas.t_s
             if px4_landed or contact or meas.t_s - self._landed_since >= fl["landed_hold_s"]:
-                self.event("landed", f"touchdown at NED z {meas.pos_ned_m[2]:.2f} m "
-                                     f"(landed_state {t.landed_state})")
+                self.event("landed", f"touchdown at NED z {z:.2f} m, filtered (measured "
+                                     f"{meas.pos_ned_m[2]:.2f} m, landed_state {t.landed_state})")
                 self._seq_cmd = None
                 self.set_phase("LANDED")
                 return

@@ -42,6 +42,7 @@ from ..messages import (
     TrajectoryPoint,
 )
 from ..estimation.observer import realised_wrench  # (T, τ) as the mixer's desaturation realises them
+from ..estimation.position_filter import PositionFilter
 from ..mixer import ROTOR_SPIN, Mixer
 from ..vehicle import VehicleParams
 from .cascaded_pid import mix_with_saturation
@@ -215,7 +216,7 @@ class NdiFtsmc:
         self._damp_comp = model["rotational_damping"]
         self._ff_tau = model["attitude_ff_time_constant_s"]
         self._ff2 = model["attitude_ff_second_derivative"]
-        self._pos_filter_gain = model["position_filter_gain_1_s"]
+        self._pos_filter = PositionFilter(model["position_filter_gain_1_s"])
         self._m = params.mass_kg
         self._g = params.gravity_m_s2
         self._I = params.inertia_kg_m2
@@ -257,7 +258,7 @@ class NdiFtsmc:
         if self._px4_rate is not None:
             self._px4_rate.reset()
         self._z_reset: float | None = None
-        self._pos_f: list[float] | None = None
+        self._pos_filter.reset()
         self._airborne = False
         self._landed = False
         self._tilt_now = self._tilt_takeoff
@@ -412,19 +413,7 @@ class NdiFtsmc:
         # --- position pre-filter: follow the measured velocity, pulled to the measured
         # position with gain L (noise on the position, e.g. the paper's z noise, is cut to a
         # bandwidth of L rad/s while the velocity keeps the loop's damping).
-        pf = self._pos_f
-        lp = self._pos_filter_gain
-        if lp > 0.0:
-            if pf is None:
-                pf = self._pos_f = [pos[0], pos[1], pos[2]]
-            else:
-                k = lp * dt
-                if k > 1.0:
-                    k = 1.0
-                pf[0] += vel[0] * dt + k * (pos[0] - pf[0] - vel[0] * dt)
-                pf[1] += vel[1] * dt + k * (pos[1] - pf[1] - vel[1] * dt)
-                pf[2] += vel[2] * dt + k * (pos[2] - pf[2] - vel[2] * dt)
-            pos = (pf[0], pf[1], pf[2])
+        pos = self._pos_filter.update(pos, vel, dt)
 
         # --- outer loop: virtual accelerations ----------------------------------------
         rp, rv, ra = ref.pos_ned_m, ref.vel_ned_m_s, ref.acc_ned_m_s2
