@@ -31,14 +31,19 @@ LOCKSTEP_AGE = ("--input-max-age", "1.0")
 TIMEOUT_S = 120
 
 
-def _fly(tmp_path, output: str, *extra: str, bridge_links=None, companion_link=None, scenario="nominal"):
+def _fly(tmp_path, output: str, *extra: str, bridge_links=None, companion_link=None, scenario="nominal",
+         bridge_first=False):
     port = free_udp_port()
     truth = tmp_path / "truth.npz"
     log_dir = tmp_path / "companion"
+    links = bridge_links or [f"udpout://127.0.0.1:{port}"]
+    if bridge_first:      # its first samples go out before the companion listens
+        bridge, ready = start_bridge(links, truth, scenario=scenario)
     comp = start_companion(companion_link or f"udpin://127.0.0.1:{port}", log_dir, "--scenario", scenario,
                            "--duration", str(DURATION_S), "--output", output, "--controller", CONTROLLER,
                            *LOCKSTEP_AGE, *extra)
-    bridge, ready = start_bridge(bridge_links or [f"udpout://127.0.0.1:{port}"], truth, scenario=scenario)
+    if not bridge_first:
+        bridge, ready = start_bridge(links, truth, scenario=scenario)
     with Processes(comp, bridge) as pr:
         out, err = comp.communicate(timeout=TIMEOUT_S)
     return comp.returncode, out, err, bridge_summary(pr.bridge_out), log_dir, truth
@@ -118,21 +123,24 @@ def test_flight_over_udp_through_the_bridge(tmp_path, output):
 
 
 def test_the_same_lockstep_flight_twice_is_the_same_to_the_bit(tmp_path):
-    """Lockstep over MAVLink is deterministic whatever the machine's load: one bridge step per
-    instant the companion answers (a late or repeated answer adds none), the cycle waits for
-    the IMU and position of the attitude's instant. From arming on, two flights are equal."""
+    """Lockstep over MAVLink is deterministic whatever the machine's load and whichever
+    process starts first: one bridge step per instant the companion answers (a late or
+    repeated answer adds none), the cycle waits for the IMU and position of the attitude's
+    instant, streams keep the vehicle clock's grid, the pre-stream ends at the same vehicle
+    time. Case C (seeded gusts and sensor noise): two flights, one with the companion
+    listening first, one with the bridge's first samples lost, are equal from t = 0.5 s on."""
     from sim_bridge.runner import FlightLog
 
     flown = []
-    for k in range(2):
+    for k, bridge_first in enumerate((False, True)):
         d = tmp_path / str(k)
         d.mkdir()
-        rc, out, err, bsum, log_dir, truth = _fly(d, "actuators")
+        rc, out, err, bsum, log_dir, truth = _fly(d, "actuators", scenario="case_c", bridge_first=bridge_first)
         assert rc == 0, err[-3000:]
         tr = FlightLog.load(truth)
-        i0 = int(np.argmax(tr.signals["armed"] > 0))
-        flown.append({c: tr[c][i0:] for c in ("pos", "vel", "euler", "rates", "motor_cmd")})
-    n = min(len(flown[0]["pos"]), len(flown[1]["pos"]))
+        i0 = int(np.argmax(tr["t"] >= 0.5))
+        flown.append({c: tr[c][i0:] for c in ("t", "pos", "vel", "euler", "rates", "motor_cmd", "meas_gyro")})
+    n = min(len(flown[0]["t"]), len(flown[1]["t"]))
     assert n > DURATION_S * 250
     for c in flown[0]:
         assert np.array_equal(flown[0][c][:n], flown[1][c][:n]), c

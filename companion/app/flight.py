@@ -66,6 +66,9 @@ FLYING = {"FLY", "LAND"}
 
 
 
+#: the pre-stream may be this much shorter than loop.prestream_s [s] (see _ground_step)
+PRESTREAM_SLACK_S = 0.05
+
 #: gain [1/s] of the complementary filter on the height used for the ground height and the
 #: touchdown (companion.estimation.position_filter; the NDI-FTSMC's own default)
 HEIGHT_FILTER_GAIN_1_S = 2.0
@@ -158,6 +161,7 @@ class Flight:
         self._idle = idle_setpoint(self.output)
         self._stop_requested = False
         self._prestream_sent = 0
+        self._prestream_end_s: float | None = None
         self._main_task: asyncio.Task | None = None
 
     # ------------------------------------------------------------------ events
@@ -612,7 +616,15 @@ class Flight:
             # counted in setpoints sent (not in time since the first sample we happened to
             # catch), so a lockstep start is the same whichever process started first
             need = max(self.cfg["loop"]["prestream_s"], self.cfg["loop"]["stream_check_s"])
-            if self._prestream_sent >= math.ceil(need * self.cfg["loop"]["rate_hz"]):
+            if self._prestream_end_s is None:
+                # At least need − PRESTREAM_SLACK_S of streaming, and not before vehicle time
+                # `need`: a lockstep simulator that starts at 0 may have taken a step or two
+                # before our first answer (its t = 0 samples lost before we listened, a kick),
+                # and this ends the pre-stream at the same instant whatever those were, so
+                # the flight meets the same seeded noise every time.
+                self._prestream_end_s = max(need, meas.t_s + need - PRESTREAM_SLACK_S)
+            if (self._prestream_sent >= math.ceil((need - PRESTREAM_SLACK_S) * self.cfg["loop"]["rate_hz"])
+                    and meas.t_s >= self._prestream_end_s - 1e-6):
                 try:
                     self._verify_streams()
                     self._check_start(meas)

@@ -123,8 +123,12 @@ class StreamTable:
         else:
             self.intervals[name] = max(1, int(interval_us))
         iv = self.intervals[name]
-        # first one a new interval after the request (the rate is right from the start)
-        self.next_due[name] = now_us + iv if iv else now_us
+        # On the vehicle clock's own grid of the interval (the first one at the next multiple
+        # after the request, so the rate is right from the start): when a stream comes does
+        # not depend on when it was asked for, so a lockstep flight whose client connected a
+        # step earlier or later sees the same messages at the same instants. (PX4 phases a
+        # stream from its first send; nothing relies on the phase.)
+        self.next_due[name] = (now_us // iv + 1) * iv if iv else now_us
 
 
 @dataclass
