@@ -54,6 +54,7 @@ def _check_completed_flight(rc, err, bsum, log_dir, truth, output):
     summary = json.loads((log_dir / "summary.json").read_text())
     assert summary["final_phase"] == "DONE" and summary["end_reason"] == "landed and disarmed"
     assert summary["firmware"].startswith("PX4 1.15") and "sim-bridge" in summary["firmware"]
+    assert "lockstep" in summary["firmware"]          # so it waits for whole instants
     phases = [e["new_phase"] for e in events(log_dir) if e["kind"] == "phase"]
     assert phases == ["IDENTIFY", "STREAMS", "PRESTREAM", "OFFBOARD_REQ", "ARMING", "FLY", "LAND", "LANDED", "DONE"]
     # it asked for the streams it needs and they came at ~the asked rate (vehicle time)

@@ -67,14 +67,14 @@ def test_mode_change_is_recorded():
     assert t.mode_changes == [(1.0, 6 << 16, 3 << 16)] and not t.offboard
 
 
-def _version(flight_sw, custom=b"\0" * 8, caps=64):
+def _version(flight_sw, custom=b"\0" * 8, caps=64, middleware=b"\0" * 8):
     mav = _mav()
-    return _decoded(mav.autopilot_version_encode(caps, flight_sw, 0, 0, 0, list(custom), [0] * 8, [0] * 8,
-                                                 0, 0, 0))
+    return _decoded(mav.autopilot_version_encode(caps, flight_sw, 0, 0, 0, list(custom), list(middleware),
+                                                 [0] * 8, 0, 0, 0))
 
 
 def test_actuator_mode_is_refused_on_stock_px4_and_accepted_on_the_bridge():
-    from sim_bridge.bridge.autopilot import BRIDGE_CUSTOM_VERSION
+    from sim_bridge.bridge.autopilot import BRIDGE_CUSTOM_VERSION, LOCKSTEP_CUSTOM_VERSION
 
     from companion.app.flight import BRIDGE_MARKERS
 
@@ -83,7 +83,13 @@ def test_actuator_mode_is_refused_on_stock_px4_and_accepted_on_the_bridge():
     ok, why = stock.accepts_actuator_setpoints()
     assert stock.text == "PX4 1.15.2" and not ok and "1.14" in why
     bridge = firmware_from_autopilot_version(_version(v115, BRIDGE_CUSTOM_VERSION), BRIDGE_MARKERS)
-    assert bridge.is_hil_bridge and bridge.accepts_actuator_setpoints()[0]
+    assert bridge.is_hil_bridge and bridge.accepts_actuator_setpoints()[0] and not bridge.lockstep
+    locked = firmware_from_autopilot_version(_version(v115, BRIDGE_CUSTOM_VERSION, middleware=LOCKSTEP_CUSTOM_VERSION),
+                                             BRIDGE_MARKERS)
+    assert locked.is_hil_bridge and locked.lockstep and "lockstep" in locked.text
+    # only the bridge's own marker counts: stock PX4's middleware version is a git hash
+    assert not firmware_from_autopilot_version(_version(v115, middleware=LOCKSTEP_CUSTOM_VERSION),
+                                               BRIDGE_MARKERS).lockstep
     v113 = (1 << 24) | (13 << 16) | (3 << 8) | 255
     old = firmware_from_autopilot_version(_version(v113, caps=256), BRIDGE_MARKERS)
     assert old.accepts_actuator_setpoints()[0]

@@ -161,6 +161,7 @@ class Flight:
         self._idle = idle_setpoint(self.output)
         self._stop_requested = False
         self._prestream_sent = 0
+        self._sync_grace_s = float(self.cfg["loop"]["sync_grace_s"])
         self._prestream_end_s: float | None = None
         self._main_task: asyncio.Task | None = None
 
@@ -228,7 +229,7 @@ class Flight:
     def _arm_grace(self) -> None:
         # the rest of this instant's data is probably in the next datagram; don't wait long
         if self._grace_handle is None and self._loop is not None:
-            self._grace_handle = self._loop.call_later(self.cfg["loop"]["sync_grace_s"], self._grace_hop, 4)
+            self._grace_handle = self._loop.call_later(self._sync_grace_s, self._grace_hop, 4)
 
     def _grace_hop(self, hops: int) -> None:
         # Timers run after the I/O of their loop iteration, and a datagram transport reads one
@@ -450,6 +451,12 @@ class Flight:
             att_rate = self.cfg["streams"]["ATTITUDE"] or self.cfg["loop"]["rate_hz"]
             self._sync_imu = self.cfg["streams"]["HIGHRES_IMU"] >= att_rate
             self._sync_pos = self.cfg["streams"]["LOCAL_POSITION_NED"] >= att_rate
+            if self.firmware.lockstep:
+                # A lockstep bridge sends the whole instant in one burst and its time waits
+                # for our answer: wait for all of it (up to the input-age limit, where the
+                # safety layer takes over) rather than fly on a partial instant after a
+                # stall of this machine, which would make the flight differ from run to run.
+                self._sync_grace_s = max(self._sync_grace_s, self.cfg["safety"]["input_max_age_s"])
         if self.output == "actuators":
             ok, why = self.firmware.accepts_actuator_setpoints()
             if not ok:

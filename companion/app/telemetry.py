@@ -62,12 +62,15 @@ class Firmware:
     product_id: int
     custom_version: bytes
     is_hil_bridge: bool
+    #: the HIL bridge in lockstep (middleware_custom_version "lockstep"): time waits for us
+    lockstep: bool = False
 
     @property
     def text(self) -> str:
         kind = {255: "", 192: " rc", 128: " beta", 64: " alpha", 0: " dev"}.get(self.version_type,
                                                                                f" type{self.version_type}")
-        who = " (sim-bridge HIL emulation)" if self.is_hil_bridge else ""
+        who = (" (sim-bridge HIL emulation, lockstep)" if self.lockstep else
+               " (sim-bridge HIL emulation)" if self.is_hil_bridge else "")
         return "PX4 {}.{}.{}{}{}".format(*self.version, kind, who)
 
     def accepts_actuator_setpoints(self) -> tuple[bool, str]:
@@ -95,7 +98,7 @@ def firmware_from_autopilot_version(msg, bridge_markers: tuple[bytes, ...]) -> F
     middleware = bytes(int(b) & 0xFF for b in msg.middleware_custom_version)
     is_bridge = any(m and (m in custom or m in middleware) for m in bridge_markers)
     return Firmware((major, minor, patch), vtype, int(msg.capabilities), int(msg.vendor_id),
-                    int(msg.product_id), custom, is_bridge)
+                    int(msg.product_id), custom, is_bridge, is_bridge and middleware.startswith(b"lockstep"))
 
 
 def _finite(*vals: float) -> bool:

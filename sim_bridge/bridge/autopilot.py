@@ -46,6 +46,10 @@ MAG_NED_GAUSS = (0.2102, 0.0146, 0.4283)
 #: flight_custom_version in AUTOPILOT_VERSION: how a client tells the bridge from stock PX4
 #: (e.g. that it takes SET_ACTUATOR_CONTROL_TARGET, which stock PX4 >= 1.14 does not)
 BRIDGE_CUSTOM_VERSION = b"simbrdg1"
+#: middleware_custom_version in AUTOPILOT_VERSION while the bridge runs in lockstep: the
+#: whole instant's telemetry comes in one burst and time waits for the answer, so a client
+#: may wait for all of it instead of flying on a partial instant after a stall
+LOCKSTEP_CUSTOM_VERSION = b"lockstep"
 PX4_VERSION = (1, 15, 0)
 FIRMWARE_VERSION_TYPE_OFFICIAL = 255
 
@@ -192,6 +196,8 @@ class EmulatedPx4:
         self.params = params
         self.sysid = sysid
         self.compid = compid
+        #: set by the server in lockstep; AUTOPILOT_VERSION says so (middleware_custom_version)
+        self.lockstep = False
         self.emit: Callable[[int | None, object], None] = lambda link, msg: None
         #: called with (key | None, initial_timestamp) on an accepted SETUP_SIGNING
         self.on_signing_key: Callable[[bytes | None, int], None] = lambda key, ts: None
@@ -568,7 +574,8 @@ class EmulatedPx4:
                 | M.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
                 | M.MAV_PROTOCOL_CAPABILITY_FLIGHT_TERMINATION | M.MAV_PROTOCOL_CAPABILITY_MAVLINK2)
         return M.MAVLink_autopilot_version_message(
-            caps, ver, ver, 0, 0, list(BRIDGE_CUSTOM_VERSION), [0] * 8, [0] * 8, 0, 0, 0x5349_4D42_5249_4447,
+            caps, ver, ver, 0, 0, list(BRIDGE_CUSTOM_VERSION),
+            list(LOCKSTEP_CUSTOM_VERSION) if self.lockstep else [0] * 8, [0] * 8, 0, 0, 0x5349_4D42_5249_4447,
             [0] * 18)
 
     # Signing ---------------------------------------------------------------------------------

@@ -182,6 +182,7 @@ class BridgeServer:
             raise ValueError(f"speed must be > 0, got {speed}")
         self.ap = ap
         self.clock = clock
+        ap.lockstep = clock == "lockstep"
         self.speed = speed
         self.duration_us = None if duration_s is None else int(round(duration_s * 1e6))
         self.status_interval_s = status_interval_s
