@@ -64,14 +64,21 @@ BRIDGE_MARKERS = (b"simbrdg", b"sim-bri", b"simbrid")
 COMMANDING = {"PRESTREAM", "OFFBOARD_REQ", "ARMING", "WAIT_PILOT", "FLY", "LAND", "LANDED"}
 FLYING = {"FLY", "LAND"}
 
-
-
 #: the pre-stream may be this much shorter than loop.prestream_s [s] (see _ground_step)
 PRESTREAM_SLACK_S = 0.05
 
 #: gain [1/s] of the complementary filter on the height used for the ground height and the
 #: touchdown (companion.estimation.position_filter; the NDI-FTSMC's own default)
 HEIGHT_FILTER_GAIN_1_S = 2.0
+
+
+def _stamp_ms(t_vehicle_s: float) -> int:
+    """The time_boot_ms a setpoint carries for the instant it answers: rounded, because the
+    float of a whole ms (time_boot_ms · 1e-3) times 1000 truncates to the ms below for
+    thousands of values (1.001 s → 1000), and a lockstep bridge takes a setpoint stamped
+    before its latest instant as a repeat, without a step."""
+    return int(round(t_vehicle_s * 1000.0))
+
 
 class FlightRefused(Exception):
     """The vehicle cannot or will not fly this: exit 4 with the message."""
@@ -558,7 +565,7 @@ class Flight:
             if phase == "PRESTREAM":
                 # also starts a lockstep bridge; stamped with the latest instant seen, so
                 # that a lockstep bridge steps once for it however many kicks go out
-                self._send(self._idle, int(t.attitude.t_vehicle_s * 1000) if t.attitude.count else 0)
+                self._send(self._idle, _stamp_ms(t.attitude.t_vehicle_s) if t.attitude.count else 0)
             return
         age, which = t.max_input_age_s(now)
         if phase in FLYING:
@@ -569,7 +576,7 @@ class Flight:
         if not new_data and self.cfg["loop"]["trigger"] == "attitude":
             if phase in FLYING:
                 return      # nothing new to act on; a repeated command would add a lockstep step
-            self._send(self._idle, int(t.attitude.t_vehicle_s * 1000))
+            self._send(self._idle, _stamp_ms(t.attitude.t_vehicle_s))
             return
         # one cycle on fresh data
         if self._last_cycle_local is not None:
@@ -588,7 +595,7 @@ class Flight:
             self._height_filter.reset()
             dt = 0.0
         self._z_filtered = self._height_filter.update(meas.pos_ned_m, meas.vel_ned_m_s, dt)[2]
-        tb_ms = int(round(meas.t_s * 1000))
+        tb_ms = _stamp_ms(meas.t_s)
         if phase in FLYING:
             self._fly_cycle(meas, now, age, tb_ms)
         else:
@@ -620,8 +627,8 @@ class Flight:
             self._phase_t0_vehicle = meas.t_s
         elapsed = meas.t_s - self._phase_t0_vehicle
         if phase == "PRESTREAM":
-            # counted in setpoints sent (not in time since the first sample we happened to
-            # catch), so a lockstep start is the same whichever process started first
+            # counted in answered instants and ended at a vehicle time (below), never in
+            # wall time, so a lockstep start is the same whichever process started first
             need = max(self.cfg["loop"]["prestream_s"], self.cfg["loop"]["stream_check_s"])
             if self._prestream_end_s is None:
                 # At least need − PRESTREAM_SLACK_S of streaming, and not before vehicle time
