@@ -1,0 +1,173 @@
+"""Real PX4 SITL (v1.15) as a bench peer: find its launcher, start it, wait for its EKF, stop it.
+
+The launcher is the script shipped beside the project (``../shared/px4-sitl/px4-sitl``, see
+its usage text) or any script with the same verbs that ``$PX4_SITL`` points to, for users with
+their own PX4 build. Two kinds of PX4:
+
+* ``sih``: PX4 with its own simulator-in-hardware quad (``--f450`` gives it this project's F450
+  mass, inertia, arm and thrust); PX4 runs its own physics in real time.
+* ``extsim``: PX4 waiting for an external simulator on TCP 4560 (``sim-bridge hil``), as PX4
+  SITL waits for Gazebo; lockstep: PX4's clock is the simulator's.
+
+Either way PX4 sends MAVLink to UDP 127.0.0.1:14540 (offboard/API, from port 14580) and 14550
+(GCS, from 18570). Only one PX4 runs at a time on a machine (fixed ports, instance 0).
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import shutil
+import subprocess
+from pathlib import Path
+
+OFFBOARD_UDP_PORT = 14540      # PX4 sends its onboard (API) stream here
+OFFBOARD_PX4_PORT = 14580      # ... from this port, where it listens
+GCS_UDP_PORT = 14550
+SIMULATOR_TCP_PORT = 4560
+
+
+class Px4SitlError(RuntimeError):
+    pass
+
+
+def find_launcher() -> Path | None:
+    """The PX4 SITL launcher: ``$PX4_SITL`` if set (it must exist), else the one shipped beside
+    the checkout (``<repo>/../shared/px4-sitl/px4-sitl``); None if there is none."""
+    env = os.environ.get("PX4_SITL")
+    if env:
+        p = Path(env).expanduser()
+        if not p.is_file():
+            raise Px4SitlError(f"$PX4_SITL={env} is not a file")
+        return p
+    from companion.config import repo_root
+
+    for base in (repo_root(), Path(__file__).resolve().parents[1]):
+        p = base.parent / "shared" / "px4-sitl" / "px4-sitl"
+        if p.is_file():
+            return p
+    return None
+
+
+def skip_reason() -> str | None:
+    """Why real-PX4 work cannot run here (None if it can)."""
+    try:
+        launcher = find_launcher()
+    except Px4SitlError as exc:
+        return str(exc)
+    if launcher is None:
+        return "no PX4 SITL launcher (set $PX4_SITL or put PX4 at ../shared/px4-sitl/px4-sitl)"
+    if shutil.which("tar") is None or shutil.which("xz") is None:
+        return "PX4 SITL launcher needs tar and xz"
+    return None
+
+
+class Px4Sitl:
+    """One running PX4 SITL. Use as a context manager, or call ``start``/``stop``."""
+
+    def __init__(self, kind: str = "sih", f450: bool = True, params: dict[str, float] | None = None,
+                 launcher: Path | None = None):
+        if kind not in ("sih", "extsim"):
+            raise ValueError(f"PX4 SITL kind must be 'sih' or 'extsim', got {kind!r}")
+        self.kind = kind
+        self.f450 = f450
+        self.params = dict(params or {})
+        self.launcher = launcher or find_launcher()
+        if self.launcher is None:
+            raise Px4SitlError(skip_reason() or "no PX4 SITL launcher")
+        self.dir: Path | None = None
+
+    # ------------------------------------------------------------------ process
+    def _run(self, *args: str, timeout: float = 60.0) -> subprocess.CompletedProcess:
+        return subprocess.run(["bash", str(self.launcher), *args], capture_output=True, text=True,
+                              timeout=timeout, stdin=subprocess.DEVNULL)
+
+    def start(self) -> "Px4Sitl":
+        args = ["start", self.kind] + (["--f450"] if self.f450 and self.kind == "sih" else [])
+        r = self._run(*args)
+        if r.returncode != 0:
+            raise Px4SitlError(f"PX4 SITL did not start: {r.stderr.strip() or r.stdout.strip()}")
+        self.dir = Path(r.stdout.strip().splitlines()[-1])
+        for name, value in self.params.items():
+            self.param_set(name, value)
+        return self
+
+    @property
+    def pid(self) -> int | None:
+        try:
+            return int((self.dir / "px4.pid").read_text().strip())
+        except (OSError, ValueError, TypeError):
+            return None
+
+    def alive(self) -> bool:
+        pid = self.pid
+        if pid is None:
+            return False
+        try:
+            os.kill(pid, 0)
+        except OSError:
+            return False
+        return True
+
+    def wait_ekf(self, seconds: int = 90) -> None:
+        r = self._run("wait-ekf", str(self.dir), str(int(seconds)), timeout=seconds + 30)
+        if r.returncode != 0:
+            raise Px4SitlError(f"PX4's EKF did not align in {seconds} s: {r.stderr.strip()}\n"
+                               f"--- tail of {self.log_path} ---\n{self.log_tail()}")
+
+    def cmd(self, *args: str, timeout: float = 30.0) -> str:
+        """Run a PX4 shell command (``param set X 1``, ``ekf2 status`` ...); its output."""
+        r = self._run("cmd", str(self.dir), *args, timeout=timeout)
+        if r.returncode != 0:
+            raise Px4SitlError(f"PX4 command {' '.join(args)!r} failed: {r.stderr.strip() or r.stdout.strip()}")
+        return r.stdout
+
+    def param_set(self, name: str, value: float) -> None:
+        self.cmd("param", "set", name, _param_text(value))
+
+    def param_get(self, name: str) -> str:
+        out = self.cmd("param", "show", name)
+        m = re.search(rf"{re.escape(name)}\s*\[[^\]]*\]\s*:\s*(\S+)", out)
+        if not m:
+            raise Px4SitlError(f"PX4 has no parameter {name!r} (param show said: {out.strip()!r})")
+        return m.group(1)
+
+    @property
+    def log_path(self) -> Path:
+        return self.dir / "px4.log"
+
+    def log_text(self) -> str:
+        try:
+            return self.log_path.read_text(errors="replace")
+        except OSError:
+            return ""
+
+    def log_tail(self, lines: int = 30) -> str:
+        return "\n".join(self.log_text().splitlines()[-lines:])
+
+    def stop(self) -> None:
+        if self.dir is not None:
+            try:
+                self._run("stop", str(self.dir), timeout=30)
+            except subprocess.TimeoutExpired:
+                pass
+            pid = self.pid
+            if pid is not None and self.alive():
+                try:
+                    os.kill(pid, 9)
+                except OSError:
+                    pass
+
+    def __enter__(self) -> "Px4Sitl":
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+
+def _param_text(value: float) -> str:
+    if isinstance(value, bool):
+        return "1" if value else "0"
+    if isinstance(value, int) or float(value).is_integer() and abs(value) < 2**31:
+        return str(int(value))
+    return repr(float(value))
