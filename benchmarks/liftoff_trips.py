@@ -28,7 +28,7 @@ sys.path.insert(0, str(ROOT))
 
 from test_companion_support import free_udp_port, start_bridge, start_companion, stop  # noqa: E402
 
-from sim_bridge.runner import FlightLog  # noqa: E402
+from companion.flightlog import FlightLog  # noqa: E402
 
 
 def fly(d: Path, output: str, scenario: str, duration: float, realtime: bool, extra: list[str]):

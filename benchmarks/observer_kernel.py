@@ -24,7 +24,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from companion.estimation.dataset import commanded_wrench  # noqa: E402
+from sim_bridge.training.dataset import commanded_wrench  # noqa: E402
 from companion.estimation.model_io import load_observer  # noqa: E402
 from companion.vehicle import load_vehicle  # noqa: E402
 

@@ -11,10 +11,8 @@ import sys
 from .config import EXIT_CONFIG_ERROR, ConfigError
 
 SUBCOMMAND_MODULES: list[str] = [
-    "companion.estimation.train_cli",
     "companion.app.fly",
     "companion.app.plot",
-    "companion.app.demo",
 ]
 
 

@@ -25,7 +25,7 @@ from __future__ import annotations
 import math
 from typing import Any, Protocol
 
-from .config import ConfigError, Field, Schema
+from .config import ConfigError, Field, Schema, load_yaml, resolve_config_path
 from .frames import Vec3, paper_to_ned
 from .messages import TrajectoryPoint
 
@@ -110,6 +110,27 @@ def trajectory_from_config(cfg: dict, source=None) -> Trajectory:
     return Step(position_ned_m=c["position_ned_m"], yaw_rad=c["yaw_rad"], takeoff_time_s=c["takeoff_time_s"],
                 axis=c["axis"], size=c["size"], step_time_s=c["step_time_s"], smoothing_s=c["smoothing_s"],
                 duration_s=c["duration_s"])
+
+
+def load_trajectory_file(name_or_path, folder: str = "trajectories") -> tuple[Trajectory, float, str]:
+    """A trajectory from a YAML file: a bare trajectory mapping, or a file with a
+    ``trajectory:`` section (a scenario file; the flight stack reads only that section and
+    the top-level ``duration_s``, never the simulator's keys). A bare name is looked up in
+    ``configs/<folder>/``. Returns (trajectory, duration_s, what it is); ConfigError if bad."""
+    path = resolve_config_path(name_or_path, folder)
+    data = load_yaml(path)
+    if isinstance(data, dict) and "trajectory" in data:
+        cfg = validate_trajectory_config(data["trajectory"], path, "trajectory.")
+        duration = data.get("duration_s")
+        if duration is not None and not (isinstance(duration, (int, float)) and not isinstance(duration, bool)
+                                         and math.isfinite(duration) and 0.0 < duration <= 86400.0):
+            raise ConfigError(path, "duration_s", f"must be a number of seconds in (0, 86400], got {duration!r}")
+        what = f"{'scenario' if folder == 'scenarios' else 'trajectory'} {data.get('name') or path.stem}"
+    else:
+        cfg = validate_trajectory_config(data, path)
+        duration, what = None, f"trajectory {path}"
+    duration = float(duration) if duration is not None else cfg["duration_s"]
+    return trajectory_from_config(cfg, path), duration, what
 
 
 def min_jerk(tau: float) -> tuple[float, float, float, float]:

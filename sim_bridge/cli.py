@@ -10,6 +10,8 @@ from companion.cli import run_cli
 SUBCOMMAND_MODULES: list[str] = [
     "sim_bridge.evaluate",
     "sim_bridge.bridge.cli",
+    "sim_bridge.training.cli",
+    "sim_bridge.demo",
 ]
 
 

@@ -19,19 +19,19 @@ exit code 2, nothing flown.
 from __future__ import annotations
 
 import argparse
-import json
 import math
 import sys
 import time
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
+from companion import jsonio
 from companion.config import EXIT_CONFIG_ERROR, ConfigError
 from companion.messages import OutputMode
 from companion.vehicle import load_vehicle
 
 from companion.control import registry
-from .metrics import AXES, RATE_AXES, mse_table
+from companion.analysis.metrics import AXES, RATE_AXES, mse_table
 from .paper_reference import paper_numbers
 from .runner import run_closed_loop
 from .scenario import PAPER_SCENARIOS, load_scenario
@@ -259,11 +259,11 @@ def run(args) -> int:
             if args.save_logs:
                 log.save(sdir / f"{c}.npz")
             if not args.no_plots:
-                from .plots import plot_flight
+                from companion.analysis.plots import plot_flight
 
                 plot_flight(log, sdir, c)
         if not args.no_plots and len(ctrl_names) > 1:
-            from .plots import plot_comparison
+            from companion.analysis.plots import plot_comparison
 
             plot_comparison([logs[(s.name, c)] for c in ctrl_names], out_dir / s.name / "comparison_tracking.png")
         report["scenarios"][s.name] = {"description": s.description, "source": s.source, "seed": s.seed,
@@ -273,18 +273,8 @@ def run(args) -> int:
     if len(scenarios) > 1:
         print("\n== summary (Table 3: nominal; Table 4: Cases A–C)")
         print(format_summary(report))
-    (out_dir / "metrics.json").write_text(json.dumps(_no_nan(report), indent=2, allow_nan=False) + "\n")
+    (out_dir / "metrics.json").write_text(jsonio.dumps(report, indent=2) + "\n")
     print(f"\nwrote {out_dir / 'metrics.json'}" + ("" if args.no_plots else f" and figures in {out_dir}/<scenario>/")
           + f" ({time.perf_counter() - t_start:.1f} s)")
     return 0
 
-
-def _no_nan(o):
-    """NaN/inf → null, so metrics.json is strict JSON."""
-    if isinstance(o, float):
-        return o if math.isfinite(o) else None
-    if isinstance(o, dict):
-        return {k: _no_nan(v) for k, v in o.items()}
-    if isinstance(o, (list, tuple)):
-        return [_no_nan(v) for v in o]
-    return o

@@ -23,30 +23,31 @@ is counted (``meta["nonfinite_outputs"]``, ``meta["controller_errors"]``), flagg
 PX4 attitude loop. If the plant itself diverges (flip past 89° pitch) the log ends there and
 ``meta["diverged"]`` says when and why.
 
-:class:`FlightLog` holds numpy arrays (``log["pos"]`` or ``log.pos``), saves to / loads from
-``.npz`` (the companion's flight logs use the same format, so sim_bridge.metrics makes the
-same tables from a real flight). ``mse_table(log)`` (= sim_bridge.metrics.mse_table) scores it.
+:class:`FlightLog` (companion.flightlog) holds numpy arrays (``log["pos"]`` or ``log.pos``), saves to / loads from
+``.npz`` (the companion's flight logs use the same format, so companion.analysis.metrics makes the
+same tables from a real flight). ``mse_table(log)`` (= companion.analysis.metrics.mse_table) scores it.
 """
 
 from __future__ import annotations
 
-import json
 import traceback
-from pathlib import Path
 from typing import Callable
 
 import numpy as np
 
 from companion.frames import euler_to_quat
-from companion.messages import (
-    ActuatorTarget,
-    AttitudeTarget,
-    ControlOutput,
-    Measurement,
-    RatesTarget,
-    Setpoint,
-)
+from companion.messages import AttitudeTarget, ControlOutput, Measurement, Setpoint
 from companion.vehicle import VehicleParams
+from companion.flightlog import (  # noqa: F401  (COLUMNS, SP_* re-exported for the bridge's truth logs)
+    COLUMNS,
+    SP_ACTUATORS,
+    SP_ATTITUDE,
+    SP_NONE,
+    SP_RATES,
+    FlightLog,
+    columns_from_rows,
+    setpoint_fields,
+)
 
 from .dynamics import PlantDivergedError
 from .px4_control import setpoint_is_valid
@@ -54,101 +55,6 @@ from .simulation import SimulatedVehicle
 
 NAN = float("nan")
 _NAN3 = (NAN, NAN, NAN)
-_NAN4 = (NAN, NAN, NAN, NAN)
-
-#: setpoint kind codes in FlightLog["sp_kind"]
-SP_NONE, SP_ATTITUDE, SP_RATES, SP_ACTUATORS = -1, 0, 1, 2
-
-LOG_FORMAT_VERSION = 1
-
-#: column name → number of components (1 = a plain vector of length N)
-COLUMNS: dict[str, int] = {
-    "t": 1,
-    # true state
-    "pos": 3, "vel": 3, "euler": 3, "rates": 3, "rotor_speeds": 4, "on_ground": 1,
-    # measurement
-    "meas_pos": 3, "meas_vel": 3, "meas_euler": 3, "meas_gyro": 3,
-    # reference
-    "ref_pos": 3, "ref_vel": 3, "ref_acc": 3, "ref_yaw": 1,
-    # controller's estimate
-    "est_pos": 3, "est_vel": 3, "est_euler": 3, "est_rates": 3, "est_healthy": 1,
-    # setpoint applied over the cycle
-    "sp_kind": 1, "sp_q": 4, "sp_thrust": 1, "sp_yaw_rate_ff": 1, "sp_rates": 3, "sp_torque": 3,
-    # what the emulated PX4 did with it (rates setpoint and normalised torque of its loops)
-    "px4_rates_sp": 3, "px4_torque": 3,
-    # actuators
-    "motor_cmd": 4, "wrench": 4, "wind": 3,
-    "fallback": 1,
-}
-
-
-class FlightLog:
-    """One flight: a dict of numpy arrays (one row per control cycle) plus ``meta``.
-
-    Columns (see COLUMNS): ``t``; true ``pos vel euler rates rotor_speeds on_ground``;
-    ``meas_*``; ``ref_pos ref_vel ref_acc ref_yaw``; ``est_*`` (NaN without an estimator);
-    ``sp_kind`` (0 attitude, 1 rates, 2 actuators), ``sp_q sp_thrust sp_yaw_rate_ff sp_rates
-    sp_torque`` (NaN where the kind has no such field); ``px4_rates_sp px4_torque``;
-    ``motor_cmd`` (u_i at t_k), ``wrench`` (T [N], τ [N m] produced by the rotors at t_k),
-    ``wind`` (NED m/s); ``fallback``; and ``signals`` (name → array, NaN where absent).
-    All in NED/FRD, SI.
-    """
-
-    def __init__(self, data: dict[str, np.ndarray], signals: dict[str, np.ndarray] | None = None,
-                 meta: dict | None = None):
-        self.data = data
-        self.signals = signals or {}
-        self.meta = meta or {}
-
-    def __getitem__(self, key: str) -> np.ndarray:
-        return self.data[key]
-
-    def __getattr__(self, key: str) -> np.ndarray:
-        data = self.__dict__.get("data")
-        if data is not None and key in data:
-            return data[key]
-        raise AttributeError(key)
-
-    def __len__(self) -> int:
-        return int(self.data["t"].shape[0])
-
-    def __contains__(self, key: str) -> bool:
-        return key in self.data
-
-    @property
-    def has_estimate(self) -> bool:
-        e = self.data.get("est_rates")
-        return e is not None and bool(np.isfinite(e).any())
-
-    # ---------------------------------------------------------------------------
-    def save(self, path: str | Path) -> Path:
-        path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        arrays = {f"col/{k}": v for k, v in self.data.items()}
-        arrays.update({f"sig/{k}": v for k, v in self.signals.items()})
-        arrays["meta_json"] = np.array(json.dumps({"format_version": LOG_FORMAT_VERSION, **self.meta}))
-        with open(path, "wb") as f:
-            np.savez_compressed(f, **arrays)
-        return path
-
-    @classmethod
-    def load(cls, path: str | Path) -> "FlightLog":
-        with np.load(Path(path), allow_pickle=False) as z:
-            data = {k[4:]: z[k] for k in z.files if k.startswith("col/")}
-            signals = {k[4:]: z[k] for k in z.files if k.startswith("sig/")}
-            meta = json.loads(str(z["meta_json"])) if "meta_json" in z.files else {}
-        if "t" not in data:
-            raise ValueError(f"{path}: not a flight log (no 't' column)")
-        return cls(data, signals, meta)
-
-    def window(self, t0_s: float = 0.0, t1_s: float | None = None) -> "FlightLog":
-        """The rows with t0 ≤ t < t1 (a view for metrics and plots)."""
-        t = self.data["t"]
-        m = t >= t0_s
-        if t1_s is not None:
-            m &= t < t1_s
-        return FlightLog({k: v[m] for k, v in self.data.items()}, {k: v[m] for k, v in self.signals.items()},
-                         dict(self.meta))
 
 
 class _Recorder:
@@ -177,40 +83,11 @@ class _Recorder:
         return FlightLog(data, signals, meta)
 
 
-def columns_from_rows(arr: np.ndarray) -> dict[str, np.ndarray]:
-    """An (n, sum(COLUMNS widths)) array of logged rows → FlightLog's named columns."""
-    data: dict[str, np.ndarray] = {}
-    j = 0
-    for name, w in COLUMNS.items():
-        col = arr[:, j:j + w]
-        data[name] = col[:, 0].copy() if w == 1 else col.copy()
-        j += w
-    data["on_ground"] = data["on_ground"].astype(bool)
-    data["fallback"] = data["fallback"].astype(bool)
-    data["sp_kind"] = data["sp_kind"].astype(np.int8)
-    return data  # est_healthy stays float: NaN where there was no estimate
-
-
 def _as_float(v) -> float:
     try:
         return float(v)
     except (TypeError, ValueError):
         return NAN
-
-
-def _setpoint_fields(sp: Setpoint | None) -> tuple:
-    """(kind, q4, thrust, yaw_rate_ff, rates3, torque3) with NaN where not applicable."""
-    if isinstance(sp, AttitudeTarget):
-        return (SP_ATTITUDE, *sp.q, sp.thrust_norm, sp.yaw_rate_ff_rad_s, *_NAN3, *_NAN3)
-    if isinstance(sp, RatesTarget):
-        return (SP_RATES, *_NAN4, sp.thrust_norm, NAN, *sp.rates_frd_rad_s, *_NAN3)
-    if isinstance(sp, ActuatorTarget):
-        return (SP_ACTUATORS, *_NAN4, sp.thrust_norm, NAN, *_NAN3, *sp.torque_norm)
-    return (SP_NONE, *_NAN4, NAN, NAN, *_NAN3, *_NAN3)
-
-
-#: public name (the bridge writes its lockstep truth log with the same columns)
-setpoint_fields = _setpoint_fields
 
 
 def run_closed_loop(scenario, controller, vehicle: VehicleParams | None = None, *,
@@ -303,7 +180,7 @@ def run_closed_loop(scenario, controller, vehicle: VehicleParams | None = None, 
             *meas.pos_ned_m, *meas.vel_ned_m_s, *meas.euler_rad, *meas.gyro_frd_rad_s,
             *ref.pos_ned_m, *ref.vel_ned_m_s, *ref.acc_ned_m_s2, ref.yaw_rad,
             *est_row,
-            *_setpoint_fields(sp),
+            *setpoint_fields(sp),
             *inner.rates_sp, *inner.torque_norm,
             *u, *wrench_k, *wind_k,
             1.0 if fallback else 0.0,
@@ -344,7 +221,7 @@ def run_closed_loop(scenario, controller, vehicle: VehicleParams | None = None, 
 
 def mse_table(log: FlightLog, t0_s: float = 0.0, t1_s: float | None = None) -> dict:
     """The paper's eq. 43 per axis, "true" and "estimated", plus the rate RMSE: see
-    :func:`sim_bridge.metrics.mse_table` (here too, as the shared interface names it)."""
-    from .metrics import mse_table as _mse_table
+    :func:`companion.analysis.metrics.mse_table` (here too, as the shared interface names it)."""
+    from companion.analysis.metrics import mse_table as _mse_table
 
     return _mse_table(log, t0_s, t1_s)

@@ -111,7 +111,7 @@ def test_flight_over_udp_through_the_bridge(tmp_path, output):
     from companion.app.fly import make_controller
     from companion.app.settings import load_settings
     from companion.vehicle import load_vehicle
-    from sim_bridge.metrics import mse_table
+    from companion.analysis.metrics import mse_table
     from sim_bridge.runner import run_closed_loop
     from sim_bridge.scenario import load_scenario
 

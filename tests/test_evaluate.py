@@ -6,7 +6,7 @@ import math
 import pytest
 
 from sim_bridge.cli import main
-from sim_bridge.metrics import AXES
+from companion.analysis.metrics import AXES
 from sim_bridge.paper_reference import PAPER
 
 

@@ -5,7 +5,7 @@ import json
 import numpy as np
 import pytest
 
-from companion.cli import main as companion_main
+from sim_bridge.cli import main as sim_bridge_main
 from companion.config import EXIT_CONFIG_ERROR
 from companion.estimation import (FORMAT_VERSION, ModelFileError, build_observer, load_model, load_observer,
                                   save_model)
@@ -84,7 +84,7 @@ def test_factory_from_config_section():
 
 def test_train_cli_tiny_dataset_writes_a_loadable_file(tmp_path, capsys):
     out = tmp_path / "tiny.npz"
-    rc = companion_main(["train-observer", "--scenario", "hover", "--duration", "3", "--seeds", "1",
+    rc = sim_bridge_main(["train-observer", "--scenario", "hover", "--duration", "3", "--seeds", "1",
                          "--synthetic", "2", "--epochs", "2", "--variant", "slnn", "--out", str(out)])
     assert rc == 0
     net, variant, lag, meta = load_model(out)
@@ -104,7 +104,7 @@ def test_train_cli_tiny_dataset_writes_a_loadable_file(tmp_path, capsys):
     ["--settle", "-1"],
 ])
 def test_train_cli_bad_arguments_exit_2(tmp_path, args, capsys):
-    rc = companion_main(["train-observer", *args, "--out", str(tmp_path / "x.npz")])
+    rc = sim_bridge_main(["train-observer", *args, "--out", str(tmp_path / "x.npz")])
     assert rc == EXIT_CONFIG_ERROR
     assert "configuration error" in capsys.readouterr().err
     assert not (tmp_path / "x.npz").exists()

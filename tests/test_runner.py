@@ -11,8 +11,9 @@ from companion.config import ConfigError
 from companion.control.cascaded_pid import CascadedPid
 from companion.messages import ControlOutput, OutputMode, RatesTarget, StateEstimate
 from companion.vehicle import load_vehicle
-from sim_bridge.metrics import AXES, mse_table, tracking_errors
-from sim_bridge.runner import COLUMNS, SP_ATTITUDE, FlightLog, run_closed_loop
+from companion.analysis.metrics import AXES, mse_table, tracking_errors
+from companion.flightlog import COLUMNS, SP_ATTITUDE, FlightLog
+from sim_bridge.runner import run_closed_loop
 from sim_bridge.scenario import load_scenario
 from sim_bridge.simulation import SimulatedVehicle
 

@@ -19,7 +19,10 @@ from typing import IO, Any
 
 import numpy as np
 
+from .. import jsonio
 from .signals import read_signal_csv
+
+METRICS_FORMAT = "companion flight metrics v1"
 
 SP_NONE, SP_ATTITUDE, SP_RATES, SP_ACTUATORS = -1, 0, 1, 2
 
@@ -30,8 +33,8 @@ def _stack(cols: dict, names: list[str], n: int) -> np.ndarray:
 
 def flightlog_from_csv(csv_path: str | Path, truth_path: str | Path | None = None,
                        phases: tuple[str, ...] = ("FLY",), meta: dict | None = None):
-    """Build a sim_bridge.runner.FlightLog from the companion's signals.csv (+ truth)."""
-    from sim_bridge.runner import FlightLog
+    """Build a companion.flightlog.FlightLog from the companion's signals.csv (+ truth)."""
+    from ..flightlog import FlightLog
 
     cols = read_signal_csv(csv_path)
     ph = cols["phase"]
@@ -85,7 +88,7 @@ def flightlog_from_csv(csv_path: str | Path, truth_path: str | Path | None = Non
 
 def _load_truth(path: str | Path):
     """The bridge's truth log: a FlightLog .npz with t (vehicle time) and the true state."""
-    from sim_bridge.runner import FlightLog
+    from ..flightlog import FlightLog
 
     p = Path(path)
     if not p.exists():
@@ -117,7 +120,7 @@ def _interpolate_truth(truth, t_query: np.ndarray) -> dict[str, np.ndarray]:
 
 def evaluate_log_dir(log_dir: str | Path, truth: str | None = None, plots: bool = True) -> dict[str, Any]:
     """signals.csv (+ truth) → metrics.json, flight.npz and the plots, in ``log_dir``."""
-    from sim_bridge.metrics import mse_table
+    from ..analysis.metrics import mse_table
 
     log_dir = Path(log_dir)
     summary = {}
@@ -135,6 +138,7 @@ def evaluate_log_dir(log_dir: str | Path, truth: str | None = None, plots: bool 
     log.save(log_dir / "flight.npz")
     table = mse_table(log) if len(log) else {}
     metrics = {
+        "format": METRICS_FORMAT,
         "kind": "companion flight over MAVLink",
         "scenario": meta["scenario"], "controller": meta["controller"], "output_mode": meta["output_mode"],
         "link": meta["link"], "firmware": meta["firmware"],
@@ -144,23 +148,15 @@ def evaluate_log_dir(log_dir: str | Path, truth: str | None = None, plots: bool 
         "mse": table,
         "flight": {k: summary.get(k) for k in ("exit_code", "end_reason", "loop", "stream_rates_hz")},
     }
-    (log_dir / "metrics.json").write_text(json.dumps(metrics, indent=2, default=_json_default))
+    (log_dir / "metrics.json").write_text(jsonio.dumps(metrics, indent=2) + "\n")
     if plots and len(log):
         metrics["plots"] = make_plots(log, log_dir)
     return metrics
 
 
-def _json_default(o):
-    if isinstance(o, (np.floating, np.integer)):
-        return o.item()
-    if isinstance(o, float) and math.isnan(o):
-        return None
-    return str(o)
-
-
 def make_plots(log, out_dir: Path) -> list[str]:
-    """The paper-style figures, drawn by sim_bridge.plots (the same as sim-bridge evaluate)."""
-    from sim_bridge import plots
+    """The paper-style figures, drawn by companion.analysis.plots (the same as sim-bridge evaluate)."""
+    from ..analysis import plots
 
     made = plots.plot_flight(log, out_dir)
     return [str(p) for p in made]

@@ -9,7 +9,6 @@ Exit codes: 0 flight completed (landed, disarmed); 2 configuration error (nothin
 from __future__ import annotations
 
 import asyncio
-import json
 import signal
 import sys
 import time
@@ -18,7 +17,11 @@ from typing import Any
 
 from ..config import ConfigError, repo_root, resolve_config_path
 from ..messages import OutputMode
+from .. import jsonio
 from .settings import OUTPUT_MODES, load_link_file, load_settings
+
+CONFIG_FORMAT = "companion flight config v1"
+SUMMARY_FORMAT = "companion flight summary v1"
 
 
 def add_flight_arguments(p) -> None:
@@ -84,8 +87,7 @@ def settings_from_args(args) -> dict[str, Any]:
 
 def build_parts(cfg: dict):
     """Vehicle, controller and trajectory from the config; ConfigError on anything bad."""
-    from ..trajectories import trajectory_from_config, validate_trajectory_config
-    from ..config import load_yaml
+    from ..trajectories import load_trajectory_file
     from ..vehicle import load_vehicle
 
     src = "companion config"
@@ -93,20 +95,9 @@ def build_parts(cfg: dict):
     params = load_vehicle(cc["vehicle"])
     fl = cfg["flight"]
     if fl["trajectory"]:
-        path = resolve_config_path(fl["trajectory"], "trajectories")
-        data = load_yaml(path)
-        data = data.get("trajectory", data)
-        traj_cfg = validate_trajectory_config(data, path)
-        trajectory = trajectory_from_config(traj_cfg, path)
-        traj_name = f"trajectory {path}"
-        duration = traj_cfg["duration_s"]
+        trajectory, duration, traj_name = load_trajectory_file(fl["trajectory"], "trajectories")
     else:
-        from sim_bridge.scenario import load_scenario
-
-        sc = load_scenario(fl["scenario"])
-        trajectory = sc.make_trajectory()
-        traj_name = f"scenario {sc.name}"
-        duration = sc.duration_s
+        trajectory, duration, traj_name = load_trajectory_file(fl["scenario"], "scenarios")
     if fl["duration_s"] is not None:
         duration = fl["duration_s"]
     try:
@@ -165,7 +156,7 @@ def fly(cfg, params, controller, trajectory, duration, log_dir: Path, quiet: boo
     from .flight import Flight
     from .status import StatusView
 
-    (log_dir / "config.json").write_text(json.dumps(cfg, indent=2, default=str))
+    (log_dir / "config.json").write_text(jsonio.dumps({"format": CONFIG_FORMAT, **cfg}, indent=2) + "\n")
     view = StatusView(quiet=quiet)
     flight = Flight(cfg, controller, trajectory, duration, log_dir, status=view, vehicle_params=params)
     print(f"companion: logging to {log_dir}", file=sys.stderr)
@@ -174,7 +165,7 @@ def fly(cfg, params, controller, trajectory, duration, log_dir: Path, quiet: boo
     finally:
         view.close()
     summary = flight.summary()
-    (log_dir / "summary.json").write_text(json.dumps(summary, indent=2, default=str))
+    (log_dir / "summary.json").write_text(jsonio.dumps({"format": SUMMARY_FORMAT, **summary}, indent=2) + "\n")
     print(f"companion: {summary['end_reason'] or summary['final_phase']} (exit {code}); loop "
           f"{summary['loop']['commanded_cycles']} cycles, cycle p99 {summary['loop']['cycle_us_p99']:.0f} us, "
           f"misses {summary['loop']['deadline_misses']}", file=sys.stderr)

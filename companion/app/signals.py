@@ -16,11 +16,14 @@ from __future__ import annotations
 import collections
 import csv
 import io
-import json
 import math
 import time
 from pathlib import Path
 from typing import Any
+
+from .. import jsonio
+
+EVENT_FORMAT = "companion event v1"
 
 BASE_COLUMNS = [
     "t_s", "t_traj_s", "t_local_s", "phase",
@@ -133,9 +136,9 @@ class EventLog:
         self.events: list[dict] = []
 
     def add(self, kind: str, message: str, t_vehicle_s: float | None = None, **extra: Any) -> dict:
-        ev = {"t_utc": time.time(), "t_vehicle_s": t_vehicle_s, "kind": kind, "message": message, **extra}
+        ev = {"format": EVENT_FORMAT, "t_utc": time.time(), "t_vehicle_s": t_vehicle_s, "kind": kind, "message": message, **extra}
         self.events.append(ev)
-        self._f.write(json.dumps(ev, default=str) + "\n")
+        self._f.write(jsonio.dumps(ev) + "\n")
         self._f.flush()
         return ev
 

@@ -100,7 +100,7 @@ def load_model(path: str | Path) -> tuple[Mlp, str, float, dict[str, Any]]:
         if version.shape != () or int(version) != FORMAT_VERSION:
             raise ModelFileError(path, "format_version",
                                  f"is {version.tolist()!r}; this program reads version {FORMAT_VERSION} "
-                                 "(retrain with `companion train-observer`)")
+                                 "(retrain with `sim-bridge train-observer`)")
         variant = str(get("variant"))
         if variant not in VARIANTS:
             raise ModelFileError(path, "variant", f"{variant!r} is not one of {', '.join(VARIANTS)}")

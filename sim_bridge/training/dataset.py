@@ -24,10 +24,10 @@ import math
 
 import numpy as np
 
-from ..messages import ActuatorTarget, ControlOutput, Measurement, TrajectoryPoint
-from ..mixer import Mixer
-from ..vehicle import VehicleParams
-from .training import Dataset, make_dataset
+from companion.estimation.training import Dataset, make_dataset
+from companion.messages import ActuatorTarget, ControlOutput, Measurement, TrajectoryPoint
+from companion.mixer import Mixer
+from companion.vehicle import VehicleParams
 
 
 class ExcitedController:
@@ -78,10 +78,10 @@ EXTRA_CONTROLLERS = ("ndi_ftsmc_gyro",)
 
 
 def training_controller(name: str, vehicle: VehicleParams):
-    from ..messages import OutputMode
+    from companion.messages import OutputMode
 
     if name == "ndi_ftsmc_gyro":
-        from ..control.ndi_ftsmc import make_ndi_ftsmc
+        from companion.control.ndi_ftsmc import make_ndi_ftsmc
         return make_ndi_ftsmc(vehicle, None, OutputMode.ACTUATORS, "none")
     from companion.control.registry import make_controller
     return make_controller(name, vehicle, None, OutputMode.ACTUATORS)
@@ -97,8 +97,8 @@ def runner_flight_dataset(scenario_name: str, vehicle: VehicleParams | None, *, 
                           rate_noise_rad_s: float = 0.0, settle_s: float = 0.5,
                           controller: str = "cascaded_pid") -> tuple[Dataset, dict]:
     """Fly one scenario with an excited controller (actuator mode) and turn the log into rows."""
-    from sim_bridge.runner import run_closed_loop
-    from sim_bridge.scenario import load_scenario
+    from ..runner import run_closed_loop
+    from ..scenario import load_scenario
 
     sc = load_scenario(scenario_name)
     if duration_s is not None:
@@ -133,7 +133,7 @@ def runner_flight_dataset(scenario_name: str, vehicle: VehicleParams | None, *, 
 def synthetic_dataset(vehicle: VehicleParams, *, duration_s: float, seed: int,
                       torque_lag_s: float | None = None, gyro_noise_rad_s: float = 0.0,
                       excitation: float = 0.15) -> tuple[Dataset, dict]:
-    from .synthetic import simulate
+    from companion.estimation.synthetic import simulate
 
     f = simulate(vehicle, duration_s, seed, excitation=excitation)
     lag = vehicle.motor_time_constant_s if torque_lag_s is None else torque_lag_s

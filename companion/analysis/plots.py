@@ -1,7 +1,7 @@
 """PNG figures of a flight, like the paper's Figures 5–8 (matplotlib, Agg backend).
 
 * ``tracking``: x, y, z (paper's z-up frame: x east, y north, z up) and φ, θ, ψ (ZYX, deg)
-  against their references (position reference; commanded attitude, see sim_bridge.metrics),
+  against their references (position reference; commanded attitude, see companion.analysis.metrics),
   true state solid, the controller's belief (estimate or measurement) thin;
 * ``inputs``: the four inputs the rotors really produce — collective thrust T [N] and torques
   τx, τy, τz [N m] (body FRD);
@@ -20,7 +20,7 @@ import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
 from .metrics import believed_state, commanded_attitude, ned_to_paper_array  # noqa: E402
-from .runner import FlightLog  # noqa: E402
+from ..flightlog import FlightLog  # noqa: E402
 
 _DPI = 90
 _POS_LABELS = ("x (east) [m]", "y (north) [m]", "z (up) [m]")

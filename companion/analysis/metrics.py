@@ -37,7 +37,7 @@ import math
 
 import numpy as np
 
-from .runner import SP_ATTITUDE, FlightLog
+from ..flightlog import SP_ATTITUDE, FlightLog
 
 AXES = ("x", "y", "z", "phi", "theta", "psi")
 POSITION_AXES = AXES[:3]

@@ -1,6 +1,6 @@
-"""``companion train-observer``: pre-train the observer network offline (torch) and save it.
+"""``sim-bridge train-observer``: pre-train the observer network offline (torch) and save it.
 
-    companion train-observer --scenario nominal --scenario case_c --duration 60 \\
+    sim-bridge train-observer --scenario nominal --scenario case_c --duration 60 \\
         --controller cascaded_pid --controller ndi_ftsmc_gyro --variant mlnn --epochs 40 \\
         --out models/mlnn_f450.npz
 """
@@ -11,9 +11,9 @@ import argparse
 import datetime as _dt
 import sys
 
-from ..config import ConfigError
-from ..vehicle import load_vehicle
-from .model_io import VARIANTS, load_model, save_model
+from companion.config import ConfigError
+from companion.estimation.model_io import VARIANTS, load_model, save_model
+from companion.vehicle import load_vehicle
 
 
 def register(subparsers) -> None:
@@ -78,16 +78,16 @@ def run(args) -> int:
     try:
         import torch  # noqa: F401
     except ImportError:
-        print("companion train-observer: torch is not installed (pip install '.[train]')", file=sys.stderr)
+        print("sim-bridge train-observer: torch is not installed (pip install '.[train]')", file=sys.stderr)
         return 1
     from .dataset import runner_flight_dataset, synthetic_dataset
-    from .training import Dataset, stderr_progress, train_network
+    from companion.estimation.training import Dataset, stderr_progress, train_network
 
     vehicle = load_vehicle(args.vehicle)
     scenarios = [] if args.no_runner else (args.scenario or ["nominal", "case_a", "case_b", "case_c"])
     controllers = [] if args.no_runner else (args.controller or ["cascaded_pid", "ndi_ftsmc_gyro"])
     if not args.no_runner:
-        from sim_bridge.scenario import load_scenario
+        from ..scenario import load_scenario
 
         from .dataset import controller_names
         for name in scenarios:
@@ -121,7 +121,7 @@ def run(args) -> int:
         sys.stderr.write("\n")
     meta = {
         "created_utc": _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"),
-        "command": "companion " + " ".join(sys.argv[1:]) if sys.argv[0].endswith("companion") else None,
+        "command": "sim-bridge " + " ".join(sys.argv[1:]) if sys.argv[0].endswith("sim-bridge") else None,
         "vehicle": vehicle.name,
         "scenarios": scenarios,
         "controllers": controllers,

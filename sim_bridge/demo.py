@@ -1,4 +1,4 @@
-"""``companion demo`` (also ``python -m companion.app.demo``): the bridge and the companion together.
+"""``sim-bridge demo`` (``bin/demo``; also ``python -m sim_bridge.demo``): the bridge and the companion together.
 
 Starts ``companion fly`` listening on a free UDP port of 127.0.0.1 and ``sim-bridge run
 --lockstep`` sending to it, so the two talk real MAVLink 2 over UDP; flies the paper's
@@ -19,8 +19,8 @@ import sys
 import time
 from pathlib import Path
 
-from ..config import ConfigError
-from .settings import OUTPUT_MODES
+from companion.app.settings import OUTPUT_MODES
+from companion.config import ConfigError
 
 
 def register(subparsers) -> None:
@@ -98,7 +98,7 @@ def companion_command(args, link: str, log_dir: Path, truth: Path) -> list[str]:
 
 
 def handler(args) -> int:
-    from sim_bridge.scenario import load_scenario
+    from .scenario import load_scenario
 
     sc = load_scenario(args.scenario)           # ConfigError → exit 2 before anything starts
     stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
@@ -155,7 +155,7 @@ def handler(args) -> int:
         bridge_out.close()
     comp_dir = log_dir / "companion"
     if (comp_dir / "signals.csv").exists() and truth.exists():
-        from .evaluation import evaluate_log_dir, print_table
+        from companion.app.evaluation import evaluate_log_dir, print_table
 
         metrics = evaluate_log_dir(comp_dir, truth=str(truth), plots=True)
         print()
@@ -172,7 +172,7 @@ def handler(args) -> int:
 def main(argv: list[str] | None = None) -> int:
     import argparse
 
-    p = argparse.ArgumentParser(prog="python -m companion.app.demo", description=__doc__)
+    p = argparse.ArgumentParser(prog="python -m sim_bridge.demo", description=__doc__)
     add_arguments(p)
     args = p.parse_args(argv)
     try:

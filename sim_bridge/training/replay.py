@@ -6,7 +6,7 @@ on board. The flight is an excited run of the training data's kind (cascaded PID
 NDI-FTSMC on the gyro), with another seed than the shipped models were trained on
 (seed offset 50)::
 
-    .venv/bin/python -m companion.estimation.replay --scenario case_c --duration 60 \\
+    .venv/bin/python -m sim_bridge.training.replay --scenario case_c --duration 60 \\
         --model mlnn_f450 --model slnn_f450
 
 With ``--in-loop`` it flies the NDI-FTSMC with the observer in its loop instead
@@ -21,15 +21,16 @@ import sys
 
 import numpy as np
 
-from ..vehicle import VehicleParams, load_vehicle
+from companion.estimation.model_io import load_observer
+from companion.vehicle import VehicleParams, load_vehicle
+
 from .dataset import ExcitedController, commanded_wrench, training_controller
-from .model_io import load_observer
 
 
 def fly(scenario_name: str, vehicle: VehicleParams, duration_s: float | None, seed_offset: int, excitation: float,
         controller: str = "cascaded_pid"):
-    from sim_bridge.runner import run_closed_loop
-    from sim_bridge.scenario import load_scenario
+    from ..runner import run_closed_loop
+    from ..scenario import load_scenario
 
     sc = load_scenario(scenario_name)
     if duration_s is not None:
@@ -74,10 +75,10 @@ def in_loop(scenario_name: str, vehicle: VehicleParams, duration_s: float | None
     """Fly the NDI-FTSMC (companion.control.ndi_ftsmc, actuator mode, its default gains) with
     this observer in its loop, wired as the controller wires it, and score the rate
     estimate until the first trip."""
-    from sim_bridge.runner import run_closed_loop
-    from sim_bridge.scenario import load_scenario
+    from ..runner import run_closed_loop
+    from ..scenario import load_scenario
 
-    from ..control.ndi_ftsmc import make_ndi_ftsmc
+    from companion.control.ndi_ftsmc import make_ndi_ftsmc
 
     sc = load_scenario(scenario_name)
     if duration_s is not None:
@@ -99,7 +100,7 @@ def in_loop(scenario_name: str, vehicle: VehicleParams, duration_s: float | None
 
 
 def main(argv: list[str] | None = None) -> int:
-    ap = argparse.ArgumentParser(prog="python -m companion.estimation.replay", description=__doc__,
+    ap = argparse.ArgumentParser(prog="python -m sim_bridge.training.replay", description=__doc__,
                                  formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--scenario", action="append", default=None)
     ap.add_argument("--duration", type=float, default=60.0)
