@@ -2,7 +2,7 @@
 
     sim-bridge evaluate --scenario all [--controller NAME ...] [--vehicle PATH] [--gains PATH]
                         [--output attitude|rates|actuators] [--duration S] [--skip S]
-                        [--jobs N] [--save-logs] [--no-plots] --out DIR
+                        [--seeds N] [--jobs N] [--save-logs] [--no-plots] --out DIR
 
 ``--scenario all`` is the paper's four (nominal, case_a, case_b, case_c); names or paths may
 also be given, comma-separated or repeated. Without ``--controller`` every registered
@@ -11,6 +11,11 @@ prints the eq. 43 MSE table (rows x, y, z, φ, θ, ψ; per controller the honest
 the paper's ``est.`` metric, the paper's published number and est./paper), the rate RMSE, and
 writes ``DIR/metrics.json`` and PNG figures in ``DIR/<scenario>/``. The same command gives the
 same metrics.json, bit for bit (wall-clock times are printed, never written to it).
+
+``--seeds N`` flies every scenario with N seeds (the scenario's own seed and the N − 1 after
+it: wind, gusts and noise change, nothing else): the tables then give the mean over the seeds,
+and a spread table per scenario the standard deviation and the worst seed per axis;
+metrics.json keeps every seed's numbers. Figures are drawn for the scenario's own seed.
 
 Bad input (unknown scenario or controller, a bad config file, a bad number) → one message,
 exit code 2, nothing flown.
@@ -53,6 +58,9 @@ def register(subparsers) -> None:
     p.add_argument("--duration", type=float, default=None, help="override each scenario's duration [s]")
     p.add_argument("--skip", type=float, default=0.0,
                    help="leave the first SKIP seconds out of the MSE (default 0: the whole flight)")
+    p.add_argument("--seeds", type=int, default=1, metavar="N",
+                   help="fly each scenario with N seeds (its own and the N-1 after it); tables give the mean, "
+                        "the spread and the worst seed (default 1)")
     p.add_argument("--jobs", type=int, default=1, help="flights in parallel processes (results are identical)")
     p.add_argument("--save-logs", action="store_true", help="also write each flight's log as DIR/<scenario>/<controller>.npz")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG figures")
@@ -73,13 +81,61 @@ def _scenario_names(values: list[str]) -> list[str]:
     return names
 
 
-def _fly(job: tuple) -> tuple[str, str, object, float]:
-    """One flight (top level so a process pool can run it)."""
-    scenario, ctrl_name, vehicle, gains, mode = job
+_RUN_META_KEYS = ("seed", "duration_s", "cycles", "control_rate_hz", "physics_rate_hz", "inner_rate_hz", "integrator",
+                  "parameter_variation", "nonfinite_outputs", "controller_errors", "fallback_cycles",
+                  "px4_rejected_setpoints", "diverged")
+
+
+def _fly(job: tuple) -> dict:
+    """One flight, scored where it flew (top level so a process pool can run it); the log
+    itself comes back only when it is needed (figures, --save-logs), so many seeds do not
+    hold every flight in memory."""
+    scenario, ctrl_name, vehicle, gains, mode, skip_s, keep_log = job
     controller = registry.make_controller(ctrl_name, vehicle, gains, mode)
     t0 = time.perf_counter()
     log = run_closed_loop(scenario, controller, vehicle)
-    return scenario.name, ctrl_name, log, time.perf_counter() - t0
+    wall = time.perf_counter() - t0
+    return {"scenario": scenario.name, "seed": scenario.seed, "controller": ctrl_name,
+            "metrics": mse_table(log, skip_s), "run": {k: log.meta.get(k) for k in _RUN_META_KEYS},
+            "output_mode": log.meta.get("output_mode"), "first_controller_error": log.meta.get("first_controller_error"),
+            "sim_s": len(log) / log.meta["control_rate_hz"], "wall_s": wall, "log": log if keep_log else None}
+
+
+def aggregate_seeds(per_seed: dict[int, dict]) -> dict:
+    """Per-seed mse_table results → their mean (same layout as one mse_table) and, per metric
+    and axis, the spread: mean, population standard deviation, min, max and the worst seed."""
+    seeds = list(per_seed)
+    first = per_seed[seeds[0]]
+
+    def stats(values: list[float | None], keyed: list[int]) -> dict:
+        vals = [v for v in values if v is not None and math.isfinite(v)]
+        if len(vals) != len(values) or not vals:
+            return {"mean": None, "std": None, "min": None, "max": None, "worst_seed": None, "n": len(vals)}
+        mean = math.fsum(vals) / len(vals)
+        std = math.sqrt(math.fsum((v - mean) ** 2 for v in vals) / len(vals))
+        worst = max(range(len(vals)), key=lambda i: vals[i])
+        return {"mean": mean, "std": std, "min": min(vals), "max": max(vals), "worst_seed": keyed[worst],
+                "n": len(vals)}
+
+    mean: dict = {"estimate_source": first["estimate_source"], "window_s": first["window_s"],
+                  "samples": first["samples"]}
+    spread: dict = {}
+    for metric in ("true", "estimated"):
+        spread[metric] = {a: stats([per_seed[k][metric][a] for k in seeds], seeds) for a in AXES}
+        mean[metric] = {a: spread[metric][a]["mean"] for a in AXES}
+    rr_mean: dict = {}
+    spread["rate_rmse"] = {}
+    for src in ("observer", "gyro"):
+        if first["rate_rmse"].get(src) is None:
+            rr_mean[src] = None
+            continue
+        spread["rate_rmse"][src] = {k: stats([per_seed[s]["rate_rmse"][src][k] for s in seeds], seeds)
+                                    for k in RATE_AXES}
+        rr_mean[src] = {k: spread["rate_rmse"][src][k]["mean"] for k in RATE_AXES}
+    mean["rate_rmse"] = rr_mean
+    h = [per_seed[k]["observer_healthy_fraction"] for k in seeds]
+    mean["observer_healthy_fraction"] = None if any(v is None for v in h) else math.fsum(h) / len(h)
+    return {"mean": mean, "spread": spread}
 
 
 def _fmt(v) -> str:
@@ -129,6 +185,31 @@ def format_table(scenario_name: str, description: str, results: dict[str, dict])
     return "\n".join(lines)
 
 
+def format_spread(scenario_name: str, seeds: list[int], results: dict[str, dict]) -> str:
+    """Per controller and axis: the true-state MSE's mean ± standard deviation over the seeds
+    and the worst seed; then the observer's rate RMSE the same way."""
+    col_w = 38
+    names = list(results)
+    lines = [f"-- {scenario_name}: true-state MSE over {len(seeds)} seeds ({seeds[0]}..{seeds[-1]}): "
+             "mean ± sd, worst (seed)"]
+    lines.append("axis  " + "".join(f"{n[:col_w - 1]:<{col_w}}" for n in names).rstrip())
+
+    def cell(st: dict) -> str:
+        if st["mean"] is None:
+            return "—"
+        return f"{st['mean']:.2e} ± {st['std']:.1e}, {st['max']:.1e} ({st['worst_seed']})"
+    for a in AXES:
+        lines.append(f"{_GREEK[a]:<6}" + "".join(f"{cell(results[n]['spread']['true'][a]):<{col_w}}"
+                                                for n in names).rstrip())
+    for n in names:
+        obs = results[n]["spread"]["rate_rmse"].get("observer")
+        if obs:
+            lines.append(f"  {n} rate RMSE [rad/s]: " + "; ".join(
+                f"{k} {obs[k]['mean']:.4f} ± {obs[k]['std']:.4f} (worst {obs[k]['max']:.4f}, seed {obs[k]['worst_seed']})"
+                for k in RATE_AXES))
+    return "\n".join(lines)
+
+
 def format_summary(report: dict) -> str:
     """The paper's layout: per controller, rows axes, columns scenarios (Table 3 = nominal,
     Table 4 = Cases A–C), each with the true and estimated MSE and the paper's number."""
@@ -166,6 +247,8 @@ def run(args) -> int:
         raise ConfigError("--skip", None, f"must be >= 0 s, got {args.skip}")
     if args.jobs < 1:
         raise ConfigError("--jobs", None, f"must be >= 1, got {args.jobs}")
+    if not 1 <= args.seeds <= 1000:
+        raise ConfigError("--seeds", None, f"must be in 1..1000, got {args.seeds}")
     names = _scenario_names(args.scenario)
     if not names:
         raise ConfigError("--scenario", None, "no scenario given")
@@ -201,19 +284,23 @@ def run(args) -> int:
 
     out_dir = Path(args.out)
     out_dir.mkdir(parents=True, exist_ok=True)
-    jobs = [(s, c, vehicles[s.name], args.gains, mode) for s in scenarios for c in ctrl_names]
-    print(f"sim-bridge evaluate: {len(scenarios)} scenario(s) × {len(ctrl_names)} controller(s), "
-          f"output mode {mode.value}, MSE window from {args.skip:g} s to the end", flush=True)
+    seed_lists = {s.name: [s.seed + k for k in range(args.seeds)] for s in scenarios}
+    keep = args.save_logs or not args.no_plots
+    jobs = [(s.with_seed(seed), c, vehicles[s.name], args.gains, mode, args.skip,
+             args.save_logs or (keep and seed == s.seed))
+            for s in scenarios for seed in seed_lists[s.name] for c in ctrl_names]
+    print(f"sim-bridge evaluate: {len(scenarios)} scenario(s) × {len(ctrl_names)} controller(s)"
+          + (f" × {args.seeds} seeds" if args.seeds > 1 else "")
+          + f", output mode {mode.value}, MSE window from {args.skip:g} s to the end", flush=True)
 
-    logs: dict[tuple[str, str], object] = {}
+    flights: dict[tuple[str, int, str], dict] = {}
     t_start = time.perf_counter()
 
     def done(res):
-        sname, cname, log, wall = res
-        logs[(sname, cname)] = log
-        sim_s = len(log) / log.meta["control_rate_hz"]
-        print(f"  flew {sname} / {cname}: {sim_s:.1f} s simulated in {wall:.1f} s wall "
-              f"({sim_s / wall:.1f}x real time)", flush=True)
+        flights[(res["scenario"], res["seed"], res["controller"])] = res
+        seed = f" seed {res['seed']}" if args.seeds > 1 else ""
+        print(f"  flew {res['scenario']}{seed} / {res['controller']}: {res['sim_s']:.1f} s simulated in "
+              f"{res['wall_s']:.1f} s wall ({res['sim_s'] / res['wall_s']:.1f}x real time)", flush=True)
 
     if args.jobs > 1 and len(jobs) > 1:
         with ProcessPoolExecutor(max_workers=min(args.jobs, len(jobs))) as pool:
@@ -234,42 +321,55 @@ def run(args) -> int:
             "rate_rmse": "RMSE [rad/s] of the rate estimate (observer) and of the raw gyro against the true rates",
         },
         "settings": {"output_mode": mode.value, "skip_s": args.skip, "duration_override_s": args.duration,
-                     "vehicle": args.vehicle, "gains": args.gains, "controllers": ctrl_names},
+                     "vehicle": args.vehicle, "gains": args.gains, "controllers": ctrl_names, "seeds": args.seeds},
         "scenarios": {},
     }
     for s in scenarios:
         results = {}
+        seeds = seed_lists[s.name]
         for c in ctrl_names:
-            log = logs[(s.name, c)]
-            m = mse_table(log, args.skip)
+            own = flights[(s.name, s.seed, c)]
+            per_seed = {k: flights[(s.name, k, c)]["metrics"] for k in seeds}
+            if len(seeds) == 1:
+                m, spread = own["metrics"], None
+            else:
+                agg = aggregate_seeds(per_seed)
+                m, spread = agg["mean"], agg["spread"]
             paper, label = paper_numbers(s.name, c)
-            ratios = {a: (m["estimated"][a] / paper[a] if paper and math.isfinite(m["estimated"][a]) else None)
-                      for a in AXES} if paper else None
-            run_meta = {k: log.meta.get(k) for k in ("seed", "duration_s", "cycles", "control_rate_hz",
-                                                      "physics_rate_hz", "inner_rate_hz", "integrator",
-                                                      "parameter_variation", "nonfinite_outputs",
-                                                      "controller_errors", "fallback_cycles",
-                                                      "px4_rejected_setpoints", "diverged")}
-            results[c] = {"output_mode": log.meta.get("output_mode"), "metrics": m, "paper": paper,
-                          "paper_label": label, "ratio_estimated_to_paper": ratios, "run": run_meta}
-            if log.meta.get("first_controller_error"):
-                print(f"warning: {s.name}/{c}: controller raised ({log.meta['controller_errors']} times); first:\n"
-                      f"{log.meta['first_controller_error']}", file=sys.stderr)
+            ratios = {a: (m["estimated"][a] / paper[a] if paper and m["estimated"][a] is not None
+                          and math.isfinite(m["estimated"][a]) else None) for a in AXES} if paper else None
+            results[c] = {"output_mode": own["output_mode"], "metrics": m, "paper": paper,
+                          "paper_label": label, "ratio_estimated_to_paper": ratios, "run": own["run"]}
+            if spread is not None:
+                results[c]["seeds"] = seeds
+                results[c]["spread"] = spread
+                results[c]["per_seed"] = {str(k): per_seed[k] for k in seeds}
+                results[c]["runs_per_seed"] = {str(k): flights[(s.name, k, c)]["run"] for k in seeds}
+            for k in seeds:
+                f = flights[(s.name, k, c)]
+                if f["first_controller_error"]:
+                    print(f"warning: {s.name} seed {k}/{c}: controller raised ({f['run']['controller_errors']} "
+                          f"times); first:\n{f['first_controller_error']}", file=sys.stderr)
             sdir = out_dir / s.name
             if args.save_logs:
-                log.save(sdir / f"{c}.npz")
+                for k in seeds:
+                    suffix = "" if len(seeds) == 1 else f"_seed{k}"
+                    flights[(s.name, k, c)]["log"].save(sdir / f"{c}{suffix}.npz")
             if not args.no_plots:
                 from companion.analysis.plots import plot_flight
 
-                plot_flight(log, sdir, c)
+                plot_flight(own["log"], sdir, c)
         if not args.no_plots and len(ctrl_names) > 1:
             from companion.analysis.plots import plot_comparison
 
-            plot_comparison([logs[(s.name, c)] for c in ctrl_names], out_dir / s.name / "comparison_tracking.png")
+            plot_comparison([flights[(s.name, s.seed, c)]["log"] for c in ctrl_names],
+                            out_dir / s.name / "comparison_tracking.png")
         report["scenarios"][s.name] = {"description": s.description, "source": s.source, "seed": s.seed,
-                                       "duration_s": s.duration_s, "controllers": results}
+                                       "seeds": seeds, "duration_s": s.duration_s, "controllers": results}
         print()
         print(format_table(s.name, s.description, results))
+        if len(seeds) > 1:
+            print(format_spread(s.name, seeds, results))
     if len(scenarios) > 1:
         print("\n== summary (Table 3: nominal; Table 4: Cases A–C)")
         print(format_summary(report))

@@ -114,6 +114,12 @@ class Scenario:
             raise ValueError(f"duration_s must be finite and > 0, got {duration_s!r}")
         return dataclasses.replace(self, duration_s=float(duration_s))
 
+    def with_seed(self, seed: int) -> "Scenario":
+        """The same scenario with another seed: other wind, gusts and noise, nothing else."""
+        if not (isinstance(seed, int) and 0 <= seed <= 2 ** 63 - 1):
+            raise ValueError(f"seed must be an integer in 0..2^63-1, got {seed!r}")
+        return dataclasses.replace(self, seed=seed)
+
     def plant_params(self, nominal: VehicleParams) -> VehicleParams:
         """What the simulated vehicle really is: the nominal one, perturbed (plant only)."""
         if self.parameter_variation == 0.0:

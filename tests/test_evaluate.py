@@ -86,3 +86,28 @@ def test_case_c_proposed_beats_the_pid_and_the_mlnn_beats_the_single_layer(tmp_p
     assert ours["observer_healthy_fraction"] == 1.0
     assert mlnn["p"] < slnn["p"] and mlnn["q"] < slnn["q"] and mlnn["r"] < 1.05 * slnn["r"]
     assert math.hypot(*mlnn.values()) < math.hypot(*slnn.values())
+
+
+def test_many_seeds_give_mean_spread_and_worst_seed_bit_for_bit(tmp_path, capsys):
+    args = ["evaluate", "--scenario", "case_c", "--controller", "ndi_ftsmc", "--duration", "1.0", "--seeds", "3",
+            "--no-plots"]
+    assert main(args + ["--out", str(tmp_path / "a")]) == 0
+    text = capsys.readouterr().out
+    assert "true-state MSE over 3 seeds (2024..2026)" in text
+    assert main(args + ["--out", str(tmp_path / "b"), "--jobs", "2"]) == 0
+    raw = (tmp_path / "a" / "metrics.json").read_text()
+    assert raw == (tmp_path / "b" / "metrics.json").read_text()
+    r = json.loads(raw)["scenarios"]["case_c"]["controllers"]["ndi_ftsmc"]
+    assert r["seeds"] == [2024, 2025, 2026]
+    for a in AXES:
+        per = [r["per_seed"][str(k)]["true"][a] for k in r["seeds"]]
+        st = r["spread"]["true"][a]
+        assert st["mean"] == pytest.approx(sum(per) / 3) == pytest.approx(r["metrics"]["true"][a])
+        assert st["max"] == max(per) and st["worst_seed"] == r["seeds"][per.index(max(per))]
+    # different seeds really are different flights (gusts and noise)
+    assert len({r["per_seed"][str(k)]["true"]["x"] for k in r["seeds"]}) == 3
+
+
+def test_bad_seed_count_exit_2(tmp_path, capsys):
+    assert main(["evaluate", "--scenario", "nominal", "--seeds", "0", "--out", str(tmp_path / "o")]) == 2
+    assert "--seeds" in capsys.readouterr().err
