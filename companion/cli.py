@@ -13,6 +13,7 @@ from .config import EXIT_CONFIG_ERROR, ConfigError
 SUBCOMMAND_MODULES: list[str] = [
     "companion.app.fly",
     "companion.app.plot",
+    "companion.app.params",
 ]
 
 

@@ -17,17 +17,20 @@ from __future__ import annotations
 
 import math
 import os
-import struct
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Callable, Iterable
 
 from companion.config import ConfigError
+from companion.px4params import (  # noqa: F401  (encode_wire/decode_wire: the bridge's MAVLink side uses them from here)
+    MAV_PARAM_TYPE_INT32,
+    MAV_PARAM_TYPE_REAL32,
+    TYPE_NAMES as _TYPE_NAMES,
+    decode_wire,
+    encode_wire,
+    read_qgc_params,
+)
 from companion.vehicle import VehicleParams
-
-MAV_PARAM_TYPE_INT32 = 6
-MAV_PARAM_TYPE_REAL32 = 9
-_TYPE_NAMES = {MAV_PARAM_TYPE_INT32: "INT32", MAV_PARAM_TYPE_REAL32: "REAL32"}
 
 
 @dataclass(frozen=True)
@@ -98,7 +101,7 @@ def px4_definitions(vehicle: VehicleParams) -> list[ParamDef]:
         _f("MAV_0_RATE", 1200, 0, 1e7, "instance 0 max data rate [B/s]", honoured=False),
         _i("MAV_1_CONFIG", 0, 0, 1000, "MAVLink instance 1 port (102 TELEM2)", honoured=False),
         _i("MAV_1_MODE", 2, 0, 13, "MAVLink instance 1 mode (2 Onboard)", honoured=False),
-        _f("MAV_1_RATE", 0, 0, 1e7, "instance 1 max data rate [B/s], 0 = half the baud rate", honoured=False),
+        _i("MAV_1_RATE", 0, 0, 10_000_000, "instance 1 max data rate [B/s], 0 = half the baud rate", honoured=False),
         _i("MAV_1_FORWARD", 1, 0, 1, "forward messages on instance 1", honoured=False),
         _i("MAV_2_CONFIG", 0, 0, 1000, "MAVLink instance 2 port", honoured=False),
         _i("SER_TEL1_BAUD", 57600, 0, 3000000, "TELEM1 baud rate", honoured=False),
@@ -126,19 +129,6 @@ def px4_definitions(vehicle: VehicleParams) -> list[ParamDef]:
         _f("SIH_L_ROLL", vehicle.arm_offset_m, 0.0, 5.0, "roll/pitch moment arm [m]", read_only=True),
     ]
     return defs
-
-
-def encode_wire(value: float | int, ptype: int) -> float:
-    """Value → the float32 PARAM_VALUE/PARAM_SET field, PX4's way (INT32 bytes in the float)."""
-    if ptype == MAV_PARAM_TYPE_INT32:
-        return struct.unpack("<f", struct.pack("<i", int(value)))[0]
-    return float(value)
-
-
-def decode_wire(field: float, ptype: int) -> float | int:
-    if ptype == MAV_PARAM_TYPE_INT32:
-        return struct.unpack("<i", struct.pack("<f", field))[0]
-    return struct.unpack("<f", struct.pack("<f", field))[0]
 
 
 class ParamError(ValueError):
@@ -239,43 +229,19 @@ class ParamStore:
         does not know (skipped, as QGC skips them); malformed lines, wrong types or refused
         values raise ConfigError naming the file and line."""
         path = Path(path)
-        try:
-            text = path.read_text()
-        except OSError as exc:
-            raise ConfigError(path, "file", f"cannot read: {exc.strerror}") from None
         unknown: list[str] = []
         staged: list[tuple[str, float | int]] = []
-        for n, raw in enumerate(text.splitlines(), 1):
-            line = raw.strip()
-            if not line or line.startswith("#"):
+        for row in read_qgc_params(path):     # ConfigError names the file and line
+            if row.name not in self._by_name:
+                unknown.append(row.name)
                 continue
-            cols = line.split("\t") if "\t" in line else line.split()
-            key = f"line {n}"
-            if len(cols) != 5:
-                raise ConfigError(path, key, f"expected 5 tab-separated columns "
-                                  f"(Vehicle-Id Component-Id Name Value Type), got {len(cols)}: {raw!r}")
-            _, _, name, value_s, type_s = (c.strip() for c in cols)
-            try:
-                ptype = int(type_s)
-            except ValueError:
-                raise ConfigError(path, key, f"type {type_s!r} is not an integer") from None
-            if ptype not in _TYPE_NAMES:
-                raise ConfigError(path, key, f"{name}: type {ptype} not used by PX4 (6 INT32 or 9 REAL32)")
-            try:
-                value = int(value_s) if ptype == MAV_PARAM_TYPE_INT32 else float(value_s)
-            except ValueError:
-                raise ConfigError(path, key, f"{name}: value {value_s!r} is not a valid "
-                                  f"{_TYPE_NAMES[ptype]}") from None
-            if name not in self._by_name:
-                unknown.append(name)
-                continue
-            d = self.defs[self._by_name[name]]
+            d = self.defs[self._by_name[row.name]]
             if d.read_only:
                 continue   # our own saved files never hold them; others may: the plant decides
             try:
-                staged.append((name, self.check(name, value, ptype)))
+                staged.append((row.name, self.check(row.name, row.value, row.type)))
             except ParamError as exc:
-                raise ConfigError(path, key, str(exc)) from None
+                raise ConfigError(path, f"line {row.line}", str(exc)) from None
         for name, value in staged:
             self.set(name, value, persist=False)
         if persist:
