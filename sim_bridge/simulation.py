@@ -61,8 +61,11 @@ class SimulatedVehicle:
     """Plant (with the scenario's perturbed parameters), wind, sensors and emulated PX4."""
 
     def __init__(self, scenario, vehicle: VehicleParams | None = None, inner_rate_hz: float | None = None,
-                 use_land_detector: bool = True):
+                 use_land_detector: bool = True, rig=None):
+        """``rig``: a :class:`sim_bridge.rig.RigConfig` puts the vehicle on the test stand
+        (position pinned at the pivot, attitude free in the tilt cone) instead of free flight."""
         self.scenario = scenario
+        self.rig = rig
         src = getattr(scenario, "source", None)
         self.nominal_params = vehicle if vehicle is not None else load_vehicle(scenario.vehicle)
         self.plant_params = scenario.plant_params(self.nominal_params)
@@ -79,8 +82,14 @@ class SimulatedVehicle:
         self.use_land_detector = use_land_detector
 
         # start: the scenario's resolved ``initial`` (default the reference's first point, on the ground)
-        self.plant = Quadrotor(self.plant_params, dt_s=self.physics_dt_s, integrator=scenario.integrator,
-                               pos_ned_m=scenario.initial["pos_ned_m"], yaw_rad=scenario.initial["yaw_rad"])
+        if rig is not None:
+            from .rig import RigQuadrotor
+
+            self.plant = RigQuadrotor(self.plant_params, rig, dt_s=self.physics_dt_s, integrator=scenario.integrator,
+                                      yaw_rad=scenario.initial["yaw_rad"])
+        else:
+            self.plant = Quadrotor(self.plant_params, dt_s=self.physics_dt_s, integrator=scenario.integrator,
+                                   pos_ned_m=scenario.initial["pos_ned_m"], yaw_rad=scenario.initial["yaw_rad"])
         self.wind = scenario.make_wind()
         self.sensors = scenario.make_sensors()
         # PX4 is configured for the nominal airframe: its mixer and hover thrust come from
