@@ -12,6 +12,7 @@ SUBCOMMAND_MODULES: list[str] = [
     "sim_bridge.bridge.cli",
     "sim_bridge.training.cli",
     "sim_bridge.demo",
+    "sim_bridge.faultlink",
 ]
 
 
