@@ -34,7 +34,8 @@ def test_px4_like_client_flies_through_hil_messages(tmp_path):
     truth = tmp_path / "hil.npz"
 
     async def main():
-        args = ["--lockstep", "--link", "tcpin://127.0.0.1:0", "--duration", "6", "--log", str(truth)]
+        args = ["--lockstep", "--link", "tcpin://127.0.0.1:0", "--duration", "6", "--log", str(truth),
+                "--no-sensor-noise"]     # exact values: units and frames checked below
         async with BridgeProcess(args, client=False, subcommand="hil") as br:
             port = br.ready["local"][1]
             px4 = await MavlinkLink.open(f"tcpout://127.0.0.1:{port}", source_system=1, source_component=1)
@@ -91,7 +92,7 @@ def test_px4_like_client_flies_through_hil_messages(tmp_path):
 
     summary, times, first_acc = asyncio.run(asyncio.wait_for(main(), 120.0))
     assert summary["steps"] == 1500 and summary["bad_actuator_msgs"] == 0
-    assert times[0] == 0 and all(b - a == 4000 for a, b in zip(times, times[1:]))
+    assert times[0] == 4000 and all(b - a == 4000 for a, b in zip(times, times[1:]))
     assert first_acc[2] == pytest.approx(-9.80665, abs=0.05) and abs(first_acc[0]) < 0.05   # at rest: -g in FRD
     log = FlightLog.load(truth)
     t, z = log["t"], log["pos"][:, 2]

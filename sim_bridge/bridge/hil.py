@@ -30,6 +30,7 @@ import signal
 import sys
 import time
 
+import numpy as np
 from pymavlink.dialects.v20 import common as M
 
 from companion.frames import euler_to_quat, rotation_matrix
@@ -45,14 +46,32 @@ from .server import TruthRecorder
 FIELDS_ACCEL, FIELDS_GYRO, FIELDS_MAG, FIELDS_BARO = 0b111, 0b111000, 0b111000000, 0b1101000000000
 GPS_PERIOD_US = 100_000
 STATE_PERIOD_US = 20_000
+TOUCHDOWN_ACCEL_MAX_M_S2 = 4.0 * 9.80665   # a touchdown's peak on the IMU (legs' compliance)
+STALL_S = 1.0                       # lockstep: wall time without an actuator message before a step
 HIL_SYSID, HIL_COMPID = 1, 51     # PX4 SITL's simulators use the vehicle's system id
+
+
+# White noise (1 sigma per HIL_SENSOR sample at 250 Hz) of the sensors PX4 reads, always on top
+# of the scenario's: PX4's sensor validators declare a sensor STALE (failed) when its samples
+# repeat exactly, so noise-free sensors are a dead IMU, mag and baro to PX4 (measured: v1.15.3
+# SITL on the noise-free `hover` scenario, "MAG #0 failed: STALE!", accel/gyro failsafe). The
+# figures are of the order of Gazebo's PX4 sensor models (IMU noise densities 0.004 m/s^2/sqrt(Hz)
+# and 3.4e-4 rad/s/sqrt(Hz) at 250 Hz; magnetometer and barometer noise of a few mgauss and cm).
+HIL_ACCEL_STD_M_S2 = 0.05
+HIL_GYRO_STD_RAD_S = 0.005
+HIL_MAG_STD_GAUSS = 0.002
+HIL_BARO_STD_HPA = 0.006            # ~5 cm of altitude
+HIL_NOISE_SEED_OFFSET = 107         # the simulator's own stream, so the scenario's is unchanged
 
 
 class HilSimulator:
     """Synchronous core: motor commands in, sensor messages out (no I/O)."""
 
-    def __init__(self, sim: SimulatedVehicle, step_us: int = 4000):
+    def __init__(self, sim: SimulatedVehicle, step_us: int = 4000, sensor_noise: bool = True,
+                 seed: int = 0):
         self.sim = sim
+        self.sensor_noise = bool(sensor_noise)
+        self._rng = np.random.default_rng(int(seed) + HIL_NOISE_SEED_OFFSET)
         self.step_us = int(step_us)
         self.steps_per = max(1, int(round(self.step_us * 1e-6 / sim.physics_dt_s)))
         if abs(self.steps_per * sim.physics_dt_s - self.step_us * 1e-6) > 1e-9:
@@ -66,6 +85,13 @@ class HilSimulator:
         self._next_state = 0
         self.actuator_msgs = 0
         self.bad_actuator_msgs = 0
+        self._gravity_m_s2 = sim.plant.params.gravity_m_s2
+        self._accel_carry = [0.0, 0.0, 0.0]   # velocity change [m/s] still to report (touchdown)
+        self.accel_mean_frd_m_s2 = None  # mean specific force over the last step (the IMU's)
+        self.lockstep_engaged = False   # True from the first lockstep actuator message on
+        self.last_actuator_wall_s = 0.0
+        self.stall_steps = 0            # lockstep steps taken without an actuator message
+        self.free_run_steps = 0         # steps before the first actuator message
 
     def on_actuators(self, msg) -> bool:
         """Take a HIL_ACTUATOR_CONTROLS; True if it asks for a lockstep step."""
@@ -83,8 +109,33 @@ class HilSimulator:
         """One HIL step with the motor commands held (the plant, wind and clock advance)."""
         sim = self.sim
         st = sim.plant.state
+        dt = sim.physics_dt_s
+        g = self._gravity_m_s2
+        f = [0.0, 0.0, 0.0]
         for _ in range(self.steps_per):
+            v0 = st.vel_ned_m_s
             st = sim.physics_step(self.motors, st)
+            v1 = st.vel_ned_m_s
+            # specific force from the velocity change, so that the touchdown's impulse (the
+            # legs stop the descent within one physics step) is in the IMU's output as a real
+            # IMU's integrated delta velocity has it; an instantaneous sample misses it and
+            # PX4's EKF then believes the vehicle sinks on through the ground
+            R = rotation_matrix(*st.euler_rad)
+            fw = ((v1[0] - v0[0]) / dt, (v1[1] - v0[1]) / dt, (v1[2] - v0[2]) / dt - g)
+            for i in range(3):
+                f[i] += R[0][i] * fw[0] + R[1][i] * fw[1] + R[2][i] * fw[2]
+        # The plant's touchdown is inelastic within one physics step; real legs stop the descent
+        # over some 10-20 ms at a few g. The accelerometer gets the same velocity change (the
+        # EKF needs it) at no more than TOUCHDOWN_ACCEL_MAX_M_S2 beyond the rest of the step's
+        # specific force, the excess carried into the next samples.
+        out = []
+        for i in range(3):
+            x = f[i] / self.steps_per + self._accel_carry[i] / (self.steps_per * dt)
+            lim = TOUCHDOWN_ACCEL_MAX_M_S2
+            y = min(lim, max(-lim, x))
+            self._accel_carry[i] = (x - y) * self.steps_per * dt
+            out.append(y)
+        self.accel_mean_frd_m_s2 = tuple(out)
         sim.motor_commands = sim.cycle_motor_commands = self.motors
         self.t_us += self.step_us
         self.steps += 1
@@ -99,13 +150,22 @@ class HilSimulator:
         plant = self.sim.plant
         st = plant.state
         meas = self.sim.sensors.measure(st, plant.specific_force_frd_m_s2)   # the scenario's noise
-        a = meas.accel_frd_m_s2 or plant.specific_force_frd_m_s2
+        sf = plant.specific_force_frd_m_s2
+        a = self.accel_mean_frd_m_s2 or sf
+        if meas.accel_frd_m_s2 is not None:       # the scenario's accelerometer noise
+            a = tuple(a[i] + meas.accel_frd_m_s2[i] - sf[i] for i in range(3))
         g = meas.gyro_frd_rad_s
         R = rotation_matrix(*st.euler_rad)
         m = MAG_NED_GAUSS
         mag = tuple(R[0][i] * m[0] + R[1][i] * m[1] + R[2][i] * m[2] for i in range(3))
         alt = HOME_ALT_AMSL_M - st.pos_ned_m[2]
         press = 1013.25 * (1.0 - 2.25577e-5 * alt) ** 5.25588
+        if self.sensor_noise:
+            n = self._rng.standard_normal(10)
+            a = tuple(a[i] + HIL_ACCEL_STD_M_S2 * n[i] for i in range(3))
+            g = tuple(g[i] + HIL_GYRO_STD_RAD_S * n[3 + i] for i in range(3))
+            mag = tuple(mag[i] + HIL_MAG_STD_GAUSS * n[6 + i] for i in range(3))
+            press = press + HIL_BARO_STD_HPA * n[9]
         out = []
         sensor = M.MAVLink_hil_sensor_message(self.t_us, a[0], a[1], a[2], g[0], g[1], g[2], mag[0], mag[1], mag[2],
                                               press, 0.0, alt, 25.0,
@@ -148,6 +208,8 @@ def register_hil(subparsers) -> None:
     p.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S simulated seconds")
     p.add_argument("--log", default=None, metavar="PATH", help="truth log (FlightLog .npz)")
     p.add_argument("--tlog", default=None, metavar="PATH")
+    p.add_argument("--no-sensor-noise", action="store_true",
+                   help="only the scenario's noise (PX4 fails sensors whose samples repeat exactly)")
     p.set_defaults(func=hil_command)
 
 
@@ -169,7 +231,7 @@ def hil_command(args) -> int:
 async def _hil_main(args, scenario, vehicle) -> int:
     sim = SimulatedVehicle(scenario, vehicle)
     try:
-        hil = HilSimulator(sim, args.step_us)
+        hil = HilSimulator(sim, args.step_us, sensor_noise=not args.no_sensor_noise, seed=scenario.seed)
     except ValueError as exc:
         print(f"sim-bridge hil: {exc}", file=sys.stderr)
         return 2
@@ -206,7 +268,9 @@ async def _hil_main(args, scenario, vehicle) -> int:
     def on_message(m):
         if m.get_type() == "HIL_ACTUATOR_CONTROLS":
             lock = hil.on_actuators(m)
+            hil.last_actuator_wall_s = time.monotonic()
             if args.lockstep and lock and not stop.is_set():
+                hil.lockstep_engaged = True
                 advance()
                 send_all()
 
@@ -233,13 +297,42 @@ async def _hil_main(args, scenario, vehicle) -> int:
             send_all()
 
     async def lockstep_start():
-        # PX4 waits for the first HIL_SENSOR; send t = 0 until the first actuator message
-        while hil.actuator_msgs == 0 and not stop.is_set():
+        # PX4 SITL sets its clock from each HIL_SENSOR.time_usec and drops IMU samples whose time
+        # does not advance; it sends no HIL_ACTUATOR_CONTROLS until its sensor pipeline, estimator
+        # and rate controller have run for a while. So, as Gazebo's PX4 plugin does, the clock
+        # runs (in real time, motors off) until PX4's first lockstep actuator message; from then
+        # on one step per HIL_ACTUATOR_CONTROLS (on_message).
+        period = hil.step_us * 1e-6
+        # the clock starts when the simulator's peer is there (PX4 connects to TCP 4560 as a
+        # client), not at our start: PX4 would otherwise begin with seconds of skipped time
+        while not stop.is_set() and not _peer_connected(link):
+            await asyncio.sleep(0.01)
+        t0 = loop.time()
+        k = 0
+        while not hil.lockstep_engaged and not stop.is_set():
+            hil.free_run_steps += 1
+            advance()
             send_all()
-            await asyncio.sleep(0.5)
+            k += 1
+            delay = t0 + k * period - loop.time()
+            await asyncio.sleep(delay if delay > 0 else 0)
+
+    async def lockstep_watchdog():
+        # A lockstep peer that stops answering (PX4 stopped, a step it skipped) would stall the
+        # simulation for ever: after STALL_S of wall time without an actuator message the
+        # simulator takes one step on its own and counts it, so a stall shows in the summary.
+        while not stop.is_set():
+            await asyncio.sleep(STALL_S / 4)
+            if hil.lockstep_engaged and time.monotonic() - hil.last_actuator_wall_s > STALL_S:
+                hil.stall_steps += 1
+                hil.last_actuator_wall_s = time.monotonic()
+                advance()
+                send_all()
 
     tasks = [asyncio.create_task(heartbeat()),
              asyncio.create_task(lockstep_start() if args.lockstep else realtime())]
+    if args.lockstep:
+        tasks.append(asyncio.create_task(lockstep_watchdog()))
     try:
         await stop.wait()
     finally:
@@ -249,7 +342,8 @@ async def _hil_main(args, scenario, vehicle) -> int:
         await link.close()
     wall = time.monotonic() - wall0
     summary = {"event": "summary", "mode": "hil", "sim_time_s": hil.t_us * 1e-6, "wall_time_s": wall,
-               "steps": hil.steps, "actuator_msgs": hil.actuator_msgs, "bad_actuator_msgs": hil.bad_actuator_msgs,
+               "steps": hil.steps, "free_run_steps": hil.free_run_steps, "stall_steps": hil.stall_steps,
+               "actuator_msgs": hil.actuator_msgs, "bad_actuator_msgs": hil.bad_actuator_msgs,
                "armed": hil.armed, "link": link.stats.as_dict()}
     if rows is not None:
         meta = {"source": "sim-bridge hil", "scenario": scenario.name, "seed": scenario.seed,
@@ -257,6 +351,15 @@ async def _hil_main(args, scenario, vehicle) -> int:
         summary["log"] = str(rows.flight_log(meta).save(args.log))
     print(json.dumps(summary), flush=True)
     return 0
+
+
+def _peer_connected(link: MavlinkLink) -> bool:
+    """A TCP server link: has a client connected? Other links (serial, UDP) have no connect
+    event: True."""
+    streams = getattr(link, "_streams", None)
+    if link.endpoint.kind == "tcpin" and streams is not None:
+        return bool(streams)
+    return True
 
 
 def _record(rows: TruthRecorder, sim, state, wind_k, wrench_k) -> None:
