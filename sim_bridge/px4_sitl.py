@@ -123,7 +123,17 @@ class Px4Sitl:
         return r.stdout
 
     def param_set(self, name: str, value: float) -> None:
-        self.cmd("param", "set", name, _param_text(value))
+        out = self.cmd("param", "set", name, _param_text(value))
+        if "not found" in out or "ERROR" in out:
+            raise Px4SitlError(f"PX4 refused param set {name} {_param_text(value)}: {out.strip()}")
+
+    def load_params_file(self, path: str | Path) -> dict[str, float | int]:
+        """Set every parameter of a QGC ``.params`` file (``param set``, as QGC's load does);
+        the values set."""
+        params = read_params_file(path)
+        for name, value in params.items():
+            self.param_set(name, value)
+        return params
 
     def param_get(self, name: str) -> str:
         out = self.cmd("param", "show", name)
@@ -163,6 +173,33 @@ class Px4Sitl:
 
     def __exit__(self, *exc) -> None:
         self.stop()
+
+
+def read_params_file(path: str | Path) -> dict[str, float | int]:
+    """A QGroundControl ``.params`` file (``vehicle-id component-id name value type``, tab
+    separated, ``#`` comments) as {name: value}; type 6 INT32 → int, 9 REAL32 → float.
+    A malformed line raises ValueError naming the file and the line."""
+    path = Path(path)
+    out: dict[str, float | int] = {}
+    for n, raw in enumerate(path.read_text().splitlines(), 1):
+        line = raw.strip()
+        if not line or line.startswith("#"):
+            continue
+        cols = line.split()
+        if len(cols) != 5:
+            raise ValueError(f"{path}:{n}: expected 5 columns (Vehicle-Id Component-Id Name Value Type), "
+                             f"got {len(cols)}: {raw!r}")
+        name, value, ptype = cols[2], cols[3], cols[4]
+        try:
+            if ptype == "6":
+                out[name] = int(value)
+            elif ptype == "9":
+                out[name] = float(value)
+            else:
+                raise ValueError(f"type {ptype} (PX4 uses 6 INT32, 9 REAL32)")
+        except ValueError as exc:
+            raise ValueError(f"{path}:{n}: {name}: {exc}") from None
+    return out
 
 
 def _param_text(value: float) -> str:

@@ -23,10 +23,12 @@ DEFAULT_GCS_LINKS = ("udpout://127.0.0.1:14550?bind=18570",)
 
 
 def register(subparsers) -> None:
+    from ..px4_session import register as register_px4_session
     from .hil import register_hil
 
     register_run(subparsers)
     register_hil(subparsers)
+    register_px4_session(subparsers)
 
 
 def register_run(subparsers) -> None:

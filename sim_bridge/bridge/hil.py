@@ -205,6 +205,9 @@ def register_hil(subparsers) -> None:
     p.add_argument("--vehicle", default=None)
     p.add_argument("--lockstep", action="store_true", help="one step per HIL_ACTUATOR_CONTROLS (PX4 SITL)")
     p.add_argument("--step-us", type=int, default=4000, help="simulation step per exchange [us] (PX4 SITL: 4000)")
+    p.add_argument("--speed", type=float, default=None, metavar="X",
+                   help="lockstep: at most X times real time (default: as fast as PX4 answers; 1.0 with an "
+                        "offboard companion, which runs on the wall clock)")
     p.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S simulated seconds")
     p.add_argument("--log", default=None, metavar="PATH", help="truth log (FlightLog .npz)")
     p.add_argument("--tlog", default=None, metavar="PATH")
@@ -219,6 +222,9 @@ def hil_command(args) -> int:
         parse_connection(args.link)
     except ValueError as exc:
         print(f"sim-bridge hil: {exc}", file=sys.stderr)
+        return 2
+    if args.speed is not None and not (math.isfinite(args.speed) and 0.01 <= args.speed <= 100.0):
+        print(f"sim-bridge hil: --speed must be in 0.01..100, got {args.speed}", file=sys.stderr)
         return 2
     if not 100 <= args.step_us <= 50000:
         print(f"sim-bridge hil: --step-us must be in 100..50000, got {args.step_us}", file=sys.stderr)
@@ -265,14 +271,29 @@ async def _hil_main(args, scenario, vehicle) -> int:
         if dur_us is not None and hil.t_us >= dur_us:
             stop.set()
 
+    pace = [0.0, 0]     # wall time and simulated time when the lockstep engaged
+
+    def step_and_send():
+        if not stop.is_set():
+            advance()
+            send_all()
+
     def on_message(m):
         if m.get_type() == "HIL_ACTUATOR_CONTROLS":
             lock = hil.on_actuators(m)
             hil.last_actuator_wall_s = time.monotonic()
             if args.lockstep and lock and not stop.is_set():
-                hil.lockstep_engaged = True
-                advance()
-                send_all()
+                if not hil.lockstep_engaged:
+                    hil.lockstep_engaged = True
+                    pace[0], pace[1] = loop.time(), hil.t_us
+                if args.speed:
+                    # no faster than --speed x real time: a companion on the wall clock (PX4's
+                    # offboard peer) is not in the lockstep and must keep up with PX4's clock
+                    due = pace[0] + (hil.t_us - pace[1]) * 1e-6 / args.speed
+                    if due > loop.time():
+                        loop.call_at(due, step_and_send)
+                        return
+                step_and_send()
 
     link.on_message = on_message
     print(json.dumps({"event": "ready", "mode": "hil", "lockstep": args.lockstep, "step_us": hil.step_us,

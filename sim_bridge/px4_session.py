@@ -1,0 +1,407 @@
+"""The HIL session through a real PX4: PX4 v1.15 SITL flies the simulated F450.
+
+``sim-bridge px4-session`` (and ``bin/demo --px4``) runs, each a process of its own, stopped by
+PID at the end:
+
+1. ``sim-bridge hil --lockstep`` on TCP 127.0.0.1:4560 (the F450 physics, wind, gusts and
+   noise of the scenario; its truth log);
+2. PX4 SITL ``extsim`` (airframe 10016, which connects to 127.0.0.1:4560) with the F450
+   parameters of ``firmware_params/px4_sitl_f450.params`` set before arming; the session waits
+   for PX4's EKF (attitude and local position);
+3. the flight, either
+   * ``--flight companion``: ``companion fly --link udpin://0.0.0.0:14540 --output rates``
+     (PX4's offboard port; PX4's estimator, rate controller and mixer run, its
+     HIL_ACTUATOR_CONTROLS fly the simulated F450), or
+   * ``--flight px4``: PX4's own modes over MAVLink (takeoff, hold, land, disarm);
+4. the score: the bridge's truth is brought into PX4's local frame (PX4's local origin is where
+   its EKF started, not the bridge's origin): the offset is measured as the mean of truth minus
+   PX4's LOCAL_POSITION_NED at the same vehicle time while the vehicle stands on the ground (in
+   lockstep PX4's clock is HIL_SENSOR.time_usec, the truth's clock); then the MSE table and the
+   plots as ``bin/demo`` prints them for the emulated bridge.
+
+PX4 SITL uses fixed ports (UDP 14540/14550 out, TCP 4560 to the simulator), so one session at a
+time per network namespace.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from .px4_sitl import OFFBOARD_UDP_PORT, SIMULATOR_TCP_PORT, Px4Sitl, Px4SitlError
+
+REPO = Path(__file__).resolve().parents[1]
+DEFAULT_PARAMS = REPO / "firmware_params" / "px4_sitl_f450.params"
+DEFAULT_TRAJECTORY = REPO / "configs" / "trajectories" / "px4_circle_from_origin.yaml"
+
+
+def stop_process(proc: subprocess.Popen, timeout_s: float = 10.0) -> int | None:
+    """SIGINT, then SIGTERM, then SIGKILL, by PID; the exit code."""
+    for sig, wait in ((signal.SIGINT, timeout_s), (signal.SIGTERM, 3.0), (signal.SIGKILL, 3.0)):
+        if proc.poll() is not None:
+            break
+        try:
+            os.kill(proc.pid, sig)
+        except ProcessLookupError:
+            break
+        try:
+            proc.wait(wait)
+        except subprocess.TimeoutExpired:
+            continue
+    return proc.poll()
+
+
+class SessionError(RuntimeError):
+    pass
+
+
+@dataclass
+class Px4HilSession:
+    """The bridge (``sim-bridge hil --lockstep``) + PX4 SITL extsim, started and stopped together."""
+
+    out_dir: Path
+    scenario: str = "nominal"
+    params_file: Path | None = DEFAULT_PARAMS
+    speed: float | None = None          # the bridge's --speed (None: as fast as PX4 answers)
+    ekf_timeout_s: int = 90
+    bridge: subprocess.Popen | None = None
+    px4: Px4Sitl | None = None
+    params: dict = field(default_factory=dict)
+    ready: dict | None = None
+    bridge_summary: dict | None = None
+
+    @property
+    def truth_path(self) -> Path:
+        return self.out_dir / "bridge_truth.npz"
+
+    def start(self) -> "Px4HilSession":
+        self.out_dir.mkdir(parents=True, exist_ok=True)
+        cmd = [sys.executable, "-m", "sim_bridge.cli", "hil", "--lockstep", "--scenario", self.scenario,
+               "--link", f"tcpin://127.0.0.1:{SIMULATOR_TCP_PORT}", "--log", str(self.truth_path)]
+        if self.speed:
+            cmd += ["--speed", f"{self.speed:g}"]
+        self._bridge_out = open(self.out_dir / "bridge.out", "w")
+        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        self.bridge = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=self._bridge_out, text=True,
+                                       env=env, cwd=REPO)
+        line = self.bridge.stdout.readline()
+        try:
+            self.ready = json.loads(line)
+        except ValueError:
+            self.stop()
+            raise SessionError(f"sim-bridge hil did not start: {line!r} "
+                               f"(see {self.out_dir / 'bridge.out'})") from None
+        self.px4 = Px4Sitl("extsim")
+        self.px4.start()
+        if self.params_file:
+            # before PX4's EKF aligns and long before arming; the control allocator and the
+            # controllers take CA_*/MC_*/MPC_* changes while running
+            self.params = self.px4.load_params_file(self.params_file)
+        self.px4.wait_ekf(self.ekf_timeout_s)
+        return self
+
+    def stop(self) -> None:
+        if self.px4 is not None:
+            self.px4.stop()
+        if self.bridge is not None:
+            stop_process(self.bridge)
+            rest = self.bridge.stdout.read() if self.bridge.stdout else ""
+            for line in rest.splitlines():
+                try:
+                    msg = json.loads(line)
+                except ValueError:
+                    continue
+                if msg.get("event") == "summary":
+                    self.bridge_summary = msg
+            (self.out_dir / "bridge_summary.json").write_text(json.dumps(self.bridge_summary, indent=1))
+            self._bridge_out.close()
+            self.bridge = None
+
+    def __enter__(self) -> "Px4HilSession":
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+
+# ---------------------------------------------------------------------------------- PX4 modes
+def fly_px4_modes(takeoff_alt_m: float = 2.5, hold_s: float = 10.0, timeout_s: float = 180.0,
+                  url: str = f"udpin:0.0.0.0:{OFFBOARD_UDP_PORT}") -> dict:
+    """Arm and fly PX4's own modes: MAV_CMD_NAV_TAKEOFF to ``takeoff_alt_m``, hold (AUTO_LOITER)
+    ``hold_s`` vehicle seconds, MAV_CMD_NAV_LAND, wait for the auto-disarm. Returns PX4's
+    LOCAL_POSITION_NED series (t_s on PX4's clock) and the events with their vehicle times.
+    Raises SessionError if PX4 refuses a command or stops talking."""
+    from pymavlink import mavutil
+
+    mav = mavutil.mavlink_connection(url, source_system=245, source_component=190)
+    try:
+        hb = mav.wait_heartbeat(timeout=30)
+        if hb is None:
+            raise SessionError("no HEARTBEAT from PX4 on its offboard port within 30 s")
+        sysid, compid = hb.get_srcSystem(), hb.get_srcComponent()
+        L = mavutil.mavlink
+        mav.mav.command_long_send(sysid, compid, L.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
+                                  L.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 20_000, 0, 0, 0, 0, 0)
+
+        def command(cmd, *p):
+            p = list(p) + [0.0] * (7 - len(p))
+            for _ in range(3):
+                mav.mav.command_long_send(sysid, compid, cmd, 0, *p)
+                ack = mav.recv_match(type="COMMAND_ACK", blocking=True, timeout=3,
+                                     condition=f"COMMAND_ACK.command=={cmd}")
+                if ack is not None:
+                    if ack.result != L.MAV_RESULT_ACCEPTED:
+                        raise SessionError(f"PX4 refused command {cmd}: result {ack.result} "
+                                           f"(statustexts: {texts[-5:]})")
+                    return
+            raise SessionError(f"PX4 did not acknowledge command {cmd}")
+
+        texts: list[str] = []
+        nan = float("nan")
+        # param 7 of NAV_TAKEOFF is an AMSL altitude; NaN = MIS_TAKEOFF_ALT above home, which
+        # the caller sets to takeoff_alt_m
+        command(L.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, nan, nan, nan, nan)
+        command(L.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+        lpos: list[tuple] = []
+        events: dict[str, float] = {}
+        t_now = 0.0
+        wall_end = time.monotonic() + timeout_s
+        while True:
+            if time.monotonic() > wall_end:
+                raise SessionError(f"PX4 flight not finished within {timeout_s} s wall (events {events}, "
+                                   f"statustexts {texts[-5:]})")
+            m = mav.recv_match(type=["LOCAL_POSITION_NED", "STATUSTEXT", "HEARTBEAT", "EXTENDED_SYS_STATE"],
+                               blocking=True, timeout=10)
+            if m is None:
+                raise SessionError(f"PX4 silent for 10 s (events {events})")
+            kind = m.get_type()
+            if kind == "STATUSTEXT":
+                texts.append(m.text)
+            elif kind == "LOCAL_POSITION_NED":
+                t_now = m.time_boot_ms * 1e-3
+                lpos.append((t_now, m.x, m.y, m.z, m.vx, m.vy, m.vz))
+                if "armed" in events and "land_cmd" not in events and "hover" not in events \
+                        and m.z < -(takeoff_alt_m - 0.3) and abs(m.vz) < 0.2:
+                    events["hover"] = t_now
+                if "hover" in events and "land_cmd" not in events and t_now - events["hover"] >= hold_s:
+                    command(L.MAV_CMD_NAV_LAND, 0, 0, 0, nan, nan, nan, nan)
+                    events["land_cmd"] = t_now
+            elif kind == "HEARTBEAT" and m.get_srcSystem() == sysid and m.get_srcComponent() == compid:
+                armed = bool(m.base_mode & L.MAV_MODE_FLAG_SAFETY_ARMED)
+                if armed and "armed" not in events:
+                    events["armed"] = t_now
+                if not armed and "land_cmd" in events:
+                    events["disarmed"] = t_now
+                    break
+                if not armed and "armed" in events:
+                    raise SessionError(f"PX4 disarmed before the landing at t = {t_now:.2f} s "
+                                       f"(statustexts: {texts[-5:]})")
+        return {"lpos": np.array(lpos), "events": events, "statustexts": texts}
+    finally:
+        mav.close()
+
+
+# ---------------------------------------------------------------------------------- scoring
+def frame_offset(truth, t_s: np.ndarray, px4_pos_ned: np.ndarray) -> dict:
+    """Truth position minus PX4's local position at the same vehicle times, over the samples
+    where the truth says the vehicle stands on the ground before its first lift-off: the
+    bridge-frame position of PX4's local origin. Raises SessionError if there are none."""
+    tt = np.asarray(truth["t"], dtype=float)
+    ground = np.asarray(truth["on_ground"], dtype=float).reshape(-1) > 0.5
+    lift = tt[np.argmax(~ground)] if (~ground).any() else tt[-1]
+    sel = (t_s >= tt[0]) & (t_s < lift - 0.1) & np.isfinite(px4_pos_ned).all(axis=1)
+    if sel.sum() < 5:
+        raise SessionError(f"only {int(sel.sum())} PX4 positions before the lift-off at t = {lift:.2f} s "
+                           "to align PX4's local frame with the truth")
+    tp = np.stack([np.interp(t_s[sel], tt, truth["pos"][:, j]) for j in range(3)], axis=1)
+    d = tp - px4_pos_ned[sel]
+    return {"offset_ned_m": d.mean(axis=0).tolist(), "std_ned_m": d.std(axis=0).tolist(),
+            "samples": int(sel.sum()), "t_window_s": [float(t_s[sel][0]), float(t_s[sel][-1])]}
+
+
+def truth_in_px4_frame(truth_path: Path, offset_ned_m, out_path: Path) -> Path:
+    """The truth log with its positions in PX4's local frame (truth - offset)."""
+    from .runner import FlightLog
+
+    log = FlightLog.load(truth_path)
+    data = dict(log.data)
+    data["pos"] = np.asarray(data["pos"], dtype=float) - np.asarray(offset_ned_m, dtype=float)
+    meta = dict(log.meta)
+    meta["frame"] = f"PX4 local NED (bridge position minus {list(offset_ned_m)})"
+    return FlightLog(data, log.signals, meta).save(out_path)
+
+
+def px4_tracking_figures(truth_path: Path, lpos: np.ndarray, events: dict) -> dict:
+    """What the truth did in a PX4-mode flight: lift-off, climb, hold error, tilt, landing."""
+    from .runner import FlightLog
+
+    log = FlightLog.load(truth_path)
+    t, pos = log["t"], log["pos"]
+    eul = log["euler"]
+    ground = np.asarray(log["on_ground"], dtype=float).reshape(-1) > 0.5
+    air = ~ground
+    out: dict = {"events_t_s": events}
+    if not air.any():
+        out["left_ground"] = False
+        return out
+    i0 = int(np.argmax(air))
+    i1 = len(t) - 1 - int(np.argmax(air[::-1]))
+    out.update(left_ground=True, liftoff_t_s=float(t[i0]), touchdown_t_s=float(t[i1]),
+               landed_at_end=bool(ground[-1]), max_height_m=float(pos[max(i0 - 1, 0), 2] - pos[air, 2].min()),
+               max_tilt_deg=float(np.degrees(np.abs(eul[air, :2]).max())))
+    if "hover" in events and "land_cmd" in events:
+        h = (t >= events["hover"]) & (t <= events["land_cmd"])
+        if h.any():
+            p = pos[h]
+            out["hold"] = {"s": float(events["land_cmd"] - events["hover"]),
+                           "pos_std_ned_m": p.std(axis=0).tolist(),
+                           "tilt_rms_deg": float(np.degrees(np.sqrt((eul[h, :2] ** 2).mean()))),
+                           "rate_rms_rad_s": np.sqrt((log["rates"][h] ** 2).mean(axis=0)).tolist()}
+    return out
+
+
+# ---------------------------------------------------------------------------------- the session
+def companion_command(args, link: str, log_dir: Path) -> list[str]:
+    cmd = [sys.executable, "-m", "companion.cli", "fly", "--link", link, "--output", args.output,
+           "--log", str(log_dir), "--no-plots", "--input-max-age", "1.0"]
+    if args.trajectory:
+        cmd += ["--trajectory", str(args.trajectory)]
+    else:
+        cmd += ["--scenario", args.scenario]
+    for opt, val in (("--config", args.config), ("--controller", args.controller), ("--gains", args.gains),
+                     ("--duration", args.duration)):
+        if val is not None:
+            cmd += [opt, str(val)]
+    if args.quiet:
+        cmd.append("--quiet")
+    return cmd
+
+
+def score_companion_flight(out_dir: Path, truth_path: Path, comp_dir: Path, plots: bool = True) -> dict:
+    """Align the truth with PX4's local frame by measurement, then the MSE table and plots."""
+    from companion.app.evaluation import evaluate_log_dir
+    from companion.app.signals import read_signal_csv
+
+    from .runner import FlightLog
+
+    cols = read_signal_csv(comp_dir / "signals.csv")
+    meas = np.stack([cols["meas_x"], cols["meas_y"], cols["meas_z"]], axis=1)
+    align = frame_offset(FlightLog.load(truth_path), np.asarray(cols["t_s"], dtype=float), meas)
+    aligned = truth_in_px4_frame(truth_path, align["offset_ned_m"], out_dir / "bridge_truth_px4_frame.npz")
+    metrics = evaluate_log_dir(comp_dir, truth=str(aligned), plots=plots)
+    metrics["frame_alignment"] = align
+    (comp_dir / "metrics.json").write_text(json.dumps(metrics, indent=2, default=str))
+    return metrics
+
+
+def register(subparsers) -> None:
+    p = subparsers.add_parser(
+        "px4-session", help="PX4 v1.15 SITL flies the simulated F450 (sim-bridge hil --lockstep + PX4 extsim)",
+        description=__doc__)
+    add_arguments(p)
+    p.set_defaults(func=handler)
+
+
+def add_arguments(p) -> None:
+    p.add_argument("--flight", choices=("companion", "px4"), default="companion",
+                   help="companion: companion fly on PX4's offboard port; px4: PX4's takeoff/hold/land")
+    p.add_argument("--scenario", default="nominal", help="the bridge's scenario (wind, gusts, noise, start)")
+    p.add_argument("--trajectory", default=str(DEFAULT_TRAJECTORY),
+                   help="the companion's trajectory YAML (default: the paper's circle starting at PX4's "
+                        "local origin); '' to fly the scenario's own")
+    p.add_argument("--params", default=str(DEFAULT_PARAMS), help="PX4 parameters (QGC .params); '' for PX4's own")
+    p.add_argument("--output", choices=("attitude", "rates"), default="rates")
+    p.add_argument("--controller", default=None)
+    p.add_argument("--gains", default=None)
+    p.add_argument("--config", default=None, help="companion config")
+    p.add_argument("--duration", type=float, default=None, help="seconds on the trajectory")
+    p.add_argument("--speed", type=float, default=None,
+                   help="simulation speed cap (x real time); default 1.0 with the companion, which runs on the "
+                        "wall clock, none for PX4's own modes")
+    p.add_argument("--takeoff-alt", type=float, default=2.5, help="--flight px4: take-off altitude [m]")
+    p.add_argument("--hold", type=float, default=10.0, help="--flight px4: hold time [s]")
+    p.add_argument("--out", default=None, help="output directory (default logs/px4_session/<time>)")
+    p.add_argument("--no-plots", action="store_true")
+    p.add_argument("--quiet", action="store_true")
+
+
+def handler(args) -> int:
+    stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
+    out_dir = Path(args.out or f"logs/px4_session/{stamp}").absolute()
+    speed = args.speed if args.speed is not None else (1.0 if args.flight == "companion" else None)
+    session = Px4HilSession(out_dir, scenario=args.scenario, params_file=Path(args.params) if args.params else None,
+                            speed=speed)
+    print(f"px4-session: scenario {args.scenario}, flight {args.flight}, PX4 params "
+          f"{args.params or 'PX4 defaults (iris)'}, speed {speed or 'unlimited'}; out {out_dir}", flush=True)
+    wall0 = time.monotonic()
+    code = 0
+    result: dict = {}
+    comp_dir = out_dir / "companion"
+    try:
+        try:
+            session.start()
+        except (Px4SitlError, SessionError) as exc:
+            print(f"px4-session: {exc}", file=sys.stderr)
+            return 1
+        print(f"px4-session: PX4 SITL {session.px4.dir} (pid {session.px4.pid}), bridge pid {session.bridge.pid}; "
+              f"EKF aligned after {time.monotonic() - wall0:.1f} s wall; {len(session.params)} parameters set",
+              flush=True)
+        if args.flight == "px4":
+            try:
+                session.px4.param_set("MIS_TAKEOFF_ALT", args.takeoff_alt)
+                result = fly_px4_modes(args.takeoff_alt, args.hold)
+            except SessionError as exc:
+                print(f"px4-session: {exc}", file=sys.stderr)
+                code = 3
+        else:
+            env = dict(os.environ, PYTHONUNBUFFERED="1")
+            comp = subprocess.Popen(companion_command(args, f"udpin://0.0.0.0:{OFFBOARD_UDP_PORT}", comp_dir),
+                                    env=env, cwd=REPO, stdout=open(out_dir / "companion.out", "w"))
+            try:
+                code = comp.wait()
+            finally:
+                stop_process(comp)
+            print(f"px4-session: companion exit {code}", flush=True)
+    except KeyboardInterrupt:
+        print("px4-session: interrupted; stopping PX4 and the bridge", file=sys.stderr)
+        code = 130
+    finally:
+        session.stop()
+    print(f"px4-session: stopped PX4 and the bridge; {time.monotonic() - wall0:.1f} s wall; bridge "
+          f"{json.dumps({k: (session.bridge_summary or {}).get(k) for k in ('sim_time_s', 'steps', 'free_run_steps', 'stall_steps', 'actuator_msgs')})}")
+    if args.flight == "px4":
+        if result:
+            figs = px4_tracking_figures(session.truth_path, result["lpos"], result["events"])
+            (out_dir / "px4_flight.json").write_text(json.dumps(figs, indent=1))
+            print("px4-session: PX4 modes flight (truth):", json.dumps(figs))
+            if not figs.get("left_ground") or not figs.get("landed_at_end"):
+                code = code or 3
+        return code
+    if (comp_dir / "signals.csv").exists() and session.truth_path.exists():
+        from companion.app.evaluation import print_table
+
+        try:
+            metrics = score_companion_flight(out_dir, session.truth_path, comp_dir, plots=not args.no_plots)
+        except SessionError as exc:
+            print(f"px4-session: cannot score: {exc}", file=sys.stderr)
+            return code or 1
+        a = metrics["frame_alignment"]
+        print(f"px4-session: PX4's local origin at bridge NED {np.round(a['offset_ned_m'], 3).tolist()} m "
+              f"(std {np.round(a['std_ned_m'], 3).tolist()}, {a['samples']} samples on the ground)")
+        print()
+        print_table(metrics, sys.stdout)
+        print(f"px4-session: metrics {comp_dir / 'metrics.json'}")
+        for p in metrics.get("plots", []):
+            print(f"px4-session: plot {p}")
+    else:
+        print("px4-session: no companion log or truth log to score", file=sys.stderr)
+    return code
