@@ -212,16 +212,23 @@ def fly_px4_modes(takeoff_alt_m: float = 2.5, hold_s: float = 10.0, timeout_s: f
 
 # ---------------------------------------------------------------------------------- scoring
 def frame_offset(truth, t_s: np.ndarray, px4_pos_ned: np.ndarray) -> dict:
-    """Truth position minus PX4's local position at the same vehicle times, over the samples
-    where the truth says the vehicle stands on the ground before its first lift-off: the
-    bridge-frame position of PX4's local origin. Raises SessionError if there are none."""
+    """Truth position minus PX4's local position at the same vehicle times (``t_s``, PX4's clock
+    = the truth's in lockstep), over the samples where the truth says the vehicle stands on the
+    ground before it next lifts off: the bridge-frame position of PX4's local origin. Raises
+    SessionError if there are too few."""
     tt = np.asarray(truth["t"], dtype=float)
     ground = np.asarray(truth["on_ground"], dtype=float).reshape(-1) > 0.5
-    lift = tt[np.argmax(~ground)] if (~ground).any() else tt[-1]
-    sel = (t_s >= tt[0]) & (t_s < lift - 0.1) & np.isfinite(px4_pos_ned).all(axis=1)
+    t_s = np.asarray(t_s, dtype=float)
+    ok = np.isfinite(px4_pos_ned).all(axis=1) & np.isfinite(t_s)
+    if not ok.any():
+        raise SessionError("no PX4 positions to align PX4's local frame with the truth")
+    t_first = t_s[ok][0]
+    after = (tt >= t_first) & ~ground
+    lift = tt[np.argmax(after)] if after.any() else tt[-1]
+    sel = ok & (t_s >= max(tt[0], t_first)) & (t_s < lift - 0.1)
     if sel.sum() < 5:
-        raise SessionError(f"only {int(sel.sum())} PX4 positions before the lift-off at t = {lift:.2f} s "
-                           "to align PX4's local frame with the truth")
+        raise SessionError(f"only {int(sel.sum())} PX4 positions on the ground before the lift-off at "
+                           f"t = {lift:.2f} s to align PX4's local frame with the truth")
     tp = np.stack([np.interp(t_s[sel], tt, truth["pos"][:, j]) for j in range(3)], axis=1)
     d = tp - px4_pos_ned[sel]
     return {"offset_ned_m": d.mean(axis=0).tolist(), "std_ned_m": d.std(axis=0).tolist(),
@@ -363,13 +370,7 @@ def handler(args) -> int:
                 print(f"px4-session: {exc}", file=sys.stderr)
                 code = 3
         else:
-            env = dict(os.environ, PYTHONUNBUFFERED="1")
-            comp = subprocess.Popen(companion_command(args, f"udpin://0.0.0.0:{OFFBOARD_UDP_PORT}", comp_dir),
-                                    env=env, cwd=REPO, stdout=open(out_dir / "companion.out", "w"))
-            try:
-                code = comp.wait()
-            finally:
-                stop_process(comp)
+            code = fly_companion(session, companion_command(args, f"udpin://0.0.0.0:{OFFBOARD_UDP_PORT}", comp_dir))
             print(f"px4-session: companion exit {code}", flush=True)
     except KeyboardInterrupt:
         print("px4-session: interrupted; stopping PX4 and the bridge", file=sys.stderr)
@@ -386,22 +387,42 @@ def handler(args) -> int:
             if not figs.get("left_ground") or not figs.get("landed_at_end"):
                 code = code or 3
         return code
-    if (comp_dir / "signals.csv").exists() and session.truth_path.exists():
-        from companion.app.evaluation import print_table
-
-        try:
-            metrics = score_companion_flight(out_dir, session.truth_path, comp_dir, plots=not args.no_plots)
-        except SessionError as exc:
-            print(f"px4-session: cannot score: {exc}", file=sys.stderr)
-            return code or 1
-        a = metrics["frame_alignment"]
-        print(f"px4-session: PX4's local origin at bridge NED {np.round(a['offset_ned_m'], 3).tolist()} m "
-              f"(std {np.round(a['std_ned_m'], 3).tolist()}, {a['samples']} samples on the ground)")
-        print()
-        print_table(metrics, sys.stdout)
-        print(f"px4-session: metrics {comp_dir / 'metrics.json'}")
-        for p in metrics.get("plots", []):
-            print(f"px4-session: plot {p}")
-    else:
-        print("px4-session: no companion log or truth log to score", file=sys.stderr)
+    if not report_companion_flight(session, comp_dir, plots=not args.no_plots):
+        return code or 1
     return code
+
+
+def fly_companion(session: Px4HilSession, cmd: list[str]) -> int:
+    """Run ``companion fly`` (``cmd``) against the session's PX4 until it exits; its exit code."""
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    with open(session.out_dir / "companion.out", "w") as out:
+        comp = subprocess.Popen(cmd, env=env, cwd=REPO, stdout=out)
+        try:
+            return comp.wait()
+        finally:
+            stop_process(comp)
+
+
+def report_companion_flight(session: Px4HilSession, comp_dir: Path, plots: bool = True, out=None) -> dict | None:
+    """After ``session.stop()`` (the truth log is written then): align, score, print the MSE
+    table and the plots; the metrics (None if there is nothing to score)."""
+    from companion.app.evaluation import print_table
+
+    out = out or sys.stdout
+    if not (comp_dir / "signals.csv").exists() or not session.truth_path.exists():
+        print("px4-session: no companion log or truth log to score", file=sys.stderr)
+        return None
+    try:
+        metrics = score_companion_flight(session.out_dir, session.truth_path, comp_dir, plots=plots)
+    except SessionError as exc:
+        print(f"px4-session: cannot score: {exc}", file=sys.stderr)
+        return None
+    a = metrics["frame_alignment"]
+    print(f"px4-session: PX4's local origin at bridge NED {np.round(a['offset_ned_m'], 3).tolist()} m "
+          f"(std {np.round(a['std_ned_m'], 3).tolist()}, {a['samples']} samples on the ground)", file=out)
+    print(file=out)
+    print_table(metrics, out)
+    print(f"px4-session: metrics {comp_dir / 'metrics.json'}", file=out)
+    for p in metrics.get("plots", []):
+        print(f"px4-session: plot {p}", file=out)
+    return metrics

@@ -43,6 +43,38 @@ def add_arguments(p) -> None:
                    help="udp: UDP on 127.0.0.1; serial: a pty pair at 921600 baud")
     p.add_argument("--realtime", action="store_true", help="bridge in real time instead of lockstep")
     p.add_argument("--quiet", action="store_true")
+    p.add_argument("--px4", action="store_true",
+                   help="fly through the real PX4 SITL instead of the emulated one: sim-bridge hil --lockstep + "
+                        "PX4 extsim with the F450 parameters (sim-bridge px4-session; docs/bridge.md)")
+
+
+def run_px4_session(args) -> int:
+    """``--px4``: the same flight through real PX4 SITL (sim_bridge.px4_session does the work)."""
+    import argparse
+
+    from sim_bridge import px4_session
+
+    if args.transport != "udp" or args.realtime:
+        print("demo: --px4 runs over PX4's own UDP ports in lockstep; --transport serial / --realtime "
+              "do not apply", file=sys.stderr)
+        return 2
+    if args.output == "actuators":
+        print("demo: --px4: PX4 v1.15 takes no actuator setpoints from offboard; use rates or attitude",
+              file=sys.stderr)
+        return 2
+    from sim_bridge.scenario import load_scenario
+
+    # the paper's circle (nominal, Cases A-C) starts 6 m north of the vehicle's start in the
+    # scenario's frame; PX4's local frame starts at the vehicle: the same circle from there
+    circle = load_scenario(args.scenario).trajectory.get("kind") == "circle"
+    ns = argparse.Namespace(flight="companion", scenario=args.scenario,
+                            trajectory=str(px4_session.DEFAULT_TRAJECTORY) if circle else "",
+                            params=str(px4_session.DEFAULT_PARAMS),
+                            output=args.output, controller=args.controller, gains=args.gains,
+                            config=args.config or str(px4_session.REPO / "configs" / "companion_px4_hil.yaml"),
+                            duration=args.duration, speed=None, takeoff_alt=2.5, hold=10.0, out=args.log,
+                            no_plots=False, quiet=args.quiet)
+    return px4_session.handler(ns)
 
 
 def free_udp_port() -> int:
@@ -99,6 +131,9 @@ def companion_command(args, link: str, log_dir: Path, truth: Path) -> list[str]:
 
 def handler(args) -> int:
     from sim_bridge.scenario import load_scenario
+
+    if getattr(args, "px4", False):
+        return run_px4_session(args)
 
     sc = load_scenario(args.scenario)           # ConfigError → exit 2 before anything starts
     stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
