@@ -135,9 +135,11 @@ class Px4HilSession:
 
 # ---------------------------------------------------------------------------------- PX4 modes
 def fly_px4_modes(takeoff_alt_m: float = 2.5, hold_s: float = 10.0, timeout_s: float = 180.0,
-                  url: str = f"udpin:0.0.0.0:{OFFBOARD_UDP_PORT}") -> dict:
+                  url: str = f"udpin:0.0.0.0:{OFFBOARD_UDP_PORT}", step_north_m: float = 0.0) -> dict:
     """Arm and fly PX4's own modes: MAV_CMD_NAV_TAKEOFF to ``takeoff_alt_m``, hold (AUTO_LOITER)
-    ``hold_s`` vehicle seconds, MAV_CMD_NAV_LAND, wait for the auto-disarm. Returns PX4's
+    ``hold_s`` vehicle seconds, optionally MAV_CMD_DO_REPOSITION ``step_north_m`` north and hold
+    ``hold_s`` more (a step response of PX4's loops), MAV_CMD_NAV_LAND, wait for the auto-disarm.
+    Returns PX4's
     LOCAL_POSITION_NED series (t_s on PX4's clock) and the events with their vehicle times.
     Raises SessionError if PX4 refuses a command or stops talking."""
     from pymavlink import mavutil
@@ -172,6 +174,7 @@ def fly_px4_modes(takeoff_alt_m: float = 2.5, hold_s: float = 10.0, timeout_s: f
         command(L.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, nan, nan, nan, nan)
         command(L.MAV_CMD_COMPONENT_ARM_DISARM, 1)
         lpos: list[tuple] = []
+        gpos = None
         events: dict[str, float] = {}
         t_now = 0.0
         wall_end = time.monotonic() + timeout_s
@@ -179,7 +182,7 @@ def fly_px4_modes(takeoff_alt_m: float = 2.5, hold_s: float = 10.0, timeout_s: f
             if time.monotonic() > wall_end:
                 raise SessionError(f"PX4 flight not finished within {timeout_s} s wall (events {events}, "
                                    f"statustexts {texts[-5:]})")
-            m = mav.recv_match(type=["LOCAL_POSITION_NED", "STATUSTEXT", "HEARTBEAT", "EXTENDED_SYS_STATE"],
+            m = mav.recv_match(type=["LOCAL_POSITION_NED", "STATUSTEXT", "HEARTBEAT", "GLOBAL_POSITION_INT"],
                                blocking=True, timeout=10)
             if m is None:
                 raise SessionError(f"PX4 silent for 10 s (events {events})")
@@ -192,9 +195,19 @@ def fly_px4_modes(takeoff_alt_m: float = 2.5, hold_s: float = 10.0, timeout_s: f
                 if "armed" in events and "land_cmd" not in events and "hover" not in events \
                         and m.z < -(takeoff_alt_m - 0.3) and abs(m.vz) < 0.2:
                     events["hover"] = t_now
-                if "hover" in events and "land_cmd" not in events and t_now - events["hover"] >= hold_s:
+                if step_north_m and "hover" in events and "step" not in events \
+                        and t_now - events["hover"] >= hold_s and gpos is not None:
+                    lat = gpos.lat + int(round(math.degrees(step_north_m / 6378137.0) * 1e7))
+                    mav.mav.command_int_send(sysid, compid, L.MAV_FRAME_GLOBAL, L.MAV_CMD_DO_REPOSITION, 0, 0,
+                                             -1.0, 1.0, 0.0, nan, lat, gpos.lon, gpos.alt * 1e-3)
+                    events["step"] = t_now
+                held_from = events.get("step", events.get("hover")) if (not step_north_m or "step" in events) \
+                    else None
+                if held_from is not None and "land_cmd" not in events and t_now - held_from >= hold_s:
                     command(L.MAV_CMD_NAV_LAND, 0, 0, 0, nan, nan, nan, nan)
                     events["land_cmd"] = t_now
+            elif kind == "GLOBAL_POSITION_INT":
+                gpos = m
             elif kind == "HEARTBEAT" and m.get_srcSystem() == sysid and m.get_srcComponent() == compid:
                 armed = bool(m.base_mode & L.MAV_MODE_FLAG_SAFETY_ARMED)
                 if armed and "armed" not in events:
@@ -247,7 +260,7 @@ def truth_in_px4_frame(truth_path: Path, offset_ned_m, out_path: Path) -> Path:
     return FlightLog(data, log.signals, meta).save(out_path)
 
 
-def px4_tracking_figures(truth_path: Path, lpos: np.ndarray, events: dict) -> dict:
+def px4_tracking_figures(truth_path: Path, lpos: np.ndarray, events: dict, step_north_m: float = 0.0) -> dict:
     """What the truth did in a PX4-mode flight: lift-off, climb, hold error, tilt, landing."""
     from .runner import FlightLog
 
@@ -265,11 +278,24 @@ def px4_tracking_figures(truth_path: Path, lpos: np.ndarray, events: dict) -> di
     out.update(left_ground=True, liftoff_t_s=float(t[i0]), touchdown_t_s=float(t[i1]),
                landed_at_end=bool(ground[-1]), max_height_m=float(pos[max(i0 - 1, 0), 2] - pos[air, 2].min()),
                max_tilt_deg=float(np.degrees(np.abs(eul[air, :2]).max())))
+    if "step" in events and "land_cmd" in events:
+        k = int(np.searchsorted(t, events["step"]))
+        w = (t >= events["step"]) & (t <= events["land_cmd"])
+        n0 = pos[k, 0]
+        target = n0 + step_north_m
+        n = pos[w, 0]
+        out["step"] = {"north_m": step_north_m, "overshoot_m": float(n.max() - target),
+                       "overshoot_pct": float(100.0 * (n.max() - target) / step_north_m),
+                       "final_error_m": float(n[-1] - target),
+                       "rise_10_90_s": float(t[w][np.argmax(n >= n0 + 0.9 * step_north_m)]
+                                             - t[w][np.argmax(n >= n0 + 0.1 * step_north_m)]),
+                       "peak_pitch_deg": float(np.degrees(np.abs(eul[w, 1]).max())),
+                       "pitch_rate_rms_rad_s": float(np.sqrt((log["rates"][w, 1] ** 2).mean()))}
     if "hover" in events and "land_cmd" in events:
-        h = (t >= events["hover"]) & (t <= events["land_cmd"])
+        h = (t >= events["hover"]) & (t <= events.get("step", events["land_cmd"]))
         if h.any():
             p = pos[h]
-            out["hold"] = {"s": float(events["land_cmd"] - events["hover"]),
+            out["hold"] = {"s": float(events.get("step", events["land_cmd"]) - events["hover"]),
                            "pos_std_ned_m": p.std(axis=0).tolist(),
                            "tilt_rms_deg": float(np.degrees(np.sqrt((eul[h, :2] ** 2).mean()))),
                            "rate_rms_rad_s": np.sqrt((log["rates"][h] ** 2).mean(axis=0)).tolist()}
@@ -336,6 +362,8 @@ def add_arguments(p) -> None:
                         "wall clock, none for PX4's own modes")
     p.add_argument("--takeoff-alt", type=float, default=2.5, help="--flight px4: take-off altitude [m]")
     p.add_argument("--hold", type=float, default=10.0, help="--flight px4: hold time [s]")
+    p.add_argument("--step-north", type=float, default=0.0, metavar="M",
+                   help="--flight px4: after the hold, reposition M metres north and hold again (step response)")
     p.add_argument("--out", default=None, help="output directory (default logs/px4_session/<time>)")
     p.add_argument("--no-plots", action="store_true")
     p.add_argument("--quiet", action="store_true")
@@ -365,7 +393,7 @@ def handler(args) -> int:
         if args.flight == "px4":
             try:
                 session.px4.param_set("MIS_TAKEOFF_ALT", args.takeoff_alt)
-                result = fly_px4_modes(args.takeoff_alt, args.hold)
+                result = fly_px4_modes(args.takeoff_alt, args.hold, step_north_m=args.step_north)
             except SessionError as exc:
                 print(f"px4-session: {exc}", file=sys.stderr)
                 code = 3
@@ -381,7 +409,7 @@ def handler(args) -> int:
           f"{json.dumps({k: (session.bridge_summary or {}).get(k) for k in ('sim_time_s', 'steps', 'free_run_steps', 'stall_steps', 'actuator_msgs')})}")
     if args.flight == "px4":
         if result:
-            figs = px4_tracking_figures(session.truth_path, result["lpos"], result["events"])
+            figs = px4_tracking_figures(session.truth_path, result["lpos"], result["events"], args.step_north)
             (out_dir / "px4_flight.json").write_text(json.dumps(figs, indent=1))
             print("px4-session: PX4 modes flight (truth):", json.dumps(figs))
             if not figs.get("left_ground") or not figs.get("landed_at_end"):
