@@ -225,3 +225,66 @@ class Step(Hover):
             jerk[i] += a * s3
         return TrajectoryPoint(t_s=t_s, pos_ned_m=tuple(pos), vel_ned_m_s=tuple(vel), acc_ned_m_s2=tuple(acc),
                                jerk_ned_m_s3=tuple(jerk), yaw_rad=yaw, yaw_rate_rad_s=yaw_rate)
+
+
+class Anchor:
+    """Where the flight starts: the take-off point in the autopilot's local NED frame.
+
+    A trajectory is written in its own frame: its first point is where the vehicle stands
+    and its down = 0 is the ground. A real vehicle's local origin is wherever its EKF
+    started (PX4 SIH: tens of cm away, the ground 1-2 m "below" z = 0 after the baro drifted),
+    so the reference is moved, at take-off, to the vehicle: north/east by the vehicle's
+    position minus the trajectory's first point, down by the ground height; and, with
+    ``keep_heading``, its yaw by the vehicle's heading minus the trajectory's first yaw, so
+    that a take-off is not also a yaw step. The path itself is not rotated: north stays
+    north (the geofence, obstacles and a GCS map are in that frame).
+    """
+
+    __slots__ = ("north_m", "east_m", "ground_down_m", "yaw_rad", "offset_ned_m", "yaw_offset_rad", "lift_m")
+
+    def __init__(self, north_m: float, east_m: float, ground_down_m: float, yaw_rad: float,
+                 first_point: TrajectoryPoint, keep_heading: bool = True, lift_m: float = 0.0):
+        vals = (north_m, east_m, ground_down_m, yaw_rad)
+        if not all(math.isfinite(v) for v in vals):
+            raise ValueError(f"anchor must be finite, got N {north_m}, E {east_m}, ground {ground_down_m}, "
+                             f"yaw {yaw_rad}")
+        self.north_m, self.east_m, self.ground_down_m = float(north_m), float(east_m), float(ground_down_m)
+        self.yaw_rad = float(yaw_rad)
+        if not (math.isfinite(lift_m) and lift_m >= 0.0):
+            raise ValueError(f"anchor lift must be >= 0 m, got {lift_m}")
+        #: the trajectory is flown this much above the ground (after a vertical take-off)
+        self.lift_m = float(lift_m)
+        p0 = first_point.pos_ned_m
+        self.offset_ned_m = (self.north_m - p0[0], self.east_m - p0[1], self.ground_down_m - self.lift_m)
+        self.yaw_offset_rad = _wrap_pi(self.yaw_rad - first_point.yaw_rad) if keep_heading else 0.0
+
+    def as_dict(self) -> dict[str, Any]:
+        return {"takeoff_ned_m": [self.north_m, self.east_m, self.ground_down_m], "heading_rad": self.yaw_rad,
+                "offset_ned_m": list(self.offset_ned_m), "yaw_offset_rad": self.yaw_offset_rad,
+                "lift_m": self.lift_m}
+
+
+def _wrap_pi(a: float) -> float:
+    return (a + math.pi) % (2.0 * math.pi) - math.pi
+
+
+class AnchoredTrajectory:
+    """``base`` moved to the take-off point (:class:`Anchor`): the reference in the autopilot's
+    local frame, the frame of every measurement. With a zero offset it is ``base`` to the bit."""
+
+    def __init__(self, base: Trajectory, anchor: Anchor):
+        self.base = base
+        self.anchor = anchor
+        self.duration_s = base.duration_s
+        self.name = getattr(base, "name", type(base).__name__)
+
+    def sample(self, t_s: float) -> TrajectoryPoint:
+        p = self.base.sample(t_s)
+        (dn, de, dd), dy = self.anchor.offset_ned_m, self.anchor.yaw_offset_rad
+        if dn == 0.0 and de == 0.0 and dd == 0.0 and dy == 0.0:
+            return p
+        n, e, d = p.pos_ned_m
+        yaw = _wrap_pi(p.yaw_rad + dy) if dy != 0.0 else p.yaw_rad
+        return TrajectoryPoint(t_s=p.t_s, pos_ned_m=(n + dn, e + de, d + dd), vel_ned_m_s=p.vel_ned_m_s,
+                               acc_ned_m_s2=p.acc_ned_m_s2, jerk_ned_m_s3=p.jerk_ned_m_s3, yaw_rad=yaw,
+                               yaw_rate_rad_s=p.yaw_rate_rad_s)

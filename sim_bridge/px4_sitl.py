@@ -88,7 +88,10 @@ class Px4Sitl:
         if r.returncode != 0:
             raise Px4SitlError(f"PX4 SITL did not start: {r.stderr.strip() or r.stdout.strip()}")
         self.dir = Path(r.stdout.strip().splitlines()[-1])
-        for name, value in self.params.items():
+        params = dict(self.params)
+        if self.kind == "sih" and self.f450:
+            params = {**f450_sih_extra_params(), **params}
+        for name, value in params.items():
             self.param_set(name, value)
         return self
 
@@ -163,6 +166,19 @@ class Px4Sitl:
 
     def __exit__(self, *exc) -> None:
         self.stop()
+
+
+def f450_sih_extra_params() -> dict[str, float]:
+    """What the launcher's ``--f450`` leaves at SIH's defaults and this project's F450 differs in:
+    SIH_Q_MAX, the yaw torque of one propeller at full thrust (SIH default 0.1 N·m; the F450 of
+    configs/vehicle/f450.yaml: torque_to_thrust_m × the rotor's maximum thrust = 0.807 N·m). With
+    the default the SIH quad has 1/8 of the F450's yaw authority, PX4's yaw-rate loop is that
+    much slower, and a companion's yaw loop tuned for the F450 rings on it (measured:
+    docs/companion.md, "PX4 SIH")."""
+    from companion.vehicle import load_vehicle
+
+    v = load_vehicle("f450")
+    return {"SIH_Q_MAX": round(v.torque_to_thrust_m * v.rotor_thrust_max_n, 4)}
 
 
 def _param_text(value: float) -> str:

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import asyncio
 import gc
+from collections import deque
 import math
 import os
 import time
@@ -30,6 +31,7 @@ import numpy as np
 from ..link import MavlinkLink
 from ..estimation.position_filter import PositionFilter
 from ..messages import Measurement, OutputMode, TrajectoryPoint, elapsed_s
+from ..trajectories import Anchor, AnchoredTrajectory
 from .safety import SafetyMonitor, observer_healthy
 from .setpoints import encode_setpoint, idle_setpoint, setpoint_fields
 from .signals import EventLog, SignalLog
@@ -48,6 +50,19 @@ MAV_RESULT_NAMES = {0: "ACCEPTED", 1: "TEMPORARILY_REJECTED", 2: "DENIED", 3: "U
 MSG_IDS = {"HEARTBEAT": 0, "SYS_STATUS": 1, "ATTITUDE": 30, "LOCAL_POSITION_NED": 32, "HIGHRES_IMU": 105,
            "BATTERY_STATUS": 147, "AUTOPILOT_VERSION": 148, "EXTENDED_SYS_STATE": 245}
 REQUIRED_STREAMS = ("ATTITUDE", "HIGHRES_IMU", "LOCAL_POSITION_NED")
+MAV_CMD_PARAM_REQUEST_READ_INDEX = -1      # PARAM_REQUEST_READ by name
+
+#: What a control stream is made from on PX4, and how fast that source updates, from the
+#: autopilot's own parameters (v1.15 mavlink streams: ATTITUDE from vehicle_attitude, which
+#: EKF2 publishes for every IMU sample; HIGHRES_IMU from sensor_combined, one per IMU sample;
+#: LOCAL_POSITION_NED from vehicle_local_position, one per EKF2 prediction). PX4 sends a stream
+#: only when its source has updated, so asking for more gets the source's rate.
+PX4_STREAM_SOURCES = {
+    "ATTITUDE": ("IMU_INTEG_RATE", lambda v: v, "IMU_INTEG_RATE {:g} Hz"),
+    "HIGHRES_IMU": ("IMU_INTEG_RATE", lambda v: v, "IMU_INTEG_RATE {:g} Hz"),
+    "LOCAL_POSITION_NED": ("EKF2_PREDICT_US", lambda v: 1e6 / v if v > 0 else math.inf,
+                           "EKF2_PREDICT_US {:g} us"),
+}
 MAV_TYPE_ONBOARD_CONTROLLER = 18
 MAV_AUTOPILOT_INVALID = 8
 MAV_STATE_ACTIVE = 4
@@ -61,11 +76,21 @@ EXIT_REFUSED = 4   # no autopilot, a refusal (mode, arming, output mode), stream
 # What the AUTOPILOT_VERSION of the HIL bridge carries so we can tell it from stock PX4.
 BRIDGE_MARKERS = (b"simbrdg", b"sim-bri", b"simbrid")
 
-COMMANDING = {"PRESTREAM", "OFFBOARD_REQ", "ARMING", "WAIT_PILOT", "FLY", "LAND", "LANDED"}
-FLYING = {"FLY", "LAND"}
+COMMANDING = {"PRESTREAM", "OFFBOARD_REQ", "ARMING", "WAIT_PILOT", "TAKEOFF", "FLY", "LAND", "LANDED"}
+FLYING = {"TAKEOFF", "FLY", "LAND"}
 
 #: the pre-stream may be this much shorter than loop.prestream_s [s] (see _ground_step)
 PRESTREAM_SLACK_S = 0.05
+
+#: the anchor's ground height is the mean measured height over this last stretch before the
+#: take-off [s]: not the complementary-filtered height, which follows the measured velocity,
+#: and PX4 SIH's EKF has shown +0.1-0.2 m/s of vertical velocity on the ground after a landing
+#: while its height went the other way (the filtered ground came 13 cm below the vehicle)
+ANCHOR_HEIGHT_WINDOW_S = 0.5
+
+#: a measured heading step beyond the gyro's turn by more than this in one sample [deg] is an
+#: estimator reset (MC_YAWRATE_MAX 200 deg/s turns 0.8 deg in a 4 ms sample)
+HEADING_RESET_DEG = 3.0
 
 #: gain [1/s] of the complementary filter on the height used for the ground height and the
 #: touchdown (companion.estimation.position_filter; the NDI-FTSMC's own default)
@@ -113,7 +138,12 @@ class Flight:
                  status: Callable[[dict], None] | None = None, vehicle_params=None):
         self.cfg = cfg
         self.controller = controller
+        #: the trajectory as configured (its own frame: first point at the vehicle, ground at
+        #: down = 0); self.trajectory becomes it anchored at the take-off point (local frame)
+        self.base_trajectory = trajectory
         self.trajectory = trajectory
+        self.anchor: Anchor | None = None
+        self.heading_resets: list[tuple[float, float]] = []   # (vehicle t, step rad)
         self.duration_s = duration_s
         self.log_dir = Path(log_dir)
         self.status_cb = status
@@ -129,6 +159,9 @@ class Flight:
         self.timesync_offset_ns: float | None = None
         self.timesync_rtt_ms: float | None = None
         self.stream_rates: dict[str, float] = {}
+        #: per control stream: the rate its source updates at on the autopilot (inf = unknown)
+        self.stream_ceilings_hz: dict[str, float] = {}
+        self._stream_ceiling_why: dict[str, str] = {}
         self.link: MavlinkLink | None = None
         self.events = EventLog(self.log_dir / "events.jsonl")
         self.signals = SignalLog(self.log_dir / "signals.csv")
@@ -153,6 +186,9 @@ class Flight:
         # ground" came 27 cm up, and the idle setpoints of LANDED dropped the vehicle.
         self._height_filter = PositionFilter(HEIGHT_FILTER_GAIN_1_S)
         self._z_filtered = 0.0
+        self._pos_filtered: tuple[float, float, float] | None = None
+        self._prestream_pos: tuple[float, float, float] | None = None   # filtered, at its start
+        self._z_window: deque = deque()        # (vehicle t, measured down) before take-off
         self._land_from: TrajectoryPoint | None = None
         self._land_t0 = 0.0
         self._landed_since: float | None = None
@@ -165,6 +201,9 @@ class Flight:
         rate = cfg["loop"]["rate_hz"]
         self.period_s = 1.0 / rate
         self._sync_imu = self._sync_pos = False    # decided once the firmware is known
+        self._use_autopilot_landed = False         # ditto (flight.land_detector)
+        self._takeoff_lift_m = 0.0                 # ditto (flight.takeoff)
+        self._takeoff_t0 = 0.0
         self._idle = idle_setpoint(self.output)
         self._stop_requested = False
         self._prestream_sent = 0
@@ -464,6 +503,11 @@ class Flight:
                 # safety layer takes over) rather than fly on a partial instant after a
                 # stall of this machine, which would make the flight differ from run to run.
                 self._sync_grace_s = max(self._sync_grace_s, self.cfg["safety"]["input_max_age_s"])
+        fl = self.cfg["flight"]
+        if fl["takeoff"] == "climb" or (fl["takeoff"] == "auto" and not self.firmware.is_hil_bridge):
+            self._takeoff_lift_m = fl["takeoff_height_m"]
+        ld = self.cfg["flight"]["land_detector"]
+        self._use_autopilot_landed = ld == "autopilot" or (ld == "auto" and not self.firmware.is_hil_bridge)
         if self.output == "actuators":
             ok, why = self.firmware.accepts_actuator_setpoints()
             if not ok:
@@ -472,8 +516,47 @@ class Flight:
         if not self.firmware.capabilities & 64 and self.output in ("attitude", "rates"):
             self.event("warning", "autopilot does not advertise SET_ATTITUDE_TARGET; trying anyway")
 
+    async def _read_param(self, name: str) -> float | None:
+        """One PX4 parameter by name (PARAM_REQUEST_READ); None if there is no answer (PX4 does
+        not answer an unknown name)."""
+        lc = self.cfg["link"]
+        for _ in range(lc["command_retries"] + 1):
+            self.telem.params.pop(name, None)
+            self.link.send(self.link.mav.param_request_read_encode(
+                self.telem.target_system, self.telem.target_component, name.encode("ascii"),
+                MAV_CMD_PARAM_REQUEST_READ_INDEX))
+            t_end = time.perf_counter() + lc["command_timeout_s"]
+            while time.perf_counter() < t_end:
+                if name in self.telem.params:
+                    return self.telem.params[name]
+                await asyncio.sleep(0.005)
+        return None
+
+    async def _stream_ceilings(self) -> None:
+        """How fast each control stream's source updates on this autopilot: PX4's parameters;
+        the HIL bridge gives what is asked (its streams are timed by its own clock)."""
+        for name in REQUIRED_STREAMS:
+            self.stream_ceilings_hz[name] = math.inf
+        if self.firmware is None or self.firmware.is_hil_bridge:
+            return
+        values: dict[str, float | None] = {}
+        for name, (param, to_hz, text) in PX4_STREAM_SOURCES.items():
+            if param not in values:
+                values[param] = await self._read_param(param)
+            v = values[param]
+            if v is None or not math.isfinite(v) or v <= 0:
+                self.event("warning", f"{param} not readable: the {name} rate is checked against the "
+                                      f"asked rate only")
+                continue
+            self.stream_ceilings_hz[name] = float(to_hz(v))
+            self._stream_ceiling_why[name] = text.format(v)
+        self.event("streams", "sources on the autopilot: " + ", ".join(
+            f"{k} <= {v:.0f} Hz ({self._stream_ceiling_why[k]})" for k, v in self.stream_ceilings_hz.items()
+            if math.isfinite(v)), ceilings_hz=self.stream_ceilings_hz)
+
     async def _request_streams(self) -> None:
         self.set_phase("STREAMS")
+        await self._stream_ceilings()
         for name, hz in self.cfg["streams"].items():
             if hz <= 0:
                 continue
@@ -484,17 +567,35 @@ class Flight:
                     raise FlightRefused(msg)
                 self.event("warning", msg)
 
+    def stream_requirement_hz(self, name: str) -> tuple[float, str]:
+        """The rate a control stream must reach, and why: (1 − stream_rate_tolerance) × the
+        rate it can have (the asked rate, capped by its source's update rate on the
+        autopilot), and never below what the controller needs (loop.stream_min_hz)."""
+        lc = self.cfg["loop"]
+        asked = self.cfg["streams"][name]
+        if asked <= 0:
+            asked = math.inf      # the autopilot's default: judge against the source only
+        ceiling = self.stream_ceilings_hz.get(name, math.inf)
+        expect = min(asked, ceiling)
+        floor = lc["stream_min_hz"][name]
+        need = (1.0 - lc["stream_rate_tolerance"]) * expect if math.isfinite(expect) else 0.0
+        if floor >= need:
+            return floor, f"the controller needs >= {floor:g} Hz (loop.stream_min_hz)"
+        src = f", its source gives <= {ceiling:.0f} Hz ({self._stream_ceiling_why[name]})" \
+            if ceiling < asked else ""
+        return need, (f"asked {self.cfg['streams'][name]:g} Hz{src}; accepted from "
+                      f"{need:.0f} Hz (1 - loop.stream_rate_tolerance)")
+
     def _verify_streams(self) -> None:
         window = self.cfg["loop"]["stream_check_s"]
-        tol = self.cfg["loop"]["stream_rate_tolerance"]
         problems = []
         for name, s in (("ATTITUDE", self.telem.attitude), ("HIGHRES_IMU", self.telem.imu),
                         ("LOCAL_POSITION_NED", self.telem.position)):
             rate = self.telem.rate_hz(s, window)
             self.stream_rates[name] = rate
-            asked = self.cfg["streams"][name]
-            if asked > 0 and rate < (1.0 - tol) * asked:
-                problems.append(f"{name} arrives at {rate:.0f} Hz, asked {asked:g} Hz")
+            need, why = self.stream_requirement_hz(name)
+            if rate < need:
+                problems.append(f"{name} arrives at {rate:.0f} Hz: {why}")
         self.event("streams", ", ".join(f"{k} {v:.0f} Hz" for k, v in self.stream_rates.items()),
                    rates=self.stream_rates)
         if problems:
@@ -594,9 +695,20 @@ class Flight:
         if not 0.0 <= dt <= 0.1:
             self._height_filter.reset()
             dt = 0.0
-        self._z_filtered = self._height_filter.update(meas.pos_ned_m, meas.vel_ned_m_s, dt)[2]
+        self._pos_filtered = self._height_filter.update(meas.pos_ned_m, meas.vel_ned_m_s, dt)
+        self._z_filtered = self._pos_filtered[2]
+        if phase == "PRESTREAM" and self._prestream_pos is None:
+            self._prestream_pos = self._pos_filtered
+        if phase not in FLYING:
+            # the measured heights of the last ANCHOR_HEIGHT_WINDOW_S, for the anchor's ground
+            zw = self._z_window
+            zw.append((meas.t_s, meas.pos_ned_m[2]))
+            while zw and meas.t_s - zw[0][0] > ANCHOR_HEIGHT_WINDOW_S:
+                zw.popleft()
         tb_ms = _stamp_ms(meas.t_s)
         if phase in FLYING:
+            if prev is not None and dt > 0.0:
+                self._check_heading_reset(prev, meas, dt)
             self._fly_cycle(meas, now, age, tb_ms)
         else:
             self._ground_cycle(meas, now, age, tb_ms)
@@ -731,13 +843,24 @@ class Flight:
         self.set_phase("DONE")
 
     def _check_start(self, meas: Measurement) -> None:
-        p0 = self.trajectory.sample(0.0).pos_ned_m
-        d = math.dist(p0, meas.pos_ned_m)
+        """The vehicle must stand still where the pre-take-off checks found it, and the
+        trajectory must start on the ground. Not the EKF origin: the trajectory is anchored
+        at the take-off point (:class:`~companion.trajectories.Anchor`)."""
         tol = self.cfg["safety"]["start_tolerance_m"]
+        p0 = self.base_trajectory.sample(0.0).pos_ned_m
+        if abs(p0[2]) > tol:
+            raise FlightRefused(f"the trajectory starts {-p0[2]:.2f} m above the ground (its down = "
+                                f"{p0[2]:g} m at t = 0; the take-off is from the ground, limit "
+                                f"safety.start_tolerance_m = {tol:g} m)")
+        s, p = self._prestream_pos, self._pos_filtered
+        if s is None or p is None:
+            raise FlightRefused("no position before take-off")
+        d = math.dist(s, p)
         if d > tol:
-            raise FlightRefused(f"the trajectory starts at NED {tuple(round(v, 2) for v in p0)} m, "
-                                f"{d:.2f} m from the vehicle at {tuple(round(v, 2) for v in meas.pos_ned_m)} m "
-                                f"(limit safety.start_tolerance_m = {tol:g} m)")
+            raise FlightRefused(f"the vehicle moved {d:.2f} m since the pre-take-off checks began "
+                                f"(NED {tuple(round(v, 2) for v in s)} -> {tuple(round(v, 2) for v in p)} m, "
+                                f"filtered; limit safety.start_tolerance_m = {tol:g} m): it must stand "
+                                f"still on the ground to take off")
 
     def _last_statustext(self) -> str:
         return f"({self.telem.statustexts[-1]})" if self.telem.statustexts else ""
@@ -745,16 +868,45 @@ class Flight:
     def _start_flight(self, meas: Measurement) -> None:
         self.controller.reset(meas)
         self.safety.reset()
-        self._t0 = meas.t_s
+        lift = self._takeoff_lift_m
+        # a vertical take-off first (flight.takeoff), then the trajectory's clock starts
+        self._takeoff_t0 = meas.t_s
+        self._t0 = meas.t_s + (self.cfg["flight"]["takeoff_time_s"] if lift > 0.0 else 0.0)
         self._z_ground = self._z_filtered     # averaged over the pre-stream on the ground
+        # The take-off point: north/east and heading as measured now, the position the
+        # controller flies on (PX4's EKF wanders by 0.1-0.2 m on the ground, so a filtered
+        # point would start the flight with that error, anchored at a place the estimate has
+        # already left); the ground height the mean measured height of the last 0.5 s (noise
+        # on the height, as the paper's σ 0.14 m, is averaged out). On the bridge's exact,
+        # noise-free start this is that point to the bit: the reference is then the configured
+        # trajectory unchanged.
+        zs = [z for _, z in self._z_window] or [meas.pos_ned_m[2]]
+        # (equal samples give that value exactly, which a float sum divided back need not)
+        z_anchor = zs[0] if min(zs) == max(zs) else math.fsum(zs) / len(zs)
+        self.anchor = Anchor(meas.pos_ned_m[0], meas.pos_ned_m[1], z_anchor, meas.euler_rad[2],
+                             self.base_trajectory.sample(0.0), keep_heading=self.cfg["flight"]["anchor_heading"],
+                             lift_m=lift)
+        self.trajectory = AnchoredTrajectory(self.base_trajectory, self.anchor)
+        self.safety.set_origin(self.anchor.north_m, self.anchor.east_m, self.anchor.ground_down_m)
+        a = self.anchor
+        self.event("anchor", f"trajectory anchored at the take-off point NED ({a.north_m:.3f}, {a.east_m:.3f}, "
+                             f"{a.ground_down_m:.3f}) m, heading {math.degrees(a.yaw_rad):.2f} deg: reference = "
+                             f"trajectory + ({a.offset_ned_m[0]:.3f}, {a.offset_ned_m[1]:.3f}, "
+                             f"{a.offset_ned_m[2]:.3f}) m, yaw + {math.degrees(a.yaw_offset_rad):.2f} deg"
+                             + (f", after a {lift:g} m vertical take-off" if lift > 0.0 else ""),
+                   **a.as_dict())
         self._seq_cmd = None
-        self.set_phase("FLY")
+        self.set_phase("TAKEOFF" if lift > 0.0 else "FLY")
         self.event("flight", f"flying {getattr(self.trajectory, 'name', type(self.trajectory).__name__)} "
                              f"for {self.duration_s:g} s with {self.controller.name} ({self.output})")
 
     # ---------------------------------------------------------- in the air
     def _reference(self, meas: Measurement) -> TrajectoryPoint:
         t_traj = elapsed_s(meas.t_s, self._t0)
+        if self.phase == "TAKEOFF":
+            if t_traj < 0.0:
+                return self._takeoff_reference(elapsed_s(meas.t_s, self._takeoff_t0), t_traj)
+            self.set_phase("FLY")
         if self.phase == "FLY" and t_traj >= self.duration_s:
             self._land_from = self.trajectory.sample(self.duration_s)
             self._land_t0 = meas.t_s
@@ -762,6 +914,23 @@ class Flight:
         if self.phase == "FLY":
             return self.trajectory.sample(t_traj)
         return self._land_reference(elapsed_s(meas.t_s, self._land_t0), t_traj)
+
+    def _takeoff_reference(self, tau: float, t_traj: float) -> TrajectoryPoint:
+        """TAKEOFF: straight up from the ground below the trajectory's first point to it
+        (lifted by takeoff_height_m), minimum jerk over takeoff_time_s, at its heading. Why:
+        the paper's circle moves off at 1.26 m/s from the ground; on PX4 SIH, whose EKF
+        wanders on the ground by 0.1-0.3 m/s, that chase a few cm above the ground banked the
+        vehicle 20 deg into the ground and the EKF lost its height (docs/companion.md)."""
+        from ..trajectories import min_jerk
+
+        p = self.trajectory.sample(0.0)
+        T = self.cfg["flight"]["takeoff_time_s"]
+        z_g = self.anchor.ground_down_m
+        dz = p.pos_ned_m[2] - z_g
+        s, s1, s2, s3 = min_jerk(tau / T)
+        return TrajectoryPoint(t_s=t_traj, pos_ned_m=(p.pos_ned_m[0], p.pos_ned_m[1], z_g + dz * s),
+                               vel_ned_m_s=(0.0, 0.0, dz * s1 / T), acc_ned_m_s2=(0.0, 0.0, dz * s2 / T ** 2),
+                               jerk_ned_m_s3=(0.0, 0.0, dz * s3 / T ** 3), yaw_rad=p.yaw_rad)
 
     def _land_reference(self, tau: float, t_traj: float) -> TrajectoryPoint:
         """LAND: from the trajectory's last point, brake to rest and go down at land_speed to
@@ -802,12 +971,21 @@ class Flight:
         if bad:
             self._safe_action(bad)
             return
+        if self._use_autopilot_landed and self.telem.landed_state:
+            # PX4's land detector, not the controller's heuristic: on PX4 SIH the EKF's
+            # velocity on the ground is 0.1-0.3 m/s of noise, which the heuristic (|v| > 0.1
+            # m/s = airborne) took for a lift-off at t = 0, so the controller banked the
+            # vehicle on the ground (docs/companion.md, "PX4 SIH").
+            set_landed = getattr(self.controller, "set_landed", None)
+            if set_landed is not None:
+                set_landed(self.telem.landed_state == MAV_LANDED_STATE_ON_GROUND)
         try:
             out = self.controller.update(meas, ref)
         except Exception as exc:   # noqa: BLE001 - the numerical core must not take the process down
             self._safe_action(f"controller raised {type(exc).__name__}: {exc}")
             return
-        touchdown = self.phase == "LAND" and self._z_filtered > self._z_ground - 0.5
+        touchdown = self.phase == "LAND" and (self._z_filtered > self._z_ground - 0.5
+                                              or self._stalled_on_ground(meas, ref))
         bad = self.safety.check_output(out, meas.t_s, check_observer=not touchdown)
         if bad:
             self._safe_action(bad)
@@ -826,13 +1004,62 @@ class Flight:
         if self.phase == "LAND":
             self._check_landed(meas)
 
+    def _check_heading_reset(self, prev: Measurement, meas: Measurement, dt: float) -> None:
+        """An estimator heading reset: the measured yaw steps by more than HEADING_RESET_DEG
+        beyond what the gyro turned in one sample (PX4 SIH's EKF2 realigned its heading by
+        10 deg, in one 4 ms sample, about 1 m after take-off). Shift the reference's heading
+        by the same step, as PX4's own position control applies the EKF's heading-reset delta
+        to its yaw setpoint, instead of yawing the vehicle back to the old heading."""
+        a = self.anchor
+        if a is None or not self.cfg["flight"]["anchor_heading"]:
+            return
+        d_meas = math.remainder(meas.euler_rad[2] - prev.euler_rad[2], 2.0 * math.pi)
+        # yaw rate from the body rates (ψ̇ = (q sφ + r cφ)/cθ), over the sample
+        phi, th = meas.euler_rad[0], meas.euler_rad[1]
+        g = meas.gyro_frd_rad_s
+        c_th = math.cos(th)
+        if not (math.isfinite(d_meas) and all(math.isfinite(v) for v in g)) or abs(c_th) < 0.2:
+            return
+        step = d_meas - (g[1] * math.sin(phi) + g[2] * math.cos(phi)) / c_th * dt
+        if abs(step) <= math.radians(HEADING_RESET_DEG):
+            return
+        a.yaw_offset_rad = math.remainder(a.yaw_offset_rad + step, 2.0 * math.pi)
+        if self._land_from is not None:
+            lf = self._land_from
+            self._land_from = TrajectoryPoint(t_s=lf.t_s, pos_ned_m=lf.pos_ned_m, vel_ned_m_s=lf.vel_ned_m_s,
+                                              acc_ned_m_s2=lf.acc_ned_m_s2, jerk_ned_m_s3=lf.jerk_ned_m_s3,
+                                              yaw_rad=math.remainder(lf.yaw_rad + step, 2.0 * math.pi),
+                                              yaw_rate_rad_s=lf.yaw_rate_rad_s)
+        self.heading_resets.append((meas.t_s, step))
+        self.event("heading_reset", f"the autopilot's heading stepped by {math.degrees(step):.2f} deg in one "
+                                    f"sample (an estimator reset, not a turn): reference yaw shifted with it",
+                   step_rad=step, yaw_offset_rad=a.yaw_offset_rad)
+
+    def _stalled_on_ground(self, meas: Measurement, ref: TrajectoryPoint) -> bool:
+        """With the autopilot's land detector (PX4): PX4 says it is on the ground, or, landing,
+        the reference descends at the full land speed 0.2 m below the vehicle and the vehicle
+        does not descend (in the air it follows at that speed; at the start of the descent the
+        reference is slower, so a vehicle lagging there is not taken for one on the ground: it
+        was, once, and the idle setpoints dropped it from 1 m). Why: PX4 SIH's EKF height
+        drifted 0.2-0.3 m over a 20 s flight and kept drifting on the ground, so "back at the
+        take-off height" never came, the landing was not seen and the observer, outside its
+        free-flight model in ground contact, tripped the safety before PX4's detector spoke."""
+        if not self._use_autopilot_landed or ref is None:
+            return False
+        if self.telem.landed_state == MAV_LANDED_STATE_ON_GROUND:
+            return True
+        return (ref.vel_ned_m_s[2] >= 0.9 * self.cfg["flight"]["land_speed_m_s"]
+                and ref.pos_ned_m[2] - meas.pos_ned_m[2] > 0.2 and abs(meas.vel_ned_m_s[2]) < 0.25)
+
     def _check_landed(self, meas: Measurement) -> None:
         t = self.telem
         fl = self.cfg["flight"]
         z = self._z_filtered
         low = z > self._z_ground - 0.15
-        near = low and abs(meas.vel_ned_m_s[2]) < 0.25
-        px4_landed = t.landed_state == MAV_LANDED_STATE_ON_GROUND and low
+        near = (low or self._stalled_on_ground(meas, self._last_ref)) and abs(meas.vel_ned_m_s[2]) < 0.25
+        # PX4's own verdict is the authority on PX4 (it disarms on it); on the bridge it must
+        # agree with the height
+        px4_landed = t.landed_state == MAV_LANDED_STATE_ON_GROUND and (low or self._use_autopilot_landed)
         # On the ground the controller only winds up against it (its reference is below the
         # ground); with actuator setpoints the mixer's desaturation can even lift the vehicle
         # off again. So contact (within 5 cm of the take-off height) ends the descent at once.
@@ -879,6 +1106,7 @@ class Flight:
             "meas_phi": meas.euler_rad[0], "meas_theta": meas.euler_rad[1], "meas_psi": meas.euler_rad[2],
             "meas_p": meas.gyro_frd_rad_s[0], "meas_q": meas.gyro_frd_rad_s[1], "meas_r": meas.gyro_frd_rad_s[2],
             "input_age_ms": age * 1e3, "cycle_us": cycle_us, "latency_us": latency_us, "sent": int(sent),
+            "landed_state": self.telem.landed_state,
         }
         if ref is not None:
             row.update(ref_x=ref.pos_ned_m[0], ref_y=ref.pos_ned_m[1], ref_z=ref.pos_ned_m[2],
@@ -921,6 +1149,8 @@ class Flight:
             "firmware": self.firmware.text if self.firmware else None,
             "output": self.output, "controller": getattr(self.controller, "name", "?"),
             "link": self.cfg["link"]["url"], "stream_rates_hz": self.stream_rates,
+            "anchor": self.anchor.as_dict() if self.anchor is not None else None,
+            "heading_resets": self.heading_resets,
             "timesync_offset_ms": (self.timesync_offset_ns * 1e-6) if self.timesync_offset_ns is not None else None,
             "timesync_rtt_ms": self.timesync_rtt_ms,
             "loop": self.stats.summary(), "safety_trips": self.safety.trips,

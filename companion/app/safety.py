@@ -23,11 +23,18 @@ class SafetyMonitor:
         self.box_min = safety_cfg["geofence"]["min_ned_m"]
         self.box_max = safety_cfg["geofence"]["max_ned_m"]
         self.unhealthy_max_s = safety_cfg["observer_unhealthy_max_s"]
+        #: the geofence box is relative to this point (the take-off point, ground at 0)
+        self.origin_ned_m = (0.0, 0.0, 0.0)
         self._unhealthy_since: float | None = None
         self.trips: dict[str, int] = {}
 
     def reset(self) -> None:
         self._unhealthy_since = None
+
+    def set_origin(self, north_m: float, east_m: float, down_m: float) -> None:
+        """Put the geofence box's origin at the take-off point (the EKF origin of a real
+        vehicle is wherever it started, its ground not at z = 0)."""
+        self.origin_ned_m = (float(north_m), float(east_m), float(down_m))
 
     def check_inputs(self, input_age_s: float, which: str) -> str | None:
         if input_age_s > self.max_age_s:
@@ -45,9 +52,10 @@ class SafetyMonitor:
         if tilt > self.max_tilt_rad:
             return f"tilt {math.degrees(tilt):.1f} deg beyond the limit {math.degrees(self.max_tilt_rad):.0f} deg"
         for i, axis in enumerate("NED"):
-            v = meas.pos_ned_m[i]
+            v = meas.pos_ned_m[i] - self.origin_ned_m[i]
             if v < self.box_min[i] or v > self.box_max[i]:
-                return (f"geofence: {axis} = {v:.2f} m outside [{self.box_min[i]:g}, {self.box_max[i]:g}] m")
+                return (f"geofence: {axis} = {v:.2f} m from the take-off point, outside "
+                        f"[{self.box_min[i]:g}, {self.box_max[i]:g}] m")
         return None
 
     def check_output(self, out: ControlOutput, t_s: float, check_observer: bool = True) -> str | None:

@@ -62,7 +62,13 @@ LOOP_SCHEMA = Schema(
         "stream_check_s": Field("float", default=1.0, min=0.1, max=30.0,
                                 doc="vehicle-time window over which stream rates are verified"),
         "stream_rate_tolerance": Field("float", default=0.5, min=0.0, max=1.0,
-                                       doc="a stream is accepted at >= (1 - tolerance) x asked rate"),
+                                       doc="a stream is accepted at >= (1 - tolerance) x min(asked rate, "
+                                           "the rate its source updates at on the autopilot)"),
+        "stream_min_hz": Field(Schema({
+            "ATTITUDE": Field("float", default=100.0, min=0.0, max=1000.0),
+            "HIGHRES_IMU": Field("float", default=100.0, min=0.0, max=1000.0),
+            "LOCAL_POSITION_NED": Field("float", default=50.0, min=0.0, max=1000.0),
+        }), doc="what the controller needs whatever the autopilot can give: slower is refused"),
         "prestream_s": Field("float", default=1.5, min=0.1, max=30.0,
                              doc="vehicle seconds of setpoints streamed before asking for OFFBOARD"),
         "status_period_s": Field("float", default=1.0, min=0.05, max=60.0),
@@ -96,7 +102,8 @@ SAFETY_SCHEMA = Schema(
         "action": Field("str", default="hold", choices=("hold", "land"),
                         doc="safe action: ask PX4 to hold (AUTO_LOITER) or land (AUTO_LAND)"),
         "start_tolerance_m": Field("float", default=1.0, min=0.0, max=100.0,
-                                   doc="refuse to take off if the trajectory starts farther than this from the vehicle"),
+                                   doc="refuse to take off if the vehicle moved more than this during the "
+                                       "pre-take-off checks, or the trajectory starts higher than this"),
     }
 )
 
@@ -108,6 +115,20 @@ FLIGHT_SCHEMA = Schema(
         "trajectory": Field("str", default=None, doc="trajectory YAML (overrides the scenario's)"),
         "duration_s": Field("float", default=None, min=0.0, min_exclusive=True, max=3600.0,
                             doc="time on the trajectory before landing (default: the trajectory's)"),
+        "anchor_heading": Field("bool", default=True,
+                                doc="offset the reference yaw by the vehicle's heading at take-off (the "
+                                    "trajectory's position is always anchored at the take-off point)"),
+        "takeoff": Field("str", default="auto", choices=("auto", "none", "climb"),
+                         doc="none: the trajectory starts on the ground (the paper's set-up); climb: a "
+                             "vertical minimum-jerk climb of takeoff_height_m over takeoff_time_s first, "
+                             "the trajectory then flown that much higher; auto: climb on PX4, none on "
+                             "the HIL bridge"),
+        "takeoff_height_m": Field("float", default=1.0, min=0.0, max=100.0),
+        "takeoff_time_s": Field("float", default=3.0, min=0.5, max=120.0),
+        "land_detector": Field("str", default="auto", choices=("auto", "autopilot", "heuristic"),
+                               doc="on the ground or in the air, for the controller's take-off rules: the "
+                                   "autopilot's landed state (EXTENDED_SYS_STATE), the controller's own "
+                                   "heuristic, or auto = the autopilot's on PX4, the heuristic on the bridge"),
         "pilot_wait_s": Field("float", default=120.0, min=0.0, max=3600.0),
         "land_speed_m_s": Field("float", default=0.7, min=0.05, max=3.0),
         "landed_hold_s": Field("float", default=0.5, min=0.0, max=10.0,

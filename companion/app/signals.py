@@ -31,7 +31,7 @@ BASE_COLUMNS = [
     "est_phi", "est_theta", "est_psi", "est_p", "est_q", "est_r", "est_healthy",
     "sp_qw", "sp_qx", "sp_qy", "sp_qz", "sp_p", "sp_q", "sp_r",
     "sp_tau_x", "sp_tau_y", "sp_tau_z", "sp_thrust",
-    "input_age_ms", "cycle_us", "latency_us", "sent",
+    "input_age_ms", "cycle_us", "latency_us", "sent", "landed_state",
 ]
 
 

@@ -9,6 +9,7 @@ lengths, non-finite values, time going backwards) are counted and ignored, never
 from __future__ import annotations
 
 import math
+import struct
 from dataclasses import dataclass, field
 
 from ..messages import Measurement
@@ -27,6 +28,8 @@ MAV_TYPE_GCS = 6
 MAV_MODE_FLAG_SAFETY_ARMED = 128
 MAV_MODE_FLAG_CUSTOM_MODE_ENABLED = 1
 MAV_LANDED_STATE_ON_GROUND = 1
+MAV_PARAM_TYPE_UINT32 = 5
+MAV_PARAM_TYPE_INT32 = 6
 
 
 def px4_custom_mode(main: int, sub: int = 0) -> int:
@@ -144,6 +147,7 @@ class Telemetry:
         self.autopilot_version = None
         self.acks: list = []
         self.timesync: list = []
+        self.params: dict[str, float] = {}     # PARAM_VALUE answers, PX4's int32 decoded
 
     # ------------------------------------------------------------------ state
     @property
@@ -265,6 +269,16 @@ class Telemetry:
         del self.acks[:-50]
         return "COMMAND_ACK"
 
+    def _param_value(self, msg, now: float):
+        name = msg.param_id if isinstance(msg.param_id, str) else bytes(msg.param_id).decode("ascii", "replace")
+        name = name.rstrip("\x00")
+        value = float(msg.param_value)
+        if int(msg.param_type) in (MAV_PARAM_TYPE_INT32, MAV_PARAM_TYPE_UINT32):
+            # PX4 sends integer parameters as their bytes in the float field
+            value = float(struct.unpack("<i", struct.pack("<f", value))[0])
+        self.params[name] = value
+        return "PARAM_VALUE"
+
     def _timesync(self, msg, now: float):
         self.timesync.append((int(msg.tc1), int(msg.ts1), now))
         del self.timesync[:-50]
@@ -321,4 +335,5 @@ _HANDLERS = {
     "AUTOPILOT_VERSION": Telemetry._autopilot_version,
     "COMMAND_ACK": Telemetry._ack,
     "TIMESYNC": Telemetry._timesync,
+    "PARAM_VALUE": Telemetry._param_value,
 }

@@ -293,7 +293,12 @@ class NdiFtsmc:
             c = self._climb_since_landed
             if c is not None:
                 c -= vel[2] * dt
-                if c < LIFTOFF_CLEARANCE_M:
+                # or 0.5 m above where the controller was reset, as the heuristic: PX4 SIH's EKF
+                # has shown a vertical velocity of +0.1-0.2 m/s (down) for seconds after a landing
+                # while its height rose, and the climb integral alone kept the ground's rules
+                # (level, no position control) 12 s into a flight
+                zr = self._z_reset
+                if c < LIFTOFF_CLEARANCE_M and not (zr is not None and zr - pos[2] > 0.5):
                     self._climb_since_landed = c
                     return True
                 self._climb_since_landed = None

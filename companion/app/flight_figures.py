@@ -1,0 +1,101 @@
+"""Take-off and tracking figures of one flight, from its ``signals.csv`` (pure, no I/O but the read).
+
+What they are for: a flight on a real autopilot (PX4 SIH) has no truth log, so these are
+judged on the measured state (PX4's EKF), the frame the reference is logged in. They are
+the figures that showed the take-off problems on PX4 (docs/companion.md, "PX4 SIH"):
+
+Time here runs from the take-off (the first TAKEOFF cycle, or FLY without one).
+
+* ``pos_err_t0_m``, ``yaw_err_t0_deg``: |reference − measured| position and yaw at the
+  take-off (the anchor);
+* ``ground_tilt_cmd_max_deg``: the largest commanded tilt while the autopilot's land
+  detector said "on the ground" (EXTENDED_SYS_STATE; NaN if it never did during FLY);
+* ``bank_peak_2s_deg``: the largest tilt (acos(cos φ cos θ)) in the first 2 s;
+  ``bank_peak_takeoff_deg``: the same over the TAKEOFF phase (NaN without one);
+* ``yaw_pp_deg``, ``yaw_err_max_deg``: peak-to-peak and largest |measured − reference| yaw
+  from 2 s after the take-off to the end of FLY (the ringing); ``yaw_err_rms_deg`` its RMS,
+  which a single EKF heading reset (a step of the measured yaw, PX4 SIH: ~10 deg once in
+  flight) moves little;
+* ``pos_rms_m`` / ``pos_max_m``: 3-D tracking error over FLY from 5 s on (after the climb
+  transient), RMS and maximum.
+
+``python -m companion.app.flight_figures LOGDIR`` prints them.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import math
+import sys
+from pathlib import Path
+
+
+def _wrap_pi(a: float) -> float:
+    return (a + math.pi) % (2.0 * math.pi) - math.pi
+
+
+def flight_figures(log_dir: str | Path) -> dict[str, float]:
+    path = Path(log_dir) / "signals.csv"
+    rows = []
+    with open(path, newline="") as f:
+        for r in csv.DictReader(f):
+            if r["phase"] not in ("TAKEOFF", "FLY") or not r["t_traj_s"] or not r["ref_x"]:
+                continue
+            row = {k: float(r[k]) for k in ("t_s", "t_traj_s", "ref_x", "ref_y", "ref_z", "ref_yaw", "meas_x",
+                                            "meas_y", "meas_z", "meas_phi", "meas_theta", "meas_psi")}
+            for k in ("landed_state", "sig_phi_d", "sig_theta_d"):
+                row[k] = float(r[k]) if r.get(k) else math.nan
+            row["phase"] = r["phase"]
+            rows.append(row)
+    if not rows:
+        raise ValueError(f"{path}: no FLY rows to judge")
+
+    def err(r):
+        return math.dist((r["ref_x"], r["ref_y"], r["ref_z"]), (r["meas_x"], r["meas_y"], r["meas_z"]))
+
+    def tilt_deg(r):
+        return math.degrees(math.acos(max(-1.0, min(1.0, math.cos(r["meas_phi"]) * math.cos(r["meas_theta"])))))
+
+    t_start = rows[0]["t_s"]
+    first2 = [r for r in rows if r["t_s"] - t_start <= 2.0]
+    after = [r for r in rows if r["t_s"] - t_start >= 2.0]
+    settled = [r for r in rows if r["phase"] == "FLY" and r["t_traj_s"] >= 5.0]
+    takeoff = [r for r in rows if r["phase"] == "TAKEOFF"]
+    yaw_err = [math.degrees(_wrap_pi(r["meas_psi"] - r["ref_yaw"])) for r in after]
+    errs = [err(r) for r in settled]
+    ground = [math.degrees(math.acos(max(-1.0, min(1.0, math.cos(r["sig_phi_d"]) * math.cos(r["sig_theta_d"])))))
+              for r in rows if r["landed_state"] == 1.0]
+    return {
+        "fly_s": rows[-1]["t_traj_s"] if rows[-1]["phase"] == "FLY" else 0.0,
+        "takeoff_s": (takeoff[-1]["t_s"] - takeoff[0]["t_s"]) if takeoff else 0.0,
+        "bank_peak_takeoff_deg": max(tilt_deg(r) for r in takeoff) if takeoff else math.nan,
+        "pos_err_t0_m": err(rows[0]),
+        "yaw_err_t0_deg": abs(math.degrees(_wrap_pi(rows[0]["meas_psi"] - rows[0]["ref_yaw"]))),
+        "ground_tilt_cmd_max_deg": max(ground) if ground else math.nan,
+        "ground_cycles": float(len(ground)),
+        "bank_peak_2s_deg": max(tilt_deg(r) for r in first2),
+        "yaw_pp_deg": (max(yaw_err) - min(yaw_err)) if yaw_err else math.nan,
+        "yaw_err_max_deg": max(abs(v) for v in yaw_err) if yaw_err else math.nan,
+        "yaw_err_rms_deg": math.sqrt(sum(v * v for v in yaw_err) / len(yaw_err)) if yaw_err else math.nan,
+        "pos_rms_m": math.sqrt(sum(e * e for e in errs) / len(errs)) if errs else math.nan,
+        "pos_max_m": max(errs) if errs else math.nan,
+    }
+
+
+def main(argv: list[str] | None = None) -> int:
+    args = sys.argv[1:] if argv is None else argv
+    if len(args) != 1:
+        print("usage: python -m companion.app.flight_figures LOGDIR", file=sys.stderr)
+        return 2
+    try:
+        figs = flight_figures(args[0])
+    except (OSError, ValueError, KeyError) as exc:
+        print(f"flight_figures: {exc}", file=sys.stderr)
+        return 2
+    print(json.dumps({k: round(v, 4) for k, v in figs.items()}))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,99 @@
+"""`companion fly` against the real PX4 v1.15 SITL with its own simulator (SIH, set to the F450).
+
+One PX4 for the module (the ``px4_sih`` fixture; its EKF takes 30-45 s to align). PX4 SIH
+runs in real time. The companion flies its default configuration (the paper's circle,
+ndi_ftsmc) for 15 s in each PX4 mode it can use, lands and PX4 disarms; both flights share
+the PX4 (it disarms itself after landing, COM_DISARM_LAND, and the companion disarms first).
+What each assertion guards is in docs/companion.md ("PX4 SIH").
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import pytest
+
+from companion.app.flight_figures import flight_figures
+from test_companion_support import ROOT, companion_cmd, events
+
+pytestmark = pytest.mark.px4
+
+FLY_S = 15.0
+
+
+def _run(tmp_path, name: str, *extra: str, timeout_s: float = 120.0):
+    log_dir = tmp_path / name
+    cmd = companion_cmd("udpin://0.0.0.0:14540", log_dir, *extra)
+    r = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=timeout_s,
+                       stdin=subprocess.DEVNULL)
+    return r, log_dir
+
+
+def _phases(log_dir) -> list[str]:
+    return [e["new_phase"] for e in events(log_dir) if e["kind"] == "phase"]
+
+
+def test_actuators_are_refused_by_px4_1_15_before_anything_flies(px4_sih, tmp_path):
+    r, log_dir = _run(tmp_path, "actuators", "--output", "actuators", timeout_s=60)
+    assert r.returncode == 4, r.stderr[-2000:]
+    assert "PX4 1.15.3" in r.stderr and "SET_ACTUATOR_CONTROL_TARGET was removed in PX4 v1.14" in r.stderr
+    assert "--output attitude or --output rates" in r.stderr
+    phases = _phases(log_dir)
+    assert "ARMING" not in phases and "OFFBOARD_REQ" not in phases and "PRESTREAM" not in phases
+    # nothing was ever asked of the vehicle: no arm or mode command, no setpoint in the tlog
+    from pymavlink import mavutil
+
+    tlog = mavutil.mavlink_connection(str(log_dir / "flight.tlog"))
+    sent = []
+    while (m := tlog.recv_match()) is not None:
+        if m.get_srcComponent() == 191:
+            sent.append(m.get_type())
+    assert "SET_ACTUATOR_CONTROL_TARGET" not in sent and "SET_ATTITUDE_TARGET" not in sent
+    assert "disarmed" in px4_sih.cmd("commander", "status").lower()
+
+
+@pytest.mark.parametrize("output", ["attitude", "rates"])
+def test_the_default_configuration_flies_px4_sih_takes_off_tracks_and_lands(px4_sih, tmp_path, output):
+    r, log_dir = _run(tmp_path, output, "--output", output, "--duration", str(FLY_S))
+    assert r.returncode == 0, r.stderr[-3000:]
+    summary = json.loads((log_dir / "summary.json").read_text())
+    assert summary["end_reason"] == "landed and disarmed"
+    assert summary["firmware"].startswith("PX4 1.15")
+    phases = _phases(log_dir)
+    # flight.takeoff auto: on PX4 a 1 m vertical take-off first, then the trajectory
+    for p in ("PRESTREAM", "OFFBOARD_REQ", "ARMING", "TAKEOFF", "FLY", "LAND", "LANDED", "DONE"):
+        assert p in phases, phases
+    ev = events(log_dir)
+    # the stream rule accepted what PX4 gives (it sends a stream only when its source updates)
+    rates = next(e for e in ev if e["kind"] == "streams" and "rates" in e)["rates"]
+    assert rates["LOCAL_POSITION_NED"] >= 50 and rates["ATTITUDE"] >= 125, rates
+    anchor = summary["anchor"]
+    assert anchor is not None and len(anchor["takeoff_ned_m"]) == 3
+
+    figs = flight_figures(log_dir)
+    assert figs["fly_s"] >= FLY_S - 0.1, figs
+    # Anchored: the reference starts where the EKF has the vehicle (the EKF origin is not the
+    # take-off point: without the anchor the circle started 6.5 m away and was refused). What is
+    # left at t = 0 is the EKF's wander on the ground between the ground-height filter and now.
+    assert figs["pos_err_t0_m"] < 0.3, figs
+    # ... and at the vehicle's heading: no yaw step at take-off (SIH starts at a heading of a few
+    # to 30 degrees).
+    assert figs["yaw_err_t0_deg"] < 0.5, figs
+    # PX4's land detector, not the controller's heuristic (which took the EKF's 0.1-0.3 m/s of
+    # velocity noise on the ground for a lift-off and banked the vehicle on the ground):
+    # while PX4 says "on the ground" the controller commands no tilt.
+    assert figs["ground_cycles"] >= 1, figs
+    assert figs["ground_tilt_cmd_max_deg"] < 0.5, figs
+    # The first 2 s: the circle runs away at 1.26 m/s from t = 0 (the paper's start), so the
+    # vehicle banks to catch up, limited by the take-off tilt rules; measured 7-22 deg.
+    assert figs["bank_peak_2s_deg"] < 30.0, figs
+    # No yaw ringing: with SIH's default propeller torque (SIH_Q_MAX 0.1 N·m, 1/8 of the F450's)
+    # it rang up to ±6-9 deg; sim_bridge.px4_sitl sets the F450's.
+    # (a heading reset of PX4's EKF, a 10 deg step of the measured yaw in one sample about 1 m
+    # up, is followed by the reference, as PX4's own position control does, not yawed back)
+    assert figs["yaw_err_max_deg"] < 8.0 and figs["yaw_err_rms_deg"] < 2.0, figs
+    # Tracking on PX4's own estimate (no truth here), from 5 s on.
+    assert figs["pos_rms_m"] < 0.6 and figs["pos_max_m"] < 1.2, figs
+    print(output, json.dumps({k: round(v, 3) for k, v in figs.items()}), file=sys.stderr)
