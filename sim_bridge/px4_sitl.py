@@ -88,7 +88,10 @@ class Px4Sitl:
         if r.returncode != 0:
             raise Px4SitlError(f"PX4 SITL did not start: {r.stderr.strip() or r.stdout.strip()}")
         self.dir = Path(r.stdout.strip().splitlines()[-1])
-        for name, value in self.params.items():
+        params = dict(self.params)
+        if self.kind == "sih" and self.f450:
+            params = {**f450_sih_extra_params(), **params}
+        for name, value in params.items():
             self.param_set(name, value)
         return self
 
@@ -176,30 +179,24 @@ class Px4Sitl:
 
 
 def read_params_file(path: str | Path) -> dict[str, float | int]:
-    """A QGroundControl ``.params`` file (``vehicle-id component-id name value type``, tab
-    separated, ``#`` comments) as {name: value}; type 6 INT32 → int, 9 REAL32 → float.
-    A malformed line raises ValueError naming the file and the line."""
-    path = Path(path)
-    out: dict[str, float | int] = {}
-    for n, raw in enumerate(path.read_text().splitlines(), 1):
-        line = raw.strip()
-        if not line or line.startswith("#"):
-            continue
-        cols = line.split()
-        if len(cols) != 5:
-            raise ValueError(f"{path}:{n}: expected 5 columns (Vehicle-Id Component-Id Name Value Type), "
-                             f"got {len(cols)}: {raw!r}")
-        name, value, ptype = cols[2], cols[3], cols[4]
-        try:
-            if ptype == "6":
-                out[name] = int(value)
-            elif ptype == "9":
-                out[name] = float(value)
-            else:
-                raise ValueError(f"type {ptype} (PX4 uses 6 INT32, 9 REAL32)")
-        except ValueError as exc:
-            raise ValueError(f"{path}:{n}: {name}: {exc}") from None
-    return out
+    """A QGroundControl ``.params`` file as {name: value} (INT32 → int, REAL32 → float);
+    companion.px4params reads it (ConfigError naming the file and line if malformed)."""
+    from companion.px4params import read_qgc_params
+
+    return {row.name: row.value for row in read_qgc_params(path)}
+
+
+def f450_sih_extra_params() -> dict[str, float]:
+    """What the launcher's ``--f450`` leaves at SIH's defaults and this project's F450 differs in:
+    SIH_Q_MAX, the yaw torque of one propeller at full thrust (SIH default 0.1 N·m; the F450 of
+    configs/vehicle/f450.yaml: torque_to_thrust_m × the rotor's maximum thrust = 0.807 N·m). With
+    the default the SIH quad has 1/8 of the F450's yaw authority, PX4's yaw-rate loop is that
+    much slower, and a companion's yaw loop tuned for the F450 rings on it (measured:
+    docs/companion.md, "PX4 SIH")."""
+    from companion.vehicle import load_vehicle
+
+    v = load_vehicle("f450")
+    return {"SIH_Q_MAX": round(v.torque_to_thrust_m * v.rotor_thrust_max_n, 4)}
 
 
 def _param_text(value: float) -> str:
