@@ -19,6 +19,25 @@ Invalid setpoints (non-finite numbers, a quaternion without direction) are rejec
 counted (``rejected``); the last good one stays in force, or, if there never was one, a
 level attitude at hover thrust. A flying process must not die on bad input.
 
+What runs, as PX4 v1.15 (measured against PX4 SIH: benchmarks/px4_loops.py, docs/bridge.md
+"inner loops vs PX4"):
+
+* the gyro through PX4's sensor pipeline: a 2nd-order Butterworth low pass at
+  IMU_GYRO_CUTOFF (40 Hz) for the rate loop, the D term's angular acceleration the raw
+  gyro's derivative low-passed at IMU_DGYRO_CUTOFF (30 Hz, 2nd order);
+* the attitude P law (AttitudeControl.cpp) and the rate PID (RateControl.cpp) of
+  companion.control.cascaded_pid, PX4's default MC_* gains;
+* :class:`Px4Allocator`, PX4's control allocator: the pseudo-inverse of the rotors'
+  effectiveness with PX4's normalisation (for the X quad a roll or pitch torque of 1 moves
+  each motor by 1/√2 and a yaw torque of 1 by 1, where companion.mixer's normalisation
+  moves them by 1/2), the sequential desaturation of MC_AIRMODE, clipping, the unallocated
+  torque fed back to the rate integrators; then the output's thrust model THR_MDL_FAC (the
+  simulated ESC is thrust-linear, as SIH's: THR_MDL_FAC = 0, PX4's default, describes it).
+
+The PX4 parameters come from :class:`~companion.control.cascaded_pid.Px4Gains` (PX4 names, see
+``Px4Gains.from_params``), so one PX4 parameter file configures PX4 and the emulation
+(:meth:`Px4InnerLoops.apply_params`).
+
 For PX4's own modes (hold, takeoff, land) the bridge runs
 :class:`companion.control.cascaded_pid.PositionController` (``.position`` here, PX4
 defaults) and feeds its AttitudeTarget to :meth:`Px4InnerLoops.motor_commands`.
@@ -33,12 +52,12 @@ from companion.control.cascaded_pid import (
     PositionController,
     Px4Gains,
     RateController,
-    mix_with_saturation,
 )
 from companion.frames import euler_to_quat
 from companion.messages import ActuatorTarget, AttitudeTarget, Measurement, RatesTarget, Setpoint, elapsed_s
 from companion.mixer import Mixer
 from companion.vehicle import VehicleParams
+import numpy as np
 
 Vec3 = tuple[float, float, float]
 
@@ -61,8 +80,155 @@ def setpoint_is_valid(sp: Setpoint) -> bool:
     return False
 
 
+class LowPass2p:
+    """PX4's ``math::LowPassFilter2p``: a 2nd-order Butterworth biquad (bilinear transform),
+    reset to the first sample; a pass-through if the cutoff is 0 or not below Nyquist."""
+
+    def __init__(self, sample_rate_hz: float, cutoff_hz: float):
+        self.enabled = cutoff_hz > 0.0 and cutoff_hz < 0.5 * sample_rate_hz
+        if self.enabled:
+            ohm = math.tan(math.pi * cutoff_hz / sample_rate_hz)
+            c = 1.0 + 2.0 * math.cos(math.pi / 4.0) * ohm + ohm * ohm
+            self.b0 = ohm * ohm / c
+            self.b1 = 2.0 * self.b0
+            self.b2 = self.b0
+            self.a1 = 2.0 * (ohm * ohm - 1.0) / c
+            self.a2 = (1.0 - 2.0 * math.cos(math.pi / 4.0) * ohm + ohm * ohm) / c
+        self.d1: float | None = None
+        self.d2 = 0.0
+
+    def reset(self) -> None:
+        self.d1 = None
+
+    def apply(self, x: float) -> float:
+        if not self.enabled:
+            return x
+        if self.d1 is None:   # start at rest on the first sample (PX4's reset(sample))
+            self.d1 = self.d2 = x / (self.b0 + self.b1 + self.b2)
+        d0 = x - self.d1 * self.a1 - self.d2 * self.a2
+        if not math.isfinite(d0):   # PX4 resets a filter that went non-finite
+            self.d1 = self.d2 = x / (self.b0 + self.b1 + self.b2) if math.isfinite(x) else 0.0
+            return x
+        y = d0 * self.b0 + self.d1 * self.b1 + self.d2 * self.b2
+        self.d2, self.d1 = self.d1, d0
+        return y
+
+
+class Px4Allocator:
+    """PX4 v1.15's multicopter control allocation (control_allocator: ActuatorEffectivenessRotors,
+    ControlAllocationPseudoInverse, ControlAllocationSequentialDesaturation) for this vehicle's
+    rotors, then the motor outputs' thrust model.
+
+    Inputs in PX4's units: torque_norm (vehicle_torque_setpoint, normalised by PX4's allocation
+    scale, see the module docstring) and the collective thrust 0..1. Output: motor commands
+    u_i ∈ [0, 1] (PX4 order) and the saturation flags of the axes whose torque was not
+    allocated (fed back to the rate integrators as PX4's control_allocator_status).
+    """
+
+    def __init__(self, mixer: Mixer, airmode: int = 0, thr_mdl_fac: float = 0.0):
+        if airmode not in (0, 1, 2):
+            raise ValueError(f"MC_AIRMODE must be 0, 1 or 2, got {airmode!r}")
+        if not 0.0 <= thr_mdl_fac <= 1.0:
+            raise ValueError(f"THR_MDL_FAC must be in 0..1, got {thr_mdl_fac!r}")
+        self.airmode = int(airmode)
+        self.thr_mdl_fac = float(thr_mdl_fac)
+        # Effectiveness (PX4 axes roll, pitch, yaw, Fx, Fy, Fz) of rotor thrust, from the
+        # mixer's geometry: PX4's moment = ct·(r × axis) − ct·km·axis with axis (0, 0, −1);
+        # the scale of ct cancels in PX4's normalisation, so unit thrust is used.
+        A = mixer.A      # rows T, τx, τy, τz per unit rotor thrust
+        B = np.zeros((6, 4))
+        B[0:3, :] = A[1:4, :]
+        B[5, :] = -A[0, :]
+        mix = np.linalg.pinv(B)
+        # PX4's updateControlAllocationMatrixScale (normalize_rpy, as for multicopters)
+        n = B.shape[1]
+        s_rp = math.sqrt(max(float(mix[:, 0] @ mix[:, 0]), float(mix[:, 1] @ mix[:, 1])) / (n / 2.0))
+        s_y = float(mix[:, 2].max())
+        norms = np.linalg.norm(mix[:, 3:6], axis=1)
+        s_t = float(norms[norms > 1e-7].mean())
+        self.scale = (s_rp, s_rp, s_y, s_t, s_t, s_t)
+        mix = mix / np.asarray(self.scale)
+        mix[np.abs(mix) < 1e-3] = 0.0
+        self.mix = mix
+        self._roll = tuple(float(v) for v in mix[:, 0])
+        self._pitch = tuple(float(v) for v in mix[:, 1])
+        self._yaw = tuple(float(v) for v in mix[:, 2])
+        self._tz = tuple(float(v) for v in mix[:, 5])
+        # allocated control = scale ⊙ (B · u): rows for roll, pitch, yaw, in PX4's units
+        self._alloc = tuple(tuple(float(v) * self.scale[j] for v in B[j]) for j in range(3))
+
+    # -- PX4's ControlAllocationSequentialDesaturation -----------------------------------
+    @staticmethod
+    def _gain(vec, sp, lo=0.0, hi=1.0) -> float:
+        k_min = k_max = 0.0
+        for v, x in zip(vec, sp):
+            if abs(v) < 1.2e-7:
+                continue
+            if x < lo:
+                k = (lo - x) / v
+                k_min, k_max = min(k_min, k), max(k_max, k)
+            if x > hi:
+                k = (hi - x) / v
+                k_min, k_max = min(k_min, k), max(k_max, k)
+        return k_min + k_max
+
+    def _desaturate(self, sp: list[float], vec, increase_only: bool = False, hi: float = 1.0) -> None:
+        for half in (1.0, 0.5):   # PX4 does it twice, the second time with half the gain
+            g = half * self._gain(vec, sp, 0.0, hi)
+            if increase_only and g < 0.0:
+                return
+            for i in range(4):
+                sp[i] += g * vec[i]
+
+    def _mix_yaw(self, sp: list[float], yaw: float) -> None:
+        for i in range(4):
+            sp[i] += self._yaw[i] * yaw
+        # reduce yaw to unsaturate, allowing 15 % beyond the top for some yaw at full thrust
+        self._desaturate(sp, self._yaw, hi=1.15)
+        self._desaturate(sp, self._tz, increase_only=True)   # then only lower the thrust
+
+    def allocate(self, thrust_norm: float, torque_norm: Vec3):
+        """(collective thrust 0..1, PX4-normalised torque) → (u, positive-, negative-saturated axes)."""
+        r, p, y = torque_norm
+        tz = -thrust_norm          # thrust along body z (up is negative)
+        R, P, Y, TZ = self._roll, self._pitch, self._yaw, self._tz
+        if self.airmode == 2:
+            sp = [R[i] * r + P[i] * p + Y[i] * y + TZ[i] * tz for i in range(4)]
+            self._desaturate(sp, TZ)
+            self._desaturate(sp, Y)
+        else:
+            sp = [R[i] * r + P[i] * p + TZ[i] * tz for i in range(4)]
+            if self.airmode == 1:
+                self._desaturate(sp, TZ)
+            else:                          # airmode off: never raise the thrust to unsaturate
+                self._desaturate(sp, TZ, increase_only=True)
+                self._desaturate(sp, R)
+                self._desaturate(sp, P)
+            self._mix_yaw(sp, y)
+        u = [min(1.0, max(0.0, v)) for v in sp]
+        pos, neg = [False, False, False], [False, False, False]
+        for j, want in enumerate((r, p, y)):
+            a = self._alloc[j]
+            got = a[0] * u[0] + a[1] * u[1] + a[2] * u[2] + a[3] * u[3]
+            miss = want - got
+            if miss > 1e-5:
+                pos[j] = True
+            elif miss < -1e-5:
+                neg[j] = True
+        return tuple(self.output(v) for v in u), tuple(pos), tuple(neg)
+
+    def output(self, u: float) -> float:
+        """PX4's motor thrust model (FunctionMotors): the command whose relative thrust
+        f·c² + (1 − f)·c is ``u``."""
+        f = self.thr_mdl_fac
+        if f <= 0.0 or u <= 0.0:
+            return u
+        b = 1.0 - f
+        return -b / (2.0 * f) + math.sqrt(b * b / (4.0 * f * f) + u / f)
+
+
 class Px4InnerLoops:
-    """PX4's attitude P + rate PID + allocation, PX4 default gains, driven at ``rate_hz``."""
+    """PX4's gyro filters + attitude P + rate PID + control allocation, driven at ``rate_hz``."""
 
     def __init__(self, params: VehicleParams, rate_hz: float = 250.0, gains: Px4Gains | None = None):
         if not (rate_hz > 0 and math.isfinite(rate_hz)):
@@ -70,24 +236,52 @@ class Px4InnerLoops:
         self.params = params
         self.rate_hz = float(rate_hz)
         self.dt_s = 1.0 / self.rate_hz
-        self.gains = gains or Px4Gains()
         self.mixer = Mixer(params)
-        self.attitude = AttitudeController(self.gains)
-        self.rate = RateController(self.gains, self.rate_hz)
-        self.position = PositionController(params, self.gains, self.rate_hz)
+        self.position = PositionController(params, gains or Px4Gains(), self.rate_hz)
         self.hover_thrust = self.position.hover_thrust
+        self._configure(gains or Px4Gains())
         self.reset()
+
+    def _configure(self, gains: Px4Gains) -> None:
+        old = getattr(self, "gains", None)
+        self.gains = gains
+        self.attitude = AttitudeController(gains)
+        rate = RateController(gains, self.rate_hz)
+        if old is not None:
+            # as PX4 on a parameter change: the integrators carry on (within the new limits)
+            rate.rate_int = [min(max(v, -lim), lim) for v, lim in zip(self.rate.rate_int, rate.int_lim)]
+            rate.ang_acc = list(self.rate.ang_acc)
+            rate.set_saturation(tuple(self.rate.sat_pos), tuple(self.rate.sat_neg))
+        self.rate = rate
+        self.allocator = Px4Allocator(self.mixer, int(round(gains.mc_airmode)), gains.thr_mdl_fac)
+        if old is None or old.imu_gyro_cutoff != gains.imu_gyro_cutoff:
+            self._gyro_lp = [LowPass2p(self.rate_hz, gains.imu_gyro_cutoff) for _ in range(3)]
+        if old is None or old.imu_dgyro_cutoff != gains.imu_dgyro_cutoff:
+            self._dgyro_lp = [LowPass2p(self.rate_hz, gains.imu_dgyro_cutoff) for _ in range(3)]
+
+    def apply_params(self, values, source: str | None = None) -> None:
+        """Take PX4 parameter values for the attitude, rate, filter and allocation stages: a
+        mapping of PX4 names (any case; e.g. ``dict`` of the bridge's ParamStore), unknown
+        names ignored, known ones range-checked (ConfigError naming the parameter; nothing
+        changes then). In flight, as PX4: integrators and the setpoint in force carry on."""
+        merged = {f: getattr(self.gains, f) for f in self.gains.__dataclass_fields__}
+        merged.update({str(k).lower(): v for k, v in dict(values).items()})
+        self._configure(Px4Gains.from_params(merged, source))
 
     def reset(self) -> None:
         self.rate.reset()
         self.position.reset()
+        for f in self._gyro_lp + self._dgyro_lp:
+            f.reset()
+        self._gyro_raw_last: Vec3 | None = None
         self._t_last: float | None = None
         self._last_good: Setpoint | None = None
         self.rejected = 0
         # last loop outputs, for logging and for the bridge's ATTITUDE_TARGET stream
         self.rates_sp: Vec3 = (0.0, 0.0, 0.0)
-        self.torque_norm: Vec3 = (0.0, 0.0, 0.0)
+        self.torque_norm: Vec3 = (0.0, 0.0, 0.0)   # PX4's normalisation (Px4Allocator)
         self.thrust_norm: float = 0.0
+        self.rates_filtered: Vec3 = (0.0, 0.0, 0.0)
 
     def _accept(self, sp: Setpoint | None, meas: Measurement) -> Setpoint:
         if sp is not None and setpoint_is_valid(sp):
@@ -100,11 +294,34 @@ class Px4InnerLoops:
         yaw = meas.euler_rad[2] if math.isfinite(meas.euler_rad[2]) else 0.0
         return AttitudeTarget(q=euler_to_quat(0.0, 0.0, yaw), thrust_norm=self.hover_thrust)
 
+    def _filter_gyro(self, gyro: Vec3, dt: float) -> tuple[Vec3, Vec3]:
+        """PX4's VehicleAngularVelocity: (low-passed rates, low-passed raw derivative)."""
+        if not math.isfinite(gyro[0] + gyro[1] + gyro[2]):
+            # a bad sample: PX4 drops non-finite gyro samples; hold the last output
+            return self.rates_filtered, tuple(self.rate.ang_acc)  # type: ignore[return-value]
+        last = self._gyro_raw_last if self._gyro_raw_last is not None else gyro
+        self._gyro_raw_last = gyro
+        g, d = self._gyro_lp, self._dgyro_lp
+        w = (g[0].apply(gyro[0]), g[1].apply(gyro[1]), g[2].apply(gyro[2]))
+        acc = (d[0].apply((gyro[0] - last[0]) / dt), d[1].apply((gyro[1] - last[1]) / dt),
+               d[2].apply((gyro[2] - last[2]) / dt))
+        self.rates_filtered = w
+        return w, acc
+
     def motor_commands(self, setpoint: Setpoint | None, state_like: Measurement,
                        landed: bool = False) -> tuple[float, float, float, float]:
         """One inner-loop cycle (dt = 1/rate_hz): setpoint + measurement → motor commands u_i ∈ [0, 1]."""
         sp = self._accept(setpoint, state_like)
+        # dt from the sample times, as PX4 (and CascadedPid) do; the nominal period if odd
+        t = state_like.t_s
+        dt = self.dt_s if self._t_last is None else elapsed_s(t, self._t_last)
+        self._t_last = t
+        if not (0.2 * self.dt_s <= dt <= 5.0 * self.dt_s):
+            dt = self.dt_s
+        # the gyro pipeline runs whatever the setpoint, as PX4's sensors module does
+        rates, ang_acc = self._filter_gyro(state_like.gyro_frd_rad_s, self.dt_s)
         if isinstance(sp, ActuatorTarget):
+            # the bridge's SET_ACTUATOR_CONTROL_TARGET (not PX4 v1.15): companion.mixer's normalisation
             self.torque_norm = sp.torque_norm
             self.thrust_norm = sp.thrust_norm
             return self.mixer.motor_commands(sp.thrust_norm, sp.torque_norm)
@@ -121,14 +338,8 @@ class Px4InnerLoops:
             rates_sp = sp.rates_frd_rad_s
         self.rates_sp = rates_sp
         thrust = min(max(sp.thrust_norm, 0.0), 1.0)
-        # dt from the sample times, as PX4 (and CascadedPid) do; the nominal period if odd
-        t = state_like.t_s
-        dt = self.dt_s if self._t_last is None else elapsed_s(t, self._t_last)
-        self._t_last = t
-        if not (0.2 * self.dt_s <= dt <= 5.0 * self.dt_s):
-            dt = self.dt_s
-        torque = self.rate.update(state_like.gyro_frd_rad_s, rates_sp, dt, landed)
-        u, pos, neg = mix_with_saturation(self.mixer, thrust, torque)
+        torque = self.rate.update(rates, rates_sp, dt, landed, angular_accel=ang_acc)
+        u, pos, neg = self.allocator.allocate(thrust, torque)
         self.rate.set_saturation(pos, neg)
         self.torque_norm = torque
         self.thrust_norm = thrust

@@ -164,14 +164,17 @@ def test_tracks_the_circle_once_airborne(f450):
     assert e.max() < 0.3
 
 
-def test_output_modes_fly_identically(f450):
-    """The emulated PX4 runs the same loops, so cutting the cascade anywhere gives the same flight."""
+def test_output_modes_fly_alike(f450):
+    """Attitude and rates setpoints fly through the same emulated PX4 attitude/rate loops, so
+    cutting the cascade there gives the same flight. The actuators cut runs the cascade's own rate
+    loop on the raw gyro and companion.mixer, where the emulated PX4 filters the gyro and
+    allocates as PX4 (sim_bridge.px4_control): close, not identical."""
     sc = airborne(load_scenario("case_c"), {"kind": "step", "position_ned_m": [0.0, 0.0, -2.0], "axis": "east",
                                             "size": 1.0, "step_time_s": 0.2, "duration_s": 1.5})
     logs = {m: run_closed_loop(sc, CascadedPid(f450, m)) for m in ("attitude", "rates", "actuators")}
-    for m in ("attitude", "rates"):
-        assert np.array_equal(logs[m].pos, logs["actuators"].pos)
-        assert np.array_equal(logs[m].motor_cmd, logs["actuators"].motor_cmd)
+    assert np.array_equal(logs["attitude"].pos, logs["rates"].pos)
+    assert np.array_equal(logs["attitude"].motor_cmd, logs["rates"].motor_cmd)
+    assert np.abs(logs["rates"].pos - logs["actuators"].pos).max() < 0.02
 
 
 def test_quat_from_rotation_matrix_round_trip_including_half_turns():

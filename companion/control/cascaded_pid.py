@@ -133,6 +133,10 @@ class Px4Gains:
     mc_yawrate_k: float = 1.0
     mc_yr_int_lim: float = 0.3
     imu_dgyro_cutoff: float = 30.0     # Hz, low pass of the gyro derivative (rate D term)
+    # used by the emulated PX4 only (sim_bridge.px4_control), not by this module's loops
+    imu_gyro_cutoff: float = 40.0      # Hz, PX4's gyro low pass before the rate loop
+    mc_airmode: float = 0.0            # 0 off, 1 roll/pitch, 2 roll/pitch/yaw (control allocator)
+    thr_mdl_fac: float = 0.0           # PX4's thrust model: rel_thrust = f·u² + (1 − f)·u
 
     @classmethod
     def from_params(cls, params: Mapping[str, float], source: str | None = None) -> "Px4Gains":
@@ -163,8 +167,12 @@ def _gains_schema() -> Schema:
             lo, hi = 1.0, 1800.0
         elif f.name in ("mpc_tiltmax_air", "mpc_tiltmax_lnd"):
             lo, hi = 1.0, 89.0
-        elif f.name.startswith("mpc_thr_") or f.name == "mc_yaw_weight":
+        elif f.name.startswith("mpc_thr_") or f.name in ("mc_yaw_weight", "thr_mdl_fac"):
             lo, hi = 0.0, 1.0
+        elif f.name == "mc_airmode":
+            lo, hi = 0.0, 2.0
+        elif f.name in ("imu_gyro_cutoff", "imu_dgyro_cutoff"):
+            lo, hi = 0.0, 1000.0
         spec[f.name] = Field("float", default=default, min=lo, max=hi)
     return Schema(spec)
 
@@ -481,16 +489,23 @@ class RateController:
         self.sat_pos = list(positive)
         self.sat_neg = list(negative)
 
-    def update(self, rates: Vec3, rates_sp: Vec3, dt_s: float | None = None, landed: bool = False) -> Vec3:
+    def update(self, rates: Vec3, rates_sp: Vec3, dt_s: float | None = None, landed: bool = False,
+               angular_accel: Vec3 | None = None) -> Vec3:
+        """``angular_accel``: the D term's angular acceleration if the caller filters the gyro
+        as PX4 does (sim_bridge.px4_control); None: the first-order low-passed derivative of
+        ``rates`` made here."""
         dt = self.default_dt_s if dt_s is None else dt_s
         acc = self.ang_acc
-        last = self._last_rates
-        if last is not None:
-            b = dt / (dt + self._tau_d)
-            acc[0] += b * ((rates[0] - last[0]) / dt - acc[0])
-            acc[1] += b * ((rates[1] - last[1]) / dt - acc[1])
-            acc[2] += b * ((rates[2] - last[2]) / dt - acc[2])
-        self._last_rates = rates
+        if angular_accel is not None:
+            acc[0], acc[1], acc[2] = angular_accel
+        else:
+            last = self._last_rates
+            if last is not None:
+                b = dt / (dt + self._tau_d)
+                acc[0] += b * ((rates[0] - last[0]) / dt - acc[0])
+                acc[1] += b * ((rates[1] - last[1]) / dt - acc[1])
+                acc[2] += b * ((rates[2] - last[2]) / dt - acc[2])
+            self._last_rates = rates
         p, i_, d, ff = self._p, self._i, self._d, self._ff
         ri = self.rate_int
         e0, e1, e2 = rates_sp[0] - rates[0], rates_sp[1] - rates[1], rates_sp[2] - rates[2]
@@ -537,8 +552,10 @@ class CascadedPid:
     ``output_mode`` picks where the cascade is cut: ATTITUDE (the position loop's
     AttitudeTarget, PX4 does the rest), RATES (plus the attitude loop) or ACTUATORS (the
     whole cascade down to normalised torques, mixed by PX4 without control of its own).
-    With the inner loops at the control rate the three give the same flight, since the
-    emulated PX4 runs the very same code. No estimator: it flies on the measurement.
+    ATTITUDE and RATES give the same flight (the emulated PX4 runs the same attitude and rate
+    code); ACTUATORS is close but not identical: this rate loop sees the raw gyro and mixes
+    with companion.mixer, the emulated PX4 filters the gyro and allocates as PX4 does
+    (sim_bridge.px4_control). No estimator: it flies on the measurement.
     """
 
     name = "cascaded_pid"
