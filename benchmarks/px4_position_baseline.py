@@ -1,0 +1,276 @@
+"""PX4's own position controller vs the companion's NDI-FTSMC on the paper's nominal circle.
+
+    ip netns exec NS python benchmarks/px4_position_baseline.py --target sih --controller px4
+    ip netns exec NS python benchmarks/px4_position_baseline.py --target sih --controller ndi
+    python benchmarks/px4_position_baseline.py --target bridge --controller px4|ndi [--scenario case_c]
+
+``--controller px4``: this script streams SET_POSITION_TARGET_LOCAL_NED (position, velocity and
+acceleration of the trajectory, yaw; companion/app/position_target.py) answering every
+ATTITUDE (250 Hz), and PX4's stock cascade flies it. ``--controller ndi``: ``companion fly
+--output rates`` (the paper's MLNN + NDI-FTSMC). Both start disarmed on the ground; the
+reference is anchored at the take-off point (PX4's local origin is its EKF's).
+
+Truth: PX4 SIH's ground truth (HIL_STATE_QUATERNION on the GCS link, UDP 14550, 50 Hz), or
+the bridge's truth log. Prints the true-state MSE per paper axis (x east, y north, z up, m²)
+of (true position − take-off point) − (reference − its first point) over the trajectory's
+duration, and the RMS / max of the 3-D error. SIH has no wind; the bridge flies the
+scenario's wind, gusts and seed.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import json
+import math
+import os
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from companion.app.position_target import anchored, encode_position_target  # noqa: E402
+from companion.app.setpoints import IDENTITY_Q, MASK_ATTITUDE  # noqa: E402
+from companion.link import MavlinkLink  # noqa: E402
+from companion.trajectories import trajectory_from_config  # noqa: E402
+from companion.vehicle import load_vehicle  # noqa: E402
+from sim_bridge.scenario import load_scenario  # noqa: E402
+
+EARTH_RADIUS_M = 6371000.0
+
+
+class BenchError(RuntimeError):
+    pass
+
+
+# ----------------------------------------------------------------------------- pure part
+def ned_from_geodetic(lat_e7, lon_e7, alt_mm, lat0_e7, lon0_e7, alt0_mm):
+    """Flat-earth NED of (lat, lon, alt) about (lat0, lon0, alt0) (m); fine over 100 m."""
+    lat0 = math.radians(lat0_e7 * 1e-7)
+    n = np.radians((np.asarray(lat_e7) - lat0_e7) * 1e-7) * EARTH_RADIUS_M
+    e = np.radians((np.asarray(lon_e7) - lon0_e7) * 1e-7) * EARTH_RADIUS_M * math.cos(lat0)
+    d = -(np.asarray(alt_mm) - alt0_mm) * 1e-3
+    return np.stack([n, e, d], axis=1)
+
+
+def tracking_error(t_truth, pos_truth, t_ref, t_traj, ref_pos, duration_s):
+    """(MSE x, y, z in the paper's axes [m²], RMS and max of |e| [m]) of the true position
+    relative to where it was at t_traj = 0 against the reference relative to its first point."""
+    t_ref, t_traj, ref_pos = map(np.asarray, (t_ref, t_traj, ref_pos))
+    sel = np.isfinite(t_traj) & (t_traj >= 0.0) & (t_traj <= duration_s)
+    if sel.sum() < 10:
+        raise BenchError("fewer than 10 samples on the trajectory")
+    k0 = np.nonzero(sel)[0][0]
+    tt = t_ref[sel]
+    truth = np.stack([np.interp(tt, t_truth, pos_truth[:, i]) for i in range(3)], axis=1)
+    truth0 = np.array([np.interp(t_ref[k0], t_truth, pos_truth[:, i]) for i in range(3)])
+    e = (truth - truth0) - (ref_pos[sel] - ref_pos[k0])
+    paper = np.stack([e[:, 1], e[:, 0], -e[:, 2]], axis=1)   # x east, y north, z up
+    mse = (paper ** 2).mean(axis=0)
+    norm = np.linalg.norm(e, axis=1)
+    return tuple(float(v) for v in mse), float(np.sqrt((norm ** 2).mean())), float(norm.max())
+
+
+# ----------------------------------------------------------------------------- clients
+async def px4_position_client(link, traj, duration_s: float, target=(1, 1)) -> dict:
+    """Arm in OFFBOARD on the ground and stream the anchored trajectory as position targets,
+    one per ATTITUDE; rows of (vehicle time, trajectory time, reference as sent)."""
+    mav = link.mav
+    sysid, compid = target
+    for msg_id, us in ((30, 4000), (32, 20000)):
+        link.send(mav.command_long_encode(sysid, compid, 511, 0, msg_id, us, 0, 0, 0, 0, 0))
+    st = {"pos": None, "mode_ok": False, "armed": False}
+    rows = {"t_s": [], "t_traj_s": [], "ref": []}
+    ref0 = traj.sample(0.0)
+    # a first answer starts a lockstep bridge
+    link.send(mav.set_attitude_target_encode(0, sysid, compid, MASK_ATTITUDE, IDENTITY_Q, 0, 0, 0, 0.0))
+    t_start = t0 = None
+    anchor = None
+    n = 0
+    while True:
+        m = await link.recv(5.0)
+        if m is None:
+            raise BenchError("vehicle silent for 5 s")
+        kind = m.get_type()
+        if kind == "LOCAL_POSITION_NED":
+            st["pos"] = (m.x, m.y, m.z)
+            continue
+        if kind == "HEARTBEAT" and m.get_srcSystem() == sysid and m.get_srcComponent() == compid:
+            st["mode_ok"] = (m.custom_mode >> 16) & 0xFF == 6
+            st["armed"] = bool(m.base_mode & 128)
+            continue
+        if kind == "STATUSTEXT":
+            print("vehicle:", m.text, file=sys.stderr)
+            continue
+        if kind != "ATTITUDE":
+            continue
+        t_ms = m.time_boot_ms
+        n += 1
+        if n % 250 == 1:
+            link.send(mav.heartbeat_encode(18, 8, 0, 0, 0))
+        if t_start is None:
+            t_start = t_ms
+        if st["pos"] is None:
+            link.send(mav.set_attitude_target_encode(t_ms, sysid, compid, MASK_ATTITUDE, IDENTITY_Q, 0, 0, 0, 0.0))
+            continue
+        if anchor is None or t0 is None and not st["armed"]:
+            anchor = st["pos"]          # the take-off point: where it sits until armed
+        if t0 is None:
+            link.send(encode_position_target(mav, anchored(ref0, ref0, anchor), t_ms, sysid, compid))
+            if t_ms - t_start > 1500 and n % 25 == 0:
+                if not st["mode_ok"]:
+                    link.send(mav.command_long_encode(sysid, compid, 176, 0, 1, 6, 0, 0, 0, 0, 0))
+                elif not st["armed"]:
+                    link.send(mav.command_long_encode(sysid, compid, 400, 0, 1, 0, 0, 0, 0, 0, 0))
+                else:
+                    t0 = t_ms
+            if t_ms - t_start > 30000:
+                raise BenchError("not armed in OFFBOARD within 30 s")
+            continue
+        tt = (t_ms - t0) * 1e-3
+        if tt > duration_s:
+            break
+        pt = anchored(traj.sample(tt), ref0, anchor)
+        link.send(encode_position_target(mav, pt, t_ms, sysid, compid))
+        rows["t_s"].append(t_ms * 1e-3)
+        rows["t_traj_s"].append(tt)
+        rows["ref"].append(pt.pos_ned_m)
+    # land with PX4's own landing (the bridge is just stopped)
+    link.send(mav.command_long_encode(sysid, compid, 21, 0, 0, 0, 0, math.nan, math.nan, math.nan, math.nan))
+    return rows
+
+
+async def sih_truth_recorder(stop: asyncio.Event, rows: list) -> None:
+    """PX4 SIH's ground truth from the GCS link (HIL_STATE_QUATERNION, 50 Hz)."""
+    link = await MavlinkLink.open("udpin://0.0.0.0:14550", source_system=254, source_component=191)
+    try:
+        if await link.recv_match("HEARTBEAT", 10.0) is None:
+            raise BenchError("no HEARTBEAT from PX4 on UDP 14550")
+        link.send(link.mav.command_long_encode(1, 1, 511, 0, 115, 20000, 0, 0, 0, 0, 0))
+        while not stop.is_set():
+            m = await link.recv_match("HIL_STATE_QUATERNION", 1.0)
+            if m is not None:
+                rows.append((m.time_usec * 1e-6, m.lat, m.lon, m.alt))
+    finally:
+        await link.close()
+
+
+def companion_fly(link_url: str, traj_file: Path, duration_s: float, log_dir: Path, extra=()) -> int:
+    cmd = [sys.executable, "-m", "companion.cli", "fly", "--link", link_url, "--output", "rates",
+           "--trajectory", str(traj_file), "--duration", str(duration_s), "--log", str(log_dir),
+           "--no-plots", "--quiet", *extra]
+    env = dict(os.environ, PYTHONPATH=str(REPO))
+    return subprocess.run(cmd, cwd=str(REPO), env=env, timeout=duration_s + 240).returncode
+
+
+def companion_rows(log_dir: Path) -> dict:
+    from companion.app.signals import read_signal_csv
+
+    files = sorted(log_dir.rglob("signals.csv"))
+    if not files:
+        raise BenchError(f"no signals.csv under {log_dir}")
+    s = read_signal_csv(files[-1])
+    return {"t_s": s["t_s"], "t_traj_s": s["t_traj_s"], "ref": np.stack([s["ref_x"], s["ref_y"], s["ref_z"]], axis=1)}
+
+
+# ----------------------------------------------------------------------------- runs
+def write_traj(cfg: dict, path: Path) -> Path:
+    import yaml
+
+    path.write_text(yaml.safe_dump(cfg))
+    return path
+
+
+async def run_sih(controller: str, traj_cfg: dict, duration_s: float, work: Path):
+    from sim_bridge.loop_response import sih_params_for
+    from sim_bridge.px4_sitl import Px4Sitl
+
+    vehicle = load_vehicle("f450")
+    px4 = Px4Sitl("sih", f450=True, params=sih_params_for(vehicle))
+    px4.start()
+    truth: list = []
+    try:
+        px4.wait_ekf(90)
+        stop = asyncio.Event()
+        rec = asyncio.create_task(sih_truth_recorder(stop, truth))
+        try:
+            if controller == "px4":
+                link = await MavlinkLink.open("udpin://0.0.0.0:14540", source_system=255, source_component=190)
+                try:
+                    if await link.recv_match("HEARTBEAT", 10.0) is None:
+                        raise BenchError("no HEARTBEAT from PX4 on UDP 14540")
+                    rows = await px4_position_client(link, trajectory_from_config(traj_cfg), duration_s)
+                finally:
+                    await link.close()
+            else:
+                # the companion's reference starts at the local origin (where PX4's EKF started)
+                cfg = dict(traj_cfg)
+                c = list(cfg.get("center_paper_m", (0.0, 0.0, 0.0)))
+                c[1] -= cfg.get("radius_m", 6.0)
+                cfg["center_paper_m"] = c
+                tf = write_traj(cfg, work / "traj.yaml")
+                rc = await asyncio.to_thread(companion_fly, "udpin://0.0.0.0:14540", tf, duration_s, work / "log")
+                print(f"companion fly exit code {rc}", file=sys.stderr)
+                rows = companion_rows(work / "log")
+        finally:
+            stop.set()
+            await rec
+    finally:
+        px4.stop()
+    if len(truth) < 10:
+        raise BenchError("no ground truth from PX4 (HIL_STATE_QUATERNION)")
+    a = np.asarray(truth, dtype=float)
+    pos = ned_from_geodetic(a[:, 1], a[:, 2], a[:, 3], a[0, 1], a[0, 2], a[0, 3])
+    return a[:, 0], pos, rows
+
+
+async def run_bridge(controller: str, scenario: str, traj_cfg: dict, duration_s: float, work: Path):
+    from sim_bridge.bridge.harness import BridgeProcess
+    from sim_bridge.runner import FlightLog
+
+    truth_path = work / "truth.npz"
+    args = ["--lockstep", "--scenario", scenario, "--log", str(truth_path), "--duration", str(duration_s + 30)]
+    if controller == "px4":
+        async with BridgeProcess(args) as br:
+            rows = await px4_position_client(br.client, trajectory_from_config(traj_cfg), duration_s)
+    else:
+        async with BridgeProcess(args, client=False) as br:
+            port = br.ready["links"][0]["local"][1] if br.ready.get("links") else None
+            raise BenchError(f"--target bridge --controller ndi: use bin/demo --output rates (port {port})")
+    log = FlightLog.load(truth_path)
+    return np.asarray(log.t), np.asarray(log.pos), rows
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--target", choices=("sih", "bridge"), required=True)
+    ap.add_argument("--controller", choices=("px4", "ndi"), required=True)
+    ap.add_argument("--scenario", default="nominal", help="trajectory (and, on the bridge, wind/noise) source")
+    ap.add_argument("--duration", type=float, default=None, help="seconds on the trajectory (default the scenario's)")
+    ap.add_argument("--json", default=None, help="write the figures here too")
+    args = ap.parse_args(argv)
+    sc = load_scenario(args.scenario)
+    traj_cfg = {k: (list(v) if isinstance(v, tuple) else v) for k, v in dict(sc.trajectory).items()}
+    duration = args.duration or float(traj_cfg.get("duration_s", sc.duration_s))
+    with tempfile.TemporaryDirectory(prefix="px4_pos_") as d:
+        work = Path(d)
+        if args.target == "sih":
+            t_truth, pos, rows = asyncio.run(run_sih(args.controller, traj_cfg, duration, work))
+        else:
+            t_truth, pos, rows = asyncio.run(run_bridge(args.controller, args.scenario, traj_cfg, duration, work))
+    mse, rms, emax = tracking_error(t_truth, pos, rows["t_s"], rows["t_traj_s"], np.asarray(rows["ref"]), duration)
+    out = {"target": args.target, "controller": args.controller, "scenario": args.scenario, "duration_s": duration,
+           "mse_x_m2": mse[0], "mse_y_m2": mse[1], "mse_z_m2": mse[2], "rms_m": rms, "max_m": emax}
+    print(json.dumps(out))
+    if args.json:
+        Path(args.json).write_text(json.dumps(out))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
