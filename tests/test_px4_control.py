@@ -99,3 +99,112 @@ def test_rate_integrator_does_not_wind_up_against_saturation(f450):
         loops.motor_commands(RatesTarget((20.0, 0.0, 0.0), 0.5), _meas(t=k * 0.004))
     # the P term alone saturates roll: the integrator is frozen in that direction
     assert loops.rate.rate_int[0] == pytest.approx(0.0, abs=0.02)
+
+
+# --- PX4's allocation, gyro filters, thrust model, parameters (sim_bridge.px4_control) ----------
+
+def test_allocator_normalisation_is_px4s(f450):
+    """PX4's normalised pseudo-inverse for the X quad: roll/pitch 1 moves each motor by 1/√2,
+    yaw 1 by 1, thrust t puts every motor at t (companion.mixer: 1/2, 1/2, t)."""
+    from sim_bridge.px4_control import Px4Allocator
+
+    a = Px4Allocator(Mixer(f450))
+    s = 1.0 / math.sqrt(2.0)
+    assert np.allclose(np.abs(a.mix[:, 0:2]), s) and np.allclose(np.abs(a.mix[:, 2]), 1.0)
+    assert np.allclose(a.mix[:, 5], -1.0)
+    u, pos, neg = a.allocate(0.3, (0.1, 0.0, 0.0))
+    assert u == pytest.approx((0.3 - 0.1 * s, 0.3 + 0.1 * s, 0.3 + 0.1 * s, 0.3 - 0.1 * s))
+    assert not any(pos) and not any(neg)
+    # same physical roll torque as companion.mixer with a torque √2 larger there
+    m = Mixer(f450)
+    _, tq = m.controls_from_commands(u)
+    assert tq[0] == pytest.approx(0.1 * math.sqrt(2.0))
+
+
+def test_allocator_desaturation_airmode_off(f450):
+    """MC_AIRMODE 0: thrust never raised to make room; roll/pitch kept by lowering thrust at the
+    top; at the bottom roll is cut and the axis reported saturated."""
+    from sim_bridge.px4_control import Px4Allocator
+
+    a = Px4Allocator(Mixer(f450), airmode=0)
+    u, pos, neg = a.allocate(0.95, (0.3, 0.0, 0.0))
+    assert max(u) == pytest.approx(1.0) and not pos[0]          # roll kept, thrust lowered
+    _, tq = Mixer(f450).controls_from_commands(u)
+    assert tq[0] == pytest.approx(0.3 * math.sqrt(2.0))
+    u, pos, neg = a.allocate(0.05, (0.3, 0.0, 0.0))
+    assert min(u) == pytest.approx(0.0) and pos[0]              # roll reduced: saturated
+    assert sum(u) / 4 <= 0.05 + 1e-9                           # thrust not raised
+    a2 = Px4Allocator(Mixer(f450), airmode=1)
+    u, pos, _ = a2.allocate(0.05, (0.3, 0.0, 0.0))
+    assert not pos[0] and sum(u) / 4 > 0.05                     # airmode: thrust raised instead
+    with pytest.raises(ValueError, match="MC_AIRMODE"):
+        Px4Allocator(Mixer(f450), airmode=3)
+
+
+def test_thrust_model_factor_inverts_px4s_curve(f450):
+    from sim_bridge.px4_control import Px4Allocator
+
+    a = Px4Allocator(Mixer(f450), thr_mdl_fac=0.4)
+    for t in (0.0, 0.1, 0.31, 0.8, 1.0):
+        c = a.output(t)
+        assert 0.4 * c * c + 0.6 * c == pytest.approx(t)
+    assert Px4Allocator(Mixer(f450)).output(0.31) == 0.31       # PX4's default 0: linear
+
+
+def test_gyro_low_pass_is_a_butterworth():
+    from sim_bridge.px4_control import LowPass2p
+
+    fs, fc = 250.0, 40.0
+    for f_hz, gain in ((1.0, 1.0), (fc, 1.0 / math.sqrt(2.0))):
+        lp = LowPass2p(fs, fc)
+        y = [lp.apply(math.sin(2 * math.pi * f_hz * k / fs)) for k in range(int(fs * 20))]
+        amp = max(abs(v) for v in y[len(y) // 2:])
+        assert amp == pytest.approx(gain, rel=0.03)
+    assert LowPass2p(fs, 0.0).apply(3.0) == 3.0 and LowPass2p(fs, 200.0).apply(3.0) == 3.0
+
+
+def test_inner_loops_take_px4_parameters(f450):
+    from companion.config import ConfigError
+
+    loops = Px4InnerLoops(f450)
+    loops.rate.rate_int[0] = 0.1
+    loops.apply_params({"MC_ROLLRATE_P": 0.1, "MC_RR_INT_LIM": 0.05, "MC_AIRMODE": 1, "THR_MDL_FAC": 0.3,
+                        "COM_OF_LOSS_T": 2.0})
+    assert loops.gains.mc_rollrate_p == 0.1 and loops.allocator.airmode == 1 and loops.allocator.thr_mdl_fac == 0.3
+    assert loops.rate.rate_int[0] == pytest.approx(0.05)   # carried on, within the new limit
+    with pytest.raises(ConfigError, match="mc_rollrate_p"):
+        loops.apply_params({"MC_ROLLRATE_P": -1.0})
+    assert loops.gains.mc_rollrate_p == 0.1                # refused: nothing changed
+
+
+def test_param_store_holds_px4s_inner_loop_defaults(f450):
+    from companion.control.cascaded_pid import Px4Gains
+    from sim_bridge.params import ParamStore, px4_definitions
+
+    store = ParamStore(px4_definitions(f450))
+    g = Px4Gains.from_params({d.name: v for d, v in zip(store.defs, store.values)})
+    d = Px4Gains()
+    for f in ("mc_roll_p", "mc_yaw_p", "mc_yaw_weight", "mc_rollrate_p", "mc_rollrate_i", "mc_rollrate_d",
+              "mc_yawrate_p", "mc_yawrate_i", "mc_rr_int_lim", "mc_yawrate_max", "mc_airmode",
+              "imu_gyro_cutoff", "imu_dgyro_cutoff", "thr_mdl_fac"):
+        assert getattr(g, f) == pytest.approx(getattr(d, f)), f
+
+
+def test_position_target_encoding():
+    from pymavlink.dialects.v20 import common as mavlink2
+
+    from companion.app.position_target import MASK_PVA_YAW, anchored, encode_position_target
+    from companion.messages import TrajectoryPoint
+
+    mav = mavlink2.MAVLink(None, 1, 1)
+    r0 = TrajectoryPoint(t_s=0.0, pos_ned_m=(6.0, 0.0, 0.0), vel_ned_m_s=(0.0, 1.0, 0.0),
+                         acc_ned_m_s2=(-0.2, 0.0, 0.0), yaw_rad=0.0)
+    r = TrajectoryPoint(t_s=1.0, pos_ned_m=(6.0, 1.0, -0.1), vel_ned_m_s=(0.0, 1.0, -0.1),
+                        acc_ned_m_s2=(-0.2, 0.0, 0.0), yaw_rad=0.1)
+    pt = anchored(r, r0, (0.5, -0.5, -0.02))
+    assert pt.pos_ned_m == pytest.approx((0.5, 0.5, -0.12))
+    msg = encode_position_target(mav, pt, 1234, 1, 1)
+    assert msg.type_mask == MASK_PVA_YAW == 2048 and msg.coordinate_frame == 1
+    assert (msg.vx, msg.vy, msg.vz, msg.afx) == pytest.approx((0.0, 1.0, -0.1, -0.2))
+    with pytest.raises(ValueError, match="non-finite"):
+        encode_position_target(mav, anchored(r, r0, (math.nan, 0.0, 0.0)), 0, 1, 1)
