@@ -18,17 +18,15 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from pymavlink.dialects.v20 import common as mavlink2
+
 from ..messages import TrajectoryPoint
 
 Vec3 = tuple[float, float, float]
 
-IGNORE_PX, IGNORE_PY, IGNORE_PZ = 1, 2, 4
-IGNORE_VX, IGNORE_VY, IGNORE_VZ = 8, 16, 32
-IGNORE_AX, IGNORE_AY, IGNORE_AZ = 64, 128, 256
-FORCE_SET = 512
-IGNORE_YAW, IGNORE_YAW_RATE = 1024, 2048
+IGNORE_YAW_RATE = mavlink2.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE
 MASK_PVA_YAW = IGNORE_YAW_RATE
-MAV_FRAME_LOCAL_NED = 1
+MAV_FRAME_LOCAL_NED = mavlink2.MAV_FRAME_LOCAL_NED
 
 
 @dataclass(frozen=True)
