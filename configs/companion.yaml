@@ -31,7 +31,11 @@ loop:
                               # the HIL bridge, whose streams share one clock; off for PX4)
   sync_grace_s: 0.02          # ... but not longer than this (a late datagram on a busy machine)
   stream_check_s: 1.0         # vehicle seconds over which stream rates are checked before take-off
-  stream_rate_tolerance: 0.5  # accept >= 50 % of the asked rate
+  stream_rate_tolerance: 0.5  # warn below 50 % of min(asked, what the stream's source gives)
+  stream_min_hz:              # what the controller needs: a slower stream is refused (exit 4)
+    ATTITUDE: 100             # the loop's trigger
+    HIGHRES_IMU: 100
+    LOCAL_POSITION_NED: 50
   prestream_s: 1.5            # setpoints streamed before asking for OFFBOARD (PX4 needs a stream)
   status_period_s: 1.0
 
@@ -47,6 +51,12 @@ flight:
   scenario: nominal           # fly this scenario's trajectory (the paper's ascending circle)
   trajectory: null            # or a trajectory YAML (kind: circle | hover | step)
   duration_s: null            # seconds on the trajectory before landing (null: the trajectory's)
+  takeoff: auto               # none: the trajectory starts on the ground (the paper's); climb:
+                              # straight up takeoff_height_m first; auto: climb on PX4, none on the bridge
+  takeoff_height_m: 1.0
+  takeoff_time_s: 3.0
+  anchor_heading: true        # reference yaw offset by the heading at take-off (position always anchored)
+  land_detector: auto         # autopilot | heuristic | auto (PX4's landed state on PX4, heuristic on the bridge)
   pilot_wait_s: 120
   land_speed_m_s: 0.7
   landed_hold_s: 0.5
@@ -56,12 +66,13 @@ flight:
 safety:
   input_max_age_s: 0.1        # attitude, IMU or position older than this → safe action
   max_tilt_deg: 45
-  geofence:                   # local NED box (PX4's local frame; z down, ground at 0)
+  geofence:                   # NED box around the take-off point (z down, the ground at 0)
     min_ned_m: [-30, -30, -20]
     max_ned_m: [30, 30, 1]
   observer_unhealthy_max_s: 0.5
   action: hold                # hold = PX4 AUTO_LOITER, land = PX4 AUTO_LAND
-  start_tolerance_m: 1.0      # refuse to take off if the trajectory starts farther away
+  start_tolerance_m: 1.0      # refuse to take off if the vehicle moved this much during the
+                              # pre-take-off checks, or the trajectory starts this high
 
 log:
   dir: "logs/companion/{time}"

@@ -222,3 +222,60 @@ def test_trajectory_file_or_scenario_and_duration_override(tmp_path):
     p.write_text("kind: spiral\n")
     with pytest.raises(ConfigError, match="kind"):
         build_parts(load_settings(None, {"flight.trajectory": str(p), "controller.name": "cascaded_pid"}))
+
+
+def test_an_anchored_trajectory_is_the_trajectory_moved_to_the_takeoff_point():
+    from companion.trajectories import Anchor, AnchoredTrajectory, Circle
+
+    circle = Circle()                       # starts at N 6, E 0 on the ground, yaw 0
+    p0 = circle.sample(0.0)
+    # on the bridge's exact start the reference is the trajectory itself, to the bit
+    same = AnchoredTrajectory(circle, Anchor(6.0, 0.0, 0.0, 0.0, p0))
+    for t in (0.0, 3.3, 50.0):
+        assert same.sample(t) == circle.sample(t)
+    # PX4: the vehicle stands at (-0.3, 0.1), its ground at z = 1.2, heading -29 deg
+    a = Anchor(-0.3, 0.1, 1.2, math.radians(-29.0), p0, lift_m=1.0)
+    moved = AnchoredTrajectory(circle, a)
+    q0, q = moved.sample(0.0), moved.sample(7.5)
+    assert q0.pos_ned_m == pytest.approx((-0.3, 0.1, 1.2 - 1.0))
+    assert math.degrees(q0.yaw_rad) == pytest.approx(-29.0)
+    base = circle.sample(7.5)
+    assert [u - v for u, v in zip(q.pos_ned_m, base.pos_ned_m)] == pytest.approx([-6.3, 0.1, 0.2])
+    assert q.vel_ned_m_s == base.vel_ned_m_s and q.acc_ned_m_s2 == base.acc_ned_m_s2   # not rotated
+    assert a.as_dict()["takeoff_ned_m"] == [-0.3, 0.1, 1.2] and a.as_dict()["lift_m"] == 1.0
+    kept = Anchor(-0.3, 0.1, 1.2, 2.0, p0, keep_heading=False)
+    assert AnchoredTrajectory(circle, kept).sample(1.0).yaw_rad == 0.0
+    with pytest.raises(ValueError, match="anchor must be finite"):
+        Anchor(float("nan"), 0.0, 0.0, 0.0, p0)
+
+
+def test_the_stream_rule_flies_what_px4_gives_and_refuses_what_the_controller_cannot_fly(tmp_path):
+    from companion.app.flight import Flight, FlightRefused
+    from companion.trajectories import Hover
+
+    f = Flight(load_settings(), controller=None, trajectory=Hover(), duration_s=1.0, log_dir=tmp_path)
+    # PX4 v1.15 SITL: ATTITUDE/HIGHRES_IMU from a 250 Hz IMU, LOCAL_POSITION_NED from a 100 Hz EKF
+    f.stream_ceilings_hz = {"ATTITUDE": 250.0, "HIGHRES_IMU": 250.0, "LOCAL_POSITION_NED": 100.0}
+    f._stream_ceiling_why = {"ATTITUDE": "IMU_INTEG_RATE 250 Hz", "HIGHRES_IMU": "IMU_INTEG_RATE 250 Hz",
+                             "LOCAL_POSITION_NED": "EKF2_PREDICT_US 10000 us"}
+    assert f.stream_expectation("LOCAL_POSITION_NED")[:2] == (50.0, 50.0)
+
+    def arrive(hz):
+        for name, s in (("ATTITUDE", f.telem.attitude), ("HIGHRES_IMU", f.telem.imu),
+                        ("LOCAL_POSITION_NED", f.telem.position)):
+            s.window = [10.0 + i / hz[name] for i in range(int(hz[name]) + 1)]
+
+    arrive({"ATTITUDE": 215, "HIGHRES_IMU": 235, "LOCAL_POSITION_NED": 104})     # measured on SITL
+    f._verify_streams()
+    # below what a healthy link gives (PX4 over a serial line shares its TX budget) but above
+    # what the controller needs: flown, with a warning naming the stream
+    arrive({"ATTITUDE": 110, "HIGHRES_IMU": 125, "LOCAL_POSITION_NED": 124})
+    f._verify_streams()
+    arrive({"ATTITUDE": 60, "HIGHRES_IMU": 235, "LOCAL_POSITION_NED": 104})
+    with pytest.raises(FlightRefused, match=r"ATTITUDE arrives at 60 Hz \(asked 250 Hz\); the controller "
+                                            r"needs >= 100 Hz"):
+        f._verify_streams()
+    f.events.close()
+    warnings = [line for line in (tmp_path / "events.jsonl").read_text().splitlines() if '"warning"' in line]
+    assert len(warnings) == 1 and "ATTITUDE arrives at 110 Hz" in warnings[0], warnings
+    assert "a healthy link gives >= 125 Hz" in warnings[0]

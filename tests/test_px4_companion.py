@@ -23,9 +23,9 @@ pytestmark = pytest.mark.px4
 FLY_S = 15.0
 
 
-def _run(tmp_path, name: str, *extra: str, timeout_s: float = 120.0):
+def _run(tmp_path, name: str, *extra: str, timeout_s: float = 120.0, link: str = "udpin://0.0.0.0:14540"):
     log_dir = tmp_path / name
-    cmd = companion_cmd("udpin://0.0.0.0:14540", log_dir, *extra)
+    cmd = companion_cmd(link, log_dir, *extra)
     r = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=timeout_s,
                        stdin=subprocess.DEVNULL)
     return r, log_dir
@@ -97,3 +97,83 @@ def test_the_default_configuration_flies_px4_sih_takes_off_tracks_and_lands(px4_
     # Tracking on PX4's own estimate (no truth here), from 5 s on.
     assert figs["pos_rms_m"] < 0.6 and figs["pos_max_m"] < 1.2, figs
     print(output, json.dumps({k: round(v, 3) for k, v in figs.items()}), file=sys.stderr)
+
+
+class PtyRelay:
+    """Two pty pairs and a thread copying bytes between their master ends, as ``socat`` would:
+    PX4 opens one slave end (``px4_end``), the companion the other (``companion_end``). Stopped
+    by :meth:`close` (the thread watches a pipe, no polling sleep)."""
+
+    def __init__(self):
+        import os
+        import threading
+        import tty
+
+        self._os = os
+        self._pairs = []
+        for _ in range(2):
+            m, s = os.openpty()
+            tty.setraw(s)
+            self._pairs.append((m, s, os.ttyname(s)))
+        self.px4_end, self.companion_end = self._pairs[0][2], self._pairs[1][2]
+        self.bytes = [0, 0]
+        self._stop_r, self._stop_w = os.pipe()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self):
+        import select
+
+        os = self._os
+        (m1, _, _), (m2, _, _) = self._pairs
+        peer = {m1: (m2, 0), m2: (m1, 1)}
+        while True:
+            ready, _, _ = select.select([m1, m2, self._stop_r], [], [])
+            if self._stop_r in ready:
+                return
+            for fd in ready:
+                try:
+                    data = os.read(fd, 65536)
+                except OSError:       # the other side not open yet / closed
+                    continue
+                dst, i = peer[fd]
+                self.bytes[i] += len(data)
+                try:
+                    os.write(dst, data)
+                except OSError:
+                    pass
+
+    def close(self):
+        self._os.write(self._stop_w, b"x")
+        self._thread.join(5)
+        for m, s, _ in self._pairs:
+            for fd in (m, s):
+                try:
+                    self._os.close(fd)
+                except OSError:
+                    pass
+
+
+def test_the_companion_flies_px4_over_a_serial_line_at_921600(px4_sih, tmp_path):
+    """PX4's own MAVLink instance on a serial device (a pty pair relayed to the companion's),
+    921600 baud, Onboard mode: PX4 shares its serial TX budget (baud/20 = 46080 B/s) among its
+    streams, so the control streams come slower than asked; the stream rule flies them (the
+    controller's floor) and says so."""
+    relay = PtyRelay()
+    try:
+        px4_sih.cmd("mavlink", "start", "-d", relay.px4_end, "-b", "921600", "-m", "onboard", "-Z")
+        r, log_dir = _run(tmp_path, "serial", "--output", "rates", "--duration", "10",
+                          link=f"serial://{relay.companion_end}:921600")
+    finally:
+        try:
+            px4_sih.cmd("mavlink", "stop", "-d", relay.px4_end)
+        finally:
+            relay.close()
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert relay.bytes[0] > 100_000 and relay.bytes[1] > 10_000, relay.bytes
+    ev = events(log_dir)
+    rates = next(e for e in ev if e["kind"] == "streams" and "rates" in e)["rates"]
+    assert all(v >= 100 for k, v in rates.items() if k != "LOCAL_POSITION_NED"), rates
+    figs = flight_figures(log_dir)
+    assert figs["pos_rms_m"] < 0.6 and figs["yaw_err_rms_deg"] < 2.0, figs
+    print("serial", json.dumps(rates), json.dumps({k: round(v, 3) for k, v in figs.items()}), file=sys.stderr)

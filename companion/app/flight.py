@@ -567,39 +567,44 @@ class Flight:
                     raise FlightRefused(msg)
                 self.event("warning", msg)
 
-    def stream_requirement_hz(self, name: str) -> tuple[float, str]:
-        """The rate a control stream must reach, and why: (1 − stream_rate_tolerance) × the
-        rate it can have (the asked rate, capped by its source's update rate on the
-        autopilot), and never below what the controller needs (loop.stream_min_hz)."""
+    def stream_expectation(self, name: str) -> tuple[float, float, str]:
+        """For a control stream: the rate the controller needs (loop.stream_min_hz: slower is
+        refused), the rate it should reach on a healthy link ((1 − stream_rate_tolerance) ×
+        the asked rate capped by its source's update rate on the autopilot: slower is a
+        warning), and what was asked of whom, for the messages."""
         lc = self.cfg["loop"]
         asked = self.cfg["streams"][name]
-        if asked <= 0:
-            asked = math.inf      # the autopilot's default: judge against the source only
         ceiling = self.stream_ceilings_hz.get(name, math.inf)
-        expect = min(asked, ceiling)
-        floor = lc["stream_min_hz"][name]
-        need = (1.0 - lc["stream_rate_tolerance"]) * expect if math.isfinite(expect) else 0.0
-        if floor >= need:
-            return floor, f"the controller needs >= {floor:g} Hz (loop.stream_min_hz)"
-        src = f", its source gives <= {ceiling:.0f} Hz ({self._stream_ceiling_why[name]})" \
-            if ceiling < asked else ""
-        return need, (f"asked {self.cfg['streams'][name]:g} Hz{src}; accepted from "
-                      f"{need:.0f} Hz (1 - loop.stream_rate_tolerance)")
+        expect = min(asked if asked > 0 else math.inf, ceiling)
+        healthy = (1.0 - lc["stream_rate_tolerance"]) * expect if math.isfinite(expect) else 0.0
+        src = (f", its source gives <= {ceiling:.0f} Hz ({self._stream_ceiling_why[name]})"
+               if ceiling < (asked if asked > 0 else math.inf) else "")
+        return lc["stream_min_hz"][name], healthy, f"asked {asked:g} Hz{src}"
 
     def _verify_streams(self) -> None:
+        """A stream slower than the controller needs is refused (exit 4); one slower than a
+        healthy link would give is flown with a warning: PX4 over a serial link shares its
+        TX budget (baud/20 B/s) among its streams and sends them slower than asked, by design."""
         window = self.cfg["loop"]["stream_check_s"]
-        problems = []
+        problems, slow = [], []
         for name, s in (("ATTITUDE", self.telem.attitude), ("HIGHRES_IMU", self.telem.imu),
                         ("LOCAL_POSITION_NED", self.telem.position)):
             rate = self.telem.rate_hz(s, window)
             self.stream_rates[name] = rate
-            need, why = self.stream_requirement_hz(name)
-            if rate < need:
-                problems.append(f"{name} arrives at {rate:.0f} Hz: {why}")
+            floor, healthy, asked = self.stream_expectation(name)
+            if rate < floor:
+                problems.append(f"{name} arrives at {rate:.0f} Hz ({asked}); the controller needs >= "
+                                f"{floor:g} Hz (loop.stream_min_hz)")
+            elif rate < healthy:
+                slow.append(f"{name} arrives at {rate:.0f} Hz ({asked}; a healthy link gives >= "
+                            f"{healthy:.0f} Hz): a link budget or losses; flying, the controller needs "
+                            f">= {floor:g} Hz")
         self.event("streams", ", ".join(f"{k} {v:.0f} Hz" for k, v in self.stream_rates.items()),
                    rates=self.stream_rates)
         if problems:
             raise FlightRefused("streams too slow (vehicle time): " + "; ".join(problems))
+        for w in slow:
+            self.event("warning", w)
 
     # ------------------------------------------------------------------ the loop
     async def _control_loop(self) -> None:

@@ -62,13 +62,13 @@ LOOP_SCHEMA = Schema(
         "stream_check_s": Field("float", default=1.0, min=0.1, max=30.0,
                                 doc="vehicle-time window over which stream rates are verified"),
         "stream_rate_tolerance": Field("float", default=0.5, min=0.0, max=1.0,
-                                       doc="a stream is accepted at >= (1 - tolerance) x min(asked rate, "
-                                           "the rate its source updates at on the autopilot)"),
+                                       doc="a stream below (1 - tolerance) x min(asked rate, the rate its "
+                                           "source updates at on the autopilot) is flown with a warning"),
         "stream_min_hz": Field(Schema({
             "ATTITUDE": Field("float", default=100.0, min=0.0, max=1000.0),
             "HIGHRES_IMU": Field("float", default=100.0, min=0.0, max=1000.0),
             "LOCAL_POSITION_NED": Field("float", default=50.0, min=0.0, max=1000.0),
-        }), doc="what the controller needs whatever the autopilot can give: slower is refused"),
+        }), doc="what the controller needs, whatever the autopilot can give: slower is refused"),
         "prestream_s": Field("float", default=1.5, min=0.1, max=30.0,
                              doc="vehicle seconds of setpoints streamed before asking for OFFBOARD"),
         "status_period_s": Field("float", default=1.0, min=0.05, max=60.0),
