@@ -86,7 +86,14 @@ class Px4Sitl:
         args = ["start", self.kind] + (["--f450"] if self.f450 and self.kind == "sih" else [])
         r = self._run(*args)
         if r.returncode != 0:
-            raise Px4SitlError(f"PX4 SITL did not start: {r.stderr.strip() or r.stdout.strip()}")
+            why = r.stderr.strip() or r.stdout.strip()
+            if "already running for instance 0" in why:
+                # PX4's POSIX build locks /tmp/px4_lock-0 and listens on /tmp/px4-sock-0 whatever
+                # the network namespace: a second PX4 needs its own /tmp (a mount namespace)
+                why += (" (another PX4 holds /tmp/px4_lock-0; PX4 SITL hard-codes it and /tmp/px4-sock-0, "
+                        "so one PX4 per /tmp, not per network namespace: stop it or give this one a "
+                        "private /tmp, e.g. unshare -m with a bind mount)")
+            raise Px4SitlError(f"PX4 SITL did not start: {why}")
         self.dir = Path(r.stdout.strip().splitlines()[-1])
         params = dict(self.params)
         if self.kind == "sih" and self.f450:

@@ -279,3 +279,30 @@ def test_the_stream_rule_flies_what_px4_gives_and_refuses_what_the_controller_ca
     warnings = [line for line in (tmp_path / "events.jsonl").read_text().splitlines() if '"warning"' in line]
     assert len(warnings) == 1 and "ATTITUDE arrives at 110 Hz" in warnings[0], warnings
     assert "a healthy link gives >= 125 Hz" in warnings[0]
+
+
+def test_an_estimator_heading_reset_moves_the_reference_yaw_not_the_vehicle(tmp_path):
+    """PX4 SIH's EKF2 stepped its heading by 10 deg in one 4 ms sample about 1 m after take-off
+    (the gyro turned 0.001 deg): the reference follows such a step, a real turn it does not."""
+    from companion.app.flight import Flight
+    from companion.trajectories import Anchor, AnchoredTrajectory, Hover
+
+    hover = Hover()
+    f = Flight(load_settings(), controller=None, trajectory=hover, duration_s=1.0, log_dir=tmp_path)
+    f.anchor = Anchor(0.0, 0.0, 0.0, 0.3, hover.sample(0.0))
+    f.trajectory = AnchoredTrajectory(hover, f.anchor)
+
+    def meas(t, yaw, r):
+        return Measurement(t, (0.0, 0.0, yaw), (0.0, 0.0, r), (0.0, 0.0, -1.0), (0.0, 0.0, 0.0))
+
+    f._check_heading_reset(meas(1.000, 0.3, 0.0), meas(1.004, 0.3 + math.radians(-10.1), 0.0), 0.004)
+    assert f.trajectory.sample(2.0).yaw_rad == pytest.approx(0.3 - math.radians(10.1))
+    assert len(f.heading_resets) == 1
+    # a real turn at 200 deg/s (PX4's MC_YAWRATE_MAX) moves the yaw 0.8 deg a sample: not a reset
+    r = math.radians(200.0)
+    f._check_heading_reset(meas(2.000, 0.1, r), meas(2.004, 0.1 + r * 0.004, r), 0.004)
+    assert len(f.heading_resets) == 1
+    # across ±π
+    f._check_heading_reset(meas(3.000, math.pi - 0.01, 0.0), meas(3.004, -math.pi + 0.01, 0.0), 0.004)
+    assert len(f.heading_resets) == 1
+    f.events.close()
