@@ -50,7 +50,7 @@ MAV_RESULT_NAMES = {0: "ACCEPTED", 1: "TEMPORARILY_REJECTED", 2: "DENIED", 3: "U
 MSG_IDS = {"HEARTBEAT": 0, "SYS_STATUS": 1, "ATTITUDE": 30, "LOCAL_POSITION_NED": 32, "HIGHRES_IMU": 105,
            "BATTERY_STATUS": 147, "AUTOPILOT_VERSION": 148, "EXTENDED_SYS_STATE": 245}
 REQUIRED_STREAMS = ("ATTITUDE", "HIGHRES_IMU", "LOCAL_POSITION_NED")
-MAV_CMD_PARAM_REQUEST_READ_INDEX = -1      # PARAM_REQUEST_READ by name
+PARAM_INDEX_BY_NAME = -1                   # PARAM_REQUEST_READ param_index: look up by name
 
 #: What a control stream is made from on PX4, and how fast that source updates, from the
 #: autopilot's own parameters (v1.15 mavlink streams: ATTITUDE from vehicle_attitude, which
@@ -173,6 +173,7 @@ class Flight:
         self._last_cycle_att_t = -1.0
         self._grace_handle = None
         self._acks: dict[int, asyncio.Future] = {}
+        self._param_waiters: dict[str, asyncio.Future] = {}
         self._ack_results: dict[int, int] = {}
         self._seq_cmd: tuple | None = None     # (cmd, params, attempt, wall time sent)
         self._ts_pending: dict[int, int] = {}
@@ -249,6 +250,11 @@ class Flight:
                 fut.set_result(result)
         elif typ == "TIMESYNC":
             self._on_timesync(msg, now)
+        elif typ == "PARAM_VALUE":
+            name = self.telem.last_param
+            fut = self._param_waiters.get(name)
+            if fut is not None and not fut.done():
+                fut.set_result(self.telem.params[name])
         elif typ == "STATUSTEXT":
             self.event("statustext", self.telem.statustexts[-1])
 
@@ -524,12 +530,15 @@ class Flight:
             self.telem.params.pop(name, None)
             self.link.send(self.link.mav.param_request_read_encode(
                 self.telem.target_system, self.telem.target_component, name.encode("ascii"),
-                MAV_CMD_PARAM_REQUEST_READ_INDEX))
-            t_end = time.perf_counter() + lc["command_timeout_s"]
-            while time.perf_counter() < t_end:
-                if name in self.telem.params:
-                    return self.telem.params[name]
-                await asyncio.sleep(0.005)
+                PARAM_INDEX_BY_NAME))
+            fut = self._loop.create_future()
+            self._param_waiters[name] = fut
+            try:
+                return await asyncio.wait_for(fut, lc["command_timeout_s"])
+            except asyncio.TimeoutError:
+                continue
+            finally:
+                self._param_waiters.pop(name, None)
         return None
 
     async def _stream_ceilings(self) -> None:
@@ -1053,15 +1062,17 @@ class Flight:
             return False
         if self.telem.landed_state == MAV_LANDED_STATE_ON_GROUND:
             return True
+        # "does not descend": v_down < 0.25 m/s; SIH's EKF has also shown a vehicle sitting on
+        # the ground at minimum thrust "rising" at 0.4 m/s
         return (ref.vel_ned_m_s[2] >= 0.9 * self.cfg["flight"]["land_speed_m_s"]
-                and ref.pos_ned_m[2] - meas.pos_ned_m[2] > 0.2 and abs(meas.vel_ned_m_s[2]) < 0.25)
+                and ref.pos_ned_m[2] - meas.pos_ned_m[2] > 0.2 and meas.vel_ned_m_s[2] < 0.25)
 
     def _check_landed(self, meas: Measurement) -> None:
         t = self.telem
         fl = self.cfg["flight"]
         z = self._z_filtered
         low = z > self._z_ground - 0.15
-        near = (low or self._stalled_on_ground(meas, self._last_ref)) and abs(meas.vel_ned_m_s[2]) < 0.25
+        near = (low and abs(meas.vel_ned_m_s[2]) < 0.25) or self._stalled_on_ground(meas, self._last_ref)
         # PX4's own verdict is the authority on PX4 (it disarms on it); on the bridge it must
         # agree with the height
         px4_landed = t.landed_state == MAV_LANDED_STATE_ON_GROUND and (low or self._use_autopilot_landed)

@@ -148,6 +148,7 @@ class Telemetry:
         self.acks: list = []
         self.timesync: list = []
         self.params: dict[str, float] = {}     # PARAM_VALUE answers, PX4's int32 decoded
+        self.last_param = ""
 
     # ------------------------------------------------------------------ state
     @property
@@ -277,6 +278,7 @@ class Telemetry:
             # PX4 sends integer parameters as their bytes in the float field
             value = float(struct.unpack("<i", struct.pack("<f", value))[0])
         self.params[name] = value
+        self.last_param = name
         return "PARAM_VALUE"
 
     def _timesync(self, msg, now: float):

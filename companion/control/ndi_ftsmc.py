@@ -396,6 +396,13 @@ class NdiFtsmc:
         # --- attitude and rate estimate -------------------------------------------------
         landed = self._land_detect(pos, vel, dt)
         self._landed = landed
+        if landed and self.landed_override is not None and vel[2] > 0.0:
+            # An external detector says "on the ground": the ground holds the vehicle, so a
+            # measured descent is the estimator's error. PX4 SIH's EKF showed 0.2-0.35 m/s of it
+            # at the take-off instant; the vertical loop answered with 0.6-0.7 thrust (hover
+            # 0.31) and hopped the vehicle off the ground. (The built-in heuristic takes a
+            # descent for "airborne" instead.)
+            vel = (vel[0], vel[1], 0.0)
         obs = self.observer
         obs_healthy = 1.0
         if obs is not None:
