@@ -20,17 +20,17 @@ import asyncio
 import gc
 from collections import deque
 import math
-import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable
 
 import numpy as np
+from pymavlink.dialects.v20 import common as mavlink2
 
 from ..link import MavlinkLink
 from ..estimation.position_filter import PositionFilter
-from ..messages import Measurement, OutputMode, TrajectoryPoint, elapsed_s
+from ..messages import Measurement, TrajectoryPoint, elapsed_s
 from ..trajectories import Anchor, AnchoredTrajectory
 from .safety import SafetyMonitor, observer_healthy
 from .setpoints import encode_setpoint, idle_setpoint, setpoint_fields
@@ -38,17 +38,18 @@ from .signals import EventLog, SignalLog
 from .telemetry import (MAIN_AUTO, MAIN_OFFBOARD, MAV_LANDED_STATE_ON_GROUND, SUB_LAND, SUB_LOITER,
                         Firmware, Telemetry, firmware_from_autopilot_version, px4_mode_name)
 
-# MAVLink ids used here (common.xml)
-MAV_CMD_COMPONENT_ARM_DISARM = 400
-MAV_CMD_DO_SET_MODE = 176
-MAV_CMD_REQUEST_MESSAGE = 512
-MAV_CMD_SET_MESSAGE_INTERVAL = 511
-MAV_RESULT_ACCEPTED = 0
-MAV_RESULT_IN_PROGRESS = 5
-MAV_RESULT_NAMES = {0: "ACCEPTED", 1: "TEMPORARILY_REJECTED", 2: "DENIED", 3: "UNSUPPORTED", 4: "FAILED",
-                    5: "IN_PROGRESS", 6: "CANCELLED"}
-MSG_IDS = {"HEARTBEAT": 0, "SYS_STATUS": 1, "ATTITUDE": 30, "LOCAL_POSITION_NED": 32, "HIGHRES_IMU": 105,
-           "BATTERY_STATUS": 147, "AUTOPILOT_VERSION": 148, "EXTENDED_SYS_STATE": 245}
+# MAVLink ids used here: pymavlink's common dialect
+MAV_CMD_COMPONENT_ARM_DISARM = mavlink2.MAV_CMD_COMPONENT_ARM_DISARM
+MAV_CMD_DO_SET_MODE = mavlink2.MAV_CMD_DO_SET_MODE
+MAV_CMD_REQUEST_MESSAGE = mavlink2.MAV_CMD_REQUEST_MESSAGE
+MAV_CMD_SET_MESSAGE_INTERVAL = mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL
+MAV_RESULT_ACCEPTED = mavlink2.MAV_RESULT_ACCEPTED
+MAV_RESULT_IN_PROGRESS = mavlink2.MAV_RESULT_IN_PROGRESS
+MAV_RESULT_NAMES = {k: v.name.removeprefix("MAV_RESULT_") for k, v in mavlink2.enums["MAV_RESULT"].items()
+                    if v.name != "MAV_RESULT_ENUM_END"}
+MSG_IDS = {name: getattr(mavlink2, f"MAVLINK_MSG_ID_{name}") for name in
+           ("HEARTBEAT", "SYS_STATUS", "ATTITUDE", "LOCAL_POSITION_NED", "HIGHRES_IMU", "BATTERY_STATUS",
+            "AUTOPILOT_VERSION", "EXTENDED_SYS_STATE")}
 REQUIRED_STREAMS = ("ATTITUDE", "HIGHRES_IMU", "LOCAL_POSITION_NED")
 PARAM_INDEX_BY_NAME = -1                   # PARAM_REQUEST_READ param_index: look up by name
 
@@ -63,9 +64,9 @@ PX4_STREAM_SOURCES = {
     "LOCAL_POSITION_NED": ("EKF2_PREDICT_US", lambda v: 1e6 / v if v > 0 else math.inf,
                            "EKF2_PREDICT_US {:g} us"),
 }
-MAV_TYPE_ONBOARD_CONTROLLER = 18
-MAV_AUTOPILOT_INVALID = 8
-MAV_STATE_ACTIVE = 4
+MAV_TYPE_ONBOARD_CONTROLLER = mavlink2.MAV_TYPE_ONBOARD_CONTROLLER
+MAV_AUTOPILOT_INVALID = mavlink2.MAV_AUTOPILOT_INVALID
+MAV_STATE_ACTIVE = mavlink2.MAV_STATE_ACTIVE
 
 # Exit codes of `companion fly`
 EXIT_OK = 0

@@ -12,41 +12,29 @@ import math
 import struct
 from dataclasses import dataclass, field
 
+from pymavlink.dialects.v20 import common as mavlink2
+
 from ..messages import Measurement
+from ..px4_modes import (  # noqa: F401  (px4_custom_mode, px4_mode_name, is_offboard: used from here)
+    MAIN_AUTO,
+    MAIN_OFFBOARD,
+    SUB_AUTO_LAND,
+    SUB_AUTO_LOITER,
+    is_offboard,
+    px4_custom_mode,
+    px4_mode_name,
+)
 
-# PX4 custom_mode = main << 16 | sub << 24 (px4_custom_mode.h)
-PX4_MAIN_MODES = {1: "MANUAL", 2: "ALTCTL", 3: "POSCTL", 4: "AUTO", 5: "ACRO", 6: "OFFBOARD",
-                  7: "STABILIZED", 8: "RATTITUDE"}
-PX4_AUTO_SUB_MODES = {1: "READY", 2: "TAKEOFF", 3: "LOITER", 4: "MISSION", 5: "RTL", 6: "LAND",
-                      7: "RTGS", 8: "FOLLOW_TARGET", 9: "PRECLAND"}
-MAIN_OFFBOARD = 6
-MAIN_AUTO = 4
-SUB_LOITER = 3
-SUB_LAND = 6
-MAV_AUTOPILOT_PX4 = 12
-MAV_TYPE_GCS = 6
-MAV_MODE_FLAG_SAFETY_ARMED = 128
-MAV_MODE_FLAG_CUSTOM_MODE_ENABLED = 1
-MAV_LANDED_STATE_ON_GROUND = 1
-MAV_PARAM_TYPE_UINT32 = 5
-MAV_PARAM_TYPE_INT32 = 6
-
-
-def px4_custom_mode(main: int, sub: int = 0) -> int:
-    return (main << 16) | (sub << 24)
-
-
-def px4_mode_name(custom_mode: int) -> str:
-    main = (custom_mode >> 16) & 0xFF
-    sub = (custom_mode >> 24) & 0xFF
-    name = PX4_MAIN_MODES.get(main, f"MAIN{main}")
-    if main == MAIN_AUTO:
-        name += "_" + PX4_AUTO_SUB_MODES.get(sub, f"SUB{sub}")
-    return name
-
-
-def is_offboard(custom_mode: int) -> bool:
-    return ((custom_mode >> 16) & 0xFF) == MAIN_OFFBOARD
+# PX4's own mode encoding (one place: companion.px4_modes); the rest is MAVLink's dialect
+SUB_LOITER = SUB_AUTO_LOITER
+SUB_LAND = SUB_AUTO_LAND
+MAV_AUTOPILOT_PX4 = mavlink2.MAV_AUTOPILOT_PX4
+MAV_TYPE_GCS = mavlink2.MAV_TYPE_GCS
+MAV_MODE_FLAG_SAFETY_ARMED = mavlink2.MAV_MODE_FLAG_SAFETY_ARMED
+MAV_MODE_FLAG_CUSTOM_MODE_ENABLED = mavlink2.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+MAV_LANDED_STATE_ON_GROUND = mavlink2.MAV_LANDED_STATE_ON_GROUND
+MAV_PARAM_TYPE_UINT32 = mavlink2.MAV_PARAM_TYPE_UINT32
+MAV_PARAM_TYPE_INT32 = mavlink2.MAV_PARAM_TYPE_INT32
 
 
 def decode_sw_version(v: int) -> tuple[int, int, int, int]:
