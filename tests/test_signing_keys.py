@@ -48,3 +48,21 @@ def test_an_empty_file_is_no_key_where_that_is_allowed(tmp_path):
     assert read_key_file(f, allow_empty=True) is None
     with pytest.raises(ConfigError, match="file not found"):
         read_key_file(tmp_path / "missing")
+
+
+def test_companion_fly_refuses_a_world_readable_key_before_anything_runs(tmp_path):
+    import subprocess
+    import sys
+
+    from test_companion_support import ROOT
+
+    f = tmp_path / "key"
+    write_key_file(f, KEY)
+    os.chmod(f, 0o644)
+    cfg = tmp_path / "c.yaml"
+    cfg.write_text(f"link:\n  signing_key_file: {f}\n")
+    r = subprocess.run([sys.executable, "-m", "companion.cli", "fly", "--config", str(cfg), "--link",
+                        "udpin://127.0.0.1:9", "--log", str(tmp_path / "log")], cwd=ROOT, capture_output=True,
+                       text=True, timeout=60)
+    assert r.returncode == 2 and "chmod 600" in r.stderr, r.stderr
+    assert not (tmp_path / "log").exists()

@@ -29,6 +29,7 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
 from ..link import MavlinkLink
+from ..signing import read_key_file
 from ..estimation.position_filter import PositionFilter
 from ..messages import Measurement, TrajectoryPoint, elapsed_s
 from ..trajectories import Anchor, AnchoredTrajectory
@@ -417,7 +418,7 @@ class Flight:
         lc = self.cfg["link"]
         key = None
         if lc["signing_key_file"]:
-            key = _read_key(lc["signing_key_file"])
+            key = read_key_file(lc["signing_key_file"], "link.signing_key_file")
         tlog = str(self.log_dir / "flight.tlog") if lc["tlog"] else None
         try:
             self.link = await MavlinkLink.open(lc["url"], source_system=lc["source_system"],
@@ -1175,18 +1176,3 @@ class Flight:
             "link_stats": self.link.stats.as_dict() if self.link else {},
             "mode_changes": [(px4_mode_name(a), px4_mode_name(b)) for _, a, b in self.telem.mode_changes],
         }
-
-
-def _read_key(path: str) -> bytes:
-    data = Path(path).read_bytes()
-    if len(data) == 32:
-        return data
-    text = data.decode("ascii", "replace").strip()
-    try:
-        key = bytes.fromhex(text)
-    except ValueError:
-        key = b""
-    if len(key) != 32:
-        from ..config import ConfigError
-        raise ConfigError(path, "link.signing_key_file", "must hold 32 raw bytes or 64 hex digits")
-    return key

@@ -147,6 +147,10 @@ async def _run(flight) -> int:
 def handler(args) -> int:
     cfg = settings_from_args(args)
     params, controller, trajectory, duration = build_parts(cfg)
+    if cfg["link"]["signing_key_file"]:
+        from ..signing import read_key_file
+
+        read_key_file(cfg["link"]["signing_key_file"], "link.signing_key_file")   # a bad key: exit 2 before anything
     log_dir = make_log_dir(cfg["log"]["dir"])
     return fly(cfg, params, controller, trajectory, duration, log_dir, quiet=args.quiet)
 
