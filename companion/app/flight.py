@@ -20,6 +20,7 @@ import asyncio
 import gc
 from collections import deque
 import math
+import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -34,6 +35,7 @@ from ..estimation.position_filter import PositionFilter
 from ..messages import Measurement, TrajectoryPoint, elapsed_s
 from ..trajectories import Anchor, AnchoredTrajectory
 from .safety import SafetyMonitor, observer_healthy
+from .sdnotify import Notifier
 from .setpoints import encode_setpoint, idle_setpoint, setpoint_fields
 from .signals import EventLog, SignalLog
 from .telemetry import (MAIN_AUTO, MAIN_OFFBOARD, MAV_LANDED_STATE_ON_GROUND, SUB_LAND, SUB_LOITER,
@@ -99,6 +101,18 @@ HEADING_RESET_DEG = 3.0
 HEIGHT_FILTER_GAIN_1_S = 2.0
 
 
+def _fault_hang_at_s() -> float | None:
+    """$COMPANION_FAULT_HANG_S: a test-only fault (the control loop hangs at that vehicle time)."""
+    v = os.environ.get("COMPANION_FAULT_HANG_S")
+    if not v:
+        return None
+    try:
+        t = float(v)
+    except ValueError:
+        return None
+    return t if math.isfinite(t) and t >= 0.0 else None
+
+
 def _stamp_ms(t_vehicle_s: float) -> int:
     """The time_boot_ms a setpoint carries for the instant it answers: rounded, because the
     float of a whole ms (time_boot_ms · 1e-3) times 1000 truncates to the ms below for
@@ -140,6 +154,12 @@ class Flight:
                  status: Callable[[dict], None] | None = None, vehicle_params=None):
         self.cfg = cfg
         self.controller = controller
+        #: systemd's notify protocol (a no-op outside a Type=notify unit): READY when the link
+        #: is open, STATUS per phase, the watchdog fed by every completed control cycle
+        self.notifier = Notifier()
+        #: fault injection for the tests of that watchdog (docs/companion.md): the control loop
+        #: stops completing cycles at this vehicle time, while the rest of the process runs on
+        self._fault_hang_at_s = _fault_hang_at_s()
         #: the trajectory as configured (its own frame: first point at the vehicle, ground at
         #: down = 0); self.trajectory becomes it anchored at the take-off point (local frame)
         self.base_trajectory = trajectory
@@ -226,6 +246,8 @@ class Flight:
             return
         self.event("phase", f"{self.phase} -> {phase}", new_phase=phase)
         self.phase = phase
+        self.notifier.status(f"phase {phase}")
+        self.notifier.loop_alive()         # a phase change is progress (the start-up phases have no cycles)
         # vehicle time the phase began: now, or (no data yet) the first cycle's
         self._phase_t0_vehicle = self.telem.attitude.t_vehicle_s if self.telem.attitude.count else None
         self._phase_t0_local = time.perf_counter()
@@ -432,6 +454,7 @@ class Flight:
         self.link.on_message = self._on_message
         self._main_task = asyncio.current_task()
         self.event("link", f"opened {lc['url']}")
+        self.notifier.ready(f"link {lc['url']} open, waiting for the autopilot")
         try:
             self._spawn(self._heartbeat_task())
             await self._connect()
@@ -462,6 +485,8 @@ class Flight:
                        link_stats=self.link.stats.as_dict(), rejected=dict(self.telem.rejected))
             await self.link.close()
             self.events.close()
+            self.notifier.stopping(f"{self.end_reason or self.phase} (exit {self.exit_code})")
+            self.notifier.close()
         return self.exit_code
 
     async def _connect(self) -> None:
@@ -480,6 +505,7 @@ class Flight:
                 next_ask = now + 1.0
                 self.link.send(self.link.mav.command_long_encode(0, 0, MAV_CMD_REQUEST_MESSAGE, 0,
                                                                  float(MSG_IDS["HEARTBEAT"]), 0, 0, 0, 0, 0, 0))
+            self.notifier.loop_alive()
             await asyncio.sleep(0.02)
         t = self.telem
         self.event("autopilot", f"PX4 autopilot: system {t.target_system}, component {t.target_component}, "
@@ -652,6 +678,11 @@ class Flight:
                 self._grace_handle.cancel()
                 self._grace_handle = None
             self._cycle(self._wake_reason)
+            self.notifier.loop_alive()
+            if self._fault_hang_at_s is not None and self.telem.attitude.t_vehicle_s >= self._fault_hang_at_s:
+                self.event("fault", f"injected: the control loop hangs at vehicle t = "
+                                    f"{self.telem.attitude.t_vehicle_s:.3f} s ($COMPANION_FAULT_HANG_S)")
+                await asyncio.Event().wait()     # never set: the loop stops, the other tasks go on
             if self.phase in ("TAKEN_OVER", "HELD") and self._monitor_done():
                 break
 
