@@ -15,7 +15,7 @@ import time
 from pathlib import Path
 from typing import Any
 
-from ..config import ConfigError, repo_root, resolve_config_path
+from ..config import ConfigError, resolve_config_path
 from ..messages import OutputMode
 from .. import jsonio
 from .settings import OUTPUT_MODES, load_link_file, load_settings

@@ -1,0 +1,184 @@
+"""In the air: the reference (take-off climb, the trajectory, the landing), the flying cycle,
+estimator heading resets, touchdown and the end on the ground.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+from ..messages import Measurement, TrajectoryPoint, elapsed_s
+from .flight_defs import HEADING_RESET_DEG
+from .safety import observer_healthy
+from .telemetry import MAV_LANDED_STATE_ON_GROUND
+
+
+class AirbornePhases:
+    """In the air."""
+
+    # ---------------------------------------------------------- in the air
+    def _reference(self, meas: Measurement) -> TrajectoryPoint:
+        t_traj = elapsed_s(meas.t_s, self._t0)
+        if self.phase == "TAKEOFF":
+            if t_traj < 0.0:
+                return self._takeoff_reference(elapsed_s(meas.t_s, self._takeoff_t0), t_traj)
+            self.set_phase("FLY")
+        if self.phase == "FLY" and t_traj >= self.duration_s:
+            self._land_from = self.trajectory.sample(self.duration_s)
+            self._land_t0 = meas.t_s
+            self.set_phase("LAND")
+        if self.phase == "FLY":
+            return self.trajectory.sample(t_traj)
+        return self._land_reference(elapsed_s(meas.t_s, self._land_t0), t_traj)
+
+    def _takeoff_reference(self, tau: float, t_traj: float) -> TrajectoryPoint:
+        """TAKEOFF: straight up from the ground below the trajectory's first point to it
+        (lifted by takeoff_height_m), minimum jerk over takeoff_time_s, at its heading. Why:
+        the paper's circle moves off at 1.26 m/s from the ground; on PX4 SIH, whose EKF
+        wanders on the ground by 0.1-0.3 m/s, that chase a few cm above the ground banked the
+        vehicle 20 deg into the ground and the EKF lost its height (docs/companion.md)."""
+        from ..trajectories import min_jerk
+
+        p = self.trajectory.sample(0.0)
+        T = self.cfg["flight"]["takeoff_time_s"]
+        z_g = self.anchor.ground_down_m
+        dz = p.pos_ned_m[2] - z_g
+        s, s1, s2, s3 = min_jerk(tau / T)
+        return TrajectoryPoint(t_s=t_traj, pos_ned_m=(p.pos_ned_m[0], p.pos_ned_m[1], z_g + dz * s),
+                               vel_ned_m_s=(0.0, 0.0, dz * s1 / T), acc_ned_m_s2=(0.0, 0.0, dz * s2 / T ** 2),
+                               jerk_ned_m_s3=(0.0, 0.0, dz * s3 / T ** 3), yaw_rad=p.yaw_rad)
+
+    def _land_reference(self, tau: float, t_traj: float) -> TrajectoryPoint:
+        """LAND: from the trajectory's last point, brake to rest and go down at land_speed to
+        just below the ground (so the vehicle settles with the thrust reduced and the landed
+        detection takes over). Both are smoothstep blends (3u² − 2u³ of the velocity), so the
+        reference's velocity and acceleration have no steps — a step at 5 m would be a jolt the
+        controller answers with a tilt: braking peaks at 1 m/s² over at least 1.5 s, the
+        descent speed comes in over 2 s."""
+        lf = self._land_from
+        v_land = self.cfg["flight"]["land_speed_m_s"]
+        (px, py, pz), (vx, vy, vz0) = lf.pos_ned_m, lf.vel_ned_m_s
+        T = max(1.5, 1.5 * math.hypot(vx, vy) / 1.0)
+        u = min(1.0, tau / T)
+        k_pos = T * (u - u ** 3 + 0.5 * u ** 4)            # ∫ (1 − s) dτ
+        k_vel = 1.0 - (3 * u * u - 2 * u ** 3)
+        k_acc = -6 * u * (1 - u) / T
+        Tr = 2.0
+        w = min(1.0, tau / Tr)
+        dv = v_land - vz0
+        if tau < Tr:
+            z = pz + vz0 * tau + dv * Tr * (w ** 3 - 0.5 * w ** 4)
+            vz = vz0 + dv * (3 * w * w - 2 * w ** 3)
+            az = dv * 6 * w * (1 - w) / Tr
+        else:
+            z = pz + vz0 * Tr + dv * Tr * 0.5 + v_land * (tau - Tr)
+            vz, az = v_land, 0.0
+        z_end = self._z_ground + 0.3
+        if z >= z_end:
+            z, vz, az = z_end, 0.0, 0.0
+        return TrajectoryPoint(t_s=t_traj, pos_ned_m=(px + vx * k_pos, py + vy * k_pos, z),
+                               vel_ned_m_s=(vx * k_vel, vy * k_vel, vz),
+                               acc_ned_m_s2=(vx * k_acc, vy * k_acc, az), yaw_rate_rad_s=0.0,
+                               yaw_rad=lf.yaw_rad)
+
+    def _fly_cycle(self, meas: Measurement, now: float, age: float, tb_ms: int) -> None:
+        ref = self._reference(meas)
+        bad = self.safety.check_measurement(meas)
+        if bad:
+            self._safe_action(bad)
+            return
+        if self._use_autopilot_landed and self.telem.landed_state:
+            # PX4's land detector, not the controller's heuristic: on PX4 SIH the EKF's
+            # velocity on the ground is 0.1-0.3 m/s of noise, which the heuristic (|v| > 0.1
+            # m/s = airborne) took for a lift-off at t = 0, so the controller banked the
+            # vehicle on the ground (docs/companion.md, "PX4 SIH").
+            set_landed = getattr(self.controller, "set_landed", None)
+            if set_landed is not None:
+                set_landed(self.telem.landed_state == MAV_LANDED_STATE_ON_GROUND)
+        try:
+            out = self.controller.update(meas, ref)
+        except Exception as exc:   # noqa: BLE001 - the numerical core must not take the process down
+            self._safe_action(f"controller raised {type(exc).__name__}: {exc}")
+            return
+        touchdown = self.phase == "LAND" and (self._z_filtered > self._z_ground - 0.5
+                                              or self._stalled_on_ground(meas, ref))
+        bad = self.safety.check_output(out, meas.t_s, check_observer=not touchdown)
+        if bad:
+            self._safe_action(bad)
+            return
+        self._send(out.setpoint, tb_ms)
+        sent = time.perf_counter()
+        st = self.stats
+        st.commanded += 1
+        st.cycle_us.append((sent - now) * 1e6)
+        st.latency_us.append((sent - self._pending_att_local) * 1e6)
+        self._last_ref, self._last_out = ref, out
+        self._track_err_m = math.dist(ref.pos_ned_m, meas.pos_ned_m)
+        self._healthy = observer_healthy(out)
+        self._log_row(meas, ref, out, out.setpoint, now, age, sent=True, cycle_us=(sent - now) * 1e6,
+                      latency_us=(sent - self._pending_att_local) * 1e6)
+        if self.phase == "LAND":
+            self._check_landed(meas)
+
+    def _check_heading_reset(self, prev: Measurement, meas: Measurement, dt: float) -> None:
+        """An estimator heading reset: the measured yaw steps by more than HEADING_RESET_DEG
+        beyond what the gyro turned in one sample (PX4 SIH's EKF2 realigned its heading by
+        10 deg, in one 4 ms sample, about 1 m after take-off). Shift the reference's heading
+        by the same step, as PX4's own position control applies the EKF's heading-reset delta
+        to its yaw setpoint, instead of yawing the vehicle back to the old heading."""
+        a = self.anchor
+        if a is None or not self.cfg["flight"]["anchor_heading"]:
+            return
+        d_meas = math.remainder(meas.euler_rad[2] - prev.euler_rad[2], 2.0 * math.pi)
+        # yaw rate from the body rates (ψ̇ = (q sφ + r cφ)/cθ), over the sample
+        phi, th = meas.euler_rad[0], meas.euler_rad[1]
+        g = meas.gyro_frd_rad_s
+        c_th = math.cos(th)
+        if not (math.isfinite(d_meas) and all(math.isfinite(v) for v in g)) or abs(c_th) < 0.2:
+            return
+        step = d_meas - (g[1] * math.sin(phi) + g[2] * math.cos(phi)) / c_th * dt
+        if abs(step) <= math.radians(HEADING_RESET_DEG):
+            return
+        a.yaw_offset_rad = math.remainder(a.yaw_offset_rad + step, 2.0 * math.pi)
+        if self._land_from is not None:
+            lf = self._land_from
+            self._land_from = TrajectoryPoint(t_s=lf.t_s, pos_ned_m=lf.pos_ned_m, vel_ned_m_s=lf.vel_ned_m_s,
+                                              acc_ned_m_s2=lf.acc_ned_m_s2, jerk_ned_m_s3=lf.jerk_ned_m_s3,
+                                              yaw_rad=math.remainder(lf.yaw_rad + step, 2.0 * math.pi),
+                                              yaw_rate_rad_s=lf.yaw_rate_rad_s)
+        self.heading_resets.append((meas.t_s, step))
+        self.event("heading_reset", f"the autopilot's heading stepped by {math.degrees(step):.2f} deg in one "
+                                    f"sample (an estimator reset, not a turn): reference yaw shifted with it",
+                   step_rad=step, yaw_offset_rad=a.yaw_offset_rad)
+
+    def _check_landed(self, meas: Measurement) -> None:
+        t = self.telem
+        fl = self.cfg["flight"]
+        z = self._z_filtered
+        low = z > self._z_ground - 0.15
+        near = (low and abs(meas.vel_ned_m_s[2]) < 0.25) or self._stalled_on_ground(meas, self._last_ref)
+        # PX4's own verdict is the authority on PX4 (it disarms on it); on the bridge it must
+        # agree with the height
+        px4_landed = t.landed_state == MAV_LANDED_STATE_ON_GROUND and (low or self._use_autopilot_landed)
+        # On the ground the controller only winds up against it (its reference is below the
+        # ground); with actuator setpoints the mixer's desaturation can even lift the vehicle
+        # off again. So contact (within 5 cm of the take-off height) ends the descent at once.
+        contact = z > self._z_ground - 0.05 and abs(meas.vel_ned_m_s[2]) < 0.25
+        if px4_landed or near or contact:
+            if self._landed_since is None:
+                self._landed_since = meas.t_s
+            if px4_landed or contact or meas.t_s - self._landed_since >= fl["landed_hold_s"]:
+                self.event("landed", f"touchdown at NED z {z:.2f} m, filtered (measured "
+                                     f"{meas.pos_ned_m[2]:.2f} m, landed_state {t.landed_state})")
+                self._seq_cmd = None
+                self.set_phase("LANDED")
+                return
+        else:
+            self._landed_since = None
+        if meas.t_s - self._land_t0 > fl["land_timeout_s"]:
+            self._safe_action(f"not landed after {fl['land_timeout_s']:g} s", force="land")
+
+    def _finish_landed(self) -> None:
+        self.set_phase("DONE")
+        self.end_reason = "landed and disarmed"
+        self._wakeup("done")

@@ -1,0 +1,133 @@
+"""What the phases of ``companion fly`` share: MAVLink ids, exit codes, the phase sets, the loop
+statistics and small helpers (companion.app.flight puts the phases together).
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from pymavlink.dialects.v20 import common as mavlink2
+
+# MAVLink ids used here: pymavlink's common dialect
+MAV_CMD_COMPONENT_ARM_DISARM = mavlink2.MAV_CMD_COMPONENT_ARM_DISARM
+
+MAV_CMD_DO_SET_MODE = mavlink2.MAV_CMD_DO_SET_MODE
+
+MAV_CMD_REQUEST_MESSAGE = mavlink2.MAV_CMD_REQUEST_MESSAGE
+
+MAV_CMD_SET_MESSAGE_INTERVAL = mavlink2.MAV_CMD_SET_MESSAGE_INTERVAL
+
+MAV_RESULT_ACCEPTED = mavlink2.MAV_RESULT_ACCEPTED
+
+MAV_RESULT_IN_PROGRESS = mavlink2.MAV_RESULT_IN_PROGRESS
+
+MAV_RESULT_NAMES = {k: v.name.removeprefix("MAV_RESULT_") for k, v in mavlink2.enums["MAV_RESULT"].items()
+                    if v.name != "MAV_RESULT_ENUM_END"}
+
+MSG_IDS = {name: getattr(mavlink2, f"MAVLINK_MSG_ID_{name}") for name in
+           ("HEARTBEAT", "SYS_STATUS", "ATTITUDE", "LOCAL_POSITION_NED", "HIGHRES_IMU", "BATTERY_STATUS",
+            "AUTOPILOT_VERSION", "EXTENDED_SYS_STATE")}
+
+REQUIRED_STREAMS = ("ATTITUDE", "HIGHRES_IMU", "LOCAL_POSITION_NED")
+
+PARAM_INDEX_BY_NAME = -1                   # PARAM_REQUEST_READ param_index: look up by name
+
+#: What a control stream is made from on PX4, and how fast that source updates, from the
+#: autopilot's own parameters (v1.15 mavlink streams: ATTITUDE from vehicle_attitude, which
+#: EKF2 publishes for every IMU sample; HIGHRES_IMU from sensor_combined, one per IMU sample;
+#: LOCAL_POSITION_NED from vehicle_local_position, one per EKF2 prediction). PX4 sends a stream
+#: only when its source has updated, so asking for more gets the source's rate.
+PX4_STREAM_SOURCES = {
+    "ATTITUDE": ("IMU_INTEG_RATE", lambda v: v, "IMU_INTEG_RATE {:g} Hz"),
+    "HIGHRES_IMU": ("IMU_INTEG_RATE", lambda v: v, "IMU_INTEG_RATE {:g} Hz"),
+    "LOCAL_POSITION_NED": ("EKF2_PREDICT_US", lambda v: 1e6 / v if v > 0 else math.inf,
+                           "EKF2_PREDICT_US {:g} us"),
+}
+
+MAV_TYPE_ONBOARD_CONTROLLER = mavlink2.MAV_TYPE_ONBOARD_CONTROLLER
+
+MAV_AUTOPILOT_INVALID = mavlink2.MAV_AUTOPILOT_INVALID
+
+MAV_STATE_ACTIVE = mavlink2.MAV_STATE_ACTIVE
+
+# Exit codes of `companion fly`
+EXIT_OK = 0
+
+EXIT_INTERNAL = 1
+
+EXIT_ENDED_BY_TAKEOVER_OR_SAFETY = 3
+
+EXIT_REFUSED = 4   # no autopilot, a refusal (mode, arming, output mode), streams missing
+
+# What the AUTOPILOT_VERSION of the HIL bridge carries so we can tell it from stock PX4.
+BRIDGE_MARKERS = (b"simbrdg", b"sim-bri", b"simbrid")
+
+COMMANDING = {"PRESTREAM", "OFFBOARD_REQ", "ARMING", "WAIT_PILOT", "TAKEOFF", "FLY", "LAND", "LANDED"}
+
+FLYING = {"TAKEOFF", "FLY", "LAND"}
+
+#: the pre-stream may be this much shorter than loop.prestream_s [s] (see _ground_step)
+PRESTREAM_SLACK_S = 0.05
+
+#: the anchor's ground height is the mean measured height over this last stretch before the
+#: take-off [s]: not the complementary-filtered height, which follows the measured velocity,
+#: and PX4 SIH's EKF has shown +0.1-0.2 m/s of vertical velocity on the ground after a landing
+#: while its height went the other way (the filtered ground came 13 cm below the vehicle)
+ANCHOR_HEIGHT_WINDOW_S = 0.5
+
+#: a measured heading step beyond the gyro's turn by more than this in one sample [deg] is an
+#: estimator reset (MC_YAWRATE_MAX 200 deg/s turns 0.8 deg in a 4 ms sample)
+HEADING_RESET_DEG = 3.0
+
+#: gain [1/s] of the complementary filter on the height used for the ground height and the
+#: touchdown (companion.estimation.position_filter; the NDI-FTSMC's own default)
+HEIGHT_FILTER_GAIN_1_S = 2.0
+
+def fault_hang_at_s() -> float | None:
+    """$COMPANION_FAULT_HANG_S: a test-only fault (the control loop hangs at that vehicle time)."""
+    v = os.environ.get("COMPANION_FAULT_HANG_S")
+    if not v:
+        return None
+    try:
+        t = float(v)
+    except ValueError:
+        return None
+    return t if math.isfinite(t) and t >= 0.0 else None
+
+def stamp_ms(t_vehicle_s: float) -> int:
+    """The time_boot_ms a setpoint carries for the instant it answers: rounded, because the
+    float of a whole ms (time_boot_ms · 1e-3) times 1000 truncates to the ms below for
+    thousands of values (1.001 s → 1000), and a lockstep bridge takes a setpoint stamped
+    before its latest instant as a repeat, without a step."""
+    return int(round(t_vehicle_s * 1000.0))
+
+class FlightRefused(Exception):
+    """The vehicle cannot or will not fly this: exit 4 with the message."""
+
+@dataclass
+class LoopStats:
+    cycles: int = 0
+    commanded: int = 0
+    misses: int = 0                 # cycles that started later than one period after the previous
+    timeouts: int = 0               # watchdog wake-ups without new attitude
+    grace_cycles: int = 0           # cycles run without the IMU/position of their instant
+    cycle_us: list = field(default_factory=list)
+    latency_us: list = field(default_factory=list)
+    intervals_s: list = field(default_factory=list)
+
+    def summary(self) -> dict[str, Any]:
+        def pct(a, q):
+            return float(np.percentile(a, q)) if len(a) else math.nan
+        iv = np.asarray(self.intervals_s)
+        return {
+            "cycles": self.cycles, "commanded_cycles": self.commanded, "deadline_misses": self.misses,
+            "watchdog_timeouts": self.timeouts, "grace_cycles": self.grace_cycles,
+            "cycle_us_median": pct(self.cycle_us, 50), "cycle_us_p99": pct(self.cycle_us, 99),
+            "latency_us_median": pct(self.latency_us, 50), "latency_us_p99": pct(self.latency_us, 99),
+            "loop_rate_hz": float(1.0 / iv.mean()) if len(iv) else math.nan,
+        }
+

@@ -1,0 +1,149 @@
+"""The flight's MAVLink plumbing: the receive path, commands and their ACKs, the heartbeat and
+time sync, the take-off command sequence.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import time
+
+from .flight_defs import (
+    MAV_AUTOPILOT_INVALID,
+    MAV_CMD_DO_SET_MODE,
+    MAV_RESULT_ACCEPTED,
+    MAV_RESULT_IN_PROGRESS,
+    MAV_RESULT_NAMES,
+    MAV_STATE_ACTIVE,
+    MAV_TYPE_ONBOARD_CONTROLLER,
+)
+
+
+class FlightLink:
+    """The flight's MAVLink plumbing."""
+
+    # ------------------------------------------------------------------ receive path
+    def _on_message(self, msg) -> None:
+        now = time.perf_counter()
+        typ = self.telem.handle(msg, now)
+        if typ is None:
+            return
+        if typ == "ATTITUDE" or typ == "HIGHRES_IMU" or typ == "LOCAL_POSITION_NED":
+            if typ == "ATTITUDE":
+                self._pending_att_t = self.telem.attitude.t_vehicle_s
+                self._pending_att_local = now
+            self._maybe_trigger()
+        elif typ == "HEARTBEAT":
+            self._check_takeover()
+        elif typ == "COMMAND_ACK":
+            cmd, result = self.telem.acks[-1]
+            if result != MAV_RESULT_IN_PROGRESS:
+                self._ack_results[cmd] = result
+            fut = self._acks.get(cmd)
+            if fut is not None and not fut.done() and result != MAV_RESULT_IN_PROGRESS:
+                fut.set_result(result)
+        elif typ == "TIMESYNC":
+            self._on_timesync(msg, now)
+        elif typ == "PARAM_VALUE":
+            name = self.telem.last_param
+            fut = self._param_waiters.get(name)
+            if fut is not None and not fut.done():
+                fut.set_result(self.telem.params[name])
+        elif typ == "STATUSTEXT":
+            self.event("statustext", self.telem.statustexts[-1])
+
+    # ------------------------------------------------------------------ commands
+    async def command(self, cmd: int, *params: float, name: str = "") -> int | None:
+        """COMMAND_LONG with retries; the MAV_RESULT, or None if never acknowledged."""
+        p = list(params) + [0.0] * (7 - len(params))
+        lc = self.cfg["link"]
+        result = None
+        for attempt in range(lc["command_retries"] + 1):
+            fut = self._loop.create_future()
+            self._acks[cmd] = fut
+            self.link.send(self.link.mav.command_long_encode(self.telem.target_system, self.telem.target_component,
+                                                             cmd, attempt, *p))
+            try:
+                result = await asyncio.wait_for(fut, lc["command_timeout_s"])
+                break
+            except asyncio.TimeoutError:
+                continue
+            finally:
+                self._acks.pop(cmd, None)
+        return result
+
+    async def set_mode(self, main: int, sub: int = 0) -> int | None:
+        return await self.command(MAV_CMD_DO_SET_MODE, 1.0, float(main), float(sub))
+
+    def _spawn(self, coro) -> asyncio.Task:
+        task = self._loop.create_task(coro)
+        self._tasks.append(task)
+        return task
+
+    async def _heartbeat_task(self) -> None:
+        period = 1.0 / self.cfg["link"]["heartbeat_rate_hz"]
+        while True:
+            self.link.send(self.link.mav.heartbeat_encode(MAV_TYPE_ONBOARD_CONTROLLER, MAV_AUTOPILOT_INVALID,
+                                                          0, 0, MAV_STATE_ACTIVE))
+            await asyncio.sleep(period)
+
+    # ------------------------------------------------------------------ time sync
+    def _on_timesync(self, msg, now_perf: float) -> None:
+        now_ns = time.monotonic_ns()
+        tc1, ts1 = int(msg.tc1), int(msg.ts1)
+        if tc1 == 0 and ts1 not in self._ts_pending:
+            # the autopilot syncs to us (PX4 does): answer with our clock
+            self.link.send(self.link.mav.timesync_encode(now_ns, ts1))
+            return
+        if ts1 in self._ts_pending:
+            self._ts_pending.pop(ts1)
+            rtt = now_ns - ts1
+            offset = tc1 - (ts1 + now_ns) / 2.0
+            self.timesync_rtt_ms = rtt * 1e-6
+            # low-pass the estimate; the fastest round trips are the most trustworthy
+            if self.timesync_offset_ns is None:
+                self.timesync_offset_ns = offset
+            else:
+                self.timesync_offset_ns += 0.2 * (offset - self.timesync_offset_ns)
+
+    async def _timesync_task(self) -> None:
+        n = 0
+        while True:
+            ts = time.monotonic_ns()
+            self._ts_pending[ts] = 1
+            if len(self._ts_pending) > 20:
+                self._ts_pending.pop(next(iter(self._ts_pending)))
+            self.link.send(self.link.mav.timesync_encode(0, ts))
+            n += 1
+            await asyncio.sleep(0.1 if n < 10 else 1.0)   # a quick first estimate, then 1 Hz
+
+    def _seq_send(self, cmd: int, *params: float, attempt: int = 0) -> None:
+        """Send a command of the flight sequence now (from the cycle); the cycle watches the ack."""
+        self._ack_results.pop(cmd, None)
+        p = list(params) + [0.0] * (7 - len(params))
+        self.link.send(self.link.mav.command_long_encode(self.telem.target_system, self.telem.target_component,
+                                                         cmd, attempt, *p))
+        self._seq_cmd = (cmd, tuple(params), attempt, time.perf_counter())
+
+    def _seq_check(self, what: str, fatal: bool = True) -> None:
+        if self._seq_cmd is None:
+            return
+        cmd, params, attempt, t_sent = self._seq_cmd
+        res = self._ack_results.get(cmd)
+        lc = self.cfg["link"]
+        if res is not None and res != MAV_RESULT_ACCEPTED:
+            why = f"{what} refused: {MAV_RESULT_NAMES.get(res, res)} {self._last_statustext()}"
+            if fatal:
+                self._refuse(why)
+            else:
+                self.event("warning", why + "; PX4 will auto-disarm")
+                self._ack_results.pop(cmd, None)       # said once, not every cycle
+                self._seq_cmd = (cmd, params, lc["command_retries"] + 1, math.inf)
+            return
+        if res is None and time.perf_counter() - t_sent > lc["command_timeout_s"]:
+            if attempt < lc["command_retries"]:
+                self._seq_send(cmd, *params, attempt=attempt + 1)
+            elif fatal:
+                self._refuse(f"{what}: no answer after {attempt + 1} attempts")
+            else:
+                self._seq_cmd = (cmd, params, attempt, math.inf)

@@ -1,0 +1,191 @@
+"""CONNECT, IDENTIFY, STREAMS: find the autopilot, know its firmware (and refuse what it cannot
+fly), ask for the streams the controller needs and check what arrives.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import time
+
+from .flight_defs import (
+    BRIDGE_MARKERS,
+    EXIT_REFUSED,
+    MAV_CMD_REQUEST_MESSAGE,
+    MAV_CMD_SET_MESSAGE_INTERVAL,
+    MAV_RESULT_ACCEPTED,
+    MAV_RESULT_NAMES,
+    MSG_IDS,
+    PARAM_INDEX_BY_NAME,
+    PX4_STREAM_SOURCES,
+    REQUIRED_STREAMS,
+    FlightRefused,
+)
+from .telemetry import firmware_from_autopilot_version
+
+
+class FlightStartup:
+    """CONNECT, IDENTIFY, STREAMS."""
+
+    async def _connect(self) -> None:
+        self.set_phase("CONNECT")
+        t_start = time.perf_counter()
+        deadline = t_start + self.cfg["link"]["heartbeat_timeout_s"]
+        next_ask = t_start + 1.0
+        while self.telem.heartbeat_count == 0:
+            now = time.perf_counter()
+            if now > deadline:
+                raise FlightRefused(f"no PX4 autopilot heartbeat on {self.cfg['link']['url']} within "
+                                    f"{self.cfg['link']['heartbeat_timeout_s']:g} s")
+            if now > next_ask:
+                # A heartbeat is 1 Hz of vehicle time; a lockstep simulator's clock may stand
+                # still. Ask for one (broadcast), which PX4 answers like any requested message.
+                next_ask = now + 1.0
+                self.link.send(self.link.mav.command_long_encode(0, 0, MAV_CMD_REQUEST_MESSAGE, 0,
+                                                                 float(MSG_IDS["HEARTBEAT"]), 0, 0, 0, 0, 0, 0))
+            self.notifier.loop_alive()
+            await asyncio.sleep(0.02)
+        t = self.telem
+        self.event("autopilot", f"PX4 autopilot: system {t.target_system}, component {t.target_component}, "
+                                f"type {t.vehicle_type}, mode {t.mode_name}, {'armed' if t.armed else 'disarmed'}")
+
+    async def _identify(self) -> None:
+        self.set_phase("IDENTIFY")
+        res = await self.command(MAV_CMD_REQUEST_MESSAGE, float(MSG_IDS["AUTOPILOT_VERSION"]))
+        # the message itself may come just before or after the ACK
+        for _ in range(50):
+            if self.telem.autopilot_version is not None:
+                break
+            await asyncio.sleep(0.01)
+        if self.telem.autopilot_version is None:
+            raise FlightRefused(f"the autopilot did not send AUTOPILOT_VERSION "
+                                f"(REQUEST_MESSAGE result {MAV_RESULT_NAMES.get(res, res)})")
+        self.firmware = firmware_from_autopilot_version(self.telem.autopilot_version, BRIDGE_MARKERS)
+        self.event("firmware", self.firmware.text, capabilities=self.firmware.capabilities)
+        sync = self.cfg["loop"]["sync_inputs"]
+        if sync == "on" or (sync == "auto" and self.firmware.is_hil_bridge):
+            # Streams at least as fast as ATTITUDE must be of the attitude's instant before a
+            # cycle runs; slower ones are used as they are.
+            att_rate = self.cfg["streams"]["ATTITUDE"] or self.cfg["loop"]["rate_hz"]
+            self._sync_imu = self.cfg["streams"]["HIGHRES_IMU"] >= att_rate
+            self._sync_pos = self.cfg["streams"]["LOCAL_POSITION_NED"] >= att_rate
+            if self.firmware.lockstep:
+                # A lockstep bridge sends the whole instant in one burst and its time waits
+                # for our answer: wait for all of it (up to the input-age limit, where the
+                # safety layer takes over) rather than fly on a partial instant after a
+                # stall of this machine, which would make the flight differ from run to run.
+                self._sync_grace_s = max(self._sync_grace_s, self.cfg["safety"]["input_max_age_s"])
+        fl = self.cfg["flight"]
+        if fl["takeoff"] == "climb" or (fl["takeoff"] == "auto" and not self.firmware.is_hil_bridge):
+            self._takeoff_lift_m = fl["takeoff_height_m"]
+        ld = self.cfg["flight"]["land_detector"]
+        self._use_autopilot_landed = ld == "autopilot" or (ld == "auto" and not self.firmware.is_hil_bridge)
+        if self.output == "actuators":
+            ok, why = self.firmware.accepts_actuator_setpoints()
+            if not ok:
+                raise FlightRefused(f"output mode 'actuators' refused: {why}")
+            self.event("output", why)
+        if not self.firmware.capabilities & 64 and self.output in ("attitude", "rates"):
+            self.event("warning", "autopilot does not advertise SET_ATTITUDE_TARGET; trying anyway")
+
+    async def _read_param(self, name: str) -> float | None:
+        """One PX4 parameter by name (PARAM_REQUEST_READ); None if there is no answer (PX4 does
+        not answer an unknown name)."""
+        lc = self.cfg["link"]
+        for _ in range(lc["command_retries"] + 1):
+            self.telem.params.pop(name, None)
+            self.link.send(self.link.mav.param_request_read_encode(
+                self.telem.target_system, self.telem.target_component, name.encode("ascii"),
+                PARAM_INDEX_BY_NAME))
+            fut = self._loop.create_future()
+            self._param_waiters[name] = fut
+            try:
+                return await asyncio.wait_for(fut, lc["command_timeout_s"])
+            except asyncio.TimeoutError:
+                continue
+            finally:
+                self._param_waiters.pop(name, None)
+        return None
+
+    async def _stream_ceilings(self) -> None:
+        """How fast each control stream's source updates on this autopilot: PX4's parameters;
+        the HIL bridge gives what is asked (its streams are timed by its own clock)."""
+        for name in REQUIRED_STREAMS:
+            self.stream_ceilings_hz[name] = math.inf
+        if self.firmware is None or self.firmware.is_hil_bridge:
+            return
+        values: dict[str, float | None] = {}
+        for name, (param, to_hz, text) in PX4_STREAM_SOURCES.items():
+            if param not in values:
+                values[param] = await self._read_param(param)
+            v = values[param]
+            if v is None or not math.isfinite(v) or v <= 0:
+                self.event("warning", f"{param} not readable: the {name} rate is checked against the "
+                                      f"asked rate only")
+                continue
+            self.stream_ceilings_hz[name] = float(to_hz(v))
+            self._stream_ceiling_why[name] = text.format(v)
+        self.event("streams", "sources on the autopilot: " + ", ".join(
+            f"{k} <= {v:.0f} Hz ({self._stream_ceiling_why[k]})" for k, v in self.stream_ceilings_hz.items()
+            if math.isfinite(v)), ceilings_hz=self.stream_ceilings_hz)
+
+    async def _request_streams(self) -> None:
+        self.set_phase("STREAMS")
+        await self._stream_ceilings()
+        for name, hz in self.cfg["streams"].items():
+            if hz <= 0:
+                continue
+            res = await self.command(MAV_CMD_SET_MESSAGE_INTERVAL, float(MSG_IDS[name]), 1e6 / hz)
+            if res != MAV_RESULT_ACCEPTED:
+                msg = f"SET_MESSAGE_INTERVAL {name} {hz:g} Hz: {MAV_RESULT_NAMES.get(res, 'no answer')}"
+                if name in REQUIRED_STREAMS:
+                    raise FlightRefused(msg)
+                self.event("warning", msg)
+
+    def stream_expectation(self, name: str) -> tuple[float, float, str]:
+        """For a control stream: the rate the controller needs (loop.stream_min_hz: slower is
+        refused), the rate it should reach on a healthy link ((1 − stream_rate_tolerance) ×
+        the asked rate capped by its source's update rate on the autopilot: slower is a
+        warning), and what was asked of whom, for the messages."""
+        lc = self.cfg["loop"]
+        asked = self.cfg["streams"][name]
+        ceiling = self.stream_ceilings_hz.get(name, math.inf)
+        expect = min(asked if asked > 0 else math.inf, ceiling)
+        healthy = (1.0 - lc["stream_rate_tolerance"]) * expect if math.isfinite(expect) else 0.0
+        src = (f", its source gives <= {ceiling:.0f} Hz ({self._stream_ceiling_why[name]})"
+               if ceiling < (asked if asked > 0 else math.inf) else "")
+        return lc["stream_min_hz"][name], healthy, f"asked {asked:g} Hz{src}"
+
+    def _verify_streams(self) -> None:
+        """A stream slower than the controller needs is refused (exit 4); one slower than a
+        healthy link would give is flown with a warning: PX4 over a serial link shares its
+        TX budget (baud/20 B/s) among its streams and sends them slower than asked, by design."""
+        window = self.cfg["loop"]["stream_check_s"]
+        problems, slow = [], []
+        for name, s in (("ATTITUDE", self.telem.attitude), ("HIGHRES_IMU", self.telem.imu),
+                        ("LOCAL_POSITION_NED", self.telem.position)):
+            rate = self.telem.rate_hz(s, window)
+            self.stream_rates[name] = rate
+            floor, healthy, asked = self.stream_expectation(name)
+            if rate < floor:
+                problems.append(f"{name} arrives at {rate:.0f} Hz ({asked}); the controller needs >= "
+                                f"{floor:g} Hz (loop.stream_min_hz)")
+            elif rate < healthy:
+                slow.append(f"{name} arrives at {rate:.0f} Hz ({asked}; a healthy link gives >= "
+                            f"{healthy:.0f} Hz): a link budget or losses; flying, the controller needs "
+                            f">= {floor:g} Hz")
+        self.event("streams", ", ".join(f"{k} {v:.0f} Hz" for k, v in self.stream_rates.items()),
+                   rates=self.stream_rates)
+        if problems:
+            raise FlightRefused("streams too slow (vehicle time): " + "; ".join(problems))
+        for w in slow:
+            self.event("warning", w)
+
+    def _refuse(self, why: str) -> None:
+        self.end_reason = why
+        self.exit_code = EXIT_REFUSED
+        self.event("refused", why)
+        self.set_phase("DONE")
+
+    def _last_statustext(self) -> str:
+        return f"({self.telem.statustexts[-1]})" if self.telem.statustexts else ""
