@@ -10,7 +10,8 @@ ATTITUDE (250 Hz), and PX4's stock cascade flies it. ``--controller ndi``: ``com
 --output rates`` (the paper's MLNN + NDI-FTSMC). Both start disarmed on the ground; the
 reference is anchored at the take-off point (PX4's local origin is its EKF's).
 
-Truth: PX4 SIH's ground truth (HIL_STATE_QUATERNION on the GCS link, UDP 14550, 50 Hz), or
+Truth: PX4 SIH's ground truth (HIL_STATE_QUATERNION on the GCS link, UDP 14550, 50 Hz, stamped
+with the vehicle time of the ATTITUDE before it: PX4 sends time_usec 0), or
 the bridge's truth log. Prints the true-state MSE per paper axis (x east, y north, z up, m²)
 of (true position − take-off point) − (reference − its first point) over the trajectory's
 duration, and the RMS / max of the 3-D error. SIH has no wind; the bridge flies the
@@ -58,14 +59,16 @@ def ned_from_geodetic(lat_e7, lon_e7, alt_mm, lat0_e7, lon0_e7, alt0_mm):
     return np.stack([n, e, d], axis=1)
 
 
-def tracking_error(t_truth, pos_truth, t_ref, t_traj, ref_pos, duration_s):
+def tracking_error(t_truth, pos_truth, t_ref, t_traj, ref_pos, duration_s, skip_s=0.0):
     """(MSE x, y, z in the paper's axes [m²], RMS and max of |e| [m]) of the true position
-    relative to where it was at t_traj = 0 against the reference relative to its first point."""
+    relative to where it was at t_traj = 0 against the reference relative to its first point,
+    over skip_s <= t_traj <= duration_s."""
     t_ref, t_traj, ref_pos = map(np.asarray, (t_ref, t_traj, ref_pos))
-    sel = np.isfinite(t_traj) & (t_traj >= 0.0) & (t_traj <= duration_s)
+    on = np.isfinite(t_traj) & (t_traj >= 0.0) & (t_traj <= duration_s)
+    sel = on & (t_traj >= skip_s)
     if sel.sum() < 10:
         raise BenchError("fewer than 10 samples on the trajectory")
-    k0 = np.nonzero(sel)[0][0]
+    k0 = np.nonzero(on)[0][0]
     tt = t_ref[sel]
     truth = np.stack([np.interp(tt, t_truth, pos_truth[:, i]) for i in range(3)], axis=1)
     truth0 = np.array([np.interp(t_ref[k0], t_truth, pos_truth[:, i]) for i in range(3)])
@@ -85,7 +88,7 @@ async def px4_position_client(link, traj, duration_s: float, target=(1, 1)) -> d
     for msg_id, us in ((30, 4000), (32, 20000)):
         link.send(mav.command_long_encode(sysid, compid, 511, 0, msg_id, us, 0, 0, 0, 0, 0))
     st = {"pos": None, "mode_ok": False, "armed": False}
-    rows = {"t_s": [], "t_traj_s": [], "ref": []}
+    rows = {"t_s": [], "t_traj_s": [], "ref": [], "est": []}
     ref0 = traj.sample(0.0)
     # a first answer starts a lockstep bridge
     link.send(mav.set_attitude_target_encode(0, sysid, compid, MASK_ATTITUDE, IDENTITY_Q, 0, 0, 0, 0.0))
@@ -140,6 +143,7 @@ async def px4_position_client(link, traj, duration_s: float, target=(1, 1)) -> d
         rows["t_s"].append(t_ms * 1e-3)
         rows["t_traj_s"].append(tt)
         rows["ref"].append(pt.pos_ned_m)
+        rows["est"].append(st["pos"])
     # land with PX4's own landing (the bridge is just stopped)
     link.send(mav.command_long_encode(sysid, compid, 21, 0, 0, 0, 0, math.nan, math.nan, math.nan, math.nan))
     return rows
@@ -151,11 +155,19 @@ async def sih_truth_recorder(stop: asyncio.Event, rows: list) -> None:
     try:
         if await link.recv_match("HEARTBEAT", 10.0) is None:
             raise BenchError("no HEARTBEAT from PX4 on UDP 14550")
+        # PX4 v1.15 sends HIL_STATE_QUATERNION with time_usec 0: stamp each with the vehicle
+        # time of the ATTITUDE just before it on the same link (100 Hz: <= 10 ms, 1.3 cm at 1.26 m/s)
         link.send(link.mav.command_long_encode(1, 1, 511, 0, 115, 20000, 0, 0, 0, 0, 0))
+        link.send(link.mav.command_long_encode(1, 1, 511, 0, 30, 10000, 0, 0, 0, 0, 0))
+        t_last = None
         while not stop.is_set():
-            m = await link.recv_match("HIL_STATE_QUATERNION", 1.0)
-            if m is not None:
-                rows.append((m.time_usec * 1e-6, m.lat, m.lon, m.alt))
+            m = await link.recv_match(("HIL_STATE_QUATERNION", "ATTITUDE"), 1.0)
+            if m is None:
+                continue
+            if m.get_type() == "ATTITUDE":
+                t_last = m.time_boot_ms * 1e-3
+            elif t_last is not None:
+                rows.append((t_last, m.lat, m.lon, m.alt))
     finally:
         await link.close()
 
@@ -175,7 +187,8 @@ def companion_rows(log_dir: Path) -> dict:
     if not files:
         raise BenchError(f"no signals.csv under {log_dir}")
     s = read_signal_csv(files[-1])
-    return {"t_s": s["t_s"], "t_traj_s": s["t_traj_s"], "ref": np.stack([s["ref_x"], s["ref_y"], s["ref_z"]], axis=1)}
+    return {"t_s": s["t_s"], "t_traj_s": s["t_traj_s"], "ref": np.stack([s["ref_x"], s["ref_y"], s["ref_z"]], axis=1),
+            "est": np.stack([s["meas_x"], s["meas_y"], s["meas_z"]], axis=1)}
 
 
 # ----------------------------------------------------------------------------- runs
@@ -253,6 +266,8 @@ def main(argv=None) -> int:
     ap.add_argument("--scenario", default="nominal", help="trajectory (and, on the bridge, wind/noise) source")
     ap.add_argument("--duration", type=float, default=None, help="seconds on the trajectory (default the scenario's)")
     ap.add_argument("--json", default=None, help="write the figures here too")
+    ap.add_argument("--skip", type=float, default=20.0, help="also score from this trajectory time on (s)")
+    ap.add_argument("--dump", default=None, help="save truth and reference arrays (.npz) here")
     args = ap.parse_args(argv)
     sc = load_scenario(args.scenario)
     traj_cfg = {k: (list(v) if isinstance(v, tuple) else v) for k, v in dict(sc.trajectory).items()}
@@ -263,9 +278,21 @@ def main(argv=None) -> int:
             t_truth, pos, rows = asyncio.run(run_sih(args.controller, traj_cfg, duration, work))
         else:
             t_truth, pos, rows = asyncio.run(run_bridge(args.controller, args.scenario, traj_cfg, duration, work))
-    mse, rms, emax = tracking_error(t_truth, pos, rows["t_s"], rows["t_traj_s"], np.asarray(rows["ref"]), duration)
-    out = {"target": args.target, "controller": args.controller, "scenario": args.scenario, "duration_s": duration,
-           "mse_x_m2": mse[0], "mse_y_m2": mse[1], "mse_z_m2": mse[2], "rms_m": rms, "max_m": emax}
+    if args.dump:
+        np.savez(args.dump, t_truth=t_truth, pos_truth=pos, t_s=np.asarray(rows["t_s"]), est=np.asarray(rows["est"]),
+                 t_traj_s=np.asarray(rows["t_traj_s"]), ref=np.asarray(rows["ref"]))
+    out = {"target": args.target, "controller": args.controller, "scenario": args.scenario, "duration_s": duration}
+    for label, skip in (("", 0.0), (f"_after_{args.skip:g}s", args.skip)):
+        mse, rms, emax = tracking_error(t_truth, pos, rows["t_s"], rows["t_traj_s"], np.asarray(rows["ref"]),
+                                        duration, skip)
+        out.update({f"mse_x_m2{label}": round(mse[0], 6), f"mse_y_m2{label}": round(mse[1], 6),
+                    f"mse_z_m2{label}": round(mse[2], 6), f"rms_m{label}": round(rms, 4), f"max_m{label}": round(emax, 3)})
+    # the same against PX4's own estimate (LOCAL_POSITION_NED): the control part of the error
+    est = np.asarray(rows["est"], dtype=float)
+    mse, rms, emax = tracking_error(np.asarray(rows["t_s"]), est, rows["t_s"], rows["t_traj_s"],
+                                    np.asarray(rows["ref"]), duration, args.skip)
+    out.update({f"est_mse_x_m2_after_{args.skip:g}s": round(mse[0], 6), f"est_mse_y_m2_after_{args.skip:g}s": round(mse[1], 6),
+                f"est_mse_z_m2_after_{args.skip:g}s": round(mse[2], 6), f"est_rms_m_after_{args.skip:g}s": round(rms, 4)})
     print(json.dumps(out))
     if args.json:
         Path(args.json).write_text(json.dumps(out))
