@@ -59,10 +59,12 @@ def ned_from_geodetic(lat_e7, lon_e7, alt_mm, lat0_e7, lon0_e7, alt0_mm):
     return np.stack([n, e, d], axis=1)
 
 
-def tracking_error(t_truth, pos_truth, t_ref, t_traj, ref_pos, duration_s, skip_s=0.0):
+def tracking_error(t_truth, pos_truth, t_ref, t_traj, ref_pos, duration_s, skip_s=0.0, est_pos=None):
     """(MSE x, y, z in the paper's axes [m²], RMS and max of |e| [m]) of the true position
-    relative to where it was at t_traj = 0 against the reference relative to its first point,
-    over skip_s <= t_traj <= duration_s."""
+    relative to where it was at t_traj = 0 (the take-off point) against the reference
+    relative to the take-off point as PX4's estimate had it then (``est_pos`` at t_traj = 0;
+    the reference's first point if None), over skip_s <= t_traj <= duration_s. A controller
+    that does not start its reference exactly where the vehicle stands pays for the offset."""
     t_ref, t_traj, ref_pos = map(np.asarray, (t_ref, t_traj, ref_pos))
     on = np.isfinite(t_traj) & (t_traj >= 0.0) & (t_traj <= duration_s)
     sel = on & (t_traj >= skip_s)
@@ -72,7 +74,8 @@ def tracking_error(t_truth, pos_truth, t_ref, t_traj, ref_pos, duration_s, skip_
     tt = t_ref[sel]
     truth = np.stack([np.interp(tt, t_truth, pos_truth[:, i]) for i in range(3)], axis=1)
     truth0 = np.array([np.interp(t_ref[k0], t_truth, pos_truth[:, i]) for i in range(3)])
-    e = (truth - truth0) - (ref_pos[sel] - ref_pos[k0])
+    origin = ref_pos[k0] if est_pos is None else np.asarray(est_pos)[k0]
+    e = (truth - truth0) - (ref_pos[sel] - origin)
     paper = np.stack([e[:, 1], e[:, 0], -e[:, 2]], axis=1)   # x east, y north, z up
     mse = (paper ** 2).mean(axis=0)
     norm = np.linalg.norm(e, axis=1)
@@ -94,6 +97,7 @@ async def px4_position_client(link, traj, duration_s: float, target=(1, 1)) -> d
     link.send(mav.set_attitude_target_encode(0, sysid, compid, MASK_ATTITUDE, IDENTITY_Q, 0, 0, 0, 0.0))
     t_start = t0 = None
     anchor = None
+    arm_sent = False
     n = 0
     while True:
         m = await link.recv(5.0)
@@ -121,8 +125,8 @@ async def px4_position_client(link, traj, duration_s: float, target=(1, 1)) -> d
         if st["pos"] is None:
             link.send(mav.set_attitude_target_encode(t_ms, sysid, compid, MASK_ATTITUDE, IDENTITY_Q, 0, 0, 0, 0.0))
             continue
-        if anchor is None or t0 is None and not st["armed"]:
-            anchor = st["pos"]          # the take-off point: where it sits until armed
+        if not arm_sent:
+            anchor = st["pos"]          # the take-off point: where it sits when told to arm
         if t0 is None:
             link.send(encode_position_target(mav, anchored(ref0, ref0, anchor), t_ms, sysid, compid))
             if t_ms - t_start > 1500 and n % 25 == 0:
@@ -130,6 +134,7 @@ async def px4_position_client(link, traj, duration_s: float, target=(1, 1)) -> d
                     link.send(mav.command_long_encode(sysid, compid, 176, 0, 1, 6, 0, 0, 0, 0, 0))
                 elif not st["armed"]:
                     link.send(mav.command_long_encode(sysid, compid, 400, 0, 1, 0, 0, 0, 0, 0, 0))
+                    arm_sent = True
                 else:
                     t0 = t_ms
             if t_ms - t_start > 30000:
@@ -149,7 +154,7 @@ async def px4_position_client(link, traj, duration_s: float, target=(1, 1)) -> d
     return rows
 
 
-async def sih_truth_recorder(stop: asyncio.Event, rows: list) -> None:
+async def sih_truth_recorder(stop: asyncio.Event, rows: list, local: dict | None = None) -> None:
     """PX4 SIH's ground truth from the GCS link (HIL_STATE_QUATERNION, 50 Hz)."""
     link = await MavlinkLink.open("udpin://0.0.0.0:14550", source_system=254, source_component=191)
     try:
@@ -159,12 +164,16 @@ async def sih_truth_recorder(stop: asyncio.Event, rows: list) -> None:
         # time of the ATTITUDE just before it on the same link (100 Hz: <= 10 ms, 1.3 cm at 1.26 m/s)
         link.send(link.mav.command_long_encode(1, 1, 511, 0, 115, 20000, 0, 0, 0, 0, 0))
         link.send(link.mav.command_long_encode(1, 1, 511, 0, 30, 10000, 0, 0, 0, 0, 0))
+        link.send(link.mav.command_long_encode(1, 1, 511, 0, 32, 100000, 0, 0, 0, 0, 0))
         t_last = None
         while not stop.is_set():
-            m = await link.recv_match(("HIL_STATE_QUATERNION", "ATTITUDE"), 1.0)
+            m = await link.recv_match(("HIL_STATE_QUATERNION", "ATTITUDE", "LOCAL_POSITION_NED"), 1.0)
             if m is None:
                 continue
-            if m.get_type() == "ATTITUDE":
+            if m.get_type() == "LOCAL_POSITION_NED":
+                if local is not None:
+                    local["pos"] = (m.x, m.y, m.z)
+            elif m.get_type() == "ATTITUDE":
                 t_last = m.time_boot_ms * 1e-3
             elif t_last is not None:
                 rows.append((t_last, m.lat, m.lon, m.alt))
@@ -210,7 +219,8 @@ async def run_sih(controller: str, traj_cfg: dict, duration_s: float, work: Path
     try:
         px4.wait_ekf(90)
         stop = asyncio.Event()
-        rec = asyncio.create_task(sih_truth_recorder(stop, truth))
+        local: dict = {}
+        rec = asyncio.create_task(sih_truth_recorder(stop, truth, local))
         try:
             if controller == "px4":
                 link = await MavlinkLink.open("udpin://0.0.0.0:14540", source_system=255, source_component=190)
@@ -221,11 +231,19 @@ async def run_sih(controller: str, traj_cfg: dict, duration_s: float, work: Path
                 finally:
                     await link.close()
             else:
-                # the companion's reference starts at the local origin (where PX4's EKF started)
+                # anchor the companion's reference at the vehicle (PX4's local position drifts
+                # from its EKF origin by up to ~1 m while it waits): the circle's first point
+                # is R north of its centre
+                for _ in range(100):
+                    if "pos" in local:
+                        break
+                    await asyncio.sleep(0.1)
+                else:
+                    raise BenchError("no LOCAL_POSITION_NED from PX4 on the GCS link")
+                n, e, d = local["pos"]
                 cfg = dict(traj_cfg)
                 c = list(cfg.get("center_paper_m", (0.0, 0.0, 0.0)))
-                c[1] -= cfg.get("radius_m", 6.0)
-                cfg["center_paper_m"] = c
+                cfg["center_paper_m"] = [c[0] + e, c[1] + n - cfg.get("radius_m", 6.0), c[2] - d]
                 tf = write_traj(cfg, work / "traj.yaml")
                 rc = await asyncio.to_thread(companion_fly, "udpin://0.0.0.0:14540", tf, duration_s, work / "log")
                 print(f"companion fly exit code {rc}", file=sys.stderr)
@@ -267,30 +285,36 @@ def main(argv=None) -> int:
     ap.add_argument("--duration", type=float, default=None, help="seconds on the trajectory (default the scenario's)")
     ap.add_argument("--json", default=None, help="write the figures here too")
     ap.add_argument("--skip", type=float, default=20.0, help="also score from this trajectory time on (s)")
+    ap.add_argument("--from-dump", default=None, help="score a saved --dump instead of flying")
     ap.add_argument("--dump", default=None, help="save truth and reference arrays (.npz) here")
     args = ap.parse_args(argv)
     sc = load_scenario(args.scenario)
     traj_cfg = {k: (list(v) if isinstance(v, tuple) else v) for k, v in dict(sc.trajectory).items()}
     duration = args.duration or float(traj_cfg.get("duration_s", sc.duration_s))
-    with tempfile.TemporaryDirectory(prefix="px4_pos_") as d:
-        work = Path(d)
-        if args.target == "sih":
-            t_truth, pos, rows = asyncio.run(run_sih(args.controller, traj_cfg, duration, work))
-        else:
-            t_truth, pos, rows = asyncio.run(run_bridge(args.controller, args.scenario, traj_cfg, duration, work))
+    if args.from_dump:
+        d = np.load(args.from_dump)
+        t_truth, pos = d["t_truth"], d["pos_truth"]
+        rows = {k: d[k] for k in ("t_s", "t_traj_s", "ref", "est")}
+    else:
+        with tempfile.TemporaryDirectory(prefix="px4_pos_") as d:
+            work = Path(d)
+            if args.target == "sih":
+                t_truth, pos, rows = asyncio.run(run_sih(args.controller, traj_cfg, duration, work))
+            else:
+                t_truth, pos, rows = asyncio.run(run_bridge(args.controller, args.scenario, traj_cfg, duration, work))
     if args.dump:
         np.savez(args.dump, t_truth=t_truth, pos_truth=pos, t_s=np.asarray(rows["t_s"]), est=np.asarray(rows["est"]),
                  t_traj_s=np.asarray(rows["t_traj_s"]), ref=np.asarray(rows["ref"]))
     out = {"target": args.target, "controller": args.controller, "scenario": args.scenario, "duration_s": duration}
     for label, skip in (("", 0.0), (f"_after_{args.skip:g}s", args.skip)):
         mse, rms, emax = tracking_error(t_truth, pos, rows["t_s"], rows["t_traj_s"], np.asarray(rows["ref"]),
-                                        duration, skip)
+                                        duration, skip, np.asarray(rows["est"], dtype=float))
         out.update({f"mse_x_m2{label}": round(mse[0], 6), f"mse_y_m2{label}": round(mse[1], 6),
                     f"mse_z_m2{label}": round(mse[2], 6), f"rms_m{label}": round(rms, 4), f"max_m{label}": round(emax, 3)})
     # the same against PX4's own estimate (LOCAL_POSITION_NED): the control part of the error
     est = np.asarray(rows["est"], dtype=float)
     mse, rms, emax = tracking_error(np.asarray(rows["t_s"]), est, rows["t_s"], rows["t_traj_s"],
-                                    np.asarray(rows["ref"]), duration, args.skip)
+                                    np.asarray(rows["ref"]), duration, args.skip, est)
     out.update({f"est_mse_x_m2_after_{args.skip:g}s": round(mse[0], 6), f"est_mse_y_m2_after_{args.skip:g}s": round(mse[1], 6),
                 f"est_mse_z_m2_after_{args.skip:g}s": round(mse[2], 6), f"est_rms_m_after_{args.skip:g}s": round(rms, 4)})
     print(json.dumps(out))
