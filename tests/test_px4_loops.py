@@ -3,11 +3,18 @@
 One PX4 SIH for the module flies sim_bridge.loop_response.STEP_SEQUENCE (attitude steps of
 ±15° roll/pitch and 30° yaw, body-rate doublets of ±1.5 rad/s roll/pitch and ±1 rad/s yaw, in
 OFFBOARD through SET_ATTITUDE_TARGET); ``sim-bridge run --lockstep`` flies the same on the
-same plant (configs/vehicle/f450_sih.yaml). Tolerances are from measurement
-(docs/bridge.md "inner loops vs PX4"): the emulation's mean rise time per axis is within 2 %
-of PX4's for attitude steps and 4-7 % for rate steps, with PX4 itself varying by a few % from
-run to run (SIH in real time, sensor noise); the emulation before the PX4 allocation and gyro
-filters was 11-25 % off on attitude and 37-120 % on rates.
+same plant (configs/vehicle/f450_sih.yaml). Tolerances from measurement (docs/bridge.md
+"inner loops vs PX4"), mean rise time per axis, bridge / PX4:
+
+* PX4 itself varies from run to run (SIH in real time on a shared machine): roll 201-216 ms,
+  pitch 203-211, yaw 630-656 (three runs), p 60, q 63-64, r 79-80 (two runs);
+* the emulation now: roll 219, pitch 215, yaw 646, p 56, q 60, r 75 (deterministic);
+* the emulation before PX4's allocator and gyro filters: roll 189, pitch 188, yaw 494, p 87,
+  q 88, r 173.
+
+So yaw steps within 12 % and rate steps within 25 % separate the two (before: yaw −22..−25 %,
+rates +37..+120 %; now: within 9 %); roll/pitch attitude steps get 15 %, a sanity bound only
+(before was −6..−12 %, inside PX4's own spread).
 """
 
 import asyncio
@@ -21,8 +28,7 @@ from sim_bridge.loop_response import (
 
 pytestmark = pytest.mark.px4
 
-ATTITUDE_RISE_TOL = 0.08   # fraction of PX4's mean rise time per axis
-RATE_RISE_TOL = 0.20
+RISE_TOL = {"roll": 0.15, "pitch": 0.15, "yaw": 0.12, "p": 0.25, "q": 0.25, "r": 0.25}   # of PX4's
 
 
 @pytest.fixture(scope="module")
@@ -40,18 +46,17 @@ def test_rise_times_per_axis_match_px4(recordings):
     px4, bridge = recordings
     rp, rb = mean_rise_by_axis(step_metrics(px4)), mean_rise_by_axis(step_metrics(bridge))
     report = {k: (round(rp[k] * 1000), round(rb[k] * 1000)) for k in rp}
-    for axis in ("roll", "pitch", "yaw"):
-        assert abs(rb[axis] / rp[axis] - 1.0) < ATTITUDE_RISE_TOL, f"rise ms PX4/bridge {report}"
-    for axis in ("p", "q", "r"):
-        assert abs(rb[axis] / rp[axis] - 1.0) < RATE_RISE_TOL, f"rise ms PX4/bridge {report}"
+    for axis, tol in RISE_TOL.items():
+        assert abs(rb[axis] / rp[axis] - 1.0) < tol, f"{axis}: rise ms PX4/bridge {report}"
 
 
 def test_responses_agree_step_by_step(recordings):
     px4, bridge = recordings
     diff = dict(response_difference(px4, bridge))
     for m in step_metrics(bridge):
-        # measured: 0.01-0.015 of the step on attitude, 0.04-0.08 on rates (PX4's gyro noise)
-        limit = 0.03 if m.name.split()[0] in ("roll", "pitch", "yaw") else 0.12
+        # a sanity bound, measured: 0.008-0.02 of the step on attitude, 0.04-0.125 on rates (PX4's
+        # gyro noise); the emulation before was 0.015-0.035 and 0.045-0.2
+        limit = 0.04 if m.name.split()[0] in ("roll", "pitch", "yaw") else 0.2
         assert diff[m.name] < limit, f"{m.name}: RMS difference {diff[m.name]:.3f} of the step"
     for a, b in zip(step_metrics(px4), step_metrics(bridge)):
         assert math.isfinite(a.rise_s) and math.isfinite(b.rise_s), (a, b)
