@@ -35,7 +35,7 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from companion.app.position_target import anchored, encode_position_target  # noqa: E402
+from companion.app.position_target import MASK_P_YAW, MASK_PVA_YAW, anchored, encode_position_target  # noqa: E402
 from companion.app.setpoints import IDENTITY_Q, MASK_ATTITUDE  # noqa: E402
 from companion.link import MavlinkLink  # noqa: E402
 from companion.trajectories import trajectory_from_config  # noqa: E402
@@ -83,7 +83,7 @@ def tracking_error(t_truth, pos_truth, t_ref, t_traj, ref_pos, duration_s, skip_
 
 
 # ----------------------------------------------------------------------------- clients
-async def px4_position_client(link, traj, duration_s: float, target=(1, 1)) -> dict:
+async def px4_position_client(link, traj, duration_s: float, target=(1, 1), type_mask: int = MASK_PVA_YAW) -> dict:
     """Arm in OFFBOARD on the ground and stream the anchored trajectory as position targets,
     one per ATTITUDE; rows of (vehicle time, trajectory time, reference as sent)."""
     mav = link.mav
@@ -144,7 +144,7 @@ async def px4_position_client(link, traj, duration_s: float, target=(1, 1)) -> d
         if tt > duration_s:
             break
         pt = anchored(traj.sample(tt), ref0, anchor)
-        link.send(encode_position_target(mav, pt, t_ms, sysid, compid))
+        link.send(encode_position_target(mav, pt, t_ms, sysid, compid, type_mask))
         rows["t_s"].append(t_ms * 1e-3)
         rows["t_traj_s"].append(tt)
         rows["ref"].append(pt.pos_ned_m)
@@ -208,7 +208,7 @@ def write_traj(cfg: dict, path: Path) -> Path:
     return path
 
 
-async def run_sih(controller: str, traj_cfg: dict, duration_s: float, work: Path):
+async def run_sih(controller: str, traj_cfg: dict, duration_s: float, work: Path, type_mask: int = MASK_PVA_YAW):
     from sim_bridge.loop_response import sih_params_for
     from sim_bridge.px4_sitl import Px4Sitl
 
@@ -227,7 +227,8 @@ async def run_sih(controller: str, traj_cfg: dict, duration_s: float, work: Path
                 try:
                     if await link.recv_match("HEARTBEAT", 10.0) is None:
                         raise BenchError("no HEARTBEAT from PX4 on UDP 14540")
-                    rows = await px4_position_client(link, trajectory_from_config(traj_cfg), duration_s)
+                    rows = await px4_position_client(link, trajectory_from_config(traj_cfg), duration_s,
+                                                     type_mask=type_mask)
                 finally:
                     await link.close()
             else:
@@ -260,7 +261,8 @@ async def run_sih(controller: str, traj_cfg: dict, duration_s: float, work: Path
     return a[:, 0], pos, rows
 
 
-async def run_bridge(controller: str, scenario: str, traj_cfg: dict, duration_s: float, work: Path):
+async def run_bridge(controller: str, scenario: str, traj_cfg: dict, duration_s: float, work: Path,
+                     type_mask: int = MASK_PVA_YAW):
     from sim_bridge.bridge.harness import BridgeProcess
     from sim_bridge.runner import FlightLog
 
@@ -268,7 +270,8 @@ async def run_bridge(controller: str, scenario: str, traj_cfg: dict, duration_s:
     args = ["--lockstep", "--scenario", scenario, "--log", str(truth_path), "--duration", str(duration_s + 30)]
     if controller == "px4":
         async with BridgeProcess(args) as br:
-            rows = await px4_position_client(br.client, trajectory_from_config(traj_cfg), duration_s)
+            rows = await px4_position_client(br.client, trajectory_from_config(traj_cfg), duration_s,
+                                             type_mask=type_mask)
     else:
         async with BridgeProcess(args, client=False) as br:
             port = br.ready["links"][0]["local"][1] if br.ready.get("links") else None
@@ -285,12 +288,15 @@ def main(argv=None) -> int:
     ap.add_argument("--duration", type=float, default=None, help="seconds on the trajectory (default the scenario's)")
     ap.add_argument("--json", default=None, help="write the figures here too")
     ap.add_argument("--skip", type=float, default=20.0, help="also score from this trajectory time on (s)")
+    ap.add_argument("--no-feed-forward", action="store_true",
+                    help="--controller px4: position and yaw only (type_mask ignores velocity and acceleration)")
     ap.add_argument("--from-dump", default=None, help="score a saved --dump instead of flying")
     ap.add_argument("--dump", default=None, help="save truth and reference arrays (.npz) here")
     args = ap.parse_args(argv)
     sc = load_scenario(args.scenario)
     traj_cfg = {k: (list(v) if isinstance(v, tuple) else v) for k, v in dict(sc.trajectory).items()}
     duration = args.duration or float(traj_cfg.get("duration_s", sc.duration_s))
+    mask = MASK_P_YAW if args.no_feed_forward else MASK_PVA_YAW
     if args.from_dump:
         d = np.load(args.from_dump)
         t_truth, pos = d["t_truth"], d["pos_truth"]
@@ -299,13 +305,15 @@ def main(argv=None) -> int:
         with tempfile.TemporaryDirectory(prefix="px4_pos_") as d:
             work = Path(d)
             if args.target == "sih":
-                t_truth, pos, rows = asyncio.run(run_sih(args.controller, traj_cfg, duration, work))
+                t_truth, pos, rows = asyncio.run(run_sih(args.controller, traj_cfg, duration, work, mask))
             else:
-                t_truth, pos, rows = asyncio.run(run_bridge(args.controller, args.scenario, traj_cfg, duration, work))
+                t_truth, pos, rows = asyncio.run(run_bridge(args.controller, args.scenario, traj_cfg, duration, work,
+                                                            mask))
     if args.dump:
         np.savez(args.dump, t_truth=t_truth, pos_truth=pos, t_s=np.asarray(rows["t_s"]), est=np.asarray(rows["est"]),
                  t_traj_s=np.asarray(rows["t_traj_s"]), ref=np.asarray(rows["ref"]))
-    out = {"target": args.target, "controller": args.controller, "scenario": args.scenario, "duration_s": duration}
+    out = {"target": args.target, "controller": args.controller, "scenario": args.scenario, "duration_s": duration,
+           "feed_forward": not args.no_feed_forward}
     for label, skip in (("", 0.0), (f"_after_{args.skip:g}s", args.skip)):
         mse, rms, emax = tracking_error(t_truth, pos, rows["t_s"], rows["t_traj_s"], np.asarray(rows["ref"]),
                                         duration, skip, np.asarray(rows["est"], dtype=float))

@@ -18,17 +18,19 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
+from pymavlink.dialects.v20 import common as mavlink2
+
 from ..messages import TrajectoryPoint
 
 Vec3 = tuple[float, float, float]
 
-IGNORE_PX, IGNORE_PY, IGNORE_PZ = 1, 2, 4
-IGNORE_VX, IGNORE_VY, IGNORE_VZ = 8, 16, 32
-IGNORE_AX, IGNORE_AY, IGNORE_AZ = 64, 128, 256
-FORCE_SET = 512
-IGNORE_YAW, IGNORE_YAW_RATE = 1024, 2048
+IGNORE_YAW_RATE = mavlink2.POSITION_TARGET_TYPEMASK_YAW_RATE_IGNORE
 MASK_PVA_YAW = IGNORE_YAW_RATE
-MAV_FRAME_LOCAL_NED = 1
+#: position and yaw only (no feed-forward): to see what the feed-forward is worth
+MASK_P_YAW = (IGNORE_YAW_RATE | mavlink2.POSITION_TARGET_TYPEMASK_VX_IGNORE | mavlink2.POSITION_TARGET_TYPEMASK_VY_IGNORE
+              | mavlink2.POSITION_TARGET_TYPEMASK_VZ_IGNORE | mavlink2.POSITION_TARGET_TYPEMASK_AX_IGNORE
+              | mavlink2.POSITION_TARGET_TYPEMASK_AY_IGNORE | mavlink2.POSITION_TARGET_TYPEMASK_AZ_IGNORE)
+MAV_FRAME_LOCAL_NED = mavlink2.MAV_FRAME_LOCAL_NED
 
 
 @dataclass(frozen=True)
@@ -46,12 +48,13 @@ def anchored(ref: TrajectoryPoint, ref0: TrajectoryPoint, anchor_ned_m: Vec3) ->
     return PositionTarget(p, tuple(ref.vel_ned_m_s), tuple(ref.acc_ned_m_s2), ref.yaw_rad)  # type: ignore[arg-type]
 
 
-def encode_position_target(mav, pt: PositionTarget, time_boot_ms: int, target_system: int, target_component: int):
+def encode_position_target(mav, pt: PositionTarget, time_boot_ms: int, target_system: int, target_component: int,
+                           type_mask: int = MASK_PVA_YAW):
     """SET_POSITION_TARGET_LOCAL_NED for ``pt``; ValueError for a non-finite number (never
     send PX4 a NaN it would read as "ignore this axis")."""
     vals = (*pt.pos_ned_m, *pt.vel_ned_m_s, *pt.acc_ned_m_s2, pt.yaw_rad)
     if not all(math.isfinite(v) for v in vals):
         raise ValueError(f"position target has a non-finite value: {pt!r}")
     return mav.set_position_target_local_ned_encode(
-        time_boot_ms & 0xFFFFFFFF, target_system, target_component, MAV_FRAME_LOCAL_NED, MASK_PVA_YAW,
+        time_boot_ms & 0xFFFFFFFF, target_system, target_component, MAV_FRAME_LOCAL_NED, type_mask,
         *pt.pos_ned_m, *pt.vel_ned_m_s, *pt.acc_ned_m_s2, pt.yaw_rad, 0.0)
