@@ -206,5 +206,8 @@ def test_position_target_encoding():
     msg = encode_position_target(mav, pt, 1234, 1, 1)
     assert msg.type_mask == MASK_PVA_YAW == 2048 and msg.coordinate_frame == 1
     assert (msg.vx, msg.vy, msg.vz, msg.afx) == pytest.approx((0.0, 1.0, -0.1, -0.2))
+    from companion.app.position_target import MASK_P_YAW
+
+    assert encode_position_target(mav, pt, 0, 1, 1, MASK_P_YAW).type_mask == 2048 | 8 | 16 | 32 | 64 | 128 | 256
     with pytest.raises(ValueError, match="non-finite"):
         encode_position_target(mav, anchored(r, r0, (math.nan, 0.0, 0.0)), 0, 1, 1)
