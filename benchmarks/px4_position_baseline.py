@@ -10,7 +10,8 @@ ATTITUDE (250 Hz), and PX4's stock cascade flies it. ``--controller ndi``: ``com
 --output rates`` (the paper's MLNN + NDI-FTSMC). Both start disarmed on the ground; the
 reference is anchored at the take-off point (PX4's local origin is its EKF's).
 
-Truth: PX4 SIH's ground truth (HIL_STATE_QUATERNION on the GCS link, UDP 14550, 50 Hz), or
+Truth: PX4 SIH's ground truth (HIL_STATE_QUATERNION on the GCS link, UDP 14550, 50 Hz, stamped
+with the vehicle time of the ATTITUDE before it: PX4 sends time_usec 0), or
 the bridge's truth log. Prints the true-state MSE per paper axis (x east, y north, z up, m²)
 of (true position − take-off point) − (reference − its first point) over the trajectory's
 duration, and the RMS / max of the 3-D error. SIH has no wind; the bridge flies the
@@ -34,7 +35,7 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from companion.app.position_target import anchored, encode_position_target  # noqa: E402
+from companion.app.position_target import MASK_P_YAW, MASK_PVA_YAW, anchored, encode_position_target  # noqa: E402
 from companion.app.setpoints import IDENTITY_Q, MASK_ATTITUDE  # noqa: E402
 from companion.link import MavlinkLink  # noqa: E402
 from companion.trajectories import trajectory_from_config  # noqa: E402
@@ -58,18 +59,23 @@ def ned_from_geodetic(lat_e7, lon_e7, alt_mm, lat0_e7, lon0_e7, alt0_mm):
     return np.stack([n, e, d], axis=1)
 
 
-def tracking_error(t_truth, pos_truth, t_ref, t_traj, ref_pos, duration_s):
+def tracking_error(t_truth, pos_truth, t_ref, t_traj, ref_pos, duration_s, skip_s=0.0, est_pos=None):
     """(MSE x, y, z in the paper's axes [m²], RMS and max of |e| [m]) of the true position
-    relative to where it was at t_traj = 0 against the reference relative to its first point."""
+    relative to where it was at t_traj = 0 (the take-off point) against the reference
+    relative to the take-off point as PX4's estimate had it then (``est_pos`` at t_traj = 0;
+    the reference's first point if None), over skip_s <= t_traj <= duration_s. A controller
+    that does not start its reference exactly where the vehicle stands pays for the offset."""
     t_ref, t_traj, ref_pos = map(np.asarray, (t_ref, t_traj, ref_pos))
-    sel = np.isfinite(t_traj) & (t_traj >= 0.0) & (t_traj <= duration_s)
+    on = np.isfinite(t_traj) & (t_traj >= 0.0) & (t_traj <= duration_s)
+    sel = on & (t_traj >= skip_s)
     if sel.sum() < 10:
         raise BenchError("fewer than 10 samples on the trajectory")
-    k0 = np.nonzero(sel)[0][0]
+    k0 = np.nonzero(on)[0][0]
     tt = t_ref[sel]
     truth = np.stack([np.interp(tt, t_truth, pos_truth[:, i]) for i in range(3)], axis=1)
     truth0 = np.array([np.interp(t_ref[k0], t_truth, pos_truth[:, i]) for i in range(3)])
-    e = (truth - truth0) - (ref_pos[sel] - ref_pos[k0])
+    origin = ref_pos[k0] if est_pos is None else np.asarray(est_pos)[k0]
+    e = (truth - truth0) - (ref_pos[sel] - origin)
     paper = np.stack([e[:, 1], e[:, 0], -e[:, 2]], axis=1)   # x east, y north, z up
     mse = (paper ** 2).mean(axis=0)
     norm = np.linalg.norm(e, axis=1)
@@ -77,7 +83,7 @@ def tracking_error(t_truth, pos_truth, t_ref, t_traj, ref_pos, duration_s):
 
 
 # ----------------------------------------------------------------------------- clients
-async def px4_position_client(link, traj, duration_s: float, target=(1, 1)) -> dict:
+async def px4_position_client(link, traj, duration_s: float, target=(1, 1), type_mask: int = MASK_PVA_YAW) -> dict:
     """Arm in OFFBOARD on the ground and stream the anchored trajectory as position targets,
     one per ATTITUDE; rows of (vehicle time, trajectory time, reference as sent)."""
     mav = link.mav
@@ -85,12 +91,13 @@ async def px4_position_client(link, traj, duration_s: float, target=(1, 1)) -> d
     for msg_id, us in ((30, 4000), (32, 20000)):
         link.send(mav.command_long_encode(sysid, compid, 511, 0, msg_id, us, 0, 0, 0, 0, 0))
     st = {"pos": None, "mode_ok": False, "armed": False}
-    rows = {"t_s": [], "t_traj_s": [], "ref": []}
+    rows = {"t_s": [], "t_traj_s": [], "ref": [], "est": []}
     ref0 = traj.sample(0.0)
     # a first answer starts a lockstep bridge
     link.send(mav.set_attitude_target_encode(0, sysid, compid, MASK_ATTITUDE, IDENTITY_Q, 0, 0, 0, 0.0))
     t_start = t0 = None
     anchor = None
+    arm_sent = False
     n = 0
     while True:
         m = await link.recv(5.0)
@@ -118,8 +125,8 @@ async def px4_position_client(link, traj, duration_s: float, target=(1, 1)) -> d
         if st["pos"] is None:
             link.send(mav.set_attitude_target_encode(t_ms, sysid, compid, MASK_ATTITUDE, IDENTITY_Q, 0, 0, 0, 0.0))
             continue
-        if anchor is None or t0 is None and not st["armed"]:
-            anchor = st["pos"]          # the take-off point: where it sits until armed
+        if not arm_sent:
+            anchor = st["pos"]          # the take-off point: where it sits when told to arm
         if t0 is None:
             link.send(encode_position_target(mav, anchored(ref0, ref0, anchor), t_ms, sysid, compid))
             if t_ms - t_start > 1500 and n % 25 == 0:
@@ -127,6 +134,7 @@ async def px4_position_client(link, traj, duration_s: float, target=(1, 1)) -> d
                     link.send(mav.command_long_encode(sysid, compid, 176, 0, 1, 6, 0, 0, 0, 0, 0))
                 elif not st["armed"]:
                     link.send(mav.command_long_encode(sysid, compid, 400, 0, 1, 0, 0, 0, 0, 0, 0))
+                    arm_sent = True
                 else:
                     t0 = t_ms
             if t_ms - t_start > 30000:
@@ -136,26 +144,39 @@ async def px4_position_client(link, traj, duration_s: float, target=(1, 1)) -> d
         if tt > duration_s:
             break
         pt = anchored(traj.sample(tt), ref0, anchor)
-        link.send(encode_position_target(mav, pt, t_ms, sysid, compid))
+        link.send(encode_position_target(mav, pt, t_ms, sysid, compid, type_mask))
         rows["t_s"].append(t_ms * 1e-3)
         rows["t_traj_s"].append(tt)
         rows["ref"].append(pt.pos_ned_m)
+        rows["est"].append(st["pos"])
     # land with PX4's own landing (the bridge is just stopped)
     link.send(mav.command_long_encode(sysid, compid, 21, 0, 0, 0, 0, math.nan, math.nan, math.nan, math.nan))
     return rows
 
 
-async def sih_truth_recorder(stop: asyncio.Event, rows: list) -> None:
+async def sih_truth_recorder(stop: asyncio.Event, rows: list, local: dict | None = None) -> None:
     """PX4 SIH's ground truth from the GCS link (HIL_STATE_QUATERNION, 50 Hz)."""
     link = await MavlinkLink.open("udpin://0.0.0.0:14550", source_system=254, source_component=191)
     try:
         if await link.recv_match("HEARTBEAT", 10.0) is None:
             raise BenchError("no HEARTBEAT from PX4 on UDP 14550")
+        # PX4 v1.15 sends HIL_STATE_QUATERNION with time_usec 0: stamp each with the vehicle
+        # time of the ATTITUDE just before it on the same link (100 Hz: <= 10 ms, 1.3 cm at 1.26 m/s)
         link.send(link.mav.command_long_encode(1, 1, 511, 0, 115, 20000, 0, 0, 0, 0, 0))
+        link.send(link.mav.command_long_encode(1, 1, 511, 0, 30, 10000, 0, 0, 0, 0, 0))
+        link.send(link.mav.command_long_encode(1, 1, 511, 0, 32, 100000, 0, 0, 0, 0, 0))
+        t_last = None
         while not stop.is_set():
-            m = await link.recv_match("HIL_STATE_QUATERNION", 1.0)
-            if m is not None:
-                rows.append((m.time_usec * 1e-6, m.lat, m.lon, m.alt))
+            m = await link.recv_match(("HIL_STATE_QUATERNION", "ATTITUDE", "LOCAL_POSITION_NED"), 1.0)
+            if m is None:
+                continue
+            if m.get_type() == "LOCAL_POSITION_NED":
+                if local is not None:
+                    local["pos"] = (m.x, m.y, m.z)
+            elif m.get_type() == "ATTITUDE":
+                t_last = m.time_boot_ms * 1e-3
+            elif t_last is not None:
+                rows.append((t_last, m.lat, m.lon, m.alt))
     finally:
         await link.close()
 
@@ -175,7 +196,8 @@ def companion_rows(log_dir: Path) -> dict:
     if not files:
         raise BenchError(f"no signals.csv under {log_dir}")
     s = read_signal_csv(files[-1])
-    return {"t_s": s["t_s"], "t_traj_s": s["t_traj_s"], "ref": np.stack([s["ref_x"], s["ref_y"], s["ref_z"]], axis=1)}
+    return {"t_s": s["t_s"], "t_traj_s": s["t_traj_s"], "ref": np.stack([s["ref_x"], s["ref_y"], s["ref_z"]], axis=1),
+            "est": np.stack([s["meas_x"], s["meas_y"], s["meas_z"]], axis=1)}
 
 
 # ----------------------------------------------------------------------------- runs
@@ -186,7 +208,7 @@ def write_traj(cfg: dict, path: Path) -> Path:
     return path
 
 
-async def run_sih(controller: str, traj_cfg: dict, duration_s: float, work: Path):
+async def run_sih(controller: str, traj_cfg: dict, duration_s: float, work: Path, type_mask: int = MASK_PVA_YAW):
     from sim_bridge.loop_response import sih_params_for
     from sim_bridge.px4_sitl import Px4Sitl
 
@@ -197,22 +219,32 @@ async def run_sih(controller: str, traj_cfg: dict, duration_s: float, work: Path
     try:
         px4.wait_ekf(90)
         stop = asyncio.Event()
-        rec = asyncio.create_task(sih_truth_recorder(stop, truth))
+        local: dict = {}
+        rec = asyncio.create_task(sih_truth_recorder(stop, truth, local))
         try:
             if controller == "px4":
                 link = await MavlinkLink.open("udpin://0.0.0.0:14540", source_system=255, source_component=190)
                 try:
                     if await link.recv_match("HEARTBEAT", 10.0) is None:
                         raise BenchError("no HEARTBEAT from PX4 on UDP 14540")
-                    rows = await px4_position_client(link, trajectory_from_config(traj_cfg), duration_s)
+                    rows = await px4_position_client(link, trajectory_from_config(traj_cfg), duration_s,
+                                                     type_mask=type_mask)
                 finally:
                     await link.close()
             else:
-                # the companion's reference starts at the local origin (where PX4's EKF started)
+                # anchor the companion's reference at the vehicle (PX4's local position drifts
+                # from its EKF origin by up to ~1 m while it waits): the circle's first point
+                # is R north of its centre
+                for _ in range(100):
+                    if "pos" in local:
+                        break
+                    await asyncio.sleep(0.1)
+                else:
+                    raise BenchError("no LOCAL_POSITION_NED from PX4 on the GCS link")
+                n, e, d = local["pos"]
                 cfg = dict(traj_cfg)
                 c = list(cfg.get("center_paper_m", (0.0, 0.0, 0.0)))
-                c[1] -= cfg.get("radius_m", 6.0)
-                cfg["center_paper_m"] = c
+                cfg["center_paper_m"] = [c[0] + e, c[1] + n - cfg.get("radius_m", 6.0), c[2] - d]
                 tf = write_traj(cfg, work / "traj.yaml")
                 rc = await asyncio.to_thread(companion_fly, "udpin://0.0.0.0:14540", tf, duration_s, work / "log")
                 print(f"companion fly exit code {rc}", file=sys.stderr)
@@ -229,7 +261,8 @@ async def run_sih(controller: str, traj_cfg: dict, duration_s: float, work: Path
     return a[:, 0], pos, rows
 
 
-async def run_bridge(controller: str, scenario: str, traj_cfg: dict, duration_s: float, work: Path):
+async def run_bridge(controller: str, scenario: str, traj_cfg: dict, duration_s: float, work: Path,
+                     type_mask: int = MASK_PVA_YAW):
     from sim_bridge.bridge.harness import BridgeProcess
     from sim_bridge.runner import FlightLog
 
@@ -237,7 +270,8 @@ async def run_bridge(controller: str, scenario: str, traj_cfg: dict, duration_s:
     args = ["--lockstep", "--scenario", scenario, "--log", str(truth_path), "--duration", str(duration_s + 30)]
     if controller == "px4":
         async with BridgeProcess(args) as br:
-            rows = await px4_position_client(br.client, trajectory_from_config(traj_cfg), duration_s)
+            rows = await px4_position_client(br.client, trajectory_from_config(traj_cfg), duration_s,
+                                             type_mask=type_mask)
     else:
         async with BridgeProcess(args, client=False) as br:
             port = br.ready["links"][0]["local"][1] if br.ready.get("links") else None
@@ -253,19 +287,44 @@ def main(argv=None) -> int:
     ap.add_argument("--scenario", default="nominal", help="trajectory (and, on the bridge, wind/noise) source")
     ap.add_argument("--duration", type=float, default=None, help="seconds on the trajectory (default the scenario's)")
     ap.add_argument("--json", default=None, help="write the figures here too")
+    ap.add_argument("--skip", type=float, default=20.0, help="also score from this trajectory time on (s)")
+    ap.add_argument("--no-feed-forward", action="store_true",
+                    help="--controller px4: position and yaw only (type_mask ignores velocity and acceleration)")
+    ap.add_argument("--from-dump", default=None, help="score a saved --dump instead of flying")
+    ap.add_argument("--dump", default=None, help="save truth and reference arrays (.npz) here")
     args = ap.parse_args(argv)
     sc = load_scenario(args.scenario)
     traj_cfg = {k: (list(v) if isinstance(v, tuple) else v) for k, v in dict(sc.trajectory).items()}
     duration = args.duration or float(traj_cfg.get("duration_s", sc.duration_s))
-    with tempfile.TemporaryDirectory(prefix="px4_pos_") as d:
-        work = Path(d)
-        if args.target == "sih":
-            t_truth, pos, rows = asyncio.run(run_sih(args.controller, traj_cfg, duration, work))
-        else:
-            t_truth, pos, rows = asyncio.run(run_bridge(args.controller, args.scenario, traj_cfg, duration, work))
-    mse, rms, emax = tracking_error(t_truth, pos, rows["t_s"], rows["t_traj_s"], np.asarray(rows["ref"]), duration)
+    mask = MASK_P_YAW if args.no_feed_forward else MASK_PVA_YAW
+    if args.from_dump:
+        d = np.load(args.from_dump)
+        t_truth, pos = d["t_truth"], d["pos_truth"]
+        rows = {k: d[k] for k in ("t_s", "t_traj_s", "ref", "est")}
+    else:
+        with tempfile.TemporaryDirectory(prefix="px4_pos_") as d:
+            work = Path(d)
+            if args.target == "sih":
+                t_truth, pos, rows = asyncio.run(run_sih(args.controller, traj_cfg, duration, work, mask))
+            else:
+                t_truth, pos, rows = asyncio.run(run_bridge(args.controller, args.scenario, traj_cfg, duration, work,
+                                                            mask))
+    if args.dump:
+        np.savez(args.dump, t_truth=t_truth, pos_truth=pos, t_s=np.asarray(rows["t_s"]), est=np.asarray(rows["est"]),
+                 t_traj_s=np.asarray(rows["t_traj_s"]), ref=np.asarray(rows["ref"]))
     out = {"target": args.target, "controller": args.controller, "scenario": args.scenario, "duration_s": duration,
-           "mse_x_m2": mse[0], "mse_y_m2": mse[1], "mse_z_m2": mse[2], "rms_m": rms, "max_m": emax}
+           "feed_forward": not args.no_feed_forward}
+    for label, skip in (("", 0.0), (f"_after_{args.skip:g}s", args.skip)):
+        mse, rms, emax = tracking_error(t_truth, pos, rows["t_s"], rows["t_traj_s"], np.asarray(rows["ref"]),
+                                        duration, skip, np.asarray(rows["est"], dtype=float))
+        out.update({f"mse_x_m2{label}": round(mse[0], 6), f"mse_y_m2{label}": round(mse[1], 6),
+                    f"mse_z_m2{label}": round(mse[2], 6), f"rms_m{label}": round(rms, 4), f"max_m{label}": round(emax, 3)})
+    # the same against PX4's own estimate (LOCAL_POSITION_NED): the control part of the error
+    est = np.asarray(rows["est"], dtype=float)
+    mse, rms, emax = tracking_error(np.asarray(rows["t_s"]), est, rows["t_s"], rows["t_traj_s"],
+                                    np.asarray(rows["ref"]), duration, args.skip, est)
+    out.update({f"est_mse_x_m2_after_{args.skip:g}s": round(mse[0], 6), f"est_mse_y_m2_after_{args.skip:g}s": round(mse[1], 6),
+                f"est_mse_z_m2_after_{args.skip:g}s": round(mse[2], 6), f"est_rms_m_after_{args.skip:g}s": round(rms, 4)})
     print(json.dumps(out))
     if args.json:
         Path(args.json).write_text(json.dumps(out))
