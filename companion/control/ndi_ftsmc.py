@@ -45,7 +45,6 @@ from ..estimation.observer import realised_wrench  # (T, τ) as the mixer's desa
 from ..estimation.position_filter import PositionFilter
 from ..mixer import ROTOR_SPIN, Mixer
 from ..vehicle import VehicleParams
-from .cascaded_pid import mix_with_saturation
 from .gains import Gains, LoopGains, load_gains
 
 _TWO_PI = 2.0 * math.pi
@@ -230,15 +229,19 @@ class NdiFtsmc:
         self._hover_norm = params.hover_thrust_normalised
         self._tau_max_full = self.mixer.torque_max_nm
         # Torque fed to the observer when PX4 makes it (attitude/rates modes): a model of
-        # PX4's attitude P + rate PID with PX4's default gains (companion.control.cascaded_pid,
-        # the same code the baseline and the emulated PX4 run), or the NDI's own torque.
-        self._px4_att = self._px4_rate = None
+        # PX4's attitude P + rate PID with PX4's default gains (companion.control.cascaded_pid)
+        # and PX4's control allocation (companion.control.px4_allocation), the same code the
+        # baseline and the emulated PX4 run, or the NDI's own torque.
+        self._px4_att = self._px4_rate = self._px4_alloc = None
         if self.output_mode is not OutputMode.ACTUATORS and model["observer_torque"] == "px4_model":
             from .cascaded_pid import AttitudeController, Px4Gains, RateController  # noqa: PLC0415
 
             px4_gains = Px4Gains()
+            from .px4_allocation import Px4Allocator  # noqa: PLC0415
+
             self._px4_att = AttitudeController(px4_gains)
             self._px4_rate = RateController(px4_gains, 1.0 / _DT_NOMINAL_S)
+            self._px4_alloc = Px4Allocator(self.mixer, int(round(px4_gains.mc_airmode)))
         self._reset_state(0.0, 0.0)
 
     # ------------------------------------------------------------------------------------
@@ -352,14 +355,16 @@ class NdiFtsmc:
     def _model_px4_torque(self, sp: Any, meas: Measurement, gyro, dt: float, landed: bool,
                           thrust_norm: float) -> None:
         """The torque PX4 will make from our attitude/rates setpoint (model of its loops,
-        PX4 default gains), as the mixer realises it: what the observer is told was applied."""
+        PX4 default gains, PX4's allocation), as the rotors realise it: what the observer is
+        told was applied. The allocator's commands are relative rotor thrusts here (its thrust
+        model left out: the F450's vehicle file is thrust-linear in the command)."""
         if isinstance(sp, AttitudeTarget):
             qm = meas.quat if meas.quat is not None else euler_to_quat(*meas.euler_rad)
             rates_sp = self._px4_att.update(qm, sp.q, sp.yaw_rate_ff_rad_s)
         else:
             rates_sp = sp.rates_frd_rad_s
         tn = self._px4_rate.update(gyro, rates_sp, dt, landed)
-        u, pos_sat, neg_sat = mix_with_saturation(self.mixer, min(1.0, max(0.0, thrust_norm)), tn)
+        u, pos_sat, neg_sat = self._px4_alloc.allocate(min(1.0, max(0.0, thrust_norm)), tn)
         self._px4_rate.set_saturation(pos_sat, neg_sat)
         t_r, tq = self.mixer.controls_from_commands(u)
         tm = self._tau_max_full
