@@ -134,11 +134,18 @@ class Px4HilSession:
 
 
 # ---------------------------------------------------------------------------------- PX4 modes
+ROLL_PRE_S, ROLL_STEP_S, ROLL_STEP_AFTER_S = 1.5, 0.25, 2.0
+
+
 def fly_px4_modes(takeoff_alt_m: float = 2.5, hold_s: float = 10.0, timeout_s: float = 180.0,
-                  url: str = f"udpin:0.0.0.0:{OFFBOARD_UDP_PORT}", step_north_m: float = 0.0) -> dict:
+                  url: str = f"udpin:0.0.0.0:{OFFBOARD_UDP_PORT}", step_north_m: float = 0.0,
+                  roll_rate_step_rad_s: float = 0.0, hover_thrust: float = 0.31) -> dict:
     """Arm and fly PX4's own modes: MAV_CMD_NAV_TAKEOFF to ``takeoff_alt_m``, hold (AUTO_LOITER)
     ``hold_s`` vehicle seconds, optionally MAV_CMD_DO_REPOSITION ``step_north_m`` north and hold
-    ``hold_s`` more (a step response of PX4's loops), MAV_CMD_NAV_LAND, wait for the auto-disarm.
+    ``hold_s`` more (a step response of PX4's loops), optionally a roll-rate step of PX4's rate
+    loop in OFFBOARD (body rates 0, then ``roll_rate_step_rad_s`` for ROLL_STEP_S, then 0, at
+    ``hover_thrust``; back to hold after ROLL_STEP_AFTER_S), MAV_CMD_NAV_LAND, wait for the
+    auto-disarm.
     Returns PX4's
     LOCAL_POSITION_NED series (t_s on PX4's clock) and the events with their vehicle times.
     Raises SessionError if PX4 refuses a command or stops talking."""
@@ -154,13 +161,22 @@ def fly_px4_modes(takeoff_alt_m: float = 2.5, hold_s: float = 10.0, timeout_s: f
         mav.mav.command_long_send(sysid, compid, L.MAV_CMD_SET_MESSAGE_INTERVAL, 0,
                                   L.MAVLINK_MSG_ID_LOCAL_POSITION_NED, 20_000, 0, 0, 0, 0, 0)
 
-        def command(cmd, *p):
+        def command(cmd, *p, busy_s: float = 0.0):
+            """Send until acknowledged; TEMPORARILY_REJECTED (PX4's pre-flight checks not yet
+            passed just after the EKF aligned) is retried for ``busy_s`` wall seconds."""
             p = list(p) + [0.0] * (7 - len(p))
-            for _ in range(3):
+            busy_end = time.monotonic() + busy_s
+            tries = 0
+            while tries < 3:
+                tries += 1
                 mav.mav.command_long_send(sysid, compid, cmd, 0, *p)
                 ack = mav.recv_match(type="COMMAND_ACK", blocking=True, timeout=3,
                                      condition=f"COMMAND_ACK.command=={cmd}")
                 if ack is not None:
+                    if ack.result == L.MAV_RESULT_TEMPORARILY_REJECTED and time.monotonic() < busy_end:
+                        tries = 0
+                        mav.recv_match(type="STATUSTEXT", blocking=True, timeout=1.0)
+                        continue
                     if ack.result != L.MAV_RESULT_ACCEPTED:
                         raise SessionError(f"PX4 refused command {cmd}: result {ack.result} "
                                            f"(statustexts: {texts[-5:]})")
@@ -171,8 +187,8 @@ def fly_px4_modes(takeoff_alt_m: float = 2.5, hold_s: float = 10.0, timeout_s: f
         nan = float("nan")
         # param 7 of NAV_TAKEOFF is an AMSL altitude; NaN = MIS_TAKEOFF_ALT above home, which
         # the caller sets to takeoff_alt_m
-        command(L.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, nan, nan, nan, nan)
-        command(L.MAV_CMD_COMPONENT_ARM_DISARM, 1)
+        command(L.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, nan, nan, nan, nan, busy_s=30.0)
+        command(L.MAV_CMD_COMPONENT_ARM_DISARM, 1, busy_s=30.0)
         lpos: list[tuple] = []
         gpos = None
         events: dict[str, float] = {}
@@ -203,6 +219,26 @@ def fly_px4_modes(takeoff_alt_m: float = 2.5, hold_s: float = 10.0, timeout_s: f
                     events["step"] = t_now
                 held_from = events.get("step", events.get("hover")) if (not step_north_m or "step" in events) \
                     else None
+                if roll_rate_step_rad_s and held_from is not None:
+                    # the rate step: stream rate setpoints (PX4 wants a stream before OFFBOARD)
+                    if "rate_stream" not in events and t_now - held_from >= hold_s:
+                        events["rate_stream"] = t_now
+                    if "rate_stream" in events and "rate_done" not in events:
+                        ts = t_now - events["rate_stream"]
+                        p = roll_rate_step_rad_s if ROLL_PRE_S <= ts < ROLL_PRE_S + ROLL_STEP_S else 0.0
+                        if p and "rate_step" not in events:
+                            events["rate_step"] = t_now
+                        mav.mav.set_attitude_target_send(int(t_now * 1e3), sysid, compid, 0b10000000,
+                                                         [1.0, 0.0, 0.0, 0.0], p, 0.0, 0.0, hover_thrust)
+                        if ts >= 0.5 and "offboard" not in events:
+                            events["offboard"] = t_now
+                            mav.mav.command_long_send(sysid, compid, L.MAV_CMD_DO_SET_MODE, 0,
+                                                      L.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 6, 0, 0, 0, 0, 0)
+                        if ts >= ROLL_PRE_S + ROLL_STEP_S + ROLL_STEP_AFTER_S:
+                            events["rate_done"] = t_now
+                            mav.mav.command_long_send(sysid, compid, L.MAV_CMD_DO_SET_MODE, 0,
+                                                      L.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 4, 3, 0, 0, 0, 0)
+                    held_from = events.get("rate_done") and events["rate_done"] - hold_s + 1.0
                 if held_from is not None and "land_cmd" not in events and t_now - held_from >= hold_s:
                     command(L.MAV_CMD_NAV_LAND, 0, 0, 0, nan, nan, nan, nan)
                     events["land_cmd"] = t_now
@@ -260,7 +296,8 @@ def truth_in_px4_frame(truth_path: Path, offset_ned_m, out_path: Path) -> Path:
     return FlightLog(data, log.signals, meta).save(out_path)
 
 
-def px4_tracking_figures(truth_path: Path, lpos: np.ndarray, events: dict, step_north_m: float = 0.0) -> dict:
+def px4_tracking_figures(truth_path: Path, lpos: np.ndarray, events: dict, step_north_m: float = 0.0,
+                         roll_rate_step_rad_s: float = 0.0) -> dict:
     """What the truth did in a PX4-mode flight: lift-off, climb, hold error, tilt, landing."""
     from .runner import FlightLog
 
@@ -291,11 +328,27 @@ def px4_tracking_figures(truth_path: Path, lpos: np.ndarray, events: dict, step_
                                              - t[w][np.argmax(n >= n0 + 0.1 * step_north_m)]),
                        "peak_pitch_deg": float(np.degrees(np.abs(eul[w, 1]).max())),
                        "pitch_rate_rms_rad_s": float(np.sqrt((log["rates"][w, 1] ** 2).mean()))}
+    if "rate_step" in events:
+        k0 = int(np.searchsorted(t, events["rate_step"] - 0.1))
+        k1 = int(np.searchsorted(t, events["rate_step"] + ROLL_STEP_S + ROLL_STEP_AFTER_S))
+        tt, pr = t[k0:k1], log["rates"][k0:k1, 0]
+        k_on = int(np.argmax(pr > 0.1 * roll_rate_step_rad_s))
+        on = (tt >= tt[k_on]) & (tt < tt[k_on] + ROLL_STEP_S)
+        after = tt >= tt[k_on] + ROLL_STEP_S + 0.5
+        out["roll_rate_step"] = {
+            "p_rad_s": roll_rate_step_rad_s, "peak_p_rad_s": float(pr[on].max()),
+            "overshoot_pct": float(100.0 * (pr[on].max() - roll_rate_step_rad_s) / roll_rate_step_rad_s),
+            "t_90_s": float(tt[int(np.argmax(pr >= 0.9 * roll_rate_step_rad_s))] - tt[k_on])
+            if (pr >= 0.9 * roll_rate_step_rad_s).any() else None,
+            "undershoot_after_rad_s": float(pr[tt >= tt[k_on] + ROLL_STEP_S].min()),
+            "p_rms_from_0.5_s_after_rad_s": float(np.sqrt((pr[after] ** 2).mean())) if after.any() else None,
+            "peak_roll_deg": float(np.degrees(np.abs(eul[k0:k1, 0]).max()))}
     if "hover" in events and "land_cmd" in events:
-        h = (t >= events["hover"]) & (t <= events.get("step", events["land_cmd"]))
+        hold_end = min(events.get(k, math.inf) for k in ("step", "rate_stream", "land_cmd"))
+        h = (t >= events["hover"]) & (t <= hold_end)
         if h.any():
             p = pos[h]
-            out["hold"] = {"s": float(events.get("step", events["land_cmd"]) - events["hover"]),
+            out["hold"] = {"s": float(hold_end - events["hover"]),
                            "pos_std_ned_m": p.std(axis=0).tolist(),
                            "tilt_rms_deg": float(np.degrees(np.sqrt((eul[h, :2] ** 2).mean()))),
                            "rate_rms_rad_s": np.sqrt((log["rates"][h] ** 2).mean(axis=0)).tolist()}
@@ -364,6 +417,9 @@ def add_arguments(p) -> None:
     p.add_argument("--hold", type=float, default=10.0, help="--flight px4: hold time [s]")
     p.add_argument("--step-north", type=float, default=0.0, metavar="M",
                    help="--flight px4: after the hold, reposition M metres north and hold again (step response)")
+    p.add_argument("--roll-rate-step", type=float, default=0.0, metavar="RAD_S",
+                   help="--flight px4: after the hold, a roll-rate step of PX4's rate loop in OFFBOARD "
+                        f"({ROLL_STEP_S} s long; use --speed 1: the setpoints come from this process)")
     p.add_argument("--out", default=None, help="output directory (default logs/px4_session/<time>)")
     p.add_argument("--no-plots", action="store_true")
     p.add_argument("--quiet", action="store_true")
@@ -393,7 +449,8 @@ def handler(args) -> int:
         if args.flight == "px4":
             try:
                 session.px4.param_set("MIS_TAKEOFF_ALT", args.takeoff_alt)
-                result = fly_px4_modes(args.takeoff_alt, args.hold, step_north_m=args.step_north)
+                result = fly_px4_modes(args.takeoff_alt, args.hold, step_north_m=args.step_north,
+                                       roll_rate_step_rad_s=args.roll_rate_step)
             except SessionError as exc:
                 print(f"px4-session: {exc}", file=sys.stderr)
                 code = 3
@@ -409,7 +466,8 @@ def handler(args) -> int:
           f"{json.dumps({k: (session.bridge_summary or {}).get(k) for k in ('sim_time_s', 'steps', 'free_run_steps', 'stall_steps', 'actuator_msgs')})}")
     if args.flight == "px4":
         if result:
-            figs = px4_tracking_figures(session.truth_path, result["lpos"], result["events"], args.step_north)
+            figs = px4_tracking_figures(session.truth_path, result["lpos"], result["events"], args.step_north,
+                                        args.roll_rate_step)
             (out_dir / "px4_flight.json").write_text(json.dumps(figs, indent=1))
             print("px4-session: PX4 modes flight (truth):", json.dumps(figs))
             if not figs.get("left_ground") or not figs.get("landed_at_end"):
