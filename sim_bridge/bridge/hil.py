@@ -11,14 +11,18 @@ F450 with its own estimator and controllers:
 * PX4 → simulator: HIL_ACTUATOR_CONTROLS, controls[0..3] = motor commands 0..1 in PX4's
   Quad-X order, applied only while ``mode`` has MAV_MODE_FLAG_SAFETY_ARMED (128).
 
-``--lockstep`` (PX4 SITL): every HIL_ACTUATOR_CONTROLS advances one step of ``--step-us``
-(PX4 SITL assumes 4000 µs) and the sensors of the new instant go out; HIL_SENSOR.time_usec is
-PX4's clock. Without it (HITL on a Pixhawk) the simulator runs in real time at 1/step and
-uses the latest motor commands. The physics runs at the scenario's rate within each step.
+``--lockstep`` (PX4 SITL): HIL_SENSOR.time_usec is PX4's clock. PX4 answers only once its
+sensors, EKF and rate controller run, so the clock starts when PX4 connects and runs in real
+time (motors off) until PX4's first lockstep HIL_ACTUATOR_CONTROLS, as Gazebo's PX4 plugin
+does; from then on every HIL_ACTUATOR_CONTROLS advances one step of ``--step-us`` (PX4 SITL
+assumes 4000 µs) and the sensors of the new instant go out. ``--speed`` caps that at a
+multiple of real time (an offboard companion runs on the wall clock). Without it (HITL on a
+Pixhawk) the simulator runs in real time at 1/step and uses the latest motor commands. The
+physics runs at the scenario's rate within each step.
 
-Status: the exchange is tested against a PX4-like test client (tests/test_bridge_hil.py: the
-emulated PX4 loops fly the vehicle through HIL messages only); it has NOT been run against a
-PX4 binary in this project.
+Status: flies PX4 v1.15.3 SITL (tests/test_px4_hil.py, sim_bridge/px4_session.py); units,
+frames and motor order are also checked with a PX4-like client (tests/test_bridge_hil.py).
+HITL on a Pixhawk 6X has not been tried. docs/bridge.md has what PX4 needed and why.
 """
 
 from __future__ import annotations
