@@ -44,7 +44,7 @@ from companion.vehicle import load_vehicle
 from ..scenario import load_scenario
 from ..runner import COLUMNS, SP_NONE
 from ..simulation import SimulatedVehicle
-from .autopilot import EARTH_RADIUS_M, HOME_ALT_AMSL_M, HOME_LAT_DEG, HOME_LON_DEG, MAG_NED_GAUSS
+from .autopilot import EARTH_RADIUS_M, HOME_ALT_AMSL_M, HOME_LAT_DEG, HOME_LON_DEG
 from .server import TruthRecorder
 
 FIELDS_ACCEL, FIELDS_GYRO, FIELDS_MAG, FIELDS_BARO = 0b111, 0b111000, 0b111000000, 0b1101000000000
@@ -65,6 +65,14 @@ HIL_ACCEL_STD_M_S2 = 0.05
 HIL_GYRO_STD_RAD_S = 0.005
 HIL_MAG_STD_GAUSS = 0.002
 HIL_BARO_STD_HPA = 0.006            # ~5 cm of altitude
+# The earth's field at PX4 SITL's home as PX4 v1.15's world magnetic model has it (read from
+# PX4 itself: estimator_status.mag_strength_ref_gs 0.4822 G, mag_inclination_ref_deg 63.15°,
+# and the declination its EKF2 holds the earth-field states to on the ground, 3.38°), as
+# Gazebo's PX4 magnetometer uses PX4's model; the emulated bridge's field (0.478 G, 63.8°,
+# 4.0°) differs from it by PX4's own mag-field check margins only, but a simulator for PX4
+# should not make it learn a world that is not its own.
+_B, _INC, _DEC = 0.4822, math.radians(63.15), math.radians(3.38)
+HIL_MAG_NED_GAUSS = (_B * math.cos(_INC) * math.cos(_DEC), _B * math.cos(_INC) * math.sin(_DEC), _B * math.sin(_INC))
 HIL_NOISE_SEED_OFFSET = 107         # the simulator's own stream, so the scenario's is unchanged
 
 
@@ -160,7 +168,7 @@ class HilSimulator:
             a = tuple(a[i] + meas.accel_frd_m_s2[i] - sf[i] for i in range(3))
         g = meas.gyro_frd_rad_s
         R = rotation_matrix(*st.euler_rad)
-        m = MAG_NED_GAUSS
+        m = HIL_MAG_NED_GAUSS
         mag = tuple(R[0][i] * m[0] + R[1][i] * m[1] + R[2][i] * m[2] for i in range(3))
         alt = HOME_ALT_AMSL_M - st.pos_ned_m[2]
         press = 1013.25 * (1.0 - 2.25577e-5 * alt) ** 5.25588
