@@ -100,13 +100,17 @@ class Px4HilSession:
             self.stop()
             raise SessionError(f"sim-bridge hil did not start: {line!r} "
                                f"(see {self.out_dir / 'bridge.out'})") from None
-        self.px4 = Px4Sitl("extsim")
-        self.px4.start()
-        if self.params_file:
-            # before PX4's EKF aligns and long before arming; the control allocator and the
-            # controllers take CA_*/MC_*/MPC_* changes while running
-            self.params = self.px4.load_params_file(self.params_file)
-        self.px4.wait_ekf(self.ekf_timeout_s)
+        try:
+            self.px4 = Px4Sitl("extsim")
+            self.px4.start()
+            if self.params_file:
+                # before PX4's EKF aligns and long before arming; the control allocator and the
+                # controllers take CA_*/MC_*/MPC_* changes while running
+                self.params = self.px4.load_params_file(self.params_file)
+            self.px4.wait_ekf(self.ekf_timeout_s)
+        except BaseException:
+            self.stop()          # no PX4 or bridge left behind
+            raise
         return self
 
     def stop(self) -> None:
@@ -145,9 +149,8 @@ def fly_px4_modes(takeoff_alt_m: float = 2.5, hold_s: float = 10.0, timeout_s: f
     ``hold_s`` more (a step response of PX4's loops), optionally a roll-rate step of PX4's rate
     loop in OFFBOARD (body rates 0, then ``roll_rate_step_rad_s`` for ROLL_STEP_S, then 0, at
     ``hover_thrust``; back to hold after ROLL_STEP_AFTER_S), MAV_CMD_NAV_LAND, wait for the
-    auto-disarm.
-    Returns PX4's
-    LOCAL_POSITION_NED series (t_s on PX4's clock) and the events with their vehicle times.
+    auto-disarm. Returns PX4's LOCAL_POSITION_NED series (t_s on PX4's clock) and the events
+    with their vehicle times.
     Raises SessionError if PX4 refuses a command or stops talking."""
     from pymavlink import mavutil
 
