@@ -170,7 +170,10 @@ class HilSimulator:
         R = rotation_matrix(*st.euler_rad)
         m = HIL_MAG_NED_GAUSS
         mag = tuple(R[0][i] * m[0] + R[1][i] * m[1] + R[2][i] * m[2] for i in range(3))
-        alt = HOME_ALT_AMSL_M - st.pos_ned_m[2]
+        # the scenario's position / velocity noise is the GNSS's and (down) the barometer's: the
+        # measurements PX4 has of them (the paper's Cases A-C put theirs on the measured z)
+        pm, vm = meas.pos_ned_m, meas.vel_ned_m_s
+        alt = HOME_ALT_AMSL_M - pm[2]
         press = 1013.25 * (1.0 - 2.25577e-5 * alt) ** 5.25588
         if self.sensor_noise:
             n = self._rng.standard_normal(10)
@@ -182,16 +185,17 @@ class HilSimulator:
         sensor = M.MAVLink_hil_sensor_message(self.t_us, a[0], a[1], a[2], g[0], g[1], g[2], mag[0], mag[1], mag[2],
                                               press, 0.0, alt, 25.0,
                                               FIELDS_ACCEL | FIELDS_GYRO | FIELDS_MAG | FIELDS_BARO, 0)
-        n, e, d = st.pos_ned_m
-        vn, ve, vd = st.vel_ned_m_s
         if self.t_us >= self._next_gps:
             self._next_gps = self.t_us + GPS_PERIOD_US
-            lat, lon, alt_mm = self._global(n, e, d)
-            gs = math.hypot(vn, ve)
-            cog = int(round(math.degrees(math.atan2(ve, vn)) % 360.0 * 100)) % 36000 if gs > 0.2 else 65535
+            lat, lon, alt_mm = self._global(*pm)
+            gvn, gve, gvd = vm
+            gs = math.hypot(gvn, gve)
+            cog = int(round(math.degrees(math.atan2(gve, gvn)) % 360.0 * 100)) % 36000 if gs > 0.2 else 65535
             out.append(M.MAVLink_hil_gps_message(self.t_us, 3, lat, lon, alt_mm, 30, 40, int(round(gs * 100)),
-                                                 int(round(vn * 100)), int(round(ve * 100)), int(round(vd * 100)),
+                                                 int(round(gvn * 100)), int(round(gve * 100)), int(round(gvd * 100)),
                                                  cog, 12, 0, 0))
+        n, e, d = st.pos_ned_m
+        vn, ve, vd = st.vel_ned_m_s
         if self.t_us >= self._next_state:
             self._next_state = self.t_us + STATE_PERIOD_US
             lat, lon, alt_mm = self._global(n, e, d)
