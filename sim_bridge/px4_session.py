@@ -453,7 +453,7 @@ def handler(args) -> int:
             try:
                 session.px4.param_set("MIS_TAKEOFF_ALT", args.takeoff_alt)
                 result = fly_px4_modes(args.takeoff_alt, args.hold, step_north_m=args.step_north,
-                                       roll_rate_step_rad_s=args.roll_rate_step)
+                                       roll_rate_step_rad_s=getattr(args, "roll_rate_step", 0.0))
             except SessionError as exc:
                 print(f"px4-session: {exc}", file=sys.stderr)
                 code = 3
@@ -470,7 +470,7 @@ def handler(args) -> int:
     if args.flight == "px4":
         if result:
             figs = px4_tracking_figures(session.truth_path, result["lpos"], result["events"], args.step_north,
-                                        args.roll_rate_step)
+                                        getattr(args, "roll_rate_step", 0.0))
             (out_dir / "px4_flight.json").write_text(json.dumps(figs, indent=1))
             print("px4-session: PX4 modes flight (truth):", json.dumps(figs))
             if not figs.get("left_ground") or not figs.get("landed_at_end"):

@@ -72,7 +72,7 @@ def run_px4_session(args) -> int:
                             params=str(px4_session.DEFAULT_PARAMS),
                             output=args.output, controller=args.controller, gains=args.gains,
                             config=args.config or str(px4_session.REPO / "configs" / "companion_px4_hil.yaml"),
-                            duration=args.duration, speed=None, takeoff_alt=2.5, hold=10.0, step_north=0.0, roll_rate_step=0.0, out=args.log,
+                            duration=args.duration, speed=None, takeoff_alt=2.5, hold=10.0, step_north=0.0, out=args.log,
                             no_plots=False, quiet=args.quiet)
     return px4_session.handler(ns)
 
