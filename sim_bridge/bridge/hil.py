@@ -103,6 +103,7 @@ class HilSimulator:
         self.lockstep_engaged = False   # True from the first lockstep actuator message on
         self.last_actuator_wall_s = 0.0
         self.stall_steps = 0            # lockstep steps taken without an actuator message
+        self.stall_t_s: list[float] = []    # ... at these simulated times
         self.free_run_steps = 0         # steps before the first actuator message
 
     def on_actuators(self, msg) -> bool:
@@ -362,6 +363,7 @@ async def _hil_main(args, scenario, vehicle) -> int:
             await asyncio.sleep(STALL_S / 4)
             if hil.lockstep_engaged and time.monotonic() - hil.last_actuator_wall_s > STALL_S:
                 hil.stall_steps += 1
+                hil.stall_t_s.append(round(hil.t_us * 1e-6, 3))
                 hil.last_actuator_wall_s = time.monotonic()
                 advance()
                 send_all()
@@ -380,6 +382,7 @@ async def _hil_main(args, scenario, vehicle) -> int:
     wall = time.monotonic() - wall0
     summary = {"event": "summary", "mode": "hil", "sim_time_s": hil.t_us * 1e-6, "wall_time_s": wall,
                "steps": hil.steps, "free_run_steps": hil.free_run_steps, "stall_steps": hil.stall_steps,
+               "stall_t_s": hil.stall_t_s[:20],
                "actuator_msgs": hil.actuator_msgs, "bad_actuator_msgs": hil.bad_actuator_msgs,
                "armed": hil.armed, "link": link.stats.as_dict()}
     if rows is not None:
