@@ -101,3 +101,33 @@ def test_px4_like_client_flies_through_hil_messages(tmp_path):
     n, e = log["pos"][-1, 0], log["pos"][-1, 1]
     assert n == pytest.approx(1.0, abs=0.2) and e == pytest.approx(-1.0, abs=0.2)   # moved as told
     assert np.max(np.abs(log["euler"][:, :2])) < math.radians(30)       # never near a flip
+
+
+def test_hil_accelerometer_keeps_the_touchdown_in_its_delta_velocity(tmp_path):
+    """A drop from 1 m with the motors off: the HIL accelerometer (the step's mean specific
+    force) integrates to the true velocity change through the inelastic touchdown, so an
+    estimator integrating it (PX4's EKF) stops when the vehicle stops; no sample beyond the
+    touchdown cap; samples never repeat exactly (PX4 fails sensors that do)."""
+    from sim_bridge.bridge.hil import TOUCHDOWN_ACCEL_MAX_M_S2, HilSimulator
+    from sim_bridge.scenario import load_scenario
+    from sim_bridge.simulation import SimulatedVehicle
+
+    sc_path = tmp_path / "drop.yaml"
+    sc_path.write_text("name: drop\nseed: 3\ntrajectory: {kind: hover, position_ned_m: [0, 0, -1], duration_s: 5}\n"
+                       "initial: {pos_ned_m: [0, 0, -1]}\n")
+    sc = load_scenario(sc_path)
+    hil = HilSimulator(SimulatedVehicle(sc, load_vehicle(sc.vehicle)), 4000, sensor_noise=True, seed=sc.seed)
+    g = 9.80665
+    vz_imu, touched, accel_z = 0.0, None, []
+    for k in range(500):                                   # 2 s: falls ~0.45 s, then rests
+        hil.step()
+        sensor = [m for m in hil.messages() if m.get_type() == "HIL_SENSOR"][0]
+        accel_z.append(sensor.zacc)
+        vz_imu += (sensor.zacc + g) * 0.004                # level: body z = down
+        if touched is None and hil.sim.plant.state.on_ground:
+            touched = k
+    assert touched is not None and 100 < touched < 130      # t = sqrt(2 h / g) = 0.45 s
+    assert abs(vz_imu) < 0.05                               # the IMU saw the stop (0.05 m/s² noise)
+    assert hil.sim.plant.state.vel_ned_m_s[2] == 0.0
+    assert max(abs(a) for a in accel_z) <= TOUCHDOWN_ACCEL_MAX_M_S2 + 0.5
+    assert len(set(accel_z[-100:])) == 100                  # at rest, no two samples equal
