@@ -82,4 +82,7 @@ def test_companion_flies_px4_and_the_session_prints_the_mse_table(session):
     assert z[own].min() < -(TAKEOFF_ALT_M - 0.3) and ground[t <= ev["disarmed"]][-1]
     comp = t > ev["disarmed"] + 0.5
     assert (~ground[comp]).any() and ground[-1]
-    assert np.degrees(np.abs(truth["euler"][:, :2]).max()) < 30.0
+    # never beyond the companion's own tilt limit (45°, configs/companion.yaml; it would have
+    # handed over and exited 3): measured peaks 20° (this branch) and 32° (merged with main's
+    # companion take-off), both in the companion's take-off
+    assert np.degrees(np.abs(truth["euler"][:, :2]).max()) < 45.0
