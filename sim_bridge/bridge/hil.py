@@ -11,14 +11,18 @@ F450 with its own estimator and controllers:
 * PX4 → simulator: HIL_ACTUATOR_CONTROLS, controls[0..3] = motor commands 0..1 in PX4's
   Quad-X order, applied only while ``mode`` has MAV_MODE_FLAG_SAFETY_ARMED (128).
 
-``--lockstep`` (PX4 SITL): every HIL_ACTUATOR_CONTROLS advances one step of ``--step-us``
-(PX4 SITL assumes 4000 µs) and the sensors of the new instant go out; HIL_SENSOR.time_usec is
-PX4's clock. Without it (HITL on a Pixhawk) the simulator runs in real time at 1/step and
-uses the latest motor commands. The physics runs at the scenario's rate within each step.
+``--lockstep`` (PX4 SITL): HIL_SENSOR.time_usec is PX4's clock. PX4 answers only once its
+sensors, EKF and rate controller run, so the clock starts when PX4 connects and runs in real
+time (motors off) until PX4's first lockstep HIL_ACTUATOR_CONTROLS, as Gazebo's PX4 plugin
+does; from then on every HIL_ACTUATOR_CONTROLS advances one step of ``--step-us`` (PX4 SITL
+assumes 4000 µs) and the sensors of the new instant go out. ``--speed`` caps that at a
+multiple of real time (an offboard companion runs on the wall clock). Without it (HITL on a
+Pixhawk) the simulator runs in real time at 1/step and uses the latest motor commands. The
+physics runs at the scenario's rate within each step.
 
-Status: the exchange is tested against a PX4-like test client (tests/test_bridge_hil.py: the
-emulated PX4 loops fly the vehicle through HIL messages only); it has NOT been run against a
-PX4 binary in this project.
+Status: flies PX4 v1.15.3 SITL (tests/test_px4_hil.py, sim_bridge/px4_session.py); units,
+frames and motor order are also checked with a PX4-like client (tests/test_bridge_hil.py).
+HITL on a Pixhawk 6X has not been tried. docs/bridge.md has what PX4 needed and why.
 """
 
 from __future__ import annotations
@@ -40,7 +44,7 @@ from companion.vehicle import load_vehicle
 from ..scenario import load_scenario
 from ..runner import COLUMNS, SP_NONE
 from ..simulation import SimulatedVehicle
-from .autopilot import EARTH_RADIUS_M, HOME_ALT_AMSL_M, HOME_LAT_DEG, HOME_LON_DEG, MAG_NED_GAUSS
+from .autopilot import EARTH_RADIUS_M, HOME_ALT_AMSL_M, HOME_LAT_DEG, HOME_LON_DEG
 from .server import TruthRecorder
 
 FIELDS_ACCEL, FIELDS_GYRO, FIELDS_MAG, FIELDS_BARO = 0b111, 0b111000, 0b111000000, 0b1101000000000
@@ -61,6 +65,14 @@ HIL_ACCEL_STD_M_S2 = 0.05
 HIL_GYRO_STD_RAD_S = 0.005
 HIL_MAG_STD_GAUSS = 0.002
 HIL_BARO_STD_HPA = 0.006            # ~5 cm of altitude
+# The earth's field at PX4 SITL's home as PX4 v1.15's world magnetic model has it (read from
+# PX4 itself: estimator_status.mag_strength_ref_gs 0.4822 G, mag_inclination_ref_deg 63.15°,
+# and the declination its EKF2 holds the earth-field states to on the ground, 3.38°), as
+# Gazebo's PX4 magnetometer uses PX4's model; the emulated bridge's field (0.478 G, 63.8°,
+# 4.0°) differs from it by PX4's own mag-field check margins only, but a simulator for PX4
+# should not make it learn a world that is not its own.
+_B, _INC, _DEC = 0.4822, math.radians(63.15), math.radians(3.38)
+HIL_MAG_NED_GAUSS = (_B * math.cos(_INC) * math.cos(_DEC), _B * math.cos(_INC) * math.sin(_DEC), _B * math.sin(_INC))
 HIL_NOISE_SEED_OFFSET = 107         # the simulator's own stream, so the scenario's is unchanged
 
 
@@ -91,6 +103,7 @@ class HilSimulator:
         self.lockstep_engaged = False   # True from the first lockstep actuator message on
         self.last_actuator_wall_s = 0.0
         self.stall_steps = 0            # lockstep steps taken without an actuator message
+        self.stall_t_s: list[float] = []    # ... at these simulated times
         self.free_run_steps = 0         # steps before the first actuator message
 
     def on_actuators(self, msg) -> bool:
@@ -156,9 +169,12 @@ class HilSimulator:
             a = tuple(a[i] + meas.accel_frd_m_s2[i] - sf[i] for i in range(3))
         g = meas.gyro_frd_rad_s
         R = rotation_matrix(*st.euler_rad)
-        m = MAG_NED_GAUSS
+        m = HIL_MAG_NED_GAUSS
         mag = tuple(R[0][i] * m[0] + R[1][i] * m[1] + R[2][i] * m[2] for i in range(3))
-        alt = HOME_ALT_AMSL_M - st.pos_ned_m[2]
+        # the scenario's position / velocity noise is the GNSS's and (down) the barometer's: the
+        # measurements PX4 has of them (the paper's Cases A-C put theirs on the measured z)
+        pm, vm = meas.pos_ned_m, meas.vel_ned_m_s
+        alt = HOME_ALT_AMSL_M - pm[2]
         press = 1013.25 * (1.0 - 2.25577e-5 * alt) ** 5.25588
         if self.sensor_noise:
             n = self._rng.standard_normal(10)
@@ -170,16 +186,17 @@ class HilSimulator:
         sensor = M.MAVLink_hil_sensor_message(self.t_us, a[0], a[1], a[2], g[0], g[1], g[2], mag[0], mag[1], mag[2],
                                               press, 0.0, alt, 25.0,
                                               FIELDS_ACCEL | FIELDS_GYRO | FIELDS_MAG | FIELDS_BARO, 0)
-        n, e, d = st.pos_ned_m
-        vn, ve, vd = st.vel_ned_m_s
         if self.t_us >= self._next_gps:
             self._next_gps = self.t_us + GPS_PERIOD_US
-            lat, lon, alt_mm = self._global(n, e, d)
-            gs = math.hypot(vn, ve)
-            cog = int(round(math.degrees(math.atan2(ve, vn)) % 360.0 * 100)) % 36000 if gs > 0.2 else 65535
+            lat, lon, alt_mm = self._global(*pm)
+            gvn, gve, gvd = vm
+            gs = math.hypot(gvn, gve)
+            cog = int(round(math.degrees(math.atan2(gve, gvn)) % 360.0 * 100)) % 36000 if gs > 0.2 else 65535
             out.append(M.MAVLink_hil_gps_message(self.t_us, 3, lat, lon, alt_mm, 30, 40, int(round(gs * 100)),
-                                                 int(round(vn * 100)), int(round(ve * 100)), int(round(vd * 100)),
+                                                 int(round(gvn * 100)), int(round(gve * 100)), int(round(gvd * 100)),
                                                  cog, 12, 0, 0))
+        n, e, d = st.pos_ned_m
+        vn, ve, vd = st.vel_ned_m_s
         if self.t_us >= self._next_state:
             self._next_state = self.t_us + STATE_PERIOD_US
             lat, lon, alt_mm = self._global(n, e, d)
@@ -346,6 +363,7 @@ async def _hil_main(args, scenario, vehicle) -> int:
             await asyncio.sleep(STALL_S / 4)
             if hil.lockstep_engaged and time.monotonic() - hil.last_actuator_wall_s > STALL_S:
                 hil.stall_steps += 1
+                hil.stall_t_s.append(round(hil.t_us * 1e-6, 3))
                 hil.last_actuator_wall_s = time.monotonic()
                 advance()
                 send_all()
@@ -364,6 +382,7 @@ async def _hil_main(args, scenario, vehicle) -> int:
     wall = time.monotonic() - wall0
     summary = {"event": "summary", "mode": "hil", "sim_time_s": hil.t_us * 1e-6, "wall_time_s": wall,
                "steps": hil.steps, "free_run_steps": hil.free_run_steps, "stall_steps": hil.stall_steps,
+               "stall_t_s": hil.stall_t_s[:20],
                "actuator_msgs": hil.actuator_msgs, "bad_actuator_msgs": hil.bad_actuator_msgs,
                "armed": hil.armed, "link": link.stats.as_dict()}
     if rows is not None:
