@@ -10,7 +10,14 @@ their own PX4 build. Two kinds of PX4:
   SITL waits for Gazebo; lockstep: PX4's clock is the simulator's.
 
 Either way PX4 sends MAVLink to UDP 127.0.0.1:14540 (offboard/API, from port 14580) and 14550
-(GCS, from 18570). Only one PX4 runs at a time on a machine (fixed ports, instance 0).
+(GCS, from 18570). Only one PX4 runs at a time in a network namespace (fixed ports, instance 0).
+
+PX4 SITL also keeps its instance lock and its shell socket in /tmp (``/tmp/px4_lock-0``,
+``/tmp/px4-sock-0``), whatever the network namespace: a second PX4 on the machine refuses to
+start ("PX4 server already running for instance 0") and ``px4-<command>`` talks to whichever
+PX4 owns the socket. Where we can (root, ``unshare``/``nsenter``), each PX4 therefore gets a
+private /tmp (its own mount namespace; its directory lives outside /tmp, under /var/tmp) and
+every command enters that namespace, so PX4s in separate network namespaces do not meet.
 """
 
 from __future__ import annotations
@@ -19,6 +26,7 @@ import os
 import re
 import shutil
 import subprocess
+import tempfile
 from pathlib import Path
 
 OFFBOARD_UDP_PORT = 14540      # PX4 sends its onboard (API) stream here
@@ -76,15 +84,27 @@ class Px4Sitl:
         if self.launcher is None:
             raise Px4SitlError(skip_reason() or "no PX4 SITL launcher")
         self.dir: Path | None = None
+        self.private_tmp = _can_isolate()
 
     # ------------------------------------------------------------------ process
     def _run(self, *args: str, timeout: float = 60.0) -> subprocess.CompletedProcess:
-        return subprocess.run(["bash", str(self.launcher), *args], capture_output=True, text=True,
-                              timeout=timeout, stdin=subprocess.DEVNULL)
+        cmd = ["bash", str(self.launcher), *args]
+        pid = self.pid if self.private_tmp and args and args[0] != "start" else None
+        if pid is not None:
+            # into PX4's own mount namespace: its /tmp holds the shell socket
+            cmd = ["nsenter", "-t", str(pid), "-m", "--"] + cmd
+        return subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, stdin=subprocess.DEVNULL)
 
     def start(self) -> "Px4Sitl":
         args = ["start", self.kind] + (["--f450"] if self.f450 and self.kind == "sih" else [])
-        r = self._run(*args)
+        if self.private_tmp:
+            self.dir = Path(tempfile.mkdtemp(prefix="px4-sitl.", dir="/var/tmp"))
+            script = 'mount -t tmpfs -o mode=1777 px4tmp /tmp && exec bash "$0" "$@"'
+            r = subprocess.run(["unshare", "-m", "--propagation", "private", "sh", "-c", script,
+                                str(self.launcher), *args, "--dir", str(self.dir)],
+                               capture_output=True, text=True, timeout=60, stdin=subprocess.DEVNULL)
+        else:
+            r = self._run(*args)
         if r.returncode != 0:
             raise Px4SitlError(f"PX4 SITL did not start: {r.stderr.strip() or r.stdout.strip()}")
         self.dir = Path(r.stdout.strip().splitlines()[-1])
@@ -146,7 +166,7 @@ class Px4Sitl:
         return "\n".join(self.log_text().splitlines()[-lines:])
 
     def stop(self) -> None:
-        if self.dir is not None:
+        if self.dir is not None and self.alive():
             try:
                 self._run("stop", str(self.dir), timeout=30)
             except subprocess.TimeoutExpired:
@@ -163,6 +183,12 @@ class Px4Sitl:
 
     def __exit__(self, *exc) -> None:
         self.stop()
+
+
+def _can_isolate() -> bool:
+    """Whether each PX4 can get a private /tmp (root with unshare and nsenter)."""
+    return (hasattr(os, "geteuid") and os.geteuid() == 0 and shutil.which("unshare") is not None
+            and shutil.which("nsenter") is not None and Path("/var/tmp").is_dir())
 
 
 def _param_text(value: float) -> str:

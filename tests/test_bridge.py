@@ -351,9 +351,12 @@ def test_params_protocol():
             link.send(link.mav.param_set_encode(SYS, COMP, b"COM_OF_LOSS_T", 2.3, M.MAV_PARAM_TYPE_REAL32))
             m = await link.recv_match("PARAM_VALUE", 5)
             assert m.param_id == "COM_OF_LOSS_T" and m.param_value == pytest.approx(2.3, abs=1e-6)
-            # refused: wrong type, out of range, read-only → unchanged value and a STATUSTEXT
-            for pid, val, ptype, stored in ((b"COM_OF_LOSS_T", 1.0, M.MAV_PARAM_TYPE_INT32, 2.3),
-                                            (b"COM_OF_LOSS_T", 100.0, M.MAV_PARAM_TYPE_REAL32, 2.3),
+            # wrong type: dropped as PX4 v1.15 does (no PARAM_VALUE), with a STATUSTEXT
+            link.send(link.mav.param_set_encode(SYS, COMP, b"COM_OF_LOSS_T", 1.0, M.MAV_PARAM_TYPE_INT32))
+            got = await c.sync()
+            assert count(got, "PARAM_VALUE") == 0 and any("COM_OF_LOSS_T is REAL32" in t for t in c.texts)
+            # refused: out of range, read-only → unchanged value and a STATUSTEXT
+            for pid, val, ptype, stored in ((b"COM_OF_LOSS_T", 100.0, M.MAV_PARAM_TYPE_REAL32, 2.3),
                                             (b"COM_OF_LOSS_T", math.nan, M.MAV_PARAM_TYPE_REAL32, 2.3),
                                             (b"SIH_MASS", 3.0, M.MAV_PARAM_TYPE_REAL32, 1.4)):
                 link.send(link.mav.param_set_encode(SYS, COMP, pid, val, ptype))
@@ -458,11 +461,17 @@ def test_takeoff_position_setpoint_rtl_land_autodisarm():
             assert await c.set_interval(M.MAVLINK_MSG_ID_EXTENDED_SYS_STATE, 100000) == M.MAV_RESULT_ACCEPTED
             assert await c.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1) == M.MAV_RESULT_ACCEPTED
             assert await c.command(M.MAV_CMD_NAV_TAKEOFF, *[math.nan] * 7) == M.MAV_RESULT_ACCEPTED
+            # PX4's takeoff: 1 s spool-up, the thrust ramp (lift-off ~3 s after arming), a climb
+            # at up to MPC_TKO_SPEED with the ramp's acceleration cap, Hold NAV_MC_ALT_RAD short
             got = await c.ticks(250)
             assert c.mode == TAKEOFF
             assert [m.landed_state for m in got if m.get_type() == "EXTENDED_SYS_STATE"][-1] == \
+                M.MAV_LANDED_STATE_ON_GROUND                         # still spooling up
+            got = await c.ticks(1000)
+            assert c.mode == TAKEOFF
+            assert [m.landed_state for m in got if m.get_type() == "EXTENDED_SYS_STATE"][-1] == \
                 M.MAV_LANDED_STATE_TAKEOFF
-            await c.ticks(1000)
+            await c.ticks(1500)
             assert c.mode == LOITER                                  # takeoff → hold
             lp = [m for m in c.log if m.get_type() == "LOCAL_POSITION_NED"][-1]
             assert lp.z == pytest.approx(-3.0, abs=0.2)

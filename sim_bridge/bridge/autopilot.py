@@ -34,6 +34,7 @@ from ..params import (
 )
 from .battery import Battery
 from .modes import DISPLAY, FLOWN, OFFBOARD_LOSS_ACTIONS, custom_mode, mode_from_command
+from .navigator import XY_BRAKE_FRACTION, SmoothAxis, land_speed_m_s, rtl_return_alt_m, takeoff_up_speed_limit_m_s
 
 M = mavlink2
 NAN = float("nan")
@@ -163,22 +164,6 @@ class Counters:
         return dict(self.__dict__)
 
 
-APPROACH_ACC_M_S2 = 1.5   # PX4's auto modes slow down before a target (jerk-limited there)
-
-
-def _approach(ref: float, target: float, vmax: float, dt: float) -> tuple[float, float]:
-    """Move a 1-D reference toward ``target`` at up to ``vmax``, slowing down so that it
-    arrives with zero speed (v ≤ √(2·a·distance)). Returns (new reference, its velocity)."""
-    d = target - ref
-    if d == 0.0:
-        return ref, 0.0
-    v = min(vmax, math.sqrt(2.0 * APPROACH_ACC_M_S2 * abs(d)))
-    step = v * dt
-    if step >= abs(d):
-        return target, 0.0
-    return (ref + step, v) if d > 0 else (ref - step, -v)
-
-
 def _finite(*xs) -> bool:
     try:
         return all(math.isfinite(x) for x in xs)
@@ -233,12 +218,16 @@ class EmulatedPx4:
         self._hold = (*st.pos_ned_m, st.euler_rad[2])   # (n, e, d, yaw) of the mode's reference
         self._mode_phase = None
         self._mode_t0_us = 0
-        self._ref_z = 0.0
         self._pos_ctl_active = False
         self._last_target: TrajectoryPoint | None = None
         self.flown_setpoint: Setpoint | None = None
         self._battery_warned = 0
         self._takeoff_req: float | None = None
+        # the auto modes' references (PX4's trajectory shapes, navigator.py)
+        self._ax_z = SmoothAxis(st.pos_ned_m[2])
+        self._ax_path = SmoothAxis(0.0)
+        self._tko_ramp_t0_us: int | None = None
+        self._goto: tuple | None = None      # DO_REPOSITION in Hold: (from n, e, to n, e, d, yaw, speed)
         if start_in_offboard:
             # As if the companion had already armed and switched to OFFBOARD at t = 0 (for
             # lockstep comparisons with the in-process runner): not a PX4 behaviour.
@@ -398,8 +387,15 @@ class EmulatedPx4:
         return self._command(link, msg, msg.command, p)
 
     def _on_command_int(self, link, msg):
-        # x, y are degE7 (lat/lon) for the NAV commands; the bridge only uses z (altitude)
-        p = (msg.param1, msg.param2, msg.param3, msg.param4, msg.x * 1e-7, msg.y * 1e-7, msg.z)
+        # x, y are degE7 (lat/lon) for the NAV commands; 0/0 and INT32_MAX mean "not set" (NaN).
+        # z is AMSL in MAV_FRAME_GLOBAL(_INT), above home in the relative-altitude frames.
+        unset = (msg.x == 0 and msg.y == 0) or msg.x == 0x7FFFFFFF or msg.y == 0x7FFFFFFF
+        lat = NAN if unset else msg.x * 1e-7
+        lon = NAN if unset else msg.y * 1e-7
+        z = msg.z
+        if msg.frame in (M.MAV_FRAME_GLOBAL_RELATIVE_ALT, M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT) and _finite(z):
+            z = z + HOME_ALT_AMSL_M - self.home_ned[2]
+        p = (msg.param1, msg.param2, msg.param3, msg.param4, lat, lon, z)
         return self._command(link, msg, msg.command, p)
 
     def _command(self, link, msg, cmd, p):
@@ -525,6 +521,36 @@ class EmulatedPx4:
         self._enter_mode("AUTO_RTL")
         return M.MAV_RESULT_ACCEPTED
 
+    def _cmd_reposition(self, link, msg, p):
+        """MAV_CMD_DO_REPOSITION as PX4 v1.15: param2 must ask for the mode change (bit 0, and
+        nothing else) or the answer is UNSUPPORTED; then Hold, flying to lat/lon (param5/6) at
+        altitude param7 (AMSL; NaN = keep), yaw param4 (NaN = keep), ground speed param1
+        (> 0, capped at MPC_XY_VEL_MAX; else MPC_XY_CRUISE). Armed only (PX4's navigator ignores
+        it disarmed); landed it holds on the ground."""
+        flags = int(p[1]) if _finite(p[1]) else 0
+        if not flags & 1 or flags & ~1:
+            return M.MAV_RESULT_UNSUPPORTED
+        result = self._request_mode("AUTO_LOITER")
+        if result != M.MAV_RESULT_ACCEPTED or not self.armed or self.landed:
+            return result
+        meas = self.sim.measurement
+        n, e, d = meas.pos_ned_m
+        yaw = p[3] if _finite(p[3]) else meas.euler_rad[2]
+        if _finite(p[4], p[5]):
+            tn = math.radians(p[4] - HOME_LAT_DEG) * EARTH_RADIUS_M
+            te = math.radians(p[5] - HOME_LON_DEG) * EARTH_RADIUS_M * math.cos(math.radians(HOME_LAT_DEG))
+        else:
+            tn, te = n, e
+        td = HOME_ALT_AMSL_M - p[6] if _finite(p[6]) else d
+        if max(abs(tn - n), abs(te - e), abs(td - d)) > MAX_POS_M:
+            self.statustext("Reposition denied: target too far", M.MAV_SEVERITY_CRITICAL)
+            return M.MAV_RESULT_DENIED
+        speed = min(p[0], self.params["MPC_XY_VEL_MAX"]) if _finite(p[0]) and p[0] > 0 else self.params["MPC_XY_CRUISE"]
+        self._goto = (n, e, tn, te, td, yaw, speed)
+        self._ax_path.reset(0.0)
+        self._ax_z.reset(d, meas.vel_ned_m_s[2])
+        return M.MAV_RESULT_ACCEPTED
+
     def _cmd_loiter(self, link, msg, p):
         return self._request_mode("AUTO_LOITER")
 
@@ -648,9 +674,14 @@ class EmulatedPx4:
             self.statustext(f"[pm] unknown param: {name}", M.MAV_SEVERITY_WARNING)
             return None
         d = self.params.defs[i]
+        if msg.param_type != d.type:
+            # PX4 v1.15 drops a PARAM_SET whose type is not the parameter's: no PARAM_VALUE
+            # (measured, tests/test_px4_differential.py); the bridge also says why
+            self.counters.params_refused += 1
+            self.statustext(f"[pm] {name} is {'INT32' if d.type == MAV_PARAM_TYPE_INT32 else 'REAL32'}, "
+                            f"got type {msg.param_type}", M.MAV_SEVERITY_WARNING)
+            return None
         try:
-            if msg.param_type not in (MAV_PARAM_TYPE_INT32, MAV_PARAM_TYPE_REAL32):
-                raise ParamError(f"{name}: parameter type {msg.param_type} not supported (6 INT32, 9 REAL32)")
             value = decode_wire(msg.param_value, msg.param_type)
             self.params.set(name, value, msg.param_type)
             self.counters.params_set += 1
@@ -672,18 +703,27 @@ class EmulatedPx4:
         self._mode_t0_us = self.t_us
         self._mode_phase = None
         self._hold = (n, e, d, yaw)
-        self._ref_z = d
+        self._goto = None
+        self._ax_z.reset(d, 0.0 if self.landed else meas.vel_ned_m_s[2])
         if name == "AUTO_TAKEOFF":
             alt = self._takeoff_req
             if alt is None:
                 alt = self.params["MIS_TAKEOFF_ALT"]
             self._takeoff_target_d = self.home_ned[2] - alt
-            if not self.landed:   # in the air: climb from here
+            if not self.landed:   # in the air: climb from here, no ramp (PX4: already in flight)
                 self._takeoff_target_d = min(self._takeoff_target_d, d)
+                self._tko_ramp_t0_us = None
+            else:
+                # PX4's TakeoffHandling: the ramp starts once the motors have spooled up
+                spool_us = int(self.params["MPC_SPOOLUP_TIME"] * 1e6)
+                self._tko_ramp_t0_us = max(self.t_us, self._armed_at_us + spool_us)
         if name == "AUTO_RTL":
             self._mode_phase = "climb"
-            rtl_d = self.home_ned[2] - self.params["RTL_RETURN_ALT"]
-            self._rtl_cruise_d = min(d, rtl_d)
+            hn, he, hd = self.home_ned
+            dist = math.hypot(n - hn, e - he)
+            self._rtl_alt = rtl_return_alt_m(dist, hd - d, self.params)
+            self._rtl_cruise_d = hd - self._rtl_alt
+            self._rtl_loiter_d = hd - min(self.params["RTL_DESCEND_ALT"], self._rtl_alt)
             self._cruise_from = (n, e)
         if announce and prev != name:
             pass  # PX4 does not announce commanded mode changes on STATUSTEXT
@@ -695,77 +735,127 @@ class EmulatedPx4:
         mode = self.mode
         p = self.params
         if mode == "AUTO_TAKEOFF":
-            v = min(p["MPC_TKO_SPEED"], p["MPC_Z_VEL_MAX_UP"])
-            target = self._takeoff_target_d
-            self._ref_z, vz = _approach(self._ref_z, target, v, dt)
-            if self._ref_z <= target and abs(meas.pos_ned_m[2] - target) < 0.2:
-                self._enter_mode("AUTO_LOITER")   # PX4's navigator: takeoff → hold
-                self._hold = (hn, he, target, hyaw)
-                return TrajectoryPoint(t_s=meas.t_s, pos_ned_m=(hn, he, target), yaw_rad=hyaw)
-            return TrajectoryPoint(t_s=meas.t_s, pos_ned_m=(hn, he, self._ref_z), vel_ned_m_s=(0.0, 0.0, vz),
-                                   yaw_rad=hyaw)
+            return self._takeoff_ref(meas, dt)
         if mode == "AUTO_LAND":
             if self.landed:
                 return None
-            v = p["MPC_LAND_SPEED"]
-            # descend at the landing speed: velocity reference, the position term cancels
-            return TrajectoryPoint(t_s=meas.t_s, pos_ned_m=(hn, he, meas.pos_ned_m[2]),
-                                   vel_ned_m_s=(0.0, 0.0, v), yaw_rad=hyaw)
+            return self._land_ref(meas, hn, he, hyaw)
+        if mode == "AUTO_LOITER" and not self.landed:
+            if self._goto is not None:
+                return self._goto_ref(meas, dt)
+            # Hold: PX4's trajectory brings the vehicle to the hold altitude smoothly (after a
+            # takeoff that the navigator called done NAV_MC_ALT_RAD short of it)
+            up = hd < self._ax_z.pos
+            z, vz = self._ax_z.step(hd, p["MPC_Z_VEL_MAX_UP"] if up else p["MPC_Z_VEL_MAX_DN"],
+                                    p["MPC_ACC_UP_MAX"] if up else p["MPC_ACC_DOWN_MAX"], p["MPC_JERK_AUTO"], dt)
+            return TrajectoryPoint(t_s=meas.t_s, pos_ned_m=(hn, he, z), vel_ned_m_s=(0.0, 0.0, vz), yaw_rad=hyaw)
         if mode == "AUTO_RTL":
             return self._rtl_ref(meas, dt)
         if self.landed:
             return None
         return TrajectoryPoint(t_s=meas.t_s, pos_ned_m=(hn, he, hd), yaw_rad=hyaw)
 
+    def _takeoff_ref(self, meas, dt):
+        """PX4's takeoff: spool-up, the TakeoffHandling ramp of the upward speed limit, a smooth
+        climb at MPC_TKO_SPEED; done (→ Hold at the takeoff altitude) within NAV_MC_ALT_RAD."""
+        p = self.params
+        hn, he, _, hyaw = self._hold
+        target = self._takeoff_target_d
+        v_up = min(p["MPC_TKO_SPEED"], p["MPC_Z_VEL_MAX_UP"])
+        if self._tko_ramp_t0_us is not None:
+            v_up = min(v_up, takeoff_up_speed_limit_m_s((self.t_us - self._tko_ramp_t0_us) * 1e-6, p))
+        if v_up <= 0.0:
+            # spooling up, then PX4's thrust ramp still below hover: the vehicle stays down
+            self._ax_z.reset(self._ax_z.pos)
+            if self.landed:
+                return None
+            z, vz = self._ax_z.pos, 0.0
+        else:
+            # FlightTaskAuto near the ground in a takeoff: the climb acceleration is capped at
+            # MPC_TKO_SPEED / MPC_TKO_RAMP_T ("to emulate the motor ramp")
+            a_up = p["MPC_ACC_UP_MAX"]
+            if self.home_ned[2] - meas.pos_ned_m[2] < p["MPC_LAND_ALT1"] and p["MPC_TKO_RAMP_T"] > 0:
+                a_up = min(a_up, p["MPC_TKO_SPEED"] / p["MPC_TKO_RAMP_T"])
+            z, vz = self._ax_z.step(target, v_up, a_up, p["MPC_JERK_AUTO"], dt)
+        if abs(meas.pos_ned_m[2] - target) <= p["NAV_MC_ALT_RAD"]:
+            self._enter_mode("AUTO_LOITER")   # PX4's navigator: takeoff done → Hold there
+            self._hold = (hn, he, target, hyaw)
+            self._ax_z.reset(z, vz)
+            return TrajectoryPoint(t_s=meas.t_s, pos_ned_m=(hn, he, z), vel_ned_m_s=(0.0, 0.0, vz), yaw_rad=hyaw)
+        return TrajectoryPoint(t_s=meas.t_s, pos_ned_m=(hn, he, z), vel_ned_m_s=(0.0, 0.0, vz), yaw_rad=hyaw)
+
+    def _land_ref(self, meas, n, e, yaw):
+        """Descend at PX4's land speed for the height above home (velocity reference; the
+        position term cancels)."""
+        v = land_speed_m_s(self.home_ned[2] - meas.pos_ned_m[2], self.params)
+        return TrajectoryPoint(t_s=meas.t_s, pos_ned_m=(n, e, meas.pos_ned_m[2]), vel_ned_m_s=(0.0, 0.0, v),
+                               yaw_rad=yaw)
+
+    def _goto_ref(self, meas, dt):
+        """Hold flying to a DO_REPOSITION target: a straight line at the reposition speed
+        (MPC_ACC_HOR, MPC_JERK_AUTO), the altitude on its own axis."""
+        p = self.params
+        n0, e0, n1, e1, d1, yaw, speed = self._goto
+        length = math.hypot(n1 - n0, e1 - e0)
+        s, v = self._ax_path.step(length, speed, p["MPC_ACC_HOR"], p["MPC_JERK_AUTO"], dt, XY_BRAKE_FRACTION)
+        up = d1 < self._ax_z.pos
+        z, vz = self._ax_z.step(d1, p["MPC_Z_VEL_MAX_UP"] if up else p["MPC_Z_VEL_MAX_DN"],
+                                p["MPC_ACC_UP_MAX"] if up else p["MPC_ACC_DOWN_MAX"], p["MPC_JERK_AUTO"], dt)
+        ux, uy = ((n1 - n0) / length, (e1 - e0) / length) if length > 1e-6 else (0.0, 0.0)
+        n, e = n0 + ux * s, e0 + uy * s
+        if s >= length and z == d1:
+            self._goto = None
+            self._hold = (n1, e1, d1, yaw)
+        a = self._ax_path.acc
+        return TrajectoryPoint(t_s=meas.t_s, pos_ned_m=(n, e, z), vel_ned_m_s=(ux * v, uy * v, vz),
+                               acc_ned_m_s2=(ux * a, uy * a, self._ax_z.acc), yaw_rad=yaw)
+
     def _rtl_ref(self, meas, dt):
+        """PX4's Return: climb to the return altitude (rtl_return_alt_m), fly home at
+        MPC_XY_CRUISE, descend to the loiter altitude, wait RTL_LAND_DELAY, land."""
         p = self.params
         hn, he, hd, hyaw = self._hold
         home_n, home_e, home_d = self.home_ned
         phase = self._mode_phase
+        jerk = p["MPC_JERK_AUTO"]
         if phase == "climb":
             target = self._rtl_cruise_d
-            self._ref_z, vz = _approach(self._ref_z, target, p["MPC_Z_VEL_MAX_UP"], dt)
-            if self._ref_z <= target and abs(meas.pos_ned_m[2] - target) < 0.3:
+            z, vz = self._ax_z.step(target, p["MPC_Z_VEL_MAX_UP"], p["MPC_ACC_UP_MAX"], jerk, dt)
+            if z == target and abs(meas.pos_ned_m[2] - target) < p["NAV_MC_ALT_RAD"]:
                 self._mode_phase = "cruise"
-                self._cruise_pos = (hn, he)
-            return TrajectoryPoint(t_s=meas.t_s, pos_ned_m=(hn, he, self._ref_z),
-                                   vel_ned_m_s=(0.0, 0.0, vz), yaw_rad=hyaw)
+                self._ax_path.reset(0.0)
+            return TrajectoryPoint(t_s=meas.t_s, pos_ned_m=(hn, he, z), vel_ned_m_s=(0.0, 0.0, vz), yaw_rad=hyaw)
         if phase == "cruise":
-            cn, ce = self._cruise_pos
+            cn, ce = hn, he
             dn, de = home_n - cn, home_e - ce
             dist = math.hypot(dn, de)
-            moved, v = _approach(0.0, dist, p["MPC_XY_CRUISE"], dt)
-            if dist <= 1e-9 or moved >= dist:
-                cn, ce = home_n, home_e
-                vn = ve = 0.0
-            else:
-                cn, ce = cn + dn / dist * moved, ce + de / dist * moved
-                vn, ve = dn / dist * v, de / dist * v
-            self._cruise_pos = (cn, ce)
-            if (cn, ce) == (home_n, home_e) and math.hypot(meas.pos_ned_m[0] - home_n, meas.pos_ned_m[1] - home_e) < 0.5:
+            s_, v = self._ax_path.step(dist, p["MPC_XY_CRUISE"], p["MPC_ACC_HOR"], jerk, dt, XY_BRAKE_FRACTION)
+            ux, uy = (dn / dist, de / dist) if dist > 1e-6 else (0.0, 0.0)
+            n, e = cn + ux * s_, ce + uy * s_
+            if s_ >= dist and math.hypot(meas.pos_ned_m[0] - home_n, meas.pos_ned_m[1] - home_e) < p["NAV_ACC_RAD"]:
                 self._mode_phase = "descend"
-                self._ref_z = meas.pos_ned_m[2]
-                self._descend_d = max(self._rtl_cruise_d, home_d - p["RTL_DESCEND_ALT"])
-            return TrajectoryPoint(t_s=meas.t_s, pos_ned_m=(cn, ce, self._rtl_cruise_d),
-                                   vel_ned_m_s=(vn, ve, 0.0), yaw_rad=hyaw)
+                self._ax_z.reset(self._rtl_cruise_d)
+            a = self._ax_path.acc
+            return TrajectoryPoint(t_s=meas.t_s, pos_ned_m=(n, e, self._rtl_cruise_d),
+                                   vel_ned_m_s=(ux * v, uy * v, 0.0), acc_ned_m_s2=(ux * a, uy * a, 0.0),
+                                   yaw_rad=hyaw)
         if phase == "descend":
-            target = self._descend_d
-            self._ref_z, vz = _approach(self._ref_z, target, p["MPC_Z_VEL_MAX_DN"], dt)
-            if self._ref_z >= target and abs(meas.pos_ned_m[2] - target) < 0.3:
+            target = self._rtl_loiter_d
+            z, vz = self._ax_z.step(target, p["MPC_Z_VEL_MAX_DN"], p["MPC_ACC_DOWN_MAX"], jerk, dt)
+            if z == target and abs(meas.pos_ned_m[2] - target) < p["NAV_MC_ALT_RAD"]:
                 self._mode_phase = "delay"
                 self._delay_t0 = self.t_us
-            return TrajectoryPoint(t_s=meas.t_s, pos_ned_m=(home_n, home_e, self._ref_z),
-                                   vel_ned_m_s=(0.0, 0.0, vz), yaw_rad=hyaw)
+            return TrajectoryPoint(t_s=meas.t_s, pos_ned_m=(home_n, home_e, z), vel_ned_m_s=(0.0, 0.0, vz),
+                                   yaw_rad=hyaw)
         if phase == "delay":
             delay = p["RTL_LAND_DELAY"]
             if delay >= 0 and self.t_us - self._delay_t0 >= delay * 1e6:
                 self._mode_phase = "land"
-            return TrajectoryPoint(t_s=meas.t_s, pos_ned_m=(home_n, home_e, self._descend_d), yaw_rad=hyaw)
+            return TrajectoryPoint(t_s=meas.t_s, pos_ned_m=(home_n, home_e, self._rtl_loiter_d), yaw_rad=hyaw)
         # land
         if self.landed:
             return None
-        return TrajectoryPoint(t_s=meas.t_s, pos_ned_m=(home_n, home_e, meas.pos_ned_m[2]),
-                               vel_ned_m_s=(0.0, 0.0, p["MPC_LAND_SPEED"]), yaw_rad=hyaw)
+        return self._land_ref(meas, home_n, home_e, hyaw)
 
     def _idle(self, meas) -> AttitudeTarget:
         """Armed on the ground in a PX4 mode: motors at idle, integrators reset."""
@@ -869,6 +959,8 @@ class EmulatedPx4:
                     dl = p["COM_DISARM_LAND"]
                     if dl > 0 and now - self._landed_since_us >= dl * 1e6:
                         self._disarm("Disarmed by landing")
+                        if self.mode == "AUTO_RTL":
+                            self._enter_mode("AUTO_LOITER")   # PX4: Return completed → Hold
                 else:
                     dp = p["COM_DISARM_PRFLT"]
                     if dp > 0 and now - self._armed_at_us >= dp * 1e6:
@@ -1147,6 +1239,7 @@ class EmulatedPx4:
         M.MAV_CMD_NAV_LAND: _cmd_land,
         M.MAV_CMD_NAV_RETURN_TO_LAUNCH: _cmd_rtl,
         M.MAV_CMD_NAV_LOITER_UNLIM: _cmd_loiter,
+        M.MAV_CMD_DO_REPOSITION: _cmd_reposition,
         M.MAV_CMD_SET_MESSAGE_INTERVAL: _cmd_set_message_interval,
         M.MAV_CMD_REQUEST_MESSAGE: _cmd_request_message,
         M.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES: _cmd_request_autopilot_capabilities,
