@@ -93,6 +93,8 @@ def px4_definitions(vehicle: VehicleParams) -> list[ParamDef]:
         _f("RTL_LAND_DELAY", 0.0, -1.0, 300.0, "RTL hover time before landing [s], -1 stay"),
         _f("RTL_MIN_DIST", 10.0, 0.5, 100.0, "within this distance of home the return cone applies [m]"),
         _i("RTL_CONE_ANG", 45, 0, 90, "return cone half angle [deg], 0 off"),
+        _f("LNDMC_TRIG_TIME", 1.0, 0.1, 10.0, "land detector: ground contact to landed (PX4's three "
+           "stages of a third each) [s]"),
         _f("LNDMC_Z_VEL_MAX", 0.5, 0.1, 2.0, "land detector: maximum vertical speed [m/s]"),
         _f("LNDMC_XY_VEL_MAX", 1.5, 0.1, 5.0, "land detector: maximum horizontal speed [m/s]"),
         # Battery (honoured by the simulated battery)

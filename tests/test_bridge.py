@@ -265,7 +265,7 @@ def test_arming_denied_low_battery_and_disarm_in_air_refused():
             # force arm (21196) skips the checks, as PX4
             assert await c.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1, 21196) == M.MAV_RESULT_ACCEPTED
             assert await c.command(M.MAV_CMD_NAV_TAKEOFF, *[math.nan] * 7) == M.MAV_RESULT_ACCEPTED
-            await c.ticks(500)
+            await c.ticks(1250)                   # in the air 5 s after arming (spool-up, ramp)
             assert await c.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 0) == M.MAV_RESULT_TEMPORARILY_REJECTED
             await c.sync()
             assert "Disarming denied: not landed" in c.texts

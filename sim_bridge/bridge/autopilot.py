@@ -208,7 +208,6 @@ class EmulatedPx4:
         self._landed_since_us = 0
         self._armed_at_us = 0
         self._took_off = False
-        self.maybe_landed_s = 0.3
         # offboard
         self.ob_setpoint: Setpoint | PositionTarget | None = None
         self.ob_last_us: int | None = None
@@ -939,12 +938,12 @@ class EmulatedPx4:
     def _commander(self, st) -> None:
         now = self.t_us
         p = self.params
-        # land detector: the plant's ground contact, held for maybe_landed_s (PX4 needs
-        # ~1 s of low thrust and no motion; this is its outcome, not its method)
+        # land detector: the plant's ground contact held LNDMC_TRIG_TIME (PX4's ground contact →
+        # maybe landed → landed, a third of it each, on thrust and motion; this is its outcome)
         if st.on_ground:
             if self._ground_since_us is None:
                 self._ground_since_us = now
-            if not self.landed and (now - self._ground_since_us) >= self.maybe_landed_s * 1e6 \
+            if not self.landed and (now - self._ground_since_us) >= p["LNDMC_TRIG_TIME"] * 1e6 \
                     and abs(st.vel_ned_m_s[2]) < p["LNDMC_Z_VEL_MAX"]:
                 self.landed = True
                 self._landed_since_us = now
