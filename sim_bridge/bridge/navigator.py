@@ -33,6 +33,7 @@ G_M_S2 = 9.80665
 #: waypoint earlier than its acceleration limit alone would (fitted to PX4 SIH: a 15 m
 #: reposition peaks at ~3.9 m/s, not MPC_XY_CRUISE; docs/bridge.md)
 XY_BRAKE_FRACTION = 0.2
+FINAL_APPROACH_S = 0.5
 
 
 def gradual(x: float, x0: float, x1: float, y0: float, y1: float) -> float:
@@ -96,25 +97,32 @@ class SmoothAxis:
              brake_fraction: float = 0.5) -> tuple[float, float]:
         """Advance ``dt`` toward ``target``; returns (position, velocity)."""
         d = target - self.pos
-        if abs(d) < 1e-4 and abs(self.vel) < 1e-3:
+        if abs(d) < 1e-3 and abs(self.vel) < 1e-2:
             self.pos, self.vel, self.acc = target, 0.0, 0.0
             return self.pos, self.vel
         sgn = 1.0 if d > 0 else -1.0
-        v_des = sgn * min(v_max, math.sqrt(2.0 * brake_fraction * a_max * abs(d)))
+        # the braking curve √(2·a·d), ending in a linear approach (d / FINAL_APPROACH_S) whose
+        # deceleration stays within a_max, so the jerk-limited axis stops on the target
+        # (less the distance covered while the jerk limit builds the braking up: a_b / j at |v|)
+        a_b = brake_fraction * a_max
+        d_eff = max(abs(d) - abs(self.vel) * a_b / j_max, 0.0)
+        v_des = sgn * min(v_max, math.sqrt(2.0 * a_b * d_eff), abs(d) / FINAL_APPROACH_S)
         acc_des = (v_des - self.vel) / dt
         acc_des = max(-a_max, min(a_max, acc_des))
         dj = j_max * dt
         self.acc = max(self.acc - dj, min(self.acc + dj, acc_des))
-        # never overshoot the wanted speed because of the jerk limit's memory
+        # never overshoot the wanted speed because of the jerk limit's memory (and never change
+        # speed faster than a_max doing so)
         new_v = self.vel + self.acc * dt
         if (self.acc > 0 and new_v > v_des) or (self.acc < 0 and new_v < v_des):
-            new_v = v_des
+            dv_max = a_max * dt
+            new_v = min(max(v_des, self.vel - dv_max), self.vel + dv_max)
             self.acc = (new_v - self.vel) / dt
         self.vel = new_v
         step = self.vel * dt
         if (sgn > 0 and self.pos + step >= target) or (sgn < 0 and self.pos + step <= target):
-            if abs(self.vel) <= math.sqrt(2.0 * a_max * max(abs(d), 1e-9)) + a_max * dt:
-                self.pos, self.vel, self.acc = target, 0.0, 0.0
-                return self.pos, self.vel
+            # arriving (from a crawl: the braking curve runs at a fraction of a_max): stop on it
+            self.pos, self.vel, self.acc = target, 0.0, 0.0
+            return self.pos, self.vel
         self.pos += step
         return self.pos, self.vel
