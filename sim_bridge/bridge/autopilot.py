@@ -723,7 +723,7 @@ class EmulatedPx4:
             self._rtl_alt = rtl_return_alt_m(dist, hd - d, self.params)
             self._rtl_cruise_d = hd - self._rtl_alt
             self._rtl_loiter_d = hd - min(self.params["RTL_DESCEND_ALT"], self._rtl_alt)
-            self._cruise_from = (n, e)
+            self._ax_path.reset(0.0)
         if announce and prev != name:
             pass  # PX4 does not announce commanded mode changes on STATUSTEXT
 
@@ -811,50 +811,52 @@ class EmulatedPx4:
 
     def _rtl_ref(self, meas, dt):
         """PX4's Return: climb to the return altitude (rtl_return_alt_m), fly home at
-        MPC_XY_CRUISE, descend to the loiter altitude, wait RTL_LAND_DELAY, land."""
+        MPC_XY_CRUISE, descend to the loiter altitude, wait RTL_LAND_DELAY, land. A phase ends
+        as PX4's navigator calls an item reached: the vehicle within NAV_MC_ALT_RAD of the
+        altitude and NAV_ACC_RAD of the position; both reference axes keep converging across
+        phases (no jumps)."""
         p = self.params
         hn, he, hd, hyaw = self._hold
         home_n, home_e, home_d = self.home_ned
-        phase = self._mode_phase
         jerk = p["MPC_JERK_AUTO"]
-        if phase == "climb":
-            target = self._rtl_cruise_d
-            z, vz = self._ax_z.step(target, p["MPC_Z_VEL_MAX_UP"], p["MPC_ACC_UP_MAX"], jerk, dt)
-            if z == target and abs(meas.pos_ned_m[2] - target) < p["NAV_MC_ALT_RAD"]:
-                self._mode_phase = "cruise"
-                self._ax_path.reset(0.0)
-            return TrajectoryPoint(t_s=meas.t_s, pos_ned_m=(hn, he, z), vel_ned_m_s=(0.0, 0.0, vz), yaw_rad=hyaw)
-        if phase == "cruise":
-            cn, ce = hn, he
-            dn, de = home_n - cn, home_e - ce
-            dist = math.hypot(dn, de)
+        phase = self._mode_phase
+        # the path home (from where Return began) and the altitude for this phase
+        dn, de = home_n - hn, home_e - he
+        dist = math.hypot(dn, de)
+        ux, uy = (dn / dist, de / dist) if dist > 1e-6 else (0.0, 0.0)
+        if phase in ("cruise", "descend", "delay", "land"):
             s_, v = self._ax_path.step(dist, p["MPC_XY_CRUISE"], p["MPC_ACC_HOR"], jerk, dt, XY_BRAKE_FRACTION)
-            ux, uy = (dn / dist, de / dist) if dist > 1e-6 else (0.0, 0.0)
-            n, e = cn + ux * s_, ce + uy * s_
-            if s_ >= dist and math.hypot(meas.pos_ned_m[0] - home_n, meas.pos_ned_m[1] - home_e) < p["NAV_ACC_RAD"]:
-                self._mode_phase = "descend"
-                self._ax_z.reset(self._rtl_cruise_d)
-            a = self._ax_path.acc
-            return TrajectoryPoint(t_s=meas.t_s, pos_ned_m=(n, e, self._rtl_cruise_d),
-                                   vel_ned_m_s=(ux * v, uy * v, 0.0), acc_ned_m_s2=(ux * a, uy * a, 0.0),
-                                   yaw_rad=hyaw)
-        if phase == "descend":
-            target = self._rtl_loiter_d
-            z, vz = self._ax_z.step(target, p["MPC_Z_VEL_MAX_DN"], p["MPC_ACC_DOWN_MAX"], jerk, dt)
-            if z == target and abs(meas.pos_ned_m[2] - target) < p["NAV_MC_ALT_RAD"]:
-                self._mode_phase = "delay"
-                self._delay_t0 = self.t_us
-            return TrajectoryPoint(t_s=meas.t_s, pos_ned_m=(home_n, home_e, z), vel_ned_m_s=(0.0, 0.0, vz),
-                                   yaw_rad=hyaw)
-        if phase == "delay":
+        else:
+            s_, v = self._ax_path.pos, 0.0
+        n, e = hn + ux * s_, he + uy * s_
+        a_xy = self._ax_path.acc if phase != "climb" else 0.0
+        z_target = self._rtl_cruise_d if phase in ("climb", "cruise") else self._rtl_loiter_d
+        up = z_target < self._ax_z.pos
+        alt_rad = p["NAV_MC_ALT_RAD"]
+        off_home = math.hypot(meas.pos_ned_m[0] - home_n, meas.pos_ned_m[1] - home_e)
+        if phase == "land":
+            if self.landed:
+                return None
+            ref = self._land_ref(meas, n, e, hyaw)
+            return TrajectoryPoint(t_s=meas.t_s, pos_ned_m=ref.pos_ned_m, vel_ned_m_s=(ux * v, uy * v, ref.vel_ned_m_s[2]),
+                                   acc_ned_m_s2=(ux * a_xy, uy * a_xy, 0.0), yaw_rad=hyaw)
+        z, vz = self._ax_z.step(z_target, p["MPC_Z_VEL_MAX_UP"] if up else p["MPC_Z_VEL_MAX_DN"],
+                                p["MPC_ACC_UP_MAX"] if up else p["MPC_ACC_DOWN_MAX"], jerk, dt)
+        at_alt = abs(meas.pos_ned_m[2] - z_target) < alt_rad
+        if phase == "climb" and at_alt:
+            self._mode_phase = "cruise"
+            self._ax_path.reset(0.0)
+        elif phase == "cruise" and at_alt and off_home < p["NAV_ACC_RAD"] and s_ >= dist - p["NAV_ACC_RAD"]:
+            self._mode_phase = "descend"
+        elif phase == "descend" and at_alt:
+            self._mode_phase = "delay"
+            self._delay_t0 = self.t_us
+        elif phase == "delay":
             delay = p["RTL_LAND_DELAY"]
             if delay >= 0 and self.t_us - self._delay_t0 >= delay * 1e6:
                 self._mode_phase = "land"
-            return TrajectoryPoint(t_s=meas.t_s, pos_ned_m=(home_n, home_e, self._rtl_loiter_d), yaw_rad=hyaw)
-        # land
-        if self.landed:
-            return None
-        return self._land_ref(meas, home_n, home_e, hyaw)
+        return TrajectoryPoint(t_s=meas.t_s, pos_ned_m=(n, e, z), vel_ned_m_s=(ux * v, uy * v, vz),
+                               acc_ned_m_s2=(ux * a_xy, uy * a_xy, self._ax_z.acc), yaw_rad=hyaw)
 
     def _idle(self, meas) -> AttitudeTarget:
         """Armed on the ground in a PX4 mode: motors at idle, integrators reset."""

@@ -72,6 +72,9 @@ class Client:
         self.on_tick = None           # called between receives (setpoint streams)
         self.scale = wall_timeout_scale
         self.yaw_rad = 0.0
+        self._att_ms: int | None = None
+        self.att_gap_max_ms = 0
+        self.att_gaps_over_50ms = 0
 
     # ---------------------------------------------------------------- receive
     def _take(self, msg) -> None:
@@ -100,6 +103,13 @@ class Client:
             self._last_gpi = msg
         elif t == "ATTITUDE":
             self.yaw_rad = msg.yaw
+            # gaps in the 100 Hz ATTITUDE clock: PX4 SIH falling behind real time (machine load)
+            last = self._att_ms
+            if last is not None and msg.time_boot_ms > last:
+                gap = msg.time_boot_ms - last
+                self.att_gap_max_ms = max(self.att_gap_max_ms, gap)
+                self.att_gaps_over_50ms += gap > 50
+            self._att_ms = msg.time_boot_ms
         elif t == "LOCAL_POSITION_NED":
             gpi = getattr(self, "_last_gpi", None)
             rel = gpi.relative_alt * 1e-3 if gpi is not None else -msg.z
@@ -283,6 +293,19 @@ def probe(c: Client) -> dict:
     c.pump(lambda: not c.armed, 5, "disarmed")
     acks["hold_after_failsafe"] = RESULT_NAMES[c.set_mode(4 << 16 | 3 << 24)]
     c.pump(lambda: c.mode == "AUTO_LOITER", 5, "Hold")
+
+    # Land and Return commanded on the ground, disarmed: the ack and the mode they leave
+    for key, cmd in (("land_on_ground", M.MAV_CMD_NAV_LAND), ("rtl_on_ground", M.MAV_CMD_NAV_RETURN_TO_LAUNCH)):
+        acks[key] = RESULT_NAMES[c.command(cmd, 0, 0, 0, NAN, NAN, NAN, NAN)]
+        c.wait_vehicle_s(1.5)
+        r[f"mode_after_{key}"] = c.mode
+        c.set_mode(4 << 16 | 3 << 24)
+        c.pump(lambda: c.mode == "AUTO_LOITER", 5, "Hold")
+    # force-arming (21196) skips the checks; disarm on the ground
+    acks["arm_forced"] = RESULT_NAMES[c.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1, 21196)]
+    c.pump(lambda: c.armed, 5, "armed")
+    acks["disarm_forced_arm"] = RESULT_NAMES[c.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 0)]
+    c.pump(lambda: not c.armed, 5, "disarmed")
     return r
 
 
@@ -390,6 +413,7 @@ def run(url: str, wall_timeout_scale: float = 1.0) -> dict:
         rec = {"probe": probe(c)}
         rec["flight"] = flight(c)
         rec["texts"] = [t for _, t in c.texts]
+        rec["attitude_gaps"] = {"max_ms": c.att_gap_max_ms, "over_50ms": c.att_gaps_over_50ms}
         return rec
     finally:
         c.m.close()
