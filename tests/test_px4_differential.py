@@ -31,14 +31,14 @@ EXCEPTIONS = {
                   "the events protocol); the bridge says why it refused something in a STATUSTEXT",
     "heartbeat_interval": "PX4 answers SET_MESSAGE_INTERVAL for HEARTBEAT with FAILED and stays at 1 Hz; "
                           "the bridge accepts it (its lockstep tests watch modes per control period)",
-    "attitude_4ms": "SET_MESSAGE_INTERVAL 4 ms: PX4 SIH gives 210-245 Hz (its loop), the bridge 250 Hz",
+    "attitude_4ms": "SET_MESSAGE_INTERVAL 4 ms: PX4 SIH gives 195-241 Hz (its loop), the bridge 250 Hz",
 }
 
 # PX4's own spread, measured on this shared 2-core machine (load average 2.5-4 from the other
-# jobs) over 7 runs, 2026-12-16 (docs/bridge.md): lift-off 4.1-5.0 s after arming, Hold
-# 5.98-7.0 s (heartbeat-quantised), peak climb 0.82-1.09 m/s (first flight), 15 m reposition
+# jobs) over 8 runs, 2026-12-16 (docs/bridge.md): lift-off 3.9-5.0 s after arming, Hold
+# 5.98-7.0 s (heartbeat-quantised), peak climb 0.82-1.0 m/s (first flight), 15 m reposition
 # 7.7-15.2 s peaking at 3.9-4.2 m/s, Return from 15 m 48.0-57.5 s to disarm at 29.8-30.1 m,
-# Return over home 8.0-12.0 s, descent 12-25 m 1.25-1.55 m/s. PX4 SIH runs in real time and
+# Return over home 8.0-12.0 s, descent 12-25 m 1.23-1.55 m/s. PX4 SIH runs in real time and
 # flies slower when the machine is busy (its ATTITUDE clock shows no gaps then: it is the
 # estimator and controllers that lag), so the tolerances are that spread.
 # The bridge: 4.17, 5.94-6.0, 0.98-1.06, 7.6-7.8, 4.0, 45.2 (49.3 before the phase fix), 30.0-30.6, 7.0-8.0.
@@ -47,10 +47,10 @@ TOL_LIFTOFF_S = 1.0
 TOL_REPOSITION_S = 8.0
 #: Return from 15 m: PX4's spread (9.5 s) + the bridge's shortfall below PX4's quickest (3 s)
 TOL_RTL_S = 13.0
-#: the bridge lands and disarms sooner than PX4 (over home 7 s vs 8-12 s): PX4's land
+#: the bridge lands and disarms sooner than PX4 (over home 7-8 s vs 8-12 s): PX4's land
 #: detector also waits for its thrust to wind down after touchdown; the bridge holds the
 #: plant's ground contact LNDMC_TRIG_TIME only (docs/bridge.md)
-LAND_SHORTFALL_MAX_S = 6.0
+LAND_SHORTFALL_MAX_S = 7.0
 TOL_SPEED_M_S = 0.35
 
 

@@ -12,14 +12,20 @@ only bounds waits (timeouts). pymavlink only, synchronous.
 
 The script, in order (each step waits for an event, with a timeout):
 
-1. *probe* (on the ground, disarmed): start mode, stream rates, PARAM_REQUEST_READ of a known
-   and an unknown name, PARAM_SET with the wrong type, an unknown command, SET_MESSAGE_INTERVAL
-   (ATTITUDE at 4 ms: the rate it gives), REQUEST_MESSAGE (AUTOPILOT_VERSION), arming in
-   OFFBOARD without a stream, OFFBOARD with a stream, arm, stop the stream → the offboard-loss
-   failsafe (time, mode), disarm;
-2. *flight* in PX4's own modes, as a ground station flies it: arm, NAV_TAKEOFF (NaN = MIS_TAKEOFF_ALT),
-   hold, DO_REPOSITION 10 m north (speed −1, yaw NaN: keep), hold, RTL to landing and
-   auto-disarm; with altitude and vertical speed sampled along the way.
+1. *probe* (on the ground, disarmed): boot mode, stream rates, PARAM_REQUEST_READ of a known
+   and an unknown name, PARAM_SET with the wrong type, an unknown command, REQUEST_MESSAGE
+   (AUTOPILOT_VERSION), SET_MESSAGE_INTERVAL (ATTITUDE at 4 ms: the rate it gives; HEARTBEAT),
+   arming in OFFBOARD without a stream, OFFBOARD with a stream, arm, stop the stream → the
+   offboard-loss failsafe (when, which mode), disarm; NAV_LAND and RTL on the ground; forced
+   arming (21196) and disarm;
+2. *flight* in PX4's own modes, as a ground station flies it: arm, NAV_TAKEOFF (NaN =
+   MIS_TAKEOFF_ALT), hold, DO_REPOSITION 15 m north (speed −1, altitude and yaw NaN: keep),
+   hold, Return to landing and auto-disarm (with the descent's vertical speed per metre of
+   height); arm again, take off, Return over home.
+
+Heights are above the first sample after arming / the landing point, since PX4's altitude
+estimate drifts by decimetres per flight. ``attitude_gaps`` in the record says whether the
+ATTITUDE clock had gaps (a PX4 SIH that fell behind real time).
 """
 
 from __future__ import annotations
