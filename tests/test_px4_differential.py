@@ -166,7 +166,8 @@ def test_return_and_land_profile_match(px4, bridge):
     assert b["rtl"]["max_alt_m"] == pytest.approx(p["rtl"]["max_alt_m"], abs=1.5)    # RTL_RETURN_ALT
     _require_px4_real_time(px4)
     assert b["rtl"]["to_disarm_s"] == pytest.approx(p["rtl"]["to_disarm_s"], abs=TOL_RTL_S)
-    assert b["rtl_at_home"]["max_alt_m"] == pytest.approx(p["rtl_at_home"]["max_alt_m"], abs=0.5)
+    # over home: no climb (the climb, not the height: PX4's estimate has drifted by the second flight)
+    assert b["rtl_at_home"]["climb_m"] < 0.5 and p["rtl_at_home"]["climb_m"] < 0.5
     shortfall = p["rtl_at_home"]["to_disarm_s"] - b["rtl_at_home"]["to_disarm_s"]
     assert -1.0 <= shortfall <= LAND_SHORTFALL_MAX_S
     # the land descent: MPC_Z_VEL_MAX_DN high up, slowing between MPC_LAND_ALT1 and ALT2. Below

@@ -406,9 +406,11 @@ def _rtl(c: Client, acks: dict, key: str):
     acks[key] = RESULT_NAMES[c.command(M.MAV_CMD_NAV_RETURN_TO_LAUNCH)]
     t0 = c.t_ms
     s0 = len(c.samples)
+    alt0 = c.samples[-1][3]
     c.pump(lambda: not c.armed, 240, f"disarm after {key}")
     seg = c.samples[s0:]
     return {"to_disarm_s": round((c.modes[-1][0] - t0) * 1e-3, 1), "max_alt_m": round(max(s[3] for s in seg), 1),
+            "climb_m": round(max(s[3] for s in seg) - alt0, 1),
             "modes": [f"{m[1]}{'' if m[2] else ' disarmed'}" for m in c.modes[nm:]],
             "landed_from_home_m": round(math.hypot(seg[-1][1], seg[-1][2]), 2)}, seg
 
