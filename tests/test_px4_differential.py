@@ -35,7 +35,7 @@ EXCEPTIONS = {
 }
 
 # PX4's own spread, measured on this shared 2-core machine (load average 2.5-4 from the other
-# jobs) over 8 runs, 2026-12-16 (docs/bridge.md): lift-off 3.9-5.0 s after arming, Hold
+# jobs) over 10 runs, 2026-12-16 (docs/bridge.md): lift-off 3.65-5.0 s after arming, Hold
 # 5.98-7.0 s (heartbeat-quantised), peak climb 0.82-1.0 m/s (first flight), 15 m reposition
 # 7.7-15.2 s peaking at 3.9-4.2 m/s, Return from 15 m 48.0-57.5 s to disarm at 29.8-30.1 m,
 # Return over home 8.0-12.0 s, descent 12-25 m 1.23-1.55 m/s. PX4 SIH runs in real time and
