@@ -177,6 +177,10 @@ class Px4Sitl:
                     os.kill(pid, 9)
                 except OSError:
                     pass
+        if self.private_tmp and self.dir is not None and self.dir.parent == Path("/var/tmp") \
+                and self.dir.name.startswith("px4-sitl.") and not self.alive():
+            # our own unpacked PX4 (12 MB); its log's tail is in any error raised before
+            shutil.rmtree(self.dir, ignore_errors=True)
 
     def __enter__(self) -> "Px4Sitl":
         return self.start()
