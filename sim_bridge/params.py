@@ -167,6 +167,27 @@ def px4_definitions(vehicle: VehicleParams) -> list[ParamDef]:
            "max reaction torque per rotor [N m]", read_only=True),
         _f("SIH_L_ROLL", vehicle.arm_offset_m, 0.0, 5.0, "roll/pitch moment arm [m]", read_only=True),
     ]
+    # PX4's control allocation geometry (CA_*), stored so PX4 parameter files load and diff
+    # cleanly; the bridge's geometry is the vehicle file's, and these defaults are that
+    # geometry in PX4's terms (Quad X order: front right, rear left, front left, rear right;
+    # CA_ROTORn_KM = the spin's reaction torque per thrust, CA_ROTORn_CT = the thrust at full
+    # command [N])
+    from companion.mixer import ROTOR_SPIN
+
+    a = vehicle.arm_offset_m
+    defs += [
+        _i("CA_AIRFRAME", 0, 0, 20, "control allocation airframe (0 multirotor)", honoured=False),
+        _i("CA_ROTOR_COUNT", 4, 0, 12, "rotors", honoured=False),
+    ]
+    for n, (px, py) in enumerate(((a, a), (-a, -a), (a, -a), (-a, a))):
+        defs += [
+            _f(f"CA_ROTOR{n}_PX", px, -100.0, 100.0, f"rotor {n} x position (forward) [m]", honoured=False),
+            _f(f"CA_ROTOR{n}_PY", py, -100.0, 100.0, f"rotor {n} y position (right) [m]", honoured=False),
+            _f(f"CA_ROTOR{n}_KM", -ROTOR_SPIN[n] * vehicle.torque_to_thrust_m, -1.0, 1.0,
+               f"rotor {n} moment coefficient (+ CCW)", honoured=False),
+            _f(f"CA_ROTOR{n}_CT", vehicle.rotor_thrust_max_n, 0.0, 100.0, f"rotor {n} thrust coefficient [N]",
+               honoured=False),
+        ]
     return defs
 
 

@@ -29,6 +29,8 @@ async def _read(link, name: str) -> float | None:
     """A parameter's value as the bridge reports it (a second, independent client)."""
     from companion.px4params import decode_wire
 
+    while link.recv_nowait() is not None:     # the PARAM_VALUEs every PARAM_SET broadcast before
+        pass
     link.send(link.mav.param_request_read_encode(1, 1, name.encode(), -1))
     while True:
         m = await link.recv_match("PARAM_VALUE", timeout_s=2.0)
