@@ -41,8 +41,8 @@ from companion.frames import euler_to_quat, rotation_matrix
 from companion.link import MavlinkLink
 from companion.vehicle import load_vehicle
 
-from ..scenario import load_scenario
 from ..runner import COLUMNS, SP_NONE
+from ..scenario import load_scenario
 from ..simulation import SimulatedVehicle
 from .autopilot import EARTH_RADIUS_M, HOME_ALT_AMSL_M, HOME_LAT_DEG, HOME_LON_DEG
 from .server import TruthRecorder

@@ -41,8 +41,8 @@ import numpy as np
 from companion.link import MavlinkLink
 
 from ..runner import COLUMNS, FlightLog, columns_from_rows, setpoint_fields
-from .modes import MODES
 from .autopilot import EmulatedPx4
+from .modes import MODES
 
 NAN = float("nan")
 _N3 = (NAN, NAN, NAN)
