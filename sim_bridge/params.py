@@ -125,7 +125,8 @@ def px4_definitions(vehicle: VehicleParams) -> list[ParamDef]:
         _i("SER_TEL2_BAUD", 921600, 0, 3000000, "TELEM2 baud rate", honoured=False),
         _i("COM_RC_IN_MODE", 4, 0, 4, "RC input mode (4 = none: a HIL session has no RC)", honoured=False),
         _f("THR_MDL_FAC", 0.0, 0.0, 1.0, "thrust model factor, PX4's default 0: the simulated ESC is "
-           "thrust-linear (as SIH's), which 0 describes (see the inner-loop block)", honoured=False),
+           "thrust-linear (as SIH's), which 0 describes; another value bends the emulated motors' "
+           "thrust curve as it would PX4's"),
         _i("NAV_DLL_ACT", 0, 0, 6, "GCS link loss action", honoured=False),
         _i("NAV_RCL_ACT", 2, 0, 6, "RC loss action", honoured=False),
         _i("UXRCE_DDS_CFG", 0, 0, 1000, "uXRCE-DDS port", honoured=False),
@@ -136,25 +137,26 @@ def px4_definitions(vehicle: VehicleParams) -> list[ParamDef]:
     ]
     # Inner loops (h4): PX4 v1.15 defaults of mc_att_control, mc_rate_control, the gyro filters
     # and the control allocator. sim_bridge.px4_control.Px4InnerLoops.apply_params takes them
-    # (and THR_MDL_FAC) by these names; stored but not yet passed to it by the bridge.
+    # (and THR_MDL_FAC) by these names; the bridge passes them on at start (where a loaded
+    # file changed them) and on every change (sim_bridge.bridge.autopilot).
     for axis, lim in (("ROLL", "RR"), ("PITCH", "PR"), ("YAW", "YR")):
         yaw = axis == "YAW"
         defs += [
-            _f(f"MC_{axis}_P", 2.8 if yaw else 6.5, 0.0, 12.0, f"{axis.lower()} attitude P [1/s]", honoured=False),
+            _f(f"MC_{axis}_P", 2.8 if yaw else 6.5, 0.0, 12.0, f"{axis.lower()} attitude P [1/s]", honoured=True),
             _f(f"MC_{axis}RATE_MAX", 200.0 if yaw else 220.0, 0.0, 1800.0, f"max {axis.lower()} rate [deg/s]",
-               honoured=False),
-            _f(f"MC_{axis}RATE_P", 0.2 if yaw else 0.15, 0.0, 20.0, f"{axis.lower()} rate P", honoured=False),
-            _f(f"MC_{axis}RATE_I", 0.1 if yaw else 0.2, 0.0, 20.0, f"{axis.lower()} rate I", honoured=False),
-            _f(f"MC_{axis}RATE_D", 0.0 if yaw else 0.003, 0.0, 2.0, f"{axis.lower()} rate D", honoured=False),
-            _f(f"MC_{axis}RATE_FF", 0.0, 0.0, 5.0, f"{axis.lower()} rate feed-forward", honoured=False),
-            _f(f"MC_{axis}RATE_K", 1.0, 0.01, 5.0, f"{axis.lower()} rate controller gain K", honoured=False),
-            _f(f"MC_{lim}_INT_LIM", 0.3, 0.0, 1.0, f"{axis.lower()} rate integrator limit", honoured=False),
+               honoured=True),
+            _f(f"MC_{axis}RATE_P", 0.2 if yaw else 0.15, 0.0, 20.0, f"{axis.lower()} rate P", honoured=True),
+            _f(f"MC_{axis}RATE_I", 0.1 if yaw else 0.2, 0.0, 20.0, f"{axis.lower()} rate I", honoured=True),
+            _f(f"MC_{axis}RATE_D", 0.0 if yaw else 0.003, 0.0, 2.0, f"{axis.lower()} rate D", honoured=True),
+            _f(f"MC_{axis}RATE_FF", 0.0, 0.0, 5.0, f"{axis.lower()} rate feed-forward", honoured=True),
+            _f(f"MC_{axis}RATE_K", 1.0, 0.01, 5.0, f"{axis.lower()} rate controller gain K", honoured=True),
+            _f(f"MC_{lim}_INT_LIM", 0.3, 0.0, 1.0, f"{axis.lower()} rate integrator limit", honoured=True),
         ]
     defs += [
-        _f("MC_YAW_WEIGHT", 0.4, 0.0, 1.0, "yaw weight of the attitude error", honoured=False),
-        _i("MC_AIRMODE", 0, 0, 2, "airmode: 0 off, 1 roll/pitch, 2 roll/pitch/yaw", honoured=False),
-        _f("IMU_GYRO_CUTOFF", 40.0, 0.0, 1000.0, "gyro low pass [Hz]", honoured=False),
-        _f("IMU_DGYRO_CUTOFF", 30.0, 0.0, 1000.0, "gyro derivative (D term) low pass [Hz]", honoured=False),
+        _f("MC_YAW_WEIGHT", 0.4, 0.0, 1.0, "yaw weight of the attitude error", honoured=True),
+        _i("MC_AIRMODE", 0, 0, 2, "airmode: 0 off, 1 roll/pitch, 2 roll/pitch/yaw", honoured=True),
+        _f("IMU_GYRO_CUTOFF", 40.0, 0.0, 1000.0, "gyro low pass [Hz]", honoured=True),
+        _f("IMU_DGYRO_CUTOFF", 30.0, 0.0, 1000.0, "gyro derivative (D term) low pass [Hz]", honoured=True),
     ]
     # The simulated vehicle (PX4 SIH's names), read-only: they describe the plant.
     defs += [
@@ -176,17 +178,17 @@ def px4_definitions(vehicle: VehicleParams) -> list[ParamDef]:
 
     a = vehicle.arm_offset_m
     defs += [
-        _i("CA_AIRFRAME", 0, 0, 20, "control allocation airframe (0 multirotor)", honoured=False),
-        _i("CA_ROTOR_COUNT", 4, 0, 12, "rotors", honoured=False),
+        _i("CA_AIRFRAME", 0, 0, 20, "control allocation airframe (0 multirotor)", honoured=True),
+        _i("CA_ROTOR_COUNT", 4, 0, 12, "rotors", honoured=True),
     ]
     for n, (px, py) in enumerate(((a, a), (-a, -a), (a, -a), (-a, a))):
         defs += [
-            _f(f"CA_ROTOR{n}_PX", px, -100.0, 100.0, f"rotor {n} x position (forward) [m]", honoured=False),
-            _f(f"CA_ROTOR{n}_PY", py, -100.0, 100.0, f"rotor {n} y position (right) [m]", honoured=False),
+            _f(f"CA_ROTOR{n}_PX", px, -100.0, 100.0, f"rotor {n} x position (forward) [m]", honoured=True),
+            _f(f"CA_ROTOR{n}_PY", py, -100.0, 100.0, f"rotor {n} y position (right) [m]", honoured=True),
             _f(f"CA_ROTOR{n}_KM", -ROTOR_SPIN[n] * vehicle.torque_to_thrust_m, -1.0, 1.0,
-               f"rotor {n} moment coefficient (+ CCW)", honoured=False),
+               f"rotor {n} moment coefficient (+ CCW)", honoured=True),
             _f(f"CA_ROTOR{n}_CT", vehicle.rotor_thrust_max_n, 0.0, 100.0, f"rotor {n} thrust coefficient [N]",
-               honoured=False),
+               honoured=True),
         ]
     return defs
 

@@ -97,3 +97,27 @@ def test_qgc_file_errors_name_file_and_line(tmp_path):
     ok.write_text("1\t1\tCOM_OF_LOSS_T\t0.8\t9\n1\t1\tSOME_OTHER_PARAM\t3\t6\n")
     assert s.load_qgc(ok, persist=False) == ["SOME_OTHER_PARAM"]
     assert s["COM_OF_LOSS_T"] == pytest.approx(0.8)
+
+
+def test_inner_loop_parameters_reach_the_emulated_px4_at_start_and_on_change():
+    """MC_*/IMU_*/THR_MDL_FAC configure the emulated loops: a loaded file's values at start,
+    a PARAM_SET later (the same file configures PX4 and the emulation)."""
+    from companion.vehicle import load_vehicle
+    from sim_bridge.bridge.autopilot import EmulatedPx4
+    from sim_bridge.scenario import load_scenario
+    from sim_bridge.simulation import SimulatedVehicle
+
+    v = load_vehicle("f450")
+    s = store()
+    s.load_qgc(REPO / "firmware_params" / "px4_pixhawk6x_f450_offboard_telem2.params", persist=False)
+    sim = SimulatedVehicle(load_scenario("hover"), v)
+    assert sim.inner.gains.thr_mdl_fac == 0.0
+    ap = EmulatedPx4(sim, s)
+    assert sim.inner.gains.thr_mdl_fac == pytest.approx(1.0)          # the file's, at start
+    assert sim.inner.allocator.thr_mdl_fac == pytest.approx(1.0)
+    s.set("MC_ROLLRATE_P", 0.2)
+    assert sim.inner.gains.mc_rollrate_p == pytest.approx(0.2)         # a change, as it happens
+    untouched = SimulatedVehicle(load_scenario("hover"), v)
+    EmulatedPx4(untouched, store())                                      # PX4's defaults: no change
+    assert untouched.inner.gains == SimulatedVehicle(load_scenario("hover"), v).inner.gains
+    del ap

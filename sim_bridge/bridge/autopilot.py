@@ -32,6 +32,7 @@ from companion.messages import (
     Setpoint,
     TrajectoryPoint,
 )
+from companion.px4params import MAV_PARAM_TYPE_REAL32, same_value
 
 from ..params import (
     ParamStore,
@@ -86,6 +87,7 @@ from .px4_defs import (  # noqa: F401  (re-exported: other modules import them f
     _finite,
 )
 
+
 class EmulatedPx4(Commander, NavigatorModes, Controllers, MavlinkParameters, MavlinkStreams, MavlinkReceiver):
     """PX4 in front of a SimulatedVehicle. ``emit(link_index | None, msg)`` sends."""
 
@@ -111,6 +113,14 @@ class EmulatedPx4(Commander, NavigatorModes, Controllers, MavlinkParameters, Mav
         self.position = sim.inner.position   # PX4's position controller, shared with the inner loops
         params.on_change.append(self._param_changed)
         self._param_changed("MPC_THR_HOVER", params["MPC_THR_HOVER"])
+        # PX4's inner-loop parameters (MC_*, IMU_*, THR_MDL_FAC) configure the emulated loops:
+        # those that differ from the loops' PX4 defaults (a parameter file loaded at start),
+        # and any change later (PARAM_SET, companion params push)
+        inner = {n: params[n] for n in self._inner_loop_params() if n in params}
+        changed = {n: v for n, v in inner.items()
+                   if not same_value(v, getattr(sim.inner.gains, n.lower()), MAV_PARAM_TYPE_REAL32)}
+        if changed:
+            sim.inner.apply_params(changed, "bridge parameters")
 
         st = sim.state
         self.home_ned = tuple(st.pos_ned_m)
@@ -159,10 +169,18 @@ class EmulatedPx4(Commander, NavigatorModes, Controllers, MavlinkParameters, Mav
     def time_boot_ms(self) -> int:
         return self.t_us // 1000
 
+    @staticmethod
+    def _inner_loop_params() -> list[str]:
+        from companion.control.cascaded_pid import Px4Gains
+
+        return [f.upper() for f in Px4Gains.__dataclass_fields__ if f.startswith(("mc_", "imu_")) or f == "thr_mdl_fac"]
+
     def _param_changed(self, name: str, value) -> None:
         if name == "MPC_THR_HOVER":
             self.position.hover_thrust = float(value)
             self.sim.inner.hover_thrust = float(value)
+        elif name in self._inner_loop_params():
+            self.sim.inner.apply_params({name: value}, "PARAM_SET")
 
     # The control period -------------------------------------------------------------------------
     def tick(self) -> None:
