@@ -15,7 +15,6 @@ the emulation to PX4 with it.
 
 from __future__ import annotations
 
-import asyncio
 import math
 from dataclasses import dataclass, field
 

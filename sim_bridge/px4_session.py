@@ -37,6 +37,8 @@ from pathlib import Path
 
 import numpy as np
 
+from companion import jsonio
+
 from .px4_sitl import OFFBOARD_UDP_PORT, SIMULATOR_TCP_PORT, Px4Sitl, Px4SitlError
 
 REPO = Path(__file__).resolve().parents[1]
@@ -126,7 +128,7 @@ class Px4HilSession:
                     continue
                 if msg.get("event") == "summary":
                     self.bridge_summary = msg
-            (self.out_dir / "bridge_summary.json").write_text(json.dumps(self.bridge_summary, indent=1))
+            (self.out_dir / "bridge_summary.json").write_text(jsonio.dumps(self.bridge_summary, indent=1) + "\n")
             self._bridge_out.close()
             self.bridge = None
 
@@ -388,7 +390,7 @@ def score_companion_flight(out_dir: Path, truth_path: Path, comp_dir: Path, plot
     aligned = truth_in_px4_frame(truth_path, align["offset_ned_m"], out_dir / "bridge_truth_px4_frame.npz")
     metrics = evaluate_log_dir(comp_dir, truth=str(aligned), plots=plots)
     metrics["frame_alignment"] = align
-    (comp_dir / "metrics.json").write_text(json.dumps(metrics, indent=2, default=str))
+    (comp_dir / "metrics.json").write_text(jsonio.dumps(metrics, indent=2) + "\n")
     return metrics
 
 
@@ -471,7 +473,7 @@ def handler(args) -> int:
         if result:
             figs = px4_tracking_figures(session.truth_path, result["lpos"], result["events"], args.step_north,
                                         getattr(args, "roll_rate_step", 0.0))
-            (out_dir / "px4_flight.json").write_text(json.dumps(figs, indent=1))
+            (out_dir / "px4_flight.json").write_text(jsonio.dumps({"format": "px4-session flight v1", **figs}, indent=1) + "\n")
             print("px4-session: PX4 modes flight (truth):", json.dumps(figs))
             if not figs.get("left_ground") or not figs.get("landed_at_end"):
                 code = code or 3

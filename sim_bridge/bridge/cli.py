@@ -3,11 +3,11 @@
 from __future__ import annotations
 
 import asyncio
-import json
 import math
 import sys
 from pathlib import Path
 
+from companion import jsonio
 from companion.config import EXIT_CONFIG_ERROR
 from companion.vehicle import load_vehicle
 
@@ -15,7 +15,7 @@ from ..params import ParamStore, px4_definitions
 from ..scenario import load_scenario
 from ..simulation import SimulatedVehicle
 from .autopilot import EmulatedPx4
-from .server import BridgeServer, TruthRecorder
+from .server import EVENT_FORMAT, BridgeServer, TruthRecorder
 
 # As PX4 SITL: the offboard/API link sends to 14540 from 14580, the GCS link to 14550 from 18570.
 DEFAULT_LINKS = ("udpout://127.0.0.1:14540?bind=14580",)
@@ -146,5 +146,5 @@ async def _main(args, scenario, vehicle, params, links, key) -> int:
                 "parameter_variation": float(scenario.parameter_variation)}
         path = recorder.flight_log(meta).save(args.log)
         summary["log"] = str(Path(path))
-    print(json.dumps(summary), flush=True)
+    print(jsonio.dumps({"format": EVENT_FORMAT, **summary}), flush=True)
     return 0 if server.tick_errors == 0 else 1

@@ -28,7 +28,6 @@ HITL on a Pixhawk 6X has not been tried. docs/bridge.md has what PX4 needed and 
 from __future__ import annotations
 
 import asyncio
-import json
 import math
 import signal
 import sys
@@ -37,6 +36,7 @@ import time
 import numpy as np
 from pymavlink.dialects.v20 import common as M
 
+from companion import jsonio
 from companion.frames import euler_to_quat, rotation_matrix
 from companion.link import MavlinkLink
 from companion.vehicle import load_vehicle
@@ -45,7 +45,7 @@ from ..runner import COLUMNS, SP_NONE
 from ..scenario import load_scenario
 from ..simulation import SimulatedVehicle
 from .autopilot import EARTH_RADIUS_M, HOME_ALT_AMSL_M, HOME_LAT_DEG, HOME_LON_DEG
-from .server import TruthRecorder
+from .server import EVENT_FORMAT, TruthRecorder
 
 FIELDS_ACCEL, FIELDS_GYRO, FIELDS_MAG, FIELDS_BARO = 0b111, 0b111000, 0b111000000, 0b1101000000000
 GPS_PERIOD_US = 100_000
@@ -313,7 +313,7 @@ async def _hil_main(args, scenario, vehicle) -> int:
                 step_and_send()
 
     link.on_message = on_message
-    print(json.dumps({"event": "ready", "mode": "hil", "lockstep": args.lockstep, "step_us": hil.step_us,
+    print(jsonio.dumps({"format": EVENT_FORMAT, "event": "ready", "mode": "hil", "lockstep": args.lockstep, "step_us": hil.step_us,
                       "link": args.link, "local": list(link.local_address) if link.local_address else None,
                       "pty": link.pty_name}), flush=True)
     wall0 = time.monotonic()
@@ -389,7 +389,7 @@ async def _hil_main(args, scenario, vehicle) -> int:
         meta = {"source": "sim-bridge hil", "scenario": scenario.name, "seed": scenario.seed,
                 "vehicle": vehicle.name, "step_us": hil.step_us, "physics_rate_hz": sim.physics_rate_hz}
         summary["log"] = str(rows.flight_log(meta).save(args.log))
-    print(json.dumps(summary), flush=True)
+    print(jsonio.dumps({"format": EVENT_FORMAT, **summary}), flush=True)
     return 0
 
 

@@ -29,7 +29,6 @@ from __future__ import annotations
 
 import array
 import asyncio
-import json
 import math
 import os
 import signal
@@ -38,6 +37,7 @@ import time
 
 import numpy as np
 
+from companion import jsonio
 from companion.link import MavlinkLink
 
 from ..runner import COLUMNS, FlightLog, columns_from_rows, setpoint_fields
@@ -48,6 +48,9 @@ NAN = float("nan")
 _N3 = (NAN, NAN, NAN)
 _WIDTH = sum(COLUMNS.values())
 _SIGNALS = ("mode_main", "mode_sub", "armed", "landed", "battery_fraction", "offboard_fresh", "terminated")
+
+#: every JSON line the bridge prints (ready, status, summary) says how to read it
+EVENT_FORMAT = "sim-bridge event v1"
 
 
 class TruthRecorder:
@@ -282,7 +285,7 @@ class BridgeServer:
 
     # Running --------------------------------------------------------------------------
     def _print(self, obj) -> None:
-        print(json.dumps(obj), file=self.out, flush=True)
+        print(jsonio.dumps({"format": EVENT_FORMAT, **obj}), file=self.out, flush=True)
 
     def ready_info(self) -> dict:
         return {
