@@ -54,6 +54,13 @@ def test_a_wrong_way_import_breaks_the_build(tmp_path, module, bad_import, contr
     assert any(contract in line for line in broken), r.stdout[-3000:]
 
 
+def _alone_env(**extra) -> dict:
+    """The environment without anything that would put this checkout on the path."""
+    env = {k: v for k, v in os.environ.items() if k not in ("PYTHONPATH", "PYTHONHOME")}
+    env.update(extra)
+    return env
+
+
 def _site_packages(python: Path) -> Path:
     out = subprocess.run([str(python), "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"],
                          capture_output=True, text=True, check=True)
@@ -77,7 +84,7 @@ def flightstack_alone(tmp_path_factory):
     py = venv / "bin" / "python"
     (_site_packages(py) / "borrowed_dependencies.pth").write_text(str(_site_packages(Path(sys.executable))) + "\n")
     r = subprocess.run([str(py), "-m", "pip", "install", "-q", "--no-deps", str(src)],
-                       env=dict(os.environ, FLIGHTSTACK_ONLY="1", PIP_DISABLE_PIP_VERSION_CHECK="1"),
+                       env=_alone_env(FLIGHTSTACK_ONLY="1", PIP_DISABLE_PIP_VERSION_CHECK="1"),
                        cwd=tmp, capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-3000:]
     return venv
@@ -91,10 +98,10 @@ def test_the_flight_stack_installs_and_runs_without_the_simulator(flightstack_al
     probe = subprocess.run([str(py), "-c", "import companion.app.fly, companion.analysis.plots\n"
                             "try:\n import sim_bridge\nexcept ImportError: print('no simulator')\n"
                             "else: print('simulator at', sim_bridge.__file__)"],
-                           cwd=tmp_path, capture_output=True, text=True, timeout=60)
+                           cwd=tmp_path, env=_alone_env(), capture_output=True, text=True, timeout=60)
     assert probe.returncode == 0 and probe.stdout.strip() == "no simulator", probe.stdout + probe.stderr
-    r = subprocess.run([str(venv / "bin" / "companion"), "fly", "--help"], cwd=tmp_path, capture_output=True,
-                       text=True, timeout=60)
+    r = subprocess.run([str(venv / "bin" / "companion"), "fly", "--help"], cwd=tmp_path, env=_alone_env(),
+                       capture_output=True, text=True, timeout=60)
     assert r.returncode == 0 and "--link" in r.stdout, r.stderr
 
 
@@ -103,7 +110,7 @@ def test_the_flight_stack_alone_flies_the_bridge_from_another_environment(flight
 
     port = free_udp_port()
     log_dir = tmp_path / "companion"
-    env = dict(os.environ, COMPANION_ROOT=str(ROOT))   # configs/ and models/ of this checkout
+    env = _alone_env(COMPANION_ROOT=str(ROOT))   # configs/ and models/ of this checkout
     comp = subprocess.Popen([str(flightstack_alone / "bin" / "companion"), "fly", "--link", f"udpin://127.0.0.1:{port}",
                              "--log", str(log_dir), "--no-plots", "--quiet", "--scenario", "hover",
                              "--duration", "2", "--output", "rates", "--input-max-age", "1.0"],
