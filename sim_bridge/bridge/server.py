@@ -36,6 +36,7 @@ import sys
 import time
 
 import numpy as np
+from pymavlink.dialects.v20 import common as M
 
 from companion import jsonio
 from companion.link import MavlinkLink
@@ -232,9 +233,9 @@ class BridgeServer:
 
     def _emit(self, link, msg) -> None:
         mid = msg.get_msgId()
-        if mid == 0:  # HEARTBEAT
+        if mid == M.MAVLINK_MSG_ID_HEARTBEAT:
             self._last_heartbeat_wall = time.monotonic()
-        elif mid == 30:  # ATTITUDE: the start of a control instant for the companion
+        elif mid == M.MAVLINK_MSG_ID_ATTITUDE:   # the start of a control instant for the companion
             ap = self.ap
             self.latency.sent(msg.time_boot_ms, time.perf_counter(), ap.armed and ap.mode == "OFFBOARD",
                               self._tick_on_time)
@@ -250,8 +251,9 @@ class BridgeServer:
         stamp_ms = None
         if r == "setpoint":
             mid = msg.get_msgId()
-            stamp_ms = msg.time_usec // 1000 if mid == 139 else getattr(msg, "time_boot_ms", None)
-            if mid in (82, 139):   # SET_ATTITUDE_TARGET, SET_ACTUATOR_CONTROL_TARGET
+            stamp_ms = (msg.time_usec // 1000 if mid == M.MAVLINK_MSG_ID_SET_ACTUATOR_CONTROL_TARGET
+                        else getattr(msg, "time_boot_ms", None))
+            if mid in (M.MAVLINK_MSG_ID_SET_ATTITUDE_TARGET, M.MAVLINK_MSG_ID_SET_ACTUATOR_CONTROL_TARGET):
                 self.latency.received(stamp_ms, now)
         if self.clock != "lockstep" or i not in self.clock_links or r is None:
             return
