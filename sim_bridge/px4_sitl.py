@@ -84,7 +84,7 @@ class Px4Sitl:
         if self.launcher is None:
             raise Px4SitlError(skip_reason() or "no PX4 SITL launcher")
         self.dir: Path | None = None
-        self.private_tmp = _can_isolate()
+        self.private_tmp = _can_isolate(self.launcher)
 
     # ------------------------------------------------------------------ process
     def _run(self, *args: str, timeout: float = 60.0) -> subprocess.CompletedProcess:
@@ -230,8 +230,12 @@ def f450_sih_extra_params() -> dict[str, float]:
     return {"SIH_Q_MAX": round(v.torque_to_thrust_m * v.rotor_thrust_max_n, 4)}
 
 
-def _can_isolate() -> bool:
-    """Whether each PX4 can get a private /tmp (root with unshare and nsenter)."""
+def _can_isolate(launcher: Path | None = None) -> bool:
+    """Whether each PX4 can get a private /tmp (root with unshare and nsenter). Not when the
+    launcher itself lives under /tmp: the private /tmp would hide it (and its PX4 tarball)
+    from the namespace it must run in; PX4s then share /tmp, one at a time."""
+    if launcher is not None and Path(launcher).resolve().is_relative_to("/tmp"):
+        return False
     return (hasattr(os, "geteuid") and os.geteuid() == 0 and shutil.which("unshare") is not None
             and shutil.which("nsenter") is not None and Path("/var/tmp").is_dir())
 
