@@ -28,7 +28,6 @@ from __future__ import annotations
 import json
 import math
 import os
-import signal
 import subprocess
 import sys
 import time
@@ -39,27 +38,12 @@ import numpy as np
 
 from companion import jsonio
 
+from .demo import stop_process
 from .px4_sitl import OFFBOARD_UDP_PORT, SIMULATOR_TCP_PORT, Px4Sitl, Px4SitlError
 
 REPO = Path(__file__).resolve().parents[1]
 DEFAULT_PARAMS = REPO / "firmware_params" / "px4_sitl_f450.params"
 DEFAULT_TRAJECTORY = REPO / "configs" / "trajectories" / "px4_circle_from_origin.yaml"
-
-
-def stop_process(proc: subprocess.Popen, timeout_s: float = 10.0) -> int | None:
-    """SIGINT, then SIGTERM, then SIGKILL, by PID; the exit code."""
-    for sig, wait in ((signal.SIGINT, timeout_s), (signal.SIGTERM, 3.0), (signal.SIGKILL, 3.0)):
-        if proc.poll() is not None:
-            break
-        try:
-            os.kill(proc.pid, sig)
-        except ProcessLookupError:
-            break
-        try:
-            proc.wait(wait)
-        except subprocess.TimeoutExpired:
-            continue
-    return proc.poll()
 
 
 class SessionError(RuntimeError):

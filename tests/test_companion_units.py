@@ -74,7 +74,7 @@ def _version(flight_sw, custom=b"\0" * 8, caps=64, middleware=b"\0" * 8):
 
 
 def test_actuator_mode_is_refused_on_stock_px4_and_accepted_on_the_bridge():
-    from sim_bridge.bridge.autopilot import BRIDGE_CUSTOM_VERSION, LOCKSTEP_CUSTOM_VERSION
+    from sim_bridge.bridge.px4_defs import BRIDGE_CUSTOM_VERSION, LOCKSTEP_CUSTOM_VERSION
 
     from companion.app.flight import BRIDGE_MARKERS
 

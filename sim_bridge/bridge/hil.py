@@ -44,7 +44,7 @@ from companion.vehicle import load_vehicle
 from ..runner import COLUMNS, SP_NONE
 from ..scenario import load_scenario
 from ..simulation import SimulatedVehicle
-from .autopilot import EARTH_RADIUS_M, HOME_ALT_AMSL_M, HOME_LAT_DEG, HOME_LON_DEG
+from .px4_defs import EARTH_RADIUS_M, HOME_ALT_AMSL_M, HOME_LAT_DEG, HOME_LON_DEG
 from .server import EVENT_FORMAT, TruthRecorder
 
 # HIL_SENSOR.fields_updated (HIL_SENSOR_UPDATED_FLAGS): what this sample carries
