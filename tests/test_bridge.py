@@ -656,6 +656,7 @@ def test_setup_signing_provisions_key_persists_and_is_refused_when_armed(tmp_pat
             assert "SETUP_SIGNING rejected: vehicle armed" in c.texts
             assert await c.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 0) == M.MAV_RESULT_ACCEPTED
         assert keyfile.read_text().strip() == key.hex()
+        assert keyfile.stat().st_mode & 0o077 == 0          # a private file, as the companion requires
         # after a restart the key is still there: unsigned commands are dropped
         async with BridgeProcess(["--lockstep", "--signing-key-file", str(keyfile)], signing_key=key) as br:
             c = Client(br)

@@ -66,3 +66,17 @@ def test_companion_fly_refuses_a_world_readable_key_before_anything_runs(tmp_pat
                        text=True, timeout=60)
     assert r.returncode == 2 and "chmod 600" in r.stderr, r.stderr
     assert not (tmp_path / "log").exists()
+
+
+def test_the_bridge_refuses_a_world_readable_key_file(tmp_path):
+    import subprocess
+    import sys
+
+    from test_companion_support import ROOT
+
+    f = tmp_path / "key"
+    write_key_file(f, KEY)
+    os.chmod(f, 0o644)
+    r = subprocess.run([sys.executable, "-m", "sim_bridge.cli", "run", "--signing-key-file", str(f), "--duration", "1"],
+                       cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "chmod 600" in r.stderr, r.stderr

@@ -87,8 +87,11 @@ def run_command(args) -> int:
     key = None
     key_text = args.signing_key
     if key_text is None and args.signing_key_file and Path(args.signing_key_file).exists():
-        key_text = Path(args.signing_key_file).read_text().strip() or None
-    if key_text is not None:
+        from companion.signing import read_key_file
+
+        # a private file only, as the companion's (ConfigError: exit 2 naming the file)
+        key = read_key_file(args.signing_key_file, "--signing-key-file", allow_empty=True)
+    elif key_text is not None:
         try:
             key = bytes.fromhex(key_text)
         except ValueError:

@@ -30,7 +30,6 @@ from __future__ import annotations
 import array
 import asyncio
 import math
-import os
 import signal
 import sys
 import time
@@ -225,11 +224,9 @@ class BridgeServer:
         for lk in self.links:
             lk.set_signing_key(key, initial_timestamp)
         if self.signing_key_file:
-            from pathlib import Path
-            path = Path(self.signing_key_file)
-            tmp = path.with_name(path.name + ".tmp")
-            tmp.write_text((key.hex() if key else "") + "\n")
-            os.replace(tmp, path)
+            from companion.signing import write_key_file
+
+            write_key_file(self.signing_key_file, key)     # 0600, atomic
 
     def _emit(self, link, msg) -> None:
         mid = msg.get_msgId()
