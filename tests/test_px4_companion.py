@@ -89,11 +89,17 @@ def test_the_default_configuration_flies_px4_sih_takes_off_tracks_and_lands(px4_
     # The first 2 s: the circle runs away at 1.26 m/s from t = 0 (the paper's start), so the
     # vehicle banks to catch up, limited by the take-off tilt rules; measured 7-22 deg.
     assert figs["bank_peak_2s_deg"] < 30.0, figs
-    # No yaw ringing: with SIH's default propeller torque (SIH_Q_MAX 0.1 N·m, 1/8 of the F450's)
-    # it rang up to ±6-9 deg; sim_bridge.px4_sitl sets the F450's.
-    # (a heading reset of PX4's EKF, a 10 deg step of the measured yaw in one sample about 1 m
-    # up, is followed by the reference, as PX4's own position control does, not yawed back)
-    assert figs["yaw_err_max_deg"] < 8.0 and figs["yaw_err_rms_deg"] < 2.0, figs
+    # No yaw ringing: it rang up to ±6-9 deg on PX4 SIH in 2026-12 (issue 9; sim_bridge.px4_sitl
+    # now sets the F450's propeller torque, SIH_Q_MAX). A heading reset of PX4's EKF (a 6-16 deg
+    # step of the measured yaw in one sample, about 1 m up) is followed by the reference, as PX4's
+    # own position control does, not yawed back. EKF2 also moves its heading by 1-10 deg within
+    # 1.5 s, unseen by the gyro, several seconds into every flight (yaw_est_step_max_deg): the yaw
+    # error follows such a move before the loop closes, so the peak is bounded against it (a fixed
+    # 8 deg bound failed about 1 run in 4 on it). Measured 2026-12-17, 9 flights: RMS 0.5-1.2 deg,
+    # peak 1.7-4.3 deg, the estimator's move 6.2-9.7 deg; with SIH_Q_MAX at PX4's 0.1 N·m: RMS
+    # 0.8-1.0, peak 2.9-3.7, move 4.6-4.7 (two flights).
+    assert figs["yaw_err_rms_deg"] < 2.0, figs
+    assert figs["yaw_err_max_deg"] < max(4.0, figs["yaw_est_step_max_deg"]) + 2.0, figs
     # Tracking on PX4's own estimate (no truth here), from 5 s on.
     assert figs["pos_rms_m"] < 0.6 and figs["pos_max_m"] < 1.2, figs
     print(output, json.dumps({k: round(v, 3) for k, v in figs.items()}), file=sys.stderr)

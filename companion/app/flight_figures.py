@@ -16,6 +16,13 @@ Time here runs from the take-off (the first TAKEOFF cycle, or FLY without one).
   from 2 s after the take-off to the end of FLY (the ringing); ``yaw_err_rms_deg`` its RMS,
   which a single EKF heading reset (a step of the measured yaw, PX4 SIH: ~10 deg once in
   flight) moves little;
+* ``yaw_est_step_max_deg``: the largest change, within any ``YAW_EST_WINDOW_S`` window from
+  the take-off on, of the measured heading that the measured body rates do not explain (the
+  estimator moving its heading while the vehicle does not turn; one-sample steps of more than
+  HEADING_RESET_DEG, which the companion follows as resets, are left out). A controller that
+  flies the estimate cannot see such a move before it happens: after one of c degrees its yaw
+  error reaches about c degrees before the loop closes, whatever its tuning. Measured on PX4 SIH
+  (EKF2, 2026-12-17): 1.3-9.7 deg in every 15 s flight, at 4-14 s after the take-off;
 * ``pos_rms_m`` / ``pos_max_m``: 3-D tracking error over FLY from 5 s on (after the climb
   transient), RMS and maximum.
 
@@ -28,11 +35,57 @@ import csv
 import json
 import math
 import sys
+from collections import deque
 from pathlib import Path
+
+from .flight_defs import HEADING_RESET_DEG
 
 
 def _wrap_pi(a: float) -> float:
     return (a + math.pi) % (2.0 * math.pi) - math.pi
+
+
+YAW_EST_WINDOW_S = 1.5
+
+
+def _wrap_pi_diff(a: float, b: float) -> float:
+    return math.remainder(a - b, 2.0 * math.pi)
+
+
+def yaw_estimate_step_max_deg(rows: list[dict], window_s: float = YAW_EST_WINDOW_S,
+                              reset_deg: float = HEADING_RESET_DEG) -> float:
+    """Largest |change| within ``window_s`` of the measured heading beyond what the body rates
+    turned (ψ̇ = (q sφ + r cφ)/cθ), one-sample resets above ``reset_deg`` left out."""
+    unexplained = [(rows[0]["t_s"], 0.0)] if rows else []
+    u = 0.0
+    for a, b in zip(rows, rows[1:]):
+        dt = b["t_s"] - a["t_s"]
+        c_th = math.cos(b["meas_theta"])
+        if not (0.0 < dt <= 0.1) or abs(c_th) < 0.2 or not math.isfinite(b["meas_r"]):
+            continue
+        psi_dot = (b["meas_q"] * math.sin(b["meas_phi"]) + b["meas_r"] * math.cos(b["meas_phi"])) / c_th
+        step = _wrap_pi_diff(b["meas_psi"], a["meas_psi"]) - psi_dot * dt
+        if abs(step) > math.radians(reset_deg):
+            continue
+        u += step
+        unexplained.append((b["t_s"], u))
+    # max |u(t) - u(s)| over t - window_s <= s <= t: sliding min and max (monotonic deques)
+    best = 0.0
+    lo: deque = deque()
+    hi: deque = deque()
+    for i, (t, v) in enumerate(unexplained):
+        while lo and unexplained[lo[-1]][1] >= v:
+            lo.pop()
+        lo.append(i)
+        while hi and unexplained[hi[-1]][1] <= v:
+            hi.pop()
+        hi.append(i)
+        while t - unexplained[lo[0]][0] > window_s:
+            lo.popleft()
+        while t - unexplained[hi[0]][0] > window_s:
+            hi.popleft()
+        best = max(best, v - unexplained[lo[0]][1], unexplained[hi[0]][1] - v)
+    return math.degrees(best)
 
 
 def flight_figures(log_dir: str | Path) -> dict[str, float]:
@@ -43,7 +96,8 @@ def flight_figures(log_dir: str | Path) -> dict[str, float]:
             if r["phase"] not in ("TAKEOFF", "FLY") or not r["t_traj_s"] or not r["ref_x"]:
                 continue
             row = {k: float(r[k]) for k in ("t_s", "t_traj_s", "ref_x", "ref_y", "ref_z", "ref_yaw", "meas_x",
-                                            "meas_y", "meas_z", "meas_phi", "meas_theta", "meas_psi")}
+                                            "meas_y", "meas_z", "meas_phi", "meas_theta", "meas_psi", "meas_q",
+                                            "meas_r")}
             for k in ("landed_state", "sig_phi_d", "sig_theta_d"):
                 row[k] = float(r[k]) if r.get(k) else math.nan
             row["phase"] = r["phase"]
@@ -78,6 +132,7 @@ def flight_figures(log_dir: str | Path) -> dict[str, float]:
         "yaw_pp_deg": (max(yaw_err) - min(yaw_err)) if yaw_err else math.nan,
         "yaw_err_max_deg": max(abs(v) for v in yaw_err) if yaw_err else math.nan,
         "yaw_err_rms_deg": math.sqrt(sum(v * v for v in yaw_err) / len(yaw_err)) if yaw_err else math.nan,
+        "yaw_est_step_max_deg": yaw_estimate_step_max_deg(rows),
         "pos_rms_m": math.sqrt(sum(e * e for e in errs) / len(errs)) if errs else math.nan,
         "pos_max_m": max(errs) if errs else math.nan,
     }
