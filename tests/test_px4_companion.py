@@ -96,8 +96,9 @@ def test_the_default_configuration_flies_px4_sih_takes_off_tracks_and_lands(px4_
     # 1.5 s, unseen by the gyro, several seconds into every flight (yaw_est_step_max_deg): the yaw
     # error follows such a move before the loop closes, so the peak is bounded against it (a fixed
     # 8 deg bound failed about 1 run in 4 on it). Measured 2026-12-17, 9 flights: RMS 0.5-1.2 deg,
-    # peak 1.7-4.3 deg, the estimator's move 6.2-9.7 deg; with SIH_Q_MAX at PX4's 0.1 N·m: RMS
-    # 0.8-1.0, peak 2.9-3.7, move 4.6-4.7 (two flights).
+    # peak 1.7-4.3 deg, the estimator's move 6.2-9.7 deg. With SIH_Q_MAX at PX4's 0.1 N·m it rang
+    # in rates (RMS 2.9 deg, peak-to-peak 11.5 deg; docs/companion.md), not in attitude (RMS
+    # 0.8-1.0 deg, two flights on 2026-12-17).
     assert figs["yaw_err_rms_deg"] < 2.0, figs
     assert figs["yaw_err_max_deg"] < max(4.0, figs["yaw_est_step_max_deg"]) + 2.0, figs
     # Tracking on PX4's own estimate (no truth here), from 5 s on.
