@@ -21,6 +21,7 @@ MPC_THR_HOVER at the centre, MPC_THR_MAX at the top).
 
 from __future__ import annotations
 
+import bisect
 import csv
 import math
 from dataclasses import dataclass, field
@@ -120,7 +121,8 @@ def pwm_from_sticks(s: Sticks, rc_map: RcMap = FS_I6, n_channels: int = 8) -> li
     """The PWM channels a transmitter sends for ``s`` (unmapped channels at their trim)."""
     out = [int(round(c.trim_us)) for c in rc_map.channels[:n_channels]]
     for n, v in ((rc_map.roll, s.roll), (rc_map.pitch, s.pitch), (rc_map.yaw, s.yaw), (rc_map.throttle, s.throttle)):
-        out[n - 1] = rc_map.channel(n).pwm(v)
+        if 0 < n <= n_channels:
+            out[n - 1] = rc_map.channel(n).pwm(v)
     if rc_map.mode:
         # the centre of the slot's range (a three-position switch gives slots 1, 3/4, 6)
         centre = -1.05 + (s.mode_slot - 0.5) * 2.1 / MODE_SLOTS
@@ -158,11 +160,21 @@ class StabilizedReference:
     def reset(self, yaw_rad: float) -> None:
         self.yaw_sp_rad = float(yaw_rad)
 
-    def update(self, s: Sticks, dt_s: float) -> tuple[tuple[float, float, float, float], float, float]:
-        """(q_sp (w, x, y, z), thrust 0..1, yaw-rate feed-forward rad/s) after ``dt_s``."""
+    def update(self, s: Sticks, dt_s: float, yaw_rad: float | None = None
+               ) -> tuple[tuple[float, float, float, float], float, float]:
+        """(q_sp (w, x, y, z), thrust 0..1, yaw-rate feed-forward rad/s) after ``dt_s``.
+        As PX4's mc_att_control, the heading setpoint moves with the yaw stick only while the
+        throttle stick is above its bottom 5 % (stick > −0.9); below it, it stays at the
+        vehicle's heading ``yaw_rad`` (when given), so a yaw stick held for the arming gesture
+        does not wind the heading setpoint up."""
         p = self.p
-        yaw_rate = s.yaw * p.man_yaw_rate_max_rad_s
-        self.yaw_sp_rad = math.remainder(self.yaw_sp_rad + yaw_rate * max(0.0, dt_s), 2.0 * math.pi)
+        if s.throttle > -0.9:
+            yaw_rate = s.yaw * p.man_yaw_rate_max_rad_s
+            self.yaw_sp_rad = math.remainder(self.yaw_sp_rad + yaw_rate * max(0.0, dt_s), 2.0 * math.pi)
+        else:
+            yaw_rate = 0.0
+            if yaw_rad is not None and math.isfinite(yaw_rad):
+                self.yaw_sp_rad = float(yaw_rad)
         vx, vy = s.roll * p.man_tilt_max_rad, -s.pitch * p.man_tilt_max_rad
         n = math.hypot(vx, vy)
         if n > p.man_tilt_max_rad:
@@ -191,9 +203,11 @@ STICK_SCRIPT_SCHEMA = Schema({
 
 
 class StickTrack:
-    """Stick positions over time: each row holds until the next (a pilot's moves are steps)."""
+    """Stick positions over time: each row holds until the next (a pilot's moves are steps).
+    A recorded file (CSV) also keeps its raw PWM rows, which :meth:`pwm_at` sends unchanged."""
 
-    def __init__(self, times_s: Sequence[float], sticks: Sequence[Sticks], source: str = "<sticks>"):
+    def __init__(self, times_s: Sequence[float], sticks: Sequence[Sticks], source: str = "<sticks>",
+                 pwm: Sequence[Sequence[int]] | None = None):
         if not times_s or len(times_s) != len(sticks):
             raise ConfigError(source, None, "a stick track needs at least one row")
         if any(b < a for a, b in zip(times_s, times_s[1:])):
@@ -201,15 +215,24 @@ class StickTrack:
         self.times_s = list(times_s)
         self.sticks = list(sticks)
         self.source = source
+        self.pwm = [list(r) for r in pwm] if pwm is not None else None
+
+    def _index(self, t_s: float) -> int | None:
+        if t_s < self.times_s[0]:
+            return None
+        return max(0, bisect.bisect_right(self.times_s, t_s) - 1)
 
     def at(self, t_s: float) -> Sticks:
-        i = 0
-        for k, t in enumerate(self.times_s):
-            if t <= t_s:
-                i = k
-            else:
-                break
-        return self.sticks[i] if t_s >= self.times_s[0] else Sticks()
+        i = self._index(t_s)
+        return self.sticks[i] if i is not None else Sticks()
+
+    def pwm_at(self, t_s: float, rc_map: RcMap = FS_I6, n_channels: int = 8) -> list[int]:
+        """The PWM channels a receiver gives at ``t_s``: the recorded row, or the script's
+        sticks through the transmitter's calibration (``rc_map``)."""
+        i = self._index(t_s)
+        if self.pwm is not None and i is not None:
+            return list(self.pwm[i])
+        return pwm_from_sticks(self.sticks[i] if i is not None else Sticks(), rc_map, n_channels)
 
     @property
     def duration_s(self) -> float:
@@ -229,7 +252,7 @@ def load_stick_track(path: str | Path, rc_map: RcMap = FS_I6) -> StickTrack:
         rows = list(csv.reader(text.splitlines()))
         if not rows or rows[0][:1] != ["t_s"] or len(rows[0]) < 5:
             raise ConfigError(path, "header", "expected 't_s,ch1,ch2,ch3,ch4[,ch5...]' (PWM in microseconds)")
-        times, sticks = [], []
+        times, sticks, pwm = [], [], []
         for n, r in enumerate(rows[1:], 2):
             if not r:
                 continue
@@ -243,7 +266,8 @@ def load_stick_track(path: str | Path, rc_map: RcMap = FS_I6) -> StickTrack:
                 raise ConfigError(path, f"row {n}", "PWM out of range 800..2200 us")
             times.append(vals[0])
             sticks.append(sticks_from_pwm(vals[1:], rc_map))
-        return StickTrack(times, sticks, str(path))
+            pwm.append([int(round(v)) for v in vals[1:]])
+        return StickTrack(times, sticks, str(path), pwm=pwm)
     data = load_yaml(path)
     items = data.get("sticks") if isinstance(data, dict) else None
     if not isinstance(items, list) or not items:
@@ -254,3 +278,58 @@ def load_stick_track(path: str | Path, rc_map: RcMap = FS_I6) -> StickTrack:
         times.append(d["t_s"])
         sticks.append(Sticks(d["roll"], d["pitch"], d["yaw"], d["throttle"], d["mode_slot"], d["kill"]))
     return StickTrack(times, sticks, str(path))
+
+
+# --------------------------------------------------------------------------- PX4's parameters
+#: COM_FLTMODE1..6 values → PX4 mode (manual_control ``navStateFromParam``; -1 = unassigned)
+FLTMODE_MODES = {0: "MANUAL", 1: "ALTCTL", 2: "POSCTL", 3: "AUTO_MISSION", 4: "AUTO_LOITER", 5: "AUTO_RTL",
+                 6: "ACRO", 7: "OFFBOARD", 8: "STABILIZED", 10: "AUTO_TAKEOFF", 11: "AUTO_LAND"}
+
+#: the PX4 parameters the RC mapping is read from (RCn_* for the mapped channels come on top)
+RC_MAP_PARAMS = ("RC_MAP_ROLL", "RC_MAP_PITCH", "RC_MAP_THROTTLE", "RC_MAP_YAW", "RC_MAP_FLTMODE",
+                 "RC_MAP_KILL_SW", "RC_KILLSWITCH_TH")
+STABILIZED_PARAMS = ("MPC_MAN_TILT_MAX", "MPC_MAN_Y_MAX", "MPC_MANTHR_MIN", "MPC_THR_HOVER", "MPC_THR_MAX")
+N_RC_CHANNELS = 8
+
+
+def rc_channel_params(n: int) -> tuple[str, ...]:
+    return (f"RC{n}_MIN", f"RC{n}_TRIM", f"RC{n}_MAX", f"RC{n}_DZ", f"RC{n}_REV")
+
+
+def rc_map_from_params(get) -> RcMap:
+    """PX4's RC mapping and calibration from its parameters (``get(name)`` → value or None
+    where unknown: the FS-i6 default is kept). RC_MAP_* = 0 leaves a function unmapped, as in PX4;
+    RCn_REV < 0 is a reversed channel."""
+    def v(name, default):
+        x = get(name)
+        return default if x is None else x
+    chans = []
+    for n in range(1, N_RC_CHANNELS + 1):
+        d = RcChannel()
+        chans.append(RcChannel(float(v(f"RC{n}_MIN", d.min_us)), float(v(f"RC{n}_TRIM", d.trim_us)),
+                               float(v(f"RC{n}_MAX", d.max_us)), float(v(f"RC{n}_DZ", d.dz_us)),
+                               float(v(f"RC{n}_REV", 1.0)) < 0.0))
+    def ch(name, default):
+        n = int(v(name, default))
+        return n if 0 <= n <= N_RC_CHANNELS else 0
+    return RcMap(roll=ch("RC_MAP_ROLL", FS_I6.roll), pitch=ch("RC_MAP_PITCH", FS_I6.pitch),
+                 throttle=ch("RC_MAP_THROTTLE", FS_I6.throttle), yaw=ch("RC_MAP_YAW", FS_I6.yaw),
+                 mode=ch("RC_MAP_FLTMODE", FS_I6.mode), kill=ch("RC_MAP_KILL_SW", FS_I6.kill),
+                 kill_threshold=float(v("RC_KILLSWITCH_TH", FS_I6.kill_threshold)), channels=tuple(chans))
+
+
+def stabilized_params_from(get) -> StabilizedParams:
+    d = StabilizedParams()
+    def v(name, default):
+        x = get(name)
+        return default if x is None else float(x)
+    return StabilizedParams(man_tilt_max_rad=math.radians(v("MPC_MAN_TILT_MAX", math.degrees(d.man_tilt_max_rad))),
+                            man_yaw_rate_max_rad_s=math.radians(v("MPC_MAN_Y_MAX",
+                                                                  math.degrees(d.man_yaw_rate_max_rad_s))),
+                            manthr_min=v("MPC_MANTHR_MIN", d.manthr_min), thr_hover=v("MPC_THR_HOVER", d.thr_hover),
+                            thr_max=v("MPC_THR_MAX", d.thr_max))
+
+
+def sticks_mapped(rc_map: RcMap) -> bool:
+    """PX4 takes no manual input before roll, pitch, yaw and throttle are mapped."""
+    return all(0 < n <= N_RC_CHANNELS for n in (rc_map.roll, rc_map.pitch, rc_map.yaw, rc_map.throttle))

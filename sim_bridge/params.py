@@ -123,7 +123,8 @@ def px4_definitions(vehicle: VehicleParams) -> list[ParamDef]:
         _i("MAV_2_CONFIG", 0, 0, 1000, "MAVLink instance 2 port", honoured=False),
         _i("SER_TEL1_BAUD", 57600, 0, 3000000, "TELEM1 baud rate", honoured=False),
         _i("SER_TEL2_BAUD", 921600, 0, 3000000, "TELEM2 baud rate", honoured=False),
-        _i("COM_RC_IN_MODE", 4, 0, 4, "RC input mode (4 = none: a HIL session has no RC)", honoured=False),
+        _i("COM_RC_IN_MODE", 4, 0, 4, "stick input: 0 RC only, 1 MAVLink joystick only, 2/3 both, 4 none (the "
+           "bridge's default: a HIL session has no RC; the rig's parameter file sets 0)"),
         _f("THR_MDL_FAC", 0.0, 0.0, 1.0, "thrust model factor, PX4's default 0: the simulated ESC is "
            "thrust-linear (as SIH's), which 0 describes; another value bends the emulated motors' "
            "thrust curve as it would PX4's"),
@@ -135,6 +136,32 @@ def px4_definitions(vehicle: VehicleParams) -> list[ParamDef]:
         _i("SENS_EN_BAROSIM", 0, 0, 1, "simulated baro", honoured=False),
         _i("SENS_EN_MAGSIM", 0, 0, 1, "simulated mag", honoured=False),
     ]
+    # RC input (PX4 v1.15 rc_update / manual_control / commander; honoured by
+    # sim_bridge.bridge.rc_input): channel map (0 = unmapped), mode slots, kill switch, gestures
+    defs += [
+        _i("RC_MAP_ROLL", 0, 0, 18, "roll stick channel"), _i("RC_MAP_PITCH", 0, 0, 18, "pitch stick channel"),
+        _i("RC_MAP_THROTTLE", 0, 0, 18, "throttle stick channel"), _i("RC_MAP_YAW", 0, 0, 18, "yaw stick channel"),
+        _i("RC_MAP_FLTMODE", 0, 0, 18, "flight-mode switch channel (6 slots, COM_FLTMODE1..6)"),
+        _i("RC_MAP_KILL_SW", 0, 0, 18, "kill switch channel"),
+        _i("RC_MAP_ARM_SW", 0, 0, 18, "arm switch channel (stored; the stick gesture arms)", honoured=False),
+        _f("RC_KILLSWITCH_TH", 0.75, -1.0, 1.0, "kill switch ON above this (of 0..1)"),
+        _f("COM_RC_LOSS_T", 0.5, 0.0, 35.0, "RC (and RC_CHANNELS_OVERRIDE) taken as lost after this [s]"),
+        _i("MAN_ARM_GESTURE", 1, 0, 1, "arm: throttle low + yaw right; disarm: throttle low + yaw left"),
+        _i("COM_RC_ARM_HYST", 1000, 100, 1500, "the gesture must be held this long [ms]"),
+        _f("COM_KILL_DISARM", 5.0, 0.0, 30.0, "disarm after the kill switch has been on this long [s]"),
+        _f("MPC_MAN_TILT_MAX", 35.0, 1.0, 90.0, "Stabilized: full stick tilt [deg]"),
+        _f("MPC_MAN_Y_MAX", 150.0, 0.0, 400.0, "Stabilized: full stick yaw rate [deg/s]"),
+        _f("MPC_MANTHR_MIN", 0.08, 0.0, 1.0, "Stabilized: thrust at the bottom of the throttle stick"),
+        _f("MPC_THR_MAX", 1.0, 0.0, 1.0, "maximum thrust"),
+    ]
+    defs += [_i(f"COM_FLTMODE{k}", -1, -1, 13, f"mode of switch slot {k} (-1 unassigned, 0 Manual, 1 Altitude, "
+                "2 Position, 4 Hold, 5 Return, 7 Offboard, 8 Stabilized, 10 Takeoff, 11 Land)") for k in range(1, 7)]
+    for n in range(1, 9):
+        defs += [_f(f"RC{n}_MIN", 1000.0, 800.0, 1500.0, f"channel {n} minimum [us]"),
+                 _f(f"RC{n}_TRIM", 1500.0, 800.0, 2200.0, f"channel {n} trim [us]"),
+                 _f(f"RC{n}_MAX", 2000.0, 1500.0, 2200.0, f"channel {n} maximum [us]"),
+                 _f(f"RC{n}_DZ", 10.0, 0.0, 100.0, f"channel {n} dead zone [us]"),
+                 _f(f"RC{n}_REV", 1.0, -1.0, 1.0, f"channel {n}: -1 reversed")]
     # Inner loops (h4): PX4 v1.15 defaults of mc_att_control, mc_rate_control, the gyro filters
     # and the control allocator. sim_bridge.px4_control.Px4InnerLoops.apply_params takes them
     # (and THR_MDL_FAC) by these names; the bridge passes them on at start (where a loaded

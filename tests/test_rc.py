@@ -50,8 +50,11 @@ def test_stabilized_mapping_as_px4():
     assert theta < 0 and math.acos(math.cos(phi) * math.cos(theta)) == pytest.approx(math.radians(35.0), abs=1e-6)
     ref.reset(0.0)
     for _ in range(100):
-        _, _, yaw_rate = ref.update(Sticks(yaw=0.5), 0.01)
+        _, _, yaw_rate = ref.update(Sticks(yaw=0.5, throttle=0.0), 0.01)
     assert yaw_rate == pytest.approx(math.radians(75.0)) and ref.yaw_sp_rad == pytest.approx(math.radians(75.0))
+    # throttle at the bottom (the arming gesture): the heading setpoint stays at the vehicle's
+    _, _, yaw_rate = ref.update(Sticks(yaw=1.0, throttle=-1.0), 0.01, yaw_rad=0.2)
+    assert yaw_rate == 0.0 and ref.yaw_sp_rad == pytest.approx(0.2)
     assert throttle_curve(0.0, p) == pytest.approx(0.08) and throttle_curve(1.0, p) == pytest.approx(1.0)
 
 

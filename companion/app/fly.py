@@ -51,6 +51,15 @@ def register(subparsers) -> None:
     p = subparsers.add_parser("fly", help="fly a trajectory on PX4 / the bridge over MAVLink",
                               description=__doc__)
     add_flight_arguments(p)
+    r = p.add_argument_group("the test rig (attitude only, companion/app/flight_rig.py)")
+    r.add_argument("--rig", action="store_true",
+                   help="fly attitude only on the test stand: observer + inner NDI-FTSMC loop, references "
+                        "from the pilot's sticks as PX4's Stabilized maps them (or --reference)")
+    r.add_argument("--reference", default=None, metavar="FILE",
+                   help="--rig: references from a stick script (YAML) or recorded stick file (CSV) instead "
+                        "of the live sticks; time = time since the flight started")
+    r.add_argument("--thrust", type=float, default=None, metavar="T",
+                   help="--rig: collective thrust 0..1 (default: the throttle stick through PX4's curve)")
     p.set_defaults(func=handler)
 
 
@@ -145,6 +154,8 @@ async def _run(flight) -> int:
 
 
 def handler(args) -> int:
+    if args.rig or args.reference is not None or args.thrust is not None:
+        return rig_handler(args)
     cfg = settings_from_args(args)
     params, controller, trajectory, duration = build_parts(cfg)
     if cfg["link"]["signing_key_file"]:
@@ -153,6 +164,61 @@ def handler(args) -> int:
         read_key_file(cfg["link"]["signing_key_file"], "link.signing_key_file")   # a bad key: exit 2 before anything
     log_dir = make_log_dir(cfg["log"]["dir"])
     return fly(cfg, params, controller, trajectory, duration, log_dir, quiet=args.quiet)
+
+
+def rig_handler(args, out=sys.stdout) -> int:
+    """``companion fly --rig``: attitude only on the stand (flight_rig.py)."""
+    import math
+
+    from ..rc import load_stick_track
+    from ..vehicle import load_vehicle
+    from .flight_rig import RigFlight, evaluate_rig_log, format_rig_table
+    from .status import StatusView
+
+    if not args.rig:
+        raise ConfigError("command line", "--rig", "--reference and --thrust are for --rig flights")
+    if args.trajectory or args.scenario:
+        raise ConfigError("command line", "--rig", "a rig flight has no trajectory (attitude only): drop "
+                          "--trajectory/--scenario, give --reference FILE or fly the sticks")
+    if args.thrust is not None and not (math.isfinite(args.thrust) and 0.0 <= args.thrust <= 1.0):
+        raise ConfigError("command line", "--thrust", f"must be in 0..1, got {args.thrust}")
+    cfg = settings_from_args(args)
+    cc = cfg["controller"]
+    if cc["output"] not in ("rates", "actuators"):
+        raise ConfigError("command line", "--output", f"the rig flies the inner NDI-FTSMC loop, whose output is "
+                          f"body rates (PX4 >= 1.14) or actuators (the bridge), not {cc['output']!r}")
+    params = load_vehicle(cc["vehicle"])
+    controller = make_controller(cc["name"], params, cc["gains"], cc["output"])
+    if not hasattr(controller, "update_attitude"):
+        raise ConfigError("command line", "--controller", f"{cc['name']} has no attitude-only loop "
+                          f"(update_attitude); the rig flies ndi_ftsmc")
+    reference = load_stick_track(args.reference) if args.reference else None
+    duration = args.duration if args.duration is not None else (
+        reference.duration_s + 1.0 if reference is not None else 60.0)
+    if not (math.isfinite(duration) and duration > 0):
+        raise ConfigError("command line", "--duration", f"must be > 0 s, got {duration}")
+    log_dir = make_log_dir(cfg["log"]["dir"])
+    (log_dir / "config.json").write_text(jsonio.dumps({"format": CONFIG_FORMAT, "rig": True, **cfg}, indent=2) + "\n")
+    view = StatusView(quiet=args.quiet)
+    flight = RigFlight(cfg, controller, duration, log_dir, reference=reference, thrust_norm=args.thrust,
+                       status=view, vehicle_params=params)
+    print(f"companion: logging to {log_dir}", file=sys.stderr)
+    try:
+        code = asyncio.run(_run(flight))
+    finally:
+        view.close()
+    summary = flight.summary()
+    (log_dir / "summary.json").write_text(jsonio.dumps({"format": SUMMARY_FORMAT, **summary}, indent=2) + "\n")
+    print(f"companion: {summary['end_reason'] or summary['final_phase']} (exit {code}); loop "
+          f"{summary['loop']['commanded_cycles']} cycles, misses {summary['loop']['deadline_misses']}", file=sys.stderr)
+    try:
+        m = evaluate_rig_log(log_dir, plots=cfg["log"]["plots"])
+        print(format_rig_table(m), file=out)
+        print(f"companion: rig metrics {log_dir / 'rig_metrics.json'}"
+              + (f", plot {log_dir / 'rig_attitude.png'}" if cfg["log"]["plots"] else ""), file=out)
+    except Exception as exc:   # noqa: BLE001 - the flight is over; a plotting problem must not hide it
+        print(f"companion: could not evaluate the rig log: {type(exc).__name__}: {exc}", file=sys.stderr)
+    return code
 
 
 def fly(cfg, params, controller, trajectory, duration, log_dir: Path, quiet: bool = False,

@@ -525,6 +525,20 @@ class NdiFtsmc:
         if not thr_lim and _integrate(pax[2], sz, ez):
             ip[2] = _clip(ip[2] + ez * dt, -pax[2].ilim, pax[2].ilim)
 
+        return self._inner_loop(meas, t, pos, vel, (phi, th, psi), (p, q, r), phi_d, theta_d, psi_d,
+                                ref.yaw_rate_rad_s, thrust, dt, landed, gyro_ok, obs, obs_healthy,
+                                (sx, sy, sz, ax_, ay_, az_, tilt_lim, thr_lim))
+
+    def _inner_loop(self, meas, t, pos, vel, eul, rates, phi_d, theta_d, psi_d, dpsi_d, thrust, dt, landed,
+                    gyro_ok, obs, obs_healthy, outer) -> ControlOutput:
+        """The inner (attitude) loop and the setpoint, from the commanded attitude (φ_d, θ_d,
+        ψ_d, ψ̇_d) and collective thrust [N]; ``outer`` = the outer loop's signals."""
+        sx, sy, sz, ax_, ay_, az_, tilt_lim, thr_lim = outer
+        gyro = meas.gyro_frd_rad_s
+        phi, th, psi = eul
+        p, q, r = rates
+        cphi, sphi = math.cos(phi), math.sin(phi)
+        cth, sth = math.cos(th), math.sin(th)
         # --- inner loop: attitude (relative degree 2) ---------------------------------
         # Feed-forward Θ̇_d of the commanded roll/pitch: low-passed finite difference.
         dd = self._dang_d
@@ -540,7 +554,6 @@ class NdiFtsmc:
                 ddd[0] += k * ((dd[0] - o0) / dt - ddd[0])
                 ddd[1] += k * ((dd[1] - o1) / dt - ddd[1])
         self._ang_d_prev = (phi_d, theta_d)
-        dpsi_d = ref.yaw_rate_rad_s
 
         tth = sth / cth
         bq = q * sphi + r * cphi            # (q sφ + r cφ)
@@ -668,6 +681,59 @@ class NdiFtsmc:
                 signals.update(osig())
         est_msg = StateEstimate(t, pos, vel, (phi, th, psi), (p, q, r), bool(obs_healthy))
         return ControlOutput(sp, est_msg, signals)
+
+    # ------------------------------------------------------------------------------------
+    def update_attitude(self, meas: Measurement, phi_d: float, theta_d: float, psi_d: float,
+                        yaw_rate_d: float, thrust_norm: float) -> ControlOutput:
+        """Attitude only (the test rig, paper §4.5): the observer and the inner NDI-FTSMC loop on
+        a commanded attitude (rad) and yaw rate (rad/s), with the collective thrust given
+        (normalised 0..1); no position loop. The land detector is the caller's (``set_landed``;
+        on a stand there is no ground contact: ``set_landed(False)``)."""
+        try:
+            return self._update_attitude(meas, phi_d, theta_d, psi_d, yaw_rate_d, thrust_norm)
+        except (ValueError, ZeroDivisionError, OverflowError, TypeError, IndexError) as exc:
+            return self._safe_output(meas, f"{type(exc).__name__}: {exc}")
+
+    def _update_attitude(self, meas, phi_d, theta_d, psi_d, yaw_rate_d, thrust_norm) -> ControlOutput:
+        t = meas.t_s
+        pos, vel, eul_m, gyro = meas.pos_ned_m, meas.vel_ned_m_s, meas.euler_rad, meas.gyro_frd_rad_s
+        if not (math.isfinite(t) and _finite3(pos) and _finite3(vel) and _finite3(eul_m)
+                and _finite3((phi_d, theta_d, psi_d)) and math.isfinite(yaw_rate_d) and math.isfinite(thrust_norm)):
+            return self._safe_output(meas, "non-finite input")
+        gyro_ok = _finite3(gyro)
+        tp = self._t_prev
+        dt = _DT_NOMINAL_S if tp is None else elapsed_s(t, tp)
+        if not (dt >= _DT_MIN_S):
+            dt = _DT_MIN_S if tp is not None and dt >= 0.0 else _DT_NOMINAL_S
+        elif dt > _DT_MAX_S:
+            dt = _DT_MAX_S
+        self._t_prev = t
+        landed = self._land_detect(pos, vel, dt)
+        self._landed = landed
+        obs = self.observer
+        obs_healthy = 1.0
+        if obs is not None:
+            est = obs.update(dt, eul_m, gyro if gyro_ok else None, self._tau, landed, self._thrust)
+            eh = getattr(est, "euler_rad", None) or getattr(est, "euler_hat", None)
+            wh = getattr(est, "rates_frd_rad_s", None) or getattr(est, "rates_hat", None)
+            obs_healthy = 1.0 if getattr(obs, "healthy", True) else 0.0
+            if not (_finite3(eh) and _finite3(wh)):
+                return self._safe_output(meas, "observer output not finite")
+            eul, rates = tuple(eh), tuple(wh)
+        else:
+            if not gyro_ok:
+                return self._safe_output(meas, "non-finite gyro")
+            eul, rates = tuple(eul_m), tuple(gyro)
+        self._yaw_safe = eul[2]
+        thr_lim = 0.0
+        thrust = self.params.normalised_to_thrust(thrust_norm)
+        if thrust > self._t_max or thrust < self._t_min:
+            thrust = _clip(thrust, self._t_min, self._t_max)
+            thr_lim = 1.0
+        tilt = math.radians(80.0)
+        phi_d, theta_d = _clip(phi_d, -tilt, tilt), _clip(theta_d, -tilt, tilt)
+        return self._inner_loop(meas, t, pos, vel, eul, rates, phi_d, theta_d, _wrap_pi(psi_d), yaw_rate_d, thrust,
+                                dt, landed, gyro_ok, obs, obs_healthy, (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, thr_lim))
 
 
 

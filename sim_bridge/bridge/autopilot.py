@@ -47,6 +47,7 @@ from .navigator import (
     SmoothAxis,
 )
 from .navigator_modes import NavigatorModes
+from .rc_input import RcInput
 from .px4_defs import (
     Counters,
     M,
@@ -55,12 +56,14 @@ from .px4_defs import (
 )
 
 
-class EmulatedPx4(Commander, NavigatorModes, Controllers, MavlinkParameters, MavlinkStreams, MavlinkReceiver):
+class EmulatedPx4(Commander, NavigatorModes, Controllers, MavlinkParameters, MavlinkStreams, MavlinkReceiver,
+                  RcInput):
     """PX4 in front of a SimulatedVehicle. ``emit(link_index | None, msg)`` sends."""
 
     def __init__(self, sim, params: ParamStore, *, sysid: int = 1, compid: int = 1,
                  start_in_offboard: bool = False, battery_start_fraction: float = 1.0,
-                 recorder=None):
+                 recorder=None, rc_track=None):
+        """``rc_track``: a companion.rc.StickTrack, the pilot's receiver (rc_input.py)."""
         self.sim = sim
         self.params = params
         self.sysid = sysid
@@ -119,6 +122,7 @@ class EmulatedPx4(Commander, NavigatorModes, Controllers, MavlinkParameters, Mav
         self._ax_path = SmoothAxis(0.0)
         self._tko_ramp_t0_us: int | None = None
         self._goto: tuple | None = None      # DO_REPOSITION in Hold: (from n, e, to n, e, d, yaw, speed)
+        self._rc_setup(rc_track)
         if start_in_offboard:
             # As if the companion had already armed and switched to OFFBOARD at t = 0 (for
             # lockstep comparisons with the in-process runner): not a PX4 behaviour.
@@ -155,7 +159,10 @@ class EmulatedPx4(Commander, NavigatorModes, Controllers, MavlinkParameters, Mav
         sim = self.sim
         state = sim.state
         meas = sim.measurement
+        self._rc_update()
         sp = self._flight_setpoint()
+        if self.killed:
+            sp = None           # the kill switch: motors off (commander's manual lockdown)
         self.flown_setpoint = sp
         wind_k = sim.wind_ned_m_s
         rec = self.recorder
@@ -185,6 +192,7 @@ class EmulatedPx4(Commander, NavigatorModes, Controllers, MavlinkParameters, Mav
         "PARAM_SET": MavlinkParameters._on_param_set,
         "MISSION_REQUEST_LIST": MavlinkReceiver._on_mission_request_list,
         "SETUP_SIGNING": MavlinkReceiver._on_setup_signing,
+        "RC_CHANNELS_OVERRIDE": RcInput._on_rc_channels_override,
     }
     _commands = {
         M.MAV_CMD_COMPONENT_ARM_DISARM: Commander._cmd_arm,

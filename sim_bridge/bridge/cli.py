@@ -66,10 +66,37 @@ def register_run(subparsers) -> None:
     p.add_argument("--start-in-offboard", action="store_true",
                    help="start armed in OFFBOARD at the scenario's start, as if the companion had already "
                         "taken over (for lockstep comparisons with the in-process runner; not PX4 behaviour)")
+    add_rig_arguments(p)
     p.add_argument("--battery-pct", type=float, default=100.0, help="battery charge at start [%%]")
     p.add_argument("--status-interval", type=float, default=10.0, metavar="S",
                    help="print a JSON status line every S wall-clock seconds")
     p.set_defaults(func=run_command)
+
+
+RIG_PARAMS = Path(__file__).resolve().parents[2] / "firmware_params" / "px4_pixhawk6x_f450_rig_fsi6.params"
+
+
+def add_rig_arguments(p) -> None:
+    p.add_argument("--rig", default=None, metavar="CONFIG",
+                   help="put the vehicle on the test stand (configs/rigs name or path: pivot, tilt cone, "
+                        "friction); `run` also loads the rig's RC setup, " + RIG_PARAMS.name)
+    p.add_argument("--sticks", default=None, metavar="FILE",
+                   help="the pilot's receiver: a stick script (YAML) or a recorded stick file (CSV, PWM), "
+                        "FS-i6 channel order; time = vehicle time since start (see companion/rc.py)")
+
+
+def load_rig_and_sticks(args):
+    """(RigConfig | None, StickTrack | None); ConfigError naming the file on anything bad."""
+    rig = track = None
+    if args.rig:
+        from ..rig import load_rig
+
+        rig = load_rig(args.rig)
+    if args.sticks:
+        from companion.rc import load_stick_track
+
+        track = load_stick_track(args.sticks)
+    return rig, track
 
 
 def _fail(msg: str) -> int:
@@ -102,8 +129,9 @@ def run_command(args) -> int:
             key = None
     scenario = load_scenario(args.scenario)          # ConfigError → exit 2 in sim_bridge.cli
     vehicle = load_vehicle(args.vehicle or scenario.vehicle)
+    rig, track = load_rig_and_sticks(args)          # ConfigError → exit 2
     params = ParamStore(px4_definitions(vehicle), path=args.params)
-    for f in args.load_params or []:
+    for f in ([str(RIG_PARAMS)] if rig is not None else []) + (args.load_params or []):
         unknown = params.load_qgc(f, persist=args.params is not None)
         if unknown:
             print(f"sim-bridge run: {f}: {len(unknown)} parameter(s) not in this vehicle, skipped: "
@@ -117,15 +145,15 @@ def run_command(args) -> int:
             parse_connection(u)
         except ValueError as exc:
             return _fail(str(exc))
-    return asyncio.run(_main(args, scenario, vehicle, params, links, key))
+    return asyncio.run(_main(args, scenario, vehicle, params, links, key, rig, track))
 
 
-async def _main(args, scenario, vehicle, params, links, key) -> int:
-    sim = SimulatedVehicle(scenario, vehicle)
+async def _main(args, scenario, vehicle, params, links, key, rig=None, track=None) -> int:
+    sim = SimulatedVehicle(scenario, vehicle, rig=rig)
     recorder = TruthRecorder() if args.log else None
     ap = EmulatedPx4(sim, params, sysid=int(params["MAV_SYS_ID"]), compid=1,
                      start_in_offboard=args.start_in_offboard, battery_start_fraction=args.battery_pct / 100.0,
-                     recorder=recorder)
+                     recorder=recorder, rc_track=track)
     server = BridgeServer(ap, clock="lockstep" if args.lockstep else "realtime", speed=args.speed,
                           duration_s=args.duration, status_interval_s=args.status_interval)
     server.signing_key_file = args.signing_key_file
@@ -146,7 +174,8 @@ async def _main(args, scenario, vehicle, params, links, key) -> int:
         meta = {"source": "sim-bridge run", "scenario": scenario.name, "scenario_source": str(scenario.source),
                 "seed": scenario.seed, "vehicle": vehicle.name, "clock": server.clock, "speed": server.speed,
                 "control_rate_hz": sim.control_rate_hz, "physics_rate_hz": sim.physics_rate_hz,
-                "parameter_variation": float(scenario.parameter_variation)}
+                "parameter_variation": float(scenario.parameter_variation),
+                "rig": rig.name if rig is not None else None}
         path = recorder.flight_log(meta).save(args.log)
         summary["log"] = str(Path(path))
     print(jsonio.dumps({"format": EVENT_FORMAT, **summary}), flush=True)

@@ -42,6 +42,9 @@ class Controllers:
             return sp
         if self.mode == "STABILIZED":
             self._pos_ctl_active = False
+            sticks = self._stabilized_from_sticks(meas)     # the pilot's sticks, with RC (rc_input.py)
+            if sticks is not None:
+                return sticks
             if self.landed:
                 return self._idle(meas)
             return AttitudeTarget(q=euler_to_quat(0.0, 0.0, self._hold[3]), thrust_norm=self.position.hover_thrust)

@@ -78,6 +78,7 @@ HIL_BARO_STD_HPA = 0.006            # ~5 cm of altitude
 # should not make it learn a world that is not its own.
 _B, _INC, _DEC = 0.4822, math.radians(63.15), math.radians(3.38)
 HIL_MAG_NED_GAUSS = (_B * math.cos(_INC) * math.cos(_DEC), _B * math.cos(_INC) * math.sin(_DEC), _B * math.sin(_INC))
+RC_PERIOD_US = 20000                # a receiver's frame rate (50 Hz)
 HIL_NOISE_SEED_OFFSET = 107         # the simulator's own stream, so the scenario's is unchanged
 
 
@@ -85,8 +86,14 @@ class HilSimulator:
     """Synchronous core: motor commands in, sensor messages out (no I/O)."""
 
     def __init__(self, sim: SimulatedVehicle, step_us: int = 4000, sensor_noise: bool = True,
-                 seed: int = 0):
+                 seed: int = 0, rc_track=None):
+        """``rc_track`` (companion.rc.StickTrack): the pilot's receiver; its channels go to PX4
+        as RC_CHANNELS every RC_PERIOD_US (PX4 v1.15 SimulatorMavlink ``handle_message_rc_channels``
+        publishes them as input_rc, the RC port's topic; it takes no HIL_RC_INPUTS_RAW)."""
         self.sim = sim
+        self.rc_track = rc_track
+        self._next_rc = 0
+        self.rc_msgs = 0
         self.sensor_noise = bool(sensor_noise)
         self._rng = np.random.default_rng(int(seed) + HIL_NOISE_SEED_OFFSET)
         self.step_us = int(step_us)
@@ -212,6 +219,14 @@ class HilSimulator:
                 self.t_us, list(q), r[0], r[1], r[2], lat, lon, alt_mm,
                 int(round(vn * 100)), int(round(ve * 100)), int(round(vd * 100)), 0, 0,
                 *(int(max(-32767, min(32767, round(x / 9.80665 * 1000)))) for x in sf)))
+        if self.rc_track is not None and self.t_us >= self._next_rc:
+            self._next_rc = self.t_us + RC_PERIOD_US
+            pwm = self.rc_track.pwm_at(self.t_us * 1e-6)
+            ch = [65535] * 18
+            for i, v in enumerate(pwm[:18]):
+                ch[i] = int(v)
+            out.append(M.MAVLink_rc_channels_message(self.t_us // 1000, len(pwm), *ch, 254))
+            self.rc_msgs += 1
         out.append(sensor)      # last: PX4 runs its loop on HIL_SENSOR, GPS/state already in
         return out
 
@@ -233,6 +248,9 @@ def register_hil(subparsers) -> None:
     p.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S simulated seconds")
     p.add_argument("--log", default=None, metavar="PATH", help="truth log (FlightLog .npz)")
     p.add_argument("--tlog", default=None, metavar="PATH")
+    from .cli import add_rig_arguments
+
+    add_rig_arguments(p)
     p.add_argument("--no-sensor-noise", action="store_true",
                    help="only the scenario's noise (PX4 fails sensors whose samples repeat exactly)")
     p.set_defaults(func=hil_command)
@@ -253,13 +271,17 @@ def hil_command(args) -> int:
         return 2
     scenario = load_scenario(args.scenario)
     vehicle = load_vehicle(args.vehicle or scenario.vehicle)
-    return asyncio.run(_hil_main(args, scenario, vehicle))
+    from .cli import load_rig_and_sticks
+
+    rig, track = load_rig_and_sticks(args)          # ConfigError → exit 2
+    return asyncio.run(_hil_main(args, scenario, vehicle, rig, track))
 
 
-async def _hil_main(args, scenario, vehicle) -> int:
-    sim = SimulatedVehicle(scenario, vehicle)
+async def _hil_main(args, scenario, vehicle, rig=None, track=None) -> int:
+    sim = SimulatedVehicle(scenario, vehicle, rig=rig)
     try:
-        hil = HilSimulator(sim, args.step_us, sensor_noise=not args.no_sensor_noise, seed=scenario.seed)
+        hil = HilSimulator(sim, args.step_us, sensor_noise=not args.no_sensor_noise, seed=scenario.seed,
+                           rc_track=track)
     except ValueError as exc:
         print(f"sim-bridge hil: {exc}", file=sys.stderr)
         return 2
@@ -387,6 +409,7 @@ async def _hil_main(args, scenario, vehicle) -> int:
     wall = time.monotonic() - wall0
     summary = {"event": "summary", "mode": "hil", "sim_time_s": hil.t_us * 1e-6, "wall_time_s": wall,
                "steps": hil.steps, "free_run_steps": hil.free_run_steps, "stall_steps": hil.stall_steps,
+               "rig": rig.name if rig is not None else None, "rc_channels_sent": hil.rc_msgs,
                "stall_t_s": hil.stall_t_s[:20],
                "actuator_msgs": hil.actuator_msgs, "bad_actuator_msgs": hil.bad_actuator_msgs,
                "armed": hil.armed, "link": link.stats.as_dict()}

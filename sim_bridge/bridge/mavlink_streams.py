@@ -84,6 +84,8 @@ class MavlinkStreams:
         t_us = self.t_us
         if name == "HEARTBEAT":
             return self.heartbeat()
+        if name == "RC_CHANNELS":
+            return self._rc_channels_message()
         if name == "ATTITUDE":
             r, p, y = meas.euler_rad
             g = meas.gyro_frd_rad_s

@@ -372,6 +372,7 @@ class BridgeServer:
             "control_periods": ap.cycles, "physics_steps": ap.cycles * ap.sim.steps_per_cycle,
             "control_periods_per_s": ap.cycles / wall if wall > 0 else None,
             "mode": ap.mode, "armed": ap.armed, "counters": ap.counters.as_dict(),
+            "rc": {**ap.rc_counters, "source": ap.rc_source, "killed": ap.killed},
             "links": [lk.stats.as_dict() for lk in self.links], "tick_errors": self.tick_errors,
             "lockstep_stale_not_stepped": self.stale_not_stepped,
             # wall clock; in lockstep the companion's answer is what clocks the vehicle, so

@@ -1,0 +1,337 @@
+"""``companion fly --rig``: attitude-only flights on the test stand (the paper's §4.5).
+
+The vehicle is pinned at the stand's pivot, so there is no position loop: the observer and
+the inner NDI-FTSMC attitude loop (``NdiFtsmc.update_attitude``) fly roll, pitch and yaw
+references, with the collective thrust from the throttle stick (PX4's throttle curve) or a
+configured value. The references come from
+
+* the pilot's sticks, as PX4's Stabilized maps them (companion.rc.StabilizedReference with
+  PX4's own MPC_MAN_TILT_MAX, MPC_MAN_Y_MAX, MPC_THR_HOVER ... read from the autopilot), read
+  from the RC_CHANNELS stream with PX4's RC mapping and calibration (RC_MAP_*, RCn_*); or
+* a reference file: a stick script (YAML) or recorded stick file (CSV), mapped the same way,
+  its time = time since the flight started.
+
+The pilot always wins. Besides the HEARTBEAT rule of every flight (not OFFBOARD any more →
+the companion stops commanding in that message's callback), the companion watches the RC
+channels PX4 reports: a change of the mode switch to a slot whose COM_FLTMODE is not Offboard,
+or the kill switch on, stops it in the callback of that RC_CHANNELS, before any further cycle
+(PX4 acts on the same change: it changes mode, or cuts the motors). When the flight's
+duration is over (or a safety check trips) the companion asks PX4 for Stabilized: the pilot
+has the sticks. Exit codes as ``companion fly``: 0 the duration was flown and the vehicle
+handed to the pilot; 3 the pilot (mode switch, kill switch) or a safety check ended it.
+
+At the end: ``rig_metrics.json`` and ``attitude_mse.txt`` (MSE of φ, θ, ψ: reference vs
+measurement, reference vs estimate, estimate vs measurement, rad²) and ``rig_attitude.png``
+(the paper's Figure 15: references, estimates and measurements of φ, θ, ψ over time).
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+import time
+from pathlib import Path
+from typing import Any
+
+from .. import jsonio
+from ..frames import quat_to_euler
+from ..messages import Measurement, elapsed_s
+from ..rc import (
+    FLTMODE_MODES,
+    N_RC_CHANNELS,
+    RC_MAP_PARAMS,
+    STABILIZED_PARAMS,
+    StabilizedReference,
+    Sticks,
+    rc_channel_params,
+    rc_map_from_params,
+    stabilized_params_from,
+    sticks_from_pwm,
+    sticks_mapped,
+)
+from .flight import Flight
+from .flight_defs import (
+    FLYING,
+    MAV_CMD_SET_MESSAGE_INTERVAL,
+    MAV_RESULT_ACCEPTED,
+    MAV_RESULT_NAMES,
+    FlightRefused,
+)
+from .safety import observer_healthy
+
+MAIN_STABILIZED = 7
+MAVLINK_MSG_ID_RC_CHANNELS = 65
+RC_STREAM_HZ = 50.0
+RIG_METRICS_FORMAT = "companion rig metrics v1"
+ANGLES = ("phi", "theta", "psi")
+
+
+class _NoTrajectory:
+    """The rig has no trajectory (the base Flight keeps one)."""
+    name = "rig"
+
+
+class RigFlight(Flight):
+    def __init__(self, cfg: dict, controller, duration_s: float, log_dir: Path, *, reference=None,
+                 thrust_norm: float | None = None, status=None, vehicle_params=None):
+        super().__init__(cfg, controller, _NoTrajectory(), duration_s, log_dir, status=status,
+                         vehicle_params=vehicle_params)
+        self.reference_track = reference          # companion.rc.StickTrack, or None = the pilot's sticks
+        self.fixed_thrust = thrust_norm
+        self.rc_map = None
+        self.stab = None
+        self.px4_rc: dict[str, float | None] = {}
+        self.rc_pwm: list[int] | None = None
+        self.rc_sticks: Sticks | None = None
+        self.rc_t_s = -math.inf
+        self.rc_count = 0
+        self._slot_at_start: int | None = None
+        self.pilot_event: dict[str, Any] | None = None    # what ended it, with the vehicle times
+        self._last_sent_ms = -1
+        self._last_ref_t: float | None = None
+
+    # ------------------------------------------------------------------ RC from the autopilot
+    def _on_message(self, msg) -> None:
+        if msg.get_type() == "RC_CHANNELS":
+            tgt = self.telem.target_system
+            if not tgt or msg.get_srcSystem() == tgt:
+                self._on_rc(msg)
+        super()._on_message(msg)
+
+    def _on_rc(self, msg) -> None:
+        try:
+            n = max(0, min(18, int(msg.chancount)))
+            pwm = [int(getattr(msg, f"chan{i + 1}_raw")) for i in range(n)]
+            t = msg.time_boot_ms * 1e-3
+        except (AttributeError, TypeError, ValueError):
+            self.telem._reject("malformed_RC_CHANNELS")
+            return
+        if not pwm or t < self.rc_t_s - 5.0:
+            return
+        self.rc_pwm, self.rc_t_s = pwm, t
+        self.rc_count += 1
+        if self.rc_map is None:
+            return
+        s = sticks_from_pwm(pwm, self.rc_map)
+        self.rc_sticks = s
+        if self.phase not in FLYING:
+            return
+        # the pilot's switches, acted on in this callback (no cycle runs before it returns)
+        if self.rc_map.kill and s.kill:
+            self._pilot("kill switch on: PX4 cut the motors", t)
+            return
+        if self.rc_map.mode and self._slot_at_start is not None and s.mode_slot != self._slot_at_start:
+            mode = FLTMODE_MODES.get(int(self.px4_rc.get(f"COM_FLTMODE{s.mode_slot}") or -1))
+            if mode is not None and mode != "OFFBOARD":
+                self._pilot(f"mode switch to slot {s.mode_slot} ({mode}): the pilot took control", t)
+
+    def _pilot(self, why: str, t_rc_s: float) -> None:
+        self.pilot_event = {"why": why, "rc_time_s": t_rc_s, "last_setpoint_time_ms": self._last_sent_ms,
+                            "attitude_time_s": self.telem.attitude.t_vehicle_s}
+        self._taken_over(why)
+
+    # ------------------------------------------------------------------ start-up
+    async def _request_streams(self) -> None:
+        await super()._request_streams()
+        names = list(RC_MAP_PARAMS) + list(STABILIZED_PARAMS) + ["COM_RC_IN_MODE"] + \
+            [f"COM_FLTMODE{k}" for k in range(1, 7)]
+        for name in names:
+            self.px4_rc[name] = await self._read_param(name)
+        chans = sorted({int(self.px4_rc.get(k) or 0) for k in RC_MAP_PARAMS[:6]} - {0})
+        for n in chans:
+            if n <= N_RC_CHANNELS:
+                for name in rc_channel_params(n):
+                    self.px4_rc[name] = await self._read_param(name)
+        self.rc_map = rc_map_from_params(lambda k: self.px4_rc.get(k))
+        self.stab = StabilizedReference(stabilized_params_from(lambda k: self.px4_rc.get(k)))
+        self.event("rig", "PX4's RC setup: " + ", ".join(f"{k} {v:g}" for k, v in self.px4_rc.items()
+                                                        if v is not None and not k.startswith("RC") or
+                                                        k.startswith("RC_MAP")), params=self.px4_rc)
+        rc_mode = self.px4_rc.get("COM_RC_IN_MODE")
+        if self.reference_track is None:
+            if not sticks_mapped(self.rc_map) or any(self.px4_rc.get(k) is None for k in RC_MAP_PARAMS[:4]):
+                raise FlightRefused("references from the sticks, but PX4's RC_MAP_ROLL/PITCH/THROTTLE/YAW are not "
+                                    "all set (load firmware_params/px4_pixhawk6x_f450_rig_fsi6.params), or use "
+                                    "--reference FILE")
+            if rc_mode is not None and int(rc_mode) in (1, 4):
+                raise FlightRefused(f"references from the sticks, but PX4 ignores RC input (COM_RC_IN_MODE "
+                                    f"{int(rc_mode)}; 0 = RC transmitter)")
+        if not self.rc_map.kill or not self.rc_map.mode:
+            self.event("warning", "PX4 has no kill switch (RC_MAP_KILL_SW) or mode switch (RC_MAP_FLTMODE) "
+                                  "mapped: the pilot's way back is a ground station")
+        res = await self.command(MAV_CMD_SET_MESSAGE_INTERVAL, float(MAVLINK_MSG_ID_RC_CHANNELS), 1e6 / RC_STREAM_HZ)
+        if res != MAV_RESULT_ACCEPTED:
+            self.event("warning", f"SET_MESSAGE_INTERVAL RC_CHANNELS: {MAV_RESULT_NAMES.get(res, 'no answer')}")
+
+    def _check_start(self, meas: Measurement) -> None:
+        if self.reference_track is None:
+            age = self.telem.attitude.t_vehicle_s - self.rc_t_s
+            if not age < 0.5:
+                raise FlightRefused("references from the sticks, but no RC_CHANNELS from PX4 in the last 0.5 s "
+                                    "(no RC receiver, or RC lost)")
+        if self.rc_sticks is not None and self.rc_map is not None and self.rc_map.kill and self.rc_sticks.kill:
+            raise FlightRefused("the kill switch is on")
+
+    def _start_flight(self, meas: Measurement) -> None:
+        self.controller.reset(meas)
+        set_landed = getattr(self.controller, "set_landed", None)
+        if set_landed is not None:
+            set_landed(False)                 # on the stand: no ground contact
+        self.safety.reset()
+        self.safety.set_origin(*meas.pos_ned_m)
+        self._t0 = meas.t_s
+        self.stab.reset(meas.euler_rad[2])
+        self._slot_at_start = self.rc_sticks.mode_slot if self.rc_sticks is not None else None
+        self._seq_cmd = None
+        self.set_phase("FLY")
+        src = f"the reference file {self.reference_track.source}" if self.reference_track is not None \
+            else "the pilot's sticks (RC_CHANNELS, PX4's Stabilized mapping)"
+        thr = f"thrust {self.fixed_thrust:g}" if self.fixed_thrust is not None else "thrust from the throttle stick"
+        self.event("flight", f"rig: attitude from {src}, {thr}, for {self.duration_s:g} s with "
+                             f"{self.controller.name} ({self.output})")
+
+    # ------------------------------------------------------------------ the cycle
+    def _sticks_now(self, t_traj: float) -> Sticks | None:
+        if self.reference_track is not None:
+            return self.reference_track.at(t_traj)
+        return self.rc_sticks
+
+    def _fly_cycle(self, meas: Measurement, now: float, age: float, tb_ms: int) -> None:
+        t_traj = elapsed_s(meas.t_s, self._t0)
+        if t_traj >= self.duration_s:
+            self._hand_back(f"rig flight of {self.duration_s:g} s done")
+            return
+        bad = self.safety.check_measurement(meas)
+        if bad:
+            self._safe_action(bad)
+            return
+        s = self._sticks_now(t_traj)
+        if s is None or (self.reference_track is None and meas.t_s - self.rc_t_s > 0.5):
+            self._safe_action("no RC_CHANNELS from PX4 for 0.5 s: no references")
+            return
+        prev = self._last_ref_t
+        dt = elapsed_s(meas.t_s, prev) if prev is not None else 0.0
+        self._last_ref_t = meas.t_s
+        q, thrust_stick, yaw_rate = self.stab.update(s, max(0.0, dt), meas.euler_rad[2])
+        phi_d, theta_d, psi_d = quat_to_euler(q)
+        thrust = self.fixed_thrust if self.fixed_thrust is not None else thrust_stick
+        try:
+            out = self.controller.update_attitude(meas, phi_d, theta_d, psi_d, yaw_rate, thrust)
+        except Exception as exc:   # noqa: BLE001 - the numerical core must not take the process down
+            self._safe_action(f"controller raised {type(exc).__name__}: {exc}")
+            return
+        bad = self.safety.check_output(out, meas.t_s)
+        if bad:
+            self._safe_action(bad)
+            return
+        self._send(out.setpoint, tb_ms)
+        self._last_sent_ms = tb_ms
+        sent = time.perf_counter()
+        st = self.stats
+        st.commanded += 1
+        st.cycle_us.append((sent - now) * 1e6)
+        st.latency_us.append((sent - self._pending_att_local) * 1e6)
+        self._last_out = out
+        self._healthy = observer_healthy(out)
+        sig = dict(out.signals)
+        sig.update(rig_ref_phi=phi_d, rig_ref_theta=theta_d, rig_ref_psi=psi_d, rig_ref_yaw_rate=yaw_rate,
+                   rig_thrust=thrust, rc_roll=s.roll, rc_pitch=s.pitch, rc_yaw=s.yaw, rc_throttle=s.throttle,
+                   rc_mode_slot=float(s.mode_slot), rc_kill=float(s.kill))
+        out = type(out)(out.setpoint, out.estimate, sig)
+        self._log_row(meas, None, out, out.setpoint, now, age, sent=True, cycle_us=(sent - now) * 1e6,
+                      latency_us=(sent - self._pending_att_local) * 1e6)
+
+    # ------------------------------------------------------------------ the end
+    def _hand_back(self, why: str) -> None:
+        """The flight is over: stop commanding and give the vehicle to the pilot (Stabilized)."""
+        self.set_phase("HELD")
+        self.end_reason = f"{why}; handed to the pilot (STABILIZED)"
+        self.event("handback", self.end_reason)
+        self._spawn(self._mode_request(MAIN_STABILIZED, "STABILIZED"))
+
+    def _safe_action(self, reason: str, force: str | None = None) -> None:
+        # on the stand the pilot is there with the sticks: Stabilized, not Hold or Land
+        from .flight_defs import EXIT_ENDED_BY_TAKEOVER_OR_SAFETY
+
+        self.safety.count(reason)
+        self.set_phase("HELD")
+        self.end_reason = f"safety: {reason}"
+        self.exit_code = EXIT_ENDED_BY_TAKEOVER_OR_SAFETY
+        self.event("safety", f"{reason}; asking PX4 for STABILIZED (the pilot's sticks); companion stopped "
+                             f"commanding", action="stabilized")
+        self._spawn(self._mode_request(MAIN_STABILIZED, "STABILIZED"))
+
+    async def _mode_request(self, main: int, name: str) -> None:
+        res = await self.set_mode(main, 0)
+        self.event("rig", f"{name} request: {MAV_RESULT_NAMES.get(res, 'no answer')}")
+
+    def summary(self) -> dict[str, Any]:
+        s = super().summary()
+        s.update(rig=True, reference=(self.reference_track.source if self.reference_track is not None else "rc"),
+                 rc_channels_received=self.rc_count, pilot_event=self.pilot_event, px4_rc_params=self.px4_rc)
+        return s
+
+
+
+# ---------------------------------------------------------------------- evaluation
+def evaluate_rig_log(log_dir: Path, plots: bool = True) -> dict[str, Any]:
+    """The attitude MSE table (rad²) and the Figure 15 plot of a rig flight's signals.csv."""
+    log_dir = Path(log_dir)
+    cols: dict[str, list[float]] = {}
+    with open(log_dir / "signals.csv", newline="") as f:
+        for row in csv.DictReader(f):
+            if row.get("phase") != "FLY" or not row.get("sig_rig_ref_phi"):
+                continue
+            for k in ["t_s"] + [f"{p}_{a}" for p in ("meas", "est") for a in ANGLES] + \
+                    [f"sig_rig_ref_{a}" for a in ANGLES]:
+                cols.setdefault(k, []).append(float(row[k]) if row.get(k) not in (None, "") else math.nan)
+    n = len(cols.get("t_s", []))
+    if n == 0:
+        raise ValueError(f"{log_dir / 'signals.csv'}: no FLY rows with rig references")
+    t0 = cols["t_s"][0]
+    t = [x - t0 for x in cols["t_s"]]
+
+    def err(a, b, angle):
+        d = [x - y for x, y in zip(a, b)]
+        if angle == "psi":
+            d = [math.remainder(x, 2.0 * math.pi) for x in d]
+        d = [x for x in d if math.isfinite(x)]
+        return math.fsum(x * x for x in d) / len(d) if d else math.nan
+
+    table = {}
+    for a in ANGLES:
+        ref, meas, est = cols[f"sig_rig_ref_{a}"], cols[f"meas_{a}"], cols[f"est_{a}"]
+        table[a] = {"ref_vs_meas": err(ref, meas, a), "ref_vs_est": err(ref, est, a), "est_vs_meas": err(est, meas, a)}
+    out = {"format": RIG_METRICS_FORMAT, "samples": n, "duration_s": t[-1], "mse_rad2": table,
+           "note": "MSE over the FLY phase; meas = the autopilot's attitude (ATTITUDE), est = the observer's"}
+    (log_dir / "rig_metrics.json").write_text(jsonio.dumps(out, indent=2) + "\n")
+    (log_dir / "attitude_mse.txt").write_text(format_rig_table(out) + "\n")
+    if plots:
+        import matplotlib  # noqa: PLC0415
+
+        matplotlib.use("Agg")
+        import matplotlib.pyplot as plt  # noqa: PLC0415
+
+        fig, axes = plt.subplots(3, 1, figsize=(8, 7), sharex=True)
+        for ax, a, label in zip(axes, ANGLES, ("φ", "θ", "ψ")):
+            ax.plot(t, [math.degrees(x) for x in cols[f"sig_rig_ref_{a}"]], "k--", lw=1.2, label="reference")
+            ax.plot(t, [math.degrees(x) for x in cols[f"est_{a}"]], "r-", lw=1.0, label="estimate")
+            ax.plot(t, [math.degrees(x) for x in cols[f"meas_{a}"]], "b:", lw=1.0, label="measurement")
+            ax.set_ylabel(f"{label} [deg]")
+            ax.grid(True, alpha=0.3)
+        axes[0].legend(loc="upper right", fontsize=8)
+        axes[-1].set_xlabel("time [s]")
+        fig.suptitle("Test rig: attitude references, estimates and measurements (cf. the paper's Fig. 15)")
+        fig.tight_layout()
+        fig.savefig(log_dir / "rig_attitude.png", dpi=110)
+        plt.close(fig)
+    return out
+
+
+def format_rig_table(m: dict[str, Any]) -> str:
+    lines = [f"attitude MSE [rad^2] over {m['duration_s']:.1f} s ({m['samples']} cycles)",
+             f"{'':6} {'ref-meas':>11} {'ref-est':>11} {'est-meas':>11}"]
+    for a in ANGLES:
+        r = m["mse_rad2"][a]
+        lines.append(f"{a:6} {r['ref_vs_meas']:11.3e} {r['ref_vs_est']:11.3e} {r['est_vs_meas']:11.3e}")
+    return "\n".join(lines)
