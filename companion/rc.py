@@ -109,10 +109,19 @@ def mode_slot(x: float, slots: int = MODE_SLOTS) -> int:
     return max(1, min(slots, s))
 
 
+def switch_on(x: float, threshold: float) -> bool:
+    """PX4 v1.15 ``RCUpdate::getRCSwitchOnOffPosition``: the channel rescaled to 0..1 is ON above
+    ``threshold``; a negative threshold inverts the switch (ON below −threshold)."""
+    value = 0.5 * x + 0.5
+    if threshold < 0.0:
+        value = -value
+    return value > threshold
+
+
 def sticks_from_pwm(pwm_us: Sequence[float], rc_map: RcMap = FS_I6) -> Sticks:
     def x(n: int) -> float:
         return rc_map.channel(n).normalise(pwm_us[n - 1]) if 0 < n <= len(pwm_us) else 0.0
-    kill = (0.5 * x(rc_map.kill) + 0.5) > rc_map.kill_threshold if rc_map.kill else False
+    kill = switch_on(x(rc_map.kill), rc_map.kill_threshold) if rc_map.kill else False
     return Sticks(roll=x(rc_map.roll), pitch=x(rc_map.pitch), yaw=x(rc_map.yaw), throttle=x(rc_map.throttle),
                   mode_slot=mode_slot(x(rc_map.mode)) if rc_map.mode else 1, kill=kill)
 
@@ -128,7 +137,8 @@ def pwm_from_sticks(s: Sticks, rc_map: RcMap = FS_I6, n_channels: int = 8) -> li
         centre = -1.05 + (s.mode_slot - 0.5) * 2.1 / MODE_SLOTS
         out[rc_map.mode - 1] = rc_map.channel(rc_map.mode).pwm(max(-1.0, min(1.0, centre)))
     if rc_map.kill:
-        out[rc_map.kill - 1] = rc_map.channel(rc_map.kill).pwm(1.0 if s.kill else -1.0)
+        up = s.kill if rc_map.kill_threshold >= 0.0 else not s.kill     # an inverted switch: ON when low
+        out[rc_map.kill - 1] = rc_map.channel(rc_map.kill).pwm(1.0 if up else -1.0)
     return out
 
 
@@ -202,20 +212,40 @@ STICK_SCRIPT_SCHEMA = Schema({
 })
 
 
+TIME_FROM = ("start", "armed")
+
+
 class StickTrack:
     """Stick positions over time: each row holds until the next (a pilot's moves are steps).
-    A recorded file (CSV) also keeps its raw PWM rows, which :meth:`pwm_at` sends unchanged."""
+    A recorded file (CSV) also keeps its raw PWM rows, which :meth:`pwm_at` sends unchanged.
+
+    ``time_from``: what ``t_s`` counts from on a receiver (the bridge): ``start`` = the vehicle's
+    time since the bridge started; ``armed`` = since the vehicle first armed, the first row held
+    until then (a scripted pilot who waits for the companion to arm the vehicle: the same moves
+    at the same instants of the flight however long the autopilot took to boot and align)."""
 
     def __init__(self, times_s: Sequence[float], sticks: Sequence[Sticks], source: str = "<sticks>",
-                 pwm: Sequence[Sequence[int]] | None = None):
+                 pwm: Sequence[Sequence[int]] | None = None, time_from: str = "start"):
         if not times_s or len(times_s) != len(sticks):
             raise ConfigError(source, None, "a stick track needs at least one row")
         if any(b < a for a, b in zip(times_s, times_s[1:])):
             raise ConfigError(source, None, "stick times must not go backwards")
+        if time_from not in TIME_FROM:
+            raise ConfigError(source, "time_from", f"must be one of {', '.join(TIME_FROM)}, got {time_from!r}")
         self.times_s = list(times_s)
         self.sticks = list(sticks)
         self.source = source
         self.pwm = [list(r) for r in pwm] if pwm is not None else None
+        self.time_from = time_from
+
+    def track_time(self, vehicle_s: float, armed_at_s: float | None) -> float:
+        """The track's time at vehicle time ``vehicle_s`` (the vehicle first armed at
+        ``armed_at_s``, None = not yet)."""
+        if self.time_from == "start":
+            return vehicle_s
+        if armed_at_s is None:
+            return self.times_s[0]
+        return self.times_s[0] + max(0.0, vehicle_s - armed_at_s)
 
     def _index(self, t_s: float) -> int | None:
         if t_s < self.times_s[0]:
@@ -272,12 +302,15 @@ def load_stick_track(path: str | Path, rc_map: RcMap = FS_I6) -> StickTrack:
     items = data.get("sticks") if isinstance(data, dict) else None
     if not isinstance(items, list) or not items:
         raise ConfigError(path, "sticks", "must be a non-empty list of {t_s, roll, pitch, yaw, throttle, mode_slot, kill}")
+    unknown = sorted(set(data) - {"sticks", "time_from"})
+    if unknown:
+        raise ConfigError(path, unknown[0], "unknown key (a stick script has 'sticks' and optionally 'time_from')")
     times, sticks = [], []
     for i, item in enumerate(items):
         d = STICK_SCRIPT_SCHEMA.validate(item, path, f"sticks[{i}].")
         times.append(d["t_s"])
         sticks.append(Sticks(d["roll"], d["pitch"], d["yaw"], d["throttle"], d["mode_slot"], d["kill"]))
-    return StickTrack(times, sticks, str(path))
+    return StickTrack(times, sticks, str(path), time_from=str(data.get("time_from", "start")))
 
 
 # --------------------------------------------------------------------------- PX4's parameters

@@ -144,7 +144,9 @@ def px4_definitions(vehicle: VehicleParams) -> list[ParamDef]:
         _i("RC_MAP_FLTMODE", 0, 0, 18, "flight-mode switch channel (6 slots, COM_FLTMODE1..6)"),
         _i("RC_MAP_KILL_SW", 0, 0, 18, "kill switch channel"),
         _i("RC_MAP_ARM_SW", 0, 0, 18, "arm switch channel (stored; the stick gesture arms)", honoured=False),
-        _f("RC_KILLSWITCH_TH", 0.75, -1.0, 1.0, "kill switch ON above this (of 0..1)"),
+        _f("RC_KILLSWITCH_TH", 0.75, -1.0, 1.0, "kill switch ON above this (of 0..1; negative: ON below -TH)"),
+        _i("RC_CHAN_CNT", 0, 0, 18, "channels of the RC calibration; 0 = not calibrated: PX4 takes no manual "
+           "control (no sticks, no mode switch, the kill switch only blocks arming)"),
         _f("COM_RC_LOSS_T", 0.5, 0.0, 35.0, "RC (and RC_CHANNELS_OVERRIDE) taken as lost after this [s]"),
         _i("MAN_ARM_GESTURE", 1, 0, 1, "arm: throttle low + yaw right; disarm: throttle low + yaw left"),
         _i("COM_RC_ARM_HYST", 1000, 100, 1500, "the gesture must be held this long [ms]"),

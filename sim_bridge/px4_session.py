@@ -59,6 +59,9 @@ class Px4HilSession:
     params_file: Path | None = DEFAULT_PARAMS
     speed: float | None = None          # the bridge's --speed (None: as fast as PX4 answers)
     ekf_timeout_s: int = 90
+    rig: str | None = None              # the bridge's --rig CONFIG (the vehicle on the test stand)
+    sticks: Path | None = None          # the bridge's --sticks FILE (RC_CHANNELS to PX4's simulator_mavlink)
+    extra_params_files: tuple = ()      # loaded after params_file (e.g. the rig's RC setup)
     bridge: subprocess.Popen | None = None
     px4: Px4Sitl | None = None
     params: dict = field(default_factory=dict)
@@ -75,6 +78,10 @@ class Px4HilSession:
                "--link", f"tcpin://127.0.0.1:{SIMULATOR_TCP_PORT}", "--log", str(self.truth_path)]
         if self.speed:
             cmd += ["--speed", f"{self.speed:g}"]
+        if self.rig:
+            cmd += ["--rig", str(self.rig)]
+        if self.sticks:
+            cmd += ["--sticks", str(self.sticks)]
         self._bridge_out = open(self.out_dir / "bridge.out", "w")
         env = dict(os.environ, PYTHONUNBUFFERED="1")
         self.bridge = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=self._bridge_out, text=True,
@@ -93,6 +100,8 @@ class Px4HilSession:
                 # before PX4's EKF aligns and long before arming; the control allocator and the
                 # controllers take CA_*/MC_*/MPC_* changes while running
                 self.params = self.px4.load_params_file(self.params_file)
+            for f in self.extra_params_files:
+                self.params.update(self.px4.load_params_file(f))
             self.px4.wait_ekf(self.ekf_timeout_s)
         except BaseException:
             self.stop()          # no PX4 or bridge left behind

@@ -7,6 +7,7 @@ from __future__ import annotations
 
 import json
 import math
+import sys
 
 import numpy as np
 
@@ -74,3 +75,157 @@ def test_companion_fly_rig_over_a_pty_at_921600_flies_the_sticks_and_yields_to_t
         assert math.isfinite(m["mse_rad2"][a]["ref_vs_meas"]) and m["mse_rad2"][a]["est_vs_meas"] < 1e-4
     assert (log_dir / "attitude_mse.txt").exists() and (log_dir / "rig_attitude.png").stat().st_size > 10000
     assert "attitude MSE" in out
+    # against the bridge's truth (written when the bridge stopped): `companion plot LOGDIR --truth`
+    r = subprocess.run([sys.executable, "-m", "companion.cli", "plot", str(log_dir), "--truth", str(truth),
+                        "--no-plots"], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert r.returncode == 0, r.stderr
+    assert "ref-true" in r.stdout and "meas-true" in r.stdout
+    m = json.loads((log_dir / "rig_metrics.json").read_text())
+    assert m["truth"] == str(truth) and m["truth_samples"] == m["samples"]
+    for a in ("phi", "theta", "psi"):
+        row = m["mse_rad2"][a]
+        # the hover scenario has no sensor noise: the bridge's ATTITUDE is its truth (measured 5e-18
+        # rad^2, float rounding), so against the truth the table says what it said against ATTITUDE
+        assert row["meas_vs_true"] < 1e-12, (a, row)
+        assert abs(row["est_vs_true"] - row["est_vs_meas"]) < 1e-9, (a, row)
+        assert abs(row["ref_vs_true"] - row["ref_vs_meas"]) < 1e-9, (a, row)
+
+
+KILL_T_S = 4.0           # the kill switch (SwA) goes on here, the companion flying in Offboard
+
+
+def test_kill_switch_through_the_companion_stops_commanding_says_so_and_exits(tmp_path):
+    """The pilot's kill switch while the companion flies: the bridge (as PX4) cuts the motors
+    in that control period; the companion stops commanding in the callback of the RC_CHANNELS
+    that carries it (no setpoint for a later instant), says so, sends no mode command, writes
+    its table and exits 3."""
+    import subprocess
+
+    sticks = tmp_path / "kill.yaml"
+    sticks.write_text("sticks:\n"
+                      "  - {t_s: 0.0, throttle: 0.0, mode_slot: 1}\n"
+                      "  - {t_s: 2.5, throttle: 0.0, roll: 0.4, mode_slot: 1}\n"
+                      f"  - {{t_s: {KILL_T_S}, throttle: 0.0, roll: 0.4, mode_slot: 1, kill: true}}\n")
+    truth = tmp_path / "truth.npz"
+    bridge, ready = start_bridge(["udpin://127.0.0.1:0"], truth, scenario="hover",
+                                 extra=("--rig", "f450_stand", "--sticks", str(sticks)))
+    port = ready["links"][0]["local"][1]
+    log_dir = tmp_path / "rig"
+    cfg = tmp_path / "companion.yaml"
+    cfg.write_text("flight:\n  end_wait_s: 0.5\n")
+    cmd = companion_cmd(f"udpout://127.0.0.1:{port}", log_dir, "--rig", "--arming", "auto", "--input-max-age", "1",
+                        "--duration", "30", "--config", str(cfg))
+    comp = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    with Processes(comp, bridge) as pr:
+        out, err = comp.communicate(timeout=120)
+    assert comp.returncode == 3, err[-3000:]
+    assert "kill switch on" in err + out
+    summary = json.loads((log_dir / "summary.json").read_text())
+    ev = summary["pilot_event"]
+    assert ev and ev["why"].startswith("kill switch on"), summary
+    assert abs(ev["rc_time_s"] - KILL_T_S) < 0.021                 # the receiver's 50 Hz frame
+    assert ev["last_setpoint_time_ms"] <= round(ev["rc_time_s"] * 1000) + 4
+    events = [json.loads(line) for line in (log_dir / "events.jsonl").read_text().splitlines()]
+    kinds = [e["kind"] for e in events]
+    assert "takeover" in kinds and kinds[-1] == "end"
+    after = events[kinds.index("takeover"):]
+    # no hand-back request, no safe action after the pilot's kill: PX4's own logic has the vehicle
+    assert not any(e["kind"] in ("handback", "safety") or "request" in e["message"] for e in after), after
+    bs = bridge_summary(pr.bridge_out)
+    assert bs["rc"]["kills"] == 1 and bs["rc"]["killed"]
+    from companion.flightlog import FlightLog
+
+    log = FlightLog.load(truth)
+    t = np.asarray(log.t).ravel()
+    u = np.asarray(log.motor_cmd)
+    flying = (t > 2.0) & (t < KILL_T_S - 0.01)
+    assert np.all(u[flying].mean(axis=1) > 0.2)                     # the companion flew it (hover 0.31)
+    assert np.all(u[t >= KILL_T_S + 0.004] == 0.0)                 # motors off from the kill on
+    m = json.loads((log_dir / "rig_metrics.json").read_text())
+    assert m["samples"] > 0 and (log_dir / "attitude_mse.txt").exists()
+
+
+def test_attitude_reference_csv_loads_and_bad_cells_name_file_line_and_column(tmp_path):
+    import pytest
+
+    from companion.config import ConfigError
+    from companion.rc import StickTrack
+    from companion.rig_reference import AttitudeReference, load_rig_reference
+
+    f = tmp_path / "att.csv"
+    f.write_text("t_s,roll_deg,pitch_deg,yaw_deg\n0,0,0,0\n1,0,0,0\n1,10,0,0\n2,10,-5,0\n3,0,0,30\n")
+    ref = load_rig_reference(f)
+    assert isinstance(ref, AttitudeReference) and ref.duration_s == 3.0
+    assert ref.at(0.5) == (0.0, 0.0, 0.0, 0.0)
+    assert math.degrees(ref.at(1.0)[0]) == pytest.approx(10.0)            # a repeated time is a step
+    r = ref.at(2.5)                                                        # linear between rows
+    assert [math.degrees(x) for x in r[:3]] == pytest.approx([5.0, -2.5, 15.0])
+    assert math.degrees(r[3]) == pytest.approx(30.0)                       # yaw rate 30 deg/s on that segment
+    assert ref.at(9.0)[:3] == pytest.approx((0.0, 0.0, math.radians(30.0)))
+    g = tmp_path / "rad.csv"
+    g.write_text("t,roll_rad,pitch_rad,yaw_rad\n0,0.1,0,0\n")
+    assert load_rig_reference(g).at(0.0)[0] == pytest.approx(0.1)
+    assert isinstance(load_rig_reference(ROOT / "configs" / "sticks" / "rig_steps.yaml"), StickTrack)
+    for text, where, what in [
+        ("t_s,roll_deg,pitch_deg\n0,0,0\n", "line 1", "yaw"),
+        ("t_s,roll_deg,pitch_deg,yaw_deg,thrust\n0,0,0,0,1\n", "line 1, column 5", "unknown column 'thrust'"),
+        ("t_s,roll_deg,pitch_deg,yaw_deg\n0,0,0,0\n1,abc,0,0\n", "line 3, column 2 (roll_deg)", "not a number"),
+        ("t_s,roll_deg,pitch_deg,yaw_deg\n0,0,0,0\n1,0,nan,0\n", "line 3, column 3 (pitch_deg)", "not finite"),
+        ("t_s,roll_deg,pitch_deg,yaw_deg\n0,0,0,0\n1,95,0,0\n", "line 3, column 2 (roll_deg)", "out of range"),
+        ("t_s,roll_deg,pitch_deg,yaw_deg\n2,0,0,0\n1,0,0,0\n", "line 3, column 1 (t_s)", "backwards"),
+        ("t_s,roll_deg,pitch_deg,yaw_deg\n0,0,0\n", "line 2", "expected 4 columns"),
+        ("t_s,roll_deg,pitch_deg,yaw_deg\n", "line 2", "no rows"),
+    ]:
+        bad = tmp_path / "bad.csv"
+        bad.write_text(text)
+        with pytest.raises(ConfigError) as e:
+            load_rig_reference(bad)
+        assert str(e.value).startswith(f"{bad}: {where}") and what in str(e.value), str(e.value)
+
+
+def test_companion_fly_rig_flies_an_attitude_reference_csv_and_hands_back(tmp_path):
+    """--reference with a plain attitude CSV (yaw relative to the start heading) on the simulated
+    stand: the references are the file's, the vehicle follows them, the flight ends with the
+    duration (exit 0) and the vehicle handed to the pilot in Stabilized."""
+    import csv
+    import subprocess
+
+    ref = tmp_path / "attitude.csv"
+    ref.write_text("t_s,roll_deg,pitch_deg,yaw_deg\n0,0,0,0\n1,0,0,0\n1,10,0,0\n2,10,0,0\n2,0,-8,0\n"
+                   "3,0,-8,0\n3,0,0,0\n4,0,0,30\n")
+    sticks = tmp_path / "idle.yaml"          # the pilot's transmitter on, sticks idle, SwC up (Stabilized)
+    sticks.write_text("sticks:\n  - {t_s: 0.0, throttle: 0.0, mode_slot: 1}\n")
+    truth = tmp_path / "truth.npz"
+    bridge, ready = start_bridge(["udpin://127.0.0.1:0"], truth, scenario="hover",
+                                 extra=("--rig", "f450_stand", "--sticks", str(sticks)))
+    port = ready["links"][0]["local"][1]
+    log_dir = tmp_path / "rig"
+    cfg = tmp_path / "companion.yaml"
+    cfg.write_text("flight:\n  end_wait_s: 0.5\n")
+    cmd = companion_cmd(f"udpout://127.0.0.1:{port}", log_dir, "--rig", "--arming", "auto", "--input-max-age", "1",
+                        "--reference", str(ref), "--duration", "5", "--config", str(cfg))
+    comp = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    with Processes(comp, bridge):
+        out, err = comp.communicate(timeout=120)
+    assert comp.returncode == 0, err[-3000:]
+    summary = json.loads((log_dir / "summary.json").read_text())
+    assert summary["reference"] == str(ref) and summary["pilot_event"] is None
+    rows = [r for r in csv.DictReader(open(log_dir / "signals.csv")) if r["phase"] == "FLY"]
+    t0 = float(rows[0]["t_s"])
+    psi0 = float(rows[0]["meas_psi"])
+
+    def at(ts, key):
+        r = min(rows, key=lambda r: abs(float(r["t_s"]) - t0 - ts))
+        return math.degrees(float(r[key]))
+    assert at(1.8, "sig_rig_ref_phi") == pytest_approx(10.0) and abs(at(1.8, "meas_phi") - 10.0) < 1.0
+    assert at(2.8, "sig_rig_ref_theta") == pytest_approx(-8.0) and abs(at(2.8, "meas_theta") + 8.0) < 1.0
+    assert at(3.5, "sig_rig_ref_psi") - math.degrees(psi0) == pytest_approx(15.0, abs=0.3)
+    assert abs(at(4.6, "meas_psi") - math.degrees(psi0) - 30.0) < 2.0
+    events = (log_dir / "events.jsonl").read_text()
+    assert "handback" in events and "STABILIZED request: ACCEPTED" in events
+
+
+def pytest_approx(x, abs=0.05):
+    import pytest
+
+    return pytest.approx(x, abs=abs)

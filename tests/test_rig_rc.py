@@ -136,3 +136,46 @@ def test_bad_stick_file_on_the_command_line_exits_2(tmp_path):
     r = subprocess.run([sys.executable, "-m", "sim_bridge.cli", "run", "--rig", "f450_stand", "--sticks", str(f),
                         "--lockstep", "--duration", "0.1"], capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "sticks[0].roll" in r.stderr
+
+
+def test_uncalibrated_rc_is_no_manual_control_but_the_kill_switch_still_blocks_arming(tmp_path):
+    """RC_CHAN_CNT 0 (no QGC calibration), as measured on PX4 v1.15.3 SITL: input_rc follows the
+    receiver, manual_control_setpoint is never published, the mode switch does nothing, arming
+    is refused while the kill switch is on ("Preflight Fail: Kill switch engaged")."""
+    ap, sent = _px4(tmp_path, "sticks:\n  - {t_s: 0, throttle: 0, mode_slot: 1, kill: true}\n"
+                              "  - {t_s: 0.5, throttle: 0, mode_slot: 6, kill: true}\n")
+    ap.params.set("RC_CHAN_CNT", 0)
+    _run(ap, 1.0)
+    assert ap.rc_pwm is not None and ap.rc_sticks is None
+    assert ap.mode == "AUTO_LOITER" and ap.rc_counters["mode_switches"] == 0 and not ap.killed
+    assert ap.arm_check() == "Arming denied: kill switch engaged"
+
+
+def test_inverted_kill_threshold_and_a_stick_track_timed_from_arming(tmp_path):
+    from companion.rc import RcMap, load_stick_track, sticks_from_pwm, switch_on
+
+    # PX4's getRCSwitchOnOffPosition: a negative threshold inverts the switch
+    assert switch_on(1.0, 0.75) and not switch_on(-1.0, 0.75)
+    assert switch_on(-1.0, -0.25) and not switch_on(1.0, -0.25)
+    inv = RcMap(kill_threshold=-0.25)
+    assert pwm_from_sticks(Sticks(kill=True), inv)[5] == 1000 and sticks_from_pwm([1500] * 5 + [1000], inv).kill
+    f = tmp_path / "armed.yaml"
+    f.write_text("time_from: armed\nsticks:\n  - {t_s: 0, throttle: 0, mode_slot: 1}\n"
+                 "  - {t_s: 1.0, throttle: 0, roll: 0.5, mode_slot: 1}\n")
+    tr = load_stick_track(f)
+    assert tr.track_time(100.0, None) == 0.0 and tr.at(tr.track_time(100.0, None)).roll == 0.0
+    assert tr.at(tr.track_time(13.0, 12.0)).roll == 0.5 and tr.at(tr.track_time(12.9, 12.0)).roll == 0.0
+    g = tmp_path / "bad.yaml"
+    g.write_text("time_from: boot\nsticks:\n  - {t_s: 0}\n")
+    with pytest.raises(Exception, match="time_from"):
+        load_stick_track(g)
+    # on the bridge: the roll step comes 1 s after the gesture armed the vehicle, whenever that was
+    ap, sent = _px4(tmp_path, "time_from: armed\nsticks:\n  - {t_s: 0, throttle: -1.0, yaw: 1.0, mode_slot: 1}\n"
+                              "  - {t_s: 1.0, throttle: 0.0, roll: 0.6, mode_slot: 1}\n")
+    armed_at = []
+    _run(ap, 1.6, lambda a: armed_at.append(a.t_us) if a.armed and not armed_at else None)
+    assert armed_at and ap.rc_sticks.roll == 0.0 and ap.rc_sticks.yaw == 1.0     # still the first row
+    seen = []
+    _run(ap, 1.5, lambda a: seen.append((a.t_us, a.rc_sticks.roll)))
+    first = next(t for t, r in seen if r > 0.5)
+    assert 1.0e6 <= first - armed_at[0] <= 1.0e6 + 8000         # one to two control periods of detection

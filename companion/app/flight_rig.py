@@ -8,8 +8,10 @@ configured value. The references come from
 * the pilot's sticks, as PX4's Stabilized maps them (companion.rc.StabilizedReference with
   PX4's own MPC_MAN_TILT_MAX, MPC_MAN_Y_MAX, MPC_THR_HOVER ... read from the autopilot), read
   from the RC_CHANNELS stream with PX4's RC mapping and calibration (RC_MAP_*, RCn_*); or
-* a reference file: a stick script (YAML) or recorded stick file (CSV), mapped the same way,
-  its time = time since the flight started.
+* a reference file (``companion.rig_reference``): a stick script (YAML) or recorded stick file
+  (CSV), mapped the same way, or a plain attitude reference (CSV ``t_s,roll_deg,pitch_deg,yaw_deg``:
+  roll and pitch absolute, yaw relative to the heading at the start, linear between rows; the
+  thrust is ``--thrust`` or PX4's MPC_THR_HOVER); its time = time since the flight started.
 
 The pilot always wins. Besides the HEARTBEAT rule of every flight (not OFFBOARD any more →
 the companion stops commanding in that message's callback), the companion watches the RC
@@ -49,6 +51,7 @@ from ..rc import (
     sticks_from_pwm,
     sticks_mapped,
 )
+from ..rig_reference import AttitudeReference
 from .flight import Flight
 from .flight_defs import (
     FLYING,
@@ -76,7 +79,9 @@ class RigFlight(Flight):
                  thrust_norm: float | None = None, status=None, vehicle_params=None):
         super().__init__(cfg, controller, _NoTrajectory(), duration_s, log_dir, status=status,
                          vehicle_params=vehicle_params)
-        self.reference_track = reference          # companion.rc.StickTrack, or None = the pilot's sticks
+        # companion.rc.StickTrack or companion.rig_reference.AttitudeReference; None = the pilot's sticks
+        self.reference_track = reference
+        self._psi0 = 0.0                          # the heading at the start (an attitude reference's yaw 0)
         self.fixed_thrust = thrust_norm
         self.rc_map = None
         self.stab = None
@@ -133,7 +138,7 @@ class RigFlight(Flight):
     # ------------------------------------------------------------------ start-up
     async def _request_streams(self) -> None:
         await super()._request_streams()
-        names = list(RC_MAP_PARAMS) + list(STABILIZED_PARAMS) + ["COM_RC_IN_MODE"] + \
+        names = list(RC_MAP_PARAMS) + list(STABILIZED_PARAMS) + ["COM_RC_IN_MODE", "RC_CHAN_CNT"] + \
             [f"COM_FLTMODE{k}" for k in range(1, 7)]
         for name in names:
             self.px4_rc[name] = await self._read_param(name)
@@ -156,6 +161,17 @@ class RigFlight(Flight):
             if rc_mode is not None and int(rc_mode) in (1, 4):
                 raise FlightRefused(f"references from the sticks, but PX4 ignores RC input (COM_RC_IN_MODE "
                                     f"{int(rc_mode)}; 0 = RC transmitter)")
+        chan_cnt = self.px4_rc.get("RC_CHAN_CNT")
+        if chan_cnt is not None and int(chan_cnt) <= 0 and sticks_mapped(self.rc_map):
+            # PX4 v1.15 rc_update: manual_control_input.valid only with RC_CHAN_CNT > 0; without it PX4
+            # publishes no manual_control_setpoint: no Stabilized on the sticks, no mode switch, no kill
+            # in flight (measured on PX4 v1.15.3 SITL)
+            why = ("PX4's RC is not calibrated (RC_CHAN_CNT 0): PX4 v1.15 then ignores the sticks, the mode switch "
+                   "and, in flight, the kill switch; calibrate the radio in QGC or load "
+                   "firmware_params/px4_pixhawk6x_f450_rig_fsi6.params")
+            if self.reference_track is None:
+                raise FlightRefused(why)
+            self.event("warning", why + ": the pilot's way back is a ground station")
         if not self.rc_map.kill or not self.rc_map.mode:
             self.event("warning", "PX4 has no kill switch (RC_MAP_KILL_SW) or mode switch (RC_MAP_FLTMODE) "
                                   "mapped: the pilot's way back is a ground station")
@@ -181,6 +197,7 @@ class RigFlight(Flight):
         self.safety.set_origin(*meas.pos_ned_m)
         self._t0 = meas.t_s
         self.stab.reset(meas.euler_rad[2])
+        self._psi0 = meas.euler_rad[2]
         self._slot_at_start = self.rc_sticks.mode_slot if self.rc_sticks is not None else None
         self._seq_cmd = None
         self.set_phase("FLY")
@@ -205,16 +222,23 @@ class RigFlight(Flight):
         if bad:
             self._safe_action(bad)
             return
-        s = self._sticks_now(t_traj)
-        if s is None or (self.reference_track is None and meas.t_s - self.rc_t_s > 0.5):
-            self._safe_action("no RC_CHANNELS from PX4 for 0.5 s: no references")
-            return
-        prev = self._last_ref_t
-        dt = elapsed_s(meas.t_s, prev) if prev is not None else 0.0
-        self._last_ref_t = meas.t_s
-        q, thrust_stick, yaw_rate = self.stab.update(s, max(0.0, dt), meas.euler_rad[2])
-        phi_d, theta_d, psi_d = quat_to_euler(q)
-        thrust = self.fixed_thrust if self.fixed_thrust is not None else thrust_stick
+        ref = self.reference_track
+        if isinstance(ref, AttitudeReference):
+            phi_d, theta_d, dpsi, yaw_rate = ref.at(t_traj)
+            psi_d = math.remainder(self._psi0 + dpsi, 2.0 * math.pi)
+            thrust = self.fixed_thrust if self.fixed_thrust is not None else self.stab.p.thr_hover
+            s = self.rc_sticks            # logged only
+        else:
+            s = self._sticks_now(t_traj)
+            if s is None or (ref is None and meas.t_s - self.rc_t_s > 0.5):
+                self._safe_action("no RC_CHANNELS from PX4 for 0.5 s: no references")
+                return
+            prev = self._last_ref_t
+            dt = elapsed_s(meas.t_s, prev) if prev is not None else 0.0
+            self._last_ref_t = meas.t_s
+            q, thrust_stick, yaw_rate = self.stab.update(s, max(0.0, dt), meas.euler_rad[2])
+            phi_d, theta_d, psi_d = quat_to_euler(q)
+            thrust = self.fixed_thrust if self.fixed_thrust is not None else thrust_stick
         try:
             out = self.controller.update_attitude(meas, phi_d, theta_d, psi_d, yaw_rate, thrust)
         except Exception as exc:   # noqa: BLE001 - the numerical core must not take the process down
@@ -235,8 +259,11 @@ class RigFlight(Flight):
         self._healthy = observer_healthy(out)
         sig = dict(out.signals)
         sig.update(rig_ref_phi=phi_d, rig_ref_theta=theta_d, rig_ref_psi=psi_d, rig_ref_yaw_rate=yaw_rate,
-                   rig_thrust=thrust, rc_roll=s.roll, rc_pitch=s.pitch, rc_yaw=s.yaw, rc_throttle=s.throttle,
-                   rc_mode_slot=float(s.mode_slot), rc_kill=float(s.kill))
+                   rig_thrust=thrust)
+        nan = math.nan      # the same columns every row (an attitude reference without RC: NaN)
+        sig.update(rc_roll=s.roll if s else nan, rc_pitch=s.pitch if s else nan, rc_yaw=s.yaw if s else nan,
+                   rc_throttle=s.throttle if s else nan, rc_mode_slot=float(s.mode_slot) if s else nan,
+                   rc_kill=float(s.kill) if s else nan)
         out = type(out)(out.setpoint, out.estimate, sig)
         self._log_row(meas, None, out, out.setpoint, now, age, sent=True, cycle_us=(sent - now) * 1e6,
                       latency_us=(sent - self._pending_att_local) * 1e6)
@@ -274,8 +301,14 @@ class RigFlight(Flight):
 
 
 # ---------------------------------------------------------------------- evaluation
-def evaluate_rig_log(log_dir: Path, plots: bool = True) -> dict[str, Any]:
-    """The attitude MSE table (rad²) and the Figure 15 plot of a rig flight's signals.csv."""
+def evaluate_rig_log(log_dir: Path, plots: bool = True, truth: str | Path | None = None) -> dict[str, Any]:
+    """The attitude MSE table (rad²) and the Figure 15 plot of a rig flight's signals.csv.
+
+    With ``truth`` (the bridge's truth log, ``sim-bridge run|hil --log``; written when the bridge
+    stops, so after the flight: ``companion plot LOGDIR --truth FILE``) the true attitude is
+    interpolated at the measurement times (the vehicle clock: the bridge's own, or PX4's in a
+    lockstep HIL session, where PX4's clock is HIL_SENSOR.time_usec) and the table gains
+    reference vs truth, estimate vs truth and measurement vs truth (the autopilot's estimate)."""
     log_dir = Path(log_dir)
     cols: dict[str, list[float]] = {}
     with open(log_dir / "signals.csv", newline="") as f:
@@ -298,12 +331,21 @@ def evaluate_rig_log(log_dir: Path, plots: bool = True) -> dict[str, Any]:
         d = [x for x in d if math.isfinite(x)]
         return math.fsum(x * x for x in d) / len(d) if d else math.nan
 
+    true = _true_attitude(truth, cols["t_s"]) if truth is not None else None
     table = {}
     for a in ANGLES:
         ref, meas, est = cols[f"sig_rig_ref_{a}"], cols[f"meas_{a}"], cols[f"est_{a}"]
         table[a] = {"ref_vs_meas": err(ref, meas, a), "ref_vs_est": err(ref, est, a), "est_vs_meas": err(est, meas, a)}
+        if true is not None:
+            table[a].update(ref_vs_true=err(ref, true[a], a), est_vs_true=err(est, true[a], a),
+                            meas_vs_true=err(meas, true[a], a))
     out = {"format": RIG_METRICS_FORMAT, "samples": n, "duration_s": t[-1], "mse_rad2": table,
-           "note": "MSE over the FLY phase; meas = the autopilot's attitude (ATTITUDE), est = the observer's"}
+           "truth": str(truth) if truth is not None else None,
+           "note": "MSE over the FLY phase; meas = the autopilot's attitude (ATTITUDE), est = the observer's"
+                   + ("; true = the bridge's truth at the measurement times" if true is not None else
+                      "; no truth log given (companion plot LOGDIR --truth FILE)")}
+    if true is not None:
+        out["truth_samples"] = int(sum(1 for x in true["phi"] if math.isfinite(x)))
     (log_dir / "rig_metrics.json").write_text(jsonio.dumps(out, indent=2) + "\n")
     (log_dir / "attitude_mse.txt").write_text(format_rig_table(out) + "\n")
     if plots:
@@ -317,6 +359,8 @@ def evaluate_rig_log(log_dir: Path, plots: bool = True) -> dict[str, Any]:
             ax.plot(t, [math.degrees(x) for x in cols[f"sig_rig_ref_{a}"]], "k--", lw=1.2, label="reference")
             ax.plot(t, [math.degrees(x) for x in cols[f"est_{a}"]], "r-", lw=1.0, label="estimate")
             ax.plot(t, [math.degrees(x) for x in cols[f"meas_{a}"]], "b:", lw=1.0, label="measurement")
+            if true is not None:
+                ax.plot(t, [math.degrees(x) for x in true[a]], "g-", lw=0.6, alpha=0.7, label="truth")
             ax.set_ylabel(f"{label} [deg]")
             ax.grid(True, alpha=0.3)
         axes[0].legend(loc="upper right", fontsize=8)
@@ -328,10 +372,36 @@ def evaluate_rig_log(log_dir: Path, plots: bool = True) -> dict[str, Any]:
     return out
 
 
+def _true_attitude(truth: str | Path, t_s: list[float]) -> dict[str, list[float]]:
+    """The truth log's attitude at the companion's vehicle times (NaN outside the log)."""
+    import numpy as np  # noqa: PLC0415
+
+    from ..flightlog import FlightLog  # noqa: PLC0415
+
+    try:
+        log = FlightLog.load(Path(truth))
+        tt = np.asarray(log["t"], dtype=float).ravel()
+        eul = np.unwrap(np.asarray(log["euler"], dtype=float), axis=0)
+    except Exception as exc:   # noqa: BLE001 - a truth log that cannot be read is the caller's error
+        raise ValueError(f"{truth}: not a readable truth log ({type(exc).__name__}: {exc})") from None
+    q = np.asarray(t_s, dtype=float)
+    out = {}
+    for j, a in enumerate(ANGLES):
+        v = np.interp(q, tt, eul[:, j], left=np.nan, right=np.nan)
+        out[a] = (((v + np.pi) % (2 * np.pi)) - np.pi).tolist()
+    if not any(math.isfinite(x) for x in out["phi"]):
+        raise ValueError(f"{truth}: the truth log ({tt[0]:.2f}..{tt[-1]:.2f} s) does not cover the flight "
+                         f"({q[0]:.2f}..{q[-1]:.2f} s vehicle time)")
+    return out
+
+
 def format_rig_table(m: dict[str, Any]) -> str:
+    keys = [("ref_vs_meas", "ref-meas"), ("ref_vs_est", "ref-est"), ("est_vs_meas", "est-meas")]
+    if "ref_vs_true" in m["mse_rad2"][ANGLES[0]]:
+        keys += [("ref_vs_true", "ref-true"), ("est_vs_true", "est-true"), ("meas_vs_true", "meas-true")]
     lines = [f"attitude MSE [rad^2] over {m['duration_s']:.1f} s ({m['samples']} cycles)",
-             f"{'':6} {'ref-meas':>11} {'ref-est':>11} {'est-meas':>11}"]
+             f"{'':6} " + " ".join(f"{h:>11}" for _, h in keys)]
     for a in ANGLES:
         r = m["mse_rad2"][a]
-        lines.append(f"{a:6} {r['ref_vs_meas']:11.3e} {r['ref_vs_est']:11.3e} {r['est_vs_meas']:11.3e}")
+        lines.append(f"{a:6} " + " ".join(f"{r[k]:11.3e}" for k, _ in keys))
     return "\n".join(lines)

@@ -56,8 +56,10 @@ def register(subparsers) -> None:
                    help="fly attitude only on the test stand: observer + inner NDI-FTSMC loop, references "
                         "from the pilot's sticks as PX4's Stabilized maps them (or --reference)")
     r.add_argument("--reference", default=None, metavar="FILE",
-                   help="--rig: references from a stick script (YAML) or recorded stick file (CSV) instead "
-                        "of the live sticks; time = time since the flight started")
+                   help="--rig: references from a stick script (YAML), a recorded stick file (CSV t_s,ch1,...) "
+                        "or an attitude reference (CSV t_s,roll_deg,pitch_deg,yaw_deg; yaw relative to the start "
+                        "heading, linear between rows) instead of the live sticks; time = time since the flight "
+                        "started")
     r.add_argument("--thrust", type=float, default=None, metavar="T",
                    help="--rig: collective thrust 0..1 (default: the throttle stick through PX4's curve)")
     p.set_defaults(func=handler)
@@ -170,7 +172,7 @@ def rig_handler(args, out=sys.stdout) -> int:
     """``companion fly --rig``: attitude only on the stand (flight_rig.py)."""
     import math
 
-    from ..rc import load_stick_track
+    from ..rig_reference import load_rig_reference
     from ..vehicle import load_vehicle
     from .flight_rig import RigFlight, evaluate_rig_log, format_rig_table
     from .status import StatusView
@@ -192,7 +194,7 @@ def rig_handler(args, out=sys.stdout) -> int:
     if not hasattr(controller, "update_attitude"):
         raise ConfigError("command line", "--controller", f"{cc['name']} has no attitude-only loop "
                           f"(update_attitude); the rig flies ndi_ftsmc")
-    reference = load_stick_track(args.reference) if args.reference else None
+    reference = load_rig_reference(args.reference) if args.reference else None
     duration = args.duration if args.duration is not None else (
         reference.duration_s + 1.0 if reference is not None else 60.0)
     if not (math.isfinite(duration) and duration > 0):
@@ -212,7 +214,12 @@ def rig_handler(args, out=sys.stdout) -> int:
     print(f"companion: {summary['end_reason'] or summary['final_phase']} (exit {code}); loop "
           f"{summary['loop']['commanded_cycles']} cycles, misses {summary['loop']['deadline_misses']}", file=sys.stderr)
     try:
-        m = evaluate_rig_log(log_dir, plots=cfg["log"]["plots"])
+        truth = cfg["log"]["truth"]
+        if truth and not Path(truth).exists():
+            print(f"companion: truth log {truth} not there yet (the bridge writes it when it stops): "
+                  f"companion plot {log_dir} --truth {truth}", file=sys.stderr)
+            truth = None
+        m = evaluate_rig_log(log_dir, plots=cfg["log"]["plots"], truth=truth)
         print(format_rig_table(m), file=out)
         print(f"companion: rig metrics {log_dir / 'rig_metrics.json'}"
               + (f", plot {log_dir / 'rig_attitude.png'}" if cfg["log"]["plots"] else ""), file=out)

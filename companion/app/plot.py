@@ -1,4 +1,6 @@
-"""``companion plot LOGDIR``: any companion flight log → paper-style plots, the MSE table, metrics.json."""
+"""``companion plot LOGDIR``: any companion flight log → paper-style plots, the MSE table, metrics.json
+(a ``fly --rig`` log: the attitude MSE table, rig_metrics.json and the Figure 15 plot; with
+``--truth`` against the bridge's truth too)."""
 
 from __future__ import annotations
 
@@ -25,9 +27,31 @@ def handler(args) -> int:
         raise ConfigError(d, None, "not a companion log directory (no signals.csv)")
     if args.truth is not None and not Path(args.truth).exists():
         raise ConfigError(args.truth, None, "truth log not found")
+    if _is_rig_log(d):
+        from .flight_rig import evaluate_rig_log, format_rig_table
+
+        try:
+            m = evaluate_rig_log(d, plots=not args.no_plots, truth=args.truth)
+        except ValueError as exc:
+            raise ConfigError(args.truth or d, None, str(exc)) from None
+        print(format_rig_table(m))
+        print(f"metrics: {d / 'rig_metrics.json'}")
+        if not args.no_plots:
+            print(f"plot: {d / 'rig_attitude.png'}")
+        return 0
     metrics = evaluate_log_dir(d, truth=args.truth, plots=not args.no_plots)
     print_table(metrics, sys.stdout)
     print(f"metrics: {d / 'metrics.json'}")
     for p in metrics.get("plots", []):
         print(f"plot: {p}")
     return 0
+
+
+def _is_rig_log(d: Path) -> bool:
+    """A ``companion fly --rig`` log (its config.json says rig: true)."""
+    import json
+
+    try:
+        return bool(json.loads((d / "config.json").read_text()).get("rig"))
+    except (OSError, ValueError, AttributeError):
+        return False

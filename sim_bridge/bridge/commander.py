@@ -31,7 +31,7 @@ class Commander:
             return f"Arming denied: not possible in {DISPLAY[self.mode]} mode"
         if self.mode == "OFFBOARD" and not self._offboard_fresh():
             return "Arming denied: no offboard signal"
-        if self.killed or (self.rc_sticks is not None and self.rc_sticks.kill and self._rc_map.kill):
+        if self.killed or self.rc_switch_kill:
             return "Arming denied: kill switch engaged"
         if self.battery.fraction < self.params["BAT_LOW_THR"]:
             return f"Arming denied: low battery ({100 * self.battery.fraction:.0f}% remaining)"

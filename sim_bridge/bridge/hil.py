@@ -104,6 +104,7 @@ class HilSimulator:
         self.t_us = 0
         self.motors = (0.0, 0.0, 0.0, 0.0)
         self.armed = False
+        self.first_armed_us: int | None = None      # when PX4 first armed (a stick track's time_from: armed)
         self.steps = 0
         self._next_gps = 0
         self._next_state = 0
@@ -127,6 +128,8 @@ class HilSimulator:
             self.bad_actuator_msgs += 1
             return bool(msg.flags & 1)
         self.armed = bool(msg.mode & M.MAV_MODE_FLAG_SAFETY_ARMED)
+        if self.armed and self.first_armed_us is None:
+            self.first_armed_us = self.t_us
         self.motors = tuple(min(1.0, max(0.0, x)) for x in u) if self.armed else (0.0, 0.0, 0.0, 0.0)
         return bool(msg.flags & 1)
 
@@ -221,7 +224,8 @@ class HilSimulator:
                 *(int(max(-32767, min(32767, round(x / 9.80665 * 1000)))) for x in sf)))
         if self.rc_track is not None and self.t_us >= self._next_rc:
             self._next_rc = self.t_us + RC_PERIOD_US
-            pwm = self.rc_track.pwm_at(self.t_us * 1e-6)
+            armed_at = self.first_armed_us * 1e-6 if self.first_armed_us is not None else None
+            pwm = self.rc_track.pwm_at(self.rc_track.track_time(self.t_us * 1e-6, armed_at))
             ch = [65535] * 18
             for i, v in enumerate(pwm[:18]):
                 ch[i] = int(v)
@@ -410,6 +414,7 @@ async def _hil_main(args, scenario, vehicle, rig=None, track=None) -> int:
     summary = {"event": "summary", "mode": "hil", "sim_time_s": hil.t_us * 1e-6, "wall_time_s": wall,
                "steps": hil.steps, "free_run_steps": hil.free_run_steps, "stall_steps": hil.stall_steps,
                "rig": rig.name if rig is not None else None, "rc_channels_sent": hil.rc_msgs,
+               "first_armed_s": hil.first_armed_us * 1e-6 if hil.first_armed_us is not None else None,
                "stall_t_s": hil.stall_t_s[:20],
                "actuator_msgs": hil.actuator_msgs, "bad_actuator_msgs": hil.bad_actuator_msgs,
                "armed": hil.armed, "link": link.stats.as_dict()}

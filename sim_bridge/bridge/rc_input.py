@@ -2,14 +2,20 @@
 RC_CHANNELS_OVERRIDE over MAVLink, and what PX4's ``rc_update``, ``manual_control`` and
 ``commander`` make of them.
 
-* Receiver: ``rc_track`` (companion.rc.StickTrack, vehicle time since the bridge started)
-  gives the PWM channels every control period, as a receiver on the Pixhawk's RC port.
+* Receiver: ``rc_track`` (companion.rc.StickTrack: vehicle time since the bridge started, or
+  since the vehicle first armed with ``time_from: armed``) gives the PWM channels every control
+  period, as a receiver on the Pixhawk's RC port.
 * RC_CHANNELS_OVERRIDE (mavlink_receiver ``handle_message_rc_channels_override``): target
   system ours or 0; a channel of UINT16_MAX (and, for channels 9-18, 0) is ignored and reads
   0 µs, as in PX4. While overrides keep coming (within COM_RC_LOSS_T) they are the RC input;
   then the receiver again. (PX4 has both as input_rc publishers; one source here.)
 * COM_RC_IN_MODE 0, 2, 3 use RC input; 1 (joystick only) and 4 (none, the bridge's default)
-  ignore it. The sticks need RC_MAP_ROLL/PITCH/YAW/THROTTLE set, as PX4.
+  ignore it. The sticks need RC_MAP_ROLL/PITCH/YAW/THROTTLE set, and RC_CHAN_CNT > 0 (rc_update
+  marks manual_control_input valid only then, ``_rc_calibrated``; QGC's calibration writes it):
+  without it PX4 has no manual control at all (measured on PX4 v1.15.3 SITL: input_rc and
+  manual_control_switches follow the receiver, manual_control_setpoint is never published, the
+  mode switch does nothing), but the kill switch still blocks arming (health_and_arming_checks
+  reads manual_control_switches: "Preflight Fail: Kill switch engaged").
 * Mode switch (manual_control ``processSwitches``): the slot (RC_MAP_FLTMODE, 6 slots) asks
   for COM_FLTMODE<slot> when it *changes*; before the first switch state and while disarmed
   the current slot is applied; -1 = unassigned. The request goes through the commander's rules
@@ -50,6 +56,8 @@ class RcInput:
         self.rc_track = track
         self.rc_pwm: list[int] | None = None       # the channels PX4 has now (None: no RC)
         self.rc_sticks = None                       # companion.rc.Sticks, when used
+        self.rc_switch_kill = False                 # the kill switch as rc_update reads it (even unused)
+        self._rc_armed_at_us = None                 # when the vehicle first armed (time_from: armed)
         self.rc_source: str | None = None           # "receiver" | "override" | None
         self.killed = False
         self._kill_since_us = 0
@@ -93,12 +101,17 @@ class RcInput:
         if ov is not None and now - ov[1] <= p["COM_RC_LOSS_T"] * 1e6:
             pwm, src = ov[0], "override"
         elif self.rc_track is not None:
-            pwm, src = self.rc_track.pwm_at(now * 1e-6), "receiver"
+            if self.armed and self._rc_armed_at_us is None:
+                self._rc_armed_at_us = now
+            armed_at = self._rc_armed_at_us * 1e-6 if self._rc_armed_at_us is not None else None
+            pwm, src = self.rc_track.pwm_at(self.rc_track.track_time(now * 1e-6, armed_at)), "receiver"
         self.rc_pwm, self.rc_source = pwm, src
         if self._rc_map is None:
             self._rc_map = rc_map_from_params(lambda n: p[n] if n in p else None)
         rc_map = self._rc_map
-        used = pwm is not None and int(p["COM_RC_IN_MODE"]) in (0, 2, 3) and sticks_mapped(rc_map)
+        self.rc_switch_kill = bool(pwm is not None and rc_map.kill and sticks_from_pwm(pwm, rc_map).kill)
+        used = pwm is not None and int(p["COM_RC_IN_MODE"]) in (0, 2, 3) and sticks_mapped(rc_map) \
+            and int(p["RC_CHAN_CNT"]) > 0
         if not used:
             self.rc_sticks = None
             self._rc_prev = None          # PX4: no reaction to switch changes while RC is not in use
