@@ -12,7 +12,9 @@ reference is anchored at the take-off point (PX4's local origin is its EKF's).
 
 Truth: PX4 SIH's ground truth (HIL_STATE_QUATERNION on the GCS link, UDP 14550, 50 Hz, stamped
 with the vehicle time of the ATTITUDE before it: PX4 sends time_usec 0), or
-the bridge's truth log. Prints the true-state MSE per paper axis (x east, y north, z up, m²)
+the bridge's truth log. Real PX4 on the bridge's physics (HIL, the scenario's wind, gusts and
+seed): ``sim-bridge px4-session --flight px4-position --scenario S`` (the same client, with the
+companion's take-off climb and PX4's landing, scored like the companion's flight). Prints the true-state MSE per paper axis (x east, y north, z up, m²)
 of (true position − take-off point) − (reference − its first point) over the trajectory's
 duration, and the RMS / max of the 3-D error. SIH has no wind; the bridge flies the
 scenario's wind, gusts and seed.
@@ -35,11 +37,11 @@ import numpy as np
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from companion.app.position_target import MASK_P_YAW, MASK_PVA_YAW, anchored, encode_position_target  # noqa: E402
-from companion.app.setpoints import IDENTITY_Q, MASK_ATTITUDE  # noqa: E402
+from companion.app.position_target import MASK_P_YAW, MASK_PVA_YAW  # noqa: E402
 from companion.link import MavlinkLink  # noqa: E402
 from companion.trajectories import trajectory_from_config  # noqa: E402
 from companion.vehicle import load_vehicle  # noqa: E402
+from sim_bridge.px4_position_flight import PositionFlightError, PositionFlightPlan, fly_position_targets  # noqa: E402
 from sim_bridge.scenario import load_scenario  # noqa: E402
 
 EARTH_RADIUS_M = 6371000.0
@@ -84,74 +86,15 @@ def tracking_error(t_truth, pos_truth, t_ref, t_traj, ref_pos, duration_s, skip_
 
 # ----------------------------------------------------------------------------- clients
 async def px4_position_client(link, traj, duration_s: float, target=(1, 1), type_mask: int = MASK_PVA_YAW) -> dict:
-    """Arm in OFFBOARD on the ground and stream the anchored trajectory as position targets,
-    one per ATTITUDE; rows of (vehicle time, trajectory time, reference as sent)."""
-    mav = link.mav
-    sysid, compid = target
-    for msg_id, us in ((30, 4000), (32, 20000)):
-        link.send(mav.command_long_encode(sysid, compid, 511, 0, msg_id, us, 0, 0, 0, 0, 0))
-    st = {"pos": None, "mode_ok": False, "armed": False}
-    rows = {"t_s": [], "t_traj_s": [], "ref": [], "est": []}
-    ref0 = traj.sample(0.0)
-    # a first answer starts a lockstep bridge
-    link.send(mav.set_attitude_target_encode(0, sysid, compid, MASK_ATTITUDE, IDENTITY_Q, 0, 0, 0, 0.0))
-    t_start = t0 = None
-    anchor = None
-    arm_sent = False
-    n = 0
-    while True:
-        m = await link.recv(5.0)
-        if m is None:
-            raise BenchError("vehicle silent for 5 s")
-        kind = m.get_type()
-        if kind == "LOCAL_POSITION_NED":
-            st["pos"] = (m.x, m.y, m.z)
-            continue
-        if kind == "HEARTBEAT" and m.get_srcSystem() == sysid and m.get_srcComponent() == compid:
-            st["mode_ok"] = (m.custom_mode >> 16) & 0xFF == 6
-            st["armed"] = bool(m.base_mode & 128)
-            continue
-        if kind == "STATUSTEXT":
-            print("vehicle:", m.text, file=sys.stderr)
-            continue
-        if kind != "ATTITUDE":
-            continue
-        t_ms = m.time_boot_ms
-        n += 1
-        if n % 250 == 1:
-            link.send(mav.heartbeat_encode(18, 8, 0, 0, 0))
-        if t_start is None:
-            t_start = t_ms
-        if st["pos"] is None:
-            link.send(mav.set_attitude_target_encode(t_ms, sysid, compid, MASK_ATTITUDE, IDENTITY_Q, 0, 0, 0, 0.0))
-            continue
-        if not arm_sent:
-            anchor = st["pos"]          # the take-off point: where it sits when told to arm
-        if t0 is None:
-            link.send(encode_position_target(mav, anchored(ref0, ref0, anchor), t_ms, sysid, compid))
-            if t_ms - t_start > 1500 and n % 25 == 0:
-                if not st["mode_ok"]:
-                    link.send(mav.command_long_encode(sysid, compid, 176, 0, 1, 6, 0, 0, 0, 0, 0))
-                elif not st["armed"]:
-                    link.send(mav.command_long_encode(sysid, compid, 400, 0, 1, 0, 0, 0, 0, 0, 0))
-                    arm_sent = True
-                else:
-                    t0 = t_ms
-            if t_ms - t_start > 30000:
-                raise BenchError("not armed in OFFBOARD within 30 s")
-            continue
-        tt = (t_ms - t0) * 1e-3
-        if tt > duration_s:
-            break
-        pt = anchored(traj.sample(tt), ref0, anchor)
-        link.send(encode_position_target(mav, pt, t_ms, sysid, compid, type_mask))
-        rows["t_s"].append(t_ms * 1e-3)
-        rows["t_traj_s"].append(tt)
-        rows["ref"].append(pt.pos_ned_m)
-        rows["est"].append(st["pos"])
-    # land with PX4's own landing (the bridge is just stopped)
-    link.send(mav.command_long_encode(sysid, compid, 21, 0, 0, 0, 0, math.nan, math.nan, math.nan, math.nan))
-    return rows
+    """PX4's position control flies ``traj`` from the ground (no take-off climb: the
+    trajectory starts where the vehicle stands), sim_bridge/px4_position_flight.py; rows of
+    (vehicle time, trajectory time, reference as sent, PX4's estimate). Only the land command
+    at the end (SIH and the bridge are stopped after it)."""
+    plan = PositionFlightPlan(traj, duration_s, takeoff_height_m=0.0, type_mask=type_mask)
+    try:
+        return await fly_position_targets(link, plan, target, land=False)
+    except PositionFlightError as exc:
+        raise BenchError(str(exc)) from None
 
 
 async def sih_truth_recorder(stop: asyncio.Event, rows: list, local: dict | None = None) -> None:

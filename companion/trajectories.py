@@ -147,6 +147,21 @@ def min_jerk(tau: float) -> tuple[float, float, float, float]:
             60 - 360 * tau + 360 * t2)
 
 
+def takeoff_climb(first: TrajectoryPoint, ground_down_m: float, time_s: float, tau: float,
+                  t_traj: float) -> TrajectoryPoint:
+    """The vertical take-off before a trajectory: straight up from the ground (down
+    ``ground_down_m``) below the trajectory's first point ``first`` (already anchored) to it,
+    minimum jerk over ``time_s``, at its heading; ``tau`` seconds since the take-off began,
+    stamped ``t_traj`` (negative: the trajectory's clock starts when the climb ends). Used by
+    ``companion fly`` (flight.takeoff) and by PX4's own position control as the baseline
+    (sim_bridge/px4_position_flight.py), so both fly the same reference."""
+    dz = first.pos_ned_m[2] - ground_down_m
+    s, s1, s2, s3 = min_jerk(tau / time_s)
+    return TrajectoryPoint(t_s=t_traj, pos_ned_m=(first.pos_ned_m[0], first.pos_ned_m[1], ground_down_m + dz * s),
+                           vel_ned_m_s=(0.0, 0.0, dz * s1 / time_s), acc_ned_m_s2=(0.0, 0.0, dz * s2 / time_s ** 2),
+                           jerk_ned_m_s3=(0.0, 0.0, dz * s3 / time_s ** 3), yaw_rad=first.yaw_rad)
+
+
 class Circle:
     kind = "circle"
 

@@ -12,12 +12,17 @@ PID at the end:
    * ``--flight companion``: ``companion fly --link udpin://0.0.0.0:14540 --output rates``
      (PX4's offboard port; PX4's estimator, rate controller and mixer run, its
      HIL_ACTUATOR_CONTROLS fly the simulated F450), or
+   * ``--flight px4-position``: PX4's own position controller flies the same reference
+     (sim_bridge/px4_position_flight.py: SET_POSITION_TARGET_LOCAL_NED with position,
+     velocity, acceleration and yaw at every ATTITUDE, anchored at the take-off point after
+     the companion config's vertical take-off; PX4's AUTO_LAND), the baseline, or
    * ``--flight px4``: PX4's own modes over MAVLink (takeoff, hold, land, disarm);
-4. the score: the bridge's truth is brought into PX4's local frame (PX4's local origin is where
-   its EKF started, not the bridge's origin): the offset is measured as the mean of truth minus
-   PX4's LOCAL_POSITION_NED at the same vehicle time while the vehicle stands on the ground (in
-   lockstep PX4's clock is HIL_SENSOR.time_usec, the truth's clock); then the MSE table and the
-   plots as ``bin/demo`` prints them for the emulated bridge.
+4. the score (companion and px4-position alike, :func:`score_flight`): the bridge's truth is
+   brought into PX4's local frame (PX4's local origin is where its EKF started, not the
+   bridge's origin): the offset is measured as the mean of truth minus PX4's LOCAL_POSITION_NED
+   at the same vehicle time while the vehicle stands on the ground (in lockstep PX4's clock is
+   HIL_SENSOR.time_usec, the truth's clock); then the MSE table (the trajectory's whole time,
+   and from FROM_S on) and the plots as ``bin/demo`` prints them for the emulated bridge.
 
 PX4 SITL uses fixed ports (UDP 14540/14550 out, TCP 4560 to the simulator), so one session at a
 time per network namespace.
@@ -37,6 +42,7 @@ from pathlib import Path
 import numpy as np
 
 from companion import jsonio
+from companion.config import ConfigError
 
 from .demo import stop_process
 from .px4_sitl import OFFBOARD_UDP_PORT, SIMULATOR_TCP_PORT, Px4Sitl, Px4SitlError
@@ -44,6 +50,10 @@ from .px4_sitl import OFFBOARD_UDP_PORT, SIMULATOR_TCP_PORT, Px4Sitl, Px4SitlErr
 REPO = Path(__file__).resolve().parents[1]
 DEFAULT_PARAMS = REPO / "firmware_params" / "px4_sitl_f450.params"
 DEFAULT_TRAJECTORY = REPO / "configs" / "trajectories" / "px4_circle_from_origin.yaml"
+#: the companion's configuration for PX4 SITL (the stream rates PX4 gives; configs/companion_px4_hil.yaml)
+DEFAULT_COMPANION_CONFIG = REPO / "configs" / "companion_px4_hil.yaml"
+#: the second score window starts here (trajectory seconds): after PX4's own take-off logic
+FROM_S = 20.0
 
 
 class SessionError(RuntimeError):
@@ -361,10 +371,14 @@ def companion_command(args, link: str, log_dir: Path) -> list[str]:
     return cmd
 
 
-def score_companion_flight(out_dir: Path, truth_path: Path, comp_dir: Path, plots: bool = True) -> dict:
-    """Align the truth with PX4's local frame by measurement, then the MSE table and plots."""
+def score_flight(out_dir: Path, truth_path: Path, comp_dir: Path, plots: bool = True, from_s: float = FROM_S) -> dict:
+    """Align the truth with PX4's local frame by measurement, then the MSE table (over the
+    trajectory, and from ``from_s`` on: ``mse_from``) and plots, of a flight logged in the
+    companion's format in ``comp_dir`` (``companion fly``'s or px4_position_flight's)."""
+    from companion.analysis.metrics import mse_table
     from companion.app.evaluation import evaluate_log_dir
     from companion.app.signals import read_signal_csv
+    from companion.flightlog import FlightLog as CompanionLog
 
     from .runner import FlightLog
 
@@ -374,6 +388,9 @@ def score_companion_flight(out_dir: Path, truth_path: Path, comp_dir: Path, plot
     aligned = truth_in_px4_frame(truth_path, align["offset_ned_m"], out_dir / "bridge_truth_px4_frame.npz")
     metrics = evaluate_log_dir(comp_dir, truth=str(aligned), plots=plots)
     metrics["frame_alignment"] = align
+    log = CompanionLog.load(comp_dir / "flight.npz")
+    if len(log) and log["t"][-1] > from_s:
+        metrics["mse_from"] = {"t0_s": from_s, **mse_table(log, t0_s=from_s)}
     (comp_dir / "metrics.json").write_text(jsonio.dumps(metrics, indent=2) + "\n")
     return metrics
 
@@ -387,21 +404,23 @@ def register(subparsers) -> None:
 
 
 def add_arguments(p) -> None:
-    p.add_argument("--flight", choices=("companion", "px4"), default="companion",
-                   help="companion: companion fly on PX4's offboard port; px4: PX4's takeoff/hold/land")
+    p.add_argument("--flight", choices=("companion", "px4-position", "px4"), default="companion",
+                   help="companion: companion fly on PX4's offboard port; px4-position: PX4's own position "
+                        "control flies the same reference (the baseline); px4: PX4's takeoff/hold/land")
     p.add_argument("--scenario", default="nominal", help="the bridge's scenario (wind, gusts, noise, start)")
     p.add_argument("--trajectory", default=str(DEFAULT_TRAJECTORY),
-                   help="the companion's trajectory YAML (default: the paper's circle starting at PX4's "
-                        "local origin); '' to fly the scenario's own")
+                   help="the trajectory YAML (default: the paper's circle starting at PX4's "
+                        "local origin); '' to fly the scenario's own; anchored at the take-off point")
     p.add_argument("--params", default=str(DEFAULT_PARAMS), help="PX4 parameters (QGC .params); '' for PX4's own")
     p.add_argument("--output", choices=("attitude", "rates"), default="rates")
     p.add_argument("--controller", default=None)
     p.add_argument("--gains", default=None)
-    p.add_argument("--config", default=None, help="companion config")
+    p.add_argument("--config", default=str(DEFAULT_COMPANION_CONFIG),
+                   help="companion config (px4-position: its flight.takeoff settings too)")
     p.add_argument("--duration", type=float, default=None, help="seconds on the trajectory")
     p.add_argument("--speed", type=float, default=None,
-                   help="simulation speed cap (x real time); default 1.0 with the companion, which runs on the "
-                        "wall clock, none for PX4's own modes")
+                   help="simulation speed cap (x real time); default 1.0 with the companion and px4-position, "
+                        "which run on the wall clock, none for PX4's own modes")
     p.add_argument("--takeoff-alt", type=float, default=2.5, help="--flight px4: take-off altitude [m]")
     p.add_argument("--hold", type=float, default=10.0, help="--flight px4: hold time [s]")
     p.add_argument("--step-north", type=float, default=0.0, metavar="M",
@@ -417,7 +436,7 @@ def add_arguments(p) -> None:
 def handler(args) -> int:
     stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
     out_dir = Path(args.out or f"logs/px4_session/{stamp}").absolute()
-    speed = args.speed if args.speed is not None else (1.0 if args.flight == "companion" else None)
+    speed = args.speed if args.speed is not None else (None if args.flight == "px4" else 1.0)
     session = Px4HilSession(out_dir, scenario=args.scenario, params_file=Path(args.params) if args.params else None,
                             speed=speed)
     print(f"px4-session: scenario {args.scenario}, flight {args.flight}, PX4 params "
@@ -425,7 +444,12 @@ def handler(args) -> int:
     wall0 = time.monotonic()
     code = 0
     result: dict = {}
-    comp_dir = out_dir / "companion"
+    comp_dir = out_dir / ("px4_position" if args.flight == "px4-position" else "companion")
+    try:
+        plan = position_plan(args) if args.flight == "px4-position" else None
+    except (ConfigError, ValueError) as exc:
+        print(f"px4-session: {exc}", file=sys.stderr)
+        return 2
     try:
         try:
             session.start()
@@ -443,6 +467,9 @@ def handler(args) -> int:
             except SessionError as exc:
                 print(f"px4-session: {exc}", file=sys.stderr)
                 code = 3
+        elif args.flight == "px4-position":
+            code = fly_px4_position(session, plan, comp_dir, quiet=args.quiet)
+            print(f"px4-session: PX4 position flight {'done' if code == 0 else 'failed'}", flush=True)
         else:
             code = fly_companion(session, companion_command(args, f"udpin://0.0.0.0:{OFFBOARD_UDP_PORT}", comp_dir))
             print(f"px4-session: companion exit {code}", flush=True)
@@ -462,7 +489,7 @@ def handler(args) -> int:
             if not figs.get("left_ground") or not figs.get("landed_at_end"):
                 code = code or 3
         return code
-    if not report_companion_flight(session, comp_dir, plots=not args.no_plots):
+    if not report_flight(session, comp_dir, plots=not args.no_plots):
         return code or 1
     return code
 
@@ -478,17 +505,18 @@ def fly_companion(session: Px4HilSession, cmd: list[str]) -> int:
             stop_process(comp)
 
 
-def report_companion_flight(session: Px4HilSession, comp_dir: Path, plots: bool = True, out=None) -> dict | None:
+def report_flight(session: Px4HilSession, comp_dir: Path, plots: bool = True, out=None) -> dict | None:
     """After ``session.stop()`` (the truth log is written then): align, score, print the MSE
-    table and the plots; the metrics (None if there is nothing to score)."""
+    tables and the plots of the flight logged in ``comp_dir`` (the companion's or PX4's
+    position control's); the metrics (None if there is nothing to score)."""
     from companion.app.evaluation import print_table
 
     out = out or sys.stdout
     if not (comp_dir / "signals.csv").exists() or not session.truth_path.exists():
-        print("px4-session: no companion log or truth log to score", file=sys.stderr)
+        print("px4-session: no flight log or truth log to score", file=sys.stderr)
         return None
     try:
-        metrics = score_companion_flight(session.out_dir, session.truth_path, comp_dir, plots=plots)
+        metrics = score_flight(session.out_dir, session.truth_path, comp_dir, plots=plots)
     except SessionError as exc:
         print(f"px4-session: cannot score: {exc}", file=sys.stderr)
         return None
@@ -497,7 +525,82 @@ def report_companion_flight(session: Px4HilSession, comp_dir: Path, plots: bool 
           f"(std {np.round(a['std_ned_m'], 3).tolist()}, {a['samples']} samples on the ground)", file=out)
     print(file=out)
     print_table(metrics, out)
+    if "mse_from" in metrics:
+        print(file=out)
+        t = metrics["mse_from"]
+        print(f"from t = {t['t0_s']:g} s on ({t['samples']} cycles): MSE x, y, z (m^2) true "
+              + ", ".join(f"{t['true'][a]:.3e}" for a in ("x", "y", "z")) + "; estimated "
+              + ", ".join(f"{t['estimated'][a]:.3e}" for a in ("x", "y", "z")), file=out)
     print(f"px4-session: metrics {comp_dir / 'metrics.json'}", file=out)
     for p in metrics.get("plots", []):
         print(f"px4-session: plot {p}", file=out)
     return metrics
+
+
+# ---------------------------------------------------------------------------------- PX4 position
+def position_plan(args):
+    """The px4-position flight's plan: the trajectory and duration ``companion fly`` would fly
+    with these arguments (--trajectory, else the scenario's; --duration), and the companion
+    config's vertical take-off (flight.takeoff: auto and climb climb on PX4, none does not)."""
+    from companion.app.settings import load_settings
+    from companion.trajectories import load_trajectory_file
+
+    from .px4_position_flight import PositionFlightPlan
+
+    cfg = load_settings(args.config or None)
+    if args.trajectory:
+        traj, duration, name = load_trajectory_file(args.trajectory, "trajectories")
+    else:
+        traj, duration, name = load_trajectory_file(args.scenario, "scenarios")
+    fl = cfg["flight"]
+    lift = fl["takeoff_height_m"] if fl["takeoff"] in ("auto", "climb") else 0.0
+    try:
+        setattr(traj, "name", name)
+    except AttributeError:
+        pass
+    return PositionFlightPlan(traj, float(args.duration or duration), takeoff_height_m=lift,
+                              takeoff_time_s=fl["takeoff_time_s"])
+
+
+def fly_px4_position(session: Px4HilSession, plan, log_dir: Path, quiet: bool = False,
+                     url: str = f"udpin://0.0.0.0:{OFFBOARD_UDP_PORT}") -> int:
+    """PX4's own position control flies ``plan`` on the session's PX4 (in this process, on the
+    wall clock like the companion); the log in the companion's format in ``log_dir`` (signals.csv,
+    summary.json, config.json, events.json). 0, or 3 if PX4 refused or failed the flight."""
+    import asyncio
+
+    from companion.link import MavlinkLink
+
+    from .px4_position_flight import PositionFlightError, fly_position_targets
+
+    log_dir.mkdir(parents=True, exist_ok=True)
+
+    async def run():
+        link = await MavlinkLink.open(url, source_system=1, source_component=191)
+        try:
+            hb = await link.recv_match("HEARTBEAT", 30.0)
+            if hb is None:
+                raise PositionFlightError("no HEARTBEAT from PX4 on its offboard port within 30 s")
+            return await fly_position_targets(
+                link, plan, (hb.get_srcSystem(), hb.get_srcComponent()), signals_path=log_dir / "signals.csv",
+                status=None if quiet else (lambda text: print(f"px4-session: {text}", flush=True)))
+        finally:
+            await link.close()
+
+    code, why, result = 0, "landed and disarmed", {}
+    try:
+        result = asyncio.run(run())
+    except PositionFlightError as exc:
+        code, why = 3, str(exc)
+        print(f"px4-session: {exc}", file=sys.stderr)
+    summary = {"controller": "px4_position (PX4 v1.15 mc_pos_control)",
+               "output": "position+velocity+acceleration+yaw (SET_POSITION_TARGET_LOCAL_NED)",
+               "link": url, "firmware": "PX4", "exit_code": code, "end_reason": why,
+               "events_t_s": result.get("events"), "anchor": result.get("anchor"),
+               "statustexts": result.get("statustexts"),
+               "plan": {"trajectory": getattr(plan.trajectory, "name", None), "duration_s": plan.duration_s,
+                        "takeoff_height_m": plan.takeoff_height_m, "takeoff_time_s": plan.takeoff_time_s,
+                        "type_mask": plan.type_mask}}
+    (log_dir / "summary.json").write_text(jsonio.dumps(summary, indent=1) + "\n")
+    (log_dir / "config.json").write_text(jsonio.dumps({"flight": {"scenario": session.scenario}}, indent=1) + "\n")
+    return code

@@ -211,3 +211,25 @@ def test_position_target_encoding():
     assert encode_position_target(mav, pt, 0, 1, 1, MASK_P_YAW).type_mask == 2048 | 8 | 16 | 32 | 64 | 128 | 256
     with pytest.raises(ValueError, match="non-finite"):
         encode_position_target(mav, anchored(r, r0, (math.nan, 0.0, 0.0)), 0, 1, 1)
+
+
+def test_px4_position_reference_is_the_companions_climb_then_the_anchored_trajectory():
+    """PX4's position-control baseline flies what companion fly flies on PX4: the vertical
+    take-off to 1 m, then the trajectory anchored at the take-off point, heading kept."""
+    from companion.trajectories import Anchor, AnchoredTrajectory, takeoff_climb, trajectory_from_config
+    from sim_bridge.px4_position_flight import PositionFlightPlan, PositionReference
+
+    circle = trajectory_from_config({"kind": "circle", "center_paper_m": [0.0, -6.0, 0.0]})
+    plan = PositionFlightPlan(circle, 10.0, takeoff_height_m=1.0, takeoff_time_s=3.0)
+    ref = PositionReference(plan, 0.4, -0.3, 0.05, 0.2)
+    anchored = AnchoredTrajectory(circle, Anchor(0.4, -0.3, 0.05, 0.2, circle.sample(0.0), lift_m=1.0))
+    phase, p = ref.sample(1.0)
+    assert phase == "TAKEOFF" and p == takeoff_climb(anchored.sample(0.0), 0.05, 3.0, 1.0, -2.0)
+    assert ref.sample(0.0)[1].pos_ned_m == pytest.approx((0.4, -0.3, 0.05))
+    phase, p = ref.sample(7.5)
+    assert phase == "FLY" and p == anchored.sample(4.5)
+    assert ref.sample(3.0)[1].pos_ned_m == pytest.approx((0.4, -0.3, -0.95))
+    assert ref.sample(3.0)[1].yaw_rad == pytest.approx(0.2)
+    assert PositionReference(PositionFlightPlan(circle, 10.0, takeoff_height_m=0.0), 0, 0, 0, 0).sample(0.0)[0] == "FLY"
+    with pytest.raises(ValueError, match="duration"):
+        PositionFlightPlan(circle, 0.0)

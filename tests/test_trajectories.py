@@ -7,7 +7,7 @@ import math
 import pytest
 
 from companion.config import ConfigError
-from companion.trajectories import Circle, Hover, Step, min_jerk, trajectory_from_config
+from companion.trajectories import Circle, Hover, Step, min_jerk, takeoff_climb, trajectory_from_config
 
 
 def fd_check(traj, times, h=1e-4, tol=(1e-6, 1e-5, 1e-4)):
@@ -115,3 +115,17 @@ def test_bad_trajectory_config(cfg, key, text):
     with pytest.raises(ConfigError) as ei:
         validate_trajectory_config(cfg, "scn.yaml", "trajectory.")
     assert ei.value.key == key and text in str(ei.value) and "scn.yaml" in str(ei.value)
+
+
+def test_takeoff_climb_rises_from_the_ground_to_the_first_point_at_rest():
+    from companion.messages import TrajectoryPoint
+
+    first = TrajectoryPoint(t_s=0.0, pos_ned_m=(6.0, 0.5, -1.2), vel_ned_m_s=(0.0, 1.26, -0.08), yaw_rad=0.3)
+    T = 3.0
+    a, b = takeoff_climb(first, -0.2, T, 0.0, -T), takeoff_climb(first, -0.2, T, T, 0.0)
+    assert a.pos_ned_m == (6.0, 0.5, -0.2) and b.pos_ned_m == pytest.approx((6.0, 0.5, -1.2))
+    assert a.vel_ned_m_s == b.vel_ned_m_s == (0.0, 0.0, 0.0) and a.yaw_rad == b.yaw_rad == 0.3
+    assert (a.t_s, b.t_s) == (-T, 0.0)
+    zs = [takeoff_climb(first, -0.2, T, tau, tau - T).pos_ned_m[2] for tau in (0.5, 1.0, 1.5, 2.0, 2.5)]
+    assert all(z1 < z0 for z0, z1 in zip(zs, zs[1:]))                  # up (down decreasing), no overshoot
+    assert all(-1.2 < z < -0.2 for z in zs)

@@ -37,16 +37,10 @@ class AirbornePhases:
         the paper's circle moves off at 1.26 m/s from the ground; on PX4 SIH, whose EKF
         wanders on the ground by 0.1-0.3 m/s, that chase a few cm above the ground banked the
         vehicle 20 deg into the ground and the EKF lost its height (docs/companion.md)."""
-        from ..trajectories import min_jerk
+        from ..trajectories import takeoff_climb
 
-        p = self.trajectory.sample(0.0)
-        T = self.cfg["flight"]["takeoff_time_s"]
-        z_g = self.anchor.ground_down_m
-        dz = p.pos_ned_m[2] - z_g
-        s, s1, s2, s3 = min_jerk(tau / T)
-        return TrajectoryPoint(t_s=t_traj, pos_ned_m=(p.pos_ned_m[0], p.pos_ned_m[1], z_g + dz * s),
-                               vel_ned_m_s=(0.0, 0.0, dz * s1 / T), acc_ned_m_s2=(0.0, 0.0, dz * s2 / T ** 2),
-                               jerk_ned_m_s3=(0.0, 0.0, dz * s3 / T ** 3), yaw_rad=p.yaw_rad)
+        return takeoff_climb(self.trajectory.sample(0.0), self.anchor.ground_down_m,
+                             self.cfg["flight"]["takeoff_time_s"], tau, t_traj)
 
     def _land_reference(self, tau: float, t_traj: float) -> TrajectoryPoint:
         """LAND: from the trajectory's last point, brake to rest and go down at land_speed to

@@ -10,7 +10,8 @@ Here: position, velocity, acceleration and yaw, yaw rate ignored (:data:`MASK_PV
 
 The reference is anchored at the take-off point: PX4's local origin is where its EKF started,
 not the trajectory's first point, so ``anchor`` (the local position at arming) replaces the
-reference's first point. Used by ``benchmarks/px4_position_baseline.py``.
+reference's first point. Used by ``sim_bridge/px4_position_flight.py`` (``sim-bridge px4-session
+--flight px4-position``, ``benchmarks/px4_position_baseline.py``).
 """
 
 from __future__ import annotations
