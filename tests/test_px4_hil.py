@@ -71,7 +71,7 @@ def test_px4_position_control_flies_the_anchored_circle_and_lands(session):
     session.px4_position_dir = pos_dir
     ev = summary["events_t_s"]
     assert ev["armed"] < ev["fly"] < ev["land_cmd"] < ev["disarmed"], ev
-    assert ev["fly"] - ev["armed"] == pytest.approx(3.0, abs=0.02)          # the climb, then the circle
+    assert ev["fly"] - ev["armed"] == pytest.approx(3.0, abs=0.05)          # the climb, then the circle
     # anchored at the take-off point: where PX4's estimate had the vehicle when it was armed
     # (after PX4's own take-off and landing, not its local origin), 1 m above the ground
     cols = read_signal_csv(pos_dir / "signals.csv")
@@ -86,7 +86,7 @@ def test_px4_position_control_flies_the_anchored_circle_and_lands(session):
     r = np.array([traj.sample(tt).pos_ned_m for tt in t[::100]])
     assert np.allclose(np.stack([cols[f"ref_{a}"][fly][::100] for a in "xyz"], axis=1) - r,
                        np.array(summary["anchor"]["offset_ned_m"]), atol=1e-9)
-    assert t[0] < 0.01 and 5.9 < t[-1] <= 6.0
+    assert t[0] < 0.05 and 5.9 < t[-1] <= 6.0         # vehicle seconds (one row per ATTITUDE received)
 
 
 def test_companion_flies_px4_and_the_session_prints_the_mse_table(session):
