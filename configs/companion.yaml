@@ -51,10 +51,14 @@ flight:
   scenario: nominal           # fly this scenario's trajectory (the paper's ascending circle)
   trajectory: null            # or a trajectory YAML (kind: circle | hover | step)
   duration_s: null            # seconds on the trajectory before landing (null: the trajectory's)
-  takeoff: auto               # none: the trajectory starts on the ground (the paper's); climb:
-                              # straight up takeoff_height_m first; auto: climb on PX4, none on the bridge
+  takeoff: auto               # auto = climb (PX4 and the bridge alike): a take-off phase, straight up
+                              # takeoff_height_m over takeoff_time_s, hold until settled, then the
+                              # trajectory's clock starts (event trajectory_start); none: the trajectory
+                              # starts on the ground and its reference runs away during the lift-off
   takeoff_height_m: 1.0
   takeoff_time_s: 3.0
+  takeoff_settle_radius_m: 0.15
+  takeoff_timeout_s: 15.0
   anchor_heading: true        # reference yaw offset by the heading at take-off (position always anchored)
   land_detector: auto         # autopilot | heuristic | auto (PX4's landed state on PX4, heuristic on the bridge)
   pilot_wait_s: 120

@@ -196,12 +196,22 @@ def handler(args) -> int:
         print()
         print_table(metrics, sys.stdout)
         print(f"demo: metrics {comp_dir / 'metrics.json'}")
+        for e in _events(comp_dir / "events.jsonl"):
+            if e.get("kind") == "trajectory_start":     # the take-off phase (flight.takeoff)
+                print(f"demo: take-off: {e.get('message')}")
         for p in metrics.get("plots", []):
             print(f"demo: plot {p}")
     elif not truth.exists():
         print(f"demo: the bridge wrote no truth log ({truth}); the table above has no honest metric",
               file=sys.stderr)
     return code
+
+
+def _events(path: Path) -> list[dict]:
+    try:
+        return [json.loads(x) for x in path.read_text().splitlines() if x.strip()]
+    except (OSError, ValueError):
+        return []
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -57,7 +57,9 @@ class Quadrotor:
 
     def __init__(self, params: VehicleParams, dt_s: float = 0.001, integrator: str = "rk4",
                  pos_ned_m: Sequence[float] = (0.0, 0.0, 0.0), yaw_rad: float = 0.0,
-                 rotor_reaction_torque: bool = True):
+                 rotor_reaction_torque: bool = True, ground: bool = True):
+        """``ground=False``: free flight with no ground at all (the paper's simulation): the
+        vehicle starts in the air wherever ``pos_ned_m`` is, and down >= 0 is just a height."""
         if integrator not in INTEGRATORS:
             raise ValueError(f"integrator {integrator!r} unknown; one of {', '.join(INTEGRATORS)}")
         if not (math.isfinite(dt_s) and 0.0 < dt_s <= 0.05):
@@ -66,6 +68,7 @@ class Quadrotor:
         self.dt_s = float(dt_s)
         self.integrator = integrator
         self.rotor_reaction_torque = bool(rotor_reaction_torque)
+        self.ground = bool(ground)
         self.mixer = Mixer(params)
         p = params
         self._m = p.mass_kg
@@ -87,6 +90,10 @@ class Quadrotor:
             self._e_full = math.exp(-self.dt_s / tau)
         else:
             self._e_half = self._e_full = 0.0
+        # RK4 with the derivative written out (_rk4_inline), bit-identical to _deriv's four
+        # calls; only for this class's own _deriv (the rig's plant has another)
+        self._fast_rk4 = integrator == "rk4" and type(self)._deriv is Quadrotor._deriv
+        self._rt_cache = None
         self._fric = math.exp(-self.dt_s / GROUND_FRICTION_TIME_S)
         self._level = math.exp(-self.dt_s / GROUND_LEVEL_TIME_S)
         #: motor commands that were not finite (held at the previous value), counted
@@ -117,7 +124,7 @@ class Quadrotor:
             raise ValueError(f"initial pitch {eul[1]!r} rad is beyond the model's limit (|theta| < 89 deg)")
         self.t_s = 0.0
         self._steps = 0
-        on_ground = d >= 0.0
+        on_ground = self.ground and d >= 0.0
         if on_ground:
             # x = [n, e, d, vn, ve, vd, phi, theta, psi, p, q, r]
             self._x = [n, e, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, _wrap(eul[2]), 0.0, 0.0, 0.0]
@@ -134,6 +141,8 @@ class Quadrotor:
             self._omega = [min(max(w, lo), hi) for w in ws]
         self._omega_cmd = list(self._omega)
         self._u = [0.0, 0.0, 0.0, 0.0]
+        #: _omega_cmd[i] is rotor_speed_from_command(_u[i]) (False until the first step)
+        self._w_cmd_valid = False
         self._on_ground = on_ground
         self._wind = (0.0, 0.0, 0.0)
         self._f_ext = (0.0, 0.0, 0.0)
@@ -175,6 +184,56 @@ class Quadrotor:
         dr = ((ix - iy) * p * q + tz - cr[2] * r + me[2]) / iz
         return (vn, ve, vd, dvn, dve, dvd, p + st / ct * qs, q * cf - r * sf, qs / ct, dp, dq, dr)
 
+    def _rk4_inline(self, x, rt0, rth, rt1, wind, fe, me):
+        """One classical RK4 step of _deriv, written out (no calls, no intermediate lists):
+        the same floating-point operations in the same order as the generic path, so the
+        same result to the bit (tested), at about half its cost."""
+        sin, cos = math.sin, math.cos
+        dt = self.dt_s
+        hh = 0.5 * dt
+        im, g = self._inv_m, self._g
+        c1x, c1y, c1z = self._c1
+        c2x, c2y, c2z = self._c2
+        ix, iy, iz = self._ix, self._iy, self._iz
+        crx, cry, crz = self._cr
+        wn, we, wd = wind
+        fen, fee, fed = fe
+        mex, mey, mez = me
+        n0, e0, d0, vn0, ve0, vd0, f0, t0, s0, p0, q0, r0 = x
+        out = []
+        # stage inputs: (state, rotor terms, step to the next stage's state)
+        n, e, d, vn, ve, vd, phi, th, psi, p, q, r = x
+        ks = []
+        for stage in range(4):
+            thrust, tx, ty, tz, h = (rt0, rth, rth, rt1)[stage]
+            sf, cf = sin(phi), cos(phi)
+            st, ct = sin(th), cos(th)
+            sp, cp = sin(psi), cos(psi)
+            r02 = cf * st * cp + sf * sp
+            r12 = cf * st * sp - sf * cp
+            r22 = cf * ct
+            an, ae, ad = vn - wn, ve - we, vd - wd
+            dvn = (-thrust * r02 - (c1x + c2x * abs(an)) * an + fen) * im
+            dve = (-thrust * r12 - (c1y + c2y * abs(ae)) * ae + fee) * im
+            dvd = g + (-thrust * r22 - (c1z + c2z * abs(ad)) * ad + fed) * im
+            qs = q * sf + r * cf
+            dp = ((iy - iz) * q * r - q * h + tx - crx * p + mex) / ix
+            dq = ((iz - ix) * r * p + p * h + ty - cry * q + mey) / iy
+            dr = ((ix - iy) * p * q + tz - crz * r + mez) / iz
+            k = (vn, ve, vd, dvn, dve, dvd, p + st / ct * qs, q * cf - r * sf, qs / ct, dp, dq, dr)
+            ks.append(k)
+            if stage < 3:
+                hs = hh if stage < 2 else dt
+                (n, e, d, vn, ve, vd, phi, th, psi, p, q, r) = (
+                    n0 + hs * k[0], e0 + hs * k[1], d0 + hs * k[2], vn0 + hs * k[3], ve0 + hs * k[4],
+                    vd0 + hs * k[5], f0 + hs * k[6], t0 + hs * k[7], s0 + hs * k[8], p0 + hs * k[9],
+                    q0 + hs * k[10], r0 + hs * k[11])
+        k1, k2, k3, k4 = ks
+        s6 = dt / 6.0
+        for i in range(12):
+            out.append(x[i] + s6 * (k1[i] + 2.0 * (k2[i] + k3[i]) + k4[i]))
+        return out
+
     def _rotor_terms(self, w, w_cmd):
         """Wrench, angular momentum h and (if enabled) −ḣ folded into the yaw torque."""
         thrust, tx, ty, tz = self._wrench(w)
@@ -190,16 +249,25 @@ class Quadrotor:
     def step(self, motor_commands: Sequence[float], wind_ned_m_s: Vec3 = (0.0, 0.0, 0.0),
              ext_force_ned_n: Vec3 = (0.0, 0.0, 0.0), ext_torque_frd_nm: Vec3 = (0.0, 0.0, 0.0)) -> VehicleState:
         """Advance ``dt_s`` with motor commands u_i ∈ [0, 1] (PX4 order) held over the step."""
+        self.advance_step(motor_commands, wind_ned_m_s, ext_force_ned_n, ext_torque_frd_nm)
+        return self.state
+
+    def advance_step(self, motor_commands: Sequence[float], wind_ned_m_s: Vec3 = (0.0, 0.0, 0.0),
+                     ext_force_ned_n: Vec3 = (0.0, 0.0, 0.0), ext_torque_frd_nm: Vec3 = (0.0, 0.0, 0.0)) -> None:
+        """:meth:`step` without building the state object (the simulation's inner loop)."""
         par = self.params
         u = self._u
         w_cmd = self._omega_cmd
         for i in range(4):
             ui = motor_commands[i]
+            if ui == u[i] and self._w_cmd_valid:
+                continue          # the same command as the step before (inner loops run slower): same target
             if ui == ui and ui not in (math.inf, -math.inf):
                 u[i] = ui
                 w_cmd[i] = par.rotor_speed_from_command(ui)
             else:
                 self.bad_commands += 1
+        self._w_cmd_valid = True
         w0 = self._omega
         if self._tau_m > 0.0:
             eh, ef = self._e_half, self._e_full
@@ -213,14 +281,23 @@ class Quadrotor:
         self._wind, self._f_ext = wind, fe
         x = self._x
         dt = self.dt_s
-        rt0 = self._rotor_terms(w0, w_cmd)
+        cache = self._rt_cache
+        if cache is not None and cache[0] is w0 and cache[1] == w_cmd:
+            rt0 = cache[2]      # the last step's end: the same rotor speeds and targets
+        else:
+            rt0 = self._rotor_terms(w0, w_cmd)
+        self._rt_cache = None
 
         if self._on_ground and not self._lifts_off(x, rt0[0], wind, fe):
             self._ground_hold(x)
         else:
             self._on_ground = False
             d = self._deriv
-            if self.integrator == "rk4":
+            if self._fast_rk4:
+                rt_end = self._rotor_terms(w_end, w_cmd)
+                x = self._rk4_inline(x, rt0, self._rotor_terms(w_half, w_cmd), rt_end, wind, fe, me)
+                self._rt_cache = (w_end, list(w_cmd), rt_end)
+            elif self.integrator == "rk4":
                 k1 = d(x, *rt0, wind, fe, me)
                 hh = 0.5 * dt
                 rth = self._rotor_terms(w_half, w_cmd)
@@ -235,7 +312,7 @@ class Quadrotor:
             else:
                 k1 = d(x, *rt0, wind, fe, me)
                 x = [a + dt * b for a, b in zip(x, k1)]
-            if x[2] >= 0.0:
+            if x[2] >= 0.0 and self.ground:
                 # Touchdown: inelastic, the legs take the vertical speed; no bounce.
                 x[2] = 0.0
                 if x[5] > 0.0:
@@ -250,7 +327,6 @@ class Quadrotor:
         self._state = None
         self._sf = None
         self._check(x)
-        return self.state
 
     def _lifts_off(self, x, thrust, wind, fe) -> bool:
         """On the ground: does the net vertical force (thrust, drag, external) point up?"""
@@ -277,6 +353,10 @@ class Quadrotor:
         x[11] *= f
 
     def _check(self, x) -> None:
+        # one sum is finite iff every term is, unless it overflows: then the full check below
+        if (math.isfinite(x[0] + x[1] + x[2] + x[3] + x[4] + x[5] + x[6] + x[7] + x[8] + x[9] + x[10] + x[11])
+                and abs(x[7]) <= THETA_LIMIT_RAD):
+            return
         for v in x:
             if not math.isfinite(v):
                 raise PlantDivergedError(f"plant state became non-finite at t = {self.t_s:.4f} s: {x}")

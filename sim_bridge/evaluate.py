@@ -2,7 +2,21 @@
 
     sim-bridge evaluate --scenario all [--controller NAME ...] [--vehicle PATH] [--gains PATH]
                         [--output attitude|rates|actuators] [--duration S] [--skip S]
-                        [--seeds N] [--jobs N] [--save-logs] [--no-plots] --out DIR
+                        [--setup ground|paper|both] [--no-takeoff] [--seeds N] [--jobs N]
+                        [--save-logs] [--no-plots] [--profile] --out DIR
+    sim-bridge evaluate --tables --setup both --seeds 10 --jobs 2 --no-plots --out DIR
+
+``--tables`` flies the paper's Tables 3-4 (nominal: the proposed method, the single-layer
+observer and the PID; Cases A, B: the proposed method; Case C: all three). ``--setup``: the
+``ground`` set-up (the default) starts on the ground and flies a take-off phase first
+(companion.takeoff, as ``companion fly`` does: climb to the trajectory's first point 1 m up,
+settle, then the trajectory's clock starts; ``--no-takeoff``: the trajectory from t = 0 on the
+ground); the ``paper`` set-up (reported as ``paper_<scenario>``) starts in free flight at the
+first point at the hover equilibrium with no ground, as the paper's simulation. The MSE window
+is the trajectory (from its start + ``--skip``); metrics.json also has it without the first
+10 s (``after_10s``) and, with the take-off phase, its report (lift-off, trajectory start,
+overshoot, peak tilt). A scenario without random streams (nominal) is flown once whatever
+``--seeds`` says. ``--profile`` profiles one flight per controller and flies nothing else.
 
 ``--scenario all`` is the paper's four (nominal, case_a, case_b, case_c); names or paths may
 also be given, comma-separated or repeated. Without ``--controller`` every registered
@@ -36,7 +50,8 @@ from companion.messages import OutputMode
 from companion.vehicle import load_vehicle
 
 from companion.control import registry
-from companion.analysis.metrics import AXES, RATE_AXES, mse_table
+from companion.analysis.metrics import AXES, RATE_AXES, mse_table, takeoff_report
+from companion.takeoff import TakeoffSettings
 from .paper_reference import paper_numbers
 from .runner import run_closed_loop
 from .scenario import PAPER_SCENARIOS, load_scenario
@@ -47,8 +62,18 @@ _GREEK = {"x": "x", "y": "y", "z": "z", "phi": "φ", "theta": "θ", "psi": "ψ"}
 def register(subparsers) -> None:
     p = subparsers.add_parser("evaluate", help="fly controllers through scenarios in-process; print and save the MSE tables",
                               description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--scenario", action="append", required=True,
+    p.add_argument("--scenario", action="append", default=None,
                    help="scenario name or path, comma-separated or repeated; 'all' = nominal,case_a,case_b,case_c")
+    p.add_argument("--tables", action="store_true",
+                   help="the paper's Tables 3-4: nominal with ndi_ftsmc, ndi_ftsmc_slnn, cascaded_pid; Cases A, B "
+                        "with ndi_ftsmc; Case C with all three (instead of --scenario/--controller)")
+    p.add_argument("--setup", action="append", default=None,
+                   help="ground (on the ground, a take-off phase, then the trajectory; the default), paper (the "
+                        "paper's: free flight at the first point at the hover equilibrium, no ground; reported as "
+                        "paper_<scenario>), or both; comma-separated or repeated")
+    p.add_argument("--no-takeoff", action="store_true",
+                   help="ground set-up without the take-off phase: the trajectory's clock runs from t = 0 on the "
+                        "ground (the reference runs away while the vehicle lifts off)")
     p.add_argument("--controller", action="append", default=None,
                    help="registered controller (repeatable); default: all of " + ", ".join(registry.CONTROLLERS))
     p.add_argument("--vehicle", default=None, help="nominal vehicle file (default: the scenario's)")
@@ -58,6 +83,7 @@ def register(subparsers) -> None:
     p.add_argument("--duration", type=float, default=None, help="override each scenario's duration [s]")
     p.add_argument("--skip", type=float, default=0.0,
                    help="leave the first SKIP seconds out of the MSE (default 0: the whole flight)")
+    p.add_argument("--profile", action="store_true", help="profile one flight per controller (cProfile) and print it")
     p.add_argument("--seeds", type=int, default=1, metavar="N",
                    help="fly each scenario with N seeds (its own and the N-1 after it); tables give the mean, "
                         "the spread and the worst seed (default 1)")
@@ -81,7 +107,7 @@ def _scenario_names(values: list[str]) -> list[str]:
     return names
 
 
-_RUN_META_KEYS = ("seed", "duration_s", "cycles", "control_rate_hz", "physics_rate_hz", "inner_rate_hz", "integrator",
+_RUN_META_KEYS = ("seed", "start", "trajectory_start_s", "duration_s", "cycles", "control_rate_hz", "physics_rate_hz", "inner_rate_hz", "integrator",
                   "parameter_variation", "nonfinite_outputs", "controller_errors", "fallback_cycles",
                   "px4_rejected_setpoints", "diverged")
 
@@ -90,13 +116,26 @@ def _fly(job: tuple) -> dict:
     """One flight, scored where it flew (top level so a process pool can run it); the log
     itself comes back only when it is needed (figures, --save-logs), so many seeds do not
     hold every flight in memory."""
-    scenario, ctrl_name, vehicle, gains, mode, skip_s, keep_log = job
+    label, scenario, ctrl_name, vehicle, gains, mode, skip_s, keep_log, takeoff = job
     controller = registry.make_controller(ctrl_name, vehicle, gains, mode)
     t0 = time.perf_counter()
-    log = run_closed_loop(scenario, controller, vehicle)
+    log = run_closed_loop(scenario, controller, vehicle, takeoff=takeoff)
     wall = time.perf_counter() - t0
-    return {"scenario": scenario.name, "seed": scenario.seed, "controller": ctrl_name,
-            "metrics": mse_table(log, skip_s), "run": {k: log.meta.get(k) for k in _RUN_META_KEYS},
+    # the MSE window: from the trajectory's start (after the take-off phase) + skip
+    t_traj = log.meta.get("trajectory_start_s")
+    if t_traj is None:   # the take-off never ended (the flight diverged before): score what there is
+        t_traj = 0.0
+    metrics = mse_table(log, t_traj + skip_s)
+    metrics["takeoff"] = takeoff_report(log)
+    # the same flight without the trajectory's first 10 s (its start transient: the paper's
+    # circle asks 1.26 m/s at once of a vehicle at rest), to measure what that start costs
+    if log.meta["duration_s"] > skip_s + LATE_WINDOW_S:
+        late = mse_table(log, t_traj + skip_s + LATE_WINDOW_S)
+        metrics["after_10s"] = {"true": late["true"], "estimated": late["estimated"]}
+    else:
+        metrics["after_10s"] = None
+    return {"scenario": label, "seed": scenario.seed, "controller": ctrl_name,
+            "metrics": metrics, "run": {k: log.meta.get(k) for k in _RUN_META_KEYS},
             "output_mode": log.meta.get("output_mode"), "first_controller_error": log.meta.get("first_controller_error"),
             "sim_s": len(log) / log.meta["control_rate_hz"], "wall_s": wall, "log": log if keep_log else None}
 
@@ -135,7 +174,36 @@ def aggregate_seeds(per_seed: dict[int, dict]) -> dict:
     mean["rate_rmse"] = rr_mean
     h = [per_seed[k]["observer_healthy_fraction"] for k in seeds]
     mean["observer_healthy_fraction"] = None if any(v is None for v in h) else math.fsum(h) / len(h)
+    mean["takeoff"] = aggregate_takeoff([per_seed[k].get("takeoff") for k in seeds], seeds)
+    lates = [per_seed[k].get("after_10s") for k in seeds]
+    if all(v is not None for v in lates):
+        mean["after_10s"] = {m: {a: math.fsum(v[m][a] for v in lates) / len(lates) for a in AXES}
+                             for m in ("true", "estimated")}
+    else:
+        mean["after_10s"] = None
     return {"mean": mean, "spread": spread}
+
+
+#: the late window of metrics["after_10s"]: from this long after the trajectory's start
+LATE_WINDOW_S = 10.0
+
+_TAKEOFF_KEYS = ("liftoff_s", "trajectory_start_s", "overshoot_m", "peak_tilt_deg", "peak_tilt_first_5s_deg")
+
+
+def aggregate_takeoff(reports: list[dict | None], seeds: list[int]) -> dict | None:
+    """Take-off reports of several seeds → per figure the mean, the worst (largest) and its
+    seed, and how many timed out. None if the flights had no take-off phase."""
+    if not reports or any(r is None for r in reports):
+        return None
+    out: dict = {"seeds": len(reports), "timed_out": sum(1 for r in reports if r["timed_out"])}
+    for k in _TAKEOFF_KEYS:
+        vals = [r[k] for r in reports]
+        if any(v is None for v in vals):
+            out[k] = None
+            continue
+        i = max(range(len(vals)), key=lambda j: vals[j])
+        out[k] = {"mean": math.fsum(vals) / len(vals), "max": vals[i], "worst_seed": seeds[i]}
+    return out
 
 
 def _fmt(v) -> str:
@@ -239,6 +307,91 @@ def format_summary(report: dict) -> str:
     return "\n".join(lines)
 
 
+#: the paper's Tables 3-4 (``--tables``): scenario → the controllers its columns need
+PAPER_TABLES = {
+    "nominal": ("ndi_ftsmc", "ndi_ftsmc_slnn", "cascaded_pid"),   # Table 3: MLNN vs single layer
+    "case_a": ("ndi_ftsmc",),                                     # Table 4
+    "case_b": ("ndi_ftsmc",),
+    "case_c": ("ndi_ftsmc", "ndi_ftsmc_slnn", "cascaded_pid"),    # Table 4, vs the PID baseline
+}
+SETUPS = ("ground", "paper")
+
+
+def _setups(values: list[str] | None) -> list[str]:
+    out: list[str] = []
+    for v in values or ["ground"]:
+        for part in v.split(","):
+            part = part.strip()
+            for n in (SETUPS if part == "both" else (part,)):
+                if n not in SETUPS:
+                    raise ConfigError("--setup", None, f"{n!r} unknown; one of ground, paper, both")
+                if n not in out:
+                    out.append(n)
+    return out
+
+
+def scenario_label(name: str, setup: str) -> str:
+    """How a scenario is reported: its name (ground set-up), paper_<name> (the paper's set-up)."""
+    return f"paper_{name}" if setup == "paper" else name
+
+
+def _takeoff_summary(to: dict | None) -> str:
+    if not to:
+        return ""
+    def f(k, unit, fmt="{:.2f}"):
+        v = to.get(k)
+        if v is None:
+            return f"{k} —"
+        return f"{fmt.format(v['mean'])} {unit} (worst {fmt.format(v['max'])}, seed {v['worst_seed']})"
+    return (f"take-off (true state, {to['seeds']} seed(s), {to['timed_out']} timed out): lift-off "
+            + f("liftoff_s", "s") + "; trajectory start " + f("trajectory_start_s", "s") + "; overshoot "
+            + f("overshoot_m", "m", "{:.3f}") + "; peak tilt " + f("peak_tilt_deg", "deg", "{:.1f}")
+            + "; peak tilt, first 5 s of the trajectory " + f("peak_tilt_first_5s_deg", "deg", "{:.1f}"))
+
+
+def format_paper_tables(report: dict) -> str:
+    """Tables 3 and 4 in the paper's layout, per set-up: rows axes; per controller the mean
+    true-state MSE ± sd (worst seed), the mean estimated-state MSE, and the paper's number."""
+    lines = []
+    scen = report["scenarios"]
+    for setup in SETUPS:
+        for table, names in (("Table 3 (nominal)", ("nominal",)), ("Table 4", ("case_a", "case_b", "case_c"))):
+            cols = []
+            for n in names:
+                lab = scenario_label(n, setup)
+                if lab not in scen:
+                    continue
+                for c in scen[lab]["controllers"]:
+                    cols.append((n, lab, c))
+            if not cols:
+                continue
+            lines.append(f"-- {table}, {setup} set-up: eq. 43 MSE, true (mean ± sd over the seeds, worst) / est. "
+                         "(mean) / paper")
+            lines.append("| axis | " + " | ".join(f"{n} {c}" for n, _, c in cols) + " |")
+            lines.append("|---" * (len(cols) + 1) + "|")
+            for a in AXES:
+                cells = []
+                for n, lab, c in cols:
+                    r = scen[lab]["controllers"][c]
+                    m = r["metrics"]
+                    sp = (r.get("spread") or {}).get("true", {}).get(a)
+                    tv = _fmt(m["true"][a]) + (f" ± {sp['std']:.1e} ({sp['max']:.1e})" if sp and sp["std"] is not None
+                                               else "")
+                    paper = (r.get("paper") or {}).get(a)
+                    cells.append(f"{tv} / {_fmt(m['estimated'][a])} / {_fmt(paper)}")
+                lines.append(f"| {_GREEK[a]} | " + " | ".join(cells) + " |")
+            for n, lab, c in cols:
+                rr = scen[lab]["controllers"][c]["metrics"]["rate_rmse"].get("observer")
+                sp = (scen[lab]["controllers"][c].get("spread") or {}).get("rate_rmse", {}).get("observer")
+                if rr:
+                    lines.append(f"  {lab} {c} rate RMSE p, q, r [rad/s]: " + ", ".join(
+                        f"{rr[k]:.4f}" + (f" ± {sp[k]['std']:.4f}" if sp else "") for k in RATE_AXES))
+                to = _takeoff_summary(scen[lab]["controllers"][c]["metrics"].get("takeoff"))
+                if to:
+                    lines.append(f"  {lab} {c} {to}")
+    return "\n".join(lines)
+
+
 def run(args) -> int:
     # --- validate everything before flying anything ------------------------------------
     if args.duration is not None and not (math.isfinite(args.duration) and args.duration > 0):
@@ -249,22 +402,34 @@ def run(args) -> int:
         raise ConfigError("--jobs", None, f"must be >= 1, got {args.jobs}")
     if not 1 <= args.seeds <= 1000:
         raise ConfigError("--seeds", None, f"must be in 1..1000, got {args.seeds}")
-    names = _scenario_names(args.scenario)
+    setups = _setups(args.setup)
+    if args.tables:
+        if args.scenario or args.controller:
+            raise ConfigError("--tables", None, "flies the paper's scenarios and controllers: give neither "
+                                                "--scenario nor --controller with it")
+        names = list(PAPER_TABLES)
+    else:
+        if not args.scenario:
+            raise ConfigError("--scenario", None, "no scenario given (or use --tables)")
+        names = _scenario_names(args.scenario)
     if not names:
         raise ConfigError("--scenario", None, "no scenario given")
-    scenarios = []
+    base_scenarios = []
     for n in names:
         s = load_scenario(n)  # ConfigError names the file and key (or "file not found")
         if args.duration is not None:
             s = s.with_duration(args.duration)
         if args.skip >= s.duration_s:
             raise ConfigError("--skip", None, f"{args.skip} s leaves nothing of {s.name}'s {s.duration_s} s")
-        scenarios.append(s)
-    ctrl_names = []
-    for v in args.controller or list(registry.CONTROLLERS):
-        for part in v.split(","):
-            if part.strip() and part.strip() not in ctrl_names:
-                ctrl_names.append(part.strip())
+        base_scenarios.append(s)
+    if args.tables:
+        ctrl_names = list(dict.fromkeys(c for cs in PAPER_TABLES.values() for c in cs))
+    else:
+        ctrl_names = []
+        for v in args.controller or list(registry.CONTROLLERS):
+            for part in v.split(","):
+                if part.strip() and part.strip() not in ctrl_names:
+                    ctrl_names.append(part.strip())
     unknown = [c for c in ctrl_names if c not in registry.CONTROLLERS]
     if unknown:
         print(f"sim-bridge evaluate: unknown controller {unknown[0]!r}; known: {', '.join(registry.CONTROLLERS)}",
@@ -277,21 +442,57 @@ def run(args) -> int:
             raise ConfigError(args.gains, None, "file not found")
     mode = OutputMode(args.output)
     vehicles = {}
-    for s in scenarios:
+    for s in base_scenarios:
         vehicles[s.name] = load_vehicle(args.vehicle if args.vehicle is not None else s.vehicle)
         for c in ctrl_names:  # construct once now: a bad gains file fails here, before any flight
             registry.make_controller(c, vehicles[s.name], args.gains, mode)
 
+    # (label, scenario, setup, controllers): one entry per set-up and scenario
+    flights_plan = []
+    for setup in setups:
+        for s in base_scenarios:
+            if setup == "paper":
+                sc = s.with_start("airborne")
+            else:
+                sc = s.with_start(s.start)   # the file's own start (ground unless it says airborne)
+            ctrls = [c for c in ctrl_names if not args.tables or c in PAPER_TABLES[s.name]]
+            flights_plan.append((scenario_label(s.name, setup), sc, ctrls))
+    use_takeoff = not args.no_takeoff
+    takeoff_for = {lab: (TakeoffSettings() if use_takeoff and not sc.airborne else None)
+                   for lab, sc, _ in flights_plan}
+
     out_dir = Path(args.out)
     out_dir.mkdir(parents=True, exist_ok=True)
-    seed_lists = {s.name: [s.seed + k for k in range(args.seeds)] for s in scenarios}
+    # a scenario without random streams (no gusts, no noise: nominal) is the same flight for
+    # every seed: it is flown once and reported as such
+    seed_lists = {lab: ([sc.seed + k for k in range(args.seeds)] if sc.uses_seed else [sc.seed])
+                  for lab, sc, _ in flights_plan}
     keep = args.save_logs or not args.no_plots
-    jobs = [(s.with_seed(seed), c, vehicles[s.name], args.gains, mode, args.skip,
-             args.save_logs or (keep and seed == s.seed))
-            for s in scenarios for seed in seed_lists[s.name] for c in ctrl_names]
-    print(f"sim-bridge evaluate: {len(scenarios)} scenario(s) × {len(ctrl_names)} controller(s)"
-          + (f" × {args.seeds} seeds" if args.seeds > 1 else "")
-          + f", output mode {mode.value}, MSE window from {args.skip:g} s to the end", flush=True)
+    jobs = [(lab, sc.with_seed(seed), c, vehicles[sc.name], args.gains, mode, args.skip,
+             args.save_logs or (keep and seed == sc.seed), takeoff_for[lab])
+            for lab, sc, ctrls in flights_plan for seed in seed_lists[lab] for c in ctrls]
+    print(f"sim-bridge evaluate: {len(flights_plan)} scenario set-up(s), {len(jobs)} flights"
+          + (f", {args.seeds} seeds" if args.seeds > 1 else "")
+          + f", output mode {mode.value}, set-up {', '.join(setups)}"
+          + (", take-off phase" if use_takeoff and "ground" in setups else "")
+          + f", MSE window from the trajectory's start + {args.skip:g} s to its end", flush=True)
+
+    if args.profile:
+        import cProfile
+        import pstats
+
+        seen = set()
+        for job in jobs:
+            if job[2] in seen:
+                continue
+            seen.add(job[2])
+            prof = cProfile.Profile()
+            prof.enable()
+            _fly(job)
+            prof.disable()
+            print(f"\n== profile: {job[0]} / {job[2]}")
+            pstats.Stats(prof).sort_stats("tottime").print_stats(18)
+        return 0
 
     flights: dict[tuple[str, int, str], dict] = {}
     t_start = time.perf_counter()
@@ -311,7 +512,7 @@ def run(args) -> int:
             done(_fly(job))
 
     report: dict = {
-        "format": "sim-bridge evaluate metrics v1",
+        "format": "sim-bridge evaluate metrics v2",
         "metric_definitions": {
             "true": "eq. 43 MSE of the true simulated state against the reference (honest)",
             "estimated": "eq. 43 MSE of the controller's estimate (its measurement if it has no estimator) "
@@ -319,19 +520,26 @@ def run(args) -> int:
             "frames": "x, y, z in the paper's z-up frame (x east, y north, z up); phi, theta, psi ZYX [rad] "
                       "against the commanded attitude",
             "rate_rmse": "RMSE [rad/s] of the rate estimate (observer) and of the raw gyro against the true rates",
+            "window": "from the trajectory's start (after the take-off phase, if any) + skip_s to its end",
+            "setups": "ground: on the ground, take-off phase (companion.takeoff), then the trajectory 1 m higher; "
+                      "paper (paper_<scenario>): free flight at the first point at the hover equilibrium, no ground",
         },
         "settings": {"output_mode": mode.value, "skip_s": args.skip, "duration_override_s": args.duration,
-                     "vehicle": args.vehicle, "gains": args.gains, "controllers": ctrl_names, "seeds": args.seeds},
+                     "vehicle": args.vehicle, "gains": args.gains, "controllers": ctrl_names, "seeds": args.seeds,
+                     "setups": setups, "tables": bool(args.tables), "takeoff": use_takeoff,
+                     "takeoff_settings": TakeoffSettings().as_dict() if use_takeoff else None},
         "scenarios": {},
     }
-    for s in scenarios:
+    for lab, s, ctrls in flights_plan:
         results = {}
-        seeds = seed_lists[s.name]
-        for c in ctrl_names:
-            own = flights[(s.name, s.seed, c)]
-            per_seed = {k: flights[(s.name, k, c)]["metrics"] for k in seeds}
+        seeds = seed_lists[lab]
+        for c in ctrls:
+            own = flights[(lab, s.seed, c)]
+            per_seed = {k: flights[(lab, k, c)]["metrics"] for k in seeds}
             if len(seeds) == 1:
                 m, spread = own["metrics"], None
+                if m.get("takeoff"):
+                    m = dict(m, takeoff=aggregate_takeoff([m["takeoff"]], seeds))
             else:
                 agg = aggregate_seeds(per_seed)
                 m, spread = agg["mean"], agg["spread"]
@@ -344,37 +552,49 @@ def run(args) -> int:
                 results[c]["seeds"] = seeds
                 results[c]["spread"] = spread
                 results[c]["per_seed"] = {str(k): per_seed[k] for k in seeds}
-                results[c]["runs_per_seed"] = {str(k): flights[(s.name, k, c)]["run"] for k in seeds}
+                results[c]["runs_per_seed"] = {str(k): flights[(lab, k, c)]["run"] for k in seeds}
             for k in seeds:
-                f = flights[(s.name, k, c)]
+                f = flights[(lab, k, c)]
                 if f["first_controller_error"]:
-                    print(f"warning: {s.name} seed {k}/{c}: controller raised ({f['run']['controller_errors']} "
+                    print(f"warning: {lab} seed {k}/{c}: controller raised ({f['run']['controller_errors']} "
                           f"times); first:\n{f['first_controller_error']}", file=sys.stderr)
-            sdir = out_dir / s.name
+            sdir = out_dir / lab
             if args.save_logs:
                 for k in seeds:
                     suffix = "" if len(seeds) == 1 else f"_seed{k}"
-                    flights[(s.name, k, c)]["log"].save(sdir / f"{c}{suffix}.npz")
+                    flights[(lab, k, c)]["log"].save(sdir / f"{c}{suffix}.npz")
             if not args.no_plots:
                 from companion.analysis.plots import plot_flight
 
                 plot_flight(own["log"], sdir, c)
-        if not args.no_plots and len(ctrl_names) > 1:
+        if not args.no_plots and len(ctrls) > 1:
             from companion.analysis.plots import plot_comparison
 
-            plot_comparison([flights[(s.name, s.seed, c)]["log"] for c in ctrl_names],
-                            out_dir / s.name / "comparison_tracking.png")
-        report["scenarios"][s.name] = {"description": s.description, "source": s.source, "seed": s.seed,
-                                       "seeds": seeds, "duration_s": s.duration_s, "controllers": results}
+            plot_comparison([flights[(lab, s.seed, c)]["log"] for c in ctrls], out_dir / lab / "comparison_tracking.png")
+        report["scenarios"][lab] = {"description": s.description, "source": s.source, "seed": s.seed,
+                                    "scenario": s.name, "start": s.start, "takeoff": takeoff_for[lab] is not None,
+                                    "seeds": seeds, "deterministic": not s.uses_seed,
+                                    "duration_s": s.duration_s, "controllers": results}
         print()
-        print(format_table(s.name, s.description, results))
+        print(format_table(lab, s.description + (" [paper set-up: airborne start, no ground]" if s.airborne else ""),
+                           results))
+        if not s.uses_seed and args.seeds > 1:
+            print(f"-- {lab}: no random stream (no gusts, no noise): one flight stands for all {args.seeds} seeds")
         if len(seeds) > 1:
-            print(format_spread(s.name, seeds, results))
-    if len(scenarios) > 1:
+            print(format_spread(lab, seeds, results))
+        for c in ctrls:
+            to = _takeoff_summary(results[c]["metrics"].get("takeoff"))
+            if to:
+                print(f"  {c} {to}")
+    if len(flights_plan) > 1:
         print("\n== summary (Table 3: nominal; Table 4: Cases A–C)")
         print(format_summary(report))
+        tables = format_paper_tables(report)
+        if tables:
+            print("\n== the paper's tables")
+            print(tables)
+            (out_dir / "tables.md").write_text(tables + "\n")
     (out_dir / "metrics.json").write_text(jsonio.dumps(report, indent=2) + "\n")
     print(f"\nwrote {out_dir / 'metrics.json'}" + ("" if args.no_plots else f" and figures in {out_dir}/<scenario>/")
           + f" ({time.perf_counter() - t_start:.1f} s)")
     return 0
-

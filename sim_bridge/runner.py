@@ -30,6 +30,7 @@ same tables from a real flight). ``mse_table(log)`` (= companion.analysis.metric
 
 from __future__ import annotations
 
+import math
 import traceback
 from typing import Callable
 
@@ -37,6 +38,8 @@ import numpy as np
 
 from companion.frames import euler_to_quat
 from companion.messages import AttitudeTarget, ControlOutput, Measurement, Setpoint
+from companion.takeoff import Takeoff, TakeoffSettings
+from companion.trajectories import Anchor, AnchoredTrajectory
 from companion.vehicle import VehicleParams
 from companion.flightlog import (  # noqa: F401  (COLUMNS, SP_* re-exported for the bridge's truth logs)
     COLUMNS,
@@ -79,7 +82,16 @@ class _Recorder:
                 if k not in seen:
                     seen.add(k)
                     keys.append(k)
-        signals = {k: np.array([_as_float(s.get(k, NAN)) for s in self.signals], dtype=float) for k in keys}
+        signals = None
+        if self.signals and all(list(s) == keys for s in self.signals):
+            # the usual case: every row has the same signals in the same order; one matrix
+            try:
+                m = np.array([list(s.values()) for s in self.signals], dtype=float)
+                signals = {k: m[:, j].copy() for j, k in enumerate(keys)}
+            except (TypeError, ValueError):
+                signals = None
+        if signals is None:
+            signals = {k: np.array([_as_float(s.get(k, NAN)) for s in self.signals], dtype=float) for k in keys}
         return FlightLog(data, signals, meta)
 
 
@@ -95,7 +107,8 @@ def run_closed_loop(scenario, controller, vehicle: VehicleParams | None = None, 
                     use_land_detector: bool = True,
                     measurement_transform: Callable[[Measurement], Measurement] | None = None,
                     setpoint_transform: Callable[[Setpoint], Setpoint] | None = None,
-                    progress: Callable[[float], None] | None = None) -> FlightLog:
+                    progress: Callable[[float], None] | None = None,
+                    takeoff: TakeoffSettings | None = None) -> FlightLog:
     """Fly ``controller`` through ``scenario`` (its duration, seed, disturbances).
 
     ``vehicle``: the nominal vehicle (the controller's model and PX4's airframe); default the
@@ -104,11 +117,37 @@ def run_closed_loop(scenario, controller, vehicle: VehicleParams | None = None, 
     ``measurement_transform`` / ``setpoint_transform``: model a link between controller and
     vehicle (e.g. MAVLink's float32 rounding) to compare with a lockstep bridge run.
     ``progress``: called with the fraction done every simulated second.
+    ``takeoff``: a take-off phase first (companion.takeoff, as ``companion fly`` flies it): a
+    vertical climb from the start on the ground to the trajectory's first point lifted
+    ``takeoff.height_m``, a hold until settled, then the trajectory (flown that much higher)
+    for the scenario's duration; ``meta["trajectory_start_s"]`` says when its clock started
+    and the signal ``t_traj_s`` is the trajectory's time (NaN before). Not with an airborne
+    start (the paper's set-up starts at the first point already).
+
+    A scenario with ``start: airborne`` (the paper's set-up) starts in free flight at the
+    hover equilibrium with no ground; the controller is told at once that it is in the air
+    (``set_landed(False)``, an external land detector's verdict), as PX4's land detector would.
     """
     traj = scenario.make_trajectory()
     sim = SimulatedVehicle(scenario, vehicle, inner_rate_hz=inner_rate_hz, use_land_detector=use_land_detector)
+    airborne = getattr(scenario, "start", "ground") == "airborne"
+    if takeoff is not None and airborne:
+        raise ValueError("a take-off phase needs a start on the ground, not start: airborne")
     dt = sim.control_dt_s
     n_cycles = int(round(float(scenario.duration_s) * sim.control_rate_hz))
+    to: Takeoff | None = None
+    k_start = 0
+    if takeoff is not None:
+        first = traj.sample(0.0)
+        p0 = sim.state.pos_ned_m
+        anchor = Anchor(p0[0], p0[1], p0[2], first.yaw_rad, first, keep_heading=False, lift_m=takeoff.height_m)
+        traj = AnchoredTrajectory(traj, anchor)
+        to = Takeoff(traj.sample(0.0), p0[2], 0.0, takeoff)
+        k_start = -1
+        # the take-off's own length is not known in advance: its timeout bounds it
+        n_max = n_cycles + int(math.ceil((takeoff.climb_time_s + takeoff.timeout_s + 1.0) * sim.control_rate_hz))
+    else:
+        n_max = n_cycles
     hold_cycles = max(0, int(round(hold_s * sim.control_rate_hz)))
     per_second = max(1, int(round(sim.control_rate_hz)))
 
@@ -116,6 +155,8 @@ def run_closed_loop(scenario, controller, vehicle: VehicleParams | None = None, 
     if measurement_transform is not None:
         meas = measurement_transform(meas)
     controller.reset(meas)
+    if airborne and hasattr(controller, "set_landed"):
+        controller.set_landed(False)
     rec = _Recorder()
     plant = sim.plant
     last_good: Setpoint | None = None
@@ -127,9 +168,19 @@ def run_closed_loop(scenario, controller, vehicle: VehicleParams | None = None, 
     fallback_cycles = 0
     inner = sim.inner
 
-    for k in range(n_cycles):
+    for k in range(n_max):
         t_k = k * dt
-        ref = traj.sample(t_k)
+        if to is None:
+            ref = traj.sample(t_k)
+        else:
+            if k_start < 0 and to.update(meas):
+                k_start = k
+            if k_start < 0:
+                ref = to.reference(t_k)
+            elif k - k_start >= n_cycles:
+                break
+            else:
+                ref = traj.sample((k - k_start) * dt)
         state = sim.state
         try:
             out: ControlOutput = controller.update(meas, ref)
@@ -185,13 +236,15 @@ def run_closed_loop(scenario, controller, vehicle: VehicleParams | None = None, 
             *u, *wrench_k, *wind_k,
             1.0 if fallback else 0.0,
         ), dict(out.signals) if out.signals else {})   # a copy: a controller may reuse its dict
+        if to is not None:
+            rec.signals[-1]["t_traj_s"] = (k - k_start) * dt if k_start >= 0 else NAN
         if diverged is not None:
             break
         meas = meas_next
         if measurement_transform is not None:
             meas = measurement_transform(meas)
         if progress is not None and (k + 1) % per_second == 0:
-            progress((k + 1) / n_cycles)
+            progress(min(1.0, (k + 1 - max(k_start, 0)) / n_cycles))
 
     meta = {
         "scenario": getattr(scenario, "name", "?"),
@@ -202,6 +255,10 @@ def run_closed_loop(scenario, controller, vehicle: VehicleParams | None = None, 
         "vehicle": sim.nominal_params.name,
         "parameter_variation": float(getattr(scenario, "parameter_variation", 0.0)),
         "duration_s": float(scenario.duration_s),
+        "start": "airborne" if airborne else "ground",
+        "trajectory_start_s": (k_start * dt if to is not None and k_start >= 0 else (None if to is not None else 0.0)),
+        "takeoff": None if to is None else {"settings": takeoff.as_dict(), "target_ned_m": list(to.target),
+                                            "measured": to.report()},
         "control_rate_hz": sim.control_rate_hz,
         "physics_rate_hz": sim.physics_rate_hz,
         "inner_rate_hz": sim.inner_rate_hz,

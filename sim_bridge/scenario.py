@@ -30,6 +30,10 @@ from .wind import WIND_SCHEMA, Wind
 #: the paper's four simulation scenarios (Table 3: nominal; Table 4: Cases A–C)
 PAPER_SCENARIOS = ("nominal", "case_a", "case_b", "case_c")
 
+#: ``start``: "ground" (on the ground, the default) or "airborne" (the paper's simulation:
+#: free flight at the start point at the hover equilibrium, no ground)
+START_MODES = ("ground", "airborne")
+
 
 class _TrajectorySchema(Schema):
     """The trajectory section: its keys depend on its ``kind``."""
@@ -76,6 +80,10 @@ SCENARIO_SCHEMA = Schema({
     "noise": Field(NOISE_SCHEMA),
     "trajectory": Field(_TrajectorySchema(), required=True),
     "initial": Field(INITIAL_SCHEMA),
+    "start": Field("str", default="ground", choices=START_MODES,
+                   doc="ground: on the ground at the start point (the default); airborne: the paper's "
+                       "set-up, free flight at the start point at the hover equilibrium (at rest, level, "
+                       "rotors at the plant's hover speed) with no ground contact at all"),
 }, check=_check_scenario)
 
 
@@ -101,6 +109,8 @@ class Scenario:
     trajectory: dict = field(default_factory=lambda: validate_trajectory_config({"kind": "hover"}))
     #: resolved at load: {"pos_ned_m": (n, e, d), "yaw_rad": ψ}
     initial: dict = field(default_factory=lambda: {"pos_ned_m": (0.0, 0.0, 0.0), "yaw_rad": 0.0})
+    #: "ground" or "airborne" (START_MODES)
+    start: str = "ground"
 
     # -- randomness ---------------------------------------------------------------
     def rng(self, stream: str) -> np.random.Generator:
@@ -119,6 +129,25 @@ class Scenario:
         if not (isinstance(seed, int) and 0 <= seed <= 2 ** 63 - 1):
             raise ValueError(f"seed must be an integer in 0..2^63-1, got {seed!r}")
         return dataclasses.replace(self, seed=seed)
+
+    def with_start(self, start: str) -> "Scenario":
+        """The same scenario started on the ground or airborne (the paper's set-up: free
+        flight at the start point, hover equilibrium, no ground)."""
+        if start not in START_MODES:
+            raise ValueError(f"start must be one of {', '.join(START_MODES)}, got {start!r}")
+        return dataclasses.replace(self, start=start)
+
+    @property
+    def airborne(self) -> bool:
+        return self.start == "airborne"
+
+    @property
+    def uses_seed(self) -> bool:
+        """Does the seed change anything? Only the Dryden gusts and the sensor noise draw
+        random numbers: a scenario with neither flies the same flight for every seed."""
+        if self.wind.get("gusts"):
+            return True
+        return any(float(v) > 0.0 for k, vec in self.noise.items() if isinstance(vec, (list, tuple)) for v in vec)
 
     def plant_params(self, nominal: VehicleParams) -> VehicleParams:
         """What the simulated vehicle really is: the nominal one, perturbed (plant only)."""
@@ -156,7 +185,8 @@ class Scenario:
         """The plant with the scenario's parameter variation, rate, integrator and start."""
         params = self.plant_params(nominal if nominal is not None else self.nominal_vehicle())
         return Quadrotor(params, dt_s=self.physics_dt_s, integrator=self.integrator,
-                         pos_ned_m=self.initial["pos_ned_m"], yaw_rad=self.initial["yaw_rad"])
+                         pos_ned_m=self.initial["pos_ned_m"], yaw_rad=self.initial["yaw_rad"],
+                         ground=not self.airborne)
 
 
 def validate_scenario(data: Any, source: str | Path) -> Scenario:
@@ -171,8 +201,9 @@ def validate_scenario(data: Any, source: str | Path) -> Scenario:
     first = trajectory_from_config(traj, source).sample(0.0)
     init = dict(d["initial"])
     if init["pos_ned_m"] is None:
-        n, e, _ = first.pos_ned_m
-        init["pos_ned_m"] = (n, e, 0.0)
+        n, e, dn = first.pos_ned_m
+        # on the ground below the first point; airborne: at the first point itself
+        init["pos_ned_m"] = (n, e, dn if d["start"] == "airborne" else 0.0)
     if init["yaw_rad"] is None:
         init["yaw_rad"] = first.yaw_rad
     return Scenario(
@@ -190,6 +221,7 @@ def validate_scenario(data: Any, source: str | Path) -> Scenario:
         noise=d["noise"],
         trajectory=traj,
         initial=init,
+        start=d["start"],
     )
 
 

@@ -88,8 +88,10 @@ class SimulatedVehicle:
             self.plant = RigQuadrotor(self.plant_params, rig, dt_s=self.physics_dt_s, integrator=scenario.integrator,
                                       yaw_rad=scenario.initial["yaw_rad"])
         else:
+            # start "airborne" (the paper's set-up): no ground at all, at rest at the hover speed
             self.plant = Quadrotor(self.plant_params, dt_s=self.physics_dt_s, integrator=scenario.integrator,
-                                   pos_ned_m=scenario.initial["pos_ned_m"], yaw_rad=scenario.initial["yaw_rad"])
+                                   pos_ned_m=scenario.initial["pos_ned_m"], yaw_rad=scenario.initial["yaw_rad"],
+                                   ground=getattr(scenario, "start", "ground") != "airborne")
         self.wind = scenario.make_wind()
         self.sensors = scenario.make_sensors()
         # PX4 is configured for the nominal airframe: its mixer and hover thrust come from
@@ -135,13 +137,24 @@ class SimulatedVehicle:
         self.wind_ned_m_s = self.wind.sample(plant.t_s, st.pos_ned_m, math.sqrt(ax * ax + ay * ay + az * az))
         return plant.step(motor_commands, self.wind_ned_m_s)
 
+    def _physics_step_fast(self, motor_commands) -> None:
+        """:meth:`physics_step` on the plant's raw state, building no state object (the
+        same wind sample and the same plant step: the same numbers)."""
+        plant = self.plant
+        x = plant._x
+        w = self.wind_ned_m_s
+        ax, ay, az = x[3] - w[0], x[4] - w[1], x[5] - w[2]
+        self.wind_ned_m_s = self.wind.sample(plant.t_s, (x[0], x[1], x[2]), math.sqrt(ax * ax + ay * ay + az * az))
+        plant.advance_step(motor_commands, self.wind_ned_m_s)
+
     def advance(self, setpoint: Setpoint | None, n_cycles: int = 1) -> tuple[VehicleState, Measurement]:
         """Hold ``setpoint`` for ``n_cycles`` control periods; return the state and the
         measurement at the end. ``None`` = disarmed (motors stopped)."""
         plant = self.plant
         spi = self.steps_per_inner
         meas = self.measurement
-        st = plant.state
+        fast = type(plant).step is Quadrotor.step     # the rig's plant has its own step
+        st = None if fast else plant.state
         for _ in range(n_cycles):
             for i in range(self.steps_per_cycle):
                 if i % spi == 0:
@@ -150,7 +163,10 @@ class SimulatedVehicle:
                     self.motor_commands = self._commands(setpoint, meas)
                     if i == 0:
                         self.cycle_motor_commands = self.motor_commands
-                st = self.physics_step(self.motor_commands, st)
+                if fast:
+                    self._physics_step_fast(self.motor_commands)
+                else:
+                    st = self.physics_step(self.motor_commands, st)
             meas = self._measure()
             self.cycles += 1
         self.measurement = meas

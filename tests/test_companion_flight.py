@@ -56,7 +56,13 @@ def _check_completed_flight(rc, err, bsum, log_dir, truth, output):
     assert summary["firmware"].startswith("PX4 1.15") and "sim-bridge" in summary["firmware"]
     assert "lockstep" in summary["firmware"]          # so it waits for whole instants
     phases = [e["new_phase"] for e in events(log_dir) if e["kind"] == "phase"]
-    assert phases == ["IDENTIFY", "STREAMS", "PRESTREAM", "OFFBOARD_REQ", "ARMING", "FLY", "LAND", "LANDED", "DONE"]
+    # flight.takeoff auto: a take-off phase first (climb 1 m, settle), on the bridge as on PX4
+    assert phases == ["IDENTIFY", "STREAMS", "PRESTREAM", "OFFBOARD_REQ", "ARMING", "TAKEOFF", "FLY", "LAND",
+                      "LANDED", "DONE"]
+    # the log marks when the trajectory's clock started: settled at its first point, 1 m up
+    start = [e for e in events(log_dir) if e["kind"] == "trajectory_start"]
+    assert len(start) == 1 and not start[0]["timed_out"], start
+    assert 3.0 <= start[0]["trajectory_start_s"] < 10.0 and start[0]["liftoff_s"] is not None
     # it asked for the streams it needs and they came at ~the asked rate (vehicle time)
     for name in ("ATTITUDE", "HIGHRES_IMU", "LOCAL_POSITION_NED"):
         assert summary["stream_rates_hz"][name] == pytest.approx(250.0, rel=0.05)
@@ -117,7 +123,10 @@ def test_flight_over_udp_through_the_bridge(tmp_path, output):
 
     gains = load_settings()["controller"]["gains"]          # what the companion flew
     ctrl = make_controller(CONTROLLER, load_vehicle("f450"), gains, output)
-    ref = mse_table(run_closed_loop(load_scenario("nominal").with_duration(DURATION_S), ctrl))
+    from companion.takeoff import TakeoffSettings
+
+    flown = run_closed_loop(load_scenario("nominal").with_duration(DURATION_S), ctrl, takeoff=TakeoffSettings())
+    ref = mse_table(flown, flown.meta["trajectory_start_s"])
     for a in ("x", "y", "z"):
         mine, theirs = m["mse"]["true"][a], ref["true"][a]
         assert mine <= 2.0 * theirs + 1e-4, (a, mine, theirs)

@@ -28,7 +28,10 @@ def test_evaluate_all_scenarios_writes_metrics_and_figures(tmp_path, capsys):
             assert set(r["metrics"][metric]) == set(AXES)
             assert all(math.isfinite(v) and v >= 0 for v in r["metrics"][metric].values())
         assert r["metrics"]["estimate_source"] == "measurement"
-        assert r["run"]["cycles"] == 250 and r["run"]["diverged"] is None
+        # the take-off phase (the default ground set-up), then the 1 s scored
+        t0 = r["run"]["trajectory_start_s"]
+        assert t0 >= 3.0 and r["run"]["cycles"] == round(t0 * 250) + 250 and r["run"]["diverged"] is None
+        assert r["metrics"]["samples"] == 250
         for kind in ("tracking", "inputs", "path3d"):
             png = out / name / f"cascaded_pid_{kind}.png"
             assert png.stat().st_size > 10_000 and png.read_bytes()[:4] == b"\x89PNG"

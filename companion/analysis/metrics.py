@@ -150,3 +150,35 @@ def mse_table(log: FlightLog, t0_s: float = 0.0, t1_s: float | None = None) -> d
     out["window_s"] = [float(t[0]) if t.size else t0_s, float(t[-1] + (t[1] - t[0])) if t.size > 1 else t1_s]
     out["samples"] = int(t.size)
     return out
+
+
+def takeoff_report(log: FlightLog) -> dict | None:
+    """The take-off phase of a flight flown with one (companion.takeoff; ``meta["takeoff"]``
+    and ``meta["trajectory_start_s"]``), scored on the TRUE state: time to lift-off (first
+    cycle off the ground), time to the trajectory's start (climb + settling), overshoot above
+    the take-off target (m, ≥ 0) and the peak tilt (deg) over the take-off phase, and the
+    peak tilt over the first 5 s of the trajectory. None for a flight without a take-off."""
+    meta = log.meta or {}
+    to = meta.get("takeoff")
+    t_start = meta.get("trajectory_start_s")
+    if not to or not len(log):
+        return None
+    t = log["t"]
+    t0 = float(t[0])
+    end = float(t[-1]) + 1e-9 if t_start is None else float(t_start)
+    phase = t < end
+    off = np.flatnonzero(log["on_ground"] < 0.5)
+    liftoff = float(t[off[0]] - t0) if off.size else None
+    target_down = float(to["target_ned_m"][2])
+    eul = log["euler"]
+    tilt = np.degrees(np.arccos(np.clip(np.cos(eul[:, 0]) * np.cos(eul[:, 1]), -1.0, 1.0)))
+    after = (t >= end) & (t < end + 5.0)
+    height_over = target_down - log["pos"][phase, 2]
+    return {
+        "liftoff_s": liftoff,
+        "trajectory_start_s": None if t_start is None else float(t_start) - t0,
+        "timed_out": bool((to.get("measured") or {}).get("timed_out")),
+        "overshoot_m": float(max(0.0, height_over.max())) if height_over.size else 0.0,
+        "peak_tilt_deg": float(tilt[phase].max()) if phase.any() else 0.0,
+        "peak_tilt_first_5s_deg": float(tilt[after].max()) if after.any() else None,
+    }

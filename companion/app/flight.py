@@ -140,6 +140,7 @@ class Flight(FlightLink, FlightStartup, ControlLoop, GroundPhases, AirbornePhase
         self._use_autopilot_landed = False         # ditto (flight.land_detector)
         self._takeoff_lift_m = 0.0                 # ditto (flight.takeoff)
         self._takeoff_t0 = 0.0
+        self._takeoff = None                       # companion.takeoff.Takeoff of the TAKEOFF phase
         self._idle = idle_setpoint(self.output)
         self._stop_requested = False
         self._prestream_sent = 0

@@ -18,11 +18,21 @@ class AirbornePhases:
 
     # ---------------------------------------------------------- in the air
     def _reference(self, meas: Measurement) -> TrajectoryPoint:
-        t_traj = elapsed_s(meas.t_s, self._t0)
         if self.phase == "TAKEOFF":
-            if t_traj < 0.0:
-                return self._takeoff_reference(elapsed_s(meas.t_s, self._takeoff_t0), t_traj)
+            to = self._takeoff
+            if not to.update(meas):
+                return to.reference(meas.t_s)
+            # airborne and settled at the trajectory's first point: its clock starts now
+            self._t0 = to.trajectory_start_s
+            rep = to.report()
+            self.event("trajectory_start",
+                       f"trajectory started {rep['trajectory_start_s']:.2f} s after the take-off began"
+                       + (" (not settled: take-off timeout)" if rep["timed_out"] else ", settled at its first point")
+                       + (f"; lift-off after {rep['liftoff_s']:.2f} s" if rep["liftoff_s"] is not None else "")
+                       + f", overshoot {rep['overshoot_m']:.3f} m, peak tilt {rep['peak_tilt_deg']:.1f} deg "
+                         "(as measured)", **rep)
             self.set_phase("FLY")
+        t_traj = elapsed_s(meas.t_s, self._t0)
         if self.phase == "FLY" and t_traj >= self.duration_s:
             self._land_from = self.trajectory.sample(self.duration_s)
             self._land_t0 = meas.t_s
@@ -30,23 +40,6 @@ class AirbornePhases:
         if self.phase == "FLY":
             return self.trajectory.sample(t_traj)
         return self._land_reference(elapsed_s(meas.t_s, self._land_t0), t_traj)
-
-    def _takeoff_reference(self, tau: float, t_traj: float) -> TrajectoryPoint:
-        """TAKEOFF: straight up from the ground below the trajectory's first point to it
-        (lifted by takeoff_height_m), minimum jerk over takeoff_time_s, at its heading. Why:
-        the paper's circle moves off at 1.26 m/s from the ground; on PX4 SIH, whose EKF
-        wanders on the ground by 0.1-0.3 m/s, that chase a few cm above the ground banked the
-        vehicle 20 deg into the ground and the EKF lost its height (docs/companion.md)."""
-        from ..trajectories import min_jerk
-
-        p = self.trajectory.sample(0.0)
-        T = self.cfg["flight"]["takeoff_time_s"]
-        z_g = self.anchor.ground_down_m
-        dz = p.pos_ned_m[2] - z_g
-        s, s1, s2, s3 = min_jerk(tau / T)
-        return TrajectoryPoint(t_s=t_traj, pos_ned_m=(p.pos_ned_m[0], p.pos_ned_m[1], z_g + dz * s),
-                               vel_ned_m_s=(0.0, 0.0, dz * s1 / T), acc_ned_m_s2=(0.0, 0.0, dz * s2 / T ** 2),
-                               jerk_ned_m_s3=(0.0, 0.0, dz * s3 / T ** 3), yaw_rad=p.yaw_rad)
 
     def _land_reference(self, tau: float, t_traj: float) -> TrajectoryPoint:
         """LAND: from the trajectory's last point, brake to rest and go down at land_speed to

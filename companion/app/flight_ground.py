@@ -7,6 +7,7 @@ from __future__ import annotations
 import math
 
 from ..messages import Measurement, TrajectoryPoint
+from ..takeoff import Takeoff, TakeoffSettings
 from ..trajectories import Anchor, AnchoredTrajectory
 from .flight_defs import (
     COMMANDING,
@@ -135,9 +136,12 @@ class GroundPhases:
         self.controller.reset(meas)
         self.safety.reset()
         lift = self._takeoff_lift_m
-        # a vertical take-off first (flight.takeoff), then the trajectory's clock starts
+        # a take-off phase first (flight.takeoff, companion.takeoff: a vertical climb to the
+        # trajectory's first point lifted `lift`, a hold until settled), then the trajectory's
+        # clock starts (event "trajectory_start"; until then t_traj_s counts from the climb's end)
+        fl = self.cfg["flight"]
         self._takeoff_t0 = meas.t_s
-        self._t0 = meas.t_s + (self.cfg["flight"]["takeoff_time_s"] if lift > 0.0 else 0.0)
+        self._t0 = meas.t_s + (fl["takeoff_time_s"] if lift > 0.0 else 0.0)
         self._z_ground = self._z_filtered     # averaged over the pre-stream on the ground
         # The take-off point: north/east and heading as measured now, the position the
         # controller flies on (PX4's EKF wanders by 0.1-0.2 m on the ground, so a filtered
@@ -162,6 +166,11 @@ class GroundPhases:
                              + (f", after a {lift:g} m vertical take-off" if lift > 0.0 else ""),
                    **a.as_dict())
         self._seq_cmd = None
+        if lift > 0.0:
+            self._takeoff = Takeoff(self.trajectory.sample(0.0), a.ground_down_m, meas.t_s,
+                                    TakeoffSettings(height_m=lift, climb_time_s=fl["takeoff_time_s"],
+                                                    settle_radius_m=fl["takeoff_settle_radius_m"],
+                                                    timeout_s=fl["takeoff_timeout_s"]))
         self.set_phase("TAKEOFF" if lift > 0.0 else "FLY")
         self.event("flight", f"flying {getattr(self.trajectory, 'name', type(self.trajectory).__name__)} "
                              f"for {self.duration_s:g} s with {self.controller.name} ({self.output})")

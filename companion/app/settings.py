@@ -119,12 +119,19 @@ FLIGHT_SCHEMA = Schema(
                                 doc="offset the reference yaw by the vehicle's heading at take-off (the "
                                     "trajectory's position is always anchored at the take-off point)"),
         "takeoff": Field("str", default="auto", choices=("auto", "none", "climb"),
-                         doc="none: the trajectory starts on the ground (the paper's set-up); climb: a "
-                             "vertical minimum-jerk climb of takeoff_height_m over takeoff_time_s first, "
-                             "the trajectory then flown that much higher; auto: climb on PX4, none on "
-                             "the HIL bridge"),
+                         doc="climb (= auto, the default, on PX4 and on the bridge alike): a take-off phase "
+                             "first (companion.takeoff): a vertical minimum-jerk climb of takeoff_height_m "
+                             "over takeoff_time_s to the trajectory's first point, a hold until settled "
+                             "there, then the trajectory's clock starts (event trajectory_start) and it is "
+                             "flown that much higher; none: the trajectory starts on the ground at once and "
+                             "its reference runs away while the vehicle lifts off"),
         "takeoff_height_m": Field("float", default=1.0, min=0.0, max=100.0),
         "takeoff_time_s": Field("float", default=3.0, min=0.5, max=120.0),
+        "takeoff_settle_radius_m": Field("float", default=0.15, min=0.01, max=10.0,
+                                         doc="settled: low-passed position within this of the first point "
+                                             "(and speed < 0.2 m/s) for 1 s"),
+        "takeoff_timeout_s": Field("float", default=15.0, min=0.0, max=600.0,
+                                   doc="after the climb: start the trajectory even if not settled"),
         "land_detector": Field("str", default="auto", choices=("auto", "autopilot", "heuristic"),
                                doc="on the ground or in the air, for the controller's take-off rules: the "
                                    "autopilot's landed state (EXTENDED_SYS_STATE), the controller's own "

@@ -581,6 +581,15 @@ class CascadedPid:
         self.rejected = 0
         self.landed = False
         self._z0 = 0.0
+        #: an external land detector's verdict (set_landed), None = the take-off detection below
+        self.landed_override: bool | None = None
+
+    def set_landed(self, landed: bool | None) -> None:
+        """An external land detector's verdict (PX4's land detector; the runner's airborne
+        start): True/False overrides the take-off detection, None returns to it."""
+        self.landed_override = landed
+        if landed is not None:
+            self.landed = bool(landed)
 
     def reset(self, meas: Measurement) -> None:
         self.position.reset()
@@ -597,6 +606,9 @@ class CascadedPid:
         self._z0 = z if math.isfinite(z) else 0.0
 
     def _update_landed(self, meas: Measurement) -> None:
+        if self.landed_override is not None:
+            self.landed = self.landed_override
+            return
         if self.landed and (meas.vel_ned_m_s[2] < -self.TAKEOFF_CLIMB_RATE_M_S
                             or meas.pos_ned_m[2] < self._z0 - self.TAKEOFF_HEIGHT_M):
             self.landed = False

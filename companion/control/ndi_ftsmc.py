@@ -267,13 +267,18 @@ class NdiFtsmc:
         self._tilt_now = self._tilt_takeoff
         self._climb_m = 0.0
         self._climb_since_landed: float | None = None
+        self._fresh = True     # no update since the reset
 
     def set_landed(self, landed: bool | None) -> None:
         """An external land detector's verdict (e.g. PX4's EXTENDED_SYS_STATE landed_state):
         True/False overrides the built-in heuristic, None returns to it. `companion fly` does
         not call it (it flies on the heuristic, as the in-process runner does); the ground's
-        rules still hold after "in air" until the climb clears LIFTOFF_CLEARANCE_M."""
+        rules still hold after "in air" until the climb clears LIFTOFF_CLEARANCE_M.
+        "In air" before the first update after a reset (a flight that starts in the air, as
+        the paper's simulation does) starts with the full tilt limit, not the take-off's."""
         self.landed_override = landed
+        if landed is False and self._fresh:
+            self._tilt_now = self._tilt_max
 
     def _land_detect(self, pos, vel, dt: float) -> bool:
         """On the ground (for the observer, the integrators and the take-off rules)? The
@@ -397,6 +402,7 @@ class NdiFtsmc:
         elif dt > _DT_MAX_S:
             dt = _DT_MAX_S
         self._t_prev = t
+        self._fresh = False
 
         # --- attitude and rate estimate -------------------------------------------------
         landed = self._land_detect(pos, vel, dt)
