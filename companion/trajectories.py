@@ -152,9 +152,9 @@ def takeoff_climb(first: TrajectoryPoint, ground_down_m: float, time_s: float, t
     """The vertical take-off before a trajectory: straight up from the ground (down
     ``ground_down_m``) below the trajectory's first point ``first`` (already anchored) to it,
     minimum jerk over ``time_s``, at its heading; ``tau`` seconds since the take-off began,
-    stamped ``t_traj`` (negative: the trajectory's clock starts when the climb ends). Used by
-    ``companion fly`` (flight.takeoff) and by PX4's own position control as the baseline
-    (sim_bridge/px4_position_flight.py), so both fly the same reference."""
+    stamped ``t_traj`` (negative during the climb). The climb of :class:`companion.takeoff.Takeoff`,
+    which ``companion fly``, the in-process runner and PX4's own position control as the
+    baseline (sim_bridge/px4_position_flight.py) all fly."""
     dz = first.pos_ned_m[2] - ground_down_m
     s, s1, s2, s3 = min_jerk(tau / time_s)
     return TrajectoryPoint(t_s=t_traj, pos_ned_m=(first.pos_ned_m[0], first.pos_ned_m[1], ground_down_m + dz * s),

@@ -9,9 +9,10 @@ the same reference as ``companion fly`` does on PX4:
 * anchored at the take-off point (:class:`companion.trajectories.Anchor`: north/east where
   PX4's estimate has the vehicle when it is armed in OFFBOARD, the ground the mean estimated
   height of the last 0.5 s, the heading offset by the vehicle's heading),
-* after the companion's vertical take-off (``takeoff_height_m`` over ``takeoff_time_s``,
-  minimum jerk, :func:`companion.trajectories.takeoff_climb`; the trajectory is then flown that
-  much higher and its clock starts when the climb ends),
+* after the companion's take-off phase (:class:`companion.takeoff.Takeoff`: a minimum-jerk
+  vertical climb of ``takeoff_height_m`` over ``takeoff_time_s``, then a hold until PX4's
+  estimate is settled at the trajectory's first point; the trajectory is flown that much higher
+  and its clock starts when settled),
 * then lands with PX4's own AUTO_LAND (MAV_CMD_NAV_LAND) and waits for PX4's auto-disarm.
 
 Each control cycle is logged in the companion's signals.csv format (phases PRESTREAM,
@@ -35,8 +36,9 @@ from pathlib import Path
 
 from companion.app.position_target import MASK_PVA_YAW, PositionTarget, encode_position_target
 from companion.app.setpoints import IDENTITY_Q, MASK_ATTITUDE
-from companion.messages import TrajectoryPoint
-from companion.trajectories import Anchor, AnchoredTrajectory, takeoff_climb
+from companion.messages import Measurement, TrajectoryPoint, elapsed_s
+from companion.takeoff import Takeoff, TakeoffSettings
+from companion.trajectories import Anchor, AnchoredTrajectory
 
 # MAVLink ids and values (common.xml; PX4 v1.15 custom modes)
 MSG_ATTITUDE, MSG_LOCAL_POSITION_NED, MSG_ATTITUDE_TARGET, MSG_EXTENDED_SYS_STATE = 30, 32, 83, 245
@@ -70,6 +72,8 @@ class PositionFlightPlan:
     duration_s: float
     takeoff_height_m: float = 1.0
     takeoff_time_s: float = 3.0
+    takeoff_settle_radius_m: float = TakeoffSettings.settle_radius_m
+    takeoff_timeout_s: float = TakeoffSettings.timeout_s
     type_mask: int = MASK_PVA_YAW
 
     def __post_init__(self):
@@ -93,25 +97,34 @@ def quat_to_euler(q) -> tuple[float, float, float]:
 
 
 class PositionReference:
-    """The reference of one flight, from the take-off point on: the climb, then the anchored
-    trajectory (what ``companion fly`` flies on PX4 with the same take-off settings)."""
+    """The reference of one flight, from the take-off point on: the take-off phase of
+    ``companion fly`` (companion.takeoff.Takeoff: the climb, a hold until settled at the
+    trajectory's first point), then the anchored trajectory, its clock started when settled."""
 
     def __init__(self, plan: PositionFlightPlan, north_m: float, east_m: float, ground_down_m: float,
-                 yaw_rad: float):
+                 yaw_rad: float, t0_s: float = 0.0):
         self.plan = plan
         self.anchor = Anchor(north_m, east_m, ground_down_m, yaw_rad, plan.trajectory.sample(0.0),
                              keep_heading=True, lift_m=plan.takeoff_height_m)
         self.trajectory = AnchoredTrajectory(plan.trajectory, self.anchor)
-        #: seconds from the take-off's start to the trajectory's t = 0
-        self.takeoff_s = plan.takeoff_time_s if plan.takeoff_height_m > 0.0 else 0.0
+        self.takeoff: Takeoff | None = None
+        #: vehicle time of the trajectory's t = 0 (None while taking off)
+        self.trajectory_start_s: float | None = t0_s
+        if plan.takeoff_height_m > 0.0:
+            self.takeoff = Takeoff(self.trajectory.sample(0.0), self.anchor.ground_down_m, t0_s,
+                                   TakeoffSettings(height_m=plan.takeoff_height_m, climb_time_s=plan.takeoff_time_s,
+                                                   settle_radius_m=plan.takeoff_settle_radius_m,
+                                                   timeout_s=plan.takeoff_timeout_s))
+            self.trajectory_start_s = None
 
-    def sample(self, t_since_start_s: float) -> tuple[str, TrajectoryPoint]:
-        """(phase, point) at ``t_since_start_s`` vehicle seconds after the take-off began."""
-        t_traj = t_since_start_s - self.takeoff_s
-        if t_traj < 0.0:
-            return "TAKEOFF", takeoff_climb(self.trajectory.sample(0.0), self.anchor.ground_down_m,
-                                            self.plan.takeoff_time_s, t_since_start_s, t_traj)
-        return "FLY", self.trajectory.sample(t_traj)
+    def sample(self, meas: Measurement) -> tuple[str, TrajectoryPoint]:
+        """(phase, point) for the measurement ``meas`` (vehicle time, PX4's estimate)."""
+        to = self.takeoff
+        if to is not None and not to.update(meas):
+            return "TAKEOFF", to.reference(meas.t_s)
+        if self.trajectory_start_s is None:
+            self.trajectory_start_s = to.trajectory_start_s
+        return "FLY", self.trajectory.sample(elapsed_s(meas.t_s, self.trajectory_start_s))
 
 
 class SignalRows:
@@ -269,7 +282,7 @@ async def fly_position_targets(link, plan: PositionFlightPlan, target: tuple[int
                 if phase == "ARMING":
                     if armed and mode_offboard:
                         ground = math.fsum(z for _, z in z_window) / len(z_window)
-                        ref_path = PositionReference(plan, lpos[0], lpos[1], ground, euler[2])
+                        ref_path = PositionReference(plan, lpos[0], lpos[1], ground, euler[2], rows_t)
                         t_start = rows_t
                         events["armed"] = rows_t
                     elif n_att % 25 == 0:          # 10 Hz until PX4 says so
@@ -284,7 +297,7 @@ async def fly_position_targets(link, plan: PositionFlightPlan, target: tuple[int
                         fail(f"not armed in OFFBOARD within {START_TIMEOUT_S:g} s")
                 if t_start is None:
                     continue
-            phase, ref = ref_path.sample(rows_t - t_start)
+            phase, ref = ref_path.sample(Measurement(rows_t, euler, gyro, lpos[:3], lpos[3:]))
             t_traj = ref.t_s
             if phase == "FLY" and "fly" not in events:
                 events["fly"] = rows_t

@@ -568,7 +568,9 @@ def position_plan(args):
     except AttributeError:
         pass
     return PositionFlightPlan(traj, float(args.duration or duration), takeoff_height_m=lift,
-                              takeoff_time_s=fl["takeoff_time_s"])
+                              takeoff_time_s=fl["takeoff_time_s"],
+                              takeoff_settle_radius_m=fl["takeoff_settle_radius_m"],
+                              takeoff_timeout_s=fl["takeoff_timeout_s"])
 
 
 def fly_px4_position(session: Px4HilSession, plan, log_dir: Path, quiet: bool = False,

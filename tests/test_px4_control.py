@@ -214,22 +214,44 @@ def test_position_target_encoding():
 
 
 def test_px4_position_reference_is_the_companions_climb_then_the_anchored_trajectory():
-    """PX4's position-control baseline flies what companion fly flies on PX4: the vertical
-    take-off to 1 m, then the trajectory anchored at the take-off point, heading kept."""
-    from companion.trajectories import Anchor, AnchoredTrajectory, takeoff_climb, trajectory_from_config
+    """PX4's position-control baseline flies what companion fly flies on PX4: the take-off
+    phase (companion.takeoff: the 1 m climb, a hold until settled), then the trajectory
+    anchored at the take-off point, heading kept, its clock started when settled."""
+    from companion.messages import Measurement
+    from companion.takeoff import Takeoff, TakeoffSettings
+    from companion.trajectories import Anchor, AnchoredTrajectory, trajectory_from_config
     from sim_bridge.px4_position_flight import PositionFlightPlan, PositionReference
 
     circle = trajectory_from_config({"kind": "circle", "center_paper_m": [0.0, -6.0, 0.0]})
     plan = PositionFlightPlan(circle, 10.0, takeoff_height_m=1.0, takeoff_time_s=3.0)
-    ref = PositionReference(plan, 0.4, -0.3, 0.05, 0.2)
+    t0 = 100.0
+    ref = PositionReference(plan, 0.4, -0.3, 0.05, 0.2, t0)
     anchored = AnchoredTrajectory(circle, Anchor(0.4, -0.3, 0.05, 0.2, circle.sample(0.0), lift_m=1.0))
-    phase, p = ref.sample(1.0)
-    assert phase == "TAKEOFF" and p == takeoff_climb(anchored.sample(0.0), 0.05, 3.0, 1.0, -2.0)
-    assert ref.sample(0.0)[1].pos_ned_m == pytest.approx((0.4, -0.3, 0.05))
-    phase, p = ref.sample(7.5)
+    twin = Takeoff(anchored.sample(0.0), 0.05, t0, TakeoffSettings(height_m=1.0, climb_time_s=3.0))
+
+    def at(t, pos):
+        return Measurement(t, (0.0, 0.0, 0.2), (0.0, 0.0, 0.0), pos, (0.0, 0.0, 0.0))
+
+    phase, p = ref.sample(at(t0 + 1.0, (0.4, -0.3, 0.0)))
+    twin.update(at(t0 + 1.0, (0.4, -0.3, 0.0)))
+    assert phase == "TAKEOFF" and p == twin.reference(t0 + 1.0)
+    assert p.pos_ned_m[2] < 0.05
+    top = anchored.sample(0.0).pos_ned_m
+    assert top == pytest.approx((0.4, -0.3, -0.95))
+    # held at the top and settled there (low-passed, for settle_hold_s): the trajectory's
+    # clock starts when the companion's own take-off phase would start it
+    t, phase = t0 + 3.0, "TAKEOFF"
+    while phase == "TAKEOFF":
+        t += 0.004
+        phase, p = ref.sample(at(t, top))
+        twin.update(at(t, top))
+        assert t < t0 + 6.0
+    assert ref.trajectory_start_s == twin.trajectory_start_s
+    assert t0 + 4.0 <= ref.trajectory_start_s < t0 + 4.5
+    phase, p = ref.sample(at(ref.trajectory_start_s + 4.5, top))
     assert phase == "FLY" and p == anchored.sample(4.5)
-    assert ref.sample(3.0)[1].pos_ned_m == pytest.approx((0.4, -0.3, -0.95))
-    assert ref.sample(3.0)[1].yaw_rad == pytest.approx(0.2)
-    assert PositionReference(PositionFlightPlan(circle, 10.0, takeoff_height_m=0.0), 0, 0, 0, 0).sample(0.0)[0] == "FLY"
+    assert p.yaw_rad == pytest.approx(anchored.sample(4.5).yaw_rad)
+    assert PositionReference(PositionFlightPlan(circle, 10.0, takeoff_height_m=0.0), 0, 0, 0, 0).sample(
+        at(0.0, (0.0, 0.0, 0.0)))[0] == "FLY"
     with pytest.raises(ValueError, match="duration"):
         PositionFlightPlan(circle, 0.0)
