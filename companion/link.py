@@ -51,6 +51,7 @@ import errno
 import logging
 import os
 import struct
+import threading
 import time
 from dataclasses import dataclass
 from typing import Callable, Iterable
@@ -79,6 +80,9 @@ class LinkStats:
     rx_parse_errors: int = 0       # garbage bytes runs, bad lengths, bad flags …
     rx_unknown_msgid: int = 0      # valid framing, message id not in the dialect (not acted on)
     rx_signature_rejected: int = 0  # unsigned, badly signed or replayed, with a key configured
+    rx_unsigned_rejected: int = 0   # ... of which unsigned (and not HEARTBEAT / RADIO_STATUS)
+    rx_bad_signature: int = 0       # ... of which signed with another key (or altered)
+    rx_replayed: int = 0            # ... of which well signed but not newer than its stream's last
     rx_dropped_other_target: int = 0  # addressed to another system id
     rx_queue_overflow: int = 0     # the consumer did not keep up; oldest dropped
     tx_dropped: int = 0            # could not be written (buffer full, disconnected, error)
@@ -169,6 +173,7 @@ class MavlinkLink:
         self._server: asyncio.base_events.Server | None = None
         self._fd: int | None = None
         self._keep_fds: list[int] = []
+        self._keep_socks: list = []
         self._serial = None
         self._wbuf = bytearray()
         self._writer_on = False
@@ -217,6 +222,36 @@ class MavlinkLink:
         s.link_id = 0
         s.timestamp = max(self._signing_now(), int(initial_timestamp or 0))
         s.allow_unsigned_callback = lambda _mav, msgid: msgid in UNSIGNED_ALLOWED
+        # pymavlink's own check records a stream's timestamp before it checks the signature,
+        # so one forged frame with a far-future timestamp under the companion's ids would make
+        # every genuine frame after it a "replay" (denial of service). MAVLink's C library
+        # (PX4) checks the signature first; so does this.
+        mav.check_signature = lambda msgbuf, src_sys, src_comp, _m=mav: self._check_signature(_m, msgbuf, src_sys,
+                                                                                             src_comp)
+
+    def _check_signature(self, mav: mavlink2.MAVLink, msgbuf, src_system: int, src_component: int) -> bool:
+        """MAVLink 2 signature check in the C library's order (mavlink_signature_check): the
+        signature, then the timestamp (newer than the stream's last, or a new stream at most a
+        minute behind us); only a good frame moves its stream's timestamp."""
+        import hashlib
+
+        s = mav.signing
+        tlow, thigh = mav.mav_sign_unpacker.unpack(msgbuf[-12:-6])
+        timestamp = tlow + (thigh << 32)
+        h = hashlib.sha256()
+        h.update(s.secret_key)
+        h.update(msgbuf[:-6])
+        if h.digest()[:6] != bytes(msgbuf[-6:]):
+            self.stats.rx_bad_signature += 1
+            return False
+        key = (msgbuf[-13], src_system, src_component)
+        last = s.stream_timestamps.get(key)
+        if (last is not None and timestamp <= last) or (last is None and timestamp + 6_000_000 < s.timestamp):
+            self.stats.rx_replayed += 1
+            return False
+        s.stream_timestamps[key] = timestamp
+        s.timestamp = max(s.timestamp, timestamp)
+        return True
 
     def set_signing_key(self, key: bytes | None, initial_timestamp: int | None = None) -> None:
         """Change (or with None / 32 zero bytes, turn off) MAVLink 2 signing on this link, as
@@ -339,6 +374,9 @@ class MavlinkLink:
                     st.rx_bad_crc += 1
                 elif "signature" in reason:
                     st.rx_signature_rejected += 1
+                    b = m.get_msgbuf()
+                    if len(b) < 3 or b[0] != 0xFD or not b[2] & 1:      # no signature block
+                        st.rx_unsigned_rejected += 1
                 else:
                     st.rx_parse_errors += 1
                 continue
@@ -349,8 +387,11 @@ class MavlinkLink:
                     continue
             st.rx_packets += 1
             delivered += 1
-            if addr is not None and delivered == 1:
-                self._peer = addr     # before the handler runs, so its replies go back there
+            if addr is not None and addr != self._peer and (self.signing_key is None or getattr(m, "_signed", False)):
+                # before the handler runs, so its replies go back there. With a key, only a
+                # verified signed frame moves the link: a HEARTBEAT is accepted unsigned (as PX4
+                # does), and it must not take the link away from whoever holds the key.
+                self._peer = addr
             if self._tlog is not None:
                 self._log_frame(m.get_msgbuf())
             if self.on_message is not None:
@@ -429,6 +470,50 @@ class MavlinkLink:
                 s.timestamp = now
         self.mav.send(msg)
 
+    def threadsafe_sender(self, link_id: int = 1) -> Callable[[mavlink2.MAVLink_message], bool] | None:
+        """A send function for another thread (the companion's guard), usable while this
+        loop is blocked: its own encoder (sequence; signing with ``link_id``, a stream of its
+        own for the receiver's replay check) and its own handle on the socket or device.
+        Returns True if the frame was written. None for TCP links (no such handle)."""
+        mav = self._new_parser()
+        if self.signing_key is not None:
+            mav.signing.link_id = link_id
+        lock = threading.Lock()
+        if self._udp is not None:
+            import socket
+
+            sock = socket.socket(fileno=os.dup(self._udp.get_extra_info("socket").fileno()))
+            self._keep_socks.append(sock)
+
+            def write(buf: bytes) -> bool:
+                peer = self._peer
+                if peer is None:
+                    return False
+                sock.sendto(buf, peer)
+                return True
+        elif self._fd is not None:
+            def write(buf: bytes) -> bool:
+                return os.write(self._fd, buf) == len(buf) if self.connected else False
+        else:
+            return None
+
+        def send(msg) -> bool:
+            with lock:
+                if self._closed:
+                    return False
+                if self.signing_key is not None:
+                    s = mav.signing
+                    s.secret_key = self.signing_key
+                    s.sign_outgoing = True
+                    s.timestamp = max(s.timestamp + 1, self._signing_now())
+                elif mav.signing.sign_outgoing:
+                    mav.signing.sign_outgoing = False
+                try:
+                    return write(msg.pack(mav))
+                except OSError:
+                    return False
+        return send
+
     def _write_frame(self, buf: bytes) -> None:
         st = self.stats
         try:
@@ -489,6 +574,12 @@ class MavlinkLink:
             self._loop.remove_writer(self._fd)
             self._writer_on = False
 
+    def flush_log(self) -> None:
+        """Hand the buffered .tlog bytes to the writer thread (returns at once): what has been
+        handed over survives a SIGKILL of the process (it is in the kernel's page cache)."""
+        if self._tlog is not None:
+            self._tlog.flush()
+
     def _log_frame(self, buf) -> None:
         self._tlog.write(struct.pack(">Q", int(time.time() * 1e6)) + bytes(buf))
 
@@ -539,6 +630,9 @@ class MavlinkLink:
             except OSError:
                 pass
         self._keep_fds = []
+        for sk in self._keep_socks:
+            sk.close()
+        self._keep_socks = []
         if self._tlog is not None:
             self._tlog.close()
             self._tlog = None

@@ -97,6 +97,9 @@ class FaultModel:
         self._seq = 0
         self._line_free_at = 0.0     # when the serial line has sent what it holds
         self._held: tuple[float, bytes] | None = None
+        #: link time of the latest chunk in (the spec may be swapped while relaying: a test
+        #: switches a fault on at a moment of the flight)
+        self.now_s = 0.0
 
     def _in_outage(self, t: float) -> bool:
         return any(a <= t < b for a, b in self.spec.outages)
@@ -134,6 +137,7 @@ class FaultModel:
 
     def send(self, t: float, data: bytes) -> None:
         s, c = self.spec, self.counters
+        self.now_s = t
         c.chunks_in += 1
         c.bytes_in += len(data)
         if self._in_outage(t):

@@ -62,6 +62,10 @@ from .signals import EventLog, SignalLog
 from .telemetry import Firmware, Telemetry, px4_mode_name
 
 
+#: how often the signal CSV and the .tlog are handed to their writer threads [s]
+LOG_FLUSH_S = 0.25
+
+
 class Flight(FlightLink, FlightStartup, ControlLoop, GroundPhases, AirbornePhases, TakeoverAndSafety):
     def __init__(self, cfg: dict, controller, trajectory, duration_s: float, log_dir: Path,
                  status: Callable[[dict], None] | None = None, vehicle_params=None):
@@ -191,6 +195,7 @@ class Flight(FlightLink, FlightStartup, ControlLoop, GroundPhases, AirbornePhase
             await self._connect()
             self._spawn(self._timesync_task())
             self._spawn(self._status_task())
+            self._spawn(self._log_flush_task())
             await self._identify()
             await self._request_streams()
             await self._control_loop()
@@ -233,11 +238,18 @@ class Flight(FlightLink, FlightStartup, ControlLoop, GroundPhases, AirbornePhase
             "timesync_ms": (self.timesync_offset_ns * 1e-6) if self.timesync_offset_ns is not None else None,
         }
 
+    async def _log_flush_task(self) -> None:
+        # What was logged reaches the kernel within LOG_FLUSH_S, so a SIGKILL (or an OOM kill)
+        # loses at most that much: the .tlog's 64 KiB chunks were 1.4 s of traffic.
+        while True:
+            await asyncio.sleep(LOG_FLUSH_S)
+            self.signals.flush()
+            self.link.flush_log()
+
     async def _status_task(self) -> None:
         period = self.cfg["loop"]["status_period_s"]
         while True:
             await asyncio.sleep(period)
-            self.signals.flush()
             if self.status_cb is not None:
                 self.status_cb(self.status())
 

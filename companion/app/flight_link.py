@@ -25,6 +25,14 @@ class FlightLink:
     # ------------------------------------------------------------------ receive path
     def _on_message(self, msg) -> None:
         now = time.perf_counter()
+        self._last_rx_any = now
+        if msg.get_msgId() == 0 and self.link.signing_key is not None and not msg.get_signed():
+            # The link takes HEARTBEATs unsigned, as PX4 does (a radio or a ground station
+            # without the key is still seen). With a key, the autopilot signs its own; an
+            # unsigned one "from the autopilot" is forged (one showing POSCTL would end the
+            # flight as a takeover): never let it decide mode or armed state.
+            self.telem.rejected["unsigned_HEARTBEAT"] = self.telem.rejected.get("unsigned_HEARTBEAT", 0) + 1
+            return
         typ = self.telem.handle(msg, now)
         if typ is None:
             return
@@ -51,6 +59,17 @@ class FlightLink:
                 fut.set_result(self.telem.params[name])
         elif typ == "STATUSTEXT":
             self.event("statustext", self.telem.statustexts[-1])
+
+    def _link_diagnosis(self, now: float) -> str:
+        """Why the inputs went stale, for the safety trip's message: the whole link went quiet,
+        or the autopilot still talks but a stream stopped."""
+        last = getattr(self, "_last_rx_any", None)
+        silence = (now - last) if last is not None else math.inf
+        if silence >= self.cfg["safety"]["input_max_age_s"]:
+            return (f"; nothing at all received for {silence * 1e3:.0f} ms: the link is lost (an outage, the "
+                    f"autopilot restarted, or on UDP another sender took the autopilot's link: it answers "
+                    f"the newest sender)")
+        return "; other messages still arrive: the autopilot stopped sending this stream"
 
     # ------------------------------------------------------------------ commands
     async def command(self, cmd: int, *params: float, name: str = "") -> int | None:

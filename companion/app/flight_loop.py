@@ -134,7 +134,7 @@ class ControlLoop:
         if phase in FLYING:
             bad = self.safety.check_inputs(age, which)
             if bad:
-                self._safe_action(bad)
+                self._safe_action(bad + self._link_diagnosis(now))
                 return
         if not new_data and self.cfg["loop"]["trigger"] == "attitude":
             if phase in FLYING:

@@ -48,6 +48,13 @@ class FlightStartup:
         t = self.telem
         self.event("autopilot", f"PX4 autopilot: system {t.target_system}, component {t.target_component}, "
                                 f"type {t.vehicle_type}, mode {t.mode_name}, {'armed' if t.armed else 'disarmed'}")
+        if t.armed:
+            # Before any setpoint: a companion restarted mid-flight (systemd restarts it in
+            # 100 ms, well within COM_OF_LOSS_T) would otherwise keep PX4 in OFFBOARD with its
+            # pre-stream's zero-thrust setpoints, or ask for OFFBOARD again over the failsafe.
+            raise FlightRefused(f"the vehicle is already armed (mode {t.mode_name}): the companion takes a vehicle "
+                                f"only disarmed on the ground and never grabs one in flight; the pilot or PX4 "
+                                f"has it")
 
     async def _identify(self) -> None:
         self.set_phase("IDENTIFY")
