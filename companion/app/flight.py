@@ -55,6 +55,7 @@ from .flight_link import FlightLink
 from .flight_loop import ControlLoop
 from .flight_safety import TakeoverAndSafety
 from .flight_startup import FlightStartup
+from .guard import Guard, MainLoopFault
 from .safety import SafetyMonitor
 from .sdnotify import Notifier
 from .setpoints import idle_setpoint
@@ -150,6 +151,10 @@ class Flight(FlightLink, FlightStartup, ControlLoop, GroundPhases, AirbornePhase
         self._sync_grace_s = float(self.cfg["loop"]["sync_grace_s"])
         self._prestream_end_s: float | None = None
         self._main_task: asyncio.Task | None = None
+        #: the independent guard (companion/app/guard.py): its own thread, its own send path
+        self.guard = Guard(cfg["safety"], self.telem, self._guard_send, self._guard_tripped_threadsafe)
+        self._guard_sender = None
+        self._fault = MainLoopFault()       # test-only: $COMPANION_FAULT breaks the loop on purpose
 
     # ------------------------------------------------------------------ events
     def event(self, kind: str, message: str, **extra) -> None:
@@ -162,12 +167,42 @@ class Flight(FlightLink, FlightStartup, ControlLoop, GroundPhases, AirbornePhase
         if phase == self.phase:
             return
         self.event("phase", f"{self.phase} -> {phase}", new_phase=phase)
+        was_flying = self.phase in FLYING
         self.phase = phase
+        if phase in FLYING and not was_flying:
+            self.guard.engage(lambda: self.safety.origin_ned_m)
+        elif phase not in FLYING:
+            self.guard.release()
         self.notifier.status(f"phase {phase}")
         self.notifier.loop_alive()         # a phase change is progress (the start-up phases have no cycles)
         # vehicle time the phase began: now, or (no data yet) the first cycle's
         self._phase_t0_vehicle = self.telem.attitude.t_vehicle_s if self.telem.attitude.count else None
         self._phase_t0_local = time.perf_counter()
+
+    # ------------------------------------------------------------------ the guard
+    def _guard_send(self, action: str) -> None:
+        """From the guard's thread: the safe action, whatever the event loop is doing."""
+        from .telemetry import MAIN_AUTO, SUB_LAND, SUB_LOITER
+
+        from .flight_defs import MAV_CMD_DO_SET_MODE
+
+        sub = SUB_LOITER if action == "hold" else SUB_LAND
+        msg = self.link.mav.command_long_encode(self.telem.target_system, self.telem.target_component,
+                                                MAV_CMD_DO_SET_MODE, 0, 1.0, float(MAIN_AUTO), float(sub), 0, 0, 0, 0)
+        if self._guard_sender is not None:
+            self._guard_sender(msg)
+        elif self._loop is not None:
+            self._loop.call_soon_threadsafe(self.link.send, msg)
+
+    def _guard_tripped_threadsafe(self, why: str) -> None:
+        if self._loop is not None and not self._loop.is_closed():
+            self._loop.call_soon_threadsafe(self._guard_tripped, why)
+
+    def _guard_tripped(self, why: str) -> None:
+        self.event("guard", f"the guard took over: {why}; it asked PX4 for "
+                            f"{'HOLD' if self.cfg['safety']['action'] == 'hold' else 'LAND'} itself")
+        if self.phase in FLYING:
+            self._safe_action(f"guard: {why}")
 
     # ------------------------------------------------------------------ the run
     async def run(self) -> int:
@@ -187,6 +222,8 @@ class Flight(FlightLink, FlightStartup, ControlLoop, GroundPhases, AirbornePhase
             self.exit_code = EXIT_REFUSED
             return self.exit_code
         self.link.on_message = self._on_message
+        self._guard_sender = self.link.threadsafe_sender()
+        self.guard.start()
         self._main_task = asyncio.current_task()
         self.event("link", f"opened {lc['url']}")
         self.notifier.ready(f"link {lc['url']} open, waiting for the autopilot")
@@ -207,6 +244,7 @@ class Flight(FlightLink, FlightStartup, ControlLoop, GroundPhases, AirbornePhase
             if not self._stop_requested:
                 raise
         finally:
+            self.guard.stop()
             for t in self._tasks:
                 t.cancel()
             for t in self._tasks:

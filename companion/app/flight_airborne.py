@@ -83,6 +83,10 @@ class AirbornePhases:
 
     def _fly_cycle(self, meas: Measurement, now: float, age: float, tb_ms: int) -> None:
         ref = self._reference(meas)
+        if self._fault.runaway(meas.t_s - self._takeoff_t0):      # test-only: a controller gone wrong, its checks broken
+            self._send(self._fault.runaway_setpoint(), tb_ms)
+            self.guard.cycle(meas, None)
+            return
         bad = self.safety.check_measurement(meas)
         if bad:
             self._safe_action(bad)
@@ -107,6 +111,7 @@ class AirbornePhases:
             self._safe_action(bad)
             return
         self._send(out.setpoint, tb_ms)
+        self.guard.cycle(meas, out)
         sent = time.perf_counter()
         st = self.stats
         st.commanded += 1

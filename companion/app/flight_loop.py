@@ -93,6 +93,8 @@ class ControlLoop:
                 self._grace_handle.cancel()
                 self._grace_handle = None
             self._cycle(self._wake_reason)
+            if self.phase in FLYING:      # test-only ($COMPANION_FAULT)
+                self._fault.maybe_block(self.telem.attitude.t_vehicle_s - self._takeoff_t0)
             self.notifier.loop_alive()
             if self._fault_hang_at_s is not None and self.telem.attitude.t_vehicle_s >= self._fault_hang_at_s:
                 self.event("fault", f"injected: the control loop hangs at vehicle t = "
@@ -176,6 +178,8 @@ class ControlLoop:
             self._ground_cycle(meas, now, age, tb_ms)
 
     def _send(self, sp, time_boot_ms: int) -> None:
+        if not self.guard.allows_setpoint():
+            return          # the guard has taken over (its own thread): never command again
         self.link.send(encode_setpoint(self.link.mav, sp, time_boot_ms, self.telem.target_system,
                                        self.telem.target_component))
 

@@ -1,0 +1,170 @@
+"""The independent guard (companion/app/guard.py, issue 14 item 7): its checks on plain data,
+and flown with the main loop broken on purpose ($COMPANION_FAULT): the event loop blocked,
+and a runaway controller whose own safety checks are skipped. Real-time bridge (in lockstep a
+blocked companion would stop the vehicle's time, and nothing would need guarding); 127.0.0.1
+free ports, processes stopped by PID.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+import os
+import sys
+from types import SimpleNamespace
+
+import numpy as np
+import pytest
+
+from companion.app.guard import Guard, MainLoopFault
+from companion.app.settings import load_settings
+from companion.messages import Measurement, RatesTarget, StateEstimate
+from test_companion_support import events, free_udp_port, write_config
+from test_link_security import _companion_cmd, _start, _stop, _summary, _wait_line
+
+TIMEOUT_S = 120
+
+
+def _telem(att=(0.0, 0.0, 0.0, 0, 0, 0), pos=(0.0, 0.0, -1.0, 0, 0, 0)):
+    return SimpleNamespace(attitude=SimpleNamespace(value=att), position=SimpleNamespace(value=pos))
+
+
+def _meas(euler=(0.0, 0.0, 0.0), pos=(0.0, 0.0, -1.0)):
+    return Measurement(t_s=1.0, euler_rad=euler, gyro_frd_rad_s=(0, 0, 0), pos_ned_m=pos, vel_ned_m_s=(0, 0, 0))
+
+
+class _Clock:
+    t = 100.0
+
+    def __call__(self):
+        return self.t
+
+
+def _guard(telem, clock):
+    sent, trips = [], []
+    g = Guard(load_settings()["safety"], telem, sent.append, trips.append, clock=clock)
+    g.engage(lambda: (0.0, 0.0, 0.0))
+    return g, sent, trips
+
+
+def test_the_guard_checks_liveness_tilt_geofence_estimator_and_output():
+    clock = _Clock()
+    tel = _telem()
+    g, sent, trips = _guard(tel, clock)
+    out = SimpleNamespace(estimate=None, setpoint=RatesTarget((0.1, 0.0, 0.0), 0.3))
+    g.cycle(_meas(), out)
+    assert g.check(clock()) is None
+    clock.t += 0.29                                  # the limit is 3 x input_max_age_s 0.1 s
+    assert g.check(clock()) is None
+    clock.t += 0.02
+    assert g.check(clock()).startswith("main loop stalled")
+    g.cycle(_meas(), out)
+    tel.attitude.value = (math.radians(56), 0.0, 0.0, 0, 0, 0)
+    assert g.check(clock()).startswith("tilt 56.0")   # max_tilt_deg 45 + 10
+    tel.attitude.value = (math.nan, 0.0, 0.0, 0, 0, 0)
+    assert g.check(clock()).startswith("tilt")
+    tel.attitude.value = (0.0, 0.0, 0.0, 0, 0, 0)
+    tel.position.value = (0.0, 32.5, -1.0, 0, 0, 0)
+    assert g.check(clock()).startswith("geofence: E = 32.50")
+    tel.position.value = (0.0, 0.0, -1.0, 0, 0, 0)
+    g.cycle(_meas(), SimpleNamespace(estimate=None, setpoint=RatesTarget((7.0, 0.0, 0.0), 0.3)))
+    assert "body rate" in g.check(clock())
+    g.cycle(_meas(), SimpleNamespace(estimate=None, setpoint=RatesTarget((0.0, 0.0, 0.0), math.nan)))
+    assert g.check(clock()) == "controller output not finite"
+    est = StateEstimate(t_s=1.0, pos_ned_m=(0.0, 0.0, -1.0), vel_ned_m_s=(0, 0, 0), euler_rad=(0.6, 0.0, 0.0),
+                        rates_frd_rad_s=(0, 0, 0))
+    g.cycle(_meas(), SimpleNamespace(estimate=est, setpoint=RatesTarget((0.0, 0.0, 0.0), 0.3)))
+    assert g.check(clock()) is None                  # diverged, but not for EST_HOLD_S yet
+    clock.t += 0.21
+    g.cycle(_meas(), SimpleNamespace(estimate=est, setpoint=RatesTarget((0.0, 0.0, 0.0), 0.3)))
+    assert g.check(clock()).startswith("estimator diverged")
+    g.trip("because")
+    assert sent == ["hold"] * 3 and trips == ["because"] and not g.allows_setpoint()
+
+
+def test_the_fault_switch_is_off_unless_set():
+    assert MainLoopFault("").kind is None and MainLoopFault("nonsense@x").kind is None
+    f = MainLoopFault("runaway@2.5")
+    assert not f.runaway(2.4) and f.runaway(2.5)
+
+
+async def _flight_with_fault(tmp_path, fault: str, end_wait_s: float = 0.5):
+    cfg = write_config(tmp_path / "c.yaml", f"flight: {{end_wait_s: {end_wait_s}}}")
+    log_dir, truth = tmp_path / "companion", tmp_path / "truth.npz"
+    p_comp = free_udp_port()
+    os.environ["COMPANION_FAULT"] = fault            # the child inherits it (removed at once)
+    try:
+        comp = await _start(_companion_cmd(p_comp, log_dir, "--duration", "30", "--config", str(cfg),
+                                           "--scenario", "hover", "--input-max-age", "0.25"))
+    finally:
+        os.environ.pop("COMPANION_FAULT")
+    bridge = await _start([sys.executable, "-m", "sim_bridge.cli", "run", "--scenario", "hover",
+                           "--status-interval", "3600", "--link", f"udpout://127.0.0.1:{p_comp}", "--log", str(truth)])
+    lines: list[str] = []
+    try:
+        await bridge.stdout.readline()
+        await _wait_line(comp.stderr, "companion: flight: flying", lines)
+        rc = await asyncio.wait_for(comp.wait(), TIMEOUT_S)
+        _, err = await comp.communicate()
+        b_out, _ = await _stop(bridge)
+    finally:
+        if comp.returncode is None:
+            comp.kill()
+            await comp.wait()
+        await _stop(bridge)
+    from sim_bridge.runner import FlightLog
+
+    return rc, "".join(lines) + err.decode(errors="replace"), _summary(b_out), FlightLog.load(truth), log_dir
+
+
+def _modes(tr):
+    main, sub = tr.signals["mode_main"], tr.signals["mode_sub"]
+    out = []
+    for i in range(len(tr["t"])):
+        m = (int(main[i]), int(sub[i]))
+        if not out or out[-1][1] != m:
+            out.append((float(tr["t"][i]), m))
+    return out
+
+
+OFFBOARD, LOITER, POSCTL = (6, 0), (4, 3), (3, 0)
+
+
+def test_the_guard_holds_the_vehicle_while_the_event_loop_is_blocked(tmp_path):
+    """Hovering at 2 m, 4.5 s after the take-off, the event loop blocks for 4.5 s (nothing of the main process runs:
+    no cycle, no receive path, no heartbeat). The guard's thread asks PX4 for hold after 3 x
+    input_max_age_s (0.75 s) without a cycle, before PX4's own offboard-loss failsafe (1 s)."""
+    rc, err, bsum, tr, log_dir = asyncio.run(asyncio.wait_for(_flight_with_fault(tmp_path, "block@4.5"), TIMEOUT_S))
+    assert rc == 3, err[-3000:]
+    g = [e for e in events(log_dir) if e["kind"] == "guard"]
+    assert len(g) == 1 and "main loop stalled" in g[0]["message"], g
+    modes = _modes(tr)
+    names = [m for _, m in modes]
+    assert names[-2:] == [OFFBOARD, LOITER] and POSCTL not in names, modes
+    # held within the guard's limit of the last setpoint flown (the held setpoint stops changing)
+    t = tr["t"]
+    i_hold = int(np.searchsorted(t, modes[-1][0]))
+    sp = np.concatenate([tr["sp_rates"], tr["sp_thrust"][:, None]], axis=1)[:i_hold]
+    t_last = float(t[int(np.flatnonzero(np.any(sp[1:] != sp[:-1], axis=1))[-1]) + 1])
+    assert modes[-1][0] - t_last < 1.0, (t_last, modes)
+    assert bsum["mode"] == "AUTO_LOITER" and bsum["armed"]
+
+
+def test_the_guard_takes_over_from_a_runaway_controller_whose_checks_are_broken(tmp_path):
+    """Hovering at 2 m, from 4.5 s after the take-off the main loop commands a 3 rad/s roll and skips its own checks
+    (45 deg tilt limit). The guard trips at its own, wider limit (55 deg), the setpoints stop at
+    once, and PX4's hold levels the vehicle again (the companion watches 4 s after handing over)."""
+    rc, err, bsum, tr, log_dir = asyncio.run(asyncio.wait_for(_flight_with_fault(tmp_path, "runaway@4.5", 4.0),
+                                                              TIMEOUT_S))
+    assert rc == 3, err[-3000:]
+    ev = events(log_dir)
+    g = [e for e in ev if e["kind"] == "guard"]
+    assert len(g) == 1 and g[0]["message"].startswith("the guard took over: tilt"), g
+    assert not any(e["kind"] == "safety" and e["message"].startswith("tilt") for e in ev)   # its checks were off
+    modes = _modes(tr)
+    assert modes[-1][1] == LOITER and POSCTL not in [m for _, m in modes], modes
+    e = tr["euler"]
+    tilt = np.degrees(np.arccos(np.clip(np.cos(e[:, 0]) * np.cos(e[:, 1]), -1, 1)))
+    i_hold = int(np.searchsorted(tr["t"], modes[-1][0]))
+    assert 55.0 <= tilt[i_hold] < 80.0, tilt[i_hold]              # caught just past its limit
+    assert tilt[-1] < 5.0 and bsum["mode"] == "AUTO_LOITER" and bsum["armed"]   # level again, held
