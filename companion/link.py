@@ -66,6 +66,8 @@ MAVLINK_MSG_ID_RADIO_STATUS = mavlink2.MAVLINK_MSG_ID_RADIO_STATUS
 #: what a link with a signing key accepts without a signature (PX4's policy)
 UNSIGNED_ALLOWED = frozenset({MAVLINK_MSG_ID_HEARTBEAT, MAVLINK_MSG_ID_RADIO_STATUS})
 _MAX_STREAM_BUFFER = 256 * 1024
+#: how often a serial device that went away is tried again [s]
+SERIAL_REOPEN_S = 0.1
 _log = logging.getLogger(__name__)
 _SIGNING_EPOCH_S = 1420070400  # 2015-01-01, MAVLink signing timestamps count 10 µs from it
 
@@ -161,8 +163,12 @@ class MavlinkLink:
         self.mav = self._new_parser()          # the sending side (sequence, signing state)
         self.mav.file = _Writer(self)
         self.pty_name: str | None = None
-        #: False once a serial device has gone away (reads stopped; sends are dropped)
+        #: False once a serial device has gone away (reads stopped; sends are dropped); a
+        #: serial:// device is opened again every SERIAL_REOPEN_S until it is back
         self.connected = True
+        self.disconnects = 0
+        self.on_disconnect: Callable[[str], None] | None = None
+        self.on_reconnect: Callable[[], None] | None = None
         self.local_address: tuple[str, int] | None = None
         self._loop = asyncio.get_running_loop()
         self._queue: collections.deque = collections.deque(maxlen=queue_size)
@@ -331,11 +337,55 @@ class MavlinkLink:
 
     def _lost_fd(self, why: str) -> None:
         # The device went away (USB unplugged, the other end of a pty closed): stop polling
-        # it — a readable-at-EOF fd would spin the loop — and say so once.
-        if self._fd is not None and not self._closed:
-            self._loop.remove_reader(self._fd)
-            self.connected = False
-            _log.warning("MAVLink link %s: %s", self.endpoint.url, why)
+        # it — a readable-at-EOF fd would spin the loop — and say so once. A serial device is
+        # then closed (its fd number must not be written to once the OS reuses it) and
+        # opened again as soon as it is back (``on_reconnect`` is called then).
+        if self._fd is None or self._closed:
+            return
+        self._loop.remove_reader(self._fd)
+        if self._writer_on:
+            self._loop.remove_writer(self._fd)
+            self._writer_on = False
+        self._wbuf.clear()
+        self.connected = False
+        self.disconnects += 1
+        _log.warning("MAVLink link %s: %s", self.endpoint.url, why)
+        if self.on_disconnect is not None:
+            self.on_disconnect(why)
+        if self.endpoint.kind == "serial":
+            try:
+                self._serial.close()
+            except Exception:   # noqa: BLE001 - it is gone already
+                pass
+            self._serial = None
+            self._fd = None
+            if self._reconnect_task is None:
+                self._reconnect_task = self._loop.create_task(self._reopen_serial())
+
+    async def _reopen_serial(self) -> None:
+        import serial
+
+        ep = self.endpoint
+        try:
+            while not self._closed:
+                await asyncio.sleep(SERIAL_REOPEN_S)
+                try:
+                    ser = serial.Serial(ep.device, ep.baud, timeout=0, write_timeout=0, exclusive=True)
+                except (OSError, ValueError, serial.SerialException):
+                    continue
+                self._serial = ser
+                self._reset_parser(self.mav)
+                self._attach_fd(ser.fileno())
+                self.connected = True
+                _log.warning("MAVLink link %s: device back", ep.url)
+                if self.on_reconnect is not None:
+                    try:
+                        self.on_reconnect()
+                    except Exception:   # noqa: BLE001
+                        _log.exception("on_reconnect failed")
+                return
+        finally:
+            self._reconnect_task = None
 
     @staticmethod
     def _reset_parser(mav: mavlink2.MAVLink) -> None:

@@ -108,3 +108,191 @@ def test_companion_killed_in_flight_px4_fails_over_logs_survive_and_a_restart_do
     assert hb2 is not None and _main_mode(hb2) == POSCTL and hb2.base_mode & 128
     assert bsum["mode"] == "POSCTL" and bsum["armed"]
     json.loads((log_b / "summary.json").read_text())
+
+
+class _PlugRelay:
+    """The bridge's pty on one side; on the other a pty pair whose slave is reached through a
+    fixed symlink (as udev's /dev/serial/by-id/...), which the companion opens. ``unplug``
+    closes that pair and removes the link (the companion's reads fail, as when a USB adapter is
+    pulled); ``plug`` makes a new pair behind the same name."""
+
+    def __init__(self, bridge_pty: str, link_path):
+        import tty
+
+        self.link_path = link_path
+        self.bfd = os.open(bridge_pty, os.O_RDWR | os.O_NOCTTY | os.O_NONBLOCK)
+        tty.setraw(self.bfd)
+        self.m = self.s = None
+        self.parser = __import__("pymavlink.dialects.v20.common", fromlist=["MAVLink"]).MAVLink(None)
+        self.parser.robust_parsing = True
+        self.t_ms = 0
+        self.t_event = asyncio.Event()
+        self.t_wanted = None
+        loop = asyncio.get_running_loop()
+        loop.add_reader(self.bfd, self._from_bridge)
+
+    def plug(self) -> None:
+        import tty
+
+        self.m, self.s = os.openpty()
+        tty.setraw(self.s)
+        os.set_blocking(self.m, False)
+        if os.path.lexists(self.link_path):
+            os.unlink(self.link_path)
+        os.symlink(os.ttyname(self.s), self.link_path)
+        asyncio.get_running_loop().add_reader(self.m, self._from_companion)
+
+    def unplug(self) -> None:
+        asyncio.get_running_loop().remove_reader(self.m)
+        os.unlink(self.link_path)
+        os.close(self.m)
+        os.close(self.s)
+        self.m = self.s = None
+
+    def _from_bridge(self) -> None:
+        try:
+            data = os.read(self.bfd, 65536)
+        except OSError:
+            return
+        for m in self.parser.parse_buffer(data) or []:
+            if m.get_type() == "ATTITUDE":
+                self.t_ms = m.time_boot_ms
+                if self.t_wanted is not None and self.t_ms >= self.t_wanted:
+                    self.t_event.set()
+        if self.m is not None:
+            try:
+                os.write(self.m, data)
+            except OSError:
+                pass
+
+    def _from_companion(self) -> None:
+        try:
+            data = os.read(self.m, 65536)
+        except OSError:
+            return
+        try:
+            os.write(self.bfd, data)
+        except OSError:
+            pass
+
+    def close(self) -> None:
+        asyncio.get_running_loop().remove_reader(self.bfd)
+        if self.m is not None:
+            self.unplug()
+        os.close(self.bfd)
+
+
+def test_serial_device_pulled_in_flight_and_back_the_companion_reopens_it_and_asks_for_its_streams(tmp_path):
+    """Serial at 921600 through a device name that disappears 1.5 s (vehicle time) into the
+    flight and comes back once the companion has tripped on the stale input: the companion
+    (the same process) reopens the device, asks for its streams again (SET_MESSAGE_INTERVAL,
+    answered), gets telemetry again, and its hold request, dropped while the device was gone,
+    gets through on a retry. Real-time bridge (a vehicle flies on while the cable is out)."""
+    from companion.app.signals import read_signal_csv  # noqa: F401
+
+    cfg = write_config(tmp_path / "c.yaml", "flight: {end_wait_s: 1.0}\nstreams: {LOCAL_POSITION_NED: 250}")
+    log_dir = tmp_path / "companion"
+    dev = tmp_path / "ttyPX4"
+
+    async def main():
+        bridge = await _start([sys.executable, "-m", "sim_bridge.cli", "run", "--scenario", "hover",
+                               "--status-interval", "3600", "--link", "pty://"])
+        relay = comp = None
+        lines: list[str] = []
+        try:
+            ready = json.loads(await bridge.stdout.readline())
+            relay = _PlugRelay(ready["links"][0]["pty"], str(dev))
+            relay.plug()
+            cmd = _companion_cmd(0, log_dir, "--duration", "30", "--config", str(cfg), "--scenario", "hover",
+                                 "--input-max-age", "0.25")
+            cmd[cmd.index("--link") + 1] = f"serial://{dev}:921600"
+            comp = await _start(cmd)
+            await _wait_line(comp.stderr, "companion: flight: flying", lines)
+            relay.t_wanted = relay.t_ms + 1500
+            await relay.t_event.wait()
+            relay.unplug()
+            await _wait_line(comp.stderr, "companion: safety:", lines)
+            relay.plug()
+            rc = await asyncio.wait_for(comp.wait(), TIMEOUT_S)
+            b_out, _ = await _stop(bridge)
+        finally:
+            if comp is not None and comp.returncode is None:
+                comp.kill()
+                await comp.wait()
+            if relay is not None:
+                relay.close()
+            await _stop(bridge)
+        return rc, "".join(lines), _summary(b_out)
+
+    rc, err, bsum = asyncio.run(asyncio.wait_for(main(), TIMEOUT_S))
+    assert rc == 3, err[-3000:]
+    ev = events(log_dir)
+    link_ev = [e["message"] for e in ev if e["kind"] == "link"]
+    assert any(m.startswith("link lost") for m in link_ev) and any(m.startswith("link back") for m in link_ev)
+    again = [e for e in ev if e["kind"] == "link" and e["message"].startswith("streams requested again")]
+    assert len(again) == 1 and set(again[0]["results"].values()) == {"ACCEPTED"}, again
+    trip = next(e["message"] for e in ev if e["kind"] == "safety")
+    assert trip.startswith("stale input") and "nothing at all received" in trip
+    assert any(e["kind"] == "safety" and "ACCEPTED" in e["message"] for e in ev)
+    # in the companion's traffic: the streams asked again after the device came back, and
+    # telemetry arriving again
+    tl = read_tlog(log_dir / "flight.tlog")
+    n_sub = [i for i, (d, m) in enumerate(tl) if d == "tx" and m.get_type() == "COMMAND_LONG" and m.command == 511]
+    assert len(n_sub) >= 2 * 3
+    assert any(d == "rx" and m.get_type() == "ATTITUDE" for d, m in tl[n_sub[-1]:])
+    assert bsum["mode"] == "AUTO_LOITER" and bsum["armed"]
+
+
+def test_bridge_restarted_in_flight_the_companion_stops_commanding_and_leaves_the_new_vehicle_alone(tmp_path):
+    """The autopilot process dies at vehicle time 5 s, 3 s into the hover, and another starts on the
+    same ports (its clock from 0, disarmed on the ground): the companion trips on the silence,
+    says the link was lost and then that the autopilot restarted, never sends the new vehicle a
+    setpoint or an arm command, and ends (exit 3) once it sees it disarmed."""
+    cfg = write_config(tmp_path / "c.yaml", "flight: {end_wait_s: 5.0}")
+    log_dir = tmp_path / "companion"
+
+    def bridge_cmd(p_comp, p_gcs):
+        return [sys.executable, "-m", "sim_bridge.cli", "run", "--scenario", "hover", "--status-interval", "3600",
+                "--link", f"udpout://127.0.0.1:{p_comp}", "--gcs-link", f"udpout://127.0.0.1:{p_gcs}"]
+
+    async def main():
+        p_comp, p_gcs = free_udp_port(), free_udp_port()
+        gcs = await MavlinkLink.open(f"udpin://127.0.0.1:{p_gcs}", source_system=255, source_component=190)
+        comp = await _start(_companion_cmd(p_comp, log_dir, "--duration", "30", "--config", str(cfg),
+                                           "--scenario", "hover", "--input-max-age", "0.25"))
+        first = await _start(bridge_cmd(p_comp, p_gcs))
+        second = None
+        lines: list[str] = []
+        try:
+            await first.stdout.readline()
+            await _wait_line(comp.stderr, "companion: flight: flying", lines)
+            # (the flight starts at ~1.7 s; at 5 s the new clock, from 0, is well behind)
+            assert await gcs.recv_match("ATTITUDE", 30, condition=lambda a: a.time_boot_ms >= 5000) is not None
+            os.kill(first.pid, signal.SIGKILL)
+            await first.wait()
+            await _wait_line(comp.stderr, "companion: safety:", lines)
+            second = await _start(bridge_cmd(p_comp, p_gcs))
+            await second.stdout.readline()
+            rc = await asyncio.wait_for(comp.wait(), TIMEOUT_S)
+            b_out, _ = await _stop(second)
+        finally:
+            if comp.returncode is None:
+                comp.kill()
+                await comp.wait()
+            for b in (first, second):
+                if b is not None:
+                    await _stop(b)
+            await gcs.close()
+        return rc, "".join(lines), _summary(b_out)
+
+    rc, err, bsum = asyncio.run(asyncio.wait_for(main(), TIMEOUT_S))
+    assert rc == 3, err[-3000:]
+    ev = events(log_dir)
+    trip = next(e["message"] for e in ev if e["kind"] == "safety")
+    assert trip.startswith("stale input") and "nothing at all received" in trip
+    assert any(e["kind"] == "autopilot" and "restarted" in e["message"] for e in ev), [e["message"] for e in ev]
+    # the new vehicle: not one setpoint, never armed, on the ground
+    c = bsum["counters"]
+    assert c["setpoints_accepted"] == 0 and not bsum["armed"], bsum
+    s = json.loads((log_dir / "summary.json").read_text())
+    assert s["end_reason"].startswith("safety: stale input")

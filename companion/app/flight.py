@@ -222,6 +222,8 @@ class Flight(FlightLink, FlightStartup, ControlLoop, GroundPhases, AirbornePhase
             self.exit_code = EXIT_REFUSED
             return self.exit_code
         self.link.on_message = self._on_message
+        self.link.on_disconnect = self._on_link_lost
+        self.link.on_reconnect = self._on_link_back
         self._guard_sender = self.link.threadsafe_sender()
         self.guard.start()
         self._main_task = asyncio.current_task()

@@ -9,6 +9,7 @@ import math
 import time
 
 from .flight_defs import (
+    COMMANDING,
     MAV_AUTOPILOT_INVALID,
     MAV_CMD_DO_SET_MODE,
     MAV_RESULT_ACCEPTED,
@@ -33,7 +34,10 @@ class FlightLink:
             # flight as a takeover): never let it decide mode or armed state.
             self.telem.rejected["unsigned_HEARTBEAT"] = self.telem.rejected.get("unsigned_HEARTBEAT", 0) + 1
             return
+        n_reboots = len(self.telem.reboots)
         typ = self.telem.handle(msg, now)
+        if len(self.telem.reboots) > n_reboots:
+            self._autopilot_restarted()
         if typ is None:
             return
         if typ == "ATTITUDE" or typ == "HIGHRES_IMU" or typ == "LOCAL_POSITION_NED":
@@ -65,11 +69,42 @@ class FlightLink:
         or the autopilot still talks but a stream stopped."""
         last = getattr(self, "_last_rx_any", None)
         silence = (now - last) if last is not None else math.inf
-        if silence >= self.cfg["safety"]["input_max_age_s"]:
+        # (half the limit: the streams arrive in bursts, the last of a burst after the stale one,
+        # and with the link up something comes at least at the 10 Hz heartbeat)
+        if silence >= 0.5 * self.cfg["safety"]["input_max_age_s"]:
             return (f"; nothing at all received for {silence * 1e3:.0f} ms: the link is lost (an outage, the "
                     f"autopilot restarted, or on UDP another sender took the autopilot's link: it answers "
                     f"the newest sender)")
         return "; other messages still arrive: the autopilot stopped sending this stream"
+
+    def _autopilot_restarted(self) -> None:
+        name, old, new = self.telem.reboots[-1]
+        self.event("autopilot", f"the autopilot restarted: its clock ({name}) went back from {old:.3f} s to "
+                                f"{new:.3f} s")
+        if self.phase in COMMANDING:
+            # whatever it is now, it is not the vehicle the flight was commanding: stop
+            self._safe_action(f"the autopilot restarted (its clock went back from {old:.1f} s to {new:.1f} s)")
+
+    # ------------------------------------------------------------------ a device that comes back
+    def _on_link_lost(self, why: str) -> None:
+        self.event("link", f"link lost: {why}; reopening it")
+
+    def _on_link_back(self) -> None:
+        """The serial device is back (the link reopened it): ask for the streams again, since
+        the autopilot may have rebooted or reset its rates meanwhile."""
+        self.event("link", "link back: the device reopened; requesting the streams again")
+        self._spawn(self._rerequest_streams())
+
+    async def _rerequest_streams(self) -> None:
+        from .flight_defs import MAV_CMD_SET_MESSAGE_INTERVAL, MSG_IDS
+
+        results = {}
+        for name, hz in self.cfg["streams"].items():
+            if hz > 0:
+                res = await self.command(MAV_CMD_SET_MESSAGE_INTERVAL, float(MSG_IDS[name]), 1e6 / hz)
+                results[name] = MAV_RESULT_NAMES.get(res, "no answer")
+        self.event("link", "streams requested again: " + ", ".join(f"{k} {v}" for k, v in results.items()),
+                   results=results)
 
     # ------------------------------------------------------------------ commands
     async def command(self, cmd: int, *params: float, name: str = "") -> int | None:

@@ -108,6 +108,8 @@ class ControlLoop:
         # (vehicle time, or the same in wall time if the vehicle's clock stopped).
         t = self.telem
         wait = self.cfg["flight"]["end_wait_s"]
+        if getattr(self, "_safe_mode_pending", False):
+            return False
         if not t.armed:
             return True
         if self._phase_t0_vehicle is not None and t.attitude.t_vehicle_s - self._phase_t0_vehicle >= wait:

@@ -73,5 +73,11 @@ class TakeoverAndSafety:
         self._spawn(self._safe_mode(main, sub, name))
 
     async def _safe_mode(self, main: int, sub: int, name: str) -> None:
-        res = await self.set_mode(main, sub)
+        # the watch after the hand-over lasts at least until this is answered (or its retries
+        # are spent): over a link that was just lost, the retry is what gets through
+        self._safe_mode_pending = True
+        try:
+            res = await self.set_mode(main, sub)
+        finally:
+            self._safe_mode_pending = False
         self.event("safety", f"{name} request: {MAV_RESULT_NAMES.get(res, 'no answer')}")

@@ -96,6 +96,11 @@ def _finite(*vals: float) -> bool:
     return all(math.isfinite(v) for v in vals)
 
 
+#: a stream's clock going back by more than this [s] is the autopilot restarting (a reordered
+#: or late datagram is milliseconds old)
+REBOOT_CLOCK_STEP_S = 2.0
+
+
 @dataclass
 class Sample:
     """One kind of telemetry: its freshest value, vehicle time and local arrival time."""
@@ -130,6 +135,9 @@ class Telemetry:
         self.last_heartbeat_local_s = -math.inf
         self.mode_changes: list[tuple[float, int, int]] = []   # (local t, old, new)
         self.rejected: dict[str, int] = {}
+        #: (stream, old vehicle time, new vehicle time) each time a stream's clock went back by
+        #: more than REBOOT_CLOCK_STEP_S: the autopilot restarted
+        self.reboots: list[tuple[str, float, float]] = []
         self.statustexts: list[str] = []
         self.battery_v: float | None = None
         self.autopilot_version = None
@@ -207,8 +215,10 @@ class Telemetry:
         if t_vehicle_s < s.t_vehicle_s:
             # older than what we have: a reordered datagram or the vehicle rebooted
             self._reject(f"stale_{name}")
-            if s.t_vehicle_s - t_vehicle_s > 5.0:
-                s.t_vehicle_s = t_vehicle_s   # a reboot: accept the new clock from now on
+            if s.t_vehicle_s - t_vehicle_s > REBOOT_CLOCK_STEP_S:
+                # a reboot: accept the new clock from now on, and say so (the flight decides)
+                self.reboots.append((name, s.t_vehicle_s, t_vehicle_s))
+                s.t_vehicle_s = t_vehicle_s
             return None
         s.value = value
         s.t_vehicle_s = t_vehicle_s

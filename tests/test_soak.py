@@ -1,0 +1,110 @@
+"""Soak (issue 14, item 8; opt-in): one long lockstep flight, the companion's and the bridge's
+resident memory, open files and the loop's timing sampled all along: no growth, no drift.
+
+    SOAK_S=3600 bin/test tests/test_soak.py -s        # one hour of simulated time
+    SOAK_OUT=soak.json ...                            # the samples and figures as JSON
+
+Skipped unless $SOAK_S is set (docs/reliability.md has the last results). The vehicle hovers
+(``--scenario hover``, 2 m) for SOAK_S seconds of vehicle time after its take-off, through the
+real companion (ndi_ftsmc, rates) and the real bridge, over UDP on 127.0.0.1.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import os
+import sys
+import time
+
+import numpy as np
+import pytest
+
+from test_companion_support import free_udp_port
+from test_link_security import _companion_cmd, _start, _stop, _summary, _wait_line
+
+SOAK_S = float(os.environ.get("SOAK_S", "0") or 0)
+SAMPLE_S = 2.0          # wall seconds between samples of /proc
+
+
+def _proc(pid: int) -> dict | None:
+    try:
+        status = open(f"/proc/{pid}/status").read()
+        fds = len(os.listdir(f"/proc/{pid}/fd"))
+    except OSError:
+        return None
+    kb = {k: int(v.split()[0]) for k, v in (ln.split(":", 1) for ln in status.splitlines())
+          if k in ("VmRSS", "VmHWM")}
+    return {"rss_mb": kb.get("VmRSS", 0) / 1024, "hwm_mb": kb.get("VmHWM", 0) / 1024, "fds": fds}
+
+
+@pytest.mark.skipif(SOAK_S <= 0, reason="opt-in: set SOAK_S (simulated seconds, e.g. 3600)")
+def test_soak_long_lockstep_flight_no_growth_no_drift(tmp_path):
+    log_dir = tmp_path / "companion"
+
+    async def main():
+        port = free_udp_port()
+        cmd = _companion_cmd(port, log_dir, "--duration", str(SOAK_S), "--scenario", "hover",
+                             "--controller", "ndi_ftsmc")
+        comp = await _start(cmd)
+        bridge = await _start([sys.executable, "-m", "sim_bridge.cli", "run", "--scenario", "hover", "--lockstep",
+                               "--status-interval", "3600", "--link", f"udpout://127.0.0.1:{port}"])
+        samples = []
+        lines: list[str] = []
+        try:
+            await bridge.stdout.readline()
+            await _wait_line(comp.stderr, "companion: flight: flying", lines)
+            t0 = time.monotonic()
+            waiter = asyncio.create_task(comp.wait())
+            while not waiter.done():
+                c, b = _proc(comp.pid), _proc(bridge.pid)
+                if c is not None and b is not None:
+                    samples.append({"wall_s": time.monotonic() - t0, "companion": c, "bridge": b})
+                await asyncio.wait({waiter}, timeout=SAMPLE_S)
+            rc = waiter.result()
+            _, err = await comp.communicate()
+            b_out, _ = await _stop(bridge)
+        finally:
+            if comp.returncode is None:
+                comp.kill()
+                await comp.wait()
+            await _stop(bridge)
+        return rc, "".join(lines) + err.decode(errors="replace"), samples, _summary(b_out)
+
+    rc, err, samples, bsum = asyncio.run(main())
+    assert rc == 0, err[-3000:]
+    from companion.app.signals import read_signal_csv
+
+    summary = json.loads((log_dir / "summary.json").read_text())
+    sig = read_signal_csv(log_dir / "signals.csv")
+    fly = np.array([p == "FLY" for p in sig["phase"]])
+    t, cyc = sig["t_s"][fly], sig["cycle_us"][fly]
+    minutes = []
+    for k in range(int((t[-1] - t[0]) // 60)):
+        m = (t >= t[0] + 60 * k) & (t < t[0] + 60 * (k + 1))
+        minutes.append({"minute": k, "rows": int(m.sum()), "cycle_us_median": float(np.median(cyc[m])),
+                        "cycle_us_p99": float(np.percentile(cyc[m], 99))})
+    # in flight: from the first samples (after a minute, imports and caches settled) to the end
+    inflight = [s for s in samples if s["wall_s"] >= 30.0][:-3] or samples
+    c_rss = [s["companion"]["rss_mb"] for s in inflight]
+    b_rss = [s["bridge"]["rss_mb"] for s in inflight]
+    out = {"soak_s": SOAK_S, "wall_s": samples[-1]["wall_s"] if samples else None, "samples": len(samples),
+           "companion_rss_mb": {"first": c_rss[0], "last": c_rss[-1], "max": max(c_rss)},
+           "bridge_rss_mb": {"first": b_rss[0], "last": b_rss[-1], "max": max(b_rss)},
+           "companion_fds": sorted({s["companion"]["fds"] for s in inflight}),
+           "bridge_fds": sorted({s["bridge"]["fds"] for s in inflight}),
+           "companion_hwm_mb_end": samples[-1]["companion"]["hwm_mb"] if samples else None,
+           "loop": summary["loop"], "minutes_first_last": minutes[:1] + minutes[-1:],
+           "signals_csv_mb": (log_dir / "signals.csv").stat().st_size / 2 ** 20,
+           "tlog_mb": (log_dir / "flight.tlog").stat().st_size / 2 ** 20,
+           "bridge_setpoint_latency": bsum["setpoint_latency"]}
+    print(json.dumps(out, indent=1))
+    if os.environ.get("SOAK_OUT"):
+        with open(os.environ["SOAK_OUT"], "w") as f:
+            json.dump({**out, "all_samples": samples, "minutes": minutes}, f, indent=1)
+    # no growth: resident memory in flight within 10 MB of where it was a minute in
+    assert c_rss[-1] - c_rss[0] < 10.0 and b_rss[-1] - b_rss[0] < 10.0, out
+    assert len(out["companion_fds"]) == 1 and len(out["bridge_fds"]) == 1, out
+    # no drift: the cycle's cost in the last minute as in the first
+    assert minutes[-1]["cycle_us_median"] < 1.5 * minutes[0]["cycle_us_median"] + 50.0, minutes
+    assert summary["loop"]["commanded_cycles"] >= 250 * SOAK_S
