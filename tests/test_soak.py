@@ -55,21 +55,34 @@ def test_soak_long_lockstep_flight_no_growth_no_drift(tmp_path):
             await bridge.stdout.readline()
             await _wait_line(comp.stderr, "companion: flight: flying", lines)
             t0 = time.monotonic()
+            landed = asyncio.Event()
+
+            async def watch():
+                while True:
+                    line = await comp.stderr.readline()
+                    if not line:
+                        return
+                    lines.append(line.decode(errors="replace"))
+                    if b"companion: landed" in line:
+                        landed.set()
+
+            reader = asyncio.create_task(watch())
             waiter = asyncio.create_task(comp.wait())
             while not waiter.done():
                 c, b = _proc(comp.pid), _proc(bridge.pid)
                 if c is not None and b is not None:
-                    samples.append({"wall_s": time.monotonic() - t0, "companion": c, "bridge": b})
+                    samples.append({"wall_s": time.monotonic() - t0, "in_flight": not landed.is_set(),
+                                    "companion": c, "bridge": b})
                 await asyncio.wait({waiter}, timeout=SAMPLE_S)
+            await reader
             rc = waiter.result()
-            _, err = await comp.communicate()
             b_out, _ = await _stop(bridge)
         finally:
             if comp.returncode is None:
                 comp.kill()
                 await comp.wait()
             await _stop(bridge)
-        return rc, "".join(lines) + err.decode(errors="replace"), samples, _summary(b_out)
+        return rc, "".join(lines), samples, _summary(b_out)
 
     rc, err, samples, bsum = asyncio.run(main())
     assert rc == 0, err[-3000:]
@@ -85,7 +98,7 @@ def test_soak_long_lockstep_flight_no_growth_no_drift(tmp_path):
         minutes.append({"minute": k, "rows": int(m.sum()), "cycle_us_median": float(np.median(cyc[m])),
                         "cycle_us_p99": float(np.percentile(cyc[m], 99))})
     # in flight: from the first samples (after a minute, imports and caches settled) to the end
-    inflight = [s for s in samples if s["wall_s"] >= 30.0][:-3] or samples
+    inflight = [s for s in samples if s["wall_s"] >= 30.0 and s["in_flight"]]
     c_rss = [s["companion"]["rss_mb"] for s in inflight]
     b_rss = [s["bridge"]["rss_mb"] for s in inflight]
     out = {"soak_s": SOAK_S, "wall_s": samples[-1]["wall_s"] if samples else None, "samples": len(samples),
@@ -93,6 +106,8 @@ def test_soak_long_lockstep_flight_no_growth_no_drift(tmp_path):
            "bridge_rss_mb": {"first": b_rss[0], "last": b_rss[-1], "max": max(b_rss)},
            "companion_fds": sorted({s["companion"]["fds"] for s in inflight}),
            "bridge_fds": sorted({s["bridge"]["fds"] for s in inflight}),
+           "companion_hwm_mb_in_flight": inflight[-1]["companion"]["hwm_mb"],
+           # after the landing the companion turns its log into the MSE table (companion plot)
            "companion_hwm_mb_end": samples[-1]["companion"]["hwm_mb"] if samples else None,
            "loop": summary["loop"], "minutes_first_last": minutes[:1] + minutes[-1:],
            "signals_csv_mb": (log_dir / "signals.csv").stat().st_size / 2 ** 20,
@@ -108,3 +123,30 @@ def test_soak_long_lockstep_flight_no_growth_no_drift(tmp_path):
     # no drift: the cycle's cost in the last minute as in the first
     assert minutes[-1]["cycle_us_median"] < 1.5 * minutes[0]["cycle_us_median"] + 50.0, minutes
     assert summary["loop"]["commanded_cycles"] >= 250 * SOAK_S
+
+
+def test_the_loop_statistics_stay_in_fixed_memory_and_match_numpy():
+    """Found by the soak: the loop's statistics kept every cycle's figures in Python lists,
+    3 × 250 floats a second, ≈ 86 MB over an hour of flight. Now fixed-size histograms."""
+    import tracemalloc
+
+    from companion.app.flight_defs import LoopStats
+
+    rng = np.random.default_rng(3)
+    cyc = rng.gamma(4.0, 50.0, 200_000)
+    st = LoopStats()
+    tracemalloc.start()
+    before = tracemalloc.get_traced_memory()[0]
+    for c in cyc:
+        st.cycle_us.append(float(c))
+        st.latency_us.append(float(c) + 100.0)
+        st.intervals_s.append(0.004)
+    grown = tracemalloc.get_traced_memory()[0] - before
+    tracemalloc.stop()
+    assert grown < 200_000, grown                   # bytes, for 600 000 samples
+    s = st.summary()
+    assert s["cycle_us_median"] == pytest.approx(np.percentile(cyc, 50), abs=1.0)
+    assert s["cycle_us_p99"] == pytest.approx(np.percentile(cyc, 99), abs=1.0)
+    assert s["latency_us_p99"] == pytest.approx(np.percentile(cyc + 100, 99), abs=1.0)
+    assert s["loop_rate_hz"] == pytest.approx(250.0)
+    assert len(st.intervals_s[-250:]) == 250

@@ -4,8 +4,10 @@ statistics and small helpers (companion.app.flight puts the phases together).
 
 from __future__ import annotations
 
+import array
 import math
 import os
+from collections import deque
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -108,6 +110,58 @@ def stamp_ms(t_vehicle_s: float) -> int:
 class FlightRefused(Exception):
     """The vehicle cannot or will not fly this: exit 4 with the message."""
 
+class StreamingQuantiles:
+    """Percentiles of a flight-long series in fixed memory: a histogram of ``bin_width`` bins
+    (1 µs up to 0.1 s; beyond lands in the last bin, the exact maximum is kept). The lists it
+    replaces grew by 3 × 250 floats a second (≈ 86 MB an hour of flight; found by the soak)."""
+
+    def __init__(self, bin_width: float = 1.0, bins: int = 100_000):
+        self.bin_width = float(bin_width)
+        self.hist = array.array("I", bytes(4 * bins))
+        self.n = 0
+        self.max = -math.inf
+
+    def append(self, v: float) -> None:
+        if not math.isfinite(v):
+            return
+        k = int(v / self.bin_width)
+        last = len(self.hist) - 1
+        self.hist[0 if k < 0 else (k if k < last else last)] += 1
+        self.n += 1
+        if v > self.max:
+            self.max = v
+
+    def __len__(self) -> int:
+        return self.n
+
+    def percentile(self, q: float) -> float:
+        if not self.n:
+            return math.nan
+        cum = np.cumsum(np.frombuffer(self.hist, dtype=np.uint32), dtype=np.int64)
+        k = int(np.searchsorted(cum, max(1.0, q / 100.0 * self.n)))
+        return min((k + 0.5) * self.bin_width, self.max)
+
+
+class RecentIntervals:
+    """The last ``keep`` loop intervals (for the live status) and the mean of all of them."""
+
+    def __init__(self, keep: int = 250):
+        self.recent: deque = deque(maxlen=keep)
+        self.n = 0
+        self.total = 0.0
+
+    def append(self, v: float) -> None:
+        self.recent.append(v)
+        self.n += 1
+        self.total += v
+
+    def __len__(self) -> int:
+        return self.n
+
+    def __getitem__(self, sl):
+        return list(self.recent)[sl]
+
+
 @dataclass
 class LoopStats:
     cycles: int = 0
@@ -115,19 +169,17 @@ class LoopStats:
     misses: int = 0                 # cycles that started later than one period after the previous
     timeouts: int = 0               # watchdog wake-ups without new attitude
     grace_cycles: int = 0           # cycles run without the IMU/position of their instant
-    cycle_us: list = field(default_factory=list)
-    latency_us: list = field(default_factory=list)
-    intervals_s: list = field(default_factory=list)
+    cycle_us: StreamingQuantiles = field(default_factory=StreamingQuantiles)
+    latency_us: StreamingQuantiles = field(default_factory=StreamingQuantiles)
+    intervals_s: RecentIntervals = field(default_factory=RecentIntervals)
 
     def summary(self) -> dict[str, Any]:
-        def pct(a, q):
-            return float(np.percentile(a, q)) if len(a) else math.nan
-        iv = np.asarray(self.intervals_s)
+        iv = self.intervals_s
         return {
             "cycles": self.cycles, "commanded_cycles": self.commanded, "deadline_misses": self.misses,
             "watchdog_timeouts": self.timeouts, "grace_cycles": self.grace_cycles,
-            "cycle_us_median": pct(self.cycle_us, 50), "cycle_us_p99": pct(self.cycle_us, 99),
-            "latency_us_median": pct(self.latency_us, 50), "latency_us_p99": pct(self.latency_us, 99),
-            "loop_rate_hz": float(1.0 / iv.mean()) if len(iv) else math.nan,
+            "cycle_us_median": self.cycle_us.percentile(50), "cycle_us_p99": self.cycle_us.percentile(99),
+            "latency_us_median": self.latency_us.percentile(50), "latency_us_p99": self.latency_us.percentile(99),
+            "loop_rate_hz": float(iv.n / iv.total) if iv.n and iv.total > 0 else math.nan,
         }
 

@@ -147,19 +147,46 @@ class EventLog:
 
 
 def read_signal_csv(path: str | Path) -> dict[str, "np.ndarray"]:
-    """The signal CSV as numpy columns (floats; the phase column as strings)."""
+    """The signal CSV as numpy columns (floats; the phase column as strings).
+
+    Streamed row by row into typed arrays (8 bytes a cell): the list of every row's strings it
+    replaces took ~5.5 kB a row, 412 MB for a 300 s flight and ~5 GB for an hour (the soak's
+    end-of-flight evaluation, docs/reliability.md). A cut last row (a SIGKILL mid-write) or a
+    cell that is not a number reads as NaN."""
+    import array
+
     import numpy as np
 
+    nan = math.nan
+    conv = {"": nan, "True": 1.0, "False": 0.0}
     with open(path, newline="") as f:
         r = csv.reader(f)
         header = next(r)
-        rows = list(r)
+        n = len(header)
+        i_phase = header.index("phase") if "phase" in header else -1
+        data = [array.array("d") for _ in range(n)]
+        phase: list[str] = []
+        for row in r:
+            if not row:
+                continue
+            if len(row) < n:
+                row = row + [""] * (n - len(row))
+            for i in range(n):
+                v = row[i]
+                if i == i_phase:
+                    phase.append(v)
+                    continue
+                x = conv.get(v)
+                if x is None:
+                    try:
+                        x = float(v)
+                    except ValueError:
+                        x = nan
+                data[i].append(x)
     cols: dict[str, Any] = {}
     for i, name in enumerate(header):
-        vals = [row[i] if i < len(row) else "" for row in rows]
-        if name == "phase":
-            cols[name] = np.array(vals, dtype=object)
+        if i == i_phase:
+            cols[name] = np.array(phase, dtype=object)
         else:
-            cols[name] = np.array([float(v) if v not in ("", "True", "False") else
-                                   (1.0 if v == "True" else 0.0 if v == "False" else math.nan) for v in vals])
+            cols[name] = np.frombuffer(data[i], dtype=float) if len(data[i]) else np.zeros(0)
     return cols

@@ -38,6 +38,7 @@ import numpy as np
 from pymavlink.dialects.v20 import common as M
 
 from companion import jsonio
+from companion.app.flight_defs import StreamingQuantiles
 from companion.link import MavlinkLink
 
 from ..runner import COLUMNS, FlightLog, columns_from_rows, setpoint_fields
@@ -197,7 +198,8 @@ class BridgeServer:
         self.stale_not_stepped = 0
         self._last_tick_wall = 0.0
         self._last_heartbeat_wall = 0.0
-        self.lateness_s: list[float] = []
+        #: tick lateness [s], in fixed memory (a list of every tick was 29 MB an hour, capped at 64)
+        self.lateness_s = StreamingQuantiles(bin_width=1e-5, bins=100_000)
         self.resyncs = 0
         self.wall_start = 0.0
         self.wall_end = 0.0
@@ -341,8 +343,7 @@ class BridgeServer:
             if lat > 0.25:
                 self.resyncs += 1
                 t0, k = now, 0
-            if len(late) < 2_000_000:
-                late.append(lat)
+            late.append(lat)
             self._tick_on_time = lat <= period
             self._tick()
 
@@ -379,9 +380,9 @@ class BridgeServer:
             "setpoint_latency": self.latency.summary(),
         }
         if self.lateness_s:
-            lat = np.array(self.lateness_s) * 1e3
-            out["tick_lateness_ms"] = {"p50": float(np.percentile(lat, 50)), "p99": float(np.percentile(lat, 99)),
-                                       "max": float(lat.max())}
+            lat = self.lateness_s
+            out["tick_lateness_ms"] = {"p50": lat.percentile(50) * 1e3, "p99": lat.percentile(99) * 1e3,
+                                       "max": lat.max * 1e3}
             out["resyncs"] = self.resyncs
         return out
 
