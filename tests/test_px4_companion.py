@@ -182,8 +182,8 @@ def test_the_companion_flies_px4_over_a_serial_line_at_921600(px4_sih, tmp_path)
 def test_companion_killed_in_flight_px4_takes_its_offboard_loss_action_and_a_restart_keeps_off(px4_sih, tmp_path):
     """Real PX4 v1.15.3 (issue 14, item 6): the companion is SIGKILLed 1 s into FLY (after the
     1 m take-off). PX4 leaves OFFBOARD for COM_OBL_RC_ACT (0: Position) after COM_OF_LOSS_T
-    (1 s) without a setpoint, in its own time (its GCS link's ATTITUDE clock; its heartbeat is
-    1 Hz, so the bound is 1 s + one heartbeat period); a companion started again while PX4 flies
+    (1 s) without a setpoint, in its own time (its GCS link's ATTITUDE clock, the mode asked for
+    at each ATTITUDE; docs/mavlink spec: observed 1.0-1.5 s); a companion started again while PX4 flies
     refuses (exit 4) before sending a setpoint or a mode command. Then PX4 lands it (NAV_LAND)."""
     import asyncio
     import os
@@ -224,6 +224,9 @@ def test_companion_killed_in_flight_px4_takes_its_offboard_loss_action_and_a_res
                 assert m is not None, "PX4 went silent"
                 if m.get_type() == "ATTITUDE":
                     t_att = m.time_boot_ms
+                    # PX4 keeps its heartbeat at 1 Hz (it refuses a faster one), but answers a
+                    # REQUEST_MESSAGE: the mode at the resolution of this link's ATTITUDE
+                    gcs.send(gcs.mav.command_long_encode(1, 1, 512, 0, 0, 0, 0, 0, 0, 0, 0))
                 elif m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 1 and (m.custom_mode >> 16) & 0xFF != 6:
                     mode = ((m.custom_mode >> 16) & 0xFF, bool(m.base_mode & 128))
                     break
@@ -247,8 +250,10 @@ def test_companion_killed_in_flight_px4_takes_its_offboard_loss_action_and_a_res
         return t_kill, t_fs, mode, again.returncode, err.decode(errors="replace")
 
     t_kill, t_fs, mode, rc, err = asyncio.run(asyncio.wait_for(main(), 240))
+    print(f"PX4 offboard loss: last ATTITUDE before the kill t = {t_kill} ms, first heartbeat out of OFFBOARD "
+          f"at t = {t_fs} ms (+{(t_fs - t_kill) * 1e-3:.3f} s), mode {mode}")
     assert mode == (3, True), mode                       # POSCTL, still armed
-    assert 0.9 <= (t_fs - t_kill) * 1e-3 <= 2.2, (t_kill, t_fs)
+    assert 0.9 <= (t_fs - t_kill) * 1e-3 <= 1.7, (t_kill, t_fs)
     assert rc == 4 and "already armed" in err, err[-2000:]
     sent = [m for m in _tlog_sent(tmp_path / "again")]
     assert "SET_ATTITUDE_TARGET" not in sent and all(c == 512 for c in _tlog_commands(tmp_path / "again"))
