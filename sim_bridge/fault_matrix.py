@@ -225,7 +225,8 @@ def table_row(r: dict) -> str:
     rej = r.get("rejected_messages", {})
     comp_seen = (f"bad CRC {ls.get('rx_bad_crc', 0)}, parse {ls.get('rx_parse_errors', 0)}, "
                  f"stale {sum(v for k, v in rej.items() if k.startswith('stale'))}")
-    return (f"| {r['what']} | {r['exit_code']} {r.get('end_reason') or ''} | {trips} | {rms:.3f} / {mx:.3f} | "
+    end_reason = (r.get("end_reason") or "").split(";")[0]
+    return (f"| {r['what']} | {r['exit_code']} {end_reason} | {trips} | {rms:.3f} / {mx:.3f} | "
             f"{r.get('tilt_max_deg', math.nan):.1f} | {fs} | {end} | {faults} | {comp_seen} |")
 
 
