@@ -83,7 +83,8 @@ class LinkStats:
     rx_unknown_msgid: int = 0      # valid framing, message id not in the dialect (not acted on)
     rx_signature_rejected: int = 0  # unsigned, badly signed or replayed, with a key configured
     rx_unsigned_rejected: int = 0   # ... of which unsigned (and not HEARTBEAT / RADIO_STATUS)
-    rx_bad_signature: int = 0       # ... of which signed with another key (or altered)
+    rx_bad_signature: int = 0       # signed with another key or altered (a HEARTBEAT so signed is
+                                    # still taken, as an unsigned one)
     rx_replayed: int = 0            # ... of which well signed but not newer than its stream's last
     rx_dropped_other_target: int = 0  # addressed to another system id
     rx_queue_overflow: int = 0     # the consumer did not keep up; oldest dropped
@@ -351,7 +352,10 @@ class MavlinkLink:
         self.disconnects += 1
         _log.warning("MAVLink link %s: %s", self.endpoint.url, why)
         if self.on_disconnect is not None:
-            self.on_disconnect(why)
+            try:
+                self.on_disconnect(why)
+            except Exception:   # noqa: BLE001 - a handler bug must not stop the reopening
+                _log.exception("on_disconnect failed")
         if self.endpoint.kind == "serial":
             try:
                 self._serial.close()

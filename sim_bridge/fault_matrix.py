@@ -32,7 +32,7 @@ from pathlib import Path
 import numpy as np
 
 from .bridge.harness import REPO, free_udp_port
-from .faultlink import FaultModel, FaultSpec, _Side, relay  # noqa: F401
+from .faultlink import FaultModel, FaultSpec, relay
 
 DURATION_S = 3.0
 #: the companion's input-age limit in these real-time flights. Its default is 0.1 s; the
