@@ -39,6 +39,7 @@ def _proc(pid: int) -> dict | None:
 
 
 @pytest.mark.skipif(SOAK_S <= 0, reason="opt-in: set SOAK_S (simulated seconds, e.g. 3600)")
+@pytest.mark.timeout(int(600 + 2 * SOAK_S))      # the suite's 300 s would end a long soak
 def test_soak_long_lockstep_flight_no_growth_no_drift(tmp_path):
     log_dir = tmp_path / "companion"
 
