@@ -51,6 +51,7 @@ import errno
 import logging
 import os
 import struct
+import threading
 import time
 from dataclasses import dataclass
 from typing import Callable, Iterable
@@ -65,6 +66,8 @@ MAVLINK_MSG_ID_RADIO_STATUS = mavlink2.MAVLINK_MSG_ID_RADIO_STATUS
 #: what a link with a signing key accepts without a signature (PX4's policy)
 UNSIGNED_ALLOWED = frozenset({MAVLINK_MSG_ID_HEARTBEAT, MAVLINK_MSG_ID_RADIO_STATUS})
 _MAX_STREAM_BUFFER = 256 * 1024
+#: how often a serial device that went away is tried again [s]
+SERIAL_REOPEN_S = 0.1
 _log = logging.getLogger(__name__)
 _SIGNING_EPOCH_S = 1420070400  # 2015-01-01, MAVLink signing timestamps count 10 µs from it
 
@@ -79,6 +82,10 @@ class LinkStats:
     rx_parse_errors: int = 0       # garbage bytes runs, bad lengths, bad flags …
     rx_unknown_msgid: int = 0      # valid framing, message id not in the dialect (not acted on)
     rx_signature_rejected: int = 0  # unsigned, badly signed or replayed, with a key configured
+    rx_unsigned_rejected: int = 0   # ... of which unsigned (and not HEARTBEAT / RADIO_STATUS)
+    rx_bad_signature: int = 0       # signed with another key or altered (a HEARTBEAT so signed is
+                                    # still taken, as an unsigned one)
+    rx_replayed: int = 0            # ... of which well signed but not newer than its stream's last
     rx_dropped_other_target: int = 0  # addressed to another system id
     rx_queue_overflow: int = 0     # the consumer did not keep up; oldest dropped
     tx_dropped: int = 0            # could not be written (buffer full, disconnected, error)
@@ -157,8 +164,12 @@ class MavlinkLink:
         self.mav = self._new_parser()          # the sending side (sequence, signing state)
         self.mav.file = _Writer(self)
         self.pty_name: str | None = None
-        #: False once a serial device has gone away (reads stopped; sends are dropped)
+        #: False once a serial device has gone away (reads stopped; sends are dropped); a
+        #: serial:// device is opened again every SERIAL_REOPEN_S until it is back
         self.connected = True
+        self.disconnects = 0
+        self.on_disconnect: Callable[[str], None] | None = None
+        self.on_reconnect: Callable[[], None] | None = None
         self.local_address: tuple[str, int] | None = None
         self._loop = asyncio.get_running_loop()
         self._queue: collections.deque = collections.deque(maxlen=queue_size)
@@ -169,6 +180,7 @@ class MavlinkLink:
         self._server: asyncio.base_events.Server | None = None
         self._fd: int | None = None
         self._keep_fds: list[int] = []
+        self._keep_socks: list = []
         self._serial = None
         self._wbuf = bytearray()
         self._writer_on = False
@@ -217,6 +229,36 @@ class MavlinkLink:
         s.link_id = 0
         s.timestamp = max(self._signing_now(), int(initial_timestamp or 0))
         s.allow_unsigned_callback = lambda _mav, msgid: msgid in UNSIGNED_ALLOWED
+        # pymavlink's own check records a stream's timestamp before it checks the signature,
+        # so one forged frame with a far-future timestamp under the companion's ids would make
+        # every genuine frame after it a "replay" (denial of service). MAVLink's C library
+        # (PX4) checks the signature first; so does this.
+        mav.check_signature = lambda msgbuf, src_sys, src_comp, _m=mav: self._check_signature(_m, msgbuf, src_sys,
+                                                                                             src_comp)
+
+    def _check_signature(self, mav: mavlink2.MAVLink, msgbuf, src_system: int, src_component: int) -> bool:
+        """MAVLink 2 signature check in the C library's order (mavlink_signature_check): the
+        signature, then the timestamp (newer than the stream's last, or a new stream at most a
+        minute behind us); only a good frame moves its stream's timestamp."""
+        import hashlib
+
+        s = mav.signing
+        tlow, thigh = mav.mav_sign_unpacker.unpack(msgbuf[-12:-6])
+        timestamp = tlow + (thigh << 32)
+        h = hashlib.sha256()
+        h.update(s.secret_key)
+        h.update(msgbuf[:-6])
+        if h.digest()[:6] != bytes(msgbuf[-6:]):
+            self.stats.rx_bad_signature += 1
+            return False
+        key = (msgbuf[-13], src_system, src_component)
+        last = s.stream_timestamps.get(key)
+        if (last is not None and timestamp <= last) or (last is None and timestamp + 6_000_000 < s.timestamp):
+            self.stats.rx_replayed += 1
+            return False
+        s.stream_timestamps[key] = timestamp
+        s.timestamp = max(s.timestamp, timestamp)
+        return True
 
     def set_signing_key(self, key: bytes | None, initial_timestamp: int | None = None) -> None:
         """Change (or with None / 32 zero bytes, turn off) MAVLink 2 signing on this link, as
@@ -296,11 +338,58 @@ class MavlinkLink:
 
     def _lost_fd(self, why: str) -> None:
         # The device went away (USB unplugged, the other end of a pty closed): stop polling
-        # it — a readable-at-EOF fd would spin the loop — and say so once.
-        if self._fd is not None and not self._closed:
-            self._loop.remove_reader(self._fd)
-            self.connected = False
-            _log.warning("MAVLink link %s: %s", self.endpoint.url, why)
+        # it — a readable-at-EOF fd would spin the loop — and say so once. A serial device is
+        # then closed (its fd number must not be written to once the OS reuses it) and
+        # opened again as soon as it is back (``on_reconnect`` is called then).
+        if self._fd is None or self._closed:
+            return
+        self._loop.remove_reader(self._fd)
+        if self._writer_on:
+            self._loop.remove_writer(self._fd)
+            self._writer_on = False
+        self._wbuf.clear()
+        self.connected = False
+        self.disconnects += 1
+        _log.warning("MAVLink link %s: %s", self.endpoint.url, why)
+        if self.on_disconnect is not None:
+            try:
+                self.on_disconnect(why)
+            except Exception:   # noqa: BLE001 - a handler bug must not stop the reopening
+                _log.exception("on_disconnect failed")
+        if self.endpoint.kind == "serial":
+            try:
+                self._serial.close()
+            except Exception:   # noqa: BLE001 - it is gone already
+                pass
+            self._serial = None
+            self._fd = None
+            if self._reconnect_task is None:
+                self._reconnect_task = self._loop.create_task(self._reopen_serial())
+
+    async def _reopen_serial(self) -> None:
+        import serial
+
+        ep = self.endpoint
+        try:
+            while not self._closed:
+                await asyncio.sleep(SERIAL_REOPEN_S)
+                try:
+                    ser = serial.Serial(ep.device, ep.baud, timeout=0, write_timeout=0, exclusive=True)
+                except (OSError, ValueError, serial.SerialException):
+                    continue
+                self._serial = ser
+                self._reset_parser(self.mav)
+                self._attach_fd(ser.fileno())
+                self.connected = True
+                _log.warning("MAVLink link %s: device back", ep.url)
+                if self.on_reconnect is not None:
+                    try:
+                        self.on_reconnect()
+                    except Exception:   # noqa: BLE001
+                        _log.exception("on_reconnect failed")
+                return
+        finally:
+            self._reconnect_task = None
 
     @staticmethod
     def _reset_parser(mav: mavlink2.MAVLink) -> None:
@@ -339,6 +428,9 @@ class MavlinkLink:
                     st.rx_bad_crc += 1
                 elif "signature" in reason:
                     st.rx_signature_rejected += 1
+                    b = m.get_msgbuf()
+                    if len(b) < 3 or b[0] != 0xFD or not b[2] & 1:      # no signature block
+                        st.rx_unsigned_rejected += 1
                 else:
                     st.rx_parse_errors += 1
                 continue
@@ -349,8 +441,11 @@ class MavlinkLink:
                     continue
             st.rx_packets += 1
             delivered += 1
-            if addr is not None and delivered == 1:
-                self._peer = addr     # before the handler runs, so its replies go back there
+            if addr is not None and addr != self._peer and (self.signing_key is None or getattr(m, "_signed", False)):
+                # before the handler runs, so its replies go back there. With a key, only a
+                # verified signed frame moves the link: a HEARTBEAT is accepted unsigned (as PX4
+                # does), and it must not take the link away from whoever holds the key.
+                self._peer = addr
             if self._tlog is not None:
                 self._log_frame(m.get_msgbuf())
             if self.on_message is not None:
@@ -429,6 +524,50 @@ class MavlinkLink:
                 s.timestamp = now
         self.mav.send(msg)
 
+    def threadsafe_sender(self, link_id: int = 1) -> Callable[[mavlink2.MAVLink_message], bool] | None:
+        """A send function for another thread (the companion's guard), usable while this
+        loop is blocked: its own encoder (sequence; signing with ``link_id``, a stream of its
+        own for the receiver's replay check) and its own handle on the socket or device.
+        Returns True if the frame was written. None for TCP links (no such handle)."""
+        mav = self._new_parser()
+        if self.signing_key is not None:
+            mav.signing.link_id = link_id
+        lock = threading.Lock()
+        if self._udp is not None:
+            import socket
+
+            sock = socket.socket(fileno=os.dup(self._udp.get_extra_info("socket").fileno()))
+            self._keep_socks.append(sock)
+
+            def write(buf: bytes) -> bool:
+                peer = self._peer
+                if peer is None:
+                    return False
+                sock.sendto(buf, peer)
+                return True
+        elif self._fd is not None:
+            def write(buf: bytes) -> bool:
+                return os.write(self._fd, buf) == len(buf) if self.connected else False
+        else:
+            return None
+
+        def send(msg) -> bool:
+            with lock:
+                if self._closed:
+                    return False
+                if self.signing_key is not None:
+                    s = mav.signing
+                    s.secret_key = self.signing_key
+                    s.sign_outgoing = True
+                    s.timestamp = max(s.timestamp + 1, self._signing_now())
+                elif mav.signing.sign_outgoing:
+                    mav.signing.sign_outgoing = False
+                try:
+                    return write(msg.pack(mav))
+                except OSError:
+                    return False
+        return send
+
     def _write_frame(self, buf: bytes) -> None:
         st = self.stats
         try:
@@ -489,6 +628,12 @@ class MavlinkLink:
             self._loop.remove_writer(self._fd)
             self._writer_on = False
 
+    def flush_log(self) -> None:
+        """Hand the buffered .tlog bytes to the writer thread (returns at once): what has been
+        handed over survives a SIGKILL of the process (it is in the kernel's page cache)."""
+        if self._tlog is not None:
+            self._tlog.flush()
+
     def _log_frame(self, buf) -> None:
         self._tlog.write(struct.pack(">Q", int(time.time() * 1e6)) + bytes(buf))
 
@@ -539,6 +684,9 @@ class MavlinkLink:
             except OSError:
                 pass
         self._keep_fds = []
+        for sk in self._keep_socks:
+            sk.close()
+        self._keep_socks = []
         if self._tlog is not None:
             self._tlog.close()
             self._tlog = None

@@ -55,11 +55,16 @@ from .flight_link import FlightLink
 from .flight_loop import ControlLoop
 from .flight_safety import TakeoverAndSafety
 from .flight_startup import FlightStartup
+from .guard import Guard, MainLoopFault
 from .safety import SafetyMonitor
 from .sdnotify import Notifier
 from .setpoints import idle_setpoint
 from .signals import EventLog, SignalLog
 from .telemetry import Firmware, Telemetry, px4_mode_name
+
+
+#: how often the signal CSV and the .tlog are handed to their writer threads [s]
+LOG_FLUSH_S = 0.25
 
 
 class Flight(FlightLink, FlightStartup, ControlLoop, GroundPhases, AirbornePhases, TakeoverAndSafety):
@@ -147,6 +152,10 @@ class Flight(FlightLink, FlightStartup, ControlLoop, GroundPhases, AirbornePhase
         self._sync_grace_s = float(self.cfg["loop"]["sync_grace_s"])
         self._prestream_end_s: float | None = None
         self._main_task: asyncio.Task | None = None
+        #: the independent guard (companion/app/guard.py): its own thread, its own send path
+        self.guard = Guard(cfg["safety"], self.telem, self._guard_send, self._guard_tripped_threadsafe)
+        self._guard_sender = None
+        self._fault = MainLoopFault()       # test-only: $COMPANION_FAULT breaks the loop on purpose
 
     # ------------------------------------------------------------------ events
     def event(self, kind: str, message: str, **extra) -> None:
@@ -159,12 +168,42 @@ class Flight(FlightLink, FlightStartup, ControlLoop, GroundPhases, AirbornePhase
         if phase == self.phase:
             return
         self.event("phase", f"{self.phase} -> {phase}", new_phase=phase)
+        was_flying = self.phase in FLYING
         self.phase = phase
+        if phase in FLYING and not was_flying:
+            self.guard.engage(lambda: self.safety.origin_ned_m)
+        elif phase not in FLYING:
+            self.guard.release()
         self.notifier.status(f"phase {phase}")
         self.notifier.loop_alive()         # a phase change is progress (the start-up phases have no cycles)
         # vehicle time the phase began: now, or (no data yet) the first cycle's
         self._phase_t0_vehicle = self.telem.attitude.t_vehicle_s if self.telem.attitude.count else None
         self._phase_t0_local = time.perf_counter()
+
+    # ------------------------------------------------------------------ the guard
+    def _guard_send(self, action: str) -> None:
+        """From the guard's thread: the safe action, whatever the event loop is doing."""
+        from .telemetry import MAIN_AUTO, SUB_LAND, SUB_LOITER
+
+        from .flight_defs import MAV_CMD_DO_SET_MODE
+
+        sub = SUB_LOITER if action == "hold" else SUB_LAND
+        msg = self.link.mav.command_long_encode(self.telem.target_system, self.telem.target_component,
+                                                MAV_CMD_DO_SET_MODE, 0, 1.0, float(MAIN_AUTO), float(sub), 0, 0, 0, 0)
+        if self._guard_sender is not None:
+            self._guard_sender(msg)
+        elif self._loop is not None:
+            self._loop.call_soon_threadsafe(self.link.send, msg)
+
+    def _guard_tripped_threadsafe(self, why: str) -> None:
+        if self._loop is not None and not self._loop.is_closed():
+            self._loop.call_soon_threadsafe(self._guard_tripped, why)
+
+    def _guard_tripped(self, why: str) -> None:
+        self.event("guard", f"the guard took over: {why}; it asked PX4 for "
+                            f"{'HOLD' if self.cfg['safety']['action'] == 'hold' else 'LAND'} itself")
+        if self.phase in FLYING:
+            self._safe_action(f"guard: {why}")
 
     # ------------------------------------------------------------------ the run
     async def run(self) -> int:
@@ -184,6 +223,10 @@ class Flight(FlightLink, FlightStartup, ControlLoop, GroundPhases, AirbornePhase
             self.exit_code = EXIT_REFUSED
             return self.exit_code
         self.link.on_message = self._on_message
+        self.link.on_disconnect = self._on_link_lost
+        self.link.on_reconnect = self._on_link_back
+        self._guard_sender = self.link.threadsafe_sender()
+        self.guard.start()
         self._main_task = asyncio.current_task()
         self.event("link", f"opened {lc['url']}")
         self.notifier.ready(f"link {lc['url']} open, waiting for the autopilot")
@@ -192,6 +235,7 @@ class Flight(FlightLink, FlightStartup, ControlLoop, GroundPhases, AirbornePhase
             await self._connect()
             self._spawn(self._timesync_task())
             self._spawn(self._status_task())
+            self._spawn(self._log_flush_task())
             await self._identify()
             await self._request_streams()
             await self._control_loop()
@@ -203,6 +247,7 @@ class Flight(FlightLink, FlightStartup, ControlLoop, GroundPhases, AirbornePhase
             if not self._stop_requested:
                 raise
         finally:
+            self.guard.stop()
             for t in self._tasks:
                 t.cancel()
             for t in self._tasks:
@@ -234,11 +279,18 @@ class Flight(FlightLink, FlightStartup, ControlLoop, GroundPhases, AirbornePhase
             "timesync_ms": (self.timesync_offset_ns * 1e-6) if self.timesync_offset_ns is not None else None,
         }
 
+    async def _log_flush_task(self) -> None:
+        # What was logged reaches the kernel within LOG_FLUSH_S, so a SIGKILL (or an OOM kill)
+        # loses at most that much: the .tlog's 64 KiB chunks were 1.4 s of traffic.
+        while True:
+            await asyncio.sleep(LOG_FLUSH_S)
+            self.signals.flush()
+            self.link.flush_log()
+
     async def _status_task(self) -> None:
         period = self.cfg["loop"]["status_period_s"]
         while True:
             await asyncio.sleep(period)
-            self.signals.flush()
             if self.status_cb is not None:
                 self.status_cb(self.status())
 

@@ -93,6 +93,8 @@ class ControlLoop:
                 self._grace_handle.cancel()
                 self._grace_handle = None
             self._cycle(self._wake_reason)
+            if self.phase in FLYING:      # test-only ($COMPANION_FAULT)
+                self._fault.maybe_block(self.telem.attitude.t_vehicle_s - self._takeoff_t0)
             self.notifier.loop_alive()
             if self._fault_hang_at_s is not None and self.telem.attitude.t_vehicle_s >= self._fault_hang_at_s:
                 self.event("fault", f"injected: the control loop hangs at vehicle t = "
@@ -106,6 +108,8 @@ class ControlLoop:
         # (vehicle time, or the same in wall time if the vehicle's clock stopped).
         t = self.telem
         wait = self.cfg["flight"]["end_wait_s"]
+        if getattr(self, "_safe_mode_pending", False):
+            return False
         if not t.armed:
             return True
         if self._phase_t0_vehicle is not None and t.attitude.t_vehicle_s - self._phase_t0_vehicle >= wait:
@@ -134,7 +138,7 @@ class ControlLoop:
         if phase in FLYING:
             bad = self.safety.check_inputs(age, which)
             if bad:
-                self._safe_action(bad)
+                self._safe_action(bad + self._link_diagnosis(now))
                 return
         if not new_data and self.cfg["loop"]["trigger"] == "attitude":
             if phase in FLYING:
@@ -176,6 +180,8 @@ class ControlLoop:
             self._ground_cycle(meas, now, age, tb_ms)
 
     def _send(self, sp, time_boot_ms: int) -> None:
+        if not self.guard.allows_setpoint():
+            return          # the guard has taken over (its own thread): never command again
         self.link.send(encode_setpoint(self.link.mav, sp, time_boot_ms, self.telem.target_system,
                                        self.telem.target_component))
 
