@@ -15,6 +15,8 @@ keeps it); EmulatedPx4 is put together from:
     controllers.py        what flies each period: offboard setpoints or PX4's position control
     mavlink_receiver.py   incoming messages, offboard setpoints, commands and ACKs
     mavlink_parameters.py the PARAM protocol
+    mavlink_mission.py    the mission protocol (upload, download, current, reached)
+    mission.py            the navigator's AUTO.MISSION
     mavlink_streams.py    the telemetry streams
     px4_defs.py           what they share (versions, home, type_mask bits, profiles)
 
@@ -40,9 +42,11 @@ from ..params import (
 from .battery import Battery
 from .commander import Commander
 from .controllers import Controllers
+from .mavlink_mission import MavlinkMission
 from .mavlink_parameters import MavlinkParameters
 from .mavlink_receiver import MavlinkReceiver
 from .mavlink_streams import MavlinkStreams
+from .mission import MissionNavigator
 from .navigator import (
     SmoothAxis,
 )
@@ -55,7 +59,8 @@ from .px4_defs import (
 )
 
 
-class EmulatedPx4(Commander, NavigatorModes, Controllers, MavlinkParameters, MavlinkStreams, MavlinkReceiver):
+class EmulatedPx4(Commander, NavigatorModes, MissionNavigator, Controllers, MavlinkParameters, MavlinkMission,
+                  MavlinkStreams, MavlinkReceiver):
     """PX4 in front of a SimulatedVehicle. ``emit(link_index | None, msg)`` sends."""
 
     def __init__(self, sim, params: ParamStore, *, sysid: int = 1, compid: int = 1,
@@ -119,6 +124,8 @@ class EmulatedPx4(Commander, NavigatorModes, Controllers, MavlinkParameters, Mav
         self._ax_path = SmoothAxis(0.0)
         self._tko_ramp_t0_us: int | None = None
         self._goto: tuple | None = None      # DO_REPOSITION in Hold: (from n, e, to n, e, d, yaw, speed)
+        self._mission_init()                 # the stored missions (mavlink_mission.py)
+        self._mnav = None                    # AUTO.MISSION's progress (mission.py)
         if start_in_offboard:
             # As if the companion had already armed and switched to OFFBOARD at t = 0 (for
             # lockstep comparisons with the in-process runner): not a PX4 behaviour.
@@ -166,6 +173,7 @@ class EmulatedPx4(Commander, NavigatorModes, Controllers, MavlinkParameters, Mav
             rec.record(self, state, meas, sp, wind_k, wrench_k)
         self._commander(state_next)
         self.send_telemetry()
+        self._mission_send()
 
     def _rotor_thrusts(self, st):
         b = self.sim.plant_params.thrust_coeff_n_s2
@@ -183,7 +191,15 @@ class EmulatedPx4(Commander, NavigatorModes, Controllers, MavlinkParameters, Mav
         "PARAM_REQUEST_LIST": MavlinkParameters._on_param_request_list,
         "PARAM_REQUEST_READ": MavlinkParameters._on_param_request_read,
         "PARAM_SET": MavlinkParameters._on_param_set,
-        "MISSION_REQUEST_LIST": MavlinkReceiver._on_mission_request_list,
+        "MISSION_REQUEST_LIST": MavlinkMission._on_mission_request_list,
+        "MISSION_REQUEST": MavlinkMission._on_mission_request,
+        "MISSION_REQUEST_INT": MavlinkMission._on_mission_request_int,
+        "MISSION_COUNT": MavlinkMission._on_mission_count,
+        "MISSION_ITEM": MavlinkMission._on_mission_item,
+        "MISSION_ITEM_INT": MavlinkMission._on_mission_item_int,
+        "MISSION_ACK": MavlinkMission._on_mission_ack,
+        "MISSION_CLEAR_ALL": MavlinkMission._on_mission_clear_all,
+        "MISSION_SET_CURRENT": MavlinkMission._on_mission_set_current,
         "SETUP_SIGNING": MavlinkReceiver._on_setup_signing,
     }
     _commands = {

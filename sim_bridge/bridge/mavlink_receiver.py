@@ -278,10 +278,3 @@ class MavlinkReceiver:
             self.emit(link, M.MAVLink_ping_message(msg.time_usec, msg.seq, msg.get_srcSystem(),
                                                    msg.get_srcComponent()))
         return None
-
-    def _on_mission_request_list(self, link, msg):
-        # No missions in the bridge: an empty plan, so a ground station does not time out.
-        if self._targets_us(msg):
-            self.emit(link, M.MAVLink_mission_count_message(msg.get_srcSystem(), msg.get_srcComponent(), 0,
-                                                           getattr(msg, "mission_type", 0)))
-        return None

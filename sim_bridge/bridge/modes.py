@@ -25,8 +25,8 @@ from companion.px4_modes import (  # noqa: F401  (the bridge's modules import th
     mode_from_custom,
 )
 
-#: modes the bridge flies (the others are refused: no RC, no mission in a HIL session)
-FLOWN = frozenset({"ALTCTL", "POSCTL", "AUTO_TAKEOFF", "AUTO_LOITER", "AUTO_RTL", "AUTO_LAND", "OFFBOARD",
+#: modes the bridge flies (the others are refused: no RC in a HIL session)
+FLOWN = frozenset({"ALTCTL", "POSCTL", "AUTO_TAKEOFF", "AUTO_LOITER", "AUTO_MISSION", "AUTO_RTL", "AUTO_LAND", "OFFBOARD",
                    "STABILIZED"})
 
 #: COM_OBL_RC_ACT value → mode (6 Terminate and 7 Disarm are actions, not modes)

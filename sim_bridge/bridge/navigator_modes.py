@@ -92,6 +92,8 @@ class NavigatorModes:
         p = self.params
         if mode == "AUTO_TAKEOFF":
             return self._takeoff_ref(meas, dt)
+        if mode == "AUTO_MISSION":
+            return self._mission_ref(meas, dt)          # mission.py
         if mode == "AUTO_LAND":
             if self.landed:
                 return None
