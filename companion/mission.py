@@ -13,7 +13,7 @@ What a mission becomes (docs/companion.md, "Missions"):
 * NAV_TAKEOFF (first item only, else a vertical climb to the first waypoint's altitude is
   added): straight up; NAV_WAYPOINT / NAV_LOITER_TIME: a straight leg to the point, stopping
   there (rest to rest: position, velocity and acceleration continuous, jerk bounded), the hold
-  time (param1) on it; DO_CHANGE_SPEED: the cruise (param1 0/1), climb (2) or descent (3) speed
+  time (param1) on it; NAV_DELAY (MAVSDK's loiter time): a wait of param1 s; DO_CHANGE_SPEED: the cruise (param1 0/1), climb (2) or descent (3) speed
   from there on; NAV_LAND: a leg to above the point, then the companion's landing;
   NAV_RETURN_TO_LAUNCH: a leg to above the start, then the landing. A mission without LAND or
   RTL ends with the companion's landing at its last point (``companion fly`` always ends on the
@@ -50,14 +50,14 @@ EARTH_RADIUS_M = 6371000.0
 # MAV_CMD (MAVLink common.xml)
 NAV_WAYPOINT, NAV_LOITER_UNLIM, NAV_LOITER_TURNS, NAV_LOITER_TIME = 16, 17, 18, 19
 NAV_RETURN_TO_LAUNCH, NAV_LAND, NAV_TAKEOFF = 20, 21, 22
-DO_JUMP, DO_CHANGE_SPEED = 177, 178
+NAV_DELAY, DO_JUMP, DO_CHANGE_SPEED = 93, 177, 178
 COMMAND_NAMES = {16: "NAV_WAYPOINT", 17: "NAV_LOITER_UNLIM", 18: "NAV_LOITER_TURNS", 19: "NAV_LOITER_TIME",
                  20: "NAV_RETURN_TO_LAUNCH", 21: "NAV_LAND", 22: "NAV_TAKEOFF", 31: "NAV_LOITER_TO_ALT",
                  80: "NAV_ROI", 84: "NAV_VTOL_TAKEOFF", 85: "NAV_VTOL_LAND", 93: "NAV_DELAY", 112: "CONDITION_DELAY",
                  177: "DO_JUMP", 178: "DO_CHANGE_SPEED", 179: "DO_SET_HOME", 183: "DO_SET_SERVO", 189: "DO_LAND_START",
                  201: "DO_SET_ROI", 203: "DO_DIGICAM_CONTROL", 205: "DO_MOUNT_CONTROL", 206: "DO_SET_CAM_TRIGG_DIST",
                  2000: "IMAGE_START_CAPTURE", 2500: "VIDEO_START_CAPTURE", 1000: "DO_GIMBAL_MANAGER_PITCHYAW"}
-SUPPORTED = (NAV_TAKEOFF, NAV_WAYPOINT, NAV_LOITER_TIME, NAV_LAND, NAV_RETURN_TO_LAUNCH, DO_CHANGE_SPEED)
+SUPPORTED = (NAV_TAKEOFF, NAV_WAYPOINT, NAV_LOITER_TIME, NAV_DELAY, NAV_LAND, NAV_RETURN_TO_LAUNCH, DO_CHANGE_SPEED)
 
 # MAV_FRAME
 FRAME_GLOBAL, FRAME_LOCAL_NED, FRAME_MISSION, FRAME_GLOBAL_RELATIVE_ALT = 0, 1, 2, 3
@@ -267,7 +267,7 @@ class LocalItem:
     """A mission item in the trajectory frame (north, east from the start; up above home)."""
 
     seq: int
-    kind: str                        # takeoff | waypoint | land | rtl | speed
+    kind: str                        # takeoff | waypoint | delay | land | rtl | speed
     n: float = math.nan
     e: float = math.nan
     up: float = math.nan
@@ -327,6 +327,12 @@ def local_items(items: list[MissionItem], home: Home, limits: MissionLimits, sou
             continue
         if it.command == NAV_RETURN_TO_LAUNCH:
             out.append(LocalItem(i, "rtl", n=-sn, e=-se))
+            continue
+        if it.command == NAV_DELAY:             # MAVSDK's loiter time: wait where the vehicle is
+            if not (math.isfinite(it.param1) and 0.0 <= it.param1 <= limits.max_hold_s):
+                raise MissionError(source, i, "param1", f"delay {it.param1:g} s outside [0, {limits.max_hold_s:g}] s "
+                                                        "(a time of day, param1 -1, is not flown)")
+            out.append(LocalItem(i, "delay", hold_s=it.param1))
             continue
         if it.frame not in GLOBAL_FRAMES:
             raise MissionError(source, i, "frame",
@@ -465,7 +471,7 @@ class MissionTrajectory:
         yaw = _wrap(yaw0)
         t = 0.0
         cruise, up_v, dn_v = lim.cruise_speed_m_s, lim.up_speed_m_s, lim.down_speed_m_s
-        nav = [it for it in items if it.kind != "speed"]
+        nav = [it for it in items if it.kind not in ("speed", "delay")]
         if not nav:
             raise MissionError(source, None, None, "the mission has no waypoints (only commands without a position)")
         ended = None
@@ -483,6 +489,12 @@ class MissionTrajectory:
                     else:
                         dn_v = it.speed_m_s
                 self.marks.append(Mark(it.seq, "speed", t, t, None, 0.0, 0.0))
+                continue
+            if it.kind == "delay":
+                if it.hold_s > 0:
+                    self.segments.append(Segment(t, it.hold_s, "hold", pos, pos, yaw, yaw))
+                    t += it.hold_s
+                self.marks.append(Mark(it.seq, "speed", t, t, None, 0.0, 0.0))     # reached when it has passed
                 continue
             if it.kind == "takeoff" and not first_nav:
                 raise MissionError(source, it.seq, "command", "NAV_TAKEOFF only as the first position item")

@@ -11,6 +11,9 @@ Kinds (the ``kind`` key of a trajectory config):
   that the analytic acceleration leaves out (it is 0 on both sides).
 * ``hover`` — hold ``position_ned_m``; with ``takeoff_time_s`` > 0 a minimum-jerk climb
   from the ground (down = 0) below that point first.
+* ``waypoints`` — a mission in the trajectory frame (north/east/up from the take-off point),
+  planned by :func:`companion.mission.waypoints_from_config` (take-off, straight legs with holds,
+  land or return; docs/companion.md, "Missions").
 * ``step`` — hold ``position_ned_m`` (after the optional take-off), then at ``step_time_s``
   move ``size`` along ``axis`` (north/east/down in m, yaw in rad). With ``smoothing_s`` = 0
   the step is ideal: position jumps, and velocity/acceleration/jerk are 0 everywhere
@@ -29,7 +32,7 @@ from .config import ConfigError, Field, Schema, load_yaml, resolve_config_path
 from .frames import Vec3, paper_to_ned
 from .messages import TrajectoryPoint
 
-KINDS = ("circle", "hover", "step")
+KINDS = ("circle", "hover", "step", "waypoints")
 STEP_AXES = ("north", "east", "down", "yaw")
 
 
@@ -83,6 +86,8 @@ def validate_trajectory_config(cfg: Any, source=None, prefix: str = "") -> dict[
     kind = cfg.get("kind")
     if kind is None:
         raise ConfigError(source, f"{prefix}kind", "is required; one of " + ", ".join(KINDS))
+    if kind == "waypoints":           # a mission in the local frame (companion.mission)
+        return dict(cfg, duration_s=cfg.get("duration_s"))
     if kind not in _SCHEMAS:
         raise ConfigError(source, f"{prefix}kind", f"{kind!r} is not allowed; one of " + ", ".join(map(repr, KINDS)))
     out = _SCHEMAS[kind].validate(cfg, source, prefix)
@@ -100,6 +105,10 @@ def trajectory_from_config(cfg: dict, source=None) -> Trajectory:
     """Build a trajectory from a (possibly unvalidated) config mapping."""
     c = validate_trajectory_config(cfg, source)
     kind = c["kind"]
+    if kind == "waypoints":
+        from .mission import waypoints_from_config
+
+        return waypoints_from_config(c, source)
     if kind == "circle":
         return Circle(radius_m=c["radius_m"], period_s=c["period_s"], climb_height_m=c["climb_height_m"],
                       climb_time_s=c["climb_time_s"], duration_s=c["duration_s"],
@@ -129,8 +138,11 @@ def load_trajectory_file(name_or_path, folder: str = "trajectories") -> tuple[Tr
     else:
         cfg = validate_trajectory_config(data, path)
         duration, what = None, f"trajectory {path}"
+    traj = trajectory_from_config(cfg, path)
+    if duration is None and cfg["duration_s"] is None:
+        duration = traj.duration_s            # kind waypoints: as long as its reference
     duration = float(duration) if duration is not None else cfg["duration_s"]
-    return trajectory_from_config(cfg, path), duration, what
+    return traj, duration, what
 
 
 def min_jerk(tau: float) -> tuple[float, float, float, float]:

@@ -21,6 +21,7 @@ Where each part lives (the Flight class is put together from them):
     flight_ground.py    PRESTREAM, OFFBOARD_REQ, ARMING / WAIT_PILOT, the anchor, the start
     flight_airborne.py  TAKEOFF, FLY, LAND: the reference, the flying cycle, touchdown, LANDED
     flight_safety.py    TAKEN_OVER, HELD: takeovers, stop requests, the safe action
+    flight_mission.py   --mission: download and planning (after IDENTIFY), MISSION_CURRENT / ITEM_REACHED
     flight_defs.py      what they share: MAVLink ids, exit codes, phase sets, loop statistics
 """
 
@@ -53,6 +54,7 @@ from .flight_defs import (  # noqa: F401  (BRIDGE_MARKERS, FlightRefused: import
 from .flight_ground import GroundPhases
 from .flight_link import FlightLink
 from .flight_loop import ControlLoop
+from .flight_mission import MissionPhases
 from .flight_safety import TakeoverAndSafety
 from .flight_startup import FlightStartup
 from .safety import SafetyMonitor
@@ -62,7 +64,7 @@ from .signals import EventLog, SignalLog
 from .telemetry import Firmware, Telemetry, px4_mode_name
 
 
-class Flight(FlightLink, FlightStartup, ControlLoop, GroundPhases, AirbornePhases, TakeoverAndSafety):
+class Flight(FlightLink, FlightStartup, ControlLoop, GroundPhases, AirbornePhases, TakeoverAndSafety, MissionPhases):
     def __init__(self, cfg: dict, controller, trajectory, duration_s: float, log_dir: Path,
                  status: Callable[[dict], None] | None = None, vehicle_params=None):
         self.cfg = cfg
@@ -159,6 +161,7 @@ class Flight(FlightLink, FlightStartup, ControlLoop, GroundPhases, AirbornePhase
             return
         self.event("phase", f"{self.phase} -> {phase}", new_phase=phase)
         self.phase = phase
+        self._mission_phase(phase)
         self.notifier.status(f"phase {phase}")
         self.notifier.loop_alive()         # a phase change is progress (the start-up phases have no cycles)
         # vehicle time the phase began: now, or (no data yet) the first cycle's
@@ -192,6 +195,7 @@ class Flight(FlightLink, FlightStartup, ControlLoop, GroundPhases, AirbornePhase
             self._spawn(self._timesync_task())
             self._spawn(self._status_task())
             await self._identify()
+            await self._prepare_mission()          # --mission: planned before anything flies
             await self._request_streams()
             await self._control_loop()
         except FlightRefused as exc:
@@ -255,4 +259,5 @@ class Flight(FlightLink, FlightStartup, ControlLoop, GroundPhases, AirbornePhase
             "rejected_messages": dict(self.telem.rejected),
             "link_stats": self.link.stats.as_dict() if self.link else {},
             "mode_changes": [(px4_mode_name(a), px4_mode_name(b)) for _, a, b in self.telem.mode_changes],
+            "mission": self._mission_summary(),
         }

@@ -117,6 +117,7 @@ class AirbornePhases:
         self._healthy = observer_healthy(out)
         self._log_row(meas, ref, out, out.setpoint, now, age, sent=True, cycle_us=(sent - now) * 1e6,
                       latency_us=(sent - self._pending_att_local) * 1e6)
+        self._mission_cycle(meas, ref)             # --mission: MISSION_CURRENT / ITEM_REACHED (flight_mission.py)
         if self.phase == "LAND":
             self._check_landed(meas)
 

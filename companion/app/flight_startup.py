@@ -76,7 +76,9 @@ class FlightStartup:
                 # stall of this machine, which would make the flight differ from run to run.
                 self._sync_grace_s = max(self._sync_grace_s, self.cfg["safety"]["input_max_age_s"])
         fl = self.cfg["flight"]
-        if fl["takeoff"] == "climb" or (fl["takeoff"] == "auto" and not self.firmware.is_hil_bridge):
+        # (a mission's own take-off is its vertical climb: no lift first, flight_mission.py)
+        if fl["takeoff"] == "climb" or (fl["takeoff"] == "auto" and not self.firmware.is_hil_bridge
+                                        and not getattr(self.base_trajectory, "vertical_takeoff", False)):
             self._takeoff_lift_m = fl["takeoff_height_m"]
         ld = self.cfg["flight"]["land_detector"]
         self._use_autopilot_landed = ld == "autopilot" or (ld == "auto" and not self.firmware.is_hil_bridge)

@@ -34,6 +34,9 @@ def add_flight_arguments(p) -> None:
     g = p.add_mutually_exclusive_group()
     g.add_argument("--trajectory", default=None, help="trajectory YAML (a file with kind: circle|hover|step)")
     g.add_argument("--scenario", default=None, help="fly this scenario's trajectory (configs/scenarios name or path)")
+    g.add_argument("--mission", default=None, metavar="vehicle|PLAN",
+                   help="fly a mission: 'vehicle' = the autopilot's (downloaded), or a QGroundControl .plan, or a "
+                        "YAML waypoint file (kind: waypoints)")
     p.add_argument("--duration", type=float, default=None, help="seconds on the trajectory before landing")
     p.add_argument("--arming", choices=("auto", "pilot"), default=None)
     p.add_argument("--trigger", choices=("attitude", "timer"), default=None, help="loop driven by ATTITUDE or a timer")
@@ -66,6 +69,8 @@ def settings_from_args(args) -> dict[str, Any]:
         overrides["flight.trajectory"] = None
     if args.trajectory is not None:
         overrides["flight.trajectory"] = args.trajectory
+    if args.mission is not None:
+        overrides["flight.mission"] = args.mission
     if args.no_plots:
         overrides["log.plots"] = False
     link = args.link
@@ -94,7 +99,27 @@ def build_parts(cfg: dict):
     cc = cfg["controller"]
     params = load_vehicle(cc["vehicle"])
     fl = cfg["flight"]
-    if fl["trajectory"]:
+    if fl["mission"] and not fl["mission"].endswith((".yaml", ".yml")):
+        from ..mission import Home, plan_mission
+        from .flight_mission import PendingMission, mission_limits
+
+        limits = mission_limits(cfg)
+        if fl["mission"] == "vehicle":
+            pending = PendingMission("vehicle", limits=limits)
+        else:
+            from ..mission import load_plan_file
+
+            items, home = load_plan_file(fl["mission"])          # MissionError (exit 2) if bad
+            ref = home or next((Home(i.x * 1e-7, i.y * 1e-7, 0.0) for i in items if i.x or i.y), Home(0.0, 0.0, 0.0))
+            plan_mission(items, ref, limits, fl["mission"])      # checked now, planned again at the vehicle's home
+            pending = PendingMission(fl["mission"], items=items, limits=limits)
+        if fl["duration_s"] is not None:
+            raise ConfigError(src, "flight.duration_s", "not with a mission: the mission says how long it flies")
+        controller = make_controller(cc["name"], params, cc["gains"], cc["output"], src)
+        return params, controller, pending, 0.0
+    if fl["mission"]:
+        trajectory, duration, traj_name = load_trajectory_file(fl["mission"], "trajectories")
+    elif fl["trajectory"]:
         trajectory, duration, traj_name = load_trajectory_file(fl["trajectory"], "trajectories")
     else:
         trajectory, duration, traj_name = load_trajectory_file(fl["scenario"], "scenarios")

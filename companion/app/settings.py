@@ -113,6 +113,9 @@ FLIGHT_SCHEMA = Schema(
                         doc="auto: the companion asks OFFBOARD and arms; pilot: wait for the pilot to do both"),
         "scenario": Field("str", default="nominal", doc="scenario name/path whose trajectory and duration are flown"),
         "trajectory": Field("str", default=None, doc="trajectory YAML (overrides the scenario's)"),
+        "mission": Field("str", default=None,
+                         doc="fly a mission: 'vehicle' (downloaded from the autopilot) or a QGroundControl .plan "
+                             "(overrides trajectory and scenario; docs/companion.md, Missions)"),
         "duration_s": Field("float", default=None, min=0.0, min_exclusive=True, max=3600.0,
                             doc="time on the trajectory before landing (default: the trajectory's)"),
         "anchor_heading": Field("bool", default=True,
@@ -139,6 +142,29 @@ FLIGHT_SCHEMA = Schema(
     }
 )
 
+# How a mission becomes a reference (companion.mission.MissionLimits; the horizontal box and the
+# ceiling are the geofence's)
+MISSION_SCHEMA = Schema(
+    {
+        "cruise_speed_m_s": Field("float", default=3.0, min=0.1, max=15.0, doc="horizontal speed between waypoints"),
+        "max_speed_m_s": Field("float", default=8.0, min=0.1, max=15.0, doc="a DO_CHANGE_SPEED above is refused"),
+        "up_speed_m_s": Field("float", default=1.5, min=0.1, max=5.0),
+        "down_speed_m_s": Field("float", default=1.0, min=0.1, max=3.0),
+        "acc_hor_m_s2": Field("float", default=2.0, min=0.1, max=8.0),
+        "acc_vert_m_s2": Field("float", default=1.5, min=0.1, max=5.0),
+        "jerk_m_s3": Field("float", default=4.0, min=0.1, max=50.0),
+        "max_tilt_deg": Field("float", default=25.0, min=1.0, max=60.0,
+                              doc="the reference's tilt; acc_hor_m_s2 must fit within it"),
+        "yaw_rate_deg_s": Field("float", default=45.0, min=1.0, max=360.0),
+        "min_alt_m": Field("float", default=0.5, min=0.1, max=100.0, doc="lowest item altitude above home"),
+        "acceptance_radius_m": Field("float", default=2.0, min=0.05, max=100.0,
+                                     doc="NAV_ACC_RAD: an item reached within this (param2 = 0)"),
+        "alt_acceptance_m": Field("float", default=0.8, min=0.05, max=100.0, doc="NAV_MC_ALT_RAD"),
+        "max_home_offset_m": Field("float", default=5.0, min=0.0, max=1000.0,
+                                   doc="the vehicle must stand this close to home (altitudes are above home)"),
+    }
+)
+
 CONTROLLER_SCHEMA = Schema(
     {
         "name": Field("str", default="ndi_ftsmc", doc="a name in companion.control.registry.CONTROLLERS"),
@@ -156,6 +182,7 @@ COMPANION_SCHEMA = Schema(
         "controller": Field(CONTROLLER_SCHEMA),
         "flight": Field(FLIGHT_SCHEMA),
         "safety": Field(SAFETY_SCHEMA),
+        "mission": Field(MISSION_SCHEMA),
         "log": Field(Schema({
             "dir": Field("str", default="logs/companion/{time}",
                          doc="log directory; {time} becomes the UTC start time"),

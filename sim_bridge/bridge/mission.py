@@ -12,6 +12,7 @@
 * NAV_LAND: to above the point, then PX4's land descent; reached (and the mission complete)
   when the land detector says landed; the commander disarms (COM_DISARM_LAND).
 * NAV_RETURN_TO_LAUNCH: reached, then Return (AUTO_RTL).
+* NAV_DELAY (MAVSDK's loiter time): Hold for param1 s.
 * DO_CHANGE_SPEED (param2 > 0): the cruise speed from there; other commands without a
   position (camera, ROI …): reached at once, nothing flown.
 * after the last item without LAND: Hold there (PX4: "mission finished, loitering").
@@ -31,7 +32,7 @@ from .px4_defs import EARTH_RADIUS_M, HOME_ALT_AMSL_M, HOME_LAT_DEG, HOME_LON_DE
 
 _REL = (M.MAV_FRAME_GLOBAL_RELATIVE_ALT, M.MAV_FRAME_GLOBAL_RELATIVE_ALT_INT)
 _POS_CMDS = (M.MAV_CMD_NAV_WAYPOINT, M.MAV_CMD_NAV_LOITER_TIME, M.MAV_CMD_NAV_LOITER_UNLIM, M.MAV_CMD_NAV_LAND,
-             M.MAV_CMD_NAV_TAKEOFF)
+             M.MAV_CMD_NAV_TAKEOFF, M.MAV_CMD_NAV_DELAY)
 
 
 class MissionNavigator:
@@ -87,6 +88,13 @@ class MissionNavigator:
             s.finished = True
             self._enter_mode("AUTO_RTL")
             return self._rtl_ref(meas, dt)
+        if it.command == M.MAV_CMD_NAV_DELAY:      # wait where the vehicle is (MAVSDK's loiter time)
+            if nav["seq"] != s.current_seq:
+                nav["seq"], nav["delay_t0"] = s.current_seq, self.t_us
+            if self.t_us - nav["delay_t0"] >= max(it.params[0], 0.0) * 1e6:
+                self.mission_item_reached(s.current_seq)
+                self._mission_next()
+            return self._hold_ref(meas)
         n, e, d = self._item_ned(it)
         if nav["seq"] != s.current_seq:        # a new item: its legs start from the reference now
             nav["seq"] = s.current_seq

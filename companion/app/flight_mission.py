@@ -1,0 +1,232 @@
+"""Missions in ``companion fly --mission``: the vehicle's mission downloaded over MAVLink (or a
+QGroundControl ``.plan``), planned into the reference (companion.mission, pure) before anything
+flies, and the progress reported as PX4 reports it (MISSION_CURRENT, MISSION_ITEM_REACHED).
+
+The download is the MAVLink mission protocol as a ground station speaks it: HOME_POSITION
+(REQUEST_MESSAGE), MISSION_REQUEST_LIST → MISSION_COUNT → MISSION_REQUEST_INT per item →
+MISSION_ITEM_INT → MISSION_ACK; each request retried (link.command_retries, command_timeout_s).
+A mission that will not fly (empty, unsupported commands, unreachable altitudes, outside the
+geofence, …) is refused with the item and the reason: exit 4, before the pre-stream.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import math
+from dataclasses import dataclass
+from typing import Any
+
+from pymavlink.dialects.v20 import common as M
+
+from ..mission import Home, MissionError, MissionItem, MissionLimits, MissionProgress, plan_mission
+from .flight_defs import FlightRefused
+
+
+@dataclass
+class PendingMission:
+    """What ``--mission`` asked for, planned once the vehicle is known (its home, where it stands)."""
+
+    source: str                                   # "vehicle" or the .plan path
+    items: list[MissionItem] | None = None        # a .plan's items (checked at load)
+    limits: MissionLimits | None = None
+    #: the mission's own take-off is the climb: no extra lift first (flight.takeoff)
+    vertical_takeoff = True
+    duration_s = 0.0
+    name = "mission"
+
+    def sample(self, t_s: float):
+        raise RuntimeError("the mission is planned after the connection (companion.app.flight_mission)")
+
+
+def mission_limits(cfg: dict) -> MissionLimits:
+    """The ``mission:`` section and the geofence as the planner's limits."""
+    m = cfg["mission"]
+    g = cfg["safety"]["geofence"]
+    return MissionLimits(
+        cruise_speed_m_s=m["cruise_speed_m_s"], max_speed_m_s=m["max_speed_m_s"], up_speed_m_s=m["up_speed_m_s"],
+        down_speed_m_s=m["down_speed_m_s"], acc_hor_m_s2=m["acc_hor_m_s2"], acc_vert_m_s2=m["acc_vert_m_s2"],
+        jerk_m_s3=m["jerk_m_s3"], max_tilt_deg=m["max_tilt_deg"], yaw_rate_deg_s=m["yaw_rate_deg_s"],
+        min_alt_m=m["min_alt_m"], max_alt_m=-g["min_ned_m"][2], box_min_ne_m=tuple(g["min_ned_m"][:2]),
+        box_max_ne_m=tuple(g["max_ned_m"][:2]), acceptance_radius_m=m["acceptance_radius_m"],
+        alt_acceptance_m=m["alt_acceptance_m"], max_home_offset_m=m["max_home_offset_m"]).check("companion config: mission")
+
+
+class MissionPhases:
+    """Download, planning and progress of a mission."""
+
+    _mission_progress: MissionProgress | None = None
+    _mission_info: dict | None = None
+
+    # ------------------------------------------------------------------ before the flight
+    async def _prepare_mission(self) -> None:
+        pm = self.base_trajectory
+        if not isinstance(pm, PendingMission):
+            return
+        box: dict[str, Any] = {"items": {}}
+        orig = self.link.on_message
+        got = asyncio.Event()
+
+        def tap(msg):
+            t = msg.get_type()
+            if t in ("HOME_POSITION", "MISSION_COUNT", "MISSION_ITEM_INT", "MISSION_ACK", "LOCAL_POSITION_NED",
+                     "ATTITUDE"):
+                if t == "MISSION_ITEM_INT":
+                    box["items"][msg.seq] = msg
+                else:
+                    box[t] = msg
+                got.set()
+            orig(msg)
+
+        self.link.on_message = tap
+        try:
+            def request(msg_id):     # REQUEST_MESSAGE: a lockstep vehicle standing still streams nothing
+                return lambda: self.link.send(self.link.mav.command_long_encode(
+                    self.telem.target_system, self.telem.target_component, M.MAV_CMD_REQUEST_MESSAGE, 0, msg_id,
+                    0, 0, 0, 0, 0, 0))
+            home_msg = await self._wait_for(box, "HOME_POSITION", got, request(M.MAVLINK_MSG_ID_HOME_POSITION),
+                                            "HOME_POSITION (the mission's home)")
+            pos = await self._wait_for(box, "LOCAL_POSITION_NED", got, request(M.MAVLINK_MSG_ID_LOCAL_POSITION_NED),
+                                       "LOCAL_POSITION_NED")
+            att = await self._wait_for(box, "ATTITUDE", got, request(M.MAVLINK_MSG_ID_ATTITUDE), "ATTITUDE")
+            home = Home(home_msg.latitude * 1e-7, home_msg.longitude * 1e-7, home_msg.altitude * 1e-3)
+            mission_id = 0
+            if pm.source == "vehicle":
+                items = await self._download_mission(box, got)
+                source = "the vehicle's mission"
+            else:
+                items, source = pm.items, pm.source
+        finally:
+            self.link.on_message = orig
+        start = (pos.x - home_msg.x, pos.y - home_msg.y)
+        try:
+            traj = plan_mission(items, home, pm.limits, source, start_ne_from_home_m=start, start_yaw_rad=att.yaw,
+                                mission_id=mission_id)
+        except MissionError as exc:
+            raise FlightRefused(f"mission refused: {exc}") from None
+        self.base_trajectory = self.trajectory = traj
+        self.duration_s = traj.duration_s
+        self._mission_progress = MissionProgress(traj.marks, traj.total_items)
+        self._mission_info = {"source": source, "items": len(items), "home": [home.lat_deg, home.lon_deg, home.alt_amsl_m],
+                              "start_from_home_ne_m": list(start), **traj.summary()}
+        self.event("mission", f"{source}: {len(items)} items, "
+                              + ", ".join(f"{i.seq} {i.name}" for i in items)
+                              + f"; reference {traj.duration_s:.1f} s, peak tilt {traj.max_tilt_deg:.1f} deg",
+                   **self._mission_info)
+        self._spawn(self._mission_current_task())
+
+    async def _wait_for(self, box, key, got: asyncio.Event, ask, what: str):
+        lc = self.cfg["link"]
+        for _ in range(lc["command_retries"] + 1):
+            box.pop(key, None) if key in ("HOME_POSITION", "MISSION_COUNT") else None
+            ask()
+            loop = asyncio.get_running_loop()
+            deadline = loop.time() + lc["command_timeout_s"]
+            while key not in box:
+                got.clear()
+                left = deadline - loop.time()
+                if left <= 0:
+                    break
+                try:
+                    await asyncio.wait_for(got.wait(), left)
+                except asyncio.TimeoutError:
+                    break
+            if key in box:
+                return box[key]
+        raise FlightRefused(f"no {what} from the vehicle after {lc['command_retries'] + 1} attempts")
+
+    async def _download_mission(self, box, got) -> list[MissionItem]:
+        ts, tc = self.telem.target_system, self.telem.target_component
+        mav = self.link.mav
+        count = await self._wait_for(box, "MISSION_COUNT", got, lambda: self.link.send(
+            mav.mission_request_list_encode(ts, tc, M.MAV_MISSION_TYPE_MISSION)), "MISSION_COUNT")
+        n = count.count
+        if n == 0:
+            raise FlightRefused("mission refused: the vehicle has no mission (MISSION_COUNT 0); upload one first")
+        items = []
+        for seq in range(n):
+            key = seq
+
+            def ask(seq=seq):
+                self.link.send(mav.mission_request_int_encode(ts, tc, seq, M.MAV_MISSION_TYPE_MISSION))
+            m = await self._wait_item(box, key, got, ask)
+            items.append(MissionItem(seq=m.seq, command=m.command, frame=m.frame, param1=m.param1, param2=m.param2,
+                                     param3=m.param3, param4=m.param4, x=m.x, y=m.y, z=m.z,
+                                     autocontinue=m.autocontinue, current=m.current))
+        self.link.send(mav.mission_ack_encode(ts, tc, M.MAV_MISSION_ACCEPTED, M.MAV_MISSION_TYPE_MISSION))
+        return items
+
+    async def _wait_item(self, box, seq, got, ask):
+        lc = self.cfg["link"]
+        loop = asyncio.get_running_loop()
+        for _ in range(lc["command_retries"] + 1):
+            ask()
+            deadline = loop.time() + lc["command_timeout_s"]
+            while seq not in box["items"]:
+                ack = box.pop("MISSION_ACK", None)
+                if ack is not None and ack.type != M.MAV_MISSION_ACCEPTED:
+                    raise FlightRefused(f"mission download refused by the vehicle at item {seq}: MISSION_ACK "
+                                        f"{M.enums['MAV_MISSION_RESULT'][ack.type].name}")
+                got.clear()
+                left = deadline - loop.time()
+                if left <= 0:
+                    break
+                try:
+                    await asyncio.wait_for(got.wait(), left)
+                except asyncio.TimeoutError:
+                    break
+            if seq in box["items"]:
+                return box["items"][seq]
+        raise FlightRefused(f"mission download: no MISSION_ITEM_INT {seq} after {lc['command_retries'] + 1} requests")
+
+    # ------------------------------------------------------------------ in flight
+    def _mission_cycle(self, meas, ref) -> None:
+        pr = self._mission_progress
+        if pr is None or self.phase not in ("FLY", "LAND"):
+            return
+        if self.anchor is not None:
+            pr.offset_ned_m = self.anchor.offset_ned_m
+        self._mission_events(pr.update(meas.t_s - self._t0, meas.pos_ned_m))
+
+    def _mission_phase(self, phase: str) -> None:
+        pr = self._mission_progress
+        if pr is None:
+            return
+        if phase == "LANDED" and self._last_meas is not None:
+            self._mission_events(pr.update(math.inf, self._last_meas.pos_ned_m, landed=True))
+
+    def _mission_events(self, events) -> None:
+        mav = self.link.mav
+        for kind, seq, extra in events:
+            if kind == "reached":
+                self.link.send(mav.mission_item_reached_encode(seq))
+                self._mission_reached_repeats = 0
+                self.event("mission_reached", f"mission item {seq} reached", seq=seq)
+            elif kind == "current":
+                self._send_mission_current()
+                self.event("mission_current", f"mission item {seq} current", seq=seq)
+            elif kind == "missed":
+                self.event("warning", f"mission item {seq} not reached: the vehicle came within {extra:.2f} m only; "
+                                      f"the reference went on", seq=seq, closest_m=extra)
+
+    def _send_mission_current(self) -> None:
+        pr = self._mission_progress
+        state = (M.MISSION_STATE_COMPLETE if pr.finished else
+                 M.MISSION_STATE_ACTIVE if self.phase in ("TAKEOFF", "FLY", "LAND") else M.MISSION_STATE_NOT_STARTED)
+        self.link.send(self.link.mav.mission_current_encode(pr.current_seq, pr.total, state, 1))
+
+    async def _mission_current_task(self) -> None:
+        """MISSION_CURRENT at 1 Hz (and the last reached item again, 10 times, as PX4 does)."""
+        self._mission_reached_repeats = 10
+        while True:
+            await asyncio.sleep(1.0)
+            pr = self._mission_progress
+            self._send_mission_current()
+            if pr.reached and self._mission_reached_repeats < 10:
+                self.link.send(self.link.mav.mission_item_reached_encode(pr.reached[-1]))
+                self._mission_reached_repeats += 1
+
+    def _mission_summary(self) -> dict | None:
+        pr = self._mission_progress
+        if pr is None:
+            return None
+        return {**(self._mission_info or {}), "reached": pr.reached, "missed": pr.missed, "finished": pr.finished}
