@@ -382,7 +382,8 @@ def local_items(items: list[MissionItem], home: Home, limits: MissionLimits, sou
 # ------------------------------------------------------------------------------------- profiles
 class _Profile1D:
     """A rest-to-rest move of ``length`` (Ruckig, time-optimal under the limits): s(t) and its
-    derivatives; jerk from the profile's constant-jerk phases."""
+    derivatives, evaluated from the profile's seven constant-jerk phases (their start states
+    and jerks are copied out: no Ruckig object is kept)."""
 
     def __init__(self, length: float, v: float, a: float, j: float):
         from ruckig import InputParameter, Result, Ruckig, Trajectory
@@ -390,28 +391,30 @@ class _Profile1D:
         inp = InputParameter(1)
         inp.current_position, inp.target_position = [0.0], [float(length)]
         inp.max_velocity, inp.max_acceleration, inp.max_jerk = [v], [a], [j]
-        self.tr = Trajectory(1)
-        res = Ruckig(1).calculate(inp, self.tr)
+        tr = Trajectory(1)
+        res = Ruckig(1).calculate(inp, tr)
         if res not in (Result.Working, Result.Finished):
             raise ValueError(f"no feasible profile for a {length} m move ({res})")
-        self.duration = self.tr.duration
-        prof = self.tr.profiles[0][0]
-        self._t_end = []
+        self.duration = float(tr.duration)
+        prof = tr.profiles[0][0]
+        self._t0 = []
         acc = 0.0
         for dt in prof.t:
+            self._t0.append(acc)
             acc += dt
-            self._t_end.append(acc)
-        self._j = list(prof.j)
-        self.length = length
+        self._j, self._p, self._v, self._a = list(prof.j), list(prof.p), list(prof.v), list(prof.a)
+        self.length = float(length)
+        del tr, prof, inp
 
     def at(self, t: float) -> tuple[float, float, float, float]:
         if t <= 0.0:
             return 0.0, 0.0, 0.0, 0.0
         if t >= self.duration:
             return self.length, 0.0, 0.0, 0.0
-        (p,), (v,), (a,) = self.tr.at_time(t)
-        k = bisect.bisect_right(self._t_end, t)
-        return p, v, a, self._j[min(k, len(self._j) - 1)]
+        k = min(bisect.bisect_right(self._t0, t) - 1, len(self._j) - 1)
+        tau = t - self._t0[k]
+        j, a, v, p = self._j[k], self._a[k], self._v[k], self._p[k]
+        return (p + tau * (v + tau * (a / 2.0 + tau * j / 6.0)), v + tau * (a + tau * j / 2.0), a + tau * j, j)
 
 
 @dataclass
@@ -704,6 +707,7 @@ class MissionProgress:
     missed: list[tuple[int, float]] = field(default_factory=list)
     closest_m: float = math.inf
     finished: bool = False
+    _hit: set = field(default_factory=set)
 
     @property
     def current_seq(self) -> int:
@@ -732,12 +736,12 @@ class MissionProgress:
             dz = abs(pos_ned_m[2] - p[2])
             within = dh <= m.acceptance_m and dz <= m.alt_acceptance_m
             self.closest_m = min(self.closest_m, math.hypot(dh, dz))
-            if within and t_traj >= m.t_arrive - 5.0 and not getattr(m, "_hit", False):
+            if within and t_traj >= m.t_arrive - 5.0 and m.seq not in self._hit:
                 ev.append(("reached", m.seq, None))
                 self.reached.append(m.seq)
-                m._hit = True          # noqa: SLF001 - the hold goes on until t_leave
+                self._hit.add(m.seq)       # the hold goes on until t_leave
             if t_traj >= m.t_leave:
-                if not getattr(m, "_hit", False):
+                if m.seq not in self._hit:
                     ev.append(("missed", m.seq, self.closest_m))
                     self.missed.append((m.seq, self.closest_m))
                 self._advance()

@@ -180,3 +180,42 @@ def test_return_and_land_profile_match(px4, bridge):
         return sum(v) / len(v)
     assert mean_5_to_9(b) == pytest.approx(mean_5_to_9(p), abs=0.45)      # PX4: 0.71-0.92
     assert mean_5_to_9(b) < b["descent_m_s"]["12-25m"] - 0.3 and mean_5_to_9(p) < p["descent_m_s"]["12-25m"] - 0.3
+
+
+# --------------------------------------------------------------------------- missions (issue 15)
+# The same PX4 session (module-scoped px4_sih): the mission protocol script on both, then a
+# ground station's mission (MAVSDK's mission plugin, PX4's GCS port 14550) downloaded and flown
+# by the companion on PX4's offboard port. PX4 is on the ground and disarmed after the script above.
+
+def test_mission_protocol_answers_as_px4(px4_sih):
+    from sim_bridge.bridge import px4_mission_probe as mp
+
+    p = _save("mission_px4", mp.record_px4(px4_sih))
+    b = _save("mission_bridge", mp.record_bridge(BRIDGE_SPEED))
+    # the requests (MISSION_REQUEST first, then MISSION_REQUEST_INT) and every ACK, count, item,
+    # MISSION_CURRENT and mode answer the same; MISSION_CURRENT's rate (0.5 Hz) within 0.1 Hz
+    assert b.pop("mission_current_rate_hz") == pytest.approx(p.pop("mission_current_rate_hz"), abs=0.1)
+    assert b == p
+    assert p["upload"]["ack"] == "ACCEPTED" and p["download_matches_upload"]
+    assert p["upload_unsupported_command"]["ack"] == "UNSUPPORTED"
+    assert p["upload_unsupported_frame"]["ack"] == "UNSUPPORTED_FRAME"
+
+
+def test_mavsdk_mission_on_px4_is_flown_by_the_companion(px4_sih, tmp_path):
+    pytest.importorskip("mavsdk")
+    import subprocess
+    import sys
+
+    from mission_support import upload_with_mavsdk
+    from test_bridge_mission import check_mission_flight, companion_mission_cmd
+    from test_companion_support import ROOT, events
+
+    up = upload_with_mavsdk("udpin://0.0.0.0:14550")
+    assert len(up["downloaded"]) == len(up["sent"])
+    log_dir = tmp_path / "companion"
+    r = subprocess.run(companion_mission_cmd("udpin://0.0.0.0:14540", log_dir, "--mission", "vehicle"), cwd=ROOT,
+                       capture_output=True, text=True, timeout=120, stdin=subprocess.DEVNULL)
+    n = next(e for e in events(log_dir) if e["kind"] == "mission")["items"]
+    summary, metrics = check_mission_flight(r.returncode, r.stdout, r.stderr, log_dir, n)
+    assert summary["firmware"].startswith("PX4 1.15")
+    print("mission on PX4 SIH:", r.stdout[-1500:], file=sys.stderr)

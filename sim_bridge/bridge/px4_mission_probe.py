@@ -185,10 +185,9 @@ class MissionClient:
         a = self.wait(lambda m: m.get_type() == "COMMAND_ACK" and m.command == cmd, wall_s, "COMMAND_ACK")
         return None if a is None else CMD_RESULTS.get(a.result, a.result)
 
-    def mission_current_rate_hz(self, wall_s: float = 3.0) -> float:
-        """MISSION_CURRENT per second of vehicle time (ATTITUDE's clock)."""
-        t0 = None
-        n = 0
+    def mission_current_rate_hz(self, wall_s: float = 5.0) -> float:
+        """1 / the median interval between MISSION_CURRENTs, on the vehicle clock (ATTITUDE's)."""
+        stamps = []
         deadline = time.monotonic() + wall_s * self.scale
         while time.monotonic() < deadline:
             msg = self.m.recv_match(blocking=True, timeout=0.05)
@@ -196,12 +195,9 @@ class MissionClient:
                 continue
             self._take(msg)
             if msg.get_type() == "MISSION_CURRENT":
-                if t0 is None:
-                    t0 = self.t_ms
-                else:
-                    n += 1
-        dt = (self.t_ms - t0) * 1e-3 if t0 is not None else 0.0
-        return n / dt if dt > 0 else 0.0
+                stamps.append(self.t_ms)
+        iv = sorted(b - a for a, b in zip(stamps, stamps[1:]) if b > a)
+        return 1000.0 / iv[len(iv) // 2] if iv else 0.0
 
 
 def record(c: MissionClient) -> dict:
