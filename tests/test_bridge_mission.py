@@ -78,7 +78,12 @@ def test_mavsdk_mission_is_downloaded_and_flown_by_the_companion(tmp_path):
     # MAVSDK's mission: take-off, waypoint, a DO_CHANGE_SPEED before the speed-limited waypoint, land
     assert "NAV_TAKEOFF" in mission_ev["message"] and "DO_CHANGE_SPEED" in mission_ev["message"]
     assert "NAV_LAND" in mission_ev["message"]
-    print("mission on the bridge:", out[-1500:], file=sys.stderr)
+    # the honest metric: against the bridge's truth, written when the bridge stopped
+    from companion.app.evaluation import evaluate_log_dir
+
+    true = evaluate_log_dir(log_dir, truth=str(truth), plots=False)["mse"]["true"]
+    assert all(math.isfinite(true[k]) for k in ("x", "y", "z")), true
+    print("mission on the bridge:", out[-1500:], "true MSE", true, file=sys.stderr)
     bsum = bridge_summary(pr.bridge_out)
     assert not bsum["armed"] and bsum["counters"]["setpoints_rejected"] == 0
 

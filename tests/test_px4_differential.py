@@ -193,8 +193,9 @@ def test_mission_protocol_answers_as_px4(px4_sih):
     p = _save("mission_px4", mp.record_px4(px4_sih))
     b = _save("mission_bridge", mp.record_bridge(BRIDGE_SPEED))
     # the requests (MISSION_REQUEST first, then MISSION_REQUEST_INT) and every ACK, count, item,
-    # MISSION_CURRENT and mode answer the same; MISSION_CURRENT's rate (0.5 Hz) within 0.1 Hz
+    # MISSION_CURRENT and mode answer the same; MISSION_CURRENT's rate (1 Hz, median interval on the vehicle clock) within 0.1 Hz
     assert b.pop("mission_current_rate_hz") == pytest.approx(p.pop("mission_current_rate_hz"), abs=0.1)
+    b.pop("mission_current_intervals_ms"), p.pop("mission_current_intervals_ms")
     assert b == p
     assert p["upload"]["ack"] == "ACCEPTED" and p["download_matches_upload"]
     assert p["upload_unsupported_command"]["ack"] == "UNSUPPORTED"

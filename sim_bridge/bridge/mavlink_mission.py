@@ -11,7 +11,7 @@ a refused upload leaves the stored mission as it was; an upload of count 0 clear
 starts in float mode (the first request of an upload is MISSION_REQUEST, observed on PX4
 v1.15.3 SITL) and switches to int mode for good on a MISSION_ITEM_INT or MISSION_REQUEST_INT.
 Retries (the request again after 250 ms) and the 5 s protocol timeout run on the vehicle
-clock. MISSION_CURRENT goes out every 2 s (PX4 SITL's onboard link: 0.5 Hz) and at once on a
+clock. MISSION_CURRENT goes out every 1 s (PX4 SITL's onboard link: 1 Hz, observed) and at once on a
 change; MISSION_ITEM_REACHED on a change, then again with each MISSION_CURRENT, 10 times.
 MAV_CMD_DO_SET_MISSION_CURRENT is answered UNSUPPORTED (PX4 v1.15.3 SITL on its onboard
 link, observed). Where it differs: MISSION_ACK / MISSION_COUNT carry no opaque_id (the pymavlink dialect the
@@ -27,7 +27,7 @@ from .px4_defs import M
 
 RETRY_US = 250_000
 PROTOCOL_TIMEOUT_US = 5_000_000
-MISSION_CURRENT_INTERVAL_US = 2_000_000
+MISSION_CURRENT_INTERVAL_US = 1_000_000
 #: PX4 SITL's dataman takes more than 60000 items (observed); MAX_COUNT here
 MAX_COUNT = 65534
 
@@ -73,6 +73,10 @@ class StoredItem:
     autocontinue: int
 
 
+def _int(v: float) -> int:
+    return int(v) if math.isfinite(v) else -1
+
+
 def parse_item(msg, int_mode: bool) -> tuple[int, StoredItem | None]:
     """PX4's parse_mavlink_mission_item + format_mavlink_mission_item: (MAV_MISSION_RESULT, what
     a download gives back)."""
@@ -81,7 +85,7 @@ def parse_item(msg, int_mode: bool) -> tuple[int, StoredItem | None]:
     if fr in _GLOBAL or (int_mode and fr in _GLOBAL_INT):
         if cmd not in _GLOBAL_CMDS:
             return M.MAV_MISSION_UNSUPPORTED, None
-        if cmd in (M.MAV_CMD_NAV_ROI, M.MAV_CMD_DO_SET_ROI) and int(p1) not in (M.MAV_ROI_LOCATION, M.MAV_ROI_NONE):
+        if cmd in (M.MAV_CMD_NAV_ROI, M.MAV_CMD_DO_SET_ROI) and _int(p1) not in (M.MAV_ROI_LOCATION, M.MAV_ROI_NONE):
             return M.MAV_MISSION_INVALID_PARAM1, None
         if cmd == M.MAV_CMD_NAV_WAYPOINT:
             params = (p1, p2, 0.0, _wrap_deg(p4))
@@ -96,7 +100,7 @@ def parse_item(msg, int_mode: bool) -> tuple[int, StoredItem | None]:
         elif cmd == M.MAV_CMD_NAV_LOITER_TO_ALT:
             params = (float(p1 > 0), p2, 0.0, float(p4 > 0))
         elif cmd in (M.MAV_CMD_NAV_FENCE_POLYGON_VERTEX_INCLUSION, M.MAV_CMD_NAV_FENCE_POLYGON_VERTEX_EXCLUSION):
-            params = (float(int(p1 + 0.5)), 0.0, 0.0, 0.0)
+            params = (float(_int(p1 + 0.5)), 0.0, 0.0, 0.0)
         elif cmd in (M.MAV_CMD_NAV_FENCE_CIRCLE_INCLUSION, M.MAV_CMD_NAV_FENCE_CIRCLE_EXCLUSION):
             params = (p1, 0.0, 0.0, 0.0)
         else:
@@ -112,7 +116,7 @@ def parse_item(msg, int_mode: bool) -> tuple[int, StoredItem | None]:
     if fr == M.MAV_FRAME_MISSION:
         if cmd not in _MISSION_FRAME_CMDS:
             return M.MAV_MISSION_UNSUPPORTED, None
-        if cmd in (M.MAV_CMD_NAV_ROI, M.MAV_CMD_DO_SET_ROI) and int(p1) not in (
+        if cmd in (M.MAV_CMD_NAV_ROI, M.MAV_CMD_DO_SET_ROI) and _int(p1) not in (
                 M.MAV_ROI_NONE, M.MAV_ROI_WPNEXT, M.MAV_ROI_WPINDEX):
             return M.MAV_MISSION_INVALID_PARAM1, None
         return M.MAV_MISSION_ACCEPTED, StoredItem(cmd, fr, (p1, p2, p3, p4), msg.x, msg.y, float(msg.z),

@@ -56,6 +56,8 @@ class MissionNavigator:
             n = math.radians(lat - HOME_LAT_DEG) * EARTH_RADIUS_M
             e = math.radians(lon - HOME_LON_DEG) * EARTH_RADIUS_M * math.cos(math.radians(HOME_LAT_DEG))
         d = self.home_ned[2] - it.z if it.frame in _REL else HOME_ALT_AMSL_M - it.z
+        if not math.isfinite(d):            # no altitude: keep the current one
+            d = self._ax_z.pos
         return n, e, d
 
     def _mission_ref(self, meas, dt: float) -> TrajectoryPoint | None:
@@ -76,7 +78,7 @@ class MissionNavigator:
                 and items[s.current_seq].command != M.MAV_CMD_NAV_RETURN_TO_LAUNCH:
             it = items[s.current_seq]
             if it.command == M.MAV_CMD_DO_CHANGE_SPEED and math.isfinite(it.params[1]) and it.params[1] > 0 \
-                    and int(it.params[0]) in (0, 1):
+                    and it.params[0] in (0.0, 1.0):
                 nav["speed"] = min(it.params[1], p["MPC_XY_VEL_MAX"])
             self.mission_item_reached(s.current_seq)
             self._mission_next()

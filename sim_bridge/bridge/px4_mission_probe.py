@@ -197,6 +197,7 @@ class MissionClient:
             if msg.get_type() == "MISSION_CURRENT":
                 stamps.append(self.t_ms)
         iv = sorted(b - a for a, b in zip(stamps, stamps[1:]) if b > a)
+        self.mission_current_intervals_ms = iv
         return 1000.0 / iv[len(iv) // 2] if iv else 0.0
 
 
@@ -218,6 +219,7 @@ def record(c: MissionClient) -> dict:
             and d["y"] == s["y"] and abs(d["z"] - s["z"]) < 1e-3 for d, s in zip(down["items"], mission)))
     rec["mission_current_loaded"] = c.mission_current()
     rec["mission_current_rate_hz"] = round(c.mission_current_rate_hz(), 2)
+    rec["mission_current_intervals_ms"] = c.mission_current_intervals_ms
     # refusals: the stored mission stays
     bad_cmd = [dict(mission[0]), dict(mission[1], command=M.MAV_CMD_DO_SET_SERVO, frame=M.MAV_FRAME_MISSION), mission[3]]
     rec["upload_unsupported_command"] = c.upload(bad_cmd)
