@@ -21,6 +21,7 @@ Where each part lives (the Flight class is put together from them):
     flight_ground.py    PRESTREAM, OFFBOARD_REQ, ARMING / WAIT_PILOT, the anchor, the start
     flight_airborne.py  TAKEOFF, FLY, LAND: the reference, the flying cycle, touchdown, LANDED
     flight_safety.py    TAKEN_OVER, HELD: takeovers, stop requests, the safe action
+    flight_mission.py   --mission: download and planning (after IDENTIFY), MISSION_CURRENT / ITEM_REACHED
     flight_defs.py      what they share: MAVLink ids, exit codes, phase sets, loop statistics
 """
 
@@ -53,6 +54,7 @@ from .flight_defs import (  # noqa: F401  (BRIDGE_MARKERS, FlightRefused: import
 from .flight_ground import GroundPhases
 from .flight_link import FlightLink
 from .flight_loop import ControlLoop
+from .flight_mission import MissionPhases
 from .flight_safety import TakeoverAndSafety
 from .flight_startup import FlightStartup
 from .guard import Guard, MainLoopFault
@@ -67,7 +69,7 @@ from .telemetry import Firmware, Telemetry, px4_mode_name
 LOG_FLUSH_S = 0.25
 
 
-class Flight(FlightLink, FlightStartup, ControlLoop, GroundPhases, AirbornePhases, TakeoverAndSafety):
+class Flight(FlightLink, FlightStartup, ControlLoop, GroundPhases, AirbornePhases, TakeoverAndSafety, MissionPhases):
     def __init__(self, cfg: dict, controller, trajectory, duration_s: float, log_dir: Path,
                  status: Callable[[dict], None] | None = None, vehicle_params=None):
         self.cfg = cfg
@@ -174,6 +176,7 @@ class Flight(FlightLink, FlightStartup, ControlLoop, GroundPhases, AirbornePhase
             self.guard.engage(lambda: self.safety.origin_ned_m)
         elif phase not in FLYING:
             self.guard.release()
+        self._mission_phase(phase)
         self.notifier.status(f"phase {phase}")
         self.notifier.loop_alive()         # a phase change is progress (the start-up phases have no cycles)
         # vehicle time the phase began: now, or (no data yet) the first cycle's
@@ -237,6 +240,7 @@ class Flight(FlightLink, FlightStartup, ControlLoop, GroundPhases, AirbornePhase
             self._spawn(self._status_task())
             self._spawn(self._log_flush_task())
             await self._identify()
+            await self._prepare_mission()          # --mission: planned before anything flies
             await self._request_streams()
             await self._control_loop()
         except FlightRefused as exc:
@@ -308,4 +312,5 @@ class Flight(FlightLink, FlightStartup, ControlLoop, GroundPhases, AirbornePhase
             "rejected_messages": dict(self.telem.rejected),
             "link_stats": self.link.stats.as_dict() if self.link else {},
             "mode_changes": [(px4_mode_name(a), px4_mode_name(b)) for _, a, b in self.telem.mode_changes],
+            "mission": self._mission_summary(),
         }

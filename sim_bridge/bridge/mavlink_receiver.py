@@ -245,7 +245,8 @@ class MavlinkReceiver:
         caps = (M.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT | M.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
                 | M.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE | M.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET
                 | M.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
-                | M.MAV_PROTOCOL_CAPABILITY_FLIGHT_TERMINATION | M.MAV_PROTOCOL_CAPABILITY_MAVLINK2)
+                | M.MAV_PROTOCOL_CAPABILITY_FLIGHT_TERMINATION | M.MAV_PROTOCOL_CAPABILITY_MAVLINK2
+                | M.MAV_PROTOCOL_CAPABILITY_MISSION_FLOAT | M.MAV_PROTOCOL_CAPABILITY_MISSION_INT)   # mavlink_mission.py
         return M.MAVLink_autopilot_version_message(
             caps, ver, ver, 0, 0, list(BRIDGE_CUSTOM_VERSION),
             list(LOCKSTEP_CUSTOM_VERSION) if self.lockstep else [0] * 8, [0] * 8, 0, 0, 0x5349_4D42_5249_4447,
@@ -277,11 +278,4 @@ class MavlinkReceiver:
         if msg.target_system == 0 and msg.target_component == 0:
             self.emit(link, M.MAVLink_ping_message(msg.time_usec, msg.seq, msg.get_srcSystem(),
                                                    msg.get_srcComponent()))
-        return None
-
-    def _on_mission_request_list(self, link, msg):
-        # No missions in the bridge: an empty plan, so a ground station does not time out.
-        if self._targets_us(msg):
-            self.emit(link, M.MAVLink_mission_count_message(msg.get_srcSystem(), msg.get_srcComponent(), 0,
-                                                           getattr(msg, "mission_type", 0)))
         return None
