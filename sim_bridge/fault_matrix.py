@@ -99,6 +99,12 @@ async def fly_with_fault(fault: Fault, work: Path, seed: int = 1, duration_s: fl
     await ready.wait()
     env = dict(os.environ)
     env["PYTHONPATH"] = str(REPO) + os.pathsep + env.get("PYTHONPATH", "")
+    if "--config" not in extra_companion:
+        # no take-off phase: the fault is on from the first commanded cycle, the circle's start
+        # from the ground, for DURATION_S (the matrix of docs/reliability.md was measured so)
+        cfg = work / "companion.yaml"
+        cfg.write_text("flight:\n  takeoff: none\n")
+        extra_companion = ("--config", str(cfg), *extra_companion)
     comp = await asyncio.create_subprocess_exec(
         sys.executable, "-m", "companion.cli", "fly", "--link", f"udpin://127.0.0.1:{p_comp}", "--log", str(log_dir),
         "--no-plots", "--quiet", "--scenario", "nominal", "--duration", str(duration_s),

@@ -69,14 +69,24 @@ def _save(name: str, rec: dict) -> dict:
     return rec
 
 
+@pytest.fixture(scope="module", autouse=True)
+def _bridge_recording():
+    """The bridge's run of the script (53 s wall, 13 s of CPU at BRIDGE_SPEED), flown while
+    PX4 starts and its EKF aligns (autouse: set up before px4_sih), not after PX4's run."""
+    from concurrent.futures import ThreadPoolExecutor
+
+    with ThreadPoolExecutor(1) as pool:
+        yield pool.submit(record_bridge, BRIDGE_SPEED)
+
+
 @pytest.fixture(scope="module")
 def px4(px4_sih):
     return _save("px4", record_px4(px4_sih))
 
 
 @pytest.fixture(scope="module")
-def bridge():
-    return _save("bridge", record_bridge(BRIDGE_SPEED))
+def bridge(_bridge_recording):
+    return _save("bridge", _bridge_recording.result())
 
 
 def _require_px4_real_time(px4):

@@ -71,7 +71,9 @@ def test_px4_position_control_flies_the_anchored_circle_and_lands(session):
     session.px4_position_dir = pos_dir
     ev = summary["events_t_s"]
     assert ev["armed"] < ev["fly"] < ev["land_cmd"] < ev["disarmed"], ev
-    assert ev["fly"] - ev["armed"] == pytest.approx(3.0, abs=0.05)          # the climb, then the circle
+    # the take-off phase (companion.takeoff): the 3 s climb, then a hold until PX4's estimate is
+    # settled at the first point for 1 s (PX4's own take-off logic lags the climb), then the circle
+    assert 4.0 - 0.05 <= ev["fly"] - ev["armed"] <= 3.0 + 15.0 + 0.05, ev
     # anchored at the take-off point: where PX4's estimate had the vehicle when it was armed
     # (after PX4's own take-off and landing, not its local origin), 1 m above the ground
     cols = read_signal_csv(pos_dir / "signals.csv")

@@ -15,6 +15,7 @@ from .flight_defs import (
     MAV_RESULT_ACCEPTED,
     MAV_RESULT_IN_PROGRESS,
     MAV_RESULT_NAMES,
+    MAV_RESULT_TEMPORARILY_REJECTED,
     MAV_STATE_ACTIVE,
     MAV_TYPE_ONBOARD_CONTROLLER,
 )
@@ -185,6 +186,15 @@ class FlightLink:
         cmd, params, attempt, t_sent = self._seq_cmd
         res = self._ack_results.get(cmd)
         lc = self.cfg["link"]
+        if res == MAV_RESULT_TEMPORARILY_REJECTED and attempt < lc["command_retries"]:
+            # MAVLink: valid, but not now, "fixed just by waiting" (PX4 SIH refused an arming
+            # 8 ms after the request, a few seconds after the previous flight's disarm, with no
+            # STATUSTEXT): asked again after link.command_timeout_s, up to command_retries
+            self._ack_results.pop(cmd, None)
+            self.event("warning", f"{what} temporarily rejected {self._last_statustext()}; asking again in "
+                                  f"{lc['command_timeout_s']:g} s ({attempt + 1} of {lc['command_retries']})")
+            self._seq_cmd = (cmd, params, attempt, time.perf_counter())
+            return
         if res is not None and res != MAV_RESULT_ACCEPTED:
             why = f"{what} refused: {MAV_RESULT_NAMES.get(res, res)} {self._last_statustext()}"
             if fatal:

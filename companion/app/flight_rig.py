@@ -249,6 +249,10 @@ class RigFlight(Flight):
             self._safe_action(bad)
             return
         self._send(out.setpoint, tb_ms)
+        # the independent guard (companion/app/guard.py) watches this loop as the trajectory's:
+        # without a cycle it took the rig loop for stalled 3 s in and asked for HOLD over the
+        # pilot's Stabilized
+        self.guard.cycle(meas, out)
         self._last_sent_ms = tb_ms
         sent = time.perf_counter()
         st = self.stats
