@@ -26,6 +26,7 @@ above the target (filtered height) and the peak tilt (measured attitude).
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from dataclasses import asdict, dataclass
 
@@ -88,6 +89,14 @@ class Takeoff:
         the take-off minus the climb time, negative during the climb)."""
         tau = t_s - self.t0_s
         return takeoff_climb(self._first, self.ground_down_m, self.s.climb_time_s, tau, tau - self.s.climb_time_s)
+
+    def shift_heading(self, step_rad: float) -> None:
+        """An estimator heading reset during the take-off: the hold's heading moves with the
+        estimate, as the trajectory's anchor does (companion fly, heading_reset), so neither
+        the climb nor the trajectory's start yaws the vehicle back by the reset."""
+        f = self._first
+        self._first = dataclasses.replace(f, yaw_rad=math.remainder(f.yaw_rad + step_rad, 2.0 * math.pi))
+        self.yaw_rad = self._first.yaw_rad
 
     def update(self, meas: Measurement) -> bool:
         """Feed one measurement; True once the trajectory may start (from this instant on)."""

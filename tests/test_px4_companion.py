@@ -54,6 +54,90 @@ def test_actuators_are_refused_by_px4_1_15_before_anything_flies(px4_sih, tmp_pa
     assert "disarmed" in px4_sih.cmd("commander", "status").lower()
 
 
+# First of the flights (after the refusal test, which flies nothing): after the other flights
+# PX4 SIH refused its arming for longer than the companion's retries (PX4's log: "Preflight
+# Fail: vertical/horizontal velocity unstable", 2 of 2 full runs, 2026-12-17); it lands at the end.
+def test_companion_killed_in_flight_px4_takes_its_offboard_loss_action_and_a_restart_keeps_off(px4_sih, tmp_path):
+    """Real PX4 v1.15.3 (issue 14, item 6): the companion is SIGKILLed 1 s into FLY (after the
+    1 m take-off). PX4 leaves OFFBOARD for COM_OBL_RC_ACT (0: Position) after COM_OF_LOSS_T
+    (1 s) without a setpoint, in its own time (its GCS link's ATTITUDE clock, the mode asked for
+    at each ATTITUDE; docs/mavlink spec: observed 1.0-1.5 s); a companion started again while PX4 flies
+    refuses (exit 4) before sending a setpoint or a mode command. Then PX4 lands it (NAV_LAND)."""
+    import asyncio
+    import os
+    import signal
+
+    from companion.link import MavlinkLink
+    from sim_bridge.px4_sitl import GCS_UDP_PORT
+
+    log_a = tmp_path / "killed"
+
+    async def main():
+        gcs = await MavlinkLink.open(f"udpin://127.0.0.1:{GCS_UDP_PORT}", source_system=255, source_component=190)
+        comp = await asyncio.create_subprocess_exec(*companion_cmd("udpin://0.0.0.0:14540", log_a, "--duration", "30"),
+                                                    cwd=str(ROOT), stdin=subprocess.DEVNULL,
+                                                    stdout=subprocess.DEVNULL, stderr=asyncio.subprocess.PIPE)
+        t_att = 0
+        try:
+            while True:          # the companion's phase FLY begins after the take-off climb
+                line = await asyncio.wait_for(comp.stderr.readline(), 90)
+                assert line, "the companion ended before flying"
+                if b"TAKEOFF -> FLY" in line or b"flight: flying" in line:
+                    break
+            t_fly = None
+            while True:
+                m = await gcs.recv(10)
+                assert m is not None, "PX4 went silent"
+                if m.get_type() == "ATTITUDE":
+                    t_att = m.time_boot_ms
+                    t_fly = t_fly or t_att
+                    if t_att - t_fly >= 4000:      # 3 s climb + 1 s (the events line comes first)
+                        break
+            os.kill(comp.pid, signal.SIGKILL)
+            await comp.wait()
+            t_kill = t_att
+            mode = None
+            while True:
+                m = await gcs.recv(10)
+                assert m is not None, "PX4 went silent"
+                if m.get_type() == "ATTITUDE":
+                    t_att = m.time_boot_ms
+                    # PX4 keeps its heartbeat at 1 Hz (it refuses a faster one), but answers a
+                    # REQUEST_MESSAGE: the mode at the resolution of this link's ATTITUDE
+                    gcs.send(gcs.mav.command_long_encode(1, 1, 512, 0, 0, 0, 0, 0, 0, 0, 0))
+                elif m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 1 and (m.custom_mode >> 16) & 0xFF != 6:
+                    mode = ((m.custom_mode >> 16) & 0xFF, bool(m.base_mode & 128))
+                    break
+            t_fs = t_att
+            again = await asyncio.create_subprocess_exec(*companion_cmd("udpin://0.0.0.0:14540", tmp_path / "again"),
+                                                         cwd=str(ROOT), stdin=subprocess.DEVNULL,
+                                                         stdout=subprocess.DEVNULL, stderr=asyncio.subprocess.PIPE)
+            _, err = await asyncio.wait_for(again.communicate(), 60)
+            # PX4 lands it, so the module's PX4 is on the ground and disarmed again
+            gcs.send(gcs.mav.command_long_encode(1, 1, 21, 0, 0, 0, 0, float("nan"), float("nan"), float("nan"),
+                                                 float("nan")))
+            while True:
+                m = await gcs.recv_match("HEARTBEAT", 60, condition=lambda h: h.get_srcComponent() == 1)
+                assert m is not None
+                if not m.base_mode & 128:
+                    break
+        finally:
+            if comp.returncode is None:
+                comp.kill()
+            await gcs.close()
+        return t_kill, t_fs, mode, again.returncode, err.decode(errors="replace")
+
+    t_kill, t_fs, mode, rc, err = asyncio.run(asyncio.wait_for(main(), 240))
+    print(f"PX4 offboard loss: last ATTITUDE before the kill t = {t_kill} ms, first heartbeat out of OFFBOARD "
+          f"at t = {t_fs} ms (+{(t_fs - t_kill) * 1e-3:.3f} s), mode {mode}")
+    assert mode == (3, True), mode                       # POSCTL, still armed
+    assert 0.9 <= (t_fs - t_kill) * 1e-3 <= 1.7, (t_kill, t_fs)
+    assert rc == 4 and "already armed" in err, err[-2000:]
+    sent = [m for m in _tlog_sent(tmp_path / "again")]
+    assert "SET_ATTITUDE_TARGET" not in sent and all(c == 512 for c in _tlog_commands(tmp_path / "again"))
+    assert "disarmed" in px4_sih.cmd("commander", "status").lower()
+
+
 @pytest.mark.parametrize("output", ["attitude", "rates"])
 def test_the_default_configuration_flies_px4_sih_takes_off_tracks_and_lands(px4_sih, tmp_path, output):
     r, log_dir = _run(tmp_path, output, "--output", output, "--duration", str(FLY_S))
@@ -184,87 +268,6 @@ def test_the_companion_flies_px4_over_a_serial_line_at_921600(px4_sih, tmp_path)
     figs = flight_figures(log_dir)
     assert figs["pos_rms_m"] < 0.6 and figs["yaw_err_rms_deg"] < 2.0, figs
     print("serial", json.dumps(rates), json.dumps({k: round(v, 3) for k, v in figs.items()}), file=sys.stderr)
-
-
-def test_companion_killed_in_flight_px4_takes_its_offboard_loss_action_and_a_restart_keeps_off(px4_sih, tmp_path):
-    """Real PX4 v1.15.3 (issue 14, item 6): the companion is SIGKILLed 1 s into FLY (after the
-    1 m take-off). PX4 leaves OFFBOARD for COM_OBL_RC_ACT (0: Position) after COM_OF_LOSS_T
-    (1 s) without a setpoint, in its own time (its GCS link's ATTITUDE clock, the mode asked for
-    at each ATTITUDE; docs/mavlink spec: observed 1.0-1.5 s); a companion started again while PX4 flies
-    refuses (exit 4) before sending a setpoint or a mode command. Then PX4 lands it (NAV_LAND)."""
-    import asyncio
-    import os
-    import signal
-
-    from companion.link import MavlinkLink
-    from sim_bridge.px4_sitl import GCS_UDP_PORT
-
-    log_a = tmp_path / "killed"
-
-    async def main():
-        gcs = await MavlinkLink.open(f"udpin://127.0.0.1:{GCS_UDP_PORT}", source_system=255, source_component=190)
-        comp = await asyncio.create_subprocess_exec(*companion_cmd("udpin://0.0.0.0:14540", log_a, "--duration", "30"),
-                                                    cwd=str(ROOT), stdin=subprocess.DEVNULL,
-                                                    stdout=subprocess.DEVNULL, stderr=asyncio.subprocess.PIPE)
-        t_att = 0
-        try:
-            while True:          # the companion's phase FLY begins after the take-off climb
-                line = await asyncio.wait_for(comp.stderr.readline(), 90)
-                assert line, "the companion ended before flying"
-                if b"TAKEOFF -> FLY" in line or b"flight: flying" in line:
-                    break
-            t_fly = None
-            while True:
-                m = await gcs.recv(10)
-                assert m is not None, "PX4 went silent"
-                if m.get_type() == "ATTITUDE":
-                    t_att = m.time_boot_ms
-                    t_fly = t_fly or t_att
-                    if t_att - t_fly >= 4000:      # 3 s climb + 1 s (the events line comes first)
-                        break
-            os.kill(comp.pid, signal.SIGKILL)
-            await comp.wait()
-            t_kill = t_att
-            mode = None
-            while True:
-                m = await gcs.recv(10)
-                assert m is not None, "PX4 went silent"
-                if m.get_type() == "ATTITUDE":
-                    t_att = m.time_boot_ms
-                    # PX4 keeps its heartbeat at 1 Hz (it refuses a faster one), but answers a
-                    # REQUEST_MESSAGE: the mode at the resolution of this link's ATTITUDE
-                    gcs.send(gcs.mav.command_long_encode(1, 1, 512, 0, 0, 0, 0, 0, 0, 0, 0))
-                elif m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 1 and (m.custom_mode >> 16) & 0xFF != 6:
-                    mode = ((m.custom_mode >> 16) & 0xFF, bool(m.base_mode & 128))
-                    break
-            t_fs = t_att
-            again = await asyncio.create_subprocess_exec(*companion_cmd("udpin://0.0.0.0:14540", tmp_path / "again"),
-                                                         cwd=str(ROOT), stdin=subprocess.DEVNULL,
-                                                         stdout=subprocess.DEVNULL, stderr=asyncio.subprocess.PIPE)
-            _, err = await asyncio.wait_for(again.communicate(), 60)
-            # PX4 lands it, so the module's PX4 is on the ground and disarmed again
-            gcs.send(gcs.mav.command_long_encode(1, 1, 21, 0, 0, 0, 0, float("nan"), float("nan"), float("nan"),
-                                                 float("nan")))
-            while True:
-                m = await gcs.recv_match("HEARTBEAT", 60, condition=lambda h: h.get_srcComponent() == 1)
-                assert m is not None
-                if not m.base_mode & 128:
-                    break
-        finally:
-            if comp.returncode is None:
-                comp.kill()
-            await gcs.close()
-        return t_kill, t_fs, mode, again.returncode, err.decode(errors="replace")
-
-    t_kill, t_fs, mode, rc, err = asyncio.run(asyncio.wait_for(main(), 240))
-    print(f"PX4 offboard loss: last ATTITUDE before the kill t = {t_kill} ms, first heartbeat out of OFFBOARD "
-          f"at t = {t_fs} ms (+{(t_fs - t_kill) * 1e-3:.3f} s), mode {mode}")
-    assert mode == (3, True), mode                       # POSCTL, still armed
-    assert 0.9 <= (t_fs - t_kill) * 1e-3 <= 1.7, (t_kill, t_fs)
-    assert rc == 4 and "already armed" in err, err[-2000:]
-    sent = [m for m in _tlog_sent(tmp_path / "again")]
-    assert "SET_ATTITUDE_TARGET" not in sent and all(c == 512 for c in _tlog_commands(tmp_path / "again"))
-    assert "disarmed" in px4_sih.cmd("commander", "status").lower()
 
 
 def _tlog_sent(log_dir):

@@ -147,3 +147,20 @@ def test_a_scenario_file_may_start_airborne(tmp_path):
     with pytest.raises(ConfigError, match="start"):
         validate_scenario(dict(base, start="orbit"), tmp_path / "b.yaml")
     assert load_scenario("case_c").uses_seed
+
+
+def test_a_heading_reset_in_the_climb_moves_the_hold_heading_with_it():
+    """companion fly shifts the trajectory's anchor by an estimator heading reset; the
+    take-off's hold must move with it, or the climb yaws back and the trajectory's start
+    yaws the other way (measured on PX4 SIH over serial: 15 deg)."""
+    import math
+
+    from companion.messages import TrajectoryPoint
+    from companion.takeoff import Takeoff
+
+    to = Takeoff(TrajectoryPoint(0.0, (1.0, 2.0, -1.0), yaw_rad=3.0), 0.0, 10.0)
+    before = to.reference(11.0)
+    to.shift_heading(0.5)
+    after = to.reference(11.0)
+    assert after.yaw_rad == math.remainder(3.5, 2.0 * math.pi)
+    assert after.pos_ned_m == before.pos_ned_m and after.vel_ned_m_s == before.vel_ned_m_s

@@ -145,6 +145,12 @@ class AirbornePhases:
                                               acc_ned_m_s2=lf.acc_ned_m_s2, jerk_ned_m_s3=lf.jerk_ned_m_s3,
                                               yaw_rad=math.remainder(lf.yaw_rad + step, 2.0 * math.pi),
                                               yaw_rate_rad_s=lf.yaw_rate_rad_s)
+        to = self._takeoff
+        if self.phase == "TAKEOFF" and to is not None and not to.done:
+            # the take-off's hold heading too: without it a reset in the climb (PX4 SIH: -12.5 deg
+            # 4.6 s in) was yawed back during the climb and again, the other way, when the
+            # trajectory (shifted) started: a 15 deg yaw error over serial
+            to.shift_heading(step)
         self.heading_resets.append((meas.t_s, step))
         self.event("heading_reset", f"the autopilot's heading stepped by {math.degrees(step):.2f} deg in one "
                                     f"sample (an estimator reset, not a turn): reference yaw shifted with it",
