@@ -280,3 +280,30 @@ def _tlog_commands(log_dir):
     from test_companion_support import read_tlog
 
     return [m.command for d, m in read_tlog(log_dir / "flight.tlog") if d == "tx" and m.get_type() == "COMMAND_LONG"]
+
+
+def test_params_push_and_diff_of_each_shipped_file_against_px4_sitl(px4_sih, tmp_path):
+    """Real PX4 v1.15 SITL (its defaults: the flights above change no parameter; last in this
+    module, as it changes them; it shares the module's PX4 instead of starting its own): the diff of each shipped file shows the
+    rows the file changes and, as not on the vehicle, only the Pixhawk's serial/DDS
+    parameters; the push (skipping those) writes, verifies and reports; then no row differs."""
+    from sim_bridge.px4_sitl import OFFBOARD_UDP_PORT
+    from test_params_cli import FIRMWARE_PARAMS, HARDWARE_ONLY, params_cli, read_qgc_params
+
+    url = f"udpin://0.0.0.0:{OFFBOARD_UDP_PORT}"
+    px4 = px4_sih
+    if px4:
+        for f in FIRMWARE_PARAMS:
+            rows = read_qgc_params(f)
+            r = params_cli("diff", str(f), "--link", url, "--retries", "3", "--timeout", "0.5")
+            assert r.returncode == 1, r.stdout + r.stderr
+            missing = {line.split(":")[1].split()[0] for line in r.stdout.splitlines()
+                       if line.startswith("not on the vehicle")}
+            assert missing <= HARDWARE_ONLY, r.stdout
+            assert "the file says" not in r.stdout, r.stdout          # no type differs from PX4's
+            r = params_cli("push", str(f), "--link", url, "--skip-missing", "--retries", "3", "--timeout", "0.5")
+            assert r.returncode == 0 and "0 failed" in r.stdout, r.stdout + r.stderr
+            r = params_cli("diff", str(f), "--link", url, "--retries", "3", "--timeout", "0.5")
+            assert "0 differ" in r.stdout, r.stdout
+            assert float(px4.param_get("COM_OF_LOSS_T")) == pytest.approx(
+                next(x.value for x in rows if x.name == "COM_OF_LOSS_T"))
