@@ -266,39 +266,15 @@ def run(url: str, wall_timeout_scale: float = 1.0) -> dict:
 
 
 def record_bridge(speed: float = 2.0, scenario: str = "hover") -> dict:
-    import os
-    import signal
-    import subprocess
-
-    from .harness import REPO, free_udp_port
-    port = free_udp_port()
-    env = dict(os.environ)
-    env["PYTHONPATH"] = str(REPO) + os.pathsep + env.get("PYTHONPATH", "")
-    proc = subprocess.Popen([sys.executable, "-m", "sim_bridge.cli", "run", "--scenario", scenario,
-                             "--speed", str(speed), "--link", f"udpout://127.0.0.1:{port}"],
-                            cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
-    try:
-        return run(f"udpin:127.0.0.1:{port}")
-    finally:
-        if proc.poll() is None:
-            os.kill(proc.pid, signal.SIGTERM)
-        try:
-            proc.communicate(timeout=15)
-        except subprocess.TimeoutExpired:
-            os.kill(proc.pid, signal.SIGKILL)
-            proc.communicate()
+    """The mission script against a fresh ``sim-bridge run`` (px4_probe's harness)."""
+    from . import px4_probe
+    return px4_probe.record_bridge(speed, scenario, script=run)
 
 
 def record_px4(px4=None) -> dict:
-    from sim_bridge.px4_sitl import OFFBOARD_UDP_PORT, Px4Sitl
-    if px4 is not None:
-        return run(f"udpin:127.0.0.1:{OFFBOARD_UDP_PORT}")
-    px4 = Px4Sitl("sih", f450=True).start()
-    try:
-        px4.wait_ekf(90)
-        return run(f"udpin:127.0.0.1:{OFFBOARD_UDP_PORT}")
-    finally:
-        px4.stop()
+    """The mission script against PX4 SITL (px4_probe's harness)."""
+    from . import px4_probe
+    return px4_probe.record_px4(px4, script=run)
 
 
 def main(argv=None) -> int:

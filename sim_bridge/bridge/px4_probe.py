@@ -427,8 +427,9 @@ def run(url: str, wall_timeout_scale: float = 1.0) -> dict:
         c.m.close()
 
 
-def record_bridge(speed: float = 2.0, scenario: str = "hover") -> dict:
-    """Run the script against a fresh ``sim-bridge run`` (real time × ``speed``, free UDP port)."""
+def record_bridge(speed: float = 2.0, scenario: str = "hover", script=None) -> dict:
+    """Run the script (``script(url)``, this module's :func:`run` by default) against a fresh
+    ``sim-bridge run`` (real time × ``speed``, free UDP port)."""
     import os
     import signal
     import subprocess
@@ -441,7 +442,7 @@ def record_bridge(speed: float = 2.0, scenario: str = "hover") -> dict:
                              "--speed", str(speed), "--link", f"udpout://127.0.0.1:{port}"],
                             cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     try:
-        return run(f"udpin:127.0.0.1:{port}")
+        return (script or run)(f"udpin:127.0.0.1:{port}")
     finally:
         if proc.poll() is None:
             os.kill(proc.pid, signal.SIGTERM)
@@ -452,16 +453,18 @@ def record_bridge(speed: float = 2.0, scenario: str = "hover") -> dict:
             proc.communicate()
 
 
-def record_px4(px4=None) -> dict:
-    """Run the script against PX4 SITL: ``px4`` a running ``Px4Sitl`` (EKF aligned), or None to
-    start PX4 SIH with the F450 settings here (and stop it after)."""
+def record_px4(px4=None, script=None) -> dict:
+    """Run the script (``script(url)``, this module's :func:`run` by default) against PX4 SITL:
+    ``px4`` a running ``Px4Sitl`` (EKF aligned), or None to start PX4 SIH with the F450
+    settings here (and stop it after)."""
     from sim_bridge.px4_sitl import OFFBOARD_UDP_PORT, Px4Sitl
+    url = f"udpin:127.0.0.1:{OFFBOARD_UDP_PORT}"
     if px4 is not None:
-        return run(f"udpin:127.0.0.1:{OFFBOARD_UDP_PORT}")
+        return (script or run)(url)
     px4 = Px4Sitl("sih", f450=True).start()
     try:
         px4.wait_ekf(90)
-        return run(f"udpin:127.0.0.1:{OFFBOARD_UDP_PORT}")
+        return (script or run)(url)
     finally:
         px4.stop()
 
