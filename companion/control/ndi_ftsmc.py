@@ -384,6 +384,18 @@ class NdiFtsmc:
             # Never die in flight: anything unexpected becomes the safe setpoint, flagged.
             return self._safe_output(meas, f"{type(exc).__name__}: {exc}")
 
+    def _step_dt(self, t: float) -> float:
+        """The step since the previous update at vehicle time ``t`` (s), clamped to
+        [_DT_MIN_S, _DT_MAX_S] (nominal for the first one or a clock gone back); remembers ``t``."""
+        tp = self._t_prev
+        dt = _DT_NOMINAL_S if tp is None else elapsed_s(t, tp)
+        if not (dt >= _DT_MIN_S):
+            dt = _DT_MIN_S if tp is not None and dt >= 0.0 else _DT_NOMINAL_S
+        elif dt > _DT_MAX_S:
+            dt = _DT_MAX_S
+        self._t_prev = t
+        return dt
+
     def _update(self, meas: Measurement, ref: TrajectoryPoint) -> ControlOutput:
         t = meas.t_s
         pos = meas.pos_ned_m
@@ -395,13 +407,7 @@ class NdiFtsmc:
                 and math.isfinite(ref.yaw_rad) and math.isfinite(ref.yaw_rate_rad_s)):
             return self._safe_output(meas, "non-finite input")
         gyro_ok = _finite3(gyro)
-        tp = self._t_prev
-        dt = _DT_NOMINAL_S if tp is None else elapsed_s(t, tp)
-        if not (dt >= _DT_MIN_S):
-            dt = _DT_MIN_S if tp is not None and dt >= 0.0 else _DT_NOMINAL_S
-        elif dt > _DT_MAX_S:
-            dt = _DT_MAX_S
-        self._t_prev = t
+        dt = self._step_dt(t)
         self._fresh = False
 
         # --- attitude and rate estimate -------------------------------------------------
@@ -707,13 +713,7 @@ class NdiFtsmc:
                 and _finite3((phi_d, theta_d, psi_d)) and math.isfinite(yaw_rate_d) and math.isfinite(thrust_norm)):
             return self._safe_output(meas, "non-finite input")
         gyro_ok = _finite3(gyro)
-        tp = self._t_prev
-        dt = _DT_NOMINAL_S if tp is None else elapsed_s(t, tp)
-        if not (dt >= _DT_MIN_S):
-            dt = _DT_MIN_S if tp is not None and dt >= 0.0 else _DT_NOMINAL_S
-        elif dt > _DT_MAX_S:
-            dt = _DT_MAX_S
-        self._t_prev = t
+        dt = self._step_dt(t)
         landed = self._land_detect(pos, vel, dt)
         self._landed = landed
         obs = self.observer
