@@ -114,14 +114,18 @@ class MissionPhases:
                    **self._mission_info)
         self._spawn(self._mission_current_task())
 
-    async def _wait_for(self, box, key, got: asyncio.Event, ask, what: str):
+    async def _ask_until(self, got: asyncio.Event, ask, answer, check=None):
+        """``ask()``, then wait (woken by ``got``) until ``answer()`` is not None, for
+        link.command_timeout_s; again up to link.command_retries times. The answer, or None.
+        ``check()`` runs at each wake-up (it may raise FlightRefused)."""
         lc = self.cfg["link"]
+        loop = asyncio.get_running_loop()
         for _ in range(lc["command_retries"] + 1):
-            box.pop(key, None) if key in ("HOME_POSITION", "MISSION_COUNT") else None
             ask()
-            loop = asyncio.get_running_loop()
             deadline = loop.time() + lc["command_timeout_s"]
-            while key not in box:
+            while answer() is None:
+                if check is not None:
+                    check()
                 got.clear()
                 left = deadline - loop.time()
                 if left <= 0:
@@ -130,9 +134,20 @@ class MissionPhases:
                     await asyncio.wait_for(got.wait(), left)
                 except asyncio.TimeoutError:
                     break
-            if key in box:
-                return box[key]
-        raise FlightRefused(f"no {what} from the vehicle after {lc['command_retries'] + 1} attempts")
+            value = answer()
+            if value is not None:
+                return value
+        return None
+
+    async def _wait_for(self, box, key, got: asyncio.Event, ask, what: str):
+        def ask_fresh():
+            if key in ("HOME_POSITION", "MISSION_COUNT"):
+                box.pop(key, None)
+            ask()
+        value = await self._ask_until(got, ask_fresh, lambda: box.get(key))
+        if value is None:
+            raise FlightRefused(f"no {what} from the vehicle after {self.cfg['link']['command_retries'] + 1} attempts")
+        return value
 
     async def _download_mission(self, box, got) -> list[MissionItem]:
         ts, tc = self.telem.target_system, self.telem.target_component
@@ -156,27 +171,16 @@ class MissionPhases:
         return items
 
     async def _wait_item(self, box, seq, got, ask):
-        lc = self.cfg["link"]
-        loop = asyncio.get_running_loop()
-        for _ in range(lc["command_retries"] + 1):
-            ask()
-            deadline = loop.time() + lc["command_timeout_s"]
-            while seq not in box["items"]:
-                ack = box.pop("MISSION_ACK", None)
-                if ack is not None and ack.type != M.MAV_MISSION_ACCEPTED:
-                    raise FlightRefused(f"mission download refused by the vehicle at item {seq}: MISSION_ACK "
-                                        f"{M.enums['MAV_MISSION_RESULT'][ack.type].name}")
-                got.clear()
-                left = deadline - loop.time()
-                if left <= 0:
-                    break
-                try:
-                    await asyncio.wait_for(got.wait(), left)
-                except asyncio.TimeoutError:
-                    break
-            if seq in box["items"]:
-                return box["items"][seq]
-        raise FlightRefused(f"mission download: no MISSION_ITEM_INT {seq} after {lc['command_retries'] + 1} requests")
+        def refused():
+            ack = box.pop("MISSION_ACK", None)
+            if ack is not None and ack.type != M.MAV_MISSION_ACCEPTED:
+                raise FlightRefused(f"mission download refused by the vehicle at item {seq}: MISSION_ACK "
+                                    f"{M.enums['MAV_MISSION_RESULT'][ack.type].name}")
+        item = await self._ask_until(got, ask, lambda: box["items"].get(seq), refused)
+        if item is None:
+            raise FlightRefused(f"mission download: no MISSION_ITEM_INT {seq} after "
+                                f"{self.cfg['link']['command_retries'] + 1} requests")
+        return item
 
     # ------------------------------------------------------------------ in flight
     def _mission_cycle(self, meas, ref) -> None:
