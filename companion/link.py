@@ -48,6 +48,7 @@ import asyncio
 import collections
 import dataclasses
 import errno
+import hashlib
 import logging
 import os
 import struct
@@ -70,6 +71,49 @@ _MAX_STREAM_BUFFER = 256 * 1024
 SERIAL_REOPEN_S = 0.1
 _log = logging.getLogger(__name__)
 _SIGNING_EPOCH_S = 1420070400  # 2015-01-01, MAVLink signing timestamps count 10 µs from it
+
+
+# SET_ATTITUDE_TARGET packed without building a pymavlink message object (the control
+# loop's one setpoint per cycle): header and payload in one struct call, pymavlink's CRC
+# function, its signing. Byte-identical to ``mav.set_attitude_target_encode(...).pack(mav)``
+# (tests/test_fast_setpoint.py); ~1/4 of its cost (docs/performance.md).
+_SAT = mavlink2.MAVLink_set_attitude_target_message
+_SAT_FRAME = struct.Struct("<BBBBBBBHB" + _SAT.unpacker.format.lstrip("<"))
+_SAT_LEN = _SAT.unpacker.size
+_SAT_ID = mavlink2.MAVLINK_MSG_ID_SET_ATTITUDE_TARGET
+_SAT_CRC_EXTRA = bytes((_SAT.crc_extra,))
+_SIGN_HEAD = struct.Struct("<BQ")
+
+
+def pack_set_attitude_target(mav: mavlink2.MAVLink, time_boot_ms: int, target_system: int, target_component: int,
+                             type_mask: int, q, roll_rate: float, pitch_rate: float, yaw_rate: float,
+                             thrust: float) -> bytes:
+    """The frame ``mav.set_attitude_target_encode(...).pack(mav)`` makes, the same bytes and the
+    same side effect on ``mav`` (a signed frame advances ``mav.signing.timestamp``); the caller
+    advances ``mav.seq`` as ``mav.send`` does."""
+    sign = mav.signing.sign_outgoing
+    buf = bytearray(_SAT_FRAME.pack(253, _SAT_LEN, mavlink2.MAVLINK_IFLAG_SIGNED if sign else 0, 0, mav.seq,
+                                    mav.srcSystem, mav.srcComponent, _SAT_ID & 0xFFFF, _SAT_ID >> 16,
+                                    time_boot_ms, q[0], q[1], q[2], q[3], roll_rate, pitch_rate, yaw_rate, thrust,
+                                    target_system, target_component, type_mask))
+    if buf[-1] == 0:
+        # MAVLink 2 drops trailing zero bytes of the payload (at least one stays): type_mask 0
+        plen = _SAT_LEN
+        while plen > 1 and buf[9 + plen] == 0:
+            plen -= 1
+        del buf[10 + plen:]
+        buf[1] = plen
+    crc = mavlink2.x25crc(bytes(buf[1:]))
+    crc.accumulate(_SAT_CRC_EXTRA)
+    buf += crc.crc.to_bytes(2, "little")
+    if sign:
+        sg = mav.signing
+        buf += _SIGN_HEAD.pack(sg.link_id, sg.timestamp)[:7]
+        h = hashlib.sha256(sg.secret_key)
+        h.update(buf)
+        buf += h.digest()[:6]
+        sg.timestamp += 1
+    return bytes(buf)
 
 
 @dataclass
@@ -523,6 +567,26 @@ class MavlinkLink:
             if now > s.timestamp:
                 s.timestamp = now
         self.mav.send(msg)
+
+    def send_set_attitude_target(self, time_boot_ms: int, target_system: int, target_component: int,
+                                 type_mask: int, q, roll_rate: float, pitch_rate: float, yaw_rate: float,
+                                 thrust: float) -> None:
+        """``send(mav.set_attitude_target_encode(...))`` without the message object: the same
+        frame, sequence number, signing and counters (pack_set_attitude_target)."""
+        if self._closed:
+            self.stats.tx_dropped += 1
+            return
+        mav = self.mav
+        if self.signing_key is not None:
+            s = mav.signing
+            s.timestamp = max(s.timestamp, self._signing_now())
+        buf = pack_set_attitude_target(mav, time_boot_ms, target_system, target_component, type_mask, q,
+                                       roll_rate, pitch_rate, yaw_rate, thrust)
+        self._write_frame(buf)
+        # what pymavlink's MAVLink.send does after file.write (no send_callback is set on a link)
+        mav.seq = (mav.seq + 1) % 256
+        mav.total_packets_sent += 1
+        mav.total_bytes_sent += len(buf)
 
     def threadsafe_sender(self, link_id: int = 1) -> Callable[[mavlink2.MAVLink_message], bool] | None:
         """A send function for another thread (the companion's guard), usable while this

@@ -12,7 +12,7 @@ from typing import Any
 
 from ..messages import elapsed_s
 from .flight_defs import ANCHOR_HEIGHT_WINDOW_S, COMMANDING, FLYING, stamp_ms
-from .setpoints import encode_setpoint, setpoint_fields
+from .setpoints import send_setpoint, setpoint_fields
 
 
 class ControlLoop:
@@ -182,8 +182,7 @@ class ControlLoop:
     def _send(self, sp, time_boot_ms: int) -> None:
         if not self.guard.allows_setpoint():
             return          # the guard has taken over (its own thread): never command again
-        self.link.send(encode_setpoint(self.link.mav, sp, time_boot_ms, self.telem.target_system,
-                                       self.telem.target_component))
+        send_setpoint(self.link, sp, time_boot_ms, self.telem.target_system, self.telem.target_component)
 
     # ---------------------------------------------------------- logging and status
     def _log_row(self, meas, ref, out, sp, now, age, sent, cycle_us=math.nan, latency_us=math.nan) -> None:

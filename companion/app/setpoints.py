@@ -64,6 +64,23 @@ def encode_setpoint(mav, sp: Setpoint, time_boot_ms: int, target_system: int, ta
     raise TypeError(f"not a setpoint: {sp!r}")
 
 
+def send_setpoint(link, sp: Setpoint, time_boot_ms: int, target_system: int, target_component: int) -> None:
+    """Send ``sp`` on ``link``: the frame of :func:`encode_setpoint` to the byte, packed without
+    the pymavlink message object for SET_ATTITUDE_TARGET (attitude and rates: the control
+    loop's hot path, link.pack_set_attitude_target); actuator setpoints through pymavlink."""
+    if isinstance(sp, AttitudeTarget):
+        yr = sp.yaw_rate_ff_rad_s
+        link.send_set_attitude_target(time_boot_ms & 0xFFFFFFFF, target_system, target_component,
+                                      MASK_ATTITUDE_YAW_FF if yr != 0.0 else MASK_ATTITUDE, sp.q, 0.0, 0.0, yr,
+                                      _clip(sp.thrust_norm, 0.0, 1.0))
+    elif isinstance(sp, RatesTarget):
+        p, q, r = sp.rates_frd_rad_s
+        link.send_set_attitude_target(time_boot_ms & 0xFFFFFFFF, target_system, target_component, MASK_RATES,
+                                      IDENTITY_Q, p, q, r, _clip(sp.thrust_norm, 0.0, 1.0))
+    else:
+        link.send(encode_setpoint(link.mav, sp, time_boot_ms, target_system, target_component))
+
+
 def idle_setpoint(mode: str, yaw_rad: float = 0.0) -> Setpoint:
     """Zero thrust, level (keeping yaw): what we stream on the ground before and after a flight."""
     if mode == "attitude":

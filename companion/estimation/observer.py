@@ -103,7 +103,12 @@ def output_sensitivity(gamma: float, beta: float) -> float:
 
 
 class NNObserver:
-    """MLNN / single-layer NN Luenberger rate observer (the brief's ``RateObserver``)."""
+    """MLNN / single-layer NN Luenberger rate observer (the brief's ``RateObserver``).
+
+    The reference implementation and the specification of the fused kernel
+    (companion.estimation.fused.FusedNNObserver, what the factories build by default)."""
+
+    backend = "reference"
 
     def __init__(self, net: Mlp, config: dict[str, Any] | None = None, *, variant: str = "mlnn",
                  torque_lag_s: float = 0.0, hover_thrust_n: float = 0.0, source: str = "<observer>",
