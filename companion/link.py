@@ -85,6 +85,16 @@ _SAT_CRC_EXTRA = bytes((_SAT.crc_extra,))
 _SIGN_HEAD = struct.Struct("<BQ")
 
 
+def _crc_x25(data: bytes) -> int:
+    """MAVLink's CRC-16/MCRF4XX from 0xFFFF, as pymavlink computes it (its fastcrc binding
+    when installed, else its pure-Python class)."""
+    fast = getattr(mavlink2, "mcrf4xx", None)
+    if fast is not None:
+        return fast(data, 0xFFFF)
+    crc = mavlink2.x25crc(data)
+    return crc.crc
+
+
 def pack_set_attitude_target(mav: mavlink2.MAVLink, time_boot_ms: int, target_system: int, target_component: int,
                              type_mask: int, q, roll_rate: float, pitch_rate: float, yaw_rate: float,
                              thrust: float) -> bytes:
@@ -92,20 +102,17 @@ def pack_set_attitude_target(mav: mavlink2.MAVLink, time_boot_ms: int, target_sy
     same side effect on ``mav`` (a signed frame advances ``mav.signing.timestamp``); the caller
     advances ``mav.seq`` as ``mav.send`` does."""
     sign = mav.signing.sign_outgoing
-    buf = bytearray(_SAT_FRAME.pack(253, _SAT_LEN, mavlink2.MAVLINK_IFLAG_SIGNED if sign else 0, 0, mav.seq,
-                                    mav.srcSystem, mav.srcComponent, _SAT_ID & 0xFFFF, _SAT_ID >> 16,
-                                    time_boot_ms, q[0], q[1], q[2], q[3], roll_rate, pitch_rate, yaw_rate, thrust,
-                                    target_system, target_component, type_mask))
+    buf = _SAT_FRAME.pack(253, _SAT_LEN, mavlink2.MAVLINK_IFLAG_SIGNED if sign else 0, 0, mav.seq,
+                          mav.srcSystem, mav.srcComponent, _SAT_ID & 0xFFFF, _SAT_ID >> 16,
+                          time_boot_ms, q[0], q[1], q[2], q[3], roll_rate, pitch_rate, yaw_rate, thrust,
+                          target_system, target_component, type_mask)
     if buf[-1] == 0:
         # MAVLink 2 drops trailing zero bytes of the payload (at least one stays): type_mask 0
         plen = _SAT_LEN
         while plen > 1 and buf[9 + plen] == 0:
             plen -= 1
-        del buf[10 + plen:]
-        buf[1] = plen
-    crc = mavlink2.x25crc(bytes(buf[1:]))
-    crc.accumulate(_SAT_CRC_EXTRA)
-    buf += crc.crc.to_bytes(2, "little")
+        buf = buf[:1] + bytes((plen,)) + buf[2:10 + plen]
+    buf += _crc_x25(buf[1:] + _SAT_CRC_EXTRA).to_bytes(2, "little")
     if sign:
         sg = mav.signing
         buf += _SIGN_HEAD.pack(sg.link_id, sg.timestamp)[:7]
@@ -113,7 +120,7 @@ def pack_set_attitude_target(mav: mavlink2.MAVLink, time_boot_ms: int, target_sy
         h.update(buf)
         buf += h.digest()[:6]
         sg.timestamp += 1
-    return bytes(buf)
+    return buf
 
 
 @dataclass

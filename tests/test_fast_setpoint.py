@@ -105,3 +105,15 @@ def test_a_value_float32_cannot_hold_fails_as_pymavlink_does():
         mav.set_attitude_target_encode(*args).pack(mav)
     with pytest.raises(OverflowError):
         pack_set_attitude_target(mav, *args)
+
+
+@pytest.mark.parametrize("signed", [False, True])
+def test_pack_setpoint_is_encode_setpoint_packed(signed):
+    from companion.app.setpoints import idle_setpoint, pack_setpoint
+
+    sps = [AttitudeTarget((0.9, 0.1, -0.2, 0.3), 0.45), AttitudeTarget((1.0, 0.0, 0.0, 0.0), -1.0, 0.2),
+           RatesTarget((0.1, -0.2, 0.3), 2.0), RatesTarget((0.0, 0.0, 0.0), 0.0), ActuatorTarget((0.1, -2.0, 0.0), 0.4),
+           idle_setpoint("attitude", 0.3), idle_setpoint("rates")]
+    ref, fast = _mav(signed), _mav(signed)
+    for i, sp in enumerate(sps):
+        assert pack_setpoint(fast, sp, 2 ** 32 + i, 1, 1) == encode_setpoint(ref, sp, 2 ** 32 + i, 1, 1).pack(ref)

@@ -13,6 +13,7 @@ import math
 
 from pymavlink.dialects.v20 import common as mavlink2
 
+from ..link import pack_set_attitude_target
 from ..messages import ActuatorTarget, AttitudeTarget, RatesTarget, Setpoint
 
 IGNORE_ROLL_RATE = mavlink2.ATTITUDE_TARGET_TYPEMASK_BODY_ROLL_RATE_IGNORE
@@ -64,21 +65,39 @@ def encode_setpoint(mav, sp: Setpoint, time_boot_ms: int, target_system: int, ta
     raise TypeError(f"not a setpoint: {sp!r}")
 
 
-def send_setpoint(link, sp: Setpoint, time_boot_ms: int, target_system: int, target_component: int) -> None:
-    """Send ``sp`` on ``link``: the frame of :func:`encode_setpoint` to the byte, packed without
-    the pymavlink message object for SET_ATTITUDE_TARGET (attitude and rates: the control
-    loop's hot path, link.pack_set_attitude_target); actuator setpoints through pymavlink."""
+def _attitude_target_args(sp: Setpoint, time_boot_ms: int, target_system: int, target_component: int):
+    """SET_ATTITUDE_TARGET's fields for ``sp`` as :func:`encode_setpoint` sets them; None if
+    ``sp`` is not an attitude or rates setpoint."""
     if isinstance(sp, AttitudeTarget):
         yr = sp.yaw_rate_ff_rad_s
-        link.send_set_attitude_target(time_boot_ms & 0xFFFFFFFF, target_system, target_component,
-                                      MASK_ATTITUDE_YAW_FF if yr != 0.0 else MASK_ATTITUDE, sp.q, 0.0, 0.0, yr,
-                                      _clip(sp.thrust_norm, 0.0, 1.0))
-    elif isinstance(sp, RatesTarget):
+        return (time_boot_ms & 0xFFFFFFFF, target_system, target_component,
+                MASK_ATTITUDE_YAW_FF if yr != 0.0 else MASK_ATTITUDE, sp.q, 0.0, 0.0, yr,
+                _clip(sp.thrust_norm, 0.0, 1.0))
+    if isinstance(sp, RatesTarget):
         p, q, r = sp.rates_frd_rad_s
-        link.send_set_attitude_target(time_boot_ms & 0xFFFFFFFF, target_system, target_component, MASK_RATES,
-                                      IDENTITY_Q, p, q, r, _clip(sp.thrust_norm, 0.0, 1.0))
-    else:
+        return (time_boot_ms & 0xFFFFFFFF, target_system, target_component, MASK_RATES, IDENTITY_Q, p, q, r,
+                _clip(sp.thrust_norm, 0.0, 1.0))
+    return None
+
+
+def pack_setpoint(mav, sp: Setpoint, time_boot_ms: int, target_system: int, target_component: int) -> bytes:
+    """The frame ``encode_setpoint(mav, sp, ...).pack(mav)`` gives, to the byte: for attitude and
+    rates setpoints packed without pymavlink's message object (link.pack_set_attitude_target)."""
+    args = _attitude_target_args(sp, time_boot_ms, target_system, target_component)
+    if args is None:
+        return encode_setpoint(mav, sp, time_boot_ms, target_system, target_component).pack(mav)
+    return pack_set_attitude_target(mav, *args)
+
+
+def send_setpoint(link, sp: Setpoint, time_boot_ms: int, target_system: int, target_component: int) -> None:
+    """Send ``sp`` on ``link``: the frame of :func:`encode_setpoint`, to the byte; attitude and
+    rates setpoints (the control loop's hot path) without pymavlink's message object
+    (MavlinkLink.send_set_attitude_target), actuator setpoints through pymavlink."""
+    args = _attitude_target_args(sp, time_boot_ms, target_system, target_component)
+    if args is None:
         link.send(encode_setpoint(link.mav, sp, time_boot_ms, target_system, target_component))
+    else:
+        link.send_set_attitude_target(*args)
 
 
 def idle_setpoint(mode: str, yaw_rad: float = 0.0) -> Setpoint:
