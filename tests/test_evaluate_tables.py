@@ -6,7 +6,9 @@ guards: (1) the claims (who beats whom, per axis, per set-up; against the paper 
 say so) are asserted on it, so a regenerated file that breaks one fails; (2) two of its 100 s
 flights are flown again here and must give its numbers to the last bit, so the file cannot
 silently drift from what the code flies (a change to the controller, the observer or the
-simulation fails here until the file is regenerated, and then (1) re-checks the claims).
+simulation fails here until the file is regenerated, and then (1) re-checks the claims). They
+are flown with the reference observer, as the file was (the fused kernel's equivalence to it is
+tests/test_observer_fused.py's).
 """
 
 import json
@@ -199,7 +201,12 @@ def test_shipped_claim_without_the_start_transient_x_and_phi_are_below_the_paper
     ("paper_case_c", "case_c", "ndi_ftsmc", True),
     ("case_c", "case_c", "cascaded_pid", False),
 ])
-def test_two_shipped_flights_are_what_the_code_flies_to_the_bit(label, name, ctrl, airborne):
+def test_two_shipped_flights_are_what_the_code_flies_to_the_bit(label, name, ctrl, airborne, monkeypatch):
+    # The file was flown with the reference observer (numpy, NNObserver); the fused kernel that
+    # flies by default gives the same numbers to ~1e-15 per step, which over a 100 s closed-loop
+    # flight moves these metrics in their last bits (measured 2026-12-17: up to 4e-10 relative;
+    # docs/performance.md). Its equivalence is tests/test_observer_fused.py's.
+    monkeypatch.setenv("COMPANION_OBSERVER_BACKEND", "reference")
     rep = _shipped()
     s = load_scenario(name)
     sc = s.with_start("airborne") if airborne else s

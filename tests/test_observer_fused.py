@@ -16,7 +16,11 @@ import pytest
 
 from companion.estimation import OBSERVER_PRESETS, load_model
 from companion.estimation.fused import FusedNNObserver, fused_available
-from companion.estimation.model_io import build_observer, observer_class, resolve_model_path
+from companion.estimation.model_io import (
+    build_observer,
+    observer_class,
+    resolve_model_path,
+)
 from companion.estimation.observer import NNObserver
 from companion.estimation.synthetic import simulate
 from companion.vehicle import load_vehicle
@@ -36,7 +40,7 @@ CONFIGS = {
 
 def _pair(model: str, cfg: dict):
     net, variant, lag, _ = load_model(resolve_model_path(model))
-    kw = dict(variant=variant, torque_lag_s=lag, hover_thrust_n=P.weight_n)
+    kw = {"variant": variant, "torque_lag_s": lag, "hover_thrust_n": P.weight_n}
     return NNObserver(net.copy(), cfg, **kw), FusedNNObserver(net.copy(), cfg, **kw)
 
 
@@ -225,3 +229,20 @@ def test_the_controllers_outputs_over_a_flight_are_the_same_with_either_observer
         a = _numbers(ctrl.update(meas, ref))
         worst = max(worst, float(np.max(np.abs(a - _numbers(out)) / np.maximum(1.0, np.abs(a)))))
     assert worst < 1e-9, worst
+
+
+def test_the_compiled_px4_allocation_is_the_interpreted_one_to_the_bit():
+    import random
+
+    from companion.control.px4_allocation import CompiledPx4Allocator, Px4Allocator
+    from companion.mixer import Mixer
+
+    rng = random.Random(3)
+    mixer = Mixer(P)
+    for airmode in (0, 1, 2):
+        for fac in (0.0, 0.4):
+            ref, fast = Px4Allocator(mixer, airmode, fac), CompiledPx4Allocator(mixer, airmode, fac)
+            for _ in range(3000):
+                thrust = rng.choice((rng.uniform(0.0, 1.0), 0.0, 1.0, rng.uniform(-0.2, 1.3)))
+                torque = tuple(rng.choice((rng.gauss(0.0, 0.3), rng.gauss(0.0, 2.0), 0.0)) for _ in range(3))
+                assert fast.allocate(thrust, torque) == ref.allocate(thrust, torque), (airmode, fac, thrust, torque)

@@ -167,3 +167,119 @@ class Px4Allocator:
             return u
         b = 1.0 - f
         return -b / (2.0 * f) + math.sqrt(b * b / (4.0 * f * f) + u / f)
+
+
+# --- the same allocation compiled (numba), for the companion's per-cycle model of PX4 ---------
+# Px4Allocator.allocate is ~10 interpreted loops (the sequential desaturation calls _gain up to
+# ten times): 15-17 µs of the NDI-FTSMC's cycle in attitude/rates mode, where the controller
+# models PX4's torque for the observer. The kernel below is the same scalar code, the same
+# operations in the same order (min/max written out with Python's semantics), so its results are
+# Px4Allocator's to the bit (tests/test_observer_fused.py, test_the_compiled_px4_allocation_is_the_interpreted_one_to_the_bit). The bridge's emulated PX4 keeps the
+# interpreted class (the reference).
+try:
+    from numba import njit as _njit
+except ImportError:  # pragma: no cover - without numba the interpreted allocator is used
+    _njit = None
+
+
+def _gain_k(c, vrow, sp, lo, hi):
+    k_min = 0.0
+    k_max = 0.0
+    for i in range(4):
+        v = c[vrow, i]
+        x = sp[i]
+        if abs(v) < 1.2e-7:
+            continue
+        if x < lo:
+            k = (lo - x) / v
+            k_min = k if k < k_min else k_min      # noqa: FURB136 - min(k_min, k), as Python orders it
+            k_max = k if k > k_max else k_max      # noqa: FURB136 - max(k_max, k)
+        if x > hi:
+            k = (hi - x) / v
+            k_min = k if k < k_min else k_min      # noqa: FURB136
+            k_max = k if k > k_max else k_max      # noqa: FURB136
+    return k_min + k_max
+
+
+def _desaturate_k(c, vrow, sp, increase_only, hi):
+    for half in (1.0, 0.5):
+        g = half * _gain_k(c, vrow, sp, 0.0, hi)
+        if increase_only and g < 0.0:
+            return
+        for i in range(4):
+            sp[i] += g * c[vrow, i]
+
+
+def _allocate_k(c, airmode, thr_mdl_fac, thrust_norm, r, p, y, sp, u):
+    """Px4Allocator.allocate on c = rows roll, pitch, yaw, tz, alloc roll, alloc pitch, alloc yaw;
+    u gets the outputs; returns the saturation flags as bits (pos roll, pitch, yaw, neg ...)."""
+    tz = -thrust_norm
+    if airmode == 2:
+        for i in range(4):
+            sp[i] = c[0, i] * r + c[1, i] * p + c[2, i] * y + c[3, i] * tz
+        _desaturate_k(c, 3, sp, False, 1.0)
+        _desaturate_k(c, 2, sp, False, 1.0)
+    else:
+        for i in range(4):
+            sp[i] = c[0, i] * r + c[1, i] * p + c[3, i] * tz
+        if airmode == 1:
+            _desaturate_k(c, 3, sp, False, 1.0)
+        else:
+            _desaturate_k(c, 3, sp, True, 1.0)
+            _desaturate_k(c, 0, sp, False, 1.0)
+            _desaturate_k(c, 1, sp, False, 1.0)
+        for i in range(4):
+            sp[i] += c[2, i] * y
+        _desaturate_k(c, 2, sp, False, 1.15)
+        _desaturate_k(c, 3, sp, True, 1.0)
+    for i in range(4):
+        v = sp[i]
+        lo = v if v > 0.0 else 0.0                 # noqa: FURB136 - max(0.0, v) with NaN as Python
+        u[i] = lo if lo < 1.0 else 1.0             # noqa: FURB136 - min(1.0, lo)
+    flags = 0
+    for j in range(3):
+        want = r if j == 0 else (p if j == 1 else y)
+        got = c[4 + j, 0] * u[0] + c[4 + j, 1] * u[1] + c[4 + j, 2] * u[2] + c[4 + j, 3] * u[3]
+        miss = want - got
+        if miss > 1e-5:
+            flags |= 1 << j
+        elif miss < -1e-5:
+            flags |= 8 << j
+    f = thr_mdl_fac
+    if f > 0.0:
+        b = 1.0 - f
+        for i in range(4):
+            if u[i] > 0.0:
+                u[i] = -b / (2.0 * f) + math.sqrt(b * b / (4.0 * f * f) + u[i] / f)
+    return flags
+
+
+if _njit is not None:
+    _gain_k = _njit("float64(float64[:, ::1], int64, float64[::1], float64, float64)", cache=True)(_gain_k)
+    _desaturate_k = _njit("void(float64[:, ::1], int64, float64[::1], boolean, float64)", cache=True)(_desaturate_k)
+    _allocate_k = _njit("int64(float64[:, ::1], int64, float64, float64, float64, float64, float64, float64[::1], "
+                        "float64[::1])", cache=True)(_allocate_k)
+
+
+def compiled_allocation_available() -> bool:
+    return _njit is not None
+
+
+class CompiledPx4Allocator(Px4Allocator):
+    """:class:`Px4Allocator` with :meth:`allocate` in the compiled kernel: the same results, to
+    the bit."""
+
+    def __init__(self, mixer: Mixer, airmode: int = 0, thr_mdl_fac: float = 0.0):
+        if _njit is None:
+            raise RuntimeError("the compiled allocator needs numba")
+        super().__init__(mixer, airmode, thr_mdl_fac)
+        self._c = np.array([self._roll, self._pitch, self._yaw, self._tz, *self._alloc], dtype=np.float64)
+        self._sp = np.zeros(4)
+        self._u = np.zeros(4)
+
+    def allocate(self, thrust_norm: float, torque_norm: Vec3):
+        r, p, y = torque_norm
+        flags = _allocate_k(self._c, self.airmode, self.thr_mdl_fac, thrust_norm, r, p, y, self._sp, self._u)
+        u = self._u.tolist()
+        return ((u[0], u[1], u[2], u[3]), (bool(flags & 1), bool(flags & 2), bool(flags & 4)),
+                (bool(flags & 8), bool(flags & 16), bool(flags & 32)))
