@@ -355,10 +355,19 @@ def realtime_loop(controller_name: str, output: str, seconds: float, rt: bool = 
         cfg["link"]["tlog"] = False
     cfg_path = tmp / "bench_companion.yaml"
     cfg_path.write_text(yaml.safe_dump(cfg))
-    bridge_cmd = [sys.executable, "-m", "sim_bridge.cli", "run", "--scenario", "hover",
+    scenario = "hover"
+    if rate_hz != 250.0:
+        # the bridge streams and runs its emulated PX4 at the scenario's control rate (250 Hz in
+        # hover.yaml): the same scenario at the companion's rate (1 kHz physics: a whole ratio)
+        sc = yaml.safe_load((ROOT / "configs" / "scenarios" / "hover.yaml").read_text())
+        sc["control_rate_hz"] = float(rate_hz)
+        sc["name"] = f"hover_{rate_hz:g}hz"
+        (tmp / "hover_rate.yaml").write_text(yaml.safe_dump(sc))
+        scenario = str(tmp / "hover_rate.yaml")
+    bridge_cmd = [sys.executable, "-m", "sim_bridge.cli", "run", "--scenario", scenario,
                   "--link", f"udpout://127.0.0.1:{port}", "--status-interval", "3600"]
     comp_cmd = [sys.executable, "-m", "companion.cli", "fly", "--config", str(cfg_path),
-                "--link", f"udpin://127.0.0.1:{port}", "--scenario", "hover", "--duration", str(seconds),
+                "--link", f"udpin://127.0.0.1:{port}", "--scenario", scenario, "--duration", str(seconds),
                 "--controller", controller_name, "--output", output, "--log", str(tmp), "--no-plots", "--quiet",
                 "--rate", str(rate_hz), "--trigger", trigger]
     # as deployed (systemd/companion.service: SCHED_FIFO 20); the bridge, standing in for the
@@ -423,7 +432,7 @@ def realtime_loop(controller_name: str, output: str, seconds: float, rt: bool = 
     f = (lambda v: float("nan") if v is None else v)
     lines = [
         f"loop on loopback (bridge sends ATTITUDE -> bridge receives the setpoint; sim-bridge run, real time, "
-        f"1 kHz physics, 250 Hz streams), {att} ATTITUDEs sent armed in OFFBOARD over {f(bsum.get('wall_time_s')):.1f} s "
+        f"1 kHz physics, {rate_hz:g} Hz streams and control period), {att} ATTITUDEs sent armed in OFFBOARD over {f(bsum.get('wall_time_s')):.1f} s "
         f"of bridge wall time: latency median {f(lat.get('median_ms')):.2f} ms, p99 {f(lat.get('p99_ms')):.2f} ms, "
         f"max {f(lat.get('max_ms')):.2f} ms (target p99 <= 2 ms)",
         f"misses (ATTITUDE not answered within {f(lat.get('period_ms')):.0f} ms): {lat.get('misses')} = "

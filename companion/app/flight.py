@@ -303,6 +303,8 @@ class Flight(FlightLink, FlightStartup, ControlLoop, GroundPhases, AirbornePhase
             "exit_code": self.exit_code, "end_reason": self.end_reason, "final_phase": self.phase,
             "firmware": self.firmware.text if self.firmware else None,
             "output": self.output, "controller": getattr(self.controller, "name", "?"),
+            # fused (the compiled kernel, the default) or reference (numpy): docs/performance.md
+            "observer_backend": getattr(getattr(self.controller, "observer", None), "backend", None),
             "link": self.cfg["link"]["url"], "stream_rates_hz": self.stream_rates,
             "anchor": self.anchor.as_dict() if self.anchor is not None else None,
             "heading_resets": self.heading_resets,
