@@ -1,7 +1,8 @@
 """Run-time cost of one observer step (forward + back-propagation + weight update + the
-observer's own arithmetic and health checks), MLNN and single-layer, and of the network
-core alone on three numerical backends (numpy with preallocated buffers — the one used —,
-plain Python lists, torch without autograd), so the backend choice is by measurement.
+observer's own arithmetic and health checks), MLNN and single-layer, fused (the compiled
+kernel, companion.estimation.fused: what flies) and reference (numpy, NNObserver), and of the
+network core alone on three interpreted backends (numpy with preallocated buffers — the
+reference's —, plain Python lists, torch without autograd), so the choice is by measurement.
 
     .venv/bin/python benchmarks/observer_step.py [--steps N] [--no-backends]
 
@@ -30,9 +31,10 @@ def stats(samples_ns: list[int]) -> tuple[float, float]:
     return float(np.median(a)), float(np.percentile(a, 99))
 
 
-def bench_observer(model: str, params, flight, steps: int) -> tuple[float, float]:
+def bench_observer(model: str, params, flight, steps: int, backend: str = "fused") -> tuple[float, float]:
     # the full healthy path every step: a trip would switch to the (much cheaper) fallback
-    obs = load_observer(model, params, {"health": {"gyro_deviation_rad_s": 1e3, "weight_norm_max": 1e9}})
+    obs = load_observer(model, params, {"health": {"gyro_deviation_rad_s": 1e3, "weight_norm_max": 1e9}},
+                        backend=backend)
     obs.reset(tuple(flight.euler_meas[0]))
     n = len(flight.t_s)
     em = [tuple(r) for r in flight.euler_meas]
@@ -134,10 +136,12 @@ def main() -> int:
     args = ap.parse_args()
     params = load_vehicle("f450")
     flight = simulate(params, 4.0, seed=3, gyro_noise_rad_s=0.14)
-    print(f"observer step (numpy backend, paper gains, adaptation on), {args.steps} steps:")
-    for model in ("mlnn", "slnn"):
-        med, p99 = bench_observer(model, params, flight, args.steps)
-        print(f"  {model}: median {med:6.1f} us   p99 {p99:6.1f} us")
+    print(f"observer step (paper gains, adaptation on), {args.steps} steps; load average {os.getloadavg()[0]:.2f} "
+          f"on {os.cpu_count()} CPUs:")
+    for backend in ("fused", "reference"):
+        for model in ("mlnn", "slnn"):
+            med, p99 = bench_observer(model, params, flight, args.steps, backend)
+            print(f"  {model} {backend:9s}: median {med:6.1f} us   p99 {p99:6.1f} us")
     if args.no_backends:
         return 0
     n = max(2000, args.steps // 4)

@@ -169,6 +169,7 @@ class LoopStats:
     commanded: int = 0
     misses: int = 0                 # cycles that started later than one period after the previous
     timeouts: int = 0               # watchdog wake-ups without new attitude
+    stale_ticks: int = 0            # timer ticks in flight without a new instant (skipped)
     grace_cycles: int = 0           # cycles run without the IMU/position of their instant
     cycle_us: StreamingQuantiles = field(default_factory=StreamingQuantiles)
     latency_us: StreamingQuantiles = field(default_factory=StreamingQuantiles)
@@ -179,6 +180,7 @@ class LoopStats:
         return {
             "cycles": self.cycles, "commanded_cycles": self.commanded, "deadline_misses": self.misses,
             "watchdog_timeouts": self.timeouts, "grace_cycles": self.grace_cycles,
+            "timer_stale_ticks": self.stale_ticks,
             "cycle_us_median": self.cycle_us.percentile(50), "cycle_us_p99": self.cycle_us.percentile(99),
             "latency_us_median": self.latency_us.percentile(50), "latency_us_p99": self.latency_us.percentile(99),
             "loop_rate_hz": float(iv.n / iv.total) if iv.n and iv.total > 0 else math.nan,

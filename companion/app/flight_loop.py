@@ -140,9 +140,16 @@ class ControlLoop:
             if bad:
                 self._safe_action(bad + self._link_diagnosis(now))
                 return
+        if not new_data and phase in FLYING:
+            # Nothing new to act on: a repeated command would add a lockstep step, and with the
+            # timer trigger the controller would step on a repeated measurement (its dt clamped
+            # to 0.1 ms: the observer and the integrators advanced on nothing new). At 1 kHz on a
+            # loaded machine 35 % of the timer's ticks did, and the flight diverged to the tilt
+            # limit (docs/performance.md). The tick is counted and skipped.
+            if self.cfg["loop"]["trigger"] == "timer":
+                st.stale_ticks += 1
+            return
         if not new_data and self.cfg["loop"]["trigger"] == "attitude":
-            if phase in FLYING:
-                return      # nothing new to act on; a repeated command would add a lockstep step
             self._send(self._idle, stamp_ms(t.attitude.t_vehicle_s))
             return
         # one cycle on fresh data
