@@ -153,6 +153,8 @@ class _Cycle:
         from companion.app.setpoints import encode_setpoint, pack_setpoint
 
         clock = time.perf_counter_ns
+        cpu = time.thread_time_ns
+        c0 = cpu()
         telem = self.telem
         now = t0_ns * 1e-9
         for m in self.rx.parse_buffer(buf):
@@ -166,6 +168,7 @@ class _Cycle:
         self.safety.check_inputs(0.0, "attitude")
         self.safety.check_measurement(meas)
         self.obs_ns = 0
+        c2 = cpu()
         t2 = clock()
         res = self.ctrl.update(meas, ref)
         t3 = clock()
@@ -179,13 +182,15 @@ class _Cycle:
         if send is not None:
             send(frame)
         t5 = clock()
+        c5 = cpu()
         # for comparison only: pymavlink's message object, encode + pack
         encode_setpoint(out, sp, tb, 1, 1).pack(out)
         t6 = clock()
-        return t1 - t0_ns, self.obs_ns, (t3 - t2) - self.obs_ns, t5 - t4, t6 - t5, t5 - t0_ns
+        return t1 - t0_ns, self.obs_ns, (t3 - t2) - self.obs_ns, t5 - t4, t6 - t5, t5 - t0_ns, c5 - c2, c5 - c0
 
 
-COST_NAMES = ("decode", "observer", "controller", "encode", "encode_pymavlink", "cycle")
+COST_NAMES = ("decode", "observer", "controller", "encode", "encode_pymavlink", "cycle", "obs_ctrl_enc_cpu",
+              "cycle_cpu")
 
 
 def cycle_costs(controller_name: str, output: str, cycles: int, repeats: int) -> dict:
@@ -500,7 +505,9 @@ def main() -> int:
         labels = {"decode": "decode (pymavlink parse + Telemetry)", "observer": "observer step",
                   "controller": "controller (NDI-FTSMC, PX4 model) w/o observer",
                   "encode": "encode (SET_ATTITUDE_TARGET packer)", "encode_pymavlink": "encode (pymavlink encode+pack)",
-                  "obs_ctrl_enc": "observer + controller + encode", "cycle": "cycle: decode -> ... -> encode"}
+                  "obs_ctrl_enc": "observer + controller + encode",
+                  "obs_ctrl_enc_cpu": "... the same, thread CPU time (+ safety check)",
+                  "cycle": "cycle: decode -> ... -> encode", "cycle_cpu": "... the same, thread CPU time"}
         for backend in ("fused", "reference"):
             print(f"  observer backend {backend}:")
             for k, label in labels.items():

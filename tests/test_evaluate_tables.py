@@ -204,7 +204,7 @@ def test_shipped_claim_without_the_start_transient_x_and_phi_are_below_the_paper
 def test_two_shipped_flights_are_what_the_code_flies_to_the_bit(label, name, ctrl, airborne, monkeypatch):
     # The file was flown with the reference observer (numpy, NNObserver); the fused kernel that
     # flies by default gives the same numbers to ~1e-15 per step, which over a 100 s closed-loop
-    # flight moves these metrics in their last bits (measured 2026-12-17: up to 4e-10 relative;
+    # flight moves these metrics in their last bits (measured 2026-12-17: up to 4e-13 relative;
     # docs/performance.md). Its equivalence is tests/test_observer_fused.py's.
     monkeypatch.setenv("COMPANION_OBSERVER_BACKEND", "reference")
     rep = _shipped()
