@@ -176,10 +176,7 @@ class Px4Allocator:
 # operations in the same order (min/max written out with Python's semantics), so its results are
 # Px4Allocator's to the bit (tests/test_observer_fused.py, test_the_compiled_px4_allocation_is_the_interpreted_one_to_the_bit). The bridge's emulated PX4 keeps the
 # interpreted class (the reference).
-try:
-    from numba import njit as _njit
-except ImportError:  # pragma: no cover - without numba the interpreted allocator is used
-    _njit = None
+from .. import jit
 
 
 def _gain_k(c, vrow, sp, lo, hi):
@@ -254,15 +251,15 @@ def _allocate_k(c, airmode, thr_mdl_fac, thrust_norm, r, p, y, sp, u):
     return flags
 
 
-if _njit is not None:
-    _gain_k = _njit("float64(float64[:, ::1], int64, float64[::1], float64, float64)", cache=True)(_gain_k)
-    _desaturate_k = _njit("void(float64[:, ::1], int64, float64[::1], boolean, float64)", cache=True)(_desaturate_k)
-    _allocate_k = _njit("int64(float64[:, ::1], int64, float64, float64, float64, float64, float64, float64[::1], "
-                        "float64[::1])", cache=True)(_allocate_k)
+if jit.available():  # without numba the interpreted allocator is used
+    _gain_k = jit.njit_cached("float64(float64[:, ::1], int64, float64[::1], float64, float64)")(_gain_k)
+    _desaturate_k = jit.njit_cached("void(float64[:, ::1], int64, float64[::1], boolean, float64)")(_desaturate_k)
+    _allocate_k = jit.njit_cached("int64(float64[:, ::1], int64, float64, float64, float64, float64, float64, "
+                                  "float64[::1], float64[::1])")(_allocate_k)
 
 
 def compiled_allocation_available() -> bool:
-    return _njit is not None
+    return jit.available()
 
 
 class CompiledPx4Allocator(Px4Allocator):
@@ -270,7 +267,7 @@ class CompiledPx4Allocator(Px4Allocator):
     the bit."""
 
     def __init__(self, mixer: Mixer, airmode: int = 0, thr_mdl_fac: float = 0.0):
-        if _njit is None:
+        if not jit.available():
             raise RuntimeError("the compiled allocator needs numba")
         super().__init__(mixer, airmode, thr_mdl_fac)
         self._c = np.array([self._roll, self._pitch, self._yaw, self._tz, *self._alloc], dtype=np.float64)

@@ -24,7 +24,7 @@ Compilation: explicit signatures and ``cache=True``, so the kernel is compiled o
 machine (a few seconds, into ``__pycache__``) and loaded from the cache afterwards; building
 the first observer in a process costs the load (~0.2 s), never the first control cycle.
 Without numba (``import numba`` fails) :func:`fused_available` is False and the factories
-build the reference observer instead.
+build the reference observer instead. Where the cache cannot be written, see companion/jit.py.
 """
 
 from __future__ import annotations
@@ -35,13 +35,9 @@ from typing import Any
 
 import numpy as np
 
+from .. import jit
 from .network import Mlp
 from .observer import NNObserver, RateEstimate
-
-try:  # numba is a dependency (pyproject.toml); without it the reference observer is used
-    from numba import njit
-except ImportError:  # pragma: no cover - exercised only where numba is missing
-    njit = None
 
 # Slots of the state vector _st.
 S_ANG = 0          # Θ̂ (3)
@@ -81,7 +77,7 @@ _TWO_PI = 2.0 * math.pi
 
 def fused_available() -> bool:
     """Whether the compiled kernel can be used here (numba importable)."""
-    return njit is not None
+    return jit.available()
 
 
 def _wrap(a):
@@ -388,10 +384,10 @@ _SIGNATURE = ("Tuple((int64, int64, int64))(float64[::1], float64[::1], float64[
               "float64, float64, float64, float64, boolean, float64, float64, float64, "
               "float64, float64, float64, float64)")
 
-if njit is not None:
-    _wrap = njit("float64(float64)", cache=True, inline="always")(_wrap)
-    _clip_py = njit("float64(float64, float64)", cache=True, inline="always")(_clip_py)
-    _kernel = njit(_SIGNATURE, cache=True)(_observer_step)
+if jit.available():  # numba is a dependency (pyproject.toml); without it the reference observer flies
+    _wrap = jit.njit_cached("float64(float64)", inline="always")(_wrap)
+    _clip_py = jit.njit_cached("float64(float64, float64)", inline="always")(_clip_py)
+    _kernel = jit.njit_cached(_SIGNATURE)(_observer_step)
 else:  # pragma: no cover
     _kernel = None
 
