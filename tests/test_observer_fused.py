@@ -246,3 +246,18 @@ def test_the_compiled_px4_allocation_is_the_interpreted_one_to_the_bit():
                 thrust = rng.choice((rng.uniform(0.0, 1.0), 0.0, 1.0, rng.uniform(-0.2, 1.3)))
                 torque = tuple(rng.choice((rng.gauss(0.0, 0.3), rng.gauss(0.0, 2.0), 0.0)) for _ in range(3))
                 assert fast.allocate(thrust, torque) == ref.allocate(thrust, torque), (airmode, fac, thrust, torque)
+
+
+def test_the_fused_observers_estimate_is_a_plain_rate_estimate():
+    from dataclasses import FrozenInstanceError, asdict
+
+    from companion.estimation.observer import RateEstimate
+
+    ref, fus = _pair("mlnn_f450", FAST)
+    for o in (ref, fus):
+        o.reset((0.1, 0.0, 0.0))
+    a, b = ref.update(*_inputs(1)), fus.update(*_inputs(1))
+    assert type(b) is RateEstimate and asdict(a).keys() == asdict(b).keys() and b.reason == "" and b.healthy
+    assert b == RateEstimate(b.euler_rad, b.rates_frd_rad_s, True) and hash(b) == hash(RateEstimate(*asdict(b).values()))
+    with pytest.raises(FrozenInstanceError):
+        b.healthy = False

@@ -91,10 +91,25 @@ def _clip_py(v, gm):
     return lo if lo < gm else gm  # noqa: FURB136
 
 
-def _observer_step(st, par, disc, wflat, aflat, dflat, rflat, lay, nrm, norms, healthy, landed,
-                   dt, y0, y1, y2, has_gyro, gx, gy, gz, t0, t1, t2, tn):
+def _observer_step(buf, meta, healthy, landed, dt, y0, y1, y2, has_gyro, gx, gy, gz, t0, t1, t2, tn):
     """One NNObserver.update (the reference, observer.py) on flat buffers; returns
-    (status, layer, rejected_increment). Comments name the reference's steps."""
+    (status, layer, rejected_increment). Comments name the reference's steps.
+
+    All the float buffers are slices of one array ``buf`` and the layer sizes and the slices'
+    offsets are in ``meta`` = [n_layers, sizes…, offsets…] (FusedNNObserver._setup_buffers):
+    two array arguments instead of ten, because numba's dispatcher costs ~0.15 µs per array."""
+    nl = meta[0]
+    lay = meta[1:nl + 2]
+    o = meta[nl + 2:]
+    st = buf[o[0]:o[1]]
+    par = buf[o[1]:o[2]]
+    disc = buf[o[2]:o[3]]
+    nrm = buf[o[3]:o[4]]
+    norms = buf[o[4]:o[5]]
+    wflat = buf[o[5]:o[6]]
+    aflat = buf[o[6]:o[7]]
+    rflat = buf[o[7]:o[8]]
+    dflat = buf[o[8]:o[9]]
     rej = 0
     if not (dt > 0.0 and math.isfinite(dt) and math.isfinite(y0) and math.isfinite(y1) and math.isfinite(y2)):
         return REJECTED, -1, 1
@@ -379,8 +394,7 @@ def _observer_step(st, par, disc, wflat, aflat, dflat, rflat, lay, nrm, norms, h
     return OK, -1, rej
 
 
-_SIGNATURE = ("Tuple((int64, int64, int64))(float64[::1], float64[::1], float64[::1], float64[::1], float64[::1], "
-              "float64[::1], float64[::1], int64[::1], float64[::1], float64[::1], boolean, boolean, "
+_SIGNATURE = ("Tuple((int64, int64, int64))(float64[::1], int64[::1], boolean, boolean, "
               "float64, float64, float64, float64, boolean, float64, float64, float64, "
               "float64, float64, float64, float64)")
 
@@ -407,8 +421,17 @@ class FusedNNObserver(NNObserver):
         net = self.net
         sizes = net.sizes
         n_layers = net.n_layers
-        self._lay = np.array(sizes, dtype=np.int64)
-        self._wflat = np.empty(sum(w.size for w in net.Wa))
+        n_w = sum(w.size for w in net.Wa)
+        n_a = sum(n + 1 for n in sizes[:-1])
+        dmax = max(max(sizes[1:]), max(sizes[:-1]) + 1)
+        # one float buffer: state | parameters | discretisation | normalisation | layer norms |
+        # weights | activations | learning rates | deltas (see _observer_step)
+        lengths = (N_STATE, N_PAR, 12, 2 * net.n_in + 2 * net.n_out, n_layers, n_w, n_a, n_a, 2 * dmax)
+        offsets = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64)
+        self._buf = np.zeros(int(offsets[-1]))
+        self._meta = np.concatenate([[n_layers], sizes, offsets]).astype(np.int64)
+        (self._st, self._par, self._disc_arr, self._nrm, self._norms_arr, self._wflat, self._aflat, self._rflat,
+         self._dflat) = (self._buf[a:b] for a, b in zip(offsets[:-1], offsets[1:]))
         self._w_pretrained = np.concatenate([w.ravel() for w in self._pretrained.Wa])
         o = 0
         for i, w in enumerate(net.Wa):
@@ -416,20 +439,13 @@ class FusedNNObserver(NNObserver):
             view[:] = w
             net.Wa[i] = view
             o += w.size
-        n_a = sum(n + 1 for n in sizes[:-1])
-        self._aflat = np.ones(n_a)
-        self._rflat = np.zeros(n_a)
+        self._aflat[:] = 1.0
         o = 0
         for i, n in enumerate(sizes[:-1]):
             net._a[i] = self._aflat[o:o + n + 1]
             self._rate_vecs[i] = self._rflat[o:o + n + 1]
             o += n + 1
-        dmax = max(max(sizes[1:]), max(sizes[:-1]) + 1)
-        self._dflat = np.zeros(2 * dmax)
-        self._nrm = np.concatenate([net.in_mean, net._in_inv_scale, net.out_mean, net.out_scale])
-        self._norms_arr = np.zeros(n_layers)
-        self._disc_arr = np.zeros(12)
-        self._par = np.zeros(N_PAR)
+        self._nrm[:] = np.concatenate([net.in_mean, net._in_inv_scale, net.out_mean, net.out_scale])
         p = self._par
         p[P_GAMMA], p[P_BETA], p[P_UPSILON], p[P_GMAX] = self.gamma, self.beta, self.upsilon, self.g_max
         p[P_LAG], p[P_HOVER], p[P_WNMAX], p[P_DEVMAX] = self.torque_lag_s, self.hover_thrust_n, \
@@ -437,7 +453,16 @@ class FusedNNObserver(NNObserver):
         p[P_DEVSAMPLES], p[P_TILTMAX] = self.gyro_dev_samples, self.tilt_max
         p[P_FBCUT], p[P_FBGW] = self.fb_cutoff_hz, self.fb_gyro_weight
         p[P_ADAPT], p[P_NORMALISE] = float(self.adapt_enabled), float(self.adapt_normalise)
-        self._st = np.zeros(N_STATE)
+
+    # The layer norms of the last healthy step live in the kernel's buffer; read them as a list
+    # only when asked (the log's signals), not every step.
+    @property
+    def _norms(self) -> list[float]:
+        return self._norms_arr.tolist()
+
+    @_norms.setter
+    def _norms(self, values) -> None:
+        self._norms_arr[:] = values
 
     # Public API (NNObserver's) ---------------------------------------------------------------
     def reset(self, euler_rad: Sequence[float], rates_rad_s: Sequence[float] = (0.0, 0.0, 0.0)) -> None:
@@ -456,7 +481,6 @@ class FusedNNObserver(NNObserver):
         self.healthy = True
         self.reason = ""
         self._norms = self.net.layer_norms()
-        self._norms_arr[:] = self._norms
 
     def recover(self) -> None:
         st = self._st
@@ -484,16 +508,12 @@ class FusedNNObserver(NNObserver):
             self._disc_arr[:] = self._disc
         if dt_s != self._rates_dt and dt_s > 0.0 and math.isfinite(dt_s) and self.adapt_enabled:
             self._set_rates(dt_s)
-        status, layer, rej = _kernel(self._st, self._par, self._disc_arr, self._wflat, self._aflat, self._dflat,
-                                     self._rflat, self._lay, self._nrm, self._norms_arr, self.healthy, bool(landed),
+        status, layer, rej = _kernel(self._buf, self._meta, self.healthy, bool(landed),
                                      dt_s, y0, y1, y2, has_gyro, gx, gy, gz, t0, t1, t2, tn)
         if rej:
             self.rejected += 1
-        if status == OK or status >= TRIP_STATE:
-            if status != TRIP_STATE:
-                self._norms = self._norms_arr.tolist()
-            if status >= TRIP_STATE:
-                self._trip(self._trip_reason(status, layer))
+        if status >= TRIP_STATE:
+            self._trip(self._trip_reason(status, layer))
         return self._estimate()
 
     def _trip_reason(self, status: int, layer: int) -> str:
@@ -538,10 +558,19 @@ class FusedNNObserver(NNObserver):
         st = self._st
         if self.healthy:
             v = st[0:6].tolist()
-            return RateEstimate((v[0], v[1], v[2]), (v[3], v[4], v[5]), True)
+            return _rate_estimate((v[0], v[1], v[2]), (v[3], v[4], v[5]), True, "")
         ang = st[S_FBPREV:S_FBPREV + 3].tolist() if st[S_FBPREV_OK] else st[S_ANG:S_ANG + 3].tolist()
         f = st[S_FBRATES:S_FBRATES + 3].tolist()
-        return RateEstimate((ang[0], ang[1], ang[2]), (f[0], f[1], f[2]), False, self.reason)
+        return _rate_estimate((ang[0], ang[1], ang[2]), (f[0], f[1], f[2]), False, self.reason)
+
+
+def _rate_estimate(euler, rates, healthy: bool, reason: str) -> RateEstimate:
+    """RateEstimate(euler, rates, healthy, reason), the same object: a frozen dataclass's
+    __init__ sets each field through object.__setattr__ (1.3 µs, as long as the kernel's
+    arithmetic); filling its __dict__ directly takes a third of that."""
+    e = object.__new__(RateEstimate)
+    e.__dict__.update(euler_rad=euler, rates_frd_rad_s=rates, healthy=healthy, reason=reason)
+    return e
 
 
 def _wrap_py(a: float) -> float:
