@@ -29,6 +29,7 @@ build the reference observer instead. Where the cache cannot be written, see com
 
 from __future__ import annotations
 
+import itertools
 import math
 from collections.abc import Sequence
 from typing import Any
@@ -431,7 +432,7 @@ class FusedNNObserver(NNObserver):
         self._buf = np.zeros(int(offsets[-1]))
         self._meta = np.concatenate([[n_layers], sizes, offsets]).astype(np.int64)
         (self._st, self._par, self._disc_arr, self._nrm, self._norms_arr, self._wflat, self._aflat, self._rflat,
-         self._dflat) = (self._buf[a:b] for a, b in zip(offsets[:-1], offsets[1:]))
+         self._dflat) = (self._buf[a:b] for a, b in itertools.pairwise(offsets))
         self._w_pretrained = np.concatenate([w.ravel() for w in self._pretrained.Wa])
         o = 0
         for i, w in enumerate(net.Wa):
