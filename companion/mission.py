@@ -165,6 +165,7 @@ class MissionLimits:
     alt_acceptance_m: float = 0.8          # NAV_MC_ALT_RAD
     max_home_offset_m: float = 5.0         # the vehicle must stand this close to home
     max_hold_s: float = 600.0
+    reach_timeout_s: float = 30.0          # the reference waits this long at an item not yet reached
 
     def check(self, source="mission limits") -> "MissionLimits":
         for name in ("cruise_speed_m_s", "max_speed_m_s", "up_speed_m_s", "down_speed_m_s", "acc_hor_m_s2",
@@ -184,6 +185,8 @@ class MissionLimits:
             raise ConfigError(source, "acc_hor_m_s2",
                               f"{self.acc_hor_m_s2} m/s² would tilt the vehicle beyond max_tilt_deg "
                               f"{self.max_tilt_deg}° (with acc_vert_m_s2 {self.acc_vert_m_s2}: at most {a_max:.2f})")
+        if not (math.isfinite(self.reach_timeout_s) and self.reach_timeout_s >= 0.0):
+            raise ConfigError(source, "reach_timeout_s", f"must be finite and >= 0, got {self.reach_timeout_s}")
         if not self.min_alt_m < self.max_alt_m:
             raise ConfigError(source, "min_alt_m", f"{self.min_alt_m} must be below max_alt_m {self.max_alt_m}")
         return self
@@ -692,22 +695,37 @@ def waypoints_from_config(cfg: dict, source, prefix: str = "") -> MissionTraject
 @dataclass
 class MissionProgress:
     """PX4's mission progress for a reference flown by the companion: the current item (the one
-    being flown to, MISSION_CURRENT.seq) and the items reached (MISSION_ITEM_REACHED), as PX4's
-    navigator decides them: a position item is reached when the vehicle is within its acceptance
-    radius (param2, else NAV_ACC_RAD) horizontally and NAV_MC_ALT_RAD vertically while it is the
-    current item; commands without a position are reached as the reference passes them; LAND and
-    RTL when the vehicle has landed. An item the reference leaves without the vehicle within
-    its radius is reported missed (never "reached")."""
+    being flown to, MISSION_CURRENT.seq), the items reached (MISSION_ITEM_REACHED), and the
+    reference's clock, as PX4's navigator decides them: a position item is reached when the
+    vehicle is within its acceptance radius (param2, else NAV_ACC_RAD) horizontally and
+    NAV_MC_ALT_RAD vertically while it is the current item; commands without a position are
+    reached as the reference passes them; LAND and RTL when the vehicle has landed.
+
+    The reference waits at a position item until it is reached (PX4 does not go on to the next
+    item before, and its hold time, param1, starts then): once the reference has arrived, its
+    clock stops (``t_ref``) until the vehicle is within the acceptance. Unlike PX4, which waits
+    for ever, it waits at most ``reach_timeout_s`` (a companion flight must end); then the item
+    is reported missed (never "reached") and the reference goes on."""
 
     marks: list[Mark]
     total: int
     offset_ned_m: tuple[float, float, float] = (0.0, 0.0, 0.0)   # trajectory frame → local frame
+    reach_timeout_s: float = 30.0
     k: int = 0
     reached: list[int] = field(default_factory=list)
     missed: list[tuple[int, float]] = field(default_factory=list)
     closest_m: float = math.inf
     finished: bool = False
+    #: the reference's time (the trajectory's clock less the waits at items not yet reached)
+    t_ref: float = 0.0
+    #: the total time the reference has waited so far [s]
+    waited_s: float = 0.0
+    _waited_here_s: float = 0.0
     _hit: set = field(default_factory=set)
+
+    def __post_init__(self):
+        if not (math.isfinite(self.reach_timeout_s) and self.reach_timeout_s >= 0.0):
+            raise ValueError(f"reach_timeout_s must be finite and >= 0, got {self.reach_timeout_s!r}")
 
     @property
     def current_seq(self) -> int:
@@ -716,13 +734,15 @@ class MissionProgress:
         return self.marks[-1].seq if self.marks else 0
 
     def update(self, t_traj: float, pos_ned_m, landed: bool = False) -> list[tuple[str, int, Any]]:
-        """Advance on the reference time and the measured position (local NED); returns the
-        events: ("reached", seq, None), ("missed", seq, closest distance), ("current", seq, None)."""
+        """Advance on the trajectory's clock (seconds since it started) and the measured position
+        (local NED); sets ``t_ref``, the time to sample the reference at, and returns the events:
+        ("reached", seq, None), ("missed", seq, closest distance), ("current", seq, None)."""
         ev = []
+        t = t_traj - self.waited_s
         while self.k < len(self.marks):
             m = self.marks[self.k]
             if m.kind == "speed":
-                if t_traj < m.t_arrive:
+                if t < m.t_arrive:
                     break
                 ev += self._reach(m)
                 continue
@@ -736,11 +756,22 @@ class MissionProgress:
             dz = abs(pos_ned_m[2] - p[2])
             within = dh <= m.acceptance_m and dz <= m.alt_acceptance_m
             self.closest_m = min(self.closest_m, math.hypot(dh, dz))
-            if within and t_traj >= m.t_arrive - 5.0 and m.seq not in self._hit:
+            if within and t >= m.t_arrive - 5.0 and m.seq not in self._hit:
                 ev.append(("reached", m.seq, None))
                 self.reached.append(m.seq)
                 self._hit.add(m.seq)       # the hold goes on until t_leave
-            if t_traj >= m.t_leave:
+                if t > m.t_arrive and self._waited_here_s > 0.0:
+                    # reached while the reference waited: its hold (param1) starts now
+                    self.waited_s += t - m.t_arrive
+                    t = m.t_arrive
+            if m.seq not in self._hit and t > m.t_arrive and math.isfinite(t_traj):
+                wait = min(t - m.t_arrive, self.reach_timeout_s - self._waited_here_s)
+                if wait > 0.0:
+                    self._waited_here_s += wait
+                    self.waited_s += wait
+                    t -= wait
+            if t >= m.t_leave and (m.seq in self._hit or self._waited_here_s >= self.reach_timeout_s
+                                   or not math.isfinite(t_traj)):
                 if m.seq not in self._hit:
                     ev.append(("missed", m.seq, self.closest_m))
                     self.missed.append((m.seq, self.closest_m))
@@ -750,6 +781,7 @@ class MissionProgress:
             break
         if self.k >= len(self.marks):
             self.finished = True
+        self.t_ref = t
         return ev
 
     def _reach(self, m: Mark):
@@ -760,3 +792,4 @@ class MissionProgress:
     def _advance(self) -> None:
         self.k += 1
         self.closest_m = math.inf
+        self._waited_here_s = 0.0

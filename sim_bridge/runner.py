@@ -102,6 +102,22 @@ def _as_float(v) -> float:
         return NAN
 
 
+def delay_line(cycles: int) -> Callable:
+    """A transport delay of ``cycles`` control cycles, for ``measurement_transform`` or
+    ``setpoint_transform``: each call returns what it was given ``cycles`` calls ago (the
+    first value until then), as a link that takes that long each way. 0 = no delay."""
+    if cycles < 0:
+        raise ValueError(f"delay_line: cycles must be >= 0, got {cycles}")
+    from collections import deque
+
+    q: deque = deque(maxlen=cycles + 1)
+
+    def delayed(x):
+        q.append(x)
+        return q[0]
+    return delayed
+
+
 def run_closed_loop(scenario, controller, vehicle: VehicleParams | None = None, *,
                     inner_rate_hz: float | None = None, hold_s: float = 0.1,
                     use_land_detector: bool = True,

@@ -84,13 +84,46 @@ def test_progress_is_reported_as_px4_does():
     assert [s for k, s, _ in events if k == "reached"] == [0, 1, 2, 3, 4]
     assert [s for k, s, _ in events if k == "current"] == [1, 2, 3, 4, 4]
     assert pr.finished and pr.missed == []
-    # a vehicle that never gets there: item 1 (acceptance 0.5 m) is missed, not reached
-    pr = MissionProgress(tr.marks, tr.total_items)
+    assert pr.waited_s == 0.0           # perfect tracking: the reference never waited
+    # a vehicle that never gets there: the reference waits at item 1 (acceptance 0.5 m) for
+    # reach_timeout_s, then item 1 is missed, not reached, and the reference goes on
+    pr = MissionProgress(tr.marks, tr.total_items, reach_timeout_s=4.0)
     ev = []
-    for t in np.arange(0.0, tr.duration_s, 0.02):
-        p = tr.sample(t).pos_ned_m
+    for t in np.arange(0.0, tr.duration_s + 4.1, 0.02):
+        p = tr.sample(pr.t_ref).pos_ned_m
         ev += pr.update(t, (p[0] - 1.0, p[1], p[2]))
     assert 1 not in [s for k, s, _ in ev if k == "reached"] and pr.missed[0][0] == 1
+    assert pr.waited_s == pytest.approx(4.0, abs=0.03)
+    with pytest.raises(ValueError, match="reach_timeout_s"):
+        MissionProgress(tr.marks, tr.total_items, reach_timeout_s=-1.0)
+
+
+def test_the_reference_waits_at_a_waypoint_until_the_vehicle_is_within_its_acceptance():
+    """PX4's navigator: the mission goes on, and the hold (param1) starts, only once the vehicle
+    is within the item's acceptance radius. A vehicle 1 m short of the reference until 2 s after
+    the reference has arrived at item 1 (acceptance 0.5 m, hold 1 s): the reference stops there
+    those 2 s, then holds 1 s, then goes on."""
+    tr = plan_mission(_items(*GOOD), HOME, MissionLimits(), "test")
+    m1 = tr.marks[1]
+    pr = MissionProgress(tr.marks, tr.total_items)
+    dt = 0.02
+    t_close = m1.t_arrive + 2.0
+    refs, reached_at = [], None
+    for t in np.arange(0.0, tr.duration_s + 4.0, dt):
+        p = tr.sample(pr.t_ref).pos_ned_m
+        short = 1.0 if t < t_close else 0.0
+        ev = pr.update(t, (p[0] - short, p[1], p[2]))
+        refs.append((t, pr.t_ref))
+        if ("reached", 1, None) in ev:
+            reached_at = t
+    assert reached_at == pytest.approx(t_close, abs=dt) and pr.missed == []
+    # the reference's clock stood at the point's arrival while it waited ...
+    waiting = [r for t, r in refs if m1.t_arrive + dt < t < t_close - dt]
+    assert len(waiting) > 50 and all(r == pytest.approx(m1.t_arrive) for r in waiting)
+    # ... its 1 s hold started when the vehicle was within 0.5 m, and it left the point then
+    leave = next(t for t, r in refs if r > m1.t_leave + 1e-9)
+    assert leave - reached_at == pytest.approx(m1.t_leave - m1.t_arrive, abs=2 * dt)
+    assert pr.waited_s == pytest.approx(2.0, abs=2 * dt) and pr.reached == [0, 1, 2, 3, 4][:len(pr.reached)]
 
 
 @pytest.mark.parametrize("spec, where, why", [

@@ -284,6 +284,39 @@ def test_three_output_modes_fly_the_circle(params):
         assert log.meta.get("fallback_cycles", 0) == 0
 
 
+def test_rates_mode_flies_through_48_ms_of_link_round_trip(params):
+    """The PX4-mode loops keep their margin against a companion-PX4 link delay: 24 ms each way
+    (sim_bridge.runner.delay_line), MLNN observer, take-off phase, the circle. With the
+    actuator-tuned vertical loop and angle loop (before attitude_px4_modes) the same flight
+    oscillated at 1.1 Hz from 32 ms of round trip: tilt 56 deg, roll/pitch rate RMS 2.7 rad/s
+    (benchmarks/link_delay_margin.py). Measured now: tilt 7.2 deg, rate RMS 0.31 rad/s."""
+    from companion.takeoff import TakeoffSettings
+    from sim_bridge.runner import delay_line
+
+    ctrl = make_controller("ndi_ftsmc", params, None, OutputMode.RATES)
+    assert ctrl.attitude_gains.k_p[0] < load_gains("default").attitude.k_p[0]   # its own section
+    sc = load_scenario("nominal").with_duration(10.0)
+    log = run_closed_loop(sc, ctrl, params, measurement_transform=delay_line(6), setpoint_transform=delay_line(6),
+                          takeoff=TakeoffSettings())
+    fly = log.t >= log.meta["trajectory_start_s"] + 2.0
+    tilt = np.degrees(np.arccos(np.cos(log.euler[fly, 0]) * np.cos(log.euler[fly, 1])))
+    pq_rms = float(np.sqrt(np.mean(log.rates[fly, :2] ** 2)))
+    err = np.linalg.norm(log.ref_pos[fly] - log.pos[fly], axis=1)
+    assert tilt.max() < 15.0 and pq_rms < 0.8, (tilt.max(), pq_rms)
+    assert float(np.sqrt(np.mean(err ** 2))) < 0.1
+    assert float(np.std(log.sp_thrust[fly])) < 0.02     # no vertical ringing
+
+
+def test_delay_line_returns_what_it_was_given_n_calls_ago():
+    from sim_bridge.runner import delay_line
+
+    d = delay_line(2)
+    assert [d(x) for x in range(5)] == [0, 0, 0, 1, 2]
+    assert [delay_line(0)(x) for x in range(3)] == [0, 1, 2]
+    with pytest.raises(ValueError, match="cycles"):
+        delay_line(-1)
+
+
 @pytest.mark.parametrize("name", ["nominal", "case_a", "case_b", "case_c"])
 def test_no_nan_on_the_paper_scenarios_with_the_observer(params, name):
     ctrl = make_controller("ndi_ftsmc", params, None, OutputMode.ACTUATORS)
@@ -328,6 +361,12 @@ def test_gains_errors_name_file_key_and_range(tmp_path: Path):
     del bad["attitude"]
     with pytest.raises(ConfigError, match=r"attitude.*required"):
         load_gains(write(bad))
+    bad = dict(good, attitude_px4_modes=dict(good["attitude_px4_modes"], k_p=[4.0, 4.0]))
+    with pytest.raises(ConfigError, match=r"attitude_px4_modes\.k_p"):
+        load_gains(write(bad))
+    # without the PX4-mode sections those modes fly the actuator gains
+    g = load_gains(write({k: v for k, v in good.items() if not k.endswith("_px4_modes")}))
+    assert g.attitude_px4_modes == g.attitude and g.position_px4_modes == g.position
     bad = dict(good, limits=dict(good.get("limits") or {}, thrust_min_norm=0.9, thrust_max_norm=0.5))
     with pytest.raises(ConfigError, match=r"limits\.thrust_min_norm"):
         load_gains(write(bad))

@@ -33,6 +33,9 @@ class AirbornePhases:
                          "(as measured)", **rep)
             self.set_phase("FLY")
         t_traj = elapsed_s(meas.t_s, self._t0)
+        if self.phase == "FLY":
+            # --mission: the reference waits at a waypoint until PX4's acceptance test passes
+            t_traj = self._mission_clock(meas, t_traj)
         if self.phase == "FLY" and t_traj >= self.duration_s:
             self._land_from = self.trajectory.sample(self.duration_s)
             self._land_t0 = meas.t_s

@@ -48,13 +48,15 @@ def mission_limits(cfg: dict) -> MissionLimits:
         jerk_m_s3=m["jerk_m_s3"], max_tilt_deg=m["max_tilt_deg"], yaw_rate_deg_s=m["yaw_rate_deg_s"],
         min_alt_m=m["min_alt_m"], max_alt_m=-g["min_ned_m"][2], box_min_ne_m=tuple(g["min_ned_m"][:2]),
         box_max_ne_m=tuple(g["max_ned_m"][:2]), acceptance_radius_m=m["acceptance_radius_m"],
-        alt_acceptance_m=m["alt_acceptance_m"], max_home_offset_m=m["max_home_offset_m"]).check("companion config: mission")
+        alt_acceptance_m=m["alt_acceptance_m"], max_home_offset_m=m["max_home_offset_m"],
+        reach_timeout_s=m["reach_timeout_s"]).check("companion config: mission")
 
 
 class MissionPhases:
     """Download, planning and progress of a mission."""
 
     _mission_progress: MissionProgress | None = None
+    _mission_waiting: bool = False
     _mission_info: dict | None = None
 
     # ------------------------------------------------------------------ before the flight
@@ -105,7 +107,7 @@ class MissionPhases:
             raise FlightRefused(f"mission refused: {exc}") from None
         self.base_trajectory = self.trajectory = traj
         self.duration_s = traj.duration_s
-        self._mission_progress = MissionProgress(traj.marks, traj.total_items)
+        self._mission_progress = MissionProgress(traj.marks, traj.total_items, reach_timeout_s=traj.limits.reach_timeout_s)
         self._mission_info = {"source": source, "items": len(items), "home": [home.lat_deg, home.lon_deg, home.alt_amsl_m],
                               "start_from_home_ne_m": list(start), **traj.summary()}
         self.event("mission", f"{source}: {len(items)} items, "
@@ -183,9 +185,29 @@ class MissionPhases:
         return item
 
     # ------------------------------------------------------------------ in flight
-    def _mission_cycle(self, meas, ref) -> None:
+    def _mission_clock(self, meas, t_traj: float) -> float:
+        """In FLY: the mission's progress on this measurement (MISSION_CURRENT / ITEM_REACHED)
+        and the time to sample its reference at (it waits at an item not yet reached:
+        companion.mission.MissionProgress). Without a mission, ``t_traj``."""
         pr = self._mission_progress
-        if pr is None or self.phase not in ("FLY", "LAND"):
+        if pr is None:
+            return t_traj
+        if self.anchor is not None:
+            pr.offset_ned_m = self.anchor.offset_ned_m
+        waited = pr.waited_s
+        self._mission_events(pr.update(t_traj, meas.pos_ned_m))
+        if pr.waited_s > waited and not self._mission_waiting:
+            self._mission_waiting = True
+            self.event("mission_wait", f"mission item {pr.current_seq}: the reference waits at it until the vehicle "
+                                       "is within its acceptance radius", seq=pr.current_seq)
+        elif pr.waited_s == waited:
+            self._mission_waiting = False
+        return pr.t_ref
+
+    def _mission_cycle(self, meas, ref) -> None:
+        """In LAND (FLY's progress is _mission_clock's): the items after the trajectory's end."""
+        pr = self._mission_progress
+        if pr is None or self.phase != "LAND":
             return
         if self.anchor is not None:
             pr.offset_ned_m = self.anchor.offset_ned_m

@@ -167,6 +167,8 @@ MISSION_SCHEMA = Schema(
         "acceptance_radius_m": Field("float", default=2.0, min=0.05, max=100.0,
                                      doc="NAV_ACC_RAD: an item reached within this (param2 = 0)"),
         "alt_acceptance_m": Field("float", default=0.8, min=0.05, max=100.0, doc="NAV_MC_ALT_RAD"),
+        "reach_timeout_s": Field("float", default=30.0, min=0.0, max=600.0,
+                                 doc="the reference waits this long at an item not yet reached, then it is missed"),
         "max_home_offset_m": Field("float", default=5.0, min=0.0, max=1000.0,
                                    doc="the vehicle must stand this close to home (altitudes are above home)"),
     }

@@ -155,6 +155,7 @@ class Gains:
     position: LoopGains
     position_px4_modes: LoopGains
     attitude: LoopGains
+    attitude_px4_modes: LoopGains
     limits: dict
     model: dict
     observer: dict | None
@@ -164,16 +165,26 @@ class Gains:
 #: Optional section: position-loop gains for the attitude and rates output modes, where PX4's
 #: (slower) attitude and rate loops sit inside the outer loop; absent = the ``position`` gains.
 PX4_MODES_KEY = "position_px4_modes"
+#: Optional section: attitude-loop gains for the same modes (in ``rates`` the companion's angle
+#: loop commands PX4's rate loop, which is slower than the NDI's torque; with a link delay the
+#: actuator-tuned angle loop oscillates); absent = the ``attitude`` gains.
+ATT_PX4_MODES_KEY = "attitude_px4_modes"
 
 
 def gains_from_dict(data: dict, source: str | Path | None = None) -> Gains:
     """Validate a gains mapping (as read from YAML) and return typed gains."""
     px4_modes = None
+    att_px4_modes = None
     if isinstance(data, dict) and PX4_MODES_KEY in data:
         data = dict(data)
         raw = data.pop(PX4_MODES_KEY)
         if raw is not None:
             px4_modes = LoopGains(**POSITION_SCHEMA.validate(raw, source, PX4_MODES_KEY + "."))
+    if isinstance(data, dict) and ATT_PX4_MODES_KEY in data:
+        data = dict(data)
+        raw = data.pop(ATT_PX4_MODES_KEY)
+        if raw is not None:
+            att_px4_modes = LoopGains(**ATTITUDE_SCHEMA.validate(raw, source, ATT_PX4_MODES_KEY + "."))
     schema = gains_schema()
     if isinstance(data, dict) and data.get("observer") is not None and not isinstance(
         schema.fields["observer"].kind, Schema
@@ -187,11 +198,13 @@ def gains_from_dict(data: dict, source: str | Path | None = None) -> Gains:
     else:
         d = schema.validate(data, source)
     position = LoopGains(**d["position"])
+    attitude = LoopGains(**d["attitude"])
     return Gains(
         name=d["name"],
         position=position,
         position_px4_modes=px4_modes if px4_modes is not None else position,
-        attitude=LoopGains(**d["attitude"]),
+        attitude=attitude,
+        attitude_px4_modes=att_px4_modes if att_px4_modes is not None else attitude,
         limits=d["limits"],
         model=d["model"],
         observer=d["observer"],

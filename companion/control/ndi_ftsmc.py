@@ -193,11 +193,14 @@ class NdiFtsmc:
         lim = gains.limits
         vmax = (lim["speed_max_xy_m_s"], lim["speed_max_xy_m_s"], lim["speed_max_z_m_s"])
         # In attitude/rates mode PX4's own (slower) loops are inside the outer loop: its gains
-        # come from the position_px4_modes section (docs/control.md §5).
-        pos_gains = gains.position if self.output_mode is OutputMode.ACTUATORS else gains.position_px4_modes
+        # come from the position_px4_modes / attitude_px4_modes sections (docs/control.md §5).
+        px4_inside = self.output_mode is not OutputMode.ACTUATORS
+        pos_gains = gains.position_px4_modes if px4_inside else gains.position
+        att_gains = gains.attitude_px4_modes if px4_inside else gains.attitude
         self.position_gains = pos_gains
+        self.attitude_gains = att_gains
         self._pos_ax = tuple(_Axis(pos_gains, i, vmax[i]) for i in range(3))
-        self._att_ax = tuple(_Axis(gains.attitude, i, math.radians(lim["rate_max_deg_s"][i])) for i in range(3))
+        self._att_ax = tuple(_Axis(att_gains, i, math.radians(lim["rate_max_deg_s"][i])) for i in range(3))
         self._tilt_max = math.radians(lim["tilt_max_deg"])
         self._tan_tilt = math.tan(self._tilt_max)
         self._tilt_takeoff = min(self._tilt_max, math.radians(lim["tilt_max_takeoff_deg"]))

@@ -23,15 +23,20 @@ position:
 # inside the outer loop there and are slower than the NDI, so the outer loop is slower too
 # (hand-picked, docs/control.md §5; without this section those modes use the gains above and
 # the actuator-tuned outer loop oscillates at ~1 Hz around PX4's attitude loop).
+# Down axis: the actuator tuning's in-layer slope (K_f/Phi = 15.7 1/s on top of k_p 6.86) made
+# the vertical loop ring at 2-3 Hz with 32 ms of round trip between companion and PX4 (thrust
+# 0.08 <-> 0.68) and that shook the attitude loose; here k_p 2.5, k_i 2, Phi 3 m/s (in-layer
+# slope 3.7 1/s) with the same K_f, so outside the layer the authority that lifts Case C (15 %
+# heavier, 15 % less thrust) is unchanged. Margin: benchmarks/link_delay_margin.py.
 position_px4_modes:
-  k_p: [2.5, 2.5, 6.86]
-  k_i: [1.0, 1.0, 13.72]
+  k_p: [2.5, 2.5, 2.5]
+  k_i: [1.0, 1.0, 2.0]
   K_f: [3.0, 3.0, 10.98]
   eta_f: [0.25, 0.25, 0.01]
   lambda_f: [0.08, 0.08, 0.05]
   alpha_f: 0.6
   beta_f: 0.7
-  boundary_layer: [1.0, 1.0, 0.7]
+  boundary_layer: [1.0, 1.0, 3.0]
   terminal_eps: 0.01
   integral_band: [0.5, 0.5, 0.5]
   integral_limit: [2, 2, 2]
@@ -47,6 +52,22 @@ attitude:
   terminal_eps: 0.01
   integral_band: [0.3, 0.3, 0.3]    # [rad]
   integral_limit: [0.5, 0.5, 0.5]   # [rad s]
+# Attitude (angle) loop for the rates output mode, where its command is PX4's rate setpoint
+# and PX4's rate PID, not the NDI torque, turns it (in attitude mode PX4 runs this loop on
+# board): roll/pitch k_p 4, k_i 2 (as PX4's MC_ROLL_P 6.5 with no I, rather than the torque
+# loop's 7 / 7.35, which oscillated at 1.1 Hz with 32 ms of round trip). Yaw as above.
+attitude_px4_modes:
+  k_p: [4.0, 4.0, 2.45]
+  k_i: [2.0, 2.0, 2.5]
+  K_f: [142.2, 137, 41]
+  eta_f: [23.7, 22.8, 27.3]
+  lambda_f: [0.05, 0.05, 0.05]
+  alpha_f: 0.6
+  beta_f: 0.7
+  boundary_layer: [5, 5, 4]
+  terminal_eps: 0.01
+  integral_band: [0.3, 0.3, 0.3]
+  integral_limit: [0.5, 0.5, 0.5]
 limits:
   tilt_max_deg: 35.0
   tilt_max_takeoff_deg: 12.0    # PX4's MPC_TILTMAX_LND; raised to tilt_max_deg at 0.2 rad/s after lift-off
