@@ -162,8 +162,11 @@ def test_touchdown_is_judged_on_the_filtered_height_not_a_noisy_sample(tmp_path)
     zero thrust, which dropped the vehicle from 27 cm when one raw sample decided."""
     from sim_bridge.runner import FlightLog
 
-    rc, out, err, bsum, log_dir, truth = _fly(tmp_path, "rates", scenario="case_c")
+    rc, out, err, bsum, log_dir, truth = _fly(tmp_path, "rates", "--no-evaluation", scenario="case_c")
     assert rc == 0, err[-3000:]
+    # --no-evaluation (log.evaluate false): the log is kept, not scored (an hour's needs ~1 GB)
+    assert "log not evaluated" in out and (log_dir / "signals.csv").exists()
+    assert not (log_dir / "metrics.json").exists() and not (log_dir / "flight.npz").exists()
     landed = [e for e in events(log_dir) if e["kind"] == "landed"]
     assert len(landed) == 1
     t_landed = landed[0]["t_vehicle_s"]

@@ -36,12 +36,11 @@ def flightlog_from_csv(csv_path: str | Path, truth_path: str | Path | None = Non
     """Build a companion.flightlog.FlightLog from the companion's signals.csv (+ truth)."""
     from ..flightlog import FlightLog
 
-    cols = read_signal_csv(csv_path)
-    ph = cols["phase"]
-    keep = np.isin(ph, phases) & (cols["sent"] > 0.5)
-    c = {k: v[keep] for k, v in cols.items()}
-    n = int(keep.sum())
-    t_vehicle = c["t_s"]
+    # only the scored rows are read (an hour's whole file and a copy of it peaked at 1.84 GB)
+    c = read_signal_csv(csv_path, phases=tuple(phases), sent_only=True)
+    n = len(c["t_s"]) if "t_s" in c else 0
+    t_vehicle = c["t_s"] if n else np.zeros(0)
+    sig_cols = {k: v for k, v in c.items() if k.startswith("sig_")}
     data: dict[str, np.ndarray] = {"t": c["t_traj_s"] if n else np.zeros(0)}
     data["meas_pos"] = _stack(c, ["meas_x", "meas_y", "meas_z"], n)
     data["meas_vel"] = _stack(c, ["meas_vx", "meas_vy", "meas_vz"], n)
@@ -73,6 +72,7 @@ def flightlog_from_csv(csv_path: str | Path, truth_path: str | Path | None = Non
     nan3 = np.full((n, 3), np.nan)
     data["pos"], data["vel"], data["euler"], data["rates"] = nan3, nan3.copy(), nan3.copy(), nan3.copy()
     data["wrench"] = np.full((n, 4), np.nan)
+    del c       # the columns stacked above are copies; the signals are the same arrays
     if truth_path:
         truth = _load_truth(truth_path)
         if truth is not None:
@@ -80,7 +80,7 @@ def flightlog_from_csv(csv_path: str | Path, truth_path: str | Path | None = Non
             truth_note = f"truth from {truth_path}, interpolated at the measurement times"
         else:
             truth_note = f"truth log {truth_path} not readable"
-    signals = {k[4:]: v for k, v in c.items() if k.startswith("sig_")}
+    signals = {k[4:]: v for k, v in sig_cols.items()}
     m = dict(meta or {})
     m.update({"source": str(csv_path), "truth": truth_note, "phases_scored": list(phases), "cycles": n})
     return FlightLog(data, signals, m)

@@ -47,6 +47,8 @@ def add_flight_arguments(p) -> None:
     p.add_argument("--log", default=None, help="log directory")
     p.add_argument("--truth", default=None, help="the bridge's truth log (sim-bridge run --log) for the honest metric")
     p.add_argument("--no-plots", action="store_true", help="skip the PNG plots at the end")
+    p.add_argument("--no-evaluation", action="store_true",
+                   help="skip the end-of-flight evaluation (log.evaluate: false); run companion plot LOGDIR later")
     p.add_argument("--quiet", action="store_true", help="no live status line (events are still printed)")
 
 
@@ -84,6 +86,8 @@ def settings_from_args(args) -> dict[str, Any]:
         overrides["flight.mission"] = args.mission
     if args.no_plots:
         overrides["log.plots"] = False
+    if args.no_evaluation:
+        overrides["log.evaluate"] = False
     link = args.link
     link_file = None
     if link is not None and "://" not in link:
@@ -271,7 +275,9 @@ def fly(cfg, params, controller, trajectory, duration, log_dir: Path, quiet: boo
     print(f"companion: {summary['end_reason'] or summary['final_phase']} (exit {code}); loop "
           f"{summary['loop']['commanded_cycles']} cycles, cycle p99 {summary['loop']['cycle_us_p99']:.0f} us, "
           f"misses {summary['loop']['deadline_misses']}", file=sys.stderr)
-    if (log_dir / "signals.csv").exists():
+    if (log_dir / "signals.csv").exists() and not cfg["log"]["evaluate"]:
+        print(f"companion: log not evaluated (log.evaluate false): companion plot {log_dir}", file=out)
+    elif (log_dir / "signals.csv").exists():
         from .evaluation import evaluate_log_dir, print_table
 
         try:

@@ -198,6 +198,9 @@ COMPANION_SCHEMA = Schema(
             "truth": Field("str", default=None,
                            doc="the bridge's truth log (sim-bridge run --log) for the honest metric"),
             "plots": Field("bool", default=True),
+            "evaluate": Field("bool", default=True,
+                              doc="score the log (metrics.json, flight.npz) after the landing; off for long "
+                                  "flights on a small computer (an hour's log needs ~1 GB): companion plot LOGDIR later"),
         })),
     }
 )

@@ -146,12 +146,15 @@ class EventLog:
         self._f.close()
 
 
-def read_signal_csv(path: str | Path) -> dict[str, "np.ndarray"]:
+def read_signal_csv(path: str | Path, phases: "tuple[str, ...] | None" = None,
+                    sent_only: bool = False) -> dict[str, "np.ndarray"]:
     """The signal CSV as numpy columns (floats; the phase column as strings).
 
     Streamed row by row into typed arrays (8 bytes a cell): the list of every row's strings it
     replaces took ~5.5 kB a row, 412 MB for a 300 s flight and ~5 GB for an hour (the soak's
-    end-of-flight evaluation, docs/reliability.md). A cut last row (a SIGKILL mid-write) or a
+    end-of-flight evaluation, docs/reliability.md). ``phases`` / ``sent_only``: keep only the
+    rows of those phases / with a setpoint sent, chosen while reading (a selection afterwards
+    would hold the whole file and its copy at once). A cut last row (a SIGKILL mid-write) or a
     cell that is not a number reads as NaN."""
     import array
 
@@ -159,11 +162,13 @@ def read_signal_csv(path: str | Path) -> dict[str, "np.ndarray"]:
 
     nan = math.nan
     conv = {"": nan, "True": 1.0, "False": 0.0}
+    keep_phases = None if phases is None else frozenset(phases)
     with open(path, newline="") as f:
         r = csv.reader(f)
         header = next(r)
         n = len(header)
         i_phase = header.index("phase") if "phase" in header else -1
+        i_sent = header.index("sent") if "sent" in header else -1
         data = [array.array("d") for _ in range(n)]
         phase: list[str] = []
         for row in r:
@@ -171,6 +176,17 @@ def read_signal_csv(path: str | Path) -> dict[str, "np.ndarray"]:
                 continue
             if len(row) < n:
                 row = row + [""] * (n - len(row))
+            if keep_phases is not None and (i_phase < 0 or row[i_phase] not in keep_phases):
+                continue
+            if sent_only:
+                v = conv.get(row[i_sent]) if i_sent >= 0 else nan
+                if v is None:
+                    try:
+                        v = float(row[i_sent])
+                    except ValueError:
+                        v = nan
+                if not v > 0.5:
+                    continue
             for i in range(n):
                 v = row[i]
                 if i == i_phase:
