@@ -16,7 +16,6 @@ from __future__ import annotations
 import asyncio
 import json
 import math
-import os
 from pathlib import Path
 
 import pytest
@@ -217,11 +216,10 @@ def test_mission_protocol_answers_as_px4(px4_sih):
     assert p["upload_unsupported_frame"]["ack"] == "UNSUPPORTED_FRAME"
 
 
-@pytest.mark.skipif(not os.environ.get("PX4_MISSION_FLIGHT"), reason=(
-    "known bug (issue 15, open): the companion starts a waypoint's hold when its reference arrives, "
-    "not when the vehicle is inside the acceptance radius as PX4's navigator does, so on PX4 SIH "
-    "(tracking 0.35-0.7 m on its EKF) the 0.5 m item is missed in 2 of 3 runs; PX4_MISSION_FLIGHT=1 runs it"))
 def test_mavsdk_mission_on_px4_is_flown_by_the_companion(px4_sih, tmp_path):
+    """MAVSDK uploads the mission to real PX4 (GCS port), the companion downloads and flies it.
+    Until the reference waited at a waypoint for PX4's acceptance test (companion.mission.
+    MissionProgress) the 0.5 m item was missed in 2 of 3 runs (tracking 0.35-0.7 m on PX4's EKF)."""
     pytest.importorskip("mavsdk")
     import subprocess
     import sys
