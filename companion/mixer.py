@@ -135,3 +135,32 @@ class Mixer:
         u0, u1, u2, u3 = u
         return (u0 + u1 + u2 + u3) / 4.0, (0.5 * (-u0 + u1 + u2 - u3), 0.5 * (u0 - u1 + u2 - u3),
                                            0.5 * (u0 + u1 - u2 - u3))
+
+
+def motor_commands_batch(thrust_norm, torque_norm):
+    """:meth:`Mixer.motor_commands` for N vehicles at once (numpy, shapes (N,) and (N, 3) →
+    (N, 4)): the same desaturation, the same floating-point operations in the same order,
+    so each row is what the scalar mixer gives for that vehicle (tests/test_batched_sim.py).
+    The mixer's normalisation has no vehicle parameter in it, so one function serves all."""
+    t = np.clip(np.asarray(thrust_norm, dtype=float), 0.0, 1.0)
+    tq = np.clip(np.asarray(torque_norm, dtype=float), -1.0, 1.0)
+    r, p, y = tq[:, 0], tq[:, 1], tq[:, 2]
+    rp = np.stack((0.5 * (p - r), 0.5 * (r - p), 0.5 * (r + p), 0.5 * (-r - p)), axis=1)
+    hi = rp.max(axis=1)
+    lo = rp.min(axis=1)
+    span = hi - lo
+    big = span > 1.0
+    if big.any():
+        # roll/pitch alone do not fit: scaled down (division, as the scalar form, not a reciprocal)
+        rp = np.where(big[:, None], rp / np.where(big, span, 1.0)[:, None], rp)
+        hi = rp.max(axis=1)
+        lo = rp.min(axis=1)
+    t = np.minimum(np.maximum(t, -lo), 1.0 - hi)
+    ys = np.stack((0.5 * y, 0.5 * y, -0.5 * y, -0.5 * y), axis=1)
+    base = t[:, None] + rp
+    with np.errstate(divide="ignore", invalid="ignore"):
+        up = (ys > 0.0) & (base + ys > 1.0)
+        down = (ys < 0.0) & (base + ys < 0.0)
+        cand = np.where(up, (1.0 - base) / ys, np.where(down, -base / ys, 1.0))
+    scale = np.maximum(0.0, np.minimum(1.0, cand.min(axis=1)))
+    return np.clip(base + scale[:, None] * ys, 0.0, 1.0)

@@ -1,0 +1,583 @@
+"""A batched simulator: N simulated F450s stepped at once, vectorised with numpy.
+
+The same plant, wind, noise and controller maths as the single-vehicle simulation
+(:class:`sim_bridge.dynamics.Quadrotor`, :class:`sim_bridge.wind.Wind`,
+:class:`sim_bridge.sensors.Sensors`, :class:`sim_bridge.simulation.SimulatedVehicle`,
+:func:`sim_bridge.runner.run_closed_loop` with the NDI-FTSMC), so that a tuning trial flies
+all its scenarios, seeds and gain sets in one batch:
+
+    sim = BatchedSimulation([load_scenario("nominal"), load_scenario("case_c").with_seed(7)],
+                            gains=["default", "paper"])
+    result = sim.run()            # result.mse_true_ned_m2: (N, 3), one row per vehicle
+
+Every vehicle has its own plant parameters (Cases A–C perturb them), its own wind (mean,
+direction, Dryden gusts) and sensor noise, each from that scenario's own seeded streams, so
+vehicle i of the batch flies the flight that ``run_closed_loop(scenarios[i], ...)`` flies,
+to rounding (tests/test_batched_sim.py states the tolerances and why).
+
+Included: the rigid body with rotors, gyroscopic and motor-reaction torques, drag in the
+wind, rotational damping, the motors' first-order lag solved exactly over a step, the
+inelastic ground (lift-off test, friction and levelling on the ground, touchdown), the RK4
+integrator, the flip/non-finite check (the vehicle is stopped and reported), the mean wind
+and the Dryden gusts (exact discretisation, per-vehicle random streams), the sensor noise
+(per-vehicle streams), the NDI-FTSMC in ``actuators`` mode with per-vehicle gains and the
+mixer's desaturation (what the emulated PX4 does with an ActuatorTarget).
+
+Not included (docs/performance.md, "Batched simulator"): the observer (the controller flies
+on the measured attitude and gyro, ``NdiFtsmc(observer=None)``), the ``attitude``/``rates``
+output modes (PX4's attitude/rate loops), the take-off phase (companion.takeoff: flights
+start on the ground with the trajectory's clock running, or airborne as the paper's set-up),
+the runner's fallback setpoint (a vehicle with a non-finite command is stopped and reported),
+external forces and torques, the Euler integrator, the test rig, inner loops faster than the
+control rate, flight logs.
+
+State layout: ``x`` is (12, N): rows n, e, d, v_n, v_e, v_d, φ, θ, ψ, p, q, r (SI, NED/FRD);
+``omega`` (4, N) the rotor speeds [rad/s] in PX4's order. Rows are contiguous, so each
+operation of the derivative is one numpy call over the whole batch.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+
+from companion.control.gains import Gains
+from companion.control.ndi_ftsmc_batch import BatchedNdiFtsmc
+from companion.mixer import ROTOR_SPIN, Mixer
+from companion.vehicle import VehicleParams
+
+from .dynamics import GROUND_FRICTION_TIME_S, GROUND_LEVEL_TIME_S, THETA_LIMIT_RAD
+from .sensors import _CHANNELS as NOISE_CHANNELS
+from .sensors import NOISE_SCHEMA
+from .simulation import integer_ratio
+from .wind import FT_PER_M, M_PER_FT, WIND_SCHEMA, DrydenGust
+
+_PI = math.pi
+_TWO_PI = 2.0 * math.pi
+_SQRT3 = math.sqrt(3.0)
+
+
+def _per_vehicle(params: Sequence[VehicleParams], name: str) -> np.ndarray:
+    return np.array([float(getattr(p, name)) for p in params])
+
+
+def _per_vehicle_vec(params: Sequence[VehicleParams], name: str) -> np.ndarray:
+    """(3, N): one row per axis, so that it lines up with the state's rows."""
+    return np.array([getattr(p, name) for p in params], dtype=float).T.copy()
+
+
+class BatchedQuadrotor:
+    """N of :class:`sim_bridge.dynamics.Quadrotor` (RK4) in arrays; per-vehicle parameters.
+
+    :meth:`set_commands` takes the motor commands (N, 4) held from then on (the emulated
+    PX4's output, held between inner-loop instants); :meth:`step` advances ``dt_s`` in the
+    given wind (3, N). The floating-point operations per vehicle are those of
+    ``Quadrotor._rk4_inline`` in the same order; only the transcendental functions are
+    numpy's (SIMD) instead of libm's, a few ulp apart at most.
+    """
+
+    def __init__(self, params: Sequence[VehicleParams], dt_s: float = 0.001,
+                 pos_ned_m: np.ndarray | Sequence[Sequence[float]] | None = None,
+                 yaw_rad: np.ndarray | Sequence[float] | float = 0.0,
+                 ground: bool | Sequence[bool] = True, rotor_reaction_torque: bool = True):
+        params = list(params)
+        n = len(params)
+        if n < 1:
+            raise ValueError("a batch needs at least one vehicle")
+        if not (math.isfinite(dt_s) and 0.0 < dt_s <= 0.05):
+            raise ValueError(f"dt_s must be in (0, 0.05] s, got {dt_s!r}")
+        self.n = n
+        self.params = params
+        self.dt_s = float(dt_s)
+        self.ground = np.broadcast_to(np.asarray(ground, dtype=bool), (n,)).copy()
+        m = _per_vehicle(params, "mass_kg")
+        self._m = m
+        self._inv_m = 1.0 / m
+        self._g = _per_vehicle(params, "gravity_m_s2")
+        inertia = _per_vehicle_vec(params, "inertia_kg_m2")
+        self._ix, self._iy, self._iz = inertia
+        # (iy − iz) etc. as the scalar derivative forms them (the same value, computed once)
+        self._iyz, self._izx, self._ixy = self._iy - self._iz, self._iz - self._ix, self._ix - self._iy
+        self._ir = _per_vehicle(params, "rotor_inertia_kg_m2")
+        self._c1 = _per_vehicle_vec(params, "drag_linear_n_s_m")
+        self._c2 = _per_vehicle_vec(params, "drag_quadratic_n_s2_m2")
+        self._cr = _per_vehicle_vec(params, "rotational_damping_n_m_s")
+        # allocation × b per vehicle, (4 wrench rows, 4 rotors, N), as Quadrotor._alloc
+        self._alloc = np.stack([p.thrust_coeff_n_s2 * Mixer(p).A for p in params], axis=2)
+        self._spin = np.array(ROTOR_SPIN, dtype=float)[:, None]
+        tau = _per_vehicle(params, "motor_time_constant_s")
+        self._lag = tau > 0.0
+        with np.errstate(divide="ignore"):
+            self._e_half = np.where(self._lag, np.exp(-0.5 * self.dt_s / np.where(self._lag, tau, 1.0)), 0.0)
+            self._e_full = np.where(self._lag, np.exp(-self.dt_s / np.where(self._lag, tau, 1.0)), 0.0)
+            # −ḣ: the motors' reaction while they accelerate the rotors (I_r/τ_m), 0 without a lag
+            self._k_react = np.where(self._lag & rotor_reaction_torque, self._ir / np.where(self._lag, tau, 1.0), 0.0)
+        self._w_min = _per_vehicle(params, "rotor_speed_min_rad_s")
+        self._w_max = _per_vehicle(params, "rotor_speed_max_rad_s")
+        self._fric = math.exp(-self.dt_s / GROUND_FRICTION_TIME_S)
+        self._level = math.exp(-self.dt_s / GROUND_LEVEL_TIME_S)
+        self.reset(np.zeros((n, 3)) if pos_ned_m is None else pos_ned_m, yaw_rad)
+
+    def reset(self, pos_ned_m, yaw_rad) -> None:
+        """As ``Quadrotor.reset(pos, yaw)``: at rest, level; on the ground (rotors stopped) where
+        the vehicle has a ground and down ≥ 0, else in the air with the rotors at hover speed."""
+        n = self.n
+        pos = np.array(pos_ned_m, dtype=float).reshape(n, 3)
+        yaw = np.broadcast_to(np.asarray(yaw_rad, dtype=float), (n,))
+        self.t_s = 0.0
+        self.steps = 0
+        on_ground = self.ground & (pos[:, 2] >= 0.0)
+        x = np.zeros((12, n))
+        x[0], x[1] = pos[:, 0], pos[:, 1]
+        x[2] = np.where(on_ground, 0.0, pos[:, 2])
+        x[8] = np.where((yaw >= -_PI) & (yaw < _PI), yaw, (yaw + _PI) % _TWO_PI - _PI)
+        self.x = x
+        hover = np.array([p.hover_rotor_speed_rad_s for p in self.params])
+        w0 = np.minimum(np.maximum(np.where(on_ground, 0.0, hover), self._w_min), self._w_max)
+        self.omega = np.tile(w0, (4, 1))
+        self.omega_cmd = self.omega.copy()
+        self.u = np.zeros((4, n))
+        self.on_ground = on_ground
+        #: False once a vehicle has flipped past 89° pitch or gone non-finite (then frozen)
+        self.alive = np.ones(n, dtype=bool)
+        self.diverged_at_s = np.full(n, np.nan)
+        self.bad_commands = np.zeros(n, dtype=int)
+        self._rt_end = None
+
+    # ------------------------------------------------------------------------------
+    def set_commands(self, u: np.ndarray) -> None:
+        """Motor commands u_i ∈ [0, 1], (N, 4) in PX4's order, held over the following steps;
+        a non-finite command is rejected and the previous one held (counted), as the scalar plant."""
+        ut = np.asarray(u, dtype=float).T
+        good = np.isfinite(ut)
+        self.bad_commands += (~good).sum(axis=0)
+        self.u = np.where(good, ut, self.u)
+        # params.rotor_speed_from_command: Ω_max √clip(u, 0, 1), not below Ω_min
+        self.omega_cmd = np.maximum(self._w_min, self._w_max * np.sqrt(np.clip(self.u, 0.0, 1.0)))
+        self._rt_end = None   # new targets: the last step's end terms no longer apply
+
+    def _rotor_terms(self, w: np.ndarray):
+        """(T, τx, τy, τz − ḣ, h) from the rotor speeds (4, N) and the held targets."""
+        s = w * w
+        pw = self._alloc * s[None, :, :]
+        wrench = pw[:, 0] + pw[:, 1] + pw[:, 2] + pw[:, 3]
+        sw = self._spin * w
+        h = self._ir * (sw[0] + sw[1] + sw[2] + sw[3])
+        dw = self._spin * (self.omega_cmd - w)
+        tz = wrench[3] - self._k_react * (dw[0] + dw[1] + dw[2] + dw[3])
+        return wrench[0], wrench[1], wrench[2], tz, h
+
+    def _deriv(self, x: np.ndarray, rt, wind: np.ndarray) -> np.ndarray:
+        """The state derivative (12, N), ``Quadrotor._deriv``'s operations row by row."""
+        thrust, tx, ty, tz, h = rt
+        k = np.empty_like(x)
+        k[0:3] = x[3:6]
+        sn = np.sin(x[6:9])
+        cs = np.cos(x[6:9])
+        sf, st, sp = sn
+        cf, ct, cp = cs
+        cfst = cf * st
+        r3 = np.stack((cfst * cp + sf * sp, cfst * sp - sf * cp, cf * ct))
+        a = x[3:6] - wind
+        dv = k[3:6]
+        np.multiply(-thrust, r3, out=dv)
+        dv -= (self._c1 + self._c2 * np.abs(a)) * a
+        dv *= self._inv_m
+        dv[2] += self._g
+        p, q, r = x[9], x[10], x[11]
+        qs = q * sf + r * cf
+        k[6] = p + st / ct * qs
+        k[7] = q * cf - r * sf
+        k[8] = qs / ct
+        cr = self._cr
+        k[9] = (self._iyz * q * r - q * h + tx - cr[0] * p) / self._ix
+        k[10] = (self._izx * r * p + p * h + ty - cr[1] * q) / self._iy
+        k[11] = (self._ixy * p * q + tz - cr[2] * r) / self._iz
+        return k
+
+    def step(self, wind_ned_m_s: np.ndarray) -> None:
+        """Advance ``dt_s`` in the wind (3, N) [m/s], the held commands."""
+        dt = self.dt_s
+        w0 = self.omega
+        wc = self.omega_cmd
+        lag = self._lag
+        w_half = np.where(lag, wc + (w0 - wc) * self._e_half, wc)
+        w_end = np.where(lag, wc + (w0 - wc) * self._e_full, wc)
+        w_start = np.where(lag, w0, wc)
+        rt0 = self._rt_end if self._rt_end is not None else self._rotor_terms(w_start)
+        rth = self._rotor_terms(w_half)
+        rt1 = self._rotor_terms(w_end)
+        x0 = self.x
+        hh = 0.5 * dt
+        k1 = self._deriv(x0, rt0, wind_ned_m_s)
+        k2 = self._deriv(x0 + hh * k1, rth, wind_ned_m_s)
+        k3 = self._deriv(x0 + hh * k2, rth, wind_ned_m_s)
+        k4 = self._deriv(x0 + dt * k3, rt1, wind_ned_m_s)
+        x = x0 + dt / 6.0 * (k1 + 2.0 * (k2 + k3) + k4)
+        og = self.on_ground
+        if og.any():
+            hold = og & ~self._lifts_off(x0, rt0[0], wind_ned_m_s)
+            if hold.any():
+                x = np.where(hold, self._ground_hold(x0), x)
+            flying = ~hold
+        else:
+            flying = None
+        gr = self.ground
+        if gr.any():
+            # touchdown: inelastic, the legs take the vertical speed; no bounce
+            td = gr & (x[2] >= 0.0)
+            if flying is not None:
+                td &= flying
+            if td.any():
+                x[2] = np.where(td, 0.0, x[2])
+                x[5] = np.where(td & (x[5] > 0.0), 0.0, x[5])
+            self.on_ground = (og & ~flying) | td if flying is not None else td
+        psi = x[8]
+        out = ~((psi >= -_PI) & (psi < _PI))   # wrap only when needed, as the scalar plant
+        if out.any():
+            x[8] = np.where(out, (psi + _PI) % _TWO_PI - _PI, psi)
+        # flip past 89° pitch or non-finite: stop that vehicle there (the scalar plant raises)
+        bad = ~np.isfinite(x.sum(axis=0)) | (np.abs(x[7]) > THETA_LIMIT_RAD)
+        if bad.any() or not self.alive.all():
+            newly = bad & self.alive
+            self.diverged_at_s[newly] = (self.steps + 1) * dt
+            self.alive &= ~bad
+            x = np.where(self.alive, x, x0)
+            w_end = np.where(self.alive, w_end, w0)
+        self.x = x
+        self.omega = w_end
+        self._rt_end = rt1
+        self.steps += 1
+        self.t_s = self.steps * dt
+
+    def _lifts_off(self, x: np.ndarray, thrust: np.ndarray, wind: np.ndarray) -> np.ndarray:
+        """On the ground: does the net vertical force point up? (``Quadrotor._lifts_off``)"""
+        ad = x[5] - wind[2]
+        fd = -thrust * np.cos(x[6]) * np.cos(x[7]) - (self._c1[2] + self._c2[2] * np.abs(ad)) * ad
+        return self._g * self._m + fd < 0.0
+
+    def _ground_hold(self, x0: np.ndarray) -> np.ndarray:
+        """Resting on the ground (``Quadrotor._ground_hold``) for every vehicle; the caller
+        keeps it where it applies."""
+        f, lv, dt = self._fric, self._level, self.dt_s
+        x = x0.copy()
+        x[2] = 0.0
+        x[5] = 0.0
+        x[0] = x0[0] + x0[3] * dt
+        x[1] = x0[1] + x0[4] * dt
+        x[3] *= f
+        x[4] *= f
+        x[6] *= lv
+        x[7] *= lv
+        x[9:12] *= f
+        return x
+
+
+class _BlockNormals:
+    """Standard normals for a group of vehicles, each from its own Generator, drawn in blocks
+    as ``wind._BlockNormal`` / ``Sensors._n`` draw them: every vehicle of the group takes the
+    same count per call, so one shared index gives each vehicle its own stream, in order."""
+
+    def __init__(self, rngs: Sequence[np.random.Generator], block: int):
+        self._rngs = list(rngs)
+        self._block = block
+        self._buf = np.empty((len(self._rngs), 0))
+        self._i = 0
+
+    def take(self, count: int) -> np.ndarray:
+        """(vehicles, count): the next ``count`` numbers of each vehicle's stream."""
+        out = []
+        need = count
+        while need > 0:
+            if self._i >= self._buf.shape[1]:
+                self._buf = np.stack([g.standard_normal(self._block) for g in self._rngs])
+                self._i = 0
+            k = min(need, self._buf.shape[1] - self._i)
+            out.append(self._buf[:, self._i:self._i + k])
+            self._i += k
+            need -= k
+        return out[0] if len(out) == 1 else np.concatenate(out, axis=1)
+
+
+class BatchedWind:
+    """N of :class:`sim_bridge.wind.Wind`: each vehicle's mean wind and (if its scenario has
+    them) Dryden gusts, from its own ``wind`` stream; sampled at every physics step."""
+
+    def __init__(self, configs: Sequence[dict], rngs: Sequence[np.random.Generator | None]):
+        cfgs = [WIND_SCHEMA.validate(c or {}, None, "wind.") for c in configs]
+        n = len(cfgs)
+        self.n = n
+        u = np.array([c["mean_speed_m_s"] for c in cfgs])
+        chi = np.radians([c["direction_from_deg"] for c in cfgs]) + math.pi
+        # mean-wind axes as Wind builds them: x_w along the flow, y_w to its right
+        self._xw = np.stack((np.cos(chi), np.sin(chi)))
+        self._yw = np.stack((-np.sin(chi), np.cos(chi)))
+        self.mean_ned_m_s = np.stack((u * self._xw[0], u * self._xw[1], np.zeros(n)))
+        self._gust_idx = np.array([i for i, c in enumerate(cfgs) if c["gusts"]], dtype=int)
+        self.value = self.mean_ned_m_s.copy()
+        self._t_last: float | None = None
+        if self._gust_idx.size == 0:
+            return
+        gusty = [cfgs[i] for i in self._gust_idx]
+        rates = {c["update_rate_hz"] for c in gusty}
+        if len(rates) != 1:
+            raise ValueError(f"the batch's gusts must share one update rate, got {sorted(rates)} Hz")
+        self.update_period_s = 1.0 / rates.pop()
+        if any(rngs[i] is None for i in self._gust_idx):
+            raise ValueError("gusts need a seeded rng")
+        self._w20 = np.array([c["mean_speed_m_s"] if c["w20_m_s"] is None else c["w20_m_s"] for c in gusty])
+        self._min_alt_ft = np.array([c["min_altitude_ft"] for c in gusty])
+        self._min_v = np.array([c["min_airspeed_m_s"] for c in gusty])
+        self._noise = _BlockNormals([rngs[i] for i in self._gust_idx], 3 * 4096)
+        # the filters' stationary start, in DrydenGust's draw order: x_u, then x_v, x_w (2 each)
+        z = self._noise.take(5)
+        p11, p12, p22 = DrydenGust._P11, DrydenGust._P12, DrydenGust._P22
+        l11 = math.sqrt(p11)
+        l21 = p12 / l11
+        l22 = math.sqrt(p22 - l21 * l21)
+        self._xu = z[:, 0].copy()
+        self._xv = np.stack((l11 * z[:, 1], l21 * z[:, 1] + l22 * z[:, 2]))
+        self._xww = np.stack((l11 * z[:, 3], l21 * z[:, 3] + l22 * z[:, 4]))
+
+    @staticmethod
+    def _step2(x: np.ndarray, tau: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
+        """``DrydenGust._step2`` for the group: exact transition over Δt = τ T plus noise."""
+        e = np.exp(-tau)
+        e2 = e * e
+        p11, p12, p22 = DrydenGust._P11, DrydenGust._P12, DrydenGust._P22
+        x0, x1 = x
+        n0 = e * x0
+        n1 = e * (tau * x0 + x1)
+        q11 = -p11 * np.expm1(-2.0 * tau)
+        q12 = p12 - e2 * (tau * p11 + p12)
+        q22 = p22 - e2 * (tau * tau * p11 + 2.0 * tau * p12 + p22)
+        l11 = np.sqrt(np.maximum(q11, 0.0))
+        with np.errstate(divide="ignore", invalid="ignore"):
+            l21 = np.where(l11 > 0.0, q12 / l11, 0.0)
+        l22 = np.sqrt(np.maximum(q22 - l21 * l21, 0.0))
+        return np.stack((n0 + l11 * a, n1 + (l21 * a + l22 * b)))
+
+    def _update(self, dt_s: float, height_m: np.ndarray, airspeed_m_s: np.ndarray) -> None:
+        h_ft = np.minimum(1000.0, np.maximum(self._min_alt_ft, height_m * FT_PER_M))
+        v = np.where(np.isfinite(airspeed_m_s), airspeed_m_s, 0.0)
+        v = np.maximum(self._min_v, v)
+        sw = 0.1 * self._w20
+        su = sw / (0.177 + 0.000823 * h_ft) ** 0.4
+        lu = h_ft / (0.177 + 0.000823 * h_ft) ** 1.2 * M_PER_FT
+        lw = h_ft * M_PER_FT
+        if dt_s > 0.0:
+            z = self._noise.take(5)
+            a = np.exp(-v * dt_s / lu)
+            self._xu = a * self._xu + np.sqrt(-np.expm1(-2.0 * v * dt_s / lu)) * z[:, 0]
+            self._xv = self._step2(self._xv, v * dt_s / lu, z[:, 1], z[:, 2])
+            self._xww = self._step2(self._xww, v * dt_s / lw, z[:, 3], z[:, 4])
+        gu = su * self._xu
+        gv = su * (_SQRT3 * self._xv[0] + (1.0 - _SQRT3) * self._xv[1])
+        gw = sw * (_SQRT3 * self._xww[0] + (1.0 - _SQRT3) * self._xww[1])
+        i = self._gust_idx
+        m = self.mean_ned_m_s
+        xw, yw = self._xw[:, i], self._yw[:, i]
+        self.value[0, i] = m[0, i] + gu * xw[0] + gv * yw[0]
+        self.value[1, i] = m[1, i] + gu * xw[1] + gv * yw[1]
+        self.value[2, i] = gw
+
+    def sample(self, t_s: float, x: np.ndarray) -> np.ndarray:
+        """The wind (3, N) [m/s NED] at ``t_s`` where the vehicles (state ``x``, (12, N)) are,
+        their airspeed taken against the previous sample, as SimulatedVehicle does."""
+        if self._gust_idx.size == 0:
+            return self.value
+        if self._t_last is None:
+            dt = 0.0
+        elif t_s - self._t_last >= self.update_period_s - 1e-9:
+            dt = t_s - self._t_last
+        else:
+            return self.value
+        i = self._gust_idx
+        a = x[3:6, i] - self.value[:, i]
+        airspeed = np.sqrt(a[0] * a[0] + a[1] * a[1] + a[2] * a[2])
+        self._update(dt, -x[2, i], airspeed)
+        self._t_last = t_s
+        return self.value
+
+
+class BatchedSensors:
+    """N of :class:`sim_bridge.sensors.Sensors`: the true state plus each vehicle's noise from
+    its own ``sensors`` stream. Vehicles are grouped by which axes are noisy (the draws per
+    measurement), one block stream per group."""
+
+    #: the order Sensors.measure draws in, and the state rows each channel reads
+    _ORDER = (("attitude_variance_rad2", 6), ("gyro_variance_rad2_s2", 9), ("position_variance_m2", 0),
+              ("velocity_variance_m2_s2", 3), ("accel_variance_m2_s4", None))
+
+    def __init__(self, configs: Sequence[dict], rngs: Sequence[np.random.Generator | None]):
+        cfgs = [NOISE_SCHEMA.validate(c or {}, None, "noise.") for c in configs]
+        self.n = len(cfgs)
+        groups: dict[tuple, list[int]] = {}
+        for i, c in enumerate(cfgs):
+            key = tuple(v > 0.0 for ch in NOISE_CHANNELS for v in c[ch])
+            if any(key):
+                groups.setdefault(key, []).append(i)
+        self._groups = []
+        for key, idx in groups.items():
+            if any(rngs[i] is None for i in idx):
+                raise ValueError("sensor noise needs a seeded rng")
+            std = {ch: np.sqrt(np.array([cfgs[i][ch] for i in idx], dtype=float)) for ch in NOISE_CHANNELS}
+            self._groups.append((np.array(idx), std, _BlockNormals([rngs[i] for i in idx], 15 * 1024)))
+
+    def measure(self, x: np.ndarray) -> np.ndarray:
+        """The measured (position, velocity, Euler angles, gyro) as (12, N), rows as the state.
+        The accelerometer's numbers are drawn (to keep each stream in step) but not returned:
+        the NDI-FTSMC does not read it."""
+        meas = x.copy()
+        for idx, std, normals in self._groups:
+            draws = []
+            for ch, _row in self._ORDER:
+                for ax in range(3):
+                    if std[ch][0, ax] > 0.0:     # the group shares which axes are noisy
+                        draws.append((ch, ax))
+            z = normals.take(len(draws))
+            for j, (ch, ax) in enumerate(draws):
+                row = dict(self._ORDER)[ch]
+                if row is not None:
+                    meas[row + ax, idx] = x[row + ax, idx] + std[ch][:, ax] * z[:, j]
+            phi, psi = meas[6, idx], meas[8, idx]
+            # as Sensors.measure: wrap roll and yaw only if either left [−π, π]
+            wrap = (np.abs(phi) > _PI) | (np.abs(psi) > _PI)
+            if wrap.any():
+                meas[6, idx] = np.where(wrap, (phi + _PI) % _TWO_PI - _PI, phi)
+                meas[8, idx] = np.where(wrap, (psi + _PI) % _TWO_PI - _PI, psi)
+        return meas
+
+
+@dataclass
+class BatchResult:
+    """What a batched flight gives back, one row per vehicle."""
+
+    #: true-state MSE of the position against the reference over the flight, per NED axis [m²] (N, 3)
+    mse_true_ned_m2: np.ndarray
+    #: the true state at the end (12, N) and the rotor speeds (4, N)
+    final_state: np.ndarray
+    final_rotor_speeds_rad_s: np.ndarray
+    #: False where the plant flipped or went non-finite, or the controller's command was not
+    #: finite (the vehicle was stopped there: its MSE covers the flight up to that instant)
+    ok: np.ndarray
+    #: when a vehicle was stopped [s] (NaN: flew the whole flight)
+    stopped_at_s: np.ndarray
+    cycles: int
+    physics_steps: int
+    #: the true state at every control instant (cycles, 12, N), if recorded
+    states: np.ndarray | None = None
+    times_s: np.ndarray | None = None
+
+    @property
+    def mse_true_paper(self) -> np.ndarray:
+        """The same MSE in the paper's axes (x east, y north, z up), (N, 3), as mse_table's."""
+        return self.mse_true_ned_m2[:, [1, 0, 2]]
+
+
+class BatchedSimulation:
+    """N closed-loop flights (scenario + NDI-FTSMC gains per vehicle) in one batch, as
+    ``run_closed_loop(scenario_i, NdiFtsmc(nominal, gains_i, "actuators", observer=None))``.
+
+    The vehicles share the clock: the scenarios must agree on the physics and control rates,
+    duration, start (ground or airborne) and nominal vehicle (the controllers' model); they
+    may differ in everything else (seed, parameter variation, wind, gusts, noise, trajectory,
+    start point).
+    """
+
+    def __init__(self, scenarios: Sequence, gains: Gains | str | Sequence[Gains | str] | None = None,
+                 vehicle: VehicleParams | None = None):
+        scenarios = list(scenarios)
+        if not scenarios:
+            raise ValueError("a batch needs at least one scenario")
+        s0 = scenarios[0]
+        for name in ("physics_rate_hz", "control_rate_hz", "duration_s", "start", "integrator"):
+            vals = {getattr(s, name) for s in scenarios}
+            if len(vals) != 1:
+                raise ValueError(f"the batch's scenarios must share {name}, got {sorted(map(str, vals))}")
+        if s0.integrator != "rk4":
+            raise ValueError("the batched simulator integrates with RK4 only")
+        nominal = vehicle if vehicle is not None else s0.nominal_vehicle()
+        if vehicle is None and len({s.vehicle for s in scenarios}) != 1:
+            raise ValueError("the batch's scenarios must name the same vehicle (the controllers' model)")
+        self.scenarios = scenarios
+        self.n = n = len(scenarios)
+        self.nominal = nominal
+        self.physics_dt_s = 1.0 / s0.physics_rate_hz
+        self.control_dt_s = 1.0 / s0.control_rate_hz
+        self.steps_per_cycle = integer_ratio(s0.physics_rate_hz, s0.control_rate_hz, "physics_rate_hz",
+                                             "control_rate_hz", s0.source)
+        self.airborne = s0.start == "airborne"
+        self.n_cycles = int(round(float(s0.duration_s) * s0.control_rate_hz))
+        self.plant = BatchedQuadrotor([s.plant_params(nominal) for s in scenarios], self.physics_dt_s,
+                                      pos_ned_m=[s.initial["pos_ned_m"] for s in scenarios],
+                                      yaw_rad=[s.initial["yaw_rad"] for s in scenarios],
+                                      ground=not self.airborne)
+        self.wind = BatchedWind([s.wind for s in scenarios],
+                                [s.rng("wind") if s.wind.get("gusts") else None for s in scenarios])
+        self.sensors = BatchedSensors([s.noise for s in scenarios], [s.rng("sensors") for s in scenarios])
+        self.controller = BatchedNdiFtsmc(nominal, gains, n)
+        # one reference per distinct trajectory (sampled once per control instant)
+        keys: dict[str, int] = {}
+        self._traj_of = np.empty(n, dtype=int)
+        self._trajs = []
+        for i, s in enumerate(scenarios):
+            key = repr(sorted(s.trajectory.items()))
+            if key not in keys:
+                keys[key] = len(self._trajs)
+                self._trajs.append(s.make_trajectory())
+            self._traj_of[i] = keys[key]
+
+    def _reference(self, t_s: float):
+        pts = [tr.sample(t_s) for tr in self._trajs]
+        if len(pts) == 1:
+            p = pts[0]
+            return (np.array(p.pos_ned_m), np.array(p.vel_ned_m_s), np.array(p.acc_ned_m_s2), p.yaw_rad,
+                    p.yaw_rate_rad_s)
+        idx = self._traj_of
+        return (np.array([p.pos_ned_m for p in pts])[idx], np.array([p.vel_ned_m_s for p in pts])[idx],
+                np.array([p.acc_ned_m_s2 for p in pts])[idx], np.array([p.yaw_rad for p in pts])[idx],
+                np.array([p.yaw_rate_rad_s for p in pts])[idx])
+
+    def run(self, n_cycles: int | None = None, record: bool = False) -> BatchResult:
+        """Fly ``n_cycles`` control periods (default the scenarios' duration). ``record``: keep
+        the true state at every control instant (memory: cycles × 12 × N floats)."""
+        plant, wind, sensors, ctrl = self.plant, self.wind, self.sensors, self.controller
+        n_cycles = self.n_cycles if n_cycles is None else int(n_cycles)
+        meas = sensors.measure(plant.x)
+        ctrl.reset(meas[0:3].T, plant.t_s, in_air=self.airborne)
+        sq = np.zeros((self.n, 3))
+        counted = np.zeros(self.n)
+        states = np.empty((n_cycles, 12, self.n)) if record else None
+        times = np.arange(n_cycles) * self.control_dt_s if record else None
+        alive = np.ones(self.n, dtype=bool)
+        spc = self.steps_per_cycle
+        for k in range(n_cycles):
+            t_k = k * self.control_dt_s
+            rp, rv, ra, yaw, yaw_rate = self._reference(t_k)
+            x = plant.x
+            if record:
+                states[k] = x
+            # the true-state error of this row (runner: state at t_k against ref(t_k))
+            alive = plant.alive & ~ctrl.faulted
+            err = rp - x[0:3].T
+            sq += np.where(alive[:, None], err * err, 0.0)
+            counted += alive
+            u = ctrl.update(plant.t_s, meas[0:3].T, meas[3:6].T, meas[6:9].T, meas[9:12].T, rp, rv, ra, yaw, yaw_rate)
+            if ctrl.faulted.any():
+                # the scalar runner would fly a fallback setpoint here; the batch stops the vehicle
+                newly = ctrl.faulted & plant.alive
+                plant.diverged_at_s[newly] = plant.t_s
+                plant.alive &= ~ctrl.faulted
+            plant.set_commands(u)
+            for _ in range(spc):
+                plant.step(wind.sample(plant.t_s, plant.x))
+            meas = sensors.measure(plant.x)
+        ok = plant.alive & ~ctrl.faulted
+        with np.errstate(invalid="ignore", divide="ignore"):
+            mse = sq / counted[:, None]
+        return BatchResult(mse, plant.x.copy(), plant.omega.copy(), ok, plant.diverged_at_s.copy(),
+                           n_cycles, plant.steps, states, times)
