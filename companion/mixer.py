@@ -138,29 +138,44 @@ class Mixer:
 
 
 def motor_commands_batch(thrust_norm, torque_norm):
-    """:meth:`Mixer.motor_commands` for N vehicles at once (numpy, shapes (N,) and (N, 3) →
-    (N, 4)): the same desaturation, the same floating-point operations in the same order,
-    so each row is what the scalar mixer gives for that vehicle (tests/test_batched_sim.py).
-    The mixer's normalisation has no vehicle parameter in it, so one function serves all."""
-    t = np.clip(np.asarray(thrust_norm, dtype=float), 0.0, 1.0)
-    tq = np.clip(np.asarray(torque_norm, dtype=float), -1.0, 1.0)
-    r, p, y = tq[:, 0], tq[:, 1], tq[:, 2]
-    rp = np.stack((0.5 * (p - r), 0.5 * (r - p), 0.5 * (r + p), 0.5 * (-r - p)), axis=1)
-    hi = rp.max(axis=1)
-    lo = rp.min(axis=1)
+    """:meth:`Mixer.motor_commands` for N vehicles at once (numpy: thrust (N,), torques (3, N)
+    → commands (4, N), one row per motor): the same desaturation, the same floating-point
+    operations in the same order, so each column is what the scalar mixer gives for that
+    vehicle (tests/test_batched_sim.py). The mixer's normalisation has no vehicle parameter
+    in it, so one function serves every vehicle."""
+    t = np.minimum(np.maximum(np.asarray(thrust_norm, dtype=float), 0.0), 1.0)
+    tq = np.minimum(np.maximum(np.asarray(torque_norm, dtype=float), -1.0), 1.0)
+    r, p, y = tq[0], tq[1], tq[2]
+    rp = np.empty((4,) + r.shape)
+    rp[0] = 0.5 * (p - r)
+    rp[1] = 0.5 * (r - p)
+    rp[2] = 0.5 * (r + p)
+    rp[3] = 0.5 * (-r - p)
+    hi = rp.max(axis=0)
+    lo = rp.min(axis=0)
     span = hi - lo
     big = span > 1.0
     if big.any():
-        # roll/pitch alone do not fit: scaled down (division, as the scalar form, not a reciprocal)
-        rp = np.where(big[:, None], rp / np.where(big, span, 1.0)[:, None], rp)
-        hi = rp.max(axis=1)
-        lo = rp.min(axis=1)
+        # roll/pitch alone do not fit: scaled down (a division, as the scalar form)
+        rp = np.where(big, rp / np.where(big, span, 1.0), rp)
+        hi = rp.max(axis=0)
+        lo = rp.min(axis=0)
+    # the collective gives way so that roll/pitch fit (PX4's airmode off)
     t = np.minimum(np.maximum(t, -lo), 1.0 - hi)
-    ys = np.stack((0.5 * y, 0.5 * y, -0.5 * y, -0.5 * y), axis=1)
-    base = t[:, None] + rp
-    with np.errstate(divide="ignore", invalid="ignore"):
-        up = (ys > 0.0) & (base + ys > 1.0)
-        down = (ys < 0.0) & (base + ys < 0.0)
-        cand = np.where(up, (1.0 - base) / ys, np.where(down, -base / ys, 1.0))
-    scale = np.maximum(0.0, np.minimum(1.0, cand.min(axis=1)))
-    return np.clip(base + scale[:, None] * ys, 0.0, 1.0)
+    yp = 0.5 * y
+    ys = np.empty_like(rp)
+    ys[0] = yp
+    ys[1] = yp
+    ys[2] = -0.5 * y
+    ys[3] = ys[2]
+    base = t + rp
+    over = base + ys
+    up = (ys > 0.0) & (over > 1.0)
+    down = (ys < 0.0) & (over < 0.0)
+    scale = np.ones_like(t)
+    if up.any() or down.any():
+        # yaw last: scaled down until every motor fits
+        with np.errstate(divide="ignore", invalid="ignore"):
+            cand = np.where(up, (1.0 - base) / ys, np.where(down, -base / ys, 1.0))
+        scale = np.maximum(0.0, np.minimum(1.0, cand.min(axis=0)))
+    return np.minimum(np.maximum(base + scale * ys, 0.0), 1.0)

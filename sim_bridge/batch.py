@@ -72,7 +72,7 @@ def _per_vehicle_vec(params: Sequence[VehicleParams], name: str) -> np.ndarray:
 class BatchedQuadrotor:
     """N of :class:`sim_bridge.dynamics.Quadrotor` (RK4) in arrays; per-vehicle parameters.
 
-    :meth:`set_commands` takes the motor commands (N, 4) held from then on (the emulated
+    :meth:`set_commands` takes the motor commands (4, N) held from then on (the emulated
     PX4's output, held between inner-loop instants); :meth:`step` advances ``dt_s`` in the
     given wind (3, N). The floating-point operations per vehicle are those of
     ``Quadrotor._rk4_inline`` in the same order; only the transcendental functions are
@@ -82,8 +82,24 @@ class BatchedQuadrotor:
     def __init__(self, params: Sequence[VehicleParams], dt_s: float = 0.001,
                  pos_ned_m: np.ndarray | Sequence[Sequence[float]] | None = None,
                  yaw_rad: np.ndarray | Sequence[float] | float = 0.0,
-                 ground: bool | Sequence[bool] = True, rotor_reaction_torque: bool = True):
+                 ground: bool | Sequence[bool] = True, rotor_reaction_torque: bool = True,
+                 trig: str = "numpy"):
+        """``trig``: who computes the sin/cos of the attitude in the derivative, half its cost:
+        "numpy" (libm's, the same numbers as the scalar plant's math.sin) or "torch" (its
+        vectorised SLEEF kernels, within 1 ulp of libm and 3-5× faster on a (3, N) array;
+        torch must be installed: the dev/train extra)."""
         params = list(params)
+        if trig not in ("numpy", "torch"):
+            raise ValueError(f"trig must be numpy or torch, got {trig!r}")
+        self.trig = trig
+        if trig == "torch":
+            import torch  # noqa: PLC0415  (optional: only this accelerator needs it)
+
+            self._torch = torch
+            self._sin_t = torch.empty((3, len(params)), dtype=torch.float64)
+            self._cos_t = torch.empty((3, len(params)), dtype=torch.float64)
+            self._sin_np = self._sin_t.numpy()
+            self._cos_np = self._cos_t.numpy()
         n = len(params)
         if n < 1:
             raise ValueError("a batch needs at least one vehicle")
@@ -149,9 +165,9 @@ class BatchedQuadrotor:
 
     # ------------------------------------------------------------------------------
     def set_commands(self, u: np.ndarray) -> None:
-        """Motor commands u_i ∈ [0, 1], (N, 4) in PX4's order, held over the following steps;
+        """Motor commands u_i ∈ [0, 1], (4, N) in PX4's order, held over the following steps;
         a non-finite command is rejected and the previous one held (counted), as the scalar plant."""
-        ut = np.asarray(u, dtype=float).T
+        ut = np.asarray(u, dtype=float)
         good = np.isfinite(ut)
         self.bad_commands += (~good).sum(axis=0)
         self.u = np.where(good, ut, self.u)
@@ -175,8 +191,14 @@ class BatchedQuadrotor:
         thrust, tx, ty, tz, h = rt
         k = np.empty_like(x)
         k[0:3] = x[3:6]
-        sn = np.sin(x[6:9])
-        cs = np.cos(x[6:9])
+        if self.trig == "torch":
+            ang = self._torch.from_numpy(x[6:9])
+            self._torch.sin(ang, out=self._sin_t)
+            self._torch.cos(ang, out=self._cos_t)
+            sn, cs = self._sin_np, self._cos_np
+        else:
+            sn = np.sin(x[6:9])
+            cs = np.cos(x[6:9])
         sf, st, sp = sn
         cf, ct, cp = cs
         cfst = cf * st
@@ -278,28 +300,31 @@ class BatchedQuadrotor:
 
 class _BlockNormals:
     """Standard normals for a group of vehicles, each from its own Generator, drawn in blocks
-    as ``wind._BlockNormal`` / ``Sensors._n`` draw them: every vehicle of the group takes the
-    same count per call, so one shared index gives each vehicle its own stream, in order."""
+    in the order ``wind._BlockNormal`` / ``Sensors._n`` draw them: every vehicle of the group
+    takes the same count per call, so one shared index gives each vehicle its own stream. The
+    block size does not change the numbers (numpy's Generator gives the same sequence however
+    it is cut); a smaller block than the scalar code's keeps the memory at N × block floats."""
 
     def __init__(self, rngs: Sequence[np.random.Generator], block: int):
         self._rngs = list(rngs)
         self._block = block
-        self._buf = np.empty((len(self._rngs), 0))
+        self._buf = np.empty((0, len(self._rngs)))
         self._i = 0
 
     def take(self, count: int) -> np.ndarray:
-        """(vehicles, count): the next ``count`` numbers of each vehicle's stream."""
+        """(count, vehicles): the next ``count`` numbers of each vehicle's stream, one row per
+        draw (rows contiguous: each draw is then one cheap operation over the group)."""
         out = []
         need = count
         while need > 0:
-            if self._i >= self._buf.shape[1]:
-                self._buf = np.stack([g.standard_normal(self._block) for g in self._rngs])
+            if self._i >= self._buf.shape[0]:
+                self._buf = np.stack([g.standard_normal(self._block) for g in self._rngs], axis=1)
                 self._i = 0
-            k = min(need, self._buf.shape[1] - self._i)
-            out.append(self._buf[:, self._i:self._i + k])
+            k = min(need, self._buf.shape[0] - self._i)
+            out.append(self._buf[self._i:self._i + k])
             self._i += k
             need -= k
-        return out[0] if len(out) == 1 else np.concatenate(out, axis=1)
+        return out[0] if len(out) == 1 else np.concatenate(out, axis=0)
 
 
 class BatchedWind:
@@ -317,6 +342,8 @@ class BatchedWind:
         self._yw = np.stack((-np.sin(chi), np.cos(chi)))
         self.mean_ned_m_s = np.stack((u * self._xw[0], u * self._xw[1], np.zeros(n)))
         self._gust_idx = np.array([i for i, c in enumerate(cfgs) if c["gusts"]], dtype=int)
+        # every vehicle gusty (a batch of one disturbed scenario's seeds): a slice, not a gather
+        self._gusty = slice(None) if self._gust_idx.size == n else self._gust_idx
         self.value = self.mean_ned_m_s.copy()
         self._t_last: float | None = None
         if self._gust_idx.size == 0:
@@ -331,16 +358,16 @@ class BatchedWind:
         self._w20 = np.array([c["mean_speed_m_s"] if c["w20_m_s"] is None else c["w20_m_s"] for c in gusty])
         self._min_alt_ft = np.array([c["min_altitude_ft"] for c in gusty])
         self._min_v = np.array([c["min_airspeed_m_s"] for c in gusty])
-        self._noise = _BlockNormals([rngs[i] for i in self._gust_idx], 3 * 4096)
+        self._noise = _BlockNormals([rngs[i] for i in self._gust_idx], 1024)
         # the filters' stationary start, in DrydenGust's draw order: x_u, then x_v, x_w (2 each)
         z = self._noise.take(5)
         p11, p12, p22 = DrydenGust._P11, DrydenGust._P12, DrydenGust._P22
         l11 = math.sqrt(p11)
         l21 = p12 / l11
         l22 = math.sqrt(p22 - l21 * l21)
-        self._xu = z[:, 0].copy()
-        self._xv = np.stack((l11 * z[:, 1], l21 * z[:, 1] + l22 * z[:, 2]))
-        self._xww = np.stack((l11 * z[:, 3], l21 * z[:, 3] + l22 * z[:, 4]))
+        self._xu = z[0].copy()
+        self._xv = np.stack((l11 * z[1], l21 * z[1] + l22 * z[2]))
+        self._xww = np.stack((l11 * z[3], l21 * z[3] + l22 * z[4]))
 
     @staticmethod
     def _step2(x: np.ndarray, tau: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -371,13 +398,13 @@ class BatchedWind:
         if dt_s > 0.0:
             z = self._noise.take(5)
             a = np.exp(-v * dt_s / lu)
-            self._xu = a * self._xu + np.sqrt(-np.expm1(-2.0 * v * dt_s / lu)) * z[:, 0]
-            self._xv = self._step2(self._xv, v * dt_s / lu, z[:, 1], z[:, 2])
-            self._xww = self._step2(self._xww, v * dt_s / lw, z[:, 3], z[:, 4])
+            self._xu = a * self._xu + np.sqrt(-np.expm1(-2.0 * v * dt_s / lu)) * z[0]
+            self._xv = self._step2(self._xv, v * dt_s / lu, z[1], z[2])
+            self._xww = self._step2(self._xww, v * dt_s / lw, z[3], z[4])
         gu = su * self._xu
         gv = su * (_SQRT3 * self._xv[0] + (1.0 - _SQRT3) * self._xv[1])
         gw = sw * (_SQRT3 * self._xww[0] + (1.0 - _SQRT3) * self._xww[1])
-        i = self._gust_idx
+        i = self._gusty
         m = self.mean_ned_m_s
         xw, yw = self._xw[:, i], self._yw[:, i]
         self.value[0, i] = m[0, i] + gu * xw[0] + gv * yw[0]
@@ -395,7 +422,7 @@ class BatchedWind:
             dt = t_s - self._t_last
         else:
             return self.value
-        i = self._gust_idx
+        i = self._gusty
         a = x[3:6, i] - self.value[:, i]
         airspeed = np.sqrt(a[0] * a[0] + a[1] * a[1] + a[2] * a[2])
         self._update(dt, -x[2, i], airspeed)
@@ -425,7 +452,7 @@ class BatchedSensors:
             if any(rngs[i] is None for i in idx):
                 raise ValueError("sensor noise needs a seeded rng")
             std = {ch: np.sqrt(np.array([cfgs[i][ch] for i in idx], dtype=float)) for ch in NOISE_CHANNELS}
-            self._groups.append((np.array(idx), std, _BlockNormals([rngs[i] for i in idx], 15 * 1024)))
+            self._groups.append((np.array(idx), std, _BlockNormals([rngs[i] for i in idx], 1024)))
 
     def measure(self, x: np.ndarray) -> np.ndarray:
         """The measured (position, velocity, Euler angles, gyro) as (12, N), rows as the state.
@@ -442,7 +469,7 @@ class BatchedSensors:
             for j, (ch, ax) in enumerate(draws):
                 row = dict(self._ORDER)[ch]
                 if row is not None:
-                    meas[row + ax, idx] = x[row + ax, idx] + std[ch][:, ax] * z[:, j]
+                    meas[row + ax, idx] = x[row + ax, idx] + std[ch][:, ax] * z[j]
             phi, psi = meas[6, idx], meas[8, idx]
             # as Sensors.measure: wrap roll and yaw only if either left [−π, π]
             wrap = (np.abs(phi) > _PI) | (np.abs(psi) > _PI)
@@ -489,7 +516,10 @@ class BatchedSimulation:
     """
 
     def __init__(self, scenarios: Sequence, gains: Gains | str | Sequence[Gains | str] | None = None,
-                 vehicle: VehicleParams | None = None):
+                 vehicle: VehicleParams | None = None, trig: str = "numpy"):
+        """``gains``: one gain set (name, path or :class:`Gains`) for all, or one per scenario.
+        ``vehicle``: the controllers' nominal vehicle (default the scenarios'). ``trig``: see
+        :class:`BatchedQuadrotor`."""
         scenarios = list(scenarios)
         if not scenarios:
             raise ValueError("a batch needs at least one scenario")
@@ -515,7 +545,7 @@ class BatchedSimulation:
         self.plant = BatchedQuadrotor([s.plant_params(nominal) for s in scenarios], self.physics_dt_s,
                                       pos_ned_m=[s.initial["pos_ned_m"] for s in scenarios],
                                       yaw_rad=[s.initial["yaw_rad"] for s in scenarios],
-                                      ground=not self.airborne)
+                                      ground=not self.airborne, trig=trig)
         self.wind = BatchedWind([s.wind for s in scenarios],
                                 [s.rng("wind") if s.wind.get("gusts") else None for s in scenarios])
         self.sensors = BatchedSensors([s.noise for s in scenarios], [s.rng("sensors") for s in scenarios])
@@ -532,14 +562,16 @@ class BatchedSimulation:
             self._traj_of[i] = keys[key]
 
     def _reference(self, t_s: float):
+        """The references at ``t_s``: position, velocity, acceleration as (3, 1) when the batch
+        flies one trajectory, else (3, N); yaw and yaw rate as floats or (N,)."""
         pts = [tr.sample(t_s) for tr in self._trajs]
         if len(pts) == 1:
             p = pts[0]
-            return (np.array(p.pos_ned_m), np.array(p.vel_ned_m_s), np.array(p.acc_ned_m_s2), p.yaw_rad,
-                    p.yaw_rate_rad_s)
+            return (np.array(p.pos_ned_m)[:, None], np.array(p.vel_ned_m_s)[:, None],
+                    np.array(p.acc_ned_m_s2)[:, None], p.yaw_rad, p.yaw_rate_rad_s)
         idx = self._traj_of
-        return (np.array([p.pos_ned_m for p in pts])[idx], np.array([p.vel_ned_m_s for p in pts])[idx],
-                np.array([p.acc_ned_m_s2 for p in pts])[idx], np.array([p.yaw_rad for p in pts])[idx],
+        return (np.array([p.pos_ned_m for p in pts]).T[:, idx], np.array([p.vel_ned_m_s for p in pts]).T[:, idx],
+                np.array([p.acc_ned_m_s2 for p in pts]).T[:, idx], np.array([p.yaw_rad for p in pts])[idx],
                 np.array([p.yaw_rate_rad_s for p in pts])[idx])
 
     def run(self, n_cycles: int | None = None, record: bool = False) -> BatchResult:
@@ -548,8 +580,8 @@ class BatchedSimulation:
         plant, wind, sensors, ctrl = self.plant, self.wind, self.sensors, self.controller
         n_cycles = self.n_cycles if n_cycles is None else int(n_cycles)
         meas = sensors.measure(plant.x)
-        ctrl.reset(meas[0:3].T, plant.t_s, in_air=self.airborne)
-        sq = np.zeros((self.n, 3))
+        ctrl.reset(meas[0:3], plant.t_s, in_air=self.airborne)
+        sq = np.zeros((3, self.n))
         counted = np.zeros(self.n)
         states = np.empty((n_cycles, 12, self.n)) if record else None
         times = np.arange(n_cycles) * self.control_dt_s if record else None
@@ -563,10 +595,10 @@ class BatchedSimulation:
                 states[k] = x
             # the true-state error of this row (runner: state at t_k against ref(t_k))
             alive = plant.alive & ~ctrl.faulted
-            err = rp - x[0:3].T
-            sq += np.where(alive[:, None], err * err, 0.0)
+            err = rp - x[0:3]
+            sq += np.where(alive, err * err, 0.0)
             counted += alive
-            u = ctrl.update(plant.t_s, meas[0:3].T, meas[3:6].T, meas[6:9].T, meas[9:12].T, rp, rv, ra, yaw, yaw_rate)
+            u = ctrl.update(plant.t_s, meas[0:3], meas[3:6], meas[6:9], meas[9:12], rp, rv, ra, yaw, yaw_rate)
             if ctrl.faulted.any():
                 # the scalar runner would fly a fallback setpoint here; the batch stops the vehicle
                 newly = ctrl.faulted & plant.alive
@@ -578,6 +610,6 @@ class BatchedSimulation:
             meas = sensors.measure(plant.x)
         ok = plant.alive & ~ctrl.faulted
         with np.errstate(invalid="ignore", divide="ignore"):
-            mse = sq / counted[:, None]
+            mse = (sq / counted).T
         return BatchResult(mse, plant.x.copy(), plant.omega.copy(), ok, plant.diverged_at_s.copy(),
                            n_cycles, plant.steps, states, times)

@@ -1,0 +1,178 @@
+"""Batched simulator speed: vehicle-steps per second with the controller in the loop, ours
+against rotorpy's batched simulator at the same N, in the same run.
+
+    .venv/bin/python benchmarks/batched_sim.py [--n 1 64 256 1024] [--repeat 3] [--no-rotorpy]
+
+Ours (sim_bridge.batch.BatchedSimulation): N vehicles of Case C (15 % heavier plant, 8 m/s
+wind with Dryden gusts, gyro and z noise), one seed each, started in the air (the paper's
+set-up, so that every step integrates; on the ground the plant skips RK4), 1 kHz RK4
+physics, the NDI-FTSMC at 250 Hz with the mixer's desaturation. A vehicle-step is one
+physics step of one vehicle, controller included at its rate.
+
+rotorpy (PyPI ``rotorpy``, ``pip install .[bench]``): ``rotorpy.simulate.simulate_batch``
+with ``BatchedMultirotor`` (its RK4, ``integrator="rk4"``, motor speeds commanded),
+``BatchedSE3Control`` at every step, ``BatchedHoverTraj``, ``BatchedImu``, no wind, the
+hummingbird parameters, ``t_step`` 0.01 s (its examples' step). A vehicle-step is one
+``t_step`` of one vehicle, as its own "FPS" counts them.
+
+Both single-threaded by default (numpy is; torch is told ``set_num_threads(1)``): the machine
+is shared, and one thread each is the like-for-like figure. Each figure is the best of
+``--repeat`` runs (the least disturbed on a shared machine); the wall and CPU rates are
+printed with the load average before and after.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from sim_bridge.batch import BatchedSimulation  # noqa: E402
+from sim_bridge.scenario import load_scenario  # noqa: E402
+
+
+def machine() -> str:
+    model = "?"
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                model = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return f"{model}, {os.cpu_count()} cores"
+
+
+def load() -> str:
+    return " ".join(f"{v:.2f}" for v in os.getloadavg())
+
+
+def best(fn, repeat: int) -> tuple[float, float]:
+    """(best wall, best CPU) seconds of ``fn()`` over ``repeat`` runs."""
+    wall, cpu = [], []
+    for _ in range(repeat):
+        t0, c0 = time.perf_counter(), time.process_time()
+        fn()
+        wall.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
+    return min(wall), min(cpu)
+
+
+def ours(n: int, seconds: float, repeat: int, trig: str) -> tuple[float, float, int]:
+    """(vehicle-steps/s wall, per CPU second, steps) of our batched closed loop."""
+    sc = load_scenario("case_c").with_start("airborne").with_duration(seconds)
+    scenarios = [sc.with_seed(2024 + i) for i in range(n)]
+    sims = []
+
+    def run():
+        # built outside the timing: the constructor (per-vehicle random streams) is not a step
+        sim = sims.pop()
+        res = sim.run()
+        if not res.ok.all():
+            raise SystemExit(f"N = {n}: {int((~res.ok).sum())} vehicles stopped (diverged): benchmark invalid")
+        return res
+
+    steps = int(round(seconds * sc.physics_rate_hz))
+    walls, cpus = [], []
+    for _ in range(repeat):
+        sims.append(BatchedSimulation(scenarios, "default", trig=trig))
+        w, c = best(run, 1)
+        walls.append(w)
+        cpus.append(c)
+    return n * steps / min(walls), n * steps / min(cpus), steps
+
+
+def rotorpy_rate(n: int, seconds: float, repeat: int, t_step: float = 0.01) -> tuple[float, float, int] | None:
+    """(vehicle-steps/s wall, per CPU second, steps) of rotorpy's simulate_batch, or None."""
+    try:
+        import torch
+        from rotorpy.controllers.quadrotor_control import BatchedSE3Control
+        from rotorpy.sensors.imu import BatchedImu
+        from rotorpy.simulate import simulate_batch
+        from rotorpy.trajectories.hover_traj import BatchedHoverTraj
+        from rotorpy.vehicles.hummingbird_params import quad_params
+        from rotorpy.vehicles.multirotor import BatchedMultirotor, BatchedMultirotorParams
+        from rotorpy.world import World
+    except ImportError as exc:
+        print(f"  rotorpy not installed: pip install .[bench]  ({exc})")
+        return None
+    device = torch.device("cpu")
+    rng = np.random.default_rng(0)
+    steps = int(round(seconds / t_step))
+
+    def build():
+        params = BatchedMultirotorParams([quad_params] * n, n, device)
+        x0 = rng.uniform(-1.0, 1.0, (n, 3))
+        init = {
+            "x": torch.tensor(x0, device=device).double(),
+            "v": torch.zeros(n, 3, device=device).double(),
+            "q": torch.tensor([0.0, 0.0, 0.0, 1.0], device=device).repeat(n, 1).double(),
+            "w": torch.zeros(n, 3, device=device).double(),
+            "wind": torch.zeros(n, 3, device=device).double(),
+            "rotor_speeds": torch.tensor([1788.53] * 4, device=device).repeat(n, 1).double(),
+        }
+        vehicles = BatchedMultirotor(params, n, init, device, control_abstraction="cmd_motor_speeds",
+                                     integrator="rk4")
+        ctrl = BatchedSE3Control(params, n, device)
+        traj = BatchedHoverTraj(n, x0=x0 + 0.5)
+        imu = BatchedImu(n, device=device)
+        world = World.empty([-20.0, 20.0, -20.0, 20.0, -20.0, 20.0])
+        return world, init, vehicles, ctrl, traj, imu
+
+    walls, cpus = [], []
+    for _ in range(repeat):
+        world, init, vehicles, ctrl, traj, imu = build()
+        t0, c0 = time.perf_counter(), time.process_time()
+        out = simulate_batch(world, init, vehicles, ctrl, traj, None, imu, np.full(n, seconds), t_step, 0.25,
+                             terminate=False)
+        walls.append(time.perf_counter() - t0)
+        cpus.append(time.process_time() - c0)
+        done_steps = int(np.asarray(out[7]).max())
+    return n * done_steps / min(walls), n * done_steps / min(cpus), done_steps
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--n", type=int, nargs="+", default=[1, 64, 256, 1024])
+    ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--seconds", type=float, default=None,
+                    help="simulated seconds per run (default 2 s below N = 256, else 1 s)")
+    ap.add_argument("--trig", choices=("numpy", "torch", "both"), default="both",
+                    help="sin/cos of the plant: numpy's (libm, the default) or torch's (SLEEF)")
+    ap.add_argument("--no-rotorpy", action="store_true")
+    ap.add_argument("--torch-threads", type=int, default=1)
+    a = ap.parse_args()
+    trigs = ("numpy", "torch") if a.trig == "both" else (a.trig,)
+    try:
+        import torch
+
+        torch.set_num_threads(a.torch_threads)
+    except ImportError:
+        trigs = tuple(t for t in trigs if t != "torch")
+    print(f"machine: {machine()}; load average before: {load()}")
+    print("ours: Case C airborne, 1 kHz RK4, NDI-FTSMC 250 Hz, wind + Dryden gusts + noise, one seed per vehicle")
+    print("rotorpy: simulate_batch, BatchedMultirotor RK4, BatchedSE3Control every 0.01 s step, hover, no wind")
+    print(f"{'N':>6} {'ours (' + '/'.join(trigs) + ') veh-steps/s wall [CPU]':>52} {'rotorpy wall [CPU]':>24} {'ratio (wall)':>14}")
+    for n in a.n:
+        secs = a.seconds if a.seconds is not None else (2.0 if n < 256 else 1.0)
+        cols = []
+        for trig in trigs:
+            w, c, _ = ours(n, secs, a.repeat, trig)
+            cols.append((w, c))
+        rp = None if a.no_rotorpy else rotorpy_rate(n, secs, a.repeat)
+        ours_txt = "  ".join(f"{w:9.3g} [{c:9.3g}]" for w, c in cols)
+        rp_txt = f"{rp[0]:9.3g} [{rp[1]:9.3g}]" if rp else "-"
+        ratio = "  ".join(f"{w / rp[0]:6.1f}x" for w, _ in cols) if rp else "-"
+        print(f"{n:>6} {ours_txt:>52} {rp_txt:>24} {ratio:>14}", flush=True)
+    print(f"load average after: {load()}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,285 @@
+"""The batched simulator (sim_bridge.batch, companion.control.ndi_ftsmc_batch) against the
+single-vehicle code it vectorises, per piece and per step, then over whole flights.
+
+Tolerances, and why:
+
+* the mixer (arithmetic only): bit for bit;
+* one plant step, one controller cycle, the wind and the sensors: |Δ| ≤ 1e-12 (absolute, on
+  states of order 1-10 and commands in [0, 1]), i.e. ~1e-13 relative. The batch does the
+  scalar code's floating-point operations in the same order; what may differ is numpy's
+  transcendental functions (sin, cos, tan, asin, atan2, pow, exp) against libm's, a few ulp
+  at most; with ``trig="torch"`` the plant's sin/cos are torch's (SLEEF, ≤ 1 ulp);
+* the Dryden gusts: ≤ 1e-10 m/s. The exact discretisation's process noise
+  Q = P∞ − Φ P∞ Φᵀ is a difference of numbers ~0.25 that is ~1e-10 at the 100 Hz update
+  (V Δt / L ~ 1e-3), so the scalar code itself keeps only ~7 digits of Q's Cholesky factor,
+  and a 1-ulp difference of numpy's exp against libm's moves the gust by up to 1e-11 m/s
+  (measured over 3 s). The same amplification is in the scalar code's own rounding: this
+  is the precision the gust model has, not a difference of the models;
+* a whole flight (10 s of the nominal scenario with the take-off from the ground, Case A
+  and Case C with their perturbed plant, wind, Dryden gusts and noise, two gain sets; and
+  the paper's airborne start): position ≤ 1e-7 m, attitude ≤ 1e-7 rad, body rates ≤ 1e-5
+  rad/s at every control instant, the MSE to 1e-6 relative. Measured: ≤ 3e-13 m,
+  ≤ 5e-14 rad, ≤ 2e-12 rad/s over 10 s (20 s: 1.2e-11 m, 1.8e-9 rad/s with the paper
+  gains in Case A). A ulp-level difference grows through the closed loop (the rates most:
+  the attitude loop's gain is high, and the wind's and the noise's streams are the same but
+  the state they act on differs by the ulps), so the flight tolerances sit 10⁴-10⁶ above the
+  measured errors: far below anything a tuner can see (MSE ~1e-4 m²), far above chaos.
+
+Budget: ~15 s for the module on the shared 2-core machine.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from companion.control.ndi_ftsmc import NdiFtsmc
+from companion.control.ndi_ftsmc_batch import BatchedNdiFtsmc
+from companion.messages import Measurement, TrajectoryPoint
+from companion.mixer import Mixer, motor_commands_batch
+from companion.vehicle import load_vehicle
+from sim_bridge.batch import BatchedQuadrotor, BatchedSensors, BatchedSimulation, BatchedWind
+from sim_bridge.dynamics import PlantDivergedError, Quadrotor
+from sim_bridge.runner import mse_table, run_closed_loop
+from sim_bridge.scenario import load_scenario
+
+STEP_TOL = 1e-12          # one step / one cycle, absolute
+GUST_TOL_M_S = 1e-10      # the gusts: see the module doc (measured 1e-11 over 3 s)
+FLIGHT_TOL_POS_M = 1e-7
+FLIGHT_TOL_ANG_RAD = 1e-7
+FLIGHT_TOL_RATE_RAD_S = 1e-5
+FLIGHT_S = 10.0
+
+try:
+    import torch  # noqa: F401
+    TRIGS = ("numpy", "torch")
+except ImportError:   # the dev extra installs torch; without it only numpy's trig is tested
+    TRIGS = ("numpy",)
+
+
+@pytest.fixture(scope="module")
+def f450():
+    return load_vehicle("f450")
+
+
+# --- the mixer --------------------------------------------------------------------------------
+def test_batched_mixer_is_the_scalar_mixer_bit_for_bit(f450):
+    rng = np.random.default_rng(1)
+    n = 400
+    thrust = rng.uniform(-0.2, 1.2, n)
+    torque = rng.uniform(-1.5, 1.5, (3, n)) * rng.choice([0.01, 0.3, 1.0], (3, n))
+    torque[:, :20] = 0.0                      # unsaturated, pure thrust
+    u = motor_commands_batch(thrust, torque)
+    mixer = Mixer(f450)
+    ref = np.array([mixer.motor_commands(thrust[i], tuple(torque[:, i])) for i in range(n)]).T
+    assert np.array_equal(u, ref)
+
+
+# --- one plant step ---------------------------------------------------------------------------
+def _plant_cases(f450):
+    """Vehicles in the air (tilted, turning, rotors off hover), one resting on the ground, one
+    lifting off, one touching down; perturbed and nominal parameters."""
+    rng = np.random.default_rng(2)
+    cases = []
+    for i in range(6):
+        params = f450.perturbed(0.05 * i)
+        cases.append(dict(params=params, pos=(rng.uniform(-5, 5), rng.uniform(-5, 5), -rng.uniform(1, 10)),
+                          euler=tuple(rng.uniform(-0.5, 0.5, 3)), vel=tuple(rng.uniform(-3, 3, 3)),
+                          rates=tuple(rng.uniform(-2, 2, 3)), omega=tuple(rng.uniform(300, 700, 4)),
+                          u=tuple(rng.uniform(0.1, 0.9, 4)), wind=tuple(rng.uniform(-6, 6, 3))))
+    cases.append(dict(params=f450, pos=(1.0, 2.0, 0.0), u=(0.1, 0.1, 0.1, 0.1), wind=(1.0, 0.0, 0.0)))
+    cases.append(dict(params=f450, pos=(1.0, 2.0, 0.0), omega=(800.0,) * 4, u=(0.9, 0.9, 0.9, 0.9),
+                      wind=(0.0, 1.0, 0.0)))
+    cases.append(dict(params=f450, pos=(0.0, 0.0, -1e-4), vel=(0.5, 0.0, 1.0), euler=(0.1, 0.0, 3.1),
+                      rates=(0.0, 0.0, 2.0), u=(0.0, 0.0, 0.0, 0.0), wind=(0.0, 0.0, 0.0)))
+    return cases
+
+
+def _scalar_plant(c):
+    q = Quadrotor(c["params"], dt_s=0.001)
+    if "euler" in c:
+        q.reset(c["pos"], euler_rad=c["euler"], vel_ned_m_s=c["vel"], rates_frd_rad_s=c["rates"],
+                rotor_speeds_rad_s=c.get("omega"))
+    else:
+        q.reset(c["pos"], rotor_speeds_rad_s=c.get("omega"))
+    return q
+
+
+def _state_of(q: Quadrotor) -> np.ndarray:
+    s = q.state
+    return np.array([*s.pos_ned_m, *s.vel_ned_m_s, *s.euler_rad, *s.rates_frd_rad_s])
+
+
+@pytest.mark.parametrize("trig", TRIGS)
+def test_one_plant_step_agrees_with_the_scalar_plant(f450, trig):
+    cases = _plant_cases(f450)
+    scalars = [_scalar_plant(c) for c in cases]
+    batch = BatchedQuadrotor([c["params"] for c in cases], 0.001, pos_ned_m=[c["pos"] for c in cases], trig=trig)
+    # the scalar plants' starting states (tilted, moving, rotor speeds) into the batch
+    batch.x = np.array([_state_of(q) for q in scalars]).T.copy()
+    batch.omega = np.array([q.state.rotor_speeds_rad_s for q in scalars]).T.copy()
+    batch.on_ground = np.array([q.on_ground for q in scalars])
+    u = np.array([c["u"] for c in cases]).T
+    wind = np.array([c["wind"] for c in cases]).T
+    batch.set_commands(u)
+    for step in range(3):   # the first step from the held start, then from the cached rotor terms
+        for i, q in enumerate(scalars):
+            q.step(cases[i]["u"], cases[i]["wind"])
+        batch.step(wind)
+        ref = np.array([_state_of(q) for q in scalars]).T
+        np.testing.assert_allclose(batch.x, ref, rtol=0, atol=STEP_TOL, err_msg=f"step {step}")
+        np.testing.assert_allclose(batch.omega, np.array([q.state.rotor_speeds_rad_s for q in scalars]).T,
+                                   rtol=0, atol=STEP_TOL)
+        assert list(batch.on_ground) == [q.on_ground for q in scalars]
+    assert batch.on_ground[6] and not batch.on_ground[7] and batch.on_ground[8]   # rest, lift-off, touchdown
+
+
+def test_a_flipping_vehicle_is_stopped_and_reported_the_others_fly_on(f450):
+    flip = (1.0, 0.0, 1.0, 0.0)       # front rotors only: pitches up past 89°
+    hover = (f450.hover_thrust_normalised,) * 4
+    batch = BatchedQuadrotor([f450, f450], 0.001, pos_ned_m=[(0, 0, -50), (0, 0, -50)])
+    batch.set_commands(np.array([flip, hover]).T)
+    single = Quadrotor(f450, 0.001, pos_ned_m=(0, 0, -50))
+    t_flip = None
+    for k in range(2000):
+        try:
+            single.step(flip)
+        except PlantDivergedError:
+            t_flip = (k + 1) * 0.001
+            break
+        batch.step(np.zeros((3, 2)))
+    assert t_flip is not None
+    batch.step(np.zeros((3, 2)))
+    assert list(batch.alive) == [False, True]
+    assert batch.diverged_at_s[0] == pytest.approx(t_flip)
+    assert math.isnan(batch.diverged_at_s[1])
+    assert abs(batch.x[7, 0]) <= math.radians(89.0)       # frozen at its last valid state
+    assert abs(batch.x[6:9, 1]).max() < 1e-9             # the hovering one is undisturbed
+
+
+# --- wind and sensors -------------------------------------------------------------------------
+def test_wind_and_gusts_are_the_scalar_wind_per_vehicle():
+    scs = [load_scenario("case_c"), load_scenario("case_a").with_seed(7), load_scenario("nominal"),
+           load_scenario("case_b").with_seed(99)]
+    winds = [s.make_wind() for s in scs]
+    batch = BatchedWind([s.wind for s in scs], [s.rng("wind") if s.wind["gusts"] else None for s in scs])
+    rng = np.random.default_rng(3)
+    x = np.zeros((12, len(scs)))
+    x[2] = -rng.uniform(0.5, 8.0, len(scs))
+    prev = [(0.0, 0.0, 0.0)] * len(scs)
+    for k in range(3000):          # 3 s at 1 kHz: 300 gust updates, across a refill of the streams
+        t = k * 0.001
+        x[3:6] = rng.uniform(-3, 3, (3, len(scs)))
+        got = batch.sample(t, x).copy()
+        for i, w in enumerate(winds):
+            ax, ay, az = (float(x[3 + j, i]) - prev[i][j] for j in range(3))   # as SimulatedVehicle
+            prev[i] = w.sample(t, tuple(x[0:3, i]), math.sqrt(ax * ax + ay * ay + az * az))
+        np.testing.assert_allclose(got, np.array(prev).T, rtol=0, atol=GUST_TOL_M_S, err_msg=f"t = {t}")
+
+
+def test_sensor_noise_is_the_scalar_sensors_per_vehicle():
+    from companion.messages import VehicleState
+
+    scs = [load_scenario("case_c"), load_scenario("nominal"), load_scenario("case_a").with_seed(5)]
+    sensors = [s.make_sensors() for s in scs]
+    batch = BatchedSensors([s.noise for s in scs], [s.rng("sensors") for s in scs])
+    rng = np.random.default_rng(4)
+    for k in range(1500):           # across a refill of the block streams
+        x = rng.uniform(-3, 3, (12, len(scs)))
+        got = batch.measure(x)
+        for i, sen in enumerate(sensors):
+            st = VehicleState(k * 0.004, tuple(x[0:3, i]), tuple(x[3:6, i]), tuple(x[6:9, i]), tuple(x[9:12, i]),
+                              (0.0,) * 4)
+            m = sen.measure(st, (0.0, 0.0, -9.8))
+            ref = np.array([*m.pos_ned_m, *m.vel_ned_m_s, *m.euler_rad, *m.gyro_frd_rad_s])
+            np.testing.assert_allclose(got[:, i], ref, rtol=0, atol=STEP_TOL)
+
+
+# --- one controller cycle ---------------------------------------------------------------------
+def test_controller_cycles_agree_with_the_scalar_controller(f450):
+    """Different gains per vehicle (the point of a tuning batch), a vehicle on the ground
+    (land detector, take-off tilt, ground rules), vehicles at the tilt and torque limits."""
+    gains = ["default", "paper", "default", "paper", "default"]
+    n = len(gains)
+    rng = np.random.default_rng(5)
+    scalars = [NdiFtsmc(f450, g, "actuators", None) for g in gains]
+    batch = BatchedNdiFtsmc(f450, gains, n)
+    pos0 = np.array([[0.0, 0.0, 0.0], [1.0, 2.0, -3.0], [0.0, 0.0, -1.0], [5.0, -2.0, -4.0], [0.0, 0.0, -2.0]]).T
+    for i, c in enumerate(scalars):
+        c.reset(Measurement(0.0, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), tuple(pos0[:, i]), (0.0, 0.0, 0.0)))
+    batch.reset(pos0, 0.0)
+    mixer = Mixer(f450)
+    pos, vel = pos0.copy(), np.zeros((3, n))
+    eul, gyro = np.zeros((3, n)), np.zeros((3, n))
+    for k in range(60):
+        t = k * 0.004
+        if k > 0:       # vehicle 0 stays on the ground; the others move about
+            pos[:, 1:] += rng.normal(0, 0.05, (3, n - 1))
+            vel[:, 1:] = rng.normal(0, 1.0, (3, n - 1))
+            eul[:, 1:] = rng.normal(0, 0.2, (3, n - 1))
+            gyro[:, 1:] = rng.normal(0, 1.5, (3, n - 1))
+        ref_p = np.array([3.0 * math.sin(0.5 * t), 2.0, -2.0 - 8.0 * (k > 30)])   # a 8 m climb: limits
+        ref_v = np.array([1.5 * math.cos(0.5 * t), 0.0, 0.0])
+        ref_a = np.array([-0.75 * math.sin(0.5 * t), 0.0, 0.0])
+        yaw, yaw_rate = 0.3, 0.1
+        u = batch.update(t, pos, vel, eul, gyro, ref_p[:, None], ref_v[:, None], ref_a[:, None], yaw, yaw_rate)
+        ref = []
+        for i, c in enumerate(scalars):
+            m = Measurement(t, tuple(eul[:, i]), tuple(gyro[:, i]), tuple(pos[:, i]), tuple(vel[:, i]))
+            sp = c.update(m, TrajectoryPoint(t, tuple(ref_p), tuple(ref_v), tuple(ref_a), yaw_rad=yaw,
+                                             yaw_rate_rad_s=yaw_rate)).setpoint
+            ref.append(mixer.motor_commands(sp.thrust_norm, sp.torque_norm))
+        np.testing.assert_allclose(u, np.array(ref).T, rtol=0, atol=STEP_TOL, err_msg=f"cycle {k}")
+        assert not batch.faulted.any()
+    assert batch.landed[0] and not batch.landed[1:].any()
+
+
+# --- whole flights ----------------------------------------------------------------------------
+def _flight_states(log) -> np.ndarray:
+    return np.concatenate([log["pos"], log["vel"], log["euler"], log["rates"]], axis=1)
+
+
+def _check_flights(scenarios, gains, trig="numpy"):
+    res = BatchedSimulation(scenarios, gains, trig=trig).run(record=True)
+    assert res.ok.all()
+    for i, sc in enumerate(scenarios):
+        nominal = sc.nominal_vehicle()
+        log = run_closed_loop(sc, NdiFtsmc(nominal, gains[i], "actuators", None), nominal)
+        assert log.meta["diverged"] is None and log.meta["fallback_cycles"] == 0
+        ref = _flight_states(log)
+        got = res.states[:, :, i]
+        assert got.shape == ref.shape
+        d = np.abs(got - ref).max(axis=0)
+        assert d[0:3].max() <= FLIGHT_TOL_POS_M, (sc.name, d)
+        assert d[6:9].max() <= FLIGHT_TOL_ANG_RAD, (sc.name, d)
+        assert d[9:12].max() <= FLIGHT_TOL_RATE_RAD_S, (sc.name, d)
+        table = mse_table(log)["true"]
+        np.testing.assert_allclose(res.mse_true_paper[i], [table["x"], table["y"], table["z"]], rtol=1e-6)
+    return res
+
+
+def test_whole_flights_from_the_ground_agree_with_the_single_vehicle_runs():
+    """Nominal (take-off from the ground on the circle), Case A and Case C (perturbed plant,
+    wind, gusts, noise), the default and the paper gains, 10 s each, in one batch."""
+    scs = [load_scenario(n).with_duration(FLIGHT_S) for n in ("nominal", "case_c", "case_a")]
+    scs[2] = scs[2].with_seed(7)
+    res = _check_flights(scs, ["default", "default", "paper"])
+    assert (res.mse_true_ned_m2 > 0).all()
+
+
+def test_airborne_flights_agree_with_the_single_vehicle_runs():
+    """The paper's set-up: in free flight at the first point, no ground; torch's trig too."""
+    scs = [load_scenario(n).with_duration(4.0).with_start("airborne") for n in ("nominal", "case_b")]
+    _check_flights(scs, ["paper", "default"], trig=TRIGS[-1])
+
+
+def test_the_batch_refuses_scenarios_that_cannot_share_a_clock():
+    a = load_scenario("nominal")
+    with pytest.raises(ValueError, match="control_rate_hz"):
+        BatchedSimulation([a, a.__class__(**{**a.__dict__, "control_rate_hz": 500.0})])
+    with pytest.raises(ValueError, match="start"):
+        BatchedSimulation([a, a.with_start("airborne")])
+    with pytest.raises(ValueError, match="gain sets"):
+        BatchedSimulation([a, a], ["default"] * 3)
