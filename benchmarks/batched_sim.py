@@ -33,8 +33,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from sim_bridge.batch import BatchedSimulation  # noqa: E402
-from sim_bridge.scenario import load_scenario  # noqa: E402
+from sim_bridge.batch import BatchedSimulation
+from sim_bridge.scenario import load_scenario
 
 
 def machine() -> str:
@@ -78,7 +78,7 @@ def ours(n: int, seconds: float, repeat: int, trig: str) -> tuple[float, float, 
             raise SystemExit(f"N = {n}: {int((~res.ok).sum())} vehicles stopped (diverged): benchmark invalid")
         return res
 
-    steps = int(round(seconds * sc.physics_rate_hz))
+    steps = round(seconds * sc.physics_rate_hz)
     walls, cpus = [], []
     for _ in range(repeat):
         sims.append(BatchedSimulation(scenarios, "default", trig=trig))
@@ -97,14 +97,18 @@ def rotorpy_rate(n: int, seconds: float, repeat: int, t_step: float = 0.01) -> t
         from rotorpy.simulate import simulate_batch
         from rotorpy.trajectories.hover_traj import BatchedHoverTraj
         from rotorpy.vehicles.hummingbird_params import quad_params
-        from rotorpy.vehicles.multirotor import BatchedMultirotor, BatchedMultirotorParams
+        from rotorpy.vehicles.multirotor import (
+            BatchedMultirotor,
+            BatchedMultirotorParams,
+        )
+        from rotorpy.wind.default_winds import BatchedNoWind
         from rotorpy.world import World
     except ImportError as exc:
         print(f"  rotorpy not installed: pip install .[bench]  ({exc})")
         return None
     device = torch.device("cpu")
     rng = np.random.default_rng(0)
-    steps = int(round(seconds / t_step))
+    round(seconds / t_step)
 
     def build():
         params = BatchedMultirotorParams([quad_params] * n, n, device)
@@ -129,8 +133,8 @@ def rotorpy_rate(n: int, seconds: float, repeat: int, t_step: float = 0.01) -> t
     for _ in range(repeat):
         world, init, vehicles, ctrl, traj, imu = build()
         t0, c0 = time.perf_counter(), time.process_time()
-        out = simulate_batch(world, init, vehicles, ctrl, traj, None, imu, np.full(n, seconds), t_step, 0.25,
-                             terminate=False)
+        out = simulate_batch(world, init, vehicles, ctrl, traj, BatchedNoWind(n), imu, np.full(n, seconds),
+                             t_step, 0.25, terminate=False)
         walls.append(time.perf_counter() - t0)
         cpus.append(time.process_time() - c0)
         done_steps = int(np.asarray(out[7]).max())

@@ -31,7 +31,7 @@ other at zero: 2·a·T_max,i (roll, pitch), 2·kτ·T_max,i (yaw). With the thru
 from __future__ import annotations
 
 import math
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 

@@ -39,8 +39,8 @@ operation of the derivative is one numpy call over the whole batch.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Sequence
 
 import numpy as np
 
@@ -58,6 +58,15 @@ from .wind import FT_PER_M, M_PER_FT, WIND_SCHEMA, DrydenGust
 _PI = math.pi
 _TWO_PI = 2.0 * math.pi
 _SQRT3 = math.sqrt(3.0)
+
+
+def numba_available() -> bool:
+    """Is the compiled backend (sim_bridge.batch_numba) installed? (``pip install .[fast]``)"""
+    try:
+        import numba  # noqa: F401
+    except ImportError:
+        return False
+    return True
 
 
 def _per_vehicle(params: Sequence[VehicleParams], name: str) -> np.ndarray:
@@ -83,17 +92,29 @@ class BatchedQuadrotor:
                  pos_ned_m: np.ndarray | Sequence[Sequence[float]] | None = None,
                  yaw_rad: np.ndarray | Sequence[float] | float = 0.0,
                  ground: bool | Sequence[bool] = True, rotor_reaction_torque: bool = True,
-                 trig: str = "numpy"):
-        """``trig``: who computes the sin/cos of the attitude in the derivative, half its cost:
-        "numpy" (libm's, the same numbers as the scalar plant's math.sin) or "torch" (its
-        vectorised SLEEF kernels, within 1 ulp of libm and 3-5× faster on a (3, N) array;
-        torch must be installed: the dev/train extra)."""
+                 trig: str = "numpy", backend: str = "auto"):
+        """``backend``: "numba" (one compiled loop over the vehicles, sim_bridge.batch_numba;
+        ``pip install .[fast]``), "numpy" (array operations), or "auto" (numba where it is
+        installed). ``trig`` (numpy backend): who computes the sin/cos of the attitude, half
+        of the numpy derivative's cost: "numpy" (libm's, the scalar plant's numbers) or
+        "torch" (its vectorised SLEEF kernels, within 1 ulp of libm, ~2× faster on (3, N))."""
         params = list(params)
+        if backend not in ("auto", "numpy", "numba"):
+            raise ValueError(f"backend must be auto, numpy or numba, got {backend!r}")
+        if backend == "auto":
+            backend = "numba" if numba_available() else "numpy"
+        self.backend = backend
+        if backend == "numba":
+            # the optional accelerator, imported only when asked for
+            from . import batch_numba
+
+            self._kernel = batch_numba.step_batch
         if trig not in ("numpy", "torch"):
             raise ValueError(f"trig must be numpy or torch, got {trig!r}")
         self.trig = trig
         if trig == "torch":
-            import torch  # noqa: PLC0415  (optional: only this accelerator needs it)
+            # optional: only this accelerator needs torch
+            import torch
 
             self._torch = torch
             self._sin_t = torch.empty((3, len(params)), dtype=torch.float64)
@@ -124,13 +145,17 @@ class BatchedQuadrotor:
         # allocation × b per vehicle, (4 wrench rows, 4 rotors, N), as Quadrotor._alloc
         self._alloc = np.stack([p.thrust_coeff_n_s2 * Mixer(p).A for p in params], axis=2)
         self._spin = np.array(ROTOR_SPIN, dtype=float)[:, None]
+        self._spin_flat = np.array(ROTOR_SPIN, dtype=float)
         tau = _per_vehicle(params, "motor_time_constant_s")
         self._lag = tau > 0.0
-        with np.errstate(divide="ignore"):
-            self._e_half = np.where(self._lag, np.exp(-0.5 * self.dt_s / np.where(self._lag, tau, 1.0)), 0.0)
-            self._e_full = np.where(self._lag, np.exp(-self.dt_s / np.where(self._lag, tau, 1.0)), 0.0)
-            # −ḣ: the motors' reaction while they accelerate the rotors (I_r/τ_m), 0 without a lag
-            self._k_react = np.where(self._lag & rotor_reaction_torque, self._ir / np.where(self._lag, tau, 1.0), 0.0)
+        self._all_lag = bool(self._lag.all())
+        # the lag's factors with math.exp, as the scalar plant forms them (numpy's exp may differ by an ulp)
+        self._e_half = np.array([math.exp(-0.5 * self.dt_s / t) if t > 0.0 else 0.0 for t in tau])
+        self._e_full = np.array([math.exp(-self.dt_s / t) if t > 0.0 else 0.0 for t in tau])
+        # −ḣ: the motors' reaction while they accelerate the rotors (I_r/τ_m), 0 without a lag
+        self._k_react = np.array([ir / t if (t > 0.0 and rotor_reaction_torque) else 0.0
+                                  for ir, t in zip(self._ir, tau)])
+        self._inertia = np.stack((self._ix, self._iy, self._iz))
         self._w_min = _per_vehicle(params, "rotor_speed_min_rad_s")
         self._w_max = _per_vehicle(params, "rotor_speed_max_rad_s")
         self._fric = math.exp(-self.dt_s / GROUND_FRICTION_TIME_S)
@@ -176,15 +201,16 @@ class BatchedQuadrotor:
         self._rt_end = None   # new targets: the last step's end terms no longer apply
 
     def _rotor_terms(self, w: np.ndarray):
-        """(T, τx, τy, τz − ḣ, h) from the rotor speeds (4, N) and the held targets."""
+        """(T, τx, τy, τz − ḣ, h) from the rotor speeds (..., 4, N) and the held targets, each
+        (..., N): several stages' speeds stacked on a leading axis cost one set of calls."""
         s = w * w
-        pw = self._alloc * s[None, :, :]
-        wrench = pw[:, 0] + pw[:, 1] + pw[:, 2] + pw[:, 3]
+        pw = self._alloc * s[..., None, :, :]
+        wrench = pw[..., 0, :] + pw[..., 1, :] + pw[..., 2, :] + pw[..., 3, :]
         sw = self._spin * w
-        h = self._ir * (sw[0] + sw[1] + sw[2] + sw[3])
+        h = self._ir * (sw[..., 0, :] + sw[..., 1, :] + sw[..., 2, :] + sw[..., 3, :])
         dw = self._spin * (self.omega_cmd - w)
-        tz = wrench[3] - self._k_react * (dw[0] + dw[1] + dw[2] + dw[3])
-        return wrench[0], wrench[1], wrench[2], tz, h
+        tz = wrench[..., 3, :] - self._k_react * (dw[..., 0, :] + dw[..., 1, :] + dw[..., 2, :] + dw[..., 3, :])
+        return wrench[..., 0, :], wrench[..., 1, :], wrench[..., 2, :], tz, h
 
     def _deriv(self, x: np.ndarray, rt, wind: np.ndarray) -> np.ndarray:
         """The state derivative (12, N), ``Quadrotor._deriv``'s operations row by row."""
@@ -222,16 +248,28 @@ class BatchedQuadrotor:
 
     def step(self, wind_ned_m_s: np.ndarray) -> None:
         """Advance ``dt_s`` in the wind (3, N) [m/s], the held commands."""
+        if self.backend == "numba":
+            self._step_numba(wind_ned_m_s)
+            return
         dt = self.dt_s
         w0 = self.omega
         wc = self.omega_cmd
-        lag = self._lag
-        w_half = np.where(lag, wc + (w0 - wc) * self._e_half, wc)
-        w_end = np.where(lag, wc + (w0 - wc) * self._e_full, wc)
-        w_start = np.where(lag, w0, wc)
+        # the motors' exact lag at the RK4 stage times h/2 and h (none: the rotors jump)
+        d = w0 - wc
+        w_stages = np.empty((2,) + w0.shape)
+        np.add(wc, d * self._e_half, out=w_stages[0])
+        np.add(wc, d * self._e_full, out=w_stages[1])
+        if self._all_lag:
+            w_start = w0
+        else:
+            lag = self._lag
+            w_stages = np.where(lag, w_stages, wc)
+            w_start = np.where(lag, w0, wc)
+        w_end = w_stages[1]
         rt0 = self._rt_end if self._rt_end is not None else self._rotor_terms(w_start)
-        rth = self._rotor_terms(w_half)
-        rt1 = self._rotor_terms(w_end)
+        rts = self._rotor_terms(w_stages)
+        rth = tuple(v[0] for v in rts)
+        rt1 = tuple(v[1] for v in rts)
         x0 = self.x
         hh = 0.5 * dt
         k1 = self._deriv(x0, rt0, wind_ned_m_s)
@@ -274,6 +312,17 @@ class BatchedQuadrotor:
         self._rt_end = rt1
         self.steps += 1
         self.t_s = self.steps * dt
+
+    def _step_numba(self, wind: np.ndarray) -> None:
+        newly = np.zeros(self.n, dtype=bool)
+        self._kernel(self.x, self.omega, self.omega_cmd, self.on_ground, self.alive, self.ground,
+                     np.ascontiguousarray(wind, dtype=float), self._alloc, self._spin_flat, self._ir,
+                     self._k_react, self._lag, self._e_half, self._e_full, self._inv_m, self._m, self._g, self._c1,
+                     self._c2, self._inertia, self._cr, self.dt_s, self._fric, self._level, THETA_LIMIT_RAD, newly)
+        self.steps += 1
+        self.t_s = self.steps * self.dt_s
+        if newly.any():
+            self.diverged_at_s[newly] = self.t_s
 
     def _lifts_off(self, x: np.ndarray, thrust: np.ndarray, wind: np.ndarray) -> np.ndarray:
         """On the ground: does the net vertical force point up? (``Quadrotor._lifts_off``)"""
@@ -516,10 +565,10 @@ class BatchedSimulation:
     """
 
     def __init__(self, scenarios: Sequence, gains: Gains | str | Sequence[Gains | str] | None = None,
-                 vehicle: VehicleParams | None = None, trig: str = "numpy"):
+                 vehicle: VehicleParams | None = None, trig: str = "numpy", backend: str = "auto"):
         """``gains``: one gain set (name, path or :class:`Gains`) for all, or one per scenario.
-        ``vehicle``: the controllers' nominal vehicle (default the scenarios'). ``trig``: see
-        :class:`BatchedQuadrotor`."""
+        ``vehicle``: the controllers' nominal vehicle (default the scenarios'). ``trig``,
+        ``backend``: the plant's, see :class:`BatchedQuadrotor`."""
         scenarios = list(scenarios)
         if not scenarios:
             raise ValueError("a batch needs at least one scenario")
@@ -541,11 +590,11 @@ class BatchedSimulation:
         self.steps_per_cycle = integer_ratio(s0.physics_rate_hz, s0.control_rate_hz, "physics_rate_hz",
                                              "control_rate_hz", s0.source)
         self.airborne = s0.start == "airborne"
-        self.n_cycles = int(round(float(s0.duration_s) * s0.control_rate_hz))
+        self.n_cycles = round(float(s0.duration_s) * s0.control_rate_hz)
         self.plant = BatchedQuadrotor([s.plant_params(nominal) for s in scenarios], self.physics_dt_s,
                                       pos_ned_m=[s.initial["pos_ned_m"] for s in scenarios],
                                       yaw_rad=[s.initial["yaw_rad"] for s in scenarios],
-                                      ground=not self.airborne, trig=trig)
+                                      ground=not self.airborne, trig=trig, backend=backend)
         self.wind = BatchedWind([s.wind for s in scenarios],
                                 [s.rng("wind") if s.wind.get("gusts") else None for s in scenarios])
         self.sensors = BatchedSensors([s.noise for s in scenarios], [s.rng("sensors") for s in scenarios])

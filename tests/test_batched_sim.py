@@ -40,7 +40,13 @@ from companion.control.ndi_ftsmc_batch import BatchedNdiFtsmc
 from companion.messages import Measurement, TrajectoryPoint
 from companion.mixer import Mixer, motor_commands_batch
 from companion.vehicle import load_vehicle
-from sim_bridge.batch import BatchedQuadrotor, BatchedSensors, BatchedSimulation, BatchedWind
+from sim_bridge.batch import (
+    BatchedQuadrotor,
+    BatchedSensors,
+    BatchedSimulation,
+    BatchedWind,
+    numba_available,
+)
 from sim_bridge.dynamics import PlantDivergedError, Quadrotor
 from sim_bridge.runner import mse_table, run_closed_loop
 from sim_bridge.scenario import load_scenario
@@ -57,6 +63,8 @@ try:
     TRIGS = ("numpy", "torch")
 except ImportError:   # the dev extra installs torch; without it only numpy's trig is tested
     TRIGS = ("numpy",)
+#: the plant's implementations: (backend, trig); the dev extra installs numba and torch
+PLANTS = [("numpy", t) for t in TRIGS] + ([("numba", "numpy")] if numba_available() else [])
 
 
 @pytest.fixture(scope="module")
@@ -85,15 +93,15 @@ def _plant_cases(f450):
     cases = []
     for i in range(6):
         params = f450.perturbed(0.05 * i)
-        cases.append(dict(params=params, pos=(rng.uniform(-5, 5), rng.uniform(-5, 5), -rng.uniform(1, 10)),
-                          euler=tuple(rng.uniform(-0.5, 0.5, 3)), vel=tuple(rng.uniform(-3, 3, 3)),
-                          rates=tuple(rng.uniform(-2, 2, 3)), omega=tuple(rng.uniform(300, 700, 4)),
-                          u=tuple(rng.uniform(0.1, 0.9, 4)), wind=tuple(rng.uniform(-6, 6, 3))))
-    cases.append(dict(params=f450, pos=(1.0, 2.0, 0.0), u=(0.1, 0.1, 0.1, 0.1), wind=(1.0, 0.0, 0.0)))
-    cases.append(dict(params=f450, pos=(1.0, 2.0, 0.0), omega=(800.0,) * 4, u=(0.9, 0.9, 0.9, 0.9),
-                      wind=(0.0, 1.0, 0.0)))
-    cases.append(dict(params=f450, pos=(0.0, 0.0, -1e-4), vel=(0.5, 0.0, 1.0), euler=(0.1, 0.0, 3.1),
-                      rates=(0.0, 0.0, 2.0), u=(0.0, 0.0, 0.0, 0.0), wind=(0.0, 0.0, 0.0)))
+        cases.append({"params": params, "pos": (rng.uniform(-5, 5), rng.uniform(-5, 5), -rng.uniform(1, 10)),
+                      "euler": tuple(rng.uniform(-0.5, 0.5, 3)), "vel": tuple(rng.uniform(-3, 3, 3)),
+                      "rates": tuple(rng.uniform(-2, 2, 3)), "omega": tuple(rng.uniform(300, 700, 4)),
+                      "u": tuple(rng.uniform(0.1, 0.9, 4)), "wind": tuple(rng.uniform(-6, 6, 3))})
+    cases.append({"params": f450, "pos": (1.0, 2.0, 0.0), "u": (0.1, 0.1, 0.1, 0.1), "wind": (1.0, 0.0, 0.0)})
+    cases.append({"params": f450, "pos": (1.0, 2.0, 0.0), "omega": (800.0,) * 4, "u": (0.9, 0.9, 0.9, 0.9),
+                  "wind": (0.0, 1.0, 0.0)})
+    cases.append({"params": f450, "pos": (0.0, 0.0, -1e-4), "vel": (0.5, 0.0, 1.0), "euler": (0.1, 0.0, 3.1),
+                  "rates": (0.0, 0.0, 2.0), "u": (0.0, 0.0, 0.0, 0.0), "wind": (0.0, 0.0, 0.0)})
     return cases
 
 
@@ -112,11 +120,12 @@ def _state_of(q: Quadrotor) -> np.ndarray:
     return np.array([*s.pos_ned_m, *s.vel_ned_m_s, *s.euler_rad, *s.rates_frd_rad_s])
 
 
-@pytest.mark.parametrize("trig", TRIGS)
-def test_one_plant_step_agrees_with_the_scalar_plant(f450, trig):
+@pytest.mark.parametrize(("backend", "trig"), PLANTS)
+def test_one_plant_step_agrees_with_the_scalar_plant(f450, backend, trig):
     cases = _plant_cases(f450)
     scalars = [_scalar_plant(c) for c in cases]
-    batch = BatchedQuadrotor([c["params"] for c in cases], 0.001, pos_ned_m=[c["pos"] for c in cases], trig=trig)
+    batch = BatchedQuadrotor([c["params"] for c in cases], 0.001, pos_ned_m=[c["pos"] for c in cases], trig=trig,
+                             backend=backend)
     # the scalar plants' starting states (tilted, moving, rotor speeds) into the batch
     batch.x = np.array([_state_of(q) for q in scalars]).T.copy()
     batch.omega = np.array([q.state.rotor_speeds_rad_s for q in scalars]).T.copy()
@@ -136,10 +145,11 @@ def test_one_plant_step_agrees_with_the_scalar_plant(f450, trig):
     assert batch.on_ground[6] and not batch.on_ground[7] and batch.on_ground[8]   # rest, lift-off, touchdown
 
 
-def test_a_flipping_vehicle_is_stopped_and_reported_the_others_fly_on(f450):
+@pytest.mark.parametrize("backend", [b for b, t in PLANTS if t == "numpy"])
+def test_a_flipping_vehicle_is_stopped_and_reported_the_others_fly_on(f450, backend):
     flip = (1.0, 0.0, 1.0, 0.0)       # front rotors only: pitches up past 89°
     hover = (f450.hover_thrust_normalised,) * 4
-    batch = BatchedQuadrotor([f450, f450], 0.001, pos_ned_m=[(0, 0, -50), (0, 0, -50)])
+    batch = BatchedQuadrotor([f450, f450], 0.001, pos_ned_m=[(0, 0, -50), (0, 0, -50)], backend=backend)
     batch.set_commands(np.array([flip, hover]).T)
     single = Quadrotor(f450, 0.001, pos_ned_m=(0, 0, -50))
     t_flip = None
@@ -186,7 +196,7 @@ def test_sensor_noise_is_the_scalar_sensors_per_vehicle():
     sensors = [s.make_sensors() for s in scs]
     batch = BatchedSensors([s.noise for s in scs], [s.rng("sensors") for s in scs])
     rng = np.random.default_rng(4)
-    for k in range(1500):           # across a refill of the block streams
+    for k in range(600):            # across two refills of the block streams (256 measurements each)
         x = rng.uniform(-3, 3, (12, len(scs)))
         got = batch.measure(x)
         for i, sen in enumerate(sensors):
@@ -241,8 +251,8 @@ def _flight_states(log) -> np.ndarray:
     return np.concatenate([log["pos"], log["vel"], log["euler"], log["rates"]], axis=1)
 
 
-def _check_flights(scenarios, gains, trig="numpy"):
-    res = BatchedSimulation(scenarios, gains, trig=trig).run(record=True)
+def _check_flights(scenarios, gains, backend, trig="numpy"):
+    res = BatchedSimulation(scenarios, gains, trig=trig, backend=backend).run(record=True)
     assert res.ok.all()
     for i, sc in enumerate(scenarios):
         nominal = sc.nominal_vehicle()
@@ -265,14 +275,15 @@ def test_whole_flights_from_the_ground_agree_with_the_single_vehicle_runs():
     wind, gusts, noise), the default and the paper gains, 10 s each, in one batch."""
     scs = [load_scenario(n).with_duration(FLIGHT_S) for n in ("nominal", "case_c", "case_a")]
     scs[2] = scs[2].with_seed(7)
-    res = _check_flights(scs, ["default", "default", "paper"])
+    res = _check_flights(scs, ["default", "default", "paper"], PLANTS[-1][0])   # numba where installed
     assert (res.mse_true_ned_m2 > 0).all()
 
 
 def test_airborne_flights_agree_with_the_single_vehicle_runs():
-    """The paper's set-up: in free flight at the first point, no ground; torch's trig too."""
+    """The paper's set-up: in free flight at the first point, no ground; the numpy plant
+    (with torch's trig where installed)."""
     scs = [load_scenario(n).with_duration(4.0).with_start("airborne") for n in ("nominal", "case_b")]
-    _check_flights(scs, ["paper", "default"], trig=TRIGS[-1])
+    _check_flights(scs, ["paper", "default"], "numpy", trig=TRIGS[-1])
 
 
 def test_the_batch_refuses_scenarios_that_cannot_share_a_clock():

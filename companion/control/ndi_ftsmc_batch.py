@@ -25,7 +25,7 @@ Pure numpy: no MAVLink, no asyncio (the import contract of pyproject.toml).
 from __future__ import annotations
 
 import math
-from typing import Sequence
+from collections.abc import Sequence
 
 import numpy as np
 
