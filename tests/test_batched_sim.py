@@ -17,13 +17,14 @@ Tolerances, and why:
   is the precision the gust model has, not a difference of the models;
 * a whole flight (10 s of the nominal scenario with the take-off from the ground, Case A
   and Case C with their perturbed plant, wind, Dryden gusts and noise, two gain sets; and
-  the paper's airborne start): position ≤ 1e-7 m, attitude ≤ 1e-7 rad, body rates ≤ 1e-5
-  rad/s at every control instant, the MSE to 1e-6 relative. Measured: ≤ 3e-13 m,
-  ≤ 5e-14 rad, ≤ 2e-12 rad/s over 10 s (20 s: 1.2e-11 m, 1.8e-9 rad/s with the paper
-  gains in Case A). A ulp-level difference grows through the closed loop (the rates most:
-  the attitude loop's gain is high, and the wind's and the noise's streams are the same but
-  the state they act on differs by the ulps), so the flight tolerances sit 10⁴-10⁶ above the
-  measured errors: far below anything a tuner can see (MSE ~1e-4 m²), far above chaos.
+  4 s of the paper's airborne start): position ≤ 1e-7 m, attitude ≤ 1e-7 rad, body rates
+  ≤ 1e-5 rad/s at every control instant, the MSE to 1e-6 relative. Measured (2026-12-17):
+  nominal 1.8e-15 m, 8.8e-15 rad, 1.9e-13 rad/s; Case C 5.6e-14 m, 1.9e-13 rad, 1.6e-12
+  rad/s; Case A with the paper gains (the least damped) 8.5e-12 m, 7.5e-11 rad, 1.8e-9
+  rad/s; the MSE within 4e-12 relative. A ulp-level difference grows through the closed
+  loop (the rates most: the attitude loop's gain is high), so the flight tolerances sit
+  ~5000× above the largest measured error: far below anything a tuner can see (MSE
+  ~1e-4 m²), with room for the growth over other seeds and gains.
 
 Budget: ~15 s for the module on the shared 2-core machine.
 """
