@@ -1,13 +1,16 @@
 """Batched simulator speed: vehicle-steps per second with the controller in the loop, ours
 against rotorpy's batched simulator at the same N, in the same run.
 
-    .venv/bin/python benchmarks/batched_sim.py [--n 1 64 256 1024] [--repeat 3] [--no-rotorpy]
+    .venv/bin/python benchmarks/batched_sim.py [--n 1 64 256 1024] [--repeat 3] [--plant numba numpy]
+        [--no-rotorpy]
 
 Ours (sim_bridge.batch.BatchedSimulation): N vehicles of Case C (15 % heavier plant, 8 m/s
 wind with Dryden gusts, gyro and z noise), one seed each, started in the air (the paper's
 set-up, so that every step integrates; on the ground the plant skips RK4), 1 kHz RK4
 physics, the NDI-FTSMC at 250 Hz with the mixer's desaturation. A vehicle-step is one
-physics step of one vehicle, controller included at its rate.
+physics step of one vehicle, controller included at its rate. The plant's step compiled
+(``numba``, ``pip install .[fast]``) and as numpy array operations (``numpy``); the
+controller, wind and sensors are numpy in both.
 
 rotorpy (PyPI ``rotorpy``, ``pip install .[bench]``): ``rotorpy.simulate.simulate_batch``
 with ``BatchedMultirotor`` (its RK4, ``integrator="rk4"``, motor speeds commanded),
@@ -33,7 +36,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from sim_bridge.batch import BatchedSimulation
+from sim_bridge.batch import BatchedSimulation, numba_available
 from sim_bridge.scenario import load_scenario
 
 
@@ -64,7 +67,7 @@ def best(fn, repeat: int) -> tuple[float, float]:
     return min(wall), min(cpu)
 
 
-def ours(n: int, seconds: float, repeat: int, trig: str) -> tuple[float, float, int]:
+def ours(n: int, seconds: float, repeat: int, plant: str) -> tuple[float, float, int]:
     """(vehicle-steps/s wall, per CPU second, steps) of our batched closed loop."""
     sc = load_scenario("case_c").with_start("airborne").with_duration(seconds)
     scenarios = [sc.with_seed(2024 + i) for i in range(n)]
@@ -81,7 +84,8 @@ def ours(n: int, seconds: float, repeat: int, trig: str) -> tuple[float, float, 
     steps = round(seconds * sc.physics_rate_hz)
     walls, cpus = [], []
     for _ in range(repeat):
-        sims.append(BatchedSimulation(scenarios, "default", trig=trig))
+        backend, _, trig = plant.partition("+")
+        sims.append(BatchedSimulation(scenarios, "default", backend=backend, trig=trig or "numpy"))
         w, c = best(run, 1)
         walls.append(w)
         cpus.append(c)
@@ -147,33 +151,41 @@ def main() -> int:
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--seconds", type=float, default=None,
                     help="simulated seconds per run (default 2 s below N = 256, else 1 s)")
-    ap.add_argument("--trig", choices=("numpy", "torch", "both"), default="both",
-                    help="sin/cos of the plant: numpy's (libm, the default) or torch's (SLEEF)")
+    ap.add_argument("--plant", nargs="+", default=None, choices=("numba", "numpy", "numpy+torch"),
+                    help="our plant's backends to measure (default numba and numpy, where installed): "
+                         "numpy+torch is the numpy plant with torch's sin/cos")
     ap.add_argument("--no-rotorpy", action="store_true")
     ap.add_argument("--torch-threads", type=int, default=1)
     a = ap.parse_args()
-    trigs = ("numpy", "torch") if a.trig == "both" else (a.trig,)
+    plants = a.plant or (["numba"] if numba_available() else []) + ["numpy"]
+    if "numba" in plants and not numba_available():
+        raise SystemExit("numba not installed: pip install .[fast]")
     try:
         import torch
 
         torch.set_num_threads(a.torch_threads)
     except ImportError:
-        trigs = tuple(t for t in trigs if t != "torch")
+        if "numpy+torch" in plants:
+            raise SystemExit("torch not installed: pip install .[train]") from None
+    if "numba" in plants:
+        from sim_bridge.batch_numba import warm_up
+
+        warm_up()   # compile (or load numba's cache) before anything is timed
     print(f"machine: {machine()}; load average before: {load()}")
     print("ours: Case C airborne, 1 kHz RK4, NDI-FTSMC 250 Hz, wind + Dryden gusts + noise, one seed per vehicle")
-    print("rotorpy: simulate_batch, BatchedMultirotor RK4, BatchedSE3Control every 0.01 s step, hover, no wind")
-    print(f"{'N':>6} {'ours (' + '/'.join(trigs) + ') veh-steps/s wall [CPU]':>52} {'rotorpy wall [CPU]':>24} {'ratio (wall)':>14}")
+    print("rotorpy 3.0: simulate_batch, BatchedMultirotor RK4, BatchedSE3Control every 0.01 s step, hover, no wind")
+    print("vehicle-steps/s, best of", a.repeat, "runs: wall [per CPU second]; ratio = ours / rotorpy (wall)")
+    head = "".join(f"{'ours ' + p:>26}" for p in plants) + f"{'rotorpy':>26}" + "".join(
+        f"{p + '/rotorpy':>20}" for p in plants)
+    print(f"{'N':>6}{head}")
     for n in a.n:
         secs = a.seconds if a.seconds is not None else (2.0 if n < 256 else 1.0)
-        cols = []
-        for trig in trigs:
-            w, c, _ = ours(n, secs, a.repeat, trig)
-            cols.append((w, c))
+        cols = [ours(n, secs, a.repeat, p)[:2] for p in plants]
         rp = None if a.no_rotorpy else rotorpy_rate(n, secs, a.repeat)
-        ours_txt = "  ".join(f"{w:9.3g} [{c:9.3g}]" for w, c in cols)
-        rp_txt = f"{rp[0]:9.3g} [{rp[1]:9.3g}]" if rp else "-"
-        ratio = "  ".join(f"{w / rp[0]:6.1f}x" for w, _ in cols) if rp else "-"
-        print(f"{n:>6} {ours_txt:>52} {rp_txt:>24} {ratio:>14}", flush=True)
+        line = "".join(f"{w:>14.3g} [{c:>9.3g}]" for w, c in cols)
+        line += f"{rp[0]:>14.3g} [{rp[1]:>9.3g}]" if rp else f"{'-':>26}"
+        line += "".join(f"{(w / rp[0] if rp else float('nan')):>19.1f}x" for w, _ in cols)
+        print(f"{n:>6}{line}", flush=True)
     print(f"load average after: {load()}")
     return 0
 

@@ -34,6 +34,11 @@ control rate, flight logs.
 State layout: ``x`` is (12, N): rows n, e, d, v_n, v_e, v_d, φ, θ, ψ, p, q, r (SI, NED/FRD);
 ``omega`` (4, N) the rotor speeds [rad/s] in PX4's order. Rows are contiguous, so each
 operation of the derivative is one numpy call over the whole batch.
+
+The plant's step has two implementations with the same numbers: numpy array operations,
+and one compiled loop over the vehicles (sim_bridge/batch_numba.py, numba; the default where
+numba is installed, ``pip install .[fast]``; ~2.3× faster at N = 1024). Measured speed and
+agreement: docs/performance.md, "Batched simulator".
 """
 
 from __future__ import annotations

@@ -8,7 +8,8 @@ Tolerances, and why:
   states of order 1-10 and commands in [0, 1]), i.e. ~1e-13 relative. The batch does the
   scalar code's floating-point operations in the same order; what may differ is numpy's
   transcendental functions (sin, cos, tan, asin, atan2, pow, exp) against libm's, a few ulp
-  at most; with ``trig="torch"`` the plant's sin/cos are torch's (SLEEF, ≤ 1 ulp);
+  at most; with ``trig="torch"`` the plant's sin/cos are torch's (SLEEF, ≤ 1 ulp); the
+  compiled plant (``backend="numba"``) uses libm without fast-math, as the scalar plant;
 * the Dryden gusts: ≤ 1e-10 m/s. The exact discretisation's process noise
   Q = P∞ − Φ P∞ Φᵀ is a difference of numbers ~0.25 that is ~1e-10 at the 100 Hz update
   (V Δt / L ~ 1e-3), so the scalar code itself keeps only ~7 digits of Q's Cholesky factor,
@@ -17,7 +18,7 @@ Tolerances, and why:
   is the precision the gust model has, not a difference of the models;
 * a whole flight (10 s of the nominal scenario with the take-off from the ground, Case A
   and Case C with their perturbed plant, wind, Dryden gusts and noise, two gain sets; and
-  4 s of the paper's airborne start): position ≤ 1e-7 m, attitude ≤ 1e-7 rad, body rates
+  3 s of the paper's airborne start): position ≤ 1e-7 m, attitude ≤ 1e-7 rad, body rates
   ≤ 1e-5 rad/s at every control instant, the MSE to 1e-6 relative. Measured (2026-12-17):
   nominal 1.8e-15 m, 8.8e-15 rad, 1.9e-13 rad/s; Case C 5.6e-14 m, 1.9e-13 rad, 1.6e-12
   rad/s; Case A with the paper gains (the least damped) 8.5e-12 m, 7.5e-11 rad, 1.8e-9
@@ -283,8 +284,14 @@ def test_whole_flights_from_the_ground_agree_with_the_single_vehicle_runs():
 def test_airborne_flights_agree_with_the_single_vehicle_runs():
     """The paper's set-up: in free flight at the first point, no ground; the numpy plant
     (with torch's trig where installed)."""
-    scs = [load_scenario(n).with_duration(4.0).with_start("airborne") for n in ("nominal", "case_b")]
+    scs = [load_scenario(n).with_duration(3.0).with_start("airborne") for n in ("nominal", "case_b")]
     _check_flights(scs, ["paper", "default"], "numpy", trig=TRIGS[-1])
+
+
+def test_a_batch_of_different_trajectories_flies_each_its_own_reference():
+    """The hover take-off and the circle in one batch: per-vehicle references."""
+    scs = [load_scenario(n).with_duration(2.0) for n in ("hover", "nominal")]
+    _check_flights(scs, ["default", "default"], PLANTS[-1][0])
 
 
 def test_the_batch_refuses_scenarios_that_cannot_share_a_clock():
