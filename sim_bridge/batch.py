@@ -49,8 +49,10 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from companion.control.gains import Gains
+from companion.control.gains import Gains, load_gains
 from companion.control.ndi_ftsmc_batch import BatchedNdiFtsmc
+from companion.estimation import build_observer
+from companion.estimation.observer_batch import BatchedNNObserver
 from companion.mixer import ROTOR_SPIN, Mixer
 from companion.vehicle import VehicleParams
 
@@ -552,6 +554,9 @@ class BatchResult:
     #: the true state at every control instant (cycles, 12, N), if recorded
     states: np.ndarray | None = None
     times_s: np.ndarray | None = None
+    #: with an observer: per vehicle the control cycle at which its health monitor tripped
+    #: (None: healthy throughout); the vehicle flew on the fallback estimator from there
+    observer_trip_cycle: list | None = None
 
     @property
     def mse_true_paper(self) -> np.ndarray:
@@ -570,10 +575,14 @@ class BatchedSimulation:
     """
 
     def __init__(self, scenarios: Sequence, gains: Gains | str | Sequence[Gains | str] | None = None,
-                 vehicle: VehicleParams | None = None, trig: str = "numpy", backend: str = "auto"):
+                 vehicle: VehicleParams | None = None, trig: str = "numpy", backend: str = "auto",
+                 observer: str = "none"):
         """``gains``: one gain set (name, path or :class:`Gains`) for all, or one per scenario.
         ``vehicle``: the controllers' nominal vehicle (default the scenarios'). ``trig``,
-        ``backend``: the plant's, see :class:`BatchedQuadrotor`."""
+        ``backend``: the plant's, see :class:`BatchedQuadrotor`. ``observer``: "none" (the
+        controller flies on the measured attitude and gyro, ``NdiFtsmc(observer=None)``),
+        "mlnn" (the paper's scheme, ``make_ndi_ftsmc(..., variant="mlnn")``: the gains file's
+        observer section and model) or "slnn" (the single-layer network)."""
         scenarios = list(scenarios)
         if not scenarios:
             raise ValueError("a batch needs at least one scenario")
@@ -603,7 +612,9 @@ class BatchedSimulation:
         self.wind = BatchedWind([s.wind for s in scenarios],
                                 [s.rng("wind") if s.wind.get("gusts") else None for s in scenarios])
         self.sensors = BatchedSensors([s.noise for s in scenarios], [s.rng("sensors") for s in scenarios])
-        self.controller = BatchedNdiFtsmc(nominal, gains, n)
+        self.observer_variant = observer
+        obs = None if observer == "none" else BatchedNNObserver(self._observers(gains, nominal, observer))
+        self.controller = BatchedNdiFtsmc(nominal, gains, n, observer=obs)
         # one reference per distinct trajectory (sampled once per control instant)
         keys: dict[str, int] = {}
         self._traj_of = np.empty(n, dtype=int)
@@ -614,6 +625,30 @@ class BatchedSimulation:
                 keys[key] = len(self._trajs)
                 self._trajs.append(s.make_trajectory())
             self._traj_of[i] = keys[key]
+
+    def _observers(self, gains, nominal: VehicleParams, variant: str) -> list:
+        """One NNObserver per vehicle as make_ndi_ftsmc builds it (one per distinct gain set:
+        the batch copies their pre-trained weights)."""
+        if variant not in ("mlnn", "slnn"):
+            raise ValueError(f"observer must be none, mlnn or slnn, got {variant!r}")
+        if gains is None or isinstance(gains, (Gains, str)):
+            gains = [gains] * self.n
+        if len(gains) != self.n:
+            raise ValueError(f"{len(gains)} gain sets for {self.n} vehicles")
+        built: dict = {}
+        out = []
+        for g in gains:
+            key = g if isinstance(g, str) or g is None else id(g)
+            if key not in built:
+                gg = g if isinstance(g, Gains) else load_gains(g)
+                cfg = dict(gg.observer or {})
+                if variant == "slnn":
+                    cfg["model"] = "slnn_f450"
+                else:
+                    cfg.setdefault("model", "mlnn_f450")
+                built[key] = build_observer(cfg, nominal, gg.source)
+            out.append(built[key])
+        return out
 
     def _reference(self, t_s: float):
         """The references at ``t_s``: position, velocity, acceleration as (3, 1) when the batch
@@ -634,13 +669,15 @@ class BatchedSimulation:
         plant, wind, sensors, ctrl = self.plant, self.wind, self.sensors, self.controller
         n_cycles = self.n_cycles if n_cycles is None else int(n_cycles)
         meas = sensors.measure(plant.x)
-        ctrl.reset(meas[0:3], plant.t_s, in_air=self.airborne)
+        ctrl.reset(meas[0:3], plant.t_s, in_air=self.airborne, euler_rad=meas[6:9], gyro_rad_s=meas[9:12])
         sq = np.zeros((3, self.n))
         counted = np.zeros(self.n)
         states = np.empty((n_cycles, 12, self.n)) if record else None
         times = np.arange(n_cycles) * self.control_dt_s if record else None
         alive = np.ones(self.n, dtype=bool)
         spc = self.steps_per_cycle
+        obs = ctrl.observer
+        trip_cycle = np.full(self.n, -1)
         for k in range(n_cycles):
             t_k = k * self.control_dt_s
             rp, rv, ra, yaw, yaw_rate = self._reference(t_k)
@@ -653,6 +690,8 @@ class BatchedSimulation:
             sq += np.where(alive, err * err, 0.0)
             counted += alive
             u = ctrl.update(plant.t_s, meas[0:3], meas[3:6], meas[6:9], meas[9:12], rp, rv, ra, yaw, yaw_rate)
+            if obs is not None:
+                trip_cycle[~obs.healthy & (trip_cycle < 0)] = k
             if ctrl.faulted.any():
                 # the scalar runner would fly a fallback setpoint here; the batch stops the vehicle
                 newly = ctrl.faulted & plant.alive
@@ -665,5 +704,6 @@ class BatchedSimulation:
         ok = plant.alive & ~ctrl.faulted
         with np.errstate(invalid="ignore", divide="ignore"):
             mse = (sq / counted).T
+        trips = None if obs is None else [int(c) if c >= 0 else None for c in trip_cycle]
         return BatchResult(mse, plant.x.copy(), plant.omega.copy(), ok, plant.diverged_at_s.copy(),
-                           n_cycles, plant.steps, states, times)
+                           n_cycles, plant.steps, states, times, trips)

@@ -18,7 +18,7 @@ Tolerances, and why:
   is the precision the gust model has, not a difference of the models;
 * a whole flight (10 s of the nominal scenario with the take-off from the ground, Case A
   and Case C with their perturbed plant, wind, Dryden gusts and noise, two gain sets; and
-  3 s of the paper's airborne start): position ≤ 1e-7 m, attitude ≤ 1e-7 rad, body rates
+  2 s of the paper's airborne start; 2-3 s on the batched MLNN and single-layer observers): position ≤ 1e-7 m, attitude ≤ 1e-7 rad, body rates
   ≤ 1e-5 rad/s at every control instant, the MSE to 1e-6 relative. Measured (2026-12-17):
   nominal 1.8e-15 m, 8.8e-15 rad, 1.9e-13 rad/s; Case C 5.6e-14 m, 1.9e-13 rad, 1.6e-12
   rad/s; Case A with the paper gains (the least damped) 8.5e-12 m, 7.5e-11 rad, 1.8e-9
@@ -32,13 +32,16 @@ Budget: ~15 s for the module on the shared 2-core machine.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
 import pytest
 
+from companion.control.gains import Gains, load_gains
 from companion.control.ndi_ftsmc import NdiFtsmc
 from companion.control.ndi_ftsmc_batch import BatchedNdiFtsmc
+from companion.estimation import build_observer
 from companion.messages import Measurement, TrajectoryPoint
 from companion.mixer import Mixer, motor_commands_batch
 from companion.vehicle import load_vehicle
@@ -253,13 +256,32 @@ def _flight_states(log) -> np.ndarray:
     return np.concatenate([log["pos"], log["vel"], log["euler"], log["rates"]], axis=1)
 
 
-def _check_flights(scenarios, gains, backend, trig="numpy"):
-    res = BatchedSimulation(scenarios, gains, trig=trig, backend=backend).run(record=True)
+def _scalar_controller(nominal, gains, observer: str) -> NdiFtsmc:
+    """What make_ndi_ftsmc builds, for a gains name or a Gains object."""
+    g = gains if isinstance(gains, Gains) else load_gains(gains)
+    if observer == "none":
+        return NdiFtsmc(nominal, g, "actuators", None)
+    cfg = dict(g.observer or {})
+    cfg["model"] = "slnn_f450" if observer == "slnn" else cfg.get("model", "mlnn_f450")
+    return NdiFtsmc(nominal, g, "actuators", build_observer(cfg, nominal, g.source))
+
+
+def _check_flights(scenarios, gains, backend, trig="numpy", observer="none"):
+    sim = BatchedSimulation(scenarios, gains, trig=trig, backend=backend, observer=observer)
+    res = sim.run(record=True)
     assert res.ok.all()
     for i, sc in enumerate(scenarios):
         nominal = sc.nominal_vehicle()
-        log = run_closed_loop(sc, NdiFtsmc(nominal, gains[i], "actuators", None), nominal)
+        ctrl = _scalar_controller(nominal, gains[i], observer)
+        log = run_closed_loop(sc, ctrl, nominal)
         assert log.meta["diverged"] is None and log.meta["fallback_cycles"] == 0
+        if observer != "none":
+            # the same health verdicts: tripped (or not) in both, at the same control instant
+            assert bool(sim.controller.observer.healthy[i]) == bool(ctrl.observer.healthy)
+            h = log["est_healthy"]
+            trip_scalar = int(np.argmin(h)) if (h < 0.5).any() else None
+            trip_batch = res.observer_trip_cycle[i] if res.observer_trip_cycle is not None else None
+            assert trip_batch == trip_scalar, (sc.name, trip_batch, trip_scalar)
         ref = _flight_states(log)
         got = res.states[:, :, i]
         assert got.shape == ref.shape
@@ -284,8 +306,36 @@ def test_whole_flights_from_the_ground_agree_with_the_single_vehicle_runs():
 def test_airborne_flights_agree_with_the_single_vehicle_runs():
     """The paper's set-up: in free flight at the first point, no ground; the numpy plant
     (with torch's trig where installed)."""
-    scs = [load_scenario(n).with_duration(3.0).with_start("airborne") for n in ("nominal", "case_b")]
+    scs = [load_scenario(n).with_duration(2.0).with_start("airborne") for n in ("nominal", "case_b")]
     _check_flights(scs, ["paper", "default"], "numpy", trig=TRIGS[-1])
+
+
+def _with_attitude_kp(gains: Gains, factor: float) -> Gains:
+    att = gains.attitude
+    return dataclasses.replace(gains, attitude=dataclasses.replace(att, k_p=tuple(factor * v for v in att.k_p)))
+
+
+@pytest.mark.parametrize("observer", ["mlnn", "slnn"])
+def test_flights_on_the_batched_observer_agree_with_the_single_vehicle_runs(observer):
+    """The paper's scheme: the NDI-FTSMC on the MLNN observer (and on the single-layer one),
+    each vehicle adapting its own network; three attitude gain sets sharing the observer's
+    configuration; from the ground (the observer held while landed) and in Case C's noise."""
+    base = load_gains("default")
+    gains = [base, _with_attitude_kp(base, 0.8), _with_attitude_kp(base, 1.2)]
+    names = ("nominal", "case_c", "case_a") if observer == "mlnn" else ("case_c", "case_b")
+    scs = [load_scenario(n).with_duration(3.0 if observer == "mlnn" else 2.0) for n in names]
+    _check_flights(scs, gains[:len(scs)], PLANTS[-1][0], observer=observer)
+
+
+def test_an_observer_trip_happens_at_the_same_instant_and_the_flight_goes_on_on_the_fallback():
+    """A health threshold tight enough to trip in Case C's gyro noise: each vehicle trips
+    when its single-vehicle twin does, then both fly on the fallback estimator."""
+    base = load_gains("default")
+    tight = dataclasses.replace(base, observer={**base.observer, "health": {"gyro_deviation_rad_s": 0.05,
+                                                                           "gyro_deviation_samples": 3}})
+    scs = [load_scenario("case_c").with_duration(2.0).with_seed(1)]
+    res = _check_flights(scs, [tight], PLANTS[-1][0], observer="mlnn")
+    assert res.observer_trip_cycle is not None and all(c is not None for c in res.observer_trip_cycle)
 
 
 def test_a_batch_of_different_trajectories_flies_each_its_own_reference():

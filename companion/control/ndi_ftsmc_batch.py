@@ -11,9 +11,9 @@ What it covers, and what it does not (docs/performance.md, "Batched simulator"):
 
 * output mode ``actuators`` only (the whole paper controller: outer position loop, inner
   attitude loop, torque NDI); the ``attitude``/``rates`` modes need PX4's loops in the batch;
-* no observer: the controller flies on the measured attitude and gyro, as
-  ``NdiFtsmc(..., observer=None)`` (the registry's ``ndi_ftsmc_gyro``); with the paper's
-  gyro noise (Cases A-C) that is the noisy gyro, not the MLNN's estimate;
+* the observer batched too (:class:`companion.estimation.observer_batch.BatchedNNObserver`,
+  the MLNN or the single-layer network, each vehicle adapting its own copy), or none: then
+  the controller flies on the measured attitude and gyro, as ``NdiFtsmc(observer=None)``;
 * the built-in land detector, or "in the air" from the start (``set_landed(False)``, the
   paper's airborne set-up); not an external detector's "landed";
 * no safe setpoint: a vehicle whose inputs or commands are not finite is reported in
@@ -29,6 +29,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from ..estimation.observer_batch import BatchedNNObserver
 from ..messages import elapsed_s
 from ..mixer import ROTOR_SPIN, Mixer, motor_commands_batch
 from ..vehicle import VehicleParams
@@ -123,7 +124,8 @@ def _clip(v, lo, hi):
 
 
 class BatchedNdiFtsmc:
-    """N NDI-FTSMC controllers (``actuators`` mode, no observer) stepped together.
+    """N NDI-FTSMC controllers (``actuators`` mode) stepped together, on a batched observer
+    or on the measurements.
 
     ``gains``: one :class:`Gains` (or name/path) for every vehicle, or a sequence of N.
     ``params``: the controllers' nominal vehicle (their model, not the perturbed plant).
@@ -131,7 +133,10 @@ class BatchedNdiFtsmc:
     mixer (N, 4), what ``Px4InnerLoops`` makes of the ActuatorTarget.
     """
 
-    def __init__(self, params: VehicleParams, gains: Gains | str | Sequence[Gains | str] | None, n: int):
+    def __init__(self, params: VehicleParams, gains: Gains | str | Sequence[Gains | str] | None, n: int,
+                 observer: BatchedNNObserver | None = None):
+        """``observer``: the batched MLNN/single-layer rate observer the controller flies on
+        (as ``NdiFtsmc(..., observer=...)``), or None: the measured attitude and gyro."""
         if n < 1:
             raise ValueError(f"a batch needs at least one vehicle, got n = {n}")
         if gains is None or isinstance(gains, (Gains, str)):
@@ -143,6 +148,9 @@ class BatchedNdiFtsmc:
         self.n = n
         self.params = params
         self.gains = gl
+        if observer is not None and observer.n != n:
+            raise ValueError(f"an observer batch of {observer.n} for {n} vehicles")
+        self.observer = observer
         models = {tuple(sorted((k, v) for k, v in g.model.items() if k in ("cancel_drag", "gyroscopic",
                                                                              "rotational_damping",
                                                                              "attitude_ff_second_derivative")))
@@ -196,10 +204,18 @@ class BatchedNdiFtsmc:
         self.reset(np.zeros((3, n)), 0.0)
 
     # ------------------------------------------------------------------------------
-    def reset(self, pos_ned_m: np.ndarray, t_s: float, in_air: bool = False) -> None:
-        """As ``NdiFtsmc.reset(meas)`` for every vehicle at ``t_s`` (the measured positions
-        (3, N)); ``in_air``: then ``set_landed(False)`` (the paper's airborne start)."""
+    def reset(self, pos_ned_m: np.ndarray, t_s: float, in_air: bool = False, euler_rad: np.ndarray | None = None,
+              gyro_rad_s: np.ndarray | None = None) -> None:
+        """As ``NdiFtsmc.reset(meas)`` for every vehicle at ``t_s`` (the measured positions,
+        angles and gyro (3, N); the last two start the observer); ``in_air``: then
+        ``set_landed(False)`` (the paper's airborne start)."""
         n = self.n
+        # the wrench the observer is told was applied before the first command
+        self._tau_applied = np.zeros((3, n))
+        self._thrust_applied = np.full(n, self.params.weight_n)
+        if self.observer is not None:
+            zeros = np.zeros((3, n))
+            self.observer.reset(zeros if euler_rad is None else euler_rad, zeros if gyro_rad_s is None else gyro_rad_s)
         self._t_prev: float | None = float(t_s)
         self._ipos = np.zeros((3, n))
         self._iatt = np.zeros((3, n))
@@ -270,8 +286,15 @@ class BatchedNdiFtsmc:
         landed = self._land_detect(pos, vel, dt)
         self.landed = landed
         any_landed = bool(landed.any())
-        phi, th, psi = euler_rad[0], euler_rad[1], euler_rad[2]
-        p, q, r = gyro_frd_rad_s[0], gyro_frd_rad_s[1], gyro_frd_rad_s[2]
+        if self.observer is not None:
+            # the observer's estimate (its fallback's where it has tripped), from the wrench
+            # the mixer realised over the last step
+            eul, rates = self.observer.update(dt, euler_rad, gyro_frd_rad_s, self._tau_applied, landed,
+                                              self._thrust_applied)
+        else:
+            eul, rates = euler_rad, gyro_frd_rad_s
+        phi, th, psi = eul[0], eul[1], eul[2]
+        p, q, r = rates[0], rates[1], rates[2]
         posf = self._filter_position(pos, vel, dt)
 
         # --- outer loop: virtual accelerations (per NED axis) ----------------------------
@@ -426,4 +449,12 @@ class BatchedNdiFtsmc:
         # --- setpoint: ActuatorTarget, mixed as PX4 (the bridge) does -----------------------
         thrust_norm = thrust / self.params.thrust_max_n
         torque_norm = tau / self._tau_max_full
-        return motor_commands_batch(thrust_norm, torque_norm)
+        u = motor_commands_batch(thrust_norm, torque_norm)
+        if self.observer is not None:
+            # observer.realised_wrench: what the mixer asks of the rotors (Mixer.controls_from_commands)
+            u0, u1, u2, u3 = u
+            self._thrust_applied = (u0 + u1 + u2 + u3) / 4.0 * self.params.thrust_max_n
+            tq = np.stack((0.5 * (-u0 + u1 + u2 - u3), 0.5 * (u0 - u1 + u2 - u3), 0.5 * (u0 + u1 - u2 - u3)))
+            self._tau_applied = tq * self._tau_max_full
+            self.faulted |= ~(np.isfinite(eul).all(axis=0) & np.isfinite(rates).all(axis=0))
+        return u
