@@ -1,16 +1,18 @@
 """Batched simulator speed: vehicle-steps per second with the controller in the loop, ours
 against rotorpy's batched simulator at the same N, in the same run.
 
-    .venv/bin/python benchmarks/batched_sim.py [--n 1 64 256 1024] [--repeat 3] [--plant numba numpy]
-        [--no-rotorpy]
+    .venv/bin/python benchmarks/batched_sim.py [--n 1 64 256 1024] [--repeat 3]
+        [--ours numba/none numba/mlnn numpy/none] [--no-rotorpy]
 
 Ours (sim_bridge.batch.BatchedSimulation): N vehicles of Case C (15 % heavier plant, 8 m/s
 wind with Dryden gusts, gyro and z noise), one seed each, started in the air (the paper's
 set-up, so that every step integrates; on the ground the plant skips RK4), 1 kHz RK4
-physics, the NDI-FTSMC at 250 Hz with the mixer's desaturation. A vehicle-step is one
-physics step of one vehicle, controller included at its rate. The plant's step compiled
-(``numba``, ``pip install .[fast]``) and as numpy array operations (``numpy``); the
-controller, wind and sensors are numpy in both.
+physics, the NDI-FTSMC at 250 Hz with the mixer's desaturation, flying on the measured
+attitude and gyro (``/none``) or on the batched MLNN observer (``/mlnn``, the paper's
+scheme, each vehicle adapting its own network). A vehicle-step is one physics step of one
+vehicle, controller (and observer) included at its rate. The plant's step compiled
+(``numba``, ``pip install .[fast]``) or as numpy array operations (``numpy``); the
+controller, observer, wind and sensors are numpy in both.
 
 rotorpy (PyPI ``rotorpy``, ``pip install .[bench]``): ``rotorpy.simulate.simulate_batch``
 with ``BatchedMultirotor`` (its RK4, ``integrator="rk4"``, motor speeds commanded),
@@ -67,7 +69,7 @@ def best(fn, repeat: int) -> tuple[float, float]:
     return min(wall), min(cpu)
 
 
-def ours(n: int, seconds: float, repeat: int, plant: str) -> tuple[float, float, int]:
+def ours(n: int, seconds: float, repeat: int, plant: str, observer: str = "none") -> tuple[float, float, int]:
     """(vehicle-steps/s wall, per CPU second, steps) of our batched closed loop."""
     sc = load_scenario("case_c").with_start("airborne").with_duration(seconds)
     scenarios = [sc.with_seed(2024 + i) for i in range(n)]
@@ -85,7 +87,7 @@ def ours(n: int, seconds: float, repeat: int, plant: str) -> tuple[float, float,
     walls, cpus = [], []
     for _ in range(repeat):
         backend, _, trig = plant.partition("+")
-        sims.append(BatchedSimulation(scenarios, "default", backend=backend, trig=trig or "numpy"))
+        sims.append(BatchedSimulation(scenarios, "default", backend=backend, trig=trig or "numpy", observer=observer))
         w, c = best(run, 1)
         walls.append(w)
         cpus.append(c)
@@ -151,13 +153,21 @@ def main() -> int:
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--seconds", type=float, default=None,
                     help="simulated seconds per run (default 2 s below N = 256, else 1 s)")
-    ap.add_argument("--plant", nargs="+", default=None, choices=("numba", "numpy", "numpy+torch"),
-                    help="our plant's backends to measure (default numba and numpy, where installed): "
-                         "numpy+torch is the numpy plant with torch's sin/cos")
+    ap.add_argument("--ours", nargs="+", default=None,
+                    help="our configurations PLANT/OBSERVER, PLANT one of numba, numpy, numpy+torch (the numpy "
+                         "plant with torch's sin/cos), OBSERVER one of none (the controller on the measured "
+                         "attitude and gyro), mlnn, slnn; default numba/none numba/mlnn numpy/none (numba where "
+                         "installed)")
     ap.add_argument("--no-rotorpy", action="store_true")
     ap.add_argument("--torch-threads", type=int, default=1)
     a = ap.parse_args()
-    plants = a.plant or (["numba"] if numba_available() else []) + ["numpy"]
+    fast = "numba" if numba_available() else "numpy"
+    configs = a.ours or [f"{fast}/none", f"{fast}/mlnn"] + (["numpy/none"] if fast == "numba" else [])
+    for c in configs:
+        plant, _, observer = c.partition("/")
+        if plant not in ("numba", "numpy", "numpy+torch") or observer not in ("none", "mlnn", "slnn"):
+            raise SystemExit(f"--ours {c!r}: PLANT/OBSERVER, PLANT numba|numpy|numpy+torch, OBSERVER none|mlnn|slnn")
+    plants = [c.partition("/")[0] for c in configs]
     if "numba" in plants and not numba_available():
         raise SystemExit("numba not installed: pip install .[fast]")
     try:
@@ -172,15 +182,16 @@ def main() -> int:
 
         warm_up()   # compile (or load numba's cache) before anything is timed
     print(f"machine: {machine()}; load average before: {load()}")
-    print("ours: Case C airborne, 1 kHz RK4, NDI-FTSMC 250 Hz, wind + Dryden gusts + noise, one seed per vehicle")
+    print("ours: Case C airborne, 1 kHz RK4, NDI-FTSMC 250 Hz (on the measurements: /none, on the MLNN observer:"
+          " /mlnn), wind + Dryden gusts + noise, one seed per vehicle")
     print("rotorpy 3.0: simulate_batch, BatchedMultirotor RK4, BatchedSE3Control every 0.01 s step, hover, no wind")
     print("vehicle-steps/s, best of", a.repeat, "runs: wall [per CPU second]; ratio = ours / rotorpy (wall)")
-    head = "".join(f"{'ours ' + p:>26}" for p in plants) + f"{'rotorpy':>26}" + "".join(
-        f"{p + '/rotorpy':>20}" for p in plants)
+    head = "".join(f"{'ours ' + c:>26}" for c in configs) + f"{'rotorpy':>26}" + "".join(
+        f"{'ratio ' + c:>20}" for c in configs)
     print(f"{'N':>6}{head}")
     for n in a.n:
         secs = a.seconds if a.seconds is not None else (2.0 if n < 256 else 1.0)
-        cols = [ours(n, secs, a.repeat, p)[:2] for p in plants]
+        cols = [ours(n, secs, a.repeat, *c.split("/"))[:2] for c in configs]
         rp = None if a.no_rotorpy else rotorpy_rate(n, secs, a.repeat)
         line = "".join(f"{w:>14.3g} [{c:>9.3g}]" for w, c in cols)
         line += f"{rp[0]:>14.3g} [{rp[1]:>9.3g}]" if rp else f"{'-':>26}"

@@ -81,6 +81,7 @@ class BatchedNNObserver:
         """``NNObserver.reset`` for every vehicle: angles, rates (3, N); pre-trained networks."""
         n = self.n
         self.W = [w.copy() for w in self._pretrained]
+        self._tmp = [np.empty_like(w) for w in self.W]
         self._ang = np.array(euler_rad, dtype=float).copy()
         self._ang[2] = _wrap(self._ang[2])
         self._w = np.array(rates_rad_s, dtype=float).copy()
@@ -146,12 +147,15 @@ class BatchedNNObserver:
 
     def _adapt(self, delta: np.ndarray, acts: list[np.ndarray], dt: float, decay: np.ndarray,
                step_on: np.ndarray) -> None:
-        """``Mlp.adapt`` per vehicle; ``step_on`` False: no change at all (landed or tripped,
-        where the scalar observer returns before adapting)."""
-        d = (delta * self._out_scale).T                          # (N, n_out)
+        """``Mlp.adapt`` per vehicle, in place; ``step_on`` False: no change at all (landed or
+        tripped, where the scalar observer returns before adapting): there the decay is 1 and
+        the step 0, which leaves the weights exactly as they are."""
+        decay = np.where(step_on, decay, 1.0)[:, None, None]
+        d = np.where(step_on, delta * self._out_scale, 0.0).T           # (N, n_out)
         for i in range(len(self.W) - 1, -1, -1):
             wa = self.W[i]
             if i > 0:
+                # δ_{i-1} = (W_iᵀ δ_i) ⊙ σ'(z_{i-1}), with the weights before this step's change
                 h = acts[i][:, :-1]
                 dprev = np.matmul(wa[:, :, :-1].transpose(0, 2, 1), d[:, :, None])[:, :, 0] * ((1.0 - h) * h)
             rates = np.empty(acts[i].shape[1])
@@ -161,8 +165,10 @@ class BatchedNNObserver:
             if self.adapt_normalise:
                 ai = acts[i]
                 hs = hs * (1.0 / (1.0 + np.einsum("ni,ni->n", ai, ai)))[:, None]
-            new = wa * decay[:, None, None] + d[:, :, None] * hs[:, None, :]
-            self.W[i] = np.where(step_on[:, None, None], new, wa)
+            wa *= decay
+            tmp = self._tmp[i]
+            np.multiply(d[:, :, None], hs[:, None, :], out=tmp)
+            wa += tmp
             if i > 0:
                 d = dprev
 
