@@ -7,8 +7,9 @@ The same plant, wind, noise and controller maths as the single-vehicle simulatio
 all its scenarios, seeds and gain sets in one batch:
 
     sim = BatchedSimulation([load_scenario("nominal"), load_scenario("case_c").with_seed(7)],
-                            gains=["default", "paper"])
+                            gains=["default", "paper"])          # on the measurements
     result = sim.run()            # result.mse_true_ned_m2: (N, 3), one row per vehicle
+    BatchedSimulation(scenarios, "default", observer="mlnn").run()   # the paper's scheme
 
 Every vehicle has its own plant parameters (Cases A–C perturb them), its own wind (mean,
 direction, Dryden gusts) and sensor noise, each from that scenario's own seeded streams, so
@@ -21,10 +22,12 @@ inelastic ground (lift-off test, friction and levelling on the ground, touchdown
 integrator, the flip/non-finite check (the vehicle is stopped and reported), the mean wind
 and the Dryden gusts (exact discretisation, per-vehicle random streams), the sensor noise
 (per-vehicle streams), the NDI-FTSMC in ``actuators`` mode with per-vehicle gains and the
-mixer's desaturation (what the emulated PX4 does with an ActuatorTarget).
+mixer's desaturation (what the emulated PX4 does with an ActuatorTarget), on the batched
+MLNN / single-layer observer (``observer="mlnn"``/``"slnn"``, each vehicle adapting its own
+network, companion.estimation.observer_batch) or on the measured attitude and gyro
+(``observer="none"``, the default: ``NdiFtsmc(observer=None)``).
 
-Not included (docs/performance.md, "Batched simulator"): the observer (the controller flies
-on the measured attitude and gyro, ``NdiFtsmc(observer=None)``), the ``attitude``/``rates``
+Not included (docs/performance.md, "Batched simulator"): the ``attitude``/``rates``
 output modes (PX4's attitude/rate loops), the take-off phase (companion.takeoff: flights
 start on the ground with the trajectory's clock running, or airborne as the paper's set-up),
 the runner's fallback setpoint (a vehicle with a non-finite command is stopped and reported),
