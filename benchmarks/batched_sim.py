@@ -195,7 +195,7 @@ def main() -> int:
         rp = None if a.no_rotorpy else rotorpy_rate(n, secs, a.repeat)
         line = "".join(f"{w:>14.3g} [{c:>9.3g}]" for w, c in cols)
         line += f"{rp[0]:>14.3g} [{rp[1]:>9.3g}]" if rp else f"{'-':>26}"
-        line += "".join(f"{(w / rp[0] if rp else float('nan')):>19.1f}x" for w, _ in cols)
+        line += "".join((f"{w / rp[0]:>19.1f}x" if rp else f"{'-':>20}") for w, _ in cols)
         print(f"{n:>6}{line}", flush=True)
     print(f"load average after: {load()}")
     return 0
