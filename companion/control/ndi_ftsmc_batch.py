@@ -130,7 +130,7 @@ class BatchedNdiFtsmc:
     ``gains``: one :class:`Gains` (or name/path) for every vehicle, or a sequence of N.
     ``params``: the controllers' nominal vehicle (their model, not the perturbed plant).
     :meth:`update` takes the measurements as arrays and returns the motor commands of the
-    mixer (N, 4), what ``Px4InnerLoops`` makes of the ActuatorTarget.
+    mixer (4, N), what ``Px4InnerLoops`` makes of the ActuatorTarget.
     """
 
     def __init__(self, params: VehicleParams, gains: Gains | str | Sequence[Gains | str] | None, n: int,
@@ -142,7 +142,15 @@ class BatchedNdiFtsmc:
         if gains is None or isinstance(gains, (Gains, str)):
             gl = [gains if isinstance(gains, Gains) else load_gains(gains)] * n
         else:
-            gl = [g if isinstance(g, Gains) else load_gains(g) for g in gains]
+            loaded: dict[str, Gains] = {}   # a name given N times is read once
+            gl = []
+            for g in gains:
+                if not isinstance(g, Gains):
+                    key = str(g)
+                    if key not in loaded:
+                        loaded[key] = load_gains(g)
+                    g = loaded[key]
+                gl.append(g)
             if len(gl) != n:
                 raise ValueError(f"{len(gl)} gain sets for {n} vehicles")
         self.n = n
