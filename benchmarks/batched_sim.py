@@ -1,0 +1,205 @@
+"""Batched simulator speed: vehicle-steps per second with the controller in the loop, ours
+against rotorpy's batched simulator at the same N, in the same run.
+
+    .venv/bin/python benchmarks/batched_sim.py [--n 1 64 256 1024] [--repeat 3]
+        [--ours numba/none numba/mlnn numpy/none] [--no-rotorpy]
+
+Ours (sim_bridge.batch.BatchedSimulation): N vehicles of Case C (15 % heavier plant, 8 m/s
+wind with Dryden gusts, gyro and z noise), one seed each, started in the air (the paper's
+set-up, so that every step integrates; on the ground the plant skips RK4), 1 kHz RK4
+physics, the NDI-FTSMC at 250 Hz with the mixer's desaturation, flying on the measured
+attitude and gyro (``/none``) or on the batched MLNN observer (``/mlnn``, the paper's
+scheme, each vehicle adapting its own network). A vehicle-step is one physics step of one
+vehicle, controller (and observer) included at its rate. The plant's step compiled
+(``numba``, ``pip install .[fast]``) or as numpy array operations (``numpy``); the
+controller, observer, wind and sensors are numpy in both.
+
+rotorpy (PyPI ``rotorpy``, ``pip install .[bench]``): ``rotorpy.simulate.simulate_batch``
+with ``BatchedMultirotor`` (its RK4, ``integrator="rk4"``, motor speeds commanded),
+``BatchedSE3Control`` at every step, ``BatchedHoverTraj``, ``BatchedImu``, no wind, the
+hummingbird parameters, ``t_step`` 0.01 s (its examples' step). A vehicle-step is one
+``t_step`` of one vehicle, as its own "FPS" counts them.
+
+Both single-threaded by default (numpy is; torch is told ``set_num_threads(1)``): the machine
+is shared, and one thread each is the like-for-like figure. Each figure is the best of
+``--repeat`` runs (the least disturbed on a shared machine); the wall and CPU rates are
+printed with the load average before and after.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from sim_bridge.batch import BatchedSimulation, numba_available
+from sim_bridge.scenario import load_scenario
+
+
+def machine() -> str:
+    model = "?"
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                model = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return f"{model}, {os.cpu_count()} cores"
+
+
+def load() -> str:
+    return " ".join(f"{v:.2f}" for v in os.getloadavg())
+
+
+def best(fn, repeat: int) -> tuple[float, float]:
+    """(best wall, best CPU) seconds of ``fn()`` over ``repeat`` runs."""
+    wall, cpu = [], []
+    for _ in range(repeat):
+        t0, c0 = time.perf_counter(), time.process_time()
+        fn()
+        wall.append(time.perf_counter() - t0)
+        cpu.append(time.process_time() - c0)
+    return min(wall), min(cpu)
+
+
+def ours(n: int, seconds: float, repeat: int, plant: str, observer: str = "none") -> tuple[float, float, int]:
+    """(vehicle-steps/s wall, per CPU second, steps) of our batched closed loop."""
+    sc = load_scenario("case_c").with_start("airborne").with_duration(seconds)
+    scenarios = [sc.with_seed(2024 + i) for i in range(n)]
+    sims = []
+
+    def run():
+        # built outside the timing: the constructor (per-vehicle random streams) is not a step
+        sim = sims.pop()
+        res = sim.run()
+        if not res.ok.all():
+            raise SystemExit(f"N = {n}: {int((~res.ok).sum())} vehicles stopped (diverged): benchmark invalid")
+        return res
+
+    steps = round(seconds * sc.physics_rate_hz)
+    walls, cpus = [], []
+    for _ in range(repeat):
+        backend, _, trig = plant.partition("+")
+        sims.append(BatchedSimulation(scenarios, "default", backend=backend, trig=trig or "numpy", observer=observer))
+        w, c = best(run, 1)
+        walls.append(w)
+        cpus.append(c)
+    return n * steps / min(walls), n * steps / min(cpus), steps
+
+
+def rotorpy_rate(n: int, seconds: float, repeat: int, t_step: float = 0.01) -> tuple[float, float, int] | None:
+    """(vehicle-steps/s wall, per CPU second, steps) of rotorpy's simulate_batch, or None."""
+    try:
+        import torch
+        from rotorpy.controllers.quadrotor_control import BatchedSE3Control
+        from rotorpy.sensors.imu import BatchedImu
+        from rotorpy.simulate import simulate_batch
+        from rotorpy.trajectories.hover_traj import BatchedHoverTraj
+        from rotorpy.vehicles.hummingbird_params import quad_params
+        from rotorpy.vehicles.multirotor import (
+            BatchedMultirotor,
+            BatchedMultirotorParams,
+        )
+        from rotorpy.wind.default_winds import BatchedNoWind
+        from rotorpy.world import World
+    except ImportError as exc:
+        print(f"  rotorpy not installed: pip install .[bench]  ({exc})")
+        return None
+    device = torch.device("cpu")
+    rng = np.random.default_rng(0)
+    round(seconds / t_step)
+
+    def build():
+        params = BatchedMultirotorParams([quad_params] * n, n, device)
+        x0 = rng.uniform(-1.0, 1.0, (n, 3))
+        init = {
+            "x": torch.tensor(x0, device=device).double(),
+            "v": torch.zeros(n, 3, device=device).double(),
+            "q": torch.tensor([0.0, 0.0, 0.0, 1.0], device=device).repeat(n, 1).double(),
+            "w": torch.zeros(n, 3, device=device).double(),
+            "wind": torch.zeros(n, 3, device=device).double(),
+            "rotor_speeds": torch.tensor([1788.53] * 4, device=device).repeat(n, 1).double(),
+        }
+        vehicles = BatchedMultirotor(params, n, init, device, control_abstraction="cmd_motor_speeds",
+                                     integrator="rk4")
+        ctrl = BatchedSE3Control(params, n, device)
+        traj = BatchedHoverTraj(n, x0=x0 + 0.5)
+        imu = BatchedImu(n, device=device)
+        world = World.empty([-20.0, 20.0, -20.0, 20.0, -20.0, 20.0])
+        return world, init, vehicles, ctrl, traj, imu
+
+    walls, cpus = [], []
+    for _ in range(repeat):
+        world, init, vehicles, ctrl, traj, imu = build()
+        t0, c0 = time.perf_counter(), time.process_time()
+        out = simulate_batch(world, init, vehicles, ctrl, traj, BatchedNoWind(n), imu, np.full(n, seconds),
+                             t_step, 0.25, terminate=False)
+        walls.append(time.perf_counter() - t0)
+        cpus.append(time.process_time() - c0)
+        done_steps = int(np.asarray(out[7]).max())
+    return n * done_steps / min(walls), n * done_steps / min(cpus), done_steps
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--n", type=int, nargs="+", default=[1, 64, 256, 1024])
+    ap.add_argument("--repeat", type=int, default=3)
+    ap.add_argument("--seconds", type=float, default=None,
+                    help="simulated seconds per run (default 2 s below N = 256, else 1 s)")
+    ap.add_argument("--ours", nargs="+", default=None,
+                    help="our configurations PLANT/OBSERVER, PLANT one of numba, numpy, numpy+torch (the numpy "
+                         "plant with torch's sin/cos), OBSERVER one of none (the controller on the measured "
+                         "attitude and gyro), mlnn, slnn; default numba/none numba/mlnn numpy/none (numba where "
+                         "installed)")
+    ap.add_argument("--no-rotorpy", action="store_true")
+    ap.add_argument("--torch-threads", type=int, default=1)
+    a = ap.parse_args()
+    fast = "numba" if numba_available() else "numpy"
+    configs = a.ours or [f"{fast}/none", f"{fast}/mlnn"] + (["numpy/none"] if fast == "numba" else [])
+    for c in configs:
+        plant, _, observer = c.partition("/")
+        if plant not in ("numba", "numpy", "numpy+torch") or observer not in ("none", "mlnn", "slnn"):
+            raise SystemExit(f"--ours {c!r}: PLANT/OBSERVER, PLANT numba|numpy|numpy+torch, OBSERVER none|mlnn|slnn")
+    plants = [c.partition("/")[0] for c in configs]
+    if "numba" in plants and not numba_available():
+        raise SystemExit("numba not installed: pip install .[fast]")
+    try:
+        import torch
+
+        torch.set_num_threads(a.torch_threads)
+    except ImportError:
+        if "numpy+torch" in plants:
+            raise SystemExit("torch not installed: pip install .[train]") from None
+    if "numba" in plants:
+        from sim_bridge.batch_numba import warm_up
+
+        warm_up()   # compile (or load numba's cache) before anything is timed
+    print(f"machine: {machine()}; load average before: {load()}")
+    print("ours: Case C airborne, 1 kHz RK4, NDI-FTSMC 250 Hz (on the measurements: /none, on the MLNN observer:"
+          " /mlnn), wind + Dryden gusts + noise, one seed per vehicle")
+    print("rotorpy 3.0: simulate_batch, BatchedMultirotor RK4, BatchedSE3Control every 0.01 s step, hover, no wind")
+    print("vehicle-steps/s, best of", a.repeat, "runs: wall [per CPU second]; ratio = ours / rotorpy (wall)")
+    head = "".join(f"{'ours ' + c:>26}" for c in configs) + f"{'rotorpy':>26}" + "".join(
+        f"{'ratio ' + c:>20}" for c in configs)
+    print(f"{'N':>6}{head}")
+    for n in a.n:
+        secs = a.seconds if a.seconds is not None else (2.0 if n < 256 else 1.0)
+        cols = [ours(n, secs, a.repeat, *c.split("/"))[:2] for c in configs]
+        rp = None if a.no_rotorpy else rotorpy_rate(n, secs, a.repeat)
+        line = "".join(f"{w:>14.3g} [{c:>9.3g}]" for w, c in cols)
+        line += f"{rp[0]:>14.3g} [{rp[1]:>9.3g}]" if rp else f"{'-':>26}"
+        line += "".join((f"{w / rp[0]:>19.1f}x" if rp else f"{'-':>20}") for w, _ in cols)
+        print(f"{n:>6}{line}", flush=True)
+    print(f"load average after: {load()}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
