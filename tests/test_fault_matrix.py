@@ -83,12 +83,14 @@ def test_a_2s_outage_trips_the_companion_and_px4_takes_its_offboard_loss_action(
 
 @pytest.mark.parametrize("name", ["delay20", "delay100"])
 def test_delay_is_flown_through_or_handed_to_px4_hold(tmp_path, name):
-    """Measured: the NDI-FTSMC in rates mode does not fly 20 ms each way (its attitude loop
-    then runs with 40 ms of dead time and oscillated to 45 deg near the ground): the companion
-    must then trip and hand over, and PX4's hold must have the vehicle."""
+    """20 ms each way is flown to the end: until the PX4-mode gains of docs/reliability.md
+    ("Link delay") the NDI-FTSMC in rates mode oscillated to 45 deg on it (its vertical and
+    angle loops with 40 ms of dead time) and tripped. 100 ms each way is beyond what rates mode
+    flies (measured: a tilt trip at 45 deg): the companion must then trip and hand over, and
+    PX4's hold must have the vehicle."""
     r = _fly(name, tmp_path)
     tail = r["companion_stderr_tail"]
-    assert r["exit_code"] in (0, 3), tail
+    assert r["exit_code"] in ((0,) if name == "delay20" else (0, 3)), tail
     assert r["offboard_lost_at_s"] == [], r["bridge_modes"]      # the companion acted first
     if r["exit_code"] == 0:
         _completed(r)
