@@ -20,10 +20,11 @@ import pytest
 
 from sim_bridge.fault_matrix import FAULTS, INPUT_MAX_AGE_S, fly_with_fault
 
-#: real time: the clean flight's true tracking RMS in FLY is 0.67 m (the NDI-FTSMC's take-off
-#: on the paper's circle, docs/control.md §6); a fault the companion flies through must not
-#: make it much worse
-CLEAN_RMS_M = 0.67
+#: real time: the clean flight's true tracking RMS in FLY is 0.80 m (the NDI-FTSMC's take-off
+#: on the paper's circle, docs/control.md §6; 0.67 m before the PX4-mode down axis was softened
+#: for link delay, docs/reliability.md "Link delay"; 0.74-0.81 m over the matrix's rows that
+#: flew to the end, 2026-12-17); a fault the companion flies through must not make it much worse
+CLEAN_RMS_M = 0.80
 
 
 def _fly(name, tmp_path):
