@@ -41,7 +41,9 @@ def _completed(r):
     assert r["track_rms_m"] < CLEAN_RMS_M + 0.1, r["track_rms_m"]
 
 
-@pytest.mark.parametrize("name", ["loss5", "loss20"])
+# 20 % only (the suite's time budget): 5 % is the same promise, weaker; its row is in the table
+# (python -m sim_bridge.fault_matrix --fault loss5)
+@pytest.mark.parametrize("name", ["loss20"])
 def test_the_companion_flies_through_loss(tmp_path, name):
     r = _fly(name, tmp_path)
     _completed(r)

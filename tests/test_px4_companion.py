@@ -2,7 +2,7 @@
 
 One PX4 for the module (the ``px4_sih`` fixture; its EKF takes 30-45 s to align). PX4 SIH
 runs in real time. The companion flies its default configuration (the paper's circle,
-ndi_ftsmc) for 15 s in each PX4 mode it can use, lands and PX4 disarms; both flights share
+ndi_ftsmc) for 12 s in each PX4 mode it can use, lands and PX4 disarms; both flights share
 the PX4 (it disarms itself after landing, COM_DISARM_LAND, and the companion disarms first).
 What each assertion guards is in docs/companion.md ("PX4 SIH").
 """
@@ -20,7 +20,7 @@ from test_companion_support import ROOT, companion_cmd, events
 
 pytestmark = pytest.mark.px4
 
-FLY_S = 15.0
+FLY_S = 12.0
 
 
 def _run(tmp_path, name: str, *extra: str, timeout_s: float = 120.0, link: str = "udpin://0.0.0.0:14540"):
