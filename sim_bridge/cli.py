@@ -13,6 +13,7 @@ SUBCOMMAND_MODULES: list[str] = [
     "sim_bridge.training.cli",
     "sim_bridge.demo",
     "sim_bridge.faultlink",
+    "sim_bridge.tuning",
 ]
 
 
