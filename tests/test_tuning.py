@@ -1,0 +1,206 @@
+"""sim-bridge tune (sim_bridge/tuning.py): the space file's checks, a run's outputs, stop and
+resume of a study, and two workers sharing one PostgreSQL study.
+
+Kept short on purpose (tiny spaces, flights of 2 simulated seconds without the take-off phase, a
+few trials): the suite is at its time budget. The PostgreSQL test needs a server:
+``.ci/run`` starts one and exports TUNE_TEST_POSTGRES_URL; without it the test skips.
+"""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+import uuid
+from pathlib import Path
+
+import pytest
+import yaml
+
+optuna = pytest.importorskip("optuna")
+
+from companion.config import ConfigError
+from companion.control.gains import load_gains
+from sim_bridge import tuning
+from sim_bridge.cli import main as sim_bridge_main
+
+ROOT = Path(__file__).resolve().parent.parent
+
+TINY = {
+    "name": "tiny",
+    "description": "test space",
+    "base": "default",
+    "parameters": [
+        {"gain": "position.k_p", "axes": ["north", "east"], "low": 2.0, "high": 12.0, "scale": "log"},
+        {"gain": "attitude.k_p", "axes": ["roll", "pitch"], "low": 3.0, "high": 15.0, "scale": "linear"},
+    ],
+    "flights": {"scenarios": ["case_c"], "seeds": [1, 2], "duration_s": 2.0, "takeoff": False},
+    "objective": {"mse_weights": {"x": 1.0, "y": 1.0, "z": 1.0}, "crash_penalty": 1.0, "trip_penalty": 0.1},
+    "study": {"trials": 3, "startup_trials": 2, "prune_startup_trials": 1, "sampler_seed": 3},
+    "compare": {"gains": ["default", "paper"], "scenarios": ["case_c"], "seeds": 1, "plot_scenario": "case_c"},
+}
+
+
+def write_space(path: Path, **changes) -> Path:
+    d = yaml.safe_load(yaml.safe_dump(TINY))
+    for key, value in changes.items():
+        node = d
+        parts = key.split(".")
+        for p in parts[:-1]:
+            node = node[int(p)] if isinstance(node, list) else node[p]
+        last = parts[-1]
+        if isinstance(node, list):
+            node[int(last)] = value
+        else:
+            node[last] = value
+    path.write_text(yaml.safe_dump(d, sort_keys=False))
+    return path
+
+
+def finished_trials(storage: str, study: str) -> list:
+    s = optuna.load_study(study_name=study, storage=storage)
+    return [t for t in s.trials if t.state in (optuna.trial.TrialState.COMPLETE, optuna.trial.TrialState.PRUNED)]
+
+
+# --- the space file -----------------------------------------------------------------------
+
+@pytest.mark.parametrize("change, key, words", [
+    ({"bogus": 1}, "bogus", "unknown key"),
+    ({"parameters.0.gain": "position.k_q"}, "parameters[0].gain", "not a tunable gain"),
+    ({"parameters.0.gain": "wing.k_p"}, "parameters[0].gain", "SECTION one of position"),
+    ({"parameters.0.low": -1.0}, "parameters[0].low", "(0.0, 1000.0]"),
+    ({"parameters.0.high": 5000.0}, "parameters[0].high", "(0.0, 1000.0]"),
+    ({"parameters.1.low": 20.0}, "parameters[1].high", "must be above low"),
+    ({"parameters.0.axes": ["north", "up"]}, "parameters[0].axes[1]", "north, east, down"),
+    ({"parameters.0.axes": None}, "parameters[0].axes", "is a vector"),
+    ({"parameters.0.scale": "exp"}, "parameters[0].scale", "'log', 'linear'"),
+    ({"parameters.1": {"gain": "position.k_p", "axes": ["east"], "low": 1.0, "high": 2.0}}, "parameters[1]",
+     "overlaps parameters[0]"),
+    ({"flights.seeds": [1, "x"]}, "flights.seeds[1]", "integer"),
+    ({"flights.controller": "cascaded_pid"}, "flights.controller", "'ndi_ftsmc'"),
+    ({"objective.mse_weights": {"x": 0.0, "y": 0.0, "z": 0.0}}, "objective.mse_weights", "weight > 0"),
+    ({"study.trials": 0}, "study.trials", "[1, 100000]"),
+])
+def test_space_errors_name_file_key_and_allowed_range(tmp_path, change, key, words):
+    path = write_space(tmp_path / "bad.yaml", **change)
+    with pytest.raises(ConfigError) as ei:
+        tuning.load_space(path)
+    assert ei.value.source == str(path)
+    assert ei.value.key == key
+    assert words in str(ei.value)
+
+
+def test_bad_space_exits_2_before_anything_runs(tmp_path, capsys):
+    path = write_space(tmp_path / "bad.yaml", **{"parameters.0.gain": "position.nope"})
+    assert sim_bridge_main(["tune", "--space", str(path), "--out", str(tmp_path / "out")]) == 2
+    assert "parameters[0].gain" in capsys.readouterr().err
+    assert not (tmp_path / "out").exists()
+
+
+def test_the_shipped_space_loads():
+    space = tuning.load_space(ROOT / "configs" / "tuning" / "case_c.yaml")
+    base = tuning.base_values(space.base, space.params)
+    for q in space.params:   # the base gains are inside every range: the first trial flies them
+        assert q.low <= base[q.name] <= q.high
+
+
+def test_values_go_to_their_axes_and_round_to_what_the_file_says(tmp_path):
+    space = tuning.load_space(write_space(tmp_path / "s.yaml"))
+    values = tuning.trial_values(space.params, {"position.k_p[north,east]": 3.14159265,
+                                                "attitude.k_p[roll,pitch]": 9.87654321})
+    assert values == {"position.k_p[north,east]": 3.142, "attitude.k_p[roll,pitch]": 9.877}
+    g = tuning.apply_values(space.base, space.params, values)
+    assert g["position"]["k_p"][:2] == [3.142, 3.142]
+    assert g["position"]["k_p"][2] == space.base["position"]["k_p"][2]
+    assert g["attitude"]["k_p"] == [9.877, 9.877, space.base["attitude"]["k_p"][2]]
+    assert space.base["position"]["k_p"][0] != 3.142   # the base is not modified
+
+
+# --- a run, stop and resume --------------------------------------------------------------
+
+def test_a_run_writes_gains_that_load_and_the_report(tmp_path):
+    space = write_space(tmp_path / "tiny.yaml", **{"study.prune_startup_trials": 100})   # 3 complete trials
+    out = tmp_path / "out"
+    rc = sim_bridge_main(["tune", "--space", str(space), "--out", str(out), "--no-progress"])
+    assert rc == 0
+    g = load_gains(out / "gains.yaml")
+    head = (out / "gains.yaml").read_text().splitlines()[0]
+    assert head.startswith("# NDI-FTSMC gains made by sim-bridge tune")
+    storage = f"sqlite:///{out / 'study.db'}"
+    best = optuna.load_study(study_name="tiny", storage=storage).best_trial
+    assert g.position.k_p[0] == g.position.k_p[1] == tuning.round_sig(best.params["position.k_p[north,east]"])
+    for name in ("report.md", "convergence.png", "importances.png", "trials.csv", "comparison.json",
+                 "winner/winner_case_c_tracking.png"):
+        assert (out / name).is_file(), name
+    report = (out / "report.md").read_text()
+    assert "## Comparison" in report and "| case_c | paper |" in report
+    assert len(finished_trials(storage, "tiny")) == 3
+    first = optuna.load_study(study_name="tiny", storage=storage).trials[0]
+    assert first.user_attrs.get("enqueued") == "base gains"   # trial 0 flew the base file
+
+
+def test_interrupted_and_resumed_the_study_continues(tmp_path):
+    space = write_space(tmp_path / "tiny.yaml", **{"study.prune_startup_trials": 100})
+    out = tmp_path / "out"
+    storage = f"sqlite:///{out / 'study.db'}"
+    cmd = [sys.executable, "-m", "sim_bridge.cli", "tune", "--space", str(space), "--out", str(out),
+           "--trials", "50", "--study", "resumed", "--no-progress", "--no-compare"]
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 120.0
+        n = 0
+        while time.monotonic() < deadline and proc.poll() is None:
+            time.sleep(0.3)
+            if (out / "study.db").exists():
+                try:
+                    n = len(finished_trials(storage, "resumed"))
+                except (KeyError, ValueError, optuna.exceptions.StorageInternalError):   # not created yet
+                    n = 0
+                if n >= 1:
+                    break
+        assert n >= 1, "no trial finished before the interrupt"
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 130, err
+    assert "continues the study" in err
+    before = optuna.load_study(study_name="resumed", storage=storage)
+    done_before = {t.number: t.params for t in finished_trials(storage, "resumed")}
+    target = len(done_before) + 2
+    rc = sim_bridge_main(["tune", "--space", str(space), "--out", str(out), "--trials", str(target),
+                          "--study", "resumed", "--no-progress", "--no-compare"])
+    assert rc == 0
+    after = optuna.load_study(study_name="resumed", storage=storage)
+    assert after._study_id == before._study_id
+    assert optuna.get_all_study_names(storage) == ["resumed"]
+    done_after = {t.number: t.params for t in finished_trials(storage, "resumed")}
+    assert len(done_after) == target
+    assert all(done_after[k] == v for k, v in done_before.items())   # the old trials are kept as they were
+    assert max(done_after) > max(done_before)
+    assert (out / "gains.yaml").is_file()
+
+
+# --- PostgreSQL: two workers, one study ----------------------------------------------------
+
+POSTGRES_URL = os.environ.get("TUNE_TEST_POSTGRES_URL")
+
+
+@pytest.mark.skipif(not POSTGRES_URL, reason="no PostgreSQL server: TUNE_TEST_POSTGRES_URL is not set "
+                                             "(.ci/run starts one and sets it)")
+def test_two_workers_share_one_postgresql_study(tmp_path):
+    space = write_space(tmp_path / "tiny.yaml", **{"study.prune_startup_trials": 100, "flights.seeds": [1]})
+    study = f"pg-{uuid.uuid4().hex[:8]}"
+    rc = sim_bridge_main(["tune", "--space", str(space), "--out", str(tmp_path / "out"), "--storage", POSTGRES_URL,
+                          "--study", study, "--trials", "8", "--workers", "2", "--no-progress", "--no-compare"])
+    assert rc == 0
+    trials = finished_trials(POSTGRES_URL, study)
+    assert len(trials) >= 8
+    workers = {t.user_attrs.get("worker") for t in trials} - {None}
+    assert len(workers) == 2, workers   # both processes flew trials of the one study
+    assert load_gains(tmp_path / "out" / "gains.yaml").name == study
+    optuna.delete_study(study_name=study, storage=POSTGRES_URL)
