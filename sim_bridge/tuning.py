@@ -590,7 +590,10 @@ def _interrupt(signum, frame) -> None:
 
 
 def _worker_entry(*args) -> None:
+    # a worker stops on SIGTERM (what the parent sends) and SIGINT, even where SIGINT was
+    # ignored when it started (a background job of a script)
     signal.signal(signal.SIGTERM, _interrupt)
+    signal.signal(signal.SIGINT, signal.default_int_handler)
     try:
         run_worker(*args)
     except KeyboardInterrupt:   # Optuna has marked the running trial failed; the study goes on later
@@ -642,7 +645,7 @@ def optimise(space: TuningSpace, space_path: str, storage_url: str, study_name: 
             except KeyboardInterrupt:
                 for p in procs:
                     if p.is_alive() and p.pid:
-                        os.kill(p.pid, signal.SIGINT)
+                        os.kill(p.pid, signal.SIGTERM)
                 for p in procs:
                     p.join(timeout=30.0)
                 raise
@@ -1002,11 +1005,14 @@ def run(args) -> int:
           f"{len(trial_flights(space, '-'))} flight(s) per trial; to {trials} finished trials with "
           f"{args.workers} worker(s)" + (f", at most {timeout:g} s" if timeout else ""), flush=True)
     interrupted = False
+    previous_term = signal.signal(signal.SIGTERM, _interrupt)   # kill PID stops as Ctrl-C does
     try:
         optimise(space, str(space.source), storage_url, study_name, trials, args.workers, timeout,
                  progress=not args.no_progress)
     except KeyboardInterrupt:
         interrupted = True
+    finally:
+        signal.signal(signal.SIGTERM, previous_term)
     study = open_study(space, storage_url, study_name)
     finished = _finished(study)
     t_opt = time.perf_counter() - t0

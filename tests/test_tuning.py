@@ -18,6 +18,7 @@ from pathlib import Path
 
 import pytest
 import yaml
+from sqlalchemy.exc import SQLAlchemyError
 
 optuna = pytest.importorskip("optuna")
 
@@ -141,7 +142,8 @@ def test_a_run_writes_gains_that_load_and_the_report(tmp_path):
     assert first.user_attrs.get("enqueued") == "base gains"   # trial 0 flew the base file
 
 
-def test_interrupted_and_resumed_the_study_continues(tmp_path):
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
+def test_interrupted_and_resumed_the_study_continues(tmp_path, sig):
     space = write_space(tmp_path / "tiny.yaml", **{"study.prune_startup_trials": 100})
     out = tmp_path / "out"
     storage = f"sqlite:///{out / 'study.db'}"
@@ -156,12 +158,13 @@ def test_interrupted_and_resumed_the_study_continues(tmp_path):
             if (out / "study.db").exists():
                 try:
                     n = len(finished_trials(storage, "resumed"))
-                except (KeyError, ValueError, optuna.exceptions.StorageInternalError):   # not created yet
+                except (KeyError, ValueError, optuna.exceptions.StorageInternalError, SQLAlchemyError):
+                    # not created yet, or the file locked by the writer for a moment
                     n = 0
                 if n >= 1:
                     break
         assert n >= 1, "no trial finished before the interrupt"
-        proc.send_signal(signal.SIGINT)
+        proc.send_signal(sig)
         _, err = proc.communicate(timeout=60)
     finally:
         if proc.poll() is None:
