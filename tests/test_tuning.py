@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import os
 import signal
+import sqlite3
 import subprocess
 import sys
 import time
@@ -18,7 +19,6 @@ from pathlib import Path
 
 import pytest
 import yaml
-from sqlalchemy.exc import SQLAlchemyError
 
 optuna = pytest.importorskip("optuna")
 
@@ -65,6 +65,21 @@ def finished_trials(storage: str, study: str) -> list:
     return [t for t in s.trials if t.state in (optuna.trial.TrialState.COMPLETE, optuna.trial.TrialState.PRUNED)]
 
 
+def finished_in_file(db: Path) -> int:
+    """Finished trials in an SQLite study file, read with sqlite3 while another process writes
+    it (an Optuna storage opened on a file being created would race its table creation)."""
+    if not db.exists():
+        return 0
+    try:
+        con = sqlite3.connect(f"file:{db}?mode=ro", uri=True, timeout=1.0)
+        try:
+            return int(con.execute("SELECT count(*) FROM trials WHERE state IN ('COMPLETE', 'PRUNED')").fetchone()[0])
+        finally:
+            con.close()
+    except sqlite3.Error:   # no tables yet, or locked for a moment
+        return 0
+
+
 # --- the space file -----------------------------------------------------------------------
 
 @pytest.mark.parametrize("change, key, words", [
@@ -105,6 +120,15 @@ def test_the_shipped_space_loads():
     base = tuning.base_values(space.base, space.params)
     for q in space.params:   # the base gains are inside every range: the first trial flies them
         assert q.low <= base[q.name] <= q.high
+
+
+def test_the_shipped_tuned_gains_load_and_say_how_they_were_made():
+    path = ROOT / "configs" / "gains" / "tuned.yaml"
+    g = load_gains("tuned")
+    assert g.name == "tuned" and g.observer is not None
+    head = path.read_text().split("\nname:")[0]
+    assert "sim-bridge tune --space configs/tuning/case_c.yaml" in head
+    assert f"position.k_p[north,east] in [2, 14] (log) = {g.position.k_p[0]:.4g}" in head
 
 
 def test_values_go_to_their_axes_and_round_to_what_the_file_says(tmp_path):
@@ -155,14 +179,9 @@ def test_interrupted_and_resumed_the_study_continues(tmp_path, sig):
         n = 0
         while time.monotonic() < deadline and proc.poll() is None:
             time.sleep(0.3)
-            if (out / "study.db").exists():
-                try:
-                    n = len(finished_trials(storage, "resumed"))
-                except (KeyError, ValueError, optuna.exceptions.StorageInternalError, SQLAlchemyError):
-                    # not created yet, or the file locked by the writer for a moment
-                    n = 0
-                if n >= 1:
-                    break
+            n = finished_in_file(out / "study.db")
+            if n >= 1:
+                break
         assert n >= 1, "no trial finished before the interrupt"
         proc.send_signal(sig)
         _, err = proc.communicate(timeout=60)
@@ -171,6 +190,7 @@ def test_interrupted_and_resumed_the_study_continues(tmp_path, sig):
             proc.kill()
             proc.wait()
     assert proc.returncode == 130, err
+    assert finished_in_file(out / "study.db") >= 1
     assert "continues the study" in err
     before = optuna.load_study(study_name="resumed", storage=storage)
     done_before = {t.number: t.params for t in finished_trials(storage, "resumed")}
