@@ -34,7 +34,7 @@ objective:
   trip_penalty: 0.1
 study:
   trials: 200                 # an upper bound: the time-out ends this run first on 2 cores
-  timeout_s: 420
+  timeout_s: 300
   sampler_seed: 13
   startup_trials: 10
   prune_startup_trials: 6
