@@ -23,6 +23,36 @@ pytestmark = pytest.mark.px4
 FLY_S = 12.0
 
 
+@pytest.fixture(autouse=True)
+def _px4_landed_after_each_test(px4_sih):
+    """A failed flight test leaves PX4 armed in its HOLD; the next would be refused ("already
+    armed") and fail for that, not for itself. So after each test PX4 is landed and disarmed
+    (NAV_LAND from its GCS port, then its disarm awaited on the heartbeat), as the killed test
+    does."""
+    yield
+    if "disarmed" in px4_sih.cmd("commander", "status").lower():
+        return
+    import asyncio
+
+    from companion.link import MavlinkLink
+    from sim_bridge.px4_sitl import GCS_UDP_PORT
+
+    async def land():
+        gcs = await MavlinkLink.open(f"udpin://127.0.0.1:{GCS_UDP_PORT}", source_system=255, source_component=190)
+        try:
+            nan = float("nan")
+            gcs.send(gcs.mav.command_long_encode(1, 1, 21, 0, 0, 0, 0, nan, nan, nan, nan))
+            while True:
+                m = await gcs.recv_match("HEARTBEAT", 60, condition=lambda h: h.get_srcComponent() == 1)
+                assert m is not None, "PX4 went silent while landing after the test"
+                if not m.base_mode & 128:
+                    return
+        finally:
+            await gcs.close()
+
+    asyncio.run(asyncio.wait_for(land(), 90))
+
+
 def _run(tmp_path, name: str, *extra: str, timeout_s: float = 120.0, link: str = "udpin://0.0.0.0:14540"):
     log_dir = tmp_path / name
     cmd = companion_cmd(link, log_dir, *extra)
@@ -57,6 +87,62 @@ def test_actuators_are_refused_by_px4_1_15_before_anything_flies(px4_sih, tmp_pa
 # First of the flights (after the refusal test, which flies nothing): after the other flights
 # PX4 SIH refused its arming for longer than the companion's retries (PX4's log: "Preflight
 # Fail: vertical/horizontal velocity unstable", 2 of 2 full runs, 2026-12-17); it lands at the end.
+# The default flights first, on the module's fresh PX4: its EKF2 degrades over a module's
+# flights (SIH, 2026-12-17 CI: on the third flight its height was 1 m off within 10 s, the
+# DISTANCE_SENSOR read 0 cm while the EKF had the vehicle 1 m up, and the vehicle flew into the
+# ground: docs/companion.md, "PX4 SIH").
+@pytest.mark.parametrize("output", ["rates", "attitude"])
+def test_the_default_configuration_flies_px4_sih_takes_off_tracks_and_lands(px4_sih, tmp_path, output):
+    r, log_dir = _run(tmp_path, output, "--output", output, "--duration", str(FLY_S))
+    assert r.returncode == 0, r.stderr[-3000:]
+    summary = json.loads((log_dir / "summary.json").read_text())
+    assert summary["end_reason"] == "landed and disarmed"
+    assert summary["firmware"].startswith("PX4 1.15")
+    phases = _phases(log_dir)
+    # flight.takeoff auto: on PX4 a 1 m vertical take-off first, then the trajectory
+    for p in ("PRESTREAM", "OFFBOARD_REQ", "ARMING", "TAKEOFF", "FLY", "LAND", "LANDED", "DONE"):
+        assert p in phases, phases
+    ev = events(log_dir)
+    # the stream rule accepted what PX4 gives (it sends a stream only when its source updates)
+    rates = next(e for e in ev if e["kind"] == "streams" and "rates" in e)["rates"]
+    assert rates["LOCAL_POSITION_NED"] >= 50 and rates["ATTITUDE"] >= 125, rates
+    anchor = summary["anchor"]
+    assert anchor is not None and len(anchor["takeoff_ned_m"]) == 3
+
+    figs = flight_figures(log_dir)
+    assert figs["fly_s"] >= FLY_S - 0.1, figs
+    # Anchored: the reference starts where the EKF has the vehicle (the EKF origin is not the
+    # take-off point: without the anchor the circle started 6.5 m away and was refused). What is
+    # left at t = 0 is the EKF's wander on the ground between the ground-height filter and now.
+    assert figs["pos_err_t0_m"] < 0.3, figs
+    # ... and at the vehicle's heading: no yaw step at take-off (SIH starts at a heading of a few
+    # to 30 degrees).
+    assert figs["yaw_err_t0_deg"] < 0.5, figs
+    # PX4's land detector, not the controller's heuristic (which took the EKF's 0.1-0.3 m/s of
+    # velocity noise on the ground for a lift-off and banked the vehicle on the ground):
+    # while PX4 says "on the ground" the controller commands no tilt.
+    assert figs["ground_cycles"] >= 1, figs
+    assert figs["ground_tilt_cmd_max_deg"] < 0.5, figs
+    # The first 2 s: the circle runs away at 1.26 m/s from t = 0 (the paper's start), so the
+    # vehicle banks to catch up, limited by the take-off tilt rules; measured 7-22 deg.
+    assert figs["bank_peak_2s_deg"] < 30.0, figs
+    # No yaw ringing: it rang up to ±6-9 deg on PX4 SIH in 2026-12 (issue 9; sim_bridge.px4_sitl
+    # now sets the F450's propeller torque, SIH_Q_MAX). A heading reset of PX4's EKF (a 6-16 deg
+    # step of the measured yaw in one sample, about 1 m up) is followed by the reference, as PX4's
+    # own position control does, not yawed back. EKF2 also moves its heading by 1-10 deg within
+    # 1.5 s, unseen by the gyro, several seconds into every flight (yaw_est_step_max_deg): the yaw
+    # error follows such a move before the loop closes, so the peak is bounded against it (a fixed
+    # 8 deg bound failed about 1 run in 4 on it). Measured 2026-12-17, 9 flights: RMS 0.5-1.2 deg,
+    # peak 1.7-4.3 deg, the estimator's move 6.2-9.7 deg. With SIH_Q_MAX at PX4's 0.1 N·m it rang
+    # in rates (RMS 2.9 deg, peak-to-peak 11.5 deg; docs/companion.md), not in attitude (RMS
+    # 0.8-1.0 deg, two flights on 2026-12-17).
+    assert figs["yaw_err_rms_deg"] < 2.0, figs
+    assert figs["yaw_err_max_deg"] < max(4.0, figs["yaw_est_step_max_deg"]) + 2.0, figs
+    # Tracking on PX4's own estimate (no truth here), from 5 s on.
+    assert figs["pos_rms_m"] < 0.6 and figs["pos_max_m"] < 1.2, figs
+    print(output, json.dumps({k: round(v, 3) for k, v in figs.items()}), file=sys.stderr)
+
+
 def test_companion_killed_in_flight_px4_takes_its_offboard_loss_action_and_a_restart_keeps_off(px4_sih, tmp_path):
     """Real PX4 v1.15.3 (issue 14, item 6): the companion is SIGKILLed 1 s into FLY (after the
     1 m take-off). PX4 leaves OFFBOARD for COM_OBL_RC_ACT (0: Position) after COM_OF_LOSS_T
@@ -136,58 +222,6 @@ def test_companion_killed_in_flight_px4_takes_its_offboard_loss_action_and_a_res
     sent = [m for m in _tlog_sent(tmp_path / "again")]
     assert "SET_ATTITUDE_TARGET" not in sent and all(c == 512 for c in _tlog_commands(tmp_path / "again"))
     assert "disarmed" in px4_sih.cmd("commander", "status").lower()
-
-
-@pytest.mark.parametrize("output", ["attitude", "rates"])
-def test_the_default_configuration_flies_px4_sih_takes_off_tracks_and_lands(px4_sih, tmp_path, output):
-    r, log_dir = _run(tmp_path, output, "--output", output, "--duration", str(FLY_S))
-    assert r.returncode == 0, r.stderr[-3000:]
-    summary = json.loads((log_dir / "summary.json").read_text())
-    assert summary["end_reason"] == "landed and disarmed"
-    assert summary["firmware"].startswith("PX4 1.15")
-    phases = _phases(log_dir)
-    # flight.takeoff auto: on PX4 a 1 m vertical take-off first, then the trajectory
-    for p in ("PRESTREAM", "OFFBOARD_REQ", "ARMING", "TAKEOFF", "FLY", "LAND", "LANDED", "DONE"):
-        assert p in phases, phases
-    ev = events(log_dir)
-    # the stream rule accepted what PX4 gives (it sends a stream only when its source updates)
-    rates = next(e for e in ev if e["kind"] == "streams" and "rates" in e)["rates"]
-    assert rates["LOCAL_POSITION_NED"] >= 50 and rates["ATTITUDE"] >= 125, rates
-    anchor = summary["anchor"]
-    assert anchor is not None and len(anchor["takeoff_ned_m"]) == 3
-
-    figs = flight_figures(log_dir)
-    assert figs["fly_s"] >= FLY_S - 0.1, figs
-    # Anchored: the reference starts where the EKF has the vehicle (the EKF origin is not the
-    # take-off point: without the anchor the circle started 6.5 m away and was refused). What is
-    # left at t = 0 is the EKF's wander on the ground between the ground-height filter and now.
-    assert figs["pos_err_t0_m"] < 0.3, figs
-    # ... and at the vehicle's heading: no yaw step at take-off (SIH starts at a heading of a few
-    # to 30 degrees).
-    assert figs["yaw_err_t0_deg"] < 0.5, figs
-    # PX4's land detector, not the controller's heuristic (which took the EKF's 0.1-0.3 m/s of
-    # velocity noise on the ground for a lift-off and banked the vehicle on the ground):
-    # while PX4 says "on the ground" the controller commands no tilt.
-    assert figs["ground_cycles"] >= 1, figs
-    assert figs["ground_tilt_cmd_max_deg"] < 0.5, figs
-    # The first 2 s: the circle runs away at 1.26 m/s from t = 0 (the paper's start), so the
-    # vehicle banks to catch up, limited by the take-off tilt rules; measured 7-22 deg.
-    assert figs["bank_peak_2s_deg"] < 30.0, figs
-    # No yaw ringing: it rang up to ±6-9 deg on PX4 SIH in 2026-12 (issue 9; sim_bridge.px4_sitl
-    # now sets the F450's propeller torque, SIH_Q_MAX). A heading reset of PX4's EKF (a 6-16 deg
-    # step of the measured yaw in one sample, about 1 m up) is followed by the reference, as PX4's
-    # own position control does, not yawed back. EKF2 also moves its heading by 1-10 deg within
-    # 1.5 s, unseen by the gyro, several seconds into every flight (yaw_est_step_max_deg): the yaw
-    # error follows such a move before the loop closes, so the peak is bounded against it (a fixed
-    # 8 deg bound failed about 1 run in 4 on it). Measured 2026-12-17, 9 flights: RMS 0.5-1.2 deg,
-    # peak 1.7-4.3 deg, the estimator's move 6.2-9.7 deg. With SIH_Q_MAX at PX4's 0.1 N·m it rang
-    # in rates (RMS 2.9 deg, peak-to-peak 11.5 deg; docs/companion.md), not in attitude (RMS
-    # 0.8-1.0 deg, two flights on 2026-12-17).
-    assert figs["yaw_err_rms_deg"] < 2.0, figs
-    assert figs["yaw_err_max_deg"] < max(4.0, figs["yaw_est_step_max_deg"]) + 2.0, figs
-    # Tracking on PX4's own estimate (no truth here), from 5 s on.
-    assert figs["pos_rms_m"] < 0.6 and figs["pos_max_m"] < 1.2, figs
-    print(output, json.dumps({k: round(v, 3) for k, v in figs.items()}), file=sys.stderr)
 
 
 class PtyRelay:

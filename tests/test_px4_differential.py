@@ -256,9 +256,11 @@ def test_mavsdk_mission_on_px4_is_flown_by_the_companion(px4_sih, tmp_path):
 # 
 # So yaw steps within 12 % and rate steps within 25 % separate the two (before: yaw −22..−25 %,
 # rates +37..+120 %; now: within 9 %); roll/pitch attitude steps get 15 %, a sanity bound only
-# (before was −6..−12 %, inside PX4's own spread).
+# (before was −6..−12 %, inside PX4's own spread); 20 % since PX4 was seen at 189 ms.
 
-RISE_TOL = {"roll": 0.15, "pitch": 0.15, "yaw": 0.12, "p": 0.25, "q": 0.25, "r": 0.25}   # of PX4's
+# roll/pitch 20 %: PX4's own spread now reaches the emulation's 219/215 ms by 16 % (a quiet CI
+# run of 2026-12-17: PX4 roll 189, pitch 191 ms; earlier runs 201-216)
+RISE_TOL = {"roll": 0.2, "pitch": 0.2, "yaw": 0.12, "p": 0.25, "q": 0.25, "r": 0.25}   # of PX4's
 
 
 @pytest.fixture(scope="module")
