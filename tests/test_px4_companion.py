@@ -2,7 +2,7 @@
 
 One PX4 for the module (the ``px4_sih`` fixture; its EKF takes 30-45 s to align). PX4 SIH
 runs in real time. The companion flies its default configuration (the paper's circle,
-ndi_ftsmc) for 12 s in each PX4 mode it can use, lands and PX4 disarms; both flights share
+ndi_ftsmc) for 10 s in each PX4 mode it can use, lands and PX4 disarms; both flights share
 the PX4 (it disarms itself after landing, COM_DISARM_LAND, and the companion disarms first).
 What each assertion guards is in docs/companion.md ("PX4 SIH").
 """
@@ -20,7 +20,7 @@ from test_companion_support import ROOT, companion_cmd, events
 
 pytestmark = pytest.mark.px4
 
-FLY_S = 12.0
+FLY_S = 10.0
 
 
 @pytest.fixture(autouse=True)
@@ -84,13 +84,11 @@ def test_actuators_are_refused_by_px4_1_15_before_anything_flies(px4_sih, tmp_pa
     assert "disarmed" in px4_sih.cmd("commander", "status").lower()
 
 
-# First of the flights (after the refusal test, which flies nothing): after the other flights
-# PX4 SIH refused its arming for longer than the companion's retries (PX4's log: "Preflight
-# Fail: vertical/horizontal velocity unstable", 2 of 2 full runs, 2026-12-17); it lands at the end.
-# The default flights first, on the module's fresh PX4: its EKF2 degrades over a module's
-# flights (SIH, 2026-12-17 CI: on the third flight its height was 1 m off within 10 s, the
-# DISTANCE_SENSOR read 0 cm while the EKF had the vehicle 1 m up, and the vehicle flew into the
-# ground: docs/companion.md, "PX4 SIH").
+# The flights with a tracking figure, first on the module's fresh PX4: its EKF2 degrades over a
+# module's flights (SIH, 2026-12-17 CI: on the third flight its height was 1 m off within 10 s,
+# the DISTANCE_SENSOR read 0 cm while the EKF had the vehicle 1 m up, and the vehicle flew into
+# the ground; docs/companion.md, "PX4 SIH"). The serial and killed-companion flights have a PX4
+# of their own (tests/test_px4_companion_link.py).
 @pytest.mark.parametrize("output", ["rates", "attitude"])
 def test_the_default_configuration_flies_px4_sih_takes_off_tracks_and_lands(px4_sih, tmp_path, output):
     r, log_dir = _run(tmp_path, output, "--output", output, "--duration", str(FLY_S))
@@ -141,167 +139,6 @@ def test_the_default_configuration_flies_px4_sih_takes_off_tracks_and_lands(px4_
     # Tracking on PX4's own estimate (no truth here), from 5 s on.
     assert figs["pos_rms_m"] < 0.6 and figs["pos_max_m"] < 1.2, figs
     print(output, json.dumps({k: round(v, 3) for k, v in figs.items()}), file=sys.stderr)
-
-
-def test_companion_killed_in_flight_px4_takes_its_offboard_loss_action_and_a_restart_keeps_off(px4_sih, tmp_path):
-    """Real PX4 v1.15.3 (issue 14, item 6): the companion is SIGKILLed 1 s into FLY (after the
-    1 m take-off). PX4 leaves OFFBOARD for COM_OBL_RC_ACT (0: Position) after COM_OF_LOSS_T
-    (1 s) without a setpoint, in its own time (its GCS link's ATTITUDE clock, the mode asked for
-    at each ATTITUDE; docs/mavlink spec: observed 1.0-1.5 s); a companion started again while PX4 flies
-    refuses (exit 4) before sending a setpoint or a mode command. Then PX4 lands it (NAV_LAND)."""
-    import asyncio
-    import os
-    import signal
-
-    from companion.link import MavlinkLink
-    from sim_bridge.px4_sitl import GCS_UDP_PORT
-
-    log_a = tmp_path / "killed"
-
-    async def main():
-        gcs = await MavlinkLink.open(f"udpin://127.0.0.1:{GCS_UDP_PORT}", source_system=255, source_component=190)
-        comp = await asyncio.create_subprocess_exec(*companion_cmd("udpin://0.0.0.0:14540", log_a, "--duration", "30"),
-                                                    cwd=str(ROOT), stdin=subprocess.DEVNULL,
-                                                    stdout=subprocess.DEVNULL, stderr=asyncio.subprocess.PIPE)
-        t_att = 0
-        try:
-            while True:          # the companion's phase FLY begins after the take-off climb
-                line = await asyncio.wait_for(comp.stderr.readline(), 90)
-                assert line, "the companion ended before flying"
-                if b"TAKEOFF -> FLY" in line or b"flight: flying" in line:
-                    break
-            t_fly = None
-            while True:
-                m = await gcs.recv(10)
-                assert m is not None, "PX4 went silent"
-                if m.get_type() == "ATTITUDE":
-                    t_att = m.time_boot_ms
-                    t_fly = t_fly or t_att
-                    if t_att - t_fly >= 4000:      # 3 s climb + 1 s (the events line comes first)
-                        break
-            os.kill(comp.pid, signal.SIGKILL)
-            await comp.wait()
-            t_kill = t_att
-            mode = None
-            while True:
-                m = await gcs.recv(10)
-                assert m is not None, "PX4 went silent"
-                if m.get_type() == "ATTITUDE":
-                    t_att = m.time_boot_ms
-                    # PX4 keeps its heartbeat at 1 Hz (it refuses a faster one), but answers a
-                    # REQUEST_MESSAGE: the mode at the resolution of this link's ATTITUDE
-                    gcs.send(gcs.mav.command_long_encode(1, 1, 512, 0, 0, 0, 0, 0, 0, 0, 0))
-                elif m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 1 and (m.custom_mode >> 16) & 0xFF != 6:
-                    mode = ((m.custom_mode >> 16) & 0xFF, bool(m.base_mode & 128))
-                    break
-            t_fs = t_att
-            again = await asyncio.create_subprocess_exec(*companion_cmd("udpin://0.0.0.0:14540", tmp_path / "again"),
-                                                         cwd=str(ROOT), stdin=subprocess.DEVNULL,
-                                                         stdout=subprocess.DEVNULL, stderr=asyncio.subprocess.PIPE)
-            _, err = await asyncio.wait_for(again.communicate(), 60)
-            # PX4 lands it, so the module's PX4 is on the ground and disarmed again
-            gcs.send(gcs.mav.command_long_encode(1, 1, 21, 0, 0, 0, 0, float("nan"), float("nan"), float("nan"),
-                                                 float("nan")))
-            while True:
-                m = await gcs.recv_match("HEARTBEAT", 60, condition=lambda h: h.get_srcComponent() == 1)
-                assert m is not None
-                if not m.base_mode & 128:
-                    break
-        finally:
-            if comp.returncode is None:
-                comp.kill()
-            await gcs.close()
-        return t_kill, t_fs, mode, again.returncode, err.decode(errors="replace")
-
-    t_kill, t_fs, mode, rc, err = asyncio.run(asyncio.wait_for(main(), 240))
-    print(f"PX4 offboard loss: last ATTITUDE before the kill t = {t_kill} ms, first heartbeat out of OFFBOARD "
-          f"at t = {t_fs} ms (+{(t_fs - t_kill) * 1e-3:.3f} s), mode {mode}")
-    assert mode == (3, True), mode                       # POSCTL, still armed
-    assert 0.9 <= (t_fs - t_kill) * 1e-3 <= 1.7, (t_kill, t_fs)
-    assert rc == 4 and "already armed" in err, err[-2000:]
-    sent = [m for m in _tlog_sent(tmp_path / "again")]
-    assert "SET_ATTITUDE_TARGET" not in sent and all(c == 512 for c in _tlog_commands(tmp_path / "again"))
-    assert "disarmed" in px4_sih.cmd("commander", "status").lower()
-
-
-class PtyRelay:
-    """Two pty pairs and a thread copying bytes between their master ends, as ``socat`` would:
-    PX4 opens one slave end (``px4_end``), the companion the other (``companion_end``). Stopped
-    by :meth:`close` (the thread watches a pipe, no polling sleep)."""
-
-    def __init__(self):
-        import os
-        import threading
-        import tty
-
-        self._os = os
-        self._pairs = []
-        for _ in range(2):
-            m, s = os.openpty()
-            tty.setraw(s)
-            self._pairs.append((m, s, os.ttyname(s)))
-        self.px4_end, self.companion_end = self._pairs[0][2], self._pairs[1][2]
-        self.bytes = [0, 0]
-        self._stop_r, self._stop_w = os.pipe()
-        self._thread = threading.Thread(target=self._run, daemon=True)
-        self._thread.start()
-
-    def _run(self):
-        import select
-
-        os = self._os
-        (m1, _, _), (m2, _, _) = self._pairs
-        peer = {m1: (m2, 0), m2: (m1, 1)}
-        while True:
-            ready, _, _ = select.select([m1, m2, self._stop_r], [], [])
-            if self._stop_r in ready:
-                return
-            for fd in ready:
-                try:
-                    data = os.read(fd, 65536)
-                except OSError:       # the other side not open yet / closed
-                    continue
-                dst, i = peer[fd]
-                self.bytes[i] += len(data)
-                try:
-                    os.write(dst, data)
-                except OSError:
-                    pass
-
-    def close(self):
-        self._os.write(self._stop_w, b"x")
-        self._thread.join(5)
-        for m, s, _ in self._pairs:
-            for fd in (m, s):
-                try:
-                    self._os.close(fd)
-                except OSError:
-                    pass
-
-
-def test_the_companion_flies_px4_over_a_serial_line_at_921600(px4_sih, tmp_path):
-    """PX4's own MAVLink instance on a serial device (a pty pair relayed to the companion's),
-    921600 baud, Onboard mode: PX4 shares its serial TX budget (baud/20 = 46080 B/s) among its
-    streams, so the control streams come slower than asked; the stream rule flies them (the
-    controller's floor) and says so."""
-    relay = PtyRelay()
-    try:
-        px4_sih.cmd("mavlink", "start", "-d", relay.px4_end, "-b", "921600", "-m", "onboard", "-Z")
-        r, log_dir = _run(tmp_path, "serial", "--output", "rates", "--duration", "10",
-                          link=f"serial://{relay.companion_end}:921600")
-    finally:
-        try:
-            px4_sih.cmd("mavlink", "stop", "-d", relay.px4_end)
-        finally:
-            relay.close()
-    assert r.returncode == 0, r.stderr[-3000:]
-    assert relay.bytes[0] > 100_000 and relay.bytes[1] > 10_000, relay.bytes
-    ev = events(log_dir)
-    rates = next(e for e in ev if e["kind"] == "streams" and "rates" in e)["rates"]
-    assert all(v >= 100 for k, v in rates.items() if k != "LOCAL_POSITION_NED"), rates
-    figs = flight_figures(log_dir)
-    assert figs["pos_rms_m"] < 0.6 and figs["yaw_err_rms_deg"] < 2.0, figs
-    print("serial", json.dumps(rates), json.dumps({k: round(v, 3) for k, v in figs.items()}), file=sys.stderr)
 
 
 def _tlog_sent(log_dir):
