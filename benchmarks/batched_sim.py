@@ -39,34 +39,17 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from sim_bridge.batch import BatchedSimulation, numba_available
+
+from bench_util import best, cpu_model
 from sim_bridge.scenario import load_scenario
 
 
 def machine() -> str:
-    model = "?"
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                model = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
-    return f"{model}, {os.cpu_count()} cores"
+    return f"{cpu_model()}, {os.cpu_count()} cores"
 
 
 def load() -> str:
     return " ".join(f"{v:.2f}" for v in os.getloadavg())
-
-
-def best(fn, repeat: int) -> tuple[float, float]:
-    """(best wall, best CPU) seconds of ``fn()`` over ``repeat`` runs."""
-    wall, cpu = [], []
-    for _ in range(repeat):
-        t0, c0 = time.perf_counter(), time.process_time()
-        fn()
-        wall.append(time.perf_counter() - t0)
-        cpu.append(time.process_time() - c0)
-    return min(wall), min(cpu)
 
 
 def ours(n: int, seconds: float, repeat: int, plant: str, observer: str = "none") -> tuple[float, float, int]:

@@ -57,19 +57,14 @@ import numpy as np
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 
+from bench_util import cpu_model  # noqa: E402
+
 
 def _machine() -> str:
     """CPU model, cores, load average, versions: printed beside every figure."""
     import platform
 
-    model = "unknown CPU"
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("model name"):
-                model = line.split(":", 1)[1].strip()
-                break
-    except OSError:
-        pass
+    model = cpu_model()
     la = os.getloadavg()
     try:
         import numba

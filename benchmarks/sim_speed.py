@@ -25,7 +25,6 @@ import dataclasses
 import cProfile
 import pstats
 import sys
-import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
@@ -38,17 +37,7 @@ from sim_bridge.runner import run_closed_loop  # noqa: E402
 from sim_bridge.scenario import load_scenario  # noqa: E402
 from sim_bridge.simulation import SimulatedVehicle  # noqa: E402
 
-
-def best(fn, repeat: int) -> tuple[float, float]:
-    """(best wall time, best CPU time of this process): on a shared machine the CPU time
-    shows the code's own speed, the wall time what a user waits."""
-    wall, cpu = [], []
-    for _ in range(repeat):
-        t0, c0 = time.perf_counter(), time.process_time()
-        fn()
-        wall.append(time.perf_counter() - t0)
-        cpu.append(time.process_time() - c0)
-    return min(wall), min(cpu)
+from bench_util import best  # noqa: E402
 
 
 def main() -> int:
