@@ -549,6 +549,7 @@ def make_objective(space: TuningSpace, work_dir: Path) -> Callable:
         scores = []
         try:
             for k, job in enumerate(trial_flights(space, str(path))):
+                STOP.check()
                 s = score_flight(fly(job), space.objective)
                 scores.append(s["value"])
                 trial.set_user_attr(f"flight_{k}", {"scenario": job.scenario, "seed": job.seed, "value": s["value"],
@@ -578,23 +579,68 @@ def run_worker(space_path: str, storage_url: str, study_name: str, trials: int, 
     study = open_study(space, storage_url, study_name, worker)
     if _finished(study) >= trials:
         return
-    callbacks = [MaxTrialsCallback(trials, states=(TrialState.COMPLETE, TrialState.PRUNED))]
+    callbacks = [MaxTrialsCallback(trials, states=(TrialState.COMPLETE, TrialState.PRUNED)), STOP.optuna_callback]
     if on_trial is not None:
         callbacks.append(on_trial)
+    STOP.check()
     with tempfile.TemporaryDirectory(prefix="sim-bridge-tune-") as tmp:
         study.optimize(make_objective(space, Path(tmp)), timeout=timeout_s, callbacks=callbacks,
                        catch=(ConfigError,), gc_after_trial=False)
+    STOP.check()    # asked to stop during the last trial: the study stopped after it
 
 
-def _interrupt(signum, frame) -> None:
-    raise KeyboardInterrupt(f"signal {signum}")
+class TuningInterrupted(KeyboardInterrupt):
+    """The study was asked to stop (SIGINT, SIGTERM)."""
+
+
+class StopRequest:
+    """SIGINT and SIGTERM ask the study to stop at the next safe point: before a trial's next
+    flight (that trial is marked failed and flown again when the study continues) or after
+    the trial that is running (study.stop()). A KeyboardInterrupt raised by the signal handler
+    itself can land inside an SQL storage write and leave its transaction open; Optuna's
+    heartbeat thread then waits on that lock while the main thread joins it, and the process
+    hangs for the SQLite lock time-out (seen in CI: no exit 60 s after SIGTERM). A second
+    signal stops at once, as a second Ctrl-C does elsewhere."""
+
+    def __init__(self) -> None:
+        self.signum: int | None = None
+
+    @property
+    def requested(self) -> bool:
+        return self.signum is not None
+
+    def handler(self, signum, frame) -> None:
+        if self.signum is not None:
+            raise TuningInterrupted(f"signal {signum} (second)")
+        self.signum = signum
+
+    def install(self) -> dict:
+        """Handle SIGINT and SIGTERM here; returns the previous handlers for restore()."""
+        self.signum = None
+        return {s: signal.signal(s, self.handler) for s in (signal.SIGINT, signal.SIGTERM)}
+
+    @staticmethod
+    def restore(previous: dict) -> None:
+        for s, h in previous.items():
+            signal.signal(s, h)
+
+    def check(self) -> None:
+        if self.signum is not None:
+            raise TuningInterrupted(f"signal {self.signum}")
+
+    def optuna_callback(self, study, trial) -> None:
+        if self.signum is not None:
+            study.stop()
+
+
+#: the process's stop request (signal handlers are per process)
+STOP = StopRequest()
 
 
 def _worker_entry(*args) -> None:
-    # a worker stops on SIGTERM (what the parent sends) and SIGINT, even where SIGINT was
-    # ignored when it started (a background job of a script)
-    signal.signal(signal.SIGTERM, _interrupt)
-    signal.signal(signal.SIGINT, signal.default_int_handler)
+    # a worker stops on SIGTERM (what the parent sends) and SIGINT (Ctrl-C reaches the whole
+    # process group), even where SIGINT was ignored when it started (a background job)
+    STOP.install()
     try:
         run_worker(*args)
     except KeyboardInterrupt:   # Optuna has marked the running trial failed; the study goes on later
@@ -637,18 +683,22 @@ def optimise(space: TuningSpace, space_path: str, storage_url: str, study_name: 
             for p in procs:
                 p.start()
             try:
-                while any(p.is_alive() for p in procs):
+                while any(p.is_alive() for p in procs) and not STOP.requested:
                     for p in procs:
                         p.join(timeout=2.0 / workers)
                     bar.n = min(_finished(study), trials)
                     show_best()
                     bar.refresh()
+                STOP.check()
             except KeyboardInterrupt:
                 for p in procs:
                     if p.is_alive() and p.pid:
                         os.kill(p.pid, signal.SIGTERM)
+                for p in procs:     # each ends after the flight it is flying
+                    p.join(timeout=120.0)
                 for p in procs:
-                    p.join(timeout=30.0)
+                    if p.is_alive() and p.pid:
+                        os.kill(p.pid, signal.SIGKILL)
                 raise
             bad = [p for p in procs if p.exitcode not in (0, None)]
             if bad:
@@ -1006,14 +1056,14 @@ def run(args) -> int:
           f"{len(trial_flights(space, '-'))} flight(s) per trial; to {trials} finished trials with "
           f"{args.workers} worker(s)" + (f", at most {timeout:g} s" if timeout else ""), flush=True)
     interrupted = False
-    previous_term = signal.signal(signal.SIGTERM, _interrupt)   # kill PID stops as Ctrl-C does
+    previous = STOP.install()   # kill PID stops as Ctrl-C does, at the next safe point
     try:
         optimise(space, str(space.source), storage_url, study_name, trials, args.workers, timeout,
                  progress=not args.no_progress)
     except KeyboardInterrupt:
         interrupted = True
     finally:
-        signal.signal(signal.SIGTERM, previous_term)
+        STOP.restore(previous)
     study = open_study(space, storage_url, study_name)
     finished = _finished(study)
     t_opt = time.perf_counter() - t0

@@ -227,3 +227,19 @@ def test_two_workers_share_one_postgresql_study(tmp_path):
     assert len(workers) == 2, workers   # both processes flew trials of the one study
     assert load_gains(tmp_path / "out" / "gains.yaml").name == study
     optuna.delete_study(study_name=study, storage=POSTGRES_URL)
+
+
+def test_a_signal_stops_the_study_at_a_safe_point_and_a_second_one_at_once():
+    stop = tuning.StopRequest()
+    previous = stop.install()
+    try:
+        stop.check()                              # nothing asked yet
+        signal.raise_signal(signal.SIGTERM)       # only a flag: no exception inside whatever ran
+        assert stop.requested
+        with pytest.raises(tuning.TuningInterrupted):
+            stop.check()
+        with pytest.raises(tuning.TuningInterrupted):
+            signal.raise_signal(signal.SIGINT)    # the second one stops at once
+    finally:
+        stop.restore(previous)
+    assert signal.getsignal(signal.SIGTERM) is previous[signal.SIGTERM]
