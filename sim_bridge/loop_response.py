@@ -354,9 +354,10 @@ async def record_px4(hover_thrust: float) -> Recording:
         await link.close()
 
 
-async def record_bridge(hover_thrust: float, extra_args=()) -> Recording:
-    """Fly the sequence on ``sim-bridge run --lockstep --scenario hover --vehicle f450_sih``."""
+async def record_bridge(hover_thrust: float, extra_args=(), vehicle: str = BRIDGE_VEHICLE) -> Recording:
+    """Fly the sequence on ``sim-bridge run --lockstep --scenario hover --vehicle VEHICLE``
+    (f450_sih: PX4 SIH's plant; f450: the plant PX4 flies through ``sim-bridge hil``)."""
     from .bridge.harness import BridgeProcess
 
-    async with BridgeProcess(["--lockstep", "--scenario", "hover", "--vehicle", BRIDGE_VEHICLE, *extra_args]) as br:
+    async with BridgeProcess(["--lockstep", "--scenario", "hover", "--vehicle", vehicle, *extra_args]) as br:
         return await fly_sequence(br.client, hover_thrust=hover_thrust)

@@ -66,6 +66,7 @@ class Px4HilSession:
 
     out_dir: Path
     scenario: str = "nominal"
+    vehicle: str | None = None          # the bridge's --vehicle (default: the scenario's)
     params_file: Path | None = DEFAULT_PARAMS
     speed: float | None = None          # the bridge's --speed (None: as fast as PX4 answers)
     ekf_timeout_s: int = 90
@@ -88,6 +89,8 @@ class Px4HilSession:
                "--link", f"tcpin://127.0.0.1:{SIMULATOR_TCP_PORT}", "--log", str(self.truth_path)]
         if self.speed:
             cmd += ["--speed", f"{self.speed:g}"]
+        if self.vehicle:
+            cmd += ["--vehicle", self.vehicle]
         if self.rig:
             cmd += ["--rig", str(self.rig)]
         if self.sticks:

@@ -22,11 +22,13 @@ every command enters that namespace, so PX4s in separate network namespaces do n
 
 from __future__ import annotations
 
+import math
 import os
 import re
 import shutil
 import subprocess
 import tempfile
+import time
 from pathlib import Path
 
 OFFBOARD_UDP_PORT = 14540      # PX4 sends its onboard (API) stream here
@@ -144,6 +146,36 @@ class Px4Sitl:
         if r.returncode != 0:
             raise Px4SitlError(f"PX4's EKF did not align in {seconds} s: {r.stderr.strip()}\n"
                                f"--- tail of {self.log_path} ---\n{self.log_tail()}")
+
+    def local_position(self) -> dict[str, float]:
+        """PX4's vehicle_local_position (x, y, z, vx, vy, vz, eph, epv) from its shell."""
+        out = self.cmd("listener", "vehicle_local_position")
+        return {k: float(v) for k, v in re.findall(r"^\s+(x|y|z|vx|vy|vz|eph|epv): (-?[0-9.]+(?:e-?[0-9]+)?)",
+                                                    out, re.MULTILINE)}
+
+    def wait_settled(self, seconds: float = 30.0, window_s: float = 2.0, max_drift_m: float = 0.3,
+                     max_eph_m: float = 0.4) -> float:
+        """After wait_ekf: until PX4's horizontal position estimate has moved less than
+        ``max_drift_m`` over ``window_s`` (and eph is below ``max_eph_m``); the seconds waited.
+        PX4 SIH's EKF2 reports a local position while the estimate still converges: measured,
+        1.5 m in the first 2 s and 0.3 m/s for ~5 s, after which it wanders ±0.3 m (GPS
+        noise); a companion's pre-take-off check (the vehicle must stand still) then refuses."""
+        t0 = time.monotonic()
+        hist: list[tuple[float, float, float]] = []
+        while True:
+            p = self.local_position()
+            now = time.monotonic()
+            if {"x", "y", "eph"} <= p.keys():
+                hist.append((now, p["x"], p["y"]))
+                old = [h for h in hist if now - h[0] >= window_s]
+                if old and p["eph"] < max_eph_m:
+                    _, xa, ya = old[-1]
+                    if math.hypot(p["x"] - xa, p["y"] - ya) < max_drift_m:
+                        return now - t0
+            if now - t0 > seconds:
+                raise Px4SitlError(f"PX4's position estimate did not settle in {seconds:g} s "
+                                   f"(last {p}); --- tail of {self.log_path} ---\n{self.log_tail()}")
+            time.sleep(0.25)
 
     def cmd(self, *args: str, timeout: float = 30.0) -> str:
         """Run a PX4 shell command (``param set X 1``, ``ekf2 status`` ...); its output."""

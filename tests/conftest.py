@@ -24,10 +24,12 @@ def pytest_collection_modifyitems(config, items):
 
 @pytest.fixture(scope="module")
 def px4_sih():
-    """PX4 v1.15 SITL with its own SIH quad set to the F450, EKF aligned; one per test module."""
+    """PX4 v1.15 SITL with its own SIH quad set to the F450, EKF aligned and its position
+    estimate settled (Px4Sitl.wait_settled: ~5 s after alignment); one per test module."""
     px4 = Px4Sitl("sih", f450=True).start()
     try:
         px4.wait_ekf(90)
+        px4.wait_settled(30.0)
         yield px4
     finally:
         px4.stop()

@@ -56,7 +56,7 @@ FIELDS_BARO = (M.HIL_SENSOR_UPDATED_ABS_PRESSURE | M.HIL_SENSOR_UPDATED_PRESSURE
 GPS_PERIOD_US = 100_000
 STATE_PERIOD_US = 20_000
 TOUCHDOWN_ACCEL_MAX_M_S2 = 4.0 * 9.80665   # a touchdown's peak on the IMU (legs' compliance)
-STALL_S = 1.0                       # lockstep: wall time without an actuator message before a step
+STALL_S = 0.25                      # lockstep: wall time without an actuator message before free-running
 HIL_SYSID, HIL_COMPID = 1, 51     # PX4 SITL's simulators use the vehicle's system id
 
 
@@ -116,7 +116,7 @@ class HilSimulator:
         self.lockstep_engaged = False   # True from the first lockstep actuator message on
         self.last_actuator_wall_s = 0.0
         self.stall_steps = 0            # lockstep steps taken without an actuator message
-        self.stall_t_s: list[float] = []    # ... at these simulated times
+        self.stall_t_s: list[float] = []    # simulated times at which PX4 went quiet
         self.free_run_steps = 0         # steps before the first actuator message
 
     def on_actuators(self, msg) -> bool:
@@ -387,17 +387,27 @@ async def _hil_main(args, scenario, vehicle, rig=None, track=None) -> int:
             await asyncio.sleep(delay if delay > 0 else 0)
 
     async def lockstep_watchdog():
-        # A lockstep peer that stops answering (PX4 stopped, a step it skipped) would stall the
-        # simulation for ever: after STALL_S of wall time without an actuator message the
-        # simulator takes one step on its own and counts it, so a stall shows in the summary.
+        # PX4 sends HIL_ACTUATOR_CONTROLS only when its mixer output updates: in OFFBOARD before
+        # the first setpoint (and when PX4 stops) it goes quiet, and a pure lockstep would stall
+        # with it (PX4's clock is ours). After STALL_S of wall time without one the simulator
+        # free-runs at its pace (real time × --speed, the last motor commands held), as it does
+        # before PX4's first lockstep answer, until PX4 answers again; each such step is counted
+        # and each silence's start time kept, so it shows in the summary.
+        period = hil.step_us * 1e-6 / (args.speed or 1.0)
+        quiet_before = False
         while not stop.is_set():
-            await asyncio.sleep(STALL_S / 4)
-            if hil.lockstep_engaged and time.monotonic() - hil.last_actuator_wall_s > STALL_S:
-                hil.stall_steps += 1
+            quiet = hil.lockstep_engaged and time.monotonic() - hil.last_actuator_wall_s > STALL_S
+            if not quiet:
+                quiet_before = False
+                await asyncio.sleep(STALL_S / 4)
+                continue
+            if not quiet_before:
                 hil.stall_t_s.append(round(hil.t_us * 1e-6, 3))
-                hil.last_actuator_wall_s = time.monotonic()
-                advance()
-                send_all()
+                quiet_before = True
+            hil.stall_steps += 1
+            advance()
+            send_all()
+            await asyncio.sleep(period)
 
     tasks = [asyncio.create_task(heartbeat()),
              asyncio.create_task(lockstep_start() if args.lockstep else realtime())]

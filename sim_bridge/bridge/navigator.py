@@ -30,9 +30,11 @@ import math
 
 G_M_S2 = 9.80665
 #: horizontal braking at this fraction of MPC_ACC_HOR: PX4's trajectory slows down for a
-#: waypoint earlier than its acceleration limit alone would (fitted to PX4 SIH: a 15 m
-#: reposition peaks at ~3.9 m/s, not MPC_XY_CRUISE; docs/bridge.md)
-XY_BRAKE_FRACTION = 0.2
+#: waypoint earlier than its acceleration limit alone would. Fitted to PX4 v1.15 flying this
+#: F450 through ``sim-bridge hil`` (the differential test): a 15 m reposition in 7.1 s peaking
+#: at MPC_XY_CRUISE (5.0 m/s); the emulation 6.7 s, 4.7 m/s (0.2, fitted to PX4 SIH's plant
+#: before: 7.8 s, 3.9 m/s; docs/bridge.md)
+XY_BRAKE_FRACTION = 0.35
 FINAL_APPROACH_S = 0.5
 
 

@@ -4,6 +4,7 @@ requires the same answers from both, and ``python -m sim_bridge.bridge.px4_probe
 record (JSON) and the flight timings for either.
 
     python -m sim_bridge.bridge.px4_probe --target bridge [--speed 2]
+    python -m sim_bridge.bridge.px4_probe --target px4-hil [--speed 2]   # PX4 flying the bridge's F450
     python -m sim_bridge.bridge.px4_probe --target px4       # starts PX4 SIH (F450), ~3 min
 
 Everything is timed on the vehicle clock (the latest ``time_boot_ms`` received), never on the
@@ -427,9 +428,10 @@ def run(url: str, wall_timeout_scale: float = 1.0) -> dict:
         c.m.close()
 
 
-def record_bridge(speed: float = 2.0, scenario: str = "hover", script=None) -> dict:
+def record_bridge(speed: float = 2.0, scenario: str = "hover", script=None, params_file=None) -> dict:
     """Run the script (``script(url)``, this module's :func:`run` by default) against a fresh
-    ``sim-bridge run`` (real time × ``speed``, free UDP port)."""
+    ``sim-bridge run`` (real time × ``speed``, free UDP port; ``params_file``: a QGC .params
+    file it loads at start, as PX4 is given it)."""
     import os
     import signal
     import subprocess
@@ -439,7 +441,8 @@ def record_bridge(speed: float = 2.0, scenario: str = "hover", script=None) -> d
     env = dict(os.environ)
     env["PYTHONPATH"] = str(REPO) + os.pathsep + env.get("PYTHONPATH", "")
     proc = subprocess.Popen([sys.executable, "-m", "sim_bridge.cli", "run", "--scenario", scenario,
-                             "--speed", str(speed), "--link", f"udpout://127.0.0.1:{port}"],
+                             "--speed", str(speed), "--link", f"udpout://127.0.0.1:{port}"]
+                            + (["--load-params", str(params_file)] if params_file else []),
                             cwd=REPO, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
     try:
         return (script or run)(f"udpin:127.0.0.1:{port}")
@@ -469,13 +472,37 @@ def record_px4(px4=None, script=None) -> dict:
         px4.stop()
 
 
+def record_px4_hil(speed: float = 2.0, scenario: str = "hover", script=None, out_dir=None) -> dict:
+    """Run the script against PX4 v1.15 SITL (extsim) flying the bridge's vehicle in lockstep
+    (``sim-bridge hil --lockstep --speed``, firmware_params/px4_sitl_f450.params): PX4's clock is
+    the simulator's, so its timings do not depend on the machine's load as PX4 SIH's do."""
+    import tempfile
+    from pathlib import Path
+
+    from sim_bridge.px4_session import Px4HilSession
+    from sim_bridge.px4_sitl import OFFBOARD_UDP_PORT
+
+    out = Path(out_dir) if out_dir else Path(tempfile.mkdtemp(prefix="px4-probe-hil."))
+    with Px4HilSession(out, scenario=scenario, speed=speed):
+        return (script or run)(f"udpin:127.0.0.1:{OFFBOARD_UDP_PORT}")
+
+
 def main(argv=None) -> int:
+    from sim_bridge.px4_session import DEFAULT_PARAMS
+
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--target", choices=("px4", "bridge"), required=True)
+    ap.add_argument("--target", choices=("px4-hil", "px4", "bridge"), required=True,
+                    help="px4-hil: PX4 SITL flying the bridge's F450 in lockstep (the differential test's); "
+                         "px4: PX4 SIH (F450), real time; bridge: sim-bridge run")
     ap.add_argument("--speed", type=float, default=2.0, help="bridge speed (vehicle s per wall s)")
     a = ap.parse_args(argv)
     try:
-        rec = record_px4() if a.target == "px4" else record_bridge(a.speed)
+        if a.target == "px4":
+            rec = record_px4()
+        elif a.target == "px4-hil":
+            rec = record_px4_hil(a.speed)
+        else:
+            rec = record_bridge(a.speed, params_file=DEFAULT_PARAMS)
     except ProbeError as exc:
         print(f"px4_probe: {exc}", file=sys.stderr)
         return 1
