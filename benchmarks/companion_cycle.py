@@ -3,7 +3,7 @@ simulation speed, MAVSDK's cost of one set_attitude call, loop latency and rate 
 real-time bridge, memory. Every figure is printed with the machine it ran on (CPU, cores, load
 average); results and commands in docs/performance.md.
 
-    ip netns exec h8 .venv/bin/python benchmarks/companion_cycle.py [--output rates|attitude|actuators]
+    ip netns exec NS .venv/bin/python benchmarks/companion_cycle.py [--output rates|attitude|actuators]
         [--cycles 5000] [--repeats 3] [--mavsdk auto|px4|bridge|none] [--seconds 60]
         [--rate 1000 --trigger timer] [--rt] [--skip-costs] [--skip-sim-speed] [--skip-realtime]
 
@@ -16,7 +16,8 @@ its own.)
    checks → setpoint packed. Each part timed on its own (decode, observer step, controller
    without the observer, encode with the project's packer and, for comparison, with pymavlink's
    message object), and "observer + controller + encode" (issue 13's target, < 25 µs median),
-   for the fused observer and the reference one, in interleaved passes. Then the same cycle
+   for the compiled controller with the fused observer (the default), the interpreted
+   controller with the fused observer, and both references, in interleaved passes. Then the same cycle
    with real sockets: a peer sends each instant in one datagram to the companion side, which
    decodes → observes → controls → encodes → sends the setpoint back (its cycle, and the
    peer's round trip).
@@ -107,7 +108,7 @@ class _Cycle:
     """The flight process's cycle on one instant's frames, its parts timed separately:
     decode (pymavlink parse + Telemetry) → Measurement → reference → safety → controller
     (the observer inside, timed on its own) → safety → setpoint packed. ``backend``: the
-    observer's (fused | reference)."""
+    label in BACKENDS (the observer's and the controller's backend)."""
 
     def __init__(self, controller_name: str, output: str, backend: str, vehicle, traj, hb):
         from pymavlink.dialects.v20 import common as mavlink2
@@ -117,11 +118,14 @@ class _Cycle:
         from companion.app.telemetry import Telemetry
         from companion.control.registry import make_controller
 
-        os.environ["COMPANION_OBSERVER_BACKEND"] = backend
+        obs_backend, ctrl_backend = BACKENDS[backend]
+        os.environ["COMPANION_OBSERVER_BACKEND"] = obs_backend
+        os.environ["COMPANION_CONTROLLER_BACKEND"] = ctrl_backend
         try:
             self.ctrl = make_controller(controller_name, vehicle, None, output)
         finally:
             del os.environ["COMPANION_OBSERVER_BACKEND"]
+            del os.environ["COMPANION_CONTROLLER_BACKEND"]
         self.traj = traj
         self.rx = mavlink2.MAVLink(None)
         self.rx.robust_parsing = True
@@ -184,17 +188,22 @@ class _Cycle:
         return t1 - t0_ns, self.obs_ns, (t3 - t2) - self.obs_ns, t5 - t4, t6 - t5, t5 - t0_ns, c5 - c2, c5 - c0
 
 
+#: label → (observer backend, controller backend): the default (both compiled), the state before
+#: the controller was compiled (fused observer, interpreted NDI-FTSMC), both references
+BACKENDS = {"compiled": ("fused", "compiled"), "reference controller": ("fused", "reference"),
+            "reference": ("reference", "reference")}
+
 COST_NAMES = ("decode", "observer", "controller", "encode", "encode_pymavlink", "cycle", "obs_ctrl_enc_cpu",
               "cycle_cpu")
 
 
 def cycle_costs(controller_name: str, output: str, cycles: int, repeats: int) -> dict:
-    """Each part's cost per cycle over ``repeats`` passes of the recorded flight, for the
-    fused and the reference observer (interleaved passes, so both see the same load)."""
+    """Each part's cost per cycle over ``repeats`` passes of the recorded flight, for each of
+    BACKENDS (interleaved passes, so all see the same load)."""
     vehicle, traj, frames, hb = _recorded_frames(controller_name, output, cycles)
     res: dict = {}
     for rep in range(repeats):
-        for backend in ("fused", "reference"):
+        for backend in BACKENDS:
             cyc = _Cycle(controller_name, output, backend, vehicle, traj, hb)
             rows = [cyc.run(buf, time.perf_counter_ns()) for _, buf in frames]
             a = np.array(rows[50:], dtype=float) / 1000.0       # µs; the first 50 warm up
@@ -213,7 +222,7 @@ def udp_cycle(controller_name: str, output: str, cycles: int) -> dict:
     import socket
 
     vehicle, traj, frames, hb = _recorded_frames(controller_name, output, cycles)
-    cyc = _Cycle(controller_name, output, "fused", vehicle, traj, hb)
+    cyc = _Cycle(controller_name, output, "compiled", vehicle, traj, hb)
     comp = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     comp.bind(("127.0.0.1", 0))
     peer = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -496,20 +505,20 @@ def main() -> int:
     if not args.skip_costs:
         c = cycle_costs(args.controller, args.output, args.cycles, args.repeats)
         print(f"cost per cycle, in-process ({args.controller}, {args.output}, Case C flight, "
-              f"{args.cycles - 50} cycles x {args.repeats} passes per observer backend):")
+              f"{args.cycles - 50} cycles x {args.repeats} passes per backend):")
         labels = {"decode": "decode (pymavlink parse + Telemetry)", "observer": "observer step",
                   "controller": "controller (NDI-FTSMC, PX4 model) w/o observer",
                   "encode": "encode (SET_ATTITUDE_TARGET packer)", "encode_pymavlink": "encode (pymavlink encode+pack)",
                   "obs_ctrl_enc": "observer + controller + encode",
                   "obs_ctrl_enc_cpu": "... the same, thread CPU time (+ safety check)",
                   "cycle": "cycle: decode -> ... -> encode", "cycle_cpu": "... the same, thread CPU time"}
-        for backend in ("fused", "reference"):
-            print(f"  observer backend {backend}:")
+        for backend, (ob, cb) in BACKENDS.items():
+            print(f"  {backend} (observer {ob}, controller {cb}):")
             for k, label in labels.items():
                 print(f"    {label:48s} {_fmt_runs(c[backend][k])}")
         u = udp_cycle(args.controller, args.output, args.cycles)
         ours = u["cycle"]
-        print(f"whole cycle over UDP loopback (fused observer; decode -> observer -> controller -> encode -> send), "
+        print(f"whole cycle over UDP loopback (compiled controller, fused observer; decode -> observer -> controller -> encode -> send), "
               f"{u['cycle'].size} cycles: {_fmt(u['cycle'])}; peer's round trip {_fmt(u['rtt'])}")
         print(f"machine after the costs: {_machine()}")
     if not args.skip_sim_speed:

@@ -305,6 +305,8 @@ class Flight(FlightLink, FlightStartup, ControlLoop, GroundPhases, AirbornePhase
             "output": self.output, "controller": getattr(self.controller, "name", "?"),
             # fused (the compiled kernel, the default) or reference (numpy): docs/performance.md
             "observer_backend": getattr(getattr(self.controller, "observer", None), "backend", None),
+            # compiled (the NDI-FTSMC's cycle in numba, the default) or reference (interpreted)
+            "controller_backend": getattr(self.controller, "backend", None),
             "link": self.cfg["link"]["url"], "stream_rates_hz": self.stream_rates,
             "anchor": self.anchor.as_dict() if self.anchor is not None else None,
             "heading_resets": self.heading_resets,

@@ -169,7 +169,13 @@ def _clip(v: float, lo: float, hi: float) -> float:
 
 class NdiFtsmc:
     """The paper's controller (NDI + fast terminal SMC, outer position + inner attitude loop),
-    with an optional rate observer (``companion.estimation``), in one of three output modes."""
+    with an optional rate observer (``companion.estimation``), in one of three output modes.
+
+    This interpreted class is the reference and the specification; ``make_ndi_ftsmc`` builds
+    :class:`~companion.control.ndi_ftsmc_compiled.CompiledNdiFtsmc` (the same numbers, its cycle
+    compiled) wherever numba imports."""
+
+    backend = "reference"
 
     def __init__(
         self,
@@ -749,18 +755,24 @@ class NdiFtsmc:
 
 
 def make_ndi_ftsmc(vehicle: VehicleParams, gains_path: str | Path | None = None,
-                   output_mode: OutputMode | str = OutputMode.ACTUATORS, variant: str = "mlnn") -> NdiFtsmc:
+                   output_mode: OutputMode | str = OutputMode.ACTUATORS, variant: str = "mlnn",
+                   backend: str = "auto") -> NdiFtsmc:
     """The registry's factory: NDI-FTSMC with the gains file's observer section.
 
     ``variant`` "mlnn" (the paper's scheme, registered as ``ndi_ftsmc``) uses the model the
     gains file names (default ``mlnn_f450``); "slnn" (``ndi_ftsmc_slnn``, the paper's
     single-hidden-layer ANNESO comparison) the same observer code and gains with the
-    shipped single-layer model. "none" flies on the gyro (no observer)."""
-    from ..estimation import build_observer  # the estimation package is the observer's one home
+    shipped single-layer model. "none" flies on the gyro (no observer).
 
+    ``backend``: "auto" (the compiled cycle where numba imports), "compiled" or "reference"
+    (this module's NdiFtsmc); $COMPANION_CONTROLLER_BACKEND overrides (ndi_ftsmc_compiled)."""
+    from ..estimation import build_observer  # the estimation package is the observer's one home
+    from .ndi_ftsmc_compiled import controller_class  # imports numba where it is there
+
+    cls = controller_class(backend)
     gains = load_gains(gains_path)
     if variant == "none":
-        return NdiFtsmc(vehicle, gains, output_mode, None, name="ndi_ftsmc_gyro")
+        return cls(vehicle, gains, output_mode, None, name="ndi_ftsmc_gyro")
     cfg = dict(gains.observer or {})
     if variant == "slnn":
         cfg["model"] = "slnn_f450"
@@ -771,4 +783,4 @@ def make_ndi_ftsmc(vehicle: VehicleParams, gains_path: str | Path | None = None,
     else:
         raise ValueError(f"observer variant {variant!r} unknown; one of mlnn, slnn, none")
     observer = build_observer(cfg, vehicle, gains.source)
-    return NdiFtsmc(vehicle, gains, output_mode, observer, name=name)
+    return cls(vehicle, gains, output_mode, observer, name=name)

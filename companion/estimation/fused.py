@@ -29,6 +29,7 @@ build the reference observer instead. Where the cache cannot be written, see com
 
 from __future__ import annotations
 
+import functools
 import itertools
 import math
 from collections.abc import Sequence
@@ -531,19 +532,15 @@ class FusedNNObserver(NNObserver):
         return f"rate estimate {info:.3g} rad/s from the gyro for {int(self._st[S_DEVCOUNT])} samples"
 
     def signals(self) -> dict[str, float]:
-        g0, g1, g2 = self._st[S_G:S_G + 3].tolist()
-        s = {
-            "obs_healthy": 1.0 if self.healthy else 0.0,
-            "obs_trips": float(self.trips),
-            "obs_rejected": float(self.rejected),
-            "obs_e_y_norm_rad": float(self._st[S_ENORM]),
-            "obs_g_hat_p_rad_s2": g0,
-            "obs_g_hat_q_rad_s2": g1,
-            "obs_g_hat_r_rad_s2": g2,
-        }
-        for i, n in enumerate(self._norms):
-            s[f"obs_w_norm_{i}"] = n
-        return s
+        return _signals_dict(self.healthy, self.trips, self.rejected, self._st[S_G:S_ENORM + 1].tolist(),
+                             self._norms_arr.tolist())
+
+    def signals_deferred(self) -> functools.partial[dict[str, float]]:
+        """:meth:`signals` of this step, made later: this step's numbers are copied now (two
+        small lists), the dict is built when called. The compiled NDI-FTSMC logs through it,
+        so a cycle does not build a dict the log formats only after the setpoint is sent."""
+        return functools.partial(_signals_dict, self.healthy, self.trips, self.rejected,
+                                 self._st[S_G:S_ENORM + 1].tolist(), self._norms_arr.tolist())
 
     @property
     def g_hat(self):
@@ -563,6 +560,22 @@ class FusedNNObserver(NNObserver):
         ang = st[S_FBPREV:S_FBPREV + 3].tolist() if st[S_FBPREV_OK] else st[S_ANG:S_ANG + 3].tolist()
         f = st[S_FBRATES:S_FBRATES + 3].tolist()
         return _rate_estimate((ang[0], ang[1], ang[2]), (f[0], f[1], f[2]), False, self.reason)
+
+
+def _signals_dict(healthy: bool, trips: int, rejected: int, g_e: list[float], norms: list[float]) -> dict[str, float]:
+    # FusedNNObserver.signals from the copied numbers (g_e: Ĝ and ‖e_y‖, slots S_G..S_ENORM)
+    s = {
+        "obs_healthy": 1.0 if healthy else 0.0,
+        "obs_trips": float(trips),
+        "obs_rejected": float(rejected),
+        "obs_e_y_norm_rad": g_e[3],
+        "obs_g_hat_p_rad_s2": g_e[0],
+        "obs_g_hat_q_rad_s2": g_e[1],
+        "obs_g_hat_r_rad_s2": g_e[2],
+    }
+    for i, n in enumerate(norms):
+        s[f"obs_w_norm_{i}"] = n
+    return s
 
 
 def _rate_estimate(euler, rates, healthy: bool, reason: str) -> RateEstimate:
