@@ -1,8 +1,10 @@
-"""The flight timings of PX4 SIH (F450) and of the bridge side by side, from the differential
-test's client script (sim_bridge/bridge/px4_probe.py). Needs the PX4 SITL launcher ($PX4_SITL
-or ../shared/px4-sitl/px4-sitl); ~5 min (PX4 runs in real time).
+"""The flight timings of real PX4 and of the bridge side by side, from the differential test's
+client script (sim_bridge/bridge/px4_probe.py). Needs the PX4 SITL launcher ($PX4_SITL or
+../shared/px4-sitl/px4-sitl). ``--px4 hil`` (the default, as the test): PX4 SITL flies the
+bridge's F450 in lockstep at ``--speed``, both load firmware_params/px4_sitl_f450.params
+(~2.5 min); ``--px4 sih``: PX4 SIH's own plant in real time against the bridge (~5 min).
 
-    python benchmarks/px4_vs_bridge.py [--speed 2] [--json out.json]
+    python benchmarks/px4_vs_bridge.py [--px4 hil|sih] [--speed 2] [--json out.json]
 """
 
 from __future__ import annotations
@@ -14,7 +16,8 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from sim_bridge.bridge.px4_probe import record_bridge, record_px4  # noqa: E402
+from sim_bridge.bridge.px4_probe import record_bridge, record_px4, record_px4_hil  # noqa: E402
+from sim_bridge.px4_session import DEFAULT_PARAMS  # noqa: E402
 
 ROWS = [
     ("takeoff: arming -> lift-off 0.3 m [s]", ("flight", "takeoff", "to_liftoff_s")),
@@ -44,13 +47,17 @@ def _get(rec, path):
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--speed", type=float, default=2.0, help="bridge speed (vehicle s per wall s)")
+    ap.add_argument("--px4", choices=("hil", "sih"), default="hil",
+                    help="hil: PX4 flying the bridge's F450 in lockstep (default); sih: PX4 SIH in real time")
     ap.add_argument("--json", help="write both records here")
     a = ap.parse_args(argv)
-    px4 = record_px4()
-    bridge = record_bridge(a.speed)
+    if a.px4 == "hil":
+        px4, bridge = record_px4_hil(a.speed), record_bridge(a.speed, params_file=DEFAULT_PARAMS)
+    else:
+        px4, bridge = record_px4(), record_bridge(a.speed)
     if a.json:
         Path(a.json).write_text(json.dumps({"px4": px4, "bridge": bridge}, indent=1))
-    print(f"{'':44s} {'PX4 SIH':>9s} {'bridge':>9s}")
+    print(f"{'':44s} {'PX4 ' + a.px4.upper():>9s} {'bridge':>9s}")
     for label, path in ROWS:
         print(f"{label:44s} {_get(px4, path)!s:>9s} {_get(bridge, path)!s:>9s}")
     return 0
