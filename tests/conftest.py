@@ -22,14 +22,59 @@ def pytest_collection_modifyitems(config, items):
             item.add_marker(skip)
 
 
+class Px4SihPool:
+    """The module's PX4 SIH (F450), started on first use; :meth:`fresh` gives a PX4 on which
+    nothing has flown yet, starting a new one if a flight was flown on the current one. PX4
+    SIH's EKF2 degrades over a module's flights (its height 0.6-1.2 m off on a second or later
+    flight, a take-off hold that never settled, the vehicle flown into the ground; docs/
+    companion.md, "PX4 SIH"), so each tracked flight gets a fresh estimator (~40 s a start)."""
+
+    def __init__(self):
+        self.px4: Px4Sitl | None = None
+        self.flights = 0
+
+    def get(self) -> Px4Sitl:
+        if self.px4 is None:
+            px4 = Px4Sitl("sih", f450=True).start()
+            try:
+                px4.wait_ekf(90)
+                px4.wait_settled(30.0)
+            except BaseException:
+                px4.stop()
+                raise
+            self.px4, self.flights = px4, 0
+        return self.px4
+
+    def fresh(self) -> Px4Sitl:
+        if self.px4 is not None and self.flights:
+            self.close()
+        px4 = self.get()
+        self.flights += 1       # the caller flies on it
+        return px4
+
+    def close(self) -> None:
+        if self.px4 is not None:
+            self.px4.stop()
+            self.px4 = None
+
+
 @pytest.fixture(scope="module")
-def px4_sih():
-    """PX4 v1.15 SITL with its own SIH quad set to the F450, EKF aligned and its position
-    estimate settled (Px4Sitl.wait_settled: ~5 s after alignment); one per test module."""
-    px4 = Px4Sitl("sih", f450=True).start()
+def px4_sih_pool():
+    pool = Px4SihPool()
     try:
-        px4.wait_ekf(90)
-        px4.wait_settled(30.0)
-        yield px4
+        yield pool
     finally:
-        px4.stop()
+        pool.close()
+
+
+@pytest.fixture
+def px4_sih(px4_sih_pool):
+    """PX4 v1.15 SITL with its own SIH quad set to the F450, EKF aligned and its position
+    estimate settled (Px4Sitl.wait_settled); the module's current one (Px4SihPool)."""
+    return px4_sih_pool.get()
+
+
+@pytest.fixture
+def px4_sih_fresh(px4_sih_pool):
+    """As px4_sih, but one on which no flight has been flown yet (a new PX4 if need be)."""
+    return px4_sih_pool.fresh()

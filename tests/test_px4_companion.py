@@ -1,9 +1,10 @@
 """`companion fly` against the real PX4 v1.15 SITL with its own simulator (SIH, set to the F450).
 
-One PX4 for the module (the ``px4_sih`` fixture; its EKF takes 30-45 s to align). PX4 SIH
-runs in real time. The companion flies its default configuration (the paper's circle,
-ndi_ftsmc) for 10 s in each PX4 mode it can use, lands and PX4 disarms; both flights share
-the PX4 (it disarms itself after landing, COM_DISARM_LAND, and the companion disarms first).
+PX4 SIH (the ``px4_sih`` / ``px4_sih_fresh`` fixtures of conftest.Px4SihPool; its EKF takes
+~34 s to align) runs in real time. The companion flies its default configuration (the paper's
+circle, ndi_ftsmc) for 10 s in each PX4 mode it can use, lands and PX4 disarms (it disarms
+itself after landing, COM_DISARM_LAND, and the companion disarms first); each of these flights
+on a PX4 on which nothing has flown yet.
 What each assertion guards is in docs/companion.md ("PX4 SIH").
 """
 
@@ -24,13 +25,14 @@ FLY_S = 10.0
 
 
 @pytest.fixture(autouse=True)
-def _px4_landed_after_each_test(px4_sih):
+def _px4_landed_after_each_test(px4_sih_pool):
     """A failed flight test leaves PX4 armed in its HOLD; the next would be refused ("already
     armed") and fail for that, not for itself. So after each test PX4 is landed and disarmed
     (NAV_LAND from its GCS port, then its disarm awaited on the heartbeat), as the killed test
     does."""
     yield
-    if "disarmed" in px4_sih.cmd("commander", "status").lower():
+    px4_sih = px4_sih_pool.px4          # the one the test used (it may have started a new one)
+    if px4_sih is None or "disarmed" in px4_sih.cmd("commander", "status").lower():
         return
     import asyncio
 
@@ -84,13 +86,14 @@ def test_actuators_are_refused_by_px4_1_15_before_anything_flies(px4_sih, tmp_pa
     assert "disarmed" in px4_sih.cmd("commander", "status").lower()
 
 
-# The flights with a tracking figure, first on the module's fresh PX4: its EKF2 degrades over a
-# module's flights (SIH, 2026-12-17 CI: on the third flight its height was 1 m off within 10 s,
-# the DISTANCE_SENSOR read 0 cm while the EKF had the vehicle 1 m up, and the vehicle flew into
-# the ground; docs/companion.md, "PX4 SIH"). The serial and killed-companion flights have a PX4
-# of their own (tests/test_px4_companion_link.py).
+# Each flight with a tracking figure on a PX4 on which nothing has flown (px4_sih_fresh): its
+# EKF2 degrades over a module's flights (SIH, 2026-12-17 CI: on the third flight its height was
+# 1 m off within 10 s, the DISTANCE_SENSOR read 0 cm while the EKF had the vehicle 1 m up, and
+# the vehicle flew into the ground; on a second flight, under load, the vehicle stood 1.2 m
+# below the EKF's origin, the take-off hold never settled and tracking was 1.05 m RMS;
+# docs/companion.md, "PX4 SIH").
 @pytest.mark.parametrize("output", ["rates", "attitude"])
-def test_the_default_configuration_flies_px4_sih_takes_off_tracks_and_lands(px4_sih, tmp_path, output):
+def test_the_default_configuration_flies_px4_sih_takes_off_tracks_and_lands(px4_sih_fresh, tmp_path, output):
     r, log_dir = _run(tmp_path, output, "--output", output, "--duration", str(FLY_S))
     assert r.returncode == 0, r.stderr[-3000:]
     summary = json.loads((log_dir / "summary.json").read_text())
