@@ -38,6 +38,7 @@ import argparse
 import copy
 import csv
 import datetime as _dt
+import logging
 import math
 import multiprocessing
 import os
@@ -575,6 +576,7 @@ def run_worker(space_path: str, storage_url: str, study_name: str, trials: int, 
     from optuna.trial import TrialState
 
     optuna.logging.set_verbosity(optuna.logging.WARNING)
+    _quiet_interrupt_tracebacks()
     space = load_space(space_path)
     study = open_study(space, storage_url, study_name, worker)
     if _finished(study) >= trials:
@@ -635,6 +637,24 @@ class StopRequest:
 
 #: the process's stop request (signal handlers are per process)
 STOP = StopRequest()
+
+
+class _NoInterruptTraceback(logging.Filter):
+    """Optuna logs a failed trial with its traceback; for a trial stopped on request the one
+    line ("... because of the following error: TuningInterrupted('signal 15')") says it all."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        if record.exc_info and isinstance(record.exc_info[1], TuningInterrupted):
+            record.exc_info = None
+            record.exc_text = None
+        return True
+
+
+def _quiet_interrupt_tracebacks() -> None:
+    # on Optuna's handlers: a logger's own filters do not see its children's records
+    for handler in logging.getLogger("optuna").handlers:
+        if not any(isinstance(f, _NoInterruptTraceback) for f in handler.filters):
+            handler.addFilter(_NoInterruptTraceback())
 
 
 def _worker_entry(*args) -> None:
