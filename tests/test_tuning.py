@@ -26,6 +26,7 @@ from companion.config import ConfigError
 from companion.control.gains import load_gains
 from sim_bridge import tuning
 from sim_bridge.cli import main as sim_bridge_main
+from sim_bridge.scenario import load_scenario
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -115,11 +116,27 @@ def test_bad_space_exits_2_before_anything_runs(tmp_path, capsys):
     assert not (tmp_path / "out").exists()
 
 
-def test_the_shipped_space_loads():
-    space = tuning.load_space(ROOT / "configs" / "tuning" / "case_c.yaml")
+@pytest.mark.parametrize("name", ["case_c", "default"])
+def test_the_shipped_space_loads(name):
+    space = tuning.load_space(ROOT / "configs" / "tuning" / f"{name}.yaml")
     base = tuning.base_values(space.base, space.params)
     for q in space.params:   # the base gains are inside every range: the first trial flies them
         assert q.low <= base[q.name] <= q.high
+
+
+def test_the_default_space_flies_all_four_scenarios_on_training_seeds_and_leaves_the_px4_modes_alone():
+    """configs/tuning/default.yaml (issue 13, item 4): a default must not be bought on one
+    scenario, its training seeds are not the comparison's (2024-2033), and it tunes only what
+    the actuator mode alone flies (the PX4-mode sections and the position filter, which every
+    output mode uses, keep their values)."""
+    space = tuning.load_space(ROOT / "configs" / "tuning" / "default.yaml")
+    assert set(space.scenarios) == {"nominal", "case_a", "case_b", "case_c"}
+    assert set(space.compare["scenarios"]) == set(space.scenarios)
+    for name in space.scenarios:   # the comparison flies the scenario's seed and the ones after it
+        first = load_scenario(name).seed
+        assert not set(space.seeds) & set(range(first, first + space.compare["seeds"])), name
+    assert {q.section for q in space.params} <= {"position", "attitude"}
+    assert space.output_mode == "actuators"
 
 
 def test_the_shipped_tuned_gains_load_and_say_how_they_were_made():
