@@ -76,7 +76,10 @@ def test_px4_takes_the_rig_rc_its_mode_switch_ends_the_companion_flight_and_the_
     # bridge's 4 ms steps); the companion stopped in the callback of that message: its last setpoint
     # answers an ATTITUDE that arrived before it. (PX4 sends RC_CHANNELS on its own stream schedule,
     # after the ATTITUDEs of the next few ms: the lag in vehicle time is PX4's, measured 12 ms.)
-    assert 0.0 <= ev["rc_time_s"] - (armed_s + SWITCH_T) < 0.021 + 0.004, (ev, armed_s)
+    # The lower bound is one lockstep step early: the bridge sends a step's RC before its
+    # HIL_SENSOR (which goes out last and moves PX4's clock), so PX4 may stamp the frame with the
+    # step before (seen: 11.180 s for a switch at 11.184 s, 2026-12-17).
+    assert -0.004 <= ev["rc_time_s"] - (armed_s + SWITCH_T) < 0.021 + 0.004, (ev, armed_s)
     assert ev["last_setpoint_time_ms"] <= round(ev["attitude_time_s"] * 1000), ev
     print(f"switch {armed_s + SWITCH_T:.3f} s, PX4's RC_CHANNELS {ev['rc_time_s']:.3f} s, last setpoint "
           f"{ev['last_setpoint_time_ms'] / 1000:.3f} s (vehicle time)")
