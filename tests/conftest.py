@@ -10,6 +10,8 @@ from sim_bridge.px4_sitl import Px4Sitl, skip_reason
 def pytest_configure(config):
     config.addinivalue_line("markers", "px4: needs the real PX4 SITL launcher ($PX4_SITL or "
                                        "../shared/px4-sitl/px4-sitl); skipped with the reason where absent")
+    config.addinivalue_line("markers", "realtime: flies processes on the wall clock with tight timing; "
+                                       "bin/test runs it with the px4 modules, at normal CPU priority")
 
 
 def pytest_collection_modifyitems(config, items):

@@ -20,6 +20,11 @@ import pytest
 
 from sim_bridge.fault_matrix import FAULTS, INPUT_MAX_AGE_S, fly_with_fault
 
+# real time (bridge, fault relay and companion on the wall clock): bin/test runs it with the
+# real-PX4 modules, not in the low-priority part (there the corruption row tripped the
+# observer's 0.5 s health limit once, cycle p99 6.4 ms, a fresh clone on a quiet machine)
+pytestmark = pytest.mark.realtime
+
 #: real time: the clean flight's true tracking RMS in FLY is 0.80 m (the NDI-FTSMC's take-off
 #: on the paper's circle, docs/control.md §6; 0.67 m before the PX4-mode down axis was softened
 #: for link delay, docs/reliability.md "Link delay"; 0.74-0.81 m over the matrix's rows that
