@@ -114,7 +114,7 @@ def _bridge_recording():
     from concurrent.futures import ThreadPoolExecutor
 
     with ThreadPoolExecutor(1) as pool:
-        yield pool.submit(record_bridge, BRIDGE_SPEED, SCENARIO, None, DEFAULT_PARAMS)
+        yield pool.submit(record_bridge, BRIDGE_SPEED, SCENARIO, params_file=DEFAULT_PARAMS)
 
 
 @pytest.fixture(scope="module")
