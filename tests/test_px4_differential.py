@@ -45,7 +45,7 @@ EXCEPTIONS = {
                   "the events protocol); the bridge says why it refused something in a STATUSTEXT",
     "heartbeat_interval": "PX4 answers SET_MESSAGE_INTERVAL for HEARTBEAT with FAILED and stays at 1 Hz; "
                           "the bridge accepts it (its lockstep tests watch modes per control period)",
-    "attitude_4ms": "SET_MESSAGE_INTERVAL 4 ms: PX4 gives 226 Hz (its mavlink thread), the bridge 250 Hz "
+    "attitude_4ms": "SET_MESSAGE_INTERVAL 4 ms: PX4 gives 224-227 Hz (its mavlink thread), the bridge 250 Hz "
                     "(once per 4 ms control period)",
     "takeoff": "on the same plant the emulated takeoff lifts off 1.4 s before PX4 (4.65 against 6.0 s after "
                "arming) and reaches Hold 2 s sooner: PX4's TakeoffHandling/land detector hold the thrust "
