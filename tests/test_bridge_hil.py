@@ -1,7 +1,7 @@
 """`sim-bridge hil`: the simulator side for a real PX4 (HIL_SENSOR / HIL_GPS /
 HIL_STATE_QUATERNION out, HIL_ACTUATOR_CONTROLS in, lockstep).
 
-No PX4 binary is available here, so a PX4-like client stands in for it: it estimates the
+These tests need no PX4 (tests/test_px4_hil.py flies the real one): a PX4-like client stands in for it: it estimates the
 state from the HIL messages only (HIL_STATE_QUATERNION at 50 Hz propagated with the
 HIL_SENSOR gyro at 250 Hz) and flies the emulated PX4 loops (sim_bridge.px4_control), sending
 motor commands in PX4's Quad-X order. If the bridge got units, frames, motor order or the
@@ -30,7 +30,13 @@ EARTH_R = 6371000.0
 LAT0, LON0, ALT0 = 47.397742, 8.545594, 488.0
 
 
-def test_px4_like_client_flies_through_hil_messages(tmp_path):
+# A loaded machine (CI runs the suite in two processes side by side) slows the client at its
+# start, while the clock free-runs until its first answer, or mid-flight, past STALL_S: the
+# HIL_SENSORs sent meanwhile must not stay in flight (one step per late answer kept them all
+# there, the motors ~0.3 s behind the state, and the vehicle crashed: CI, 2026-12-17).
+@pytest.mark.parametrize("pause", [None, ("start", 0.5), ("flight", 1.0, 0.5)],
+                         ids=["prompt", "slow-start", "pause-in-flight"])
+def test_px4_like_client_flies_through_hil_messages(tmp_path, pause):
     truth = tmp_path / "hil.npz"
 
     async def main():
@@ -43,6 +49,9 @@ def test_px4_like_client_flies_through_hil_messages(tmp_path):
             q = (1.0, 0.0, 0.0, 0.0)
             pos, vel = [0.0, 0.0, 0.0], [0.0, 0.0, 0.0]
             times, first_acc = [], None
+            if pause and pause[0] == "start":
+                await asyncio.sleep(pause[1])
+            paused = False
             try:
                 while True:
                     m = await px4.recv(10.0)
@@ -74,6 +83,9 @@ def test_px4_like_client_flies_through_hil_messages(tmp_path):
                     meas = Measurement(t_s=m.time_usec * 1e-6, euler_rad=quat_to_euler(q), gyro_frd_rad_s=gyro,
                                        pos_ned_m=tuple(pos), vel_ned_m_s=tuple(vel), quat=q)
                     ts = m.time_usec * 1e-6
+                    if pause and pause[0] == "flight" and ts >= pause[1] and not paused:
+                        paused = True
+                        await asyncio.sleep(pause[2])
                     armed = ts >= 0.2               # disarmed first: motors must stay off
                     # climb to 1.5 m, then 1 m north and 1 m west: needs working attitude control
                     side = 0.0 if ts < 2.5 else 1.0
@@ -101,6 +113,10 @@ def test_px4_like_client_flies_through_hil_messages(tmp_path):
     n, e = log["pos"][-1, 0], log["pos"][-1, 1]
     assert n == pytest.approx(1.0, abs=0.2) and e == pytest.approx(-1.0, abs=0.2)   # moved as told
     assert np.max(np.abs(log["euler"][:, :2])) < math.radians(30)       # never near a flip
+    if pause:   # the free-run happened, and the answers to its HIL_SENSORs did not step
+        assert summary["lockstep_stale_not_stepped"] > 0
+    if pause and pause[0] == "flight":
+        assert summary["stall_steps"] > 0 and summary["stall_t_s"][0] == pytest.approx(pause[1], abs=0.05)
 
 
 def test_hil_accelerometer_keeps_the_touchdown_in_its_delta_velocity(tmp_path):

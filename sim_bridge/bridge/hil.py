@@ -118,6 +118,9 @@ class HilSimulator:
         self.stall_steps = 0            # lockstep steps taken without an actuator message
         self.stall_t_s: list[float] = []    # simulated times at which PX4 went quiet
         self.free_run_steps = 0         # steps before the first actuator message
+        self.sensor_sent_us: int | None = None  # time_usec of the newest HIL_SENSOR out
+        self.awaiting_answer = False    # that HIL_SENSOR has not been answered yet
+        self.stale_actuator_msgs = 0    # lockstep answers to an older HIL_SENSOR (no step)
 
     def on_actuators(self, msg) -> bool:
         """Take a HIL_ACTUATOR_CONTROLS; True if it asks for a lockstep step."""
@@ -132,6 +135,23 @@ class HilSimulator:
             self.first_armed_us = self.t_us
         self.motors = tuple(min(1.0, max(0.0, x)) for x in u) if self.armed else (0.0, 0.0, 0.0, 0.0)
         return bool(msg.flags & 1)
+
+    def answers_newest_sensor(self, msg) -> bool:
+        """Does this lockstep HIL_ACTUATOR_CONTROLS answer the newest HIL_SENSOR (so the clock
+        may step)? Only one answer per HIL_SENSOR steps, and answers to older ones do not (their
+        motor commands are still taken): while the clock free-runs (before PX4's first answer,
+        or after STALL_S of silence) HIL_SENSORs go out unanswered, and stepping once per
+        late answer would keep all of them in flight, the motor commands that many steps
+        behind the state. PX4 stamps its answer with its clock, which is the newest
+        HIL_SENSOR's time_usec; a time_usec of 0 (a peer that does not stamp) answers the newest."""
+        if not self.awaiting_answer or self.sensor_sent_us is None:
+            self.stale_actuator_msgs += 1
+            return False
+        if 0 < msg.time_usec < self.sensor_sent_us:
+            self.stale_actuator_msgs += 1
+            return False
+        self.awaiting_answer = False
+        return True
 
     def step(self) -> None:
         """One HIL step with the motor commands held (the plant, wind and clock advance)."""
@@ -198,6 +218,7 @@ class HilSimulator:
             mag = tuple(mag[i] + HIL_MAG_STD_GAUSS * n[6 + i] for i in range(3))
             press = press + HIL_BARO_STD_HPA * n[9]
         out = []
+        self.sensor_sent_us, self.awaiting_answer = self.t_us, True
         sensor = M.MAVLink_hil_sensor_message(self.t_us, a[0], a[1], a[2], g[0], g[1], g[2], mag[0], mag[1], mag[2],
                                               press, 0.0, alt, 25.0,
                                               FIELDS_ACCEL | FIELDS_GYRO | FIELDS_MAG | FIELDS_BARO, 0)
@@ -330,7 +351,7 @@ async def _hil_main(args, scenario, vehicle, rig=None, track=None) -> int:
         if m.get_type() == "HIL_ACTUATOR_CONTROLS":
             lock = hil.on_actuators(m)
             hil.last_actuator_wall_s = time.monotonic()
-            if args.lockstep and lock and not stop.is_set():
+            if args.lockstep and lock and not stop.is_set() and hil.answers_newest_sensor(m):
                 if not hil.lockstep_engaged:
                     hil.lockstep_engaged = True
                     pace[0], pace[1] = loop.time(), hil.t_us
@@ -427,6 +448,7 @@ async def _hil_main(args, scenario, vehicle, rig=None, track=None) -> int:
                "first_armed_s": hil.first_armed_us * 1e-6 if hil.first_armed_us is not None else None,
                "stall_t_s": hil.stall_t_s[:20],
                "actuator_msgs": hil.actuator_msgs, "bad_actuator_msgs": hil.bad_actuator_msgs,
+               "lockstep_stale_not_stepped": hil.stale_actuator_msgs,
                "armed": hil.armed, "link": link.stats.as_dict()}
     if rows is not None:
         meta = {"source": "sim-bridge hil", "scenario": scenario.name, "seed": scenario.seed,
