@@ -47,7 +47,7 @@ agreement: docs/performance.md, "Batched simulator".
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -56,7 +56,11 @@ from companion.control.gains import Gains, load_gains
 from companion.control.ndi_ftsmc_batch import BatchedNdiFtsmc
 from companion.estimation import build_observer
 from companion.estimation.observer_batch import BatchedNNObserver
+from companion.analysis.metrics import wrap as wrap_angle
+from companion.messages import Measurement
 from companion.mixer import ROTOR_SPIN, Mixer
+from companion.takeoff import Takeoff, TakeoffSettings
+from companion.trajectories import Anchor, AnchoredTrajectory
 from companion.vehicle import VehicleParams
 
 from .dynamics import GROUND_FRICTION_TIME_S, GROUND_LEVEL_TIME_S, THETA_LIMIT_RAD
@@ -66,6 +70,8 @@ from .simulation import integer_ratio
 from .wind import FT_PER_M, M_PER_FT, WIND_SCHEMA, DrydenGust
 
 _PI = math.pi
+#: sampled trajectories (BatchedSimulation._trajectory_table), per process
+_TRAJECTORY_TABLES: dict = {}
 _TWO_PI = 2.0 * math.pi
 _SQRT3 = math.sqrt(3.0)
 
@@ -560,6 +566,23 @@ class BatchResult:
     #: with an observer: per vehicle the control cycle at which its health monitor tripped
     #: (None: healthy throughout); the vehicle flew on the fallback estimator from there
     observer_trip_cycle: list | None = None
+    # --- what the tuner's objective needs (sim_bridge.tuning.score_batch), over each
+    # vehicle's scored window: the trajectory (after its take-off phase, if flown with one),
+    # the rows a single-vehicle run would log, up to the vehicle's stop --------------------
+    #: true-state attitude MSE against the commanded attitude (φ_d, θ_d, the reference ψ), (N, 3) [rad²]
+    mse_true_att_rad2: np.ndarray | None = None
+    #: mean |τ|² of the torque the rotors produce [N² m²] (N,)
+    effort_n2m2: np.ndarray | None = None
+    #: fraction of the window with the controller's tilt, thrust or torque limit active (N,)
+    saturation_fraction: np.ndarray | None = None
+    #: the vehicle stood on the ground at some instant of the window (N,)
+    touched_ground: np.ndarray | None = None
+    #: control cycles in the window (N,); a flight that went the whole way has the duration's
+    window_cycles: np.ndarray | None = None
+    #: when the trajectory's clock started [s] (0 without a take-off phase; NaN: the
+    #: take-off phase never ended), and whether the take-off phase timed out (N,)
+    trajectory_start_s: np.ndarray | None = None
+    takeoff_timed_out: np.ndarray | None = None
 
     @property
     def mse_true_paper(self) -> np.ndarray:
@@ -579,13 +602,16 @@ class BatchedSimulation:
 
     def __init__(self, scenarios: Sequence, gains: Gains | str | Sequence[Gains | str] | None = None,
                  vehicle: VehicleParams | None = None, trig: str = "numpy", backend: str = "auto",
-                 observer: str = "none"):
+                 observer: str = "none", takeoff: TakeoffSettings | None = None):
         """``gains``: one gain set (name, path or :class:`Gains`) for all, or one per scenario.
         ``vehicle``: the controllers' nominal vehicle (default the scenarios'). ``trig``,
         ``backend``: the plant's, see :class:`BatchedQuadrotor`. ``observer``: "none" (the
         controller flies on the measured attitude and gyro, ``NdiFtsmc(observer=None)``),
         "mlnn" (the paper's scheme, ``make_ndi_ftsmc(..., variant="mlnn")``: the gains file's
-        observer section and model) or "slnn" (the single-layer network)."""
+        observer section and model) or "slnn" (the single-layer network). ``takeoff``: the
+        take-off phase first, as ``run_closed_loop(..., takeoff=)`` flies it (each vehicle its
+        own companion.takeoff.Takeoff, the scalar code itself: its phase ends at its own
+        instant, and its trajectory's clock starts there; a ground start only)."""
         scenarios = list(scenarios)
         if not scenarios:
             raise ValueError("a batch needs at least one scenario")
@@ -616,17 +642,22 @@ class BatchedSimulation:
                                 [s.rng("wind") if s.wind.get("gusts") else None for s in scenarios])
         self.sensors = BatchedSensors([s.noise for s in scenarios], [s.rng("sensors") for s in scenarios])
         self.observer_variant = observer
+        if takeoff is not None and self.airborne:
+            raise ValueError("a take-off phase needs a start on the ground, not start: airborne")
+        self.takeoff = takeoff
         obs = None if observer == "none" else BatchedNNObserver(self._observers(gains, nominal, observer))
         self.controller = BatchedNdiFtsmc(nominal, gains, n, observer=obs)
         # one reference per distinct trajectory (sampled once per control instant)
         keys: dict[str, int] = {}
         self._traj_of = np.empty(n, dtype=int)
         self._trajs = []
+        self._traj_keys: list[str] = []
         for i, s in enumerate(scenarios):
             key = repr(sorted(s.trajectory.items()))
             if key not in keys:
                 keys[key] = len(self._trajs)
                 self._trajs.append(s.make_trajectory())
+                self._traj_keys.append(key)
             self._traj_of[i] = keys[key]
 
     def _observers(self, gains, nominal: VehicleParams, variant: str) -> list:
@@ -666,33 +697,131 @@ class BatchedSimulation:
                 np.array([p.acc_ned_m_s2 for p in pts]).T[:, idx], np.array([p.yaw_rad for p in pts])[idx],
                 np.array([p.yaw_rate_rad_s for p in pts])[idx])
 
-    def run(self, n_cycles: int | None = None, record: bool = False) -> BatchResult:
-        """Fly ``n_cycles`` control periods (default the scenarios' duration). ``record``: keep
-        the true state at every control instant (memory: cycles × 12 × N floats)."""
+    def _trajectory_table(self, j: int, n: int) -> tuple:
+        """Trajectory j sampled at k·dt for k < n (the instants a take-off flight samples it
+        at, counted from its own start): pos, vel, acc (n, 3), yaw, yaw rate (n,). Kept per
+        process (a tuner flies the same trajectories trial after trial)."""
+        key = (self._traj_keys[j], self.control_dt_s, n)
+        tab = _TRAJECTORY_TABLES.get(key)
+        if tab is None:
+            tr = self._trajs[j]
+            pts = [tr.sample(k * self.control_dt_s) for k in range(n)]
+            tab = (np.array([p.pos_ned_m for p in pts]), np.array([p.vel_ned_m_s for p in pts]),
+                   np.array([p.acc_ned_m_s2 for p in pts]), np.array([p.yaw_rad for p in pts]),
+                   np.array([p.yaw_rate_rad_s for p in pts]))
+            if len(_TRAJECTORY_TABLES) > 16:
+                _TRAJECTORY_TABLES.clear()
+            _TRAJECTORY_TABLES[key] = tab
+        return tab
+
+    def _takeoffs(self) -> tuple[list, np.ndarray]:
+        """Each vehicle's take-off (run_closed_loop's: the trajectory anchored at the start
+        point, lifted ``height_m``, no heading change) and its trajectory's offset (3, N)."""
+        s = self.takeoff
+        tos, offsets = [], np.zeros((3, self.n))
+        for i in range(self.n):
+            base = self._trajs[self._traj_of[i]]
+            first = base.sample(0.0)
+            p0 = self.plant.x[0:3, i].tolist()
+            anchor = Anchor(p0[0], p0[1], p0[2], first.yaw_rad, first, keep_heading=False, lift_m=s.height_m)
+            tos.append(Takeoff(AnchoredTrajectory(base, anchor).sample(0.0), p0[2], 0.0, s))
+            offsets[:, i] = anchor.offset_ned_m
+        return tos, offsets
+
+    def run(self, n_cycles: int | None = None, record: bool = False,
+            progress: Callable[[float], None] | None = None) -> BatchResult:
+        """Fly ``n_cycles`` control periods of the trajectory (default the scenarios'
+        duration; with a take-off phase each vehicle flies it first, for as long as its own
+        take-off lasts). ``record``: keep the true state at every control instant (memory:
+        cycles × 12 × N floats). ``progress``: called with the simulated time [s] every
+        simulated second (it may raise to abandon the flight: a tuner's stop request)."""
         plant, wind, sensors, ctrl = self.plant, self.wind, self.sensors, self.controller
-        n_cycles = self.n_cycles if n_cycles is None else int(n_cycles)
+        n = self.n
+        n_traj = self.n_cycles if n_cycles is None else int(n_cycles)
+        dt = self.control_dt_s
+        to_s = self.takeoff
+        if to_s is not None:
+            tos, offsets = self._takeoffs()
+            tabs = [self._trajectory_table(j, max(1, n_traj)) for j in range(len(self._trajs))]
+            tab_pos, tab_vel, tab_acc = (np.stack([t[c] for t in tabs]) for c in range(3))
+            tab_yaw, tab_yaw_rate = (np.stack([t[c] for t in tabs]) for c in (3, 4))
+            # the take-off's own length is not known in advance: its timeout bounds it (runner)
+            n_max = n_traj + int(math.ceil((to_s.climb_time_s + to_s.timeout_s + 1.0) * self.scenarios[0].control_rate_hz))
+            k_start = np.full(n, -1)
+        else:
+            n_max = n_traj
+            k_start = np.zeros(n, dtype=int)
         meas = sensors.measure(plant.x)
         ctrl.reset(meas[0:3], plant.t_s, in_air=self.airborne, euler_rad=meas[6:9], gyro_rad_s=meas[9:12])
-        sq = np.zeros((3, self.n))
-        counted = np.zeros(self.n)
-        states = np.empty((n_cycles, 12, self.n)) if record else None
-        times = np.arange(n_cycles) * self.control_dt_s if record else None
-        alive = np.ones(self.n, dtype=bool)
+        sq = np.zeros((3, n))
+        sq_att = np.zeros((3, n))
+        counted = np.zeros(n)
+        counted_att = np.zeros((3, n))
+        effort = np.zeros(n)
+        saturated = np.zeros(n)
+        touched = np.zeros(n, dtype=bool)
+        states = np.empty((n_max, 12, n)) if record else None
+        alive = np.ones(n, dtype=bool)
         spc = self.steps_per_cycle
         obs = ctrl.observer
-        trip_cycle = np.full(self.n, -1)
-        for k in range(n_cycles):
-            t_k = k * self.control_dt_s
-            rp, rv, ra, yaw, yaw_rate = self._reference(t_k)
+        trip_cycle = np.full(n, -1)
+        a = plant._alloc
+        flown = 0
+        per_second = max(1, round(1.0 / dt))
+        for k in range(n_max):
+            t_k = k * dt
+            if progress is not None and k % per_second == 0:
+                progress(t_k)
+            if to_s is None:
+                rp, rv, ra, yaw, yaw_rate = self._reference(t_k)
+                running = None
+            else:
+                for i in np.flatnonzero(k_start < 0):
+                    mi = meas[:, i].tolist()
+                    if tos[i].update(Measurement(plant.t_s, tuple(mi[6:9]), tuple(mi[9:12]), tuple(mi[0:3]),
+                                                 tuple(mi[3:6]))):
+                        k_start[i] = k
+                started = k_start >= 0
+                jk = k - k_start
+                running = started & (jk < n_traj)
+                # the runner stops a flight n_traj cycles after its trajectory started
+                if not ((running | ~started) & plant.alive & ~ctrl.faulted).any():
+                    break
+                jj = np.clip(jk, 0, max(0, n_traj - 1))
+                tj = self._traj_of
+                rp = tab_pos[tj, jj].T + offsets
+                rv = tab_vel[tj, jj].T.copy()
+                ra = tab_acc[tj, jj].T.copy()
+                yaw = tab_yaw[tj, jj]
+                yaw_rate = tab_yaw_rate[tj, jj]
+                for i in np.flatnonzero(~started):
+                    r = tos[i].reference(t_k)
+                    rp[:, i], rv[:, i], ra[:, i] = r.pos_ned_m, r.vel_ned_m_s, r.acc_ned_m_s2
+                    yaw[i], yaw_rate[i] = r.yaw_rad, r.yaw_rate_rad_s
             x = plant.x
             if record:
                 states[k] = x
+            flown = k + 1
             # the true-state error of this row (runner: state at t_k against ref(t_k))
             alive = plant.alive & ~ctrl.faulted
+            win = alive if running is None else alive & running
             err = rp - x[0:3]
-            sq += np.where(alive, err * err, 0.0)
-            counted += alive
+            sq += np.where(win, err * err, 0.0)
+            counted += win
+            # the torque the rotors produce at t_k (Quadrotor.wrench: the allocation times Ω²)
+            w2 = plant.omega * plant.omega
+            tq = a[1:4, 0] * w2[0] + a[1:4, 1] * w2[1] + a[1:4, 2] * w2[2] + a[1:4, 3] * w2[3]
+            effort += np.where(win, tq[0] * tq[0] + tq[1] * tq[1] + tq[2] * tq[2], 0.0)
+            touched |= win & plant.on_ground
+            eul = x[6:9].copy()
             u = ctrl.update(plant.t_s, meas[0:3], meas[3:6], meas[6:9], meas[9:12], rp, rv, ra, yaw, yaw_rate)
+            sig = ctrl.signals
+            cmd = np.stack((sig["phi_d"], sig["theta_d"], np.broadcast_to(yaw, (n,))))
+            ea = wrap_angle(cmd - eul)
+            ok_att = win & np.isfinite(ea)
+            sq_att += np.where(ok_att, ea * ea, 0.0)
+            counted_att += ok_att
+            saturated += win & (sig["tilt_limited"] | sig["thrust_limited"] | sig["torque_limited"])
             if obs is not None:
                 trip_cycle[~obs.healthy & (trip_cycle < 0)] = k
             if ctrl.faulted.any():
@@ -707,6 +836,18 @@ class BatchedSimulation:
         ok = plant.alive & ~ctrl.faulted
         with np.errstate(invalid="ignore", divide="ignore"):
             mse = (sq / counted).T
+            mse_att = (sq_att / counted_att).T
+            eff = effort / counted
+            sat = saturated / counted
         trips = None if obs is None else [int(c) if c >= 0 else None for c in trip_cycle]
+        if to_s is not None:
+            t_start = np.where(k_start >= 0, k_start * dt, np.nan)
+            timed_out = np.array([t.timed_out for t in tos])
+        else:
+            t_start, timed_out = np.zeros(n), np.zeros(n, dtype=bool)
+        if record:
+            states = states[:flown]
+        times = np.arange(flown) * dt if record else None
         return BatchResult(mse, plant.x.copy(), plant.omega.copy(), ok, plant.diverged_at_s.copy(),
-                           n_cycles, plant.steps, states, times, trips)
+                           flown, plant.steps, states, times, trips, mse_att, eff, sat, touched,
+                           counted.astype(int), t_start, timed_out)

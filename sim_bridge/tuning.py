@@ -46,6 +46,7 @@ import signal
 import socket
 import sys
 import tempfile
+import threading
 import time
 import warnings
 from collections.abc import Callable, Sequence
@@ -92,6 +93,12 @@ TUNABLE_SECTIONS: dict[str, tuple[Schema, tuple[str, ...] | None]] = {
 
 #: controllers that take a gains file (the cascaded PID flies PX4's defaults)
 TUNABLE_CONTROLLERS = ("ndi_ftsmc", "ndi_ftsmc_slnn")
+#: the batched simulator's observer for each of them (sim_bridge.batch.BatchedSimulation)
+BATCH_OBSERVER = {"ndi_ftsmc": "mlnn", "ndi_ftsmc_slnn": "slnn"}
+#: how a trial's flights are flown (flights.simulator)
+SIMULATORS = ("runner", "batch")
+#: how a trial's value is made of its flights' objectives (objective.aggregate)
+AGGREGATES = ("flights", "scenarios", "worst_scenario")
 
 _PARAM_SCHEMA = Schema({
     "gain": Field("str", required=True, doc="SECTION.KEY of the gains file, e.g. position.k_p"),
@@ -108,6 +115,9 @@ _FLIGHTS_SCHEMA = Schema({
     "controller": Field("str", default="ndi_ftsmc", choices=TUNABLE_CONTROLLERS),
     "output_mode": Field("str", default="actuators", choices=tuple(m.value for m in OutputMode)),
     "takeoff": Field("bool", default=True, doc="ground start with the take-off phase (as sim-bridge evaluate)"),
+    "simulator": Field("str", default="runner", choices=SIMULATORS,
+                       doc="runner: each flight by sim_bridge.runner (any controller and output mode); batch: "
+                           "study.batch_trials trials' flights at once in sim_bridge.batch (actuators mode)"),
 })
 
 #: default weights: the position axes (the paper's x, y, z), 1 per m^2; the attitude axes 0
@@ -126,6 +136,12 @@ _OBJECTIVE_SCHEMA = Schema({
     "trip_penalty": Field("float", default=1.0, min=0.0, max=1.0e9,
                           doc="added when a safety path engaged: the observer's health monitor, the runner's "
                               "fallback, a non-finite output or a controller error"),
+    "relative_to_base": Field("bool", default=False,
+                              doc="each flight's objective divided by the base gains' on the same flight (flown "
+                                  "once per study): 1.0 = as good as the base"),
+    "aggregate": Field("str", default="flights", choices=AGGREGATES,
+                       doc="a trial's value: the mean over its flights, the mean over its scenarios of each "
+                           "one's mean over the seeds, or the worst scenario's mean"),
 }, check=lambda d, src, prefix: _check_objective(d, src, prefix))
 
 _STUDY_SCHEMA = Schema({
@@ -138,6 +154,9 @@ _STUDY_SCHEMA = Schema({
     "prune_warmup_flights": Field("int", default=0, min=0, max=10000,
                                   doc="no pruning of a trial before this many of its flights"),
     "enqueue_base": Field("bool", default=True, doc="the first trial flies the base gains (clipped to the ranges)"),
+    "batch_trials": Field("int", default=8, min=1, max=4096,
+                          doc="flights.simulator batch: trials a worker flies in one batch (TPE samples them "
+                              "together, constant liar)"),
 })
 
 _COMPARE_SCHEMA = Schema({
@@ -184,6 +203,8 @@ class Objective:
     saturation_weight: float
     crash_penalty: float
     trip_penalty: float
+    relative_to_base: bool = False
+    aggregate: str = "flights"
 
 
 @dataclass(frozen=True)
@@ -203,6 +224,7 @@ class TuningSpace:
     objective: Objective
     study: dict
     compare: dict = field(default_factory=dict)
+    simulator: str = "runner"
 
 
 def _param_spec(raw: Any, src: str, key: str) -> ParamSpec:
@@ -274,6 +296,21 @@ def load_space(path: str | Path) -> TuningSpace:
         load_scenario(s)    # its own ConfigError names the scenario file
     if not fl["seeds"]:
         raise ConfigError(src, "flights.seeds", "give at least one seed")
+    if fl["simulator"] == "batch":
+        # what the batched simulator flies (sim_bridge/batch.py): the actuator mode, RK4, one
+        # clock (every scenario's rates, duration and start alike)
+        if fl["output_mode"] != "actuators":
+            raise ConfigError(src, "flights.output_mode", f"{fl['output_mode']!r}: simulator batch flies "
+                                                          "actuators only (PX4's attitude/rate loops are not batched)")
+        scs = [load_scenario(x) for x in fl["scenarios"]]
+        for name in ("physics_rate_hz", "control_rate_hz", "start", "integrator") + (
+                () if fl["duration_s"] is not None else ("duration_s",)):
+            vals = {str(getattr(x, name)) for x in scs}
+            if len(vals) != 1:
+                raise ConfigError(src, "flights.simulator", f"batch: the scenarios must share {name}, got "
+                                                            + ", ".join(sorted(vals)))
+        if scs[0].integrator != "rk4":
+            raise ConfigError(src, "flights.simulator", "batch: the batched simulator integrates with rk4 only")
     for i, s in enumerate(fl["seeds"]):
         if isinstance(s, bool) or not isinstance(s, int) or not 0 <= s <= 2 ** 63 - 1:
             raise ConfigError(src, f"flights.seeds[{i}]", f"must be an integer in [0, 2^63-1], got {s!r}")
@@ -295,8 +332,8 @@ def load_space(path: str | Path) -> TuningSpace:
         scenarios=tuple(fl["scenarios"]), seeds=tuple(int(s) for s in fl["seeds"]), duration_s=fl["duration_s"],
         controller=fl["controller"], output_mode=fl["output_mode"], takeoff=fl["takeoff"],
         objective=Objective(dict(obj["mse_weights"]), obj["effort_weight"], obj["saturation_weight"],
-                            obj["crash_penalty"], obj["trip_penalty"]),
-        study=d["study"], compare=cmp_)
+                            obj["crash_penalty"], obj["trip_penalty"], obj["relative_to_base"], obj["aggregate"]),
+        study=d["study"], compare=cmp_, simulator=fl["simulator"])
 
 
 # ---------------------------------------------------------------------------------------
@@ -401,12 +438,56 @@ def score_flight(log: FlightLog, objective: Objective) -> dict:
     oh = log.signals.get("observer_healthy")
     if oh is not None and n and bool((np.nan_to_num(oh, nan=1.0) < 0.5).any()):
         trips.append("observer health monitor tripped")
+    return _score(mse, weighted, effort, saturation, reasons, trips, objective)
+
+
+def _score(mse: dict, weighted: float, effort: float, saturation: float, reasons: list, trips: list,
+           objective: Objective) -> dict:
     crashed = bool(reasons)
     value = (weighted + objective.effort_weight * effort + objective.saturation_weight * saturation
              + (objective.crash_penalty if crashed else 0.0) + (objective.trip_penalty if trips else 0.0))
     return {"value": float(value), "mse": mse, "weighted_mse": weighted, "effort_n2m2": effort,
             "saturation_fraction": saturation, "crashed": crashed, "crash_reasons": reasons,
             "tripped": bool(trips), "trip_reasons": trips}
+
+
+def score_batch(res, i: int, objective: Objective, expected_cycles: int) -> dict:
+    """The objective of vehicle ``i`` of a batched flight (sim_bridge.batch.BatchResult), as
+    :func:`score_flight` scores the same flight from the runner's log (tests/test_tuning_batch.py:
+    the same numbers to rounding). One difference: where the runner flies a fallback setpoint
+    after a non-finite command (a trip), the batch stops the vehicle (a crash: ended early)."""
+    reasons = []
+    if not bool(res.ok[i]):
+        reasons.append(f"stopped at t = {float(res.stopped_at_s[i]):.3f} s (the plant flipped or went "
+                       "non-finite, or a command was not finite)")
+    if not math.isfinite(float(res.trajectory_start_s[i])):
+        reasons.append("the take-off never ended")
+    n_window = int(res.window_cycles[i])
+    if n_window < expected_cycles - 1:
+        reasons.append(f"ended after {n_window} of {expected_cycles} cycles")
+    if bool(res.touched_ground[i]):
+        reasons.append("touched the ground during the trajectory")
+    mse = {a: None for a in AXES}
+    if n_window:
+        vals = list(res.mse_true_paper[i]) + list(res.mse_true_att_rad2[i])
+        mse = {a: float(v) for a, v in zip(AXES, vals)}
+    weighted = 0.0
+    for a, w in objective.mse_weights.items():
+        v = mse.get(a)
+        if w > 0.0:
+            if v is None or not math.isfinite(v):
+                reasons.append(f"MSE {a} not finite")
+            else:
+                weighted += w * v
+    effort = float(res.effort_n2m2[i]) if n_window else 0.0
+    if not math.isfinite(effort):
+        effort = 0.0
+        reasons.append("torque not finite")
+    saturation = float(res.saturation_fraction[i]) if n_window else 1.0
+    trips = []
+    if res.observer_trip_cycle is not None and res.observer_trip_cycle[i] is not None:
+        trips.append("observer health monitor tripped")
+    return _score(mse, weighted, effort, saturation, reasons, trips, objective)
 
 
 @dataclass(frozen=True)
@@ -432,6 +513,34 @@ def fly(job: FlightJob) -> FlightLog:
     ctrl = registry.make_controller(job.controller, vehicle, job.gains_path, OutputMode(job.output_mode))
     takeoff = TakeoffSettings() if job.takeoff and not sc.airborne else None
     return run_closed_loop(sc, ctrl, vehicle, takeoff=takeoff)
+
+
+def fly_batch(jobs: Sequence[FlightJob], objective: Objective,
+              progress: Callable[[float], None] | None = None) -> list[dict]:
+    """Fly the jobs in one batch (sim_bridge.batch: the same plant, wind, noise, controller,
+    observer and take-off as :func:`fly`, in the actuator mode) and score each, in order.
+    The jobs must share the controller, the output mode (actuators) and the take-off setting."""
+    from .batch import BatchedSimulation
+
+    if not jobs:
+        return []
+    j0 = jobs[0]
+    if any((j.controller, j.output_mode, j.takeoff) != (j0.controller, j0.output_mode, j0.takeoff) for j in jobs):
+        raise ValueError("a batch's flights must share the controller, the output mode and the take-off setting")
+    if j0.output_mode != "actuators" or j0.controller not in BATCH_OBSERVER:
+        raise ValueError(f"the batch flies {', '.join(BATCH_OBSERVER)} in actuators mode, got {j0.controller} "
+                         f"in {j0.output_mode}")
+    scs = []
+    for job in jobs:
+        sc = load_scenario(job.scenario)
+        if job.duration_s is not None:
+            sc = sc.with_duration(job.duration_s)
+        scs.append(sc.with_seed(job.seed))
+    takeoff = TakeoffSettings() if j0.takeoff and not scs[0].airborne else None
+    sim = BatchedSimulation(scs, gains=[j.gains_path for j in jobs], observer=BATCH_OBSERVER[j0.controller],
+                            takeoff=takeoff)
+    res = sim.run(progress=progress)
+    return [score_batch(res, i, objective, sim.n_cycles) for i in range(len(jobs))]
 
 
 def trial_flights(space: TuningSpace, gains_path: str) -> list[FlightJob]:
@@ -535,7 +644,50 @@ def _finished(study) -> int:
     return len(study.get_trials(deepcopy=False, states=(TrialState.COMPLETE, TrialState.PRUNED)))
 
 
-def make_objective(space: TuningSpace, work_dir: Path) -> Callable:
+def flight_key(job: FlightJob) -> str:
+    return f"{job.scenario}/{job.seed}"
+
+
+def trial_value(objective: Objective, flights: Sequence[tuple[FlightJob, float]],
+                base: dict[str, float] | None = None) -> float:
+    """A trial's value from its flights' objectives (those flown so far, for the pruner):
+    each divided by the base gains' on the same flight if ``base`` is given (a base that
+    scored 0 divides nothing), then ``objective.aggregate``: the mean over the flights, the
+    mean over the scenarios of each one's mean, or the worst scenario's mean."""
+    vals = []
+    for job, v in flights:
+        b = base.get(flight_key(job)) if base else None
+        vals.append((job.scenario, v / b if b is not None and b > 0.0 and math.isfinite(b) else v))
+    if objective.aggregate == "flights":
+        return float(np.mean([v for _, v in vals]))
+    per: dict[str, list[float]] = {}
+    for name, v in vals:
+        per.setdefault(name, []).append(v)
+    means = [float(np.mean(v)) for v in per.values()]
+    return float(np.mean(means)) if objective.aggregate == "scenarios" else float(max(means))
+
+
+def base_flight_values(space: TuningSpace, study) -> dict[str, float] | None:
+    """``objective.relative_to_base``: the base gains file's objective on each of a trial's
+    flights, flown once per study and kept in it (the study's user attribute
+    ``base_flight_values``), so that workers and a continued study divide by the same
+    numbers. None without relative_to_base."""
+    if not space.objective.relative_to_base:
+        return None
+    jobs = trial_flights(space, str(space.base_path))
+    kept = study.user_attrs.get("base_flight_values")
+    if isinstance(kept, dict) and set(kept) == {flight_key(j) for j in jobs}:
+        return {k: float(v) for k, v in kept.items()}
+    if space.simulator == "batch":
+        scores = fly_batch(jobs, space.objective)
+    else:
+        scores = [score_flight(fly(j), space.objective) for j in jobs]
+    vals = {flight_key(j): sc["value"] for j, sc in zip(jobs, scores)}
+    study.set_user_attr("base_flight_values", vals)
+    return vals
+
+
+def make_objective(space: TuningSpace, work_dir: Path, base: dict[str, float] | None = None) -> Callable:
     """The trial function: sample the space, write the trial's gains file, fly its flights in
     order, report the running mean to the pruner after each."""
     import optuna
@@ -547,22 +699,22 @@ def make_objective(space: TuningSpace, work_dir: Path) -> Callable:
         trial.set_user_attr("worker", f"{socket.gethostname()}:{os.getpid()}")
         path = work_dir / f"trial_{trial.number}.yaml"
         write_gains(path, gains, f"trial {trial.number} of study {trial.study.study_name}")
-        scores = []
+        scores: list[tuple[FlightJob, float]] = []
         try:
             for k, job in enumerate(trial_flights(space, str(path))):
                 STOP.check()
                 s = score_flight(fly(job), space.objective)
-                scores.append(s["value"])
+                scores.append((job, s["value"]))
                 trial.set_user_attr(f"flight_{k}", {"scenario": job.scenario, "seed": job.seed, "value": s["value"],
                                                     "mse_xyz": [s["mse"][a] for a in ("x", "y", "z")],
                                                     "crashed": s["crashed"], "tripped": s["tripped"]})
-                running = float(np.mean(scores))
+                running = trial_value(space.objective, scores, base)
                 trial.report(running, k)
                 if trial.should_prune():
                     raise optuna.TrialPruned(f"after flight {k + 1}: {running:.4g}")
         finally:
             path.unlink(missing_ok=True)
-        return float(np.mean(scores))
+        return trial_value(space.objective, scores, base)
 
     return objective
 
@@ -585,10 +737,125 @@ def run_worker(space_path: str, storage_url: str, study_name: str, trials: int, 
     if on_trial is not None:
         callbacks.append(on_trial)
     STOP.check()
+    base = base_flight_values(space, study)
+    STOP.check()
+    if space.simulator == "batch":
+        with tempfile.TemporaryDirectory(prefix="sim-bridge-tune-") as tmp:
+            run_batch_worker(space, study, trials, timeout_s, Path(tmp), on_trial, base)
+        STOP.check()
+        return
     with tempfile.TemporaryDirectory(prefix="sim-bridge-tune-") as tmp:
-        study.optimize(make_objective(space, Path(tmp)), timeout=timeout_s, callbacks=callbacks,
+        study.optimize(make_objective(space, Path(tmp), base), timeout=timeout_s, callbacks=callbacks,
                        catch=(ConfigError,), gc_after_trial=False)
     STOP.check()    # asked to stop during the last trial: the study stopped after it
+
+
+def run_batch_worker(space: TuningSpace, study, trials: int, timeout_s: float | None, work_dir: Path,
+                     on_trial: Callable | None = None, base: dict[str, float] | None = None) -> None:
+    """flights.simulator batch: ask ``study.batch_trials`` trials at once (TPE's constant liar
+    spreads them), fly all their flights in one batch, tell each its mean; until the study has
+    ``trials`` finished trials, the time-out, or a stop request (checked every simulated
+    second: the batch's trials are then marked failed). No pruning: a trial's flights fly
+    together, there is no "after flight k" to stop at."""
+    import optuna
+    from optuna.trial import TrialState
+
+    k_max = space.study["batch_trials"]
+    t_end = None if timeout_s is None else time.monotonic() + timeout_s
+    while not STOP.requested and (t_end is None or time.monotonic() < t_end):
+        # as study.optimize does before each trial: a killed worker's trials are failed (and
+        # enqueued again by the storage's retry callback) once their heartbeat is stale
+        with warnings.catch_warnings():   # "experimental" since Optuna 2.9
+            warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
+            optuna.storages.fail_stale_trials(study)
+        running = len(study.get_trials(deepcopy=False, states=(TrialState.RUNNING,)))
+        k = min(k_max, trials - _finished(study) - running)
+        if k <= 0:
+            break
+        asked: list = []
+        flights: list[tuple[Any, FlightJob]] = []
+        paths: list[Path] = []
+        heartbeat = _Heartbeat(study)
+        try:
+            for _ in range(k):
+                with warnings.catch_warnings():   # the heartbeat is ours (_Heartbeat), not optimize's
+                    warnings.filterwarnings("ignore", "Heartbeat of storage")
+                    trial = study.ask()
+                heartbeat.add(trial)
+                asked.append(trial)
+                values = trial_values(space.params, {q.name: trial.suggest_float(q.name, q.low, q.high, log=q.log)
+                                                     for q in space.params})
+                trial.set_user_attr("worker", f"{socket.gethostname()}:{os.getpid()}")
+                trial.set_user_attr("simulator", "batch")
+                path = work_dir / f"trial_{trial.number}.yaml"
+                try:
+                    write_gains(path, apply_values(space.base, space.params, values),
+                                f"trial {trial.number} of study {study.study_name}")
+                except ConfigError as exc:      # as study.optimize(catch=ConfigError): this trial fails
+                    trial.set_user_attr("error", str(exc))
+                    study.tell(trial, state=TrialState.FAIL)
+                    asked.pop()
+                    continue
+                paths.append(path)
+                flights += [(trial, job) for job in trial_flights(space, str(path))]
+            scores = fly_batch([job for _, job in flights], space.objective, progress=lambda _t: STOP.check())
+        except BaseException:
+            for trial in asked:         # stopped (or failed) in the batch: flown again later
+                study.tell(trial, state=TrialState.FAIL)
+            raise
+        finally:
+            heartbeat.stop()
+            for path in paths:
+                path.unlink(missing_ok=True)
+        for trial in asked:
+            mine = [(job, sc) for (tr, job), sc in zip(flights, scores) if tr is trial]
+            for fk, (job, sc) in enumerate(mine):
+                trial.set_user_attr(f"flight_{fk}", {"scenario": job.scenario, "seed": job.seed, "value": sc["value"],
+                                                     "mse_xyz": [sc["mse"][a] for a in ("x", "y", "z")],
+                                                     "crashed": sc["crashed"], "tripped": sc["tripped"]})
+            study.tell(trial, trial_value(space.objective, [(job, sc["value"]) for job, sc in mine], base))
+            if on_trial is not None:
+                on_trial(study, trial)
+
+
+class _Heartbeat:
+    """The storage's heartbeat for trials flown outside ``study.optimize`` (ask and tell: the
+    batch), as Optuna's own heartbeat thread records it for a trial in optimize, so that
+    another worker fails and re-flies them if this process dies (kill -9, a lost machine).
+    Optuna has no public handle on a trial's id or the study's storage: ``_trial_id`` and
+    ``_storage`` are what its own heartbeat thread uses."""
+
+    def __init__(self, study) -> None:
+        from optuna.storages._heartbeat import BaseHeartbeat
+
+        storage = getattr(study, "_storage", None)
+        self._storage = storage if isinstance(storage, BaseHeartbeat) and storage.get_heartbeat_interval() else None
+        self._ids: list[int] = []
+        self._done = threading.Event()
+        self._thread: threading.Thread | None = None
+
+    def add(self, trial) -> None:
+        if self._storage is None:
+            return
+        self._ids.append(trial._trial_id)
+        self._storage.record_heartbeat(trial._trial_id)
+        if self._thread is None:
+            self._thread = threading.Thread(target=self._run, name="tune-heartbeat", daemon=True)
+            self._thread.start()
+
+    def _run(self) -> None:
+        interval = float(self._storage.get_heartbeat_interval())
+        while not self._done.wait(interval):
+            for i in list(self._ids):
+                try:
+                    self._storage.record_heartbeat(i)
+                except Exception:   # a storage hiccup: the next beat tries again
+                    pass
+
+    def stop(self) -> None:
+        self._done.set()
+        if self._thread is not None:
+            self._thread.join(timeout=5.0)
 
 
 class TuningInterrupted(KeyboardInterrupt):
@@ -734,6 +1001,12 @@ def optimise(space: TuningSpace, space_path: str, storage_url: str, study_name: 
 # the comparison and the report
 # ---------------------------------------------------------------------------------------
 
+def _score_batch_jobs(args: tuple) -> list[dict]:
+    label, jobs, objective = args
+    return [{"label": label, "scenario": j.scenario, "seed": j.seed, "score": s, "log": None}
+            for j, s in zip(jobs, fly_batch(jobs, objective))]
+
+
 def _score_job(args: tuple) -> dict:
     label, job, objective, keep = args
     log = fly(job)
@@ -761,7 +1034,25 @@ def compare_gains(space: TuningSpace, gains: dict[str, str], scenarios: Sequence
     bar = tqdm(total=len(work), desc="compare", unit="flight", disable=not progress, dynamic_ncols=True)
     results = []
     try:
-        if jobs > 1:
+        if space.simulator == "batch":
+            # one batch per gains file (a batch's gain sets share one observer section), those
+            # batches over `jobs` processes; the winner's plotted flight by the runner (its log)
+            batches = [(label, [w[1] for w in work if w[0] == label], space.objective) for label in gains]
+            if jobs > 1 and len(batches) > 1:
+                with ProcessPoolExecutor(max_workers=min(jobs, len(batches)),
+                                         mp_context=multiprocessing.get_context("spawn")) as pool:
+                    for rs in pool.map(_score_batch_jobs, batches):
+                        results += rs
+                        bar.update(len(rs))
+            else:
+                for b in batches:
+                    rs = _score_batch_jobs(b)
+                    results += rs
+                    bar.update(len(rs))
+            keep = [w for w in work if w[3]]
+            if keep:
+                results.append({**_score_job(keep[0]), "plot_only": True})
+        elif jobs > 1:
             with ProcessPoolExecutor(max_workers=jobs, mp_context=multiprocessing.get_context("spawn")) as pool:
                 for r in pool.map(_score_job, work):
                     results.append(r)
@@ -777,6 +1068,8 @@ def compare_gains(space: TuningSpace, gains: dict[str, str], scenarios: Sequence
     for r in results:
         if r["log"] is not None:
             winner_log = r["log"]
+        if r.get("plot_only"):
+            continue
         cell = out.setdefault(r["scenario"], {}).setdefault(r["label"], {"flights": []})
         cell["flights"].append({"seed": r["seed"], **{k: r["score"][k] for k in
                                 ("value", "mse", "effort_n2m2", "saturation_fraction", "crashed", "tripped",
@@ -904,6 +1197,11 @@ def gains_header(space: TuningSpace, study, command: str, best, finished: int) -
     return "\n".join(lines)
 
 
+_AGGREGATE_TEXT = {"flights": "the mean of the flights' objectives",
+                   "scenarios": "the mean over the scenarios of each one's mean flight objective",
+                   "worst_scenario": "the worst scenario's mean flight objective"}
+
+
 def _fmt(v) -> str:
     if v is None:
         return "—"
@@ -949,7 +1247,9 @@ def write_report(out: Path, space: TuningSpace, study, command: str, wall_s: flo
         + ", ".join(f"{v} {k.lower()}" for k, v in counts.items() if v) + ")  ",
         f"A trial flies {len(flights)} flight(s) ({', '.join(flights)}) with {space.controller} in "
         f"{space.output_mode} mode" + (" after the take-off phase" if space.takeoff else "")
-        + "; its value is the mean of the flights' objectives.",
+        + f" ({'in one batch, ' + str(space.study['batch_trials']) + ' trials at a time' if space.simulator == 'batch' else 'one by one'}); "
+        + f"its value is {_AGGREGATE_TEXT[space.objective.aggregate]}"
+        + (", each divided by the base gains' on the same flight" if space.objective.relative_to_base else "") + ".",
         "",
         "Objective of one flight (over the trajectory, true state): "
         + " + ".join(f"{w:g}·MSE_{a}" for a, w in space.objective.mse_weights.items() if w > 0)

@@ -1,5 +1,7 @@
 """sim-bridge tune (sim_bridge/tuning.py): the space file's checks, a run's outputs, stop and
-resume of a study, and two workers sharing one PostgreSQL study.
+resume of a study, two workers sharing one PostgreSQL study, and the tuner on the batched
+simulator (``flights.simulator: batch``: a trial's flights, and several trials, in one batch,
+with the take-off phase, scoring what the runner's flights score).
 
 Kept short on purpose (tiny spaces, flights of 2 simulated seconds without the take-off phase, a
 few trials): the suite is at its time budget. The PostgreSQL test needs a server:
@@ -8,6 +10,7 @@ few trials): the suite is at its time budget. The PostgreSQL test needs a server
 
 from __future__ import annotations
 
+import math
 import os
 import signal
 import sqlite3
@@ -183,9 +186,11 @@ def test_a_run_writes_gains_that_load_and_the_report(tmp_path):
     assert first.user_attrs.get("enqueued") == "base gains"   # trial 0 flew the base file
 
 
-@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["SIGINT", "SIGTERM"])
-def test_interrupted_and_resumed_the_study_continues(tmp_path, sig):
-    space = write_space(tmp_path / "tiny.yaml", **{"study.prune_startup_trials": 100})
+@pytest.mark.parametrize("sig, simulator", [(signal.SIGINT, "runner"), (signal.SIGTERM, "runner"),
+                                            (signal.SIGTERM, "batch")], ids=["SIGINT", "SIGTERM", "batch-SIGTERM"])
+def test_interrupted_and_resumed_the_study_continues(tmp_path, sig, simulator):
+    space = write_space(tmp_path / "tiny.yaml", **{"study.prune_startup_trials": 100, "flights.simulator": simulator,
+                                                   "study.batch_trials": 2})
     out = tmp_path / "out"
     storage = f"sqlite:///{out / 'study.db'}"
     cmd = [sys.executable, "-m", "sim_bridge.cli", "tune", "--space", str(space), "--out", str(out),
@@ -260,3 +265,118 @@ def test_a_signal_stops_the_study_at_a_safe_point_and_a_second_one_at_once():
     finally:
         stop.restore(previous)
     assert signal.getsignal(signal.SIGTERM) is previous[signal.SIGTERM]
+
+
+# --- the tuner on the batched simulator (issue 13, item 2) ---------------------------------
+
+#: the runner's and the batch's score parts may differ by the rounding of the observer's
+#: batched matrix products and of the summation order (docs/performance.md, "Agreement")
+REL = 1e-9
+
+
+def _close(a: float, b: float) -> bool:
+    return math.isclose(a, b, rel_tol=REL, abs_tol=1e-15)
+
+
+def test_a_trial_flown_in_one_batch_scores_what_the_runner_flights_score(tmp_path):
+    """Three scenarios, two gain sets (the base file and a trial's) in one batch, from the
+    ground with the take-off phase: every flight's take-off ends at the same instant as the
+    runner's, and its objective and every part of it are the runner's to rounding."""
+    space = tuning.load_space(write_space(tmp_path / "s.yaml", **{"flights.takeoff": True}))
+    trial = tmp_path / "trial.yaml"
+    tuning.write_gains(trial, tuning.apply_values(space.base, space.params, {
+        "position.k_p[north,east]": 7.5, "attitude.k_p[roll,pitch]": 11.0}), "a test trial")
+    jobs = [tuning.FlightJob(str(g), name, seed, 2.5, "ndi_ftsmc", "actuators", True)
+            for g in (space.base_path, trial) for name, seed in (("nominal", 0), ("case_c", 11), ("case_a", 12))]
+    batch = tuning.fly_batch(jobs, space.objective)
+    saw_saturation = False
+    for job, b in zip(jobs, batch):
+        r = tuning.score_flight(tuning.fly(job), space.objective)
+        where = f"{job.scenario} seed {job.seed} {job.gains_path}"
+        assert (b["crashed"], b["tripped"]) == (r["crashed"], r["tripped"]) == (False, False), where
+        assert _close(b["value"], r["value"]), (where, b["value"], r["value"])
+        for axis, v in r["mse"].items():
+            assert _close(b["mse"][axis], v), (where, axis, b["mse"][axis], v)
+        assert _close(b["effort_n2m2"], r["effort_n2m2"]), where
+        assert b["saturation_fraction"] == r["saturation_fraction"], where
+        saw_saturation |= r["saturation_fraction"] > 0.0
+    assert saw_saturation            # the limit signals are compared where they are set
+    assert batch[0]["value"] != batch[3]["value"]   # the two gain sets flew as themselves
+
+
+def test_a_crash_in_the_batch_is_scored_as_one(tmp_path):
+    """Gains too weak to lift the vehicle (thrust limit below hover): the take-off times out,
+    the trajectory is flown on the ground, and the batch scores the crash as the runner does;
+    the other vehicle of the batch flies on and scores as alone."""
+    space = tuning.load_space(write_space(tmp_path / "s.yaml", **{"flights.takeoff": True}))
+    weak = tmp_path / "weak.yaml"
+    g = tuning.apply_values(space.base, space.params, {"position.k_p[north,east]": 5.0,
+                                                       "attitude.k_p[roll,pitch]": 8.0})
+    g.setdefault("limits", {})["thrust_max_norm"] = 0.2
+    tuning.write_gains(weak, g, "cannot lift off")
+    jobs = [tuning.FlightJob(str(p), "case_c", 11, 2.0, "ndi_ftsmc", "actuators", True) for p in (weak, space.base_path)]
+    b_weak, b_good = tuning.fly_batch(jobs, space.objective)
+    r_weak, r_good = (tuning.score_flight(tuning.fly(j), space.objective) for j in jobs)
+    assert b_weak["crashed"] and r_weak["crashed"]
+    assert b_weak["crash_reasons"] == r_weak["crash_reasons"] == ["touched the ground during the trajectory"]
+    assert _close(b_weak["value"], r_weak["value"]) and b_weak["value"] >= space.objective.crash_penalty
+    assert not b_good["crashed"] and _close(b_good["value"], r_good["value"])
+
+
+def test_a_trial_value_aggregates_its_flights_as_the_space_says():
+    jobs = [tuning.FlightJob("g.yaml", s, k, None, "ndi_ftsmc", "actuators", True)
+            for s, k in (("case_c", 1), ("case_c", 2), ("nominal", 0))]
+    flights = list(zip(jobs, (2.0, 4.0, 1.0)))
+    base = {"case_c/1": 1.0, "case_c/2": 2.0, "nominal/0": 0.5}
+
+    def value(aggregate, b=None):
+        return tuning.trial_value(tuning.Objective({"x": 1.0}, 0.0, 0.0, 1.0, 1.0, b is not None, aggregate),
+                                  flights, b)
+
+    assert value("flights") == pytest.approx(7.0 / 3.0)
+    assert value("scenarios") == pytest.approx(2.0)          # case_c 3, nominal 1
+    assert value("worst_scenario") == pytest.approx(3.0)
+    assert value("worst_scenario", base) == value("flights", base) == pytest.approx(2.0)   # twice the base everywhere
+
+
+def test_the_batch_refuses_what_it_does_not_fly(tmp_path):
+    path = write_space(tmp_path / "s.yaml", **{"flights.simulator": "batch", "flights.output_mode": "rates"})
+    with pytest.raises(ConfigError) as ei:
+        tuning.load_space(path)
+    assert ei.value.key == "flights.output_mode" and "actuators only" in str(ei.value)
+    path = write_space(tmp_path / "s2.yaml", **{"flights.simulator": "bogus"})
+    with pytest.raises(ConfigError) as ei:
+        tuning.load_space(path)
+    assert ei.value.key == "flights.simulator" and "'runner', 'batch'" in str(ei.value)
+
+
+def test_a_batched_study_runs_writes_its_gains_and_continues(tmp_path):
+    """Two batches of two trials (the first with the base gains), then the same command asked
+    for two more continues the same study; the comparison flies batched too."""
+    space = write_space(tmp_path / "tiny.yaml", **{
+        "flights.simulator": "batch", "flights.takeoff": True, "flights.seeds": [1], "study.batch_trials": 2,
+        "study.trials": 4, "study.startup_trials": 2, "objective.relative_to_base": True,
+        "objective.aggregate": "worst_scenario"})
+    out = tmp_path / "out"
+    assert sim_bridge_main(["tune", "--space", str(space), "--out", str(out), "--no-progress"]) == 0
+    storage = f"sqlite:///{out / 'study.db'}"
+    done = finished_trials(storage, "tiny")
+    assert len(done) == 4
+    assert {t.user_attrs.get("simulator") for t in done} == {"batch"}
+    base = optuna.load_study(study_name="tiny", storage=storage).user_attrs["base_flight_values"]
+    assert set(base) == {"case_c/1"} and base["case_c/1"] > 0.0   # the base file flown once, kept in the study
+    for t in done:   # relative to it
+        assert t.value == pytest.approx(t.user_attrs["flight_0"]["value"] / base["case_c/1"], rel=1e-12)
+    assert optuna.load_study(study_name="tiny", storage=storage).trials[0].user_attrs.get("enqueued") == "base gains"
+    g = load_gains(out / "gains.yaml")
+    best = optuna.load_study(study_name="tiny", storage=storage).best_trial
+    assert g.position.k_p[0] == tuning.round_sig(best.params["position.k_p[north,east]"])
+    cell = yaml.safe_load((out / "comparison.json").read_text())["scenarios"]["case_c"]
+    assert set(cell) >= {"winner", "default", "paper"}
+    assert (out / "winner" / "winner_case_c_tracking.png").is_file()
+    assert sim_bridge_main(["tune", "--space", str(space), "--out", str(out), "--trials", "6",
+                            "--no-progress", "--no-compare"]) == 0
+    after = finished_trials(storage, "tiny")
+    assert len(after) == 6
+    assert {t.number: t.params for t in after if t.number in {d.number for d in done}} == \
+        {t.number: t.params for t in done}

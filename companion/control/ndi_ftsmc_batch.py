@@ -453,7 +453,8 @@ class BatchedNdiFtsmc:
             om = np.sqrt(_clip(ti, 0.0, self._rot_thrust_max) / self._b) * self._spin_col
             self._omega_r = om[0] + om[1] + om[2] + om[3]
         self.signals = {"s_pos": s_pos, "s_att": s_att, "phi_d": phi_d, "theta_d": theta_d,
-                        "thrust_n": thrust, "torque_nm": tau}
+                        "thrust_n": thrust, "torque_nm": tau,
+                        "tilt_limited": tilt_lim, "thrust_limited": thr_lim, "torque_limited": tq_lim}
         # --- setpoint: ActuatorTarget, mixed as PX4 (the bridge) does -----------------------
         thrust_norm = thrust / self.params.thrust_max_n
         torque_norm = tau / self._tau_max_full

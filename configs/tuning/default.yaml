@@ -1,9 +1,8 @@
 # Tuning space of `sim-bridge tune` (docs/tuning.md) for the DEFAULT gains: the NDI-FTSMC
-# actuator-mode loops (sections position, attitude, model) on all four of the paper's
-# scenarios, flown as `sim-bridge evaluate` flies them (ground start, take-off phase, the
-# 100 s circle, MLNN observer, actuators mode). case_c.yaml tunes for Case C alone; its winner
-# (tuned.yaml) lost on nominal by +46 % (roll error ~4x, more torque), so here nominal is one
-# of the flights of every trial and the attitude error and the effort weigh more.
+# actuator-mode loops (sections position, attitude) on all four of the paper's scenarios,
+# flown as `sim-bridge evaluate` flies them (ground start, take-off phase, the 100 s circle,
+# MLNN observer, actuators mode), on the batched simulator (sim_bridge/batch.py: a batch of
+# 12 trials x 10 flights at a time, the same numbers as the runner's flights to ~1e-12).
 #
 # Tuned: only what the actuator mode alone flies (position, attitude). Not tuned:
 # position_px4_modes and attitude_px4_modes (PX4's attitude/rates modes, retuned for the link
@@ -12,16 +11,17 @@
 # the vertical K_f (the authority that lifts Case C's heavier, weaker vehicle), yaw, the limits
 # and the observer.
 #
-# Training seeds 3001, 3002 (a scenario's random streams: Case A/B/C; nominal has none and is flown
-# once), disjoint from the comparison's seeds 2024-2033.
+# The objective is relative to today's default.yaml on each flight, and a trial's value is
+# its WORST scenario's mean: a new default has to be better than the old one on every
+# scenario, not on the mean (the runner-mode run of this space, with the plain mean over its
+# flights, found a winner 4 % better on Cases A-C and 8.5 % worse on nominal; docs/tuning.md).
+#
+# Training seeds 3001-3003 (a scenario's random streams: Case A/B/C; nominal has none and is
+# flown once), disjoint from the comparison's seeds 2024-2033.
 #
 #   sim-bridge tune --space configs/tuning/default.yaml --workers 2 --out out/tune/default
-#
-# Its run (docs/tuning.md, docs/results/tuning_default/): the winner beats default on Cases
-# A-C (10/10 comparison seeds each) and paper everywhere, but not default on nominal (+8.5 %,
-# roll), so configs/gains/default.yaml was not replaced.
 name: default
-description: "NDI-FTSMC actuator-mode loops on nominal + Case A/B/C (seeds 3001-3002), position MSE + attitude error + effort"
+description: "NDI-FTSMC actuator-mode loops on nominal + Case A/B/C (seeds 3001-3003), batched, worst scenario relative to default.yaml"
 base: default                 # configs/gains/default.yaml gives every value not tuned here
 parameters:                   # ranges around default.yaml (inside)
   - {gain: position.k_p, axes: [north, east], low: 3.5, high: 10.0, scale: log}
@@ -36,13 +36,12 @@ parameters:                   # ranges around default.yaml (inside)
   - {gain: attitude.k_p, axes: [roll, pitch], low: 4.0, high: 12.0, scale: log}
   - {gain: attitude.k_i, axes: [roll, pitch], low: 3.0, high: 12.0, scale: log}
 flights:
-  # case_c first: the pruner stops a trial at the first flight where its running mean is
-  # worse than the median, and Case C separates the gains most
   scenarios: [case_c, nominal, case_a, case_b]
-  seeds: [3001, 3002]        # two seeds: one alone let run 1's winner fit its noise (docs/tuning.md)
+  seeds: [3001, 3002, 3003]  # one seed alone let a winner fit its noise (docs/tuning.md, run 1)
   controller: ndi_ftsmc
   output_mode: actuators
   takeoff: true
+  simulator: batch
 objective:
   # the attitude axes weigh twice case_c.yaml's (0.1): a default that wobbles in roll on the
   # nominal flight to gain on Case C is not one a user would take. (Roll/pitch 0.5 was tried
@@ -52,16 +51,17 @@ objective:
   saturation_weight: 0.001    # per unit fraction of the trajectory at a limit
   crash_penalty: 1.0          # >> a good flight's ~1e-3
   trip_penalty: 0.1
+  relative_to_base: true      # each flight against default.yaml's on it (1.0 = as good)
+  aggregate: worst_scenario   # a trial is as good as its worst scenario
 study:
-  trials: 200                 # an upper bound: the time-out ends this run first on 2 cores
-  # 360 s of optimisation + the comparison (93 full flights, ~330 s at load 2) stays under
+  trials: 1000                # an upper bound: the time-out ends this run first on 2 cores
+  # 480 s of optimisation + the comparison (93 flights in 3 batches, ~1 min) stays under
   # 15 min on a 2-core machine
-  timeout_s: 360
+  timeout_s: 480
   sampler_seed: 13
-  startup_trials: 8
-  prune_startup_trials: 6
-  prune_warmup_flights: 0
+  startup_trials: 24          # two batches of random trials before TPE models the space
   enqueue_base: true
+  batch_trials: 12            # 12 trials x 10 flights = 120 vehicles per batch
 compare:
   gains: [default, paper]
   scenarios: [nominal, case_a, case_b, case_c]
