@@ -1182,12 +1182,15 @@ def gains_header(space: TuningSpace, study, command: str, best, finished: int) -
 
     flights = ", ".join(space.scenarios) + f" x seeds {list(space.seeds)}"
     lines = [
-        (f"NDI-FTSMC gains made by sim-bridge tune (Optuna {optuna.__version__}, TPE + median pruning) on "
+        (f"NDI-FTSMC gains made by sim-bridge tune (Optuna {optuna.__version__}, TPE"
+         + (", batched simulator" if space.simulator == "batch" else " + median pruning") + ") on "
          f"{_dt.datetime.now(_dt.UTC).strftime('%Y-%m-%d %H:%M UTC')}:"),
         f"  {command}",
-        (f"space {space.source}; study {study.study_name!r}; best trial #{best.number} of {finished} finished; "
-         f"objective {best.value:.6g}"),
-        f"(mean over {flights}; {space.controller}, {space.output_mode} mode"
+        (f"space {_rel(space.source)}; study {study.study_name!r}; best trial #{best.number} of {finished} "
+         f"finished; objective {best.value:.6g}"),
+        f"({_AGGREGATE_TEXT[space.objective.aggregate]}"
+        + (f", relative to {_rel(space.base_path)}" if space.objective.relative_to_base else "")
+        + f"; {flights}; {space.controller}, {space.output_mode} mode"
         + (", take-off phase" if space.takeoff else "") + ").",
         f"The other values are those of {_rel(space.base_path)} (its comments are not kept). Tuned:",
     ]

@@ -75,10 +75,12 @@ def test_bad_scenario_file_names_key(tmp_path, capsys):
 
 def test_case_c_proposed_beats_the_pid_and_the_mlnn_beats_the_single_layer(tmp_path):
     """Issue 3's claims, on the shipped table's flight (Case C, 100 s, seed of the scenario
-    file): the proposed scheme's true-state MSE is below the cascaded PID's on every position
-    axis, and the MLNN's rate RMSE is below the single-layer observer's. On yaw the two are
-    close (within 2 % here, tied on other seeds: docs/observer.md), so r may not be worse
-    by more than 5 %; p, q and the whole rate vector must be strictly better."""
+    file), with the default gains: the proposed scheme's true-state MSE is below the cascaded
+    PID's on every position axis, and the MLNN's rate RMSE below the single-layer observer's
+    on p, q and the whole rate vector. Not on r: with the tuned default gains the single layer
+    is ahead there (0.0057 against 0.0070 rad/s, both lower than with the hand-tuned gains:
+    docs/evaluation.md); with the hand-tuned gains, on which the claim was first measured, the
+    two are within 2 % on r, checked below."""
     out = tmp_path / "eval"
     assert main(["evaluate", "--scenario", "case_c", "--no-plots", "--jobs", "2", "--out", str(out)]) == 0
     c = json.loads((out / "metrics.json").read_text())["scenarios"]["case_c"]["controllers"]
@@ -87,8 +89,14 @@ def test_case_c_proposed_beats_the_pid_and_the_mlnn_beats_the_single_layer(tmp_p
         assert ours["true"][a] < pid["true"][a], a
     mlnn, slnn = ours["rate_rmse"]["observer"], c["ndi_ftsmc_slnn"]["metrics"]["rate_rmse"]["observer"]
     assert ours["observer_healthy_fraction"] == 1.0
-    assert mlnn["p"] < slnn["p"] and mlnn["q"] < slnn["q"] and mlnn["r"] < 1.05 * slnn["r"]
+    assert mlnn["p"] < slnn["p"] and mlnn["q"] < slnn["q"]
     assert math.hypot(*mlnn.values()) < math.hypot(*slnn.values())
+    out = tmp_path / "eval_hand_tuned"
+    assert main(["evaluate", "--scenario", "case_c", "--gains", "hand_tuned", "--controller", "ndi_ftsmc",
+                 "--controller", "ndi_ftsmc_slnn", "--no-plots", "--jobs", "2", "--out", str(out)]) == 0
+    c = json.loads((out / "metrics.json").read_text())["scenarios"]["case_c"]["controllers"]
+    mlnn, slnn = (c[k]["metrics"]["rate_rmse"]["observer"] for k in ("ndi_ftsmc", "ndi_ftsmc_slnn"))
+    assert mlnn["p"] < slnn["p"] and mlnn["q"] < slnn["q"] and mlnn["r"] < 1.05 * slnn["r"]
 
 
 def test_many_seeds_give_mean_spread_and_worst_seed_bit_for_bit(tmp_path, capsys):

@@ -12,7 +12,6 @@ tests/test_observer_fused.py's).
 """
 
 import json
-import math
 from pathlib import Path
 
 import pytest
@@ -98,7 +97,7 @@ def test_shipped_file_is_the_ten_seed_tables_of_both_setups_all_flights_healthy(
 
 
 #: seeds (of 10) on which the proposed method's position MSE is below the PID's, where not all
-SEED_WINS_OVER_PID = {("case_c", "z"): 9}
+SEED_WINS_OVER_PID = {("case_c", "z"): 7}
 
 #: take-offs that did not settle within TakeoffSettings' 15 s (the trajectory then started anyway)
 PID_TAKEOFF_TIMEOUTS = {("case_c", "cascaded_pid"): 3}
@@ -118,14 +117,15 @@ def test_shipped_claim_the_proposed_beats_the_pid_on_every_position_axis(setup):
         if "per_seed" in r_ours:
             for a in POSITION_AXES:
                 wins = sum(r_ours["per_seed"][k]["true"][a] < r_pid["per_seed"][k]["true"][a] for k in r_ours["per_seed"])
-                # on every seed, but z in the ground set-up's Case C: 9 of 10 (the PID's z is
-                # 1.2e-4 ± 2.8e-5, ours 8.8e-5 ± 5.6e-6, seed 2033: 7.8e-5 against 8.5e-5)
+                # on every seed, but z in the ground set-up's Case C: 7 of 10 (the PID's z is
+                # 1.19e-4 ± 2.8e-5, ours 1.05e-4 ± 6.8e-6 with the tuned default's softer
+                # vertical loop; seed 2033: 7.8e-5 against 1.04e-4)
                 assert wins == SEED_WINS_OVER_PID.get((label, a), 10), (label, a, wins)
 
 
 #: where the PID is ahead (its attitude rows: PX4's inner loops follow its own, gentler
 #: commanded attitude closely; docs/evaluation.md) — asserted so that a change shows
-PID_AHEAD = {"case_c": {"phi", "theta"}, "paper_case_c": {"phi", "theta"}, "nominal": {"phi", "psi"},
+PID_AHEAD = {"case_c": {"phi"}, "paper_case_c": {"phi"}, "nominal": {"phi", "psi"},
              "paper_nominal": {"phi", "psi"}}
 
 
@@ -137,19 +137,35 @@ def test_shipped_claim_the_attitude_rows_against_the_pid_as_documented():
             assert (pid[a] < ours[a]) == (a in ahead), (label, a, ours[a], pid[a])
 
 
+#: the observer's rate RMSE in Case C, MLNN against the single layer (default gains), per set-up
+#: and axis: "ahead" by more than the seeds' spread and on every seed, "ahead_within_spread"
+#: (mean ahead, less than a standard deviation: seeds ahead), "behind" on every seed
+MLNN_VS_SLNN = {
+    "case_c": {"p": ("ahead", 10), "q": ("ahead", 10), "r": ("behind", 0)},
+    "paper_case_c": {"p": ("ahead", 10), "q": ("ahead_within_spread", 9), "r": ("behind", 0)},
+}
+
+
 def test_shipped_claim_mlnn_against_the_single_layer_observer():
-    """The observer's rate RMSE: MLNN ahead on p and q in every noisy case it flies, by more
-    than the spread over the seeds; r as documented."""
+    """The observer's rate RMSE in Case C: the MLNN ahead on p (by more than the spread over
+    the seeds, on every seed) and q, behind on r, as docs/evaluation.md says (with the tuned
+    default gains; with the hand-tuned ones r was tied: tests/test_evaluate.py)."""
     rep = _shipped()
-    for label in ("case_c", "paper_case_c"):
+    for label, axes in MLNN_VS_SLNN.items():
         c = rep["scenarios"][label]["controllers"]
         m, s = c["ndi_ftsmc"], c["ndi_ftsmc_slnn"]
-        for k in ("p", "q"):
+        for k, (how, seeds_ahead) in axes.items():
             mm, ss = m["metrics"]["rate_rmse"]["observer"][k], s["metrics"]["rate_rmse"]["observer"][k]
             sd = max(m["spread"]["rate_rmse"]["observer"][k]["std"], s["spread"]["rate_rmse"]["observer"][k]["std"])
-            assert mm < ss and ss - mm > sd, (label, k, mm, ss, sd)
-            for seed in m["per_seed"]:
-                assert m["per_seed"][seed]["rate_rmse"]["observer"][k] < s["per_seed"][seed]["rate_rmse"]["observer"][k]
+            ahead = sum(m["per_seed"][q]["rate_rmse"]["observer"][k] < s["per_seed"][q]["rate_rmse"]["observer"][k]
+                        for q in m["per_seed"])
+            assert ahead == seeds_ahead, (label, k, ahead)
+            if how == "ahead":
+                assert ss - mm > sd, (label, k, mm, ss, sd)
+            elif how == "ahead_within_spread":
+                assert 0.0 < ss - mm <= sd, (label, k, mm, ss, sd)
+            else:
+                assert mm - ss > sd, (label, k, mm, ss, sd)
 
 
 def test_shipped_claim_against_the_papers_numbers():
@@ -169,10 +185,10 @@ def test_shipped_claim_against_the_papers_numbers():
 
 #: where the goal is met (from the shipped tables; the rest is in docs/evaluation.md)
 GOAL_MET = {
-    "paper_nominal": {"z", "theta", "psi"},
-    "paper_case_a": {"theta", "psi"},
-    "paper_case_b": {"theta", "psi"},
-    "paper_case_c": {"theta", "psi"},
+    "paper_nominal": {"y", "z", "theta", "psi"},
+    "paper_case_a": {"y", "theta", "psi"},
+    "paper_case_b": {"y", "theta", "psi"},
+    "paper_case_c": {"y", "theta", "psi"},
     "nominal": {"y", "z", "theta", "psi"},
     "case_a": {"y", "theta", "psi"},
     "case_b": {"y", "theta", "psi"},
@@ -183,7 +199,9 @@ GOAL_MET = {
 def test_shipped_claim_without_the_start_transient_x_and_phi_are_below_the_paper():
     """The measured reason for most misses: without the trajectory's first 10 s (its 1.26 m/s
     start from rest) x and φ are below the paper's figure in every case and set-up, and z in
-    Cases A-C stays where it was (the noise floor of the paper's z noise, not a transient)."""
+    Cases A-C is at the noise floor of the paper's z noise, ~1e-4 m², in both set-ups: the
+    ground set-up's whole-trajectory z is that floor, the paper set-up's has a start transient
+    on top (the tuned default's softer vertical loop: 1.4-1.8e-4 whole)."""
     rep = _shipped()
     for label, s in rep["scenarios"].items():
         m = rep["scenarios"][label]["controllers"]["ndi_ftsmc"]["metrics"]
@@ -192,8 +210,10 @@ def test_shipped_claim_without_the_start_transient_x_and_phi_are_below_the_paper
             assert m["after_10s"]["true"][a] < paper[a] < m["true"][a] or m["true"][a] <= paper[a], (label, a)
             assert m["after_10s"]["true"][a] < 0.5 * paper[a], (label, a)
         if s["scenario"] != "nominal":
-            assert m["after_10s"]["true"]["z"] == pytest.approx(m["true"]["z"], rel=0.3), label
-            assert 5e-5 < m["true"]["z"] < 2e-4, label
+            assert m["after_10s"]["true"]["z"] == pytest.approx(1.0e-4, rel=0.3), label
+            assert m["after_10s"]["true"]["z"] <= m["true"]["z"] < 2e-4, label
+            if not label.startswith("paper_"):
+                assert m["after_10s"]["true"]["z"] == pytest.approx(m["true"]["z"], rel=0.05), label
 
 
 # ---------------------------------------------------------------------------- the file is the code's

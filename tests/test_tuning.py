@@ -237,8 +237,10 @@ POSTGRES_URL = os.environ.get("TUNE_TEST_POSTGRES_URL")
 
 @pytest.mark.skipif(not POSTGRES_URL, reason="no PostgreSQL server: TUNE_TEST_POSTGRES_URL is not set "
                                              "(.ci/run starts one and sets it)")
-def test_two_workers_share_one_postgresql_study(tmp_path):
-    space = write_space(tmp_path / "tiny.yaml", **{"study.prune_startup_trials": 100, "flights.seeds": [1]})
+@pytest.mark.parametrize("simulator", ["runner", "batch"])
+def test_two_workers_share_one_postgresql_study(tmp_path, simulator):
+    space = write_space(tmp_path / "tiny.yaml", **{"study.prune_startup_trials": 100, "flights.seeds": [1],
+                                                   "flights.simulator": simulator, "study.batch_trials": 2})
     study = f"pg-{uuid.uuid4().hex[:8]}"
     rc = sim_bridge_main(["tune", "--space", str(space), "--out", str(tmp_path / "out"), "--storage", POSTGRES_URL,
                           "--study", study, "--trials", "8", "--workers", "2", "--no-progress", "--no-compare"])

@@ -20,9 +20,15 @@
 # flown once), disjoint from the comparison's seeds 2024-2033.
 #
 #   sim-bridge tune --space configs/tuning/default.yaml --workers 2 --out out/tune/default
+#
+# Its run of 2026-12-17 (base and comparison then named "default", the same numbers as
+# hand_tuned.yaml) made configs/gains/default.yaml: 9 min 22 s, 312 trials; the winner beat the
+# hand-tuned gains on all four scenarios over 10 unseen seeds (docs/tuning.md).
 name: default
 description: "NDI-FTSMC actuator-mode loops on nominal + Case A/B/C (seeds 3001-3003), batched, worst scenario relative to default.yaml"
-base: default                 # configs/gains/default.yaml gives every value not tuned here
+# the hand-tuned gains (configs/gains/default.yaml until this space's run replaced it) give
+# every value not tuned here, trial 0 and the relative objective's 1.0
+base: hand_tuned
 parameters:                   # ranges around default.yaml (inside)
   - {gain: position.k_p, axes: [north, east], low: 3.5, high: 10.0, scale: log}
   # horizontal k_i <= 10: with k_i 11.8 (tuned.yaml) the documented 1 m step overshoots by
@@ -63,7 +69,7 @@ study:
   enqueue_base: true
   batch_trials: 12            # 12 trials x 10 flights = 120 vehicles per batch
 compare:
-  gains: [default, paper]
+  gains: [default, hand_tuned, paper]   # default: this space's winner of 2026-12-17
   scenarios: [nominal, case_a, case_b, case_c]
   seeds: 10
   plot_scenario: case_c

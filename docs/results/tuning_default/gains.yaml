@@ -1,28 +1,28 @@
-# NDI-FTSMC gains made by sim-bridge tune (Optuna 5.1.0, TPE + median pruning) on 2026-12-17 09:53 UTC:
-#   sim-bridge tune --space configs/tuning/default.yaml --trials 200 --workers 2 --study default --timeout 360 --out out/tune/default
-# space configs/tuning/default.yaml; study 'default'; best trial #29 of 37 finished; objective 0.000712053
-# (mean over case_c, nominal, case_a, case_b x seeds [3001, 3002]; ndi_ftsmc, actuators mode, take-off phase).
+# NDI-FTSMC gains made by sim-bridge tune (Optuna 5.1.0, TPE + median pruning) on 2026-12-17 11:38 UTC:
+#   sim-bridge tune --space configs/tuning/default.yaml --trials 1000 --workers 2 --study default --timeout 480 --out out/tune/default_batch
+# space configs/tuning/default.yaml; study 'default'; best trial #298 of 312 finished; objective 0.88407
+# (mean over case_c, nominal, case_a, case_b x seeds [3001, 3002, 3003]; ndi_ftsmc, actuators mode, take-off phase).
 # The other values are those of configs/gains/default.yaml (its comments are not kept). Tuned:
-#   position.k_p[north,east] in [3.5, 10] (log) = 7.999
-#   position.k_i[north,east] in [1.5, 10] (log) = 2.791
-#   position.K_f[north,east] in [2.5, 10] (log) = 6.781
-#   position.boundary_layer[north,east] in [0.5, 2] (log) = 1.565
-#   position.k_p[down] in [3, 12] (log) = 4.413
-#   position.k_i[down] in [5, 25] (log) = 6.58
-#   position.boundary_layer[down] in [0.35, 1.5] (log) = 0.8704
-#   attitude.k_p[roll,pitch] in [4, 12] (log) = 7.521
-#   attitude.k_i[roll,pitch] in [3, 12] (log) = 3.733
-name: default_candidate
-description: sim-bridge tune, study default, trial 29 (configs/tuning/default.yaml); NOT adopted as default.yaml (docs/tuning.md)
+#   position.k_p[north,east] in [3.5, 10] (log) = 5.117
+#   position.k_i[north,east] in [1.5, 10] (log) = 9.372
+#   position.K_f[north,east] in [2.5, 10] (log) = 4.307
+#   position.boundary_layer[north,east] in [0.5, 2] (log) = 0.7991
+#   position.k_p[down] in [3, 12] (log) = 4.11
+#   position.k_i[down] in [5, 25] (log) = 12.18
+#   position.boundary_layer[down] in [0.35, 1.5] (log) = 1.403
+#   attitude.k_p[roll,pitch] in [4, 12] (log) = 11.81
+#   attitude.k_i[roll,pitch] in [3, 12] (log) = 3.817
+name: default
+description: sim-bridge tune, study default, trial 298 (configs/tuning/default.yaml)
 position:
-  k_p: [7.999, 7.999, 4.413]
-  k_i: [2.791, 2.791, 6.58]
-  K_f: [6.781, 6.781, 10.98]
+  k_p: [5.117, 5.117, 4.11]
+  k_i: [9.372, 9.372, 12.18]
+  K_f: [4.307, 4.307, 10.98]
   eta_f: [0.25, 0.25, 0.01]
   lambda_f: [0.08, 0.08, 0.05]
   alpha_f: 0.6
   beta_f: 0.7
-  boundary_layer: [1.565, 1.565, 0.8704]
+  boundary_layer: [0.7991, 0.7991, 1.403]
   terminal_eps: 0.01
   integral_band: [0.5, 0.5, 0.5]
   integral_limit: [2, 2, 2]
@@ -39,8 +39,8 @@ position_px4_modes:
   integral_band: [0.5, 0.5, 0.5]
   integral_limit: [2, 2, 2]
 attitude:
-  k_p: [7.521, 7.521, 2.45]
-  k_i: [3.733, 3.733, 2.5]
+  k_p: [11.81, 11.81, 2.45]
+  k_i: [3.817, 3.817, 2.5]
   K_f: [142.2, 137, 41]
   eta_f: [23.7, 22.8, 27.3]
   lambda_f: [0.05, 0.05, 0.05]
