@@ -8,8 +8,9 @@ the whole flight (the paper's eq. 43 with the true state), plus a penalty if the
 diverged or fell back. Each parameter (grouped: the horizontal axes share a value) is
 multiplied by the factors in --factors in turn and the best kept; rounds repeat with the
 improved gains. Deterministic (seeded scenarios): the same command gives the same gains.
-Prints every evaluation; writes the best gains as YAML (comments are not kept: copy the
-values into configs/gains/default.yaml by hand).
+Prints every evaluation; writes the best gains as YAML (comments are not kept). It made
+the hand-tuned gains (configs/gains/hand_tuned.yaml, the default until 2026-12-17); the
+default is now made by `sim-bridge tune --space configs/tuning/default.yaml` (docs/tuning.md).
 """
 
 from __future__ import annotations
