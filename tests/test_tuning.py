@@ -325,6 +325,35 @@ def test_a_crash_in_the_batch_is_scored_as_one(tmp_path):
     assert not b_good["crashed"] and _close(b_good["value"], r_good["value"])
 
 
+def test_a_batch_keeps_its_trials_alive_and_a_dead_batch_is_flown_again(tmp_path):
+    """The batch flies outside study.optimize, so it keeps the storage's heartbeat itself
+    (tuning._Heartbeat): while it beats, another worker's fail_stale_trials leaves its trial
+    alone; once it stops (the worker died), the trial is failed and queued again. Real time:
+    the storage's heartbeat is a wall-clock lease (1 s here, 20 s in sim-bridge tune)."""
+    import warnings
+
+    from optuna.storages import RDBStorage, RetryFailedTrialCallback, fail_stale_trials
+    from optuna.trial import TrialState
+
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        storage = RDBStorage(f"sqlite:///{tmp_path / 'hb.db'}", heartbeat_interval=1, grace_period=2,
+                             failed_trial_callback=RetryFailedTrialCallback(max_retry=1))
+        study = optuna.create_study(storage=storage, study_name="hb")
+        trial = study.ask()
+        trial.suggest_float("x", 0.0, 1.0)
+        beat = tuning._Heartbeat(study)
+        beat.add(trial)
+        time.sleep(3.5)                       # three beats, past the grace period
+        fail_stale_trials(study)
+        assert study.trials[0].state == TrialState.RUNNING
+        beat.stop()
+        time.sleep(3.5)                       # no beat for longer than the grace period
+        fail_stale_trials(study)
+    states = [t.state for t in study.trials]
+    assert states[0] == TrialState.FAIL and TrialState.WAITING in states[1:]   # queued again
+
+
 def test_a_trial_value_aggregates_its_flights_as_the_space_says():
     jobs = [tuning.FlightJob("g.yaml", s, k, None, "ndi_ftsmc", "actuators", True)
             for s, k in (("case_c", 1), ("case_c", 2), ("nominal", 0))]
