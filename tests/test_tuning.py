@@ -329,7 +329,8 @@ def test_a_batch_keeps_its_trials_alive_and_a_dead_batch_is_flown_again(tmp_path
     """The batch flies outside study.optimize, so it keeps the storage's heartbeat itself
     (tuning._Heartbeat): while it beats, another worker's fail_stale_trials leaves its trial
     alone; once it stops (the worker died), the trial is failed and queued again. Real time:
-    the storage's heartbeat is a wall-clock lease (1 s here, 20 s in sim-bridge tune)."""
+    the storage's heartbeat is a wall-clock lease (beats every 1 s, stale after 3 s here; 20 s
+    and 60 s in sim-bridge tune), so a machine stall under 2 s does not matter."""
     import warnings
 
     from optuna.storages import RDBStorage, RetryFailedTrialCallback, fail_stale_trials
@@ -337,18 +338,18 @@ def test_a_batch_keeps_its_trials_alive_and_a_dead_batch_is_flown_again(tmp_path
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")
-        storage = RDBStorage(f"sqlite:///{tmp_path / 'hb.db'}", heartbeat_interval=1, grace_period=2,
+        storage = RDBStorage(f"sqlite:///{tmp_path / 'hb.db'}", heartbeat_interval=1, grace_period=3,
                              failed_trial_callback=RetryFailedTrialCallback(max_retry=1))
         study = optuna.create_study(storage=storage, study_name="hb")
         trial = study.ask()
         trial.suggest_float("x", 0.0, 1.0)
         beat = tuning._Heartbeat(study)
         beat.add(trial)
-        time.sleep(3.5)                       # three beats, past the grace period
+        time.sleep(4.0)                       # four beats, past the grace period
         fail_stale_trials(study)
         assert study.trials[0].state == TrialState.RUNNING
         beat.stop()
-        time.sleep(3.5)                       # no beat for longer than the grace period
+        time.sleep(4.0)                       # no beat for longer than the grace period
         fail_stale_trials(study)
     states = [t.state for t in study.trials]
     assert states[0] == TrialState.FAIL and TrialState.WAITING in states[1:]   # queued again
