@@ -414,18 +414,7 @@ def score_flight(log: FlightLog, objective: Objective) -> dict:
     mse = {a: None for a in AXES}
     if n_window:
         mse = dict(mse_table(log, t0)["true"])
-    weighted = 0.0
-    for a, w in objective.mse_weights.items():
-        v = mse.get(a)
-        if w > 0.0:
-            if v is None or not math.isfinite(v):
-                reasons.append(f"MSE {a} not finite")
-            else:
-                weighted += w * v
     effort = float(np.mean(np.sum(log["wrench"][window, 1:4] ** 2, axis=1))) if n_window else 0.0
-    if not math.isfinite(effort):
-        effort = 0.0
-        reasons.append("torque not finite")
     sat = np.zeros(n_window, dtype=bool)
     for s in SATURATION_SIGNALS:
         if s in log.signals and n_window:
@@ -438,11 +427,23 @@ def score_flight(log: FlightLog, objective: Objective) -> dict:
     oh = log.signals.get("observer_healthy")
     if oh is not None and n and bool((np.nan_to_num(oh, nan=1.0) < 0.5).any()):
         trips.append("observer health monitor tripped")
-    return _score(mse, weighted, effort, saturation, reasons, trips, objective)
+    return _score(mse, effort, saturation, reasons, trips, objective)
 
 
-def _score(mse: dict, weighted: float, effort: float, saturation: float, reasons: list, trips: list,
-           objective: Objective) -> dict:
+def _score(mse: dict, effort: float, saturation: float, reasons: list, trips: list, objective: Objective) -> dict:
+    """One flight's objective from its parts (score_flight's and score_batch's): a weighted
+    MSE or the torque that is not finite is a crash reason too."""
+    weighted = 0.0
+    for a, w in objective.mse_weights.items():
+        v = mse.get(a)
+        if w > 0.0:
+            if v is None or not math.isfinite(v):
+                reasons.append(f"MSE {a} not finite")
+            else:
+                weighted += w * v
+    if not math.isfinite(effort):
+        effort = 0.0
+        reasons.append("torque not finite")
     crashed = bool(reasons)
     value = (weighted + objective.effort_weight * effort + objective.saturation_weight * saturation
              + (objective.crash_penalty if crashed else 0.0) + (objective.trip_penalty if trips else 0.0))
@@ -453,7 +454,7 @@ def _score(mse: dict, weighted: float, effort: float, saturation: float, reasons
 
 def score_batch(res, i: int, objective: Objective, expected_cycles: int) -> dict:
     """The objective of vehicle ``i`` of a batched flight (sim_bridge.batch.BatchResult), as
-    :func:`score_flight` scores the same flight from the runner's log (tests/test_tuning_batch.py:
+    :func:`score_flight` scores the same flight from the runner's log (tests/test_tuning.py:
     the same numbers to rounding). One difference: where the runner flies a fallback setpoint
     after a non-finite command (a trip), the batch stops the vehicle (a crash: ended early)."""
     reasons = []
@@ -471,23 +472,12 @@ def score_batch(res, i: int, objective: Objective, expected_cycles: int) -> dict
     if n_window:
         vals = list(res.mse_true_paper[i]) + list(res.mse_true_att_rad2[i])
         mse = {a: float(v) for a, v in zip(AXES, vals)}
-    weighted = 0.0
-    for a, w in objective.mse_weights.items():
-        v = mse.get(a)
-        if w > 0.0:
-            if v is None or not math.isfinite(v):
-                reasons.append(f"MSE {a} not finite")
-            else:
-                weighted += w * v
     effort = float(res.effort_n2m2[i]) if n_window else 0.0
-    if not math.isfinite(effort):
-        effort = 0.0
-        reasons.append("torque not finite")
     saturation = float(res.saturation_fraction[i]) if n_window else 1.0
     trips = []
     if res.observer_trip_cycle is not None and res.observer_trip_cycle[i] is not None:
         trips.append("observer health monitor tripped")
-    return _score(mse, weighted, effort, saturation, reasons, trips, objective)
+    return _score(mse, effort, saturation, reasons, trips, objective)
 
 
 @dataclass(frozen=True)
@@ -943,6 +933,8 @@ def optimise(space: TuningSpace, space_path: str, storage_url: str, study_name: 
     study = open_study(space, storage_url, study_name)
     if space.study["enqueue_base"] and not study.trials:
         study.enqueue_trial(base_values(space.base, space.params), user_attrs={"enqueued": "base gains"})
+    # once here, not in each worker: they find the base's flights in the study
+    base_flight_values(space, study)
     start = _finished(study)
     bar = tqdm(total=trials, initial=min(start, trials), desc=f"tune {study_name}", unit="trial",
                disable=not progress, dynamic_ncols=True)
