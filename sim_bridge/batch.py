@@ -813,11 +813,10 @@ class BatchedSimulation:
             tq = a[1:4, 0] * w2[0] + a[1:4, 1] * w2[1] + a[1:4, 2] * w2[2] + a[1:4, 3] * w2[3]
             effort += np.where(win, tq[0] * tq[0] + tq[1] * tq[1] + tq[2] * tq[2], 0.0)
             touched |= win & plant.on_ground
-            eul = x[6:9].copy()
             u = ctrl.update(plant.t_s, meas[0:3], meas[3:6], meas[6:9], meas[9:12], rp, rv, ra, yaw, yaw_rate)
             sig = ctrl.signals
             cmd = np.stack((sig["phi_d"], sig["theta_d"], np.broadcast_to(yaw, (n,))))
-            ea = wrap_angle(cmd - eul)
+            ea = wrap_angle(cmd - x[6:9])
             ok_att = win & np.isfinite(ea)
             sq_att += np.where(ok_att, ea * ea, 0.0)
             counted_att += ok_att
