@@ -76,22 +76,30 @@ class Px4Sitl:
     """One running PX4 SITL. Use as a context manager, or call ``start``/``stop``."""
 
     def __init__(self, kind: str = "sih", f450: bool = True, params: dict[str, float] | None = None,
-                 launcher: Path | None = None):
+                 launcher: Path | None = None, keep_logs: str | Path | None = None):
+        """``keep_logs``: a folder that receives PX4's own logs when it stops (``px4.log`` and its
+        ULog flight logs, ``log/<date>/<time>.ulg`` as PX4 names them); without it they go with
+        the unpacked PX4 (20-30 MB a flight), which ``stop`` always removes."""
         if kind not in ("sih", "extsim"):
             raise ValueError(f"PX4 SITL kind must be 'sih' or 'extsim', got {kind!r}")
         self.kind = kind
         self.f450 = f450
         self.params = dict(params or {})
-        self.launcher = launcher or find_launcher()
-        if self.launcher is None:
+        launcher = launcher or find_launcher()
+        if launcher is None:
             raise Px4SitlError(skip_reason() or "no PX4 SITL launcher")
+        # The real path: the private /tmp decision below is taken on it, and it is what runs, so a
+        # launcher reached through a symbolic link (../shared itself a link into /tmp, say) is not
+        # hidden by the private /tmp it was judged safe for.
+        self.launcher = Path(launcher).expanduser().resolve()
+        self.keep_logs = Path(keep_logs) if keep_logs is not None else None
         self.dir: Path | None = None
         self.private_tmp = _can_isolate(self.launcher)
 
     # ------------------------------------------------------------------ process
-    def _run(self, *args: str, timeout: float = 60.0) -> subprocess.CompletedProcess:
+    def _run(self, *args: str, timeout: float = 60.0, in_px4_namespace: bool = True) -> subprocess.CompletedProcess:
         cmd = ["bash", str(self.launcher), *args]
-        pid = self.pid if self.private_tmp and args and args[0] != "start" else None
+        pid = self.pid if in_px4_namespace and self.private_tmp and args and args[0] != "start" else None
         if pid is not None:
             # into PX4's own mount namespace: its /tmp holds the shell socket
             cmd = ["nsenter", "-t", str(pid), "-m", "--"] + cmd
@@ -99,15 +107,18 @@ class Px4Sitl:
 
     def start(self) -> "Px4Sitl":
         args = ["start", self.kind] + (["--f450"] if self.f450 and self.kind == "sih" else [])
+        # our own folder, so that stop (or a failed start) can remove it: a private /tmp hides /tmp
+        self.dir = Path(tempfile.mkdtemp(prefix="px4-sitl.", dir="/var/tmp" if self.private_tmp else None))
+        args += ["--dir", str(self.dir)]
         if self.private_tmp:
-            self.dir = Path(tempfile.mkdtemp(prefix="px4-sitl.", dir="/var/tmp"))
             script = 'mount -t tmpfs -o mode=1777 px4tmp /tmp && exec bash "$0" "$@"'
             r = subprocess.run(["unshare", "-m", "--propagation", "private", "sh", "-c", script,
-                                str(self.launcher), *args, "--dir", str(self.dir)],
+                                str(self.launcher), *args],
                                capture_output=True, text=True, timeout=60, stdin=subprocess.DEVNULL)
         else:
             r = self._run(*args)
         if r.returncode != 0:
+            self.stop()
             why = r.stderr.strip() or r.stdout.strip()
             if "already running for instance 0" in why:
                 # PX4's POSIX build locks /tmp/px4_lock-0 and listens on /tmp/px4-sock-0 whatever
@@ -206,6 +217,9 @@ class Px4Sitl:
 
     @property
     def log_path(self) -> Path:
+        """PX4's console log: in its folder while it runs, in ``keep_logs`` once stopped."""
+        if self.keep_logs is not None and not (self.dir / "px4.log").is_file():
+            return self.keep_logs / "px4.log"
         return self.dir / "px4.log"
 
     def log_text(self) -> str:
@@ -218,7 +232,10 @@ class Px4Sitl:
         return "\n".join(self.log_text().splitlines()[-lines:])
 
     def stop(self) -> None:
-        if self.dir is not None and self.alive():
+        """Stop PX4, copy its logs to ``keep_logs`` if given, and remove the unpacked PX4."""
+        if self.dir is None or not self.dir.is_dir():
+            return
+        if self.alive():
             try:
                 self._run("stop", str(self.dir), timeout=30)
             except subprocess.TimeoutExpired:
@@ -229,10 +246,26 @@ class Px4Sitl:
                     os.kill(pid, 9)
                 except OSError:
                     pass
-        if self.private_tmp and self.dir is not None and self.dir.parent == Path("/var/tmp") \
-                and self.dir.name.startswith("px4-sitl.") and not self.alive():
-            # our own unpacked PX4 (12 MB); its log's tail is in any error raised before
-            shutil.rmtree(self.dir, ignore_errors=True)
+        if self.alive():
+            return                    # never remove the folder of a PX4 that still runs
+        if self.keep_logs is not None:
+            self._save_logs(self.keep_logs)
+        # the launcher's own removal (it checks that the folder is one of its own); outside PX4's
+        # mount namespace, which is gone with PX4
+        try:
+            self._run("stop", str(self.dir), "--rm", timeout=30, in_px4_namespace=False)
+        except subprocess.TimeoutExpired:
+            pass
+        if self.dir.is_dir() and self.dir.name.startswith("px4-sitl."):
+            shutil.rmtree(self.dir, ignore_errors=True)    # a launcher without --rm; the folder is ours
+
+    def _save_logs(self, dest: Path) -> None:
+        dest.mkdir(parents=True, exist_ok=True)
+        if self.log_path.is_file():
+            shutil.copy2(self.log_path, dest / "px4.log")
+        ulogs = self.dir / "rootfs" / "log"
+        if ulogs.is_dir():
+            shutil.copytree(ulogs, dest / "log", dirs_exist_ok=True)
 
     def __enter__(self) -> "Px4Sitl":
         return self.start()

@@ -4,9 +4,11 @@
 The shipped file (docs/results/paper_tables_10seeds.json) is that command's metrics.json. Two
 guards: (1) the claims (who beats whom, per axis, per set-up; against the paper where the docs
 say so) are asserted on it, so a regenerated file that breaks one fails; (2) two of its 100 s
-flights are flown again here and must give its numbers to the last bit, so the file cannot
-silently drift from what the code flies (a change to the controller, the observer or the
-simulation fails here until the file is regenerated, and then (1) re-checks the claims). They
+flights are flown again here and must give its numbers to 1e-9 relative (tests/tolerance.py:
+far above the last-digit spread across CPUs and library builds, far below any real change), so
+the file cannot silently drift from what the code flies (a change to the controller, the
+observer or the simulation fails here until the file is regenerated, and then (1) re-checks the
+claims). They
 are flown with the reference observer, as the file was (the fused kernel's equivalence to it is
 tests/test_observer_fused.py's).
 """
@@ -23,6 +25,7 @@ from sim_bridge.evaluate import PAPER_TABLES, _fly
 from sim_bridge.paper_reference import PAPER
 from sim_bridge.scenario import load_scenario
 from companion.takeoff import TakeoffSettings
+from tolerance import assert_close_to_stored
 
 ROOT = Path(__file__).resolve().parents[1]
 SHIPPED = ROOT / "docs" / "results" / "paper_tables_10seeds.json"
@@ -221,7 +224,7 @@ def test_shipped_claim_without_the_start_transient_x_and_phi_are_below_the_paper
     ("paper_case_c", "case_c", "ndi_ftsmc", True),
     ("case_c", "case_c", "cascaded_pid", False),
 ])
-def test_two_shipped_flights_are_what_the_code_flies_to_the_bit(label, name, ctrl, airborne, monkeypatch):
+def test_two_shipped_flights_are_what_the_code_flies(label, name, ctrl, airborne, monkeypatch):
     # The file was flown with the reference observer (numpy, NNObserver); the fused kernel that
     # flies by default gives the same numbers to ~1e-15 per step, which over a 100 s closed-loop
     # flight moves these metrics in their last bits (measured 2026-12-17: up to 4e-13 relative;
@@ -236,7 +239,5 @@ def test_two_shipped_flights_are_what_the_code_flies_to_the_bit(label, name, ctr
     r = rep["scenarios"][label]["controllers"][ctrl]
     shipped = r["per_seed"][str(s.seed)] if "per_seed" in r else r["metrics"]
     got = json.loads(jsonio.dumps(res["metrics"]))
-    for metric in ("true", "estimated"):
-        assert got[metric] == shipped[metric], metric
-    assert got["rate_rmse"] == shipped["rate_rmse"]
-    assert got["takeoff"] == shipped["takeoff"]
+    for metric in ("true", "estimated", "rate_rmse", "takeoff"):
+        assert_close_to_stored(got[metric], shipped[metric], path=metric)
