@@ -107,7 +107,8 @@ class Px4HilSession:
             raise SessionError(f"sim-bridge hil did not start: {line!r} "
                                f"(see {self.out_dir / 'bridge.out'})") from None
         try:
-            self.px4 = Px4Sitl("extsim")
+            # PX4's own logs (px4.log, its ULogs as PX4 names them) stay in the session's folder
+            self.px4 = Px4Sitl("extsim", keep_logs=self.out_dir / "px4")
             self.px4.start()
             if self.params_file:
                 # before PX4's EKF aligns and long before arming; the control allocator and the

@@ -1,10 +1,22 @@
-"""Shared test fixtures: the real PX4 SITL (marker ``px4``), started once per test module."""
+"""Shared test fixtures: the real PX4 SITL (marker ``px4``), started once per test module; and
+the rule that CI runs everything.
+
+On a user's machine a test whose peer is missing (the PX4 SITL launcher, the PostgreSQL server
+bin/test starts, systemd-analyze, a dev package) skips with the reason. Under ``CI=true`` any
+skip fails the run, with its reason: CI must not go green with a layer of the suite unrun. The
+opt-in soak (marker ``soak``, ``$SOAK_S``) is deselected unless asked for, not skipped: it is
+not part of the suite.
+"""
 
 from __future__ import annotations
+
+import os
 
 import pytest
 
 from sim_bridge.px4_sitl import Px4Sitl, skip_reason
+
+IN_CI = os.environ.get("CI", "").lower() in ("true", "1", "yes")
 
 
 def pytest_configure(config):
@@ -12,9 +24,15 @@ def pytest_configure(config):
                                        "../shared/px4-sitl/px4-sitl); skipped with the reason where absent")
     config.addinivalue_line("markers", "realtime: flies processes on the wall clock with tight timing; "
                                        "bin/test runs it with the px4 modules, at normal CPU priority")
+    config.addinivalue_line("markers", "soak: the opt-in long soak; deselected unless $SOAK_S is set")
 
 
 def pytest_collection_modifyitems(config, items):
+    if not float(os.environ.get("SOAK_S", "0") or 0) > 0:
+        soak = [item for item in items if "soak" in item.keywords]
+        if soak:
+            config.hook.pytest_deselected(items=soak)
+            items[:] = [item for item in items if "soak" not in item.keywords]
     reason = skip_reason()
     if reason is None:
         return
@@ -22,6 +40,23 @@ def pytest_collection_modifyitems(config, items):
     for item in items:
         if "px4" in item.keywords:
             item.add_marker(skip)
+
+
+@pytest.hookimpl(trylast=True)
+def pytest_sessionfinish(session, exitstatus):
+    if not IN_CI:
+        return
+    reporter = session.config.pluginmanager.get_plugin("terminalreporter")
+    skipped = reporter.stats.get("skipped", []) if reporter is not None else []
+    if not skipped:
+        return
+    reporter.ensure_newline()
+    reporter.write_sep("=", f"CI=true: {len(skipped)} skipped, and CI runs everything", red=True, bold=True)
+    for rep in skipped:
+        where, why = rep.nodeid, rep.longrepr[-1] if isinstance(rep.longrepr, tuple) else str(rep.longrepr)
+        reporter.write_line(f"SKIPPED IN CI {where}: {why}")
+    if session.exitstatus in (pytest.ExitCode.OK, pytest.ExitCode.NO_TESTS_COLLECTED):
+        session.exitstatus = pytest.ExitCode.TESTS_FAILED
 
 
 class Px4SihPool:

@@ -4,6 +4,7 @@ left behind (the unpacked PX4 and its logs are removed at stop, or PX4's logs ke
 from __future__ import annotations
 
 import os
+import time
 
 import pytest
 
@@ -34,9 +35,18 @@ def test_stop_keeps_px4s_logs_only_where_asked(tmp_path):
     keep = tmp_path / "px4"
     px4 = Px4Sitl("sih", f450=True, keep_logs=keep).start()
     folder, pid = px4.dir, px4.pid
-    px4.stop()
+    try:
+        # PX4 SITL logs from boot (SDLOG_MODE's SITL default): its ULog opens when the logger starts,
+        # the last thing its start script does
+        deadline = time.monotonic() + 30.0
+        while not list((folder / "rootfs" / "log").rglob("*.ulg")) and time.monotonic() < deadline:
+            time.sleep(0.1)
+    finally:
+        px4.stop()
     assert not folder.exists()
     with pytest.raises(ProcessLookupError):
         os.kill(pid, 0)
     assert (keep / "px4.log").is_file() and px4.log_path == keep / "px4.log"
     assert "INFO" in px4.log_text()
+    ulogs = list(keep.glob("log/*/*.ulg"))       # PX4's own naming: log/<date>/<time>.ulg
+    assert len(ulogs) == 1 and ulogs[0].stat().st_size > 0, ulogs

@@ -4,7 +4,7 @@ resident memory, open files and the loop's timing sampled all along: no growth, 
     SOAK_S=3600 bin/test tests/test_soak.py -s        # one hour of simulated time
     SOAK_OUT=soak.json ...                            # the samples and figures as JSON
 
-Skipped unless $SOAK_S is set (docs/reliability.md has the last results). The vehicle hovers
+Deselected unless $SOAK_S is set (marker soak, tests/conftest.py) (docs/reliability.md has the last results). The vehicle hovers
 (``--scenario hover``, 2 m) for SOAK_S seconds of vehicle time after its take-off, through the
 real companion (ndi_ftsmc, rates) and the real bridge, over UDP on 127.0.0.1.
 """
@@ -38,7 +38,7 @@ def _proc(pid: int) -> dict | None:
     return {"rss_mb": kb.get("VmRSS", 0) / 1024, "hwm_mb": kb.get("VmHWM", 0) / 1024, "fds": fds}
 
 
-@pytest.mark.skipif(SOAK_S <= 0, reason="opt-in: set SOAK_S (simulated seconds, e.g. 3600)")
+@pytest.mark.soak           # opt-in: deselected unless $SOAK_S (simulated seconds, e.g. 3600) is set
 @pytest.mark.timeout(int(600 + 2 * SOAK_S))      # the suite's 300 s would end a long soak
 def test_soak_long_lockstep_flight_no_growth_no_drift(tmp_path):
     log_dir = tmp_path / "companion"

@@ -5,7 +5,7 @@ with the take-off phase, scoring what the runner's flights score).
 
 Kept short on purpose (tiny spaces, flights of 2 simulated seconds without the take-off phase, a
 few trials): the suite is at its time budget. The PostgreSQL test needs a server:
-``.ci/run`` starts one and exports TUNE_TEST_POSTGRES_URL; without it the test skips.
+``bin/test`` starts one and exports TUNE_TEST_POSTGRES_URL; without it the test skips (under CI=true, fails).
 """
 
 from __future__ import annotations
@@ -235,8 +235,9 @@ def test_interrupted_and_resumed_the_study_continues(tmp_path, sig, simulator):
 POSTGRES_URL = os.environ.get("TUNE_TEST_POSTGRES_URL")
 
 
-@pytest.mark.skipif(not POSTGRES_URL, reason="no PostgreSQL server: TUNE_TEST_POSTGRES_URL is not set "
-                                             "(.ci/run starts one and sets it)")
+@pytest.mark.skipif(not POSTGRES_URL, reason="no PostgreSQL server: "
+                    + os.environ.get("TUNE_TEST_POSTGRES_MISSING", "TUNE_TEST_POSTGRES_URL is not set")
+                    + " (bin/test starts one and sets it where it can)")
 @pytest.mark.parametrize("simulator", ["runner", "batch"])
 def test_two_workers_share_one_postgresql_study(tmp_path, simulator):
     space = write_space(tmp_path / "tiny.yaml", **{"study.prune_startup_trials": 100, "flights.seeds": [1],
