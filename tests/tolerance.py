@@ -7,9 +7,10 @@ carries that to the 12th-14th significant digit of the flight's metrics (measure
 0.0010412953429138102 against ...137892 on two machines, 2e-14 relative). Bit-for-bit is
 therefore only asked within one process run; against a stored file the comparison is relative.
 
-REL_STORED = 1e-9 sits five orders of magnitude above that spread and far below any real
-change: a gain changed in its 4th digit, one controller cycle more or less, or one seed's
-noise moves these metrics by 1e-4 relative or more.
+REL_STORED = 1e-9 sits more than four orders of magnitude above that spread and well below a
+real change: the outer loop's north k_p moved by 1e-4 relative (5.117 → 5.1175) moves the
+Case C flight's x MSE by 1.2e-7 relative, 120× the tolerance (measured 2026-12-23,
+tests/test_evaluate_tables.py::test_two_shipped_flights_are_what_the_code_flies fails on it).
 """
 
 from __future__ import annotations
