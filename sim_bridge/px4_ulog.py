@@ -1,0 +1,207 @@
+"""PX4's own flight log (ULog) of a session through real PX4, beside the bridge's truth.
+
+PX4 SITL logs from boot (its logger's SITL default) into ``rootfs/log/<date>/<time>.ulg``; a
+``sim-bridge px4-session`` keeps it in its output folder as ``px4/log/<date>/<time>.ulg``
+(sim_bridge.px4_sitl.Px4Sitl ``keep_logs``), named as PX4 names it, so Flight Review and
+PlotJuggler open it as any PX4 log. Here it is read with pyulog (PX4's own reader) and set
+beside the truth: in lockstep PX4's clock is the HIL_SENSOR's ``time_usec``, which is the
+bridge's simulated time, so a ULog timestamp and the truth's ``t`` are one time base (checked
+by :func:`clock_offset_s` on the gyro, which is the bridge's own sensor as PX4 logged it).
+
+What is read: PX4's estimate (``vehicle_local_position`` x, y, z, ``vehicle_attitude`` q,
+``vehicle_angular_velocity``), its motor outputs (``actuator_motors``) and its IMU
+(``sensor_combined`` gyro). Estimator outputs are placed at their ``timestamp_sample`` (the
+instant the estimate is of), the rest at ``timestamp``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from companion.frames import quat_to_euler
+
+#: topic -> the fields read (all in the PX4 v1.15 message definitions)
+TOPICS: dict[str, tuple[str, ...]] = {
+    "vehicle_local_position": ("x", "y", "z", "vx", "vy", "vz"),
+    "vehicle_attitude": ("q[0]", "q[1]", "q[2]", "q[3]"),
+    "vehicle_angular_velocity": ("xyz[0]", "xyz[1]", "xyz[2]"),
+    "actuator_motors": ("control[0]", "control[1]", "control[2]", "control[3]"),
+    "sensor_combined": ("gyro_rad[0]", "gyro_rad[1]", "gyro_rad[2]"),
+}
+
+
+class UlogError(RuntimeError):
+    pass
+
+
+@dataclass
+class Px4Ulog:
+    """The topics of :data:`TOPICS` as arrays: ``topics[name]["t_s"]`` (PX4's clock, s) and each
+    field; a topic PX4 did not log is absent."""
+
+    path: Path
+    topics: dict[str, dict[str, np.ndarray]]
+
+    def has(self, name: str) -> bool:
+        return name in self.topics and len(self.topics[name]["t_s"]) > 0
+
+    def t(self, name: str) -> np.ndarray:
+        if not self.has(name):
+            raise UlogError(f"{self.path}: PX4 logged no {name}")
+        return self.topics[name]["t_s"]
+
+    def stack(self, name: str, fields: tuple[str, ...] | None = None) -> np.ndarray:
+        self.t(name)
+        return np.stack([self.topics[name][f] for f in (fields or TOPICS[name])], axis=1)
+
+    def logging_period_s(self, name: str) -> float:
+        """The median spacing of the topic's samples: its logging period."""
+        return float(np.median(np.diff(self.t(name))))
+
+    def position_ned_m(self) -> np.ndarray:
+        return self.stack("vehicle_local_position", ("x", "y", "z"))
+
+    def euler_rad(self) -> np.ndarray:
+        """Roll, pitch, yaw of PX4's attitude estimate (ZYX, FRD body in NED)."""
+        return np.array([quat_to_euler(q) for q in self.stack("vehicle_attitude")])
+
+    def rates_rad_s(self) -> np.ndarray:
+        return self.stack("vehicle_angular_velocity")
+
+
+def read_px4_ulog(path: str | Path) -> Px4Ulog:
+    """The ULog at ``path`` (UlogError naming it where pyulog cannot read it)."""
+    try:
+        from pyulog import ULog
+    except ImportError as exc:      # an extra, not the flight stack's
+        raise UlogError(f"reading PX4's ULog needs pyulog ({exc})") from None
+    path = Path(path)
+    try:
+        ulog = ULog(str(path), list(TOPICS))
+    except Exception as exc:        # pyulog raises bare exceptions on truncated or foreign files
+        raise UlogError(f"{path}: not a readable ULog ({type(exc).__name__}: {exc})") from None
+    topics: dict[str, dict[str, np.ndarray]] = {}
+    for d in ulog.data_list:
+        if d.name not in TOPICS or d.multi_id != 0:
+            continue
+        stamp = d.data["timestamp_sample"] if "timestamp_sample" in d.data else d.data["timestamp"]
+        cols = {"t_s": np.asarray(stamp, dtype=float) * 1e-6}
+        for f in TOPICS[d.name]:
+            if f in d.data:
+                cols[f] = np.asarray(d.data[f], dtype=float)
+        topics[d.name] = cols
+    return Px4Ulog(path, topics)
+
+
+def session_ulogs(session_dir: str | Path) -> list[Path]:
+    """The ULogs a px4-session kept (``px4/log/<date>/<time>.ulg``), oldest first."""
+    return sorted(Path(session_dir).glob("px4/log/*/*.ulg"))
+
+
+def clock_offset_s(ulog: Px4Ulog, truth, max_lag_s: float = 0.1, step_s: float = 0.001) -> float:
+    """The shift of PX4's clock against the truth's that best lays PX4's logged gyro on the
+    truth's body rates (least squares over lags of ±``max_lag_s``): ~0 in lockstep."""
+    t_g = ulog.t("sensor_combined")
+    gyro = ulog.stack("sensor_combined")
+    tt = np.asarray(truth["t"], dtype=float)
+    rates = np.asarray(truth["rates"], dtype=float)
+    inside = (t_g > tt[0] + max_lag_s) & (t_g < tt[-1] - max_lag_s)
+    if inside.sum() < 100:
+        raise UlogError(f"{ulog.path}: too few gyro samples inside the truth's time to align the clocks")
+    lags = np.arange(-max_lag_s, max_lag_s + step_s / 2, step_s)
+    cost = [np.mean([(gyro[inside, j] - np.interp(t_g[inside] + lag, tt, rates[:, j])) ** 2 for j in range(3)])
+            for lag in lags]
+    return float(lags[int(np.argmin(cost))])
+
+
+def estimate_errors(ulog: Px4Ulog, truth_px4_frame, t0_s: float | None = None, t1_s: float | None = None) -> dict:
+    """PX4's estimate against the truth (its positions already in PX4's local frame), over
+    [t0_s, t1_s] (default: while the truth is airborne): RMS and max of the position error per
+    axis (m), of the heading error (deg, wrapped), of roll and pitch (deg), and of the body
+    rates (rad/s)."""
+    tt = np.asarray(truth_px4_frame["t"], dtype=float)
+    if t0_s is None or t1_s is None:
+        air = np.asarray(truth_px4_frame["on_ground"], dtype=float).reshape(-1) < 0.5
+        if not air.any():
+            raise UlogError("the vehicle never left the ground: no estimate error in flight")
+        t0_s = float(tt[np.argmax(air)]) if t0_s is None else t0_s
+        t1_s = float(tt[len(tt) - 1 - np.argmax(air[::-1])]) if t1_s is None else t1_s
+
+    def window(name):
+        t = ulog.t(name)
+        return (t >= max(t0_s, tt[0])) & (t <= min(t1_s, tt[-1]))
+
+    def truth_at(t, col):
+        v = np.asarray(truth_px4_frame[col], dtype=float)
+        if col == "euler":
+            v = v.copy()
+            v[:, 2] = np.unwrap(v[:, 2])
+        return np.stack([np.interp(t, tt, v[:, j]) for j in range(v.shape[1])], axis=1)
+
+    out: dict = {"t_window_s": [t0_s, t1_s]}
+    w = window("vehicle_local_position")
+    err = ulog.position_ned_m()[w] - truth_at(ulog.t("vehicle_local_position")[w], "pos")
+    out["position_m"] = {"samples": int(w.sum()),
+                         "rms": dict(zip("xyz", np.sqrt(np.mean(err ** 2, axis=0)).tolist())),
+                         "max": dict(zip("xyz", np.abs(err).max(axis=0).tolist()))}
+    w = window("vehicle_attitude")
+    e = ulog.euler_rad()[w] - truth_at(ulog.t("vehicle_attitude")[w], "euler")
+    e = np.degrees((e + np.pi) % (2 * np.pi) - np.pi)
+    out["attitude_deg"] = {"samples": int(w.sum()),
+                           "rms": dict(zip(("roll", "pitch", "heading"), np.sqrt(np.mean(e ** 2, axis=0)).tolist())),
+                           "max": dict(zip(("roll", "pitch", "heading"), np.abs(e).max(axis=0).tolist()))}
+    w = window("vehicle_angular_velocity")
+    e = ulog.rates_rad_s()[w] - truth_at(ulog.t("vehicle_angular_velocity")[w], "rates")
+    out["rates_rad_s"] = {"samples": int(w.sum()), "rms": dict(zip("pqr", np.sqrt(np.mean(e ** 2, axis=0)).tolist()))}
+    return out
+
+
+def plot_px4_against_truth(ulog: Px4Ulog, truth_px4_frame, path: str | Path, companion_cols: dict | None = None,
+                           title: str = "") -> Path:
+    """One figure on PX4's clock: position (truth, PX4's estimate, the companion's reference if
+    given), roll/pitch/yaw and body rates (truth, PX4's estimate), PX4's motor outputs."""
+    import matplotlib
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    tt = np.asarray(truth_px4_frame["t"], dtype=float)
+    fig, ax = plt.subplots(4, 3, figsize=(15, 11), sharex=True)
+    tp = ulog.t("vehicle_local_position")
+    for j, a in enumerate("xyz"):
+        ax[0, j].plot(tt, truth_px4_frame["pos"][:, j], "k", lw=1.2, label="truth")
+        ax[0, j].plot(tp, ulog.position_ned_m()[:, j], "C1", lw=0.9, label="PX4 estimate")
+        if companion_cols is not None and f"ref_{a}" in companion_cols:
+            ax[0, j].plot(companion_cols["t_s"], companion_cols[f"ref_{a}"], "C2--", lw=0.8, label="companion reference")
+        ax[0, j].set_ylabel(f"{a} [m] (PX4 local NED)")
+    ta = ulog.t("vehicle_attitude")
+    eul = ulog.euler_rad()
+    for j, a in enumerate(("roll", "pitch", "yaw")):
+        ax[1, j].plot(tt, np.degrees(truth_px4_frame["euler"][:, j]), "k", lw=1.2)
+        ax[1, j].plot(ta, np.degrees(eul[:, j]), "C1", lw=0.9)
+        ax[1, j].set_ylabel(f"{a} [deg]")
+    tr = ulog.t("vehicle_angular_velocity")
+    rates = ulog.rates_rad_s()
+    for j, a in enumerate("pqr"):
+        ax[2, j].plot(tt, truth_px4_frame["rates"][:, j], "k", lw=1.2)
+        ax[2, j].plot(tr, rates[:, j], "C1", lw=0.7)
+        ax[2, j].set_ylabel(f"{a} [rad/s]")
+    if ulog.has("actuator_motors"):
+        tm, mot = ulog.t("actuator_motors"), ulog.stack("actuator_motors")
+        for j in range(4):
+            ax[3, 0].plot(tm, mot[:, j], lw=0.8, label=f"motor {j + 1}")
+        ax[3, 0].set_ylabel("PX4 actuator_motors [0-1]")
+        ax[3, 0].legend(fontsize=7)
+    for j in (1, 2):
+        ax[3, j].axis("off")
+    for a in ax[-1] if ulog.has("actuator_motors") else ax[-2]:
+        a.set_xlabel("t [s] (PX4's clock = the simulation's)")
+    ax[0, 0].legend(fontsize=7)
+    fig.suptitle(title or f"PX4's estimate ({ulog.path.name}) against the bridge's truth")
+    fig.tight_layout()
+    path = Path(path)
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return path
