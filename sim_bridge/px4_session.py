@@ -46,6 +46,7 @@ from companion.config import ConfigError
 
 from .demo import stop_process
 from .px4_sitl import OFFBOARD_UDP_PORT, SIMULATOR_TCP_PORT, Px4Sitl, Px4SitlError
+from .px4_ulog import UlogError, clock_offset_s, estimate_errors, plot_px4_against_truth, read_px4_ulog, session_ulogs
 
 REPO = Path(__file__).resolve().parents[1]
 DEFAULT_PARAMS = REPO / "firmware_params" / "px4_sitl_f450.params"
@@ -414,6 +415,22 @@ def register(subparsers) -> None:
         description=__doc__)
     add_arguments(p)
     p.set_defaults(func=handler)
+    q = subparsers.add_parser(
+        "px4-log", help="PX4's ULog of a px4-session folder against the bridge's truth (and the companion's log)",
+        description="Reads the ULog PX4 wrote in a finished `sim-bridge px4-session` (its folder's "
+                    "px4/log/<date>/<time>.ulg) with pyulog and sets PX4's estimate (position, attitude, "
+                    "rates) and motor outputs beside the bridge's truth and the companion's log on PX4's "
+                    "clock (in lockstep, the simulation's): px4_estimate.json and px4_estimate_vs_truth.png "
+                    "in the folder, as the session itself writes them.")
+    q.add_argument("session_dir", help="the px4-session's output folder")
+    q.add_argument("--no-plots", action="store_true")
+    q.set_defaults(func=_px4_log_handler)
+
+
+def _px4_log_handler(args) -> int:
+    d = Path(args.session_dir)
+    comp = next((d / n for n in ("companion", "px4_position") if (d / n / "signals.csv").exists()), None)
+    return 0 if report_px4_estimate(d, plots=not args.no_plots, companion_dir=comp) is not None else 1
 
 
 def add_arguments(p) -> None:
@@ -493,7 +510,7 @@ def handler(args) -> int:
         session.stop()
     print(f"px4-session: stopped PX4 and the bridge; {time.monotonic() - wall0:.1f} s wall; bridge "
           f"{json.dumps({k: (session.bridge_summary or {}).get(k) for k in ('sim_time_s', 'steps', 'free_run_steps', 'stall_steps', 'actuator_msgs')})}")
-    report_px4_estimate(session, plots=not args.no_plots,
+    report_px4_estimate(out_dir, plots=not args.no_plots,
                         companion_dir=None if args.flight == "px4" else comp_dir)
     if args.flight == "px4":
         if result:
@@ -552,9 +569,9 @@ def report_flight(session: Px4HilSession, comp_dir: Path, plots: bool = True, ou
     return metrics
 
 
-def report_px4_estimate(session: Px4HilSession, plots: bool = True, out=None,
+def report_px4_estimate(out_dir: Path, plots: bool = True, out=None,
                         companion_dir: Path | None = None) -> dict | None:
-    """After ``session.stop()``: PX4's own estimate from the ULog PX4 wrote in the session
+    """A stopped session's folder ``out_dir``: PX4's own estimate from the ULog PX4 wrote in the session
     (sim_bridge.px4_ulog), against the bridge's truth in PX4's local frame, while airborne: the
     position, attitude (heading) and rate errors, the clock check, and the figure
     ``px4_estimate_vs_truth.png`` (with the companion's reference when its log is given);
@@ -562,34 +579,33 @@ def report_px4_estimate(session: Px4HilSession, plots: bool = True, out=None,
     there is no ULog or truth to read."""
     from companion.app.signals import read_signal_csv
 
-    from .px4_ulog import UlogError, clock_offset_s, estimate_errors, plot_px4_against_truth, read_px4_ulog, \
-        session_ulogs
     from .runner import FlightLog
 
     out = out or sys.stdout
-    ulogs = session_ulogs(session.out_dir)
-    if not ulogs or not session.truth_path.exists():
+    out_dir = Path(out_dir)
+    truth_path = out_dir / "bridge_truth.npz"
+    ulogs = session_ulogs(out_dir)
+    if not ulogs or not truth_path.exists():
         print("px4-session: no PX4 ULog or truth log: PX4's estimate not scored", file=sys.stderr)
         return None
     try:
         ulog = read_px4_ulog(ulogs[-1])
-        truth = FlightLog.load(session.truth_path)
+        truth = FlightLog.load(truth_path)
         align = frame_offset(truth, ulog.t("vehicle_local_position"), ulog.position_ned_m())
-        aligned = FlightLog.load(truth_in_px4_frame(session.truth_path, align["offset_ned_m"],
-                                                    session.out_dir / "bridge_truth_px4_frame_ulog.npz"))
-        res = {"ulog": str(ulogs[-1].relative_to(session.out_dir)), "frame_alignment": align,
+        aligned = FlightLog.load(truth_in_px4_frame(truth_path, align["offset_ned_m"],
+                                                    out_dir / "bridge_truth_px4_frame_ulog.npz"))
+        res = {"ulog": str(ulogs[-1].relative_to(out_dir)), "frame_alignment": align,
                "clock_offset_s": clock_offset_s(ulog, truth),
                "logging_period_s": {k: ulog.logging_period_s(k) for k in ulog.topics},
                **estimate_errors(ulog, aligned)}
         if plots:
             cols = read_signal_csv(companion_dir / "signals.csv") \
                 if companion_dir is not None and (companion_dir / "signals.csv").exists() else None
-            res["plot"] = str(plot_px4_against_truth(ulog, aligned, session.out_dir / "px4_estimate_vs_truth.png",
-                                                     cols))
+            res["plot"] = str(plot_px4_against_truth(ulog, aligned, out_dir / "px4_estimate_vs_truth.png", cols))
     except (UlogError, SessionError) as exc:
         print(f"px4-session: PX4's estimate not scored: {exc}", file=sys.stderr)
         return None
-    (session.out_dir / "px4_estimate.json").write_text(jsonio.dumps(res, indent=1) + "\n")
+    (out_dir / "px4_estimate.json").write_text(jsonio.dumps(res, indent=1) + "\n")
     p, a = res["position_m"]["rms"], res["attitude_deg"]["rms"]
     print(f"px4-session: PX4's estimate against the truth in flight (its ULog {res['ulog']}): position RMS "
           f"x, y, z {p['x']:.3f}, {p['y']:.3f}, {p['z']:.3f} m; heading RMS {a['heading']:.2f} deg, "
