@@ -248,13 +248,27 @@ def rig_handler(args, out=sys.stdout) -> int:
             print(f"companion: truth log {truth} not there yet (the bridge writes it when it stops): "
                   f"companion plot {log_dir} --truth {truth}", file=sys.stderr)
             truth = None
-        m = evaluate_rig_log(log_dir, plots=cfg["log"]["plots"], truth=truth)
+        plots = plots_wanted(cfg["log"]["plots"])
+        m = evaluate_rig_log(log_dir, plots=plots, truth=truth)
         print(format_rig_table(m), file=out)
         print(f"companion: rig metrics {log_dir / 'rig_metrics.json'}"
-              + (f", plot {log_dir / 'rig_attitude.png'}" if cfg["log"]["plots"] else ""), file=out)
+              + (f", plot {log_dir / 'rig_attitude.png'}" if plots else ""), file=out)
     except Exception as exc:   # noqa: BLE001 - the flight is over; a plotting problem must not hide it
         print(f"companion: could not evaluate the rig log: {type(exc).__name__}: {exc}", file=sys.stderr)
     return code
+
+
+def plots_wanted(configured: bool) -> bool:
+    """The end-of-flight figures if the config asks for them and matplotlib is installed (the
+    [plot] extra; a companion computer installs without it): else one line says why they are
+    skipped. The flight, its logs, metrics and exit code are the same either way."""
+    from ..extras import DISTRIBUTION, have
+
+    if configured and not have("matplotlib"):
+        print(f"companion: plots skipped: matplotlib is not installed (pip install '{DISTRIBUTION}[plot]'; "
+              f"--no-plots or log.plots: false to skip them quietly)", file=sys.stderr)
+        return False
+    return bool(configured)
 
 
 def fly(cfg, params, controller, trajectory, duration, log_dir: Path, quiet: bool = False,
@@ -281,10 +295,11 @@ def fly(cfg, params, controller, trajectory, duration, log_dir: Path, quiet: boo
         from .evaluation import evaluate_log_dir, print_table
 
         try:
-            metrics = evaluate_log_dir(log_dir, truth=cfg["log"]["truth"], plots=cfg["log"]["plots"])
+            plots = plots_wanted(cfg["log"]["plots"])
+            metrics = evaluate_log_dir(log_dir, truth=cfg["log"]["truth"], plots=plots)
             print_table(metrics, out)
             print(f"companion: metrics {log_dir / 'metrics.json'}"
-                  + (f", plots in {log_dir}" if cfg["log"]["plots"] else ""), file=out)
+                  + (f", plots in {log_dir}" if plots else ""), file=out)
         except Exception as exc:   # noqa: BLE001 - the flight is over; a plotting problem must not hide it
             print(f"companion: could not evaluate the log: {type(exc).__name__}: {exc}", file=sys.stderr)
     return code

@@ -27,6 +27,10 @@ def handler(args) -> int:
         raise ConfigError(d, None, "not a companion log directory (no signals.csv)")
     if args.truth is not None and not Path(args.truth).exists():
         raise ConfigError(args.truth, None, "truth log not found")
+    if not args.no_plots:
+        from ..extras import require
+
+        require("plotting", "plot", "matplotlib", hint="or --no-plots for the MSE table and metrics.json alone")
     if _is_rig_log(d):
         from .flight_rig import evaluate_rig_log, format_rig_table
 

@@ -75,11 +75,9 @@ def _check(args) -> None:
 
 def run(args) -> int:
     _check(args)
-    try:
-        import torch  # noqa: F401
-    except ImportError:
-        print("sim-bridge train-observer: torch is not installed (pip install '.[train]')", file=sys.stderr)
-        return 1
+    from companion.extras import require
+
+    require("training", "train", "torch")    # (sim-bridge's CLI checks first; this for direct callers)
     from .dataset import runner_flight_dataset, synthetic_dataset
     from companion.estimation.training import Dataset, stderr_progress, train_network
 
