@@ -47,6 +47,7 @@ from pathlib import Path
 from companion import jsonio
 from companion.config import EXIT_CONFIG_ERROR, ConfigError
 from companion.messages import OutputMode
+from companion.progress import Progress
 from companion.vehicle import load_vehicle
 
 from companion.control import registry
@@ -496,20 +497,24 @@ def run(args) -> int:
 
     flights: dict[tuple[str, int, str], dict] = {}
     t_start = time.perf_counter()
+    # flights done / all, elapsed, ETA: on a terminal only (companion/progress.py)
+    bar = Progress(len(jobs), "evaluate", unit="flights")
 
     def done(res):
         flights[(res["scenario"], res["seed"], res["controller"])] = res
         seed = f" seed {res['seed']}" if args.seeds > 1 else ""
-        print(f"  flew {res['scenario']}{seed} / {res['controller']}: {res['sim_s']:.1f} s simulated in "
-              f"{res['wall_s']:.1f} s wall ({res['sim_s'] / res['wall_s']:.1f}x real time)", flush=True)
+        bar.write(f"  flew {res['scenario']}{seed} / {res['controller']}: {res['sim_s']:.1f} s simulated in "
+                  f"{res['wall_s']:.1f} s wall ({res['sim_s'] / res['wall_s']:.1f}x real time)")
+        bar.update()
 
-    if args.jobs > 1 and len(jobs) > 1:
-        with ProcessPoolExecutor(max_workers=min(args.jobs, len(jobs))) as pool:
-            for res in pool.map(_fly, jobs):
-                done(res)
-    else:
-        for job in jobs:
-            done(_fly(job))
+    with bar:
+        if args.jobs > 1 and len(jobs) > 1:
+            with ProcessPoolExecutor(max_workers=min(args.jobs, len(jobs))) as pool:
+                for res in pool.map(_fly, jobs):
+                    done(res)
+        else:
+            for job in jobs:
+                done(_fly(job))
 
     report: dict = {
         "format": "sim-bridge evaluate metrics v2",

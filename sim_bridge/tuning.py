@@ -71,6 +71,7 @@ from companion.control.gains import (
 )
 from companion.flightlog import FlightLog
 from companion.messages import OutputMode
+from companion.progress import Progress
 from companion.takeoff import TakeoffSettings
 from companion.vehicle import load_vehicle
 
@@ -927,31 +928,28 @@ def _worker_entry(*args) -> None:
 def optimise(space: TuningSpace, space_path: str, storage_url: str, study_name: str, trials: int, workers: int,
              timeout_s: float | None, progress: bool = True) -> None:
     """Run the study to ``trials`` finished trials with ``workers`` processes, showing a
-    progress bar of the study's finished trials (all workers', all machines')."""
-    from tqdm import tqdm
-
+    progress line of the study's finished trials (all workers', all machines'; on a terminal
+    only, companion/progress.py: optuna's own bar, show_progress_bar, counts one worker's)."""
     study = open_study(space, storage_url, study_name)
     if space.study["enqueue_base"] and not study.trials:
         study.enqueue_trial(base_values(space.base, space.params), user_attrs={"enqueued": "base gains"})
     # once here, not in each worker: they find the base's flights in the study
     base_flight_values(space, study)
     start = _finished(study)
-    bar = tqdm(total=trials, initial=min(start, trials), desc=f"tune {study_name}", unit="trial",
-               disable=not progress, dynamic_ncols=True)
+    bar = Progress(trials, f"tune {study_name}", unit="trials", initial=min(start, trials), enabled=progress)
 
     def show_best(st=None):
         try:
             best = study.best_value
-            bar.set_postfix_str(f"best {best:.4g}")
+            bar.note = f"best {best:.4g}"
         except ValueError:
             pass
 
     try:
         if workers == 1:
             def on_trial(st, tr):
-                bar.n = min(_finished(st), trials)
                 show_best()
-                bar.refresh()
+                bar.set(min(_finished(st), trials))
 
             run_worker(space_path, storage_url, study_name, trials, timeout_s, 0, on_trial)
         else:
@@ -965,9 +963,8 @@ def optimise(space: TuningSpace, space_path: str, storage_url: str, study_name: 
                 while any(p.is_alive() for p in procs) and not STOP.requested:
                     for p in procs:
                         p.join(timeout=2.0 / workers)
-                    bar.n = min(_finished(study), trials)
                     show_best()
-                    bar.refresh()
+                    bar.set(min(_finished(study), trials))
                 STOP.check()
             except KeyboardInterrupt:
                 for p in procs:
@@ -982,9 +979,8 @@ def optimise(space: TuningSpace, space_path: str, storage_url: str, study_name: 
             bad = [p for p in procs if p.exitcode not in (0, None)]
             if bad:
                 raise RuntimeError(f"tuning worker {bad[0].name} exited with code {bad[0].exitcode}")
-        bar.n = min(_finished(study), trials)
         show_best()
-        bar.refresh()
+        bar.set(min(_finished(study), trials))
     finally:
         bar.close()
 
@@ -1021,9 +1017,7 @@ def compare_gains(space: TuningSpace, gains: dict[str, str], scenarios: Sequence
                 keep = label == "winner" and name == plot_scenario and s == sc.seed
                 work.append((label, FlightJob(str(path), name, s, space.duration_s, space.controller,
                                               space.output_mode, space.takeoff), space.objective, keep))
-    from tqdm import tqdm
-
-    bar = tqdm(total=len(work), desc="compare", unit="flight", disable=not progress, dynamic_ncols=True)
+    bar = Progress(len(work), "compare", unit="flights", enabled=progress)
     results = []
     try:
         if space.simulator == "batch":

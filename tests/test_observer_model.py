@@ -90,7 +90,9 @@ def test_train_cli_tiny_dataset_writes_a_loadable_file(tmp_path, capsys):
     net, variant, lag, meta = load_model(out)
     assert variant == "slnn" and meta["scenarios"] == ["hover"]
     assert meta["training"]["epochs"] == 2 and meta["training"]["rows"] > 100
-    assert "epoch 2/2" in capsys.readouterr().err
+    err = capsys.readouterr().err
+    # captured output is no terminal: the epochs' progress line is not drawn (companion/progress.py)
+    assert "training slnn for 2 epochs" in err and "ETA" not in err, err
     obs = load_observer(out, P)
     obs.reset((0.0, 0.0, 0.0))
     assert obs.update(0.004, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0)).healthy

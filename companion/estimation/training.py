@@ -8,7 +8,6 @@ the gyro-like noise of the flight, which is what a converged observer delivers.
 from __future__ import annotations
 
 import math
-import sys
 import time
 from dataclasses import dataclass, field
 from typing import Any, Callable, Sequence
@@ -75,8 +74,9 @@ def make_dataset(euler_meas: np.ndarray, rates: np.ndarray, torque_cmd: np.ndarr
 
 def train_network(data: Dataset, variant: str, *, epochs: int = 30, seed: int = 0, lr: float = 3e-3,
                   batch_size: int = 256, threads: int = 1, val_fraction: float = 0.1,
-                  progress: Callable[[str], None] | None = None) -> tuple[Mlp, dict[str, Any]]:
-    """Fit the network (MSE on normalised outputs, Adam) → (Mlp, training report)."""
+                  progress: Callable[[int, int, float, float], None] | None = None) -> tuple[Mlp, dict[str, Any]]:
+    """Fit the network (MSE on normalised outputs, Adam) → (Mlp, training report).
+    ``progress(epoch, epochs, train_loss, val_loss)`` after each epoch (epoch counts from 1)."""
     import torch
 
     if variant not in VARIANTS:
@@ -133,8 +133,7 @@ def train_network(data: Dataset, variant: str, *, epochs: int = 30, seed: int = 
             v = float(loss_fn(model(xv), yv))
         history.append((total / len(xt), v))
         if progress is not None:
-            progress(f"epoch {ep + 1}/{epochs}  train {total / len(xt):.4g}  val {v:.4g}  "
-                     f"[{time.monotonic() - t0:.1f} s]")
+            progress(ep + 1, epochs, total / len(xt), v)
     lin = [m for m in model if isinstance(m, torch.nn.Linear)]
     weights = [m.weight.detach().double().numpy().copy() for m in lin]
     biases = [m.bias.detach().double().numpy().copy() for m in lin]
@@ -151,17 +150,3 @@ def train_network(data: Dataset, variant: str, *, epochs: int = 30, seed: int = 
         "seconds": round(time.monotonic() - t0, 2),
     }
     return net, report
-
-
-def stderr_progress(prefix: str) -> Callable[[str], None]:
-    """A plain-text progress line on stderr (rewritten in place on a terminal)."""
-    tty = sys.stderr.isatty()
-
-    def show(msg: str) -> None:
-        if tty:
-            sys.stderr.write(f"\r{prefix}{msg}\033[K")
-        else:
-            sys.stderr.write(f"{prefix}{msg}\n")
-        sys.stderr.flush()
-
-    return show

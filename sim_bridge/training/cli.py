@@ -79,7 +79,8 @@ def run(args) -> int:
 
     require("training", "train", "torch")    # (sim-bridge's CLI checks first; this for direct callers)
     from .dataset import runner_flight_dataset, synthetic_dataset
-    from companion.estimation.training import Dataset, stderr_progress, train_network
+    from companion.estimation.training import Dataset, train_network
+    from companion.progress import Progress
 
     vehicle = load_vehicle(args.vehicle)
     scenarios = [] if args.no_runner else (args.scenario or ["nominal", "case_a", "case_b", "case_c"])
@@ -96,27 +97,29 @@ def run(args) -> int:
                 raise ConfigError("command line", "--controller", f"{name!r} unknown; one of {', '.join(known)}")
     parts, flights = [], []
     jobs = [(s, c, k) for s in scenarios for c in controllers for k in range(args.seeds)]
-    show = stderr_progress("train-observer: ")
-    for i, (name, ctrl, k) in enumerate(jobs):
-        show(f"flight {i + 1}/{len(jobs)}: {name} {ctrl} seed+{k}")
-        ds, info = runner_flight_dataset(name, vehicle, duration_s=args.duration, seed=k, excitation=args.excitation,
-                                         controller=ctrl, settle_s=args.settle)
-        parts.append(ds)
-        flights.append(info)
-    if args.synthetic > 0:
-        show(f"synthetic rigid-body data, {args.synthetic:g} s")
-        ds, info = synthetic_dataset(vehicle, duration_s=args.synthetic, seed=1000 + args.seed,
-                                     excitation=args.synthetic_excitation)
-        parts.append(ds)
-        flights.append(info)
+    # the data (flights, then the synthetic part) and the epochs: done/total, elapsed, ETA on
+    # a terminal only (companion/progress.py)
+    with Progress(len(jobs) + (args.synthetic > 0), "train-observer: data", unit="parts") as bar:
+        for name, ctrl, k in jobs:
+            bar.set_note(f"{name} {ctrl} seed+{k}")
+            ds, info = runner_flight_dataset(name, vehicle, duration_s=args.duration, seed=k,
+                                             excitation=args.excitation, controller=ctrl, settle_s=args.settle)
+            parts.append(ds)
+            flights.append(info)
+            bar.update()
+        if args.synthetic > 0:
+            bar.set_note(f"synthetic rigid-body data, {args.synthetic:g} s")
+            ds, info = synthetic_dataset(vehicle, duration_s=args.synthetic, seed=1000 + args.seed,
+                                         excitation=args.synthetic_excitation)
+            parts.append(ds)
+            flights.append(info)
+            bar.update()
     data = Dataset.concat(parts)
-    show(f"{len(data)} rows; training {args.variant} for {args.epochs} epochs")
-    if sys.stderr.isatty():
-        sys.stderr.write("\n")
-    net, report = train_network(data, args.variant, epochs=args.epochs, seed=args.seed, lr=args.lr,
-                                batch_size=args.batch_size, threads=args.threads, progress=show)
-    if sys.stderr.isatty():
-        sys.stderr.write("\n")
+    print(f"train-observer: {len(data)} rows; training {args.variant} for {args.epochs} epochs", file=sys.stderr)
+    with Progress(args.epochs, "train-observer: training", unit="epochs") as bar:
+        net, report = train_network(data, args.variant, epochs=args.epochs, seed=args.seed, lr=args.lr,
+                                    batch_size=args.batch_size, threads=args.threads,
+                                    progress=lambda ep, n, tr, va: bar.set(ep, note=f"train {tr:.4g}, val {va:.4g}"))
     meta = {
         "created_utc": _dt.datetime.now(_dt.timezone.utc).strftime("%Y-%m-%dT%H:%M:%SZ"),
         "command": "sim-bridge " + " ".join(sys.argv[1:]) if sys.argv[0].endswith("sim-bridge") else None,
