@@ -17,6 +17,7 @@ from __future__ import annotations
 import math
 import os
 import sys
+import threading
 import time
 from typing import IO, Callable
 
@@ -67,6 +68,8 @@ class Progress:
         self._t0 = clock()
         self._last_draw = -math.inf
         self._drawn = False
+        # a session's bar is redrawn by a thread while the main thread writes lines through it
+        self._lock = threading.RLock()
 
     # -- what the caller does -------------------------------------------------------------
     def update(self, n: float = 1.0) -> None:
@@ -86,14 +89,16 @@ class Progress:
         """Print ``text`` (a line of the command's output, stdout by default) without the bar
         over it: the bar is cleared first and drawn again after."""
         file = sys.stdout if file is None else file
-        self._clear()
-        print(text, file=file, flush=True)
-        self.refresh(force=True)
+        with self._lock:
+            self._clear()
+            print(text, file=file, flush=True)
+            self.refresh(force=True)
 
     def close(self) -> None:
         """Clear the line (the command prints its own result after)."""
-        self._clear()
-        self.active = False
+        with self._lock:
+            self._clear()
+            self.active = False
 
     def __enter__(self) -> "Progress":
         self.refresh(force=True)
@@ -116,19 +121,20 @@ class Progress:
         return text + (f", {self.note}" if self.note else "")
 
     def refresh(self, force: bool = False) -> None:
-        if not self.active:
-            return
-        now = self._clock()
-        if not force and now - self._last_draw < MIN_INTERVAL_S:
-            return
-        self._last_draw = now
-        try:
-            self.stream.write("\r\x1b[2K" + self.line())
-            self.stream.flush()
-        except (OSError, ValueError):    # the terminal went away: the command goes on
-            self.active = False
-            return
-        self._drawn = True
+        with self._lock:
+            if not self.active:
+                return
+            now = self._clock()
+            if not force and now - self._last_draw < MIN_INTERVAL_S:
+                return
+            self._last_draw = now
+            try:
+                self.stream.write("\r\x1b[2K" + self.line())
+                self.stream.flush()
+            except (OSError, ValueError):    # the terminal went away: the command goes on
+                self.active = False
+                return
+            self._drawn = True
 
     def _clear(self) -> None:
         if self._drawn:

@@ -45,6 +45,7 @@ from companion import jsonio
 from companion.config import ConfigError
 
 from .demo import stop_process
+from .session_progress import BridgeLines, SessionProgress, expected_session_s
 from .px4_sitl import OFFBOARD_UDP_PORT, SIMULATOR_TCP_PORT, Px4Sitl, Px4SitlError
 from .px4_ulog import UlogError, clock_offset_s, estimate_errors, plot_px4_against_truth, read_px4_ulog, session_ulogs
 
@@ -59,6 +60,10 @@ FROM_S = 20.0
 
 class SessionError(RuntimeError):
     pass
+
+
+def _print(text: str) -> None:
+    print(text, flush=True)
 
 
 @dataclass
@@ -87,7 +92,8 @@ class Px4HilSession:
     def start(self) -> "Px4HilSession":
         self.out_dir.mkdir(parents=True, exist_ok=True)
         cmd = [sys.executable, "-m", "sim_bridge.cli", "hil", "--lockstep", "--scenario", self.scenario,
-               "--link", f"tcpin://127.0.0.1:{SIMULATOR_TCP_PORT}", "--log", str(self.truth_path)]
+               "--link", f"tcpin://127.0.0.1:{SIMULATOR_TCP_PORT}", "--log", str(self.truth_path),
+               "--status-interval", "1"]     # its simulated time, for the progress line
         if self.speed:
             cmd += ["--speed", f"{self.speed:g}"]
         if self.vehicle:
@@ -107,6 +113,7 @@ class Px4HilSession:
             self.stop()
             raise SessionError(f"sim-bridge hil did not start: {line!r} "
                                f"(see {self.out_dir / 'bridge.out'})") from None
+        self._bridge_lines = BridgeLines(self.bridge.stdout)
         try:
             # PX4's own logs (px4.log, its ULogs as PX4 names them) stay in the session's folder
             self.px4 = Px4Sitl("extsim", keep_logs=self.out_dir / "px4")
@@ -128,8 +135,10 @@ class Px4HilSession:
             self.px4.stop()
         if self.bridge is not None:
             stop_process(self.bridge)
-            rest = self.bridge.stdout.read() if self.bridge.stdout else ""
-            for line in rest.splitlines():
+            lines = getattr(self, "_bridge_lines", None)
+            rest = lines.finish() if lines is not None else (self.bridge.stdout.read().splitlines()
+                                                              if self.bridge.stdout else [])
+            for line in rest:
                 try:
                     msg = json.loads(line)
                 except ValueError:
@@ -139,6 +148,12 @@ class Px4HilSession:
             (self.out_dir / "bridge_summary.json").write_text(jsonio.dumps(self.bridge_summary, indent=1) + "\n")
             self._bridge_out.close()
             self.bridge = None
+
+    @property
+    def sim_time_s(self) -> float:
+        """The bridge's simulated time, as of its last status line (0 before it started)."""
+        lines = getattr(self, "_bridge_lines", None)
+        return lines.sim_time_s if lines is not None else 0.0
 
     def __enter__(self) -> "Px4HilSession":
         return self.start()
@@ -474,39 +489,55 @@ def handler(args) -> int:
     wall0 = time.monotonic()
     code = 0
     result: dict = {}
+    # simulated seconds done / expected, elapsed, ETA, on a terminal only (session_progress.py)
+    traj_s = args.duration
+    if traj_s is None and args.flight != "px4":
+        from companion.trajectories import load_trajectory_file
+
+        try:
+            traj_s = load_trajectory_file(args.trajectory, "trajectories")[1] if args.trajectory else \
+                load_trajectory_file(args.scenario, "scenarios")[1]
+        except ConfigError:
+            traj_s = None        # the flight says so itself; the estimate takes a 100 s trajectory
+    progress = SessionProgress(lambda: session.sim_time_s,
+                               expected_session_s(args.flight, traj_s, args.hold, args.step_north,
+                                                  getattr(args, "roll_rate_step", 0.0)))
     comp_dir = out_dir / ("px4_position" if args.flight == "px4-position" else "companion")
     try:
         plan = position_plan(args) if args.flight == "px4-position" else None
     except (ConfigError, ValueError) as exc:
         print(f"px4-session: {exc}", file=sys.stderr)
         return 2
+    say = progress.say
     try:
+        progress.__enter__()
         try:
             session.start()
         except (Px4SitlError, SessionError) as exc:
             print(f"px4-session: {exc}", file=sys.stderr)
             return 1
-        print(f"px4-session: PX4 SITL {session.px4.dir} (pid {session.px4.pid}), bridge pid {session.bridge.pid}; "
-              f"EKF aligned after {time.monotonic() - wall0:.1f} s wall; {len(session.params)} parameters set",
-              flush=True)
+        say(f"px4-session: PX4 SITL {session.px4.dir} (pid {session.px4.pid}), bridge pid {session.bridge.pid}; "
+            f"EKF aligned after {time.monotonic() - wall0:.1f} s wall; {len(session.params)} parameters set")
         if args.flight == "px4":
             try:
                 session.px4.param_set("MIS_TAKEOFF_ALT", args.takeoff_alt)
                 result = fly_px4_modes(args.takeoff_alt, args.hold, step_north_m=args.step_north,
                                        roll_rate_step_rad_s=getattr(args, "roll_rate_step", 0.0))
             except SessionError as exc:
-                print(f"px4-session: {exc}", file=sys.stderr)
+                say(f"px4-session: {exc}", file=sys.stderr)
                 code = 3
         elif args.flight == "px4-position":
-            code = fly_px4_position(session, plan, comp_dir, quiet=args.quiet)
-            print(f"px4-session: PX4 position flight {'done' if code == 0 else 'failed'}", flush=True)
+            code = fly_px4_position(session, plan, comp_dir, quiet=args.quiet, say=say)
+            say(f"px4-session: PX4 position flight {'done' if code == 0 else 'failed'}")
         else:
-            code = fly_companion(session, companion_command(args, f"udpin://0.0.0.0:{OFFBOARD_UDP_PORT}", comp_dir))
-            print(f"px4-session: companion exit {code}", flush=True)
+            code = fly_companion(session, companion_command(args, f"udpin://0.0.0.0:{OFFBOARD_UDP_PORT}", comp_dir),
+                                 progress=progress)
+            say(f"px4-session: companion exit {code}")
     except KeyboardInterrupt:
-        print("px4-session: interrupted; stopping PX4 and the bridge", file=sys.stderr)
+        say("px4-session: interrupted; stopping PX4 and the bridge", file=sys.stderr)
         code = 130
     finally:
+        progress.__exit__(None, None, None)
         session.stop()
     print(f"px4-session: stopped PX4 and the bridge; {time.monotonic() - wall0:.1f} s wall; bridge "
           f"{json.dumps({k: (session.bridge_summary or {}).get(k) for k in ('sim_time_s', 'steps', 'free_run_steps', 'stall_steps', 'actuator_msgs')})}")
@@ -526,12 +557,21 @@ def handler(args) -> int:
     return code
 
 
-def fly_companion(session: Px4HilSession, cmd: list[str]) -> int:
-    """Run ``companion fly`` (``cmd``) against the session's PX4 until it exits; its exit code."""
+def fly_companion(session: Px4HilSession, cmd: list[str], progress: SessionProgress | None = None) -> int:
+    """Run ``companion fly`` (``cmd``) against the session's PX4 until it exits; its exit code.
+    Under a drawn progress line the companion's stderr (its events) is passed on line by line
+    above it, and its own live status line is off (--quiet): two lines would overwrite each other."""
     env = dict(os.environ, PYTHONUNBUFFERED="1")
+    relay = progress is not None and progress.active
+    if relay and "--quiet" not in cmd:
+        cmd = [*cmd, "--quiet"]
     with open(session.out_dir / "companion.out", "w") as out:
-        comp = subprocess.Popen(cmd, env=env, cwd=REPO, stdout=out)
+        comp = subprocess.Popen(cmd, env=env, cwd=REPO, stdout=out, stderr=subprocess.PIPE if relay else None,
+                                text=True)
         try:
+            if relay:
+                for line in comp.stderr:
+                    progress.say(line.rstrip("\n"), file=sys.stderr)
             return comp.wait()
         finally:
             stop_process(comp)
@@ -641,7 +681,7 @@ def position_plan(args):
 
 
 def fly_px4_position(session: Px4HilSession, plan, log_dir: Path, quiet: bool = False,
-                     url: str = f"udpin://0.0.0.0:{OFFBOARD_UDP_PORT}") -> int:
+                     url: str = f"udpin://0.0.0.0:{OFFBOARD_UDP_PORT}", say=None) -> int:
     """PX4's own position control flies ``plan`` on the session's PX4 (in this process, on the
     wall clock like the companion); the log in the companion's format in ``log_dir`` (signals.csv,
     summary.json, config.json, events.json). 0, or 3 if PX4 refused or failed the flight."""
@@ -661,7 +701,7 @@ def fly_px4_position(session: Px4HilSession, plan, log_dir: Path, quiet: bool = 
                 raise PositionFlightError("no HEARTBEAT from PX4 on its offboard port within 30 s")
             return await fly_position_targets(
                 link, plan, (hb.get_srcSystem(), hb.get_srcComponent()), signals_path=log_dir / "signals.csv",
-                status=None if quiet else (lambda text: print(f"px4-session: {text}", flush=True)))
+                status=None if quiet else (lambda text: (say or _print)(f"px4-session: {text}")))
         finally:
             await link.close()
 

@@ -143,3 +143,54 @@ def test_evaluate_draws_progress_on_a_terminal_and_none_in_ci(tmp_path):
     rc, out, term = _evaluate_on_a_pty(tmp_path / "ci", dict(env, CI="true"))
     assert rc == 0, term[-2000:]
     assert "ETA" not in term and "ETA" not in out, repr(term[-2000:])
+
+
+def test_the_session_reads_the_bridge_s_simulated_time_and_keeps_its_lines():
+    """px4-session's progress: `sim-bridge hil --status-interval` prints JSON status lines, which
+    BridgeLines reads in a thread (the pipe never fills); its summary line is kept for the session."""
+    import json
+    import signal
+    import socket
+
+    from sim_bridge.session_progress import BridgeLines, SessionProgress, expected_session_s
+
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    proc = subprocess.Popen([sys.executable, "-m", "sim_bridge.cli", "hil", "--scenario", "hover", "--speed", "1",
+                             "--link", f"tcpin://127.0.0.1:{port}", "--status-interval", "0.2"],
+                            cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        assert json.loads(proc.stdout.readline())["event"] == "ready"
+        status = json.loads(proc.stdout.readline())      # the next line: a status, 0.2 s later
+        assert status["event"] == "status" and status["sim_time_s"] >= 0.0
+        lines = BridgeLines(proc.stdout)
+    finally:
+        proc.send_signal(signal.SIGINT)
+        proc.wait(timeout=30)
+    events = [json.loads(line)["event"] for line in lines.finish()]
+    assert events[-1] == "summary" and set(events[:-1]) <= {"status"}
+    assert lines.sim_time_s == json.loads(lines.lines[-1])["sim_time_s"]
+    # off a terminal the session's lines are printed as they are, and no bar is drawn
+    out = io.StringIO()
+    with SessionProgress(lambda: lines.sim_time_s, expected_session_s("companion", 100.0), stream=out) as bar:
+        assert not bar.active
+        bar.say("px4-session: a line", file=out)
+    assert out.getvalue() == "px4-session: a line\n"
+    assert expected_session_s("companion", 100.0) > 100.0 and expected_session_s("px4", None, 10.0) > 10.0
+
+
+def test_the_session_line_is_drawn_by_its_thread_on_a_terminal(terminal):
+    from sim_bridge.session_progress import SessionProgress
+
+    stream, master = terminal
+    seen = ""
+    with SessionProgress(lambda: 42.0, 130.0, stream=stream) as bar:
+        assert bar.active
+        for _ in range(20):          # until the thread's first redraw shows up (at most ~10 s)
+            seen += _read_all(master)
+            if "42/130 s simulated" in seen:
+                break
+        bar.say("px4-session: a line", file=stream)
+    seen += _read_all(master)
+    assert "px4-session: 42/130 s simulated 32%" in seen and "px4-session: a line" in seen, repr(seen)

@@ -273,6 +273,9 @@ def register_hil(subparsers) -> None:
     p.add_argument("--duration", type=float, default=None, metavar="S", help="stop after S simulated seconds")
     p.add_argument("--log", default=None, metavar="PATH", help="truth log (FlightLog .npz)")
     p.add_argument("--tlog", default=None, metavar="PATH")
+    p.add_argument("--status-interval", type=float, default=None, metavar="S",
+                   help="print a JSON status line (simulated time, armed) every S wall-clock seconds "
+                        "(default none; sim-bridge px4-session reads them for its progress line)")
     from .cli import add_rig_arguments
 
     add_rig_arguments(p)
@@ -293,6 +296,9 @@ def hil_command(args) -> int:
         return 2
     if not 100 <= args.step_us <= 50000:
         print(f"sim-bridge hil: --step-us must be in 100..50000, got {args.step_us}", file=sys.stderr)
+        return 2
+    if args.status_interval is not None and not (math.isfinite(args.status_interval) and args.status_interval > 0):
+        print(f"sim-bridge hil: --status-interval must be > 0 s, got {args.status_interval}", file=sys.stderr)
         return 2
     scenario = load_scenario(args.scenario)
     vehicle = load_vehicle(args.vehicle or scenario.vehicle)
@@ -430,8 +436,17 @@ async def _hil_main(args, scenario, vehicle, rig=None, track=None) -> int:
             send_all()
             await asyncio.sleep(period)
 
+    async def status():
+        while True:
+            await asyncio.sleep(args.status_interval)
+            print(jsonio.dumps({"format": EVENT_FORMAT, "event": "status", "sim_time_s": hil.t_us * 1e-6,
+                                "wall_time_s": time.monotonic() - wall0, "armed": hil.armed,
+                                "lockstep_engaged": hil.lockstep_engaged}), flush=True)
+
     tasks = [asyncio.create_task(heartbeat()),
              asyncio.create_task(lockstep_start() if args.lockstep else realtime())]
+    if getattr(args, "status_interval", None):
+        tasks.append(asyncio.create_task(status()))
     if args.lockstep:
         tasks.append(asyncio.create_task(lockstep_watchdog()))
     try:
