@@ -31,6 +31,8 @@ from pathlib import Path
 
 import numpy as np
 
+from companion.progress import Progress
+
 from .bridge.harness import REPO, free_udp_port
 from .faultlink import FaultModel, FaultSpec, relay
 
@@ -253,12 +255,16 @@ def main(argv=None) -> int:
     names = args.fault or list(FAULTS)
     base = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="fault_matrix_"))
     print(TABLE_HEADER)
-    for n in names:
-        extra = ("--output", args.output) if args.output else ()
-        r = asyncio.run(fly_with_fault(FAULTS[n], base / n, seed=args.seed, extra_companion=extra))
-        print(table_row(r), flush=True)
-        if args.json:
-            print(json.dumps({k: v for k, v in r.items() if k != "companion_stderr_tail"}), flush=True)
+    # faults flown / all, elapsed, ETA: on a terminal only (companion/progress.py)
+    with Progress(len(names), "fault matrix", unit="faults") as bar:
+        for n in names:
+            bar.set_note(n)
+            extra = ("--output", args.output) if args.output else ()
+            r = asyncio.run(fly_with_fault(FAULTS[n], base / n, seed=args.seed, extra_companion=extra))
+            bar.write(table_row(r))
+            if args.json:
+                bar.write(json.dumps({k: v for k, v in r.items() if k != "companion_stderr_tail"}))
+            bar.update()
     return 0
 
 
