@@ -11,7 +11,7 @@ physics, the NDI-FTSMC at 250 Hz with the mixer's desaturation, flying on the me
 attitude and gyro (``/none``) or on the batched MLNN observer (``/mlnn``, the paper's
 scheme, each vehicle adapting its own network). A vehicle-step is one physics step of one
 vehicle, controller (and observer) included at its rate. The plant's step compiled
-(``numba``, ``pip install .[fast]``) or as numpy array operations (``numpy``); the
+(``numba``, a core dependency) or as numpy array operations (``numpy``); the
 controller, observer, wind and sensors are numpy in both.
 
 rotorpy (PyPI ``rotorpy``, ``pip install .[bench]``): ``rotorpy.simulate.simulate_batch``
@@ -152,14 +152,14 @@ def main() -> int:
             raise SystemExit(f"--ours {c!r}: PLANT/OBSERVER, PLANT numba|numpy|numpy+torch, OBSERVER none|mlnn|slnn")
     plants = [c.partition("/")[0] for c in configs]
     if "numba" in plants and not numba_available():
-        raise SystemExit("numba not installed: pip install .[fast]")
+        raise SystemExit("numba not installed (a core dependency): pip install .")
     try:
         import torch
 
         torch.set_num_threads(a.torch_threads)
     except ImportError:
         if "numpy+torch" in plants:
-            raise SystemExit("torch not installed: pip install .[train]") from None
+            raise SystemExit("torch not installed: pip install '.[train]'") from None
     if "numba" in plants:
         from sim_bridge.batch_numba import warm_up
 

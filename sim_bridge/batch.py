@@ -40,7 +40,7 @@ operation of the derivative is one numpy call over the whole batch.
 
 The plant's step has two implementations with the same numbers: numpy array operations,
 and one compiled loop over the vehicles (sim_bridge/batch_numba.py, numba; the default where
-numba is installed, ``pip install .[fast]``; ~2.3× faster at N = 1024). Measured speed and
+numba is installed, a core dependency; ~2.3× faster at N = 1024). Measured speed and
 agreement: docs/performance.md, "Batched simulator".
 """
 
@@ -77,7 +77,7 @@ _SQRT3 = math.sqrt(3.0)
 
 
 def numba_available() -> bool:
-    """Is the compiled backend (sim_bridge.batch_numba) installed? (``pip install .[fast]``)"""
+    """Is the compiled backend (sim_bridge.batch_numba) installed? (numba, a core dependency)"""
     try:
         import numba  # noqa: F401
     except ImportError:
@@ -110,7 +110,7 @@ class BatchedQuadrotor:
                  ground: bool | Sequence[bool] = True, rotor_reaction_torque: bool = True,
                  trig: str = "numpy", backend: str = "auto"):
         """``backend``: "numba" (one compiled loop over the vehicles, sim_bridge.batch_numba;
-        ``pip install .[fast]``), "numpy" (array operations), or "auto" (numba where it is
+        numba is a core dependency), "numpy" (array operations), or "auto" (numba where it is
         installed). ``trig`` (numpy backend): who computes the sin/cos of the attitude, half
         of the numpy derivative's cost: "numpy" (libm's, the scalar plant's numbers) or
         "torch" (its vectorised SLEEF kernels, within 1 ulp of libm, ~2× faster on (3, N))."""

@@ -1,7 +1,7 @@
 """The batched plant's physics step as one compiled loop over the vehicles (numba).
 
 Optional accelerator of :class:`sim_bridge.batch.BatchedQuadrotor` (``backend="numba"``,
-the default when numba is installed: ``pip install .[fast]``). Why: the numpy form spends
+the default when numba is installed: a core dependency). Why: the numpy form spends
 its time in ~400 array operations per step (call overhead and memory traffic, each value
 written and read again), and half of the rest in sin/cos; here each vehicle's step stays in
 registers, one pass over the batch.
