@@ -1,14 +1,16 @@
 """The layer contract (pyproject.toml [tool.importlinter], docs/index.md): the flight stack
-never imports the simulator; the numerical cores know nothing of MAVLink or asyncio."""
+never imports the simulator; the numerical cores know nothing of MAVLink or asyncio. And the
+bare install (`pip install .`, no extra, in a fresh venv) holds neither the simulator's nor the
+tuner's packages, names the extra a command lacks, and flies the bridge."""
 
 from __future__ import annotations
 
 import json
-
 import os
 import shutil
 import subprocess
 import sys
+import time
 from pathlib import Path
 
 import pytest
@@ -61,64 +63,127 @@ def _alone_env(**extra) -> dict:
     return env
 
 
-def _site_packages(python: Path) -> Path:
-    out = subprocess.run([str(python), "-c", "import sysconfig; print(sysconfig.get_paths()['purelib'])"],
-                         capture_output=True, text=True, check=True)
-    return Path(out.stdout.strip())
+#: the packages of the extras a bare install must not have (the simulator's figures, the tuner,
+#: the trainer): a companion computer installs with plain `pip install .`
+NOT_IN_THE_CORE = ("optuna", "psycopg", "torch", "matplotlib")
 
 
 @pytest.fixture(scope="module")
 def flightstack_alone(tmp_path_factory):
-    """A fresh venv holding the flight stack alone (FLIGHTSTACK_ONLY=1 pip install), its
-    third-party dependencies borrowed from this environment (a plain path entry, so this
-    environment's editable install of the project is not seen)."""
+    """A fresh venv with a real `pip install SRC` of a copy of the source, nothing borrowed from
+    this environment: what a companion computer gets (systemd/companion.service). pip's cache
+    and the machine's wheels make it quick after the first time; PyPI is reachable here."""
     tmp = tmp_path_factory.mktemp("alone")
     src = tmp / "src"
     src.mkdir()
     for pkg in ("companion", "sim_bridge"):
         shutil.copytree(ROOT / pkg, src / pkg, ignore=shutil.ignore_patterns("__pycache__"))
-    for f in ("pyproject.toml", "setup.py"):
-        shutil.copy(ROOT / f, src / f)
+    shutil.copy(ROOT / "pyproject.toml", src / "pyproject.toml")
     venv = tmp / "venv"
-    subprocess.run([sys.executable, "-m", "venv", str(venv)], check=True, timeout=120)
-    py = venv / "bin" / "python"
-    (_site_packages(py) / "borrowed_dependencies.pth").write_text(str(_site_packages(Path(sys.executable))) + "\n")
-    r = subprocess.run([str(py), "-m", "pip", "install", "-q", "--no-deps", str(src)],
-                       env=_alone_env(FLIGHTSTACK_ONLY="1", PIP_DISABLE_PIP_VERSION_CHECK="1"),
-                       cwd=tmp, capture_output=True, text=True, timeout=300)
+    t0 = time.monotonic()
+    # this environment's pip installs into the new venv (--python): the same install as the
+    # venv's own pip would do, without first putting pip into it; --no-compile: no .pyc of
+    # numpy's and numba's thousands of files (on a loaded 2-core machine the most of 2 minutes)
+    subprocess.run([sys.executable, "-m", "venv", "--without-pip", str(venv)], check=True, timeout=120)
+    r = subprocess.run([sys.executable, "-m", "pip", "--python", str(venv / "bin" / "python"), "install", "-q",
+                        "--no-compile", str(src)],
+                       env=_alone_env(PIP_DISABLE_PIP_VERSION_CHECK="1"), cwd=tmp,
+                       capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-3000:]
+    # the numba kernels compiled into their cache once, as bin/_bootstrap does, rather than by
+    # the bridge and the companion side by side at the start of the flight
+    r = subprocess.run([str(venv / "bin" / "python"), "-c", "import companion.estimation.fused, "
+                        "companion.control.px4_allocation, companion.control.ndi_ftsmc_compiled"],
+                       env=_alone_env(), cwd=tmp, capture_output=True, text=True, timeout=600)
+    assert r.returncode == 0, r.stderr[-3000:]
+    # how long the install took, for the record (-rP or the log), not asserted
+    print(f"venv, pip install of the bare flight stack and its numba cache: {time.monotonic() - t0:.1f} s")
     return venv
 
 
-def test_the_flight_stack_installs_and_runs_without_the_simulator(flightstack_alone, tmp_path):
+def _run(venv: Path, *cmd: str, cwd: Path, **env) -> subprocess.CompletedProcess:
+    return subprocess.run([str(venv / "bin" / cmd[0]), *cmd[1:]], cwd=cwd, env=_alone_env(**env),
+                          capture_output=True, text=True, timeout=120)
+
+
+def _one_line_naming(rc: int, stderr: str, extra: str) -> str:
+    """A missing extra: exit 2 and one line on stderr naming the extra to install, no traceback."""
+    lines = stderr.strip().splitlines()
+    assert rc == 2, (rc, stderr[-2000:])
+    assert len(lines) == 1 and "Traceback" not in stderr, stderr[-2000:]
+    assert f"pip install 'mlnn-ftsmc-flightstack[{extra}]'" in lines[0], lines[0]
+    return lines[0]
+
+
+#: in the bare venv, one process (each start there parses numpy and numba anew: no .pyc):
+#: which extras' packages are found, where companion is, and sim-bridge's commands that need an extra
+PROBE = """
+import contextlib, importlib.util, io, json, sys
+import companion, companion.app.fly, sim_bridge
+from sim_bridge.cli import main
+missing, runs = json.loads(sys.argv[1]), json.loads(sys.argv[2])
+out = {"found": {m: importlib.util.find_spec(m) is not None for m in missing}, "where": companion.__file__, "runs": {}}
+for name, argv in runs.items():
+    err = io.StringIO()
+    with contextlib.redirect_stderr(err):
+        out["runs"][name] = [main(argv), err.getvalue()]
+print(json.dumps(out))
+"""
+
+
+def test_the_bare_install_has_the_flight_stack_and_none_of_the_extras(flightstack_alone, tmp_path):
     venv = flightstack_alone
-    py = venv / "bin" / "python"
-    assert (venv / "bin" / "companion").exists()
-    assert not (venv / "bin" / "sim-bridge").exists()
-    probe = subprocess.run([str(py), "-c", "import companion.app.fly, companion.analysis.plots\n"
-                            "try:\n import sim_bridge\nexcept ImportError: print('no simulator')\n"
-                            "else: print('simulator at', sim_bridge.__file__)"],
-                           cwd=tmp_path, env=_alone_env(), capture_output=True, text=True, timeout=60)
-    assert probe.returncode == 0 and probe.stdout.strip() == "no simulator", probe.stdout + probe.stderr
-    r = subprocess.run([str(venv / "bin" / "companion"), "fly", "--help"], cwd=tmp_path, env=_alone_env(),
-                       capture_output=True, text=True, timeout=60)
+    assert (venv / "bin" / "companion").exists() and (venv / "bin" / "sim-bridge").exists()
+    runs = {"tune": ["tune", "--space", "case_c", "--out", str(tmp_path / "t")],
+            "train": ["train-observer", "--out", str(tmp_path / "m.npz")],
+            "sim": ["evaluate", "--scenario", "hover", "--out", str(tmp_path / "e")]}
+    probe = subprocess.run([str(venv / "bin" / "python"), "-c", PROBE, json.dumps(NOT_IN_THE_CORE), json.dumps(runs)],
+                           cwd=tmp_path, env=_alone_env(COMPANION_ROOT=str(ROOT)), capture_output=True, text=True,
+                           timeout=120)
+    assert probe.returncode == 0, probe.stderr[-3000:]
+    res = json.loads(probe.stdout)
+    assert res["found"] == {m: False for m in NOT_IN_THE_CORE}
+    assert res["where"].startswith(str(venv)), res["where"]     # the installed copy, not this checkout
+    # the commands that need an extra say which, before anything runs
+    assert "the tuner needs optuna" in _one_line_naming(*res["runs"]["tune"], "tune")
+    _one_line_naming(*res["runs"]["train"], "train")
+    assert "--no-plots" in _one_line_naming(*res["runs"]["sim"], "sim")
+    assert not (tmp_path / "e").exists() and not (tmp_path / "t").exists()    # nothing ran
+    r = _run(venv, "companion", "fly", "--help", cwd=tmp_path)
     assert r.returncode == 0 and "--link" in r.stdout, r.stderr
 
 
-def test_the_flight_stack_alone_flies_the_bridge_from_another_environment(flightstack_alone, tmp_path):
-    from test_companion_support import Processes, bridge_summary, free_udp_port, start_bridge
+def test_the_bare_install_flies_the_bridge(flightstack_alone, tmp_path):
+    """Both the companion and the bridge from the bare venv (`sim-bridge run` needs no extra);
+    the end-of-flight plots are skipped with one line, the flight and its exit code as ever."""
+    from test_companion_support import Processes, bridge_summary, free_udp_port
 
+    venv = flightstack_alone
     port = free_udp_port()
     log_dir = tmp_path / "companion"
     env = _alone_env(COMPANION_ROOT=str(ROOT))   # configs/ and models/ of this checkout
-    comp = subprocess.Popen([str(flightstack_alone / "bin" / "companion"), "fly", "--link", f"udpin://127.0.0.1:{port}",
-                             "--log", str(log_dir), "--no-plots", "--quiet", "--scenario", "hover",
+    comp = subprocess.Popen([str(venv / "bin" / "companion"), "fly", "--link", f"udpin://127.0.0.1:{port}",
+                             "--log", str(log_dir), "--quiet", "--scenario", "hover",
                              "--duration", "2", "--output", "rates", "--input-max-age", "1.0"],
                             cwd=tmp_path, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    bridge, _ = start_bridge([f"udpout://127.0.0.1:{port}"], tmp_path / "truth.npz", scenario="hover")
+    bridge = subprocess.Popen([str(venv / "bin" / "sim-bridge"), "run", "--scenario", "hover", "--lockstep",
+                               "--status-interval", "3600", "--link", f"udpout://127.0.0.1:{port}",
+                               "--log", str(tmp_path / "truth.npz")],
+                              cwd=tmp_path, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    ready = bridge.stdout.readline()
+    assert json.loads(ready)["event"] == "ready", ready + bridge.stderr.read()
     with Processes(comp, bridge) as pr:
         out, err = comp.communicate(timeout=180)
     assert comp.returncode == 0, err[-3000:]
     summary = json.loads((log_dir / "summary.json").read_text())
     assert summary["final_phase"] == "DONE" and summary["end_reason"] == "landed and disarmed"
     assert bridge_summary(pr.bridge_out)["counters"]["setpoints_flown"] >= 2 * 250
+    skipped = [line for line in err.splitlines() if "plots skipped" in line]
+    assert len(skipped) == 1 and "mlnn-ftsmc-flightstack[plot]" in skipped[0], err[-3000:]
+    assert (log_dir / "metrics.json").exists() and not list(log_dir.glob("*.png"))
+    assert "MSE (eq. 43)" in out
+    # companion plot wants matplotlib for its figures, and says so; the table alone needs nothing
+    r = _run(venv, "companion", "plot", str(log_dir), cwd=tmp_path, **env)
+    _one_line_naming(r.returncode, r.stderr, "plot")
+    r = _run(venv, "companion", "plot", str(log_dir), "--no-plots", cwd=tmp_path, **env)
+    assert r.returncode == 0 and "MSE (eq. 43)" in r.stdout, r.stderr[-3000:]
