@@ -514,7 +514,7 @@ def handler(args) -> int:
         try:
             session.start()
         except (Px4SitlError, SessionError) as exc:
-            print(f"px4-session: {exc}", file=sys.stderr)
+            say(f"px4-session: {exc}", file=sys.stderr)
             return 1
         say(f"px4-session: PX4 SITL {session.px4.dir} (pid {session.px4.pid}), bridge pid {session.bridge.pid}; "
             f"EKF aligned after {time.monotonic() - wall0:.1f} s wall; {len(session.params)} parameters set")

@@ -18,9 +18,10 @@ from typing import IO, Callable
 from companion.progress import Progress
 
 #: simulated seconds PX4 SITL's EKF2 takes to align on the bridge (start to the session's
-#: "EKF aligned"), and what a flight adds to its trajectory: the companion's take-off (1 m,
-#: settle) and the landing until PX4 disarms. Estimates, for the ETA only.
-EKF_ALIGN_S = 30.0
+#: "EKF aligned": 2 s in a nominal session, 2026-12-23), and what a flight adds to its
+#: trajectory: the companion's take-off (1 m, settle) and the landing until PX4 disarms.
+#: Estimates, for the ETA only.
+EKF_ALIGN_S = 5.0
 TAKEOFF_AND_LANDING_S = 20.0
 
 
