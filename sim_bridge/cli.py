@@ -24,6 +24,7 @@ NEEDS: dict[str, tuple[str, str, tuple[str, ...], str | None]] = {
     "evaluate": ("plotting", "sim", ("matplotlib",), "no_plots"),
     "demo": ("plotting", "sim", ("matplotlib",), None),
     "px4-session": ("plotting", "sim", ("matplotlib",), "no_plots"),
+    "px4-log": ("reading PX4's ULog", "sim", ("pyulog",), None),
     "tune": ("the tuner", "tune", ("optuna", "matplotlib"), None),
     "train-observer": ("training", "train", ("torch",), None),
 }
@@ -39,6 +40,8 @@ def check_extras(args) -> None:
         return
     hint = f"or --{unless.replace('_', '-')}" if unless else ""
     require(what, extra, *modules, hint=hint)
+    if args.command == "px4-log" and not args.no_plots:
+        require("plotting", "sim", "matplotlib", hint="or --no-plots")
     if args.command == "tune" and str(getattr(args, "storage", None) or "").startswith("postgresql"):
         # SQLAlchemy's driver for postgresql:// URLs, found only when the storage opens
         require("a PostgreSQL study", "tune", "psycopg")
