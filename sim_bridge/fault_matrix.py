@@ -6,7 +6,9 @@ with one fault switched on in flight, and what each side did is measured.
 Each run is three things on 127.0.0.1 free ports: ``sim-bridge run`` in **real time** (a fault
 is about time: in lockstep the companion is the vehicle's clock, so a lost ATTITUDE would stop
 the vehicle instead of letting it fly on, which no vehicle does), the relay in this process,
-and ``companion fly`` (the paper's circle, ``DURATION_S`` on it, then the landing). The link is
+and ``companion fly`` (the paper's circle, ``DURATION_S`` on it, then the landing), SCHED_FIFO
+where this process may (``RT_PRIORITY``: the companion as deployed, the bridge as the
+autopilot's own processor, the relay as the wire; ``--no-rt`` for default scheduling). The link is
 clean until the companion says it is flying; the fault is then switched on both ways (an
 outage starts 1 s later). Measured: the companion's exit and end reason, its safety trips,
 what the bridge (the emulated PX4) did (mode changes from its truth log, the offboard-loss
@@ -41,6 +43,31 @@ DURATION_S = 3.0
 INPUT_MAX_AGE_S = 0.25
 OUTAGE_START_S = 1.0        # after the companion says it is flying
 TIMEOUT_S = 150.0
+#: SCHED_FIFO priorities, where this process may use them (root or CAP_SYS_NICE): the companion
+#: as deployed (systemd/companion.service: FIFO 20), the bridge standing in for the autopilot's
+#: own processor (FIFO 10, as benchmarks/companion_cycle.py --rt), the relay, standing in for
+#: the wire, above both (it runs in this process, for the flight only). A real-time flight
+#: under default scheduling on a loaded machine is a flight through the machine's stalls: on
+#: the shared 2-core test machine at load 4-12 (2026-12-23) the clean link tripped the tilt
+#: check in 3 of 5 flights (cycle p99 18 ms), the tree of 2026-12-17 (96224b2) in 3 of 3.
+RT_PRIORITY = {"companion": 20, "bridge": 10, "relay": 30}
+
+
+def _fifo(priority: int):
+    return lambda: os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+
+
+def rt_permitted() -> bool:
+    """Whether this process may run SCHED_FIFO (it is left as it was)."""
+    if not hasattr(os, "sched_setscheduler"):
+        return False
+    policy, param = os.sched_getscheduler(0), os.sched_getparam(0)
+    try:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(1))
+    except OSError:
+        return False
+    os.sched_setscheduler(0, policy, param)
+    return True
 
 
 @dataclass(frozen=True)
@@ -85,9 +112,26 @@ async def _read_lines(stream, sink: list[str], needle: str, found: asyncio.Event
 
 
 async def fly_with_fault(fault: Fault, work: Path, seed: int = 1, duration_s: float = DURATION_S,
-                         extra_companion: tuple[str, ...] = ()) -> dict:
-    """One flight through the faulty link; the measured outcome (see the module docstring)."""
+                         extra_companion: tuple[str, ...] = (), rt: bool | None = None) -> dict:
+    """One flight through the faulty link; the measured outcome (see the module docstring).
+    ``rt``: SCHED_FIFO as :data:`RT_PRIORITY` (default: where permitted)."""
     work.mkdir(parents=True, exist_ok=True)
+    rt = rt_permitted() if rt is None else rt
+    saved_sched = (os.sched_getscheduler(0), os.sched_getparam(0)) if rt else None
+    if rt:
+        _fifo(RT_PRIORITY["relay"])()
+    try:
+        res = await _fly(fault, work, seed, duration_s, extra_companion, rt)
+    finally:
+        if saved_sched is not None:
+            os.sched_setscheduler(0, *saved_sched)
+    out = _measure(fault, *res)
+    out["scheduling"] = "SCHED_FIFO (companion 20, bridge 10, relay 30)" if rt else "default (SCHED_OTHER)"
+    return out
+
+
+async def _fly(fault: Fault, work: Path, seed: int, duration_s: float, extra_companion: tuple[str, ...],
+               rt: bool):
     p_relay, p_comp = free_udp_port(), free_udp_port()
     truth, log_dir = work / "truth.npz", work / "companion"
     rngs = [np.random.Generator(np.random.PCG64(s)) for s in np.random.SeedSequence(seed).spawn(2)]
@@ -107,13 +151,15 @@ async def fly_with_fault(fault: Fault, work: Path, seed: int = 1, duration_s: fl
         extra_companion = ("--config", str(cfg), *extra_companion)
     comp = await asyncio.create_subprocess_exec(
         sys.executable, "-m", "companion.cli", "fly", "--link", f"udpin://127.0.0.1:{p_comp}", "--log", str(log_dir),
-        "--no-plots", "--quiet", "--scenario", "nominal", "--duration", str(duration_s),
+        "--no-plots", "--no-evaluation", "--quiet", "--scenario", "nominal", "--duration", str(duration_s),
         "--input-max-age", str(INPUT_MAX_AGE_S), *extra_companion, cwd=str(REPO), env=env,
-        stdout=asyncio.subprocess.DEVNULL, stderr=asyncio.subprocess.PIPE)
+        stdout=asyncio.subprocess.DEVNULL, stderr=asyncio.subprocess.PIPE,
+        preexec_fn=_fifo(RT_PRIORITY["companion"]) if rt else None)
     bridge = await asyncio.create_subprocess_exec(
         sys.executable, "-m", "sim_bridge.cli", "run", "--scenario", "nominal", "--status-interval", "3600",
         "--link", f"udpout://127.0.0.1:{p_relay}", "--log", str(truth), cwd=str(REPO), env=env,
-        stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE)
+        stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.PIPE,
+        preexec_fn=_fifo(RT_PRIORITY["bridge"]) if rt else None)
     lines: list[str] = []
     flying = asyncio.Event()
     reader = asyncio.create_task(_read_lines(comp.stderr, lines, "companion: flight: flying", flying))
@@ -155,7 +201,7 @@ async def fly_with_fault(fault: Fault, work: Path, seed: int = 1, duration_s: fl
         if d.get("event") == "summary":
             bsum = d
             break
-    return _measure(fault, comp.returncode, lines, bsum, log_dir, truth, link_counters, t_on)
+    return comp.returncode, lines, bsum, log_dir, truth, link_counters, t_on
 
 
 def _measure(fault, rc, lines, bsum, log_dir: Path, truth: Path, relay_counters, t_on) -> dict:
@@ -249,13 +295,16 @@ def main(argv=None) -> int:
     ap.add_argument("--json", action="store_true", help="print each result as JSON too")
     ap.add_argument("--output", choices=("rates", "attitude", "actuators"), default=None,
                     help="the companion's output (default: its configuration's, rates)")
+    ap.add_argument("--no-rt", action="store_true",
+                    help="default scheduling even where SCHED_FIFO is permitted (see RT_PRIORITY)")
     args = ap.parse_args(argv)
     names = args.fault or list(FAULTS)
     base = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="fault_matrix_"))
     print(TABLE_HEADER)
     for n in names:
         extra = ("--output", args.output) if args.output else ()
-        r = asyncio.run(fly_with_fault(FAULTS[n], base / n, seed=args.seed, extra_companion=extra))
+        r = asyncio.run(fly_with_fault(FAULTS[n], base / n, seed=args.seed, extra_companion=extra,
+                                       rt=False if args.no_rt else None))
         print(table_row(r), flush=True)
         if args.json:
             print(json.dumps({k: v for k, v in r.items() if k != "companion_stderr_tail"}), flush=True)

@@ -1,6 +1,7 @@
 """The fault matrix (issue 14, item 2; docs/reliability.md has the table): the companion flies
 the bridge, in real time, through sim_bridge.faultlink with one fault switched on in flight,
-and each side keeps its promise. ~11 s of wall time per fault (a 3 s flight and its landing).
+and each side keeps its promise. ~10 s of wall time per fault (a 3 s flight and its landing),
+the processes SCHED_FIFO where this one may (sim_bridge.fault_matrix.RT_PRIORITY).
 
 What is promised, and checked:
 
@@ -25,11 +26,27 @@ from sim_bridge.fault_matrix import FAULTS, INPUT_MAX_AGE_S, fly_with_fault
 # observer's 0.5 s health limit once, cycle p99 6.4 ms, a fresh clone on a quiet machine)
 pytestmark = pytest.mark.realtime
 
-#: real time: the clean flight's true tracking RMS in FLY is 0.80 m (the NDI-FTSMC's take-off
-#: on the paper's circle, docs/control.md §6; 0.67 m before the PX4-mode down axis was softened
-#: for link delay, docs/reliability.md "Link delay"; 0.74-0.81 m over the matrix's rows that
-#: flew to the end, 2026-12-17); a fault the companion flies through must not make it much worse
-CLEAN_RMS_M = 0.80
+# The bounds, from 5 runs of every row (`python -m sim_bridge.fault_matrix`, seed 1, SCHED_FIFO
+# as fault_matrix.RT_PRIORITY, 2026-12-23, the shared 2-core machine at load 10.6-16.2; under
+# default scheduling at load 4-12 the clean link itself tripped the tilt check in 3 of 5
+# flights, and the tree of 2026-12-17 in 3 of 3). True tracking RMS in FLY [m], min-max:
+# clean 0.802-0.806, 5 % loss 0.815-0.816, 20 % loss 0.810-0.825 (sd 0.007), 20 ms delay
+# 0.792-0.796, corruption 0.801-0.807, duplicates 0.802-0.806, reordering 0.815-0.816;
+# max tilt 20.23-20.77 deg over them all (20 % loss: sd 0.17 deg). (The NDI-FTSMC's circle started from the ground,
+# `flight.takeoff: none`: docs/reliability.md.)
+#: a flight the companion flies through tracks as on the clean link: the largest of the rows'
+#: RMS (0.825) plus 4 sd of the noisiest row (20 % loss, 0.007 m), rounded up; the old bound
+#: was the clean RMS of one earlier run plus 0.1 m (0.90 m), the clean row never flown
+TRACK_RMS_MAX_M = 0.86
+#: ... and tilts as on it: 20.77 deg measured, plus 4 sd of 20 % loss (0.17 deg), rounded up
+TILT_MAX_DEG = 21.5
+#: COM_OF_LOSS_T (1 s) after the last setpoint the bridge flew, against the companion's trip
+#: stamped with its last sample: up to 3 samples (4 ms) already on their way when the outage
+#: began, one bridge period (4 ms) of quantisation the other way (measured 0.992-0.996 s)
+OFFBOARD_LOSS_AFTER_TRIP_S = (1.0 - 3 * 0.004, 1.0 + 0.004)
+#: the stale-input trip comes at the first cycle past the limit: the loop's watchdog wakes it
+#: every 1.5 periods (6 ms) without data (measured 1.5-5.2 ms past the 250 ms limit)
+STALE_TRIP_LATE_MS = 10.0
 
 
 def _fly(name, tmp_path):
@@ -39,11 +56,23 @@ def _fly(name, tmp_path):
 
 
 def _completed(r):
-    tail = r["companion_stderr_tail"]
+    tail = f"{r['scheduling']}\n{r['companion_stderr_tail']}"
     assert r["exit_code"] == 0 and r["end_reason"] == "landed and disarmed", tail
     assert r["safety_trips"] == {} and r["offboard_lost_at_s"] == [], tail
     assert r["truth_landed_disarmed"]
-    assert r["track_rms_m"] < CLEAN_RMS_M + 0.1, r["track_rms_m"]
+    assert r["track_rms_m"] <= TRACK_RMS_MAX_M, (r["track_rms_m"], r["scheduling"])
+    assert r["tilt_max_deg"] <= TILT_MAX_DEG, (r["tilt_max_deg"], r["scheduling"])
+
+
+def test_the_clean_link_is_flown_to_the_end_with_nothing_dropped_or_counted(tmp_path):
+    r = _fly("none", tmp_path)
+    _completed(r)
+    d, u = r["relay"]["down"], r["relay"]["up"]
+    assert all(d[k] == 0 for k in ("dropped_loss", "dropped_outage", "duplicated", "reordered", "corrupted_bytes"))
+    assert u["dropped_loss"] == u["dropped_outage"] == 0
+    ls = r["link_stats"]
+    assert ls.get("rx_bad_crc", 0) == ls.get("rx_parse_errors", 0) == 0
+    assert not any(k.startswith("stale") for k in r["rejected_messages"]), r["rejected_messages"]
 
 
 # 20 % only (the suite's time budget): 5 % is the same promise, weaker; its row is in the table
@@ -81,27 +110,37 @@ def test_a_2s_outage_trips_the_companion_and_px4_takes_its_offboard_loss_action(
     # the bridge: offboard lost COM_OF_LOSS_T after the last setpoint, which the companion sent
     # for the last sample it had (its trip is stamped with that sample's vehicle time)
     assert len(r["offboard_lost_at_s"]) == 1
-    assert r["offboard_lost_at_s"][0] - t_trip == pytest.approx(1.0, abs=0.02)
+    lo, hi = OFFBOARD_LOSS_AFTER_TRIP_S
+    assert lo <= r["offboard_lost_at_s"][0] - t_trip <= hi, (r["offboard_lost_at_s"], t_trip)
     names = [m for _, m in r["bridge_modes"]]
     assert names[-3:] == ["OFFBOARD", "POSCTL", "AUTO_LOITER"]     # COM_OBL_RC_ACT 0, then our hold
     assert any("ACCEPTED" in m for _, m in rest)                    # the retried hold request got through
     assert r["bridge_final_mode"] == "AUTO_LOITER" and r["bridge_armed"]
-    assert INPUT_MAX_AGE_S * 1e3 <= float(msg.split(" is ")[1].split(" ms")[0])
+    age_ms = float(msg.split(" is ")[1].split(" ms")[0])
+    assert INPUT_MAX_AGE_S * 1e3 < age_ms <= INPUT_MAX_AGE_S * 1e3 + STALE_TRIP_LATE_MS, msg
 
 
-@pytest.mark.parametrize("name", ["delay20", "delay100"])
-def test_delay_is_flown_through_or_handed_to_px4_hold(tmp_path, name):
-    """20 ms each way is flown to the end: until the PX4-mode gains of docs/reliability.md
-    ("Link delay") the NDI-FTSMC in rates mode oscillated to 45 deg on it (its vertical and
-    angle loops with 40 ms of dead time) and tripped. 100 ms each way is beyond what rates mode
-    flies (measured: a tilt trip at 45 deg): the companion must then trip and hand over, and
-    PX4's hold must have the vehicle."""
-    r = _fly(name, tmp_path)
-    tail = r["companion_stderr_tail"]
-    assert r["exit_code"] in ((0,) if name == "delay20" else (0, 3)), tail
+def test_20_ms_of_delay_each_way_is_flown_through(tmp_path):
+    """Until the PX4-mode gains of docs/reliability.md ("Link delay") the NDI-FTSMC in rates
+    mode oscillated to 45 deg on it (its vertical and angle loops with 40 ms of dead time) and
+    tripped (then: `3 safety: tilt 45.6 deg`, 55.5 deg peak)."""
+    r = _fly("delay20", tmp_path)
+    _completed(r)
+
+
+def test_100_ms_of_delay_each_way_trips_the_companion_and_px4_holds(tmp_path):
+    """100 ms each way (200 ms round trip) is beyond what rates mode flies (in-process it
+    oscillates from 64 ms of round trip, benchmarks/link_delay_margin.py): the companion's own
+    tilt check must trip and hand over to PX4's hold before PX4's offboard failsafe. Measured
+    in 5 of 5 runs (see the bounds above): tilt 45.0-45.9 deg, tripped at vehicle t 3.568-3.572 s, hold
+    ACCEPTED, AUTO_LOITER armed; the vehicle's peak tilt 62.9-63.1 deg, after the trip. The test
+    before accepted a landing as well (exit 0), which never happened."""
+    r = _fly("delay100", tmp_path)
+    tail = f"{r['scheduling']}\n{r['companion_stderr_tail']}"
+    assert r["exit_code"] == 3, tail
+    assert r["safety_trips"] == {"tilt": 1}, (r["safety_trips"], tail)        # its own check, not the guard's
+    (_, msg), *rest = r["safety_events"]
+    assert msg.startswith("tilt ") and "beyond the limit 45 deg" in msg and "HOLD" in msg, msg
+    assert rest and "ACCEPTED" in rest[-1][1], r["safety_events"]
     assert r["offboard_lost_at_s"] == [], r["bridge_modes"]      # the companion acted first
-    if r["exit_code"] == 0:
-        _completed(r)
-    else:
-        assert r["safety_events"] and "ACCEPTED" in r["safety_events"][-1][1], r["safety_events"]
-        assert r["bridge_final_mode"] == "AUTO_LOITER"
+    assert r["bridge_final_mode"] == "AUTO_LOITER" and r["bridge_armed"]
