@@ -5,7 +5,8 @@ PX4 extsim with firmware_params/px4_sitl_f450.params, EKF aligned), then in orde
 on the bridge's sensors; PX4's own takeoff / hold / land / auto-disarm; PX4's own position
 control flying a short stretch of the circle (the baseline, --flight px4-position); the
 companion's short flight on PX4's offboard port; both flights scored against the bridge's truth
-brought into PX4's frame (the truth log is written when the session stops).
+brought into PX4's frame (the truth log is written when the session stops); the two compared
+over the same stretch of the circle.
 PX4 uses fixed ports (UDP 14540, TCP 4560): one PX4 per network namespace.
 """
 
@@ -13,6 +14,8 @@ from __future__ import annotations
 
 import io
 import json
+import shutil
+import subprocess
 import sys
 
 import numpy as np
@@ -28,6 +31,43 @@ from sim_bridge.runner import FlightLog
 pytestmark = pytest.mark.px4
 
 TAKEOFF_ALT_M = 2.0
+
+# The bounds on the two short flights' true MSE (m^2, eq. 43 against the bridge's truth in PX4's
+# frame), from the measured spread: this module run in a network namespace on 2 cores shared with
+# other sessions and a CI run (load average 7.7-16.2), 2026-12-23, the companion under SCHED_FIFO
+# 20. The companion's 8 s (5 runs): x 8.05-9.24e-3, y 2.11-8.92e-3, z 2.4e-5-2.62e-4. PX4's
+# position control, 6 s (9 runs; it flies before the companion, so also the 4 runs in which the
+# companion failed, 3 without SCHED_FIFO and 1 with PX4's local position stream silent for 1 s):
+# x 6.49-6.78e-2, y 1.57e-3-1.99e-2 (one flight 1.99e-2, the others <= 2.84e-3), z 1.24-1.98e-3.
+# Over the common window, trajectory t in [0, 6) s (5 runs), the companion's x is 0.155-0.175 of
+# PX4's, x + y 0.15-0.34, z 0.019-0.166; y is not better (the companion behind in 4 of 5: 2.7-5.5x).
+# The circle's start dominates both: it asks 1.26 m/s east (x) at once of a vehicle holding its
+# first point. Margins: x, whose spread is a few % (sd ~4 % of the mean), gets ~30 % (companion)
+# and ~11 % (PX4, two-sided: PX4's own lag, within 4 % in every run); y and z, which vary 4-10x
+# from run to run (the wall clock), get 1.5-1.9x of the largest seen; the z ratio's bound is what
+# the two z bounds allow (5e-4 over PX4's lowest z, 1.24e-3, is 0.4).
+COMPANION_MSE_MAX = {"x": 1.2e-2, "y": 1.5e-2, "z": 5e-4}
+PX4_POSITION_MSE_MAX = {"x": 7.5e-2, "y": 3e-2, "z": 3e-3}
+PX4_POSITION_X_MSE_MIN = 5.5e-2
+COMPARE_WINDOW_S = (0.0, 6.0)
+COMPANION_OVER_PX4_X_MAX = 0.25            # measured 0.155-0.175
+COMPANION_OVER_PX4_XY_MAX = 0.5            # measured 0.15-0.34
+COMPANION_OVER_PX4_Z_MAX = 0.5             # measured 0.019-0.166
+
+
+def _rt_prefix() -> list[str]:
+    """``chrt -f 20``: the companion's scheduling as deployed (systemd/companion.service,
+    SCHED_FIFO 20), where this process may set it; else nothing. The companion flies on the wall
+    clock: with the default policy on 2 shared cores at load 10-11 its cycles took up to 20 ms
+    (p99 9-11 ms, against 0.5-0.8 ms under SCHED_FIFO) and it tripped its 45 deg tilt limit at the
+    circle's start or 4 s into it in 3 runs of 3 (2026-12-23)."""
+    chrt = shutil.which("chrt")
+    if chrt and subprocess.run([chrt, "-f", "20", "true"], capture_output=True).returncode == 0:
+        return [chrt, "-f", "20"]
+    return []
+
+
+RT_PREFIX = _rt_prefix()
 
 
 @pytest.fixture(scope="module")
@@ -93,9 +133,10 @@ def test_px4_position_control_flies_the_anchored_circle_and_lands(session):
 
 def test_companion_flies_px4_and_the_session_prints_the_mse_table(session):
     comp_dir = session.out_dir / "companion"
-    cmd = [sys.executable, "-m", "companion.cli", "fly", "--link", "udpin://0.0.0.0:14540", "--output", "rates",
-           "--trajectory", str(DEFAULT_TRAJECTORY), "--duration", "8", "--config", "configs/companion_px4_hil.yaml",
-           "--log", str(comp_dir), "--no-plots", "--quiet", "--input-max-age", "1.0"]
+    cmd = RT_PREFIX + [sys.executable, "-m", "companion.cli", "fly", "--link", "udpin://0.0.0.0:14540",
+                       "--output", "rates", "--trajectory", str(DEFAULT_TRAJECTORY), "--duration", "8",
+                       "--config", "configs/companion_px4_hil.yaml", "--log", str(comp_dir), "--no-plots", "--quiet",
+                       "--input-max-age", "1.0"]
     code = fly_companion(session, cmd)
     session.stop()                                                # the truth log is written now
     assert code == 0, (session.out_dir / "companion.out").read_text()[-2000:]
@@ -107,7 +148,11 @@ def test_companion_flies_px4_and_the_session_prints_the_mse_table(session):
     # PX4's local origin is where its EKF started: the nominal circle's start, 6 m north
     assert np.allclose(align["offset_ned_m"], [6.0, 0.0, 0.0], atol=0.3), align
     mse = metrics["mse"]["true"]
-    assert all(np.isfinite(mse[k]) and mse[k] < 1.0 for k in ("x", "y", "z")), mse
+    session.companion_dir = comp_dir
+    print(f"\ncompanion true MSE x, y, z (m^2, {metrics['mse']['samples']} cycles, "
+          f"{metrics['mse']['window_s']} s): " + ", ".join(f"{mse[a]:.3e}" for a in "xyz"))
+    assert 8.0 * 200 < metrics["mse"]["samples"] <= 8.0 * 250 + 1      # the FLY cycles, 8 s at ~250 Hz
+    assert all(np.isfinite(mse[a]) and mse[a] < COMPANION_MSE_MAX[a] for a in "xyz"), (mse, COMPANION_MSE_MAX)
 
     # the truth of both flights: PX4's own left the ground and landed; the companion's too
     truth = FlightLog.load(session.truth_path)
@@ -119,8 +164,9 @@ def test_companion_flies_px4_and_the_session_prints_the_mse_table(session):
     comp = t > ev["disarmed"] + 0.5
     assert (~ground[comp]).any() and ground[-1]
     # never beyond the companion's own tilt limit (45°, configs/companion.yaml; it would have
-    # handed over and exited 3): measured peaks 20° (this branch) and 32° (merged with main's
-    # companion take-off), both in the companion's take-off
+    # handed over and exited 3): measured peaks 23.2-23.9° (2026-12-23), at the circle's start
+    print(f"peak tilt (truth): {np.degrees(np.abs(truth['euler'][:, :2]).max()):.1f} deg, of the companion's "
+          f"flight {np.degrees(np.abs(truth['euler'][comp, :2]).max()):.1f} deg")
     assert np.degrees(np.abs(truth["euler"][:, :2]).max()) < 45.0
 
 
@@ -137,9 +183,13 @@ def test_px4_position_flight_is_scored_like_the_companion(session):
     mse = metrics["mse"]
     assert 6.0 * 200 < mse["samples"] <= 6.0 * 250 + 1                 # the FLY cycles, ~6 s at ~250 Hz
     assert all(np.isfinite(mse[m][a]) for m in ("true", "estimated") for a in ("x", "y", "z", "phi", "theta"))
-    # PX4's take-off logic leaves the ground late and the circle starts at 1.26 m/s: a lag, not
-    # a divergence (measured 6 s: true MSE x, y, z 0.03, 0.002, 0.03 m^2)
-    assert all(mse["true"][a] < 0.5 for a in ("x", "y", "z")), mse["true"]
+    # the circle starts at 1.26 m/s east of a vehicle holding its first point: PX4's lag
+    # (bounds and their runs: PX4_POSITION_MSE_MAX above)
+    true = mse["true"]
+    print(f"\nPX4 position true MSE x, y, z (m^2, {mse['samples']} cycles, {mse['window_s']} s): "
+          + ", ".join(f"{true[a]:.3e}" for a in "xyz"))
+    assert PX4_POSITION_X_MSE_MIN < true["x"] < PX4_POSITION_MSE_MAX["x"], true
+    assert all(true[a] < PX4_POSITION_MSE_MAX[a] for a in "yz"), (true, PX4_POSITION_MSE_MAX)
     # PX4's own AUTO_LAND put it down and it disarmed
     truth = FlightLog.load(session.truth_path)
     ev = json.loads((pos_dir / "summary.json").read_text())["events_t_s"]
@@ -147,3 +197,33 @@ def test_px4_position_flight_is_scored_like_the_companion(session):
     ground = np.asarray(truth["on_ground"], dtype=float).reshape(-1) > 0.5
     assert (~ground[(t > ev["armed"]) & (t < ev["land_cmd"])]).any()
     assert ground[(t > ev["land_cmd"]) & (t <= ev["disarmed"])][-1]
+
+
+def test_the_companion_tracks_closer_than_px4_position_control_in_x_and_z(session):
+    """The two flights of this session over the same stretch of the circle (trajectory t in
+    [0, 6) s, the PX4 flight's length): the companion's true MSE against PX4's own position
+    control's. x (east, where the circle starts at 1.26 m/s): the companion's is under a quarter
+    of PX4's; x + y and z under half; y alone is not asserted (the companion is behind in 4 of 5
+    runs). Runs and margins: COMPANION_OVER_PX4_* above."""
+    comp_dir = getattr(session, "companion_dir", None)
+    pos_dir = getattr(session, "px4_position_dir", None)
+    if comp_dir is None or pos_dir is None or not (pos_dir / "flight.npz").exists():
+        pytest.skip("one of the two flights was not flown or scored")
+    from companion.analysis.metrics import mse_table
+    from companion.flightlog import FlightLog as CompanionLog
+
+    m = {}
+    for name, d in (("companion", comp_dir), ("px4_position", pos_dir)):
+        w = mse_table(CompanionLog.load(d / "flight.npz"), *COMPARE_WINDOW_S)
+        assert w["window_s"][0] < 0.01 and w["window_s"][1] > COMPARE_WINDOW_S[1] - 0.01, w["window_s"]
+        assert 6.0 * 200 < w["samples"] <= 6.0 * 250 + 1
+        m[name] = w["true"]
+        print(f"{name} t in {list(COMPARE_WINDOW_S)} s: true MSE x, y, z "
+              + ", ".join(f"{w['true'][a]:.3e}" for a in "xyz") + f" ({w['samples']} cycles)")
+    c, p = m["companion"], m["px4_position"]
+    ratio = {"x": c["x"] / p["x"], "xy": (c["x"] + c["y"]) / (p["x"] + p["y"]), "z": c["z"] / p["z"],
+             "y": c["y"] / p["y"]}
+    print("companion / PX4: " + ", ".join(f"{k} {v:.3f}" for k, v in ratio.items()))
+    assert ratio["x"] < COMPANION_OVER_PX4_X_MAX, ratio
+    assert ratio["xy"] < COMPANION_OVER_PX4_XY_MAX, ratio
+    assert ratio["z"] < COMPANION_OVER_PX4_Z_MAX, ratio

@@ -12,6 +12,8 @@ from __future__ import annotations
 import csv
 import json
 import math
+import shutil
+import subprocess
 import sys
 import time
 
@@ -25,6 +27,17 @@ pytestmark = pytest.mark.px4
 RIG_PARAMS = REPO / "firmware_params" / "px4_pixhawk6x_f450_rig_fsi6.params"
 STICKS = REPO / "configs" / "sticks" / "rig_px4_switch_kill.yaml"
 ROLL_T, SWITCH_T, KILL_T = 1.0, 4.0, 5.0     # after PX4 first armed (the stick file)
+
+
+def _rt_prefix() -> list[str]:
+    """``chrt -f 20``: the companion's scheduling as deployed (systemd/companion.service,
+    SCHED_FIFO 20), where this process may set it; else nothing. The companion flies on the wall
+    clock: with the default policy on 2 shared cores at load 10-13 its cycles took 2-17 ms and the
+    roll step oscillated (to -8, -21 and +-30 deg) in 3 runs of 4 (2026-12-23)."""
+    chrt = shutil.which("chrt")
+    if chrt and subprocess.run([chrt, "-f", "20", "true"], capture_output=True).returncode == 0:
+        return [chrt, "-f", "20"]
+    return []
 
 
 def _listener(px4, topic: str) -> dict[str, str]:
@@ -46,7 +59,7 @@ def test_px4_takes_the_rig_rc_its_mode_switch_ends_the_companion_flight_and_the_
         comp_dir = tmp_path / "companion"
         cfg = tmp_path / "companion.yaml"
         cfg.write_text((REPO / "configs" / "companion_px4_hil.yaml").read_text() + "flight:\n  end_wait_s: 3.0\n")
-        code = fly_companion(s, [sys.executable, "-m", "companion.cli", "fly", "--rig", "--link",
+        code = fly_companion(s, _rt_prefix() + [sys.executable, "-m", "companion.cli", "fly", "--rig", "--link",
                                  "udpin://0.0.0.0:14540", "--output", "rates", "--arming", "auto", "--duration", "30",
                                  "--config", str(cfg), "--log", str(comp_dir), "--no-plots", "--quiet",
                                  "--input-max-age", "1.0"])
@@ -109,6 +122,23 @@ def test_px4_takes_the_rig_rc_its_mode_switch_ends_the_companion_flight_and_the_
     print(format_rig_table(m))
     print("\n".join(line for line in px4_log.splitlines() if "[commander]" in line or "[failsafe]" in line
                     or "health_and_arming" in line)[-1500:])
-    for a in ("phi", "theta"):
-        # PX4's EKF attitude (ATTITUDE) against the truth: within (1 deg)^2
-        assert m["mse_rad2"][a]["meas_vs_true"] < 3e-4, m["mse_rad2"]
+    mse = m["mse_rad2"]
+    print("rig figures: " + json.dumps({a: {k: mse[a][k] for k in ("ref_vs_meas", "meas_vs_true")}
+                                         for a in ("phi", "theta", "psi")}))
+    assert 3.0 * 200 < m["samples"] <= 3.0 * 250 + 1 and abs(m["duration_s"] - 3.0) < 0.1, m   # FLY: ~3 s at 250 Hz
+    # The bounds (rad^2) from the measured spread: 5 runs on 2 cores shared with other sessions and
+    # a CI run (load average 10.4-16.2), 2026-12-23, four with the companion under SCHED_FIFO 20 and
+    # one (the first) without. Over the 3.0 s flown (the 10 deg roll step 1 s after arming, held,
+    # the step back to 0 at the switch):
+    # * ref - meas, phi: 1.55-1.93e-3 (FIFO), 2.57e-3 (default policy): the step's rise and
+    #   overshoot (to 11.9 deg) through PX4's rate loop; bound 3e-3 (1.2x the largest seen).
+    #   theta and psi have no step: 2e-8-1.6e-6, not asserted.
+    # * meas - true (PX4's EKF attitude, ATTITUDE, against the bridge's truth at the same vehicle
+    #   time): phi 1.1e-6-4.7e-5 (the largest: 2.4 deg for 0.1 s in the step back at 2.3 rad/s;
+    #   the others <= 2.6e-6), theta 3.7e-8-1.0e-6, psi 1.3e-6-4.1e-6 ((0.12 deg)^2). Bounds
+    #   1e-4, 5e-6 and 1e-5: about 2x (phi, psi) and 5x (theta) the largest seen, well under the
+    #   old bound (1 deg)^2 = 3e-4. PX4's heading is the one the magnetic field sets: the
+    #   emulated bridge's field (declination 4.0 deg against PX4's model's 3.38) costs ~(0.6 deg)^2.
+    assert mse["phi"]["ref_vs_meas"] < 3e-3, mse
+    for a, bound in (("phi", 1e-4), ("theta", 5e-6), ("psi", 1e-5)):
+        assert mse[a]["meas_vs_true"] < bound, (a, mse)
