@@ -45,23 +45,59 @@ EXCEPTIONS = {
                   "the events protocol); the bridge says why it refused something in a STATUSTEXT",
     "heartbeat_interval": "PX4 answers SET_MESSAGE_INTERVAL for HEARTBEAT with FAILED and stays at 1 Hz; "
                           "the bridge accepts it (its lockstep tests watch modes per control period)",
-    "attitude_4ms": "SET_MESSAGE_INTERVAL 4 ms: PX4 gives 224-227 Hz (its mavlink thread), the bridge 250 Hz "
+    "attitude_4ms": "SET_MESSAGE_INTERVAL 4 ms: PX4 gives 224-249 Hz (its mavlink thread), the bridge 250 Hz "
                     "(once per 4 ms control period)",
-    "takeoff": "on the same plant the emulated takeoff lifts off 1.4 s before PX4 (4.65 against 6.0 s after "
-               "arming) and reaches Hold 2 s sooner: PX4's TakeoffHandling/land detector hold the thrust "
-               "back longer than the emulation's ramp; not modelled yet",
+    "takeoff": "on the same plant the emulated takeoff lifts off 1.4 s before PX4 (4.65 against 6.05-6.1 s "
+               "after arming) and reaches Hold 2 s sooner: PX4's TakeoffHandling/land detector hold the "
+               "thrust back longer than the emulation's ramp; not modelled yet",
 }
 
-TOL_MODE_S = 1.5         # a mode change seen at the 1 Hz heartbeat (up to 1 s late on both) + margin
-#: exception "takeoff": how much sooner than PX4 the bridge lifts off / reaches Hold (measured 1.4 / 2.0 s)
-LIFTOFF_LEAD_S = (0.5, 2.0)
-HOLD_LEAD_S = (0.5, 3.0)
-TOL_REPOSITION_S = 1.5
-TOL_RTL_S = 6.0
-#: the bridge lands and disarms sooner than PX4: PX4's land detector also waits for its thrust
-#: to wind down after touchdown; the bridge holds the plant's ground contact LNDMC_TRIG_TIME only
-LAND_SHORTFALL_MAX_S = 7.0
-TOL_SPEED_M_S = 0.35
+# The flight's bounds (test_takeoff_timing_matches .. test_return_and_land_profile_match) come
+# from RUNS runs of this module on 2026-12-23 (`ip netns exec NS python -m pytest
+# tests/test_px4_differential.py`, load average 7-12 on the 2 shared cores): PX4 flies the
+# bridge's plant in lockstep, so its timings are its own whatever the load and repeat to a few
+# position samples; the bridge (2x real time, no lockstep for this script) repeats as closely.
+# Each band is the measured min..max of (bridge - PX4) -- PX4's spread and the bridge's together,
+# around the documented, known bridge-PX4 difference -- widened by a margin of about one
+# sample period of what is timed: LOCAL_POSITION_NED comes at 30 Hz on both (0.033 s on each,
+# so 0.1 s on a difference of two), speeds and Return times are rounded to 0.1 by the probe.
+# The old emulations (docs/bridge.md, "Where it differs") fall outside: XY_BRAKE_FRACTION 0.2
+# (reposition 7.8 s at 3.9 m/s), the land detector's 0.3 s before LNDMC_TRIG_TIME (disarms
+# 0.7 s sooner).
+RUNS = 5
+
+#: exception "takeoff": how much sooner than PX4 the bridge lifts off (0.3 m above the ground)
+#: and reaches Hold (seen in the 1 Hz HEARTBEAT), s, both takeoffs: measured 1.39-1.46 and
+#: 1.98-2.10 (PX4 6.05-6.10 / 8.95-8.98 s after arming, the bridge 4.64-4.66 / 6.88-6.99);
+#: margin 0.15 s: two position samples, and the bridge's NAV_TAKEOFF came up to 0.17 s after the
+#: arming ack on its clock under load (0.01-0.05 s otherwise; it runs at 2x the wall clock)
+LIFTOFF_LEAD_S = (1.25, 1.6)
+HOLD_LEAD_S = (1.85, 2.25)
+#: bridge - PX4, peak climb rate in the takeoffs (m/s; measured +0.03..+0.04: PX4 0.76-0.77, the
+#: bridge 0.80) and the height 3 s after Hold (m; +0.09..+0.10: PX4 2.39-2.40, the bridge 2.49);
+#: margins 0.05 m/s (PX4's EKF velocity, the probe rounds to 0.01) and 0.1 m (PX4's altitude estimate)
+CLIMB_DIFF_M_S = (-0.02, 0.09)
+ALT_3S_DIFF_M = (0.0, 0.2)
+#: bridge - PX4, the 15 m reposition: to 0.5 m and < 0.3 m/s (s; measured -0.43..-0.37: PX4
+#: 7.02-7.09, the bridge 6.65-6.67; margin 0.15 s as the takeoff's), its peak ground speed (m/s;
+#: -0.3 in every run: PX4 5.0, the bridge 4.7, rounded to 0.1 by the probe, hence 0.15). The
+#: braking before 2556c52 (XY_BRAKE_FRACTION 0.2) took 7.8 s at 3.9 m/s
+REPOSITION_DIFF_S = (-0.58, -0.22)
+REPOSITION_SPEED_DIFF_M_S = (-0.45, -0.15)
+#: how much sooner than PX4 the bridge is disarmed after a Return from 15 m away / over home (s;
+#: 3.6 and 1.0 in every run: PX4 47.9 / 8.0 s, the bridge 44.3 / 7.0 s, rounded to 0.1 by the
+#: probe and seen in the 1 Hz HEARTBEAT; margin 0.25 s). PX4's land detector also waits for its
+#: thrust to wind down after touchdown; the bridge holds the plant's ground contact
+#: LNDMC_TRIG_TIME (1 s) only: its 0.3 s before 69647f6 disarmed 0.7 s sooner
+RTL_LEAD_S = (3.35, 3.85)
+HOME_LEAD_S = (0.75, 1.25)
+#: bridge - PX4, the land descent's median speed over 5-9 m above the ground (m/s; measured
+#: +0.032..+0.035: PX4 1.018-1.022, the bridge 1.050-1.057; margin 0.05)
+DESCENT_5_9_DIFF_M_S = (-0.02, 0.09)
+
+
+def _within(value: float, band: tuple[float, float], what: str) -> None:
+    assert band[0] <= value <= band[1], f"{what}: {value:.3f} outside {band}"
 
 
 OUT = Path(__file__).resolve().parents[1] / "out"
@@ -144,9 +180,18 @@ def test_stream_rates_match(px4, bridge):
     p, b = px4["probe"], bridge["probe"]
     for name, hz in p["rates_hz"].items():
         assert b["rates_hz"][name] == pytest.approx(hz, rel=0.1, abs=0.6), name
-    # exception attitude_4ms
-    assert 200.0 <= p["attitude_hz_at_4ms"] <= 250.0               # 226.5 measured
-    assert 245.0 <= b["attitude_hz_at_4ms"] <= 251.0
+    # exception attitude_4ms: messages counted per vehicle second over 2 s. At most one per 4 ms
+    # on either (+1 Hz for the window's ends). Measured 2026-12-23 over RUNS runs: PX4 240.5-249,
+    # the bridge 249.5-250 (224.5-227 on 2026-12-17). A count shows only what the client got:
+    # under load (13 on 2 cores) the client lost a burst of ATTITUDE (a 76 ms gap on the vehicle
+    # clock, 241 Hz, though the bridge sends every period: late, it ticks back to back and skips
+    # time only beyond 0.25 s), so a run whose client saw a gap over 50 ms in its 100 Hz ATTITUDE
+    # does not bound the rate from below.
+    assert p["attitude_hz_at_4ms"] <= 251.0 and b["attitude_hz_at_4ms"] <= 251.0
+    if px4["attitude_gaps"]["over_50ms"] == 0:
+        assert p["attitude_hz_at_4ms"] >= 220.0
+    if bridge["attitude_gaps"]["over_50ms"] == 0:
+        assert b["attitude_hz_at_4ms"] >= 245.0
     assert b["attitude_hz_default_again"] == pytest.approx(p["attitude_hz_default_again"], rel=0.05)
 
 
@@ -185,38 +230,44 @@ def test_takeoff_timing_matches(px4, bridge):
     for leg in ("takeoff", "takeoff2"):
         p, b = px4["flight"][leg], bridge["flight"][leg]
         # exception "takeoff": the bridge lifts off and reaches Hold sooner, by a measured lead
-        assert LIFTOFF_LEAD_S[0] <= p["to_liftoff_s"] - b["to_liftoff_s"] <= LIFTOFF_LEAD_S[1], leg
-        assert HOLD_LEAD_S[0] <= p["to_hold_s"] - b["to_hold_s"] <= HOLD_LEAD_S[1], leg
-        assert b["max_climb_m_s"] == pytest.approx(p["max_climb_m_s"], abs=TOL_SPEED_M_S), leg
+        _within(p["to_liftoff_s"] - b["to_liftoff_s"], LIFTOFF_LEAD_S, f"{leg}: lift-off lead")
+        _within(p["to_hold_s"] - b["to_hold_s"], HOLD_LEAD_S, f"{leg}: Hold lead")
+        _within(b["max_climb_m_s"] - p["max_climb_m_s"], CLIMB_DIFF_M_S, f"{leg}: peak climb, bridge - PX4")
     p, b = px4["flight"]["takeoff"], bridge["flight"]["takeoff"]
-    assert b["alt_3s_later_m"] == pytest.approx(p["alt_3s_later_m"], abs=0.5)
+    _within(b["alt_3s_later_m"] - p["alt_3s_later_m"], ALT_3S_DIFF_M, "height 3 s after Hold, bridge - PX4")
 
 
 def test_reposition_timing_matches(px4, bridge):
     p, b = px4["flight"]["reposition"], bridge["flight"]["reposition"]
-    assert b["to_0p5m_s"] == pytest.approx(p["to_0p5m_s"], abs=TOL_REPOSITION_S)
-    assert b["max_ground_speed_m_s"] == pytest.approx(p["max_ground_speed_m_s"], abs=0.5)
-    assert abs(b["alt_change_m"]) < 0.5 and abs(p["alt_change_m"]) < 0.5     # altitude NaN = keep
-    assert abs(b["yaw_change_deg"]) < 30 and abs(p["yaw_change_deg"]) < 30   # yaw NaN = keep (PX4: 10-19°)
+    _within(b["to_0p5m_s"] - p["to_0p5m_s"], REPOSITION_DIFF_S, "reposition time, bridge - PX4")
+    _within(b["max_ground_speed_m_s"] - p["max_ground_speed_m_s"], REPOSITION_SPEED_DIFF_M_S,
+            "reposition peak ground speed, bridge - PX4")
+    # PX4 reaches MPC_XY_CRUISE (5 m/s, its default; not in px4_sitl_f450.params) and does not exceed it
+    assert p["max_ground_speed_m_s"] == pytest.approx(5.0, abs=0.15)
+    # altitude NaN = keep, yaw NaN = keep (measured: 0.0 m on both; yaw 0-1 deg here, 10-19 deg on SIH)
+    assert abs(b["alt_change_m"]) < 0.2 and abs(p["alt_change_m"]) < 0.2
+    assert abs(b["yaw_change_deg"]) < 5 and abs(p["yaw_change_deg"]) < 5
 
 
 def test_return_and_land_profile_match(px4, bridge):
     p, b = px4["flight"], bridge["flight"]
-    assert b["rtl"]["max_alt_m"] == pytest.approx(p["rtl"]["max_alt_m"], abs=1.5)    # RTL_RETURN_ALT
-    assert b["rtl"]["to_disarm_s"] == pytest.approx(p["rtl"]["to_disarm_s"], abs=TOL_RTL_S)
+    # RTL_RETURN_ALT (30 m, PX4's default): both climb to it (30.0 measured on both)
+    assert b["rtl"]["max_alt_m"] == pytest.approx(30.0, abs=0.3) and p["rtl"]["max_alt_m"] == pytest.approx(30.0, abs=0.3)
+    _within(p["rtl"]["to_disarm_s"] - b["rtl"]["to_disarm_s"], RTL_LEAD_S, "Return to disarmed, PX4 - bridge")
     # over home: no climb (the climb, not the height: PX4's estimate has drifted by the second flight)
-    assert b["rtl_at_home"]["climb_m"] < 0.5 and p["rtl_at_home"]["climb_m"] < 0.5
-    shortfall = p["rtl_at_home"]["to_disarm_s"] - b["rtl_at_home"]["to_disarm_s"]
-    assert -1.0 <= shortfall <= LAND_SHORTFALL_MAX_S
-    # the land descent: MPC_Z_VEL_MAX_DN high up, slowing between MPC_LAND_ALT1 and ALT2. Below
-    # 5 m PX4's altitude estimate drifts by decimetres near touchdown (its "speed" there reads
-    # 0.2-0.7 m/s from run to run), so that band is not compared.
-    assert b["descent_m_s"]["12-25m"] == pytest.approx(p["descent_m_s"]["12-25m"], abs=TOL_SPEED_M_S)
+    assert b["rtl_at_home"]["climb_m"] < 0.3 and p["rtl_at_home"]["climb_m"] < 0.3
+    _within(p["rtl_at_home"]["to_disarm_s"] - b["rtl_at_home"]["to_disarm_s"], HOME_LEAD_S,
+            "Return over home to disarmed, PX4 - bridge")
+    # the land descent: MPC_Z_VEL_MAX_DN (1.5 m/s) high up on both, slowing between MPC_LAND_ALT1
+    # and ALT2. Below 5 m PX4's altitude estimate drifts by decimetres near touchdown (its "speed"
+    # there reads 0.2-0.7 m/s from run to run), so that band is not compared.
+    assert b["descent_m_s"]["12-25m"] == pytest.approx(1.5, abs=0.05)
+    assert p["descent_m_s"]["12-25m"] == pytest.approx(1.5, abs=0.05)
 
     def mean_5_to_9(rec):
         v = [rec["descent_profile_m_s"][f"{k}-{k + 1}m"] for k in range(5, 9)]
         return sum(v) / len(v)
-    assert mean_5_to_9(b) == pytest.approx(mean_5_to_9(p), abs=0.45)      # PX4: 0.71-0.92
+    _within(mean_5_to_9(b) - mean_5_to_9(p), DESCENT_5_9_DIFF_M_S, "land descent over 5-9 m, bridge - PX4")
     assert mean_5_to_9(b) < b["descent_m_s"]["12-25m"] - 0.3 and mean_5_to_9(p) < p["descent_m_s"]["12-25m"] - 0.3
 
 
@@ -268,28 +319,31 @@ def test_mavsdk_mission_on_px4_is_flown_by_the_companion(hil, tmp_path):
     print("mission on PX4 (HIL):", r.stdout[-1500:], file=sys.stderr)
 
 # ------------------------------------------------------------------ the inner loops
-# (was tests/test_px4_loops.py, which started a PX4 SIH of its own; it shares this module's.)
-# The bridge's emulated PX4 inner loops against real PX4 v1.15 (SIH, F450 plant).
-# 
-# One PX4 SIH for the module flies sim_bridge.loop_response.STEP_SEQUENCE (attitude steps of
-# ±15° roll/pitch and 30° yaw, body-rate doublets of ±1.5 rad/s roll/pitch and ±1 rad/s yaw, in
-# OFFBOARD through SET_ATTITUDE_TARGET); ``sim-bridge run --lockstep`` flies the same on the
-# same plant (configs/vehicle/f450_sih.yaml). Tolerances from measurement (docs/bridge.md
-# "inner loops vs PX4"), mean rise time per axis, bridge / PX4:
-# 
-# * PX4 itself varies from run to run (SIH in real time on a shared machine): roll 201-216 ms,
-#   pitch 203-211, yaw 630-656 (three runs), p 60, q 63-64, r 79-80 (two runs);
-# * the emulation now: roll 219, pitch 215, yaw 646, p 56, q 60, r 75 (deterministic);
-# * the emulation before PX4's allocator and gyro filters: roll 189, pitch 188, yaw 494, p 87,
-#   q 88, r 173.
-# 
-# So yaw steps within 12 % and rate steps within 25 % separate the two (before: yaw −22..−25 %,
-# rates +37..+120 %; now: within 9 %); roll/pitch attitude steps get 15 %, a sanity bound only
-# (before was −6..−12 %, inside PX4's own spread); 20 % since PX4 was seen at 189 ms.
-
-# roll/pitch 20 %: PX4's own spread now reaches the emulation's 219/215 ms by 16 % (a quiet CI
-# run of 2026-12-17: PX4 roll 189, pitch 191 ms; earlier runs 201-216)
-RISE_TOL = {"roll": 0.2, "pitch": 0.2, "yaw": 0.12, "p": 0.25, "q": 0.25, "r": 0.25}   # of PX4's
+# The bridge's emulated PX4 inner loops against real PX4 v1.15: the module's PX4 (HIL, lockstep,
+# at 1x: the step client answers every ATTITUDE on the wall clock) flies
+# sim_bridge.loop_response.STEP_SEQUENCE on the bridge's f450_sih plant (attitude steps of +-15 deg
+# roll/pitch and 30 deg yaw, body-rate doublets of +-1.5 rad/s roll/pitch and +-1 rad/s yaw, in
+# OFFBOARD through SET_ATTITUDE_TARGET); ``sim-bridge run --lockstep`` flies the same on the same
+# plant with the emulated loops.
+#
+# Measured over RUNS runs of this module on 2026-12-23 (load 7-16 on 2 cores), mean rise time per
+# axis in ms, PX4 / bridge: roll 193-205 / 219, pitch 189-204 / 215, yaw 622-634 / 646, p 55-56 /
+# 56, q 56-57 / 60, r 75-77 / 75. The bridge repeats to the ms (lockstep); PX4 moves by up to
+# three ATTITUDE samples from run to run (its client answers each ATTITUDE on the wall clock).
+# The bands are the measured min..max of (bridge - PX4) widened by RISE_MARGIN_MS, one ATTITUDE
+# sample of PX4's (4.0-4.5 ms: 224-250 Hz when asked for 250) on each side. The emulation
+# before PX4's allocator (companion.mixer's normalisation: 0.71x PX4's roll/pitch torque, 0.5x its
+# yaw torque) falls outside them (docs/bridge.md, "Inner loops vs PX4").
+RISE_MARGIN_MS = 4.5
+#: bridge - PX4 mean rise time per axis (ms): measured roll +14..+26, pitch +11..+26, yaw
+#: +12..+24, p 0..+1, q +3..+4, r -2..0
+RISE_DIFF_MS = {axis: (lo - RISE_MARGIN_MS, hi + RISE_MARGIN_MS) for axis, (lo, hi) in
+                {"roll": (14, 26), "pitch": (11, 26), "yaw": (12, 24), "p": (0, 1), "q": (3, 4), "r": (-2, 0)}.items()}
+#: RMS difference of each step's response (fraction of the step), a sanity bound: PX4's
+#: wall-clock timing of the steps scatters it from run to run (measured over the runs: attitude
+#: steps 0.006-0.039, rate steps 0.030-0.118); the maximum + 25 %. The rise bands carry the comparison.
+RMS_DIFF_MAX_ATTITUDE = 0.05
+RMS_DIFF_MAX_RATE = 0.15
 
 
 @pytest.fixture(scope="module")
@@ -311,19 +365,24 @@ def test_rise_times_per_axis_match_px4(recordings):
     rp, rb = lr.mean_rise_by_axis(lr.step_metrics(px4)), lr.mean_rise_by_axis(lr.step_metrics(bridge))
     report = {k: (round(rp[k] * 1000), round(rb[k] * 1000)) for k in rp}
     _save("loops_rise_ms", report)          # {axis: (PX4, bridge)}
-    for axis, tol in RISE_TOL.items():
-        assert abs(rb[axis] / rp[axis] - 1.0) < tol, f"{axis}: rise ms PX4/bridge {report}"
+    diff = dict(lr.response_difference(px4, bridge))
+    _save("loops_steps", {a.name: {"rise_ms": (round(a.rise_s * 1000, 1), round(b.rise_s * 1000, 1)),
+                                   "steady_error": (round(a.steady_error, 3), round(b.steady_error, 3)),
+                                   "rms_diff": round(diff[a.name], 4)}
+                          for a, b in zip(lr.step_metrics(px4), lr.step_metrics(bridge))})
+    for axis, band in RISE_DIFF_MS.items():
+        _within((rb[axis] - rp[axis]) * 1000, band, f"{axis}: mean rise, bridge - PX4 (ms; PX4, bridge: {report})")
 
 
 def test_responses_agree_step_by_step(recordings):
     px4, bridge = recordings
     diff = dict(lr.response_difference(px4, bridge))
     for m in lr.step_metrics(bridge):
-        # a sanity bound, measured: 0.008-0.02 of the step on attitude, 0.04-0.125 on rates (PX4's
-        # gyro noise); the emulation before was 0.015-0.035 and 0.045-0.2
-        limit = 0.04 if m.name.split()[0] in ("roll", "pitch", "yaw") else 0.2
+        limit = RMS_DIFF_MAX_ATTITUDE if m.name.split()[0] in ("roll", "pitch", "yaw") else RMS_DIFF_MAX_RATE
         assert diff[m.name] < limit, f"{m.name}: RMS difference {diff[m.name]:.3f} of the step"
     for a, b in zip(lr.step_metrics(px4), lr.step_metrics(bridge)):
         assert math.isfinite(a.rise_s) and math.isfinite(b.rise_s), (a, b)
-        # steady error: both track (deg on attitude, rad/s on rates)
-        assert abs(b.steady_error) < (0.5 if "deg" in b.name else 0.15), b
+        # steady error over the step's last 0.2 s (deg on attitude, rad/s on rates): the same on
+        # both, measured within 0.005-0.009 deg and 0.001-0.002 rad/s of each other (largest on
+        # either: 0.12 deg, 0.08 rad/s, the 0.4 s rate steps not quite settled); bound ~3-5x that
+        assert abs(b.steady_error - a.steady_error) < (0.03 if "deg" in b.name else 0.01), (a, b)
