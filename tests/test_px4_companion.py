@@ -28,8 +28,12 @@ FLY_S = 10.0
 def _px4_landed_after_each_test(px4_sih_pool):
     """A failed flight test leaves PX4 armed in its HOLD; the next would be refused ("already
     armed") and fail for that, not for itself. So after each test PX4 is landed and disarmed
-    (NAV_LAND from its GCS port, then its disarm awaited on the heartbeat), as the killed test
-    does."""
+    (NAV_LAND from its GCS port, sent again every 5 s, then its disarm awaited on the
+    heartbeat); if it is still armed 90 s later the PX4 is stopped, and the next test gets a
+    new one (Px4SihPool). The 90 s are a deadline of the loop itself, not an asyncio.wait_for
+    around it: on Python 3.11 wait_for's cancellation is lost when the inner await completes at
+    the same instant, which PX4's heartbeat stream made happen, and the teardown waited for
+    ever (2026-12-23: twice, after a flight ended by a stale stream at load 12-17)."""
     yield
     px4_sih = px4_sih_pool.px4          # the one the test used (it may have started a new one)
     if px4_sih is None or "disarmed" in px4_sih.cmd("commander", "status").lower():
@@ -39,20 +43,27 @@ def _px4_landed_after_each_test(px4_sih_pool):
     from companion.link import MavlinkLink
     from sim_bridge.px4_sitl import GCS_UDP_PORT
 
-    async def land():
+    async def land() -> bool:
         gcs = await MavlinkLink.open(f"udpin://127.0.0.1:{GCS_UDP_PORT}", source_system=255, source_component=190)
         try:
+            loop = asyncio.get_running_loop()
+            deadline = loop.time() + 90.0
+            next_cmd = 0.0
             nan = float("nan")
-            gcs.send(gcs.mav.command_long_encode(1, 1, 21, 0, 0, 0, 0, nan, nan, nan, nan))
-            while True:
-                m = await gcs.recv_match("HEARTBEAT", 60, condition=lambda h: h.get_srcComponent() == 1)
-                assert m is not None, "PX4 went silent while landing after the test"
-                if not m.base_mode & 128:
-                    return
+            while (now := loop.time()) < deadline:
+                if now >= next_cmd:
+                    gcs.send(gcs.mav.command_long_encode(1, 1, 21, 0, 0, 0, 0, nan, nan, nan, nan))
+                    next_cmd = now + 5.0
+                m = await gcs.recv_match("HEARTBEAT", min(5.0, deadline - now),
+                                         condition=lambda h: h.get_srcComponent() == 1)
+                if m is not None and not m.base_mode & 128:
+                    return True
+            return False
         finally:
             await gcs.close()
 
-    asyncio.run(asyncio.wait_for(land(), 90))
+    if not asyncio.run(land()):
+        px4_sih_pool.close()            # still armed: the next test starts a new PX4
 
 
 def _run(tmp_path, name: str, *extra: str, timeout_s: float = 120.0, link: str = "udpin://0.0.0.0:14540"):
