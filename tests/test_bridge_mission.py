@@ -8,7 +8,6 @@ from __future__ import annotations
 
 import asyncio
 import json
-import math
 import subprocess
 import sys
 
@@ -23,6 +22,26 @@ from sim_bridge.bridge.harness import BridgeProcess  # noqa: E402
 from sim_bridge.bridge.px4_mission_probe import small_mission  # noqa: E402
 
 CONTROLLER = "ndi_ftsmc"
+
+# The MAVSDK mission flown by the companion on the bridge (hover scenario, lockstep, the
+# companion's default `rates` output and configs/gains/default.yaml): the figures of
+# docs/companion.md's mission table. Where the bounds come from (2026-12-23, load average 8-16):
+# 5 runs repeated to the bit (lockstep: the companion is the clock; hover has no noise), so the
+# spread is 0; one more run on the other float path (COMPANION_CONTROLLER_BACKEND=reference,
+# COMPANION_OBSERVER_BACKEND=reference: numpy instead of the compiled kernels, the same maths in
+# another order, which stands for another machine's last digits) moved every figure by
+# <= 1.1e-10 relative and the flown time not at all. MISSION_REL = 1e-3 is 10^7 times that
+# (libm, BLAS or pymavlink differences elsewhere), and well below what a real change does: the
+# mission's vertical speed limits ignored (companion/mission.py, the climb at the 3 m/s cruise,
+# tried in a worktree) flew 15.220 s and true z 1.64e-5 (+16 %), x +0.9 %: the test failed.
+# (DO_CHANGE_SPEED ignored changes nothing here: MAVSDK sends an item's speed after the item,
+# item 4 after the 4 m E leg, so only the land point's zero-length leg would fly it.)
+MISSION_FLY_S = 15.368                      # trajectory time flown (s): the planned legs + the waits at waypoints
+MISSION_FLY_S_ABS = 0.0041                  # one control period (4 ms) either way
+MISSION_RMS_M, MISSION_MAX_M = 0.016335, 0.033124
+MISSION_MSE_TRUE = (8.2772e-5, 9.9739e-5, 1.4155e-5)        # x, y, z (m^2), against the bridge's truth
+MISSION_MSE_EST = (8.4203e-5, 1.01012e-4, 1.26566e-5)       # against the companion's estimate
+MISSION_REL = 1e-3
 
 
 def companion_mission_cmd(link: str, log_dir, *extra: str) -> list[str]:
@@ -75,15 +94,25 @@ def test_mavsdk_mission_is_downloaded_and_flown_by_the_companion(tmp_path):
     mission_ev = next(e for e in ev if e["kind"] == "mission")
     n = mission_ev["items"]
     summary, metrics = check_mission_flight(comp.returncode, out, err, log_dir, n)
-    # MAVSDK's mission: take-off, waypoint, a DO_CHANGE_SPEED before the speed-limited waypoint, land
+    # MAVSDK's mission: take-off, waypoint (+ NAV_DELAY for its hold), waypoint, the DO_CHANGE_SPEED
+    # MAVSDK sends after the item that carries the speed, the land point as a waypoint, land
     assert "NAV_TAKEOFF" in mission_ev["message"] and "DO_CHANGE_SPEED" in mission_ev["message"]
     assert "NAV_LAND" in mission_ev["message"]
-    # the honest metric: against the bridge's truth, written when the bridge stopped
+    # the figures docs/companion.md quotes ("Missions", the bridge row): the honest metric against
+    # the bridge's truth (written when the bridge stopped), the estimated one, and the tracking
+    # (3-D error over FLY from 5 s, companion.app.flight_figures)
     from companion.app.evaluation import evaluate_log_dir
+    from companion.app.flight_figures import flight_figures
 
-    true = evaluate_log_dir(log_dir, truth=str(truth), plots=False)["mse"]["true"]
-    assert all(math.isfinite(true[k]) for k in ("x", "y", "z")), true
-    print("mission on the bridge:", out[-1500:], "true MSE", true, file=sys.stderr)
+    mse = evaluate_log_dir(log_dir, truth=str(truth), plots=False)["mse"]
+    figs = flight_figures(log_dir)
+    print("mission on the bridge:", out[-1500:], "MSE", mse, "tracking", figs, file=sys.stderr)
+    assert figs["fly_s"] == pytest.approx(MISSION_FLY_S, abs=MISSION_FLY_S_ABS), figs["fly_s"]
+    assert figs["pos_rms_m"] == pytest.approx(MISSION_RMS_M, rel=MISSION_REL), figs
+    assert figs["pos_max_m"] == pytest.approx(MISSION_MAX_M, rel=MISSION_REL), figs
+    for metric, want in (("true", MISSION_MSE_TRUE), ("estimated", MISSION_MSE_EST)):
+        for a, v in zip("xyz", want):
+            assert mse[metric][a] == pytest.approx(v, rel=MISSION_REL), (metric, a, mse[metric][a], v)
     bsum = bridge_summary(pr.bridge_out)
     assert not bsum["armed"] and bsum["counters"]["setpoints_rejected"] == 0
 
