@@ -10,11 +10,36 @@ import math
 import sys
 
 import numpy as np
+import pytest
 
 from test_companion_support import ROOT, Processes, bridge_summary, companion_cmd, start_bridge
 
 STICKS = ROOT / "configs" / "sticks" / "rig_steps.yaml"
 SWITCH_T_S = 6.0         # the script moves the mode switch to slot 4 (Stabilized) here
+
+# The attitude MSE table of the flight on configs/sticks/rig_steps.yaml (rad^2; ndi_ftsmc, rates,
+# configs/gains/default.yaml), quoted by README and docs/companion.md: value and relative bound.
+# Where they come from (2026-12-23, load average 9-16): 8 runs (6 as the suite runs them, 2 on
+# the numpy reference backends, COMPANION_{CONTROLLER,OBSERVER}_BACKEND=reference, which moved
+# nothing beyond the run-to-run spread). The runs are not equal to the bit: the flight starts
+# (arms, FLY) at vehicle 1.700 or 1.704 s (one control period, 1079-1081 cycles), which shifts
+# the 50 Hz stick frames against the cycles; the yaw setpoint integrates the yaw stick per cycle,
+# so psi moves most. Measured min-max over the 8 runs:
+#   ref-meas  phi 1.3226e-3..1.3255e-3 (0.22 %), theta 1.0074e-3..1.0093e-3 (0.18 %),
+#             psi 4.0748e-4..4.1259e-4 (1.25 %);
+#   ref-est   phi 1.3221e-3..1.3250e-3, theta 1.0169e-3..1.0188e-3, psi 4.0750e-4..4.1262e-4;
+#   est-meas  phi 4.1956e-7..4.2048e-7 (0.22 %), theta 5.4153e-7..5.4254e-7 (0.19 %),
+#             psi 1.7837e-7..1.7900e-7 (0.35 %).
+# Bounds: the midpoint of the range, +-1 % for phi and theta (4.6x and 5.4x their whole range) and +-3 %
+# for psi (2.4x its range: the start moved by one period in these runs, room for one more);
+# est-meas +-2 % (>= 5.6x). A 10 % lower roll/pitch angle gain (configs/gains/default.yaml
+# attitude_px4_modes k_p 4.0 -> 3.6, tried in a worktree) gave phi ref-meas 1.3641e-3 (+3.0 %),
+# theta +1.0 %: the test failed; the old check (finite) passed it.
+_REF_MEAS = {"phi": (1.3240e-3, 0.01), "theta": (1.0084e-3, 0.01), "psi": (4.1003e-4, 0.03)}
+_REF_EST = {"phi": (1.3235e-3, 0.01), "theta": (1.0179e-3, 0.01), "psi": (4.1006e-4, 0.03)}
+_EST_MEAS = {"phi": (4.2002e-7, 0.02), "theta": (5.4203e-7, 0.02), "psi": (1.7868e-7, 0.02)}
+RIG_MSE = {a: {"ref_vs_meas": _REF_MEAS[a], "ref_vs_est": _REF_EST[a], "est_vs_meas": _EST_MEAS[a]}
+           for a in ("phi", "theta", "psi")}
 
 
 def test_companion_fly_rig_over_a_pty_at_921600_flies_the_sticks_and_yields_to_the_mode_switch(tmp_path):
@@ -71,8 +96,11 @@ def test_companion_fly_rig_over_a_pty_at_921600_flies_the_sticks_and_yields_to_t
         assert max(abs(pivot[0]), abs(pivot[1]), abs(pivot[2] + 1.0)) < 1e-6
     # the table and the plot
     m = json.loads((log_dir / "rig_metrics.json").read_text())
-    for a in ("phi", "theta", "psi"):
-        assert math.isfinite(m["mse_rad2"][a]["ref_vs_meas"]) and m["mse_rad2"][a]["est_vs_meas"] < 1e-4
+    print("rig attitude MSE (rad^2):", json.dumps(m["mse_rad2"]), "cycles", m["samples"], file=sys.stderr)
+    # the figures README and docs/companion.md ("The rig") quote, with the bounds of RIG_MSE
+    for a, want in RIG_MSE.items():
+        for col, (v, rel) in want.items():
+            assert m["mse_rad2"][a][col] == pytest.approx(v, rel=rel), (a, col, m["mse_rad2"][a][col], v)
     assert (log_dir / "attitude_mse.txt").exists() and (log_dir / "rig_attitude.png").stat().st_size > 10000
     assert "attitude MSE" in out
     # against the bridge's truth (written when the bridge stopped): `companion plot LOGDIR --truth`
