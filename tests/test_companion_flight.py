@@ -29,6 +29,17 @@ DURATION_S = 3.0
 # flights allow 1 s of silence (the input-age test itself uses the real 0.1 s limit).
 LOCKSTEP_AGE = ("--input-max-age", "1.0")
 TIMEOUT_S = 120
+# test_flight_over_udp_through_the_bridge: the 3 s flight over MAVLink against the in-process
+# runner's, true-state MSE per axis. Measured 2026-12-23 (load average 7-16): 5 runs, equal to
+# the bit (lockstep), and one on the numpy reference backends (COMPANION_{CONTROLLER,OBSERVER}_
+# BACKEND=reference, another machine's last digits) with the same ratios to two digits:
+# |over MAVLink / in-process - 1| <= 2.5e-6 on every axis of the three output modes (largest:
+# y in attitude mode, theta in actuators mode); x 5e-10..4e-8, z 1.1e-7..4.0e-7. That is
+# MAVLink's float32 measurement and setpoint fields (eps 6e-8) through 750 cycles. FLIGHT_REL
+# = 1e-4 is 40x the largest; the bound was "within 2x + 1e-4 m^2", which let z (5e-5..6e-5 m^2,
+# 1.1e-5 in actuators mode) be anything up to 4x. A thrust setpoint 0.5 % low on the link
+# (companion/app/setpoints.py, tried in a worktree) fails it and passed the old bound.
+FLIGHT_REL = 1e-4
 
 
 def _fly(tmp_path, output: str, *extra: str, bridge_links=None, companion_link=None, scenario="nominal",
@@ -113,7 +124,9 @@ def test_flight_over_udp_through_the_bridge(tmp_path, output):
     for metric in ("true", "estimated"):
         assert all(math.isfinite(m["mse"][metric][a]) for a in ("x", "y", "z", "phi", "theta", "psi"))
     assert "interpolated" in m["truth"]
-    # ... and it is the in-process runner's flight, within 2x (same scenario, seed, controller)
+    # ... and it is the in-process runner's flight (same scenario, seed, controller, take-off), to
+    # FLIGHT_REL on every axis: MAVLink's float32 fields are the only difference (docs/companion.md,
+    # "Over MAVLink = in-process")
     from companion.app.fly import make_controller
     from companion.app.settings import load_settings
     from companion.vehicle import load_vehicle
@@ -127,9 +140,10 @@ def test_flight_over_udp_through_the_bridge(tmp_path, output):
 
     flown = run_closed_loop(load_scenario("nominal").with_duration(DURATION_S), ctrl, takeoff=TakeoffSettings())
     ref = mse_table(flown, flown.meta["trajectory_start_s"])
-    for a in ("x", "y", "z"):
+    print(f"{output}: true MSE over MAVLink {m['mse']['true']}, in-process {ref['true']}", file=sys.stderr)
+    for a in ("x", "y", "z", "phi", "theta", "psi"):
         mine, theirs = m["mse"]["true"][a], ref["true"][a]
-        assert mine <= 2.0 * theirs + 1e-4, (a, mine, theirs)
+        assert mine == pytest.approx(theirs, rel=FLIGHT_REL), (a, mine, theirs, mine / theirs - 1.0)
 
 
 def test_the_same_lockstep_flight_twice_is_the_same_to_the_bit(tmp_path):
