@@ -15,8 +15,9 @@ companion's send, not when this process gets round to reading it. The bounds:
 The period is 1 s (the unit's WatchdogSec is 10 s; shorter here so that the silence comes
 soon). Measured 2026-12-23 on the shared 2-core machine, 5 runs at P = 1 s, load 8.4-12.7
 (`python -m pytest tests/test_companion_watchdog.py`): median gap 0.5009-0.5042 s, the
-largest 0.517-0.724 s (a machine stall of up to 0.22 s on top of P/2; the largest gaps are in
-the start-up phases, IDENTIFY to PRESTREAM, and in flight), the smallest 0.5000-0.5002 s; the
+largest 0.517-0.723 s (up to 0.22 s on top of P/2; in every run the largest gap lay in the
+start-up phases after CONNECT and before PRESTREAM, which feed only at their phase changes;
+in flight at most 0.538 s), the smallest 0.5000-0.5002 s; the
 last WATCHDOG 0.00002-0.43 s before the fault's event. At P = 0.3 s (the test before) 2 of 5
 runs, load 7.4-10.6, had a gap beyond the period (0.421 s and 0.356 s, the same stalls): a
 systemd with that period would have killed a healthy companion on this machine, so the test
@@ -41,7 +42,8 @@ HANG_AT_S = 12.0          # vehicle time at which the control loop hangs ($COMPA
 #: Linux's SO_TIMESTAMPNS (also its control message's type); Python's socket module lacks the name
 SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)
 #: only a net for a broken companion: the lockstep flight reached the fault 10.6-30.6 s after
-#: READY at load 8-13 (the flight's speed is the machine's)
+#: READY at load 8-13 (the flight's speed is the machine's), and READY itself took over 30 s
+#: once (a fresh worktree compiling its bytecode at load 10)
 DEADLINE_S = 180.0
 
 
@@ -85,8 +87,8 @@ def test_ready_then_watchdog_from_the_loop_and_silence_when_the_loop_hangs(tmp_p
     silent = False
     t_fault = None
     with Processes(comp, bridge):
-        sock.settimeout(30.0)
-        got.append(_recv(sock))       # the first notification
+        sock.settimeout(DEADLINE_S)
+        got.append(_recv(sock))       # the first notification (READY once the link is open)
         # then read until 2 periods pass without a WATCHDOG after the loop hung; stop early if
         # one comes 2 periods after the fault (the loop is not what feeds it) or the companion ends
         sock.settimeout(WATCHDOG_S / 4)
