@@ -39,7 +39,12 @@ def test_the_pivot_is_fixed_and_the_tilt_stays_in_the_cone_whatever_is_commanded
             plant.step(cmd)
             worst_tilt = max(worst_tilt, plant.tilt_rad())
             assert _com_to_pivot_err(plant) < 1e-9
-    assert math.radians(25.0) < worst_tilt < rig.tilt_max_rad + math.radians(2.0), math.degrees(worst_tilt)
+    # docs/model.md: "the tilt overshoots the 30° cone by 1.5°" (the 50 Hz stop). The plant is
+    # deterministic (no noise, fixed commands): measured 1.4848° on 2026-12-23, the same in 3
+    # runs, so the bound is the quoted figure's printed precision (± 0.05°), not a spread; a
+    # softer stop fails it (25 Hz: 3.04°, 10 Hz: 8.0°), a stiffer one too (100 Hz: 0.71°)
+    overshoot_deg = math.degrees(worst_tilt - rig.tilt_max_rad)
+    assert rig.stop_frequency_hz == 50.0 and abs(overshoot_deg - 1.5) <= 0.05, overshoot_deg
 
 
 def test_top_heavy_vehicle_falls_over_as_an_inverted_pendulum_until_the_stop(f450):
