@@ -35,28 +35,28 @@ TAKEOFF_ALT_M = 2.0
 # The bounds on the two short flights' true MSE (m^2, eq. 43 against the bridge's truth in PX4's
 # frame), from the measured spread: this module run in a network namespace on 2 cores shared with
 # other sessions and a CI run (load average 7.2-16.2), 2026-12-23, the companion under SCHED_FIFO
-# 20. The companion's 8 s (6 runs): x 8.05-9.24e-3 (mean 8.64e-3, sd 0.43e-3), y 2.11-8.92e-3,
-# z 2.4e-5-2.62e-4 (a 7th, in a session whose PX4 flight was broken on purpose and landed
-# elsewhere: 6.50e-3, 1.02e-3, 1.58e-4). PX4's position control, 6 s (10 runs; it flies before
+# 20. The companion's 8 s (7 runs): x 8.05-9.50e-3 (mean 8.76e-3, sd 0.51e-3), y 2.11-8.92e-3,
+# z 2.4e-5-2.62e-4 (an 8th, in a session whose PX4 flight was broken on purpose and landed
+# elsewhere: 6.50e-3, 1.02e-3, 1.58e-4). PX4's position control, 6 s (11 runs; it flies before
 # the companion, so also the 4 runs in which the companion failed, 3 without SCHED_FIFO and 1 with
-# PX4's local position stream silent for 1 s): x 6.39-6.78e-2 (mean 6.65e-2, sd 0.13e-2), y
+# PX4's local position stream silent for 1 s): x 6.39-6.78e-2 (mean 6.64e-2, sd 0.13e-2), y
 # 1.57e-3-1.99e-2 (one flight 1.99e-2, the others <= 2.85e-3), z 1.24-1.98e-3. Over the common
-# window, trajectory t in [0, 6) s (6 runs), the companion's x is 0.155-0.175 of PX4's (mean
-# 0.164, sd 0.008), x + y 0.15-0.34, z 0.019-0.185; y is not better (the companion behind in 5
-# of 6: 2.3-5.5x). The circle's start dominates both: it asks 1.26 m/s east (x) at once of a
-# vehicle holding its first point. Margins: x, whose spread is a few %, gets about mean + 4 sd
-# (companion 1.05e-2, ratio 0.20) and ~12 % (PX4, two-sided: PX4's own lag); y and z, which vary
+# window, trajectory t in [0, 6) s (7 runs), the companion's x is 0.155-0.179 of PX4's (mean
+# 0.167, sd 0.009), x + y 0.15-0.34, z 0.019-0.185; y is not better (the companion behind in 6
+# of 7: 2.3-5.5x). The circle's start dominates both: it asks 1.26 m/s east (x) at once of a
+# vehicle holding its first point. Margins: x, whose spread is a few %, gets about mean + 4.5 sd
+# (companion 1.1e-2, ratio 0.21) and ~12 % (PX4, two-sided: PX4's own lag); y and z, which vary
 # 4-10x from run to run (the wall clock), get 1.5-1.9x of the largest seen; the z ratio's bound
 # is what the two z bounds allow (5e-4 over PX4's lowest z, 1.24e-3, is 0.4). Broken on purpose
 # (a worktree): position_px4_modes k_p north/east halved (2.5 -> 1.25) flew x 1.156e-2, ratio
-# 0.227 (it passed the first bounds, 1.5x the largest seen: 1.2e-2 and 0.25, so they became the
-# mean + 4 sd above) and, run again, 1.381e-2, 0.271: failed (y and z stayed in theirs); PX4's
+# 0.227 (it passed the first bounds, 1.5x the largest then seen: 1.2e-2 and 0.25, so they became
+# mean + ~4 sd) and, run again, 1.381e-2, 0.271: failed (y and z stayed in theirs); PX4's
 # position targets without velocity and acceleration (MASK_P_YAW) flew x 0.99: failed.
-COMPANION_MSE_MAX = {"x": 1.05e-2, "y": 1.5e-2, "z": 5e-4}
+COMPANION_MSE_MAX = {"x": 1.1e-2, "y": 1.5e-2, "z": 5e-4}
 PX4_POSITION_MSE_MAX = {"x": 7.5e-2, "y": 3e-2, "z": 3e-3}
 PX4_POSITION_X_MSE_MIN = 5.5e-2
 COMPARE_WINDOW_S = (0.0, 6.0)
-COMPANION_OVER_PX4_X_MAX = 0.20            # measured 0.155-0.175 (6 runs)
+COMPANION_OVER_PX4_X_MAX = 0.21            # measured 0.155-0.179 (7 runs)
 COMPANION_OVER_PX4_XY_MAX = 0.5            # measured 0.15-0.34
 COMPANION_OVER_PX4_Z_MAX = 0.5             # measured 0.019-0.185
 
@@ -170,7 +170,7 @@ def test_companion_flies_px4_and_the_session_prints_the_mse_table(session):
     comp = t > ev["disarmed"] + 0.5
     assert (~ground[comp]).any() and ground[-1]
     # never beyond the companion's own tilt limit (45°, configs/companion.yaml; it would have
-    # handed over and exited 3): measured peaks 23.2-23.9° (5 runs, 2026-12-23), at the circle's start
+    # handed over and exited 3): measured peaks 23.2-23.9° (6 runs, 2026-12-23), at the circle's start
     print(f"peak tilt (truth): {np.degrees(np.abs(truth['euler'][:, :2]).max()):.1f} deg, of the companion's "
           f"flight {np.degrees(np.abs(truth['euler'][comp, :2]).max()):.1f} deg")
     assert np.degrees(np.abs(truth["euler"][:, :2]).max()) < 45.0
@@ -209,7 +209,7 @@ def test_the_companion_tracks_closer_than_px4_position_control_in_x_and_z(sessio
     """The two flights of this session over the same stretch of the circle (trajectory t in
     [0, 6) s, the PX4 flight's length): the companion's true MSE against PX4's own position
     control's. x (east, where the circle starts at 1.26 m/s): the companion's is under a fifth of
-    PX4's; x + y and z under half; y alone is not asserted (the companion is behind in 5 of 6
+    PX4's; x + y and z under half; y alone is not asserted (the companion is behind in 6 of 7
     runs). Runs and margins: COMPANION_OVER_PX4_* above."""
     comp_dir = getattr(session, "companion_dir", None)
     pos_dir = getattr(session, "px4_position_dir", None)

@@ -126,21 +126,24 @@ def test_px4_takes_the_rig_rc_its_mode_switch_ends_the_companion_flight_and_the_
     print("rig figures: " + json.dumps({a: {k: mse[a][k] for k in ("ref_vs_meas", "meas_vs_true")}
                                          for a in ("phi", "theta", "psi")}))
     assert 3.0 * 200 < m["samples"] <= 3.0 * 250 + 1 and abs(m["duration_s"] - 3.0) < 0.1, m   # FLY: ~3 s at 250 Hz
-    # The bounds (rad^2) from the measured spread: 6 runs on 2 cores shared with other sessions and
-    # a CI run (load average 10.4-16.2), 2026-12-23, five with the companion under SCHED_FIFO 20
+    # The bounds (rad^2) from the measured spread: 8 runs on 2 cores shared with other sessions and
+    # a CI run (load average 7.9-16.2), 2026-12-23, seven with the companion under SCHED_FIFO 20
     # (one of them with the attitude loop's k_p halved, which left these figures in their spread)
     # and one (the first) without. Over the 3.0 s flown (the 10 deg roll step 1 s after arming,
     # held, the step back to 0 at the switch):
-    # * ref - meas, phi: 1.55-1.93e-3 (FIFO), 2.57e-3 (default policy): the step's rise, at the
-    #   rate limit (220 deg/s), and its overshoot (to 11.9 deg) through PX4's rate loop; bound 3e-3
-    #   (1.2x the largest seen). theta and psi have no step: 2e-8-1.6e-6, not asserted.
+    # * ref - meas, phi: 1.55-1.93e-3 (FIFO), 2.57e-3 (default policy): mostly the overshoot (to
+    #   12 deg) decaying over the held second on the stand, after a rise at the rate limit
+    #   (220 deg/s); bound 3e-3 (1.2x the largest seen). It is not a gain check: halving the
+    #   attitude k_p (1.62e-3) or the rate limit (1.88e-3) stays inside; the flights that
+    #   oscillated with the default policy at load 11-13 (0.075-0.11) fail it. theta and psi have
+    #   no step: 2e-8-1.6e-6, not asserted.
     # * meas - true (PX4's EKF attitude, ATTITUDE, against the bridge's truth at the same vehicle
     #   time): phi 9.5e-7-4.7e-5 (the largest: 2.4 deg for 0.1 s in the step back at 2.3 rad/s;
-    #   the others <= 2.6e-6), theta 3.7e-8-1.0e-6, psi 1.3e-6-8.4e-6 ((0.17 deg)^2). Bounds
-    #   1e-4, 5e-6 and 3e-5: about 2x (phi), 5x (theta) and 3.6x (psi) the largest seen, under
+    #   the others <= 4.0e-6), theta 3.7e-8-1.0e-6, psi 1.3e-6-1.4e-5 ((0.21 deg)^2). Bounds
+    #   1e-4, 5e-6 and 4e-5: about 2x (phi), 5x (theta) and 2.9x (psi) the largest seen, under
     #   the old bound (1 deg)^2 = 3e-4 (phi, theta only). PX4's heading is the one the magnetic
     #   field sets: with the emulated bridge's old field in `hil` (0.478 G, 63.8 deg, declination
-    #   4.0 deg for PX4's model's 3.38) psi was 8.9e-5 ((0.54 deg)^2) and failed.
+    #   4.0 deg for PX4's model's 3.38) psi was 8.9e-5 ((0.54 deg)^2) and failed (of 3e-5 then).
     assert mse["phi"]["ref_vs_meas"] < 3e-3, mse
-    for a, bound in (("phi", 1e-4), ("theta", 5e-6), ("psi", 3e-5)):
+    for a, bound in (("phi", 1e-4), ("theta", 5e-6), ("psi", 4e-5)):
         assert mse[a]["meas_vs_true"] < bound, (a, mse)
