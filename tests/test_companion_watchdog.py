@@ -10,7 +10,8 @@ companion's send, not when this process gets round to reading it. The bounds:
 * the companion feeds at half the period and at most twice a period (companion/app/sdnotify.py):
   every gap at least P/2 (less 1 ms: two clocks' readings), the median within 0.55 P;
 * after the loop hangs no WATCHDOG at all: the last one was sent before the fault was logged,
-  and 2 periods of silence follow while the process lives on.
+  and 4 s of silence follow while the process lives on (2 periods, and past the guard's trip
+  on the stalled loop at 3 s, whose phase change fed the watchdog once until it was fixed).
 
 The period is 1 s (the unit's WatchdogSec is 10 s; shorter here so that the silence comes
 soon). Measured 2026-12-23 on the shared 2-core machine, 5 runs at P = 1 s, load 8.4-12.7
@@ -45,6 +46,10 @@ SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)
 #: READY at load 8-13 (the flight's speed is the machine's), and READY itself took over 30 s
 #: once (a fresh worktree compiling its bytecode at load 10)
 DEADLINE_S = 180.0
+#: silence awaited after the hang: 2 periods, and past the guard's trip on the stalled loop
+#: (3 x --input-max-age = 3 s, companion/app/guard.py), whose hold request changes the phase:
+#: that fed the watchdog once, 3.16 s after the hang, until set_phase fed it only in start-up
+SILENCE_S = max(2 * WATCHDOG_S, 3.0 + 1.0)
 
 
 def _recv(sock: socket.socket) -> tuple[float, str]:
@@ -89,8 +94,8 @@ def test_ready_then_watchdog_from_the_loop_and_silence_when_the_loop_hangs(tmp_p
     with Processes(comp, bridge):
         sock.settimeout(DEADLINE_S)
         got.append(_recv(sock))       # the first notification (READY once the link is open)
-        # then read until 2 periods pass without a WATCHDOG after the loop hung; stop early if
-        # one comes 2 periods after the fault (the loop is not what feeds it) or the companion ends
+        # then read until SILENCE_S passes without a WATCHDOG after the loop hung; stop early if
+        # one comes later than that (the loop is not what feeds it) or the companion ends
         sock.settimeout(WATCHDOG_S / 4)
         deadline = time.monotonic() + DEADLINE_S
         while time.monotonic() < deadline and comp.poll() is None:
@@ -101,9 +106,9 @@ def test_ready_then_watchdog_from_the_loop_and_silence_when_the_loop_hangs(tmp_p
             last_wd = max((t for t, m in got if "WATCHDOG=1" in m), default=None)
             t_fault = t_fault or _fault_time(events_path)
             if t_fault is not None and last_wd is not None:
-                if last_wd > t_fault + 2 * WATCHDOG_S:
+                if last_wd > t_fault + SILENCE_S:
                     break
-                silent = time.time() - max(last_wd, t_fault) > 2 * WATCHDOG_S
+                silent = time.time() - max(last_wd, t_fault) > SILENCE_S
                 if silent:
                     break
         alive_while_silent = comp.poll() is None
@@ -118,7 +123,7 @@ def test_ready_then_watchdog_from_the_loop_and_silence_when_the_loop_hangs(tmp_p
     after = [round(t - t_fault, 3) for t in watchdogs if t > t_fault + 1e-3]
     # no WATCHDOG once the loop hung (1 ms: the kernel's and time.time()'s readings of one clock)
     assert not after, f"WATCHDOG=1 {after} s after the control loop hung: not fed by the loop"
-    assert silent and alive_while_silent     # 2 periods of silence; the process lives on: only the loop stopped
+    assert silent and alive_while_silent     # SILENCE_S of silence; the process lives on: only the loop stopped
     gaps = [b - a for a, b in zip(before, before[1:])]
     stats = (f"median {statistics.median(gaps):.4f} s, min {min(gaps):.4f} s, max {max(gaps):.4f} s "
              f"over {len(gaps)} gaps, the last {t_fault - before[-1]:.4f} s before the hang, period {WATCHDOG_S} s")

@@ -80,6 +80,8 @@ class Flight(FlightLink, FlightStartup, ControlLoop, GroundPhases, AirbornePhase
         #: fault injection for the tests of that watchdog (docs/companion.md): the control loop
         #: stops completing cycles at this vehicle time, while the rest of the process runs on
         self._fault_hang_at_s = fault_hang_at_s()
+        #: once the control loop runs, only its completed cycles feed the watchdog
+        self._cycles_feed_watchdog = False
         #: the trajectory as configured (its own frame: first point at the vehicle, ground at
         #: down = 0); self.trajectory becomes it anchored at the take-off point (local frame)
         self.base_trajectory = trajectory
@@ -178,7 +180,10 @@ class Flight(FlightLink, FlightStartup, ControlLoop, GroundPhases, AirbornePhase
             self.guard.release()
         self._mission_phase(phase)
         self.notifier.status(f"phase {phase}")
-        self.notifier.loop_alive()         # a phase change is progress (the start-up phases have no cycles)
+        if not self._cycles_feed_watchdog:
+            # a phase change is progress (the start-up phases have no cycles); later a change
+            # may come from outside the loop (the guard's trip on a hung loop): not a feed
+            self.notifier.loop_alive()
         # vehicle time the phase began: now, or (no data yet) the first cycle's
         self._phase_t0_vehicle = self.telem.attitude.t_vehicle_s if self.telem.attitude.count else None
         self._phase_t0_local = time.perf_counter()

@@ -65,6 +65,7 @@ class ControlLoop:
         # out of the collector's sight so a collection in the 250 Hz loop has little to walk.
         gc.collect()
         gc.freeze()
+        self._cycles_feed_watchdog = True
         loop = self._loop
         timer = self.cfg["loop"]["trigger"] == "timer"
         next_tick = time.perf_counter()
