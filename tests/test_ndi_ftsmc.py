@@ -216,15 +216,31 @@ def test_holds_hover(params):
     assert not log.meta.get("diverged")
 
 
-def test_step_settles_within_documented_time(params):
-    log = _fly("step", 17.0, NdiFtsmc(params, "default"), params)
+#: docs/control.md, "Step response": rise to 90 % [s], overshoot [m], within ±5 cm after [s],
+#: per gains file, as printed there (2 decimals of a second, 1 mm). The flight is deterministic
+#: (no noise, no wind): measured 2026-12-23 in 3 runs, the same numbers (default 0.788 s,
+#: 0.08862 m, 1.736 s; hand_tuned 0.948 s, 0.07470 m, 2.216 s; paper 1.292 s, 0.03029 m,
+#: 1.436 s; the times are whole 4 ms control periods), so the bound is the printed precision,
+#: not a spread: one control period more or less, or a gain moved a few %, fails it.
+STEP_FIGURES = {"default": (0.79, 0.089, 1.74), "hand_tuned": (0.95, 0.075, 2.22), "paper": (1.29, 0.030, 1.44)}
+
+
+@pytest.mark.parametrize("gains", list(STEP_FIGURES))
+def test_step_settles_within_documented_time(params, gains):
+    log = _fly("step", 17.0, NdiFtsmc(params, gains), params)
     t, north = log.t, log.pos[:, 0]
     after = t >= 10.0
     outside = np.where(after & (np.abs(north - 1.0) > 0.05))[0]
     settling = t[outside[-1]] - 10.0 if len(outside) else 0.0
-    assert settling < STEP_SETTLING_BOUND_S
-    assert north[after].max() - 1.0 < STEP_OVERSHOOT_BOUND_M
+    overshoot = north[after].max() - 1.0
+    rise = t[np.argmax(after & (north >= 0.9))] - 10.0
+    assert settling < STEP_SETTLING_BOUND_S      # the documented bounds (the spec) ...
+    assert overshoot < STEP_OVERSHOOT_BOUND_M
     assert np.abs(log.pos[t >= 15.0, 0] - 1.0).max() < 0.05
+    want = STEP_FIGURES[gains]                   # ... and the figures docs/control.md quotes
+    assert abs(rise - want[0]) <= 0.005 + 1e-9, (gains, rise)
+    assert abs(overshoot - want[1]) <= 0.0005 + 1e-9, (gains, overshoot)
+    assert abs(settling - want[2]) <= 0.005 + 1e-9, (gains, settling)
 
 
 def test_sliding_variables_reach_the_boundary_layer_in_finite_time_and_stay(params):
@@ -238,6 +254,9 @@ def test_sliding_variables_reach_the_boundary_layer_in_finite_time_and_stay(para
     inside = np.abs(s) <= phi
     first = np.argmax(after & inside)           # … it comes back in finite time …
     assert t[first] - 10.0 < 3.0
+    # docs/control.md: back in the layer 0.52 s after the step (deterministic: 0.520 s in 3 runs
+    # of 2026-12-23, 130 control periods; the hand-tuned gains 0.616 s)
+    assert abs(t[first] - 10.0 - 0.52) <= 0.005 + 1e-9, t[first] - 10.0
     assert inside[first:].all()                 # … and stays
     # the attitude surfaces: the step of θ_d throws s_theta out too; back in and staying
     s_th = np.abs(log.signals["s_theta"])
