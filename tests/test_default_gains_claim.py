@@ -46,6 +46,7 @@ import pytest
 
 from sim_bridge import tuning
 from sim_bridge.scenario import load_scenario
+from tolerance import REL_STORED
 
 ROOT = Path(__file__).resolve().parent.parent
 SPACE = ROOT / "configs" / "tuning" / "default.yaml"
@@ -57,8 +58,9 @@ SCENARIOS = ("nominal", "case_a", "case_b", "case_c")
 # load 10, where the comparison took 309 s on 2026-12-23)
 pytestmark = pytest.mark.timeout(1200)
 
-#: float drift between machines (the flights are deterministic; see the module docstring)
-REL = 1e-9
+#: float drift between machines (the flights are deterministic; see the module docstring and
+#: tests/tolerance.py)
+REL = REL_STORED
 
 #: README / docs/tuning.md: the default against the hand-tuned gains, relative change of the
 #: mean objective over the unseen seeds [%], quoted to 0.1
