@@ -42,8 +42,13 @@ def test_rate_step_response(f450):
     p = np.array(p_log)
     t = np.array(t_log)
     rise = t[np.argmax(p[:, 0] >= 0.9)]
-    assert 0.02 < rise < 0.15          # PX4 default gains on this airframe: ~25 s⁻¹ loop, 30 ms motors
-    assert p[:, 0].max() < 1.15          # ~6 % overshoot with PX4's defaults here
+    # docs/evaluation.md: "a 1 rad/s step reaches 90 % in 0.072 s, 6.5 % overshoot" (PX4's default
+    # gains on this airframe: ~25 s⁻¹ loop, 30 ms motors). Deterministic (nominal: no noise, no
+    # wind): 3 runs of 2026-12-23 gave 0.072 s (18 control periods) and a peak of 1.06474 rad/s,
+    # so the bounds are the printed precision (half a 4 ms period; 0.05 % of overshoot), not a
+    # spread: a rate gain moved by a few % fails them (before: 0.02 < rise < 0.15, peak < 1.15)
+    assert abs(rise - 0.072) <= 0.002, rise
+    assert abs(100.0 * (p[:, 0].max() - 1.0) - 6.5) <= 0.05, p[:, 0].max()
     assert np.abs(p[t > 0.15, 0] - 1.0).max() < 0.08
     assert np.abs(p[:, 1:]).max() < 0.1  # little cross-coupling
 
