@@ -308,6 +308,7 @@ def main(argv=None) -> int:
         print(table_row(r), flush=True)
         if args.json:
             print(json.dumps({k: v for k, v in r.items() if k != "companion_stderr_tail"}), flush=True)
+    print(f"\n(scheduling: {r['scheduling']}; load average {os.getloadavg()[0]:.2f})")
     return 0
 
 
