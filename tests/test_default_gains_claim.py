@@ -30,10 +30,13 @@ two implementations, agree to ~1e-13: tests/test_tuning.py). Hence:
   -23.3 %);
 - no flight crashed or tripped a safety path (a crash adds 1.0 to an objective of ~1e-3).
 
-Replacing default.yaml by hand_tuned.yaml makes every relative change 0 and fails all of them
-(measured 2026-12-23 in a worktree, see docs/tuning.md). Duration: ~45 s on 2 idle cores
-(2 x ~43 s CPU); several minutes at load 10, hence the longer time-out (a hang guard, not a
-timing assertion).
+Replacing default.yaml by hand_tuned.yaml makes every relative change 0: 12 of the 14 tests fail
+(all but the seeds' and the no-crash checks; measured 2026-12-23 in a worktree, docs/tuning.md).
+A small break, default.yaml's roll/pitch k_p 11.81 -> 11.5 (-2.6 %), fails 9 (every quoted figure:
+nominal -11.27 %, A -9.66 %, B -12.46 %, C -19.12 %; it still beats the hand-tuned gains).
+Cost: 31 flights per gains file in one batch each, the two batches in two processes, 88-127 s
+of CPU in all (2026-12-23); 2 min wall at load average 5, 8.5 min at 9-14, so a longer
+time-out (a hang guard, not a timing assertion). Not measured on an idle machine (none was).
 """
 
 from __future__ import annotations
@@ -54,8 +57,8 @@ GAINS = {"default": ROOT / "configs" / "gains" / "default.yaml",
          "hand_tuned": ROOT / "configs" / "gains" / "hand_tuned.yaml"}
 SCENARIOS = ("nominal", "case_a", "case_b", "case_c")
 
-# ~45 s on 2 idle cores; the time-out is a hang guard only (the suite's 300 s would fail it at
-# load 10, where the comparison took 309 s on 2026-12-23)
+# the time-out is a hang guard only (the suite's 300 s would fail it at load 10-14, where the
+# comparison took 309-505 s on 2026-12-23)
 pytestmark = pytest.mark.timeout(1200)
 
 #: float drift between machines (the flights are deterministic; see the module docstring and
