@@ -308,13 +308,17 @@ def test_rates_mode_flies_through_48_ms_of_link_round_trip(params):
     (sim_bridge.runner.delay_line), MLNN observer, take-off phase, the circle. With the
     actuator-tuned vertical loop and angle loop (before attitude_px4_modes) the same flight
     oscillated at 1.1 Hz from 32 ms of round trip: tilt 56 deg, roll/pitch rate RMS 2.7 rad/s
-    (benchmarks/link_delay_margin.py). Measured now: tilt 7.2 deg, rate RMS 0.31 rad/s."""
+    (benchmarks/link_delay_margin.py). The flight is that benchmark's (15 s), so the row of
+    docs/reliability.md's table it gives ("rates, now", 48 ms: 0.048 m / 7.2° / 0.31 rad/s) is
+    asserted to its printed digits: deterministic, 3 runs of 2026-12-23 gave 0.047578 m, 7.2322°,
+    0.30634 rad/s; the older bounds (tilt < 15°, rate RMS < 0.8) stay as the physics' line
+    between flying and oscillating."""
     from companion.takeoff import TakeoffSettings
     from sim_bridge.runner import delay_line
 
     ctrl = make_controller("ndi_ftsmc", params, None, OutputMode.RATES)
     assert ctrl.attitude_gains.k_p[0] < load_gains("default").attitude.k_p[0]   # its own section
-    sc = load_scenario("nominal").with_duration(10.0)
+    sc = load_scenario("nominal").with_duration(15.0)
     log = run_closed_loop(sc, ctrl, params, measurement_transform=delay_line(6), setpoint_transform=delay_line(6),
                           takeoff=TakeoffSettings())
     fly = log.t >= log.meta["trajectory_start_s"] + 2.0
@@ -323,6 +327,8 @@ def test_rates_mode_flies_through_48_ms_of_link_round_trip(params):
     err = np.linalg.norm(log.ref_pos[fly] - log.pos[fly], axis=1)
     assert tilt.max() < 15.0 and pq_rms < 0.8, (tilt.max(), pq_rms)
     assert float(np.sqrt(np.mean(err ** 2))) < 0.1
+    assert abs(float(np.sqrt(np.mean(err ** 2))) - 0.048) <= 0.0005 + 1e-9, float(np.sqrt(np.mean(err ** 2)))
+    assert abs(tilt.max() - 7.2) <= 0.05 + 1e-9 and abs(pq_rms - 0.31) <= 0.005 + 1e-9, (tilt.max(), pq_rms)
     assert float(np.std(log.sp_thrust[fly])) < 0.02     # no vertical ringing
 
 
