@@ -11,7 +11,7 @@ scenarios' seed and the 9 after it; none of them a training seed of the space).
 
 Where the bounds come from. Every flight is deterministic per (gains file, scenario, seed): the
 plant, wind, gusts and noise come from the scenario's seeded streams and nothing depends on the
-wall clock. Measured 2026-12-23 (this 2-core machine, load average 3.3-12 from other sessions):
+wall clock. Measured 2026-12-23 (this 2-core machine, load average 3.3-14 from other sessions):
 3 runs of this comparison gave the same per-flight objectives, and they agree with the tuner's
 run of 2026-12-17 (docs/results/tuning_default/comparison.json, other batch compositions and
 an older batch.py) to <= 1.7e-11 relative. So the spread over runs is nil, and what is left
