@@ -54,39 +54,45 @@ EXCEPTIONS = {
 
 # The flight's bounds (test_takeoff_timing_matches .. test_return_and_land_profile_match) come
 # from RUNS runs of this module on 2026-12-23 (`ip netns exec NS python -m pytest
-# tests/test_px4_differential.py`, load average 7-12 on the 2 shared cores): PX4 flies the
-# bridge's plant in lockstep, so its timings are its own whatever the load and repeat to a few
-# position samples; the bridge (2x real time, no lockstep for this script) repeats as closely.
-# Each band is the measured min..max of (bridge - PX4) -- PX4's spread and the bridge's together,
-# around the documented, known bridge-PX4 difference -- widened by a margin of about one
-# sample period of what is timed: LOCAL_POSITION_NED comes at 30 Hz on both (0.033 s on each,
-# so 0.1 s on a difference of two), speeds and Return times are rounded to 0.1 by the probe.
-# The old emulations (docs/bridge.md, "Where it differs") fall outside: XY_BRAKE_FRACTION 0.2
-# (reposition 7.8 s at 3.9 m/s), the land detector's 0.3 s before LNDMC_TRIG_TIME (disarms
-# 0.7 s sooner).
+# tests/test_px4_differential.py`, load average 7-16 on the 2 shared cores), PX4's side also from
+# the runs with a broken bridge below (they do not change PX4's flight): PX4 flies the bridge's
+# plant in lockstep, so its timings are its own whatever the load and repeat to a few position
+# samples; the bridge (2x real time, no lockstep for this script) repeats as closely but for the
+# client's latency on its clock. Each band is the measured min..max of (bridge - PX4) -- PX4's
+# spread and the bridge's together, around the known bridge-PX4 difference (docs/bridge.md) --
+# widened by the margin its comment gives: LOCAL_POSITION_NED comes at 30 Hz on both (0.033 s
+# on each), speeds and Return times are rounded to 0.1 by the probe, modes are seen in the 1 Hz
+# HEARTBEAT. The old emulations fail them (each put back in a worktree, 2026-12-23):
+# XY_BRAKE_FRACTION 0.2 (before 2556c52) flew the reposition 0.65 s slower than PX4 at 3.9 m/s
+# and the Return 2.6 s quicker; the land detector's 0.3 s (before 69647f6, not LNDMC_TRIG_TIME)
+# disarmed 4.6 s / 2.0 s before PX4 on Return / over home. The bounds before (+-1.5 s, +-6 s,
+# -1..7 s) passed both but for the first's peak speed.
 RUNS = 5
 
 #: exception "takeoff": how much sooner than PX4 the bridge lifts off (0.3 m above the ground)
-#: and reaches Hold (seen in the 1 Hz HEARTBEAT), s, both takeoffs: measured 1.39-1.46 and
-#: 1.98-2.10 (PX4 6.05-6.10 / 8.95-8.98 s after arming, the bridge 4.64-4.66 / 6.88-6.99);
-#: margin 0.15 s: two position samples, and the bridge's NAV_TAKEOFF came up to 0.17 s after the
-#: arming ack on its clock under load (0.01-0.05 s otherwise; it runs at 2x the wall clock)
+#: and reaches Hold, s, both takeoffs: measured 1.39-1.46 and 1.98-2.25 (PX4 6.05-6.10 /
+#: 8.95-8.99 s after arming, the bridge 4.64-4.66 / 6.74-6.99; six runs for these: the five and
+#: the XY_BRAKE_FRACTION one below, whose break does not touch the takeoff). Margin 0.15 s: two
+#: position samples, and the bridge's NAV_TAKEOFF came up to 0.17 s after the arming ack on its
+#: clock under load (0.01-0.05 s otherwise; it runs at 2x the wall clock). Hold is seen in the
+#: 1 Hz HEARTBEAT, whose phase to the arming moves with the client's latency: the bridge's Hold
+#: read 6.74 s (at the switch, 1.72 m) to 6.99 s (1.85 m), hence the wider band
 LIFTOFF_LEAD_S = (1.25, 1.6)
-HOLD_LEAD_S = (1.85, 2.25)
+HOLD_LEAD_S = (1.85, 2.4)
 #: bridge - PX4, peak climb rate in the takeoffs (m/s; measured +0.03..+0.04: PX4 0.76-0.77, the
 #: bridge 0.80) and the height 3 s after Hold (m; +0.09..+0.10: PX4 2.39-2.40, the bridge 2.49);
 #: margins 0.05 m/s (PX4's EKF velocity, the probe rounds to 0.01) and 0.1 m (PX4's altitude estimate)
 CLIMB_DIFF_M_S = (-0.02, 0.09)
 ALT_3S_DIFF_M = (0.0, 0.2)
 #: bridge - PX4, the 15 m reposition: to 0.5 m and < 0.3 m/s (s; measured -0.43..-0.37: PX4
-#: 7.02-7.09, the bridge 6.65-6.67; margin 0.15 s as the takeoff's), its peak ground speed (m/s;
+#: 7.02-7.12, the bridge 6.65-6.67; margin 0.15 s as the takeoff's), its peak ground speed (m/s;
 #: -0.3 in every run: PX4 5.0, the bridge 4.7, rounded to 0.1 by the probe, hence 0.15). The
 #: braking before 2556c52 (XY_BRAKE_FRACTION 0.2) took 7.8 s at 3.9 m/s
 REPOSITION_DIFF_S = (-0.58, -0.22)
 REPOSITION_SPEED_DIFF_M_S = (-0.45, -0.15)
 #: how much sooner than PX4 the bridge is disarmed after a Return from 15 m away / over home (s;
-#: 3.6 and 1.0 in every run: PX4 47.9 / 8.0 s, the bridge 44.3 / 7.0 s, rounded to 0.1 by the
-#: probe and seen in the 1 Hz HEARTBEAT; margin 0.25 s). PX4's land detector also waits for its
+#: 3.6 and 1.0 in every run: PX4 47.8-47.9 / 8.0 s, the bridge 44.3 / 7.0 s, rounded to 0.1 by
+#: the probe and seen in the 1 Hz HEARTBEAT; margin 0.25 s). PX4's land detector also waits for its
 #: thrust to wind down after touchdown; the bridge holds the plant's ground contact
 #: LNDMC_TRIG_TIME (1 s) only: its 0.3 s before 69647f6 disarmed 0.7 s sooner
 RTL_LEAD_S = (3.35, 3.85)
@@ -333,7 +339,9 @@ def test_mavsdk_mission_on_px4_is_flown_by_the_companion(hil, tmp_path):
 # The bands are the measured min..max of (bridge - PX4) widened by RISE_MARGIN_MS, one ATTITUDE
 # sample of PX4's (4.0-4.5 ms: 224-250 Hz when asked for 250) on each side. The emulation
 # before PX4's allocator (companion.mixer's normalisation: 0.71x PX4's roll/pitch torque, 0.5x its
-# yaw torque) falls outside them (docs/bridge.md, "Inner loops vs PX4").
+# yaw torque; put back in a worktree, 2026-12-23) falls outside on every axis: bridge roll 188,
+# pitch 185, yaw 500, p 76, q 79, r 163 ms against PX4's 205, 204, 634, 55, 57, 73 (the 20 % band
+# before passed its roll and pitch); its yaw-rate steps differ by up to 0.185 RMS of the step.
 RISE_MARGIN_MS = 4.5
 #: bridge - PX4 mean rise time per axis (ms): measured roll +14..+26, pitch +11..+26, yaw
 #: +12..+24, p 0..+1, q +3..+4, r -2..0
