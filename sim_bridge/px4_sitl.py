@@ -103,7 +103,9 @@ class Px4Sitl:
         if pid is not None:
             # into PX4's own mount namespace: its /tmp holds the shell socket
             cmd = ["nsenter", "-t", str(pid), "-m", "--"] + cmd
-        return subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, stdin=subprocess.DEVNULL)
+        # cwd "/": under PX4's private /tmp a caller's working directory in /tmp does not exist,
+        # and the launcher returns to it (`cd -`) after starting PX4
+        return subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, stdin=subprocess.DEVNULL, cwd="/")
 
     def start(self) -> "Px4Sitl":
         args = ["start", self.kind] + (["--f450"] if self.f450 and self.kind == "sih" else [])
@@ -114,7 +116,7 @@ class Px4Sitl:
             script = 'mount -t tmpfs -o mode=1777 px4tmp /tmp && exec bash "$0" "$@"'
             r = subprocess.run(["unshare", "-m", "--propagation", "private", "sh", "-c", script,
                                 str(self.launcher), *args],
-                               capture_output=True, text=True, timeout=60, stdin=subprocess.DEVNULL)
+                               capture_output=True, text=True, timeout=60, stdin=subprocess.DEVNULL, cwd="/")
         else:
             r = self._run(*args)
         if r.returncode != 0:

@@ -13,11 +13,13 @@ from sim_bridge.px4_sitl import Px4Sitl, find_launcher
 pytestmark = pytest.mark.px4
 
 
-def test_a_launcher_behind_a_symbolic_link_in_tmp_runs_and_leaves_nothing(tmp_path_factory):
-    # ../shared as a link that lives in /tmp (a CI clone beside a linked shared/): PX4's private
-    # /tmp must not hide the path that runs
+def test_a_launcher_behind_a_symbolic_link_in_tmp_runs_and_leaves_nothing(tmp_path_factory, monkeypatch):
+    # ../shared as a link that lives in /tmp (a CI clone beside a linked shared/), and the caller's
+    # working directory in /tmp: PX4's private /tmp must hide neither the path that runs nor the
+    # directory the launcher returns to
     real = find_launcher().resolve()
     base = tmp_path_factory.mktemp("linked")
+    monkeypatch.chdir(base)
     (base / "shared").symlink_to(real.parents[1], target_is_directory=True)
     linked = base / "shared" / real.parent.name / real.name
     px4 = Px4Sitl("sih", f450=False, launcher=linked)
