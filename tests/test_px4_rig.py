@@ -12,6 +12,8 @@ from __future__ import annotations
 import csv
 import json
 import math
+import shutil
+import subprocess
 import sys
 import time
 
@@ -25,6 +27,17 @@ pytestmark = pytest.mark.px4
 RIG_PARAMS = REPO / "firmware_params" / "px4_pixhawk6x_f450_rig_fsi6.params"
 STICKS = REPO / "configs" / "sticks" / "rig_px4_switch_kill.yaml"
 ROLL_T, SWITCH_T, KILL_T = 1.0, 4.0, 5.0     # after PX4 first armed (the stick file)
+
+
+def _rt_prefix() -> list[str]:
+    """``chrt -f 20``: the companion's scheduling as deployed (systemd/companion.service,
+    SCHED_FIFO 20), where this process may set it; else nothing. The companion flies on the wall
+    clock: with the default policy on 2 shared cores at load 10-13 its cycles took 2-17 ms and the
+    roll step oscillated (to -8, -21 and +-30 deg) in 3 runs of 4 (2026-12-23)."""
+    chrt = shutil.which("chrt")
+    if chrt and subprocess.run([chrt, "-f", "20", "true"], capture_output=True).returncode == 0:
+        return [chrt, "-f", "20"]
+    return []
 
 
 def _listener(px4, topic: str) -> dict[str, str]:
@@ -46,7 +59,7 @@ def test_px4_takes_the_rig_rc_its_mode_switch_ends_the_companion_flight_and_the_
         comp_dir = tmp_path / "companion"
         cfg = tmp_path / "companion.yaml"
         cfg.write_text((REPO / "configs" / "companion_px4_hil.yaml").read_text() + "flight:\n  end_wait_s: 3.0\n")
-        code = fly_companion(s, [sys.executable, "-m", "companion.cli", "fly", "--rig", "--link",
+        code = fly_companion(s, _rt_prefix() + [sys.executable, "-m", "companion.cli", "fly", "--rig", "--link",
                                  "udpin://0.0.0.0:14540", "--output", "rates", "--arming", "auto", "--duration", "30",
                                  "--config", str(cfg), "--log", str(comp_dir), "--no-plots", "--quiet",
                                  "--input-max-age", "1.0"])
@@ -109,6 +122,28 @@ def test_px4_takes_the_rig_rc_its_mode_switch_ends_the_companion_flight_and_the_
     print(format_rig_table(m))
     print("\n".join(line for line in px4_log.splitlines() if "[commander]" in line or "[failsafe]" in line
                     or "health_and_arming" in line)[-1500:])
-    for a in ("phi", "theta"):
-        # PX4's EKF attitude (ATTITUDE) against the truth: within (1 deg)^2
-        assert m["mse_rad2"][a]["meas_vs_true"] < 3e-4, m["mse_rad2"]
+    mse = m["mse_rad2"]
+    print("rig figures: " + json.dumps({a: {k: mse[a][k] for k in ("ref_vs_meas", "meas_vs_true")}
+                                         for a in ("phi", "theta", "psi")}))
+    assert 3.0 * 200 < m["samples"] <= 3.0 * 250 + 1 and abs(m["duration_s"] - 3.0) < 0.1, m   # FLY: ~3 s at 250 Hz
+    # The bounds (rad^2) from the measured spread: 8 runs on 2 cores shared with other sessions and
+    # a CI run (load average 7.9-16.2), 2026-12-23, seven with the companion under SCHED_FIFO 20
+    # (one of them with the attitude loop's k_p halved, which left these figures in their spread)
+    # and one (the first) without. Over the 3.0 s flown (the 10 deg roll step 1 s after arming,
+    # held, the step back to 0 at the switch):
+    # * ref - meas, phi: 1.55-1.93e-3 (FIFO), 2.57e-3 (default policy): mostly the overshoot (to
+    #   12 deg) decaying over the held second on the stand, after a rise at the rate limit
+    #   (220 deg/s); bound 3e-3 (1.2x the largest seen). It is not a gain check: halving the
+    #   attitude k_p (1.62e-3) or the rate limit (1.88e-3) stays inside; the flights that
+    #   oscillated with the default policy at load 11-13 (0.075-0.11) fail it. theta and psi have
+    #   no step: 2e-8-1.6e-6, not asserted.
+    # * meas - true (PX4's EKF attitude, ATTITUDE, against the bridge's truth at the same vehicle
+    #   time): phi 9.5e-7-4.7e-5 (the largest: 2.4 deg for 0.1 s in the step back at 2.3 rad/s;
+    #   the others <= 4.0e-6), theta 3.7e-8-1.0e-6, psi 1.3e-6-1.4e-5 ((0.21 deg)^2). Bounds
+    #   1e-4, 5e-6 and 4e-5: about 2x (phi), 5x (theta) and 2.9x (psi) the largest seen, under
+    #   the old bound (1 deg)^2 = 3e-4 (phi, theta only). PX4's heading is the one the magnetic
+    #   field sets: with the emulated bridge's old field in `hil` (0.478 G, 63.8 deg, declination
+    #   4.0 deg for PX4's model's 3.38) psi was 8.9e-5 ((0.54 deg)^2) and failed (of 3e-5 then).
+    assert mse["phi"]["ref_vs_meas"] < 3e-3, mse
+    for a, bound in (("phi", 1e-4), ("theta", 5e-6), ("psi", 4e-5)):
+        assert mse[a]["meas_vs_true"] < bound, (a, mse)
