@@ -629,12 +629,12 @@ def report_px4_estimate(out_dir: Path, plots: bool = True, out=None,
         print("px4-session: no PX4 ULog or truth log: PX4's estimate not scored", file=sys.stderr)
         return None
     try:
-        ulog = read_px4_ulog(ulogs[-1])
+        ulog = read_px4_ulog(ulogs)
         truth = FlightLog.load(truth_path)
         align = frame_offset(truth, ulog.t("vehicle_local_position"), ulog.position_ned_m())
         aligned = FlightLog.load(truth_in_px4_frame(truth_path, align["offset_ned_m"],
                                                     out_dir / "bridge_truth_px4_frame_ulog.npz"))
-        res = {"ulog": str(ulogs[-1].relative_to(out_dir)), "frame_alignment": align,
+        res = {"ulogs": [str(u.relative_to(out_dir)) for u in ulogs], "frame_alignment": align,
                "clock_offset_s": clock_offset_s(ulog, truth),
                "logging_period_s": {k: ulog.logging_period_s(k) for k in ulog.topics},
                **estimate_errors(ulog, aligned)}
@@ -647,7 +647,7 @@ def report_px4_estimate(out_dir: Path, plots: bool = True, out=None,
         return None
     (out_dir / "px4_estimate.json").write_text(jsonio.dumps(res, indent=1) + "\n")
     p, a = res["position_m"]["rms"], res["attitude_deg"]["rms"]
-    print(f"px4-session: PX4's estimate against the truth in flight (its ULog {res['ulog']}): position RMS "
+    print(f"px4-session: PX4's estimate against the truth in flight (its ULog, {len(ulogs)} file(s) in px4/log): position RMS "
           f"x, y, z {p['x']:.3f}, {p['y']:.3f}, {p['z']:.3f} m; heading RMS {a['heading']:.2f} deg, "
           f"roll/pitch {a['roll']:.2f}/{a['pitch']:.2f} deg", file=out)
     return res

@@ -72,32 +72,42 @@ class Px4Ulog:
         return self.stack("vehicle_angular_velocity")
 
 
-def read_px4_ulog(path: str | Path) -> Px4Ulog:
-    """The ULog at ``path`` (UlogError naming it where pyulog cannot read it)."""
+def read_px4_ulog(paths: str | Path | list[Path]) -> Px4Ulog:
+    """The ULog at ``paths``, or several of one PX4 run as one (PX4 closes its log at a disarm
+    and opens a new one at the next arming: :func:`session_ulogs`), their samples in time
+    order. UlogError naming the file where pyulog cannot read it."""
     try:
         from pyulog import ULog
     except ImportError as exc:      # an extra, not the flight stack's
         raise UlogError(f"reading PX4's ULog needs pyulog ({exc})") from None
-    path = Path(path)
-    try:
-        ulog = ULog(str(path), list(TOPICS))
-    except Exception as exc:        # pyulog raises bare exceptions on truncated or foreign files
-        raise UlogError(f"{path}: not a readable ULog ({type(exc).__name__}: {exc})") from None
+    files = [Path(p) for p in paths] if isinstance(paths, list) else [Path(paths)]
+    if not files:
+        raise UlogError("no ULog to read")
+    parts: dict[str, list[dict[str, np.ndarray]]] = {}
+    for path in files:
+        try:
+            ulog = ULog(str(path), list(TOPICS))
+        except Exception as exc:    # pyulog raises bare exceptions on truncated or foreign files
+            raise UlogError(f"{path}: not a readable ULog ({type(exc).__name__}: {exc})") from None
+        for d in ulog.data_list:
+            if d.name not in TOPICS or d.multi_id != 0:
+                continue
+            stamp = d.data["timestamp_sample"] if "timestamp_sample" in d.data else d.data["timestamp"]
+            cols = {"t_s": np.asarray(stamp, dtype=float) * 1e-6}
+            cols.update({f: np.asarray(d.data[f], dtype=float) for f in TOPICS[d.name] if f in d.data})
+            parts.setdefault(d.name, []).append(cols)
     topics: dict[str, dict[str, np.ndarray]] = {}
-    for d in ulog.data_list:
-        if d.name not in TOPICS or d.multi_id != 0:
-            continue
-        stamp = d.data["timestamp_sample"] if "timestamp_sample" in d.data else d.data["timestamp"]
-        cols = {"t_s": np.asarray(stamp, dtype=float) * 1e-6}
-        for f in TOPICS[d.name]:
-            if f in d.data:
-                cols[f] = np.asarray(d.data[f], dtype=float)
-        topics[d.name] = cols
-    return Px4Ulog(path, topics)
+    for name, chunks in parts.items():
+        keys = set.intersection(*(set(c) for c in chunks))
+        merged = {k: np.concatenate([c[k] for c in chunks]) for k in keys}
+        order = np.argsort(merged["t_s"], kind="stable")
+        topics[name] = {k: v[order] for k, v in merged.items()}
+    return Px4Ulog(files[0] if len(files) == 1 else files[0].parent, topics)
 
 
 def session_ulogs(session_dir: str | Path) -> list[Path]:
-    """The ULogs a px4-session kept (``px4/log/<date>/<time>.ulg``), oldest first."""
+    """The ULogs a px4-session kept (``px4/log/<date>/<time>.ulg``: the first from PX4's boot to
+    its first disarm, then one per arming), oldest first."""
     return sorted(Path(session_dir).glob("px4/log/*/*.ulg"))
 
 
@@ -118,21 +128,23 @@ def clock_offset_s(ulog: Px4Ulog, truth, max_lag_s: float = 0.1, step_s: float =
 
 
 def estimate_errors(ulog: Px4Ulog, truth_px4_frame, t0_s: float | None = None, t1_s: float | None = None) -> dict:
-    """PX4's estimate against the truth (its positions already in PX4's local frame), over
-    [t0_s, t1_s] (default: while the truth is airborne): RMS and max of the position error per
-    axis (m), of the heading error (deg, wrapped), of roll and pitch (deg), and of the body
-    rates (rad/s)."""
+    """PX4's estimate against the truth (its positions already in PX4's local frame), over the
+    samples in [t0_s, t1_s] (default: the whole log) at which the truth is airborne: RMS and max
+    of the position error per axis (m), of the heading error (deg, wrapped), of roll and pitch
+    (deg), and of the body rates (rad/s)."""
     tt = np.asarray(truth_px4_frame["t"], dtype=float)
-    if t0_s is None or t1_s is None:
-        air = np.asarray(truth_px4_frame["on_ground"], dtype=float).reshape(-1) < 0.5
-        if not air.any():
-            raise UlogError("the vehicle never left the ground: no estimate error in flight")
-        t0_s = float(tt[np.argmax(air)]) if t0_s is None else t0_s
-        t1_s = float(tt[len(tt) - 1 - np.argmax(air[::-1])]) if t1_s is None else t1_s
+    air = (np.asarray(truth_px4_frame["on_ground"], dtype=float).reshape(-1) < 0.5).astype(float)
+    if not air.any():
+        raise UlogError("the vehicle never left the ground: no estimate error in flight")
+    t0_s = float(tt[0]) if t0_s is None else t0_s
+    t1_s = float(tt[-1]) if t1_s is None else t1_s
 
     def window(name):
         t = ulog.t(name)
-        return (t >= max(t0_s, tt[0])) & (t <= min(t1_s, tt[-1]))
+        w = (t >= max(t0_s, tt[0])) & (t <= min(t1_s, tt[-1])) & (np.interp(t, tt, air) > 0.5)
+        if not w.any():
+            raise UlogError(f"{ulog.path}: no {name} sample while airborne in [{t0_s:g}, {t1_s:g}] s")
+        return w
 
     def truth_at(t, col):
         v = np.asarray(truth_px4_frame[col], dtype=float)

@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import io
 import json
+import re
 import shutil
 import subprocess
 import sys
@@ -25,7 +26,8 @@ from companion.app.signals import read_signal_csv
 from companion.trajectories import load_trajectory_file
 from sim_bridge.px4_position_flight import PositionFlightPlan
 from sim_bridge.px4_session import (DEFAULT_PARAMS, DEFAULT_TRAJECTORY, Px4HilSession, fly_companion,
-                                    fly_px4_modes, fly_px4_position, report_flight)
+                                    fly_px4_modes, fly_px4_position, report_flight, report_px4_estimate)
+from sim_bridge.px4_ulog import TOPICS, clock_offset_s, read_px4_ulog, session_ulogs
 from sim_bridge.runner import FlightLog
 
 pytestmark = pytest.mark.px4
@@ -233,3 +235,34 @@ def test_the_companion_tracks_closer_than_px4_position_control_in_x_and_z(sessio
     assert ratio["x"] < COMPANION_OVER_PX4_X_MAX, ratio
     assert ratio["xy"] < COMPANION_OVER_PX4_XY_MAX, ratio
     assert ratio["z"] < COMPANION_OVER_PX4_Z_MAX, ratio
+
+
+def test_px4s_ulog_is_kept_and_read_on_the_truths_clock(session):
+    """PX4's own log of the session (issue 25): kept in the session's folder as PX4 names it
+    (px4/log/<date>/<time>.ulg), read with pyulog (sim_bridge/px4_ulog.py), its topics on the
+    truth's clock to within one logging period (the gyro PX4 logged laid on the truth's body
+    rates: PX4's clock is the HIL_SENSOR's time_usec in lockstep), PX4's estimate error in flight
+    scored from it and drawn against the truth and the companion's reference."""
+    assert not session.px4.alive()                       # stopped by the companion's test
+    # PX4's boot-to-first-disarm log, then one per arming: the companion's flight is the last
+    ulogs = session_ulogs(session.out_dir)
+    assert len(ulogs) >= 2, ulogs
+    assert all(re.fullmatch(r"\d{4}-\d{2}-\d{2}", u.parent.name) and re.fullmatch(r"\d{2}_\d{2}_\d{2}\.ulg", u.name)
+               for u in ulogs), ulogs
+    assert not session.px4.dir.exists()                  # the unpacked PX4 is gone, its logs kept
+    ulog = read_px4_ulog(ulogs)
+    assert all(ulog.has(t) for t in TOPICS), sorted(ulog.topics)
+    truth = FlightLog.load(session.truth_path)
+    period = ulog.logging_period_s("sensor_combined")
+    lag = clock_offset_s(ulog, truth)
+    print(f"\nPX4's gyro against the truth: lag {lag * 1e3:+.1f} ms, logging period {period * 1e3:.1f} ms")
+    assert abs(lag) <= period + 1e-3, (lag, period)      # + the lag search's 1 ms step
+    # every topic lies inside the session's simulated time
+    assert all(truth["t"][0] - period <= ulog.t(t)[0] and ulog.t(t)[-1] <= truth["t"][-1] + period for t in TOPICS)
+    res = report_px4_estimate(session.out_dir, plots=True, companion_dir=getattr(session, "companion_dir", None))
+    assert res is not None and (session.out_dir / "px4_estimate_vs_truth.png").stat().st_size > 10_000
+    assert res["frame_alignment"]["offset_ned_m"] == pytest.approx([6.0, 0.0, 0.0], abs=0.3)
+    pos, att = res["position_m"]["rms"], res["attitude_deg"]["rms"]
+    print(f"PX4's estimate in flight, RMS: position x, y, z {pos['x']:.3f}, {pos['y']:.3f}, {pos['z']:.3f} m; "
+          f"roll, pitch, heading {att['roll']:.2f}, {att['pitch']:.2f}, {att['heading']:.2f} deg")
+    assert all(np.isfinite(v) for v in (*pos.values(), *att.values()))
