@@ -13,6 +13,7 @@ from __future__ import annotations
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -72,6 +73,78 @@ def _run(tmp_path, name: str, *extra: str, timeout_s: float = 120.0, link: str =
     r = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=timeout_s,
                        stdin=subprocess.DEVNULL)
     return r, log_dir
+
+
+# The yaw figures (yaw_error_beyond_estimator_move), measured 2026-12-23 in the 16 flights of
+# the default configuration that landed (8 runs of tests/test_px4_companion.py and
+# test_px4_companion_link.py, -k "default_configuration or serial or killed" -s, each in its own
+# network namespace; loads 0.4-12, most at 1-2), in which EKF2 moved its heading by 2.4-11.7 deg
+# (yaw_est_step_max_deg) and the raw yaw error peaked at 0.7-3.2 deg:
+#   rates over UDP (6 flights) and over serial (5): RMS 0.20-0.69 deg, peak 0.50-1.92 deg
+#     (the largest in the flights with the largest moves, 7.2-10.8 deg);
+#   attitude (5): RMS 0.07-0.13 deg, peak 0.27-0.72 deg.
+# The bounds: rates ~1.5x the largest measured (the model is rougher there); attitude ~2x, as
+# 4 flights are few. Broken on purpose (a worktree): the companion's yaw loop slowed to k_p 0.5,
+# k_i 0.25, K_f 4 (configs/gains/default.yaml attitude_px4_modes), rates: RMS 1.54, peak 4.37
+# deg, the test failed; the old bound (peak < max(4 deg, the move) + 2 deg, RMS < 2 deg) passed
+# that flight (peak 5.8 deg against 10.6, RMS 1.82).
+#: The yaw loop's rate k [1/s]. attitude: PX4 runs that loop, its yaw-rate setpoint is MC_YAW_P
+#: (2.8, PX4's default) times the yaw error; the least-squares fit of k (grid 0.25-10 1/s) to
+#: each attitude flight gave 2.75-3.0. rates: the companion's own loop (k_p 2.45 and the
+#: sliding-mode term); the fits gave 3.5-8 (4.25-6.75 in 8 of the 11): 5 is the k whose largest
+#: residual over those flights is smallest (1.92 deg; 2.03 at k = 4, 1.88-2.09 at 6-7).
+YAW_LOOP_RATE_1_S = {"rates": 5.0, "attitude": 2.8}
+#: Tracking bounds on PX4's estimate from 5 s on [m] (RMS, max): test_the_default_configuration...
+TRACK_RMS_M, TRACK_MAX_M = 0.4, 0.65
+#: Bounds on the yaw error beyond EKF2's heading moves [deg]: (RMS, peak) per output mode.
+YAW_RES_BOUND_DEG = {"rates": (1.0, 3.0), "attitude": (0.3, 1.5)}
+
+
+def yaw_error_beyond_estimator_move(log_dir, loop_rate_1_s: float, from_s: float = 2.0) -> dict[str, float]:
+    """The yaw error that EKF2's own heading moves do not explain, in degrees, from ``from_s``
+    after the take-off to the end of FLY (signals.csv; the rows flight_figures judges).
+
+    The companion flies PX4's heading estimate (meas_psi). EKF2 moves that estimate while the
+    vehicle does not turn: u(t), the heading change the gyro does not see (ψ̇ = (q sφ + r cφ)/
+    cθ integrated against the measured heading; the one-sample resets above HEADING_RESET_DEG,
+    which the companion follows by shifting its reference, left out as in flight_figures). A
+    yaw loop of rate k answers such a move as a first-order loop does: its error is u
+    high-passed, e_u' = u' − k e_u. What is left, e − e_u, is the loop's own error (ringing,
+    a slow or wrong loop, a reset not followed), whatever EKF2 did in that run; its RMS and
+    peak are returned with the raw error's (``rms``/``max``) for the print."""
+    import csv
+    import math
+
+    from companion.app.flight_defs import HEADING_RESET_DEG
+
+    rows = []
+    with open(Path(log_dir) / "signals.csv", newline="") as f:
+        for r in csv.DictReader(f):
+            if r["phase"] in ("TAKEOFF", "FLY") and r["t_traj_s"] and r["ref_x"]:
+                rows.append([float(r[k]) for k in ("t_s", "ref_yaw", "meas_phi", "meas_theta", "meas_psi",
+                                                    "meas_q", "meas_r")])
+    t_start = rows[0][0]
+    e_u = 0.0
+    err, res = [], []
+    for a, b in zip(rows, rows[1:]):
+        t, ref, phi, th, psi, q, r = b
+        dt = t - a[0]
+        d_meas = math.remainder(psi - a[4], 2.0 * math.pi)
+        du = 0.0
+        if 0.0 < dt <= 0.1 and abs(math.cos(th)) >= 0.2:
+            du = d_meas - (q * math.sin(phi) + r * math.cos(phi)) / math.cos(th) * dt
+            if abs(du) > math.radians(HEADING_RESET_DEG):
+                du = 0.0
+        e_u = (e_u + du) / (1.0 + loop_rate_1_s * max(dt, 0.0))      # implicit Euler of e_u' = u' - k e_u
+        if t - t_start >= from_s:
+            e = math.remainder(psi - ref, 2.0 * math.pi)
+            err.append(math.degrees(e))
+            res.append(math.degrees(e - e_u))
+
+    def rms(v):
+        return math.sqrt(sum(x * x for x in v) / len(v))
+
+    return {"rms": rms(err), "max": max(map(abs, err)), "res_rms": rms(res), "res_max": max(map(abs, res))}
 
 
 def _phases(log_dir) -> list[str]:
@@ -135,24 +208,30 @@ def test_the_default_configuration_flies_px4_sih_takes_off_tracks_and_lands(px4_
     # while PX4 says "on the ground" the controller commands no tilt.
     assert figs["ground_cycles"] >= 1, figs
     assert figs["ground_tilt_cmd_max_deg"] < 0.5, figs
-    # The first 2 s: the circle runs away at 1.26 m/s from t = 0 (the paper's start), so the
-    # vehicle banks to catch up, limited by the take-off tilt rules; measured 7-22 deg.
-    assert figs["bank_peak_2s_deg"] < 30.0, figs
-    # No yaw ringing: it rang up to ±6-9 deg on PX4 SIH in 2026-12 (issue 9; sim_bridge.px4_sitl
-    # now sets the F450's propeller torque, SIH_Q_MAX). A heading reset of PX4's EKF (a 6-16 deg
-    # step of the measured yaw in one sample, about 1 m up) is followed by the reference, as PX4's
-    # own position control does, not yawed back. EKF2 also moves its heading by 1-10 deg within
-    # 1.5 s, unseen by the gyro, several seconds into every flight (yaw_est_step_max_deg): the yaw
-    # error follows such a move before the loop closes, so the peak is bounded against it (a fixed
-    # 8 deg bound failed about 1 run in 4 on it). Measured 2026-12-17, 9 flights: RMS 0.5-1.2 deg,
-    # peak 1.7-4.3 deg, the estimator's move 6.2-9.7 deg. With SIH_Q_MAX at PX4's 0.1 N·m it rang
-    # in rates (RMS 2.9 deg, peak-to-peak 11.5 deg; docs/companion.md), not in attitude (RMS
-    # 0.8-1.0 deg, two flights on 2026-12-17).
-    assert figs["yaw_err_rms_deg"] < 2.0, figs
-    assert figs["yaw_err_max_deg"] < max(4.0, figs["yaw_est_step_max_deg"]) + 2.0, figs
-    # Tracking on PX4's own estimate (no truth here), from 5 s on.
-    assert figs["pos_rms_m"] < 0.6 and figs["pos_max_m"] < 1.2, figs
-    print(output, json.dumps({k: round(v, 3) for k, v in figs.items()}), file=sys.stderr)
+    # The first 2 s of the take-off: the tilt is held to the take-off limit (limits.
+    # tilt_max_takeoff_deg 12, PX4's MPC_TILTMAX_LND) plus the attitude loop's overshoot of it
+    # (3-4 deg, docs/companion.md): 16 deg, from that physics. Measured 2026-12-23 (the flights
+    # of the yaw figures above): rates 3.9-8.8 deg (UDP, 6 flights) and 5.4-10.8 (serial, 5),
+    # attitude 5.0-12.0 (5).
+    assert figs["bank_peak_2s_deg"] < 16.0, figs
+    # Yaw. PX4 SIH's EKF2 moves its heading estimate, which the companion flies, while the
+    # vehicle does not turn: by 2-13 deg over a flight, at up to ~10 deg/s (2026-12-23), and in
+    # one-sample resets of 4-16 deg about 1 m up (followed: the reference shifts with them, as
+    # PX4's own position control does). The raw yaw error follows such a move until the loop
+    # closes, so a bound on it grew with the move (it was max(4 deg, the move) + 2 deg: a broken
+    # loop during a big move passed). Judged instead: what is left of the yaw error after the
+    # loop's answer to EKF2's move (yaw_error_beyond_estimator_move), with fixed bounds
+    # (YAW_RES_BOUND_DEG and where it comes from, above).
+    y = yaw_error_beyond_estimator_move(log_dir, YAW_LOOP_RATE_1_S[output])
+    res_rms_max, res_peak_max = YAW_RES_BOUND_DEG[output]
+    assert y["res_rms"] < res_rms_max and y["res_max"] < res_peak_max, (y, figs)
+    # Tracking on PX4's own estimate (no truth here), from 5 s on. Measured 2026-12-23 (the same
+    # flights): RMS 0.15-0.25 m, max 0.21-0.36 m in rates, 0.18-0.28 / 0.27-0.44 m in attitude;
+    # bounds ~1.45x the largest (load moves it: PX4 SIH runs in real time). The outer loop
+    # slowed on purpose (north/east k_p 1.0, k_i 0.3, K_f 1.2, a worktree): RMS 1.33 m, failed.
+    assert figs["pos_rms_m"] < TRACK_RMS_M and figs["pos_max_m"] < TRACK_MAX_M, figs
+    print(output, json.dumps({k: round(v, 3) for k, v in figs.items()}),
+          json.dumps({k: round(v, 3) for k, v in y.items()}), file=sys.stderr)
 
 
 def _tlog_sent(log_dir):

@@ -16,7 +16,9 @@ import pytest
 
 from companion.app.flight_figures import flight_figures
 from test_companion_support import ROOT, companion_cmd, events
-from test_px4_companion import _px4_landed_after_each_test, _run, _tlog_commands, _tlog_sent  # noqa: F401
+from test_px4_companion import (TRACK_MAX_M, TRACK_RMS_M, YAW_LOOP_RATE_1_S, YAW_RES_BOUND_DEG,  # noqa: F401
+                                _px4_landed_after_each_test, _run, _tlog_commands, _tlog_sent,
+                                yaw_error_beyond_estimator_move)
 
 pytestmark = pytest.mark.px4
 
@@ -76,7 +78,7 @@ class PtyRelay:
                     pass
 
 
-def test_the_companion_flies_px4_over_a_serial_line_at_921600(px4_sih_fresh, tmp_path):
+def test_the_companion_flies_px4_over_a_serial_line_at_921600(px4_sih_pool, px4_sih_fresh, tmp_path):
     """PX4's own MAVLink instance on a serial device (a pty pair relayed to the companion's),
     921600 baud, Onboard mode: PX4 shares its serial TX budget (baud/20 = 46080 B/s) among its
     streams, so the control streams come slower than asked; the stream rule flies them (the
@@ -87,8 +89,15 @@ def test_the_companion_flies_px4_over_a_serial_line_at_921600(px4_sih_fresh, tmp
         r, log_dir = _run(tmp_path, "serial", "--output", "rates", "--duration", "8",
                           link=f"serial://{relay.companion_end}:921600")
     finally:
+        from sim_bridge.px4_sitl import Px4SitlError
+
         try:
             px4_sih_fresh.cmd("mavlink", "stop", "-d", relay.px4_end)
+        except Px4SitlError:
+            # "unable to stop instance 5": PX4 did not end its serial instance within its own
+            # wait (2026-12-23, load 8-11, after a flight that had landed and disarmed; the test
+            # failed on it): that PX4 is not reused, the next test gets a new one
+            px4_sih_pool.close()
         finally:
             relay.close()
     assert r.returncode == 0, r.stderr[-3000:]
@@ -97,15 +106,16 @@ def test_the_companion_flies_px4_over_a_serial_line_at_921600(px4_sih_fresh, tmp
     rates = next(e for e in ev if e["kind"] == "streams" and "rates" in e)["rates"]
     assert all(v >= 100 for k, v in rates.items() if k != "LOCAL_POSITION_NED"), rates
     figs = flight_figures(log_dir)
-    assert figs["pos_rms_m"] < 0.6, figs
-    # yaw as in the UDP flights (test_px4_companion.py): the peak bounded against EKF2's own
-    # heading move, the RMS where that move was within its usual 1.3-9.7 deg (a serial flight on
-    # 2026-12-17 saw EKF2 move its heading by 21.8 deg in flight, unseen by the gyro: RMS 2.15,
-    # peak 6.0 deg)
-    assert figs["yaw_err_max_deg"] < max(4.0, figs["yaw_est_step_max_deg"]) + 2.0, figs
-    if figs["yaw_est_step_max_deg"] <= 10.0:
-        assert figs["yaw_err_rms_deg"] < 2.0, figs
-    print("serial", json.dumps(rates), json.dumps({k: round(v, 3) for k, v in figs.items()}), file=sys.stderr)
+    # measured 2026-12-23, 5 flights: RMS 0.14-0.24 m, max 0.22-0.32 m; the UDP flights' bounds
+    assert figs["pos_rms_m"] < TRACK_RMS_M and figs["pos_max_m"] < TRACK_MAX_M, figs
+    assert figs["bank_peak_2s_deg"] < 16.0, figs           # as the UDP flights (5.4-10.8 deg measured)
+    # yaw as in the UDP flights (test_px4_companion.py): the error EKF2's heading moves do not
+    # explain, with the same fixed bounds (a serial flight on 2026-12-17 saw EKF2 move its
+    # heading by 21.8 deg in flight: the raw RMS was 2.15, the peak 6.0 deg)
+    y = yaw_error_beyond_estimator_move(log_dir, YAW_LOOP_RATE_1_S["rates"])
+    assert y["res_rms"] < YAW_RES_BOUND_DEG["rates"][0] and y["res_max"] < YAW_RES_BOUND_DEG["rates"][1], (y, figs)
+    print("serial", json.dumps(rates), json.dumps({k: round(v, 3) for k, v in figs.items()}),
+          json.dumps({k: round(v, 3) for k, v in y.items()}), file=sys.stderr)
 
 
 def test_companion_killed_in_flight_px4_takes_its_offboard_loss_action_and_a_restart_keeps_off(px4_sih, tmp_path):
@@ -183,7 +193,8 @@ def test_companion_killed_in_flight_px4_takes_its_offboard_loss_action_and_a_res
           f"at t = {t_fs} ms (+{(t_fs - t_kill) * 1e-3:.3f} s), mode {mode}")
     assert mode == (3, True), mode                       # POSCTL, still armed
     # COM_OF_LOSS_T 1 s, then PX4's commander cycle and the mode's next report: 1.0-1.5 s seen,
-    # 1.86 s once at load 2.5 (2026-12-17)
+    # 1.86 s once at load 2.5 (2026-12-17); 1.02-1.12 s in 4 runs at load 0.5-2 (2026-12-23). The
+    # lower bound is the physics (the 1 s time-out less a sample), the upper the load's 1.86 s.
     assert 0.9 <= (t_fs - t_kill) * 1e-3 <= 2.0, (t_kill, t_fs)
     assert rc == 4 and "already armed" in err, err[-2000:]
     sent = [m for m in _tlog_sent(tmp_path / "again")]
