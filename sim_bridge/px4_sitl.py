@@ -26,6 +26,7 @@ import math
 import os
 import re
 import shutil
+import signal
 import subprocess
 import tempfile
 import time
@@ -250,6 +251,7 @@ class Px4Sitl:
                     pass
         if self.alive():
             return                    # never remove the folder of a PX4 that still runs
+        self._kill_leftovers()
         if self.keep_logs is not None:
             self._save_logs(self.keep_logs)
         # the launcher's own removal (it checks that the folder is one of its own); outside PX4's
@@ -260,6 +262,18 @@ class Px4Sitl:
             pass
         if self.dir.is_dir() and self.dir.name.startswith("px4-sitl."):
             shutil.rmtree(self.dir, ignore_errors=True)    # a launcher without --rm; the folder is ours
+
+    def _kill_leftovers(self) -> None:
+        """What PX4's start script left running: the launcher starts PX4 as the leader of its own
+        session (setsid), and a PX4 stopped while its rcS still ran leaves that script and its
+        ``px4-<command>`` clients in the group, blocked on PX4's gone socket (seen: hours old)."""
+        pid = self.pid
+        if pid is None:
+            return
+        try:
+            os.killpg(pid, signal.SIGKILL)
+        except (ProcessLookupError, PermissionError):
+            pass
 
     def _save_logs(self, dest: Path) -> None:
         dest.mkdir(parents=True, exist_ok=True)

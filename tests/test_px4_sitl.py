@@ -52,3 +52,4 @@ def test_stop_keeps_px4s_logs_only_where_asked(tmp_path):
     assert "INFO" in px4.log_text()
     ulogs = list(keep.glob("log/*/*.ulg"))       # PX4's own naming: log/<date>/<time>.ulg
     assert len(ulogs) == 1 and ulogs[0].stat().st_size > 0, ulogs
+
