@@ -125,7 +125,9 @@ def test_px4_takes_the_rig_rc_its_mode_switch_ends_the_companion_flight_and_the_
     mse = m["mse_rad2"]
     print("rig figures: " + json.dumps({a: {k: mse[a][k] for k in ("ref_vs_meas", "meas_vs_true")}
                                          for a in ("phi", "theta", "psi")}))
-    assert 3.0 * 200 < m["samples"] <= 3.0 * 250 + 1 and abs(m["duration_s"] - 3.0) < 0.1, m   # FLY: ~3 s at 250 Hz
+    # FLY: ~3 s (ends at the pilot's switch, an RC frame: 50 Hz, measured 3.000-3.012 s), one row
+    # per ATTITUDE, which PX4 sends at most once per 4 ms lockstep step (a flight of 3.012 s had 753)
+    assert abs(m["duration_s"] - 3.0) < 0.1 and 200 * m["duration_s"] < m["samples"] <= 250 * m["duration_s"] + 1, m
     # The bounds (rad^2) from the measured spread: 8 runs on 2 cores shared with other sessions and
     # a CI run (load average 7.9-16.2), 2026-12-23, seven with the companion under SCHED_FIFO 20
     # (one of them with the attitude loop's k_p halved, which left these figures in their spread)
