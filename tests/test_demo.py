@@ -8,6 +8,8 @@ load 1-9, 7.306e-4, 3.520e-5, 2.171e-6 m²). The bound, 1e-3 relative, is for an
 last digits carried through MAVLink's float32 fields and a 100 s closed loop (measured 1.1e-10
 between the compiled and the numpy reference backends on the same lockstep flights,
 tests/test_bridge_mission.py), and the observer's RMSE is quoted to 4 decimals (±5e-5 rad/s).
+A break it catches (2026-12-23): the PX4-mode outer loop's north k_p 1 % low (2.5 → 2.475)
+moves y to 3.538e-5 (+5e-3 relative) and fails.
 """
 
 from __future__ import annotations
