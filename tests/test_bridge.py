@@ -13,6 +13,7 @@ import asyncio
 import math
 import socket
 import struct
+import time
 
 import pytest
 from pymavlink.dialects.v20 import common as M
@@ -183,7 +184,9 @@ def test_default_rates_and_message_intervals():
         async with BridgeProcess(["--lockstep"]) as br:
             c = Client(br)
             await c.sync()
+            wall0 = time.monotonic()
             got = await c.ticks(250)                       # 1 s of simulated time
+            wall_s = time.monotonic() - wall0
             assert count(got, "ATTITUDE") == 100           # PX4 Onboard profile
             assert count(got, "HIGHRES_IMU") == 50
             assert count(got, "ATTITUDE_QUATERNION") == 50
@@ -191,7 +194,9 @@ def test_default_rates_and_message_intervals():
             assert count(got, "ODOMETRY") == 30
             assert count(got, "GLOBAL_POSITION_INT") == 50
             assert count(got, "EXTENDED_SYS_STATE") == 5 and count(got, "SYS_STATUS") == 5
-            assert count(got, "HEARTBEAT") == 1
+            # one on the vehicle clock; plus the keepalive's, at most one per wall second in which
+            # simulated time gave none (server.py: a client ticking slowly; seen at nice 10 in CI)
+            assert 1 <= count(got, "HEARTBEAT") <= 1 + int(wall_s), (count(got, "HEARTBEAT"), wall_s)
             # times come from one vehicle clock, 4 ms per period
             imu = [m.time_usec for m in got if m.get_type() == "HIGHRES_IMU"]
             assert all(b - a == 20000 for a, b in zip(imu, imu[1:]))
