@@ -168,33 +168,26 @@ class Px4Sitl:
                                                     out, re.MULTILINE)}
 
     def wait_settled(self, seconds: float = 30.0, window_s: float = 2.0, max_drift_m: float = 0.3,
-                     max_eph_m: float = 0.4, max_height_m: float = 0.5) -> float:
+                     max_eph_m: float = 0.4) -> float:
         """After wait_ekf: until PX4's horizontal position estimate has moved less than
-        ``max_drift_m`` over ``window_s`` (and eph is below ``max_eph_m``), and its height is
-        within ``max_height_m`` of its origin; the seconds waited. PX4 SIH's EKF2 reports a
-        local position while the estimate still converges: measured, 1.5 m in the first 2 s and
-        0.3 m/s for ~5 s, after which it wanders ±0.3 m (GPS noise); a companion's pre-take-off
-        check (the vehicle must stand still) then refuses. The vehicle stands where EKF2 started,
-        so its local z is ~0 (healthy boots: -0.05 to +0.20 m); a PX4 that booted with z +1.7 to
-        +2.0 m on the ground (1 SIH start of 3 by hand, 2026-12-23; a suite flight anchored its
-        take-off at z +1.73 m and its observer tripped, and one in a fresh-clone CI run did the
-        same) is refused here with that reason."""
+        ``max_drift_m`` over ``window_s`` (and eph is below ``max_eph_m``); the seconds waited.
+        PX4 SIH's EKF2 reports a local position while the estimate still converges: measured,
+        1.5 m in the first 2 s and 0.3 m/s for ~5 s, after which it wanders ±0.3 m (GPS
+        noise); a companion's pre-take-off check (the vehicle must stand still) then refuses."""
         t0 = time.monotonic()
         hist: list[tuple[float, float, float]] = []
         while True:
             p = self.local_position()
             now = time.monotonic()
-            if {"x", "y", "z", "eph"} <= p.keys():
+            if {"x", "y", "eph"} <= p.keys():
                 hist.append((now, p["x"], p["y"]))
                 old = [h for h in hist if now - h[0] >= window_s]
-                if old and p["eph"] < max_eph_m and abs(p["z"]) < max_height_m:
+                if old and p["eph"] < max_eph_m:
                     _, xa, ya = old[-1]
                     if math.hypot(p["x"] - xa, p["y"] - ya) < max_drift_m:
                         return now - t0
             if now - t0 > seconds:
-                why = (f"its height estimate is z = {p['z']:+.2f} m on the ground (beyond {max_height_m:g} m of "
-                       f"its origin)" if "z" in p and abs(p["z"]) >= max_height_m else "it did not settle")
-                raise Px4SitlError(f"PX4's position estimate is not ready after {seconds:g} s: {why} "
+                raise Px4SitlError(f"PX4's position estimate did not settle in {seconds:g} s "
                                    f"(last {p}); --- tail of {self.log_path} ---\n{self.log_tail()}")
             time.sleep(0.25)
 

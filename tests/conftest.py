@@ -14,7 +14,7 @@ import os
 
 import pytest
 
-from sim_bridge.px4_sitl import Px4Sitl, Px4SitlError, skip_reason
+from sim_bridge.px4_sitl import Px4Sitl, skip_reason
 
 IN_CI = os.environ.get("CI", "").lower() in ("true", "1", "yes")
 
@@ -70,32 +70,16 @@ class Px4SihPool:
         self.px4: Px4Sitl | None = None
         self.flights = 0
 
-    #: PX4 SIH's EKF2 boots with its height 1.7-2.0 m off its origin on the ground in about one
-    #: start of three (2026-12-23: 1 of 3 starts by hand; a suite flight anchored its take-off at
-    #: z +1.73 m and its observer tripped, and one in a fresh-clone CI run the same way). Such a PX4 fails the
-    #: readiness check (Px4Sitl.wait_settled, height within 0.5 m) and a new one is started: the
-    #: PX4 under test was not ready, no test is run twice. Four boots miss ~1 % of the time.
-    BOOTS = 4
-
     def get(self) -> Px4Sitl:
         if self.px4 is None:
-            refused = []
-            while self.px4 is None:
-                px4 = Px4Sitl("sih", f450=True).start()
-                try:
-                    px4.wait_ekf(90)
-                    px4.wait_settled(20.0)
-                except Px4SitlError as exc:
-                    px4.stop()
-                    refused.append(str(exc).split(" (last ")[0])
-                    if len(refused) == self.BOOTS:
-                        raise Px4SitlError(f"{self.BOOTS} PX4 SIH boots not ready: {refused}") from exc
-                    print(f"\nPX4 SIH boot {len(refused)} not ready, starting a new one: {refused[-1]}")
-                except BaseException:
-                    px4.stop()
-                    raise
-                else:
-                    self.px4, self.flights = px4, 0
+            px4 = Px4Sitl("sih", f450=True).start()
+            try:
+                px4.wait_ekf(90)
+                px4.wait_settled(30.0)
+            except BaseException:
+                px4.stop()
+                raise
+            self.px4, self.flights = px4, 0
         return self.px4
 
     def fresh(self) -> Px4Sitl:
