@@ -337,3 +337,18 @@ def write_config(path: _Path, text: str) -> _Path:
             base[k] = v
     path.write_text(yaml.safe_dump(base))
     return path
+
+
+def companion_rt_prefix() -> list[str]:
+    """``chrt -f 20``: the companion's scheduling as deployed (systemd/companion.service,
+    SCHED_FIFO 20), where this process may set it; else nothing. For the tests whose companion
+    flies real PX4 on the wall clock: with the default policy on 2 shared cores at load 10-13 its
+    cycles took up to 20 ms and it tripped its tilt limit (test_px4_hil: 3 runs of 3) or its roll
+    step oscillated to +-30 deg (test_px4_rig: 3 runs of 4), 2026-12-23."""
+    import shutil as _shutil
+    import subprocess as _subprocess
+
+    chrt = _shutil.which("chrt")
+    if chrt and _subprocess.run([chrt, "-f", "20", "true"], capture_output=True).returncode == 0:
+        return [chrt, "-f", "20"]
+    return []

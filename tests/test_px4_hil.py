@@ -15,8 +15,6 @@ from __future__ import annotations
 import io
 import json
 import re
-import shutil
-import subprocess
 import sys
 
 import numpy as np
@@ -29,6 +27,7 @@ from sim_bridge.px4_session import (DEFAULT_PARAMS, DEFAULT_TRAJECTORY, Px4HilSe
                                     fly_px4_modes, fly_px4_position, report_flight, report_px4_estimate)
 from sim_bridge.px4_ulog import TOPICS, clock_offset_s, read_px4_ulog, session_ulogs
 from sim_bridge.runner import FlightLog
+from test_companion_support import companion_rt_prefix
 
 pytestmark = pytest.mark.px4
 
@@ -63,19 +62,7 @@ COMPANION_OVER_PX4_XY_MAX = 0.5            # measured 0.15-0.34
 COMPANION_OVER_PX4_Z_MAX = 0.5             # measured 0.019-0.185
 
 
-def _rt_prefix() -> list[str]:
-    """``chrt -f 20``: the companion's scheduling as deployed (systemd/companion.service,
-    SCHED_FIFO 20), where this process may set it; else nothing. The companion flies on the wall
-    clock: with the default policy on 2 shared cores at load 10-11 its cycles took up to 20 ms
-    (p99 9-11 ms, against 0.5-0.8 ms under SCHED_FIFO) and it tripped its 45 deg tilt limit at the
-    circle's start or 4 s into it in 3 runs of 3 (2026-12-23)."""
-    chrt = shutil.which("chrt")
-    if chrt and subprocess.run([chrt, "-f", "20", "true"], capture_output=True).returncode == 0:
-        return [chrt, "-f", "20"]
-    return []
-
-
-RT_PREFIX = _rt_prefix()
+RT_PREFIX = companion_rt_prefix()
 
 
 @pytest.fixture(scope="module")

@@ -12,8 +12,6 @@ from __future__ import annotations
 import csv
 import json
 import math
-import shutil
-import subprocess
 import sys
 import time
 
@@ -21,23 +19,13 @@ import numpy as np
 import pytest
 
 from sim_bridge.px4_session import DEFAULT_PARAMS, REPO, Px4HilSession, fly_companion
+from test_companion_support import companion_rt_prefix
 
 pytestmark = pytest.mark.px4
 
 RIG_PARAMS = REPO / "firmware_params" / "px4_pixhawk6x_f450_rig_fsi6.params"
 STICKS = REPO / "configs" / "sticks" / "rig_px4_switch_kill.yaml"
 ROLL_T, SWITCH_T, KILL_T = 1.0, 4.0, 5.0     # after PX4 first armed (the stick file)
-
-
-def _rt_prefix() -> list[str]:
-    """``chrt -f 20``: the companion's scheduling as deployed (systemd/companion.service,
-    SCHED_FIFO 20), where this process may set it; else nothing. The companion flies on the wall
-    clock: with the default policy on 2 shared cores at load 10-13 its cycles took 2-17 ms and the
-    roll step oscillated (to -8, -21 and +-30 deg) in 3 runs of 4 (2026-12-23)."""
-    chrt = shutil.which("chrt")
-    if chrt and subprocess.run([chrt, "-f", "20", "true"], capture_output=True).returncode == 0:
-        return [chrt, "-f", "20"]
-    return []
 
 
 def _listener(px4, topic: str) -> dict[str, str]:
@@ -59,7 +47,7 @@ def test_px4_takes_the_rig_rc_its_mode_switch_ends_the_companion_flight_and_the_
         comp_dir = tmp_path / "companion"
         cfg = tmp_path / "companion.yaml"
         cfg.write_text((REPO / "configs" / "companion_px4_hil.yaml").read_text() + "flight:\n  end_wait_s: 3.0\n")
-        code = fly_companion(s, _rt_prefix() + [sys.executable, "-m", "companion.cli", "fly", "--rig", "--link",
+        code = fly_companion(s, companion_rt_prefix() + [sys.executable, "-m", "companion.cli", "fly", "--rig", "--link",
                                  "udpin://0.0.0.0:14540", "--output", "rates", "--arming", "auto", "--duration", "30",
                                  "--config", str(cfg), "--log", str(comp_dir), "--no-plots", "--quiet",
                                  "--input-max-age", "1.0"])
