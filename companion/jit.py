@@ -1,6 +1,16 @@
-"""The numba decorator the compiled kernels use (companion/estimation/fused.py,
-companion/control/px4_allocation.py): ``@njit(signature, cache=True)`` where numba imports,
-None where it does not (the callers then keep their interpreted reference).
+"""The compiled kernels' decorator and the one switch between compiled and interpreted.
+
+Every piece of flight math (controller, observer, plant, PX4's loops, the mixer, wind, noise) is
+written once, as plain scalar Python over float64 arrays, and compiled by numba (a core
+dependency). The classes the rest of the code uses own the arrays and call the kernels.
+
+The switch (the only one): ``backend`` is ``"compiled"`` (machine code, the default) or
+``"interpreted"`` (the very same source run by CPython, for stepping through with a debugger or
+for checking a suspected compiler problem). :func:`resolve_backend` decides it in one place: an
+explicit argument beats ``$COMPANION_KERNELS``, which beats the default. :func:`select` gives
+the callable for a backend: the numba dispatcher or its ``py_func``. (numba's own
+``NUMBA_DISABLE_JIT=1`` interprets every kernel at once, the inner calls included; the result is
+the same numbers, only slower.)
 
 ``cache=True`` writes the machine code next to the source (``__pycache__``) or into
 ``$NUMBA_CACHE_DIR``. Where neither is writable — the systemd unit runs with
@@ -13,31 +23,58 @@ the unit sets NUMBA_CACHE_DIR to its state directory so that this happens once.
 from __future__ import annotations
 
 import logging
+import os
 from collections.abc import Callable
+from typing import Any
 
-try:
-    import numba as _numba
-except ImportError:  # pragma: no cover - exercised only where numba is missing
-    _numba = None
+import numba as _numba
 
 _log = logging.getLogger(__name__)
 
+#: the kernels' backends; see the module docstring
+BACKENDS = ("compiled", "interpreted")
+#: the environment variable read when no backend is given explicitly
+BACKEND_ENV = "COMPANION_KERNELS"
 
-def available() -> bool:
-    return _numba is not None
+
+def resolve_backend(backend: str | None = None) -> str:
+    """The backend to use: ``backend`` if given, else ``$COMPANION_KERNELS``, else "compiled".
+    Raises ValueError naming the source of a value that is not one of BACKENDS."""
+    if backend is None:
+        value = os.environ.get(BACKEND_ENV, "").strip()
+        if not value:
+            return "compiled"
+        if value not in BACKENDS:
+            raise ValueError(f"${BACKEND_ENV}={value!r}: one of {', '.join(BACKENDS)}")
+        return value
+    if backend not in BACKENDS:
+        raise ValueError(f"kernel backend {backend!r}: one of {', '.join(BACKENDS)}")
+    return backend
 
 
-def njit_cached(signature: str, **options) -> Callable[[Callable], Callable]:
-    """``numba.njit(signature, cache=True, **options)``, or without the cache where numba has
-    nowhere to write it. Raises RuntimeError if numba is not importable (check available())."""
-    if _numba is None:
-        raise RuntimeError("numba is not importable")
+def select(kernel: Any, backend: str | None = None) -> Callable:
+    """``kernel`` (a numba dispatcher) for the compiled backend, its Python source
+    (``kernel.py_func``) for the interpreted one."""
+    if resolve_backend(backend) == "compiled":
+        return kernel
+    return getattr(kernel, "py_func", kernel)
+
+
+def njit_cached(signature: str | None = None, **options) -> Callable[[Callable], Callable]:
+    """``numba.njit(signature, cache=True, **options)`` (lazy typing without a signature), or
+    without the cache where numba has nowhere to write it."""
 
     def decorate(fn: Callable) -> Callable:
+        args = () if signature is None else (signature,)
         try:
-            return _numba.njit(signature, cache=True, **options)(fn)
+            return _numba.njit(*args, cache=True, **options)(fn)
         except RuntimeError as exc:     # "cannot cache function ...: no locator available"
             _log.warning("numba cannot cache %s (%s): compiling it in this process; set "
                          "NUMBA_CACHE_DIR to a writable directory", fn.__name__, exc)
-            return _numba.njit(signature, **options)(fn)
+            return _numba.njit(*args, **options)(fn)
     return decorate
+
+
+def available() -> bool:
+    """numba is a core dependency: always True (kept for callers not yet moved off it)."""
+    return True
