@@ -119,13 +119,17 @@ class _Cycle:
         from companion.control.registry import make_controller
 
         obs_backend, ctrl_backend = BACKENDS[backend]
+        kernels = os.environ.get("COMPANION_KERNELS")
         os.environ["COMPANION_OBSERVER_BACKEND"] = obs_backend
-        os.environ["COMPANION_CONTROLLER_BACKEND"] = ctrl_backend
+        os.environ["COMPANION_KERNELS"] = ctrl_backend     # companion.jit: the controller's kernels
         try:
             self.ctrl = make_controller(controller_name, vehicle, None, output)
         finally:
             del os.environ["COMPANION_OBSERVER_BACKEND"]
-            del os.environ["COMPANION_CONTROLLER_BACKEND"]
+            if kernels is None:
+                del os.environ["COMPANION_KERNELS"]
+            else:
+                os.environ["COMPANION_KERNELS"] = kernels
         self.traj = traj
         self.rx = mavlink2.MAVLink(None)
         self.rx.robust_parsing = True
@@ -188,10 +192,11 @@ class _Cycle:
         return t1 - t0_ns, self.obs_ns, (t3 - t2) - self.obs_ns, t5 - t4, t6 - t5, t5 - t0_ns, c5 - c2, c5 - c0
 
 
-#: label → (observer backend, controller backend): the default (both compiled), the state before
-#: the controller was compiled (fused observer, interpreted NDI-FTSMC), both references
-BACKENDS = {"compiled": ("fused", "compiled"), "reference controller": ("fused", "reference"),
-            "reference": ("reference", "reference")}
+#: label → (observer backend, controller kernels): the default (both compiled), the controller's
+#: kernels interpreted (companion.jit: their Python source, for debugging), and with them the
+#: reference observer
+BACKENDS = {"compiled": ("fused", "compiled"), "interpreted controller": ("fused", "interpreted"),
+            "reference": ("reference", "interpreted")}
 
 COST_NAMES = ("decode", "observer", "controller", "encode", "encode_pymavlink", "cycle", "obs_ctrl_enc_cpu",
               "cycle_cpu")

@@ -1,10 +1,11 @@
-"""The batched simulator (sim_bridge.batch, companion.control.ndi_ftsmc_batch) against the
-single-vehicle code it vectorises, per piece and per step, then over whole flights.
+"""The batched simulator (sim_bridge.batch) against the single-vehicle code it vectorises, per
+piece and per step, then over whole flights. (The batched controller, the one-vehicle
+controller's kernels per row, is checked row by row to the bit in tests/test_ndi_ftsmc.py.)
 
 Tolerances, and why:
 
 * the mixer (arithmetic only): bit for bit;
-* one plant step, one controller cycle, 80 observer steps (estimates and the adapted
+* one plant step, 80 observer steps (estimates and the adapted
   weights), the wind and the sensors: |Δ| ≤ 1e-12 (absolute, on
   states of order 1-10 and commands in [0, 1]), i.e. ~1e-13 relative. The batch does the
   scalar code's floating-point operations in the same order; what may differ is numpy's
@@ -42,7 +43,6 @@ import pytest
 
 from companion.control.gains import Gains, load_gains
 from companion.control.ndi_ftsmc import NdiFtsmc
-from companion.control.ndi_ftsmc_batch import BatchedNdiFtsmc
 from companion.estimation import build_observer
 from companion.estimation.observer_batch import BatchedNNObserver
 from companion.messages import Measurement, TrajectoryPoint
@@ -213,45 +213,6 @@ def test_sensor_noise_is_the_scalar_sensors_per_vehicle():
             m = sen.measure(st, (0.0, 0.0, -9.8))
             ref = np.array([*m.pos_ned_m, *m.vel_ned_m_s, *m.euler_rad, *m.gyro_frd_rad_s])
             np.testing.assert_allclose(got[:, i], ref, rtol=0, atol=STEP_TOL)
-
-
-# --- one controller cycle ---------------------------------------------------------------------
-def test_controller_cycles_agree_with_the_scalar_controller(f450):
-    """Different gains per vehicle (the point of a tuning batch), a vehicle on the ground
-    (land detector, take-off tilt, ground rules), vehicles at the tilt and torque limits."""
-    gains = ["default", "paper", "default", "paper", "default"]
-    n = len(gains)
-    rng = np.random.default_rng(5)
-    scalars = [NdiFtsmc(f450, g, "actuators", None) for g in gains]
-    batch = BatchedNdiFtsmc(f450, gains, n)
-    pos0 = np.array([[0.0, 0.0, 0.0], [1.0, 2.0, -3.0], [0.0, 0.0, -1.0], [5.0, -2.0, -4.0], [0.0, 0.0, -2.0]]).T
-    for i, c in enumerate(scalars):
-        c.reset(Measurement(0.0, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), tuple(pos0[:, i]), (0.0, 0.0, 0.0)))
-    batch.reset(pos0, 0.0)
-    mixer = Mixer(f450)
-    pos, vel = pos0.copy(), np.zeros((3, n))
-    eul, gyro = np.zeros((3, n)), np.zeros((3, n))
-    for k in range(60):
-        t = k * 0.004
-        if k > 0:       # vehicle 0 stays on the ground; the others move about
-            pos[:, 1:] += rng.normal(0, 0.05, (3, n - 1))
-            vel[:, 1:] = rng.normal(0, 1.0, (3, n - 1))
-            eul[:, 1:] = rng.normal(0, 0.2, (3, n - 1))
-            gyro[:, 1:] = rng.normal(0, 1.5, (3, n - 1))
-        ref_p = np.array([3.0 * math.sin(0.5 * t), 2.0, -2.0 - 8.0 * (k > 30)])   # a 8 m climb: limits
-        ref_v = np.array([1.5 * math.cos(0.5 * t), 0.0, 0.0])
-        ref_a = np.array([-0.75 * math.sin(0.5 * t), 0.0, 0.0])
-        yaw, yaw_rate = 0.3, 0.1
-        u = batch.update(t, pos, vel, eul, gyro, ref_p[:, None], ref_v[:, None], ref_a[:, None], yaw, yaw_rate)
-        ref = []
-        for i, c in enumerate(scalars):
-            m = Measurement(t, tuple(eul[:, i]), tuple(gyro[:, i]), tuple(pos[:, i]), tuple(vel[:, i]))
-            sp = c.update(m, TrajectoryPoint(t, tuple(ref_p), tuple(ref_v), tuple(ref_a), yaw_rad=yaw,
-                                             yaw_rate_rad_s=yaw_rate)).setpoint
-            ref.append(mixer.motor_commands(sp.thrust_norm, sp.torque_norm))
-        np.testing.assert_allclose(u, np.array(ref).T, rtol=0, atol=STEP_TOL, err_msg=f"cycle {k}")
-        assert not batch.faulted.any()
-    assert batch.landed[0] and not batch.landed[1:].any()
 
 
 # --- observer steps ---------------------------------------------------------------------------

@@ -1,6 +1,8 @@
 """NDI-FTSMC: hover, step settling, torque-disturbance rejection, finite-time reaching of the
 boundary layer, no NaN on the paper's scenarios, the three output modes, saturations,
-non-finite input and gains-file errors. Short flights (budget < 90 s for the file)."""
+non-finite input and every fault path, gains-file errors; the kernels' interpreted backend
+against the compiled one, and row i of a batch against the one-vehicle controller. Short
+flights (budget < 120 s for the file)."""
 
 from __future__ import annotations
 
@@ -14,7 +16,7 @@ import yaml
 from companion.config import ConfigError
 from companion.control.base import FlightController
 from companion.control.gains import load_gains
-from companion.control.ndi_ftsmc import LIFTOFF_CLEARANCE_M, NdiFtsmc, make_ndi_ftsmc
+from companion.control.ndi_ftsmc import LIFTOFF_CLEARANCE_M, SIGNAL_NAMES, NdiFtsmc, make_ndi_ftsmc
 from companion.messages import (ActuatorTarget, AttitudeTarget, Measurement, OutputMode, RatesTarget,
                                 TrajectoryPoint)
 from companion.mixer import Mixer
@@ -400,3 +402,284 @@ def test_gains_errors_name_file_key_and_range(tmp_path: Path):
         load_gains(write(bad))
     with pytest.raises(ConfigError):
         NdiFtsmc(load_vehicle("f450"), write(dict(good, position=dict(good["position"], boundary_layer=[0, 1, 1]))))
+
+
+# --- the edge cases, the kernels' backends, the batch ----------------------------------------------
+NAN, INF = math.nan, math.inf
+
+
+def _smeas(t, pos=(0.0, 0.0, -1.0), vel=(0.0, 0.0, 0.0), eul=(0.01, -0.02, 0.3), gyro=(0.01, 0.0, -0.01), quat=None):
+    return Measurement(t, eul, gyro, pos, vel, None, quat)
+
+
+def _stp(pos=(0.0, 0.0, -1.0), vel=(0.0, 0.0, 0.0), acc=(0.0, 0.0, 0.0), yaw=0.3, yaw_rate=0.0):
+    return TrajectoryPoint(t_s=0.0, pos_ned_m=pos, vel_ned_m_s=vel, acc_ned_m_s2=acc, yaw_rad=yaw, yaw_rate_rad_s=yaw_rate)
+
+
+def _script(k: int):
+    """A cycle of the edge-case script: (call, args)."""
+    t = 0.004 * k
+    hover = _smeas(t, pos=(0.1, -0.1, -1.0 - 0.001 * k), vel=(0.2, 0.0, -0.1))
+    if k < 40:         # on the ground, then a far reference: tilt, thrust and torque limits
+        return "update", (_smeas(t, pos=(0.0, 0.0, 0.0)), _stp(pos=(30.0, -40.0, -20.0), vel=(3.0, 0.0, -2.0)))
+    if k < 80:         # in the air, saturating: a 60 m step, a fast yaw, a large attitude error
+        return "update", (_smeas(t, pos=(0.0, 0.0, -2.0), vel=(1.0, -2.0, 0.5), eul=(0.6, -0.5, 3.1),
+                                 gyro=(2.0, -3.0, 4.0)), _stp(pos=(60.0, 0.0, -5.0), yaw=-3.0, yaw_rate=2.0))
+    if k == 80:
+        return "set_landed", (True,)
+    if k < 100:        # an external detector: on the ground, a measured descent ignored
+        return "update", (_smeas(t, pos=(0.0, 0.0, -0.01), vel=(0.0, 0.0, 0.3)), _stp())
+    if k == 100:
+        return "set_landed", (False,)
+    if k < 120:        # its "in air", within the lift-off clearance, then clear of it
+        return "update", (_smeas(t, pos=(0.0, 0.0, -0.02 * (k - 100)), vel=(0.0, 0.0, -0.5)), _stp(pos=(0.0, 0.0, -2.0)))
+    if k == 120:
+        return "set_landed", (None,)
+    bad = {
+        121: _smeas(t, pos=(NAN, 0.0, -1.0)),                    # non-finite input
+        123: _smeas(t, gyro=None),                               # no gyro: observer on the angles
+        125: _smeas(t, gyro=(NAN, 0.0, 0.0)),
+        127: _smeas(t, gyro=(0.1, 0.2)),                         # malformed vectors
+        129: _smeas(t, vel=None),
+        131: _smeas(t, eul=(0.0, INF, 0.0)),
+        133: _smeas(t - 0.01),                                   # the clock gone back
+        135: _smeas(t + 0.2),                                    # a gap: dt clamped
+    }
+    if k in bad:
+        return "update", (bad[k], _stp())
+    if k == 137:
+        return "update", (hover, _stp(pos=(NAN, 0.0, 0.0)))
+    if k == 139:
+        return "update", (hover, _stp(yaw_rate=INF))
+    if 140 <= k < 160:  # the test rig's call, saturating and not
+        return "update_attitude", (hover, 0.3 * (k - 150), -0.2, 2.0, 0.5, 0.2 + 0.05 * (k - 150))
+    if k == 160:
+        return "update_attitude", (hover, NAN, 0.0, 0.0, 0.0, 0.5)
+    if k == 161:
+        return "reset", (hover,)
+    if k == 170:
+        return "trip", ()                                        # NaN weights: the observer trips
+    return "update", (hover, _stp(pos=(0.5, -0.5, -1.5), vel=(0.3, 0.0, 0.0)))
+
+
+def _numbers(out) -> tuple[np.ndarray, list]:
+    """Every number of a ControlOutput (setpoint, estimate, signals) and its structure."""
+    sp = out.setpoint
+    vals = [float(v) for f in ("q", "rates_frd_rad_s", "torque_norm") if hasattr(sp, f) for v in getattr(sp, f)]
+    vals += [sp.thrust_norm, getattr(sp, "yaw_rate_ff_rad_s", 0.0)]
+    e = out.estimate
+    if e is not None:
+        vals += [e.t_s, *e.pos_ned_m, *e.vel_ned_m_s, *e.euler_rad, *e.rates_frd_rad_s, float(e.healthy)]
+    sig = dict(out.signals)
+    return np.array(vals + [sig[k] for k in sorted(sig)], dtype=float), [type(sp).__name__, e is None, *sorted(sig)]
+
+
+def _run_script(ctrl, n: int = 200):
+    rows = []
+    for k in range(n):
+        call, args = _script(k)
+        if call == "set_landed":
+            ctrl.set_landed(*args)
+        elif call == "reset":
+            ctrl.reset(*args)
+        elif call == "trip":
+            if ctrl.observer is not None:
+                ctrl.observer.net.Wa[0][0, 0] = NAN
+        else:
+            out = getattr(ctrl, call)(*args)
+            rows.append((k, _numbers(out), ctrl.last_fault, ctrl._n_nonfinite, dict(out.signals)))
+    return rows
+
+
+def _scripted(output, variant, backend=None):
+    ctrl = make_ndi_ftsmc(load_vehicle("f450"), None, output, variant, backend=backend)
+    ctrl.reset(_smeas(0.0, pos=(0.0, 0.0, 0.0)))
+    return ctrl, _run_script(ctrl)
+
+
+@pytest.mark.parametrize("output", ["actuators", "rates", "attitude"])
+@pytest.mark.parametrize("variant", ["mlnn", "none"])
+def test_every_fault_gives_the_safe_setpoint_named_and_counted(output, variant):
+    """Saturation, the land detector and the external one, update_attitude, resets, bad input
+    of every kind, an observer trip: the safe setpoint where the input is bad (level, hover,
+    named in last_fault, counted); a bad gyro under an observer is only flagged (the observer
+    flies on the angles)."""
+    ctrl, rows = _scripted(output, variant)
+    hover = load_vehicle("f450").hover_thrust_normalised
+    faults = set()
+    for k, (vals, keys), fault, count, sig in rows:
+        faults.add(fault)
+        if sig["healthy"] == 0.0:
+            assert sig["nonfinite_input"] == 1.0 and sig["nonfinite_count"] == count and fault, k
+            assert sig["thrust_norm"] == hover and sig["phi_d"] == 0.0 and sig["theta_d"] == 0.0, k
+    want = {"non-finite input"} | ({"non-finite gyro"} if variant == "none" else set())
+    assert faults >= want, faults
+    assert max(r[3] for r in rows) >= 6
+    limited = {n: max(r[4][n] for r in rows) for n in ("tilt_limited", "thrust_limited", "torque_limited")}
+    assert limited == {"tilt_limited": 1.0, "thrust_limited": 1.0, "torque_limited": 1.0}
+    if variant == "mlnn":                            # the NaN weight tripped the observer
+        assert rows[-1][4]["obs_healthy"] == 0.0 and rows[-1][4]["observer_healthy"] == 0.0
+
+
+def _rel(a: np.ndarray, b: np.ndarray) -> float:
+    with np.errstate(invalid="ignore"):
+        d = np.where((a == b) | (np.isnan(a) & np.isnan(b)), 0.0, np.abs(a - b) / np.maximum(1.0, np.abs(a)))
+    return float(np.max(d, initial=0.0))
+
+
+#: the interpreted backend (the kernels' Python source) against the compiled one: the same
+#: operations in the same order and the same libm, so equal in practice (measured: to the bit);
+#: 1e-12 leaves room for a compiler's contraction of a multiply-add on another machine
+INTERPRETED_REL = 1e-12
+
+
+@pytest.mark.parametrize("output", ["actuators", "rates", "attitude"])
+def test_the_interpreted_kernels_fly_the_compiled_numbers(output):
+    """A short Case C closed loop from the ground with the take-off phase (1.6 s: landed, lift-
+    off, the climb) on the MLNN observer, then the edge-case script: the interpreted backend's
+    flight and outputs are the compiled one's."""
+    from companion.takeoff import TakeoffSettings
+
+    sc = load_scenario("case_c").with_duration(1.6)
+    vehicle = sc.nominal_vehicle()
+    logs = [run_closed_loop(sc, make_ndi_ftsmc(vehicle, None, output, "mlnn", backend=b), vehicle,
+                            takeoff=TakeoffSettings()) for b in ("compiled", "interpreted")]
+    a, b = logs
+    assert sorted(a.data) == sorted(b.data) and sorted(a.signals) == sorted(b.signals)
+    for k in a.data:
+        assert _rel(np.asarray(a[k], dtype=float), np.asarray(b[k], dtype=float)) <= INTERPRETED_REL, k
+    for k in a.signals:
+        assert _rel(np.asarray(a.signals[k], dtype=float), np.asarray(b.signals[k], dtype=float)) <= INTERPRETED_REL, k
+    assert set(a.signals["landed"]) == {0.0, 1.0}
+    _, rows_c = _scripted(output, "none", "compiled")
+    _, rows_i = _scripted(output, "none", "interpreted")
+    for (k, (x, kx), fx, nx, _), (_, (y, ky), fy, ny, _) in zip(rows_c, rows_i):
+        assert kx == ky and (fx, nx) == (fy, ny), k
+        assert _rel(x, y) <= INTERPRETED_REL, k
+
+
+def test_the_backend_is_compiled_unless_asked_and_an_argument_beats_the_environment(monkeypatch, params):
+    assert make_controller("ndi_ftsmc", params, None, "rates").backend == "compiled"
+    monkeypatch.setenv("COMPANION_KERNELS", "interpreted")
+    assert make_controller("ndi_ftsmc", params, None, "rates").backend == "interpreted"
+    assert NdiFtsmc(params, "default", backend="compiled").backend == "compiled"
+    with pytest.raises(ValueError, match="kernel backend"):
+        NdiFtsmc(params, "default", backend="fast")
+
+
+def test_the_signals_are_a_mapping_of_the_cycles_own_values(params):
+    c = NdiFtsmc(params, "default", "rates")
+    c.reset(_smeas(0.0))
+    outs = [c.update(_smeas(0.004 * k), _stp(pos=(0.1 * k, 0.0, -1.0))) for k in range(1, 4)]
+    d = NdiFtsmc(params, "default", "rates")
+    d.reset(_smeas(0.0))
+    first = d.update(_smeas(0.004), _stp(pos=(0.1, 0.0, -1.0))).signals.copy()
+    assert dict(outs[0].signals) == first and outs[0].signals == first     # the first cycle's, after two more
+    s = outs[-1].signals
+    assert len(s) == len(first) and "s_x" in s and "nope" not in s and s.get("nope", 7.0) == 7.0
+    assert sorted(s) == sorted(first) and s["healthy"] == 1.0 and s["s_x"] != first["s_x"]
+    s["t_traj_s"] = 1.0                                                  # writable, as a dict
+    assert s["t_traj_s"] == 1.0 and s.copy()["t_traj_s"] == 1.0
+
+
+class _ObserverPerVehicle:
+    """N one-vehicle observers behind the batched observer's interface, each called as
+    NdiFtsmc calls its own: the batch's controller is under test here, not the observer."""
+
+    def __init__(self, observers):
+        self.obs = list(observers)
+        self.n = len(self.obs)
+
+    @property
+    def healthy(self) -> np.ndarray:
+        return np.array([bool(o.healthy) for o in self.obs])
+
+    def reset(self, eul, gyro):
+        for i, o in enumerate(self.obs):
+            o.reset(tuple(eul[:, i].tolist()), tuple(gyro[:, i].tolist()))
+
+    def update(self, dt, eul, gyro, tau, landed, thrust):
+        ang, rates = np.empty((3, self.n)), np.empty((3, self.n))
+        for i, o in enumerate(self.obs):
+            g = tuple(gyro[:, i].tolist())
+            est = o.update(dt, tuple(eul[:, i].tolist()), g if all(math.isfinite(v) for v in g) else None,
+                           tuple(tau[:, i].tolist()), bool(landed[i]), float(thrust[i]))
+            ang[:, i], rates[:, i] = est.euler_rad, est.rates_frd_rad_s
+        return ang, rates
+
+
+@pytest.mark.parametrize("output", ["actuators", "rates", "attitude"])
+@pytest.mark.parametrize("observer", [False, True])
+def test_row_i_of_a_batch_is_the_one_vehicle_controller_to_the_bit(params, output, observer):
+    """Five vehicles, three gain sets, each its own state: one on the ground (land detector,
+    take-off tilt), one whose external detector says "in air" from the start, the others moving
+    about; at the tilt, thrust and torque limits; non-finite input and gyro in two of them (the
+    safe setpoint). Row i's setpoint, signals, faults and counts are the N = 1 controller's,
+    to the bit; in actuators mode its motor commands are the mixer's of that setpoint."""
+    from companion.estimation import build_observer
+    from companion.frames import euler_to_quat
+    from companion.control.ndi_ftsmc_batch import BatchedNdiFtsmc
+
+    names = ["default", "paper", "hand_tuned", "default", "paper"]
+    gains = [load_gains(g) for g in names]
+    n = len(gains)
+
+    def obs(g):
+        return build_observer(dict(g.observer), params, g.source) if observer else None
+
+    ones = [NdiFtsmc(params, g, output, obs(g)) for g in gains]
+    batch = BatchedNdiFtsmc(params, gains, n, _ObserverPerVehicle([obs(g) for g in gains]) if observer else None,
+                            output_mode=output)
+    rng = np.random.default_rng(5)
+    pos = np.array([[0.0, 0.0, 0.0], [1.0, 2.0, -3.0], [0.0, 0.0, -1.0], [5.0, -2.0, -4.0], [0.0, 0.0, -2.0]]).T
+    vel, eul, gyro = np.zeros((3, n)), np.zeros((3, n)), np.zeros((3, n))
+    eul[2] = rng.uniform(-3.0, 3.0, n)
+    for i, c in enumerate(ones):
+        c.reset(Measurement(0.0, tuple(eul[:, i]), (0.0, 0.0, 0.0), tuple(pos[:, i]), (0.0, 0.0, 0.0)))
+    batch.reset(pos, 0.0, euler_rad=eul.copy(), gyro_rad_s=np.zeros((3, n)))
+    ones[1].set_landed(False)
+    batch.set_landed([None, False, None, None, None])
+    mixer = Mixer(params)
+    faults = set()
+    limited = np.zeros(3, dtype=bool)
+    for k in range(80):
+        t = k * 0.004
+        if k > 0:       # vehicle 0 stays on the ground; the others move about
+            pos[:, 1:] += rng.normal(0, 0.05, (3, n - 1))
+            vel[:, 1:] = rng.normal(0, 1.0, (3, n - 1))
+            eul[:, 1:] = rng.normal(0, 0.2, (3, n - 1))
+            gyro[:, 1:] = rng.normal(0, 1.5, (3, n - 1))
+        p_in, g_in = pos.copy(), gyro.copy()
+        if not observer and k in (20, 21):
+            p_in[1, 2] = NAN                     # non-finite input
+        if not observer and k == 30:
+            g_in[0, 3] = INF                     # non-finite gyro (on the measured rates)
+        ref_p = np.array([3.0 * math.sin(0.5 * t), 2.0, -2.0 - 8.0 * (k > 40)])[:, None] + rng.normal(0, 1.0, (3, n))
+        ref_v = np.array([1.5 * math.cos(0.5 * t), 0.0, 0.0])
+        ref_a = np.array([-0.75 * math.sin(0.5 * t), 0.0, 0.0])
+        yaw, yaw_rate = rng.uniform(-3.0, 3.0, n), rng.normal(0, 0.5, n)
+        quat = np.array([euler_to_quat(*eul[:, i]) for i in range(n)]).T if observer else None
+        got = batch.update(t, p_in, vel, eul, g_in, ref_p, ref_v[:, None], ref_a[:, None], yaw, yaw_rate, quat)
+        sig = batch.signals
+        limited |= [sig[name].any() for name in ("tilt_limited", "thrust_limited", "torque_limited")]
+        for i, c in enumerate(ones):
+            m = Measurement(t, tuple(eul[:, i]), tuple(g_in[:, i]), tuple(p_in[:, i]), tuple(vel[:, i]), None,
+                            None if quat is None else tuple(quat[:, i]))
+            out = c.update(m, TrajectoryPoint(t, tuple(ref_p[:, i]), tuple(ref_v), tuple(ref_a), yaw_rad=float(yaw[i]),
+                                              yaw_rate_rad_s=float(yaw_rate[i])))
+            sp = out.setpoint
+            if output == "actuators":
+                want = [*mixer.motor_commands(sp.thrust_norm, sp.torque_norm)]
+            elif output == "rates":
+                want = [*sp.rates_frd_rad_s, sp.thrust_norm]
+            else:
+                want = [*sp.q, sp.thrust_norm, sp.yaw_rate_ff_rad_s]
+            assert got[:, i].tolist() == want, (k, i)
+            one = {name: out.signals[name] for name in SIGNAL_NAMES}
+            assert {name: float(sig[name][i]) for name in SIGNAL_NAMES} == one, (k, i)
+            assert (batch.status[i] != 0) == (one["healthy"] == 0.0) and sig["nonfinite_count"][i] == c._n_nonfinite
+            faults.add(c.last_fault)
+    assert faults == ({""} if observer else {"", "non-finite input", "non-finite gyro"})
+    assert batch.faulted.tolist() == [False, False, not observer, not observer, False]
+    assert batch.landed[0] and not batch.landed[1:].any()
+    assert limited.all()
