@@ -153,16 +153,15 @@ class BatchedNdiFtsmc:
         thrust; in ``attitude`` mode (6, N) the quaternion (w, x, y, z), the normalised thrust
         and the yaw-rate feed-forward [rad/s]. ``setpoint``, ``signals``, ``status`` and
         ``faulted`` tell the rest."""
-        n = self.n
         inp = self._inp
         inp[:, 0] = t_s
         inp[:, 1:4] = pos_ned_m.T
         inp[:, 4:7] = vel_ned_m_s.T
         inp[:, 7:10] = euler_rad.T
         inp[:, 10:13] = gyro_frd_rad_s.T
-        inp[:, 13:16] = np.broadcast_to(np.asarray(ref_pos_ned_m, dtype=float), (3, n)).T
-        inp[:, 16:19] = np.broadcast_to(np.asarray(ref_vel_ned_m_s, dtype=float), (3, n)).T
-        inp[:, 19:22] = np.broadcast_to(np.asarray(ref_acc_ned_m_s2, dtype=float), (3, n)).T
+        inp[:, 13:16] = np.asarray(ref_pos_ned_m).T      # (3, N) or (3, 1): broadcast over the rows
+        inp[:, 16:19] = np.asarray(ref_vel_ned_m_s).T
+        inp[:, 19:22] = np.asarray(ref_acc_ned_m_s2).T
         inp[:, 22] = ref_yaw_rad
         inp[:, 23] = ref_yaw_rate_rad_s
         bufs, pre = self._bufs, self._pre

@@ -33,8 +33,8 @@ flies) and ``ndi_ftsmc_batch.BatchedNdiFtsmc`` (the tuner's batch). ``companion.
 compiled (the default) or interpreted (the same source run by CPython; the kernels it calls
 stay compiled unless NUMBA_DISABLE_JIT=1).
 
-Floating point: the operations of the former interpreted reference in its order, Python's
-``min``/``max`` written out with its semantics (NaN included), libm's functions.
+Floating point: the operations of the former interpreted reference (issue 21 removed it) in its
+order, Python's ``min``/``max`` written out with its semantics (NaN included), libm's functions.
 """
 
 from __future__ import annotations
@@ -170,7 +170,7 @@ def _pmax(a, b):
 
 
 def _clip(v, lo, hi):
-    return lo if v < lo else (hi if v > hi else v)   # noqa: FURB136 - NaN passes, as the reference's
+    return lo if v < lo else (hi if v > hi else v)   # noqa: FURB136 - NaN passes (then the safe setpoint)
 
 
 def _wrap_pi(a):
@@ -338,7 +338,7 @@ def _px4_rate(st, par, g0, g1, g2, sp0, sp1, sp2, dt, landed):
                 e = 0.0
             f = e * inv400
             f = 1.0 - f * f
-            if f < 0.0:   # noqa: PLR1730 - the reference's code, line by line
+            if f < 0.0:   # noqa: PLR1730 - cascaded_pid's code, line by line
                 f = 0.0
             v = st[S_RINT + k] + f * par[P_RI + k] * e * dt
             if math.isfinite(v):
@@ -848,7 +848,7 @@ def _post(buf, has_obs, obs_healthy, phi, th, psi, p, q, r, has_quat, qw, qx, qy
 
 def _post_attitude(buf, has_obs, obs_healthy, phi, th, psi, p, q, r, has_quat, qw, qx, qy, qz):
     """update_attitude after the observer (the arguments as _post's): the commanded attitude and
-    thrust (kept by _pre in the reference's slots: φ_d, θ_d, ψ_d, ψ̇_d, thrust_norm), then
+    thrust (kept by _pre in the S_REF_* slots: φ_d, θ_d, ψ_d, ψ̇_d, thrust_norm), then
     _inner; no position loop."""
     st = buf[0:N_STATE]
     par = buf[O_PAR:O_PAR + N_PAR]
