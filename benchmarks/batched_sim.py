@@ -12,7 +12,8 @@ attitude and gyro (``/none``) or on the batched MLNN observer (``/mlnn``, the pa
 scheme, each vehicle adapting its own network). A vehicle-step is one physics step of one
 vehicle, controller (and observer) included at its rate. The plant's step compiled
 (``numba``, a core dependency) or as numpy array operations (``numpy``); the
-controller, observer, wind and sensors are numpy in both.
+controller is its compiled kernels run for every vehicle (companion/control/ndi_ftsmc_kernels.py),
+the observer, wind and sensors numpy, in both.
 
 rotorpy (PyPI ``rotorpy``, ``pip install .[bench]``): ``rotorpy.simulate.simulate_batch``
 with ``BatchedMultirotor`` (its RK4, ``integrator="rk4"``, motor speeds commanded),
