@@ -35,6 +35,8 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from . import jit
+from .control import px4_loops
 from .vehicle import VehicleParams
 
 # Spin direction in FRD: −1 = CCW seen from above (angular velocity along −z), +1 = CW.
@@ -48,8 +50,9 @@ _YAW = (1.0, 1.0, -1.0, -1.0)
 class Mixer:
     """Allocation between rotor thrusts/speeds and the collective wrench (T, τ)."""
 
-    def __init__(self, params: VehicleParams):
+    def __init__(self, params: VehicleParams, backend: str | None = None):
         self.params = params
+        self._motor_commands = jit.select(px4_loops.motor_commands, backend)
         a = params.arm_offset_m
         k = params.torque_to_thrust_m
         self.A = np.array([[1.0, 1.0, 1.0, 1.0], [a * s for s in _ROLL], [a * s for s in _PITCH], [k * s for s in _YAW]])
@@ -98,37 +101,11 @@ class Mixer:
         return thrust_norm * self.thrust_max_n, (torque_norm[0] * tm[0], torque_norm[1] * tm[1], torque_norm[2] * tm[2])
 
     def motor_commands(self, thrust_norm: float, torque_norm: Sequence[float]) -> tuple[float, float, float, float]:
-        """Normalised (thrust, torque) → motor commands u_i ∈ [0, 1], desaturated as PX4 does.
-
-        Priority: roll/pitch first, then collective thrust, yaw last. If roll/pitch alone do
-        not fit in [0, 1], they are scaled down; the collective is shifted to keep them; yaw
-        is then reduced until every motor fits.
-        """
-        # Unrolled for the 250 Hz loop (same arithmetic as the loop form, bit for bit).
-        t = min(1.0, max(0.0, thrust_norm))
-        r = min(1.0, max(-1.0, torque_norm[0]))
-        p = min(1.0, max(-1.0, torque_norm[1]))
-        y = min(1.0, max(-1.0, torque_norm[2]))
-        rp0, rp1, rp2, rp3 = 0.5 * (p - r), 0.5 * (r - p), 0.5 * (r + p), 0.5 * (-r - p)
-        hi = max(rp0, rp1, rp2, rp3)
-        lo = min(rp0, rp1, rp2, rp3)
-        span = hi - lo
-        if span > 1.0:
-            rp0, rp1, rp2, rp3 = rp0 / span, rp1 / span, rp2 / span, rp3 / span
-            hi = max(rp0, rp1, rp2, rp3)
-            lo = min(rp0, rp1, rp2, rp3)
-        # Shift the collective so that roll/pitch fit (thrust gives way, as PX4's airmode off).
-        t = min(max(t, -lo), 1.0 - hi)
-        yp, yn = 0.5 * y, -0.5 * y          # yaw share of motors 1, 2 (yp) and 3, 4 (yn)
-        scale = 1.0
-        for base, ys in ((t + rp0, yp), (t + rp1, yp), (t + rp2, yn), (t + rp3, yn)):
-            if ys > 0 and base + ys > 1.0:
-                scale = min(scale, (1.0 - base) / ys)
-            elif ys < 0 and base + ys < 0.0:
-                scale = min(scale, -base / ys)
-        scale = max(0.0, scale)
-        return (min(1.0, max(0.0, t + rp0 + scale * yp)), min(1.0, max(0.0, t + rp1 + scale * yp)),
-                min(1.0, max(0.0, t + rp2 + scale * yn)), min(1.0, max(0.0, t + rp3 + scale * yn)))
+        """Normalised (thrust, torque) → motor commands u_i ∈ [0, 1], desaturated as PX4 does
+        (:func:`companion.control.px4_loops.motor_commands`: roll/pitch first, then the
+        collective thrust, yaw last)."""
+        return self._motor_commands(float(thrust_norm), float(torque_norm[0]), float(torque_norm[1]),
+                                    float(torque_norm[2]))
 
     def controls_from_commands(self, u: Sequence[float]) -> tuple[float, tuple[float, float, float]]:
         """Inverse of :meth:`motor_commands` where nothing saturated."""
@@ -137,45 +114,16 @@ class Mixer:
                                            0.5 * (u0 + u1 - u2 - u3))
 
 
-def motor_commands_batch(thrust_norm, torque_norm):
-    """:meth:`Mixer.motor_commands` for N vehicles at once (numpy: thrust (N,), torques (3, N)
-    → commands (4, N), one row per motor): the same desaturation, the same floating-point
-    operations in the same order, so each column is what the scalar mixer gives for that
-    vehicle (tests/test_batched_sim.py). The mixer's normalisation has no vehicle parameter
-    in it, so one function serves every vehicle."""
-    t = np.minimum(np.maximum(np.asarray(thrust_norm, dtype=float), 0.0), 1.0)
-    tq = np.minimum(np.maximum(np.asarray(torque_norm, dtype=float), -1.0), 1.0)
-    r, p, y = tq[0], tq[1], tq[2]
-    rp = np.empty((4,) + r.shape)
-    rp[0] = 0.5 * (p - r)
-    rp[1] = 0.5 * (r - p)
-    rp[2] = 0.5 * (r + p)
-    rp[3] = 0.5 * (-r - p)
-    hi = rp.max(axis=0)
-    lo = rp.min(axis=0)
-    span = hi - lo
-    big = span > 1.0
-    if big.any():
-        # roll/pitch alone do not fit: scaled down (a division, as the scalar form)
-        rp = np.where(big, rp / np.where(big, span, 1.0), rp)
-        hi = rp.max(axis=0)
-        lo = rp.min(axis=0)
-    # the collective gives way so that roll/pitch fit (PX4's airmode off)
-    t = np.minimum(np.maximum(t, -lo), 1.0 - hi)
-    yp = 0.5 * y
-    ys = np.empty_like(rp)
-    ys[0] = yp
-    ys[1] = yp
-    ys[2] = -0.5 * y
-    ys[3] = ys[2]
-    base = t + rp
-    over = base + ys
-    up = (ys > 0.0) & (over > 1.0)
-    down = (ys < 0.0) & (over < 0.0)
-    scale = np.ones_like(t)
-    if up.any() or down.any():
-        # yaw last: scaled down until every motor fits
-        with np.errstate(divide="ignore", invalid="ignore"):
-            cand = np.where(up, (1.0 - base) / ys, np.where(down, -base / ys, 1.0))
-        scale = np.maximum(0.0, np.minimum(1.0, cand.min(axis=0)))
-    return np.minimum(np.maximum(base + scale * ys, 0.0), 1.0)
+def motor_commands_batch(thrust_norm, torque_norm) -> np.ndarray:
+    """:meth:`Mixer.motor_commands` for N vehicles at once: thrust (N,), torques (3, N) →
+    commands (4, N), one row per motor (px4_loops.motor_commands_n, the same kernel per
+    column). The mixer's normalisation has no vehicle parameter in it, so one function serves
+    every vehicle."""
+    torque = np.ascontiguousarray(torque_norm, dtype=np.float64)
+    if torque.ndim != 2 or torque.shape[0] != 3:
+        raise ValueError(f"motor_commands_batch: torque_norm must be (3, N), got {torque.shape}")
+    thrust = np.empty(torque.shape[1])
+    thrust[:] = thrust_norm
+    out = np.empty((4, torque.shape[1]))
+    px4_loops.motor_commands_n(thrust, torque, out)
+    return out

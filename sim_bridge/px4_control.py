@@ -1,8 +1,12 @@
 """The emulated PX4 inner loops: a setpoint as the companion sends it → four motor commands.
 
 Used by the in-process runner (sim_bridge.runner) and by the MAVLink bridge, so both fly the
-setpoints through exactly the same code. Built from the PX4-like pieces in
-companion.control.cascaded_pid (attitude P, body-rate PID, PX4 gains) and companion.mixer.
+setpoints through exactly the same code: one compiled kernel per cycle,
+companion.control.px4_loops.inner_loops (the attitude P law, the body-rate PID, PX4's gyro
+filters, the allocator and companion.mixer, each written once there); PX4's gains from
+companion.control.cascaded_pid.Px4Gains. :class:`BatchedPx4InnerLoops` runs the same kernel
+for N vehicles (px4_loops.inner_loops_n), row i being what :class:`Px4InnerLoops` gives
+vehicle i.
 
 Setpoint semantics (as PX4 in OFFBOARD, see docs/bridge.md and the MAVLink spec):
 
@@ -25,8 +29,8 @@ What runs, as PX4 v1.15 (measured against PX4 SIH: benchmarks/px4_loops.py, docs
 * the gyro through PX4's sensor pipeline: a 2nd-order Butterworth low pass at
   IMU_GYRO_CUTOFF (40 Hz) for the rate loop, the D term's angular acceleration the raw
   gyro's derivative low-passed at IMU_DGYRO_CUTOFF (30 Hz, 2nd order);
-* the attitude P law (AttitudeControl.cpp) and the rate PID (RateControl.cpp) of
-  companion.control.cascaded_pid, PX4's default MC_* gains;
+* the attitude P law (AttitudeControl.cpp) and the rate PID (RateControl.cpp),
+  PX4's default MC_* gains;
 * :class:`Px4Allocator`, PX4's control allocator: the pseudo-inverse of the rotors'
   effectiveness with PX4's normalisation (for the X quad a roll or pitch torque of 1 moves
   each motor by 1/√2 and a yaw torque of 1 by 1, where companion.mixer's normalisation
@@ -46,16 +50,21 @@ defaults) and feeds its AttitudeTarget to :meth:`Px4InnerLoops.motor_commands`.
 from __future__ import annotations
 
 import math
+from collections.abc import Sequence
 
+import numpy as np
+
+from companion import jit
+from companion.control import px4_loops as L
 from companion.control.cascaded_pid import (
     AttitudeController,
     PositionController,
     Px4Gains,
     RateController,
 )
+from companion.control.px4_loops import LowPass2p, Px4Allocator  # noqa: F401  (tests import them from here)
 from companion.frames import euler_to_quat
 from companion.messages import ActuatorTarget, AttitudeTarget, Measurement, RatesTarget, Setpoint, elapsed_s
-from companion.control.px4_allocation import LowPass2p, Px4Allocator  # noqa: F401  (tests import them from here)
 from companion.mixer import Mixer
 from companion.vehicle import VehicleParams
 
@@ -80,37 +89,68 @@ def setpoint_is_valid(sp: Setpoint) -> bool:
     return False
 
 
-class Px4InnerLoops:
-    """PX4's gyro filters + attitude P + rate PID + control allocation, driven at ``rate_hz``."""
+def loop_dt_s(t_s: float, t_last_s: float | None, dt_nominal_s: float) -> float:
+    """The rate loop's dt from the sample times, as PX4 (and CascadedPid) take it; the nominal
+    period for the first sample or an interval outside 0.2–5 periods."""
+    dt = dt_nominal_s if t_last_s is None else elapsed_s(t_s, t_last_s)
+    return dt if 0.2 * dt_nominal_s <= dt <= 5.0 * dt_nominal_s else dt_nominal_s
 
-    def __init__(self, params: VehicleParams, rate_hz: float = 250.0, gains: Px4Gains | None = None):
+
+class Px4InnerLoops:
+    """PX4's gyro filters + attitude P + rate PID + control allocation, driven at ``rate_hz``.
+
+    State and parameters are one row each (:attr:`state`, :attr:`par`, px4_loops.IS_* and
+    IP_*); ``rate`` is a RateController over the rate PID's part of that row, ``attitude`` and
+    ``allocator`` hold the parameters copied into it.
+    """
+
+    def __init__(self, params: VehicleParams, rate_hz: float = 250.0, gains: Px4Gains | None = None,
+                 backend: str | None = None):
         if not (rate_hz > 0 and math.isfinite(rate_hz)):
             raise ValueError(f"inner-loop rate must be positive, got {rate_hz}")
         self.params = params
         self.rate_hz = float(rate_hz)
         self.dt_s = 1.0 / self.rate_hz
-        self.mixer = Mixer(params)
+        self._backend = jit.resolve_backend(backend)
+        self.mixer = Mixer(params, self._backend)
         self.position = PositionController(params, gains or Px4Gains(), self.rate_hz)
         self.hover_thrust = self.position.hover_thrust
+        #: the kernel's state (px4_loops.IS_*) and parameters (px4_loops.IP_*)
+        self.state = np.zeros(L.N_INNER_ST)
+        self.par = np.zeros(L.N_INNER_PAR)
+        self._cycle = jit.select(L.inner_loops, self._backend)
         self._configure(gains or Px4Gains())
         self.reset()
 
     def _configure(self, gains: Px4Gains) -> None:
         old = getattr(self, "gains", None)
         self.gains = gains
-        self.attitude = AttitudeController(gains)
-        rate = RateController(gains, self.rate_hz)
+        st, par = self.state, self.par
+        self.attitude = AttitudeController(gains, self._backend)
+        rate_state = st[L.IS_RATE:L.IS_RATE + L.N_RATE_ST]
+        carried = rate_state.copy()
+        self.rate = RateController(gains, self.rate_hz, self._backend, state=rate_state)
         if old is not None:
-            # as PX4 on a parameter change: the integrators carry on (within the new limits)
-            rate.rate_int = [min(max(v, -lim), lim) for v, lim in zip(self.rate.rate_int, rate.int_lim)]
-            rate.ang_acc = list(self.rate.ang_acc)
-            rate.set_saturation(tuple(self.rate.sat_pos), tuple(self.rate.sat_neg))
-        self.rate = rate
-        self.allocator = Px4Allocator(self.mixer, int(round(gains.mc_airmode)), gains.thr_mdl_fac)
-        if old is None or old.imu_gyro_cutoff != gains.imu_gyro_cutoff:
-            self._gyro_lp = [LowPass2p(self.rate_hz, gains.imu_gyro_cutoff) for _ in range(3)]
-        if old is None or old.imu_dgyro_cutoff != gains.imu_dgyro_cutoff:
-            self._dgyro_lp = [LowPass2p(self.rate_hz, gains.imu_dgyro_cutoff) for _ in range(3)]
+            # as PX4 on a parameter change: the integrators carry on (within the new limits),
+            # and so do the D term's input and the saturation flags
+            rate_state[:] = carried
+            rate_state[L.RATE_LAST_OK] = 0.0
+            ri = self.rate.rate_int
+            for k, lim in enumerate(self.rate.int_lim):
+                ri[k] = min(max(float(ri[k]), -lim), lim)
+        self.allocator = Px4Allocator(self.mixer, int(round(gains.mc_airmode)), gains.thr_mdl_fac, self._backend)
+        par[L.IP_ATT:L.IP_ATT + L.N_ATT_PAR] = self.attitude.par
+        par[L.IP_RATE:L.IP_RATE + L.N_RATE_PAR] = self.rate.par
+        par[L.IP_ALLOC:L.IP_ALLOC + 4 * L.N_ALLOC_ROWS] = self.allocator.table.ravel()
+        par[L.IP_AIRMODE] = self.allocator.airmode
+        par[L.IP_THR_MDL_FAC] = self.allocator.thr_mdl_fac
+        par[L.IP_DT] = self.dt_s
+        for p_at, s_at, name in ((L.IP_GYRO_LP, L.IS_GYRO_LP, "imu_gyro_cutoff"),
+                                 (L.IP_DGYRO_LP, L.IS_DGYRO_LP, "imu_dgyro_cutoff")):
+            cutoff = getattr(gains, name)
+            if old is None or getattr(old, name) != cutoff:   # a new filter starts again at rest
+                par[p_at:p_at + L.N_LP_PAR] = L.lowpass2p_coefficients(self.rate_hz, cutoff)
+                st[s_at:s_at + 3 * L.N_LP_ST] = 0.0
 
     def apply_params(self, values, source: str | None = None) -> None:
         """Take PX4 parameter values for the attitude, rate, filter and allocation stages: a
@@ -122,19 +162,29 @@ class Px4InnerLoops:
         self._configure(Px4Gains.from_params(merged, source))
 
     def reset(self) -> None:
-        self.rate.reset()
+        self.state[:] = 0.0        # the rate PID, the filters (start again at rest), the outputs
         self.position.reset()
-        for f in self._gyro_lp + self._dgyro_lp:
-            f.reset()
-        self._gyro_raw_last: Vec3 | None = None
         self._t_last: float | None = None
         self._last_good: Setpoint | None = None
         self.rejected = 0
-        # last loop outputs, for logging and for the bridge's ATTITUDE_TARGET stream
-        self.rates_sp: Vec3 = (0.0, 0.0, 0.0)
-        self.torque_norm: Vec3 = (0.0, 0.0, 0.0)   # PX4's normalisation (Px4Allocator)
-        self.thrust_norm: float = 0.0
-        self.rates_filtered: Vec3 = (0.0, 0.0, 0.0)
+
+    # last loop outputs, for logging and for the bridge's ATTITUDE_TARGET stream
+    @property
+    def rates_sp(self) -> Vec3:
+        return tuple(self.state[L.IS_RATES_SP:L.IS_RATES_SP + 3].tolist())  # type: ignore[return-value]
+
+    @property
+    def torque_norm(self) -> Vec3:
+        """PX4's normalisation (Px4Allocator), or an ActuatorTarget's as given."""
+        return tuple(self.state[L.IS_TORQUE:L.IS_TORQUE + 3].tolist())  # type: ignore[return-value]
+
+    @property
+    def thrust_norm(self) -> float:
+        return float(self.state[L.IS_THRUST])
+
+    @property
+    def rates_filtered(self) -> Vec3:
+        return tuple(self.state[L.IS_RATES_F:L.IS_RATES_F + 3].tolist())  # type: ignore[return-value]
 
     def _accept(self, sp: Setpoint | None, meas: Measurement) -> Setpoint:
         if sp is not None and setpoint_is_valid(sp):
@@ -147,53 +197,110 @@ class Px4InnerLoops:
         yaw = meas.euler_rad[2] if math.isfinite(meas.euler_rad[2]) else 0.0
         return AttitudeTarget(q=euler_to_quat(0.0, 0.0, yaw), thrust_norm=self.hover_thrust)
 
-    def _filter_gyro(self, gyro: Vec3, dt: float) -> tuple[Vec3, Vec3]:
-        """PX4's VehicleAngularVelocity: (low-passed rates, low-passed raw derivative)."""
-        if not math.isfinite(gyro[0] + gyro[1] + gyro[2]):
-            # a bad sample: PX4 drops non-finite gyro samples; hold the last output
-            return self.rates_filtered, tuple(self.rate.ang_acc)  # type: ignore[return-value]
-        last = self._gyro_raw_last if self._gyro_raw_last is not None else gyro
-        self._gyro_raw_last = gyro
-        g, d = self._gyro_lp, self._dgyro_lp
-        w = (g[0].apply(gyro[0]), g[1].apply(gyro[1]), g[2].apply(gyro[2]))
-        acc = (d[0].apply((gyro[0] - last[0]) / dt), d[1].apply((gyro[1] - last[1]) / dt),
-               d[2].apply((gyro[2] - last[2]) / dt))
-        self.rates_filtered = w
-        return w, acc
-
     def motor_commands(self, setpoint: Setpoint | None, state_like: Measurement,
                        landed: bool = False) -> tuple[float, float, float, float]:
         """One inner-loop cycle (dt = 1/rate_hz): setpoint + measurement → motor commands u_i ∈ [0, 1]."""
         sp = self._accept(setpoint, state_like)
-        # dt from the sample times, as PX4 (and CascadedPid) do; the nominal period if odd
         t = state_like.t_s
-        dt = self.dt_s if self._t_last is None else elapsed_s(t, self._t_last)
+        dt = loop_dt_s(t, self._t_last, self.dt_s)
         self._t_last = t
-        if not (0.2 * self.dt_s <= dt <= 5.0 * self.dt_s):
-            dt = self.dt_s
-        # the gyro pipeline runs whatever the setpoint, as PX4's sensors module does
-        rates, ang_acc = self._filter_gyro(state_like.gyro_frd_rad_s, self.dt_s)
-        if isinstance(sp, ActuatorTarget):
-            # the bridge's SET_ACTUATOR_CONTROL_TARGET (not PX4 v1.15): companion.mixer's normalisation
-            self.torque_norm = sp.torque_norm
-            self.thrust_norm = sp.thrust_norm
-            return self.mixer.motor_commands(sp.thrust_norm, sp.torque_norm)
+        g = state_like.gyro_frd_rad_s
         if isinstance(sp, AttitudeTarget):
             q = state_like.quat
             if q is None:
                 q = euler_to_quat(*state_like.euler_rad)
-            qn = sp.q
-            n = math.sqrt(qn[0] * qn[0] + qn[1] * qn[1] + qn[2] * qn[2] + qn[3] * qn[3])
-            if abs(n - 1.0) > 1e-9:
-                qn = (qn[0] / n, qn[1] / n, qn[2] / n, qn[3] / n)
-            rates_sp = self.attitude.update(q, qn, sp.yaw_rate_ff_rad_s)
+            s = sp.q
+            return self._cycle(self.state, self.par, L.MODE_ATTITUDE, dt, g[0], g[1], g[2], q[0], q[1], q[2], q[3],
+                               s[0], s[1], s[2], s[3], sp.yaw_rate_ff_rad_s, sp.thrust_norm, landed)
+        if isinstance(sp, RatesTarget):
+            mode, s = L.MODE_RATES, sp.rates_frd_rad_s
         else:
-            rates_sp = sp.rates_frd_rad_s
-        self.rates_sp = rates_sp
-        thrust = min(max(sp.thrust_norm, 0.0), 1.0)
-        torque = self.rate.update(rates, rates_sp, dt, landed, angular_accel=ang_acc)
-        u, pos, neg = self.allocator.allocate(thrust, torque)
-        self.rate.set_saturation(pos, neg)
-        self.torque_norm = torque
-        self.thrust_norm = thrust
-        return u
+            mode, s = L.MODE_ACTUATORS, sp.torque_norm
+        return self._cycle(self.state, self.par, mode, dt, g[0], g[1], g[2], 1.0, 0.0, 0.0, 0.0,
+                           s[0], s[1], s[2], 0.0, 0.0, sp.thrust_norm, landed)
+
+
+class BatchedPx4InnerLoops:
+    """N vehicles' emulated PX4 (px4_loops.inner_loops_n), one row of state and parameters
+    each, on one clock: row i gives what a :class:`Px4InnerLoops` of vehicle i's airframe and
+    gains gives it, to the bit. ``params`` and ``gains``: one for every vehicle, or a sequence
+    of N. Setpoints are taken as given (the caller checks them: no last-good fallback here)."""
+
+    MODES = {"actuators": L.MODE_ACTUATORS, "rates": L.MODE_RATES, "attitude": L.MODE_ATTITUDE}
+
+    def __init__(self, params: VehicleParams | Sequence[VehicleParams], n: int | None = None,
+                 rate_hz: float = 250.0, gains: Px4Gains | Sequence[Px4Gains] | None = None,
+                 backend: str | None = None):
+        plist = [params] if isinstance(params, VehicleParams) else list(params)
+        glist = [gains] if gains is None or isinstance(gains, Px4Gains) else list(gains)
+        n = n if n is not None else max(len(plist), len(glist))
+        for name, lst in (("params", plist), ("gains", glist)):
+            if len(lst) not in (1, n):
+                raise ValueError(f"BatchedPx4InnerLoops: {len(lst)} {name} for {n} vehicles (give 1 or {n})")
+        self.n = n
+        rows: dict = {}
+        self.par = np.empty((n, L.N_INNER_PAR))
+        for i in range(n):
+            p, g = plist[i % len(plist)], glist[i % len(glist)]
+            key = (id(p), id(g))
+            if key not in rows:
+                one = Px4InnerLoops(p, rate_hz, g, backend)
+                rows[key] = one.par
+                self.rate_hz, self.dt_s = one.rate_hz, one.dt_s
+            self.par[i] = rows[key]
+        self.state = np.zeros((n, L.N_INNER_ST))
+        self._cycle = jit.select(L.inner_loops_n, backend)
+        self._u = np.zeros((n, 4))
+        self._t_last: float | None = None
+
+    def reset(self) -> None:
+        self.state[:] = 0.0
+        self._t_last = None
+
+    @property
+    def rates_sp(self) -> np.ndarray:
+        """(N, 3) the last rate setpoints [rad/s] (a view)."""
+        return self.state[:, L.IS_RATES_SP:L.IS_RATES_SP + 3]
+
+    @property
+    def torque_norm(self) -> np.ndarray:
+        """(N, 3) the last torques (a view)."""
+        return self.state[:, L.IS_TORQUE:L.IS_TORQUE + 3]
+
+    def motor_commands(self, t_s: float, mode, gyro_frd_rad_s, setpoint, thrust_norm, *, quat=None,
+                       yaw_rate_ff_rad_s=None, landed=None) -> np.ndarray:
+        """One cycle at time ``t_s`` of every vehicle: ``mode`` (N,) or one of MODES' values
+        (or names), ``gyro_frd_rad_s`` (N, 3), ``setpoint`` (N, 4) — the attitude quaternion
+        (MODE_ATTITUDE), the rates (MODE_RATES) or torques (MODE_ACTUATORS) in the first three —,
+        ``thrust_norm`` (N,), ``quat`` (N, 4) the attitudes (needed in MODE_ATTITUDE),
+        ``yaw_rate_ff_rad_s`` (N,), ``landed`` (N,) → motor commands (N, 4) (the array is
+        reused by the next call)."""
+        n = self.n
+        dt = loop_dt_s(t_s, self._t_last, self.dt_s)
+        self._t_last = t_s
+        if isinstance(mode, str):
+            mode = self.MODES[mode]
+        if np.shape(setpoint) == (n, 3):
+            setpoint = np.concatenate([np.asarray(setpoint, dtype=np.float64), np.zeros((n, 1))], axis=1)
+        self._cycle(self.state, self.par, _rows(mode, (n,), "mode", np.int64), float(dt),
+                    _rows(gyro_frd_rad_s, (n, 3), "gyro_frd_rad_s"),
+                    _rows((1.0, 0.0, 0.0, 0.0) if quat is None else quat, (n, 4), "quat"),
+                    _rows(setpoint, (n, 4), "setpoint"),
+                    _rows(0.0 if yaw_rate_ff_rad_s is None else yaw_rate_ff_rad_s, (n,), "yaw_rate_ff_rad_s"),
+                    _rows(thrust_norm, (n,), "thrust_norm"),
+                    _rows(False if landed is None else landed, (n,), "landed", np.bool_), self._u)
+        return self._u
+
+
+def _rows(v, shape: tuple[int, ...], name: str, dtype=np.float64) -> np.ndarray:
+    """``v`` as a writable C-contiguous array of ``shape`` (a copy unless it is one already)."""
+    if isinstance(v, np.ndarray) and v.shape == shape and v.dtype == dtype and v.flags.c_contiguous \
+            and v.flags.writeable:
+        return v
+    out = np.empty(shape, dtype=dtype)
+    try:
+        out[...] = v
+    except ValueError:
+        raise ValueError(f"BatchedPx4InnerLoops.motor_commands: {name} must be {shape}, "
+                         f"got {np.shape(v)}") from None
+    return out

@@ -117,7 +117,7 @@ def test_rate_integrator_limited_and_frozen_when_saturated():
     rc.reset()
     for _ in range(100):
         rc.update((0.0, 0.0, 0.0), (1.0, 1.0, 1.0), 0.004, landed=True)
-    assert rc.rate_int == [0.0, 0.0, 0.0]
+    assert rc.rate_int.tolist() == [0.0, 0.0, 0.0]
 
 
 def test_non_finite_measurement_gives_safe_setpoint(f450):

@@ -93,7 +93,7 @@ def flightstack_alone(tmp_path_factory):
     # the numba kernels compiled into their cache once, as bin/_bootstrap does, rather than by
     # the bridge and the companion side by side at the start of the flight
     r = subprocess.run([str(venv / "bin" / "python"), "-c", "import companion.estimation.fused, "
-                        "companion.control.px4_allocation, companion.control.ndi_ftsmc_compiled"],
+                        "companion.control.px4_loops, companion.control.ndi_ftsmc_compiled"],
                        env=_alone_env(), cwd=tmp, capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr[-3000:]
     # how long the install took, for the record (-rP or the log), not asserted

@@ -260,3 +260,90 @@ def test_px4_position_reference_is_the_companions_climb_then_the_anchored_trajec
         at(0.0, (0.0, 0.0, 0.0)))[0] == "FLY"
     with pytest.raises(ValueError, match="duration"):
         PositionFlightPlan(circle, 0.0)
+
+
+# --- one implementation (companion.control.px4_loops): the batch's rows, the interpreted source --
+
+def _inner_inputs(n_cycles, n, seed):
+    """A random but flyable sequence: gyro, attitude, the three setpoint kinds, a few bad gyro
+    samples and landed cycles, per vehicle."""
+    rng = np.random.default_rng(seed)
+    for k in range(n_cycles):
+        gyro = rng.normal(size=(n, 3)) * 0.5
+        gyro[rng.random(n) < 0.01, 1] = math.nan
+        eul = rng.uniform(-0.5, 0.5, (n, 3))
+        quat = np.array([euler_to_quat(*e) for e in eul])
+        sp_q = np.array([euler_to_quat(*e) for e in rng.uniform(-0.6, 0.6, (n, 3))]) * rng.choice([1.0, 1.2], (n, 1))
+        sp_r = np.concatenate([rng.normal(size=(n, 3)) * 3.0, np.zeros((n, 1))], axis=1)
+        yield (k * 0.004, gyro, eul, quat, sp_q, sp_r, rng.uniform(-0.1, 1.1, n), rng.choice([0.0, 0.5], n),
+               rng.random(n) < 0.05)
+
+
+def _single_target(mode, sp_q, sp_r, thrust, ff):
+    if mode == "attitude":
+        return AttitudeTarget(q=tuple(sp_q), thrust_norm=float(thrust), yaw_rate_ff_rad_s=float(ff))
+    if mode == "rates":
+        return RatesTarget(tuple(sp_r[:3]), float(thrust))
+    return ActuatorTarget(tuple(sp_r[:3] * 0.1), float(thrust))
+
+
+@pytest.mark.parametrize("mode", ["attitude", "rates", "actuators"])
+def test_row_i_of_the_batched_inner_loops_is_the_single_vehicle_run(f450, mode):
+    from companion.control.cascaded_pid import Px4Gains
+    from sim_bridge.px4_control import BatchedPx4InnerLoops
+
+    gains = [Px4Gains(), Px4Gains(mc_airmode=1, thr_mdl_fac=0.3), Px4Gains(mc_airmode=2, mc_rollrate_p=0.2),
+             Px4Gains(imu_gyro_cutoff=0.0, mc_yaw_weight=0.7)]
+    n = len(gains)
+    batch = BatchedPx4InnerLoops(f450, n, 250.0, gains)
+    singles = [Px4InnerLoops(f450, 250.0, g) for g in gains]
+    for t, gyro, eul, quat, sp_q, sp_r, thrust, ff, landed in _inner_inputs(300, n, 5):
+        sp = sp_q if mode == "attitude" else (sp_r if mode == "rates" else sp_r * 0.1)
+        u = batch.motor_commands(t, mode, gyro, sp, thrust, quat=quat, yaw_rate_ff_rad_s=ff, landed=landed)
+        for i, one in enumerate(singles):
+            meas = Measurement(t_s=t, euler_rad=tuple(eul[i]), gyro_frd_rad_s=tuple(gyro[i]),
+                               pos_ned_m=(0.0, 0.0, -5.0), vel_ned_m_s=(0.0, 0.0, 0.0), quat=tuple(quat[i]))
+            ui = one.motor_commands(_single_target(mode, sp_q[i], sp_r[i], thrust[i], ff[i]), meas, bool(landed[i]))
+            assert tuple(u[i].tolist()) == ui, (t, i)
+            assert np.array_equal(batch.state[i], one.state, equal_nan=True), (t, i)
+
+
+def test_the_interpreted_inner_loops_are_the_compiled_ones(f450):
+    """The same source run by CPython (companion.jit's "interpreted" backend) gives the same numbers."""
+    from companion.control.cascaded_pid import Px4Gains
+
+    for g in (Px4Gains(), Px4Gains(mc_airmode=2, thr_mdl_fac=0.4)):
+        fast, slow = Px4InnerLoops(f450, 250.0, g), Px4InnerLoops(f450, 250.0, g, backend="interpreted")
+        for j, (t, gyro, eul, quat, sp_q, sp_r, thrust, ff, landed) in enumerate(_inner_inputs(200, 1, 9)):
+            mode = ("attitude", "rates", "actuators")[j % 3]
+            sp = _single_target(mode, sp_q[0], sp_r[0], thrust[0], ff[0])
+            meas = Measurement(t_s=t, euler_rad=tuple(eul[0]), gyro_frd_rad_s=tuple(gyro[0]),
+                               pos_ned_m=(0.0, 0.0, -5.0), vel_ned_m_s=(0.0, 0.0, 0.0), quat=tuple(quat[0]))
+            assert fast.motor_commands(sp, meas, bool(landed[0])) == tuple(
+                float(v) for v in slow.motor_commands(sp, meas, bool(landed[0])))
+            assert np.array_equal(fast.state, slow.state, equal_nan=True)
+    rng = np.random.default_rng(4)
+    mixers = Mixer(f450), Mixer(f450, backend="interpreted")
+    rate = [RateController_(backend=b) for b in ("compiled", "interpreted")]
+    for _ in range(500):
+        t, tq = rng.uniform(-0.2, 1.2), tuple(rng.normal(size=3))
+        assert mixers[0].motor_commands(t, tq) == tuple(float(v) for v in mixers[1].motor_commands(t, tq))
+        g, sp = tuple(rng.normal(size=3)), tuple(rng.normal(size=3) * 3.0)
+        a, b = (rc.update(g, sp, 0.004) for rc in rate)
+        assert a == tuple(float(v) for v in b) and np.array_equal(rate[0].state, rate[1].state)
+
+
+def RateController_(**kw):
+    from companion.control.cascaded_pid import RateController
+
+    return RateController(**kw)
+
+
+def test_batched_inner_loops_check_their_inputs(f450):
+    from sim_bridge.px4_control import BatchedPx4InnerLoops
+
+    batch = BatchedPx4InnerLoops(f450, 3)
+    with pytest.raises(ValueError, match="gyro_frd_rad_s must be"):
+        batch.motor_commands(0.0, "rates", np.zeros((2, 3)), np.zeros((3, 4)), np.full(3, 0.5))
+    with pytest.raises(ValueError, match="2 gains for 3 vehicles"):
+        BatchedPx4InnerLoops(f450, 3, gains=[None, None])

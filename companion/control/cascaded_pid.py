@@ -57,8 +57,11 @@ import math
 from dataclasses import dataclass, fields
 from typing import Mapping
 
+import numpy as np
+
+from .. import jit
 from ..config import ConfigError, Field, Schema, load_yaml
-from ..frames import euler_to_quat, quat_conjugate, quat_from_rotation_matrix, quat_multiply, quat_to_euler
+from ..frames import euler_to_quat, quat_from_rotation_matrix, quat_to_euler
 from ..messages import (
     ActuatorTarget,
     AttitudeTarget,
@@ -71,6 +74,7 @@ from ..messages import (
 )
 from ..mixer import Mixer
 from ..vehicle import VehicleParams
+from . import px4_loops
 
 Vec3 = tuple[float, float, float]
 Quat = tuple[float, float, float, float]
@@ -192,36 +196,6 @@ def _gains_from_dict(values: dict, source, strict: bool = False) -> Px4Gains:
 
 # ---------------------------------------------------------------------------------------
 # Small vector/quaternion helpers on tuples (hot path)
-
-def _qnorm(q: Quat) -> Quat:
-    n = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
-    return (q[0] / n, q[1] / n, q[2] / n, q[3] / n)
-
-
-def _dcm_z(q: Quat) -> Vec3:
-    """Body z axis in the world frame (third column of R(q))."""
-    w, x, y, z = q
-    return (2.0 * (x * z + w * y), 2.0 * (y * z - w * x), 1.0 - 2.0 * (x * x + y * y))
-
-
-def _quat_between(src: Vec3, dst: Vec3) -> Quat:
-    """Shortest rotation taking unit vector src to dst (PX4 ``Quatf(src, dst)``)."""
-    cx = src[1] * dst[2] - src[2] * dst[1]
-    cy = src[2] * dst[0] - src[0] * dst[2]
-    cz = src[0] * dst[1] - src[1] * dst[0]
-    dot = src[0] * dst[0] + src[1] * dst[1] + src[2] * dst[2]
-    if math.sqrt(cx * cx + cy * cy + cz * cz) < 1e-5 and dot < 0.0:
-        ax_, ay_, az_ = abs(src[0]), abs(src[1]), abs(src[2])
-        if ax_ < ay_:
-            v = (1.0, 0.0, 0.0) if ax_ < az_ else (0.0, 0.0, 1.0)
-        else:
-            v = (0.0, 1.0, 0.0) if ay_ < az_ else (0.0, 0.0, 1.0)
-        cx = src[1] * v[2] - src[2] * v[1]
-        cy = src[2] * v[0] - src[0] * v[2]
-        cz = src[0] * v[1] - src[1] * v[0]
-        return _qnorm((0.0, cx, cy, cz))
-    return _qnorm((dot + 1.0, cx, cy, cz))
-
 
 def body_z_to_attitude(body_z: Vec3, yaw_sp: float) -> Quat:
     """PX4 ``ControlMath::bodyzToAttitude``: desired body z axis (NED, pointing down through
@@ -414,58 +388,41 @@ class PositionController:
 
 
 class AttitudeController:
-    """PX4's attitude P loop: (attitude, attitude setpoint, yaw-rate ff) → body-rate setpoint."""
+    """PX4's attitude P loop (:func:`~companion.control.px4_loops.attitude_rates`):
+    (attitude, attitude setpoint, yaw-rate ff) → body-rate setpoint."""
 
-    def __init__(self, gains: Px4Gains | None = None):
+    def __init__(self, gains: Px4Gains | None = None, backend: str | None = None):
         g = gains or Px4Gains()
         self.gains = g
         self.yaw_w = min(max(g.mc_yaw_weight, 0.0), 1.0)
         kyaw = g.mc_yaw_p / self.yaw_w if self.yaw_w > 1e-4 else g.mc_yaw_p
         self._k = (g.mc_roll_p, g.mc_pitch_p, kyaw)
         self._lim = (g.mc_rollrate_max * _DEG, g.mc_pitchrate_max * _DEG, g.mc_yawrate_max * _DEG)
+        #: the kernel's parameters (px4_loops.ATT_*)
+        self.par = np.zeros(px4_loops.N_ATT_PAR)
+        self.par[px4_loops.ATT_K:px4_loops.ATT_K + 3] = self._k
+        self.par[px4_loops.ATT_LIM:px4_loops.ATT_LIM + 3] = self._lim
+        self.par[px4_loops.ATT_YAW_W] = self.yaw_w
+        self._rates = jit.select(px4_loops.attitude_rates, backend)
 
     def update(self, q: Quat, q_sp: Quat, yaw_rate_ff_rad_s: float = 0.0) -> Vec3:
-        qd = q_sp
-        e_z = _dcm_z(q)
-        e_z_d = _dcm_z(qd)
-        qd_red = _quat_between(e_z, e_z_d)
-        if abs(qd_red[1]) > 1.0 - 1e-5 or abs(qd_red[2]) > 1.0 - 1e-5:
-            qd_red = qd
-        else:
-            qd_red = quat_multiply(qd_red, q)
-        qd_dyaw = quat_multiply(quat_conjugate(qd_red), qd)
-        if qd_dyaw[0] < 0.0:
-            qd_dyaw = (-qd_dyaw[0], -qd_dyaw[1], -qd_dyaw[2], -qd_dyaw[3])
-        c0 = min(max(qd_dyaw[0], -1.0), 1.0)
-        c3 = min(max(qd_dyaw[3], -1.0), 1.0)
-        w = self.yaw_w
-        qd = quat_multiply(qd_red, (math.cos(w * math.acos(c0)), 0.0, 0.0, math.sin(w * math.asin(c3))))
-        qe = quat_multiply(quat_conjugate(q), qd)
-        s = 2.0 if qe[0] >= 0.0 else -2.0
-        k = self._k
-        rx, ry, rz = s * qe[1] * k[0], s * qe[2] * k[1], s * qe[3] * k[2]
-        if yaw_rate_ff_rad_s:
-            # world z axis seen from the body: third row of R(q)
-            w_, x, y, z = q
-            rx += 2.0 * (x * z - w_ * y) * yaw_rate_ff_rad_s
-            ry += 2.0 * (y * z + w_ * x) * yaw_rate_ff_rad_s
-            rz += (1.0 - 2.0 * (x * x + y * y)) * yaw_rate_ff_rad_s
-        lim = self._lim
-        return (
-            min(max(rx, -lim[0]), lim[0]),
-            min(max(ry, -lim[1]), lim[1]),
-            min(max(rz, -lim[2]), lim[2]),
-        )
+        """q, q_sp: body→NED, q_sp of unit length."""
+        return self._rates(self.par, float(q[0]), float(q[1]), float(q[2]), float(q[3]), float(q_sp[0]),
+                           float(q_sp[1]), float(q_sp[2]), float(q_sp[3]), float(yaw_rate_ff_rad_s))
 
 
 class RateController:
-    """PX4's body-rate PID on normalised torque: (gyro, rate setpoint) → torque_norm (−1..1).
+    """PX4's body-rate PID on normalised torque (:func:`~companion.control.px4_loops.rate_pid`):
+    (gyro, rate setpoint) → torque_norm (−1..1).
 
     Call :meth:`set_saturation` after mixing (PX4 feeds the allocator's saturation flags
-    back) so the integrator does not wind up against a saturated mixer.
+    back) so the integrator does not wind up against a saturated mixer. ``state``: an array of
+    px4_loops.N_RATE_ST float64 to keep the state in (a view into an owner's larger state, as
+    sim_bridge.px4_control.Px4InnerLoops passes); default its own.
     """
 
-    def __init__(self, gains: Px4Gains | None = None, rate_hz: float = 250.0):
+    def __init__(self, gains: Px4Gains | None = None, rate_hz: float = 250.0, backend: str | None = None,
+                 state: np.ndarray | None = None):
         g = gains or Px4Gains()
         self.gains = g
         self.default_dt_s = 1.0 / rate_hz
@@ -476,60 +433,55 @@ class RateController:
         self._ff = (g.mc_rollrate_ff, g.mc_pitchrate_ff, g.mc_yawrate_ff)
         self.int_lim = (g.mc_rr_int_lim, g.mc_pr_int_lim, g.mc_yr_int_lim)
         self._tau_d = 1.0 / (2.0 * math.pi * g.imu_dgyro_cutoff) if g.imu_dgyro_cutoff > 0 else 0.0
+        L = px4_loops
+        #: the kernel's parameters (px4_loops.RATE_* of the parameters)
+        self.par = np.zeros(L.N_RATE_PAR)
+        for at, v in ((L.RATE_P, self._p), (L.RATE_I, self._i), (L.RATE_D, self._d), (L.RATE_FF, self._ff),
+                      (L.RATE_ILIM, self.int_lim)):
+            self.par[at:at + 3] = v
+        self.par[L.RATE_TAU_D] = self._tau_d
+        if state is None:
+            state = np.zeros(L.N_RATE_ST)
+        elif state.shape != (L.N_RATE_ST,) or state.dtype != np.float64:
+            raise ValueError(f"RateController state: float64 array of {L.N_RATE_ST}, got {state.dtype} {state.shape}")
+        #: the state (px4_loops.RATE_* of the state); rate_int and ang_acc are views into it
+        self.state = state
+        self.rate_int = state[L.RATE_INT:L.RATE_INT + 3]
+        self.ang_acc = state[L.RATE_ACC:L.RATE_ACC + 3]
+        self._torque = jit.select(L.rate_torque, backend)
+        self._pid = jit.select(L.rate_pid, backend)
         self.reset()
 
     def reset(self) -> None:
-        self.rate_int: list[float] = [0.0, 0.0, 0.0]
-        self.ang_acc: list[float] = [0.0, 0.0, 0.0]
-        self._last_rates: Vec3 | None = None
-        self.sat_pos = [False, False, False]
-        self.sat_neg = [False, False, False]
+        self.state[:] = 0.0
+
+    @property
+    def sat_pos(self) -> tuple[bool, bool, bool]:
+        s = self.state[px4_loops.RATE_SAT_POS:px4_loops.RATE_SAT_POS + 3]
+        return (bool(s[0]), bool(s[1]), bool(s[2]))
+
+    @property
+    def sat_neg(self) -> tuple[bool, bool, bool]:
+        s = self.state[px4_loops.RATE_SAT_NEG:px4_loops.RATE_SAT_NEG + 3]
+        return (bool(s[0]), bool(s[1]), bool(s[2]))
 
     def set_saturation(self, positive: tuple[bool, bool, bool], negative: tuple[bool, bool, bool]) -> None:
-        self.sat_pos = list(positive)
-        self.sat_neg = list(negative)
+        st, p, n = self.state, px4_loops.RATE_SAT_POS, px4_loops.RATE_SAT_NEG
+        st[p:p + 3] = [1.0 if v else 0.0 for v in positive]
+        st[n:n + 3] = [1.0 if v else 0.0 for v in negative]
 
     def update(self, rates: Vec3, rates_sp: Vec3, dt_s: float | None = None, landed: bool = False,
                angular_accel: Vec3 | None = None) -> Vec3:
         """``angular_accel``: the D term's angular acceleration if the caller filters the gyro
         as PX4 does (sim_bridge.px4_control); None: the first-order low-passed derivative of
         ``rates`` made here."""
-        dt = self.default_dt_s if dt_s is None else dt_s
-        acc = self.ang_acc
-        if angular_accel is not None:
-            acc[0], acc[1], acc[2] = angular_accel
-        else:
-            last = self._last_rates
-            if last is not None:
-                b = dt / (dt + self._tau_d)
-                acc[0] += b * ((rates[0] - last[0]) / dt - acc[0])
-                acc[1] += b * ((rates[1] - last[1]) / dt - acc[1])
-                acc[2] += b * ((rates[2] - last[2]) / dt - acc[2])
-            self._last_rates = rates
-        p, i_, d, ff = self._p, self._i, self._d, self._ff
-        ri = self.rate_int
-        e0, e1, e2 = rates_sp[0] - rates[0], rates_sp[1] - rates[1], rates_sp[2] - rates[2]
-        out = (
-            p[0] * e0 + ri[0] - d[0] * acc[0] + ff[0] * rates_sp[0],
-            p[1] * e1 + ri[1] - d[1] * acc[1] + ff[1] * rates_sp[1],
-            p[2] * e2 + ri[2] - d[2] * acc[2] + ff[2] * rates_sp[2],
-        )
-        if not landed:
-            sp, sn, lim = self.sat_pos, self.sat_neg, self.int_lim
-            inv400 = 1.0 / (400.0 * _DEG)
-            for k, e in ((0, e0), (1, e1), (2, e2)):
-                if sp[k] and e > 0.0:
-                    e = 0.0
-                if sn[k] and e < 0.0:
-                    e = 0.0
-                f = e * inv400
-                f = 1.0 - f * f
-                if f < 0.0:
-                    f = 0.0
-                v = ri[k] + f * i_[k] * e * dt
-                if math.isfinite(v):
-                    ri[k] = min(max(v, -lim[k]), lim[k])
-        return out
+        dt = self.default_dt_s if dt_s is None else float(dt_s)
+        args = (float(rates[0]), float(rates[1]), float(rates[2]), float(rates_sp[0]), float(rates_sp[1]),
+                float(rates_sp[2]), dt, bool(landed))
+        if angular_accel is None:
+            return self._torque(self.state, self.par, *args)
+        self.ang_acc[:] = angular_accel
+        return self._pid(self.state, self.par, *args)
 
 
 def mix_with_saturation(mixer: Mixer, thrust_norm: float, torque_norm: Vec3,
