@@ -36,7 +36,6 @@ from collections.abc import Sequence
 import numpy as np
 
 from . import jit
-from .control import px4_loops
 from .vehicle import VehicleParams
 
 # Spin direction in FRD: −1 = CCW seen from above (angular velocity along −z), +1 = CW.
@@ -47,12 +46,73 @@ _PITCH = (1.0, -1.0, 1.0, -1.0)
 _YAW = (1.0, 1.0, -1.0, -1.0)
 
 
+# --- the kernels (compiled; companion.jit.select gives the same source interpreted) ----------
+def pmin(a, b):
+    """Python's min(a, b) for the kernels: b only if b < a (NaN as Python orders it)."""
+    return b if b < a else a     # noqa: FURB136
+
+
+def pmax(a, b):
+    """Python's max(a, b) for the kernels: b only if b > a."""
+    return b if b > a else a     # noqa: FURB136
+
+
+def motor_commands(thrust_norm, tq0, tq1, tq2):
+    """Normalised (thrust, torque) → motor commands u_i ∈ [0, 1] (companion.mixer's
+    normalisation). Priority: roll/pitch first (scaled down if they alone do not fit), the
+    collective shifted to keep them (thrust gives way, as PX4's airmode off), yaw last,
+    reduced until every motor fits."""
+    t = pmin(1.0, pmax(0.0, thrust_norm))
+    r = pmin(1.0, pmax(-1.0, tq0))
+    p = pmin(1.0, pmax(-1.0, tq1))
+    y = pmin(1.0, pmax(-1.0, tq2))
+    rp0, rp1, rp2, rp3 = 0.5 * (p - r), 0.5 * (r - p), 0.5 * (r + p), 0.5 * (-r - p)
+    hi = pmax(pmax(pmax(rp0, rp1), rp2), rp3)
+    lo = pmin(pmin(pmin(rp0, rp1), rp2), rp3)
+    span = hi - lo
+    if span > 1.0:
+        rp0, rp1, rp2, rp3 = rp0 / span, rp1 / span, rp2 / span, rp3 / span
+        hi = pmax(pmax(pmax(rp0, rp1), rp2), rp3)
+        lo = pmin(pmin(pmin(rp0, rp1), rp2), rp3)
+    t = pmin(pmax(t, -lo), 1.0 - hi)
+    yp, yn = 0.5 * y, -0.5 * y          # yaw share of motors 1, 2 (yp) and 3, 4 (yn)
+    scale = 1.0
+    for i in range(4):
+        rp = rp0 if i == 0 else (rp1 if i == 1 else (rp2 if i == 2 else rp3))
+        ys = yp if i < 2 else yn
+        base = t + rp
+        if ys > 0 and base + ys > 1.0:
+            scale = pmin(scale, (1.0 - base) / ys)
+        elif ys < 0 and base + ys < 0.0:
+            scale = pmin(scale, -base / ys)
+    scale = pmax(0.0, scale)
+    return (pmin(1.0, pmax(0.0, t + rp0 + scale * yp)), pmin(1.0, pmax(0.0, t + rp1 + scale * yp)),
+            pmin(1.0, pmax(0.0, t + rp2 + scale * yn)), pmin(1.0, pmax(0.0, t + rp3 + scale * yn)))
+
+
+def motor_commands_n(thrust_norm, torque_norm, out):
+    """:func:`motor_commands` for N vehicles: thrust (N,), torques (3, N) → ``out`` (4, N)."""
+    for i in range(thrust_norm.shape[0]):
+        u0, u1, u2, u3 = motor_commands(thrust_norm[i], torque_norm[0, i], torque_norm[1, i], torque_norm[2, i])
+        out[0, i] = u0
+        out[1, i] = u1
+        out[2, i] = u2
+        out[3, i] = u3
+
+
+_F = "float64"
+pmin = jit.njit_cached(f"{_F}({_F}, {_F})", inline="always")(pmin)
+pmax = jit.njit_cached(f"{_F}({_F}, {_F})", inline="always")(pmax)
+motor_commands = jit.njit_cached(f"UniTuple({_F}, 4)({_F}, {_F}, {_F}, {_F})")(motor_commands)
+motor_commands_n = jit.njit_cached("void(float64[::1], float64[:, ::1], float64[:, ::1])")(motor_commands_n)
+
+
 class Mixer:
     """Allocation between rotor thrusts/speeds and the collective wrench (T, τ)."""
 
     def __init__(self, params: VehicleParams, backend: str | None = None):
         self.params = params
-        self._motor_commands = jit.select(px4_loops.motor_commands, backend)
+        self._motor_commands = jit.select(motor_commands, backend)
         a = params.arm_offset_m
         k = params.torque_to_thrust_m
         self.A = np.array([[1.0, 1.0, 1.0, 1.0], [a * s for s in _ROLL], [a * s for s in _PITCH], [k * s for s in _YAW]])
@@ -102,8 +162,7 @@ class Mixer:
 
     def motor_commands(self, thrust_norm: float, torque_norm: Sequence[float]) -> tuple[float, float, float, float]:
         """Normalised (thrust, torque) → motor commands u_i ∈ [0, 1], desaturated as PX4 does
-        (:func:`companion.control.px4_loops.motor_commands`: roll/pitch first, then the
-        collective thrust, yaw last)."""
+        (:func:`motor_commands`: roll/pitch first, then the collective thrust, yaw last)."""
         return self._motor_commands(float(thrust_norm), float(torque_norm[0]), float(torque_norm[1]),
                                     float(torque_norm[2]))
 
@@ -116,7 +175,7 @@ class Mixer:
 
 def motor_commands_batch(thrust_norm, torque_norm) -> np.ndarray:
     """:meth:`Mixer.motor_commands` for N vehicles at once: thrust (N,), torques (3, N) →
-    commands (4, N), one row per motor (px4_loops.motor_commands_n, the same kernel per
+    commands (4, N), one row per motor (:func:`motor_commands_n`, the same kernel per
     column). The mixer's normalisation has no vehicle parameter in it, so one function serves
     every vehicle."""
     torque = np.ascontiguousarray(torque_norm, dtype=np.float64)
@@ -125,5 +184,5 @@ def motor_commands_batch(thrust_norm, torque_norm) -> np.ndarray:
     thrust = np.empty(torque.shape[1])
     thrust[:] = thrust_norm
     out = np.empty((4, torque.shape[1]))
-    px4_loops.motor_commands_n(thrust, torque, out)
+    motor_commands_n(thrust, torque, out)
     return out

@@ -6,7 +6,7 @@ import math
 import numpy as np
 import pytest
 
-from companion.control.cascaded_pid import AttitudeController
+from companion.control.cascaded_pid import AttitudeController, Px4Gains, RateController
 from companion.frames import euler_to_quat, quat_to_euler
 from companion.messages import ActuatorTarget, AttitudeTarget, Measurement, RatesTarget
 from companion.mixer import Mixer
@@ -289,7 +289,6 @@ def _single_target(mode, sp_q, sp_r, thrust, ff):
 
 @pytest.mark.parametrize("mode", ["attitude", "rates", "actuators"])
 def test_row_i_of_the_batched_inner_loops_is_the_single_vehicle_run(f450, mode):
-    from companion.control.cascaded_pid import Px4Gains
     from sim_bridge.px4_control import BatchedPx4InnerLoops
 
     gains = [Px4Gains(), Px4Gains(mc_airmode=1, thr_mdl_fac=0.3), Px4Gains(mc_airmode=2, mc_rollrate_p=0.2),
@@ -310,8 +309,6 @@ def test_row_i_of_the_batched_inner_loops_is_the_single_vehicle_run(f450, mode):
 
 def test_the_interpreted_inner_loops_are_the_compiled_ones(f450):
     """The same source run by CPython (companion.jit's "interpreted" backend) gives the same numbers."""
-    from companion.control.cascaded_pid import Px4Gains
-
     for g in (Px4Gains(), Px4Gains(mc_airmode=2, thr_mdl_fac=0.4)):
         fast, slow = Px4InnerLoops(f450, 250.0, g), Px4InnerLoops(f450, 250.0, g, backend="interpreted")
         for j, (t, gyro, eul, quat, sp_q, sp_r, thrust, ff, landed) in enumerate(_inner_inputs(200, 1, 9)):
@@ -324,19 +321,24 @@ def test_the_interpreted_inner_loops_are_the_compiled_ones(f450):
             assert np.array_equal(fast.state, slow.state, equal_nan=True)
     rng = np.random.default_rng(4)
     mixers = Mixer(f450), Mixer(f450, backend="interpreted")
-    rate = [RateController_(backend=b) for b in ("compiled", "interpreted")]
+    rate = [RateController(backend=b) for b in ("compiled", "interpreted")]
     for _ in range(500):
         t, tq = rng.uniform(-0.2, 1.2), tuple(rng.normal(size=3))
         assert mixers[0].motor_commands(t, tq) == tuple(float(v) for v in mixers[1].motor_commands(t, tq))
         g, sp = tuple(rng.normal(size=3)), tuple(rng.normal(size=3) * 3.0)
         a, b = (rc.update(g, sp, 0.004) for rc in rate)
         assert a == tuple(float(v) for v in b) and np.array_equal(rate[0].state, rate[1].state)
+    from sim_bridge.px4_control import Px4Allocator
 
-
-def RateController_(**kw):
-    from companion.control.cascaded_pid import RateController
-
-    return RateController(**kw)
+    for airmode in (0, 1, 2):
+        fast, slow = (Px4Allocator(mixers[0], airmode, 0.3, backend=b) for b in ("compiled", "interpreted"))
+        for _ in range(300):
+            t, tq = rng.uniform(-0.2, 1.2), tuple(rng.normal(size=3) * rng.choice([0.1, 1.0]))
+            assert fast.allocate(t, tq) == slow.allocate(t, tq)
+    att = [AttitudeController(Px4Gains(mc_yaw_weight=0.7), backend=b) for b in ("compiled", "interpreted")]
+    for _ in range(300):
+        q, qd = euler_to_quat(*rng.uniform(-3.0, 3.0, 3)), euler_to_quat(*rng.uniform(-3.0, 3.0, 3))
+        assert att[0].update(q, qd, 0.3) == tuple(float(v) for v in att[1].update(q, qd, 0.3))
 
 
 def test_batched_inner_loops_check_their_inputs(f450):

@@ -48,7 +48,8 @@ measured (PX4 low-passes it) — so the baseline sees the same sensor noise as t
 controllers; the attitude error vector is PX4's 2·sin(α/2)·axis form, not
 :func:`companion.frames.attitude_error_vector`'s α·axis (identical for small errors).
 
-Hot path: plain floats and tuples; one cycle (actuators mode) costs ≈ 19 µs of CPU here.
+Hot path: the attitude P law and the rate PID are companion.control.px4_loops' compiled
+kernels (their one implementation); the position loop is plain floats and tuples.
 """
 
 from __future__ import annotations

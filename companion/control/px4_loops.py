@@ -1,12 +1,12 @@
 """PX4 v1.15's inner loops, written once: the attitude P law, the body-rate PID, the gyro's
-2nd-order low pass, the control allocator and companion.mixer's motor commands, as scalar
+2nd-order low pass and the control allocator, as scalar
 kernels over small float64 arrays (compiled by numba; :func:`companion.jit.select` gives the
 same source interpreted), plus the emulated PX4's whole cycle for one vehicle
 (:func:`inner_loops`) and for N (:func:`inner_loops_n`, row i of the batch is the N = 1 run).
 
 Who uses them: the classes that own the arrays — :class:`~companion.control.cascaded_pid.
 AttitudeController`, :class:`~companion.control.cascaded_pid.RateController`,
-:class:`LowPass2p`, :class:`Px4Allocator` (here), :class:`companion.mixer.Mixer`,
+:class:`LowPass2p`, :class:`Px4Allocator` (here),
 :class:`sim_bridge.px4_control.Px4InnerLoops` and ``BatchedPx4InnerLoops`` — and the
 NDI-FTSMC's model of what PX4 makes of its setpoints (the observer's torque).
 
@@ -30,26 +30,25 @@ What the pieces are, as PX4 has them:
   moves each motor by 1/√2 and a yaw torque of 1 by 1, where companion.mixer's normalisation
   moves them by 1/2), MC_AIRMODE's sequential desaturation, clipping, the saturation flags,
   then the outputs' thrust model THR_MDL_FAC (:func:`thrust_model`).
-* :func:`motor_commands`: companion.mixer's normalised (thrust, torque) → u_i ∈ [0, 1]:
-  roll/pitch first, then the collective, yaw last (what the emulated PX4 does with a
-  SET_ACTUATOR_CONTROL_TARGET, and what the companion's controllers assume in ``actuators``).
+* :func:`companion.mixer.motor_commands` (imported here): companion.mixer's normalised
+  (thrust, torque) → u_i ∈ [0, 1], what the emulated PX4 does with a
+  SET_ACTUATOR_CONTROL_TARGET. It lives in companion.mixer so that the mixer does not import
+  the control package (which imports the mixer).
 
-Python's ``min``/``max`` are written out with their semantics (``_pmin``/``_pmax``: the first
-argument unless the second is strictly smaller/larger, NaN included), so the numbers are those
-of the interpreted code these kernels replaced, to the bit.
+Python's ``min``/``max`` are written out with their semantics (companion.mixer.pmin/pmax),
+so the numbers are those of the interpreted code these kernels replaced, to the bit.
 """
 
 from __future__ import annotations
 
 import math
-from typing import TYPE_CHECKING
 
 import numpy as np
 
 from .. import jit
-
-if TYPE_CHECKING:
-    from ..mixer import Mixer
+from ..mixer import Mixer, motor_commands
+from ..mixer import pmax as _pmax
+from ..mixer import pmin as _pmin
 
 Vec3 = tuple[float, float, float]
 _DEG = math.pi / 180.0
@@ -111,16 +110,6 @@ N_INNER_ST = IS_WORK + 8
 
 
 # --- helpers --------------------------------------------------------------------------------
-def _pmin(a, b):
-    # Python's min(a, b): b only if b < a (NaN as Python orders it)
-    return b if b < a else a     # noqa: FURB136
-
-
-def _pmax(a, b):
-    # Python's max(a, b): b only if b > a
-    return b if b > a else a     # noqa: FURB136
-
-
 def qmul(aw, ax, ay, az, bw, bx, by, bz):
     """Hamilton product a ⊗ b (w first)."""
     return (aw * bw - ax * bx - ay * by - az * bz,
@@ -361,50 +350,6 @@ def allocate(c, airmode, thr_mdl_fac, thrust_norm, r, p, y, sp, u):
     return flags
 
 
-# --- companion.mixer's motor commands -------------------------------------------------------------
-def motor_commands(thrust_norm, tq0, tq1, tq2):
-    """Normalised (thrust, torque) → motor commands u_i ∈ [0, 1] (companion.mixer's
-    normalisation). Priority: roll/pitch first (scaled down if they alone do not fit), the
-    collective shifted to keep them (thrust gives way, as PX4's airmode off), yaw last,
-    reduced until every motor fits."""
-    t = _pmin(1.0, _pmax(0.0, thrust_norm))
-    r = _pmin(1.0, _pmax(-1.0, tq0))
-    p = _pmin(1.0, _pmax(-1.0, tq1))
-    y = _pmin(1.0, _pmax(-1.0, tq2))
-    rp0, rp1, rp2, rp3 = 0.5 * (p - r), 0.5 * (r - p), 0.5 * (r + p), 0.5 * (-r - p)
-    hi = _pmax(_pmax(_pmax(rp0, rp1), rp2), rp3)
-    lo = _pmin(_pmin(_pmin(rp0, rp1), rp2), rp3)
-    span = hi - lo
-    if span > 1.0:
-        rp0, rp1, rp2, rp3 = rp0 / span, rp1 / span, rp2 / span, rp3 / span
-        hi = _pmax(_pmax(_pmax(rp0, rp1), rp2), rp3)
-        lo = _pmin(_pmin(_pmin(rp0, rp1), rp2), rp3)
-    t = _pmin(_pmax(t, -lo), 1.0 - hi)
-    yp, yn = 0.5 * y, -0.5 * y          # yaw share of motors 1, 2 (yp) and 3, 4 (yn)
-    scale = 1.0
-    for i in range(4):
-        rp = rp0 if i == 0 else (rp1 if i == 1 else (rp2 if i == 2 else rp3))
-        ys = yp if i < 2 else yn
-        base = t + rp
-        if ys > 0 and base + ys > 1.0:
-            scale = _pmin(scale, (1.0 - base) / ys)
-        elif ys < 0 and base + ys < 0.0:
-            scale = _pmin(scale, -base / ys)
-    scale = _pmax(0.0, scale)
-    return (_pmin(1.0, _pmax(0.0, t + rp0 + scale * yp)), _pmin(1.0, _pmax(0.0, t + rp1 + scale * yp)),
-            _pmin(1.0, _pmax(0.0, t + rp2 + scale * yn)), _pmin(1.0, _pmax(0.0, t + rp3 + scale * yn)))
-
-
-def motor_commands_n(thrust_norm, torque_norm, out):
-    """:func:`motor_commands` for N vehicles: thrust (N,), torques (3, N) → ``out`` (4, N)."""
-    for i in range(thrust_norm.shape[0]):
-        u0, u1, u2, u3 = motor_commands(thrust_norm[i], torque_norm[0, i], torque_norm[1, i], torque_norm[2, i])
-        out[0, i] = u0
-        out[1, i] = u1
-        out[2, i] = u2
-        out[3, i] = u3
-
-
 # --- the emulated PX4's cycle ---------------------------------------------------------------------
 def inner_loops(st, par, mode, dt, g0, g1, g2, qw, qx, qy, qz, s0, s1, s2, s3, yaw_rate_ff, thrust_norm,
                 landed):
@@ -497,8 +442,6 @@ def inner_loops_n(st, par, mode, dt, gyro, q, sp, yaw_rate_ff, thrust_norm, land
 _A1 = "float64[::1]"
 _A2 = "float64[:, ::1]"
 _inl = {"inline": "always"}
-_pmin = jit.njit_cached(f"{_F}({_F}, {_F})", **_inl)(_pmin)
-_pmax = jit.njit_cached(f"{_F}({_F}, {_F})", **_inl)(_pmax)
 qmul = jit.njit_cached(f"UniTuple({_F}, 4)({', '.join([_F] * 8)})", **_inl)(qmul)
 _qnormalised = jit.njit_cached(f"UniTuple({_F}, 4)({', '.join([_F] * 4)})")(_qnormalised)
 quat_between = jit.njit_cached(f"UniTuple({_F}, 4)({', '.join([_F] * 6)})")(quat_between)
@@ -507,13 +450,11 @@ rate_pid = jit.njit_cached(f"UniTuple({_F}, 3)({_A1}, {_A1}, {', '.join([_F] * 7
 rate_derivative = jit.njit_cached(f"void({_A1}, {_A1}, {', '.join([_F] * 4)})")(rate_derivative)
 rate_torque = jit.njit_cached(f"UniTuple({_F}, 3)({_A1}, {_A1}, {', '.join([_F] * 7)}, boolean)")(rate_torque)
 set_saturation_flags = jit.njit_cached(f"void({_A1}, int64)")(set_saturation_flags)
-lowpass2p = jit.njit_cached(f"{_F}({_A1}, {_A1}, {_F})")(lowpass2p)
-_gain = jit.njit_cached(f"{_F}({_A2}, int64, {_A1}, {_F}, {_F})")(_gain)
-_desaturate = jit.njit_cached(f"void({_A2}, int64, {_A1}, boolean, {_F})")(_desaturate)
-thrust_model = jit.njit_cached(f"{_F}({_F}, {_F})")(thrust_model)
+lowpass2p = jit.njit_cached(f"{_F}({_A1}, {_A1}, {_F})", **_inl)(lowpass2p)
+_gain = jit.njit_cached(f"{_F}({_A2}, int64, {_A1}, {_F}, {_F})", **_inl)(_gain)
+_desaturate = jit.njit_cached(f"void({_A2}, int64, {_A1}, boolean, {_F})", **_inl)(_desaturate)
+thrust_model = jit.njit_cached(f"{_F}({_F}, {_F})", **_inl)(thrust_model)
 allocate = jit.njit_cached(f"int64({_A2}, int64, {', '.join([_F] * 5)}, {_A1}, {_A1})")(allocate)
-motor_commands = jit.njit_cached(f"UniTuple({_F}, 4)({', '.join([_F] * 4)})")(motor_commands)
-motor_commands_n = jit.njit_cached(f"void({_A1}, {_A2}, {_A2})")(motor_commands_n)
 inner_loops = jit.njit_cached(f"UniTuple({_F}, 4)({_A1}, {_A1}, int64, {', '.join([_F] * 14)}, boolean)")(inner_loops)
 inner_loops_n = jit.njit_cached(f"void({_A2}, {_A2}, int64[::1], {_F}, {_A2}, {_A2}, {_A2}, {_A1}, {_A1}, "
                                 f"boolean[::1], {_A2})")(inner_loops_n)
