@@ -205,6 +205,7 @@ class Px4InnerLoops:
         dt = loop_dt_s(t, self._t_last, self.dt_s)
         self._t_last = t
         g = state_like.gyro_frd_rad_s
+        landed = True if landed else False   # noqa: SIM210 - any truthy value, as before (the kernel takes a bool)
         if isinstance(sp, AttitudeTarget):
             q = state_like.quat
             if q is None:
