@@ -1,8 +1,8 @@
 """PX4 v1.15's inner loops, written once: the attitude P law, the body-rate PID, the gyro's
-2nd-order low pass and the control allocator, as scalar
-kernels over small float64 arrays (compiled by numba; :func:`companion.jit.select` gives the
-same source interpreted), plus the emulated PX4's whole cycle for one vehicle
-(:func:`inner_loops`) and for N (:func:`inner_loops_n`, row i of the batch is the N = 1 run).
+2nd-order low pass and the control allocator, as scalar kernels over small float64 arrays
+(compiled by numba; :func:`companion.jit.select` gives the same source interpreted), plus the
+emulated PX4's whole cycle for one vehicle (:func:`inner_loops`) and for N
+(:func:`inner_loops_n`, row i of the batch is the N = 1 run).
 
 Who uses them: the classes that own the arrays — :class:`~companion.control.cascaded_pid.
 AttitudeController`, :class:`~companion.control.cascaded_pid.RateController`,
