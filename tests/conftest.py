@@ -29,16 +29,18 @@ def pytest_configure(config):
 
 def pytest_collection_modifyitems(config, items):
     if not float(os.environ.get("SOAK_S", "0") or 0) > 0:
-        soak = [item for item in items if "soak" in item.keywords]
+        soak = [item for item in items if item.get_closest_marker("soak") is not None]
         if soak:
             config.hook.pytest_deselected(items=soak)
-            items[:] = [item for item in items if "soak" not in item.keywords]
+            items[:] = [item for item in items if item.get_closest_marker("soak") is None]
     reason = skip_reason()
     if reason is None:
         return
     skip = pytest.mark.skip(reason=f"real PX4 SITL not available: {reason}")
     for item in items:
-        if "px4" in item.keywords:
+        # the marker, not item.keywords: keywords include the path's parts, so a checkout in a
+        # directory named px4 would skip every test
+        if item.get_closest_marker("px4") is not None:
             item.add_marker(skip)
 
 
