@@ -45,9 +45,11 @@ import numpy as np
 
 from .. import jit
 from ..messages import OutputMode
-from ..mixer import ROTOR_SPIN, Mixer
+from ..mixer import ROTOR_SPIN, Mixer, motor_commands
+from ..mixer import pmax as _pmax
+from ..mixer import pmin as _pmin
 from ..vehicle import VehicleParams
-from . import px4_allocation
+from . import px4_loops as L
 from .cascaded_pid import AttitudeController, Px4Gains, RateController
 from .gains import Gains, LoopGains
 
@@ -92,10 +94,8 @@ S_PF, S_PF_OK = 23, 26                 # the position filter's state (3), 1.0 on
 S_AIRBORNE, S_LANDED, S_TILT_NOW, S_CLIMB = 27, 28, 29, 30
 S_CSL, S_CSL_OK = 31, 32               # climb since last landed (external detector)
 S_FRESH = 33          # no update since the reset
-S_RINT = 34           # PX4 model: rate integrator (3)
-S_ANGACC = 37         # PX4 model: D-term angular acceleration (3)
-S_LASTR, S_LASTR_OK = 40, 43           # PX4 model: previous rates (3)
-S_SATP, S_SATN = 44, 47                # PX4 model: allocator saturation flags (3 + 3)
+S_RATE = 34           # PX4 model: the rate PID's state (px4_loops.RATE_*, N_RATE_ST = 16)
+assert S_RATE + L.N_RATE_ST == 50
 # this cycle's inputs, kept from _pre for _post
 S_DT, S_GYRO_OK, S_T = 50, 51, 52
 S_POS, S_VEL, S_EUL_M, S_GYRO = 53, 56, 59, 62
@@ -107,20 +107,19 @@ N_STATE = 78
 # --- slots of the parameters (buf[O_PAR:O_PAR + N_PAR]) -----------------------------------------
 (P_TILT_MAX, P_TAN_TILT, P_TILT_TAKEOFF, P_COS_TILT_FLOOR, P_T_MIN, P_T_MAX, P_A_MAX, P_NU_MAX,
  P_CANCEL_DRAG, P_GYRO_COMP, P_DAMP_COMP, P_FF_TAU, P_FF2, P_PF_GAIN, P_M, P_G, P_IR, P_B,
- P_ROT_T_MAX, P_THRUST_MAX_N, P_MIX_THRUST_MAX, P_MODE, P_PX4_MODEL, P_TILT80, P_YAW_W, P_RTAU_D,
- P_AIRMODE, P_THR_MDL_FAC) = range(28)
-P_RATE_MAX = 28       # (3)
-P_TAU_MAX = 31        # torque limit (3)
-P_I = 34              # inertia (3)
-P_CD1, P_CD2, P_CDAMP = 37, 40, 43     # drag and damping coefficients (3 each)
-P_TAU_MAX_FULL = 46   # the mixer's torque range (3)
-P_MIX_INV = 49        # (T, τ) → rotor thrust rows (4 × 4)
-P_SPIN = 65           # rotor spin directions (4)
-P_ATT_K, P_ATT_LIM = 69, 72            # PX4 attitude P gains, rate limits (3 each)
-P_RP, P_RI, P_RD, P_RFF, P_RILIM = 75, 78, 81, 84, 87  # PX4 rate PID (3 each)
-P_HOVER_NORM, P_HOVER_THRUST, P_WEIGHT = 90, 91, 92    # the safe setpoint's thrust; m g
-P_ALC = 93            # PX4 model: the allocator's rows (7 × 4, px4_allocation._allocate_k's c)
-N_PAR = 121
+ P_ROT_T_MAX, P_THRUST_MAX_N, P_MIX_THRUST_MAX, P_MODE, P_PX4_MODEL, P_TILT80, P_AIRMODE, P_THR_MDL_FAC,
+ P_HOVER_NORM, P_HOVER_THRUST, P_WEIGHT) = range(29)   # P_HOVER_*: the safe setpoint's thrust; m g
+P_RATE_MAX = 29       # (3)
+P_TAU_MAX = 32        # torque limit (3)
+P_I = 35              # inertia (3)
+P_CD1, P_CD2, P_CDAMP = 38, 41, 44     # drag and damping coefficients (3 each)
+P_TAU_MAX_FULL = 47   # the mixer's torque range (3)
+P_MIX_INV = 50        # (T, τ) → rotor thrust rows (4 × 4)
+P_SPIN = 66           # rotor spin directions (4)
+P_ATT = 70            # PX4 model: the attitude P law's parameters (px4_loops.ATT_*)
+P_RATE = P_ATT + L.N_ATT_PAR           # PX4 model: the rate PID's (px4_loops.RATE_*)
+P_ALC = P_RATE + L.N_RATE_PAR          # PX4 model: the allocator's table (px4_loops.ALLOC_*, 7 × 4)
+N_PAR = P_ALC + 4 * L.N_ALLOC_ROWS
 
 # --- columns of one sliding-mode axis (buf[O_AX + 15 i ...], i = x, y, z, φ, θ, ψ) --------------
 A_KP, A_KI, A_K, A_ETA, A_LAM, A_ALPHA, A_BETA, A_INV_PHI, A_K_IN, A_EPS, A_C1, A_C2, A_ILIM, A_IBAND, \
@@ -158,17 +157,7 @@ N_PRE = 8
 assert _N_SIG == O_SP
 
 
-# --- the kernels (the models of PX4's loops and mixer: cascaded_pid.py, mixer.py), scalar ---------
-def _pmin(a, b):
-    # Python's min(a, b): b only if b < a (NaN as Python orders it)
-    return b if b < a else a     # noqa: FURB136
-
-
-def _pmax(a, b):
-    # Python's max(a, b): b only if b > a
-    return b if b > a else a     # noqa: FURB136
-
-
+# --- the kernels (PX4's loops and the mixer: px4_loops, companion.mixer), scalar --------------------
 def _clip(v, lo, hi):
     return lo if v < lo else (hi if v > hi else v)   # noqa: FURB136 - NaN passes (then the safe setpoint)
 
@@ -239,142 +228,12 @@ def _integrate_into(st, slot, ax, i, e, dt):
         st[slot] = _clip(st[slot] + e * dt, -lim, lim)
 
 
-def _qmul(aw, ax_, ay, az, bw, bx, by, bz):
-    return (aw * bw - ax_ * bx - ay * by - az * bz,
-            aw * bx + ax_ * bw + ay * bz - az * by,
-            aw * by - ax_ * bz + ay * bw + az * bx,
-            aw * bz + ax_ * by - ay * bx + az * bw)
-
-
 def _euler_to_quat(phi, theta, psi):
     cr, sr = math.cos(phi / 2), math.sin(phi / 2)
     cp, sp = math.cos(theta / 2), math.sin(theta / 2)
     cy, sy = math.cos(psi / 2), math.sin(psi / 2)
     return (cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy,
             cr * sp * cy + sr * cp * sy, cr * cp * sy - sr * sp * cy)
-
-
-def _qnorm(w, x, y, z):
-    n = math.sqrt(w * w + x * x + y * y + z * z)
-    return (w / n, x / n, y / n, z / n)
-
-
-def _quat_between(s0, s1, s2, d0, d1, d2):
-    """cascaded_pid._quat_between: shortest rotation taking unit vector s to d."""
-    cx = s1 * d2 - s2 * d1
-    cy = s2 * d0 - s0 * d2
-    cz = s0 * d1 - s1 * d0
-    dot = s0 * d0 + s1 * d1 + s2 * d2
-    if math.sqrt(cx * cx + cy * cy + cz * cz) < 1e-5 and dot < 0.0:
-        a0, a1, a2 = abs(s0), abs(s1), abs(s2)
-        if a0 < a1:
-            if a0 < a2:
-                v0, v1, v2 = 1.0, 0.0, 0.0
-            else:
-                v0, v1, v2 = 0.0, 0.0, 1.0
-        elif a1 < a2:
-            v0, v1, v2 = 0.0, 1.0, 0.0
-        else:
-            v0, v1, v2 = 0.0, 0.0, 1.0
-        cx = s1 * v2 - s2 * v1
-        cy = s2 * v0 - s0 * v2
-        cz = s0 * v1 - s1 * v0
-        return _qnorm(0.0, cx, cy, cz)
-    return _qnorm(dot + 1.0, cx, cy, cz)
-
-
-def _px4_attitude(par, w, x, y, z, dw, dx, dy, dz, yaw_rate_ff):
-    """cascaded_pid.AttitudeController.update: (attitude q, setpoint qd, yaw-rate ff) → rates."""
-    # e_z, e_z_d: body z axis in the world frame (third column of R(q))
-    ez0, ez1, ez2 = 2.0 * (x * z + w * y), 2.0 * (y * z - w * x), 1.0 - 2.0 * (x * x + y * y)
-    ed0, ed1, ed2 = 2.0 * (dx * dz + dw * dy), 2.0 * (dy * dz - dw * dx), 1.0 - 2.0 * (dx * dx + dy * dy)
-    r0, r1, r2, r3 = _quat_between(ez0, ez1, ez2, ed0, ed1, ed2)
-    if abs(r1) > 1.0 - 1e-5 or abs(r2) > 1.0 - 1e-5:
-        r0, r1, r2, r3 = dw, dx, dy, dz
-    else:
-        r0, r1, r2, r3 = _qmul(r0, r1, r2, r3, w, x, y, z)
-    y0, y1, y2, y3 = _qmul(r0, -r1, -r2, -r3, dw, dx, dy, dz)
-    if y0 < 0.0:
-        y0, y1, y2, y3 = -y0, -y1, -y2, -y3
-    c0 = _pmin(_pmax(y0, -1.0), 1.0)
-    c3 = _pmin(_pmax(y3, -1.0), 1.0)
-    yw = par[P_YAW_W]
-    q0, q1, q2, q3 = _qmul(r0, r1, r2, r3, math.cos(yw * math.acos(c0)), 0.0, 0.0, math.sin(yw * math.asin(c3)))
-    e0, e1, e2, e3 = _qmul(w, -x, -y, -z, q0, q1, q2, q3)
-    s = 2.0 if e0 >= 0.0 else -2.0
-    rx = s * e1 * par[P_ATT_K]
-    ry = s * e2 * par[P_ATT_K + 1]
-    rz = s * e3 * par[P_ATT_K + 2]
-    if yaw_rate_ff != 0.0:
-        rx += 2.0 * (x * z - w * y) * yaw_rate_ff
-        ry += 2.0 * (y * z + w * x) * yaw_rate_ff
-        rz += (1.0 - 2.0 * (x * x + y * y)) * yaw_rate_ff
-    l0, l1, l2 = par[P_ATT_LIM], par[P_ATT_LIM + 1], par[P_ATT_LIM + 2]
-    return (_pmin(_pmax(rx, -l0), l0), _pmin(_pmax(ry, -l1), l1), _pmin(_pmax(rz, -l2), l2))
-
-
-def _px4_rate(st, par, g0, g1, g2, sp0, sp1, sp2, dt, landed):
-    """cascaded_pid.RateController.update (the D term on the low-passed derivative made here)."""
-    if st[S_LASTR_OK] != 0.0:
-        b = dt / (dt + par[P_RTAU_D])
-        st[S_ANGACC] += b * ((g0 - st[S_LASTR]) / dt - st[S_ANGACC])
-        st[S_ANGACC + 1] += b * ((g1 - st[S_LASTR + 1]) / dt - st[S_ANGACC + 1])
-        st[S_ANGACC + 2] += b * ((g2 - st[S_LASTR + 2]) / dt - st[S_ANGACC + 2])
-    st[S_LASTR] = g0
-    st[S_LASTR + 1] = g1
-    st[S_LASTR + 2] = g2
-    st[S_LASTR_OK] = 1.0
-    e0, e1, e2 = sp0 - g0, sp1 - g1, sp2 - g2
-    o0 = par[P_RP] * e0 + st[S_RINT] - par[P_RD] * st[S_ANGACC] + par[P_RFF] * sp0
-    o1 = par[P_RP + 1] * e1 + st[S_RINT + 1] - par[P_RD + 1] * st[S_ANGACC + 1] + par[P_RFF + 1] * sp1
-    o2 = par[P_RP + 2] * e2 + st[S_RINT + 2] - par[P_RD + 2] * st[S_ANGACC + 2] + par[P_RFF + 2] * sp2
-    if not landed:
-        inv400 = 1.0 / (400.0 * _DEG)
-        for k in range(3):
-            e = e0 if k == 0 else (e1 if k == 1 else e2)
-            if st[S_SATP + k] != 0.0 and e > 0.0:
-                e = 0.0
-            if st[S_SATN + k] != 0.0 and e < 0.0:
-                e = 0.0
-            f = e * inv400
-            f = 1.0 - f * f
-            if f < 0.0:   # noqa: PLR1730 - cascaded_pid's code, line by line
-                f = 0.0
-            v = st[S_RINT + k] + f * par[P_RI + k] * e * dt
-            if math.isfinite(v):
-                lim = par[P_RILIM + k]
-                st[S_RINT + k] = _pmin(_pmax(v, -lim), lim)
-    return o0, o1, o2
-
-
-def _motor_commands(thrust_norm, tq0, tq1, tq2):
-    """Mixer.motor_commands: normalised (thrust, torque) → motor commands, desaturated."""
-    t = _pmin(1.0, _pmax(0.0, thrust_norm))
-    r = _pmin(1.0, _pmax(-1.0, tq0))
-    p = _pmin(1.0, _pmax(-1.0, tq1))
-    y = _pmin(1.0, _pmax(-1.0, tq2))
-    rp0, rp1, rp2, rp3 = 0.5 * (p - r), 0.5 * (r - p), 0.5 * (r + p), 0.5 * (-r - p)
-    hi = _pmax(_pmax(_pmax(rp0, rp1), rp2), rp3)
-    lo = _pmin(_pmin(_pmin(rp0, rp1), rp2), rp3)
-    span = hi - lo
-    if span > 1.0:
-        rp0, rp1, rp2, rp3 = rp0 / span, rp1 / span, rp2 / span, rp3 / span
-        hi = _pmax(_pmax(_pmax(rp0, rp1), rp2), rp3)
-        lo = _pmin(_pmin(_pmin(rp0, rp1), rp2), rp3)
-    t = _pmin(_pmax(t, -lo), 1.0 - hi)
-    yp, yn = 0.5 * y, -0.5 * y
-    scale = 1.0
-    for i in range(4):
-        rp = rp0 if i == 0 else (rp1 if i == 1 else (rp2 if i == 2 else rp3))
-        ys = yp if i < 2 else yn
-        base = t + rp
-        if ys > 0 and base + ys > 1.0:
-            scale = _pmin(scale, (1.0 - base) / ys)
-        elif ys < 0 and base + ys < 0.0:
-            scale = _pmin(scale, -base / ys)
-    scale = _pmax(0.0, scale)
-    return (_pmin(1.0, _pmax(0.0, t + rp0 + scale * yp)), _pmin(1.0, _pmax(0.0, t + rp1 + scale * yp)),
-            _pmin(1.0, _pmax(0.0, t + rp2 + scale * yn)), _pmin(1.0, _pmax(0.0, t + rp3 + scale * yn)))
 
 
 def _land_detect(st, pz, vx, vy, vz, dt):
@@ -602,7 +461,7 @@ def _inner(buf, phi, th, psi, p, q, r, phi_d, theta_d, psi_d, dpsi_d, thrust, ha
         # observer.realised_wrench: what the X mixer will really ask of the rotors (it gives
         # way on yaw, then thrust)
         mtm = par[P_MIX_THRUST_MAX]
-        u0, u1, u2, u3 = _motor_commands(thrust / mtm, tx / tmf0, ty / tmf1, tz / tmf2)
+        u0, u1, u2, u3 = motor_commands(thrust / mtm, tx / tmf0, ty / tmf1, tz / tmf2)
         t_r = (u0 + u1 + u2 + u3) / 4.0
         st[S_THRUST] = t_r * mtm
         st[S_TAU] = 0.5 * (-u0 + u1 + u2 - u3) * tmf0
@@ -646,24 +505,24 @@ def _inner(buf, phi, th, psi, p, q, r, phi_d, theta_d, psi_d, dpsi_d, thrust, ha
         if mode == M_ATTITUDE:
             if not has_quat:
                 qw, qx, qy, qz = _euler_to_quat(st[S_EUL_M], st[S_EUL_M + 1], st[S_EUL_M + 2])
-            rs0, rs1, rs2 = _px4_attitude(par, qw, qx, qy, qz, out[O_SP], out[O_SP + 1], out[O_SP + 2],
-                                          out[O_SP + 3], dpsi_d)
+            rs0, rs1, rs2 = L.attitude_rates(par[P_ATT:P_ATT + L.N_ATT_PAR], qw, qx, qy, qz, out[O_SP],
+                                             out[O_SP + 1], out[O_SP + 2], out[O_SP + 3], dpsi_d)
         else:
             rs0, rs1, rs2 = p_cmd, q_cmd, r_cmd
         if gyro_ok:
             gr0, gr1, gr2 = st[S_GYRO], st[S_GYRO + 1], st[S_GYRO + 2]
         else:
             gr0, gr1, gr2 = p, q, r
-        n0, n1_, n2_ = _px4_rate(st, par, gr0, gr1, gr2, rs0, rs1, rs2, dt, landed)
+        rst = st[S_RATE:S_RATE + L.N_RATE_ST]
+        n0, n1_, n2_ = L.rate_torque(rst, par[P_RATE:P_RATE + L.N_RATE_PAR], gr0, gr1, gr2, rs0, rs1, rs2, dt,
+                                     landed)
         work = buf[O_WORK:O_WORK + 8]
         sp_w = work[0:4]
         u_w = work[4:8]
-        alc = par[P_ALC:P_ALC + 28].reshape((7, 4))
-        flags = px4_allocation._allocate_k(alc, int(par[P_AIRMODE]), par[P_THR_MDL_FAC],
-                                           _pmin(1.0, _pmax(0.0, thrust_norm)), n0, n1_, n2_, sp_w, u_w)
-        for j in range(3):
-            st[S_SATP + j] = 1.0 if flags & (1 << j) else 0.0
-            st[S_SATN + j] = 1.0 if flags & (8 << j) else 0.0
+        alc = par[P_ALC:P_ALC + 4 * L.N_ALLOC_ROWS].reshape((L.N_ALLOC_ROWS, 4))
+        flags = L.allocate(alc, int(par[P_AIRMODE]), par[P_THR_MDL_FAC], _pmin(1.0, _pmax(0.0, thrust_norm)),
+                           n0, n1_, n2_, sp_w, u_w)
+        L.set_saturation_flags(rst, flags)
         u0, u1, u2, u3 = u_w[0], u_w[1], u_w[2], u_w[3]
         t_r = (u0 + u1 + u2 + u3) / 4.0
         st[S_THRUST] = t_r * par[P_THRUST_MAX_N]
@@ -988,7 +847,7 @@ def _post_batch(bufs, full, has_obs, obs_healthy, est, has_quat, quat, pre, stat
         status[i] = code
         if b[O_PAR + P_MODE] == M_ACTUATORS:
             o = O_OUT + O_SP
-            u0, u1, u2, u3 = _motor_commands(b[O_OUT + O_THRUST_NORM], b[o], b[o + 1], b[o + 2])
+            u0, u1, u2, u3 = motor_commands(b[O_OUT + O_THRUST_NORM], b[o], b[o + 1], b[o + 2])
             ui = u[i]
             ui[0] = u0
             ui[1] = u1
@@ -1005,21 +864,13 @@ def _floats(n: int) -> str:
 
 _SIG_POST = f"int64(float64[::1], boolean, {_floats(7)}, boolean, {_floats(4)})"
 _inl = {"inline": "always"}
-_pmin = jit.njit_cached("float64(float64, float64)", **_inl)(_pmin)
-_pmax = jit.njit_cached("float64(float64, float64)", **_inl)(_pmax)
 _clip = jit.njit_cached("float64(float64, float64, float64)", **_inl)(_clip)
 _wrap_pi = jit.njit_cached("float64(float64)", **_inl)(_wrap_pi)
 _smc = jit.njit_cached("UniTuple(float64, 3)(float64[::1], int64, float64, float64, float64)")(_smc)
 _integrate = jit.njit_cached("boolean(float64[::1], int64, float64)", **_inl)(_integrate)
 _integrate_into = jit.njit_cached("void(float64[::1], int64, float64[::1], int64, float64, float64)")(
     _integrate_into)
-_qmul = jit.njit_cached(f"UniTuple(float64, 4)({_floats(8)})", **_inl)(_qmul)
 _euler_to_quat = jit.njit_cached("UniTuple(float64, 4)(float64, float64, float64)")(_euler_to_quat)
-_qnorm = jit.njit_cached("UniTuple(float64, 4)(float64, float64, float64, float64)")(_qnorm)
-_quat_between = jit.njit_cached(f"UniTuple(float64, 4)({_floats(6)})")(_quat_between)
-_px4_attitude = jit.njit_cached(f"UniTuple(float64, 3)(float64[::1], {_floats(9)})")(_px4_attitude)
-_px4_rate = jit.njit_cached(f"UniTuple(float64, 3)(float64[::1], float64[::1], {_floats(7)}, boolean)")(_px4_rate)
-_motor_commands = jit.njit_cached("UniTuple(float64, 4)(float64, float64, float64, float64)")(_motor_commands)
 _land_detect = jit.njit_cached("boolean(float64[::1], float64, float64, float64, float64, float64)")(_land_detect)
 _pre = jit.njit_cached(f"UniTuple(float64, 8)(float64[::1], boolean, {_floats(24)})")(_pre)
 _inner = jit.njit_cached(f"int64(float64[::1], {_floats(11)}, boolean, {_floats(9)}, boolean, {_floats(4)})")(_inner)
@@ -1082,8 +933,8 @@ def fill_parameters(buf: np.ndarray, params: VehicleParams, gains: Gains, output
         px4_gains = Px4Gains()
         att = AttitudeController(px4_gains)
         rate = RateController(px4_gains, 1.0 / _DT_NOMINAL_S)
-        alloc = px4_allocation.Px4Allocator(mixer, int(round(px4_gains.mc_airmode)))
-    par[0:28] = (
+        alloc = L.Px4Allocator(mixer, int(round(px4_gains.mc_airmode)))
+    par[0:29] = (
         tilt_max, math.tan(tilt_max), min(tilt_max, math.radians(lim["tilt_max_takeoff_deg"])),
         math.cos(min(math.radians(80.0), tilt_max + math.radians(15.0))),
         params.normalised_to_thrust(lim["thrust_min_norm"]), params.normalised_to_thrust(lim["thrust_max_norm"]),
@@ -1094,8 +945,9 @@ def fill_parameters(buf: np.ndarray, params: VehicleParams, gains: Gains, output
         float(bool(model["attitude_ff_second_derivative"])), float(pf_gain), params.mass_kg, params.gravity_m_s2,
         params.rotor_inertia_kg_m2, params.thrust_coeff_n_s2, params.rotor_thrust_max_n, params.thrust_max_n,
         mixer.thrust_max_n, MODES[output_mode], float(px4_model), math.radians(80.0),
-        att.yaw_w if px4_model else 0.0, rate._tau_d if px4_model else 0.0,
-        alloc.airmode if px4_model else 0.0, alloc.thr_mdl_fac if px4_model else 0.0)
+        alloc.airmode if px4_model else 0.0, alloc.thr_mdl_fac if px4_model else 0.0,
+        params.hover_thrust_normalised, params.normalised_to_thrust(params.hover_thrust_normalised),
+        params.weight_n)
     par[P_RATE_MAX:P_RATE_MAX + 3] = [math.radians(v) for v in lim["rate_max_deg_s"]]
     frac = lim["torque_max_fraction"]
     par[P_TAU_MAX:P_TAU_MAX + 3] = [frac * v for v in mixer.torque_max_nm]
@@ -1106,17 +958,7 @@ def fill_parameters(buf: np.ndarray, params: VehicleParams, gains: Gains, output
     par[P_TAU_MAX_FULL:P_TAU_MAX_FULL + 3] = mixer.torque_max_nm
     par[P_MIX_INV:P_MIX_INV + 16] = [v for row in mixer._inv for v in row]
     par[P_SPIN:P_SPIN + 4] = ROTOR_SPIN
-    hover = params.hover_thrust_normalised
-    par[P_HOVER_NORM] = hover
-    par[P_HOVER_THRUST] = params.normalised_to_thrust(hover)
-    par[P_WEIGHT] = params.weight_n
     if px4_model:
-        par[P_ATT_K:P_ATT_K + 3] = att._k
-        par[P_ATT_LIM:P_ATT_LIM + 3] = att._lim
-        par[P_RP:P_RP + 3] = rate._p
-        par[P_RI:P_RI + 3] = rate._i
-        par[P_RD:P_RD + 3] = rate._d
-        par[P_RFF:P_RFF + 3] = rate._ff
-        par[P_RILIM:P_RILIM + 3] = rate.int_lim
-        par[P_ALC:P_ALC + 28] = np.array([alloc._roll, alloc._pitch, alloc._yaw, alloc._tz, *alloc._alloc],
-                                         dtype=np.float64).ravel()
+        par[P_ATT:P_ATT + L.N_ATT_PAR] = att.par
+        par[P_RATE:P_RATE + L.N_RATE_PAR] = rate.par
+        par[P_ALC:P_ALC + 4 * L.N_ALLOC_ROWS] = alloc.table.ravel()
