@@ -4,14 +4,13 @@ single-vehicle code it vectorises, per piece and per step, then over whole fligh
 Tolerances, and why:
 
 * the mixer (arithmetic only): bit for bit;
-* one plant step, one controller cycle, 80 observer steps (estimates and the adapted
-  weights), the wind and the sensors: |Δ| ≤ 1e-12 (absolute, on
+* one plant step, one controller cycle, the wind and the sensors: |Δ| ≤ 1e-12 (absolute, on
   states of order 1-10 and commands in [0, 1]), i.e. ~1e-13 relative. The batch does the
   scalar code's floating-point operations in the same order; what may differ is numpy's
   transcendental functions (sin, cos, tan, asin, atan2, pow, exp) against libm's, a few ulp
   at most; with ``trig="torch"`` the plant's sin/cos are torch's (SLEEF, ≤ 1 ulp); the
-  compiled plant (``backend="numba"``) uses libm without fast-math, as the scalar plant; the
-  observer's networks are multiplied batched (np.matmul), their sums in another order;
+  compiled plant (``backend="numba"``) uses libm without fast-math, as the scalar plant (the
+  batched observer is the scalar one's kernel, row by row: tests/test_observer.py);
 * the Dryden gusts: ≤ 1e-10 m/s. The exact discretisation's process noise
   Q = P∞ − Φ P∞ Φᵀ is a difference of numbers ~0.25 that is ~1e-10 at the 100 Hz update
   (V Δt / L ~ 1e-3), so the scalar code itself keeps only ~7 digits of Q's Cholesky factor,
@@ -44,7 +43,6 @@ from companion.control.gains import Gains, load_gains
 from companion.control.ndi_ftsmc import NdiFtsmc
 from companion.control.ndi_ftsmc_batch import BatchedNdiFtsmc
 from companion.estimation import build_observer
-from companion.estimation.observer_batch import BatchedNNObserver
 from companion.messages import Measurement, TrajectoryPoint
 from companion.mixer import Mixer, motor_commands_batch
 from companion.vehicle import load_vehicle
@@ -252,37 +250,6 @@ def test_controller_cycles_agree_with_the_scalar_controller(f450):
         np.testing.assert_allclose(u, np.array(ref).T, rtol=0, atol=STEP_TOL, err_msg=f"cycle {k}")
         assert not batch.faulted.any()
     assert batch.landed[0] and not batch.landed[1:].any()
-
-
-# --- observer steps ---------------------------------------------------------------------------
-def test_observer_steps_agree_with_the_scalar_observer(f450):
-    """Three vehicles' MLNN observers (one landed for the first steps: held at the measurement),
-    random angles, gyro, torques and thrust: the batched estimates are the scalar ones."""
-    cfg = dict(load_gains("default").observer)
-    scalars = [build_observer(cfg, f450) for _ in range(3)]
-    batch = BatchedNNObserver(scalars)
-    rng = np.random.default_rng(6)
-    eul0, gyro0 = rng.normal(0, 0.1, (3, 3)), rng.normal(0, 0.5, (3, 3))
-    for i, o in enumerate(scalars):
-        o.reset(tuple(eul0[:, i]), tuple(gyro0[:, i]))
-    batch.reset(eul0, gyro0)
-    eul = eul0.copy()
-    for k in range(80):
-        eul = eul + rng.normal(0, 0.01, (3, 3))
-        gyro = rng.normal(0, 0.5, (3, 3))
-        tau = rng.normal(0, 0.3, (3, 3))
-        thrust = rng.uniform(10.0, 20.0, 3)
-        landed = np.array([k < 10, False, False])
-        ang, rates = batch.update(0.004, eul, gyro, tau, landed, thrust)
-        for i, o in enumerate(scalars):
-            est = o.update(0.004, tuple(eul[:, i]), tuple(gyro[:, i]), tuple(tau[:, i]), bool(landed[i]),
-                           float(thrust[i]))
-            np.testing.assert_allclose(ang[:, i], est.euler_rad, rtol=0, atol=STEP_TOL, err_msg=f"step {k}")
-            np.testing.assert_allclose(rates[:, i], est.rates_frd_rad_s, rtol=0, atol=STEP_TOL, err_msg=f"step {k}")
-            assert bool(batch.healthy[i]) == o.healthy
-    for i, o in enumerate(scalars):   # each network adapted on its own
-        for wa_b, wa_s in zip(batch.W, o.net.Wa):
-            np.testing.assert_allclose(wa_b[i], wa_s, rtol=0, atol=STEP_TOL)
 
 
 # --- whole flights ----------------------------------------------------------------------------

@@ -27,8 +27,8 @@ CONTROLLER = "ndi_ftsmc"
 # companion's default `rates` output and configs/gains/default.yaml): the figures of
 # docs/companion.md's mission table. Where the bounds come from (2026-12-23, load average 8-16):
 # 5 runs repeated to the bit (lockstep: the companion is the clock; hover has no noise), so the
-# spread is 0; one more run on the other float path (COMPANION_CONTROLLER_BACKEND=reference,
-# COMPANION_OBSERVER_BACKEND=reference: numpy instead of the compiled kernels, the same maths in
+# spread is 0; one more run on the other float path (COMPANION_CONTROLLER_BACKEND=reference and
+# the numpy reference observer of that time, since removed (issue 21): the same maths in
 # another order, which stands for another machine's last digits) moved every figure by
 # <= 1.1e-10 relative and the flown time not at all. MISSION_REL = 1e-3 is 10^7 times that
 # (libm, BLAS or pymavlink differences elsewhere), and well below what a real change does: the

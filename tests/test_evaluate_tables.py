@@ -8,9 +8,7 @@ flights are flown again here and must give its numbers to 1e-9 relative (tests/t
 far above the last-digit spread across CPUs and library builds, far below any real change), so
 the file cannot silently drift from what the code flies (a change to the controller, the
 observer or the simulation fails here until the file is regenerated, and then (1) re-checks the
-claims). They
-are flown with the reference observer, as the file was (the fused kernel's equivalence to it is
-tests/test_observer_fused.py's).
+claims).
 """
 
 import json
@@ -224,12 +222,11 @@ def test_shipped_claim_without_the_start_transient_x_and_phi_are_below_the_paper
     ("paper_case_c", "case_c", "ndi_ftsmc", True),
     ("case_c", "case_c", "cascaded_pid", False),
 ])
-def test_two_shipped_flights_are_what_the_code_flies(label, name, ctrl, airborne, monkeypatch):
-    # The file was flown with the reference observer (numpy, NNObserver); the fused kernel that
-    # flies by default gives the same numbers to ~1e-15 per step, which over a 100 s closed-loop
-    # flight moves these metrics in their last bits (measured 2026-12-17: up to 4e-13 relative;
-    # docs/performance.md). Its equivalence is tests/test_observer_fused.py's.
-    monkeypatch.setenv("COMPANION_OBSERVER_BACKEND", "reference")
+def test_two_shipped_flights_are_what_the_code_flies(label, name, ctrl, airborne):
+    # The file was flown with the numpy reference observer of that time (since removed, issue
+    # 21); the observer's kernel gives its numbers to ~1e-15 per step, which over a 100 s
+    # closed-loop flight moves these metrics in their last bits (measured 2026-12-17: up to
+    # 4e-13 relative), far inside REL_STORED.
     rep = _shipped()
     s = load_scenario(name)
     sc = s.with_start("airborne") if airborne else s

@@ -92,7 +92,7 @@ def flightstack_alone(tmp_path_factory):
     assert r.returncode == 0, r.stdout[-2000:] + r.stderr[-3000:]
     # the numba kernels compiled into their cache once, as bin/_bootstrap does, rather than by
     # the bridge and the companion side by side at the start of the flight
-    r = subprocess.run([str(venv / "bin" / "python"), "-c", "import companion.estimation.fused, "
+    r = subprocess.run([str(venv / "bin" / "python"), "-c", "import companion.estimation.kernels, "
                         "companion.control.px4_allocation, companion.control.ndi_ftsmc_compiled"],
                        env=_alone_env(), cwd=tmp, capture_output=True, text=True, timeout=600)
     assert r.returncode == 0, r.stderr[-3000:]

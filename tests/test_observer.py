@@ -255,3 +255,147 @@ def test_adaptation_normalisation_option():
     other = run(norm, f)
     assert np.array_equal(base, same)
     assert norm.healthy and not np.array_equal(base, other)
+
+
+# --- one implementation: the owners and the backends ------------------------------------------
+def test_the_factories_build_the_one_observer_compiled_unless_told(monkeypatch):
+    from companion.estimation import build_observer
+    from companion.estimation.observer import NNObserver
+
+    monkeypatch.delenv("COMPANION_KERNELS", raising=False)
+    obs = build_observer({"model": "mlnn_f450"}, P)
+    assert type(obs) is NNObserver and obs.backend == "compiled"
+    assert load_observer("slnn", P, backend="interpreted").backend == "interpreted"
+    monkeypatch.setenv("COMPANION_KERNELS", "interpreted")
+    assert build_observer(None, P).backend == "interpreted"
+    assert build_observer(None, P, backend="compiled").backend == "compiled"     # explicit beats the environment
+    with pytest.raises(ValueError, match="kernel backend 'fused'"):
+        build_observer(None, P, backend="fused")
+
+
+def test_the_estimate_is_a_plain_rate_estimate():
+    from dataclasses import FrozenInstanceError
+
+    from companion.estimation.observer import RateEstimate
+
+    obs = load_observer("mlnn", P, OBSERVER_PRESETS["fast"])
+    obs.reset((0.1, 0.0, 0.0))
+    b = obs.update(DT, (0.1, 0.001, 0.0), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+    assert type(b) is RateEstimate and b.reason == "" and b.healthy
+    assert b == RateEstimate(b.euler_rad, b.rates_frd_rad_s, True) and hash(b) == hash(RateEstimate(
+        b.euler_rad, b.rates_frd_rad_s, True, ""))
+    assert all(type(v) is float for v in b.euler_rad + b.rates_frd_rad_s)
+    with pytest.raises(FrozenInstanceError):
+        b.healthy = False
+
+
+FLIGHT = simulate(P, 3.0, seed=3, gyro_noise_rad_s=0.14, angle_noise_rad=0.002)
+FAST_HIDDEN = dict(OBSERVER_PRESETS["fast"], learning_rate_hidden=1000.0, bias_learning_rate_hidden=1000.0)
+
+
+def _vehicle_inputs(k: int, i: int) -> tuple:
+    """Vehicle i's inputs at step k: the flight's, shifted per vehicle, with row-specific events:
+    vehicle 0 on the ground for the first 40 steps, vehicle 1 a gyro 4 rad/s off for steps 150–180
+    (its tight health bound trips it) and a NaN angle at step 30 (rejected), vehicle 2 a NaN
+    torque at step 60 (zeroed, counted) and no thrust (NaN: the hover thrust) every 7th step."""
+    j = 1 + (k + 37 * i) % (len(FLIGHT.t_s) - 1)
+    eul = FLIGHT.euler_meas[j].copy()
+    gyro = FLIGHT.gyro_meas[j].copy()
+    tau = FLIGHT.torque_cmd[j - 1].copy()
+    thrust = 13.7 + 0.01 * ((k + i) % 50)
+    if i == 1 and 150 <= k < 180:
+        gyro[0] += 4.0
+    if i == 1 and k == 30:
+        eul[0] = math.nan
+    if i == 2 and k == 60:
+        tau[1] = math.nan
+    if i == 2 and k % 7 == 0:
+        thrust = math.nan
+    return eul, gyro, tau, thrust, (i == 0 and k < 40)
+
+
+def _rows(variant: str):
+    """Three observers of one network shape, each its own weights and configuration."""
+    from companion.estimation import load_model
+    from companion.estimation.model_io import resolve_model_path
+    from companion.estimation.observer import NNObserver
+
+    net, var, lag, _ = load_model(resolve_model_path(f"{variant}_f450"))
+    cfgs = [FAST_HIDDEN, dict(FAST_HIDDEN, health={"gyro_deviation_rad_s": 1.0, "gyro_deviation_samples": 5}),
+            dict(OBSERVER_PRESETS["paper"], adaptation_normalisation="layer_input")]
+    out = []
+    for i, cfg in enumerate(cfgs):
+        n = net.copy()
+        for w in n.Wa:
+            w *= 1.0 + 0.01 * i
+        out.append(NNObserver(n, cfg, variant=var, torque_lag_s=lag, hover_thrust_n=P.weight_n))
+    return out
+
+
+@pytest.mark.parametrize("variant", ["mlnn", "slnn"])
+def test_row_i_of_a_batch_is_the_single_observer_to_the_bit(variant):
+    """A batch of three (different weights, gains, normalisation, starting states; one row
+    landed, one tripped, one with bad inputs) against the three observers stepped one by one."""
+    from companion.estimation.observer_batch import BatchedNNObserver
+
+    singles = _rows(variant)
+    batch = BatchedNNObserver(_rows(variant))
+    rng = np.random.default_rng(4)
+    eul0, rates0 = rng.normal(0, 0.1, (3, 3)), rng.normal(0, 0.5, (3, 3))
+    batch.reset(eul0, rates0)
+    for i, o in enumerate(singles):
+        o.reset(tuple(eul0[:, i]), tuple(rates0[:, i]))
+    for k in range(1, 301):
+        ins = [_vehicle_inputs(k, i) for i in range(3)]
+        ang, rates = batch.update(DT, *(np.array([v[c] for v in ins]).T for c in range(3)),
+                                  np.array([v[4] for v in ins]), np.array([v[3] for v in ins]))
+        for i, o in enumerate(singles):
+            eul, gyro, tau, thrust, landed = ins[i]
+            e = o.update(DT, tuple(eul), tuple(gyro), tuple(tau), landed, thrust)
+            assert ang[:, i].tolist() == list(e.euler_rad) and rates[:, i].tolist() == list(e.rates_frd_rad_s), (k, i)
+            assert (bool(batch.healthy[i]), int(batch.trips[i]), int(batch.rejected[i])) == (
+                e.healthy, o.trips, o.rejected), (k, i)
+    assert [o.healthy for o in singles] == [True, False, True] and batch.reasons()[1] == singles[1].reason
+    assert "from the gyro" in singles[1].reason and batch.reasons()[0] == batch.reasons()[2] == ""
+    assert [o.rejected for o in singles] == [0, 1, 1]
+    for i, o in enumerate(singles):
+        for wb, ws in zip(batch.W, o.net.Wa):
+            assert np.array_equal(wb[i], ws)
+        assert not np.array_equal(o.net.Wa[-1], o._pretrained.Wa[-1])      # it did adapt
+
+
+def test_the_interpreted_kernels_give_the_compiled_numbers():
+    """The same source run by CPython (companion.jit's "interpreted" backend, the inner kernels
+    interpreted too) against the compiled kernels: 300 steps with a trip and a recovery, to
+    1e-12 relative (measured: equal)."""
+    from companion.estimation.observer_batch import BatchedNNObserver
+
+    cfg = dict(FAST_HIDDEN, health={"gyro_deviation_rad_s": 1.0, "gyro_deviation_samples": 5})
+    a = load_observer("mlnn", P, cfg, backend="compiled")
+    b = load_observer("mlnn", P, cfg, backend="interpreted")
+    worst = 0.0
+    for o in (a, b):
+        o.reset(tuple(FLIGHT.euler_meas[0]))
+    for k in range(1, 301):
+        eul, gyro, tau, thrust, landed = _vehicle_inputs(k, 1)
+        if k == 250:
+            a.recover()
+            b.recover()
+        ea = a.update(DT, tuple(eul), tuple(gyro), tuple(tau), k < 20, thrust)
+        eb = b.update(DT, tuple(eul), tuple(gyro), tuple(tau), k < 20, thrust)
+        va, vb = np.array(ea.euler_rad + ea.rates_frd_rad_s), np.array(eb.euler_rad + eb.rates_frd_rad_s)
+        worst = max(worst, float(np.max(np.abs(va - vb) / np.maximum(1e-3, np.abs(va)))))
+        assert (ea.healthy, ea.reason, a.trips, a.rejected) == (eb.healthy, eb.reason, b.trips, b.rejected), k
+    assert a.trips == 1 and a.healthy
+    assert worst <= 1e-12, worst
+    for wa, wb in zip(a.net.Wa, b.net.Wa):
+        assert np.max(np.abs(wa - wb)) <= 1e-12 * np.max(np.abs(wa))
+    # the batch's loop over the rows, interpreted
+    bc = BatchedNNObserver([a, a], backend="compiled")
+    bi = BatchedNNObserver([a, a], backend="interpreted")
+    for k in range(1, 21):
+        ins = [_vehicle_inputs(k, i) for i in range(2)]
+        args = [*(np.array([v[c] for v in ins]).T for c in range(3)), np.array([v[4] for v in ins]),
+                np.array([v[3] for v in ins])]
+        for x, y in zip(bc.update(DT, *args), bi.update(DT, *args)):
+            assert np.allclose(x, y, rtol=1e-12, atol=0.0)

@@ -149,3 +149,43 @@ def test_on_the_ground_the_torque_does_not_drive_the_estimate():
     # the model applies again
     est = roll_motion(held, 250, k0=0)
     assert est.healthy and abs(est.rates_frd_rad_s[0] - 0.5) < 0.1
+
+
+def test_trips_bad_inputs_and_recovery_over_a_scripted_flight():
+    """Rejected samples (NaN angle, dt 0), a NaN torque (zeroed, counted), a NaN gyro and no gyro
+    (treated as absent), another dt, a gyro that disagrees (trips, once), the explicit recovery."""
+    cfg = dict(OBSERVER_PRESETS["fast"], learning_rate_hidden=1000.0, bias_learning_rate_hidden=1000.0,
+               health={"gyro_deviation_rad_s": 1.0, "gyro_deviation_samples": 5})
+    obs = load_observer("mlnn", P, cfg)
+    obs.reset((0.0, 0.0, 0.1), (0.5, 0.0, 0.0))
+    nan = math.nan
+    tripped_at = None
+    for k in range(1, 400):
+        phi = 0.5 * k * DT
+        gyro = (0.5, 0.0, 0.0) if not 150 <= k < 170 else (4.0, 0.0, 0.0)
+        args = [DT, (phi, 0.0, 0.1), gyro, (0.01, -0.02, 0.0)]
+        if k == 20:
+            args[1] = (nan, 0.0, 0.0)            # rejected
+        if k == 21:
+            args[0] = 0.0                        # rejected
+        if k == 22:
+            args[3] = (nan, 0.0, 0.0)            # torque zeroed, counted
+        if k == 23:
+            args[2] = (nan, 0.0, 0.0)            # gyro treated as absent
+        if k in (24, 25):
+            args[2] = None
+        if k == 26:
+            args[0] = 0.0021                     # another dt
+        if k == 250:
+            assert not obs.healthy and obs.trips == 1
+            obs.recover()
+        est = obs.update(*args)
+        assert all(math.isfinite(v) for v in est.euler_rad + est.rates_frd_rad_s), k
+        if not est.healthy and tripped_at is None:
+            tripped_at = k
+            assert est.reason == obs.reason and "from the gyro for 5 samples" in est.reason, est.reason
+        if k == 20:
+            assert obs.rejected == 1 and est.healthy
+    assert 150 < tripped_at < 170, tripped_at
+    assert obs.trips == 1 and obs.rejected == 3 and obs.healthy and obs.reason == ""
+    assert abs(est.rates_frd_rad_s[0] - 0.5) < 0.1

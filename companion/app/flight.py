@@ -308,7 +308,7 @@ class Flight(FlightLink, FlightStartup, ControlLoop, GroundPhases, AirbornePhase
             "exit_code": self.exit_code, "end_reason": self.end_reason, "final_phase": self.phase,
             "firmware": self.firmware.text if self.firmware else None,
             "output": self.output, "controller": getattr(self.controller, "name", "?"),
-            # fused (the compiled kernel, the default) or reference (numpy): docs/performance.md
+            # the observer's kernels: compiled (the default) or interpreted (companion.jit)
             "observer_backend": getattr(getattr(self.controller, "observer", None), "backend", None),
             # compiled (the NDI-FTSMC's cycle in numba, the default) or reference (interpreted)
             "controller_backend": getattr(self.controller, "backend", None),

@@ -25,7 +25,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
 from pathlib import Path
 from typing import Any
 
@@ -169,51 +168,29 @@ def random_network(variant: str, params: VehicleParams, seed: int = 0) -> Mlp:
     return net
 
 
-#: what build_observer makes: "fused" (the compiled kernel, companion.estimation.fused: the
-#: default wherever numba imports), "reference" (NNObserver, numpy: the specification the fused
-#: one is tested against), "auto" (fused if available). $COMPANION_OBSERVER_BACKEND overrides.
-OBSERVER_BACKENDS = ("auto", "fused", "reference")
-
-
-def observer_class(backend: str = "auto") -> type[NNObserver]:
-    """The observer class for ``backend`` (see OBSERVER_BACKENDS)."""
-    backend = os.environ.get("COMPANION_OBSERVER_BACKEND") or backend
-    if backend not in OBSERVER_BACKENDS:
-        raise ValueError(f"observer backend {backend!r}: one of {', '.join(OBSERVER_BACKENDS)}")
-    if backend == "reference":
-        return NNObserver
-    # imports numba: ~0.3 s with a warm cache
-    from .fused import FusedNNObserver, fused_available
-
-    if fused_available():
-        return FusedNNObserver
-    if backend == "fused":
-        raise RuntimeError("observer backend 'fused' needs numba, which does not import here")
-    return NNObserver
-
-
 def build_observer(config: dict[str, Any] | None, params: VehicleParams, source: Any = None,
-                   backend: str = "auto") -> NNObserver:
-    """The factory: an observer from an ``observer:`` config section (see config.py), of the
-    class ``backend`` names (observer_class: the fused kernel by default, same numbers)."""
+                   backend: str | None = None) -> NNObserver:
+    """The factory: an observer from an ``observer:`` config section (see config.py); its
+    kernels ``backend`` "compiled" or "interpreted" (companion.jit.resolve_backend)."""
     cfg = observer_config(config, source)
-    cls = observer_class(backend)
     model = cfg["model"]
     if model.startswith("random:"):
         variant = model.split(":", 1)[1]
         if variant not in VARIANTS:
             raise ConfigError(source, "observer.model", f"{model!r}: after random: give one of {', '.join(VARIANTS)}")
         net = random_network(variant, params)
-        return cls(net, cfg, variant=variant, torque_lag_s=params.motor_time_constant_s,
-                   hover_thrust_n=params.weight_n, source=str(source or model), model_info={"model": model})
+        return NNObserver(net, cfg, variant=variant, torque_lag_s=params.motor_time_constant_s,
+                          hover_thrust_n=params.weight_n, source=str(source or model), model_info={"model": model},
+                          backend=backend)
     path = resolve_model_path(model)
     net, variant, lag, meta = load_model(path)
-    return cls(net, cfg, variant=variant, torque_lag_s=lag, hover_thrust_n=params.weight_n, source=str(path),
-               model_info={"model": str(path), **{k: meta[k] for k in ("created_utc", "scenarios") if k in meta}})
+    return NNObserver(net, cfg, variant=variant, torque_lag_s=lag, hover_thrust_n=params.weight_n, source=str(path),
+                      model_info={"model": str(path), **{k: meta[k] for k in ("created_utc", "scenarios") if k in meta}},
+                      backend=backend)
 
 
 def load_observer(path_or_preset: str | Path, params: VehicleParams, config: dict[str, Any] | None = None,
-                  backend: str = "auto") -> NNObserver:
+                  backend: str | None = None) -> NNObserver:
     """The brief's entry point: ``path_or_preset`` is an .npz path, a name in models/
     (``mlnn_f450``, ``slnn_f450``), the variant names ``mlnn`` / ``slnn`` (→ their shipped
     ``*_f450`` model), or ``random:mlnn`` / ``random:slnn``. ``config`` is an optional

@@ -1,13 +1,14 @@
-"""The observer's network core: a small fully connected net with sigmoid hidden layers and a
-linear output, a forward pass and the online (modified back-propagation) weight update.
+"""The observer's network: a small fully connected net with sigmoid hidden layers and a linear
+output, its forward pass and the online (modified back-propagation) weight update.
 
 One class serves both observers: the paper's MLNN (hidden 10-12-12-20) and the
 single-hidden-layer baseline (e.g. hidden 20) differ only in ``hidden``.
 
-Numerics (chosen by measurement, docs/observer.md): numpy float64 with every buffer
-preallocated and every operation in place. Each layer keeps its weights and bias as one
-augmented matrix ``Wa = [W | b]`` and its input as ``[h; 1]``, so the forward product and
-the weight update are one call each instead of two.
+The math is the observer's own (companion.estimation.kernels: ``network_forward``,
+``network_adapt``, the very code inside the observer's step). The net keeps its augmented layer
+matrices ``Wa = [W | b]`` as views into one flat weight array and its layer inputs ``[h; 1]``
+as views into one flat activation array, the kernels' layout; an observer binds them to its own
+buffers (:meth:`Mlp.bind`), so ``obs.net`` sees exactly what the observer's step sees.
 
 Normalisation: the net works on ``x_n = (x − in_mean) / in_scale`` and its raw output is
 mapped to physical units by ``G = out_mean + out_scale ⊙ y_net``.
@@ -19,6 +20,8 @@ import math
 from typing import Sequence
 
 import numpy as np
+
+from . import kernels
 
 
 class Mlp:
@@ -46,15 +49,22 @@ class Mlp:
                 biases.append(np.zeros(fan_out))
         if biases is None or len(weights) != n_layers or len(biases) != n_layers:
             raise ValueError(f"need {n_layers} weight matrices and bias vectors")
-        # Augmented layer matrices [W | b], C-contiguous float64.
+        # Augmented layer matrices [W | b], row-major, as views into one flat array.
+        n_w = sum(self.sizes[i + 1] * (self.sizes[i] + 1) for i in range(n_layers))
+        self._w = np.empty(n_w)
         self.Wa: list[np.ndarray] = []
+        o = 0
         for i, (w, b) in enumerate(zip(weights, biases)):
             w = np.asarray(w, dtype=np.float64)
             b = np.asarray(b, dtype=np.float64).reshape(-1)
             shape = (self.sizes[i + 1], self.sizes[i])
             if w.shape != shape or b.shape != (shape[0],):
                 raise ValueError(f"layer {i}: weight shape {w.shape} / bias {b.shape}, expected {shape} / ({shape[0]},)")
-            self.Wa.append(np.ascontiguousarray(np.hstack([w, b[:, None]])))
+            view = self._w[o:o + w.size + b.size].reshape(shape[0], shape[1] + 1)
+            view[:, :-1] = w
+            view[:, -1] = b
+            self.Wa.append(view)
+            o += view.size
         self.in_mean = _vec(in_mean, self.n_in, 0.0)
         self.in_scale = _vec(in_scale, self.n_in, 1.0)
         self.out_mean = _vec(out_mean, self.n_out, 0.0)
@@ -62,33 +72,58 @@ class Mlp:
         if np.any(self.in_scale <= 0) or np.any(self.out_scale <= 0):
             raise ValueError("normalisation scales must be positive")
         self._in_inv_scale = 1.0 / self.in_scale
-        # Activations [h; 1] per layer input (index 0 = normalised net input).
-        self._a = [np.ones(n + 1) for n in self.sizes[:-1]]
-        self._z = [np.empty(n) for n in self.sizes[1:]]
-        self._y = np.empty(self.n_out)
+        #: [in_mean | 1/in_scale | out_mean | out_scale], the kernels' normalisation vector
+        self.normalisation = np.concatenate([self.in_mean, self._in_inv_scale, self.out_mean, self.out_scale])
+        self._lay = np.array(self.sizes, dtype=np.int64)
+        # Activations [h; 1] per layer input (index 0 = normalised net input), views into one array.
+        self._acts = np.ones(sum(n + 1 for n in self.sizes[:-1]))
+        self._a = self._views(self._acts)
         self._g = np.empty(self.n_out)
-        self._delta = [np.empty(n) for n in self.sizes[1:]]
-        self._tmp = [np.empty_like(w) for w in self.Wa]
-        self._hs = [np.empty(n + 1) for n in self.sizes[:-1]]
-        self._sig_d = [np.empty(n) for n in self.hidden]
+        dmax = max(max(self.sizes[1:]), max(self.sizes[:-1]) + 1)
+        self._d = np.zeros(2 * dmax)
+        self._rates = np.empty(self._acts.size)
+
+    def _views(self, acts: np.ndarray) -> list[np.ndarray]:
+        out, o = [], 0
+        for n in self.sizes[:-1]:
+            out.append(acts[o:o + n + 1])
+            o += n + 1
+        return out
+
+    def bind(self, weights: np.ndarray, activations: np.ndarray | None = None) -> None:
+        """Keep the weights (and the activations) in these flat arrays from now on (the layout
+        of companion.estimation.kernels), their current values copied there: ``Wa`` and the
+        layer inputs become views into them."""
+        if weights.shape != self._w.shape:
+            raise ValueError(f"{weights.shape[0]} weights for a net of {self._w.size}")
+        weights[:] = self._w
+        self._w = weights
+        o = 0
+        for i, w in enumerate(self.Wa):
+            self.Wa[i] = weights[o:o + w.size].reshape(w.shape)
+            o += w.size
+        if activations is not None:
+            if activations.shape != self._acts.shape:
+                raise ValueError(f"{activations.shape[0]} activations for a net of {self._acts.size}")
+            activations[:] = self._acts
+            self._acts = activations
+            self._a = self._views(activations)
 
     # Parameters -----------------------------------------------------------------------------
     @property
     def n_layers(self) -> int:
         return len(self.Wa)
 
+    @property
+    def flat_weights(self) -> np.ndarray:
+        """Every layer's [W | b], row-major, one after the other (the array itself)."""
+        return self._w
+
     def weights(self) -> list[np.ndarray]:
         return [w[:, :-1].copy() for w in self.Wa]
 
     def biases(self) -> list[np.ndarray]:
         return [w[:, -1].copy() for w in self.Wa]
-
-    def layer_norms(self) -> list[float]:
-        """Frobenius norm of each layer's [W | b]."""
-        return [float(np.sqrt(np.vdot(w, w))) for w in self.Wa]
-
-    def all_finite(self) -> bool:
-        return all(bool(np.isfinite(w).all()) for w in self.Wa)
 
     def copy(self) -> "Mlp":
         return Mlp(self.n_in, self.hidden, self.n_out, self.weights(), self.biases(),
@@ -97,33 +132,14 @@ class Mlp:
     # Forward / update ------------------------------------------------------------------------
     def forward(self, x: Sequence[float] | np.ndarray) -> np.ndarray:
         """Physical output for physical input ``x``. Returns an internal buffer (copy to keep)."""
-        a0 = self._a[0]
-        n = self.n_in
-        a0[:n] = x
-        a0[:n] -= self.in_mean
-        a0[:n] *= self._in_inv_scale
-        last = self.n_layers - 1
-        for i, wa in enumerate(self.Wa):
-            if i < last:
-                z = self._z[i]
-                np.dot(wa, self._a[i], out=z)
-                h = self._a[i + 1][:-1]
-                # sigmoid(z) = 1 / (1 + exp(−z)), written in place
-                np.negative(z, out=h)
-                np.exp(h, out=h)
-                h += 1.0
-                np.reciprocal(h, out=h)
-            else:
-                np.dot(wa, self._a[i], out=self._y)
-        g = self._g
-        np.multiply(self._y, self.out_scale, out=g)
-        g += self.out_mean
-        return g
+        kernels.network_forward(self._w, self._acts, self._lay, self.normalisation,
+                                np.ascontiguousarray(x, dtype=np.float64), self._g)
+        return self._g
 
     def adapt(self, delta_out: np.ndarray, rates: Sequence[np.ndarray], decay: float,
               normalise: bool = False) -> None:
         """One step of the modified back-propagation with e-modification, for the input last
-        given to :meth:`forward`.
+        given to :meth:`forward` (the observer's update, companion.estimation.kernels).
 
         ``delta_out``: the output-layer signal in physical units (the negative gradient of
         the cost with respect to the output G), already multiplied by nothing else.
@@ -138,31 +154,9 @@ class Mlp:
 
         Back-propagation uses the weights before this step's change (plain gradient step).
         """
-        d = self._delta[-1]
-        np.multiply(delta_out, self.out_scale, out=d)      # dχ/dy_net = dχ/dG ⊙ out_scale
-        for i in range(self.n_layers - 1, -1, -1):
-            wa = self.Wa[i]
-            if i > 0:
-                # δ_{i-1} = (W_iᵀ δ_i) ⊙ σ'(z_{i-1}), σ' = h (1 − h); computed before W_i changes
-                dprev = self._delta[i - 1]
-                np.dot(wa[:, :-1].T, d, out=dprev)
-                h = self._a[i][:-1]
-                sd = self._sig_d[i - 1]
-                np.subtract(1.0, h, out=sd)
-                sd *= h
-                dprev *= sd
-            if decay != 1.0:
-                wa *= decay
-            hs = self._hs[i]
-            np.multiply(self._a[i], rates[i], out=hs)
-            if normalise:
-                ai = self._a[i]
-                hs *= 1.0 / (1.0 + float(np.dot(ai, ai)))
-            tmp = self._tmp[i]
-            np.outer(d, hs, out=tmp)
-            wa += tmp
-            if i > 0:
-                d = self._delta[i - 1]
+        self._rates[:] = np.concatenate([np.asarray(r, dtype=np.float64) for r in rates])
+        kernels.network_adapt(self._w, self._acts, self._rates, self._d, self._lay, self.normalisation,
+                              np.ascontiguousarray(delta_out, dtype=np.float64), float(decay), bool(normalise))
 
 
 def _vec(v: Sequence[float] | None, n: int, default: float) -> np.ndarray:

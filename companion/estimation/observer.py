@@ -24,13 +24,15 @@ back-propagated through the sigmoid layers; Ŵ̇ = ϑ δ hᵀ − Υ‖e_y‖ Ŵ
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 from typing import Any, Sequence
 
 import numpy as np
 
-from ..frames import body_rates_from_euler_rates, euler_rates, wrap_pi
+from .. import jit
+from . import kernels as K
 from .config import observer_config, per_layer
 from .network import Mlp
 
@@ -102,21 +104,35 @@ def output_sensitivity(gamma: float, beta: float) -> float:
     return -1.0 / beta
 
 
+@functools.lru_cache(maxsize=1024)
+def discretisation(gamma: float, beta: float, dt_s: float) -> tuple[float, ...]:
+    """:func:`discretise` as the kernels read it, Φ, Ψ, Q row-major (12 floats), for dt rounded
+    to the microsecond. Sample intervals come from timestamps (ms or µs on MAVLink, float sums
+    in-process), so the same nominal 4 ms arrives as many floats a few ulp apart: they share one."""
+    key = max(1, round(dt_s * 1e6))
+    phi, psi, q = discretise(gamma, beta, key * 1e-6)
+    return tuple(float(v) for v in (*phi.ravel(), *psi.ravel(), *q.ravel()))
+
+
 class NNObserver:
-    """MLNN / single-layer NN Luenberger rate observer (the brief's ``RateObserver``).
+    """MLNN / single-layer NN Luenberger rate observer (the brief's ``RateObserver``): one
+    vehicle's row of the kernels' buffers (companion.estimation.kernels) and its step.
 
-    The reference implementation and the specification of the fused kernel
-    (companion.estimation.fused.FusedNNObserver, what the factories build by default)."""
-
-    backend = "reference"
+    ``backend``: "compiled" or "interpreted" (the same kernels run by CPython), see
+    companion.jit.resolve_backend."""
 
     def __init__(self, net: Mlp, config: dict[str, Any] | None = None, *, variant: str = "mlnn",
                  torque_lag_s: float = 0.0, hover_thrust_n: float = 0.0, source: str = "<observer>",
-                 model_info: dict | None = None):
+                 model_info: dict | None = None, backend: str | None = None):
         cfg = observer_config(config, source)
         if net.n_in != len(INPUT_NAMES) or net.n_out != 3:
             raise ValueError(f"network has {net.n_in} inputs / {net.n_out} outputs; the observer needs "
                              f"{len(INPUT_NAMES)} / 3")
+        self.backend = jit.resolve_backend(backend)
+        self._step = K.select(K.observer_step, self.backend)
+        self._reset_kernel = K.select(K.observer_reset, self.backend)
+        self._recover_kernel = K.select(K.observer_recover, self.backend)
+        self._estimate_kernel = K.select(K._write_estimate, self.backend)
         self.config = cfg
         self.variant = variant
         self.source = source
@@ -137,51 +153,61 @@ class NNObserver:
         fb = cfg["fallback"]
         self.fb_cutoff_hz = float(fb["cutoff_hz"])
         self.fb_gyro_weight = float(fb["gyro_weight"])
-        self._pretrained = net.copy()
-        self.net = net
         n_layers = net.n_layers
         self._lr_w = per_layer(cfg["learning_rates"], n_layers, source, "observer.learning_rates",
                                cfg["learning_rate_hidden"], cfg["learning_rate_output"])
         self._lr_b = per_layer(cfg["bias_learning_rates"], n_layers, source, "observer.bias_learning_rates",
                                cfg["bias_learning_rate_hidden"], cfg["bias_learning_rate_output"])
-        self._rate_vecs: list[np.ndarray] = [np.empty(n + 1) for n in net.sizes[:-1]]
-        self._rates_dt = -1.0
-        self._disc_dt = -1.0
-        self._disc = (0.0,) * 12
-        self._disc_cache: dict[int, tuple[float, ...]] = {}
-        self._x = np.empty(len(INPUT_NAMES))
-        self.trips = 0
-        self.rejected = 0
+
+        self._meta, length = K.layout(net.sizes)
+        self._buf = np.zeros((1, length))
+        self._row = self._buf[0]
+        sl = self.row_slices(self._meta, self._row)
+        self._st, self._norms = sl[K.R_ST], sl[K.R_NORMS]
+        self._est = self._st[K.S_EST:K.S_HEALTHY + 1]
+        self._disc, self._rates, self._lr = sl[K.R_DISC], sl[K.R_RATES], sl[K.R_LR]
+        p = sl[K.R_PAR]
+        p[K.P_GAMMA], p[K.P_BETA], p[K.P_UPSILON], p[K.P_GMAX] = self.gamma, self.beta, self.upsilon, self.g_max
+        p[K.P_LAG], p[K.P_HOVER], p[K.P_WNMAX], p[K.P_DEVMAX] = (self.torque_lag_s, self.hover_thrust_n,
+                                                              self.weight_norm_max, self.gyro_dev_max)
+        p[K.P_DEVSAMPLES], p[K.P_TILTMAX] = self.gyro_dev_samples, self.tilt_max
+        p[K.P_FBCUT], p[K.P_FBGW] = self.fb_cutoff_hz, self.fb_gyro_weight
+        p[K.P_ADAPT], p[K.P_NORMALISE] = float(self.adapt_enabled), float(self.adapt_normalise)
+        sl[K.R_NRM][:] = net.normalisation
+        o = 0
+        for n, lw, lb in zip(net.sizes[:-1], self._lr_w, self._lr_b):
+            self._lr[o:o + n] = lw
+            self._lr[o + n] = lb
+            o += n + 1
+        #: the pre-trained network (its weights the row's, what reset() starts from)
+        self._pretrained = net.copy()
+        self._pretrained.bind(sl[K.R_W0])
+        #: the network the step adapts (weights and activations: views into the row)
+        self.net = net
+        net.bind(sl[K.R_W], sl[K.R_A])
+        self._dt = -1.0
+        self._reason = ""
         self.reset((0.0, 0.0, 0.0))
+
+    @staticmethod
+    def row_slices(meta: np.ndarray, row: np.ndarray) -> list[np.ndarray]:
+        """The slices of one vehicle's row (kernels.R_* order), as views."""
+        o = meta[int(meta[0]) + 2:].tolist()
+        return [row[a:b] for a, b in zip(o[:-1], o[1:])]
 
     # Public API ------------------------------------------------------------------------------
     def reset(self, euler_rad: Sequence[float], rates_rad_s: Sequence[float] = (0.0, 0.0, 0.0)) -> None:
         """Start from these angles and rates with the pre-trained network; healthy."""
-        self.net = self._pretrained.copy()
-        self._ang = [float(v) for v in euler_rad]
-        self._ang[2] = wrap_pi(self._ang[2])
-        self._w = [float(v) for v in rates_rad_s]
-        self._y_prev = list(self._ang)
-        self._tau_f = [0.0, 0.0, 0.0]
-        self._thr_f = self.hover_thrust_n
-        self._g = (0.0, 0.0, 0.0)
-        self._e_norm = 0.0
-        self._fb_prev_ang: list[float] | None = None
-        self._fb_rates = list(self._w)
-        self._gyro_lp: list[float] | None = None
-        self._dev_count = 0
-        self.healthy = True
-        self.reason = ""
-        self._norms = self.net.layer_norms()
+        e0, e1, e2 = (float(v) for v in euler_rad)
+        r0, r1, r2 = (float(v) for v in rates_rad_s)
+        self._reset_kernel(self._row, self._meta, e0, e1, e2, r0, r1, r2)
+        self._reason = ""
 
     def recover(self) -> None:
         """Explicit recovery after a trip: the network back to its pre-trained weights, the
         observer state from the fallback estimate; healthy again. Never called internally."""
-        ang = list(self._fb_prev_ang) if self._fb_prev_ang is not None else list(self._ang)
-        rates = list(self._fb_rates)
-        keep = (self.trips, self.rejected, self._tau_f, self._thr_f, self._gyro_lp, self._fb_prev_ang)
-        self.reset(ang, rates)
-        self.trips, self.rejected, self._tau_f, self._thr_f, self._gyro_lp, self._fb_prev_ang = keep
+        self._recover_kernel(self._row, self._meta)
+        self._reason = ""
 
     def update(self, dt_s: float, euler_meas_rad: Sequence[float], gyro_rad_s: Sequence[float] | None,
                torque_nm: Sequence[float], landed: bool = False, thrust_n: float | None = None) -> RateEstimate:
@@ -198,217 +224,112 @@ class NNObserver:
         ``thrust_n``: the collective thrust commanded with ``torque_nm`` (as the mixer
         realises it, see :func:`realised_wrench`); None → the vehicle's weight."""
         y0, y1, y2 = euler_meas_rad
-        if not (dt_s > 0.0 and math.isfinite(dt_s) and math.isfinite(y0) and math.isfinite(y1) and math.isfinite(y2)):
-            self.rejected += 1
-            return self._estimate()
         t0, t1, t2 = torque_nm
-        if not (math.isfinite(t0) and math.isfinite(t1) and math.isfinite(t2)):
-            self.rejected += 1
-            t0 = t1 = t2 = 0.0
-        tn = self.hover_thrust_n if thrust_n is None or not math.isfinite(thrust_n) else float(thrust_n)
-        if gyro_rad_s is not None and not all(math.isfinite(v) for v in gyro_rad_s):
-            gyro_rad_s = None
-
-        # Applied torque through the actuators' lag: what acts on the body, not what was
-        # asked. The network sees the value at mid-step, so Ĝ stands for the step's mean.
-        tf = self._tau_f
-        lag = self.torque_lag_s
-        if lag > 0.0:
-            kf = 1.0 - math.exp(-dt_s / lag)
-            kh = 1.0 - math.exp(-0.5 * dt_s / lag)
-            m0 = tf[0] + kh * (t0 - tf[0]); m1 = tf[1] + kh * (t1 - tf[1]); m2 = tf[2] + kh * (t2 - tf[2])
-            tf[0] += kf * (t0 - tf[0]); tf[1] += kf * (t1 - tf[1]); tf[2] += kf * (t2 - tf[2])
-            mt = self._thr_f + kh * (tn - self._thr_f)
-            self._thr_f += kf * (tn - self._thr_f)
+        if gyro_rad_s is None:
+            has_gyro, gx, gy, gz = False, 0.0, 0.0, 0.0
         else:
-            m0, m1, m2, mt = t0, t1, t2, tn
-            tf[0], tf[1], tf[2] = t0, t1, t2
-            self._thr_f = tn
+            has_gyro = True
+            gx, gy, gz = gyro_rad_s
+        tn = math.nan if thrust_n is None else thrust_n
+        if dt_s != self._dt:
+            self._prepare(dt_s)
+        status = self._step(self._row, self._meta, bool(landed), dt_s, y0, y1, y2, has_gyro, gx, gy, gz,
+                            t0, t1, t2, tn)
+        if status >= K.TRIP_STATE:
+            st = self._st
+            self._reason = K.trip_reason(status, int(st[K.S_TRIP_LAYER]), float(st[K.S_INFO]), st[K.S_DEVCOUNT],
+                                         self.weight_norm_max, self.tilt_max)
+        v = self._est.tolist()
+        return _rate_estimate((v[0], v[1], v[2]), (v[3], v[4], v[5]), v[6] != 0.0, "" if v[6] else self._reason)
 
-        self._update_fallback(dt_s, y0, y1, y2, gyro_rad_s)
-        if not self.healthy:
-            return self._estimate()
-        if landed:
-            fr = self._fb_rates
-            a, w, yp = self._ang, self._w, self._y_prev
-            a[0], a[1], a[2] = y0, y1, wrap_pi(y2)
-            w[0], w[1], w[2] = fr[0], fr[1], fr[2]
-            yp[0], yp[1], yp[2] = y0, y1, y2
-            self._g = (0.0, 0.0, 0.0)
-            self._e_norm = 0.0
-            self._dev_count = 0
-            return self._estimate()
+    @property
+    def healthy(self) -> bool:
+        return bool(self._st[K.S_HEALTHY])
 
-        a, w, yp = self._ang, self._w, self._y_prev
-        # Network (spec §5 [reading]): measured roll/pitch and estimated rates at the step's
-        # start, the applied torque (see INPUT_NAMES).
-        x = self._x
-        x[0] = yp[0]; x[1] = yp[1]; x[2] = w[0]; x[3] = w[1]; x[4] = w[2]
-        x[5] = m0; x[6] = m1; x[7] = m2
-        x[8] = t0 - m0; x[9] = t1 - m1; x[10] = t2 - m2
-        x[11] = mt; x[12] = tn - mt
-        g = self.net.forward(x)
-        gm = self.g_max
-        g0 = min(gm, max(-gm, float(g[0])))
-        g1 = min(gm, max(-gm, float(g[1])))
-        g2 = min(gm, max(-gm, float(g[2])))
+    @property
+    def reason(self) -> str:
+        """Why the health monitor tripped ("" while healthy)."""
+        return "" if self._st[K.S_HEALTHY] else self._reason
 
-        # Exact step of the linear part from the previous sample to this one: the measured
-        # angle first-order held (linear between the two samples), Ĝ and the kinematic
-        # coupling R_W ω̂ − ω̂ zero-order held. Angles relative to â so that ψ wraps once.
-        if dt_s != self._disc_dt:
-            self._discretise(dt_s)
-        f00, f01, f10, f11, p00, p01, p10, p11, q00, q01, q10, q11 = self._disc
-        kr = euler_rates(a[0], a[1], w[0], w[1], w[2])
-        gam, bet = self.gamma, self.beta
-        g3 = (g0, g1, g2)
-        ynew = (y0, y1, y2)
-        for i in range(3):
-            ai, wi = a[i], w[i]
-            ys = ai + (wrap_pi(yp[i] - ai) if i == 2 else yp[i] - ai)
-            ye = ys + (wrap_pi(ynew[i] - yp[i]) if i == 2 else ynew[i] - yp[i])
-            dy = ye - ys
-            u0 = gam * ys + (kr[i] - wi)
-            u1 = bet * ys + g3[i]
-            du0 = gam * dy
-            du1 = bet * dy
-            a[i] = f00 * ai + f01 * wi + p00 * u0 + p01 * u1 + q00 * du0 + q01 * du1
-            w[i] = f10 * ai + f11 * wi + p10 * u0 + p11 * u1 + q10 * du0 + q11 * du1
-        a[2] = wrap_pi(a[2])
-        yp[0], yp[1], yp[2] = y0, y1, y2
-        self._g = g3
-        # Output error at this sample (a posteriori), the e_y of the adaptation law.
-        e0 = y0 - a[0]
-        e1 = y1 - a[1]
-        e2 = wrap_pi(y2 - a[2])
-        e_norm = math.sqrt(e0 * e0 + e1 * e1 + e2 * e2)
-        self._e_norm = e_norm
+    @property
+    def trips(self) -> int:
+        return int(self._st[K.S_TRIPS])
 
-        if self.adapt_enabled:
-            # δ_L = −(C H⁻¹ B)ᵀ e_y = e_y / β  (negative gradient of ½‖e_y‖² w.r.t. Ĝ)
-            inv_b = -output_sensitivity(gam, bet)
-            delta = np.array((e0 * inv_b, e1 * inv_b, e2 * inv_b))
-            if dt_s != self._rates_dt:
-                self._set_rates(dt_s)
-            self.net.adapt(delta, self._rate_vecs, math.exp(-dt_s * self.upsilon * e_norm),
-                           self.adapt_normalise)
-
-        self._check_health(gyro_rad_s)
-        return self._estimate()
+    @property
+    def rejected(self) -> int:
+        return int(self._st[K.S_REJECTED])
 
     def signals(self) -> dict[str, float]:
         """Floats for the flight log: Ĝ, per-layer weight norms, ‖e_y‖, health."""
-        s = {
-            "obs_healthy": 1.0 if self.healthy else 0.0,
-            "obs_trips": float(self.trips),
-            "obs_rejected": float(self.rejected),
-            "obs_e_y_norm_rad": self._e_norm,
-            "obs_g_hat_p_rad_s2": self._g[0],
-            "obs_g_hat_q_rad_s2": self._g[1],
-            "obs_g_hat_r_rad_s2": self._g[2],
-        }
-        for i, n in enumerate(self._norms):
-            s[f"obs_w_norm_{i}"] = n
-        return s
+        return self.signals_deferred()()
+
+    def signals_deferred(self) -> functools.partial[dict[str, float]]:
+        """:meth:`signals` of this step, made later: this step's numbers are copied now (two
+        small lists), the dict is built when called. The compiled NDI-FTSMC logs through it,
+        so a cycle does not build a dict the log formats only after the setpoint is sent."""
+        st = self._st
+        return functools.partial(_signals_dict, st[K.S_G:K.S_ENORM + 1].tolist(),
+                                 st[K.S_HEALTHY:K.S_REJECTED + 1].tolist(), self._norms.tolist())
 
     @property
     def weight_norms(self) -> list[float]:
-        return list(self._norms)
+        """Each layer's Frobenius norm of [W | b] at the last healthy step (or the reset)."""
+        return self._norms.tolist()
 
     @property
     def g_hat(self) -> Vec3:
-        return self._g
+        g = self._st[K.S_G:K.S_G + 3].tolist()
+        return (g[0], g[1], g[2])
 
     @property
     def fallback_rates(self) -> Vec3:
-        return (self._fb_rates[0], self._fb_rates[1], self._fb_rates[2])
+        f = self._st[K.S_FBRATES:K.S_FBRATES + 3].tolist()
+        return (f[0], f[1], f[2])
 
     # Internals -------------------------------------------------------------------------------
-    def _estimate(self) -> RateEstimate:
-        if self.healthy:
-            a, w = self._ang, self._w
-            return RateEstimate((a[0], a[1], a[2]), (w[0], w[1], w[2]), True)
-        ang = self._fb_prev_ang if self._fb_prev_ang is not None else self._ang
-        f = self._fb_rates
-        return RateEstimate((ang[0], ang[1], ang[2]), (f[0], f[1], f[2]), False, self.reason)
-
-    def _discretise(self, dt_s: float) -> None:
-        # Sample intervals come from timestamps (ms or µs on MAVLink, float sums in-process),
-        # so the same nominal 4 ms arrives as many floats a few ulp apart: discretise for dt
-        # rounded to the microsecond and keep the few distinct ones (a recomputation costs
-        # as much as an observer step).
-        key = max(1, round(dt_s * 1e6))
-        disc = self._disc_cache.get(key)
-        if disc is None:
-            phi, psi, q = discretise(self.gamma, self.beta, key * 1e-6)
-            disc = tuple(float(v) for v in (*phi.ravel(), *psi.ravel(), *q.ravel()))
-            if len(self._disc_cache) < 256:
-                self._disc_cache[key] = disc
-        self._disc = disc
-        self._disc_dt = dt_s
-
-    def _set_rates(self, dt_s: float) -> None:
-        for vec, lw, lb in zip(self._rate_vecs, self._lr_w, self._lr_b):
-            vec[:-1] = dt_s * lw
-            vec[-1] = dt_s * lb
-        self._rates_dt = dt_s
-
-    def _update_fallback(self, dt_s: float, y0: float, y1: float, y2: float, gyro: Sequence[float] | None) -> None:
-        prev = self._fb_prev_ang
-        if prev is None:
-            d_rates = tuple(self._fb_rates)
-        else:
-            d_rates = body_rates_from_euler_rates(y0, y1, (y0 - prev[0]) / dt_s, (y1 - prev[1]) / dt_s,
-                                                  wrap_pi(y2 - prev[2]) / dt_s)
-        self._fb_prev_ang = [y0, y1, y2]
-        k = 1.0 - math.exp(-2.0 * math.pi * self.fb_cutoff_hz * dt_s)
-        f = self._fb_rates
-        if gyro is not None:
-            wg = self.fb_gyro_weight
-            gl = self._gyro_lp
-            if gl is None:
-                self._gyro_lp = [float(gyro[0]), float(gyro[1]), float(gyro[2])]
-            else:
-                for i in range(3):
-                    gl[i] += k * (gyro[i] - gl[i])
-            raw = [wg * gyro[i] + (1.0 - wg) * d_rates[i] for i in range(3)]
-        else:
-            raw = d_rates
-        for i in range(3):
-            f[i] += k * (raw[i] - f[i])
+    def _prepare(self, dt_s: float) -> None:
+        # the discretisation and the learning rates × dt change only with dt
+        if not (dt_s > 0.0 and math.isfinite(dt_s)):
+            return                         # the step rejects it
+        self._disc[:] = discretisation(self.gamma, self.beta, dt_s)
+        np.multiply(dt_s, self._lr, out=self._rates)
+        self._dt = dt_s
 
     def _trip(self, reason: str) -> None:
-        self.healthy = False
-        self.reason = reason
-        self.trips += 1
+        """Trip the health monitor from outside (a test, a tuner flying on the fallback)."""
+        st = self._st
+        if st[K.S_HEALTHY]:
+            st[K.S_HEALTHY] = 0.0
+            st[K.S_TRIPS] += 1.0
+            st[K.S_TRIP] = K.TRIP_EXTERNAL
+            self._estimate_kernel(st)
+        self._reason = reason
 
-    def _check_health(self, gyro: Sequence[float] | None) -> None:
-        a, w, g = self._ang, self._w, self._g
-        if not all(math.isfinite(v) for v in (a[0], a[1], a[2], w[0], w[1], w[2], g[0], g[1], g[2])):
-            self._trip("non-finite observer state")
-            return
-        norms = self.net.layer_norms()
-        self._norms = norms
-        for i, n in enumerate(norms):
-            if not math.isfinite(n):
-                self._trip(f"non-finite weights in layer {i}")
-                return
-            if n > self.weight_norm_max:
-                self._trip(f"layer {i} weight norm {n:.3g} > {self.weight_norm_max:.3g}")
-                return
-        if abs(a[1]) > self.tilt_max:
-            self._trip(f"|theta_hat| {abs(a[1]):.3f} rad > {self.tilt_max:.3f} (Euler singularity)")
-            return
-        gl = self._gyro_lp
-        if gl is not None and gyro is not None:
-            d0, d1, d2 = w[0] - gl[0], w[1] - gl[1], w[2] - gl[2]
-            dev = math.sqrt(d0 * d0 + d1 * d1 + d2 * d2)
-            if dev > self.gyro_dev_max:
-                self._dev_count += 1
-                if self._dev_count >= self.gyro_dev_samples:
-                    self._trip(f"rate estimate {dev:.3g} rad/s from the gyro for {self._dev_count} samples")
-            else:
-                self._dev_count = 0
+
+def _signals_dict(g_e: list[float], counts: list[float], norms: list[float]) -> dict[str, float]:
+    # NNObserver.signals from copied numbers: g_e Ĝ and ‖e_y‖ (S_G..S_ENORM), counts healthy,
+    # trips, rejected (S_HEALTHY..S_REJECTED)
+    s = {
+        "obs_healthy": 1.0 if counts[0] else 0.0,
+        "obs_trips": counts[1],
+        "obs_rejected": counts[2],
+        "obs_e_y_norm_rad": g_e[3],
+        "obs_g_hat_p_rad_s2": g_e[0],
+        "obs_g_hat_q_rad_s2": g_e[1],
+        "obs_g_hat_r_rad_s2": g_e[2],
+    }
+    for i, n in enumerate(norms):
+        s[f"obs_w_norm_{i}"] = n
+    return s
+
+
+def _rate_estimate(euler: Vec3, rates: Vec3, healthy: bool, reason: str) -> RateEstimate:
+    """RateEstimate(euler, rates, healthy, reason), the same object: a frozen dataclass's
+    __init__ sets each field through object.__setattr__ (1.3 µs, as long as the kernel's
+    arithmetic); filling its __dict__ directly takes a third of that."""
+    e = object.__new__(RateEstimate)
+    e.__dict__.update(euler_rad=euler, rates_frd_rad_s=rates, healthy=healthy, reason=reason)
+    return e
 
 
 def realised_wrench(mixer, thrust_n: float, torque_nm: Sequence[float]) -> tuple[float, Vec3]:
