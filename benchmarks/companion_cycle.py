@@ -16,8 +16,8 @@ its own.)
    checks → setpoint packed. Each part timed on its own (decode, observer step, controller
    without the observer, encode with the project's packer and, for comparison, with pymavlink's
    message object), and "observer + controller + encode" (issue 13's target, < 25 µs median),
-   for the compiled controller with the fused observer (the default), the interpreted
-   controller with the fused observer, and both references, in interleaved passes. Then the same cycle
+   for the compiled controller (the default) and the interpreted one, both with the observer's
+   compiled kernels, in interleaved passes. Then the same cycle
    with real sockets: a peer sends each instant in one datagram to the companion side, which
    decodes → observes → controls → encodes → sends the setpoint back (its cycle, and the
    peer's round trip).
@@ -118,13 +118,11 @@ class _Cycle:
         from companion.app.telemetry import Telemetry
         from companion.control.registry import make_controller
 
-        obs_backend, ctrl_backend = BACKENDS[backend]
-        os.environ["COMPANION_OBSERVER_BACKEND"] = obs_backend
+        _, ctrl_backend = BACKENDS[backend]
         os.environ["COMPANION_CONTROLLER_BACKEND"] = ctrl_backend
         try:
             self.ctrl = make_controller(controller_name, vehicle, None, output)
         finally:
-            del os.environ["COMPANION_OBSERVER_BACKEND"]
             del os.environ["COMPANION_CONTROLLER_BACKEND"]
         self.traj = traj
         self.rx = mavlink2.MAVLink(None)
@@ -189,9 +187,9 @@ class _Cycle:
 
 
 #: label → (observer backend, controller backend): the default (both compiled), the state before
-#: the controller was compiled (fused observer, interpreted NDI-FTSMC), both references
-BACKENDS = {"compiled": ("fused", "compiled"), "reference controller": ("fused", "reference"),
-            "reference": ("reference", "reference")}
+#: the controller was compiled (the interpreted NDI-FTSMC). The observer's kernels are one
+#: implementation, compiled here ($COMPANION_KERNELS=interpreted interprets them: debugging only).
+BACKENDS = {"compiled": ("compiled", "compiled"), "reference controller": ("compiled", "reference")}
 
 COST_NAMES = ("decode", "observer", "controller", "encode", "encode_pymavlink", "cycle", "obs_ctrl_enc_cpu",
               "cycle_cpu")
@@ -518,7 +516,7 @@ def main() -> int:
                 print(f"    {label:48s} {_fmt_runs(c[backend][k])}")
         u = udp_cycle(args.controller, args.output, args.cycles)
         ours = u["cycle"]
-        print(f"whole cycle over UDP loopback (compiled controller, fused observer; decode -> observer -> controller -> encode -> send), "
+        print(f"whole cycle over UDP loopback (compiled controller and observer; decode -> observer -> controller -> encode -> send), "
               f"{u['cycle'].size} cycles: {_fmt(u['cycle'])}; peer's round trip {_fmt(u['rtt'])}")
         print(f"machine after the costs: {_machine()}")
     if not args.skip_sim_speed:
