@@ -5,6 +5,7 @@ Public API (import from ``companion.estimation``)::
     obs = load_observer("mlnn", params)            # or "slnn", "models/x.npz", "random:mlnn"
     obs = load_observer("mlnn", params, config)    # config: an ``observer:`` section (OBSERVER_SCHEMA)
     obs = build_observer(config, params)           # the same, model named in config["model"]
+    #   backend="interpreted" (or $COMPANION_KERNELS): the same kernels run by CPython (companion.jit)
     obs.reset(euler_rad, rates_rad_s=(0, 0, 0))
     est = obs.update(dt_s, euler_meas_rad, gyro_rad_s_or_None, torque_nm, landed=False, thrust_n=None)
     #   -> RateEstimate(euler_rad, rates_frd_rad_s, healthy, reason); tuples of floats
@@ -19,6 +20,9 @@ as the mixer realises it: ``realised_wrench(Mixer(params), thrust_n, torque_cmd_
 not hold there (the ground takes the torque), so it is held at the measurement instead of
 drifting into a health trip at take-off. A trip is never undone by the observer itself:
 the caller decides when to ``recover()``.
+
+The math is written once, in :mod:`companion.estimation.kernels`; ``NNObserver`` owns one
+vehicle's buffers, ``observer_batch.BatchedNNObserver`` N vehicles' (the batched simulator).
 """
 
 from .config import OBSERVER_PRESETS, OBSERVER_SCHEMA, observer_config

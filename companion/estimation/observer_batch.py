@@ -43,6 +43,8 @@ class BatchedNNObserver:
         o_ = self._meta[int(self._meta[0]) + 2:].tolist()
         self._cols = [slice(a, b) for a, b in zip(o_[:-1], o_[1:])]
         self._st = o_[K.R_ST]
+        self._buf[:, self._st + K.S_TRIPS] = 0.0       # the batch counts its own
+        self._buf[:, self._st + K.S_REJECTED] = 0.0
         self._gamma_beta = [(o.gamma, o.beta) for o in obs]
         self._lr = self._buf[:, self._cols[K.R_LR]]
         self._thr = np.empty(self.n)
