@@ -58,7 +58,9 @@ def bench_observer(model: str, params, flight, steps: int, backend: str | None =
     return stats(out[steps // 10:])
 
 
-def bench_batch(model: str, params, flight, n_vehicles: int, steps: int) -> tuple[float, float]:
+def bench_batch(model: str, params, flight, n_vehicles: int, steps: int) -> tuple[float, float, float]:
+    """Median and p99 wall time of one step of the batch [µs], and its median thread CPU time
+    (on a shared machine the wall time of a long call includes the other jobs' turns)."""
     obs = load_observer(model, params, HEALTH)
     batch = BatchedNNObserver([obs] * n_vehicles)
     n = len(flight.t_s)
@@ -66,17 +68,19 @@ def bench_batch(model: str, params, flight, n_vehicles: int, steps: int) -> tupl
     batch.reset(flight.euler_meas[shift].T, flight.gyro_meas[shift].T)
     landed = np.zeros(n_vehicles, dtype=bool)
     thrust = np.full(n_vehicles, 13.7)
-    clock = time.perf_counter_ns
-    out = []
+    clock, cpu = time.perf_counter_ns, time.thread_time_ns
+    out, out_cpu = [], []
     for i in range(steps):
         k = 1 + (i + shift) % (n - 1)
         eul, gyro, tau = flight.euler_meas[k].T, flight.gyro_meas[k].T, flight.torque_cmd[k - 1].T
-        t0 = clock()
+        t0, c0 = clock(), cpu()
         batch.update(0.004, eul, gyro, tau, landed, thrust)
+        out_cpu.append(cpu() - c0)
         out.append(clock() - t0)
     if not batch.healthy.all():
         raise SystemExit("a batched observer tripped during the benchmark")
-    return stats(out[max(1, steps // 10):])
+    skip = max(1, steps // 10)
+    return (*stats(out[skip:]), stats(out_cpu[skip:])[0])
 
 
 def main() -> int:
@@ -93,9 +97,10 @@ def main() -> int:
         med, p99 = bench_observer(model, params, flight, args.steps)
         print(f"  {model} one vehicle, compiled, {args.steps} steps: median {med:6.2f} us   p99 {p99:6.1f} us")
     for model in ("mlnn", "slnn"):
-        med, p99 = bench_batch(model, params, flight, args.batch, args.batch_steps)
+        med, p99, med_cpu = bench_batch(model, params, flight, args.batch, args.batch_steps)
         print(f"  {model} batch of {args.batch}, {args.batch_steps} steps: median {med:8.1f} us per step "
-              f"(p99 {p99:8.1f}), {args.batch / med:6.2f} M vehicle-steps/s")
+              f"(p99 {p99:8.1f}), {args.batch / med:5.2f} M vehicle-steps/s; CPU {med_cpu:8.1f} us, "
+              f"{args.batch / med_cpu:5.2f} M vehicle-steps per CPU second")
     if args.interpreted_steps > 0:
         for model in ("mlnn", "slnn"):
             med, p99 = bench_observer(model, params, flight, args.interpreted_steps, backend="interpreted")

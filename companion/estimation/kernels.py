@@ -8,7 +8,7 @@ network's forward pass and online update (:func:`network_forward`, :func:`networ
 :class:`~companion.estimation.observer_batch.BatchedNNObserver`.
 
 Layout of one vehicle's row (:func:`layout`): state | parameters | discretisation |
-normalisation | layer norms | weights | activations | learning rates × dt | deltas | learning
+normalisation | layer norms | weights | activations | learning rates × dt | deltas and steps | learning
 rates | pre-trained weights. Every layer's augmented matrix ``[W | b]`` is row-major in the
 weights, every layer input ``[h; 1]`` in the activations. ``meta`` = [n_layers, sizes…,
 offsets…] is shared by the rows: two array arguments instead of eleven, because numba's
@@ -87,7 +87,7 @@ def layout(sizes: tuple[int, ...]) -> tuple[np.ndarray, int]:
     n_w = sum(sizes[i + 1] * (sizes[i] + 1) for i in range(n_layers))
     n_a = sum(n + 1 for n in sizes[:-1])
     dmax = max(max(sizes[1:]), max(sizes[:-1]) + 1)
-    lengths = (N_STATE, N_PAR, 12, 2 * n_in + 2 * n_out, n_layers, n_w, n_a, n_a, 2 * dmax, n_a, n_w)
+    lengths = (N_STATE, N_PAR, 12, 2 * n_in + 2 * n_out, n_layers, n_w, n_a, n_a, 3 * dmax, n_a, n_w)
     offsets = np.concatenate([[0], np.cumsum(lengths)]).astype(np.int64)
     meta = np.concatenate([[n_layers], sizes, offsets]).astype(np.int64)
     return meta, int(offsets[-1])
@@ -121,7 +121,9 @@ def _clip_py(v, gm):
 
 def _forward(wflat, aflat, lay, y):
     """The network's forward pass from its normalised input (already in aflat[0:n_in]): sigmoid
-    hidden layers into the activations, the linear output layer's raw output into y."""
+    hidden layers into the activations, the linear output layer's raw output into y. Four
+    output rows at a time (four independent sums, each in index order: the same numbers as one
+    row at a time, without waiting on one addition chain)."""
     n_layers = lay.size - 1
     wo = 0
     ao = 0
@@ -129,15 +131,32 @@ def _forward(wflat, aflat, lay, y):
         fan_in = lay[li] + 1
         fan_out = lay[li + 1]
         an = ao + fan_in
-        for r in range(fan_out):
-            acc = 0.0
+        hidden = li < n_layers - 1
+        r = 0
+        while r < fan_out:
+            k = min(4, fan_out - r)
             row = wo + r * fan_in
-            for c in range(fan_in):
-                acc += wflat[row + c] * aflat[ao + c]
-            if li < n_layers - 1:
-                aflat[an + r] = 1.0 / (math.exp(-acc) + 1.0)
+            acc0 = 0.0
+            acc1 = 0.0
+            acc2 = 0.0
+            acc3 = 0.0
+            if k == 4:
+                for c in range(fan_in):
+                    x = aflat[ao + c]
+                    acc0 += wflat[row + c] * x
+                    acc1 += wflat[row + fan_in + c] * x
+                    acc2 += wflat[row + 2 * fan_in + c] * x
+                    acc3 += wflat[row + 3 * fan_in + c] * x
             else:
-                y[r] = acc
+                for c in range(fan_in):
+                    acc0 += wflat[row + c] * aflat[ao + c]
+            for j in range(k):
+                acc = acc0 if j == 0 else (acc1 if j == 1 else (acc2 if j == 2 else acc3))
+                if hidden:
+                    aflat[an + r + j] = 1.0 / (math.exp(-acc) + 1.0)
+                else:
+                    y[r + j] = acc
+            r += 1 if k < 4 else 4
         wo += fan_out * fan_in
         ao = an
 
@@ -147,9 +166,12 @@ def _adapt(wflat, aflat, rflat, dflat, lay, decay, normalise):
     pass: dflat[0:n_out] holds the output layer's δ (in the raw output's units);
     δ_{i−1} = (W_iᵀ δ_i) ⊙ h(1 − h) with this step's weights, then every layer
     Ŵ ← decay·Ŵ + δ (a ⊙ rates)ᵀ, the step divided by 1 + ‖a‖² if ``normalise``. dflat holds δ
-    of the layer being updated at [0, fan_out) and δ of the layer below at [dmax, dmax + fan_in − 1)."""
+    of the layer being updated at [0, fan_out), δ of the layer below at [dmax, dmax + fan_in − 1)
+    and the layer's step a ⊙ rates at [2 dmax, 2 dmax + fan_in). The sums of δ_{i−1}, four
+    at a time, each in index order."""
     n_layers = lay.size - 1
-    dmax = dflat.size // 2
+    dmax = dflat.size // 3
+    hso = 2 * dmax
     # offsets of the last layer
     wo = 0
     ao = 0
@@ -160,29 +182,49 @@ def _adapt(wflat, aflat, rflat, dflat, lay, decay, normalise):
         fan_in = lay[li] + 1
         fan_out = lay[li + 1]
         if li > 0:
-            for c in range(fan_in - 1):
-                acc = 0.0
-                for r in range(fan_out):
-                    acc += wflat[wo + r * fan_in + c] * dflat[r]
-                h = aflat[ao + c]
-                dflat[dmax + c] = acc * ((1.0 - h) * h)
+            c = 0
+            while c < fan_in - 1:
+                k = min(4, fan_in - 1 - c)
+                acc0 = 0.0
+                acc1 = 0.0
+                acc2 = 0.0
+                acc3 = 0.0
+                if k == 4:
+                    for r in range(fan_out):
+                        dr = dflat[r]
+                        base = wo + r * fan_in + c
+                        acc0 += wflat[base] * dr
+                        acc1 += wflat[base + 1] * dr
+                        acc2 += wflat[base + 2] * dr
+                        acc3 += wflat[base + 3] * dr
+                else:
+                    for r in range(fan_out):
+                        acc0 += wflat[wo + r * fan_in + c] * dflat[r]
+                for j in range(k):
+                    acc = acc0 if j == 0 else (acc1 if j == 1 else (acc2 if j == 2 else acc3))
+                    h = aflat[ao + c + j]
+                    dflat[dmax + c + j] = acc * ((1.0 - h) * h)
+                c += 1 if k < 4 else 4
         scale = 1.0
         if normalise:
             ss = 0.0
             for c in range(fan_in):
                 ss += aflat[ao + c] * aflat[ao + c]
             scale = 1.0 / (1.0 + ss)
+        for c in range(fan_in):
+            hs = aflat[ao + c] * rflat[ao + c]
+            if normalise:
+                hs *= scale
+            dflat[hso + c] = hs
         for r in range(fan_out):
             dr = dflat[r]
             row = wo + r * fan_in
-            for c in range(fan_in):
-                hs = aflat[ao + c] * rflat[ao + c]
-                if normalise:
-                    hs *= scale
-                if decay != 1.0:
-                    wflat[row + c] = wflat[row + c] * decay + dr * hs
-                else:
-                    wflat[row + c] = wflat[row + c] + dr * hs
+            if decay != 1.0:
+                for c in range(fan_in):
+                    wflat[row + c] = wflat[row + c] * decay + dr * dflat[hso + c]
+            else:
+                for c in range(fan_in):
+                    wflat[row + c] = wflat[row + c] + dr * dflat[hso + c]
         if li > 0:
             for c in range(fan_in - 1):
                 dflat[c] = dflat[dmax + c]

@@ -80,7 +80,7 @@ class Mlp:
         self._a = self._views(self._acts)
         self._g = np.empty(self.n_out)
         dmax = max(max(self.sizes[1:]), max(self.sizes[:-1]) + 1)
-        self._d = np.zeros(2 * dmax)
+        self._d = np.zeros(3 * dmax)   # the kernels' δ and step scratch
         self._rates = np.empty(self._acts.size)
 
     def _views(self, acts: np.ndarray) -> list[np.ndarray]:
