@@ -16,8 +16,8 @@ its own.)
    checks → setpoint packed. Each part timed on its own (decode, observer step, controller
    without the observer, encode with the project's packer and, for comparison, with pymavlink's
    message object), and "observer + controller + encode" (issue 13's target, < 25 µs median),
-   for the compiled controller with the fused observer (the default), the interpreted
-   controller with the fused observer, and both references, in interleaved passes. Then the same cycle
+   for the compiled controller (the default) and the interpreted one, both with the observer's
+   compiled kernels, in interleaved passes. Then the same cycle
    with real sockets: a peer sends each instant in one datagram to the companion side, which
    decodes → observes → controls → encodes → sends the setpoint back (its cycle, and the
    peer's round trip).
@@ -118,18 +118,16 @@ class _Cycle:
         from companion.app.telemetry import Telemetry
         from companion.control.registry import make_controller
 
-        obs_backend, ctrl_backend = BACKENDS[backend]
-        kernels = os.environ.get("COMPANION_KERNELS")
-        os.environ["COMPANION_OBSERVER_BACKEND"] = obs_backend
-        os.environ["COMPANION_KERNELS"] = ctrl_backend     # companion.jit: the controller's kernels
+        _, kernels = BACKENDS[backend]
+        before = os.environ.get("COMPANION_KERNELS")
+        os.environ["COMPANION_KERNELS"] = kernels     # companion.jit: the observer's and the controller's
         try:
             self.ctrl = make_controller(controller_name, vehicle, None, output)
         finally:
-            del os.environ["COMPANION_OBSERVER_BACKEND"]
-            if kernels is None:
+            if before is None:
                 del os.environ["COMPANION_KERNELS"]
             else:
-                os.environ["COMPANION_KERNELS"] = kernels
+                os.environ["COMPANION_KERNELS"] = before
         self.traj = traj
         self.rx = mavlink2.MAVLink(None)
         self.rx.robust_parsing = True
@@ -192,11 +190,9 @@ class _Cycle:
         return t1 - t0_ns, self.obs_ns, (t3 - t2) - self.obs_ns, t5 - t4, t6 - t5, t5 - t0_ns, c5 - c2, c5 - c0
 
 
-#: label → (observer backend, controller kernels): the default (both compiled), the controller's
-#: kernels interpreted (companion.jit: their Python source, for debugging), and with them the
-#: reference observer
-BACKENDS = {"compiled": ("fused", "compiled"), "interpreted controller": ("fused", "interpreted"),
-            "reference": ("reference", "interpreted")}
+#: label → (observer, controller) kernels: compiled (what flies). The same source interpreted
+#: ($COMPANION_KERNELS=interpreted, companion.jit) is for debugging, not timed here.
+BACKENDS = {"compiled": ("compiled", "compiled")}
 
 COST_NAMES = ("decode", "observer", "controller", "encode", "encode_pymavlink", "cycle", "obs_ctrl_enc_cpu",
               "cycle_cpu")
@@ -523,7 +519,7 @@ def main() -> int:
                 print(f"    {label:48s} {_fmt_runs(c[backend][k])}")
         u = udp_cycle(args.controller, args.output, args.cycles)
         ours = u["cycle"]
-        print(f"whole cycle over UDP loopback (compiled controller, fused observer; decode -> observer -> controller -> encode -> send), "
+        print(f"whole cycle over UDP loopback (compiled controller and observer; decode -> observer -> controller -> encode -> send), "
               f"{u['cycle'].size} cycles: {_fmt(u['cycle'])}; peer's round trip {_fmt(u['rtt'])}")
         print(f"machine after the costs: {_machine()}")
     if not args.skip_sim_speed:
