@@ -582,43 +582,20 @@ def test_the_signals_are_a_mapping_of_the_cycles_own_values(params):
     assert s["t_traj_s"] == 1.0 and s.copy()["t_traj_s"] == 1.0
 
 
-class _ObserverPerVehicle:
-    """N one-vehicle observers behind the batched observer's interface, each called as
-    NdiFtsmc calls its own: the batch's controller is under test here, not the observer."""
-
-    def __init__(self, observers):
-        self.obs = list(observers)
-        self.n = len(self.obs)
-
-    @property
-    def healthy(self) -> np.ndarray:
-        return np.array([bool(o.healthy) for o in self.obs])
-
-    def reset(self, eul, gyro):
-        for i, o in enumerate(self.obs):
-            o.reset(tuple(eul[:, i].tolist()), tuple(gyro[:, i].tolist()))
-
-    def update(self, dt, eul, gyro, tau, landed, thrust):
-        ang, rates = np.empty((3, self.n)), np.empty((3, self.n))
-        for i, o in enumerate(self.obs):
-            g = tuple(gyro[:, i].tolist())
-            est = o.update(dt, tuple(eul[:, i].tolist()), g if all(math.isfinite(v) for v in g) else None,
-                           tuple(tau[:, i].tolist()), bool(landed[i]), float(thrust[i]))
-            ang[:, i], rates[:, i] = est.euler_rad, est.rates_frd_rad_s
-        return ang, rates
-
-
 @pytest.mark.parametrize("output", ["actuators", "rates", "attitude"])
 @pytest.mark.parametrize("observer", [False, True])
 def test_row_i_of_a_batch_is_the_one_vehicle_controller_to_the_bit(params, output, observer):
     """Five vehicles, three gain sets, each its own state: one on the ground (land detector,
     take-off tilt), one whose external detector says "in air" from the start, the others moving
     about; at the tilt, thrust and torque limits; non-finite input and gyro in two of them (the
-    safe setpoint). Row i's setpoint, signals, faults and counts are the N = 1 controller's,
-    to the bit; in actuators mode its motor commands are the mixer's of that setpoint."""
-    from companion.estimation import build_observer
-    from companion.frames import euler_to_quat
+    safe setpoint; only without an observer, as the batch steps its observer for every row where
+    the one vehicle skips its own on bad input). Row i's setpoint, signals, faults and counts are the N = 1
+    controller's, to the bit, on the batched observer as on the one vehicle's (PX4's model in the
+    PX4 modes); in actuators mode its motor commands are the mixer's of that setpoint."""
     from companion.control.ndi_ftsmc_batch import BatchedNdiFtsmc
+    from companion.estimation import build_observer
+    from companion.estimation.observer_batch import BatchedNNObserver
+    from companion.frames import euler_to_quat
 
     names = ["default", "paper", "hand_tuned", "default", "paper"]
     gains = [load_gains(g) for g in names]
@@ -628,7 +605,7 @@ def test_row_i_of_a_batch_is_the_one_vehicle_controller_to_the_bit(params, outpu
         return build_observer(dict(g.observer), params, g.source) if observer else None
 
     ones = [NdiFtsmc(params, g, output, obs(g)) for g in gains]
-    batch = BatchedNdiFtsmc(params, gains, n, _ObserverPerVehicle([obs(g) for g in gains]) if observer else None,
+    batch = BatchedNdiFtsmc(params, gains, n, BatchedNNObserver([obs(g) for g in gains]) if observer else None,
                             output_mode=output)
     rng = np.random.default_rng(5)
     pos = np.array([[0.0, 0.0, 0.0], [1.0, 2.0, -3.0], [0.0, 0.0, -1.0], [5.0, -2.0, -4.0], [0.0, 0.0, -2.0]]).T
