@@ -12,10 +12,10 @@ its own.)
 
 1. Cost per cycle, in-process, no sockets: the MAVLink frames of each control instant of a
    simulated Case C flight (ATTITUDE, HIGHRES_IMU, LOCAL_POSITION_NED, as the bridge packs
-   them) → pymavlink decode → Telemetry → Measurement → controller (observer inside) → safety
-   checks → setpoint packed. Each part timed on its own (decode, observer step, controller
-   without the observer, encode with the project's packer and, for comparison, with pymavlink's
-   message object), and "observer + controller + encode" (issue 13's target, < 25 µs median),
+   them) → decode (the link's: companion.link.parse_frames) → Telemetry → Measurement →
+   controller (observer inside) → safety checks → setpoint packed. Each part timed on its own
+   (decode, observer step, controller without the observer, encode with the project's packer)
+   and, for comparison, pymavlink's parser and message object for the same frames, and "observer + controller + encode" (issue 13's target, < 25 µs median),
    for the compiled controller with the fused observer (the default), the interpreted
    controller with the fused observer, and both references, in interleaved passes. Then the same cycle
    with real sockets: a peer sends each instant in one datagram to the companion side, which
@@ -106,7 +106,7 @@ def _recorded_frames(controller_name: str, output: str, cycles: int):
 
 class _Cycle:
     """The flight process's cycle on one instant's frames, its parts timed separately:
-    decode (pymavlink parse + Telemetry) → Measurement → reference → safety → controller
+    decode (the link's parse_frames + Telemetry) → Measurement → reference → safety → controller
     (the observer inside, timed on its own) → safety → setpoint packed. ``backend``: the
     label in BACKENDS (the observer's and the controller's backend)."""
 
@@ -131,9 +131,14 @@ class _Cycle:
         self.rx.robust_parsing = True
         self.out = mavlink2.MAVLink(None, srcSystem=1, srcComponent=191)
         self.telem = Telemetry(1)
+        # for comparison only: pymavlink's parser, into a Telemetry of its own
+        self.rx_pymavlink = mavlink2.MAVLink(None)
+        self.rx_pymavlink.robust_parsing = True
+        self.telem_pymavlink = Telemetry(1)
         self.safety = SafetyMonitor(load_settings()["safety"])
         for m in self.rx.parse_buffer(hb):
             self.telem.handle(m, 0.0)
+            self.telem_pymavlink.handle(m, 0.0)
         self.first = True
         self.obs_ns = 0
         obs = getattr(self.ctrl, "observer", None)
@@ -150,13 +155,14 @@ class _Cycle:
 
     def run(self, buf: bytes, t0_ns: int, send=None) -> tuple[int, ...]:
         from companion.app.setpoints import encode_setpoint, pack_setpoint
+        from companion.link import parse_frames
 
         clock = time.perf_counter_ns
         cpu = time.thread_time_ns
         c0 = cpu()
         telem = self.telem
         now = t0_ns * 1e-9
-        for m in self.rx.parse_buffer(buf):
+        for m in parse_frames(self.rx, buf):
             telem.handle(m, now)
         t1 = clock()
         meas = telem.measurement()
@@ -185,7 +191,12 @@ class _Cycle:
         # for comparison only: pymavlink's message object, encode + pack
         encode_setpoint(out, sp, tb, 1, 1).pack(out)
         t6 = clock()
-        return t1 - t0_ns, self.obs_ns, (t3 - t2) - self.obs_ns, t5 - t4, t6 - t5, t5 - t0_ns, c5 - c2, c5 - c0
+        # for comparison only: the same frames through pymavlink's parser
+        for m in self.rx_pymavlink.parse_buffer(buf):
+            self.telem_pymavlink.handle(m, now)
+        t7 = clock()
+        return (t1 - t0_ns, self.obs_ns, (t3 - t2) - self.obs_ns, t5 - t4, t6 - t5, t5 - t0_ns, c5 - c2, c5 - c0,
+                t7 - t6)
 
 
 #: label → (observer backend, controller backend): the default (both compiled), the state before
@@ -194,7 +205,7 @@ BACKENDS = {"compiled": ("fused", "compiled"), "reference controller": ("fused",
             "reference": ("reference", "reference")}
 
 COST_NAMES = ("decode", "observer", "controller", "encode", "encode_pymavlink", "cycle", "obs_ctrl_enc_cpu",
-              "cycle_cpu")
+              "cycle_cpu", "decode_pymavlink")
 
 
 def cycle_costs(controller_name: str, output: str, cycles: int, repeats: int) -> dict:
@@ -506,7 +517,8 @@ def main() -> int:
         c = cycle_costs(args.controller, args.output, args.cycles, args.repeats)
         print(f"cost per cycle, in-process ({args.controller}, {args.output}, Case C flight, "
               f"{args.cycles - 50} cycles x {args.repeats} passes per backend):")
-        labels = {"decode": "decode (pymavlink parse + Telemetry)", "observer": "observer step",
+        labels = {"decode": "decode (link.parse_frames + Telemetry)",
+                  "decode_pymavlink": "decode (pymavlink parse + Telemetry)", "observer": "observer step",
                   "controller": "controller (NDI-FTSMC, PX4 model) w/o observer",
                   "encode": "encode (SET_ATTITUDE_TARGET packer)", "encode_pymavlink": "encode (pymavlink encode+pack)",
                   "obs_ctrl_enc": "observer + controller + encode",

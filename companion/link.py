@@ -85,14 +85,22 @@ _SAT_CRC_EXTRA = bytes((_SAT.crc_extra,))
 _SIGN_HEAD = struct.Struct("<BQ")
 
 
+def _mcrf4xx_py(data, crc: int) -> int:
+    """pymavlink's pure-Python CRC-16/MCRF4XX, continuing from ``crc`` (when fastcrc is absent)."""
+    c = mavlink2.x25crc()
+    c.crc = crc
+    c.accumulate(bytes(data))
+    return c.crc
+
+
+#: MAVLink's CRC-16/MCRF4XX continued from a CRC, as pymavlink computes it (its fastcrc binding
+#: when installed, pymavlink's pure-Python class otherwise)
+_mcrf4xx = getattr(mavlink2, "mcrf4xx", None) or _mcrf4xx_py
+
+
 def _crc_x25(data: bytes) -> int:
-    """MAVLink's CRC-16/MCRF4XX from 0xFFFF, as pymavlink computes it (its fastcrc binding
-    when installed, else its pure-Python class)."""
-    fast = getattr(mavlink2, "mcrf4xx", None)
-    if fast is not None:
-        return fast(data, 0xFFFF)
-    crc = mavlink2.x25crc(data)
-    return crc.crc
+    """MAVLink's CRC-16/MCRF4XX of ``data`` from 0xFFFF."""
+    return _mcrf4xx(data, 0xFFFF)
 
 
 def pack_set_attitude_target(mav: mavlink2.MAVLink, time_boot_ms: int, target_system: int, target_component: int,
@@ -121,6 +129,169 @@ def pack_set_attitude_target(mav: mavlink2.MAVLink, time_boot_ms: int, target_sy
         buf += h.digest()[:6]
         sg.timestamp += 1
     return buf
+
+
+# The control-rate telemetry decoded without pymavlink's parser (the companion's hot path:
+# ATTITUDE, HIGHRES_IMU and LOCAL_POSITION_NED at the loop's rate, ~4/5 of what PX4 sends it).
+# Everything else, and every frame this path would not accept as it stands, is pymavlink's:
+# the frame boundaries are the ones pymavlink's parser finds, so no byte is lost or parsed
+# twice, and each rejection is pymavlink's own, counted as before. Equal to mav.parse_buffer
+# (messages, counters, signing state) for every byte stream: tests/test_fast_decode.py.
+HOT_MESSAGES = ("ATTITUDE", "HIGHRES_IMU", "LOCAL_POSITION_NED")
+_HEAD = struct.Struct("<BBBBBBBHB").unpack_from
+_SIGN_TS = struct.Struct("<IH").unpack_from
+_SIGNED = mavlink2.MAVLINK_IFLAG_SIGNED
+_SIGNATURE_LEN = mavlink2.MAVLINK_SIGNATURE_BLOCK_LEN
+_Header = mavlink2.MAVLink_header
+_V2_MIN_FRAME = mavlink2.HEADER_LEN_V2 + 2
+
+
+class _HotMessage:
+    """What decoding one message type needs, taken once from pymavlink's class for it."""
+
+    __slots__ = ("cls", "crc_extra", "size", "unpack", "zeros", "orders")
+
+    def __init__(self, name: str):
+        cls = mavlink2.mavlink_map[getattr(mavlink2, "MAVLINK_MSG_ID_" + name)]
+        if any(n != 1 for n in cls.lengths) or "s" in cls.unpacker.format or "c" in cls.unpacker.format:
+            raise ValueError(f"{name}: only messages of scalar fields are decoded here (no arrays, no strings)")
+        self.cls = cls
+        self.crc_extra = bytes((cls.crc_extra,))
+        self.size = cls.unpacker.size
+        self.unpack = cls.unpacker.unpack
+        self.zeros = bytes(self.size)
+        self.orders = None if list(cls.orders) == list(range(len(cls.orders))) else tuple(cls.orders)
+
+
+_HOT = {getattr(mavlink2, "MAVLINK_MSG_ID_" + n): _HotMessage(n) for n in HOT_MESSAGES}
+
+
+def signature_verdict(signing: mavlink2.MAVLinkSigning, msgbuf, src_system: int,
+                      src_component: int) -> tuple[str | None, tuple, int]:
+    """MAVLink 2 signature check in the C library's order (mavlink_signature_check), without
+    side effects: (None, stream, timestamp) for a good frame, else ("bad_signature" | "replayed",
+    stream, timestamp). A good frame is taken with :func:`accept_signature`."""
+    tlow, thigh = _SIGN_TS(msgbuf, len(msgbuf) - 12)
+    timestamp = tlow + (thigh << 32)
+    key = (msgbuf[-13], src_system, src_component)
+    h = hashlib.sha256(signing.secret_key)
+    h.update(msgbuf[:-6])
+    if h.digest()[:6] != bytes(msgbuf[-6:]):
+        return "bad_signature", key, timestamp
+    last = signing.stream_timestamps.get(key)
+    if (last is not None and timestamp <= last) or (last is None and timestamp + 6_000_000 < signing.timestamp):
+        return "replayed", key, timestamp
+    return None, key, timestamp
+
+
+def accept_signature(signing: mavlink2.MAVLinkSigning, key: tuple, timestamp: int) -> None:
+    """A good signed frame moves its stream's timestamp, and ours (never back)."""
+    signing.stream_timestamps[key] = timestamp
+    signing.timestamp = max(signing.timestamp, timestamp)
+
+
+def _frame_len(b0: int, b1: int, b2: int) -> int:
+    """The bytes pymavlink's parser takes as one frame from its first three bytes."""
+    if b0 == 253:
+        return b1 + 12 + (_SIGNATURE_LEN if b2 & _SIGNED else 0)
+    return b1 + 8
+
+
+def _decode_hot(mav: mavlink2.MAVLink, data, i: int, end: int):
+    """The message pymavlink's decode makes of the MAVLink 2 frame data[i:end] if it is one of
+    HOT_MESSAGES that pymavlink would accept, with decode's effects on ``mav``; else None, and
+    no effect: pymavlink decides (and counts)."""
+    plen = data[i + 1]
+    flags = data[i + 2]
+    spec = _HOT.get(data[i + 7] | data[i + 8] << 8 | data[i + 9] << 16)
+    if spec is None or flags > _SIGNED:
+        return None
+    crc_at = i + 10 + plen
+    crc = data[crc_at] | data[crc_at + 1] << 8
+    if _mcrf4xx(spec.crc_extra, _mcrf4xx(data[i + 1:crc_at], 0xFFFF)) != crc:
+        return None
+    _, _, _, compat, seq, src_system, src_component, id_low, id_high = _HEAD(data, i)
+    s = mav.signing
+    signed = False
+    frame = data[i:end]
+    if s.secret_key is not None:
+        if not flags:
+            return None               # unsigned with a key: pymavlink's allow_unsigned rule
+        why, key, timestamp = signature_verdict(s, frame, src_system, src_component)
+        if why is not None:
+            return None               # rejected by pymavlink (the link's hook counts it)
+        accept_signature(s, key, timestamp)
+        s.goodsig_count += 1
+        signed = True
+    if flags:
+        s.sig_count += 1
+    payload = data[i + 10:crc_at]
+    if plen < spec.size:
+        payload += spec.zeros[plen:]  # MAVLink 2 drops the payload's trailing zero bytes
+    elif plen > spec.size:
+        payload = payload[:spec.size]  # a newer dialect's extension fields
+    values = spec.unpack(payload)
+    if spec.orders is not None:
+        values = tuple(values[k] for k in spec.orders)
+    # the tail of pymavlink's MAVLink.decode, as it builds the message
+    m = spec.cls(*values)
+    m._signed = signed
+    if signed:
+        m._link_id = frame[-13]
+    m._msgbuf = msgbuf = bytearray(frame)
+    m._payload = msgbuf[6:crc_at - i]
+    m._crc = crc
+    m._header = _Header(id_low | id_high << 16, flags, compat, plen, seq, src_system, src_component)
+    mav.total_packets_received += 1
+    mav.expected_length = _V2_MIN_FRAME      # where pymavlink's parser leaves it after a frame
+    return m
+
+
+def parse_frames(mav: mavlink2.MAVLink, data: bytes) -> list:
+    """``mav.parse_buffer(data) or []``: the same messages in the same order, and the same effect
+    on ``mav`` (its buffer, counters, signing state), with the frames of HOT_MESSAGES decoded
+    here. ``mav``'s signing with a key follows the C library's order (signature_verdict), as a
+    link's parser does (MavlinkLink._configure_signing)."""
+    if not mav.robust_parsing or mav.callback is not None:
+        return mav.parse_buffer(data) or []
+    out: list = []
+    n = len(data)
+    i = 0
+    pending = mav.buf_len()
+    if pending:
+        # pymavlink holds the start of a frame from the last read (never anything else: a run
+        # of bytes that start no frame is reported at once); with this read's first bytes
+        head = bytes(mav.buf[mav.buf_index:mav.buf_index + 3])
+        if len(head) < 3:
+            head += bytes(data[:3 - len(head)])
+        need = _frame_len(*head) - pending if len(head) == 3 else n + 1
+        if need > n or need <= 0:
+            return mav.parse_buffer(data) or []
+        frame = bytes(mav.buf[mav.buf_index:]) + bytes(data[:need])
+        m = _decode_hot(mav, frame, 0, len(frame)) if frame[0] == 253 else None
+        if m is not None:
+            out.append(m)
+            mav.buf = bytearray()     # as pymavlink's parser leaves it once a frame is taken
+            mav.buf_index = 0
+            mav.total_bytes_received += need
+        else:
+            out += mav.parse_buffer(data[:need]) or ()
+        i = need
+    while n - i >= 12 and data[i] == 253:
+        end = i + 12 + data[i + 1] + (_SIGNATURE_LEN if data[i + 2] & _SIGNED else 0)
+        if end > n:
+            break                     # cut at the end of the read: pymavlink keeps it
+        m = _decode_hot(mav, data, i, end)
+        if m is not None:
+            out.append(m)
+            mav.total_bytes_received += end - i
+        else:
+            out += mav.parse_buffer(data if i == 0 and end == n else data[i:end]) or ()
+        i = end
+    if i < n:
+        # a MAVLink 1 frame, bytes that start no frame, a frame cut at the end of the read
+        out += mav.parse_buffer(data[i:] if i else data) or ()
+    return out
 
 
 @dataclass
@@ -288,27 +459,17 @@ class MavlinkLink:
                                                                                              src_comp)
 
     def _check_signature(self, mav: mavlink2.MAVLink, msgbuf, src_system: int, src_component: int) -> bool:
-        """MAVLink 2 signature check in the C library's order (mavlink_signature_check): the
+        """MAVLink 2 signature check in the C library's order (signature_verdict): the
         signature, then the timestamp (newer than the stream's last, or a new stream at most a
         minute behind us); only a good frame moves its stream's timestamp."""
-        import hashlib
-
-        s = mav.signing
-        tlow, thigh = mav.mav_sign_unpacker.unpack(msgbuf[-12:-6])
-        timestamp = tlow + (thigh << 32)
-        h = hashlib.sha256()
-        h.update(s.secret_key)
-        h.update(msgbuf[:-6])
-        if h.digest()[:6] != bytes(msgbuf[-6:]):
+        why, key, timestamp = signature_verdict(mav.signing, msgbuf, src_system, src_component)
+        if why == "bad_signature":
             self.stats.rx_bad_signature += 1
             return False
-        key = (msgbuf[-13], src_system, src_component)
-        last = s.stream_timestamps.get(key)
-        if (last is not None and timestamp <= last) or (last is None and timestamp + 6_000_000 < s.timestamp):
+        if why == "replayed":
             self.stats.rx_replayed += 1
             return False
-        s.stream_timestamps[key] = timestamp
-        s.timestamp = max(s.timestamp, timestamp)
+        accept_signature(mav.signing, key, timestamp)
         return True
 
     def set_signing_key(self, key: bytes | None, initial_timestamp: int | None = None) -> None:
@@ -456,7 +617,7 @@ class MavlinkLink:
         st.rx_bytes += len(data)
         mav = mav or self.mav
         try:
-            msgs = mav.parse_buffer(data)
+            msgs = parse_frames(mav, data)
         except Exception:  # robust parsing should not raise; never let it into the loop
             st.rx_parse_errors += 1
             self._reset_parser(mav)

@@ -1,0 +1,296 @@
+"""The hot path's decode (companion.link.parse_frames) against pymavlink's parser: the same byte
+streams through a link that decodes ATTITUDE, HIGHRES_IMU and LOCAL_POSITION_NED itself and
+through one that leaves every byte to pymavlink give the same messages (every attribute, to
+the bit: NaN, inf, -0.0), the same link counters, the same parser and signing state.
+
+The streams mix valid frames of the hot messages (random values, MAVLink 2's truncated
+payloads, longer payloads of a newer dialect) with other messages, bad CRCs, a wrong
+CRC_EXTRA, unknown incompatibility flags, MAVLink 1 frames, unknown ids, garbage, cut frames,
+frames from other systems and, on a signed link, good, forged, replayed and unsigned frames;
+as UDP datagrams and as a serial stream cut at random places.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import math
+import random
+import struct
+
+import pytest
+from pymavlink.dialects.v20 import common as M
+
+import companion.link as link_mod
+from companion.link import HOT_MESSAGES, MavlinkLink, parse_frames
+
+KEY = bytes(range(32))
+OTHER_KEY = bytes(range(1, 33))
+_SPECIAL = (math.nan, math.inf, -math.inf, -0.0, 0.0, 3.4028234663852886e38, 1.401298464324817e-45, 1e-3)
+
+
+def _pymavlink_only(mav, data):
+    return mav.parse_buffer(data) or []
+
+
+@contextlib.contextmanager
+def _reference():
+    """The link's receive path with pymavlink's parser for every byte (as before the fast path)."""
+    fast = link_mod.parse_frames
+    link_mod.parse_frames = _pymavlink_only
+    try:
+        yield
+    finally:
+        link_mod.parse_frames = fast
+
+
+@contextlib.contextmanager
+def _count_fast(box: list):
+    """Count the frames the fast path decoded (so the comparison is not of pymavlink with itself)."""
+    inner = link_mod._decode_hot
+
+    def counted(*a):
+        m = inner(*a)
+        if m is not None:
+            box.append((m.get_type(), m.get_signed()))
+        return m
+    link_mod._decode_hot = counted
+    try:
+        yield
+    finally:
+        link_mod._decode_hot = inner
+
+
+def _bits(v):
+    if isinstance(v, float):
+        return struct.pack("<d", v)
+    if isinstance(v, (bytearray, bytes)):
+        return bytes(v)
+    if isinstance(v, list):
+        return tuple(_bits(x) for x in v)
+    return v
+
+
+def _message(m) -> dict:
+    d = {k: _bits(v) for k, v in vars(m).items() if k != "_header"}
+    d["_class"] = type(m).__name__
+    if "_header" in vars(m):
+        d["_header"] = dict(vars(m._header))
+    return d
+
+
+def _state(link: MavlinkLink) -> dict:
+    mav, s = link.mav, link.mav.signing
+    return {"stats": link.stats.as_dict(), "peer": link.peer, "buffer": bytes(mav.buf[mav.buf_index:]),
+            "expected_length": mav.expected_length, "packets": mav.total_packets_received,
+            "bytes": mav.total_bytes_received, "errors": mav.total_receive_errors,
+            "sign": (s.timestamp, dict(s.stream_timestamps), s.sig_count, s.goodsig_count, s.badsig_count,
+                     s.unsigned_count, s.reject_count)}
+
+
+def _float(rng: random.Random) -> float:
+    r = rng.random()
+    if r < 0.25:
+        return rng.choice(_SPECIAL)
+    if r < 0.35:
+        return 0.0
+    return rng.gauss(0.0, 10.0 ** rng.randint(-3, 4))
+
+
+def _hot_message(rng: random.Random, name: str):
+    cls = M.mavlink_map[getattr(M, "MAVLINK_MSG_ID_" + name)]
+    fmt = cls.unpacker.format.lstrip("<")
+    vals = []
+    trailing_zeros = rng.random() < 0.4      # MAVLink 2 strips them: a truncated payload
+    for k, (code, name_) in enumerate(zip(fmt, cls.fieldnames)):
+        if trailing_zeros and k >= len(fmt) - rng.randint(1, len(fmt)):
+            vals.append(0.0 if code == "f" else 0)
+        elif code == "f":
+            vals.append(_float(rng))
+        else:
+            bits = struct.calcsize(code) * 8
+            vals.append(rng.choice((0, 1, (1 << bits) - 1, rng.getrandbits(bits))))
+    return cls(*vals)
+
+
+def _other_message(rng: random.Random, tx: M.MAVLink):
+    k = rng.randrange(8)
+    if k == 0:
+        return tx.heartbeat_encode(2, 12, rng.choice((0, 129)), 6 << 16, 4)
+    if k == 1:
+        return tx.sys_status_encode(1, 1, 1, 500, rng.choice((0, 12000, 65535)), -1, 80, 0, 0, 0, 0, 0, 0)
+    if k == 2:
+        return tx.statustext_encode(6, b"hello " + bytes([65 + rng.randrange(26)]) * rng.randrange(20))
+    if k == 3:
+        return tx.command_ack_encode(rng.randrange(600), rng.randrange(5), 0, 0, rng.choice((0, 1, 7)), 0)
+    if k == 4:
+        return tx.timesync_encode(rng.getrandbits(63), rng.getrandbits(63))
+    if k == 5:
+        return tx.attitude_quaternion_encode(rng.getrandbits(32), 1.0, _float(rng), 0.0, 0.0, 0.1, 0.2, 0.3)
+    if k == 6:
+        return tx.param_value_encode(b"MC_ROLL_P", _float(rng), 9, 900, rng.randrange(900))
+    return tx.set_attitude_target_encode(1, rng.choice((1, 7)), 1, 7, [1.0, 0.0, 0.0, 0.0], 0.1, 0.2, 0.3, 0.5)
+
+
+def _recrc(frame: bytearray, crc_extra: int) -> bytearray:
+    """A MAVLink 2 frame's CRC recomputed (over header and payload, then ``crc_extra``)."""
+    plen = frame[1]
+    crc = M.x25crc(bytes(frame[1:10 + plen]) + bytes((crc_extra,))).crc
+    frame[10 + plen:12 + plen] = crc.to_bytes(2, "little")
+    return frame
+
+
+def _frames(rng: random.Random, count: int, signed_link: bool) -> list[bytes]:
+    """``count`` frames (or runs of bytes) from two systems, mostly valid hot frames."""
+    txs = {}
+    for src in (1, 2):
+        for key in (KEY, OTHER_KEY, None):
+            tx = M.MAVLink(None, srcSystem=src, srcComponent=rng.choice((1, 191)))
+            tx.seq = rng.randrange(256)
+            if key is not None:
+                tx.signing.secret_key = key
+                tx.signing.sign_outgoing = True
+                tx.signing.link_id = rng.randrange(3)
+                tx.signing.timestamp = MavlinkLink._signing_now() + rng.randrange(1000)
+            txs[src, key] = tx
+    good_key = KEY if signed_link else None
+    out: list[bytes] = []
+    for _ in range(count):
+        src = 1 if rng.random() < 0.85 else 2
+        key = good_key if rng.random() < 0.8 else rng.choice((KEY, OTHER_KEY, None))
+        tx = txs[src, key]
+        r = rng.random()
+        if r < 0.6:
+            msg = _hot_message(rng, rng.choice(HOT_MESSAGES))
+        else:
+            msg = _other_message(rng, tx)
+        frame = bytearray(msg.pack(tx))
+        tx.seq = (tx.seq + 1) % 256
+        crc_extra = msg.crc_extra
+        c = rng.random()
+        if c < 0.04:
+            frame[rng.randrange(len(frame))] ^= 1 << rng.randrange(8)      # anywhere: also the header
+        elif c < 0.07 and frame[2] == 0:
+            _recrc(frame, crc_extra ^ 0x5A)                                 # the wrong CRC_EXTRA
+        elif c < 0.09 and frame[2] == 0:
+            frame[2] = rng.choice((2, 4, 0x80))                             # an unknown incompat flag
+            _recrc(frame, crc_extra)
+        elif c < 0.11 and frame[2] == 0:
+            extra = bytes(rng.randrange(256) for _ in range(rng.randint(1, 8)))   # a newer dialect's fields
+            plen = frame[1]
+            frame = frame[:10 + plen] + extra + b"\0\0"
+            frame[1] = plen + len(extra)
+            _recrc(frame, crc_extra)
+        elif c < 0.13:
+            frame = bytearray(msg.pack(M.MAVLink(None, srcSystem=src, srcComponent=1), force_mavlink1=True))
+        elif c < 0.15:
+            frame = bytearray(bytes(rng.randrange(256) for _ in range(rng.randint(1, 40))))   # garbage
+        elif c < 0.16 and frame[2] == 0:
+            frame[7:10] = (60000 + rng.randrange(100)).to_bytes(3, "little")     # an id not in the dialect
+            _recrc(frame, 0)
+        elif c < 0.18 and out and out[-1][:1] == b"\xfd" and out[-1][2] & 1:
+            frame = bytearray(out[-1])                                       # the same signed frame again
+        out.append(bytes(frame))
+    return out
+
+
+async def _pair(signing_key):
+    fast = await MavlinkLink.open("udpin://127.0.0.1:0", source_system=1, source_component=191,
+                                  signing_key=signing_key)
+    ref = await MavlinkLink.open("udpin://127.0.0.1:0", source_system=1, source_component=191,
+                                 signing_key=signing_key)
+    # the same signing clock for both (the fresh-stream rule compares with it)
+    ref.mav.signing.timestamp = fast.mav.signing.timestamp
+    return fast, ref
+
+
+def _run(signing_key, chunks, datagram: bool) -> list[str]:
+    """Feed ``chunks`` to both links; compare after each; return the fast path's decodes."""
+    async def main():
+        fast, ref = await _pair(signing_key)
+        got_fast, got_ref, decoded = [], [], []
+        fast.on_message, ref.on_message = got_fast.append, got_ref.append
+        addr = ("127.0.0.1", 9) if datagram else None
+        try:
+            for k, chunk in enumerate(chunks):
+                with _count_fast(decoded):
+                    fast._feed(chunk, datagram=datagram, addr=addr)
+                with _reference():
+                    ref._feed(chunk, datagram=datagram, addr=addr)
+                assert [_message(m) for m in got_fast] == [_message(m) for m in got_ref], f"chunk {k}: {chunk.hex()}"
+                assert _state(fast) == _state(ref), f"chunk {k}: {chunk.hex()}"
+                got_fast.clear()
+                got_ref.clear()
+        finally:
+            await fast.close()
+            await ref.close()
+        return decoded
+    return asyncio.run(main())
+
+
+def _datagrams(rng, frames):
+    out, i = [], 0
+    while i < len(frames):
+        k = rng.randint(1, 5)
+        d = b"".join(frames[i:i + k])
+        if rng.random() < 0.05:
+            d = d[:rng.randrange(1, len(d))]        # a datagram cut short: its last frame is truncated
+        out.append(d)
+        i += k
+    return out
+
+
+def _serial_reads(rng, frames):
+    stream = b"".join(frames)
+    out, i = [], 0
+    while i < len(stream):
+        k = rng.choice((1, 2, 3, 11, 12, 13, rng.randint(1, 300)))
+        out.append(stream[i:i + k])
+        i += k
+    return out
+
+
+@pytest.mark.parametrize("seed", range(4))
+@pytest.mark.parametrize("signed", [False, True], ids=["unsigned", "signed"])
+@pytest.mark.parametrize("datagram", [True, False], ids=["udp", "serial"])
+def test_the_fast_path_is_pymavlinks_parser_on_random_streams(seed, signed, datagram):
+    rng = random.Random(1000 * seed + 10 * signed + datagram)
+    frames = _frames(rng, 600, signed)
+    chunks = _datagrams(rng, frames) if datagram else _serial_reads(rng, frames)
+    decoded = _run(KEY if signed else None, chunks, datagram)
+    # the comparison is of the fast path with pymavlink: most valid hot frames took it
+    assert len(decoded) > 200, len(decoded)
+    assert {t for t, _ in decoded} == set(HOT_MESSAGES)
+    assert all(sig for _, sig in decoded) if signed else not any(sig for _, sig in decoded)
+
+
+def test_a_truncated_payload_is_zero_extended_and_a_longer_one_cut():
+    tx = M.MAVLink(None, srcSystem=1, srcComponent=1)
+    frame = tx.highres_imu_encode(5, 1.0, 2.0, 3.0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0).pack(tx)
+    assert frame[1] == 20                  # time_usec and three floats: the rest stripped
+    rx = M.MAVLink(None)
+    rx.robust_parsing = True
+    (m,) = parse_frames(rx, frame)
+    assert (m.time_usec, m.xacc, m.yacc, m.zacc, m.xgyro, m.fields_updated, m.id) == (5, 1.0, 2.0, 3.0, 0.0, 0, 0)
+    longer = bytearray(frame[:-2] + b"\x07\x07" + b"\0\0")
+    longer[1] += 2
+    (m2,) = parse_frames(rx, bytes(_recrc(longer, m.crc_extra)))
+    assert (m2.time_usec, m2.zacc, m2.id) == (5, 3.0, 0) and m2.get_type() == "HIGHRES_IMU"
+
+
+def test_a_frame_cut_across_reads_is_decoded_once_and_nothing_is_lost():
+    tx = M.MAVLink(None, srcSystem=1, srcComponent=1)
+    frames = [tx.attitude_encode(k, 0.1 * k, 0, 0, 0, 0, 0).pack(tx) for k in range(1, 6)]
+    stream = b"".join(frames)
+    for cut in range(1, len(stream)):
+        rx = M.MAVLink(None)
+        rx.robust_parsing = True
+        got = parse_frames(rx, stream[:cut]) + parse_frames(rx, stream[cut:])
+        assert [m.time_boot_ms for m in got] == [1, 2, 3, 4, 5], cut
+        assert rx.buf_len() == 0 and rx.total_bytes_received == len(stream)
+
+
+def test_no_hot_message_has_arrays_or_strings():
+    """The fast decoder takes scalar fields only; asking for more is refused at import."""
+    with pytest.raises(ValueError, match="scalar fields"):
+        link_mod._HotMessage("ATTITUDE_QUATERNION")
