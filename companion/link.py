@@ -27,7 +27,9 @@ Connection strings (MAVSDK's, see ``parse_connection``):
 * ``pty://``              open a pseudo-terminal pair and serve its master side; the slave
   name (``link.pty_name``) is what the other process opens as ``serial:///dev/pts/N:921600``.
 
-Received frames are parsed with pymavlink's robust parser: garbage, bad CRCs, bad lengths,
+Received frames are parsed with pymavlink's robust parser, except the control-rate telemetry
+(``HOT_MESSAGES``), which ``parse_frames`` decodes itself into the same pymavlink message
+objects when pymavlink would accept the frame as it stands: garbage, bad CRCs, bad lengths,
 unknown message ids, bad or missing signatures and messages addressed to another system are
 counted in ``link.stats`` and never delivered, never raised. Sending never blocks: if a
 stream socket or serial port cannot take more, the frame is dropped and counted.

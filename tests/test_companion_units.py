@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import subprocess
 import sys
@@ -57,6 +58,23 @@ def test_telemetry_freshest_sample_and_odd_messages_are_counted_not_raised():
     assert t.handle(gcs, 0.05) is None
     # garbage objects are counted
     assert t.handle(object(), 0.06) is None and t.rejected["not_a_message"] == 1
+
+
+def test_telemetry_measurement_is_the_dataclass_of_the_freshest_samples():
+    """Telemetry.measurement builds the frozen Measurement without its __init__: every field, equal."""
+    mav = _mav()
+    t = Telemetry()
+    t.handle(_decoded(mav.heartbeat_encode(2, 12, 129, 6 << 16, 4)), 0.0)
+    t.handle(_decoded(mav.attitude_encode(100, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6)), 0.01)
+    t.handle(_decoded(mav.highres_imu_encode(100_000, 1, 2, 3, 4, 5, 6, 0, 0, 0, 0, 0, 0, 0, 0)), 0.01)
+    t.handle(_decoded(mav.local_position_ned_encode(100, 7, 8, 9, 10, 11, 12)), 0.01)
+    a, g, p = t.attitude.value, t.imu.value, t.position.value
+    m = t.measurement()
+    assert m == Measurement(t_s=0.1, euler_rad=a[:3], gyro_frd_rad_s=g[:3], pos_ned_m=p[:3], vel_ned_m_s=p[3:],
+                            accel_frd_m_s2=g[3:])
+    assert vars(m).keys() == {f.name for f in dataclasses.fields(Measurement)}
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        m.t_s = 1.0
 
 
 def test_mode_change_is_recorded():
