@@ -117,6 +117,7 @@ class _Cycle:
         from companion.app.settings import load_settings
         from companion.app.telemetry import Telemetry
         from companion.control.registry import make_controller
+        from companion.link import parse_frames
 
         obs_backend, ctrl_backend = BACKENDS[backend]
         os.environ["COMPANION_OBSERVER_BACKEND"] = obs_backend
@@ -129,6 +130,7 @@ class _Cycle:
         self.traj = traj
         self.rx = mavlink2.MAVLink(None)
         self.rx.robust_parsing = True
+        self.parse_frames = parse_frames          # the link's receive path (MavlinkLink._feed)
         self.out = mavlink2.MAVLink(None, srcSystem=1, srcComponent=191)
         self.telem = Telemetry(1)
         # for comparison only: pymavlink's parser, into a Telemetry of its own
@@ -155,14 +157,13 @@ class _Cycle:
 
     def run(self, buf: bytes, t0_ns: int, send=None) -> tuple[int, ...]:
         from companion.app.setpoints import encode_setpoint, pack_setpoint
-        from companion.link import parse_frames
 
         clock = time.perf_counter_ns
         cpu = time.thread_time_ns
         c0 = cpu()
         telem = self.telem
         now = t0_ns * 1e-9
-        for m in parse_frames(self.rx, buf):
+        for m in self.parse_frames(self.rx, buf):
             telem.handle(m, now)
         t1 = clock()
         meas = telem.measurement()

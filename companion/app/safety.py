@@ -43,7 +43,7 @@ class SafetyMonitor:
 
     def check_measurement(self, meas: Measurement) -> str | None:
         vals = (*meas.euler_rad, *meas.gyro_frd_rad_s, *meas.pos_ned_m, *meas.vel_ned_m_s)
-        if not all(math.isfinite(v) for v in vals):
+        if not all(map(math.isfinite, vals)):
             return "non-finite measurement"
         phi, theta = meas.euler_rad[0], meas.euler_rad[1]
         # tilt = angle between body z and world z: cos(tilt) = cos(phi) cos(theta)
