@@ -133,13 +133,17 @@ def pack_set_attitude_target(mav: mavlink2.MAVLink, time_boot_ms: int, target_sy
     return buf
 
 
-# The control-rate telemetry decoded without pymavlink's parser (the companion's hot path:
-# ATTITUDE, HIGHRES_IMU and LOCAL_POSITION_NED at the loop's rate, ~4/5 of what PX4 sends it).
-# Everything else, and every frame this path would not accept as it stands, is pymavlink's:
-# the frame boundaries are the ones pymavlink's parser finds, so no byte is lost or parsed
-# twice, and each rejection is pymavlink's own, counted as before. Equal to mav.parse_buffer
-# (messages, counters, signing state) for every byte stream: tests/test_fast_decode.py.
-HOT_MESSAGES = ("ATTITUDE", "HIGHRES_IMU", "LOCAL_POSITION_NED")
+# The control-rate telemetry decoded without pymavlink's parser: the companion's hot path,
+# ATTITUDE, HIGHRES_IMU and LOCAL_POSITION_NED at the loop's rate, and what PX4's onboard
+# profile sends beside them unasked at 30-50 Hz (ATTITUDE_QUATERNION, GLOBAL_POSITION_INT,
+# ODOMETRY): most of what a flying companion receives (docs/performance.md), each frame of
+# which costs pymavlink's parser about what this path takes for three. Everything else, and
+# every frame this path would not accept as it stands, is pymavlink's: the frame boundaries
+# are the ones pymavlink's parser finds, so no byte is lost or parsed twice, and each
+# rejection is pymavlink's own, counted as before. Equal to mav.parse_buffer (messages,
+# counters, signing state) for every byte stream: tests/test_fast_decode.py.
+HOT_MESSAGES = ("ATTITUDE", "HIGHRES_IMU", "LOCAL_POSITION_NED", "ATTITUDE_QUATERNION", "GLOBAL_POSITION_INT",
+                "ODOMETRY")
 _HEAD = struct.Struct("<BBBBBBBHB").unpack_from
 _SIGN_TS = struct.Struct("<IH").unpack_from
 _SIGNED = mavlink2.MAVLINK_IFLAG_SIGNED
@@ -151,18 +155,22 @@ _V2_MIN_FRAME = mavlink2.HEADER_LEN_V2 + 2
 class _HotMessage:
     """What decoding one message type needs, taken once from pymavlink's class for it."""
 
-    __slots__ = ("cls", "crc_extra", "size", "unpack", "zeros", "orders")
+    __slots__ = ("cls", "crc_extra", "size", "unpack", "zeros", "fields")
 
     def __init__(self, name: str):
         cls = mavlink2.mavlink_map[getattr(mavlink2, "MAVLINK_MSG_ID_" + name)]
-        if any(n != 1 for n in cls.lengths) or "s" in cls.unpacker.format or "c" in cls.unpacker.format:
-            raise ValueError(f"{name}: only messages of scalar fields are decoded here (no arrays, no strings)")
+        if "s" in cls.unpacker.format or "c" in cls.unpacker.format:
+            raise ValueError(f"{name}: only messages of numeric fields are decoded here (no strings)")
         self.cls = cls
         self.crc_extra = bytes((cls.crc_extra,))
         self.size = cls.unpacker.size
         self.unpack = cls.unpacker.unpack
         self.zeros = bytes(self.size)
-        self.orders = None if list(cls.orders) == list(range(len(cls.orders))) else tuple(cls.orders)
+        # pymavlink's decode: the constructor's arguments in declaration order from the values
+        # in wire order, an array as a list; None when they are the unpacked tuple itself
+        lengths, orders = list(cls.lengths), list(cls.orders)
+        self.fields = None if lengths == [1] * len(lengths) and orders == list(range(len(orders))) else \
+            tuple((sum(lengths[:o]), lengths[o]) for o in orders)
 
 
 _HOT = {getattr(mavlink2, "MAVLINK_MSG_ID_" + n): _HotMessage(n) for n in HOT_MESSAGES}
@@ -233,8 +241,8 @@ def _decode_hot(mav: mavlink2.MAVLink, data, i: int, end: int):
     elif plen > spec.size:
         payload = payload[:spec.size]  # a newer dialect's extension fields
     values = spec.unpack(payload)
-    if spec.orders is not None:
-        values = tuple(values[k] for k in spec.orders)
+    if spec.fields is not None:
+        values = [values[k] if n == 1 else list(values[k:k + n]) for k, n in spec.fields]
     # the tail of pymavlink's MAVLink.decode, as it builds the message
     m = spec.cls(*values)
     m._signed = signed

@@ -67,7 +67,7 @@ def _bits(v):
     if isinstance(v, (bytearray, bytes)):
         return bytes(v)
     if isinstance(v, list):
-        return tuple(_bits(x) for x in v)
+        return ("list", tuple(_bits(x) for x in v))
     return v
 
 
@@ -97,19 +97,28 @@ def _float(rng: random.Random) -> float:
     return rng.gauss(0.0, 10.0 ** rng.randint(-3, 4))
 
 
+_INT_RANGE = {"uint8_t": (0, 255), "int8_t": (-128, 127), "uint16_t": (0, 65535), "int16_t": (-32768, 32767),
+              "uint32_t": (0, 2 ** 32 - 1), "int32_t": (-2 ** 31, 2 ** 31 - 1), "uint64_t": (0, 2 ** 64 - 1),
+              "int64_t": (-2 ** 63, 2 ** 63 - 1)}
+
+
 def _hot_message(rng: random.Random, name: str):
+    """One of HOT_MESSAGES with random fields (arrays too); often trailing fields zero, so that
+    MAVLink 2 strips the payload's end, sometimes all of them."""
     cls = M.mavlink_map[getattr(M, "MAVLINK_MSG_ID_" + name)]
-    fmt = cls.unpacker.format.lstrip("<")
+    zero_from = len(cls.fieldnames) - rng.randint(1, len(cls.fieldnames)) if rng.random() < 0.4 else None
+
+    def one(ftype, zero):
+        if ftype == "float":
+            return 0.0 if zero else _float(rng)
+        lo, hi = _INT_RANGE[ftype]
+        return 0 if zero else rng.choice((0, lo, hi, rng.randint(lo, hi)))
+    array_len = dict(zip(cls.ordered_fieldnames, cls.array_lengths))      # (in wire order)
     vals = []
-    trailing_zeros = rng.random() < 0.4      # MAVLink 2 strips them: a truncated payload
-    for k, (code, name_) in enumerate(zip(fmt, cls.fieldnames)):
-        if trailing_zeros and k >= len(fmt) - rng.randint(1, len(fmt)):
-            vals.append(0.0 if code == "f" else 0)
-        elif code == "f":
-            vals.append(_float(rng))
-        else:
-            bits = struct.calcsize(code) * 8
-            vals.append(rng.choice((0, 1, (1 << bits) - 1, rng.getrandbits(bits))))
+    for k, (name_, ftype) in enumerate(zip(cls.fieldnames, cls.fieldtypes)):
+        zero = zero_from is not None and k >= zero_from
+        n = array_len[name_]
+        vals.append([one(ftype, zero) for _ in range(n)] if n else one(ftype, zero))
     return cls(*vals)
 
 
@@ -126,7 +135,7 @@ def _other_message(rng: random.Random, tx: M.MAVLink):
     if k == 4:
         return tx.timesync_encode(rng.getrandbits(63), rng.getrandbits(63))
     if k == 5:
-        return tx.attitude_quaternion_encode(rng.getrandbits(32), 1.0, _float(rng), 0.0, 0.0, 0.1, 0.2, 0.3)
+        return tx.servo_output_raw_encode(rng.getrandbits(32), 0, *[rng.randrange(2000) for _ in range(8)])
     if k == 6:
         return tx.param_value_encode(b"MC_ROLL_P", _float(rng), 9, 900, rng.randrange(900))
     return tx.set_attitude_target_encode(1, rng.choice((1, 7)), 1, 7, [1.0, 0.0, 0.0, 0.0], 0.1, 0.2, 0.3, 0.5)
@@ -181,7 +190,7 @@ def _frames(rng: random.Random, count: int, signed_link: bool) -> list[bytes]:
             frame = frame[:10 + plen] + extra + b"\0\0"
             frame[1] = plen + len(extra)
             _recrc(frame, crc_extra)
-        elif c < 0.13:
+        elif c < 0.13 and msg.id < 256:
             frame = bytearray(msg.pack(M.MAVLink(None, srcSystem=src, srcComponent=1), force_mavlink1=True))
         elif c < 0.15:
             frame = bytearray(bytes(rng.randrange(256) for _ in range(rng.randint(1, 40))))   # garbage
@@ -290,7 +299,7 @@ def test_a_frame_cut_across_reads_is_decoded_once_and_nothing_is_lost():
         assert rx.buf_len() == 0 and rx.total_bytes_received == len(stream)
 
 
-def test_no_hot_message_has_arrays_or_strings():
-    """The fast decoder takes scalar fields only; asking for more is refused at import."""
-    with pytest.raises(ValueError, match="scalar fields"):
-        link_mod._HotMessage("ATTITUDE_QUATERNION")
+def test_the_fast_decoder_refuses_messages_with_strings():
+    """pymavlink strips a string's trailing NULs: not done here, so such a message is refused at import."""
+    with pytest.raises(ValueError, match="no strings"):
+        link_mod._HotMessage("STATUSTEXT")
