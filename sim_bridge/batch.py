@@ -38,10 +38,9 @@ State layout: ``x`` is (12, N): rows n, e, d, v_n, v_e, v_d, φ, θ, ψ, p, q, r
 ``omega`` (4, N) the rotor speeds [rad/s] in PX4's order. Rows are contiguous, so each
 operation of the derivative is one numpy call over the whole batch.
 
-The plant's step has two implementations with the same numbers: numpy array operations,
-and one compiled loop over the vehicles (sim_bridge/batch_numba.py, numba; the default where
-numba is installed, a core dependency; ~2.3× faster at N = 1024). Measured speed and
-agreement: docs/performance.md, "Batched simulator".
+The plant, the wind and the sensors are the single vehicle's kernels over N columns
+(sim_bridge.dynamics.BatchedQuadrotor, sim_bridge.wind.BatchedWind,
+sim_bridge.sensors.BatchedSensors). Measured speed: docs/performance.md, "Batched simulator".
 """
 
 from __future__ import annotations
@@ -58,490 +57,17 @@ from companion.estimation import build_observer
 from companion.estimation.observer_batch import BatchedNNObserver
 from companion.analysis.metrics import wrap as wrap_angle
 from companion.messages import Measurement
-from companion.mixer import ROTOR_SPIN, Mixer
 from companion.takeoff import Takeoff, TakeoffSettings
 from companion.trajectories import Anchor, AnchoredTrajectory
 from companion.vehicle import VehicleParams
 
-from .dynamics import GROUND_FRICTION_TIME_S, GROUND_LEVEL_TIME_S, THETA_LIMIT_RAD
-from .sensors import _CHANNELS as NOISE_CHANNELS
-from .sensors import NOISE_SCHEMA
+from .dynamics import BatchedQuadrotor
+from .sensors import BatchedSensors
 from .simulation import integer_ratio
-from .wind import FT_PER_M, M_PER_FT, WIND_SCHEMA, DrydenGust
+from .wind import BatchedWind
 
-_PI = math.pi
 #: sampled trajectories (BatchedSimulation._trajectory_table), per process
 _TRAJECTORY_TABLES: dict = {}
-_TWO_PI = 2.0 * math.pi
-_SQRT3 = math.sqrt(3.0)
-
-
-def numba_available() -> bool:
-    """Is the compiled backend (sim_bridge.batch_numba) installed? (numba, a core dependency)"""
-    try:
-        import numba  # noqa: F401
-    except ImportError:
-        return False
-    return True
-
-
-def _per_vehicle(params: Sequence[VehicleParams], name: str) -> np.ndarray:
-    return np.array([float(getattr(p, name)) for p in params])
-
-
-def _per_vehicle_vec(params: Sequence[VehicleParams], name: str) -> np.ndarray:
-    """(3, N): one row per axis, so that it lines up with the state's rows."""
-    return np.array([getattr(p, name) for p in params], dtype=float).T.copy()
-
-
-class BatchedQuadrotor:
-    """N of :class:`sim_bridge.dynamics.Quadrotor` (RK4) in arrays; per-vehicle parameters.
-
-    :meth:`set_commands` takes the motor commands (4, N) held from then on (the emulated
-    PX4's output, held between inner-loop instants); :meth:`step` advances ``dt_s`` in the
-    given wind (3, N). The floating-point operations per vehicle are those of
-    ``Quadrotor._rk4_inline`` in the same order; only the transcendental functions are
-    numpy's (SIMD) instead of libm's, a few ulp apart at most.
-    """
-
-    def __init__(self, params: Sequence[VehicleParams], dt_s: float = 0.001,
-                 pos_ned_m: np.ndarray | Sequence[Sequence[float]] | None = None,
-                 yaw_rad: np.ndarray | Sequence[float] | float = 0.0,
-                 ground: bool | Sequence[bool] = True, rotor_reaction_torque: bool = True,
-                 trig: str = "numpy", backend: str = "auto"):
-        """``backend``: "numba" (one compiled loop over the vehicles, sim_bridge.batch_numba;
-        numba is a core dependency), "numpy" (array operations), or "auto" (numba where it is
-        installed). ``trig`` (numpy backend): who computes the sin/cos of the attitude, half
-        of the numpy derivative's cost: "numpy" (libm's, the scalar plant's numbers) or
-        "torch" (its vectorised SLEEF kernels, within 1 ulp of libm, ~2× faster on (3, N))."""
-        params = list(params)
-        if backend not in ("auto", "numpy", "numba"):
-            raise ValueError(f"backend must be auto, numpy or numba, got {backend!r}")
-        if backend == "auto":
-            backend = "numba" if numba_available() else "numpy"
-        self.backend = backend
-        if backend == "numba":
-            # the optional accelerator, imported only when asked for
-            from . import batch_numba
-
-            self._kernel = batch_numba.step_batch
-        if trig not in ("numpy", "torch"):
-            raise ValueError(f"trig must be numpy or torch, got {trig!r}")
-        self.trig = trig
-        if trig == "torch":
-            # optional: only this accelerator needs torch
-            import torch
-
-            self._torch = torch
-            self._sin_t = torch.empty((3, len(params)), dtype=torch.float64)
-            self._cos_t = torch.empty((3, len(params)), dtype=torch.float64)
-            self._sin_np = self._sin_t.numpy()
-            self._cos_np = self._cos_t.numpy()
-        n = len(params)
-        if n < 1:
-            raise ValueError("a batch needs at least one vehicle")
-        if not (math.isfinite(dt_s) and 0.0 < dt_s <= 0.05):
-            raise ValueError(f"dt_s must be in (0, 0.05] s, got {dt_s!r}")
-        self.n = n
-        self.params = params
-        self.dt_s = float(dt_s)
-        self.ground = np.broadcast_to(np.asarray(ground, dtype=bool), (n,)).copy()
-        m = _per_vehicle(params, "mass_kg")
-        self._m = m
-        self._inv_m = 1.0 / m
-        self._g = _per_vehicle(params, "gravity_m_s2")
-        inertia = _per_vehicle_vec(params, "inertia_kg_m2")
-        self._ix, self._iy, self._iz = inertia
-        # (iy − iz) etc. as the scalar derivative forms them (the same value, computed once)
-        self._iyz, self._izx, self._ixy = self._iy - self._iz, self._iz - self._ix, self._ix - self._iy
-        self._ir = _per_vehicle(params, "rotor_inertia_kg_m2")
-        self._c1 = _per_vehicle_vec(params, "drag_linear_n_s_m")
-        self._c2 = _per_vehicle_vec(params, "drag_quadratic_n_s2_m2")
-        self._cr = _per_vehicle_vec(params, "rotational_damping_n_m_s")
-        # allocation × b per vehicle, (4 wrench rows, 4 rotors, N), as Quadrotor._alloc
-        self._alloc = np.stack([p.thrust_coeff_n_s2 * Mixer(p).A for p in params], axis=2)
-        self._spin = np.array(ROTOR_SPIN, dtype=float)[:, None]
-        self._spin_flat = np.array(ROTOR_SPIN, dtype=float)
-        tau = _per_vehicle(params, "motor_time_constant_s")
-        self._lag = tau > 0.0
-        self._all_lag = bool(self._lag.all())
-        # the lag's factors with math.exp, as the scalar plant forms them (numpy's exp may differ by an ulp)
-        self._e_half = np.array([math.exp(-0.5 * self.dt_s / t) if t > 0.0 else 0.0 for t in tau])
-        self._e_full = np.array([math.exp(-self.dt_s / t) if t > 0.0 else 0.0 for t in tau])
-        # −ḣ: the motors' reaction while they accelerate the rotors (I_r/τ_m), 0 without a lag
-        self._k_react = np.array([ir / t if (t > 0.0 and rotor_reaction_torque) else 0.0
-                                  for ir, t in zip(self._ir, tau)])
-        self._inertia = np.stack((self._ix, self._iy, self._iz))
-        self._w_min = _per_vehicle(params, "rotor_speed_min_rad_s")
-        self._w_max = _per_vehicle(params, "rotor_speed_max_rad_s")
-        self._fric = math.exp(-self.dt_s / GROUND_FRICTION_TIME_S)
-        self._level = math.exp(-self.dt_s / GROUND_LEVEL_TIME_S)
-        self.reset(np.zeros((n, 3)) if pos_ned_m is None else pos_ned_m, yaw_rad)
-
-    def reset(self, pos_ned_m, yaw_rad) -> None:
-        """As ``Quadrotor.reset(pos, yaw)``: at rest, level; on the ground (rotors stopped) where
-        the vehicle has a ground and down ≥ 0, else in the air with the rotors at hover speed."""
-        n = self.n
-        pos = np.array(pos_ned_m, dtype=float).reshape(n, 3)
-        yaw = np.broadcast_to(np.asarray(yaw_rad, dtype=float), (n,))
-        self.t_s = 0.0
-        self.steps = 0
-        on_ground = self.ground & (pos[:, 2] >= 0.0)
-        x = np.zeros((12, n))
-        x[0], x[1] = pos[:, 0], pos[:, 1]
-        x[2] = np.where(on_ground, 0.0, pos[:, 2])
-        x[8] = np.where((yaw >= -_PI) & (yaw < _PI), yaw, (yaw + _PI) % _TWO_PI - _PI)
-        self.x = x
-        hover = np.array([p.hover_rotor_speed_rad_s for p in self.params])
-        w0 = np.minimum(np.maximum(np.where(on_ground, 0.0, hover), self._w_min), self._w_max)
-        self.omega = np.tile(w0, (4, 1))
-        self.omega_cmd = self.omega.copy()
-        self.u = np.zeros((4, n))
-        self.on_ground = on_ground
-        #: False once a vehicle has flipped past 89° pitch or gone non-finite (then frozen)
-        self.alive = np.ones(n, dtype=bool)
-        self.diverged_at_s = np.full(n, np.nan)
-        self.bad_commands = np.zeros(n, dtype=int)
-        self._rt_end = None
-
-    # ------------------------------------------------------------------------------
-    def set_commands(self, u: np.ndarray) -> None:
-        """Motor commands u_i ∈ [0, 1], (4, N) in PX4's order, held over the following steps;
-        a non-finite command is rejected and the previous one held (counted), as the scalar plant."""
-        ut = np.asarray(u, dtype=float)
-        good = np.isfinite(ut)
-        self.bad_commands += (~good).sum(axis=0)
-        self.u = np.where(good, ut, self.u)
-        # params.rotor_speed_from_command: Ω_max √clip(u, 0, 1), not below Ω_min
-        self.omega_cmd = np.maximum(self._w_min, self._w_max * np.sqrt(np.clip(self.u, 0.0, 1.0)))
-        self._rt_end = None   # new targets: the last step's end terms no longer apply
-
-    def _rotor_terms(self, w: np.ndarray):
-        """(T, τx, τy, τz − ḣ, h) from the rotor speeds (..., 4, N) and the held targets, each
-        (..., N): several stages' speeds stacked on a leading axis cost one set of calls."""
-        s = w * w
-        pw = self._alloc * s[..., None, :, :]
-        wrench = pw[..., 0, :] + pw[..., 1, :] + pw[..., 2, :] + pw[..., 3, :]
-        sw = self._spin * w
-        h = self._ir * (sw[..., 0, :] + sw[..., 1, :] + sw[..., 2, :] + sw[..., 3, :])
-        dw = self._spin * (self.omega_cmd - w)
-        tz = wrench[..., 3, :] - self._k_react * (dw[..., 0, :] + dw[..., 1, :] + dw[..., 2, :] + dw[..., 3, :])
-        return wrench[..., 0, :], wrench[..., 1, :], wrench[..., 2, :], tz, h
-
-    def _deriv(self, x: np.ndarray, rt, wind: np.ndarray) -> np.ndarray:
-        """The state derivative (12, N), ``Quadrotor._deriv``'s operations row by row."""
-        thrust, tx, ty, tz, h = rt
-        k = np.empty_like(x)
-        k[0:3] = x[3:6]
-        if self.trig == "torch":
-            ang = self._torch.from_numpy(x[6:9])
-            self._torch.sin(ang, out=self._sin_t)
-            self._torch.cos(ang, out=self._cos_t)
-            sn, cs = self._sin_np, self._cos_np
-        else:
-            sn = np.sin(x[6:9])
-            cs = np.cos(x[6:9])
-        sf, st, sp = sn
-        cf, ct, cp = cs
-        cfst = cf * st
-        r3 = np.stack((cfst * cp + sf * sp, cfst * sp - sf * cp, cf * ct))
-        a = x[3:6] - wind
-        dv = k[3:6]
-        np.multiply(-thrust, r3, out=dv)
-        dv -= (self._c1 + self._c2 * np.abs(a)) * a
-        dv *= self._inv_m
-        dv[2] += self._g
-        p, q, r = x[9], x[10], x[11]
-        qs = q * sf + r * cf
-        k[6] = p + st / ct * qs
-        k[7] = q * cf - r * sf
-        k[8] = qs / ct
-        cr = self._cr
-        k[9] = (self._iyz * q * r - q * h + tx - cr[0] * p) / self._ix
-        k[10] = (self._izx * r * p + p * h + ty - cr[1] * q) / self._iy
-        k[11] = (self._ixy * p * q + tz - cr[2] * r) / self._iz
-        return k
-
-    def step(self, wind_ned_m_s: np.ndarray) -> None:
-        """Advance ``dt_s`` in the wind (3, N) [m/s], the held commands."""
-        if self.backend == "numba":
-            self._step_numba(wind_ned_m_s)
-            return
-        dt = self.dt_s
-        w0 = self.omega
-        wc = self.omega_cmd
-        # the motors' exact lag at the RK4 stage times h/2 and h (none: the rotors jump)
-        d = w0 - wc
-        w_stages = np.empty((2,) + w0.shape)
-        np.add(wc, d * self._e_half, out=w_stages[0])
-        np.add(wc, d * self._e_full, out=w_stages[1])
-        if self._all_lag:
-            w_start = w0
-        else:
-            lag = self._lag
-            w_stages = np.where(lag, w_stages, wc)
-            w_start = np.where(lag, w0, wc)
-        w_end = w_stages[1]
-        rt0 = self._rt_end if self._rt_end is not None else self._rotor_terms(w_start)
-        rts = self._rotor_terms(w_stages)
-        rth = tuple(v[0] for v in rts)
-        rt1 = tuple(v[1] for v in rts)
-        x0 = self.x
-        hh = 0.5 * dt
-        k1 = self._deriv(x0, rt0, wind_ned_m_s)
-        k2 = self._deriv(x0 + hh * k1, rth, wind_ned_m_s)
-        k3 = self._deriv(x0 + hh * k2, rth, wind_ned_m_s)
-        k4 = self._deriv(x0 + dt * k3, rt1, wind_ned_m_s)
-        x = x0 + dt / 6.0 * (k1 + 2.0 * (k2 + k3) + k4)
-        og = self.on_ground
-        if og.any():
-            hold = og & ~self._lifts_off(x0, rt0[0], wind_ned_m_s)
-            if hold.any():
-                x = np.where(hold, self._ground_hold(x0), x)
-            flying = ~hold
-        else:
-            flying = None
-        gr = self.ground
-        if gr.any():
-            # touchdown: inelastic, the legs take the vertical speed; no bounce
-            td = gr & (x[2] >= 0.0)
-            if flying is not None:
-                td &= flying
-            if td.any():
-                x[2] = np.where(td, 0.0, x[2])
-                x[5] = np.where(td & (x[5] > 0.0), 0.0, x[5])
-            self.on_ground = (og & ~flying) | td if flying is not None else td
-        psi = x[8]
-        out = ~((psi >= -_PI) & (psi < _PI))   # wrap only when needed, as the scalar plant
-        if out.any():
-            x[8] = np.where(out, (psi + _PI) % _TWO_PI - _PI, psi)
-        # flip past 89° pitch or non-finite: stop that vehicle there (the scalar plant raises)
-        bad = ~np.isfinite(x.sum(axis=0)) | (np.abs(x[7]) > THETA_LIMIT_RAD)
-        if bad.any() or not self.alive.all():
-            newly = bad & self.alive
-            self.diverged_at_s[newly] = (self.steps + 1) * dt
-            self.alive &= ~bad
-            x = np.where(self.alive, x, x0)
-            w_end = np.where(self.alive, w_end, w0)
-        self.x = x
-        self.omega = w_end
-        self._rt_end = rt1
-        self.steps += 1
-        self.t_s = self.steps * dt
-
-    def _step_numba(self, wind: np.ndarray) -> None:
-        newly = np.zeros(self.n, dtype=bool)
-        self._kernel(self.x, self.omega, self.omega_cmd, self.on_ground, self.alive, self.ground,
-                     np.ascontiguousarray(wind, dtype=float), self._alloc, self._spin_flat, self._ir,
-                     self._k_react, self._lag, self._e_half, self._e_full, self._inv_m, self._m, self._g, self._c1,
-                     self._c2, self._inertia, self._cr, self.dt_s, self._fric, self._level, THETA_LIMIT_RAD, newly)
-        self.steps += 1
-        self.t_s = self.steps * self.dt_s
-        if newly.any():
-            self.diverged_at_s[newly] = self.t_s
-
-    def _lifts_off(self, x: np.ndarray, thrust: np.ndarray, wind: np.ndarray) -> np.ndarray:
-        """On the ground: does the net vertical force point up? (``Quadrotor._lifts_off``)"""
-        ad = x[5] - wind[2]
-        fd = -thrust * np.cos(x[6]) * np.cos(x[7]) - (self._c1[2] + self._c2[2] * np.abs(ad)) * ad
-        return self._g * self._m + fd < 0.0
-
-    def _ground_hold(self, x0: np.ndarray) -> np.ndarray:
-        """Resting on the ground (``Quadrotor._ground_hold``) for every vehicle; the caller
-        keeps it where it applies."""
-        f, lv, dt = self._fric, self._level, self.dt_s
-        x = x0.copy()
-        x[2] = 0.0
-        x[5] = 0.0
-        x[0] = x0[0] + x0[3] * dt
-        x[1] = x0[1] + x0[4] * dt
-        x[3] *= f
-        x[4] *= f
-        x[6] *= lv
-        x[7] *= lv
-        x[9:12] *= f
-        return x
-
-
-class _BlockNormals:
-    """Standard normals for a group of vehicles, each from its own Generator, drawn in blocks
-    in the order ``wind._BlockNormal`` / ``Sensors._n`` draw them: every vehicle of the group
-    takes the same count per call, so one shared index gives each vehicle its own stream. The
-    block size does not change the numbers (numpy's Generator gives the same sequence however
-    it is cut); a smaller block than the scalar code's keeps the memory at N × block floats."""
-
-    def __init__(self, rngs: Sequence[np.random.Generator], block: int):
-        self._rngs = list(rngs)
-        self._block = block
-        self._buf = np.empty((0, len(self._rngs)))
-        self._i = 0
-
-    def take(self, count: int) -> np.ndarray:
-        """(count, vehicles): the next ``count`` numbers of each vehicle's stream, one row per
-        draw (rows contiguous: each draw is then one cheap operation over the group)."""
-        out = []
-        need = count
-        while need > 0:
-            if self._i >= self._buf.shape[0]:
-                self._buf = np.stack([g.standard_normal(self._block) for g in self._rngs], axis=1)
-                self._i = 0
-            k = min(need, self._buf.shape[0] - self._i)
-            out.append(self._buf[self._i:self._i + k])
-            self._i += k
-            need -= k
-        return out[0] if len(out) == 1 else np.concatenate(out, axis=0)
-
-
-class BatchedWind:
-    """N of :class:`sim_bridge.wind.Wind`: each vehicle's mean wind and (if its scenario has
-    them) Dryden gusts, from its own ``wind`` stream; sampled at every physics step."""
-
-    def __init__(self, configs: Sequence[dict], rngs: Sequence[np.random.Generator | None]):
-        cfgs = [WIND_SCHEMA.validate(c or {}, None, "wind.") for c in configs]
-        n = len(cfgs)
-        self.n = n
-        u = np.array([c["mean_speed_m_s"] for c in cfgs])
-        chi = np.radians([c["direction_from_deg"] for c in cfgs]) + math.pi
-        # mean-wind axes as Wind builds them: x_w along the flow, y_w to its right
-        self._xw = np.stack((np.cos(chi), np.sin(chi)))
-        self._yw = np.stack((-np.sin(chi), np.cos(chi)))
-        self.mean_ned_m_s = np.stack((u * self._xw[0], u * self._xw[1], np.zeros(n)))
-        self._gust_idx = np.array([i for i, c in enumerate(cfgs) if c["gusts"]], dtype=int)
-        # every vehicle gusty (a batch of one disturbed scenario's seeds): a slice, not a gather
-        self._gusty = slice(None) if self._gust_idx.size == n else self._gust_idx
-        self.value = self.mean_ned_m_s.copy()
-        self._t_last: float | None = None
-        if self._gust_idx.size == 0:
-            return
-        gusty = [cfgs[i] for i in self._gust_idx]
-        rates = {c["update_rate_hz"] for c in gusty}
-        if len(rates) != 1:
-            raise ValueError(f"the batch's gusts must share one update rate, got {sorted(rates)} Hz")
-        self.update_period_s = 1.0 / rates.pop()
-        if any(rngs[i] is None for i in self._gust_idx):
-            raise ValueError("gusts need a seeded rng")
-        self._w20 = np.array([c["mean_speed_m_s"] if c["w20_m_s"] is None else c["w20_m_s"] for c in gusty])
-        self._min_alt_ft = np.array([c["min_altitude_ft"] for c in gusty])
-        self._min_v = np.array([c["min_airspeed_m_s"] for c in gusty])
-        self._noise = _BlockNormals([rngs[i] for i in self._gust_idx], 1024)
-        # the filters' stationary start, in DrydenGust's draw order: x_u, then x_v, x_w (2 each)
-        z = self._noise.take(5)
-        p11, p12, p22 = DrydenGust._P11, DrydenGust._P12, DrydenGust._P22
-        l11 = math.sqrt(p11)
-        l21 = p12 / l11
-        l22 = math.sqrt(p22 - l21 * l21)
-        self._xu = z[0].copy()
-        self._xv = np.stack((l11 * z[1], l21 * z[1] + l22 * z[2]))
-        self._xww = np.stack((l11 * z[3], l21 * z[3] + l22 * z[4]))
-
-    @staticmethod
-    def _step2(x: np.ndarray, tau: np.ndarray, a: np.ndarray, b: np.ndarray) -> np.ndarray:
-        """``DrydenGust._step2`` for the group: exact transition over Δt = τ T plus noise."""
-        e = np.exp(-tau)
-        e2 = e * e
-        p11, p12, p22 = DrydenGust._P11, DrydenGust._P12, DrydenGust._P22
-        x0, x1 = x
-        n0 = e * x0
-        n1 = e * (tau * x0 + x1)
-        q11 = -p11 * np.expm1(-2.0 * tau)
-        q12 = p12 - e2 * (tau * p11 + p12)
-        q22 = p22 - e2 * (tau * tau * p11 + 2.0 * tau * p12 + p22)
-        l11 = np.sqrt(np.maximum(q11, 0.0))
-        with np.errstate(divide="ignore", invalid="ignore"):
-            l21 = np.where(l11 > 0.0, q12 / l11, 0.0)
-        l22 = np.sqrt(np.maximum(q22 - l21 * l21, 0.0))
-        return np.stack((n0 + l11 * a, n1 + (l21 * a + l22 * b)))
-
-    def _update(self, dt_s: float, height_m: np.ndarray, airspeed_m_s: np.ndarray) -> None:
-        h_ft = np.minimum(1000.0, np.maximum(self._min_alt_ft, height_m * FT_PER_M))
-        v = np.where(np.isfinite(airspeed_m_s), airspeed_m_s, 0.0)
-        v = np.maximum(self._min_v, v)
-        sw = 0.1 * self._w20
-        su = sw / (0.177 + 0.000823 * h_ft) ** 0.4
-        lu = h_ft / (0.177 + 0.000823 * h_ft) ** 1.2 * M_PER_FT
-        lw = h_ft * M_PER_FT
-        if dt_s > 0.0:
-            z = self._noise.take(5)
-            a = np.exp(-v * dt_s / lu)
-            self._xu = a * self._xu + np.sqrt(-np.expm1(-2.0 * v * dt_s / lu)) * z[0]
-            self._xv = self._step2(self._xv, v * dt_s / lu, z[1], z[2])
-            self._xww = self._step2(self._xww, v * dt_s / lw, z[3], z[4])
-        gu = su * self._xu
-        gv = su * (_SQRT3 * self._xv[0] + (1.0 - _SQRT3) * self._xv[1])
-        gw = sw * (_SQRT3 * self._xww[0] + (1.0 - _SQRT3) * self._xww[1])
-        i = self._gusty
-        m = self.mean_ned_m_s
-        xw, yw = self._xw[:, i], self._yw[:, i]
-        self.value[0, i] = m[0, i] + gu * xw[0] + gv * yw[0]
-        self.value[1, i] = m[1, i] + gu * xw[1] + gv * yw[1]
-        self.value[2, i] = gw
-
-    def sample(self, t_s: float, x: np.ndarray) -> np.ndarray:
-        """The wind (3, N) [m/s NED] at ``t_s`` where the vehicles (state ``x``, (12, N)) are,
-        their airspeed taken against the previous sample, as SimulatedVehicle does."""
-        if self._gust_idx.size == 0:
-            return self.value
-        if self._t_last is None:
-            dt = 0.0
-        elif t_s - self._t_last >= self.update_period_s - 1e-9:
-            dt = t_s - self._t_last
-        else:
-            return self.value
-        i = self._gusty
-        a = x[3:6, i] - self.value[:, i]
-        airspeed = np.sqrt(a[0] * a[0] + a[1] * a[1] + a[2] * a[2])
-        self._update(dt, -x[2, i], airspeed)
-        self._t_last = t_s
-        return self.value
-
-
-class BatchedSensors:
-    """N of :class:`sim_bridge.sensors.Sensors`: the true state plus each vehicle's noise from
-    its own ``sensors`` stream. Vehicles are grouped by which axes are noisy (the draws per
-    measurement), one block stream per group."""
-
-    #: the order Sensors.measure draws in, and the state rows each channel reads
-    _ORDER = (("attitude_variance_rad2", 6), ("gyro_variance_rad2_s2", 9), ("position_variance_m2", 0),
-              ("velocity_variance_m2_s2", 3), ("accel_variance_m2_s4", None))
-
-    def __init__(self, configs: Sequence[dict], rngs: Sequence[np.random.Generator | None]):
-        cfgs = [NOISE_SCHEMA.validate(c or {}, None, "noise.") for c in configs]
-        self.n = len(cfgs)
-        groups: dict[tuple, list[int]] = {}
-        for i, c in enumerate(cfgs):
-            key = tuple(v > 0.0 for ch in NOISE_CHANNELS for v in c[ch])
-            if any(key):
-                groups.setdefault(key, []).append(i)
-        self._groups = []
-        for key, idx in groups.items():
-            if any(rngs[i] is None for i in idx):
-                raise ValueError("sensor noise needs a seeded rng")
-            std = {ch: np.sqrt(np.array([cfgs[i][ch] for i in idx], dtype=float)) for ch in NOISE_CHANNELS}
-            self._groups.append((np.array(idx), std, _BlockNormals([rngs[i] for i in idx], 1024)))
-
-    def measure(self, x: np.ndarray) -> np.ndarray:
-        """The measured (position, velocity, Euler angles, gyro) as (12, N), rows as the state.
-        The accelerometer's numbers are drawn (to keep each stream in step) but not returned:
-        the NDI-FTSMC does not read it."""
-        meas = x.copy()
-        for idx, std, normals in self._groups:
-            draws = []
-            for ch, _row in self._ORDER:
-                for ax in range(3):
-                    if std[ch][0, ax] > 0.0:     # the group shares which axes are noisy
-                        draws.append((ch, ax))
-            z = normals.take(len(draws))
-            for j, (ch, ax) in enumerate(draws):
-                row = dict(self._ORDER)[ch]
-                if row is not None:
-                    meas[row + ax, idx] = x[row + ax, idx] + std[ch][:, ax] * z[j]
-            phi, psi = meas[6, idx], meas[8, idx]
-            # as Sensors.measure: wrap roll and yaw only if either left [−π, π]
-            wrap = (np.abs(phi) > _PI) | (np.abs(psi) > _PI)
-            if wrap.any():
-                meas[6, idx] = np.where(wrap, (phi + _PI) % _TWO_PI - _PI, phi)
-                meas[8, idx] = np.where(wrap, (psi + _PI) % _TWO_PI - _PI, psi)
-        return meas
 
 
 @dataclass
@@ -601,11 +127,11 @@ class BatchedSimulation:
     """
 
     def __init__(self, scenarios: Sequence, gains: Gains | str | Sequence[Gains | str] | None = None,
-                 vehicle: VehicleParams | None = None, trig: str = "numpy", backend: str = "auto",
+                 vehicle: VehicleParams | None = None, backend: str | None = None,
                  observer: str = "none", takeoff: TakeoffSettings | None = None):
         """``gains``: one gain set (name, path or :class:`Gains`) for all, or one per scenario.
-        ``vehicle``: the controllers' nominal vehicle (default the scenarios'). ``trig``,
-        ``backend``: the plant's, see :class:`BatchedQuadrotor`. ``observer``: "none" (the
+        ``vehicle``: the controllers' nominal vehicle (default the scenarios'). ``backend``:
+        the plant's, wind's and sensors' kernels' (companion.jit). ``observer``: "none" (the
         controller flies on the measured attitude and gyro, ``NdiFtsmc(observer=None)``),
         "mlnn" (the paper's scheme, ``make_ndi_ftsmc(..., variant="mlnn")``: the gains file's
         observer section and model) or "slnn" (the single-layer network). ``takeoff``: the
@@ -637,10 +163,10 @@ class BatchedSimulation:
         self.plant = BatchedQuadrotor([s.plant_params(nominal) for s in scenarios], self.physics_dt_s,
                                       pos_ned_m=[s.initial["pos_ned_m"] for s in scenarios],
                                       yaw_rad=[s.initial["yaw_rad"] for s in scenarios],
-                                      ground=not self.airborne, trig=trig, backend=backend)
+                                      ground=not self.airborne, backend=backend)
         self.wind = BatchedWind([s.wind for s in scenarios],
-                                [s.rng("wind") if s.wind.get("gusts") else None for s in scenarios])
-        self.sensors = BatchedSensors([s.noise for s in scenarios], [s.rng("sensors") for s in scenarios])
+                                [s.rng("wind") if s.wind.get("gusts") else None for s in scenarios], backend)
+        self.sensors = BatchedSensors([s.noise for s in scenarios], [s.rng("sensors") for s in scenarios], backend)
         self.observer_variant = observer
         if takeoff is not None and self.airborne:
             raise ValueError("a take-off phase needs a start on the ground, not start: airborne")
@@ -765,7 +291,6 @@ class BatchedSimulation:
         spc = self.steps_per_cycle
         obs = ctrl.observer
         trip_cycle = np.full(n, -1)
-        a = plant._alloc
         flown = 0
         per_second = max(1, round(1.0 / dt))
         for k in range(n_max):
@@ -809,8 +334,7 @@ class BatchedSimulation:
             sq += np.where(win, err * err, 0.0)
             counted += win
             # the torque the rotors produce at t_k (Quadrotor.wrench: the allocation times Ω²)
-            w2 = plant.omega * plant.omega
-            tq = a[1:4, 0] * w2[0] + a[1:4, 1] * w2[1] + a[1:4, 2] * w2[2] + a[1:4, 3] * w2[3]
+            tq = plant.wrench()[1:4]
             effort += np.where(win, tq[0] * tq[0] + tq[1] * tq[1] + tq[2] * tq[2], 0.0)
             touched |= win & plant.on_ground
             u = ctrl.update(plant.t_s, meas[0:3], meas[3:6], meas[6:9], meas[9:12], rp, rv, ra, yaw, yaw_rate)

@@ -21,14 +21,24 @@ the RK4 stages evaluate it at s = 0, h/2, h. That keeps the rotor speeds exact, 
 4th order for the rigid body, and costs less than adding four stiff-ish states to RK4.
 
 See docs/model.md for the ground contact, the integrators and the measured cost.
+
+One implementation (issue 21): :func:`plant_step` is the step of N vehicles written as a
+plain scalar loop over them, compiled by numba (companion.jit; ``backend="interpreted"``
+runs the same source in CPython). :class:`Quadrotor` (N = 1: the in-process runner, the
+bridge, the HIL, the rig) and :class:`BatchedQuadrotor` (the batched simulator) are owners
+of its arrays. The test stand's pivot model (sim_bridge.rig) is a branch of the same
+derivative, so the rotors, motors, drag, Euler kinematics and RK4 exist once.
 """
 
 from __future__ import annotations
 
 import math
-from typing import Sequence
+from collections.abc import Sequence
 
-from companion.frames import Vec3, euler_rates, rotation_matrix, wrap_pi
+import numpy as np
+
+from companion import jit
+from companion.frames import Vec3, euler_rates, wrap_pi
 from companion.messages import VehicleState
 from companion.mixer import ROTOR_SPIN, Mixer
 from companion.vehicle import VehicleParams
@@ -43,62 +53,400 @@ THETA_LIMIT_RAD = math.radians(89.0)
 GROUND_FRICTION_TIME_S = 0.05
 GROUND_LEVEL_TIME_S = 0.1
 
+_PI = math.pi
+_TWO_PI = 2.0 * math.pi
+
+# ---- the kernels' arrays, one column per vehicle -------------------------------------
+# S (float64, (S_ROWS, N)): the state
+X = 0            # n, e, d, v_n, v_e, v_d, φ, θ, ψ, p, q, r  (rows 0-11)
+W = 12           # rotor speeds Ω_i [rad/s] (12-15)
+W_CMD = 16       # the motors' targets Ω_c,i, from the held commands (16-19)
+U = 20           # the motor commands held (20-23)
+ACC = 24         # the rig: the CoM's acceleration over the last step, NED (24-26)
+S_ROWS = 27
+# F (int64, (F_ROWS, N)): flags and counters
+F_ON_GROUND, F_ALIVE, F_GROUND, F_CMD_VALID, F_BAD_COMMANDS, F_STATUS, F_FREEZE = range(7)
+F_ROWS = 7
+#: F_STATUS after a step that left the model: non-finite, or past the pitch limit
+STATUS_OK, STATUS_NONFINITE, STATUS_PITCH = 0, 1, 2
+# IN (float64, (IN_ROWS, N)): a step's inputs: motor commands u_i ∈ [0, 1], wind (NED),
+# external force (NED) and torque (FRD)
+IN_U, IN_WIND, IN_FORCE, IN_TORQUE = 0, 4, 7, 10
+IN_ROWS = 13
+# P (float64, (P_ROWS, N)): the parameters
+(P_INV_M, P_M, P_G, P_C1, P_C2, P_I, P_CR, P_IR, P_K_REACT, P_REACT, P_LAG, P_E_HALF, P_E_FULL,
+ P_ALLOC, P_SPIN, P_W_MIN, P_W_MAX, P_DT, P_FRIC, P_LEVEL, P_EULER,
+ P_RIG, P_RIG_L, P_RIG_PIVOT, P_RIG_TILT_MAX, P_RIG_VISC, P_RIG_COULOMB, P_RIG_EPS, P_RIG_COS_TILT_MAX,
+ P_RIG_K_STOP, P_RIG_C_STOP) = (0, 1, 2, 3, 6, 9, 12, 15, 16, 17, 18, 19, 20, 21, 37, 41, 42, 43, 44, 45, 46,
+                                47, 48, 49, 52, 53, 54, 55, 56, 57, 58)
+P_ROWS = 59
+
+
+def plant_parameters(params: VehicleParams, dt_s: float, integrator: str = "rk4",
+                     rotor_reaction_torque: bool = True) -> np.ndarray:
+    """One vehicle's column of P (the rig's rows zero: free flight)."""
+    if integrator not in INTEGRATORS:
+        raise ValueError(f"integrator {integrator!r} unknown; one of {', '.join(INTEGRATORS)}")
+    if not (math.isfinite(dt_s) and 0.0 < dt_s <= 0.05):
+        raise ValueError(f"dt_s must be in (0, 0.05] s, got {dt_s!r}")
+    p = params
+    c = np.zeros(P_ROWS)
+    c[P_INV_M], c[P_M], c[P_G] = 1.0 / p.mass_kg, p.mass_kg, p.gravity_m_s2
+    c[P_C1:P_C1 + 3] = p.drag_linear_n_s_m
+    c[P_C2:P_C2 + 3] = p.drag_quadratic_n_s2_m2
+    c[P_I:P_I + 3] = p.inertia_kg_m2
+    c[P_CR:P_CR + 3] = p.rotational_damping_n_m_s
+    c[P_IR] = p.rotor_inertia_kg_m2
+    tau = p.motor_time_constant_s
+    if tau > 0.0:
+        c[P_LAG] = 1.0
+        c[P_E_HALF] = math.exp(-0.5 * dt_s / tau)
+        c[P_E_FULL] = math.exp(-dt_s / tau)
+        if rotor_reaction_torque:
+            # −ḣ: the motors' reaction while they accelerate the rotors (I_r/τ_m)
+            c[P_REACT] = 1.0
+            c[P_K_REACT] = p.rotor_inertia_kg_m2 / tau
+    # allocation from the mixer (one place for the geometry), times b: wrench = M · Ω²
+    b = p.thrust_coeff_n_s2
+    c[P_ALLOC:P_ALLOC + 16] = [b * float(v) for row in Mixer(p).A for v in row]
+    c[P_SPIN:P_SPIN + 4] = [float(s) for s in ROTOR_SPIN]
+    c[P_W_MIN], c[P_W_MAX] = p.rotor_speed_min_rad_s, p.rotor_speed_max_rad_s
+    c[P_DT] = dt_s
+    c[P_FRIC] = math.exp(-dt_s / GROUND_FRICTION_TIME_S)
+    c[P_LEVEL] = math.exp(-dt_s / GROUND_LEVEL_TIME_S)
+    c[P_EULER] = 1.0 if integrator == "euler" else 0.0
+    return c
+
+
+@jit.njit_cached(inline="always")
+def _rotor_terms(P, i, w0, w1, w2, w3, c0, c1, c2, c3):
+    """(T, τx, τy, τz − ḣ, h) of vehicle i at rotor speeds w and targets c: the wrench
+    (allocation × Ω²), the rotors' angular momentum h along body z and, if enabled, the
+    motors' reaction −ḣ = −(I_r/τ_m) Σ s_i (Ω_c,i − Ω_i) folded into the yaw torque."""
+    s1, s2, s3, s4 = w0 * w0, w1 * w1, w2 * w2, w3 * w3
+    a = P_ALLOC
+    thrust = P[a, i] * s1 + P[a + 1, i] * s2 + P[a + 2, i] * s3 + P[a + 3, i] * s4
+    tx = P[a + 4, i] * s1 + P[a + 5, i] * s2 + P[a + 6, i] * s3 + P[a + 7, i] * s4
+    ty = P[a + 8, i] * s1 + P[a + 9, i] * s2 + P[a + 10, i] * s3 + P[a + 11, i] * s4
+    tz = P[a + 12, i] * s1 + P[a + 13, i] * s2 + P[a + 14, i] * s3 + P[a + 15, i] * s4
+    sp0, sp1, sp2, sp3 = P[P_SPIN, i], P[P_SPIN + 1, i], P[P_SPIN + 2, i], P[P_SPIN + 3, i]
+    h = P[P_IR, i] * (sp0 * w0 + sp1 * w1 + sp2 * w2 + sp3 * w3)
+    if P[P_REACT, i] != 0.0:
+        tz -= P[P_K_REACT, i] * (sp0 * (c0 - w0) + sp1 * (c1 - w1) + sp2 * (c2 - w2) + sp3 * (c3 - w3))
+    return thrust, tx, ty, tz, h
+
+
+@jit.njit_cached(inline="always")
+def _rig_com(P, i, phi, th, psi, p, q, r):
+    """On the stand: the CoM's position and velocity (NED) from the attitude and rates,
+    CoM = pivot − l R e_z, v = −l R (ω × e_z) = −l R (q, −p, 0)."""
+    cf, sf = math.cos(phi), math.sin(phi)
+    ct, st = math.cos(th), math.sin(th)
+    cp, sp = math.cos(psi), math.sin(psi)
+    r00, r01, r02 = ct * cp, sf * st * cp - cf * sp, cf * st * cp + sf * sp
+    r10, r11, r12 = ct * sp, sf * st * sp + cf * cp, cf * st * sp - sf * cp
+    r20, r21, r22 = -st, sf * ct, cf * ct
+    l = P[P_RIG_L, i]
+    pv = P_RIG_PIVOT
+    return (P[pv, i] - l * r02, P[pv + 1, i] - l * r12, P[pv + 2, i] - l * r22,
+            -l * (r00 * q - r01 * p), -l * (r10 * q - r11 * p), -l * (r20 * q - r21 * p))
+
+
+@jit.njit_cached(inline="always")
+def _derivative(P, i, vn, ve, vd, phi, th, psi, p, q, r, thrust, tx, ty, tz, h,
+                wn, we, wd, fen, fee, fed, mex, mey, mez):
+    """The state derivative of vehicle i: free flight, or (P_RIG) turning about the stand's
+    pivot. (thrust, tx, ty, tz): rotor wrench, tz with −ḣ in it; h: rotor angular momentum."""
+    sf, cf = math.sin(phi), math.cos(phi)
+    st, ct = math.sin(th), math.cos(th)
+    sp, cp = math.sin(psi), math.cos(psi)
+    an, ae, ad = vn - wn, ve - we, vd - wd
+    c1x, c1y, c1z = P[P_C1, i], P[P_C1 + 1, i], P[P_C1 + 2, i]
+    c2x, c2y, c2z = P[P_C2, i], P[P_C2 + 1, i], P[P_C2 + 2, i]
+    ix, iy, iz = P[P_I, i], P[P_I + 1, i], P[P_I + 2, i]
+    crx, cry, crz = P[P_CR, i], P[P_CR + 1, i], P[P_CR + 2, i]
+    qs = q * sf + r * cf
+    if P[P_RIG, i] == 0.0:
+        # third column of R (body z in NED): thrust acts along −z_body
+        r02 = cf * st * cp + sf * sp
+        r12 = cf * st * sp - sf * cp
+        r22 = cf * ct
+        im = P[P_INV_M, i]
+        dvn = (-thrust * r02 - (c1x + c2x * abs(an)) * an + fen) * im
+        dve = (-thrust * r12 - (c1y + c2y * abs(ae)) * ae + fee) * im
+        dvd = P[P_G, i] + (-thrust * r22 - (c1z + c2z * abs(ad)) * ad + fed) * im
+        dp = ((iy - iz) * q * r - q * h + tx - crx * p + mex) / ix
+        dq = ((iz - ix) * r * p + p * h + ty - cry * q + mey) / iy
+        dr = ((ix - iy) * p * q + tz - crz * r + mez) / iz
+        return (vn, ve, vd, dvn, dve, dvd, p + st / ct * qs, q * cf - r * sf, qs / ct, dp, dq, dr)
+    # the stand: drag at the CoM (world), external force and gravity into the body, moment
+    # arm r = (0, 0, −l) pivot → CoM: r × F = (l F_y, −l F_x, 0); thrust through the CoM
+    # along body z has no moment about the pivot
+    m, l = P[P_M, i], P[P_RIG_L, i]
+    fn = -(c1x + c2x * abs(an)) * an + fen
+    fe_ = -(c1y + c2y * abs(ae)) * ae + fee
+    fd = m * P[P_G, i] - (c1z + c2z * abs(ad)) * ad + fed
+    fbx = (ct * cp) * fn + (ct * sp) * fe_ + (-st) * fd
+    fby = (sf * st * cp - cf * sp) * fn + (sf * st * sp + cf * cp) * fe_ + (sf * ct) * fd
+    mx, my = l * fby, -l * fbx
+    # the joint's friction: viscous plus Coulomb smoothed by tanh
+    visc, coul, eps = P[P_RIG_VISC, i], P[P_RIG_COULOMB, i], P[P_RIG_EPS, i]
+    frp = -(visc * p + coul * math.tanh(p / eps))
+    frq = -(visc * q + coul * math.tanh(q / eps))
+    frr = -(visc * r + coul * math.tanh(r / eps))
+    # the tilt stop: body z against world down, the cone's edge a stiff damped spring
+    cos_tilt = cf * ct
+    sx = sy = 0.0
+    if cos_tilt < P[P_RIG_COS_TILT_MAX, i]:
+        gb_x, gb_y = -st, sf * ct                  # world down in body (x, y)
+        norm = math.sqrt(gb_x * gb_x + gb_y * gb_y)
+        if norm > 1e-9:
+            ax, ay = -gb_y / norm, gb_x / norm     # unit axis that tilts body z back toward down
+            c = cos_tilt if cos_tilt < 1.0 else 1.0
+            c = c if c > -1.0 else -1.0
+            over = math.acos(c) - P[P_RIG_TILT_MAX, i]
+            rate_out = -(p * ax + q * ay)          # rate of tilting further out
+            k = P[P_RIG_K_STOP, i] * over + P[P_RIG_C_STOP, i] * (rate_out if rate_out > 0.0 else 0.0)
+            sx, sy = k * ax, k * ay
+    dp = ((iy - iz) * q * r - q * h + tx - crx * p + mex + mx + frp + sx) / ix
+    dq = ((iz - ix) * r * p + p * h + ty - cry * q + mey + my + frq + sy) / iy
+    dr = ((ix - iy) * p * q + tz - crz * r + mez + frr) / iz
+    return (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, p + st / ct * qs, q * cf - r * sf, qs / ct, dp, dq, dr)
+
+
+@jit.njit_cached()
+def plant_step(S, F, P, IN):
+    """One physics step of every live vehicle, in place; returns how many left the model
+    in it (non-finite, or past the pitch limit: F_ALIVE cleared, F_STATUS says why; with
+    F_FREEZE the vehicle is left at its last state, else its new state is kept to report).
+
+    Motors: the commands IN[IN_U] (a non-finite one is counted and the last one held) give
+    the targets Ω_c = max(Ω_min, Ω_max √clip(u, 0, 1)); each rotor follows its target with
+    the first-order lag solved exactly over the step (the command held), Ω(s) = Ω_c +
+    (Ω_0 − Ω_c) e^{−s/τ_m}, evaluated at the RK4 stage times 0, h/2, h."""
+    n = S.shape[1]
+    left = 0
+    for i in range(n):
+        if F[F_ALIVE, i] == 0:
+            continue
+        valid = F[F_CMD_VALID, i] != 0
+        w_min, w_max = P[P_W_MIN, i], P[P_W_MAX, i]
+        for j in range(4):
+            uj = IN[IN_U + j, i]
+            if valid and uj == S[U + j, i]:
+                continue        # the same command as the step before (inner loops run slower): same target
+            if math.isfinite(uj):
+                S[U + j, i] = uj
+                uc = uj if uj > 0.0 else 0.0
+                uc = uc if uc < 1.0 else 1.0
+                wc = w_max * math.sqrt(uc)
+                S[W_CMD + j, i] = wc if wc > w_min else w_min
+            else:
+                F[F_BAD_COMMANDS, i] += 1
+        F[F_CMD_VALID, i] = 1
+        c0, c1, c2, c3 = S[W_CMD, i], S[W_CMD + 1, i], S[W_CMD + 2, i], S[W_CMD + 3, i]
+        if P[P_LAG, i] != 0.0:
+            a0, a1, a2, a3 = S[W, i], S[W + 1, i], S[W + 2, i], S[W + 3, i]
+            eh, ef = P[P_E_HALF, i], P[P_E_FULL, i]
+            h0, h1, h2, h3 = c0 + (a0 - c0) * eh, c1 + (a1 - c1) * eh, c2 + (a2 - c2) * eh, c3 + (a3 - c3) * eh
+            f0, f1, f2, f3 = c0 + (a0 - c0) * ef, c1 + (a1 - c1) * ef, c2 + (a2 - c2) * ef, c3 + (a3 - c3) * ef
+        else:
+            a0, a1, a2, a3 = c0, c1, c2, c3
+            h0, h1, h2, h3 = c0, c1, c2, c3
+            f0, f1, f2, f3 = c0, c1, c2, c3
+        rt0 = _rotor_terms(P, i, a0, a1, a2, a3, c0, c1, c2, c3)
+        wn, we, wd = IN[IN_WIND, i], IN[IN_WIND + 1, i], IN[IN_WIND + 2, i]
+        fen, fee, fed = IN[IN_FORCE, i], IN[IN_FORCE + 1, i], IN[IN_FORCE + 2, i]
+        mex, mey, mez = IN[IN_TORQUE, i], IN[IN_TORQUE + 1, i], IN[IN_TORQUE + 2, i]
+        n0, e0, d0 = S[X, i], S[X + 1, i], S[X + 2, i]
+        vn0, ve0, vd0 = S[X + 3, i], S[X + 4, i], S[X + 5, i]
+        ph0, th0, ps0 = S[X + 6, i], S[X + 7, i], S[X + 8, i]
+        p0, q0, r0 = S[X + 9, i], S[X + 10, i], S[X + 11, i]
+        dt = P[P_DT, i]
+        hold = False
+        if F[F_ON_GROUND, i] != 0:
+            # on the ground: does the net vertical force (thrust, drag, external) point up?
+            ad = vd0 - wd
+            c1z, c2z = P[P_C1 + 2, i], P[P_C2 + 2, i]
+            fd = -rt0[0] * math.cos(ph0) * math.cos(th0) - (c1z + c2z * abs(ad)) * ad + fed
+            hold = not (P[P_G, i] * P[P_M, i] + fd < 0.0)
+        if hold:
+            # resting on the ground: z = 0, no vertical motion; friction stops horizontal
+            # motion and rotation, the legs level the vehicle; yaw stays where it is
+            fr, lv = P[P_FRIC, i], P[P_LEVEL, i]
+            nn, ee, dd = n0 + vn0 * dt, e0 + ve0 * dt, 0.0
+            vn, ve, vd = vn0 * fr, ve0 * fr, 0.0
+            phi, th, psi = ph0 * lv, th0 * lv, ps0
+            p, q, r = p0 * fr, q0 * fr, r0 * fr
+        else:
+            F[F_ON_GROUND, i] = 0
+            k = _derivative(P, i, vn0, ve0, vd0, ph0, th0, ps0, p0, q0, r0, rt0[0], rt0[1], rt0[2], rt0[3], rt0[4],
+                            wn, we, wd, fen, fee, fed, mex, mey, mez)
+            if P[P_EULER, i] != 0.0:
+                nn, ee, dd = n0 + dt * k[0], e0 + dt * k[1], d0 + dt * k[2]
+                vn, ve, vd = vn0 + dt * k[3], ve0 + dt * k[4], vd0 + dt * k[5]
+                phi, th, psi = ph0 + dt * k[6], th0 + dt * k[7], ps0 + dt * k[8]
+                p, q, r = p0 + dt * k[9], q0 + dt * k[10], r0 + dt * k[11]
+            else:
+                # classical RK4; k1 + 2(k2 + k3) + k4 summed in that order
+                hh = 0.5 * dt
+                rth = _rotor_terms(P, i, h0, h1, h2, h3, c0, c1, c2, c3)
+                k1 = k
+                k2 = _derivative(P, i, vn0 + hh * k1[3], ve0 + hh * k1[4], vd0 + hh * k1[5], ph0 + hh * k1[6],
+                                 th0 + hh * k1[7], ps0 + hh * k1[8], p0 + hh * k1[9], q0 + hh * k1[10],
+                                 r0 + hh * k1[11], rth[0], rth[1], rth[2], rth[3], rth[4],
+                                 wn, we, wd, fen, fee, fed, mex, mey, mez)
+                k3 = _derivative(P, i, vn0 + hh * k2[3], ve0 + hh * k2[4], vd0 + hh * k2[5], ph0 + hh * k2[6],
+                                 th0 + hh * k2[7], ps0 + hh * k2[8], p0 + hh * k2[9], q0 + hh * k2[10],
+                                 r0 + hh * k2[11], rth[0], rth[1], rth[2], rth[3], rth[4],
+                                 wn, we, wd, fen, fee, fed, mex, mey, mez)
+                rt1 = _rotor_terms(P, i, f0, f1, f2, f3, c0, c1, c2, c3)
+                k4 = _derivative(P, i, vn0 + dt * k3[3], ve0 + dt * k3[4], vd0 + dt * k3[5], ph0 + dt * k3[6],
+                                 th0 + dt * k3[7], ps0 + dt * k3[8], p0 + dt * k3[9], q0 + dt * k3[10],
+                                 r0 + dt * k3[11], rt1[0], rt1[1], rt1[2], rt1[3], rt1[4],
+                                 wn, we, wd, fen, fee, fed, mex, mey, mez)
+                s6 = dt / 6.0
+                nn = n0 + s6 * (k1[0] + 2.0 * (k2[0] + k3[0]) + k4[0])
+                ee = e0 + s6 * (k1[1] + 2.0 * (k2[1] + k3[1]) + k4[1])
+                dd = d0 + s6 * (k1[2] + 2.0 * (k2[2] + k3[2]) + k4[2])
+                vn = vn0 + s6 * (k1[3] + 2.0 * (k2[3] + k3[3]) + k4[3])
+                ve = ve0 + s6 * (k1[4] + 2.0 * (k2[4] + k3[4]) + k4[4])
+                vd = vd0 + s6 * (k1[5] + 2.0 * (k2[5] + k3[5]) + k4[5])
+                phi = ph0 + s6 * (k1[6] + 2.0 * (k2[6] + k3[6]) + k4[6])
+                th = th0 + s6 * (k1[7] + 2.0 * (k2[7] + k3[7]) + k4[7])
+                psi = ps0 + s6 * (k1[8] + 2.0 * (k2[8] + k3[8]) + k4[8])
+                p = p0 + s6 * (k1[9] + 2.0 * (k2[9] + k3[9]) + k4[9])
+                q = q0 + s6 * (k1[10] + 2.0 * (k2[10] + k3[10]) + k4[10])
+                r = r0 + s6 * (k1[11] + 2.0 * (k2[11] + k3[11]) + k4[11])
+            if dd >= 0.0 and F[F_GROUND, i] != 0:
+                # touchdown: inelastic, the legs take the vertical speed; no bounce
+                dd = 0.0
+                if vd > 0.0:
+                    vd = 0.0
+                F[F_ON_GROUND, i] = 1
+        if not (-_PI <= psi < _PI):     # wrap only when needed: wrapping rounds
+            psi = (psi + _PI) % _TWO_PI - _PI
+        if P[P_RIG, i] != 0.0:
+            # on the stand the CoM follows the attitude; the accelerometer needs its acceleration
+            nn, ee, dd, vn, ve, vd = _rig_com(P, i, phi, th, psi, p, q, r)
+            S[ACC, i], S[ACC + 1, i], S[ACC + 2, i] = (vn - vn0) / dt, (ve - ve0) / dt, (vd - vd0) / dt
+        # one sum is finite iff every term is, unless it overflows: then term by term
+        total = nn + ee + dd + vn + ve + vd + phi + th + psi + p + q + r
+        status = STATUS_OK
+        if not (math.isfinite(total) and abs(th) <= THETA_LIMIT_RAD):
+            if not (math.isfinite(nn) and math.isfinite(ee) and math.isfinite(dd) and math.isfinite(vn)
+                    and math.isfinite(ve) and math.isfinite(vd) and math.isfinite(phi) and math.isfinite(th)
+                    and math.isfinite(psi) and math.isfinite(p) and math.isfinite(q) and math.isfinite(r)):
+                status = STATUS_NONFINITE
+            elif abs(th) > THETA_LIMIT_RAD:
+                status = STATUS_PITCH
+        if status != STATUS_OK:
+            F[F_ALIVE, i] = 0
+            F[F_STATUS, i] = status
+            left += 1
+            if F[F_FREEZE, i] != 0:
+                continue
+        S[X, i], S[X + 1, i], S[X + 2, i], S[X + 3, i], S[X + 4, i], S[X + 5, i] = nn, ee, dd, vn, ve, vd
+        S[X + 6, i], S[X + 7, i], S[X + 8, i], S[X + 9, i], S[X + 10, i], S[X + 11, i] = phi, th, psi, p, q, r
+        S[W, i], S[W + 1, i], S[W + 2, i], S[W + 3, i] = f0, f1, f2, f3
+    return left
+
+
+@jit.njit_cached()
+def plant_wrench(S, P, out):
+    """out (4, N): rotor thrust T [N] and torques (τx, τy, τz) [N m] at the rotor speeds now."""
+    for i in range(S.shape[1]):
+        w0, w1, w2, w3 = S[W, i], S[W + 1, i], S[W + 2, i], S[W + 3, i]
+        rt = _rotor_terms(P, i, w0, w1, w2, w3, w0, w1, w2, w3)
+        # the targets given as the speeds: no −ḣ (tz − k·0 is tz to the bit)
+        out[0, i], out[1, i], out[2, i], out[3, i] = rt[0], rt[1], rt[2], rt[3]
+
+
+@jit.njit_cached()
+def plant_specific_force(S, F, P, IN, out):
+    """out (3, N): what an ideal accelerometer reads now (FRD, m/s²): the non-gravitational
+    force / m (drag in the last step's wind, the external force, the thrust along −z_body);
+    on the ground the ground's reaction (−g along the body's up); on the stand the CoM's
+    acceleration minus gravity (the stand carries the weight)."""
+    for i in range(S.shape[1]):
+        phi, th, psi = S[X + 6, i], S[X + 7, i], S[X + 8, i]
+        cf, sf = math.cos(phi), math.sin(phi)
+        ct, st = math.cos(th), math.sin(th)
+        cp, sp = math.cos(psi), math.sin(psi)
+        r00, r01, r02 = ct * cp, sf * st * cp - cf * sp, cf * st * cp + sf * sp
+        r10, r11, r12 = ct * sp, sf * st * sp + cf * cp, cf * st * sp - sf * cp
+        r20, r21, r22 = -st, sf * ct, cf * ct
+        if P[P_RIG, i] != 0.0:
+            f0, f1, f2 = S[ACC, i], S[ACC + 1, i], S[ACC + 2, i] - P[P_G, i]
+            out[0, i] = r00 * f0 + r10 * f1 + r20 * f2
+            out[1, i] = r01 * f0 + r11 * f1 + r21 * f2
+            out[2, i] = r02 * f0 + r12 * f1 + r22 * f2
+            continue
+        im = P[P_INV_M, i]
+        if F[F_ON_GROUND, i] != 0:
+            fn, fe_, fd = 0.0, 0.0, -P[P_G, i] * P[P_M, i]
+            tb = 0.0
+        else:
+            w0, w1, w2, w3 = S[W, i], S[W + 1, i], S[W + 2, i], S[W + 3, i]
+            tb = _rotor_terms(P, i, w0, w1, w2, w3, w0, w1, w2, w3)[0]
+            an = S[X + 3, i] - IN[IN_WIND, i]
+            ae = S[X + 4, i] - IN[IN_WIND + 1, i]
+            ad = S[X + 5, i] - IN[IN_WIND + 2, i]
+            fn = -(P[P_C1, i] + P[P_C2, i] * abs(an)) * an + IN[IN_FORCE, i]
+            fe_ = -(P[P_C1 + 1, i] + P[P_C2 + 1, i] * abs(ae)) * ae + IN[IN_FORCE + 1, i]
+            fd = -(P[P_C1 + 2, i] + P[P_C2 + 2, i] * abs(ad)) * ad + IN[IN_FORCE + 2, i]
+        # Rᵀ·F_world / m, then the thrust along −z_body
+        out[0, i] = (r00 * fn + r10 * fe_ + r20 * fd) * im
+        out[1, i] = (r01 * fn + r11 * fe_ + r21 * fd) * im
+        out[2, i] = (r02 * fn + r12 * fe_ + r22 * fd) * im - tb * im
+
 
 def _wrap(a: float) -> float:
     return a if -math.pi <= a < math.pi else wrap_pi(a)
+
+
+def _clip(w: float, lo: float, hi: float) -> float:
+    return min(max(w, lo), hi)
 
 
 class PlantDivergedError(RuntimeError):
     """The simulated state became non-finite or left the range the model is valid in."""
 
 
+_ZERO3 = (0.0, 0.0, 0.0)
+
+
 class Quadrotor:
-    """The plant. ``step()`` advances ``dt_s``; everything in plain floats for speed."""
+    """The plant, one vehicle: the owner of :func:`plant_step`'s arrays (N = 1).
+    ``step()`` advances ``dt_s``."""
 
     def __init__(self, params: VehicleParams, dt_s: float = 0.001, integrator: str = "rk4",
                  pos_ned_m: Sequence[float] = (0.0, 0.0, 0.0), yaw_rad: float = 0.0,
-                 rotor_reaction_torque: bool = True, ground: bool = True):
+                 rotor_reaction_torque: bool = True, ground: bool = True, backend: str | None = None):
         """``ground=False``: free flight with no ground at all (the paper's simulation): the
-        vehicle starts in the air wherever ``pos_ned_m`` is, and down >= 0 is just a height."""
-        if integrator not in INTEGRATORS:
-            raise ValueError(f"integrator {integrator!r} unknown; one of {', '.join(INTEGRATORS)}")
-        if not (math.isfinite(dt_s) and 0.0 < dt_s <= 0.05):
-            raise ValueError(f"dt_s must be in (0, 0.05] s, got {dt_s!r}")
+        vehicle starts in the air wherever ``pos_ned_m`` is, and down >= 0 is just a height.
+        ``backend``: the kernels' (companion.jit: "compiled" or "interpreted")."""
         self.params = params
+        self._P = self._plant_column(params, dt_s, integrator, rotor_reaction_torque)[:, None].copy()
         self.dt_s = float(dt_s)
         self.integrator = integrator
         self.rotor_reaction_torque = bool(rotor_reaction_torque)
         self.ground = bool(ground)
         self.mixer = Mixer(params)
-        p = params
-        self._m = p.mass_kg
-        self._inv_m = 1.0 / p.mass_kg
-        self._g = p.gravity_m_s2
-        self._ix, self._iy, self._iz = p.inertia_kg_m2
-        self._ir = p.rotor_inertia_kg_m2
-        self._c1 = tuple(p.drag_linear_n_s_m)
-        self._c2 = tuple(p.drag_quadratic_n_s2_m2)
-        self._cr = tuple(p.rotational_damping_n_m_s)
-        # Allocation from the mixer (one place for the geometry), times b: wrench = M · Ω².
-        b = p.thrust_coeff_n_s2
-        self._alloc = tuple(tuple(b * float(v) for v in row) for row in self.mixer.A)
-        self._spin = tuple(float(s) for s in ROTOR_SPIN)
-        tau = p.motor_time_constant_s
-        self._tau_m = tau
-        if tau > 0.0:
-            self._e_half = math.exp(-0.5 * self.dt_s / tau)
-            self._e_full = math.exp(-self.dt_s / tau)
-        else:
-            self._e_half = self._e_full = 0.0
-        # RK4 with the derivative written out (_rk4_inline), bit-identical to _deriv's four
-        # calls; only for this class's own _deriv (the rig's plant has another)
-        self._fast_rk4 = integrator == "rk4" and type(self)._deriv is Quadrotor._deriv
-        self._rt_cache = None
-        self._fric = math.exp(-self.dt_s / GROUND_FRICTION_TIME_S)
-        self._level = math.exp(-self.dt_s / GROUND_LEVEL_TIME_S)
-        #: motor commands that were not finite (held at the previous value), counted
-        self.bad_commands = 0
+        self._step = jit.select(plant_step, backend)
+        self._wrench_k = jit.select(plant_wrench, backend)
+        self._sf_k = jit.select(plant_specific_force, backend)
+        self._S = np.zeros((S_ROWS, 1))
+        self._F = np.zeros((F_ROWS, 1), dtype=np.int64)
+        self._IN = np.zeros((IN_ROWS, 1))
+        self._in = self._IN[:, 0]         # a view: the inputs written one by one (cheapest)
+        self._out3 = np.zeros((3, 1))
+        self._out4 = np.zeros((4, 1))
         self.reset(pos_ned_m, yaw_rad)
+
+    def _plant_column(self, params: VehicleParams, dt_s: float, integrator: str,
+                      rotor_reaction_torque: bool) -> np.ndarray:
+        return plant_parameters(params, dt_s, integrator, rotor_reaction_torque)
 
     # ------------------------------------------------------------------------------
     def reset(self, pos_ned_m: Sequence[float] = (0.0, 0.0, 0.0), yaw_rad: float = 0.0, *,
@@ -112,325 +460,261 @@ class Quadrotor:
         The keyword-only arguments start from any other state instead (tests, scenarios
         that begin in flight): ``euler_rad`` overrides ``yaw_rad``; a start on the ground
         ignores the velocity, rates and tilt."""
-        n, e, d = (float(v) for v in pos_ned_m)
-        eul = (0.0, 0.0, float(yaw_rad)) if euler_rad is None else tuple(float(v) for v in euler_rad)
-        vel = tuple(float(v) for v in vel_ned_m_s)
-        rates = tuple(float(v) for v in rates_frd_rad_s)
-        vals = (n, e, d) + eul + vel + rates
-        if len(vals) != 12 or not all(math.isfinite(v) for v in vals):
-            raise ValueError(f"initial state must be finite 3-vectors: pos {tuple(pos_ned_m)}, euler {eul}, "
-                             f"vel {vel}, rates {rates}")
-        if abs(eul[1]) > THETA_LIMIT_RAD:
-            raise ValueError(f"initial pitch {eul[1]!r} rad is beyond the model's limit (|theta| < 89 deg)")
+        x, omega, on_ground = initial_state(self.params, self.ground, pos_ned_m, yaw_rad, euler_rad=euler_rad,
+                                            vel_ned_m_s=vel_ned_m_s, rates_frd_rad_s=rates_frd_rad_s,
+                                            rotor_speeds_rad_s=rotor_speeds_rad_s)
+        self._load(x, omega, on_ground)
+
+    def _load(self, x, omega, on_ground: bool) -> None:
+        S, F = self._S, self._F
+        S[:] = 0.0
+        S[X:X + 12, 0] = x
+        S[W:W + 4, 0] = omega
+        S[W_CMD:W_CMD + 4, 0] = omega
+        F[:] = 0
+        F[F_ON_GROUND, 0] = on_ground
+        F[F_ALIVE, 0] = 1
+        F[F_GROUND, 0] = self.ground
+        self._IN[:] = 0.0
+        self._ext_zero = True
         self.t_s = 0.0
         self._steps = 0
-        on_ground = self.ground and d >= 0.0
-        if on_ground:
-            # x = [n, e, d, vn, ve, vd, phi, theta, psi, p, q, r]
-            self._x = [n, e, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, _wrap(eul[2]), 0.0, 0.0, 0.0]
-        else:
-            self._x = [n, e, d, *vel, eul[0], eul[1], _wrap(eul[2]), *rates]
-        lo, hi = self.params.rotor_speed_min_rad_s, self.params.rotor_speed_max_rad_s
-        if rotor_speeds_rad_s is None:
-            w0 = 0.0 if on_ground else self.params.hover_rotor_speed_rad_s
-            self._omega = [min(max(w0, lo), hi)] * 4
-        else:
-            ws = [float(w) for w in rotor_speeds_rad_s]
-            if len(ws) != 4 or not all(math.isfinite(w) for w in ws):
-                raise ValueError(f"rotor_speeds_rad_s must be 4 finite speeds, got {rotor_speeds_rad_s!r}")
-            self._omega = [min(max(w, lo), hi) for w in ws]
-        self._omega_cmd = list(self._omega)
-        self._u = [0.0, 0.0, 0.0, 0.0]
-        #: _omega_cmd[i] is rotor_speed_from_command(_u[i]) (False until the first step)
-        self._w_cmd_valid = False
-        self._on_ground = on_ground
-        self._wind = (0.0, 0.0, 0.0)
-        self._f_ext = (0.0, 0.0, 0.0)
         self._state: VehicleState | None = None
         self._sf: Vec3 | None = None
 
     # ------------------------------------------------------------------------------
-    def _wrench(self, w):
-        w1, w2, w3, w4 = w
-        s1, s2, s3, s4 = w1 * w1, w2 * w2, w3 * w3, w4 * w4
-        a = self._alloc
-        return (a[0][0] * s1 + a[0][1] * s2 + a[0][2] * s3 + a[0][3] * s4,
-                a[1][0] * s1 + a[1][1] * s2 + a[1][2] * s3 + a[1][3] * s4,
-                a[2][0] * s1 + a[2][1] * s2 + a[2][2] * s3 + a[2][3] * s4,
-                a[3][0] * s1 + a[3][1] * s2 + a[3][2] * s3 + a[3][3] * s4)
-
-    def _deriv(self, x, thrust, tx, ty, tz, h, wind, fe, me):
-        """State derivative, plain floats. (thrust, tx, ty, tz): rotor wrench; h: rotor
-        angular momentum along body z; tz already contains −ḣ."""
-        _, _, _, vn, ve, vd, phi, th, psi, p, q, r = x
-        sf, cf = math.sin(phi), math.cos(phi)
-        st, ct = math.sin(th), math.cos(th)
-        sp, cp = math.sin(psi), math.cos(psi)
-        # Third column of R (body z in NED): thrust acts along −z_body.
-        r02 = cf * st * cp + sf * sp
-        r12 = cf * st * sp - sf * cp
-        r22 = cf * ct
-        an, ae, ad = vn - wind[0], ve - wind[1], vd - wind[2]
-        c1, c2 = self._c1, self._c2
-        im = self._inv_m
-        dvn = (-thrust * r02 - (c1[0] + c2[0] * abs(an)) * an + fe[0]) * im
-        dve = (-thrust * r12 - (c1[1] + c2[1] * abs(ae)) * ae + fe[1]) * im
-        dvd = self._g + (-thrust * r22 - (c1[2] + c2[2] * abs(ad)) * ad + fe[2]) * im
-        qs = q * sf + r * cf
-        ix, iy, iz = self._ix, self._iy, self._iz
-        cr = self._cr
-        dp = ((iy - iz) * q * r - q * h + tx - cr[0] * p + me[0]) / ix
-        dq = ((iz - ix) * r * p + p * h + ty - cr[1] * q + me[1]) / iy
-        dr = ((ix - iy) * p * q + tz - cr[2] * r + me[2]) / iz
-        return (vn, ve, vd, dvn, dve, dvd, p + st / ct * qs, q * cf - r * sf, qs / ct, dp, dq, dr)
-
-    def _rk4_inline(self, x, rt0, rth, rt1, wind, fe, me):
-        """One classical RK4 step of _deriv, written out (no calls, no intermediate lists):
-        the same floating-point operations in the same order as the generic path, so the
-        same result to the bit (tested), at about half its cost."""
-        sin, cos = math.sin, math.cos
-        dt = self.dt_s
-        hh = 0.5 * dt
-        im, g = self._inv_m, self._g
-        c1x, c1y, c1z = self._c1
-        c2x, c2y, c2z = self._c2
-        ix, iy, iz = self._ix, self._iy, self._iz
-        crx, cry, crz = self._cr
-        wn, we, wd = wind
-        fen, fee, fed = fe
-        mex, mey, mez = me
-        n0, e0, d0, vn0, ve0, vd0, f0, t0, s0, p0, q0, r0 = x
-        out = []
-        # stage inputs: (state, rotor terms, step to the next stage's state)
-        n, e, d, vn, ve, vd, phi, th, psi, p, q, r = x
-        ks = []
-        for stage in range(4):
-            thrust, tx, ty, tz, h = (rt0, rth, rth, rt1)[stage]
-            sf, cf = sin(phi), cos(phi)
-            st, ct = sin(th), cos(th)
-            sp, cp = sin(psi), cos(psi)
-            r02 = cf * st * cp + sf * sp
-            r12 = cf * st * sp - sf * cp
-            r22 = cf * ct
-            an, ae, ad = vn - wn, ve - we, vd - wd
-            dvn = (-thrust * r02 - (c1x + c2x * abs(an)) * an + fen) * im
-            dve = (-thrust * r12 - (c1y + c2y * abs(ae)) * ae + fee) * im
-            dvd = g + (-thrust * r22 - (c1z + c2z * abs(ad)) * ad + fed) * im
-            qs = q * sf + r * cf
-            dp = ((iy - iz) * q * r - q * h + tx - crx * p + mex) / ix
-            dq = ((iz - ix) * r * p + p * h + ty - cry * q + mey) / iy
-            dr = ((ix - iy) * p * q + tz - crz * r + mez) / iz
-            k = (vn, ve, vd, dvn, dve, dvd, p + st / ct * qs, q * cf - r * sf, qs / ct, dp, dq, dr)
-            ks.append(k)
-            if stage < 3:
-                hs = hh if stage < 2 else dt
-                (n, e, d, vn, ve, vd, phi, th, psi, p, q, r) = (
-                    n0 + hs * k[0], e0 + hs * k[1], d0 + hs * k[2], vn0 + hs * k[3], ve0 + hs * k[4],
-                    vd0 + hs * k[5], f0 + hs * k[6], t0 + hs * k[7], s0 + hs * k[8], p0 + hs * k[9],
-                    q0 + hs * k[10], r0 + hs * k[11])
-        k1, k2, k3, k4 = ks
-        s6 = dt / 6.0
-        for i in range(12):
-            out.append(x[i] + s6 * (k1[i] + 2.0 * (k2[i] + k3[i]) + k4[i]))
-        return out
-
-    def _rotor_terms(self, w, w_cmd):
-        """Wrench, angular momentum h and (if enabled) −ḣ folded into the yaw torque."""
-        thrust, tx, ty, tz = self._wrench(w)
-        s = self._spin
-        h = self._ir * (s[0] * w[0] + s[1] * w[1] + s[2] * w[2] + s[3] * w[3])
-        if self.rotor_reaction_torque and self._tau_m > 0.0:
-            k = self._ir / self._tau_m
-            tz -= k * (s[0] * (w_cmd[0] - w[0]) + s[1] * (w_cmd[1] - w[1])
-                       + s[2] * (w_cmd[2] - w[2]) + s[3] * (w_cmd[3] - w[3]))
-        return thrust, tx, ty, tz, h
-
-    # ------------------------------------------------------------------------------
-    def step(self, motor_commands: Sequence[float], wind_ned_m_s: Vec3 = (0.0, 0.0, 0.0),
-             ext_force_ned_n: Vec3 = (0.0, 0.0, 0.0), ext_torque_frd_nm: Vec3 = (0.0, 0.0, 0.0)) -> VehicleState:
+    def step(self, motor_commands: Sequence[float], wind_ned_m_s: Vec3 = _ZERO3,
+             ext_force_ned_n: Vec3 = _ZERO3, ext_torque_frd_nm: Vec3 = _ZERO3) -> VehicleState:
         """Advance ``dt_s`` with motor commands u_i ∈ [0, 1] (PX4 order) held over the step."""
         self.advance_step(motor_commands, wind_ned_m_s, ext_force_ned_n, ext_torque_frd_nm)
         return self.state
 
-    def advance_step(self, motor_commands: Sequence[float], wind_ned_m_s: Vec3 = (0.0, 0.0, 0.0),
-                     ext_force_ned_n: Vec3 = (0.0, 0.0, 0.0), ext_torque_frd_nm: Vec3 = (0.0, 0.0, 0.0)) -> None:
+    def advance_step(self, motor_commands: Sequence[float], wind_ned_m_s: Vec3 = _ZERO3,
+                     ext_force_ned_n: Vec3 = _ZERO3, ext_torque_frd_nm: Vec3 = _ZERO3) -> None:
         """:meth:`step` without building the state object (the simulation's inner loop)."""
-        par = self.params
-        u = self._u
-        w_cmd = self._omega_cmd
-        for i in range(4):
-            ui = motor_commands[i]
-            if ui == u[i] and self._w_cmd_valid:
-                continue          # the same command as the step before (inner loops run slower): same target
-            if ui == ui and ui not in (math.inf, -math.inf):
-                u[i] = ui
-                w_cmd[i] = par.rotor_speed_from_command(ui)
-            else:
-                self.bad_commands += 1
-        self._w_cmd_valid = True
-        w0 = self._omega
-        if self._tau_m > 0.0:
-            eh, ef = self._e_half, self._e_full
-            w_half = [c + (a - c) * eh for a, c in zip(w0, w_cmd)]
-            w_end = [c + (a - c) * ef for a, c in zip(w0, w_cmd)]
-        else:
-            w0 = w_half = w_end = list(w_cmd)
-        wind = (float(wind_ned_m_s[0]), float(wind_ned_m_s[1]), float(wind_ned_m_s[2]))
-        fe = (float(ext_force_ned_n[0]), float(ext_force_ned_n[1]), float(ext_force_ned_n[2]))
-        me = (float(ext_torque_frd_nm[0]), float(ext_torque_frd_nm[1]), float(ext_torque_frd_nm[2]))
-        self._wind, self._f_ext = wind, fe
-        x = self._x
-        dt = self.dt_s
-        cache = self._rt_cache
-        if cache is not None and cache[0] is w0 and cache[1] == w_cmd:
-            rt0 = cache[2]      # the last step's end: the same rotor speeds and targets
-        else:
-            rt0 = self._rotor_terms(w0, w_cmd)
-        self._rt_cache = None
-
-        if self._on_ground and not self._lifts_off(x, rt0[0], wind, fe):
-            self._ground_hold(x)
-        else:
-            self._on_ground = False
-            d = self._deriv
-            if self._fast_rk4:
-                rt_end = self._rotor_terms(w_end, w_cmd)
-                x = self._rk4_inline(x, rt0, self._rotor_terms(w_half, w_cmd), rt_end, wind, fe, me)
-                self._rt_cache = (w_end, list(w_cmd), rt_end)
-            elif self.integrator == "rk4":
-                k1 = d(x, *rt0, wind, fe, me)
-                hh = 0.5 * dt
-                rth = self._rotor_terms(w_half, w_cmd)
-                x2 = [a + hh * b for a, b in zip(x, k1)]
-                k2 = d(x2, *rth, wind, fe, me)
-                x3 = [a + hh * b for a, b in zip(x, k2)]
-                k3 = d(x3, *rth, wind, fe, me)
-                x4 = [a + dt * b for a, b in zip(x, k3)]
-                k4 = d(x4, *self._rotor_terms(w_end, w_cmd), wind, fe, me)
-                s6 = dt / 6.0
-                x = [a + s6 * (b1 + 2.0 * (b2 + b3) + b4) for a, b1, b2, b3, b4 in zip(x, k1, k2, k3, k4)]
-            else:
-                k1 = d(x, *rt0, wind, fe, me)
-                x = [a + dt * b for a, b in zip(x, k1)]
-            if x[2] >= 0.0 and self.ground:
-                # Touchdown: inelastic, the legs take the vertical speed; no bounce.
-                x[2] = 0.0
-                if x[5] > 0.0:
-                    x[5] = 0.0
-                self._on_ground = True
-            self._x = x
-        if not -math.pi <= x[8] < math.pi:   # wrap only when needed: wrap_pi rounds
-            x[8] = wrap_pi(x[8])
-        self._omega = w_end
+        a = self._in
+        a[0] = motor_commands[0]
+        a[1] = motor_commands[1]
+        a[2] = motor_commands[2]
+        a[3] = motor_commands[3]
+        a[4] = wind_ned_m_s[0]
+        a[5] = wind_ned_m_s[1]
+        a[6] = wind_ned_m_s[2]
+        if ext_force_ned_n is not _ZERO3 or ext_torque_frd_nm is not _ZERO3 or not self._ext_zero:
+            a[7:10] = ext_force_ned_n
+            a[10:13] = ext_torque_frd_nm
+            self._ext_zero = ext_force_ned_n is _ZERO3 and ext_torque_frd_nm is _ZERO3
+        left = self._step(self._S, self._F, self._P, self._IN)
         self._steps += 1
-        self.t_s = self._steps * dt  # no drift from summing dt
+        self.t_s = self._steps * self.dt_s  # no drift from summing dt
         self._state = None
         self._sf = None
-        self._check(x)
+        if left:
+            self._diverged()
 
-    def _lifts_off(self, x, thrust, wind, fe) -> bool:
-        """On the ground: does the net vertical force (thrust, drag, external) point up?"""
-        phi, th = x[6], x[7]
-        ad = x[5] - wind[2]
-        c1, c2 = self._c1, self._c2
-        fd = -thrust * math.cos(phi) * math.cos(th) - (c1[2] + c2[2] * abs(ad)) * ad + fe[2]
-        return self._g * self._m + fd < 0.0
-
-    def _ground_hold(self, x) -> None:
-        """Resting on the ground: z = 0, no vertical motion; friction stops horizontal
-        motion and rotation, the legs level the vehicle; yaw stays where it is."""
-        f = self._fric
-        x[2] = 0.0
-        x[5] = 0.0
-        x[0] += x[3] * self.dt_s
-        x[1] += x[4] * self.dt_s
-        x[3] *= f
-        x[4] *= f
-        x[6] *= self._level
-        x[7] *= self._level
-        x[9] *= f
-        x[10] *= f
-        x[11] *= f
-
-    def _check(self, x) -> None:
-        # one sum is finite iff every term is, unless it overflows: then the full check below
-        if (math.isfinite(x[0] + x[1] + x[2] + x[3] + x[4] + x[5] + x[6] + x[7] + x[8] + x[9] + x[10] + x[11])
-                and abs(x[7]) <= THETA_LIMIT_RAD):
-            return
-        for v in x:
-            if not math.isfinite(v):
-                raise PlantDivergedError(f"plant state became non-finite at t = {self.t_s:.4f} s: {x}")
-        if abs(x[7]) > THETA_LIMIT_RAD:
-            raise PlantDivergedError(
-                f"pitch {math.degrees(x[7]):.1f} deg at t = {self.t_s:.4f} s: the vehicle is flipping; "
-                "the Euler-angle model is singular at 90 deg")
+    def _diverged(self):
+        F = self._F
+        status = int(F[F_STATUS, 0])
+        # the model's range is left for good; a reset starts again
+        x = self._S[X:X + 12, 0].tolist()
+        if status == STATUS_NONFINITE:
+            raise PlantDivergedError(f"plant state became non-finite at t = {self.t_s:.4f} s: {x}")
+        raise PlantDivergedError(
+            f"pitch {math.degrees(x[7]):.1f} deg at t = {self.t_s:.4f} s: the vehicle is flipping; "
+            "the Euler-angle model is singular at 90 deg")
 
     # ------------------------------------------------------------------------------
+    @property
+    def bad_commands(self) -> int:
+        """Motor commands that were not finite (held at the previous value), counted."""
+        return int(self._F[F_BAD_COMMANDS, 0])
+
+    def position_velocity(self) -> list[float]:
+        """[n, e, d, v_n, v_e, v_d] now (NED, SI), without building the state object."""
+        return self._S[X:X + 6, 0].tolist()
+
     @property
     def state(self) -> VehicleState:
         """The true state now (built once per step, on demand)."""
         if self._state is None:
-            x = self._x
+            s = self._S[:W + 4, 0].tolist()
             self._state = VehicleState(
                 t_s=self.t_s,
-                pos_ned_m=(x[0], x[1], x[2]),
-                vel_ned_m_s=(x[3], x[4], x[5]),
-                euler_rad=(x[6], x[7], x[8]),
-                rates_frd_rad_s=(x[9], x[10], x[11]),
-                rotor_speeds_rad_s=tuple(self._omega),  # type: ignore[arg-type]
-                on_ground=self._on_ground,
+                pos_ned_m=(s[0], s[1], s[2]),
+                vel_ned_m_s=(s[3], s[4], s[5]),
+                euler_rad=(s[6], s[7], s[8]),
+                rates_frd_rad_s=(s[9], s[10], s[11]),
+                rotor_speeds_rad_s=(s[12], s[13], s[14], s[15]),
+                on_ground=bool(self._F[F_ON_GROUND, 0]),
             )
         return self._state
 
     @property
     def on_ground(self) -> bool:
-        return self._on_ground
+        return bool(self._F[F_ON_GROUND, 0])
 
     @property
     def motor_commands(self) -> tuple[float, float, float, float]:
         """The motor commands currently held (after rejecting non-finite ones)."""
-        return tuple(self._u)  # type: ignore[return-value]
+        return tuple(self._S[U:U + 4, 0].tolist())  # type: ignore[return-value]
 
     @property
     def wrench(self) -> tuple[float, float, float, float]:
         """Rotor thrust T [N] and torques (τx, τy, τz) [N m] at the current rotor speeds."""
-        return self._wrench(self._omega)
+        self._wrench_k(self._S, self._P, self._out4)
+        return tuple(self._out4[:, 0].tolist())  # type: ignore[return-value]
 
     @property
     def specific_force_frd_m_s2(self) -> Vec3:
         """What an ideal accelerometer reads now: (a − g)/body, i.e. non-gravitational force / m
         in FRD; on the ground the ground's reaction (−g along the body's up)."""
         if self._sf is None:
-            x = self._x
-            rm = rotation_matrix(x[6], x[7], x[8])
-            if self._on_ground:
-                fn, fe_, fd = 0.0, 0.0, -self._g * self._m
-                tb = 0.0
-            else:
-                thrust = self._wrench(self._omega)[0]
-                wind, fe = self._wind, self._f_ext
-                c1, c2 = self._c1, self._c2
-                a = (x[3] - wind[0], x[4] - wind[1], x[5] - wind[2])
-                fn = -(c1[0] + c2[0] * abs(a[0])) * a[0] + fe[0]
-                fe_ = -(c1[1] + c2[1] * abs(a[1])) * a[1] + fe[1]
-                fd = -(c1[2] + c2[2] * abs(a[2])) * a[2] + fe[2]
-                tb = thrust
-            im = self._inv_m
-            # Rᵀ·F_world / m, then the thrust along −z_body.
-            self._sf = ((rm[0][0] * fn + rm[1][0] * fe_ + rm[2][0] * fd) * im,
-                        (rm[0][1] * fn + rm[1][1] * fe_ + rm[2][1] * fd) * im,
-                        (rm[0][2] * fn + rm[1][2] * fe_ + rm[2][2] * fd) * im - tb * im)
-        return self._sf
+            self._sf_k(self._S, self._F, self._P, self._IN, self._out3)
+            self._sf = tuple(self._out3[:, 0].tolist())  # type: ignore[assignment]
+        return self._sf  # type: ignore[return-value]
 
     def euler_rates(self) -> Vec3:
         """(φ̇, θ̇, ψ̇) now."""
-        x = self._x
-        return euler_rates(x[6], x[7], x[9], x[10], x[11])
+        s = self._S[X + 6:X + 12, 0].tolist()
+        return euler_rates(s[0], s[1], s[3], s[4], s[5])
 
     def angular_momentum_frd(self) -> Vec3:
         """Body + rotor angular momentum about the centre of mass, in FRD."""
-        x = self._x
-        s = self._spin
-        w = self._omega
-        h = self._ir * (s[0] * w[0] + s[1] * w[1] + s[2] * w[2] + s[3] * w[3])
-        return (self._ix * x[9], self._iy * x[10], self._iz * x[11] + h)
+        s = self._S[:, 0].tolist()
+        P = self._P[:, 0].tolist()
+        sp = P[P_SPIN:P_SPIN + 4]
+        w = s[W:W + 4]
+        h = P[P_IR] * (sp[0] * w[0] + sp[1] * w[1] + sp[2] * w[2] + sp[3] * w[3])
+        return (P[P_I] * s[X + 9], P[P_I + 1] * s[X + 10], P[P_I + 2] * s[X + 11] + h)
+
+
+def initial_state(params: VehicleParams, ground: bool, pos_ned_m: Sequence[float] = (0.0, 0.0, 0.0),
+                  yaw_rad: float = 0.0, *, euler_rad: Sequence[float] | None = None,
+                  vel_ned_m_s: Sequence[float] = (0.0, 0.0, 0.0), rates_frd_rad_s: Sequence[float] = (0.0, 0.0, 0.0),
+                  rotor_speeds_rad_s: Sequence[float] | None = None) -> tuple[list, list, bool]:
+    """(x, rotor speeds, on the ground) of a start, as :meth:`Quadrotor.reset` describes it."""
+    n, e, d = (float(v) for v in pos_ned_m)
+    eul = (0.0, 0.0, float(yaw_rad)) if euler_rad is None else tuple(float(v) for v in euler_rad)
+    vel = tuple(float(v) for v in vel_ned_m_s)
+    rates = tuple(float(v) for v in rates_frd_rad_s)
+    vals = (n, e, d) + eul + vel + rates
+    if len(vals) != 12 or not all(math.isfinite(v) for v in vals):
+        raise ValueError(f"initial state must be finite 3-vectors: pos {tuple(pos_ned_m)}, euler {eul}, "
+                         f"vel {vel}, rates {rates}")
+    if abs(eul[1]) > THETA_LIMIT_RAD:
+        raise ValueError(f"initial pitch {eul[1]!r} rad is beyond the model's limit (|theta| < 89 deg)")
+    on_ground = ground and d >= 0.0
+    if on_ground:
+        x = [n, e, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, _wrap(eul[2]), 0.0, 0.0, 0.0]
+    else:
+        x = [n, e, d, *vel, eul[0], eul[1], _wrap(eul[2]), *rates]
+    lo, hi = params.rotor_speed_min_rad_s, params.rotor_speed_max_rad_s
+    if rotor_speeds_rad_s is None:
+        omega = [_clip(0.0 if on_ground else params.hover_rotor_speed_rad_s, lo, hi)] * 4
+    else:
+        ws = [float(w) for w in rotor_speeds_rad_s]
+        if len(ws) != 4 or not all(math.isfinite(w) for w in ws):
+            raise ValueError(f"rotor_speeds_rad_s must be 4 finite speeds, got {rotor_speeds_rad_s!r}")
+        omega = [_clip(w, lo, hi) for w in ws]
+    return x, omega, on_ground
+
+
+class BatchedQuadrotor:
+    """N vehicles' plants in the arrays of :func:`plant_step` (free flight, RK4), one
+    column each, per-vehicle parameters: column i steps as ``Quadrotor(params[i])`` does,
+    to the bit. A vehicle that flips past 89° pitch or goes non-finite is stopped there
+    (``alive`` cleared, ``diverged_at_s`` set; the single plant raises instead).
+
+    :meth:`set_commands` takes the motor commands (4, N) held from then on (the emulated
+    PX4's output, held between inner-loop instants); :meth:`step` advances ``dt_s`` in the
+    given wind (3, N). ``x`` (12, N), ``omega`` (4, N), ``on_ground`` and ``alive`` are
+    views of the kernel's arrays."""
+
+    def __init__(self, params: Sequence[VehicleParams], dt_s: float = 0.001,
+                 pos_ned_m: np.ndarray | Sequence[Sequence[float]] | None = None,
+                 yaw_rad: np.ndarray | Sequence[float] | float = 0.0,
+                 ground: bool | Sequence[bool] = True, rotor_reaction_torque: bool = True,
+                 backend: str | None = None):
+        params = list(params)
+        n = len(params)
+        if n < 1:
+            raise ValueError("a batch needs at least one vehicle")
+        self.n = n
+        self.params = params
+        self.dt_s = float(dt_s)
+        self.ground = np.broadcast_to(np.asarray(ground, dtype=bool), (n,)).copy()
+        self._P = np.stack([plant_parameters(p, dt_s, "rk4", rotor_reaction_torque) for p in params], axis=1)
+        self._S = np.zeros((S_ROWS, n))
+        self._F = np.zeros((F_ROWS, n), dtype=np.int64)
+        self._IN = np.zeros((IN_ROWS, n))
+        self._step = jit.select(plant_step, backend)
+        self._wrench_k = jit.select(plant_wrench, backend)
+        self._wrench = np.zeros((4, n))
+        self.x = self._S[X:X + 12]
+        self.omega = self._S[W:W + 4]
+        self.reset(np.zeros((n, 3)) if pos_ned_m is None else pos_ned_m, yaw_rad)
+
+    def reset(self, pos_ned_m, yaw_rad) -> None:
+        """As ``Quadrotor.reset(pos, yaw)`` for each vehicle."""
+        n = self.n
+        pos = np.array(pos_ned_m, dtype=float).reshape(n, 3)
+        yaw = np.broadcast_to(np.asarray(yaw_rad, dtype=float), (n,))
+        S, F = self._S, self._F
+        S[:] = 0.0
+        F[:] = 0
+        for i in range(n):
+            x, omega, og = initial_state(self.params[i], bool(self.ground[i]), pos[i].tolist(), float(yaw[i]))
+            S[X:X + 12, i] = x
+            S[W:W + 4, i] = omega
+            S[W_CMD:W_CMD + 4, i] = omega
+            F[F_ON_GROUND, i] = og
+        F[F_ALIVE] = 1
+        F[F_GROUND] = self.ground
+        F[F_FREEZE] = 1
+        self._IN[:] = 0.0
+        self.t_s = 0.0
+        self.steps = 0
+        self.diverged_at_s = np.full(n, np.nan)
+
+    @property
+    def on_ground(self) -> np.ndarray:
+        return self._F[F_ON_GROUND] != 0
+
+    @property
+    def alive(self) -> np.ndarray:
+        """False once a vehicle has flipped past 89° pitch or gone non-finite (then frozen)."""
+        return self._F[F_ALIVE] != 0
+
+    @alive.setter
+    def alive(self, value) -> None:
+        self._F[F_ALIVE] = np.asarray(value, dtype=bool)
+
+    @property
+    def bad_commands(self) -> np.ndarray:
+        return self._F[F_BAD_COMMANDS].copy()
+
+    @property
+    def u(self) -> np.ndarray:
+        return self._S[U:U + 4]
+
+    # ------------------------------------------------------------------------------
+    def set_commands(self, u: np.ndarray) -> None:
+        """Motor commands u_i ∈ [0, 1], (4, N) in PX4's order, held over the following steps
+        (a non-finite one is rejected and the previous one held, counted at each step)."""
+        self._IN[IN_U:IN_U + 4] = u
+
+    def step(self, wind_ned_m_s: np.ndarray) -> None:
+        """Advance ``dt_s`` in the wind (3, N) [m/s], the held commands."""
+        self._IN[IN_WIND:IN_WIND + 3] = wind_ned_m_s
+        left = self._step(self._S, self._F, self._P, self._IN)
+        self.steps += 1
+        self.t_s = self.steps * self.dt_s
+        if left:
+            newly = self._F[F_STATUS] != STATUS_OK
+            self.diverged_at_s[newly] = self.t_s
+            self._F[F_STATUS] = STATUS_OK
+
+    def wrench(self) -> np.ndarray:
+        """(4, N): rotor thrust T [N] and torques (τx, τy, τz) [N m] at the rotor speeds now."""
+        self._wrench_k(self._S, self._P, self._wrench)
+        return self._wrench

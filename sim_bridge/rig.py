@@ -16,6 +16,10 @@ the tilt cone's edge is a stiff, damped stop (a rubber ring: ``stop_frequency_hz
 (pivot − R r); the accelerometer reads what it would on the stand: the CoM's acceleration
 minus gravity, the stand carrying the weight. There is no ground contact on the stand.
 
+The stand is a branch of the plant's one derivative (sim_bridge.dynamics._derivative, its
+rotors, motors, drag, kinematics and RK4 are the free vehicle's); this module holds its
+configuration and the owner that sets it up.
+
 Config: ``configs/rigs/NAME.yaml`` (RIG_SCHEMA below), checked like every config (file,
 key, allowed range).
 """
@@ -25,12 +29,13 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Sequence
 
+from companion import jit
 from companion.config import ConfigError, Field, Schema, load_yaml, resolve_config_path
-from companion.frames import Vec3, rotation_matrix
+from companion.frames import Vec3
 from companion.vehicle import VehicleParams
 
+from . import dynamics as _d
 from .dynamics import Quadrotor
 
 RIG_SCHEMA = Schema({
@@ -91,116 +96,48 @@ class RigQuadrotor(Quadrotor):
     the pivot; same interface (``step``, ``state``, ``specific_force_frd_m_s2`` ...)."""
 
     def __init__(self, params: VehicleParams, rig: RigConfig, dt_s: float = 0.001, integrator: str = "rk4",
-                 yaw_rad: float = 0.0, rotor_reaction_torque: bool = True):
+                 yaw_rad: float = 0.0, rotor_reaction_torque: bool = True, backend: str | None = None):
         self.rig = rig
-        self._l = float(rig.pivot_below_com_m)
-        self._pivot = tuple(float(v) for v in rig.pivot_ned_m)
-        super().__init__(params, dt_s, integrator, pos_ned_m=self._com_from_attitude(0.0, 0.0, yaw_rad),
-                         yaw_rad=yaw_rad, rotor_reaction_torque=rotor_reaction_torque)
-        m, l = self._m, self._l
-        # parallel axes about the pivot (the pivot on body z: Izz unchanged)
-        self._ix += m * l * l
-        self._iy += m * l * l
-        self._cos_tilt_max = math.cos(rig.tilt_max_rad)
-        w = 2.0 * math.pi * rig.stop_frequency_hz
-        i_tilt = min(self._ix, self._iy)
-        self._k_stop = i_tilt * w * w
-        self._c_stop = 2.0 * rig.stop_damping_ratio * math.sqrt(self._k_stop * i_tilt)
-        self._accel_world: Vec3 = (0.0, 0.0, 0.0)
+        self._com = jit.select(_d._rig_com, backend)
+        super().__init__(params, dt_s, integrator, yaw_rad=yaw_rad, rotor_reaction_torque=rotor_reaction_torque,
+                         ground=False, backend=backend)
 
-    def _com_from_attitude(self, phi: float, theta: float, psi: float, rates: Sequence[float] | None = None):
-        """CoM = pivot − R·(0, 0, l)… the pivot is l below the CoM: CoM = pivot − l·R e_z."""
-        rm = rotation_matrix(phi, theta, psi)
-        l = self._l
-        pn, pe, pd = self._pivot
-        pos = (pn - l * rm[0][2], pe - l * rm[1][2], pd - l * rm[2][2])
-        if rates is None:
-            return pos
-        p, q, r = rates
-        # v = −l · R (ω × e_z) = −l · R (q, −p, 0)
-        vel = (-l * (rm[0][0] * q - rm[0][1] * p), -l * (rm[1][0] * q - rm[1][1] * p), -l * (rm[2][0] * q - rm[2][1] * p))
-        return pos, vel
-
-    def reset(self, pos_ned_m=(0.0, 0.0, 0.0), yaw_rad: float = 0.0, **kw) -> None:
-        """On the stand, level, at rest, rotors stopped (``pos_ned_m`` is ignored: the pivot
-        decides where the vehicle is)."""
-        kw.pop("vel_ned_m_s", None)
-        euler = kw.pop("euler_rad", None) or (0.0, 0.0, yaw_rad)
-        rates = kw.pop("rates_frd_rad_s", (0.0, 0.0, 0.0))
-        pos, vel = self._com_from_attitude(*euler, rates)
-        rotor = kw.pop("rotor_speeds_rad_s", None)
-        super().reset((pos[0], pos[1], -1.0), yaw_rad, euler_rad=euler, vel_ned_m_s=vel, rates_frd_rad_s=rates,
-                      rotor_speeds_rad_s=rotor if rotor is not None else (0.0, 0.0, 0.0, 0.0), **kw)
-        self._x[0:6] = [*pos, *vel]
-        self._on_ground = False
-        self._accel_world = (0.0, 0.0, 0.0)
-
-    def _deriv(self, x, thrust, tx, ty, tz, h, wind, fe, me):
-        _, _, _, vn, ve, vd, phi, th, psi, p, q, r = x
-        sf, cf = math.sin(phi), math.cos(phi)
-        st, ct = math.sin(th), math.cos(th)
-        l, m, g = self._l, self._m, self._g
-        rm = rotation_matrix(phi, th, psi)
-        # drag at the CoM (world), external force, gravity → body, moment arm r = (0, 0, −l)
-        an, ae, ad = vn - wind[0], ve - wind[1], vd - wind[2]
-        c1, c2 = self._c1, self._c2
-        fn = -(c1[0] + c2[0] * abs(an)) * an + fe[0]
-        fe_ = -(c1[1] + c2[1] * abs(ae)) * ae + fe[1]
-        fd = m * g - (c1[2] + c2[2] * abs(ad)) * ad + fe[2]
-        fbx = rm[0][0] * fn + rm[1][0] * fe_ + rm[2][0] * fd
-        fby = rm[0][1] * fn + rm[1][1] * fe_ + rm[2][1] * fd
-        # r × F with r = (0, 0, −l): (l F_y, −l F_x, 0)
-        mx, my = l * fby, -l * fbx
-        # joint friction
+    def _plant_column(self, params: VehicleParams, dt_s: float, integrator: str, rotor_reaction_torque: bool):
+        c = super()._plant_column(params, dt_s, integrator, rotor_reaction_torque)
         rig = self.rig
-        eps = rig.coulomb_smoothing_rad_s
-        fr = [-(rig.viscous_friction_n_m_s * w + rig.coulomb_friction_n_m * math.tanh(w / eps)) for w in (p, q, r)]
-        # tilt stop: body z against world down, the cone's edge a stiff damped spring
-        cos_tilt = cf * ct
-        sx = sy = 0.0
-        if cos_tilt < self._cos_tilt_max:
-            gb_x, gb_y = -st, sf * ct                  # world down in body (x, y)
-            norm = math.hypot(gb_x, gb_y)
-            if norm > 1e-9:
-                ax, ay = -gb_y / norm, gb_x / norm     # unit axis that tilts body z back toward down
-                over = math.acos(max(-1.0, min(1.0, cos_tilt))) - rig.tilt_max_rad
-                rate_out = -(p * ax + q * ay)          # rate of tilting further out
-                k = self._k_stop * over + self._c_stop * max(0.0, rate_out)
-                sx, sy = k * ax, k * ay
-        ix, iy, iz = self._ix, self._iy, self._iz
-        cr = self._cr
-        dp = ((iy - iz) * q * r - q * h + tx - cr[0] * p + me[0] + mx + fr[0] + sx) / ix
-        dq = ((iz - ix) * r * p + p * h + ty - cr[1] * q + me[1] + my + fr[1] + sy) / iy
-        dr = ((ix - iy) * p * q + tz - cr[2] * r + me[2] + fr[2]) / iz
-        qs = q * sf + r * cf
-        return (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, p + st / ct * qs, q * cf - r * sf, qs / ct, dp, dq, dr)
+        m, l = params.mass_kg, float(rig.pivot_below_com_m)
+        c[_d.P_RIG] = 1.0
+        c[_d.P_RIG_L] = l
+        c[_d.P_RIG_PIVOT:_d.P_RIG_PIVOT + 3] = rig.pivot_ned_m
+        # parallel axes about the pivot (the pivot on body z: Izz unchanged)
+        ix = c[_d.P_I] + m * l * l
+        iy = c[_d.P_I + 1] + m * l * l
+        c[_d.P_I], c[_d.P_I + 1] = ix, iy
+        c[_d.P_RIG_TILT_MAX] = rig.tilt_max_rad
+        c[_d.P_RIG_COS_TILT_MAX] = math.cos(rig.tilt_max_rad)
+        c[_d.P_RIG_VISC] = rig.viscous_friction_n_m_s
+        c[_d.P_RIG_COULOMB] = rig.coulomb_friction_n_m
+        c[_d.P_RIG_EPS] = rig.coulomb_smoothing_rad_s
+        w = 2.0 * math.pi * rig.stop_frequency_hz
+        i_tilt = min(ix, iy)
+        k_stop = i_tilt * w * w
+        c[_d.P_RIG_K_STOP] = k_stop
+        c[_d.P_RIG_C_STOP] = 2.0 * rig.stop_damping_ratio * math.sqrt(k_stop * i_tilt)
+        return c
 
-    def step(self, motor_commands, wind_ned_m_s: Vec3 = (0.0, 0.0, 0.0),
-             ext_force_ned_n: Vec3 = (0.0, 0.0, 0.0), ext_torque_frd_nm: Vec3 = (0.0, 0.0, 0.0)):
-        v0 = tuple(self._x[3:6])
-        self._on_ground = False
-        super().step(motor_commands, wind_ned_m_s, ext_force_ned_n, ext_torque_frd_nm)
-        x = self._x
-        pos, vel = self._com_from_attitude(x[6], x[7], x[8], (x[9], x[10], x[11]))
-        x[0:6] = [*pos, *vel]
-        self._on_ground = False
-        dt = self.dt_s
-        self._accel_world = ((vel[0] - v0[0]) / dt, (vel[1] - v0[1]) / dt, (vel[2] - v0[2]) / dt)
-        self._state = None
-        self._sf = None
-        return self.state
-
-    @property
-    def specific_force_frd_m_s2(self) -> Vec3:
-        """(a_CoM − g) in FRD: the stand carries the weight."""
-        if self._sf is None:
-            x = self._x
-            rm = rotation_matrix(x[6], x[7], x[8])
-            a = self._accel_world
-            f = (a[0], a[1], a[2] - self._g)
-            self._sf = tuple(rm[0][i] * f[0] + rm[1][i] * f[1] + rm[2][i] * f[2] for i in range(3))
-        return self._sf
+    def reset(self, pos_ned_m=(0.0, 0.0, 0.0), yaw_rad: float = 0.0, *, euler_rad=None,
+              vel_ned_m_s=None, rates_frd_rad_s=(0.0, 0.0, 0.0), rotor_speeds_rad_s=None) -> None:
+        """On the stand, at rest, rotors stopped, level unless ``euler_rad`` says otherwise
+        (``pos_ned_m`` and ``vel_ned_m_s`` are ignored: the pivot and the attitude decide
+        where the vehicle is)."""
+        euler = tuple(euler_rad) if euler_rad else (0.0, 0.0, yaw_rad)
+        x, omega, _ = _d.initial_state(self.params, False, (0.0, 0.0, -1.0), yaw_rad, euler_rad=euler,
+                                       rates_frd_rad_s=rates_frd_rad_s,
+                                       rotor_speeds_rad_s=rotor_speeds_rad_s if rotor_speeds_rad_s is not None
+                                       else (0.0, 0.0, 0.0, 0.0))
+        x[0:6] = self._com(self._P, 0, float(euler[0]), float(euler[1]), float(euler[2]), *x[9:12])
+        self._load(x, omega, False)
 
     def tilt_rad(self) -> float:
-        x = self._x
-        return math.acos(max(-1.0, min(1.0, math.cos(x[6]) * math.cos(x[7]))))
+        phi, th = self._S[_d.X + 6:_d.X + 8, 0].tolist()
+        return math.acos(max(-1.0, min(1.0, math.cos(phi) * math.cos(th))))

@@ -141,7 +141,7 @@ class SimulatedVehicle:
         """:meth:`physics_step` on the plant's raw state, building no state object (the
         same wind sample and the same plant step: the same numbers)."""
         plant = self.plant
-        x = plant._x
+        x = plant.position_velocity()
         w = self.wind_ned_m_s
         ax, ay, az = x[3] - w[0], x[4] - w[1], x[5] - w[2]
         self.wind_ned_m_s = self.wind.sample(plant.t_s, (x[0], x[1], x[2]), math.sqrt(ax * ax + ay * ay + az * az))
@@ -153,8 +153,6 @@ class SimulatedVehicle:
         plant = self.plant
         spi = self.steps_per_inner
         meas = self.measurement
-        fast = type(plant).step is Quadrotor.step     # the rig's plant has its own step
-        st = None if fast else plant.state
         for _ in range(n_cycles):
             for i in range(self.steps_per_cycle):
                 if i % spi == 0:
@@ -163,10 +161,7 @@ class SimulatedVehicle:
                     self.motor_commands = self._commands(setpoint, meas)
                     if i == 0:
                         self.cycle_motor_commands = self.motor_commands
-                if fast:
-                    self._physics_step_fast(self.motor_commands)
-                else:
-                    st = self.physics_step(self.motor_commands, st)
+                self._physics_step_fast(self.motor_commands)
             meas = self._measure()
             self.cycles += 1
         self.measurement = meas
