@@ -1,6 +1,6 @@
 """How closely the batched simulator agrees with the single-vehicle runs over whole flights.
 
-    .venv/bin/python benchmarks/batched_agreement.py [--duration 100] [--backend numba numpy]
+    .venv/bin/python benchmarks/batched_agreement.py [--duration 100] [--backend compiled interpreted]
 
 Flies nominal, Case C and Case A (seed 7, the paper gains) from the ground, and nominal
 (paper gains) and Case B airborne, in one batch each, and each again through
@@ -23,7 +23,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from companion.control.ndi_ftsmc import NdiFtsmc, make_ndi_ftsmc
-from sim_bridge.batch import BatchedSimulation, numba_available
+from sim_bridge.batch import BatchedSimulation
 from sim_bridge.runner import mse_table, run_closed_loop
 from sim_bridge.scenario import load_scenario
 
@@ -54,10 +54,11 @@ def compare(scenarios, gains, backend: str, observer: str) -> None:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--duration", type=float, default=100.0)
-    ap.add_argument("--backend", nargs="+", default=None, choices=("numba", "numpy"))
+    ap.add_argument("--backend", nargs="+", default=["compiled"], choices=("compiled", "interpreted"),
+                    help="the plant's, wind's and sensors' kernels (companion.jit)")
     ap.add_argument("--observer", nargs="+", default=["none", "mlnn"], choices=("none", "mlnn", "slnn"))
     a = ap.parse_args()
-    backends = a.backend or (["numba"] if numba_available() else []) + ["numpy"]
+    backends = a.backend
     ground = [load_scenario(n).with_duration(a.duration) for n in ("nominal", "case_c", "case_a")]
     ground[2] = ground[2].with_seed(7)
     airborne = [load_scenario(n).with_duration(a.duration).with_start("airborne") for n in ("nominal", "case_b")]

@@ -2,7 +2,7 @@
 against rotorpy's batched simulator at the same N, in the same run.
 
     .venv/bin/python benchmarks/batched_sim.py [--n 1 64 256 1024] [--repeat 3]
-        [--ours numba/none numba/mlnn numpy/none] [--no-rotorpy]
+        [--ours none mlnn] [--no-rotorpy]
 
 Ours (sim_bridge.batch.BatchedSimulation): N vehicles of Case C (15 % heavier plant, 8 m/s
 wind with Dryden gusts, gyro and z noise), one seed each, started in the air (the paper's
@@ -10,9 +10,10 @@ set-up, so that every step integrates; on the ground the plant skips RK4), 1 kHz
 physics, the NDI-FTSMC at 250 Hz with the mixer's desaturation, flying on the measured
 attitude and gyro (``/none``) or on the batched MLNN observer (``/mlnn``, the paper's
 scheme, each vehicle adapting its own network). A vehicle-step is one physics step of one
-vehicle, controller (and observer) included at its rate. The plant's step compiled
-(``numba``, a core dependency) or as numpy array operations (``numpy``); the
-controller, observer, wind and sensors are numpy in both.
+vehicle, controller (and observer) included at its rate. The plant, wind and sensors are
+the compiled kernels (sim_bridge.dynamics, wind, sensors; numba); the controller and
+observer are the batched numpy ones. "plant alone": BatchedQuadrotor.step on its own (hover
+commands, 8 m/s wind), the same N.
 
 rotorpy (PyPI ``rotorpy``, ``pip install .[bench]``): ``rotorpy.simulate.simulate_batch``
 with ``BatchedMultirotor`` (its RK4, ``integrator="rk4"``, motor speeds commanded),
@@ -38,7 +39,8 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from sim_bridge.batch import BatchedSimulation, numba_available
+from sim_bridge.batch import BatchedSimulation
+from sim_bridge.dynamics import BatchedQuadrotor
 
 from bench_util import best, cpu_model
 from sim_bridge.scenario import load_scenario
@@ -52,7 +54,7 @@ def load() -> str:
     return " ".join(f"{v:.2f}" for v in os.getloadavg())
 
 
-def ours(n: int, seconds: float, repeat: int, plant: str, observer: str = "none") -> tuple[float, float, int]:
+def ours(n: int, seconds: float, repeat: int, observer: str = "none") -> tuple[float, float, int]:
     """(vehicle-steps/s wall, per CPU second, steps) of our batched closed loop."""
     sc = load_scenario("case_c").with_start("airborne").with_duration(seconds)
     scenarios = [sc.with_seed(2024 + i) for i in range(n)]
@@ -69,8 +71,31 @@ def ours(n: int, seconds: float, repeat: int, plant: str, observer: str = "none"
     steps = round(seconds * sc.physics_rate_hz)
     walls, cpus = [], []
     for _ in range(repeat):
-        backend, _, trig = plant.partition("+")
-        sims.append(BatchedSimulation(scenarios, "default", backend=backend, trig=trig or "numpy", observer=observer))
+        sims.append(BatchedSimulation(scenarios, "default", observer=observer))
+        w, c = best(run, 1)
+        walls.append(w)
+        cpus.append(c)
+    return n * steps / min(walls), n * steps / min(cpus), steps
+
+
+def plant_alone(n: int, seconds: float, repeat: int) -> tuple[float, float, int]:
+    """(vehicle-steps/s wall, per CPU second, steps) of BatchedQuadrotor.step alone."""
+    sc = load_scenario("case_c").with_start("airborne")
+    nominal = sc.nominal_vehicle()
+    params = [sc.with_seed(2024 + i).plant_params(nominal) for i in range(n)]
+    steps = round(seconds * sc.physics_rate_hz)
+    wind = np.zeros((3, n))
+    wind[0] = 8.0
+
+    def run():
+        for _ in range(steps):
+            plant.step(wind)
+
+    walls, cpus = [], []
+    for _ in range(repeat):
+        plant = BatchedQuadrotor(params, 1.0 / sc.physics_rate_hz, pos_ned_m=[(0.0, 0.0, -2.0)] * n, ground=False)
+        plant.set_commands(np.array([[p.hover_thrust_normalised] * 4 for p in params]).T)
+        plant.step(wind)          # compiled (or loaded from numba's cache) outside the timing
         w, c = best(run, 1)
         walls.append(w)
         cpus.append(c)
@@ -136,47 +161,33 @@ def main() -> int:
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--seconds", type=float, default=None,
                     help="simulated seconds per run (default 2 s below N = 256, else 1 s)")
-    ap.add_argument("--ours", nargs="+", default=None,
-                    help="our configurations PLANT/OBSERVER, PLANT one of numba, numpy, numpy+torch (the numpy "
-                         "plant with torch's sin/cos), OBSERVER one of none (the controller on the measured "
-                         "attitude and gyro), mlnn, slnn; default numba/none numba/mlnn numpy/none (numba where "
-                         "installed)")
+    ap.add_argument("--ours", nargs="+", default=["none", "mlnn"], choices=("none", "mlnn", "slnn"),
+                    help="our configurations: the observer, none (the controller on the measured attitude and "
+                         "gyro), mlnn or slnn")
     ap.add_argument("--no-rotorpy", action="store_true")
     ap.add_argument("--torch-threads", type=int, default=1)
     a = ap.parse_args()
-    fast = "numba" if numba_available() else "numpy"
-    configs = a.ours or [f"{fast}/none", f"{fast}/mlnn"] + (["numpy/none"] if fast == "numba" else [])
-    for c in configs:
-        plant, _, observer = c.partition("/")
-        if plant not in ("numba", "numpy", "numpy+torch") or observer not in ("none", "mlnn", "slnn"):
-            raise SystemExit(f"--ours {c!r}: PLANT/OBSERVER, PLANT numba|numpy|numpy+torch, OBSERVER none|mlnn|slnn")
-    plants = [c.partition("/")[0] for c in configs]
-    if "numba" in plants and not numba_available():
-        raise SystemExit("numba not installed (a core dependency): pip install .")
+    configs = a.ours
     try:
         import torch
 
         torch.set_num_threads(a.torch_threads)
     except ImportError:
-        if "numpy+torch" in plants:
-            raise SystemExit("torch not installed: pip install '.[train]'") from None
-    if "numba" in plants:
-        from sim_bridge.batch_numba import warm_up
-
-        warm_up()   # compile (or load numba's cache) before anything is timed
+        pass
     print(f"machine: {machine()}; load average before: {load()}")
     print("ours: Case C airborne, 1 kHz RK4, NDI-FTSMC 250 Hz (on the measurements: /none, on the MLNN observer:"
           " /mlnn), wind + Dryden gusts + noise, one seed per vehicle")
     print("rotorpy 3.0: simulate_batch, BatchedMultirotor RK4, BatchedSE3Control every 0.01 s step, hover, no wind")
     print("vehicle-steps/s, best of", a.repeat, "runs: wall [per CPU second]; ratio = ours / rotorpy (wall)")
-    head = "".join(f"{'ours ' + c:>26}" for c in configs) + f"{'rotorpy':>26}" + "".join(
+    head = f"{'plant alone':>26}" + "".join(f"{'ours ' + c:>26}" for c in configs) + f"{'rotorpy':>26}" + "".join(
         f"{'ratio ' + c:>20}" for c in configs)
     print(f"{'N':>6}{head}")
     for n in a.n:
         secs = a.seconds if a.seconds is not None else (2.0 if n < 256 else 1.0)
-        cols = [ours(n, secs, a.repeat, *c.split("/"))[:2] for c in configs]
+        alone = plant_alone(n, secs, a.repeat)
+        cols = [ours(n, secs, a.repeat, c)[:2] for c in configs]
         rp = None if a.no_rotorpy else rotorpy_rate(n, secs, a.repeat)
-        line = "".join(f"{w:>14.3g} [{c:>9.3g}]" for w, c in cols)
+        line = f"{alone[0]:>14.3g} [{alone[1]:>9.3g}]" + "".join(f"{w:>14.3g} [{c:>9.3g}]" for w, c in cols)
         line += f"{rp[0]:>14.3g} [{rp[1]:>9.3g}]" if rp else f"{'-':>26}"
         line += "".join((f"{w / rp[0]:>19.1f}x" if rp else f"{'-':>20}") for w, _ in cols)
         print(f"{n:>6}{line}", flush=True)

@@ -654,16 +654,27 @@ class BatchedQuadrotor:
         self.omega = self._S[W:W + 4]
         self.reset(np.zeros((n, 3)) if pos_ned_m is None else pos_ned_m, yaw_rad)
 
-    def reset(self, pos_ned_m, yaw_rad) -> None:
-        """As ``Quadrotor.reset(pos, yaw)`` for each vehicle."""
+    def reset(self, pos_ned_m, yaw_rad=0.0, *, euler_rad=None, vel_ned_m_s=None, rates_frd_rad_s=None,
+              rotor_speeds_rad_s=None) -> None:
+        """As ``Quadrotor.reset`` for each vehicle: ``pos_ned_m`` (N, 3), ``yaw_rad`` one or
+        (N,); the keyword-only arguments one row per vehicle ((N, 3), rotor speeds (N, 4)),
+        a row of None for that vehicle's default."""
         n = self.n
         pos = np.array(pos_ned_m, dtype=float).reshape(n, 3)
         yaw = np.broadcast_to(np.asarray(yaw_rad, dtype=float), (n,))
+
+        def row(v, i, default):
+            return default if v is None or v[i] is None else v[i]
+
         S, F = self._S, self._F
         S[:] = 0.0
         F[:] = 0
         for i in range(n):
-            x, omega, og = initial_state(self.params[i], bool(self.ground[i]), pos[i].tolist(), float(yaw[i]))
+            x, omega, og = initial_state(self.params[i], bool(self.ground[i]), pos[i].tolist(), float(yaw[i]),
+                                         euler_rad=row(euler_rad, i, None),
+                                         vel_ned_m_s=row(vel_ned_m_s, i, (0.0, 0.0, 0.0)),
+                                         rates_frd_rad_s=row(rates_frd_rad_s, i, (0.0, 0.0, 0.0)),
+                                         rotor_speeds_rad_s=row(rotor_speeds_rad_s, i, None))
             S[X:X + 12, i] = x
             S[W:W + 4, i] = omega
             S[W_CMD:W_CMD + 4, i] = omega

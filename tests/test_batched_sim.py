@@ -4,20 +4,15 @@ single-vehicle code it vectorises, per piece and per step, then over whole fligh
 Tolerances, and why:
 
 * the mixer (arithmetic only): bit for bit;
-* one plant step, one controller cycle, 80 observer steps (estimates and the adapted
-  weights), the wind and the sensors: |Δ| ≤ 1e-12 (absolute, on
-  states of order 1-10 and commands in [0, 1]), i.e. ~1e-13 relative. The batch does the
-  scalar code's floating-point operations in the same order; what may differ is numpy's
-  transcendental functions (sin, cos, tan, asin, atan2, pow, exp) against libm's, a few ulp
-  at most; with ``trig="torch"`` the plant's sin/cos are torch's (SLEEF, ≤ 1 ulp); the
-  compiled plant (``backend="numba"``) uses libm without fast-math, as the scalar plant; the
-  observer's networks are multiplied batched (np.matmul), their sums in another order;
-* the Dryden gusts: ≤ 1e-10 m/s. The exact discretisation's process noise
-  Q = P∞ − Φ P∞ Φᵀ is a difference of numbers ~0.25 that is ~1e-10 at the 100 Hz update
-  (V Δt / L ~ 1e-3), so the scalar code itself keeps only ~7 digits of Q's Cholesky factor,
-  and a 1-ulp difference of numpy's exp against libm's moves the gust by up to 1e-11 m/s
-  (measured over 3 s). The same amplification is in the scalar code's own rounding: this
-  is the precision the gust model has, not a difference of the models;
+* the plant, the wind (Dryden gusts included) and the sensors: to the bit. They are one
+  kernel each (sim_bridge.dynamics / wind / sensors), the single vehicle its N = 1 run, each
+  vehicle's random numbers from its own stream in the same order;
+* one controller cycle, 80 observer steps (estimates and the adapted weights):
+  |Δ| ≤ 1e-12 (absolute, on states of order 1-10 and commands in [0, 1]), i.e. ~1e-13
+  relative. The batch does the scalar code's floating-point operations in the same order;
+  what may differ is numpy's transcendental functions (tan, asin, atan2, pow, exp) against
+  libm's, a few ulp at most; the observer's networks are multiplied batched (np.matmul),
+  their sums in another order;
 * a whole flight (10 s of the nominal scenario with the take-off from the ground, Case A
   and Case C with their perturbed plant, wind, Dryden gusts and noise, two gain sets; and
   2 s of the paper's airborne start; 2-3 s on the batched MLNN and single-layer observers): position ≤ 1e-7 m, attitude ≤ 1e-7 rad, body rates
@@ -48,32 +43,18 @@ from companion.estimation.observer_batch import BatchedNNObserver
 from companion.messages import Measurement, TrajectoryPoint
 from companion.mixer import Mixer, motor_commands_batch
 from companion.vehicle import load_vehicle
-from sim_bridge.batch import (
-    BatchedQuadrotor,
-    BatchedSensors,
-    BatchedSimulation,
-    BatchedWind,
-    numba_available,
-)
-from sim_bridge.dynamics import PlantDivergedError, Quadrotor
+from sim_bridge.batch import BatchedSimulation
+from sim_bridge.dynamics import BatchedQuadrotor, PlantDivergedError, Quadrotor
+from sim_bridge.sensors import BatchedSensors
+from sim_bridge.wind import BatchedWind
 from sim_bridge.runner import mse_table, run_closed_loop
 from sim_bridge.scenario import load_scenario
 
 STEP_TOL = 1e-12          # one step / one cycle, absolute
-GUST_TOL_M_S = 1e-10      # the gusts: see the module doc (measured 1e-11 over 3 s)
 FLIGHT_TOL_POS_M = 1e-7
 FLIGHT_TOL_ANG_RAD = 1e-7
 FLIGHT_TOL_RATE_RAD_S = 1e-5
 FLIGHT_S = 10.0
-
-try:
-    import torch  # noqa: F401
-    TRIGS = ("numpy", "torch")
-except ImportError:   # the dev extra installs torch; without it only numpy's trig is tested
-    TRIGS = ("numpy",)
-#: the plant's implementations: (backend, trig); the dev extra installs numba and torch
-PLANTS = [("numpy", t) for t in TRIGS] + ([("numba", "numpy")] if numba_available() else [])
-
 
 @pytest.fixture(scope="module")
 def f450():
@@ -93,7 +74,7 @@ def test_batched_mixer_is_the_scalar_mixer_bit_for_bit(f450):
     assert np.array_equal(u, ref)
 
 
-# --- one plant step ---------------------------------------------------------------------------
+# --- plant, wind and sensors: one kernel, N columns -------------------------------------------
 def _plant_cases(f450):
     """Vehicles in the air (tilted, turning, rotors off hover), one resting on the ground, one
     lifting off, one touching down; perturbed and nominal parameters."""
@@ -113,51 +94,61 @@ def _plant_cases(f450):
     return cases
 
 
-def _scalar_plant(c):
-    q = Quadrotor(c["params"], dt_s=0.001)
-    if "euler" in c:
-        q.reset(c["pos"], euler_rad=c["euler"], vel_ned_m_s=c["vel"], rates_frd_rad_s=c["rates"],
-                rotor_speeds_rad_s=c.get("omega"))
-    else:
-        q.reset(c["pos"], rotor_speeds_rad_s=c.get("omega"))
-    return q
-
-
 def _state_of(q: Quadrotor) -> np.ndarray:
     s = q.state
     return np.array([*s.pos_ned_m, *s.vel_ned_m_s, *s.euler_rad, *s.rates_frd_rad_s])
 
 
-@pytest.mark.parametrize(("backend", "trig"), PLANTS)
-def test_one_plant_step_agrees_with_the_scalar_plant(f450, backend, trig):
+@pytest.mark.parametrize("backend", ["compiled", "interpreted"])
+def test_row_i_of_a_batch_of_plants_is_the_single_plant_to_the_bit(f450, backend):
+    """Quadrotor is the kernel at N = 1: each column of the batch steps as it does, in the
+    air, at rest, lifting off and touching down; compiled and interpreted alike."""
     cases = _plant_cases(f450)
-    scalars = [_scalar_plant(c) for c in cases]
-    batch = BatchedQuadrotor([c["params"] for c in cases], 0.001, pos_ned_m=[c["pos"] for c in cases], trig=trig,
+    scalars = []
+    for c in cases:
+        q = Quadrotor(c["params"], dt_s=0.001, backend=backend)
+        q.reset(c["pos"], euler_rad=c.get("euler"), vel_ned_m_s=c.get("vel", (0.0, 0.0, 0.0)),
+                rates_frd_rad_s=c.get("rates", (0.0, 0.0, 0.0)), rotor_speeds_rad_s=c.get("omega"))
+        scalars.append(q)
+    batch = BatchedQuadrotor([c["params"] for c in cases], 0.001, pos_ned_m=[c["pos"] for c in cases],
                              backend=backend)
-    # the scalar plants' starting states (tilted, moving, rotor speeds) into the batch
-    batch.x = np.array([_state_of(q) for q in scalars]).T.copy()
-    batch.omega = np.array([q.state.rotor_speeds_rad_s for q in scalars]).T.copy()
-    batch.on_ground = np.array([q.on_ground for q in scalars])
-    u = np.array([c["u"] for c in cases]).T
+    batch.reset([c["pos"] for c in cases], euler_rad=[c.get("euler") for c in cases],
+                vel_ned_m_s=[c.get("vel") for c in cases], rates_frd_rad_s=[c.get("rates") for c in cases],
+                rotor_speeds_rad_s=[c.get("omega") for c in cases])
+    batch.set_commands(np.array([c["u"] for c in cases]).T)
     wind = np.array([c["wind"] for c in cases]).T
-    batch.set_commands(u)
-    for step in range(3):   # the first step from the held start, then from the cached rotor terms
+    for step in range(3):
         for i, q in enumerate(scalars):
             q.step(cases[i]["u"], cases[i]["wind"])
         batch.step(wind)
-        ref = np.array([_state_of(q) for q in scalars]).T
-        np.testing.assert_allclose(batch.x, ref, rtol=0, atol=STEP_TOL, err_msg=f"step {step}")
-        np.testing.assert_allclose(batch.omega, np.array([q.state.rotor_speeds_rad_s for q in scalars]).T,
-                                   rtol=0, atol=STEP_TOL)
+        assert np.array_equal(batch.x, np.array([_state_of(q) for q in scalars]).T), f"step {step}"
+        assert np.array_equal(batch.omega, np.array([q.state.rotor_speeds_rad_s for q in scalars]).T)
         assert list(batch.on_ground) == [q.on_ground for q in scalars]
+        assert np.array_equal(batch.wrench(), np.array([q.wrench for q in scalars]).T)
     assert batch.on_ground[6] and not batch.on_ground[7] and batch.on_ground[8]   # rest, lift-off, touchdown
 
 
-@pytest.mark.parametrize("backend", [b for b, t in PLANTS if t == "numpy"])
-def test_a_flipping_vehicle_is_stopped_and_reported_the_others_fly_on(f450, backend):
+def test_the_interpreted_plant_is_the_compiled_plant_to_the_bit(f450):
+    """The same source run by CPython (companion.jit's "interpreted"): 300 steps of a
+    perturbed plant from the ground, with external force and torque, RK4 and Euler."""
+    for integrator in ("rk4", "euler"):
+        runs = []
+        for backend in ("compiled", "interpreted"):
+            q = Quadrotor(f450.perturbed(0.1), 0.001, integrator=integrator, backend=backend)
+            rows = []
+            for k in range(300):
+                u = 0.7 if k < 200 else 0.2
+                st = q.step((u, 1.02 * u, 0.98 * u, u), (2.0, -1.0, 0.3), (0.1, 0.0, -0.2), (0.001, -0.002, 0.003))
+                rows.append([*st.pos_ned_m, *st.vel_ned_m_s, *st.euler_rad, *st.rates_frd_rad_s,
+                             *st.rotor_speeds_rad_s, *q.specific_force_frd_m_s2, *q.wrench])
+            runs.append(np.array(rows))
+        assert np.array_equal(runs[0], runs[1]), integrator
+
+
+def test_a_flipping_vehicle_is_stopped_and_reported_the_others_fly_on(f450):
     flip = (1.0, 0.0, 1.0, 0.0)       # front rotors only: pitches up past 89°
     hover = (f450.hover_thrust_normalised,) * 4
-    batch = BatchedQuadrotor([f450, f450], 0.001, pos_ned_m=[(0, 0, -50), (0, 0, -50)], backend=backend)
+    batch = BatchedQuadrotor([f450, f450], 0.001, pos_ned_m=[(0, 0, -50), (0, 0, -50)])
     batch.set_commands(np.array([flip, hover]).T)
     single = Quadrotor(f450, 0.001, pos_ned_m=(0, 0, -50))
     t_flip = None
@@ -177,8 +168,7 @@ def test_a_flipping_vehicle_is_stopped_and_reported_the_others_fly_on(f450, back
     assert abs(batch.x[6:9, 1]).max() < 1e-9             # the hovering one is undisturbed
 
 
-# --- wind and sensors -------------------------------------------------------------------------
-def test_wind_and_gusts_are_the_scalar_wind_per_vehicle():
+def test_row_i_of_a_batch_of_winds_is_the_single_wind_to_the_bit():
     scs = [load_scenario("case_c"), load_scenario("case_a").with_seed(7), load_scenario("nominal"),
            load_scenario("case_b").with_seed(99)]
     winds = [s.make_wind() for s in scs]
@@ -194,10 +184,10 @@ def test_wind_and_gusts_are_the_scalar_wind_per_vehicle():
         for i, w in enumerate(winds):
             ax, ay, az = (float(x[3 + j, i]) - prev[i][j] for j in range(3))   # as SimulatedVehicle
             prev[i] = w.sample(t, tuple(x[0:3, i]), math.sqrt(ax * ax + ay * ay + az * az))
-        np.testing.assert_allclose(got, np.array(prev).T, rtol=0, atol=GUST_TOL_M_S, err_msg=f"t = {t}")
+        assert np.array_equal(got, np.array(prev).T), f"t = {t}"
 
 
-def test_sensor_noise_is_the_scalar_sensors_per_vehicle():
+def test_row_i_of_a_batch_of_sensors_is_the_single_sensors_to_the_bit():
     from companion.messages import VehicleState
 
     scs = [load_scenario("case_c"), load_scenario("nominal"), load_scenario("case_a").with_seed(5)]
@@ -212,7 +202,7 @@ def test_sensor_noise_is_the_scalar_sensors_per_vehicle():
                               (0.0,) * 4)
             m = sen.measure(st, (0.0, 0.0, -9.8))
             ref = np.array([*m.pos_ned_m, *m.vel_ned_m_s, *m.euler_rad, *m.gyro_frd_rad_s])
-            np.testing.assert_allclose(got[:, i], ref, rtol=0, atol=STEP_TOL)
+            assert np.array_equal(got[:, i], ref)
 
 
 # --- one controller cycle ---------------------------------------------------------------------
@@ -300,8 +290,8 @@ def _scalar_controller(nominal, gains, observer: str) -> NdiFtsmc:
     return NdiFtsmc(nominal, g, "actuators", build_observer(cfg, nominal, g.source))
 
 
-def _check_flights(scenarios, gains, backend, trig="numpy", observer="none"):
-    sim = BatchedSimulation(scenarios, gains, trig=trig, backend=backend, observer=observer)
+def _check_flights(scenarios, gains, observer="none"):
+    sim = BatchedSimulation(scenarios, gains, observer=observer)
     res = sim.run(record=True)
     assert res.ok.all()
     for i, sc in enumerate(scenarios):
@@ -333,15 +323,14 @@ def test_whole_flights_from_the_ground_agree_with_the_single_vehicle_runs():
     wind, gusts, noise), the default and the paper gains, 10 s each, in one batch."""
     scs = [load_scenario(n).with_duration(FLIGHT_S) for n in ("nominal", "case_c", "case_a")]
     scs[2] = scs[2].with_seed(7)
-    res = _check_flights(scs, ["default", "default", "paper"], PLANTS[-1][0])   # numba where installed
+    res = _check_flights(scs, ["default", "default", "paper"])
     assert (res.mse_true_ned_m2 > 0).all()
 
 
 def test_airborne_flights_agree_with_the_single_vehicle_runs():
-    """The paper's set-up: in free flight at the first point, no ground; the numpy plant
-    (with torch's trig where installed)."""
+    """The paper's set-up: in free flight at the first point, no ground."""
     scs = [load_scenario(n).with_duration(2.0).with_start("airborne") for n in ("nominal", "case_b")]
-    _check_flights(scs, ["paper", "default"], "numpy", trig=TRIGS[-1])
+    _check_flights(scs, ["paper", "default"])
 
 
 def _with_attitude_kp(gains: Gains, factor: float) -> Gains:
@@ -358,7 +347,7 @@ def test_flights_on_the_batched_observer_agree_with_the_single_vehicle_runs(obse
     gains = [base, _with_attitude_kp(base, 0.8), _with_attitude_kp(base, 1.2)]
     names = ("nominal", "case_c", "case_a") if observer == "mlnn" else ("case_c", "case_b")
     scs = [load_scenario(n).with_duration(3.0 if observer == "mlnn" else 2.0) for n in names]
-    _check_flights(scs, gains[:len(scs)], PLANTS[-1][0], observer=observer)
+    _check_flights(scs, gains[:len(scs)], observer=observer)
 
 
 def test_an_observer_trip_happens_at_the_same_instant_and_the_flight_goes_on_on_the_fallback():
@@ -368,14 +357,14 @@ def test_an_observer_trip_happens_at_the_same_instant_and_the_flight_goes_on_on_
     tight = dataclasses.replace(base, observer={**base.observer, "health": {"gyro_deviation_rad_s": 0.05,
                                                                            "gyro_deviation_samples": 3}})
     scs = [load_scenario("case_c").with_duration(2.0).with_seed(1)]
-    res = _check_flights(scs, [tight], PLANTS[-1][0], observer="mlnn")
+    res = _check_flights(scs, [tight], observer="mlnn")
     assert res.observer_trip_cycle is not None and all(c is not None for c in res.observer_trip_cycle)
 
 
 def test_a_batch_of_different_trajectories_flies_each_its_own_reference():
     """The hover take-off and the circle in one batch: per-vehicle references."""
     scs = [load_scenario(n).with_duration(2.0) for n in ("hover", "nominal")]
-    _check_flights(scs, ["default", "default"], PLANTS[-1][0])
+    _check_flights(scs, ["default", "default"])
 
 
 def test_the_batch_refuses_scenarios_that_cannot_share_a_clock():

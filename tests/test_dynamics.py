@@ -150,11 +150,13 @@ def test_torque_commands_turn_the_right_way(axis):
 
 
 def test_plant_wrench_and_kinematics_are_the_shared_ones():
-    q = Quadrotor(P, pos_ned_m=(0.0, 0.0, -10.0))
+    from sim_bridge.dynamics import _derivative
+
     w = (500.0, 610.0, 570.0, 640.0)
-    assert q._wrench(w) == pytest.approx(Mixer(P).wrench_from_rotor_speeds(w), rel=1e-12)
-    x = [0.0, 0.0, -10.0, 0.0, 0.0, 0.0, 0.3, -0.2, 1.0, 0.4, -0.7, 0.9]
-    d = q._deriv(x, 0.0, 0.0, 0.0, 0.0, 0.0, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+    q = Quadrotor(P, pos_ned_m=(0.0, 0.0, -10.0))
+    q.reset((0.0, 0.0, -10.0), rotor_speeds_rad_s=w)
+    assert q.wrench == pytest.approx(Mixer(P).wrench_from_rotor_speeds(w), rel=1e-12)
+    d = _derivative(q._P, 0, 0.0, 0.0, 0.0, 0.3, -0.2, 1.0, 0.4, -0.7, 0.9, *(0.0,) * 14)
     assert d[6:9] == pytest.approx(euler_rates(0.3, -0.2, 0.4, -0.7, 0.9), rel=1e-12)
 
 
@@ -300,29 +302,3 @@ def test_accelerometer_reads_specific_force_when_tilted():
     mid = [(a + b) / 2 for a, b in zip(*pred)]
     assert acc == pytest.approx(mid, abs=1e-6)
     assert abs(f0[0]) > 0.1 or abs(f0[1]) > 0.1     # the drag shows in the body axes
-
-
-def test_the_written_out_rk4_is_the_generic_rk4_to_the_bit():
-    """Quadrotor._rk4_inline (the fast path) against the generic RK4 over _deriv, with the
-    rotor-terms cache, in wind, with changing and repeated commands and an external force."""
-    import random
-
-    from companion.vehicle import load_vehicle
-    from sim_bridge.dynamics import Quadrotor
-
-    params = load_vehicle("f450").perturbed(0.1)
-    fast = Quadrotor(params, pos_ned_m=(1.0, 2.0, -3.0), yaw_rad=0.4)
-    slow = Quadrotor(params, pos_ned_m=(1.0, 2.0, -3.0), yaw_rad=0.4)
-    slow._fast_rk4 = False
-    assert fast._fast_rk4
-    rng = random.Random(5)
-    u = [0.31] * 4
-    for k in range(3000):
-        if k % 4 == 0:       # commands held over 4 steps, as the inner loops do
-            u = [min(1.0, max(0.0, 0.33 + rng.uniform(-0.08, 0.08))) for _ in range(4)]
-        wind = (rng.uniform(-8, 8), rng.uniform(-8, 8), rng.uniform(-1, 1))
-        ext = (0.0, 0.1, 0.0) if k > 1500 else (0.0, 0.0, 0.0)
-        a = fast.step(u, wind, ext)
-        b = slow.step(u, wind, ext)
-        assert a == b, k
-    assert fast._x == slow._x and fast.state.pos_ned_m != (1.0, 2.0, -3.0)
