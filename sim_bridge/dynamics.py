@@ -56,24 +56,25 @@ GROUND_LEVEL_TIME_S = 0.1
 _PI = math.pi
 _TWO_PI = 2.0 * math.pi
 
-# ---- the kernels' arrays, one column per vehicle -------------------------------------
-# S (float64, (S_ROWS, N)): the state
+# ---- the kernels' arrays, one row per vehicle (its numbers contiguous: a step reads ~100
+# of them, and N columns of 100 rows each would be 100 streams through the cache) ----------
+# S (float64, (N, S_ROWS)): the state
 X = 0            # n, e, d, v_n, v_e, v_d, φ, θ, ψ, p, q, r  (rows 0-11)
 W = 12           # rotor speeds Ω_i [rad/s] (12-15)
 W_CMD = 16       # the motors' targets Ω_c,i, from the held commands (16-19)
 U = 20           # the motor commands held (20-23)
 ACC = 24         # the rig: the CoM's acceleration over the last step, NED (24-26)
 S_ROWS = 27
-# F (int64, (F_ROWS, N)): flags and counters
+# F (int64, (N, F_ROWS)): flags and counters
 F_ON_GROUND, F_ALIVE, F_GROUND, F_CMD_VALID, F_BAD_COMMANDS, F_STATUS, F_FREEZE = range(7)
 F_ROWS = 7
 #: F_STATUS after a step that left the model: non-finite, or past the pitch limit
 STATUS_OK, STATUS_NONFINITE, STATUS_PITCH = 0, 1, 2
-# IN (float64, (IN_ROWS, N)): a step's inputs: motor commands u_i ∈ [0, 1], wind (NED),
+# IN (float64, (N, IN_ROWS)): a step's inputs: motor commands u_i ∈ [0, 1], wind (NED),
 # external force (NED) and torque (FRD)
 IN_U, IN_WIND, IN_FORCE, IN_TORQUE = 0, 4, 7, 10
 IN_ROWS = 13
-# P (float64, (P_ROWS, N)): the parameters
+# P (float64, (N, P_ROWS)): the parameters
 (P_INV_M, P_M, P_G, P_C1, P_C2, P_I, P_CR, P_IR, P_K_REACT, P_REACT, P_LAG, P_E_HALF, P_E_FULL,
  P_ALLOC, P_SPIN, P_W_MIN, P_W_MAX, P_DT, P_FRIC, P_LEVEL, P_EULER,
  P_RIG, P_RIG_L, P_RIG_PIVOT, P_RIG_TILT_MAX, P_RIG_VISC, P_RIG_COULOMB, P_RIG_EPS, P_RIG_COS_TILT_MAX,
@@ -84,7 +85,7 @@ P_ROWS = 59
 
 def plant_parameters(params: VehicleParams, dt_s: float, integrator: str = "rk4",
                      rotor_reaction_torque: bool = True) -> np.ndarray:
-    """One vehicle's column of P (the rig's rows zero: free flight)."""
+    """One vehicle's row of P (the stand's entries zero: free flight)."""
     if integrator not in INTEGRATORS:
         raise ValueError(f"integrator {integrator!r} unknown; one of {', '.join(INTEGRATORS)}")
     if not (math.isfinite(dt_s) and 0.0 < dt_s <= 0.05):
@@ -125,14 +126,14 @@ def _rotor_terms(P, i, w0, w1, w2, w3, c0, c1, c2, c3):
     motors' reaction −ḣ = −(I_r/τ_m) Σ s_i (Ω_c,i − Ω_i) folded into the yaw torque."""
     s1, s2, s3, s4 = w0 * w0, w1 * w1, w2 * w2, w3 * w3
     a = P_ALLOC
-    thrust = P[a, i] * s1 + P[a + 1, i] * s2 + P[a + 2, i] * s3 + P[a + 3, i] * s4
-    tx = P[a + 4, i] * s1 + P[a + 5, i] * s2 + P[a + 6, i] * s3 + P[a + 7, i] * s4
-    ty = P[a + 8, i] * s1 + P[a + 9, i] * s2 + P[a + 10, i] * s3 + P[a + 11, i] * s4
-    tz = P[a + 12, i] * s1 + P[a + 13, i] * s2 + P[a + 14, i] * s3 + P[a + 15, i] * s4
-    sp0, sp1, sp2, sp3 = P[P_SPIN, i], P[P_SPIN + 1, i], P[P_SPIN + 2, i], P[P_SPIN + 3, i]
-    h = P[P_IR, i] * (sp0 * w0 + sp1 * w1 + sp2 * w2 + sp3 * w3)
-    if P[P_REACT, i] != 0.0:
-        tz -= P[P_K_REACT, i] * (sp0 * (c0 - w0) + sp1 * (c1 - w1) + sp2 * (c2 - w2) + sp3 * (c3 - w3))
+    thrust = P[i, a] * s1 + P[i, a + 1] * s2 + P[i, a + 2] * s3 + P[i, a + 3] * s4
+    tx = P[i, a + 4] * s1 + P[i, a + 5] * s2 + P[i, a + 6] * s3 + P[i, a + 7] * s4
+    ty = P[i, a + 8] * s1 + P[i, a + 9] * s2 + P[i, a + 10] * s3 + P[i, a + 11] * s4
+    tz = P[i, a + 12] * s1 + P[i, a + 13] * s2 + P[i, a + 14] * s3 + P[i, a + 15] * s4
+    sp0, sp1, sp2, sp3 = P[i, P_SPIN], P[i, P_SPIN + 1], P[i, P_SPIN + 2], P[i, P_SPIN + 3]
+    h = P[i, P_IR] * (sp0 * w0 + sp1 * w1 + sp2 * w2 + sp3 * w3)
+    if P[i, P_REACT] != 0.0:
+        tz -= P[i, P_K_REACT] * (sp0 * (c0 - w0) + sp1 * (c1 - w1) + sp2 * (c2 - w2) + sp3 * (c3 - w3))
     return thrust, tx, ty, tz, h
 
 
@@ -146,9 +147,9 @@ def _rig_com(P, i, phi, th, psi, p, q, r):
     r00, r01, r02 = ct * cp, sf * st * cp - cf * sp, cf * st * cp + sf * sp
     r10, r11, r12 = ct * sp, sf * st * sp + cf * cp, cf * st * sp - sf * cp
     r20, r21, r22 = -st, sf * ct, cf * ct
-    l = P[P_RIG_L, i]
+    l = P[i, P_RIG_L]
     pv = P_RIG_PIVOT
-    return (P[pv, i] - l * r02, P[pv + 1, i] - l * r12, P[pv + 2, i] - l * r22,
+    return (P[i, pv] - l * r02, P[i, pv + 1] - l * r12, P[i, pv + 2] - l * r22,
             -l * (r00 * q - r01 * p), -l * (r10 * q - r11 * p), -l * (r20 * q - r21 * p))
 
 
@@ -161,20 +162,20 @@ def _derivative(P, i, vn, ve, vd, phi, th, psi, p, q, r, thrust, tx, ty, tz, h,
     st, ct = math.sin(th), math.cos(th)
     sp, cp = math.sin(psi), math.cos(psi)
     an, ae, ad = vn - wn, ve - we, vd - wd
-    c1x, c1y, c1z = P[P_C1, i], P[P_C1 + 1, i], P[P_C1 + 2, i]
-    c2x, c2y, c2z = P[P_C2, i], P[P_C2 + 1, i], P[P_C2 + 2, i]
-    ix, iy, iz = P[P_I, i], P[P_I + 1, i], P[P_I + 2, i]
-    crx, cry, crz = P[P_CR, i], P[P_CR + 1, i], P[P_CR + 2, i]
+    c1x, c1y, c1z = P[i, P_C1], P[i, P_C1 + 1], P[i, P_C1 + 2]
+    c2x, c2y, c2z = P[i, P_C2], P[i, P_C2 + 1], P[i, P_C2 + 2]
+    ix, iy, iz = P[i, P_I], P[i, P_I + 1], P[i, P_I + 2]
+    crx, cry, crz = P[i, P_CR], P[i, P_CR + 1], P[i, P_CR + 2]
     qs = q * sf + r * cf
-    if P[P_RIG, i] == 0.0:
+    if P[i, P_RIG] == 0.0:
         # third column of R (body z in NED): thrust acts along −z_body
         r02 = cf * st * cp + sf * sp
         r12 = cf * st * sp - sf * cp
         r22 = cf * ct
-        im = P[P_INV_M, i]
+        im = P[i, P_INV_M]
         dvn = (-thrust * r02 - (c1x + c2x * abs(an)) * an + fen) * im
         dve = (-thrust * r12 - (c1y + c2y * abs(ae)) * ae + fee) * im
-        dvd = P[P_G, i] + (-thrust * r22 - (c1z + c2z * abs(ad)) * ad + fed) * im
+        dvd = P[i, P_G] + (-thrust * r22 - (c1z + c2z * abs(ad)) * ad + fed) * im
         dp = ((iy - iz) * q * r - q * h + tx - crx * p + mex) / ix
         dq = ((iz - ix) * r * p + p * h + ty - cry * q + mey) / iy
         dr = ((ix - iy) * p * q + tz - crz * r + mez) / iz
@@ -182,31 +183,31 @@ def _derivative(P, i, vn, ve, vd, phi, th, psi, p, q, r, thrust, tx, ty, tz, h,
     # the stand: drag at the CoM (world), external force and gravity into the body, moment
     # arm r = (0, 0, −l) pivot → CoM: r × F = (l F_y, −l F_x, 0); thrust through the CoM
     # along body z has no moment about the pivot
-    m, l = P[P_M, i], P[P_RIG_L, i]
+    m, l = P[i, P_M], P[i, P_RIG_L]
     fn = -(c1x + c2x * abs(an)) * an + fen
     fe_ = -(c1y + c2y * abs(ae)) * ae + fee
-    fd = m * P[P_G, i] - (c1z + c2z * abs(ad)) * ad + fed
+    fd = m * P[i, P_G] - (c1z + c2z * abs(ad)) * ad + fed
     fbx = (ct * cp) * fn + (ct * sp) * fe_ + (-st) * fd
     fby = (sf * st * cp - cf * sp) * fn + (sf * st * sp + cf * cp) * fe_ + (sf * ct) * fd
     mx, my = l * fby, -l * fbx
     # the joint's friction: viscous plus Coulomb smoothed by tanh
-    visc, coul, eps = P[P_RIG_VISC, i], P[P_RIG_COULOMB, i], P[P_RIG_EPS, i]
+    visc, coul, eps = P[i, P_RIG_VISC], P[i, P_RIG_COULOMB], P[i, P_RIG_EPS]
     frp = -(visc * p + coul * math.tanh(p / eps))
     frq = -(visc * q + coul * math.tanh(q / eps))
     frr = -(visc * r + coul * math.tanh(r / eps))
     # the tilt stop: body z against world down, the cone's edge a stiff damped spring
     cos_tilt = cf * ct
     sx = sy = 0.0
-    if cos_tilt < P[P_RIG_COS_TILT_MAX, i]:
+    if cos_tilt < P[i, P_RIG_COS_TILT_MAX]:
         gb_x, gb_y = -st, sf * ct                  # world down in body (x, y)
-        norm = math.sqrt(gb_x * gb_x + gb_y * gb_y)
+        norm = math.sqrt(gb_x * gb_x + gb_y * gb_y)   # (not hypot: libm's and CPython's differ by an ulp)
         if norm > 1e-9:
             ax, ay = -gb_y / norm, gb_x / norm     # unit axis that tilts body z back toward down
             c = cos_tilt if cos_tilt < 1.0 else 1.0
             c = c if c > -1.0 else -1.0
-            over = math.acos(c) - P[P_RIG_TILT_MAX, i]
+            over = math.acos(c) - P[i, P_RIG_TILT_MAX]
             rate_out = -(p * ax + q * ay)          # rate of tilting further out
-            k = P[P_RIG_K_STOP, i] * over + P[P_RIG_C_STOP, i] * (rate_out if rate_out > 0.0 else 0.0)
+            k = P[i, P_RIG_K_STOP] * over + P[i, P_RIG_C_STOP] * (rate_out if rate_out > 0.0 else 0.0)
             sx, sy = k * ax, k * ay
     dp = ((iy - iz) * q * r - q * h + tx - crx * p + mex + mx + frp + sx) / ix
     dq = ((iz - ix) * r * p + p * h + ty - cry * q + mey + my + frq + sy) / iy
@@ -224,30 +225,30 @@ def plant_step(S, F, P, IN):
     the targets Ω_c = max(Ω_min, Ω_max √clip(u, 0, 1)); each rotor follows its target with
     the first-order lag solved exactly over the step (the command held), Ω(s) = Ω_c +
     (Ω_0 − Ω_c) e^{−s/τ_m}, evaluated at the RK4 stage times 0, h/2, h."""
-    n = S.shape[1]
+    n = S.shape[0]
     left = 0
     for i in range(n):
-        if F[F_ALIVE, i] == 0:
+        if F[i, F_ALIVE] == 0:
             continue
-        valid = F[F_CMD_VALID, i] != 0
-        w_min, w_max = P[P_W_MIN, i], P[P_W_MAX, i]
+        valid = F[i, F_CMD_VALID] != 0
+        w_min, w_max = P[i, P_W_MIN], P[i, P_W_MAX]
         for j in range(4):
-            uj = IN[IN_U + j, i]
-            if valid and uj == S[U + j, i]:
+            uj = IN[i, IN_U + j]
+            if valid and uj == S[i, U + j]:
                 continue        # the same command as the step before (inner loops run slower): same target
             if math.isfinite(uj):
-                S[U + j, i] = uj
+                S[i, U + j] = uj
                 uc = uj if uj > 0.0 else 0.0
                 uc = uc if uc < 1.0 else 1.0
                 wc = w_max * math.sqrt(uc)
-                S[W_CMD + j, i] = wc if wc > w_min else w_min
+                S[i, W_CMD + j] = wc if wc > w_min else w_min
             else:
-                F[F_BAD_COMMANDS, i] += 1
-        F[F_CMD_VALID, i] = 1
-        c0, c1, c2, c3 = S[W_CMD, i], S[W_CMD + 1, i], S[W_CMD + 2, i], S[W_CMD + 3, i]
-        if P[P_LAG, i] != 0.0:
-            a0, a1, a2, a3 = S[W, i], S[W + 1, i], S[W + 2, i], S[W + 3, i]
-            eh, ef = P[P_E_HALF, i], P[P_E_FULL, i]
+                F[i, F_BAD_COMMANDS] += 1
+        F[i, F_CMD_VALID] = 1
+        c0, c1, c2, c3 = S[i, W_CMD], S[i, W_CMD + 1], S[i, W_CMD + 2], S[i, W_CMD + 3]
+        if P[i, P_LAG] != 0.0:
+            a0, a1, a2, a3 = S[i, W], S[i, W + 1], S[i, W + 2], S[i, W + 3]
+            eh, ef = P[i, P_E_HALF], P[i, P_E_FULL]
             h0, h1, h2, h3 = c0 + (a0 - c0) * eh, c1 + (a1 - c1) * eh, c2 + (a2 - c2) * eh, c3 + (a3 - c3) * eh
             f0, f1, f2, f3 = c0 + (a0 - c0) * ef, c1 + (a1 - c1) * ef, c2 + (a2 - c2) * ef, c3 + (a3 - c3) * ef
         else:
@@ -255,34 +256,34 @@ def plant_step(S, F, P, IN):
             h0, h1, h2, h3 = c0, c1, c2, c3
             f0, f1, f2, f3 = c0, c1, c2, c3
         rt0 = _rotor_terms(P, i, a0, a1, a2, a3, c0, c1, c2, c3)
-        wn, we, wd = IN[IN_WIND, i], IN[IN_WIND + 1, i], IN[IN_WIND + 2, i]
-        fen, fee, fed = IN[IN_FORCE, i], IN[IN_FORCE + 1, i], IN[IN_FORCE + 2, i]
-        mex, mey, mez = IN[IN_TORQUE, i], IN[IN_TORQUE + 1, i], IN[IN_TORQUE + 2, i]
-        n0, e0, d0 = S[X, i], S[X + 1, i], S[X + 2, i]
-        vn0, ve0, vd0 = S[X + 3, i], S[X + 4, i], S[X + 5, i]
-        ph0, th0, ps0 = S[X + 6, i], S[X + 7, i], S[X + 8, i]
-        p0, q0, r0 = S[X + 9, i], S[X + 10, i], S[X + 11, i]
-        dt = P[P_DT, i]
+        wn, we, wd = IN[i, IN_WIND], IN[i, IN_WIND + 1], IN[i, IN_WIND + 2]
+        fen, fee, fed = IN[i, IN_FORCE], IN[i, IN_FORCE + 1], IN[i, IN_FORCE + 2]
+        mex, mey, mez = IN[i, IN_TORQUE], IN[i, IN_TORQUE + 1], IN[i, IN_TORQUE + 2]
+        n0, e0, d0 = S[i, X], S[i, X + 1], S[i, X + 2]
+        vn0, ve0, vd0 = S[i, X + 3], S[i, X + 4], S[i, X + 5]
+        ph0, th0, ps0 = S[i, X + 6], S[i, X + 7], S[i, X + 8]
+        p0, q0, r0 = S[i, X + 9], S[i, X + 10], S[i, X + 11]
+        dt = P[i, P_DT]
         hold = False
-        if F[F_ON_GROUND, i] != 0:
+        if F[i, F_ON_GROUND] != 0:
             # on the ground: does the net vertical force (thrust, drag, external) point up?
             ad = vd0 - wd
-            c1z, c2z = P[P_C1 + 2, i], P[P_C2 + 2, i]
+            c1z, c2z = P[i, P_C1 + 2], P[i, P_C2 + 2]
             fd = -rt0[0] * math.cos(ph0) * math.cos(th0) - (c1z + c2z * abs(ad)) * ad + fed
-            hold = not (P[P_G, i] * P[P_M, i] + fd < 0.0)
+            hold = not (P[i, P_G] * P[i, P_M] + fd < 0.0)
         if hold:
             # resting on the ground: z = 0, no vertical motion; friction stops horizontal
             # motion and rotation, the legs level the vehicle; yaw stays where it is
-            fr, lv = P[P_FRIC, i], P[P_LEVEL, i]
+            fr, lv = P[i, P_FRIC], P[i, P_LEVEL]
             nn, ee, dd = n0 + vn0 * dt, e0 + ve0 * dt, 0.0
             vn, ve, vd = vn0 * fr, ve0 * fr, 0.0
             phi, th, psi = ph0 * lv, th0 * lv, ps0
             p, q, r = p0 * fr, q0 * fr, r0 * fr
         else:
-            F[F_ON_GROUND, i] = 0
+            F[i, F_ON_GROUND] = 0
             k = _derivative(P, i, vn0, ve0, vd0, ph0, th0, ps0, p0, q0, r0, rt0[0], rt0[1], rt0[2], rt0[3], rt0[4],
                             wn, we, wd, fen, fee, fed, mex, mey, mez)
-            if P[P_EULER, i] != 0.0:
+            if P[i, P_EULER] != 0.0:
                 nn, ee, dd = n0 + dt * k[0], e0 + dt * k[1], d0 + dt * k[2]
                 vn, ve, vd = vn0 + dt * k[3], ve0 + dt * k[4], vd0 + dt * k[5]
                 phi, th, psi = ph0 + dt * k[6], th0 + dt * k[7], ps0 + dt * k[8]
@@ -318,18 +319,18 @@ def plant_step(S, F, P, IN):
                 p = p0 + s6 * (k1[9] + 2.0 * (k2[9] + k3[9]) + k4[9])
                 q = q0 + s6 * (k1[10] + 2.0 * (k2[10] + k3[10]) + k4[10])
                 r = r0 + s6 * (k1[11] + 2.0 * (k2[11] + k3[11]) + k4[11])
-            if dd >= 0.0 and F[F_GROUND, i] != 0:
+            if dd >= 0.0 and F[i, F_GROUND] != 0:
                 # touchdown: inelastic, the legs take the vertical speed; no bounce
                 dd = 0.0
                 if vd > 0.0:
                     vd = 0.0
-                F[F_ON_GROUND, i] = 1
+                F[i, F_ON_GROUND] = 1
         if not (-_PI <= psi < _PI):     # wrap only when needed: wrapping rounds
             psi = (psi + _PI) % _TWO_PI - _PI
-        if P[P_RIG, i] != 0.0:
+        if P[i, P_RIG] != 0.0:
             # on the stand the CoM follows the attitude; the accelerometer needs its acceleration
             nn, ee, dd, vn, ve, vd = _rig_com(P, i, phi, th, psi, p, q, r)
-            S[ACC, i], S[ACC + 1, i], S[ACC + 2, i] = (vn - vn0) / dt, (ve - ve0) / dt, (vd - vd0) / dt
+            S[i, ACC], S[i, ACC + 1], S[i, ACC + 2] = (vn - vn0) / dt, (ve - ve0) / dt, (vd - vd0) / dt
         # one sum is finite iff every term is, unless it overflows: then term by term
         total = nn + ee + dd + vn + ve + vd + phi + th + psi + p + q + r
         status = STATUS_OK
@@ -341,64 +342,64 @@ def plant_step(S, F, P, IN):
             elif abs(th) > THETA_LIMIT_RAD:
                 status = STATUS_PITCH
         if status != STATUS_OK:
-            F[F_ALIVE, i] = 0
-            F[F_STATUS, i] = status
+            F[i, F_ALIVE] = 0
+            F[i, F_STATUS] = status
             left += 1
-            if F[F_FREEZE, i] != 0:
+            if F[i, F_FREEZE] != 0:
                 continue
-        S[X, i], S[X + 1, i], S[X + 2, i], S[X + 3, i], S[X + 4, i], S[X + 5, i] = nn, ee, dd, vn, ve, vd
-        S[X + 6, i], S[X + 7, i], S[X + 8, i], S[X + 9, i], S[X + 10, i], S[X + 11, i] = phi, th, psi, p, q, r
-        S[W, i], S[W + 1, i], S[W + 2, i], S[W + 3, i] = f0, f1, f2, f3
+        S[i, X], S[i, X + 1], S[i, X + 2], S[i, X + 3], S[i, X + 4], S[i, X + 5] = nn, ee, dd, vn, ve, vd
+        S[i, X + 6], S[i, X + 7], S[i, X + 8], S[i, X + 9], S[i, X + 10], S[i, X + 11] = phi, th, psi, p, q, r
+        S[i, W], S[i, W + 1], S[i, W + 2], S[i, W + 3] = f0, f1, f2, f3
     return left
 
 
 @jit.njit_cached()
 def plant_wrench(S, P, out):
-    """out (4, N): rotor thrust T [N] and torques (τx, τy, τz) [N m] at the rotor speeds now."""
-    for i in range(S.shape[1]):
-        w0, w1, w2, w3 = S[W, i], S[W + 1, i], S[W + 2, i], S[W + 3, i]
+    """out (N, 4): rotor thrust T [N] and torques (τx, τy, τz) [N m] at the rotor speeds now."""
+    for i in range(S.shape[0]):
+        w0, w1, w2, w3 = S[i, W], S[i, W + 1], S[i, W + 2], S[i, W + 3]
         rt = _rotor_terms(P, i, w0, w1, w2, w3, w0, w1, w2, w3)
         # the targets given as the speeds: no −ḣ (tz − k·0 is tz to the bit)
-        out[0, i], out[1, i], out[2, i], out[3, i] = rt[0], rt[1], rt[2], rt[3]
+        out[i, 0], out[i, 1], out[i, 2], out[i, 3] = rt[0], rt[1], rt[2], rt[3]
 
 
 @jit.njit_cached()
 def plant_specific_force(S, F, P, IN, out):
-    """out (3, N): what an ideal accelerometer reads now (FRD, m/s²): the non-gravitational
+    """out (N, 3): what an ideal accelerometer reads now (FRD, m/s²): the non-gravitational
     force / m (drag in the last step's wind, the external force, the thrust along −z_body);
     on the ground the ground's reaction (−g along the body's up); on the stand the CoM's
     acceleration minus gravity (the stand carries the weight)."""
-    for i in range(S.shape[1]):
-        phi, th, psi = S[X + 6, i], S[X + 7, i], S[X + 8, i]
+    for i in range(S.shape[0]):
+        phi, th, psi = S[i, X + 6], S[i, X + 7], S[i, X + 8]
         cf, sf = math.cos(phi), math.sin(phi)
         ct, st = math.cos(th), math.sin(th)
         cp, sp = math.cos(psi), math.sin(psi)
         r00, r01, r02 = ct * cp, sf * st * cp - cf * sp, cf * st * cp + sf * sp
         r10, r11, r12 = ct * sp, sf * st * sp + cf * cp, cf * st * sp - sf * cp
         r20, r21, r22 = -st, sf * ct, cf * ct
-        if P[P_RIG, i] != 0.0:
-            f0, f1, f2 = S[ACC, i], S[ACC + 1, i], S[ACC + 2, i] - P[P_G, i]
-            out[0, i] = r00 * f0 + r10 * f1 + r20 * f2
-            out[1, i] = r01 * f0 + r11 * f1 + r21 * f2
-            out[2, i] = r02 * f0 + r12 * f1 + r22 * f2
+        if P[i, P_RIG] != 0.0:
+            f0, f1, f2 = S[i, ACC], S[i, ACC + 1], S[i, ACC + 2] - P[i, P_G]
+            out[i, 0] = r00 * f0 + r10 * f1 + r20 * f2
+            out[i, 1] = r01 * f0 + r11 * f1 + r21 * f2
+            out[i, 2] = r02 * f0 + r12 * f1 + r22 * f2
             continue
-        im = P[P_INV_M, i]
-        if F[F_ON_GROUND, i] != 0:
-            fn, fe_, fd = 0.0, 0.0, -P[P_G, i] * P[P_M, i]
+        im = P[i, P_INV_M]
+        if F[i, F_ON_GROUND] != 0:
+            fn, fe_, fd = 0.0, 0.0, -P[i, P_G] * P[i, P_M]
             tb = 0.0
         else:
-            w0, w1, w2, w3 = S[W, i], S[W + 1, i], S[W + 2, i], S[W + 3, i]
+            w0, w1, w2, w3 = S[i, W], S[i, W + 1], S[i, W + 2], S[i, W + 3]
             tb = _rotor_terms(P, i, w0, w1, w2, w3, w0, w1, w2, w3)[0]
-            an = S[X + 3, i] - IN[IN_WIND, i]
-            ae = S[X + 4, i] - IN[IN_WIND + 1, i]
-            ad = S[X + 5, i] - IN[IN_WIND + 2, i]
-            fn = -(P[P_C1, i] + P[P_C2, i] * abs(an)) * an + IN[IN_FORCE, i]
-            fe_ = -(P[P_C1 + 1, i] + P[P_C2 + 1, i] * abs(ae)) * ae + IN[IN_FORCE + 1, i]
-            fd = -(P[P_C1 + 2, i] + P[P_C2 + 2, i] * abs(ad)) * ad + IN[IN_FORCE + 2, i]
+            an = S[i, X + 3] - IN[i, IN_WIND]
+            ae = S[i, X + 4] - IN[i, IN_WIND + 1]
+            ad = S[i, X + 5] - IN[i, IN_WIND + 2]
+            fn = -(P[i, P_C1] + P[i, P_C2] * abs(an)) * an + IN[i, IN_FORCE]
+            fe_ = -(P[i, P_C1 + 1] + P[i, P_C2 + 1] * abs(ae)) * ae + IN[i, IN_FORCE + 1]
+            fd = -(P[i, P_C1 + 2] + P[i, P_C2 + 2] * abs(ad)) * ad + IN[i, IN_FORCE + 2]
         # Rᵀ·F_world / m, then the thrust along −z_body
-        out[0, i] = (r00 * fn + r10 * fe_ + r20 * fd) * im
-        out[1, i] = (r01 * fn + r11 * fe_ + r21 * fd) * im
-        out[2, i] = (r02 * fn + r12 * fe_ + r22 * fd) * im - tb * im
+        out[i, 0] = (r00 * fn + r10 * fe_ + r20 * fd) * im
+        out[i, 1] = (r01 * fn + r11 * fe_ + r21 * fd) * im
+        out[i, 2] = (r02 * fn + r12 * fe_ + r22 * fd) * im - tb * im
 
 
 def _wrap(a: float) -> float:
@@ -427,7 +428,7 @@ class Quadrotor:
         vehicle starts in the air wherever ``pos_ned_m`` is, and down >= 0 is just a height.
         ``backend``: the kernels' (companion.jit: "compiled" or "interpreted")."""
         self.params = params
-        self._P = self._plant_column(params, dt_s, integrator, rotor_reaction_torque)[:, None].copy()
+        self._P = self._plant_column(params, dt_s, integrator, rotor_reaction_torque)[None, :].copy()
         self.dt_s = float(dt_s)
         self.integrator = integrator
         self.rotor_reaction_torque = bool(rotor_reaction_torque)
@@ -436,12 +437,12 @@ class Quadrotor:
         self._step = jit.select(plant_step, backend)
         self._wrench_k = jit.select(plant_wrench, backend)
         self._sf_k = jit.select(plant_specific_force, backend)
-        self._S = np.zeros((S_ROWS, 1))
-        self._F = np.zeros((F_ROWS, 1), dtype=np.int64)
-        self._IN = np.zeros((IN_ROWS, 1))
-        self._in = self._IN[:, 0]         # a view: the inputs written one by one (cheapest)
-        self._out3 = np.zeros((3, 1))
-        self._out4 = np.zeros((4, 1))
+        self._S = np.zeros((1, S_ROWS))
+        self._F = np.zeros((1, F_ROWS), dtype=np.int64)
+        self._IN = np.zeros((1, IN_ROWS))
+        self._in = self._IN[0]            # a view: the inputs written one by one (cheapest)
+        self._out3 = np.zeros((1, 3))
+        self._out4 = np.zeros((1, 4))
         self.reset(pos_ned_m, yaw_rad)
 
     def _plant_column(self, params: VehicleParams, dt_s: float, integrator: str,
@@ -466,15 +467,15 @@ class Quadrotor:
         self._load(x, omega, on_ground)
 
     def _load(self, x, omega, on_ground: bool) -> None:
-        S, F = self._S, self._F
+        S, F = self._S[0], self._F[0]
         S[:] = 0.0
-        S[X:X + 12, 0] = x
-        S[W:W + 4, 0] = omega
-        S[W_CMD:W_CMD + 4, 0] = omega
+        S[X:X + 12] = x
+        S[W:W + 4] = omega
+        S[W_CMD:W_CMD + 4] = omega
         F[:] = 0
-        F[F_ON_GROUND, 0] = on_ground
-        F[F_ALIVE, 0] = 1
-        F[F_GROUND, 0] = self.ground
+        F[F_ON_GROUND] = on_ground
+        F[F_ALIVE] = 1
+        F[F_GROUND] = self.ground
         self._IN[:] = 0.0
         self._ext_zero = True
         self.t_s = 0.0
@@ -514,9 +515,9 @@ class Quadrotor:
 
     def _diverged(self):
         F = self._F
-        status = int(F[F_STATUS, 0])
+        status = int(F[0, F_STATUS])
         # the model's range is left for good; a reset starts again
-        x = self._S[X:X + 12, 0].tolist()
+        x = self._S[0, X:X + 12].tolist()
         if status == STATUS_NONFINITE:
             raise PlantDivergedError(f"plant state became non-finite at t = {self.t_s:.4f} s: {x}")
         raise PlantDivergedError(
@@ -527,17 +528,17 @@ class Quadrotor:
     @property
     def bad_commands(self) -> int:
         """Motor commands that were not finite (held at the previous value), counted."""
-        return int(self._F[F_BAD_COMMANDS, 0])
+        return int(self._F[0, F_BAD_COMMANDS])
 
     def position_velocity(self) -> list[float]:
         """[n, e, d, v_n, v_e, v_d] now (NED, SI), without building the state object."""
-        return self._S[X:X + 6, 0].tolist()
+        return self._S[0, X:X + 6].tolist()
 
     @property
     def state(self) -> VehicleState:
         """The true state now (built once per step, on demand)."""
         if self._state is None:
-            s = self._S[:W + 4, 0].tolist()
+            s = self._S[0, :W + 4].tolist()
             self._state = VehicleState(
                 t_s=self.t_s,
                 pos_ned_m=(s[0], s[1], s[2]),
@@ -545,24 +546,24 @@ class Quadrotor:
                 euler_rad=(s[6], s[7], s[8]),
                 rates_frd_rad_s=(s[9], s[10], s[11]),
                 rotor_speeds_rad_s=(s[12], s[13], s[14], s[15]),
-                on_ground=bool(self._F[F_ON_GROUND, 0]),
+                on_ground=bool(self._F[0, F_ON_GROUND]),
             )
         return self._state
 
     @property
     def on_ground(self) -> bool:
-        return bool(self._F[F_ON_GROUND, 0])
+        return bool(self._F[0, F_ON_GROUND])
 
     @property
     def motor_commands(self) -> tuple[float, float, float, float]:
         """The motor commands currently held (after rejecting non-finite ones)."""
-        return tuple(self._S[U:U + 4, 0].tolist())  # type: ignore[return-value]
+        return tuple(self._S[0, U:U + 4].tolist())  # type: ignore[return-value]
 
     @property
     def wrench(self) -> tuple[float, float, float, float]:
         """Rotor thrust T [N] and torques (τx, τy, τz) [N m] at the current rotor speeds."""
         self._wrench_k(self._S, self._P, self._out4)
-        return tuple(self._out4[:, 0].tolist())  # type: ignore[return-value]
+        return tuple(self._out4[0].tolist())  # type: ignore[return-value]
 
     @property
     def specific_force_frd_m_s2(self) -> Vec3:
@@ -570,18 +571,18 @@ class Quadrotor:
         in FRD; on the ground the ground's reaction (−g along the body's up)."""
         if self._sf is None:
             self._sf_k(self._S, self._F, self._P, self._IN, self._out3)
-            self._sf = tuple(self._out3[:, 0].tolist())  # type: ignore[assignment]
+            self._sf = tuple(self._out3[0].tolist())  # type: ignore[assignment]
         return self._sf  # type: ignore[return-value]
 
     def euler_rates(self) -> Vec3:
         """(φ̇, θ̇, ψ̇) now."""
-        s = self._S[X + 6:X + 12, 0].tolist()
+        s = self._S[0, X + 6:X + 12].tolist()
         return euler_rates(s[0], s[1], s[3], s[4], s[5])
 
     def angular_momentum_frd(self) -> Vec3:
         """Body + rotor angular momentum about the centre of mass, in FRD."""
-        s = self._S[:, 0].tolist()
-        P = self._P[:, 0].tolist()
+        s = self._S[0].tolist()
+        P = self._P[0].tolist()
         sp = P[P_SPIN:P_SPIN + 4]
         w = s[W:W + 4]
         h = P[P_IR] * (sp[0] * w[0] + sp[1] * w[1] + sp[2] * w[2] + sp[3] * w[3])
@@ -627,8 +628,8 @@ class BatchedQuadrotor:
 
     :meth:`set_commands` takes the motor commands (4, N) held from then on (the emulated
     PX4's output, held between inner-loop instants); :meth:`step` advances ``dt_s`` in the
-    given wind (3, N). ``x`` (12, N), ``omega`` (4, N), ``on_ground`` and ``alive`` are
-    views of the kernel's arrays."""
+    given wind (3, N). ``x`` (12, N) and ``omega`` (4, N) are (transposed) views of the
+    kernel's arrays."""
 
     def __init__(self, params: Sequence[VehicleParams], dt_s: float = 0.001,
                  pos_ned_m: np.ndarray | Sequence[Sequence[float]] | None = None,
@@ -643,15 +644,15 @@ class BatchedQuadrotor:
         self.params = params
         self.dt_s = float(dt_s)
         self.ground = np.broadcast_to(np.asarray(ground, dtype=bool), (n,)).copy()
-        self._P = np.stack([plant_parameters(p, dt_s, "rk4", rotor_reaction_torque) for p in params], axis=1)
-        self._S = np.zeros((S_ROWS, n))
-        self._F = np.zeros((F_ROWS, n), dtype=np.int64)
-        self._IN = np.zeros((IN_ROWS, n))
+        self._P = np.stack([plant_parameters(p, dt_s, "rk4", rotor_reaction_torque) for p in params])
+        self._S = np.zeros((n, S_ROWS))
+        self._F = np.zeros((n, F_ROWS), dtype=np.int64)
+        self._IN = np.zeros((n, IN_ROWS))
         self._step = jit.select(plant_step, backend)
         self._wrench_k = jit.select(plant_wrench, backend)
-        self._wrench = np.zeros((4, n))
-        self.x = self._S[X:X + 12]
-        self.omega = self._S[W:W + 4]
+        self._wrench = np.zeros((n, 4))
+        self.x = self._S[:, X:X + 12].T
+        self.omega = self._S[:, W:W + 4].T
         self.reset(np.zeros((n, 3)) if pos_ned_m is None else pos_ned_m, yaw_rad)
 
     def reset(self, pos_ned_m, yaw_rad=0.0, *, euler_rad=None, vel_ned_m_s=None, rates_frd_rad_s=None,
@@ -675,13 +676,13 @@ class BatchedQuadrotor:
                                          vel_ned_m_s=row(vel_ned_m_s, i, (0.0, 0.0, 0.0)),
                                          rates_frd_rad_s=row(rates_frd_rad_s, i, (0.0, 0.0, 0.0)),
                                          rotor_speeds_rad_s=row(rotor_speeds_rad_s, i, None))
-            S[X:X + 12, i] = x
-            S[W:W + 4, i] = omega
-            S[W_CMD:W_CMD + 4, i] = omega
-            F[F_ON_GROUND, i] = og
-        F[F_ALIVE] = 1
-        F[F_GROUND] = self.ground
-        F[F_FREEZE] = 1
+            S[i, X:X + 12] = x
+            S[i, W:W + 4] = omega
+            S[i, W_CMD:W_CMD + 4] = omega
+            F[i, F_ON_GROUND] = og
+        F[:, F_ALIVE] = 1
+        F[:, F_GROUND] = self.ground
+        F[:, F_FREEZE] = 1
         self._IN[:] = 0.0
         self.t_s = 0.0
         self.steps = 0
@@ -689,43 +690,44 @@ class BatchedQuadrotor:
 
     @property
     def on_ground(self) -> np.ndarray:
-        return self._F[F_ON_GROUND] != 0
+        return self._F[:, F_ON_GROUND] != 0
 
     @property
     def alive(self) -> np.ndarray:
         """False once a vehicle has flipped past 89° pitch or gone non-finite (then frozen)."""
-        return self._F[F_ALIVE] != 0
+        return self._F[:, F_ALIVE] != 0
 
     @alive.setter
     def alive(self, value) -> None:
-        self._F[F_ALIVE] = np.asarray(value, dtype=bool)
+        self._F[:, F_ALIVE] = np.asarray(value, dtype=bool)
 
     @property
     def bad_commands(self) -> np.ndarray:
-        return self._F[F_BAD_COMMANDS].copy()
+        return self._F[:, F_BAD_COMMANDS].copy()
 
     @property
     def u(self) -> np.ndarray:
-        return self._S[U:U + 4]
+        """The motor commands held (4, N)."""
+        return self._S[:, U:U + 4].T
 
     # ------------------------------------------------------------------------------
     def set_commands(self, u: np.ndarray) -> None:
         """Motor commands u_i ∈ [0, 1], (4, N) in PX4's order, held over the following steps
         (a non-finite one is rejected and the previous one held, counted at each step)."""
-        self._IN[IN_U:IN_U + 4] = u
+        self._IN[:, IN_U:IN_U + 4] = np.asarray(u).T
 
     def step(self, wind_ned_m_s: np.ndarray) -> None:
         """Advance ``dt_s`` in the wind (3, N) [m/s], the held commands."""
-        self._IN[IN_WIND:IN_WIND + 3] = wind_ned_m_s
+        self._IN[:, IN_WIND:IN_WIND + 3] = np.asarray(wind_ned_m_s).T
         left = self._step(self._S, self._F, self._P, self._IN)
         self.steps += 1
         self.t_s = self.steps * self.dt_s
         if left:
-            newly = self._F[F_STATUS] != STATUS_OK
+            newly = self._F[:, F_STATUS] != STATUS_OK
             self.diverged_at_s[newly] = self.t_s
-            self._F[F_STATUS] = STATUS_OK
+            self._F[:, F_STATUS] = STATUS_OK
 
     def wrench(self) -> np.ndarray:
         """(4, N): rotor thrust T [N] and torques (τx, τy, τz) [N m] at the rotor speeds now."""
         self._wrench_k(self._S, self._P, self._wrench)
-        return self._wrench
+        return self._wrench.T

@@ -139,5 +139,5 @@ class RigQuadrotor(Quadrotor):
         self._load(x, omega, False)
 
     def tilt_rad(self) -> float:
-        phi, th = self._S[_d.X + 6:_d.X + 8, 0].tolist()
+        phi, th = self._S[0, _d.X + 6:_d.X + 8].tolist()
         return math.acos(max(-1.0, min(1.0, math.cos(phi) * math.cos(th))))

@@ -158,5 +158,5 @@ class BatchedSensors:
             return x.copy()
         out = np.empty((15, self.n))
         self._noise.ensure(MAX_DRAWS)
-        self._measure(np.ascontiguousarray(x), self._ACC, self._STD, True, self._noise.buf, self._noise.idx, out)
+        self._measure(x, self._ACC, self._STD, True, self._noise.buf, self._noise.idx, out)
         return out[:12]

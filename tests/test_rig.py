@@ -81,6 +81,22 @@ def test_yaw_torque_spins_the_vehicle_against_the_joint_friction(f450):
     assert abs(r) > 0.5 and abs(plant.state.euler_rad[0]) < math.radians(1.0)
 
 
+def test_the_interpreted_rig_is_the_compiled_rig_to_the_bit(f450):
+    """The stand's branch of the plant kernel run by CPython (companion.jit "interpreted"):
+    the same numbers as compiled, through the tilt stop, in wind."""
+    runs = []
+    for backend in ("compiled", "interpreted"):
+        plant = RigQuadrotor(f450, load_rig("f450_stand"), dt_s=0.001, backend=backend)
+        rows = []
+        for k in range(600):
+            u = (0.6, 0.2, 0.6, 0.2) if k < 300 else (0.2, 0.6, 0.3, 0.5)
+            st = plant.step(u, (2.0, 1.0, 0.0))
+            rows.append((st, plant.specific_force_frd_m_s2, plant.tilt_rad()))
+        runs.append(rows)
+    assert runs[0] == runs[1]
+    assert max(r[2] for r in runs[0]) > plant.rig.tilt_max_rad       # the stop was hit
+
+
 @pytest.mark.parametrize("change, key", [
     ({"tilt_max_deg": 95.0}, "tilt_max_deg"),
     ({"pivot_ned_m": [0.0, 0.0, 0.1]}, "pivot_ned_m"),

@@ -63,3 +63,18 @@ def test_bad_noise_config():
         Sensors({"position_variance_m2": [0, 0, float("nan")]}, np.random.default_rng(0))
     with pytest.raises(ValueError, match="rng"):
         Sensors({"position_variance_m2": [0, 0, 0.02]}, None)
+
+
+def test_the_interpreted_noise_is_the_compiled_noise_to_the_bit():
+    """sensors_measure's source run by CPython (companion.jit "interpreted") gives the
+    compiled kernel's measurements: every channel noisy, with and without the accelerometer,
+    roll and yaw near ±π (the wrap)."""
+    cfg = {k: (0.01, 0.02, 0.03) for k in ("gyro_variance_rad2_s2", "attitude_variance_rad2", "position_variance_m2",
+                                          "velocity_variance_m2_s2", "accel_variance_m2_s4")}
+    st = VehicleState(0.5, (1.0, 2.0, -3.0), (0.1, 0.2, 0.3), (3.1, 0.1, -3.1), (0.0, 0.1, 0.2), (0.0,) * 4)
+    runs = []
+    for backend in ("compiled", "interpreted"):
+        s = Sensors(cfg, np.random.default_rng(8), backend=backend)
+        runs.append([s.measure(st, SF if k % 3 else None) for k in range(2000)])
+    assert runs[0] == runs[1]
+    assert any(abs(m.euler_rad[0]) < 3.0 for m in runs[0])      # some wrapped

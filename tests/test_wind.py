@@ -124,3 +124,14 @@ def test_no_gusts_without_wind_and_config_errors():
         WIND_SCHEMA.validate({"gusts": "yes"}, "s.yaml", "wind.")
     with pytest.raises(ValueError, match="rng"):
         Wind(3.0, 0.0, True, None, 0.001)
+
+
+def test_the_interpreted_gusts_are_the_compiled_gusts_to_the_bit():
+    """gust_update's source run by CPython (companion.jit "interpreted") gives the compiled
+    kernel's gusts, across heights below the floor, a changing airspeed and a refill."""
+    runs = []
+    for backend in ("compiled", "interpreted"):
+        w = Wind(6.0, 0.7, True, np.random.default_rng(11), 0.001, backend=backend)
+        runs.append([w.sample(k * 0.001, (0.0, 0.0, -0.5 - 0.01 * k), 1.0 + 0.003 * k) for k in range(3000)]
+                    + [w.gust.sigma_m_s, w.gust.scale_m])
+    assert runs[0] == runs[1]
