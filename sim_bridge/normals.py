@@ -27,11 +27,15 @@ class NormalBlocks:
         self.idx = np.full(n, self.block, dtype=np.int64)
         self._live = np.array([g is not None for g in self._rngs], dtype=bool)
         self.idx[~self._live] = 0        # no numbers, none taken: never refilled
+        self._one = n == 1
         self.ensure(self.block)
 
     def ensure(self, need: int) -> None:
         """At least ``need`` (≤ block) numbers left for every vehicle with a Generator."""
         idx = self.idx
+        if self._one:          # the single vehicle's check, per call: a scalar's cost
+            if idx[0] + need <= self.block:
+                return
         low = idx > self.block - need
         if not low.any():
             return
