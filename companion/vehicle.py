@@ -12,6 +12,7 @@ import math
 from dataclasses import dataclass
 from pathlib import Path
 
+from . import jit
 from .config import ConfigError, Field, Schema, load_config, resolve_config_path
 
 GRAVITY_M_S2 = 9.80665
@@ -54,6 +55,16 @@ def _check_vehicle(d: dict, src) -> None:
         raise ConfigError(src, "rotor_speed_max_rad_s",
                           f"the rotors' maximum thrust {t_max:.2f} N cannot lift the weight {weight:.2f} N "
                           "with margin (needs > 1.05 x weight)")
+
+
+@jit.njit_cached(inline="always")
+def rotor_speed_from_command(u: float, w_min: float, w_max: float) -> float:
+    """The thrust-linear ESC's target speed for a command u: Ω_max √clip(u, 0, 1), not below
+    Ω_min (the simulator's motors, sim_bridge.dynamics, compile this; NaN gives Ω_min)."""
+    uc = u if u > 0.0 else 0.0
+    uc = uc if uc < 1.0 else 1.0
+    w = w_max * math.sqrt(uc)
+    return w if w > w_min else w_min
 
 
 @dataclass(frozen=True)
@@ -114,9 +125,7 @@ class VehicleParams:
         return thrust_norm * self.thrust_max_n
 
     def rotor_speed_from_command(self, u: float) -> float:
-        u = min(1.0, max(0.0, u))
-        w = self.rotor_speed_max_rad_s * math.sqrt(u)
-        return max(self.rotor_speed_min_rad_s, w)
+        return rotor_speed_from_command(float(u), self.rotor_speed_min_rad_s, self.rotor_speed_max_rad_s)
 
     def perturbed(self, fraction: float) -> "VehicleParams":
         """The adverse parameter variation of the paper's cases: mass, inertias and drag up,

@@ -41,7 +41,7 @@ from companion import jit
 from companion.frames import Vec3, euler_rates, wrap_pi
 from companion.messages import VehicleState
 from companion.mixer import ROTOR_SPIN, Mixer
-from companion.vehicle import VehicleParams
+from companion.vehicle import VehicleParams, rotor_speed_from_command
 
 INTEGRATORS = ("rk4", "euler")
 
@@ -222,7 +222,7 @@ def plant_step(S, F, P, IN):
     F_FREEZE the vehicle is left at its last state, else its new state is kept to report).
 
     Motors: the commands IN[IN_U] (a non-finite one is counted and the last one held) give
-    the targets Ω_c = max(Ω_min, Ω_max √clip(u, 0, 1)); each rotor follows its target with
+    the targets Ω_c (companion.vehicle.rotor_speed_from_command); each rotor follows its target with
     the first-order lag solved exactly over the step (the command held), Ω(s) = Ω_c +
     (Ω_0 − Ω_c) e^{−s/τ_m}, evaluated at the RK4 stage times 0, h/2, h."""
     n = S.shape[0]
@@ -238,10 +238,7 @@ def plant_step(S, F, P, IN):
                 continue        # the same command as the step before (inner loops run slower): same target
             if math.isfinite(uj):
                 S[i, U + j] = uj
-                uc = uj if uj > 0.0 else 0.0
-                uc = uc if uc < 1.0 else 1.0
-                wc = w_max * math.sqrt(uc)
-                S[i, W_CMD + j] = wc if wc > w_min else w_min
+                S[i, W_CMD + j] = rotor_speed_from_command(uj, w_min, w_max)
             else:
                 F[i, F_BAD_COMMANDS] += 1
         F[i, F_CMD_VALID] = 1
