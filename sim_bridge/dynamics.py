@@ -579,11 +579,10 @@ class Quadrotor:
     def angular_momentum_frd(self) -> Vec3:
         """Body + rotor angular momentum about the centre of mass, in FRD."""
         s = self._S[0].tolist()
-        P = self._P[0].tolist()
-        sp = P[P_SPIN:P_SPIN + 4]
         w = s[W:W + 4]
-        h = P[P_IR] * (sp[0] * w[0] + sp[1] * w[1] + sp[2] * w[2] + sp[3] * w[3])
-        return (P[P_I] * s[X + 9], P[P_I + 1] * s[X + 10], P[P_I + 2] * s[X + 11] + h)
+        h = _rotor_terms(self._P, 0, *w, *w)[4]
+        ix, iy, iz = self._P[0, P_I:P_I + 3].tolist()
+        return (ix * s[X + 9], iy * s[X + 10], iz * s[X + 11] + h)
 
 
 def initial_state(params: VehicleParams, ground: bool, pos_ned_m: Sequence[float] = (0.0, 0.0, 0.0),
