@@ -660,3 +660,23 @@ def test_row_i_of_a_batch_is_the_one_vehicle_controller_to_the_bit(params, outpu
     assert batch.faulted.tolist() == [False, False, not observer, not observer, False]
     assert batch.landed[0] and not batch.landed[1:].any()
     assert limited.all()
+
+
+@pytest.mark.parametrize("output", ["actuators", "rates", "attitude"])
+def test_the_interpreted_batch_gives_the_compiled_batchs_numbers(params, output):
+    from companion.control.ndi_ftsmc_batch import BatchedNdiFtsmc
+
+    batches = [BatchedNdiFtsmc(params, ["default", "paper", "default"], 3, output_mode=output, backend=b)
+               for b in ("compiled", "interpreted")]
+    rng = np.random.default_rng(1)
+    pos = rng.normal(0.0, 1.0, (3, 3))
+    for b in batches:
+        b.reset(pos, 0.0)
+    for k in range(40):
+        args = (0.004 * (k + 1), pos + rng.normal(0, 0.1, (3, 3)), rng.normal(0, 1, (3, 3)), rng.normal(0, 0.2, (3, 3)),
+                rng.normal(0, 1, (3, 3)), np.array([[1.0], [0.0], [-2.0]]), np.zeros((3, 1)), np.zeros((3, 1)), 0.2, 0.1)
+        a, c = (b.update(*args) for b in batches)
+        assert _rel(a, c) <= INTERPRETED_REL, k
+        assert all(_rel(batches[0].signals[s].astype(float), batches[1].signals[s].astype(float)) <= INTERPRETED_REL
+                   for s in SIGNAL_NAMES), k
+    assert batches[1].backend == "interpreted"
