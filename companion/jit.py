@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import logging
 import os
+import types
 from collections.abc import Callable
 from typing import Any
 
@@ -73,6 +74,25 @@ def njit_cached(signature: str | None = None, **options) -> Callable[[Callable],
                          "NUMBA_CACHE_DIR to a writable directory", fn.__name__, exc)
             return _numba.njit(*args, **options)(fn)
     return decorate
+
+
+_PARALLEL: dict[Any, Callable] = {}
+
+
+def parallel(kernel: Any) -> Callable:
+    """``kernel`` (a numba dispatcher) compiled with ``parallel=True``: its ``prange`` loop over
+    the vehicles spread over numba's threads (``numba.set_num_threads``). A batch kernel's rows
+    are independent, so every row gets the serial kernel's numbers to the bit; the serial kernel
+    (``prange`` is ``range`` there) stays the default. Compiled lazily on first use and cached
+    apart from the serial one (its own qualified name)."""
+    f = kernel.py_func
+    got = _PARALLEL.get(f)
+    if got is None:
+        g = types.FunctionType(f.__code__, f.__globals__, f.__name__, f.__defaults__, f.__closure__)
+        g.__qualname__ = f.__qualname__ + "__parallel"
+        g.__module__, g.__doc__ = f.__module__, f.__doc__
+        got = _PARALLEL[f] = njit_cached(parallel=True)(g)
+    return got
 
 
 def available() -> bool:

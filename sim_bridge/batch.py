@@ -61,6 +61,7 @@ from companion.takeoff import Takeoff, TakeoffSettings
 from companion.trajectories import Anchor, AnchoredTrajectory
 from companion.vehicle import VehicleParams
 
+from .batch_physics import advance
 from .dynamics import BatchedQuadrotor
 from .sensors import BatchedSensors
 from .simulation import integer_ratio
@@ -128,7 +129,7 @@ class BatchedSimulation:
 
     def __init__(self, scenarios: Sequence, gains: Gains | str | Sequence[Gains | str] | None = None,
                  vehicle: VehicleParams | None = None, backend: str | None = None,
-                 observer: str = "none", takeoff: TakeoffSettings | None = None):
+                 observer: str = "none", takeoff: TakeoffSettings | None = None, threads: int = 1):
         """``gains``: one gain set (name, path or :class:`Gains`) for all, or one per scenario.
         ``vehicle``: the controllers' nominal vehicle (default the scenarios'). ``backend``:
         the plant's, wind's and sensors' kernels' (companion.jit). ``observer``: "none" (the
@@ -137,7 +138,10 @@ class BatchedSimulation:
         observer section and model) or "slnn" (the single-layer network). ``takeoff``: the
         take-off phase first, as ``run_closed_loop(..., takeoff=)`` flies it (each vehicle its
         own companion.takeoff.Takeoff, the scalar code itself: its phase ends at its own
-        instant, and its trajectory's clock starts there; a ground start only)."""
+        instant, and its trajectory's clock starts there; a ground start only). ``threads``: 1
+        (the default) runs every kernel on this thread; more spreads the vehicles of the
+        physics, observer and controller kernels over that many of numba's threads (the
+        same numbers: the vehicles are independent)."""
         scenarios = list(scenarios)
         if not scenarios:
             raise ValueError("a batch needs at least one scenario")
@@ -153,6 +157,10 @@ class BatchedSimulation:
             raise ValueError("the batch's scenarios must name the same vehicle (the controllers' model)")
         self.scenarios = scenarios
         self.n = n = len(scenarios)
+        if int(threads) < 1:
+            raise ValueError(f"threads must be >= 1, got {threads!r}")
+        self.threads = int(threads)
+        self.backend = backend
         self.nominal = nominal
         self.physics_dt_s = 1.0 / s0.physics_rate_hz
         self.control_dt_s = 1.0 / s0.control_rate_hz
@@ -289,6 +297,7 @@ class BatchedSimulation:
         states = np.empty((n_max, 12, n)) if record else None
         alive = np.ones(n, dtype=bool)
         spc = self.steps_per_cycle
+        par = self.threads > 1
         obs = ctrl.observer
         trip_cycle = np.full(n, -1)
         flown = 0
@@ -353,8 +362,7 @@ class BatchedSimulation:
                 plant.diverged_at_s[newly] = plant.t_s
                 plant.alive &= ~ctrl.faulted
             plant.set_commands(u)
-            for _ in range(spc):
-                plant.step(wind.sample(plant.t_s, plant.x))
+            advance(plant, wind, spc, par, self.backend)
             meas = sensors.measure(plant.x)
         ok = plant.alive & ~ctrl.faulted
         with np.errstate(invalid="ignore", divide="ignore"):
