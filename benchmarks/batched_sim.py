@@ -23,7 +23,9 @@ hummingbird parameters, ``t_step`` 0.01 s (its examples' step). A vehicle-step i
 ``t_step`` of one vehicle, as its own "FPS" counts them.
 
 Both single-threaded by default (numpy is; torch is told ``set_num_threads(1)``): the machine
-is shared, and one thread each is the like-for-like figure. Each figure is the best of
+is shared, and one thread each is the like-for-like figure. ``--threads k`` runs ours with its
+kernels' vehicles spread over k of numba's threads (``BatchedSimulation(threads=k)``, the same
+numbers), ``--torch-threads`` rotorpy's. Each figure is the best of
 ``--repeat`` runs (the least disturbed on a shared machine); the wall and CPU rates are
 printed with the load average before and after.
 """
@@ -55,7 +57,7 @@ def load() -> str:
     return " ".join(f"{v:.2f}" for v in os.getloadavg())
 
 
-def ours(n: int, seconds: float, repeat: int, observer: str = "none") -> tuple[float, float, int]:
+def ours(n: int, seconds: float, repeat: int, observer: str = "none", threads: int = 1) -> tuple[float, float, int]:
     """(vehicle-steps/s wall, per CPU second, steps) of our batched closed loop."""
     sc = load_scenario("case_c").with_start("airborne").with_duration(seconds)
     scenarios = [sc.with_seed(2024 + i) for i in range(n)]
@@ -72,7 +74,7 @@ def ours(n: int, seconds: float, repeat: int, observer: str = "none") -> tuple[f
     steps = round(seconds * sc.physics_rate_hz)
     walls, cpus = [], []
     for _ in range(repeat):
-        sims.append(BatchedSimulation(scenarios, "default", observer=observer))
+        sims.append(BatchedSimulation(scenarios, "default", observer=observer, threads=threads))
         w, c = best(run, 1)
         walls.append(w)
         cpus.append(c)
@@ -166,6 +168,7 @@ def main() -> int:
                     help="our configurations: the observer, none (the controller on the measured attitude and "
                          "gyro), mlnn or slnn")
     ap.add_argument("--no-rotorpy", action="store_true")
+    ap.add_argument("--threads", type=int, default=1, help="ours: numba threads for the batch's kernels")
     ap.add_argument("--torch-threads", type=int, default=1)
     a = ap.parse_args()
     configs = a.ours
@@ -175,7 +178,7 @@ def main() -> int:
         torch.set_num_threads(a.torch_threads)
     except ImportError:
         pass
-    print(f"machine: {machine()}; load average before: {load()}")
+    print(f"machine: {machine()}; load average before: {load()}; ours on {a.threads} thread(s)")
     print("ours: Case C airborne, 1 kHz RK4, NDI-FTSMC 250 Hz (on the measurements: /none, on the MLNN observer:"
           " /mlnn), wind + Dryden gusts + noise, one seed per vehicle")
     print("rotorpy 3.0: simulate_batch, BatchedMultirotor RK4, BatchedSE3Control every 0.01 s step, hover, no wind")
@@ -186,7 +189,7 @@ def main() -> int:
     for n in a.n:
         secs = a.seconds if a.seconds is not None else (2.0 if n < 256 else 1.0)
         alone = plant_alone(n, secs, a.repeat)
-        cols = [ours(n, secs, a.repeat, c)[:2] for c in configs]
+        cols = [ours(n, secs, a.repeat, c, a.threads)[:2] for c in configs]
         rp = None if a.no_rotorpy else rotorpy_rate(n, secs, a.repeat)
         line = f"{alone[0]:>14.3g} [{alone[1]:>9.3g}]" + "".join(f"{w:>14.3g} [{c:>9.3g}]" for w, c in cols)
         line += f"{rp[0]:>14.3g} [{rp[1]:>9.3g}]" if rp else f"{'-':>26}"

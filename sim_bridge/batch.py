@@ -49,6 +49,7 @@ import math
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
+import numba
 import numpy as np
 
 from companion.control.gains import Gains, load_gains
@@ -157,8 +158,9 @@ class BatchedSimulation:
             raise ValueError("the batch's scenarios must name the same vehicle (the controllers' model)")
         self.scenarios = scenarios
         self.n = n = len(scenarios)
-        if int(threads) < 1:
-            raise ValueError(f"threads must be >= 1, got {threads!r}")
+        if not 1 <= int(threads) <= numba.config.NUMBA_NUM_THREADS:
+            raise ValueError(f"threads must be from 1 to numba's {numba.config.NUMBA_NUM_THREADS} "
+                             f"(NUMBA_NUM_THREADS), got {threads!r}")
         self.threads = int(threads)
         self.backend = backend
         self.nominal = nominal
@@ -179,8 +181,10 @@ class BatchedSimulation:
         if takeoff is not None and self.airborne:
             raise ValueError("a take-off phase needs a start on the ground, not start: airborne")
         self.takeoff = takeoff
-        obs = None if observer == "none" else BatchedNNObserver(self._observers(gains, nominal, observer))
-        self.controller = BatchedNdiFtsmc(nominal, gains, n, observer=obs)
+        par = self.threads > 1
+        obs = None if observer == "none" else BatchedNNObserver(self._observers(gains, nominal, observer),
+                                                                parallel=par)
+        self.controller = BatchedNdiFtsmc(nominal, gains, n, observer=obs, parallel=par)
         # one reference per distinct trajectory (sampled once per control instant)
         keys: dict[str, int] = {}
         self._traj_of = np.empty(n, dtype=int)
@@ -298,6 +302,8 @@ class BatchedSimulation:
         alive = np.ones(n, dtype=bool)
         spc = self.steps_per_cycle
         par = self.threads > 1
+        if par:
+            numba.set_num_threads(self.threads)     # this thread's parallel kernels from now on
         obs = ctrl.observer
         trip_cycle = np.full(n, -1)
         flown = 0

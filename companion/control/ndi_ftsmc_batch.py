@@ -55,10 +55,11 @@ class BatchedNdiFtsmc:
 
     def __init__(self, params: VehicleParams, gains: Gains | str | Sequence[Gains | str] | None, n: int,
                  observer: Any = None, output_mode: OutputMode | str = OutputMode.ACTUATORS,
-                 backend: str | None = None):
+                 backend: str | None = None, parallel: bool = False):
         """``observer``: the batched MLNN/single-layer rate observer the controller flies on
         (as ``NdiFtsmc(..., observer=...)``), or None: the measured attitude and gyro.
-        ``backend``: the kernels' (``companion.jit``)."""
+        ``backend``: the kernels' (``companion.jit``); ``parallel``: the compiled kernels
+        spread over numba's threads (companion.jit.parallel: the same numbers)."""
         if n < 1:
             raise ValueError(f"a batch needs at least one vehicle, got n = {n}")
         if gains is None or isinstance(gains, (Gains, str)):
@@ -85,6 +86,8 @@ class BatchedNdiFtsmc:
         self.backend = jit.resolve_backend(backend)
         self._pre_batch = jit.select(K._pre_batch, self.backend)
         self._post_batch = jit.select(K._post_batch, self.backend)
+        if parallel and self.backend == "compiled":
+            self._pre_batch, self._post_batch = jit.parallel(K._pre_batch), jit.parallel(K._post_batch)
         self.mixer = Mixer(params)
         bufs = self._bufs = np.zeros((n, K.N_BUF))
         first: dict[int, int] = {}      # a gain set's constants are made once and copied

@@ -42,6 +42,7 @@ from __future__ import annotations
 import math
 
 import numpy as np
+from numba import prange
 
 from .. import jit
 from ..messages import OutputMode
@@ -807,8 +808,8 @@ def _set_landed(buf, override):
 # --- N vehicles: row i of ``bufs`` is vehicle i's buffer --------------------------------------------
 def _pre_batch(bufs, full, inp, pre):
     """_pre for every row: ``inp`` (N, N_IN) the inputs in _pre's order from t on; ``pre`` (N,
-    N_PRE) gets _pre's results."""
-    for i in range(bufs.shape[0]):
+    N_PRE) gets _pre's results. The rows are independent (jit.parallel runs them on threads)."""
+    for i in prange(bufs.shape[0]):
         x = inp[i]
         s, dt, ld, gk, t0, t1, t2, thr = _pre(
             bufs[i], full, x[0], x[1], x[2], x[3], x[4], x[5], x[6], x[7], x[8], x[9], x[10], x[11], x[12],
@@ -829,8 +830,8 @@ def _post_batch(bufs, full, has_obs, obs_healthy, est, has_quat, quat, pre, stat
     fails) _safe; ``est`` (N, 6) the observer's angles and rates, ``obs_healthy`` (N,) its
     health, ``quat`` (N, 4) the measured attitude if ``has_quat``. ``status`` (N,) gets each
     row's OK or fault; in actuators mode ``u`` (N, 4) the motor commands the setpoint mixes to
-    (what PX4 makes of an ActuatorTarget)."""
-    for i in range(bufs.shape[0]):
+    (what PX4 makes of an ActuatorTarget). The rows are independent (jit.parallel)."""
+    for i in prange(bufs.shape[0]):
         b = bufs[i]
         code = int(pre[i, 0])
         if code == OK:

@@ -31,6 +31,7 @@ from collections.abc import Callable
 from typing import Any
 
 import numpy as np
+from numba import prange
 
 from .. import jit
 
@@ -122,8 +123,8 @@ def _clip_py(v, gm):
 def _forward(wflat, aflat, lay, y):
     """The network's forward pass from its normalised input (already in aflat[0:n_in]): sigmoid
     hidden layers into the activations, the linear output layer's raw output into y. Four
-    output rows at a time (four independent sums, each in index order: the same numbers as one
-    row at a time, without waiting on one addition chain)."""
+    output rows at a time, then two, then one (independent sums, each in index order: the same
+    numbers as one row at a time, without waiting on one addition chain)."""
     n_layers = lay.size - 1
     wo = 0
     ao = 0
@@ -134,7 +135,8 @@ def _forward(wflat, aflat, lay, y):
         hidden = li < n_layers - 1
         r = 0
         while r < fan_out:
-            k = min(4, fan_out - r)
+            left = fan_out - r
+            k = 4 if left >= 4 else (2 if left >= 2 else 1)
             row = wo + r * fan_in
             acc0 = 0.0
             acc1 = 0.0
@@ -147,6 +149,11 @@ def _forward(wflat, aflat, lay, y):
                     acc1 += wflat[row + fan_in + c] * x
                     acc2 += wflat[row + 2 * fan_in + c] * x
                     acc3 += wflat[row + 3 * fan_in + c] * x
+            elif k == 2:
+                for c in range(fan_in):
+                    x = aflat[ao + c]
+                    acc0 += wflat[row + c] * x
+                    acc1 += wflat[row + fan_in + c] * x
             else:
                 for c in range(fan_in):
                     acc0 += wflat[row + c] * aflat[ao + c]
@@ -156,7 +163,7 @@ def _forward(wflat, aflat, lay, y):
                     aflat[an + r + j] = 1.0 / (math.exp(-acc) + 1.0)
                 else:
                     y[r + j] = acc
-            r += 1 if k < 4 else 4
+            r += k
         wo += fan_out * fan_in
         ao = an
 
@@ -216,15 +223,34 @@ def _adapt(wflat, aflat, rflat, dflat, lay, decay, normalise):
             if normalise:
                 hs *= scale
             dflat[hso + c] = hs
-        for r in range(fan_out):
-            dr = dflat[r]
+        r = 0
+        while r < fan_out:
             row = wo + r * fan_in
-            if decay != 1.0:
-                for c in range(fan_in):
-                    wflat[row + c] = wflat[row + c] * decay + dr * dflat[hso + c]
+            if r + 1 < fan_out:
+                # two rows per pass over the step (each element's operations as one row at a time)
+                dr = dflat[r]
+                dr1 = dflat[r + 1]
+                row1 = row + fan_in
+                if decay != 1.0:
+                    for c in range(fan_in):
+                        hs = dflat[hso + c]
+                        wflat[row + c] = wflat[row + c] * decay + dr * hs
+                        wflat[row1 + c] = wflat[row1 + c] * decay + dr1 * hs
+                else:
+                    for c in range(fan_in):
+                        hs = dflat[hso + c]
+                        wflat[row + c] = wflat[row + c] + dr * hs
+                        wflat[row1 + c] = wflat[row1 + c] + dr1 * hs
+                r += 2
             else:
-                for c in range(fan_in):
-                    wflat[row + c] = wflat[row + c] + dr * dflat[hso + c]
+                dr = dflat[r]
+                if decay != 1.0:
+                    for c in range(fan_in):
+                        wflat[row + c] = wflat[row + c] * decay + dr * dflat[hso + c]
+                else:
+                    for c in range(fan_in):
+                        wflat[row + c] = wflat[row + c] + dr * dflat[hso + c]
+                r += 1
         if li > 0:
             for c in range(fan_in - 1):
                 dflat[c] = dflat[dmax + c]
@@ -233,15 +259,47 @@ def _adapt(wflat, aflat, rflat, dflat, lay, decay, normalise):
 
 
 def _layer_norms(wflat, lay, norms):
-    """The Frobenius norm of each layer's [W | b]."""
+    """The Frobenius norm of each layer's [W | b]; four layers at a time (independent sums,
+    each in index order: the same numbers as one layer at a time, without waiting on one
+    addition chain)."""
+    n_layers = lay.size - 1
     wo = 0
-    for li in range(lay.size - 1):
-        nw = lay[li + 1] * (lay[li] + 1)
-        ss = 0.0
-        for j in range(wo, wo + nw):
-            ss += wflat[j] * wflat[j]
-        norms[li] = math.sqrt(ss)
-        wo += nw
+    li = 0
+    while li < n_layers:
+        k = min(4, n_layers - li)
+        n0 = lay[li + 1] * (lay[li] + 1)
+        n1 = lay[li + 2] * (lay[li + 1] + 1) if k > 1 else 0
+        n2 = lay[li + 3] * (lay[li + 2] + 1) if k > 2 else 0
+        n3 = lay[li + 4] * (lay[li + 3] + 1) if k > 3 else 0
+        o1 = wo + n0
+        o2 = o1 + n1
+        o3 = o2 + n2
+        s0 = 0.0
+        s1 = 0.0
+        s2 = 0.0
+        s3 = 0.0
+        m = min(min(n0, n1), min(n2, n3))      # every sum runs together up to the shortest
+        for j in range(m):
+            x0 = wflat[wo + j]
+            x1 = wflat[o1 + j]
+            x2 = wflat[o2 + j]
+            x3 = wflat[o3 + j]
+            s0 += x0 * x0
+            s1 += x1 * x1
+            s2 += x2 * x2
+            s3 += x3 * x3
+        for j in range(m, n0):
+            s0 += wflat[wo + j] * wflat[wo + j]
+        for j in range(m, n1):
+            s1 += wflat[o1 + j] * wflat[o1 + j]
+        for j in range(m, n2):
+            s2 += wflat[o2 + j] * wflat[o2 + j]
+        for j in range(m, n3):
+            s3 += wflat[o3 + j] * wflat[o3 + j]
+        for j in range(k):
+            norms[li + j] = math.sqrt(s0 if j == 0 else (s1 if j == 1 else (s2 if j == 2 else s3)))
+        wo = o3 + n3
+        li += k
 
 
 def _write_estimate(st):
@@ -527,7 +585,7 @@ def observer_step_batch(bufs, meta, landed, dt, euler, gyro, torque, thrust, sta
     as absent. The status into ``status`` (N,), the estimates (angles, rates) into ``est`` (6, N)."""
     o = meta[meta[0] + 2:]
     s0 = o[R_ST]
-    for i in range(bufs.shape[0]):
+    for i in prange(bufs.shape[0]):     # the rows are independent (jit.parallel runs them on threads)
         row = bufs[i]
         status[i] = observer_step(row, meta, landed[i], dt, euler[0, i], euler[1, i], euler[2, i], True,
                                   gyro[0, i], gyro[1, i], gyro[2, i], torque[0, i], torque[1, i], torque[2, i],

@@ -22,9 +22,10 @@ from .observer import NNObserver, discretisation
 class BatchedNNObserver:
     """N :class:`NNObserver` stepped together; arrays (3, N) for angles, rates, torques.
 
-    ``backend``: "compiled" or "interpreted" (companion.jit.resolve_backend)."""
+    ``backend``: "compiled" or "interpreted" (companion.jit.resolve_backend); ``parallel``: the
+    compiled step spread over numba's threads (companion.jit.parallel: the same numbers)."""
 
-    def __init__(self, observers: Sequence[NNObserver], backend: str | None = None):
+    def __init__(self, observers: Sequence[NNObserver], backend: str | None = None, parallel: bool = False):
         obs = list(observers)
         if not obs:
             raise ValueError("a batch needs at least one observer")
@@ -36,6 +37,8 @@ class BatchedNNObserver:
         self.n = len(obs)
         self.backend = jit.resolve_backend(backend)
         self._step = K.select(K.observer_step_batch, self.backend)
+        if parallel and self.backend == "compiled":
+            self._step = jit.parallel(K.observer_step_batch)
         self._reset_kernel = K.select(K.observer_reset, self.backend)
         self._meta = obs[0]._meta
         # each row a copy of its observer's (configuration, normalisation, pre-trained weights)
