@@ -44,6 +44,23 @@ def _finite_col(a: np.ndarray) -> np.ndarray:
     return np.isfinite(a).all(axis=0)
 
 
+def _rows(a, rows: int, n: int) -> np.ndarray:
+    # an input as float64 (rows, N) or (rows, 1) (shared by the vehicles), or (N,)/(1,) for rows=0;
+    # checked here: the kernel reads without bounds checks
+    a = np.asarray(a, dtype=np.float64)
+    if rows and a.shape == (rows,):
+        a = a.reshape(rows, 1)
+    if rows == 0:
+        a = a.reshape(-1)
+        ok = a.shape[0] in (1, n)
+    else:
+        ok = a.ndim == 2 and a.shape[0] == rows and a.shape[1] in (1, n)
+    if not ok:
+        raise ValueError(f"an input of shape {a.shape} where ({rows or ''}{', ' if rows else ''}N = {n}) "
+                         "or a shared one was expected")
+    return a
+
+
 class BatchedNdiFtsmc:
     """N NDI-FTSMC controllers in one output mode, on a batched observer or on the measurements.
 
@@ -86,6 +103,7 @@ class BatchedNdiFtsmc:
         self.backend = jit.resolve_backend(backend)
         self._pre_batch = jit.select(K._pre_batch, self.backend)
         self._post_batch = jit.select(K._post_batch, self.backend)
+        self._inputs_batch = jit.select(K._inputs_batch, self.backend)
         if parallel and self.backend == "compiled":
             self._pre_batch, self._post_batch = jit.parallel(K._pre_batch), jit.parallel(K._post_batch)
         self.mixer = Mixer(params)
@@ -157,16 +175,11 @@ class BatchedNdiFtsmc:
         and the yaw-rate feed-forward [rad/s]. ``setpoint``, ``signals``, ``status`` and
         ``faulted`` tell the rest."""
         inp = self._inp
-        inp[:, 0] = t_s
-        inp[:, 1:4] = pos_ned_m.T
-        inp[:, 4:7] = vel_ned_m_s.T
-        inp[:, 7:10] = euler_rad.T
-        inp[:, 10:13] = gyro_frd_rad_s.T
-        inp[:, 13:16] = np.asarray(ref_pos_ned_m).T      # (3, N) or (3, 1): broadcast over the rows
-        inp[:, 16:19] = np.asarray(ref_vel_ned_m_s).T
-        inp[:, 19:22] = np.asarray(ref_acc_ned_m_s2).T
-        inp[:, 22] = ref_yaw_rad
-        inp[:, 23] = ref_yaw_rate_rad_s
+        n = self.n
+        self._inputs_batch(inp, float(t_s), _rows(pos_ned_m, 3, n), _rows(vel_ned_m_s, 3, n),
+                           _rows(euler_rad, 3, n), _rows(gyro_frd_rad_s, 3, n), _rows(ref_pos_ned_m, 3, n),
+                           _rows(ref_vel_ned_m_s, 3, n), _rows(ref_acc_ned_m_s2, 3, n), _rows(ref_yaw_rad, 0, n),
+                           _rows(ref_yaw_rate_rad_s, 0, n))
         bufs, pre = self._bufs, self._pre
         self._pre_batch(bufs, True, inp, pre)
         obs = self.observer

@@ -806,6 +806,32 @@ def _set_landed(buf, override):
 
 
 # --- N vehicles: row i of ``bufs`` is vehicle i's buffer --------------------------------------------
+def _inputs_batch(inp, t_s, pos, vel, eul, gyro, ref_pos, ref_vel, ref_acc, ref_yaw, ref_yaw_rate):
+    """``inp`` (N, N_IN) for _pre_batch: the time, the measurements (3, N), the references (3, N)
+    or (3, 1) (shared) and the yaw references (N,) or (1,) (shared): the copies only."""
+    sp = ref_pos.shape[1] > 1
+    sv = ref_vel.shape[1] > 1
+    sa = ref_acc.shape[1] > 1
+    sy = ref_yaw.size > 1
+    sr = ref_yaw_rate.size > 1
+    for i in range(inp.shape[0]):
+        x = inp[i]
+        x[0] = t_s
+        ip = i if sp else 0
+        iv = i if sv else 0
+        ia = i if sa else 0
+        for j in range(3):
+            x[1 + j] = pos[j, i]
+            x[4 + j] = vel[j, i]
+            x[7 + j] = eul[j, i]
+            x[10 + j] = gyro[j, i]
+            x[13 + j] = ref_pos[j, ip]
+            x[16 + j] = ref_vel[j, iv]
+            x[19 + j] = ref_acc[j, ia]
+        x[22] = ref_yaw[i if sy else 0]
+        x[23] = ref_yaw_rate[i if sr else 0]
+
+
 def _pre_batch(bufs, full, inp, pre):
     """_pre for every row: ``inp`` (N, N_IN) the inputs in _pre's order from t on; ``pre`` (N,
     N_PRE) gets _pre's results. The rows are independent (jit.parallel runs them on threads)."""
@@ -881,6 +907,7 @@ _safe = jit.njit_cached("void(float64[::1], float64)")(_safe)
 _reset = jit.njit_cached("void(float64[::1], float64, boolean, float64, float64)")(_reset)
 _set_landed = jit.njit_cached("void(float64[::1], float64)")(_set_landed)
 _pre_batch = jit.njit_cached("void(float64[:, ::1], boolean, float64[:, ::1], float64[:, ::1])")(_pre_batch)
+_inputs_batch = jit.njit_cached()(_inputs_batch)        # lazily: the references come in several layouts
 _post_batch = jit.njit_cached("void(float64[:, ::1], boolean, boolean, float64[::1], float64[:, ::1], boolean, "
                               "float64[:, ::1], float64[:, ::1], int64[::1], float64[:, ::1])")(_post_batch)
 
