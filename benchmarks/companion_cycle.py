@@ -12,7 +12,8 @@ its own.)
 
 1. Cost per cycle, in-process, no sockets: the MAVLink frames of each control instant of a
    simulated Case C flight (ATTITUDE, HIGHRES_IMU, LOCAL_POSITION_NED, as the bridge packs
-   them) → decode (the link's: companion.link.parse_frames) → Telemetry → Measurement →
+   them) → decode (the link's: companion.link.parse_frames, the three as TelemetryFrame into
+   Telemetry.handle_frame, as the flight's link delivers them) → Telemetry → Measurement →
    controller (observer inside) → safety checks → setpoint packed. Each part timed on its own
    (decode, observer step, controller without the observer, encode with the project's packer)
    and, for comparison, pymavlink's parser and message object for the same frames, and
@@ -116,9 +117,9 @@ class _Cycle:
 
         from companion.app.safety import SafetyMonitor
         from companion.app.settings import load_settings
-        from companion.app.telemetry import Telemetry
+        from companion.app.telemetry import FRAME_MESSAGES, Telemetry
         from companion.control.registry import make_controller
-        from companion.link import parse_frames
+        from companion.link import TelemetryFrame, hot_ids, parse_frames
 
         _, ctrl_backend = BACKENDS[backend]
         os.environ["COMPANION_CONTROLLER_BACKEND"] = ctrl_backend
@@ -127,9 +128,16 @@ class _Cycle:
         finally:
             del os.environ["COMPANION_CONTROLLER_BACKEND"]
         self.traj = traj
+        from companion.app.setpoints import encode_setpoint, pack_setpoint
+        # (imported here: an import statement in run() cost ~1 us of each cycle's figure)
+        self.encode_setpoint, self.pack_setpoint = encode_setpoint, pack_setpoint
         self.rx = mavlink2.MAVLink(None)
         self.rx.robust_parsing = True
-        self.parse_frames = parse_frames          # the link's receive path (MavlinkLink._feed)
+        # the link's receive path as the flight sets it up (MavlinkLink._feed, set_telemetry_handler):
+        # ATTITUDE, HIGHRES_IMU, LOCAL_POSITION_NED as TelemetryFrame to Telemetry.handle_frame
+        self.parse_frames = parse_frames
+        self.frame_ids = hot_ids(FRAME_MESSAGES)
+        self.TelemetryFrame = TelemetryFrame
         self.out = mavlink2.MAVLink(None, srcSystem=1, srcComponent=191)
         self.telem = Telemetry(1)
         # for comparison only: pymavlink's parser, into a Telemetry of its own
@@ -155,15 +163,17 @@ class _Cycle:
             obs.update = timed
 
     def run(self, buf: bytes, t0_ns: int, send=None) -> tuple[int, ...]:
-        from companion.app.setpoints import encode_setpoint, pack_setpoint
-
+        encode_setpoint, pack_setpoint = self.encode_setpoint, self.pack_setpoint
         clock = time.perf_counter_ns
         cpu = time.thread_time_ns
         c0 = cpu()
         telem = self.telem
         now = t0_ns * 1e-9
-        for m in self.parse_frames(self.rx, buf):
-            telem.handle(m, now)
+        for m in self.parse_frames(self.rx, buf, self.frame_ids):
+            if type(m) is self.TelemetryFrame:
+                telem.handle_frame(m, now)
+            else:
+                telem.handle(m, now)
         t1 = clock()
         meas = telem.measurement()
         if self.first:

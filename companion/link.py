@@ -155,7 +155,7 @@ _V2_MIN_FRAME = mavlink2.HEADER_LEN_V2 + 2
 class _HotMessage:
     """What decoding one message type needs, taken once from pymavlink's class for it."""
 
-    __slots__ = ("cls", "crc_extra", "size", "unpack", "zeros", "fields")
+    __slots__ = ("cls", "crc_extra", "size", "unpack", "unpack_from", "zeros", "fields")
 
     def __init__(self, name: str):
         cls = mavlink2.mavlink_map[getattr(mavlink2, "MAVLINK_MSG_ID_" + name)]
@@ -165,6 +165,7 @@ class _HotMessage:
         self.crc_extra = bytes((cls.crc_extra,))
         self.size = cls.unpacker.size
         self.unpack = cls.unpacker.unpack
+        self.unpack_from = cls.unpacker.unpack_from
         self.zeros = bytes(self.size)
         # pymavlink's decode: the constructor's arguments in declaration order from the values
         # in wire order, an array as a list; None when they are the unpacked tuple itself
@@ -174,6 +175,9 @@ class _HotMessage:
 
 
 _HOT = {getattr(mavlink2, "MAVLINK_MSG_ID_" + n): _HotMessage(n) for n in HOT_MESSAGES}
+# a TelemetryFrame skips the link's target filter (MavlinkLink._feed): it has nothing to filter on
+if any("target_system" in h.cls.fieldnames for h in _HOT.values()):
+    raise RuntimeError("HOT_MESSAGES: a message with a target_system field would skip the link's target filter")
 
 
 def signature_verdict(signing: mavlink2.MAVLinkSigning, msgbuf, src_system: int,
@@ -207,20 +211,75 @@ def _frame_len(b0: int, b1: int, b2: int) -> int:
     return b1 + 8
 
 
-def _decode_hot(mav: mavlink2.MAVLink, data, i: int, end: int):
+class TelemetryFrame:
+    """One of HOT_MESSAGES decoded to its field values without pymavlink's message object: what
+    the control loop reads of ATTITUDE, HIGHRES_IMU, LOCAL_POSITION_NED (companion.app.telemetry
+    Telemetry.handle_frame), accepted by the same checks as the message would be (framing,
+    CRC, signature). ``values``: the payload's fields in wire order (pymavlink's unpacker: an
+    array is its elements in a row); ``frame``: the whole frame's bytes. :meth:`message` is the
+    pymavlink message the frame is (equal in every attribute, tests/test_fast_decode.py), for
+    whoever needs one."""
+
+    __slots__ = ("msg_id", "src_system", "src_component", "signed", "values", "frame")
+
+    def __init__(self, msg_id: int, src_system: int, src_component: int, signed: bool, values: tuple,
+                 frame: bytes):
+        self.msg_id = msg_id
+        self.src_system = src_system
+        self.src_component = src_component
+        self.signed = signed
+        self.values = values
+        self.frame = frame
+
+    def get_type(self) -> str:
+        return _HOT[self.msg_id].cls.msgname
+
+    def message(self) -> mavlink2.MAVLink_message:
+        f = self.frame
+        plen = f[1]
+        _, _, flags, compat, seq, src_system, src_component, id_low, id_high = _HEAD(f, 0)
+        return _hot_message(_HOT[self.msg_id], self.values, f, self.signed, plen, f[10 + plen] | f[11 + plen] << 8,
+                            _Header(id_low | id_high << 16, flags, compat, plen, seq, src_system, src_component))
+
+
+def _hot_message(spec: _HotMessage, values: tuple, frame, signed: bool, plen: int, crc: int, header):
+    """The tail of pymavlink's MAVLink.decode, as it builds the message from the unpacked payload."""
+    if spec.fields is not None:
+        values = [values[k] if n == 1 else list(values[k:k + n]) for k, n in spec.fields]
+    m = spec.cls(*values)
+    m._signed = signed
+    if signed:
+        m._link_id = frame[-13]
+    m._msgbuf = msgbuf = bytearray(frame)
+    m._payload = msgbuf[6:10 + plen]
+    m._crc = crc
+    m._header = header
+    return m
+
+
+def hot_ids(names: Iterable[str]) -> frozenset[int]:
+    """The message ids of ``names`` (of HOT_MESSAGES): parse_frames's ``raw``."""
+    names = tuple(names)
+    unknown = sorted(n for n in names if n not in HOT_MESSAGES)
+    if unknown:
+        raise ValueError(f"{', '.join(unknown)}: not decoded without pymavlink (HOT_MESSAGES: {', '.join(HOT_MESSAGES)})")
+    return frozenset(getattr(mavlink2, "MAVLINK_MSG_ID_" + n) for n in names)
+
+
+def _decode_hot(mav: mavlink2.MAVLink, data, i: int, end: int, raw=()):
     """The message pymavlink's decode makes of the MAVLink 2 frame data[i:end] if it is one of
     HOT_MESSAGES that pymavlink would accept, with decode's effects on ``mav``; else None, and
-    no effect: pymavlink decides (and counts)."""
-    plen = data[i + 1]
-    flags = data[i + 2]
-    spec = _HOT.get(data[i + 7] | data[i + 8] << 8 | data[i + 9] << 16)
+    no effect: pymavlink decides (and counts). A message whose id is in ``raw`` comes as a
+    :class:`TelemetryFrame` (its values, no message object)."""
+    _, plen, flags, compat, seq, src_system, src_component, id_low, id_high = _HEAD(data, i)
+    msg_id = id_low | id_high << 16
+    spec = _HOT.get(msg_id)
     if spec is None or flags > _SIGNED:
         return None
     crc_at = i + 10 + plen
     crc = data[crc_at] | data[crc_at + 1] << 8
-    if _mcrf4xx(spec.crc_extra, _mcrf4xx(data[i + 1:crc_at], 0xFFFF)) != crc:
+    if _mcrf4xx(data[i + 1:crc_at] + spec.crc_extra, 0xFFFF) != crc:
         return None
-    _, _, _, compat, seq, src_system, src_component, id_low, id_high = _HEAD(data, i)
     s = mav.signing
     signed = False
     frame = data[i:end]
@@ -235,33 +294,26 @@ def _decode_hot(mav: mavlink2.MAVLink, data, i: int, end: int):
         signed = True
     if flags:
         s.sig_count += 1
-    payload = data[i + 10:crc_at]
-    if plen < spec.size:
-        payload += spec.zeros[plen:]  # MAVLink 2 drops the payload's trailing zero bytes
-    elif plen > spec.size:
-        payload = payload[:spec.size]  # a newer dialect's extension fields
-    values = spec.unpack(payload)
-    if spec.fields is not None:
-        values = [values[k] if n == 1 else list(values[k:k + n]) for k, n in spec.fields]
-    # the tail of pymavlink's MAVLink.decode, as it builds the message
-    m = spec.cls(*values)
-    m._signed = signed
-    if signed:
-        m._link_id = frame[-13]
-    m._msgbuf = msgbuf = bytearray(frame)
-    m._payload = msgbuf[6:crc_at - i]
-    m._crc = crc
-    m._header = _Header(id_low | id_high << 16, flags, compat, plen, seq, src_system, src_component)
+    if plen == spec.size:
+        values = spec.unpack_from(data, i + 10)
+    elif plen < spec.size:
+        values = spec.unpack(data[i + 10:crc_at] + spec.zeros[plen:])  # MAVLink 2 drops trailing zero bytes
+    else:
+        values = spec.unpack_from(data, i + 10)  # a newer dialect's extension fields: not ours
     mav.total_packets_received += 1
     mav.expected_length = _V2_MIN_FRAME      # where pymavlink's parser leaves it after a frame
-    return m
+    if msg_id in raw:
+        return TelemetryFrame(msg_id, src_system, src_component, signed, values, frame)
+    return _hot_message(spec, values, frame, signed, plen, crc,
+                        _Header(msg_id, flags, compat, plen, seq, src_system, src_component))
 
 
-def parse_frames(mav: mavlink2.MAVLink, data: bytes) -> list:
+def parse_frames(mav: mavlink2.MAVLink, data: bytes, raw=()) -> list:
     """``mav.parse_buffer(data) or []``: the same messages in the same order, and the same effect
     on ``mav`` (its buffer, counters, signing state), with the frames of HOT_MESSAGES decoded
-    here. ``mav``'s signing with a key follows the C library's order (signature_verdict), as a
-    link's parser does (MavlinkLink._configure_signing)."""
+    here; those whose id is in ``raw`` (a set of ids) come as a :class:`TelemetryFrame` in the
+    message's place. ``mav``'s signing with a key follows the C library's order
+    (signature_verdict), as a link's parser does (MavlinkLink._configure_signing)."""
     if not mav.robust_parsing or mav.callback is not None:
         return mav.parse_buffer(data) or []
     out: list = []
@@ -278,7 +330,7 @@ def parse_frames(mav: mavlink2.MAVLink, data: bytes) -> list:
         if need > n or need <= 0:
             return mav.parse_buffer(data) or []
         frame = bytes(mav.buf[mav.buf_index:]) + bytes(data[:need])
-        m = _decode_hot(mav, frame, 0, len(frame)) if frame[0] == 253 else None
+        m = _decode_hot(mav, frame, 0, len(frame), raw) if frame[0] == 253 else None
         if m is not None:
             out.append(m)
             mav.buf = bytearray()     # as pymavlink's parser leaves it once a frame is taken
@@ -291,7 +343,7 @@ def parse_frames(mav: mavlink2.MAVLink, data: bytes) -> list:
         end = i + 12 + data[i + 1] + (_SIGNATURE_LEN if data[i + 2] & _SIGNED else 0)
         if end > n:
             break                     # cut at the end of the read: pymavlink keeps it
-        m = _decode_hot(mav, data, i, end)
+        m = _decode_hot(mav, data, i, end, raw)
         if m is not None:
             out.append(m)
             mav.total_bytes_received += end - i
@@ -391,6 +443,8 @@ class MavlinkLink:
         self.source_component = source_component
         self.stats = LinkStats()
         self.on_message: Callable[[mavlink2.MAVLink_message], None] | None = None
+        self._on_telemetry: Callable[[TelemetryFrame], None] | None = None
+        self._telemetry_ids: frozenset[int] = frozenset()
         self.filter_target = filter_target
         self.signing_key = signing_key
         self.mav = self._new_parser()          # the sending side (sequence, signing state)
@@ -627,7 +681,7 @@ class MavlinkLink:
         st.rx_bytes += len(data)
         mav = mav or self.mav
         try:
-            msgs = parse_frames(mav, data)
+            msgs = parse_frames(mav, data, self._telemetry_ids)
         except Exception:  # robust parsing should not raise; never let it into the loop
             st.rx_parse_errors += 1
             self._reset_parser(mav)
@@ -640,6 +694,25 @@ class MavlinkLink:
         if not msgs:
             return 0
         for m in msgs:
+            if type(m) is TelemetryFrame:
+                handler = self._on_telemetry
+                if handler is None:            # taken away by a handler earlier in this read
+                    m = m.message()
+                else:
+                    # a message of HOT_MESSAGES: no target_system field (checked at import), so
+                    # the target filter has nothing to look at; the rest as below
+                    st.rx_packets += 1
+                    delivered += 1
+                    if addr is not None and addr != self._peer and (self.signing_key is None or m.signed):
+                        self._peer = addr
+                    if self._tlog is not None:
+                        self._log_frame(m.frame)
+                    try:
+                        handler(m)
+                    except Exception:
+                        st.handler_errors += 1
+                        _log.exception("MAVLink telemetry handler failed on %s", m.get_type())
+                    continue
             mid = m._header.msgId
             if mid < 0:   # BAD_DATA (-1) or UNKNOWN (-2)
                 if mid == mavlink2.MAVLINK_MSG_ID_UNKNOWN:
@@ -703,6 +776,18 @@ class MavlinkLink:
         finally:
             self._waiter = None
         return self._queue.popleft() if self._queue else None
+
+    def set_telemetry_handler(self, handler: Callable[[TelemetryFrame], None] | None,
+                              names: Iterable[str] = ()) -> None:
+        """Deliver the messages ``names`` (of HOT_MESSAGES) to ``handler`` as :class:`TelemetryFrame`
+        (no pymavlink message object: the control loop's telemetry), everything else as before;
+        ``handler`` None: every message as a message again (to ``on_message`` or the queue)."""
+        self._telemetry_ids = hot_ids(names) if handler is not None else frozenset()
+        self._on_telemetry = handler
+
+    @property
+    def telemetry_handler(self) -> Callable[[TelemetryFrame], None] | None:
+        return self._on_telemetry
 
     def recv_nowait(self) -> mavlink2.MAVLink_message | None:
         return self._queue.popleft() if self._queue else None

@@ -80,6 +80,17 @@ class TrajectoryPoint:
     yaw_rate_rad_s: float = 0.0
 
 
+def trajectory_point(t_s: float, pos_ned_m: Vec3, vel_ned_m_s: Vec3, acc_ned_m_s2: Vec3, jerk_ned_m_s3: Vec3,
+                     yaw_rad: float, yaw_rate_rad_s: float) -> TrajectoryPoint:
+    """``TrajectoryPoint(...)`` with every field given, the same object, without the frozen
+    dataclass's __init__ (an object.__setattr__ per field: most of a sample's cost, once per
+    control cycle)."""
+    p = object.__new__(TrajectoryPoint)
+    p.__dict__.update(t_s=t_s, pos_ned_m=pos_ned_m, vel_ned_m_s=vel_ned_m_s, acc_ned_m_s2=acc_ned_m_s2,
+                      jerk_ned_m_s3=jerk_ned_m_s3, yaw_rad=yaw_rad, yaw_rate_rad_s=yaw_rate_rad_s)
+    return p
+
+
 class OutputMode(str, enum.Enum):
     """What the companion sends to PX4."""
 

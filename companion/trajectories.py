@@ -29,8 +29,8 @@ import math
 from typing import Any, Protocol
 
 from .config import ConfigError, Field, Schema, load_yaml, resolve_config_path
-from .frames import Vec3, paper_to_ned
-from .messages import TrajectoryPoint
+from .frames import Vec3
+from .messages import TrajectoryPoint, trajectory_point
 
 KINDS = ("circle", "hover", "step", "waypoints")
 STEP_AXES = ("north", "east", "down", "yaw")
@@ -197,15 +197,13 @@ class Circle:
             z, vz = cz + self.climb_height_m * t / self.climb_time_s, self.climb_height_m / self.climb_time_s
         else:
             z, vz = cz + self.climb_height_m, 0.0
-        moving = t_s >= 0.0
-        k = 1.0 if moving else 0.0
-        pos = (cx + r * s, cy + r * c, z)
-        vel = (k * r * w * c, -k * r * w * s, k * vz)
-        acc = (-k * r * w * w * s, -k * r * w * w * c, 0.0)
-        jerk = (-k * r * w ** 3 * c, k * r * w ** 3 * s, 0.0)
-        return TrajectoryPoint(t_s=t_s, pos_ned_m=paper_to_ned(pos), vel_ned_m_s=paper_to_ned(vel),
-                               acc_ned_m_s2=paper_to_ned(acc), jerk_ned_m_s3=paper_to_ned(jerk),
-                               yaw_rad=self.yaw_rad, yaw_rate_rad_s=0.0)
+        k = 1.0 if t_s >= 0.0 else 0.0
+        # in the paper's frame pos (cx + R s, cy + R c, z), vel (k R w c, -k R w s, k vz),
+        # acc (-k R w² s, -k R w² c, 0), jerk (-k R w³ c, k R w³ s, 0); written here in NED
+        # (paper_to_ned: N = y, E = x, D = -z), the same operations
+        return trajectory_point(t_s, (cy + r * c, cx + r * s, -z), (-k * r * w * s, k * r * w * c, -(k * vz)),
+                                (-k * r * w * w * c, -k * r * w * w * s, -0.0),
+                                (k * r * w ** 3 * s, -k * r * w ** 3 * c, -0.0), self.yaw_rad, 0.0)
 
 
 class Hover:
@@ -333,6 +331,5 @@ class AnchoredTrajectory:
             return p
         n, e, d = p.pos_ned_m
         yaw = _wrap_pi(p.yaw_rad + dy) if dy != 0.0 else p.yaw_rad
-        return TrajectoryPoint(t_s=p.t_s, pos_ned_m=(n + dn, e + de, d + dd), vel_ned_m_s=p.vel_ned_m_s,
-                               acc_ned_m_s2=p.acc_ned_m_s2, jerk_ned_m_s3=p.jerk_ned_m_s3, yaw_rad=yaw,
-                               yaw_rate_rad_s=p.yaw_rate_rad_s)
+        return trajectory_point(p.t_s, (n + dn, e + de, d + dd), p.vel_ned_m_s, p.acc_ned_m_s2, p.jerk_ned_m_s3,
+                                yaw, p.yaw_rate_rad_s)

@@ -324,3 +324,33 @@ def test_an_estimator_heading_reset_moves_the_reference_yaw_not_the_vehicle(tmp_
     f._check_heading_reset(meas(3.000, math.pi - 0.01, 0.0), meas(3.004, -math.pi + 0.01, 0.0), 0.004)
     assert len(f.heading_resets) == 1
     f.events.close()
+
+
+@pytest.mark.parametrize("name", ["ndi_ftsmc", "ndi_ftsmc_slnn", "cascaded_pid"])
+@pytest.mark.parametrize("output", ["rates", "attitude", "actuators"])
+def test_the_output_check_reads_the_healthy_signal_the_log_gets(name, output):
+    """safety._healthy_signal reads the compiled NDI-FTSMC's lazy signals without making them a
+    dict: the same value as the dict's "healthy", for every controller, mode and the safe output;
+    no observer's signals name "healthy" (they would shadow the controller's in the dict)."""
+    from companion.app.safety import _healthy_signal, observer_healthy
+    from companion.control.registry import make_controller
+    from companion.messages import TrajectoryPoint
+    from companion.vehicle import load_vehicle
+
+    ctrl = make_controller(name, load_vehicle("f450"), None, output)
+    obs = getattr(ctrl, "observer", None)
+    ref = TrajectoryPoint(0.0, (0.0, 0.0, -2.0))
+    meas = [Measurement(0.004 * k, (0.01, -0.02, 0.1), (0.1, 0.0, -0.1), (0.0, 0.0, -1.9), (0.0, 0.0, 0.0),
+                        (0.0, 0.0, -9.81)) for k in range(1, 6)]
+    meas.append(dataclasses.replace(meas[-1], t_s=0.028, euler_rad=(math.nan, 0.0, 0.0)))   # the safe output
+    ctrl.reset(meas[0])
+    seen = set()
+    for m in meas:
+        out = ctrl.update(m, ref)
+        fast, verdict = _healthy_signal(out.signals), observer_healthy(out)
+        assert fast == (dict(out.signals).get("healthy") if out.signals else None)
+        assert verdict == observer_healthy(out)           # (now with the dict made)
+        seen.add(fast)
+        if obs is not None:
+            assert "healthy" not in obs.signals()
+    assert 0.0 in seen or name == "cascaded_pid"

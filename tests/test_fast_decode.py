@@ -1,7 +1,11 @@
 """The hot path's decode (companion.link.parse_frames) against pymavlink's parser: the same byte
-streams through a link that decodes ATTITUDE, HIGHRES_IMU and LOCAL_POSITION_NED itself and
-through one that leaves every byte to pymavlink give the same messages (every attribute, to
-the bit: NaN, inf, -0.0), the same link counters, the same parser and signing state.
+streams through a link that decodes HOT_MESSAGES itself and through one that leaves every byte
+to pymavlink give the same messages (every attribute, to the bit: NaN, inf, -0.0), the same
+link counters, the same parser and signing state. And as the flight's link delivers them
+(MavlinkLink.set_telemetry_handler: ATTITUDE, HIGHRES_IMU, LOCAL_POSITION_NED as TelemetryFrame
+into Telemetry.handle_frame, no message object): the same Telemetry state, to the bit, as
+pymavlink's messages through Telemetry.handle, and each TelemetryFrame's message() is
+pymavlink's message.
 
 The streams mix valid frames of the hot messages (random values, MAVLink 2's truncated
 payloads, longer payloads of a newer dialect) with other messages, bad CRCs, a wrong
@@ -22,14 +26,15 @@ import pytest
 from pymavlink.dialects.v20 import common as M
 
 import companion.link as link_mod
-from companion.link import HOT_MESSAGES, MavlinkLink, parse_frames
+from companion.app.telemetry import FRAME_MESSAGES, Sample, Telemetry
+from companion.link import HOT_MESSAGES, MavlinkLink, TelemetryFrame, parse_frames
 
 KEY = bytes(range(32))
 OTHER_KEY = bytes(range(1, 33))
 _SPECIAL = (math.nan, math.inf, -math.inf, -0.0, 0.0, 3.4028234663852886e38, 1.401298464324817e-45, 1e-3)
 
 
-def _pymavlink_only(mav, data):
+def _pymavlink_only(mav, data, raw=()):
     return mav.parse_buffer(data) or []
 
 
@@ -52,7 +57,7 @@ def _count_fast(box: list):
     def counted(*a):
         m = inner(*a)
         if m is not None:
-            box.append((m.get_type(), m.get_signed()))
+            box.append((m.get_type(), m.signed if type(m) is TelemetryFrame else m.get_signed()))
         return m
     link_mod._decode_hot = counted
     try:
@@ -66,9 +71,19 @@ def _bits(v):
         return struct.pack("<d", v)
     if isinstance(v, (bytearray, bytes)):
         return bytes(v)
-    if isinstance(v, list):
-        return ("list", tuple(_bits(x) for x in v))
+    if isinstance(v, (list, tuple)):
+        return (type(v).__name__, tuple(_bits(x) for x in v))
+    if isinstance(v, dict):
+        return ("dict", tuple((k, _bits(x)) for k, x in v.items()))
+    if isinstance(v, M.MAVLink_message):
+        return _message(v)
     return v
+
+
+def _telemetry(t: Telemetry) -> dict:
+    """A Telemetry's whole state, every float to the bit."""
+    return {k: {kk: _bits(vv) for kk, vv in vars(v).items()} if isinstance(v, Sample) else _bits(v)
+            for k, v in vars(t).items()}
 
 
 def _message(m) -> dict:
@@ -213,26 +228,51 @@ async def _pair(signing_key):
     return fast, ref
 
 
-def _run(signing_key, chunks, datagram: bool) -> list[str]:
-    """Feed ``chunks`` to both links; compare after each; return the fast path's decodes."""
+def _run(signing_key, chunks, datagram: bool, telemetry_target: int | None = None) -> list[str]:
+    """Feed ``chunks`` to both links; compare after each; return the fast path's decodes. With
+    ``telemetry_target`` (Telemetry's target_system), each link feeds a Telemetry as the flight
+    does: the fast one FRAME_MESSAGES as TelemetryFrame (handle_frame), the reference one
+    pymavlink's messages (handle); the Telemetry states are compared too."""
     async def main():
         fast, ref = await _pair(signing_key)
         got_fast, got_ref, decoded = [], [], []
         fast.on_message, ref.on_message = got_fast.append, got_ref.append
+        tf = tr = None
+        now, n_frames = [0.0], [0]
+        if telemetry_target is not None:
+            tf, tr = Telemetry(telemetry_target), Telemetry(telemetry_target)
+
+            def on_frame(f):
+                assert type(f) is TelemetryFrame
+                n_frames[0] += 1
+                tf.handle_frame(f, now[0])
+                got_fast.append(f.message())      # the message it is: compared with pymavlink's
+            fast.set_telemetry_handler(on_frame, FRAME_MESSAGES)
+            fast.on_message = lambda m: (tf.handle(m, now[0]), got_fast.append(m))
+            ref.on_message = lambda m: (tr.handle(m, now[0]), got_ref.append(m))
         addr = ("127.0.0.1", 9) if datagram else None
         try:
             for k, chunk in enumerate(chunks):
+                now[0] = 0.001 * k
                 with _count_fast(decoded):
                     fast._feed(chunk, datagram=datagram, addr=addr)
                 with _reference():
                     ref._feed(chunk, datagram=datagram, addr=addr)
                 assert [_message(m) for m in got_fast] == [_message(m) for m in got_ref], f"chunk {k}: {chunk.hex()}"
                 assert _state(fast) == _state(ref), f"chunk {k}: {chunk.hex()}"
+                if tf is not None:
+                    assert _telemetry(tf) == _telemetry(tr), f"chunk {k}: {chunk.hex()}"
                 got_fast.clear()
                 got_ref.clear()
         finally:
             await fast.close()
             await ref.close()
+        if tf is not None:
+            # not a comparison of empty states: many frames, samples taken from each stream and
+            # refused (the random vehicle times are mostly older than the last: stale)
+            assert n_frames[0] > 100, n_frames
+            assert tf.attitude.count and tf.imu.count and tf.position.count
+            assert {k.split("_")[0] for k in tf.rejected} >= {"nonfinite", "stale"}, tf.rejected
         return decoded
     return asyncio.run(main())
 
@@ -271,6 +311,41 @@ def test_the_fast_path_is_pymavlinks_parser_on_random_streams(seed, signed, data
     assert len(decoded) > 200, len(decoded)
     assert {t for t, _ in decoded} == set(HOT_MESSAGES)
     assert all(sig for _, sig in decoded) if signed else not any(sig for _, sig in decoded)
+
+
+@pytest.mark.parametrize("seed", range(2))
+@pytest.mark.parametrize("signed", [False, True], ids=["unsigned", "signed"])
+@pytest.mark.parametrize("datagram", [True, False], ids=["udp", "serial"])
+def test_telemetry_from_frames_is_telemetry_from_pymavlinks_messages(seed, signed, datagram):
+    rng = random.Random(2000 + 1000 * seed + 10 * signed + datagram)
+    frames = _frames(rng, 600, signed)
+    chunks = _datagrams(rng, frames) if datagram else _serial_reads(rng, frames)
+    # Telemetry(1) refuses system 2's samples; Telemetry(0) takes the first autopilot heard
+    decoded = _run(KEY if signed else None, chunks, datagram, telemetry_target=seed % 2)
+    assert sum(1 for t, _ in decoded if t in FRAME_MESSAGES) > 100, len(decoded)
+
+
+def test_a_telemetry_handler_taken_away_mid_read_gets_messages_again():
+    """A handler that turns the frames off (the mission set-up's tap does) gets the rest of the
+    same read as messages, in order."""
+    async def main():
+        link = await MavlinkLink.open("udpin://127.0.0.1:0", source_system=1, source_component=191)
+        tx = M.MAVLink(None, srcSystem=1, srcComponent=1)
+        data = b"".join(tx.attitude_encode(k, 0.1 * k, 0, 0, 0, 0, 0).pack(tx) for k in range(1, 4))
+        got = []
+
+        def on_frame(f):
+            got.append(("frame", f.values[0]))
+            link.set_telemetry_handler(None)
+        link.on_message = lambda m: got.append(("message", m.time_boot_ms))
+        link.set_telemetry_handler(on_frame, ["ATTITUDE"])
+        try:
+            assert link._feed(data, datagram=True, addr=("127.0.0.1", 9)) == 3
+        finally:
+            await link.close()
+        assert got == [("frame", 1), ("message", 2), ("message", 3)]
+        assert link.stats.rx_packets == 3
+    asyncio.run(main())
 
 
 def test_a_truncated_payload_is_zero_extended_and_a_longer_one_cut():

@@ -129,3 +129,15 @@ def test_takeoff_climb_rises_from_the_ground_to_the_first_point_at_rest():
     zs = [takeoff_climb(first, -0.2, T, tau, tau - T).pos_ned_m[2] for tau in (0.5, 1.0, 1.5, 2.0, 2.5)]
     assert all(z1 < z0 for z0, z1 in zip(zs, zs[1:]))                  # up (down decreasing), no overshoot
     assert all(-1.2 < z < -0.2 for z in zs)
+
+
+def test_trajectory_point_is_the_dataclass_built_without_its_init():
+    import dataclasses
+
+    from companion.messages import TrajectoryPoint, trajectory_point
+
+    args = (1.5, (1.0, 2.0, -3.0), (0.1, 0.2, 0.3), (0.0, -0.0, 0.5), (1e-3, 0.0, 0.0), 0.7, -0.1)
+    p, q = trajectory_point(*args), TrajectoryPoint(*args)
+    assert p == q and type(p) is TrajectoryPoint and vars(p) == vars(q) and hash(p) == hash(q)
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        p.t_s = 0.0

@@ -62,7 +62,7 @@ from .safety import SafetyMonitor
 from .sdnotify import Notifier
 from .setpoints import idle_setpoint
 from .signals import EventLog, SignalLog
-from .telemetry import Firmware, Telemetry, px4_mode_name
+from .telemetry import FRAME_MESSAGES, Firmware, Telemetry, px4_mode_name
 
 
 #: how often the signal CSV and the .tlog are handed to their writer threads [s]
@@ -231,6 +231,7 @@ class Flight(FlightLink, FlightStartup, ControlLoop, GroundPhases, AirbornePhase
             self.exit_code = EXIT_REFUSED
             return self.exit_code
         self.link.on_message = self._on_message
+        self.link.set_telemetry_handler(self._on_telemetry, FRAME_MESSAGES)
         self.link.on_disconnect = self._on_link_lost
         self.link.on_reconnect = self._on_link_back
         self._guard_sender = self.link.threadsafe_sender()

@@ -42,10 +42,7 @@ class FlightLink:
         if typ is None:
             return
         if typ == "ATTITUDE" or typ == "HIGHRES_IMU" or typ == "LOCAL_POSITION_NED":
-            if typ == "ATTITUDE":
-                self._pending_att_t = self.telem.attitude.t_vehicle_s
-                self._pending_att_local = now
-            self._maybe_trigger()
+            self._on_sample(typ, now)
         elif typ == "HEARTBEAT":
             self._check_takeover()
         elif typ == "COMMAND_ACK":
@@ -64,6 +61,26 @@ class FlightLink:
                 fut.set_result(self.telem.params[name])
         elif typ == "STATUSTEXT":
             self.event("statustext", self.telem.statustexts[-1])
+
+    def _on_telemetry(self, frame) -> None:
+        """_on_message for the control-rate telemetry (the link's TelemetryFrame: the values
+        without pymavlink's message object; telemetry.FRAME_MESSAGES)."""
+        now = time.perf_counter()
+        self._last_rx_any = now
+        telem = self.telem
+        n_reboots = len(telem.reboots)
+        typ = telem.handle_frame(frame, now)
+        if len(telem.reboots) > n_reboots:
+            self._autopilot_restarted()
+        if typ is not None:
+            self._on_sample(typ, now)
+
+    def _on_sample(self, typ: str, now: float) -> None:
+        """A new ATTITUDE, HIGHRES_IMU or LOCAL_POSITION_NED taken: the cycle may run."""
+        if typ == "ATTITUDE":
+            self._pending_att_t = self.telem.attitude.t_vehicle_s
+            self._pending_att_local = now
+        self._maybe_trigger()
 
     def _link_diagnosis(self, now: float) -> str:
         """Why the inputs went stale, for the safety trip's message: the whole link went quiet,

@@ -20,6 +20,7 @@ from pymavlink.dialects.v20 import common as M
 
 from ..mission import Home, MissionError, MissionItem, MissionLimits, MissionProgress, plan_mission
 from .flight_defs import FlightRefused
+from .telemetry import FRAME_MESSAGES
 
 
 @dataclass
@@ -80,6 +81,9 @@ class MissionPhases:
             orig(msg)
 
         self.link.on_message = tap
+        # ATTITUDE and LOCAL_POSITION_NED as messages to the tap while it listens
+        telemetry_handler = self.link.telemetry_handler
+        self.link.set_telemetry_handler(None)
         try:
             def request(msg_id):     # REQUEST_MESSAGE: a lockstep vehicle standing still streams nothing
                 return lambda: self.link.send(self.link.mav.command_long_encode(
@@ -99,6 +103,7 @@ class MissionPhases:
                 items, source = pm.items, pm.source
         finally:
             self.link.on_message = orig
+            self.link.set_telemetry_handler(telemetry_handler, FRAME_MESSAGES)
         start = (pos.x - home_msg.x, pos.y - home_msg.y)
         try:
             traj = plan_mission(items, home, pm.limits, source, start_ne_from_home_m=start, start_yaw_rad=att.yaw,

@@ -12,8 +12,13 @@ from __future__ import annotations
 
 import math
 
+from ..control.ndi_ftsmc import SIGNAL_NAMES
+from ..control.ndi_ftsmc_compiled import CycleSignals
 from ..messages import ControlOutput, Measurement
 from .setpoints import setpoint_is_finite
+
+_HEALTHY_AT = SIGNAL_NAMES.index("healthy")
+_isfinite = math.isfinite
 
 
 class SafetyMonitor:
@@ -42,20 +47,20 @@ class SafetyMonitor:
         return None
 
     def check_measurement(self, meas: Measurement) -> str | None:
-        vals = (*meas.euler_rad, *meas.gyro_frd_rad_s, *meas.pos_ned_m, *meas.vel_ned_m_s)
-        if not all(map(math.isfinite, vals)):
+        e = meas.euler_rad
+        if not all(map(_isfinite, (*e, *meas.gyro_frd_rad_s, *meas.pos_ned_m, *meas.vel_ned_m_s))):
             return "non-finite measurement"
-        phi, theta = meas.euler_rad[0], meas.euler_rad[1]
-        # tilt = angle between body z and world z: cos(tilt) = cos(phi) cos(theta)
-        c = max(-1.0, min(1.0, math.cos(phi) * math.cos(theta)))
-        tilt = math.acos(c)
+        # tilt = angle between body z and world z: cos(tilt) = cos(phi) cos(theta) (finite here)
+        c = math.cos(e[0]) * math.cos(e[1])
+        tilt = math.acos(1.0 if c > 1.0 else -1.0 if c < -1.0 else c)
         if tilt > self.max_tilt_rad:
             return f"tilt {math.degrees(tilt):.1f} deg beyond the limit {math.degrees(self.max_tilt_rad):.0f} deg"
-        for i, axis in enumerate("NED"):
-            v = meas.pos_ned_m[i] - self.origin_ned_m[i]
-            if v < self.box_min[i] or v > self.box_max[i]:
-                return (f"geofence: {axis} = {v:.2f} m from the take-off point, outside "
-                        f"[{self.box_min[i]:g}, {self.box_max[i]:g}] m")
+        pos, origin, lo, hi = meas.pos_ned_m, self.origin_ned_m, self.box_min, self.box_max
+        for i in (0, 1, 2):
+            v = pos[i] - origin[i]
+            if v < lo[i] or v > hi[i]:
+                return (f"geofence: {'NED'[i]} = {v:.2f} m from the take-off point, outside "
+                        f"[{lo[i]:g}, {hi[i]:g}] m")
         return None
 
     def check_output(self, out: ControlOutput, t_s: float, check_observer: bool = True) -> str | None:
@@ -79,10 +84,23 @@ class SafetyMonitor:
         self.trips[key] = self.trips.get(key, 0) + 1
 
 
+def _healthy_signal(signals):
+    """``signals.get("healthy")`` (None for no signals), without making the compiled NDI-FTSMC's
+    lazy CycleSignals a dict (its 30 values and the observer's, once per cycle, for one value):
+    the controller's own value, which the dict holds too, since no observer's signals name
+    "healthy" (theirs are obs_*; tests/test_companion_units.py checks both)."""
+    if type(signals) is CycleSignals and signals._d is None and len(signals._values) > _HEALTHY_AT:
+        extra = signals._extra
+        if extra is None or callable(extra):
+            return signals._values[_HEALTHY_AT]
+        return extra.get("healthy", signals._values[_HEALTHY_AT])
+    return signals.get("healthy") if signals else None
+
+
 def observer_healthy(out: ControlOutput) -> bool:
     if out.estimate is not None and not out.estimate.healthy:
         return False
-    h = out.signals.get("healthy") if out.signals else None
+    h = _healthy_signal(out.signals)
     if h is not None and not (h >= 0.5):   # NaN counts as unhealthy
         return False
     return True

@@ -38,7 +38,10 @@ def setpoint_is_finite(sp: Setpoint) -> bool:
         vals = (*sp.torque_norm, sp.thrust_norm)
     else:
         return False
-    return all(isinstance(v, (int, float)) and math.isfinite(v) for v in vals)
+    for v in vals:        # (a loop: the generator's all() cost as much again, once per cycle)
+        if not (isinstance(v, (int, float)) and math.isfinite(v)):
+            return False
+    return True
 
 
 def _clip(v: float, lo: float, hi: float) -> float:

@@ -9,6 +9,7 @@ lengths, non-finite values, time going backwards) are counted and ignored, never
 from __future__ import annotations
 
 import math
+import operator
 import struct
 from dataclasses import dataclass, field
 
@@ -91,6 +92,8 @@ def firmware_from_autopilot_version(msg, bridge_markers: tuple[bytes, ...]) -> F
     return Firmware((major, minor, patch), vtype, int(msg.capabilities), int(msg.vendor_id),
                     int(msg.product_id), custom, is_bridge, is_bridge and middleware.startswith(b"lockstep"))
 
+
+_isfinite = math.isfinite
 
 #: a stream's clock going back by more than this [s] is the autopilot restarting (a reordered
 #: or late datagram is milliseconds old)
@@ -184,6 +187,20 @@ class Telemetry:
             self._reject(f"malformed_{mtype}")
             return None
 
+    def handle_frame(self, frame, now_local_s: float) -> str | None:
+        """:meth:`handle` of ``frame.message()`` (a companion.link.TelemetryFrame of one of
+        FRAME_MESSAGES) from its values, without the message object: the same state, the same
+        counts, the same answer (tests/test_fast_decode.py)."""
+        if self.target_system and frame.src_system != self.target_system:
+            self._reject("other_system")
+            return None
+        r = _FRAME_READERS.get(frame.msg_id)
+        if r is None:
+            return None
+        sample, t_at, t_scale, pick, name = r
+        v = frame.values
+        return self._update(getattr(self, sample), pick(v), v[t_at] * t_scale, now_local_s, name)
+
     def _heartbeat(self, msg, src: int, now: float) -> str | None:
         if msg.autopilot != MAV_AUTOPILOT_PX4 or msg.type == MAV_TYPE_GCS:
             return None   # a GCS, another companion, a camera …: not the autopilot
@@ -205,7 +222,7 @@ class Telemetry:
         return "HEARTBEAT"
 
     def _update(self, s: Sample, value: tuple, t_vehicle_s: float, now: float, name: str) -> str | None:
-        if not (all(map(math.isfinite, value)) and math.isfinite(t_vehicle_s)):   # (map: 1/4 of a generator's cost)
+        if not (all(map(_isfinite, value)) and _isfinite(t_vehicle_s)):   # (map: 1/4 of a generator's cost)
             self._reject(f"nonfinite_{name}")
             return None
         if t_vehicle_s < s.t_vehicle_s:
@@ -220,9 +237,10 @@ class Telemetry:
         s.t_vehicle_s = t_vehicle_s
         s.t_local_s = now
         s.count += 1
-        s.window.append(t_vehicle_s)
-        if len(s.window) > 2048:
-            del s.window[:1024]
+        w = s.window
+        w.append(t_vehicle_s)
+        if len(w) > 2048:
+            del w[:1024]
         return name
 
     def _attitude(self, msg, now: float):
@@ -332,3 +350,28 @@ _HANDLERS = {
     "TIMESYNC": Telemetry._timesync,
     "PARAM_VALUE": Telemetry._param_value,
 }
+
+
+def _frame_reader(name: str, sample: str, time_field: str, time_scale: float, fields: tuple[str, ...]):
+    """How :meth:`Telemetry.handle_frame` reads ``name``'s values (in wire order, pymavlink's
+    unpacker: an array as its elements): the Sample it updates, where its time is and its scale,
+    the value's fields in the order :meth:`Telemetry.handle` builds it."""
+    cls = mavlink2.mavlink_map[getattr(mavlink2, "MAVLINK_MSG_ID_" + name)]
+    at, k = {}, 0
+    for f, n in zip(cls.ordered_fieldnames, cls.array_lengths):
+        at[f] = k if n == 0 else None        # (arrays are not read here)
+        k += max(1, n)
+    return sample, at[time_field], time_scale, operator.itemgetter(*(at[f] for f in fields)), name
+
+
+#: what handle_frame reads, as _attitude, _imu and _position read the messages
+_FRAME_READERS = {
+    mavlink2.MAVLINK_MSG_ID_ATTITUDE: _frame_reader("ATTITUDE", "attitude", "time_boot_ms", 1e-3, (
+        "roll", "pitch", "yaw", "rollspeed", "pitchspeed", "yawspeed")),
+    mavlink2.MAVLINK_MSG_ID_HIGHRES_IMU: _frame_reader("HIGHRES_IMU", "imu", "time_usec", 1e-6, (
+        "xgyro", "ygyro", "zgyro", "xacc", "yacc", "zacc")),
+    mavlink2.MAVLINK_MSG_ID_LOCAL_POSITION_NED: _frame_reader("LOCAL_POSITION_NED", "position", "time_boot_ms", 1e-3, (
+        "x", "y", "z", "vx", "vy", "vz")),
+}
+#: the messages handle_frame takes (companion.link.MavlinkLink.set_telemetry_handler's names)
+FRAME_MESSAGES = ("ATTITUDE", "HIGHRES_IMU", "LOCAL_POSITION_NED")
