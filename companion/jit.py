@@ -8,9 +8,10 @@ The switch (the only one): ``backend`` is ``"compiled"`` (machine code, the defa
 ``"interpreted"`` (the very same source run by CPython, for stepping through with a debugger or
 for checking a suspected compiler problem). :func:`resolve_backend` decides it in one place: an
 explicit argument beats ``$COMPANION_KERNELS``, which beats the default. :func:`select` gives
-the callable for a backend: the numba dispatcher or its ``py_func``. (numba's own
-``NUMBA_DISABLE_JIT=1`` interprets every kernel at once, the inner calls included; the result is
-the same numbers, only slower.)
+the callable for a backend: the numba dispatcher, or its source with every kernel it calls by
+name interpreted too (so a breakpoint anywhere in the call graph is hit; the numbers are the
+same, only ~100× slower). numba's own ``NUMBA_DISABLE_JIT=1`` interprets every kernel of the
+process at once, from import.
 
 ``cache=True`` writes the machine code next to the source (``__pycache__``) or into
 ``$NUMBA_CACHE_DIR``. Where neither is writable — the systemd unit runs with
@@ -24,6 +25,7 @@ from __future__ import annotations
 
 import logging
 import os
+import types
 from collections.abc import Callable
 from typing import Any
 
@@ -53,11 +55,47 @@ def resolve_backend(backend: str | None = None) -> str:
 
 
 def select(kernel: Any, backend: str | None = None) -> Callable:
-    """``kernel`` (a numba dispatcher) for the compiled backend, its Python source
-    (``kernel.py_func``) for the interpreted one."""
+    """``kernel`` (a numba dispatcher) for the compiled backend; for the interpreted one its
+    Python source, in which the kernels it calls through its module's globals are interpreted
+    too (recursively, each module's once)."""
     if resolve_backend(backend) == "compiled":
         return kernel
-    return getattr(kernel, "py_func", kernel)
+    return _interpreted(kernel)
+
+
+#: per module (its globals' id): a copy of its globals with every kernel replaced by its source
+_ENVS: dict[int, dict[str, Any]] = {}
+_FUNCS: dict[tuple[int, str], Callable] = {}
+
+
+def _interpreted(kernel: Any) -> Callable:
+    py = getattr(kernel, "py_func", None)
+    if py is None or not isinstance(kernel, _Dispatcher):
+        return kernel
+    env = _env(py.__globals__)
+    key = (id(py.__globals__), py.__qualname__)
+    fn = _FUNCS.get(key)
+    if fn is None:
+        fn = _FUNCS[key] = types.FunctionType(py.__code__, env, py.__name__, py.__defaults__, py.__closure__)
+    return fn
+
+
+def _env(g: dict[str, Any]) -> dict[str, Any]:
+    """A module's globals with its kernels, and the kernels of the project's modules it calls
+    as attributes (``L.allocate``), interpreted."""
+    env = _ENVS.get(id(g))
+    if env is None:
+        env = _ENVS[id(g)] = dict(g)     # registered first: a module's kernels call each other
+        for name, value in g.items():
+            if isinstance(value, _Dispatcher):
+                env[name] = _interpreted(value)
+            elif isinstance(value, types.ModuleType) and value.__name__.split(".")[0] in _OWN:
+                env[name] = types.SimpleNamespace(**_env(vars(value)))
+    return env
+
+
+_Dispatcher = _numba.core.registry.CPUDispatcher
+_OWN = ("companion", "sim_bridge")
 
 
 def njit_cached(signature: str | None = None, **options) -> Callable[[Callable], Callable]:
@@ -73,8 +111,3 @@ def njit_cached(signature: str | None = None, **options) -> Callable[[Callable],
                          "NUMBA_CACHE_DIR to a writable directory", fn.__name__, exc)
             return _numba.njit(*args, **options)(fn)
     return decorate
-
-
-def available() -> bool:
-    """numba is a core dependency: always True (kept for callers not yet moved off it)."""
-    return True

@@ -3,7 +3,7 @@ monitor (:func:`observer_step`, one vehicle), the same for N vehicles (:func:`ob
 row i of a 2-D buffer is vehicle i), :func:`observer_reset`, :func:`observer_recover`, and the
 network's forward pass and online update (:func:`network_forward`, :func:`network_adapt`, what
 ``Mlp.forward``/``Mlp.adapt`` run). Plain scalar Python over float64 arrays, compiled by numba;
-:func:`select` gives the same source interpreted (``companion.jit``'s switch). The owners are
+``companion.jit.select`` gives the same source interpreted. The owners are
 :class:`~companion.estimation.observer.NNObserver` (N = 1) and
 :class:`~companion.estimation.observer_batch.BatchedNNObserver`.
 
@@ -26,9 +26,6 @@ kernel is callable from other compiled code (a fused controller + observer batch
 from __future__ import annotations
 
 import math
-import types
-from collections.abc import Callable
-from typing import Any
 
 import numpy as np
 
@@ -642,22 +639,3 @@ observer_recover = jit.njit_cached(f"void({_A1}, {_I1})")(observer_recover)
 network_forward = jit.njit_cached(f"void({_A1}, {_A1}, {_I1}, {_A1}, {_A1}, {_A1})")(network_forward)
 network_adapt = jit.njit_cached(f"void({_A1}, {_A1}, {_A1}, {_A1}, {_I1}, {_A1}, {_A1}, float64, boolean)")(
     network_adapt)
-
-_KERNELS = ("_wrap", "_clip_py", "_forward", "_adapt", "_layer_norms", "_write_estimate", "_step", "observer_step",
-            "observer_step_batch", "observer_reset", "observer_recover", "network_forward", "network_adapt")
-_interpreted: dict[str, Callable] = {}
-
-
-def select(kernel: Any, backend: str | None = None) -> Callable:
-    """``kernel`` for the compiled backend; for the interpreted one its source run by CPython with
-    the kernels it calls interpreted too (``jit.select`` alone would interpret the outer function
-    and call the compiled inner ones)."""
-    if jit.resolve_backend(backend) == "compiled":
-        return kernel
-    if not _interpreted:
-        env = dict(globals())
-        for name in _KERNELS:
-            f = globals()[name].py_func
-            env[name] = types.FunctionType(f.__code__, env, f.__name__, f.__defaults__, f.__closure__)
-        _interpreted.update((name, env[name]) for name in _KERNELS)
-    return _interpreted[getattr(kernel, "py_func", kernel).__name__]

@@ -129,10 +129,10 @@ class NNObserver:
             raise ValueError(f"network has {net.n_in} inputs / {net.n_out} outputs; the observer needs "
                              f"{len(INPUT_NAMES)} / 3")
         self.backend = jit.resolve_backend(backend)
-        self._step = K.select(K.observer_step, self.backend)
-        self._reset_kernel = K.select(K.observer_reset, self.backend)
-        self._recover_kernel = K.select(K.observer_recover, self.backend)
-        self._estimate_kernel = K.select(K._write_estimate, self.backend)
+        self._step = jit.select(K.observer_step, self.backend)
+        self._reset_kernel = jit.select(K.observer_reset, self.backend)
+        self._recover_kernel = jit.select(K.observer_recover, self.backend)
+        self._estimate_kernel = jit.select(K._write_estimate, self.backend)
         self.config = cfg
         self.variant = variant
         self.source = source

@@ -35,8 +35,8 @@ class BatchedNNObserver:
                                  "a batch shares one network shape")
         self.n = len(obs)
         self.backend = jit.resolve_backend(backend)
-        self._step = K.select(K.observer_step_batch, self.backend)
-        self._reset_kernel = K.select(K.observer_reset, self.backend)
+        self._step = jit.select(K.observer_step_batch, self.backend)
+        self._reset_kernel = jit.select(K.observer_reset, self.backend)
         self._meta = obs[0]._meta
         # each row a copy of its observer's (configuration, normalisation, pre-trained weights)
         self._buf = np.ascontiguousarray(np.stack([o._row for o in obs]))
