@@ -11,9 +11,10 @@ physics, the NDI-FTSMC at 250 Hz with the mixer's desaturation, flying on the me
 attitude and gyro (``/none``) or on the batched MLNN observer (``/mlnn``, the paper's
 scheme, each vehicle adapting its own network). A vehicle-step is one physics step of one
 vehicle, controller (and observer) included at its rate. The plant, wind and sensors are
-the compiled kernels (sim_bridge.dynamics, wind, sensors; numba); the controller and
-observer are the batched numpy ones. "plant alone": BatchedQuadrotor.step on its own (hover
-commands, 8 m/s wind), the same N.
+the compiled kernels (sim_bridge.dynamics, wind, sensors; numba); the controller is its
+compiled kernels run for every vehicle (companion/control/ndi_ftsmc_kernels.py), the
+observer the batched one. "plant alone": BatchedQuadrotor.step on its own (hover commands,
+8 m/s wind), the same N.
 
 rotorpy (PyPI ``rotorpy``, ``pip install .[bench]``): ``rotorpy.simulate.simulate_batch``
 with ``BatchedMultirotor`` (its RK4, ``integrator="rk4"``, motor speeds commanded),

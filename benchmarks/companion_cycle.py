@@ -121,12 +121,16 @@ class _Cycle:
         from companion.control.registry import make_controller
         from companion.link import TelemetryFrame, hot_ids, parse_frames
 
-        _, ctrl_backend = BACKENDS[backend]
-        os.environ["COMPANION_CONTROLLER_BACKEND"] = ctrl_backend
+        _, kernels = BACKENDS[backend]
+        before = os.environ.get("COMPANION_KERNELS")
+        os.environ["COMPANION_KERNELS"] = kernels     # companion.jit: the observer's and the controller's
         try:
             self.ctrl = make_controller(controller_name, vehicle, None, output)
         finally:
-            del os.environ["COMPANION_CONTROLLER_BACKEND"]
+            if before is None:
+                del os.environ["COMPANION_KERNELS"]
+            else:
+                os.environ["COMPANION_KERNELS"] = before
         self.traj = traj
         from companion.app.setpoints import encode_setpoint, pack_setpoint
         # (imported here: an import statement in run() cost ~1 us of each cycle's figure)
@@ -209,10 +213,9 @@ class _Cycle:
                 t7 - t6)
 
 
-#: label → (observer backend, controller backend): the default (both compiled), the state before
-#: the controller was compiled (the interpreted NDI-FTSMC). The observer's kernels are one
-#: implementation, compiled here ($COMPANION_KERNELS=interpreted interprets them: debugging only).
-BACKENDS = {"compiled": ("compiled", "compiled"), "reference controller": ("compiled", "reference")}
+#: label → (observer, controller) kernels: compiled (what flies). The same source interpreted
+#: ($COMPANION_KERNELS=interpreted, companion.jit) is for debugging, not timed here.
+BACKENDS = {"compiled": ("compiled", "compiled")}
 
 COST_NAMES = ("decode", "observer", "controller", "encode", "encode_pymavlink", "cycle", "obs_ctrl_enc_cpu",
               "cycle_cpu", "decode_pymavlink")
