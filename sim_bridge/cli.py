@@ -11,6 +11,8 @@ from companion.extras import require
 SUBCOMMAND_MODULES: list[str] = [
     "sim_bridge.evaluate",
     "sim_bridge.bridge.cli",
+    "sim_bridge.bridge.hil",
+    "sim_bridge.px4_session",
     "sim_bridge.training.cli",
     "sim_bridge.demo",
     "sim_bridge.faultlink",

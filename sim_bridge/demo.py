@@ -12,8 +12,6 @@ from __future__ import annotations
 
 import json
 import os
-import signal
-import socket
 import subprocess
 import sys
 import time
@@ -21,6 +19,10 @@ from pathlib import Path
 
 from companion.app.settings import OUTPUT_MODES
 from companion.config import ConfigError
+
+from . import px4_session
+from .processes import free_udp_port, stop_process
+from .scenario import load_scenario
 
 
 def register(subparsers) -> None:
@@ -52,8 +54,6 @@ def run_px4_session(args) -> int:
     """``--px4``: the same flight through real PX4 SITL (sim_bridge.px4_session does the work)."""
     import argparse
 
-    from sim_bridge import px4_session
-
     if args.transport != "udp" or args.realtime:
         print("demo: --px4 runs over PX4's own UDP ports in lockstep; --transport serial / --realtime "
               "do not apply", file=sys.stderr)
@@ -62,8 +62,6 @@ def run_px4_session(args) -> int:
         print("demo: --px4: PX4 v1.15 takes no actuator setpoints from offboard; use rates or attitude",
               file=sys.stderr)
         return 2
-    from sim_bridge.scenario import load_scenario
-
     # the paper's circle (nominal, Cases A-C) starts 6 m north of the vehicle's start in the
     # scenario's frame; PX4's local frame starts at the vehicle: the same circle from there
     circle = load_scenario(args.scenario).trajectory.get("kind") == "circle"
@@ -75,28 +73,6 @@ def run_px4_session(args) -> int:
                             duration=args.duration, speed=None, takeoff_alt=2.5, hold=10.0, step_north=0.0, out=args.log,
                             no_plots=False, quiet=args.quiet)
     return px4_session.handler(ns)
-
-
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
-
-
-def stop_process(proc: subprocess.Popen, timeout_s: float = 10.0) -> int | None:
-    """SIGINT, then SIGTERM, then SIGKILL, by PID; the exit code."""
-    for sig, wait in ((signal.SIGINT, timeout_s), (signal.SIGTERM, 3.0), (signal.SIGKILL, 3.0)):
-        if proc.poll() is not None:
-            break
-        try:
-            os.kill(proc.pid, sig)
-        except ProcessLookupError:
-            break
-        try:
-            proc.wait(wait)
-        except subprocess.TimeoutExpired:
-            continue
-    return proc.poll()
 
 
 def bridge_command(scenario: str, link: str, truth: Path, duration: float | None, lockstep: bool) -> list[str]:
@@ -130,8 +106,6 @@ def companion_command(args, link: str, log_dir: Path, truth: Path) -> list[str]:
 
 
 def handler(args) -> int:
-    from .scenario import load_scenario
-
     if getattr(args, "px4", False):
         return run_px4_session(args)
 

@@ -35,8 +35,9 @@ import numpy as np
 
 from companion.progress import Progress
 
-from .bridge.harness import REPO, free_udp_port
+from .bridge.harness import REPO
 from .faultlink import FaultModel, FaultSpec, relay
+from .processes import free_udp_port
 
 DURATION_S = 3.0
 #: the companion's input-age limit in these real-time flights. Its default is 0.1 s; the

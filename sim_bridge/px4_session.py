@@ -44,10 +44,10 @@ import numpy as np
 from companion import jsonio
 from companion.config import ConfigError
 
-from .demo import stop_process
 from .session_progress import BridgeLines, SessionProgress, expected_session_s
 from .px4_sitl import OFFBOARD_UDP_PORT, SIMULATOR_TCP_PORT, Px4Sitl, Px4SitlError
 from .px4_ulog import UlogError, clock_offset_s, estimate_errors, plot_px4_against_truth, read_px4_ulog, session_ulogs
+from .processes import stop_process
 
 REPO = Path(__file__).resolve().parents[1]
 DEFAULT_PARAMS = REPO / "firmware_params" / "px4_sitl_f450.params"

@@ -29,6 +29,7 @@ from typing import Sequence
 
 from companion.config import ConfigError, Field, Schema, load_yaml, resolve_config_path
 from companion.frames import Vec3, rotation_matrix
+from companion.rc import StickTrack, load_stick_track
 from companion.vehicle import VehicleParams
 
 from .dynamics import Quadrotor
@@ -84,6 +85,28 @@ def load_rig(name_or_path: str | Path) -> RigConfig:
     """A rig by name (configs/rigs/) or path; ConfigError naming the file and key if bad."""
     path = resolve_config_path(name_or_path, "rigs")
     return validate_rig(load_yaml(path), path)
+
+
+#: PX4's parameters of the rig's airframe and RC setup (the FS-i6 on the stand); `sim-bridge
+#: run --rig` loads them into the emulated PX4
+RIG_PARAMS = Path(__file__).resolve().parents[1] / "firmware_params" / "px4_pixhawk6x_f450_rig_fsi6.params"
+
+
+def add_rig_arguments(p) -> None:
+    """``--rig`` and ``--sticks`` of the commands that fly the stand (``sim-bridge run``, ``hil``)."""
+    p.add_argument("--rig", default=None, metavar="CONFIG",
+                   help="put the vehicle on the test stand (configs/rigs name or path: pivot, tilt cone, "
+                        "friction); `run` also loads the rig's RC setup, " + RIG_PARAMS.name)
+    p.add_argument("--sticks", default=None, metavar="FILE",
+                   help="the pilot's receiver: a stick script (YAML) or a recorded stick file (CSV, PWM), "
+                        "FS-i6 channel order; time = vehicle time since start (see companion/rc.py)")
+
+
+def load_rig_and_sticks(args) -> tuple[RigConfig | None, StickTrack | None]:
+    """The rig and the pilot's stick track those arguments name; ConfigError naming the file on anything bad."""
+    rig = load_rig(args.rig) if args.rig else None
+    track = load_stick_track(args.sticks) if args.sticks else None
+    return rig, track
 
 
 class RigQuadrotor(Quadrotor):

@@ -593,7 +593,7 @@ def test_signing_rejects_unsigned_commands():
 
 def test_gcs_link_normal_profile_and_no_clock():
     from companion.link import MavlinkLink
-    from sim_bridge.bridge.harness import free_udp_port
+    from sim_bridge.processes import free_udp_port
 
     async def main():
         port = free_udp_port()

@@ -28,7 +28,8 @@ from mavsdk.plugins.offboard.offboard import Attitude, AttitudeRate, Offboard  #
 from mavsdk.plugins.param.param import Param  # noqa: E402
 from mavsdk.plugins.telemetry.telemetry import FlightMode, Telemetry  # noqa: E402
 
-from sim_bridge.bridge.harness import REPO, free_udp_port  # noqa: E402
+from sim_bridge.bridge.harness import REPO  # noqa: E402
+from sim_bridge.processes import free_udp_port  # noqa: E402
 
 SPEED = 2.0
 HOVER = 0.3106

@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from sim_bridge.faultlink import UART_BITS_PER_BYTE, FaultModel, FaultSpec, relay
-from sim_bridge.bridge.harness import free_udp_port
+from sim_bridge.processes import free_udp_port
 
 
 def _model(**kw) -> FaultModel:

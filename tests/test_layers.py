@@ -1,7 +1,8 @@
 """The layer contract (pyproject.toml [tool.importlinter], docs/index.md): the flight stack
-never imports the simulator; the numerical cores know nothing of MAVLink or asyncio. And the
-bare install (`pip install .`, no extra, in a fresh venv) holds neither the simulator's nor the
-tuner's packages, names the extra a command lacks, and flies the bridge."""
+never imports the simulator; the numerical cores know nothing of MAVLink or asyncio; nothing
+imports in a circle, function-local imports included. And the bare install (`pip install .`,
+no extra, in a fresh venv) holds neither the simulator's nor the tuner's packages, names the
+extra a command lacks, and flies the bridge."""
 
 from __future__ import annotations
 
@@ -11,6 +12,7 @@ import shutil
 import subprocess
 import sys
 import time
+import tomllib
 from pathlib import Path
 
 import pytest
@@ -45,6 +47,10 @@ def test_the_shipped_tree_keeps_the_layer_contract():
     ("companion/app/fly.py", "from sim_bridge import scenario", "does not import the simulator"),
     ("companion/estimation/observer.py", "import companion.link", "numerical cores are pure"),
     ("companion/control/ndi_ftsmc.py", "import asyncio", "numerical cores are pure"),
+    # a cycle between sibling packages, hidden in a function as the old ones were
+    ("sim_bridge/rig.py", "def _injected():\n    import sim_bridge.bridge.cli", "no import cycles"),
+    # between sibling modules two packages down
+    ("companion/app/settings.py", "from companion.app import fly", "no import cycles"),
 ])
 def test_a_wrong_way_import_breaks_the_build(tmp_path, module, bad_import, contract):
     root = _copy(tmp_path)
@@ -52,8 +58,79 @@ def test_a_wrong_way_import_breaks_the_build(tmp_path, module, bad_import, contr
     f.write_text(f.read_text() + f"\n{bad_import}  # injected by the test\n")
     r = _lint(root)
     assert r.returncode != 0, r.stdout[-3000:]
-    broken = [line for line in r.stdout.splitlines() if line.rstrip().endswith("BROKEN")]
+    broken = [line for line in r.stdout.splitlines() if " BROKEN" in line]   # "BROKEN (2 ignored imports)"
     assert any(contract in line for line in broken), r.stdout[-3000:]
+
+
+def _ignored_cycle_imports() -> set[tuple[str, str]]:
+    """The known cycles the contract lets pass for now (pyproject.toml, "no import cycles")."""
+    contracts = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["importlinter"]["contracts"]
+    (acyclic,) = [c for c in contracts if c["type"] == "acyclic_siblings"]
+    return {tuple(x.strip() for x in i.split("->")) for i in acyclic.get("ignored_imports", [])}
+
+
+def import_cycles(graph) -> list[list[str]]:
+    """The strongly connected components of more than one module of a grimp graph (Tarjan),
+    each sorted: every set of modules that import each other in a circle."""
+    index: dict[str, int] = {}
+    low: dict[str, int] = {}
+    stack: list[str] = []
+    on_stack: set[str] = set()
+    cycles = []
+
+    def visit(v: str) -> None:
+        index[v] = low[v] = len(index)
+        stack.append(v)
+        on_stack.add(v)
+        for w in sorted(graph.find_modules_directly_imported_by(v) & graph.modules):
+            if w not in index:
+                visit(w)
+                low[v] = min(low[v], low[w])
+            elif w in on_stack:
+                low[v] = min(low[v], index[w])
+        if low[v] == index[v]:
+            comp = []
+            while not comp or comp[-1] != v:
+                comp.append(stack.pop())
+                on_stack.discard(comp[-1])
+            if len(comp) > 1:
+                cycles.append(sorted(comp))
+
+    for m in sorted(graph.modules):
+        if m not in index:
+            visit(m)
+    return cycles
+
+
+def _describe(graph, cycle: list[str]) -> str:
+    inside = set(cycle)
+    out = []
+    for a in cycle:
+        for b in sorted(graph.find_modules_directly_imported_by(a) & inside):
+            lines = ", ".join(str(d["line_number"]) for d in graph.get_import_details(importer=a, imported=b))
+            out.append(f"{a} -> {b} (line {lines})")
+    return "; ".join(out)
+
+
+def test_no_module_imports_itself_round_a_circle():
+    """Module by module, which the contract's siblings do not see: a package's __init__ and
+    a module inside it importing each other is a cycle too."""
+    grimp = pytest.importorskip("grimp")
+    graph = grimp.build_graph("companion", "sim_bridge", cache_dir=None)
+    for importer, imported in _ignored_cycle_imports():
+        assert graph.direct_import_exists(importer=importer, imported=imported), (
+            f"the known cycle's import {importer} -> {imported} is gone: remove it from pyproject.toml")
+        graph.remove_import(importer=importer, imported=imported)
+    cycles = import_cycles(graph)
+    assert not cycles, "import cycles: " + " | ".join(_describe(graph, c) for c in cycles)
+
+
+def test_the_cycle_finder_finds_a_package_and_its_module():
+    grimp = pytest.importorskip("grimp")
+    g = grimp.ImportGraph()
+    for a, b in (("p", "p.a"), ("p.a", "p"), ("p.a", "p.b"), ("q", "p.b")):
+        g.add_import(importer=a, imported=b)
+    assert import_cycles(g) == [["p", "p.a"]]
 
 
 def _alone_env(**extra) -> dict:

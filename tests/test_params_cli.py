@@ -12,7 +12,8 @@ import pytest
 from pymavlink.dialects.v20 import common as M
 
 from companion.px4params import ParamRow, format_qgc_params, read_qgc_params
-from sim_bridge.bridge.harness import BridgeProcess, free_udp_port
+from sim_bridge.bridge.harness import BridgeProcess
+from sim_bridge.processes import free_udp_port
 from test_companion_support import ROOT
 
 FIRMWARE_PARAMS = sorted((ROOT / "firmware_params").glob("*.params"))

@@ -13,7 +13,7 @@ from pymavlink.dialects.v20 import common as M
 from companion.rc import FS_I6, load_stick_track, pwm_from_sticks, Sticks
 from companion.vehicle import load_vehicle
 from sim_bridge.bridge.autopilot import EmulatedPx4
-from sim_bridge.bridge.cli import RIG_PARAMS
+from sim_bridge.rig import RIG_PARAMS
 from sim_bridge.params import ParamStore, px4_definitions
 from sim_bridge.rig import load_rig
 from sim_bridge.scenario import load_scenario

@@ -5,7 +5,7 @@
 * :mod:`.autopilot` :class:`EmulatedPx4`, the synchronous core: commander (arming, modes,
                     failsafes, land detector), setpoints, commands, parameters, telemetry
 * :mod:`.server`    the asyncio shell: links, real-time / --speed / lockstep pacing, truth log
-* :mod:`.cli`       ``sim-bridge run`` (and registers ``sim-bridge hil``)
+* :mod:`.cli`       ``sim-bridge run``
 * :mod:`.hil`       ``sim-bridge hil``: the simulator side for a real PX4 (HIL_SENSOR in/out)
 * :mod:`.harness`   BridgeProcess: the bridge as a child process on free ports (tests, demos)
 

@@ -12,6 +12,7 @@ from companion.config import EXIT_CONFIG_ERROR
 from companion.vehicle import load_vehicle
 
 from ..params import ParamStore, px4_definitions
+from ..rig import RIG_PARAMS, add_rig_arguments, load_rig_and_sticks
 from ..scenario import load_scenario
 from ..simulation import SimulatedVehicle
 from .autopilot import EmulatedPx4
@@ -23,15 +24,6 @@ DEFAULT_GCS_LINKS = ("udpout://127.0.0.1:14550?bind=18570",)
 
 
 def register(subparsers) -> None:
-    from ..px4_session import register as register_px4_session
-    from .hil import register_hil
-
-    register_run(subparsers)
-    register_hil(subparsers)
-    register_px4_session(subparsers)
-
-
-def register_run(subparsers) -> None:
     p = subparsers.add_parser(
         "run", help="run the simulated vehicle as an emulated PX4 over MAVLink (HIL bridge)",
         description="The simulated F450 behind an emulated PX4 Pixhawk over MAVLink 2. Without --link/--gcs-link "
@@ -71,32 +63,6 @@ def register_run(subparsers) -> None:
     p.add_argument("--status-interval", type=float, default=10.0, metavar="S",
                    help="print a JSON status line every S wall-clock seconds")
     p.set_defaults(func=run_command)
-
-
-RIG_PARAMS = Path(__file__).resolve().parents[2] / "firmware_params" / "px4_pixhawk6x_f450_rig_fsi6.params"
-
-
-def add_rig_arguments(p) -> None:
-    p.add_argument("--rig", default=None, metavar="CONFIG",
-                   help="put the vehicle on the test stand (configs/rigs name or path: pivot, tilt cone, "
-                        "friction); `run` also loads the rig's RC setup, " + RIG_PARAMS.name)
-    p.add_argument("--sticks", default=None, metavar="FILE",
-                   help="the pilot's receiver: a stick script (YAML) or a recorded stick file (CSV, PWM), "
-                        "FS-i6 channel order; time = vehicle time since start (see companion/rc.py)")
-
-
-def load_rig_and_sticks(args):
-    """(RigConfig | None, StickTrack | None); ConfigError naming the file on anything bad."""
-    rig = track = None
-    if args.rig:
-        from ..rig import load_rig
-
-        rig = load_rig(args.rig)
-    if args.sticks:
-        from companion.rc import load_stick_track
-
-        track = load_stick_track(args.sticks)
-    return rig, track
 
 
 def _fail(msg: str) -> int:

@@ -41,6 +41,7 @@ from companion.frames import euler_to_quat, rotation_matrix
 from companion.link import MavlinkLink
 from companion.vehicle import load_vehicle
 
+from ..rig import add_rig_arguments, load_rig_and_sticks
 from ..runner import COLUMNS, SP_NONE
 from ..scenario import load_scenario
 from ..simulation import SimulatedVehicle
@@ -256,7 +257,7 @@ class HilSimulator:
         return out
 
 
-def register_hil(subparsers) -> None:
+def register(subparsers) -> None:
     p = subparsers.add_parser(
         "hil", help="be PX4's simulator (HIL_SENSOR / HIL_GPS out, HIL_ACTUATOR_CONTROLS in)",
         description="The simulated F450 as the physics of a real PX4: PX4 SITL connects to TCP 4560 "
@@ -276,8 +277,6 @@ def register_hil(subparsers) -> None:
     p.add_argument("--status-interval", type=float, default=None, metavar="S",
                    help="print a JSON status line (simulated time, armed) every S wall-clock seconds "
                         "(default none; sim-bridge px4-session reads them for its progress line)")
-    from .cli import add_rig_arguments
-
     add_rig_arguments(p)
     p.add_argument("--no-sensor-noise", action="store_true",
                    help="only the scenario's noise (PX4 fails sensors whose samples repeat exactly)")
@@ -302,8 +301,6 @@ def hil_command(args) -> int:
         return 2
     scenario = load_scenario(args.scenario)
     vehicle = load_vehicle(args.vehicle or scenario.vehicle)
-    from .cli import load_rig_and_sticks
-
     rig, track = load_rig_and_sticks(args)          # ConfigError → exit 2
     return asyncio.run(_hil_main(args, scenario, vehicle, rig, track))
 

@@ -436,7 +436,9 @@ def record_bridge(speed: float = 2.0, scenario: str = "hover", script=None, para
     import signal
     import subprocess
 
-    from .harness import REPO, free_udp_port
+    from ..processes import free_udp_port
+    from .harness import REPO
+
     port = free_udp_port()
     env = dict(os.environ)
     env["PYTHONPATH"] = str(REPO) + os.pathsep + env.get("PYTHONPATH", "")
