@@ -1,25 +1,29 @@
 """The independent guard (companion/app/guard.py, issue 14 item 7): its checks on plain data,
-and flown with the main loop broken on purpose ($COMPANION_FAULT): the event loop blocked,
-and a runaway controller whose own safety checks are skipped. Real-time bridge (in lockstep a
+and flown with the main loop broken on purpose (``companion fly --test-mode --test-fault``,
+companion/app/fault_injection.py): the event loop blocked, and a runaway controller whose own
+safety checks are skipped. Real-time bridge (in lockstep a
 blocked companion would stop the vehicle's time, and nothing would need guarding); 127.0.0.1
 free ports, processes stopped by PID.
 """
 
 from __future__ import annotations
 
+import argparse
 import asyncio
 import math
-import os
+import subprocess
 import sys
 from types import SimpleNamespace
 
 import numpy as np
 import pytest
 
-from companion.app.guard import Guard, MainLoopFault
+from companion.app import fault_injection, fly
+from companion.app.guard import Guard
 from companion.app.settings import load_settings
+from companion.config import ConfigError
 from companion.messages import Measurement, RatesTarget, StateEstimate
-from test_companion_support import events, free_udp_port, write_config
+from test_companion_support import ROOT, events, free_udp_port, write_config
 from test_link_security import _companion_cmd, _start, _stop, _summary, _wait_line
 
 TIMEOUT_S = 120
@@ -82,22 +86,44 @@ def test_the_guard_checks_liveness_tilt_geofence_estimator_and_output():
     assert sent == ["hold"] * 3 and trips == ["because"] and not g.allows_setpoint()
 
 
-def test_the_fault_switch_is_off_unless_set():
-    assert MainLoopFault("").kind is None and MainLoopFault("nonsense@x").kind is None
-    f = MainLoopFault("runaway@2.5")
-    assert not f.runaway(2.4) and f.runaway(2.5)
+def _fly_parser() -> argparse.ArgumentParser:
+    sub = argparse.ArgumentParser().add_subparsers()
+    fly.register(sub)
+    return sub.choices["fly"]
+
+
+def _fly_args(*argv: str) -> argparse.Namespace:
+    return _fly_parser().parse_args(list(argv))
+
+
+def test_a_fault_is_armed_only_by_the_test_options_and_is_refused_without_test_mode(tmp_path):
+    assert fault_injection.from_args(_fly_args()).kind is None
+    assert fault_injection.from_args(_fly_args("--test-mode")).kind is None
+    with pytest.raises(ConfigError, match="refused without --test-mode"):
+        fault_injection.from_args(_fly_args("--test-fault", "runaway@2.5"))
+    for bad in ("nonsense@1", "runaway", "runaway@x", "block@-1", "hang@nan"):
+        with pytest.raises(ConfigError, match="give KIND@T"):
+            fault_injection.from_args(_fly_args("--test-mode", "--test-fault", bad))
+    f = fault_injection.from_args(_fly_args("--test-mode", "--test-fault", "runaway@2.5"))
+    assert not f.due("runaway", 2.4) and f.due("runaway", 2.5) and not f.due("block", 9.0)
+    assert f.announce() and not f.announce()            # its event once
+    # not in the help a user reads; refused by the command itself before anything runs
+    usage = _fly_parser().format_help()
+    assert "--test-fault" not in usage and "--test-mode" not in usage
+    r = subprocess.run([sys.executable, "-m", "companion.cli", "fly", "--test-fault", "block@1", "--log",
+                        str(tmp_path / "log")], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert r.returncode == 2 and "--test-fault: a fault injected for tests; refused without --test-mode" in r.stderr, \
+        r.stderr[-2000:]
+    assert not (tmp_path / "log").exists()
 
 
 async def _flight_with_fault(tmp_path, fault: str, end_wait_s: float = 0.5):
     cfg = write_config(tmp_path / "c.yaml", f"flight: {{end_wait_s: {end_wait_s}}}")
     log_dir, truth = tmp_path / "companion", tmp_path / "truth.npz"
     p_comp = free_udp_port()
-    os.environ["COMPANION_FAULT"] = fault            # the child inherits it (removed at once)
-    try:
-        comp = await _start(_companion_cmd(p_comp, log_dir, "--duration", "30", "--config", str(cfg),
-                                           "--scenario", "hover", "--input-max-age", "0.25"))
-    finally:
-        os.environ.pop("COMPANION_FAULT")
+    comp = await _start(_companion_cmd(p_comp, log_dir, "--duration", "30", "--config", str(cfg),
+                                       "--scenario", "hover", "--input-max-age", "0.25",
+                                       "--test-mode", "--test-fault", fault))
     # PX4's offboard loss at 2 s instead of 1: the guard's 0.75 s must win by a margin no stall
     # of this shared machine (up to 0.2 s measured) can eat
     params = tmp_path / "loss.params"
@@ -142,7 +168,10 @@ def test_the_guard_holds_the_vehicle_while_the_event_loop_is_blocked(tmp_path):
     2 s here)."""
     rc, err, bsum, tr, log_dir = asyncio.run(asyncio.wait_for(_flight_with_fault(tmp_path, "block@4.5"), TIMEOUT_S))
     assert rc == 3, err[-3000:]
-    g = [e for e in events(log_dir) if e["kind"] == "guard"]
+    ev = events(log_dir)
+    assert [e["kind"] for e in ev if e["kind"] in ("test_mode", "fault")] == ["test_mode", "fault"], ev
+    assert "the event loop blocks for 4.5 s" in [e for e in ev if e["kind"] == "fault"][0]["message"]
+    g = [e for e in ev if e["kind"] == "guard"]
     assert len(g) == 1 and "main loop stalled" in g[0]["message"], g
     modes = _modes(tr)
     names = [m for _, m in modes]
@@ -164,6 +193,8 @@ def test_the_guard_takes_over_from_a_runaway_controller_whose_checks_are_broken(
                                                               TIMEOUT_S))
     assert rc == 3, err[-3000:]
     ev = events(log_dir)
+    fault = [e for e in ev if e["kind"] == "fault"]
+    assert len(fault) == 1 and "3 rad/s roll" in fault[0]["message"], fault
     g = [e for e in ev if e["kind"] == "guard"]
     assert len(g) == 1 and g[0]["message"].startswith("the guard took over: tilt"), g
     assert not any(e["kind"] == "safety" and e["message"].startswith("tilt") for e in ev)   # its checks were off

@@ -1,6 +1,7 @@
 """`companion fly` under systemd's notify protocol: READY once the link is open, WATCHDOG fed
 by the control loop while it runs, and WATCHDOG stops when the loop hangs (a fault injected
-with $COMPANION_FAULT_HANG_S while the rest of the process, its heartbeats included, runs on).
+with ``--test-mode --test-fault hang@T``, companion/app/fault_injection.py, while the rest of
+the process, its heartbeats included, runs on).
 
 Each WATCHDOG=1 is timed by the kernel as it reaches the socket (SO_TIMESTAMPNS), i.e. at the
 companion's send, not when this process gets round to reading it. The bounds:
@@ -39,7 +40,9 @@ from test_companion_support import ROOT, Processes, companion_cmd, free_udp_port
 
 #: $WATCHDOG_USEC of the test, seconds (see the module docstring)
 WATCHDOG_S = 1.0
-HANG_AT_S = 12.0          # vehicle time at which the control loop hangs ($COMPANION_FAULT_HANG_S)
+#: vehicle seconds after the take-off at which the control loop hangs (--test-fault): in FLY,
+#: at 12.0 s of vehicle time (12.008 s: the take-off begins at 1.704 s in this lockstep flight)
+HANG_AT_S = 10.3
 #: Linux's SO_TIMESTAMPNS (also its control message's type); Python's socket module lacks the name
 SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)
 #: only a net for a broken companion: the lockstep flight reached the fault 10.6-30.6 s after
@@ -81,11 +84,11 @@ def test_ready_then_watchdog_from_the_loop_and_silence_when_the_loop_hangs(tmp_p
     sock.setsockopt(socket.SOL_SOCKET, SO_TIMESTAMPNS, 1)
     sock.bind(str(path))
     port = free_udp_port()
-    env = dict(os.environ, NOTIFY_SOCKET=str(path), WATCHDOG_USEC=str(round(WATCHDOG_S * 1e6)),
-               COMPANION_FAULT_HANG_S=str(HANG_AT_S))
+    env = dict(os.environ, NOTIFY_SOCKET=str(path), WATCHDOG_USEC=str(round(WATCHDOG_S * 1e6)))
     env.pop("WATCHDOG_PID", None)
     comp = subprocess.Popen(companion_cmd(f"udpin://127.0.0.1:{port}", tmp_path / "log", "--scenario", "hover",
-                                          "--duration", "20", "--output", "rates", "--input-max-age", "1.0"),
+                                          "--duration", "20", "--output", "rates", "--input-max-age", "1.0",
+                                          "--test-mode", "--test-fault", f"hang@{HANG_AT_S:g}"),
                             cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     bridge, _ = start_bridge([f"udpout://127.0.0.1:{port}"], None, scenario="hover")
     got: list[tuple[float, str]] = []

@@ -49,7 +49,6 @@ from .flight_defs import (  # noqa: F401  (BRIDGE_MARKERS, FlightRefused: import
     HEIGHT_FILTER_GAIN_1_S,
     FlightRefused,
     LoopStats,
-    fault_hang_at_s,
 )
 from .flight_ground import GroundPhases
 from .flight_link import FlightLink
@@ -57,7 +56,8 @@ from .flight_loop import ControlLoop
 from .flight_mission import MissionPhases
 from .flight_safety import TakeoverAndSafety
 from .flight_startup import FlightStartup
-from .guard import Guard, MainLoopFault
+from .fault_injection import InjectedFault
+from .guard import Guard
 from .safety import SafetyMonitor
 from .sdnotify import Notifier
 from .setpoints import idle_setpoint
@@ -71,15 +71,13 @@ LOG_FLUSH_S = 0.25
 
 class Flight(FlightLink, FlightStartup, ControlLoop, GroundPhases, AirbornePhases, TakeoverAndSafety, MissionPhases):
     def __init__(self, cfg: dict, controller, trajectory, duration_s: float, log_dir: Path,
-                 status: Callable[[dict], None] | None = None, vehicle_params=None):
+                 status: Callable[[dict], None] | None = None, vehicle_params=None,
+                 fault: InjectedFault | None = None):
         self.cfg = cfg
         self.controller = controller
         #: systemd's notify protocol (a no-op outside a Type=notify unit): READY when the link
         #: is open, STATUS per phase, the watchdog fed by every completed control cycle
         self.notifier = Notifier()
-        #: fault injection for the tests of that watchdog (docs/companion.md): the control loop
-        #: stops completing cycles at this vehicle time, while the rest of the process runs on
-        self._fault_hang_at_s = fault_hang_at_s()
         #: once the control loop runs, only its completed cycles feed the watchdog
         self._cycles_feed_watchdog = False
         #: the trajectory as configured (its own frame: first point at the vehicle, ground at
@@ -159,7 +157,10 @@ class Flight(FlightLink, FlightStartup, ControlLoop, GroundPhases, AirbornePhase
         #: the independent guard (companion/app/guard.py): its own thread, its own send path
         self.guard = Guard(cfg["safety"], self.telem, self._guard_send, self._guard_tripped_threadsafe)
         self._guard_sender = None
-        self._fault = MainLoopFault()       # test-only: $COMPANION_FAULT breaks the loop on purpose
+        #: a fault injected on purpose (companion fly --test-mode --test-fault; tests only)
+        self._fault = fault if fault is not None else InjectedFault()
+        if self._fault.kind is not None:
+            self.event("test_mode", f"test mode: fault {self._fault} armed (--test-fault)")
 
     # ------------------------------------------------------------------ events
     def event(self, kind: str, message: str, **extra) -> None:
@@ -187,6 +188,10 @@ class Flight(FlightLink, FlightStartup, ControlLoop, GroundPhases, AirbornePhase
         # vehicle time the phase began: now, or (no data yet) the first cycle's
         self._phase_t0_vehicle = self.telem.attitude.t_vehicle_s if self.telem.attitude.count else None
         self._phase_t0_local = time.perf_counter()
+
+    def _fault_event(self) -> None:
+        self.event("fault", f"injected ({self._fault}, --test-fault): {self._fault.what()} at vehicle t = "
+                            f"{self.telem.attitude.t_vehicle_s:.3f} s")
 
     # ------------------------------------------------------------------ the guard
     def _guard_send(self, action: str) -> None:

@@ -79,7 +79,9 @@ class AirbornePhases:
 
     def _fly_cycle(self, meas: Measurement, now: float, age: float, tb_ms: int) -> None:
         ref = self._reference(meas)
-        if self._fault.runaway(meas.t_s - self._takeoff_t0):      # test-only: a controller gone wrong, its checks broken
+        if self._fault.due("runaway", meas.t_s - self._takeoff_t0):   # --test-fault only
+            if self._fault.announce():
+                self._fault_event()
             self._send(self._fault.runaway_setpoint(), tb_ms)
             self.guard.cycle(meas, None)
             return

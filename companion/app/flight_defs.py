@@ -6,7 +6,6 @@ from __future__ import annotations
 
 import array
 import math
-import os
 from collections import deque
 from dataclasses import dataclass, field
 from typing import Any
@@ -89,17 +88,6 @@ HEADING_RESET_DEG = 3.0
 #: gain [1/s] of the complementary filter on the height used for the ground height and the
 #: touchdown (companion.estimation.position_filter; the NDI-FTSMC's own default)
 HEIGHT_FILTER_GAIN_1_S = 2.0
-
-def fault_hang_at_s() -> float | None:
-    """$COMPANION_FAULT_HANG_S: a test-only fault (the control loop hangs at that vehicle time)."""
-    v = os.environ.get("COMPANION_FAULT_HANG_S")
-    if not v:
-        return None
-    try:
-        t = float(v)
-    except ValueError:
-        return None
-    return t if math.isfinite(t) and t >= 0.0 else None
 
 def stamp_ms(t_vehicle_s: float) -> int:
     """The time_boot_ms a setpoint carries for the instant it answers: rounded, because the

@@ -94,12 +94,13 @@ class ControlLoop:
                 self._grace_handle.cancel()
                 self._grace_handle = None
             self._cycle(self._wake_reason)
-            if self.phase in FLYING:      # test-only ($COMPANION_FAULT)
-                self._fault.maybe_block(self.telem.attitude.t_vehicle_s - self._takeoff_t0)
+            t_air = self.telem.attitude.t_vehicle_s - self._takeoff_t0 if self.phase in FLYING else -math.inf
+            if self._fault.due("block", t_air) and self._fault.announce():     # --test-fault only
+                self._fault_event()
+                self._fault.block()
             self.notifier.loop_alive()
-            if self._fault_hang_at_s is not None and self.telem.attitude.t_vehicle_s >= self._fault_hang_at_s:
-                self.event("fault", f"injected: the control loop hangs at vehicle t = "
-                                    f"{self.telem.attitude.t_vehicle_s:.3f} s ($COMPANION_FAULT_HANG_S)")
+            if self._fault.due("hang", t_air) and self._fault.announce():      # --test-fault only
+                self._fault_event()
                 await asyncio.Event().wait()     # never set: the loop stops, the other tasks go on
             if self.phase in ("TAKEN_OVER", "HELD") and self._monitor_done():
                 break

@@ -18,6 +18,7 @@ from typing import Any
 from ..config import ConfigError, resolve_config_path
 from ..messages import OutputMode
 from .. import jsonio
+from . import fault_injection
 from .settings import OUTPUT_MODES, load_link_file, load_settings
 
 CONFIG_FORMAT = "companion flight config v1"
@@ -67,6 +68,7 @@ def register(subparsers) -> None:
                         "started")
     r.add_argument("--thrust", type=float, default=None, metavar="T",
                    help="--rig: collective thrust 0..1 (default: the throttle stick through PX4's curve)")
+    fault_injection.add_arguments(p)     # hidden: the tests' faults (fault_injection.py)
     p.set_defaults(func=handler)
 
 
@@ -187,6 +189,7 @@ async def _run(flight) -> int:
 def handler(args) -> int:
     if args.rig or args.reference is not None or args.thrust is not None:
         return rig_handler(args)
+    fault = fault_injection.from_args(args)     # ConfigError before anything runs
     cfg = settings_from_args(args)
     params, controller, trajectory, duration = build_parts(cfg)
     if cfg["link"]["signing_key_file"]:
@@ -194,7 +197,7 @@ def handler(args) -> int:
 
         read_key_file(cfg["link"]["signing_key_file"], "link.signing_key_file")   # a bad key: exit 2 before anything
     log_dir = make_log_dir(cfg["log"]["dir"])
-    return fly(cfg, params, controller, trajectory, duration, log_dir, quiet=args.quiet)
+    return fly(cfg, params, controller, trajectory, duration, log_dir, quiet=args.quiet, fault=fault)
 
 
 def rig_handler(args, out=sys.stdout) -> int:
@@ -208,6 +211,8 @@ def rig_handler(args, out=sys.stdout) -> int:
 
     if not args.rig:
         raise ConfigError("command line", "--rig", "--reference and --thrust are for --rig flights")
+    if getattr(args, "test_fault", None) is not None:
+        raise ConfigError("command line", fault_injection.OPTION, "no injected faults on the rig")
     if args.trajectory or args.scenario:
         raise ConfigError("command line", "--rig", "a rig flight has no trajectory (attitude only): drop "
                           "--trajectory/--scenario, give --reference FILE or fly the sticks")
@@ -272,13 +277,14 @@ def plots_wanted(configured: bool) -> bool:
 
 
 def fly(cfg, params, controller, trajectory, duration, log_dir: Path, quiet: bool = False,
-        out=sys.stdout) -> int:
+        out=sys.stdout, fault: fault_injection.InjectedFault | None = None) -> int:
     from .flight import Flight
     from .status import StatusView
 
     (log_dir / "config.json").write_text(jsonio.dumps({"format": CONFIG_FORMAT, **cfg}, indent=2) + "\n")
     view = StatusView(quiet=quiet)
-    flight = Flight(cfg, controller, trajectory, duration, log_dir, status=view, vehicle_params=params)
+    flight = Flight(cfg, controller, trajectory, duration, log_dir, status=view, vehicle_params=params,
+                    fault=fault)
     print(f"companion: logging to {log_dir}", file=sys.stderr)
     try:
         code = asyncio.run(_run(flight))

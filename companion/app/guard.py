@@ -21,21 +21,16 @@ own), blocks every further setpoint of the main loop (:meth:`allows_setpoint`) a
 flight, which says so and ends as after a safety trip. It never acts on the ground and never
 after the flight has handed the vehicle back.
 
-Test-only faults that break the main loop on purpose (``$COMPANION_FAULT``, ``KIND@T``, T in
-vehicle seconds after the take-off): ``block@T`` blocks the event loop for ``BLOCK_S`` (a cycle stuck in a computation),
-``runaway@T`` replaces the controller's output by a roll at 3 rad/s and skips the loop's own
-checks (a controller gone wrong with its safety broken).
+Its tests break the main loop on purpose with ``companion fly --test-mode --test-fault`` (the
+event loop blocked, a runaway controller whose checks are skipped: fault_injection.py).
 """
 
 from __future__ import annotations
 
 import math
-import os
 import threading
 import time
 from typing import Callable
-
-from ..messages import RatesTarget
 
 PERIOD_S = 0.01
 STALL_S = 0.3
@@ -46,7 +41,6 @@ EST_ANGLE_DEG = 25.0
 EST_HOLD_S = 0.2
 RATE_MAX_RAD_S = 2 * math.pi      # 360 deg/s (PX4's MC_*RATE_MAX are 220-200 deg/s)
 REPEATS = 3
-BLOCK_S = 4.5
 
 
 class Guard:
@@ -178,35 +172,3 @@ def _bad_output(sp) -> str | None:
     if rates is not None and max(abs(r) for r in rates) > RATE_MAX_RAD_S:
         return f"controller body rate {max(abs(r) for r in rates):.2f} rad/s beyond {RATE_MAX_RAD_S:.2f}"
     return None
-
-
-# ------------------------------------------------------------------ test-only faults
-class MainLoopFault:
-    """``$COMPANION_FAULT`` = ``block@T`` | ``runaway@T`` (see the module docstring)."""
-
-    def __init__(self, text: str | None = None):
-        text = os.environ.get("COMPANION_FAULT", "") if text is None else text
-        self.kind, self.t_s = None, math.inf
-        if "@" in text:
-            kind, _, t = text.partition("@")
-            try:
-                t_s = float(t)
-            except ValueError:
-                return
-            if kind in ("block", "runaway") and math.isfinite(t_s):
-                self.kind, self.t_s = kind, t_s
-        self._blocked = False
-
-    def maybe_block(self, t_vehicle_s: float) -> bool:
-        if self.kind == "block" and not self._blocked and t_vehicle_s >= self.t_s:
-            self._blocked = True
-            time.sleep(BLOCK_S)      # on purpose in the event loop: nothing else of it runs
-            return True
-        return False
-
-    def runaway(self, t_vehicle_s: float) -> bool:
-        return self.kind == "runaway" and t_vehicle_s >= self.t_s
-
-    @staticmethod
-    def runaway_setpoint(hover_thrust: float = 0.35) -> RatesTarget:
-        return RatesTarget(rates_frd_rad_s=(3.0, 0.0, 0.0), thrust_norm=hover_thrust)
