@@ -16,7 +16,7 @@ SUBCOMMAND_MODULES: list[str] = [
     "sim_bridge.training.cli",
     "sim_bridge.demo",
     "sim_bridge.faultlink",
-    "sim_bridge.tuning",
+    "sim_bridge.tuning.cli",
 ]
 
 #: what a command needs beyond the core install, and the extra that brings it

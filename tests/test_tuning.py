@@ -1,4 +1,4 @@
-"""sim-bridge tune (sim_bridge/tuning.py): the space file's checks, a run's outputs, stop and
+"""sim-bridge tune (sim_bridge/tuning/): the space file's checks, a run's outputs, stop and
 resume of a study, two workers sharing one PostgreSQL study, and the tuner on the batched
 simulator (``flights.simulator: batch``: a trial's flights, and several trials, in one batch,
 with the take-off phase, scoring what the runner's flights score).
@@ -328,7 +328,7 @@ def test_a_crash_in_the_batch_is_scored_as_one(tmp_path):
 
 def test_a_batch_keeps_its_trials_alive_and_a_dead_batch_is_flown_again(tmp_path):
     """The batch flies outside study.optimize, so it keeps the storage's heartbeat itself
-    (tuning._Heartbeat): while it beats, another worker's fail_stale_trials leaves its trial
+    (tuning.study._Heartbeat): while it beats, another worker's fail_stale_trials leaves its trial
     alone; once it stops (the worker died), the trial is failed and queued again. Real time:
     the storage's heartbeat is a wall-clock lease (beats every 1 s, stale after 3 s here; 20 s
     and 60 s in sim-bridge tune), so a machine stall under 2 s does not matter."""
@@ -344,7 +344,7 @@ def test_a_batch_keeps_its_trials_alive_and_a_dead_batch_is_flown_again(tmp_path
         study = optuna.create_study(storage=storage, study_name="hb")
         trial = study.ask()
         trial.suggest_float("x", 0.0, 1.0)
-        beat = tuning._Heartbeat(study)
+        beat = tuning.study._Heartbeat(study)
         beat.add(trial)
         time.sleep(4.0)                       # four beats, past the grace period
         fail_stale_trials(study)
