@@ -28,11 +28,3 @@ from .space import (
     write_gains,
 )
 from .study import STOP, StopRequest, TuningInterrupted, make_storage, open_study, optimise, run_worker
-
-__all__ = [
-    "AGGREGATES", "SIMULATORS", "SPACE_SCHEMA", "STOP", "TUNABLE_CONTROLLERS", "TUNABLE_SECTIONS", "FlightJob",
-    "Objective", "ParamSpec", "StopRequest", "TuningInterrupted", "TuningSpace", "apply_values", "base_values",
-    "compare_gains", "fly", "fly_batch", "format_comparison", "load_space", "make_storage", "open_study", "optimise",
-    "round_sig", "run_worker", "score_batch", "score_flight", "trial_flights", "trial_value", "trial_values",
-    "write_gains", "write_report",
-]
