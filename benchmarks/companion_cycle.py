@@ -120,12 +120,16 @@ class _Cycle:
         from companion.control.registry import make_controller
         from companion.link import parse_frames
 
-        _, ctrl_backend = BACKENDS[backend]
-        os.environ["COMPANION_CONTROLLER_BACKEND"] = ctrl_backend
+        _, kernels = BACKENDS[backend]
+        before = os.environ.get("COMPANION_KERNELS")
+        os.environ["COMPANION_KERNELS"] = kernels     # companion.jit: the observer's and the controller's
         try:
             self.ctrl = make_controller(controller_name, vehicle, None, output)
         finally:
-            del os.environ["COMPANION_CONTROLLER_BACKEND"]
+            if before is None:
+                del os.environ["COMPANION_KERNELS"]
+            else:
+                os.environ["COMPANION_KERNELS"] = before
         self.traj = traj
         self.rx = mavlink2.MAVLink(None)
         self.rx.robust_parsing = True
@@ -199,10 +203,9 @@ class _Cycle:
                 t7 - t6)
 
 
-#: label → (observer backend, controller backend): the default (both compiled), the state before
-#: the controller was compiled (the interpreted NDI-FTSMC). The observer's kernels are one
-#: implementation, compiled here ($COMPANION_KERNELS=interpreted interprets them: debugging only).
-BACKENDS = {"compiled": ("compiled", "compiled"), "reference controller": ("compiled", "reference")}
+#: label → (observer, controller) kernels: compiled (what flies). The same source interpreted
+#: ($COMPANION_KERNELS=interpreted, companion.jit) is for debugging, not timed here.
+BACKENDS = {"compiled": ("compiled", "compiled")}
 
 COST_NAMES = ("decode", "observer", "controller", "encode", "encode_pymavlink", "cycle", "obs_ctrl_enc_cpu",
               "cycle_cpu", "decode_pymavlink")
