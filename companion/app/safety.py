@@ -12,8 +12,7 @@ from __future__ import annotations
 
 import math
 
-from ..control.ndi_ftsmc import SIGNAL_NAMES
-from ..control.ndi_ftsmc_compiled import CycleSignals
+from ..control.ndi_ftsmc import SIGNAL_NAMES, CycleSignals
 from ..messages import ControlOutput, Measurement
 from .setpoints import setpoint_is_finite
 
@@ -85,8 +84,8 @@ class SafetyMonitor:
 
 
 def _healthy_signal(signals):
-    """``signals.get("healthy")`` (None for no signals), without making the compiled NDI-FTSMC's
-    lazy CycleSignals a dict (its 30 values and the observer's, once per cycle, for one value):
+    """``signals.get("healthy")`` (None for no signals), without making the NDI-FTSMC's lazy
+    CycleSignals a dict (its 30 values and the observer's, once per cycle, for one value):
     the controller's own value, which the dict holds too, since no observer's signals name
     "healthy" (theirs are obs_*; tests/test_companion_units.py checks both)."""
     if type(signals) is CycleSignals and signals._d is None and len(signals._values) > _HEALTHY_AT:
