@@ -166,11 +166,15 @@ class _Cycle:
                 return r
             obs.update = timed
 
-    def run(self, buf: bytes, t0_ns: int, send=None) -> tuple[int, ...]:
+    def run(self, buf: bytes, t0_ns: int | None = None, send=None) -> tuple[int, ...]:
+        """One cycle on ``buf``, from ``t0_ns`` (the datagram's arrival) or from now."""
         encode_setpoint, pack_setpoint = self.encode_setpoint, self.pack_setpoint
         clock = time.perf_counter_ns
         cpu = time.thread_time_ns
         c0 = cpu()
+        if t0_ns is None:
+            # the cycle starts after the thread-CPU probe (a ~1 us system call the flight does not make)
+            t0_ns = clock()
         telem = self.telem
         now = t0_ns * 1e-9
         for m in self.parse_frames(self.rx, buf, self.frame_ids):
@@ -229,7 +233,7 @@ def cycle_costs(controller_name: str, output: str, cycles: int, repeats: int) ->
     for rep in range(repeats):
         for backend in BACKENDS:
             cyc = _Cycle(controller_name, output, backend, vehicle, traj, hb)
-            rows = [cyc.run(buf, time.perf_counter_ns()) for _, buf in frames]
+            rows = [cyc.run(buf) for _, buf in frames]
             a = np.array(rows[50:], dtype=float) / 1000.0       # µs; the first 50 warm up
             d = res.setdefault(backend, {k: [] for k in COST_NAMES + ("obs_ctrl_enc",)})
             for i, k in enumerate(COST_NAMES):

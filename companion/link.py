@@ -319,7 +319,7 @@ def parse_frames(mav: mavlink2.MAVLink, data: bytes, raw=()) -> list:
     out: list = []
     n = len(data)
     i = 0
-    pending = mav.buf_len()
+    pending = len(mav.buf) - mav.buf_index       # mav.buf_len()
     if pending:
         # pymavlink holds the start of a frame from the last read (never anything else: a run
         # of bytes that start no frame is reported at once); with this read's first bytes

@@ -201,9 +201,10 @@ class Circle:
         # in the paper's frame pos (cx + R s, cy + R c, z), vel (k R w c, -k R w s, k vz),
         # acc (-k R w² s, -k R w² c, 0), jerk (-k R w³ c, k R w³ s, 0); written here in NED
         # (paper_to_ned: N = y, E = x, D = -z), the same operations
-        return trajectory_point(t_s, (cy + r * c, cx + r * s, -z), (-k * r * w * s, k * r * w * c, -(k * vz)),
-                                (-k * r * w * w * c, -k * r * w * w * s, -0.0),
-                                (k * r * w ** 3 * s, -k * r * w ** 3 * c, -0.0), self.yaw_rad, 0.0)
+        # ((-a)·b is -(a·b) exactly, so the common factors are shared)
+        v, a, j = k * r * w, k * r * w * w, k * r * w ** 3
+        return trajectory_point(t_s, (cy + r * c, cx + r * s, -z), (-(v * s), v * c, -(k * vz)),
+                                (-(a * c), -(a * s), -0.0), (j * s, -(j * c), -0.0), self.yaw_rad, 0.0)
 
 
 class Hover:
