@@ -31,7 +31,9 @@ Received frames are parsed with pymavlink's robust parser, except the control-ra
 (``HOT_MESSAGES``), which ``parse_frames`` decodes itself into the same pymavlink message
 objects when pymavlink would accept the frame as it stands: garbage, bad CRCs, bad lengths,
 unknown message ids, bad or missing signatures and messages addressed to another system are
-counted in ``link.stats`` and never delivered, never raised. Sending never blocks: if a
+counted in ``link.stats`` and never delivered, never raised. ``link.set_telemetry_handler(fn,
+names)`` delivers those of ``names`` to ``fn`` as :class:`TelemetryFrame` (their values, no
+message object; the flight's Telemetry takes them so). Sending never blocks: if a
 stream socket or serial port cannot take more, the frame is dropped and counted.
 
 ``tlog_path`` writes every frame sent and received (good frames only) in the standard
