@@ -329,9 +329,9 @@ def test_an_estimator_heading_reset_moves_the_reference_yaw_not_the_vehicle(tmp_
 @pytest.mark.parametrize("name", ["ndi_ftsmc", "ndi_ftsmc_slnn", "cascaded_pid"])
 @pytest.mark.parametrize("output", ["rates", "attitude", "actuators"])
 def test_the_output_check_reads_the_healthy_signal_the_log_gets(name, output):
-    """safety._healthy_signal reads the compiled NDI-FTSMC's lazy signals without making them a
-    dict: the same value as the dict's "healthy", for every controller, mode and the safe output;
-    no observer's signals name "healthy" (they would shadow the controller's in the dict)."""
+    """The output check reads the NDI-FTSMC's lazy signals (CycleSignals.get) without making them
+    a dict: the same value as the dict's "healthy", for every controller, mode and the safe
+    output; every observer signal is named obs_* (none can shadow a controller key in the dict)."""
     from companion.app.safety import _healthy_signal, observer_healthy
     from companion.control.registry import make_controller
     from companion.messages import TrajectoryPoint
@@ -352,5 +352,5 @@ def test_the_output_check_reads_the_healthy_signal_the_log_gets(name, output):
         assert verdict == observer_healthy(out)           # (now with the dict made)
         seen.add(fast)
         if obs is not None:
-            assert "healthy" not in obs.signals()
+            assert all(k.startswith("obs_") for k in obs.signals()), sorted(obs.signals())
     assert 0.0 in seen or name == "cascaded_pid"

@@ -12,11 +12,9 @@ from __future__ import annotations
 
 import math
 
-from ..control.ndi_ftsmc import SIGNAL_NAMES, CycleSignals
 from ..messages import ControlOutput, Measurement
 from .setpoints import setpoint_is_finite
 
-_HEALTHY_AT = SIGNAL_NAMES.index("healthy")
 _isfinite = math.isfinite
 
 
@@ -84,16 +82,9 @@ class SafetyMonitor:
 
 
 def _healthy_signal(signals):
-    """``signals.get("healthy")`` (None for no signals), without making the NDI-FTSMC's lazy
-    CycleSignals a dict (its 30 values and the observer's, once per cycle, for one value):
-    the controller's own value, which the dict holds too, since no observer's signals name
-    "healthy" (theirs are obs_*; tests/test_companion_units.py checks both)."""
-    if type(signals) is CycleSignals and signals._d is None and len(signals._values) > _HEALTHY_AT:
-        extra = signals._extra
-        if extra is None or callable(extra):
-            return signals._values[_HEALTHY_AT]
-        return extra.get("healthy", signals._values[_HEALTHY_AT])
-    return signals.get("healthy") if signals else None
+    """``signals.get("healthy")``, None without signals; CycleSignals answers it without making
+    its dict."""
+    return None if signals is None else signals.get("healthy")
 
 
 def observer_healthy(out: ControlOutput) -> bool:

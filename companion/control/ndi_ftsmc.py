@@ -70,11 +70,17 @@ def _frozen(cls, **fields):
     return o
 
 
+_SIGNAL_INDEX = {name: i for i, name in enumerate(SIGNAL_NAMES)}
+
+
 class CycleSignals(MutableMapping):
     """One cycle's log signals: the controller's values (a list, in SIGNAL_NAMES's order) and
     the observer's (a dict, or a callable that makes it), made into a dict the first time
     anything reads them. Values are this cycle's: the list and the observer's dict are taken
-    when the cycle runs, so a row the log formats later is the cycle's own."""
+    when the cycle runs, so a row the log formats later is the cycle's own. One controller value
+    (``get("healthy")``, the output check's every cycle) is read without making the dict: the
+    observer's signals are all named ``obs_*``, so they never hide a controller key
+    (tests/test_companion_units.py checks it)."""
 
     __slots__ = ("_d", "_extra", "_values")
 
@@ -93,9 +99,17 @@ class CycleSignals(MutableMapping):
         return d
 
     def __getitem__(self, key: str) -> float:
+        if self._d is None:
+            i = _SIGNAL_INDEX.get(key)
+            if i is not None and i < len(self._values):
+                return self._values[i]
         return self._dict()[key]
 
     def get(self, key: str, default: Any = None) -> Any:
+        if self._d is None:
+            i = _SIGNAL_INDEX.get(key)
+            if i is not None and i < len(self._values):
+                return self._values[i]
         return self._dict().get(key, default)
 
     def __setitem__(self, key: str, value: float) -> None:
