@@ -58,10 +58,10 @@ def advance(plant: BatchedQuadrotor, wind: BatchedWind, steps: int, parallel: bo
     k0 = plant.steps
     times = [plant.t_s] + [(k0 + s) * plant.dt_s for s in range(1, steps)]
     gust_dt = wind.schedule(times)
-    if jit.resolve_backend(backend) == "interpreted":
-        kernel = physics_steps.py_func
+    if parallel and jit.resolve_backend(backend) == "compiled":
+        kernel = jit.parallel(physics_steps)
     else:
-        kernel = jit.parallel(physics_steps) if parallel else physics_steps
+        kernel = jit.select(physics_steps, backend)
     noise = wind._noise
     kernel(plant._S, plant._F, plant._P, plant._IN, wind._G, wind._WP, wind._HV, noise.buf, noise.idx, wind._OUT,
            gust_dt, k0, plant.dt_s, plant.diverged_at_s)
