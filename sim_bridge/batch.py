@@ -62,7 +62,6 @@ from companion.takeoff import Takeoff, TakeoffSettings
 from companion.trajectories import Anchor, AnchoredTrajectory
 from companion.vehicle import VehicleParams
 
-from .batch_physics import advance
 from .dynamics import BatchedQuadrotor
 from .sensors import BatchedSensors
 from .simulation import integer_ratio
@@ -173,7 +172,7 @@ class BatchedSimulation:
         self.plant = BatchedQuadrotor([s.plant_params(nominal) for s in scenarios], self.physics_dt_s,
                                       pos_ned_m=[s.initial["pos_ned_m"] for s in scenarios],
                                       yaw_rad=[s.initial["yaw_rad"] for s in scenarios],
-                                      ground=not self.airborne, backend=backend)
+                                      ground=not self.airborne, backend=backend, parallel=self.threads > 1)
         self.wind = BatchedWind([s.wind for s in scenarios],
                                 [s.rng("wind") if s.wind.get("gusts") else None for s in scenarios], backend)
         self.sensors = BatchedSensors([s.noise for s in scenarios], [s.rng("sensors") for s in scenarios], backend)
@@ -368,7 +367,8 @@ class BatchedSimulation:
                 plant.diverged_at_s[newly] = plant.t_s
                 plant.alive &= ~ctrl.faulted
             plant.set_commands(u)
-            advance(plant, wind, spc, par, self.backend)
+            for _ in range(spc):
+                plant.step(wind.sample(plant.t_s, plant.x))
             meas = sensors.measure(plant.x)
         ok = plant.alive & ~ctrl.faulted
         with np.errstate(invalid="ignore", divide="ignore"):

@@ -36,6 +36,7 @@ import math
 from collections.abc import Sequence
 
 import numpy as np
+from numba import prange
 
 from companion import jit
 from companion.frames import Vec3, euler_rates, wrap_pi
@@ -215,131 +216,6 @@ def _derivative(P, i, vn, ve, vd, phi, th, psi, p, q, r, thrust, tx, ty, tz, h,
     return (0.0, 0.0, 0.0, 0.0, 0.0, 0.0, p + st / ct * qs, q * cf - r * sf, qs / ct, dp, dq, dr)
 
 
-@jit.njit_cached(inline="always")
-def plant_step_row(S, F, P, IN, i):
-    """:func:`plant_step` for vehicle (row) ``i`` alone; returns 1 if it left the model in this
-    step, else 0."""
-    if F[i, F_ALIVE] == 0:
-        return 0
-    valid = F[i, F_CMD_VALID] != 0
-    w_min, w_max = P[i, P_W_MIN], P[i, P_W_MAX]
-    for j in range(4):
-        uj = IN[i, IN_U + j]
-        if valid and uj == S[i, U + j]:
-            continue        # the same command as the step before (inner loops run slower): same target
-        if math.isfinite(uj):
-            S[i, U + j] = uj
-            S[i, W_CMD + j] = rotor_speed_from_command(uj, w_min, w_max)
-        else:
-            F[i, F_BAD_COMMANDS] += 1
-    F[i, F_CMD_VALID] = 1
-    c0, c1, c2, c3 = S[i, W_CMD], S[i, W_CMD + 1], S[i, W_CMD + 2], S[i, W_CMD + 3]
-    if P[i, P_LAG] != 0.0:
-        a0, a1, a2, a3 = S[i, W], S[i, W + 1], S[i, W + 2], S[i, W + 3]
-        eh, ef = P[i, P_E_HALF], P[i, P_E_FULL]
-        h0, h1, h2, h3 = c0 + (a0 - c0) * eh, c1 + (a1 - c1) * eh, c2 + (a2 - c2) * eh, c3 + (a3 - c3) * eh
-        f0, f1, f2, f3 = c0 + (a0 - c0) * ef, c1 + (a1 - c1) * ef, c2 + (a2 - c2) * ef, c3 + (a3 - c3) * ef
-    else:
-        a0, a1, a2, a3 = c0, c1, c2, c3
-        h0, h1, h2, h3 = c0, c1, c2, c3
-        f0, f1, f2, f3 = c0, c1, c2, c3
-    rt0 = _rotor_terms(P, i, a0, a1, a2, a3, c0, c1, c2, c3)
-    wn, we, wd = IN[i, IN_WIND], IN[i, IN_WIND + 1], IN[i, IN_WIND + 2]
-    fen, fee, fed = IN[i, IN_FORCE], IN[i, IN_FORCE + 1], IN[i, IN_FORCE + 2]
-    mex, mey, mez = IN[i, IN_TORQUE], IN[i, IN_TORQUE + 1], IN[i, IN_TORQUE + 2]
-    n0, e0, d0 = S[i, X], S[i, X + 1], S[i, X + 2]
-    vn0, ve0, vd0 = S[i, X + 3], S[i, X + 4], S[i, X + 5]
-    ph0, th0, ps0 = S[i, X + 6], S[i, X + 7], S[i, X + 8]
-    p0, q0, r0 = S[i, X + 9], S[i, X + 10], S[i, X + 11]
-    dt = P[i, P_DT]
-    hold = False
-    if F[i, F_ON_GROUND] != 0:
-        # on the ground: does the net vertical force (thrust, drag, external) point up?
-        ad = vd0 - wd
-        c1z, c2z = P[i, P_C1 + 2], P[i, P_C2 + 2]
-        fd = -rt0[0] * math.cos(ph0) * math.cos(th0) - (c1z + c2z * abs(ad)) * ad + fed
-        hold = not (P[i, P_G] * P[i, P_M] + fd < 0.0)
-    if hold:
-        # resting on the ground: z = 0, no vertical motion; friction stops horizontal
-        # motion and rotation, the legs level the vehicle; yaw stays where it is
-        fr, lv = P[i, P_FRIC], P[i, P_LEVEL]
-        nn, ee, dd = n0 + vn0 * dt, e0 + ve0 * dt, 0.0
-        vn, ve, vd = vn0 * fr, ve0 * fr, 0.0
-        phi, th, psi = ph0 * lv, th0 * lv, ps0
-        p, q, r = p0 * fr, q0 * fr, r0 * fr
-    else:
-        F[i, F_ON_GROUND] = 0
-        k = _derivative(P, i, vn0, ve0, vd0, ph0, th0, ps0, p0, q0, r0, rt0[0], rt0[1], rt0[2], rt0[3], rt0[4],
-                        wn, we, wd, fen, fee, fed, mex, mey, mez)
-        if P[i, P_EULER] != 0.0:
-            nn, ee, dd = n0 + dt * k[0], e0 + dt * k[1], d0 + dt * k[2]
-            vn, ve, vd = vn0 + dt * k[3], ve0 + dt * k[4], vd0 + dt * k[5]
-            phi, th, psi = ph0 + dt * k[6], th0 + dt * k[7], ps0 + dt * k[8]
-            p, q, r = p0 + dt * k[9], q0 + dt * k[10], r0 + dt * k[11]
-        else:
-            # classical RK4; k1 + 2(k2 + k3) + k4 summed in that order
-            hh = 0.5 * dt
-            rth = _rotor_terms(P, i, h0, h1, h2, h3, c0, c1, c2, c3)
-            k1 = k
-            k2 = _derivative(P, i, vn0 + hh * k1[3], ve0 + hh * k1[4], vd0 + hh * k1[5], ph0 + hh * k1[6],
-                             th0 + hh * k1[7], ps0 + hh * k1[8], p0 + hh * k1[9], q0 + hh * k1[10],
-                             r0 + hh * k1[11], rth[0], rth[1], rth[2], rth[3], rth[4],
-                             wn, we, wd, fen, fee, fed, mex, mey, mez)
-            k3 = _derivative(P, i, vn0 + hh * k2[3], ve0 + hh * k2[4], vd0 + hh * k2[5], ph0 + hh * k2[6],
-                             th0 + hh * k2[7], ps0 + hh * k2[8], p0 + hh * k2[9], q0 + hh * k2[10],
-                             r0 + hh * k2[11], rth[0], rth[1], rth[2], rth[3], rth[4],
-                             wn, we, wd, fen, fee, fed, mex, mey, mez)
-            rt1 = _rotor_terms(P, i, f0, f1, f2, f3, c0, c1, c2, c3)
-            k4 = _derivative(P, i, vn0 + dt * k3[3], ve0 + dt * k3[4], vd0 + dt * k3[5], ph0 + dt * k3[6],
-                             th0 + dt * k3[7], ps0 + dt * k3[8], p0 + dt * k3[9], q0 + dt * k3[10],
-                             r0 + dt * k3[11], rt1[0], rt1[1], rt1[2], rt1[3], rt1[4],
-                             wn, we, wd, fen, fee, fed, mex, mey, mez)
-            s6 = dt / 6.0
-            nn = n0 + s6 * (k1[0] + 2.0 * (k2[0] + k3[0]) + k4[0])
-            ee = e0 + s6 * (k1[1] + 2.0 * (k2[1] + k3[1]) + k4[1])
-            dd = d0 + s6 * (k1[2] + 2.0 * (k2[2] + k3[2]) + k4[2])
-            vn = vn0 + s6 * (k1[3] + 2.0 * (k2[3] + k3[3]) + k4[3])
-            ve = ve0 + s6 * (k1[4] + 2.0 * (k2[4] + k3[4]) + k4[4])
-            vd = vd0 + s6 * (k1[5] + 2.0 * (k2[5] + k3[5]) + k4[5])
-            phi = ph0 + s6 * (k1[6] + 2.0 * (k2[6] + k3[6]) + k4[6])
-            th = th0 + s6 * (k1[7] + 2.0 * (k2[7] + k3[7]) + k4[7])
-            psi = ps0 + s6 * (k1[8] + 2.0 * (k2[8] + k3[8]) + k4[8])
-            p = p0 + s6 * (k1[9] + 2.0 * (k2[9] + k3[9]) + k4[9])
-            q = q0 + s6 * (k1[10] + 2.0 * (k2[10] + k3[10]) + k4[10])
-            r = r0 + s6 * (k1[11] + 2.0 * (k2[11] + k3[11]) + k4[11])
-        if dd >= 0.0 and F[i, F_GROUND] != 0:
-            # touchdown: inelastic, the legs take the vertical speed; no bounce
-            dd = 0.0
-            if vd > 0.0:
-                vd = 0.0
-            F[i, F_ON_GROUND] = 1
-    if not (-_PI <= psi < _PI):     # wrap only when needed: wrapping rounds
-        psi = (psi + _PI) % _TWO_PI - _PI
-    if P[i, P_RIG] != 0.0:
-        # on the stand the CoM follows the attitude; the accelerometer needs its acceleration
-        nn, ee, dd, vn, ve, vd = _rig_com(P, i, phi, th, psi, p, q, r)
-        S[i, ACC], S[i, ACC + 1], S[i, ACC + 2] = (vn - vn0) / dt, (ve - ve0) / dt, (vd - vd0) / dt
-    # one sum is finite iff every term is, unless it overflows: then term by term
-    total = nn + ee + dd + vn + ve + vd + phi + th + psi + p + q + r
-    status = STATUS_OK
-    if not (math.isfinite(total) and abs(th) <= THETA_LIMIT_RAD):
-        if not (math.isfinite(nn) and math.isfinite(ee) and math.isfinite(dd) and math.isfinite(vn)
-                and math.isfinite(ve) and math.isfinite(vd) and math.isfinite(phi) and math.isfinite(th)
-                and math.isfinite(psi) and math.isfinite(p) and math.isfinite(q) and math.isfinite(r)):
-            status = STATUS_NONFINITE
-        elif abs(th) > THETA_LIMIT_RAD:
-            status = STATUS_PITCH
-    if status != STATUS_OK:
-        F[i, F_ALIVE] = 0
-        F[i, F_STATUS] = status
-        if F[i, F_FREEZE] != 0:
-            return 1
-    S[i, X], S[i, X + 1], S[i, X + 2], S[i, X + 3], S[i, X + 4], S[i, X + 5] = nn, ee, dd, vn, ve, vd
-    S[i, X + 6], S[i, X + 7], S[i, X + 8], S[i, X + 9], S[i, X + 10], S[i, X + 11] = phi, th, psi, p, q, r
-    S[i, W], S[i, W + 1], S[i, W + 2], S[i, W + 3] = f0, f1, f2, f3
-    return 0 if status == STATUS_OK else 1
-
-
 @jit.njit_cached()
 def plant_step(S, F, P, IN):
     """One physics step of every live vehicle, in place; returns how many left the model
@@ -350,9 +226,128 @@ def plant_step(S, F, P, IN):
     the targets Ω_c (companion.vehicle.rotor_speed_from_command); each rotor follows its target with
     the first-order lag solved exactly over the step (the command held), Ω(s) = Ω_c +
     (Ω_0 − Ω_c) e^{−s/τ_m}, evaluated at the RK4 stage times 0, h/2, h."""
+    n = S.shape[0]
     left = 0
-    for i in range(S.shape[0]):
-        left += plant_step_row(S, F, P, IN, i)
+    for i in prange(n):     # the vehicles are independent (jit.parallel runs them on threads)
+        if F[i, F_ALIVE] == 0:
+            continue
+        valid = F[i, F_CMD_VALID] != 0
+        w_min, w_max = P[i, P_W_MIN], P[i, P_W_MAX]
+        for j in range(4):
+            uj = IN[i, IN_U + j]
+            if valid and uj == S[i, U + j]:
+                continue        # the same command as the step before (inner loops run slower): same target
+            if math.isfinite(uj):
+                S[i, U + j] = uj
+                S[i, W_CMD + j] = rotor_speed_from_command(uj, w_min, w_max)
+            else:
+                F[i, F_BAD_COMMANDS] += 1
+        F[i, F_CMD_VALID] = 1
+        c0, c1, c2, c3 = S[i, W_CMD], S[i, W_CMD + 1], S[i, W_CMD + 2], S[i, W_CMD + 3]
+        if P[i, P_LAG] != 0.0:
+            a0, a1, a2, a3 = S[i, W], S[i, W + 1], S[i, W + 2], S[i, W + 3]
+            eh, ef = P[i, P_E_HALF], P[i, P_E_FULL]
+            h0, h1, h2, h3 = c0 + (a0 - c0) * eh, c1 + (a1 - c1) * eh, c2 + (a2 - c2) * eh, c3 + (a3 - c3) * eh
+            f0, f1, f2, f3 = c0 + (a0 - c0) * ef, c1 + (a1 - c1) * ef, c2 + (a2 - c2) * ef, c3 + (a3 - c3) * ef
+        else:
+            a0, a1, a2, a3 = c0, c1, c2, c3
+            h0, h1, h2, h3 = c0, c1, c2, c3
+            f0, f1, f2, f3 = c0, c1, c2, c3
+        rt0 = _rotor_terms(P, i, a0, a1, a2, a3, c0, c1, c2, c3)
+        wn, we, wd = IN[i, IN_WIND], IN[i, IN_WIND + 1], IN[i, IN_WIND + 2]
+        fen, fee, fed = IN[i, IN_FORCE], IN[i, IN_FORCE + 1], IN[i, IN_FORCE + 2]
+        mex, mey, mez = IN[i, IN_TORQUE], IN[i, IN_TORQUE + 1], IN[i, IN_TORQUE + 2]
+        n0, e0, d0 = S[i, X], S[i, X + 1], S[i, X + 2]
+        vn0, ve0, vd0 = S[i, X + 3], S[i, X + 4], S[i, X + 5]
+        ph0, th0, ps0 = S[i, X + 6], S[i, X + 7], S[i, X + 8]
+        p0, q0, r0 = S[i, X + 9], S[i, X + 10], S[i, X + 11]
+        dt = P[i, P_DT]
+        hold = False
+        if F[i, F_ON_GROUND] != 0:
+            # on the ground: does the net vertical force (thrust, drag, external) point up?
+            ad = vd0 - wd
+            c1z, c2z = P[i, P_C1 + 2], P[i, P_C2 + 2]
+            fd = -rt0[0] * math.cos(ph0) * math.cos(th0) - (c1z + c2z * abs(ad)) * ad + fed
+            hold = not (P[i, P_G] * P[i, P_M] + fd < 0.0)
+        if hold:
+            # resting on the ground: z = 0, no vertical motion; friction stops horizontal
+            # motion and rotation, the legs level the vehicle; yaw stays where it is
+            fr, lv = P[i, P_FRIC], P[i, P_LEVEL]
+            nn, ee, dd = n0 + vn0 * dt, e0 + ve0 * dt, 0.0
+            vn, ve, vd = vn0 * fr, ve0 * fr, 0.0
+            phi, th, psi = ph0 * lv, th0 * lv, ps0
+            p, q, r = p0 * fr, q0 * fr, r0 * fr
+        else:
+            F[i, F_ON_GROUND] = 0
+            k = _derivative(P, i, vn0, ve0, vd0, ph0, th0, ps0, p0, q0, r0, rt0[0], rt0[1], rt0[2], rt0[3], rt0[4],
+                            wn, we, wd, fen, fee, fed, mex, mey, mez)
+            if P[i, P_EULER] != 0.0:
+                nn, ee, dd = n0 + dt * k[0], e0 + dt * k[1], d0 + dt * k[2]
+                vn, ve, vd = vn0 + dt * k[3], ve0 + dt * k[4], vd0 + dt * k[5]
+                phi, th, psi = ph0 + dt * k[6], th0 + dt * k[7], ps0 + dt * k[8]
+                p, q, r = p0 + dt * k[9], q0 + dt * k[10], r0 + dt * k[11]
+            else:
+                # classical RK4; k1 + 2(k2 + k3) + k4 summed in that order
+                hh = 0.5 * dt
+                rth = _rotor_terms(P, i, h0, h1, h2, h3, c0, c1, c2, c3)
+                k1 = k
+                k2 = _derivative(P, i, vn0 + hh * k1[3], ve0 + hh * k1[4], vd0 + hh * k1[5], ph0 + hh * k1[6],
+                                 th0 + hh * k1[7], ps0 + hh * k1[8], p0 + hh * k1[9], q0 + hh * k1[10],
+                                 r0 + hh * k1[11], rth[0], rth[1], rth[2], rth[3], rth[4],
+                                 wn, we, wd, fen, fee, fed, mex, mey, mez)
+                k3 = _derivative(P, i, vn0 + hh * k2[3], ve0 + hh * k2[4], vd0 + hh * k2[5], ph0 + hh * k2[6],
+                                 th0 + hh * k2[7], ps0 + hh * k2[8], p0 + hh * k2[9], q0 + hh * k2[10],
+                                 r0 + hh * k2[11], rth[0], rth[1], rth[2], rth[3], rth[4],
+                                 wn, we, wd, fen, fee, fed, mex, mey, mez)
+                rt1 = _rotor_terms(P, i, f0, f1, f2, f3, c0, c1, c2, c3)
+                k4 = _derivative(P, i, vn0 + dt * k3[3], ve0 + dt * k3[4], vd0 + dt * k3[5], ph0 + dt * k3[6],
+                                 th0 + dt * k3[7], ps0 + dt * k3[8], p0 + dt * k3[9], q0 + dt * k3[10],
+                                 r0 + dt * k3[11], rt1[0], rt1[1], rt1[2], rt1[3], rt1[4],
+                                 wn, we, wd, fen, fee, fed, mex, mey, mez)
+                s6 = dt / 6.0
+                nn = n0 + s6 * (k1[0] + 2.0 * (k2[0] + k3[0]) + k4[0])
+                ee = e0 + s6 * (k1[1] + 2.0 * (k2[1] + k3[1]) + k4[1])
+                dd = d0 + s6 * (k1[2] + 2.0 * (k2[2] + k3[2]) + k4[2])
+                vn = vn0 + s6 * (k1[3] + 2.0 * (k2[3] + k3[3]) + k4[3])
+                ve = ve0 + s6 * (k1[4] + 2.0 * (k2[4] + k3[4]) + k4[4])
+                vd = vd0 + s6 * (k1[5] + 2.0 * (k2[5] + k3[5]) + k4[5])
+                phi = ph0 + s6 * (k1[6] + 2.0 * (k2[6] + k3[6]) + k4[6])
+                th = th0 + s6 * (k1[7] + 2.0 * (k2[7] + k3[7]) + k4[7])
+                psi = ps0 + s6 * (k1[8] + 2.0 * (k2[8] + k3[8]) + k4[8])
+                p = p0 + s6 * (k1[9] + 2.0 * (k2[9] + k3[9]) + k4[9])
+                q = q0 + s6 * (k1[10] + 2.0 * (k2[10] + k3[10]) + k4[10])
+                r = r0 + s6 * (k1[11] + 2.0 * (k2[11] + k3[11]) + k4[11])
+            if dd >= 0.0 and F[i, F_GROUND] != 0:
+                # touchdown: inelastic, the legs take the vertical speed; no bounce
+                dd = 0.0
+                if vd > 0.0:
+                    vd = 0.0
+                F[i, F_ON_GROUND] = 1
+        if not (-_PI <= psi < _PI):     # wrap only when needed: wrapping rounds
+            psi = (psi + _PI) % _TWO_PI - _PI
+        if P[i, P_RIG] != 0.0:
+            # on the stand the CoM follows the attitude; the accelerometer needs its acceleration
+            nn, ee, dd, vn, ve, vd = _rig_com(P, i, phi, th, psi, p, q, r)
+            S[i, ACC], S[i, ACC + 1], S[i, ACC + 2] = (vn - vn0) / dt, (ve - ve0) / dt, (vd - vd0) / dt
+        # one sum is finite iff every term is, unless it overflows: then term by term
+        total = nn + ee + dd + vn + ve + vd + phi + th + psi + p + q + r
+        status = STATUS_OK
+        if not (math.isfinite(total) and abs(th) <= THETA_LIMIT_RAD):
+            if not (math.isfinite(nn) and math.isfinite(ee) and math.isfinite(dd) and math.isfinite(vn)
+                    and math.isfinite(ve) and math.isfinite(vd) and math.isfinite(phi) and math.isfinite(th)
+                    and math.isfinite(psi) and math.isfinite(p) and math.isfinite(q) and math.isfinite(r)):
+                status = STATUS_NONFINITE
+            elif abs(th) > THETA_LIMIT_RAD:
+                status = STATUS_PITCH
+        if status != STATUS_OK:
+            F[i, F_ALIVE] = 0
+            F[i, F_STATUS] = status
+            left += 1
+            if F[i, F_FREEZE] != 0:
+                continue
+        S[i, X], S[i, X + 1], S[i, X + 2], S[i, X + 3], S[i, X + 4], S[i, X + 5] = nn, ee, dd, vn, ve, vd
+        S[i, X + 6], S[i, X + 7], S[i, X + 8], S[i, X + 9], S[i, X + 10], S[i, X + 11] = phi, th, psi, p, q, r
+        S[i, W], S[i, W + 1], S[i, W + 2], S[i, W + 3] = f0, f1, f2, f3
     return left
 
 
@@ -637,7 +632,7 @@ class BatchedQuadrotor:
                  pos_ned_m: np.ndarray | Sequence[Sequence[float]] | None = None,
                  yaw_rad: np.ndarray | Sequence[float] | float = 0.0,
                  ground: bool | Sequence[bool] = True, rotor_reaction_torque: bool = True,
-                 backend: str | None = None):
+                 backend: str | None = None, parallel: bool = False):
         params = list(params)
         n = len(params)
         if n < 1:
@@ -651,6 +646,8 @@ class BatchedQuadrotor:
         self._F = np.zeros((n, F_ROWS), dtype=np.int64)
         self._IN = np.zeros((n, IN_ROWS))
         self._step = jit.select(plant_step, backend)
+        if parallel and jit.resolve_backend(backend) == "compiled":
+            self._step = jit.parallel(plant_step)       # the vehicles over numba's threads: the same numbers
         self._wrench_k = jit.select(plant_wrench, backend)
         self._wrench = np.zeros((n, 4))
         self.x = self._S[:, X:X + 12].T

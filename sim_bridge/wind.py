@@ -130,46 +130,40 @@ def _step2(x0, x1, tau, a, b):
     return n0 + l11 * a, n1 + (l21 * a + l22 * b)
 
 
-@jit.njit_cached(inline="always")
-def gust_update_row(G, WP, dt_s, HV, buf, idx, OUT, i):
-    """:func:`gust_update` for vehicle (column) ``i`` alone."""
-    if WP[WP_GUSTY, i] == 0.0:
-        return
-    h_ft = HV[0, i] * FT_PER_M
-    lo = WP[WP_MIN_ALT_FT, i]
-    h_ft = h_ft if h_ft > lo else lo
-    h_ft = h_ft if h_ft < 1000.0 else 1000.0
-    v = HV[1, i]
-    if not math.isfinite(v):
-        v = 0.0
-    v = v if v > WP[WP_MIN_V, i] else WP[WP_MIN_V, i]
-    su, sv, sw = dryden_intensities(h_ft, WP[WP_W20, i])
-    lu, lv, lw = dryden_scales_ft(h_ft)
-    lu, lv, lw = lu * M_PER_FT, lv * M_PER_FT, lw * M_PER_FT
-    if dt_s > 0.0:
-        k = idx[i]
-        a = math.exp(-v * dt_s / lu)
-        G[0, i] = a * G[0, i] + math.sqrt(-math.expm1(-2.0 * v * dt_s / lu)) * buf[i, k]
-        G[1, i], G[2, i] = _step2(G[1, i], G[2, i], v * dt_s / lv, buf[i, k + 1], buf[i, k + 2])
-        G[3, i], G[4, i] = _step2(G[3, i], G[4, i], v * dt_s / lw, buf[i, k + 3], buf[i, k + 4])
-        idx[i] = k + 5
-    gu = su * G[0, i]
-    gv = sv * (_SQRT3 * G[1, i] + (1.0 - _SQRT3) * G[2, i])
-    gw = sw * (_SQRT3 * G[3, i] + (1.0 - _SQRT3) * G[4, i])
-    OUT[OUT_UVW, i], OUT[OUT_UVW + 1, i], OUT[OUT_UVW + 2, i] = gu, gv, gw
-    OUT[OUT_SIGMA, i], OUT[OUT_SIGMA + 1, i], OUT[OUT_SIGMA + 2, i] = su, sv, sw
-    OUT[OUT_SCALE, i], OUT[OUT_SCALE + 1, i], OUT[OUT_SCALE + 2, i] = lu, lv, lw
-    OUT[OUT_WIND, i] = WP[WP_MEAN, i] + gu * WP[WP_XW, i] + gv * WP[WP_YW, i]
-    OUT[OUT_WIND + 1, i] = WP[WP_MEAN + 1, i] + gu * WP[WP_XW + 1, i] + gv * WP[WP_YW + 1, i]
-    OUT[OUT_WIND + 2, i] = gw
-
-
 @jit.njit_cached()
 def gust_update(G, WP, dt_s, HV, buf, idx, OUT):
     """Advance every gusty vehicle's filters by ``dt_s`` (none if 0) at its height and
     airspeed (HV), 5 normals each from ``buf``; OUT gets the gust and the wind."""
     for i in range(G.shape[1]):
-        gust_update_row(G, WP, dt_s, HV, buf, idx, OUT, i)
+        if WP[WP_GUSTY, i] == 0.0:
+            continue
+        h_ft = HV[0, i] * FT_PER_M
+        lo = WP[WP_MIN_ALT_FT, i]
+        h_ft = h_ft if h_ft > lo else lo
+        h_ft = h_ft if h_ft < 1000.0 else 1000.0
+        v = HV[1, i]
+        if not math.isfinite(v):
+            v = 0.0
+        v = v if v > WP[WP_MIN_V, i] else WP[WP_MIN_V, i]
+        su, sv, sw = dryden_intensities(h_ft, WP[WP_W20, i])
+        lu, lv, lw = dryden_scales_ft(h_ft)
+        lu, lv, lw = lu * M_PER_FT, lv * M_PER_FT, lw * M_PER_FT
+        if dt_s > 0.0:
+            k = idx[i]
+            a = math.exp(-v * dt_s / lu)
+            G[0, i] = a * G[0, i] + math.sqrt(-math.expm1(-2.0 * v * dt_s / lu)) * buf[i, k]
+            G[1, i], G[2, i] = _step2(G[1, i], G[2, i], v * dt_s / lv, buf[i, k + 1], buf[i, k + 2])
+            G[3, i], G[4, i] = _step2(G[3, i], G[4, i], v * dt_s / lw, buf[i, k + 3], buf[i, k + 4])
+            idx[i] = k + 5
+        gu = su * G[0, i]
+        gv = sv * (_SQRT3 * G[1, i] + (1.0 - _SQRT3) * G[2, i])
+        gw = sw * (_SQRT3 * G[3, i] + (1.0 - _SQRT3) * G[4, i])
+        OUT[OUT_UVW, i], OUT[OUT_UVW + 1, i], OUT[OUT_UVW + 2, i] = gu, gv, gw
+        OUT[OUT_SIGMA, i], OUT[OUT_SIGMA + 1, i], OUT[OUT_SIGMA + 2, i] = su, sv, sw
+        OUT[OUT_SCALE, i], OUT[OUT_SCALE + 1, i], OUT[OUT_SCALE + 2, i] = lu, lv, lw
+        OUT[OUT_WIND, i] = WP[WP_MEAN, i] + gu * WP[WP_XW, i] + gv * WP[WP_YW, i]
+        OUT[OUT_WIND + 1, i] = WP[WP_MEAN + 1, i] + gu * WP[WP_XW + 1, i] + gv * WP[WP_YW + 1, i]
+        OUT[OUT_WIND + 2, i] = gw
 
 
 def _wind_column(mean_speed_m_s: float, direction_from_rad: float, gusts: bool, w20_m_s: float | None,
@@ -311,10 +305,7 @@ class BatchedWind:
         self.value = self._OUT[OUT_WIND:OUT_WIND + 3]
         self._gusty = np.array([c["gusts"] for c in cfgs], dtype=bool)
         self._t_last: float | None = None
-        self._G = np.zeros((5, n))
-        self._HV = np.zeros((2, n))
         if not self._gusty.any():
-            self._noise = NormalBlocks([None] * n, 1)
             return
         rates = {c["update_rate_hz"] for c in cfgs if c["gusts"]}
         if len(rates) != 1:
@@ -324,6 +315,8 @@ class BatchedWind:
             raise ValueError("gusts need a seeded rng")
         self._update = jit.select(gust_update, backend)
         self._noise = NormalBlocks([g if gusty else None for g, gusty in zip(rngs, self._gusty)], self.BLOCK)
+        self._G = np.zeros((5, n))
+        self._HV = np.zeros((2, n))
         jit.select(gust_start, backend)(self._G, self._WP, self._noise.buf, self._noise.idx)
 
     def sample(self, t_s: float, x: np.ndarray) -> np.ndarray:
@@ -344,22 +337,3 @@ class BatchedWind:
         self._update(self._G, self._WP, dt, self._HV, self._noise.buf, self._noise.idx, self._OUT)
         self._t_last = t_s
         return self.value
-
-    def schedule(self, times_s: Sequence[float]) -> np.ndarray:
-        """For physics steps at these instants, what :meth:`sample` would do before each: the
-        interval the gust update covers (0: the first), or −1 where the held value is used; the
-        clock is advanced and the normals the updates take are ensured (a kernel then does the
-        updates: sim_bridge.batch_physics)."""
-        out = np.full(len(times_s), -1.0)
-        if not self._gusty.any():
-            return out
-        for s, t_s in enumerate(times_s):
-            if self._t_last is None:
-                out[s] = 0.0
-            elif t_s - self._t_last >= self.update_period_s - 1e-9:
-                out[s] = t_s - self._t_last
-            else:
-                continue
-            self._t_last = t_s
-        self._noise.ensure(5 * int((out >= 0.0).sum()))
-        return out

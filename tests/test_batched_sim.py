@@ -40,7 +40,6 @@ from companion.messages import Measurement, TrajectoryPoint
 from companion.mixer import Mixer, motor_commands_batch
 from companion.vehicle import load_vehicle
 from sim_bridge.batch import BatchedSimulation
-from sim_bridge.batch_physics import advance
 from sim_bridge.dynamics import BatchedQuadrotor, PlantDivergedError, Quadrotor
 from sim_bridge.sensors import BatchedSensors
 from sim_bridge.wind import BatchedWind
@@ -182,35 +181,6 @@ def test_row_i_of_a_batch_of_winds_is_the_single_wind_to_the_bit():
             ax, ay, az = (float(x[3 + j, i]) - prev[i][j] for j in range(3))   # as SimulatedVehicle
             prev[i] = w.sample(t, tuple(x[0:3, i]), math.sqrt(ax * ax + ay * ay + az * az))
         assert np.array_equal(got, np.array(prev).T), f"t = {t}"
-
-
-@pytest.mark.parametrize("backend", ["compiled", "interpreted"])
-def test_the_fused_physics_steps_are_the_per_step_loop_to_the_bit(f450, backend):
-    # batch_physics.advance (one call per control cycle, each vehicle's steps together) against
-    # plant.step(wind.sample(...)) step by step: gusty and calm vehicles, one that flips
-    scs = [load_scenario("case_c"), load_scenario("nominal"), load_scenario("case_a").with_seed(7)]
-    hover = f450.hover_thrust_normalised
-    u = np.array([(hover,) * 4, (1.0, 0.0, 1.0, 0.0), (hover + 0.02,) * 4]).T
-
-    def build():
-        plant = BatchedQuadrotor([f450] * 3, 0.001, pos_ned_m=[(0, 0, -20)] * 3, ground=False)
-        wind = BatchedWind([s.wind for s in scs], [s.rng("wind") if s.wind["gusts"] else None for s in scs])
-        return plant, wind
-
-    ref, ref_wind = build()
-    got, got_wind = build()
-    cycles = 60 if backend == "compiled" else 8
-    for _ in range(cycles):
-        ref.set_commands(u)
-        for _ in range(4):
-            ref.step(ref_wind.sample(ref.t_s, ref.x))
-        got.set_commands(u)
-        advance(got, got_wind, 4, backend=backend)
-        assert np.array_equal(got._S, ref._S) and np.array_equal(got._F, ref._F)
-        assert np.array_equal(got_wind.value, ref_wind.value) and got.t_s == ref.t_s
-        assert np.array_equal(got.diverged_at_s, ref.diverged_at_s, equal_nan=True)
-    if backend == "compiled":
-        assert list(got.alive) == [True, False, True]      # the flip happened inside a fused call
 
 
 @pytest.mark.skipif(numba.config.NUMBA_NUM_THREADS < 2, reason="numba has one thread here")
