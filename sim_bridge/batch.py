@@ -1,6 +1,6 @@
-"""A batched simulator: N simulated F450s stepped at once, vectorised with numpy.
+"""A batched simulator: N simulated F450s stepped at once, one kernel call per piece per step.
 
-The same plant, wind, noise and controller maths as the single-vehicle simulation
+The same plant, wind, noise, controller and emulated PX4 as the single-vehicle simulation
 (:class:`sim_bridge.dynamics.Quadrotor`, :class:`sim_bridge.wind.Wind`,
 :class:`sim_bridge.sensors.Sensors`, :class:`sim_bridge.simulation.SimulatedVehicle`,
 :func:`sim_bridge.runner.run_closed_loop` with the NDI-FTSMC), so that a tuning trial flies
@@ -9,34 +9,35 @@ all its scenarios, seeds and gain sets in one batch:
     sim = BatchedSimulation([load_scenario("nominal"), load_scenario("case_c").with_seed(7)],
                             gains=["default", "paper"])          # on the measurements
     result = sim.run()            # result.mse_true_ned_m2: (N, 3), one row per vehicle
-    BatchedSimulation(scenarios, "default", observer="mlnn").run()   # the paper's scheme
+    BatchedSimulation(scenarios, "default", observer="mlnn", output_mode="rates").run()
 
 Every vehicle has its own plant parameters (Cases A–C perturb them), its own wind (mean,
 direction, Dryden gusts) and sensor noise, each from that scenario's own seeded streams, so
-vehicle i of the batch flies the flight that ``run_closed_loop(scenarios[i], ...)`` flies,
-to rounding (tests/test_batched_sim.py states the tolerances and why).
+vehicle i of the batch flies the flight that ``run_closed_loop(scenarios[i], ...)`` flies
+(tests/test_batched_sim.py: to rounding, in practice to the bit).
 
 Included: the rigid body with rotors, gyroscopic and motor-reaction torques, drag in the
 wind, rotational damping, the motors' first-order lag solved exactly over a step, the
 inelastic ground (lift-off test, friction and levelling on the ground, touchdown), the RK4
-integrator, the flip/non-finite check (the vehicle is stopped and reported), the mean wind
-and the Dryden gusts (exact discretisation, per-vehicle random streams), the sensor noise
-(per-vehicle streams), the NDI-FTSMC in ``actuators`` mode with per-vehicle gains and the
-mixer's desaturation (what the emulated PX4 does with an ActuatorTarget), on the batched
+integrator, the flip/non-finite check (the vehicle is stopped and reported, where the runner's
+log ends), the mean wind and the Dryden gusts (exact discretisation, per-vehicle random
+streams), the sensor noise (per-vehicle streams); the NDI-FTSMC with per-vehicle gains in any
+output mode (``actuators``, ``rates``, ``attitude``) with its safe setpoint, on the batched
 MLNN / single-layer observer (``observer="mlnn"``/``"slnn"``, each vehicle adapting its own
 network, companion.estimation.observer_batch) or on the measured attitude and gyro
-(``observer="none"``, the default: ``NdiFtsmc(observer=None)``).
+(``observer="none"``, the default: ``NdiFtsmc(observer=None)``); the emulated PX4
+(sim_bridge.px4_control.BatchedPx4InnerLoops: gyro filters, attitude P, rate PID, allocator,
+or the mixer for an ActuatorTarget) at the inner-loop rate on the measurement of each inner
+instant; the take-off phase (companion.takeoff, each vehicle its own); the runner's fallback
+for a setpoint that is not valid (the last good one held ``hold_s``, then level at hover
+thrust through PX4's attitude loop); a link delay of whole control cycles each way (the
+runner's ``delay_line`` on the measurements and the setpoints).
 
-Not included (docs/performance.md, "Batched simulator"): the ``attitude``/``rates``
-output modes (PX4's attitude/rate loops), the take-off phase (companion.takeoff: flights
-start on the ground with the trajectory's clock running, or airborne as the paper's set-up),
-the runner's fallback setpoint (a vehicle with a non-finite command is stopped and reported),
-external forces and torques, the Euler integrator, the test rig, inner loops faster than the
-control rate, flight logs.
+Not included: external forces and torques, the Euler integrator, the test rig, a
+``setpoint_transform`` other than the delay (e.g. MAVLink's float32 rounding), flight logs.
 
 State layout: ``x`` is (12, N): rows n, e, d, v_n, v_e, v_d, φ, θ, ψ, p, q, r (SI, NED/FRD);
-``omega`` (4, N) the rotor speeds [rad/s] in PX4's order. Rows are contiguous, so each
-operation of the derivative is one numpy call over the whole batch.
+``omega`` (4, N) the rotor speeds [rad/s] in PX4's order.
 
 The plant, the wind and the sensors are the single vehicle's kernels over N columns
 (sim_bridge.dynamics.BatchedQuadrotor, sim_bridge.wind.BatchedWind,
@@ -51,17 +52,22 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from companion import jit
+from companion.control import ndi_ftsmc_kernels as K
+from companion.control import px4_loops as L
 from companion.control.gains import Gains, load_gains
 from companion.control.ndi_ftsmc_batch import BatchedNdiFtsmc
 from companion.estimation import build_observer
 from companion.estimation.observer_batch import BatchedNNObserver
 from companion.analysis.metrics import wrap as wrap_angle
-from companion.messages import Measurement
+from companion.frames import euler_to_quat
+from companion.messages import Measurement, OutputMode
 from companion.takeoff import Takeoff, TakeoffSettings
 from companion.trajectories import Anchor, AnchoredTrajectory
 from companion.vehicle import VehicleParams
 
 from .dynamics import BatchedQuadrotor
+from .px4_control import BatchedPx4InnerLoops
 from .sensors import BatchedSensors
 from .simulation import integer_ratio
 from .wind import BatchedWind
@@ -79,8 +85,8 @@ class BatchResult:
     #: the true state at the end (12, N) and the rotor speeds (4, N)
     final_state: np.ndarray
     final_rotor_speeds_rad_s: np.ndarray
-    #: False where the plant flipped or went non-finite, or the controller's command was not
-    #: finite (the vehicle was stopped there: its MSE covers the flight up to that instant)
+    #: False where the plant flipped or went non-finite (the vehicle was stopped there: its
+    #: MSE covers the flight up to that instant, as the runner's log ends at a divergence)
     ok: np.ndarray
     #: when a vehicle was stopped [s] (NaN: flew the whole flight)
     stopped_at_s: np.ndarray
@@ -109,6 +115,11 @@ class BatchResult:
     #: take-off phase never ended), and whether the take-off phase timed out (N,)
     trajectory_start_s: np.ndarray | None = None
     takeoff_timed_out: np.ndarray | None = None
+    #: per vehicle the control cycles flown on the runner's fallback (the controller's setpoint
+    #: was not valid: the runner's meta["fallback_cycles"], = its "nonfinite_outputs" here) and
+    #: the safe setpoints the controller flew (non-finite input or command), (N,)
+    fallback_cycles: np.ndarray | None = None
+    safe_setpoint_cycles: np.ndarray | None = None
 
     @property
     def mse_true_paper(self) -> np.ndarray:
@@ -118,7 +129,7 @@ class BatchResult:
 
 class BatchedSimulation:
     """N closed-loop flights (scenario + NDI-FTSMC gains per vehicle) in one batch, as
-    ``run_closed_loop(scenario_i, NdiFtsmc(nominal, gains_i, "actuators", observer=None))``.
+    ``run_closed_loop(scenario_i, NdiFtsmc(nominal, gains_i, output_mode, observer=None))``.
 
     The vehicles share the clock: the scenarios must agree on the physics and control rates,
     duration, start (ground or airborne) and nominal vehicle (the controllers' model); they
@@ -128,7 +139,9 @@ class BatchedSimulation:
 
     def __init__(self, scenarios: Sequence, gains: Gains | str | Sequence[Gains | str] | None = None,
                  vehicle: VehicleParams | None = None, backend: str | None = None,
-                 observer: str = "none", takeoff: TakeoffSettings | None = None):
+                 observer: str = "none", takeoff: TakeoffSettings | None = None,
+                 output_mode: OutputMode | str = OutputMode.ACTUATORS, inner_rate_hz: float | None = None,
+                 link_delay_cycles: int = 0, hold_s: float = 0.1, use_land_detector: bool = True):
         """``gains``: one gain set (name, path or :class:`Gains`) for all, or one per scenario.
         ``vehicle``: the controllers' nominal vehicle (default the scenarios'). ``backend``:
         the plant's, wind's and sensors' kernels' (companion.jit). ``observer``: "none" (the
@@ -137,7 +150,15 @@ class BatchedSimulation:
         observer section and model) or "slnn" (the single-layer network). ``takeoff``: the
         take-off phase first, as ``run_closed_loop(..., takeoff=)`` flies it (each vehicle its
         own companion.takeoff.Takeoff, the scalar code itself: its phase ends at its own
-        instant, and its trajectory's clock starts there; a ground start only)."""
+        instant, and its trajectory's clock starts there; a ground start only).
+
+        As ``run_closed_loop``'s arguments of the same names: ``output_mode`` (the controllers'
+        setpoints, flown through the emulated PX4, BatchedPx4InnerLoops, at ``inner_rate_hz``,
+        default the control rate, on the measurement of that instant, ``landed`` the plant's
+        ground contact if ``use_land_detector``), ``hold_s`` (the fallback's hold of the last
+        good setpoint). ``link_delay_cycles``: a transport delay of that many control cycles
+        each way between controller and vehicle, the runner's ``measurement_transform=
+        delay_line(n), setpoint_transform=delay_line(n)`` (a HIL session's link)."""
         scenarios = list(scenarios)
         if not scenarios:
             raise ValueError("a batch needs at least one scenario")
@@ -171,8 +192,25 @@ class BatchedSimulation:
         if takeoff is not None and self.airborne:
             raise ValueError("a take-off phase needs a start on the ground, not start: airborne")
         self.takeoff = takeoff
+        self.output_mode = OutputMode(output_mode)
+        src = s0.source
+        self.inner_rate_hz = float(inner_rate_hz) if inner_rate_hz is not None else float(s0.control_rate_hz)
+        self.steps_per_inner = integer_ratio(s0.physics_rate_hz, self.inner_rate_hz, "physics_rate_hz",
+                                             "inner_rate_hz", src)
+        integer_ratio(self.inner_rate_hz, s0.control_rate_hz, "inner_rate_hz", "control_rate_hz", src)
+        if isinstance(link_delay_cycles, bool) or int(link_delay_cycles) != link_delay_cycles or link_delay_cycles < 0:
+            raise ValueError(f"link_delay_cycles must be an integer >= 0, got {link_delay_cycles!r}")
+        self.link_delay_cycles = int(link_delay_cycles)
+        if not (math.isfinite(hold_s) and hold_s >= 0.0):
+            raise ValueError(f"hold_s must be >= 0 and finite, got {hold_s!r}")
+        self.hold_cycles = max(0, int(round(hold_s * s0.control_rate_hz)))
+        self.use_land_detector = bool(use_land_detector)
         obs = None if observer == "none" else BatchedNNObserver(self._observers(gains, nominal, observer))
-        self.controller = BatchedNdiFtsmc(nominal, gains, n, observer=obs)
+        self.controller = BatchedNdiFtsmc(nominal, gains, n, observer=obs, output_mode=self.output_mode)
+        # PX4 is configured for the nominal airframe (SimulatedVehicle: its mixer and hover
+        # thrust from the vehicle file, not from the perturbed plant)
+        self.inner = BatchedPx4InnerLoops(nominal, n, self.inner_rate_hz, backend=backend)
+        self._quats = jit.select(_quats_from_euler, backend)
         # one reference per distinct trajectory (sampled once per control instant)
         keys: dict[str, int] = {}
         self._traj_of = np.empty(n, dtype=int)
@@ -287,30 +325,48 @@ class BatchedSimulation:
         saturated = np.zeros(n)
         touched = np.zeros(n, dtype=bool)
         states = np.empty((n_max, 12, n)) if record else None
-        alive = np.ones(n, dtype=bool)
-        spc = self.steps_per_cycle
+        spc, spi = self.steps_per_cycle, self.steps_per_inner
         obs = ctrl.observer
         trip_cycle = np.full(n, -1)
         flown = 0
         per_second = max(1, round(1.0 / dt))
+        # the setpoints as the emulated PX4 takes them, one row per vehicle, through the delay
+        # line (slot k % (d + 1) holds cycle k's): kind (px4_loops.MODE_*), vector, thrust, yaw ff
+        d = self.link_delay_cycles
+        sp_mode = np.empty((d + 1, n), dtype=np.int64)
+        sp_vec = np.zeros((d + 1, n, 4))
+        sp_thrust = np.zeros((d + 1, n))
+        sp_ff = np.zeros((d + 1, n))
+        # the measurements (and their instants) the controller gets, through the delay line
+        meas_ring: list = [meas] + [None] * d
+        t_ring = [plant.t_s] + [0.0] * d
+        fb = _Fallback(n, self.hold_cycles, _MODE[self.output_mode], float(self.inner.hover_thrust[0]))
+        inner = self.inner
+        quat = np.zeros((n, 4))
+        landed = np.zeros(n, dtype=bool)
         for k in range(n_max):
             t_k = k * dt
             if progress is not None and k % per_second == 0:
                 progress(t_k)
+            if d:
+                slot = max(0, k - d) % (d + 1)
+                cm, ct = meas_ring[slot], t_ring[slot]
+            else:
+                cm, ct = meas, plant.t_s
             if to_s is None:
                 rp, rv, ra, yaw, yaw_rate = self._reference(t_k)
                 running = None
             else:
                 for i in np.flatnonzero(k_start < 0):
-                    mi = meas[:, i].tolist()
-                    if tos[i].update(Measurement(plant.t_s, tuple(mi[6:9]), tuple(mi[9:12]), tuple(mi[0:3]),
+                    mi = cm[:, i].tolist()
+                    if tos[i].update(Measurement(ct, tuple(mi[6:9]), tuple(mi[9:12]), tuple(mi[0:3]),
                                                  tuple(mi[3:6]))):
                         k_start[i] = k
                 started = k_start >= 0
                 jk = k - k_start
                 running = started & (jk < n_traj)
                 # the runner stops a flight n_traj cycles after its trajectory started
-                if not ((running | ~started) & plant.alive & ~ctrl.faulted).any():
+                if not ((running | ~started) & plant.alive).any():
                     break
                 jj = np.clip(jk, 0, max(0, n_traj - 1))
                 tj = self._traj_of
@@ -328,7 +384,7 @@ class BatchedSimulation:
                 states[k] = x
             flown = k + 1
             # the true-state error of this row (runner: state at t_k against ref(t_k))
-            alive = plant.alive & ~ctrl.faulted
+            alive = plant.alive
             win = alive if running is None else alive & running
             err = rp - x[0:3]
             sq += np.where(win, err * err, 0.0)
@@ -337,9 +393,10 @@ class BatchedSimulation:
             tq = plant.wrench()[1:4]
             effort += np.where(win, tq[0] * tq[0] + tq[1] * tq[1] + tq[2] * tq[2], 0.0)
             touched |= win & plant.on_ground
-            u = ctrl.update(plant.t_s, meas[0:3], meas[3:6], meas[6:9], meas[9:12], rp, rv, ra, yaw, yaw_rate)
+            out = ctrl.update(ct, cm[0:3], cm[3:6], cm[6:9], cm[9:12], rp, rv, ra, yaw, yaw_rate)
             sig = ctrl.signals
-            cmd = np.stack((sig["phi_d"], sig["theta_d"], np.broadcast_to(yaw, (n,))))
+            yaw_n = np.broadcast_to(yaw, (n,))
+            cmd = np.stack((sig["phi_d"], sig["theta_d"], yaw_n))
             ea = wrap_angle(cmd - x[6:9])
             ok_att = win & np.isfinite(ea)
             sq_att += np.where(ok_att, ea * ea, 0.0)
@@ -347,16 +404,29 @@ class BatchedSimulation:
             saturated += win & (sig["tilt_limited"] | sig["thrust_limited"] | sig["torque_limited"])
             if obs is not None:
                 trip_cycle[~obs.healthy & (trip_cycle < 0)] = k
-            if ctrl.faulted.any():
-                # the scalar runner would fly a fallback setpoint here; the batch stops the vehicle
-                newly = ctrl.faulted & plant.alive
-                plant.diverged_at_s[newly] = plant.t_s
-                plant.alive &= ~ctrl.faulted
-            plant.set_commands(u)
-            for _ in range(spc):
+            # this cycle's setpoint into its slot of the delay line (the runner's fallback where
+            # it is not valid), then the one that arrives now flown over the period
+            w = k % (d + 1)
+            self._setpoint_rows(out, sp_vec[w], sp_thrust[w], sp_ff[w])
+            fb.apply(sp_mode[w], sp_vec[w], sp_thrust[w], sp_ff[w], yaw_n)
+            a = max(0, k - d) % (d + 1)
+            mode_a, vec_a, thr_a, ff_a = sp_mode[a], sp_vec[a], sp_thrust[a], sp_ff[a]
+            for i in range(spc):
+                if i % spi == 0:
+                    if i > 0:
+                        meas = sensors.measure(plant.x)
+                    self._quats(meas[6:9], quat)
+                    if self.use_land_detector:
+                        landed[:] = plant.on_ground
+                    u = inner.motor_commands(plant.t_s, mode_a, np.ascontiguousarray(meas[9:12].T), vec_a, thr_a,
+                                             quat=quat, yaw_rate_ff_rad_s=ff_a, landed=landed)
+                    plant.set_commands(u.T)
                 plant.step(wind.sample(plant.t_s, plant.x))
             meas = sensors.measure(plant.x)
-        ok = plant.alive & ~ctrl.faulted
+            if d:
+                meas_ring[(k + 1) % (d + 1)] = meas
+                t_ring[(k + 1) % (d + 1)] = plant.t_s
+        ok = plant.alive
         with np.errstate(invalid="ignore", divide="ignore"):
             mse = (sq / counted).T
             mse_att = (sq_att / counted_att).T
@@ -373,4 +443,93 @@ class BatchedSimulation:
         times = np.arange(flown) * dt if record else None
         return BatchResult(mse, plant.x.copy(), plant.omega.copy(), ok, plant.diverged_at_s.copy(),
                            flown, plant.steps, states, times, trips, mse_att, eff, sat, touched,
-                           counted.astype(int), t_start, timed_out)
+                           counted.astype(int), t_start, timed_out, fb.cycles.copy(),
+                           ctrl.signals["nonfinite_count"].astype(int))
+
+    def _setpoint_rows(self, out: np.ndarray, vec: np.ndarray, thrust: np.ndarray, ff: np.ndarray) -> None:
+        """The controllers' setpoints of this cycle as the emulated PX4 takes them, from
+        BatchedNdiFtsmc.update's ``out``: ``vec`` (N, 4) the torque_norm, the rates or the
+        quaternion, ``thrust`` (N,), ``ff`` (N,) the attitude setpoint's yaw-rate feed-forward."""
+        mode = self.output_mode
+        if mode is OutputMode.ACTUATORS:
+            v, t = self.controller.setpoint
+            vec[:] = v.T
+            thrust[:] = t
+            ff[:] = 0.0
+        elif mode is OutputMode.RATES:
+            vec[:, 0:3] = out[0:3].T
+            vec[:, 3] = 0.0
+            thrust[:] = out[3]
+            ff[:] = 0.0
+        else:
+            vec[:] = out[0:4].T
+            thrust[:] = out[4]
+            ff[:] = out[5]
+
+
+_MODE = {OutputMode.ACTUATORS: L.MODE_ACTUATORS, OutputMode.RATES: L.MODE_RATES, OutputMode.ATTITUDE: L.MODE_ATTITUDE}
+
+
+class _Fallback:
+    """The runner's rule for a setpoint that is not valid (sim_bridge.px4_control.
+    setpoint_is_valid), per vehicle: the last good one held for up to ``hold_cycles``, then
+    (or with none yet) level at the reference's yaw and PX4's hover thrust through the
+    attitude loop. ``cycles`` counts each vehicle's fallback cycles."""
+
+    def __init__(self, n: int, hold_cycles: int, mode: int, hover_thrust: float):
+        self.hold = hold_cycles
+        self.mode = mode
+        self.hover = hover_thrust
+        self.cycles = np.zeros(n, dtype=np.int64)
+        self.bad_run = np.zeros(n, dtype=np.int64)
+        self.has_good = np.zeros(n, dtype=bool)
+        self.good_vec = np.zeros((n, 4))
+        self.good_thrust = np.zeros(n)
+        self.good_ff = np.zeros(n)
+
+    def apply(self, mode: np.ndarray, vec: np.ndarray, thrust: np.ndarray, ff: np.ndarray, yaw: np.ndarray) -> None:
+        """Check this cycle's setpoints (the controllers', in ``vec``/``thrust``/``ff``) and
+        replace the invalid ones in place; ``mode`` gets each row's kind."""
+        mode[:] = self.mode
+        with np.errstate(invalid="ignore", over="ignore"):
+            if self.mode == L.MODE_ATTITUDE:
+                norm = vec[:, 0] * vec[:, 0] + vec[:, 1] * vec[:, 1] + vec[:, 2] * vec[:, 2] + vec[:, 3] * vec[:, 3]
+                ok = np.isfinite(norm + thrust + ff) & (norm > 1e-6)
+            else:
+                ok = np.isfinite(vec[:, 0] + vec[:, 1] + vec[:, 2] + thrust)
+        if ok.all():
+            self.bad_run[:] = 0
+            self.has_good[:] = True
+            self.good_vec[:] = vec
+            self.good_thrust[:] = thrust
+            self.good_ff[:] = ff
+            return
+        self.bad_run[ok] = 0
+        self.has_good |= ok
+        self.good_vec[ok] = vec[ok]
+        self.good_thrust[ok] = thrust[ok]
+        self.good_ff[ok] = ff[ok]
+        for i in np.flatnonzero(~ok):
+            self.bad_run[i] += 1
+            self.cycles[i] += 1
+            if self.has_good[i] and self.bad_run[i] <= self.hold:
+                vec[i], thrust[i], ff[i] = self.good_vec[i], self.good_thrust[i], self.good_ff[i]
+            else:
+                mode[i] = L.MODE_ATTITUDE
+                vec[i] = euler_to_quat(0.0, 0.0, float(yaw[i]))
+                thrust[i] = self.hover
+                ff[i] = 0.0
+
+
+def _quats_from_euler(eul, q):
+    """q (N, 4) ← the attitude quaternions of the Euler angles ``eul`` (3, N), as the
+    simulated sensors make the measurement's (companion.frames.euler_to_quat)."""
+    for i in range(q.shape[0]):
+        a0, a1, a2, a3 = K._euler_to_quat(eul[0, i], eul[1, i], eul[2, i])
+        q[i, 0] = a0
+        q[i, 1] = a1
+        q[i, 2] = a2
+        q[i, 3] = a3
+
+
+_quats_from_euler = jit.njit_cached("void(float64[:, :], float64[:, ::1])")(_quats_from_euler)

@@ -241,14 +241,16 @@ class BatchedPx4InnerLoops:
         self.n = n
         rows: dict = {}
         self.par = np.empty((n, L.N_INNER_PAR))
+        #: (N,) each vehicle's hover thrust (Px4InnerLoops.hover_thrust: a fallback's level setpoint)
+        self.hover_thrust = np.empty(n)
         for i in range(n):
             p, g = plist[i % len(plist)], glist[i % len(glist)]
             key = (id(p), id(g))
             if key not in rows:
                 one = Px4InnerLoops(p, rate_hz, g, backend)
-                rows[key] = one.par
+                rows[key] = (one.par, one.hover_thrust)
                 self.rate_hz, self.dt_s = one.rate_hz, one.dt_s
-            self.par[i] = rows[key]
+            self.par[i], self.hover_thrust[i] = rows[key]
         self.state = np.zeros((n, L.N_INNER_ST))
         self._cycle = jit.select(L.inner_loops_n, backend)
         self._u = np.zeros((n, 4))
