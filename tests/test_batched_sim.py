@@ -10,16 +10,17 @@ Tolerances, and why:
   vehicle's random numbers from its own stream in the same order (the batched controller and
   observer are the one-vehicle kernels, row by row: tests/test_ndi_ftsmc.py,
   tests/test_observer.py);
-* a whole flight (10 s of the nominal scenario with the take-off from the ground, Case A
-  and Case C with their perturbed plant, wind, Dryden gusts and noise, two gain sets; and
-  2 s of the paper's airborne start; 2-3 s on the batched MLNN and single-layer observers): position ≤ 1e-7 m, attitude ≤ 1e-7 rad, body rates
-  ≤ 1e-5 rad/s at every control instant, the MSE to 1e-6 relative. Measured (2026-12-17):
-  nominal 1.8e-15 m, 8.8e-15 rad, 1.9e-13 rad/s; Case C 5.6e-14 m, 1.9e-13 rad, 1.6e-12
-  rad/s; Case A with the paper gains (the least damped) 8.5e-12 m, 7.5e-11 rad, 1.8e-9
-  rad/s; the MSE within 4e-12 relative. A ulp-level difference grows through the closed
-  loop (the rates most: the attitude loop's gain is high), so the flight tolerances sit
-  ~5000× above the largest measured error: far below anything a tuner can see (MSE
-  ~1e-4 m²), with room for the growth over other seeds and gains.
+* a whole flight against the runner (sim_bridge.runner.run_closed_loop, the same vehicle
+  alone), in every output mode (``rates``/``attitude`` through the emulated PX4's loops, at
+  the control rate and faster), from the ground with and without the take-off phase, on the
+  measurements and on the MLNN / single-layer observers, with a link delay, with the
+  runner's fallback and the controller's safe setpoint: the true state at every control
+  instant and the MSE to 1e-12 relative (FLIGHT_RTOL). The batch runs the runner's kernels
+  in the runner's order, so on one machine the states are the same to the bit (measured
+  2026-12-24: every difference 0.0) and the MSE differs only by its summation order (a
+  running sum against np.mean: ≤ 3.3e-15 relative); the bound leaves room for another
+  machine and is far below anything a tuner can see (MSE ~1e-4 m²);
+* row i of a batch against the same vehicle alone in a batch of one: to the bit.
 
 Budget: ~15 s for the module on the shared 2-core machine.
 """
@@ -32,23 +33,23 @@ import math
 import numpy as np
 import pytest
 
+from companion.config import ConfigError
 from companion.control.gains import Gains, load_gains
 from companion.control.ndi_ftsmc import NdiFtsmc
 from companion.estimation import build_observer
 from companion.messages import Measurement, TrajectoryPoint
 from companion.mixer import Mixer, motor_commands_batch
+from companion.takeoff import TakeoffSettings
 from companion.vehicle import load_vehicle
 from sim_bridge.batch import BatchedSimulation
 from sim_bridge.dynamics import BatchedQuadrotor, PlantDivergedError, Quadrotor
 from sim_bridge.sensors import BatchedSensors
 from sim_bridge.wind import BatchedWind
-from sim_bridge.runner import mse_table, run_closed_loop
+from sim_bridge.runner import delay_line, mse_table, run_closed_loop
 from sim_bridge.scenario import load_scenario
 
-STEP_TOL = 1e-12          # one step / one cycle, absolute
-FLIGHT_TOL_POS_M = 1e-7
-FLIGHT_TOL_ANG_RAD = 1e-7
-FLIGHT_TOL_RATE_RAD_S = 1e-5
+FLIGHT_RTOL = 1e-12       # a whole flight's state and scores against the runner's (see above)
+FLIGHT_ATOL = 1e-12
 FLIGHT_S = 10.0
 
 @pytest.fixture(scope="module")
@@ -207,25 +208,44 @@ def _flight_states(log) -> np.ndarray:
     return np.concatenate([log["pos"], log["vel"], log["euler"], log["rates"]], axis=1)
 
 
-def _scalar_controller(nominal, gains, observer: str) -> NdiFtsmc:
+def _scalar_controller(nominal, gains, observer: str, mode: str = "actuators") -> NdiFtsmc:
     """What make_ndi_ftsmc builds, for a gains name or a Gains object."""
     g = gains if isinstance(gains, Gains) else load_gains(gains)
     if observer == "none":
-        return NdiFtsmc(nominal, g, "actuators", None)
+        return NdiFtsmc(nominal, g, mode, None)
     cfg = dict(g.observer or {})
     cfg["model"] = "slnn_f450" if observer == "slnn" else cfg.get("model", "mlnn_f450")
-    return NdiFtsmc(nominal, g, "actuators", build_observer(cfg, nominal, g.source))
+    return NdiFtsmc(nominal, g, mode, build_observer(cfg, nominal, g.source))
 
 
-def _check_flights(scenarios, gains, observer="none"):
-    sim = BatchedSimulation(scenarios, gains, observer=observer)
+def _runner_kwargs(takeoff=None, inner_rate_hz=None, link_delay_cycles=0) -> dict:
+    kw = {"takeoff": takeoff, "inner_rate_hz": inner_rate_hz}
+    if link_delay_cycles:
+        kw.update(measurement_transform=delay_line(link_delay_cycles), setpoint_transform=delay_line(link_delay_cycles))
+    return kw
+
+
+def _check_flights(scenarios, gains, observer="none", mode="actuators", takeoff=None, inner_rate_hz=None,
+                   link_delay_cycles=0, wrap=None):
+    """Fly the batch and each vehicle alone through the runner; compare the true state at every
+    control instant and the scores. ``wrap(i, controller)``: what the runner flies for vehicle i
+    (a test's fault injection; the batch's own is the caller's)."""
+    sim = BatchedSimulation(scenarios, gains, observer=observer, output_mode=mode, takeoff=takeoff,
+                            inner_rate_hz=inner_rate_hz, link_delay_cycles=link_delay_cycles)
+    if wrap is not None:
+        wrap(None, sim)
     res = sim.run(record=True)
     assert res.ok.all()
+    logs = []
     for i, sc in enumerate(scenarios):
         nominal = sc.nominal_vehicle()
-        ctrl = _scalar_controller(nominal, gains[i], observer)
-        log = run_closed_loop(sc, ctrl, nominal)
-        assert log.meta["diverged"] is None and log.meta["fallback_cycles"] == 0
+        ctrl = _scalar_controller(nominal, gains[i], observer, mode)
+        flown = ctrl if wrap is None else wrap(i, ctrl)
+        log = run_closed_loop(sc, flown, nominal, **_runner_kwargs(takeoff, inner_rate_hz, link_delay_cycles))
+        logs.append(log)
+        assert log.meta["diverged"] is None and log.meta["controller_errors"] == 0
+        assert res.fallback_cycles[i] == log.meta["fallback_cycles"] == log.meta["nonfinite_outputs"]
+        assert res.safe_setpoint_cycles[i] == ctrl._n_nonfinite
         if observer != "none":
             # the same health verdicts: tripped (or not) in both, at the same control instant
             assert bool(sim.controller.observer.healthy[i]) == bool(ctrl.observer.healthy)
@@ -233,31 +253,157 @@ def _check_flights(scenarios, gains, observer="none"):
             trip_scalar = int(np.argmin(h)) if (h < 0.5).any() else None
             trip_batch = res.observer_trip_cycle[i] if res.observer_trip_cycle is not None else None
             assert trip_batch == trip_scalar, (sc.name, trip_batch, trip_scalar)
+        ts = log.meta["trajectory_start_s"]
+        assert res.trajectory_start_s[i] == ts, (sc.name, res.trajectory_start_s[i], ts)
         ref = _flight_states(log)
-        got = res.states[:, :, i]
+        got = res.states[:len(ref), :, i]     # the batch flies on until its last vehicle is done
         assert got.shape == ref.shape
-        d = np.abs(got - ref).max(axis=0)
-        assert d[0:3].max() <= FLIGHT_TOL_POS_M, (sc.name, d)
-        assert d[6:9].max() <= FLIGHT_TOL_ANG_RAD, (sc.name, d)
-        assert d[9:12].max() <= FLIGHT_TOL_RATE_RAD_S, (sc.name, d)
-        table = mse_table(log)["true"]
-        np.testing.assert_allclose(res.mse_true_paper[i], [table["x"], table["y"], table["z"]], rtol=1e-6)
-    return res
+        np.testing.assert_allclose(got, ref, rtol=FLIGHT_RTOL, atol=FLIGHT_ATOL, err_msg=sc.name)
+        table = mse_table(log, ts)["true"]
+        np.testing.assert_allclose(res.mse_true_paper[i], [table["x"], table["y"], table["z"]], rtol=FLIGHT_RTOL)
+    return res, logs
 
 
 def test_whole_flights_from_the_ground_agree_with_the_single_vehicle_runs():
-    """Nominal (take-off from the ground on the circle), Case A and Case C (perturbed plant,
-    wind, gusts, noise), the default and the paper gains, 10 s each, in one batch."""
+    """Nominal (from the ground on the circle), Case A and Case C (perturbed plant, wind,
+    gusts, noise), the default and the paper gains, 10 s each, in one batch."""
     scs = [load_scenario(n).with_duration(FLIGHT_S) for n in ("nominal", "case_c", "case_a")]
     scs[2] = scs[2].with_seed(7)
-    res = _check_flights(scs, ["default", "default", "paper"])
+    res, _ = _check_flights(scs, ["default", "default", "paper"])
     assert (res.mse_true_ned_m2 > 0).all()
+
+
+@pytest.mark.parametrize("mode", ["rates", "attitude"])
+def test_flights_in_the_px4_modes_agree_with_the_single_vehicle_runs(mode):
+    """The setpoints through the emulated PX4's loops (attitude P, rate PID, gyro filters,
+    allocator): Case C, nominal and Case A, two gain sets, the take-off phase first."""
+    scs = [load_scenario("case_c").with_duration(3.0).with_seed(3), load_scenario("nominal").with_duration(3.0),
+           load_scenario("case_a").with_duration(3.0).with_seed(5)]
+    res, logs = _check_flights(scs, ["default", "paper", "default"], mode=mode, takeoff=TakeoffSettings())
+    assert all(log.meta["output_mode"] == mode for log in logs)
+    assert (res.trajectory_start_s > 0).all()
+
+
+@pytest.mark.parametrize("mode, observer, inner_rate_hz, link_delay_cycles", [
+    ("rates", "mlnn", None, 2), ("attitude", "slnn", 500.0, 0), ("actuators", "none", 1000.0, 3)])
+def test_the_observer_the_inner_rate_and_the_link_delay_fly_as_in_the_runner(mode, observer, inner_rate_hz,
+                                                                              link_delay_cycles):
+    """The paper's observer in the PX4 modes, inner loops faster than the control rate (a
+    fresh measurement at each inner instant, as SimulatedVehicle takes it) and a HIL link's
+    delay of whole cycles each way (the runner's delay_line on measurements and setpoints)."""
+    scs = [load_scenario("case_c").with_duration(2.0).with_seed(1), load_scenario("case_b").with_duration(2.0)]
+    takeoff = TakeoffSettings() if link_delay_cycles == 2 else None    # the take-off sees the delayed measurement
+    _check_flights(scs, ["default", "paper"], observer=observer, mode=mode, takeoff=takeoff,
+                   inner_rate_hz=inner_rate_hz, link_delay_cycles=link_delay_cycles)
 
 
 def test_airborne_flights_agree_with_the_single_vehicle_runs():
     """The paper's set-up: in free flight at the first point, no ground."""
     scs = [load_scenario(n).with_duration(2.0).with_start("airborne") for n in ("nominal", "case_b")]
     _check_flights(scs, ["paper", "default"])
+    _check_flights(scs, ["paper", "default"], mode="rates")
+
+
+@pytest.mark.parametrize("mode", ["actuators", "rates", "attitude"])
+def test_row_i_of_a_batch_is_its_own_batch_of_one(mode):
+    """Each vehicle of a batch of three flies as the same vehicle alone in a batch of one:
+    the same state at every instant, the same scores (the MLNN observer, from the ground)."""
+    scs = [load_scenario("case_c").with_duration(1.5).with_seed(2), load_scenario("nominal").with_duration(1.5),
+           load_scenario("case_a").with_duration(1.5).with_seed(4)]
+    gains = ["default", "paper", "default"]
+    kw = {"observer": "mlnn", "output_mode": mode}
+    res = BatchedSimulation(scs, gains, **kw).run(record=True)
+    for i, sc in enumerate(scs):
+        one = BatchedSimulation([sc], [gains[i]], **kw).run(record=True)
+        assert np.array_equal(res.states[:one.cycles, :, i], one.states[:, :, 0]), (mode, sc.name)
+        for f in ("mse_true_ned_m2", "mse_true_att_rad2", "effort_n2m2", "saturation_fraction", "window_cycles",
+                  "trajectory_start_s", "fallback_cycles"):
+            assert np.array_equal(getattr(res, f)[i], getattr(one, f)[0]), (mode, sc.name, f)
+
+
+class _BadSetpoints:
+    """The runner's controller for a fault test: ``inner``'s output, its setpoint made
+    non-finite at the control cycles in ``bad`` (the runner's fallback then flies)."""
+
+    def __init__(self, inner, bad):
+        self.inner, self.bad, self.k = inner, bad, 0
+        self.output_mode, self.name = inner.output_mode, inner.name
+
+    def reset(self, meas):
+        self.inner.reset(meas)
+
+    def set_landed(self, v):
+        self.inner.set_landed(v)
+
+    def update(self, meas, ref):
+        out = self.inner.update(meas, ref)
+        k, self.k = self.k, self.k + 1
+        if k in self.bad:
+            sp = out.setpoint
+            f = "q" if hasattr(sp, "q") else ("rates_frd_rad_s" if hasattr(sp, "rates_frd_rad_s") else "torque_norm")
+            out = dataclasses.replace(out, setpoint=dataclasses.replace(sp, **{f: (math.nan,) * len(getattr(sp, f))}))
+        return out
+
+
+@pytest.mark.parametrize("mode", ["actuators", "rates", "attitude"])
+def test_a_setpoint_that_is_not_valid_gets_the_runners_fallback(mode):
+    """Vehicle 1's setpoints not finite for 40 cycles (longer than the 0.1 s hold): the last
+    good one held 25 cycles, then level at hover thrust through PX4's attitude loop, then its
+    own again; vehicle 0 untouched. As the runner flies it, to rounding."""
+    bad = set(range(300, 340))
+
+    def wrap(i, obj):
+        if i is None:                      # the batch: the same setpoints made non-finite
+            rows = obj._setpoint_rows
+            count = [0]
+
+            def poisoned(out, vec, thrust, ff):
+                rows(out, vec, thrust, ff)
+                if count[0] in bad:
+                    vec[1] = math.nan
+                count[0] += 1
+            obj._setpoint_rows = poisoned
+            return obj
+        return _BadSetpoints(obj, bad) if i == 1 else obj
+
+    scs = [load_scenario("case_c").with_duration(2.0).with_seed(1), load_scenario("case_c").with_duration(2.0)]
+    res, logs = _check_flights(scs, ["default", "default"], mode=mode, wrap=wrap)
+    assert list(res.fallback_cycles) == [0, 40]
+    assert logs[1].meta["fallback_cycles"] == 40
+
+
+def test_the_safe_setpoint_flies_as_in_the_runner():
+    """Vehicle 0's controller gets a non-finite gyro for 10 cycles: it flies its safe setpoint
+    (level, hover thrust), counted, then its own again; the vehicle is not stopped, and its
+    flight is the runner's (where the controller gets the same measurement)."""
+    bad = set(range(200, 210))
+
+    class NanGyro:
+        def __init__(self):
+            self.k = -1          # the reset's call first
+
+        def __call__(self, m):
+            self.k += 1
+            return dataclasses.replace(m, gyro_frd_rad_s=(math.nan,) * 3) if self.k in bad else m
+
+    scs = [load_scenario("case_c").with_duration(2.0).with_seed(1), load_scenario("nominal").with_duration(2.0)]
+    for mode in ("actuators", "rates"):
+        sim = BatchedSimulation(scs, ["default", "default"], output_mode=mode)
+        update, count = sim.controller.update, [0]
+
+        def poisoned(t, pos, vel, eul, gyro, *a, **kw):
+            if count[0] in bad:
+                gyro = gyro.copy()
+                gyro[:, 0] = math.nan
+            count[0] += 1
+            return update(t, pos, vel, eul, gyro, *a, **kw)
+        sim.controller.update = poisoned
+        res = sim.run(record=True)
+        assert res.ok.all() and list(res.safe_setpoint_cycles) == [10, 0] and list(res.fallback_cycles) == [0, 0]
+        ctrl = _scalar_controller(scs[0].nominal_vehicle(), "default", "none", mode)
+        log = run_closed_loop(scs[0], ctrl, scs[0].nominal_vehicle(), measurement_transform=NanGyro())
+        assert ctrl._n_nonfinite == 10 and log.meta["fallback_cycles"] == 0
+        np.testing.assert_allclose(res.states[:, :, 0], _flight_states(log), rtol=FLIGHT_RTOL, atol=FLIGHT_ATOL)
 
 
 def _with_attitude_kp(gains: Gains, factor: float) -> Gains:
@@ -284,7 +430,7 @@ def test_an_observer_trip_happens_at_the_same_instant_and_the_flight_goes_on_on_
     tight = dataclasses.replace(base, observer={**base.observer, "health": {"gyro_deviation_rad_s": 0.05,
                                                                            "gyro_deviation_samples": 3}})
     scs = [load_scenario("case_c").with_duration(2.0).with_seed(1)]
-    res = _check_flights(scs, [tight], observer="mlnn")
+    res, _ = _check_flights(scs, [tight], observer="mlnn")
     assert res.observer_trip_cycle is not None and all(c is not None for c in res.observer_trip_cycle)
 
 
@@ -294,7 +440,7 @@ def test_a_batch_of_different_trajectories_flies_each_its_own_reference():
     _check_flights(scs, ["default", "default"])
 
 
-def test_the_batch_refuses_scenarios_that_cannot_share_a_clock():
+def test_the_batch_refuses_what_it_cannot_fly():
     a = load_scenario("nominal")
     with pytest.raises(ValueError, match="control_rate_hz"):
         BatchedSimulation([a, a.__class__(**{**a.__dict__, "control_rate_hz": 500.0})])
@@ -302,3 +448,9 @@ def test_the_batch_refuses_scenarios_that_cannot_share_a_clock():
         BatchedSimulation([a, a.with_start("airborne")])
     with pytest.raises(ValueError, match="gain sets"):
         BatchedSimulation([a, a], ["default"] * 3)
+    with pytest.raises(ValueError, match="link_delay_cycles"):
+        BatchedSimulation([a], link_delay_cycles=-1)
+    with pytest.raises(ConfigError, match="inner_rate_hz"):
+        BatchedSimulation([a], inner_rate_hz=300.0)
+    with pytest.raises(ValueError, match="bogus"):
+        BatchedSimulation([a], output_mode="bogus")
