@@ -10,6 +10,7 @@ few trials): the suite is at its time budget. The PostgreSQL test needs a server
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 import signal
@@ -272,24 +273,31 @@ def test_a_signal_stops_the_study_at_a_safe_point_and_a_second_one_at_once():
 
 # --- the tuner on the batched simulator (issue 13, item 2) ---------------------------------
 
-#: the runner's and the batch's score parts may differ by the rounding of the observer's
-#: batched matrix products and of the summation order (docs/performance.md, "Agreement")
-REL = 1e-9
+#: the batch flies the runner's kernels in the runner's order (the states agree to the bit on
+#: one machine, tests/test_batched_sim.py); the score parts differ by their summation order
+#: (a running sum against np.mean, a few ulp); the bound leaves room for another machine
+REL = 1e-12
 
 
 def _close(a: float, b: float) -> bool:
     return math.isclose(a, b, rel_tol=REL, abs_tol=1e-15)
 
 
-def test_a_trial_flown_in_one_batch_scores_what_the_runner_flights_score(tmp_path):
+@pytest.mark.parametrize("mode, link_delay_cycles", [("actuators", 0), ("rates", 0), ("attitude", 0), ("rates", 3)])
+def test_a_trial_flown_in_one_batch_scores_what_the_runner_flights_score(tmp_path, mode, link_delay_cycles):
     """Three scenarios, two gain sets (the base file and a trial's) in one batch, from the
-    ground with the take-off phase: every flight's take-off ends at the same instant as the
-    runner's, and its objective and every part of it are the runner's to rounding."""
+    ground with the take-off phase, in every output mode (the PX4 modes through the emulated
+    PX4's loops, and with a link delay): every flight's take-off ends at the same instant as
+    the runner's, and its objective and every part of it are the runner's to rounding."""
     space = tuning.load_space(write_space(tmp_path / "s.yaml", **{"flights.takeoff": True}))
     trial = tmp_path / "trial.yaml"
-    tuning.write_gains(trial, tuning.apply_values(space.base, space.params, {
-        "position.k_p[north,east]": 7.5, "attitude.k_p[roll,pitch]": 11.0}), "a test trial")
-    jobs = [tuning.FlightJob(str(g), name, seed, 2.5, "ndi_ftsmc", "actuators", True)
+    g = tuning.apply_values(space.base, space.params, {"position.k_p[north,east]": 7.5,
+                                                      "attitude.k_p[roll,pitch]": 11.0})
+    if mode != "actuators":   # the PX4 modes fly their own sections (docs/control.md §5)
+        g = tuning.apply_values(g, [dataclasses.replace(q, section=q.section + "_px4_modes") for q in space.params],
+                                {"position.k_p[north,east]": 3.0, "attitude.k_p[roll,pitch]": 5.0})
+    tuning.write_gains(trial, g, "a test trial")
+    jobs = [tuning.FlightJob(str(g), name, seed, 2.5, "ndi_ftsmc", mode, True, link_delay_cycles)
             for g in (space.base_path, trial) for name, seed in (("nominal", 0), ("case_c", 11), ("case_a", 12))]
     batch = tuning.fly_batch(jobs, space.objective)
     saw_saturation = False
@@ -372,11 +380,21 @@ def test_a_trial_value_aggregates_its_flights_as_the_space_says():
     assert value("worst_scenario", base) == value("flights", base) == pytest.approx(2.0)   # twice the base everywhere
 
 
-def test_the_batch_refuses_what_it_does_not_fly(tmp_path):
-    path = write_space(tmp_path / "s.yaml", **{"flights.simulator": "batch", "flights.output_mode": "rates"})
+def test_the_batch_flies_every_output_mode_and_refuses_what_it_does_not_fly(tmp_path):
+    for mode in ("rates", "attitude"):
+        space = tuning.load_space(write_space(tmp_path / f"{mode}.yaml", **{
+            "flights.simulator": "batch", "flights.output_mode": mode, "flights.link_delay_cycles": 2}))
+        assert (space.output_mode, space.link_delay_cycles) == (mode, 2)
+        assert {(j.output_mode, j.link_delay_cycles) for j in tuning.trial_flights(space, "g.yaml")} == {(mode, 2)}
+    path = write_space(tmp_path / "clock.yaml", **{"flights.simulator": "batch", "flights.scenarios": ["hover", "case_c"],
+                                                   "flights.duration_s": None})
     with pytest.raises(ConfigError) as ei:
         tuning.load_space(path)
-    assert ei.value.key == "flights.output_mode" and "actuators only" in str(ei.value)
+    assert ei.value.key == "flights.simulator" and "duration_s" in str(ei.value)
+    path = write_space(tmp_path / "d.yaml", **{"flights.link_delay_cycles": -1})
+    with pytest.raises(ConfigError) as ei:
+        tuning.load_space(path)
+    assert ei.value.key == "flights.link_delay_cycles"
     path = write_space(tmp_path / "s2.yaml", **{"flights.simulator": "bogus"})
     with pytest.raises(ConfigError) as ei:
         tuning.load_space(path)

@@ -16,7 +16,7 @@ from companion.messages import OutputMode
 from companion.takeoff import TakeoffSettings
 from companion.vehicle import load_vehicle
 
-from ..runner import run_closed_loop
+from ..runner import delay_line, run_closed_loop
 from ..scenario import load_scenario
 from .space import BATCH_OBSERVER, Objective, TuningSpace
 
@@ -91,12 +91,11 @@ def _score(mse: dict, effort: float, saturation: float, reasons: list, trips: li
 def score_batch(res, i: int, objective: Objective, expected_cycles: int) -> dict:
     """The objective of vehicle ``i`` of a batched flight (sim_bridge.batch.BatchResult), as
     :func:`score_flight` scores the same flight from the runner's log (tests/test_tuning.py:
-    the same numbers to rounding). One difference: where the runner flies a fallback setpoint
-    after a non-finite command (a trip), the batch stops the vehicle (a crash: ended early)."""
+    the same numbers to rounding)."""
     reasons = []
     if not bool(res.ok[i]):
         reasons.append(f"stopped at t = {float(res.stopped_at_s[i]):.3f} s (the plant flipped or went "
-                       "non-finite, or a command was not finite)")
+                       "non-finite)")
     if not math.isfinite(float(res.trajectory_start_s[i])):
         reasons.append("the take-off never ended")
     n_window = int(res.window_cycles[i])
@@ -111,6 +110,9 @@ def score_batch(res, i: int, objective: Objective, expected_cycles: int) -> dict
     effort = float(res.effort_n2m2[i]) if n_window else 0.0
     saturation = float(res.saturation_fraction[i]) if n_window else 1.0
     trips = []
+    fallback = int(res.fallback_cycles[i])
+    if fallback:   # the runner's fallback: each cycle a setpoint that was not valid
+        trips += [f"fallback_cycles {fallback}", f"nonfinite_outputs {fallback}"]
     if res.observer_trip_cycle is not None and res.observer_trip_cycle[i] is not None:
         trips.append("observer health monitor tripped")
     return _score(mse, effort, saturation, reasons, trips, objective)
@@ -127,6 +129,8 @@ class FlightJob:
     controller: str
     output_mode: str
     takeoff: bool
+    #: control cycles of link delay each way (sim_bridge.runner.delay_line)
+    link_delay_cycles: int = 0
 
 
 def fly(job: FlightJob) -> FlightLog:
@@ -138,24 +142,29 @@ def fly(job: FlightJob) -> FlightLog:
     vehicle = load_vehicle(sc.vehicle)
     ctrl = registry.make_controller(job.controller, vehicle, job.gains_path, OutputMode(job.output_mode))
     takeoff = TakeoffSettings() if job.takeoff and not sc.airborne else None
-    return run_closed_loop(sc, ctrl, vehicle, takeoff=takeoff)
+    d = job.link_delay_cycles
+    link = {"measurement_transform": delay_line(d), "setpoint_transform": delay_line(d)} if d else {}
+    return run_closed_loop(sc, ctrl, vehicle, takeoff=takeoff, **link)
 
 
 def fly_batch(jobs: Sequence[FlightJob], objective: Objective,
               progress: Callable[[float], None] | None = None) -> list[dict]:
     """Fly the jobs in one batch (sim_bridge.batch: the same plant, wind, noise, controller,
-    observer and take-off as :func:`fly`, in the actuator mode) and score each, in order.
-    The jobs must share the controller, the output mode (actuators) and the take-off setting."""
+    observer, emulated PX4, take-off and link delay as :func:`fly`) and score each, in order.
+    The jobs must share the controller, the output mode, the take-off setting and the delay."""
     from ..batch import BatchedSimulation
 
     if not jobs:
         return []
     j0 = jobs[0]
-    if any((j.controller, j.output_mode, j.takeoff) != (j0.controller, j0.output_mode, j0.takeoff) for j in jobs):
-        raise ValueError("a batch's flights must share the controller, the output mode and the take-off setting")
-    if j0.output_mode != "actuators" or j0.controller not in BATCH_OBSERVER:
-        raise ValueError(f"the batch flies {', '.join(BATCH_OBSERVER)} in actuators mode, got {j0.controller} "
-                         f"in {j0.output_mode}")
+
+    def shared(j):
+        return j.controller, j.output_mode, j.takeoff, j.link_delay_cycles
+    if any(shared(j) != shared(j0) for j in jobs):
+        raise ValueError("a batch's flights must share the controller, the output mode, the take-off setting and "
+                         "the link delay")
+    if j0.controller not in BATCH_OBSERVER:
+        raise ValueError(f"the batch flies {', '.join(BATCH_OBSERVER)}, got {j0.controller}")
     scs = []
     for job in jobs:
         sc = load_scenario(job.scenario)
@@ -164,7 +173,7 @@ def fly_batch(jobs: Sequence[FlightJob], objective: Objective,
         scs.append(sc.with_seed(job.seed))
     takeoff = TakeoffSettings() if j0.takeoff and not scs[0].airborne else None
     sim = BatchedSimulation(scs, gains=[j.gains_path for j in jobs], observer=BATCH_OBSERVER[j0.controller],
-                            takeoff=takeoff)
+                            takeoff=takeoff, output_mode=j0.output_mode, link_delay_cycles=j0.link_delay_cycles)
     res = sim.run(progress=progress)
     return [score_batch(res, i, objective, sim.n_cycles) for i in range(len(jobs))]
 
@@ -177,7 +186,7 @@ def trial_flights(space: TuningSpace, gains_path: str) -> list[FlightJob]:
         sc = load_scenario(name)
         seeds = space.seeds if sc.uses_seed else (sc.seed,)
         jobs += [FlightJob(gains_path, name, int(s), space.duration_s, space.controller, space.output_mode,
-                           space.takeoff) for s in seeds]
+                           space.takeoff, space.link_delay_cycles) for s in seeds]
     return jobs
 
 

@@ -51,7 +51,8 @@ def compare_gains(space: TuningSpace, gains: dict[str, str], scenarios: Sequence
             for s in seeds:
                 keep = label == "winner" and name == plot_scenario and s == sc.seed
                 work.append((label, FlightJob(str(path), name, s, space.duration_s, space.controller,
-                                              space.output_mode, space.takeoff), space.objective, keep))
+                                              space.output_mode, space.takeoff, space.link_delay_cycles),
+                             space.objective, keep))
     bar = Progress(len(work), "compare", unit="flights", enabled=progress)
     results = []
     try:
@@ -212,7 +213,8 @@ def gains_header(space: TuningSpace, study, command: str, best, finished: int) -
         f"({_AGGREGATE_TEXT[space.objective.aggregate]}"
         + (f", relative to {_rel(space.base_path)}" if space.objective.relative_to_base else "")
         + f"; {flights}; {space.controller}, {space.output_mode} mode"
-        + (", take-off phase" if space.takeoff else "") + ").",
+        + (", take-off phase" if space.takeoff else "")
+        + (f", link delay {space.link_delay_cycles} cycles each way" if space.link_delay_cycles else "") + ").",
         f"The other values are those of {_rel(space.base_path)} (its comments are not kept). Tuned:",
     ]
     for q in space.params:
@@ -271,6 +273,7 @@ def write_report(out: Path, space: TuningSpace, study, command: str, wall_s: flo
         + ", ".join(f"{v} {k.lower()}" for k, v in counts.items() if v) + ")  ",
         f"A trial flies {len(flights)} flight(s) ({', '.join(flights)}) with {space.controller} in "
         f"{space.output_mode} mode" + (" after the take-off phase" if space.takeoff else "")
+        + (f", a link delay of {space.link_delay_cycles} control cycles each way" if space.link_delay_cycles else "")
         + f" ({'in one batch, ' + str(space.study['batch_trials']) + ' trials at a time' if space.simulator == 'batch' else 'one by one'}); "
         + f"its value is {_AGGREGATE_TEXT[space.objective.aggregate]}"
         + (", each divided by the base gains' on the same flight" if space.objective.relative_to_base else "") + ".",

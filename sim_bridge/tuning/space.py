@@ -63,9 +63,13 @@ _FLIGHTS_SCHEMA = Schema({
     "controller": Field("str", default="ndi_ftsmc", choices=TUNABLE_CONTROLLERS),
     "output_mode": Field("str", default="actuators", choices=tuple(m.value for m in OutputMode)),
     "takeoff": Field("bool", default=True, doc="ground start with the take-off phase (as sim-bridge evaluate)"),
+    "link_delay_cycles": Field("int", default=0, min=0, max=250,
+                               doc="transport delay between controller and vehicle, control cycles each way (a "
+                                   "HIL session's link: sim_bridge.runner.delay_line on measurements and setpoints)"),
     "simulator": Field("str", default="runner", choices=SIMULATORS,
-                       doc="runner: each flight by sim_bridge.runner (any controller and output mode); batch: "
-                           "study.batch_trials trials' flights at once in sim_bridge.batch (actuators mode)"),
+                       doc="runner: each flight by sim_bridge.runner; batch: study.batch_trials trials' flights "
+                           "at once in sim_bridge.batch (the same flights: every output mode through the emulated "
+                           "PX4, the take-off, the link delay; the scenarios must share one clock, RK4)"),
 })
 
 #: default weights: the position axes (the paper's x, y, z), 1 per m^2; the attitude axes 0
@@ -173,6 +177,7 @@ class TuningSpace:
     study: dict
     compare: dict = field(default_factory=dict)
     simulator: str = "runner"
+    link_delay_cycles: int = 0
 
 
 def _param_spec(raw: Any, src: str, key: str) -> ParamSpec:
@@ -245,11 +250,8 @@ def load_space(path: str | Path) -> TuningSpace:
     if not fl["seeds"]:
         raise ConfigError(src, "flights.seeds", "give at least one seed")
     if fl["simulator"] == "batch":
-        # what the batched simulator flies (sim_bridge/batch.py): the actuator mode, RK4, one
-        # clock (every scenario's rates, duration and start alike)
-        if fl["output_mode"] != "actuators":
-            raise ConfigError(src, "flights.output_mode", f"{fl['output_mode']!r}: simulator batch flies "
-                                                          "actuators only (PX4's attitude/rate loops are not batched)")
+        # what the batched simulator cannot fly (sim_bridge/batch.py): other integrators than RK4,
+        # scenarios on different clocks (every scenario's rates, duration and start alike)
         scs = [load_scenario(x) for x in fl["scenarios"]]
         for name in ("physics_rate_hz", "control_rate_hz", "start", "integrator") + (
                 () if fl["duration_s"] is not None else ("duration_s",)):
@@ -281,7 +283,7 @@ def load_space(path: str | Path) -> TuningSpace:
         controller=fl["controller"], output_mode=fl["output_mode"], takeoff=fl["takeoff"],
         objective=Objective(dict(obj["mse_weights"]), obj["effort_weight"], obj["saturation_weight"],
                             obj["crash_penalty"], obj["trip_penalty"], obj["relative_to_base"], obj["aggregate"]),
-        study=d["study"], compare=cmp_, simulator=fl["simulator"])
+        study=d["study"], compare=cmp_, simulator=fl["simulator"], link_delay_cycles=fl["link_delay_cycles"])
 
 
 def round_sig(x: float, digits: int = 4) -> float:
