@@ -255,18 +255,26 @@ def lowpass2p(par, st, x):
     """One sample through the filter (``par`` LP_*, ``st`` LP_* state)."""
     if par[LP_ON] == 0.0:
         return x
-    b0, b1, b2 = par[LP_B0], par[LP_B1], par[LP_B2]
-    if st[LP_STARTED] == 0.0:   # start at rest on the first sample (PX4's reset(sample))
-        st[LP_D1] = st[LP_D2] = x / (b0 + b1 + b2)
-        st[LP_STARTED] = 1.0
-    d1, d2 = st[LP_D1], st[LP_D2]
-    d0 = x - d1 * par[LP_A1] - d2 * par[LP_A2]
+    return _lowpass2p_on(par, 0, st, 0, x)
+
+
+def _lowpass2p_on(par, po, st, so, x):
+    """:func:`lowpass2p` of a filter that is on (par[po + LP_ON] != 0), its parameters at
+    ``par[po:]`` and its state at ``st[so:]``. Offsets and the pass-through test left to the
+    caller because both cost in the compiled gyro pipeline: a slice per filter and a test per
+    sample make inner_loops_n's ~4× slower (benchmarks/batched_sim.py)."""
+    b0, b1, b2 = par[po + LP_B0], par[po + LP_B1], par[po + LP_B2]
+    if st[so + LP_STARTED] == 0.0:   # start at rest on the first sample (PX4's reset(sample))
+        st[so + LP_D1] = st[so + LP_D2] = x / (b0 + b1 + b2)
+        st[so + LP_STARTED] = 1.0
+    d1, d2 = st[so + LP_D1], st[so + LP_D2]
+    d0 = x - d1 * par[po + LP_A1] - d2 * par[po + LP_A2]
     if not math.isfinite(d0):   # PX4 resets a filter that went non-finite
-        st[LP_D1] = st[LP_D2] = x / (b0 + b1 + b2) if math.isfinite(x) else 0.0
+        st[so + LP_D1] = st[so + LP_D2] = x / (b0 + b1 + b2) if math.isfinite(x) else 0.0
         return x
     y = d0 * b0 + d1 * b1 + d2 * b2
-    st[LP_D2] = d1
-    st[LP_D1] = d0
+    st[so + LP_D2] = d1
+    st[so + LP_D1] = d0
     return y
 
 
@@ -371,17 +379,20 @@ def inner_loops(st, par, mode, dt, g0, g1, g2, qw, qx, qy, qz, s0, s1, s2, s3, y
         st[IS_GYRO_LAST + 1] = g1
         st[IS_GYRO_LAST + 2] = g2
         st[IS_GYRO_LAST_OK] = 1.0
-        lp = par[IP_GYRO_LP:IP_GYRO_LP + N_LP_PAR]
-        dlp = par[IP_DGYRO_LP:IP_DGYRO_LP + N_LP_PAR]
-        gd = IS_GYRO_LP
-        dd = IS_DGYRO_LP
-        w0 = lowpass2p(lp, st[gd:gd + N_LP_ST], g0)
-        w1 = lowpass2p(lp, st[gd + N_LP_ST:gd + 2 * N_LP_ST], g1)
-        w2 = lowpass2p(lp, st[gd + 2 * N_LP_ST:gd + 3 * N_LP_ST], g2)
+        lp, dlp = IP_GYRO_LP, IP_DGYRO_LP
+        gd, dd = IS_GYRO_LP, IS_DGYRO_LP
+        if par[lp + LP_ON] != 0.0:
+            w0 = _lowpass2p_on(par, lp, st, gd, g0)
+            w1 = _lowpass2p_on(par, lp, st, gd + N_LP_ST, g1)
+            w2 = _lowpass2p_on(par, lp, st, gd + 2 * N_LP_ST, g2)
+        else:
+            w0, w1, w2 = g0, g1, g2
         ts = par[IP_DT]
-        a0 = lowpass2p(dlp, st[dd:dd + N_LP_ST], (g0 - l0) / ts)
-        a1 = lowpass2p(dlp, st[dd + N_LP_ST:dd + 2 * N_LP_ST], (g1 - l1) / ts)
-        a2 = lowpass2p(dlp, st[dd + 2 * N_LP_ST:dd + 3 * N_LP_ST], (g2 - l2) / ts)
+        a0, a1, a2 = (g0 - l0) / ts, (g1 - l1) / ts, (g2 - l2) / ts
+        if par[dlp + LP_ON] != 0.0:
+            a0 = _lowpass2p_on(par, dlp, st, dd, a0)
+            a1 = _lowpass2p_on(par, dlp, st, dd + N_LP_ST, a1)
+            a2 = _lowpass2p_on(par, dlp, st, dd + 2 * N_LP_ST, a2)
         st[IS_RATES_F] = w0
         st[IS_RATES_F + 1] = w1
         st[IS_RATES_F + 2] = w2
@@ -450,12 +461,13 @@ rate_pid = jit.njit_cached(f"UniTuple({_F}, 3)({_A1}, {_A1}, {', '.join([_F] * 7
 rate_derivative = jit.njit_cached(f"void({_A1}, {_A1}, {', '.join([_F] * 4)})")(rate_derivative)
 rate_torque = jit.njit_cached(f"UniTuple({_F}, 3)({_A1}, {_A1}, {', '.join([_F] * 7)}, boolean)")(rate_torque)
 set_saturation_flags = jit.njit_cached(f"void({_A1}, int64)")(set_saturation_flags)
+_lowpass2p_on = jit.njit_cached(f"{_F}({_A1}, int64, {_A1}, int64, {_F})", **_inl)(_lowpass2p_on)
 lowpass2p = jit.njit_cached(f"{_F}({_A1}, {_A1}, {_F})", **_inl)(lowpass2p)
 _gain = jit.njit_cached(f"{_F}({_A2}, int64, {_A1}, {_F}, {_F})", **_inl)(_gain)
 _desaturate = jit.njit_cached(f"void({_A2}, int64, {_A1}, boolean, {_F})", **_inl)(_desaturate)
 thrust_model = jit.njit_cached(f"{_F}({_F}, {_F})", **_inl)(thrust_model)
 allocate = jit.njit_cached(f"int64({_A2}, int64, {', '.join([_F] * 5)}, {_A1}, {_A1})")(allocate)
-inner_loops = jit.njit_cached(f"UniTuple({_F}, 4)({_A1}, {_A1}, int64, {', '.join([_F] * 14)}, boolean)")(inner_loops)
+inner_loops = jit.njit_cached(f"UniTuple({_F}, 4)({_A1}, {_A1}, int64, {', '.join([_F] * 14)}, boolean)", **_inl)(inner_loops)
 inner_loops_n = jit.njit_cached(f"void({_A2}, {_A2}, int64[::1], {_F}, {_A2}, {_A2}, {_A2}, {_A1}, {_A1}, "
                                 f"boolean[::1], {_A2})")(inner_loops_n)
 
