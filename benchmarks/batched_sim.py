@@ -2,15 +2,18 @@
 against rotorpy's batched simulator at the same N, in the same run.
 
     .venv/bin/python benchmarks/batched_sim.py [--n 1 64 256 1024] [--repeat 3]
-        [--ours none mlnn] [--no-rotorpy]
+        [--ours none mlnn none/rates mlnn/attitude] [--no-rotorpy]
 
 Ours (sim_bridge.batch.BatchedSimulation): N vehicles of Case C (15 % heavier plant, 8 m/s
 wind with Dryden gusts, gyro and z noise), one seed each, started in the air (the paper's
 set-up, so that every step integrates; on the ground the plant skips RK4), 1 kHz RK4
 physics, the NDI-FTSMC at 250 Hz with the mixer's desaturation, flying on the measured
-attitude and gyro (``/none``) or on the batched MLNN observer (``/mlnn``, the paper's
-scheme, each vehicle adapting its own network). A vehicle-step is one physics step of one
-vehicle, controller (and observer) included at its rate. The plant, wind and sensors are
+attitude and gyro (``none``) or on the batched MLNN observer (``mlnn``, the paper's
+scheme, each vehicle adapting its own network); ``/rates`` or ``/attitude`` after the
+observer: the controller in that output mode, its setpoints flown through the emulated PX4
+(sim_bridge.px4_control.BatchedPx4InnerLoops: gyro filters, attitude P, rate PID, allocator)
+at the control rate, as a real PX4 takes them. A vehicle-step is one physics step of one
+vehicle, controller (and observer, and PX4's loops) included at its rate. The plant, wind and sensors are
 the compiled kernels (sim_bridge.dynamics, wind, sensors; numba); the controller is its
 compiled kernels run for every vehicle (companion/control/ndi_ftsmc_kernels.py), the
 observer the batched one. "plant alone": BatchedQuadrotor.step on its own (hover commands,
@@ -55,8 +58,10 @@ def load() -> str:
     return " ".join(f"{v:.2f}" for v in os.getloadavg())
 
 
-def ours(n: int, seconds: float, repeat: int, observer: str = "none") -> tuple[float, float, int]:
-    """(vehicle-steps/s wall, per CPU second, steps) of our batched closed loop."""
+def ours(n: int, seconds: float, repeat: int, config: str = "none") -> tuple[float, float, int]:
+    """(vehicle-steps/s wall, per CPU second, steps) of our batched closed loop; ``config``
+    OBSERVER[/OUTPUT_MODE]."""
+    observer, _, mode = config.partition("/")
     sc = load_scenario("case_c").with_start("airborne").with_duration(seconds)
     scenarios = [sc.with_seed(2024 + i) for i in range(n)]
     sims = []
@@ -72,7 +77,7 @@ def ours(n: int, seconds: float, repeat: int, observer: str = "none") -> tuple[f
     steps = round(seconds * sc.physics_rate_hz)
     walls, cpus = [], []
     for _ in range(repeat):
-        sims.append(BatchedSimulation(scenarios, "default", observer=observer))
+        sims.append(BatchedSimulation(scenarios, "default", observer=observer, output_mode=mode or "actuators"))
         w, c = best(run, 1)
         walls.append(w)
         cpus.append(c)
@@ -162,9 +167,11 @@ def main() -> int:
     ap.add_argument("--repeat", type=int, default=3)
     ap.add_argument("--seconds", type=float, default=None,
                     help="simulated seconds per run (default 2 s below N = 256, else 1 s)")
-    ap.add_argument("--ours", nargs="+", default=["none", "mlnn"], choices=("none", "mlnn", "slnn"),
-                    help="our configurations: the observer, none (the controller on the measured attitude and "
-                         "gyro), mlnn or slnn")
+    ap.add_argument("--ours", nargs="+", default=["none", "mlnn", "none/rates", "mlnn/rates"],
+                    choices=[o + m for o in ("none", "mlnn", "slnn") for m in ("", "/actuators", "/rates", "/attitude")],
+                    help="our configurations: OBSERVER[/OUTPUT_MODE], the observer none (the controller on the "
+                         "measured attitude and gyro), mlnn or slnn; the output mode actuators (the default), "
+                         "rates or attitude (through the emulated PX4's loops)")
     ap.add_argument("--no-rotorpy", action="store_true")
     ap.add_argument("--torch-threads", type=int, default=1)
     a = ap.parse_args()
@@ -176,8 +183,8 @@ def main() -> int:
     except ImportError:
         pass
     print(f"machine: {machine()}; load average before: {load()}")
-    print("ours: Case C airborne, 1 kHz RK4, NDI-FTSMC 250 Hz (on the measurements: /none, on the MLNN observer:"
-          " /mlnn), wind + Dryden gusts + noise, one seed per vehicle")
+    print("ours: Case C airborne, 1 kHz RK4, NDI-FTSMC 250 Hz (on the measurements: none, on the MLNN observer:"
+          " mlnn; /rates, /attitude: through the emulated PX4 loops), wind + Dryden gusts + noise, one seed per vehicle")
     print("rotorpy 3.0: simulate_batch, BatchedMultirotor RK4, BatchedSE3Control every 0.01 s step, hover, no wind")
     print("vehicle-steps/s, best of", a.repeat, "runs: wall [per CPU second]; ratio = ours / rotorpy (wall)")
     head = f"{'plant alone':>26}" + "".join(f"{'ours ' + c:>26}" for c in configs) + f"{'rotorpy':>26}" + "".join(

@@ -343,6 +343,8 @@ class BatchedSimulation:
         fb = _Fallback(n, self.hold_cycles, _MODE[self.output_mode], float(self.inner.hover_thrust[0]))
         inner = self.inner
         quat = np.zeros((n, 4))
+        quat[:, 0] = 1.0
+        attitude_mode = self.output_mode is OutputMode.ATTITUDE
         landed = np.zeros(n, dtype=bool)
         for k in range(n_max):
             t_k = k * dt
@@ -394,14 +396,15 @@ class BatchedSimulation:
             effort += np.where(win, tq[0] * tq[0] + tq[1] * tq[1] + tq[2] * tq[2], 0.0)
             touched |= win & plant.on_ground
             out = ctrl.update(ct, cm[0:3], cm[3:6], cm[6:9], cm[9:12], rp, rv, ra, yaw, yaw_rate)
-            sig = ctrl.signals
+            sig = ctrl.signal
             yaw_n = np.broadcast_to(yaw, (n,))
-            cmd = np.stack((sig["phi_d"], sig["theta_d"], yaw_n))
+            cmd = np.stack((sig("phi_d"), sig("theta_d"), yaw_n))
             ea = wrap_angle(cmd - x[6:9])
             ok_att = win & np.isfinite(ea)
             sq_att += np.where(ok_att, ea * ea, 0.0)
             counted_att += ok_att
-            saturated += win & (sig["tilt_limited"] | sig["thrust_limited"] | sig["torque_limited"])
+            saturated += win & ((sig("tilt_limited") != 0.0) | (sig("thrust_limited") != 0.0)
+                                | (sig("torque_limited") != 0.0))
             if obs is not None:
                 trip_cycle[~obs.healthy & (trip_cycle < 0)] = k
             # this cycle's setpoint into its slot of the delay line (the runner's fallback where
@@ -411,11 +414,15 @@ class BatchedSimulation:
             fb.apply(sp_mode[w], sp_vec[w], sp_thrust[w], sp_ff[w], yaw_n)
             a = max(0, k - d) % (d + 1)
             mode_a, vec_a, thr_a, ff_a = sp_mode[a], sp_vec[a], sp_thrust[a], sp_ff[a]
+            # PX4's attitude loop needs the measured attitude as a quaternion (only it: the
+            # rates and actuators kinds leave it alone)
+            need_quat = attitude_mode or bool((mode_a == L.MODE_ATTITUDE).any())
             for i in range(spc):
                 if i % spi == 0:
                     if i > 0:
                         meas = sensors.measure(plant.x)
-                    self._quats(meas[6:9], quat)
+                    if need_quat:
+                        self._quats(meas[6:9], quat)
                     if self.use_land_detector:
                         landed[:] = plant.on_ground
                     u = inner.motor_commands(plant.t_s, mode_a, np.ascontiguousarray(meas[9:12].T), vec_a, thr_a,

@@ -198,6 +198,11 @@ class BatchedNdiFtsmc:
         or the quaternion) and the normalised thrust (N,)."""
         return self._bufs[:, _SP].T.copy(), self._bufs[:, K.O_OUT + K.O_THRUST_NORM].copy()
 
+    def signal(self, name: str) -> np.ndarray:
+        """One of this cycle's log signals (SIGNAL_NAMES), (N,): a view of the buffers, valid
+        until the next update (the flags as 0.0/1.0); cheaper than ``signals`` for a few."""
+        return self._bufs[:, K.O_OUT + K.SIGNAL_NAMES.index(name)]
+
     @property
     def signals(self) -> dict[str, np.ndarray]:
         """This cycle's log signals, SIGNAL_NAMES (N,) each (the flags as bools), and each
