@@ -210,6 +210,7 @@ class BatchedSimulation:
         # PX4 is configured for the nominal airframe (SimulatedVehicle: its mixer and hover
         # thrust from the vehicle file, not from the perturbed plant)
         self.inner = BatchedPx4InnerLoops(nominal, n, self.inner_rate_hz, backend=backend)
+        self.backend = backend
         self._quats = jit.select(_quats_from_euler, backend)
         # one reference per distinct trajectory (sampled once per control instant)
         keys: dict[str, int] = {}
@@ -340,7 +341,7 @@ class BatchedSimulation:
         # the measurements (and their instants) the controller gets, through the delay line
         meas_ring: list = [meas] + [None] * d
         t_ring = [plant.t_s] + [0.0] * d
-        fb = _Fallback(n, self.hold_cycles, _MODE[self.output_mode], float(self.inner.hover_thrust[0]))
+        fb = _Fallback(n, self.hold_cycles, _MODE[self.output_mode], float(self.inner.hover_thrust[0]), self.backend)
         inner = self.inner
         quat = np.zeros((n, 4))
         quat[:, 0] = 1.0
@@ -483,7 +484,8 @@ class _Fallback:
     (or with none yet) level at the reference's yaw and PX4's hover thrust through the
     attitude loop. ``cycles`` counts each vehicle's fallback cycles."""
 
-    def __init__(self, n: int, hold_cycles: int, mode: int, hover_thrust: float):
+    def __init__(self, n: int, hold_cycles: int, mode: int, hover_thrust: float, backend: str | None = None):
+        self._check = jit.select(_check_setpoints, backend)
         self.hold = hold_cycles
         self.mode = mode
         self.hover = hover_thrust
@@ -493,31 +495,16 @@ class _Fallback:
         self.good_vec = np.zeros((n, 4))
         self.good_thrust = np.zeros(n)
         self.good_ff = np.zeros(n)
+        self.ok = np.zeros(n, dtype=np.bool_)
 
     def apply(self, mode: np.ndarray, vec: np.ndarray, thrust: np.ndarray, ff: np.ndarray, yaw: np.ndarray) -> None:
         """Check this cycle's setpoints (the controllers', in ``vec``/``thrust``/``ff``) and
         replace the invalid ones in place; ``mode`` gets each row's kind."""
-        mode[:] = self.mode
-        with np.errstate(invalid="ignore", over="ignore"):
-            if self.mode == L.MODE_ATTITUDE:
-                norm = vec[:, 0] * vec[:, 0] + vec[:, 1] * vec[:, 1] + vec[:, 2] * vec[:, 2] + vec[:, 3] * vec[:, 3]
-                ok = np.isfinite(norm + thrust + ff) & (norm > 1e-6)
-            else:
-                ok = np.isfinite(vec[:, 0] + vec[:, 1] + vec[:, 2] + thrust)
-        if ok.all():
-            self.bad_run[:] = 0
-            self.has_good[:] = True
-            self.good_vec[:] = vec
-            self.good_thrust[:] = thrust
-            self.good_ff[:] = ff
+        ok = self.ok
+        if self._check(self.mode, mode, vec, thrust, ff, ok, self.has_good, self.bad_run, self.good_vec,
+                            self.good_thrust, self.good_ff) == 0:
             return
-        self.bad_run[ok] = 0
-        self.has_good |= ok
-        self.good_vec[ok] = vec[ok]
-        self.good_thrust[ok] = thrust[ok]
-        self.good_ff[ok] = ff[ok]
         for i in np.flatnonzero(~ok):
-            self.bad_run[i] += 1
             self.cycles[i] += 1
             if self.has_good[i] and self.bad_run[i] <= self.hold:
                 vec[i], thrust[i], ff[i] = self.good_vec[i], self.good_thrust[i], self.good_ff[i]
@@ -526,6 +513,39 @@ class _Fallback:
                 vec[i] = euler_to_quat(0.0, 0.0, float(yaw[i]))
                 thrust[i] = self.hover
                 ff[i] = 0.0
+
+
+def _check_setpoints(kind, mode, vec, thrust, ff, ok, has_good, bad_run, good_vec, good_thrust, good_ff):
+    """Each row's setpoint valid or not, as sim_bridge.px4_control.setpoint_is_valid judges the
+    message (every number finite, an attitude quaternion with a direction) → ``ok``; a valid
+    one kept as the row's last good one (``bad_run`` 0), an invalid one's run counted. ``mode``
+    ← ``kind``. Returns the number of invalid rows."""
+    n_bad = 0
+    for i in range(vec.shape[0]):
+        mode[i] = kind
+        v = vec[i]
+        if kind == L.MODE_ATTITUDE:
+            q2 = v[0] * v[0] + v[1] * v[1] + v[2] * v[2] + v[3] * v[3]
+            good = math.isfinite(q2 + thrust[i] + ff[i]) and q2 > 1e-6
+        else:
+            good = math.isfinite(v[0] + v[1] + v[2] + thrust[i])
+        ok[i] = good
+        if good:
+            has_good[i] = True
+            bad_run[i] = 0
+            for j in range(4):
+                good_vec[i, j] = v[j]
+            good_thrust[i] = thrust[i]
+            good_ff[i] = ff[i]
+        else:
+            bad_run[i] += 1
+            n_bad += 1
+    return n_bad
+
+
+_check_setpoints = jit.njit_cached("int64(int64, int64[::1], float64[:, ::1], float64[::1], float64[::1], boolean[::1], "
+                                   "boolean[::1], int64[::1], float64[:, ::1], float64[::1], float64[::1])")(
+    _check_setpoints)
 
 
 def _quats_from_euler(eul, q):
