@@ -14,7 +14,7 @@ network, each vehicle adapting its own copy), or none: then the controller flies
 measured attitude and gyro, as ``NdiFtsmc(observer=None)``. A batched observer is stepped for
 every vehicle with the batch's step, also where a vehicle's input was not finite (the one
 vehicle's controller then skips its observer); such a vehicle flies the safe setpoint and is
-reported in ``faulted`` (the batched simulator stops it).
+reported in ``faulted`` (the batched simulator flies it, as the runner does).
 
 Pure numerics: no MAVLink, no asyncio (the import contract of pyproject.toml).
 """
