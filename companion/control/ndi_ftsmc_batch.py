@@ -14,7 +14,7 @@ network, each vehicle adapting its own copy), or none: then the controller flies
 measured attitude and gyro, as ``NdiFtsmc(observer=None)``. A batched observer is stepped for
 every vehicle with the batch's step, also where a vehicle's input was not finite (the one
 vehicle's controller then skips its observer); such a vehicle flies the safe setpoint and is
-reported in ``faulted`` (the batched simulator stops it).
+reported in ``faulted`` (the batched simulator flies it, as the runner does).
 
 Pure numerics: no MAVLink, no asyncio (the import contract of pyproject.toml).
 """
@@ -213,6 +213,11 @@ class BatchedNdiFtsmc:
         """This cycle's setpoints: the mode's vector (4, N) (torque_norm and 0, the rates and 0,
         or the quaternion) and the normalised thrust (N,)."""
         return self._bufs[:, _SP].T.copy(), self._bufs[:, K.O_OUT + K.O_THRUST_NORM].copy()
+
+    def signal(self, name: str) -> np.ndarray:
+        """One of this cycle's log signals (SIGNAL_NAMES), (N,): a view of the buffers, valid
+        until the next update (the flags as 0.0/1.0); cheaper than ``signals`` for a few."""
+        return self._bufs[:, K.O_OUT + K.SIGNAL_NAMES.index(name)]
 
     @property
     def signals(self) -> dict[str, np.ndarray]:
