@@ -180,6 +180,10 @@ def main() -> int:
     ap.add_argument("--torch-threads", type=int, default=1)
     a = ap.parse_args()
     configs = a.ours
+    if a.threads > 1:
+        # before numba first loads its OpenMP pool: threads that spin while they wait steal the
+        # core a descheduled worker needs on a shared machine (a run fell to 1/4 of one thread's)
+        os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
     try:
         import torch
 
