@@ -26,6 +26,8 @@ from typing import Sequence
 
 import numpy as np
 
+from . import jit
+
 Vec3 = tuple[float, float, float]
 Quat = tuple[float, float, float, float]
 
@@ -71,8 +73,9 @@ def body_rates_from_euler_rates(phi: float, theta: float, dphi: float, dtheta: f
     return (dphi - st * dpsi, cf * dtheta + sf * ct * dpsi, -sf * dtheta + cf * ct * dpsi)
 
 
+@jit.njit_cached("UniTuple(float64, 4)(float64, float64, float64)")
 def euler_to_quat(phi: float, theta: float, psi: float) -> Quat:
-    """ZYX Euler angles → unit quaternion (w, x, y, z)."""
+    """ZYX Euler angles → unit quaternion (w, x, y, z); compiled, so that the kernels call it too."""
     cr, sr = math.cos(phi / 2), math.sin(phi / 2)
     cp, sp = math.cos(theta / 2), math.sin(theta / 2)
     cy, sy = math.cos(psi / 2), math.sin(psi / 2)

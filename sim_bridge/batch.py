@@ -68,7 +68,7 @@ from companion.trajectories import Anchor, AnchoredTrajectory
 from companion.vehicle import VehicleParams
 
 from .dynamics import BatchedQuadrotor
-from .px4_control import BatchedPx4InnerLoops
+from .px4_control import BatchedPx4InnerLoops, setpoint_numbers_valid
 from .sensors import BatchedSensors
 from .simulation import integer_ratio
 from .wind import BatchedWind
@@ -538,11 +538,7 @@ def _check_setpoints(kind, mode, vec, thrust, ff, ok, has_good, bad_run, good_ve
     for i in range(vec.shape[0]):
         mode[i] = kind
         v = vec[i]
-        if kind == L.MODE_ATTITUDE:
-            q2 = v[0] * v[0] + v[1] * v[1] + v[2] * v[2] + v[3] * v[3]
-            good = math.isfinite(q2 + thrust[i] + ff[i]) and q2 > 1e-6
-        else:
-            good = math.isfinite(v[0] + v[1] + v[2] + thrust[i])
+        good = setpoint_numbers_valid(kind, v[0], v[1], v[2], v[3], thrust[i], ff[i])
         ok[i] = good
         if good:
             has_good[i] = True
@@ -566,7 +562,7 @@ def _quats_from_euler(eul, q):
     """q (N, 4) ← the attitude quaternions of the Euler angles ``eul`` (3, N), as the
     simulated sensors make the measurement's (companion.frames.euler_to_quat)."""
     for i in range(q.shape[0]):
-        a0, a1, a2, a3 = K._euler_to_quat(eul[0, i], eul[1, i], eul[2, i])
+        a0, a1, a2, a3 = euler_to_quat(eul[0, i], eul[1, i], eul[2, i])
         q[i, 0] = a0
         q[i, 1] = a1
         q[i, 2] = a2

@@ -247,7 +247,7 @@ def _measure(fault, rc, lines, bsum, log_dir: Path, truth: Path, relay_counters,
     # true tracking error during FLY (the companion's reference is in the bridge's frame)
     if (log_dir / "signals.csv").exists():
         sig = read_signal_csv(log_dir / "signals.csv")
-        fly = np.array([p == "FLY" for p in sig["phase"]]) & np.isfinite(sig.get("ref_x", np.full(len(sig["t_s"]), np.nan)))
+        fly = np.array([p == "FLY" for p in sig["phase"]], dtype=bool) & np.isfinite(sig.get("ref_x", np.full(len(sig["t_s"]), np.nan)))
         if fly.any():
             ts = sig["t_s"][fly]
             ref = np.stack([sig["ref_x"][fly], sig["ref_y"][fly], sig["ref_z"][fly]], axis=1)

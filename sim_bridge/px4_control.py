@@ -62,6 +62,7 @@ from companion.control.cascaded_pid import (
     Px4Gains,
     RateController,
 )
+from companion.control.px4_loops import MODE_ACTUATORS, MODE_ATTITUDE, MODE_RATES
 from companion.control.px4_loops import LowPass2p, Px4Allocator  # noqa: F401  (tests import them from here)
 from companion.frames import euler_to_quat
 from companion.messages import ActuatorTarget, AttitudeTarget, Measurement, RatesTarget, Setpoint, elapsed_s
@@ -71,20 +72,29 @@ from companion.vehicle import VehicleParams
 Vec3 = tuple[float, float, float]
 
 
+@jit.njit_cached("boolean(int64, float64, float64, float64, float64, float64, float64)", inline="always")
+def setpoint_numbers_valid(kind, v0, v1, v2, v3, thrust_norm, yaw_rate_ff):
+    """The rule for a setpoint's numbers (px4_loops.MODE_*): every one finite, an attitude
+    quaternion (v0..v3) with a direction; rates and torques are v0..v2."""
+    if kind == MODE_ATTITUDE:
+        n = v0 * v0 + v1 * v1 + v2 * v2 + v3 * v3
+        return math.isfinite(n + thrust_norm + yaw_rate_ff) and n > 1e-6
+    return math.isfinite(v0 + v1 + v2 + thrust_norm)
+
+
 def setpoint_is_valid(sp: Setpoint) -> bool:
     """True if every number in ``sp`` is finite (and a quaternion has a direction)."""
     try:
         if isinstance(sp, AttitudeTarget):
             q = sp.q
-            n = q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3]
-            return math.isfinite(n + sp.thrust_norm + sp.yaw_rate_ff_rad_s) and n > 1e-6
+            return setpoint_numbers_valid(MODE_ATTITUDE, q[0], q[1], q[2], q[3], sp.thrust_norm, sp.yaw_rate_ff_rad_s)
         if isinstance(sp, RatesTarget):
             r = sp.rates_frd_rad_s
-            return math.isfinite(r[0] + r[1] + r[2] + sp.thrust_norm)
+            return setpoint_numbers_valid(MODE_RATES, r[0], r[1], r[2], 0.0, sp.thrust_norm, 0.0)
         if isinstance(sp, ActuatorTarget):
             t = sp.torque_norm
-            return math.isfinite(t[0] + t[1] + t[2] + sp.thrust_norm)
-    except (TypeError, IndexError):
+            return setpoint_numbers_valid(MODE_ACTUATORS, t[0], t[1], t[2], 0.0, sp.thrust_norm, 0.0)
+    except (TypeError, IndexError, ValueError):
         return False
     return False
 

@@ -174,8 +174,11 @@ def fly_px4_modes(takeoff_alt_m: float = 2.5, hold_s: float = 10.0, timeout_s: f
     ``hold_s`` more (a step response of PX4's loops), optionally a roll-rate step of PX4's rate
     loop in OFFBOARD (body rates 0, then ``roll_rate_step_rad_s`` for ROLL_STEP_S, then 0, at
     ``hover_thrust``; back to hold after ROLL_STEP_AFTER_S), MAV_CMD_NAV_LAND, wait for the
-    auto-disarm. Returns PX4's LOCAL_POSITION_NED series (t_s on PX4's clock) and the events
-    with their vehicle times.
+    auto-disarm. Returns PX4's LOCAL_POSITION_NED series (t_s on PX4's clock), the events
+    with their vehicle times and ``ground_z_m``, PX4's local z where it armed: heights are
+    judged from there, not from PX4's local origin, which EKF2 sets where its height estimate
+    was when GPS was first fused (measured 1.0-1.05 m above the ground in HIL, up to 2.7 m on
+    SIH).
     Raises SessionError if PX4 refuses a command or stops talking."""
     from pymavlink import mavutil
 
@@ -218,6 +221,7 @@ def fly_px4_modes(takeoff_alt_m: float = 2.5, hold_s: float = 10.0, timeout_s: f
         command(L.MAV_CMD_NAV_TAKEOFF, 0, 0, 0, nan, nan, nan, nan, busy_s=30.0)
         command(L.MAV_CMD_COMPONENT_ARM_DISARM, 1, busy_s=30.0)
         lpos: list[tuple] = []
+        ground_z = None           # PX4's local z where it armed (the first sample after arming)
         gpos = None
         events: dict[str, float] = {}
         t_now = 0.0
@@ -236,8 +240,10 @@ def fly_px4_modes(takeoff_alt_m: float = 2.5, hold_s: float = 10.0, timeout_s: f
             elif kind == "LOCAL_POSITION_NED":
                 t_now = m.time_boot_ms * 1e-3
                 lpos.append((t_now, m.x, m.y, m.z, m.vx, m.vy, m.vz))
+                if ground_z is None:
+                    ground_z = m.z
                 if "armed" in events and "land_cmd" not in events and "hover" not in events \
-                        and m.z < -(takeoff_alt_m - 0.3) and abs(m.vz) < 0.2:
+                        and m.z - ground_z < -(takeoff_alt_m - 0.3) and abs(m.vz) < 0.2:
                     events["hover"] = t_now
                 if step_north_m and "hover" in events and "step" not in events \
                         and t_now - events["hover"] >= hold_s and gpos is not None:
@@ -282,7 +288,7 @@ def fly_px4_modes(takeoff_alt_m: float = 2.5, hold_s: float = 10.0, timeout_s: f
                 if not armed and "armed" in events:
                     raise SessionError(f"PX4 disarmed before the landing at t = {t_now:.2f} s "
                                        f"(statustexts: {texts[-5:]})")
-        return {"lpos": np.array(lpos), "events": events, "statustexts": texts}
+        return {"lpos": np.array(lpos), "events": events, "statustexts": texts, "ground_z_m": ground_z}
     finally:
         mav.close()
 

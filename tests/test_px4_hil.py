@@ -65,6 +65,23 @@ COMPANION_OVER_PX4_Z_MAX = 0.5             # measured 0.019-0.185
 RT_PREFIX = companion_rt_prefix()
 
 
+def assert_px4_origin(session, offset_ned_m) -> None:
+    """PX4's local origin in the bridge's frame (truth − PX4's position on the ground): north and
+    east where its EKF started, the nominal circle's start (6, 0) m; down, the height of the
+    origin above the ground that PX4's own position where it armed showed (its z there), as
+    measured by the PX4-modes flight of this session, to 0.3 m as north and east (the origin is
+    fixed, PX4's height on the ground is not: its ground z differed by 0.10-0.15 m between the
+    arming of that flight and the alignment over the whole session's ground samples, 2 runs);
+    without that flight, within the 3 m seen on SIH."""
+    off = np.asarray(offset_ned_m, dtype=float)
+    assert np.allclose(off[:2], [6.0, 0.0], atol=0.3), off
+    flight = getattr(session, "px4_flight", None)
+    if flight is not None and flight.get("ground_z_m") is not None:
+        assert abs(off[2] + flight["ground_z_m"]) <= 0.3, (off, flight["ground_z_m"])
+    else:
+        assert abs(off[2]) < 3.0, off
+
+
 @pytest.fixture(scope="module")
 def session(tmp_path_factory):
     s = Px4HilSession(tmp_path_factory.mktemp("px4_hil"), scenario="nominal", params_file=DEFAULT_PARAMS,
@@ -91,7 +108,10 @@ def test_px4_takes_off_holds_and_lands_in_its_own_modes(session):
     session.px4_flight = r
     ev, lpos = r["events"], r["lpos"]
     assert {"armed", "hover", "land_cmd", "disarmed"} <= set(ev), ev
-    z = lpos[:, 3]
+    # heights from where PX4 armed, not from its local origin (EKF2 sets it where its height
+    # estimate was when GPS was first fused: 1.0-1.05 m above the ground in this session's runs
+    # of 2026-12-24)
+    z = lpos[:, 3] - r["ground_z_m"]
     assert z.min() < -(TAKEOFF_ALT_M - 0.3)                       # PX4 saw itself climb
     assert abs(z[-1]) < 0.3                                       # ... and come back down
 
@@ -141,7 +161,7 @@ def test_companion_flies_px4_and_the_session_prints_the_mse_table(session):
     assert metrics is not None and "MSE (eq. 43)" in text and "true" in text, text
     align = metrics["frame_alignment"]
     # PX4's local origin is where its EKF started: the nominal circle's start, 6 m north
-    assert np.allclose(align["offset_ned_m"], [6.0, 0.0, 0.0], atol=0.3), align
+    assert_px4_origin(session, align["offset_ned_m"])
     mse = metrics["mse"]["true"]
     session.companion_dir = comp_dir
     print(f"\ncompanion true MSE x, y, z (m^2, {metrics['mse']['samples']} cycles, "
@@ -174,7 +194,7 @@ def test_px4_position_flight_is_scored_like_the_companion(session):
     out = io.StringIO()
     metrics = report_flight(session, pos_dir, plots=False, out=out)
     assert metrics is not None and "px4_position" in out.getvalue(), out.getvalue()
-    assert np.allclose(metrics["frame_alignment"]["offset_ned_m"], [6.0, 0.0, 0.0], atol=0.3), metrics
+    assert_px4_origin(session, metrics["frame_alignment"]["offset_ned_m"])
     mse = metrics["mse"]
     assert 6.0 * 200 < mse["samples"] <= 6.0 * 250 + 1                 # the FLY cycles, ~6 s at ~250 Hz
     assert all(np.isfinite(mse[m][a]) for m in ("true", "estimated") for a in ("x", "y", "z", "phi", "theta"))
@@ -248,7 +268,7 @@ def test_px4s_ulog_is_kept_and_read_on_the_truths_clock(session):
     assert all(truth["t"][0] - period <= ulog.t(t)[0] and ulog.t(t)[-1] <= truth["t"][-1] + period for t in TOPICS)
     res = report_px4_estimate(session.out_dir, plots=True, companion_dir=getattr(session, "companion_dir", None))
     assert res is not None and (session.out_dir / "px4_estimate_vs_truth.png").stat().st_size > 10_000
-    assert res["frame_alignment"]["offset_ned_m"] == pytest.approx([6.0, 0.0, 0.0], abs=0.3)
+    assert_px4_origin(session, res["frame_alignment"]["offset_ned_m"])
     pos, att = res["position_m"]["rms"], res["attitude_deg"]["rms"]
     print(f"PX4's estimate in flight, RMS: position x, y, z {pos['x']:.3f}, {pos['y']:.3f}, {pos['z']:.3f} m; "
           f"roll, pitch, heading {att['roll']:.2f}, {att['pitch']:.2f}, {att['heading']:.2f} deg")

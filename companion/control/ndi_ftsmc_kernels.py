@@ -49,6 +49,8 @@ from ..messages import OutputMode
 from ..mixer import ROTOR_SPIN, Mixer, motor_commands
 from ..mixer import pmax as _pmax
 from ..mixer import pmin as _pmin
+from ..estimation.position_filter import position_filter_step
+from ..frames import euler_to_quat as _euler_to_quat
 from ..vehicle import VehicleParams
 from . import px4_loops as L
 from .cascaded_pid import AttitudeController, Px4Gains, RateController
@@ -227,14 +229,6 @@ def _integrate_into(st, slot, ax, i, e, dt):
     if _integrate(ax, i, e):
         lim = ax[i * N_AX + A_ILIM]
         st[slot] = _clip(st[slot] + e * dt, -lim, lim)
-
-
-def _euler_to_quat(phi, theta, psi):
-    cr, sr = math.cos(phi / 2), math.sin(phi / 2)
-    cp, sp = math.cos(theta / 2), math.sin(theta / 2)
-    cy, sy = math.cos(psi / 2), math.sin(psi / 2)
-    return (cr * cp * cy + sr * sp * sy, sr * cp * cy - cr * sp * sy,
-            cr * sp * cy + sr * cp * sy, cr * cp * sy - sr * sp * cy)
 
 
 def _land_detect(st, pz, vx, vy, vz, dt):
@@ -588,25 +582,14 @@ def _post(buf, has_obs, obs_healthy, phi, th, psi, p, q, r, has_quat, qw, qx, qy
     dt = st[S_DT]
     landed = st[S_LANDED] != 0.0
     vx, vy, vz = st[S_VEL], st[S_VEL + 1], st[S_VEL + 2]
-    # The position pre-filter (as position_filter.PositionFilter): follow the measured velocity,
-    # pulled to the measured position with gain L (noise on the position, e.g. the paper's z
-    # noise, is cut to a bandwidth of L rad/s while the velocity keeps the loop's damping).
+    # The position pre-filter (companion.estimation.position_filter): follow the measured
+    # velocity, pulled to the measured position with gain L (noise on the position, e.g. the
+    # paper's z noise, is cut to a bandwidth of L rad/s while the velocity keeps the damping).
     gain = par[P_PF_GAIN]
     if gain <= 0.0:
         fx, fy, fz = st[S_POS], st[S_POS + 1], st[S_POS + 2]
     else:
-        if st[S_PF_OK] == 0.0:
-            st[S_PF] = st[S_POS]
-            st[S_PF + 1] = st[S_POS + 1]
-            st[S_PF + 2] = st[S_POS + 2]
-            st[S_PF_OK] = 1.0
-        else:
-            k = gain * dt
-            if k > 1.0:   # noqa: PLR1730
-                k = 1.0
-            for i in range(3):
-                v = st[S_VEL + i] * dt
-                st[S_PF + i] += v + k * (st[S_POS + i] - st[S_PF + i] - v)
+        position_filter_step(st, S_PF, S_PF_OK, gain, st, S_POS, st, S_VEL, dt)
         fx, fy, fz = st[S_PF], st[S_PF + 1], st[S_PF + 2]
     out[O_EST_POS] = fx
     out[O_EST_POS + 1] = fy
@@ -897,7 +880,6 @@ _smc = jit.njit_cached("UniTuple(float64, 3)(float64[::1], int64, float64, float
 _integrate = jit.njit_cached("boolean(float64[::1], int64, float64)", **_inl)(_integrate)
 _integrate_into = jit.njit_cached("void(float64[::1], int64, float64[::1], int64, float64, float64)")(
     _integrate_into)
-_euler_to_quat = jit.njit_cached("UniTuple(float64, 4)(float64, float64, float64)")(_euler_to_quat)
 _land_detect = jit.njit_cached("boolean(float64[::1], float64, float64, float64, float64, float64)")(_land_detect)
 _pre = jit.njit_cached(f"UniTuple(float64, 8)(float64[::1], boolean, {_floats(24)})")(_pre)
 _inner = jit.njit_cached(f"int64(float64[::1], {_floats(11)}, boolean, {_floats(9)}, boolean, {_floats(4)})")(_inner)
