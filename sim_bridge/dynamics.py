@@ -441,6 +441,9 @@ class Quadrotor:
         self._in = self._IN[0]            # a view: the inputs written one by one (cheapest)
         self._out3 = np.zeros((1, 3))
         self._out4 = np.zeros((1, 4))
+        # compiled (or loaded from numba's cache) now, on no vehicle, not in the first step: a
+        # bridge compiling there is silent for seconds, past a companion's start-up requests
+        self._step(self._S[:0], self._F[:0], self._P[:0], self._IN[:0])
         self.reset(pos_ned_m, yaw_rad)
 
     def _plant_column(self, params: VehicleParams, dt_s: float, integrator: str,
