@@ -220,10 +220,11 @@ def free_udp_port() -> int:
 
 
 def start_bridge(links: list[str], truth: _Path | None, scenario: str = "nominal",
-                 gcs_links: tuple[str, ...] = (), extra: tuple[str, ...] = ()) -> tuple[_subprocess.Popen, dict]:
-    """sim-bridge run --lockstep; returns the process and its 'ready' JSON line."""
-    cmd = [_sys.executable, "-m", "sim_bridge.cli", "run", "--scenario", scenario, "--lockstep",
-           "--status-interval", "3600", *extra]
+                 gcs_links: tuple[str, ...] = (), extra: tuple[str, ...] = (),
+                 lockstep: bool = True) -> tuple[_subprocess.Popen, dict]:
+    """sim-bridge run (--lockstep, or in real time); returns the process and its 'ready' JSON line."""
+    cmd = [_sys.executable, "-m", "sim_bridge.cli", "run", "--scenario", scenario,
+           *(["--lockstep"] if lockstep else []), "--status-interval", "3600", *extra]
     for u in links:
         cmd += ["--link", u]
     for u in gcs_links:

@@ -40,8 +40,10 @@ from test_companion_support import ROOT, Processes, companion_cmd, free_udp_port
 
 #: $WATCHDOG_USEC of the test, seconds (see the module docstring)
 WATCHDOG_S = 1.0
-#: vehicle seconds after the take-off at which the control loop hangs (--test-fault): in FLY,
-#: at 12.0 s of vehicle time (12.008 s: the take-off begins at 1.704 s in this lockstep flight)
+#: vehicle seconds after the take-off at which the control loop hangs (--test-fault): in FLY.
+#: The bridge runs in real time, so that this is ~12 s of wall clock after READY, some 20
+#: watchdogs (in lockstep the flight ran at the machine's speed: with issue 21's kernels 12 s
+#: of vehicle time passed in 1.5-2.9 s wall, 4-6 watchdogs, and the test needed 5)
 HANG_AT_S = 10.3
 #: Linux's SO_TIMESTAMPNS (also its control message's type); Python's socket module lacks the name
 SO_TIMESTAMPNS = getattr(socket, "SO_TIMESTAMPNS", 35)
@@ -90,7 +92,7 @@ def test_ready_then_watchdog_from_the_loop_and_silence_when_the_loop_hangs(tmp_p
                                           "--duration", "20", "--output", "rates", "--input-max-age", "1.0",
                                           "--test-mode", "--test-fault", f"hang@{HANG_AT_S:g}"),
                             cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-    bridge, _ = start_bridge([f"udpout://127.0.0.1:{port}"], None, scenario="hover")
+    bridge, _ = start_bridge([f"udpout://127.0.0.1:{port}"], None, scenario="hover", lockstep=False)
     got: list[tuple[float, str]] = []
     silent = False
     t_fault = None
