@@ -115,7 +115,7 @@ def test_px4_takes_the_rig_rc_its_mode_switch_ends_the_companion_flight_and_the_
                                          for a in ("phi", "theta", "psi")}))
     # FLY: ~3 s (ends at the pilot's switch, an RC frame: 50 Hz, measured 3.000-3.012 s), one row
     # per ATTITUDE, which PX4 sends at most once per 4 ms lockstep step (a flight of 3.012 s had 753)
-    assert abs(m["duration_s"] - 3.0) < 0.1 and 200 * m["duration_s"] < m["samples"] <= 250 * m["duration_s"] + 1, m
+    assert abs(m["duration_s"] - 3.0) < 0.1 and 200 * m["duration_s"] < m["samples"] <= round(250 * m["duration_s"]) + 1, m   # samples = intervals + 1; 250 x 3.032 is 757.99999999999977 in floats
     # The bounds (rad^2) from the measured spread: 8 runs on 2 cores shared with other sessions and
     # a CI run (load average 7.9-16.2), 2026-12-23, seven with the companion under SCHED_FIFO 20
     # (one of them with the attitude loop's k_p halved, which left these figures in their spread)
