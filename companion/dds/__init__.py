@@ -1,0 +1,1 @@
+"""DDS (uXRCE-DDS) link to PX4."""
