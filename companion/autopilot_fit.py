@@ -99,10 +99,11 @@ def _fmt(v: float | None) -> str:
 def params_needed(output_mode: str) -> tuple[str, ...]:
     """The PX4 parameters the check reads for this output mode."""
     names = ["MPC_THR_HOVER", "MPC_TILTMAX_AIR"]
-    if output_mode in ("attitude", "rates"):
+    if output_mode in ("attitude", "rates", "thrust_torque"):
         names += ["CA_AIRFRAME", "CA_ROTOR_COUNT"]
         for i in range(N_ROTORS):
             names += [f"CA_ROTOR{i}_{k}" for k in ("PX", "PY", "KM", "CT")]
+    if output_mode in ("attitude", "rates"):
         for axis, lim in AXES:
             names += [f"MC_{axis}RATE_{k}" for k in ("P", "I", "D", "FF", "K")] + [f"MC_{lim}_INT_LIM"]
         names += ["IMU_GYRO_CUTOFF", "IMU_DGYRO_CUTOFF", "MC_AIRMODE"]
@@ -158,10 +159,13 @@ def check_autopilot_params(params: Mapping[str, float | None], vehicle: VehicleP
             v = get("MPC_TILTMAX_AIR")
             if v < tilt_max_deg:
                 out.append(Finding(WARN, ("MPC_TILTMAX_AIR",), (v,), f"expected >= {tilt_max_deg:g} deg", tilt_why))
-    if output_mode not in ("attitude", "rates"):
+    if output_mode not in ("attitude", "rates", "thrust_torque"):
         return out
-
+    # PX4's allocator turns the rate loop's torques, or the companion's (thrust_torque), into
+    # motor commands with its own geometry
     out += _allocation(params, vehicle, get)
+    if output_mode == "thrust_torque":
+        return out
     # the rate loop, as PX4 uses its gains (MulticopterRateControl: K ⊙ P, K ⊙ I, K ⊙ D; FF alone)
     rate_why = ("PX4's rate loop inside the companion's: its PX4-mode gains and its model of PX4 assume "
                 "PX4's defaults (companion.control.cascaded_pid.Px4Gains)")

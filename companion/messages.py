@@ -99,6 +99,18 @@ class OutputMode(str, enum.Enum):
     ACTUATORS = "actuators"  # normalised torques + thrust (SET_ACTUATOR_CONTROL_TARGET group 0)
 
 
+#: the companion's outputs (controller.output) that carry the actuators mode's torques and
+#: thrust over PX4's uXRCE-DDS bridge (companion.dds.link): PX4's thrust and torque setpoints,
+#: or motor commands from companion.mixer
+DDS_ACTUATOR_OUTPUTS = ("thrust_torque", "motors")
+
+
+def controller_output_mode(output: str) -> OutputMode:
+    """What the controller computes for the companion's ``output``: thrust_torque and motors
+    are the actuators mode's setpoint, carried over DDS."""
+    return OutputMode.ACTUATORS if output in DDS_ACTUATOR_OUTPUTS else OutputMode(output)
+
+
 @dataclass(frozen=True)
 class AttitudeTarget:
     """Attitude setpoint: unit quaternion (w, x, y, z) body→NED, thrust normalised 0..1."""

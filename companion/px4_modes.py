@@ -77,3 +77,21 @@ def mode_from_command(main: int, sub: int) -> str | None:
     if main != MAIN_AUTO:
         sub = 0
     return _BY_PAIR.get((main, sub))
+
+
+#: PX4's vehicle_status.nav_state → the custom_mode its MAVLink HEARTBEAT shows (PX4 v1.15
+#: ``get_px4_custom_mode`` in commander/px4_custom_mode.h); what the DDS link reports
+_NAV_STATE_MODE = {
+    0: (MAIN_MANUAL, 0), 1: (MAIN_ALTCTL, 0), 2: (MAIN_POSCTL, 0), 3: (MAIN_AUTO, SUB_AUTO_MISSION),
+    4: (MAIN_AUTO, SUB_AUTO_LOITER), 5: (MAIN_AUTO, SUB_AUTO_RTL), 6: (MAIN_POSCTL, 2), 10: (MAIN_ACRO, 0),
+    12: (MAIN_AUTO, SUB_AUTO_LAND), 13: (MAIN_MANUAL, 0), 14: (MAIN_OFFBOARD, 0), 15: (MAIN_STABILIZED, 0),
+    17: (MAIN_AUTO, SUB_AUTO_TAKEOFF), 18: (MAIN_AUTO, SUB_AUTO_LAND), 19: (MAIN_AUTO, SUB_AUTO_FOLLOW_TARGET),
+    20: (MAIN_AUTO, SUB_AUTO_PRECLAND), 21: (MAIN_POSCTL, 1),
+}
+
+
+def nav_state_custom_mode(nav_state: int) -> int:
+    """The HEARTBEAT custom_mode of PX4's nav_state (an unknown one: MAIN<n + 100>, named so
+    that px4_mode_name shows it is not a mode we know)."""
+    main, sub = _NAV_STATE_MODE.get(int(nav_state), (100 + int(nav_state) & 0xFF, 0))
+    return px4_custom_mode(main, sub)

@@ -164,7 +164,7 @@ def test_config_errors_name_file_key_and_range(tmp_path):
     p.write_text("safety:\n  geofence:\n    min_ned_m: [0, 0, 0]\n    max_ned_m: [0, 1, 1]\n")
     with pytest.raises(ConfigError, match="min_ned_m"):
         load_settings(p)
-    p.write_text("controller:\n  output: motors\n")
+    p.write_text("controller:\n  output: servos\n")
     with pytest.raises(ConfigError, match="controller.output"):
         load_settings(p)
     p.write_text("flight:\n  arm: yes\n")

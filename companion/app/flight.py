@@ -35,6 +35,7 @@ from pathlib import Path
 from typing import Any, Callable
 
 from ..estimation.position_filter import PositionFilter
+from ..dds.link import DdsLink, is_dds_url
 from ..link import MavlinkLink
 from ..messages import Measurement, TrajectoryPoint
 from ..signing import read_key_file
@@ -104,7 +105,7 @@ class Flight(FlightLink, FlightStartup, ControlLoop, GroundPhases, AirbornePhase
         #: per control stream: the rate its source updates at on the autopilot (inf = unknown)
         self.stream_ceilings_hz: dict[str, float] = {}
         self._stream_ceiling_why: dict[str, str] = {}
-        self.link: MavlinkLink | None = None
+        self.link: MavlinkLink | DdsLink | None = None
         self.events = EventLog(self.log_dir / "events.jsonl")
         self.signals = SignalLog(self.log_dir / SIGNALS_FILE)
         self._loop: asyncio.AbstractEventLoop | None = None
@@ -227,9 +228,10 @@ class Flight(FlightLink, FlightStartup, ControlLoop, GroundPhases, AirbornePhase
             key = read_key_file(lc["signing_key_file"], "link.signing_key_file")
         tlog = str(self.log_dir / "flight.tlog") if lc["tlog"] else None
         try:
-            self.link = await MavlinkLink.open(lc["url"], source_system=lc["source_system"],
-                                               source_component=lc["source_component"], tlog_path=tlog,
-                                               signing_key=key, drain=True)
+            opener = DdsLink if is_dds_url(lc["url"]) else MavlinkLink
+            self.link = await opener.open(lc["url"], source_system=lc["source_system"],
+                                          source_component=lc["source_component"], tlog_path=tlog,
+                                          signing_key=key, drain=True)
         except (OSError, ValueError) as exc:
             self.event("refused", str(exc))
             self.end_reason = str(exc)
@@ -245,6 +247,8 @@ class Flight(FlightLink, FlightStartup, ControlLoop, GroundPhases, AirbornePhase
         self.guard.start()
         self._main_task = asyncio.current_task()
         self.event("link", f"opened {lc['url']}")
+        if isinstance(self.link, DdsLink):
+            self.event("link", f"PX4 over uXRCE-DDS: {self.link.format_check}")
         self.notifier.ready(f"link {lc['url']} open, waiting for the autopilot")
         try:
             self._spawn(self._heartbeat_task())

@@ -21,6 +21,8 @@ from .flight_defs import (
     REQUIRED_STREAMS,
     FlightRefused,
 )
+from ..dds.link import is_dds_url
+from ..messages import DDS_ACTUATOR_OUTPUTS
 from .telemetry import firmware_from_autopilot_version
 
 
@@ -95,7 +97,23 @@ class FlightStartup:
                                         and not getattr(self.base_trajectory, "vertical_takeoff", False)):
             self._takeoff_lift_m = fl["takeoff_height_m"]
         ld = self.cfg["flight"]["land_detector"]
-        self._use_autopilot_landed = ld == "autopilot" or (ld == "auto" and not self.firmware.is_hil_bridge)
+        has_detector = getattr(self.link, "has_land_detector", True)
+        if ld == "autopilot" and not has_detector:
+            raise FlightRefused("flight.land_detector is autopilot, but this link carries no land detector (PX4 "
+                                "v1.15 does not publish vehicle_land_detected over uXRCE-DDS): use auto or heuristic")
+        self._use_autopilot_landed = ld == "autopilot" or (ld == "auto" and has_detector
+                                                            and not self.firmware.is_hil_bridge)
+        dds = is_dds_url(self.cfg["link"]["url"])
+        if self.output in DDS_ACTUATOR_OUTPUTS:
+            if not dds:
+                raise FlightRefused(f"output mode {self.output!r} is PX4's uXRCE-DDS path (PX4 >= 1.14 takes no "
+                                    f"actuator setpoints over MAVLink): fly it on a dds:// link, or use rates or "
+                                    f"attitude over MAVLink")
+            self.link.configure_actuators(self.output, self._vehicle())
+            self.event("output", f"{self.output} over uXRCE-DDS ({self.link!r})")
+        elif self.output == "actuators" and dds:
+            raise FlightRefused("output mode 'actuators' is SET_ACTUATOR_CONTROL_TARGET over MAVLink; over a dds:// "
+                                "link fly thrust_torque (PX4's allocator) or motors")
         if self.output == "actuators":
             ok, why = self.firmware.accepts_actuator_setpoints()
             if not ok:
@@ -137,20 +155,34 @@ class FlightStartup:
         await asyncio.gather(*(one(n) for n in names))
         return {n: out[n] for n in names}
 
+    def _vehicle(self):
+        """The vehicle the companion's model is of."""
+        from ..vehicle import load_vehicle
+
+        return self.vehicle_params if self.vehicle_params is not None else load_vehicle(self.cfg["controller"]["vehicle"])
+
     async def _check_autopilot_params(self) -> None:
         """Before anything streams or arms: do PX4's parameters fit the vehicle the companion's
         model is of (companion.autopilot_fit)? Refused (exit 4) with the misfits named, unless
         safety.autopilot_params is accept (--accept-autopilot-params): then flown, each one a
         warning."""
         from ..autopilot_fit import REFUSE, check_autopilot_params, params_needed
-        from ..vehicle import load_vehicle
 
-        vehicle = self.vehicle_params
-        if vehicle is None:
-            vehicle = load_vehicle(self.cfg["controller"]["vehicle"])
+        vehicle = self._vehicle()
         limits = getattr(getattr(self.controller, "gains", None), "limits", None)
         tilt = limits.get("tilt_max_deg") if isinstance(limits, dict) else None
         names = params_needed(self.output)
+        if not getattr(self.link, "can_read_params", True):
+            why = (f"PX4's parameters cannot be read on {self.cfg['link']['url']} (PX4 v1.15 has no parameter "
+                   f"service over uXRCE-DDS)")
+            if self.cfg["safety"]["autopilot_params"] == "accept":
+                self.event("warning", f"{why}: {len(names)} parameters not checked against {vehicle.name} "
+                                      f"(safety.autopilot_params: accept)")
+                return
+            raise FlightRefused(f"{why}, so the companion cannot check that PX4 is set up for {vehicle.name}. "
+                                f"Give the link PX4's MAVLink as a side link for the check "
+                                f"(dds://?mavlink=udpin://0.0.0.0:14540), or fly unchecked: "
+                                f"--accept-autopilot-params (safety.autopilot_params: accept)")
         values = await self._read_params(names)
         findings = check_autopilot_params(values, vehicle, self.output, tilt)
         refused = [f for f in findings if f.action == REFUSE]

@@ -16,7 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from ..config import ConfigError, resolve_config_path
-from ..messages import OutputMode
+from ..messages import controller_output_mode
 from .. import jsonio
 from . import fault_injection
 from .settings import OUTPUT_MODES, load_link_file, load_settings
@@ -105,7 +105,14 @@ def settings_from_args(args) -> dict[str, Any]:
             overrides[f"link.{k}"] = v
         for k, v in (link_file.get("streams") or {}).items():
             overrides[f"streams.{k}"] = v
-    overrides["link.url"] = link
+        for k, v in (link_file.get("loop") or {}).items():
+            if isinstance(v, dict):
+                for k2, v2 in v.items():
+                    overrides[f"loop.{k}.{k2}"] = v2
+            else:
+                overrides[f"loop.{k}"] = v
+    if link is not None or "link.url" not in overrides:
+        overrides["link.url"] = link      # (a link file's url is kept: --link NAME set it)
     cfg = load_settings(args.config, overrides)
     if args.trajectory is None and args.scenario is not None:
         cfg["flight"]["trajectory"] = None
@@ -166,8 +173,8 @@ def make_controller(name: str, params, gains: str | None, output: str, src: str 
         if not Path(gains_path).exists():
             raise ConfigError(src, "controller.gains", f"{gains!r}: no such file or name in configs/gains/")
         gains_path = str(gains_path)
-    ctrl = CONTROLLERS[name](params, gains_path, OutputMode(output))
-    if ctrl.output_mode is not OutputMode(output):
+    ctrl = CONTROLLERS[name](params, gains_path, controller_output_mode(output))
+    if ctrl.output_mode is not controller_output_mode(output):
         raise ConfigError(src, "controller.output", f"controller {name} flies {ctrl.output_mode.value}, not {output}")
     return ctrl
 

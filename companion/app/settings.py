@@ -12,7 +12,7 @@ from typing import Any
 
 from ..config import ConfigError, Field, Schema, load_yaml, repo_root, resolve_config_path
 
-OUTPUT_MODES = ("attitude", "rates", "actuators")
+OUTPUT_MODES = ("attitude", "rates", "actuators", "thrust_torque", "motors")
 
 LINK_SCHEMA = Schema(
     {
@@ -243,12 +243,14 @@ def load_settings(path: str | Path | None = None, overrides: dict[str, Any] | No
 
 
 def load_link_file(path: str | Path) -> dict[str, Any]:
-    """A configs/links/*.yaml file: a partial ``link:`` section (plus optional ``streams:``)."""
+    """A configs/links/*.yaml file: a partial ``link:`` section (plus optional ``streams:``, and
+    ``loop:`` for a link whose rates set the loop's, as PX4's uXRCE-DDS bridge does)."""
     p = resolve_config_path(path, "links")
     data = load_yaml(p)
-    extra = [k for k in data if k not in ("link", "streams")]
+    extra = [k for k in data if k not in ("link", "streams", "loop")]
     if extra:
-        raise ConfigError(p, extra[0], "unknown key; a link file has 'link' and optionally 'streams'")
+        raise ConfigError(p, extra[0], "unknown key; a link file has 'link' and optionally 'streams' and 'loop'")
     LINK_SCHEMA.validate(data.get("link") or {}, source=p, prefix="link.")
     STREAM_SCHEMA.validate(data.get("streams") or {}, source=p, prefix="streams.")
+    LOOP_SCHEMA.validate(data.get("loop") or {}, source=p, prefix="loop.")
     return data

@@ -1,0 +1,82 @@
+"""eProsima's Micro XRCE-DDS Agent as a bench peer: the DDS side of PX4's uXRCE-DDS bridge.
+
+The agent is ``$XRCE_AGENT`` if set (it must exist), else the launcher shipped beside the
+checkout (``<repo>/../shared/xrce-agent/xrce-agent``). PX4 SITL's ``uxrce_dds_client``
+connects to UDP 127.0.0.1:8888 by itself and retries until an agent answers, so the agent may
+start before or after PX4; the agent then publishes PX4's topics in DDS domain 0.
+"""
+
+from __future__ import annotations
+
+import os
+import subprocess
+from pathlib import Path
+
+PX4_SITL_AGENT_PORT = 8888      # PX4 SITL's UXRCE_DDS_PRT default
+
+
+def find_agent() -> Path | None:
+    env = os.environ.get("XRCE_AGENT")
+    if env:
+        p = Path(env).expanduser()
+        if not p.is_file():
+            raise FileNotFoundError(f"$XRCE_AGENT={env} is not a file")
+        return p
+    from companion.config import repo_root
+
+    for base in (repo_root(), Path(__file__).resolve().parents[1]):
+        p = base.parent / "shared" / "xrce-agent" / "xrce-agent"
+        if p.is_file():
+            return p
+    return None
+
+
+def skip_reason() -> str | None:
+    """None if the agent can be run here, else why not (for a test's skip)."""
+    try:
+        agent = find_agent()
+    except FileNotFoundError as exc:
+        return str(exc)
+    if agent is None:
+        return "no Micro XRCE-DDS Agent ($XRCE_AGENT, or ../shared/xrce-agent/xrce-agent beside the checkout)"
+    try:
+        import cyclonedds.domain  # noqa: F401
+    except ImportError as exc:
+        return f"no CycloneDDS Python binding (the [dds] extra): {exc}"
+    return None
+
+
+class XrceAgent:
+    """The agent on UDP ``port``, started by :meth:`start`, stopped by its PID."""
+
+    def __init__(self, port: int = PX4_SITL_AGENT_PORT, log_path: str | Path | None = None):
+        self.port = port
+        self.log_path = Path(log_path) if log_path else None
+        self.proc: subprocess.Popen | None = None
+
+    def start(self) -> "XrceAgent":
+        agent = find_agent()
+        if agent is None:
+            raise FileNotFoundError(skip_reason())
+        out = open(self.log_path, "wb") if self.log_path else subprocess.DEVNULL
+        # its own session: stop() ends the launcher and the agent it execs, and nothing else
+        self.proc = subprocess.Popen(["bash", str(agent), "udp4", "-p", str(self.port)], stdout=out,
+                                     stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, start_new_session=True)
+        return self
+
+    def alive(self) -> bool:
+        return self.proc is not None and self.proc.poll() is None
+
+    def stop(self) -> None:
+        if self.proc is None:
+            return
+        from .processes import stop_process
+
+        stop_process(self.proc)
+        self.proc = None
+
+    def __enter__(self) -> "XrceAgent":
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.stop()

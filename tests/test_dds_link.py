@@ -1,0 +1,110 @@
+"""The uXRCE-DDS link's pieces that need no PX4: PX4's messages as DDS types, the link URL,
+the torque normalisation PX4's allocator expects, the nav_state → mode map, the clock that
+PX4's bridge steps. The link against real PX4 is tests/test_px4_dds.py."""
+
+from __future__ import annotations
+
+import random
+import shutil
+
+import pytest
+
+pytest.importorskip("cyclonedds", reason="the [dds] extra (cyclonedds) is not installed")
+
+from companion.control.px4_loops import Px4Allocator  # noqa: E402
+from companion.dds.link import ActuatorScaling, DdsLink, parse_dds_url  # noqa: E402
+from companion.dds.px4_msgs import BUNDLED_DIR, Px4MessageError, Px4MessageSet  # noqa: E402
+from companion.mixer import Mixer  # noqa: E402
+from companion.px4_modes import mode_from_custom, nav_state_custom_mode  # noqa: E402
+from companion.vehicle import load_vehicle  # noqa: E402
+
+
+def test_every_bundled_message_builds_and_serialises_to_its_cdr_size():
+    s = Px4MessageSet()
+    names = sorted(p.stem for p in s.msg_dir.glob("*.msg"))
+    assert len(names) == 213
+    for name in names:
+        msg = s.zero(name)
+        # 4 bytes of encapsulation header, then the fields as PX4's own serialiser lays them out
+        assert len(msg.serialize()) - 4 == s.cdr_size(name), name
+    assert s.cdr_size("VehicleStatus") == 82 and s.cdr_size("PositionSetpointTriplet") == 268
+
+
+def test_the_topic_map_and_the_errors_name_what_is_wrong(tmp_path):
+    s = Px4MessageSet()
+    assert s.topic_type("/fmu/out/vehicle_odometry", "publish") == ("rt/fmu/out/vehicle_odometry", "VehicleOdometry")
+    assert s.topic_type("/fmu/in/vehicle_torque_setpoint", "subscribe")[1] == "VehicleTorqueSetpoint"
+    with pytest.raises(Px4MessageError, match="does not publish /fmu/out/vehicle_land_detected"):
+        s.topic_type("/fmu/out/vehicle_land_detected", "publish")
+    with pytest.raises(Px4MessageError, match="has no field.*no_such"):
+        s.make("VehicleCommand", no_such=1)
+    assert s.make("VehicleCommand", command=400, param1=1.0).command == 400
+    with pytest.raises(Px4MessageError, match="no such folder"):
+        Px4MessageSet(tmp_path / "nope")
+    bad = tmp_path / "px4"
+    shutil.copytree(BUNDLED_DIR, bad)
+    (bad / "msg" / "VehicleCommand.msg").write_text("uint64 timestamp\nfloat32 param1 extra\n")
+    with pytest.raises(Px4MessageError, match=r"VehicleCommand.msg:2: not a field"):
+        Px4MessageSet(bad).dds_type("VehicleCommand")
+
+
+def test_dds_urls():
+    ep = parse_dds_url("dds://3?mavlink=udpin://0.0.0.0:14540&namespace=px4_1")
+    assert (ep.domain, ep.mavlink, ep.namespace, ep.px4_msgs) == (3, "udpin://0.0.0.0:14540", "px4_1", None)
+    assert parse_dds_url("dds://").domain == 0
+    for bad, why in (("dds://x", "not an integer"), ("dds://300", "out of range"), ("dds://?foo=1", "unknown option"),
+                     ("dds://0/path", "unexpected path")):
+        with pytest.raises(ValueError, match=why):
+            parse_dds_url(bad)
+
+
+def test_px4s_allocator_turns_the_scaled_torque_into_the_companions_motor_commands():
+    """thrust_torque hands PX4's allocator ActuatorScaling.px4_torque(τ): PX4 must then give the
+    motors what companion.mixer gives for τ (the companion's model of its own output), wherever
+    neither saturates. A wrong scale or sign on any axis fails this."""
+    vehicle = load_vehicle("f450")
+    scaling = ActuatorScaling(vehicle)
+    mixer = Mixer(vehicle)
+    px4 = Px4Allocator(mixer)
+    rng = random.Random(26)
+    checked = 0
+    for _ in range(400):
+        thrust = rng.uniform(0.25, 0.6)
+        tq = [rng.uniform(-0.3, 0.3), rng.uniform(-0.3, 0.3), rng.uniform(-0.3, 0.3)]
+        ours = mixer.motor_commands(thrust, tq)
+        if min(ours) <= 0.0 or max(ours) >= 1.0:
+            continue
+        u, pos_sat, neg_sat = px4.allocate(thrust, scaling.px4_torque(tq))
+        assert not any(pos_sat) and not any(neg_sat)
+        assert u == pytest.approx(ours, rel=1e-9, abs=1e-12)
+        checked += 1
+    assert checked > 300
+
+
+def test_nav_state_is_shown_as_px4s_own_heartbeat_shows_it():
+    assert mode_from_custom(nav_state_custom_mode(14)) == "OFFBOARD"
+    assert mode_from_custom(nav_state_custom_mode(4)) == "AUTO_LOITER"
+    assert mode_from_custom(nav_state_custom_mode(18)) == "AUTO_LAND"
+    assert mode_from_custom(nav_state_custom_mode(2)) == "POSCTL"
+    assert mode_from_custom(nav_state_custom_mode(29)) is None      # not one we know: never "offboard"
+
+
+def test_a_step_of_px4s_dds_clock_is_taken_out(monkeypatch):
+    """PX4's bridge stamps in the agent's time, then (time sync lost) in its own boot time: the
+    link's vehicle clock must go on, not jump back 1.8e9 s (the flight took that for a reboot)."""
+    import companion.dds.link as L
+
+    link = DdsLink(parse_dds_url("dds://"), 1, 191, Px4MessageSet())
+    now = [100.0]
+    monkeypatch.setattr(L.time, "perf_counter", lambda: now[0])
+    t0 = 1_798_095_000_000_000
+    a = link._vehicle_us(t0)
+    now[0] += 0.01
+    b = link._vehicle_us(t0 + 10_000)
+    assert b - a == pytest.approx(10_000)
+    now[0] += 0.01
+    c = link._vehicle_us(59_300_000)                  # the boot clock: a step back of 1.8e9 s
+    assert c - b == pytest.approx(10_000, abs=1.0) and link.clock_jumps == 1
+    now[0] += 0.01
+    d = link._vehicle_us(59_310_000)
+    assert d - c == pytest.approx(10_000) and link.clock_jumps == 1
