@@ -8,6 +8,7 @@ import os
 import signal
 import socket
 import subprocess
+from pathlib import Path
 
 
 #: the companion's scheduling as deployed (systemd/companion.service: CPUSchedulingPolicy=fifo,
@@ -56,3 +57,21 @@ def stop_process(proc: subprocess.Popen, timeout_s: float = 10.0) -> int | None:
         except subprocess.TimeoutExpired:
             continue
     return proc.poll()
+
+
+def find_shared_tool(env_var: str, *shared_path: str) -> Path | None:
+    """A bench tool: ``$env_var`` if set (FileNotFoundError if it is not a file), else the one
+    shipped beside the checkout (``<repo>/../shared/<shared_path>``); None if there is none."""
+    env = os.environ.get(env_var)
+    if env:
+        p = Path(env).expanduser()
+        if not p.is_file():
+            raise FileNotFoundError(f"${env_var}={env} is not a file")
+        return p
+    from companion.config import repo_root
+
+    for base in (repo_root(), Path(__file__).resolve().parents[1]):
+        p = base.parent.joinpath("shared", *shared_path)
+        if p.is_file():
+            return p
+    return None

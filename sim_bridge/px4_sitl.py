@@ -45,19 +45,12 @@ class Px4SitlError(RuntimeError):
 def find_launcher() -> Path | None:
     """The PX4 SITL launcher: ``$PX4_SITL`` if set (it must exist), else the one shipped beside
     the checkout (``<repo>/../shared/px4-sitl/px4-sitl``); None if there is none."""
-    env = os.environ.get("PX4_SITL")
-    if env:
-        p = Path(env).expanduser()
-        if not p.is_file():
-            raise Px4SitlError(f"$PX4_SITL={env} is not a file")
-        return p
-    from companion.config import repo_root
+    from .processes import find_shared_tool
 
-    for base in (repo_root(), Path(__file__).resolve().parents[1]):
-        p = base.parent / "shared" / "px4-sitl" / "px4-sitl"
-        if p.is_file():
-            return p
-    return None
+    try:
+        return find_shared_tool("PX4_SITL", "px4-sitl", "px4-sitl")
+    except FileNotFoundError as exc:
+        raise Px4SitlError(str(exc)) from None
 
 
 def skip_reason() -> str | None:

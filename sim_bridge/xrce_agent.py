@@ -8,7 +8,6 @@ start before or after PX4; the agent then publishes PX4's topics in DDS domain 0
 
 from __future__ import annotations
 
-import os
 import subprocess
 from pathlib import Path
 
@@ -16,19 +15,10 @@ PX4_SITL_AGENT_PORT = 8888      # PX4 SITL's UXRCE_DDS_PRT default
 
 
 def find_agent() -> Path | None:
-    env = os.environ.get("XRCE_AGENT")
-    if env:
-        p = Path(env).expanduser()
-        if not p.is_file():
-            raise FileNotFoundError(f"$XRCE_AGENT={env} is not a file")
-        return p
-    from companion.config import repo_root
+    """``$XRCE_AGENT``, else ``../shared/xrce-agent/xrce-agent`` beside the checkout; None if neither."""
+    from .processes import find_shared_tool
 
-    for base in (repo_root(), Path(__file__).resolve().parents[1]):
-        p = base.parent / "shared" / "xrce-agent" / "xrce-agent"
-        if p.is_file():
-            return p
-    return None
+    return find_shared_tool("XRCE_AGENT", "xrce-agent", "xrce-agent")
 
 
 def skip_reason() -> str | None:
