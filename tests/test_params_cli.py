@@ -18,7 +18,7 @@ from test_companion_support import ROOT
 
 FIRMWARE_PARAMS = sorted((ROOT / "firmware_params").glob("*.params"))
 #: a Pixhawk 6X's serial-port and DDS parameters, which PX4 SITL does not have
-HARDWARE_ONLY = {"MAV_1_CONFIG", "SER_TEL2_BAUD", "UXRCE_DDS_CFG"}
+HARDWARE_ONLY = {"MAV_1_CONFIG", "SER_TEL2_BAUD", "SER_TEL3_BAUD", "UXRCE_DDS_CFG"}
 
 
 def params_cli(*args: str, timeout: float = 120) -> subprocess.CompletedProcess:
