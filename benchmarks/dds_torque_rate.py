@@ -1,7 +1,7 @@
 """Why `thrust_torque` does not fly through PX4 v1.15's uXRCE-DDS bridge: the NDI-FTSMC's
 torque loop (the `actuators` mode, in-process, the emulated vehicle) at the control rate and
 round-trip delay of a link. PX4 v1.15's bridge carries vehicle_odometry and the setpoints at
-100 Hz (tests/test_px4_dds.py), against the 250 Hz the loop is tuned for.
+100 Hz (tests/test_px4_companion.py, "dds"), against the 250 Hz the loop is tuned for.
 
     python benchmarks/dds_torque_rate.py            # nominal, 20 s with take-off, true MSE
 

@@ -70,3 +70,32 @@ class XrceAgent:
 
     def __exit__(self, *exc) -> None:
         self.stop()
+
+
+def wait_for_px4(timeout_s: float = 60.0, domain: int = 0) -> float:
+    """Until PX4's bridge publishes through the agent (a /fmu/out/vehicle_status sample in DDS
+    ``domain``): the seconds it took; TimeoutError naming what was awaited. PX4's client
+    retries its agent about once a second, so a PX4 started before the agent joins late."""
+    import time
+
+    from cyclonedds.core import Policy, Qos, WaitSet, ReadCondition, SampleState, ViewState, InstanceState
+    from cyclonedds.domain import DomainParticipant
+    from cyclonedds.sub import DataReader
+    from cyclonedds.topic import Topic
+    from cyclonedds.util import duration
+
+    from companion.dds.px4_msgs import Px4MessageSet
+
+    msgs = Px4MessageSet()
+    dp = DomainParticipant(domain)
+    reader = DataReader(dp, Topic(dp, "rt/fmu/out/vehicle_status", msgs.dds_type("VehicleStatus")),
+                        qos=Qos(Policy.Reliability.BestEffort, Policy.Durability.Volatile))
+    ws = WaitSet(dp)
+    ws.attach(ReadCondition(reader, SampleState.Any | ViewState.Any | InstanceState.Any))
+    t0 = time.monotonic()
+    while time.monotonic() - t0 < timeout_s:
+        ws.wait(duration(seconds=1))          # an event: data, or a second passed
+        if reader.take(N=1):
+            return time.monotonic() - t0
+    raise TimeoutError(f"no /fmu/out/vehicle_status from PX4 through the XRCE agent in DDS domain {domain} "
+                       f"within {timeout_s:g} s (is PX4's uxrce_dds_client started, and the agent on its port?)")

@@ -1,6 +1,6 @@
 """The uXRCE-DDS link's pieces that need no PX4: PX4's messages as DDS types, the link URL,
 the torque normalisation PX4's allocator expects, the nav_state → mode map, the clock that
-PX4's bridge steps. The link against real PX4 is tests/test_px4_dds.py."""
+PX4's bridge steps. The link against real PX4: tests/test_px4_companion.py -k dds."""
 
 from __future__ import annotations
 

@@ -11,6 +11,7 @@ What each assertion guards is in docs/companion.md ("PX4 SIH").
 from __future__ import annotations
 
 import json
+import shutil
 import subprocess
 import sys
 
@@ -175,6 +176,80 @@ def test_actuators_are_refused_by_px4_1_15_before_anything_flies(px4_sih, tmp_pa
 # the vehicle flew into the ground; on a second flight, under load, the vehicle stood 1.2 m
 # below the EKF's origin, the take-off hold never settled and tracking was 1.05 m RMS;
 # docs/companion.md, "PX4 SIH").
+
+
+# --- over PX4's uXRCE-DDS bridge (companion/dds, docs/companion.md "uXRCE-DDS") -----------------
+# Here, before the MAVLink flights: the DDS flight reuses the PX4 the refusals above started
+# (nothing has flown on it), which saves a PX4 start. Not here: thrust_torque and motors
+# (implemented): PX4 v1.15's bridge carries its topics at 100 Hz, at which the NDI-FTSMC's torque
+# loop, tuned for 250 Hz, does not hold the vehicle (benchmarks/dds_torque_rate.py).
+@pytest.fixture(scope="module")
+def xrce_agent(tmp_path_factory):
+    """eProsima's Micro XRCE-DDS Agent on PX4 SITL's UDP 8888 (sim_bridge.xrce_agent); PX4's
+    bridge connects to it by itself, retrying."""
+    from sim_bridge.xrce_agent import XrceAgent, skip_reason
+
+    why = skip_reason()
+    if why is not None:
+        pytest.skip(why)
+    with XrceAgent(log_path=tmp_path_factory.mktemp("agent") / "agent.log") as a:
+        yield a
+
+
+@pytest.fixture
+def px4_on_dds(xrce_agent, px4_sih):
+    """px4_sih, once its bridge publishes through the agent (it joins within a few seconds)."""
+    from sim_bridge.xrce_agent import wait_for_px4
+
+    wait_for_px4(60.0)
+    return px4_sih
+
+
+def _fly_dds(tmp_path, name: str, *extra: str, timeout_s: float = 180.0):
+    log_dir = tmp_path / name
+    r = subprocess.run(companion_cmd("dds_sitl", log_dir, *extra), cwd=ROOT, capture_output=True, text=True,
+                       timeout=timeout_s, stdin=subprocess.DEVNULL)
+    return r, log_dir
+
+
+def test_dds_a_message_set_that_is_not_px4s_is_refused_naming_the_topic(px4_on_dds, tmp_path):
+    """One field added to VehicleCommand in the companion's copy of PX4's messages: PX4's own
+    hash of /fmu/in/vehicle_command (MessageFormatResponse) differs, and the link refuses before
+    anything is sent (exit 4), naming the topic and the folder."""
+    from companion.dds.px4_msgs import BUNDLED_DIR
+
+    msgs = tmp_path / "px4_msgs"
+    shutil.copytree(BUNDLED_DIR, msgs)
+    f = msgs / "msg" / "VehicleCommand.msg"
+    f.write_text(f.read_text() + "\nuint8 one_more_field\n")
+    r, log_dir = _fly_dds(tmp_path, "refused", "--link", f"dds://0?px4_msgs={msgs}&mavlink=udpin://0.0.0.0:14540", "--output", "rates",
+                      "--duration", "5", timeout_s=90)
+    assert r.returncode == 4, r.stdout[-2000:] + r.stderr[-2000:]
+    assert "/fmu/in/vehicle_command: message hash ours" in r.stdout + r.stderr
+    assert "/fmu/out/vehicle_odometry" not in (r.stdout + r.stderr).split("differ from the companion's")[-1]
+
+
+def test_dds_a_rates_flight_takes_off_flies_lands_and_is_disarmed(xrce_agent, px4_sih_fresh, tmp_path):
+    from sim_bridge.xrce_agent import wait_for_px4
+
+    wait_for_px4(60.0)
+    r, log_dir = _fly_dds(tmp_path, "rates", "--output", "rates", "--duration", "10")
+    out = r.stdout[-3000:] + r.stderr[-3000:]
+    assert r.returncode == 0, out
+    s = json.loads((log_dir / "summary.json").read_text())
+    assert s["end_reason"] == "landed and disarmed", out
+    assert s["link"].startswith("dds://"), s["link"]
+    # PX4 v1.15's bridge: vehicle_odometry at EKF2's 100 Hz, sensor_combined capped to it
+    # (99.8-101 Hz in the flights of 2026-12-24)
+    for name, hz in s["stream_rates_hz"].items():
+        assert 90.0 <= hz <= 110.0, (name, hz)
+    ev = events(log_dir)
+    checked = [e["message"] for e in ev if "topics' formats confirmed" in e.get("message", "")]
+    assert checked and checked[0].startswith("PX4 over uXRCE-DDS: 11 of 11 topics' formats confirmed"), checked
+    assert not s["safety_trips"], s["safety_trips"]
+    assert "OFFBOARD" in [b for _, b in s["mode_changes"]], s["mode_changes"]
+
+
 @pytest.mark.parametrize("output", ["rates", "attitude"])
 def test_the_default_configuration_flies_px4_sih_takes_off_tracks_and_lands(px4_sih_fresh, tmp_path, output):
     r, log_dir = _run(tmp_path, output, "--output", output, "--duration", str(FLY_S))

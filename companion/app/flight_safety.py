@@ -37,13 +37,10 @@ class TakeoverAndSafety:
             self._taken_over(f"mode changed to {t.mode_name} before arming")
 
     def _disarmed_at_ground_without_detector(self) -> bool:
-        """On a link without PX4's land detector (uXRCE-DDS, PX4 v1.15) PX4's disarm in LAND
-        within 0.15 m of the take-off height is its auto-disarm on its own touchdown verdict
-        (COM_DISARM_LAND), not a takeover."""
-        if getattr(self.link, "has_land_detector", True):
-            return False
-        z, ground = getattr(self, "_z_filtered", None), getattr(self, "_z_ground", None)
-        return z is not None and ground is not None and z > ground - 0.15
+        """On a link without PX4's land detector (uXRCE-DDS, PX4 v1.15) PX4 says why it
+        disarmed: its auto-disarm on its own touchdown verdict (COM_DISARM_LAND) is a landing,
+        not a takeover."""
+        return bool(getattr(self.link, "disarmed_on_landing", False))
 
     def request_stop(self, why: str = "signal") -> None:
         """SIGINT/SIGTERM: in the air, hand the vehicle to PX4's safe action; else just end."""

@@ -369,6 +369,13 @@ class DdsLink:
         self._target = (int(s.system_id) or 1, int(s.component_id) or 1)
         self._emit(self._heartbeat_from(s))
 
+    @property
+    def disarmed_on_landing(self) -> bool:
+        """PX4's last vehicle_status: disarmed by its land detector (ARM_DISARM_REASON_AUTO_DISARM_LAND)."""
+        s, c = self._last_status, self._status_consts
+        return (s is not None and int(s.arming_state) != c["ARMING_STATE_ARMED"]
+                and int(s.latest_disarming_reason) == c["ARM_DISARM_REASON_AUTO_DISARM_LAND"])
+
     def _heartbeat_from(self, s):
         c = self._status_consts
         armed = int(s.arming_state) == c["ARMING_STATE_ARMED"]

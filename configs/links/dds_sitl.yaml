@@ -8,7 +8,7 @@ link:
   source_system: 1
   source_component: 191
 # PX4 v1.15's bridge sends vehicle_odometry and sensor_combined at 100 Hz (EKF2_PREDICT_US
-# 10 ms; measured 99.9-100 Hz on SITL, tests/test_px4_dds.py): the loop runs at that rate, and
+# 10 ms; measured 99.8-101 Hz on SITL, tests/test_px4_companion.py -k dds): the loop runs at that rate, and
 # a stream is refused below 4/5 of it.
 streams:
   ATTITUDE: 100
