@@ -445,3 +445,14 @@ def test_odd_and_malformed_messages_are_counted_and_ignored_in_flight(tmp_path):
     assert s["rejected_messages"].get("other_system", 0) >= 1
     assert s["rejected_messages"].get("stale_ATTITUDE", 0) >= 1
     assert s["link_stats"]["rx_bad_crc"] >= 1 and s["link_stats"]["rx_parse_errors"] >= 1
+
+
+@pytest.mark.parametrize("output", ["thrust_torque", "motors"])
+def test_the_dds_outputs_are_refused_on_a_mavlink_link_before_anything_flies(tmp_path, output):
+    """thrust_torque and motors are PX4's uXRCE-DDS path: on a MAVLink link the companion says so
+    and refuses (exit 4) before it streams or arms."""
+    rc, out, err, bsum, log_dir, truth = _fly(tmp_path, output)
+    assert rc == 4, err[-3000:]
+    assert f"output mode {output!r} is PX4's uXRCE-DDS path" in err and "dds://" in err, err[-2000:]
+    phases = [e["new_phase"] for e in events(log_dir) if e["kind"] == "phase"]
+    assert "PRESTREAM" not in phases and "ARMING" not in phases, phases

@@ -108,3 +108,35 @@ def test_a_step_of_px4s_dds_clock_is_taken_out(monkeypatch):
     now[0] += 0.01
     d = link._vehicle_us(59_310_000)
     assert d - c == pytest.approx(10_000) and link.clock_jumps == 1
+
+
+def _torque_flight(gains: str, delay_cycles: int):
+    """benchmarks/dds_torque_rate.py's flight: actuators at 100 Hz with ``delay_cycles`` of
+    round trip, nominal, 20 s with take-off; (true MSE table, peak tilt deg)."""
+    import dataclasses
+
+    import numpy as np
+
+    from companion.control.registry import make_controller
+    from companion.takeoff import TakeoffSettings
+    from sim_bridge.runner import delay_line, mse_table, run_closed_loop
+    from sim_bridge.scenario import load_scenario
+
+    vehicle = load_vehicle("f450")
+    sc = dataclasses.replace(load_scenario("nominal").with_duration(20.0), control_rate_hz=100.0)
+    log = run_closed_loop(sc, make_controller("ndi_ftsmc", vehicle, gains, "actuators"), vehicle,
+                          setpoint_transform=delay_line(delay_cycles), takeoff=TakeoffSettings())
+    m = mse_table(log)
+    phi, theta = log["euler"][:, 0], log["euler"][:, 1]
+    return m.get("true", m), float(np.nanmax(np.degrees(np.arccos(np.clip(np.cos(phi) * np.cos(theta), -1, 1)))))
+
+
+def test_the_torque_loop_over_a_100_hz_link_needs_the_dds_gains():
+    """docs/companion.md's table (uXRCE-DDS): the deterministic in-process flights, 10 % on the
+    MSEs (float results across machines differ in the last digits; a changed law moves them far
+    more), the peak tilt against the safety limit 45 deg."""
+    m, tilt = _torque_flight("dds_torque", 2)
+    assert m["x"] == pytest.approx(2.27e-3, rel=0.10) and m["phi"] == pytest.approx(4.42e-3, rel=0.10), m
+    assert tilt < 36.5, tilt                          # measured 35.2
+    m, tilt = _torque_flight("default", 1)
+    assert tilt > 45.0, tilt                          # measured 49.2: the 250 Hz gains trip

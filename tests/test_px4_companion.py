@@ -179,10 +179,10 @@ def test_actuators_are_refused_by_px4_1_15_before_anything_flies(px4_sih, tmp_pa
 
 
 # --- over PX4's uXRCE-DDS bridge (companion/dds, docs/companion.md "uXRCE-DDS") -----------------
-# Here, before the MAVLink flights: the DDS flight reuses the PX4 the refusals above started
-# (nothing has flown on it), which saves a PX4 start. Not here: thrust_torque and motors
-# (implemented): PX4 v1.15's bridge carries its topics at 100 Hz, at which the NDI-FTSMC's torque
-# loop, tuned for 250 Hz, does not hold the vehicle (benchmarks/dds_torque_rate.py).
+# Here, before the MAVLink flights: the first DDS flight reuses the PX4 the refusals above
+# started (nothing has flown on it), which saves a PX4 start. rates and attitude over DDS are
+# PX4's own inner loops behind the same link (flown by hand, docs); the suite flies what only
+# DDS carries.
 @pytest.fixture(scope="module")
 def xrce_agent(tmp_path_factory):
     """eProsima's Micro XRCE-DDS Agent on PX4 SITL's UDP 8888 (sim_bridge.xrce_agent); PX4's
@@ -229,16 +229,12 @@ def test_dds_a_message_set_that_is_not_px4s_is_refused_naming_the_topic(px4_on_d
     assert "/fmu/out/vehicle_odometry" not in (r.stdout + r.stderr).split("differ from the companion's")[-1]
 
 
-def test_dds_a_rates_flight_takes_off_flies_lands_and_is_disarmed(xrce_agent, px4_sih_fresh, tmp_path):
-    from sim_bridge.xrce_agent import wait_for_px4
-
-    wait_for_px4(60.0)
-    r, log_dir = _fly_dds(tmp_path, "rates", "--output", "rates", "--duration", "10")
+def _dds_flight_checks(r, log_dir, output: str) -> dict:
     out = r.stdout[-3000:] + r.stderr[-3000:]
     assert r.returncode == 0, out
     s = json.loads((log_dir / "summary.json").read_text())
     assert s["end_reason"] == "landed and disarmed", out
-    assert s["link"].startswith("dds://"), s["link"]
+    assert s["link"].startswith("dds://") and s["output"] == output, (s["link"], s["output"])
     # PX4 v1.15's bridge: vehicle_odometry at EKF2's 100 Hz, sensor_combined capped to it
     # (99.8-101 Hz in the flights of 2026-12-24)
     for name, hz in s["stream_rates_hz"].items():
@@ -246,8 +242,34 @@ def test_dds_a_rates_flight_takes_off_flies_lands_and_is_disarmed(xrce_agent, px
     ev = events(log_dir)
     checked = [e["message"] for e in ev if "topics' formats confirmed" in e.get("message", "")]
     assert checked and checked[0].startswith("PX4 over uXRCE-DDS: 11 of 11 topics' formats confirmed"), checked
+    gains = [e.get("gains") for e in ev if e.get("kind") == "output"]
+    assert gains == ["dds_torque"], gains            # fly's choice for the torque path over DDS
     assert not s["safety_trips"], s["safety_trips"]
     assert "OFFBOARD" in [b for _, b in s["mode_changes"]], s["mode_changes"]
+    phases = _phases(log_dir)
+    for p in ("TAKEOFF", "FLY", "LAND", "LANDED", "DONE"):
+        assert p in phases, phases
+    return s
+
+
+def test_dds_thrust_torque_takes_off_flies_lands_and_is_disarmed(xrce_agent, px4_sih_fresh, tmp_path):
+    """The paper's torque-level loop on real PX4: the NDI-FTSMC's torques through PX4's own
+    allocator (vehicle_thrust_setpoint + vehicle_torque_setpoint), take-off to PX4's disarm."""
+    from sim_bridge.xrce_agent import wait_for_px4
+
+    wait_for_px4(60.0)
+    r, log_dir = _fly_dds(tmp_path, "thrust_torque", "--output", "thrust_torque", "--duration", "10")
+    _dds_flight_checks(r, log_dir, "thrust_torque")
+
+
+def test_dds_motors_takes_off_flies_lands_and_is_disarmed(xrce_agent, px4_sih_fresh, tmp_path):
+    """The same with companion.mixer's motor commands on actuator_motors (PX4's allocator
+    bypassed)."""
+    from sim_bridge.xrce_agent import wait_for_px4
+
+    wait_for_px4(60.0)
+    r, log_dir = _fly_dds(tmp_path, "motors", "--output", "motors", "--duration", "10")
+    _dds_flight_checks(r, log_dir, "motors")
 
 
 @pytest.mark.parametrize("output", ["rates", "attitude"])

@@ -27,7 +27,9 @@ class TakeoverAndSafety:
             if not t.offboard:
                 self._taken_over(f"mode changed to {t.mode_name} (pilot or autopilot took over)")
             elif not t.armed:
-                self._taken_over("vehicle disarmed by the pilot or the autopilot")
+                why = getattr(self.link, "disarm_reason", "")
+                self._taken_over("vehicle disarmed by the pilot or the autopilot"
+                                 + (f" (PX4's disarm reason: {why})" if why else ""))
         elif ph == "LANDED":
             if not t.armed:
                 self._finish_landed()

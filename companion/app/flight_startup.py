@@ -110,7 +110,8 @@ class FlightStartup:
                                     f"actuator setpoints over MAVLink): fly it on a dds:// link, or use rates or "
                                     f"attitude over MAVLink")
             self.link.configure_actuators(self.output, self._vehicle())
-            self.event("output", f"{self.output} over uXRCE-DDS ({self.link!r})")
+            gains = getattr(getattr(self.controller, "gains", None), "name", "?")
+            self.event("output", f"{self.output} over uXRCE-DDS, gains {gains} ({self.link!r})", gains=gains)
         elif self.output == "actuators" and dds:
             raise FlightRefused("output mode 'actuators' is SET_ACTUATOR_CONTROL_TARGET over MAVLink; over a dds:// "
                                 "link fly thrust_torque (PX4's allocator) or motors")

@@ -22,6 +22,9 @@ from . import fault_injection
 from .settings import OUTPUT_MODES, load_link_file, load_settings
 
 CONFIG_FORMAT = "companion flight config v1"
+#: the gains file of the outputs over PX4's uXRCE-DDS bridge when none is given
+DDS_TORQUE_GAINS = "dds_torque"
+DDS_TORQUE_GAINS_FOR = ("thrust_torque", "motors")
 SUMMARY_FORMAT = "companion flight summary v1"
 
 
@@ -114,6 +117,11 @@ def settings_from_args(args) -> dict[str, Any]:
     if link is not None or "link.url" not in overrides:
         overrides["link.url"] = link      # (a link file's url is kept: --link NAME set it)
     cfg = load_settings(args.config, overrides)
+    cc = cfg["controller"]
+    if args.gains is None and cc["output"] in DDS_TORQUE_GAINS_FOR and cc["gains"] in (None, "default"):
+        # the torque loop over PX4's 100 Hz DDS bridge flies slower gains than the 250 Hz
+        # default (configs/gains/dds_torque.yaml); a gains file named by the user is flown as given
+        cc["gains"] = DDS_TORQUE_GAINS
     if args.trajectory is None and args.scenario is not None:
         cfg["flight"]["trajectory"] = None
     return cfg

@@ -376,6 +376,16 @@ class DdsLink:
         return (s is not None and int(s.arming_state) != c["ARMING_STATE_ARMED"]
                 and int(s.latest_disarming_reason) == c["ARM_DISARM_REASON_AUTO_DISARM_LAND"])
 
+    @property
+    def disarm_reason(self) -> str:
+        """PX4's latest_disarming_reason (vehicle_status) by its name, "" before any status."""
+        s = self._last_status
+        if s is None:
+            return ""
+        v = int(s.latest_disarming_reason)
+        names = [k for k, c in self._status_consts.items() if k.startswith("ARM_DISARM_REASON_") and c == v]
+        return names[0][len("ARM_DISARM_REASON_"):].lower() if names else str(v)
+
     def _heartbeat_from(self, s):
         c = self._status_consts
         armed = int(s.arming_state) == c["ARMING_STATE_ARMED"]
