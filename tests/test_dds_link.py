@@ -140,3 +140,19 @@ def test_the_torque_loop_over_a_100_hz_link_needs_the_dds_gains():
     assert tilt < 36.5, tilt                          # measured 35.2
     m, tilt = _torque_flight("default", 1)
     assert tilt > 45.0, tilt                          # measured 49.2: the 250 Hz gains trip
+
+
+def test_px4s_disarm_on_landing_is_read_as_px4s_commander_writes_it():
+    """PX4 v1.15's commander writes arm_disarm_reason_t (auto_disarm_land = 6), not
+    vehicle_status.msg's stale constant (7, which would read its auto_disarm_preflight): a DDS
+    flight that PX4 disarmed on touchdown was taken for a takeover (CI, 2026-12-24: "PX4's
+    disarm reason: safety_button")."""
+    s = Px4MessageSet()
+    link = DdsLink(parse_dds_url("dds://"), 1, 191, s)
+    link._status_consts = s.constants("VehicleStatus")
+    link._last_status = s.make("VehicleStatus", arming_state=1, latest_disarming_reason=6)
+    assert link.disarmed_on_landing and link.disarm_reason == "auto_disarm_land"
+    link._last_status = s.make("VehicleStatus", arming_state=1, latest_disarming_reason=4)
+    assert not link.disarmed_on_landing and link.disarm_reason == "command_external"
+    link._last_status = s.make("VehicleStatus", arming_state=2, latest_disarming_reason=6)
+    assert not link.disarmed_on_landing                # armed again

@@ -73,6 +73,13 @@ SIDE_LINK_COMMANDS = frozenset((MAV_CMD_REQUEST_MESSAGE,))
 #: odometry frames (VehicleOdometry.POSE_FRAME_NED / VELOCITY_FRAME_NED)
 FRAME_NED = 1
 ACTUATOR_OUTPUTS = ("thrust_torque", "motors")
+#: PX4's arm_disarm_reason_t by value, as its commander writes vehicle_status.latest_disarming_reason
+#: (PX4 v1.14/v1.15, src/lib/events/enums.json). Not vehicle_status.msg's ARM_DISARM_REASON_*
+#: constants: those are older (SAFETY_BUTTON 6, AUTO_DISARM_LAND 7) and PX4 does not use them;
+#: PX4 SITL's auto-disarm on landing reads 6 (tests/test_px4_companion.py -k dds).
+PX4_DISARM_REASONS = ("transition_to_standby", "rc_stick", "rc_switch", "command_internal", "command_external",
+                      "mission_start", "auto_disarm_land", "auto_disarm_preflight", "kill_switch", "lockdown",
+                      "failure_detector", "shutdown", "unit_test", "rc_button", "failsafe")
 #: a step of PX4's DDS timestamps beyond this against the local clock is a clock switch [s]
 CLOCK_JUMP_S = 0.5
 #: how long the start waits for PX4's answers to the message format requests [s]
@@ -371,10 +378,10 @@ class DdsLink:
 
     @property
     def disarmed_on_landing(self) -> bool:
-        """PX4's last vehicle_status: disarmed by its land detector (ARM_DISARM_REASON_AUTO_DISARM_LAND)."""
+        """PX4's last vehicle_status: disarmed by its land detector (COM_DISARM_LAND)."""
         s, c = self._last_status, self._status_consts
         return (s is not None and int(s.arming_state) != c["ARMING_STATE_ARMED"]
-                and int(s.latest_disarming_reason) == c["ARM_DISARM_REASON_AUTO_DISARM_LAND"])
+                and int(s.latest_disarming_reason) == PX4_DISARM_REASONS.index("auto_disarm_land"))
 
     @property
     def disarm_reason(self) -> str:
@@ -383,8 +390,7 @@ class DdsLink:
         if s is None:
             return ""
         v = int(s.latest_disarming_reason)
-        names = [k for k, c in self._status_consts.items() if k.startswith("ARM_DISARM_REASON_") and c == v]
-        return names[0][len("ARM_DISARM_REASON_"):].lower() if names else str(v)
+        return PX4_DISARM_REASONS[v] if 0 <= v < len(PX4_DISARM_REASONS) else str(v)
 
     def _heartbeat_from(self, s):
         c = self._status_consts
