@@ -25,6 +25,8 @@ def pytest_configure(config):
     config.addinivalue_line("markers", "realtime: flies processes on the wall clock with tight timing; "
                                        "bin/test runs it with the px4 modules, at normal CPU priority")
     config.addinivalue_line("markers", "soak: the opt-in long soak; deselected unless $SOAK_S is set")
+    config.addinivalue_line("markers", "px4_extra: an opt-in real-PX4 flight beyond the suite's 15 minutes; "
+                                       "deselected unless $PX4_EXTRA=1")
 
 
 def pytest_collection_modifyitems(config, items):
@@ -33,6 +35,11 @@ def pytest_collection_modifyitems(config, items):
         if soak:
             config.hook.pytest_deselected(items=soak)
             items[:] = [item for item in items if item.get_closest_marker("soak") is None]
+    if os.environ.get("PX4_EXTRA", "") != "1":
+        extra = [item for item in items if item.get_closest_marker("px4_extra") is not None]
+        if extra:
+            config.hook.pytest_deselected(items=extra)
+            items[:] = [item for item in items if item.get_closest_marker("px4_extra") is None]
     reason = skip_reason()
     if reason is None:
         return

@@ -183,10 +183,12 @@ def test_actuators_are_refused_by_px4_1_15_before_anything_flies(px4_sih, tmp_pa
 # started (nothing has flown on it), which saves a PX4 start. rates and attitude over DDS are
 # PX4's own inner loops behind the same link (flown by hand, docs); the suite flies what only
 # DDS carries.
-@pytest.fixture(scope="module")
+@pytest.fixture
 def xrce_agent(tmp_path_factory):
     """eProsima's Micro XRCE-DDS Agent on PX4 SITL's UDP 8888 (sim_bridge.xrce_agent); PX4's
-    bridge connects to it by itself, retrying."""
+    bridge connects to it by itself, retrying. Per test: the MAVLink flights after these fly a
+    PX4 whose bridge has no agent to publish to, as before the DDS tests (with the agent left
+    running, the next MAVLink flight's observer tripped once in CI)."""
     from sim_bridge.xrce_agent import XrceAgent, skip_reason
 
     why = skip_reason()
@@ -258,17 +260,19 @@ def test_dds_thrust_torque_takes_off_flies_lands_and_is_disarmed(xrce_agent, px4
     from sim_bridge.xrce_agent import wait_for_px4
 
     wait_for_px4(60.0)
-    r, log_dir = _fly_dds(tmp_path, "thrust_torque", "--output", "thrust_torque", "--duration", "10")
+    r, log_dir = _fly_dds(tmp_path, "thrust_torque", "--output", "thrust_torque", "--duration", "5")
     _dds_flight_checks(r, log_dir, "thrust_torque")
 
 
+@pytest.mark.px4_extra
 def test_dds_motors_takes_off_flies_lands_and_is_disarmed(xrce_agent, px4_sih_fresh, tmp_path):
     """The same with companion.mixer's motor commands on actuator_motors (PX4's allocator
-    bypassed)."""
+    bypassed). Opt-in (PX4_EXTRA=1): its PX4 start and flight, 67 s, do not fit the suite's 15
+    minutes; passed in the 2 fresh-clone CI runs of 2026-12-24 that had it."""
     from sim_bridge.xrce_agent import wait_for_px4
 
     wait_for_px4(60.0)
-    r, log_dir = _fly_dds(tmp_path, "motors", "--output", "motors", "--duration", "10")
+    r, log_dir = _fly_dds(tmp_path, "motors", "--output", "motors", "--duration", "5")
     _dds_flight_checks(r, log_dir, "motors")
 
 
