@@ -29,11 +29,9 @@ def skip_reason() -> str | None:
         return str(exc)
     if agent is None:
         return "no Micro XRCE-DDS Agent ($XRCE_AGENT, or ../shared/xrce-agent/xrce-agent beside the checkout)"
-    try:
-        import cyclonedds.domain  # noqa: F401
-    except ImportError as exc:
-        return f"no CycloneDDS Python binding (the [dds] extra): {exc}"
-    return None
+    from companion.dds.link import dds_link_available
+
+    return dds_link_available()
 
 
 class XrceAgent:

@@ -73,19 +73,17 @@ def test_the_shipped_px4_modes_space_validates_on_unseen_seeds():
     assert {q.section for q in s.params} == {"position_px4_modes", "attitude_px4_modes"}
 
 
-def test_a_training_seed_in_the_validation_is_refused(tmp_path):
-    with pytest.raises(ConfigError, match=r"validate\.seeds\[1\].*3002 is a training seed"):
-        _space(tmp_path, "validate: {seeds: [4001, 3002]}\n")
-
-
-def test_a_validation_flight_other_than_the_companion_modes_is_refused(tmp_path):
-    with pytest.raises(ConfigError, match=r"validate\.flights\[0\].*'px4-position'"):
-        _space(tmp_path, "validate: {flights: [px4-position]}\n")
-
-
-def test_the_validation_sets_the_gains_itself(tmp_path):
-    with pytest.raises(ConfigError, match=r"validate\.session_args\[0\].*--gains"):
-        _space(tmp_path, "validate: {session_args: [--gains, x.yaml]}\n")
+@pytest.mark.parametrize("text, match", [
+    # a training seed in the validation
+    ("validate: {seeds: [4001, 3002]}\n", r"validate\.seeds\[1\].*3002 is a training seed"),
+    # a validation flight other than the companion's modes
+    ("validate: {flights: [px4-position]}\n", r"validate\.flights\[0\].*'px4-position'"),
+    # the validation sets the gains itself
+    ("validate: {session_args: [--gains, x.yaml]}\n", r"validate\.session_args\[0\].*--gains"),
+])
+def test_a_bad_validation_section_is_refused_naming_the_key(tmp_path, text, match):
+    with pytest.raises(ConfigError, match=match):
+        _space(tmp_path, text)
 
 
 def test_the_comparison_in_other_modes_names_modes_other_than_the_flights(tmp_path):

@@ -21,7 +21,7 @@ class TakeoverAndSafety:
         t = self.telem
         ph = self.phase
         if ph == "LAND" and not t.armed and (t.landed_state == MAV_LANDED_STATE_ON_GROUND
-                                             or self._disarmed_at_ground_without_detector()):
+                                             or self._autopilot_disarmed_on_landing()):
             self._finish_landed()     # PX4 auto-disarmed on touchdown before we saw it
         elif ph in FLYING:
             if not t.offboard:
@@ -38,7 +38,7 @@ class TakeoverAndSafety:
         elif ph == "ARMING" and not t.offboard:
             self._taken_over(f"mode changed to {t.mode_name} before arming")
 
-    def _disarmed_at_ground_without_detector(self) -> bool:
+    def _autopilot_disarmed_on_landing(self) -> bool:
         """On a link without PX4's land detector (uXRCE-DDS, PX4 v1.15) PX4 says why it
         disarmed: its auto-disarm on its own touchdown verdict (COM_DISARM_LAND) is a landing,
         not a takeover."""

@@ -16,15 +16,14 @@ from pathlib import Path
 from typing import Any
 
 from ..config import ConfigError, resolve_config_path
-from ..messages import controller_output_mode
+from ..messages import DDS_ACTUATOR_OUTPUTS, controller_output_mode
 from .. import jsonio
 from . import fault_injection
 from .settings import OUTPUT_MODES, load_link_file, load_settings
 
 CONFIG_FORMAT = "companion flight config v1"
-#: the gains file of the outputs over PX4's uXRCE-DDS bridge when none is given
+#: the gains file of the outputs over PX4's uXRCE-DDS bridge (DDS_ACTUATOR_OUTPUTS) when none is given
 DDS_TORQUE_GAINS = "dds_torque"
-DDS_TORQUE_GAINS_FOR = ("thrust_torque", "motors")
 SUMMARY_FORMAT = "companion flight summary v1"
 
 
@@ -118,7 +117,7 @@ def settings_from_args(args) -> dict[str, Any]:
         overrides["link.url"] = link      # (a link file's url is kept: --link NAME set it)
     cfg = load_settings(args.config, overrides)
     cc = cfg["controller"]
-    if args.gains is None and cc["output"] in DDS_TORQUE_GAINS_FOR and cc["gains"] in (None, "default"):
+    if args.gains is None and cc["output"] in DDS_ACTUATOR_OUTPUTS and cc["gains"] in (None, "default"):
         # the torque loop over PX4's 100 Hz DDS bridge flies slower gains than the 250 Hz
         # default (configs/gains/dds_torque.yaml); a gains file named by the user is flown as given
         cc["gains"] = DDS_TORQUE_GAINS

@@ -43,7 +43,6 @@ from __future__ import annotations
 
 import asyncio
 import math
-import threading
 import time
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass
@@ -51,7 +50,9 @@ from urllib.parse import parse_qs, urlsplit
 
 from pymavlink.dialects.v20 import common as mavlink2
 
+from ..frames import quat_to_euler
 from ..link import LinkStats
+from ..messages import DDS_ACTUATOR_OUTPUTS
 from ..px4_modes import nav_state_custom_mode
 from .px4_msgs import Px4MessageError, Px4MessageSet
 
@@ -72,7 +73,6 @@ SIDE_LINK_MESSAGES = frozenset(("AUTOPILOT_VERSION", "PARAM_VALUE", "STATUSTEXT"
 SIDE_LINK_COMMANDS = frozenset((MAV_CMD_REQUEST_MESSAGE,))
 #: odometry frames (VehicleOdometry.POSE_FRAME_NED / VELOCITY_FRAME_NED)
 FRAME_NED = 1
-ACTUATOR_OUTPUTS = ("thrust_torque", "motors")
 #: PX4's arm_disarm_reason_t by value, as its commander writes vehicle_status.latest_disarming_reason
 #: (PX4 v1.14/v1.15, src/lib/events/enums.json). Not vehicle_status.msg's ARM_DISARM_REASON_*
 #: constants: those are older (SAFETY_BUTTON 6, AUTO_DISARM_LAND 7) and PX4 does not use them;
@@ -129,13 +129,6 @@ def parse_dds_url(url: str) -> DdsEndpoint:
     return DdsEndpoint(url, domain, one.get("px4_msgs") or None, ns, one.get("mavlink") or None)
 
 
-def quat_to_euler(w: float, x: float, y: float, z: float) -> tuple[float, float, float]:
-    """Hamilton (w, x, y, z) body→NED → (roll, pitch, yaw) ZYX, as PX4's matrix::Eulerf."""
-    from ..frames import quat_to_euler as q2e
-
-    return q2e((w, x, y, z))
-
-
 class ActuatorScaling:
     """companion.mixer's normalised torques (roll, pitch, yaw of one side's pair at full
     thrust) → the torque PX4's control allocator expects on vehicle_torque_setpoint: its
@@ -144,13 +137,12 @@ class ActuatorScaling:
     thrust. The collective (mean motor command) is the same in both."""
 
     def __init__(self, vehicle) -> None:
-        from ..control.px4_loops import px4_allocation_mix, rotor_effectiveness
-        from ..mixer import Mixer, px4_rotor_geometry
+        from ..control.px4_loops import Px4Allocator
+        from ..mixer import Mixer
 
-        geo = px4_rotor_geometry(vehicle)
-        B = rotor_effectiveness([(g[0], g[1], 0.0) for g in geo], [g[2] for g in geo], [1.0] * len(geo))
-        _, scale = px4_allocation_mix(B)
         self.mixer = Mixer(vehicle)
+        # PX4's allocation scales for this vehicle's rotors, as the emulated PX4 has them
+        scale = Px4Allocator(self.mixer).scale
         t_max = self.mixer.thrust_max_n / 4.0
         #: PX4's torque per companion unit torque, per axis: companion's unit is torque_max_nm,
         #: PX4's B·u is in N·m per newton of T_max,i
@@ -173,7 +165,6 @@ class DdsLink:
         self.source_component = source_component
         self.px4 = messages
         self.mav = mavlink2.MAVLink(None, srcSystem=source_system, srcComponent=source_component)
-        self.mav.robust_parsing = True
         self.signing_key = None
         self.stats = LinkStats()
         self.on_message: Callable | None = None
@@ -187,7 +178,6 @@ class DdsLink:
         self._side = None
         self._loop: asyncio.AbstractEventLoop | None = None
         self._closed = False
-        self._lock = threading.Lock()
         self._last_status = None
         self._target = (1, 1)
         self.rejected: dict[str, int] = {}
@@ -200,6 +190,7 @@ class DdsLink:
         self.clock_jumps = 0
         self._readers: list = []
         self._writers: dict[str, object] = {}
+        self._telemetry_handler = None
 
     # ------------------------------------------------------------------ opening
     @classmethod
@@ -254,7 +245,7 @@ class DdsLink:
                     "/fmu/out/sensor_combined": self._on_imu, "/fmu/out/vehicle_command_ack": self._on_ack}
         self._reads = tuple(handlers)
         for topic, handler in handlers.items():
-            dds_name, msg = self.px4.topic_type(topic, "publish")
+            _, msg = self.px4.topic_type(topic, "publish")
             t = Topic(self._dp, "rt" + self._topic(topic), self.px4.dds_type(msg))
 
             def on_data(reader, handler=handler) -> None:
@@ -269,7 +260,7 @@ class DdsLink:
         for topic in ("/fmu/in/offboard_control_mode", "/fmu/in/vehicle_command", "/fmu/in/vehicle_rates_setpoint",
                       "/fmu/in/vehicle_attitude_setpoint", "/fmu/in/vehicle_thrust_setpoint",
                       "/fmu/in/vehicle_torque_setpoint", "/fmu/in/actuator_motors"):
-            dds_name, msg = self.px4.topic_type(topic, "subscribe")
+            _, msg = self.px4.topic_type(topic, "subscribe")
             t = Topic(self._dp, "rt" + self._topic(topic), self.px4.dds_type(msg))
             self._writers[topic] = DataWriter(self._dp, t, qos=wqos)
         self._status_consts = self.px4.constants("VehicleStatus")
@@ -287,8 +278,8 @@ class DdsLink:
 
         from .msg_hash import check_message_formats, expected_hashes
 
-        topics = {t: m for t, m in {**{k: self.px4.published[k] for k in self._reads},
-                                    **{k: self.px4.subscribed[k] for k in self._writers}}.items()}
+        topics = {**{k: self.px4.published[k] for k in self._reads},
+                  **{k: self.px4.subscribed[k] for k in self._writers}}
         expected = expected_hashes(self.px4.msg_dir, topics)
         req_t = self.px4.dds_type("MessageFormatRequest")
         version = int(self.px4.constants("MessageFormatRequest")["LATEST_PROTOCOL_VERSION"])
@@ -321,7 +312,6 @@ class DdsLink:
                 topic = bytes(int(b) for b in r.topic_name).split(b"\0")[0].decode(errors="replace")
                 answers[topic] = (bool(r.success), int(r.message_hash))
             await asyncio.sleep(0.02)
-        reader.set_listener(None)
         problems = check_message_formats(answers, expected, self.px4.msg_dir)
         bad = [p for p in problems if p.kind != "no_answer"]
         if bad:
@@ -334,8 +324,8 @@ class DdsLink:
     def configure_actuators(self, output: str, vehicle) -> None:
         """How SET_ACTUATOR_CONTROL_TARGET is carried: ``thrust_torque`` or ``motors``, with the
         vehicle's geometry for PX4's torque normalisation (ActuatorScaling)."""
-        if output not in ACTUATOR_OUTPUTS:
-            raise ValueError(f"DDS actuator output {output!r}: allowed {', '.join(ACTUATOR_OUTPUTS)}")
+        if output not in DDS_ACTUATOR_OUTPUTS:
+            raise ValueError(f"DDS actuator output {output!r}: allowed {', '.join(DDS_ACTUATOR_OUTPUTS)}")
         self.actuator_output = output
         self._scaling = ActuatorScaling(vehicle)
 
@@ -347,7 +337,7 @@ class DdsLink:
 
     @property
     def telemetry_handler(self):
-        return getattr(self, "_telemetry_handler", None)
+        return self._telemetry_handler
 
     def _deliver_samples(self, handler, samples) -> None:
         for s in samples:
@@ -423,7 +413,7 @@ class DdsLink:
             self._reject("odometry_not_ned")
             return
         t_ms = self._vehicle_us(int(s.timestamp_sample)) * 1e-3      # PX4's sample time [ms]
-        roll, pitch, yaw = quat_to_euler(*s.q)
+        roll, pitch, yaw = quat_to_euler(s.q)
         p, q, r = s.angular_velocity
         att = self.mav.attitude_encode(0, roll, pitch, yaw, p, q, r)
         att.time_boot_ms = t_ms                      # a float: the 32-bit field would wrap
@@ -487,7 +477,7 @@ class DdsLink:
         self._offboard(attitude=True)
         ff = 0.0 if type_mask & mavlink2.ATTITUDE_TARGET_TYPEMASK_BODY_YAW_RATE_IGNORE else float(yaw_rate)
         qd = [float(v) for v in q]
-        roll, pitch, yaw = quat_to_euler(*qd)
+        roll, pitch, yaw = quat_to_euler(qd)
         self._write("/fmu/in/vehicle_attitude_setpoint", "VehicleAttitudeSetpoint", timestamp=now,
                     roll_body=roll, pitch_body=pitch, yaw_body=yaw, yaw_sp_move_rate=ff, q_d=qd,
                     thrust_body=[0.0, 0.0, -float(thrust)])
@@ -511,15 +501,17 @@ class DdsLink:
         self._write("/fmu/in/actuator_motors", "ActuatorMotors", timestamp=now, timestamp_sample=now,
                     control=control)
 
-    def _vehicle_command(self, command: int, params, target_system: int, target_component: int,
-                         confirmation: int = 0) -> bool:
-        p = [float(v) for v in params] + [0.0] * (7 - len(params))
+    def _vehicle_command(self, msg) -> bool:
+        """COMMAND_LONG ``msg`` as PX4's vehicle_command (PX4's commands are MAVLink's)."""
+        p = [float(v) for v in (msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6,
+                                msg.param7)]
         return self._write("/fmu/in/vehicle_command", "VehicleCommand", timestamp=self._now_us(),
                            param1=p[0], param2=p[1], param3=p[2], param4=p[3], param5=p[4], param6=p[5],
-                           param7=p[6], command=int(command), target_system=int(target_system) or self._target[0],
-                           target_component=int(target_component) or self._target[1],
+                           param7=p[6], command=int(msg.command),
+                           target_system=int(msg.target_system) or self._target[0],
+                           target_component=int(msg.target_component) or self._target[1],
                            source_system=self.source_system, source_component=self.source_component,
-                           confirmation=int(confirmation) & 0xFF, from_external=True)
+                           confirmation=int(msg.confirmation) & 0xFF, from_external=True)
 
     def send(self, msg) -> None:
         typ = msg.get_type()
@@ -553,8 +545,7 @@ class DdsLink:
             res = MAV_RESULT_ACCEPTED if int(msg.param1) in DDS_STREAMS else MAV_RESULT_UNSUPPORTED
             self._loop.call_soon(self._emit, self.mav.command_ack_encode(cmd, res))
             return
-        self._vehicle_command(cmd, (msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6,
-                                    msg.param7), msg.target_system, msg.target_component, msg.confirmation)
+        self._vehicle_command(msg)
 
     def _answer_version(self, msg) -> None:
         """AUTOPILOT_VERSION of the message set's PX4 (no such topic over DDS in v1.15)."""
@@ -573,11 +564,7 @@ class DdsLink:
     def threadsafe_sender(self, link_id: int = 1) -> Callable | None:
         """A send() for another thread (the guard): the DDS writers are thread-safe."""
         def send(msg) -> bool:
-            if msg.get_type() != "COMMAND_LONG":
-                return False
-            return self._vehicle_command(int(msg.command), (msg.param1, msg.param2, msg.param3, msg.param4,
-                                                            msg.param5, msg.param6, msg.param7),
-                                         msg.target_system, msg.target_component, msg.confirmation)
+            return msg.get_type() == "COMMAND_LONG" and self._vehicle_command(msg)
         return send
 
     def set_tlog_decimation(self, keep_every) -> None:
@@ -622,7 +609,7 @@ def dds_link_available() -> str | None:
     try:
         import cyclonedds.domain  # noqa: F401
     except ImportError as exc:
-        return f"no CycloneDDS Python binding: {exc}"
+        return f"no CycloneDDS Python binding (the [dds] extra: pip install 'cyclonedds==11.0.1'): {exc}"
     return None
 
 

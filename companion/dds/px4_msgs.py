@@ -112,6 +112,7 @@ class Px4MessageSet:
         self._read_topic_map(topic_map)
         self._parsed: dict[str, tuple[list[Field], dict[str, Any]]] = {}
         self._types: dict[str, type] = {}
+        self._field_names: dict[str, frozenset[str]] = {}
 
     def _read_topic_map(self, path: Path) -> None:
         try:
@@ -179,27 +180,28 @@ class Px4MessageSet:
 
     def zero(self, name: str):
         """A message of type ``name`` with every field zero (arrays of zeros, nested zeros)."""
-        values: dict[str, Any] = {}
-        for f in self.parsed(name)[0]:
-            if f.type in PRIMITIVE_SIZES:
-                z: Any = False if f.type == "bool" else 0.0 if f.type.startswith("float") else 0
-                values[f.name] = [z] * f.length if f.length else z
-            else:
-                values[f.name] = [self.zero(f.type) for _ in range(f.length)] if f.length else self.zero(f.type)
-        return self.dds_type(name)(**values)
+        return self.make(name)
+
+    def _zero_value(self, f: Field):
+        if f.type in PRIMITIVE_SIZES:
+            z: Any = False if f.type == "bool" else 0.0 if f.type.startswith("float") else 0
+            return [z] * f.length if f.length else z
+        return [self.make(f.type) for _ in range(f.length)] if f.length else self.make(f.type)
 
     def make(self, name: str, **values):
         """A message of type ``name``: ``values`` given, every other field zero; a field the
         message does not have is a Px4MessageError (a PX4 version whose message lacks it)."""
-        known = {f.name for f in self.parsed(name)[0]}
-        unknown = sorted(set(values) - known)
-        if unknown:
-            raise Px4MessageError(f"PX4 {self.version} message {name} has no field(s) {', '.join(unknown)} "
-                                  f"({self.msg_dir / (name + '.msg')})")
-        msg = self.zero(name)
-        for k, v in values.items():
-            setattr(msg, k, v)
-        return msg
+        fields = self.parsed(name)[0]
+        known = self._field_names.get(name)
+        if known is None:
+            known = self._field_names[name] = frozenset(f.name for f in fields)
+        if not known.issuperset(values):
+            raise Px4MessageError(f"PX4 {self.version} message {name} has no field(s) "
+                                  f"{', '.join(sorted(set(values) - known))} ({self.msg_dir / (name + '.msg')})")
+        for f in fields:
+            if f.name not in values:
+                values[f.name] = self._zero_value(f)
+        return self.dds_type(name)(**values)
 
     def topic_type(self, topic: str, direction: str) -> tuple[str, str]:
         """(DDS topic name, message name) of PX4 topic ``topic`` ("/fmu/out/vehicle_status"),
