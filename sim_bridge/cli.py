@@ -17,6 +17,7 @@ SUBCOMMAND_MODULES: list[str] = [
     "sim_bridge.training.cli",
     "sim_bridge.demo",
     "sim_bridge.faultlink",
+    "sim_bridge.dds_relay",
     "sim_bridge.tuning.cli",
 ]
 
@@ -30,6 +31,7 @@ NEEDS: dict[str, tuple[str, str, tuple[str, ...], str | None]] = {
     "px4-log": ("reading PX4's ULog", "sim", ("pyulog",), None),
     "tune": ("the tuner", "tune", ("optuna", "matplotlib"), None),
     "train-observer": ("training", "train", ("torch",), None),
+    "dds-relay": ("PX4's uXRCE-DDS topics", "dds", ("cyclonedds",), None),
 }
 
 

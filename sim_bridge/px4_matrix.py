@@ -6,7 +6,9 @@ ports are fixed per network namespace:
 
     scenarios (nominal, case_a, case_b, case_c) x seeds x flights
 
-the flights being the companion in ``rates`` and in ``attitude`` mode and stock PX4's position
+the flights being the companion in ``rates`` and in ``attitude`` mode (over MAVLink), in
+``thrust_torque`` (its torques through PX4's allocator, over PX4's uXRCE-DDS bridge: the session
+runs the bridge on the wall clock, docs/companion.md "uXRCE-DDS") and stock PX4's position
 control (``--flight px4-position``) on the same physics, wind and noise (the scenario's seed).
 What each cell gives, read from its session folder:
 
@@ -40,8 +42,10 @@ from .processes import stop_process
 REPO = Path(__file__).resolve().parents[1]
 MATRIX_FORMAT = "px4-matrix v1"
 SCENARIOS = ("nominal", "case_a", "case_b", "case_c")
-#: the flights of a cell: the companion's two PX4 modes and stock PX4's position control
-FLIGHTS = ("rates", "attitude", "px4-position")
+#: the flights of a cell: the companion's two MAVLink PX4 modes, its torque loop over PX4's
+#: uXRCE-DDS bridge (thrust_torque: the agent is started by the session) and stock PX4's
+#: position control
+FLIGHTS = ("rates", "attitude", "thrust_torque", "px4-position")
 AXES = ("x", "y", "z", "phi", "theta", "psi")
 #: the seeds the benchmark flies by default (disjoint from the tuner's training seeds 3001-3003)
 DEFAULT_SEEDS = (2024, 2025, 2026, 2027, 2028)

@@ -43,6 +43,7 @@ import numpy as np
 
 from companion import jsonio
 from companion.config import ConfigError
+from companion.messages import DDS_ACTUATOR_OUTPUTS
 
 from .session_progress import BridgeLines, SessionProgress, expected_session_s
 from .px4_sitl import OFFBOARD_UDP_PORT, SIMULATOR_TCP_PORT, Px4Sitl, Px4SitlError
@@ -55,6 +56,10 @@ DEFAULT_PARAMS = REPO / "firmware_params" / "px4_sitl_f450.params"
 DEFAULT_TRAJECTORY = REPO / "configs" / "trajectories" / "px4_circle_from_origin.yaml"
 #: the companion's configuration for PX4 SITL (the stream rates PX4 gives; configs/companion_px4_hil.yaml)
 DEFAULT_COMPANION_CONFIG = REPO / "configs" / "companion_px4_hil.yaml"
+#: the DDS namespace of the measurement-noise relay's side (the companion's link reads it)
+DDS_RELAY_NAMESPACE = "relay"
+#: the companion's link file over DDS (its URL replaced by the session's)
+DDS_LINK_FILE = "dds_sitl"
 #: the second score window starts here (trajectory seconds): after PX4's own take-off logic
 FROM_S = 20.0
 
@@ -77,6 +82,20 @@ class Px4HilSession:
     vehicle: str | None = None          # the bridge's --vehicle (default: the scenario's)
     params_file: Path | None = DEFAULT_PARAMS
     speed: float | None = None          # the bridge's --speed (None: as fast as PX4 answers)
+    #: the bridge steps once per PX4 actuator message (PX4's clock is the simulation's); False:
+    #: it steps on the wall clock and holds PX4's last motor commands between them, as a
+    #: vehicle's motors do (a torque or motor setpoint from the companion over DDS: PX4's
+    #: allocator then outputs only when the companion's setpoint comes, and a lockstep
+    #: simulation would wait on the companion's own round trip every step)
+    lockstep: bool = True
+    #: the companion flies over PX4's uXRCE-DDS bridge (thrust_torque, motors, or rates and
+    #: attitude over DDS): the session starts the Micro XRCE-DDS Agent before PX4, has PX4 stamp
+    #: its topics in its own clock (UXRCE_DDS_SYNCT 0: the simulation's, which the truth log
+    #: shares), and runs the bridge on the wall clock (``lockstep`` False)
+    dds: bool = False
+    #: over DDS: a relay holds every sample this long each way (the torque loop's delay margin)
+    dds_delay_ms: float = 0.0
+    agent: object | None = None             # sim_bridge.xrce_agent.XrceAgent (dds)
     ekf_timeout_s: int = 90
     rig: str | None = None              # the bridge's --rig CONFIG (the vehicle on the test stand)
     sticks: Path | None = None          # the bridge's --sticks FILE (RC_CHANNELS to PX4's simulator_mavlink)
@@ -102,8 +121,13 @@ class Px4HilSession:
 
     def start(self) -> "Px4HilSession":
         self.out_dir.mkdir(parents=True, exist_ok=True)
-        cmd = [sys.executable, "-m", "sim_bridge.cli", "hil", "--lockstep", "--scenario", self.scenario,
-               "--link", f"tcpin://127.0.0.1:{SIMULATOR_TCP_PORT}", "--log", str(self.truth_path),
+        if self.dds:
+            from .xrce_agent import XrceAgent
+
+            self.lockstep = False
+            self.agent = XrceAgent(log_path=self.out_dir / "xrce_agent.log").start()
+        cmd = [sys.executable, "-m", "sim_bridge.cli", "hil", *(["--lockstep"] if self.lockstep else []),
+               "--scenario", self.scenario, "--link", f"tcpin://127.0.0.1:{SIMULATOR_TCP_PORT}", "--log", str(self.truth_path),
                "--status-interval", "1"]     # its simulated time, for the progress line
         if self.seed is not None:
             cmd += ["--seed", str(self.seed)]
@@ -140,11 +164,34 @@ class Px4HilSession:
                 self.params = self.px4.load_params_file(self.params_file)
             for f in self.extra_params_files:
                 self.params.update(self.px4.load_params_file(f))
+            if self.dds:
+                self._dds_on_px4_clock()
             self.px4.wait_ekf(self.ekf_timeout_s)
+            if self.dds:
+                from .xrce_agent import wait_for_px4
+
+                wait_for_px4(60.0)
         except BaseException:
             self.stop()          # no PX4 or bridge left behind
             raise
         return self
+
+    def _dds_on_px4_clock(self) -> None:
+        """PX4's bridge stamps its topics in the agent's (wall) clock while its time sync holds
+        (UXRCE_DDS_SYNCT 1, the default); the session scores the companion's log against the
+        truth on PX4's clock, which is the simulation's. The client reads the parameter when it
+        starts: started again with SITL's own arguments (rcS)."""
+        from .xrce_agent import PX4_SITL_AGENT_PORT
+
+        self.px4.param_set("UXRCE_DDS_SYNCT", 0)
+        try:
+            self.px4.cmd("uxrce_dds_client", "stop")
+        except Px4SitlError as exc:
+            # a client still pinging for its agent does not stop in time and is stopped by force
+            # ("timeout, forcing stop", exit 1): stopped all the same
+            if "forcing stop" not in str(exc):
+                raise
+        self.px4.cmd("uxrce_dds_client", "start", "-t", "udp", "-h", "127.0.0.1", "-p", str(PX4_SITL_AGENT_PORT))
 
     def companion_link(self) -> str:
         """The link a companion flies this session's PX4 on: PX4's offboard port, or, with the
@@ -153,6 +200,8 @@ class Px4HilSession:
         HIGHRES_IMU, ATTITUDE and LOCAL_POSITION_NED PX4 sends. The relay, not the companion,
         because the flight stack flies what it reads and never simulates anything; PX4's sensors
         and estimator then see only the sensor model, as on a real Pixhawk."""
+        if self.dds:
+            return self._dds_companion_link()
         direct = f"udpin://0.0.0.0:{OFFBOARD_UDP_PORT}"
         if self.noise_at != "controller" or self.relay is not None:
             return direct if self.relay is None else self._relay_link
@@ -166,6 +215,44 @@ class Px4HilSession:
                "--measurement-noise", self.scenario]
         if self.seed is not None:
             cmd += ["--noise-seed", str(self.seed)]
+        self._start_relay(cmd)
+        self._relay_link = f"udpin://127.0.0.1:{port}"
+        return self._relay_link
+
+    def _dds_companion_link(self) -> str:
+        """Over DDS, a link file (configs/links/dds_sitl.yaml: PX4's 100 Hz streams and loop)
+        written in the session's folder: PX4's topics, or, with the scenario's noise at the
+        controller, those of a ``sim-bridge dds-relay`` that puts it on vehicle_odometry and
+        sensor_combined (as the MAVLink relay does on the messages made of them); PX4's MAVLink
+        port is the side link for its parameters and version either way."""
+        import yaml
+
+        from companion.config import load_yaml, resolve_config_path
+
+        if self.relay is not None or getattr(self, "_dds_link_file", None):
+            return str(self._dds_link_file)
+        from .scenario import load_scenario
+
+        side = f"mavlink=udpin://0.0.0.0:{OFFBOARD_UDP_PORT}"
+        url = f"dds://0?{side}"
+        noise = self.noise_at == "controller" and load_scenario(self.scenario).uses_noise
+        if noise or self.dds_delay_ms > 0.0:
+            cmd = [sys.executable, "-m", "sim_bridge.cli", "dds-relay", "--namespace", DDS_RELAY_NAMESPACE,
+                   "--delay-ms", f"{self.dds_delay_ms:g}"]
+            if noise:
+                cmd += ["--measurement-noise", self.scenario]
+            if noise and self.seed is not None:
+                cmd += ["--noise-seed", str(self.seed)]
+            self._start_relay(cmd)
+            url = f"dds://0?namespace={DDS_RELAY_NAMESPACE}&{side}"
+        data = load_yaml(resolve_config_path(DDS_LINK_FILE, "links"))
+        data["link"]["url"] = url
+        self._dds_link_file = self.out_dir / "companion_link.yaml"
+        self._dds_link_file.write_text(f"# written by sim-bridge px4-session from configs/links/{DDS_LINK_FILE}.yaml\n"
+                                       + yaml.safe_dump(data, sort_keys=False))
+        return str(self._dds_link_file)
+
+    def _start_relay(self, cmd: list[str]) -> dict:
         self._relay_out = open(self.out_dir / "relay.out", "w")
         # Under SCHED_FIFO above the companion where permitted: the relay is the wire. Under default
         # scheduling on a loaded machine it queued the setpoints 0.2-0.3 s (PX4's ULog against the
@@ -182,8 +269,7 @@ class Px4HilSession:
             raise SessionError(f"the measurement-noise relay did not start: {line!r} "
                                f"(see {self.out_dir / 'relay.out'})") from None
         self.relay_ready = ready
-        self._relay_link = f"udpin://127.0.0.1:{port}"
-        return self._relay_link
+        return ready
 
     def _stop_relay(self) -> None:
         if self.relay is None:
@@ -204,6 +290,9 @@ class Px4HilSession:
         self._stop_relay()
         if self.px4 is not None:
             self.px4.stop()
+        if self.agent is not None:
+            self.agent.stop()
+            self.agent = None
         if self.bridge is not None:
             stop_process(self.bridge)
             lines = getattr(self, "_bridge_lines", None)
@@ -543,7 +632,14 @@ def add_arguments(p) -> None:
                    help="the trajectory YAML (default: the paper's circle starting at PX4's "
                         "local origin); '' to fly the scenario's own; anchored at the take-off point")
     p.add_argument("--params", default=str(DEFAULT_PARAMS), help="PX4 parameters (QGC .params); '' for PX4's own")
-    p.add_argument("--output", choices=("attitude", "rates"), default="rates")
+    p.add_argument("--output", choices=("attitude", "rates", *DDS_ACTUATOR_OUTPUTS), default="rates",
+                   help="the companion's setpoints: rates or attitude (over MAVLink, or DDS with --dds), or "
+                        "thrust_torque / motors (over PX4's uXRCE-DDS bridge, the agent started by the session)")
+    p.add_argument("--dds", action="store_true",
+                   help="the companion flies over PX4's uXRCE-DDS bridge (implied by thrust_torque and motors)")
+    p.add_argument("--dds-delay-ms", type=float, default=0.0, metavar="MS",
+                   help="over DDS: the relay holds every sample MS milliseconds each way (a round trip of "
+                        "2 x MS more: the torque loop's link-delay margin); default 0")
     p.add_argument("--controller", default=None)
     p.add_argument("--gains", default=None)
     p.add_argument("--config", default=str(DEFAULT_COMPANION_CONFIG),
@@ -571,13 +667,31 @@ def handler(args) -> int:
     if args.seed is not None and not 0 <= args.seed <= 2 ** 63 - 1:
         print(f"px4-session: --seed must be in 0..2^63-1, got {args.seed}", file=sys.stderr)
         return 2
+    dds = args.flight == "companion" and (getattr(args, "dds", False) or args.output in DDS_ACTUATOR_OUTPUTS)
+    if dds:
+        from .xrce_agent import skip_reason as agent_missing
+
+        why = agent_missing()
+        if why:
+            print(f"px4-session: --output {args.output}{' --dds' if args.dds else ''} needs the Micro XRCE-DDS "
+                  f"Agent and CycloneDDS: {why}", file=sys.stderr)
+            return 2
     session = Px4HilSession(out_dir, scenario=args.scenario, seed=args.seed,
                             params_file=Path(args.params) if args.params else None,
-                            speed=speed, noise_at=args.noise_at, sensors=args.sensors)
+                            speed=speed, noise_at=args.noise_at, sensors=args.sensors, dds=dds,
+                            dds_delay_ms=getattr(args, "dds_delay_ms", 0.0))
+    if session.dds_delay_ms and not dds:
+        print("px4-session: --dds-delay-ms applies to a flight over DDS (--dds, thrust_torque, motors)", file=sys.stderr)
+        return 2
+    if not 0.0 <= session.dds_delay_ms <= 1000.0:
+        print(f"px4-session: --dds-delay-ms must be in 0..1000, got {session.dds_delay_ms:g}", file=sys.stderr)
+        return 2
     print(f"px4-session: scenario {args.scenario}" + (f" seed {args.seed}" if args.seed is not None else "")
           + f", flight {args.flight}, PX4 params "
           f"{args.params or 'PX4 defaults (iris)'}, speed {speed or 'unlimited'}, sensors {args.sensors}, "
-          f"scenario noise at {args.noise_at}; out {out_dir}", flush=True)
+          f"scenario noise at {args.noise_at}"
+          + ("; over uXRCE-DDS (the agent started here), the bridge on the wall clock (no lockstep)" if dds else "")
+          + f"; out {out_dir}", flush=True)
     if args.noise_at == "controller" and args.flight != "companion":
         print("px4-session: --noise-at controller: PX4's own control reads PX4's estimate, so this flight has the "
               "sensor model's noise only (the scenario's measurement noise goes on a companion's input)", flush=True)
@@ -648,7 +762,8 @@ def handler(args) -> int:
         print("px4-session: measurement noise added on the companion's input: "
               + ", ".join(f"{k} {v}" for k, v in r["noised"].items()) + " messages; variance "
               + ", ".join(f"{k} {v:.4f}" for k, v in r["added_variance"].items())
-              + f"; {r['passed_unchanged']} candidate frames left unchanged (not a valid frame, or signed)")
+              + (f"; {r['passed_unchanged']} candidate frames left unchanged (not a valid frame, or signed)"
+                 if "passed_unchanged" in r else ""))
     report_px4_estimate(out_dir, plots=not args.no_plots,
                         companion_dir=None if args.flight == "px4" else comp_dir)
     if args.flight == "px4":

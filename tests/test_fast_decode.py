@@ -156,6 +156,10 @@ def _other_message(rng: random.Random, tx: M.MAVLink):
     return tx.set_attitude_target_encode(1, rng.choice((1, 7)), 1, 7, [1.0, 0.0, 0.0, 0.0], 0.1, 0.2, 0.3, 0.5)
 
 
+# a fixed signing time (10 µs since 2015-01-01: 2026-12-24 00:00 UTC) for the random streams
+SIGNING_T0 = (1798070400 - 1420070400) * 100_000
+
+
 def _recrc(frame: bytearray, crc_extra: int) -> bytearray:
     """A MAVLink 2 frame's CRC recomputed (over header and payload, then ``crc_extra``)."""
     plen = frame[1]
@@ -175,7 +179,7 @@ def _frames(rng: random.Random, count: int, signed_link: bool) -> list[bytes]:
                 tx.signing.secret_key = key
                 tx.signing.sign_outgoing = True
                 tx.signing.link_id = rng.randrange(3)
-                tx.signing.timestamp = MavlinkLink._signing_now() + rng.randrange(1000)
+                tx.signing.timestamp = SIGNING_T0 + rng.randrange(1000)
             txs[src, key] = tx
     good_key = KEY if signed_link else None
     out: list[bytes] = []
@@ -223,8 +227,10 @@ async def _pair(signing_key):
                                   signing_key=signing_key)
     ref = await MavlinkLink.open("udpin://127.0.0.1:0", source_system=1, source_component=191,
                                  signing_key=signing_key)
-    # the same signing clock for both (the fresh-stream rule compares with it)
-    ref.mav.signing.timestamp = fast.mav.signing.timestamp
+    # the same signing clock for both (the fresh-stream rule compares with it), and the frames'
+    # (a wall-clock one made the signed frames' bytes, so where a corrupted frame's resync found
+    # a start byte, differ from run to run: 200 decodes once where 201-260 were usual)
+    ref.mav.signing.timestamp = fast.mav.signing.timestamp = SIGNING_T0
     return fast, ref
 
 

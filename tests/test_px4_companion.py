@@ -11,6 +11,7 @@ What each assertion guards is in docs/companion.md ("PX4 SIH").
 from __future__ import annotations
 
 import json
+import re
 import shutil
 import subprocess
 import sys
@@ -357,16 +358,25 @@ def test_params_push_and_diff_of_each_shipped_file_against_px4_sitl(px4_sih, tmp
     url = f"udpin://0.0.0.0:{OFFBOARD_UDP_PORT}"
     px4 = px4_sih
     if px4:
+        first = True
         for f in FIRMWARE_PARAMS:
             rows = read_qgc_params(f)
-            r = params_cli("diff", str(f), "--link", url, "--retries", "3", "--timeout", "0.5")
-            assert r.returncode == 1, r.stdout + r.stderr
-            missing = {line.split(":")[1].split()[0] for line in r.stdout.splitlines()
-                       if line.startswith("not on the vehicle")}
-            assert missing <= HARDWARE_ONLY, r.stdout
-            assert "the file says" not in r.stdout, r.stdout          # no type differs from PX4's
+            if first:
+                # the diff's own report of a file that differs (later files: the push's report
+                # says the same, and a refusal would name a row of another type)
+                r = params_cli("diff", str(f), "--link", url, "--retries", "3", "--timeout", "0.5")
+                assert r.returncode == 1, r.stdout + r.stderr
+                missing = {line.split(":")[1].split()[0] for line in r.stdout.splitlines()
+                           if line.startswith("not on the vehicle")}
+                assert missing <= HARDWARE_ONLY, r.stdout
+                first = False
             r = params_cli("push", str(f), "--link", url, "--skip-missing", "--retries", "3", "--timeout", "0.5")
             assert r.returncode == 0 and "0 failed" in r.stdout, r.stdout + r.stderr
+            assert "the file says" not in r.stdout + r.stderr, r.stdout          # no type differs from PX4's
+            skipped = {line.split("skipped ")[1].split()[0] for line in r.stdout.splitlines() if " skipped " in line
+                       and line.startswith("companion params: skipped")}
+            assert skipped <= HARDWARE_ONLY, r.stdout
+            assert not re.search(r"\b0 changed", r.stdout), r.stdout            # the file differed from PX4's
             r = params_cli("diff", str(f), "--link", url, "--retries", "3", "--timeout", "0.5")
             assert "0 differ" in r.stdout, r.stdout
             assert float(px4.param_get("COM_OF_LOSS_T")) == pytest.approx(

@@ -17,7 +17,7 @@ import pytest
 from companion.app.flight_figures import flight_figures
 from test_companion_support import ROOT, companion_cmd, events
 from test_px4_companion import (TRACK_MAX_M, TRACK_RMS_M, YAW_LOOP_RATE_1_S, YAW_RES_BOUND_DEG,  # noqa: F401
-                                _px4_landed_after_each_test, _run, _tlog_commands, _tlog_sent,
+                                _phases, _px4_landed_after_each_test, _run, _tlog_commands, _tlog_sent,
                                 yaw_error_beyond_estimator_move)
 
 pytestmark = pytest.mark.px4
@@ -118,12 +118,33 @@ def test_the_companion_flies_px4_over_a_serial_line_at_921600(px4_sih_pool, px4_
           json.dumps({k: round(v, 3) for k, v in y.items()}), file=sys.stderr)
 
 
-def test_companion_killed_in_flight_px4_takes_its_offboard_loss_action_and_a_restart_keeps_off(px4_sih, tmp_path):
-    """Real PX4 v1.15.3 (issue 14, item 6): the companion is SIGKILLed 1 s into FLY (after the
-    1 m take-off). PX4 leaves OFFBOARD for COM_OBL_RC_ACT (0: Position) after COM_OF_LOSS_T
-    (1 s) without a setpoint, in its own time (its GCS link's ATTITUDE clock, the mode asked for
-    at each ATTITUDE; docs/mavlink spec: observed 1.0-1.5 s); a companion started again while PX4 flies
-    refuses (exit 4) before sending a setpoint or a mode command. Then PX4 lands it (NAV_LAND)."""
+@pytest.fixture(params=["mavlink", "dds"])
+def companion_link(request, tmp_path_factory):
+    """The companion's link to PX4 and its output: MAVLink (rates), or PX4's uXRCE-DDS bridge
+    (thrust_torque; the agent started for the test, PX4 joined to it)."""
+    if request.param == "mavlink":
+        yield "udpin://0.0.0.0:14540", ("--output", "rates")
+        return
+    from sim_bridge.xrce_agent import XrceAgent, skip_reason, wait_for_px4
+
+    why = skip_reason()
+    if why is not None:
+        pytest.skip(why)
+    request.getfixturevalue("px4_sih")       # PX4 first: its bridge joins the agent by itself
+    with XrceAgent(log_path=tmp_path_factory.mktemp("agent") / "agent.log"):
+        wait_for_px4(60.0)
+        yield "dds_sitl", ("--output", "thrust_torque")
+
+
+def test_companion_killed_in_flight_px4_takes_its_offboard_loss_action_and_a_restart_keeps_off(
+        px4_sih, companion_link, tmp_path):
+    """Real PX4 v1.15.3 (issue 14, item 6; over DDS issue 26, item 2): the companion is SIGKILLed
+    1 s into FLY (after the 1 m take-off). PX4 leaves OFFBOARD for COM_OBL_RC_ACT (0: Position)
+    after COM_OF_LOSS_T (1 s) without a setpoint, in its own time (its GCS link's ATTITUDE clock,
+    the mode asked for at each ATTITUDE; docs/mavlink spec: observed 1.0-1.5 s), whether the
+    setpoints came over MAVLink or over DDS (PX4's commander watches offboard_control_mode, which
+    either carries); a companion started again while PX4 flies refuses (exit 4) before sending a
+    setpoint or a mode command. Then PX4 lands it (NAV_LAND)."""
     import asyncio
     import os
     import signal
@@ -131,11 +152,12 @@ def test_companion_killed_in_flight_px4_takes_its_offboard_loss_action_and_a_res
     from companion.link import MavlinkLink
     from sim_bridge.px4_sitl import GCS_UDP_PORT
 
+    link, output = companion_link
     log_a = tmp_path / "killed"
 
     async def main():
         gcs = await MavlinkLink.open(f"udpin://127.0.0.1:{GCS_UDP_PORT}", source_system=255, source_component=190)
-        comp = await asyncio.create_subprocess_exec(*companion_cmd("udpin://0.0.0.0:14540", log_a, "--duration", "30"),
+        comp = await asyncio.create_subprocess_exec(*companion_cmd(link, log_a, "--duration", "30", *output),
                                                     cwd=str(ROOT), stdin=subprocess.DEVNULL,
                                                     stdout=subprocess.DEVNULL, stderr=asyncio.subprocess.PIPE)
         t_att = 0
@@ -170,7 +192,7 @@ def test_companion_killed_in_flight_px4_takes_its_offboard_loss_action_and_a_res
                     mode = ((m.custom_mode >> 16) & 0xFF, bool(m.base_mode & 128))
                     break
             t_fs = t_att
-            again = await asyncio.create_subprocess_exec(*companion_cmd("udpin://0.0.0.0:14540", tmp_path / "again"),
+            again = await asyncio.create_subprocess_exec(*companion_cmd(link, tmp_path / "again", *output),
                                                          cwd=str(ROOT), stdin=subprocess.DEVNULL,
                                                          stdout=subprocess.DEVNULL, stderr=asyncio.subprocess.PIPE)
             _, err = await asyncio.wait_for(again.communicate(), 60)
@@ -197,8 +219,14 @@ def test_companion_killed_in_flight_px4_takes_its_offboard_loss_action_and_a_res
     # lower bound is the physics (the 1 s time-out less a sample), the upper the load's 1.86 s.
     assert 0.9 <= (t_fs - t_kill) * 1e-3 <= 2.0, (t_kill, t_fs)
     assert rc == 4 and "already armed" in err, err[-2000:]
-    sent = [m for m in _tlog_sent(tmp_path / "again")]
-    assert "SET_ATTITUDE_TARGET" not in sent and all(c == 512 for c in _tlog_commands(tmp_path / "again"))
+    if link.startswith("udpin"):
+        sent = [m for m in _tlog_sent(tmp_path / "again")]
+        assert "SET_ATTITUDE_TARGET" not in sent and all(c == 512 for c in _tlog_commands(tmp_path / "again"))
+    else:
+        # the DDS writes are not in the side link's tlog: the phases say nothing was commanded
+        from companion.app.flight_defs import COMMANDING
+
+        assert not COMMANDING & set(_phases(tmp_path / "again")), _phases(tmp_path / "again")
     assert "disarmed" in px4_sih.cmd("commander", "status").lower()
 
 

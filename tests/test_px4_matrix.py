@@ -39,12 +39,17 @@ DURATION_S = 10.0
 # the bound is the issue's own target, 1/3 (7 runs: x 0.060-0.19, y 0.071-0.160).
 RATIO_MAX = {"x": 1 / 3, "y": 1 / 3}
 COMPANION_Z_MSE_MAX = 7e-4
+# thrust_torque over DDS, the same cell (MEASURED_TORQUE below)
+TORQUE_RATIO_MAX = {"x": 1 / 3, "y": 1 / 3}
+TORQUE_Z_MSE_MAX = 7e-4
+LATE_STEPS_MAX = 0.01
 
 
 @pytest.fixture(scope="module")
 def matrix(tmp_path_factory):
     out = tmp_path_factory.mktemp("px4_matrix")
-    doc = pm.run_matrix(out, ["case_c"], [SEED], ["rates", "px4-position"], DURATION_S, [], timeout_s=400.0,
+    doc = pm.run_matrix(out, ["case_c"], [SEED], ["rates", "thrust_torque", "px4-position"], DURATION_S, [],
+                        timeout_s=400.0,
                         command="tests/test_px4_matrix.py")
     print(json.dumps(doc["table"], indent=1))
     doc["dir"] = {c["flight"]: out / pm.Cell(c["scenario"], c["seed"], c["flight"]).name for c in doc["cells"]}
@@ -65,6 +70,26 @@ def test_the_companion_tracks_closer_than_stock_px4_in_wind_horizontally(matrix)
     for a, bound in RATIO_MAX.items():
         assert row["ratio_to_px4"][a] < bound, (a, row["ratio_to_px4"][a], bound)
     assert row["mse_true"]["z"]["mean"] < COMPANION_Z_MSE_MAX, row["mse_true"]["z"]
+
+
+def test_the_torque_loop_over_dds_flies_case_c_through_px4s_allocator(matrix):
+    """Issue 26: the NDI-FTSMC's torques through PX4's own allocator over its uXRCE-DDS bridge
+    (px4-session --output thrust_torque: the agent, the bridge on the wall clock, the DDS relay
+    with the paper's noise), on the same physics, wind, noise and seed as the rates cell."""
+    row = matrix["table"]["case_c"]["thrust_torque"]
+    assert row["trips"] == 0 and row["failed"] == []
+    for a, bound in TORQUE_RATIO_MAX.items():
+        assert row["ratio_to_px4"][a] < bound, (a, row["ratio_to_px4"][a], bound)
+    assert row["mse_true"]["z"]["mean"] < TORQUE_Z_MSE_MAX, row["mse_true"]["z"]
+    d = matrix["dir"]["thrust_torque"]
+    s = json.loads((d / "companion" / "summary.json").read_text())
+    assert s["link"].startswith("dds://0?namespace=relay") and s["output"] == "thrust_torque", s["link"]
+    assert s["end_reason"] == "landed and disarmed", s["end_reason"]
+    bridge = json.loads((d / "bridge_summary.json").read_text())
+    # on the wall clock (PX4's allocator outputs only when a setpoint comes: no lockstep), and
+    # kept up with it (LATE_STEPS_MAX)
+    assert bridge["mode"] == "hil" and bridge["lockstep"] is False, bridge
+    assert bridge["late_steps"] <= LATE_STEPS_MAX * bridge["steps"], bridge
 
 
 # The paper's noise where the paper puts it (issue 22, item 1; was tests/test_px4_noise.py, a
@@ -94,21 +119,39 @@ def test_px4s_own_estimate_stays_on_the_truth_in_every_cell(matrix):
         print(f"\n{c['flight']}: PX4's position RMS {c['px4_position_rms_m']} m, heading {c['px4_heading_rms_deg']:.2f} deg")
 
 
-def test_the_relay_puts_the_papers_noise_on_the_companions_input(matrix):
-    d = matrix["dir"]["rates"]
+#: per flight: the relay's messages (at least this many noised), the fields whose added
+#: variance must be Case C's 0.02, one that must carry none (Case C's position noise is z only),
+#: and the companion's loop rate (MAVLink 250 Hz, DDS 100 Hz)
+RELAYS = {
+    "rates": ({"HIGHRES_IMU": 2000, "LOCAL_POSITION_NED": 800},
+              ("HIGHRES_IMU.xgyro", "HIGHRES_IMU.ygyro", "HIGHRES_IMU.zgyro", "LOCAL_POSITION_NED.z"),
+              "LOCAL_POSITION_NED.x", 200),
+    # the DDS relay (sim_bridge.dds_relay): sensor_combined and vehicle_odometry at PX4's 100 Hz
+    "thrust_torque": ({"SensorCombined": 1000, "VehicleOdometry": 1000},
+                      ("SensorCombined.gyro_rad[0]", "SensorCombined.gyro_rad[1]", "SensorCombined.gyro_rad[2]",
+                       "VehicleOdometry.position[2]", "VehicleOdometry.angular_velocity[0]"),
+                      "VehicleOdometry.position[0]", 80),
+}
+
+
+@pytest.mark.parametrize("flight", list(RELAYS))
+def test_the_relay_puts_the_papers_noise_on_the_companions_input(matrix, flight):
+    counts, noisy, clean, rate_hz = RELAYS[flight]
+    d = matrix["dir"][flight]
     r = json.loads((d / "measurement_noise.json").read_text())
-    assert r["noised"]["HIGHRES_IMU"] > 2000 and r["noised"]["LOCAL_POSITION_NED"] > 800, r
+    assert all(r["noised"][k] > n for k, n in counts.items()), r
     # measured 0.0192-0.0208 (HIGHRES_IMU ~5800 draws a 10 s run: sd 1.9 %; z ~2400: 2.9 %)
-    for f in ("HIGHRES_IMU.xgyro", "HIGHRES_IMU.ygyro", "HIGHRES_IMU.zgyro", "LOCAL_POSITION_NED.z"):
+    for f in noisy:
         assert r["added_variance"][f] == pytest.approx(0.02, rel=0.1), r
-    assert "LOCAL_POSITION_NED.x" not in r["added_variance"]                   # Case C's: z only
+    assert r["added_variance"].get(clean, 0.0) == 0.0                     # Case C's: z only
     # it reaches what the companion flew on: its logged p, q, r minus the bridge's truth at the
-    # same vehicle time (lockstep: PX4's clock is the simulation's), while flying
+    # same vehicle time (PX4's clock is the simulation's: lockstep, or over DDS PX4's own
+    # stamps, UXRCE_DDS_SYNCT 0), while flying
     cols = read_signals(d / "companion")
     truth = FlightLog.load(d / "bridge_truth.npz")
     fly = cols["phase"] == "FLY"
     t = np.asarray(cols["t_s"], dtype=float)[fly]
-    assert len(t) > DURATION_S * 200
+    assert len(t) > DURATION_S * rate_hz
     err = np.stack([np.asarray(cols[f"meas_{a}"], dtype=float)[fly] - np.interp(t, truth["t"], truth["rates"][:, j])
                     for j, a in enumerate("pqr")], axis=1)
     var = err.var(axis=0)

@@ -72,7 +72,7 @@ def test_bad_arguments_are_refused_naming_them(capsys):
     pm.register(parser.add_subparsers())
     args = parser.parse_args(["px4-matrix", "--flights", "rates,thrust"])
     assert args.func(args) == 2
-    assert "--flights: thrust not of rates, attitude, px4-position" in capsys.readouterr().err
+    assert "--flights: thrust not of rates, attitude, thrust_torque, px4-position" in capsys.readouterr().err
 
 
 def test_a_session_that_tripped_before_the_trajectory_is_kept_as_failed_not_a_crash(tmp_path):

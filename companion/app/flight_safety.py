@@ -22,7 +22,13 @@ class TakeoverAndSafety:
         ph = self.phase
         if ph == "LAND" and not t.armed and (t.landed_state == MAV_LANDED_STATE_ON_GROUND
                                              or self._autopilot_disarmed_on_landing()):
-            self._finish_landed()     # PX4 auto-disarmed on touchdown before we saw it
+            # PX4 auto-disarmed on its own touchdown verdict before our rule saw it: the touchdown
+            # is still a touchdown in the log (LANDED), then the flight is done
+            by = ("PX4's land detector (landed_state on ground)" if t.landed_state == MAV_LANDED_STATE_ON_GROUND
+                  else f"PX4's auto-disarm on landing ({getattr(self.link, 'disarm_reason', '')})")
+            self.event("landed", f"touchdown declared by {by}, before the companion's own touchdown rule")
+            self.set_phase("LANDED")
+            self._finish_landed()
         elif ph in FLYING:
             if not t.offboard:
                 self._taken_over(f"mode changed to {t.mode_name} (pilot or autopilot took over)")

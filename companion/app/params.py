@@ -142,6 +142,30 @@ class ParamClient:
                 return self.values[name]
         return None
 
+    #: reads in flight at once (read_many): PX4 answers each PARAM_REQUEST_READ at once; 16
+    #: replies (~0.6 kB) fit a 57600-baud telemetry radio's 0.1 s
+    READ_WINDOW = 16
+
+    async def read_many(self, names: list[str]) -> dict[str, VehicleParam | None]:
+        """Each name's value, as :meth:`read` (None where the vehicle never answers), with up to
+        READ_WINDOW requests in flight: a name the vehicle does not have costs the retries'
+        timeouts once per window, not once per name."""
+        want = list(dict.fromkeys(names))
+        got: dict[str, VehicleParam] = {}
+        sysid, compid = self.target
+        for start in range(0, len(want), self.READ_WINDOW):
+            window = want[start:start + self.READ_WINDOW]
+            for _ in range(self.retries):
+                todo = [n for n in window if n not in got]
+                if not todo:
+                    break
+                for n in todo:
+                    self.values.pop(n, None)
+                    self.link.send(self.link.mav.param_request_read_encode(sysid, compid, n.encode(), -1))
+                await self._wait(lambda: all(n in self.values for n in todo), self.timeout_s)
+                got.update((n, self.values[n]) for n in todo if n in self.values)
+        return {n: got.get(n) for n in want}
+
     async def read_all(self) -> list[VehicleParam]:
         """Every parameter: PARAM_REQUEST_LIST, then the indices that did not arrive by index."""
         sysid, compid = self.target
@@ -212,8 +236,9 @@ async def _check_rows(client: ParamClient, rows: list[ParamRow],
     """Read every row's name from the vehicle: the changes to make and the refusals. With
     ``missing`` given, names the vehicle does not have go there instead of the refusals."""
     changes, refusals = [], []
+    values = await client.read_many([r.name for r in rows])
     for r in rows:
-        v = await client.read(r.name)
+        v = values[r.name]
         if v is None:
             why = f"{r.name} (line {r.line}): the vehicle has no such parameter (no answer to {client.retries} reads)"
             (missing if missing is not None else refusals).append(why)

@@ -84,6 +84,32 @@ PX4_DISARM_REASONS = ("transition_to_standby", "rc_stick", "rc_switch", "command
 CLOCK_JUMP_S = 0.5
 #: how long the start waits for PX4's answers to the message format requests [s]
 FORMAT_CHECK_S = 5.0
+#: the PX4 topics the link reads (PX4 publishes them) and writes (PX4 subscribes to them), and
+#: the pair of the start's message format check (request written, response read)
+PX4_TOPICS_READ = ("/fmu/out/vehicle_status", "/fmu/out/vehicle_odometry", "/fmu/out/sensor_combined",
+                   "/fmu/out/vehicle_command_ack")
+PX4_TOPICS_WRITTEN = ("/fmu/in/offboard_control_mode", "/fmu/in/vehicle_command", "/fmu/in/vehicle_rates_setpoint",
+                      "/fmu/in/vehicle_attitude_setpoint", "/fmu/in/vehicle_thrust_setpoint",
+                      "/fmu/in/vehicle_torque_setpoint", "/fmu/in/actuator_motors")
+FORMAT_REQUEST_TOPIC, FORMAT_RESPONSE_TOPIC = "/fmu/in/message_format_request", "/fmu/out/message_format_response"
+
+
+def reader_qos(depth: int = 4):
+    """PX4's writers are best effort (its bridge's default); a best-effort reader matches any."""
+    from cyclonedds.core import Policy, Qos
+
+    return Qos(Policy.Reliability.BestEffort, Policy.Durability.Volatile, Policy.History.KeepLast(depth))
+
+
+def writer_qos(depth: int = 1):
+    """A reliable, volatile writer matches PX4's readers whichever reliability they ask; it never
+    blocks (max_blocking_time 0): a full history drops the oldest, as a control stream should."""
+    from cyclonedds.core import Policy, Qos
+
+    return Qos(Policy.Reliability.Reliable(max_blocking_time=0), Policy.Durability.Volatile,
+               Policy.History.KeepLast(depth))
+
+
 DDS_URL_HELP = ("dds://[DOMAIN][?px4_msgs=DIR][&namespace=NS][&mavlink=MAVLINK_URL], e.g. dds:// (domain 0, "
                 "PX4 v1.15.3's messages) or dds://0?mavlink=udpin://0.0.0.0:14540")
 
@@ -227,7 +253,7 @@ class DdsLink:
 
     def _start_dds(self) -> None:
         try:
-            from cyclonedds.core import Listener, Policy, Qos
+            from cyclonedds.core import Listener
             from cyclonedds.domain import DomainParticipant
             from cyclonedds.pub import DataWriter
             from cyclonedds.sub import DataReader
@@ -236,13 +262,8 @@ class DdsLink:
             raise ValueError(f"the DDS link needs CycloneDDS's Python binding (pip install 'cyclonedds==11.0.1', "
                              f"the project's [dds] extra): {exc}") from None
         self._dp = DomainParticipant(self.endpoint.domain)
-        # PX4's writers are best effort (its bridge's default); a best-effort reader matches any
-        rqos = Qos(Policy.Reliability.BestEffort, Policy.Durability.Volatile, Policy.History.KeepLast(4))
-        # a reliable, volatile writer matches PX4's readers whichever reliability they ask
-        wqos = Qos(Policy.Reliability.Reliable(max_blocking_time=0), Policy.Durability.Volatile,
-                   Policy.History.KeepLast(1))
-        handlers = {"/fmu/out/vehicle_status": self._on_status, "/fmu/out/vehicle_odometry": self._on_odometry,
-                    "/fmu/out/sensor_combined": self._on_imu, "/fmu/out/vehicle_command_ack": self._on_ack}
+        rqos, wqos = reader_qos(), writer_qos()
+        handlers = dict(zip(PX4_TOPICS_READ, (self._on_status, self._on_odometry, self._on_imu, self._on_ack)))
         self._reads = tuple(handlers)
         for topic, handler in handlers.items():
             _, msg = self.px4.topic_type(topic, "publish")
@@ -257,9 +278,7 @@ class DdsLink:
                         pass          # the loop closed under us: the link is going away
 
             self._readers.append(DataReader(self._dp, t, qos=rqos, listener=Listener(on_data_available=on_data)))
-        for topic in ("/fmu/in/offboard_control_mode", "/fmu/in/vehicle_command", "/fmu/in/vehicle_rates_setpoint",
-                      "/fmu/in/vehicle_attitude_setpoint", "/fmu/in/vehicle_thrust_setpoint",
-                      "/fmu/in/vehicle_torque_setpoint", "/fmu/in/actuator_motors"):
+        for topic in PX4_TOPICS_WRITTEN:
             _, msg = self.px4.topic_type(topic, "subscribe")
             t = Topic(self._dp, "rt" + self._topic(topic), self.px4.dds_type(msg))
             self._writers[topic] = DataWriter(self._dp, t, qos=wqos)
@@ -271,7 +290,6 @@ class DdsLink:
         topics on a mismatch. A PX4 that does not answer within ``timeout_s`` (one without the
         check, or not connected yet) is recorded in :attr:`format_check`, not refused: the
         stream check still sees a topic that never arrives."""
-        from cyclonedds.core import Policy, Qos
         from cyclonedds.pub import DataWriter
         from cyclonedds.sub import DataReader
         from cyclonedds.topic import Topic
@@ -283,14 +301,11 @@ class DdsLink:
         expected = expected_hashes(self.px4.msg_dir, topics)
         req_t = self.px4.dds_type("MessageFormatRequest")
         version = int(self.px4.constants("MessageFormatRequest")["LATEST_PROTOCOL_VERSION"])
-        _, resp_name = self.px4.topic_type("/fmu/out/message_format_response", "publish")
-        reader = DataReader(self._dp, Topic(self._dp, "rt" + self._topic("/fmu/out/message_format_response"),
-                                            self.px4.dds_type(resp_name)),
-                            qos=Qos(Policy.Reliability.BestEffort, Policy.Durability.Volatile,
-                                    Policy.History.KeepLast(64)))
-        writer = DataWriter(self._dp, Topic(self._dp, "rt" + self._topic("/fmu/in/message_format_request"), req_t),
-                            qos=Qos(Policy.Reliability.Reliable(max_blocking_time=0), Policy.Durability.Volatile,
-                                    Policy.History.KeepLast(len(topics))))
+        _, resp_name = self.px4.topic_type(FORMAT_RESPONSE_TOPIC, "publish")
+        reader = DataReader(self._dp, Topic(self._dp, "rt" + self._topic(FORMAT_RESPONSE_TOPIC),
+                                            self.px4.dds_type(resp_name)), qos=reader_qos(64))
+        writer = DataWriter(self._dp, Topic(self._dp, "rt" + self._topic(FORMAT_REQUEST_TOPIC), req_t),
+                            qos=writer_qos(len(topics)))
         answers: dict[str, tuple[bool, int]] = {}
         deadline = time.monotonic() + timeout_s
         next_ask = 0.0

@@ -119,6 +119,7 @@ class HilSimulator:
         self.lockstep_engaged = False   # True from the first lockstep actuator message on
         self.last_actuator_wall_s = 0.0
         self.stall_steps = 0            # lockstep steps taken without an actuator message
+        self.late_steps = 0             # wall-clock steps (no lockstep) taken over a step late
         self.stall_t_s: list[float] = []    # simulated times at which PX4 went quiet
         self.free_run_steps = 0         # steps before the first actuator message
         self.sensor_sent_us: int | None = None  # time_usec of the newest HIL_SENSOR out
@@ -402,11 +403,16 @@ async def _hil_main(args, scenario, vehicle, rig=None, track=None, sensor_model:
 
     async def realtime():
         period = hil.step_us * 1e-6
+        # as lockstep_start: the clock starts when PX4 (a TCP client) is there, not at our start
+        while not stop.is_set() and not _peer_connected(link):
+            await asyncio.sleep(0.01)
         t0 = loop.time()
         k = 0
         while not stop.is_set():
             k += 1
             delay = t0 + k * period - loop.time()
+            if delay < -period:
+                hil.late_steps += 1         # more than a step behind the wall clock: caught up at once
             await asyncio.sleep(delay if delay > 0 else 0)
             advance()
             send_all()
@@ -476,7 +482,8 @@ async def _hil_main(args, scenario, vehicle, rig=None, track=None, sensor_model:
         await asyncio.gather(*tasks, return_exceptions=True)
         await link.close()
     wall = time.monotonic() - wall0
-    summary = {"event": "summary", "mode": "hil", "sim_time_s": hil.t_us * 1e-6, "wall_time_s": wall,
+    summary = {"event": "summary", "mode": "hil", "lockstep": bool(args.lockstep),
+               "sim_time_s": hil.t_us * 1e-6, "wall_time_s": wall, "late_steps": hil.late_steps,
                "steps": hil.steps, "free_run_steps": hil.free_run_steps, "stall_steps": hil.stall_steps,
                "rig": rig.name if rig is not None else None, "rc_channels_sent": hil.rc_msgs,
                "first_armed_s": hil.first_armed_us * 1e-6 if hil.first_armed_us is not None else None,
