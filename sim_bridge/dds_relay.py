@@ -95,8 +95,9 @@ class _Delay:
     """Writes held for ``delay_s`` of the wall clock, in order, by one thread (a wire's latency:
     the link-delay margin of a loop across it)."""
 
-    def __init__(self, delay_s: float):
+    def __init__(self, delay_s: float, errors: dict[str, int]):
         self.delay_s = delay_s
+        self.errors = errors
         self._q: list = []
         self._n = 0
         self._cv = threading.Condition()
@@ -118,7 +119,10 @@ class _Delay:
                 if self._stop:
                     return
                 _, _, writer, sample = heapq.heappop(self._q)
-            writer.write(sample)
+            try:
+                writer.write(sample)
+            except Exception as exc:        # counted; the wire goes on
+                self.errors[type(exc).__name__] = self.errors.get(type(exc).__name__, 0) + 1
 
     def close(self) -> None:
         with self._cv:
@@ -146,12 +150,12 @@ class DdsRelay:
         if not 0.0 <= delay_s <= 1.0:
             raise ValueError(f"the relay's delay must be in 0..1 s each way, got {delay_s:g}")
         self.delay_s = delay_s
-        self._delay = _Delay(delay_s) if delay_s > 0.0 else None
+        self.errors: dict[str, int] = {}
+        self._delay = _Delay(delay_s, self.errors) if delay_s > 0.0 else None
         self.px4 = messages or Px4MessageSet()
         self.routes = ([(t, "publish", "to_companion") for t in (*PX4_TOPICS_READ, FORMAT_RESPONSE_TOPIC)]
                        + [(t, "subscribe", "to_px4") for t in (*PX4_TOPICS_WRITTEN, FORMAT_REQUEST_TOPIC)])
         self.counts: dict[str, int] = {}
-        self.errors: dict[str, int] = {}
         self._lock = threading.Lock()
         self._keep: list = []
         self._dp = None
@@ -163,6 +167,7 @@ class DdsRelay:
     def start(self) -> "DdsRelay":
         from cyclonedds.core import Listener
         from cyclonedds.domain import DomainParticipant
+        from cyclonedds.internal import InvalidSample
         from cyclonedds.pub import DataWriter
         from cyclonedds.sub import DataReader
         from cyclonedds.topic import Topic
@@ -180,6 +185,8 @@ class DdsRelay:
 
             def on_data(reader, writer=writer, msg=msg, topic=topic, noisy=noisy) -> None:
                 for s in reader.take(N=64):
+                    if isinstance(s, InvalidSample):
+                        continue            # an instance's life-cycle event (a writer gone), no data
                     try:
                         if noisy:
                             with self._lock:          # one generator, listeners on several threads

@@ -37,7 +37,7 @@ from companion.progress import Progress
 
 from .bridge.harness import REPO
 from .faultlink import FaultModel, FaultSpec, relay
-from .processes import COMPANION_RT_PRIORITY, RELAY_RT_PRIORITY, fifo_preexec, free_udp_port, rt_permitted
+from .processes import BRIDGE_RT_PRIORITY, COMPANION_RT_PRIORITY, RELAY_RT_PRIORITY, fifo_preexec, free_udp_port, rt_permitted
 
 DURATION_S = 3.0
 #: the companion's input-age limit in these real-time flights. Its default is 0.1 s; the
@@ -53,7 +53,7 @@ TIMEOUT_S = 150.0
 #: under default scheduling on a loaded machine is a flight through the machine's stalls: on
 #: the shared 2-core test machine at load 4-12 (2026-12-23) the clean link tripped the tilt
 #: check in 3 of 5 flights (cycle p99 18 ms), the tree of 2026-12-17 (96224b2) in 3 of 3.
-RT_PRIORITY = {"companion": COMPANION_RT_PRIORITY, "bridge": 10, "relay": RELAY_RT_PRIORITY}
+RT_PRIORITY = {"companion": COMPANION_RT_PRIORITY, "bridge": BRIDGE_RT_PRIORITY, "relay": RELAY_RT_PRIORITY}
 
 
 

@@ -17,6 +17,10 @@ COMPANION_RT_PRIORITY = 20
 #: a relay standing in for the wire between the autopilot and the companion (the fault matrix's
 #: and px4-session's noise relay): above the companion, so the wire never queues behind it
 RELAY_RT_PRIORITY = 30
+#: the HIL bridge on the wall clock (no lockstep: the simulated world keeps time for PX4 and the
+#: companion), below the companion: it fell over a step behind the wall clock in 1.4-5.8 % of
+#: its steps under default scheduling (a DDS session beside another, 2026-12-24)
+BRIDGE_RT_PRIORITY = 10
 
 
 def rt_permitted() -> bool:

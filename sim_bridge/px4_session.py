@@ -48,7 +48,7 @@ from companion.messages import DDS_ACTUATOR_OUTPUTS
 from .session_progress import BridgeLines, SessionProgress, expected_session_s
 from .px4_sitl import OFFBOARD_UDP_PORT, SIMULATOR_TCP_PORT, Px4Sitl, Px4SitlError
 from .px4_ulog import UlogError, clock_offset_s, estimate_errors, plot_px4_against_truth, read_px4_ulog, session_ulogs
-from .processes import COMPANION_RT_PRIORITY, RELAY_RT_PRIORITY, fifo_preexec, free_udp_port, rt_permitted, stop_process
+from .processes import BRIDGE_RT_PRIORITY, COMPANION_RT_PRIORITY, RELAY_RT_PRIORITY, fifo_preexec, free_udp_port, rt_permitted, stop_process
 from .sensor_model import DEFAULT_SENSOR_MODEL, NOISE_PLACEMENTS
 
 REPO = Path(__file__).resolve().parents[1]
@@ -144,8 +144,10 @@ class Px4HilSession:
         cmd += ["--noise-at", self.noise_at, "--sensors", str(self.sensors)]
         self._bridge_out = open(self.out_dir / "bridge.out", "w")
         env = dict(os.environ, PYTHONUNBUFFERED="1")
+        # on the wall clock the bridge is the world's clock: under SCHED_FIFO where permitted
+        rt = not self.lockstep and rt_permitted()
         self.bridge = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=self._bridge_out, text=True,
-                                       env=env, cwd=REPO)
+                                       env=env, cwd=REPO, preexec_fn=fifo_preexec(BRIDGE_RT_PRIORITY) if rt else None)
         line = self.bridge.stdout.readline()
         try:
             self.ready = json.loads(line)

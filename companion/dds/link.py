@@ -255,6 +255,7 @@ class DdsLink:
         try:
             from cyclonedds.core import Listener
             from cyclonedds.domain import DomainParticipant
+            from cyclonedds.internal import InvalidSample
             from cyclonedds.pub import DataWriter
             from cyclonedds.sub import DataReader
             from cyclonedds.topic import Topic
@@ -270,7 +271,8 @@ class DdsLink:
             t = Topic(self._dp, "rt" + self._topic(topic), self.px4.dds_type(msg))
 
             def on_data(reader, handler=handler) -> None:
-                samples = reader.take(N=16)
+                # an instance's life-cycle event (InvalidSample: a writer gone) carries no data
+                samples = [s for s in reader.take(N=16) if not isinstance(s, InvalidSample)]
                 if samples and not self._closed:
                     try:
                         self._loop.call_soon_threadsafe(self._deliver_samples, handler, samples)
@@ -290,6 +292,7 @@ class DdsLink:
         topics on a mismatch. A PX4 that does not answer within ``timeout_s`` (one without the
         check, or not connected yet) is recorded in :attr:`format_check`, not refused: the
         stream check still sees a topic that never arrives."""
+        from cyclonedds.internal import InvalidSample
         from cyclonedds.pub import DataWriter
         from cyclonedds.sub import DataReader
         from cyclonedds.topic import Topic
@@ -321,6 +324,8 @@ class DdsLink:
                                            topic_name=list(name) + [0] * (50 - len(name))))
                 next_ask = now + 0.5
             for r in reader.take(N=64):
+                if isinstance(r, InvalidSample):
+                    continue
                 if int(r.protocol_version) != version:
                     raise ValueError(f"{self.endpoint.url}: PX4 answers message format protocol version "
                                      f"{int(r.protocol_version)}, ours is {version} ({self.px4.msg_dir})")
