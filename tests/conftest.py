@@ -11,7 +11,6 @@ not part of the suite.
 from __future__ import annotations
 
 import os
-import threading
 
 import pytest
 
@@ -80,74 +79,6 @@ def _settled_sih() -> Px4Sitl:
     return px4
 
 
-class Px4SihPrestart:
-    """The session's first PX4 SIH, started in a thread while the realtime tests before the
-    first module that flies PX4 SIH run (the fault matrix: the bridge on free ports, nothing on
-    PX4's). PX4 SIH's EKF2 takes ~35 s to align: SIH's simulated IMU is noisy enough (accel
-    vibration metric 1.4) that PX4's land detector never says at rest, so EKF2 fuses its fake
-    position loosely until the tilt variance is down. Started only where every test before that
-    module is marked realtime, so nothing else can hear PX4's MAVLink on 14540/14550."""
-
-    _current: "Px4SihPrestart | None" = None
-
-    def __init__(self):
-        self.px4: Px4Sitl | None = None
-        self.error: BaseException | None = None
-        self._thread = threading.Thread(target=self._run, name="px4-sih-prestart", daemon=True)
-        self._thread.start()
-
-    def _run(self) -> None:
-        try:
-            self.px4 = _settled_sih()
-        except BaseException as e:      # handed to the test that takes it
-            self.error = e
-
-    @classmethod
-    def take(cls) -> Px4Sitl | None:
-        """The prestarted PX4 (its estimate settled again: it may have waited), once; None if
-        none was started."""
-        me, cls._current = cls._current, None
-        if me is None:
-            return None
-        me._thread.join()
-        if me.error is not None:
-            raise me.error
-        px4, me.px4 = me.px4, None
-        try:
-            px4.wait_settled(30.0)
-        except BaseException:
-            px4.stop()
-            raise
-        return px4
-
-    @classmethod
-    def close(cls) -> None:
-        me, cls._current = cls._current, None
-        if me is not None:
-            me._thread.join()
-            if me.px4 is not None:
-                me.px4.stop()
-
-
-def pytest_collection_finish(session):
-    if session.config.option.collectonly or skip_reason() is not None:
-        return
-    items = session.items
-    first = next((i for i, it in enumerate(items) if "px4_sih_pool" in it.fixturenames), None)
-    if first and all(it.get_closest_marker("realtime") is not None for it in items[:first]):
-        session.config._px4_sih_prestart_at = items[0].nodeid
-
-
-def pytest_runtest_setup(item):
-    if getattr(item.config, "_px4_sih_prestart_at", None) == item.nodeid:
-        item.config._px4_sih_prestart_at = None
-        Px4SihPrestart._current = Px4SihPrestart()
-
-
-def pytest_unconfigure(config):
-    Px4SihPrestart.close()
-
-
 class Px4SihPool:
     """The module's PX4 SIH (F450), started on first use; :meth:`fresh` gives a PX4 on which
     nothing has flown yet, starting a new one if a flight was flown on the current one. PX4
@@ -161,7 +92,7 @@ class Px4SihPool:
 
     def get(self) -> Px4Sitl:
         if self.px4 is None:
-            self.px4, self.flights = Px4SihPrestart.take() or _settled_sih(), 0
+            self.px4, self.flights = _settled_sih(), 0
         return self.px4
 
     def fresh(self) -> Px4Sitl:

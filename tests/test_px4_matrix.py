@@ -14,6 +14,7 @@ Bounds from the measured spread (see MEASURED below); the full matrix (4 scenari
 from __future__ import annotations
 
 import json
+import os
 
 import numpy as np
 import pytest
@@ -58,7 +59,9 @@ LATE_STEPS_MAX = 0.03
 @pytest.fixture(scope="module")
 def matrix(tmp_path_factory):
     out = tmp_path_factory.mktemp("px4_matrix")
-    doc = pm.run_matrix(out, ["case_c"], [SEED], ["rates", "thrust_torque", "px4-position"], DURATION_S, [],
+    # the torque cell over DDS (~50 s more) only with PX4_EXTRA=1: the suite's 15 minutes
+    flights = ["rates", *(["thrust_torque"] if os.environ.get("PX4_EXTRA") == "1" else []), "px4-position"]
+    doc = pm.run_matrix(out, ["case_c"], [SEED], flights, DURATION_S, [],
                         timeout_s=400.0,
                         command="tests/test_px4_matrix.py")
     print(json.dumps(doc["table"], indent=1))
@@ -82,6 +85,7 @@ def test_the_companion_tracks_closer_than_stock_px4_in_wind_horizontally(matrix)
     assert row["mse_true"]["z"]["mean"] < COMPANION_Z_MSE_MAX, row["mse_true"]["z"]
 
 
+@pytest.mark.px4_extra
 def test_the_torque_loop_over_dds_flies_case_c_through_px4s_allocator(matrix):
     """Issue 26: the NDI-FTSMC's torques through PX4's own allocator over its uXRCE-DDS bridge
     (px4-session --output thrust_torque: the agent, the bridge on the wall clock, the DDS relay
@@ -144,7 +148,7 @@ RELAYS = {
 }
 
 
-@pytest.mark.parametrize("flight", list(RELAYS))
+@pytest.mark.parametrize("flight", ["rates", pytest.param("thrust_torque", marks=pytest.mark.px4_extra)])
 def test_the_relay_puts_the_papers_noise_on_the_companions_input(matrix, flight):
     counts, noisy, clean, rate_hz = RELAYS[flight]
     d = matrix["dir"][flight]
