@@ -20,17 +20,19 @@ Prints one JSON line when its readers and writers exist (``"event": "ready"``) a
 from __future__ import annotations
 
 import argparse
-import heapq
 import json
 import math
 import signal
 import sys
 import threading
 import time
+from collections import deque
 
 import numpy as np
 
 from companion import frames
+
+from .faultlink import AddedNoise
 
 #: the companion's measurement fields in PX4's DDS messages, with their scenario noise channel
 #: (sim_bridge.sensors.NOISE_SCHEMA): as faultlink.NOISY_FIELDS on the MAVLink messages the DDS
@@ -59,8 +61,7 @@ class DdsMeasurementNoise:
                       for msg, fields in DDS_NOISY_FIELDS.items()}
         self._plan = {k: v for k, v in self._plan.items() if v}
         self.noised: dict[str, int] = {}
-        #: count, sum and sum of squares of the noise added, per field component
-        self._sum: dict[str, list[float]] = {}
+        self._added = AddedNoise()
 
     @property
     def active(self) -> bool:
@@ -79,15 +80,12 @@ class DdsMeasurementNoise:
                 v = getattr(sample, field)
                 setattr(sample, field, [float(v[j]) + float(e[j]) for j in range(3)])
             for j in range(3):
-                acc = self._sum.setdefault(f"{msg_name}.{field}[{j}]", [0, 0.0, 0.0])
-                acc[0] += 1
-                acc[1] += float(e[j])
-                acc[2] += float(e[j]) ** 2
+                self._added.add(f"{msg_name}.{field}[{j}]", float(e[j]))
         self.noised[msg_name] = self.noised.get(msg_name, 0) + 1
 
     def summary(self) -> dict:
         return {"noised": dict(self.noised),
-                "added_variance": {k: (s2 / c - (s1 / c) ** 2) for k, (c, s1, s2) in self._sum.items() if c},
+                "added_variance": self._added.variances(),
                 "fields": {k: [f for f, _ in v] for k, v in self._plan.items()}}
 
 
@@ -98,8 +96,8 @@ class _Delay:
     def __init__(self, delay_s: float, errors: dict[str, int]):
         self.delay_s = delay_s
         self.errors = errors
-        self._q: list = []
-        self._n = 0
+        # one delay for all, stamped under the lock: the order of arrival is the order due
+        self._q: deque = deque()
         self._cv = threading.Condition()
         self._stop = False
         self._thread = threading.Thread(target=self._run, name="dds-relay-delay", daemon=True)
@@ -107,8 +105,7 @@ class _Delay:
 
     def put(self, writer, sample) -> None:
         with self._cv:
-            self._n += 1
-            heapq.heappush(self._q, (time.monotonic() + self.delay_s, self._n, writer, sample))
+            self._q.append((time.monotonic() + self.delay_s, writer, sample))
             self._cv.notify()
 
     def _run(self) -> None:
@@ -118,7 +115,7 @@ class _Delay:
                     self._cv.wait(None if not self._q else max(0.0, self._q[0][0] - time.monotonic()))
                 if self._stop:
                     return
-                _, _, writer, sample = heapq.heappop(self._q)
+                _, writer, sample = self._q.popleft()
             try:
                 writer.write(sample)
             except Exception as exc:        # counted; the wire goes on

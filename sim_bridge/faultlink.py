@@ -189,6 +189,23 @@ NOISY_FIELDS = {
 }
 
 
+class AddedNoise:
+    """The noise a relay added, per field: count, sum and sum of squares, for the summary's check
+    of the variance it put on (faultlink's and dds_relay's)."""
+
+    def __init__(self):
+        self._sum: dict[str, list[float]] = {}
+
+    def add(self, key: str, e: float) -> None:
+        acc = self._sum.setdefault(key, [0, 0.0, 0.0])
+        acc[0] += 1
+        acc[1] += e
+        acc[2] += e * e
+
+    def variances(self) -> dict[str, float]:
+        return {k: (s2 / c - (s1 / c) ** 2) for k, (c, s1, s2) in self._sum.items() if c}
+
+
 class MeasurementNoise:
     """The scenario's measurement noise on what the companion reads from PX4 (the paper's
     placement: on the controller's measurements, not in PX4's sensors), one message at a time:
@@ -218,8 +235,7 @@ class MeasurementNoise:
         #: (a bad CRC, a 0xFD that was no frame's start, signed)
         self.noised: dict[str, int] = {}
         self.passed_unchanged = 0
-        #: sum and sum of squares of the noise added, per field (the summary's check of the variance)
-        self._sum: dict[str, list[float]] = {}
+        self._added = AddedNoise()
 
     @property
     def active(self) -> bool:
@@ -267,10 +283,7 @@ class MeasurementNoise:
         for (f, sd), k in zip(fields, z):
             e = sd * float(k)
             setattr(msg, f, getattr(msg, f) + e)
-            acc = self._sum.setdefault(f"{msg.get_type()}.{f}", [0, 0.0, 0.0])
-            acc[0] += 1
-            acc[1] += e
-            acc[2] += e * e
+            self._added.add(f"{msg.get_type()}.{f}", e)
         p = self._packer
         p.seq, p.srcSystem, p.srcComponent = frame[4], frame[5], frame[6]
         name = msg.get_type()
@@ -279,7 +292,7 @@ class MeasurementNoise:
 
     def summary(self) -> dict:
         return {"noised": dict(self.noised), "passed_unchanged": self.passed_unchanged,
-                "added_variance": {k: (s2 / c - (s1 / c) ** 2) for k, (c, s1, s2) in self._sum.items() if c},
+                "added_variance": self._added.variances(),
                 "fields": {self._m.mavlink_map[k].msgname: [f for f, _ in v] for k, v in self._plan.items()}}
 
 

@@ -91,11 +91,12 @@ class Px4HilSession:
     #: the companion flies over PX4's uXRCE-DDS bridge (thrust_torque, motors, or rates and
     #: attitude over DDS): the session starts the Micro XRCE-DDS Agent before PX4, has PX4 stamp
     #: its topics in its own clock (UXRCE_DDS_SYNCT 0: the simulation's, which the truth log
-    #: shares), and runs the bridge on the wall clock (``lockstep`` False)
+    #: shares), and runs the bridge on the wall clock (whatever ``lockstep`` says)
     dds: bool = False
     #: over DDS: a relay holds every sample this long each way (the torque loop's delay margin)
     dds_delay_ms: float = 0.0
     agent: object | None = None             # sim_bridge.xrce_agent.XrceAgent (dds)
+    _companion_link: str | None = field(default=None, init=False, repr=False)   # companion_link()
     ekf_timeout_s: int = 90
     rig: str | None = None              # the bridge's --rig CONFIG (the vehicle on the test stand)
     sticks: Path | None = None          # the bridge's --sticks FILE (RC_CHANNELS to PX4's simulator_mavlink)
@@ -124,9 +125,9 @@ class Px4HilSession:
         if self.dds:
             from .xrce_agent import XrceAgent
 
-            self.lockstep = False
             self.agent = XrceAgent(log_path=self.out_dir / "xrce_agent.log").start()
-        cmd = [sys.executable, "-m", "sim_bridge.cli", "hil", *(["--lockstep"] if self.lockstep else []),
+        lockstep = self.lockstep and not self.dds
+        cmd = [sys.executable, "-m", "sim_bridge.cli", "hil", *(["--lockstep"] if lockstep else []),
                "--scenario", self.scenario, "--link", f"tcpin://127.0.0.1:{SIMULATOR_TCP_PORT}", "--log", str(self.truth_path),
                "--status-interval", "1"]     # its simulated time, for the progress line
         if self.seed is not None:
@@ -145,7 +146,7 @@ class Px4HilSession:
         self._bridge_out = open(self.out_dir / "bridge.out", "w")
         env = dict(os.environ, PYTHONUNBUFFERED="1")
         # on the wall clock the bridge is the world's clock: under SCHED_FIFO where permitted
-        rt = not self.lockstep and rt_permitted()
+        rt = not lockstep and rt_permitted()
         self.bridge = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=self._bridge_out, text=True,
                                        env=env, cwd=REPO, preexec_fn=fifo_preexec(BRIDGE_RT_PRIORITY) if rt else None)
         line = self.bridge.stdout.readline()
@@ -201,15 +202,17 @@ class Px4HilSession:
         --measurement-noise``, started here, stopped by :meth:`stop`) that puts the noise on the
         HIGHRES_IMU, ATTITUDE and LOCAL_POSITION_NED PX4 sends. The relay, not the companion,
         because the flight stack flies what it reads and never simulates anything; PX4's sensors
-        and estimator then see only the sensor model, as on a real Pixhawk."""
-        if self.dds:
-            return self._dds_companion_link()
-        direct = f"udpin://0.0.0.0:{OFFBOARD_UDP_PORT}"
-        if self.noise_at != "controller" or self.relay is not None:
-            return direct if self.relay is None else self._relay_link
+        and estimator then see only the sensor model, as on a real Pixhawk. Over DDS: see
+        :meth:`_dds_companion_link`. Made once (its relay started once), then the same."""
+        if self._companion_link is None:
+            self._companion_link = self._dds_companion_link() if self.dds else self._mavlink_companion_link()
+        return self._companion_link
+
+    def _mavlink_companion_link(self) -> str:
         from .scenario import load_scenario
 
-        if not load_scenario(self.scenario).uses_noise:
+        direct = f"udpin://0.0.0.0:{OFFBOARD_UDP_PORT}"
+        if self.noise_at != "controller" or not load_scenario(self.scenario).uses_noise:
             return direct
         port = free_udp_port()
         cmd = [sys.executable, "-m", "sim_bridge.cli", "faultlink",
@@ -218,8 +221,7 @@ class Px4HilSession:
         if self.seed is not None:
             cmd += ["--noise-seed", str(self.seed)]
         self._start_relay(cmd)
-        self._relay_link = f"udpin://127.0.0.1:{port}"
-        return self._relay_link
+        return f"udpin://127.0.0.1:{port}"
 
     def _dds_companion_link(self) -> str:
         """Over DDS, a link file (configs/links/dds_sitl.yaml: PX4's 100 Hz streams and loop)
@@ -231,8 +233,6 @@ class Px4HilSession:
 
         from companion.config import load_yaml, resolve_config_path
 
-        if self.relay is not None or getattr(self, "_dds_link_file", None):
-            return str(self._dds_link_file)
         from .scenario import load_scenario
 
         side = f"mavlink=udpin://0.0.0.0:{OFFBOARD_UDP_PORT}"
@@ -249,10 +249,10 @@ class Px4HilSession:
             url = f"dds://0?namespace={DDS_RELAY_NAMESPACE}&{side}"
         data = load_yaml(resolve_config_path(DDS_LINK_FILE, "links"))
         data["link"]["url"] = url
-        self._dds_link_file = self.out_dir / "companion_link.yaml"
-        self._dds_link_file.write_text(f"# written by sim-bridge px4-session from configs/links/{DDS_LINK_FILE}.yaml\n"
-                                       + yaml.safe_dump(data, sort_keys=False))
-        return str(self._dds_link_file)
+        path = self.out_dir / "companion_link.yaml"
+        path.write_text(f"# written by sim-bridge px4-session from configs/links/{DDS_LINK_FILE}.yaml\n"
+                        + yaml.safe_dump(data, sort_keys=False))
+        return str(path)
 
     def _start_relay(self, cmd: list[str]) -> dict:
         self._relay_out = open(self.out_dir / "relay.out", "w")
