@@ -189,13 +189,39 @@ def test_external_in_air_and_moving_sideways_is_off_the_ground(params):
             c = NdiFtsmc(params, "default")
             c.reset(_meas(pos=(0.0, 0.0, 0.0)))
             c.set_landed(True)
-            assert c.update(_meas(0.004, pos=(0.0, 0.0, 0.0), vel=vel), ref).signals["landed"] == 1.0
+            assert c.update(_meas(0.004, pos=(0.0, 0.0, 0.0)), ref).signals["landed"] == 1.0
             c.set_landed(False)
             flags = [c.update(_meas(0.004 * (k + 2), pos=(0.0, 0.0, 0.0), vel=vel), ref).signals["landed"]
                      for k in range(50)]
             assert flags.count(1.0) == n_landed, (vel, flags)
             if n_landed == 0:   # latched: stopping again does not put it back on the ground
                 assert c.update(_meas(0.3, pos=(0.0, 0.0, 0.0)), ref).signals["landed"] == 0.0
+
+
+def test_external_in_air_with_the_estimators_ground_velocity_is_still_held(params):
+    """PX4 SIH's EKF2 shows 0.1-0.33 m/s sideways and up to 0.25 m/s up while the vehicle
+    stands on the ground. That velocity, unchanged after PX4's "in air", is the estimator's
+    error, not a drift or a climb: the ground's rules hold (it released the vehicle on its legs,
+    the attitude reference stepped to 12 deg and the observer tripped, 3 of 8 SIH take-offs);
+    a change of velocity beyond LIFTOFF_DRIFT_M_S from it ends them at once."""
+    ref = TrajectoryPoint(0.0, (0.0, 0.0, -1.0))
+    bias = (0.05, 0.3, -0.25)
+    c = NdiFtsmc(params, "default")
+    c.reset(_meas(pos=(0.0, 0.0, 0.0)))
+    c.set_landed(True)
+    t = 0.0
+    for _ in range(250):      # 1 s on the ground: the mean settles on the bias
+        t += 0.004
+        assert c.update(_meas(t, pos=(0.0, 0.0, 0.0), vel=bias), ref).signals["landed"] == 1.0
+    c.set_landed(False)
+    flags = []
+    for _ in range(50):
+        t += 0.004
+        flags.append(c.update(_meas(t, pos=(0.0, 0.0, 0.0), vel=bias), ref).signals["landed"])
+    assert flags.count(1.0) == 50, flags
+    moved = (bias[0], bias[1] + 0.15, bias[2])
+    t += 0.004
+    assert c.update(_meas(t, pos=(0.0, 0.0, 0.0), vel=moved), ref).signals["landed"] == 0.0
 
 
 def test_position_filter_cuts_position_noise(params):

@@ -328,7 +328,10 @@ def test_the_default_configuration_flies_px4_sih_takes_off_tracks_and_lands(px4_
     # tilt_max_takeoff_deg 12, PX4's MPC_TILTMAX_LND) plus the attitude loop's overshoot of it
     # (3-4 deg, docs/companion.md): 16 deg, from that physics. Measured 2026-12-23 (the flights
     # of the yaw figures above): rates 3.9-8.8 deg (UDP, 6 flights) and 5.4-10.8 (serial, 5),
-    # attitude 5.0-12.0 (5).
+    # attitude 5.0-12.0 (5); 2026-12-24, rates over UDP, 16 flights (two at a time, each in its
+    # own network namespace): 3.9-10.7 deg, the five above 9.9 those whose EKF2 showed 0.3 m/s
+    # sideways on the ground (before the lift-off rules measured from that velocity, 3 of 8 such
+    # take-offs tripped the observer instead: ndi_ftsmc_kernels._land_detect).
     assert figs["bank_peak_2s_deg"] < 16.0, figs
     # Yaw. PX4 SIH's EKF2 moves its heading estimate, which the companion flies, while the
     # vehicle does not turn: by 2-13 deg over a flight, at up to ~10 deg/s (2026-12-23), and in

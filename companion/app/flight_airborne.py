@@ -104,8 +104,14 @@ class AirbornePhases:
             return
         touchdown = self.phase == "LAND" and (self._z_filtered > self._z_ground - 0.5
                                               or self._stalled_on_ground(meas, ref))
+        healthy = observer_healthy(out)
+        if self._healthy and not healthy:
+            self.event("observer", f"observer unhealthy: {self._observer_reason()}")
+        self._healthy = healthy
         bad = self.safety.check_output(out, meas.t_s, check_observer=not touchdown)
         if bad:
+            if bad.startswith("observer"):
+                bad = f"{bad}: {self._observer_reason()}"
             self._safe_action(bad)
             return
         self._send(out.setpoint, tb_ms)
@@ -117,12 +123,15 @@ class AirbornePhases:
         st.latency_us.append((sent - self._pending_att_local) * 1e6)
         self._last_ref, self._last_out = ref, out
         self._track_err_m = math.dist(ref.pos_ned_m, meas.pos_ned_m)
-        self._healthy = observer_healthy(out)
         self._log_row(meas, ref, out, out.setpoint, now, age, sent=True, cycle_us=(sent - now) * 1e6,
                       latency_us=(sent - self._pending_att_local) * 1e6)
         self._mission_cycle(meas, ref)             # --mission: MISSION_CURRENT / ITEM_REACHED (flight_mission.py)
         if self.phase == "LAND":
             self._check_landed(meas)
+
+    def _observer_reason(self) -> str:
+        """The observer's health monitor's reason for its trip, "" if it has none."""
+        return str(getattr(getattr(self.controller, "observer", None), "reason", "") or "no reason given")
 
     def _check_heading_reset(self, prev: Measurement, meas: Measurement, dt: float) -> None:
         """An estimator heading reset: the measured yaw steps by more than HEADING_RESET_DEG

@@ -73,6 +73,10 @@ LIFTOFF_CLEARANCE_M = 0.05
 #: horizontal speed [m/s] (|v_n| or |v_e|) at which a vehicle still "on the ground" by the
 #: other rules is taken as airborne: the ground no longer holds it, the wind is moving it
 LIFTOFF_DRIFT_M_S = 0.1
+#: time constant [s] of the mean of the measured velocity while an external detector says
+#: "landed": the estimator's velocity error on the ground (the ground holds the vehicle), which
+#: the lift-off rules take off what they measure after "in air"
+LANDED_VEL_TAU_S = 0.2
 
 SIGNAL_NAMES = (
     "s_x", "s_y", "s_z", "s_phi", "s_theta", "s_psi",
@@ -108,7 +112,8 @@ S_POS, S_VEL, S_EUL_M, S_GYRO = 53, 56, 59, 62
 S_REF_P, S_REF_V, S_REF_A, S_REF_YAW, S_REF_YAW_RATE = 65, 68, 71, 74, 75
 S_N_SAFE = 76         # safe setpoints since the reset
 S_OVERRIDE = 77       # an external land detector's verdict: −1 none, 0 in air, 1 landed (kept by _reset)
-N_STATE = 78
+S_VL, S_VL_OK = 78, 81  # the mean measured velocity while landed (3; LANDED_VEL_TAU_S), 1.0 once there is one
+N_STATE = 82
 
 # --- slots of the parameters (buf[O_PAR:O_PAR + N_PAR]) -----------------------------------------
 (P_TILT_MAX, P_TAN_TILT, P_TILT_TAKEOFF, P_COS_TILT_FLOOR, P_T_MIN, P_T_MAX, P_A_MAX, P_NU_MAX,
@@ -240,7 +245,8 @@ def _land_detect(st, pz, vx, vy, vz, dt):
     With an external detector's verdict (S_OVERRIDE 0/1, set_landed): its "landed"; its "in
     air" comes a few mm above the ground, while a leg may still touch it and take the torque,
     so the ground's rules (level, observer held) hold until the vehicle has climbed
-    LIFTOFF_CLEARANCE_M since it was last landed, or is 0.5 m above where the controller was
+    LIFTOFF_CLEARANCE_M since it was last landed (climb and drift measured against the mean
+    velocity the estimator showed while landed, LANDED_VEL_TAU_S), or is 0.5 m above where the controller was
     reset (PX4 SIH's EKF has shown a vertical velocity of +0.1-0.2 m/s (down) for seconds after
     a landing while its height rose: the climb integral alone kept the ground's rules, level
     and no position control, 12 s into a flight), or moves sideways (|v_n| or |v_e| >
@@ -263,11 +269,28 @@ def _land_detect(st, pz, vx, vy, vz, dt):
         if override == 1.0:
             st[S_CSL] = 0.0
             st[S_CSL_OK] = 1.0
+            if st[S_VL_OK] == 0.0:
+                st[S_VL] = vx
+                st[S_VL + 1] = vy
+                st[S_VL + 2] = vz
+                st[S_VL_OK] = 1.0
+            else:
+                k = _pmin(1.0, dt / LANDED_VEL_TAU_S)
+                st[S_VL] += k * (vx - st[S_VL])
+                st[S_VL + 1] += k * (vy - st[S_VL + 1])
+                st[S_VL + 2] += k * (vz - st[S_VL + 2])
             return True
         if st[S_CSL_OK] != 0.0:
+            # Climb and drift are measured from the velocity the estimator showed while the ground
+            # held the vehicle: PX4 SIH's EKF2 shows 0.1-0.33 m/s of horizontal and up to 0.25 m/s
+            # of vertical velocity on the ground; taken at face value it released the vehicle at
+            # PX4's "in air" while still on its legs, the attitude reference stepped to the take-off
+            # tilt limit with the rate command saturated and the ground holding the vehicle, and the
+            # observer, integrating that torque, tripped on the gyro (3 of 8 SIH take-offs).
             c = st[S_CSL]
-            c -= vz * dt
-            if (c < LIFTOFF_CLEARANCE_M and abs(vx) <= LIFTOFF_DRIFT_M_S and abs(vy) <= LIFTOFF_DRIFT_M_S
+            c -= (vz - st[S_VL + 2]) * dt
+            if (c < LIFTOFF_CLEARANCE_M and abs(vx - st[S_VL]) <= LIFTOFF_DRIFT_M_S
+                    and abs(vy - st[S_VL + 1]) <= LIFTOFF_DRIFT_M_S
                     and not (st[S_Z_RESET_OK] != 0.0 and st[S_Z_RESET] - pz > 0.5)):
                 st[S_CSL] = c
                 return True
