@@ -55,6 +55,14 @@ def elapsed_s(t_s: float, t0_s: float) -> float:
     return round(d * 1e6) * 1e-6 if d == d and abs(d) < 1e9 else d
 
 
+def stamp_ms(t_vehicle_s: float) -> int:
+    """The time_boot_ms a setpoint carries for the instant it answers: rounded, because the
+    float of a whole ms (time_boot_ms · 1e-3) times 1000 truncates to the ms below for
+    thousands of values (1.001 s → 1000), and a lockstep bridge takes a setpoint stamped
+    before its latest instant as a repeat, without a step."""
+    return int(round(t_vehicle_s * 1000.0))
+
+
 @dataclass(frozen=True)
 class StateEstimate:
     """The controller's belief: the observer's attitude and body-rate estimate plus position."""

@@ -218,6 +218,11 @@ class Px4Sitl:
             return self.keep_logs / "px4.log"
         return self.dir / "px4.log"
 
+    def ulogs(self) -> list[Path]:
+        """PX4's ULog flight logs so far, oldest first (while it runs; ``keep_logs`` keeps them)."""
+        root = self.keep_logs if self.dir is None or not self.dir.is_dir() else self.dir / "rootfs"
+        return sorted(root.glob("log/*/*.ulg")) if root is not None else []
+
     def log_text(self) -> str:
         try:
             return self.log_path.read_text(errors="replace")

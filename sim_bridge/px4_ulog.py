@@ -171,6 +171,109 @@ def estimate_errors(ulog: Px4Ulog, truth_px4_frame, t0_s: float | None = None, t
     return out
 
 
+#: vehicle_status.nav_state of OFFBOARD (PX4's NAVIGATION_STATE_OFFBOARD)
+NAV_STATE_OFFBOARD = 14
+
+
+def _ulog_topics(paths, names: list[str]) -> dict[str, dict[str, np.ndarray]]:
+    """``names`` from the ULogs ``paths`` (instance 0), raw: PX4's fields as logged, time order."""
+    try:
+        from pyulog import ULog
+    except ImportError as exc:
+        raise UlogError(f"reading PX4's ULog needs pyulog ({exc})") from None
+    parts: dict[str, list[dict[str, np.ndarray]]] = {}
+    for path in paths:
+        try:
+            ulog = ULog(str(path), names)
+        except Exception as exc:    # pyulog raises bare exceptions on truncated or foreign files
+            raise UlogError(f"{path}: not a readable ULog ({type(exc).__name__}: {exc})") from None
+        for d in ulog.data_list:
+            if d.multi_id == 0:
+                parts.setdefault(d.name, []).append(d.data)
+    out = {}
+    for name, chunks in parts.items():
+        keys = set.intersection(*(set(c) for c in chunks))
+        merged = {k: np.concatenate([np.asarray(c[k]) for c in chunks]) for k in keys}
+        order = np.argsort(merged["timestamp"], kind="stable")
+        out[name] = {k: v[order] for k, v in merged.items()}
+    return out
+
+
+def _offboard(status: dict[str, np.ndarray] | None, t_us: np.ndarray) -> np.ndarray:
+    """Which of the instants ``t_us`` PX4 was in OFFBOARD at (its vehicle_status)."""
+    if status is None or not len(status["timestamp"]):
+        return np.zeros(len(t_us), dtype=bool)
+    i = np.searchsorted(status["timestamp"], t_us, side="right") - 1
+    nav = np.asarray(status["nav_state"])
+    return (i >= 0) & (nav[np.clip(i, 0, None)] == NAV_STATE_OFFBOARD)
+
+
+def _round_trip_stats(rt_ms: np.ndarray, how: str) -> dict:
+    if not len(rt_ms):
+        raise UlogError(f"no setpoint of the companion's found in PX4's log ({how})")
+    q = np.percentile(rt_ms, [50, 90, 99])
+
+    def us(v) -> float:     # PX4's clock is in µs: what is below is the float's noise
+        return round(float(v), 3)
+
+    return {"how": how, "samples": int(len(rt_ms)), "median_ms": us(q[0]), "p90_ms": us(q[1]),
+            "p99_ms": us(q[2]), "max_ms": us(rt_ms.max()), "min_ms": us(rt_ms.min())}
+
+
+def setpoint_round_trip(ulog_paths, output: str, signals: dict[str, np.ndarray] | None = None) -> dict:
+    """The loop's round trip as PX4 saw it: from the PX4 sample the companion answered to PX4's
+    receipt of the answer [ms] (median, p90, p99, max over the samples PX4 logged in OFFBOARD).
+
+    * ``thrust_torque`` (over uXRCE-DDS): the companion stamps its torque setpoint's
+      ``timestamp_sample`` with the vehicle_odometry sample it answers (companion.dds.link);
+      PX4's allocator, run by that setpoint, copies it into ``actuator_motors`` beside its own
+      time (``timestamp``): their difference.
+    * ``rates`` (over MAVLink): ``vehicle_rates_setpoint.timestamp`` is the instant PX4's
+      MAVLink receiver took the SET_ATTITUDE_TARGET; which ATTITUDE it answered is in the
+      companion's log (``signals``: ``t_s``, the answered sample's vehicle time, and ``sp_p``,
+      ``sp_q``, ``sp_r``), matched on the rates as float32 (MAVLink's); ATTITUDE's time_boot_ms
+      is PX4's vehicle_attitude timestamp cut to the ms, so this reads up to 1 ms long.
+
+    Other outputs: ValueError (their setpoints carry no sample time PX4 logs with a receipt)."""
+    paths = list(ulog_paths) if isinstance(ulog_paths, (list, tuple)) else [ulog_paths]
+    if output == "thrust_torque":
+        topics = _ulog_topics(paths, ["actuator_motors", "vehicle_status"])
+        m = topics.get("actuator_motors")
+        if m is None:
+            raise UlogError(f"{paths[0]}: PX4 logged no actuator_motors")
+        ts = m["timestamp"].astype(np.int64)
+        sample = m["timestamp_sample"].astype(np.int64)
+        keep = _offboard(topics.get("vehicle_status"), ts) & (sample > 0)
+        return _round_trip_stats((ts[keep] - sample[keep]) * 1e-3,
+                                 "actuator_motors timestamp - timestamp_sample, in OFFBOARD")
+    if output == "rates":
+        if signals is None:
+            raise ValueError("the rates round trip needs the companion's log (signals)")
+        topics = _ulog_topics(paths, ["vehicle_rates_setpoint", "vehicle_status"])
+        r = topics.get("vehicle_rates_setpoint")
+        if r is None:
+            raise UlogError(f"{paths[0]}: PX4 logged no vehicle_rates_setpoint")
+        sent: dict[tuple, list[float]] = {}      # the rates sent -> the answered samples' times [s]
+        for t, p, q, rr in zip(signals["t_s"], signals["sp_p"], signals["sp_q"], signals["sp_r"]):
+            if np.isfinite(p):
+                sent.setdefault((np.float32(p), np.float32(q), np.float32(rr)), []).append(float(t))
+        ts = r["timestamp"].astype(np.int64)
+        off = _offboard(topics.get("vehicle_status"), ts)
+        rt = []
+        for k in np.flatnonzero(off):
+            times = sent.get((np.float32(r["roll"][k]), np.float32(r["pitch"][k]), np.float32(r["yaw"][k])))
+            if not times:
+                continue
+            # the latest sample answered with these rates before PX4 took them (a hover's rates
+            # repeat); its time_boot_ms may lie up to 1 ms after PX4's receipt in µs
+            i = int(np.searchsorted(times, ts[k] * 1e-6 + 1e-3, side="right")) - 1
+            if i >= 0:
+                rt.append(ts[k] * 1e-3 - times[i] * 1e3)
+        return _round_trip_stats(np.asarray(rt), "vehicle_rates_setpoint timestamp - the answered ATTITUDE's "
+                                                 "time_boot_ms, matched on the rates, in OFFBOARD")
+    raise ValueError(f"no round trip from PX4's log for output {output!r} (thrust_torque or rates)")
+
+
 def plot_px4_against_truth(ulog: Px4Ulog, truth_px4_frame, path: str | Path, companion_cols: dict | None = None,
                            title: str = "") -> Path:
     """One figure on PX4's clock: position (truth, PX4's estimate, the companion's reference if

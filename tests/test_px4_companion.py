@@ -98,6 +98,28 @@ YAW_LOOP_RATE_1_S = {"rates": 5.0, "attitude": 2.8}
 TRACK_RMS_M, TRACK_MAX_M = 0.4, 0.65
 #: Bounds on the yaw error beyond EKF2's heading moves [deg]: (RMS, peak) per output mode.
 YAW_RES_BOUND_DEG = {"rates": (1.0, 3.0), "attitude": (0.3, 1.5)}
+# The loop's round trip as PX4 logs it (sim_bridge.px4_ulog.setpoint_round_trip: from the PX4
+# sample the companion answered to PX4's receipt of the answer). PX4 SIH's clock moves in steps
+# of its 4 ms simulation tick, so these are (nearly) whole ticks. Measured 2026-12-24, 4 flights
+# each (three of them two PX4s at a time, each in its own network namespace): MAVLink rates 0 ms
+# in all (median, p99; max 0-4 ms: the answer is taken within the tick of its sample); uXRCE-DDS
+# thrust_torque median 4-8 ms, p99 8 ms, max 8-16 ms, min 4 ms (never within the tick). With a third PX4
+# beside them on the 2 cores, DDS median 8, p99 67 ms. Bounds: MAVLink within one tick (median
+# and p99 < 4 ms); DDS median 4-12 ms (one to three ticks: a median beyond that is a loop behind
+# the vehicle, below one tick a sample time not the answered one's).
+ROUND_TRIP_MAVLINK_P99_MS = 4.0
+ROUND_TRIP_DDS_MEDIAN_MS = (4.0, 12.0)
+
+
+def _round_trip(px4, output: str, log_dir) -> dict:
+    from companion.app.signals import read_signals, signal_log_path
+    from sim_bridge.px4_ulog import setpoint_round_trip
+
+    sig = read_signals(signal_log_path(log_dir), phases=None) if output == "rates" else None
+    rt = setpoint_round_trip(px4.ulogs(), output, sig)
+    print(output, "round trip", json.dumps(rt), file=sys.stderr)
+    assert rt["samples"] >= 100, rt
+    return rt
 
 
 def yaw_error_beyond_estimator_move(log_dir, loop_rate_1_s: float, from_s: float = 2.0) -> dict[str, float]:
@@ -262,6 +284,9 @@ def test_dds_thrust_torque_takes_off_flies_lands_and_is_disarmed(xrce_agent, px4
     wait_for_px4(60.0)
     r, log_dir = _fly_dds(tmp_path, "thrust_torque", "--output", "thrust_torque", "--duration", "5")
     _dds_flight_checks(r, log_dir, "thrust_torque")
+    rt = _round_trip(px4_sih_fresh, "thrust_torque", log_dir)
+    lo, hi = ROUND_TRIP_DDS_MEDIAN_MS
+    assert lo <= rt["median_ms"] <= hi, rt
 
 
 @pytest.mark.px4_extra
@@ -349,6 +374,9 @@ def test_the_default_configuration_flies_px4_sih_takes_off_tracks_and_lands(px4_
     # bounds ~1.45x the largest (load moves it: PX4 SIH runs in real time). The outer loop
     # slowed on purpose (north/east k_p 1.0, k_i 0.3, K_f 1.2, a worktree): RMS 1.33 m, failed.
     assert figs["pos_rms_m"] < TRACK_RMS_M and figs["pos_max_m"] < TRACK_MAX_M, figs
+    if output == "rates":
+        rt = _round_trip(px4_sih_fresh, "rates", log_dir)
+        assert rt["median_ms"] < ROUND_TRIP_MAVLINK_P99_MS and rt["p99_ms"] < ROUND_TRIP_MAVLINK_P99_MS, rt
     print(output, json.dumps({k: round(v, 3) for k, v in figs.items()}),
           json.dumps({k: round(v, 3) for k, v in y.items()}), file=sys.stderr)
 

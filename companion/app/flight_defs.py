@@ -89,13 +89,6 @@ HEADING_RESET_DEG = 3.0
 #: touchdown (companion.estimation.position_filter; the NDI-FTSMC's own default)
 HEIGHT_FILTER_GAIN_1_S = 2.0
 
-def stamp_ms(t_vehicle_s: float) -> int:
-    """The time_boot_ms a setpoint carries for the instant it answers: rounded, because the
-    float of a whole ms (time_boot_ms · 1e-3) times 1000 truncates to the ms below for
-    thousands of values (1.001 s → 1000), and a lockstep bridge takes a setpoint stamped
-    before its latest instant as a repeat, without a step."""
-    return int(round(t_vehicle_s * 1000.0))
-
 class FlightRefused(Exception):
     """The vehicle cannot or will not fly this: exit 4 with the message."""
 

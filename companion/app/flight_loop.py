@@ -10,8 +10,8 @@ import math
 import time
 from typing import Any
 
-from ..messages import elapsed_s
-from .flight_defs import ANCHOR_HEIGHT_WINDOW_S, COMMANDING, FLYING, stamp_ms
+from ..messages import elapsed_s, stamp_ms
+from .flight_defs import ANCHOR_HEIGHT_WINDOW_S, COMMANDING, FLYING
 from .setpoints import send_setpoint, setpoint_fields
 
 

@@ -52,7 +52,7 @@ from pymavlink.dialects.v20 import common as mavlink2
 
 from ..frames import quat_to_euler
 from ..link import LinkStats
-from ..messages import DDS_ACTUATOR_OUTPUTS
+from ..messages import DDS_ACTUATOR_OUTPUTS, stamp_ms
 from ..px4_modes import nav_state_custom_mode
 from .px4_msgs import Px4MessageError, Px4MessageSet
 
@@ -214,6 +214,9 @@ class DdsLink:
         self._last_local_s = 0.0
         #: steps of PX4's DDS timestamps taken out (_vehicle_us)
         self.clock_jumps = 0
+        #: the newest odometry's (time_boot_ms as the flight stamps its answer, PX4's raw
+        #: timestamp_sample): a torque or motor setpoint that answers it carries that sample time
+        self._answered: tuple[int, int] = (-1, 0)
         self._readers: list = []
         self._writers: dict[str, object] = {}
         self._telemetry_handler = None
@@ -432,7 +435,9 @@ class DdsLink:
         if int(s.pose_frame) != FRAME_NED or int(s.velocity_frame) != FRAME_NED:
             self._reject("odometry_not_ned")
             return
-        t_ms = self._vehicle_us(int(s.timestamp_sample)) * 1e-3      # PX4's sample time [ms]
+        raw = int(s.timestamp_sample)
+        t_ms = self._vehicle_us(raw) * 1e-3      # PX4's sample time [ms]
+        self._answered = (stamp_ms(t_ms * 1e-3), raw)
         roll, pitch, yaw = quat_to_euler(s.q)
         p, q, r = s.angular_velocity
         att = self.mav.attitude_encode(0, roll, pitch, yaw, p, q, r)
@@ -508,17 +513,23 @@ class DdsLink:
             return
         torque, thrust = msg.controls[0:3], float(msg.controls[3])
         now = self._now_us()
+        # timestamp_sample: the PX4 sample this setpoint answers, in the clock PX4 sent it in (its
+        # bridge takes the same time offset off again), so PX4's allocator, which copies it into
+        # actuator_motors beside its own time of allocation, logs the whole round trip
+        # (px4_ulog.setpoint_round_trip); the time of writing where the flight answered another
+        answered_ms, raw = self._answered
+        sample = raw if int(msg.time_usec) // 1000 == answered_ms else now
         if self.actuator_output == "thrust_torque":
             self._offboard(thrust_and_torque=True)
             self._write("/fmu/in/vehicle_thrust_setpoint", "VehicleThrustSetpoint", timestamp=now,
-                        timestamp_sample=now, xyz=[0.0, 0.0, -thrust])
+                        timestamp_sample=sample, xyz=[0.0, 0.0, -thrust])
             self._write("/fmu/in/vehicle_torque_setpoint", "VehicleTorqueSetpoint", timestamp=now,
-                        timestamp_sample=now, xyz=self._scaling.px4_torque(torque))
+                        timestamp_sample=sample, xyz=self._scaling.px4_torque(torque))
             return
         self._offboard(direct_actuator=True)
         u = self._scaling.motors(thrust, torque)
         control = [float(v) for v in u] + [math.nan] * (12 - len(u))
-        self._write("/fmu/in/actuator_motors", "ActuatorMotors", timestamp=now, timestamp_sample=now,
+        self._write("/fmu/in/actuator_motors", "ActuatorMotors", timestamp=now, timestamp_sample=sample,
                     control=control)
 
     def _vehicle_command(self, msg) -> bool:
