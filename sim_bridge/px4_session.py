@@ -459,8 +459,8 @@ def fly_px4_modes(takeoff_alt_m: float = 2.5, hold_s: float = 10.0, timeout_s: f
 def frame_offset(truth, t_s: np.ndarray, px4_pos_ned: np.ndarray) -> dict:
     """Truth position minus PX4's local position at the same vehicle times (``t_s``, PX4's clock
     = the truth's in lockstep), over the samples where the truth says the vehicle stands on the
-    ground before it next lifts off: the bridge-frame position of PX4's local origin. Raises
-    SessionError if there are too few."""
+    ground before it next lifts off (a NaN position is left out): the bridge-frame position of
+    PX4's local origin. Raises SessionError if there are too few."""
     tt = np.asarray(truth["t"], dtype=float)
     ground = np.asarray(truth["on_ground"], dtype=float).reshape(-1) > 0.5
     t_s = np.asarray(t_s, dtype=float)
@@ -864,7 +864,12 @@ def report_px4_estimate(out_dir: Path, plots: bool = True, out=None,
     try:
         ulog = read_px4_ulog(ulogs)
         truth = FlightLog.load(truth_path)
-        align = frame_offset(truth, ulog.t("vehicle_local_position"), ulog.position_ned_m())
+        # PX4's valid estimate only: from its boot the ULog has the EKF running in before it
+        # calls its position valid (truth minus PX4 z -1.5 to -1.9 m in the first second of a
+        # fresh-clone CI's Case C cell, against -0.98 to -1.04 m after); with it the offset's z
+        # was 0.1 m off, which the check of PX4's estimate took for PX4's error (z RMS 0.084 m
+        # against its 0.012 m bound; 0.008 m without)
+        align = frame_offset(truth, ulog.t("vehicle_local_position"), ulog.position_ned_m(valid_only=True))
         aligned = FlightLog.load(truth_in_px4_frame(truth_path, align["offset_ned_m"],
                                                     out_dir / "bridge_truth_px4_frame_ulog.npz"))
         res = {"ulogs": [str(u.relative_to(out_dir)) for u in ulogs], "frame_alignment": align,

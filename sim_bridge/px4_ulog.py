@@ -25,7 +25,7 @@ from companion.frames import quat_to_euler
 
 #: topic -> the fields read (all in the PX4 v1.15 message definitions)
 TOPICS: dict[str, tuple[str, ...]] = {
-    "vehicle_local_position": ("x", "y", "z", "vx", "vy", "vz"),
+    "vehicle_local_position": ("x", "y", "z", "vx", "vy", "vz", "xy_valid", "z_valid"),
     "vehicle_attitude": ("q[0]", "q[1]", "q[2]", "q[3]"),
     "vehicle_angular_velocity": ("xyz[0]", "xyz[1]", "xyz[2]"),
     "actuator_motors": ("control[0]", "control[1]", "control[2]", "control[3]"),
@@ -61,8 +61,16 @@ class Px4Ulog:
         """The median spacing of the topic's samples: its logging period."""
         return float(np.median(np.diff(self.t(name))))
 
-    def position_ned_m(self) -> np.ndarray:
-        return self.stack("vehicle_local_position", ("x", "y", "z"))
+    def position_ned_m(self, valid_only: bool = False) -> np.ndarray:
+        """PX4's local position; ``valid_only``: NaN where PX4 did not call it valid (xy_valid,
+        z_valid: before its EKF has aligned, the estimate still runs in from where it started)."""
+        p = self.stack("vehicle_local_position", ("x", "y", "z"))
+        if valid_only:
+            lp = self.topics["vehicle_local_position"]
+            if "xy_valid" in lp and "z_valid" in lp:
+                p = p.copy()
+                p[(lp["xy_valid"] < 0.5) | (lp["z_valid"] < 0.5)] = np.nan
+        return p
 
     def euler_rad(self) -> np.ndarray:
         """Roll, pitch, yaw of PX4's attitude estimate (ZYX, FRD body in NED)."""

@@ -458,6 +458,12 @@ def kill_in_flight(px4_sih, link: str, output: tuple[str, ...], tmp_path,
                 assert line, "the companion ended before flying"
                 if b"TAKEOFF -> FLY" in line or b"flight: flying" in line:
                     break
+            # What the GCS link queued while the companion started (seconds of 250 Hz ATTITUDE)
+            # goes: counted from the oldest of it, the 4 s below ended 0.5 s into the take-off
+            # (a fresh-clone CI run, 2026-12-24: the start took 3.5 s under load) and the kill
+            # left PX4 to catch a vehicle just off the ground, which it flipped.
+            while gcs.recv_nowait() is not None:
+                pass
             t_fly = None
             while True:
                 m = await gcs.recv(10)

@@ -39,8 +39,14 @@ DURATION_S = 10.0
 # A fresh-clone CI run (the rest of the suite beside it, 2026-12-24 06:00) gave x 0.19: the
 # companion's error grows with the machine's load (its wall-clock loop), stock PX4's does not;
 # the bound is the issue's own target, 1/3 (7 runs: x 0.060-0.19, y 0.071-0.160).
+# The companion's z moves with the load the same way: 2026-12-24, two runs of this module at once
+# (each in its own network namespace) 4.6e-4 and 6.8e-4, and 7.9e-4 in a fresh-clone CI run,
+# over the 0.9-4.6e-4 of the 6 runs above, with the same take-off (lift-off 1.03-1.21 s, peak
+# tilt 6.7-15.7 deg in the 5-seed Case C cells before and after that day's lift-off change):
+# bound 1.5x the largest, 1.2e-3 (without the position filter the paper's height noise alone is
+# ~2e-2).
 RATIO_MAX = {"x": 1 / 3, "y": 1 / 3}
-COMPANION_Z_MSE_MAX = 7e-4
+COMPANION_Z_MSE_MAX = 1.2e-3
 # thrust_torque over DDS, the same cell: 4 runs of this module (2026-12-24 11:25-11:45 UTC, load
 # average 1-2, a second PX4 session beside it in another network namespace in 3 of them): true
 # MSE x 2.09-2.43e-2, y 1.57-3.26e-3, z 1.60-8.27e-4 m^2; ratio to stock PX4 x 0.143-0.288 (mean
@@ -116,6 +122,11 @@ def test_the_torque_loop_over_dds_flies_case_c_through_px4s_allocator(matrix):
 # Broken on purpose (noise_at="px4-imu", the noise in PX4's IMU as before issue 22): heading 8.6
 # deg RMS, position 1.09, 1.66, 0.028 m, the companion's rates minus the truth 0.007-0.011: all
 # three checks fail. Margins: heading 1.45x the largest seen, position 2x (x, y) and 3x (z).
+# 2026-12-24: the ULog's frame alignment had taken PX4's position from its boot, before its EKF
+# called it valid (truth minus PX4 z -1.5 to -1.9 m in the first second, -0.98 to -1.04 m after),
+# and 3 of 13 Case C cells (rates and stock PX4's) read z RMS 0.084-0.093 m, failing in a
+# fresh-clone CI run; on PX4's valid estimate only (Px4Ulog.position_ned_m(valid_only=True)) the
+# 13 read z 0.0030-0.0082, x 0.012-0.019, y 0.009-0.014 m, so stock PX4's cell is held to them too.
 HEADING_RMS_MAX_DEG = 3.0
 POSITION_RMS_MAX_M = {"x": 0.04, "y": 0.04, "z": 0.012}
 # the scenario's 0.02 plus what PX4's HIGHRES_IMU carries (the Pixhawk 6X gyro, 3e-7) and the
@@ -126,10 +137,7 @@ RATE_VAR_RTOL = 0.12
 def test_px4s_own_estimate_stays_on_the_truth_in_every_cell(matrix):
     for c in matrix["cells"]:
         assert c["px4_heading_rms_deg"] is not None and c["px4_heading_rms_deg"] < HEADING_RMS_MAX_DEG, c
-        # the position bounds were measured on the companion's flights; stock PX4's Case C cell
-        # exceeded them once in the fresh-clone run (value not recorded): not asserted there yet
-        if c["flight"] == "rates":
-            assert all(c["px4_position_rms_m"][a] < POSITION_RMS_MAX_M[a] for a in "xyz"), c
+        assert all(c["px4_position_rms_m"][a] < POSITION_RMS_MAX_M[a] for a in "xyz"), c
         print(f"\n{c['flight']}: PX4's position RMS {c['px4_position_rms_m']} m, heading {c['px4_heading_rms_deg']:.2f} deg")
 
 
