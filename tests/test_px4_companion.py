@@ -116,7 +116,8 @@ def _round_trip(px4, output: str, log_dir) -> dict:
     from sim_bridge.px4_ulog import setpoint_round_trip
 
     sig = read_signals(signal_log_path(log_dir), phases=None) if output == "rates" else None
-    rt = setpoint_round_trip(px4.ulogs(), output, sig)
+    # the newest ULog: PX4 opens one per arming after its first disarm (the first runs from boot)
+    rt = setpoint_round_trip(px4.ulogs()[-1:], output, sig)
     print(output, "round trip", json.dumps(rt), file=sys.stderr)
     assert rt["samples"] >= 100, rt
     return rt
@@ -309,7 +310,11 @@ def test_dds_companion_killed_in_flight_px4_takes_its_offboard_loss_action(xrce_
 def test_dds_motors_takes_off_flies_lands_and_is_disarmed(xrce_agent, px4_sih_fresh, tmp_path):
     """The same with companion.mixer's motor commands on actuator_motors (PX4's allocator
     bypassed). Opt-in (PX4_EXTRA=1): its PX4 start and flight, 67 s, do not fit the suite's 15
-    minutes; passed in the 2 fresh-clone CI runs of 2026-12-24 that had it."""
+    minutes; passed in the 2 fresh-clone CI runs of 2026-12-24 that had it. As the second flight
+    on a PX4 it saves the start, and flew in 6 of 6 after a thrust_torque flight (2026-12-24), but
+    a thrust_torque flight after a MAVLink rates flight on the same PX4 never finished its take-off
+    (PX4 auto-disarmed it 17 s in: EKF2's degradation over a PX4's flights, above), and a second
+    flight sees no change to OFFBOARD (PX4 stays in it, disarmed): not done so."""
     from sim_bridge.xrce_agent import wait_for_px4
 
     wait_for_px4(60.0)
