@@ -49,7 +49,7 @@ from ..messages import OutputMode
 from ..mixer import ROTOR_SPIN, Mixer, motor_commands
 from ..mixer import pmax as _pmax
 from ..mixer import pmin as _pmin
-from ..estimation.position_filter import position_filter_step
+from ..estimation.position_filter import lowpass3_step, position_filter_step
 from ..frames import euler_to_quat as _euler_to_quat
 from ..vehicle import VehicleParams
 from . import px4_loops as L
@@ -269,16 +269,7 @@ def _land_detect(st, pz, vx, vy, vz, dt):
         if override == 1.0:
             st[S_CSL] = 0.0
             st[S_CSL_OK] = 1.0
-            if st[S_VL_OK] == 0.0:
-                st[S_VL] = vx
-                st[S_VL + 1] = vy
-                st[S_VL + 2] = vz
-                st[S_VL_OK] = 1.0
-            else:
-                k = _pmin(1.0, dt / LANDED_VEL_TAU_S)
-                st[S_VL] += k * (vx - st[S_VL])
-                st[S_VL + 1] += k * (vy - st[S_VL + 1])
-                st[S_VL + 2] += k * (vz - st[S_VL + 2])
+            lowpass3_step(st, S_VL, S_VL_OK, _pmin(1.0, dt / LANDED_VEL_TAU_S), vx, vy, vz)
             return True
         if st[S_CSL_OK] != 0.0:
             # Climb and drift are measured from the velocity the estimator showed while the ground

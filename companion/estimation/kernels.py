@@ -31,6 +31,7 @@ import numpy as np
 from numba import prange
 
 from .. import jit
+from .position_filter import lowpass3_step
 
 # Slots of the state (the first slice of a row).
 S_ANG = 0          # Θ̂ (3)
@@ -391,15 +392,7 @@ def _step(buf, meta, healthy, landed, dt, y0, y1, y2, has_gyro, gx, gy, gz, t0, 
     k = 1.0 - math.exp(-2.0 * math.pi * par[P_FBCUT] * dt)
     if has_gyro:
         wg = par[P_FBGW]
-        if st[S_GYROLP_OK] == 0.0:
-            st[S_GYROLP] = gx
-            st[S_GYROLP + 1] = gy
-            st[S_GYROLP + 2] = gz
-            st[S_GYROLP_OK] = 1.0
-        else:
-            st[S_GYROLP] += k * (gx - st[S_GYROLP])
-            st[S_GYROLP + 1] += k * (gy - st[S_GYROLP + 1])
-            st[S_GYROLP + 2] += k * (gz - st[S_GYROLP + 2])
+        lowpass3_step(st, S_GYROLP, S_GYROLP_OK, k, gx, gy, gz)
         r0 = wg * gx + (1.0 - wg) * d0
         r1 = wg * gy + (1.0 - wg) * d1
         r2 = wg * gz + (1.0 - wg) * d2

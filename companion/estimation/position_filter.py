@@ -39,6 +39,22 @@ def position_filter_step(st, i_p, i_ok, gain, pos, i_pos, vel, i_vel, dt):
             st[i_p + i] += v + k * (pos[i_pos + i] - st[i_p + i] - v)
 
 
+@jit.njit_cached("void(float64[::1], int64, int64, float64, float64, float64, float64)", inline="always")
+def lowpass3_step(st, i, i_ok, k, x, y, z):
+    """A first-order low-pass of a 3-vector in place: ``st[i:i+3]`` moves by ``k`` (0..1) of the
+    way to (``x``, ``y``, ``z``); the first sample (``st[i_ok]`` 0.0) starts it there. The
+    observer's low-passed gyro and the NDI-FTSMC's velocity while landed run it."""
+    if st[i_ok] == 0.0:
+        st[i] = x
+        st[i + 1] = y
+        st[i + 2] = z
+        st[i_ok] = 1.0
+    else:
+        st[i] += k * (x - st[i])
+        st[i + 1] += k * (y - st[i + 1])
+        st[i + 2] += k * (z - st[i + 2])
+
+
 class PositionFilter:
     def __init__(self, gain_1_s: float):
         if not gain_1_s >= 0.0:
