@@ -100,10 +100,10 @@ TRACK_RMS_M, TRACK_MAX_M = 0.4, 0.65
 YAW_RES_BOUND_DEG = {"rates": (1.0, 3.0), "attitude": (0.3, 1.5)}
 # The loop's round trip as PX4 logs it (sim_bridge.px4_ulog.setpoint_round_trip: from the PX4
 # sample the companion answered to PX4's receipt of the answer). PX4 SIH's clock moves in steps
-# of its 4 ms simulation tick, so these are (nearly) whole ticks. Measured 2026-12-24, 4 flights
+# of its 4 ms simulation tick, so these are (nearly) whole ticks. Measured 2026-12-24, 5 flights
 # each (three of them two PX4s at a time, each in its own network namespace): MAVLink rates 0 ms
 # in all (median, p99; max 0-4 ms: the answer is taken within the tick of its sample); uXRCE-DDS
-# thrust_torque median 4-8 ms, p99 8 ms, max 8-16 ms, min 4 ms (never within the tick). With a third PX4
+# thrust_torque median 4-8 ms, p99 8-12 ms, max 8-16 ms, min 4 ms (never within the tick). With a third PX4
 # beside them on the 2 cores, DDS median 8, p99 67 ms. Bounds: MAVLink within one tick (median
 # and p99 < 4 ms); DDS median 4-12 ms (one to three ticks: a median beyond that is a loop behind
 # the vehicle, below one tick a sample time not the answered one's).
@@ -206,12 +206,12 @@ def test_actuators_are_refused_by_px4_1_15_before_anything_flies(px4_sih, tmp_pa
 # started (nothing has flown on it), which saves a PX4 start. rates and attitude over DDS are
 # PX4's own inner loops behind the same link (flown by hand, docs); the suite flies what only
 # DDS carries.
-@pytest.fixture
+@pytest.fixture(scope="class")
 def xrce_agent(tmp_path_factory):
     """eProsima's Micro XRCE-DDS Agent on PX4 SITL's UDP 8888 (sim_bridge.xrce_agent); PX4's
-    bridge connects to it by itself, retrying. Per test: the MAVLink flights after these fly a
-    PX4 whose bridge has no agent to publish to, as before the DDS tests (with the agent left
-    running, the next MAVLink flight's observer tripped once in CI)."""
+    bridge connects to it by itself, retrying. One for the DDS tests (TestOverDds): PX4's bridge
+    took 9 s to join an agent started again (7 s the first time); stopped after them, so the
+    MAVLink flights after these fly a PX4 whose bridge has no agent to publish to, as before."""
     from sim_bridge.xrce_agent import XrceAgent, skip_reason
 
     why = skip_reason()
@@ -237,23 +237,6 @@ def _fly_dds(tmp_path, name: str, *extra: str, timeout_s: float = 180.0):
     return r, log_dir
 
 
-def test_dds_a_message_set_that_is_not_px4s_is_refused_naming_the_topic(px4_on_dds, tmp_path):
-    """One field added to VehicleCommand in the companion's copy of PX4's messages: PX4's own
-    hash of /fmu/in/vehicle_command (MessageFormatResponse) differs, and the link refuses before
-    anything is sent (exit 4), naming the topic and the folder."""
-    from companion.dds.px4_msgs import BUNDLED_DIR
-
-    msgs = tmp_path / "px4_msgs"
-    shutil.copytree(BUNDLED_DIR, msgs)
-    f = msgs / "msg" / "VehicleCommand.msg"
-    f.write_text(f.read_text() + "\nuint8 one_more_field\n")
-    r, log_dir = _fly_dds(tmp_path, "refused", "--link", f"dds://0?px4_msgs={msgs}&mavlink=udpin://0.0.0.0:14540", "--output", "rates",
-                      "--duration", "5", timeout_s=90)
-    assert r.returncode == 4, r.stdout[-2000:] + r.stderr[-2000:]
-    assert "/fmu/in/vehicle_command: message hash ours" in r.stdout + r.stderr
-    assert "/fmu/out/vehicle_odometry" not in (r.stdout + r.stderr).split("differ from the companion's")[-1]
-
-
 def _dds_flight_checks(r, log_dir, output: str) -> dict:
     out = r.stdout[-3000:] + r.stderr[-3000:]
     assert r.returncode == 0, out
@@ -277,49 +260,70 @@ def _dds_flight_checks(r, log_dir, output: str) -> dict:
     return s
 
 
-def test_dds_thrust_torque_takes_off_flies_lands_and_is_disarmed(xrce_agent, px4_sih_fresh, tmp_path):
-    """The paper's torque-level loop on real PX4: the NDI-FTSMC's torques through PX4's own
-    allocator (vehicle_thrust_setpoint + vehicle_torque_setpoint), take-off to PX4's disarm."""
-    from sim_bridge.xrce_agent import wait_for_px4
 
-    wait_for_px4(60.0)
-    r, log_dir = _fly_dds(tmp_path, "thrust_torque", "--output", "thrust_torque", "--duration", "5")
-    _dds_flight_checks(r, log_dir, "thrust_torque")
-    rt = _round_trip(px4_sih_fresh, "thrust_torque", log_dir)
-    lo, hi = ROUND_TRIP_DDS_MEDIAN_MS
-    assert lo <= rt["median_ms"] <= hi, rt
+class TestOverDds:
+    """The DDS tests, sharing one agent (xrce_agent)."""
 
+    def test_dds_a_message_set_that_is_not_px4s_is_refused_naming_the_topic(self, px4_on_dds, tmp_path):
+        """One field added to VehicleCommand in the companion's copy of PX4's messages: PX4's own
+        hash of /fmu/in/vehicle_command (MessageFormatResponse) differs, and the link refuses before
+        anything is sent (exit 4), naming the topic and the folder."""
+        from companion.dds.px4_msgs import BUNDLED_DIR
 
-@pytest.mark.px4_extra
-def test_dds_companion_killed_in_flight_px4_takes_its_offboard_loss_action(xrce_agent, px4_sih, tmp_path):
-    """Issue 26, item 2: the offboard failsafe over DDS (kill_in_flight: the thrust_torque
-    stream stops, PX4 leaves OFFBOARD for Position), on the PX4 of the DDS flight above (a
-    failsafe check, not tracking). Opt-in (PX4_EXTRA=1): the suite's 15 minutes. Measured once
-    (2026-12-24): 2.76 s from the last ATTITUDE before the kill to the first heartbeat out of
-    OFFBOARD, against 1.02-1.12 s over MAVLink on the same PX4; why PX4 holds the DDS stream
-    1.7 s longer is not found (the setpoints carry the agent's clock, which PX4's bridge
-    converts and clamps to its own; stamped 0 instead, for PX4 to stamp them on receipt, the
-    flight before this one broke off). So only the physics' lower bound is asserted here."""
-    from sim_bridge.xrce_agent import wait_for_px4
-
-    wait_for_px4(60.0)
-    kill_in_flight(px4_sih, "dds_sitl", ("--output", "thrust_torque"), tmp_path, loss_s=(0.9, None))
+        msgs = tmp_path / "px4_msgs"
+        shutil.copytree(BUNDLED_DIR, msgs)
+        f = msgs / "msg" / "VehicleCommand.msg"
+        f.write_text(f.read_text() + "\nuint8 one_more_field\n")
+        r, log_dir = _fly_dds(tmp_path, "refused", "--link", f"dds://0?px4_msgs={msgs}&mavlink=udpin://0.0.0.0:14540", "--output", "rates",
+                          "--duration", "5", timeout_s=90)
+        assert r.returncode == 4, r.stdout[-2000:] + r.stderr[-2000:]
+        assert "/fmu/in/vehicle_command: message hash ours" in r.stdout + r.stderr
+        assert "/fmu/out/vehicle_odometry" not in (r.stdout + r.stderr).split("differ from the companion's")[-1]
 
 
-@pytest.mark.px4_extra
-def test_dds_motors_takes_off_flies_lands_and_is_disarmed(xrce_agent, px4_sih_fresh, tmp_path):
-    """The same with companion.mixer's motor commands on actuator_motors (PX4's allocator
-    bypassed). Opt-in (PX4_EXTRA=1): its PX4 start and flight, 67 s, do not fit the suite's 15
-    minutes; passed in the 2 fresh-clone CI runs of 2026-12-24 that had it. As the second flight
-    on a PX4 it saves the start, and flew in 6 of 6 after a thrust_torque flight (2026-12-24), but
-    a thrust_torque flight after a MAVLink rates flight on the same PX4 never finished its take-off
-    (PX4 auto-disarmed it 17 s in: EKF2's degradation over a PX4's flights, above), and a second
-    flight sees no change to OFFBOARD (PX4 stays in it, disarmed): not done so."""
-    from sim_bridge.xrce_agent import wait_for_px4
+    def test_dds_thrust_torque_takes_off_flies_lands_and_is_disarmed(self, xrce_agent, px4_sih_fresh, tmp_path):
+        """The paper's torque-level loop on real PX4: the NDI-FTSMC's torques through PX4's own
+        allocator (vehicle_thrust_setpoint + vehicle_torque_setpoint), take-off to PX4's disarm."""
+        from sim_bridge.xrce_agent import wait_for_px4
 
-    wait_for_px4(60.0)
-    r, log_dir = _fly_dds(tmp_path, "motors", "--output", "motors", "--duration", "5")
-    _dds_flight_checks(r, log_dir, "motors")
+        wait_for_px4(60.0)
+        r, log_dir = _fly_dds(tmp_path, "thrust_torque", "--output", "thrust_torque", "--duration", "5")
+        _dds_flight_checks(r, log_dir, "thrust_torque")
+        rt = _round_trip(px4_sih_fresh, "thrust_torque", log_dir)
+        lo, hi = ROUND_TRIP_DDS_MEDIAN_MS
+        assert lo <= rt["median_ms"] <= hi, rt
+
+
+    @pytest.mark.px4_extra
+    def test_dds_companion_killed_in_flight_px4_takes_its_offboard_loss_action(self, xrce_agent, px4_sih, tmp_path):
+        """Issue 26, item 2: the offboard failsafe over DDS (kill_in_flight: the thrust_torque
+        stream stops, PX4 leaves OFFBOARD for Position), on the PX4 of the DDS flight above (a
+        failsafe check, not tracking). Opt-in (PX4_EXTRA=1): the suite's 15 minutes. Measured once
+        (2026-12-24): 2.76 s from the last ATTITUDE before the kill to the first heartbeat out of
+        OFFBOARD, against 1.02-1.12 s over MAVLink on the same PX4; why PX4 holds the DDS stream
+        1.7 s longer is not found (the setpoints carry the agent's clock, which PX4's bridge
+        converts and clamps to its own; stamped 0 instead, for PX4 to stamp them on receipt, the
+        flight before this one broke off). So only the physics' lower bound is asserted here."""
+        from sim_bridge.xrce_agent import wait_for_px4
+
+        wait_for_px4(60.0)
+        kill_in_flight(px4_sih, "dds_sitl", ("--output", "thrust_torque"), tmp_path, loss_s=(0.9, None))
+
+
+    @pytest.mark.px4_extra
+    def test_dds_motors_takes_off_flies_lands_and_is_disarmed(self, xrce_agent, px4_sih_fresh, tmp_path):
+        """The same with companion.mixer's motor commands on actuator_motors (PX4's allocator
+        bypassed). Opt-in (PX4_EXTRA=1): its PX4 start and flight, 67 s, do not fit the suite's 15
+        minutes; passed in the 2 fresh-clone CI runs of 2026-12-24 that had it. As the second flight
+        on a PX4 it saves the start, and flew in 6 of 6 after a thrust_torque flight (2026-12-24), but
+        a thrust_torque flight after a MAVLink rates flight on the same PX4 never finished its take-off
+        (PX4 auto-disarmed it 17 s in: EKF2's degradation over a PX4's flights, above), and a second
+        flight sees no change to OFFBOARD (PX4 stays in it, disarmed): not done so."""
+        from sim_bridge.xrce_agent import wait_for_px4
+
+        wait_for_px4(60.0)
+        r, log_dir = _fly_dds(tmp_path, "motors", "--output", "motors", "--duration", "5")
+        _dds_flight_checks(r, log_dir, "motors")
 
 
 @pytest.mark.parametrize("output", ["rates", "attitude"])
