@@ -80,36 +80,44 @@ class Px4Ulog:
         return self.stack("vehicle_angular_velocity")
 
 
-def read_px4_ulog(paths: str | Path | list[Path]) -> Px4Ulog:
-    """The ULog at ``paths``, or several of one PX4 run as one (PX4 closes its log at a disarm
-    and opens a new one at the next arming: :func:`session_ulogs`), their samples in time
-    order. UlogError naming the file where pyulog cannot read it."""
+def _ulog_topics(paths, names: list[str]) -> dict[str, dict[str, np.ndarray]]:
+    """``names`` from the ULogs ``paths`` (instance 0), raw: PX4's fields as logged, time order."""
     try:
         from pyulog import ULog
     except ImportError as exc:      # an extra, not the flight stack's
         raise UlogError(f"reading PX4's ULog needs pyulog ({exc})") from None
-    files = [Path(p) for p in paths] if isinstance(paths, list) else [Path(paths)]
-    if not files:
-        raise UlogError("no ULog to read")
     parts: dict[str, list[dict[str, np.ndarray]]] = {}
-    for path in files:
+    for path in paths:
         try:
-            ulog = ULog(str(path), list(TOPICS))
+            ulog = ULog(str(path), names)
         except Exception as exc:    # pyulog raises bare exceptions on truncated or foreign files
             raise UlogError(f"{path}: not a readable ULog ({type(exc).__name__}: {exc})") from None
         for d in ulog.data_list:
-            if d.name not in TOPICS or d.multi_id != 0:
-                continue
-            stamp = d.data["timestamp_sample"] if "timestamp_sample" in d.data else d.data["timestamp"]
-            cols = {"t_s": np.asarray(stamp, dtype=float) * 1e-6}
-            cols.update({f: np.asarray(d.data[f], dtype=float) for f in TOPICS[d.name] if f in d.data})
-            parts.setdefault(d.name, []).append(cols)
-    topics: dict[str, dict[str, np.ndarray]] = {}
+            if d.multi_id == 0:
+                parts.setdefault(d.name, []).append(d.data)
+    out = {}
     for name, chunks in parts.items():
         keys = set.intersection(*(set(c) for c in chunks))
-        merged = {k: np.concatenate([c[k] for c in chunks]) for k in keys}
-        order = np.argsort(merged["t_s"], kind="stable")
-        topics[name] = {k: v[order] for k, v in merged.items()}
+        merged = {k: np.concatenate([np.asarray(c[k]) for c in chunks]) for k in keys}
+        order = np.argsort(merged["timestamp"], kind="stable")
+        out[name] = {k: v[order] for k, v in merged.items()}
+    return out
+
+
+def read_px4_ulog(paths: str | Path | list[Path]) -> Px4Ulog:
+    """The ULog at ``paths``, or several of one PX4 run as one (PX4 closes its log at a disarm
+    and opens a new one at the next arming: :func:`session_ulogs`), their samples in time
+    order. UlogError naming the file where pyulog cannot read it."""
+    files = [Path(p) for p in paths] if isinstance(paths, list) else [Path(paths)]
+    if not files:
+        raise UlogError("no ULog to read")
+    topics: dict[str, dict[str, np.ndarray]] = {}
+    for name, raw in _ulog_topics(files, list(TOPICS)).items():
+        stamp = raw["timestamp_sample"] if "timestamp_sample" in raw else raw["timestamp"]
+        cols = {"t_s": np.asarray(stamp, dtype=float) * 1e-6}
+        cols.update({f: np.asarray(raw[f], dtype=float) for f in TOPICS[name] if f in raw})
+        order = np.argsort(cols["t_s"], kind="stable")
+        topics[name] = {k: v[order] for k, v in cols.items()}
     return Px4Ulog(files[0] if len(files) == 1 else files[0].parent, topics)
 
 
@@ -181,30 +189,6 @@ def estimate_errors(ulog: Px4Ulog, truth_px4_frame, t0_s: float | None = None, t
 
 #: vehicle_status.nav_state of OFFBOARD (PX4's NAVIGATION_STATE_OFFBOARD)
 NAV_STATE_OFFBOARD = 14
-
-
-def _ulog_topics(paths, names: list[str]) -> dict[str, dict[str, np.ndarray]]:
-    """``names`` from the ULogs ``paths`` (instance 0), raw: PX4's fields as logged, time order."""
-    try:
-        from pyulog import ULog
-    except ImportError as exc:
-        raise UlogError(f"reading PX4's ULog needs pyulog ({exc})") from None
-    parts: dict[str, list[dict[str, np.ndarray]]] = {}
-    for path in paths:
-        try:
-            ulog = ULog(str(path), names)
-        except Exception as exc:    # pyulog raises bare exceptions on truncated or foreign files
-            raise UlogError(f"{path}: not a readable ULog ({type(exc).__name__}: {exc})") from None
-        for d in ulog.data_list:
-            if d.multi_id == 0:
-                parts.setdefault(d.name, []).append(d.data)
-    out = {}
-    for name, chunks in parts.items():
-        keys = set.intersection(*(set(c) for c in chunks))
-        merged = {k: np.concatenate([np.asarray(c[k]) for c in chunks]) for k in keys}
-        order = np.argsort(merged["timestamp"], kind="stable")
-        out[name] = {k: v[order] for k, v in merged.items()}
-    return out
 
 
 def _offboard(status: dict[str, np.ndarray] | None, t_us: np.ndarray) -> np.ndarray:
