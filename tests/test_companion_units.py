@@ -152,6 +152,9 @@ def test_safety_checks_trip_on_each_limit():
     sick = ControlOutput(good.setpoint, StateEstimate(0.0, (0, 0, 0), (0, 0, 0), (0, 0, 0), (0, 0, 0), healthy=False))
     assert s.check_output(sick, 1.0) is None            # within observer_unhealthy_max_s
     assert "observer unhealthy" in s.check_output(sick, 1.0 + cfg["observer_unhealthy_max_s"])
+    # the observer's own reason, where the caller has it, ends the message
+    why = s.check_output(sick, 1.1 + cfg["observer_unhealthy_max_s"], observer_reason="rate estimate far from the gyro")
+    assert why.startswith("observer unhealthy") and why.endswith(": rate estimate far from the gyro"), why
     assert s.check_output(good, 2.0) is None            # recovered: the timer restarts
 
 

@@ -105,13 +105,12 @@ class AirbornePhases:
         touchdown = self.phase == "LAND" and (self._z_filtered > self._z_ground - 0.5
                                               or self._stalled_on_ground(meas, ref))
         healthy = observer_healthy(out)
+        reason = "" if healthy else self._observer_reason()
         if self._healthy and not healthy:
-            self.event("observer", f"observer unhealthy: {self._observer_reason()}")
+            self.event("observer", f"observer unhealthy: {reason}")
         self._healthy = healthy
-        bad = self.safety.check_output(out, meas.t_s, check_observer=not touchdown)
+        bad = self.safety.check_output(out, meas.t_s, check_observer=not touchdown, observer_reason=reason)
         if bad:
-            if bad.startswith("observer"):
-                bad = f"{bad}: {self._observer_reason()}"
             self._safe_action(bad)
             return
         self._send(out.setpoint, tb_ms)

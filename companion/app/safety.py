@@ -60,9 +60,11 @@ class SafetyMonitor:
                         f"[{lo[i]:g}, {hi[i]:g}] m")
         return None
 
-    def check_output(self, out: ControlOutput, t_s: float, check_observer: bool = True) -> str | None:
+    def check_output(self, out: ControlOutput, t_s: float, check_observer: bool = True,
+                     observer_reason: str = "") -> str | None:
         """``check_observer`` False at touchdown: ground contact is outside the free-flight
-        model the observer runs on, so its health flag there says nothing about the flight."""
+        model the observer runs on, so its health flag there says nothing about the flight.
+        ``observer_reason``: why the observer's health monitor tripped, for the message."""
         if not setpoint_is_finite(out.setpoint):
             return "non-finite command"
         healthy = observer_healthy(out) or not check_observer
@@ -73,7 +75,7 @@ class SafetyMonitor:
                 self._unhealthy_since = t_s
             if t_s - self._unhealthy_since >= self.unhealthy_max_s:
                 return (f"observer unhealthy for {t_s - self._unhealthy_since:.2f} s "
-                        f"(limit {self.unhealthy_max_s:g} s)")
+                        f"(limit {self.unhealthy_max_s:g} s)" + (f": {observer_reason}" if observer_reason else ""))
         return None
 
     def count(self, reason: str) -> None:
