@@ -456,11 +456,19 @@ def fly_px4_modes(takeoff_alt_m: float = 2.5, hold_s: float = 10.0, timeout_s: f
 
 
 # ---------------------------------------------------------------------------------- scoring
+#: The ground samples frame_offset averages: the last second before the lift-off. PX4's EKF2
+#: calls its height valid while it still converges: in a Case C stock-PX4 cell (2026-12-24) truth
+#: minus PX4 z read -1.448 +- 0.121 m over the first second of validity, -1.430 +- 0.001 m over
+#: the last second on the ground and -1.429 m in the climb; averaged from the first valid sample
+#: the offset came out 2.4 cm off, and the cell's z RMS read 0.030 m where its flight was 0.005.
+ALIGN_WINDOW_S = 1.0
+
+
 def frame_offset(truth, t_s: np.ndarray, px4_pos_ned: np.ndarray) -> dict:
     """Truth position minus PX4's local position at the same vehicle times (``t_s``, PX4's clock
     = the truth's in lockstep), over the samples where the truth says the vehicle stands on the
-    ground before it next lifts off (a NaN position is left out): the bridge-frame position of
-    PX4's local origin. Raises SessionError if there are too few."""
+    ground in the ALIGN_WINDOW_S before it next lifts off (a NaN position is left out): the
+    bridge-frame position of PX4's local origin. Raises SessionError if there are too few."""
     tt = np.asarray(truth["t"], dtype=float)
     ground = np.asarray(truth["on_ground"], dtype=float).reshape(-1) > 0.5
     t_s = np.asarray(t_s, dtype=float)
@@ -470,7 +478,7 @@ def frame_offset(truth, t_s: np.ndarray, px4_pos_ned: np.ndarray) -> dict:
     t_first = t_s[ok][0]
     after = (tt >= t_first) & ~ground
     lift = tt[np.argmax(after)] if after.any() else tt[-1]
-    sel = ok & (t_s >= max(tt[0], t_first)) & (t_s < lift - 0.1)
+    sel = ok & (t_s >= max(tt[0], t_first, lift - 0.1 - ALIGN_WINDOW_S)) & (t_s < lift - 0.1)
     if sel.sum() < 5:
         raise SessionError(f"only {int(sel.sum())} PX4 positions on the ground before the lift-off at "
                            f"t = {lift:.2f} s to align PX4's local frame with the truth")

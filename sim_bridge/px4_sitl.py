@@ -70,10 +70,11 @@ class Px4Sitl:
     """One running PX4 SITL. Use as a context manager, or call ``start``/``stop``."""
 
     def __init__(self, kind: str = "sih", f450: bool = True, params: dict[str, float] | None = None,
-                 launcher: Path | None = None, keep_logs: str | Path | None = None):
+                 launcher: Path | None = None, keep_logs: str | Path | None = None, keep_ulogs: bool = True):
         """``keep_logs``: a folder that receives PX4's own logs when it stops (``px4.log`` and its
-        ULog flight logs, ``log/<date>/<time>.ulg`` as PX4 names them); without it they go with
-        the unpacked PX4 (20-30 MB a flight), which ``stop`` always removes."""
+        ULog flight logs, ``log/<date>/<time>.ulg`` as PX4 names them; the console log alone
+        with ``keep_ulogs=False``); without it they go with the unpacked PX4 (20-30 MB a
+        flight), which ``stop`` always removes."""
         if kind not in ("sih", "extsim"):
             raise ValueError(f"PX4 SITL kind must be 'sih' or 'extsim', got {kind!r}")
         self.kind = kind
@@ -87,6 +88,7 @@ class Px4Sitl:
         # hidden by the private /tmp it was judged safe for.
         self.launcher = Path(launcher).expanduser().resolve()
         self.keep_logs = Path(keep_logs) if keep_logs is not None else None
+        self.keep_ulogs = keep_ulogs
         self.dir: Path | None = None
         self.private_tmp = _can_isolate(self.launcher)
 
@@ -278,7 +280,7 @@ class Px4Sitl:
         if self.log_path.is_file():
             shutil.copy2(self.log_path, dest / "px4.log")
         ulogs = self.dir / "rootfs" / "log"
-        if ulogs.is_dir():
+        if self.keep_ulogs and ulogs.is_dir():
             shutil.copytree(ulogs, dest / "log", dirs_exist_ok=True)
 
     def __enter__(self) -> "Px4Sitl":

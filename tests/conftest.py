@@ -11,6 +11,7 @@ not part of the suite.
 from __future__ import annotations
 
 import os
+from pathlib import Path
 
 import pytest
 
@@ -68,8 +69,8 @@ def pytest_sessionfinish(session, exitstatus):
         session.exitstatus = pytest.ExitCode.TESTS_FAILED
 
 
-def _settled_sih() -> Px4Sitl:
-    px4 = Px4Sitl("sih", f450=True).start()
+def _settled_sih(keep_console_log: Path | None = None) -> Px4Sitl:
+    px4 = Px4Sitl("sih", f450=True, keep_logs=keep_console_log, keep_ulogs=False).start()
     try:
         px4.wait_ekf(90)
         px4.wait_settled(30.0)
@@ -86,13 +87,19 @@ class Px4SihPool:
     flight, a take-off hold that never settled, the vehicle flown into the ground; docs/
     companion.md, "PX4 SIH"), so each tracked flight gets a fresh estimator (~40 s a start)."""
 
-    def __init__(self):
+    def __init__(self, log_dir: Path | None = None):
+        """``log_dir``: where each PX4's console log is kept when it stops (``px4_<n>/px4.log``):
+        PX4 says there why it refused an arming or a mode, which a flight over DDS cannot hear."""
         self.px4: Px4Sitl | None = None
         self.flights = 0
+        self.log_dir = log_dir
+        self.started = 0
 
     def get(self) -> Px4Sitl:
         if self.px4 is None:
-            self.px4, self.flights = _settled_sih(), 0
+            self.started += 1
+            keep = self.log_dir / f"px4_{self.started}" if self.log_dir is not None else None
+            self.px4, self.flights = _settled_sih(keep), 0
         return self.px4
 
     def fresh(self) -> Px4Sitl:
@@ -109,8 +116,8 @@ class Px4SihPool:
 
 
 @pytest.fixture(scope="module")
-def px4_sih_pool():
-    pool = Px4SihPool()
+def px4_sih_pool(tmp_path_factory):
+    pool = Px4SihPool(tmp_path_factory.mktemp("px4_sih"))
     try:
         yield pool
     finally:
