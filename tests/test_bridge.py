@@ -703,6 +703,31 @@ def test_lockstep_heartbeat_reaches_a_client_whose_heartbeats_crawl_the_clock():
     run(main())
 
 
+def test_lockstep_answers_to_a_past_instant_do_not_stop_the_heartbeats_clock():
+    # Setpoints stamped with an instant the bridge has passed (a keep-alive repeating the last
+    # answer, a loop that missed a sample) add no step; they must not hold back the heartbeat's
+    # step either, or client and bridge wait for each other for ever: a companion in PRESTREAM,
+    # its keep-alives stamped 296 ms against a bridge at 300 ms, sat 180 s so (2026-12-24).
+    async def main():
+        async with BridgeProcess(["--lockstep"]) as br:
+            c = Client(br)
+            assert await c.set_interval(M.MAVLINK_MSG_ID_ATTITUDE, 4000) == M.MAV_RESULT_ACCEPTED
+            await c.ticks(10)
+            t0 = c.t_ms
+            assert t0 >= 40
+            q = euler_to_quat(0.0, 0.0, 0.0)
+            past = c.link.mav.set_attitude_target_encode(t0 - 8, SYS, COMP, 7, q, 0, 0, 0, 0.0)
+            hb = c.link.mav.heartbeat_encode(M.MAV_TYPE_ONBOARD_CONTROLLER, M.MAV_AUTOPILOT_INVALID, 0, 0, 4)
+            for _ in range(3):
+                for _ in range(4):
+                    c.link.send(past)
+                c.link.send(hb)
+                await c.sync()
+            assert c.t_ms == t0 + 3 * 4, (t0, c.t_ms)      # a period per heartbeat, none per answer
+        assert br.summary["lockstep_stale_not_stepped"] == 12, br.summary["lockstep_stale_not_stepped"]
+    run(main())
+
+
 def test_setpoint_latency_matches_attitudes_by_time_and_counts_misses():
     from sim_bridge.bridge.server import SetpointLatency
 

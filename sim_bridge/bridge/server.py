@@ -15,11 +15,12 @@ Pacing (``BridgeServer.clock``):
     command but adds no step: exactly one step per answered instant, which makes a
     lockstep flight over MAVLink the same every time, whatever the machine's load. A
     client that stamps 0 ("no time") steps on every setpoint;
-  - a HEARTBEAT from an offboard link advances one period only if no setpoint arrived since
+  - a HEARTBEAT from an offboard link advances one period only if no setpoint stepped since
     the previous HEARTBEAT. A companion streaming setpoints (with its usual 1 Hz heartbeat)
     is therefore clocked by its setpoints alone — bit-for-bit the in-process runner — while
-    a client that stops sending setpoints but keeps sending heartbeats keeps time going, so
-    the COM_OF_LOSS_T failsafe fires in simulated time as it would on a vehicle;
+    a client that stops sending setpoints, or sends only answers to past instants, but keeps
+    sending heartbeats keeps time going, so the COM_OF_LOSS_T failsafe fires in simulated
+    time as it would on a vehicle, and a client and a bridge never wait on each other;
   - nothing else advances time; whenever simulated time gives no HEARTBEAT for a wall-clock
     second (it stands still, or crawls), the bridge sends one, so that a client connecting
     late finds it.
@@ -257,10 +258,13 @@ class BridgeServer:
         if self.clock != "lockstep" or i not in self.clock_links or r is None:
             return
         if r == "setpoint":
-            self._sp_since_hb = True
             # one step per control instant answered (module docstring): a setpoint stamped
-            # with an instant before the latest one is taken as the command, no step
+            # with an instant before the latest one is taken as the command, no step; only
+            # a setpoint that stepped keeps the next HEARTBEAT from stepping, or a client whose
+            # answers all lag (its keep-alives repeating an instant the clock has passed) and
+            # the bridge would wait for each other for ever
             if not stamp_ms or stamp_ms >= self.ap.time_boot_ms:
+                self._sp_since_hb = True
                 self._tick()
             else:
                 self.stale_not_stepped += 1
