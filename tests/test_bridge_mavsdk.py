@@ -31,9 +31,6 @@ from mavsdk.plugins.telemetry.telemetry import FlightMode, Telemetry  # noqa: E4
 from sim_bridge.bridge.harness import REPO  # noqa: E402
 from sim_bridge.processes import free_udp_port  # noqa: E402
 
-# MAVSDK's wall-clock timeouts against a real-time bridge: in the real-time part
-pytestmark = pytest.mark.realtime
-
 SPEED = 2.0
 HOVER = 0.3106
 

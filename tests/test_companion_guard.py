@@ -26,9 +26,6 @@ from companion.messages import Measurement, RatesTarget, StateEstimate
 from test_companion_support import ROOT, events, free_udp_port, write_config
 from test_link_security import _companion_cmd, _start, _stop, _summary, _wait_line
 
-# flown on a real-time bridge with the guard's wall-clock deadlines: in the real-time part
-pytestmark = pytest.mark.realtime
-
 TIMEOUT_S = 120
 
 

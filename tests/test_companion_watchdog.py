@@ -36,13 +36,7 @@ import struct
 import subprocess
 import time
 
-import pytest
-
 from test_companion_support import ROOT, Processes, companion_cmd, free_udp_port, start_bridge
-
-# the systemd watchdog's pings timed on the wall clock: in the real-time part (at nice 10 beside
-# the rest, one gap read 1.43 s against the 1.0 s period, 2026-12-24)
-pytestmark = pytest.mark.realtime
 
 #: $WATCHDOG_USEC of the test, seconds (see the module docstring)
 WATCHDOG_S = 1.0

@@ -12,14 +12,10 @@ import signal
 import sys
 
 import numpy as np
-import pytest
 
 from companion.link import MavlinkLink
 from test_companion_support import events, free_udp_port, read_tlog, write_config
 from test_link_security import _companion_cmd, _start, _stop, _summary, _wait_line
-
-# flown on a real-time bridge (faults timed on the wall clock): in the real-time part
-pytestmark = pytest.mark.realtime
 
 TIMEOUT_S = 120
 OFFBOARD, POSCTL = 6, 3
