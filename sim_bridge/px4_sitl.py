@@ -22,6 +22,7 @@ every command enters that namespace, so PX4s in separate network namespaces do n
 
 from __future__ import annotations
 
+import contextlib
 import math
 import os
 import re
@@ -70,11 +71,17 @@ class Px4Sitl:
     """One running PX4 SITL. Use as a context manager, or call ``start``/``stop``."""
 
     def __init__(self, kind: str = "sih", f450: bool = True, params: dict[str, float] | None = None,
-                 launcher: Path | None = None, keep_logs: str | Path | None = None, keep_ulogs: bool = True):
+                 launcher: Path | None = None, keep_logs: str | Path | None = None, keep_ulogs: bool = True,
+                 own_network: bool = False):
         """``keep_logs``: a folder that receives PX4's own logs when it stops (``px4.log`` and its
         ULog flight logs, ``log/<date>/<time>.ulg`` as PX4 names them; the console log alone
         with ``keep_ulogs=False``); without it they go with the unpacked PX4 (20-30 MB a
-        flight), which ``stop`` always removes."""
+        flight), which ``stop`` always removes.
+
+        ``own_network``: PX4 runs in a network namespace of its own (only its loopback), so that
+        it can start while another PX4 holds the fixed ports; a caller reaches it from inside
+        :meth:`network` (where the processes it starts are inside too). Needs
+        :func:`can_own_network`."""
         if kind not in ("sih", "extsim"):
             raise ValueError(f"PX4 SITL kind must be 'sih' or 'extsim', got {kind!r}")
         self.kind = kind
@@ -91,6 +98,10 @@ class Px4Sitl:
         self.keep_ulogs = keep_ulogs
         self.dir: Path | None = None
         self.private_tmp = _can_isolate(self.launcher)
+        self.own_network = own_network
+        if own_network and not can_own_network(self.launcher):
+            raise Px4SitlError("a PX4 in a network namespace of its own needs root, unshare, nsenter and ip "
+                               "(iproute2), and a launcher outside /tmp")
 
     # ------------------------------------------------------------------ process
     def _run(self, *args: str, timeout: float = 60.0, in_px4_namespace: bool = True) -> subprocess.CompletedProcess:
@@ -110,7 +121,11 @@ class Px4Sitl:
         args += ["--dir", str(self.dir)]
         if self.private_tmp:
             script = 'mount -t tmpfs -o mode=1777 px4tmp /tmp && exec bash "$0" "$@"'
-            r = subprocess.run(["unshare", "-m", "--propagation", "private", "sh", "-c", script,
+            flags = ["-m"]
+            if self.own_network:
+                script = "ip link set lo up && " + script
+                flags.append("-n")
+            r = subprocess.run(["unshare", *flags, "--propagation", "private", "sh", "-c", script,
                                 str(self.launcher), *args],
                                capture_output=True, text=True, timeout=60, stdin=subprocess.DEVNULL, cwd="/")
         else:
@@ -139,6 +154,25 @@ class Px4Sitl:
             return int((self.dir / "px4.pid").read_text().strip())
         except (OSError, ValueError, TypeError):
             return None
+
+    @contextlib.contextmanager
+    def network(self):
+        """The calling thread inside PX4's network namespace for the block (with ``own_network``;
+        otherwise nothing changes): the sockets it opens and the processes it starts there reach
+        PX4 on its usual ports (127.0.0.1:14540, 14550, 8888). A thread's network namespace is
+        its own on Linux, so the rest of the process is not moved."""
+        if not self.own_network:
+            yield self
+            return
+        pid = self.pid
+        if pid is None or not self.alive():
+            raise Px4SitlError("PX4 is not running: no network namespace to enter")
+        with open(f"/proc/{pid}/ns/net", "rb") as theirs, open("/proc/thread-self/ns/net", "rb") as ours:
+            _setns(theirs.fileno())
+            try:
+                yield self
+            finally:
+                _setns(ours.fileno())
 
     def alive(self) -> bool:
         pid = self.pid
@@ -319,6 +353,24 @@ def _can_isolate(launcher: Path | None = None) -> bool:
         return False
     return (hasattr(os, "geteuid") and os.geteuid() == 0 and shutil.which("unshare") is not None
             and shutil.which("nsenter") is not None and Path("/var/tmp").is_dir())
+
+
+def can_own_network(launcher: Path | None = None) -> bool:
+    """Whether a PX4 can run in a network namespace of its own here (``Px4Sitl(own_network=True)``)."""
+    return _can_isolate(launcher) and shutil.which("ip") is not None and Path("/proc/thread-self/ns/net").exists()
+
+
+def _setns(fd: int) -> None:
+    """setns(2) into the network namespace ``fd`` (os.setns from Python 3.12)."""
+    if hasattr(os, "setns"):
+        os.setns(fd, os.CLONE_NEWNET)
+        return
+    import ctypes
+
+    libc = ctypes.CDLL(None, use_errno=True)
+    if libc.setns(fd, 0x40000000) != 0:          # CLONE_NEWNET
+        err = ctypes.get_errno()
+        raise OSError(err, f"setns(CLONE_NEWNET): {os.strerror(err)}")
 
 
 def _param_text(value: float) -> str:

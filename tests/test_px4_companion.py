@@ -25,48 +25,6 @@ pytestmark = pytest.mark.px4
 FLY_S = 10.0
 
 
-@pytest.fixture(autouse=True)
-def _px4_landed_after_each_test(px4_sih_pool):
-    """A failed flight test leaves PX4 armed in its HOLD; the next would be refused ("already
-    armed") and fail for that, not for itself. So after each test PX4 is landed and disarmed
-    (NAV_LAND from its GCS port, sent again every 5 s, then its disarm awaited on the
-    heartbeat); if it is still armed 90 s later the PX4 is stopped, and the next test gets a
-    new one (Px4SihPool). The 90 s are a deadline of the loop itself, not an asyncio.wait_for
-    around it: on Python 3.11 wait_for's cancellation is lost when the inner await completes at
-    the same instant, which PX4's heartbeat stream made happen, and the teardown waited for
-    ever (2026-12-23: twice, after a flight ended by a stale stream at load 12-17)."""
-    yield
-    px4_sih = px4_sih_pool.px4          # the one the test used (it may have started a new one)
-    if px4_sih is None or "disarmed" in px4_sih.cmd("commander", "status").lower():
-        return
-    import asyncio
-
-    from companion.link import MavlinkLink
-    from sim_bridge.px4_sitl import GCS_UDP_PORT
-
-    async def land() -> bool:
-        gcs = await MavlinkLink.open(f"udpin://127.0.0.1:{GCS_UDP_PORT}", source_system=255, source_component=190)
-        try:
-            loop = asyncio.get_running_loop()
-            deadline = loop.time() + 90.0
-            next_cmd = 0.0
-            nan = float("nan")
-            while (now := loop.time()) < deadline:
-                if now >= next_cmd:
-                    gcs.send(gcs.mav.command_long_encode(1, 1, 21, 0, 0, 0, 0, nan, nan, nan, nan))
-                    next_cmd = now + 5.0
-                m = await gcs.recv_match("HEARTBEAT", min(5.0, deadline - now),
-                                         condition=lambda h: h.get_srcComponent() == 1)
-                if m is not None and not m.base_mode & 128:
-                    return True
-            return False
-        finally:
-            await gcs.close()
-
-    if not asyncio.run(land()):
-        px4_sih_pool.close()            # still armed: the next test starts a new PX4
-
-
 def _run(tmp_path, name: str, *extra: str, timeout_s: float = 120.0, link: str = "udpin://0.0.0.0:14540"):
     log_dir = tmp_path / name
     cmd = companion_cmd(link, log_dir, *extra)
@@ -207,27 +165,51 @@ def test_actuators_are_refused_by_px4_1_15_before_anything_flies(px4_sih, tmp_pa
 # PX4's own inner loops behind the same link (flown by hand, docs); the suite flies what only
 # DDS carries.
 @pytest.fixture(scope="class")
-def xrce_agent(tmp_path_factory):
-    """eProsima's Micro XRCE-DDS Agent on PX4 SITL's UDP 8888 (sim_bridge.xrce_agent); PX4's
-    bridge connects to it by itself, retrying. One for the DDS tests (TestOverDds): PX4's bridge
-    took 9 s to join an agent started again (7 s the first time); stopped after them, so the
-    MAVLink flights after these fly a PX4 whose bridge has no agent to publish to, as before."""
+def xrce_agents(tmp_path_factory):
+    """eProsima's Micro XRCE-DDS Agent on PX4 SITL's UDP 8888 (sim_bridge.xrce_agent), one per
+    PX4 the DDS tests (TestOverDds) fly, started inside that PX4's network; PX4's bridge connects
+    to it by itself, retrying. Kept for the class: PX4's bridge took 9 s to join an agent started
+    again (7 s the first time). Stopped after the class, so the MAVLink flights after these fly a
+    PX4 whose bridge has no agent to publish to, as before."""
     from sim_bridge.xrce_agent import XrceAgent, skip_reason
 
     why = skip_reason()
     if why is not None:
         pytest.skip(why)
-    with XrceAgent(log_path=tmp_path_factory.mktemp("agent") / "agent.log") as a:
-        yield a
+    agents: dict[int, XrceAgent] = {}
+
+    def for_px4(px4):
+        """The agent of ``px4`` (the caller is inside its network: the px4_sih fixtures)."""
+        if px4.pid not in agents:
+            log = tmp_path_factory.mktemp("agent") / "agent.log"
+            agents[px4.pid] = XrceAgent(log_path=log).start()
+        return agents[px4.pid]
+
+    try:
+        yield for_px4
+    finally:
+        for a in agents.values():
+            a.stop()
+
+
+def _on_dds(px4, xrce_agents):
+    from sim_bridge.xrce_agent import wait_for_px4
+
+    xrce_agents(px4)
+    wait_for_px4(60.0)
+    return px4
 
 
 @pytest.fixture
-def px4_on_dds(xrce_agent, px4_sih):
-    """px4_sih, once its bridge publishes through the agent (it joins within a few seconds)."""
-    from sim_bridge.xrce_agent import wait_for_px4
+def px4_on_dds(px4_sih, xrce_agents):
+    """px4_sih, once its bridge publishes through its agent (it joins within a few seconds)."""
+    return _on_dds(px4_sih, xrce_agents)
 
-    wait_for_px4(60.0)
-    return px4_sih
+
+@pytest.fixture
+def px4_on_dds_fresh(px4_sih_fresh, xrce_agents):
+    """px4_sih_fresh, once its bridge publishes through its agent."""
+    return _on_dds(px4_sih_fresh, xrce_agents)
 
 
 def _fly_dds(tmp_path, name: str, *extra: str, timeout_s: float = 180.0):
@@ -262,7 +244,7 @@ def _dds_flight_checks(r, log_dir, output: str) -> dict:
 
 
 class TestOverDds:
-    """The DDS tests, sharing one agent (xrce_agent)."""
+    """The DDS tests, sharing one agent per PX4 (xrce_agents)."""
 
     def test_dds_a_message_set_that_is_not_px4s_is_refused_naming_the_topic(self, px4_on_dds, tmp_path):
         """One field added to VehicleCommand in the companion's copy of PX4's messages: PX4's own
@@ -281,21 +263,18 @@ class TestOverDds:
         assert "/fmu/out/vehicle_odometry" not in (r.stdout + r.stderr).split("differ from the companion's")[-1]
 
 
-    def test_dds_thrust_torque_takes_off_flies_lands_and_is_disarmed(self, xrce_agent, px4_sih_fresh, tmp_path):
+    def test_dds_thrust_torque_takes_off_flies_lands_and_is_disarmed(self, px4_on_dds_fresh, tmp_path):
         """The paper's torque-level loop on real PX4: the NDI-FTSMC's torques through PX4's own
         allocator (vehicle_thrust_setpoint + vehicle_torque_setpoint), take-off to PX4's disarm."""
-        from sim_bridge.xrce_agent import wait_for_px4
-
-        wait_for_px4(60.0)
         r, log_dir = _fly_dds(tmp_path, "thrust_torque", "--output", "thrust_torque", "--duration", "5")
         _dds_flight_checks(r, log_dir, "thrust_torque")
-        rt = _round_trip(px4_sih_fresh, "thrust_torque", log_dir)
+        rt = _round_trip(px4_on_dds_fresh, "thrust_torque", log_dir)
         lo, hi = ROUND_TRIP_DDS_MEDIAN_MS
         assert lo <= rt["median_ms"] <= hi, rt
 
 
     @pytest.mark.px4_extra
-    def test_dds_companion_killed_in_flight_px4_takes_its_offboard_loss_action(self, xrce_agent, px4_sih, tmp_path):
+    def test_dds_companion_killed_in_flight_px4_takes_its_offboard_loss_action(self, px4_on_dds, tmp_path):
         """Issue 26, item 2: the offboard failsafe over DDS (kill_in_flight: the thrust_torque
         stream stops, PX4 leaves OFFBOARD for Position), on the PX4 of the DDS flight above (a
         failsafe check, not tracking). Opt-in (PX4_EXTRA=1): the suite's 15 minutes. Measured once
@@ -304,14 +283,11 @@ class TestOverDds:
         1.7 s longer is not found (the setpoints carry the agent's clock, which PX4's bridge
         converts and clamps to its own; stamped 0 instead, for PX4 to stamp them on receipt, the
         flight before this one broke off). So only the physics' lower bound is asserted here."""
-        from sim_bridge.xrce_agent import wait_for_px4
-
-        wait_for_px4(60.0)
-        kill_in_flight(px4_sih, "dds_sitl", ("--output", "thrust_torque"), tmp_path, loss_s=(0.9, None))
+        kill_in_flight(px4_on_dds, "dds_sitl", ("--output", "thrust_torque"), tmp_path, loss_s=(0.9, None))
 
 
     @pytest.mark.px4_extra
-    def test_dds_motors_takes_off_flies_lands_and_is_disarmed(self, xrce_agent, px4_sih_fresh, tmp_path):
+    def test_dds_motors_takes_off_flies_lands_and_is_disarmed(self, px4_on_dds_fresh, tmp_path):
         """The same with companion.mixer's motor commands on actuator_motors (PX4's allocator
         bypassed). Opt-in (PX4_EXTRA=1): its PX4 start and flight, 67 s, do not fit the suite's 15
         minutes; passed in the 2 fresh-clone CI runs of 2026-12-24 that had it. As the second flight
@@ -319,9 +295,6 @@ class TestOverDds:
         a thrust_torque flight after a MAVLink rates flight on the same PX4 never finished its take-off
         (PX4 auto-disarmed it 17 s in: EKF2's degradation over a PX4's flights, above), and a second
         flight sees no change to OFFBOARD (PX4 stays in it, disarmed): not done so."""
-        from sim_bridge.xrce_agent import wait_for_px4
-
-        wait_for_px4(60.0)
         r, log_dir = _fly_dds(tmp_path, "motors", "--output", "motors", "--duration", "5")
         _dds_flight_checks(r, log_dir, "motors")
 

@@ -17,7 +17,7 @@ import pytest
 from companion.app.flight_figures import flight_figures
 from test_companion_support import ROOT, companion_cmd, events
 from test_px4_companion import (TRACK_MAX_M, TRACK_RMS_M, YAW_LOOP_RATE_1_S, YAW_RES_BOUND_DEG,  # noqa: F401
-                                _px4_landed_after_each_test, _run, kill_in_flight,
+                                _run, kill_in_flight,
                                 yaw_error_beyond_estimator_move)
 
 pytestmark = pytest.mark.px4
