@@ -174,6 +174,37 @@ class Px4Sitl:
             finally:
                 _setns(ours.fileno())
 
+    def to_background(self, nice: int = 10) -> None:
+        """Every PX4 thread to the normal scheduler at ``nice`` (PX4 SITL runs its work queues,
+        its simulator and its MAVLink threads SCHED_FIFO, up to priority 99, where it may): a PX4
+        booting for later (an SIH aligns for ~34 s) then takes its CPU after, not before, the
+        processes of a flight on the same cores. :meth:`to_foreground` gives back PX4's own
+        priorities. PX4 SIH keeps its clock in lockstep with its simulation, so a slower boot
+        is only a later one."""
+        pid = self.pid
+        if pid is None:
+            raise Px4SitlError("PX4 is not running")
+        self._own_priorities = getattr(self, "_own_priorities", {})
+        for tid in _threads(pid):
+            try:
+                if tid not in self._own_priorities:
+                    self._own_priorities[tid] = (os.sched_getscheduler(tid), os.sched_getparam(tid).sched_priority,
+                                                 os.getpriority(os.PRIO_PROCESS, tid))
+                os.sched_setscheduler(tid, os.SCHED_OTHER, os.sched_param(0))
+                os.setpriority(os.PRIO_PROCESS, tid, nice)
+            except (ProcessLookupError, PermissionError):
+                pass                # a thread that ended, or a PX4 not ours to change: as it is
+
+    def to_foreground(self) -> None:
+        """PX4's threads back to the scheduling :meth:`to_background` found them with."""
+        for tid, (policy, prio, nice) in getattr(self, "_own_priorities", {}).items():
+            try:
+                os.setpriority(os.PRIO_PROCESS, tid, nice)
+                os.sched_setscheduler(tid, policy, os.sched_param(prio))
+            except (ProcessLookupError, PermissionError):
+                pass
+        self._own_priorities = {}
+
     def alive(self) -> bool:
         pid = self.pid
         if pid is None:
@@ -353,6 +384,13 @@ def _can_isolate(launcher: Path | None = None) -> bool:
         return False
     return (hasattr(os, "geteuid") and os.geteuid() == 0 and shutil.which("unshare") is not None
             and shutil.which("nsenter") is not None and Path("/var/tmp").is_dir())
+
+
+def _threads(pid: int) -> list[int]:
+    try:
+        return [int(t) for t in os.listdir(f"/proc/{pid}/task")]
+    except OSError:
+        return []
 
 
 def can_own_network(launcher: Path | None = None) -> bool:

@@ -70,9 +70,17 @@ def pytest_sessionfinish(session, exitstatus):
 
 
 def _settled_sih(keep_console_log: Path | None = None, own_network: bool = False) -> Px4Sitl:
+    """A PX4 SIH, aligned and settled; booted ``own_network`` beside a flight, it boots in the
+    background (Px4Sitl.to_background: its SCHED_FIFO threads below the flight's processes; a
+    DDS flight's round trip went to 3 ticks beside one booting at its own priorities, 2026-12-24)
+    and stays there until taken (Px4SihPool)."""
     px4 = Px4Sitl("sih", f450=True, keep_logs=keep_console_log, keep_ulogs=False, own_network=own_network).start()
     try:
+        if own_network:
+            px4.to_background()
         px4.wait_ekf(90)
+        if own_network:
+            px4.to_background()          # and the threads its start script started since
         px4.wait_settled(30.0)
     except BaseException:
         px4.stop()
@@ -124,6 +132,11 @@ class Px4SihPool:
             return _settled_sih(keep)
         return self._boot.submit(_settled_sih, keep, True)
 
+    @property
+    def booting(self) -> bool:
+        """Whether a PX4 for a later test is booting (or booted, not taken yet)."""
+        return self._next is not None
+
     def prestart(self) -> None:
         """Boot the next PX4 now (where PX4s can run side by side), if none is booting yet."""
         if self._boot is not None and self._next is None:
@@ -132,9 +145,15 @@ class Px4SihPool:
     def _take(self) -> Px4Sitl:
         if self._next is None:
             started = self._start()
-            return started.result() if self._boot is not None else started
+            if self._boot is None:
+                return started
+            px4 = started.result()
+            px4.to_foreground()
+            return px4
         nxt, self._next = self._next, None
-        return nxt.result()
+        px4 = nxt.result()
+        px4.to_foreground()
+        return px4
 
     def _prestart_if_needed(self, nodeid: str) -> None:
         """A later test wants a fresh PX4: boot it while this one flies."""

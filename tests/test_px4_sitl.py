@@ -53,3 +53,42 @@ def test_stop_keeps_px4s_logs_only_where_asked(tmp_path):
     ulogs = list(keep.glob("log/*/*.ulg"))       # PX4's own naming: log/<date>/<time>.ulg
     assert len(ulogs) == 1 and ulogs[0].stat().st_size > 0, ulogs
 
+
+
+def test_a_px4_in_its_own_network_is_reached_only_from_inside_it():
+    """Px4Sitl(own_network=True) (what lets the PX4 SIH pool boot the next PX4 while one flies):
+    PX4's offboard stream reaches a socket opened inside Px4Sitl.network(), and a process started
+    there; a socket on the same port outside hears nothing of it, and the caller's thread is back
+    in its own namespace after the block."""
+    import subprocess
+    import sys
+
+    from pymavlink import mavutil
+
+    from sim_bridge.px4_sitl import OFFBOARD_UDP_PORT, can_own_network
+
+    if not can_own_network():
+        pytest.skip("no network namespaces here (root, unshare, nsenter and ip are needed)")
+    with open("/proc/thread-self/ns/net", "rb") as f:
+        ours = os.fstat(f.fileno()).st_ino
+    with Px4Sitl("sih", f450=False, own_network=True) as px4:
+        theirs = os.stat(f"/proc/{px4.pid}/ns/net").st_ino
+        assert theirs != ours
+        with px4.network():
+            assert os.stat("/proc/thread-self/ns/net").st_ino == theirs
+            inside = mavutil.mavlink_connection(f"udpin:127.0.0.1:{OFFBOARD_UDP_PORT}")
+            try:
+                hb = inside.recv_match(type="HEARTBEAT", blocking=True, timeout=15)
+            finally:
+                inside.close()
+            assert hb is not None and hb.get_srcSystem() == 1
+            # a child process is inside too: it sees PX4's namespace, not ours
+            child = subprocess.run([sys.executable, "-c", "import os; print(os.stat('/proc/self/ns/net').st_ino)"],
+                                   capture_output=True, text=True, timeout=30)
+            assert int(child.stdout) == theirs
+        assert os.stat("/proc/thread-self/ns/net").st_ino == ours
+        outside = mavutil.mavlink_connection(f"udpin:127.0.0.1:{OFFBOARD_UDP_PORT}")
+        try:
+            assert outside.recv_match(type="HEARTBEAT", blocking=True, timeout=3) is None
+        finally:
+            outside.close()
