@@ -247,7 +247,10 @@ def test_bridge_restarted_in_flight_the_companion_stops_commanding_and_leaves_th
     same ports (its clock from 0, disarmed on the ground): the companion trips on the silence,
     says the link was lost and then that the autopilot restarted, never sends the new vehicle a
     setpoint or an arm command, and ends (exit 3) once it sees it disarmed."""
-    cfg = write_config(tmp_path / "c.yaml", "flight: {end_wait_s: 5.0}")
+    # end_wait_s: how long the companion, tripped, waits to see the vehicle disarmed; the new
+    # bridge must be up within it (a Python start of ~2-3 s, 5 s and more on a loaded CI machine:
+    # the companion once ended before it, 2026-12-24), and it ends as soon as it sees it
+    cfg = write_config(tmp_path / "c.yaml", "flight: {end_wait_s: 20.0}")
     log_dir = tmp_path / "companion"
 
     def bridge_cmd(p_comp, p_gcs):
