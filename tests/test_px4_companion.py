@@ -33,29 +33,41 @@ def _run(tmp_path, name: str, *extra: str, timeout_s: float = 120.0, link: str =
     return r, log_dir
 
 
-# The yaw figures (yaw_error_beyond_estimator_move), measured 2026-12-23 in the 16 flights of
-# the default configuration that landed (8 runs of tests/test_px4_companion.py and
-# test_px4_companion_link.py, -k "default_configuration or serial or killed" -s, each in its own
-# network namespace; loads 0.4-12, most at 1-2), in which EKF2 moved its heading by 2.4-11.7 deg
-# (yaw_est_step_max_deg) and the raw yaw error peaked at 0.7-3.2 deg:
-#   rates over UDP (6 flights) and over serial (5): RMS 0.20-0.69 deg, peak 0.50-1.92 deg
-#     (the largest in the flights with the largest moves, 7.2-10.8 deg);
-#   attitude (5): RMS 0.07-0.13 deg, peak 0.27-0.72 deg.
-# The bounds: rates ~1.5x the largest measured (the model is rougher there); attitude ~2x, as
-# 4 flights are few. Broken on purpose (a worktree): the companion's yaw loop slowed to k_p 0.5,
-# k_i 0.25, K_f 4 (configs/gains/default.yaml attitude_px4_modes), rates: RMS 1.54, peak 4.37
-# deg, the test failed; the old bound (peak < max(4 deg, the move) + 2 deg, RMS < 2 deg) passed
-# that flight (peak 5.8 deg against 10.6, RMS 1.82).
-#: The yaw loop's rate k [1/s]. attitude: PX4 runs that loop, its yaw-rate setpoint is MC_YAW_P
-#: (2.8, PX4's default) times the yaw error; the least-squares fit of k (grid 0.25-10 1/s) to
-#: each attitude flight gave 2.75-3.0. rates: the companion's own loop (k_p 2.45 and the
-#: sliding-mode term); the fits gave 3.5-8 (4.25-6.75 in 8 of the 11): 5 is the k whose largest
-#: residual over those flights is smallest (1.92 deg; 2.03 at k = 4, 1.88-2.09 at 6-7).
-YAW_LOOP_RATE_1_S = {"rates": 5.0, "attitude": 2.8}
+# The yaw figures (yaw_error_beyond_estimator_move). 2026-12-23, 16 flights (8 runs of this
+# module and test_px4_companion_link.py, each in its own network namespace; loads 0.4-12), EKF2
+# moving its heading by 2.4-11.7 deg: attitude (5 flights) RMS 0.07-0.13 deg, peak 0.27-0.72.
+# Rates were then judged against a first-order loop (k = 5/s fitted): RMS 0.20-0.69, bound 1.0.
+# 2026-12-24 two fresh-clone runs failed it (RMS 1.06, 1.10) in flights where EKF2 moved its
+# heading 19-23 deg within 2 s: the companion's yaw loop lagged the move as a loop of ~5/s
+# would, then overshot by ~3 deg when it stopped (its integral), which a first-order model has
+# not. So rates is judged against the companion's own yaw law, k_p 2.45 1/s and k_i 2.5 1/s²
+# (configs/gains/default.yaml attitude_px4_modes, PX4's rate loop taken as fast), not a fit:
+# over the 16 rates flights kept from 2026-12-24 (UDP and serial; fresh-clone runs, alone, two
+# at a time, beside the rest of the suite or busy loops; EKF2 moving its heading 2.8-23.3 deg in
+# 2 s) RMS 0.07-0.16 deg, peak 0.23-0.71 (the first-order model on the same flights: 0.20-1.10);
+# attitude (10 flights, PX4's own MC_YAW_P 2.8, no I) RMS 0.06-0.12, peak 0.19-0.83. Broken on
+# purpose (a worktree: the yaw loop slowed to k_p 0.5, k_i 0.25, K_f 4), two rates flights: RMS
+# 0.96 and 2.83, peak 2.01 and 5.62 against the shipped law's model; the first-order model and
+# its bound 1.0 had passed the first of them (0.89). Bounds: rates RMS 0.3, peak 1.2 (~2x and
+# 1.7x the largest measured, a third of the broken loop's smallest RMS); attitude as before.
+#: The yaw loop's gains (k_p [1/s], k_i [1/s²]) the residual is taken against: rates, the
+#: companion's (the shipped default's attitude_px4_modes yaw; a retune must re-measure these
+#: bounds); attitude, PX4's MC_YAW_P (its default 2.8; the least-squares fit to each attitude
+#: flight gave 2.75-3.0), no integral.
+YAW_LOOP_GAINS = {"rates": (2.45, 2.5), "attitude": (2.8, 0.0)}
+
+
+def test_the_yaw_model_is_the_shipped_yaw_law():
+    """YAW_LOOP_GAINS["rates"] is the shipped default's yaw loop (a retune must re-measure the
+    yaw bounds: the residual is taken against the loop these gains make)."""
+    from companion.control.gains import load_gains
+
+    a = load_gains("default").attitude_px4_modes
+    assert (a.k_p[2], a.k_i[2]) == YAW_LOOP_GAINS["rates"]
 #: Tracking bounds on PX4's estimate from 5 s on [m] (RMS, max): test_the_default_configuration...
 TRACK_RMS_M, TRACK_MAX_M = 0.4, 0.65
 #: Bounds on the yaw error beyond EKF2's heading moves [deg]: (RMS, peak) per output mode.
-YAW_RES_BOUND_DEG = {"rates": (1.0, 3.0), "attitude": (0.3, 1.5)}
+YAW_RES_BOUND_DEG = {"rates": (0.3, 1.2), "attitude": (0.3, 1.5)}
 # The loop's round trip as PX4 logs it (sim_bridge.px4_ulog.setpoint_round_trip: from the PX4
 # sample the companion answered to PX4's receipt of the answer). PX4 SIH's clock moves in steps
 # of its 4 ms simulation tick, so these are (nearly) whole ticks. Measured 2026-12-24, 5 flights
@@ -81,7 +93,7 @@ def _round_trip(px4, output: str, log_dir) -> dict:
     return rt
 
 
-def yaw_error_beyond_estimator_move(log_dir, loop_rate_1_s: float, from_s: float = 2.0) -> dict[str, float]:
+def yaw_error_beyond_estimator_move(log_dir, loop_gains: tuple[float, float], from_s: float = 2.0) -> dict[str, float]:
     """The yaw error that EKF2's own heading moves do not explain, in degrees, from ``from_s``
     after the take-off to the end of FLY (the signal log; the rows flight_figures judges).
 
@@ -89,10 +101,11 @@ def yaw_error_beyond_estimator_move(log_dir, loop_rate_1_s: float, from_s: float
     vehicle does not turn: u(t), the heading change the gyro does not see (ψ̇ = (q sφ + r cφ)/
     cθ integrated against the measured heading; the one-sample resets above HEADING_RESET_DEG,
     which the companion follows by shifting its reference, left out as in flight_figures). A
-    yaw loop of rate k answers such a move as a first-order loop does: its error is u
-    high-passed, e_u' = u' − k e_u. What is left, e − e_u, is the loop's own error (ringing,
-    a slow or wrong loop, a reset not followed), whatever EKF2 did in that run; its RMS and
-    peak are returned with the raw error's (``rms``/``max``) for the print."""
+    yaw loop with the gains ``loop_gains`` = (k_p [1/s], k_i [1/s²]) on a fast rate loop
+    answers such a move with the error e_u' = u' − k_p e_u − k_i ∫e_u. What is left, e − e_u,
+    is the loop's own error (ringing, a slow or wrong loop, a reset not followed), whatever
+    EKF2 did in that run; its RMS and peak are returned with the raw error's (``rms``/``max``)
+    and EKF2's largest move within 2 s (``move_2s_deg``) for the print."""
     import math
 
     from companion.app.flight_defs import HEADING_RESET_DEG
@@ -100,13 +113,14 @@ def yaw_error_beyond_estimator_move(log_dir, loop_rate_1_s: float, from_s: float
 
     from companion.app.signals import read_signals
 
+    k_p, k_i = loop_gains
     names = ("t_s", "ref_yaw", "meas_phi", "meas_theta", "meas_psi", "meas_q", "meas_r")
     c = read_signals(log_dir, phases=("TAKEOFF", "FLY"), columns=[*names, "t_traj_s", "ref_x"])
     ok = np.isfinite(c["t_traj_s"]) & np.isfinite(c["ref_x"])
     rows = np.stack([c[k][ok] for k in names], axis=1).tolist()
     t_start = rows[0][0]
-    e_u = 0.0
-    err, res = [], []
+    e_u = i_u = u = 0.0
+    err, res, ts, us = [], [], [], []
     for a, b in zip(rows, rows[1:]):
         t, ref, phi, th, psi, q, r = b
         dt = t - a[0]
@@ -116,16 +130,24 @@ def yaw_error_beyond_estimator_move(log_dir, loop_rate_1_s: float, from_s: float
             du = d_meas - (q * math.sin(phi) + r * math.cos(phi)) / math.cos(th) * dt
             if abs(du) > math.radians(HEADING_RESET_DEG):
                 du = 0.0
-        e_u = (e_u + du) / (1.0 + loop_rate_1_s * max(dt, 0.0))      # implicit Euler of e_u' = u' - k e_u
+        dt = max(dt, 0.0)
+        i_u += e_u * dt
+        e_u = (e_u + du - k_i * i_u * dt) / (1.0 + k_p * dt)         # semi-implicit Euler
+        u += du
+        ts.append(t)
+        us.append(math.degrees(u))
         if t - t_start >= from_s:
             e = math.remainder(psi - ref, 2.0 * math.pi)
             err.append(math.degrees(e))
             res.append(math.degrees(e - e_u))
+    t_arr, u_arr = np.array(ts), np.array(us)
+    back_2s = np.searchsorted(t_arr, t_arr - 2.0)
 
     def rms(v):
         return math.sqrt(sum(x * x for x in v) / len(v))
 
-    return {"rms": rms(err), "max": max(map(abs, err)), "res_rms": rms(res), "res_max": max(map(abs, res))}
+    return {"rms": rms(err), "max": max(map(abs, err)), "res_rms": rms(res), "res_max": max(map(abs, res)),
+            "move_2s_deg": float(np.max(np.abs(u_arr - u_arr[back_2s])))}
 
 
 def _phases(log_dir) -> list[str]:
@@ -348,7 +370,7 @@ def test_the_default_configuration_flies_px4_sih_takes_off_tracks_and_lands(px4_
     # loop during a big move passed). Judged instead: what is left of the yaw error after the
     # loop's answer to EKF2's move (yaw_error_beyond_estimator_move), with fixed bounds
     # (YAW_RES_BOUND_DEG and where it comes from, above).
-    y = yaw_error_beyond_estimator_move(log_dir, YAW_LOOP_RATE_1_S[output])
+    y = yaw_error_beyond_estimator_move(log_dir, YAW_LOOP_GAINS[output])
     res_rms_max, res_peak_max = YAW_RES_BOUND_DEG[output]
     assert y["res_rms"] < res_rms_max and y["res_max"] < res_peak_max, (y, figs)
     # Tracking on PX4's own estimate (no truth here), from 5 s on. Measured 2026-12-23 (the same

@@ -16,7 +16,7 @@ import pytest
 
 from companion.app.flight_figures import flight_figures
 from test_companion_support import ROOT, companion_cmd, events
-from test_px4_companion import (TRACK_MAX_M, TRACK_RMS_M, YAW_LOOP_RATE_1_S, YAW_RES_BOUND_DEG,  # noqa: F401
+from test_px4_companion import (TRACK_MAX_M, TRACK_RMS_M, YAW_LOOP_GAINS, YAW_RES_BOUND_DEG,  # noqa: F401
                                 _run, kill_in_flight,
                                 yaw_error_beyond_estimator_move)
 
@@ -112,7 +112,7 @@ def test_the_companion_flies_px4_over_a_serial_line_at_921600(px4_sih_pool, px4_
     # yaw as in the UDP flights (test_px4_companion.py): the error EKF2's heading moves do not
     # explain, with the same fixed bounds (a serial flight on 2026-12-17 saw EKF2 move its
     # heading by 21.8 deg in flight: the raw RMS was 2.15, the peak 6.0 deg)
-    y = yaw_error_beyond_estimator_move(log_dir, YAW_LOOP_RATE_1_S["rates"])
+    y = yaw_error_beyond_estimator_move(log_dir, YAW_LOOP_GAINS["rates"])
     assert y["res_rms"] < YAW_RES_BOUND_DEG["rates"][0] and y["res_max"] < YAW_RES_BOUND_DEG["rates"][1], (y, figs)
     print("serial", json.dumps(rates), json.dumps({k: round(v, 3) for k, v in figs.items()}),
           json.dumps({k: round(v, 3) for k, v in y.items()}), file=sys.stderr)

@@ -228,6 +228,16 @@ def test_offboard_and_its_loss_failsafe_match(px4, bridge):
     assert (lb["mode"], lb["armed"]) == (lp["mode"], lp["armed"]) == ("AUTO_LOITER", True)
     # the stream stops 0.5 s after a heartbeat: seen at 0.5 / 1.5 / 2.5 s; COM_OF_LOSS_T = 1 s
     assert lb["after_s"] == pytest.approx(lp["after_s"], abs=0.15)
+    # issue 24: OFFBOARD asked for again while in it (armed, streaming) is acknowledged, and the
+    # failsafe's vehicle, armed on the ground, lands and disarms on NAV_LAND
+    assert p["acks"]["offboard_again_in_offboard"] == b["acks"]["offboard_again_in_offboard"] == "ACCEPTED"
+    fp, fb = p["land_after_failsafe"], b["land_after_failsafe"]
+    assert fp["disarmed_after_s"] is not None and fb["disarmed_after_s"] is not None, (fp, fb)
+    # PX4 then returns to the user's last armable mode (OFFBOARD), not the failsafe's or Land
+    # (UserModeIntention::onDisarm); measured 2026-12-24: Land, then "OFFBOARD disarmed" on both,
+    # disarmed 6.3 and 6.4 s after NAV_LAND on PX4, 6.5 s on the bridge (two runs)
+    assert fb["modes"] == fp["modes"] == ["AUTO_LAND", "OFFBOARD disarmed"], (fp, fb)
+    assert fb["disarmed_after_s"] == pytest.approx(fp["disarmed_after_s"], abs=0.5), (fp, fb)
 
 
 def test_flight_acks_and_modes_match(px4, bridge):

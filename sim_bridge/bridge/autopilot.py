@@ -101,6 +101,7 @@ class EmulatedPx4(Commander, NavigatorModes, MissionNavigator, Controllers, Mavl
         self.home_yaw = st.euler_rad[2]
         self.armed = False
         self.mode = "AUTO_LOITER"
+        self.mode_after_disarm = "AUTO_LOITER"     # Commander._user_mode
         self.terminated = False
         self.landed = st.on_ground
         self._ground_since_us = 0 if st.on_ground else None
@@ -134,6 +135,7 @@ class EmulatedPx4(Commander, NavigatorModes, MissionNavigator, Controllers, Mavl
             # lockstep comparisons with the in-process runner): not a PX4 behaviour.
             self.armed = True
             self.mode = "OFFBOARD"
+            self.mode_after_disarm = "OFFBOARD"
             self.ob_last_us = 0
             self._took_off = not self.landed
 

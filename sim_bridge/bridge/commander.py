@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import math
 
-from .modes import DISPLAY, FLOWN, OFFBOARD_LOSS_ACTIONS, mode_from_command
+from .modes import DISPLAY, FLOWN, NOT_KEPT_AFTER_DISARM, OFFBOARD_LOSS_ACTIONS, mode_from_command
 from .navigator import (
     rtl_return_alt_m,
 )
@@ -74,6 +74,17 @@ class Commander:
     def _disarm(self, why: str) -> None:
         self.armed = False
         self.statustext(why, M.MAV_SEVERITY_INFO)
+        # PX4 (UserModeIntention::onDisarm): back to the last mode the user chose that one can
+        # arm in; a failsafe's mode, or a Land or Return the user asked for, is left (measured:
+        # the offboard-loss Hold, NAV_LAND, landed and disarmed: PX4 shows OFFBOARD again)
+        if self.mode != self.mode_after_disarm:
+            self._enter_mode(self.mode_after_disarm)
+
+    def _user_mode(self, name: str) -> None:
+        """A mode change the user (a command, the RC switch, the navigator on their behalf) made:
+        PX4's user intention, which a failsafe does not touch."""
+        if name not in NOT_KEPT_AFTER_DISARM:
+            self.mode_after_disarm = name
 
     def _cmd_set_mode(self, link, msg, p):
         if not int(p[0]) & M.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
@@ -98,6 +109,7 @@ class Commander:
             return M.MAV_RESULT_TEMPORARILY_REJECTED
         self._takeoff_req = None     # a mode switch to Takeoff uses MIS_TAKEOFF_ALT
         self._enter_mode(name)
+        self._user_mode(name)
         return M.MAV_RESULT_ACCEPTED
 
     def _cmd_flight_termination(self, link, msg, p):
@@ -164,9 +176,7 @@ class Commander:
                 if self._took_off:
                     dl = p["COM_DISARM_LAND"]
                     if dl > 0 and now - self._landed_since_us >= dl * 1e6:
-                        self._disarm("Disarmed by landing")
-                        if self.mode == "AUTO_RTL":
-                            self._enter_mode("AUTO_LOITER")   # PX4: Return completed → Hold
+                        self._disarm("Disarmed by landing")   # a Return: back to the mode before it
                 else:
                     dp = p["COM_DISARM_PRFLT"]
                     if dp > 0 and now - self._armed_at_us >= dp * 1e6:

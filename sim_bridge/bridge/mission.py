@@ -165,6 +165,7 @@ class MissionNavigator:
         s.finished = True
         s.current_seq = len(s.items[0]) - 1
         self._enter_mode("AUTO_LOITER")          # PX4: mission finished → Hold
+        self._user_mode("AUTO_LOITER")
         return None if self.landed else self._hold_ref(meas)
 
     def _hold_ref(self, meas) -> TrajectoryPoint:

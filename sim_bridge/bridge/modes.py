@@ -29,6 +29,13 @@ from companion.px4_modes import (  # noqa: F401  (the bridge's modules import th
 FLOWN = frozenset({"ALTCTL", "POSCTL", "AUTO_TAKEOFF", "AUTO_LOITER", "AUTO_MISSION", "AUTO_RTL", "AUTO_LAND", "OFFBOARD",
                    "STABILIZED"})
 
+#: modes PX4 does not arm in (mode_util's mode_req_prevent_arming, v1.15: Return, Land,
+#: Descend, Termination, Follow, Precision land, Orbit) and those that intend a take-off: asked
+#: for by the user they do not become the mode PX4 returns to once disarmed
+#: (UserModeIntention::_nav_state_after_disarming); the failsafes never change that mode
+NOT_KEPT_AFTER_DISARM = frozenset({"AUTO_RTL", "AUTO_LAND", "DESCEND", "TERMINATION", "AUTO_FOLLOW_TARGET",
+                                   "AUTO_PRECLAND", "ORBIT", "AUTO_TAKEOFF", "AUTO_VTOL_TAKEOFF"})
+
 #: COM_OBL_RC_ACT value → mode (6 Terminate and 7 Disarm are actions, not modes)
 OFFBOARD_LOSS_ACTIONS = {0: "POSCTL", 1: "ALTCTL", 2: "STABILIZED", 3: "AUTO_RTL", 4: "AUTO_LAND", 5: "AUTO_LOITER"}
 

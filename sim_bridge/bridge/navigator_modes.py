@@ -41,14 +41,17 @@ class NavigatorModes:
         else:
             self._takeoff_req = None
         self._enter_mode("AUTO_TAKEOFF")
+        self._user_mode("AUTO_TAKEOFF")
         return M.MAV_RESULT_ACCEPTED
 
     def _cmd_land(self, link, msg, p):
         self._enter_mode("AUTO_LAND")
+        self._user_mode("AUTO_LAND")
         return M.MAV_RESULT_ACCEPTED
 
     def _cmd_rtl(self, link, msg, p):
         self._enter_mode("AUTO_RTL")
+        self._user_mode("AUTO_RTL")
         return M.MAV_RESULT_ACCEPTED
 
     def _cmd_reposition(self, link, msg, p):
@@ -137,6 +140,7 @@ class NavigatorModes:
             z, vz = self._ax_z.step(target, v_up, a_up, p["MPC_JERK_AUTO"], dt)
         if abs(meas.pos_ned_m[2] - target) <= p["NAV_MC_ALT_RAD"]:
             self._enter_mode("AUTO_LOITER")   # PX4's navigator: takeoff done → Hold there
+            self._user_mode("AUTO_LOITER")    # (a mode command of the navigator's: the user's mode)
             self._hold = (hn, he, target, hyaw)
             self._ax_z.reset(z, vz)
             return TrajectoryPoint(t_s=meas.t_s, pos_ned_m=(hn, he, z), vel_ned_m_s=(0.0, 0.0, vz), yaw_rad=hyaw)

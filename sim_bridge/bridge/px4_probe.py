@@ -211,6 +211,14 @@ def _rates(c: Client, seconds: float) -> dict[str, float]:
     return {k: round((c.counts.get(k, 0) - c0.get(k, 0)) / dt, 1) for k in RATE_STREAMS}
 
 
+def _ack_or_none(c, send) -> str:
+    """The result's name of a command ``send`` sends, or "NO_ACK" if none came within its wait."""
+    try:
+        return RESULT_NAMES[send()]
+    except ProbeError:
+        return "NO_ACK"
+
+
 def _texts_since(c: Client, n: int) -> list[str]:
     return [t for _, t in c.texts[n:]]
 
@@ -281,6 +289,8 @@ def probe(c: Client) -> dict:
     acks["offboard_with_stream"] = RESULT_NAMES[c.set_mode(OFFBOARD_MODE)]
     acks["arm_offboard_with_stream"] = RESULT_NAMES[c.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1)]
     c.pump(lambda: c.armed and c.mode == "OFFBOARD", 5, "armed in OFFBOARD")
+    # OFFBOARD asked for again while in it (a companion's retry): PX4 acknowledges it
+    acks["offboard_again_in_offboard"] = _ack_or_none(c, lambda: c.set_mode(OFFBOARD_MODE))
     # Stop the stream half a heartbeat period after a HEARTBEAT: the mode is seen at 1 Hz only
     # (PX4 refuses a faster HEARTBEAT), so the change shows at the first heartbeat after it,
     # i.e. at 0.5, 1.5, 2.5 s … after the stop: that tells ≤ 1.5 s from ≤ 2.5 s.
@@ -295,6 +305,18 @@ def probe(c: Client) -> dict:
                           "armed": c.armed}
     c.wait_vehicle_s(0.5)
     r["offboard_loss"]["texts"] = _texts_since(c, nt)
+    # Left armed on the ground by the failsafe: NAV_LAND there lands and disarms (PX4's land
+    # detector, then COM_DISARM_LAND); when, in vehicle seconds, or None if still armed after 30
+    if c.armed:
+        t_land, nm = c.t_ms, len(c.modes)
+        acks["land_after_failsafe"] = _ack_or_none(c, lambda: c.command(M.MAV_CMD_NAV_LAND))
+        try:
+            c.pump(lambda: not c.armed and c.t_ms - t_land >= 0, 30, "disarmed after NAV_LAND")
+            after = round((c.t_ms - t_land) * 1e-3, 1)
+        except ProbeError:
+            after = None
+        r["land_after_failsafe"] = {"disarmed_after_s": after,
+                                    "modes": [f"{m[1]}{'' if m[2] else ' disarmed'}" for m in c.modes[nm:]]}
     if c.armed:
         acks["disarm_on_ground"] = RESULT_NAMES[c.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 0)]
     c.pump(lambda: not c.armed, 5, "disarmed")
