@@ -18,16 +18,23 @@ import sys
 import pytest
 
 from companion.app.flight_figures import flight_figures
-from test_companion_support import ROOT, companion_cmd, events
+from test_companion_support import ROOT, companion_cmd, companion_rt_prefix, events
 
 pytestmark = pytest.mark.px4
 
 FLY_S = 10.0
 
 
+#: The companion's scheduling as deployed (systemd/companion.service, SCHED_FIFO 20) where this
+#: process may set it, as in test_px4_hil and test_px4_rig: beside the rest of the suite on two
+#: workers at the idle priority its answer to PX4 SIH's sample missed the sample's 4-ms tick in
+#: 1 % of the cycles at the default policy (round-trip p99 4 ms, 2026-12-24), never before.
+RT = companion_rt_prefix()
+
+
 def _run(tmp_path, name: str, *extra: str, timeout_s: float = 120.0, link: str = "udpin://0.0.0.0:14540"):
     log_dir = tmp_path / name
-    cmd = companion_cmd(link, log_dir, *extra)
+    cmd = RT + companion_cmd(link, log_dir, *extra)
     r = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=timeout_s,
                        stdin=subprocess.DEVNULL)
     return r, log_dir
@@ -236,7 +243,7 @@ def px4_on_dds_fresh(px4_sih_fresh, xrce_agents):
 
 def _fly_dds(tmp_path, name: str, *extra: str, timeout_s: float = 180.0):
     log_dir = tmp_path / name
-    r = subprocess.run(companion_cmd("dds_sitl", log_dir, *extra), cwd=ROOT, capture_output=True, text=True,
+    r = subprocess.run(RT + companion_cmd("dds_sitl", log_dir, *extra), cwd=ROOT, capture_output=True, text=True,
                        timeout=timeout_s, stdin=subprocess.DEVNULL)
     return r, log_dir
 
@@ -452,7 +459,7 @@ def kill_in_flight(px4_sih, link: str, output: tuple[str, ...], tmp_path,
 
     async def main():
         gcs = await MavlinkLink.open(f"udpin://127.0.0.1:{GCS_UDP_PORT}", source_system=255, source_component=190)
-        comp = await asyncio.create_subprocess_exec(*companion_cmd(link, log_a, "--duration", "30", *output),
+        comp = await asyncio.create_subprocess_exec(*RT, *companion_cmd(link, log_a, "--duration", "30", *output),
                                                     cwd=str(ROOT), stdin=subprocess.DEVNULL,
                                                     stdout=subprocess.DEVNULL, stderr=asyncio.subprocess.PIPE)
         t_att = 0
@@ -493,7 +500,7 @@ def kill_in_flight(px4_sih, link: str, output: tuple[str, ...], tmp_path,
                     mode = ((m.custom_mode >> 16) & 0xFF, bool(m.base_mode & 128))
                     break
             t_fs = t_att
-            again = await asyncio.create_subprocess_exec(*companion_cmd(link, tmp_path / "again", *output),
+            again = await asyncio.create_subprocess_exec(*RT, *companion_cmd(link, tmp_path / "again", *output),
                                                          cwd=str(ROOT), stdin=subprocess.DEVNULL,
                                                          stdout=subprocess.DEVNULL, stderr=asyncio.subprocess.PIPE)
             _, err = await asyncio.wait_for(again.communicate(), 60)
