@@ -34,6 +34,22 @@ def skip_reason() -> str | None:
     return dds_link_available()
 
 
+class XrceAgentError(RuntimeError):
+    """The agent did not start (its output in the message)."""
+
+
+def _listens_udp(pid: int, port: int) -> bool:
+    """Whether a UDP socket on ``port`` is bound in the network namespace of process ``pid``."""
+    for table in ("udp", "udp6"):
+        try:
+            lines = Path(f"/proc/{pid}/net/{table}").read_text().splitlines()[1:]
+        except OSError:
+            return False
+        if any(int(line.split()[1].rsplit(":", 1)[1], 16) == port for line in lines):
+            return True
+    return False
+
+
 class XrceAgent:
     """The agent on UDP ``port``, started by :meth:`start`, stopped by its PID."""
 
@@ -41,15 +57,34 @@ class XrceAgent:
         self.port = port
         self.log_path = Path(log_path) if log_path else None
         self.proc: subprocess.Popen | None = None
+        self._temp_log: Path | None = None     # the output's file when no log_path was given
 
-    def start(self) -> "XrceAgent":
+    def start(self, timeout_s: float = 120.0) -> "XrceAgent":
+        """Start the agent and return once it listens on its UDP port (in the network namespace
+        it runs in); XrceAgentError with its output if it ends first (the launcher installs
+        its Debian libraries on first use: inside a network namespace of its own, without the
+        network, that fails) or does not listen within ``timeout_s``."""
+        import tempfile
+        import time
+
         agent = find_agent()
         if agent is None:
             raise FileNotFoundError(skip_reason())
-        out = open(self.log_path, "wb") if self.log_path else subprocess.DEVNULL
+        log = self.log_path or Path(tempfile.mkstemp(prefix="xrce-agent.", suffix=".log")[1])
+        self._temp_log = None if self.log_path else log
         # its own session: stop() ends the launcher and the agent it execs, and nothing else
-        self.proc = subprocess.Popen(["bash", str(agent), "udp4", "-p", str(self.port)], stdout=out,
-                                     stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, start_new_session=True)
+        with open(log, "wb") as out:
+            self.proc = subprocess.Popen(["bash", str(agent), "udp4", "-p", str(self.port)], stdout=out,
+                                         stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, start_new_session=True)
+        deadline = time.monotonic() + timeout_s
+        while not _listens_udp(self.proc.pid, self.port):
+            if self.proc.poll() is not None or time.monotonic() > deadline:
+                what = (f"ended (exit {self.proc.returncode})" if self.proc.returncode is not None
+                        else f"did not listen on UDP {self.port} within {timeout_s:g} s")
+                tail = log.read_text(errors="replace")[-2000:]
+                self.stop()
+                raise XrceAgentError(f"the XRCE agent {agent} {what}; its output ({log}):\n{tail}")
+            time.sleep(0.05)           # no event to wait on: the socket appears in /proc
         return self
 
     def alive(self) -> bool:
@@ -62,6 +97,9 @@ class XrceAgent:
 
         stop_process(self.proc)
         self.proc = None
+        if self._temp_log is not None:
+            self._temp_log.unlink(missing_ok=True)
+            self._temp_log = None
 
     def __enter__(self) -> "XrceAgent":
         return self.start()

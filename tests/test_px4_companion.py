@@ -79,12 +79,19 @@ YAW_RES_BOUND_DEG = {"rates": (0.3, 1.2), "attitude": (0.3, 1.5)}
 # sample the companion answered to PX4's receipt of the answer). PX4 SIH's clock moves in steps
 # of its 4 ms simulation tick, so these are (nearly) whole ticks. Measured 2026-12-24, 5 flights
 # each (three of them two PX4s at a time, each in its own network namespace): MAVLink rates 0 ms
-# in all (median, p99; max 0-4 ms: the answer is taken within the tick of its sample); uXRCE-DDS
-# thrust_torque median 4-8 ms, p99 8-12 ms, max 8-16 ms, min 4 ms (never within the tick). With a third PX4
-# beside them on the 2 cores, DDS median 8, p99 67 ms. Bounds: MAVLink within one tick (median
-# and p99 < 4 ms); DDS median 4-12 ms (one to three ticks: a median beyond that is a loop behind
-# the vehicle, below one tick a sample time not the answered one's).
+# in all (median, p99; max 0-4 ms); uXRCE-DDS thrust_torque median 4-8 ms, p99 8-12 ms, max 8-16
+# ms, min 4 ms (never within the tick). With a third PX4 beside them on the 2 cores, DDS median 8,
+# p99 67 ms. Whether a MAVLink answer shows as 0 or 4 ms is PX4's phase, not the companion's: a
+# fresh-clone run of 2026-12-24 read 4.0 ms in 1070 of 1070 samples (max 4.0) while the
+# companion answered each ATTITUDE in 0.35 ms median, 0.77 ms p99 on its own clock (PX4's MAVLink
+# thread then sends a tick's ATTITUDE at the next tick); 0 ms in all on two PX4s the same day, p99
+# 4 ms on one beside idle-priority load. So: MAVLink within one tick (p99 <= 4 ms: a later answer
+# is the companion's or the link's), and the companion's own answer (ATTITUDE in -> setpoint out,
+# summary loop.latency_us_p99; 0.71-0.99 ms in those flights, 0.77 in the CI one) within half a
+# tick; DDS median 4-12 ms (one to three ticks: a median beyond that is a loop behind the
+# vehicle, below one tick a sample time not the answered one's).
 ROUND_TRIP_MAVLINK_P99_MS = 4.0
+ANSWER_P99_US = 2000.0
 ROUND_TRIP_DDS_MEDIAN_MS = (4.0, 12.0)
 
 
@@ -387,7 +394,8 @@ def test_the_default_configuration_flies_px4_sih_takes_off_tracks_and_lands(px4_
     assert figs["pos_rms_m"] < TRACK_RMS_M and figs["pos_max_m"] < TRACK_MAX_M, figs
     if output == "rates":
         rt = _round_trip(px4_sih_fresh, "rates", log_dir)
-        assert rt["median_ms"] < ROUND_TRIP_MAVLINK_P99_MS and rt["p99_ms"] < ROUND_TRIP_MAVLINK_P99_MS, rt
+        assert rt["p99_ms"] <= ROUND_TRIP_MAVLINK_P99_MS, rt
+        assert summary["loop"]["latency_us_p99"] < ANSWER_P99_US, summary["loop"]
     print(output, json.dumps({k: round(v, 3) for k, v in figs.items()}),
           json.dumps({k: round(v, 3) for k, v in y.items()}), file=sys.stderr)
 

@@ -90,19 +90,18 @@ ALT_3S_DIFF_M = (0.0, 0.2)
 #: braking before 2556c52 (XY_BRAKE_FRACTION 0.2) took 7.8 s at 3.9 m/s
 REPOSITION_DIFF_S = (-0.58, -0.22)
 REPOSITION_SPEED_DIFF_M_S = (-0.45, -0.15)
-#: how much sooner than PX4 the bridge is disarmed after a Return from 15 m away / over home (s;
-#: 3.6 and 1.0 in every run: PX4 47.8-47.9 / 8.0 s, the bridge 44.3 / 7.0 s, rounded to 0.1 by
-#: the probe and seen in the 1 Hz HEARTBEAT; margin 0.25 s). PX4's land detector also waits for its
-#: thrust to wind down after touchdown; the bridge holds the plant's ground contact
-#: LNDMC_TRIG_TIME (1 s) only: its 0.3 s before 69647f6 disarmed 0.7 s sooner
-#: The disarm is seen in PX4's 1 Hz HEARTBEAT: a disarm instant that moves across one of PX4's
-#: heartbeats moves the measured lead by a whole second. With the Pixhawk 6X sensor model in PX4's
-#: HIL sensors (issue 22) two fresh-clone runs of 2026-12-24 gave 2.7 (one heartbeat early); alone
-#: the module gave 3.6. The band is the measured lead's and one heartbeat period below it, until
-#: the probe brackets the disarm between the heartbeats (not done yet); the land detector's
-#: break above (4.6 s early) still fails it.
-RTL_LEAD_S = (3.35 - 1.0, 3.85)
-HOME_LEAD_S = (0.75, 1.25)
+#: how much sooner than PX4 the bridge is disarmed after a Return from 15 m away / over home (s).
+#: The disarm instant is where the motor outputs fall to their disarmed values (SERVO_OUTPUT_RAW
+#: at 50 Hz: 1000-1002 -> 900 on PX4, 1000 -> 900 on the bridge), inside the bracket of PX4's
+#: 1 Hz HEARTBEAT: read from the heartbeat alone, a disarm moving across one of PX4's heartbeats
+#: moved the lead by a whole second (2.7 against 3.6 in two fresh-clone runs of 2026-12-24).
+#: Measured 2026-12-24, 4 runs: PX4 46.97-47.09 / 7.16 s, the bridge 43.63 / 6.58 s (the
+#: heartbeat read 47.9-48.0 / 8.0 and 44.3 / 7.0); leads 3.34-3.46 and 0.58; margins 0.2 s (PX4's
+#: own spread is 0.12 s) and 0.15 s. PX4's land detector also waits for its thrust to wind down
+#: after touchdown; the bridge holds the plant's ground contact LNDMC_TRIG_TIME (1 s) only: its
+#: 0.3 s before 69647f6 disarmed 0.7 s sooner, and that break fails both bands.
+RTL_LEAD_S = (3.14, 3.66)
+HOME_LEAD_S = (0.43, 0.73)
 #: bridge - PX4, the land descent's median speed over 5-9 m above the ground (m/s; measured
 #: +0.032..+0.035: PX4 1.018-1.022, the bridge 1.050-1.057; margin 0.05)
 DESCENT_5_9_DIFF_M_S = (-0.02, 0.09)
@@ -275,6 +274,9 @@ def test_return_and_land_profile_match(px4, bridge):
     p, b = px4["flight"], bridge["flight"]
     # RTL_RETURN_ALT (30 m, PX4's default): both climb to it (30.0 measured on both)
     assert b["rtl"]["max_alt_m"] == pytest.approx(30.0, abs=0.3) and p["rtl"]["max_alt_m"] == pytest.approx(30.0, abs=0.3)
+    for leg in ("rtl", "rtl_at_home"):       # the disarm seen where the motor outputs fell to disarmed
+        for rec in (p, b):
+            assert rec[leg]["disarm_seen_by"] == "outputs" and rec[leg]["disarm_outputs"][1] == [900] * 4, rec[leg]
     _within(p["rtl"]["to_disarm_s"] - b["rtl"]["to_disarm_s"], RTL_LEAD_S, "Return to disarmed, PX4 - bridge")
     # over home: no climb (the climb, not the height: PX4's estimate has drifted by the second flight)
     assert b["rtl_at_home"]["climb_m"] < 0.3 and p["rtl_at_home"]["climb_m"] < 0.3

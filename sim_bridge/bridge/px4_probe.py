@@ -82,6 +82,9 @@ class Client:
         self._att_ms: int | None = None
         self.att_gap_max_ms = 0
         self.att_gaps_over_50ms = 0
+        # (t_ms, servo 1-4) at every change of the motor outputs (SERVO_OUTPUT_RAW, on PX4's
+        # clock): the disarm shows there at the stream's rate, in HEARTBEAT only at 1 Hz
+        self.outputs: list[tuple[int, tuple[int, int, int, int]]] = []
 
     # ---------------------------------------------------------------- receive
     def _take(self, msg) -> None:
@@ -117,6 +120,10 @@ class Client:
                 self.att_gap_max_ms = max(self.att_gap_max_ms, gap)
                 self.att_gaps_over_50ms += gap > 50
             self._att_ms = msg.time_boot_ms
+        elif t == "SERVO_OUTPUT_RAW":
+            pwm = (msg.servo1_raw, msg.servo2_raw, msg.servo3_raw, msg.servo4_raw)
+            if not self.outputs or self.outputs[-1][1] != pwm:
+                self.outputs.append((msg.time_usec // 1000, pwm))
         elif t == "LOCAL_POSITION_NED":
             gpi = getattr(self, "_last_gpi", None)
             rel = gpi.relative_alt * 1e-3 if gpi is not None else -msg.z
@@ -217,6 +224,19 @@ def _ack_or_none(c, send) -> str:
         return RESULT_NAMES[send()]
     except ProbeError:
         return "NO_ACK"
+
+
+def _disarm_instant_ms(c: Client, t_from_ms: int) -> tuple[int, str, list]:
+    """When the vehicle disarmed after ``t_from_ms`` (vehicle ms), how that was seen and the
+    motor outputs (servo 1-4) before and after. The 1 Hz HEARTBEAT only brackets it, within the
+    second before the first disarmed one; the motor outputs (SERVO_OUTPUT_RAW at 50 Hz) change
+    to their disarmed values at the instant and hold them: their last change in that bracket.
+    Else (no output stream) the heartbeat's, said so."""
+    t_hb = c.modes[-1][0]                     # the first disarmed heartbeat
+    changes = [o for o in c.outputs if t_from_ms <= o[0] <= t_hb + 60]
+    if len(changes) >= 2 and t_hb - 1100 < changes[-1][0] and c.outputs[-1] == changes[-1]:
+        return changes[-1][0], "outputs", [list(changes[-2][1]), list(changes[-1][1])]
+    return t_hb, "heartbeat", []
 
 
 def _texts_since(c: Client, n: int) -> list[str]:
@@ -347,6 +367,8 @@ def flight(c: Client) -> dict:
     c.m.mav.param_request_read_send(*c.target, b"MIS_TAKEOFF_ALT", -1)
     c.pump(lambda: any(p[1] == "MIS_TAKEOFF_ALT" for p in c.params[n:]), 5, "MIS_TAKEOFF_ALT")
     alt_target = next(p for p in c.params[n:] if p[1] == "MIS_TAKEOFF_ALT")[2]
+    acks["servo_output_raw_20ms"] = RESULT_NAMES[
+        c.command(M.MAV_CMD_SET_MESSAGE_INTERVAL, M.MAVLINK_MSG_ID_SERVO_OUTPUT_RAW, 20000)]
     acks["arm"] = RESULT_NAMES[c.command(M.MAV_CMD_COMPONENT_ARM_DISARM, 1)]
     r["takeoff"] = _takeoff(c, acks, alt_target)
     home_lat, home_lon, home_alt_mm = c.home()      # set at arming
@@ -431,8 +453,12 @@ def _rtl(c: Client, acks: dict, key: str):
     s0 = len(c.samples)
     alt0 = c.samples[-1][3]
     c.pump(lambda: not c.armed, 240, f"disarm after {key}")
+    c.wait_vehicle_s(0.1)                 # the outputs after the disarmed heartbeat
+    t_disarm, seen_by, outputs = _disarm_instant_ms(c, t0)
     seg = c.samples[s0:]
-    return {"to_disarm_s": round((c.modes[-1][0] - t0) * 1e-3, 1), "max_alt_m": round(max(s[3] for s in seg), 1),
+    return {"to_disarm_s": round((t_disarm - t0) * 1e-3, 2), "disarm_seen_by": seen_by, "disarm_outputs": outputs,
+            "heartbeat_to_disarm_s": round((c.modes[-1][0] - t0) * 1e-3, 1),
+            "max_alt_m": round(max(s[3] for s in seg), 1),
             "climb_m": round(max(s[3] for s in seg) - alt0, 1),
             "modes": [f"{m[1]}{'' if m[2] else ' disarmed'}" for m in c.modes[nm:]],
             "landed_from_home_m": round(math.hypot(seg[-1][1], seg[-1][2]), 2)}, seg

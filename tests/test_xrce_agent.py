@@ -1,0 +1,54 @@
+"""sim_bridge.xrce_agent.XrceAgent's start: it returns once the agent listens, and an agent that
+ends first (its launcher could not install its libraries: inside a network namespace without
+the network, a new machine's first DDS tests waited 60 s each for PX4 and said nothing of it) is
+an error carrying the agent's own output."""
+
+import socket
+import stat
+
+import pytest
+
+from sim_bridge.xrce_agent import XrceAgent, XrceAgentError
+
+
+def _script(tmp_path, body: str):
+    p = tmp_path / "xrce-agent"
+    p.write_text("#!/usr/bin/env bash\n" + body)
+    p.chmod(p.stat().st_mode | stat.S_IXUSR)
+    return p
+
+
+def _free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def test_an_agent_that_ends_at_start_is_an_error_with_its_output(tmp_path, monkeypatch):
+    monkeypatch.setenv("XRCE_AGENT", str(_script(tmp_path, 'echo "xrce-agent: could not install libfastcdr1" >&2\nexit 1\n')))
+    with pytest.raises(XrceAgentError, match="(?s)ended \\(exit 1\\).*could not install libfastcdr1"):
+        XrceAgent(port=_free_udp_port(), log_path=tmp_path / "agent.log").start()
+
+
+def test_start_returns_once_the_agent_listens_on_its_port(tmp_path, monkeypatch):
+    # a stand-in agent that binds its UDP port after a moment, as the real one does after loading
+    port = _free_udp_port()
+    monkeypatch.setenv("XRCE_AGENT", str(_script(
+        tmp_path, 'sleep 0.3\nexec python3 -c "import socket,sys,time; s=socket.socket(socket.AF_INET, '
+                  'socket.SOCK_DGRAM); s.bind((\'127.0.0.1\', int(sys.argv[3]))); time.sleep(60)" "$@"\n')))
+    agent = XrceAgent(port=port).start(timeout_s=20)
+    try:
+        assert agent.alive()
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s, pytest.raises(OSError):
+            s.bind(("127.0.0.1", port))          # taken: start returned after the bind
+    finally:
+        agent.stop()
+    assert not agent.alive()
+
+
+def test_an_agent_that_never_listens_times_out_and_is_stopped(tmp_path, monkeypatch):
+    monkeypatch.setenv("XRCE_AGENT", str(_script(tmp_path, 'echo "waiting"\nexec sleep 60\n')))
+    agent = XrceAgent(port=_free_udp_port(), log_path=tmp_path / "agent.log")
+    with pytest.raises(XrceAgentError, match="(?s)did not listen on UDP .* within 0.5 s.*waiting"):
+        agent.start(timeout_s=0.5)
+    assert agent.proc is None
