@@ -42,6 +42,10 @@ Cases B and C's 10 and 15 %, and it adds to them):
 * **tilt** (every mode; warned): MPC_TILTMAX_AIR, PX4's tilt in those modes, not below the
   companion's own ``limits.tilt_max_deg``: PX4 taking over in the wind the companion was holding
   could not hold it.
+* **offboard loss on the torque path** (thrust_torque, motors; refused): COM_OF_LOSS_T at most
+  ``TORQUE_PATH_MAX_OF_LOSS_S``. Those setpoints are torques or motor commands: when they stop
+  PX4 holds its last motor outputs open-loop until its failsafe (measured, below); rates and
+  attitude setpoints stop into PX4's own closed loops, which hold the vehicle meanwhile.
 
 Not checked: THR_MDL_FAC (it describes the ESCs, which the vehicle file does not: its model is
 the thrust-linear ESC that a tuned THR_MDL_FAC gives) and the rotors' axes CA_ROTORn_AX/AY/AZ
@@ -62,6 +66,12 @@ from .mixer import px4_rotor_geometry
 from .vehicle import VehicleParams
 
 TOLERANCE = 0.10
+#: the longest offboard-loss time (COM_OF_LOSS_T) the torque path (outputs thrust_torque,
+#: motors) flies with: when its setpoints stop, PX4 holds its last motor outputs open-loop until
+#: the failsafe, which comes ~0.1 s after COM_OF_LOSS_T; on PX4 SIH the F450 was inverted
+#: (126-167 deg) at COM_OF_LOSS_T 1 s, 6-18 deg after 0.2 s (2026-12-24, 5 flights), and with
+#: COM_OF_LOSS_T 0.2 PX4 took it over level (8 deg at most)
+TORQUE_PATH_MAX_OF_LOSS_S = 0.2
 #: the paper's largest parameter variation (Case C): mass up, thrust coefficient down
 DESIGN_VARIATION = 0.15
 HOVER_FACTOR = (1.0 + DESIGN_VARIATION) / (1.0 - DESIGN_VARIATION)
@@ -99,6 +109,8 @@ def _fmt(v: float | None) -> str:
 def params_needed(output_mode: str) -> tuple[str, ...]:
     """The PX4 parameters the check reads for this output mode."""
     names = ["MPC_THR_HOVER", "MPC_TILTMAX_AIR"]
+    if output_mode in ("thrust_torque", "motors"):
+        names += ["COM_OF_LOSS_T"]
     if output_mode in ("attitude", "rates", "thrust_torque"):
         names += ["CA_AIRFRAME", "CA_ROTOR_COUNT"]
         for i in range(N_ROTORS):
@@ -159,6 +171,16 @@ def check_autopilot_params(params: Mapping[str, float | None], vehicle: VehicleP
             v = get("MPC_TILTMAX_AIR")
             if v < tilt_max_deg:
                 out.append(Finding(WARN, ("MPC_TILTMAX_AIR",), (v,), f"expected >= {tilt_max_deg:g} deg", tilt_why))
+    # the torque path's offboard loss (thrust_torque, motors)
+    if output_mode in ("thrust_torque", "motors"):
+        loss_why = ("PX4 holds the last motor outputs open-loop until its offboard-loss failsafe when the "
+                    "companion's torque or motor setpoints stop (a companion that died or hung): on PX4 SIH "
+                    "the F450 was on its back 1 s later, 6-18 deg tilted after 0.2 s")
+        want = f"expected <= {TORQUE_PATH_MAX_OF_LOSS_S:g} s for output {output_mode}"
+        if not unreadable(["COM_OF_LOSS_T"], REFUSE, want, loss_why):
+            v = get("COM_OF_LOSS_T")
+            if v > TORQUE_PATH_MAX_OF_LOSS_S + 1e-6:
+                out.append(Finding(REFUSE, ("COM_OF_LOSS_T",), (v,), want, loss_why))
     if output_mode not in ("attitude", "rates", "thrust_torque"):
         return out
     # PX4's allocator turns the rate loop's torques, or the companion's (thrust_torque), into

@@ -737,6 +737,15 @@ def handler(args) -> int:
             return 1
         say(f"px4-session: PX4 SITL {session.px4.dir} (pid {session.px4.pid}), bridge pid {session.bridge.pid}; "
             f"EKF aligned after {time.monotonic() - wall0:.1f} s wall; {len(session.params)} parameters set")
+        if args.flight == "companion" and args.output in DDS_ACTUATOR_OUTPUTS:
+            # the torque path flies only with a short offboard-loss time (PX4 holds its last motor
+            # outputs open-loop until that failsafe; companion/autopilot_fit.py refuses above it),
+            # as firmware_params' DDS files set it
+            from companion.autopilot_fit import TORQUE_PATH_MAX_OF_LOSS_S
+
+            session.px4.param_set("COM_OF_LOSS_T", TORQUE_PATH_MAX_OF_LOSS_S)
+            say(f"px4-session: COM_OF_LOSS_T {TORQUE_PATH_MAX_OF_LOSS_S:g} s for output {args.output} "
+                f"(the torque path's offboard-loss time)")
         if args.flight == "px4":
             try:
                 session.px4.param_set("MIS_TAKEOFF_ALT", args.takeoff_alt)

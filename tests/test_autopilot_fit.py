@@ -214,3 +214,26 @@ def test_what_is_read_per_mode():
 def test_the_hover_thrust_bound_is_case_cs_variation_of_the_f450s(hover, fits):
     # m g / T_max = 0.3106; (1 + 0.15) / (1 - 0.15) = 1.353 either way: 0.2296..0.4203
     assert (_check(dict(F450_PX4, MPC_THR_HOVER=hover)) == []) is fits
+
+
+@pytest.mark.parametrize("mode", ["thrust_torque", "motors"])
+def test_the_torque_path_is_refused_an_offboard_loss_time_px4_would_fly_open_loop_through(mode):
+    """On the torque path PX4 holds the last motor outputs until its offboard-loss failsafe:
+    COM_OF_LOSS_T above TORQUE_PATH_MAX_OF_LOSS_S (0.2 s) is refused, naming it; the shipped
+    DDS files' 0.2 s passes; not readable is refused; rates does not read it."""
+    from companion.autopilot_fit import TORQUE_PATH_MAX_OF_LOSS_S
+
+    assert "COM_OF_LOSS_T" in params_needed(mode) and "COM_OF_LOSS_T" not in params_needed("rates")
+    base = _with_file(PX4_QUAD_X, "px4_pixhawk6x_f450_offboard_telem2.params")      # COM_OF_LOSS_T 0.5
+    assert base["COM_OF_LOSS_T"] == 0.5
+    found = [f for f in _check(base, mode) if "COM_OF_LOSS_T" in f.names]
+    assert len(found) == 1 and found[0].action == REFUSE and found[0].values == (0.5,), [f.text() for f in found]
+    assert "open-loop" in found[0].why and f"<= {TORQUE_PATH_MAX_OF_LOSS_S:g} s" in found[0].expected
+    for name in ("px4_pixhawk6x_f450_uxrce_dds.params", "px4_pixhawk6x_f450_uxrce_dds_telem3.params"):
+        shipped = _with_file(base, name)
+        assert shipped["COM_OF_LOSS_T"] == pytest.approx(TORQUE_PATH_MAX_OF_LOSS_S)
+        assert not [f for f in _check(shipped, mode) if "COM_OF_LOSS_T" in f.names], name
+    unread = dict(base)
+    del unread["COM_OF_LOSS_T"]
+    found = [f for f in _check(unread, mode) if "COM_OF_LOSS_T" in f.names]
+    assert len(found) == 1 and found[0].action == REFUSE and found[0].values == (None,)

@@ -96,6 +96,22 @@ def _fly_args(*argv: str) -> argparse.Namespace:
     return _fly_parser().parse_args(list(argv))
 
 
+def test_on_the_torque_path_the_guard_takes_over_after_a_tenth_of_a_second_without_a_cycle():
+    """Outputs thrust_torque and motors: PX4 holds the last motor outputs open-loop while the
+    setpoints stop, so the stall limit is TORQUE_PATH_STALL_S (0.1 s), not 3 x input_max_age_s."""
+    from companion.app.guard import TORQUE_PATH_STALL_S
+
+    clock = _Clock()
+    g = Guard(load_settings()["safety"], _telem(), [].append, [].append, clock=clock, torque_path=True)
+    g.engage(lambda: (0.0, 0.0, 0.0))
+    g.cycle(_meas(), SimpleNamespace(estimate=None, setpoint=RatesTarget((0.0, 0.0, 0.0), 0.3)))
+    assert TORQUE_PATH_STALL_S == 0.1
+    clock.t += 0.09
+    assert g.check(clock()) is None
+    clock.t += 0.02
+    assert g.check(clock()).startswith("main loop stalled: no control cycle for 110 ms")
+
+
 def test_a_fault_is_armed_only_by_the_test_options_and_is_refused_without_test_mode(tmp_path):
     assert fault_injection.from_args(_fly_args()).kind is None
     assert fault_injection.from_args(_fly_args("--test-mode")).kind is None

@@ -90,10 +90,14 @@ def test_the_serial_file_uses_telem3_not_the_mavlink_port():
 
 
 @pytest.mark.parametrize("path", [ETHERNET, TELEM3], ids=lambda p: p.name)
-def test_the_offboard_failsafe_is_the_same_as_over_mavlink(path):
+def test_the_offboard_failsafe_is_the_torque_paths(path):
+    """The same failsafe action as over MAVLink, sooner: over DDS the torque path's setpoints stop
+    into PX4's open-loop hold of the last motor outputs (companion.autopilot_fit)."""
+    from companion.autopilot_fit import TORQUE_PATH_MAX_OF_LOSS_S
+
     rows = {r.name: r.value for r in read_qgc_params(path)}
     offboard = {r.name: r.value for r in read_qgc_params(OFFBOARD)}
-    for name in ("COM_OF_LOSS_T", "COM_OBL_RC_ACT"):
-        assert rows[name] == offboard[name], name
+    assert rows["COM_OBL_RC_ACT"] == offboard["COM_OBL_RC_ACT"]
+    assert float(rows["COM_OF_LOSS_T"]) == TORQUE_PATH_MAX_OF_LOSS_S < float(offboard["COM_OF_LOSS_T"])
     # the MAVLink file turns the client off; these must come after it to turn it on
     assert offboard["UXRCE_DDS_CFG"] == 0 and rows["UXRCE_DDS_CFG"] != 0

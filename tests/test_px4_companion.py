@@ -11,6 +11,7 @@ What each assertion guards is in docs/companion.md ("PX4 SIH").
 from __future__ import annotations
 
 import json
+import math
 import shutil
 import subprocess
 import sys
@@ -91,6 +92,19 @@ YAW_RES_BOUND_DEG = {"rates": (0.3, 1.2), "attitude": (0.3, 1.5)}
 # tick; DDS median 4-12 ms (one to three ticks: a median beyond that is a loop behind the
 # vehicle, below one tick a sample time not the answered one's).
 ROUND_TRIP_MAVLINK_P99_MS = 4.0
+#: COM_OF_LOSS_T for the DDS flights: the torque path's (firmware_params' DDS files, and the
+#: most companion.autopilot_fit lets thrust_torque fly with), set on each DDS class PX4 and put
+#: back to px4_sitl_f450.params' after the class
+DDS_OF_LOSS_T = 0.2
+SITL_OF_LOSS_T = 1.0
+#: out of OFFBOARD after the DDS kill [s]: the time-out less a sample, up to the time-out plus
+#: the 0.86 s of load seen over MAVLink; PX4's tilt from the kill to 2 s after PX4 took over
+#: [deg]: measured 2026-12-24 at 0.2 s 8 deg (PX4's ULog) and 40.6 (its ATTITUDE), at 0.1 s 25.7
+#: beside a second PX4's flight; at px4_sitl_f450.params' 1 s 126-167 (inverted, 5 kills). The
+#: bound is "not on its back", the failure the test exists for; the spread at 0.2 s is wide
+#: because the frozen motor commands' imbalance is whatever the last cycle's torque was.
+DDS_LOSS_S = (DDS_OF_LOSS_T - 0.01, DDS_OF_LOSS_T + 0.86)
+DDS_KILL_TILT_MAX_DEG = 60.0
 ANSWER_P99_US = 2000.0
 ROUND_TRIP_DDS_MEDIAN_MS = (4.0, 12.0)
 
@@ -213,12 +227,16 @@ def xrce_agents(tmp_path_factory):
     if why is not None:
         pytest.skip(why)
     agents: dict[int, XrceAgent] = {}
+    px4s = []
 
     def for_px4(px4):
-        """The agent of ``px4`` (the caller is inside its network: the px4_sih fixtures)."""
+        """The agent of ``px4`` (the caller is inside its network: the px4_sih fixtures), and
+        the torque path's offboard-loss time on it (DDS_OF_LOSS_T)."""
         if px4.pid not in agents:
             log = tmp_path_factory.mktemp("agent") / "agent.log"
             agents[px4.pid] = XrceAgent(log_path=log).start()
+            px4.param_set("COM_OF_LOSS_T", DDS_OF_LOSS_T)
+            px4s.append(px4)
         return agents[px4.pid]
 
     try:
@@ -226,6 +244,9 @@ def xrce_agents(tmp_path_factory):
     finally:
         for a in agents.values():
             a.stop()
+        for px4 in px4s:              # the MAVLink flights after these fly PX4's file value
+            if px4.alive():
+                px4.param_set("COM_OF_LOSS_T", SITL_OF_LOSS_T)
 
 
 def _on_dds(px4, xrce_agents):
@@ -312,14 +333,32 @@ class TestOverDds:
     @pytest.mark.px4_extra
     def test_dds_companion_killed_in_flight_px4_takes_its_offboard_loss_action(self, px4_on_dds, tmp_path):
         """Issue 26, item 2: the offboard failsafe over DDS (kill_in_flight: the thrust_torque
-        stream stops, PX4 leaves OFFBOARD for Position), on the PX4 of the DDS flight above (a
-        failsafe check, not tracking). Opt-in (PX4_EXTRA=1): the suite's 15 minutes. Measured once
-        (2026-12-24): 2.76 s from the last ATTITUDE before the kill to the first heartbeat out of
-        OFFBOARD, against 1.02-1.12 s over MAVLink on the same PX4; why PX4 holds the DDS stream
-        1.7 s longer is not found (the setpoints carry the agent's clock, which PX4's bridge
-        converts and clamps to its own; stamped 0 instead, for PX4 to stamp them on receipt, the
-        flight before this one broke off). So only the physics' lower bound is asserted here."""
-        kill_in_flight(px4_on_dds, "dds_sitl", ("--output", "thrust_torque"), tmp_path, loss_s=(0.9, None))
+        stream stops, PX4 leaves OFFBOARD for Position after COM_OF_LOSS_T), on the PX4 of the
+        DDS flight above, at the torque path's COM_OF_LOSS_T (DDS_OF_LOSS_T, 0.2 s). Until PX4's
+        failsafe it holds the last motor outputs open-loop: at px4_sitl_f450.params' 1 s (PX4's
+        ULog, 2026-12-24, 5 kills) the F450 was inverted, 126-167 deg, before PX4 took over
+        1.02-1.08 s after the kill, every time (that the test had passed: it read the mode and
+        its timing only). At 0.2 s: out of OFFBOARD 0.26-0.30 s after the kill, 8-41 deg at most
+        (DDS_KILL_TILT_MAX_DEG), and in a third kill PX4 had disarmed the vehicle within 2 s (on
+        the ground, 1 m below; the restarted companion then flew). Opt-in (PX4_EXTRA=1): a test
+        of a hazard that does not always end the same way is not a suite test; docs/companion.md,
+        "The torque path when the companion stops"."""
+        kill_in_flight("dds_sitl", ("--output", "thrust_torque"), tmp_path, loss_s=DDS_LOSS_S,
+                       tilt_max_deg=DDS_KILL_TILT_MAX_DEG)
+
+    def test_dds_the_guard_holds_the_vehicle_while_the_event_loop_is_blocked(self, px4_on_dds, tmp_path):
+        """Issue 26, item 2, the guard over DDS: the companion's event loop blocks for 4.5 s in
+        flight (--test-fault block@5); its guard thread writes PX4's hold (VehicleCommand
+        DO_SET_MODE AUTO_LOITER, from its own thread) after TORQUE_PATH_STALL_S (0.1 s) without
+        a cycle, before PX4's own offboard loss (DDS_OF_LOSS_T 0.2 s, to Position) would. Three
+        runs, 2026-12-24: Hold, PX4's tilt up to 14.7-20.1 deg."""
+        r = _interrupt_in_flight("dds_sitl", ("--output", "thrust_torque"), tmp_path, "block")
+        assert r["modes_after"] == [HOLD], r["modes_after"]           # the guard's hold, not PX4's failsafe
+        assert r["rc"] == 3, r["err"][-3000:]
+        ev = events(r["log_dir"])
+        g = [e for e in ev if e["kind"] == "guard"]
+        assert len(g) == 1 and "main loop stalled" in g[0]["message"], g
+        assert [e["kind"] for e in ev if e["kind"] in ("test_mode", "fault")] == ["test_mode", "fault"], ev
 
 
     @pytest.mark.px4_extra
@@ -447,15 +486,21 @@ def test_params_push_and_diff_of_each_shipped_file_against_px4_sitl(px4_sih, tmp
                 next(x.value for x in rows if x.name == "COM_OF_LOSS_T"))
 
 
-def kill_in_flight(px4_sih, link: str, output: tuple[str, ...], tmp_path,
-                   loss_s: tuple[float, float | None] = (0.9, 2.0)) -> None:
-    """Real PX4 v1.15.3 (issue 14, item 6; over DDS issue 26, item 2): the companion is SIGKILLed
-    1 s into FLY (after the 1 m take-off). PX4 leaves OFFBOARD for COM_OBL_RC_ACT (0: Position)
-    after COM_OF_LOSS_T (1 s) without a setpoint, in its own time (its GCS link's ATTITUDE clock,
-    the mode asked for at each ATTITUDE; docs/mavlink spec: observed 1.0-1.5 s), whether the
-    setpoints came over MAVLink or over DDS (PX4's commander watches offboard_control_mode, which
-    either carries); a companion started again while PX4 flies refuses (exit 4) before sending a
-    setpoint or a mode command. Then PX4 lands it (NAV_LAND)."""
+def _interrupt_in_flight(link: str, output: tuple[str, ...], tmp_path, how: str,
+                         again: bool = False) -> dict:
+    """Real PX4 v1.15.3: the companion flies (``link``, ``output``) and, 4 s of PX4's clock
+    into FLY (the 1 m take-off climbed), is interrupted ``how``:
+
+    * ``kill``: SIGKILL (the setpoint stream stops);
+    * ``takeover``: a ground station on PX4's GCS port switches PX4 to POSCTL;
+    * ``block``: (armed by ``--test-mode --test-fault block@5``) the companion's event loop
+      blocks for 4.5 s at 5 s after the take-off began; its guard thread must act.
+
+    Watched on PX4's GCS link: PX4's first heartbeat out of OFFBOARD (the mode asked for at each
+    ATTITUDE: PX4 keeps its heartbeat at 1 Hz but answers a REQUEST_MESSAGE), and the modes of
+    the 2 s after it. ``again``: a companion started while PX4 flies (it must refuse). Then PX4
+    lands it (NAV_LAND), so the module's PX4 is on the ground and disarmed again. Returns the
+    instants (PX4 ms), the modes, the companion's exit and log folder."""
     import asyncio
     import os
     import signal
@@ -463,55 +508,82 @@ def kill_in_flight(px4_sih, link: str, output: tuple[str, ...], tmp_path,
     from companion.link import MavlinkLink
     from sim_bridge.px4_sitl import GCS_UDP_PORT
 
-    log_a = tmp_path / "killed"
+    log_a = tmp_path / "interrupted"
+    fault = ("--test-mode", "--test-fault", "block@5") if how == "block" else ()
 
     async def main():
         gcs = await MavlinkLink.open(f"udpin://127.0.0.1:{GCS_UDP_PORT}", source_system=255, source_component=190)
-        comp = await asyncio.create_subprocess_exec(*RT, *companion_cmd(link, log_a, "--duration", "30", *output),
+        comp = await asyncio.create_subprocess_exec(*RT, *companion_cmd(link, log_a, "--duration", "30", *output, *fault),
                                                     cwd=str(ROOT), stdin=subprocess.DEVNULL,
                                                     stdout=subprocess.DEVNULL, stderr=asyncio.subprocess.PIPE)
-        t_att = 0
+        r = {"log_dir": log_a}
+        err_lines = []
         try:
             while True:          # the companion's phase FLY begins after the take-off climb
                 line = await asyncio.wait_for(comp.stderr.readline(), 90)
                 assert line, "the companion ended before flying"
                 if b"TAKEOFF -> FLY" in line or b"flight: flying" in line:
                     break
+            # the rest of its output, read as it comes (a full pipe would stop it)
+            drain = asyncio.ensure_future(comp.stderr.read())
             # What the GCS link queued while the companion started (seconds of 250 Hz ATTITUDE)
             # goes: counted from the oldest of it, the 4 s below ended 0.5 s into the take-off
             # (a fresh-clone CI run, 2026-12-24: the start took 3.5 s under load) and the kill
             # left PX4 to catch a vehicle just off the ground, which it flipped.
             while gcs.recv_nowait() is not None:
                 pass
-            t_fly = None
+            t_fly = t_att = None
             while True:
                 m = await gcs.recv(10)
                 assert m is not None, "PX4 went silent"
                 if m.get_type() == "ATTITUDE":
                     t_att = m.time_boot_ms
                     t_fly = t_fly or t_att
-                    if t_att - t_fly >= 4000:      # 3 s climb + 1 s (the events line comes first)
+                    # the companion's own fault comes at its time; else 3 s climb + 1 s (the
+                    # events line comes first)
+                    if how == "block" or t_att - t_fly >= 4000:
                         break
-            os.kill(comp.pid, signal.SIGKILL)
-            await comp.wait()
-            t_kill = t_att
+            if how == "kill":
+                os.kill(comp.pid, signal.SIGKILL)
+                await comp.wait()
+            elif how == "takeover":
+                gcs.send(gcs.mav.command_long_encode(1, 1, 176, 0, 1, 3, 0, 0, 0, 0, 0))   # DO_SET_MODE POSCTL
+            r["t_interrupt"] = t_att
+            tilt_max = 0.0
+
+            def tilt_deg(a) -> float:
+                return math.degrees(math.acos(max(-1.0, min(1.0, math.cos(a.roll) * math.cos(a.pitch)))))
             mode = None
-            while True:
+            while mode is None:
                 m = await gcs.recv(10)
                 assert m is not None, "PX4 went silent"
                 if m.get_type() == "ATTITUDE":
                     t_att = m.time_boot_ms
-                    # PX4 keeps its heartbeat at 1 Hz (it refuses a faster one), but answers a
-                    # REQUEST_MESSAGE: the mode at the resolution of this link's ATTITUDE
-                    gcs.send(gcs.mav.command_long_encode(1, 1, 512, 0, 0, 0, 0, 0, 0, 0, 0))
+                    tilt_max = max(tilt_max, tilt_deg(m))
+                    gcs.send(gcs.mav.command_long_encode(1, 1, 512, 0, 0, 0, 0, 0, 0, 0, 0))   # HEARTBEAT now
                 elif m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 1 and (m.custom_mode >> 16) & 0xFF != 6:
-                    mode = ((m.custom_mode >> 16) & 0xFF, bool(m.base_mode & 128))
-                    break
-            t_fs = t_att
-            again = await asyncio.create_subprocess_exec(*RT, *companion_cmd(link, tmp_path / "again", *output),
-                                                         cwd=str(ROOT), stdin=subprocess.DEVNULL,
-                                                         stdout=subprocess.DEVNULL, stderr=asyncio.subprocess.PIPE)
-            _, err = await asyncio.wait_for(again.communicate(), 60)
+                    mode = ((m.custom_mode >> 16) & 0xFF, (m.custom_mode >> 24) & 0xFF, bool(m.base_mode & 128))
+            r["t_out_of_offboard"], r["mode"] = t_att, mode
+            # the next 2 s of PX4's modes: nobody takes the vehicle back into OFFBOARD
+            modes, t_end = [mode], t_att + 2000
+            while t_att < t_end:
+                m = await gcs.recv(10)
+                assert m is not None, "PX4 went silent"
+                if m.get_type() == "ATTITUDE":
+                    t_att = m.time_boot_ms
+                    tilt_max = max(tilt_max, tilt_deg(m))
+                elif m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 1:
+                    hm = ((m.custom_mode >> 16) & 0xFF, (m.custom_mode >> 24) & 0xFF, bool(m.base_mode & 128))
+                    if hm != modes[-1]:
+                        modes.append(hm)
+            r["modes_after"] = modes
+            r["tilt_max_deg"] = tilt_max     # PX4's estimate, from the interruption to 2 s after PX4 took over
+            if again:
+                proc = await asyncio.create_subprocess_exec(*RT, *companion_cmd(link, tmp_path / "again", *output),
+                                                            cwd=str(ROOT), stdin=subprocess.DEVNULL,
+                                                            stdout=subprocess.DEVNULL, stderr=asyncio.subprocess.PIPE)
+                _, e2 = await asyncio.wait_for(proc.communicate(), 60)
+                r["again_rc"], r["again_err"] = proc.returncode, e2.decode(errors="replace")
             # PX4 lands it, so the module's PX4 is on the ground and disarmed again
             gcs.send(gcs.mav.command_long_encode(1, 1, 21, 0, 0, 0, 0, float("nan"), float("nan"), float("nan"),
                                                  float("nan")))
@@ -520,22 +592,45 @@ def kill_in_flight(px4_sih, link: str, output: tuple[str, ...], tmp_path,
                 assert m is not None
                 if not m.base_mode & 128:
                     break
+            if how != "kill":
+                r["rc"] = await asyncio.wait_for(comp.wait(), 60)
+                r["err"] = (await drain).decode(errors="replace")
         finally:
             if comp.returncode is None:
                 comp.kill()
             await gcs.close()
-        return t_kill, t_fs, mode, again.returncode, err.decode(errors="replace")
+        return r
 
-    t_kill, t_fs, mode, rc, err = asyncio.run(asyncio.wait_for(main(), 240))
-    print(f"PX4 offboard loss: last ATTITUDE before the kill t = {t_kill} ms, first heartbeat out of OFFBOARD "
-          f"at t = {t_fs} ms (+{(t_fs - t_kill) * 1e-3:.3f} s), mode {mode}")
-    assert mode == (3, True), mode                       # POSCTL, still armed
+    r = asyncio.run(asyncio.wait_for(main(), 240))
+    print(f"PX4, companion {how}: t = {r['t_interrupt']} ms, first heartbeat out of OFFBOARD at "
+          f"t = {r['t_out_of_offboard']} ms (+{(r['t_out_of_offboard'] - r['t_interrupt']) * 1e-3:.3f} s), "
+          f"modes {r['modes_after']}, tilt up to {r['tilt_max_deg']:.1f} deg")
+    return r
+
+
+POSCTL = (3, 0, True)          # (main, sub, armed) in PX4's custom mode
+HOLD = (4, 3, True)
+
+
+def kill_in_flight(link: str, output: tuple[str, ...], tmp_path,
+                   loss_s: tuple[float, float] = (0.9, 2.0), tilt_max_deg: float | None = None) -> dict:
+    """Real PX4 v1.15.3 (issue 14, item 6; over DDS issue 26, item 2): the companion is SIGKILLed
+    4 s into FLY. PX4 leaves OFFBOARD for COM_OBL_RC_ACT (0: Position) after COM_OF_LOSS_T (1 s)
+    without a setpoint, in its own time (docs/mavlink spec: observed 1.0-1.5 s), whether the
+    setpoints came over MAVLink or over DDS (PX4's commander watches offboard_control_mode, which
+    either carries); a companion started again while PX4 flies refuses (exit 4) before sending a
+    setpoint or a mode command."""
+    r = _interrupt_in_flight(link, output, tmp_path, "kill", again=True)
+    assert r["modes_after"] == [POSCTL], r["modes_after"]              # Position, still armed, kept
     # COM_OF_LOSS_T 1 s, then PX4's commander cycle and the mode's next report: 1.0-1.5 s seen,
-    # 1.86 s once at load 2.5 (2026-12-17); 1.02-1.12 s in 4 runs at load 0.5-2 (2026-12-23). The
-    # lower bound is the physics (the 1 s time-out less a sample), the upper the load's 1.86 s.
+    # 1.86 s once at load 2.5 (2026-12-17); 1.02-1.12 s in 4 runs at load 0.5-2 (2026-12-23).
+    # The lower bound is the physics (the 1 s time-out less a sample), the upper the load's 1.86 s.
     lo, hi = loss_s
-    assert lo <= (t_fs - t_kill) * 1e-3 and (hi is None or (t_fs - t_kill) * 1e-3 <= hi), (t_kill, t_fs, loss_s)
-    assert rc == 4 and "already armed" in err, err[-2000:]
+    assert lo <= (r["t_out_of_offboard"] - r["t_interrupt"]) * 1e-3 <= hi, r
+    if tilt_max_deg is not None:
+        assert r["tilt_max_deg"] < tilt_max_deg, r
+    assert r["again_rc"] == 4 and "already armed" in r["again_err"], r["again_err"][-2000:]
+    return r
     if link.startswith("udpin"):
         sent = [m for m in _tlog_sent(tmp_path / "again")]
         assert "SET_ATTITUDE_TARGET" not in sent and all(c == 512 for c in _tlog_commands(tmp_path / "again"))

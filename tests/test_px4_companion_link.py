@@ -121,4 +121,4 @@ def test_the_companion_flies_px4_over_a_serial_line_at_921600(px4_sih_pool, px4_
 def test_companion_killed_in_flight_px4_takes_its_offboard_loss_action_and_a_restart_keeps_off(px4_sih, tmp_path):
     """Real PX4 v1.15.3 (issue 14, item 6), over MAVLink: test_px4_companion.kill_in_flight (the
     same over DDS is test_px4_companion.py's, on that module's PX4 after its DDS flight)."""
-    kill_in_flight(px4_sih, "udpin://0.0.0.0:14540", ("--output", "rates"), tmp_path)
+    kill_in_flight("udpin://0.0.0.0:14540", ("--output", "rates"), tmp_path)

@@ -37,7 +37,7 @@ from typing import Any, Callable
 from ..estimation.position_filter import PositionFilter
 from ..dds.link import DdsLink, is_dds_url
 from ..link import MavlinkLink
-from ..messages import Measurement, TrajectoryPoint
+from ..messages import DDS_ACTUATOR_OUTPUTS, Measurement, TrajectoryPoint
 from ..signing import read_key_file
 from ..trajectories import Anchor
 from .flight_airborne import AirbornePhases
@@ -156,7 +156,8 @@ class Flight(FlightLink, FlightStartup, ControlLoop, GroundPhases, AirbornePhase
         self._prestream_end_s: float | None = None
         self._main_task: asyncio.Task | None = None
         #: the independent guard (companion/app/guard.py): its own thread, its own send path
-        self.guard = Guard(cfg["safety"], self.telem, self._guard_send, self._guard_tripped_threadsafe)
+        self.guard = Guard(cfg["safety"], self.telem, self._guard_send, self._guard_tripped_threadsafe,
+                           torque_path=self.output in DDS_ACTUATOR_OUTPUTS)
         self._guard_sender = None
         #: a fault injected on purpose (companion fly --test-mode --test-fault; tests only)
         self._fault = fault if fault is not None else InjectedFault()

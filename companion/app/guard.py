@@ -34,6 +34,12 @@ from typing import Callable
 
 PERIOD_S = 0.01
 STALL_S = 0.3
+#: the stall limit where the companion's setpoints are torques or motor commands (outputs
+#: thrust_torque, motors over uXRCE-DDS): PX4 then holds its last motor outputs open-loop until
+#: a setpoint or its offboard-loss failsafe comes, and on PX4 SIH the F450 was inverted
+#: (126-167 deg) 1 s after its companion died, 24-41 deg after 0.4 s, 6-18 deg after 0.2 s
+#: (2026-12-24, 5 flights; docs/companion.md, "The torque path when the companion stops")
+TORQUE_PATH_STALL_S = 0.1
 TILT_MARGIN_DEG = 10.0
 BOX_MARGIN_M = 2.0
 EST_POS_M = 2.0
@@ -45,11 +51,13 @@ REPEATS = 3
 
 class Guard:
     def __init__(self, safety_cfg: dict, telem, send: Callable[[str], None], on_trip: Callable[[str], None],
-                 clock: Callable[[], float] = time.perf_counter):
+                 clock: Callable[[], float] = time.perf_counter, torque_path: bool = False):
+        """``torque_path``: the companion's setpoints are torques or motor commands, which PX4
+        holds open-loop when they stop: the stall limit is TORQUE_PATH_STALL_S."""
         self.max_tilt_rad = math.radians(safety_cfg["max_tilt_deg"] + TILT_MARGIN_DEG)
         #: the backstop of the loop's input-age check: 3x its limit, at least STALL_S (in
         #: lockstep, where the limit is raised for a starved simulator, so is this)
-        self.stall_s = max(STALL_S, 3.0 * safety_cfg["input_max_age_s"])
+        self.stall_s = TORQUE_PATH_STALL_S if torque_path else max(STALL_S, 3.0 * safety_cfg["input_max_age_s"])
         self.box_min = [v - BOX_MARGIN_M for v in safety_cfg["geofence"]["min_ned_m"]]
         self.box_max = [v + BOX_MARGIN_M for v in safety_cfg["geofence"]["max_ned_m"]]
         self.action = safety_cfg["action"]
