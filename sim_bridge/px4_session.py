@@ -585,9 +585,22 @@ def score_flight(out_dir: Path, truth_path: Path, comp_dir: Path, plots: bool = 
 
     from .runner import FlightLog
 
-    cols = read_signals(comp_dir, columns=["meas_x", "meas_y", "meas_z"])
-    meas = np.stack([cols["meas_x"], cols["meas_y"], cols["meas_z"]], axis=1)
-    align = frame_offset(FlightLog.load(truth_path), np.asarray(cols["t_s"], dtype=float), meas)
+    truth = FlightLog.load(truth_path)
+    # PX4's own local position from its ULog where the session kept it: the companion's input
+    # carries the scenario's measurement noise (--noise-at controller: sigma 0.14 m on z), and a
+    # second of it on the ground left the offset up to 3 cm off in z (a Case C cell's true z MSE
+    # 1.5e-3 against 2.3-4.4e-4 in the runs beside it, 2026-12-24: the offset's error squared)
+    ulogs = session_ulogs(out_dir)
+    ulog = read_px4_ulog(ulogs) if ulogs else None
+    if ulog is not None and ulog.has("vehicle_local_position"):
+        align = frame_offset(truth, ulog.t("vehicle_local_position"),
+                             ulog.stack("vehicle_local_position", ("x", "y", "z")))
+        align["source"] = "PX4's ULog (vehicle_local_position)"
+    else:
+        cols = read_signals(comp_dir, columns=["meas_x", "meas_y", "meas_z"])
+        meas = np.stack([cols["meas_x"], cols["meas_y"], cols["meas_z"]], axis=1)
+        align = frame_offset(truth, np.asarray(cols["t_s"], dtype=float), meas)
+        align["source"] = "the flight log's measured position (no PX4 ULog kept)"
     aligned = truth_in_px4_frame(truth_path, align["offset_ned_m"], out_dir / "bridge_truth_px4_frame.npz")
     metrics = evaluate_log_dir(comp_dir, truth=str(aligned), plots=plots)
     metrics["frame_alignment"] = align
@@ -844,7 +857,8 @@ def report_flight(session: Px4HilSession, comp_dir: Path, plots: bool = True, ou
         return None
     a = metrics["frame_alignment"]
     print(f"px4-session: PX4's local origin at bridge NED {np.round(a['offset_ned_m'], 3).tolist()} m "
-          f"(std {np.round(a['std_ned_m'], 3).tolist()}, {a['samples']} samples on the ground)", file=out)
+          f"(std {np.round(a['std_ned_m'], 3).tolist()}, {a['samples']} samples on the ground, from "
+          f"{a['source']})", file=out)
     print(file=out)
     print_table(metrics, out)
     if "mse_from" in metrics:

@@ -45,6 +45,9 @@ DURATION_S = 10.0
 # tilt 6.7-15.7 deg in the 5-seed Case C cells before and after that day's lift-off change):
 # bound 1.5x the largest, 1.2e-3 (without the position filter the paper's height noise alone is
 # ~2e-2).
+# A fresh-clone CI run of 2026-12-24 22:40 read 1.5e-3: most of it the frame alignment's, taken
+# then from the companion's noisy input (its offset 3 cm off in z); aligned on PX4's ULog since
+# (px4_session.score_flight), 2.5-2.9e-4 in the three runs after (two at once).
 RATIO_MAX = {"x": 1 / 3, "y": 1 / 3}
 COMPANION_Z_MSE_MAX = 1.2e-3
 # thrust_torque over DDS, the same cell: 4 runs of this module (2026-12-24 11:25-11:45 UTC, load
