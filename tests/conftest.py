@@ -275,27 +275,26 @@ def _px4_sih_boots_early(request):
     yield
 
 
+def _flown_from_pool(pool: "Px4SihPool", px4: Px4Sitl, nodeid: str):
+    """The test's use of the pool's ``px4``: inside its network; after it, PX4 landed if a
+    failure left it armed, and the pool told the test is done."""
+    try:
+        with px4.network():
+            yield px4
+    finally:
+        pool.land_if_armed()
+        pool.done(nodeid)
+
+
 @pytest.fixture
 def px4_sih(px4_sih_pool, request):
     """PX4 v1.15 SITL with its own SIH quad set to the F450, EKF aligned and its position
     estimate settled (Px4Sitl.wait_settled); the session's current one (Px4SihPool). The test
     runs inside its network (Px4Sitl.network); after it PX4 is landed if a failure left it armed."""
-    px4 = px4_sih_pool.get(request.node.nodeid)
-    try:
-        with px4.network():
-            yield px4
-    finally:
-        px4_sih_pool.land_if_armed()
-        px4_sih_pool.done(request.node.nodeid)
+    yield from _flown_from_pool(px4_sih_pool, px4_sih_pool.get(request.node.nodeid), request.node.nodeid)
 
 
 @pytest.fixture
 def px4_sih_fresh(px4_sih_pool, request):
     """As px4_sih, but one on which no flight has been flown yet (a new PX4 if need be)."""
-    px4 = px4_sih_pool.fresh(request.node.nodeid)
-    try:
-        with px4.network():
-            yield px4
-    finally:
-        px4_sih_pool.land_if_armed()
-        px4_sih_pool.done(request.node.nodeid)
+    yield from _flown_from_pool(px4_sih_pool, px4_sih_pool.fresh(request.node.nodeid), request.node.nodeid)
