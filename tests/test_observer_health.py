@@ -189,3 +189,28 @@ def test_trips_bad_inputs_and_recovery_over_a_scripted_flight():
     assert 150 < tripped_at < 170, tripped_at
     assert obs.trips == 1 and obs.rejected == 3 and obs.healthy and obs.reason == ""
     assert abs(est.rates_frd_rad_s[0] - 0.5) < 0.1
+
+
+@pytest.mark.parametrize("model", ["mlnn", "slnn"])
+def test_a_heading_reset_shifted_into_the_observer_is_not_a_yaw_rate(model):
+    """The attitude estimator's heading steps by 68 deg in one sample while the vehicle hovers
+    (PX4 SIH's EKF2 did, in flight, 2026-12-24): told (shift_heading), the observer stays healthy
+    with its yaw rate near zero; not told, the step reads as a yaw rate of radians per second
+    (the flight's observer tripped on 6.7 rad/s)."""
+    step = math.radians(68.0)
+    out = {}
+    for told in (True, False):
+        obs = load_observer(model, P)
+        obs.reset((0.0, 0.0, 0.3), (0.0, 0.0, 0.0))
+        for _ in range(250):
+            obs.update(DT, (0.0, 0.0, 0.3), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+        if told:
+            obs.shift_heading(step)
+        r_max = 0.0
+        for _ in range(50):
+            est = obs.update(DT, (0.0, 0.0, 0.3 + step), (0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+            r_max = max(r_max, abs(est.rates_frd_rad_s[2]))
+        out[told] = (r_max, obs.healthy, est.euler_rad[2])
+    r_told, healthy_told, psi_told = out[True]
+    assert healthy_told and r_told < 0.05 and psi_told == pytest.approx(0.3 + step, abs=1e-3), out
+    assert out[False][0] > 1.0, out

@@ -164,6 +164,9 @@ class AirbornePhases:
             # 4.6 s in) was yawed back during the climb and again, the other way, when the
             # trajectory (shifted) started: a 15 deg yaw error over serial
             to.shift_heading(step)
+        obs = getattr(self.controller, "observer", None)
+        if obs is not None:
+            obs.shift_heading(step)       # nor is it a yaw rate to the rate observer
         self.heading_resets.append((meas.t_s, step))
         self.event("heading_reset", f"the autopilot's heading stepped by {math.degrees(step):.2f} deg in one "
                                     f"sample (an estimator reset, not a turn): reference yaw shifted with it",

@@ -11,6 +11,7 @@ Public API (import from ``companion.estimation``)::
     #   -> RateEstimate(euler_rad, rates_frd_rad_s, healthy, reason); tuples of floats
     obs.healthy, obs.reason, obs.trips, obs.rejected
     obs.recover()                                  # explicit, after a trip
+    obs.shift_heading(step_rad)                    # the attitude estimate's heading reset (not a turn)
     obs.signals()                                  # dict[str, float] for the log (Ĝ, weight norms, ‖e_y‖)
 
 ``torque_nm`` is the body torque (FRD, N m) the controller applied over the last step

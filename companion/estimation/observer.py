@@ -203,6 +203,15 @@ class NNObserver:
         self._reset_kernel(self._row, self._meta, e0, e1, e2, r0, r1, r2)
         self._reason = ""
 
+    def shift_heading(self, step_rad: float) -> None:
+        """The attitude estimator's heading stepped by ``step_rad`` (a reset, not a turn): the
+        observer's heading states move with it (its estimate, the previous measurements of the
+        observer and of its fallback), so the step is not taken for a yaw rate. Without it
+        PX4 SIH's 68 deg EKF2 heading reset in flight read as 6.7 rad/s and tripped the observer."""
+        st = self._st
+        for i in (K.S_ANG + 2, K.S_YPREV + 2, K.S_FBPREV + 2, K.S_EST + 2):
+            st[i] = math.remainder(float(st[i]) + step_rad, 2.0 * math.pi)
+
     def recover(self) -> None:
         """Explicit recovery after a trip: the network back to its pre-trained weights, the
         observer state from the fallback estimate; healthy again. Never called internally."""
