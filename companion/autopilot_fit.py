@@ -44,8 +44,9 @@ Cases B and C's 10 and 15 %, and it adds to them):
   could not hold it.
 * **offboard loss on the torque path** (thrust_torque, motors; refused): COM_OF_LOSS_T at most
   ``TORQUE_PATH_MAX_OF_LOSS_S``. Those setpoints are torques or motor commands: when they stop
-  PX4 holds its last motor outputs open-loop until its failsafe (measured, below); rates and
-  attitude setpoints stop into PX4's own closed loops, which hold the vehicle meanwhile.
+  PX4 holds its last motor outputs open-loop until its failsafe (measured, below). (Rates
+  setpoints are held too, and PX4's rate loop keeps turning at them: three MAVLink kills at 1 s
+  read 159-176 deg; not checked here yet, docs/companion.md.)
 
 Not checked: THR_MDL_FAC (it describes the ESCs, which the vehicle file does not: its model is
 the thrust-linear ESC that a tuned THR_MDL_FAC gives) and the rotors' axes CA_ROTORn_AX/AY/AZ
@@ -62,6 +63,7 @@ import numpy as np
 
 from .control.cascaded_pid import Px4Gains
 from .control.px4_loops import px4_allocation_mix, rotor_effectiveness
+from .messages import DDS_ACTUATOR_OUTPUTS
 from .mixer import px4_rotor_geometry
 from .vehicle import VehicleParams
 
@@ -109,7 +111,7 @@ def _fmt(v: float | None) -> str:
 def params_needed(output_mode: str) -> tuple[str, ...]:
     """The PX4 parameters the check reads for this output mode."""
     names = ["MPC_THR_HOVER", "MPC_TILTMAX_AIR"]
-    if output_mode in ("thrust_torque", "motors"):
+    if output_mode in DDS_ACTUATOR_OUTPUTS:
         names += ["COM_OF_LOSS_T"]
     if output_mode in ("attitude", "rates", "thrust_torque"):
         names += ["CA_AIRFRAME", "CA_ROTOR_COUNT"]
@@ -172,7 +174,7 @@ def check_autopilot_params(params: Mapping[str, float | None], vehicle: VehicleP
             if v < tilt_max_deg:
                 out.append(Finding(WARN, ("MPC_TILTMAX_AIR",), (v,), f"expected >= {tilt_max_deg:g} deg", tilt_why))
     # the torque path's offboard loss (thrust_torque, motors)
-    if output_mode in ("thrust_torque", "motors"):
+    if output_mode in DDS_ACTUATOR_OUTPUTS:
         loss_why = ("PX4 holds the last motor outputs open-loop until its offboard-loss failsafe when the "
                     "companion's torque or motor setpoints stop (a companion that died or hung): on PX4 SIH "
                     "the F450 was on its back 1 s later, 6-18 deg tilted after 0.2 s")

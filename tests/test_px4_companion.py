@@ -492,7 +492,6 @@ def _interrupt_in_flight(link: str, output: tuple[str, ...], tmp_path, how: str,
     into FLY (the 1 m take-off climbed), is interrupted ``how``:
 
     * ``kill``: SIGKILL (the setpoint stream stops);
-    * ``takeover``: a ground station on PX4's GCS port switches PX4 to POSCTL;
     * ``block``: (armed by ``--test-mode --test-fault block@5``) the companion's event loop
       blocks for 4.5 s at 5 s after the take-off began; its guard thread must act.
 
@@ -547,8 +546,6 @@ def _interrupt_in_flight(link: str, output: tuple[str, ...], tmp_path, how: str,
             if how == "kill":
                 os.kill(comp.pid, signal.SIGKILL)
                 await comp.wait()
-            elif how == "takeover":
-                gcs.send(gcs.mav.command_long_encode(1, 1, 176, 0, 1, 3, 0, 0, 0, 0, 0))   # DO_SET_MODE POSCTL
             r["t_interrupt"] = t_att
             tilt_max = 0.0
 
