@@ -115,6 +115,7 @@ class Px4HilSession:
     params: dict = field(default_factory=dict)
     ready: dict | None = None
     bridge_summary: dict | None = None
+    settle_s: float | None = None       # wall seconds from EKF2's alignment to its height at rest
 
     @property
     def truth_path(self) -> Path:
@@ -170,6 +171,10 @@ class Px4HilSession:
             if self.dds:
                 self._dds_on_px4_clock()
             self.px4.wait_ekf(self.ekf_timeout_s)
+            # nobody flies before EKF2's height has stopped converging: the scoring takes PX4's
+            # frame from the ground before the lift-off (frame_offset), and a flight started in
+            # the convergence carries the rest of it as an error in the air
+            self.settle_s = self.px4.wait_settled(self.ekf_timeout_s, max_dz_m=HEIGHT_SETTLED_M)
             if self.dds:
                 from .xrce_agent import wait_for_px4
 
@@ -456,6 +461,13 @@ def fly_px4_modes(takeoff_alt_m: float = 2.5, hold_s: float = 10.0, timeout_s: f
 
 
 # ---------------------------------------------------------------------------------- scoring
+#: How far PX4's height estimate may still move over Px4Sitl.wait_settled's 2 s when a session
+#: lets a flight start [m]. In a Case C stock-PX4 cell (2026-12-25, a fresh-clone CI run) EKF2's
+#: height ran off 2.1 m before its tilt alignment and came back at 1.2 then 0.6 cm/s at 5-8 s,
+#: when the flight lifted off; the flight then carried the last 1.5 cm of it (z RMS 0.014 m
+#: against 0.003-0.008 in 13 cells). 4 mm in 2 s leaves ~0.6 cm of a tail with the ~4 s time
+#: constant seen; the estimate's own noise on the ground (sd 2 mm a sample) is averaged out.
+HEIGHT_SETTLED_M = 0.004
 #: The ground samples frame_offset averages: the last second before the lift-off. PX4's EKF2
 #: calls its height valid while it still converges: in a Case C stock-PX4 cell (2026-12-24) truth
 #: minus PX4 z read -1.448 +- 0.121 m over the first second of validity, -1.430 +- 0.001 m over
@@ -749,7 +761,8 @@ def handler(args) -> int:
             say(f"px4-session: {exc}", file=sys.stderr)
             return 1
         say(f"px4-session: PX4 SITL {session.px4.dir} (pid {session.px4.pid}), bridge pid {session.bridge.pid}; "
-            f"EKF aligned after {time.monotonic() - wall0:.1f} s wall; {len(session.params)} parameters set")
+            f"EKF aligned and its height at rest after {time.monotonic() - wall0:.1f} s wall "
+            f"({session.settle_s:.1f} s of it waiting for the height); {len(session.params)} parameters set")
         if args.flight == "companion" and args.output in DDS_ACTUATOR_OUTPUTS:
             # the torque path flies only with a short offboard-loss time (PX4 holds its last motor
             # outputs open-loop until that failsafe; companion/autopilot_fit.py refuses above it),

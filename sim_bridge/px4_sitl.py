@@ -36,6 +36,8 @@ from pathlib import Path
 OFFBOARD_UDP_PORT = 14540      # PX4 sends its onboard (API) stream here
 OFFBOARD_PX4_PORT = 14580      # ... from this port, where it listens
 GCS_UDP_PORT = 14550
+#: what Px4Sitl.wait_settled averages PX4's height over at each end of its window [s]
+SETTLE_MEAN_S = 0.5
 SIMULATOR_TCP_PORT = 4560
 
 
@@ -142,8 +144,8 @@ class Px4Sitl:
             raise Px4SitlError(f"PX4 SITL did not start: {why}")
         self.dir = Path(r.stdout.strip().splitlines()[-1])
         params = dict(self.params)
-        if self.kind == "sih" and self.f450:
-            params = {**f450_sih_extra_params(), **params}
+        if self.kind == "sih":
+            params = {**sih_ekf2_noise_params(), **(f450_sih_extra_params() if self.f450 else {}), **params}
         for name, value in params.items():
             self.param_set(name, value)
         return self
@@ -228,28 +230,41 @@ class Px4Sitl:
                                                     out, re.MULTILINE)}
 
     def wait_settled(self, seconds: float = 30.0, window_s: float = 2.0, max_drift_m: float = 0.3,
-                     max_eph_m: float = 0.4) -> float:
+                     max_eph_m: float = 0.4, max_dz_m: float | None = None) -> float:
         """After wait_ekf: until PX4's horizontal position estimate has moved less than
-        ``max_drift_m`` over ``window_s`` (and eph is below ``max_eph_m``); the seconds waited.
-        PX4 SIH's EKF2 reports a local position while the estimate still converges: measured,
-        1.5 m in the first 2 s and 0.3 m/s for ~5 s, after which it wanders ±0.3 m (GPS
-        noise); a companion's pre-take-off check (the vehicle must stand still) then refuses."""
+        ``max_drift_m`` over ``window_s`` (and eph is below ``max_eph_m``) and, with
+        ``max_dz_m``, its height less than that (the mean of the last SETTLE_MEAN_S against the
+        mean of as long ``window_s`` before, so that the estimate's sample noise does not count);
+        the seconds waited. PX4 SIH's EKF2 reports a local position while the estimate still
+        converges: measured, 1.5 m in the first 2 s and 0.3 m/s for ~5 s, after which it wanders
+        ±0.3 m (GPS noise); a companion's pre-take-off check (the vehicle must stand still) then
+        refuses. On the HIL bridge's sensors EKF2's height can still be converging when its
+        position is valid (px4_session.Px4HilSession.start)."""
         t0 = time.monotonic()
-        hist: list[tuple[float, float, float]] = []
+        hist: list[tuple[float, float, float, float]] = []
+
+        def z_mean(t_end: float) -> float | None:
+            zs = [h[3] for h in hist if t_end - SETTLE_MEAN_S <= h[0] <= t_end]
+            return sum(zs) / len(zs) if zs else None
+
         while True:
             p = self.local_position()
             now = time.monotonic()
-            if {"x", "y", "eph"} <= p.keys():
-                hist.append((now, p["x"], p["y"]))
+            if {"x", "y", "z", "eph"} <= p.keys():
+                hist.append((now, p["x"], p["y"], p["z"]))
                 old = [h for h in hist if now - h[0] >= window_s]
                 if old and p["eph"] < max_eph_m:
-                    _, xa, ya = old[-1]
-                    if math.hypot(p["x"] - xa, p["y"] - ya) < max_drift_m:
+                    _, xa, ya, _ = old[-1]
+                    level = True
+                    if max_dz_m is not None:
+                        za, zb = z_mean(old[-1][0]), z_mean(now)
+                        level = za is not None and abs(zb - za) < max_dz_m
+                    if level and math.hypot(p["x"] - xa, p["y"] - ya) < max_drift_m:
                         return now - t0
             if now - t0 > seconds:
                 raise Px4SitlError(f"PX4's position estimate did not settle in {seconds:g} s "
                                    f"(last {p}); --- tail of {self.log_path} ---\n{self.log_tail()}")
-            time.sleep(0.25)
+            time.sleep(0.1)
 
     def cmd(self, *args: str, timeout: float = 30.0) -> str:
         """Run a PX4 shell command (``param set X 1``, ``ekf2 status`` ...); its output."""
@@ -361,6 +376,38 @@ def read_params_file(path: str | Path) -> dict[str, float | int]:
     from companion.px4params import read_qgc_params
 
     return {row.name: row.value for row in read_qgc_params(path)}
+
+
+#: SIH's sensor noise (PX4 v1.15 src/modules/sih/sih.cpp, reconstruct_sensors_signals: white
+#: Gaussian per 4-ms sample, body x, y, z): accelerometer 0.5, 1.7, 1.4 m/s², gyro 0.14, 0.07,
+#: 0.03 rad/s; far above a Pixhawk 6X's IMU, which EKF2's defaults (EKF2_ACC_NOISE 0.35,
+#: EKF2_GYR_NOISE 0.015) are set for.
+SIH_SAMPLE_S = 0.004
+SIH_ACC_NOISE = (0.5, 1.7, 1.4)
+SIH_GYR_NOISE = (0.14, 0.07, 0.03)
+#: EKF2's prediction step (EKF2_PREDICT_US's default): the noise it assumes is per this step
+EKF2_PREDICT_S = 0.010
+
+
+def sih_ekf2_noise_params() -> dict[str, float]:
+    """EKF2's IMU noise set to what SIH's sensors have, as one tunes EKF2 to a new IMU.
+
+    EKF2 takes EKF2_ACC_NOISE / EKF2_GYR_NOISE as the noise of one prediction step's
+    delta-velocity / delta-angle (σ·dt); SIH's white per-sample noise σ_s summed over a step is
+    σ_s·sqrt(t_s·dt), i.e. an EKF2 figure of σ_s·sqrt(t_s/dt) = 0.63 σ_s: accelerometer 0.32,
+    1.08, 0.89 (EKF2_ACC_NOISE 1.0, its maximum), gyro 0.089, 0.044, 0.019 (EKF2_GYR_NOISE
+    0.06, their RMS). With the defaults EKF2 trusts SIH's IMU 3-6× too much. Measured
+    (2026-12-25, benchmarks/px4_sih_ekf2_noise.py: a PX4 SIH standing on the ground for 180 s
+    after its EKF aligned, against SIH's truth): at the defaults (4 boots) the height estimate's
+    range 1.60-2.10 m, the heading 2.8-19.3° RMS off (three of four 16-19°); with these (3 boots)
+    0.65-0.92 m and 3.9-4.4°, the horizontal velocity's noise halved. EKF2's tilt alignment
+    takes ~4 s longer (37.6-38.6 s against 32.4-33.6 s). docs/companion.md, "PX4 SIH".
+    Only for SIH: a real IMU (and the HIL bridge's sensor model) keeps EKF2's defaults."""
+    ratio = math.sqrt(SIH_SAMPLE_S / EKF2_PREDICT_S)
+    acc = max(SIH_ACC_NOISE[1], SIH_ACC_NOISE[2]) * ratio
+    gyr = math.sqrt(sum(g * g for g in SIH_GYR_NOISE) / 3) * ratio
+    # EKF2_ACC_NOISE's range ends at 1.0
+    return {"EKF2_ACC_NOISE": round(min(acc, 1.0), 2), "EKF2_GYR_NOISE": round(gyr, 2)}
 
 
 def f450_sih_extra_params() -> dict[str, float]:

@@ -28,6 +28,8 @@ def test_a_launcher_behind_a_symbolic_link_in_tmp_runs_and_leaves_nothing(tmp_pa
     try:
         folder = px4.dir
         assert px4.alive() and px4.param_get("SYS_AUTOSTART") == "10040"
+        # PX4 took the EKF2 noise of SIH's IMU (sih_ekf2_noise_params)
+        assert float(px4.param_get("EKF2_GYR_NOISE")) == pytest.approx(0.06)
     finally:
         px4.stop()
     assert not px4.alive() and not folder.exists()
