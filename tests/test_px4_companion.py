@@ -632,7 +632,7 @@ def kill_in_flight(link: str, output: tuple[str, ...], tmp_path,
     if tilt_max_deg is not None:
         assert r["tilt_max_deg"] < tilt_max_deg, r
     assert r["again_rc"] == 4 and "already armed" in r["again_err"], r["again_err"][-2000:]
-    return r
+    # ... before sending a setpoint or a mode command (only REQUEST_MESSAGE, 512: its questions)
     if link.startswith("udpin"):
         sent = [m for m in _tlog_sent(tmp_path / "again")]
         assert "SET_ATTITUDE_TARGET" not in sent and all(c == 512 for c in _tlog_commands(tmp_path / "again"))
@@ -641,4 +641,4 @@ def kill_in_flight(link: str, output: tuple[str, ...], tmp_path,
         from companion.app.flight_defs import COMMANDING
 
         assert not COMMANDING & set(_phases(tmp_path / "again")), _phases(tmp_path / "again")
-    assert "disarmed" in px4_sih.cmd("commander", "status").lower()
+    return r
