@@ -45,8 +45,9 @@ Cases B and C's 10 and 15 %, and it adds to them):
 * **offboard loss on the torque path** (thrust_torque, motors; refused): COM_OF_LOSS_T at most
   ``TORQUE_PATH_MAX_OF_LOSS_S``. Those setpoints are torques or motor commands: when they stop
   PX4 holds its last motor outputs open-loop until its failsafe (measured, below). (Rates
-  setpoints are held too, and PX4's rate loop keeps turning at them: three MAVLink kills at 1 s
-  read 159-176 deg; not checked here yet, docs/companion.md.)
+  setpoints are held too, and PX4's rate loop keeps turning at them: 19-54 deg of tilt at
+  PX4's takeover after 1 s, 3-15 at 0.5 s (benchmarks/px4_offboard_loss.py); not checked here,
+  docs/companion.md.)
 
 Not checked: THR_MDL_FAC (it describes the ESCs, which the vehicle file does not: its model is
 the thrust-linear ESC that a tuned THR_MDL_FAC gives) and the rotors' axes CA_ROTORn_AX/AY/AZ

@@ -619,8 +619,9 @@ def kill_in_flight(link: str, output: tuple[str, ...], tmp_path,
     either carries); a companion started again while PX4 flies refuses (exit 4) before sending a
     setpoint or a mode command."""
     # the restart at once, as a supervisor would: PX4's Position mode then holds a vehicle that the
-    # second of held setpoints may have upset (rates kills read 159-176 deg, 2026-12-24, and
-    # PX4 disarmed one such vehicle on the ground within 2 s: the restart then flew); so PX4's
+    # second of held setpoints may have upset (rates kills read 159-176 deg, 2026-12-24, at
+    # EKF2's default noise on SIH; 19-54 deg since, benchmarks/px4_offboard_loss.py; and PX4
+    # disarmed one such vehicle on the ground within 2 s: the restart then flew); so PX4's
     # tilt is read from the kill to its taking over only
     r = _interrupt_in_flight(link, output, tmp_path, "kill", again=True, watch_s=0.0)
     assert r["modes_after"] == [POSCTL], r["modes_after"]              # Position, still armed
