@@ -97,7 +97,7 @@ class Px4SihPool:
     nothing has flown yet, starting a new one if a flight was flown on the current one. PX4
     SIH's EKF2 degrades over a module's flights (its height 0.6-1.2 m off on a second or later
     flight, a take-off hold that never settled, the vehicle flown into the ground; docs/
-    companion.md, "PX4 SIH"), so each tracked flight gets a fresh estimator: ~40 s a start, 34 s
+    companion.md, "PX4 SIH"), so each tracked flight gets a fresh estimator: ~45 s a start, 38 s
     of it EKF2's tilt alignment on SIH's noisy accelerometer.
 
     Where a PX4 can have a network namespace of its own (``px4_sitl.can_own_network``: root,

@@ -1,7 +1,7 @@
 """`companion fly` against the real PX4 v1.15 SITL with its own simulator (SIH, set to the F450).
 
 PX4 SIH (the ``px4_sih`` / ``px4_sih_fresh`` fixtures of conftest.Px4SihPool; its EKF takes
-~34 s to align) runs in real time. The companion flies its default configuration (the paper's
+~38 s to align) runs in real time. The companion flies its default configuration (the paper's
 circle, ndi_ftsmc) for 10 s in each PX4 mode it can use, lands and PX4 disarms (it disarms
 itself after landing, COM_DISARM_LAND, and the companion disarms first); each of these flights
 on a PX4 on which nothing has flown yet.
@@ -369,7 +369,13 @@ class TestOverDds:
         on a PX4 it saves the start, and flew in 6 of 6 after a thrust_torque flight (2026-12-24), but
         a thrust_torque flight after a MAVLink rates flight on the same PX4 never finished its take-off
         (PX4 auto-disarmed it 17 s in: EKF2's degradation over a PX4's flights, above), and a second
-        flight sees no change to OFFBOARD (PX4 stays in it, disarmed): not done so."""
+        flight sees no change to OFFBOARD (PX4 stays in it, disarmed): not done so. Tried again
+        2026-12-25 with EKF2 set to SIH's IMU noise, as the third flight on the PX4 (after the
+        thrust_torque and the guard's flights), 3 runs: 2 flew; 1 was refused before arming,
+        "streams too slow (vehicle time)", all three at 75 Hz: PX4's uXRCE-DDS time sync had
+        reset ("time jump detected ... time sync no longer converged" in px4.log: after each
+        flight, and once within one) and had not converged again, so PX4's stamps in the agent's clock
+        were slewing under the companion's rate check."""
         r, log_dir = _fly_dds(tmp_path, "motors", "--output", "motors", "--duration", "5")
         _dds_flight_checks(r, log_dir, "motors")
 
