@@ -110,6 +110,72 @@ def test_a_step_of_px4s_dds_clock_is_taken_out(monkeypatch):
     assert d - c == pytest.approx(10_000) and link.clock_jumps == 1
 
 
+def _odometry(link, t_us):
+    """What _on_odometry does to the link's clock for a sample stamped ``t_us``."""
+    import time as _time
+
+    link._clock_hist.append((_time.perf_counter(), link._vehicle_us(t_us)))
+
+
+def test_a_slewing_dds_clock_is_seen_against_the_local_one(monkeypatch):
+    """PX4's stamps slewing after its time sync reset (13.3 ms of stamp per 10 ms: 75 Hz read
+    for 100) are 0.33 off the local clock; on time they are 0, and a window's worth is needed."""
+    import companion.dds.link as L
+
+    link = DdsLink(parse_dds_url("dds://"), 1, 191, Px4MessageSet())
+    now = [100.0]
+    monkeypatch.setattr(L.time, "perf_counter", lambda: now[0])
+    t = 1_798_095_000_000_000
+    for k in range(50):
+        _odometry(link, t)
+        now[0] += 0.01
+        t += 10_000
+    assert link.clock_rate_error() is None          # half a window
+    for k in range(100):
+        _odometry(link, t)
+        now[0] += 0.01
+        t += 10_000
+    assert link.clock_rate_error() == pytest.approx(0.0, abs=1e-6)
+    for k in range(150):
+        _odometry(link, t)
+        now[0] += 0.01
+        t += 13_333
+    assert link.clock_rate_error() == pytest.approx(0.333, abs=0.01) and link.clock_jumps == 0
+
+
+def test_the_pre_stream_waits_for_the_links_clock_and_says_so():
+    """GroundPhases._link_clock_unsettled: on while off by more than CLOCK_RATE_TOLERANCE, at
+    most CLOCK_SETTLE_MAX_S; a link without a clock_rate_error (MAVLink) never waits."""
+    from companion.app.flight_defs import CLOCK_RATE_TOLERANCE, CLOCK_SETTLE_MAX_S
+    from companion.app.flight_ground import GroundPhases
+
+    class Link:
+        err = 0.33
+
+        def clock_rate_error(self):
+            return self.err
+
+    class F:
+        _link_clock_unsettled = GroundPhases._link_clock_unsettled
+
+        def __init__(self, link):
+            self.link, self._clock_wait_said, self.events = link, False, []
+
+        def event(self, kind, msg):
+            self.events.append((kind, msg))
+
+    f = F(Link())
+    assert f._link_clock_unsettled(0.0) and f._link_clock_unsettled(1.0)
+    assert len(f.events) == 1 and "33% off the local clock" in f.events[0][1]
+    f.link.err = CLOCK_RATE_TOLERANCE / 2
+    assert not f._link_clock_unsettled(2.0) and "settled after 2.0 s" in f.events[-1][1]
+    f.link.err = 0.33
+    assert f._link_clock_unsettled(3.0)
+    assert not f._link_clock_unsettled(CLOCK_SETTLE_MAX_S) and f.events[-1][0] == "warning"
+    g = F(object())
+    assert not g._link_clock_unsettled(0.0) and g.events == []
+
+
 def _torque_flight(gains: str, delay_cycles: int):
     """benchmarks/dds_torque_rate.py's flight: actuators at 100 Hz with ``delay_cycles`` of
     round trip, nominal, 20 s with take-off; (true MSE table, peak tilt deg)."""

@@ -361,21 +361,17 @@ class TestOverDds:
         assert [e["kind"] for e in ev if e["kind"] in ("test_mode", "fault")] == ["test_mode", "fault"], ev
 
 
-    @pytest.mark.px4_extra
-    def test_dds_motors_takes_off_flies_lands_and_is_disarmed(self, px4_on_dds_fresh, tmp_path):
+    def test_dds_motors_takes_off_flies_lands_and_is_disarmed(self, px4_on_dds, tmp_path):
         """The same with companion.mixer's motor commands on actuator_motors (PX4's allocator
-        bypassed). Opt-in (PX4_EXTRA=1): its PX4 start and flight, 67 s, do not fit the suite's 15
-        minutes; passed in the 2 fresh-clone CI runs of 2026-12-24 that had it. As the second flight
-        on a PX4 it saves the start, and flew in 6 of 6 after a thrust_torque flight (2026-12-24), but
-        a thrust_torque flight after a MAVLink rates flight on the same PX4 never finished its take-off
-        (PX4 auto-disarmed it 17 s in: EKF2's degradation over a PX4's flights, above), and a second
-        flight sees no change to OFFBOARD (PX4 stays in it, disarmed): not done so. Tried again
-        2026-12-25 with EKF2 set to SIH's IMU noise, as the third flight on the PX4 (after the
-        thrust_torque and the guard's flights), 3 runs: 2 flew; 1 was refused before arming,
-        "streams too slow (vehicle time)", all three at 75 Hz: PX4's uXRCE-DDS time sync had
-        reset ("time jump detected ... time sync no longer converged" in px4.log: after each
-        flight, and once within one) and had not converged again, so PX4's stamps in the agent's clock
-        were slewing under the companion's rate check."""
+        bypassed), as the third flight on the PX4 of the thrust_torque and guard flights (a fresh
+        PX4 would cost ~45 s). Before 2026-12-25 it was opt-in: a flight after a MAVLink rates flight
+        on the same PX4 had never finished its take-off (EKF2 at its default noise on SIH's IMU,
+        px4_sitl.sih_ekf2_noise_params); and as the third flight it was refused in 1 of 3 runs,
+        "streams too slow (vehicle time)", 75 Hz for 100: PX4's uXRCE-DDS time sync had reset
+        after the flight before ("time jump detected ... no longer converged" in px4.log) and its
+        stamps slewed while it converged again. The pre-stream now waits for them
+        (GroundPhases._link_clock_unsettled): 3 of 3 runs of the class passed, one having waited
+        0.6 s at 20 % (the guard's flight)."""
         r, log_dir = _fly_dds(tmp_path, "motors", "--output", "motors", "--duration", "5")
         _dds_flight_checks(r, log_dir, "motors")
 

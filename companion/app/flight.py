@@ -154,6 +154,7 @@ class Flight(FlightLink, FlightStartup, ControlLoop, GroundPhases, AirbornePhase
         self._prestream_sent = 0
         self._sync_grace_s = float(self.cfg["loop"]["sync_grace_s"])
         self._prestream_end_s: float | None = None
+        self._clock_wait_said = False              # the pre-stream's wait for the link's clock, said
         self._main_task: asyncio.Task | None = None
         #: the independent guard (companion/app/guard.py): its own thread, its own send path
         self.guard = Guard(cfg["safety"], self.telem, self._guard_send, self._guard_tripped_threadsafe,

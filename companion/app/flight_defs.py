@@ -74,6 +74,13 @@ FLYING = {"TAKEOFF", "FLY", "LAND"}
 
 #: the pre-stream may be this much shorter than loop.prestream_s [s] (see _ground_step)
 PRESTREAM_SLACK_S = 0.05
+#: the pre-stream goes on while the link's vehicle clock runs off the local one by more than
+#: this (a link's clock_rate_error: PX4's uXRCE-DDS stamps slew 0.33 while its time sync
+#: converges again after a reset; DDS delivery jitter over the 1-s window stays far below) ...
+CLOCK_RATE_TOLERANCE = 0.1
+#: ... for at most this long (vehicle time after the pre-stream's end), then the stream checks
+#: judge what there is [s]
+CLOCK_SETTLE_MAX_S = 15.0
 
 #: the anchor's ground height is the mean measured height over this last stretch before the
 #: take-off [s]: not the complementary-filtered height, which follows the measured velocity,

@@ -10,6 +10,8 @@ from ..messages import Measurement, TrajectoryPoint
 from ..takeoff import Takeoff, TakeoffSettings
 from ..trajectories import Anchor, AnchoredTrajectory
 from .flight_defs import (
+    CLOCK_RATE_TOLERANCE,
+    CLOCK_SETTLE_MAX_S,
     COMMANDING,
     EXIT_REFUSED,
     FLYING,
@@ -39,6 +41,32 @@ class GroundPhases:
             self._send(self._idle, tb_ms)
             self._log_row(meas, None, None, self._idle, now, age, sent=True)
 
+    def _link_clock_unsettled(self, waited_s: float) -> bool:
+        """Whether the pre-stream waits on: the link's vehicle clock (a link with a
+        clock_rate_error: uXRCE-DDS) runs off the local clock by more than CLOCK_RATE_TOLERANCE,
+        for at most CLOCK_SETTLE_MAX_S. The stream checks count samples in vehicle time; PX4's
+        DDS stamps slewing while its time sync converges again read 75 Hz for 100 and refused a
+        flight on PX4 SITL (tests/test_px4_companion.py, the motors flight)."""
+        rate_error = getattr(self.link, "clock_rate_error", None)
+        err = rate_error() if rate_error is not None else None
+        if err is None or err <= CLOCK_RATE_TOLERANCE:
+            if self._clock_wait_said:
+                self.event("streams", f"the autopilot's sample times settled after {waited_s:.1f} s"
+                           + (f" ({err:.1%} off the local clock)" if err is not None else ""))
+                self._clock_wait_said = False
+            return False
+        if waited_s >= CLOCK_SETTLE_MAX_S:
+            self.event("warning", f"the autopilot's sample times still run {err:.0%} off the local clock "
+                                  f"after {waited_s:.1f} s: the stream checks judge them as they are")
+            self._clock_wait_said = False
+            return False
+        if not self._clock_wait_said:
+            self.event("streams", f"the autopilot's sample times run {err:.0%} off the local clock (PX4's "
+                                  f"uXRCE-DDS time sync converging again): pre-streaming on until they "
+                                  f"settle, at most {CLOCK_SETTLE_MAX_S:g} s")
+            self._clock_wait_said = True
+        return True
+
     def _ground_step(self, meas: Measurement) -> None:
         t = self.telem
         phase = self.phase
@@ -58,6 +86,8 @@ class GroundPhases:
                 self._prestream_end_s = max(need, meas.t_s + need - PRESTREAM_SLACK_S)
             if (self._prestream_sent >= math.ceil((need - PRESTREAM_SLACK_S) * self.cfg["loop"]["rate_hz"])
                     and meas.t_s >= self._prestream_end_s - 1e-6):
+                if self._link_clock_unsettled(meas.t_s - self._prestream_end_s):
+                    return
                 try:
                     self._verify_streams()
                     self._check_start(meas)

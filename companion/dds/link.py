@@ -42,6 +42,7 @@ flight sees one thread as over MAVLink. Writers are thread-safe: the guard sends
 from __future__ import annotations
 
 import asyncio
+import collections
 import math
 import time
 from collections.abc import Callable, Iterable
@@ -82,6 +83,8 @@ PX4_DISARM_REASONS = ("transition_to_standby", "rc_stick", "rc_switch", "command
                       "failure_detector", "shutdown", "unit_test", "rc_button", "failsafe")
 #: a step of PX4's DDS timestamps beyond this against the local clock is a clock switch [s]
 CLOCK_JUMP_S = 0.5
+#: the window over which clock_rate_error compares PX4's DDS stamps with the local clock [s]
+CLOCK_RATE_WINDOW_S = 1.0
 #: how long the start waits for PX4's answers to the message format requests [s]
 FORMAT_CHECK_S = 5.0
 #: the PX4 topics the link reads (PX4 publishes them) and writes (PX4 subscribes to them), and
@@ -214,6 +217,8 @@ class DdsLink:
         self._last_local_s = 0.0
         #: steps of PX4's DDS timestamps taken out (_vehicle_us)
         self.clock_jumps = 0
+        #: (local clock [s], PX4's odometry stamp [µs]) of the last few seconds (clock_rate_error)
+        self._clock_hist: collections.deque = collections.deque(maxlen=1024)
         #: the newest odometry's (time_boot_ms as the flight stamps its answer, PX4's raw
         #: timestamp_sample): a torque or motor setpoint that answers it carries that sample time
         self._answered: tuple[int, int] = (-1, 0)
@@ -431,12 +436,31 @@ class DdsLink:
             self._last_vehicle_us, self._last_local_s = t, now
         return t
 
+    def clock_rate_error(self) -> float | None:
+        """How far PX4's odometry stamps run from the local clock over the last
+        CLOCK_RATE_WINDOW_S: |Δstamp / Δlocal − 1| (None before a window's worth). Near 0 while
+        PX4's uXRCE-DDS time sync holds its offset; after the sync resets ("time jump detected
+        ... time sync no longer converged", PX4 SITL after a flight) and while it converges
+        again, PX4's stamps in the agent's clock slew: 0.33 measured (the stream checks read 75
+        Hz for 100), which steps below CLOCK_JUMP_S do not show."""
+        h = list(self._clock_hist)
+        if len(h) < 2:
+            return None
+        l1, v1 = h[-1]
+        old = [x for x in h if l1 - x[0] >= CLOCK_RATE_WINDOW_S]
+        if not old:
+            return None
+        l0, v0 = old[-1]
+        return abs((v1 - v0) * 1e-6 / (l1 - l0) - 1.0)
+
     def _on_odometry(self, s) -> None:
         if int(s.pose_frame) != FRAME_NED or int(s.velocity_frame) != FRAME_NED:
             self._reject("odometry_not_ned")
             return
         raw = int(s.timestamp_sample)
-        t_ms = self._vehicle_us(raw) * 1e-3      # PX4's sample time [ms]
+        t_us = self._vehicle_us(raw)
+        self._clock_hist.append((time.perf_counter(), t_us))
+        t_ms = t_us * 1e-3                       # PX4's sample time [ms]
         self._answered = (stamp_ms(t_ms * 1e-3), raw)
         roll, pitch, yaw = quat_to_euler(s.q)
         p, q, r = s.angular_velocity
