@@ -26,6 +26,7 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(ROOT / "tests"))
 
+from companion.frames import quat_to_rotation_matrix  # noqa: E402
 from sim_bridge.px4_sitl import Px4Sitl, can_own_network  # noqa: E402
 from sim_bridge.px4_ulog import NAV_STATE_OFFBOARD, _ulog_topics  # noqa: E402
 
@@ -35,7 +36,8 @@ def held_setpoint(ulogs: list[Path]) -> dict:
     va = t["vehicle_attitude"]
     q = np.stack([va[f"q[{i}]"] for i in range(4)], 1)
     ta = va["timestamp"] * 1e-6
-    tilt = np.degrees(np.arccos(np.clip(1 - 2 * (q[:, 1] ** 2 + q[:, 2] ** 2), -1, 1)))
+    # the body z axis against the vertical: the rotation's (3, 3) element
+    tilt = np.degrees(np.arccos(np.clip([quat_to_rotation_matrix(x)[2, 2] for x in q], -1, 1)))
     vs = t["vehicle_status"]
     nav, ts = vs["nav_state"], vs["timestamp"] * 1e-6
     k = np.flatnonzero((nav[:-1] == NAV_STATE_OFFBOARD) & (nav[1:] != NAV_STATE_OFFBOARD))

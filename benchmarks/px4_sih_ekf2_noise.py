@@ -25,21 +25,21 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from companion.frames import quat_to_euler  # noqa: E402
 from sim_bridge.px4_sitl import Px4Sitl, can_own_network, sih_ekf2_noise_params  # noqa: E402
+from sim_bridge.px4_ulog import _ulog_topics  # noqa: E402
 
 #: EKF2's own defaults (PX4 v1.15), which Px4Sitl otherwise replaces for SIH
 EKF2_DEFAULT_NOISE = {"EKF2_ACC_NOISE": 0.35, "EKF2_GYR_NOISE": 0.015}
 
 
-def _yaw_deg(q) -> np.ndarray:
-    return np.degrees(np.arctan2(2 * (q[0] * q[3] + q[1] * q[2]), 1 - 2 * (q[2] ** 2 + q[3] ** 2)))
+def _yaw_deg(topic: dict) -> np.ndarray:
+    q = np.stack([topic[f"q[{i}]"] for i in range(4)], axis=1)
+    return np.degrees([quat_to_euler(x)[2] for x in q])
 
 
 def figures(ulog_path: Path) -> dict:
-    from pyulog import ULog
-
-    u = ULog(str(ulog_path), ["vehicle_local_position", "vehicle_attitude", "vehicle_attitude_groundtruth"])
-    d = {x.name: x.data for x in u.data_list}
+    d = _ulog_topics([ulog_path], ["vehicle_local_position", "vehicle_attitude", "vehicle_attitude_groundtruth"])
     lp = d["vehicle_local_position"]
     t = lp["timestamp"] * 1e-6
     t_ok = t[lp["xy_valid"].astype(bool)][0]
@@ -52,8 +52,8 @@ def figures(ulog_path: Path) -> dict:
         out[f"{k}_std_m_s"] = round(float(lp[k][sel].std()), 3)
     att, gt = d["vehicle_attitude"], d["vehicle_attitude_groundtruth"]
     ta = att["timestamp"] * 1e-6
-    est = _yaw_deg([att[f"q[{i}]"] for i in range(4)])
-    truth = np.interp(ta, gt["timestamp"] * 1e-6, _yaw_deg([gt[f"q[{i}]"] for i in range(4)]))
+    est = _yaw_deg(att)
+    truth = np.interp(ta, gt["timestamp"] * 1e-6, _yaw_deg(gt))
     err = ((est - truth + 180.0) % 360.0 - 180.0)[ta > t_ok + 10.0]
     out["heading_rms_deg"] = round(float(np.sqrt(np.mean(err ** 2))), 2)
     out["heading_max_deg"] = round(float(np.abs(err).max()), 2)
