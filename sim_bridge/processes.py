@@ -17,6 +17,11 @@ COMPANION_RT_PRIORITY = 20
 #: a relay standing in for the wire between the autopilot and the companion (the fault matrix's
 #: and px4-session's noise relay): above the companion, so the wire never queues behind it
 RELAY_RT_PRIORITY = 30
+#: eProsima's XRCE-DDS agent as deployed (systemd/xrce-agent.service: CPUSchedulingPolicy=fifo,
+#: CPUSchedulingPriority=20): over uXRCE-DDS it is the wire, carrying PX4's samples and the
+#: companion's setpoints (px4-session and the DDS tests ran it at default scheduling before
+#: 2026-12-25)
+AGENT_RT_PRIORITY = 20
 #: the HIL bridge on the wall clock (no lockstep: the simulated world keeps time for PX4 and the
 #: companion), below the companion: it fell over a step behind the wall clock in 1.4-5.8 % of
 #: its steps under default scheduling (a DDS session beside another, 2026-12-24)

@@ -22,6 +22,13 @@ The table (mean ± sd over the seeds, the worst seed, the trips, PX4's estimate 
 companion's ratio to stock PX4 per axis) goes to ``matrix.json`` and ``matrix.md`` in ``--out``.
 A cell that fails is kept in the table as failed (its exit code and the session's last lines),
 never dropped: a benchmark that loses its bad flights flatters.
+
+``--resume`` goes on with the ``matrix.json`` already in ``--out`` (a run interrupted, or one
+whose cells failed for a reason outside the flight, such as a machine loaded by other work): a
+cell that flew without error is read again from its folder, not flown; a failed or missing one
+is flown, the failed attempt's folder kept beside it as ``<cell>.attempt<N>`` and its error in
+the cell's ``earlier_attempts``, which the table counts ("re-flown"), so a re-flight is never
+silent.
 """
 
 from __future__ import annotations
@@ -75,6 +82,8 @@ class CellResult:
     px4_position_rms_m: dict = field(default_factory=dict)
     px4_heading_rms_deg: float | None = None
     error: str | None = None
+    #: the errors of this cell's earlier, failed attempts (``--resume``), oldest first
+    earlier_attempts: list = field(default_factory=list)
 
     @property
     def scored(self) -> bool:
@@ -86,7 +95,7 @@ class CellResult:
                 "mse_true_from": self.mse_true_from, "window_s": self.window_s,
                 "safety_trips": self.safety_trips, "end_reason": self.end_reason,
                 "px4_position_rms_m": self.px4_position_rms_m, "px4_heading_rms_deg": self.px4_heading_rms_deg,
-                "error": self.error}
+                "error": self.error, "earlier_attempts": list(self.earlier_attempts)}
 
 
 def session_command(cell: Cell, out_dir: Path, duration_s: float | None, session_args: list[str]) -> list[str]:
@@ -171,8 +180,11 @@ def summarize(results: list[CellResult]) -> dict:
     table: dict = {}
     for r in results:
         row = table.setdefault(r.cell.scenario, {}).setdefault(r.cell.flight, {
-            "cells": 0, "scored": 0, "failed": [], "trips": 0, "trip_cells": [], "_mse": {}, "_est": [], "_hdg": []})
+            "cells": 0, "scored": 0, "failed": [], "reflown": [], "trips": 0, "trip_cells": [], "_mse": {},
+            "_est": [], "_hdg": []})
         row["cells"] += 1
+        if r.earlier_attempts:
+            row["reflown"].append({"seed": r.cell.seed, "earlier_errors": list(r.earlier_attempts)})
         if r.scored:
             row["scored"] += 1
             for a, v in r.mse_true.items():
@@ -225,32 +237,103 @@ def markdown(table: dict, meta: dict) -> str:
             lines.append(
                 f"| {sc} | {flight} | " + " | ".join(fmt(m.get(a, {})) for a in ("x", "y", "z"))
                 + " | " + (", ".join(f"{ratio[a]:.2f}" for a in ("x", "y", "z") if a in ratio) if ratio else "—")
-                + f" | {row['trips']} | {len(row['failed'])}/{row['cells']} | "
+                + f" | {row['trips']} | {len(row['failed'])}/{row['cells']}"
+                + (f" ({len(row['reflown'])} re-flown)" if row.get("reflown") else "") + " | "
                 + (f"{row['px4_position_rms_m']['mean']:.2f} / {row['px4_heading_rms_deg']['mean']:.1f}"
                    if row["px4_position_rms_m"].get("n") and row["px4_heading_rms_deg"].get("n") else "—") + " |")
     return "\n".join(lines) + "\n"
 
 
+def previous_matrix(out: Path) -> dict | None:
+    """The ``matrix.json`` in ``out`` (None where there is none); a file that is not a matrix's is
+    an error naming it (a resume must not guess)."""
+    path = out / "matrix.json"
+    if not path.exists():
+        return None
+    doc = _load(path)
+    if not isinstance(doc, dict) or doc.get("format") != MATRIX_FORMAT or not isinstance(doc.get("cells"), list):
+        raise ValueError(f"{path}: not a {MATRIX_FORMAT} file")
+    return doc
+
+
+def check_resumable(doc: dict | None, duration_s: float | None, session_args: list[str], out: Path) -> None:
+    """ValueError where the matrix to go on with (``out``'s) was flown otherwise than asked now
+    (its cells and the new ones would not be one benchmark)."""
+    if doc is None:
+        return
+    if doc.get("duration_s") != duration_s:
+        raise ValueError(f"{out / 'matrix.json'}: its cells were flown with --duration {doc.get('duration_s')}, "
+                         f"not {duration_s}")
+    if list(doc.get("session_args") or []) != list(session_args):
+        raise ValueError(f"{out / 'matrix.json'}: its cells were flown with the session arguments "
+                         f"{doc.get('session_args')}, not {list(session_args)}")
+
+
+def _set_aside(cell_dir: Path) -> Path:
+    """Move a failed attempt's folder to ``<cell>.attempt<N>`` (the first free N)."""
+    n = 1
+    while cell_dir.with_name(f"{cell_dir.name}.attempt{n}").exists():
+        n += 1
+    dest = cell_dir.with_name(f"{cell_dir.name}.attempt{n}")
+    cell_dir.rename(dest)
+    return dest
+
+
+def _kept(c: dict, out: Path) -> CellResult:
+    cell = Cell(c["scenario"], int(c["seed"]), c["flight"])
+    r = read_cell(cell, out / cell.name, int(c["exit_code"]), float(c["wall_s"]))
+    r.error = c.get("error")
+    r.earlier_attempts = list(c.get("earlier_attempts") or [])
+    return r
+
+
 def run_matrix(out: Path, scenarios, seeds, flights, duration_s: float | None, session_args: list[str],
-               timeout_s: float, command: str = "sim-bridge px4-matrix") -> dict:
-    """Fly every cell in turn; write ``matrix.json`` (every cell and the table) and ``matrix.md``."""
+               timeout_s: float, command: str = "sim-bridge px4-matrix", resume: bool = False) -> dict:
+    """Fly every cell in turn; write ``matrix.json`` (every cell and the table) and ``matrix.md``
+    after each, so an interrupted run keeps what it flew. ``resume``: the cells of the
+    ``matrix.json`` already in ``out`` that flew without error are read again, not flown; the
+    others are flown; its cells outside this selection stay in it (module docstring)."""
     cells = [Cell(sc, int(s), f) for sc in scenarios for s in seeds for f in flights]
-    results: list[CellResult] = []
-    with Progress(len(cells), "px4-matrix", unit="sessions") as bar:
-        for cell in cells:
-            r = run_cell(cell, out / cell.name, duration_s, session_args, timeout_s)
-            results.append(r)
-            mse = ", ".join(f"{r.mse_true[a]:.2e}" for a in ("x", "y", "z") if a in r.mse_true) or "not scored"
-            bar.write(f"px4-matrix: {cell.name}: MSE x, y, z {mse}; trips {r.safety_trips or 0}; "
-                      f"{r.wall_s:.0f} s wall" + (f"; {r.error}" if r.error else ""))
-            bar.update()
-    table = summarize(results)
+    prev_doc = previous_matrix(out) if resume else None
+    check_resumable(prev_doc, duration_s, session_args, out)
+    before = {Cell(c["scenario"], int(c["seed"]), c["flight"]).name: c for c in (prev_doc or {}).get("cells", [])}
+    names = {c.name for c in cells}
+    others = [_kept(c, out) for n, c in before.items() if n not in names]
     meta = {"command": command, "date": time.strftime("%Y-%m-%d", time.gmtime()), "seeds": list(seeds),
             "scenarios": list(scenarios), "flights": list(flights), "duration_s": duration_s,
             "session_args": list(session_args)}
-    doc = {"format": MATRIX_FORMAT, **meta, "cells": [r.as_dict() for r in results], "table": table}
-    (out / "matrix.json").write_text(jsonio.dumps(doc, indent=1) + "\n")
-    (out / "matrix.md").write_text(markdown(table, meta))
+    results: list[CellResult] = []
+    doc: dict = {}
+
+    def write() -> None:
+        nonlocal doc
+        every = results + others
+        table = summarize(every)
+        doc = {"format": MATRIX_FORMAT, **meta, "cells": [r.as_dict() for r in every], "table": table}
+        (out / "matrix.json").write_text(jsonio.dumps(doc, indent=1) + "\n")
+        (out / "matrix.md").write_text(markdown(table, meta))
+
+    with Progress(len(cells), "px4-matrix", unit="sessions") as bar:
+        for cell in cells:
+            prev = before.get(cell.name)
+            if prev is not None and not prev.get("error"):
+                results.append(_kept(prev, out))
+                bar.write(f"px4-matrix: {cell.name}: kept (flown before without error)")
+                bar.update()
+                continue
+            earlier = list(prev.get("earlier_attempts") or []) + [prev["error"]] if prev is not None else []
+            if prev is not None and (out / cell.name).exists():
+                _set_aside(out / cell.name)
+            r = run_cell(cell, out / cell.name, duration_s, session_args, timeout_s)
+            r.earlier_attempts = earlier
+            results.append(r)
+            mse = ", ".join(f"{r.mse_true[a]:.2e}" for a in ("x", "y", "z") if a in r.mse_true) or "not scored"
+            bar.write(f"px4-matrix: {cell.name}: MSE x, y, z {mse}; trips {r.safety_trips or 0}; "
+                      f"{r.wall_s:.0f} s wall" + (f"; {r.error}" if r.error else "")
+                      + (f" (re-flown: {len(earlier)} earlier attempt(s) failed)" if earlier else ""))
+            bar.update()
+            write()
+    write()
     return doc
 
 
@@ -264,6 +347,9 @@ def register(subparsers) -> None:
     p.add_argument("--duration", type=float, default=None, help="seconds on the trajectory (default: all of it)")
     p.add_argument("--timeout", type=float, default=900.0, help="wall seconds a session may take")
     p.add_argument("--out", default=None, help="output directory (default logs/px4_matrix/<time>)")
+    p.add_argument("--resume", action="store_true",
+                   help="go on with --out's matrix.json: fly only its failed or missing cells (the "
+                        "failed attempts kept and counted as re-flown)")
     p.add_argument("session_args", nargs="*", metavar="-- SESSION_ARG",
                    help="passed on to every px4-session (after --), e.g. -- --gains GAINS.yaml")
     p.set_defaults(func=handler)
@@ -287,12 +373,26 @@ def handler(args) -> int:
     except ValueError as exc:
         print(f"px4-matrix: {exc}", file=sys.stderr)
         return 2
+    if args.resume and not args.out:
+        print("px4-matrix: --resume needs --out (the matrix to go on with)", file=sys.stderr)
+        return 2
     stamp = time.strftime("%Y%m%dT%H%M%SZ", time.gmtime())
     out = Path(args.out or f"logs/px4_matrix/{stamp}").absolute()
     out.mkdir(parents=True, exist_ok=True)
-    print(f"px4-matrix: {len(scenarios) * len(seeds) * len(flights)} sessions, one at a time; out {out}", flush=True)
+    try:
+        prev = previous_matrix(out) if args.resume else None
+        check_resumable(prev, args.duration, args.session_args, out)
+    except ValueError as exc:
+        print(f"px4-matrix: --resume: {exc}", file=sys.stderr)
+        return 2
+    before = {Cell(c["scenario"], int(c["seed"]), c["flight"]).name: c for c in (prev or {}).get("cells", [])}
+    n = len(scenarios) * len(seeds) * len(flights)
+    kept = sum(1 for c in before.values() if not c.get("error") and c["scenario"] in scenarios
+               and int(c["seed"]) in seeds and c["flight"] in flights)
+    print(f"px4-matrix: {n} sessions" + (f" ({kept} kept from {out / 'matrix.json'})" if args.resume else "")
+          + f", one at a time; out {out}", flush=True)
     doc = run_matrix(out, scenarios, seeds, flights, args.duration, args.session_args, args.timeout,
-                     command="sim-bridge px4-matrix " + " ".join(sys.argv[2:]))
+                     command="sim-bridge px4-matrix " + " ".join(sys.argv[2:]), resume=args.resume)
     print((out / "matrix.md").read_text(), end="")
     print(f"px4-matrix: {out / 'matrix.json'}")
     failed = sum(1 for c in doc["cells"] if c["error"])

@@ -266,6 +266,37 @@ def setpoint_round_trip(ulog_paths, output: str, signals: dict[str, np.ndarray] 
     raise ValueError(f"no round trip from PX4's log for output {output!r} (thrust_torque or rates)")
 
 
+def offboard_exit(ulog_paths) -> dict:
+    """Where PX4 first left OFFBOARD (its ``vehicle_status`` nav_state) and what it logged of the
+    companion's offboard stream around it: ``offboard_control_mode`` is published in PX4 only by
+    what receives an offboard setpoint stream (its MAVLink receiver, its uXRCE-DDS bridge), so its
+    last sample is where the companion's stream ended, to within the topic's logging period
+    (``period_s``: PX4's logger keeps one sample per 100 ms of it). Times in PX4's clock [s];
+    UlogError where PX4 never flew OFFBOARD or never left it."""
+    paths = list(ulog_paths) if isinstance(ulog_paths, (list, tuple)) else [ulog_paths]
+    topics = _ulog_topics(paths, ["vehicle_status", "offboard_control_mode"])
+    return offboard_exit_of(topics.get("vehicle_status"), topics.get("offboard_control_mode"), str(paths[0]))
+
+
+def offboard_exit_of(status: dict[str, np.ndarray] | None, ocm: dict[str, np.ndarray] | None, where: str) -> dict:
+    """:func:`offboard_exit` on the two topics as read (``timestamp`` [µs], ``nav_state``)."""
+    if status is None or ocm is None or not len(ocm["timestamp"]) or not len(status["timestamp"]):
+        raise UlogError(f"{where}: PX4 logged no offboard stream (vehicle_status, offboard_control_mode)")
+    nav = np.asarray(status["nav_state"]).astype(int)
+    t = np.asarray(status["timestamp"], dtype=np.int64)
+    on = np.flatnonzero(nav == NAV_STATE_OFFBOARD)
+    if not len(on):
+        raise UlogError(f"{where}: PX4 was never in OFFBOARD")
+    off = np.flatnonzero((nav != NAV_STATE_OFFBOARD) & (np.arange(len(nav)) > on[0]))
+    if not len(off):
+        raise UlogError(f"{where}: PX4 never left OFFBOARD")
+    k = int(off[0])
+    stamps = np.asarray(ocm["timestamp"], dtype=np.int64)
+    return {"t_entered_s": float(t[on[0]]) * 1e-6, "t_left_s": float(t[k]) * 1e-6, "nav_state_after": int(nav[k]),
+            "last_offboard_control_mode_s": float(stamps.max()) * 1e-6,
+            "period_s": float(np.median(np.diff(stamps))) * 1e-6 if len(stamps) > 1 else float("nan")}
+
+
 def plot_px4_against_truth(ulog: Px4Ulog, truth_px4_frame, path: str | Path, companion_cols: dict | None = None,
                            title: str = "") -> Path:
     """One figure on PX4's clock: position (truth, PX4's estimate, the companion's reference if

@@ -53,9 +53,13 @@ def _listens_udp(pid: int, port: int) -> bool:
 class XrceAgent:
     """The agent on UDP ``port``, started by :meth:`start`, stopped by its PID."""
 
-    def __init__(self, port: int = PX4_SITL_AGENT_PORT, log_path: str | Path | None = None):
+    def __init__(self, port: int = PX4_SITL_AGENT_PORT, log_path: str | Path | None = None,
+                 rt_priority: int | None = None):
+        """``rt_priority``: run it under SCHED_FIFO at that priority where this process may
+        (sim_bridge.processes.AGENT_RT_PRIORITY, as deployed); else default scheduling."""
         self.port = port
         self.log_path = Path(log_path) if log_path else None
+        self.rt_priority = rt_priority
         self.proc: subprocess.Popen | None = None
         self._temp_log: Path | None = None     # the output's file when no log_path was given
 
@@ -72,10 +76,14 @@ class XrceAgent:
             raise FileNotFoundError(skip_reason())
         log = self.log_path or Path(tempfile.mkstemp(prefix="xrce-agent.", suffix=".log")[1])
         self._temp_log = None if self.log_path else log
+        from .processes import fifo_preexec, rt_permitted
+
+        rt = self.rt_priority is not None and rt_permitted()
         # its own session: stop() ends the launcher and the agent it execs, and nothing else
         with open(log, "wb") as out:
             self.proc = subprocess.Popen(["bash", str(agent), "udp4", "-p", str(self.port)], stdout=out,
-                                         stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, start_new_session=True)
+                                         stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, start_new_session=True,
+                                         preexec_fn=fifo_preexec(self.rt_priority) if rt else None)
         deadline = time.monotonic() + timeout_s
         while not _listens_udp(self.proc.pid, self.port):
             if self.proc.poll() is not None or time.monotonic() > deadline:

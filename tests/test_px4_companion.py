@@ -221,6 +221,7 @@ def xrce_agents(tmp_path_factory):
     to it by itself, retrying. Kept for the class: PX4's bridge took 9 s to join an agent started
     again (7 s the first time). Stopped after the class, so the MAVLink flights after these fly a
     PX4 whose bridge has no agent to publish to, as before."""
+    from sim_bridge.processes import AGENT_RT_PRIORITY
     from sim_bridge.xrce_agent import XrceAgent, skip_reason
 
     why = skip_reason()
@@ -234,7 +235,7 @@ def xrce_agents(tmp_path_factory):
         the torque path's offboard-loss time on it (DDS_OF_LOSS_T)."""
         if px4.pid not in agents:
             log = tmp_path_factory.mktemp("agent") / "agent.log"
-            agents[px4.pid] = XrceAgent(log_path=log).start()
+            agents[px4.pid] = XrceAgent(log_path=log, rt_priority=AGENT_RT_PRIORITY).start()    # as deployed
             px4.param_set("COM_OF_LOSS_T", DDS_OF_LOSS_T)
             px4s.append(px4)
         return agents[px4.pid]
@@ -376,6 +377,37 @@ class TestOverDds:
         _dds_flight_checks(r, log_dir, "motors")
 
 
+    def test_dds_a_ground_station_switching_px4_to_position_ends_the_companion_flight(self, px4_on_dds, tmp_path):
+        """Issue 26, item 2, the takeover rule over DDS: 4 s into FLY a ground station on PX4's GCS
+        port switches PX4 to Position (DO_SET_MODE POSCTL). The companion reads the mode in PX4's
+        vehicle_status over DDS, stops commanding, never asks for OFFBOARD again, and ends with
+        exit 3 naming the mode; PX4 stays in Position (2 s watched), then the ground station lands
+        it. That the stream stopped is read in PX4's own log: its last offboard_control_mode
+        (published in PX4 only by what receives an offboard stream, logged every 100 ms) lies
+        within one logging period after PX4 left OFFBOARD, and within one before it (the
+        companion streamed up to the switch). The fourth flight on the class's PX4."""
+        from sim_bridge.px4_ulog import offboard_exit
+
+        r = _interrupt_in_flight("dds_sitl", ("--output", "thrust_torque"), tmp_path, "takeover")
+        assert r.get("mode_ack") == 0, r               # MAV_RESULT_ACCEPTED
+        assert r["modes_after"] == [POSCTL], r
+        assert r["rc"] == 3, r["err"][-3000:]
+        ev = events(r["log_dir"])
+        took = [e for e in ev if e["kind"] == "takeover"]
+        assert len(took) == 1 and "POSCTL" in took[0]["message"], took
+        assert not [e for e in ev if e["kind"] in ("guard", "safety")], ev
+        phases = _phases(r["log_dir"])
+        assert "TAKEN_OVER" in phases, phases
+        from companion.app.flight_defs import COMMANDING
+
+        assert not COMMANDING & set(phases[phases.index("TAKEN_OVER"):]), phases
+        x = offboard_exit(px4_on_dds.ulogs()[-1:])
+        print("PX4 out of OFFBOARD over DDS:", json.dumps(x), file=sys.stderr)
+        assert x["nav_state_after"] == NAV_STATE_POSCTL, x
+        assert x["period_s"] == pytest.approx(0.1, rel=0.05), x
+        assert x["t_left_s"] - x["period_s"] <= x["last_offboard_control_mode_s"] <= x["t_left_s"] + x["period_s"], x
+
+
 @pytest.mark.parametrize("output", ["rates", "attitude"])
 def test_the_default_configuration_flies_px4_sih_takes_off_tracks_and_lands(px4_sih_fresh, tmp_path, output):
     r, log_dir = _run(tmp_path, output, "--output", output, "--duration", str(FLY_S))
@@ -494,6 +526,11 @@ def _interrupt_in_flight(link: str, output: tuple[str, ...], tmp_path, how: str,
     into FLY (the 1 m take-off climbed), is interrupted ``how``:
 
     * ``kill``: SIGKILL (the setpoint stream stops);
+    * ``takeover``: a ground station on PX4's GCS port switches PX4 to Position (DO_SET_MODE
+      POSCTL), as a pilot's ground station with a joystick would: its MANUAL_CONTROL (sticks
+      centred) goes to PX4 from FLY's start on, at every tenth ATTITUDE (25 Hz), since PX4 v1.15
+      refuses Position in flight without a manual control source (COMMAND_ACK
+      TEMPORARILY_REJECTED, measured on PX4 SIH 2026-12-25; PX4 takes any mode while disarmed);
     * ``block``: (armed by ``--test-mode --test-fault block@5``) the companion's event loop
       blocks for 4.5 s at 5 s after the take-off began; its guard thread must act.
 
@@ -519,7 +556,14 @@ def _interrupt_in_flight(link: str, output: tuple[str, ...], tmp_path, how: str,
                                                     cwd=str(ROOT), stdin=subprocess.DEVNULL,
                                                     stdout=subprocess.DEVNULL, stderr=asyncio.subprocess.PIPE)
         r = {"log_dir": log_a}
-        err_lines = []
+        n_att = 0
+
+        def attitude_seen() -> None:
+            nonlocal n_att
+            n_att += 1
+            if how == "takeover" and n_att % 10 == 0:
+                gcs.send(gcs.mav.manual_control_encode(1, 0, 0, 500, 0, 0))
+
         try:
             while True:          # the companion's phase FLY begins after the take-off climb
                 line = await asyncio.wait_for(comp.stderr.readline(), 90)
@@ -540,6 +584,7 @@ def _interrupt_in_flight(link: str, output: tuple[str, ...], tmp_path, how: str,
                 assert m is not None, "PX4 went silent"
                 if m.get_type() == "ATTITUDE":
                     t_att = m.time_boot_ms
+                    attitude_seen()
                     t_fly = t_fly or t_att
                     # the companion's own fault comes at its time; else 3 s climb + 1 s (the
                     # events line comes first)
@@ -548,6 +593,8 @@ def _interrupt_in_flight(link: str, output: tuple[str, ...], tmp_path, how: str,
             if how == "kill":
                 os.kill(comp.pid, signal.SIGKILL)
                 await comp.wait()
+            elif how == "takeover":
+                gcs.send(gcs.mav.command_long_encode(1, 1, 176, 0, 1, 3, 0, 0, 0, 0, 0))   # DO_SET_MODE POSCTL
             r["t_interrupt"] = t_att
             tilt_max = 0.0
 
@@ -559,8 +606,16 @@ def _interrupt_in_flight(link: str, output: tuple[str, ...], tmp_path, how: str,
                 assert m is not None, "PX4 went silent"
                 if m.get_type() == "ATTITUDE":
                     t_att = m.time_boot_ms
+                    attitude_seen()
                     tilt_max = max(tilt_max, tilt_deg(m))
+                    # a vehicle still in OFFBOARD 5 s after the interruption fails here, naming
+                    # what PX4 said, not at the test's time-out
+                    assert t_att - r["t_interrupt"] < 5000, f"PX4 still in OFFBOARD 5 s after the {how}: {r}"
                     gcs.send(gcs.mav.command_long_encode(1, 1, 512, 0, 0, 0, 0, 0, 0, 0, 0))   # HEARTBEAT now
+                elif m.get_type() == "COMMAND_ACK" and m.command == 176:
+                    r["mode_ack"] = int(m.result)
+                elif m.get_type() == "STATUSTEXT":
+                    r.setdefault("statustext", []).append(m.text)
                 elif m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 1 and (m.custom_mode >> 16) & 0xFF != 6:
                     mode = ((m.custom_mode >> 16) & 0xFF, (m.custom_mode >> 24) & 0xFF, bool(m.base_mode & 128))
             r["t_out_of_offboard"], r["mode"] = t_att, mode
@@ -577,6 +632,7 @@ def _interrupt_in_flight(link: str, output: tuple[str, ...], tmp_path, how: str,
                 assert m is not None, "PX4 went silent"
                 if m.get_type() == "ATTITUDE":
                     t_att = m.time_boot_ms
+                    attitude_seen()
                     tilt_max = max(tilt_max, tilt_deg(m))
                 elif m.get_type() == "HEARTBEAT" and m.get_srcComponent() == 1:
                     hm = ((m.custom_mode >> 16) & 0xFF, (m.custom_mode >> 24) & 0xFF, bool(m.base_mode & 128))
@@ -609,6 +665,7 @@ def _interrupt_in_flight(link: str, output: tuple[str, ...], tmp_path, how: str,
 
 
 POSCTL = (3, 0, True)          # (main, sub, armed) in PX4's custom mode
+NAV_STATE_POSCTL = 2           # vehicle_status.nav_state (PX4's NAVIGATION_STATE_POSCTL)
 HOLD = (4, 3, True)
 
 

@@ -85,3 +85,74 @@ def test_a_session_that_tripped_before_the_trajectory_is_kept_as_failed_not_a_cr
     assert not r.scored and r.safety_trips == {"tilt": 1} and "no scored flight" in r.error
     row = pm.summarize([r])["case_b"]["rates"]
     assert row["trips"] == 1 and row["scored"] == 0 and len(row["failed"]) == 1
+
+
+def _fake_sessions(monkeypatch, flown: list, fail: set = frozenset(), stop_at: str | None = None):
+    """run_cell as a session that writes its folder (scored unless its name is in ``fail``)."""
+    def run_cell(cell, out_dir, duration_s, session_args, timeout_s):
+        if cell.name == stop_at:
+            raise KeyboardInterrupt
+        flown.append(cell.name)
+        _session(out_dir.parent, cell, None if cell.name in fail else (1e-3, 1e-4, 1e-5))
+        r = pm.read_cell(cell, out_dir, 1 if cell.name in fail else 0, 2.0)
+        if cell.name in fail:
+            r.error = f"px4-session exit 1: {cell.name} failed"
+        return r
+    monkeypatch.setattr(pm, "run_cell", run_cell)
+
+
+def test_resume_flies_only_the_failed_cells_and_keeps_their_earlier_attempt(tmp_path, monkeypatch):
+    flown: list = []
+    ok, bad = pm.Cell("case_c", 1, "rates"), pm.Cell("case_c", 2, "rates")
+    _fake_sessions(monkeypatch, flown, fail={bad.name})
+    pm.run_matrix(tmp_path, ["case_c"], [1, 2], ["rates"], 10.0, [], 60.0)
+    assert flown == [ok.name, bad.name]
+    flown.clear()
+    _fake_sessions(monkeypatch, flown)
+    doc = pm.run_matrix(tmp_path, ["case_c"], [1, 2], ["rates"], 10.0, [], 60.0, resume=True)
+    assert flown == [bad.name]                                  # the good cell is read, not flown
+    assert (tmp_path / f"{bad.name}.attempt1" / "companion" / "summary.json").exists()
+    cells = {(c["seed"]): c for c in doc["cells"]}
+    assert cells[1]["error"] is None and cells[1]["earlier_attempts"] == []
+    assert cells[2]["error"] is None and cells[2]["earlier_attempts"] == [f"px4-session exit 1: {bad.name} failed"]
+    row = doc["table"]["case_c"]["rates"]
+    assert row["scored"] == 2 and not row["failed"] and row["reflown"] == [
+        {"seed": 2, "earlier_errors": [f"px4-session exit 1: {bad.name} failed"]}]
+    assert "| 0 | 0/2 (1 re-flown) |" in (tmp_path / "matrix.md").read_text()
+    # a second resume flies nothing and keeps the count
+    flown.clear()
+    doc = pm.run_matrix(tmp_path, ["case_c"], [1, 2], ["rates"], 10.0, [], 60.0, resume=True)
+    assert flown == [] and len(doc["table"]["case_c"]["rates"]["reflown"]) == 1
+
+
+def test_an_interrupted_matrix_keeps_what_it_flew_and_resume_goes_on(tmp_path, monkeypatch):
+    flown: list = []
+    first, second = pm.Cell("nominal", 1, "rates"), pm.Cell("nominal", 1, "attitude")
+    _fake_sessions(monkeypatch, flown, stop_at=second.name)
+    with pytest.raises(KeyboardInterrupt):
+        pm.run_matrix(tmp_path, ["nominal"], [1], ["rates", "attitude"], None, [], 60.0)
+    doc = json.loads((tmp_path / "matrix.json").read_text())
+    assert [c["flight"] for c in doc["cells"]] == ["rates"]
+    flown.clear()
+    _fake_sessions(monkeypatch, flown)
+    doc = pm.run_matrix(tmp_path, ["nominal"], [1], ["attitude"], None, [], 60.0, resume=True)
+    assert flown == [second.name]
+    # the cell outside this selection stays in the matrix
+    assert sorted(c["flight"] for c in doc["cells"]) == ["attitude", "rates"]
+
+
+def test_resume_refuses_a_matrix_flown_otherwise_naming_it(tmp_path, monkeypatch, capsys):
+    _fake_sessions(monkeypatch, [])
+    pm.run_matrix(tmp_path, ["nominal"], [1], ["rates"], 40.0, [], 60.0)
+    parser = argparse.ArgumentParser()
+    pm.register(parser.add_subparsers())
+    args = parser.parse_args(["px4-matrix", "--out", str(tmp_path), "--resume", "--seeds", "1", "--flights", "rates"])
+    assert args.func(args) == 2
+    err = capsys.readouterr().err
+    assert f"{tmp_path / 'matrix.json'}: its cells were flown with --duration 40.0, not None" in err
+    (tmp_path / "matrix.json").write_text('{"format": "something else"}')
+    args = parser.parse_args(["px4-matrix", "--out", str(tmp_path), "--resume", "--duration", "40"])
+    assert args.func(args) == 2
+    assert f"{tmp_path / 'matrix.json'}: not a px4-matrix v1 file" in capsys.readouterr().err
+    args = parser.parse_args(["px4-matrix", "--resume"])
+    assert args.func(args) == 2 and "--resume needs --out" in capsys.readouterr().err

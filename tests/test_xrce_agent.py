@@ -52,3 +52,33 @@ def test_an_agent_that_never_listens_times_out_and_is_stopped(tmp_path, monkeypa
     with pytest.raises(XrceAgentError, match="(?s)did not listen on UDP .* within 0.5 s.*waiting"):
         agent.start(timeout_s=0.5)
     assert agent.proc is None
+
+
+def test_the_agent_runs_at_its_deployed_real_time_priority_where_permitted(tmp_path, monkeypatch):
+    """The agent forwards the samples and setpoints of the torque path: as deployed
+    (systemd/xrce-agent.service's CPUSchedulingPolicy/Priority) it runs SCHED_FIFO at
+    AGENT_RT_PRIORITY where this process may; without rt_priority, default scheduling."""
+    import configparser
+    import os
+    from pathlib import Path
+
+    from sim_bridge.processes import AGENT_RT_PRIORITY, rt_permitted
+
+    unit = configparser.ConfigParser(strict=False, interpolation=None)
+    unit.read(Path(__file__).resolve().parents[1] / "systemd" / "xrce-agent.service")
+    assert unit["Service"]["CPUSchedulingPolicy"] == "fifo"
+    assert int(unit["Service"]["CPUSchedulingPriority"]) == AGENT_RT_PRIORITY
+    if not rt_permitted():
+        pytest.skip("SCHED_FIFO is not permitted to this process (root or CAP_SYS_NICE)")
+    port = _free_udp_port()
+    monkeypatch.setenv("XRCE_AGENT", str(_script(
+        tmp_path, 'exec python3 -c "import socket,sys,time; s=socket.socket(socket.AF_INET, '
+                  'socket.SOCK_DGRAM); s.bind((\'127.0.0.1\', int(sys.argv[3]))); time.sleep(60)" "$@"\n')))
+    for prio, policy in ((AGENT_RT_PRIORITY, os.SCHED_FIFO), (None, os.SCHED_OTHER)):
+        agent = XrceAgent(port=port, rt_priority=prio).start(timeout_s=20)
+        try:
+            assert os.sched_getscheduler(agent.proc.pid) == policy
+            if prio is not None:
+                assert os.sched_getparam(agent.proc.pid).sched_priority == prio
+        finally:
+            agent.stop()

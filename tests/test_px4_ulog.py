@@ -1,0 +1,47 @@
+"""sim_bridge.px4_ulog's reading of PX4's offboard stream and mode (offboard_exit), on the topics
+as pyulog gives them; the same reading on a real PX4's ULog is in test_px4_companion (the DDS
+takeover)."""
+
+import numpy as np
+import pytest
+
+from sim_bridge.px4_ulog import NAV_STATE_OFFBOARD, UlogError, offboard_exit_of
+
+POSCTL, HOLD = 2, 4
+
+
+def _status(pairs):
+    """vehicle_status as (t_s, nav_state) pairs."""
+    return {"timestamp": np.array([round(t * 1e6) for t, _ in pairs], dtype=np.uint64),
+            "nav_state": np.array([n for _, n in pairs], dtype=np.uint8)}
+
+
+def _stream(t0_s, t1_s, period_s=0.1):
+    return {"timestamp": np.round(np.arange(t0_s, t1_s + 1e-9, period_s) * 1e6).astype(np.uint64)}
+
+
+def test_the_first_exit_after_the_first_entry_and_the_streams_last_sample():
+    st = _status([(1.0, HOLD), (5.0, NAV_STATE_OFFBOARD), (5.5, NAV_STATE_OFFBOARD), (9.02, POSCTL),
+                  (9.5, POSCTL), (12.0, NAV_STATE_OFFBOARD), (14.0, HOLD)])
+    x = offboard_exit_of(st, _stream(4.0, 9.0), "here")
+    assert x["t_entered_s"] == pytest.approx(5.0) and x["t_left_s"] == pytest.approx(9.02)
+    assert x["nav_state_after"] == POSCTL
+    assert x["last_offboard_control_mode_s"] == pytest.approx(9.0)
+    assert x["period_s"] == pytest.approx(0.1)
+
+
+def test_a_stream_that_went_on_after_the_exit_is_read_as_such():
+    st = _status([(5.0, NAV_STATE_OFFBOARD), (9.0, POSCTL)])
+    x = offboard_exit_of(st, _stream(4.0, 11.0), "here")
+    assert x["last_offboard_control_mode_s"] - x["t_left_s"] == pytest.approx(2.0)
+
+
+@pytest.mark.parametrize("pairs, stream, says", [
+    ([(1.0, HOLD), (2.0, POSCTL)], _stream(1.0, 2.0), "never in OFFBOARD"),
+    ([(1.0, HOLD), (2.0, NAV_STATE_OFFBOARD), (3.0, NAV_STATE_OFFBOARD)], _stream(1.0, 3.0), "never left OFFBOARD"),
+    ([(1.0, NAV_STATE_OFFBOARD), (2.0, POSCTL)], {"timestamp": np.array([], dtype=np.uint64)}, "no offboard stream"),
+    ([(1.0, NAV_STATE_OFFBOARD), (2.0, POSCTL)], None, "no offboard stream"),
+])
+def test_what_cannot_be_read_is_said_naming_the_file(pairs, stream, says):
+    with pytest.raises(UlogError, match=f"^f.ulg: PX4 .*{says}|^f.ulg: .*{says}"):
+        offboard_exit_of(_status(pairs), stream, "f.ulg")
