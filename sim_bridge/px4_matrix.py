@@ -307,7 +307,10 @@ def run_matrix(out: Path, scenarios, seeds, flights, duration_s: float | None, s
 
     def write() -> None:
         nonlocal doc
-        every = results + others
+        # the earlier cells not reached yet stay in it as they were: an interrupted resume loses none
+        done = {r.cell.name for r in results}
+        pending = [_kept(c, out) for n, c in before.items() if n in names and n not in done]
+        every = results + pending + others
         table = summarize(every)
         doc = {"format": MATRIX_FORMAT, **meta, "cells": [r.as_dict() for r in every], "table": table}
         (out / "matrix.json").write_text(jsonio.dumps(doc, indent=1) + "\n")

@@ -141,6 +141,26 @@ def test_an_interrupted_matrix_keeps_what_it_flew_and_resume_goes_on(tmp_path, m
     assert sorted(c["flight"] for c in doc["cells"]) == ["attitude", "rates"]
 
 
+def test_an_interrupted_resume_keeps_the_earlier_cells_it_had_not_reached(tmp_path, monkeypatch):
+    flown: list = []
+    cells = [pm.Cell("case_b", s, "rates") for s in (1, 2, 3)]
+    _fake_sessions(monkeypatch, flown, fail={cells[0].name, cells[1].name})
+    pm.run_matrix(tmp_path, ["case_b"], [1, 2, 3], ["rates"], None, [], 60.0)
+    flown.clear()
+    _fake_sessions(monkeypatch, flown, stop_at=cells[1].name)      # re-flies seed 1, stopped at 2
+    with pytest.raises(KeyboardInterrupt):
+        pm.run_matrix(tmp_path, ["case_b"], [1, 2, 3], ["rates"], None, [], 60.0, resume=True)
+    doc = json.loads((tmp_path / "matrix.json").read_text())
+    by_seed = {c["seed"]: c for c in doc["cells"]}
+    assert sorted(by_seed) == [1, 2, 3]
+    assert by_seed[1]["error"] is None and len(by_seed[1]["earlier_attempts"]) == 1
+    assert by_seed[2]["error"] and by_seed[3]["error"] is None     # as they were
+    flown.clear()
+    _fake_sessions(monkeypatch, flown)
+    pm.run_matrix(tmp_path, ["case_b"], [1, 2, 3], ["rates"], None, [], 60.0, resume=True)
+    assert flown == [cells[1].name]
+
+
 def test_resume_refuses_a_matrix_flown_otherwise_naming_it(tmp_path, monkeypatch, capsys):
     _fake_sessions(monkeypatch, [])
     pm.run_matrix(tmp_path, ["nominal"], [1], ["rates"], 40.0, [], 60.0)
