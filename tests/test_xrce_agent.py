@@ -57,7 +57,8 @@ def test_an_agent_that_never_listens_times_out_and_is_stopped(tmp_path, monkeypa
 def test_the_agent_runs_at_its_deployed_real_time_priority_where_permitted(tmp_path, monkeypatch):
     """The agent forwards the samples and setpoints of the torque path: as deployed
     (systemd/xrce-agent.service's CPUSchedulingPolicy/Priority) it runs SCHED_FIFO at
-    AGENT_RT_PRIORITY where this process may; without rt_priority, default scheduling."""
+    AGENT_RT_PRIORITY where this process may; without rt_priority, this process's own
+    scheduling (the suite's workers run SCHED_IDLE)."""
     import configparser
     import os
     from pathlib import Path
@@ -74,7 +75,7 @@ def test_the_agent_runs_at_its_deployed_real_time_priority_where_permitted(tmp_p
     monkeypatch.setenv("XRCE_AGENT", str(_script(
         tmp_path, 'exec python3 -c "import socket,sys,time; s=socket.socket(socket.AF_INET, '
                   'socket.SOCK_DGRAM); s.bind((\'127.0.0.1\', int(sys.argv[3]))); time.sleep(60)" "$@"\n')))
-    for prio, policy in ((AGENT_RT_PRIORITY, os.SCHED_FIFO), (None, os.SCHED_OTHER)):
+    for prio, policy in ((AGENT_RT_PRIORITY, os.SCHED_FIFO), (None, os.sched_getscheduler(0))):
         agent = XrceAgent(port=port, rt_priority=prio).start(timeout_s=20)
         try:
             assert os.sched_getscheduler(agent.proc.pid) == policy
