@@ -48,7 +48,7 @@ from companion.messages import DDS_ACTUATOR_OUTPUTS
 from .session_progress import BridgeLines, SessionProgress, expected_session_s
 from .px4_sitl import OFFBOARD_UDP_PORT, SIMULATOR_TCP_PORT, Px4Sitl, Px4SitlError
 from .px4_ulog import UlogError, clock_offset_s, estimate_errors, plot_px4_against_truth, read_px4_ulog, session_ulogs
-from .processes import (AGENT_RT_PRIORITY, BRIDGE_RT_PRIORITY, COMPANION_RT_PRIORITY, RELAY_RT_PRIORITY, fifo_preexec,
+from .processes import (BRIDGE_RT_PRIORITY, COMPANION_RT_PRIORITY, RELAY_RT_PRIORITY, fifo_preexec,
                         free_udp_port, rt_permitted, stop_process)
 from .sensor_model import DEFAULT_SENSOR_MODEL, NOISE_PLACEMENTS
 
@@ -127,7 +127,10 @@ class Px4HilSession:
         if self.dds:
             from .xrce_agent import XrceAgent
 
-            self.agent = XrceAgent(log_path=self.out_dir / "xrce_agent.log", rt_priority=AGENT_RT_PRIORITY).start()
+            # default scheduling, not the deployed unit's FIFO 20 (AGENT_RT_PRIORITY): with it, a
+            # fresh-clone CI run's DDS guard flight saw PX4 stay in OFFBOARD through a 4.5 s block
+            # (2026-12-25, cause not established), and it did not stop the matrix's guard trips
+            self.agent = XrceAgent(log_path=self.out_dir / "xrce_agent.log").start()
         lockstep = self.lockstep and not self.dds
         cmd = [sys.executable, "-m", "sim_bridge.cli", "hil", *(["--lockstep"] if lockstep else []),
                "--scenario", self.scenario, "--link", f"tcpin://127.0.0.1:{SIMULATOR_TCP_PORT}", "--log", str(self.truth_path),

@@ -221,7 +221,6 @@ def xrce_agents(tmp_path_factory):
     to it by itself, retrying. Kept for the class: PX4's bridge took 9 s to join an agent started
     again (7 s the first time). Stopped after the class, so the MAVLink flights after these fly a
     PX4 whose bridge has no agent to publish to, as before."""
-    from sim_bridge.processes import AGENT_RT_PRIORITY
     from sim_bridge.xrce_agent import XrceAgent, skip_reason
 
     why = skip_reason()
@@ -235,7 +234,7 @@ def xrce_agents(tmp_path_factory):
         the torque path's offboard-loss time on it (DDS_OF_LOSS_T)."""
         if px4.pid not in agents:
             log = tmp_path_factory.mktemp("agent") / "agent.log"
-            agents[px4.pid] = XrceAgent(log_path=log, rt_priority=AGENT_RT_PRIORITY).start()    # as deployed
+            agents[px4.pid] = XrceAgent(log_path=log).start()      # default scheduling (px4_session)
             px4.param_set("COM_OF_LOSS_T", DDS_OF_LOSS_T)
             px4s.append(px4)
         return agents[px4.pid]
