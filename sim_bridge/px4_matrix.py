@@ -269,6 +269,11 @@ def check_resumable(doc: dict | None, duration_s: float | None, session_args: li
                          f"{doc.get('session_args')}, not {list(session_args)}")
 
 
+def cells_by_name(doc: dict | None) -> dict[str, dict]:
+    """A matrix document's cells by their name ({} for None)."""
+    return {Cell(c["scenario"], int(c["seed"]), c["flight"]).name: c for c in (doc or {}).get("cells", [])}
+
+
 def _set_aside(cell_dir: Path) -> Path:
     """Move a failed attempt's folder to ``<cell>.attempt<N>`` (the first free N)."""
     n = 1
@@ -296,7 +301,7 @@ def run_matrix(out: Path, scenarios, seeds, flights, duration_s: float | None, s
     cells = [Cell(sc, int(s), f) for sc in scenarios for s in seeds for f in flights]
     prev_doc = previous_matrix(out) if resume else None
     check_resumable(prev_doc, duration_s, session_args, out)
-    before = {Cell(c["scenario"], int(c["seed"]), c["flight"]).name: c for c in (prev_doc or {}).get("cells", [])}
+    before = cells_by_name(prev_doc)
     names = {c.name for c in cells}
     others = [_kept(c, out) for n, c in before.items() if n not in names]
     meta = {"command": command, "date": time.strftime("%Y-%m-%d", time.gmtime()), "seeds": list(seeds),
@@ -388,7 +393,7 @@ def handler(args) -> int:
     except ValueError as exc:
         print(f"px4-matrix: --resume: {exc}", file=sys.stderr)
         return 2
-    before = {Cell(c["scenario"], int(c["seed"]), c["flight"]).name: c for c in (prev or {}).get("cells", [])}
+    before = cells_by_name(prev)
     n = len(scenarios) * len(seeds) * len(flights)
     kept = sum(1 for c in before.values() if not c.get("error") and c["scenario"] in scenarios
                and int(c["seed"]) in seeds and c["flight"] in flights)

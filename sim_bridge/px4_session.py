@@ -127,9 +127,9 @@ class Px4HilSession:
         if self.dds:
             from .xrce_agent import XrceAgent
 
-            # default scheduling, not the deployed unit's FIFO 20 (AGENT_RT_PRIORITY): with it, a
-            # fresh-clone CI run's DDS guard flight saw PX4 stay in OFFBOARD through a 4.5 s block
-            # (2026-12-25, cause not established), and it did not stop the matrix's guard trips
+            # default scheduling, not the deployed unit's FIFO 20 (AGENT_RT_PRIORITY): under it the
+            # matrix's torque cells tripped their guard beside a second session all the same
+            # (2026-12-25, docs/evaluation.md)
             self.agent = XrceAgent(log_path=self.out_dir / "xrce_agent.log").start()
         lockstep = self.lockstep and not self.dds
         cmd = [sys.executable, "-m", "sim_bridge.cli", "hil", *(["--lockstep"] if lockstep else []),
