@@ -4,7 +4,7 @@ until its offboard-loss failsafe, from PX4's own ULog.
     PX4_SITL=../shared/px4-sitl/px4-sitl python benchmarks/px4_offboard_loss.py [--of-loss-t 1.0] [--runs 2]
 
 Each run boots a PX4 SIH (the F450) in a network namespace of its own (root, unshare, nsenter,
-ip), sets COM_OF_LOSS_T, flies ``companion fly --output rates`` and SIGKILLs it 4 s into FLY
+ip), sets COM_OF_LOSS_T, flies ``companion fly --output rates`` and SIGKILLs it 4 s after the take-off began
 (tests/test_px4_companion.py's kill_in_flight, with its checks: PX4 in Position, armed, a
 restarted companion refusing). Prints one JSON line per run: the body-rate setpoint PX4 held
 (``vehicle_rates_setpoint`` at the last ``offboard_control_mode``), the tilt there, the largest

@@ -266,20 +266,39 @@ def setpoint_round_trip(ulog_paths, output: str, signals: dict[str, np.ndarray] 
     raise ValueError(f"no round trip from PX4's log for output {output!r} (thrust_torque or rates)")
 
 
-def offboard_exit(ulog_paths) -> dict:
+#: vehicle_command.command of a mode change (MAVLink's MAV_CMD_DO_SET_MODE)
+VEHICLE_CMD_DO_SET_MODE = 176
+
+
+def offboard_exit(ulog_paths, setpoint_topic: str | None = None) -> dict:
     """Where PX4 first left OFFBOARD (its ``vehicle_status`` nav_state) and what it logged of the
     companion's offboard stream around it: ``offboard_control_mode`` is published in PX4 only by
     what receives an offboard setpoint stream (its MAVLink receiver, its uXRCE-DDS bridge), so its
     last sample is where the companion's stream ended, to within the topic's logging period
-    (``period_s``: PX4's logger keeps one sample per 100 ms of it). Times in PX4's clock [s];
-    UlogError where PX4 never flew OFFBOARD or never left it."""
+    (``period_s``: PX4's logger keeps one sample per 100 ms of it). Also the mode commands
+    (``vehicle_command`` DO_SET_MODE, every one logged) PX4 got while in OFFBOARD up to its
+    exit, and, given ``setpoint_topic`` (e.g. ``vehicle_torque_setpoint``, which PX4's logger
+    keeps at 50 Hz), that topic's last sample before the exit (PX4's own controllers publish it
+    again once they fly). Times in PX4's clock [s]; over uXRCE-DDS PX4's bridge stamps what it
+    receives min(the sender's stamp less its time offset, its own time of receipt) (its ucdr
+    deserialisers), which on SIH was the receipt in every sample read (multiples of SIH's 4 ms
+    step). UlogError where PX4 never flew OFFBOARD or never left it."""
     paths = list(ulog_paths) if isinstance(ulog_paths, (list, tuple)) else [ulog_paths]
-    topics = _ulog_topics(paths, ["vehicle_status", "offboard_control_mode"])
-    return offboard_exit_of(topics.get("vehicle_status"), topics.get("offboard_control_mode"), str(paths[0]))
+    names = ["vehicle_status", "offboard_control_mode", "vehicle_command"] + ([setpoint_topic] if setpoint_topic else [])
+    topics = _ulog_topics(paths, names)
+    setpoint = topics.get(setpoint_topic) if setpoint_topic else None
+    if setpoint_topic and setpoint is None:
+        raise UlogError(f"{paths[0]}: PX4 logged no {setpoint_topic}")
+    return offboard_exit_of(topics.get("vehicle_status"), topics.get("offboard_control_mode"), str(paths[0]),
+                            commands=topics.get("vehicle_command"), setpoint=setpoint)
 
 
-def offboard_exit_of(status: dict[str, np.ndarray] | None, ocm: dict[str, np.ndarray] | None, where: str) -> dict:
-    """:func:`offboard_exit` on the two topics as read (``timestamp`` [µs], ``nav_state``)."""
+def offboard_exit_of(status: dict[str, np.ndarray] | None, ocm: dict[str, np.ndarray] | None, where: str,
+                     commands: dict[str, np.ndarray] | None = None,
+                     setpoint: dict[str, np.ndarray] | None = None) -> dict:
+    """:func:`offboard_exit` on the topics as read (``timestamp`` [µs], ``nav_state``; the
+    commands' ``command``, ``param2`` main mode, ``param3`` sub mode, ``source_system``,
+    ``source_component``)."""
     if status is None or ocm is None or not len(ocm["timestamp"]) or not len(status["timestamp"]):
         raise UlogError(f"{where}: PX4 logged no offboard stream (vehicle_status, offboard_control_mode)")
     nav = np.asarray(status["nav_state"]).astype(int)
@@ -291,10 +310,28 @@ def offboard_exit_of(status: dict[str, np.ndarray] | None, ocm: dict[str, np.nda
     if not len(off):
         raise UlogError(f"{where}: PX4 never left OFFBOARD")
     k = int(off[0])
+    t_on, t_off = int(t[on[0]]), int(t[k])
     stamps = np.asarray(ocm["timestamp"], dtype=np.int64)
-    return {"t_entered_s": float(t[on[0]]) * 1e-6, "t_left_s": float(t[k]) * 1e-6, "nav_state_after": int(nav[k]),
-            "last_offboard_control_mode_s": float(stamps.max()) * 1e-6,
-            "period_s": float(np.median(np.diff(stamps))) * 1e-6 if len(stamps) > 1 else float("nan")}
+    out = {"t_entered_s": t_on * 1e-6, "t_left_s": t_off * 1e-6, "nav_state_after": int(nav[k]),
+           "last_offboard_control_mode_s": float(stamps.max()) * 1e-6,
+           "period_s": float(np.median(np.diff(stamps))) * 1e-6 if len(stamps) > 1 else float("nan"),
+           "mode_commands": []}
+    if commands is not None and len(commands["timestamp"]):
+        tc = np.asarray(commands["timestamp"], dtype=np.int64)
+        for i in np.flatnonzero((np.asarray(commands["command"]) == VEHICLE_CMD_DO_SET_MODE)
+                                & (tc > t_on) & (tc <= t_off)):
+            out["mode_commands"].append({
+                "t_s": float(tc[i]) * 1e-6, "main_mode": int(commands["param2"][i]),
+                "sub_mode": int(commands["param3"][i]), "source_system": int(commands["source_system"][i]),
+                "source_component": int(commands["source_component"][i])})
+    if setpoint is not None:
+        ts = np.asarray(setpoint["timestamp"], dtype=np.int64)
+        before = ts[(ts > t_on) & (ts < t_off)]
+        if not len(before):
+            raise UlogError(f"{where}: PX4 logged none of the setpoint topic while in OFFBOARD")
+        out["last_setpoint_s"] = float(before.max()) * 1e-6
+        out["setpoint_period_s"] = float(np.median(np.diff(before))) * 1e-6 if len(before) > 1 else float("nan")
+    return out
 
 
 def plot_px4_against_truth(ulog: Px4Ulog, truth_px4_frame, path: str | Path, companion_cols: dict | None = None,

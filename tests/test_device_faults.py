@@ -12,10 +12,17 @@ import signal
 import sys
 
 import numpy as np
+import pytest
 
 from companion.link import MavlinkLink
 from test_companion_support import events, free_udp_port, read_tlog, write_config
 from test_link_security import _companion_cmd, _start, _stop, _summary, _wait_line
+
+# real time with a 0.25 s input limit: bin/test runs it with the real-PX4 modules, not in the
+# low-priority part (there, at SCHED_IDLE beside the PX4 flights, the pulled-device flight
+# tripped on a 252 ms attitude gap 1.0 s into the take-off, before the device was pulled: the companion
+# measured a 614 ms TIMESYNC round trip; CI of 55256f3)
+pytestmark = pytest.mark.realtime
 
 TIMEOUT_S = 120
 OFFBOARD, POSCTL = 6, 3

@@ -348,16 +348,18 @@ class TestOverDds:
 
     def test_dds_the_guard_holds_the_vehicle_while_the_event_loop_is_blocked(self, px4_on_dds, tmp_path):
         """Issue 26, item 2, the guard over DDS: the companion's event loop blocks for 4.5 s in
-        flight (--test-fault block@5); its guard thread writes PX4's hold (VehicleCommand
-        DO_SET_MODE AUTO_LOITER, from its own thread) after TORQUE_PATH_STALL_S (0.1 s) without
-        a cycle, before PX4's own offboard loss (DDS_OF_LOSS_T 0.2 s, to Position) would. Three
-        runs, 2026-12-24: Hold, PX4's tilt up to 14.7-20.1 deg.
-        OPEN (2026-12-25): PX4's first heartbeat out of OFFBOARD came 4.86-5.12 s after FLY began
-        (3 runs of 2026-12-24, printed; 2 fresh-clone runs of 2026-12-25 read it still in OFFBOARD
-        at 5 s), i.e. at the block's end, not 0.1 s after its start: neither the guard's Hold
-        nor PX4's own offboard-loss failsafe took effect while the loop was blocked. What this
-        test asserts (Hold, exit 3, one guard trip) holds either way; the timing is not asserted
-        until that is explained (docs/companion.md)."""
+        flight (--test-fault block@5: 5 s after the take-off began, ~1 s into FLY); its guard
+        thread writes PX4's hold (VehicleCommand DO_SET_MODE AUTO_LOITER, from its own thread)
+        TORQUE_PATH_STALL_S (0.1 s) after the last cycle, before PX4's own offboard loss
+        (DDS_OF_LOSS_T 0.2 s, to Position) would. Read in PX4's own log (px4_ulog.offboard_exit):
+        PX4's first mode after OFFBOARD is Hold, the first mode command it got in OFFBOARD is the
+        companion's AUTO_LOITER, no later than GUARD_REACTION_S after the last torque setpoint PX4
+        logged (both as PX4 received them: px4_ulog.offboard_exit), and PX4 switched within
+        PX4_SWITCH_S of it. Until 2026-12-25 this test read PX4's exit 4.9-5.1 s "after FLY
+        began", taken as PX4 holding OFFBOARD through the block; the instant was the take-off's
+        start ("flight: flying" comes at it), so the exit was ~0.1 s after the block began."""
+        from sim_bridge.px4_ulog import offboard_exit
+
         r = _interrupt_in_flight("dds_sitl", ("--output", "thrust_torque"), tmp_path, "block")
         assert r["modes_after"] == [HOLD], r["modes_after"]           # the guard's hold, not PX4's failsafe
         assert r["rc"] == 3, r["err"][-3000:]
@@ -365,6 +367,16 @@ class TestOverDds:
         g = [e for e in ev if e["kind"] == "guard"]
         assert len(g) == 1 and "main loop stalled" in g[0]["message"], g
         assert [e["kind"] for e in ev if e["kind"] in ("test_mode", "fault")] == ["test_mode", "fault"], ev
+        x = offboard_exit(px4_on_dds.ulogs()[-1:], "vehicle_torque_setpoint")
+        print("PX4 out of OFFBOARD over DDS, the guard:", json.dumps(x), file=sys.stderr)
+        assert x["nav_state_after"] == NAV_STATE_AUTO_LOITER, x
+        comp = json.loads((r["log_dir"] / "config.json").read_text())["link"]["source_component"]
+        assert x["mode_commands"], x
+        first = x["mode_commands"][0]
+        assert (first["source_component"], first["main_mode"], first["sub_mode"]) == (comp, 4, 3), x
+        reaction = first["t_s"] - x["last_setpoint_s"]
+        assert GUARD_REACTION_MIN_S <= reaction <= GUARD_REACTION_S, x
+        assert 0.0 <= x["t_left_s"] - first["t_s"] <= PX4_SWITCH_S, x
 
 
     def test_dds_motors_takes_off_flies_lands_and_is_disarmed(self, px4_on_dds, tmp_path):
@@ -383,7 +395,7 @@ class TestOverDds:
 
 
     def test_dds_a_ground_station_switching_px4_to_position_ends_the_companion_flight(self, px4_on_dds, tmp_path):
-        """Issue 26, item 2, the takeover rule over DDS: 4 s into FLY a ground station on PX4's GCS
+        """Issue 26, item 2, the takeover rule over DDS: 4 s after the take-off began a ground station on PX4's GCS
         port switches PX4 to Position (DO_SET_MODE POSCTL). The companion reads the mode in PX4's
         vehicle_status over DDS, stops commanding, never asks for OFFBOARD again, and ends with
         exit 3 naming the mode; PX4 stays in Position (2 s watched), then the ground station lands
@@ -528,7 +540,8 @@ def test_params_push_and_diff_of_each_shipped_file_against_px4_sitl(px4_sih, tmp
 def _interrupt_in_flight(link: str, output: tuple[str, ...], tmp_path, how: str,
                          again: bool = False, watch_s: float = 2.0) -> dict:
     """Real PX4 v1.15.3: the companion flies (``link``, ``output``) and, 4 s of PX4's clock
-    into FLY (the 1 m take-off climbed), is interrupted ``how``:
+    after its take-off began (its "flight: flying" line; the 1 m climb took 4.1 s in the DDS
+    guard flight of 2026-12-25, so at the climb's end), is interrupted ``how``:
 
     * ``kill``: SIGKILL (the setpoint stream stops);
     * ``takeover``: a ground station on PX4's GCS port switches PX4 to Position (DO_SET_MODE
@@ -537,14 +550,16 @@ def _interrupt_in_flight(link: str, output: tuple[str, ...], tmp_path, how: str,
       refuses Position in flight without a manual control source (COMMAND_ACK
       TEMPORARILY_REJECTED, measured on PX4 SIH 2026-12-25; PX4 takes any mode while disarmed);
     * ``block``: (armed by ``--test-mode --test-fault block@5``) the companion's event loop
-      blocks for 4.5 s at 5 s after the take-off began; its guard thread must act.
+      blocks for 4.5 s at 5 s after the take-off began (its own clock, not this one's 4 s);
+      its guard thread must act.
 
     Watched on PX4's GCS link: PX4's first heartbeat out of OFFBOARD (the mode asked for at each
     ATTITUDE: PX4 keeps its heartbeat at 1 Hz but answers a REQUEST_MESSAGE), then ``again``: a
     companion started at once, while PX4 flies (it must refuse), and the modes of the
     ``watch_s`` after. Then PX4
     lands it (NAV_LAND), so the module's PX4 is on the ground and disarmed again. Returns the
-    instants (PX4 ms), the modes, the companion's exit and log folder."""
+    instants (PX4 ms: ``t_interrupt`` is the take-off's start for ``block``), the modes, the
+    companion's exit and log folder."""
     import asyncio
     import os
     import signal
@@ -570,10 +585,10 @@ def _interrupt_in_flight(link: str, output: tuple[str, ...], tmp_path, how: str,
                 gcs.send(gcs.mav.manual_control_encode(1, 0, 0, 500, 0, 0))
 
         try:
-            while True:          # the companion's phase FLY begins after the take-off climb
+            while True:          # the take-off begins (the climb, then FLY)
                 line = await asyncio.wait_for(comp.stderr.readline(), 90)
                 assert line, "the companion ended before flying"
-                if b"TAKEOFF -> FLY" in line or b"flight: flying" in line:
+                if b"flight: flying" in line:
                     break
             # the rest of its output, read as it comes (a full pipe would stop it)
             drain = asyncio.ensure_future(comp.stderr.read())
@@ -591,8 +606,7 @@ def _interrupt_in_flight(link: str, output: tuple[str, ...], tmp_path, how: str,
                     t_att = m.time_boot_ms
                     attitude_seen()
                     t_fly = t_fly or t_att
-                    # the companion's own fault comes at its time; else 3 s climb + 1 s (the
-                    # events line comes first)
+                    # the companion's own fault comes at its time; else 4 s after the take-off began
                     if how == "block" or t_att - t_fly >= 4000:
                         break
             if how == "kill":
@@ -613,10 +627,9 @@ def _interrupt_in_flight(link: str, output: tuple[str, ...], tmp_path, how: str,
                     t_att = m.time_boot_ms
                     attitude_seen()
                     tilt_max = max(tilt_max, tilt_deg(m))
-                    # a takeover PX4 refused fails here, naming what PX4 said, not at the test's
-                    # time-out (not for block: over DDS PX4 leaves OFFBOARD only at the block's end,
-                    # 4.9-5.1 s after FLY began; see the guard test)
-                    assert how != "takeover" or t_att - r["t_interrupt"] < 5000, \
+                    # a takeover PX4 refused (or a stream PX4 did not lose) fails here, naming what PX4
+                    # said, not at the test's time-out; the block begins 5 s after t_interrupt
+                    assert t_att - r["t_interrupt"] < (10000 if how == "block" else 5000), \
                         f"PX4 still in OFFBOARD 5 s after the {how}: {r}"
                     gcs.send(gcs.mav.command_long_encode(1, 1, 512, 0, 0, 0, 0, 0, 0, 0, 0))   # HEARTBEAT now
                 elif m.get_type() == "COMMAND_ACK" and m.command == 176:
@@ -673,13 +686,25 @@ def _interrupt_in_flight(link: str, output: tuple[str, ...], tmp_path, how: str,
 
 POSCTL = (3, 0, True)          # (main, sub, armed) in PX4's custom mode
 NAV_STATE_POSCTL = 2           # vehicle_status.nav_state (PX4's NAVIGATION_STATE_POSCTL)
+NAV_STATE_AUTO_LOITER = 4      # (NAVIGATION_STATE_AUTO_LOITER: Hold)
+#: the guard's hold over DDS, in PX4's log: its mode command's stamp less the last torque
+#: setpoint PX4 logged. TORQUE_PATH_STALL_S (0.1) + the guard's PERIOD_S (0.01) + the torque
+#: topic's logging period (0.02: the last setpoint may be up to one after the last logged) is
+#: 0.13 s, and 0.02 s for the threads' wake-ups under load, which keeps it under PX4's own loss
+#: time (DDS_OF_LOSS_T 0.2 s); measured 0.100-0.104 s (5 runs, 2026-12-25, load 0.1-1.5). The
+#: lower bound: TORQUE_PATH_STALL_S less SIH's 4 ms clock step and the transit's jitter
+GUARD_REACTION_S = 0.15
+GUARD_REACTION_MIN_S = 0.09
+#: PX4's switch to Hold less the command's stamp: 0.016-0.024 s in the same 5 runs (commander's
+#: cycle and the next vehicle_status)
+PX4_SWITCH_S = 0.1
 HOLD = (4, 3, True)
 
 
 def kill_in_flight(link: str, output: tuple[str, ...], tmp_path,
                    loss_s: tuple[float, float] = (0.9, 2.0), tilt_max_deg: float | None = None) -> dict:
     """Real PX4 v1.15.3 (issue 14, item 6; over DDS issue 26, item 2): the companion is SIGKILLed
-    4 s into FLY. PX4 leaves OFFBOARD for COM_OBL_RC_ACT (0: Position) after COM_OF_LOSS_T (1 s)
+    4 s after the take-off began. PX4 leaves OFFBOARD for COM_OBL_RC_ACT (0: Position) after COM_OF_LOSS_T (1 s)
     without a setpoint, in its own time (docs/mavlink spec: observed 1.0-1.5 s), whether the
     setpoints came over MAVLink or over DDS (PX4's commander watches offboard_control_mode, which
     either carries); a companion started again while PX4 flies refuses (exit 4) before sending a
