@@ -103,19 +103,36 @@ async def fly_with_fault(fault: Fault, work: Path, seed: int = 1, duration_s: fl
                          extra_companion: tuple[str, ...] = (), rt: bool | None = None) -> dict:
     """One flight through the faulty link; the measured outcome (see the module docstring).
     ``rt``: SCHED_FIFO as :data:`RT_PRIORITY` (default: where permitted)."""
-    work.mkdir(parents=True, exist_ok=True)
+    return (await fly_with_faults([(fault, work)], seed, duration_s, extra_companion, rt))[0]
+
+
+async def fly_with_faults(flights: list[tuple[Fault, Path]], seed: int = 1, duration_s: float = DURATION_S,
+                          extra_companion: tuple[str, ...] = (), rt: bool | None = None, jobs: int = 1) -> list[dict]:
+    """:func:`fly_with_fault` for each (fault, folder) of ``flights``, ``jobs`` at a time (each
+    its own bridge, companion and relay on ports of its own; the relays share this process,
+    whose scheduling is set once for them all); the outcomes in the order of ``flights``."""
+    if jobs < 1:
+        raise ValueError(f"jobs must be at least 1, got {jobs}")
     rt = rt_permitted() if rt is None else rt
     saved_sched = (os.sched_getscheduler(0), os.sched_getparam(0)) if rt else None
     if rt:
         fifo_preexec(RT_PRIORITY["relay"])()
+    slots = asyncio.Semaphore(jobs)
+
+    async def one(fault: Fault, work: Path) -> dict:
+        async with slots:
+            work.mkdir(parents=True, exist_ok=True)
+            res = await _fly(fault, work, seed, duration_s, extra_companion, rt)
+        out = _measure(fault, *res)
+        out["scheduling"] = "SCHED_FIFO (companion 20, bridge 10, relay 30)" if rt else "default (SCHED_OTHER)"
+        out["jobs"] = jobs
+        return out
+
     try:
-        res = await _fly(fault, work, seed, duration_s, extra_companion, rt)
+        return list(await asyncio.gather(*(one(f, w) for f, w in flights)))
     finally:
         if saved_sched is not None:
             os.sched_setscheduler(0, *saved_sched)
-    out = _measure(fault, *res)
-    out["scheduling"] = "SCHED_FIFO (companion 20, bridge 10, relay 30)" if rt else "default (SCHED_OTHER)"
-    return out
 
 
 async def _fly(fault: Fault, work: Path, seed: int, duration_s: float, extra_companion: tuple[str, ...],
@@ -285,22 +302,29 @@ def main(argv=None) -> int:
                     help="the companion's output (default: its configuration's, rates)")
     ap.add_argument("--no-rt", action="store_true",
                     help="default scheduling even where SCHED_FIFO is permitted (see RT_PRIORITY)")
+    ap.add_argument("--jobs", type=int, default=1,
+                    help="flights at a time (default 1, as the table of docs/reliability.md was measured)")
     args = ap.parse_args(argv)
+    if args.jobs < 1:
+        ap.error(f"--jobs must be at least 1, got {args.jobs}")
     names = args.fault or list(FAULTS)
     base = Path(args.out) if args.out else Path(tempfile.mkdtemp(prefix="fault_matrix_"))
+    extra = ("--output", args.output) if args.output else ()
+    rt = False if args.no_rt else None
     print(TABLE_HEADER)
     # faults flown / all, elapsed, ETA: on a terminal only (companion/progress.py)
     with Progress(len(names), "fault matrix", unit="faults") as bar:
-        for n in names:
-            bar.set_note(n)
-            extra = ("--output", args.output) if args.output else ()
-            r = asyncio.run(fly_with_fault(FAULTS[n], base / n, seed=args.seed, extra_companion=extra,
-                                           rt=False if args.no_rt else None))
-            bar.write(table_row(r))
-            if args.json:
-                bar.write(json.dumps({k: v for k, v in r.items() if k != "companion_stderr_tail"}))
-            bar.update()
-    print(f"\n(scheduling: {r['scheduling']}; load average {os.getloadavg()[0]:.2f})")
+        for i in range(0, len(names), args.jobs):
+            batch = names[i:i + args.jobs]
+            bar.set_note(", ".join(batch))
+            rows = asyncio.run(fly_with_faults([(FAULTS[n], base / n) for n in batch], seed=args.seed,
+                                               extra_companion=extra, rt=rt, jobs=args.jobs))
+            for r in rows:
+                bar.write(table_row(r))
+                if args.json:
+                    bar.write(json.dumps({k: v for k, v in r.items() if k != "companion_stderr_tail"}))
+                bar.update()
+    print(f"\n(scheduling: {r['scheduling']}, {args.jobs} at a time; load average {os.getloadavg()[0]:.2f})")
     return 0
 
 

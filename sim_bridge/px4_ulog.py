@@ -277,28 +277,33 @@ def offboard_exit(ulog_paths, setpoint_topic: str | None = None) -> dict:
     last sample is where the companion's stream ended, to within the topic's logging period
     (``period_s``: PX4's logger keeps one sample per 100 ms of it). Also the mode commands
     (``vehicle_command`` DO_SET_MODE, every one logged) PX4 got while in OFFBOARD up to its
-    exit, and, given ``setpoint_topic`` (e.g. ``vehicle_torque_setpoint``, which PX4's logger
+    exit, when PX4 itself first flagged the stream lost (``failsafe_flags``
+    offboard_control_signal_lost, COM_OF_LOSS_T after the stream's last sample: ``lost_s``, None
+    where it never did), and, given ``setpoint_topic`` (e.g. ``vehicle_torque_setpoint``, which PX4's logger
     keeps at 50 Hz), that topic's last sample before the exit (PX4's own controllers publish it
     again once they fly). Times in PX4's clock [s]; over uXRCE-DDS PX4's bridge stamps what it
     receives min(the sender's stamp less its time offset, its own time of receipt) (its ucdr
     deserialisers), which on SIH was the receipt in every sample read (multiples of SIH's 4 ms
     step). UlogError where PX4 never flew OFFBOARD or never left it."""
     paths = list(ulog_paths) if isinstance(ulog_paths, (list, tuple)) else [ulog_paths]
-    names = ["vehicle_status", "offboard_control_mode", "vehicle_command"] + ([setpoint_topic] if setpoint_topic else [])
+    names = ["vehicle_status", "offboard_control_mode", "vehicle_command", "failsafe_flags"] \
+        + ([setpoint_topic] if setpoint_topic else [])
     topics = _ulog_topics(paths, names)
     setpoint = topics.get(setpoint_topic) if setpoint_topic else None
     if setpoint_topic and setpoint is None:
         raise UlogError(f"{paths[0]}: PX4 logged no {setpoint_topic}")
     return offboard_exit_of(topics.get("vehicle_status"), topics.get("offboard_control_mode"), str(paths[0]),
-                            commands=topics.get("vehicle_command"), setpoint=setpoint)
+                            commands=topics.get("vehicle_command"), setpoint=setpoint,
+                            failsafe=topics.get("failsafe_flags"))
 
 
 def offboard_exit_of(status: dict[str, np.ndarray] | None, ocm: dict[str, np.ndarray] | None, where: str,
                      commands: dict[str, np.ndarray] | None = None,
-                     setpoint: dict[str, np.ndarray] | None = None) -> dict:
+                     setpoint: dict[str, np.ndarray] | None = None,
+                     failsafe: dict[str, np.ndarray] | None = None) -> dict:
     """:func:`offboard_exit` on the topics as read (``timestamp`` [µs], ``nav_state``; the
     commands' ``command``, ``param2`` main mode, ``param3`` sub mode, ``source_system``,
-    ``source_component``)."""
+    ``source_component``; failsafe_flags' ``offboard_control_signal_lost``)."""
     if status is None or ocm is None or not len(ocm["timestamp"]) or not len(status["timestamp"]):
         raise UlogError(f"{where}: PX4 logged no offboard stream (vehicle_status, offboard_control_mode)")
     nav = np.asarray(status["nav_state"]).astype(int)
@@ -315,7 +320,12 @@ def offboard_exit_of(status: dict[str, np.ndarray] | None, ocm: dict[str, np.nda
     out = {"t_entered_s": t_on * 1e-6, "t_left_s": t_off * 1e-6, "nav_state_after": int(nav[k]),
            "last_offboard_control_mode_s": float(stamps.max()) * 1e-6,
            "period_s": float(np.median(np.diff(stamps))) * 1e-6 if len(stamps) > 1 else float("nan"),
-           "mode_commands": []}
+           "mode_commands": [], "lost_s": None}
+    if failsafe is not None and len(failsafe["timestamp"]):
+        tf = np.asarray(failsafe["timestamp"], dtype=np.int64)
+        lost = np.flatnonzero((np.asarray(failsafe["offboard_control_signal_lost"]) != 0) & (tf > t_on))
+        if len(lost):
+            out["lost_s"] = float(tf[lost[0]]) * 1e-6
     if commands is not None and len(commands["timestamp"]):
         tc = np.asarray(commands["timestamp"], dtype=np.int64)
         for i in np.flatnonzero((np.asarray(commands["command"]) == VEHICLE_CMD_DO_SET_MODE)

@@ -1,6 +1,7 @@
 """The fault matrix (issue 14, item 2; docs/reliability.md has the table): the companion flies
 the bridge, in real time, through sim_bridge.faultlink with one fault switched on in flight,
 and each side keeps its promise. ~10 s of wall time per fault (a 3 s flight and its landing),
+flown two at a time (JOBS: the module's 8 rows in 44-45 s, 3 runs, against 80 s one at a time),
 the processes SCHED_FIFO where this one may (sim_bridge.fault_matrix.RT_PRIORITY).
 
 What is promised, and checked:
@@ -19,7 +20,7 @@ import asyncio
 
 import pytest
 
-from sim_bridge.fault_matrix import FAULTS, INPUT_MAX_AGE_S, fly_with_fault
+from sim_bridge.fault_matrix import FAULTS, INPUT_MAX_AGE_S, fly_with_faults
 
 # real time (bridge, fault relay and companion on the wall clock): bin/test runs it with the
 # real-PX4 modules, not in the low-priority part (there the corruption row tripped the
@@ -49,8 +50,36 @@ OFFBOARD_LOSS_AFTER_TRIP_S = (1.0 - 3 * 0.004, 1.0 + 0.004)
 STALE_TRIP_LATE_MS = 10.0
 
 
-def _fly(name, tmp_path):
-    r = asyncio.run(fly_with_fault(FAULTS[name], tmp_path / name))
+#: flights at a time: each its own bridge, companion and relay (SCHED_FIFO, well under a core
+#: between them), two at a time on the suite's 2 cores (the module took 80 s one at a time)
+JOBS = 2
+
+
+def _row(fn_or_name):
+    """Marks a test with the fault row it reads (the parametrized ones name it as ``name``)."""
+    def mark(fn):
+        fn.fault_row = fn_or_name
+        return fn
+    return mark
+
+
+@pytest.fixture(scope="module")
+def flights(request, tmp_path_factory):
+    """The rows this session's selection of the module reads, flown JOBS at a time."""
+    rows = []
+    for item in request.session.items:
+        if item.module is not request.module:
+            continue
+        row = getattr(item.function, "fault_row", None) or item.callspec.params["name"]
+        if row not in rows:
+            rows.append(row)
+    base = tmp_path_factory.mktemp("fault_matrix")
+    out = asyncio.run(fly_with_faults([(FAULTS[n], base / n) for n in rows], jobs=JOBS))
+    return dict(zip(rows, out))
+
+
+def _fly(name, flights):
+    r = flights[name]
     assert r.get("t_fly_s") is not None, r["companion_stderr_tail"]
     return r
 
@@ -64,8 +93,9 @@ def _completed(r):
     assert r["tilt_max_deg"] <= TILT_MAX_DEG, (r["tilt_max_deg"], r["scheduling"])
 
 
-def test_the_clean_link_is_flown_to_the_end_with_nothing_dropped_or_counted(tmp_path):
-    r = _fly("none", tmp_path)
+@_row("none")
+def test_the_clean_link_is_flown_to_the_end_with_nothing_dropped_or_counted(flights):
+    r = _fly("none", flights)
     _completed(r)
     d, u = r["relay"]["down"], r["relay"]["up"]
     assert all(d[k] == 0 for k in ("dropped_loss", "dropped_outage", "duplicated", "reordered", "corrupted_bytes"))
@@ -78,14 +108,15 @@ def test_the_clean_link_is_flown_to_the_end_with_nothing_dropped_or_counted(tmp_
 # 20 % only (the suite's time budget): 5 % is the same promise, weaker; its row is in the table
 # (python -m sim_bridge.fault_matrix --fault loss5)
 @pytest.mark.parametrize("name", ["loss20"])
-def test_the_companion_flies_through_loss(tmp_path, name):
-    r = _fly(name, tmp_path)
+def test_the_companion_flies_through_loss(flights, name):
+    r = _fly(name, flights)
     _completed(r)
     assert r["relay"]["down"]["dropped_loss"] > 0 and r["relay"]["up"]["dropped_loss"] > 0
 
 
-def test_corruption_is_counted_and_flown_through(tmp_path):
-    r = _fly("corrupt", tmp_path)
+@_row("corrupt")
+def test_corruption_is_counted_and_flown_through(flights):
+    r = _fly("corrupt", flights)
     _completed(r)
     ls = r["link_stats"]
     assert r["relay"]["down"]["corrupted_bytes"] > 0
@@ -94,16 +125,17 @@ def test_corruption_is_counted_and_flown_through(tmp_path):
 
 
 @pytest.mark.parametrize("name", ["duplicate", "reorder"])
-def test_duplicated_and_reordered_frames_are_not_acted_on_twice_or_backwards(tmp_path, name):
-    r = _fly(name, tmp_path)
+def test_duplicated_and_reordered_frames_are_not_acted_on_twice_or_backwards(flights, name):
+    r = _fly(name, flights)
     _completed(r)
     if name == "reorder":
         # an overtaken sample is older than what the companion has: counted, not used
         assert sum(v for k, v in r["rejected_messages"].items() if k.startswith("stale")) > 0
 
 
-def test_a_2s_outage_trips_the_companion_and_px4_takes_its_offboard_loss_action(tmp_path):
-    r = _fly("outage2", tmp_path)
+@_row("outage2")
+def test_a_2s_outage_trips_the_companion_and_px4_takes_its_offboard_loss_action(flights):
+    r = _fly("outage2", flights)
     assert r["exit_code"] == 3
     (t_trip, msg), *rest = r["safety_events"]
     assert msg.startswith("stale input") and "nothing at all received" in msg and "HOLD" in msg
@@ -120,22 +152,24 @@ def test_a_2s_outage_trips_the_companion_and_px4_takes_its_offboard_loss_action(
     assert INPUT_MAX_AGE_S * 1e3 < age_ms <= INPUT_MAX_AGE_S * 1e3 + STALE_TRIP_LATE_MS, msg
 
 
-def test_20_ms_of_delay_each_way_is_flown_through(tmp_path):
+@_row("delay20")
+def test_20_ms_of_delay_each_way_is_flown_through(flights):
     """Until the PX4-mode gains of docs/reliability.md ("Link delay") the NDI-FTSMC in rates
     mode oscillated to 45 deg on it (its vertical and angle loops with 40 ms of dead time) and
     tripped (then: `3 safety: tilt 45.6 deg`, 55.5 deg peak)."""
-    r = _fly("delay20", tmp_path)
+    r = _fly("delay20", flights)
     _completed(r)
 
 
-def test_100_ms_of_delay_each_way_trips_the_companion_and_px4_holds(tmp_path):
+@_row("delay100")
+def test_100_ms_of_delay_each_way_trips_the_companion_and_px4_holds(flights):
     """100 ms each way (200 ms round trip) is beyond what rates mode flies (in-process it
     oscillates from 64 ms of round trip, benchmarks/link_delay_margin.py): the companion's own
     tilt check must trip and hand over to PX4's hold before PX4's offboard failsafe. Measured
     in 5 of 5 runs (see the bounds above): tilt 45.0-45.9 deg, tripped at vehicle t 3.568-3.572 s, hold
     ACCEPTED, AUTO_LOITER armed; the vehicle's peak tilt 62.9-63.1 deg, after the trip. The test
     before accepted a landing as well (exit 0), which never happened."""
-    r = _fly("delay100", tmp_path)
+    r = _fly("delay100", flights)
     tail = f"{r['scheduling']}\n{r['companion_stderr_tail']}"
     assert r["exit_code"] == 3, tail
     assert r["safety_trips"] == {"tilt": 1}, (r["safety_trips"], tail)        # its own check, not the guard's

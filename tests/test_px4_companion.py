@@ -355,7 +355,8 @@ class TestOverDds:
         PX4's first mode after OFFBOARD is Hold, the first mode command it got in OFFBOARD is the
         companion's AUTO_LOITER, no later than GUARD_REACTION_S after the last torque setpoint PX4
         logged (both as PX4 received them: px4_ulog.offboard_exit), and PX4 switched within
-        PX4_SWITCH_S of it. Until 2026-12-25 this test read PX4's exit 4.9-5.1 s "after FLY
+        PX4_SWITCH_S of it; PX4 itself flagged the stream lost (failsafe_flags) DDS_OF_LOSS_T
+        after the last setpoint, within PX4_LOSS_FLAG_S, by then in Hold. Until 2026-12-25 this test read PX4's exit 4.9-5.1 s "after FLY
         began", taken as PX4 holding OFFBOARD through the block; the instant was the take-off's
         start ("flight: flying" comes at it), so the exit was ~0.1 s after the block began."""
         from sim_bridge.px4_ulog import offboard_exit
@@ -377,6 +378,9 @@ class TestOverDds:
         reaction = first["t_s"] - x["last_setpoint_s"]
         assert GUARD_REACTION_MIN_S <= reaction <= GUARD_REACTION_S, x
         assert 0.0 <= x["t_left_s"] - first["t_s"] <= PX4_SWITCH_S, x
+        # and PX4's own detection of the stream's loss, which Hold pre-empted
+        assert x["lost_s"] is not None and x["lost_s"] > x["t_left_s"], x
+        assert DDS_OF_LOSS_T <= x["lost_s"] - x["last_setpoint_s"] <= DDS_OF_LOSS_T + PX4_LOSS_FLAG_S, x
 
 
     def test_dds_motors_takes_off_flies_lands_and_is_disarmed(self, px4_on_dds, tmp_path):
@@ -691,13 +695,18 @@ NAV_STATE_AUTO_LOITER = 4      # (NAVIGATION_STATE_AUTO_LOITER: Hold)
 #: setpoint PX4 logged. TORQUE_PATH_STALL_S (0.1) + the guard's PERIOD_S (0.01) + the torque
 #: topic's logging period (0.02: the last setpoint may be up to one after the last logged) is
 #: 0.13 s, and 0.02 s for the threads' wake-ups under load, which keeps it under PX4's own loss
-#: time (DDS_OF_LOSS_T 0.2 s); measured 0.100-0.104 s (5 runs, 2026-12-25, load 0.1-1.5). The
+#: time (DDS_OF_LOSS_T 0.2 s); measured 0.100-0.104 s (9 runs, 2026-12-25, load 0.1-1.5). The
 #: lower bound: TORQUE_PATH_STALL_S less SIH's 4 ms clock step and the transit's jitter
 GUARD_REACTION_S = 0.15
 GUARD_REACTION_MIN_S = 0.09
-#: PX4's switch to Hold less the command's stamp: 0.016-0.024 s in the same 5 runs (commander's
+#: PX4's switch to Hold less the command's stamp: 0.016-0.024 s in the same 9 runs (commander's
 #: cycle and the next vehicle_status)
 PX4_SWITCH_S = 0.1
+#: PX4's offboard_control_signal_lost less the last torque setpoint logged, beyond COM_OF_LOSS_T:
+#: the topic's logging period (0.02), commander's 10 ms cycle and SIH's 4 ms step (0.034), and
+#: as much again for load; measured 0.024-0.032 (5 runs, 2026-12-25: PX4 flags the DDS stream
+#: lost 0.224-0.232 s after its last logged setpoint, 0.108 s after it took the guard's Hold)
+PX4_LOSS_FLAG_S = 0.06
 HOLD = (4, 3, True)
 
 

@@ -74,3 +74,13 @@ def test_the_mode_commands_in_offboard_up_to_the_exit_and_the_setpoints_last_sam
     assert offboard_exit_of(st, _stream(4.0, 9.0), "here")["mode_commands"] == []
     with pytest.raises(UlogError, match="^f.ulg: PX4 logged none of the setpoint topic while in OFFBOARD"):
         offboard_exit_of(st, _stream(4.0, 9.0), "f.ulg", setpoint=_stream(10.0, 11.0))
+
+
+def test_when_px4_itself_flagged_the_stream_lost_after_the_entry():
+    st = _status([(5.0, NAV_STATE_OFFBOARD), (9.104, HOLD)])
+    ff = {"timestamp": np.array([2000000, 4900000, 9032000, 9212000, 9700000], dtype=np.uint64),
+          "offboard_control_signal_lost": np.array([1, 0, 0, 1, 1], dtype=np.uint8)}
+    x = offboard_exit_of(st, _stream(4.0, 9.0), "here", failsafe=ff)
+    assert x["lost_s"] == pytest.approx(9.212)          # after the exit too: Hold came first
+    ff["offboard_control_signal_lost"][3:] = 0
+    assert offboard_exit_of(st, _stream(4.0, 9.0), "here", failsafe=ff)["lost_s"] is None
