@@ -338,7 +338,8 @@ class TestOverDds:
         failsafe it holds the last motor outputs open-loop: at px4_sitl_f450.params' 1 s (PX4's
         ULog, 2026-12-24, 5 kills) the F450 was inverted, 126-167 deg, before PX4 took over
         1.02-1.08 s after the kill, every time (that the test had passed: it read the mode and
-        its timing only). At 0.2 s: out of OFFBOARD 0.26-0.30 s after the kill, 8-41 deg at most
+        its timing only). At 0.2 s: out of OFFBOARD 0.26-0.32 s after the kill (5 kills, 2026-12-24
+        and 25), 8-41 deg at most
         (DDS_KILL_TILT_MAX_DEG), and in a third kill PX4 had disarmed the vehicle within 2 s (on
         the ground, 1 m below; the restarted companion then flew). Opt-in (PX4_EXTRA=1): a test
         of a hazard that does not always end the same way is not a suite test; docs/companion.md,
