@@ -79,6 +79,7 @@ safety:
   action: hold                # hold = PX4 AUTO_LOITER, land = PX4 AUTO_LAND
   start_tolerance_m: 1.0      # refuse to take off if the vehicle moved this much during the
                               # pre-take-off checks, or the trajectory starts this high
+  start_tilt_max_deg: 20.0    # refuse to take off if the vehicle stands tilted more than this
   autopilot_params: check     # refuse (exit 4) if PX4's parameters do not fit the vehicle;
                               # accept = fly anyway, warned (docs/companion.md, "PX4's parameters")
 

@@ -195,6 +195,30 @@ def test_touchdown_is_judged_on_the_filtered_height_not_a_noisy_sample(tmp_path)
     assert tr["vel"][down[0] - 1, 2] < 1.0                                # no free fall
 
 
+def test_a_height_estimate_drifting_low_is_landed_on_the_ground_not_where_it_reads_ground(tmp_path):
+    """The measured height drifts 0.6 m low in flight (--test-fault heightdrift@2: an EKF's
+    drift, as PX4 SIH's EKF2 drifted 0.85 m in one DDS flight): at the end of the descent the
+    vehicle reads the take-off height while 0.6 m up. The touchdown needs the ground to hold it
+    (at rest, the reference going on down 0.2 m below it), so the companion goes on down and
+    declares it on the ground. Before, "contact" (height within 5 cm, at rest) cut the motors
+    there and the vehicle fell 0.6 m (on PX4 SIH it lay at 59 deg for the next flight)."""
+    from sim_bridge.runner import FlightLog
+
+    rc, out, err, bsum, log_dir, truth = _fly(tmp_path, "rates", "--no-evaluation", "--test-mode",
+                                              "--test-fault", "heightdrift@2")
+    assert rc == 0, err[-3000:]
+    ev = events(log_dir)
+    assert [e["kind"] for e in ev if e["kind"] in ("test_mode", "fault")] == ["test_mode", "fault"], ev
+    landed = [e for e in ev if e["kind"] == "landed"]
+    assert len(landed) == 1, landed
+    tr = FlightLog.load(truth)
+    i = int(np.argmin(np.abs(tr["t"] - landed[0]["t_vehicle_s"])))
+    assert -tr["pos"][i, 2] < 0.05, (landed[0], tr["pos"][i, 2])          # down, within 5 cm
+    # and never a fall: the truth's descent no faster than LAND's own speed (0.7 m/s) and a margin
+    airborne_down = tr["vel"][:, 2][~tr["on_ground"].astype(bool)]
+    assert airborne_down.max() < 1.0, airborne_down.max()
+
+
 def test_flight_over_serial_pty_at_921600(tmp_path):
     """The bridge serves one end of a pty pair (pty://), the companion opens the other end as a
     serial port at 921600 baud (pyserial sets the termios speed)."""

@@ -348,8 +348,11 @@ def read_signals_fly(d):
     return read_signals(d, phases=("FLY",), sent_only=True)
 
 
-def test_landing_reference_is_continuous_and_ends_at_rest_below_the_ground(tmp_path):
+def test_landing_reference_is_continuous_and_ends_creeping_below_the_ground(tmp_path):
+    """0.3 m below the take-off height (LAND_BELOW_M), then on down at LAND_CREEP_M_S until the
+    touchdown is seen: a vehicle whose height reads low is still in the air there."""
     from companion.app.flight import Flight
+    from companion.app.flight_defs import LAND_BELOW_M, LAND_CREEP_M_S
     from companion.messages import TrajectoryPoint
 
     f = Flight(load_settings(), controller=None, trajectory=None, duration_s=1.0, log_dir=tmp_path)
@@ -359,17 +362,47 @@ def test_landing_reference_is_continuous_and_ends_at_rest_below_the_ground(tmp_p
     assert r0.pos_ned_m == pytest.approx(f._land_from.pos_ned_m)
     assert r0.vel_ned_m_s == pytest.approx(f._land_from.vel_ned_m_s)
     prev = r0
-    for k in range(1, 3000):          # 12 s: braking, then 5.3 m down at 0.7 m/s
+    t_below = None
+    for k in range(1, 3000):          # 12 s: braking, then 5.3 m down at 0.7 m/s, then the creep
         r = f._land_reference(k * 0.004, 100.0)
         step = max(abs(a - b) for a, b in zip(r.pos_ned_m, prev.pos_ned_m))
         assert step < 0.004 * 1.3 and r.yaw_rad == 0.2          # no jumps: at most ~v*dt per cycle
         jolt = max(abs(a - b) for a, b in zip(r.acc_ned_m_s2, prev.acc_ned_m_s2))
         assert jolt < 0.01                                        # nor steps in the acceleration
         assert math.hypot(*r.acc_ned_m_s2[:2]) <= 1.0 + 1e-9     # braking within 1 m/s^2
+        if t_below is None and r.pos_ned_m[2] >= LAND_BELOW_M:
+            t_below = k * 0.004
         prev = r
-    assert prev.vel_ned_m_s == (0.0, 0.0, 0.0) and prev.pos_ned_m[2] == pytest.approx(0.3)
+    assert t_below is not None and t_below < 11.0
+    assert prev.vel_ned_m_s == (0.0, 0.0, LAND_CREEP_M_S)
+    assert prev.pos_ned_m[2] == pytest.approx(LAND_BELOW_M + LAND_CREEP_M_S * (2999 * 0.004 - t_below))
     f.signals.close()
     f.events.close()
+
+
+@pytest.mark.parametrize("roll_deg, pitch_deg, refused", [(0.0, 0.0, False), (12.0, -12.0, False),
+                                                         (59.5, 0.0, True), (0.0, 25.0, True)])
+def test_a_vehicle_that_does_not_stand_level_is_not_taken_off(tmp_path, roll_deg, pitch_deg, refused):
+    """safety.start_tilt_max_deg (20): on PX4 SIH an F450 dropped by a landing lay at 59.5 deg
+    and PX4 armed it when the next flight asked; the companion refuses (exit 4) instead."""
+    from companion.app.flight import Flight
+    from companion.app.flight_defs import FlightRefused
+    from companion.messages import Measurement
+    from companion.trajectories import Hover
+
+    f = Flight(load_settings(), controller=None, trajectory=Hover((0.0, 0.0, 0.0)), duration_s=1.0, log_dir=tmp_path)
+    f._prestream_pos = f._pos_filtered = (0.0, 0.0, 0.0)
+    m = Measurement(1.0, (math.radians(roll_deg), math.radians(pitch_deg), 0.0), (0.0, 0.0, 0.0),
+                    (0.0, 0.0, 0.0), (0.0, 0.0, 0.0))
+    try:
+        if refused:
+            with pytest.raises(FlightRefused, match=r"stands tilted .* limit safety.start_tilt_max_deg = 20\)"):
+                f._check_start(m)
+        else:
+            f._check_start(m)
+    finally:
+        f.signals.close()
+        f.events.close()
 
 
 def test_trajectory_file_or_scenario_and_duration_override(tmp_path):
@@ -419,7 +452,7 @@ def test_the_stream_rule_flies_what_px4_gives_and_refuses_what_the_controller_ca
     from companion.app.flight import Flight, FlightRefused
     from companion.trajectories import Hover
 
-    f = Flight(load_settings(), controller=None, trajectory=Hover(), duration_s=1.0, log_dir=tmp_path)
+    f = Flight(load_settings(), controller=None, trajectory=Hover((0.0, 0.0, 0.0)), duration_s=1.0, log_dir=tmp_path)
     # PX4 v1.15 SITL: ATTITUDE/HIGHRES_IMU from a 250 Hz IMU, LOCAL_POSITION_NED from a 100 Hz EKF
     f.stream_ceilings_hz = {"ATTITUDE": 250.0, "HIGHRES_IMU": 250.0, "LOCAL_POSITION_NED": 100.0}
     f._stream_ceiling_why = {"ATTITUDE": "IMU_INTEG_RATE 250 Hz", "HIGHRES_IMU": "IMU_INTEG_RATE 250 Hz",

@@ -19,6 +19,10 @@ in the air only (the TAKEOFF, FLY and LAND phases):
 * ``slow@T``    every cycle from then on takes ``SLOW_S`` longer (a busy CPU: measured 3-5 ms
                 a cycle through PX4 on the shared machine, against 4 ms between ATTITUDEs): the
                 loop must act on the newest data, not fall behind the vehicle
+                (tests/test_companion_flight.py);
+* ``heightdrift@T`` the measured height drifts low from then on, HEIGHT_DRIFT_M_S down to
+                HEIGHT_DRIFT_MAX_M (an EKF's height drifting, as PX4 SIH's did by 0.85 m in one
+                flight): the landing must end on the ground, not where the height says it is
                 (tests/test_companion_flight.py).
 
 An armed fault is logged when the flight starts (event ``test_mode``) and when it acts
@@ -28,19 +32,24 @@ An armed fault is logged when the flight starts (event ``test_mode``) and when i
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import math
 import time
 
 from ..config import ConfigError
 from ..messages import RatesTarget
 
-KINDS = ("block", "runaway", "hang", "slow")
+KINDS = ("block", "runaway", "hang", "slow", "heightdrift")
 #: how long ``block`` stops the event loop [s]: past the guard's stall limit and PX4's
 #: offboard-loss time, so that the guard's hold is what the test sees
 BLOCK_S = 4.5
 RUNAWAY_ROLL_RATE_RAD_S = 3.0
 #: how much longer ``slow`` makes each cycle [s]: beyond the 4 ms between PX4's ATTITUDEs
 SLOW_S = 0.006
+#: ``heightdrift``: the measured down position's drift [m/s] and its end [m] (the vehicle reads
+#: lower than it is: on the take-off height with it 0.6 m up)
+HEIGHT_DRIFT_M_S = 0.1
+HEIGHT_DRIFT_MAX_M = 0.6
 OPTION = "--test-fault"
 
 
@@ -95,7 +104,9 @@ class InjectedFault:
         return {"block": f"the event loop blocks for {BLOCK_S:g} s",
                 "runaway": f"the controller's output is a {RUNAWAY_ROLL_RATE_RAD_S:g} rad/s roll, its checks skipped",
                 "hang": "the control loop hangs",
-                "slow": f"every cycle takes {SLOW_S * 1e3:g} ms longer"}.get(self.kind, "no fault")
+                "slow": f"every cycle takes {SLOW_S * 1e3:g} ms longer",
+                "heightdrift": f"the measured height drifts {HEIGHT_DRIFT_M_S:g} m/s low, to "
+                               f"{HEIGHT_DRIFT_MAX_M:g} m"}.get(self.kind, "no fault")
 
     @staticmethod
     def block() -> None:
@@ -106,6 +117,12 @@ class InjectedFault:
         end = time.perf_counter() + SLOW_S      # busy, as a cycle on a starved CPU
         while time.perf_counter() < end:
             pass
+
+    def drifted(self, meas, t_since_takeoff_s: float):
+        """``meas`` with its down position moved by the drift at this time (``heightdrift``)."""
+        dz = min(HEIGHT_DRIFT_MAX_M, HEIGHT_DRIFT_M_S * (t_since_takeoff_s - self.t_s))
+        x, y, z = meas.pos_ned_m
+        return dataclasses.replace(meas, pos_ned_m=(x, y, z + dz))
 
     @staticmethod
     def runaway_setpoint(hover_thrust: float = 0.35) -> RatesTarget:

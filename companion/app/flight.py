@@ -135,6 +135,7 @@ class Flight(FlightLink, FlightStartup, ControlLoop, GroundPhases, AirbornePhase
         self._z_window: deque = deque()        # (vehicle t, measured down) before take-off
         self._land_from: TrajectoryPoint | None = None
         self._land_t0 = 0.0
+        self._land_creep_tau: float | None = None  # LAND's time its reference reached the creep
         self._landed_since: float | None = None
         self._last_cycle_local: float | None = None
         self._last_ref: TrajectoryPoint | None = None

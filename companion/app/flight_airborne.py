@@ -8,7 +8,7 @@ import math
 import time
 
 from ..messages import Measurement, TrajectoryPoint, elapsed_s
-from .flight_defs import HEADING_RESET_DEG
+from .flight_defs import GROUND_HOLD_M, HEADING_RESET_DEG, LAND_BELOW_M, LAND_CREEP_M_S
 from .safety import observer_healthy
 from .telemetry import MAV_LANDED_STATE_ON_GROUND
 
@@ -39,6 +39,7 @@ class AirbornePhases:
         if self.phase == "FLY" and t_traj >= self.duration_s:
             self._land_from = self.trajectory.sample(self.duration_s)
             self._land_t0 = meas.t_s
+            self._land_creep_tau = None
             self.set_phase("LAND")
         if self.phase == "FLY":
             return self.trajectory.sample(t_traj)
@@ -46,8 +47,11 @@ class AirbornePhases:
 
     def _land_reference(self, tau: float, t_traj: float) -> TrajectoryPoint:
         """LAND: from the trajectory's last point, brake to rest and go down at land_speed to
-        just below the ground (so the vehicle settles with the thrust reduced and the landed
-        detection takes over). Both are smoothstep blends (3u² − 2u³ of the velocity), so the
+        LAND_BELOW_M below the take-off height, then on down at LAND_CREEP_M_S until the
+        touchdown is seen (so the vehicle settles with the thrust reduced and the landed
+        detection takes over, and a vehicle whose height estimate has drifted low, still in the
+        air there, goes on down to the ground instead of hovering over it: _check_landed).
+        Braking and the descent are smoothstep blends (3u² − 2u³ of the velocity), so the
         reference's velocity and acceleration have no steps — a step at 5 m would be a jolt the
         controller answers with a tilt: braking peaks at 1 m/s² over at least 1.5 s, the
         descent speed comes in over 2 s."""
@@ -69,9 +73,11 @@ class AirbornePhases:
         else:
             z = pz + vz0 * Tr + dv * Tr * 0.5 + v_land * (tau - Tr)
             vz, az = v_land, 0.0
-        z_end = self._z_ground + 0.3
+        z_end = self._z_ground + LAND_BELOW_M
         if z >= z_end:
-            z, vz, az = z_end, 0.0, 0.0
+            if self._land_creep_tau is None:
+                self._land_creep_tau = tau
+            z, vz, az = z_end + LAND_CREEP_M_S * (tau - self._land_creep_tau), LAND_CREEP_M_S, 0.0
         return TrajectoryPoint(t_s=t_traj, pos_ned_m=(px + vx * k_pos, py + vy * k_pos, z),
                                vel_ned_m_s=(vx * k_vel, vy * k_vel, vz),
                                acc_ned_m_s2=(vx * k_acc, vy * k_acc, az), yaw_rate_rad_s=0.0,
@@ -177,14 +183,21 @@ class AirbornePhases:
         fl = self.cfg["flight"]
         z = self._z_filtered
         low = z > self._z_ground - 0.15
-        near = (low and abs(meas.vel_ned_m_s[2]) < 0.25) or self._stalled_on_ground(meas, self._last_ref)
+        # held up: at rest with the reference (which goes on down, _land_reference) at least
+        # GROUND_HOLD_M below it. The height alone is no touchdown: PX4 SIH's EKF2 drifted 0.85 m
+        # in one DDS flight, reading the take-off height with the vehicle 0.6 m up, and "contact"
+        # cut the motors there (the vehicle fell and lay at 59 deg for the next flight)
+        ref = self._last_ref
+        held = (ref is not None and ref.pos_ned_m[2] - z > GROUND_HOLD_M
+                and abs(meas.vel_ned_m_s[2]) < 0.25)
+        near = (low and held) or self._stalled_on_ground(meas, self._last_ref)
         # PX4's own verdict is the authority on PX4 (it disarms on it); on the bridge it must
         # agree with the height
         px4_landed = t.landed_state == MAV_LANDED_STATE_ON_GROUND and (low or self._use_autopilot_landed)
         # On the ground the controller only winds up against it (its reference is below the
         # ground); with actuator setpoints the mixer's desaturation can even lift the vehicle
-        # off again. So contact (within 5 cm of the take-off height) ends the descent at once.
-        contact = z > self._z_ground - 0.05 and abs(meas.vel_ned_m_s[2]) < 0.25
+        # off again. So contact (within 5 cm of the take-off height, held up) ends the descent at once.
+        contact = z > self._z_ground - 0.05 and held
         if px4_landed or near or contact:
             if self._landed_since is None:
                 self._landed_since = meas.t_s

@@ -95,6 +95,12 @@ HEADING_RESET_DEG = 3.0
 #: gain [1/s] of the complementary filter on the height used for the ground height and the
 #: touchdown (companion.estimation.position_filter; the NDI-FTSMC's own default)
 HEIGHT_FILTER_GAIN_1_S = 2.0
+#: LAND's reference: land_speed down to this far below the take-off height [m], then on down
+#: at LAND_CREEP_M_S [m/s] until the touchdown is seen (flight_airborne._land_reference)
+LAND_BELOW_M = 0.3
+LAND_CREEP_M_S = 0.2
+#: the touchdown needs the ground to hold the vehicle: at rest, the reference this far below [m]
+GROUND_HOLD_M = 0.2
 
 class FlightRefused(Exception):
     """The vehicle cannot or will not fly this: exit 4 with the message."""

@@ -143,8 +143,8 @@ class GroundPhases:
                     self._seq_check("disarm", fatal=False)
 
     def _check_start(self, meas: Measurement) -> None:
-        """The vehicle must stand still where the pre-take-off checks found it, and the
-        trajectory must start on the ground. Not the EKF origin: the trajectory is anchored
+        """The vehicle must stand still and level where the pre-take-off checks found it, and
+        the trajectory must start on the ground. Not the EKF origin: the trajectory is anchored
         at the take-off point (:class:`~companion.trajectories.Anchor`)."""
         tol = self.cfg["safety"]["start_tolerance_m"]
         p0 = self.base_trajectory.sample(0.0).pos_ned_m
@@ -152,6 +152,15 @@ class GroundPhases:
             raise FlightRefused(f"the trajectory starts {-p0[2]:.2f} m above the ground (its down = "
                                 f"{p0[2]:g} m at t = 0; the take-off is from the ground, limit "
                                 f"safety.start_tolerance_m = {tol:g} m)")
+        roll, pitch = meas.euler_rad[0], meas.euler_rad[1]
+        tilt = math.degrees(math.acos(max(-1.0, min(1.0, math.cos(roll) * math.cos(pitch)))))
+        tilt_max = self.cfg["safety"]["start_tilt_max_deg"]
+        if not tilt <= tilt_max:
+            # a vehicle on its side (PX4 SIH's F450, dropped by a landing, lay at 59 deg; PX4
+            # armed it when asked) flips when its motors spin up
+            raise FlightRefused(f"the vehicle stands tilted {tilt:.1f} deg (roll {math.degrees(roll):.1f}, pitch "
+                                f"{math.degrees(pitch):.1f} deg; limit safety.start_tilt_max_deg = {tilt_max:g}): "
+                                f"it must stand upright and level to take off")
         s, p = self._prestream_pos, self._pos_filtered
         if s is None or p is None:
             raise FlightRefused("no position before take-off")

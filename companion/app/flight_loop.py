@@ -168,6 +168,10 @@ class ControlLoop:
         self._last_cycle_att_t = t.attitude.t_vehicle_s
         st.cycles += 1
         meas = t.measurement()
+        if phase in FLYING and self._fault.due("heightdrift", meas.t_s - self._takeoff_t0):   # --test-fault only
+            if self._fault.announce():
+                self._fault_event()
+            meas = self._fault.drifted(meas, meas.t_s - self._takeoff_t0)
         prev = self._last_meas
         self._last_meas = meas
         dt = elapsed_s(meas.t_s, prev.t_s) if prev is not None else 0.0

@@ -114,6 +114,9 @@ SAFETY_SCHEMA = Schema(
         "start_tolerance_m": Field("float", default=1.0, min=0.0, max=100.0,
                                    doc="refuse to take off if the vehicle moved more than this during the "
                                        "pre-take-off checks, or the trajectory starts higher than this"),
+        "start_tilt_max_deg": Field("float", default=20.0, min=1.0, max=45.0,
+                                    doc="refuse to take off if the vehicle stands tilted more than this (on "
+                                        "its side, on a slope): arming it would flip it"),
     }
 )
 
