@@ -16,6 +16,7 @@ import shutil
 import subprocess
 import sys
 
+import numpy as np
 import pytest
 
 from companion.app.flight_figures import flight_figures
@@ -276,6 +277,23 @@ def _fly_dds(tmp_path, name: str, *extra: str, timeout_s: float = 180.0):
     return r, log_dir
 
 
+#: PX4's measured descent after the companion's touchdown [m/s]: at most -0.20 to 0.19 in 6 landings on SIH
+#: (2026-12-25), 1.92 when the touchdown came 0.6 m up and the idle setpoints dropped the F450
+#: (ci49; a drop of 3 cm is already 0.77 m/s)
+AFTER_TOUCHDOWN_DOWN_MAX_M_S = 0.8
+
+
+def _no_drop_after_touchdown(log_dir) -> None:
+    """The vehicle was on the ground when the companion said so: no fall after it."""
+    from companion.app.signals import read_signals
+
+    s = read_signals(log_dir, columns=["t_s", "phase", "meas_vz"])
+    after = np.array([p in ("LANDED", "DONE") for p in s["phase"]], dtype=bool)
+    assert after.any(), "no LANDED phase in the signal log"
+    v = float(np.nanmax(s["meas_vz"][after]))
+    assert v < AFTER_TOUCHDOWN_DOWN_MAX_M_S, f"the vehicle fell after the touchdown: v_down {v:.2f} m/s"
+
+
 def _dds_flight_checks(r, log_dir, output: str) -> dict:
     out = r.stdout[-3000:] + r.stderr[-3000:]
     assert r.returncode == 0, out
@@ -296,6 +314,7 @@ def _dds_flight_checks(r, log_dir, output: str) -> dict:
     phases = _phases(log_dir)
     for p in ("TAKEOFF", "FLY", "LAND", "LANDED", "DONE"):
         assert p in phases, phases
+    _no_drop_after_touchdown(log_dir)
     return s
 
 
@@ -441,6 +460,7 @@ def test_the_default_configuration_flies_px4_sih_takes_off_tracks_and_lands(px4_
     # flight.takeoff auto: on PX4 a 1 m vertical take-off first, then the trajectory
     for p in ("PRESTREAM", "OFFBOARD_REQ", "ARMING", "TAKEOFF", "FLY", "LAND", "LANDED", "DONE"):
         assert p in phases, phases
+    _no_drop_after_touchdown(log_dir)
     ev = events(log_dir)
     # the stream rule accepted what PX4 gives (it sends a stream only when its source updates)
     rates = next(e for e in ev if e["kind"] == "streams" and "rates" in e)["rates"]
