@@ -37,6 +37,15 @@ def wrap_pi(angle: float) -> float:
     return (angle + math.pi) % (2.0 * math.pi) - math.pi
 
 
+def tilt_rad(phi: float, theta: float) -> float:
+    """The angle between the body's z axis and the vertical [rad], from roll and pitch:
+    cos(tilt) = cos φ cos θ. NaN for a non-finite attitude (never a level 0)."""
+    if not (math.isfinite(phi) and math.isfinite(theta)):
+        return math.nan
+    c = math.cos(phi) * math.cos(theta)
+    return math.acos(1.0 if c > 1.0 else -1.0 if c < -1.0 else c)
+
+
 @jit.njit_cached()
 def rotation_matrix(phi: float, theta: float, psi: float) -> tuple[Vec3, Vec3, Vec3]:
     """Body(FRD) → world(NED) rotation for ZYX Euler angles, as three row tuples.

@@ -30,6 +30,7 @@ import dataclasses
 import math
 from dataclasses import asdict, dataclass
 
+from .frames import tilt_rad
 from .messages import Measurement, TrajectoryPoint
 from .trajectories import takeoff_climb
 
@@ -120,10 +121,9 @@ class Takeoff:
             if self.liftoff_s is None and self._climb_m > LIFTOFF_M:
                 self.liftoff_s = t - self.t0_s
             self.overshoot_m = max(self.overshoot_m, self.target[2] - self._pf[2])
-        phi, th = meas.euler_rad[0], meas.euler_rad[1]
-        if math.isfinite(phi) and math.isfinite(th):
-            c = min(1.0, max(-1.0, math.cos(phi) * math.cos(th)))
-            self.peak_tilt_deg = max(self.peak_tilt_deg, math.degrees(math.acos(c)))
+        tilt = tilt_rad(meas.euler_rad[0], meas.euler_rad[1])
+        if math.isfinite(tilt):
+            self.peak_tilt_deg = max(self.peak_tilt_deg, math.degrees(tilt))
         tau = t - self.t0_s
         if tau < self.s.climb_time_s:
             return False

@@ -20,8 +20,7 @@ RELAY_RT_PRIORITY = 30
 #: eProsima's XRCE-DDS agent as deployed (systemd/xrce-agent.service: CPUSchedulingPolicy=fifo,
 #: CPUSchedulingPriority=20): over uXRCE-DDS it is the wire, carrying PX4's samples and the
 #: companion's setpoints. px4-session and the DDS tests run it at default scheduling, as before
-#: 2026-12-25: under this one it did not stop the matrix's guard trips; the DDS guard flight's
-#: PX4 stays in OFFBOARD through the companion's 4.5 s block under either (docs/companion.md)
+#: 2026-12-25: under this one it did not stop the matrix's guard trips (docs/evaluation.md)
 AGENT_RT_PRIORITY = 20
 #: the HIL bridge on the wall clock (no lockstep: the simulated world keeps time for PX4 and the
 #: companion), below the companion: it fell over a step behind the wall clock in 1.4-5.8 % of

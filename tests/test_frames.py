@@ -75,3 +75,13 @@ def test_wrap_pi():
 def test_quat_normalize_rejects_zero():
     with pytest.raises(ValueError, match="no direction"):
         f.quat_normalize((0, 0, 0, 0))
+
+
+def test_tilt_is_the_angle_of_the_body_z_from_the_vertical_and_nan_for_a_non_finite_attitude():
+    assert f.tilt_rad(0.0, 0.0) == 0.0
+    assert f.tilt_rad(math.radians(30.0), 0.0) == pytest.approx(math.radians(30.0))
+    assert f.tilt_rad(0.0, -math.radians(59.5)) == pytest.approx(math.radians(59.5))
+    # roll and pitch together: body z against the vertical, cos(tilt) = cos(phi) cos(theta)
+    assert math.cos(f.tilt_rad(0.3, 0.4)) == pytest.approx(math.cos(0.3) * math.cos(0.4))
+    assert f.tilt_rad(math.pi, 0.0) == pytest.approx(math.pi)           # upside down
+    assert math.isnan(f.tilt_rad(math.nan, 0.0)) and math.isnan(f.tilt_rad(0.0, math.inf))

@@ -190,7 +190,7 @@ class AirbornePhases:
         ref = self._last_ref
         held = (ref is not None and ref.pos_ned_m[2] - z > GROUND_HOLD_M
                 and abs(meas.vel_ned_m_s[2]) < 0.25)
-        near = (low and held) or self._stalled_on_ground(meas, self._last_ref)
+        near = (low and held) or self._stalled_on_ground(meas, ref)
         # PX4's own verdict is the authority on PX4 (it disarms on it); on the bridge it must
         # agree with the height
         px4_landed = t.landed_state == MAV_LANDED_STATE_ON_GROUND and (low or self._use_autopilot_landed)

@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import math
 
+from ..frames import tilt_rad
 from ..messages import Measurement, TrajectoryPoint
 from ..takeoff import Takeoff, TakeoffSettings
 from ..trajectories import Anchor, AnchoredTrajectory
@@ -153,9 +154,9 @@ class GroundPhases:
                                 f"{p0[2]:g} m at t = 0; the take-off is from the ground, limit "
                                 f"safety.start_tolerance_m = {tol:g} m)")
         roll, pitch = meas.euler_rad[0], meas.euler_rad[1]
-        tilt = math.degrees(math.acos(max(-1.0, min(1.0, math.cos(roll) * math.cos(pitch)))))
+        tilt = math.degrees(tilt_rad(roll, pitch))
         tilt_max = self.cfg["safety"]["start_tilt_max_deg"]
-        if not tilt <= tilt_max:
+        if not tilt <= tilt_max:                   # NaN too
             # a vehicle on its side (PX4 SIH's F450, dropped by a landing, lay at 59 deg; PX4
             # armed it when asked) flips when its motors spin up
             raise FlightRefused(f"the vehicle stands tilted {tilt:.1f} deg (roll {math.degrees(roll):.1f}, pitch "

@@ -32,6 +32,8 @@ import threading
 import time
 from typing import Callable
 
+from ..frames import tilt_rad
+
 PERIOD_S = 0.01
 STALL_S = 0.3
 #: the stall limit where the companion's setpoints are torques or motor commands (outputs
@@ -123,10 +125,9 @@ class Guard:
             return f"main loop stalled: no control cycle for {(now - t_cycle) * 1e3:.0f} ms"
         att = self.telem.attitude.value
         if att:
-            c = math.cos(att[0]) * math.cos(att[1])
-            if not math.isfinite(c) or c < math.cos(self.max_tilt_rad):
-                tilt = math.degrees(math.acos(max(-1.0, min(1.0, c)))) if math.isfinite(c) else math.nan
-                return f"tilt {tilt:.1f} deg beyond {math.degrees(self.max_tilt_rad):.0f} deg"
+            tilt = tilt_rad(att[0], att[1])
+            if not tilt <= self.max_tilt_rad:          # NaN too
+                return f"tilt {math.degrees(tilt):.1f} deg beyond {math.degrees(self.max_tilt_rad):.0f} deg"
         pos = self.telem.position.value
         if pos:
             origin = self._origin_fn()

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import math
 
+from ..frames import tilt_rad
 from ..messages import ControlOutput, Measurement
 from .setpoints import setpoint_is_finite
 
@@ -47,9 +48,7 @@ class SafetyMonitor:
         e = meas.euler_rad
         if not all(map(_isfinite, (*e, *meas.gyro_frd_rad_s, *meas.pos_ned_m, *meas.vel_ned_m_s))):
             return "non-finite measurement"
-        # tilt = angle between body z and world z: cos(tilt) = cos(phi) cos(theta) (finite here)
-        c = math.cos(e[0]) * math.cos(e[1])
-        tilt = math.acos(1.0 if c > 1.0 else -1.0 if c < -1.0 else c)
+        tilt = tilt_rad(e[0], e[1])         # finite here
         if tilt > self.max_tilt_rad:
             return f"tilt {math.degrees(tilt):.1f} deg beyond the limit {math.degrees(self.max_tilt_rad):.0f} deg"
         pos, origin, lo, hi = meas.pos_ned_m, self.origin_ned_m, self.box_min, self.box_max
