@@ -68,11 +68,23 @@ def test_a_forged_frame_with_a_future_timestamp_does_not_lock_out_the_key_holder
     run(main())
 
 
+def _leave_idle_priority() -> None:
+    """bin/test runs the part without real-PX4 flights at SCHED_IDLE; a wall-clock flight's
+    bridge and companion starved there beside the PX4 flights (the guard's runaway flight, ci52:
+    nothing received for 484 ms, a stale-input trip before the guard's), so they take the normal
+    policy where this process may (root, or RLIMIT_NICE); else they stay as they were."""
+    try:
+        if os.sched_getscheduler(0) == os.SCHED_IDLE:
+            os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+    except OSError:
+        pass
+
+
 async def _start(cmd: list[str]):
     env = dict(os.environ)
     env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
     return await asyncio.create_subprocess_exec(*cmd, cwd=str(ROOT), env=env, stdout=asyncio.subprocess.PIPE,
-                                                stderr=asyncio.subprocess.PIPE)
+                                                stderr=asyncio.subprocess.PIPE, preexec_fn=_leave_idle_priority)
 
 
 async def _stop(proc) -> tuple[str, str]:
