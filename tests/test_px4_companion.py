@@ -289,7 +289,12 @@ def _no_drop_after_touchdown(log_dir) -> None:
 
     s = read_signals(log_dir, columns=["t_s", "phase", "meas_vz"])
     after = np.array([p in ("LANDED", "DONE") for p in s["phase"]], dtype=bool)
-    assert after.any(), "no LANDED phase in the signal log"
+    if not after.any():
+        # PX4's auto-disarm (its land detector) declared the touchdown first: the flight ended
+        # there, with no cycle of the companion's after it (ci53)
+        landed = [e["message"] for e in events(log_dir) if e["kind"] == "landed"]
+        assert landed and "PX4's auto-disarm" in landed[0], (landed, "no LANDED phase in the signal log")
+        return
     v = float(np.nanmax(s["meas_vz"][after]))
     assert v < AFTER_TOUCHDOWN_DOWN_MAX_M_S, f"the vehicle fell after the touchdown: v_down {v:.2f} m/s"
 
